@@ -1,0 +1,53 @@
+# deflow-pipeline: every target creates the virtual environment first if needed.
+#   make demo | make test | make preprocess DATASET=av2 SPLIT=val JOBS=8
+PYTHON ?= python3.11
+VENV ?= .venv
+BIN := $(VENV)/bin
+# The torch build: the default takes PyPI's (CPU-only where a local CPU wheel is configured). For a CUDA
+# cluster pass your PyTorch index, e.g. make install TORCH_PIP_ARGS="--index-url <pytorch-cuda-index>".
+TORCH ?= torch==2.13.0
+TORCH_PIP_ARGS ?=
+
+DATASET ?= av2-sample
+SPLIT ?= val
+JOBS ?= 1
+SHARD ?= 0/1
+CONFIG ?=
+STORE ?=
+PYTEST_ARGS ?=
+
+CLI = $(BIN)/deflow-pipeline $(if $(STORE),--store $(STORE))
+CONFIG_ARG = $(if $(CONFIG),--config $(CONFIG))
+
+.PHONY: install test preprocess demo artifacts bench clean
+
+install: $(VENV)/.installed
+
+# torch first: installing av2 into an environment without torch would pull a multi-GB CUDA build.
+$(VENV)/.installed: pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet $(TORCH_PIP_ARGS) "$(TORCH)"
+	$(BIN)/python -m pip install --quiet -e '.[dev]'
+	touch $@
+
+test: install
+	$(BIN)/python -m pytest $(PYTEST_ARGS)
+
+preprocess: install
+	$(CLI) preprocess --dataset $(DATASET) --split $(SPLIT) --jobs $(JOBS) --shard $(SHARD) $(CONFIG_ARG)
+
+artifacts: install
+	$(CLI) artifacts
+
+# Until the synthetic demo data and the train/eval stages land, the demo preprocesses the real AV2 excerpt.
+demo: install
+	$(CLI) preprocess --dataset av2-sample --split val $(CONFIG_ARG)
+	$(CLI) preprocess --dataset av2-sample --split test $(CONFIG_ARG)
+	$(CLI) artifacts
+
+bench: install
+	$(BIN)/python bench/preprocess.py
+
+clean:
+	rm -rf $(VENV) build src/*.egg-info .pytest_cache

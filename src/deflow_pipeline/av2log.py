@@ -1,0 +1,286 @@
+"""One raw AV2 sensor log, read once: sweep list, poses, cuboids and ground-height raster.
+
+Everything a log needs for all its frame pairs is loaded by :meth:`AV2Log.open` (poses, annotations and
+the ground raster once per log); each sweep file is read by :meth:`AV2Log.read_sweep` when asked. Every
+problem with the files becomes an :class:`~deflow_pipeline.errors.InputError` that names the file.
+The calibration folder is never read: sweeps are already in the ego frame.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.feather as feather
+from av2.evaluation.scene_flow.constants import CATEGORY_TO_INDEX
+from av2.map.map_api import GroundHeightLayer
+from numpy.typing import NDArray
+
+from deflow_pipeline.errors import InputError
+from deflow_pipeline.geometry import SE3, quaternions_to_rotations
+
+LIDAR_SUBDIR = Path("sensors") / "lidar"
+POSES_FILE = "city_SE3_egovehicle.feather"
+ANNOTATIONS_FILE = "annotations.feather"
+MAP_SUBDIR = "map"
+GROUND_RASTER_GLOB = "*_ground_height_surface____*.npy"
+SIM2_GLOB = "*___img_Sim2_city.json"
+
+POSE_COLUMNS = ("timestamp_ns", "qw", "qx", "qy", "qz", "tx_m", "ty_m", "tz_m")
+LIDAR_XYZ_COLUMNS = ("x", "y", "z")
+ANNOTATION_COLUMNS = (
+    "timestamp_ns", "track_uuid", "category", "length_m", "width_m", "height_m",
+    "qw", "qx", "qy", "qz", "tx_m", "ty_m", "tz_m", "num_interior_pts",
+)  # fmt: skip
+
+NonFinitePolicy = Literal["drop", "error"]
+
+
+def read_feather(path: Path, columns: tuple[str, ...]) -> pa.Table:
+    """Read the named columns of a feather file; a missing, truncated or foreign file is an InputError."""
+    if not path.is_file():
+        raise InputError(path, "missing")
+    try:
+        table = feather.read_table(path, memory_map=False)
+    except (pa.ArrowException, OSError, ValueError) as error:
+        raise InputError(path, f"unreadable feather file ({type(error).__name__}: {error})") from None
+    missing = [name for name in columns if name not in table.column_names]
+    if missing:
+        raise InputError(path, f"lacks column(s) {', '.join(missing)} (has {', '.join(table.column_names)})")
+    return table.select(list(columns))
+
+
+@dataclass(frozen=True)
+class Cuboids:
+    """The annotated cuboids of one sweep, in file order; poses in that sweep's ego frame (metres)."""
+
+    track_uuid: tuple[str, ...]
+    category: tuple[str, ...]
+    category_index: NDArray[np.uint8]  # (K,) av2's scene-flow index, 1..30 (0 is background)
+    size_lwh_m: NDArray[np.float64]  # (K, 3) length (x), width (y), height (z)
+    ego_SE3_object_rotation: NDArray[np.float64]  # (K, 3, 3)
+    ego_SE3_object_translation: NDArray[np.float64]  # (K, 3)
+    num_interior_pts: NDArray[np.int64]  # (K,)
+
+    def __len__(self) -> int:
+        return len(self.track_uuid)
+
+    def ego_SE3_object(self, k: int) -> SE3:
+        return SE3(self.ego_SE3_object_rotation[k], self.ego_SE3_object_translation[k])
+
+    def select(self, mask: NDArray[np.bool_]) -> Cuboids:
+        keep = np.flatnonzero(mask)
+        return Cuboids(
+            track_uuid=tuple(self.track_uuid[k] for k in keep),
+            category=tuple(self.category[k] for k in keep),
+            category_index=self.category_index[keep],
+            size_lwh_m=self.size_lwh_m[keep],
+            ego_SE3_object_rotation=self.ego_SE3_object_rotation[keep],
+            ego_SE3_object_translation=self.ego_SE3_object_translation[keep],
+            num_interior_pts=self.num_interior_pts[keep],
+        )
+
+    @classmethod
+    def empty(cls) -> Cuboids:
+        return cls((), (), np.zeros(0, np.uint8), np.zeros((0, 3)), np.zeros((0, 3, 3)), np.zeros((0, 3)), np.zeros(0, np.int64))
+
+
+@dataclass(frozen=True)
+class LidarSweep:
+    """The finite points of one sweep file, in the ego frame at the sweep time (metres)."""
+
+    timestamp_ns: int
+    xyz_ego_m: NDArray[np.float32]  # (N, 3) AV2's float16 values, exact in float32
+    row_index: NDArray[np.int32]  # (N,) row of each point in the sweep file
+    num_points_raw: int  # rows in the file
+    num_points_nonfinite: int  # rows dropped for NaN/inf coordinates
+
+
+class AV2Log:
+    """A log folder ``<split>/<log_id>/`` of the AV2 sensor dataset, loaded once for all its pairs."""
+
+    def __init__(
+        self,
+        log_dir: Path,
+        city: str,
+        sweep_timestamps_ns: NDArray[np.int64],
+        pose_timestamps_ns: NDArray[np.int64],
+        pose_rotations: NDArray[np.float64],
+        pose_translations_m: NDArray[np.float64],
+        ground: GroundHeightLayer,
+        cuboids_by_timestamp: dict[int, Cuboids] | None,
+    ) -> None:
+        self.log_dir = log_dir
+        self.log_id = log_dir.name
+        self.city = city
+        self.sweep_timestamps_ns = sweep_timestamps_ns
+        self._pose_timestamps_ns = pose_timestamps_ns
+        self._pose_rotations = pose_rotations
+        self._pose_translations_m = pose_translations_m
+        self._ground = ground
+        self._cuboids_by_timestamp = cuboids_by_timestamp
+
+    @property
+    def is_labelled(self) -> bool:
+        return self._cuboids_by_timestamp is not None
+
+    @property
+    def lidar_dir(self) -> Path:
+        return self.log_dir / LIDAR_SUBDIR
+
+    def sweep_path(self, timestamp_ns: int) -> Path:
+        return self.lidar_dir / f"{timestamp_ns}.feather"
+
+    # -- loading -----------------------------------------------------------------------------------------
+
+    @classmethod
+    def open(cls, log_dir: Path, labelled: bool) -> AV2Log:
+        """Load poses, cuboids (if ``labelled``) and the ground raster; check every sweep has a pose."""
+        log_dir = Path(log_dir)
+        if not log_dir.is_dir():
+            raise InputError(log_dir, "log folder does not exist")
+        lidar_dir = log_dir / LIDAR_SUBDIR
+        if not lidar_dir.is_dir():
+            raise InputError(log_dir, f"not an AV2 log: no {LIDAR_SUBDIR.as_posix()}/ folder")
+        sweep_timestamps_ns = _sweep_timestamps(lidar_dir)
+        if len(sweep_timestamps_ns) < 2:
+            raise InputError(
+                lidar_dir, f"holds {len(sweep_timestamps_ns)} sweep(s); a frame pair needs at least 2"
+            )
+        pose_timestamps_ns, rotations, translations_m = _read_poses(log_dir / POSES_FILE)
+        present = np.isin(sweep_timestamps_ns, pose_timestamps_ns)
+        if not present.all():
+            missing = sweep_timestamps_ns[~present]
+            raise InputError(
+                log_dir / POSES_FILE,
+                f"no pose for {len(missing)} lidar timestamp(s), first {missing[0]} "
+                f"({(LIDAR_SUBDIR / f'{missing[0]}.feather').as_posix()})",
+            )
+        ground, city = _read_ground_raster(log_dir / MAP_SUBDIR)
+        cuboids = _read_annotations(log_dir / ANNOTATIONS_FILE) if labelled else None
+        return cls(log_dir, city, sweep_timestamps_ns, pose_timestamps_ns, rotations, translations_m, ground, cuboids)
+
+    # -- per-sweep access --------------------------------------------------------------------------------
+
+    def city_SE3_ego(self, timestamp_ns: int) -> SE3:
+        k = int(np.searchsorted(self._pose_timestamps_ns, timestamp_ns))
+        if k == len(self._pose_timestamps_ns) or self._pose_timestamps_ns[k] != timestamp_ns:
+            raise InputError(self.log_dir / POSES_FILE, f"no pose for timestamp {timestamp_ns}")
+        return SE3(self._pose_rotations[k], self._pose_translations_m[k])
+
+    def cuboids(self, timestamp_ns: int) -> Cuboids:
+        """The sweep's cuboids (none annotated: empty). Only for labelled logs."""
+        if self._cuboids_by_timestamp is None:
+            raise ValueError(f"log {self.log_id} was opened without annotations")
+        return self._cuboids_by_timestamp.get(int(timestamp_ns), Cuboids.empty())
+
+    def read_sweep(self, timestamp_ns: int, nonfinite: NonFinitePolicy = "drop") -> LidarSweep:
+        path = self.sweep_path(timestamp_ns)
+        table = read_feather(path, LIDAR_XYZ_COLUMNS)
+        try:
+            xyz = np.stack([table.column(name).to_numpy() for name in LIDAR_XYZ_COLUMNS], axis=1)
+        except (pa.ArrowException, ValueError) as error:
+            raise InputError(path, f"x, y, z columns are not plain numbers ({error})") from None
+        if not np.issubdtype(xyz.dtype, np.floating):
+            raise InputError(path, f"x, y, z must be floating point, not {xyz.dtype}")
+        num_raw = len(xyz)
+        if num_raw == 0:
+            raise InputError(path, "holds no points")
+        finite = np.isfinite(xyz).all(axis=1)
+        num_nonfinite = int(num_raw - finite.sum())
+        if num_nonfinite and nonfinite == "error":
+            raise InputError(path, f"{num_nonfinite} point(s) with NaN/inf coordinates")
+        if num_nonfinite == num_raw:
+            raise InputError(path, "holds no points with finite coordinates")
+        row_index = np.flatnonzero(finite).astype(np.int32)
+        return LidarSweep(
+            timestamp_ns=int(timestamp_ns),
+            xyz_ego_m=xyz[finite].astype(np.float32),
+            row_index=row_index,
+            num_points_raw=num_raw,
+            num_points_nonfinite=num_nonfinite,
+        )
+
+    def is_ground(self, points_city_m: NDArray[np.float64], threshold_m: float) -> NDArray[np.bool_]:
+        """av2's ground rule on city-frame points: ``|z - h(x, y)| <= threshold`` or ``z < h``; NaN h: not ground."""
+        height_m = self._ground.get_ground_height_at_xy(points_city_m)
+        z_m = points_city_m[:, 2]
+        with np.errstate(invalid="ignore"):  # NaN heights compare False: not ground, as in av2
+            return (np.abs(z_m - height_m) <= threshold_m) | (z_m < height_m)
+
+
+def _sweep_timestamps(lidar_dir: Path) -> NDArray[np.int64]:
+    timestamps = []
+    for path in lidar_dir.glob("*.feather"):
+        if not re.fullmatch(r"\d+", path.stem):
+            raise InputError(path, "sweep files must be named <timestamp_ns>.feather")
+        timestamps.append(int(path.stem))
+    return np.array(sorted(timestamps), dtype=np.int64)
+
+
+def _read_poses(path: Path) -> tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.float64]]:
+    table = read_feather(path, POSE_COLUMNS)
+    columns = {name: table.column(name).to_numpy() for name in POSE_COLUMNS}
+    timestamps = columns["timestamp_ns"].astype(np.int64)
+    quaternions = np.stack([columns[name] for name in ("qw", "qx", "qy", "qz")], axis=1).astype(np.float64)
+    translations = np.stack([columns[name] for name in ("tx_m", "ty_m", "tz_m")], axis=1).astype(np.float64)
+    if not (np.isfinite(quaternions).all() and np.isfinite(translations).all()):
+        raise InputError(path, "holds NaN/inf pose values")
+    order = np.argsort(timestamps, kind="stable")
+    return timestamps[order], quaternions_to_rotations(quaternions[order]), translations[order]
+
+
+def _read_ground_raster(map_dir: Path) -> tuple[GroundHeightLayer, str]:
+    rasters = sorted(map_dir.glob(GROUND_RASTER_GLOB)) if map_dir.is_dir() else []
+    if len(rasters) != 1:
+        found = "none" if not rasters else ", ".join(path.name for path in rasters)
+        raise InputError(map_dir, f"needs exactly one ground-height raster {GROUND_RASTER_GLOB} (found {found})")
+    sim2_files = sorted(map_dir.glob(SIM2_GLOB))
+    if len(sim2_files) != 1:
+        raise InputError(map_dir, f"needs exactly one raster transform {SIM2_GLOB} (found {len(sim2_files)})")
+    try:
+        ground = GroundHeightLayer.from_file(map_dir)
+    except (OSError, ValueError, KeyError, EOFError) as error:
+        raise InputError(rasters[0], f"unreadable ground-height raster ({type(error).__name__}: {error})") from None
+    if ground.array.ndim != 2:
+        raise InputError(rasters[0], f"ground-height raster must be 2-D, not shape {ground.array.shape}")
+    city = rasters[0].stem.rsplit("____", 1)[-1]
+    return ground, city
+
+
+def _read_annotations(path: Path) -> dict[int, Cuboids]:
+    table = read_feather(path, ANNOTATION_COLUMNS)
+    frame = table.to_pandas()
+    numeric = ["length_m", "width_m", "height_m", "qw", "qx", "qy", "qz", "tx_m", "ty_m", "tz_m"]
+    values = frame[numeric].to_numpy(dtype=np.float64)
+    if not np.isfinite(values).all():
+        raise InputError(path, "holds NaN/inf cuboid values")
+    rotations = quaternions_to_rotations(values[:, 3:7])
+    timestamps = frame["timestamp_ns"].to_numpy(np.int64)
+    tracks = frame["track_uuid"].astype(str).to_numpy()
+    categories = frame["category"].astype(str).to_numpy()
+    interior = frame["num_interior_pts"].to_numpy(np.int64)
+    unknown = sorted(set(categories) - (set(CATEGORY_TO_INDEX) - {"NONE"}))
+    if unknown:
+        raise InputError(path, f"unknown cuboid categor(ies) {', '.join(unknown[:5])}")
+    category_index = np.array([CATEGORY_TO_INDEX[name] for name in categories], dtype=np.uint8)
+    by_timestamp: dict[int, Cuboids] = {}
+    order = np.argsort(timestamps, kind="stable")  # stable: file order is kept within a sweep
+    boundaries = np.flatnonzero(np.diff(timestamps[order])) + 1
+    for rows in np.split(order, boundaries):
+        if len(rows) == 0:
+            continue
+        by_timestamp[int(timestamps[rows[0]])] = Cuboids(
+            track_uuid=tuple(tracks[rows]),
+            category=tuple(categories[rows]),
+            category_index=category_index[rows],
+            size_lwh_m=values[rows, 0:3],
+            ego_SE3_object_rotation=rotations[rows],
+            ego_SE3_object_translation=values[rows, 7:10],
+            num_interior_pts=interior[rows],
+        )
+    return by_timestamp

@@ -1,0 +1,129 @@
+"""The ``deflow-pipeline`` command: a thin click layer over the stage functions."""
+
+from __future__ import annotations
+
+import functools
+import logging
+import sys
+from pathlib import Path
+from typing import Any, Callable
+
+import click
+
+from deflow_pipeline import __version__
+from deflow_pipeline.datasets import Shard
+from deflow_pipeline.errors import PipelineError
+from deflow_pipeline.store import Store
+
+
+def _human_bytes(size: int) -> str:
+    value = float(size)
+    for unit in ("B", "KiB", "MiB", "GiB"):
+        if value < 1024 or unit == "GiB":
+            return f"{value:.0f} {unit}" if unit == "B" else f"{value:.1f} {unit}"
+        value /= 1024
+    return f"{size} B"
+
+
+def _user_errors(command: Callable[..., Any]) -> Callable[..., Any]:
+    """Print a PipelineError as one clean message (no traceback) and exit 2."""
+
+    @functools.wraps(command)
+    def wrapper(*args: Any, **kwargs: Any) -> Any:
+        try:
+            return command(*args, **kwargs)
+        except PipelineError as error:
+            click.echo(f"error: {error}", err=True)
+            sys.exit(2)
+
+    return wrapper
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100})
+@click.version_option(__version__, prog_name="deflow-pipeline")
+@click.option(
+    "--store",
+    "store_root",
+    type=click.Path(file_okay=False, path_type=Path),
+    envvar="DEFLOW_STORE",
+    help="Artifact store folder [env DEFLOW_STORE; default ./artifacts].",
+)
+@click.option(
+    "--data-manifest",
+    type=click.Path(dir_okay=False, path_type=Path),
+    envvar="DEFLOW_DATA_MANIFEST",
+    help="Dataset declarations [env DEFLOW_DATA_MANIFEST; default ./data_manifest.yaml].",
+)
+@click.option("-v", "--verbose", count=True, help="More log output (-v info, -vv debug).")
+@click.pass_context
+def main(ctx: click.Context, store_root: Path | None, data_manifest: Path | None, verbose: int) -> None:
+    """DeFlow scene flow on Argoverse 2: preprocess, train, infer, eval.
+
+    Every stage writes a versioned artifact under the store, <store>/<stage>/<id>/, with a manifest.json.
+    Re-running a stage with the same inputs and config resumes it; --force redoes it.
+    """
+    level = logging.WARNING - 10 * min(verbose, 2)
+    logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    ctx.obj = {"store": Store(store_root), "data_manifest": data_manifest}
+
+
+@main.command()
+@click.option("--config", "config_path", type=click.Path(dir_okay=False, path_type=Path), help="Pipeline YAML file (its 'preprocess' section).")
+@click.option("--dataset", help="Dataset name from the data manifest (overrides the config).")
+@click.option("--split", help="Split to preprocess, e.g. train, val, test (overrides the config).")
+@click.option("--shard", "shard_text", default="0/1", show_default=True, help="Process shard I/N of the split's logs (0-based I).")
+@click.option("--jobs", "-j", default=1, show_default=True, type=click.IntRange(min=1), help="Parallel worker processes.")
+@click.option("--force", is_flag=True, help="Redo logs that are already done.")
+@click.option("--progress/--no-progress", default=None, help="Progress bar [default: on a terminal].")
+@click.pass_obj
+@_user_errors
+def preprocess(
+    obj: dict[str, Any],
+    config_path: Path | None,
+    dataset: str | None,
+    split: str | None,
+    shard_text: str,
+    jobs: int,
+    force: bool,
+    progress: bool | None,
+) -> None:
+    """Raw AV2 logs -> ground-removed, ego-compensated HDF5 frame pairs with flow labels.
+
+    Exits 1 if any log failed (the others are kept; re-run to redo only the failed ones).
+    """
+    from deflow_pipeline.stages.preprocess import PreprocessConfig, describe
+    from deflow_pipeline.stages.preprocess import preprocess as run_preprocess
+
+    config = PreprocessConfig.load(config_path, {"dataset": dataset, "split": split})
+    result = run_preprocess(
+        config,
+        store=obj["store"],
+        data_manifest=obj["data_manifest"],
+        shard=Shard.parse(shard_text),
+        jobs=jobs,
+        force=force,
+        progress=sys.stderr.isatty() if progress is None else progress,
+    )
+    click.echo(describe(result))
+    if result.failed:
+        sys.exit(1)
+
+
+@main.command()
+@click.option("--stage", help="Only artifacts of this stage.")
+@click.pass_obj
+@_user_errors
+def artifacts(obj: dict[str, Any], stage: str | None) -> None:
+    """List the artifacts in the store."""
+    store: Store = obj["store"]
+    rows = [summary for summary in store.list() if stage is None or summary.stage == stage]
+    if not rows:
+        click.echo(f"no artifacts in {store.root}")
+        return
+    header = ("STAGE", "ID", "STATUS", "SIZE", "CREATED", "INPUT")
+    table = [header] + [
+        (s.stage, s.id, s.status, _human_bytes(s.size_bytes), s.created, s.description) for s in rows
+    ]
+    widths = [max(len(row[i]) for row in table) for i in range(len(header))]
+    for row in table:
+        click.echo("  ".join(cell.ljust(width) for cell, width in zip(row, widths)).rstrip())

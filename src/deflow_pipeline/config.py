@@ -1,0 +1,112 @@
+"""Typed, validated configuration: one frozen config class per stage.
+
+Configs come from a YAML pipeline file (one section per stage, e.g. ``preprocess:``) and from command-line
+options, which override the file. Unknown keys and invalid values are errors that name the file and the key.
+A config's identity is its canonical JSON (sorted keys, defaults filled in), hashed into artifact ids.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+from typing import Any, ClassVar, Mapping, TypeVar
+
+import yaml
+from pydantic import BaseModel, ConfigDict, ValidationError
+
+from deflow_pipeline.errors import ConfigError
+
+C = TypeVar("C", bound="StageConfig")
+
+
+def canonical_json(value: Any) -> str:
+    """JSON with sorted keys and no whitespace: equal values give equal strings (and equal hashes)."""
+    return json.dumps(value, sort_keys=True, separators=(",", ":"), ensure_ascii=True)
+
+
+def content_hash(value: Any, length: int = 16) -> str:
+    """Hex SHA-256 prefix of ``canonical_json(value)``."""
+    return hashlib.sha256(canonical_json(value).encode()).hexdigest()[:length]
+
+
+class StageConfig(BaseModel):
+    """Base of every stage config: frozen, and unknown keys are refused."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True, validate_default=True)
+
+    #: The section of a pipeline YAML file this config is read from.
+    section: ClassVar[str] = ""
+
+    def to_dict(self) -> dict[str, Any]:
+        return self.model_dump(mode="json")
+
+    def config_hash(self) -> str:
+        return content_hash(self.to_dict())
+
+    @classmethod
+    def build(cls: type[C], values: Mapping[str, Any], source: str) -> C:
+        """Validate ``values``; ``source`` names where they came from, for the error message."""
+        try:
+            return cls.model_validate(dict(values))
+        except ValidationError as error:
+            raise ConfigError(format_validation_error(error, source)) from None
+
+    @classmethod
+    def load(cls: type[C], path: Path | None, overrides: Mapping[str, Any] | None = None) -> C:
+        """Read the ``section`` of pipeline file ``path`` (optional), apply non-None ``overrides``."""
+        values: dict[str, Any] = {}
+        source = "command-line options"
+        if path is not None:
+            document = read_yaml_mapping(path)
+            unknown = sorted(set(document) - set(KNOWN_SECTIONS))
+            if unknown:
+                raise ConfigError(
+                    f"{path}: unknown section(s) {', '.join(unknown)}; "
+                    f"a pipeline file has sections {', '.join(sorted(KNOWN_SECTIONS))}"
+                )
+            section = document.get(cls.section) or {}
+            if not isinstance(section, dict):
+                raise ConfigError(f"{path}: section '{cls.section}' must be a mapping of keys to values")
+            values.update(section)
+            source = f"{path} [{cls.section}] with command-line options"
+        values.update({k: v for k, v in (overrides or {}).items() if v is not None})
+        return cls.build(values, source)
+
+
+#: Pipeline-file sections; stages register theirs as they are added.
+KNOWN_SECTIONS: set[str] = {"preprocess", "synth", "train", "infer", "eval"}
+
+
+def read_yaml_mapping(path: Path) -> dict[str, Any]:
+    """Load a YAML file that must hold a mapping, with errors that name the file."""
+    try:
+        text = Path(path).read_text()
+    except OSError as error:
+        raise ConfigError(f"{path}: cannot read ({error.strerror})") from None
+    try:
+        document = yaml.safe_load(text)
+    except yaml.YAMLError as error:
+        raise ConfigError(f"{path}: not valid YAML ({error})") from None
+    if document is None:
+        return {}
+    if not isinstance(document, dict):
+        raise ConfigError(f"{path}: must hold a mapping of keys to values, not {type(document).__name__}")
+    return document
+
+
+def format_validation_error(error: ValidationError, source: str) -> str:
+    """One line per problem: ``<source>: key 'a.b': <what is wrong>``."""
+    lines = []
+    for problem in error.errors():
+        key = ".".join(str(part) for part in problem["loc"]) or "<root>"
+        if problem["type"] == "extra_forbidden":
+            message = "unknown key"
+        elif problem["type"] == "missing":
+            message = "required but not given"
+        else:
+            message = problem["msg"]
+            if "input" in problem and problem["type"] not in ("missing",):
+                message += f" (got {problem['input']!r})"
+        lines.append(f"{source}: key '{key}': {message}")
+    return "\n".join(lines)

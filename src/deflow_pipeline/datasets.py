@@ -1,0 +1,196 @@
+"""Declared datasets (``data_manifest.yaml``): where each lives, its splits and logs, and shards of a split.
+
+A dataset of kind ``av2-sensor`` is a folder laid out as AV2's sensor dataset: ``<root>/sensor/<split>/<log_id>/``.
+Relative roots resolve against the manifest file's folder, so the manifest works from any working directory.
+A dataset's *identity* (what artifact ids hash) is its name, kind, declared version, split and declared log
+list, never its root: the same data mounted at another path on a cluster node gives the same artifact ids.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from deflow_pipeline.config import format_validation_error, read_yaml_mapping
+from deflow_pipeline.errors import ConfigError
+
+DEFAULT_DATA_MANIFEST = Path("data_manifest.yaml")
+DATA_MANIFEST_ENV = "DEFLOW_DATA_MANIFEST"
+
+#: Log ids become file names: letters, digits, '.', '_' and '-', not starting with '.', so none can escape
+#: the output folder (``..``, ``/``) or hide in it.
+LOG_ID_PATTERN = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
+
+
+class _DatasetEntry(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    kind: Literal["av2-sensor"]
+    root: str
+    version: str = "1"
+    description: str = ""
+    splits: list[str] = Field(min_length=1)
+    #: Splits without annotations (AV2's test split): their pairs carry no flow labels.
+    unlabelled_splits: list[str] = Field(default_factory=lambda: ["test"])
+    #: Optional explicit log lists per split; otherwise every folder of the split is a log.
+    logs: dict[str, list[str]] = Field(default_factory=dict)
+
+
+class _ManifestFile(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    schema_version: Literal[1] = 1
+    datasets: dict[str, _DatasetEntry]
+
+
+@dataclass(frozen=True)
+class LogEntry:
+    """One log of a split: its id and its folder (which may not exist or may not be a log)."""
+
+    log_id: str
+    log_dir: Path
+
+
+@dataclass(frozen=True)
+class Dataset:
+    """A declared dataset. ``root`` is absolute."""
+
+    name: str
+    kind: str
+    root: Path
+    version: str
+    splits: tuple[str, ...]
+    unlabelled_splits: tuple[str, ...]
+    declared_logs: dict[str, tuple[str, ...]]
+    manifest_path: Path
+
+    def split_dir(self, split: str) -> Path:
+        self.check_split(split)
+        return self.root / "sensor" / split
+
+    def check_split(self, split: str) -> None:
+        if split not in self.splits:
+            raise ConfigError(
+                f"{self.manifest_path}: dataset '{self.name}' has no split '{split}' "
+                f"(declared: {', '.join(self.splits)})"
+            )
+
+    def is_labelled(self, split: str) -> bool:
+        return split not in self.unlabelled_splits
+
+    def identity(self, split: str) -> dict[str, Any]:
+        """What artifact ids hash for this dataset split: everything but the root."""
+        self.check_split(split)
+        return {
+            "name": self.name,
+            "kind": self.kind,
+            "version": self.version,
+            "split": split,
+            "labelled": self.is_labelled(split),
+            "logs": list(self.declared_logs.get(split, ())) or None,
+        }
+
+    def list_logs(self, split: str) -> list[LogEntry]:
+        """The split's logs, sorted by id.
+
+        Declared log lists are taken as given (a missing or malformed one fails later, as that log's error);
+        otherwise every non-hidden folder of the split is a log.
+        """
+        split_dir = self.split_dir(split)
+        if not split_dir.is_dir():
+            raise ConfigError(
+                f"{self.manifest_path}: dataset '{self.name}' split '{split}': folder {split_dir} does not exist"
+            )
+        declared = self.declared_logs.get(split)
+        if declared:
+            names = sorted(set(declared))
+        else:
+            names = sorted(
+                entry.name
+                for entry in os.scandir(split_dir)
+                if entry.is_dir() and not entry.name.startswith(".")
+            )
+        return [LogEntry(log_id=name, log_dir=split_dir / name) for name in names]
+
+
+def resolve_manifest_path(path: Path | str | None) -> Path:
+    """The data manifest to use: the given path, else ``$DEFLOW_DATA_MANIFEST``, else ./data_manifest.yaml."""
+    if path is None:
+        path = os.environ.get(DATA_MANIFEST_ENV) or DEFAULT_DATA_MANIFEST
+    return Path(path)
+
+
+def load_datasets(path: Path | str | None = None) -> dict[str, Dataset]:
+    """Read and validate a data manifest."""
+    manifest_path = resolve_manifest_path(path).resolve()
+    if not manifest_path.is_file():
+        raise ConfigError(f"{manifest_path}: data manifest not found (set --data-manifest or ${DATA_MANIFEST_ENV})")
+    document = read_yaml_mapping(manifest_path)
+    try:
+        parsed = _ManifestFile.model_validate(document)
+    except ValidationError as error:
+        raise ConfigError(format_validation_error(error, str(manifest_path))) from None
+    datasets = {}
+    for name, entry in parsed.datasets.items():
+        root = Path(entry.root)
+        if not root.is_absolute():
+            root = manifest_path.parent / root
+        unknown = sorted(set(entry.logs) - set(entry.splits))
+        if unknown:
+            raise ConfigError(f"{manifest_path}: dataset '{name}': logs given for undeclared split(s) {unknown}")
+        datasets[name] = Dataset(
+            name=name,
+            kind=entry.kind,
+            root=Path(os.path.normpath(root)),
+            version=entry.version,
+            splits=tuple(entry.splits),
+            unlabelled_splits=tuple(entry.unlabelled_splits),
+            declared_logs={split: tuple(logs) for split, logs in entry.logs.items()},
+            manifest_path=manifest_path,
+        )
+    return datasets
+
+
+def get_dataset(name: str, path: Path | str | None = None) -> Dataset:
+    """One declared dataset whose root exists, or a one-line error."""
+    datasets = load_datasets(path)
+    if name not in datasets:
+        manifest_path = resolve_manifest_path(path).resolve()
+        declared = ", ".join(sorted(datasets)) or "none"
+        raise ConfigError(f"{manifest_path}: dataset '{name}' is not declared (declared: {declared})")
+    dataset = datasets[name]
+    if not dataset.root.is_dir():
+        raise ConfigError(f"{dataset.manifest_path}: dataset '{name}': root {dataset.root} does not exist")
+    return dataset
+
+
+@dataclass(frozen=True)
+class Shard:
+    """Shard ``index`` of ``count`` (0-based): takes every ``count``-th item of a sorted list."""
+
+    index: int = 0
+    count: int = 1
+
+    def __post_init__(self) -> None:
+        if self.count < 1 or not 0 <= self.index < self.count:
+            raise ConfigError(f"shard {self.index}/{self.count}: need 0 <= I < N and N >= 1")
+
+    @classmethod
+    def parse(cls, text: str) -> Shard:
+        """Parse ``"I/N"``, e.g. ``$SLURM_ARRAY_TASK_ID/$SLURM_ARRAY_TASK_COUNT``."""
+        match = re.fullmatch(r"\s*(\d+)\s*/\s*(\d+)\s*", text)
+        if match is None:
+            raise ConfigError(f"shard '{text}': expected I/N, e.g. 0/4")
+        return cls(int(match.group(1)), int(match.group(2)))
+
+    def select(self, items: list[Any]) -> list[Any]:
+        """Round-robin over the (already sorted) items: shards are disjoint and together cover all items."""
+        return items[self.index :: self.count]
+
+    def __str__(self) -> str:
+        return f"{self.index}/{self.count}"

@@ -1,0 +1,31 @@
+"""Errors a user can act on.
+
+The CLI prints the message of a :class:`PipelineError` alone, without a traceback: every such error must
+say which file (or config key) is wrong and what is wrong with it. Anything else that escapes is a bug.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+
+class PipelineError(Exception):
+    """An error caused by the user's input or environment, with a message that says how."""
+
+
+class ConfigError(PipelineError):
+    """A config file, a data manifest or a command-line option is invalid."""
+
+
+class InputError(PipelineError):
+    """An input file is missing, unreadable or does not hold what it should.
+
+    Args:
+        path: the offending file or folder.
+        problem: what is wrong with it, as a sentence fragment ("missing", "has NaN coordinates").
+    """
+
+    def __init__(self, path: Path | str, problem: str) -> None:
+        self.path = Path(path)
+        self.problem = problem
+        super().__init__(f"{self.path}: {problem}")

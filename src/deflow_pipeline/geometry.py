@@ -1,0 +1,63 @@
+"""Rigid transforms in float64. Pure numpy, no I/O.
+
+Naming follows av2: ``b_SE3_a`` maps points from frame a into frame b, so ``c_SE3_b @ b_SE3_a = c_SE3_a``.
+City coordinates are thousands of metres: float32 would lose about half a millimetre there, so every pose
+is composed and applied in float64.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from av2.geometry.geometry import quat_to_mat
+from numpy.typing import NDArray
+
+Float64 = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class SE3:
+    """A rigid transform ``p_b = rotation @ p_a + translation`` (metres)."""
+
+    rotation: Float64  # (3, 3)
+    translation: Float64  # (3,)
+
+    @classmethod
+    def from_quaternion(cls, qw: float, qx: float, qy: float, qz: float, tx: float, ty: float, tz: float) -> SE3:
+        rotation = quat_to_mat(np.array([qw, qx, qy, qz], dtype=np.float64))
+        return cls(rotation=np.asarray(rotation, dtype=np.float64), translation=np.array([tx, ty, tz], np.float64))
+
+    @classmethod
+    def from_matrix(cls, matrix: Float64) -> SE3:
+        matrix = np.asarray(matrix, dtype=np.float64)
+        return cls(rotation=matrix[:3, :3].copy(), translation=matrix[:3, 3].copy())
+
+    def as_matrix(self) -> Float64:
+        matrix = np.eye(4, dtype=np.float64)
+        matrix[:3, :3] = self.rotation
+        matrix[:3, 3] = self.translation
+        return matrix
+
+    def inverse(self) -> SE3:
+        rotation_t = self.rotation.T
+        return SE3(rotation=rotation_t, translation=-rotation_t @ self.translation)
+
+    def compose(self, right: SE3) -> SE3:
+        """``self ∘ right``: apply ``right`` first."""
+        return SE3(
+            rotation=self.rotation @ right.rotation,
+            translation=self.rotation @ right.translation + self.translation,
+        )
+
+    def transform_points(self, points_m: NDArray[np.floating]) -> Float64:
+        """Apply to (N, 3) points; computed and returned in float64."""
+        points = np.asarray(points_m, dtype=np.float64)
+        return points @ self.rotation.T + self.translation
+
+
+def quaternions_to_rotations(quaternions_wxyz: Float64) -> Float64:
+    """(K, 4) scalar-first unit quaternions to (K, 3, 3) rotation matrices, in float64."""
+    if len(quaternions_wxyz) == 0:
+        return np.zeros((0, 3, 3), dtype=np.float64)
+    return np.asarray(quat_to_mat(np.asarray(quaternions_wxyz, dtype=np.float64)), dtype=np.float64)

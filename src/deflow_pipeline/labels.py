@@ -1,0 +1,111 @@
+"""Scene-flow labels for a sweep pair, by the official av2 recipe. Pure functions, no I/O.
+
+Given the points of sweep t0 (ego frame t0) and the cuboids of both sweeps, every point gets
+- a category: that of the last cuboid (file order) containing it, enlarged by ``expansion_m`` in length and
+  width, or 0 (background);
+- a position at t1: moved with the rigid motion of the last such cuboid whose track also exists at t1
+  (``ego1_SE3_obj1 ∘ inverse(ego0_SE3_obj0)``), or with the ego motion alone;
+- validity: False if any cuboid containing it has no track at t1.
+Only cuboids with ``num_interior_pts >= 1`` count, and a track uuid repeated within one sweep keeps its first
+position in the order and its last row's values (as av2 builds a dict). This is exactly the logic of
+``av2.torch.structures.flow.Flow.from_sweep_pair``, computed in float64 and restricted to candidate points
+found with a k-d tree instead of testing every point against every box.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.spatial import cKDTree
+
+from deflow_pipeline.av2log import Cuboids
+from deflow_pipeline.geometry import SE3
+
+#: av2's cuboid enlargement (length and width only), ``av2.torch.structures.flow.BOUNDING_BOX_EXPANSION``.
+BOUNDING_BOX_EXPANSION_M = 0.2
+#: av2's dynamic threshold on ``||flow - rigid flow||`` (metres per 0.1 s frame).
+DYNAMIC_THRESHOLD_M = 0.05
+
+
+@dataclass(frozen=True)
+class FlowLabels:
+    """Labels of N points of sweep t0."""
+
+    flow_residual_m: NDArray[np.float32]  # (N, 3) position at t1 minus ego1_SE3_ego0·p, ego frame t1
+    is_valid: NDArray[np.bool_]  # (N,)
+    category_index: NDArray[np.uint8]  # (N,) 0 background, 1..30 av2 categories
+
+    @property
+    def is_dynamic(self) -> NDArray[np.bool_]:
+        return np.linalg.norm(self.flow_residual_m, axis=1) >= DYNAMIC_THRESHOLD_M
+
+
+def _track_rows(cuboids: Cuboids) -> dict[str, int]:
+    rows: dict[str, int] = {}
+    for row, track in enumerate(cuboids.track_uuid):
+        rows[track] = row  # a repeated uuid keeps its first position and its last row, as a dict does
+    return rows
+
+
+def points_in_cuboid_candidates(
+    points_xy_m: NDArray[np.float64], centres_xy_m: NDArray[np.float64], radii_m: NDArray[np.float64]
+) -> list[NDArray[np.intp]]:
+    """For each cuboid, the indices of points within its circumscribed xy circle (a superset of its interior)."""
+    if len(centres_xy_m) == 0 or len(points_xy_m) == 0:
+        return [np.zeros(0, np.intp) for _ in range(len(centres_xy_m))]
+    tree = cKDTree(points_xy_m)
+    found = tree.query_ball_point(centres_xy_m, r=radii_m, return_sorted=True)
+    return [np.asarray(indices, dtype=np.intp) for indices in found]
+
+
+def scene_flow_labels(
+    points_ego0_m: NDArray[np.floating],
+    cuboids0: Cuboids,
+    cuboids1: Cuboids,
+    ego1_SE3_ego0: SE3,
+    expansion_m: float = BOUNDING_BOX_EXPANSION_M,
+) -> FlowLabels:
+    """Label points of sweep t0 (ego frame t0, metres) with their flow to t1; see the module docstring."""
+    points = np.asarray(points_ego0_m, dtype=np.float64)
+    count = len(points)
+    points_ego1 = ego1_SE3_ego0.transform_points(points)
+    position_t1 = points_ego1.copy()
+    is_valid = np.ones(count, dtype=bool)
+    category_index = np.zeros(count, dtype=np.uint8)
+
+    cuboids0 = cuboids0.select(cuboids0.num_interior_pts >= 1)
+    cuboids1 = cuboids1.select(cuboids1.num_interior_pts >= 1)
+    rows0 = list(_track_rows(cuboids0).items())
+    rows1 = _track_rows(cuboids1)
+    if rows0 and count:
+        order = np.array([row for _, row in rows0], dtype=np.intp)
+        half_lwh_m = (cuboids0.size_lwh_m[order] + np.array([expansion_m, expansion_m, 0.0])) / 2.0
+        # Pad the circle a little so float rounding never loses a point that lies on a box corner.
+        radii_m = np.hypot(half_lwh_m[:, 0], half_lwh_m[:, 1]) * (1 + 1e-9) + 1e-6
+        candidates = points_in_cuboid_candidates(
+            points[:, :2], cuboids0.ego_SE3_object_translation[order, :2], radii_m
+        )
+        for k, (track, row) in enumerate(rows0):
+            indices = candidates[k]
+            if len(indices) == 0:
+                continue
+            ego0_SE3_obj0 = cuboids0.ego_SE3_object(row)
+            # Object-frame coordinates: R^T (p - t), written as (p - t) @ R for row vectors.
+            local = (points[indices] - ego0_SE3_obj0.translation) @ ego0_SE3_obj0.rotation
+            inside = indices[np.all(np.abs(local) <= half_lwh_m[k], axis=1)]
+            if len(inside) == 0:
+                continue
+            category_index[inside] = cuboids0.category_index[row]
+            if track in rows1:
+                ego1_SE3_obj1 = cuboids1.ego_SE3_object(rows1[track])
+                ego1_SE3_ego0_by_object = ego1_SE3_obj1.compose(ego0_SE3_obj0.inverse())
+                position_t1[inside] = ego1_SE3_ego0_by_object.transform_points(points[inside])
+            else:
+                is_valid[inside] = False
+    return FlowLabels(
+        flow_residual_m=(position_t1 - points_ego1).astype(np.float32),
+        is_valid=is_valid,
+        category_index=category_index,
+    )

@@ -1,0 +1,167 @@
+"""The HDF5 frame-pair contract between preprocess and every later stage (see docs/hdf5-schema.md).
+
+One file per log, ``<log_id>.h5``; one group per consecutive sweep pair, named by t0's timestamp_ns.
+Bump :data:`PAIRS_SCHEMA_VERSION` whenever a dataset's name, dtype, frame or meaning changes: the version is
+part of every preprocess artifact id, so old and new files are never mixed.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Iterable, Iterator, Literal
+
+import h5py
+import numpy as np
+from numpy.typing import NDArray
+
+from deflow_pipeline.errors import InputError
+from deflow_pipeline.geometry import SE3
+
+PAIRS_SCHEMA_VERSION = 1
+Compression = Literal["gzip", "lzf", "none"]
+
+
+@dataclass(frozen=True)
+class FramePair:
+    """One frame pair. Points are in the ego frame of t1 (metres); flows are metres per pair (about 0.1 s)."""
+
+    log_id: str
+    timestamp_ns_0: int
+    timestamp_ns_1: int
+    pc0_ego1_m: NDArray[np.float32]  # (N0, 3) non-ground points of t0, moved by ego1_SE3_ego0
+    pc1_ego1_m: NDArray[np.float32]  # (N1, 3) non-ground points of t1
+    pc0_index: NDArray[np.int32]  # (N0,) row of each pc0 point in sweep file t0
+    pc1_index: NDArray[np.int32]  # (N1,) row of each pc1 point in sweep file t1
+    ego1_SE3_ego0: NDArray[np.float64]  # (4, 4)
+    num_points_raw_0: int
+    num_points_raw_1: int
+    num_points_nonfinite_0: int = 0
+    num_points_nonfinite_1: int = 0
+    flow_residual_m: NDArray[np.float32] | None = None  # (N0, 3) pc0 + flow = position at t1
+    flow_is_valid: NDArray[np.bool_] | None = None  # (N0,)
+    flow_category: NDArray[np.uint8] | None = None  # (N0,)
+
+    @property
+    def is_labelled(self) -> bool:
+        return self.flow_residual_m is not None
+
+    @property
+    def group_name(self) -> str:
+        return str(self.timestamp_ns_0)
+
+    def rigid_flow_m(self, points_ego0_m: NDArray[np.floating]) -> NDArray[np.float64]:
+        """Ego-motion flow ``ego1_SE3_ego0·p − p`` of points in ego frame t0."""
+        return SE3.from_matrix(self.ego1_SE3_ego0).transform_points(points_ego0_m) - points_ego0_m
+
+    def index_row(self) -> dict[str, Any]:
+        return {
+            "log_id": self.log_id,
+            "group": self.group_name,
+            "timestamp_ns_0": self.timestamp_ns_0,
+            "timestamp_ns_1": self.timestamp_ns_1,
+            "num_points_0": int(len(self.pc0_ego1_m)),
+            "num_points_1": int(len(self.pc1_ego1_m)),
+            "num_points_raw_0": self.num_points_raw_0,
+            "num_points_raw_1": self.num_points_raw_1,
+            "labelled": self.is_labelled,
+        }
+
+
+_ARRAYS = ("pc0", "pc1", "pc0_index", "pc1_index", "ego_motion")
+_LABELS = ("flow", "flow_is_valid", "flow_category")
+_GROUP_ATTRS = (
+    "timestamp_ns_0", "timestamp_ns_1", "num_points_raw_0", "num_points_raw_1",
+    "num_points_nonfinite_0", "num_points_nonfinite_1",
+)  # fmt: skip
+
+
+def write_log_pairs(
+    path: Path,
+    file_attrs: dict[str, Any],
+    pairs: Iterable[FramePair],
+    compression: Compression = "gzip",
+    compression_level: int = 4,
+) -> list[dict[str, Any]]:
+    """Write pairs (consumed one at a time) to a new HDF5 file; return their index rows.
+
+    No creation times are stored, so the same pairs give the same file content.
+    """
+    options: dict[str, Any] = {"track_times": False}
+    if compression != "none":
+        options.update(compression=compression, shuffle=True)
+        if compression == "gzip":
+            options["compression_opts"] = compression_level
+    rows = []
+    with h5py.File(path, "w", track_order=True) as handle:
+        for key, value in sorted(file_attrs.items()):
+            handle.attrs[key] = value
+        for pair in pairs:
+            group = handle.create_group(pair.group_name, track_order=True)
+            arrays: dict[str, NDArray[Any]] = {
+                "pc0": pair.pc0_ego1_m,
+                "pc1": pair.pc1_ego1_m,
+                "pc0_index": pair.pc0_index,
+                "pc1_index": pair.pc1_index,
+            }
+            if pair.is_labelled:
+                arrays.update(flow=pair.flow_residual_m, flow_is_valid=pair.flow_is_valid, flow_category=pair.flow_category)  # type: ignore[arg-type]
+            for name, array in arrays.items():
+                _create(group, name, array, options)
+            group.create_dataset("ego_motion", data=pair.ego1_SE3_ego0.astype(np.float64), track_times=False)
+            for name in _GROUP_ATTRS:
+                group.attrs[name] = np.int64(getattr(pair, name))
+            rows.append(pair.index_row())
+        handle.attrs["num_pairs"] = len(rows)
+    return rows
+
+
+def _create(group: h5py.Group, name: str, array: NDArray[Any], options: dict[str, Any]) -> None:
+    # Compression filters need chunked storage and refuse empty chunks: tiny arrays are stored plainly.
+    if len(array) == 0:
+        group.create_dataset(name, data=array, track_times=False)
+    else:
+        group.create_dataset(name, data=array, chunks=array.shape, **options)
+
+
+def read_pair(path: Path, group_name: str, handle: h5py.File | None = None) -> FramePair:
+    """Read one pair; pass an open ``handle`` to read many pairs from one file."""
+    if handle is None:
+        with open_pairs_file(path) as own:
+            return read_pair(path, group_name, own)
+    if group_name not in handle:
+        raise InputError(path, f"has no pair group '{group_name}'")
+    group = handle[group_name]
+    labelled = "flow" in group
+    return FramePair(
+        log_id=str(handle.attrs["log_id"]),
+        **{name: int(group.attrs[name]) for name in _GROUP_ATTRS},
+        pc0_ego1_m=group["pc0"][()],
+        pc1_ego1_m=group["pc1"][()],
+        pc0_index=group["pc0_index"][()],
+        pc1_index=group["pc1_index"][()],
+        ego1_SE3_ego0=group["ego_motion"][()],
+        flow_residual_m=group["flow"][()] if labelled else None,
+        flow_is_valid=group["flow_is_valid"][()] if labelled else None,
+        flow_category=group["flow_category"][()] if labelled else None,
+    )
+
+
+def open_pairs_file(path: Path) -> h5py.File:
+    """Open a pairs file read-only, checking its schema version."""
+    try:
+        handle = h5py.File(path, "r")
+    except OSError as error:
+        raise InputError(path, f"not a readable HDF5 file ({error})") from None
+    version = handle.attrs.get("schema_version")
+    if version != PAIRS_SCHEMA_VERSION:
+        handle.close()
+        raise InputError(path, f"pairs schema version {version}, this code reads {PAIRS_SCHEMA_VERSION}")
+    return handle
+
+
+def iter_pairs(path: Path) -> Iterator[FramePair]:
+    """Every pair of a file, in time order."""
+    with open_pairs_file(path) as handle:
+        for name in sorted(handle.keys(), key=int):
+            yield read_pair(path, name, handle)

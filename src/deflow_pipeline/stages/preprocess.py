@@ -1,0 +1,279 @@
+"""The preprocess stage: raw AV2 logs → ground-removed, ego-compensated HDF5 frame pairs with flow labels.
+
+Each log is one item of the artifact: its pairs go to ``data/<log_id>.h5`` (written under a temporary name,
+renamed when complete), then its record to ``items/<log_id>.json``. A log that fails records its error and
+the others go on. ``index.parquet`` lists every pair of every done log, so readers need not open each file.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+import traceback
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterator, Literal
+
+import numpy as np
+import pandas as pd
+from joblib import Parallel, delayed
+from pydantic import Field
+from tqdm import tqdm
+
+from deflow_pipeline.av2log import AV2Log, LidarSweep, NonFinitePolicy
+from deflow_pipeline.config import StageConfig, canonical_json
+from deflow_pipeline.datasets import LOG_ID_PATTERN, LogEntry, Shard, get_dataset
+from deflow_pipeline.errors import InputError, PipelineError
+from deflow_pipeline.geometry import SE3
+from deflow_pipeline.labels import BOUNDING_BOX_EXPANSION_M, scene_flow_labels
+from deflow_pipeline.pairs import PAIRS_SCHEMA_VERSION, Compression, FramePair, write_log_pairs
+from deflow_pipeline.store import Artifact, ArtifactSpec, Store, atomic_path
+from deflow_pipeline.version import code_version, library_versions
+
+STAGE = "preprocess"
+INDEX_FILE = "index.parquet"
+log = logging.getLogger(__name__)
+
+
+class PreprocessConfig(StageConfig):
+    """What the preprocess stage makes. Every key is part of the artifact id."""
+
+    section = "preprocess"
+
+    dataset: str = Field(min_length=1, description="a dataset declared in data_manifest.yaml")
+    split: str = Field(min_length=1)
+    #: av2's ground rule: ground if |z - h(x, y)| <= this, or below the surface (av2: 0.3 m).
+    ground_height_threshold_m: float = Field(0.3, gt=0, le=5)
+    #: Cuboid enlargement in length and width before the interior test (av2: 0.2 m).
+    cuboid_expansion_m: float = Field(BOUNDING_BOX_EXPANSION_M, ge=0, le=5)
+    #: Points with NaN/inf coordinates: dropped and counted per sweep, or fail the log.
+    nonfinite_points: Literal["drop", "error"] = "drop"
+    compression: Compression = "gzip"
+    compression_level: int = Field(4, ge=1, le=9, description="gzip level")
+
+
+@dataclass(frozen=True)
+class PreprocessResult:
+    """What a run did. ``status`` is the whole artifact's (all shards), the lists are this run's."""
+
+    artifact_path: Path
+    artifact_id: str
+    status: str
+    processed: list[str] = field(default_factory=list)
+    skipped: list[str] = field(default_factory=list)
+    failed: dict[str, str] = field(default_factory=dict)
+    manifest: dict[str, Any] = field(default_factory=dict)
+
+
+def preprocess(
+    config: PreprocessConfig,
+    store: Store | None = None,
+    data_manifest: Path | str | None = None,
+    shard: Shard = Shard(),
+    jobs: int = 1,
+    force: bool = False,
+    progress: bool = False,
+) -> PreprocessResult:
+    """Preprocess this shard's logs of ``config.split`` into the store; skip logs already done unless ``force``."""
+    store = store or Store()
+    dataset = get_dataset(config.dataset, data_manifest)
+    logs = dataset.list_logs(config.split)
+    labelled = dataset.is_labelled(config.split)
+    spec = ArtifactSpec(
+        stage=STAGE,
+        config=config.to_dict(),
+        inputs={"dataset": dataset.identity(config.split)},
+        schema_version=PAIRS_SCHEMA_VERSION,
+    )
+    artifact = store.open(spec)
+    expected = [entry.log_id for entry in logs]
+    with artifact.lock():
+        artifact.update_manifest(expected)
+
+    mine = shard.select(logs)
+    todo = [entry for entry in mine if force or not artifact.item_is_done(entry.log_id)]
+    skipped = [entry.log_id for entry in mine if entry not in todo]
+    log.info("preprocess %s: %d log(s) in shard %s, %d to do", artifact.path, len(mine), shard, len(todo))
+    file_attrs = _file_attrs(config, artifact, labelled)
+
+    outcomes: list[tuple[str, str | None]] = []
+    bar = tqdm(total=len(todo), desc="preprocess", unit="log", disable=not progress)
+    try:
+        calls = (delayed(preprocess_log)(entry, labelled, config, artifact, file_attrs) for entry in todo)
+        if jobs == 1 or len(todo) <= 1:
+            results: Iterator[tuple[str, str | None]] = (call(*args, **kwargs) for call, args, kwargs in calls)
+        else:
+            results = Parallel(n_jobs=jobs, return_as="generator_unordered")(calls)
+        for log_id, error in results:
+            outcomes.append((log_id, error))
+            if error is not None:
+                log.warning("log %s failed: %s", log_id, error)
+            bar.update(1)
+    finally:
+        bar.close()
+
+    with artifact.lock():
+        index_path = _write_index(artifact, expected)
+        manifest = artifact.update_manifest(expected, extra_files=[index_path] if index_path else [])
+    return PreprocessResult(
+        artifact_path=artifact.path,
+        artifact_id=artifact.id,
+        status=manifest["status"],
+        processed=[log_id for log_id, error in outcomes if error is None],
+        skipped=skipped,
+        failed={log_id: error for log_id, error in outcomes if error is not None},
+        manifest=manifest,
+    )
+
+
+def _file_attrs(config: PreprocessConfig, artifact: Artifact, labelled: bool) -> dict[str, Any]:
+    return {
+        "schema_version": PAIRS_SCHEMA_VERSION,
+        "dataset": config.dataset,
+        "split": config.split,
+        "labelled": labelled,
+        "artifact_id": artifact.id,
+        "config_hash": config.config_hash(),
+        "config": canonical_json(config.to_dict()),
+        "code_version": canonical_json(code_version()),
+        "library_versions": canonical_json(library_versions()),
+        "av2_version": library_versions()["av2"],
+    }
+
+
+def preprocess_log(
+    entry: LogEntry, labelled: bool, config: PreprocessConfig, artifact: Artifact, file_attrs: dict[str, Any]
+) -> tuple[str, str | None]:
+    """Write one log's pairs file and item record; return ``(log_id, error or None)``. Never raises."""
+    started = time.perf_counter()
+    output_path = artifact.path / "data" / f"{entry.log_id}.h5"
+    try:
+        if not LOG_ID_PATTERN.fullmatch(entry.log_id):
+            raise InputError(entry.log_dir, f"log id {entry.log_id!r} is not a safe file name")
+        artifact.remove_temporaries([output_path, artifact.item_record_path(entry.log_id)])
+        av2_log = AV2Log.open(entry.log_dir, labelled)
+        attrs = {**file_attrs, "log_id": entry.log_id, "city": av2_log.city}
+        counters = {"nonfinite_points_dropped": 0}
+        with atomic_path(output_path) as tmp_path:
+            rows = write_log_pairs(
+                tmp_path,
+                attrs,
+                iter_log_pairs(av2_log, config, counters),
+                compression=config.compression,
+                compression_level=config.compression_level,
+            )
+        details = {
+            "num_pairs": len(rows),
+            "city": av2_log.city,
+            "pairs": rows,
+            "seconds": round(time.perf_counter() - started, 3),
+            **counters,
+        }
+        artifact.write_item(entry.log_id, "done", files=[output_path], details=details)
+        return entry.log_id, None
+    except PipelineError as error:
+        message = f"log {entry.log_id}: {error}"
+        artifact.write_item(entry.log_id, "failed", error=message)
+        return entry.log_id, message
+    except Exception as error:  # a bug, not bad input: record it with its traceback, keep the other logs
+        message = f"log {entry.log_id}: unexpected {type(error).__name__}: {error}"
+        artifact.write_item(entry.log_id, "failed", error=message, details={"traceback": traceback.format_exc()})
+        return entry.log_id, message
+
+
+@dataclass(frozen=True)
+class _PreparedSweep:
+    sweep: LidarSweep
+    city_SE3_ego: SE3
+    keep: np.ndarray  # (N,) bool, non-ground
+
+
+def _prepare(av2_log: AV2Log, timestamp_ns: int, config: PreprocessConfig) -> _PreparedSweep:
+    nonfinite: NonFinitePolicy = config.nonfinite_points
+    sweep = av2_log.read_sweep(timestamp_ns, nonfinite=nonfinite)
+    city_SE3_ego = av2_log.city_SE3_ego(timestamp_ns)
+    is_ground = av2_log.is_ground(city_SE3_ego.transform_points(sweep.xyz_ego_m), config.ground_height_threshold_m)
+    return _PreparedSweep(sweep=sweep, city_SE3_ego=city_SE3_ego, keep=~is_ground)
+
+
+def iter_log_pairs(av2_log: AV2Log, config: PreprocessConfig, counters: dict[str, int] | None = None) -> Iterator[FramePair]:
+    """The log's consecutive pairs, one at a time; each sweep is read and ground-tested once."""
+    timestamps = [int(t) for t in av2_log.sweep_timestamps_ns]
+    previous: _PreparedSweep | None = None
+    for t0, t1 in zip(timestamps[:-1], timestamps[1:]):
+        s0 = previous if previous is not None else _prepare(av2_log, t0, config)
+        s1 = _prepare(av2_log, t1, config)
+        if counters is not None:
+            counters["nonfinite_points_dropped"] += s1.sweep.num_points_nonfinite + (
+                s0.sweep.num_points_nonfinite if previous is None else 0
+            )
+        ego1_SE3_ego0 = s1.city_SE3_ego.inverse().compose(s0.city_SE3_ego)
+        points0_ego0 = s0.sweep.xyz_ego_m[s0.keep].astype(np.float64)
+        labels = None
+        if av2_log.is_labelled:
+            labels = scene_flow_labels(
+                points0_ego0, av2_log.cuboids(t0), av2_log.cuboids(t1), ego1_SE3_ego0, config.cuboid_expansion_m
+            )
+        yield FramePair(
+            log_id=av2_log.log_id,
+            timestamp_ns_0=t0,
+            timestamp_ns_1=t1,
+            pc0_ego1_m=ego1_SE3_ego0.transform_points(points0_ego0).astype(np.float32),
+            pc1_ego1_m=s1.sweep.xyz_ego_m[s1.keep],
+            pc0_index=s0.sweep.row_index[s0.keep],
+            pc1_index=s1.sweep.row_index[s1.keep],
+            ego1_SE3_ego0=ego1_SE3_ego0.as_matrix(),
+            num_points_raw_0=s0.sweep.num_points_raw,
+            num_points_raw_1=s1.sweep.num_points_raw,
+            num_points_nonfinite_0=s0.sweep.num_points_nonfinite,
+            num_points_nonfinite_1=s1.sweep.num_points_nonfinite,
+            flow_residual_m=labels.flow_residual_m if labels else None,
+            flow_is_valid=labels.is_valid if labels else None,
+            flow_category=labels.category_index if labels else None,
+        )
+        previous = s1
+
+
+def _write_index(artifact: Artifact, expected: list[str]) -> Path | None:
+    """Rebuild index.parquet from the done logs' records (one row per pair, with its file)."""
+    rows = []
+    for log_id in expected:
+        record = artifact.read_item(log_id)
+        if record is None or record.get("status") != "done" or not artifact.item_is_done(log_id):
+            continue
+        file_path = record["files"][0]["path"]
+        rows.extend({**row, "file": file_path} for row in record["details"]["pairs"])
+    path = artifact.path / INDEX_FILE
+    if not rows:
+        path.unlink(missing_ok=True)
+        return None
+    frame = pd.DataFrame(rows)
+    with atomic_path(path) as tmp:
+        frame.to_parquet(tmp, index=False)
+    return path
+
+
+def read_index(artifact_path: Path) -> pd.DataFrame:
+    """The pair index of a preprocess artifact."""
+    path = Path(artifact_path) / INDEX_FILE
+    if not path.is_file():
+        raise InputError(path, "missing: the artifact has no done logs")
+    return pd.read_parquet(path)
+
+
+def describe(result: PreprocessResult) -> str:
+    """A short human summary of a run, for the CLI."""
+    items = result.manifest.get("items", {})
+    done = sum(1 for entry in items.values() if entry["status"] == "done")
+    pairs = sum(entry.get("details", {}).get("num_pairs", 0) for entry in items.values() if entry["status"] == "done")
+    lines = [
+        f"preprocess artifact {result.artifact_id}: {result.status} "
+        f"({done}/{len(items)} logs done, {pairs} pairs)",
+        f"  path: {result.artifact_path}",
+        f"  this run: {len(result.processed)} processed, {len(result.skipped)} already done, {len(result.failed)} failed",
+    ]
+    lines += [f"  FAILED {error}" for error in result.failed.values()]
+    return "\n".join(lines)
+
+
+__all__ = ["PreprocessConfig", "PreprocessResult", "preprocess", "preprocess_log", "iter_log_pairs", "read_index"]

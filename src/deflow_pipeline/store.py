@@ -1,0 +1,333 @@
+"""The artifact store: versioned, content-addressed stage outputs that resume item by item.
+
+Layout::
+
+    <store>/<stage>/<id>/
+        manifest.json        what made it (config, inputs, code and schema versions) and what it holds
+        items/<item>.json    one record per item (per log for preprocess): done with its files, or failed
+        ...                  the stage's files
+
+The id hashes the stage, its config, the identity of its inputs and its schema version, so the same
+request gives the same folder and any change gives a new one. Item records are the source of truth and
+each is written by the process that did the item, so parallel workers and cluster shards never share a
+file; ``manifest.json`` is a summary rebuilt from them under a lock. Every file is written under a
+temporary name and renamed into place when complete: a killed run leaves no file that looks finished.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import datetime as dt
+import fcntl
+import hashlib
+import json
+import os
+import uuid
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Iterator, Literal
+
+from deflow_pipeline.config import canonical_json, content_hash
+from deflow_pipeline.errors import ConfigError, PipelineError
+from deflow_pipeline.version import code_version
+
+STORE_ENV = "DEFLOW_STORE"
+DEFAULT_STORE = Path("artifacts")
+MANIFEST_SCHEMA_VERSION = 1
+TMP_MARKER = ".tmp-"
+
+ItemStatus = Literal["done", "failed"]
+ArtifactStatus = Literal["complete", "incomplete", "failed"]
+
+
+def utc_now() -> str:
+    return dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds")
+
+
+def resolve_store_root(root: Path | str | None = None) -> Path:
+    """The store root: the given one, else ``$DEFLOW_STORE``, else ./artifacts."""
+    if root is None:
+        root = os.environ.get(STORE_ENV) or DEFAULT_STORE
+    return Path(root)
+
+
+@contextlib.contextmanager
+def atomic_path(final_path: Path) -> Iterator[Path]:
+    """Yield a temporary path beside ``final_path``; on success fsync it and rename it into place.
+
+    On any error the temporary file is removed and ``final_path`` is left as it was.
+    """
+    final_path.parent.mkdir(parents=True, exist_ok=True)
+    tmp_path = final_path.with_name(f".{final_path.name}{TMP_MARKER}{uuid.uuid4().hex[:8]}")
+    try:
+        yield tmp_path
+        with open(tmp_path, "rb+") as handle:
+            os.fsync(handle.fileno())
+        os.replace(tmp_path, final_path)
+    finally:
+        tmp_path.unlink(missing_ok=True)
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    with atomic_path(path) as tmp:
+        tmp.write_text(text)
+
+
+def write_json(path: Path, value: Any) -> None:
+    atomic_write_text(path, json.dumps(value, indent=2, sort_keys=True) + "\n")
+
+
+def file_sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+@dataclass(frozen=True)
+class ArtifactSpec:
+    """What identifies an artifact: stage, config, inputs and the schema version of what it writes."""
+
+    stage: str
+    config: dict[str, Any]
+    inputs: dict[str, Any]
+    schema_version: int
+
+    @property
+    def artifact_id(self) -> str:
+        return content_hash(
+            {
+                "stage": self.stage,
+                "config": self.config,
+                "inputs": self.inputs,
+                "schema_version": self.schema_version,
+            }
+        )
+
+
+class Artifact:
+    """One stage output folder. Create with :meth:`Store.open`."""
+
+    def __init__(self, path: Path, spec: ArtifactSpec) -> None:
+        self.path = path
+        self.spec = spec
+
+    @property
+    def id(self) -> str:
+        return self.spec.artifact_id
+
+    @property
+    def manifest_path(self) -> Path:
+        return self.path / "manifest.json"
+
+    def item_record_path(self, item: str) -> Path:
+        return self.path / "items" / f"{item}.json"
+
+    # -- items -------------------------------------------------------------------------------------------
+
+    def read_item(self, item: str) -> dict[str, Any] | None:
+        path = self.item_record_path(item)
+        if not path.is_file():
+            return None
+        try:
+            return json.loads(path.read_text())
+        except (OSError, json.JSONDecodeError):
+            return None  # an unreadable record is as good as none: the item is redone
+
+    def item_is_done(self, item: str) -> bool:
+        """Done means: recorded done, and every file it recorded is there with its recorded size."""
+        record = self.read_item(item)
+        if record is None or record.get("status") != "done":
+            return False
+        for entry in record.get("files", []):
+            path = self.path / entry["path"]
+            if not path.is_file() or path.stat().st_size != entry["size_bytes"]:
+                return False
+        return True
+
+    def write_item(
+        self,
+        item: str,
+        status: ItemStatus,
+        *,
+        files: list[Path] = (),  # type: ignore[assignment]
+        error: str | None = None,
+        details: dict[str, Any] | None = None,
+    ) -> dict[str, Any]:
+        """Record an item's outcome; ``files`` (absolute, inside the artifact) must already be in place."""
+        record = {
+            "item": item,
+            "status": status,
+            "error": error,
+            "files": [self._file_entry(path) for path in files],
+            "details": details or {},
+            "finished": utc_now(),
+        }
+        write_json(self.item_record_path(item), record)
+        return record
+
+    def _file_entry(self, path: Path) -> dict[str, Any]:
+        return {
+            "path": path.relative_to(self.path).as_posix(),
+            "size_bytes": path.stat().st_size,
+            "sha256": file_sha256(path),
+        }
+
+    def item_records(self) -> dict[str, dict[str, Any]]:
+        records = {}
+        items_dir = self.path / "items"
+        if items_dir.is_dir():
+            for path in sorted(items_dir.glob("*.json")):
+                record = self.read_item(path.stem)
+                if record is not None:
+                    records[path.stem] = record
+        return records
+
+    # -- manifest ----------------------------------------------------------------------------------------
+
+    def read_manifest(self) -> dict[str, Any] | None:
+        if not self.manifest_path.is_file():
+            return None
+        try:
+            return json.loads(self.manifest_path.read_text())
+        except (OSError, json.JSONDecodeError) as error:
+            raise PipelineError(f"{self.manifest_path}: unreadable manifest ({error})") from None
+
+    @contextlib.contextmanager
+    def lock(self) -> Iterator[None]:
+        """An exclusive lock on the artifact, for the read-modify-write of its manifest."""
+        self.path.mkdir(parents=True, exist_ok=True)
+        with open(self.path / ".lock", "w") as handle:
+            fcntl.flock(handle, fcntl.LOCK_EX)
+            try:
+                yield
+            finally:
+                fcntl.flock(handle, fcntl.LOCK_UN)
+
+    def update_manifest(self, expected_items: list[str], extra_files: list[Path] = ()) -> dict[str, Any]:  # type: ignore[assignment]
+        """Rebuild manifest.json from the item records. Call under :meth:`lock`."""
+        previous = self.read_manifest() or {}
+        records = self.item_records()
+        items = {}
+        for item in expected_items:
+            record = records.get(item)
+            if record is None or (record["status"] == "done" and not self.item_is_done(item)):
+                items[item] = {"status": "missing"}
+            elif record["status"] == "done":
+                items[item] = {"status": "done", "details": record.get("details", {})}
+            else:
+                items[item] = {"status": "failed", "error": record.get("error")}
+        statuses = {entry["status"] for entry in items.values()}
+        status: ArtifactStatus
+        if "failed" in statuses:
+            status = "failed"
+        elif "missing" in statuses:
+            status = "incomplete"
+        else:
+            status = "complete"
+        files = []
+        for item, entry in items.items():
+            if entry["status"] == "done":
+                files.extend(records[item]["files"])
+        files.extend(self._file_entry(path) for path in extra_files)
+        manifest = {
+            "manifest_schema_version": MANIFEST_SCHEMA_VERSION,
+            "stage": self.spec.stage,
+            "id": self.id,
+            "schema_version": self.spec.schema_version,
+            "config": self.spec.config,
+            "inputs": self.spec.inputs,
+            "code_version": code_version(),
+            "created": previous.get("created", utc_now()),
+            "updated": utc_now(),
+            "status": status,
+            "items": items,
+            "files": sorted(files, key=lambda entry: entry["path"]),
+            "size_bytes": sum(entry["size_bytes"] for entry in files),
+        }
+        write_json(self.manifest_path, manifest)
+        return manifest
+
+    def remove_temporaries(self, final_paths: list[Path]) -> int:
+        """Delete the temporaries a killed run left for these final paths; return how many.
+
+        Only an item's own paths are cleaned, by the process that is about to redo that item, so a
+        cluster shard never deletes the file another shard is writing.
+        """
+        removed = 0
+        for final_path in final_paths:
+            for path in final_path.parent.glob(f".{final_path.name}{TMP_MARKER}*"):
+                path.unlink(missing_ok=True)
+                removed += 1
+        return removed
+
+
+@dataclass(frozen=True)
+class ArtifactSummary:
+    stage: str
+    id: str
+    status: str
+    size_bytes: int
+    created: str
+    description: str
+    path: Path
+
+
+class Store:
+    """A folder of artifacts, ``<root>/<stage>/<id>/``."""
+
+    def __init__(self, root: Path | str | None = None) -> None:
+        self.root = resolve_store_root(root)
+
+    def open(self, spec: ArtifactSpec) -> Artifact:
+        path = self.root / spec.stage / spec.artifact_id
+        path.mkdir(parents=True, exist_ok=True)
+        return Artifact(path, spec)
+
+    def find(self, stage: str, artifact_id: str) -> Path:
+        path = self.root / stage / artifact_id
+        if not (path / "manifest.json").is_file():
+            raise ConfigError(f"{path}: no {stage} artifact with id {artifact_id} in store {self.root}")
+        return path
+
+    def list(self) -> list[ArtifactSummary]:
+        summaries = []
+        if not self.root.is_dir():
+            return summaries
+        for manifest_path in sorted(self.root.glob("*/*/manifest.json")):
+            try:
+                manifest = json.loads(manifest_path.read_text())
+            except (OSError, json.JSONDecodeError):
+                summaries.append(
+                    ArtifactSummary(
+                        manifest_path.parent.parent.name, manifest_path.parent.name, "unreadable", 0, "", "",
+                        manifest_path.parent,
+                    )
+                )
+                continue
+            dataset = manifest.get("inputs", {}).get("dataset", {})
+            description = f"{dataset.get('name', '?')}/{dataset.get('split', '?')}" if dataset else ""
+            summaries.append(
+                ArtifactSummary(
+                    stage=manifest.get("stage", "?"),
+                    id=manifest.get("id", manifest_path.parent.name),
+                    status=manifest.get("status", "?"),
+                    size_bytes=int(manifest.get("size_bytes", 0)),
+                    created=manifest.get("created", ""),
+                    description=description,
+                    path=manifest_path.parent,
+                )
+            )
+        return summaries
+
+
+__all__ = [
+    "Artifact",
+    "ArtifactSpec",
+    "ArtifactSummary",
+    "Store",
+    "atomic_path",
+    "canonical_json",
+    "write_json",
+]
