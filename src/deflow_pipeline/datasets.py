@@ -18,13 +18,14 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from deflow_pipeline.config import format_validation_error, read_yaml_mapping
 from deflow_pipeline.errors import ConfigError
+from deflow_pipeline.store import SAFE_NAME_PATTERN
 
 DEFAULT_DATA_MANIFEST = Path("data_manifest.yaml")
 DATA_MANIFEST_ENV = "DEFLOW_DATA_MANIFEST"
 
 #: Log ids become file names: letters, digits, '.', '_' and '-', not starting with '.', so none can escape
 #: the output folder (``..``, ``/``) or hide in it.
-LOG_ID_PATTERN = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
+LOG_ID_PATTERN = SAFE_NAME_PATTERN
 
 
 class _DatasetEntry(BaseModel):

@@ -81,7 +81,7 @@ def write_log_pairs(
     file_attrs: dict[str, Any],
     pairs: Iterable[FramePair],
     compression: Compression = "gzip",
-    compression_level: int = 4,
+    compression_level: int = 1,
 ) -> list[dict[str, Any]]:
     """Write pairs (consumed one at a time) to a new HDF5 file; return their index rows.
 

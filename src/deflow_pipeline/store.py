@@ -22,6 +22,7 @@ import fcntl
 import hashlib
 import json
 import os
+import re
 import uuid
 from dataclasses import dataclass
 from pathlib import Path
@@ -35,6 +36,8 @@ STORE_ENV = "DEFLOW_STORE"
 DEFAULT_STORE = Path("artifacts")
 MANIFEST_SCHEMA_VERSION = 1
 TMP_MARKER = ".tmp-"
+#: Names that may become file names inside an artifact: no separators, no leading dot, no "..".
+SAFE_NAME_PATTERN = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
 
 ItemStatus = Literal["done", "failed"]
 ArtifactStatus = Literal["complete", "incomplete", "failed"]
@@ -122,7 +125,10 @@ class Artifact:
         return self.path / "manifest.json"
 
     def item_record_path(self, item: str) -> Path:
-        return self.path / "items" / f"{item}.json"
+        """``items/<item>.json``; an item whose name is no safe file name is filed under a hash of it."""
+        if SAFE_NAME_PATTERN.fullmatch(item):
+            return self.path / "items" / f"{item}.json"
+        return self.path / "items" / f"_unsafe-{hashlib.sha256(item.encode()).hexdigest()[:16]}.json"
 
     # -- items -------------------------------------------------------------------------------------------
 
@@ -179,9 +185,11 @@ class Artifact:
         items_dir = self.path / "items"
         if items_dir.is_dir():
             for path in sorted(items_dir.glob("*.json")):
-                record = self.read_item(path.stem)
-                if record is not None:
-                    records[path.stem] = record
+                try:
+                    record = json.loads(path.read_text())
+                except (OSError, json.JSONDecodeError):
+                    continue  # unreadable: the item counts as missing and is redone
+                records[record["item"]] = record
         return records
 
     # -- manifest ----------------------------------------------------------------------------------------

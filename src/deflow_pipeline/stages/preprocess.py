@@ -49,7 +49,8 @@ class PreprocessConfig(StageConfig):
     #: Points with NaN/inf coordinates: dropped and counted per sweep, or fail the log.
     nonfinite_points: Literal["drop", "error"] = "drop"
     compression: Compression = "gzip"
-    compression_level: int = Field(4, ge=1, le=9, description="gzip level")
+    #: gzip level: 1 writes about 20% faster than 4 for files about 4% larger (bench/preprocess.py).
+    compression_level: int = Field(1, ge=1, le=9)
 
 
 @dataclass(frozen=True)

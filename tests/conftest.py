@@ -1,0 +1,73 @@
+"""Shared fixtures: the real AV2 excerpt, and AV2-format datasets built from it in a temporary folder."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Callable
+
+import h5py
+import numpy as np
+import pytest
+
+from deflow_pipeline.excerpt import tile_log
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED = REPO.parent / "shared"
+SAMPLE_ROOT = SHARED / "data" / "av2-sample"
+VAL_LOG_ID = "7fab2350-7eaf-3b7e-a39d-6937a4c1bede"
+VAL_LOG = SAMPLE_ROOT / "sensor" / "val" / VAL_LOG_ID
+REPO_MANIFEST = REPO / "data_manifest.yaml"
+
+if not VAL_LOG.is_dir():  # pragma: no cover - a broken checkout, not a test outcome
+    raise RuntimeError(f"the AV2 excerpt is expected at {SAMPLE_ROOT} (../shared beside the repo)")
+
+
+def write_manifest(root: Path, name: str = "synthetic", splits: tuple[str, ...] = ("val",), extra: str = "") -> Path:
+    path = root / "data_manifest.yaml"
+    path.write_text(
+        "schema_version: 1\n"
+        "datasets:\n"
+        f"  {name}:\n"
+        "    kind: av2-sensor\n"
+        "    root: .\n"
+        f"    splits: [{', '.join(splits)}]\n" + extra
+    )
+    return path
+
+
+DatasetFactory = Callable[..., Path]
+
+
+@pytest.fixture
+def make_dataset(tmp_path: Path) -> DatasetFactory:
+    """``make_dataset({"log-a": 12, "log-b": 6})`` → manifest path of dataset 'synthetic', split 'val'.
+
+    Each log repeats the excerpt's two real sweeps at real annotated timestamps (see deflow_pipeline.excerpt).
+    """
+
+    def factory(logs: dict[str, int], split: str = "val", labelled: bool = True, extra: str = "") -> Path:
+        root = tmp_path / "data"
+        for k, (log_id, num_sweeps) in enumerate(sorted(logs.items())):
+            tile_log(VAL_LOG, root / "sensor" / split, log_id, num_sweeps, labelled=labelled, first_sweep=7 * k)
+        return write_manifest(root, splits=(split,), extra=extra)
+
+    return factory
+
+
+def h5_content(path: Path) -> dict[str, object]:
+    """Every attribute and dataset of an HDF5 file, for exact comparisons."""
+    content: dict[str, object] = {}
+    with h5py.File(path, "r") as handle:
+        content["/attrs"] = {k: _plain(v) for k, v in handle.attrs.items()}
+
+        def visit(name: str, obj: object) -> None:
+            if isinstance(obj, h5py.Dataset):
+                content[name] = (obj.dtype.str, obj.shape, obj[()].tobytes())
+            content[name + "/attrs"] = {k: _plain(v) for k, v in obj.attrs.items()}  # type: ignore[attr-defined]
+
+        handle.visititems(visit)
+    return content
+
+
+def _plain(value: object) -> object:
+    return value.tolist() if isinstance(value, np.ndarray) else value

@@ -1,0 +1,130 @@
+"""The preprocess stage on the real AV2 excerpt, checked point by point against av2 itself."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pyarrow.feather as feather
+import pytest
+import torch
+from av2.torch.data_loaders.scene_flow import SceneFlowDataloader
+
+from conftest import REPO_MANIFEST, SAMPLE_ROOT, VAL_LOG, VAL_LOG_ID
+from deflow_pipeline.pairs import PAIRS_SCHEMA_VERSION, iter_pairs
+from deflow_pipeline.stages.preprocess import PreprocessConfig, preprocess, read_index
+from deflow_pipeline.store import Store
+
+
+@pytest.fixture(scope="module")
+def val_artifact(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    store = Store(tmp_path_factory.mktemp("store"))
+    result = preprocess(PreprocessConfig(dataset="av2-sample", split="val"), store, REPO_MANIFEST)
+    assert result.status == "complete", result.failed
+    return result.artifact_path
+
+
+@pytest.fixture(scope="module")
+def av2_reference():
+    """av2's own sweeps, ground decisions and flow labels for the val pair."""
+    loader = SceneFlowDataloader(SAMPLE_ROOT.parent, SAMPLE_ROOT.name, "val")
+    assert len(loader) == 1
+    with torch.no_grad():  # kornia 0.8 needs no autograd here; see REFERENCE §2
+        sweep0, sweep1, ego1_SE3_ego0, flow = loader[0]
+    return sweep0, sweep1, ego1_SE3_ego0, flow
+
+
+def raw_xyz(timestamp_ns: int) -> np.ndarray:
+    table = feather.read_table(VAL_LOG / "sensors" / "lidar" / f"{timestamp_ns}.feather")
+    return np.stack([table.column(c).to_numpy() for c in "xyz"], axis=1).astype(np.float64)
+
+
+def test_matches_av2_flow_labels_and_ground(val_artifact: Path, av2_reference) -> None:
+    sweep0, sweep1, ego1_SE3_ego0, flow = av2_reference
+    (pair,) = list(iter_pairs(val_artifact / "data" / f"{VAL_LOG_ID}.h5"))
+    raw0 = raw_xyz(pair.timestamp_ns_0)
+    raw1 = raw_xyz(pair.timestamp_ns_1)
+    assert pair.num_points_raw_0 == len(raw0) == len(sweep0.lidar.as_tensor())
+
+    # Ground decisions: the kept points are exactly av2's non-ground points (up to threshold ties).
+    for kept_index, raw, sweep in ((pair.pc0_index, raw0, sweep0), (pair.pc1_index, raw1, sweep1)):
+        kept = np.zeros(len(raw), dtype=bool)
+        kept[kept_index] = True
+        av2_non_ground = ~sweep.is_ground.numpy()
+        assert (kept != av2_non_ground).sum() <= 5
+        assert 0.5 * len(raw) < kept.sum() < len(raw)  # the excerpt has both ground and objects
+
+    # Full flow of every kept point = rigid + residual, against av2's label.
+    index = pair.pc0_index
+    position_t1 = pair.pc0_ego1_m.astype(np.float64) + pair.flow_residual_m
+    full_flow = position_t1 - raw0[index]
+    np.testing.assert_allclose(full_flow, flow.flow.numpy()[index], atol=2e-3)
+    np.testing.assert_array_equal(pair.flow_is_valid, flow.is_valid.numpy()[index])
+    np.testing.assert_array_equal(pair.flow_category, flow.category_indices.numpy()[index])
+    dynamic = np.linalg.norm(pair.flow_residual_m, axis=1) >= 0.05
+    assert (dynamic != flow.is_dynamic.numpy()[index]).sum() <= 5
+    assert dynamic.sum() > 100 and (pair.flow_category > 0).sum() > 1000  # a scene with moving objects
+
+    # Frames: pc0 is sweep t0 moved by the ego motion, pc1 is sweep t1 unchanged.
+    np.testing.assert_allclose(pair.ego1_SE3_ego0, ego1_SE3_ego0.matrix().numpy().reshape(4, 4), atol=2e-3)
+    rigid = pair.rigid_flow_m(raw0[index])
+    np.testing.assert_allclose(pair.pc0_ego1_m, raw0[index] + rigid, atol=1e-4)
+    np.testing.assert_array_equal(pair.pc1_ego1_m, raw1[pair.pc1_index].astype(np.float32))
+
+
+def test_file_records_versions_and_provenance(val_artifact: Path) -> None:
+    manifest = json.loads((val_artifact / "manifest.json").read_text())
+    with h5py.File(val_artifact / "data" / f"{VAL_LOG_ID}.h5", "r") as handle:
+        attrs = dict(handle.attrs)
+        (group_name,) = list(handle.keys())
+        group_attrs = dict(handle[group_name].attrs)
+        assert handle[group_name]["pc0"].compression == "gzip"
+    assert attrs["schema_version"] == PAIRS_SCHEMA_VERSION == manifest["schema_version"]
+    assert attrs["log_id"] == VAL_LOG_ID and attrs["split"] == "val" and attrs["city"] == "PIT"
+    assert attrs["artifact_id"] == manifest["id"] == val_artifact.name
+    assert json.loads(attrs["config"]) == manifest["config"]
+    assert json.loads(attrs["code_version"])["package"] == manifest["code_version"]["package"]
+    assert attrs["av2_version"] == "0.3.6"
+    assert group_name == str(group_attrs["timestamp_ns_0"])
+    assert group_attrs["timestamp_ns_1"] > group_attrs["timestamp_ns_0"]
+    assert manifest["stage"] == "preprocess" and manifest["status"] == "complete"
+    assert manifest["items"][VAL_LOG_ID]["status"] == "done"
+    sizes = {entry["path"]: entry["size_bytes"] for entry in manifest["files"]}
+    assert sizes[f"data/{VAL_LOG_ID}.h5"] == (val_artifact / "data" / f"{VAL_LOG_ID}.h5").stat().st_size
+    assert "index.parquet" in sizes
+
+
+def test_index_lists_pairs_without_opening_files(val_artifact: Path) -> None:
+    index = read_index(val_artifact)
+    (pair,) = list(iter_pairs(val_artifact / "data" / f"{VAL_LOG_ID}.h5"))
+    assert len(index) == 1
+    row = index.iloc[0]
+    assert row["log_id"] == VAL_LOG_ID and row["file"] == f"data/{VAL_LOG_ID}.h5"
+    assert (row["timestamp_ns_0"], row["timestamp_ns_1"]) == (pair.timestamp_ns_0, pair.timestamp_ns_1)
+    assert row["num_points_0"] == len(pair.pc0_ego1_m) and row["num_points_1"] == len(pair.pc1_ego1_m)
+
+
+def test_test_split_has_unlabelled_pairs_with_the_same_points(tmp_path: Path, val_artifact: Path) -> None:
+    result = preprocess(PreprocessConfig(dataset="av2-sample", split="test"), Store(tmp_path), REPO_MANIFEST)
+    assert result.status == "complete"
+    assert result.artifact_id != val_artifact.name
+    (test_pair,) = list(iter_pairs(result.artifact_path / "data" / f"{VAL_LOG_ID}.h5"))
+    (val_pair,) = list(iter_pairs(val_artifact / "data" / f"{VAL_LOG_ID}.h5"))
+    assert not test_pair.is_labelled and test_pair.flow_residual_m is None
+    np.testing.assert_array_equal(test_pair.pc0_ego1_m, val_pair.pc0_ego1_m)
+    np.testing.assert_array_equal(test_pair.pc1_index, val_pair.pc1_index)
+    with h5py.File(result.artifact_path / "data" / f"{VAL_LOG_ID}.h5", "r") as handle:
+        group = handle[test_pair.group_name]
+        assert "flow" not in group and "pc0" in group
+
+
+def test_train_split_single_sweep_log_fails_clearly(tmp_path: Path) -> None:
+    result = preprocess(PreprocessConfig(dataset="av2-sample", split="train"), Store(tmp_path), REPO_MANIFEST)
+    assert result.status == "failed"
+    (error,) = result.failed.values()
+    assert "adcf7d18-0510-35b0-a2fa-b4cea13a6d76" in error and "sensors/lidar" in error and "1 sweep" in error
+    assert not (result.artifact_path / "data" / "adcf7d18-0510-35b0-a2fa-b4cea13a6d76.h5").exists()
+    manifest = json.loads((result.artifact_path / "manifest.json").read_text())
+    assert manifest["items"]["adcf7d18-0510-35b0-a2fa-b4cea13a6d76"]["error"] == error
