@@ -52,7 +52,7 @@ def _track_rows(cuboids: Cuboids) -> dict[str, int]:
 def points_in_cuboid_candidates(
     points_xy_m: NDArray[np.float64], centres_xy_m: NDArray[np.float64], radii_m: NDArray[np.float64]
 ) -> list[NDArray[np.intp]]:
-    """For each cuboid, the indices of points within its circumscribed xy circle (a superset of its interior)."""
+    """For each cuboid, the indices of points within ``radii_m`` of its centre in xy (a superset of its interior)."""
     if len(centres_xy_m) == 0 or len(points_xy_m) == 0:
         return [np.zeros(0, np.intp) for _ in range(len(centres_xy_m))]
     tree = cKDTree(points_xy_m)
@@ -82,8 +82,9 @@ def scene_flow_labels(
     if rows0 and count:
         order = np.array([row for _, row in rows0], dtype=np.intp)
         half_lwh_m = (cuboids0.size_lwh_m[order] + np.array([expansion_m, expansion_m, 0.0])) / 2.0
-        # Pad the circle a little so float rounding never loses a point that lies on a box corner.
-        radii_m = np.hypot(half_lwh_m[:, 0], half_lwh_m[:, 1]) * (1 + 1e-9) + 1e-6
+        # The 3-D half-diagonal bounds the xy distance of any interior point, also for tilted boxes;
+        # padded a little so float rounding never loses a point on a corner.
+        radii_m = np.linalg.norm(half_lwh_m, axis=1) * (1 + 1e-9) + 1e-6
         candidates = points_in_cuboid_candidates(
             points[:, :2], cuboids0.ego_SE3_object_translation[order, :2], radii_m
         )

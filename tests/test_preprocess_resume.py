@@ -1,0 +1,160 @@
+"""Resuming, sharding and parallel runs of the preprocess stage all give the same artifact."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from conftest import DatasetFactory, h5_content
+from deflow_pipeline import av2log
+from deflow_pipeline.datasets import Shard
+from deflow_pipeline.excerpt import materialize
+from deflow_pipeline.stages.preprocess import PreprocessConfig, preprocess
+from deflow_pipeline.store import Store
+
+CONFIG = PreprocessConfig(dataset="synthetic", split="val")
+
+
+def artifact_content(artifact_dir: Path) -> dict[str, object]:
+    return {path.name: h5_content(path) for path in sorted((artifact_dir / "data").glob("*.h5"))}
+
+
+def test_killed_run_resumes_to_identical_content(make_dataset: DatasetFactory, tmp_path: Path) -> None:
+    manifest = make_dataset({f"log-{k}": 25 for k in range(4)})
+    reference = preprocess(CONFIG, Store(tmp_path / "reference"), manifest)
+    assert reference.status == "complete"
+
+    store = tmp_path / "killed"
+    command = [
+        sys.executable, "-m", "deflow_pipeline", "--store", str(store), "--data-manifest", str(manifest),
+        "preprocess", "--dataset", "synthetic", "--split", "val",
+    ]  # fmt: skip
+    process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    data_dir = store / "preprocess" / reference.artifact_id / "data"
+    deadline = time.monotonic() + 120
+    # Kill while the second log's file is being written: one log done, one half-written.
+    while time.monotonic() < deadline and process.poll() is None:
+        if (data_dir / "log-0.h5").exists() and list(data_dir.glob(".log-1.h5.tmp-*")):
+            break
+        time.sleep(0.005)
+    assert process.poll() is None, "the run finished before it could be killed"
+    process.send_signal(signal.SIGKILL)
+    process.wait()
+
+    artifact = store / "preprocess" / reference.artifact_id
+    assert list(data_dir.glob(".log-1.h5.tmp-*")), "a half-written temporary was expected"
+    assert not (data_dir / "log-1.h5").exists()
+    killed = preprocess(CONFIG, Store(store), manifest)
+    assert killed.status == "complete"
+    assert killed.skipped == ["log-0"] and "log-1" in killed.processed
+    assert not list(artifact.rglob("*.tmp-*"))
+    assert artifact_content(artifact) == artifact_content(reference.artifact_path)
+    for path in (artifact / "data").glob("*.h5"):  # byte for byte, too: no timestamps in the files
+        assert path.read_bytes() == (reference.artifact_path / "data" / path.name).read_bytes()
+    assert (artifact / "index.parquet").read_bytes() == (reference.artifact_path / "index.parquet").read_bytes()
+
+
+def test_rerun_skips_done_logs_and_force_redoes_them(make_dataset: DatasetFactory, tmp_path: Path) -> None:
+    manifest = make_dataset({"log-a": 3, "log-b": 3})
+    first = preprocess(CONFIG, Store(tmp_path), manifest)
+    path = first.artifact_path / "data" / "log-a.h5"
+    mtime = path.stat().st_mtime_ns
+    second = preprocess(CONFIG, Store(tmp_path), manifest)
+    assert second.artifact_id == first.artifact_id
+    assert second.processed == [] and second.skipped == ["log-a", "log-b"]
+    assert path.stat().st_mtime_ns == mtime
+    forced = preprocess(CONFIG, Store(tmp_path), manifest, force=True)
+    assert sorted(forced.processed) == ["log-a", "log-b"]
+    assert path.stat().st_mtime_ns != mtime
+
+
+def test_damaged_output_file_is_redone(make_dataset: DatasetFactory, tmp_path: Path) -> None:
+    manifest = make_dataset({"log-a": 3})
+    first = preprocess(CONFIG, Store(tmp_path), manifest)
+    path = first.artifact_path / "data" / "log-a.h5"
+    path.write_bytes(path.read_bytes()[:1000])  # a done log whose file no longer matches its record
+    again = preprocess(CONFIG, Store(tmp_path), manifest)
+    assert again.processed == ["log-a"] and again.status == "complete"
+
+
+def test_failed_log_is_redone_after_repair(make_dataset: DatasetFactory, tmp_path: Path) -> None:
+    manifest = make_dataset({"log-a": 3, "log-b": 3})
+    sweep = sorted((manifest.parent / "sensor/val/log-b/sensors/lidar").glob("*.feather"))[1]
+    good_bytes = sweep.read_bytes()
+    materialize(sweep).write_bytes(good_bytes[:500])
+    first = preprocess(CONFIG, Store(tmp_path), manifest)
+    assert first.status == "failed" and list(first.failed) == ["log-b"]
+    sweep.write_bytes(good_bytes)
+    second = preprocess(CONFIG, Store(tmp_path), manifest)
+    assert second.processed == ["log-b"] and second.skipped == ["log-a"]
+    assert second.status == "complete"
+
+
+def test_shards_cover_every_log_once_and_match_a_single_run(make_dataset: DatasetFactory, tmp_path: Path) -> None:
+    logs = {f"log-{k}": 2 + k % 2 for k in range(5)}
+    manifest = make_dataset(logs)
+    whole = preprocess(CONFIG, Store(tmp_path / "whole"), manifest)
+    seen: list[str] = []
+    for index in range(3):
+        result = preprocess(CONFIG, Store(tmp_path / "sharded"), manifest, shard=Shard(index, 3))
+        seen += result.processed
+        assert result.status == ("complete" if index == 2 else "incomplete")
+    assert sorted(seen) == sorted(logs)
+    sharded_dir = tmp_path / "sharded" / "preprocess" / whole.artifact_id
+    assert artifact_content(sharded_dir) == artifact_content(whole.artifact_path)
+
+
+def test_parallel_jobs_give_the_same_files(make_dataset: DatasetFactory, tmp_path: Path) -> None:
+    manifest = make_dataset({f"log-{k}": 3 for k in range(3)})
+    serial = preprocess(CONFIG, Store(tmp_path / "serial"), manifest, jobs=1)
+    parallel = preprocess(CONFIG, Store(tmp_path / "parallel"), manifest, jobs=2)
+    assert parallel.status == "complete" and sorted(parallel.processed) == ["log-0", "log-1", "log-2"]
+    assert artifact_content(parallel.artifact_path) == artifact_content(serial.artifact_path)
+
+
+def test_each_input_file_is_read_once_per_log(make_dataset: DatasetFactory, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    manifest = make_dataset({"log-a": 8})
+    reads: list[str] = []
+    original_read = av2log.read_feather
+    original_raster = av2log.GroundHeightLayer.from_file
+
+    def counting_read(path: Path, columns: tuple[str, ...]):
+        reads.append(path.name)
+        return original_read(path, columns)
+
+    def counting_raster(map_dir: Path):
+        reads.append("ground raster")
+        return original_raster(map_dir)
+
+    monkeypatch.setattr(av2log, "read_feather", counting_read)
+    monkeypatch.setattr(av2log.GroundHeightLayer, "from_file", counting_raster)
+    result = preprocess(CONFIG, Store(tmp_path), manifest)
+    assert result.manifest["items"]["log-a"]["details"]["num_pairs"] == 7
+    assert reads.count("city_SE3_egovehicle.feather") == 1
+    assert reads.count("annotations.feather") == 1
+    assert reads.count("ground raster") == 1
+    sweep_reads = [name for name in reads if name[0].isdigit()]
+    assert len(sweep_reads) == 8 == len(set(sweep_reads))
+
+
+def test_artifact_id_follows_config_and_dataset(make_dataset: DatasetFactory, tmp_path: Path) -> None:
+    manifest = make_dataset({"log-a": 2})
+    store = Store(tmp_path)
+    base = preprocess(CONFIG, store, manifest).artifact_id
+    assert preprocess(PreprocessConfig(dataset="synthetic", split="val"), store, manifest).artifact_id == base
+    other = PreprocessConfig(dataset="synthetic", split="val", ground_height_threshold_m=0.25)
+    assert preprocess(other, store, manifest).artifact_id != base
+    text = manifest.read_text().replace("    root: .\n", "    root: .\n    version: '2'\n")
+    manifest.write_text(text)
+    version_2 = preprocess(CONFIG, store, manifest).artifact_id
+    assert version_2 != base
+    # The root is not part of the identity: the same data elsewhere gives the same id.
+    moved = tmp_path / "moved"
+    os.rename(manifest.parent, moved)
+    assert preprocess(CONFIG, store, moved / "data_manifest.yaml").artifact_id == version_2
