@@ -15,6 +15,7 @@ import json
 import os
 import pstats
 import resource
+import subprocess
 import sys
 import tempfile
 import time
@@ -37,6 +38,24 @@ def build(root: Path, num_logs: int, num_sweeps: int) -> Path:
         "schema_version: 1\ndatasets:\n  bench:\n    kind: av2-sensor\n    root: .\n    splits: [val]\n"
     )
     return manifest
+
+
+def peak_rss_mib(manifest: Path, store: Path, shard: str) -> float:
+    """Peak resident memory of a fresh process that preprocesses one shard of the logs serially."""
+    code = (
+        "import resource, sys\n"
+        "from pathlib import Path\n"
+        "from deflow_pipeline.datasets import Shard\n"
+        "from deflow_pipeline.stages.preprocess import PreprocessConfig, preprocess\n"
+        "from deflow_pipeline.store import Store\n"
+        "preprocess(PreprocessConfig(dataset='bench', split='val'), Store(sys.argv[2]), sys.argv[1],"
+        " shard=Shard.parse(sys.argv[3]))\n"
+        "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)\n"
+    )
+    output = subprocess.run(
+        [sys.executable, "-c", code, str(manifest), str(store), shard], check=True, capture_output=True, text=True
+    )
+    return float(output.stdout.strip().splitlines()[-1])
 
 
 def main() -> None:
@@ -81,6 +100,9 @@ def main() -> None:
         assert result.status == "complete", result.failed
         rss_workers_mib = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
         output_mib = result.manifest["size_bytes"] / 2**20
+        # Memory is bounded by one log: a process doing all logs peaks where one doing a single log does.
+        rss_one_log_mib = peak_rss_mib(manifest, root / "store4", f"0/{args.logs}")
+        rss_all_logs_mib = peak_rss_mib(manifest, root / "store5", "0/1")
 
     total_pairs = args.logs * pairs_per_log
     print(
@@ -97,8 +119,10 @@ def main() -> None:
                 f"all_logs_jobs{args.jobs}_s": round(parallel_s, 2),
                 "speedup_with_jobs": round(serial_s / parallel_s, 2),
                 "pairs_per_second_with_jobs": round(total_pairs / parallel_s, 2),
-                "peak_rss_one_process_mib": round(rss_one_process_mib, 1),
+                "peak_rss_benchmark_process_mib": round(rss_one_process_mib, 1),
                 "peak_rss_largest_worker_mib": round(rss_workers_mib, 1),
+                "peak_rss_process_one_log_mib": round(rss_one_log_mib, 1),
+                f"peak_rss_process_{args.logs}_logs_mib": round(rss_all_logs_mib, 1),
                 "output_mib": round(output_mib, 1),
                 "output_mib_per_pair": round(output_mib / total_pairs, 2),
             },

@@ -1,0 +1,82 @@
+"""Config validation, the data manifest and shards: clear one-line errors, deterministic selections."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from conftest import REPO_MANIFEST, SAMPLE_ROOT
+from deflow_pipeline.datasets import Shard, get_dataset, load_datasets
+from deflow_pipeline.errors import ConfigError
+from deflow_pipeline.stages.preprocess import PreprocessConfig
+
+
+def test_pipeline_file_section_and_overrides(tmp_path: Path) -> None:
+    path = tmp_path / "p.yaml"
+    path.write_text("preprocess:\n  dataset: av2-sample\n  split: val\n  ground_height_threshold_m: 0.25\n")
+    config = PreprocessConfig.load(path, {"split": "test", "dataset": None})
+    assert (config.dataset, config.split, config.ground_height_threshold_m) == ("av2-sample", "test", 0.25)
+    assert config.config_hash() == PreprocessConfig.load(path, {"split": "test"}).config_hash()
+    assert config.config_hash() != PreprocessConfig.load(path).config_hash()
+
+
+def test_unknown_and_invalid_keys_name_the_file_and_key(tmp_path: Path) -> None:
+    path = tmp_path / "p.yaml"
+    path.write_text("preprocess:\n  dataset: d\n  split: val\n  grund_threshold: 1\n  compression: zstd\n")
+    with pytest.raises(ConfigError) as error:
+        PreprocessConfig.load(path)
+    message = str(error.value)
+    assert f"{path} [preprocess]" in message
+    assert "key 'grund_threshold': unknown key" in message
+    assert "key 'compression'" in message and "zstd" in message
+    path.write_text("preprocess: {dataset: d}\n")
+    with pytest.raises(ConfigError, match="key 'split': required but not given"):
+        PreprocessConfig.load(path)
+    path.write_text("preprocces:\n  dataset: d\n")
+    with pytest.raises(ConfigError, match="unknown section"):
+        PreprocessConfig.load(path)
+    path.write_text("preprocess: [1, 2\n")
+    with pytest.raises(ConfigError, match="not valid YAML"):
+        PreprocessConfig.load(path)
+
+
+def test_repo_manifest_declares_the_excerpt() -> None:
+    dataset = get_dataset("av2-sample", REPO_MANIFEST)
+    assert dataset.root == SAMPLE_ROOT.resolve()
+    assert [log.log_id for log in dataset.list_logs("val")] == ["7fab2350-7eaf-3b7e-a39d-6937a4c1bede"]
+    assert dataset.is_labelled("val") and not dataset.is_labelled("test")
+    assert "root" not in dataset.identity("val")
+
+
+def test_manifest_errors_are_one_line(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match="dataset 'nope' is not declared"):
+        get_dataset("nope", REPO_MANIFEST)
+    with pytest.raises(ConfigError, match="has no split 'dev'"):
+        get_dataset("av2-sample", REPO_MANIFEST).list_logs("dev")
+    with pytest.raises(ConfigError, match=r"dataset 'av2': root /data/av2 does not exist"):
+        get_dataset("av2", REPO_MANIFEST)
+    with pytest.raises(ConfigError, match="data manifest not found"):
+        load_datasets(tmp_path / "missing.yaml")
+    bad = tmp_path / "m.yaml"
+    bad.write_text("schema_version: 1\ndatasets:\n  x:\n    kind: kitti\n    root: .\n    splits: [a]\n")
+    with pytest.raises(ConfigError, match=r"key 'datasets.x.kind'"):
+        load_datasets(bad)
+    with pytest.raises(ConfigError) as error:
+        get_dataset("nope", REPO_MANIFEST)
+    assert "\n" not in str(error.value) and "(declared: av2, av2-sample)" in str(error.value)
+
+
+@pytest.mark.parametrize("count", [1, 2, 3, 7])
+def test_shards_are_disjoint_and_cover_all(count: int) -> None:
+    items = [f"log-{k:02d}" for k in range(10)]
+    parts = [Shard(index, count).select(items) for index in range(count)]
+    assert sorted(sum(parts, [])) == items
+    assert sum(len(part) for part in parts) == len(items)
+    assert parts == [Shard.parse(f"{index}/{count}").select(items) for index in range(count)]
+
+
+@pytest.mark.parametrize("text", ["3/3", "-1/2", "a/b", "1", "0/0"])
+def test_bad_shards_are_refused(text: str) -> None:
+    with pytest.raises(ConfigError):
+        Shard.parse(text)

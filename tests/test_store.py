@@ -1,0 +1,86 @@
+"""The artifact store: ids, atomic writes, item records, manifest status and listing."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from deflow_pipeline.store import ArtifactSpec, Store, atomic_path
+
+
+def spec(**config: object) -> ArtifactSpec:
+    return ArtifactSpec(stage="demo", config={"a": 1, **config}, inputs={"dataset": {"name": "d"}}, schema_version=1)
+
+
+def test_ids_are_content_hashes() -> None:
+    assert spec().artifact_id == spec().artifact_id
+    assert spec(a=2).artifact_id != spec().artifact_id
+    assert ArtifactSpec("demo", {"a": 1}, {"dataset": {"name": "d"}}, 2).artifact_id != spec().artifact_id
+    assert ArtifactSpec("demo", {"a": 1}, {"dataset": {"name": "e"}}, 1).artifact_id != spec().artifact_id
+    assert spec(b=[1, 2], c={"x": 1}).artifact_id == ArtifactSpec(
+        "demo", {"c": {"x": 1}, "b": [1, 2], "a": 1}, {"dataset": {"name": "d"}}, 1
+    ).artifact_id
+
+
+def test_atomic_path_leaves_nothing_on_failure(tmp_path: Path) -> None:
+    final = tmp_path / "out.bin"
+    final.write_bytes(b"old")
+    with pytest.raises(RuntimeError):
+        with atomic_path(final) as tmp:
+            tmp.write_bytes(b"half")
+            raise RuntimeError("killed")
+    assert final.read_bytes() == b"old"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out.bin"]
+    with atomic_path(final) as tmp:
+        tmp.write_bytes(b"new")
+    assert final.read_bytes() == b"new" and len(list(tmp_path.iterdir())) == 1
+
+
+def test_items_and_manifest_status(tmp_path: Path) -> None:
+    store = Store(tmp_path)
+    artifact = store.open(spec())
+    expected = ["a", "b", "c"]
+    with artifact.lock():
+        assert artifact.update_manifest(expected)["status"] == "incomplete"
+    data = artifact.path / "a.bin"
+    data.write_bytes(b"12345")
+    artifact.write_item("a", "done", files=[data], details={"n": 1})
+    artifact.write_item("b", "done")
+    assert artifact.item_is_done("a") and not artifact.item_is_done("c")
+    with artifact.lock():
+        manifest = artifact.update_manifest(expected)
+    assert manifest["status"] == "incomplete" and manifest["items"]["c"] == {"status": "missing"}
+    assert manifest["files"] == [{"path": "a.bin", "size_bytes": 5, "sha256": manifest["files"][0]["sha256"]}]
+    artifact.write_item("c", "failed", error="log c: sensors/lidar/1.feather: truncated")
+    with artifact.lock():
+        manifest = artifact.update_manifest(expected)
+    assert manifest["status"] == "failed" and "truncated" in manifest["items"]["c"]["error"]
+    artifact.write_item("c", "done")
+    data.write_bytes(b"1234")  # the file no longer matches its record: the item is redone
+    assert not artifact.item_is_done("a")
+    with artifact.lock():
+        manifest = artifact.update_manifest(expected)
+    assert manifest["status"] == "incomplete" and manifest["items"]["a"]["status"] == "missing"
+    on_disk = json.loads(artifact.manifest_path.read_text())
+    assert on_disk["id"] == artifact.id and on_disk["config"] == {"a": 1} and on_disk["code_version"]["package"]
+
+    (summary,) = store.list()
+    assert (summary.stage, summary.id, summary.status, summary.description) == ("demo", artifact.id, "incomplete", "d/?")
+
+
+def test_unsafe_item_names_stay_inside_the_artifact(tmp_path: Path) -> None:
+    artifact = Store(tmp_path).open(spec())
+    artifact.write_item("../../evil", "failed", error="x")
+    assert artifact.item_record_path("../../evil").parent == artifact.path / "items"
+    assert artifact.item_records()["../../evil"]["error"] == "x"
+    assert not list(tmp_path.glob("evil*"))
+
+
+def test_store_root_from_env(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("DEFLOW_STORE", str(tmp_path / "env-store"))
+    assert Store().root == tmp_path / "env-store"
+    assert Store(tmp_path / "explicit").root == tmp_path / "explicit"
+    monkeypatch.delenv("DEFLOW_STORE")
+    assert Store().root == Path("artifacts")
