@@ -14,7 +14,7 @@ JOBS ?= 1
 SHARD ?= 0/1
 CONFIG ?=
 STORE ?=
-PYTEST_ARGS ?=
+PYTEST_ARGS ?= -n 2
 
 CLI = $(BIN)/deflow-pipeline $(if $(STORE),--store $(STORE))
 CONFIG_ARG = $(if $(CONFIG),--config $(CONFIG))
