@@ -64,7 +64,7 @@ def test_manifest_errors_are_one_line(tmp_path: Path) -> None:
         load_datasets(bad)
     with pytest.raises(ConfigError) as error:
         get_dataset("nope", REPO_MANIFEST)
-    assert "\n" not in str(error.value) and "(declared: av2, av2-sample)" in str(error.value)
+    assert "\n" not in str(error.value) and "(declared: av2, av2-sample, demo)" in str(error.value)
 
 
 @pytest.mark.parametrize("count", [1, 2, 3, 7])

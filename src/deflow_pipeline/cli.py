@@ -110,6 +110,35 @@ def preprocess(
 
 
 @main.command()
+@click.option("--dataset", required=True, help="A synthetic dataset declared in the data manifest, e.g. demo.")
+@click.option("--jobs", "-j", default=1, show_default=True, type=click.IntRange(min=1), help="Parallel worker processes.")
+@click.option("--force", is_flag=True, help="Regenerate logs that are already done.")
+@click.option("--progress/--no-progress", default=None, help="Progress bar [default: on a terminal].")
+@click.pass_obj
+@_user_errors
+def synth(obj: dict[str, Any], dataset: str, jobs: int, force: bool, progress: bool | None) -> None:
+    """Generate a synthetic dataset as true AV2 sensor logs (ray-cast lidar, poses, cuboids, map).
+
+    The settings come from the dataset's 'generator' entry in the data manifest; the logs go to
+    <store>/synth/<id>/sensor/<split>/<log_id>/, where preprocess finds them.
+    """
+    from deflow_pipeline.stages.synth import describe
+    from deflow_pipeline.stages.synth import synth as run_synth
+
+    result = run_synth(
+        dataset,
+        store=obj["store"],
+        data_manifest=obj["data_manifest"],
+        jobs=jobs,
+        force=force,
+        progress=sys.stderr.isatty() if progress is None else progress,
+    )
+    click.echo(describe(result))
+    if result.failed:
+        sys.exit(1)
+
+
+@main.command()
 @click.option("--stage", help="Only artifacts of this stage.")
 @click.pass_obj
 @_user_errors

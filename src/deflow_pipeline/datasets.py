@@ -1,24 +1,34 @@
 """Declared datasets (``data_manifest.yaml``): where each lives, its splits and logs, and shards of a split.
 
-A dataset of kind ``av2-sensor`` is a folder laid out as AV2's sensor dataset: ``<root>/sensor/<split>/<log_id>/``.
-Relative roots resolve against the manifest file's folder, so the manifest works from any working directory.
-A dataset's *identity* (what artifact ids hash) is its name, kind, declared version, split and declared log
-list, never its root: the same data mounted at another path on a cluster node gives the same artifact ids.
+Two kinds, both laid out as AV2's sensor dataset, ``<root>/sensor/<split>/<log_id>/``:
+- ``av2-sensor``: AV2 data on disk; relative roots resolve against the manifest file's folder, so the
+  manifest works from any working directory.
+- ``synthetic``: logs made by ``deflow-pipeline synth`` from the entry's ``generator`` settings. Their root
+  is the synth artifact in the store, ``<store>/synth/<id>/``, so generated data is versioned like any stage
+  output and found again from the settings alone.
+A dataset's *identity* (what artifact ids hash) is its name, kind, declared version, split, declared log
+list and, for synthetic data, the generator's artifact id; never its root: the same data mounted at another
+path on a cluster node gives the same artifact ids.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import os
 import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from deflow_pipeline.config import format_validation_error, read_yaml_mapping
 from deflow_pipeline.errors import ConfigError
-from deflow_pipeline.store import SAFE_NAME_PATTERN
+from deflow_pipeline.store import SAFE_NAME_PATTERN, ArtifactSpec, Store
+from deflow_pipeline.synth.config import SYNTH_VERSION, SynthConfig
+
+SYNTH_STAGE = "synth"
 
 DEFAULT_DATA_MANIFEST = Path("data_manifest.yaml")
 DATA_MANIFEST_ENV = "DEFLOW_DATA_MANIFEST"
@@ -31,15 +41,33 @@ LOG_ID_PATTERN = SAFE_NAME_PATTERN
 class _DatasetEntry(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    kind: Literal["av2-sensor"]
-    root: str
+    kind: Literal["av2-sensor", "synthetic"]
+    root: str | None = None
     version: str = "1"
     description: str = ""
-    splits: list[str] = Field(min_length=1)
+    splits: list[str] | None = Field(None, min_length=1)
     #: Splits without annotations (AV2's test split): their pairs carry no flow labels.
     unlabelled_splits: list[str] = Field(default_factory=lambda: ["test"])
     #: Optional explicit log lists per split; otherwise every folder of the split is a log.
     logs: dict[str, list[str]] = Field(default_factory=dict)
+    #: Synthetic datasets only: the generator's settings (splits are the keys of ``generator.logs``).
+    generator: SynthConfig | None = None
+
+    @model_validator(mode="after")
+    def _kind_fields(self) -> _DatasetEntry:
+        if self.kind == "av2-sensor":
+            if self.root is None or self.splits is None:
+                raise ValueError("an av2-sensor dataset needs 'root' and 'splits'")
+            if self.generator is not None:
+                raise ValueError("'generator' is only for synthetic datasets")
+        else:
+            if self.generator is None:
+                raise ValueError("a synthetic dataset needs 'generator' settings")
+            if self.root is not None:
+                raise ValueError("a synthetic dataset has no 'root': it lives in the store (deflow-pipeline synth)")
+            if self.splits is not None and sorted(self.splits) != sorted(self.generator.logs):
+                raise ValueError("'splits' must match the keys of 'generator.logs'")
+        return self
 
 
 class _ManifestFile(BaseModel):
@@ -59,7 +87,7 @@ class LogEntry:
 
 @dataclass(frozen=True)
 class Dataset:
-    """A declared dataset. ``root`` is absolute."""
+    """A declared dataset. ``root`` is absolute (for synthetic data: the synth artifact in the store)."""
 
     name: str
     kind: str
@@ -69,6 +97,19 @@ class Dataset:
     unlabelled_splits: tuple[str, ...]
     declared_logs: dict[str, tuple[str, ...]]
     manifest_path: Path
+    generator: SynthConfig | None = None
+
+    @property
+    def synth_spec(self) -> ArtifactSpec:
+        """The synth artifact that holds this (synthetic) dataset's logs."""
+        if self.generator is None:
+            raise ConfigError(f"{self.manifest_path}: dataset '{self.name}' is not synthetic")
+        return ArtifactSpec(
+            stage=SYNTH_STAGE,
+            config=self.generator.model_dump(mode="json"),
+            inputs={"dataset": {"name": self.name, "version": self.version, "unlabelled": list(self.unlabelled_splits)}},
+            schema_version=SYNTH_VERSION,
+        )
 
     def split_dir(self, split: str) -> Path:
         self.check_split(split)
@@ -94,6 +135,7 @@ class Dataset:
             "split": split,
             "labelled": self.is_labelled(split),
             "logs": list(self.declared_logs.get(split, ())) or None,
+            "generator": self.synth_spec.artifact_id if self.generator is not None else None,
         }
 
     def list_logs(self, split: str) -> list[LogEntry]:
@@ -126,8 +168,8 @@ def resolve_manifest_path(path: Path | str | None) -> Path:
     return Path(path)
 
 
-def load_datasets(path: Path | str | None = None) -> dict[str, Dataset]:
-    """Read and validate a data manifest."""
+def load_datasets(path: Path | str | None = None, store: Store | None = None) -> dict[str, Dataset]:
+    """Read and validate a data manifest; synthetic roots are resolved in ``store`` (default: Store())."""
     manifest_path = resolve_manifest_path(path).resolve()
     if not manifest_path.is_file():
         raise ConfigError(f"{manifest_path}: data manifest not found (set --data-manifest or ${DATA_MANIFEST_ENV})")
@@ -136,38 +178,63 @@ def load_datasets(path: Path | str | None = None) -> dict[str, Dataset]:
         parsed = _ManifestFile.model_validate(document)
     except ValidationError as error:
         raise ConfigError(format_validation_error(error, str(manifest_path))) from None
+    store = store or Store()
     datasets = {}
     for name, entry in parsed.datasets.items():
-        root = Path(entry.root)
-        if not root.is_absolute():
-            root = manifest_path.parent / root
-        unknown = sorted(set(entry.logs) - set(entry.splits))
+        splits = tuple(entry.splits or (entry.generator.logs if entry.generator else ()))
+        unknown = sorted(set(entry.logs) - set(splits))
         if unknown:
             raise ConfigError(f"{manifest_path}: dataset '{name}': logs given for undeclared split(s) {unknown}")
-        datasets[name] = Dataset(
+        dataset = Dataset(
             name=name,
             kind=entry.kind,
-            root=Path(os.path.normpath(root)),
+            root=Path(),
             version=entry.version,
-            splits=tuple(entry.splits),
+            splits=splits,
             unlabelled_splits=tuple(entry.unlabelled_splits),
             declared_logs={split: tuple(logs) for split, logs in entry.logs.items()},
             manifest_path=manifest_path,
+            generator=entry.generator,
         )
+        if entry.generator is not None:
+            root = store.root / SYNTH_STAGE / dataset.synth_spec.artifact_id
+        else:
+            root = Path(entry.root or "")
+            if not root.is_absolute():
+                root = manifest_path.parent / root
+        datasets[name] = dataclasses.replace(dataset, root=Path(os.path.normpath(root.absolute())))
     return datasets
 
 
-def get_dataset(name: str, path: Path | str | None = None) -> Dataset:
-    """One declared dataset whose root exists, or a one-line error."""
-    datasets = load_datasets(path)
+def get_dataset(name: str, path: Path | str | None = None, store: Store | None = None, must_exist: bool = True) -> Dataset:
+    """One declared dataset (whose data exists, unless ``must_exist`` is False), or a one-line error."""
+    datasets = load_datasets(path, store)
     if name not in datasets:
         manifest_path = resolve_manifest_path(path).resolve()
         declared = ", ".join(sorted(datasets)) or "none"
         raise ConfigError(f"{manifest_path}: dataset '{name}' is not declared (declared: {declared})")
     dataset = datasets[name]
-    if not dataset.root.is_dir():
+    if must_exist and dataset.generator is not None:
+        status = _synth_status(dataset.root)
+        if status != "complete":
+            state = "has not been generated" if status is None else f"is {status}"
+            raise ConfigError(
+                f"{dataset.manifest_path}: synthetic dataset '{name}' {state} in {dataset.root.parent.parent}: "
+                f"run `deflow-pipeline synth --dataset {name}`"
+            )
+    elif must_exist and not dataset.root.is_dir():
         raise ConfigError(f"{dataset.manifest_path}: dataset '{name}': root {dataset.root} does not exist")
     return dataset
+
+
+def _synth_status(root: Path) -> str | None:
+    manifest = root / "manifest.json"
+    if not manifest.is_file():
+        return None
+    try:
+        return str(json.loads(manifest.read_text()).get("status"))
+    except (OSError, json.JSONDecodeError):
+        return "unreadable"
 
 
 @dataclass(frozen=True)

@@ -23,6 +23,7 @@ import hashlib
 import json
 import os
 import re
+import shutil
 import uuid
 from dataclasses import dataclass
 from pathlib import Path
@@ -69,6 +70,21 @@ def atomic_path(final_path: Path) -> Iterator[Path]:
         os.replace(tmp_path, final_path)
     finally:
         tmp_path.unlink(missing_ok=True)
+
+
+@contextlib.contextmanager
+def atomic_dir(final_dir: Path) -> Iterator[Path]:
+    """Yield a temporary folder beside ``final_dir``; on success it replaces ``final_dir`` whole."""
+    final_dir.parent.mkdir(parents=True, exist_ok=True)
+    tmp_dir = final_dir.with_name(f".{final_dir.name}{TMP_MARKER}{uuid.uuid4().hex[:8]}")
+    try:
+        yield tmp_dir
+        if final_dir.exists():
+            shutil.rmtree(final_dir)
+        os.replace(tmp_dir, final_dir)
+    finally:
+        if tmp_dir.exists():
+            shutil.rmtree(tmp_dir)
 
 
 def atomic_write_text(path: Path, text: str) -> None:
@@ -157,7 +173,7 @@ class Artifact:
         item: str,
         status: ItemStatus,
         *,
-        files: list[Path] = (),  # type: ignore[assignment]
+        files: list[Path] | tuple[Path, ...] = (),
         error: str | None = None,
         details: dict[str, Any] | None = None,
     ) -> dict[str, Any]:
@@ -213,7 +229,7 @@ class Artifact:
             finally:
                 fcntl.flock(handle, fcntl.LOCK_UN)
 
-    def update_manifest(self, expected_items: list[str], extra_files: list[Path] = ()) -> dict[str, Any]:  # type: ignore[assignment]
+    def update_manifest(self, expected_items: list[str], extra_files: list[Path] | tuple[Path, ...] = ()) -> dict[str, Any]:
         """Rebuild manifest.json from the item records. Call under :meth:`lock`."""
         previous = self.read_manifest() or {}
         records = self.item_records()
@@ -266,7 +282,10 @@ class Artifact:
         removed = 0
         for final_path in final_paths:
             for path in final_path.parent.glob(f".{final_path.name}{TMP_MARKER}*"):
-                path.unlink(missing_ok=True)
+                if path.is_dir():
+                    shutil.rmtree(path)
+                else:
+                    path.unlink(missing_ok=True)
                 removed += 1
         return removed
 

@@ -77,7 +77,7 @@ def preprocess(
 ) -> PreprocessResult:
     """Preprocess this shard's logs of ``config.split`` into the store; skip logs already done unless ``force``."""
     store = store or Store()
-    dataset = get_dataset(config.dataset, data_manifest)
+    dataset = get_dataset(config.dataset, data_manifest, store)
     logs = dataset.list_logs(config.split)
     labelled = dataset.is_labelled(config.split)
     spec = ArtifactSpec(
