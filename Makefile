@@ -19,7 +19,7 @@ PYTEST_ARGS ?= -n 2
 CLI = $(BIN)/deflow-pipeline $(if $(STORE),--store $(STORE))
 CONFIG_ARG = $(if $(CONFIG),--config $(CONFIG))
 
-.PHONY: install test preprocess demo artifacts bench clean
+.PHONY: install test preprocess synth demo artifacts bench clean
 
 install: $(VENV)/.installed
 
@@ -40,14 +40,24 @@ preprocess: install
 artifacts: install
 	$(CLI) artifacts
 
-# Until the synthetic demo data and the train/eval stages land, the demo preprocesses the real AV2 excerpt.
+DEMO_JOBS ?= 2
+
+# The demo: synthetic AV2 logs -> frame pairs (plus the real AV2 excerpt). Train and eval join as they land.
 demo: install
-	$(CLI) preprocess --dataset av2-sample --split val $(CONFIG_ARG)
-	$(CLI) preprocess --dataset av2-sample --split test $(CONFIG_ARG)
+	$(CLI) synth --dataset demo --jobs $(DEMO_JOBS)
+	$(CLI) preprocess --dataset demo --split train --jobs $(DEMO_JOBS)
+	$(CLI) preprocess --dataset demo --split val --jobs $(DEMO_JOBS)
+	$(CLI) preprocess --dataset av2-sample --split val
 	$(CLI) artifacts
+	@echo "demo done: synthetic AV2 logs under <store>/synth/, HDF5 frame pairs under <store>/preprocess/ (store: $(or $(STORE),artifacts))."
+	@echo "Training and evaluation are not part of the demo yet."
+
+synth: install
+	$(CLI) synth --dataset $(DATASET) --jobs $(JOBS)
 
 bench: install
 	$(BIN)/python bench/preprocess.py
+	$(BIN)/python bench/synth.py
 
 clean:
 	rm -rf $(VENV) build src/*.egg-info .pytest_cache

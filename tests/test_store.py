@@ -67,7 +67,7 @@ def test_items_and_manifest_status(tmp_path: Path) -> None:
     assert on_disk["id"] == artifact.id and on_disk["config"] == {"a": 1} and on_disk["code_version"]["package"]
 
     (summary,) = store.list()
-    assert (summary.stage, summary.id, summary.status, summary.description) == ("demo", artifact.id, "incomplete", "d/?")
+    assert (summary.stage, summary.id, summary.status, summary.description) == ("demo", artifact.id, "incomplete", "d")
 
 
 def test_unsafe_item_names_stay_inside_the_artifact(tmp_path: Path) -> None:

@@ -334,7 +334,7 @@ class Store:
                 )
                 continue
             dataset = manifest.get("inputs", {}).get("dataset", {})
-            description = f"{dataset.get('name', '?')}/{dataset.get('split', '?')}" if dataset else ""
+            description = "/".join(str(dataset[key]) for key in ("name", "split") if key in dataset)
             summaries.append(
                 ArtifactSummary(
                     stage=manifest.get("stage", "?"),

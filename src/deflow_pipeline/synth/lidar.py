@@ -28,7 +28,7 @@ UNIT_ELEVATIONS_DEG = np.array([
 #: The lower unit is mounted upside down and pitched down, so its table is mirrored and shifted.
 DOWN_PITCH_DEG = 11.6
 GROUND_HIT = -1
-NEWTON_STEPS = 8
+NEWTON_STEPS = 5
 
 
 @dataclass(frozen=True)
@@ -77,22 +77,23 @@ def _ground_distance(
 ) -> NDArray[np.float64]:
     """Distance along each ray to the terrain (inf: no hit), by Newton's method from a local-plane guess."""
     terrain = scene.terrain
-    height0 = terrain.height_m(origins_city)
-    gradient0 = terrain.gradient(origins_city)
-    rate = directions_city[:, 2] - np.einsum("ij,ij->i", gradient0, directions_city[:, :2])  # d(z - h)/dt
+    # Both units sit at the same place to within centimetres: one local ground plane serves all rays.
+    height0, gradient0 = terrain.height_and_gradient(origins_city[:1])
+    rate = directions_city[:, 2] - directions_city[:, :2] @ gradient0[0]  # d(z - h)/dt on that plane
     t = np.full(len(origins_city), np.inf)
-    candidates = rate < -1e-4  # descending relative to the local ground plane
-    t_c = (origins_city[candidates, 2] - height0[candidates]) / -rate[candidates]
+    candidates = np.flatnonzero(rate < -1e-4)  # descending relative to the local ground plane
+    t_c = (origins_city[candidates, 2] - height0[0]) / -rate[candidates]
+    keep = t_c <= 2 * max_range_m  # beyond that the ray grazes the ground: no return
+    candidates, t_c = candidates[keep], t_c[keep]
     o, d = origins_city[candidates], directions_city[candidates]
     for _ in range(NEWTON_STEPS):
         p = o + t_c[:, None] * d
-        f = p[:, 2] - terrain.height_m(p)
-        slope = d[:, 2] - np.einsum("ij,ij->i", terrain.gradient(p), d[:, :2])
-        slope = np.where(slope < -1e-6, slope, -1e-6)
-        t_c = t_c - f / slope
+        height, gradient = terrain.height_and_gradient(p)
+        slope = d[:, 2] - np.einsum("ij,ij->i", gradient, d[:, :2])
+        t_c = t_c - (p[:, 2] - height) / np.minimum(slope, -1e-6)
     p = o + t_c[:, None] * d
     converged = (np.abs(p[:, 2] - terrain.height_m(p)) < 1e-4) & (t_c > 0) & (t_c <= max_range_m)
-    t[np.flatnonzero(candidates)[converged]] = t_c[converged]
+    t[candidates[converged]] = t_c[converged]
     return t
 
 
@@ -107,6 +108,7 @@ def render_sweep(scene: Scene, pattern: RayPattern, config: LidarConfig, timesta
 
     ego_SE3_city = city_SE3_ego.inverse()
     steps = pattern.azimuth_steps
+    unit_beams = [np.unique(pattern.laser_number[pattern.unit == unit]).astype(np.int64) for unit in (0, 1)]
     for k, obj in enumerate(scene.objects):
         city_SE3_object = scene.city_SE3_object(k, timestamp_ns)
         half = obj.size_lwh_m / 2
@@ -121,8 +123,7 @@ def render_sweep(scene: Scene, pattern: RayPattern, config: LidarConfig, timesta
             if columns is None:
                 rays.append(np.flatnonzero(pattern.unit == unit))
             else:
-                beams = np.unique(pattern.laser_number[pattern.unit == unit]).astype(np.int64)
-                rays.append((beams[:, None] * steps + columns[None, :]).ravel())
+                rays.append((unit_beams[unit][:, None] * steps + columns[None, :]).ravel())
         candidates = np.concatenate(rays)
         # Slab test in the object frame (yaw-only boxes: rotation is about z).
         rotation_t = city_SE3_object.rotation.T

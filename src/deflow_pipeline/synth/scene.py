@@ -94,12 +94,19 @@ class Terrain:
         return h + self.step_height_m * 0.5 * (1 + np.tanh(u))
 
     def gradient(self, xy_m: NDArray[np.float64]) -> NDArray[np.float64]:
+        return self.height_and_gradient(xy_m)[1]
+
+    def height_and_gradient(self, xy_m: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """``h`` and ``(dh/dx, dh/dy)`` together, sharing the work (the ray caster's inner loop)."""
         local = np.asarray(xy_m, dtype=np.float64)[..., :2] - self.origin_xy_m
-        cosines = np.cos(local @ self.wave_vector.T + self.wave_phase) * self.wave_amplitude_m
-        grad = self.slope + cosines @ self.wave_vector
+        phase = local @ self.wave_vector.T + self.wave_phase
         u = (local @ self.step_normal - self.step_offset_m) / self.step_width_m
-        step = self.step_height_m * 0.5 / np.cosh(np.clip(u, -30, 30)) ** 2 / self.step_width_m
-        return grad + step[..., None] * self.step_normal
+        tanh = np.tanh(u)
+        height = self.base_m + local @ self.slope + np.sin(phase) @ self.wave_amplitude_m
+        height = height + self.step_height_m * 0.5 * (1 + tanh)
+        gradient = self.slope + (np.cos(phase) * self.wave_amplitude_m) @ self.wave_vector
+        step = self.step_height_m * 0.5 * (1 - tanh * tanh) / self.step_width_m  # d/du tanh = 1 - tanh²
+        return height, gradient + step[..., None] * self.step_normal
 
 
 @dataclass(frozen=True)
