@@ -175,6 +175,14 @@ def test_generation_is_deterministic_and_resumable(generated, tmp_path: Path) ->
         assert path.read_bytes() == (again.artifact_path / path.relative_to(result.artifact_path)).read_bytes()
     rerun = synth("tiny", Store(tmp_path / "again"), tmp_path / "data_manifest.yaml")
     assert rerun.generated == [] and len(rerun.skipped) == 3
+    # A log whose run was killed: a half-written temporary folder and no record. Only it is redone.
+    victim = sorted((again.artifact_path / "sensor" / "train").iterdir())[0]
+    (again.artifact_path / "items" / f"{victim.name}.json").unlink()
+    half = victim.with_name(f".{victim.name}.tmp-deadbeef")
+    (half / "sensors" / "lidar").mkdir(parents=True)
+    resumed = synth("tiny", Store(tmp_path / "again"), tmp_path / "data_manifest.yaml")
+    assert resumed.generated == [victim.name] and resumed.status == "complete"
+    assert not half.exists() and len(list((victim / "sensors" / "lidar").iterdir())) == 4
     other = synth("tiny", Store(tmp_path / "other"), write_synth_manifest(tmp_path, {**SMALL, "seed": 4}))
     assert other.artifact_id != result.artifact_id
     first = sorted((result.artifact_path / "sensor" / "val").iterdir())[0]
