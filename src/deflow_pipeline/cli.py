@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import functools
 import logging
+import os
 import sys
 from pathlib import Path
 from typing import Any, Callable
@@ -136,6 +137,61 @@ def synth(obj: dict[str, Any], dataset: str, jobs: int, force: bool, progress: b
     click.echo(describe(result))
     if result.failed:
         sys.exit(1)
+
+
+@main.command()
+@click.option("--config", "config_path", required=True, type=click.Path(dir_okay=False, path_type=Path), help="Pipeline YAML file (its 'train' section).")
+@click.option("--device", default="auto", show_default=True, help="auto, cpu or cuda (under torchrun: one GPU per process).")
+@click.option("--workers", default=2, show_default=True, type=click.IntRange(min=0), help="DataLoader worker processes.")
+@click.option("--max-steps", type=click.IntRange(min=1), help="Override the config's max_steps (changes the artifact id).")
+@click.option("--force", is_flag=True, help="Start over instead of resuming.")
+@click.option("--compile", "compile_model", is_flag=True, help="torch.compile the model (CUDA).")
+@click.option("--tensorboard", is_flag=True, help="Also write TensorBoard logs (needs the tensorboard package).")
+@click.option("--progress/--no-progress", default=None, help="Progress bar [default: on a terminal].")
+@click.pass_obj
+@_user_errors
+def train(
+    obj: dict[str, Any], config_path: Path, device: str, workers: int, max_steps: int | None, force: bool,
+    compile_model: bool, tensorboard: bool, progress: bool | None,
+) -> None:
+    """Train DeFlow or FastFlow3D from preprocess artifacts; re-running resumes from the last checkpoint.
+
+    Several devices: torchrun --nproc_per_node N -m deflow_pipeline train --config ...
+    Exits 75 when stopped by SIGTERM/SIGUSR1 after saving a checkpoint.
+    """
+    from deflow_pipeline.stages.train import EXIT_INTERRUPTED, RunOptions, TrainConfig
+    from deflow_pipeline.stages.train import train as run_train
+
+    config = TrainConfig.load(config_path, {"max_steps": max_steps})
+    options = RunOptions(
+        device=device, num_workers=workers, force=force, compile=compile_model, tensorboard=tensorboard,
+        progress=sys.stderr.isatty() if progress is None else progress,
+    )
+    result = run_train(config, store=obj["store"], data_manifest=obj["data_manifest"], options=options)
+    if int(os.environ.get("RANK", "0")) != 0:
+        return
+    best = f", best {config.best_metric} {result.best_metric:.4f}" if result.best_metric is not None else ""
+    click.echo(f"train artifact {result.artifact_id}: {result.status} at step {result.step}/{result.total_steps}{best}")
+    click.echo(f"  path: {result.artifact_path} (checkpoints/last.pt, checkpoints/best.pt, metrics.jsonl)")
+    if result.status == "interrupted":
+        sys.exit(EXIT_INTERRUPTED)
+
+
+@main.command("import-checkpoint")
+@click.argument("path", type=click.Path(dir_okay=False, path_type=Path))
+@click.option("--output", "-o", required=True, type=click.Path(dir_okay=False, path_type=Path), help="Where to write our checkpoint.")
+@click.option("--points-frame", required=True, type=click.Choice(["ego", "up_lidar"]),
+              help="Frame the weights were trained in: the authors' AV2 data is in the upper lidar's frame since mid-2024, the ego frame before.")
+@_user_errors
+def import_checkpoint(path: Path, output: Path, points_frame: str) -> None:
+    """Convert the authors' DeFlow/FastFlow3D Lightning checkpoint (.ckpt) into this project's format."""
+    from deflow_pipeline.model.checkpoints import import_authors_checkpoint, save_checkpoint
+
+    payload = import_authors_checkpoint(path, points_frame)  # type: ignore[arg-type]
+    save_checkpoint(output, payload)
+    config = payload["model_config"]
+    click.echo(f"imported {path} -> {output}: decoder {config['decoder']}, voxel {config['voxel_size_m']} m, "
+               f"range {config['point_cloud_range_m']}, points frame {points_frame}")
 
 
 @main.command()

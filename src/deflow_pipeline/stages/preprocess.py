@@ -7,6 +7,7 @@ the others go on. ``index.parquet`` lists every pair of every done log, so reade
 
 from __future__ import annotations
 
+import json
 import logging
 import time
 import traceback
@@ -22,8 +23,8 @@ from tqdm import tqdm
 
 from deflow_pipeline.av2log import AV2Log, LidarSweep, NonFinitePolicy
 from deflow_pipeline.config import StageConfig, canonical_json
-from deflow_pipeline.datasets import LOG_ID_PATTERN, LogEntry, Shard, get_dataset
-from deflow_pipeline.errors import InputError, PipelineError
+from deflow_pipeline.datasets import LOG_ID_PATTERN, Dataset, LogEntry, Shard, get_dataset
+from deflow_pipeline.errors import ConfigError, InputError, PipelineError
 from deflow_pipeline.geometry import SE3
 from deflow_pipeline.labels import BOUNDING_BOX_EXPANSION_M, scene_flow_labels
 from deflow_pipeline.pairs import PAIRS_SCHEMA_VERSION, Compression, FramePair, write_log_pairs
@@ -80,13 +81,7 @@ def preprocess(
     dataset = get_dataset(config.dataset, data_manifest, store)
     logs = dataset.list_logs(config.split)
     labelled = dataset.is_labelled(config.split)
-    spec = ArtifactSpec(
-        stage=STAGE,
-        config=config.to_dict(),
-        inputs={"dataset": dataset.identity(config.split)},
-        schema_version=PAIRS_SCHEMA_VERSION,
-    )
-    artifact = store.open(spec)
+    artifact = store.open(preprocess_spec(config, dataset))
     expected = [entry.log_id for entry in logs]
     with artifact.lock():
         artifact.update_manifest(expected)
@@ -125,6 +120,34 @@ def preprocess(
         failed={log_id: error for log_id, error in outcomes if error is not None},
         manifest=manifest,
     )
+
+
+def preprocess_spec(config: PreprocessConfig, dataset: Dataset) -> ArtifactSpec:
+    """The identity of the artifact that ``config`` makes from ``dataset``."""
+    return ArtifactSpec(
+        stage=STAGE,
+        config=config.to_dict(),
+        inputs={"dataset": dataset.identity(config.split)},
+        schema_version=PAIRS_SCHEMA_VERSION,
+    )
+
+
+def find_preprocessed(
+    dataset_name: str, split: str, store: Store, data_manifest: Path | str | None = None, **settings: Any
+) -> Path:
+    """The complete preprocess artifact of a dataset split (default settings unless given), or a clear error."""
+    config = PreprocessConfig(dataset=dataset_name, split=split, **settings)
+    spec = preprocess_spec(config, get_dataset(dataset_name, data_manifest, store))
+    path = store.root / STAGE / spec.artifact_id
+    manifest_path = path / "manifest.json"
+    status = json.loads(manifest_path.read_text()).get("status") if manifest_path.is_file() else None
+    if status != "complete":
+        state = "does not exist" if status is None else f"is {status}"
+        raise ConfigError(
+            f"{path}: the preprocess artifact of {dataset_name}/{split} {state}: run "
+            f"`deflow-pipeline preprocess --dataset {dataset_name} --split {split}` first"
+        )
+    return path
 
 
 def _file_attrs(config: PreprocessConfig, artifact: Artifact, labelled: bool) -> dict[str, Any]:

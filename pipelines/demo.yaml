@@ -1,0 +1,19 @@
+# The demo pipeline: the synthetic `demo` dataset, a small DeFlow that trains in minutes on a laptop CPU.
+preprocess:
+  dataset: demo
+  split: train
+train:
+  train_data: demo/train
+  val_data: demo/val
+  model:
+    decoder: gru
+    gru_iterations: 4
+    voxel_size_m: 1.0                      # 64 x 64 pillars over +-32 m: coarse, the GRU recovers point detail
+    point_cloud_range_m: [-32.0, -32.0, -3.0, 32.0, 32.0, 3.0]
+  loss: deflow
+  learning_rate: 0.0004
+  epochs: 5
+  effective_batch_size: 4
+  batch_size_per_device: 2
+  checkpoint_every_steps: 20
+  log_every_steps: 5

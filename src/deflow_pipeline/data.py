@@ -1,0 +1,150 @@
+"""Training data: frame pairs from a preprocess artifact, batched without padding, in a seeded order.
+
+HDF5 files are opened lazily inside each process that reads them (DataLoader workers included), never
+before a fork. A batch is ragged: points of all pairs concatenated, with a per-point pair index.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, fields
+from pathlib import Path
+from typing import Any, Iterator
+
+import h5py
+import numpy as np
+import torch
+from torch import Tensor
+from torch.utils.data import Dataset
+
+from deflow_pipeline.errors import InputError
+from deflow_pipeline.pairs import open_pairs_file, read_pair
+from deflow_pipeline.stages.preprocess import read_index
+
+os.environ.setdefault("HDF5_USE_FILE_LOCKING", "FALSE")  # shared cluster filesystems refuse HDF5 locks
+
+
+@dataclass
+class PairBatch:
+    """A ragged batch of ``batch_size`` frame pairs (ego frame of t1, metres)."""
+
+    pc0: Tensor  # (N0, 3)
+    pc0_batch: Tensor  # (N0,) pair index
+    pc1: Tensor  # (N1, 3)
+    pc1_batch: Tensor  # (N1,)
+    ego1_SE3_ego0: Tensor  # (B, 4, 4) float64
+    flow: Tensor | None  # (N0, 3) residual labels
+    flow_is_valid: Tensor | None  # (N0,)
+    flow_category: Tensor | None  # (N0,)
+    batch_size: int
+    keys: list[tuple[str, str]]  # (log_id, group) of each pair
+
+    def to(self, device: torch.device | str) -> PairBatch:
+        moved = {}
+        for item in fields(self):
+            value = getattr(self, item.name)
+            moved[item.name] = value.to(device, non_blocking=True) if isinstance(value, Tensor) else value
+        return PairBatch(**moved)
+
+
+class PairDataset(Dataset[dict[str, Any]]):
+    """The pairs of a preprocess artifact's done logs, in index order (log, then time)."""
+
+    def __init__(self, artifact_path: Path) -> None:
+        self.artifact_path = Path(artifact_path)
+        index = read_index(self.artifact_path)
+        self.items: list[tuple[str, str, str]] = list(zip(index["file"], index["group"], index["log_id"]))
+        self.labelled = bool(index["labelled"].all()) if len(index) else False
+        self._handles: dict[str, h5py.File] = {}
+        self._pid = os.getpid()
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+    def _handle(self, relative: str) -> h5py.File:
+        if self._pid != os.getpid():  # a forked worker: never reuse the parent's handles
+            self._handles, self._pid = {}, os.getpid()
+        if relative not in self._handles:
+            self._handles[relative] = open_pairs_file(self.artifact_path / relative)
+        return self._handles[relative]
+
+    def __getitem__(self, index: int) -> dict[str, Any]:
+        relative, group, log_id = self.items[index]
+        pair = read_pair(self.artifact_path / relative, group, self._handle(relative))
+        return {
+            "key": (log_id, group),
+            "pc0": pair.pc0_ego1_m,
+            "pc1": pair.pc1_ego1_m,
+            "ego1_SE3_ego0": pair.ego1_SE3_ego0,
+            "flow": pair.flow_residual_m,
+            "flow_is_valid": pair.flow_is_valid,
+            "flow_category": pair.flow_category,
+        }
+
+
+def collate_pairs(samples: list[dict[str, Any]]) -> PairBatch:
+    """Concatenate pairs of any sizes; no point is dropped or padded."""
+    def cat(name: str, dtype: torch.dtype) -> Tensor:
+        return torch.from_numpy(np.concatenate([s[name] for s in samples])).to(dtype)
+
+    def batch_index(name: str) -> Tensor:
+        return torch.cat([torch.full((len(s[name]),), b, dtype=torch.int64) for b, s in enumerate(samples)])
+
+    labelled = all(s["flow"] is not None for s in samples)
+    return PairBatch(
+        pc0=cat("pc0", torch.float32),
+        pc0_batch=batch_index("pc0"),
+        pc1=cat("pc1", torch.float32),
+        pc1_batch=batch_index("pc1"),
+        ego1_SE3_ego0=torch.from_numpy(np.stack([s["ego1_SE3_ego0"] for s in samples])),
+        flow=cat("flow", torch.float32) if labelled else None,
+        flow_is_valid=cat("flow_is_valid", torch.bool) if labelled else None,
+        flow_category=cat("flow_category", torch.int64) if labelled else None,
+        batch_size=len(samples),
+        keys=[s["key"] for s in samples],
+    )
+
+
+@dataclass(frozen=True)
+class EffectiveBatchPlan:
+    """How an epoch's seeded permutation splits into steps, devices and accumulation micro-batches.
+
+    Step k of an epoch uses the pairs ``perm[k*G : (k+1)*G]`` with ``G = per_device × world × accumulation``;
+    micro-batch ``a`` of rank ``r`` takes slice ``r*A + a`` of size ``per_device``. So the pairs of a step do
+    not depend on how they are spread over devices. An epoch's incomplete last step is dropped, so every
+    rank does the same number of steps.
+    """
+
+    num_items: int
+    per_device: int
+    world_size: int
+    accumulation: int
+    seed: int
+
+    @property
+    def effective_batch(self) -> int:
+        return self.per_device * self.world_size * self.accumulation
+
+    @property
+    def steps_per_epoch(self) -> int:
+        return self.num_items // self.effective_batch
+
+    def permutation(self, epoch: int) -> np.ndarray:
+        return np.random.default_rng(np.random.SeedSequence([self.seed, epoch])).permutation(self.num_items)
+
+    def micro_batches(self, epoch: int, rank: int, first_step: int = 0) -> Iterator[list[int]]:
+        """This rank's micro-batches, from step ``first_step`` to the end of the epoch, in order."""
+        order = self.permutation(epoch)
+        b, a_count = self.per_device, self.accumulation
+        for step in range(first_step, self.steps_per_epoch):
+            base = step * self.effective_batch
+            for a in range(a_count):
+                start = base + (rank * a_count + a) * b
+                yield [int(i) for i in order[start : start + b]]
+
+
+def check_labelled(dataset: PairDataset, role: str) -> None:
+    if len(dataset) == 0:
+        raise InputError(dataset.artifact_path, f"{role} data has no pairs")
+    if not dataset.labelled:
+        raise InputError(dataset.artifact_path, f"{role} data has no flow labels (an unlabelled split)")

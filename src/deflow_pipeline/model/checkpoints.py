@@ -1,0 +1,192 @@
+"""Checkpoints: this project's format, and import of the authors' (OpenSceneFlow) DeFlow/FastFlow3D checkpoints.
+
+Our checkpoint is a plain dict saved with ``torch.save`` and always read with ``weights_only=True``::
+
+    {"format": "deflow-pipeline-checkpoint", "format_version": 1, "model_config": {...},
+     "points_frame": "ego" | "up_lidar", "state_dict": {...}, "source": {...}, "code_version": {...},
+     "training": {...} (train checkpoints only: optimizer, step, epoch, RNG states)}
+
+``points_frame`` records which frame the weights expect their input points in: since mid-2024 the authors'
+AV2 preprocessing stores points in the upper lidar's frame (the ego frame shifted by about (−1.35, 0, −1.64) m)
+while older releases and this project use the ego frame.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Literal
+
+import torch
+from pydantic import ValidationError
+
+from deflow_pipeline.config import format_validation_error
+from deflow_pipeline.errors import InputError
+from deflow_pipeline.model.deflow import ModelConfig, SceneFlowModel
+from deflow_pipeline.store import atomic_path
+from deflow_pipeline.version import code_version
+
+CHECKPOINT_FORMAT = "deflow-pipeline-checkpoint"
+CHECKPOINT_FORMAT_VERSION = 1
+PointsFrame = Literal["ego", "up_lidar"]
+#: The upper lidar's origin in the ego frame of AV2's vehicles (metres), for checkpoints trained in its frame.
+UP_LIDAR_IN_EGO_M = (1.35018, 0.0, 1.64042)
+
+
+def save_checkpoint(path: Path, payload: dict[str, Any]) -> None:
+    """Write atomically (temporary file, then rename)."""
+    with atomic_path(Path(path)) as tmp:
+        torch.save(payload, tmp)
+
+
+def make_checkpoint(
+    model: SceneFlowModel, points_frame: PointsFrame = "ego", source: dict[str, Any] | None = None, **extra: Any
+) -> dict[str, Any]:
+    return {
+        "format": CHECKPOINT_FORMAT,
+        "format_version": CHECKPOINT_FORMAT_VERSION,
+        "model_config": model.config.model_dump(mode="json"),
+        "points_frame": points_frame,
+        "state_dict": {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()},
+        "source": source or {},
+        "code_version": code_version(),
+        **extra,
+    }
+
+
+def read_checkpoint(path: Path) -> dict[str, Any]:
+    """Read one of our checkpoints (``weights_only=True``), with clear errors."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(path, "checkpoint not found")
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as error:  # torch raises many types for bad files; all mean "not a checkpoint we read"
+        raise InputError(path, f"not a readable checkpoint ({type(error).__name__}: {str(error)[:200]})") from None
+    if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
+        raise InputError(path, "not a deflow-pipeline checkpoint (import the authors' .ckpt with import-checkpoint)")
+    if payload.get("format_version") != CHECKPOINT_FORMAT_VERSION:
+        raise InputError(path, f"checkpoint format version {payload.get('format_version')}, this code reads {CHECKPOINT_FORMAT_VERSION}")
+    return payload
+
+
+def load_model(path: Path) -> tuple[SceneFlowModel, dict[str, Any]]:
+    """The model of a checkpoint, in eval mode, and the checkpoint's payload."""
+    payload = read_checkpoint(path)
+    try:
+        config = ModelConfig.model_validate(payload["model_config"])
+    except ValidationError as error:
+        raise InputError(path, format_validation_error(error, "model_config")) from None
+    model = SceneFlowModel(config)
+    model.load_state_dict(payload["state_dict"])
+    return model.eval(), payload
+
+
+# -- the authors' checkpoints --------------------------------------------------------------------------
+
+_ENCODER_REPEATS = (3, 5, 5)
+
+
+def authors_key_map(decoder: Literal["gru", "linear"]) -> dict[str, str]:
+    """Their state-dict key (without the ``model.`` prefix) → ours."""
+    mapping = {}
+    mapping["embedder.feature_net.pfn_layers.0.0.weight"] = "pillar_net.linear.weight"
+    for name in ("weight", "bias", "running_mean", "running_var", "num_batches_tracked"):
+        mapping[f"embedder.feature_net.pfn_layers.0.1.{name}"] = f"pillar_net.norm.{name}"
+    for stage, repeats in enumerate(_ENCODER_REPEATS):
+        for block in range(repeats + 1):
+            theirs, ours = f"backbone.encoder_step_{stage + 1}.{block}", f"backbone.encoder.{stage}.{block}"
+            for name in ("weight", "bias"):
+                mapping[f"{theirs}.conv.{name}"] = f"{ours}.conv.{name}"
+            for name in ("weight", "bias", "running_mean", "running_var", "num_batches_tracked"):
+                mapping[f"{theirs}.batchnorm.{name}"] = f"{ours}.norm.{name}"
+    for step in range(3):
+        theirs, ours = f"backbone.decoder_step{step + 1}", f"backbone.decoder.{step}"
+        for name in ("weight", "bias"):
+            mapping[f"{theirs}.u1_u2.0.{name}"] = f"{ours}.project_coarse.{name}"
+            mapping[f"{theirs}.u3.{name}"] = f"{ours}.project_skip.{name}"
+            mapping[f"{theirs}.u4_u5.0.{name}"] = f"{ours}.fuse.0.{name}"
+            mapping[f"{theirs}.u4_u5.1.{name}"] = f"{ours}.fuse.1.{name}"
+    for name in ("weight", "bias"):
+        mapping[f"backbone.decoder_step4.{name}"] = f"backbone.head.{name}"
+        mapping[f"head.offset_encoder.{name}"] = f"decoder.offset_encoder.{name}"
+        mapping[f"head.decoder.0.{name}"] = f"decoder.mlp.0.{name}"
+        mapping[f"head.decoder.2.{name}"] = f"decoder.mlp.2.{name}"
+        if decoder == "gru":
+            mapping[f"head.gru.convz.{name}"] = f"decoder.gru.update.{name}"
+            mapping[f"head.gru.convr.{name}"] = f"decoder.gru.reset.{name}"
+            mapping[f"head.gru.convq.{name}"] = f"decoder.gru.candidate.{name}"
+    return mapping
+
+
+def _their_config(hyper_parameters: Any, path: Path) -> dict[str, Any]:
+    """Model settings from ``hyper_parameters.cfg`` where present (voxel size, range, iterations)."""
+    settings: dict[str, Any] = {}
+    cfg = hyper_parameters.get("cfg") if isinstance(hyper_parameters, dict) else None
+    if not isinstance(cfg, dict):
+        return settings
+    model_cfg = cfg.get("model", {}) if isinstance(cfg.get("model"), dict) else {}
+    target = model_cfg.get("target", {}) if isinstance(model_cfg.get("target"), dict) else {}
+    voxel = target.get("voxel_size", cfg.get("voxel_size"))
+    grid_range = target.get("point_cloud_range", cfg.get("point_cloud_range"))
+    if voxel is not None:
+        voxel = [float(v) for v in voxel]
+        if voxel[0] != voxel[1]:
+            raise InputError(path, f"non-square pillars {voxel[:2]} are not supported")
+        settings["voxel_size_m"] = voxel[0]
+    if grid_range is not None:
+        settings["point_cloud_range_m"] = tuple(float(v) for v in grid_range)
+    if "num_iters" in target:
+        settings["gru_iterations"] = int(target["num_iters"])
+    return settings
+
+
+def import_authors_checkpoint(path: Path, points_frame: PointsFrame) -> dict[str, Any]:
+    """Convert an OpenSceneFlow DeFlow/FastFlow3D Lightning checkpoint into our checkpoint payload.
+
+    The decoder kind is read off the keys (a GRU or not); voxel size, range and GRU iterations from the
+    stored config where present, else the paper's. Any missing, unexpected or mis-shaped key is refused.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(path, "checkpoint not found")
+    try:
+        raw = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as error:  # see read_checkpoint
+        raise InputError(path, f"not a readable checkpoint ({type(error).__name__}: {str(error)[:200]})") from None
+    if not isinstance(raw, dict) or not isinstance(raw.get("state_dict"), dict):
+        raise InputError(path, "not a PyTorch Lightning checkpoint: no 'state_dict'")
+    theirs = {key.removeprefix("model."): value for key, value in raw["state_dict"].items() if key.startswith("model.")}
+    if not theirs:
+        raise InputError(path, "no 'model.'-prefixed keys in its state_dict")
+    decoder: Literal["gru", "linear"] = "gru" if any(key.startswith("head.gru.") for key in theirs) else "linear"
+    try:
+        config = ModelConfig(decoder=decoder, **_their_config(raw.get("hyper_parameters"), path))
+    except ValidationError as error:
+        raise InputError(path, format_validation_error(error, "hyper_parameters.cfg")) from None
+    model = SceneFlowModel(config)
+    ours = model.state_dict()
+    mapping = authors_key_map(decoder)
+    missing = sorted(set(mapping) - set(theirs))
+    unexpected = sorted(set(theirs) - set(mapping))
+    if missing or unexpected:
+        parts = []
+        if missing:
+            parts.append(f"{len(missing)} missing key(s), first model.{missing[0]}")
+        if unexpected:
+            parts.append(f"{len(unexpected)} unexpected key(s), first model.{unexpected[0]}")
+        raise InputError(path, f"not a DeFlow/FastFlow3D checkpoint of the known layout: {'; '.join(parts)}")
+    converted = {}
+    for their_key, our_key in mapping.items():
+        value = theirs[their_key]
+        target = ours[our_key]
+        if value.dim() == 3 and target.dim() == 2 and value.shape[-1] == 1:
+            value = value[..., 0]  # their 1×1 Conv1d gates are our Linear layers
+        if tuple(value.shape) != tuple(target.shape):
+            raise InputError(
+                path, f"model.{their_key} has shape {tuple(value.shape)}, expected {tuple(target.shape)} for {config.decoder} at this grid"
+            )
+        converted[our_key] = value.to(target.dtype)
+    model.load_state_dict(converted)
+    return make_checkpoint(
+        model, points_frame=points_frame, source={"kind": "authors-lightning", "path": str(path.resolve())}
+    )

@@ -1,0 +1,116 @@
+"""Checkpoints: our format round trip, weights_only loading, and import of the authors' Lightning layout."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import pytest
+import torch
+from click.testing import CliRunner
+
+from conftest import SHARED
+from deflow_pipeline.cli import main
+from deflow_pipeline.errors import InputError
+from deflow_pipeline.model import ModelConfig, SceneFlowModel
+from deflow_pipeline.model.checkpoints import authors_key_map, import_authors_checkpoint, load_model, make_checkpoint, save_checkpoint
+
+REFERENCE = SHARED / "docs" / "reference-state-dict.md"
+
+
+def documented_layout(decoder: str) -> dict[str, tuple[int, ...]]:
+    """The authors' keys and shapes as listed in reference-state-dict.md (independent of our mapping)."""
+    text = REFERENCE.read_text()
+    gru_part, linear_part = text.split("## FastFlow3D head")
+    rows = {key: tuple(int(n) for n in re.findall(r"\d+", shape)) for key, shape in re.findall(r"\| `([^`]+)` \| \(([^)]*)\) \|", gru_part)}
+    if decoder == "linear":
+        rows = {k: v for k, v in rows.items() if not k.startswith("head.")}
+        rows.update({key: tuple(int(n) for n in re.findall(r"\d+", shape)) for key, shape in re.findall(r"\| `([^`]+)` \| \(([^)]*)\) \|", linear_part)})
+    return rows
+
+
+def authors_checkpoint(path: Path, decoder: str, seed: int = 0, drop: str | None = None, reshape: str | None = None) -> dict[str, torch.Tensor]:
+    generator = torch.Generator().manual_seed(seed)
+    state = {}
+    for key, shape in documented_layout(decoder).items():
+        if key.endswith("num_batches_tracked"):
+            state[f"model.{key}"] = torch.tensor(7)
+        elif key.endswith("running_var"):
+            state[f"model.{key}"] = torch.rand(shape, generator=generator) + 0.5
+        else:
+            state[f"model.{key}"] = torch.randn(shape, generator=generator) * 0.05
+    if drop:
+        del state[f"model.{drop}"]
+    if reshape:
+        state[f"model.{reshape}"] = torch.zeros(5)
+    cfg = {"voxel_size": [0.2, 0.2, 6], "point_cloud_range": [-51.2, -51.2, -3, 51.2, 51.2, 3],
+           "model": {"target": {"decoder_option": decoder, "num_iters": 4}}}
+    torch.save({"state_dict": state, "hyper_parameters": {"cfg": cfg}, "epoch": 14, "global_step": 1000}, path)
+    return state
+
+
+@pytest.mark.parametrize("decoder", ["gru", "linear"])
+def test_import_maps_every_documented_tensor(tmp_path: Path, decoder: str) -> None:
+    layout = documented_layout(decoder)
+    assert len(layout) == (156 if decoder == "gru" else 150)
+    source = authors_checkpoint(tmp_path / "theirs.ckpt", decoder)
+    result = CliRunner().invoke(main, ["import-checkpoint", str(tmp_path / "theirs.ckpt"), "-o", str(tmp_path / "ours.pt"), "--points-frame", "up_lidar"])
+    assert result.exit_code == 0, result.output
+    model, payload = load_model(tmp_path / "ours.pt")
+    assert payload["points_frame"] == "up_lidar" and payload["model_config"]["decoder"] == decoder
+    ours = model.state_dict()
+    mapping = authors_key_map(decoder)  # type: ignore[arg-type]
+    assert set(mapping) == set(layout)
+    for their_key, our_key in mapping.items():
+        torch.testing.assert_close(ours[our_key].reshape(source[f"model.{their_key}"].shape), source[f"model.{their_key}"])
+
+
+def test_gru_gate_convolutions_become_linear_layers_with_the_same_maths(tmp_path: Path) -> None:
+    source = authors_checkpoint(tmp_path / "theirs.ckpt", "gru", seed=3)
+    model, _ = load_model_from(import_authors_checkpoint(tmp_path / "theirs.ckpt", "ego"), tmp_path)
+    h, x = torch.randn(10, 128), torch.randn(10, 64)
+    conv_z = torch.nn.Conv1d(192, 128, 1)
+    conv_z.weight.data, conv_z.bias.data = source["model.head.gru.convz.weight"], source["model.head.gru.convz.bias"]
+    expected = conv_z(torch.cat([h, x], dim=1).t().unsqueeze(0))[0].t()
+    torch.testing.assert_close(model.decoder.gru.update(torch.cat([h, x], dim=1)), expected, atol=1e-5, rtol=1e-5)
+
+
+def load_model_from(payload: dict, folder: Path) -> tuple[SceneFlowModel, dict]:
+    save_checkpoint(folder / "converted.pt", payload)
+    return load_model(folder / "converted.pt")
+
+
+@pytest.mark.parametrize(
+    ("damage", "message"),
+    [
+        ({"drop": "backbone.decoder_step4.bias"}, "1 missing key(s), first model.backbone.decoder_step4.bias"),
+        ({"reshape": "head.offset_encoder.weight"}, "model.head.offset_encoder.weight has shape (5,), expected (64, 3)"),
+    ],
+)
+def test_import_refuses_mismatches(tmp_path: Path, damage: dict, message: str) -> None:
+    authors_checkpoint(tmp_path / "bad.ckpt", "gru", **damage)
+    with pytest.raises(InputError) as error:
+        import_authors_checkpoint(tmp_path / "bad.ckpt", "ego")
+    assert str(tmp_path / "bad.ckpt") in str(error.value) and message in str(error.value)
+    torch.save({"state_dict": {"model.something.weight": torch.zeros(2)}}, tmp_path / "other.ckpt")
+    with pytest.raises(InputError, match="unexpected key"):
+        import_authors_checkpoint(tmp_path / "other.ckpt", "ego")
+    (tmp_path / "text.ckpt").write_text("hello")
+    result = CliRunner().invoke(main, ["import-checkpoint", str(tmp_path / "text.ckpt"), "-o", str(tmp_path / "x.pt"), "--points-frame", "ego"])
+    assert result.exit_code == 2 and "not a readable checkpoint" in result.output and "Traceback" not in result.output
+
+
+class NotATensor:
+    pass
+
+
+def test_checkpoints_load_with_weights_only(tmp_path: Path) -> None:
+    model = SceneFlowModel(ModelConfig(voxel_size_m=1.6, point_cloud_range_m=(-25.6, -25.6, -3.0, 25.6, 25.6, 3.0)))
+    save_checkpoint(tmp_path / "ok.pt", make_checkpoint(model))
+    loaded, payload = load_model(tmp_path / "ok.pt")
+    for key, value in model.state_dict().items():
+        torch.testing.assert_close(loaded.state_dict()[key], value)
+    assert payload["points_frame"] == "ego" and not loaded.training
+    torch.save({**make_checkpoint(model), "extra": NotATensor()}, tmp_path / "pickled.pt")
+    with pytest.raises(InputError, match="not a readable checkpoint"):
+        load_model(tmp_path / "pickled.pt")  # arbitrary pickled objects are refused

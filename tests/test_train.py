@@ -1,0 +1,183 @@
+"""The train stage: artifact, resume after SIGKILL, SIGTERM checkpointing, DDP equivalence, batch plans."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+import yaml
+
+from deflow_pipeline.data import EffectiveBatchPlan
+from deflow_pipeline.errors import ConfigError
+from deflow_pipeline.model.checkpoints import load_model, read_checkpoint
+from deflow_pipeline.stages.preprocess import PreprocessConfig, preprocess
+from deflow_pipeline.stages.synth import synth
+from deflow_pipeline.stages.train import EXIT_INTERRUPTED, RunOptions, TrainConfig, read_metrics, train
+from deflow_pipeline.store import Store
+
+GENERATOR = {"seed": 11, "logs": {"train": 2, "val": 1}, "sweeps_per_log": 5, "num_structures": 6,
+             "lidar": {"azimuth_steps": 240, "num_beams": 32}}  # fmt: skip
+TRAIN = {
+    "train_data": "mini/train",
+    "val_data": "mini/val",
+    "model": {"voxel_size_m": 1.6, "point_cloud_range_m": [-25.6, -25.6, -3.0, 25.6, 25.6, 3.0], "gru_iterations": 2},
+    "learning_rate": 1e-3,
+    "epochs": 3,
+    "effective_batch_size": 2,
+    "batch_size_per_device": 1,
+    "checkpoint_every_steps": 2,
+    "log_every_steps": 1,
+}
+
+
+@pytest.fixture(scope="module")
+def workspace(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A store with the 'mini' synthetic dataset generated and preprocessed (8 train pairs, 4 val pairs)."""
+    folder = tmp_path_factory.mktemp("train")
+    manifest = folder / "data_manifest.yaml"
+    manifest.write_text(yaml.safe_dump({"schema_version": 1, "datasets": {"mini": {"kind": "synthetic", "generator": GENERATOR}}}))
+    store = Store(folder / "store")
+    assert synth("mini", store, manifest).status == "complete"
+    for split in ("train", "val"):
+        assert preprocess(PreprocessConfig(dataset="mini", split=split), store, manifest).status == "complete"
+    (folder / "pipeline.yaml").write_text(yaml.safe_dump({"train": TRAIN}))
+    return folder
+
+
+def copy_store(workspace: Path, name: str) -> Path:
+    """A fresh store holding the preprocessed data (by symlinks) but no training."""
+    store = workspace / name
+    (store / "preprocess").mkdir(parents=True)
+    for path in (workspace / "store" / "preprocess").iterdir():
+        (store / "preprocess" / path.name).symlink_to(path)
+    (store / "synth").symlink_to(workspace / "store" / "synth")
+    return store
+
+
+def cli(workspace: Path, store: Path, *extra: str) -> list[str]:
+    return [sys.executable, "-m", "deflow_pipeline", "--store", str(store), "--data-manifest", str(workspace / "data_manifest.yaml"),
+            "train", "--config", str(workspace / "pipeline.yaml"), "--workers", "0", "--device", "cpu", *extra]
+
+
+def weights(artifact: Path) -> dict[str, torch.Tensor]:
+    return read_checkpoint(artifact / "checkpoints" / "last.pt")["state_dict"]
+
+
+def assert_same_parameters(a: dict[str, torch.Tensor], b: dict[str, torch.Tensor], atol: float = 0.0) -> None:
+    assert a.keys() == b.keys()
+    for key in a:
+        if "running_" in key or "num_batches" in key:
+            continue
+        torch.testing.assert_close(a[key], b[key], atol=atol, rtol=0 if atol == 0 else 1e-5, msg=key)
+
+
+@pytest.fixture(scope="module")
+def reference(workspace: Path):
+    store = copy_store(workspace, "reference")
+    result = train(TrainConfig.model_validate(TRAIN), Store(store), workspace / "data_manifest.yaml", RunOptions(device="cpu", num_workers=0))
+    return result
+
+
+def test_train_writes_a_complete_artifact(reference, workspace: Path) -> None:
+    assert reference.status == "complete" and reference.step == reference.total_steps == 12
+    artifact = reference.artifact_path
+    metrics = read_metrics(artifact)
+    train_entries = [m for m in metrics if m["kind"] == "train"]
+    val_entries = [m for m in metrics if m["kind"] == "val"]
+    assert [m["step"] for m in train_entries] == list(range(1, 13))
+    assert {"loss", "learning_rate", "pairs_per_s", "grad_norm"} <= set(train_entries[0])
+    assert [m["epoch"] for m in val_entries] == [0, 1, 2] and "EPE 3-Way Average" in val_entries[0]
+    best = min(m["EPE 3-Way Average"] for m in val_entries)
+    assert reference.best_metric == pytest.approx(best)
+    model, payload = load_model(artifact / "checkpoints" / "best.pt")
+    assert payload["source"]["EPE 3-Way Average"] == pytest.approx(best)
+    manifest = json.loads((artifact / "manifest.json").read_text())
+    assert manifest["status"] == "complete" and manifest["items"]["model"]["details"]["effective_batch_size"] == 2
+    assert manifest["inputs"]["train"] and json.loads((artifact / "config.json").read_text())["train"]["epochs"] == 3
+    again = train(TrainConfig.model_validate(TRAIN), Store(artifact.parent.parent.parent), workspace / "data_manifest.yaml", RunOptions(device="cpu", num_workers=0))
+    assert again.status == "already-done"
+
+
+def test_killed_training_resumes_to_the_same_weights(reference, workspace: Path) -> None:
+    store = copy_store(workspace, "killed")
+    process = subprocess.Popen(cli(workspace, store), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    last = store / "train" / reference.artifact_id / "checkpoints" / "last.pt"
+    deadline = time.monotonic() + 300
+    while time.monotonic() < deadline and process.poll() is None:
+        if last.is_file() and read_checkpoint(last)["training"]["step"] >= 4:
+            break
+        time.sleep(0.05)
+    assert process.poll() is None, "training finished before it could be killed"
+    process.send_signal(signal.SIGKILL)
+    process.wait()
+    killed_at = read_checkpoint(last)["training"]["step"]
+    assert 4 <= killed_at < 12
+    resumed = subprocess.run(cli(workspace, store), capture_output=True, text=True, timeout=600)
+    assert resumed.returncode == 0, resumed.stderr
+    assert "complete at step 12/12" in resumed.stdout
+    assert_same_parameters(weights(last.parent.parent), weights(reference.artifact_path))
+    steps = [m["step"] for m in read_metrics(last.parent.parent) if m["kind"] == "train"]
+    assert steps == list(range(1, 13))  # the resumed run rewrote what the killed one had logged after its checkpoint
+
+
+def test_sigterm_saves_a_checkpoint_and_exits_75(reference, workspace: Path) -> None:
+    store = copy_store(workspace, "preempted")
+    process = subprocess.Popen(cli(workspace, store), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    metrics = store / "train" / reference.artifact_id / "metrics.jsonl"
+    deadline = time.monotonic() + 300
+    while time.monotonic() < deadline and process.poll() is None:
+        if metrics.is_file() and len(metrics.read_text().splitlines()) >= 3:
+            break
+        time.sleep(0.05)
+    process.send_signal(signal.SIGTERM)
+    _, _ = process.communicate(timeout=300)
+    assert process.returncode == EXIT_INTERRUPTED
+    step = read_checkpoint(metrics.parent / "checkpoints" / "last.pt")["training"]["step"]
+    assert 3 <= step < 12
+    finished = subprocess.run(cli(workspace, store), capture_output=True, text=True, timeout=600)
+    assert finished.returncode == 0, finished.stderr
+    assert_same_parameters(weights(metrics.parent), weights(reference.artifact_path))
+
+
+def test_two_processes_with_ddp_match_one_process(reference, workspace: Path) -> None:
+    store = copy_store(workspace, "ddp")
+    command = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29517",
+               "-m", "deflow_pipeline", *cli(workspace, store)[3:]]  # fmt: skip
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    completed = subprocess.run(command, capture_output=True, text=True, timeout=900, env=env)
+    assert completed.returncode == 0, completed.stderr[-3000:]
+    artifact = store / "train" / reference.artifact_id
+    details = json.loads((artifact / "manifest.json").read_text())["items"]["model"]["details"]
+    assert details["world_size"] == 2 and details["accumulation_steps"] == 1
+    # 1 process × 1 pair × 2 accumulation = 2 processes × 1 pair: the same steps, up to float summation order.
+    assert_same_parameters(weights(artifact), weights(reference.artifact_path), atol=1e-4)
+
+
+@pytest.mark.parametrize(("world", "accumulation"), [(1, 4), (2, 2), (4, 1)])
+def test_batch_plan_gives_each_step_the_same_pairs(world: int, accumulation: int) -> None:
+    plan = EffectiveBatchPlan(num_items=23, per_device=2, world_size=world, accumulation=accumulation, seed=5)
+    single = EffectiveBatchPlan(num_items=23, per_device=8, world_size=1, accumulation=1, seed=5)
+    assert plan.effective_batch == 8 and plan.steps_per_epoch == 2
+    per_rank = [list(plan.micro_batches(epoch=1, rank=r)) for r in range(world)]
+    for step in range(2):
+        pairs = sorted(i for r in range(world) for batch in per_rank[r][step * accumulation:(step + 1) * accumulation] for i in batch)
+        assert pairs == sorted(list(single.micro_batches(epoch=1, rank=0))[step])
+    assert list(plan.micro_batches(1, 0, first_step=1)) == per_rank[0][accumulation:]
+    assert plan.permutation(0).tolist() != plan.permutation(1).tolist()
+
+
+def test_config_errors(workspace: Path, tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="not a multiple of batch_size_per_device"):
+        TrainConfig.model_validate({**TRAIN, "effective_batch_size": 3, "batch_size_per_device": 2})
+    empty = Store(tmp_path / "empty")
+    with pytest.raises(ConfigError, match="run `deflow-pipeline preprocess --dataset mini --split train` first"):
+        train(TrainConfig.model_validate(TRAIN), empty, workspace / "data_manifest.yaml", RunOptions(device="cpu"))
+    with pytest.raises(ConfigError, match="give a preprocess artifact id or DATASET/SPLIT"):
+        train(TrainConfig.model_validate({**TRAIN, "train_data": "nonsense"}), empty, workspace / "data_manifest.yaml", RunOptions(device="cpu"))
