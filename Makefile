@@ -19,7 +19,7 @@ PYTEST_ARGS ?= -n 2
 CLI = $(BIN)/deflow-pipeline $(if $(STORE),--store $(STORE))
 CONFIG_ARG = $(if $(CONFIG),--config $(CONFIG))
 
-.PHONY: install test preprocess synth demo artifacts bench clean
+.PHONY: install test preprocess synth train demo artifacts bench clean
 
 install: $(VENV)/.installed
 
@@ -48,16 +48,22 @@ demo: install
 	$(CLI) preprocess --dataset demo --split train --jobs $(DEMO_JOBS)
 	$(CLI) preprocess --dataset demo --split val --jobs $(DEMO_JOBS)
 	$(CLI) preprocess --dataset av2-sample --split val
+	$(CLI) train --config pipelines/demo.yaml
 	$(CLI) artifacts
-	@echo "demo done: synthetic AV2 logs under <store>/synth/, HDF5 frame pairs under <store>/preprocess/ (store: $(or $(STORE),artifacts))."
-	@echo "Training and evaluation are not part of the demo yet."
+	@echo "demo done (store: $(or $(STORE),artifacts)): synthetic AV2 logs in synth/, HDF5 frame pairs in preprocess/,"
+	@echo "the trained demo DeFlow in train/<id>/checkpoints/ with its metrics.jsonl. Evaluation is not part of the demo yet."
 
 synth: install
 	$(CLI) synth --dataset $(DATASET) --jobs $(JOBS)
 
+TRAIN_CONFIG ?= pipelines/demo.yaml
+train: install
+	$(CLI) train --config $(or $(CONFIG),$(TRAIN_CONFIG))
+
 bench: install
 	$(BIN)/python bench/preprocess.py
 	$(BIN)/python bench/synth.py
+	$(BIN)/python bench/model.py
 
 clean:
 	rm -rf $(VENV) build src/*.egg-info .pytest_cache

@@ -101,7 +101,7 @@ def test_train_writes_a_complete_artifact(reference, workspace: Path) -> None:
     manifest = json.loads((artifact / "manifest.json").read_text())
     assert manifest["status"] == "complete" and manifest["items"]["model"]["details"]["effective_batch_size"] == 2
     assert manifest["inputs"]["train"] and json.loads((artifact / "config.json").read_text())["train"]["epochs"] == 3
-    again = train(TrainConfig.model_validate(TRAIN), Store(artifact.parent.parent.parent), workspace / "data_manifest.yaml", RunOptions(device="cpu", num_workers=0))
+    again = train(TrainConfig.model_validate(TRAIN), Store(artifact.parent.parent), workspace / "data_manifest.yaml", RunOptions(device="cpu", num_workers=0))
     assert again.status == "already-done"
 
 
@@ -150,14 +150,18 @@ def test_two_processes_with_ddp_match_one_process(reference, workspace: Path) ->
     store = copy_store(workspace, "ddp")
     command = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29517",
                "-m", "deflow_pipeline", *cli(workspace, store)[3:]]  # fmt: skip
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    # torchrun would give each process one thread; the reference ran with this process's count, and the
+    # thread count changes float summation order.
+    env = {**os.environ, "OMP_NUM_THREADS": str(torch.get_num_threads())}
     completed = subprocess.run(command, capture_output=True, text=True, timeout=900, env=env)
     assert completed.returncode == 0, completed.stderr[-3000:]
     artifact = store / "train" / reference.artifact_id
     details = json.loads((artifact / "manifest.json").read_text())["items"]["model"]["details"]
     assert details["world_size"] == 2 and details["accumulation_steps"] == 1
-    # 1 process × 1 pair × 2 accumulation = 2 processes × 1 pair: the same steps, up to float summation order.
-    assert_same_parameters(weights(artifact), weights(reference.artifact_path), atol=1e-4)
+    # 1 process × 1 pair × 2 accumulation = 2 processes × 1 pair: the same micro-batches, and a gradient
+    # g0/2 + g1/2 either way. (Adam's first steps move every weight by about ±lr whatever its gradient's
+    # size, so anything short of equal gradients would show here as lr-sized differences.)
+    assert_same_parameters(weights(artifact), weights(reference.artifact_path), atol=1e-6)
 
 
 @pytest.mark.parametrize(("world", "accumulation"), [(1, 4), (2, 2), (4, 1)])

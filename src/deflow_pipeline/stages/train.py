@@ -200,9 +200,14 @@ def train(
     ctx = _Distributed()
     device = _device(options.device, ctx.local_rank)
     ctx.start(device)
+    # On CPU, deterministic kernels (serial index_add/index_put accumulation) make runs, and resumed runs,
+    # bit-identical; without them threads sum in varying order (~1e-7 drift per step). GPUs keep the fast ones.
+    was_deterministic = torch.are_deterministic_algorithms_enabled()
+    torch.use_deterministic_algorithms(device.type == "cpu" or was_deterministic, warn_only=True)
     try:
         return _train(config, store, data_manifest, options, ctx, device)
     finally:
+        torch.use_deterministic_algorithms(was_deterministic)
         ctx.stop()
 
 
