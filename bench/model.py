@@ -96,7 +96,9 @@ def measure(config: ModelConfig, batch, repeats: int) -> dict[str, object]:
 
 
 def loader_rate(artifact: Path, workers: int, pairs: int) -> float:
-    loader = DataLoader(PairDataset(artifact), batch_size=1, shuffle=False, num_workers=workers, collate_fn=collate_pairs)
+    dataset = PairDataset(artifact)
+    order = [i % len(dataset) for i in range(pairs)]  # a one-pair artifact is read again and again
+    loader = DataLoader(dataset, batch_size=1, sampler=order, num_workers=workers, collate_fn=collate_pairs)
     started, count = time.perf_counter(), 0
     for _ in loader:
         count += 1
@@ -114,6 +116,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         real = preprocess(PreprocessConfig(dataset="av2-sample", split="val"), Store(tmp), REPO / "data_manifest.yaml")
         batch = collate_pairs([PairDataset(real.artifact_path)[0]])
+        result["loader_pairs_per_s_real_size_pair"] = round(loader_rate(real.artifact_path, 0, 40), 1)
     result["paper_config_real_pair"] = measure(ModelConfig(), batch, args.repeats)
     result["paper_config_linear_decoder"] = {k: v for k, v in measure(ModelConfig(decoder="linear"), batch, args.repeats).items() if k.startswith(("forward", "non"))}
     result["peak_rss_mib"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
@@ -131,7 +134,7 @@ def main() -> None:
             result[f"loader_pairs_per_s_workers{workers}"] = round(rate, 1)
         result["loader_over_demo_train_rate"] = round(result["loader_pairs_per_s_workers2"] / train_pairs_per_s, 1)  # type: ignore[operator]
         paper_rate = 1 / result["paper_config_real_pair"]["forward_backward_s_per_pair"]  # type: ignore[index]
-        result["loader_over_paper_train_rate_cpu"] = round(result["loader_pairs_per_s_workers2"] / paper_rate, 1)  # type: ignore[operator]
+        result["real_size_loader_over_paper_train_rate_cpu"] = round(result["loader_pairs_per_s_real_size_pair"] / paper_rate, 1)  # type: ignore[operator]
     print(json.dumps(result, indent=2))
 
 

@@ -180,6 +180,8 @@ def test_batch_plan_gives_each_step_the_same_pairs(world: int, accumulation: int
 def test_config_errors(workspace: Path, tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="not a multiple of batch_size_per_device"):
         TrainConfig.model_validate({**TRAIN, "effective_batch_size": 3, "batch_size_per_device": 2})
+    (tmp_path / "empty").mkdir()
+    (tmp_path / "empty" / "synth").symlink_to(workspace / "store" / "synth")  # generated, not preprocessed
     empty = Store(tmp_path / "empty")
     with pytest.raises(ConfigError, match="run `deflow-pipeline preprocess --dataset mini --split train` first"):
         train(TrainConfig.model_validate(TRAIN), empty, workspace / "data_manifest.yaml", RunOptions(device="cpu"))

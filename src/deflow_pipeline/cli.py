@@ -142,7 +142,7 @@ def synth(obj: dict[str, Any], dataset: str, jobs: int, force: bool, progress: b
 @main.command()
 @click.option("--config", "config_path", required=True, type=click.Path(dir_okay=False, path_type=Path), help="Pipeline YAML file (its 'train' section).")
 @click.option("--device", default="auto", show_default=True, help="auto, cpu or cuda (under torchrun: one GPU per process).")
-@click.option("--workers", default=2, show_default=True, type=click.IntRange(min=0), help="DataLoader worker processes.")
+@click.option("--workers", type=click.IntRange(min=0), help="DataLoader worker processes [default: 0 on CPU, 4 on GPU].")
 @click.option("--max-steps", type=click.IntRange(min=1), help="Override the config's max_steps (changes the artifact id).")
 @click.option("--force", is_flag=True, help="Start over instead of resuming.")
 @click.option("--compile", "compile_model", is_flag=True, help="torch.compile the model (CUDA).")
@@ -151,7 +151,7 @@ def synth(obj: dict[str, Any], dataset: str, jobs: int, force: bool, progress: b
 @click.pass_obj
 @_user_errors
 def train(
-    obj: dict[str, Any], config_path: Path, device: str, workers: int, max_steps: int | None, force: bool,
+    obj: dict[str, Any], config_path: Path, device: str, workers: int | None, max_steps: int | None, force: bool,
     compile_model: bool, tensorboard: bool, progress: bool | None,
 ) -> None:
     """Train DeFlow or FastFlow3D from preprocess artifacts; re-running resumes from the last checkpoint.

@@ -84,7 +84,7 @@ class RunOptions:
     """How to run, not what: none of these change the artifact id."""
 
     device: str = "auto"
-    num_workers: int = 2
+    num_workers: int | None = None  # None: 0 on CPU (workers would compete with the model for the cores), else 4
     force: bool = False
     progress: bool = False
     compile: bool = False
@@ -219,6 +219,7 @@ def _train(
     ctx: _Distributed,
     device: torch.device,
 ) -> TrainResult:
+    workers = options.num_workers if options.num_workers is not None else (0 if device.type == "cpu" else 4)
     train_path = resolve_data(config.train_data, store, data_manifest)
     val_path = resolve_data(config.val_data, store, data_manifest) if config.val_data else None
     artifact = store.open(train_spec(config, train_path, val_path))
@@ -307,7 +308,7 @@ def _train(
             epoch, first = divmod(step, plan.steps_per_epoch)
             loader = DataLoader(
                 train_set, batch_sampler=list(plan.micro_batches(epoch, ctx.rank, first)), collate_fn=collate_pairs,
-                num_workers=options.num_workers, pin_memory=device.type == "cuda",
+                num_workers=workers, pin_memory=device.type == "cuda",
             )
             micro = iter(loader)
             for _ in range(first, plan.steps_per_epoch):
@@ -341,7 +342,7 @@ def _train(
                         writer.add_scalar("train/loss", loss_total, step)
                 end_of_epoch = step % plan.steps_per_epoch == 0 or step == total_steps
                 if end_of_epoch and val_set is not None:
-                    metrics = _validate(model, val_set, device, options.num_workers) if ctx.is_main else {}
+                    metrics = _validate(model, val_set, device, workers) if ctx.is_main else {}
                     last_validated = step
                     if ctx.is_main:
                         _append_metrics(metrics_path, {"kind": "val", "step": step, "epoch": epoch, **metrics})
