@@ -94,6 +94,8 @@ def test_train_writes_a_complete_artifact(reference, workspace: Path) -> None:
     assert [m["step"] for m in train_entries] == list(range(1, 13))
     assert {"loss", "learning_rate", "pairs_per_s", "grad_norm"} <= set(train_entries[0])
     assert [m["epoch"] for m in val_entries] == [0, 1, 2] and "EPE 3-Way Average" in val_entries[0]
+    (start,) = [m for m in metrics if m["kind"] == "start"]
+    assert (start["effective_batch_size"], start["world_size"], start["accumulation_steps"]) == (2, 1, 2)
     best = min(m["EPE 3-Way Average"] for m in val_entries)
     assert reference.best_metric == pytest.approx(best)
     model, payload = load_model(artifact / "checkpoints" / "best.pt")
@@ -133,7 +135,7 @@ def test_sigterm_saves_a_checkpoint_and_exits_75(reference, workspace: Path) -> 
     metrics = store / "train" / reference.artifact_id / "metrics.jsonl"
     deadline = time.monotonic() + 300
     while time.monotonic() < deadline and process.poll() is None:
-        if metrics.is_file() and len(metrics.read_text().splitlines()) >= 3:
+        if metrics.is_file() and metrics.read_text().count('"kind": "train"') >= 3:
             break
         time.sleep(0.05)
     process.send_signal(signal.SIGTERM)

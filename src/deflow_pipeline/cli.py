@@ -164,7 +164,7 @@ def train(
 
     config = TrainConfig.load(config_path, {"max_steps": max_steps})
     options = RunOptions(
-        device=device, num_workers=workers, force=force, compile=compile_model, tensorboard=tensorboard,
+        device=device, num_workers=workers, force=force, compile=compile_model, tensorboard=tensorboard, announce=True,
         progress=sys.stderr.isatty() if progress is None else progress,
     )
     result = run_train(config, store=obj["store"], data_manifest=obj["data_manifest"], options=options)

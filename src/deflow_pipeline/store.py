@@ -333,8 +333,11 @@ class Store:
                     )
                 )
                 continue
-            dataset = manifest.get("inputs", {}).get("dataset", {})
+            inputs = manifest.get("inputs", {})
+            dataset = inputs.get("dataset", {})
             description = "/".join(str(dataset[key]) for key in ("name", "split") if key in dataset)
+            if not description and inputs.get("train"):
+                description = f"train={inputs['train']} val={inputs.get('val')}"
             summaries.append(
                 ArtifactSummary(
                     stage=manifest.get("stage", "?"),

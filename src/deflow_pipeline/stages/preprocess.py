@@ -10,23 +10,21 @@ from __future__ import annotations
 import json
 import logging
 import time
-import traceback
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterator, Literal
 
 import numpy as np
 import pandas as pd
-from joblib import Parallel, delayed
 from pydantic import Field
-from tqdm import tqdm
 
 from deflow_pipeline.av2log import AV2Log, LidarSweep, NonFinitePolicy
 from deflow_pipeline.config import StageConfig, canonical_json
 from deflow_pipeline.datasets import LOG_ID_PATTERN, Dataset, LogEntry, Shard, get_dataset
-from deflow_pipeline.errors import ConfigError, InputError, PipelineError
+from deflow_pipeline.errors import ConfigError, InputError
 from deflow_pipeline.geometry import SE3
 from deflow_pipeline.labels import BOUNDING_BOX_EXPANSION_M, scene_flow_labels
+from deflow_pipeline.runner import guarded, run_all
 from deflow_pipeline.pairs import PAIRS_SCHEMA_VERSION, Compression, FramePair, write_log_pairs
 from deflow_pipeline.store import Artifact, ArtifactSpec, Store, atomic_path
 from deflow_pipeline.version import code_version, library_versions
@@ -92,21 +90,7 @@ def preprocess(
     log.info("preprocess %s: %d log(s) in shard %s, %d to do", artifact.path, len(mine), shard, len(todo))
     file_attrs = _file_attrs(config, artifact, labelled)
 
-    outcomes: list[tuple[str, str | None]] = []
-    bar = tqdm(total=len(todo), desc="preprocess", unit="log", disable=not progress)
-    try:
-        calls = (delayed(preprocess_log)(entry, labelled, config, artifact, file_attrs) for entry in todo)
-        if jobs == 1 or len(todo) <= 1:
-            results: Iterator[tuple[str, str | None]] = (call(*args, **kwargs) for call, args, kwargs in calls)
-        else:
-            results = Parallel(n_jobs=jobs, return_as="generator_unordered")(calls)
-        for log_id, error in results:
-            outcomes.append((log_id, error))
-            if error is not None:
-                log.warning("log %s failed: %s", log_id, error)
-            bar.update(1)
-    finally:
-        bar.close()
+    outcomes = run_all(preprocess_log, [(entry, labelled, config, artifact, file_attrs) for entry in todo], jobs, progress, "preprocess")
 
     with artifact.lock():
         index_path = _write_index(artifact, expected)
@@ -169,40 +153,36 @@ def preprocess_log(
     entry: LogEntry, labelled: bool, config: PreprocessConfig, artifact: Artifact, file_attrs: dict[str, Any]
 ) -> tuple[str, str | None]:
     """Write one log's pairs file and item record; return ``(log_id, error or None)``. Never raises."""
+    return guarded(artifact, entry.log_id, lambda: _preprocess_log(entry, labelled, config, artifact, file_attrs))
+
+
+def _preprocess_log(
+    entry: LogEntry, labelled: bool, config: PreprocessConfig, artifact: Artifact, file_attrs: dict[str, Any]
+) -> tuple[list[Path], dict[str, Any]]:
     started = time.perf_counter()
     output_path = artifact.path / "data" / f"{entry.log_id}.h5"
-    try:
-        if not LOG_ID_PATTERN.fullmatch(entry.log_id):
-            raise InputError(entry.log_dir, f"log id {entry.log_id!r} is not a safe file name")
-        artifact.remove_temporaries([output_path, artifact.item_record_path(entry.log_id)])
-        av2_log = AV2Log.open(entry.log_dir, labelled)
-        attrs = {**file_attrs, "log_id": entry.log_id, "city": av2_log.city}
-        counters = {"nonfinite_points_dropped": 0}
-        with atomic_path(output_path) as tmp_path:
-            rows = write_log_pairs(
-                tmp_path,
-                attrs,
-                iter_log_pairs(av2_log, config, counters),
-                compression=config.compression,
-                compression_level=config.compression_level,
-            )
-        details = {
-            "num_pairs": len(rows),
-            "city": av2_log.city,
-            "pairs": rows,
-            "seconds": round(time.perf_counter() - started, 3),
-            **counters,
-        }
-        artifact.write_item(entry.log_id, "done", files=[output_path], details=details)
-        return entry.log_id, None
-    except PipelineError as error:
-        message = f"log {entry.log_id}: {error}"
-        artifact.write_item(entry.log_id, "failed", error=message)
-        return entry.log_id, message
-    except Exception as error:  # a bug, not bad input: record it with its traceback, keep the other logs
-        message = f"log {entry.log_id}: unexpected {type(error).__name__}: {error}"
-        artifact.write_item(entry.log_id, "failed", error=message, details={"traceback": traceback.format_exc()})
-        return entry.log_id, message
+    if not LOG_ID_PATTERN.fullmatch(entry.log_id):
+        raise InputError(entry.log_dir, f"log id {entry.log_id!r} is not a safe file name")
+    artifact.remove_temporaries([output_path, artifact.item_record_path(entry.log_id)])
+    av2_log = AV2Log.open(entry.log_dir, labelled)
+    attrs = {**file_attrs, "log_id": entry.log_id, "city": av2_log.city}
+    counters = {"nonfinite_points_dropped": 0}
+    with atomic_path(output_path) as tmp_path:
+        rows = write_log_pairs(
+            tmp_path,
+            attrs,
+            iter_log_pairs(av2_log, config, counters),
+            compression=config.compression,
+            compression_level=config.compression_level,
+        )
+    details = {
+        "num_pairs": len(rows),
+        "city": av2_log.city,
+        "pairs": rows,
+        "seconds": round(time.perf_counter() - started, 3),
+        **counters,
+    }
+    return [output_path], details
 
 
 @dataclass(frozen=True)

@@ -8,25 +8,21 @@ that looks finished, and a re-run generates only the missing logs.
 
 from __future__ import annotations
 
-import logging
 import time
-import traceback
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
-from joblib import Parallel, delayed
-from tqdm import tqdm
 
 from deflow_pipeline.datasets import Dataset, get_dataset
-from deflow_pipeline.errors import ConfigError, PipelineError
+from deflow_pipeline.errors import ConfigError
+from deflow_pipeline.runner import guarded, run_all
 from deflow_pipeline.store import Artifact, Store, atomic_dir
 from deflow_pipeline.synth.config import SynthConfig
 from deflow_pipeline.synth.scene import build_scene, log_id_for
 from deflow_pipeline.synth.writer import write_log
 
 STAGE = "synth"
-log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -84,21 +80,7 @@ def synth(
     todo = [job for job in jobs_all if force or not artifact.item_is_done(job.log_id)]
     skipped = [job.log_id for job in jobs_all if job not in todo]
 
-    outcomes: list[tuple[str, str | None]] = []
-    bar = tqdm(total=len(todo), desc="synth", unit="log", disable=not progress)
-    try:
-        calls = (delayed(generate_log)(job, generator, artifact) for job in todo)
-        if jobs == 1 or len(todo) <= 1:
-            results: Iterator[tuple[str, str | None]] = (call(*args, **kwargs) for call, args, kwargs in calls)
-        else:
-            results = Parallel(n_jobs=jobs, return_as="generator_unordered")(calls)
-        for log_id, error in results:
-            outcomes.append((log_id, error))
-            if error is not None:
-                log.warning("log %s failed: %s", log_id, error)
-            bar.update(1)
-    finally:
-        bar.close()
+    outcomes = run_all(generate_log, [(job, generator, artifact) for job in todo], jobs, progress, "synth")
     with artifact.lock():
         manifest = artifact.update_manifest(expected)
     return SynthResult(
@@ -114,33 +96,27 @@ def synth(
 
 def generate_log(job: LogJob, generator: SynthConfig, artifact: Artifact) -> tuple[str, str | None]:
     """Render one log into the artifact and record it; return ``(log_id, error or None)``. Never raises."""
+    return guarded(artifact, job.log_id, lambda: _generate_log(job, generator, artifact))
+
+
+def _generate_log(job: LogJob, generator: SynthConfig, artifact: Artifact) -> tuple[list[Path], dict[str, Any]]:
     started = time.perf_counter()
     log_dir = artifact.path / "sensor" / job.split / job.log_id
-    try:
-        artifact.remove_temporaries([log_dir, artifact.item_record_path(job.log_id)])
-        scene = build_scene(generator, job.split, job.index)
-        with atomic_dir(log_dir) as tmp_dir:
-            written = write_log(scene, generator, tmp_dir, labelled=job.labelled)
-        files = sorted(path for path in log_dir.rglob("*") if path.is_file())
-        details = {
-            "split": job.split,
-            "index": job.index,
-            "maneuver": scene.maneuver,
-            "num_sweeps": len(scene.lidar_timestamps_ns),
-            "num_objects": len(scene.objects),
-            "num_annotations": written.num_annotations,
-            "seconds": round(time.perf_counter() - started, 3),
-        }
-        artifact.write_item(job.log_id, "done", files=files, details=details)
-        return job.log_id, None
-    except PipelineError as error:
-        message = f"log {job.log_id}: {error}"
-        artifact.write_item(job.log_id, "failed", error=message)
-        return job.log_id, message
-    except Exception as error:  # a bug: record it with its traceback, keep the other logs
-        message = f"log {job.log_id}: unexpected {type(error).__name__}: {error}"
-        artifact.write_item(job.log_id, "failed", error=message, details={"traceback": traceback.format_exc()})
-        return job.log_id, message
+    artifact.remove_temporaries([log_dir, artifact.item_record_path(job.log_id)])
+    scene = build_scene(generator, job.split, job.index)
+    with atomic_dir(log_dir) as tmp_dir:
+        written = write_log(scene, generator, tmp_dir, labelled=job.labelled)
+    files = sorted(path for path in log_dir.rglob("*") if path.is_file())
+    details = {
+        "split": job.split,
+        "index": job.index,
+        "maneuver": scene.maneuver,
+        "num_sweeps": len(scene.lidar_timestamps_ns),
+        "num_objects": len(scene.objects),
+        "num_annotations": written.num_annotations,
+        "seconds": round(time.perf_counter() - started, 3),
+    }
+    return files, details
 
 
 def describe(result: SynthResult) -> str:

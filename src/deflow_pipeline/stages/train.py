@@ -18,6 +18,7 @@ import math
 import os
 import re
 import signal
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -89,6 +90,7 @@ class RunOptions:
     progress: bool = False
     compile: bool = False
     tensorboard: bool = False
+    announce: bool = False  # print the run's plan (effective batch split, steps) to stderr
 
 
 @dataclass
@@ -276,13 +278,18 @@ def _train(
         resumed_from = step
     if ctx.is_main:
         _truncate_metrics(metrics_path, step)
-        log.info(
-            "train %s: %d parameters; effective batch %d = %d per device × %d device(s) × %d accumulation; "
-            "%d steps (%d per epoch)%s",
-            artifact.path, count_parameters(model), plan.effective_batch, config.batch_size_per_device,
-            ctx.world_size, accumulation, total_steps, plan.steps_per_epoch,
-            f", resuming at step {step}" if resumed_from is not None else "",
+        message = (
+            f"train {artifact.path}: {count_parameters(model):,} parameters on {device}; effective batch "
+            f"{plan.effective_batch} = {config.batch_size_per_device} per device × {ctx.world_size} device(s) × "
+            f"{accumulation} accumulation; {total_steps} steps ({plan.steps_per_epoch} per epoch)"
+            + (f"; resuming at step {step}" if resumed_from is not None else "")
         )
+        log.info(message)
+        if options.announce:
+            print(message, file=sys.stderr, flush=True)
+        _append_metrics(metrics_path, {"kind": "start", "step": step, "effective_batch_size": plan.effective_batch,
+                                       "batch_size_per_device": config.batch_size_per_device,
+                                       "world_size": ctx.world_size, "accumulation_steps": accumulation})
     network: torch.nn.Module = model
     ddp: DistributedDataParallel | None = None
     if ctx.world_size > 1:
@@ -412,10 +419,15 @@ def _append_metrics(path: Path, entry: dict[str, Any]) -> None:
 
 
 def _truncate_metrics(path: Path, step: int) -> None:
-    """Keep only the entries up to the checkpoint we resume from: a resumed run rewrites the rest."""
+    """Keep only what was logged up to the checkpoint we resume from (a start entry at that very step
+    belongs to an attempt that died before its next checkpoint): the resumed run rewrites the rest."""
     if not path.is_file():
         return
-    kept = [line for line in path.read_text().splitlines() if line.strip() and json.loads(line)["step"] <= step]
+
+    def keep(entry: dict[str, Any]) -> bool:
+        return entry["step"] < step or (entry["step"] == step and entry["kind"] != "start")
+
+    kept = [line for line in path.read_text().splitlines() if line.strip() and keep(json.loads(line))]
     atomic_write_text(path, "".join(line + "\n" for line in kept))
 
 
