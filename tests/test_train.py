@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -150,7 +151,10 @@ def test_sigterm_saves_a_checkpoint_and_exits_75(reference, workspace: Path) -> 
 
 def test_two_processes_with_ddp_match_one_process(reference, workspace: Path) -> None:
     store = copy_store(workspace, "ddp")
-    command = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29517",
+    with socket.socket() as probe:  # a free port for the rendezvous
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    command = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_addr", "127.0.0.1", "--master_port", str(port),
                "-m", "deflow_pipeline", *cli(workspace, store)[3:]]  # fmt: skip
     # torchrun would give each process one thread; the reference ran with this process's count, and the
     # thread count changes float summation order.
