@@ -9,8 +9,9 @@ datasets:
     description: Synthetic driving scenes in the AV2 sensor layout (ray-cast 64-beam lidar, moving agents).
     generator:                  # small enough to train on a laptop CPU in minutes
       seed: 0
-      logs: {train: 8, val: 2}
-      sweeps_per_log: 20
+      logs: {train: 36, val: 6}     # many short scenes: the model generalises from scene variety
+      sweeps_per_log: 5
+      num_moving_agents: 24
       lidar: {azimuth_steps: 600}   # about 32k points per sweep
   av2-sample:
     kind: av2-sensor            # <root>/sensor/<split>/<log_id>/ as in the AV2 sensor dataset
