@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -158,3 +159,19 @@ def test_artifact_id_follows_config_and_dataset(make_dataset: DatasetFactory, tm
     moved = tmp_path / "moved"
     os.rename(manifest.parent, moved)
     assert preprocess(CONFIG, store, moved / "data_manifest.yaml").artifact_id == version_2
+
+
+def test_concurrent_shard_processes_share_one_artifact(make_dataset: DatasetFactory, tmp_path: Path) -> None:
+    """Two cluster tasks writing one artifact at once: per-log records and a locked manifest keep both."""
+    manifest = make_dataset({f"log-{k}": 4 for k in range(4)})
+    store = tmp_path / "store"
+    command = [sys.executable, "-m", "deflow_pipeline", "--store", str(store), "--data-manifest", str(manifest),
+               "preprocess", "--dataset", "synthetic", "--split", "val", "--shard"]  # fmt: skip
+    processes = [subprocess.Popen([*command, f"{k}/2"], stdout=subprocess.PIPE, text=True) for k in range(2)]
+    outputs = [process.communicate(timeout=300)[0] for process in processes]
+    assert [process.returncode for process in processes] == [0, 0], outputs
+    whole = preprocess(CONFIG, Store(tmp_path / "whole"), manifest)
+    artifact = store / "preprocess" / whole.artifact_id
+    manifest_json = json.loads((artifact / "manifest.json").read_text())
+    assert manifest_json["status"] == "complete"
+    assert artifact_content(artifact) == artifact_content(whole.artifact_path)

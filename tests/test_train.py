@@ -130,8 +130,9 @@ def test_killed_training_resumes_to_the_same_weights(reference, workspace: Path)
     assert steps == list(range(1, 13))  # the resumed run rewrote what the killed one had logged after its checkpoint
 
 
-def test_sigterm_saves_a_checkpoint_and_exits_75(reference, workspace: Path) -> None:
-    store = copy_store(workspace, "preempted")
+@pytest.mark.parametrize("signal_number", [signal.SIGTERM, signal.SIGUSR1], ids=["SIGTERM", "SIGUSR1"])
+def test_preemption_signal_saves_a_checkpoint_and_exits_75(reference, workspace: Path, signal_number: int) -> None:
+    store = copy_store(workspace, f"preempted-{signal_number}")
     process = subprocess.Popen(cli(workspace, store), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     metrics = store / "train" / reference.artifact_id / "metrics.jsonl"
     deadline = time.monotonic() + 300
@@ -139,7 +140,7 @@ def test_sigterm_saves_a_checkpoint_and_exits_75(reference, workspace: Path) -> 
         if metrics.is_file() and metrics.read_text().count('"kind": "train"') >= 3:
             break
         time.sleep(0.05)
-    process.send_signal(signal.SIGTERM)
+    process.send_signal(signal_number)
     _, _ = process.communicate(timeout=300)
     assert process.returncode == EXIT_INTERRUPTED
     step = read_checkpoint(metrics.parent / "checkpoints" / "last.pt")["training"]["step"]
