@@ -19,7 +19,7 @@ PYTEST_ARGS ?= -n 2
 CLI = $(BIN)/deflow-pipeline $(if $(STORE),--store $(STORE))
 CONFIG_ARG = $(if $(CONFIG),--config $(CONFIG))
 
-.PHONY: install test preprocess synth train demo artifacts bench clean
+.PHONY: install test lint preprocess synth train demo artifacts bench clean
 
 install: $(VENV)/.installed
 
@@ -33,6 +33,9 @@ $(VENV)/.installed: pyproject.toml
 
 test: install
 	$(BIN)/python -m pytest $(PYTEST_ARGS)
+
+lint: install
+	$(BIN)/ruff check src tests bench
 
 preprocess: install
 	$(CLI) preprocess --dataset $(DATASET) --split $(SPLIT) --jobs $(JOBS) --shard $(SHARD) $(CONFIG_ARG)

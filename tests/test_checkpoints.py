@@ -8,12 +8,18 @@ from pathlib import Path
 import pytest
 import torch
 from click.testing import CliRunner
-
 from conftest import SHARED
+
 from deflow_pipeline.cli import main
 from deflow_pipeline.errors import InputError
 from deflow_pipeline.model import ModelConfig, SceneFlowModel
-from deflow_pipeline.model.checkpoints import authors_key_map, import_authors_checkpoint, load_model, make_checkpoint, save_checkpoint
+from deflow_pipeline.model.checkpoints import (
+    authors_key_map,
+    import_authors_checkpoint,
+    load_model,
+    make_checkpoint,
+    save_checkpoint,
+)
 
 REFERENCE = SHARED / "docs" / "reference-state-dict.md"
 

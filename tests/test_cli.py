@@ -5,8 +5,8 @@ from __future__ import annotations
 from pathlib import Path
 
 from click.testing import CliRunner
-
 from conftest import REPO_MANIFEST
+
 from deflow_pipeline.cli import main
 
 

@@ -5,8 +5,8 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
-
 from conftest import REPO_MANIFEST, SAMPLE_ROOT
+
 from deflow_pipeline.datasets import Shard, get_dataset, load_datasets
 from deflow_pipeline.errors import ConfigError
 from deflow_pipeline.stages.preprocess import PreprocessConfig
@@ -54,8 +54,10 @@ def test_manifest_errors_are_one_line(tmp_path: Path) -> None:
         get_dataset("nope", REPO_MANIFEST)
     with pytest.raises(ConfigError, match="has no split 'dev'"):
         get_dataset("av2-sample", REPO_MANIFEST).list_logs("dev")
-    with pytest.raises(ConfigError, match=r"dataset 'av2': root /data/av2 does not exist"):
-        get_dataset("av2", REPO_MANIFEST)
+    missing_root = tmp_path / "m-root.yaml"
+    missing_root.write_text(f"schema_version: 1\ndatasets:\n  x:\n    kind: av2-sensor\n    root: {tmp_path}/nowhere\n    splits: [val]\n")
+    with pytest.raises(ConfigError, match=rf"dataset 'x': root {tmp_path}/nowhere does not exist"):
+        get_dataset("x", missing_root)
     with pytest.raises(ConfigError, match="data manifest not found"):
         load_datasets(tmp_path / "missing.yaml")
     bad = tmp_path / "m.yaml"

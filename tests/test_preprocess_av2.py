@@ -11,8 +11,8 @@ import pyarrow.feather as feather
 import pytest
 import torch
 from av2.torch.data_loaders.scene_flow import SceneFlowDataloader
-
 from conftest import REPO_MANIFEST, SAMPLE_ROOT, VAL_LOG, VAL_LOG_ID
+
 from deflow_pipeline.pairs import PAIRS_SCHEMA_VERSION, iter_pairs
 from deflow_pipeline.stages.preprocess import PreprocessConfig, preprocess, read_index
 from deflow_pipeline.store import Store

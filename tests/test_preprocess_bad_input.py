@@ -4,16 +4,16 @@ from __future__ import annotations
 
 import json
 import shutil
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 import pyarrow as pa
 import pyarrow.feather as feather
 import pytest
 from click.testing import CliRunner
-
 from conftest import VAL_LOG, DatasetFactory
+
 from deflow_pipeline.cli import main
 from deflow_pipeline.excerpt import materialize
 from deflow_pipeline.pairs import iter_pairs

@@ -11,8 +11,8 @@ import time
 from pathlib import Path
 
 import pytest
-
 from conftest import DatasetFactory, h5_content
+
 from deflow_pipeline import av2log
 from deflow_pipeline.datasets import Shard
 from deflow_pipeline.excerpt import materialize

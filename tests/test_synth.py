@@ -138,7 +138,7 @@ def test_scene_content_is_realistic() -> None:
                 position = scene.city_SE3_object(k, int(timestamp)).translation
                 if np.linalg.norm(ego.inverse().transform_points(position[None])[0, :2]) <= config.lidar.max_range_m:
                     seen[k].append(i)
-        for k, frames in seen.items():
+        for frames in seen.values():
             entering += frames[0] > 0
             leaving += frames[-1] < len(scene.lidar_timestamps_ns) - 1
         for obj in scene.objects:

@@ -7,9 +7,10 @@ before a fork. A batch is ragged: points of all pairs concatenated, with a per-p
 from __future__ import annotations
 
 import os
+from collections.abc import Iterator
 from dataclasses import dataclass, fields
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 import h5py
 import numpy as np

@@ -7,9 +7,10 @@ part of every preprocess artifact id, so old and new files are never mixed.
 
 from __future__ import annotations
 
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterable, Iterator, Literal
+from typing import Any, Literal
 
 import h5py
 import numpy as np

@@ -25,9 +25,10 @@ import os
 import re
 import shutil
 import uuid
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterator, Literal
+from typing import Any, Literal
 
 from deflow_pipeline.config import canonical_json, content_hash
 from deflow_pipeline.errors import ConfigError, PipelineError

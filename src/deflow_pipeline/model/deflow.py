@@ -36,12 +36,12 @@ class ModelConfig(BaseModel):
     @model_validator(mode="after")
     def _grid_divisible_by_8(self) -> ModelConfig:
         low, high = self.point_cloud_range_m[:3], self.point_cloud_range_m[3:]
-        if any(h <= l for l, h in zip(low, high)):
+        if any(hi <= lo for lo, hi in zip(low, high)):
             raise ValueError("point_cloud_range_m needs max > min on every axis")
-        for axis, (l, h) in zip("xy", zip(low[:2], high[:2])):
-            cells = (h - l) / self.voxel_size_m
+        for axis, (lo, hi) in zip("xy", zip(low[:2], high[:2])):
+            cells = (hi - lo) / self.voxel_size_m
             if abs(cells - round(cells)) > 1e-6:
-                raise ValueError(f"the {axis} range {h - l:g} m is not a whole number of {self.voxel_size_m:g} m pillars")
+                raise ValueError(f"the {axis} range {hi - lo:g} m is not a whole number of {self.voxel_size_m:g} m pillars")
             if round(cells) % 8:
                 raise ValueError(
                     f"the grid has {round(cells)} cells along {axis}; it must be divisible by 8 "

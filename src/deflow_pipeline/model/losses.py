@@ -8,7 +8,8 @@ and gradient accumulation the gradient is then the mean over all pairs of the ef
 
 from __future__ import annotations
 
-from typing import Callable, Literal
+from collections.abc import Callable
+from typing import Literal
 
 import torch
 from torch import Tensor

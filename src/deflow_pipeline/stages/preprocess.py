@@ -10,9 +10,10 @@ from __future__ import annotations
 import json
 import logging
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterator, Literal
+from typing import Any, Literal
 
 import numpy as np
 import pandas as pd
@@ -24,8 +25,8 @@ from deflow_pipeline.datasets import LOG_ID_PATTERN, Dataset, LogEntry, Shard, g
 from deflow_pipeline.errors import ConfigError, InputError
 from deflow_pipeline.geometry import SE3
 from deflow_pipeline.labels import BOUNDING_BOX_EXPANSION_M, scene_flow_labels
-from deflow_pipeline.runner import guarded, run_all
 from deflow_pipeline.pairs import PAIRS_SCHEMA_VERSION, Compression, FramePair, write_log_pairs
+from deflow_pipeline.runner import guarded, run_all
 from deflow_pipeline.store import Artifact, ArtifactSpec, Store, atomic_path
 from deflow_pipeline.version import code_version, library_versions
 

@@ -13,7 +13,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-
 from deflow_pipeline.datasets import Dataset, get_dataset
 from deflow_pipeline.errors import ConfigError
 from deflow_pipeline.runner import guarded, run_all
