@@ -41,6 +41,18 @@ def _user_errors(command: Callable[..., Any]) -> Callable[..., Any]:
     return wrapper
 
 
+def _show_progress(choice: bool | None) -> bool:
+    """--progress/--no-progress, else a bar only when stderr is a terminal."""
+    return sys.stderr.isatty() if choice is None else choice
+
+
+def _finish(summary: str, failed: dict[str, str]) -> None:
+    """Print a stage's summary; exit 1 if any item failed (the others' results are kept)."""
+    click.echo(summary)
+    if failed:
+        sys.exit(1)
+
+
 @click.group(context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100})
 @click.version_option(__version__, prog_name="deflow-pipeline")
 @click.option(
@@ -104,11 +116,9 @@ def preprocess(
         shard=Shard.parse(shard_text),
         jobs=jobs,
         force=force,
-        progress=sys.stderr.isatty() if progress is None else progress,
+        progress=_show_progress(progress),
     )
-    click.echo(describe(result))
-    if result.failed:
-        sys.exit(1)
+    _finish(describe(result), result.failed)
 
 
 @main.command()
@@ -133,11 +143,9 @@ def synth(obj: dict[str, Any], dataset: str, jobs: int, force: bool, progress: b
         data_manifest=obj["data_manifest"],
         jobs=jobs,
         force=force,
-        progress=sys.stderr.isatty() if progress is None else progress,
+        progress=_show_progress(progress),
     )
-    click.echo(describe(result))
-    if result.failed:
-        sys.exit(1)
+    _finish(describe(result), result.failed)
 
 
 @main.command()
@@ -166,7 +174,7 @@ def train(
     config = TrainConfig.load(config_path, {"max_steps": max_steps})
     options = RunOptions(
         device=device, num_workers=workers, force=force, compile=compile_model, tensorboard=tensorboard, announce=True,
-        progress=sys.stderr.isatty() if progress is None else progress,
+        progress=_show_progress(progress),
     )
     result = run_train(config, store=obj["store"], data_manifest=obj["data_manifest"], options=options)
     if int(os.environ.get("RANK", "0")) != 0:
