@@ -179,31 +179,7 @@ class AV2Log:
         return self._cuboids_by_timestamp.get(int(timestamp_ns), Cuboids.empty())
 
     def read_sweep(self, timestamp_ns: int, nonfinite: NonFinitePolicy = "drop") -> LidarSweep:
-        path = self.sweep_path(timestamp_ns)
-        table = read_feather(path, LIDAR_XYZ_COLUMNS)
-        try:
-            xyz = np.stack([table.column(name).to_numpy() for name in LIDAR_XYZ_COLUMNS], axis=1)
-        except (pa.ArrowException, ValueError) as error:
-            raise InputError(path, f"x, y, z columns are not plain numbers ({error})") from None
-        if not np.issubdtype(xyz.dtype, np.floating):
-            raise InputError(path, f"x, y, z must be floating point, not {xyz.dtype}")
-        num_raw = len(xyz)
-        if num_raw == 0:
-            raise InputError(path, "holds no points")
-        finite = np.isfinite(xyz).all(axis=1)
-        num_nonfinite = int(num_raw - finite.sum())
-        if num_nonfinite and nonfinite == "error":
-            raise InputError(path, f"{num_nonfinite} point(s) with NaN/inf coordinates")
-        if num_nonfinite == num_raw:
-            raise InputError(path, "holds no points with finite coordinates")
-        row_index = np.flatnonzero(finite).astype(np.int32)
-        return LidarSweep(
-            timestamp_ns=int(timestamp_ns),
-            xyz_ego_m=xyz[finite].astype(np.float32),
-            row_index=row_index,
-            num_points_raw=num_raw,
-            num_points_nonfinite=num_nonfinite,
-        )
+        return read_lidar_sweep(self.sweep_path(timestamp_ns), timestamp_ns, nonfinite)
 
     def is_ground(self, points_city_m: NDArray[np.float64], threshold_m: float) -> NDArray[np.bool_]:
         """av2's ground rule on city-frame points: ``|z - h(x, y)| <= threshold`` or ``z < h``; NaN h: not ground."""
@@ -211,6 +187,33 @@ class AV2Log:
         z_m = points_city_m[:, 2]
         with np.errstate(invalid="ignore"):  # NaN heights compare False: not ground, as in av2
             return (np.abs(z_m - height_m) <= threshold_m) | (z_m < height_m)
+
+
+def read_lidar_sweep(path: Path, timestamp_ns: int, nonfinite: NonFinitePolicy = "drop") -> LidarSweep:
+    """The finite points of a sweep file ``<timestamp_ns>.feather``; NaN/inf rows dropped (or an error)."""
+    table = read_feather(path, LIDAR_XYZ_COLUMNS)
+    try:
+        xyz = np.stack([table.column(name).to_numpy() for name in LIDAR_XYZ_COLUMNS], axis=1)
+    except (pa.ArrowException, ValueError) as error:
+        raise InputError(path, f"x, y, z columns are not plain numbers ({error})") from None
+    if not np.issubdtype(xyz.dtype, np.floating):
+        raise InputError(path, f"x, y, z must be floating point, not {xyz.dtype}")
+    num_raw = len(xyz)
+    if num_raw == 0:
+        raise InputError(path, "holds no points")
+    finite = np.isfinite(xyz).all(axis=1)
+    num_nonfinite = int(num_raw - finite.sum())
+    if num_nonfinite and nonfinite == "error":
+        raise InputError(path, f"{num_nonfinite} point(s) with NaN/inf coordinates")
+    if num_nonfinite == num_raw:
+        raise InputError(path, "holds no points with finite coordinates")
+    return LidarSweep(
+        timestamp_ns=int(timestamp_ns),
+        xyz_ego_m=xyz[finite].astype(np.float32),
+        row_index=np.flatnonzero(finite).astype(np.int32),
+        num_points_raw=num_raw,
+        num_points_nonfinite=num_nonfinite,
+    )
 
 
 def _sweep_timestamps(lidar_dir: Path) -> NDArray[np.int64]:

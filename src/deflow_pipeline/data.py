@@ -19,7 +19,7 @@ from torch import Tensor
 from torch.utils.data import Dataset
 
 from deflow_pipeline.errors import InputError
-from deflow_pipeline.pairs import open_pairs_file, read_pair
+from deflow_pipeline.pairs import FramePair, open_pairs_file, read_pair
 from deflow_pipeline.stages.preprocess import read_index
 
 os.environ.setdefault("HDF5_USE_FILE_LOCKING", "FALSE")  # shared cluster filesystems refuse HDF5 locks
@@ -69,18 +69,25 @@ class PairDataset(Dataset[dict[str, Any]]):
             self._handles[relative] = open_pairs_file(self.artifact_path / relative)
         return self._handles[relative]
 
+    def pair(self, index: int) -> FramePair:
+        relative, group, _ = self.items[index]
+        return read_pair(self.artifact_path / relative, group, self._handle(relative))
+
     def __getitem__(self, index: int) -> dict[str, Any]:
-        relative, group, log_id = self.items[index]
-        pair = read_pair(self.artifact_path / relative, group, self._handle(relative))
-        return {
-            "key": (log_id, group),
-            "pc0": pair.pc0_ego1_m,
-            "pc1": pair.pc1_ego1_m,
-            "ego1_SE3_ego0": pair.ego1_SE3_ego0,
-            "flow": pair.flow_residual_m,
-            "flow_is_valid": pair.flow_is_valid,
-            "flow_category": pair.flow_category,
-        }
+        return pair_sample(self.pair(index))
+
+
+def pair_sample(pair: FramePair) -> dict[str, Any]:
+    """What :func:`collate_pairs` takes: the arrays of one pair."""
+    return {
+        "key": (pair.log_id, pair.group_name),
+        "pc0": pair.pc0_ego1_m,
+        "pc1": pair.pc1_ego1_m,
+        "ego1_SE3_ego0": pair.ego1_SE3_ego0,
+        "flow": pair.flow_residual_m,
+        "flow_is_valid": pair.flow_is_valid,
+        "flow_category": pair.flow_category,
+    }
 
 
 def collate_pairs(samples: list[dict[str, Any]]) -> PairBatch:

@@ -88,11 +88,7 @@ def write_log_pairs(
 
     No creation times are stored, so the same pairs give the same file content.
     """
-    options: dict[str, Any] = {"track_times": False}
-    if compression != "none":
-        options.update(compression=compression, shuffle=True)
-        if compression == "gzip":
-            options["compression_opts"] = compression_level
+    options = dataset_options(compression, compression_level)
     rows = []
     with h5py.File(path, "w", track_order=True) as handle:
         for key, value in sorted(file_attrs.items()):
@@ -108,7 +104,7 @@ def write_log_pairs(
             if pair.is_labelled:
                 arrays.update(flow=pair.flow_residual_m, flow_is_valid=pair.flow_is_valid, flow_category=pair.flow_category)  # type: ignore[arg-type]
             for name, array in arrays.items():
-                _create(group, name, array, options)
+                create_dataset(group, name, array, options)
             group.create_dataset("ego_motion", data=pair.ego1_SE3_ego0.astype(np.float64), track_times=False)
             for name in _GROUP_ATTRS:
                 group.attrs[name] = np.int64(getattr(pair, name))
@@ -117,8 +113,18 @@ def write_log_pairs(
     return rows
 
 
-def _create(group: h5py.Group, name: str, array: NDArray[Any], options: dict[str, Any]) -> None:
-    # Compression filters need chunked storage and refuse empty chunks: tiny arrays are stored plainly.
+def dataset_options(compression: Compression = "gzip", compression_level: int = 1) -> dict[str, Any]:
+    """h5py dataset options: the filter (with shuffle, which helps float data), and no creation times."""
+    options: dict[str, Any] = {"track_times": False}
+    if compression != "none":
+        options.update(compression=compression, shuffle=True)
+        if compression == "gzip":
+            options["compression_opts"] = compression_level
+    return options
+
+
+def create_dataset(group: h5py.Group, name: str, array: NDArray[Any], options: dict[str, Any]) -> None:
+    """One dataset, one chunk. Filters need chunked storage and refuse empty chunks: empty arrays are stored plainly."""
     if len(array) == 0:
         group.create_dataset(name, data=array, track_times=False)
     else:
@@ -150,14 +156,19 @@ def read_pair(path: Path, group_name: str, handle: h5py.File | None = None) -> F
 
 def open_pairs_file(path: Path) -> h5py.File:
     """Open a pairs file read-only, checking its schema version."""
+    return open_versioned(path, PAIRS_SCHEMA_VERSION, "pairs")
+
+
+def open_versioned(path: Path, schema_version: int, what: str) -> h5py.File:
+    """Open an HDF5 file of ours read-only; refuse it unless its ``schema_version`` is the one we read."""
     try:
         handle = h5py.File(path, "r")
     except OSError as error:
         raise InputError(path, f"not a readable HDF5 file ({error})") from None
     version = handle.attrs.get("schema_version")
-    if version != PAIRS_SCHEMA_VERSION:
+    if version != schema_version:
         handle.close()
-        raise InputError(path, f"pairs schema version {version}, this code reads {PAIRS_SCHEMA_VERSION}")
+        raise InputError(path, f"{what} schema version {version}, this code reads {schema_version}")
     return handle
 
 

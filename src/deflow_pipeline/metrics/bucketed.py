@@ -1,0 +1,101 @@
+"""The 2024 AV2 scene-flow challenge metric: bucketed normalized EPE (the ``bucketed-scene-flow-eval`` package).
+
+Points (the official evaluation points with a valid label, inside ``||xy||∞ < 35 m`` of the ego frame at t0)
+are grouped by meta-class and by the speed of their **residual** label (metres per 0.1 s pair) into buckets
+with edges 0, 0.04, …, 2.0, ∞. Per meta-class, the static error is the mean EPE of bucket [0, 0.04); the
+dynamic error is the mean over the other non-empty buckets of (mean EPE / mean label speed) of the bucket.
+Everything is point-weighted over all frames. The headline is the mean dynamic normalized EPE over the
+meta-classes that have dynamic points: lower is better, and a zero-residual prediction scores 1.0.
+
+Classes outside the meta-classes (road signs, cones, bollards, sign trailers, animals) are not evaluated,
+as in the package. A test checks these numbers against the package on the same arrays.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+import pandas as pd
+from av2.evaluation.scene_flow.constants import CATEGORY_TO_INDEX
+from numpy.typing import NDArray
+
+DISTANCE_LIMIT_M = 35.0  # strict: ||xy||∞ < 35 m
+#: Bucket edges in metres per pair (0.1 s): 51 edges from 0 to 2.0 (20 m/s), then one bucket above.
+SPEED_EDGES_M = np.concatenate([np.linspace(0.0, 2.0, 51), [np.inf]])
+NUM_BUCKETS = len(SPEED_EDGES_M) - 1
+_META_CLASS_NAMES: dict[str, tuple[str, ...]] = {
+    "BACKGROUND": ("NONE",),
+    "CAR": ("REGULAR_VEHICLE",),
+    "OTHER_VEHICLES": ("BOX_TRUCK", "LARGE_VEHICLE", "RAILED_VEHICLE", "TRUCK", "TRUCK_CAB", "VEHICULAR_TRAILER",
+                       "ARTICULATED_BUS", "BUS", "SCHOOL_BUS"),
+    "PEDESTRIAN": ("PEDESTRIAN", "STROLLER", "WHEELCHAIR", "OFFICIAL_SIGNALER"),
+    "WHEELED_VRU": ("BICYCLE", "BICYCLIST", "MOTORCYCLE", "MOTORCYCLIST", "WHEELED_DEVICE", "WHEELED_RIDER"),
+}  # fmt: skip
+#: Meta-class → av2 scene-flow category indices (0 = background).
+META_CLASSES: dict[str, tuple[int, ...]] = {
+    meta: tuple(CATEGORY_TO_INDEX[name] for name in names) for meta, names in _META_CLASS_NAMES.items()
+}
+STATS_COLUMNS = ("meta_class", "bucket", "count", "epe_sum", "speed_sum")
+
+
+def bucket_stats(
+    points_ego0_m: NDArray[np.floating],
+    predicted_residual_m: NDArray[np.floating],
+    target_residual_m: NDArray[np.floating],
+    category: NDArray[np.integer],
+) -> pd.DataFrame:
+    """Sums per (meta-class, speed bucket) for one frame's evaluated, valid points (N, 3) / (N,).
+
+    Sums (not means) so that frames, logs and shards combine by addition.
+    """
+    near = np.max(np.abs(np.asarray(points_ego0_m)[:, :2]), axis=1) < DISTANCE_LIMIT_M
+    target = np.asarray(target_residual_m, dtype=np.float64)[near]
+    error = np.linalg.norm(np.asarray(predicted_residual_m, dtype=np.float64)[near] - target, axis=1)
+    speed = np.linalg.norm(target, axis=1)
+    # Bucket k holds edges[k] <= speed < edges[k+1], as the package's half-open intervals.
+    bucket = np.searchsorted(SPEED_EDGES_M, speed, side="right") - 1
+    classes = np.asarray(category)[near]
+    rows = []
+    for meta, indices in META_CLASSES.items():
+        in_class = np.isin(classes, indices)
+        if not in_class.any():
+            continue
+        counts = np.bincount(bucket[in_class], minlength=NUM_BUCKETS)
+        epe_sums = np.bincount(bucket[in_class], weights=error[in_class], minlength=NUM_BUCKETS)
+        speed_sums = np.bincount(bucket[in_class], weights=speed[in_class], minlength=NUM_BUCKETS)
+        rows += [(meta, k, int(counts[k]), float(epe_sums[k]), float(speed_sums[k])) for k in np.flatnonzero(counts)]
+    return pd.DataFrame(rows, columns=list(STATS_COLUMNS))
+
+
+def summarize_buckets(stats: pd.DataFrame) -> dict[str, Any]:
+    """Per meta-class static EPE and dynamic normalized EPE, and their means over meta-classes (NaN: no points)."""
+    totals = stats.groupby(["meta_class", "bucket"])[["count", "epe_sum", "speed_sum"]].sum() if len(stats) else None
+    per_class: dict[str, dict[str, float]] = {}
+    for meta in META_CLASSES:
+        static, dynamic_ratios, static_count, dynamic_count = math.nan, [], 0, 0
+        if totals is not None and meta in totals.index.get_level_values(0):
+            for bucket, row in totals.loc[meta].iterrows():
+                if bucket == 0:
+                    static, static_count = row["epe_sum"] / row["count"], int(row["count"])
+                else:
+                    # mean EPE / mean speed of the bucket = epe_sum / speed_sum
+                    dynamic_ratios.append(row["epe_sum"] / row["speed_sum"])
+                    dynamic_count += int(row["count"])
+        per_class[meta] = {
+            "static_epe": float(static),
+            "dynamic_normalized_epe": float(np.mean(dynamic_ratios)) if dynamic_ratios else math.nan,
+            "static_points": static_count,
+            "dynamic_points": dynamic_count,
+        }
+    return {
+        "mean_dynamic_normalized_epe": _nanmean([c["dynamic_normalized_epe"] for c in per_class.values()]),
+        "mean_static_epe": _nanmean([c["static_epe"] for c in per_class.values()]),
+        "classes": per_class,
+    }
+
+
+def _nanmean(values: list[float]) -> float:
+    finite = [v for v in values if not math.isnan(v)]
+    return float(np.mean(finite)) if finite else math.nan

@@ -1,0 +1,79 @@
+"""The HDF5 contract of the infer stage's predictions (see docs/hdf5-schema.md, "Predictions").
+
+One file per log, ``data/<log_id>.h5``; one group per frame pair, named by t0's timestamp_ns like the pairs
+file it was predicted from. Bump :data:`PREDICTIONS_SCHEMA_VERSION` whenever a dataset's name, dtype, frame
+or meaning changes: it is part of every infer artifact id.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+from numpy.typing import NDArray
+
+from deflow_pipeline.errors import InputError
+from deflow_pipeline.pairs import create_dataset, dataset_options, open_versioned
+
+PREDICTIONS_SCHEMA_VERSION = 1
+
+
+@dataclass(frozen=True)
+class PairPrediction:
+    """The predicted flow of one pair (metres per pair, about 0.1 s)."""
+
+    timestamp_ns_0: int
+    timestamp_ns_1: int
+    flow_residual_m: NDArray[np.float32]  # (N0, 3) for the pair's kept pc0 points: pc0 + flow = position at t1
+    in_range: NDArray[np.bool_]  # (N0,) inside the model's grid (outside: residual 0)
+    num_points_raw_0: int
+    #: (num_points_raw_0, 3) AV2's full flow of every row of sweep file t0: rigid + residual; ground points and
+    #: points out of range get the rigid flow, rows with NaN/inf coordinates NaN. None when not exported.
+    full_flow_m: NDArray[np.float32] | None = None
+
+    @property
+    def group_name(self) -> str:
+        return str(self.timestamp_ns_0)
+
+
+def write_log_predictions(path: Path, file_attrs: dict[str, Any], predictions: Iterable[PairPrediction]) -> int:
+    """Write a log's predictions (consumed one at a time) to a new file; return how many pairs."""
+    options = dataset_options("gzip", 1)
+    count = 0
+    with h5py.File(path, "w", track_order=True) as handle:
+        for key, value in sorted(file_attrs.items()):
+            handle.attrs[key] = value
+        for prediction in predictions:
+            group = handle.create_group(prediction.group_name, track_order=True)
+            create_dataset(group, "flow", prediction.flow_residual_m.astype(np.float32), options)
+            create_dataset(group, "in_range", prediction.in_range.astype(bool), options)
+            if prediction.full_flow_m is not None:
+                create_dataset(group, "full_flow", prediction.full_flow_m.astype(np.float32), options)
+            for name in ("timestamp_ns_0", "timestamp_ns_1", "num_points_raw_0"):
+                group.attrs[name] = np.int64(getattr(prediction, name))
+            count += 1
+        handle.attrs["num_pairs"] = count
+    return count
+
+
+def open_predictions_file(path: Path) -> h5py.File:
+    return open_versioned(path, PREDICTIONS_SCHEMA_VERSION, "predictions")
+
+
+def read_prediction(path: Path, group_name: str, handle: h5py.File, full_flow: bool = False) -> PairPrediction:
+    """One pair's prediction from an open file; a missing pair is an error that names the file and pair."""
+    if group_name not in handle:
+        raise InputError(path, f"has no prediction for the pair at t0 = {group_name} (a frame without a prediction)")
+    group = handle[group_name]
+    return PairPrediction(
+        timestamp_ns_0=int(group.attrs["timestamp_ns_0"]),
+        timestamp_ns_1=int(group.attrs["timestamp_ns_1"]),
+        flow_residual_m=group["flow"][()],
+        in_range=group["in_range"][()],
+        num_points_raw_0=int(group.attrs["num_points_raw_0"]),
+        full_flow_m=group["full_flow"][()] if (full_flow and "full_flow" in group) else None,
+    )
