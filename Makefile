@@ -19,7 +19,7 @@ PYTEST_ARGS ?= -n 2
 CLI = $(BIN)/deflow-pipeline $(if $(STORE),--store $(STORE))
 CONFIG_ARG = $(if $(CONFIG),--config $(CONFIG))
 
-.PHONY: install test lint preprocess synth train demo artifacts bench clean
+.PHONY: install test lint preprocess synth train infer eval demo artifacts bench clean
 
 install: $(VENV)/.installed
 
@@ -31,7 +31,16 @@ $(VENV)/.installed: pyproject.toml
 	$(BIN)/python -m pip install --quiet -e '.[dev]'
 	touch $@
 
-test: install
+# The tests also cross-check the 2024 metric against its reference package (test-only; see pyproject's
+# crosscheck extra). open3d, which it pulls, loads libusb at import: installed here where apt-get can.
+$(VENV)/.crosscheck: $(VENV)/.installed
+	@ldconfig -p | grep -q libusb-1.0 || { [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null && \
+		apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libusb-1.0-0 >/dev/null; } || \
+		echo "note: libusb-1.0-0 is missing (install it as root); the bucketed cross-check test will be skipped"
+	$(BIN)/python -m pip install --quiet -e '.[dev,crosscheck,viewer]'
+	touch $@
+
+test: install $(VENV)/.crosscheck
 	$(BIN)/python -m pytest $(PYTEST_ARGS)
 
 lint: install
@@ -45,16 +54,22 @@ artifacts: install
 
 DEMO_JOBS ?= 2
 
-# The demo: synthetic AV2 logs -> frame pairs (plus the real AV2 excerpt). Train and eval join as they land.
+# The demo: synthetic AV2 logs -> frame pairs -> a small DeFlow -> its report beside the ego-motion baseline;
+# then the real AV2 excerpt: its labelled pair evaluated, its test-split twin packed as a challenge submission.
 demo: install
 	$(CLI) synth --dataset demo --jobs $(DEMO_JOBS)
 	$(CLI) preprocess --dataset demo --split train --jobs $(DEMO_JOBS)
 	$(CLI) preprocess --dataset demo --split val --jobs $(DEMO_JOBS)
-	$(CLI) preprocess --dataset av2-sample --split val
 	$(CLI) train --config pipelines/demo.yaml
+	$(CLI) eval --config pipelines/demo.yaml
+	$(CLI) preprocess --dataset av2-sample --split val
+	$(CLI) preprocess --dataset av2-sample --split test
+	$(CLI) eval --data av2-sample/val --subset all --checkpoint pipelines/demo.yaml
+	$(CLI) infer --data av2-sample/test --checkpoint pipelines/demo.yaml
 	$(CLI) artifacts
-	@echo "demo done (store: $(or $(STORE),artifacts)): synthetic AV2 logs in synth/, HDF5 frame pairs in preprocess/,"
-	@echo "the trained demo DeFlow in train/<id>/checkpoints/ with its metrics.jsonl. Evaluation is not part of the demo yet."
+	@echo "demo done (store: $(or $(STORE),artifacts)): the report of the demo model is eval/<id>/report.md (the first eval"
+	@echo "above); synth/ holds the synthetic AV2 logs, preprocess/ the frame pairs, train/ the model, infer/ the predictions"
+	@echo "and the AV2 submission.zip files."
 
 synth: install
 	$(CLI) synth --dataset $(DATASET) --jobs $(JOBS)
@@ -63,10 +78,23 @@ TRAIN_CONFIG ?= pipelines/demo.yaml
 train: install
 	$(CLI) train --config $(or $(CONFIG),$(TRAIN_CONFIG))
 
+INFER_CONFIG ?= pipelines/demo.yaml
+DATA ?=
+CHECKPOINT ?=
+# make infer [CONFIG=...] [DATA=DATASET/SPLIT|id] [CHECKPOINT=ego-motion|train id|file]
+infer: install
+	$(CLI) infer --config $(or $(CONFIG),$(INFER_CONFIG)) $(if $(DATA),--data $(DATA)) $(if $(CHECKPOINT),--checkpoint $(CHECKPOINT))
+
+EVAL_CONFIG ?= pipelines/demo.yaml
+# make eval [CONFIG=...] [DATA=...] [CHECKPOINT=...]: the report lands in <store>/eval/<id>/report.md
+eval: install
+	$(CLI) eval --config $(or $(CONFIG),$(EVAL_CONFIG)) $(if $(DATA),--data $(DATA)) $(if $(CHECKPOINT),--checkpoint $(CHECKPOINT))
+
 bench: install
 	$(BIN)/python bench/preprocess.py
 	$(BIN)/python bench/synth.py
 	$(BIN)/python bench/model.py
+	$(BIN)/python bench/infer_eval.py
 
 clean:
 	rm -rf $(VENV) build src/*.egg-info .pytest_cache

@@ -17,3 +17,11 @@ train:
   batch_size_per_device: 2
   checkpoint_every_steps: 20
   log_every_steps: 5
+infer:
+  data: demo/val
+  checkpoint: pipelines/demo.yaml          # the model this file's train section makes
+eval:
+  data: demo/val
+  runs: [pipelines/demo.yaml]              # the ego-motion baseline is always evaluated beside it
+  subset: all                              # the demo split is small: every pair, not av2's every 5th
+  bev_pairs: 2

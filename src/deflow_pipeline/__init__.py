@@ -1,3 +1,22 @@
 """deflow-pipeline: raw Argoverse 2 lidar logs to DeFlow scene-flow models and official metric reports."""
 
-__version__ = "0.1.0"
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any
+
+__version__ = "0.2.0"
+
+if TYPE_CHECKING:
+    from deflow_pipeline.inference import FlowPrediction, predict
+
+
+def __getattr__(name: str) -> Any:
+    # ``deflow_pipeline.predict`` without importing torch for ``import deflow_pipeline`` alone.
+    if name in ("predict", "FlowPrediction"):
+        from deflow_pipeline import inference
+
+        return getattr(inference, name)
+    raise AttributeError(f"module 'deflow_pipeline' has no attribute {name!r}")
+
+
+__all__ = ["FlowPrediction", "__version__", "predict"]

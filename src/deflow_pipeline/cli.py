@@ -186,6 +186,70 @@ def train(
         sys.exit(EXIT_INTERRUPTED)
 
 
+@main.command()
+@click.option("--config", "config_path", type=click.Path(dir_okay=False, path_type=Path), help="Pipeline YAML file (its 'infer' section).")
+@click.option("--data", help="Preprocess artifact id or DATASET/SPLIT (overrides the config).")
+@click.option("--checkpoint", help="ego-motion, a train artifact id (ID, ID:best, ID:last) or a checkpoint file (overrides the config).")
+@click.option("--mask-file", type=click.Path(dir_okay=False), help="The official av2 mask archive, for a test-split submission.")
+@click.option("--device", default="auto", show_default=True, help="auto, cpu or cuda.")
+@click.option("--batch-size", default=1, show_default=True, type=click.IntRange(min=1), help="Pairs per forward pass.")
+@click.option("--shard", "shard_text", default="0/1", show_default=True, help="Predict shard I/N of the logs (0-based I).")
+@click.option("--force", is_flag=True, help="Redo logs that are already done.")
+@click.option("--progress/--no-progress", default=None, help="Progress bar [default: on a terminal].")
+@click.pass_obj
+@_user_errors
+def infer(
+    obj: dict[str, Any], config_path: Path | None, data: str | None, checkpoint: str | None, mask_file: str | None,
+    device: str, batch_size: int, shard_text: str, force: bool, progress: bool | None,
+) -> None:
+    """Predicted flow for every pair of a preprocess artifact, and the AV2 challenge submission.zip.
+
+    Writes <store>/infer/<id>/: data/<log>.h5 (residual flow of the kept points, full flow of every raw
+    point of t0), submission/ and submission.zip (checked by av2's own validator).
+    """
+    from deflow_pipeline.stages.infer import InferConfig, InferOptions, describe
+    from deflow_pipeline.stages.infer import infer as run_infer
+
+    config = InferConfig.load(config_path, {"data": data, "checkpoint": checkpoint, "mask_file": mask_file})
+    options = InferOptions(device=device, batch_size=batch_size, shard=Shard.parse(shard_text), force=force,
+                           progress=_show_progress(progress))
+    result = run_infer(config, store=obj["store"], data_manifest=obj["data_manifest"], options=options)
+    _finish(describe(result), result.failed)
+
+
+@main.command("eval")
+@click.option("--config", "config_path", type=click.Path(dir_okay=False, path_type=Path), help="Pipeline YAML file (its 'eval' section).")
+@click.option("--data", help="Labelled preprocess artifact id or DATASET/SPLIT (overrides the config).")
+@click.option("--checkpoint", "checkpoints", multiple=True,
+              help="A run to evaluate (repeatable): train artifact id, ID:last, or checkpoint file. Replaces the config's runs; "
+                   "the ego-motion baseline is always added.")
+@click.option("--subset", type=click.Choice(["official", "all"]), help="official: av2's every-5th-pair subset (overrides the config).")
+@click.option("--device", default="auto", show_default=True, help="auto, cpu or cuda (for missing predictions).")
+@click.option("--batch-size", default=1, show_default=True, type=click.IntRange(min=1), help="Pairs per forward pass.")
+@click.option("--shard", "shard_text", default="0/1", show_default=True, help="Evaluate shard I/N of the logs (0-based I).")
+@click.option("--force", is_flag=True, help="Re-evaluate logs that are already done.")
+@click.option("--progress/--no-progress", default=None, help="Progress bar [default: on a terminal].")
+@click.pass_obj
+@_user_errors
+def eval_command(
+    obj: dict[str, Any], config_path: Path | None, data: str | None, checkpoints: tuple[str, ...], subset: str | None,
+    device: str, batch_size: int, shard_text: str, force: bool, progress: bool | None,
+) -> None:
+    """Official AV2 metrics of runs beside the ego-motion baseline, and a report with figures.
+
+    Predicts what is not predicted yet (infer artifacts are reused), then writes <store>/eval/<id>/:
+    metrics.json, metrics.csv, report.md and figures/.
+    """
+    from deflow_pipeline.stages.eval import EvalConfig, EvalOptions, describe, evaluate
+
+    overrides: dict[str, Any] = {"data": data, "subset": subset, "runs": list(checkpoints) or None}
+    config = EvalConfig.load(config_path, overrides)
+    options = EvalOptions(device=device, batch_size=batch_size, shard=Shard.parse(shard_text), force=force,
+                          progress=_show_progress(progress))
+    result = evaluate(config, store=obj["store"], data_manifest=obj["data_manifest"], options=options)
+    _finish(describe(result), result.failed)
+
+
 @main.command("import-checkpoint")
 @click.argument("path", type=click.Path(dir_okay=False, path_type=Path))
 @click.option("--output", "-o", required=True, type=click.Path(dir_okay=False, path_type=Path), help="Where to write our checkpoint.")

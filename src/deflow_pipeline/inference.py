@@ -9,6 +9,8 @@ A predictor is referred to by a string, in configs and on the command line:
 
 - ``ego-motion``: the baseline;
 - a train artifact id (16 hex digits), optionally ``ID:best`` (default) or ``ID:last``: that run's checkpoint;
+- a pipeline file with a ``train`` section (``pipelines/demo.yaml``, optionally ``...yaml:last``): the run that
+  section makes, so a pipeline file can name its own model before it is trained;
 - a path to a checkpoint file in this project's format (``import-checkpoint`` converts the authors').
 """
 
@@ -34,6 +36,7 @@ EGO_MOTION = "ego-motion"
 #: av2's dynamic threshold (SCENE_FLOW_DYNAMIC_THRESHOLD): 0.05 m per 0.1 s pair = 0.5 m/s.
 DYNAMIC_THRESHOLD_M = 0.05
 _TRAIN_REFERENCE = re.compile(r"^(?P<id>[0-9a-f]{16})(?::(?P<which>best|last))?$")
+_PIPELINE_REFERENCE = re.compile(r"^(?P<path>.+\.ya?ml)(?::(?P<which>best|last))?$")
 
 
 @dataclass(frozen=True)
@@ -70,15 +73,22 @@ class Predictor:
         return output.flow_residual_m.float(), output.in_range
 
 
-def resolve_predictor(reference: str, store: Store | None = None) -> Predictor:
+def resolve_predictor(reference: str, store: Store | None = None, data_manifest: Path | str | None = None) -> Predictor:
     """The predictor a reference names (see the module docstring), with a clear error if there is none."""
     reference = str(reference).strip()
+    store = store or Store()
     if reference == EGO_MOTION:
         return Predictor(name=EGO_MOTION, identity={"kind": EGO_MOTION})
+    pipeline_match = _PIPELINE_REFERENCE.fullmatch(reference)
+    if pipeline_match:
+        from deflow_pipeline.stages.train import TrainConfig, train_artifact_id
+
+        config = TrainConfig.load(Path(pipeline_match["path"]))
+        reference = train_artifact_id(config, store, data_manifest) + (f":{pipeline_match['which']}" if pipeline_match["which"] else "")
     train_match = _TRAIN_REFERENCE.fullmatch(reference)
     train_artifact = None
     if train_match:
-        train_artifact = (store or Store()).find("train", train_match["id"])
+        train_artifact = store.find("train", train_match["id"])
         which = train_match["which"] or "best"
         path = train_artifact / "checkpoints" / f"{which}.pt"
         if not path.is_file():
@@ -89,13 +99,13 @@ def resolve_predictor(reference: str, store: Store | None = None) -> Predictor:
         if not path.is_file():
             raise ConfigError(
                 f"checkpoint {reference!r}: no such file; give {EGO_MOTION!r}, a train artifact id (ID, ID:best, "
-                "ID:last) or a checkpoint path"
+                "ID:last), a pipeline file with a train section, or a checkpoint path"
             )
         name = path.name
     model, payload = _load_model_cached(path.resolve(), path.stat().st_mtime_ns)
     source = payload.get("source", {})
     if train_artifact is None and source.get("kind") == "train" and source.get("artifact_id"):
-        candidate = (store or Store()).root / "train" / str(source["artifact_id"])
+        candidate = store.root / "train" / str(source["artifact_id"])
         train_artifact = candidate if (candidate / "manifest.json").is_file() else None
     offset = UP_LIDAR_IN_EGO_M if payload.get("points_frame") == "up_lidar" else (0.0, 0.0, 0.0)
     identity = {

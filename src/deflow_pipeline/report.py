@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import re
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -185,6 +186,11 @@ def _bev_figures(
     return figures
 
 
+def rerun_entity(name: str) -> str:
+    """A run name as one rerun entity-path part (rerun reserves '/', '@', '.' and more)."""
+    return re.sub(r"[^A-Za-z0-9_-]+", "_", name)
+
+
 def _rerun_recording(path: Path, runs: list[RunInfo], data_path: Path, evaluated: dict[str, set[int]]) -> Path:
     """A rerun-sdk recording of the evaluated pairs: points, labelled and predicted flow as arrows."""
     from deflow_pipeline.errors import PipelineError
@@ -201,14 +207,14 @@ def _rerun_recording(path: Path, runs: list[RunInfo], data_path: Path, evaluated
         pair = read_pair(data_path / file, str(t0))
         assert pair.flow_residual_m is not None
         recording.set_time("pair", sequence=frame)
-        recording.log("pc0", rr.Points3D(pair.pc0_ego1_m, colors=flow_colours(pair.flow_residual_m)), )
+        recording.log("pc0", rr.Points3D(pair.pc0_ego1_m, colors=flow_colours(pair.flow_residual_m)))
         recording.log("pc1", rr.Points3D(pair.pc1_ego1_m, colors=[120, 120, 120]))
         recording.log("flow/labels", rr.Arrows3D(origins=pair.pc0_ego1_m, vectors=pair.flow_residual_m))
         for run in runs:
             prediction_path = run.infer_path / "data" / f"{log_id}.h5"
             with open_predictions_file(prediction_path) as handle:
                 predicted = read_prediction(prediction_path, str(t0), handle).flow_residual_m
-            recording.log(f"flow/{run.name}", rr.Arrows3D(origins=pair.pc0_ego1_m, vectors=predicted))
+            recording.log(f"flow/{rerun_entity(run.name)}", rr.Arrows3D(origins=pair.pc0_ego1_m, vectors=predicted))
     with atomic_path(path) as tmp:
         recording.save(str(tmp))
     return path

@@ -36,7 +36,7 @@ from deflow_pipeline.runner import guarded
 from deflow_pipeline.stages.infer import InferConfig, InferOptions, infer
 from deflow_pipeline.stages.preprocess import read_index
 from deflow_pipeline.stages.train import resolve_data
-from deflow_pipeline.store import Artifact, ArtifactSpec, Store, atomic_path, write_json
+from deflow_pipeline.store import Artifact, ArtifactSpec, Store, atomic_path
 from deflow_pipeline.version import code_version, library_versions
 
 STAGE = "eval"

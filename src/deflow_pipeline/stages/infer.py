@@ -42,7 +42,7 @@ from deflow_pipeline.pairs import FramePair
 from deflow_pipeline.predictions import PREDICTIONS_SCHEMA_VERSION, PairPrediction, write_log_predictions
 from deflow_pipeline.runner import guarded
 from deflow_pipeline.stages.preprocess import read_index
-from deflow_pipeline.stages.train import resolve_data
+from deflow_pipeline.stages.train import resolve_data, select_device
 from deflow_pipeline.store import Artifact, ArtifactSpec, Store, atomic_dir, atomic_path, file_sha256, write_json
 from deflow_pipeline.version import code_version
 
@@ -121,10 +121,11 @@ def infer(
     store = store or Store()
     started = time.perf_counter()
     data_path = resolve_data(config.data, store, data_manifest)
-    predictor = resolve_predictor(config.checkpoint, store)
+    predictor = resolve_predictor(config.checkpoint, store, data_manifest)
     official_masks = _official_masks(config)
     if official_masks is not None and not config.full_flow:
         raise ConfigError("infer: mask_file needs full_flow: true (the official masks cover ground points too)")
+    _require_complete(data_path)
     index = read_index(data_path)
     logs = sorted(set(index["log_id"]))
     artifact = store.open(infer_spec(config, data_path, predictor, file_sha256(official_masks) if official_masks else None))
@@ -147,7 +148,7 @@ def infer(
     )
     mine = options.shard.select(logs)
     todo = [log_id for log_id in mine if options.force or not artifact.item_is_done(log_id)]
-    device = _device(options.device)
+    device = select_device(options.device)
     predictor = predictor.to(device)
     dataset = PairDataset(data_path)
     by_log: dict[str, list[int]] = {}
@@ -182,14 +183,11 @@ def infer(
     )
 
 
-def _device(choice: str) -> torch.device:
-    if choice == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if choice == "cuda" and not torch.cuda.is_available():
-        raise ConfigError("device cuda: no CUDA device is available (use --device cpu)")
-    if choice not in ("cpu", "cuda"):
-        raise ConfigError(f"device {choice!r}: use auto, cpu or cuda")
-    return torch.device(choice)
+def _require_complete(data_path: Path) -> None:
+    """Predictions of a partial split would make a wrong official subset (it counts pairs over the split)."""
+    status = json.loads((data_path / "manifest.json").read_text()).get("status")
+    if status != "complete":
+        raise ConfigError(f"{data_path}: the preprocess artifact is {status}; finish it first (re-run its preprocess)")
 
 
 def _official_masks(config: InferConfig) -> Path | None:

@@ -139,7 +139,8 @@ class _Distributed:
             dist.destroy_process_group()
 
 
-def _device(choice: str, local_rank: int) -> torch.device:
+def select_device(choice: str, local_rank: int = 0) -> torch.device:
+    """auto (CUDA if present), cpu or cuda; under torchrun, the process's own GPU."""
     if choice == "auto":
         choice = "cuda" if torch.cuda.is_available() else "cpu"
     if choice == "cuda":
@@ -171,6 +172,13 @@ def train_spec(config: TrainConfig, train_path: Path, val_path: Path | None) -> 
     )
 
 
+def train_artifact_id(config: TrainConfig, store: Store, data_manifest: Path | str | None = None) -> str:
+    """The id of the train artifact ``config`` makes (its data must be preprocessed already)."""
+    train_path = resolve_data(config.train_data, store, data_manifest)
+    val_path = resolve_data(config.val_data, store, data_manifest) if config.val_data else None
+    return train_spec(config, train_path, val_path).artifact_id
+
+
 class _StopFlag:
     """Set by SIGTERM/SIGUSR1; the loop saves and stops at the next step boundary."""
 
@@ -200,7 +208,7 @@ def train(
     """Train (or resume) the model of ``config``; returns where the artifact is and how far it got."""
     store = store or Store()
     ctx = _Distributed()
-    device = _device(options.device, ctx.local_rank)
+    device = select_device(options.device, ctx.local_rank)
     ctx.start(device)
     # On CPU, deterministic kernels (serial index_add/index_put accumulation) make runs, and resumed runs,
     # bit-identical; without them threads sum in varying order (~1e-7 drift per step). GPUs keep the fast ones.

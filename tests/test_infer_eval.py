@@ -1,0 +1,257 @@
+"""Infer and eval: equality with av2's own evaluator, masks and subset, submission files, full flow, report."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import zipfile
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pandas as pd
+import pytest
+import torch
+import yaml
+from av2.evaluation.scene_flow.eval import evaluate_zip, results_to_dict
+from av2.evaluation.scene_flow.make_annotation_files import write_annotation
+from av2.evaluation.scene_flow.make_mask_files import make_mask_files
+from conftest import REPO, SHARED, VAL_LOG
+
+import deflow_pipeline
+from deflow_pipeline.av2log import read_lidar_sweep
+from deflow_pipeline.errors import ConfigError, InputError
+from deflow_pipeline.metrics.official import evaluation_points
+from deflow_pipeline.model.checkpoints import make_checkpoint, save_checkpoint
+from deflow_pipeline.model.deflow import ModelConfig, SceneFlowModel
+from deflow_pipeline.pairs import iter_pairs
+from deflow_pipeline.predictions import open_predictions_file, read_prediction
+from deflow_pipeline.report import rerun_entity
+from deflow_pipeline.stages.eval import EvalConfig, evaluate
+from deflow_pipeline.stages.infer import InferConfig, InferOptions, infer
+from deflow_pipeline.stages.preprocess import PreprocessConfig, preprocess
+from deflow_pipeline.stages.synth import synth
+from deflow_pipeline.store import Store
+
+GENERATOR = {"seed": 3, "logs": {"val": 3}, "sweeps_per_log": 5, "num_structures": 6, "num_moving_agents": 10,
+             "lidar": {"azimuth_steps": 240, "num_beams": 32}}  # fmt: skip
+SMALL_MODEL = ModelConfig(voxel_size_m=1.6, point_cloud_range_m=(-25.6, -25.6, -3.0, 25.6, 25.6, 3.0), gru_iterations=2)
+CPU = InferOptions(device="cpu")
+
+
+@pytest.fixture(scope="module")
+def workspace(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    """A store with 3 synthetic val logs preprocessed (12 pairs), an untrained small model's checkpoint, infer done."""
+    folder = tmp_path_factory.mktemp("eval")
+    manifest = folder / "data_manifest.yaml"
+    manifest.write_text(yaml.safe_dump({"schema_version": 1, "datasets": {"mini": {"kind": "synthetic", "generator": GENERATOR}}}))
+    store = Store(folder / "store")
+    synth_result = synth("mini", store, manifest)
+    data = preprocess(PreprocessConfig(dataset="mini", split="val"), store, manifest)
+    torch.manual_seed(0)
+    checkpoint = folder / "model.pt"
+    save_checkpoint(checkpoint, make_checkpoint(SceneFlowModel(SMALL_MODEL)))
+    return {"folder": folder, "manifest": manifest, "store": store.root, "data": data.artifact_path,
+            "synth": synth_result.artifact_path, "checkpoint": checkpoint}
+
+
+def _infer(ws: dict[str, Path], checkpoint: str, **config: object) -> Path:
+    result = infer(InferConfig(data="mini/val", checkpoint=checkpoint, **config), Store(ws["store"]), ws["manifest"], CPU)  # type: ignore[arg-type]
+    assert result.status == "complete", result.failed
+    return result.artifact_path
+
+
+def test_our_masks_and_subset_equal_av2s_mask_files(workspace: dict[str, Path], tmp_path: Path) -> None:
+    artifact = _infer(workspace, "ego-motion")
+    official = tmp_path / "masks.zip"
+    with torch.no_grad():  # av2's loader and kornia (see REFERENCE §2)
+        make_mask_files(str(official), str(workspace["synth"].parent), workspace["synth"].name, "val")
+    with zipfile.ZipFile(official) as theirs, zipfile.ZipFile(artifact / "masks.zip") as ours:
+        assert sorted(theirs.namelist()) == sorted(ours.namelist())
+        assert len(theirs.namelist()) == 3  # 12 pairs over 3 logs: av2 takes pairs 0, 5 and 10 of the whole split
+        for name in theirs.namelist():
+            expected = pd.read_feather(theirs.open(name))["mask"].to_numpy()
+            np.testing.assert_array_equal(pd.read_feather(ours.open(name))["mask"].to_numpy(), expected, err_msg=name)
+            assert 0 < expected.sum() < len(expected)
+
+
+def test_eval_equals_av2s_evaluator_on_the_submission_and_av2_written_annotations(workspace: dict[str, Path], tmp_path: Path) -> None:
+    store = Store(workspace["store"])
+    result = evaluate(EvalConfig(data="mini/val", runs=[str(workspace["checkpoint"])]), store, workspace["manifest"], CPU)  # type: ignore[arg-type]
+    assert result.status == "complete" and result.summary is not None
+    assert [run.reference for run in result.runs] == ["ego-motion", str(workspace["checkpoint"])]
+
+    annotations = tmp_path / "annotations"
+    annotations.mkdir()
+    with zipfile.ZipFile(result.runs[1].infer_path / "masks.zip") as masks:
+        subset = {(name.split("/")[0], int(name.split("/")[1][:-8])) for name in masks.namelist()}
+    for pair in (p for path in sorted((workspace["data"] / "data").glob("*.h5")) for p in iter_pairs(path)):
+        if (pair.log_id, pair.timestamp_ns_0) not in subset:
+            continue
+        points = evaluation_points(pair.pc0_ego1_m, pair.ego1_SE3_ego0)
+        use = points.evaluated
+        assert pair.flow_residual_m is not None and pair.flow_is_valid is not None and pair.flow_category is not None
+        write_annotation(pair.flow_category[use], points.is_close[use],
+                         np.linalg.norm(pair.flow_residual_m[use], axis=1) >= 0.05, pair.flow_is_valid[use],
+                         points.rigid_flow_m[use] + pair.flow_residual_m[use], (pair.log_id, pair.timestamp_ns_0), annotations)
+    for run, entry in zip(result.runs, result.summary["runs"]):
+        theirs = results_to_dict(evaluate_zip(annotations, run.infer_path / "submission.zip"))
+        ours = entry["official"]
+        assert sorted(ours) == sorted(theirs)
+        for key, value in theirs.items():
+            np.testing.assert_allclose(ours[key], value, rtol=1e-9, atol=1e-12, err_msg=f"{run.name}: {key}")
+    model = result.summary["runs"][1]["official"]
+    assert model["EPE/Foreground/Dynamic"] > 0 and 0 <= model["Dynamic IoU"] <= 1
+
+    report = (result.artifact_path / "report.md").read_text()
+    assert "| **ego-motion** |" in report and f"| **{result.runs[1].name}** |" in report
+    for line in report.splitlines():
+        if line.startswith("![") and "](" in line:
+            figure = result.artifact_path / line.split("](")[1].rstrip(")")
+            assert figure.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", figure
+    assert len(list((result.artifact_path / "figures").glob("bev_*.png"))) == 2
+    csv = pd.read_csv(result.artifact_path / "metrics.csv")
+    assert list(csv["run"]) == [run.name for run in result.runs]
+    np.testing.assert_allclose(csv["EPE 3-Way Average"], [e["official"]["EPE 3-Way Average"] for e in result.summary["runs"]])
+    manifest = json.loads((result.artifact_path / "manifest.json").read_text())
+    assert {"metrics.json", "metrics.csv", "report.md"} <= {entry["path"] for entry in manifest["files"]}
+
+
+def test_ego_motion_baseline_scores_zero_residual(workspace: dict[str, Path]) -> None:
+    result = evaluate(EvalConfig(data="mini/val", subset="all"), Store(workspace["store"]), workspace["manifest"], CPU)  # type: ignore[arg-type]
+    assert result.summary is not None and [run["name"] for run in result.summary["runs"]] == ["ego-motion"]
+    baseline = result.summary["runs"][0]
+    assert result.summary["evaluated_pairs"] == 12
+    assert baseline["official"]["Dynamic IoU"] == 0.0  # it never calls a point dynamic
+    assert baseline["official"]["EPE/Background/Static"] < 1e-3  # only float16 rounding of the files remains
+    assert baseline["official"]["EPE/Foreground/Dynamic"] > 0.1
+    dynamic = [c["dynamic_normalized_epe"] for c in baseline["bucketed"]["classes"].values() if c["dynamic_points"]]
+    np.testing.assert_allclose(dynamic, 1.0)
+
+
+def test_full_flow_covers_every_raw_point_and_ground_gets_the_rigid_flow(workspace: dict[str, Path]) -> None:
+    artifact = _infer(workspace, str(workspace["checkpoint"]))
+    data_file = sorted((workspace["data"] / "data").glob("*.h5"))[0]
+    pair = next(iter_pairs(data_file))
+    path = artifact / "data" / data_file.name
+    with open_predictions_file(path) as handle:
+        prediction = read_prediction(path, pair.group_name, handle, full_flow=True)
+    sweep = read_lidar_sweep(workspace["synth"] / "sensor" / "val" / pair.log_id / "sensors" / "lidar" / f"{pair.timestamp_ns_0}.feather",
+                             pair.timestamp_ns_0)
+    assert prediction.full_flow_m is not None and len(prediction.full_flow_m) == sweep.num_points_raw
+    rigid = pair.rigid_flow_m(sweep.xyz_ego_m.astype(np.float64))
+    ground = np.ones(sweep.num_points_raw, dtype=bool)
+    ground[pair.pc0_index] = False
+    assert ground.sum() > 1000
+    np.testing.assert_allclose(prediction.full_flow_m[ground], rigid[ground], atol=1e-6)
+    np.testing.assert_allclose(prediction.full_flow_m[pair.pc0_index], rigid[pair.pc0_index] + prediction.flow_residual_m, atol=1e-5)
+    assert np.abs(prediction.flow_residual_m).max() > 0  # the (untrained) model does predict something
+    assert not prediction.in_range.all()  # the small model's ±25.6 m range leaves far points out ...
+    assert np.all(prediction.flow_residual_m[~prediction.in_range] == 0)  # ... with the ego motion alone
+
+
+def test_predict_api_matches_the_infer_stage(workspace: dict[str, Path]) -> None:
+    artifact = _infer(workspace, str(workspace["checkpoint"]))
+    data_file = sorted((workspace["data"] / "data").glob("*.h5"))[1]
+    pair = next(iter_pairs(data_file))
+    with open_predictions_file(artifact / "data" / data_file.name) as handle:
+        expected = read_prediction(artifact / "data" / data_file.name, pair.group_name, handle, full_flow=True)
+    points_ego0 = evaluation_points(pair.pc0_ego1_m, pair.ego1_SE3_ego0).points_ego0_m
+    flow = deflow_pipeline.predict(points_ego0, pair.pc1_ego1_m, pair.ego1_SE3_ego0, checkpoint=workspace["checkpoint"])
+    assert expected.full_flow_m is not None
+    np.testing.assert_allclose(flow.residual_flow_m, expected.flow_residual_m, atol=2e-5)
+    np.testing.assert_allclose(flow.flow_m, expected.full_flow_m[pair.pc0_index], atol=5e-5)
+    assert flow.is_dynamic.dtype == bool and flow.in_range.dtype == bool
+
+    baseline = deflow_pipeline.predict(points_ego0, pair.pc1_ego1_m, pair.ego1_SE3_ego0, checkpoint="ego-motion")
+    np.testing.assert_allclose(baseline.flow_m, pair.pc0_ego1_m - points_ego0, atol=1e-5)
+    assert not baseline.is_dynamic.any()
+    with pytest.raises(InputError, match="pc1: expected an \\(N, 3\\) array"):
+        deflow_pipeline.predict(points_ego0, pair.pc1_ego1_m[:, :2], checkpoint="ego-motion")
+    with pytest.raises(ConfigError, match="no such file"):
+        deflow_pipeline.predict(points_ego0, pair.pc1_ego1_m, checkpoint=workspace["folder"] / "missing.pt")
+
+
+def test_a_frame_without_a_prediction_fails_the_eval_naming_it(workspace: dict[str, Path], tmp_path: Path) -> None:
+    store_root = tmp_path / "store"
+    (store_root / "preprocess").mkdir(parents=True)
+    (store_root / "preprocess" / workspace["data"].name).symlink_to(workspace["data"])
+    (store_root / "synth").symlink_to(workspace["store"] / "synth")
+    store = Store(store_root)
+    infer(InferConfig(data="mini/val", checkpoint="ego-motion"), store, workspace["manifest"], CPU)
+    victim = sorted((store_root / "infer").glob("*/data/*.h5"))[0]
+    with h5py.File(victim, "a") as handle:  # HDF5 keeps the file size: the record still looks done
+        first = sorted(handle.keys(), key=int)[0]
+        del handle[first]
+    result = evaluate(EvalConfig(data="mini/val", subset="all"), store, workspace["manifest"], CPU)  # type: ignore[arg-type]
+    assert result.status == "failed" and result.summary is None
+    (error,) = result.failed.values()
+    assert str(victim) in error and f"no prediction for the pair at t0 = {first}" in error
+    assert not (result.artifact_path / "metrics.json").exists()
+
+
+def test_test_split_submission_with_the_official_mask_archive(tmp_path: Path) -> None:
+    """The real excerpt's unlabelled test log: masks made by av2's own tool, submission checked by av2's validator."""
+    store = Store(tmp_path / "store")
+    manifest = REPO / "data_manifest.yaml"
+    preprocess(PreprocessConfig(dataset="av2-sample", split="test"), store, manifest)
+    masks = tmp_path / "official_masks.zip"
+    with torch.no_grad():
+        make_mask_files(str(masks), str(SHARED / "data"), "av2-sample", "test")
+    artifact = infer(InferConfig(data="av2-sample/test", checkpoint="ego-motion", mask_file=str(masks)), store, manifest, CPU)
+    assert artifact.status == "complete" and artifact.submission is not None
+    with zipfile.ZipFile(masks) as official, zipfile.ZipFile(artifact.submission) as submitted:
+        (name,) = official.namelist()
+        assert submitted.namelist() == [name]
+        mask = pd.read_feather(official.open(name))["mask"].to_numpy()
+        rows = pd.read_feather(submitted.open(name))
+    assert len(rows) == mask.sum() and list(rows.columns) == ["flow_tx_m", "flow_ty_m", "flow_tz_m", "is_dynamic"]
+    assert all(rows[c].dtype == np.float16 for c in ("flow_tx_m", "flow_ty_m", "flow_tz_m"))
+    assert not (artifact.artifact_path / "masks.zip").exists()  # the official archive is the reference
+
+    with pytest.raises(ConfigError, match="mask_file needs full_flow"):
+        infer(InferConfig(data="av2-sample/test", checkpoint="ego-motion", mask_file=str(masks), full_flow=False), store, manifest, CPU)
+    with pytest.raises(InputError, match="mask_file not found"):
+        infer(InferConfig(data="av2-sample/test", checkpoint="ego-motion", mask_file=str(tmp_path / "none.zip")), store, manifest, CPU)
+
+
+def test_real_pair_masks_equal_av2s_and_full_flow_is_read_from_the_raw_log(tmp_path: Path) -> None:
+    store = Store(tmp_path / "store")
+    manifest = REPO / "data_manifest.yaml"
+    preprocess(PreprocessConfig(dataset="av2-sample", split="val"), store, manifest)
+    artifact = infer(InferConfig(data="av2-sample/val", checkpoint="ego-motion"), store, manifest, CPU).artifact_path
+    official = tmp_path / "masks.zip"
+    with torch.no_grad():
+        make_mask_files(str(official), str(SHARED / "data"), "av2-sample", "val")
+    with zipfile.ZipFile(official) as theirs, zipfile.ZipFile(artifact / "masks.zip") as ours:
+        (name,) = theirs.namelist()
+        np.testing.assert_array_equal(pd.read_feather(ours.open(name))["mask"], pd.read_feather(theirs.open(name))["mask"])
+    with open_predictions_file(artifact / "data" / f"{VAL_LOG.name}.h5") as handle:
+        (group,) = handle.keys()
+        full = handle[group]["full_flow"][()]
+    assert len(full) == len(pd.read_feather(VAL_LOG / "sensors" / "lidar" / f"{group}.feather"))
+
+
+def test_cli_infer_and_eval_errors_are_clear(workspace: dict[str, Path]) -> None:
+    base = [sys.executable, "-m", "deflow_pipeline", "--store", str(workspace["store"]), "--data-manifest", str(workspace["manifest"])]
+    env = {**os.environ, "PYTHONPATH": str(REPO / "src")}
+    bad = subprocess.run([*base, "infer", "--data", "mini/val", "--checkpoint", "nope.pt"], capture_output=True, text=True, env=env)
+    assert bad.returncode == 2 and "checkpoint 'nope.pt': no such file" in bad.stderr and "Traceback" not in bad.stderr
+    missing = subprocess.run([*base, "eval", "--data", "mini/val", "--checkpoint", "0123456789abcdef"], capture_output=True, text=True, env=env)
+    assert missing.returncode == 2 and "no train artifact with id 0123456789abcdef" in missing.stderr
+    ok = subprocess.run([*base, "eval", "--data", "mini/val", "--subset", "all", "--device", "cpu"], capture_output=True, text=True, env=env)
+    assert ok.returncode == 0, ok.stderr
+    assert "ego-motion" in ok.stdout and "report:" in ok.stdout
+
+
+def test_rerun_recording_holds_points_labels_and_predictions(workspace: dict[str, Path]) -> None:
+    pytest.importorskip("rerun", reason="rerun-sdk is the optional 'viewer' extra (`make test` installs it)")
+    config = EvalConfig(data="mini/val", runs=[str(workspace["checkpoint"])], rerun=True, bev_pairs=0)
+    result = evaluate(config, Store(workspace["store"]), workspace["manifest"], CPU)  # type: ignore[arg-type]
+    content = (result.artifact_path / "recording.rrd").read_bytes()
+    assert content[:4] == b"RRF2"  # rerun's file magic
+    for entity in (b"pc0", b"pc1", b"flow/labels", b"flow/ego-motion", f"flow/{rerun_entity(result.runs[1].name)}".encode()):
+        assert entity in content, entity
+    assert not list((result.artifact_path / "figures").glob("bev_*.png"))
