@@ -54,22 +54,22 @@ artifacts: install
 
 DEMO_JOBS ?= 2
 
-# The demo: synthetic AV2 logs -> frame pairs -> a small DeFlow -> its report beside the ego-motion baseline;
-# then the real AV2 excerpt: its labelled pair evaluated, its test-split twin packed as a challenge submission.
+# The demo: synthetic AV2 logs -> frame pairs -> a small DeFlow; the real AV2 excerpt's labelled pair evaluated
+# and its test-split twin packed as a challenge submission; last, the demo model's report beside the baseline.
 demo: install
 	$(CLI) synth --dataset demo --jobs $(DEMO_JOBS)
 	$(CLI) preprocess --dataset demo --split train --jobs $(DEMO_JOBS)
 	$(CLI) preprocess --dataset demo --split val --jobs $(DEMO_JOBS)
 	$(CLI) train --config pipelines/demo.yaml
-	$(CLI) eval --config pipelines/demo.yaml
 	$(CLI) preprocess --dataset av2-sample --split val
 	$(CLI) preprocess --dataset av2-sample --split test
 	$(CLI) eval --data av2-sample/val --subset all --checkpoint pipelines/demo.yaml
 	$(CLI) infer --data av2-sample/test --checkpoint pipelines/demo.yaml
 	$(CLI) artifacts
-	@echo "demo done (store: $(or $(STORE),artifacts)): the report of the demo model is eval/<id>/report.md (the first eval"
-	@echo "above); synth/ holds the synthetic AV2 logs, preprocess/ the frame pairs, train/ the model, infer/ the predictions"
-	@echo "and the AV2 submission.zip files."
+	$(CLI) eval --config pipelines/demo.yaml
+	@echo "demo done (store: $(or $(STORE),artifacts)): the demo model's report is the eval/<id>/report.md just above;"
+	@echo "synth/ holds the synthetic AV2 logs, preprocess/ the frame pairs, train/ the model, infer/ the predictions"
+	@echo "and AV2 submission.zip files (the excerpt's test log: infer/<id>/submission.zip)."
 
 synth: install
 	$(CLI) synth --dataset $(DATASET) --jobs $(JOBS)

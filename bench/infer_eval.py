@@ -6,10 +6,11 @@ bench/preprocess.py. Models are untrained (speed does not depend on the weights)
 
 - infer pairs/s: the whole stage (read pairs, forward pass, full flow of every raw point from the raw sweep,
   HDF5 writes, submission files, av2's submission check), and the forward pass alone;
-- eval pairs/s: the eval stage on existing predictions (av2's metric functions, bucketed sums, per-log
-  tables, then the summary, report and figures), for the ego-motion baseline and one model.
+- eval pairs/s: the eval stage's per-log work on existing predictions (read, av2's metric functions, bucketed
+  and distance sums, per-log tables) for the ego-motion baseline with and without one model; the summary,
+  report and figures once at the end, in seconds.
 
-    python bench/infer_eval.py [--logs 2] [--sweeps 6]
+    python bench/infer_eval.py [--logs 2] [--sweeps 11]
 """
 
 from __future__ import annotations
@@ -42,7 +43,7 @@ CONFIGS = {
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--logs", type=int, default=2)
-    parser.add_argument("--sweeps", type=int, default=6)
+    parser.add_argument("--sweeps", type=int, default=11)
     args = parser.parse_args()
     results: dict[str, object] = {"torch_threads": torch.get_num_threads()}
     with tempfile.TemporaryDirectory() as folder:
@@ -69,11 +70,13 @@ def main() -> None:
                 entry["forward_s_per_pair"] = round(_forward_seconds(model, data.artifact_path), 3)
                 eval_result = evaluate(EvalConfig(data=data.artifact_id, runs=[reference], subset="all"), store, manifest,
                                        EvalOptions(device="cpu"))
-                entry["eval_pairs_per_s_two_runs"] = round(num_pairs / eval_result.seconds, 3)
+                entry["eval_pairs_per_s_two_runs"] = round(num_pairs / (eval_result.seconds - eval_result.seconds_summary), 3)
+                entry["eval_summary_report_figures_s"] = round(eval_result.seconds_summary, 3)
             results[name] = entry
         # The eval of the baseline alone: the cost of the metrics without a second run.
         alone = evaluate(EvalConfig(data=data.artifact_id, subset="all", bev_pairs=0), store, manifest, EvalOptions(device="cpu"))
-        results["eval_pairs_per_s_baseline_only_no_bev"] = round(num_pairs / alone.seconds, 3)
+        results["eval_pairs_per_s_baseline_only"] = round(num_pairs / (alone.seconds - alone.seconds_summary), 3)
+        results["eval_summary_report_figures_s_baseline_only_no_bev"] = round(alone.seconds_summary, 3)
     print(json.dumps(results, indent=2))
 
 

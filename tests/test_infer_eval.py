@@ -130,6 +130,13 @@ def test_ego_motion_baseline_scores_zero_residual(workspace: dict[str, Path]) ->
     dynamic = [c["dynamic_normalized_epe"] for c in baseline["bucketed"]["classes"].values() if c["dynamic_points"]]
     np.testing.assert_allclose(dynamic, 1.0)
 
+    report = result.artifact_path / "report.md"
+    written = report.stat().st_mtime_ns
+    again = evaluate(EvalConfig(data="mini/val", subset="all"), Store(workspace["store"]), workspace["manifest"], CPU)  # type: ignore[arg-type]
+    assert again.artifact_id == result.artifact_id and again.processed == [] and again.skipped == sorted(again.skipped)
+    assert again.summary == json.loads((result.artifact_path / "metrics.json").read_text())
+    assert report.stat().st_mtime_ns == written  # nothing redone, nothing rewritten
+
 
 def test_full_flow_covers_every_raw_point_and_ground_gets_the_rigid_flow(workspace: dict[str, Path]) -> None:
     artifact = _infer(workspace, str(workspace["checkpoint"]))

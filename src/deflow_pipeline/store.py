@@ -230,8 +230,12 @@ class Artifact:
             finally:
                 fcntl.flock(handle, fcntl.LOCK_UN)
 
-    def update_manifest(self, expected_items: list[str], extra_files: list[Path] | tuple[Path, ...] = ()) -> dict[str, Any]:
-        """Rebuild manifest.json from the item records. Call under :meth:`lock`."""
+    def update_manifest(self, expected_items: list[str], extra_files: list[Path] | tuple[Path, ...] | None = None) -> dict[str, Any]:
+        """Rebuild manifest.json from the item records. Call under :meth:`lock`.
+
+        ``extra_files`` are the stage's own files beside the items (an index, a report); None keeps the
+        previous ones that are still there with their recorded size.
+        """
         previous = self.read_manifest() or {}
         records = self.item_records()
         items = {}
@@ -255,7 +259,12 @@ class Artifact:
         for item, entry in items.items():
             if entry["status"] == "done":
                 files.extend(records[item]["files"])
-        files.extend(self._file_entry(path) for path in extra_files)
+        if extra_files is None:
+            stage_files = [entry for entry in previous.get("stage_files", [])
+                           if (self.path / entry["path"]).is_file() and (self.path / entry["path"]).stat().st_size == entry["size_bytes"]]
+        else:
+            stage_files = [self._file_entry(path) for path in extra_files]
+        files.extend(stage_files)
         manifest = {
             "manifest_schema_version": MANIFEST_SCHEMA_VERSION,
             "stage": self.spec.stage,
@@ -269,6 +278,7 @@ class Artifact:
             "status": status,
             "items": items,
             "files": sorted(files, key=lambda entry: entry["path"]),
+            "stage_files": stage_files,
             "size_bytes": sum(entry["size_bytes"] for entry in files),
         }
         write_json(self.manifest_path, manifest)

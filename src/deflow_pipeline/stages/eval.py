@@ -75,6 +75,7 @@ class EvalOptions:
     shard: Shard = field(default_factory=Shard)
     force: bool = False
     progress: bool = False
+    finalize_only: bool = False  # evaluate nothing: write the summary and report if every log is done
 
 
 @dataclass(frozen=True)
@@ -97,7 +98,8 @@ class EvalResult:
     skipped: list[str] = field(default_factory=list)
     failed: dict[str, str] = field(default_factory=dict)
     summary: dict[str, Any] | None = None
-    seconds: float = 0.0
+    seconds: float = 0.0  # this run, after predictions were ready
+    seconds_summary: float = 0.0  # of which: the summary, report and figures
     pairs: int = 0
 
 
@@ -124,12 +126,18 @@ def evaluate(
     index = read_index(data_path)
     if not bool(index["labelled"].all()):
         raise InputError(data_path, "has no flow labels (an unlabelled split): nothing to evaluate against")
+    logs = sorted(set(index["log_id"]))
+    # A shard predicts (if needed) and evaluates its own logs; the whole split is needed only at the end.
+    needed = logs if (options.finalize_only or options.shard.count == 1) else options.shard.select(logs)
     runs = []
     for reference in config.all_runs:
         result = infer(InferConfig(data=data_path.name, checkpoint=reference), store, data_manifest,
-                       InferOptions(device=options.device, batch_size=options.batch_size, progress=options.progress))
-        if result.status != "complete":
-            problems = "; ".join(result.failed.values()) or "some logs are not predicted"
+                       InferOptions(device=options.device, batch_size=options.batch_size, progress=options.progress,
+                                    shard=options.shard, finalize_only=options.finalize_only))
+        items = result.manifest.get("items", {})
+        unpredicted = [log_id for log_id in needed if items.get(log_id, {}).get("status") != "done"]
+        if unpredicted:
+            problems = "; ".join(result.failed.values()) or f"{len(unpredicted)} log(s) not predicted, first {unpredicted[0]}"
             raise PipelineError(f"{result.artifact_path}: predictions of {reference} are {result.status}: {problems}")
         info = json.loads((result.artifact_path / "config.json").read_text())["resolved"]
         runs.append(RunInfo(result.predictor, reference, result.artifact_path,
@@ -137,11 +145,10 @@ def evaluate(
 
     started = time.perf_counter()
     artifact = store.open(eval_spec(config, data_path, runs))
-    logs = sorted(set(index["log_id"]))
     evaluated = _evaluated_pairs(index, config.subset)
     with artifact.lock():
         artifact.update_manifest(logs)
-    mine = options.shard.select(logs)
+    mine = [] if options.finalize_only else options.shard.select(logs)
     todo = [log_id for log_id in mine if options.force or not artifact.item_is_done(log_id)]
     files = dict(zip(index["log_id"], index["file"]))
     outcomes = [
@@ -150,20 +157,25 @@ def evaluate(
         for log_id in todo
     ]
     summary = None
+    summary_started = time.perf_counter()
     with artifact.lock():
         manifest = artifact.update_manifest(logs)
         if manifest["status"] == "complete":
-            from deflow_pipeline.report import write_report
+            summary_path = artifact.path / "metrics.json"
+            if outcomes or not any(entry["path"] == "metrics.json" for entry in manifest["files"]):
+                from deflow_pipeline.report import write_report
 
-            summary = summarize_artifact(artifact, logs, runs, config, data_path)
-            extra = write_report(artifact.path, summary, runs, config, data_path, evaluated)
-            manifest = artifact.update_manifest(logs, extra_files=extra)
+                summary = summarize_artifact(artifact, logs, runs, config, data_path)
+                extra = write_report(artifact.path, summary, runs, config, data_path, evaluated)
+                manifest = artifact.update_manifest(logs, extra_files=extra)
+            else:
+                summary = json.loads(summary_path.read_text())
     return EvalResult(
         artifact_path=artifact.path, artifact_id=artifact.id, status=manifest["status"], runs=runs,
         processed=[log_id for log_id, error in outcomes if error is None],
         skipped=[log_id for log_id in mine if log_id not in todo],
         failed={log_id: error for log_id, error in outcomes if error is not None},
-        summary=summary, seconds=time.perf_counter() - started,
+        summary=summary, seconds=time.perf_counter() - started, seconds_summary=time.perf_counter() - summary_started,
         pairs=sum(len(evaluated.get(log_id, ())) for log_id, error in outcomes if error is None),
     )
 
@@ -262,14 +274,6 @@ def summarize_artifact(
         "code_version": code_version(),
         "av2_version": library_versions()["av2"],
     }
-
-
-def headline(summary: dict[str, Any], run: str, metric: str) -> float:
-    """One number of the summary, e.g. ``headline(s, "ego-motion", "EPE/Foreground/Dynamic")``; NaN if absent."""
-    for entry in summary["runs"]:
-        if entry["name"] == run:
-            return float(entry["official"].get(metric, math.nan))
-    raise KeyError(run)
 
 
 def describe(result: EvalResult) -> str:

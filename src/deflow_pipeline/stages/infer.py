@@ -73,6 +73,7 @@ class InferOptions:
     shard: Shard = field(default_factory=Shard)
     force: bool = False
     progress: bool = False
+    finalize_only: bool = False  # predict nothing: pack the submission if every log is done (a cluster finalizer)
 
 
 @dataclass(frozen=True)
@@ -87,6 +88,7 @@ class InferResult:
     seconds: float = 0.0
     pairs: int = 0
     submission: Path | None = None
+    manifest: dict[str, Any] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -146,7 +148,7 @@ def infer(
                     "predictor_identity": canonical_json(predictor.identity), "config": canonical_json(config.to_dict()),
                     "code_version": canonical_json(code_version())},
     )
-    mine = options.shard.select(logs)
+    mine = [] if options.finalize_only else options.shard.select(logs)
     todo = [log_id for log_id in mine if options.force or not artifact.item_is_done(log_id)]
     device = select_device(options.device)
     predictor = predictor.to(device)
@@ -163,11 +165,12 @@ def infer(
 
     with artifact.lock():
         manifest = artifact.update_manifest(logs)
-        submission = None
+        submission = artifact.path / SUBMISSION_ZIP if config.submission else None
         if manifest["status"] == "complete" and config.submission:
-            extra = _pack_submission(artifact, plan)
-            manifest = artifact.update_manifest(logs, extra_files=extra)
-            submission = artifact.path / SUBMISSION_ZIP
+            if outcomes or not any(entry["path"] == SUBMISSION_ZIP for entry in manifest["files"]):
+                manifest = artifact.update_manifest(logs, extra_files=_pack_submission(artifact, plan))
+        else:
+            submission = None
     failed = {log_id: error for log_id, error in outcomes if error is not None}
     return InferResult(
         artifact_path=artifact.path,
@@ -180,6 +183,7 @@ def infer(
         seconds=time.perf_counter() - started,
         pairs=sum(len(by_log[log_id]) for log_id, error in outcomes if error is None),
         submission=submission,
+        manifest=manifest,
     )
 
 

@@ -74,8 +74,13 @@ def preprocess(
     jobs: int = 1,
     force: bool = False,
     progress: bool = False,
+    finalize_only: bool = False,
 ) -> PreprocessResult:
-    """Preprocess this shard's logs of ``config.split`` into the store; skip logs already done unless ``force``."""
+    """Preprocess this shard's logs of ``config.split`` into the store; skip logs already done unless ``force``.
+
+    ``finalize_only`` processes no log: it rebuilds the pair index and manifest from every shard's records
+    (what a cluster's finalizer job runs after the array), which is what each run also does at its end.
+    """
     store = store or Store()
     dataset = get_dataset(config.dataset, data_manifest, store)
     logs = dataset.list_logs(config.split)
@@ -85,7 +90,7 @@ def preprocess(
     with artifact.lock():
         artifact.update_manifest(expected)
 
-    mine = shard.select(logs)
+    mine = [] if finalize_only else shard.select(logs)
     todo = [entry for entry in mine if force or not artifact.item_is_done(entry.log_id)]
     skipped = [entry.log_id for entry in mine if entry not in todo]
     log.info("preprocess %s: %d log(s) in shard %s, %d to do", artifact.path, len(mine), shard, len(todo))
