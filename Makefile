@@ -14,12 +14,17 @@ JOBS ?= 1
 SHARD ?= 0/1
 CONFIG ?=
 STORE ?=
-PYTEST_ARGS ?= -n 2
+# loadgroup: the SLURM tests share one local cluster (fixed ports), so they run on one worker
+PYTEST_ARGS ?= -n 2 --dist loadgroup
+# BACKEND=slurm submits the stage to SLURM (resources: SLURM_CONFIG's slurm section) instead of running it here.
+BACKEND ?= local
+SLURM_CONFIG ?= pipelines/cluster.yaml
+SUBMIT = $(CLI) submit --slurm-config $(SLURM_CONFIG)
 
 CLI = $(BIN)/deflow-pipeline $(if $(STORE),--store $(STORE))
 CONFIG_ARG = $(if $(CONFIG),--config $(CONFIG))
 
-.PHONY: install test lint preprocess synth train infer eval demo artifacts bench clean
+.PHONY: install test lint preprocess synth train infer eval status demo artifacts bench clean
 
 install: $(VENV)/.installed
 
@@ -47,10 +52,17 @@ lint: install
 	$(BIN)/ruff check src tests bench
 
 preprocess: install
+ifeq ($(BACKEND),slurm)
+	$(SUBMIT) preprocess --config $(or $(CONFIG),$(SLURM_CONFIG)) --dataset $(DATASET) --split $(SPLIT)
+else
 	$(CLI) preprocess --dataset $(DATASET) --split $(SPLIT) --jobs $(JOBS) --shard $(SHARD) $(CONFIG_ARG)
+endif
 
 artifacts: install
 	$(CLI) artifacts
+
+status: install
+	$(CLI) status
 
 DEMO_JOBS ?= 2
 
@@ -76,19 +88,23 @@ synth: install
 
 TRAIN_CONFIG ?= pipelines/demo.yaml
 train: install
+ifeq ($(BACKEND),slurm)
+	$(SUBMIT) train --config $(or $(CONFIG),$(TRAIN_CONFIG))
+else
 	$(CLI) train --config $(or $(CONFIG),$(TRAIN_CONFIG))
+endif
 
 INFER_CONFIG ?= pipelines/demo.yaml
 DATA ?=
 CHECKPOINT ?=
 # make infer [CONFIG=...] [DATA=DATASET/SPLIT|id] [CHECKPOINT=ego-motion|train id|file]
 infer: install
-	$(CLI) infer --config $(or $(CONFIG),$(INFER_CONFIG)) $(if $(DATA),--data $(DATA)) $(if $(CHECKPOINT),--checkpoint $(CHECKPOINT))
+	$(if $(filter slurm,$(BACKEND)),$(SUBMIT) infer,$(CLI) infer) --config $(or $(CONFIG),$(INFER_CONFIG)) $(if $(DATA),--data $(DATA)) $(if $(CHECKPOINT),--checkpoint $(CHECKPOINT))
 
 EVAL_CONFIG ?= pipelines/demo.yaml
 # make eval [CONFIG=...] [DATA=...] [CHECKPOINT=...]: the report lands in <store>/eval/<id>/report.md
 eval: install
-	$(CLI) eval --config $(or $(CONFIG),$(EVAL_CONFIG)) $(if $(DATA),--data $(DATA)) $(if $(CHECKPOINT),--checkpoint $(CHECKPOINT))
+	$(if $(filter slurm,$(BACKEND)),$(SUBMIT) eval,$(CLI) eval) --config $(or $(CONFIG),$(EVAL_CONFIG)) $(if $(DATA),--data $(DATA)) $(if $(CHECKPOINT),--checkpoint $(CHECKPOINT))
 
 bench: install
 	$(BIN)/python bench/preprocess.py

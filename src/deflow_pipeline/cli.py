@@ -46,10 +46,11 @@ def _show_progress(choice: bool | None) -> bool:
     return sys.stderr.isatty() if choice is None else choice
 
 
-def _finish(summary: str, failed: dict[str, str]) -> None:
-    """Print a stage's summary; exit 1 if any item failed (the others' results are kept)."""
+def _finish(summary: str, failed: dict[str, str], incomplete: bool = False) -> None:
+    """Print a stage's summary; exit 1 if any item failed (the others' results are kept) or, for a
+    finalizer, if the artifact is not complete."""
     click.echo(summary)
-    if failed:
+    if failed or incomplete:
         sys.exit(1)
 
 
@@ -88,6 +89,7 @@ def main(ctx: click.Context, store_root: Path | None, data_manifest: Path | None
 @click.option("--shard", "shard_text", default="0/1", show_default=True, help="Process shard I/N of the split's logs (0-based I).")
 @click.option("--jobs", "-j", default=1, show_default=True, type=click.IntRange(min=1), help="Parallel worker processes.")
 @click.option("--force", is_flag=True, help="Redo logs that are already done.")
+@click.option("--finalize", is_flag=True, help="Process no log: merge what the shards wrote (a cluster array's last job); exit 1 unless complete.")
 @click.option("--progress/--no-progress", default=None, help="Progress bar [default: on a terminal].")
 @click.pass_obj
 @_user_errors
@@ -99,6 +101,7 @@ def preprocess(
     shard_text: str,
     jobs: int,
     force: bool,
+    finalize: bool,
     progress: bool | None,
 ) -> None:
     """Raw AV2 logs -> ground-removed, ego-compensated HDF5 frame pairs with flow labels.
@@ -117,8 +120,9 @@ def preprocess(
         jobs=jobs,
         force=force,
         progress=_show_progress(progress),
+        finalize_only=finalize,
     )
-    _finish(describe(result), result.failed)
+    _finish(describe(result), result.failed, finalize and result.status != "complete")
 
 
 @main.command()
@@ -156,16 +160,19 @@ def synth(obj: dict[str, Any], dataset: str, jobs: int, force: bool, progress: b
 @click.option("--force", is_flag=True, help="Start over instead of resuming.")
 @click.option("--compile", "compile_model", is_flag=True, help="torch.compile the model (CUDA).")
 @click.option("--tensorboard", is_flag=True, help="Also write TensorBoard logs (needs the tensorboard package).")
+@click.option("--stage-data", type=click.Path(file_okay=False, path_type=Path),
+              help="Copy the preprocess artifacts to this node-local folder first and read them there (e.g. $TMPDIR).")
 @click.option("--progress/--no-progress", default=None, help="Progress bar [default: on a terminal].")
 @click.pass_obj
 @_user_errors
 def train(
     obj: dict[str, Any], config_path: Path, device: str, workers: int | None, max_steps: int | None, force: bool,
-    compile_model: bool, tensorboard: bool, progress: bool | None,
+    compile_model: bool, tensorboard: bool, stage_data: Path | None, progress: bool | None,
 ) -> None:
     """Train DeFlow or FastFlow3D from preprocess artifacts; re-running resumes from the last checkpoint.
 
-    Several devices: torchrun --nproc_per_node N -m deflow_pipeline train --config ...
+    Several devices: torchrun --nproc_per_node N -m deflow_pipeline train --config ..., or srun -n N
+    (each SLURM task becomes a rank).
     Exits 75 when stopped by SIGTERM/SIGUSR1 after saving a checkpoint.
     """
     from deflow_pipeline.stages.train import EXIT_INTERRUPTED, RunOptions, TrainConfig
@@ -174,7 +181,7 @@ def train(
     config = TrainConfig.load(config_path, {"max_steps": max_steps})
     options = RunOptions(
         device=device, num_workers=workers, force=force, compile=compile_model, tensorboard=tensorboard, announce=True,
-        progress=_show_progress(progress),
+        progress=_show_progress(progress), stage_data=stage_data,
     )
     result = run_train(config, store=obj["store"], data_manifest=obj["data_manifest"], options=options)
     if int(os.environ.get("RANK", "0")) != 0:
@@ -195,12 +202,13 @@ def train(
 @click.option("--batch-size", default=1, show_default=True, type=click.IntRange(min=1), help="Pairs per forward pass.")
 @click.option("--shard", "shard_text", default="0/1", show_default=True, help="Predict shard I/N of the logs (0-based I).")
 @click.option("--force", is_flag=True, help="Redo logs that are already done.")
+@click.option("--finalize", is_flag=True, help="Process no log: merge what the shards wrote (a cluster array's last job); exit 1 unless complete.")
 @click.option("--progress/--no-progress", default=None, help="Progress bar [default: on a terminal].")
 @click.pass_obj
 @_user_errors
 def infer(
     obj: dict[str, Any], config_path: Path | None, data: str | None, checkpoint: str | None, mask_file: str | None,
-    device: str, batch_size: int, shard_text: str, force: bool, progress: bool | None,
+    device: str, batch_size: int, shard_text: str, force: bool, finalize: bool, progress: bool | None,
 ) -> None:
     """Predicted flow for every pair of a preprocess artifact, and the AV2 challenge submission.zip.
 
@@ -212,9 +220,9 @@ def infer(
 
     config = InferConfig.load(config_path, {"data": data, "checkpoint": checkpoint, "mask_file": mask_file})
     options = InferOptions(device=device, batch_size=batch_size, shard=Shard.parse(shard_text), force=force,
-                           progress=_show_progress(progress))
+                           progress=_show_progress(progress), finalize_only=finalize)
     result = run_infer(config, store=obj["store"], data_manifest=obj["data_manifest"], options=options)
-    _finish(describe(result), result.failed)
+    _finish(describe(result), result.failed, finalize and result.status != "complete")
 
 
 @main.command("eval")
@@ -228,12 +236,13 @@ def infer(
 @click.option("--batch-size", default=1, show_default=True, type=click.IntRange(min=1), help="Pairs per forward pass.")
 @click.option("--shard", "shard_text", default="0/1", show_default=True, help="Evaluate shard I/N of the logs (0-based I).")
 @click.option("--force", is_flag=True, help="Re-evaluate logs that are already done.")
+@click.option("--finalize", is_flag=True, help="Process no log: merge what the shards wrote (a cluster array's last job); exit 1 unless complete.")
 @click.option("--progress/--no-progress", default=None, help="Progress bar [default: on a terminal].")
 @click.pass_obj
 @_user_errors
 def eval_command(
     obj: dict[str, Any], config_path: Path | None, data: str | None, checkpoints: tuple[str, ...], subset: str | None,
-    device: str, batch_size: int, shard_text: str, force: bool, progress: bool | None,
+    device: str, batch_size: int, shard_text: str, force: bool, finalize: bool, progress: bool | None,
 ) -> None:
     """Official AV2 metrics of runs beside the ego-motion baseline, and a report with figures.
 
@@ -245,9 +254,84 @@ def eval_command(
     overrides: dict[str, Any] = {"data": data, "subset": subset, "runs": list(checkpoints) or None}
     config = EvalConfig.load(config_path, overrides)
     options = EvalOptions(device=device, batch_size=batch_size, shard=Shard.parse(shard_text), force=force,
-                          progress=_show_progress(progress))
+                          progress=_show_progress(progress), finalize_only=finalize)
     result = evaluate(config, store=obj["store"], data_manifest=obj["data_manifest"], options=options)
-    _finish(describe(result), result.failed)
+    _finish(describe(result), result.failed, finalize and result.status != "complete")
+
+
+@main.command()
+@click.argument("stage", type=click.Choice(["preprocess", "train", "infer", "eval"]))
+@click.option("--config", "config_path", required=True, type=click.Path(dir_okay=False, path_type=Path),
+              help="Pipeline YAML file: the stage's section, and the 'slurm' section for resources.")
+@click.option("--dataset", help="preprocess: dataset (overrides the config).")
+@click.option("--split", help="preprocess: split (overrides the config).")
+@click.option("--data", help="infer, eval: preprocess artifact id or DATASET/SPLIT (overrides the config).")
+@click.option("--checkpoint", "checkpoints", multiple=True, help="infer: the predictor; eval: runs (repeatable).")
+@click.option("--slurm-config", type=click.Path(dir_okay=False, path_type=Path),
+              help="Pipeline file whose 'slurm' section gives the resources [default: --config].")
+@click.option("--shards", type=click.IntRange(min=1), help="Array tasks over the logs (overrides slurm.<stage>.shards; "
+              "an artifact keeps the count it was first submitted with).")
+@click.option("--device", default="auto", show_default=True, help="train: auto, cpu or cuda.")
+@click.option("--dry-run", is_flag=True, help="Write the sbatch scripts, submit nothing.")
+@click.pass_obj
+@_user_errors
+def submit(
+    obj: dict[str, Any], stage: str, config_path: Path, dataset: str | None, split: str | None, data: str | None,
+    checkpoints: tuple[str, ...], slurm_config: Path | None, shards: int | None, device: str, dry_run: bool,
+) -> None:
+    """Run a stage on SLURM: an array over log shards and a finalizer (preprocess, infer, eval), or one
+    training job that requeues itself when preempted.
+
+    Judged by the artifact's manifest: submitting the same batch again submits only the shards with logs
+    missing or failed. `deflow-pipeline status` shows the result per shard.
+    """
+    from deflow_pipeline.slurm import SlurmConfig, submit_array, submit_train
+
+    slurm = SlurmConfig.load(slurm_config or config_path)
+    if shards is not None:
+        slurm = slurm.model_copy(update={stage: getattr(slurm, stage).model_copy(update={"shards": shards})})
+    store, manifest = obj["store"], obj["data_manifest"]
+    if stage == "train":
+        from deflow_pipeline.stages.train import TrainConfig
+
+        submission = submit_train(TrainConfig.load(config_path), slurm, store, manifest, device, dry_run)
+    else:
+        config: Any
+        if stage == "preprocess":
+            from deflow_pipeline.stages.preprocess import PreprocessConfig
+
+            config = PreprocessConfig.load(config_path, {"dataset": dataset, "split": split})
+        elif stage == "infer":
+            from deflow_pipeline.stages.infer import InferConfig
+
+            config = InferConfig.load(config_path, {"data": data, "checkpoint": checkpoints[-1] if checkpoints else None})
+        else:
+            from deflow_pipeline.stages.eval import EvalConfig
+
+            config = EvalConfig.load(config_path, {"data": data, "runs": list(checkpoints) or None})
+        submission = submit_array(stage, config, slurm, store, manifest, dry_run)  # type: ignore[arg-type]
+    click.echo(submission.describe())
+
+
+@main.command()
+@click.argument("artifact_ids", nargs=-1)
+@click.option("--stage", help="Only artifacts of this stage.")
+@click.option("--no-slurm", is_flag=True, help="Do not ask SLURM for the state of submitted jobs.")
+@click.pass_obj
+@_user_errors
+def status(obj: dict[str, Any], artifact_ids: tuple[str, ...], stage: str | None, no_slurm: bool) -> None:
+    """Per artifact: which shards and logs are done, failed (with their error) or missing, and the jobs."""
+    from deflow_pipeline.slurm import status_report
+
+    store: Store = obj["store"]
+    rows = [s for s in store.list() if (stage is None or s.stage == stage) and (not artifact_ids or s.id in artifact_ids)]
+    if artifact_ids and not rows:
+        raise PipelineError(f"no artifact {', '.join(artifact_ids)} in store {store.root}")
+    for summary in rows:
+        if summary.status == "unreadable":
+            click.echo(f"{summary.stage} {summary.id}: unreadable manifest {summary.path}")
+            continue
+        click.echo(status_report(summary.path, query_slurm=not no_slurm))
 
 
 @main.command("import-checkpoint")

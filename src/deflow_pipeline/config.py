@@ -76,7 +76,7 @@ class StageConfig(BaseModel):
 
 
 #: Pipeline-file sections; stages register theirs as they are added.
-KNOWN_SECTIONS: set[str] = {"preprocess", "synth", "train", "infer", "eval"}
+KNOWN_SECTIONS: set[str] = {"preprocess", "synth", "train", "infer", "eval", "slurm"}
 
 
 def read_yaml_mapping(path: Path) -> dict[str, Any]:

@@ -301,6 +301,38 @@ class Artifact:
         return removed
 
 
+def stage_artifact(source: Path, staging_root: Path) -> Path:
+    """Copy a complete artifact to ``staging_root/<stage>/<id>/`` (node-local disk) once; return the copy.
+
+    Shared cluster filesystems are slow for many small random reads; a training job reads its data from a
+    node-local copy instead. Processes of one node share the copy: the first makes it under a lock, the
+    others wait and reuse it; a copy whose files do not match the source's manifest is made again.
+    """
+    source = Path(source)
+    manifest_text = (source / "manifest.json").read_text()
+    manifest = json.loads(manifest_text)
+    if manifest.get("status") != "complete":
+        raise PipelineError(f"{source}: only a complete artifact can be staged (it is {manifest.get('status')})")
+    destination = Path(staging_root) / source.parent.name / source.name
+    destination.parent.mkdir(parents=True, exist_ok=True)
+
+    def matches() -> bool:
+        if not (destination / "manifest.json").is_file() or (destination / "manifest.json").read_text() != manifest_text:
+            return False
+        return all((destination / e["path"]).is_file() and (destination / e["path"]).stat().st_size == e["size_bytes"]
+                   for e in manifest["files"])
+
+    with open(destination.parent / f".{source.name}.lock", "w") as handle:
+        fcntl.flock(handle, fcntl.LOCK_EX)
+        if not matches():
+            with atomic_dir(destination) as tmp:
+                for entry in manifest["files"]:
+                    (tmp / entry["path"]).parent.mkdir(parents=True, exist_ok=True)
+                    shutil.copyfile(source / entry["path"], tmp / entry["path"])
+                (tmp / "manifest.json").write_text(manifest_text)
+    return destination
+
+
 @dataclass(frozen=True)
 class ArtifactSummary:
     stage: str

@@ -33,7 +33,7 @@ from deflow_pipeline.metrics.official import evaluation_points, frame_rows, offi
 from deflow_pipeline.pairs import iter_pairs
 from deflow_pipeline.predictions import open_predictions_file, read_prediction
 from deflow_pipeline.runner import guarded
-from deflow_pipeline.stages.infer import InferConfig, InferOptions, infer
+from deflow_pipeline.stages.infer import InferConfig, InferOptions, infer, open_infer
 from deflow_pipeline.stages.preprocess import read_index
 from deflow_pipeline.stages.train import resolve_data
 from deflow_pipeline.store import Artifact, ArtifactSpec, Store, atomic_path
@@ -122,11 +122,7 @@ def evaluate(
 ) -> EvalResult:
     """Evaluate every run on this shard's logs; write the summary and report when all logs are done."""
     store = store or Store()
-    data_path = resolve_data(config.data, store, data_manifest)
-    index = read_index(data_path)
-    if not bool(index["labelled"].all()):
-        raise InputError(data_path, "has no flow labels (an unlabelled split): nothing to evaluate against")
-    logs = sorted(set(index["log_id"]))
+    data_path, index, logs = _labelled_data(config, store, data_manifest)
     # A shard predicts (if needed) and evaluates its own logs; the whole split is needed only at the end.
     needed = logs if (options.finalize_only or options.shard.count == 1) else options.shard.select(logs)
     runs = []
@@ -139,9 +135,7 @@ def evaluate(
         if unpredicted:
             problems = "; ".join(result.failed.values()) or f"{len(unpredicted)} log(s) not predicted, first {unpredicted[0]}"
             raise PipelineError(f"{result.artifact_path}: predictions of {reference} are {result.status}: {problems}")
-        info = json.loads((result.artifact_path / "config.json").read_text())["resolved"]
-        runs.append(RunInfo(result.predictor, reference, result.artifact_path,
-                            Path(info["train_artifact"]) if info.get("train_artifact") else None))
+        runs.append(_run_info(reference, result.artifact_path))
 
     started = time.perf_counter()
     artifact = store.open(eval_spec(config, data_path, runs))
@@ -178,6 +172,30 @@ def evaluate(
         summary=summary, seconds=time.perf_counter() - started, seconds_summary=time.perf_counter() - summary_started,
         pairs=sum(len(evaluated.get(log_id, ())) for log_id, error in outcomes if error is None),
     )
+
+
+def _labelled_data(config: EvalConfig, store: Store, data_manifest: Path | str | None) -> tuple[Path, pd.DataFrame, list[str]]:
+    data_path = resolve_data(config.data, store, data_manifest)
+    index = read_index(data_path)
+    if not bool(index["labelled"].all()):
+        raise InputError(data_path, "has no flow labels (an unlabelled split): nothing to evaluate against")
+    return data_path, index, sorted(set(index["log_id"]))
+
+
+def _run_info(reference: str, infer_path: Path) -> RunInfo:
+    info = json.loads((infer_path / "config.json").read_text())["resolved"]
+    return RunInfo(info["predictor"], reference, infer_path, Path(info["train_artifact"]) if info.get("train_artifact") else None)
+
+
+def open_eval(config: EvalConfig, store: Store, data_manifest: Path | str | None = None) -> tuple[Artifact, list[str]]:
+    """The eval artifact ``config`` makes and its logs, without predicting or evaluating (for cluster submissions)."""
+    data_path, _, logs = _labelled_data(config, store, data_manifest)
+    runs = [_run_info(reference, open_infer(InferConfig(data=data_path.name, checkpoint=reference), store, data_manifest).artifact.path)
+            for reference in config.all_runs]
+    artifact = store.open(eval_spec(config, data_path, runs))
+    with artifact.lock():
+        artifact.update_manifest(logs)
+    return artifact, logs
 
 
 def _evaluated_pairs(index: pd.DataFrame, subset: str) -> dict[str, set[int]]:

@@ -113,15 +113,20 @@ def infer_spec(config: InferConfig, data_path: Path, predictor: Predictor, mask_
     )
 
 
-def infer(
-    config: InferConfig,
-    store: Store | None = None,
-    data_manifest: Path | str | None = None,
-    options: InferOptions = InferOptions(),
-) -> InferResult:
-    """Predict every pair of this shard's logs; pack the submission when all logs of the artifact are done."""
-    store = store or Store()
-    started = time.perf_counter()
+@dataclass(frozen=True)
+class InferTarget:
+    """An infer artifact, opened with its manifest listing every log; what a run or a cluster submission needs."""
+
+    artifact: Artifact
+    data_path: Path
+    predictor: Predictor
+    official_masks: Path | None
+    index: pd.DataFrame
+    logs: list[str]
+
+
+def open_infer(config: InferConfig, store: Store, data_manifest: Path | str | None = None) -> InferTarget:
+    """Resolve the data and the predictor, and open the artifact they identify."""
     data_path = resolve_data(config.data, store, data_manifest)
     predictor = resolve_predictor(config.checkpoint, store, data_manifest)
     official_masks = _official_masks(config)
@@ -136,6 +141,21 @@ def infer(
         "train_artifact": str(predictor.train_artifact) if predictor.train_artifact else None}})
     with artifact.lock():
         artifact.update_manifest(logs)
+    return InferTarget(artifact, data_path, predictor, official_masks, index, logs)
+
+
+def infer(
+    config: InferConfig,
+    store: Store | None = None,
+    data_manifest: Path | str | None = None,
+    options: InferOptions = InferOptions(),
+) -> InferResult:
+    """Predict every pair of this shard's logs; pack the submission when all logs of the artifact are done."""
+    store = store or Store()
+    started = time.perf_counter()
+    target = open_infer(config, store, data_manifest)
+    artifact, data_path, predictor, official_masks, index, logs = (
+        target.artifact, target.data_path, target.predictor, target.official_masks, target.index, target.logs)
 
     plan = _Plan(
         data_path=data_path,

@@ -39,7 +39,7 @@ from deflow_pipeline.model.checkpoints import make_checkpoint, read_checkpoint, 
 from deflow_pipeline.model.deflow import ModelConfig, SceneFlowModel, count_parameters
 from deflow_pipeline.model.losses import LossName, batch_loss
 from deflow_pipeline.stages.preprocess import find_preprocessed
-from deflow_pipeline.store import ArtifactSpec, Store, atomic_write_text, write_json
+from deflow_pipeline.store import ArtifactSpec, Store, atomic_write_text, stage_artifact, write_json
 
 STAGE = "train"
 TRAIN_SCHEMA_VERSION = 1
@@ -91,6 +91,7 @@ class RunOptions:
     compile: bool = False
     tensorboard: bool = False
     announce: bool = False  # print the run's plan (effective batch split, steps) to stderr
+    stage_data: Path | None = None  # copy the preprocess artifacts to this (node-local) folder and read them there
 
 
 @dataclass
@@ -105,10 +106,27 @@ class TrainResult:
     summary: dict[str, Any] = field(default_factory=dict)
 
 
+def slurm_ranks_to_env(environ: dict[str, str] | os._Environ[str] = os.environ) -> bool:
+    """Map a SLURM step's tasks (``srun -n N``) to DDP ranks when no launcher (torchrun) set them.
+
+    Sets RANK, WORLD_SIZE and LOCAL_RANK from SLURM_PROCID, SLURM_NTASKS and SLURM_LOCALID; MASTER_ADDR and
+    MASTER_PORT come from the job script (the first node, a port from the job id). Returns whether it mapped.
+    """
+    if "RANK" in environ or "SLURM_STEP_ID" not in environ or int(environ.get("SLURM_NTASKS", "1")) < 2:
+        return False
+    environ["RANK"] = environ["SLURM_PROCID"]
+    environ["WORLD_SIZE"] = environ["SLURM_NTASKS"]
+    environ["LOCAL_RANK"] = environ.get("SLURM_LOCALID", "0")
+    environ.setdefault("MASTER_ADDR", "127.0.0.1")
+    environ.setdefault("MASTER_PORT", str(29500 + int(environ.get("SLURM_JOB_ID", "0")) % 1000))
+    return True
+
+
 class _Distributed:
-    """This process's place in a torchrun job (or a job of one)."""
+    """This process's place in a torchrun job, a SLURM step of several tasks, or a job of one."""
 
     def __init__(self) -> None:
+        slurm_ranks_to_env()
         self.world_size = int(os.environ.get("WORLD_SIZE", "1"))
         self.rank = int(os.environ.get("RANK", "0"))
         self.local_rank = int(os.environ.get("LOCAL_RANK", "0"))
@@ -243,6 +261,9 @@ def _train(
             f"{config.batch_size_per_device} × {ctx.world_size} device(s)"
         )
     accumulation = config.effective_batch_size // per_device_total
+    if options.stage_data is not None:  # read from node-local disk; the artifact ids stay those of the store
+        train_path = stage_artifact(train_path, options.stage_data)
+        val_path = stage_artifact(val_path, options.stage_data) if val_path else None
     train_set = PairDataset(train_path)
     check_labelled(train_set, "train")
     val_set = PairDataset(val_path) if val_path else None

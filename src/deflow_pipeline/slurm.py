@@ -1,0 +1,336 @@
+"""Stages as SLURM jobs: sbatch scripts written from templates, submitted with ``sbatch``, judged by manifests.
+
+SLURM schedules; the artifact store decides what is left to do. ``submit`` opens the stage's artifact (the
+same id as a local run), finds the shards that still have logs missing or failed, and submits only those
+as an array (``--shard $SLURM_ARRAY_TASK_ID/N``, N fixed per artifact so shards always hold the same logs),
+followed by a finalizer job (``afterok``) that merges the shards' records into the complete artifact. A
+batch submitted again therefore re-runs only what is not done. Training is one job of one or more nodes
+whose SLURM tasks are the DDP ranks; it requeues itself after a preemption signal and resumes.
+
+Scripts, their logs and a record of each submission live in the artifact, under ``slurm/``.
+"""
+
+from __future__ import annotations
+
+import json
+import shlex
+import shutil
+import subprocess
+import sys
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field
+
+from deflow_pipeline.config import StageConfig
+from deflow_pipeline.datasets import Shard, get_dataset
+from deflow_pipeline.errors import PipelineError
+from deflow_pipeline.store import Artifact, Store, atomic_write_text, utc_now
+
+ArrayStage = Literal["preprocess", "infer", "eval"]
+SUBMISSIONS_FILE = "submissions.jsonl"
+
+
+class JobResources(BaseModel):
+    """What one job (or one array task) asks SLURM for. None: the cluster's default."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    partition: str | None = None
+    account: str | None = None
+    qos: str | None = None
+    time: str | None = Field(None, description="wall-clock limit, e.g. 04:00:00")
+    cpus_per_task: int | None = Field(None, ge=1)
+    mem: str | None = Field(None, description="memory per node, e.g. 16G")
+    nodes: int = Field(1, ge=1, description="train only")
+    tasks_per_node: int | None = Field(None, ge=1, description="train: DDP ranks per node (default: gpus_per_node, else 1)")
+    gpus_per_node: int = Field(0, ge=0)
+    shards: int = Field(1, ge=1, description="array tasks over the logs (preprocess, infer, eval)")
+    array_parallelism: int | None = Field(None, ge=1, description="at most this many array tasks at once (%N)")
+    extra_sbatch: list[str] = Field(default_factory=list, description="more sbatch options, e.g. --constraint=a100")
+
+    def sbatch_lines(self, finalizer: bool = False) -> list[str]:
+        options = {"partition": self.partition, "account": self.account, "qos": self.qos, "time": self.time, "mem": self.mem}
+        if not finalizer:  # a finalizer merges files: one CPU, but the stage's memory (it loads what the stage loads)
+            options["cpus-per-task"] = self.cpus_per_task
+        lines = [f"#SBATCH --{name}={value}" for name, value in options.items() if value is not None]
+        if not finalizer:
+            lines += [f"#SBATCH {option}" for option in self.extra_sbatch]
+        return lines
+
+    def array_lines(self) -> list[str]:
+        """An array task's options: the above, and its GPUs (one task per shard, one node)."""
+        return self.sbatch_lines() + ([f"#SBATCH --gpus-per-node={self.gpus_per_node}"] if self.gpus_per_node else [])
+
+
+class SlurmConfig(StageConfig):
+    """The ``slurm`` section of a pipeline file: resources per stage and how jobs start. Not part of any id."""
+
+    section = "slurm"
+
+    setup: list[str] = Field(default_factory=list, description="shell lines run first in every job (module load, venv)")
+    python: str | None = Field(None, description="the interpreter jobs run; default: the one submitting")
+    stage_data_to: str | None = Field(None, description="train: copy the data to this node-local folder, e.g. $TMPDIR")
+    signal_seconds: int = Field(300, ge=10, description="train: USR1 this long before the time limit (save, requeue)")
+    preprocess: JobResources = Field(default_factory=lambda: JobResources(shards=16, cpus_per_task=4, mem="8G"))
+    infer: JobResources = Field(default_factory=lambda: JobResources(shards=8, cpus_per_task=4, mem="16G"))
+    eval: JobResources = Field(default_factory=lambda: JobResources(shards=8, cpus_per_task=4, mem="16G"))
+    train: JobResources = Field(default_factory=lambda: JobResources(gpus_per_node=1, cpus_per_task=8, mem="32G"))
+
+
+@dataclass(frozen=True)
+class Submission:
+    stage: str
+    artifact_path: Path
+    shards: int
+    array_indices: list[int] = field(default_factory=list)
+    job_ids: dict[str, str] = field(default_factory=dict)  # role ("array", "finalize", "train") -> SLURM job id
+    scripts: list[Path] = field(default_factory=list)
+    dry_run: bool = False
+
+    def describe(self) -> str:
+        verb = "would submit" if self.dry_run else "submitted"
+        lines = [f"{self.stage} artifact {self.artifact_path.name}: {self.artifact_path}"]
+        if self.stage == "train":
+            lines.append(f"  {verb} the train job {self.job_ids.get('train', '')}".rstrip())
+        elif self.array_indices:
+            lines.append(f"  {verb} shards {_ranges(self.array_indices)} of {self.shards} (array job "
+                         f"{self.job_ids.get('array', '-')}), then the finalizer (job {self.job_ids.get('finalize', '-')})")
+        elif self.scripts:
+            lines.append(f"  every shard is done; {verb} the finalizer only (job {self.job_ids.get('finalize', '-')})")
+        else:
+            lines.append("  every shard is done and the artifact is complete: nothing submitted")
+        lines += [f"  script: {path}" for path in self.scripts]
+        return "\n".join(lines)
+
+
+def submit_array(
+    stage: ArrayStage,
+    config: StageConfig,
+    slurm: SlurmConfig,
+    store: Store,
+    data_manifest: Path | str | None = None,
+    dry_run: bool = False,
+) -> Submission:
+    """Submit the shards of ``stage`` that are not done, then its finalizer; return what was submitted."""
+    artifact, logs = open_stage_artifact(stage, config, store, data_manifest)
+    resources_: JobResources = getattr(slurm, stage)
+    shards = _shard_count(artifact, resources_.shards)
+    todo = [index for index in range(shards)
+            if any(not artifact.item_is_done(log_id) for log_id in Shard(index, shards).select(logs))]
+    if not todo and (artifact.read_manifest() or {}).get("status") == "complete" and _finalized(artifact, stage):
+        return Submission(stage, artifact.path, shards)
+    folder, stamp = _slurm_folder(artifact)
+    config_file = folder / f"{stage}-config.yaml"
+    atomic_write_text(config_file, yaml.safe_dump({config.section: config.to_dict()}, sort_keys=True))
+    command = _command(slurm, store, data_manifest, stage, ["--config", str(config_file.resolve()), "--no-progress"]
+                       + (["--jobs", '"${SLURM_CPUS_PER_TASK:-1}"'] if stage == "preprocess" else []))
+    values = {"stage": stage, "shards": str(shards), "job_name": f"deflow-{stage}-{artifact.id[:8]}",
+              "log_dir": str((folder / "logs").resolve()), "setup": "\n".join(slurm.setup), "workdir": shlex.quote(str(Path.cwd())),
+              "command": command}
+    scripts, job_ids = [], {}
+    dependency: list[str] = []
+    if todo:
+        array = _ranges(todo) + (f"%{resources_.array_parallelism}" if resources_.array_parallelism else "")
+        script = folder / f"{stamp}-{stage}-array.sbatch"
+        _write_script(script, "array.sbatch", {**values, "array": array, "sbatch_options": "\n".join(resources_.array_lines())})
+        scripts.append(script)
+        if not dry_run:
+            job_ids["array"] = _sbatch(script)
+            dependency = [f"--dependency=afterok:{job_ids['array']}"]
+    finalize = folder / f"{stamp}-{stage}-finalize.sbatch"
+    finalizer_options = resources_.sbatch_lines(finalizer=True) + ["#SBATCH --cpus-per-task=1"]
+    _write_script(finalize, "finalize.sbatch", {**values, "sbatch_options": "\n".join(finalizer_options)})
+    scripts.append(finalize)
+    if not dry_run:
+        job_ids["finalize"] = _sbatch(finalize, dependency)
+    submission = Submission(stage, artifact.path, shards, todo, job_ids, scripts, dry_run)
+    _record(artifact, submission)
+    return submission
+
+
+def submit_train(
+    config: StageConfig, slurm: SlurmConfig, store: Store, data_manifest: Path | str | None = None,
+    device: str = "auto", dry_run: bool = False,
+) -> Submission:
+    """Submit the training as one job (several nodes possible); it requeues itself when preempted."""
+    from deflow_pipeline.stages.train import TrainConfig, resolve_data, train_spec
+
+    assert isinstance(config, TrainConfig)
+    train_path = resolve_data(config.train_data, store, data_manifest)
+    val_path = resolve_data(config.val_data, store, data_manifest) if config.val_data else None
+    artifact = store.open(train_spec(config, train_path, val_path))
+    job = slurm.train
+    tasks = job.tasks_per_node or max(job.gpus_per_node, 1)
+    folder, stamp = _slurm_folder(artifact)
+    config_file = folder / "train-config.yaml"
+    atomic_write_text(config_file, yaml.safe_dump({"train": config.to_dict()}, sort_keys=True))
+    arguments = ["--config", str(config_file.resolve()), "--no-progress", "--device", device]
+    if slurm.stage_data_to:
+        arguments += ["--stage-data", slurm.stage_data_to]  # expanded by the job's shell, on the node
+    options = job.sbatch_lines() + [f"#SBATCH --nodes={job.nodes}", f"#SBATCH --ntasks-per-node={tasks}"]
+    if job.gpus_per_node:
+        options.append(f"#SBATCH --gpus-per-node={job.gpus_per_node}")
+    script = folder / f"{stamp}-train.sbatch"
+    _write_script(script, "train.sbatch", {
+        "job_name": f"deflow-train-{artifact.id[:8]}", "log_dir": str((folder / "logs").resolve()),
+        "nodes": str(job.nodes), "tasks_per_node": str(tasks), "signal_seconds": str(slurm.signal_seconds),
+        "sbatch_options": "\n".join(options), "setup": "\n".join(slurm.setup), "workdir": shlex.quote(str(Path.cwd())),
+        "command": _command(slurm, store, data_manifest, "train", arguments)})
+    job_ids = {} if dry_run else {"train": _sbatch(script)}
+    submission = Submission("train", artifact.path, 1, [], job_ids, [script], dry_run)
+    _record(artifact, submission)
+    return submission
+
+
+def open_stage_artifact(
+    stage: ArrayStage, config: StageConfig, store: Store, data_manifest: Path | str | None
+) -> tuple[Artifact, list[str]]:
+    """The artifact a stage config makes, with its manifest listing every log (as a local run opens it)."""
+    if stage == "preprocess":
+        from deflow_pipeline.stages.preprocess import preprocess_spec
+
+        dataset = get_dataset(config.dataset, data_manifest, store)  # type: ignore[attr-defined]
+        logs = [entry.log_id for entry in dataset.list_logs(config.split)]  # type: ignore[attr-defined]
+        artifact = store.open(preprocess_spec(config, dataset))  # type: ignore[arg-type]
+        with artifact.lock():
+            artifact.update_manifest(logs)
+        return artifact, logs
+    if stage == "infer":
+        from deflow_pipeline.stages.infer import open_infer
+
+        target = open_infer(config, store, data_manifest)  # type: ignore[arg-type]
+        return target.artifact, target.logs
+    from deflow_pipeline.stages.eval import open_eval
+
+    return open_eval(config, store, data_manifest)  # type: ignore[arg-type]
+
+
+# -- status ----------------------------------------------------------------------------------------------
+
+
+def status_report(artifact_path: Path, query_slurm: bool = True) -> str:
+    """Per shard (of the latest submission, else one), which logs are done, failed (with the error) or missing."""
+    manifest = json.loads((artifact_path / "manifest.json").read_text())
+    items: dict[str, dict[str, Any]] = manifest.get("items", {})
+    submissions = read_submissions(artifact_path)
+    shards = submissions[-1]["shards"] if submissions else 1
+    counts = {state: sum(1 for e in items.values() if e["status"] == state) for state in ("done", "failed", "missing")}
+    lines = [f"{manifest['stage']} {manifest['id']}: {manifest['status']} ({counts['done']} done, {counts['failed']} failed, "
+             f"{counts['missing']} missing of {len(items)}) {artifact_path}"]
+    names = sorted(items)
+    for index in range(shards):
+        mine = Shard(index, shards).select(names)
+        states = {state: [name for name in mine if items[name]["status"] == state] for state in ("done", "failed", "missing")}
+        verdict = "done" if len(states["done"]) == len(mine) else ("FAILED" if states["failed"] else "missing")
+        label = f"  shard {index}/{shards}: " if shards > 1 else "  "
+        lines.append(f"{label}{verdict}: {len(states['done'])} done, {len(states['failed'])} failed, {len(states['missing'])} missing")
+        lines += [f"      failed  {name}: {items[name].get('error')}" for name in states["failed"]]
+        lines += [f"      missing {name}" for name in states["missing"][:5]]
+        if len(states["missing"]) > 5:
+            lines.append(f"      ... and {len(states['missing']) - 5} more missing")
+    if submissions:
+        last = submissions[-1]
+        jobs = last.get("job_ids", {})
+        live = _queue_states(list(jobs.values())) if (query_slurm and jobs) else {}
+        described = ", ".join(f"{role} {job}: {live.get(job, 'not queued')}" for role, job in jobs.items()) or "dry run"
+        lines.append(f"  last submission {last['submitted']}: {described}")
+    return "\n".join(lines)
+
+
+def read_submissions(artifact_path: Path) -> list[dict[str, Any]]:
+    path = artifact_path / "slurm" / SUBMISSIONS_FILE
+    if not path.is_file():
+        return []
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+# -- helpers ---------------------------------------------------------------------------------------------
+
+
+def _shard_count(artifact: Artifact, configured: int) -> int:
+    """An artifact keeps the shard count it was first submitted with: shards then always hold the same logs."""
+    previous = [entry["shards"] for entry in read_submissions(artifact.path) if entry["stage"] != "train"]
+    return previous[0] if previous else configured
+
+
+def _finalized(artifact: Artifact, stage: str) -> bool:
+    manifest = artifact.read_manifest() or {}
+    stage_files = {entry["path"] for entry in manifest.get("stage_files", [])}
+    wanted = {"preprocess": "index.parquet", "infer": None, "eval": "metrics.json"}[stage]
+    return wanted is None or wanted in stage_files
+
+
+def _slurm_folder(artifact: Artifact) -> tuple[Path, str]:
+    folder = artifact.path / "slurm"
+    (folder / "logs").mkdir(parents=True, exist_ok=True)
+    return folder, utc_now().replace(":", "").replace("+0000", "Z")
+
+
+def _command(slurm: SlurmConfig, store: Store, data_manifest: Path | str | None, stage: str, arguments: list[str]) -> str:
+    from deflow_pipeline.datasets import resolve_manifest_path
+
+    python = slurm.python or sys.executable
+    parts = [shlex.quote(python), "-m", "deflow_pipeline", "--store", shlex.quote(str(store.root.resolve())),
+             "--data-manifest", shlex.quote(str(resolve_manifest_path(data_manifest).resolve())), stage]
+    # Arguments are ours (paths, flags, a few shell expansions meant for the job): quote only plain paths.
+    parts += [argument if (argument.startswith(("-", '"')) or "$" in argument) else shlex.quote(argument) for argument in arguments]
+    return " ".join(parts)
+
+
+def _write_script(path: Path, template: str, values: dict[str, str]) -> None:
+    text = (resources.files("deflow_pipeline") / "slurm_templates" / template).read_text()
+    for name, value in values.items():
+        text = text.replace("{{" + name + "}}", value)
+    if "{{" in text:
+        raise PipelineError(f"template {template}: unfilled placeholder near {text[text.index('{{'):][:40]!r}")
+    atomic_write_text(path, text)
+    path.chmod(0o755)
+
+
+def _sbatch(script: Path, options: list[str] | tuple[str, ...] = ()) -> str:
+    if shutil.which("sbatch") is None:
+        raise PipelineError("sbatch not found: submit from a SLURM login node (or set PATH and SLURM_CONF)")
+    done = subprocess.run(["sbatch", "--parsable", *options, str(script)], capture_output=True, text=True)
+    if done.returncode != 0:
+        raise PipelineError(f"{script}: sbatch refused it: {done.stderr.strip() or done.stdout.strip()}")
+    return done.stdout.strip().split(";")[0]
+
+
+def _record(artifact: Artifact, submission: Submission) -> None:
+    entry = {"submitted": utc_now(), "stage": submission.stage, "shards": submission.shards,
+             "array_indices": submission.array_indices, "job_ids": submission.job_ids,
+             "scripts": [str(p) for p in submission.scripts], "dry_run": submission.dry_run}
+    with open(artifact.path / "slurm" / SUBMISSIONS_FILE, "a") as handle:
+        handle.write(json.dumps(entry, sort_keys=True) + "\n")
+
+
+def _queue_states(job_ids: list[str]) -> dict[str, str]:
+    """Job id → state for jobs SLURM still knows (pending, running, or recently ended)."""
+    if shutil.which("squeue") is None:
+        return {}
+    done = subprocess.run(["squeue", "-h", "-j", ",".join(job_ids), "-o", "%i %T"], capture_output=True, text=True)
+    states: dict[str, str] = {}
+    for line in done.stdout.splitlines():
+        job, _, state = line.partition(" ")
+        base = job.split("_")[0]
+        states[base] = state if base not in states else f"{states[base]}, {state}"
+    return states
+
+
+def _ranges(indices: list[int]) -> str:
+    """[0, 1, 2, 5] → "0-2,5" (sbatch --array syntax)."""
+    parts, start = [], None
+    for k, value in enumerate(indices):
+        if start is None:
+            start = value
+        if k + 1 == len(indices) or indices[k + 1] != value + 1:
+            parts.append(str(start) if start == value else f"{start}-{value}")
+            start = None
+    return ",".join(parts)
+
+
+__all__ = ["JobResources", "SlurmConfig", "Submission", "status_report", "submit_array", "submit_train"]

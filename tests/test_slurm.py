@@ -1,0 +1,245 @@
+"""Stages on a real SLURM (Debian's 22.05 on localhost, started by ../shared/tools/slurm): arrays over shards,
+a failing shard re-submitted alone, an artifact equal to a local run's, and a 2-task training that requeues.
+
+Where SLURM cannot start (no root, no apt, ports taken) the tests skip with the reason; the sharding and
+merging logic they rely on is tested without SLURM in test_preprocess_resume and here (scripts, re-submission).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pandas as pd
+import pytest
+import yaml
+
+from conftest import REPO, SHARED, VAL_LOG, write_manifest
+from deflow_pipeline.datasets import Shard
+from deflow_pipeline.excerpt import tile_log
+from deflow_pipeline.model.checkpoints import read_checkpoint
+from deflow_pipeline.slurm import SlurmConfig, read_submissions, submit_array
+from deflow_pipeline.stages.eval import EvalConfig, EvalOptions, evaluate
+from deflow_pipeline.stages.preprocess import PreprocessConfig, preprocess
+from deflow_pipeline.stages.train import RunOptions, TrainConfig, train
+from deflow_pipeline.store import Store
+
+pytestmark = pytest.mark.xdist_group("slurm")  # one cluster per machine (fixed ports): keep these on one worker
+START = SHARED / "tools" / "slurm" / "start_slurm.sh"
+STOP = SHARED / "tools" / "slurm" / "stop_slurm.sh"
+LOGS = [f"log-{k}" for k in range(4)]
+TRAIN = {
+    "train_data": "synthetic/val", "val_data": "synthetic/val",
+    "model": {"voxel_size_m": 1.6, "point_cloud_range_m": [-25.6, -25.6, -3.0, 25.6, 25.6, 3.0], "gru_iterations": 2},
+    "learning_rate": 1e-3, "epochs": 2, "effective_batch_size": 2, "batch_size_per_device": 1,
+    "checkpoint_every_steps": 1, "log_every_steps": 1,
+}  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def cluster(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, str]]:
+    """A running single-node SLURM; the environment that reaches it."""
+    if shutil.which("apt-get") is None and shutil.which("slurmctld") is None:
+        pytest.skip("SLURM cannot start here: no slurmctld and no apt-get to install it")
+    folder = tmp_path_factory.mktemp("slurm")
+    env = {**os.environ, "LOCAL_SLURM_CPUS": "8", "LOCAL_SLURM_MINJOBAGE": "5", "SLURM_CONF": str(folder / "slurm.conf")}
+    started = subprocess.run(["bash", str(START), str(folder)], capture_output=True, text=True, env=env, timeout=600)
+    if started.returncode != 0:
+        reason = (started.stderr.strip() or started.stdout.strip()).splitlines()[-1:] or ["no output"]
+        print(f"SLURM did not start: {started.stderr}", file=sys.stderr)
+        pytest.skip(f"SLURM cannot start here: {reason[0]}")
+    env["PYTHONPATH"] = str(REPO / "src")
+    env["DEFLOW_SLURM_DIR"] = str(folder)
+    try:
+        yield env
+    finally:
+        subprocess.run(["bash", str(STOP), str(folder)], capture_output=True, text=True, env=env, timeout=120)
+
+
+@pytest.fixture(scope="module")
+def workspace(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Four labelled AV2-format logs (3 sweeps each) and a pipeline file with SLURM resources."""
+    folder = tmp_path_factory.mktemp("cluster")
+    root = folder / "data"
+    for k, log_id in enumerate(LOGS):
+        tile_log(VAL_LOG, root / "sensor" / "val", log_id, 3, first_sweep=7 * k)
+    write_manifest(root)
+    (folder / "pipeline.yaml").write_text(yaml.safe_dump({
+        "preprocess": {"dataset": "synthetic", "split": "val"},
+        "eval": {"data": "synthetic/val", "subset": "all", "bev_pairs": 1},
+        "train": TRAIN,
+        "slurm": {"preprocess": {"shards": 2, "cpus_per_task": 1, "mem": "2G"},
+                  "eval": {"shards": 2, "cpus_per_task": 1, "mem": "2G"},
+                  "train": {"tasks_per_node": 2, "cpus_per_task": 1, "mem": "4G"}, "signal_seconds": 10},
+    }))
+    return folder
+
+
+def cli(env: dict[str, str], workspace: Path, store: Path, *args: str) -> subprocess.CompletedProcess[str]:
+    command = [sys.executable, "-m", "deflow_pipeline", "--store", str(store), "--data-manifest",
+               str(workspace / "data" / "data_manifest.yaml"), *args]
+    return subprocess.run(command, capture_output=True, text=True, env=env, cwd=workspace, timeout=300)
+
+
+def wait_for(env: dict[str, str], job_ids: list[str], timeout_s: float = 300) -> None:
+    """Until SLURM has none of these jobs pending or running."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        queued = subprocess.run(["squeue", "-h", "-j", ",".join(job_ids), "-o", "%i %T"], capture_output=True, text=True, env=env)
+        if queued.returncode == 0 and not queued.stdout.strip():
+            return
+        time.sleep(1)
+    raise AssertionError(f"jobs {job_ids} still queued after {timeout_s} s")
+
+
+def job_states(env: dict[str, str]) -> dict[str, str]:
+    """Job id → final state, from the cluster's job-completion log."""
+    states = {}
+    path = Path(env["DEFLOW_SLURM_DIR"]) / "log" / "jobcomp.txt"
+    for line in path.read_text().splitlines() if path.is_file() else []:
+        fields = dict(part.split("=", 1) for part in line.split() if "=" in part)
+        states[fields.get("JobId", "")] = fields.get("JobState", "")
+    return states
+
+
+def comparable(manifest: dict[str, object]) -> dict[str, object]:
+    """A manifest without what differs between any two runs (times, durations)."""
+    items = {}
+    for name, entry in manifest["items"].items():  # type: ignore[union-attr]
+        details = {k: v for k, v in entry.get("details", {}).items() if k != "seconds"}
+        items[name] = {**entry, "details": details}
+    return {"id": manifest["id"], "status": manifest["status"], "items": items,
+            "files": sorted((f["path"], f["size_bytes"], f["sha256"]) for f in manifest["files"])}  # type: ignore[union-attr]
+
+
+def test_preprocess_array_fails_one_shard_then_the_resubmission_completes_it_as_a_local_run(
+    cluster: dict[str, str], workspace: Path
+) -> None:
+    store = workspace / "store-slurm"
+    victim = workspace / "data" / "sensor" / "val" / LOGS[1] / "sensors" / "lidar"
+    sweep = sorted(victim.iterdir())[1]
+    original = sweep.read_bytes()
+    sweep.unlink()
+    sweep.write_bytes(original[:100])  # a truncated sweep (the log's files are symlinks: replace, do not write through)
+
+    first = cli(cluster, workspace, store, "submit", "preprocess", "--config", "pipeline.yaml")
+    assert first.returncode == 0, first.stderr
+    artifact = next((store / "preprocess").iterdir())
+    (record,) = read_submissions(artifact)
+    assert record["array_indices"] == [0, 1] and record["shards"] == 2
+    wait_for(cluster, list(record["job_ids"].values()))
+    states = job_states(cluster)
+    assert states[record["job_ids"]["finalize"]] == "CANCELLED"  # afterok: a failed shard stops the finalizer
+    status = cli(cluster, workspace, store, "status", "--stage", "preprocess")
+    assert "shard 0/2: done: 2 done" in status.stdout
+    assert "shard 1/2: FAILED: 1 done, 1 failed" in status.stdout and f"failed  {LOGS[1]}: log {LOGS[1]}: {sweep}" in status.stdout
+
+    sweep.unlink()
+    sweep.write_bytes(original)  # repaired
+    again = cli(cluster, workspace, store, "submit", "preprocess", "--config", "pipeline.yaml")
+    assert again.returncode == 0, again.stderr
+    record = read_submissions(artifact)[-1]
+    assert record["array_indices"] == [1]  # only the shard with a failed log
+    wait_for(cluster, list(record["job_ids"].values()))
+    assert job_states(cluster)[record["job_ids"]["finalize"]] == "COMPLETED"
+
+    local = preprocess(PreprocessConfig(dataset="synthetic", split="val"), Store(workspace / "store-local"),
+                       workspace / "data" / "data_manifest.yaml")
+    assert local.artifact_id == artifact.name and local.status == "complete"
+    assert comparable(json.loads((artifact / "manifest.json").read_text())) == comparable(local.manifest)
+    for path in sorted((local.artifact_path / "data").glob("*.h5")):
+        assert (artifact / "data" / path.name).read_bytes() == path.read_bytes(), path.name
+    pd.testing.assert_frame_equal(pd.read_parquet(artifact / "index.parquet"), pd.read_parquet(local.artifact_path / "index.parquet"))
+
+    nothing = cli(cluster, workspace, store, "submit", "preprocess", "--config", "pipeline.yaml")
+    assert nothing.returncode == 0 and "every shard is done" in nothing.stdout and len(read_submissions(artifact)) == 2
+
+
+def test_sharded_eval_array_equals_a_local_eval(cluster: dict[str, str], workspace: Path) -> None:
+    store = workspace / "store-eval"
+    manifest = workspace / "data" / "data_manifest.yaml"
+    preprocess(PreprocessConfig(dataset="synthetic", split="val"), Store(store), manifest)
+    submitted = cli(cluster, workspace, store, "submit", "eval", "--config", "pipeline.yaml")
+    assert submitted.returncode == 0, submitted.stderr
+    artifact = next((store / "eval").iterdir())
+    record = read_submissions(artifact)[-1]
+    wait_for(cluster, list(record["job_ids"].values()))
+    assert job_states(cluster)[record["job_ids"]["finalize"]] == "COMPLETED", cli(cluster, workspace, store, "status").stdout
+    ours = json.loads((artifact / "metrics.json").read_text())
+
+    local_store = Store(workspace / "store-eval-local")
+    preprocess(PreprocessConfig(dataset="synthetic", split="val"), local_store, manifest)
+    local = evaluate(EvalConfig(data="synthetic/val", subset="all", bev_pairs=1), local_store, manifest, EvalOptions(device="cpu"))
+    assert local.artifact_id == artifact.name and local.summary is not None
+    assert [run["official"] for run in ours["runs"]] == [run["official"] for run in local.summary["runs"]]
+    infer_dir = store / "infer" / ours["runs"][0]["infer_artifact"]
+    assert (infer_dir / "submission.zip").is_file()  # the eval finalizer finalized the predictions too
+
+
+def test_training_under_srun_two_tasks_and_requeue_after_a_preemption_signal(cluster: dict[str, str], workspace: Path) -> None:
+    manifest = workspace / "data" / "data_manifest.yaml"
+    store = workspace / "store-train"
+    preprocess(PreprocessConfig(dataset="synthetic", split="val"), Store(store), manifest)
+    config = TrainConfig.model_validate({**TRAIN, "epochs": 6})
+    (workspace / "long.yaml").write_text(yaml.safe_dump({"train": config.to_dict(), "slurm": yaml.safe_load(
+        (workspace / "pipeline.yaml").read_text())["slurm"]}))
+
+    submitted = cli(cluster, workspace, store, "submit", "train", "--config", "long.yaml", "--device", "cpu")
+    assert submitted.returncode == 0, submitted.stderr
+    artifact = next((store / "train").iterdir())
+    job = read_submissions(artifact)[-1]["job_ids"]["train"]
+    deadline = time.monotonic() + 240
+    while not (artifact / "checkpoints" / "last.pt").is_file():
+        assert time.monotonic() < deadline, "no checkpoint appeared"
+        time.sleep(0.5)
+    subprocess.run(["scancel", "--signal=USR1", job], check=True, env=cluster)  # what SLURM sends before a preemption
+    deadline = time.monotonic() + 400
+    while (state := subprocess.run(["squeue", "-h", "-j", job, "-o", "%T %r"], capture_output=True, text=True, env=cluster).stdout.strip()):
+        assert time.monotonic() < deadline, state
+        if state == "PENDING BeginTime":  # requeued: SLURM holds a requeued job ~2 min; the test need not wait
+            subprocess.run(["scontrol", "update", f"JobId={job}", "StartTime=now"], env=cluster, capture_output=True)
+        time.sleep(1)
+
+    log = "\n".join(path.read_text() for path in (artifact / "slurm" / "logs").iterdir())
+    assert "requeueing job" in log, log
+    starts = [e for e in map(json.loads, (artifact / "metrics.jsonl").read_text().splitlines()) if e["kind"] == "start"]
+    assert len(starts) == 2 and starts[1]["step"] > 0 and {s["world_size"] for s in starts} == {2}
+    record = json.loads((artifact / "items" / "model.json").read_text())
+    assert record["status"] == "done" and record["details"]["world_size"] == 2 and record["details"]["steps"] == 24
+
+    # The same training in one local process (same effective batch) ends with the same weights.
+    reference = train(config, Store(store.with_name("store-train-local")), manifest, RunOptions(device="cpu", num_workers=0))
+    theirs = read_checkpoint(reference.artifact_path / "checkpoints" / "last.pt")["state_dict"]
+    ours = read_checkpoint(artifact / "checkpoints" / "last.pt")["state_dict"]
+    for key, value in theirs.items():
+        if "running_" not in key and "num_batches" not in key:
+            assert (ours[key] - value).abs().max() <= 1e-5, key
+
+
+def test_dry_run_scripts_carry_resources_and_fixed_shard_count(workspace: Path, tmp_path: Path) -> None:
+    """No SLURM needed: the scripts a submission would run, and the shard count an artifact keeps."""
+    store = Store(tmp_path / "store")
+    manifest = workspace / "data" / "data_manifest.yaml"
+    slurm = SlurmConfig.model_validate({"setup": ["source /opt/venv/bin/activate"],
+                                        "preprocess": {"shards": 3, "partition": "cpu", "time": "01:00:00", "cpus_per_task": 8,
+                                                       "mem": "16G", "array_parallelism": 2, "extra_sbatch": ["--constraint=ssd"]}})
+    config = PreprocessConfig(dataset="synthetic", split="val")
+    first = submit_array("preprocess", config, slurm, store, manifest, dry_run=True)
+    array_script = first.scripts[0].read_text()
+    for expected in ("#SBATCH --array=0-2%2", "#SBATCH --partition=cpu", "#SBATCH --time=01:00:00", "#SBATCH --cpus-per-task=8",
+                     "#SBATCH --mem=16G", "#SBATCH --constraint=ssd", "source /opt/venv/bin/activate",
+                     '--shard "${SLURM_ARRAY_TASK_ID}/3"', '--jobs "${SLURM_CPUS_PER_TASK:-1}"'):
+        assert expected in array_script, expected
+    assert "--finalize" in first.scripts[1].read_text() and "--array" not in first.scripts[1].read_text()
+    subprocess.run(["bash", "-n", str(first.scripts[0])], check=True)  # valid shell
+
+    preprocess(config, store, manifest, shard=Shard(1, 3))
+    changed = slurm.model_copy(update={"preprocess": slurm.preprocess.model_copy(update={"shards": 5})})
+    second = submit_array("preprocess", config, changed, store, manifest, dry_run=True)
+    assert second.shards == 3 and second.array_indices == [0, 2]  # the first count stays; shard 1 is done
