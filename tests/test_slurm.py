@@ -12,6 +12,7 @@ import os
 import shutil
 import subprocess
 import sys
+import tempfile
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -19,14 +20,15 @@ from pathlib import Path
 import pandas as pd
 import pytest
 import yaml
-
 from conftest import REPO, SHARED, VAL_LOG, write_manifest
+
 from deflow_pipeline.datasets import Shard
 from deflow_pipeline.excerpt import tile_log
 from deflow_pipeline.model.checkpoints import read_checkpoint
 from deflow_pipeline.slurm import SlurmConfig, read_submissions, submit_array
 from deflow_pipeline.stages.eval import EvalConfig, EvalOptions, evaluate
 from deflow_pipeline.stages.preprocess import PreprocessConfig, preprocess
+from deflow_pipeline.stages.synth import synth
 from deflow_pipeline.stages.train import RunOptions, TrainConfig, train
 from deflow_pipeline.store import Store
 
@@ -34,6 +36,7 @@ pytestmark = pytest.mark.xdist_group("slurm")  # one cluster per machine (fixed 
 START = SHARED / "tools" / "slurm" / "start_slurm.sh"
 STOP = SHARED / "tools" / "slurm" / "stop_slurm.sh"
 LOGS = [f"log-{k}" for k in range(4)]
+MINI = {"seed": 11, "logs": {"train": 2}, "sweeps_per_log": 5, "num_structures": 6, "lidar": {"azimuth_steps": 240, "num_beams": 32}}
 TRAIN = {
     "train_data": "synthetic/val", "val_data": "synthetic/val",
     "model": {"voxel_size_m": 1.6, "point_cloud_range_m": [-25.6, -25.6, -3.0, 25.6, 25.6, 3.0], "gru_iterations": 2},
@@ -43,16 +46,20 @@ TRAIN = {
 
 
 @pytest.fixture(scope="module")
-def cluster(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, str]]:
+def cluster() -> Iterator[dict[str, str]]:
     """A running single-node SLURM; the environment that reaches it."""
-    if shutil.which("apt-get") is None and shutil.which("slurmctld") is None:
+    if shutil.which("apt-get") is None and shutil.which("slurmctld") is None and not os.environ.get("DEFLOW_REQUIRE_SLURM"):
         pytest.skip("SLURM cannot start here: no slurmctld and no apt-get to install it")
-    folder = tmp_path_factory.mktemp("slurm")
+    # munged wants every folder above its socket searchable by all: pytest's own temporary folders are not.
+    folder = Path(tempfile.mkdtemp(prefix="deflow-slurm-", dir="/tmp"))
+    folder.chmod(0o755)
     env = {**os.environ, "LOCAL_SLURM_CPUS": "8", "LOCAL_SLURM_MINJOBAGE": "5", "SLURM_CONF": str(folder / "slurm.conf")}
     started = subprocess.run(["bash", str(START), str(folder)], capture_output=True, text=True, env=env, timeout=600)
     if started.returncode != 0:
         reason = (started.stderr.strip() or started.stdout.strip()).splitlines()[-1:] or ["no output"]
         print(f"SLURM did not start: {started.stderr}", file=sys.stderr)
+        if os.environ.get("DEFLOW_REQUIRE_SLURM"):  # CI: these tests must run
+            raise AssertionError(f"SLURM did not start: {started.stderr}")
         pytest.skip(f"SLURM cannot start here: {reason[0]}")
     env["PYTHONPATH"] = str(REPO / "src")
     env["DEFLOW_SLURM_DIR"] = str(folder)
@@ -60,6 +67,7 @@ def cluster(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, str]
         yield env
     finally:
         subprocess.run(["bash", str(STOP), str(folder)], capture_output=True, text=True, env=env, timeout=120)
+        shutil.rmtree(folder, ignore_errors=True)
 
 
 @pytest.fixture(scope="module")
@@ -81,9 +89,9 @@ def workspace(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return folder
 
 
-def cli(env: dict[str, str], workspace: Path, store: Path, *args: str) -> subprocess.CompletedProcess[str]:
+def cli(env: dict[str, str], workspace: Path, store: Path, *args: str, manifest: Path | None = None) -> subprocess.CompletedProcess[str]:
     command = [sys.executable, "-m", "deflow_pipeline", "--store", str(store), "--data-manifest",
-               str(workspace / "data" / "data_manifest.yaml"), *args]
+               str(manifest or workspace / "data" / "data_manifest.yaml"), *args]
     return subprocess.run(command, capture_output=True, text=True, env=env, cwd=workspace, timeout=300)
 
 
@@ -183,14 +191,17 @@ def test_sharded_eval_array_equals_a_local_eval(cluster: dict[str, str], workspa
 
 
 def test_training_under_srun_two_tasks_and_requeue_after_a_preemption_signal(cluster: dict[str, str], workspace: Path) -> None:
-    manifest = workspace / "data" / "data_manifest.yaml"
+    # Small synthetic scenes (~7k points a sweep): the test is about the job, not the model.
+    manifest = workspace / "mini_manifest.yaml"
+    manifest.write_text(yaml.safe_dump({"schema_version": 1, "datasets": {"mini": {"kind": "synthetic", "generator": MINI}}}))
     store = workspace / "store-train"
-    preprocess(PreprocessConfig(dataset="synthetic", split="val"), Store(store), manifest)
-    config = TrainConfig.model_validate({**TRAIN, "epochs": 6})
+    synth("mini", Store(store), manifest)
+    preprocess(PreprocessConfig(dataset="mini", split="train"), Store(store), manifest)
+    config = TrainConfig.model_validate({**TRAIN, "train_data": "mini/train", "val_data": None, "epochs": 4, "checkpoint_every_steps": 4})
     (workspace / "long.yaml").write_text(yaml.safe_dump({"train": config.to_dict(), "slurm": yaml.safe_load(
         (workspace / "pipeline.yaml").read_text())["slurm"]}))
 
-    submitted = cli(cluster, workspace, store, "submit", "train", "--config", "long.yaml", "--device", "cpu")
+    submitted = cli(cluster, workspace, store, "submit", "train", "--config", "long.yaml", "--device", "cpu", manifest=manifest)
     assert submitted.returncode == 0, submitted.stderr
     artifact = next((store / "train").iterdir())
     job = read_submissions(artifact)[-1]["job_ids"]["train"]
@@ -199,22 +210,29 @@ def test_training_under_srun_two_tasks_and_requeue_after_a_preemption_signal(clu
         assert time.monotonic() < deadline, "no checkpoint appeared"
         time.sleep(0.5)
     subprocess.run(["scancel", "--signal=USR1", job], check=True, env=cluster)  # what SLURM sends before a preemption
-    deadline = time.monotonic() + 400
-    while (state := subprocess.run(["squeue", "-h", "-j", job, "-o", "%T %r"], capture_output=True, text=True, env=cluster).stdout.strip()):
-        assert time.monotonic() < deadline, state
+    signalled = time.monotonic()
+    deadline, empty_polls = signalled + 400, 0
+    while empty_polls < 3:  # squeue can miss a job for a moment while it is requeued and started again
+        assert time.monotonic() < deadline, "the job did not finish"
+        queued = subprocess.run(["squeue", "-h", "-j", job, "-o", "%T %r"], capture_output=True, text=True, env=cluster)
+        state = queued.stdout.strip()
+        empty_polls = empty_polls + 1 if (queued.returncode == 0 and not state) else 0
         if state == "PENDING BeginTime":  # requeued: SLURM holds a requeued job ~2 min; the test need not wait
             subprocess.run(["scontrol", "update", f"JobId={job}", "StartTime=now"], env=cluster, capture_output=True)
         time.sleep(1)
-
+    print(f"signal to the end of the requeued job: {time.monotonic() - signalled:.0f} s")
     log = "\n".join(path.read_text() for path in (artifact / "slurm" / "logs").iterdir())
     assert "requeueing job" in log, log
     starts = [e for e in map(json.loads, (artifact / "metrics.jsonl").read_text().splitlines()) if e["kind"] == "start"]
     assert len(starts) == 2 and starts[1]["step"] > 0 and {s["world_size"] for s in starts} == {2}
     record = json.loads((artifact / "items" / "model.json").read_text())
-    assert record["status"] == "done" and record["details"]["world_size"] == 2 and record["details"]["steps"] == 24
+    assert record["status"] == "done" and record["details"]["world_size"] == 2 and record["details"]["steps"] == 16
 
     # The same training in one local process (same effective batch) ends with the same weights.
-    reference = train(config, Store(store.with_name("store-train-local")), manifest, RunOptions(device="cpu", num_workers=0))
+    local_store = Store(store.with_name("store-train-local"))
+    synth("mini", local_store, manifest)
+    preprocess(PreprocessConfig(dataset="mini", split="train"), local_store, manifest)
+    reference = train(config, local_store, manifest, RunOptions(device="cpu", num_workers=0))
     theirs = read_checkpoint(reference.artifact_path / "checkpoints" / "last.pt")["state_dict"]
     ours = read_checkpoint(artifact / "checkpoints" / "last.pt")["state_dict"]
     for key, value in theirs.items():

@@ -84,3 +84,46 @@ def test_store_root_from_env(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) ->
     assert Store(tmp_path / "explicit").root == tmp_path / "explicit"
     monkeypatch.delenv("DEFLOW_STORE")
     assert Store().root == Path("artifacts")
+
+
+def test_staging_copies_a_complete_artifact_once_and_redoes_a_damaged_copy(tmp_path: Path) -> None:
+    from conftest import REPO_MANIFEST
+
+    from deflow_pipeline.data import PairDataset
+    from deflow_pipeline.errors import PipelineError
+    from deflow_pipeline.stages.preprocess import PreprocessConfig, preprocess
+    from deflow_pipeline.store import stage_artifact
+
+    source = preprocess(PreprocessConfig(dataset="av2-sample", split="val"), Store(tmp_path / "store"), REPO_MANIFEST).artifact_path
+    local = tmp_path / "node-local"
+    copy = stage_artifact(source, local)
+    assert copy == local / "preprocess" / source.name
+    assert len(PairDataset(copy)) == len(PairDataset(source)) == 1
+    for name in ("index.parquet", *(f"data/{p.name}" for p in (source / "data").iterdir())):
+        assert (copy / name).read_bytes() == (source / name).read_bytes()
+    first = (copy / "index.parquet").stat().st_mtime_ns
+    assert stage_artifact(source, local) == copy and (copy / "index.parquet").stat().st_mtime_ns == first  # reused
+
+    victim = next((copy / "data").iterdir())
+    victim.write_bytes(victim.read_bytes()[:10])  # a half-copied file
+    stage_artifact(source, local)
+    assert victim.read_bytes() == (source / "data" / victim.name).read_bytes()
+
+    manifest = json.loads((source / "manifest.json").read_text())
+    (source / "manifest.json").write_text(json.dumps({**manifest, "status": "incomplete"}))
+    with pytest.raises(PipelineError, match="only a complete artifact can be staged"):
+        stage_artifact(source, tmp_path / "elsewhere")
+
+
+def test_slurm_tasks_become_ranks_only_inside_a_multi_task_step() -> None:
+    from deflow_pipeline.stages.train import slurm_ranks_to_env
+
+    step = {"SLURM_STEP_ID": "0", "SLURM_NTASKS": "4", "SLURM_PROCID": "3", "SLURM_LOCALID": "1", "SLURM_JOB_ID": "1234"}
+    env = dict(step)
+    assert slurm_ranks_to_env(env)
+    assert (env["RANK"], env["WORLD_SIZE"], env["LOCAL_RANK"], env["MASTER_PORT"]) == ("3", "4", "1", str(29500 + 234))
+    torchrun = {**step, "RANK": "0"}
+    assert not slurm_ranks_to_env(torchrun) and torchrun["RANK"] == "0"  # a launcher's ranks win
+    batch_script = {k: v for k, v in step.items() if k != "SLURM_STEP_ID"}
+    assert not slurm_ranks_to_env(batch_script) and "RANK" not in batch_script
+    assert not slurm_ranks_to_env({**step, "SLURM_NTASKS": "1"})

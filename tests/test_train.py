@@ -108,6 +108,18 @@ def test_train_writes_a_complete_artifact(reference, workspace: Path) -> None:
     assert again.status == "already-done"
 
 
+def test_training_from_node_local_copies_gives_the_same_artifact_and_weights(reference, workspace: Path, tmp_path: Path) -> None:
+    store = copy_store(workspace, "staged")
+    staged = train(TrainConfig.model_validate(TRAIN), Store(store), workspace / "data_manifest.yaml",
+                   RunOptions(device="cpu", num_workers=0, stage_data=tmp_path / "node"))
+    assert staged.artifact_id == reference.artifact_id and staged.status == "complete"
+    resolved = json.loads((staged.artifact_path / "config.json").read_text())["resolved"]
+    assert resolved["train_artifact"].startswith(str(tmp_path / "node" / "preprocess"))
+    assert sorted(p.name for p in (tmp_path / "node" / "preprocess").iterdir() if not p.name.startswith(".")) == sorted(
+        {Path(resolved["train_artifact"]).name, Path(resolved["val_artifact"]).name})
+    assert_same_parameters(weights(staged.artifact_path), weights(reference.artifact_path))
+
+
 def test_killed_training_resumes_to_the_same_weights(reference, workspace: Path) -> None:
     store = copy_store(workspace, "killed")
     process = subprocess.Popen(cli(workspace, store), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
