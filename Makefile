@@ -14,8 +14,8 @@ JOBS ?= 1
 SHARD ?= 0/1
 CONFIG ?=
 STORE ?=
-# loadgroup: the SLURM tests share one local cluster (fixed ports), so they run on one worker
-PYTEST_ARGS ?= -n 2 --dist loadgroup
+# loadfile: a test file runs on one worker, so the SLURM tests share one local cluster (its ports are fixed)
+PYTEST_ARGS ?= -n 2 --dist loadfile
 # BACKEND=slurm submits the stage to SLURM (resources: SLURM_CONFIG's slurm section) instead of running it here.
 BACKEND ?= local
 SLURM_CONFIG ?= pipelines/cluster.yaml

@@ -32,7 +32,7 @@ from deflow_pipeline.stages.synth import synth
 from deflow_pipeline.stages.train import RunOptions, TrainConfig, train
 from deflow_pipeline.store import Store
 
-pytestmark = pytest.mark.xdist_group("slurm")  # one cluster per machine (fixed ports): keep these on one worker
+# One cluster per machine (fixed ports): `make test` runs with --dist loadfile, so this file stays on one worker.
 START = SHARED / "tools" / "slurm" / "start_slurm.sh"
 STOP = SHARED / "tools" / "slurm" / "stop_slurm.sh"
 LOGS = [f"log-{k}" for k in range(4)]
@@ -54,10 +54,16 @@ def cluster() -> Iterator[dict[str, str]]:
     folder = Path(tempfile.mkdtemp(prefix="deflow-slurm-", dir="/tmp"))
     folder.chmod(0o755)
     env = {**os.environ, "LOCAL_SLURM_CPUS": "8", "LOCAL_SLURM_MINJOBAGE": "5", "SLURM_CONF": str(folder / "slurm.conf")}
-    started = subprocess.run(["bash", str(START), str(folder)], capture_output=True, text=True, env=env, timeout=600)
-    if started.returncode != 0:
+    for attempt in range(3):  # a cluster stopped just before may hold its ports for a few seconds
+        started = subprocess.run(["bash", str(START), str(folder)], capture_output=True, text=True, env=env, timeout=600)
+        if started.returncode == 0:
+            break
+        subprocess.run(["bash", str(STOP), str(folder)], capture_output=True, text=True, env=env, timeout=120)
+        time.sleep(5 * (attempt + 1))
+    else:
         reason = (started.stderr.strip() or started.stdout.strip()).splitlines()[-1:] or ["no output"]
         print(f"SLURM did not start: {started.stderr}", file=sys.stderr)
+        shutil.rmtree(folder, ignore_errors=True)
         if os.environ.get("DEFLOW_REQUIRE_SLURM"):  # CI: these tests must run
             raise AssertionError(f"SLURM did not start: {started.stderr}")
         pytest.skip(f"SLURM cannot start here: {reason[0]}")

@@ -54,6 +54,22 @@ def _finish(summary: str, failed: dict[str, str], incomplete: bool = False) -> N
         sys.exit(1)
 
 
+def _prediction_options(command: Callable[..., Any]) -> Callable[..., Any]:
+    """The run options infer and eval share: device, batch, shard, force, finalize, progress."""
+    options = [
+        click.option("--device", default="auto", show_default=True, help="auto, cpu or cuda (for the forward passes)."),
+        click.option("--batch-size", default=1, show_default=True, type=click.IntRange(min=1), help="Pairs per forward pass."),
+        click.option("--shard", "shard_text", default="0/1", show_default=True, help="Do shard I/N of the logs (0-based I)."),
+        click.option("--force", is_flag=True, help="Redo logs that are already done."),
+        click.option("--finalize", is_flag=True,
+                     help="Process no log: merge what the shards wrote (a cluster array's last job); exit 1 unless complete."),
+        click.option("--progress/--no-progress", default=None, help="Progress bar [default: on a terminal]."),
+    ]
+    for option in reversed(options):
+        command = option(command)
+    return command
+
+
 @click.group(context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100})
 @click.version_option(__version__, prog_name="deflow-pipeline")
 @click.option(
@@ -198,12 +214,7 @@ def train(
 @click.option("--data", help="Preprocess artifact id or DATASET/SPLIT (overrides the config).")
 @click.option("--checkpoint", help="ego-motion, a train artifact id (ID, ID:best, ID:last) or a checkpoint file (overrides the config).")
 @click.option("--mask-file", type=click.Path(dir_okay=False), help="The official av2 mask archive, for a test-split submission.")
-@click.option("--device", default="auto", show_default=True, help="auto, cpu or cuda.")
-@click.option("--batch-size", default=1, show_default=True, type=click.IntRange(min=1), help="Pairs per forward pass.")
-@click.option("--shard", "shard_text", default="0/1", show_default=True, help="Predict shard I/N of the logs (0-based I).")
-@click.option("--force", is_flag=True, help="Redo logs that are already done.")
-@click.option("--finalize", is_flag=True, help="Process no log: merge what the shards wrote (a cluster array's last job); exit 1 unless complete.")
-@click.option("--progress/--no-progress", default=None, help="Progress bar [default: on a terminal].")
+@_prediction_options
 @click.pass_obj
 @_user_errors
 def infer(
@@ -232,12 +243,7 @@ def infer(
               help="A run to evaluate (repeatable): train artifact id, ID:last, or checkpoint file. Replaces the config's runs; "
                    "the ego-motion baseline is always added.")
 @click.option("--subset", type=click.Choice(["official", "all"]), help="official: av2's every-5th-pair subset (overrides the config).")
-@click.option("--device", default="auto", show_default=True, help="auto, cpu or cuda (for missing predictions).")
-@click.option("--batch-size", default=1, show_default=True, type=click.IntRange(min=1), help="Pairs per forward pass.")
-@click.option("--shard", "shard_text", default="0/1", show_default=True, help="Evaluate shard I/N of the logs (0-based I).")
-@click.option("--force", is_flag=True, help="Re-evaluate logs that are already done.")
-@click.option("--finalize", is_flag=True, help="Process no log: merge what the shards wrote (a cluster array's last job); exit 1 unless complete.")
-@click.option("--progress/--no-progress", default=None, help="Progress bar [default: on a terminal].")
+@_prediction_options
 @click.pass_obj
 @_user_errors
 def eval_command(
