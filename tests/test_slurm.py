@@ -234,6 +234,9 @@ def test_training_under_srun_two_tasks_and_requeue_after_a_preemption_signal(clu
     record = json.loads((artifact / "items" / "model.json").read_text())
     assert record["status"] == "done" and record["details"]["world_size"] == 2 and record["details"]["steps"] == 16
 
+    again = cli(cluster, workspace, store, "submit", "train", "--config", "long.yaml", manifest=manifest)
+    assert again.returncode == 0 and "trained already: nothing submitted" in again.stdout
+
     # The same training in one local process (same effective batch) ends with the same weights.
     local_store = Store(store.with_name("store-train-local"))
     synth("mini", local_store, manifest)

@@ -10,14 +10,15 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import pandas as pd
 
-from deflow_pipeline.figures import bev_flow_figure, error_by_distance_figure, training_curves_figure
+from deflow_pipeline.errors import PipelineError
+from deflow_pipeline.figures import bev_flow_figure, error_by_distance_figure, flow_colours, training_curves_figure
 from deflow_pipeline.metrics.bucketed import META_CLASSES
 from deflow_pipeline.metrics.official import HEADLINE, evaluation_points
 from deflow_pipeline.pairs import read_pair
 from deflow_pipeline.predictions import open_predictions_file, read_prediction
 from deflow_pipeline.stages.preprocess import read_index
 from deflow_pipeline.stages.train import read_metrics
-from deflow_pipeline.store import atomic_write_text, write_json
+from deflow_pipeline.store import atomic_path, atomic_write_text, write_json
 
 if TYPE_CHECKING:
     from deflow_pipeline.stages.eval import EvalConfig, RunInfo
@@ -193,14 +194,10 @@ def rerun_entity(name: str) -> str:
 
 def _rerun_recording(path: Path, runs: list[RunInfo], data_path: Path, evaluated: dict[str, set[int]]) -> Path:
     """A rerun-sdk recording of the evaluated pairs: points, labelled and predicted flow as arrows."""
-    from deflow_pipeline.errors import PipelineError
-
     try:
-        import rerun as rr
+        import rerun as rr  # optional: the 'viewer' extra
     except ImportError:
         raise PipelineError("eval rerun: true needs the rerun-sdk package: pip install rerun-sdk") from None
-    from deflow_pipeline.figures import flow_colours
-    from deflow_pipeline.store import atomic_path
 
     recording = rr.RecordingStream("deflow-pipeline-eval")
     for frame, (file, log_id, t0) in enumerate(_bev_pairs(data_path, evaluated, 10**9)):

@@ -95,7 +95,8 @@ class Submission:
         verb = "would submit" if self.dry_run else "submitted"
         lines = [f"{self.stage} artifact {self.artifact_path.name}: {self.artifact_path}"]
         if self.stage == "train":
-            lines.append(f"  {verb} the train job {self.job_ids.get('train', '')}".rstrip())
+            lines.append(f"  {verb} the train job {self.job_ids.get('train', '')}".rstrip() if self.scripts
+                         else "  trained already: nothing submitted")
         elif self.array_indices:
             lines.append(f"  {verb} shards {_ranges(self.array_indices)} of {self.shards} (array job "
                          f"{self.job_ids.get('array', '-')}), then the finalizer (job {self.job_ids.get('finalize', '-')})")
@@ -163,6 +164,8 @@ def submit_train(
     train_path = resolve_data(config.train_data, store, data_manifest)
     val_path = resolve_data(config.val_data, store, data_manifest) if config.val_data else None
     artifact = store.open(train_spec(config, train_path, val_path))
+    if artifact.item_is_done("model"):
+        return Submission("train", artifact.path, 1)  # trained already: nothing to submit
     job = slurm.train
     tasks = job.tasks_per_node or max(job.gpus_per_node, 1)
     folder, stamp = _slurm_folder(artifact)

@@ -32,9 +32,10 @@ from deflow_pipeline.metrics.bucketed import bucket_stats, summarize_buckets
 from deflow_pipeline.metrics.official import evaluation_points, frame_rows, official_subset, summarize
 from deflow_pipeline.pairs import iter_pairs
 from deflow_pipeline.predictions import open_predictions_file, read_prediction
+from deflow_pipeline.report import write_report
 from deflow_pipeline.runner import guarded
 from deflow_pipeline.stages.infer import InferConfig, InferOptions, infer, open_infer
-from deflow_pipeline.stages.preprocess import read_index
+from deflow_pipeline.stages.preprocess import pairs_by_log, read_index
 from deflow_pipeline.stages.train import resolve_data
 from deflow_pipeline.store import Artifact, ArtifactSpec, Store, atomic_path
 from deflow_pipeline.version import code_version, library_versions
@@ -157,8 +158,6 @@ def evaluate(
         if manifest["status"] == "complete":
             summary_path = artifact.path / "metrics.json"
             if outcomes or not any(entry["path"] == "metrics.json" for entry in manifest["files"]):
-                from deflow_pipeline.report import write_report
-
                 summary = summarize_artifact(artifact, logs, runs, config, data_path)
                 extra = write_report(artifact.path, summary, runs, config, data_path, evaluated)
                 manifest = artifact.update_manifest(logs, extra_files=extra)
@@ -199,9 +198,7 @@ def open_eval(config: EvalConfig, store: Store, data_manifest: Path | str | None
 
 
 def _evaluated_pairs(index: pd.DataFrame, subset: str) -> dict[str, set[int]]:
-    pairs: dict[str, list[int]] = {}
-    for log_id, t0 in zip(index["log_id"], index["timestamp_ns_0"]):
-        pairs.setdefault(str(log_id), []).append(int(t0))
+    pairs = pairs_by_log(index)
     chosen = official_subset(list(pairs.items())) if subset == "official" else {(k, t) for k, v in pairs.items() for t in v}
     by_log: dict[str, set[int]] = {}
     for log_id, t0 in chosen:
@@ -214,9 +211,9 @@ def _evaluate_log(
 ) -> tuple[list[Path], dict[str, Any]]:
     output = artifact.path / "stats" / f"{log_id}.parquet"
     artifact.remove_temporaries([output, artifact.item_record_path(log_id)])
-    handles = {run.name: (run.infer_path / "data" / f"{log_id}.h5") for run in runs}
+    paths = {run.name: (run.infer_path / "data" / f"{log_id}.h5") for run in runs}
     tables: list[pd.DataFrame] = []
-    opened = {name: open_predictions_file(path) for name, path in handles.items()}
+    opened = {name: open_predictions_file(path) for name, path in paths.items()}
     try:
         for pair in iter_pairs(pairs_path):
             if pair.timestamp_ns_0 not in timestamps:
@@ -227,9 +224,9 @@ def _evaluate_log(
             distance = np.linalg.norm(points.points_ego0_m[use, :2], axis=1)
             dynamic = np.linalg.norm(pair.flow_residual_m[use], axis=1) >= 0.05
             for name, handle in opened.items():
-                prediction = read_prediction(handles[name], pair.group_name, handle)
+                prediction = read_prediction(paths[name], pair.group_name, handle)
                 if len(prediction.flow_residual_m) != len(pair.pc0_ego1_m):
-                    raise InputError(handles[name], f"prediction of pair {pair.group_name} has {len(prediction.flow_residual_m)} "
+                    raise InputError(paths[name], f"prediction of pair {pair.group_name} has {len(prediction.flow_residual_m)} "
                                                     f"points, the pair {len(pair.pc0_ego1_m)}: made from other data")
                 predicted = prediction.flow_residual_m
                 rows = pd.DataFrame(frame_rows(pair.pc0_ego1_m, pair.ego1_SE3_ego0, predicted, pair.flow_residual_m,

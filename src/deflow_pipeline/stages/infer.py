@@ -41,7 +41,7 @@ from deflow_pipeline.metrics.official import evaluation_points, official_subset
 from deflow_pipeline.pairs import FramePair
 from deflow_pipeline.predictions import PREDICTIONS_SCHEMA_VERSION, PairPrediction, write_log_predictions
 from deflow_pipeline.runner import guarded
-from deflow_pipeline.stages.preprocess import read_index
+from deflow_pipeline.stages.preprocess import pairs_by_log, read_index
 from deflow_pipeline.stages.train import resolve_data, select_device
 from deflow_pipeline.store import Artifact, ArtifactSpec, Store, atomic_dir, atomic_path, file_sha256, write_json
 from deflow_pipeline.version import code_version
@@ -236,12 +236,10 @@ def _raw_split_dir(data_path: Path, store: Store, data_manifest: Path | str | No
 
 def _subset(index: pd.DataFrame, official_masks: Path | None) -> set[tuple[str, int]]:
     """The pairs that go into the submission: the official mask archive's, else av2's every-5th rule."""
-    ours = {(str(log_id), int(t0)) for log_id, t0 in zip(index["log_id"], index["timestamp_ns_0"])}
+    pairs = pairs_by_log(index)
     if official_masks is None:
-        by_log: dict[str, list[int]] = {}
-        for log_id, t0 in sorted(ours):
-            by_log.setdefault(log_id, []).append(t0)
-        return official_subset(list(by_log.items()))
+        return official_subset(list(pairs.items()))
+    ours = {(log_id, t0) for log_id, timestamps in pairs.items() for t0 in timestamps}
     with zipfile.ZipFile(official_masks) as masks:
         names = [name for name in masks.namelist() if name.endswith(".feather")]
     wanted = set()

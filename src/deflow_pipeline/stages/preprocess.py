@@ -271,6 +271,14 @@ def read_index(artifact_path: Path) -> pd.DataFrame:
     return pd.read_parquet(path)
 
 
+def pairs_by_log(index: pd.DataFrame) -> dict[str, list[int]]:
+    """t0 timestamps of each log's pairs, in time order, from a pair index."""
+    pairs: dict[str, list[int]] = {}
+    for log_id, t0 in zip(index["log_id"], index["timestamp_ns_0"]):
+        pairs.setdefault(str(log_id), []).append(int(t0))
+    return {log_id: sorted(timestamps) for log_id, timestamps in pairs.items()}
+
+
 def describe(result: PreprocessResult) -> str:
     """A short human summary of a run, for the CLI."""
     items = result.manifest.get("items", {})
