@@ -107,10 +107,10 @@ eval: install
 	$(if $(filter slurm,$(BACKEND)),$(SUBMIT) eval,$(CLI) eval) --config $(or $(CONFIG),$(EVAL_CONFIG)) $(if $(DATA),--data $(DATA)) $(if $(CHECKPOINT),--checkpoint $(CHECKPOINT))
 
 bench: install
-	$(BIN)/python bench/preprocess.py
+	PYTHONPATH=tests $(BIN)/python bench/preprocess.py
 	$(BIN)/python bench/synth.py
 	$(BIN)/python bench/model.py
-	$(BIN)/python bench/infer_eval.py
+	PYTHONPATH=tests $(BIN)/python bench/infer_eval.py
 
 clean:
 	rm -rf $(VENV) build src/*.egg-info .pytest_cache

@@ -23,14 +23,16 @@ from pathlib import Path
 
 import torch
 import yaml
+from excerpt import tile_log
 
-from deflow_pipeline.excerpt import tile_log
+from deflow_pipeline.kernel import RunOptions
 from deflow_pipeline.model.checkpoints import make_checkpoint, save_checkpoint
 from deflow_pipeline.model.deflow import ModelConfig, SceneFlowModel
-from deflow_pipeline.stages.eval import EvalConfig, EvalOptions, evaluate
-from deflow_pipeline.stages.infer import InferConfig, InferOptions, infer
+from deflow_pipeline.stages.eval import EvalConfig, evaluate
+from deflow_pipeline.stages.infer import InferConfig, infer
 from deflow_pipeline.stages.preprocess import PreprocessConfig, preprocess
 from deflow_pipeline.store import Store
+from deflow_pipeline.workspace import Workspace
 
 REPO = Path(__file__).resolve().parents[1]
 SOURCE_LOG = REPO.parent / "shared/data/av2-sample/sensor/val/7fab2350-7eaf-3b7e-a39d-6937a4c1bede"
@@ -53,10 +55,11 @@ def main() -> None:
         manifest = root / "data" / "data_manifest.yaml"
         manifest.write_text("schema_version: 1\ndatasets:\n  bench:\n    kind: av2-sensor\n    root: .\n    splits: [val]\n")
         store = Store(root / "store")
-        data = preprocess(PreprocessConfig(dataset="bench", split="val"), store, manifest, jobs=2)
+        workspace = Workspace.at(store, manifest)
+        data = preprocess(PreprocessConfig(dataset="bench", split="val"), workspace, RunOptions(jobs=2))
         num_pairs = args.logs * (args.sweeps - 1)
         results["pairs"] = num_pairs
-        options = InferOptions(device="cpu")
+        options = RunOptions(device="cpu")
         for name, config in {"ego-motion": None, **CONFIGS}.items():
             reference = "ego-motion"
             if config is not None:
@@ -64,19 +67,19 @@ def main() -> None:
                 model = SceneFlowModel(config)
                 reference = str(root / f"{name}.pt")
                 save_checkpoint(Path(reference), make_checkpoint(model))
-            result = infer(InferConfig(data=data.artifact_id, checkpoint=reference), store, manifest, options)
-            entry = {"infer_pairs_per_s": round(num_pairs / result.seconds, 3), "infer_s_per_pair": round(result.seconds / num_pairs, 3)}
+            result = infer(InferConfig(data=data.artifact_id, checkpoint=reference), workspace, options)
+            entry = {"infer_pairs_per_s": round(num_pairs / result.seconds_items, 3),
+                     "infer_s_per_pair": round(result.seconds_items / num_pairs, 3)}
             if config is not None:
                 entry["forward_s_per_pair"] = round(_forward_seconds(model, data.artifact_path), 3)
-                eval_result = evaluate(EvalConfig(data=data.artifact_id, runs=[reference], subset="all"), store, manifest,
-                                       EvalOptions(device="cpu"))
-                entry["eval_pairs_per_s_two_runs"] = round(num_pairs / (eval_result.seconds - eval_result.seconds_summary), 3)
-                entry["eval_summary_report_figures_s"] = round(eval_result.seconds_summary, 3)
+                eval_result = evaluate(EvalConfig(data=data.artifact_id, runs=[reference], subset="all"), workspace, options)
+                entry["eval_pairs_per_s_two_runs"] = round(num_pairs / eval_result.seconds_items, 3)
+                entry["eval_summary_report_figures_s"] = round(eval_result.seconds_finalize, 3)
             results[name] = entry
         # The eval of the baseline alone: the cost of the metrics without a second run.
-        alone = evaluate(EvalConfig(data=data.artifact_id, subset="all", bev_pairs=0), store, manifest, EvalOptions(device="cpu"))
-        results["eval_pairs_per_s_baseline_only"] = round(num_pairs / (alone.seconds - alone.seconds_summary), 3)
-        results["eval_summary_report_figures_s_baseline_only_no_bev"] = round(alone.seconds_summary, 3)
+        alone = evaluate(EvalConfig(data=data.artifact_id, subset="all", bev_pairs=0), workspace, options)
+        results["eval_pairs_per_s_baseline_only"] = round(num_pairs / alone.seconds_items, 3)
+        results["eval_summary_report_figures_s_baseline_only_no_bev"] = round(alone.seconds_finalize, 3)
     print(json.dumps(results, indent=2))
 
 

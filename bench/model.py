@@ -28,8 +28,10 @@ from deflow_pipeline.model import ModelConfig, SceneFlowModel
 from deflow_pipeline.model.losses import batch_loss
 from deflow_pipeline.model.pillars import gather_from_image, scatter_to_image
 from deflow_pipeline.model.voxelize import voxelize
-from deflow_pipeline.stages.preprocess import PreprocessConfig, find_preprocessed, preprocess
+from deflow_pipeline.references import find_preprocessed
+from deflow_pipeline.stages.preprocess import PreprocessConfig, preprocess
 from deflow_pipeline.store import Store
+from deflow_pipeline.workspace import Workspace
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -114,14 +116,14 @@ def main() -> None:
     args = parser.parse_args()
     result: dict[str, object] = {"benchmark": "model", "machine": {"cpus": os.cpu_count(), "torch_threads": torch.get_num_threads(), "python": sys.version.split()[0]}}
     with tempfile.TemporaryDirectory() as tmp:
-        real = preprocess(PreprocessConfig(dataset="av2-sample", split="val"), Store(tmp), REPO / "data_manifest.yaml")
+        real = preprocess(PreprocessConfig(dataset="av2-sample", split="val"), Workspace.at(Store(tmp), REPO / "data_manifest.yaml"))
         batch = collate_pairs([PairDataset(real.artifact_path)[0]])
         result["loader_pairs_per_s_real_size_pair"] = round(loader_rate(real.artifact_path, 0, 40), 1)
     result["paper_config_real_pair"] = measure(ModelConfig(), batch, args.repeats)
     result["paper_config_linear_decoder"] = {k: v for k, v in measure(ModelConfig(decoder="linear"), batch, args.repeats).items() if k.startswith(("forward", "non"))}
     result["peak_rss_mib"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
     try:
-        demo = find_preprocessed("demo", "train", Store(args.store), REPO / "data_manifest.yaml")
+        demo = find_preprocessed("demo", "train", Workspace.at(Store(args.store), REPO / "data_manifest.yaml"))
     except Exception as error:  # no demo artifacts: report and go on
         result["demo_config"] = f"skipped: {error}"
     else:

@@ -21,10 +21,13 @@ import tempfile
 import time
 from pathlib import Path
 
+from excerpt import tile_log
+
 from deflow_pipeline.datasets import Shard
-from deflow_pipeline.excerpt import tile_log
+from deflow_pipeline.kernel import RunOptions
 from deflow_pipeline.stages.preprocess import PreprocessConfig, preprocess
 from deflow_pipeline.store import Store
+from deflow_pipeline.workspace import Workspace
 
 REPO = Path(__file__).resolve().parents[1]
 SOURCE_LOG = REPO.parent / "shared/data/av2-sample/sensor/val/7fab2350-7eaf-3b7e-a39d-6937a4c1bede"
@@ -46,10 +49,11 @@ def peak_rss_mib(manifest: Path, store: Path, shard: str) -> float:
         "import resource, sys\n"
         "from pathlib import Path\n"
         "from deflow_pipeline.datasets import Shard\n"
+        "from deflow_pipeline.kernel import RunOptions\n"
         "from deflow_pipeline.stages.preprocess import PreprocessConfig, preprocess\n"
-        "from deflow_pipeline.store import Store\n"
-        "preprocess(PreprocessConfig(dataset='bench', split='val'), Store(sys.argv[2]), sys.argv[1],"
-        " shard=Shard.parse(sys.argv[3]))\n"
+        "from deflow_pipeline.workspace import Workspace\n"
+        "preprocess(PreprocessConfig(dataset='bench', split='val'), Workspace.at(sys.argv[2], sys.argv[1]), "
+        " RunOptions(shard=Shard.parse(sys.argv[3])))\n"
         "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)\n"
     )
     output = subprocess.run(
@@ -78,7 +82,7 @@ def main() -> None:
         times = []
         for _ in range(args.repeats + 1):
             started = time.perf_counter()
-            preprocess(config, Store(root / "store1"), manifest, shard=one_log, jobs=1, force=True)
+            preprocess(config, Workspace.at(Store(root / "store1"), manifest), RunOptions(shard=one_log, jobs=1, force=True))
             times.append(time.perf_counter() - started)
         seconds_per_pair = min(times[1:]) / pairs_per_log
         rss_one_process_mib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
@@ -86,16 +90,16 @@ def main() -> None:
         if args.profile:
             profiler = cProfile.Profile()
             profiler.enable()
-            preprocess(config, Store(root / "store1"), manifest, shard=one_log, jobs=1, force=True)
+            preprocess(config, Workspace.at(Store(root / "store1"), manifest), RunOptions(shard=one_log, jobs=1, force=True))
             profiler.disable()
             pstats.Stats(profiler, stream=sys.stderr).sort_stats("cumulative").print_stats(25)
 
         # All logs in one process, then with --jobs workers: scaling across cores.
         started = time.perf_counter()
-        preprocess(config, Store(root / "store2"), manifest, jobs=1)
+        preprocess(config, Workspace.at(Store(root / "store2"), manifest), RunOptions(jobs=1))
         serial_s = time.perf_counter() - started
         started = time.perf_counter()
-        result = preprocess(config, Store(root / "store3"), manifest, jobs=args.jobs)
+        result = preprocess(config, Workspace.at(Store(root / "store3"), manifest), RunOptions(jobs=args.jobs))
         parallel_s = time.perf_counter() - started
         assert result.status == "complete", result.failed
         rss_workers_mib = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024

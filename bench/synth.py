@@ -19,12 +19,14 @@ from pathlib import Path
 import numpy as np
 import yaml
 
+from deflow_pipeline.kernel import RunOptions
 from deflow_pipeline.stages.synth import synth
 from deflow_pipeline.store import Store
 from deflow_pipeline.synth.config import SynthConfig
 from deflow_pipeline.synth.lidar import RayPattern, render_sweep
 from deflow_pipeline.synth.scene import build_scene
 from deflow_pipeline.synth.writer import write_log
+from deflow_pipeline.workspace import Workspace
 
 
 def main() -> None:
@@ -57,7 +59,7 @@ def main() -> None:
         generator = {"logs": {"train": args.logs}, "sweeps_per_log": args.sweeps}
         manifest.write_text(yaml.safe_dump({"schema_version": 1, "datasets": {"bench": {"kind": "synthetic", "generator": generator}}}))
         started = time.perf_counter()
-        result = synth("bench", Store(root / "store"), manifest, jobs=args.jobs)
+        result = synth("bench", Workspace.at(Store(root / "store"), manifest), RunOptions(jobs=args.jobs))
         stage_s = time.perf_counter() - started
         assert result.status == "complete", result.failed
         size_mib = result.manifest["size_bytes"] / 2**20

@@ -8,8 +8,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
-
-from deflow_pipeline.excerpt import tile_log
+from excerpt import tile_log
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared"

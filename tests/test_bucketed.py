@@ -17,6 +17,7 @@ from deflow_pipeline.pairs import iter_pairs
 from deflow_pipeline.stages.preprocess import PreprocessConfig, preprocess
 from deflow_pipeline.stages.synth import synth
 from deflow_pipeline.store import Store
+from deflow_pipeline.workspace import Workspace
 
 GENERATOR = {"seed": 21, "logs": {"val": 2}, "sweeps_per_log": 4, "num_structures": 4, "num_moving_agents": 24,
              "lidar": {"azimuth_steps": 300, "num_beams": 32}}  # fmt: skip
@@ -43,8 +44,8 @@ def frames(tmp_path_factory: pytest.TempPathFactory) -> list[tuple[np.ndarray, n
     manifest = folder / "data_manifest.yaml"
     manifest.write_text(yaml.safe_dump({"schema_version": 1, "datasets": {"b": {"kind": "synthetic", "generator": GENERATOR}}}))
     store = Store(folder / "store")
-    synth("b", store, manifest)
-    artifact = preprocess(PreprocessConfig(dataset="b", split="val"), store, manifest).artifact_path
+    synth("b", Workspace.at(store, manifest))
+    artifact = preprocess(PreprocessConfig(dataset="b", split="val"), Workspace.at(store, manifest)).artifact_path
     out = []
     for path in sorted((artifact / "data").glob("*.h5")):
         for pair in iter_pairs(path):
@@ -84,11 +85,11 @@ def test_our_bucketed_metric_equals_the_package(frames: list, tmp_path: Path) ->
         assert set(theirs) == set(META_CLASSES)
         assert sum(np.isfinite(dynamic) for _, dynamic in theirs.values()) >= 3  # several meta-classes really compared
         for meta, (static, dynamic) in theirs.items():
-            mine = ours["classes"][meta]
-            np.testing.assert_allclose([mine["static_epe"], mine["dynamic_normalized_epe"]], [static, dynamic],
+            mine = ours.classes[meta]
+            np.testing.assert_allclose([mine.static_epe, mine.dynamic_normalized_epe], [static, dynamic],
                                        rtol=1e-9, equal_nan=True, err_msg=f"seed {seed}: {meta}")
         if scale == 0.0:
-            assert ours["mean_dynamic_normalized_epe"] == pytest.approx(1.0)
+            assert ours.mean_dynamic_normalized_epe == pytest.approx(1.0)
 
 
 def test_bucketed_sums_combine_across_frames_and_exclude_road_signs(frames: list) -> None:  # type: ignore[type-arg]
@@ -98,6 +99,6 @@ def test_bucketed_sums_combine_across_frames_and_exclude_road_signs(frames: list
     target = np.concatenate([f[1] for f in frames])
     category = np.concatenate([f[2] for f in frames])
     merged = summarize_buckets(bucket_stats(points, np.concatenate(predictions), target, category))
-    assert whole["mean_dynamic_normalized_epe"] == pytest.approx(merged["mean_dynamic_normalized_epe"], rel=1e-12)
+    assert whole.mean_dynamic_normalized_epe == pytest.approx(merged.mean_dynamic_normalized_epe, rel=1e-12)
     cone = np.full(len(points), 9, dtype=np.uint8)  # CONSTRUCTION_CONE: not a meta-class member
     assert bucket_stats(points, np.concatenate(predictions), target, cone).empty

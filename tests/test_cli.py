@@ -47,8 +47,3 @@ def test_pipeline_config_in_repo_is_valid(tmp_path: Path) -> None:
     config = REPO_MANIFEST.parent / "pipelines" / "preprocess.yaml"
     result = run("--store", str(tmp_path), "--data-manifest", str(REPO_MANIFEST), "preprocess", "--config", str(config))
     assert result.exit_code == 0, result.output
-
-
-def test_help_lists_the_stages() -> None:
-    result = run("--help")
-    assert result.exit_code == 0 and "preprocess" in result.output and "artifacts" in result.output

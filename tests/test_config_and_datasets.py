@@ -7,9 +7,11 @@ from pathlib import Path
 import pytest
 from conftest import REPO_MANIFEST, SAMPLE_ROOT
 
-from deflow_pipeline.datasets import Shard, get_dataset, load_datasets
+from deflow_pipeline.datasets import Shard, load_datasets
 from deflow_pipeline.errors import ConfigError
-from deflow_pipeline.stages.preprocess import PreprocessConfig
+from deflow_pipeline.specs import PreprocessConfig, TrainConfig
+from deflow_pipeline.store import Store
+from deflow_pipeline.workspace import Workspace
 
 
 def test_pipeline_file_section_and_overrides(tmp_path: Path) -> None:
@@ -41,9 +43,13 @@ def test_unknown_and_invalid_keys_name_the_file_and_key(tmp_path: Path) -> None:
         PreprocessConfig.load(path)
 
 
+def get_dataset(name: str, manifest: Path) -> object:
+    return Workspace.at(Store("unused-store"), manifest).dataset(name)
+
+
 def test_repo_manifest_declares_the_excerpt() -> None:
     dataset = get_dataset("av2-sample", REPO_MANIFEST)
-    assert dataset.root == SAMPLE_ROOT.resolve()
+    assert dataset.root.samefile(SAMPLE_ROOT)  # ../shared may be a symlink: the same folder, not the same path
     assert [log.log_id for log in dataset.list_logs("val")] == ["7fab2350-7eaf-3b7e-a39d-6937a4c1bede"]
     assert dataset.is_labelled("val") and not dataset.is_labelled("test")
     assert "root" not in dataset.identity("val")
@@ -67,6 +73,30 @@ def test_manifest_errors_are_one_line(tmp_path: Path) -> None:
     with pytest.raises(ConfigError) as error:
         get_dataset("nope", REPO_MANIFEST)
     assert "\n" not in str(error.value) and "(declared: av2, av2-sample, demo)" in str(error.value)
+
+
+def test_a_manifest_reached_through_a_symlink_finds_its_relative_root(tmp_path: Path) -> None:
+    (tmp_path / "real" / "data" / "sensor" / "val" / "log-a").mkdir(parents=True)
+    (tmp_path / "real" / "m.yaml").write_text("schema_version: 1\ndatasets:\n  x:\n    kind: av2-sensor\n    root: data\n    splits: [val]\n")
+    (tmp_path / "link").symlink_to(tmp_path / "real", target_is_directory=True)
+    dataset = get_dataset("x", tmp_path / "link" / "m.yaml")
+    assert dataset.root.samefile(tmp_path / "real" / "data") and [e.log_id for e in dataset.list_logs("val")] == ["log-a"]
+
+
+def test_a_workspace_reads_its_data_manifest_once(tmp_path: Path) -> None:
+    manifest = tmp_path / "m.yaml"
+    manifest.write_text("schema_version: 1\ndatasets:\n  x:\n    kind: av2-sensor\n    root: .\n    splits: [val]\n")
+    workspace = Workspace.at(Store(tmp_path / "store"), manifest)
+    first = workspace.dataset("x")
+    manifest.write_text("not: [valid")  # a second parse would fail
+    assert workspace.dataset("x") is first and workspace.datasets["x"] is first
+
+
+def test_a_synth_section_in_a_pipeline_file_is_a_clear_error(tmp_path: Path) -> None:
+    path = tmp_path / "pipeline.yaml"
+    path.write_text("synth:\n  seed: 3\ntrain:\n  train_data: demo/train\n")
+    with pytest.raises(ConfigError, match="unknown section.*synth.*'generator' entry of its dataset in data_manifest.yaml"):
+        TrainConfig.load(path)
 
 
 @pytest.mark.parametrize("count", [1, 2, 3, 7])

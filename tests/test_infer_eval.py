@@ -23,6 +23,7 @@ from conftest import REPO, SHARED, VAL_LOG
 import deflow_pipeline
 from deflow_pipeline.av2log import read_lidar_sweep
 from deflow_pipeline.errors import ConfigError, InputError
+from deflow_pipeline.kernel import RunOptions
 from deflow_pipeline.metrics.official import evaluation_points
 from deflow_pipeline.model.checkpoints import make_checkpoint, save_checkpoint
 from deflow_pipeline.model.deflow import ModelConfig, SceneFlowModel
@@ -30,15 +31,16 @@ from deflow_pipeline.pairs import iter_pairs
 from deflow_pipeline.predictions import open_predictions_file, read_prediction
 from deflow_pipeline.report import rerun_entity
 from deflow_pipeline.stages.eval import EvalConfig, evaluate
-from deflow_pipeline.stages.infer import InferConfig, InferOptions, infer
+from deflow_pipeline.stages.infer import InferConfig, infer
 from deflow_pipeline.stages.preprocess import PreprocessConfig, preprocess
 from deflow_pipeline.stages.synth import synth
 from deflow_pipeline.store import Store
+from deflow_pipeline.workspace import Workspace
 
 GENERATOR = {"seed": 3, "logs": {"val": 3}, "sweeps_per_log": 5, "num_structures": 6, "num_moving_agents": 10,
              "lidar": {"azimuth_steps": 240, "num_beams": 32}}  # fmt: skip
 SMALL_MODEL = ModelConfig(voxel_size_m=1.6, point_cloud_range_m=(-25.6, -25.6, -3.0, 25.6, 25.6, 3.0), gru_iterations=2)
-CPU = InferOptions(device="cpu")
+CPU = RunOptions(device="cpu")
 
 
 @pytest.fixture(scope="module")
@@ -48,8 +50,8 @@ def workspace(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     manifest = folder / "data_manifest.yaml"
     manifest.write_text(yaml.safe_dump({"schema_version": 1, "datasets": {"mini": {"kind": "synthetic", "generator": GENERATOR}}}))
     store = Store(folder / "store")
-    synth_result = synth("mini", store, manifest)
-    data = preprocess(PreprocessConfig(dataset="mini", split="val"), store, manifest)
+    synth_result = synth("mini", Workspace.at(store, manifest))
+    data = preprocess(PreprocessConfig(dataset="mini", split="val"), Workspace.at(store, manifest))
     torch.manual_seed(0)
     checkpoint = folder / "model.pt"
     save_checkpoint(checkpoint, make_checkpoint(SceneFlowModel(SMALL_MODEL)))
@@ -58,7 +60,7 @@ def workspace(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
 
 
 def _infer(ws: dict[str, Path], checkpoint: str, **config: object) -> Path:
-    result = infer(InferConfig(data="mini/val", checkpoint=checkpoint, **config), Store(ws["store"]), ws["manifest"], CPU)  # type: ignore[arg-type]
+    result = infer(InferConfig(data="mini/val", checkpoint=checkpoint, **config), Workspace.at(Store(ws["store"]), ws["manifest"]), CPU)  # type: ignore[arg-type]
     assert result.status == "complete", result.failed
     return result.artifact_path
 
@@ -79,13 +81,13 @@ def test_our_masks_and_subset_equal_av2s_mask_files(workspace: dict[str, Path], 
 
 def test_eval_equals_av2s_evaluator_on_the_submission_and_av2_written_annotations(workspace: dict[str, Path], tmp_path: Path) -> None:
     store = Store(workspace["store"])
-    result = evaluate(EvalConfig(data="mini/val", runs=[str(workspace["checkpoint"])]), store, workspace["manifest"], CPU)  # type: ignore[arg-type]
-    assert result.status == "complete" and result.summary is not None
-    assert [run.reference for run in result.runs] == ["ego-motion", str(workspace["checkpoint"])]
+    result = evaluate(EvalConfig(data="mini/val", runs=[str(workspace["checkpoint"])]), Workspace.at(store, workspace["manifest"]), CPU)  # type: ignore[arg-type]
+    assert result.status == "complete" and "summary" in result.details
+    assert [run.reference for run in result.details["runs"]] == ["ego-motion", str(workspace["checkpoint"])]
 
     annotations = tmp_path / "annotations"
     annotations.mkdir()
-    with zipfile.ZipFile(result.runs[1].infer_path / "masks.zip") as masks:
+    with zipfile.ZipFile(result.details["runs"][1].infer_path / "masks.zip") as masks:
         subset = {(name.split("/")[0], int(name.split("/")[1][:-8])) for name in masks.namelist()}
     for pair in (p for path in sorted((workspace["data"] / "data").glob("*.h5")) for p in iter_pairs(path)):
         if (pair.log_id, pair.timestamp_ns_0) not in subset:
@@ -96,45 +98,45 @@ def test_eval_equals_av2s_evaluator_on_the_submission_and_av2_written_annotation
         write_annotation(pair.flow_category[use], points.is_close[use],
                          np.linalg.norm(pair.flow_residual_m[use], axis=1) >= 0.05, pair.flow_is_valid[use],
                          points.rigid_flow_m[use] + pair.flow_residual_m[use], (pair.log_id, pair.timestamp_ns_0), annotations)
-    for run, entry in zip(result.runs, result.summary["runs"]):
+    for run, entry in zip(result.details["runs"], result.details["summary"].runs):
         theirs = results_to_dict(evaluate_zip(annotations, run.infer_path / "submission.zip"))
-        ours = entry["official"]
+        ours = entry.official
         assert sorted(ours) == sorted(theirs)
         for key, value in theirs.items():
             np.testing.assert_allclose(ours[key], value, rtol=1e-9, atol=1e-12, err_msg=f"{run.name}: {key}")
-    model = result.summary["runs"][1]["official"]
+    model = result.details["summary"].runs[1].official
     assert model["EPE/Foreground/Dynamic"] > 0 and 0 <= model["Dynamic IoU"] <= 1
 
     report = (result.artifact_path / "report.md").read_text()
-    assert "| **ego-motion** |" in report and f"| **{result.runs[1].name}** |" in report
+    assert "| **ego-motion** |" in report and f"| **{result.details['runs'][1].name}** |" in report
     for line in report.splitlines():
         if line.startswith("![") and "](" in line:
             figure = result.artifact_path / line.split("](")[1].rstrip(")")
             assert figure.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", figure
     assert len(list((result.artifact_path / "figures").glob("bev_*.png"))) == 2
     csv = pd.read_csv(result.artifact_path / "metrics.csv")
-    assert list(csv["run"]) == [run.name for run in result.runs]
-    np.testing.assert_allclose(csv["EPE 3-Way Average"], [e["official"]["EPE 3-Way Average"] for e in result.summary["runs"]])
+    assert list(csv["run"]) == [run.name for run in result.details["runs"]]
+    np.testing.assert_allclose(csv["EPE 3-Way Average"], [e.official["EPE 3-Way Average"] for e in result.details["summary"].runs])
     manifest = json.loads((result.artifact_path / "manifest.json").read_text())
     assert {"metrics.json", "metrics.csv", "report.md"} <= {entry["path"] for entry in manifest["files"]}
 
 
 def test_ego_motion_baseline_scores_zero_residual(workspace: dict[str, Path]) -> None:
-    result = evaluate(EvalConfig(data="mini/val", subset="all"), Store(workspace["store"]), workspace["manifest"], CPU)  # type: ignore[arg-type]
-    assert result.summary is not None and [run["name"] for run in result.summary["runs"]] == ["ego-motion"]
-    baseline = result.summary["runs"][0]
-    assert result.summary["evaluated_pairs"] == 12
-    assert baseline["official"]["Dynamic IoU"] == 0.0  # it never calls a point dynamic
-    assert baseline["official"]["EPE/Background/Static"] < 1e-3  # only float16 rounding of the files remains
-    assert baseline["official"]["EPE/Foreground/Dynamic"] > 0.1
-    dynamic = [c["dynamic_normalized_epe"] for c in baseline["bucketed"]["classes"].values() if c["dynamic_points"]]
+    result = evaluate(EvalConfig(data="mini/val", subset="all"), Workspace.at(Store(workspace["store"]), workspace["manifest"]), CPU)  # type: ignore[arg-type]
+    assert "summary" in result.details and [run.name for run in result.details["summary"].runs] == ["ego-motion"]
+    baseline = result.details["summary"].runs[0]
+    assert result.details["summary"].evaluated_pairs == 12
+    assert baseline.official["Dynamic IoU"] == 0.0  # it never calls a point dynamic
+    assert baseline.official["EPE/Background/Static"] < 1e-3  # only float16 rounding of the files remains
+    assert baseline.official["EPE/Foreground/Dynamic"] > 0.1
+    dynamic = [c.dynamic_normalized_epe for c in baseline.bucketed.classes.values() if c.dynamic_points]
     np.testing.assert_allclose(dynamic, 1.0)
 
     report = result.artifact_path / "report.md"
     written = report.stat().st_mtime_ns
-    again = evaluate(EvalConfig(data="mini/val", subset="all"), Store(workspace["store"]), workspace["manifest"], CPU)  # type: ignore[arg-type]
-    assert again.artifact_id == result.artifact_id and again.processed == [] and again.skipped == sorted(again.skipped)
-    assert again.summary == json.loads((result.artifact_path / "metrics.json").read_text())
+    again = evaluate(EvalConfig(data="mini/val", subset="all"), Workspace.at(Store(workspace["store"]), workspace["manifest"]), CPU)  # type: ignore[arg-type]
+    assert again.artifact_id == result.artifact_id and again.processed == () and again.skipped == tuple(sorted(again.skipped))
+    assert again.details["summary"].to_json() == json.loads((result.artifact_path / "metrics.json").read_text())
     assert report.stat().st_mtime_ns == written  # nothing redone, nothing rewritten
 
 
@@ -187,13 +189,13 @@ def test_a_frame_without_a_prediction_fails_the_eval_naming_it(workspace: dict[s
     (store_root / "preprocess" / workspace["data"].name).symlink_to(workspace["data"])
     (store_root / "synth").symlink_to(workspace["store"] / "synth")
     store = Store(store_root)
-    infer(InferConfig(data="mini/val", checkpoint="ego-motion"), store, workspace["manifest"], CPU)
+    infer(InferConfig(data="mini/val", checkpoint="ego-motion"), Workspace.at(store, workspace["manifest"]), CPU)
     victim = sorted((store_root / "infer").glob("*/data/*.h5"))[0]
     with h5py.File(victim, "a") as handle:  # HDF5 keeps the file size: the record still looks done
         first = sorted(handle.keys(), key=int)[0]
         del handle[first]
-    result = evaluate(EvalConfig(data="mini/val", subset="all"), store, workspace["manifest"], CPU)  # type: ignore[arg-type]
-    assert result.status == "failed" and result.summary is None
+    result = evaluate(EvalConfig(data="mini/val", subset="all"), Workspace.at(store, workspace["manifest"]), CPU)  # type: ignore[arg-type]
+    assert result.status == "failed" and "summary" not in result.details
     (error,) = result.failed.values()
     assert str(victim) in error and f"no prediction for the pair at t0 = {first}" in error
     assert not (result.artifact_path / "metrics.json").exists()
@@ -203,13 +205,13 @@ def test_test_split_submission_with_the_official_mask_archive(tmp_path: Path) ->
     """The real excerpt's unlabelled test log: masks made by av2's own tool, submission checked by av2's validator."""
     store = Store(tmp_path / "store")
     manifest = REPO / "data_manifest.yaml"
-    preprocess(PreprocessConfig(dataset="av2-sample", split="test"), store, manifest)
+    preprocess(PreprocessConfig(dataset="av2-sample", split="test"), Workspace.at(store, manifest))
     masks = tmp_path / "official_masks.zip"
     with torch.no_grad():
         make_mask_files(str(masks), str(SHARED / "data"), "av2-sample", "test")
-    artifact = infer(InferConfig(data="av2-sample/test", checkpoint="ego-motion", mask_file=str(masks)), store, manifest, CPU)
-    assert artifact.status == "complete" and artifact.submission is not None
-    with zipfile.ZipFile(masks) as official, zipfile.ZipFile(artifact.submission) as submitted:
+    artifact = infer(InferConfig(data="av2-sample/test", checkpoint="ego-motion", mask_file=str(masks)), Workspace.at(store, manifest), CPU)
+    assert artifact.status == "complete" and artifact.details["submission"] is not None
+    with zipfile.ZipFile(masks) as official, zipfile.ZipFile(artifact.details["submission"]) as submitted:
         (name,) = official.namelist()
         assert submitted.namelist() == [name]
         mask = pd.read_feather(official.open(name))["mask"].to_numpy()
@@ -219,16 +221,16 @@ def test_test_split_submission_with_the_official_mask_archive(tmp_path: Path) ->
     assert not (artifact.artifact_path / "masks.zip").exists()  # the official archive is the reference
 
     with pytest.raises(ConfigError, match="mask_file needs full_flow"):
-        infer(InferConfig(data="av2-sample/test", checkpoint="ego-motion", mask_file=str(masks), full_flow=False), store, manifest, CPU)
+        infer(InferConfig(data="av2-sample/test", checkpoint="ego-motion", mask_file=str(masks), full_flow=False), Workspace.at(store, manifest), CPU)
     with pytest.raises(InputError, match="mask_file not found"):
-        infer(InferConfig(data="av2-sample/test", checkpoint="ego-motion", mask_file=str(tmp_path / "none.zip")), store, manifest, CPU)
+        infer(InferConfig(data="av2-sample/test", checkpoint="ego-motion", mask_file=str(tmp_path / "none.zip")), Workspace.at(store, manifest), CPU)
 
 
 def test_real_pair_masks_equal_av2s_and_full_flow_is_read_from_the_raw_log(tmp_path: Path) -> None:
     store = Store(tmp_path / "store")
     manifest = REPO / "data_manifest.yaml"
-    preprocess(PreprocessConfig(dataset="av2-sample", split="val"), store, manifest)
-    artifact = infer(InferConfig(data="av2-sample/val", checkpoint="ego-motion"), store, manifest, CPU).artifact_path
+    preprocess(PreprocessConfig(dataset="av2-sample", split="val"), Workspace.at(store, manifest))
+    artifact = infer(InferConfig(data="av2-sample/val", checkpoint="ego-motion"), Workspace.at(store, manifest), CPU).artifact_path
     official = tmp_path / "masks.zip"
     with torch.no_grad():
         make_mask_files(str(official), str(SHARED / "data"), "av2-sample", "val")
@@ -241,6 +243,7 @@ def test_real_pair_masks_equal_av2s_and_full_flow_is_read_from_the_raw_log(tmp_p
     assert len(full) == len(pd.read_feather(VAL_LOG / "sensors" / "lidar" / f"{group}.feather"))
 
 
+@pytest.mark.slow
 def test_cli_infer_and_eval_errors_are_clear(workspace: dict[str, Path]) -> None:
     base = [sys.executable, "-m", "deflow_pipeline", "--store", str(workspace["store"]), "--data-manifest", str(workspace["manifest"])]
     env = {**os.environ, "PYTHONPATH": str(REPO / "src")}
@@ -256,9 +259,9 @@ def test_cli_infer_and_eval_errors_are_clear(workspace: dict[str, Path]) -> None
 def test_rerun_recording_holds_points_labels_and_predictions(workspace: dict[str, Path]) -> None:
     pytest.importorskip("rerun", reason="rerun-sdk is the optional 'viewer' extra (`make test` installs it)")
     config = EvalConfig(data="mini/val", runs=[str(workspace["checkpoint"])], rerun=True, bev_pairs=0)
-    result = evaluate(config, Store(workspace["store"]), workspace["manifest"], CPU)  # type: ignore[arg-type]
+    result = evaluate(config, Workspace.at(Store(workspace["store"]), workspace["manifest"]), CPU)  # type: ignore[arg-type]
     content = (result.artifact_path / "recording.rrd").read_bytes()
     assert content[:4] == b"RRF2"  # rerun's file magic
-    for entity in (b"pc0", b"pc1", b"flow/labels", b"flow/ego-motion", f"flow/{rerun_entity(result.runs[1].name)}".encode()):
+    for entity in (b"pc0", b"pc1", b"flow/labels", b"flow/ego-motion", f"flow/{rerun_entity(result.details['runs'][1].name)}".encode()):
         assert entity in content, entity
     assert not list((result.artifact_path / "figures").glob("bev_*.png"))

@@ -13,15 +13,16 @@ import torch
 from av2.torch.data_loaders.scene_flow import SceneFlowDataloader
 from conftest import REPO_MANIFEST, SAMPLE_ROOT, VAL_LOG, VAL_LOG_ID
 
-from deflow_pipeline.pairs import PAIRS_SCHEMA_VERSION, iter_pairs
-from deflow_pipeline.stages.preprocess import PreprocessConfig, preprocess, read_index
+from deflow_pipeline.pairs import PAIRS_SCHEMA_VERSION, iter_pairs, read_index
+from deflow_pipeline.stages.preprocess import PreprocessConfig, preprocess
 from deflow_pipeline.store import Store
+from deflow_pipeline.workspace import Workspace
 
 
 @pytest.fixture(scope="module")
 def val_artifact(tmp_path_factory: pytest.TempPathFactory) -> Path:
     store = Store(tmp_path_factory.mktemp("store"))
-    result = preprocess(PreprocessConfig(dataset="av2-sample", split="val"), store, REPO_MANIFEST)
+    result = preprocess(PreprocessConfig(dataset="av2-sample", split="val"), Workspace.at(store, REPO_MANIFEST))
     assert result.status == "complete", result.failed
     return result.artifact_path
 
@@ -107,7 +108,7 @@ def test_index_lists_pairs_without_opening_files(val_artifact: Path) -> None:
 
 
 def test_test_split_has_unlabelled_pairs_with_the_same_points(tmp_path: Path, val_artifact: Path) -> None:
-    result = preprocess(PreprocessConfig(dataset="av2-sample", split="test"), Store(tmp_path), REPO_MANIFEST)
+    result = preprocess(PreprocessConfig(dataset="av2-sample", split="test"), Workspace.at(Store(tmp_path), REPO_MANIFEST))
     assert result.status == "complete"
     assert result.artifact_id != val_artifact.name
     (test_pair,) = list(iter_pairs(result.artifact_path / "data" / f"{VAL_LOG_ID}.h5"))
@@ -121,7 +122,7 @@ def test_test_split_has_unlabelled_pairs_with_the_same_points(tmp_path: Path, va
 
 
 def test_train_split_single_sweep_log_fails_clearly(tmp_path: Path) -> None:
-    result = preprocess(PreprocessConfig(dataset="av2-sample", split="train"), Store(tmp_path), REPO_MANIFEST)
+    result = preprocess(PreprocessConfig(dataset="av2-sample", split="train"), Workspace.at(Store(tmp_path), REPO_MANIFEST))
     assert result.status == "failed"
     (error,) = result.failed.values()
     assert "adcf7d18-0510-35b0-a2fa-b4cea13a6d76" in error and "sensors/lidar" in error and "1 sweep" in error

@@ -13,12 +13,13 @@ import pyarrow.feather as feather
 import pytest
 from click.testing import CliRunner
 from conftest import VAL_LOG, DatasetFactory
+from excerpt import materialize
 
 from deflow_pipeline.cli import main
-from deflow_pipeline.excerpt import materialize
 from deflow_pipeline.pairs import iter_pairs
 from deflow_pipeline.stages.preprocess import PreprocessConfig, preprocess
 from deflow_pipeline.store import Store
+from deflow_pipeline.workspace import Workspace
 
 GOOD, BAD = "log-good", "log-bad"
 
@@ -129,8 +130,8 @@ def test_log_without_calibration_folder_is_fine(make_dataset: DatasetFactory, tm
     manifest = make_dataset({GOOD: 4})
     log_dir = manifest.parent / "sensor" / "val" / GOOD
     assert (VAL_LOG / "calibration").is_dir() and not (log_dir / "calibration").exists()
-    result = preprocess(PreprocessConfig(dataset="synthetic", split="val"), Store(tmp_path / "s"), manifest)
-    assert result.status == "complete" and result.processed == [GOOD]
+    result = preprocess(PreprocessConfig(dataset="synthetic", split="val"), Workspace.at(Store(tmp_path / "s"), manifest))
+    assert result.status == "complete" and result.processed == (GOOD,)
 
 
 def test_nonfinite_points_are_dropped_and_counted(make_dataset: DatasetFactory, tmp_path: Path) -> None:
@@ -142,17 +143,17 @@ def test_nonfinite_points_are_dropped_and_counted(make_dataset: DatasetFactory, 
     frame.loc[bad_rows[2], "z"] = np.float16("inf")
     feather.write_feather(frame, path)
 
-    result = preprocess(PreprocessConfig(dataset="synthetic", split="val"), Store(tmp_path / "s"), manifest)
+    result = preprocess(PreprocessConfig(dataset="synthetic", split="val"), Workspace.at(Store(tmp_path / "s"), manifest))
     assert result.status == "complete"
     first, second = list(iter_pairs(result.artifact_path / "data" / f"{GOOD}.h5"))
     assert first.num_points_nonfinite_1 == 3 and second.num_points_nonfinite_0 == 3
     assert first.num_points_nonfinite_0 == 0
     assert not np.isin(bad_rows, first.pc1_index).any() and not np.isin(bad_rows, second.pc0_index).any()
     assert np.isfinite(second.pc0_ego1_m).all() and np.isfinite(second.flow_residual_m).all()
-    assert result.manifest["items"][GOOD]["details"]["nonfinite_points_dropped"] == 3
+    assert result.manifest.items[GOOD].details["nonfinite_points_dropped"] == 3
 
     strict = PreprocessConfig(dataset="synthetic", split="val", nonfinite_points="error")
-    result = preprocess(strict, Store(tmp_path / "s"), manifest)
+    result = preprocess(strict, Workspace.at(Store(tmp_path / "s"), manifest))
     assert result.status == "failed"
     assert f"{path.name}: 3 point(s) with NaN/inf coordinates" in result.failed[GOOD]
 
@@ -161,10 +162,10 @@ def test_log_id_that_would_escape_the_output_folder(make_dataset: DatasetFactory
     extra = "    logs:\n      val: [log-good, ../../escaped, '.hidden']\n"
     manifest = make_dataset({GOOD: 3}, extra=extra)
     store = tmp_path / "store"
-    result = preprocess(PreprocessConfig(dataset="synthetic", split="val"), Store(store), manifest)
+    result = preprocess(PreprocessConfig(dataset="synthetic", split="val"), Workspace.at(Store(store), manifest))
     assert result.status == "failed"
     assert set(result.failed) == {"../../escaped", ".hidden"}
     assert "is not a safe file name" in result.failed["../../escaped"]
-    assert result.manifest["items"][GOOD]["status"] == "done"
+    assert result.manifest.items[GOOD].status == "done"
     assert sorted(p.name for p in (result.artifact_path / "data").iterdir()) == [f"{GOOD}.h5"]
     assert not list(tmp_path.rglob("escaped*"))

@@ -12,12 +12,14 @@ from pathlib import Path
 
 import pytest
 from conftest import DatasetFactory, h5_content
+from excerpt import materialize
 
 from deflow_pipeline import av2log
 from deflow_pipeline.datasets import Shard
-from deflow_pipeline.excerpt import materialize
+from deflow_pipeline.kernel import RunOptions
 from deflow_pipeline.stages.preprocess import PreprocessConfig, preprocess
 from deflow_pipeline.store import Store
+from deflow_pipeline.workspace import Workspace
 
 CONFIG = PreprocessConfig(dataset="synthetic", split="val")
 
@@ -26,9 +28,10 @@ def artifact_content(artifact_dir: Path) -> dict[str, object]:
     return {path.name: h5_content(path) for path in sorted((artifact_dir / "data").glob("*.h5"))}
 
 
+@pytest.mark.slow
 def test_killed_run_resumes_to_identical_content(make_dataset: DatasetFactory, tmp_path: Path) -> None:
     manifest = make_dataset({f"log-{k}": 25 for k in range(4)})
-    reference = preprocess(CONFIG, Store(tmp_path / "reference"), manifest)
+    reference = preprocess(CONFIG, Workspace.at(Store(tmp_path / "reference"), manifest))
     assert reference.status == "complete"
 
     store = tmp_path / "killed"
@@ -51,9 +54,9 @@ def test_killed_run_resumes_to_identical_content(make_dataset: DatasetFactory, t
     artifact = store / "preprocess" / reference.artifact_id
     assert list(data_dir.glob(".log-1.h5.tmp-*")), "a half-written temporary was expected"
     assert not (data_dir / "log-1.h5").exists()
-    killed = preprocess(CONFIG, Store(store), manifest)
+    killed = preprocess(CONFIG, Workspace.at(Store(store), manifest))
     assert killed.status == "complete"
-    assert killed.skipped == ["log-0"] and "log-1" in killed.processed
+    assert killed.skipped == ("log-0",) and "log-1" in killed.processed
     assert not list(artifact.rglob("*.tmp-*"))
     assert artifact_content(artifact) == artifact_content(reference.artifact_path)
     for path in (artifact / "data").glob("*.h5"):  # byte for byte, too: no timestamps in the files
@@ -63,25 +66,25 @@ def test_killed_run_resumes_to_identical_content(make_dataset: DatasetFactory, t
 
 def test_rerun_skips_done_logs_and_force_redoes_them(make_dataset: DatasetFactory, tmp_path: Path) -> None:
     manifest = make_dataset({"log-a": 3, "log-b": 3})
-    first = preprocess(CONFIG, Store(tmp_path), manifest)
+    first = preprocess(CONFIG, Workspace.at(Store(tmp_path), manifest))
     path = first.artifact_path / "data" / "log-a.h5"
     mtime = path.stat().st_mtime_ns
-    second = preprocess(CONFIG, Store(tmp_path), manifest)
+    second = preprocess(CONFIG, Workspace.at(Store(tmp_path), manifest))
     assert second.artifact_id == first.artifact_id
-    assert second.processed == [] and second.skipped == ["log-a", "log-b"]
+    assert second.processed == () and second.skipped == ("log-a", "log-b",)
     assert path.stat().st_mtime_ns == mtime
-    forced = preprocess(CONFIG, Store(tmp_path), manifest, force=True)
+    forced = preprocess(CONFIG, Workspace.at(Store(tmp_path), manifest), RunOptions(force=True))
     assert sorted(forced.processed) == ["log-a", "log-b"]
     assert path.stat().st_mtime_ns != mtime
 
 
 def test_damaged_output_file_is_redone(make_dataset: DatasetFactory, tmp_path: Path) -> None:
     manifest = make_dataset({"log-a": 3})
-    first = preprocess(CONFIG, Store(tmp_path), manifest)
+    first = preprocess(CONFIG, Workspace.at(Store(tmp_path), manifest))
     path = first.artifact_path / "data" / "log-a.h5"
     path.write_bytes(path.read_bytes()[:1000])  # a done log whose file no longer matches its record
-    again = preprocess(CONFIG, Store(tmp_path), manifest)
-    assert again.processed == ["log-a"] and again.status == "complete"
+    again = preprocess(CONFIG, Workspace.at(Store(tmp_path), manifest))
+    assert again.processed == ("log-a",) and again.status == "complete"
 
 
 def test_failed_log_is_redone_after_repair(make_dataset: DatasetFactory, tmp_path: Path) -> None:
@@ -89,21 +92,21 @@ def test_failed_log_is_redone_after_repair(make_dataset: DatasetFactory, tmp_pat
     sweep = sorted((manifest.parent / "sensor/val/log-b/sensors/lidar").glob("*.feather"))[1]
     good_bytes = sweep.read_bytes()
     materialize(sweep).write_bytes(good_bytes[:500])
-    first = preprocess(CONFIG, Store(tmp_path), manifest)
+    first = preprocess(CONFIG, Workspace.at(Store(tmp_path), manifest))
     assert first.status == "failed" and list(first.failed) == ["log-b"]
     sweep.write_bytes(good_bytes)
-    second = preprocess(CONFIG, Store(tmp_path), manifest)
-    assert second.processed == ["log-b"] and second.skipped == ["log-a"]
+    second = preprocess(CONFIG, Workspace.at(Store(tmp_path), manifest))
+    assert second.processed == ("log-b",) and second.skipped == ("log-a",)
     assert second.status == "complete"
 
 
 def test_shards_cover_every_log_once_and_match_a_single_run(make_dataset: DatasetFactory, tmp_path: Path) -> None:
     logs = {f"log-{k}": 2 + k % 2 for k in range(5)}
     manifest = make_dataset(logs)
-    whole = preprocess(CONFIG, Store(tmp_path / "whole"), manifest)
+    whole = preprocess(CONFIG, Workspace.at(Store(tmp_path / "whole"), manifest))
     seen: list[str] = []
     for index in range(3):
-        result = preprocess(CONFIG, Store(tmp_path / "sharded"), manifest, shard=Shard(index, 3))
+        result = preprocess(CONFIG, Workspace.at(Store(tmp_path / "sharded"), manifest), RunOptions(shard=Shard(index, 3)))
         seen += result.processed
         assert result.status == ("complete" if index == 2 else "incomplete")
     assert sorted(seen) == sorted(logs)
@@ -111,10 +114,11 @@ def test_shards_cover_every_log_once_and_match_a_single_run(make_dataset: Datase
     assert artifact_content(sharded_dir) == artifact_content(whole.artifact_path)
 
 
+@pytest.mark.slow
 def test_parallel_jobs_give_the_same_files(make_dataset: DatasetFactory, tmp_path: Path) -> None:
     manifest = make_dataset({f"log-{k}": 3 for k in range(3)})
-    serial = preprocess(CONFIG, Store(tmp_path / "serial"), manifest, jobs=1)
-    parallel = preprocess(CONFIG, Store(tmp_path / "parallel"), manifest, jobs=2)
+    serial = preprocess(CONFIG, Workspace.at(Store(tmp_path / "serial"), manifest), RunOptions(jobs=1))
+    parallel = preprocess(CONFIG, Workspace.at(Store(tmp_path / "parallel"), manifest), RunOptions(jobs=2))
     assert parallel.status == "complete" and sorted(parallel.processed) == ["log-0", "log-1", "log-2"]
     assert artifact_content(parallel.artifact_path) == artifact_content(serial.artifact_path)
 
@@ -135,8 +139,8 @@ def test_each_input_file_is_read_once_per_log(make_dataset: DatasetFactory, tmp_
 
     monkeypatch.setattr(av2log, "read_feather", counting_read)
     monkeypatch.setattr(av2log.GroundHeightLayer, "from_file", counting_raster)
-    result = preprocess(CONFIG, Store(tmp_path), manifest)
-    assert result.manifest["items"]["log-a"]["details"]["num_pairs"] == 7
+    result = preprocess(CONFIG, Workspace.at(Store(tmp_path), manifest))
+    assert result.manifest.items["log-a"].details["num_pairs"] == 7
     assert reads.count("city_SE3_egovehicle.feather") == 1
     assert reads.count("annotations.feather") == 1
     assert reads.count("ground raster") == 1
@@ -147,20 +151,21 @@ def test_each_input_file_is_read_once_per_log(make_dataset: DatasetFactory, tmp_
 def test_artifact_id_follows_config_and_dataset(make_dataset: DatasetFactory, tmp_path: Path) -> None:
     manifest = make_dataset({"log-a": 2})
     store = Store(tmp_path)
-    base = preprocess(CONFIG, store, manifest).artifact_id
-    assert preprocess(PreprocessConfig(dataset="synthetic", split="val"), store, manifest).artifact_id == base
+    base = preprocess(CONFIG, Workspace.at(store, manifest)).artifact_id
+    assert preprocess(PreprocessConfig(dataset="synthetic", split="val"), Workspace.at(store, manifest)).artifact_id == base
     other = PreprocessConfig(dataset="synthetic", split="val", ground_height_threshold_m=0.25)
-    assert preprocess(other, store, manifest).artifact_id != base
+    assert preprocess(other, Workspace.at(store, manifest)).artifact_id != base
     text = manifest.read_text().replace("    root: .\n", "    root: .\n    version: '2'\n")
     manifest.write_text(text)
-    version_2 = preprocess(CONFIG, store, manifest).artifact_id
+    version_2 = preprocess(CONFIG, Workspace.at(store, manifest)).artifact_id
     assert version_2 != base
     # The root is not part of the identity: the same data elsewhere gives the same id.
     moved = tmp_path / "moved"
     os.rename(manifest.parent, moved)
-    assert preprocess(CONFIG, store, moved / "data_manifest.yaml").artifact_id == version_2
+    assert preprocess(CONFIG, Workspace.at(store, moved / "data_manifest.yaml")).artifact_id == version_2
 
 
+@pytest.mark.slow
 def test_concurrent_shard_processes_share_one_artifact(make_dataset: DatasetFactory, tmp_path: Path) -> None:
     """Two cluster tasks writing one artifact at once: per-log records and a locked manifest keep both."""
     manifest = make_dataset({f"log-{k}": 4 for k in range(4)})
@@ -170,7 +175,7 @@ def test_concurrent_shard_processes_share_one_artifact(make_dataset: DatasetFact
     processes = [subprocess.Popen([*command, f"{k}/2"], stdout=subprocess.PIPE, text=True) for k in range(2)]
     outputs = [process.communicate(timeout=300)[0] for process in processes]
     assert [process.returncode for process in processes] == [0, 0], outputs
-    whole = preprocess(CONFIG, Store(tmp_path / "whole"), manifest)
+    whole = preprocess(CONFIG, Workspace.at(Store(tmp_path / "whole"), manifest))
     artifact = store / "preprocess" / whole.artifact_id
     manifest_json = json.loads((artifact / "manifest.json").read_text())
     assert manifest_json["status"] == "complete"

@@ -21,16 +21,18 @@ import pandas as pd
 import pytest
 import yaml
 from conftest import REPO, SHARED, VAL_LOG, write_manifest
+from excerpt import tile_log
 
 from deflow_pipeline.datasets import Shard
-from deflow_pipeline.excerpt import tile_log
+from deflow_pipeline.kernel import RunOptions
 from deflow_pipeline.model.checkpoints import read_checkpoint
-from deflow_pipeline.slurm import SlurmConfig, read_submissions, submit_array
-from deflow_pipeline.stages.eval import EvalConfig, EvalOptions, evaluate
+from deflow_pipeline.slurm import SlurmConfig, read_submissions, submit
+from deflow_pipeline.stages.eval import EvalConfig, evaluate
 from deflow_pipeline.stages.preprocess import PreprocessConfig, preprocess
 from deflow_pipeline.stages.synth import synth
-from deflow_pipeline.stages.train import RunOptions, TrainConfig, train
+from deflow_pipeline.stages.train import TrainConfig, train
 from deflow_pipeline.store import Store
+from deflow_pipeline.workspace import Workspace
 
 # One cluster per machine (fixed ports): `make test` runs with --dist loadfile, so this file stays on one worker.
 START = SHARED / "tools" / "slurm" / "start_slurm.sh"
@@ -132,6 +134,7 @@ def comparable(manifest: dict[str, object]) -> dict[str, object]:
             "files": sorted((f["path"], f["size_bytes"], f["sha256"]) for f in manifest["files"])}  # type: ignore[union-attr]
 
 
+@pytest.mark.slow
 def test_preprocess_array_fails_one_shard_then_the_resubmission_completes_it_as_a_local_run(
     cluster: dict[str, str], workspace: Path
 ) -> None:
@@ -163,10 +166,9 @@ def test_preprocess_array_fails_one_shard_then_the_resubmission_completes_it_as_
     wait_for(cluster, list(record["job_ids"].values()))
     assert job_states(cluster)[record["job_ids"]["finalize"]] == "COMPLETED"
 
-    local = preprocess(PreprocessConfig(dataset="synthetic", split="val"), Store(workspace / "store-local"),
-                       workspace / "data" / "data_manifest.yaml")
+    local = preprocess(PreprocessConfig(dataset="synthetic", split="val"), Workspace.at(Store(workspace / "store-local"), workspace / "data" / "data_manifest.yaml"))
     assert local.artifact_id == artifact.name and local.status == "complete"
-    assert comparable(json.loads((artifact / "manifest.json").read_text())) == comparable(local.manifest)
+    assert comparable(json.loads((artifact / "manifest.json").read_text())) == comparable(local.manifest.to_json())
     for path in sorted((local.artifact_path / "data").glob("*.h5")):
         assert (artifact / "data" / path.name).read_bytes() == path.read_bytes(), path.name
     pd.testing.assert_frame_equal(pd.read_parquet(artifact / "index.parquet"), pd.read_parquet(local.artifact_path / "index.parquet"))
@@ -175,10 +177,11 @@ def test_preprocess_array_fails_one_shard_then_the_resubmission_completes_it_as_
     assert nothing.returncode == 0 and "every shard is done" in nothing.stdout and len(read_submissions(artifact)) == 2
 
 
+@pytest.mark.slow
 def test_sharded_eval_array_equals_a_local_eval(cluster: dict[str, str], workspace: Path) -> None:
     store = workspace / "store-eval"
     manifest = workspace / "data" / "data_manifest.yaml"
-    preprocess(PreprocessConfig(dataset="synthetic", split="val"), Store(store), manifest)
+    preprocess(PreprocessConfig(dataset="synthetic", split="val"), Workspace.at(Store(store), manifest))
     submitted = cli(cluster, workspace, store, "submit", "eval", "--config", "pipeline.yaml")
     assert submitted.returncode == 0, submitted.stderr
     artifact = next((store / "eval").iterdir())
@@ -188,21 +191,22 @@ def test_sharded_eval_array_equals_a_local_eval(cluster: dict[str, str], workspa
     ours = json.loads((artifact / "metrics.json").read_text())
 
     local_store = Store(workspace / "store-eval-local")
-    preprocess(PreprocessConfig(dataset="synthetic", split="val"), local_store, manifest)
-    local = evaluate(EvalConfig(data="synthetic/val", subset="all", bev_pairs=1), local_store, manifest, EvalOptions(device="cpu"))
-    assert local.artifact_id == artifact.name and local.summary is not None
-    assert [run["official"] for run in ours["runs"]] == [run["official"] for run in local.summary["runs"]]
+    preprocess(PreprocessConfig(dataset="synthetic", split="val"), Workspace.at(local_store, manifest))
+    local = evaluate(EvalConfig(data="synthetic/val", subset="all", bev_pairs=1), Workspace.at(local_store, manifest), RunOptions(device="cpu"))
+    assert local.artifact_id == artifact.name and "summary" in local.details
+    assert [run["official"] for run in ours["runs"]] == [run.official for run in local.details["summary"].runs]
     infer_dir = store / "infer" / ours["runs"][0]["infer_artifact"]
     assert (infer_dir / "submission.zip").is_file()  # the eval finalizer finalized the predictions too
 
 
+@pytest.mark.slow
 def test_training_under_srun_two_tasks_and_requeue_after_a_preemption_signal(cluster: dict[str, str], workspace: Path) -> None:
     # Small synthetic scenes (~7k points a sweep): the test is about the job, not the model.
     manifest = workspace / "mini_manifest.yaml"
     manifest.write_text(yaml.safe_dump({"schema_version": 1, "datasets": {"mini": {"kind": "synthetic", "generator": MINI}}}))
     store = workspace / "store-train"
-    synth("mini", Store(store), manifest)
-    preprocess(PreprocessConfig(dataset="mini", split="train"), Store(store), manifest)
+    synth("mini", Workspace.at(Store(store), manifest))
+    preprocess(PreprocessConfig(dataset="mini", split="train"), Workspace.at(Store(store), manifest))
     config = TrainConfig.model_validate({**TRAIN, "train_data": "mini/train", "val_data": None, "epochs": 4, "checkpoint_every_steps": 4})
     (workspace / "long.yaml").write_text(yaml.safe_dump({"train": config.to_dict(), "slurm": yaml.safe_load(
         (workspace / "pipeline.yaml").read_text())["slurm"]}))
@@ -239,9 +243,9 @@ def test_training_under_srun_two_tasks_and_requeue_after_a_preemption_signal(clu
 
     # The same training in one local process (same effective batch) ends with the same weights.
     local_store = Store(store.with_name("store-train-local"))
-    synth("mini", local_store, manifest)
-    preprocess(PreprocessConfig(dataset="mini", split="train"), local_store, manifest)
-    reference = train(config, local_store, manifest, RunOptions(device="cpu", num_workers=0))
+    synth("mini", Workspace.at(local_store, manifest))
+    preprocess(PreprocessConfig(dataset="mini", split="train"), Workspace.at(local_store, manifest))
+    reference = train(config, Workspace.at(local_store, manifest), RunOptions(device="cpu", workers=0))
     theirs = read_checkpoint(reference.artifact_path / "checkpoints" / "last.pt")["state_dict"]
     ours = read_checkpoint(artifact / "checkpoints" / "last.pt")["state_dict"]
     for key, value in theirs.items():
@@ -257,7 +261,7 @@ def test_dry_run_scripts_carry_resources_and_fixed_shard_count(workspace: Path, 
                                         "preprocess": {"shards": 3, "partition": "cpu", "time": "01:00:00", "cpus_per_task": 8,
                                                        "mem": "16G", "array_parallelism": 2, "extra_sbatch": ["--constraint=ssd"]}})
     config = PreprocessConfig(dataset="synthetic", split="val")
-    first = submit_array("preprocess", config, slurm, store, manifest, dry_run=True)
+    first = submit("preprocess", config, slurm, Workspace.at(store, manifest), dry_run=True)
     array_script = first.scripts[0].read_text()
     for expected in ("#SBATCH --array=0-2%2", "#SBATCH --partition=cpu", "#SBATCH --time=01:00:00", "#SBATCH --cpus-per-task=8",
                      "#SBATCH --mem=16G", "#SBATCH --constraint=ssd", "source /opt/venv/bin/activate",
@@ -266,7 +270,7 @@ def test_dry_run_scripts_carry_resources_and_fixed_shard_count(workspace: Path, 
     assert "--finalize" in first.scripts[1].read_text() and "--array" not in first.scripts[1].read_text()
     subprocess.run(["bash", "-n", str(first.scripts[0])], check=True)  # valid shell
 
-    preprocess(config, store, manifest, shard=Shard(1, 3))
+    preprocess(config, Workspace.at(store, manifest), RunOptions(shard=Shard(1, 3)))
     changed = slurm.model_copy(update={"preprocess": slurm.preprocess.model_copy(update={"shards": 5})})
-    second = submit_array("preprocess", config, changed, store, manifest, dry_run=True)
+    second = submit("preprocess", config, changed, Workspace.at(store, manifest), dry_run=True)
     assert second.shards == 3 and second.array_indices == [0, 2]  # the first count stays; shard 1 is done

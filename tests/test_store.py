@@ -8,6 +8,7 @@ from pathlib import Path
 import pytest
 
 from deflow_pipeline.store import ArtifactSpec, Store, atomic_path
+from deflow_pipeline.workspace import Workspace
 
 
 def spec(**config: object) -> ArtifactSpec:
@@ -43,7 +44,7 @@ def test_items_and_manifest_status(tmp_path: Path) -> None:
     artifact = store.open(spec())
     expected = ["a", "b", "c"]
     with artifact.lock():
-        assert artifact.update_manifest(expected)["status"] == "incomplete"
+        assert artifact.update_manifest(expected).status == "incomplete"
     data = artifact.path / "a.bin"
     data.write_bytes(b"12345")
     artifact.write_item("a", "done", files=[data], details={"n": 1})
@@ -51,18 +52,18 @@ def test_items_and_manifest_status(tmp_path: Path) -> None:
     assert artifact.item_is_done("a") and not artifact.item_is_done("c")
     with artifact.lock():
         manifest = artifact.update_manifest(expected)
-    assert manifest["status"] == "incomplete" and manifest["items"]["c"] == {"status": "missing"}
-    assert manifest["files"] == [{"path": "a.bin", "size_bytes": 5, "sha256": manifest["files"][0]["sha256"]}]
+    assert manifest.status == "incomplete" and manifest.items["c"].to_json() == {"status": "missing"}
+    assert [entry.to_json() for entry in manifest.files] == [{"path": "a.bin", "size_bytes": 5, "sha256": manifest.files[0].sha256}]
     artifact.write_item("c", "failed", error="log c: sensors/lidar/1.feather: truncated")
     with artifact.lock():
         manifest = artifact.update_manifest(expected)
-    assert manifest["status"] == "failed" and "truncated" in manifest["items"]["c"]["error"]
+    assert manifest.status == "failed" and "truncated" in (manifest.items["c"].error or "")
     artifact.write_item("c", "done")
     data.write_bytes(b"1234")  # the file no longer matches its record: the item is redone
     assert not artifact.item_is_done("a")
     with artifact.lock():
         manifest = artifact.update_manifest(expected)
-    assert manifest["status"] == "incomplete" and manifest["items"]["a"]["status"] == "missing"
+    assert manifest.status == "incomplete" and manifest.items["a"].status == "missing"
     on_disk = json.loads(artifact.manifest_path.read_text())
     assert on_disk["id"] == artifact.id and on_disk["config"] == {"a": 1} and on_disk["code_version"]["package"]
 
@@ -74,7 +75,7 @@ def test_unsafe_item_names_stay_inside_the_artifact(tmp_path: Path) -> None:
     artifact = Store(tmp_path).open(spec())
     artifact.write_item("../../evil", "failed", error="x")
     assert artifact.item_record_path("../../evil").parent == artifact.path / "items"
-    assert artifact.item_records()["../../evil"]["error"] == "x"
+    assert artifact.item_records()["../../evil"].error == "x"
     assert not list(tmp_path.glob("evil*"))
 
 
@@ -94,7 +95,7 @@ def test_staging_copies_a_complete_artifact_once_and_redoes_a_damaged_copy(tmp_p
     from deflow_pipeline.stages.preprocess import PreprocessConfig, preprocess
     from deflow_pipeline.store import stage_artifact
 
-    source = preprocess(PreprocessConfig(dataset="av2-sample", split="val"), Store(tmp_path / "store"), REPO_MANIFEST).artifact_path
+    source = preprocess(PreprocessConfig(dataset="av2-sample", split="val"), Workspace.at(Store(tmp_path / "store"), REPO_MANIFEST)).artifact_path
     local = tmp_path / "node-local"
     copy = stage_artifact(source, local)
     assert copy == local / "preprocess" / source.name
@@ -116,7 +117,7 @@ def test_staging_copies_a_complete_artifact_once_and_redoes_a_damaged_copy(tmp_p
 
 
 def test_slurm_tasks_become_ranks_only_inside_a_multi_task_step() -> None:
-    from deflow_pipeline.stages.train import slurm_ranks_to_env
+    from deflow_pipeline.distributed import slurm_ranks_to_env
 
     step = {"SLURM_STEP_ID": "0", "SLURM_NTASKS": "4", "SLURM_PROCID": "3", "SLURM_LOCALID": "1", "SLURM_JOB_ID": "1234"}
     env = dict(step)

@@ -25,6 +25,7 @@ from deflow_pipeline.synth.config import SynthConfig
 from deflow_pipeline.synth.lidar import GROUND_HIT
 from deflow_pipeline.synth.scene import build_scene
 from deflow_pipeline.synth.writer import write_log
+from deflow_pipeline.workspace import Workspace
 
 SMALL = {"seed": 3, "logs": {"train": 2, "val": 1}, "sweeps_per_log": 4, "lidar": {"azimuth_steps": 500}}
 
@@ -41,8 +42,8 @@ def generated(tmp_path_factory: pytest.TempPathFactory):
     folder = tmp_path_factory.mktemp("synth")
     manifest = write_synth_manifest(folder, SMALL)
     store = Store(folder / "store")
-    result = synth("tiny", store, manifest)
-    assert result.status == "complete" and len(result.generated) == 3
+    result = synth("tiny", Workspace.at(store, manifest))
+    assert result.status == "complete" and len(result.processed) == 3
     return result, manifest, store
 
 
@@ -169,21 +170,21 @@ def test_default_sweep_has_realistic_point_count() -> None:
 
 def test_generation_is_deterministic_and_resumable(generated, tmp_path: Path) -> None:
     result, _, _ = generated
-    again = synth("tiny", Store(tmp_path / "again"), write_synth_manifest(tmp_path, SMALL))
+    again = synth("tiny", Workspace.at(Store(tmp_path / "again"), write_synth_manifest(tmp_path, SMALL)))
     assert again.artifact_id == result.artifact_id
     for path in sorted(result.artifact_path.rglob("*.feather")) + sorted(result.artifact_path.rglob("*.npy")):
         assert path.read_bytes() == (again.artifact_path / path.relative_to(result.artifact_path)).read_bytes()
-    rerun = synth("tiny", Store(tmp_path / "again"), tmp_path / "data_manifest.yaml")
-    assert rerun.generated == [] and len(rerun.skipped) == 3
+    rerun = synth("tiny", Workspace.at(Store(tmp_path / "again"), tmp_path / "data_manifest.yaml"))
+    assert rerun.processed == () and len(rerun.skipped) == 3
     # A log whose run was killed: a half-written temporary folder and no record. Only it is redone.
     victim = sorted((again.artifact_path / "sensor" / "train").iterdir())[0]
     (again.artifact_path / "items" / f"{victim.name}.json").unlink()
     half = victim.with_name(f".{victim.name}.tmp-deadbeef")
     (half / "sensors" / "lidar").mkdir(parents=True)
-    resumed = synth("tiny", Store(tmp_path / "again"), tmp_path / "data_manifest.yaml")
-    assert resumed.generated == [victim.name] and resumed.status == "complete"
+    resumed = synth("tiny", Workspace.at(Store(tmp_path / "again"), tmp_path / "data_manifest.yaml"))
+    assert resumed.processed == (victim.name,) and resumed.status == "complete"
     assert not half.exists() and len(list((victim / "sensors" / "lidar").iterdir())) == 4
-    other = synth("tiny", Store(tmp_path / "other"), write_synth_manifest(tmp_path, {**SMALL, "seed": 4}))
+    other = synth("tiny", Workspace.at(Store(tmp_path / "other"), write_synth_manifest(tmp_path, {**SMALL, "seed": 4})))
     assert other.artifact_id != result.artifact_id
     first = sorted((result.artifact_path / "sensor" / "val").iterdir())[0]
     second = sorted((other.artifact_path / "sensor" / "val").iterdir())[0]
@@ -192,7 +193,7 @@ def test_generation_is_deterministic_and_resumable(generated, tmp_path: Path) ->
 
 def test_preprocess_runs_unchanged_on_generated_logs(generated) -> None:
     _, manifest, store = generated
-    result = preprocess(PreprocessConfig(dataset="tiny", split="train"), store, manifest)
+    result = preprocess(PreprocessConfig(dataset="tiny", split="train"), Workspace.at(store, manifest))
     assert result.status == "complete" and len(result.processed) == 2
     pairs = [pair for path in sorted((result.artifact_path / "data").glob("*.h5")) for pair in iter_pairs(path)]
     assert len(pairs) == 6
@@ -206,8 +207,8 @@ def test_preprocess_runs_unchanged_on_generated_logs(generated) -> None:
 def test_synthetic_dataset_errors(tmp_path: Path) -> None:
     manifest = write_synth_manifest(tmp_path, SMALL)
     with pytest.raises(ConfigError, match="has not been generated.*deflow-pipeline synth --dataset tiny"):
-        preprocess(PreprocessConfig(dataset="tiny", split="train"), Store(tmp_path / "empty"), manifest)
+        preprocess(PreprocessConfig(dataset="tiny", split="train"), Workspace.at(Store(tmp_path / "empty"), manifest))
     bad = write_synth_manifest(tmp_path, {**SMALL, "lidar": {"num_beams": 63, "azimuth_step": 3}})
     with pytest.raises(ConfigError) as error:
-        synth("tiny", Store(tmp_path / "s"), bad)
+        synth("tiny", Workspace.at(Store(tmp_path / "s"), bad))
     assert "generator.lidar.num_beams" in str(error.value) and "generator.lidar.azimuth_step': unknown key" in str(error.value)

@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -17,11 +16,14 @@ import yaml
 
 from deflow_pipeline.data import EffectiveBatchPlan
 from deflow_pipeline.errors import ConfigError
+from deflow_pipeline.kernel import EXIT_INTERRUPTED, RunOptions
+from deflow_pipeline.metrics_log import read_metrics
 from deflow_pipeline.model.checkpoints import load_model, read_checkpoint
 from deflow_pipeline.stages.preprocess import PreprocessConfig, preprocess
 from deflow_pipeline.stages.synth import synth
-from deflow_pipeline.stages.train import EXIT_INTERRUPTED, RunOptions, TrainConfig, read_metrics, train
+from deflow_pipeline.stages.train import TrainConfig, train
 from deflow_pipeline.store import Store
+from deflow_pipeline.workspace import Workspace
 
 GENERATOR = {"seed": 11, "logs": {"train": 2, "val": 1}, "sweeps_per_log": 5, "num_structures": 6,
              "lidar": {"azimuth_steps": 240, "num_beams": 32}}  # fmt: skip
@@ -45,9 +47,9 @@ def workspace(tmp_path_factory: pytest.TempPathFactory) -> Path:
     manifest = folder / "data_manifest.yaml"
     manifest.write_text(yaml.safe_dump({"schema_version": 1, "datasets": {"mini": {"kind": "synthetic", "generator": GENERATOR}}}))
     store = Store(folder / "store")
-    assert synth("mini", store, manifest).status == "complete"
+    assert synth("mini", Workspace.at(store, manifest)).status == "complete"
     for split in ("train", "val"):
-        assert preprocess(PreprocessConfig(dataset="mini", split=split), store, manifest).status == "complete"
+        assert preprocess(PreprocessConfig(dataset="mini", split=split), Workspace.at(store, manifest)).status == "complete"
     (folder / "pipeline.yaml").write_text(yaml.safe_dump({"train": TRAIN}))
     return folder
 
@@ -76,18 +78,21 @@ def assert_same_parameters(a: dict[str, torch.Tensor], b: dict[str, torch.Tensor
     for key in a:
         if "running_" in key or "num_batches" in key:
             continue
-        torch.testing.assert_close(a[key], b[key], atol=atol, rtol=0 if atol == 0 else 1e-5, msg=key)
+        difference = float((a[key].double() - b[key].double()).abs().max()) if a[key].numel() else 0.0
+        torch.testing.assert_close(a[key], b[key], atol=atol, rtol=0 if atol == 0 else 1e-5,
+                                   msg=f"{key}: max |difference| {difference:.3g} (atol {atol})")
 
 
 @pytest.fixture(scope="module")
 def reference(workspace: Path):
     store = copy_store(workspace, "reference")
-    result = train(TrainConfig.model_validate(TRAIN), Store(store), workspace / "data_manifest.yaml", RunOptions(device="cpu", num_workers=0))
+    result = train(TrainConfig.model_validate(TRAIN), Workspace.at(Store(store), workspace / "data_manifest.yaml"), RunOptions(device="cpu", workers=0))
     return result
 
 
+@pytest.mark.slow
 def test_train_writes_a_complete_artifact(reference, workspace: Path) -> None:
-    assert reference.status == "complete" and reference.step == reference.total_steps == 12
+    assert reference.status == "complete" and reference.processed == ("model",) and reference.details["steps"] == 12
     artifact = reference.artifact_path
     metrics = read_metrics(artifact)
     train_entries = [m for m in metrics if m["kind"] == "train"]
@@ -98,20 +103,20 @@ def test_train_writes_a_complete_artifact(reference, workspace: Path) -> None:
     (start,) = [m for m in metrics if m["kind"] == "start"]
     assert (start["effective_batch_size"], start["world_size"], start["accumulation_steps"]) == (2, 1, 2)
     best = min(m["EPE 3-Way Average"] for m in val_entries)
-    assert reference.best_metric == pytest.approx(best)
+    assert reference.details["best_value"] == pytest.approx(best)
     model, payload = load_model(artifact / "checkpoints" / "best.pt")
     assert payload["source"]["EPE 3-Way Average"] == pytest.approx(best)
     manifest = json.loads((artifact / "manifest.json").read_text())
     assert manifest["status"] == "complete" and manifest["items"]["model"]["details"]["effective_batch_size"] == 2
     assert manifest["inputs"]["train"] and json.loads((artifact / "config.json").read_text())["train"]["epochs"] == 3
-    again = train(TrainConfig.model_validate(TRAIN), Store(artifact.parent.parent), workspace / "data_manifest.yaml", RunOptions(device="cpu", num_workers=0))
-    assert again.status == "already-done"
+    again = train(TrainConfig.model_validate(TRAIN), Workspace.at(Store(artifact.parent.parent), workspace / "data_manifest.yaml"), RunOptions(device="cpu", workers=0))
+    assert again.status == "complete" and again.skipped == ("model",) and again.processed == ()
 
 
+@pytest.mark.slow
 def test_training_from_node_local_copies_gives_the_same_artifact_and_weights(reference, workspace: Path, tmp_path: Path) -> None:
     store = copy_store(workspace, "staged")
-    staged = train(TrainConfig.model_validate(TRAIN), Store(store), workspace / "data_manifest.yaml",
-                   RunOptions(device="cpu", num_workers=0, stage_data=tmp_path / "node"))
+    staged = train(TrainConfig.model_validate(TRAIN), Workspace.at(Store(store), workspace / "data_manifest.yaml"), RunOptions(device="cpu", workers=0, stage_data=tmp_path / "node"))
     assert staged.artifact_id == reference.artifact_id and staged.status == "complete"
     resolved = json.loads((staged.artifact_path / "config.json").read_text())["resolved"]
     assert resolved["train_artifact"].startswith(str(tmp_path / "node" / "preprocess"))
@@ -120,6 +125,7 @@ def test_training_from_node_local_copies_gives_the_same_artifact_and_weights(ref
     assert_same_parameters(weights(staged.artifact_path), weights(reference.artifact_path))
 
 
+@pytest.mark.slow
 def test_killed_training_resumes_to_the_same_weights(reference, workspace: Path) -> None:
     store = copy_store(workspace, "killed")
     process = subprocess.Popen(cli(workspace, store), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -136,12 +142,13 @@ def test_killed_training_resumes_to_the_same_weights(reference, workspace: Path)
     assert 4 <= killed_at < 12
     resumed = subprocess.run(cli(workspace, store), capture_output=True, text=True, timeout=600)
     assert resumed.returncode == 0, resumed.stderr
-    assert "complete at step 12/12" in resumed.stdout
+    assert "complete (1/1 models done)" in resumed.stdout and "trained to step 12/12" in resumed.stdout
     assert_same_parameters(weights(last.parent.parent), weights(reference.artifact_path))
     steps = [m["step"] for m in read_metrics(last.parent.parent) if m["kind"] == "train"]
     assert steps == list(range(1, 13))  # the resumed run rewrote what the killed one had logged after its checkpoint
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("signal_number", [signal.SIGTERM, signal.SIGUSR1], ids=["SIGTERM", "SIGUSR1"])
 def test_preemption_signal_saves_a_checkpoint_and_exits_75(reference, workspace: Path, signal_number: int) -> None:
     store = copy_store(workspace, f"preempted-{signal_number}")
@@ -162,12 +169,12 @@ def test_preemption_signal_saves_a_checkpoint_and_exits_75(reference, workspace:
     assert_same_parameters(weights(metrics.parent), weights(reference.artifact_path))
 
 
+@pytest.mark.slow
 def test_two_processes_with_ddp_match_one_process(reference, workspace: Path) -> None:
     store = copy_store(workspace, "ddp")
-    with socket.socket() as probe:  # a free port for the rendezvous
-        probe.bind(("127.0.0.1", 0))
-        port = probe.getsockname()[1]
-    command = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_addr", "127.0.0.1", "--master_port", str(port),
+    # --standalone: torchrun binds a free port itself (a port probed here and released could be taken by another
+    # test worker before torchrun binds it).
+    command = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
                "-m", "deflow_pipeline", *cli(workspace, store)[3:]]  # fmt: skip
     # torchrun would give each process one thread; the reference ran with this process's count, and the
     # thread count changes float summation order.
@@ -196,6 +203,7 @@ def test_batch_plan_gives_each_step_the_same_pairs(world: int, accumulation: int
     assert plan.permutation(0).tolist() != plan.permutation(1).tolist()
 
 
+@pytest.mark.slow
 def test_config_errors(workspace: Path, tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="not a multiple of batch_size_per_device"):
         TrainConfig.model_validate({**TRAIN, "effective_batch_size": 3, "batch_size_per_device": 2})
@@ -203,6 +211,6 @@ def test_config_errors(workspace: Path, tmp_path: Path) -> None:
     (tmp_path / "empty" / "synth").symlink_to(workspace / "store" / "synth")  # generated, not preprocessed
     empty = Store(tmp_path / "empty")
     with pytest.raises(ConfigError, match="run `deflow-pipeline preprocess --dataset mini --split train` first"):
-        train(TrainConfig.model_validate(TRAIN), empty, workspace / "data_manifest.yaml", RunOptions(device="cpu"))
+        train(TrainConfig.model_validate(TRAIN), Workspace.at(empty, workspace / "data_manifest.yaml"), RunOptions(device="cpu"))
     with pytest.raises(ConfigError, match="give a preprocess artifact id or DATASET/SPLIT"):
-        train(TrainConfig.model_validate({**TRAIN, "train_data": "nonsense"}), empty, workspace / "data_manifest.yaml", RunOptions(device="cpu"))
+        train(TrainConfig.model_validate({**TRAIN, "train_data": "nonsense"}), Workspace.at(empty, workspace / "data_manifest.yaml"), RunOptions(device="cpu"))

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING, Any
 
-__version__ = "0.2.0"
+from deflow_pipeline.version import __version__
 
 if TYPE_CHECKING:
     from deflow_pipeline.inference import FlowPrediction, predict

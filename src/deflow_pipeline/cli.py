@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import functools
 import logging
-import os
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -15,16 +14,25 @@ import click
 from deflow_pipeline import __version__
 from deflow_pipeline.datasets import Shard
 from deflow_pipeline.errors import PipelineError
+from deflow_pipeline.kernel import EXIT_INTERRUPTED, RunOptions, describe, run_stage
+from deflow_pipeline.slurm import SlurmConfig
+from deflow_pipeline.stages import STAGE_NAMES
 from deflow_pipeline.store import Store
+from deflow_pipeline.workspace import Workspace
+
+#: The stages a cluster runs: those the pipeline file's slurm section has resources for.
+CLUSTER_STAGES = [name for name in STAGE_NAMES if name in SlurmConfig.model_fields]
 
 
 def _human_bytes(size: int) -> str:
-    value = float(size)
-    for unit in ("B", "KiB", "MiB", "GiB"):
-        if value < 1024 or unit == "GiB":
-            return f"{value:.0f} {unit}" if unit == "B" else f"{value:.1f} {unit}"
+    if size < 1024:
+        return f"{size} B"
+    value = size / 1024
+    for unit in ("KiB", "MiB"):
+        if value < 1024:
+            return f"{value:.1f} {unit}"
         value /= 1024
-    return f"{size} B"
+    return f"{value:.1f} GiB"
 
 
 def _user_errors(command: Callable[..., Any]) -> Callable[..., Any]:
@@ -46,19 +54,30 @@ def _show_progress(choice: bool | None) -> bool:
     return sys.stderr.isatty() if choice is None else choice
 
 
-def _finish(summary: str, failed: dict[str, str], incomplete: bool = False) -> None:
-    """Print a stage's summary; exit 1 if any item failed (the others' results are kept) or, for a
-    finalizer, if the artifact is not complete."""
-    click.echo(summary)
-    if failed or incomplete:
+def _run(name: str, workspace: Workspace, config_path: Path | None, overrides: dict[str, Any], options: RunOptions) -> None:
+    """Run stage ``name`` with the config of ``config_path`` (its section) and ``overrides``; print its summary.
+
+    Exits 75 when a signal stopped it (run again to resume), 1 if an item failed (the others' results are kept)
+    or, for a finalizer, if the artifact is not complete.
+    """
+    from deflow_pipeline.distributed import process_rank
+    from deflow_pipeline.stages import get_stage
+
+    stage = get_stage(name)
+    config = stage.config_type.load(config_path, overrides)
+    run = run_stage(stage, config, workspace, options)
+    if process_rank() != 0:  # one summary per job, from rank 0
+        return
+    click.echo(describe(run))
+    if run.interrupted:
+        sys.exit(EXIT_INTERRUPTED)
+    if run.failed or (options.finalize_only and run.status != "complete"):
         sys.exit(1)
 
 
-def _prediction_options(command: Callable[..., Any]) -> Callable[..., Any]:
-    """The run options infer and eval share: device, batch, shard, force, finalize, progress."""
+def _item_options(command: Callable[..., Any]) -> Callable[..., Any]:
+    """The run options of every stage over logs: shard, force, finalize, progress."""
     options = [
-        click.option("--device", default="auto", show_default=True, help="auto, cpu or cuda (for the forward passes)."),
-        click.option("--batch-size", default=1, show_default=True, type=click.IntRange(min=1), help="Pairs per forward pass."),
         click.option("--shard", "shard_text", default="0/1", show_default=True, help="Do shard I/N of the logs (0-based I)."),
         click.option("--force", is_flag=True, help="Redo logs that are already done."),
         click.option("--finalize", is_flag=True,
@@ -68,6 +87,17 @@ def _prediction_options(command: Callable[..., Any]) -> Callable[..., Any]:
     for option in reversed(options):
         command = option(command)
     return command
+
+
+def _prediction_options(command: Callable[..., Any]) -> Callable[..., Any]:
+    """The run options infer and eval add: device and batch."""
+    options = [
+        click.option("--device", default="auto", show_default=True, help="auto, cpu or cuda (for the forward passes)."),
+        click.option("--batch-size", default=1, show_default=True, type=click.IntRange(min=1), help="Pairs per forward pass."),
+    ]
+    for option in reversed(options):
+        command = option(command)
+    return _item_options(command)
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100})
@@ -95,50 +125,28 @@ def main(ctx: click.Context, store_root: Path | None, data_manifest: Path | None
     """
     level = logging.WARNING - 10 * min(verbose, 2)
     logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    ctx.obj = {"store": Store(store_root), "data_manifest": data_manifest}
+    ctx.obj = Workspace.at(Store(store_root), data_manifest)
 
 
 @main.command()
 @click.option("--config", "config_path", type=click.Path(dir_okay=False, path_type=Path), help="Pipeline YAML file (its 'preprocess' section).")
 @click.option("--dataset", help="Dataset name from the data manifest (overrides the config).")
 @click.option("--split", help="Split to preprocess, e.g. train, val, test (overrides the config).")
-@click.option("--shard", "shard_text", default="0/1", show_default=True, help="Process shard I/N of the split's logs (0-based I).")
 @click.option("--jobs", "-j", default=1, show_default=True, type=click.IntRange(min=1), help="Parallel worker processes.")
-@click.option("--force", is_flag=True, help="Redo logs that are already done.")
-@click.option("--finalize", is_flag=True, help="Process no log: merge what the shards wrote (a cluster array's last job); exit 1 unless complete.")
-@click.option("--progress/--no-progress", default=None, help="Progress bar [default: on a terminal].")
+@_item_options
 @click.pass_obj
 @_user_errors
 def preprocess(
-    obj: dict[str, Any],
-    config_path: Path | None,
-    dataset: str | None,
-    split: str | None,
-    shard_text: str,
-    jobs: int,
-    force: bool,
-    finalize: bool,
-    progress: bool | None,
+    workspace: Workspace, config_path: Path | None, dataset: str | None, split: str | None, jobs: int,
+    shard_text: str, force: bool, finalize: bool, progress: bool | None,
 ) -> None:
     """Raw AV2 logs -> ground-removed, ego-compensated HDF5 frame pairs with flow labels.
 
     Exits 1 if any log failed (the others are kept; re-run to redo only the failed ones).
     """
-    from deflow_pipeline.stages.preprocess import PreprocessConfig, describe
-    from deflow_pipeline.stages.preprocess import preprocess as run_preprocess
-
-    config = PreprocessConfig.load(config_path, {"dataset": dataset, "split": split})
-    result = run_preprocess(
-        config,
-        store=obj["store"],
-        data_manifest=obj["data_manifest"],
-        shard=Shard.parse(shard_text),
-        jobs=jobs,
-        force=force,
-        progress=_show_progress(progress),
-        finalize_only=finalize,
-    )
-    _finish(describe(result), result.failed, finalize and result.status != "complete")
+    options = RunOptions(shard=Shard.parse(shard_text), jobs=jobs, force=force, progress=_show_progress(progress),
+                         finalize_only=finalize)
+    _run("preprocess", workspace, config_path, {"dataset": dataset, "split": split}, options)
 
 
 @main.command()
@@ -148,24 +156,13 @@ def preprocess(
 @click.option("--progress/--no-progress", default=None, help="Progress bar [default: on a terminal].")
 @click.pass_obj
 @_user_errors
-def synth(obj: dict[str, Any], dataset: str, jobs: int, force: bool, progress: bool | None) -> None:
+def synth(workspace: Workspace, dataset: str, jobs: int, force: bool, progress: bool | None) -> None:
     """Generate a synthetic dataset as true AV2 sensor logs (ray-cast lidar, poses, cuboids, map).
 
     The settings come from the dataset's 'generator' entry in the data manifest; the logs go to
     <store>/synth/<id>/sensor/<split>/<log_id>/, where preprocess finds them.
     """
-    from deflow_pipeline.stages.synth import describe
-    from deflow_pipeline.stages.synth import synth as run_synth
-
-    result = run_synth(
-        dataset,
-        store=obj["store"],
-        data_manifest=obj["data_manifest"],
-        jobs=jobs,
-        force=force,
-        progress=_show_progress(progress),
-    )
-    _finish(describe(result), result.failed)
+    _run("synth", workspace, None, {"dataset": dataset}, RunOptions(jobs=jobs, force=force, progress=_show_progress(progress)))
 
 
 @main.command()
@@ -182,7 +179,7 @@ def synth(obj: dict[str, Any], dataset: str, jobs: int, force: bool, progress: b
 @click.pass_obj
 @_user_errors
 def train(
-    obj: dict[str, Any], config_path: Path, device: str, workers: int | None, max_steps: int | None, force: bool,
+    workspace: Workspace, config_path: Path, device: str, workers: int | None, max_steps: int | None, force: bool,
     compile_model: bool, tensorboard: bool, stage_data: Path | None, progress: bool | None,
 ) -> None:
     """Train DeFlow or FastFlow3D from preprocess artifacts; re-running resumes from the last checkpoint.
@@ -191,22 +188,9 @@ def train(
     (each SLURM task becomes a rank).
     Exits 75 when stopped by SIGTERM/SIGUSR1 after saving a checkpoint.
     """
-    from deflow_pipeline.stages.train import EXIT_INTERRUPTED, RunOptions, TrainConfig
-    from deflow_pipeline.stages.train import train as run_train
-
-    config = TrainConfig.load(config_path, {"max_steps": max_steps})
-    options = RunOptions(
-        device=device, num_workers=workers, force=force, compile=compile_model, tensorboard=tensorboard, announce=True,
-        progress=_show_progress(progress), stage_data=stage_data,
-    )
-    result = run_train(config, store=obj["store"], data_manifest=obj["data_manifest"], options=options)
-    if int(os.environ.get("RANK", "0")) != 0:
-        return
-    best = f", best {config.best_metric} {result.best_metric:.4f}" if result.best_metric is not None else ""
-    click.echo(f"train artifact {result.artifact_id}: {result.status} at step {result.step}/{result.total_steps}{best}")
-    click.echo(f"  path: {result.artifact_path} (checkpoints/last.pt, checkpoints/best.pt, metrics.jsonl)")
-    if result.status == "interrupted":
-        sys.exit(EXIT_INTERRUPTED)
+    options = RunOptions(device=device, workers=workers, force=force, compile=compile_model, tensorboard=tensorboard,
+                         announce=True, progress=_show_progress(progress), stage_data=stage_data)
+    _run("train", workspace, config_path, {"max_steps": max_steps}, options)
 
 
 @main.command()
@@ -218,7 +202,7 @@ def train(
 @click.pass_obj
 @_user_errors
 def infer(
-    obj: dict[str, Any], config_path: Path | None, data: str | None, checkpoint: str | None, mask_file: str | None,
+    workspace: Workspace, config_path: Path | None, data: str | None, checkpoint: str | None, mask_file: str | None,
     device: str, batch_size: int, shard_text: str, force: bool, finalize: bool, progress: bool | None,
 ) -> None:
     """Predicted flow for every pair of a preprocess artifact, and the AV2 challenge submission.zip.
@@ -226,14 +210,9 @@ def infer(
     Writes <store>/infer/<id>/: data/<log>.h5 (residual flow of the kept points, full flow of every raw
     point of t0), submission/ and submission.zip (checked by av2's own validator).
     """
-    from deflow_pipeline.stages.infer import InferConfig, InferOptions, describe
-    from deflow_pipeline.stages.infer import infer as run_infer
-
-    config = InferConfig.load(config_path, {"data": data, "checkpoint": checkpoint, "mask_file": mask_file})
-    options = InferOptions(device=device, batch_size=batch_size, shard=Shard.parse(shard_text), force=force,
-                           progress=_show_progress(progress), finalize_only=finalize)
-    result = run_infer(config, store=obj["store"], data_manifest=obj["data_manifest"], options=options)
-    _finish(describe(result), result.failed, finalize and result.status != "complete")
+    options = RunOptions(device=device, batch_size=batch_size, shard=Shard.parse(shard_text), force=force,
+                         progress=_show_progress(progress), finalize_only=finalize)
+    _run("infer", workspace, config_path, {"data": data, "checkpoint": checkpoint, "mask_file": mask_file}, options)
 
 
 @main.command("eval")
@@ -247,7 +226,7 @@ def infer(
 @click.pass_obj
 @_user_errors
 def eval_command(
-    obj: dict[str, Any], config_path: Path | None, data: str | None, checkpoints: tuple[str, ...], subset: str | None,
+    workspace: Workspace, config_path: Path | None, data: str | None, checkpoints: tuple[str, ...], subset: str | None,
     device: str, batch_size: int, shard_text: str, force: bool, finalize: bool, progress: bool | None,
 ) -> None:
     """Official AV2 metrics of runs beside the ego-motion baseline, and a report with figures.
@@ -255,18 +234,13 @@ def eval_command(
     Predicts what is not predicted yet (infer artifacts are reused), then writes <store>/eval/<id>/:
     metrics.json, metrics.csv, report.md and figures/.
     """
-    from deflow_pipeline.stages.eval import EvalConfig, EvalOptions, describe, evaluate
-
-    overrides: dict[str, Any] = {"data": data, "subset": subset, "runs": list(checkpoints) or None}
-    config = EvalConfig.load(config_path, overrides)
-    options = EvalOptions(device=device, batch_size=batch_size, shard=Shard.parse(shard_text), force=force,
-                          progress=_show_progress(progress), finalize_only=finalize)
-    result = evaluate(config, store=obj["store"], data_manifest=obj["data_manifest"], options=options)
-    _finish(describe(result), result.failed, finalize and result.status != "complete")
+    options = RunOptions(device=device, batch_size=batch_size, shard=Shard.parse(shard_text), force=force,
+                         progress=_show_progress(progress), finalize_only=finalize)
+    _run("eval", workspace, config_path, {"data": data, "subset": subset, "runs": list(checkpoints) or None}, options)
 
 
 @main.command()
-@click.argument("stage", type=click.Choice(["preprocess", "train", "infer", "eval"]))
+@click.argument("stage", type=click.Choice(CLUSTER_STAGES))
 @click.option("--config", "config_path", required=True, type=click.Path(dir_okay=False, path_type=Path),
               help="Pipeline YAML file: the stage's section, and the 'slurm' section for resources.")
 @click.option("--dataset", help="preprocess: dataset (overrides the config).")
@@ -282,7 +256,7 @@ def eval_command(
 @click.pass_obj
 @_user_errors
 def submit(
-    obj: dict[str, Any], stage: str, config_path: Path, dataset: str | None, split: str | None, data: str | None,
+    workspace: Workspace, stage: str, config_path: Path, dataset: str | None, split: str | None, data: str | None,
     checkpoints: tuple[str, ...], slurm_config: Path | None, shards: int | None, device: str, dry_run: bool,
 ) -> None:
     """Run a stage on SLURM: an array over log shards and a finalizer (preprocess, infer, eval), or one
@@ -291,32 +265,17 @@ def submit(
     Judged by the artifact's manifest: submitting the same batch again submits only the shards with logs
     missing or failed. `deflow-pipeline status` shows the result per shard.
     """
-    from deflow_pipeline.slurm import SlurmConfig, submit_array, submit_train
+    from deflow_pipeline.slurm import submit as submit_stage
+    from deflow_pipeline.stages import get_stage
 
     slurm = SlurmConfig.load(slurm_config or config_path)
     if shards is not None:
         slurm = slurm.model_copy(update={stage: getattr(slurm, stage).model_copy(update={"shards": shards})})
-    store, manifest = obj["store"], obj["data_manifest"]
-    if stage == "train":
-        from deflow_pipeline.stages.train import TrainConfig
-
-        submission = submit_train(TrainConfig.load(config_path), slurm, store, manifest, device, dry_run)
-    else:
-        config: Any
-        if stage == "preprocess":
-            from deflow_pipeline.stages.preprocess import PreprocessConfig
-
-            config = PreprocessConfig.load(config_path, {"dataset": dataset, "split": split})
-        elif stage == "infer":
-            from deflow_pipeline.stages.infer import InferConfig
-
-            config = InferConfig.load(config_path, {"data": data, "checkpoint": checkpoints[-1] if checkpoints else None})
-        else:
-            from deflow_pipeline.stages.eval import EvalConfig
-
-            config = EvalConfig.load(config_path, {"data": data, "runs": list(checkpoints) or None})
-        submission = submit_array(stage, config, slurm, store, manifest, dry_run)  # type: ignore[arg-type]
-    click.echo(submission.describe())
+    config_type = get_stage(stage).config_type
+    given = {"dataset": dataset, "split": split, "data": data, "checkpoint": checkpoints[-1] if checkpoints else None,
+             "runs": list(checkpoints) or None}
+    config = config_type.load(config_path, {key: value for key, value in given.items() if key in config_type.model_fields})
+    click.echo(submit_stage(stage, config, slurm, workspace, device, dry_run).describe())
 
 
 @main.command()
@@ -325,11 +284,11 @@ def submit(
 @click.option("--no-slurm", is_flag=True, help="Do not ask SLURM for the state of submitted jobs.")
 @click.pass_obj
 @_user_errors
-def status(obj: dict[str, Any], artifact_ids: tuple[str, ...], stage: str | None, no_slurm: bool) -> None:
+def status(workspace: Workspace, artifact_ids: tuple[str, ...], stage: str | None, no_slurm: bool) -> None:
     """Per artifact: which shards and logs are done, failed (with their error) or missing, and the jobs."""
-    from deflow_pipeline.slurm import status_report
+    from deflow_pipeline.status import status_report
 
-    store: Store = obj["store"]
+    store = workspace.store
     rows = [s for s in store.list() if (stage is None or s.stage == stage) and (not artifact_ids or s.id in artifact_ids)]
     if artifact_ids and not rows:
         raise PipelineError(f"no artifact {', '.join(artifact_ids)} in store {store.root}")
@@ -361,9 +320,9 @@ def import_checkpoint(path: Path, output: Path, points_frame: str) -> None:
 @click.option("--stage", help="Only artifacts of this stage.")
 @click.pass_obj
 @_user_errors
-def artifacts(obj: dict[str, Any], stage: str | None) -> None:
+def artifacts(workspace: Workspace, stage: str | None) -> None:
     """List the artifacts in the store."""
-    store: Store = obj["store"]
+    store = workspace.store
     rows = [summary for summary in store.list() if stage is None or summary.stage == stage]
     if not rows:
         click.echo(f"no artifacts in {store.root}")

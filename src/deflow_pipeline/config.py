@@ -62,9 +62,10 @@ class StageConfig(BaseModel):
             document = read_yaml_mapping(path)
             unknown = sorted(set(document) - set(KNOWN_SECTIONS))
             if unknown:
+                hints = "".join(f"; {SECTION_HINTS[name]}" for name in unknown if name in SECTION_HINTS)
                 raise ConfigError(
                     f"{path}: unknown section(s) {', '.join(unknown)}; "
-                    f"a pipeline file has sections {', '.join(sorted(KNOWN_SECTIONS))}"
+                    f"a pipeline file has sections {', '.join(sorted(KNOWN_SECTIONS))}{hints}"
                 )
             section = document.get(cls.section) or {}
             if not isinstance(section, dict):
@@ -75,8 +76,12 @@ class StageConfig(BaseModel):
         return cls.build(values, source)
 
 
-#: Pipeline-file sections; stages register theirs as they are added.
-KNOWN_SECTIONS: set[str] = {"preprocess", "synth", "train", "infer", "eval", "slurm"}
+#: Pipeline-file sections: one per stage config (see ``deflow_pipeline.specs``) and the cluster resources.
+KNOWN_SECTIONS: frozenset[str] = frozenset({"preprocess", "train", "infer", "eval", "slurm"})
+#: Sections people write by analogy that mean nothing here, and where their settings belong instead.
+SECTION_HINTS = {
+    "synth": "a synthetic dataset's settings are the 'generator' entry of its dataset in data_manifest.yaml",
+}
 
 
 def read_yaml_mapping(path: Path) -> dict[str, Any]:

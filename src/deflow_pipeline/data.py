@@ -19,8 +19,7 @@ from torch import Tensor
 from torch.utils.data import Dataset
 
 from deflow_pipeline.errors import InputError
-from deflow_pipeline.pairs import FramePair, open_pairs_file, read_pair
-from deflow_pipeline.stages.preprocess import read_index
+from deflow_pipeline.pairs import FramePair, open_pairs_file, read_index, read_pair
 
 os.environ.setdefault("HDF5_USE_FILE_LOCKING", "FALSE")  # shared cluster filesystems refuse HDF5 locks
 

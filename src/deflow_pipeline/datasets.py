@@ -14,7 +14,6 @@ path on a cluster node gives the same artifact ids.
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 import re
 from dataclasses import dataclass
@@ -24,8 +23,8 @@ from typing import Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from deflow_pipeline.config import format_validation_error, read_yaml_mapping
-from deflow_pipeline.errors import ConfigError
-from deflow_pipeline.store import SAFE_NAME_PATTERN, ArtifactSpec, Store
+from deflow_pipeline.errors import ConfigError, PipelineError
+from deflow_pipeline.store import SAFE_NAME_PATTERN, ArtifactSpec, Store, read_manifest_file
 from deflow_pipeline.synth.config import SYNTH_VERSION, SynthConfig
 
 SYNTH_STAGE = "synth"
@@ -206,13 +205,11 @@ def load_datasets(path: Path | str | None = None, store: Store | None = None) ->
     return datasets
 
 
-def get_dataset(name: str, path: Path | str | None = None, store: Store | None = None, must_exist: bool = True) -> Dataset:
-    """One declared dataset (whose data exists, unless ``must_exist`` is False), or a one-line error."""
-    datasets = load_datasets(path, store)
+def require_dataset(datasets: dict[str, Dataset], name: str, manifest_path: Path, must_exist: bool = True) -> Dataset:
+    """Dataset ``name`` of parsed ``datasets`` (whose data exists, unless ``must_exist`` is False), or a one-line error."""
     if name not in datasets:
-        manifest_path = resolve_manifest_path(path).resolve()
         declared = ", ".join(sorted(datasets)) or "none"
-        raise ConfigError(f"{manifest_path}: dataset '{name}' is not declared (declared: {declared})")
+        raise ConfigError(f"{Path(manifest_path).resolve()}: dataset '{name}' is not declared (declared: {declared})")
     dataset = datasets[name]
     if must_exist and dataset.generator is not None:
         status = _synth_status(dataset.root)
@@ -232,8 +229,8 @@ def _synth_status(root: Path) -> str | None:
     if not manifest.is_file():
         return None
     try:
-        return str(json.loads(manifest.read_text()).get("status"))
-    except (OSError, json.JSONDecodeError):
+        return read_manifest_file(manifest).status
+    except PipelineError:
         return "unreadable"
 
 

@@ -19,6 +19,7 @@ import numpy as np  # noqa: E402
 from numpy.typing import NDArray  # noqa: E402
 
 from deflow_pipeline.store import atomic_path  # noqa: E402
+from deflow_pipeline.summary import RunSummary  # noqa: E402
 
 BACKGROUND = "#1b1b1b"
 SPEED_FOR_FULL_COLOUR_M = 1.0  # metres per pair (10 m/s): full saturation at and above
@@ -91,23 +92,23 @@ def bev_flow_figure(
     return _save(fig, path)
 
 
-def error_by_distance_figure(path: Path, runs: list[dict[str, Any]], bin_m: float) -> Path:
+def error_by_distance_figure(path: Path, runs: list[RunSummary], bin_m: float) -> Path:
     """Mean EPE against distance from the ego vehicle, per run; dashed: labelled-dynamic points only."""
     fig, ax = plt.subplots(figsize=(7, 4))
     for index, run in enumerate(runs):
         colour = f"C{index}"
         for dynamic, style in ((None, "-"), (True, "--")):
             bins: dict[float, list[float]] = {}
-            for row in run["error_by_distance"]:
-                if dynamic is not None and row["dynamic"] != dynamic:
+            for row in run.error_by_distance:
+                if dynamic is not None and row.dynamic != dynamic:
                     continue
-                entry = bins.setdefault(row["from_m"] + bin_m / 2, [0.0, 0.0])
-                entry[0] += row["epe_m"] * row["points"]
-                entry[1] += row["points"]
+                entry = bins.setdefault(row.from_m + bin_m / 2, [0.0, 0.0])
+                entry[0] += row.epe_m * row.points
+                entry[1] += row.points
             if not bins:
                 continue
             centres = sorted(bins)
-            label = run["name"] + (" (dynamic points)" if dynamic else "")
+            label = run.name + (" (dynamic points)" if dynamic else "")
             ax.plot(centres, [bins[c][0] / bins[c][1] for c in centres], style, color=colour, marker="o", ms=3, label=label)
     ax.set_xlabel("distance from the ego vehicle (m, x-y plane)")
     ax.set_ylabel("mean end-point error (m)")

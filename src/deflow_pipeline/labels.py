@@ -17,6 +17,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from av2.evaluation.scene_flow.constants import SCENE_FLOW_DYNAMIC_THRESHOLD
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
@@ -25,8 +26,9 @@ from deflow_pipeline.geometry import SE3
 
 #: av2's cuboid enlargement (length and width only), ``av2.torch.structures.flow.BOUNDING_BOX_EXPANSION``.
 BOUNDING_BOX_EXPANSION_M = 0.2
-#: av2's dynamic threshold on ``||flow - rigid flow||`` (metres per 0.1 s frame).
-DYNAMIC_THRESHOLD_M = 0.05
+#: av2's dynamic threshold on ``||flow - rigid flow||``: 0.05 m per 0.1 s pair, i.e. 0.5 m/s. The one
+#: definition in this project (labels, predictions, submissions, metrics), taken from av2 so it cannot drift.
+DYNAMIC_THRESHOLD_M: float = float(SCENE_FLOW_DYNAMIC_THRESHOLD)
 
 
 @dataclass(frozen=True)

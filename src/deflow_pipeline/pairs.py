@@ -1,6 +1,8 @@
 """The HDF5 frame-pair contract between preprocess and every later stage (see docs/hdf5-schema.md).
 
 One file per log, ``<log_id>.h5``; one group per consecutive sweep pair, named by t0's timestamp_ns.
+``index.parquet`` beside the files lists every pair (its file, group, timestamps and point counts), so a
+reader need not open each file to know what an artifact holds.
 Bump :data:`PAIRS_SCHEMA_VERSION` whenever a dataset's name, dtype, frame or meaning changes: the version is
 part of every preprocess artifact id, so old and new files are never mixed.
 """
@@ -14,12 +16,14 @@ from typing import Any, Literal
 
 import h5py
 import numpy as np
+import pandas as pd
 from numpy.typing import NDArray
 
 from deflow_pipeline.errors import InputError
 from deflow_pipeline.geometry import SE3
 
 PAIRS_SCHEMA_VERSION = 1
+INDEX_FILE = "index.parquet"
 Compression = Literal["gzip", "lzf", "none"]
 
 
@@ -69,8 +73,6 @@ class FramePair:
         }
 
 
-_ARRAYS = ("pc0", "pc1", "pc0_index", "pc1_index", "ego_motion")
-_LABELS = ("flow", "flow_is_valid", "flow_category")
 _GROUP_ATTRS = (
     "timestamp_ns_0", "timestamp_ns_1", "num_points_raw_0", "num_points_raw_1",
     "num_points_nonfinite_0", "num_points_nonfinite_1",
@@ -177,3 +179,30 @@ def iter_pairs(path: Path) -> Iterator[FramePair]:
     with open_pairs_file(path) as handle:
         for name in sorted(handle.keys(), key=int):
             yield read_pair(path, name, handle)
+
+
+# -- the pair index -------------------------------------------------------------------------------------
+
+
+def write_index(path: Path, rows: list[dict[str, Any]]) -> None:
+    """Write ``index.parquet`` from index rows (:meth:`FramePair.index_row` plus ``file``), atomically."""
+    from deflow_pipeline.store import atomic_path  # the store knows nothing of pairs; pairs use its writer
+
+    with atomic_path(path) as tmp:
+        pd.DataFrame(rows).to_parquet(tmp, index=False)
+
+
+def read_index(artifact_path: Path) -> pd.DataFrame:
+    """The pair index of a preprocess artifact: one row per pair, in log then time order."""
+    path = Path(artifact_path) / INDEX_FILE
+    if not path.is_file():
+        raise InputError(path, "missing: the artifact has no done logs")
+    return pd.read_parquet(path)
+
+
+def pairs_by_log(index: pd.DataFrame) -> dict[str, list[int]]:
+    """t0 timestamps of each log's pairs, in time order, from a pair index."""
+    pairs: dict[str, list[int]] = {}
+    for log_id, t0 in zip(index["log_id"], index["timestamp_ns_0"]):
+        pairs.setdefault(str(log_id), []).append(int(t0))
+    return {log_id: sorted(timestamps) for log_id, timestamps in pairs.items()}

@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 import re
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -14,14 +14,12 @@ from deflow_pipeline.errors import PipelineError
 from deflow_pipeline.figures import bev_flow_figure, error_by_distance_figure, flow_colours, training_curves_figure
 from deflow_pipeline.metrics.bucketed import META_CLASSES
 from deflow_pipeline.metrics.official import HEADLINE, evaluation_points
-from deflow_pipeline.pairs import read_pair
+from deflow_pipeline.metrics_log import read_metrics
+from deflow_pipeline.pairs import read_index, read_pair
 from deflow_pipeline.predictions import open_predictions_file, read_prediction
-from deflow_pipeline.stages.preprocess import read_index
-from deflow_pipeline.stages.train import read_metrics
-from deflow_pipeline.store import atomic_path, atomic_write_text, write_json
-
-if TYPE_CHECKING:
-    from deflow_pipeline.stages.eval import EvalConfig, RunInfo
+from deflow_pipeline.specs import EGO_MOTION, EvalConfig
+from deflow_pipeline.store import atomic_path, atomic_write_text
+from deflow_pipeline.summary import METRICS_FILE, EvalSummary, EvaluatedRun
 
 #: The paper's column names for av2's results.
 PAPER_COLUMNS = {
@@ -43,28 +41,28 @@ def _table(header: list[str], rows: list[list[str]]) -> str:
     return "\n".join(lines + ["| " + " | ".join(row) + " |" for row in rows])
 
 
-def metrics_frame(summary: dict[str, Any]) -> pd.DataFrame:
+def metrics_frame(summary: EvalSummary) -> pd.DataFrame:
     """One row per run: every av2 result and the bucketed summary (metrics.csv)."""
     rows = []
-    for run in summary["runs"]:
-        row = {"run": run["name"], "infer_artifact": run["infer_artifact"], **run["official"],
-               "Bucketed mean dynamic normalized EPE": run["bucketed"]["mean_dynamic_normalized_epe"],
-               "Bucketed mean static EPE": run["bucketed"]["mean_static_epe"]}
-        for meta, values in run["bucketed"]["classes"].items():
-            row[f"Bucketed/{meta}/static EPE"] = values["static_epe"]
-            row[f"Bucketed/{meta}/dynamic normalized EPE"] = values["dynamic_normalized_epe"]
+    for run in summary.runs:
+        row = {"run": run.name, "infer_artifact": run.infer_artifact, **run.official,
+               "Bucketed mean dynamic normalized EPE": run.bucketed.mean_dynamic_normalized_epe,
+               "Bucketed mean static EPE": run.bucketed.mean_static_epe}
+        for meta, values in run.bucketed.classes.items():
+            row[f"Bucketed/{meta}/static EPE"] = values.static_epe
+            row[f"Bucketed/{meta}/dynamic normalized EPE"] = values.dynamic_normalized_epe
         rows.append(row)
     return pd.DataFrame(rows)
 
 
 def write_report(
-    artifact_path: Path, summary: dict[str, Any], runs: list[RunInfo], config: EvalConfig, data_path: Path,
+    artifact_path: Path, summary: EvalSummary, runs: list[EvaluatedRun], config: EvalConfig, data_path: Path,
     evaluated: dict[str, set[int]],
 ) -> list[Path]:
     """Write the summary files and figures into the eval artifact; return their paths."""
     figures_dir = artifact_path / "figures"
-    written = [artifact_path / "metrics.json", artifact_path / "metrics.csv"]
-    write_json(written[0], summary)
+    written = [artifact_path / METRICS_FILE, artifact_path / "metrics.csv"]
+    summary.write(written[0])
     frame = metrics_frame(summary)
     atomic_write_text(written[1], frame.to_csv(index=False))
 
@@ -72,7 +70,7 @@ def write_report(
     for name, path in _bev_figures(figures_dir, runs, data_path, evaluated, config.bev_pairs):
         figures.append((name, path))
     figures.append(("Error against distance", error_by_distance_figure(figures_dir / "error_by_distance.png",
-                                                                        summary["runs"], config.distance_bin_m)))
+                                                                        list(summary.runs), config.distance_bin_m)))
     curves = {run.name: read_metrics(run.train_artifact) for run in runs if run.train_artifact is not None}
     curves = {name: entries for name, entries in curves.items() if entries}
     if curves:
@@ -87,37 +85,37 @@ def write_report(
     return written
 
 
-def _markdown(summary: dict[str, Any], runs: list[RunInfo], figures: list[tuple[str, Path]], root: Path) -> str:
-    entries = summary["runs"]
-    paper_rows = [[f"**{e['name']}**"] + [_number(e["official"].get(key)) for key in HEADLINE] for e in entries]
+def _markdown(summary: EvalSummary, runs: list[EvaluatedRun], figures: list[tuple[str, Path]], root: Path) -> str:
+    entries = summary.runs
+    paper_rows = [[f"**{e.name}**"] + [_number(e.official.get(key)) for key in HEADLINE] for e in entries]
     paper_rows += [[f"_{name}_"] + [_number(values.get(key)) for key in HEADLINE] for name, values in PUBLISHED.items()]
     breakdown_keys = [(cls, motion) for cls in ("Foreground", "Background") for motion in ("Dynamic", "Static")
                       if not (cls == "Background" and motion == "Dynamic")]
     breakdown_rows = []
     for e in entries:
         for cls, motion in breakdown_keys:
-            o = e["official"]
-            breakdown_rows.append([e["name"], f"{cls} {motion}"] + [
+            o = e.official
+            breakdown_rows.append([e.name, f"{cls} {motion}"] + [
                 _number(o.get(f"EPE/{cls}/{motion}/{d}")) for d in ("Close", "Far")] + [
                 _number(o.get(f"Accuracy Strict/{cls}/{motion}")), _number(o.get(f"Accuracy Relax/{cls}/{motion}")),
                 _number(o.get(f"Angle Error/{cls}/{motion}"))])
     bucket_rows = []
     for e in entries:
-        b = e["bucketed"]
-        bucket_rows.append([f"**{e['name']}**", _number(b["mean_dynamic_normalized_epe"], 3)] + [
-            f"{_number(b['classes'][m]['dynamic_normalized_epe'], 3)} / {_number(b['classes'][m]['static_epe'], 4)}"
+        b = e.bucketed
+        bucket_rows.append([f"**{e.name}**", _number(b.mean_dynamic_normalized_epe, 3)] + [
+            f"{_number(b.classes[m].dynamic_normalized_epe, 3)} / {_number(b.classes[m].static_epe, 4)}"
             for m in META_CLASSES])
-    points = [[m] + [f"{entries[0]['bucketed']['classes'][m]['dynamic_points']:,} / "
-                     f"{entries[0]['bucketed']['classes'][m]['static_points']:,}"] for m in META_CLASSES] if entries else []
+    points = [[m] + [f"{entries[0].bucketed.classes[m].dynamic_points:,} / "
+                     f"{entries[0].bucketed.classes[m].static_points:,}"] for m in META_CLASSES] if entries else []
     lines = [
         "# Scene flow evaluation report",
         "",
-        f"Data: preprocess artifact `{summary['data_artifact']}`, {summary['evaluated_pairs']} frame pairs "
-        f"({'av2 official subset: every 5th pair of the split' if summary['subset'] == 'official' else 'every pair'}), "
-        f"{entries[0]['evaluated_points'] if entries else 0:,} evaluated points (non-ground, |x|, |y| ≤ 50 m, valid label).",
-        f"Metrics by av2 {summary['av2_version']}'s own functions (`av2.evaluation.scene_flow.eval`), point-weighted over "
+        f"Data: preprocess artifact `{summary.data_artifact}`, {summary.evaluated_pairs} frame pairs "
+        f"({'av2 official subset: every 5th pair of the split' if summary.subset == 'official' else 'every pair'}), "
+        f"{entries[0].evaluated_points if entries else 0:,} evaluated points (non-ground, |x|, |y| ≤ 50 m, valid label).",
+        f"Metrics by av2 {summary.av2_version}'s own functions (`av2.evaluation.scene_flow.eval`), point-weighted over "
         "all frames, flows rounded to float16 as in the official files. Eval artifact "
-        f"`{summary['eval_artifact']}`, code {summary['code_version'].get('git_commit', '?')}.",
+        f"`{summary.eval_artifact}`, code {summary.code_version.get('git_commit', '?')}.",
         "",
         "## AV2 2023 challenge metrics (the paper's table)",
         "",
@@ -165,10 +163,10 @@ def _bev_pairs(data_path: Path, evaluated: dict[str, set[int]], count: int) -> l
 
 
 def _bev_figures(
-    figures_dir: Path, runs: list[RunInfo], data_path: Path, evaluated: dict[str, set[int]], count: int
+    figures_dir: Path, runs: list[EvaluatedRun], data_path: Path, evaluated: dict[str, set[int]], count: int
 ) -> list[tuple[str, Path]]:
     figures = []
-    models = [run for run in runs if run.reference != "ego-motion"] or runs[:1]
+    models = [run for run in runs if run.reference != EGO_MOTION] or runs[:1]
     for file, log_id, t0 in _bev_pairs(data_path, evaluated, count):
         pair = read_pair(data_path / file, str(t0))
         assert pair.flow_residual_m is not None and pair.flow_is_valid is not None
@@ -192,7 +190,7 @@ def rerun_entity(name: str) -> str:
     return re.sub(r"[^A-Za-z0-9_-]+", "_", name)
 
 
-def _rerun_recording(path: Path, runs: list[RunInfo], data_path: Path, evaluated: dict[str, set[int]]) -> Path:
+def _rerun_recording(path: Path, runs: list[EvaluatedRun], data_path: Path, evaluated: dict[str, set[int]]) -> Path:
     """A rerun-sdk recording of the evaluated pairs: points, labelled and predicted flow as arrows."""
     try:
         import rerun as rr  # optional: the 'viewer' extra

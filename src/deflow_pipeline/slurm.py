@@ -20,17 +20,19 @@ import sys
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field
 
 from deflow_pipeline.config import StageConfig
-from deflow_pipeline.datasets import Shard, get_dataset
+from deflow_pipeline.datasets import Shard
 from deflow_pipeline.errors import PipelineError
-from deflow_pipeline.store import Artifact, Store, atomic_write_text, utc_now
+from deflow_pipeline.kernel import Stage, open_target
+from deflow_pipeline.stages import get_stage
+from deflow_pipeline.store import Artifact, atomic_write_text, utc_now
+from deflow_pipeline.workspace import Workspace
 
-ArrayStage = Literal["preprocess", "infer", "eval"]
 SUBMISSIONS_FILE = "submissions.jsonl"
 
 
@@ -90,12 +92,13 @@ class Submission:
     job_ids: dict[str, str] = field(default_factory=dict)  # role ("array", "finalize", "train") -> SLURM job id
     scripts: list[Path] = field(default_factory=list)
     dry_run: bool = False
+    distributed: bool = False  # one job whose tasks are the ranks (train), not an array over shards
 
     def describe(self) -> str:
         verb = "would submit" if self.dry_run else "submitted"
         lines = [f"{self.stage} artifact {self.artifact_path.name}: {self.artifact_path}"]
-        if self.stage == "train":
-            lines.append(f"  {verb} the train job {self.job_ids.get('train', '')}".rstrip() if self.scripts
+        if self.distributed:
+            lines.append(f"  {verb} the {self.stage} job {self.job_ids.get(self.stage, '')}".rstrip() if self.scripts
                          else "  trained already: nothing submitted")
         elif self.array_indices:
             lines.append(f"  {verb} shards {_ranges(self.array_indices)} of {self.shards} (array job "
@@ -108,147 +111,107 @@ class Submission:
         return "\n".join(lines)
 
 
-def submit_array(
-    stage: ArrayStage,
-    config: StageConfig,
-    slurm: SlurmConfig,
-    store: Store,
-    data_manifest: Path | str | None = None,
-    dry_run: bool = False,
+def submit(
+    stage_name: str, config: StageConfig, slurm: SlurmConfig, workspace: Workspace, device: str = "auto", dry_run: bool = False
 ) -> Submission:
+    """Submit what is left of ``stage_name``'s artifact for ``config``: an array over its shards and a finalizer,
+    or (a distributed stage: train) one job whose tasks are its ranks."""
+    stage = get_stage(stage_name)
+    if stage.distributed:
+        return _submit_distributed(stage, config, slurm, workspace, device, dry_run)
+    return _submit_array(stage, config, slurm, workspace, dry_run)
+
+
+def _submit_array(stage: Stage[Any, Any], config: StageConfig, slurm: SlurmConfig, workspace: Workspace, dry_run: bool) -> Submission:
     """Submit the shards of ``stage`` that are not done, then its finalizer; return what was submitted."""
-    artifact, logs = open_stage_artifact(stage, config, store, data_manifest)
-    resources_: JobResources = getattr(slurm, stage)
+    target = open_target(stage, config, workspace)
+    artifact, logs = target.artifact, list(target.items)
+    resources_: JobResources = getattr(slurm, stage.name)
     shards = _shard_count(artifact, resources_.shards)
     todo = [index for index in range(shards)
             if any(not artifact.item_is_done(log_id) for log_id in Shard(index, shards).select(logs))]
-    if not todo and (artifact.read_manifest() or {}).get("status") == "complete" and _finalized(artifact, stage):
-        return Submission(stage, artifact.path, shards)
+    manifest = artifact.read_manifest()
+    if not todo and manifest is not None and manifest.status == "complete" and stage.is_finalized(target, manifest):
+        return Submission(stage.name, artifact.path, shards)
     folder, stamp = _slurm_folder(artifact)
-    config_file = folder / f"{stage}-config.yaml"
+    config_file = folder / f"{stage.name}-config.yaml"
     atomic_write_text(config_file, yaml.safe_dump({config.section: config.to_dict()}, sort_keys=True))
-    command = _command(slurm, store, data_manifest, stage, ["--config", str(config_file.resolve()), "--no-progress"]
-                       + (["--jobs", '"${SLURM_CPUS_PER_TASK:-1}"'] if stage == "preprocess" else []))
-    values = {"stage": stage, "shards": str(shards), "job_name": f"deflow-{stage}-{artifact.id[:8]}",
+    command = _command(slurm, workspace, stage.name, ["--config", str(config_file.resolve()), "--no-progress"]
+                       + (["--jobs", '"${SLURM_CPUS_PER_TASK:-1}"'] if stage.parallel else []))
+    values = {"stage": stage.name, "shards": str(shards), "job_name": f"deflow-{stage.name}-{artifact.id[:8]}",
               "log_dir": str((folder / "logs").resolve()), "setup": "\n".join(slurm.setup), "workdir": shlex.quote(str(Path.cwd())),
               "command": command}
     scripts, job_ids = [], {}
     dependency: list[str] = []
     if todo:
         array = _ranges(todo) + (f"%{resources_.array_parallelism}" if resources_.array_parallelism else "")
-        script = folder / f"{stamp}-{stage}-array.sbatch"
+        script = folder / f"{stamp}-{stage.name}-array.sbatch"
         _write_script(script, "array.sbatch", {**values, "array": array, "sbatch_options": "\n".join(resources_.array_lines())})
         scripts.append(script)
         if not dry_run:
             job_ids["array"] = _sbatch(script)
             dependency = [f"--dependency=afterok:{job_ids['array']}"]
-    finalize = folder / f"{stamp}-{stage}-finalize.sbatch"
+    finalize = folder / f"{stamp}-{stage.name}-finalize.sbatch"
     finalizer_options = resources_.sbatch_lines(finalizer=True) + ["#SBATCH --cpus-per-task=1"]
     _write_script(finalize, "finalize.sbatch", {**values, "sbatch_options": "\n".join(finalizer_options)})
     scripts.append(finalize)
     if not dry_run:
         job_ids["finalize"] = _sbatch(finalize, dependency)
-    submission = Submission(stage, artifact.path, shards, todo, job_ids, scripts, dry_run)
+    submission = Submission(stage.name, artifact.path, shards, todo, job_ids, scripts, dry_run)
     _record(artifact, submission)
     return submission
 
 
-def submit_train(
-    config: StageConfig, slurm: SlurmConfig, store: Store, data_manifest: Path | str | None = None,
-    device: str = "auto", dry_run: bool = False,
+def _submit_distributed(
+    stage: Stage[Any, Any], config: StageConfig, slurm: SlurmConfig, workspace: Workspace, device: str, dry_run: bool
 ) -> Submission:
-    """Submit the training as one job (several nodes possible); it requeues itself when preempted."""
-    from deflow_pipeline.stages.train import TrainConfig, resolve_data, train_spec
-
-    assert isinstance(config, TrainConfig)
-    train_path = resolve_data(config.train_data, store, data_manifest)
-    val_path = resolve_data(config.val_data, store, data_manifest) if config.val_data else None
-    artifact = store.open(train_spec(config, train_path, val_path))
-    if artifact.item_is_done("model"):
-        return Submission("train", artifact.path, 1)  # trained already: nothing to submit
-    job = slurm.train
+    """Submit a training as one job (several nodes possible); it requeues itself when preempted."""
+    target = open_target(stage, config, workspace)
+    artifact = target.artifact
+    if all(artifact.item_is_done(item) for item in target.items):
+        return Submission(stage.name, artifact.path, 1, distributed=True)  # trained already: nothing to submit
+    job: JobResources = getattr(slurm, stage.name)
     tasks = job.tasks_per_node or max(job.gpus_per_node, 1)
     folder, stamp = _slurm_folder(artifact)
-    config_file = folder / "train-config.yaml"
-    atomic_write_text(config_file, yaml.safe_dump({"train": config.to_dict()}, sort_keys=True))
+    config_file = folder / f"{stage.name}-config.yaml"
+    atomic_write_text(config_file, yaml.safe_dump({config.section: config.to_dict()}, sort_keys=True))
     arguments = ["--config", str(config_file.resolve()), "--no-progress", "--device", device]
     if slurm.stage_data_to:
         arguments += ["--stage-data", slurm.stage_data_to]  # expanded by the job's shell, on the node
     options = job.sbatch_lines() + [f"#SBATCH --nodes={job.nodes}", f"#SBATCH --ntasks-per-node={tasks}"]
     if job.gpus_per_node:
         options.append(f"#SBATCH --gpus-per-node={job.gpus_per_node}")
-    script = folder / f"{stamp}-train.sbatch"
+    script = folder / f"{stamp}-{stage.name}.sbatch"
     _write_script(script, "train.sbatch", {
-        "job_name": f"deflow-train-{artifact.id[:8]}", "log_dir": str((folder / "logs").resolve()),
+        "job_name": f"deflow-{stage.name}-{artifact.id[:8]}", "log_dir": str((folder / "logs").resolve()),
         "nodes": str(job.nodes), "tasks_per_node": str(tasks), "signal_seconds": str(slurm.signal_seconds),
         "sbatch_options": "\n".join(options), "setup": "\n".join(slurm.setup), "workdir": shlex.quote(str(Path.cwd())),
-        "command": _command(slurm, store, data_manifest, "train", arguments)})
-    job_ids = {} if dry_run else {"train": _sbatch(script)}
-    submission = Submission("train", artifact.path, 1, [], job_ids, [script], dry_run)
+        "command": _command(slurm, workspace, stage.name, arguments)})
+    job_ids = {} if dry_run else {stage.name: _sbatch(script)}
+    submission = Submission(stage.name, artifact.path, 1, [], job_ids, [script], dry_run, distributed=True)
     _record(artifact, submission)
     return submission
 
 
-def open_stage_artifact(
-    stage: ArrayStage, config: StageConfig, store: Store, data_manifest: Path | str | None
-) -> tuple[Artifact, list[str]]:
-    """The artifact a stage config makes, with its manifest listing every log (as a local run opens it)."""
-    if stage == "preprocess":
-        from deflow_pipeline.stages.preprocess import preprocess_spec
-
-        dataset = get_dataset(config.dataset, data_manifest, store)  # type: ignore[attr-defined]
-        logs = [entry.log_id for entry in dataset.list_logs(config.split)]  # type: ignore[attr-defined]
-        artifact = store.open(preprocess_spec(config, dataset))  # type: ignore[arg-type]
-        with artifact.lock():
-            artifact.update_manifest(logs)
-        return artifact, logs
-    if stage == "infer":
-        from deflow_pipeline.stages.infer import open_infer
-
-        target = open_infer(config, store, data_manifest)  # type: ignore[arg-type]
-        return target.artifact, target.logs
-    from deflow_pipeline.stages.eval import open_eval
-
-    return open_eval(config, store, data_manifest)  # type: ignore[arg-type]
-
-
-# -- status ----------------------------------------------------------------------------------------------
-
-
-def status_report(artifact_path: Path, query_slurm: bool = True) -> str:
-    """Per shard (of the latest submission, else one), which logs are done, failed (with the error) or missing."""
-    manifest = json.loads((artifact_path / "manifest.json").read_text())
-    items: dict[str, dict[str, Any]] = manifest.get("items", {})
-    submissions = read_submissions(artifact_path)
-    shards = submissions[-1]["shards"] if submissions else 1
-    counts = {state: sum(1 for e in items.values() if e["status"] == state) for state in ("done", "failed", "missing")}
-    lines = [f"{manifest['stage']} {manifest['id']}: {manifest['status']} ({counts['done']} done, {counts['failed']} failed, "
-             f"{counts['missing']} missing of {len(items)}) {artifact_path}"]
-    names = sorted(items)
-    for index in range(shards):
-        mine = Shard(index, shards).select(names)
-        states = {state: [name for name in mine if items[name]["status"] == state] for state in ("done", "failed", "missing")}
-        verdict = "done" if len(states["done"]) == len(mine) else ("FAILED" if states["failed"] else "missing")
-        label = f"  shard {index}/{shards}: " if shards > 1 else "  "
-        lines.append(f"{label}{verdict}: {len(states['done'])} done, {len(states['failed'])} failed, {len(states['missing'])} missing")
-        lines += [f"      failed  {name}: {items[name].get('error')}" for name in states["failed"]]
-        lines += [f"      missing {name}" for name in states["missing"][:5]]
-        if len(states["missing"]) > 5:
-            lines.append(f"      ... and {len(states['missing']) - 5} more missing")
-    if submissions:
-        last = submissions[-1]
-        jobs = last.get("job_ids", {})
-        live = _queue_states(list(jobs.values())) if (query_slurm and jobs) else {}
-        described = ", ".join(f"{role} {job}: {live.get(job, 'not queued')}" for role, job in jobs.items()) or "dry run"
-        lines.append(f"  last submission {last['submitted']}: {described}")
-    return "\n".join(lines)
-
-
 def read_submissions(artifact_path: Path) -> list[dict[str, Any]]:
+    """Every submission recorded for an artifact (``slurm/submissions.jsonl``), oldest first."""
     path = artifact_path / "slurm" / SUBMISSIONS_FILE
     if not path.is_file():
         return []
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+def queue_states(job_ids: list[str]) -> dict[str, str]:
+    """Job id → state for jobs SLURM still knows (pending, running, or recently ended)."""
+    if shutil.which("squeue") is None:
+        return {}
+    done = subprocess.run(["squeue", "-h", "-j", ",".join(job_ids), "-o", "%i %T"], capture_output=True, text=True)
+    states: dict[str, str] = {}
+    for line in done.stdout.splitlines():
+        job, _, state = line.partition(" ")
+        base = job.split("_")[0]
+        states[base] = state if base not in states else f"{states[base]}, {state}"
+    return states
 
 
 # -- helpers ---------------------------------------------------------------------------------------------
@@ -256,15 +219,8 @@ def read_submissions(artifact_path: Path) -> list[dict[str, Any]]:
 
 def _shard_count(artifact: Artifact, configured: int) -> int:
     """An artifact keeps the shard count it was first submitted with: shards then always hold the same logs."""
-    previous = [entry["shards"] for entry in read_submissions(artifact.path) if entry["stage"] != "train"]
+    previous = [entry["shards"] for entry in read_submissions(artifact.path)]
     return previous[0] if previous else configured
-
-
-def _finalized(artifact: Artifact, stage: str) -> bool:
-    manifest = artifact.read_manifest() or {}
-    stage_files = {entry["path"] for entry in manifest.get("stage_files", [])}
-    wanted = {"preprocess": "index.parquet", "infer": None, "eval": "metrics.json"}[stage]
-    return wanted is None or wanted in stage_files
 
 
 def _slurm_folder(artifact: Artifact) -> tuple[Path, str]:
@@ -273,12 +229,10 @@ def _slurm_folder(artifact: Artifact) -> tuple[Path, str]:
     return folder, utc_now().replace(":", "").replace("+0000", "Z")
 
 
-def _command(slurm: SlurmConfig, store: Store, data_manifest: Path | str | None, stage: str, arguments: list[str]) -> str:
-    from deflow_pipeline.datasets import resolve_manifest_path
-
+def _command(slurm: SlurmConfig, workspace: Workspace, stage: str, arguments: list[str]) -> str:
     python = slurm.python or sys.executable
-    parts = [shlex.quote(python), "-m", "deflow_pipeline", "--store", shlex.quote(str(store.root.resolve())),
-             "--data-manifest", shlex.quote(str(resolve_manifest_path(data_manifest).resolve())), stage]
+    parts = [shlex.quote(python), "-m", "deflow_pipeline", "--store", shlex.quote(str(workspace.store.root.resolve())),
+             "--data-manifest", shlex.quote(str(workspace.data_manifest.resolve())), stage]
     # Arguments are ours (paths, flags, a few shell expansions meant for the job): quote only plain paths.
     parts += [argument if (argument.startswith(("-", '"')) or "$" in argument) else shlex.quote(argument) for argument in arguments]
     return " ".join(parts)
@@ -306,22 +260,10 @@ def _sbatch(script: Path, options: list[str] | tuple[str, ...] = ()) -> str:
 def _record(artifact: Artifact, submission: Submission) -> None:
     entry = {"submitted": utc_now(), "stage": submission.stage, "shards": submission.shards,
              "array_indices": submission.array_indices, "job_ids": submission.job_ids,
-             "scripts": [str(p) for p in submission.scripts], "dry_run": submission.dry_run}
+             "scripts": [str(p) for p in submission.scripts], "dry_run": submission.dry_run,
+             "distributed": submission.distributed}
     with open(artifact.path / "slurm" / SUBMISSIONS_FILE, "a") as handle:
         handle.write(json.dumps(entry, sort_keys=True) + "\n")
-
-
-def _queue_states(job_ids: list[str]) -> dict[str, str]:
-    """Job id → state for jobs SLURM still knows (pending, running, or recently ended)."""
-    if shutil.which("squeue") is None:
-        return {}
-    done = subprocess.run(["squeue", "-h", "-j", ",".join(job_ids), "-o", "%i %T"], capture_output=True, text=True)
-    states: dict[str, str] = {}
-    for line in done.stdout.splitlines():
-        job, _, state = line.partition(" ")
-        base = job.split("_")[0]
-        states[base] = state if base not in states else f"{states[base]}, {state}"
-    return states
 
 
 def _ranges(indices: list[int]) -> str:
@@ -336,4 +278,4 @@ def _ranges(indices: list[int]) -> str:
     return ",".join(parts)
 
 
-__all__ = ["JobResources", "SlurmConfig", "Submission", "status_report", "submit_array", "submit_train"]
+__all__ = ["JobResources", "SlurmConfig", "Submission", "queue_states", "read_submissions", "submit"]

@@ -25,8 +25,8 @@ import os
 import re
 import shutil
 import uuid
-from collections.abc import Iterator
-from dataclasses import dataclass
+from collections.abc import Iterator, Mapping, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
@@ -126,6 +126,145 @@ class ArtifactSpec:
         )
 
 
+# -- the records on disk: items/<item>.json and manifest.json ----------------------------------------------
+
+
+@dataclass(frozen=True)
+class FileEntry:
+    """A file of an artifact, relative to its folder, with the size and SHA-256 it had when recorded."""
+
+    path: str
+    size_bytes: int
+    sha256: str
+
+    def to_json(self) -> dict[str, Any]:
+        return {"path": self.path, "size_bytes": self.size_bytes, "sha256": self.sha256}
+
+    @classmethod
+    def from_json(cls, value: Any) -> FileEntry:
+        return cls(path=str(value["path"]), size_bytes=int(value["size_bytes"]), sha256=str(value["sha256"]))
+
+    def is_present(self, root: Path) -> bool:
+        """There, with its recorded size (hashing every file on every check would cost a re-read of the artifact)."""
+        path = root / self.path
+        return path.is_file() and path.stat().st_size == self.size_bytes
+
+
+@dataclass(frozen=True)
+class ItemRecord:
+    """``items/<item>.json``: one item's outcome, written by the process that did it."""
+
+    item: str
+    status: ItemStatus
+    error: str | None = None
+    files: tuple[FileEntry, ...] = ()
+    details: Mapping[str, Any] = field(default_factory=dict)
+    finished: str = ""
+
+    def to_json(self) -> dict[str, Any]:
+        return {"item": self.item, "status": self.status, "error": self.error,
+                "files": [entry.to_json() for entry in self.files], "details": dict(self.details), "finished": self.finished}
+
+    @classmethod
+    def from_json(cls, value: Any) -> ItemRecord:
+        """Raises KeyError, TypeError or ValueError for a record that is not one."""
+        status = value["status"]
+        if status not in ("done", "failed"):
+            raise ValueError(f"status {status!r}")
+        return cls(item=str(value["item"]), status=status, error=value.get("error"),
+                   files=tuple(FileEntry.from_json(entry) for entry in value.get("files", [])),
+                   details=dict(value.get("details") or {}), finished=str(value.get("finished", "")))
+
+
+@dataclass(frozen=True)
+class ItemState:
+    """An item as the manifest sums it up: done (with its details), failed (with its error) or missing."""
+
+    status: Literal["done", "failed", "missing"]
+    details: Mapping[str, Any] = field(default_factory=dict)
+    error: str | None = None
+
+    def to_json(self) -> dict[str, Any]:
+        if self.status == "done":
+            return {"status": "done", "details": dict(self.details)}
+        if self.status == "failed":
+            return {"status": "failed", "error": self.error}
+        return {"status": "missing"}
+
+    @classmethod
+    def from_json(cls, value: Any) -> ItemState:
+        return cls(status=value["status"], details=dict(value.get("details") or {}), error=value.get("error"))
+
+
+@dataclass(frozen=True)
+class Manifest:
+    """``manifest.json``: what made an artifact and what it holds, rebuilt from the item records."""
+
+    stage: str
+    id: str
+    schema_version: int
+    config: Mapping[str, Any]
+    inputs: Mapping[str, Any]
+    code_version: Mapping[str, Any]
+    created: str
+    updated: str
+    status: ArtifactStatus
+    items: Mapping[str, ItemState]
+    files: tuple[FileEntry, ...]
+    stage_files: tuple[FileEntry, ...]
+    size_bytes: int
+    manifest_schema_version: int = MANIFEST_SCHEMA_VERSION
+
+    def items_with(self, status: str) -> list[str]:
+        return [item for item, state in self.items.items() if state.status == status]
+
+    def has_stage_file(self, path: str) -> bool:
+        return any(entry.path == path for entry in self.stage_files)
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "manifest_schema_version": self.manifest_schema_version,
+            "stage": self.stage,
+            "id": self.id,
+            "schema_version": self.schema_version,
+            "config": dict(self.config),
+            "inputs": dict(self.inputs),
+            "code_version": dict(self.code_version),
+            "created": self.created,
+            "updated": self.updated,
+            "status": self.status,
+            "items": {item: state.to_json() for item, state in self.items.items()},
+            "files": [entry.to_json() for entry in self.files],
+            "stage_files": [entry.to_json() for entry in self.stage_files],
+            "size_bytes": self.size_bytes,
+        }
+
+    @classmethod
+    def from_json(cls, value: Any) -> Manifest:
+        """Raises KeyError, TypeError or ValueError for a document that is not a manifest."""
+        return cls(
+            stage=str(value["stage"]), id=str(value["id"]), schema_version=int(value["schema_version"]),
+            config=dict(value.get("config") or {}), inputs=dict(value.get("inputs") or {}),
+            code_version=dict(value.get("code_version") or {}), created=str(value.get("created", "")),
+            updated=str(value.get("updated", "")), status=value["status"],
+            items={str(k): ItemState.from_json(v) for k, v in (value.get("items") or {}).items()},
+            files=tuple(FileEntry.from_json(e) for e in value.get("files", [])),
+            stage_files=tuple(FileEntry.from_json(e) for e in value.get("stage_files", [])),
+            size_bytes=int(value.get("size_bytes", 0)),
+            manifest_schema_version=int(value.get("manifest_schema_version", MANIFEST_SCHEMA_VERSION)),
+        )
+
+
+def read_manifest_file(path: Path) -> Manifest:
+    """The manifest at ``path``; a clear error if it is missing or not a manifest."""
+    try:
+        return Manifest.from_json(json.loads(Path(path).read_text()))
+    except FileNotFoundError:
+        raise PipelineError(f"{path}: no manifest (not an artifact of this store)") from None
+    except (OSError, ValueError, KeyError, TypeError, AttributeError) as error:
+        raise PipelineError(f"{path}: unreadable manifest ({type(error).__name__}: {error})") from None
+
+
 class Artifact:
     """One stage output folder. Create with :meth:`Store.open`."""
 
@@ -149,25 +288,13 @@ class Artifact:
 
     # -- items -------------------------------------------------------------------------------------------
 
-    def read_item(self, item: str) -> dict[str, Any] | None:
-        path = self.item_record_path(item)
-        if not path.is_file():
-            return None
-        try:
-            return json.loads(path.read_text())
-        except (OSError, json.JSONDecodeError):
-            return None  # an unreadable record is as good as none: the item is redone
+    def read_item(self, item: str) -> ItemRecord | None:
+        return _read_record(self.item_record_path(item))
 
     def item_is_done(self, item: str) -> bool:
         """Done means: recorded done, and every file it recorded is there with its recorded size."""
         record = self.read_item(item)
-        if record is None or record.get("status") != "done":
-            return False
-        for entry in record.get("files", []):
-            path = self.path / entry["path"]
-            if not path.is_file() or path.stat().st_size != entry["size_bytes"]:
-                return False
-        return True
+        return record is not None and record.status == "done" and all(entry.is_present(self.path) for entry in record.files)
 
     def write_item(
         self,
@@ -176,48 +303,33 @@ class Artifact:
         *,
         files: list[Path] | tuple[Path, ...] = (),
         error: str | None = None,
-        details: dict[str, Any] | None = None,
-    ) -> dict[str, Any]:
+        details: Mapping[str, Any] | None = None,
+    ) -> ItemRecord:
         """Record an item's outcome; ``files`` (absolute, inside the artifact) must already be in place."""
-        record = {
-            "item": item,
-            "status": status,
-            "error": error,
-            "files": [self._file_entry(path) for path in files],
-            "details": details or {},
-            "finished": utc_now(),
-        }
-        write_json(self.item_record_path(item), record)
+        record = ItemRecord(item=item, status=status, error=error, files=tuple(self._file_entry(path) for path in files),
+                            details=dict(details or {}), finished=utc_now())
+        write_json(self.item_record_path(item), record.to_json())
         return record
 
-    def _file_entry(self, path: Path) -> dict[str, Any]:
-        return {
-            "path": path.relative_to(self.path).as_posix(),
-            "size_bytes": path.stat().st_size,
-            "sha256": file_sha256(path),
-        }
+    def _file_entry(self, path: Path) -> FileEntry:
+        return FileEntry(path=path.relative_to(self.path).as_posix(), size_bytes=path.stat().st_size, sha256=file_sha256(path))
 
-    def item_records(self) -> dict[str, dict[str, Any]]:
+    def item_records(self) -> dict[str, ItemRecord]:
         records = {}
         items_dir = self.path / "items"
         if items_dir.is_dir():
             for path in sorted(items_dir.glob("*.json")):
-                try:
-                    record = json.loads(path.read_text())
-                except (OSError, json.JSONDecodeError):
-                    continue  # unreadable: the item counts as missing and is redone
-                records[record["item"]] = record
+                record = _read_record(path)
+                if record is not None:
+                    records[record.item] = record
         return records
 
     # -- manifest ----------------------------------------------------------------------------------------
 
-    def read_manifest(self) -> dict[str, Any] | None:
+    def read_manifest(self) -> Manifest | None:
         if not self.manifest_path.is_file():
             return None
-        try:
-            return json.loads(self.manifest_path.read_text())
-        except (OSError, json.JSONDecodeError) as error:
-            raise PipelineError(f"{self.manifest_path}: unreadable manifest ({error})") from None
+        return read_manifest_file(self.manifest_path)
 
     @contextlib.contextmanager
     def lock(self) -> Iterator[None]:
@@ -230,58 +342,47 @@ class Artifact:
             finally:
                 fcntl.flock(handle, fcntl.LOCK_UN)
 
-    def update_manifest(self, expected_items: list[str], extra_files: list[Path] | tuple[Path, ...] | None = None) -> dict[str, Any]:
+    def update_manifest(self, expected_items: Sequence[str], extra_files: Sequence[Path] | None = None) -> Manifest:
         """Rebuild manifest.json from the item records. Call under :meth:`lock`.
 
         ``extra_files`` are the stage's own files beside the items (an index, a report); None keeps the
         previous ones that are still there with their recorded size.
         """
-        previous = self.read_manifest() or {}
+        previous = self.read_manifest()
         records = self.item_records()
-        items = {}
+        items: dict[str, ItemState] = {}
         for item in expected_items:
             record = records.get(item)
-            if record is None or (record["status"] == "done" and not self.item_is_done(item)):
-                items[item] = {"status": "missing"}
-            elif record["status"] == "done":
-                items[item] = {"status": "done", "details": record.get("details", {})}
+            if record is None or (record.status == "done" and not all(e.is_present(self.path) for e in record.files)):
+                items[item] = ItemState("missing")
+            elif record.status == "done":
+                items[item] = ItemState("done", details=record.details)
             else:
-                items[item] = {"status": "failed", "error": record.get("error")}
-        statuses = {entry["status"] for entry in items.values()}
-        status: ArtifactStatus
-        if "failed" in statuses:
-            status = "failed"
-        elif "missing" in statuses:
-            status = "incomplete"
-        else:
-            status = "complete"
-        files = []
-        for item, entry in items.items():
-            if entry["status"] == "done":
-                files.extend(records[item]["files"])
+                items[item] = ItemState("failed", error=record.error)
+        statuses = {state.status for state in items.values()}
+        status: ArtifactStatus = "failed" if "failed" in statuses else ("incomplete" if "missing" in statuses else "complete")
+        files = [entry for item, state in items.items() if state.status == "done" for entry in records[item].files]
         if extra_files is None:
-            stage_files = [entry for entry in previous.get("stage_files", [])
-                           if (self.path / entry["path"]).is_file() and (self.path / entry["path"]).stat().st_size == entry["size_bytes"]]
+            stage_files = [entry for entry in (previous.stage_files if previous else ()) if entry.is_present(self.path)]
         else:
             stage_files = [self._file_entry(path) for path in extra_files]
         files.extend(stage_files)
-        manifest = {
-            "manifest_schema_version": MANIFEST_SCHEMA_VERSION,
-            "stage": self.spec.stage,
-            "id": self.id,
-            "schema_version": self.spec.schema_version,
-            "config": self.spec.config,
-            "inputs": self.spec.inputs,
-            "code_version": code_version(),
-            "created": previous.get("created", utc_now()),
-            "updated": utc_now(),
-            "status": status,
-            "items": items,
-            "files": sorted(files, key=lambda entry: entry["path"]),
-            "stage_files": stage_files,
-            "size_bytes": sum(entry["size_bytes"] for entry in files),
-        }
-        write_json(self.manifest_path, manifest)
+        manifest = Manifest(
+            stage=self.spec.stage,
+            id=self.id,
+            schema_version=self.spec.schema_version,
+            config=self.spec.config,
+            inputs=self.spec.inputs,
+            code_version=code_version(),
+            created=previous.created if previous else utc_now(),
+            updated=utc_now(),
+            status=status,
+            items=items,
+            files=tuple(sorted(files, key=lambda entry: entry.path)),
+            stage_files=tuple(stage_files),
+            size_bytes=sum(entry.size_bytes for entry in files),
+        )
+        write_json(self.manifest_path, manifest.to_json())
         return manifest
 
     def remove_temporaries(self, final_paths: list[Path]) -> int:
@@ -301,6 +402,16 @@ class Artifact:
         return removed
 
 
+def _read_record(path: Path) -> ItemRecord | None:
+    """An item record, or None when there is none or it is unreadable (the item is then redone)."""
+    try:
+        return ItemRecord.from_json(json.loads(path.read_text()))
+    except FileNotFoundError:
+        return None
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        return None
+
+
 def stage_artifact(source: Path, staging_root: Path) -> Path:
     """Copy a complete artifact to ``staging_root/<stage>/<id>/`` (node-local disk) once; return the copy.
 
@@ -310,25 +421,24 @@ def stage_artifact(source: Path, staging_root: Path) -> Path:
     """
     source = Path(source)
     manifest_text = (source / "manifest.json").read_text()
-    manifest = json.loads(manifest_text)
-    if manifest.get("status") != "complete":
-        raise PipelineError(f"{source}: only a complete artifact can be staged (it is {manifest.get('status')})")
+    manifest = read_manifest_file(source / "manifest.json")
+    if manifest.status != "complete":
+        raise PipelineError(f"{source}: only a complete artifact can be staged (it is {manifest.status})")
     destination = Path(staging_root) / source.parent.name / source.name
     destination.parent.mkdir(parents=True, exist_ok=True)
 
     def matches() -> bool:
         if not (destination / "manifest.json").is_file() or (destination / "manifest.json").read_text() != manifest_text:
             return False
-        return all((destination / e["path"]).is_file() and (destination / e["path"]).stat().st_size == e["size_bytes"]
-                   for e in manifest["files"])
+        return all(entry.is_present(destination) for entry in manifest.files)
 
     with open(destination.parent / f".{source.name}.lock", "w") as handle:
         fcntl.flock(handle, fcntl.LOCK_EX)
         if not matches():
             with atomic_dir(destination) as tmp:
-                for entry in manifest["files"]:
-                    (tmp / entry["path"]).parent.mkdir(parents=True, exist_ok=True)
-                    shutil.copyfile(source / entry["path"], tmp / entry["path"])
+                for entry in manifest.files:
+                    (tmp / entry.path).parent.mkdir(parents=True, exist_ok=True)
+                    shutil.copyfile(source / entry.path, tmp / entry.path)
                 (tmp / "manifest.json").write_text(manifest_text)
     return destination
 
@@ -361,14 +471,19 @@ class Store:
             raise ConfigError(f"{path}: no {stage} artifact with id {artifact_id} in store {self.root}")
         return path
 
+    def manifest(self, stage: str, artifact_id: str) -> Manifest | None:
+        """The manifest of ``<stage>/<id>``, or None if there is no such artifact."""
+        path = self.root / stage / artifact_id / "manifest.json"
+        return read_manifest_file(path) if path.is_file() else None
+
     def list(self) -> list[ArtifactSummary]:
         summaries = []
         if not self.root.is_dir():
             return summaries
         for manifest_path in sorted(self.root.glob("*/*/manifest.json")):
             try:
-                manifest = json.loads(manifest_path.read_text())
-            except (OSError, json.JSONDecodeError):
+                manifest = read_manifest_file(manifest_path)
+            except PipelineError:
                 summaries.append(
                     ArtifactSummary(
                         manifest_path.parent.parent.name, manifest_path.parent.name, "unreadable", 0, "", "",
@@ -376,18 +491,18 @@ class Store:
                     )
                 )
                 continue
-            inputs = manifest.get("inputs", {})
-            dataset = inputs.get("dataset", {})
+            inputs = manifest.inputs
+            dataset = inputs.get("dataset") or {}
             description = "/".join(str(dataset[key]) for key in ("name", "split") if key in dataset)
             if not description and inputs.get("train"):
                 description = f"train={inputs['train']} val={inputs.get('val')}"
             summaries.append(
                 ArtifactSummary(
-                    stage=manifest.get("stage", "?"),
-                    id=manifest.get("id", manifest_path.parent.name),
-                    status=manifest.get("status", "?"),
-                    size_bytes=int(manifest.get("size_bytes", 0)),
-                    created=manifest.get("created", ""),
+                    stage=manifest.stage,
+                    id=manifest.id,
+                    status=manifest.status,
+                    size_bytes=manifest.size_bytes,
+                    created=manifest.created,
                     description=description,
                     path=manifest_path.parent,
                 )
@@ -399,6 +514,10 @@ __all__ = [
     "Artifact",
     "ArtifactSpec",
     "ArtifactSummary",
+    "FileEntry",
+    "ItemRecord",
+    "ItemState",
+    "Manifest",
     "Store",
     "atomic_path",
     "canonical_json",

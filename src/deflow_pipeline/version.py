@@ -7,7 +7,8 @@ import subprocess
 from importlib import metadata
 from pathlib import Path
 
-from deflow_pipeline import __version__
+#: The package version; pyproject.toml holds the same (a test checks they agree).
+__version__ = "0.2.0"
 
 
 @functools.lru_cache(maxsize=1)

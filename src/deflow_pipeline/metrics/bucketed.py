@@ -14,6 +14,7 @@ as in the package. A test checks these numbers against the package on the same a
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -69,10 +70,43 @@ def bucket_stats(
     return pd.DataFrame(rows, columns=list(STATS_COLUMNS))
 
 
-def summarize_buckets(stats: pd.DataFrame) -> dict[str, Any]:
+@dataclass(frozen=True)
+class ClassBuckets:
+    """One meta-class of the bucketed metric (NaN: no points of that kind)."""
+
+    static_epe: float  # metres
+    dynamic_normalized_epe: float  # mean over the dynamic speed buckets of mean EPE / mean speed
+    static_points: int
+    dynamic_points: int
+
+    def to_json(self) -> dict[str, Any]:
+        return {"static_epe": self.static_epe, "dynamic_normalized_epe": self.dynamic_normalized_epe,
+                "static_points": self.static_points, "dynamic_points": self.dynamic_points}
+
+
+@dataclass(frozen=True)
+class BucketedSummary:
+    """The 2024 metric of one run: per meta-class, and the means over meta-classes."""
+
+    mean_dynamic_normalized_epe: float
+    mean_static_epe: float
+    classes: dict[str, ClassBuckets]
+
+    def to_json(self) -> dict[str, Any]:
+        return {"mean_dynamic_normalized_epe": self.mean_dynamic_normalized_epe, "mean_static_epe": self.mean_static_epe,
+                "classes": {meta: values.to_json() for meta, values in self.classes.items()}}
+
+    @classmethod
+    def from_json(cls, value: Any) -> BucketedSummary:
+        return cls(float(value["mean_dynamic_normalized_epe"]), float(value["mean_static_epe"]),
+                   {str(meta): ClassBuckets(float(c["static_epe"]), float(c["dynamic_normalized_epe"]), int(c["static_points"]),
+                                            int(c["dynamic_points"])) for meta, c in value["classes"].items()})
+
+
+def summarize_buckets(stats: pd.DataFrame) -> BucketedSummary:
     """Per meta-class static EPE and dynamic normalized EPE, and their means over meta-classes (NaN: no points)."""
     totals = stats.groupby(["meta_class", "bucket"])[["count", "epe_sum", "speed_sum"]].sum() if len(stats) else None
-    per_class: dict[str, dict[str, float]] = {}
+    per_class: dict[str, ClassBuckets] = {}
     for meta in META_CLASSES:
         static, dynamic_ratios, static_count, dynamic_count = math.nan, [], 0, 0
         if totals is not None and meta in totals.index.get_level_values(0):
@@ -83,17 +117,17 @@ def summarize_buckets(stats: pd.DataFrame) -> dict[str, Any]:
                     # mean EPE / mean speed of the bucket = epe_sum / speed_sum
                     dynamic_ratios.append(row["epe_sum"] / row["speed_sum"])
                     dynamic_count += int(row["count"])
-        per_class[meta] = {
-            "static_epe": float(static),
-            "dynamic_normalized_epe": float(np.mean(dynamic_ratios)) if dynamic_ratios else math.nan,
-            "static_points": static_count,
-            "dynamic_points": dynamic_count,
-        }
-    return {
-        "mean_dynamic_normalized_epe": _nanmean([c["dynamic_normalized_epe"] for c in per_class.values()]),
-        "mean_static_epe": _nanmean([c["static_epe"] for c in per_class.values()]),
-        "classes": per_class,
-    }
+        per_class[meta] = ClassBuckets(
+            static_epe=float(static),
+            dynamic_normalized_epe=float(np.mean(dynamic_ratios)) if dynamic_ratios else math.nan,
+            static_points=static_count,
+            dynamic_points=dynamic_count,
+        )
+    return BucketedSummary(
+        mean_dynamic_normalized_epe=_nanmean([c.dynamic_normalized_epe for c in per_class.values()]),
+        mean_static_epe=_nanmean([c.static_epe for c in per_class.values()]),
+        classes=per_class,
+    )
 
 
 def _nanmean(values: list[float]) -> float:

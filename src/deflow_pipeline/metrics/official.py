@@ -21,11 +21,12 @@ from typing import Any
 
 import numpy as np
 import pandas as pd
-from av2.evaluation.scene_flow.constants import FOREGROUND_BACKGROUND_BREAKDOWN, SCENE_FLOW_DYNAMIC_THRESHOLD
+from av2.evaluation.scene_flow.constants import FOREGROUND_BACKGROUND_BREAKDOWN
 from av2.evaluation.scene_flow.eval import compute_metrics, results_to_dict
 from numpy.typing import NDArray
 
 from deflow_pipeline.geometry import SE3
+from deflow_pipeline.labels import DYNAMIC_THRESHOLD_M
 
 EVAL_RANGE_M = 50.0  # av2.evaluation.scene_flow.utils.compute_eval_point_mask
 CLOSE_RANGE_M = 35.0  # av2's CLOSE_DISTANCE_THRESHOLD: "close" = inside the 70 m × 70 m box
@@ -86,10 +87,10 @@ def frame_rows(
     rigid = points.rigid_flow_m[use]
     return compute_metrics(
         pred_flow=as_submitted(rigid + predicted),
-        pred_dynamic=np.linalg.norm(predicted, axis=1) >= SCENE_FLOW_DYNAMIC_THRESHOLD,
+        pred_dynamic=np.linalg.norm(predicted, axis=1) >= DYNAMIC_THRESHOLD_M,
         gts=as_submitted(rigid + target),
         category_indices=np.asarray(category)[use].astype(int),
-        is_dynamic=np.linalg.norm(target, axis=1) >= SCENE_FLOW_DYNAMIC_THRESHOLD,
+        is_dynamic=np.linalg.norm(target, axis=1) >= DYNAMIC_THRESHOLD_M,
         is_close=points.is_close[use],
         is_valid=np.asarray(is_valid)[use].astype(bool),
         metric_categories=FOREGROUND_BACKGROUND_BREAKDOWN,

@@ -7,137 +7,112 @@ the others go on. ``index.parquet`` lists every pair of every done log, so reade
 
 from __future__ import annotations
 
-import json
-import logging
 import time
-from collections.abc import Iterator
-from dataclasses import dataclass, field
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
-import pandas as pd
-from pydantic import Field
 
 from deflow_pipeline.av2log import AV2Log, LidarSweep, NonFinitePolicy
-from deflow_pipeline.config import StageConfig, canonical_json
-from deflow_pipeline.datasets import LOG_ID_PATTERN, Dataset, LogEntry, Shard, get_dataset
-from deflow_pipeline.errors import ConfigError, InputError
+from deflow_pipeline.config import canonical_json
+from deflow_pipeline.datasets import LOG_ID_PATTERN, LogEntry
+from deflow_pipeline.errors import InputError
 from deflow_pipeline.geometry import SE3
-from deflow_pipeline.labels import BOUNDING_BOX_EXPANSION_M, scene_flow_labels
-from deflow_pipeline.pairs import PAIRS_SCHEMA_VERSION, Compression, FramePair, write_log_pairs
-from deflow_pipeline.runner import guarded, run_all
-from deflow_pipeline.store import Artifact, ArtifactSpec, Store, atomic_path
+from deflow_pipeline.kernel import ItemResult, RunOptions, Stage, StageRun, Target, run_stage
+from deflow_pipeline.labels import scene_flow_labels
+from deflow_pipeline.pairs import INDEX_FILE, PAIRS_SCHEMA_VERSION, FramePair, write_index, write_log_pairs
+from deflow_pipeline.specs import PreprocessConfig, preprocess_spec
+from deflow_pipeline.store import Artifact, ArtifactSpec, Manifest, atomic_path
 from deflow_pipeline.version import code_version, library_versions
-
-STAGE = "preprocess"
-INDEX_FILE = "index.parquet"
-log = logging.getLogger(__name__)
-
-
-class PreprocessConfig(StageConfig):
-    """What the preprocess stage makes. Every key is part of the artifact id."""
-
-    section = "preprocess"
-
-    dataset: str = Field(min_length=1, description="a dataset declared in data_manifest.yaml")
-    split: str = Field(min_length=1)
-    #: av2's ground rule: ground if |z - h(x, y)| <= this, or below the surface (av2: 0.3 m).
-    ground_height_threshold_m: float = Field(0.3, gt=0, le=5)
-    #: Cuboid enlargement in length and width before the interior test (av2: 0.2 m).
-    cuboid_expansion_m: float = Field(BOUNDING_BOX_EXPANSION_M, ge=0, le=5)
-    #: Points with NaN/inf coordinates: dropped and counted per sweep, or fail the log.
-    nonfinite_points: Literal["drop", "error"] = "drop"
-    compression: Compression = "gzip"
-    #: gzip level: 1 writes about 20% faster than 4 for files about 4% larger (bench/preprocess.py).
-    compression_level: int = Field(1, ge=1, le=9)
+from deflow_pipeline.workspace import Workspace
 
 
 @dataclass(frozen=True)
-class PreprocessResult:
-    """What a run did. ``status`` is the whole artifact's (all shards), the lists are this run's."""
-
-    artifact_path: Path
-    artifact_id: str
-    status: str
-    processed: list[str] = field(default_factory=list)
-    skipped: list[str] = field(default_factory=list)
-    failed: dict[str, str] = field(default_factory=dict)
-    manifest: dict[str, Any] = field(default_factory=dict)
+class PreprocessPlan:
+    config: PreprocessConfig
+    logs: dict[str, LogEntry]  # by log id
+    labelled: bool
+    file_attrs: dict[str, Any]  # written into every pairs file
 
 
-def preprocess(
-    config: PreprocessConfig,
-    store: Store | None = None,
-    data_manifest: Path | str | None = None,
-    shard: Shard = Shard(),
-    jobs: int = 1,
-    force: bool = False,
-    progress: bool = False,
-    finalize_only: bool = False,
-) -> PreprocessResult:
+class PreprocessStage(Stage[PreprocessConfig, PreprocessPlan]):
+    name = "preprocess"
+    config_type = PreprocessConfig
+    parallel = True
+    finalize_incomplete = True  # the index of the done logs, whatever failed
+
+    def spec(self, config: PreprocessConfig, workspace: Workspace) -> ArtifactSpec:
+        return preprocess_spec(config, workspace.dataset(config.dataset))
+
+    def open(self, config: PreprocessConfig, workspace: Workspace) -> Target[PreprocessPlan]:
+        dataset = workspace.dataset(config.dataset)
+        logs = dataset.list_logs(config.split)
+        labelled = dataset.is_labelled(config.split)
+        artifact = workspace.store.open(self.spec(config, workspace))
+        plan = PreprocessPlan(config, {entry.log_id: entry for entry in logs}, labelled, _file_attrs(config, artifact, labelled))
+        return Target(artifact, tuple(entry.log_id for entry in logs), plan)
+
+    def run_item(self, target: Target[PreprocessPlan], item: str) -> ItemResult:
+        plan, artifact = target.context, target.artifact
+        entry = plan.logs[item]
+        started = time.perf_counter()
+        output_path = artifact.path / "data" / f"{entry.log_id}.h5"
+        if not LOG_ID_PATTERN.fullmatch(entry.log_id):
+            raise InputError(entry.log_dir, f"log id {entry.log_id!r} is not a safe file name")
+        artifact.remove_temporaries([output_path, artifact.item_record_path(entry.log_id)])
+        av2_log = AV2Log.open(entry.log_dir, plan.labelled)
+        attrs = {**plan.file_attrs, "log_id": entry.log_id, "city": av2_log.city}
+        counters = {"nonfinite_points_dropped": 0}
+        with atomic_path(output_path) as tmp_path:
+            rows = write_log_pairs(
+                tmp_path,
+                attrs,
+                iter_log_pairs(av2_log, plan.config, counters),
+                compression=plan.config.compression,
+                compression_level=plan.config.compression_level,
+            )
+        details = {
+            "num_pairs": len(rows),
+            "city": av2_log.city,
+            "pairs": rows,
+            "seconds": round(time.perf_counter() - started, 3),
+            **counters,
+        }
+        return [output_path], details
+
+    def is_finalized(self, target: Target[PreprocessPlan], manifest: Manifest) -> bool:
+        return manifest.has_stage_file(INDEX_FILE) or not manifest.items_with("done")
+
+    def finalize(self, target: Target[PreprocessPlan], manifest: Manifest) -> Sequence[Path]:
+        """Rebuild index.parquet from the done logs' records (one row per pair, with its file)."""
+        artifact = target.artifact
+        rows = []
+        for log_id in manifest.items_with("done"):
+            record = artifact.read_item(log_id)
+            if record is None:
+                continue
+            rows.extend({**row, "file": record.files[0].path} for row in record.details["pairs"])
+        path = artifact.path / INDEX_FILE
+        if not rows:
+            path.unlink(missing_ok=True)
+            return []
+        write_index(path, rows)
+        return [path]
+
+    def summarize(self, target: Target[PreprocessPlan], manifest: Manifest) -> tuple[str, list[str], dict[str, Any]]:
+        pairs = sum(state.details.get("num_pairs", 0) for state in manifest.items.values() if state.status == "done")
+        return f"{pairs} pairs", [], {"pairs": pairs}
+
+
+def preprocess(config: PreprocessConfig, workspace: Workspace | None = None, options: RunOptions = RunOptions()) -> StageRun:
     """Preprocess this shard's logs of ``config.split`` into the store; skip logs already done unless ``force``.
 
-    ``finalize_only`` processes no log: it rebuilds the pair index and manifest from every shard's records
-    (what a cluster's finalizer job runs after the array), which is what each run also does at its end.
+    ``options.finalize_only`` processes no log: it rebuilds the pair index and manifest from every shard's
+    records (what a cluster's finalizer job runs after the array), which is what each run also does at its end.
     """
-    store = store or Store()
-    dataset = get_dataset(config.dataset, data_manifest, store)
-    logs = dataset.list_logs(config.split)
-    labelled = dataset.is_labelled(config.split)
-    artifact = store.open(preprocess_spec(config, dataset))
-    expected = [entry.log_id for entry in logs]
-    with artifact.lock():
-        artifact.update_manifest(expected)
-
-    mine = [] if finalize_only else shard.select(logs)
-    todo = [entry for entry in mine if force or not artifact.item_is_done(entry.log_id)]
-    skipped = [entry.log_id for entry in mine if entry not in todo]
-    log.info("preprocess %s: %d log(s) in shard %s, %d to do", artifact.path, len(mine), shard, len(todo))
-    file_attrs = _file_attrs(config, artifact, labelled)
-
-    outcomes = run_all(preprocess_log, [(entry, labelled, config, artifact, file_attrs) for entry in todo], jobs, progress, "preprocess")
-
-    with artifact.lock():
-        index_path = _write_index(artifact, expected)
-        manifest = artifact.update_manifest(expected, extra_files=[index_path] if index_path else [])
-    return PreprocessResult(
-        artifact_path=artifact.path,
-        artifact_id=artifact.id,
-        status=manifest["status"],
-        processed=[log_id for log_id, error in outcomes if error is None],
-        skipped=skipped,
-        failed={log_id: error for log_id, error in outcomes if error is not None},
-        manifest=manifest,
-    )
-
-
-def preprocess_spec(config: PreprocessConfig, dataset: Dataset) -> ArtifactSpec:
-    """The identity of the artifact that ``config`` makes from ``dataset``."""
-    return ArtifactSpec(
-        stage=STAGE,
-        config=config.to_dict(),
-        inputs={"dataset": dataset.identity(config.split)},
-        schema_version=PAIRS_SCHEMA_VERSION,
-    )
-
-
-def find_preprocessed(
-    dataset_name: str, split: str, store: Store, data_manifest: Path | str | None = None, **settings: Any
-) -> Path:
-    """The complete preprocess artifact of a dataset split (default settings unless given), or a clear error."""
-    config = PreprocessConfig(dataset=dataset_name, split=split, **settings)
-    spec = preprocess_spec(config, get_dataset(dataset_name, data_manifest, store))
-    path = store.root / STAGE / spec.artifact_id
-    manifest_path = path / "manifest.json"
-    status = json.loads(manifest_path.read_text()).get("status") if manifest_path.is_file() else None
-    if status != "complete":
-        state = "does not exist" if status is None else f"is {status}"
-        raise ConfigError(
-            f"{path}: the preprocess artifact of {dataset_name}/{split} {state}: run "
-            f"`deflow-pipeline preprocess --dataset {dataset_name} --split {split}` first"
-        )
-    return path
+    return run_stage(PreprocessStage(), config, workspace or Workspace.at(), options)
 
 
 def _file_attrs(config: PreprocessConfig, artifact: Artifact, labelled: bool) -> dict[str, Any]:
@@ -153,42 +128,6 @@ def _file_attrs(config: PreprocessConfig, artifact: Artifact, labelled: bool) ->
         "library_versions": canonical_json(library_versions()),
         "av2_version": library_versions()["av2"],
     }
-
-
-def preprocess_log(
-    entry: LogEntry, labelled: bool, config: PreprocessConfig, artifact: Artifact, file_attrs: dict[str, Any]
-) -> tuple[str, str | None]:
-    """Write one log's pairs file and item record; return ``(log_id, error or None)``. Never raises."""
-    return guarded(artifact, entry.log_id, lambda: _preprocess_log(entry, labelled, config, artifact, file_attrs))
-
-
-def _preprocess_log(
-    entry: LogEntry, labelled: bool, config: PreprocessConfig, artifact: Artifact, file_attrs: dict[str, Any]
-) -> tuple[list[Path], dict[str, Any]]:
-    started = time.perf_counter()
-    output_path = artifact.path / "data" / f"{entry.log_id}.h5"
-    if not LOG_ID_PATTERN.fullmatch(entry.log_id):
-        raise InputError(entry.log_dir, f"log id {entry.log_id!r} is not a safe file name")
-    artifact.remove_temporaries([output_path, artifact.item_record_path(entry.log_id)])
-    av2_log = AV2Log.open(entry.log_dir, labelled)
-    attrs = {**file_attrs, "log_id": entry.log_id, "city": av2_log.city}
-    counters = {"nonfinite_points_dropped": 0}
-    with atomic_path(output_path) as tmp_path:
-        rows = write_log_pairs(
-            tmp_path,
-            attrs,
-            iter_log_pairs(av2_log, config, counters),
-            compression=config.compression,
-            compression_level=config.compression_level,
-        )
-    details = {
-        "num_pairs": len(rows),
-        "city": av2_log.city,
-        "pairs": rows,
-        "seconds": round(time.perf_counter() - started, 3),
-        **counters,
-    }
-    return [output_path], details
 
 
 @dataclass(frozen=True)
@@ -244,54 +183,4 @@ def iter_log_pairs(av2_log: AV2Log, config: PreprocessConfig, counters: dict[str
         previous = s1
 
 
-def _write_index(artifact: Artifact, expected: list[str]) -> Path | None:
-    """Rebuild index.parquet from the done logs' records (one row per pair, with its file)."""
-    rows = []
-    for log_id in expected:
-        record = artifact.read_item(log_id)
-        if record is None or record.get("status") != "done" or not artifact.item_is_done(log_id):
-            continue
-        file_path = record["files"][0]["path"]
-        rows.extend({**row, "file": file_path} for row in record["details"]["pairs"])
-    path = artifact.path / INDEX_FILE
-    if not rows:
-        path.unlink(missing_ok=True)
-        return None
-    frame = pd.DataFrame(rows)
-    with atomic_path(path) as tmp:
-        frame.to_parquet(tmp, index=False)
-    return path
-
-
-def read_index(artifact_path: Path) -> pd.DataFrame:
-    """The pair index of a preprocess artifact."""
-    path = Path(artifact_path) / INDEX_FILE
-    if not path.is_file():
-        raise InputError(path, "missing: the artifact has no done logs")
-    return pd.read_parquet(path)
-
-
-def pairs_by_log(index: pd.DataFrame) -> dict[str, list[int]]:
-    """t0 timestamps of each log's pairs, in time order, from a pair index."""
-    pairs: dict[str, list[int]] = {}
-    for log_id, t0 in zip(index["log_id"], index["timestamp_ns_0"]):
-        pairs.setdefault(str(log_id), []).append(int(t0))
-    return {log_id: sorted(timestamps) for log_id, timestamps in pairs.items()}
-
-
-def describe(result: PreprocessResult) -> str:
-    """A short human summary of a run, for the CLI."""
-    items = result.manifest.get("items", {})
-    done = sum(1 for entry in items.values() if entry["status"] == "done")
-    pairs = sum(entry.get("details", {}).get("num_pairs", 0) for entry in items.values() if entry["status"] == "done")
-    lines = [
-        f"preprocess artifact {result.artifact_id}: {result.status} "
-        f"({done}/{len(items)} logs done, {pairs} pairs)",
-        f"  path: {result.artifact_path}",
-        f"  this run: {len(result.processed)} processed, {len(result.skipped)} already done, {len(result.failed)} failed",
-    ]
-    lines += [f"  FAILED {error}" for error in result.failed.values()]
-    return "\n".join(lines)
-
-
-__all__ = ["PreprocessConfig", "PreprocessResult", "preprocess", "preprocess_log", "iter_log_pairs", "read_index"]
+__all__ = ["PreprocessConfig", "PreprocessStage", "iter_log_pairs", "preprocess"]

@@ -9,19 +9,25 @@ that looks finished, and a re-run generates only the missing logs.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
-from pathlib import Path
+from dataclasses import dataclass
 from typing import Any
 
-from deflow_pipeline.datasets import Dataset, get_dataset
+from deflow_pipeline.config import StageConfig
+from deflow_pipeline.datasets import Dataset
 from deflow_pipeline.errors import ConfigError
-from deflow_pipeline.runner import guarded, run_all
-from deflow_pipeline.store import Artifact, Store, atomic_dir
+from deflow_pipeline.kernel import ItemResult, RunOptions, Stage, StageRun, Target, run_stage
+from deflow_pipeline.store import ArtifactSpec, Manifest, atomic_dir
 from deflow_pipeline.synth.config import SynthConfig
 from deflow_pipeline.synth.scene import build_scene, log_id_for
 from deflow_pipeline.synth.writer import write_log
+from deflow_pipeline.workspace import Workspace
 
-STAGE = "synth"
+
+class SynthRequest(StageConfig):
+    """Which synthetic dataset to generate; its settings are the dataset's ``generator`` entry in the data
+    manifest (so there is no ``synth:`` section in a pipeline file)."""
+
+    dataset: str
 
 
 @dataclass(frozen=True)
@@ -33,14 +39,9 @@ class LogJob:
 
 
 @dataclass(frozen=True)
-class SynthResult:
-    artifact_path: Path
-    artifact_id: str
-    status: str
-    generated: list[str] = field(default_factory=list)
-    skipped: list[str] = field(default_factory=list)
-    failed: dict[str, str] = field(default_factory=dict)
-    manifest: dict[str, Any] = field(default_factory=dict)
+class SynthPlan:
+    generator: SynthConfig
+    jobs: dict[str, LogJob]  # by log id
 
 
 def planned_logs(dataset: Dataset) -> list[LogJob]:
@@ -59,72 +60,49 @@ def _generator(dataset: Dataset) -> SynthConfig:
     return dataset.generator
 
 
-def synth(
-    dataset_name: str,
-    store: Store | None = None,
-    data_manifest: Path | str | None = None,
-    jobs: int = 1,
-    force: bool = False,
-    progress: bool = False,
-) -> SynthResult:
-    """Generate the logs of synthetic dataset ``dataset_name`` that are not done yet (all with ``force``)."""
-    store = store or Store()
-    dataset = get_dataset(dataset_name, data_manifest, store, must_exist=False)
-    generator = _generator(dataset)
-    artifact = store.open(dataset.synth_spec)
-    jobs_all = planned_logs(dataset)
-    expected = [job.log_id for job in jobs_all]
-    with artifact.lock():
-        artifact.update_manifest(expected)
-    todo = [job for job in jobs_all if force or not artifact.item_is_done(job.log_id)]
-    skipped = [job.log_id for job in jobs_all if job not in todo]
+class SynthStage(Stage[SynthRequest, SynthPlan]):
+    name = "synth"
+    config_type = SynthRequest
+    parallel = True
 
-    outcomes = run_all(generate_log, [(job, generator, artifact) for job in todo], jobs, progress, "synth")
-    with artifact.lock():
-        manifest = artifact.update_manifest(expected)
-    return SynthResult(
-        artifact_path=artifact.path,
-        artifact_id=artifact.id,
-        status=manifest["status"],
-        generated=[log_id for log_id, error in outcomes if error is None],
-        skipped=skipped,
-        failed={log_id: error for log_id, error in outcomes if error is not None},
-        manifest=manifest,
-    )
+    def spec(self, config: SynthRequest, workspace: Workspace) -> ArtifactSpec:
+        dataset = workspace.dataset(config.dataset, must_exist=False)
+        _generator(dataset)
+        return dataset.synth_spec
 
+    def open(self, config: SynthRequest, workspace: Workspace) -> Target[SynthPlan]:
+        dataset = workspace.dataset(config.dataset, must_exist=False)
+        jobs = planned_logs(dataset)
+        artifact = workspace.store.open(self.spec(config, workspace))
+        return Target(artifact, tuple(job.log_id for job in jobs), SynthPlan(_generator(dataset), {job.log_id: job for job in jobs}))
 
-def generate_log(job: LogJob, generator: SynthConfig, artifact: Artifact) -> tuple[str, str | None]:
-    """Render one log into the artifact and record it; return ``(log_id, error or None)``. Never raises."""
-    return guarded(artifact, job.log_id, lambda: _generate_log(job, generator, artifact))
+    def run_item(self, target: Target[SynthPlan], item: str) -> ItemResult:
+        started = time.perf_counter()
+        job, generator, artifact = target.context.jobs[item], target.context.generator, target.artifact
+        log_dir = artifact.path / "sensor" / job.split / job.log_id
+        artifact.remove_temporaries([log_dir, artifact.item_record_path(job.log_id)])
+        scene = build_scene(generator, job.split, job.index)
+        with atomic_dir(log_dir) as tmp_dir:
+            written = write_log(scene, generator, tmp_dir, labelled=job.labelled)
+        files = sorted(path for path in log_dir.rglob("*") if path.is_file())
+        details = {
+            "split": job.split,
+            "index": job.index,
+            "maneuver": scene.maneuver,
+            "num_sweeps": len(scene.lidar_timestamps_ns),
+            "num_objects": len(scene.objects),
+            "num_annotations": written.num_annotations,
+            "seconds": round(time.perf_counter() - started, 3),
+        }
+        return files, details
 
-
-def _generate_log(job: LogJob, generator: SynthConfig, artifact: Artifact) -> tuple[list[Path], dict[str, Any]]:
-    started = time.perf_counter()
-    log_dir = artifact.path / "sensor" / job.split / job.log_id
-    artifact.remove_temporaries([log_dir, artifact.item_record_path(job.log_id)])
-    scene = build_scene(generator, job.split, job.index)
-    with atomic_dir(log_dir) as tmp_dir:
-        written = write_log(scene, generator, tmp_dir, labelled=job.labelled)
-    files = sorted(path for path in log_dir.rglob("*") if path.is_file())
-    details = {
-        "split": job.split,
-        "index": job.index,
-        "maneuver": scene.maneuver,
-        "num_sweeps": len(scene.lidar_timestamps_ns),
-        "num_objects": len(scene.objects),
-        "num_annotations": written.num_annotations,
-        "seconds": round(time.perf_counter() - started, 3),
-    }
-    return files, details
+    def summarize(self, target: Target[SynthPlan], manifest: Manifest) -> tuple[str, list[str], dict[str, Any]]:
+        return "", [f"dataset root: {target.artifact.path} (an AV2 sensor-dataset root: sensor/<split>/<log_id>/)"], {}
 
 
-def describe(result: SynthResult) -> str:
-    items = result.manifest.get("items", {})
-    done = sum(1 for entry in items.values() if entry["status"] == "done")
-    lines = [
-        f"synth artifact {result.artifact_id}: {result.status} ({done}/{len(items)} logs)",
-        f"  path: {result.artifact_path} (an AV2 sensor-dataset root: sensor/<split>/<log_id>/)",
-        f"  this run: {len(result.generated)} generated, {len(result.skipped)} already done, {len(result.failed)} failed",
-    ]
-    lines += [f"  FAILED {error}" for error in result.failed.values()]
-    return "\n".join(lines)
+def synth(dataset: str, workspace: Workspace | None = None, options: RunOptions = RunOptions()) -> StageRun:
+    """Generate the logs of synthetic dataset ``dataset`` that are not done yet (all with ``force``)."""
+    return run_stage(SynthStage(), SynthRequest(dataset=dataset), workspace or Workspace.at(), options)
+
+
+__all__ = ["SynthStage", "planned_logs", "synth"]

@@ -1,0 +1,90 @@
+"""Where a process runs: its device, and its place in a multi-process (DDP) job.
+
+A job of several processes is started by ``torchrun`` (which sets RANK, WORLD_SIZE, LOCAL_RANK) or by SLURM
+(``srun -n N``: its task ids become the ranks). Processes on CPU talk over gloo, on GPUs over NCCL.
+"""
+
+from __future__ import annotations
+
+import os
+
+import torch
+import torch.distributed as dist
+
+from deflow_pipeline.errors import ConfigError
+
+
+def select_device(choice: str, local_rank: int = 0) -> torch.device:
+    """auto (CUDA if present), cpu or cuda; under torchrun, the process's own GPU."""
+    if choice == "auto":
+        choice = "cuda" if torch.cuda.is_available() else "cpu"
+    if choice == "cuda":
+        if not torch.cuda.is_available():
+            raise ConfigError("device cuda: no CUDA device is available (use --device cpu)")
+        torch.cuda.set_device(local_rank)
+        return torch.device("cuda", local_rank)
+    if choice != "cpu":
+        raise ConfigError(f"device {choice!r}: use auto, cpu or cuda")
+    return torch.device("cpu")
+
+
+def slurm_ranks_to_env(environ: dict[str, str] | os._Environ[str] = os.environ) -> bool:
+    """Map a SLURM step's tasks (``srun -n N``) to DDP ranks when no launcher (torchrun) set them.
+
+    Sets RANK, WORLD_SIZE and LOCAL_RANK from SLURM_PROCID, SLURM_NTASKS and SLURM_LOCALID; MASTER_ADDR and
+    MASTER_PORT come from the job script (the first node, a port from the job id). Returns whether it mapped.
+    """
+    if "RANK" in environ or "SLURM_STEP_ID" not in environ or int(environ.get("SLURM_NTASKS", "1")) < 2:
+        return False
+    environ["RANK"] = environ["SLURM_PROCID"]
+    environ["WORLD_SIZE"] = environ["SLURM_NTASKS"]
+    environ["LOCAL_RANK"] = environ.get("SLURM_LOCALID", "0")
+    environ.setdefault("MASTER_ADDR", "127.0.0.1")
+    environ.setdefault("MASTER_PORT", str(29500 + int(environ.get("SLURM_JOB_ID", "0")) % 1000))
+    return True
+
+
+def process_rank() -> int:
+    """This process's rank in its job (0 when it is alone), from the launcher's environment."""
+    slurm_ranks_to_env()
+    return int(os.environ.get("RANK", "0"))
+
+
+class Distributed:
+    """This process's place in a torchrun job, a SLURM step of several tasks, or a job of one."""
+
+    def __init__(self) -> None:
+        slurm_ranks_to_env()
+        self.world_size = int(os.environ.get("WORLD_SIZE", "1"))
+        self.rank = int(os.environ.get("RANK", "0"))
+        self.local_rank = int(os.environ.get("LOCAL_RANK", "0"))
+        self.started = False
+
+    @property
+    def is_main(self) -> bool:
+        return self.rank == 0
+
+    def start(self, device: torch.device) -> None:
+        if self.world_size > 1 and not dist.is_initialized():
+            dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
+            self.started = True
+
+    def barrier(self) -> None:
+        if self.world_size > 1:
+            dist.barrier()
+
+    def any(self, flag: bool) -> bool:
+        """Whether ``flag`` is set in any process (all processes must call this together)."""
+        if self.world_size == 1:
+            return flag
+        value = torch.tensor([1 if flag else 0], dtype=torch.int64)
+        dist.all_reduce(value, op=dist.ReduceOp.MAX)
+        return bool(value.item())
+
+    def stop(self) -> None:
+        if self.started:
+            dist.destroy_process_group()
+            self.started = False
+
+
+__all__ = ["Distributed", "process_rank", "select_device", "slurm_ranks_to_env"]

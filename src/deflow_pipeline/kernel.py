@@ -1,0 +1,312 @@
+"""The stage kernel: the one way every stage runs its items, and the interface each stage offers it.
+
+A stage's artifact is a list of items (logs; the one model of a training run). :func:`run_stage` does what
+every stage needs, once for all of them:
+
+1. open the artifact the config identifies and list its items in the manifest (:func:`open_target`);
+2. take this shard's items and leave out those already done (unless ``force``);
+3. run each item guarded, in this process or in ``jobs`` worker processes: an item that fails records its
+   error and never stops the others; each item's record is written by the process that did it;
+4. rebuild the manifest from the records under the artifact's lock, then let the stage write its own files
+   (an index, a submission, a report) when the artifact is complete and they are missing or out of date;
+5. return a :class:`StageRun`, which :func:`describe` turns into the same summary for every stage.
+
+So a guarantee about resuming, recording or locking is written here once. A stage supplies what differs
+(:class:`Stage`): its config type, its artifact's identity and items, how to do one item, and its own files.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import functools
+import logging
+import time
+import traceback
+from abc import ABC, abstractmethod
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, ClassVar, Generic, TypeVar
+
+from joblib import Parallel, delayed
+from tqdm import tqdm
+
+from deflow_pipeline.config import StageConfig
+from deflow_pipeline.datasets import Shard
+from deflow_pipeline.errors import PipelineError
+from deflow_pipeline.store import Artifact, ArtifactSpec, ArtifactStatus, Manifest
+from deflow_pipeline.workspace import Workspace
+
+log = logging.getLogger(__name__)
+
+#: The exit code of a run a signal stopped after saving its state (EX_TEMPFAIL): run it again to resume.
+EXIT_INTERRUPTED = 75
+C = TypeVar("C", bound=StageConfig)
+X = TypeVar("X")
+#: What one item's work returns: the files it wrote (absolute, inside the artifact) and details to record.
+ItemResult = tuple[list[Path], dict[str, Any]]
+ItemWork = Callable[[str], ItemResult]
+
+
+@dataclass(frozen=True)
+class RunOptions:
+    """How to run a stage, never what it makes: none of these change an artifact id.
+
+    Each stage reads the options that concern it: ``jobs`` (synth, preprocess: worker processes over
+    logs), ``device`` and ``batch_size`` (infer, eval: forward passes), ``workers``, ``compile``,
+    ``tensorboard``, ``stage_data`` and ``announce`` (train).
+    """
+
+    shard: Shard = field(default_factory=Shard)
+    jobs: int = 1
+    force: bool = False
+    progress: bool = False
+    finalize_only: bool = False  # run no item: merge what the shards wrote (a cluster array's last job)
+    device: str = "auto"
+    batch_size: int = 1  # pairs per forward pass (infer, eval)
+    workers: int | None = None  # train: DataLoader workers; None: 0 on CPU, 4 on GPU
+    compile: bool = False
+    tensorboard: bool = False
+    stage_data: Path | None = None  # train: copy the preprocess artifacts to this node-local folder first
+    announce: bool = False  # train: print the run's plan (effective batch split, steps) to stderr
+
+
+@dataclass(frozen=True)
+class Target(Generic[X]):
+    """An opened artifact: its items, whether this process records them, and what the stage resolved."""
+
+    artifact: Artifact
+    items: tuple[str, ...]
+    context: X
+    #: False in a process that works on items without recording them (a DDP rank other than 0).
+    records: bool = True
+
+
+class ItemInterrupted(Exception):
+    """Raised by an item's work when a signal asks to stop (preemption): the item stays not done, the run
+    reports ``interrupted``, and running the same command again resumes it."""
+
+
+@dataclass(frozen=True)
+class StageRun:
+    """What one run of a stage did. ``status`` is the whole artifact's (all shards); the lists are this run's."""
+
+    stage: str
+    artifact_id: str
+    artifact_path: Path
+    status: ArtifactStatus
+    manifest: Manifest
+    processed: tuple[str, ...] = ()
+    skipped: tuple[str, ...] = ()
+    failed: Mapping[str, str] = field(default_factory=dict)
+    interrupted: bool = False
+    seconds: float = 0.0  # the whole run
+    seconds_items: float = 0.0  # of which: doing this run's items
+    seconds_finalize: float = 0.0  # of which: the stage's own files (index, submission, report)
+    item_noun: str = "log"
+    headline: str = ""  # the stage's count after the item count, e.g. "144 pairs"
+    notes: tuple[str, ...] = ()  # the stage's own lines (a submission, metrics)
+    details: Mapping[str, Any] = field(default_factory=dict)  # the stage's own results, for Python callers
+
+
+class Stage(ABC, Generic[C, X]):
+    """What a stage supplies to the kernel. Stage objects hold no state: one per process is enough."""
+
+    #: The stage name: the store folder, the CLI command, the pipeline-file section.
+    name: ClassVar[str]
+    #: The config type.
+    config_type: ClassVar[type[StageConfig]]
+    #: What an item is, in messages.
+    item_noun: ClassVar[str] = "log"
+    #: Items may run in separate worker processes (``jobs`` > 1): the work must then be picklable.
+    parallel: ClassVar[bool] = False
+    #: Every process of a multi-process job (DDP) works on the same item, rank 0 records it; a cluster runs
+    #: the stage as one job of several tasks, not as an array over shards of its items.
+    distributed: ClassVar[bool] = False
+    #: Write the stage's own files even when some items failed or are missing (preprocess: the index of
+    #: the done logs); other stages write them only for a complete artifact.
+    finalize_incomplete: ClassVar[bool] = False
+
+    @abstractmethod
+    def spec(self, config: C, workspace: Workspace) -> ArtifactSpec:
+        """The identity of the artifact ``config`` makes (resolving its references in ``workspace``)."""
+
+    @abstractmethod
+    def open(self, config: C, workspace: Workspace) -> Target[X]:
+        """Resolve what the items need, cheaply (no model on a device): also used to plan cluster jobs."""
+
+    def run_item(self, target: Target[X], item: str) -> ItemResult:
+        """Do one item: write its files (atomically) and return them with the details to record.
+
+        A stage whose items need set-up first (a model on a device) overrides :meth:`prepare` instead.
+        """
+        raise NotImplementedError(f"stage {self.name}: items run through prepare()")
+
+    @contextlib.contextmanager
+    def prepare(self, target: Target[X], options: RunOptions, todo: Sequence[str]) -> Iterator[ItemWork]:
+        """Set up what running items needs (a device, a process group) and yield the work for one item.
+
+        Called for every run, also when ``todo`` is empty (a stage may have inputs to bring up to date first).
+        """
+        yield functools.partial(self.run_item, target)
+
+    def is_finalized(self, target: Target[X], manifest: Manifest) -> bool:
+        """Whether the stage's own files are there (what a cluster finalizer job would write)."""
+        return True
+
+    def finalize(self, target: Target[X], manifest: Manifest) -> Sequence[Path] | None:
+        """Write the stage's own files from its items' results; return them (None: keep the previous ones)."""
+        return None
+
+    def item_weight(self, target: Target[X], item: str) -> int:
+        """An item's share of the progress bar (pairs of a log, say); 1 by default."""
+        return 1
+
+    progress_unit: ClassVar[str] = "log"
+
+    def summarize(self, target: Target[X], manifest: Manifest) -> tuple[str, list[str], dict[str, Any]]:
+        """The stage's headline count, its own lines and its own results, for :class:`StageRun`."""
+        return "", [], {}
+
+
+def open_target(stage: Stage[C, X], config: C, workspace: Workspace) -> Target[X]:
+    """Open the artifact ``config`` makes and list its items in its manifest (as a run would)."""
+    target = stage.open(config, workspace)
+    if target.records:
+        with target.artifact.lock():
+            target.artifact.update_manifest(target.items)
+    return target
+
+
+def run_stage(stage: Stage[C, X], config: C, workspace: Workspace, options: RunOptions = RunOptions()) -> StageRun:
+    """Run this shard's items of ``stage`` that are not done yet (all of them with ``force``), then finalize."""
+    started = time.perf_counter()
+    target = open_target(stage, config, workspace)
+    artifact = target.artifact
+    mine = [] if options.finalize_only else options.shard.select(list(target.items))
+    todo = [item for item in mine if options.force or not artifact.item_is_done(item)]
+    log.info("%s %s: %d %s(s) in shard %s, %d to do", stage.name, artifact.path, len(mine), stage.item_noun,
+             options.shard, len(todo))
+    outcomes: list[tuple[str, str | None]] = []
+    stopped: ItemInterrupted | None = None
+    items_started = items_ended = time.perf_counter()
+    try:
+        with stage.prepare(target, options, todo) as work:
+            items_started = time.perf_counter()
+            if todo:
+                outcomes = _run_items(stage, target, work, todo, options)
+            items_ended = time.perf_counter()
+    except ItemInterrupted as stop:
+        log.warning("%s %s: %s; run the same command again to resume", stage.name, artifact.path, stop)
+        stopped, items_ended = stop, time.perf_counter()
+    finalize_started = time.perf_counter()
+    manifest = _finish(stage, target, changed=bool(outcomes))
+    finalize_seconds = time.perf_counter() - finalize_started
+    headline, notes, details = stage.summarize(target, manifest)
+    return StageRun(
+        stage=stage.name,
+        artifact_id=artifact.id,
+        artifact_path=artifact.path,
+        status=manifest.status,
+        manifest=manifest,
+        processed=tuple(item for item, error in outcomes if error is None),
+        skipped=tuple(item for item in mine if item not in todo),
+        failed={item: error for item, error in outcomes if error is not None},
+        interrupted=stopped is not None,
+        seconds=time.perf_counter() - started,
+        seconds_items=items_ended - items_started,
+        seconds_finalize=finalize_seconds,
+        item_noun=stage.item_noun,
+        headline=headline,
+        notes=tuple(notes) + ((str(stopped),) if stopped is not None else ()),
+        details=details,
+    )
+
+
+def _finish(stage: Stage[C, X], target: Target[X], changed: bool) -> Manifest:
+    artifact = target.artifact
+    if not target.records:  # another process records; read what it wrote
+        return artifact.read_manifest() or artifact.update_manifest(target.items)
+    with artifact.lock():
+        manifest = artifact.update_manifest(target.items)
+        if manifest.status == "complete" or stage.finalize_incomplete:
+            if changed or not stage.is_finalized(target, manifest):
+                files = stage.finalize(target, manifest)
+                if files is not None:
+                    manifest = artifact.update_manifest(target.items, extra_files=list(files))
+    return manifest
+
+
+def _run_items(stage: Stage[C, X], target: Target[X], work: ItemWork, todo: list[str], options: RunOptions) -> list[tuple[str, str | None]]:
+    """Each item guarded, with one progress bar; in ``options.jobs`` processes where the stage allows it."""
+    jobs = options.jobs if stage.parallel else 1
+    weights = {item: stage.item_weight(target, item) for item in todo}
+    outcomes: list[tuple[str, str | None]] = []
+    with tqdm(total=sum(weights.values()), desc=stage.name, unit=stage.progress_unit, disable=not options.progress) as bar:
+        if not target.records:  # a process that does not record: errors propagate to its launcher
+            for item in todo:
+                work(item)
+                outcomes.append((item, None))
+                bar.update(weights[item])
+            return outcomes
+        results: Iterator[tuple[str, str | None]]
+        if jobs == 1 or len(todo) <= 1:
+            results = (guarded(target.artifact, stage.item_noun, item, work) for item in todo)
+        else:
+            results = Parallel(n_jobs=jobs, return_as="generator_unordered")(
+                delayed(guarded)(target.artifact, stage.item_noun, item, work) for item in todo)
+        for item, error in results:
+            outcomes.append((item, error))
+            if error is not None:
+                log.warning("%s failed: %s", item, error)
+            bar.update(weights[item])
+    return outcomes
+
+
+def guarded(artifact: Artifact, noun: str, item: str, work: ItemWork) -> tuple[str, str | None]:
+    """Run one item's work and record its outcome; return ``(item, error or None)``.
+
+    Never raises, except :class:`ItemInterrupted`: a signal to stop is not a failure of the item.
+    """
+    try:
+        files, details = work(item)
+        artifact.write_item(item, "done", files=files, details=details)
+        return item, None
+    except ItemInterrupted:
+        raise
+    except PipelineError as error:  # bad input: the message names the file
+        message = f"{noun} {item}: {error}"
+        artifact.write_item(item, "failed", error=message)
+    except Exception as error:  # a bug: record it with its traceback, keep the other items
+        message = f"{noun} {item}: unexpected {type(error).__name__}: {error}"
+        artifact.write_item(item, "failed", error=message, details={"traceback": traceback.format_exc()})
+    return item, message
+
+
+def describe(run: StageRun) -> str:
+    """The summary of a run that every stage prints: the artifact's state, this run's counts, the stage's lines."""
+    done = len(run.manifest.items_with("done"))
+    headline = f", {run.headline}" if run.headline else ""
+    state = "interrupted (run again to resume)" if run.interrupted else run.status
+    lines = [
+        f"{run.stage} artifact {run.artifact_id}: {state} ({done}/{len(run.manifest.items)} {run.item_noun}s done{headline})",
+        f"  path: {run.artifact_path}",
+        f"  this run: {len(run.processed)} processed, {len(run.skipped)} already done, {len(run.failed)} failed"
+        f" ({run.seconds:.1f} s)",
+    ]
+    lines += [f"  {note}" for note in run.notes]
+    lines += [f"  FAILED {error}" for error in run.failed.values()]
+    return "\n".join(lines)
+
+
+__all__ = [
+    "EXIT_INTERRUPTED",
+    "ItemInterrupted",
+    "RunOptions",
+    "Stage",
+    "StageRun",
+    "Target",
+    "describe",
+    "open_target",
+    "run_stage",
+]

@@ -1,0 +1,98 @@
+"""References: the strings configs and the command line use to name data and predictors, and what they resolve to.
+
+Data (``train_data``, ``--data``):
+
+- a preprocess artifact id (16 hex digits);
+- ``DATASET/SPLIT``: the complete preprocess artifact of that split with default preprocess settings.
+
+Predictors (``--checkpoint``, ``runs``):
+
+- ``ego-motion``: the baseline (zero residual flow);
+- a train artifact id, optionally ``ID:best`` (default) or ``ID:last``: that run's checkpoint;
+- a pipeline file with a ``train`` section (``pipelines/demo.yaml``, optionally ``...yaml:last``): the run that
+  section makes, so a pipeline file can name its own model before it is trained;
+- a path to a checkpoint file in this project's format (``import-checkpoint`` converts the authors').
+"""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+from deflow_pipeline.errors import ConfigError
+from deflow_pipeline.predictor import Predictor, checkpoint_predictor, checkpoint_source, ego_motion_predictor
+from deflow_pipeline.specs import EGO_MOTION, PreprocessConfig, TrainConfig, preprocess_spec, train_spec
+from deflow_pipeline.workspace import Workspace
+
+ARTIFACT_ID = re.compile(r"[0-9a-f]{16}")
+_TRAIN_REFERENCE = re.compile(r"^(?P<id>[0-9a-f]{16})(?::(?P<which>best|last))?$")
+_PIPELINE_REFERENCE = re.compile(r"^(?P<path>.+\.ya?ml)(?::(?P<which>best|last))?$")
+
+
+def find_preprocessed(dataset_name: str, split: str, workspace: Workspace) -> Path:
+    """The complete preprocess artifact of a dataset split with default settings, or a clear error."""
+    config = PreprocessConfig(dataset=dataset_name, split=split)
+    spec = preprocess_spec(config, workspace.dataset(dataset_name))
+    manifest = workspace.store.manifest("preprocess", spec.artifact_id)
+    path = workspace.store.root / "preprocess" / spec.artifact_id
+    if manifest is None or manifest.status != "complete":
+        state = "does not exist" if manifest is None else f"is {manifest.status}"
+        raise ConfigError(
+            f"{path}: the preprocess artifact of {dataset_name}/{split} {state}: run "
+            f"`deflow-pipeline preprocess --dataset {dataset_name} --split {split}` first"
+        )
+    return path
+
+
+def resolve_data(reference: str, workspace: Workspace) -> Path:
+    """A preprocess artifact by id, or by DATASET/SPLIT with default preprocess settings."""
+    if ARTIFACT_ID.fullmatch(reference):
+        return workspace.store.find("preprocess", reference)
+    if reference.count("/") == 1:
+        dataset, split = reference.split("/")
+        return find_preprocessed(dataset, split, workspace)
+    raise ConfigError(f"data {reference!r}: give a preprocess artifact id or DATASET/SPLIT, e.g. demo/train")
+
+
+def train_artifact_id(config: TrainConfig, workspace: Workspace) -> str:
+    """The id of the train artifact ``config`` makes (its data must be preprocessed already)."""
+    train_path = resolve_data(config.train_data, workspace)
+    val_path = resolve_data(config.val_data, workspace) if config.val_data else None
+    return train_spec(config, train_path, val_path).artifact_id
+
+
+def resolve_predictor(reference: str, workspace: Workspace | None = None) -> Predictor:
+    """The predictor a reference names (see the module docstring), with a clear error if there is none."""
+    reference = str(reference).strip()
+    workspace = workspace or Workspace.at()
+    if reference == EGO_MOTION:
+        return ego_motion_predictor()
+    pipeline_match = _PIPELINE_REFERENCE.fullmatch(reference)
+    if pipeline_match:
+        config = TrainConfig.load(Path(pipeline_match["path"]))
+        reference = train_artifact_id(config, workspace) + (f":{pipeline_match['which']}" if pipeline_match["which"] else "")
+    train_match = _TRAIN_REFERENCE.fullmatch(reference)
+    train_artifact = None
+    if train_match:
+        train_artifact = workspace.store.find("train", train_match["id"])
+        which = train_match["which"] or "best"
+        path = train_artifact / "checkpoints" / f"{which}.pt"
+        if not path.is_file():
+            raise ConfigError(f"{path}: train artifact {train_match['id']} has no {which} checkpoint yet (train it first)")
+        label = f"{train_match['id']}:{which}"
+    else:
+        path = Path(reference)
+        if not path.is_file():
+            raise ConfigError(
+                f"checkpoint {reference!r}: no such file; give {EGO_MOTION!r}, a train artifact id (ID, ID:best, "
+                "ID:last), a pipeline file with a train section, or a checkpoint path"
+            )
+        label = path.name
+        source = checkpoint_source(path)
+        if source.get("kind") == "train" and source.get("artifact_id"):
+            candidate = workspace.store.root / "train" / str(source["artifact_id"])
+            train_artifact = candidate if (candidate / "manifest.json").is_file() else None
+    return checkpoint_predictor(path, label, train_artifact)
+
+
+__all__ = ["find_preprocessed", "resolve_data", "resolve_predictor", "train_artifact_id"]

@@ -1,0 +1,257 @@
+"""What each stage makes: its config (plain, validated data) and the identity of the artifact it writes.
+
+A stage's artifact id hashes its config, the identity of its inputs and the schema version of its files
+(:class:`~deflow_pipeline.store.ArtifactSpec`). These definitions live below the stages, so that anything
+that must name an artifact (a reference such as ``demo/val`` or ``pipelines/demo.yaml``, a cluster
+submission, a report) computes the same id as the stage itself without importing it. The synth stage has
+no config of its own: its settings are a synthetic dataset's ``generator`` entry in the data manifest.
+
+Also here: the typed ``config.json`` records that the train and infer stages write beside their manifest,
+saying what the references of their config resolved to.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import Field, field_validator, model_validator
+
+from deflow_pipeline.config import StageConfig
+from deflow_pipeline.datasets import Dataset
+from deflow_pipeline.errors import InputError
+from deflow_pipeline.labels import BOUNDING_BOX_EXPANSION_M
+from deflow_pipeline.model.deflow import ModelConfig
+from deflow_pipeline.model.losses import LossName
+from deflow_pipeline.pairs import PAIRS_SCHEMA_VERSION, Compression
+from deflow_pipeline.predictions import PREDICTIONS_SCHEMA_VERSION
+from deflow_pipeline.store import ArtifactSpec, write_json
+from deflow_pipeline.version import library_versions
+
+TRAIN_SCHEMA_VERSION = 1
+EVAL_SCHEMA_VERSION = 1
+#: The ego-motion-only predictor: zero residual flow. Every eval report shows it beside the runs.
+EGO_MOTION = "ego-motion"
+RUN_CONFIG_FILE = "config.json"
+
+
+# -- preprocess --------------------------------------------------------------------------------------------
+
+
+class PreprocessConfig(StageConfig):
+    """What the preprocess stage makes. Every key is part of the artifact id."""
+
+    section = "preprocess"
+
+    dataset: str = Field(min_length=1, description="a dataset declared in data_manifest.yaml")
+    split: str = Field(min_length=1)
+    #: av2's ground rule: ground if |z - h(x, y)| <= this, or below the surface (av2: 0.3 m).
+    ground_height_threshold_m: float = Field(0.3, gt=0, le=5)
+    #: Cuboid enlargement in length and width before the interior test (av2: 0.2 m).
+    cuboid_expansion_m: float = Field(BOUNDING_BOX_EXPANSION_M, ge=0, le=5)
+    #: Points with NaN/inf coordinates: dropped and counted per sweep, or fail the log.
+    nonfinite_points: Literal["drop", "error"] = "drop"
+    compression: Compression = "gzip"
+    #: gzip level: 1 writes about 20% faster than 4 for files about 4% larger (bench/preprocess.py).
+    compression_level: int = Field(1, ge=1, le=9)
+
+
+def preprocess_spec(config: PreprocessConfig, dataset: Dataset) -> ArtifactSpec:
+    """The identity of the artifact that ``config`` makes from ``dataset``."""
+    return ArtifactSpec(
+        stage="preprocess",
+        config=config.to_dict(),
+        inputs={"dataset": dataset.identity(config.split)},
+        schema_version=PAIRS_SCHEMA_VERSION,
+    )
+
+
+# -- train -------------------------------------------------------------------------------------------------
+
+
+class TrainConfig(StageConfig):
+    """What is trained, on what, how. Every key is part of the artifact id."""
+
+    section = "train"
+
+    train_data: str = Field(description="a preprocess artifact id, or DATASET/SPLIT (default preprocess settings)")
+    val_data: str | None = Field(None, description="as train_data; None: no validation, last.pt is also best.pt")
+    model: ModelConfig = Field(default_factory=ModelConfig)
+    loss: LossName = "deflow"
+    learning_rate: float = Field(2e-4, gt=0, le=1)
+    weight_decay: float = Field(0.0, ge=0)
+    epochs: int = Field(15, ge=1)
+    max_steps: int | None = Field(None, ge=1, description="stop after this many optimizer steps (smoke runs)")
+    effective_batch_size: int = Field(16, ge=1, description="pairs per optimizer step, over all devices")
+    batch_size_per_device: int = Field(4, ge=1)
+    grad_clip_norm: float | None = Field(5.0, gt=0)
+    seed: int = Field(0, ge=0)
+    checkpoint_every_steps: int = Field(200, ge=1)
+    log_every_steps: int = Field(10, ge=1)
+    best_metric: Literal["EPE 3-Way Average", "Dynamic IoU"] = "EPE 3-Way Average"
+    bf16: bool = Field(False, description="bfloat16 autocast on CUDA (ignored on CPU)")
+
+    @model_validator(mode="after")
+    def _batches(self) -> TrainConfig:
+        if self.effective_batch_size % self.batch_size_per_device:
+            raise ValueError(
+                f"effective_batch_size {self.effective_batch_size} is not a multiple of "
+                f"batch_size_per_device {self.batch_size_per_device}"
+            )
+        return self
+
+
+def train_spec(config: TrainConfig, train_path: Path, val_path: Path | None) -> ArtifactSpec:
+    """The identity of the model ``config`` trains on the preprocess artifacts at these paths."""
+    return ArtifactSpec(
+        stage="train",
+        config=config.to_dict(),
+        inputs={"train": train_path.name, "val": val_path.name if val_path else None},
+        schema_version=TRAIN_SCHEMA_VERSION,
+    )
+
+
+@dataclass(frozen=True)
+class TrainRunConfig:
+    """A train artifact's ``config.json``: its config, and what its data references resolved to."""
+
+    config: dict[str, Any]
+    train_artifact: str  # the folder read (a node-local copy when staged)
+    val_artifact: str | None
+    world_size: int
+    accumulation_steps: int
+    device: str
+
+    def write(self, artifact_path: Path) -> None:
+        write_json(artifact_path / RUN_CONFIG_FILE, {"train": self.config, "resolved": {
+            "train_artifact": self.train_artifact, "val_artifact": self.val_artifact, "world_size": self.world_size,
+            "accumulation_steps": self.accumulation_steps, "device": self.device}})
+
+    @classmethod
+    def read(cls, artifact_path: Path) -> TrainRunConfig:
+        path = artifact_path / RUN_CONFIG_FILE
+        value = _read_json(path)
+        try:
+            resolved = value["resolved"]
+            return cls(dict(value["train"]), str(resolved["train_artifact"]), resolved.get("val_artifact"),
+                       int(resolved["world_size"]), int(resolved["accumulation_steps"]), str(resolved["device"]))
+        except (KeyError, TypeError, ValueError) as error:
+            raise InputError(path, f"not a train run's config.json ({type(error).__name__}: {error})") from None
+
+
+# -- infer -------------------------------------------------------------------------------------------------
+
+
+class InferConfig(StageConfig):
+    """What is predicted, from what. Every key is part of the artifact id (the references by what they resolve to)."""
+
+    section = "infer"
+
+    data: str = Field(description="a preprocess artifact id, or DATASET/SPLIT (default preprocess settings)")
+    checkpoint: str = Field(description="ego-motion, a train artifact id (ID, ID:best, ID:last) or a checkpoint file")
+    full_flow: bool = Field(True, description="also store AV2's full flow of every raw point of t0 (reads the raw sweeps)")
+    submission: bool = Field(True, description="write the AV2 challenge submission files and submission.zip")
+    mask_file: str | None = Field(None, description="the official av2 mask archive (test split); default: our masks")
+
+
+def infer_spec(config: InferConfig, data_path: Path, predictor_identity: dict[str, Any], mask_sha256: str | None) -> ArtifactSpec:
+    """The identity of the predictions of one predictor (by what it is, not how it was named) on one artifact."""
+    settings = {key: value for key, value in config.to_dict().items() if key not in ("data", "checkpoint", "mask_file")}
+    return ArtifactSpec(
+        stage="infer",
+        config=settings,
+        inputs={"data": data_path.name, "predictor": predictor_identity, "mask_file_sha256": mask_sha256},
+        schema_version=PREDICTIONS_SCHEMA_VERSION,
+    )
+
+
+@dataclass(frozen=True)
+class InferRunConfig:
+    """An infer artifact's ``config.json``: its config, and what its references resolved to."""
+
+    config: dict[str, Any]
+    data_artifact: str
+    predictor: str  # the predictor's label in tables
+    predictor_identity: dict[str, Any]
+    train_artifact: str | None  # the run that made the checkpoint, when known
+
+    def write(self, artifact_path: Path) -> None:
+        write_json(artifact_path / RUN_CONFIG_FILE, {"infer": self.config, "resolved": {
+            "data_artifact": self.data_artifact, "predictor": self.predictor, "predictor_identity": self.predictor_identity,
+            "train_artifact": self.train_artifact}})
+
+    @classmethod
+    def read(cls, artifact_path: Path) -> InferRunConfig:
+        path = artifact_path / RUN_CONFIG_FILE
+        value = _read_json(path)
+        try:
+            resolved = value["resolved"]
+            return cls(dict(value["infer"]), str(resolved["data_artifact"]), str(resolved["predictor"]),
+                       dict(resolved["predictor_identity"]), resolved.get("train_artifact"))
+        except (KeyError, TypeError, ValueError) as error:
+            raise InputError(path, f"not an infer run's config.json ({type(error).__name__}: {error})") from None
+
+
+# -- eval --------------------------------------------------------------------------------------------------
+
+
+class EvalConfig(StageConfig):
+    """What is evaluated, on what. Every key is part of the artifact id."""
+
+    section = "eval"
+
+    data: str = Field(description="a labelled preprocess artifact id, or DATASET/SPLIT")
+    runs: list[str] = Field(default_factory=list, description="predictor references; the ego-motion baseline is always added")
+    subset: Literal["official", "all"] = Field("official", description="official: av2's every-5th-pair subset")
+    distance_bin_m: float = Field(5.0, gt=0, le=50, description="bin width of the error-against-distance figure")
+    bev_pairs: int = Field(2, ge=0, le=20, description="pairs drawn as bird's-eye-view flow images")
+    rerun: bool = Field(False, description="also write a rerun-sdk recording (needs the rerun-sdk package)")
+
+    @field_validator("runs")
+    @classmethod
+    def _unique(cls, runs: list[str]) -> list[str]:
+        if len(set(runs)) != len(runs):
+            raise ValueError("runs lists a predictor twice")
+        return runs
+
+    @property
+    def all_runs(self) -> list[str]:
+        return [EGO_MOTION] + [run for run in self.runs if run != EGO_MOTION]
+
+
+def eval_spec(config: EvalConfig, data_path: Path, infer_paths: list[Path]) -> ArtifactSpec:
+    """The identity of an evaluation of these infer artifacts (in run order) against labelled data."""
+    settings = {key: value for key, value in config.to_dict().items() if key not in ("data", "runs")}
+    return ArtifactSpec(
+        stage="eval",
+        config=settings,
+        inputs={"data": data_path.name, "predictions": [path.name for path in infer_paths],
+                "av2": library_versions()["av2"]},  # the metric code is av2's: its version is part of the meaning
+        schema_version=EVAL_SCHEMA_VERSION,
+    )
+
+
+def _read_json(path: Path) -> Any:
+    try:
+        return json.loads(path.read_text())
+    except FileNotFoundError:
+        raise InputError(path, "missing") from None
+    except (OSError, ValueError) as error:
+        raise InputError(path, f"unreadable ({error})") from None
+
+
+__all__ = [
+    "EGO_MOTION",
+    "EvalConfig",
+    "InferConfig",
+    "InferRunConfig",
+    "PreprocessConfig",
+    "TrainConfig",
+    "TrainRunConfig",
+    "eval_spec",
+    "infer_spec",
+    "preprocess_spec",
+    "train_spec",
+]

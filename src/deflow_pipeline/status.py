@@ -1,0 +1,44 @@
+"""``deflow-pipeline status``: per artifact, which items are done, failed (with their error) or missing,
+grouped by the shards of its latest cluster submission, and the state of that submission's jobs."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from deflow_pipeline.datasets import Shard
+from deflow_pipeline.slurm import queue_states, read_submissions
+from deflow_pipeline.store import read_manifest_file
+
+STATES = ("done", "failed", "missing")
+
+
+def status_report(artifact_path: Path, query_slurm: bool = True) -> str:
+    """Per shard (of the latest submission, else one), which items are done, failed (with the error) or missing."""
+    manifest = read_manifest_file(artifact_path / "manifest.json")
+    items = manifest.items
+    submissions = read_submissions(artifact_path)
+    shards = submissions[-1]["shards"] if submissions else 1
+    counts = {state: len(manifest.items_with(state)) for state in STATES}
+    lines = [f"{manifest.stage} {manifest.id}: {manifest.status} ({counts['done']} done, {counts['failed']} failed, "
+             f"{counts['missing']} missing of {len(items)}) {artifact_path}"]
+    names = sorted(items)
+    for index in range(shards):
+        mine = Shard(index, shards).select(names)
+        states = {state: [name for name in mine if items[name].status == state] for state in STATES}
+        verdict = "done" if len(states["done"]) == len(mine) else ("FAILED" if states["failed"] else "missing")
+        label = f"  shard {index}/{shards}: " if shards > 1 else "  "
+        lines.append(f"{label}{verdict}: {len(states['done'])} done, {len(states['failed'])} failed, {len(states['missing'])} missing")
+        lines += [f"      failed  {name}: {items[name].error}" for name in states["failed"]]
+        lines += [f"      missing {name}" for name in states["missing"][:5]]
+        if len(states["missing"]) > 5:
+            lines.append(f"      ... and {len(states['missing']) - 5} more missing")
+    if submissions:
+        last = submissions[-1]
+        jobs = last.get("job_ids", {})
+        live = queue_states(list(jobs.values())) if (query_slurm and jobs) else {}
+        described = ", ".join(f"{role} {job}: {live.get(job, 'not queued')}" for role, job in jobs.items()) or "dry run"
+        lines.append(f"  last submission {last['submitted']}: {described}")
+    return "\n".join(lines)
+
+
+__all__ = ["status_report"]

@@ -1,0 +1,107 @@
+"""An eval artifact's ``metrics.json``: per run the official metrics, the bucketed metric and error by distance.
+
+Written by the eval stage, read by the report and by anyone comparing runs; one typed record, so a reader
+never indexes nested dicts by strings. Official metrics keep av2's own result names (``"EPE 3-Way Average"``).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from deflow_pipeline.errors import InputError
+from deflow_pipeline.metrics.bucketed import BucketedSummary
+from deflow_pipeline.store import write_json
+
+METRICS_FILE = "metrics.json"
+
+
+@dataclass(frozen=True)
+class EvaluatedRun:
+    """One run an evaluation compares: its label, the reference it was named by, its predictions, its training."""
+
+    name: str
+    reference: str
+    infer_path: Path
+    train_artifact: Path | None
+
+
+@dataclass(frozen=True)
+class DistanceBin:
+    """Mean EPE of the evaluated points in one distance bin (x-y plane, ego frame t0), all or labelled-dynamic."""
+
+    from_m: float
+    to_m: float
+    dynamic: bool
+    points: int
+    epe_m: float
+
+    def to_json(self) -> dict[str, Any]:
+        return {"from_m": self.from_m, "to_m": self.to_m, "dynamic": self.dynamic, "points": self.points, "epe_m": self.epe_m}
+
+
+@dataclass(frozen=True)
+class RunSummary:
+    """One evaluated run."""
+
+    name: str
+    reference: str
+    infer_artifact: str
+    train_artifact: str | None
+    official: dict[str, float]  # av2's results_to_dict, by av2's names
+    bucketed: BucketedSummary
+    error_by_distance: tuple[DistanceBin, ...]
+    evaluated_points: int
+
+    def to_json(self) -> dict[str, Any]:
+        return {"name": self.name, "reference": self.reference, "infer_artifact": self.infer_artifact,
+                "train_artifact": self.train_artifact, "official": dict(self.official), "bucketed": self.bucketed.to_json(),
+                "error_by_distance": [row.to_json() for row in self.error_by_distance],
+                "evaluated_points": self.evaluated_points}
+
+    @classmethod
+    def from_json(cls, value: Any) -> RunSummary:
+        return cls(str(value["name"]), str(value["reference"]), str(value["infer_artifact"]), value.get("train_artifact"),
+                   {str(k): float(v) for k, v in value["official"].items()}, BucketedSummary.from_json(value["bucketed"]),
+                   tuple(DistanceBin(float(r["from_m"]), float(r["to_m"]), bool(r["dynamic"]), int(r["points"]), float(r["epe_m"]))
+                         for r in value["error_by_distance"]), int(value["evaluated_points"]))
+
+
+@dataclass(frozen=True)
+class EvalSummary:
+    """What ``metrics.json`` holds: the data, the subset, every run (the ego-motion baseline first)."""
+
+    schema_version: int
+    eval_artifact: str
+    data_artifact: str
+    subset: str
+    evaluated_pairs: int
+    runs: tuple[RunSummary, ...]
+    code_version: dict[str, Any]
+    av2_version: str
+
+    def to_json(self) -> dict[str, Any]:
+        return {"schema_version": self.schema_version, "eval_artifact": self.eval_artifact, "data_artifact": self.data_artifact,
+                "subset": self.subset, "evaluated_pairs": self.evaluated_pairs, "runs": [run.to_json() for run in self.runs],
+                "code_version": dict(self.code_version), "av2_version": self.av2_version}
+
+    def write(self, path: Path) -> None:
+        write_json(path, self.to_json())
+
+    @classmethod
+    def read(cls, path: Path) -> EvalSummary:
+        try:
+            value = json.loads(Path(path).read_text())
+            return cls(int(value["schema_version"]), str(value["eval_artifact"]), str(value["data_artifact"]),
+                       str(value["subset"]), int(value["evaluated_pairs"]),
+                       tuple(RunSummary.from_json(run) for run in value["runs"]), dict(value["code_version"]),
+                       str(value["av2_version"]))
+        except FileNotFoundError:
+            raise InputError(path, "missing") from None
+        except (OSError, ValueError, KeyError, TypeError, AttributeError) as error:
+            raise InputError(path, f"not an eval summary ({type(error).__name__}: {error})") from None
+
+
+__all__ = ["METRICS_FILE", "DistanceBin", "EvalSummary", "EvaluatedRun", "RunSummary"]
