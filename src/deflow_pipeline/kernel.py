@@ -225,8 +225,8 @@ def run_stage(stage: Stage[C, X], config: C, workspace: Workspace, options: RunO
 
 def _finish(stage: Stage[C, X], target: Target[X], changed: bool) -> Manifest:
     artifact = target.artifact
-    if not target.records:  # another process records; read what it wrote
-        return artifact.read_manifest() or artifact.update_manifest(target.items)
+    if not target.records:  # another process records: sum up what it wrote, write nothing
+        return artifact.update_manifest(target.items, write=False)
     with artifact.lock():
         manifest = artifact.update_manifest(target.items)
         if manifest.status == "complete" or stage.finalize_incomplete:

@@ -342,11 +342,14 @@ class Artifact:
             finally:
                 fcntl.flock(handle, fcntl.LOCK_UN)
 
-    def update_manifest(self, expected_items: Sequence[str], extra_files: Sequence[Path] | None = None) -> Manifest:
+    def update_manifest(
+        self, expected_items: Sequence[str], extra_files: Sequence[Path] | None = None, write: bool = True
+    ) -> Manifest:
         """Rebuild manifest.json from the item records. Call under :meth:`lock`.
 
         ``extra_files`` are the stage's own files beside the items (an index, a report); None keeps the
-        previous ones that are still there with their recorded size.
+        previous ones that are still there with their recorded size. ``write=False`` only returns it (for a
+        process that reads an artifact another process records).
         """
         previous = self.read_manifest()
         records = self.item_records()
@@ -382,7 +385,8 @@ class Artifact:
             stage_files=tuple(stage_files),
             size_bytes=sum(entry.size_bytes for entry in files),
         )
-        write_json(self.manifest_path, manifest.to_json())
+        if write:
+            write_json(self.manifest_path, manifest.to_json())
         return manifest
 
     def remove_temporaries(self, final_paths: list[Path]) -> int:
