@@ -109,6 +109,7 @@ eval: install
 bench: install
 	PYTHONPATH=tests $(BIN)/python bench/preprocess.py
 	$(BIN)/python bench/synth.py
+	$(BIN)/python bench/store.py
 	$(BIN)/python bench/model.py
 	PYTHONPATH=tests $(BIN)/python bench/infer_eval.py
 

@@ -34,7 +34,7 @@ from deflow_pipeline.stages.eval import EvalConfig, evaluate
 from deflow_pipeline.stages.infer import InferConfig, infer
 from deflow_pipeline.stages.preprocess import PreprocessConfig, preprocess
 from deflow_pipeline.stages.synth import synth
-from deflow_pipeline.store import Store
+from deflow_pipeline.store import Store, json_text
 from deflow_pipeline.workspace import Workspace
 
 GENERATOR = {"seed": 3, "logs": {"val": 3}, "sweeps_per_log": 5, "num_structures": 6, "num_moving_agents": 10,
@@ -136,7 +136,7 @@ def test_ego_motion_baseline_scores_zero_residual(workspace: dict[str, Path]) ->
     written = report.stat().st_mtime_ns
     again = evaluate(EvalConfig(data="mini/val", subset="all"), Workspace.at(Store(workspace["store"]), workspace["manifest"]), CPU)  # type: ignore[arg-type]
     assert again.artifact_id == result.artifact_id and again.processed == () and again.skipped == tuple(sorted(again.skipped))
-    assert again.details["summary"].to_json() == json.loads((result.artifact_path / "metrics.json").read_text())
+    assert json.loads(json_text(again.details["summary"].to_json())) == json.loads((result.artifact_path / "metrics.json").read_text())
     assert report.stat().st_mtime_ns == written  # nothing redone, nothing rewritten
 
 
@@ -191,9 +191,11 @@ def test_a_frame_without_a_prediction_fails_the_eval_naming_it(workspace: dict[s
     store = Store(store_root)
     infer(InferConfig(data="mini/val", checkpoint="ego-motion"), Workspace.at(store, workspace["manifest"]), CPU)
     victim = sorted((store_root / "infer").glob("*/data/*.h5"))[0]
-    with h5py.File(victim, "a") as handle:  # HDF5 keeps the file size: the record still looks done
+    recorded = victim.stat()
+    with h5py.File(victim, "a") as handle:  # HDF5 keeps the file size
         first = sorted(handle.keys(), key=int)[0]
         del handle[first]
+    os.utime(victim, ns=(recorded.st_atime_ns, recorded.st_mtime_ns))  # and the time: the cheap check trusts it
     result = evaluate(EvalConfig(data="mini/val", subset="all"), Workspace.at(store, workspace["manifest"]), CPU)  # type: ignore[arg-type]
     assert result.status == "failed" and "summary" not in result.details
     (error,) = result.failed.values()

@@ -8,6 +8,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 import pyarrow as pa
 import pyarrow.feather as feather
 import pytest
@@ -89,7 +90,67 @@ def missing_annotations(log_dir: Path) -> str:
     return "annotations.feather: missing"
 
 
+def conflicting_duplicate_pose(log_dir: Path) -> str:
+    poses_path = materialize(log_dir / "city_SE3_egovehicle.feather")
+    frame = feather.read_feather(poses_path)
+    twin = frame[frame["timestamp_ns"] == int(sweeps(log_dir)[2].stem)].copy()
+    twin["tx_m"] += 100.0  # the same time, 100 m elsewhere
+    feather.write_feather(pd.concat([frame, twin], ignore_index=True), poses_path)
+    return f"city_SE3_egovehicle.feather: two different poses for timestamp {sweeps(log_dir)[2].stem}"
+
+
+def zero_quaternion(log_dir: Path) -> str:
+    poses_path = materialize(log_dir / "city_SE3_egovehicle.feather")
+    frame = feather.read_feather(poses_path)
+    frame.loc[3, ["qw", "qx", "qy", "qz"]] = 0.0
+    feather.write_feather(frame, poses_path)
+    return "city_SE3_egovehicle.feather: 1 pose quaternion(s) are not unit rotations"
+
+
+def far_pose(log_dir: Path) -> str:
+    poses_path = materialize(log_dir / "city_SE3_egovehicle.feather")
+    frame = feather.read_feather(poses_path)
+    frame.loc[2, "tx_m"] = 1e300  # finite in float64, infinite in float32
+    feather.write_feather(frame, poses_path)
+    return "city_SE3_egovehicle.feather: 1 pose translation(s) beyond 1e+07 m"
+
+
+def tiny_raster(log_dir: Path) -> str:
+    (raster,) = (log_dir / "map").glob("*_ground_height_surface____*.npy")
+    raster.unlink()
+    np.save(raster, np.zeros((2, 2), dtype=np.float16))
+    return f"{raster.name}: gives a ground height for only 0% of a sweep's points (raster 2×2 cells)"
+
+
+def garbage_sim2(log_dir: Path) -> str:
+    (sim2,) = (log_dir / "map").glob("*___img_Sim2_city.json")
+    sim2.unlink()
+    sim2.write_text("{not json")
+    return f"{sim2.name}: not a Sim(2) transform"
+
+
+def negative_cuboid(log_dir: Path) -> str:
+    path = materialize(log_dir / "annotations.feather")
+    frame = feather.read_feather(path)
+    frame.loc[0, "length_m"] = -4.0
+    feather.write_feather(frame, path)
+    return "annotations.feather: 1 cuboid(s) with a size <= 0"
+
+
+def duplicate_sweep_time(log_dir: Path) -> str:
+    first = sweeps(log_dir)[1]
+    shutil.copyfile(first, first.with_name(f"0{first.name}"))
+    return f"{first.name}: the same timestamp as 0{first.name}"
+
+
 DAMAGES: dict[str, Callable[[Path], str]] = {
+    "conflicting duplicate pose": conflicting_duplicate_pose,
+    "all-zero quaternion": zero_quaternion,
+    "pose beyond float32": far_pose,
+    "2x2 ground raster": tiny_raster,
+    "garbage Sim(2) JSON": garbage_sim2,
+    "negative cuboid size": negative_cuboid,
+    "duplicate sweep timestamp": duplicate_sweep_time,
     "truncated sweep": truncate_sweep,
     "unreadable sweep": garbage_sweep,
     "sweep with zero points": empty_sweep,

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 from pathlib import Path
 
@@ -53,7 +54,8 @@ def test_items_and_manifest_status(tmp_path: Path) -> None:
     with artifact.lock():
         manifest = artifact.update_manifest(expected)
     assert manifest.status == "incomplete" and manifest.items["c"].to_json() == {"status": "missing"}
-    assert [entry.to_json() for entry in manifest.files] == [{"path": "a.bin", "size_bytes": 5, "sha256": manifest.files[0].sha256}]
+    assert [entry.to_json() for entry in manifest.files] == [{"path": "a.bin", "size_bytes": 5, "sha256": hashlib.sha256(b"12345").hexdigest(),
+                                                             "mtime_ns": data.stat().st_mtime_ns}]
     artifact.write_item("c", "failed", error="log c: sensors/lidar/1.feather: truncated")
     with artifact.lock():
         manifest = artifact.update_manifest(expected)

@@ -11,12 +11,13 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 import pyarrow as pa
 import pyarrow.feather as feather
 from av2.evaluation.scene_flow.constants import CATEGORY_TO_INDEX
+from av2.geometry.sim2 import Sim2
 from av2.map.map_api import GroundHeightLayer
 from numpy.typing import NDArray
 
@@ -38,6 +39,12 @@ ANNOTATION_COLUMNS = (
 )  # fmt: skip
 
 NonFinitePolicy = Literal["drop", "error"]
+#: A unit quaternion's norm may differ from 1 by this much (file rounding); more is not a rotation.
+QUATERNION_NORM_TOLERANCE = 1e-3
+#: No coordinate of an AV2 file (points in the ego frame, poses in the city frame) is farther than this.
+MAX_COORDINATE_M = 1e7
+#: A ground raster must give a height for at least this share of a sweep's points.
+MIN_GROUND_COVERAGE = 0.5
 
 
 def read_feather(path: Path, columns: tuple[str, ...]) -> pa.Table:
@@ -113,6 +120,7 @@ class AV2Log:
         pose_translations_m: NDArray[np.float64],
         ground: GroundHeightLayer,
         cuboids_by_timestamp: dict[int, Cuboids] | None,
+        raster_path: Path | None = None,
     ) -> None:
         self.log_dir = log_dir
         self.log_id = log_dir.name
@@ -122,6 +130,7 @@ class AV2Log:
         self._pose_rotations = pose_rotations
         self._pose_translations_m = pose_translations_m
         self._ground = ground
+        self._raster_path = raster_path or log_dir / MAP_SUBDIR
         self._cuboids_by_timestamp = cuboids_by_timestamp
 
     @property
@@ -160,9 +169,10 @@ class AV2Log:
                 f"no pose for {len(missing)} lidar timestamp(s), first {missing[0]} "
                 f"({(LIDAR_SUBDIR / f'{missing[0]}.feather').as_posix()})",
             )
-        ground, city = _read_ground_raster(log_dir / MAP_SUBDIR)
+        ground, city, raster_path = _read_ground_raster(log_dir / MAP_SUBDIR)
         cuboids = _read_annotations(log_dir / ANNOTATIONS_FILE) if labelled else None
-        return cls(log_dir, city, sweep_timestamps_ns, pose_timestamps_ns, rotations, translations_m, ground, cuboids)
+        return cls(log_dir, city, sweep_timestamps_ns, pose_timestamps_ns, rotations, translations_m, ground, cuboids,
+                   raster_path)
 
     # -- per-sweep access --------------------------------------------------------------------------------
 
@@ -182,8 +192,17 @@ class AV2Log:
         return read_lidar_sweep(self.sweep_path(timestamp_ns), timestamp_ns, nonfinite)
 
     def is_ground(self, points_city_m: NDArray[np.float64], threshold_m: float) -> NDArray[np.bool_]:
-        """av2's ground rule on city-frame points: ``|z - h(x, y)| <= threshold`` or ``z < h``; NaN h: not ground."""
+        """av2's ground rule on city-frame points: ``|z - h(x, y)| <= threshold`` or ``z < h``; NaN h: not ground.
+
+        A raster with no height under most of the points (2.5 % of an AV2 sweep's points lack one) is not this
+        log's map: it would remove no ground, silently, so it is an error.
+        """
         height_m = self._ground.get_ground_height_at_xy(points_city_m)
+        covered = float(np.isfinite(height_m).mean()) if len(height_m) else 1.0
+        if covered < MIN_GROUND_COVERAGE:
+            raise InputError(self._raster_path, f"gives a ground height for only {covered:.0%} of a sweep's points "
+                                                f"(raster {self._ground.array.shape[0]}×{self._ground.array.shape[1]} cells): "
+                                                "not the map of this log")
         z_m = points_city_m[:, 2]
         with np.errstate(invalid="ignore"):  # NaN heights compare False: not ground, as in av2
             return (np.abs(z_m - height_m) <= threshold_m) | (z_m < height_m)
@@ -201,10 +220,12 @@ def read_lidar_sweep(path: Path, timestamp_ns: int, nonfinite: NonFinitePolicy =
     num_raw = len(xyz)
     if num_raw == 0:
         raise InputError(path, "holds no points")
-    finite = np.isfinite(xyz).all(axis=1)
+    with np.errstate(invalid="ignore"):
+        # Coordinates a float32 cannot hold (1e300 is finite in float64) count as non-finite too.
+        finite = (np.abs(xyz.astype(np.float64)) <= MAX_COORDINATE_M).all(axis=1)  # NaN compares False
     num_nonfinite = int(num_raw - finite.sum())
     if num_nonfinite and nonfinite == "error":
-        raise InputError(path, f"{num_nonfinite} point(s) with NaN/inf coordinates")
+        raise InputError(path, f"{num_nonfinite} point(s) with NaN/inf coordinates (or beyond {MAX_COORDINATE_M:.0e} m)")
     if num_nonfinite == num_raw:
         raise InputError(path, "holds no points with finite coordinates")
     return LidarSweep(
@@ -217,12 +238,31 @@ def read_lidar_sweep(path: Path, timestamp_ns: int, nonfinite: NonFinitePolicy =
 
 
 def _sweep_timestamps(lidar_dir: Path) -> NDArray[np.int64]:
-    timestamps = []
-    for path in lidar_dir.glob("*.feather"):
+    by_timestamp: dict[int, Path] = {}
+    for path in sorted(lidar_dir.glob("*.feather")):
         if not re.fullmatch(r"\d+", path.stem):
             raise InputError(path, "sweep files must be named <timestamp_ns>.feather")
-        timestamps.append(int(path.stem))
-    return np.array(sorted(timestamps), dtype=np.int64)
+        timestamp = int(path.stem)
+        if timestamp in by_timestamp:
+            raise InputError(path, f"the same timestamp as {by_timestamp[timestamp].name}: two sweeps cannot share a time")
+        by_timestamp[timestamp] = path
+    return np.array(sorted(by_timestamp), dtype=np.int64)
+
+
+def _check_rigid(path: Path, what: str, quaternions: NDArray[np.float64], translations_m: NDArray[np.float64],
+                 labels: NDArray[Any]) -> None:
+    """Poses must be finite rotations (unit quaternions) and translations a float32 can hold (frames far
+    from any city are a broken file, and would turn to inf where points are float32)."""
+    if not (np.isfinite(quaternions).all() and np.isfinite(translations_m).all()):
+        raise InputError(path, f"holds NaN/inf {what} values")
+    norms = np.linalg.norm(quaternions, axis=1)
+    bad = np.flatnonzero(np.abs(norms - 1.0) > QUATERNION_NORM_TOLERANCE)
+    if len(bad):
+        raise InputError(path, f"{len(bad)} {what} quaternion(s) are not unit rotations, first at {labels[bad[0]]} "
+                               f"(qw, qx, qy, qz norm {norms[bad[0]]:.3g})")
+    far = np.flatnonzero(np.abs(translations_m).max(axis=1) > MAX_COORDINATE_M) if len(translations_m) else []
+    if len(far):
+        raise InputError(path, f"{len(far)} {what} translation(s) beyond {MAX_COORDINATE_M:.0e} m, first at {labels[far[0]]}")
 
 
 def _read_poses(path: Path) -> tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.float64]]:
@@ -231,13 +271,23 @@ def _read_poses(path: Path) -> tuple[NDArray[np.int64], NDArray[np.float64], NDA
     timestamps = columns["timestamp_ns"].astype(np.int64)
     quaternions = np.stack([columns[name] for name in ("qw", "qx", "qy", "qz")], axis=1).astype(np.float64)
     translations = np.stack([columns[name] for name in ("tx_m", "ty_m", "tz_m")], axis=1).astype(np.float64)
-    if not (np.isfinite(quaternions).all() and np.isfinite(translations).all()):
-        raise InputError(path, "holds NaN/inf pose values")
+    _check_rigid(path, "pose", quaternions, translations, timestamps)
     order = np.argsort(timestamps, kind="stable")
-    return timestamps[order], quaternions_to_rotations(quaternions[order]), translations[order]
+    timestamps, quaternions, translations = timestamps[order], quaternions[order], translations[order]
+    repeated = np.flatnonzero(np.diff(timestamps) == 0) + 1
+    if len(repeated):
+        same = np.isclose(quaternions[repeated], quaternions[repeated - 1], atol=1e-9).all(axis=1) & np.isclose(
+            translations[repeated], translations[repeated - 1], atol=1e-6, rtol=0).all(axis=1)
+        if not same.all():
+            first = int(timestamps[repeated[~same][0]])
+            raise InputError(path, f"two different poses for timestamp {first}: which one is right cannot be known")
+        keep = np.ones(len(timestamps), dtype=bool)
+        keep[repeated] = False  # identical repeats: one is enough
+        timestamps, quaternions, translations = timestamps[keep], quaternions[keep], translations[keep]
+    return timestamps, quaternions_to_rotations(quaternions), translations
 
 
-def _read_ground_raster(map_dir: Path) -> tuple[GroundHeightLayer, str]:
+def _read_ground_raster(map_dir: Path) -> tuple[GroundHeightLayer, str, Path]:
     rasters = sorted(map_dir.glob(GROUND_RASTER_GLOB)) if map_dir.is_dir() else []
     if len(rasters) != 1:
         found = "none" if not rasters else ", ".join(path.name for path in rasters)
@@ -246,13 +296,17 @@ def _read_ground_raster(map_dir: Path) -> tuple[GroundHeightLayer, str]:
     if len(sim2_files) != 1:
         raise InputError(map_dir, f"needs exactly one raster transform {SIM2_GLOB} (found {len(sim2_files)})")
     try:
+        Sim2.from_json(sim2_files[0])
+    except (OSError, ValueError, KeyError, TypeError, AttributeError) as error:
+        raise InputError(sim2_files[0], f"not a Sim(2) transform (JSON with R, t, s: {type(error).__name__}: {error})") from None
+    try:
         ground = GroundHeightLayer.from_file(map_dir)
     except (OSError, ValueError, KeyError, EOFError) as error:
         raise InputError(rasters[0], f"unreadable ground-height raster ({type(error).__name__}: {error})") from None
     if ground.array.ndim != 2:
         raise InputError(rasters[0], f"ground-height raster must be 2-D, not shape {ground.array.shape}")
     city = rasters[0].stem.rsplit("____", 1)[-1]
-    return ground, city
+    return ground, city, rasters[0]
 
 
 def _read_annotations(path: Path) -> dict[int, Cuboids]:
@@ -262,8 +316,13 @@ def _read_annotations(path: Path) -> dict[int, Cuboids]:
     values = frame[numeric].to_numpy(dtype=np.float64)
     if not np.isfinite(values).all():
         raise InputError(path, "holds NaN/inf cuboid values")
-    rotations = quaternions_to_rotations(values[:, 3:7])
     timestamps = frame["timestamp_ns"].to_numpy(np.int64)
+    small = np.flatnonzero((values[:, 0:3] <= 0).any(axis=1))
+    if len(small):
+        raise InputError(path, f"{len(small)} cuboid(s) with a size <= 0, first at timestamp {timestamps[small[0]]} "
+                               f"(length, width, height {values[small[0], 0:3].tolist()} m)")
+    _check_rigid(path, "cuboid", values[:, 3:7], values[:, 7:10], timestamps)
+    rotations = quaternions_to_rotations(values[:, 3:7])
     tracks = frame["track_uuid"].astype(str).to_numpy()
     categories = frame["category"].astype(str).to_numpy()
     interior = frame["num_interior_pts"].to_numpy(np.int64)

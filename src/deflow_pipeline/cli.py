@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import logging
 import sys
+import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -89,9 +91,19 @@ def _item_options(command: Callable[..., Any]) -> Callable[..., Any]:
     return command
 
 
+def _allowing_incomplete(workspace: Workspace, allow: bool) -> Workspace:
+    return dataclasses.replace(workspace, allow_incomplete=True) if allow else workspace
+
+
+ALLOW_INCOMPLETE = click.option(
+    "--allow-incomplete", is_flag=True,
+    help="Read inputs that are incomplete or failed (refused otherwise); the results say so.")
+
+
 def _prediction_options(command: Callable[..., Any]) -> Callable[..., Any]:
-    """The run options infer and eval add: device and batch."""
+    """The run options infer and eval add: device, batch, and whether incomplete inputs may be read."""
     options = [
+        ALLOW_INCOMPLETE,
         click.option("--device", default="auto", show_default=True, help="auto, cpu or cuda (for the forward passes)."),
         click.option("--batch-size", default=1, show_default=True, type=click.IntRange(min=1), help="Pairs per forward pass."),
     ]
@@ -176,11 +188,12 @@ def synth(workspace: Workspace, dataset: str, jobs: int, force: bool, progress: 
 @click.option("--stage-data", type=click.Path(file_okay=False, path_type=Path),
               help="Copy the preprocess artifacts to this node-local folder first and read them there (e.g. $TMPDIR).")
 @click.option("--progress/--no-progress", default=None, help="Progress bar [default: on a terminal].")
+@ALLOW_INCOMPLETE
 @click.pass_obj
 @_user_errors
 def train(
     workspace: Workspace, config_path: Path, device: str, workers: int | None, max_steps: int | None, force: bool,
-    compile_model: bool, tensorboard: bool, stage_data: Path | None, progress: bool | None,
+    compile_model: bool, tensorboard: bool, stage_data: Path | None, progress: bool | None, allow_incomplete: bool,
 ) -> None:
     """Train DeFlow or FastFlow3D from preprocess artifacts; re-running resumes from the last checkpoint.
 
@@ -190,7 +203,7 @@ def train(
     """
     options = RunOptions(device=device, workers=workers, force=force, compile=compile_model, tensorboard=tensorboard,
                          announce=True, progress=_show_progress(progress), stage_data=stage_data)
-    _run("train", workspace, config_path, {"max_steps": max_steps}, options)
+    _run("train", _allowing_incomplete(workspace, allow_incomplete), config_path, {"max_steps": max_steps}, options)
 
 
 @main.command()
@@ -203,7 +216,7 @@ def train(
 @_user_errors
 def infer(
     workspace: Workspace, config_path: Path | None, data: str | None, checkpoint: str | None, mask_file: str | None,
-    device: str, batch_size: int, shard_text: str, force: bool, finalize: bool, progress: bool | None,
+    allow_incomplete: bool, device: str, batch_size: int, shard_text: str, force: bool, finalize: bool, progress: bool | None,
 ) -> None:
     """Predicted flow for every pair of a preprocess artifact, and the AV2 challenge submission.zip.
 
@@ -212,7 +225,8 @@ def infer(
     """
     options = RunOptions(device=device, batch_size=batch_size, shard=Shard.parse(shard_text), force=force,
                          progress=_show_progress(progress), finalize_only=finalize)
-    _run("infer", workspace, config_path, {"data": data, "checkpoint": checkpoint, "mask_file": mask_file}, options)
+    _run("infer", _allowing_incomplete(workspace, allow_incomplete), config_path,
+         {"data": data, "checkpoint": checkpoint, "mask_file": mask_file}, options)
 
 
 @main.command("eval")
@@ -227,7 +241,7 @@ def infer(
 @_user_errors
 def eval_command(
     workspace: Workspace, config_path: Path | None, data: str | None, checkpoints: tuple[str, ...], subset: str | None,
-    device: str, batch_size: int, shard_text: str, force: bool, finalize: bool, progress: bool | None,
+    allow_incomplete: bool, device: str, batch_size: int, shard_text: str, force: bool, finalize: bool, progress: bool | None,
 ) -> None:
     """Official AV2 metrics of runs beside the ego-motion baseline, and a report with figures.
 
@@ -236,7 +250,8 @@ def eval_command(
     """
     options = RunOptions(device=device, batch_size=batch_size, shard=Shard.parse(shard_text), force=force,
                          progress=_show_progress(progress), finalize_only=finalize)
-    _run("eval", workspace, config_path, {"data": data, "subset": subset, "runs": list(checkpoints) or None}, options)
+    _run("eval", _allowing_incomplete(workspace, allow_incomplete), config_path,
+         {"data": data, "subset": subset, "runs": list(checkpoints) or None}, options)
 
 
 @main.command()
@@ -297,6 +312,45 @@ def status(workspace: Workspace, artifact_ids: tuple[str, ...], stage: str | Non
             click.echo(f"{summary.stage} {summary.id}: unreadable manifest {summary.path}")
             continue
         click.echo(status_report(summary.path, query_slurm=not no_slurm))
+
+
+@main.command()
+@click.argument("artifact_ids", nargs=-1)
+@click.option("--stage", help="Only artifacts of this stage.")
+@click.pass_obj
+@_user_errors
+def verify(workspace: Workspace, artifact_ids: tuple[str, ...], stage: str | None) -> None:
+    """Hash every file of the artifacts again and compare with the records (silent damage, edits in place).
+
+    A done item with a damaged file is recorded failed, so the next run of its stage redoes it; a damaged
+    stage file (index, report, submission) is written again by the stage's next run. Exits 1 if anything
+    was damaged. Without ids: every artifact in the store.
+    """
+    store = workspace.store
+    rows = [s for s in store.list() if (stage is None or s.stage == stage) and (not artifact_ids or s.id in artifact_ids)]
+    if artifact_ids and not rows:
+        raise PipelineError(f"no artifact {', '.join(artifact_ids)} in store {store.root}")
+    damaged, hashed, started = 0, 0, time.perf_counter()
+    for summary in rows:
+        if summary.status == "unreadable":
+            click.echo(f"{summary.stage} {summary.id}: DAMAGED manifest {summary.path / 'manifest.json'} "
+                       f"(the stage's next run rebuilds it from the item records)")
+            damaged += 1
+            continue
+        artifact = store.existing(summary.path)
+        with artifact.lock():
+            report = artifact.verify()
+        hashed += report.bytes_hashed
+        damaged += len(report.problems)
+        click.echo(f"{summary.stage} {summary.id}: " + ("ok" if not report.problems else f"{len(report.problems)} damaged file(s)"))
+        for problem in report.problems:
+            click.echo(f"    {problem}")
+    seconds = time.perf_counter() - started
+    click.echo(f"{len(rows)} artifact(s), {hashed / 2**20:.1f} MiB hashed in {seconds:.1f} s"
+               + (f" ({hashed / 2**20 / seconds:.0f} MiB/s)" if seconds > 0 else ""))
+    if damaged:
+        click.echo("damaged items are recorded failed: run their stages again to redo them")
+        sys.exit(1)
 
 
 @main.command("import-checkpoint")

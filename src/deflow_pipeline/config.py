@@ -11,10 +11,10 @@ import hashlib
 import json
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, ClassVar, TypeVar
+from typing import Any, ClassVar, TypeVar, get_args
 
 import yaml
-from pydantic import BaseModel, ConfigDict, ValidationError
+from pydantic import BaseModel, ConfigDict, ValidationError, ValidationInfo, field_validator
 
 from deflow_pipeline.errors import ConfigError
 
@@ -31,10 +31,32 @@ def content_hash(value: Any, length: int = 16) -> str:
     return hashlib.sha256(canonical_json(value).encode()).hexdigest()[:length]
 
 
-class StageConfig(BaseModel):
-    """Base of every stage config: frozen, and unknown keys are refused."""
+def _accepts_bool(annotation: Any) -> bool:
+    if annotation is bool or annotation is Any:
+        return True
+    return any(_accepts_bool(arg) for arg in get_args(annotation) if not isinstance(arg, (str, int, float)))
 
-    model_config = ConfigDict(extra="forbid", frozen=True, validate_default=True)
+
+class StrictModel(BaseModel):
+    """Base of every settings model: frozen, unknown keys refused, numbers finite and never booleans.
+
+    YAML reads ``yes``/``true`` as booleans and Python takes ``True`` for 1: ``epochs: true`` would silently be one
+    epoch. ``.inf`` and ``.nan`` are valid YAML floats that no setting here means.
+    """
+
+    model_config = ConfigDict(extra="forbid", frozen=True, validate_default=True, allow_inf_nan=False)
+
+    @field_validator("*", mode="before")
+    @classmethod
+    def _no_booleans_for_numbers(cls, value: Any, info: ValidationInfo) -> Any:
+        field = cls.model_fields.get(info.field_name or "")
+        if isinstance(value, bool) and field is not None and not _accepts_bool(field.annotation):
+            raise ValueError("must be a number or text, not a boolean (true/false)")
+        return value
+
+
+class StageConfig(StrictModel):
+    """Base of every stage config: frozen, and unknown keys are refused."""
 
     #: The section of a pipeline YAML file this config is read from.
     section: ClassVar[str] = ""
@@ -90,6 +112,8 @@ def read_yaml_mapping(path: Path) -> dict[str, Any]:
         text = Path(path).read_text()
     except OSError as error:
         raise ConfigError(f"{path}: cannot read ({error.strerror})") from None
+    except UnicodeDecodeError:
+        raise ConfigError(f"{path}: not a text file (a YAML file is UTF-8 text)") from None
     try:
         document = yaml.safe_load(text)
     except yaml.YAMLError as error:

@@ -20,9 +20,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import Field, ValidationError, model_validator
 
-from deflow_pipeline.config import format_validation_error, read_yaml_mapping
+from deflow_pipeline.config import StrictModel, format_validation_error, read_yaml_mapping
 from deflow_pipeline.errors import ConfigError, PipelineError
 from deflow_pipeline.store import SAFE_NAME_PATTERN, ArtifactSpec, Store, read_manifest_file
 from deflow_pipeline.synth.config import SYNTH_VERSION, SynthConfig
@@ -37,8 +37,7 @@ DATA_MANIFEST_ENV = "DEFLOW_DATA_MANIFEST"
 LOG_ID_PATTERN = SAFE_NAME_PATTERN
 
 
-class _DatasetEntry(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+class _DatasetEntry(StrictModel):
 
     kind: Literal["av2-sensor", "synthetic"]
     root: str | None = None
@@ -69,8 +68,7 @@ class _DatasetEntry(BaseModel):
         return self
 
 
-class _ManifestFile(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+class _ManifestFile(StrictModel):
 
     schema_version: Literal[1] = 1
     datasets: dict[str, _DatasetEntry]

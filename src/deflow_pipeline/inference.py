@@ -13,6 +13,8 @@ import numpy as np
 import torch
 from numpy.typing import NDArray
 
+from deflow_pipeline.av2log import MAX_COORDINATE_M
+from deflow_pipeline.distributed import select_device
 from deflow_pipeline.errors import InputError
 from deflow_pipeline.geometry import SE3
 from deflow_pipeline.labels import DYNAMIC_THRESHOLD_M
@@ -50,11 +52,11 @@ def predict(
     """
     points0 = _points(pc0, "pc0")
     points1 = _points(pc1, "pc1")
-    motion = np.eye(4) if ego1_SE3_ego0 is None else np.asarray(ego1_SE3_ego0, dtype=np.float64)
-    if motion.shape != (4, 4) or not np.isfinite(motion).all():
-        raise InputError("ego1_SE3_ego0", f"expected a finite (4, 4) matrix, got shape {motion.shape}")
+    motion = np.eye(4) if ego1_SE3_ego0 is None else _rigid_transform(ego1_SE3_ego0)
     pc0_ego1 = SE3.from_matrix(motion).transform_points(points0)
-    predictor = resolve_predictor(str(checkpoint), workspace).to(torch.device(device))
+    torch_device = select_device(device)
+    predictor = resolve_predictor(str(checkpoint), workspace).to(torch_device)
+    device = str(torch_device)
     residual, in_range = predictor.residual_flow(
         torch.from_numpy(pc0_ego1.astype(np.float32)).to(device),
         torch.zeros(len(points0), dtype=torch.int64, device=device),
@@ -71,6 +73,24 @@ def predict(
     )
 
 
+def _rigid_transform(value: object) -> NDArray[np.float64]:
+    """A (4, 4) SE(3) matrix: rotation part orthonormal with determinant +1, last row [0, 0, 0, 1]."""
+    try:
+        motion = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise InputError("ego1_SE3_ego0", f"expected a (4, 4) matrix of numbers, got {type(value).__name__} {value!r:.40}") from None
+    if motion.shape != (4, 4) or not np.isfinite(motion).all():
+        raise InputError("ego1_SE3_ego0", f"expected a finite (4, 4) matrix, got shape {motion.shape}")
+    rotation = motion[:3, :3]
+    if not np.allclose(motion[3], [0.0, 0.0, 0.0, 1.0], atol=1e-9):
+        raise InputError("ego1_SE3_ego0", f"last row must be [0, 0, 0, 1], got {motion[3].tolist()}")
+    if not np.allclose(rotation.T @ rotation, np.eye(3), atol=1e-5) or np.linalg.det(rotation) <= 0:
+        raise InputError("ego1_SE3_ego0", "is not a rigid motion: its 3×3 part must be a rotation (orthonormal, "
+                                          f"determinant +1; got determinant {np.linalg.det(rotation):.4g}), not a scale, "
+                                          "shear or reflection")
+    return motion
+
+
 def _points(value: NDArray[np.floating], name: str) -> NDArray[np.float64]:
     array = np.asarray(value)
     if array.ndim != 2 or array.shape[1] != 3 or not np.issubdtype(array.dtype, np.number):
@@ -79,6 +99,8 @@ def _points(value: NDArray[np.floating], name: str) -> NDArray[np.float64]:
         raise InputError(name, "is empty")
     if not np.isfinite(array).all():
         raise InputError(name, "contains NaN or inf coordinates")
+    if np.abs(array).max() > MAX_COORDINATE_M:
+        raise InputError(name, f"has coordinates beyond {MAX_COORDINATE_M:.0e} m (metres in an ego frame, not that)")
     return array.astype(np.float64)
 
 

@@ -20,6 +20,8 @@ from __future__ import annotations
 import contextlib
 import functools
 import logging
+import os
+import threading
 import time
 import traceback
 from abc import ABC, abstractmethod
@@ -187,7 +189,7 @@ def run_stage(stage: Stage[C, X], config: C, workspace: Workspace, options: RunO
     todo = [item for item in mine if options.force or not artifact.item_is_done(item)]
     log.info("%s %s: %d %s(s) in shard %s, %d to do", stage.name, artifact.path, len(mine), stage.item_noun,
              options.shard, len(todo))
-    outcomes: list[tuple[str, str | None]] = []
+    outcomes: list[_Outcome] = []
     stopped: ItemInterrupted | None = None
     items_started = items_ended = time.perf_counter()
     try:
@@ -209,9 +211,9 @@ def run_stage(stage: Stage[C, X], config: C, workspace: Workspace, options: RunO
         artifact_path=artifact.path,
         status=manifest.status,
         manifest=manifest,
-        processed=tuple(item for item, error in outcomes if error is None),
-        skipped=tuple(item for item in mine if item not in todo),
-        failed={item: error for item, error in outcomes if error is not None},
+        processed=tuple(o.item for o in outcomes if o.error is None and not o.skipped),
+        skipped=tuple(item for item in mine if item not in todo) + tuple(o.item for o in outcomes if o.skipped),
+        failed={o.item: o.error for o in outcomes if o.error is not None},
         interrupted=stopped is not None,
         seconds=time.perf_counter() - started,
         seconds_items=items_ended - items_started,
@@ -224,54 +226,85 @@ def run_stage(stage: Stage[C, X], config: C, workspace: Workspace, options: RunO
 
 
 def _finish(stage: Stage[C, X], target: Target[X], changed: bool) -> Manifest:
+    """Sum up the records into the manifest; write the stage's files when they are due. Complete means: every
+    item done and the stage's files written."""
     artifact = target.artifact
     if not target.records:  # another process records: sum up what it wrote, write nothing
         return artifact.update_manifest(target.items, write=False)
     with artifact.lock():
-        manifest = artifact.update_manifest(target.items)
-        if manifest.status == "complete" or stage.finalize_incomplete:
-            if changed or not stage.is_finalized(target, manifest):
+        intact = artifact.stage_files_intact()
+        manifest = artifact.update_manifest(target.items, write=False)
+        items_done = len(manifest.items_with("done")) == len(manifest.items)
+        due = items_done or stage.finalize_incomplete
+        if due and (changed or not intact or not stage.is_finalized(target, manifest)):
+            artifact.remove_stage_temporaries()
+            try:
                 files = stage.finalize(target, manifest)
-                if files is not None:
-                    manifest = artifact.update_manifest(target.items, extra_files=list(files))
-    return manifest
+            except BaseException:
+                artifact.update_manifest(target.items, extra_files=[], finalized=False)
+                raise
+            return artifact.update_manifest(target.items, extra_files=None if files is None else list(files))
+        return artifact.update_manifest(target.items)
 
 
-def _run_items(stage: Stage[C, X], target: Target[X], work: ItemWork, todo: list[str], options: RunOptions) -> list[tuple[str, str | None]]:
+@dataclass(frozen=True)
+class _Outcome:
+    item: str
+    error: str | None = None  # None: done by this run
+    skipped: bool = False  # done by another process while this one waited for the item
+
+
+def _run_items(stage: Stage[C, X], target: Target[X], work: ItemWork, todo: list[str], options: RunOptions) -> list[_Outcome]:
     """Each item guarded, with one progress bar; in ``options.jobs`` processes where the stage allows it."""
     jobs = options.jobs if stage.parallel else 1
     weights = {item: stage.item_weight(target, item) for item in todo}
-    outcomes: list[tuple[str, str | None]] = []
+    outcomes: list[_Outcome] = []
     with tqdm(total=sum(weights.values()), desc=stage.name, unit=stage.progress_unit, disable=not options.progress) as bar:
         if not target.records:  # a process that does not record: errors propagate to its launcher
             for item in todo:
                 work(item)
-                outcomes.append((item, None))
+                outcomes.append(_Outcome(item))
                 bar.update(weights[item])
             return outcomes
-        results: Iterator[tuple[str, str | None]]
+        if not os.access(target.artifact.path, os.W_OK):
+            raise PipelineError(f"{target.artifact.path}: {len(todo)} {stage.item_noun}(s) are not done, first {todo[0]}, "
+                                "and this store cannot be written here (read-only); run the stage where it can")
+        guard = functools.partial(guarded, target.artifact, stage.item_noun, work=work, force=options.force,
+                                  wait=not stage.distributed, parent_pid=os.getpid())
+        results: Iterator[_Outcome]
         if jobs == 1 or len(todo) <= 1:
-            results = (guarded(target.artifact, stage.item_noun, item, work) for item in todo)
+            results = (guard(item) for item in todo)
         else:
-            results = Parallel(n_jobs=jobs, return_as="generator_unordered")(
-                delayed(guarded)(target.artifact, stage.item_noun, item, work) for item in todo)
-        for item, error in results:
-            outcomes.append((item, error))
-            if error is not None:
-                log.warning("%s failed: %s", item, error)
-            bar.update(weights[item])
+            results = Parallel(n_jobs=jobs, return_as="generator_unordered")(delayed(guard)(item) for item in todo)
+        for outcome in results:
+            outcomes.append(outcome)
+            if outcome.error is not None:
+                log.warning("%s failed: %s", outcome.item, outcome.error)
+            bar.update(weights[outcome.item])
     return outcomes
 
 
-def guarded(artifact: Artifact, noun: str, item: str, work: ItemWork) -> tuple[str, str | None]:
-    """Run one item's work and record its outcome; return ``(item, error or None)``.
+def guarded(artifact: Artifact, noun: str, item: str, work: ItemWork, force: bool = False, wait: bool = True,
+            parent_pid: int | None = None) -> _Outcome:
+    """Do one item under its writer lock and record the outcome. Never raises, except :class:`ItemInterrupted`
+    (a signal to stop is not a failure of the item).
 
-    Never raises, except :class:`ItemInterrupted`: a signal to stop is not a failure of the item.
+    The lock makes a second process wait for the item (or, ``wait`` False, say who holds it and leave it);
+    one that waited skips an item the other finished, unless ``force``.
     """
+    if parent_pid is not None and parent_pid != os.getpid():
+        _exit_with_parent()
     try:
+        lock = artifact.item_lock(item, wait=wait)
+        lock.__enter__()
+    except PipelineError as busy:  # another process holds it and we do not wait: its record is not ours to write
+        return _Outcome(item, f"{noun} {item}: {busy}")
+    try:
+        if not force and artifact.item_is_done(item):
+            return _Outcome(item, skipped=True)
         files, details = work(item)
         artifact.write_item(item, "done", files=files, details=details)
-        return item, None
+        return _Outcome(item)
     except ItemInterrupted:
         raise
     except PipelineError as error:  # bad input: the message names the file
@@ -280,7 +313,28 @@ def guarded(artifact: Artifact, noun: str, item: str, work: ItemWork) -> tuple[s
     except Exception as error:  # a bug: record it with its traceback, keep the other items
         message = f"{noun} {item}: unexpected {type(error).__name__}: {error}"
         artifact.write_item(item, "failed", error=message, details={"traceback": traceback.format_exc()})
-    return item, message
+    finally:
+        lock.__exit__(None, None, None)
+    return _Outcome(item, message)
+
+
+_watching_parent = False
+
+
+def _exit_with_parent() -> None:
+    """In a worker process: end it when its parent dies (a killed run must not leave workers writing)."""
+    global _watching_parent
+    if _watching_parent:
+        return
+    _watching_parent = True
+    parent = os.getppid()
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(0.5)
+        os._exit(70)  # the parent is gone: stop now; what this worker was writing stays a temporary
+
+    threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
 
 
 def describe(run: StageRun) -> str:

@@ -10,14 +10,15 @@ import json
 from pathlib import Path
 from typing import Any
 
-from deflow_pipeline.store import atomic_write_text
+from deflow_pipeline.store import atomic_write_text, json_text
 
 METRICS_FILE = "metrics.jsonl"
 
 
 def append_metrics(path: Path, entry: dict[str, Any]) -> None:
+    """One line of strict JSON (a NaN loss is written as null)."""
     with open(path, "a") as handle:
-        handle.write(json.dumps(entry, sort_keys=True) + "\n")
+        handle.write(json_text(entry, indent=None) + "\n")
 
 
 def truncate_metrics(path: Path, step: int) -> None:

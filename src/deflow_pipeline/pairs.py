@@ -9,6 +9,7 @@ part of every preprocess artifact id, so old and new files are never mixed.
 
 from __future__ import annotations
 
+import contextlib
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -140,20 +141,31 @@ def read_pair(path: Path, group_name: str, handle: h5py.File | None = None) -> F
             return read_pair(path, group_name, own)
     if group_name not in handle:
         raise InputError(path, f"has no pair group '{group_name}'")
-    group = handle[group_name]
-    labelled = "flow" in group
-    return FramePair(
-        log_id=str(handle.attrs["log_id"]),
-        **{name: int(group.attrs[name]) for name in _GROUP_ATTRS},
-        pc0_ego1_m=group["pc0"][()],
-        pc1_ego1_m=group["pc1"][()],
-        pc0_index=group["pc0_index"][()],
-        pc1_index=group["pc1_index"][()],
-        ego1_SE3_ego0=group["ego_motion"][()],
-        flow_residual_m=group["flow"][()] if labelled else None,
-        flow_is_valid=group["flow_is_valid"][()] if labelled else None,
-        flow_category=group["flow_category"][()] if labelled else None,
-    )
+    with damaged_data_is_an_input_error(path, group_name):
+        group = handle[group_name]
+        labelled = "flow" in group
+        return FramePair(
+            log_id=str(handle.attrs["log_id"]),
+            **{name: int(group.attrs[name]) for name in _GROUP_ATTRS},
+            pc0_ego1_m=group["pc0"][()],
+            pc1_ego1_m=group["pc1"][()],
+            pc0_index=group["pc0_index"][()],
+            pc1_index=group["pc1_index"][()],
+            ego1_SE3_ego0=group["ego_motion"][()],
+            flow_residual_m=group["flow"][()] if labelled else None,
+            flow_is_valid=group["flow_is_valid"][()] if labelled else None,
+            flow_category=group["flow_category"][()] if labelled else None,
+        )
+
+
+@contextlib.contextmanager
+def damaged_data_is_an_input_error(path: Path, group_name: str) -> Iterator[None]:
+    """A group HDF5 cannot read (a damaged compressed chunk, a missing dataset) is an error naming the file."""
+    try:
+        yield
+    except (OSError, KeyError, ValueError) as error:
+        raise InputError(path, f"pair {group_name} cannot be read ({type(error).__name__}: {str(error)[:200]}): the file is "
+                               "damaged; `deflow-pipeline verify` marks it, and the stage that wrote it then redoes it") from None
 
 
 def open_pairs_file(path: Path) -> h5py.File:
@@ -197,7 +209,15 @@ def read_index(artifact_path: Path) -> pd.DataFrame:
     path = Path(artifact_path) / INDEX_FILE
     if not path.is_file():
         raise InputError(path, "missing: the artifact has no done logs")
-    return pd.read_parquet(path)
+    try:
+        index = pd.read_parquet(path)
+    except (OSError, ValueError) as error:  # pyarrow's ArrowInvalid is a ValueError
+        raise InputError(path, f"not a readable pair index ({type(error).__name__}: {str(error)[:200]}); run the "
+                               "preprocess stage again to rebuild it") from None
+    missing = sorted({"log_id", "group", "timestamp_ns_0", "file", "labelled"} - set(index.columns))
+    if missing:
+        raise InputError(path, f"not a pair index: no column(s) {', '.join(missing)}")
+    return index
 
 
 def pairs_by_log(index: pd.DataFrame) -> dict[str, list[int]]:

@@ -17,7 +17,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from deflow_pipeline.errors import InputError
-from deflow_pipeline.pairs import create_dataset, dataset_options, open_versioned
+from deflow_pipeline.pairs import create_dataset, damaged_data_is_an_input_error, dataset_options, open_versioned
 
 PREDICTIONS_SCHEMA_VERSION = 1
 
@@ -68,12 +68,13 @@ def read_prediction(path: Path, group_name: str, handle: h5py.File, full_flow: b
     """One pair's prediction from an open file; a missing pair is an error that names the file and pair."""
     if group_name not in handle:
         raise InputError(path, f"has no prediction for the pair at t0 = {group_name} (a frame without a prediction)")
-    group = handle[group_name]
-    return PairPrediction(
-        timestamp_ns_0=int(group.attrs["timestamp_ns_0"]),
-        timestamp_ns_1=int(group.attrs["timestamp_ns_1"]),
-        flow_residual_m=group["flow"][()],
-        in_range=group["in_range"][()],
-        num_points_raw_0=int(group.attrs["num_points_raw_0"]),
-        full_flow_m=group["full_flow"][()] if (full_flow and "full_flow" in group) else None,
-    )
+    with damaged_data_is_an_input_error(path, group_name):
+        group = handle[group_name]
+        return PairPrediction(
+            timestamp_ns_0=int(group.attrs["timestamp_ns_0"]),
+            timestamp_ns_1=int(group.attrs["timestamp_ns_1"]),
+            flow_residual_m=group["flow"][()],
+            in_range=group["in_range"][()],
+            num_points_raw_0=int(group.attrs["num_points_raw_0"]),
+            full_flow_m=group["full_flow"][()] if (full_flow and "full_flow" in group) else None,
+        )

@@ -5,6 +5,11 @@ Data (``train_data``, ``--data``):
 - a preprocess artifact id (16 hex digits);
 - ``DATASET/SPLIT``: the complete preprocess artifact of that split with default preprocess settings.
 
+An input must be complete and its files as recorded: an incomplete or failed artifact is refused with the
+command that completes it (unless the workspace allows incomplete inputs, ``--allow-incomplete``), and a
+file changed since it was recorded is refused with its name (``deflow-pipeline verify`` marks such items,
+and the producing stage then redoes them).
+
 Predictors (``--checkpoint``, ``runs``):
 
 - ``ego-motion``: the baseline (zero residual flow);
@@ -19,9 +24,10 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
-from deflow_pipeline.errors import ConfigError
+from deflow_pipeline.errors import ConfigError, InputError
 from deflow_pipeline.predictor import Predictor, checkpoint_predictor, checkpoint_source, ego_motion_predictor
 from deflow_pipeline.specs import EGO_MOTION, PreprocessConfig, TrainConfig, preprocess_spec, train_spec
+from deflow_pipeline.store import InputArtifact, read_manifest_file
 from deflow_pipeline.workspace import Workspace
 
 ARTIFACT_ID = re.compile(r"[0-9a-f]{16}")
@@ -29,25 +35,44 @@ _TRAIN_REFERENCE = re.compile(r"^(?P<id>[0-9a-f]{16})(?::(?P<which>best|last))?$
 _PIPELINE_REFERENCE = re.compile(r"^(?P<path>.+\.ya?ml)(?::(?P<which>best|last))?$")
 
 
-def find_preprocessed(dataset_name: str, split: str, workspace: Workspace) -> Path:
-    """The complete preprocess artifact of a dataset split with default settings, or a clear error."""
+def find_preprocessed(dataset_name: str, split: str, workspace: Workspace) -> InputArtifact:
+    """The preprocess artifact of a dataset split with default settings, checked as every input is."""
     config = PreprocessConfig(dataset=dataset_name, split=split)
     spec = preprocess_spec(config, workspace.dataset(dataset_name))
-    manifest = workspace.store.manifest("preprocess", spec.artifact_id)
     path = workspace.store.root / "preprocess" / spec.artifact_id
-    if manifest is None or manifest.status != "complete":
-        state = "does not exist" if manifest is None else f"is {manifest.status}"
-        raise ConfigError(
-            f"{path}: the preprocess artifact of {dataset_name}/{split} {state}: run "
-            f"`deflow-pipeline preprocess --dataset {dataset_name} --split {split}` first"
-        )
-    return path
+    command = f"deflow-pipeline preprocess --dataset {dataset_name} --split {split}"
+    if workspace.store.manifest("preprocess", spec.artifact_id) is None:
+        raise ConfigError(f"{path}: the preprocess artifact of {dataset_name}/{split} does not exist: run `{command}` first")
+    return checked_input(path, workspace, command)
 
 
-def resolve_data(reference: str, workspace: Workspace) -> Path:
+def checked_input(path: Path, workspace: Workspace, command: str) -> InputArtifact:
+    """The artifact at ``path`` as an input: complete (unless allowed otherwise) and with intact files."""
+    manifest = read_manifest_file(path / "manifest.json")
+    if manifest.status != "complete" and not workspace.allow_incomplete:
+        counts = ", ".join(f"{len(manifest.items_with(state))} {state}" for state in ("done", "failed", "missing")
+                           if manifest.items_with(state))
+        failed = manifest.items_with("failed")
+        reason = f"; first failure: {manifest.items[failed[0]].error}" if failed else ""
+        raise ConfigError(f"{path}: the {manifest.stage} artifact is {manifest.status} ({counts}){reason}. "
+                          f"Complete it with `{command}` (or pass --allow-incomplete to use it as it is)")
+    artifact = InputArtifact(path, manifest)
+    damaged = artifact.damaged_files()
+    if damaged:
+        raise InputError(path, f"{len(damaged)} file(s) changed since they were recorded, first {damaged[0]}. "
+                               f"Run `deflow-pipeline verify {artifact.id}`, then `{command}` to redo them")
+    return artifact
+
+
+def resolve_data(reference: str, workspace: Workspace) -> InputArtifact:
     """A preprocess artifact by id, or by DATASET/SPLIT with default preprocess settings."""
     if ARTIFACT_ID.fullmatch(reference):
-        return workspace.store.find("preprocess", reference)
+        path = workspace.store.find("preprocess", reference)
+        manifest = read_manifest_file(path / "manifest.json")
+        dataset = manifest.inputs.get("dataset") or {}
+        command = (f"deflow-pipeline preprocess --dataset {dataset.get('name')} --split {dataset.get('split')}"
+                   f" (with the settings in {path / 'manifest.json'})")
+        return checked_input(path, workspace, command)
     if reference.count("/") == 1:
         dataset, split = reference.split("/")
         return find_preprocessed(dataset, split, workspace)
@@ -56,9 +81,9 @@ def resolve_data(reference: str, workspace: Workspace) -> Path:
 
 def train_artifact_id(config: TrainConfig, workspace: Workspace) -> str:
     """The id of the train artifact ``config`` makes (its data must be preprocessed already)."""
-    train_path = resolve_data(config.train_data, workspace)
-    val_path = resolve_data(config.val_data, workspace) if config.val_data else None
-    return train_spec(config, train_path, val_path).artifact_id
+    train = resolve_data(config.train_data, workspace)
+    val = resolve_data(config.val_data, workspace) if config.val_data else None
+    return train_spec(config, train, val).artifact_id
 
 
 def resolve_predictor(reference: str, workspace: Workspace | None = None) -> Predictor:
@@ -79,6 +104,11 @@ def resolve_predictor(reference: str, workspace: Workspace | None = None) -> Pre
         path = train_artifact / "checkpoints" / f"{which}.pt"
         if not path.is_file():
             raise ConfigError(f"{path}: train artifact {train_match['id']} has no {which} checkpoint yet (train it first)")
+        config = train_artifact / "config.json"
+        trained = checked_input(train_artifact, workspace, f"deflow-pipeline train --config <its pipeline file> (its config: {config})")
+        recorded = [entry for entry in trained.manifest.files if entry.path == f"checkpoints/{which}.pt"]
+        if recorded and (problem := recorded[0].problem(train_artifact)):  # an incomplete run's checkpoint is not recorded
+            raise InputError(path, f"{problem}: run `deflow-pipeline verify {train_match['id']}` and train again")
         label = f"{train_match['id']}:{which}"
     else:
         path = Path(reference)
@@ -95,4 +125,4 @@ def resolve_predictor(reference: str, workspace: Workspace | None = None) -> Pre
     return checkpoint_predictor(path, label, train_artifact)
 
 
-__all__ = ["find_preprocessed", "resolve_data", "resolve_predictor", "train_artifact_id"]
+__all__ = ["checked_input", "find_preprocessed", "resolve_data", "resolve_predictor", "train_artifact_id"]

@@ -110,6 +110,8 @@ def _markdown(summary: EvalSummary, runs: list[EvaluatedRun], figures: list[tupl
     lines = [
         "# Scene flow evaluation report",
         "",
+        *([f"> **Warning: incomplete inputs** (read with `--allow-incomplete`): {'; '.join(summary.incomplete_inputs)}. "
+           "These numbers are not those of the finished inputs.", ""] if summary.incomplete_inputs else []),
         f"Data: preprocess artifact `{summary.data_artifact}`, {summary.evaluated_pairs} frame pairs "
         f"({'av2 official subset: every 5th pair of the split' if summary.subset == 'official' else 'every pair'}), "
         f"{entries[0].evaluated_points if entries else 0:,} evaluated points (non-ground, |x|, |y| ≤ 50 m, valid label).",

@@ -23,9 +23,9 @@ from pathlib import Path
 from typing import Any
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
 
-from deflow_pipeline.config import StageConfig
+from deflow_pipeline.config import StageConfig, StrictModel
 from deflow_pipeline.datasets import Shard
 from deflow_pipeline.errors import PipelineError
 from deflow_pipeline.kernel import Stage, open_target
@@ -36,10 +36,9 @@ from deflow_pipeline.workspace import Workspace
 SUBMISSIONS_FILE = "submissions.jsonl"
 
 
-class JobResources(BaseModel):
+class JobResources(StrictModel):
     """What one job (or one array task) asks SLURM for. None: the cluster's default."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
 
     partition: str | None = None
     account: str | None = None

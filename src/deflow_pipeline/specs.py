@@ -12,6 +12,7 @@ saying what the references of their config resolved to.
 
 from __future__ import annotations
 
+import contextlib
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -27,11 +28,11 @@ from deflow_pipeline.model.deflow import ModelConfig
 from deflow_pipeline.model.losses import LossName
 from deflow_pipeline.pairs import PAIRS_SCHEMA_VERSION, Compression
 from deflow_pipeline.predictions import PREDICTIONS_SCHEMA_VERSION
-from deflow_pipeline.store import ArtifactSpec, write_json
+from deflow_pipeline.store import ArtifactSpec, InputArtifact, json_safe, write_json
 from deflow_pipeline.version import library_versions
 
 TRAIN_SCHEMA_VERSION = 1
-EVAL_SCHEMA_VERSION = 1
+EVAL_SCHEMA_VERSION = 2  # 2: strict JSON (null for undefined metrics), incomplete inputs listed
 #: The ego-motion-only predictor: zero residual flow. Every eval report shows it beside the runs.
 EGO_MOTION = "ego-motion"
 RUN_CONFIG_FILE = "config.json"
@@ -103,12 +104,13 @@ class TrainConfig(StageConfig):
         return self
 
 
-def train_spec(config: TrainConfig, train_path: Path, val_path: Path | None) -> ArtifactSpec:
-    """The identity of the model ``config`` trains on the preprocess artifacts at these paths."""
+def train_spec(config: TrainConfig, train: InputArtifact, val: InputArtifact | None) -> ArtifactSpec:
+    """The identity of the model ``config`` trains on these preprocess artifacts (by id and content)."""
     return ArtifactSpec(
         stage="train",
         config=config.to_dict(),
-        inputs={"train": train_path.name, "val": val_path.name if val_path else None},
+        inputs={"train": train.id, "val": val.id if val else None,
+                "train_content": train.digest, "val_content": val.digest if val else None},
         schema_version=TRAIN_SCHEMA_VERSION,
     )
 
@@ -156,13 +158,13 @@ class InferConfig(StageConfig):
     mask_file: str | None = Field(None, description="the official av2 mask archive (test split); default: our masks")
 
 
-def infer_spec(config: InferConfig, data_path: Path, predictor_identity: dict[str, Any], mask_sha256: str | None) -> ArtifactSpec:
+def infer_spec(config: InferConfig, data: InputArtifact, predictor_identity: dict[str, Any], mask_sha256: str | None) -> ArtifactSpec:
     """The identity of the predictions of one predictor (by what it is, not how it was named) on one artifact."""
     settings = {key: value for key, value in config.to_dict().items() if key not in ("data", "checkpoint", "mask_file")}
     return ArtifactSpec(
         stage="infer",
         config=settings,
-        inputs={"data": data_path.name, "predictor": predictor_identity, "mask_file_sha256": mask_sha256},
+        inputs={"data": data.id, "data_content": data.digest, "predictor": predictor_identity, "mask_file_sha256": mask_sha256},
         schema_version=PREDICTIONS_SCHEMA_VERSION,
     )
 
@@ -177,10 +179,18 @@ class InferRunConfig:
     predictor_identity: dict[str, Any]
     train_artifact: str | None  # the run that made the checkpoint, when known
 
-    def write(self, artifact_path: Path) -> None:
-        write_json(artifact_path / RUN_CONFIG_FILE, {"infer": self.config, "resolved": {
+    def to_json(self) -> dict[str, Any]:
+        return {"infer": self.config, "resolved": {
             "data_artifact": self.data_artifact, "predictor": self.predictor, "predictor_identity": self.predictor_identity,
-            "train_artifact": self.train_artifact}})
+            "train_artifact": self.train_artifact}}
+
+    def write_if_changed(self, artifact_path: Path) -> None:
+        """Write config.json unless it already says this (a finished artifact needs no write access)."""
+        path = artifact_path / RUN_CONFIG_FILE
+        with contextlib.suppress(OSError, ValueError):  # unreadable: rewritten below
+            if json.loads(path.read_text()) == json_safe(self.to_json()):
+                return
+        write_json(path, self.to_json())
 
     @classmethod
     def read(cls, artifact_path: Path) -> InferRunConfig:
@@ -221,13 +231,13 @@ class EvalConfig(StageConfig):
         return [EGO_MOTION] + [run for run in self.runs if run != EGO_MOTION]
 
 
-def eval_spec(config: EvalConfig, data_path: Path, infer_paths: list[Path]) -> ArtifactSpec:
+def eval_spec(config: EvalConfig, data: InputArtifact, infer_paths: list[Path]) -> ArtifactSpec:
     """The identity of an evaluation of these infer artifacts (in run order) against labelled data."""
     settings = {key: value for key, value in config.to_dict().items() if key not in ("data", "runs")}
     return ArtifactSpec(
         stage="eval",
         config=settings,
-        inputs={"data": data_path.name, "predictions": [path.name for path in infer_paths],
+        inputs={"data": data.id, "data_content": data.digest, "predictions": [path.name for path in infer_paths],
                 "av2": library_versions()["av2"]},  # the metric code is av2's: its version is part of the meaning
         schema_version=EVAL_SCHEMA_VERSION,
     )

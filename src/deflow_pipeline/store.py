@@ -17,11 +17,16 @@ temporary name and renamed into place when complete: a killed run leaves no file
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import datetime as dt
+import errno
 import fcntl
+import functools
 import hashlib
 import json
+import math
 import os
+import platform
 import re
 import shutil
 import uuid
@@ -41,6 +46,9 @@ TMP_MARKER = ".tmp-"
 #: Names that may become file names inside an artifact: no separators, no leading dot, no "..".
 SAFE_NAME_PATTERN = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
 
+#: Item details that say how long or where, not what: left out of an artifact's content digest.
+VOLATILE_DETAILS = frozenset({"seconds", "traceback"})
+
 ItemStatus = Literal["done", "failed"]
 ArtifactStatus = Literal["complete", "incomplete", "failed"]
 
@@ -56,11 +64,47 @@ def resolve_store_root(root: Path | str | None = None) -> Path:
     return Path(root)
 
 
+class DiskFullError(PipelineError):
+    """No space left where a file is written: say where, and that a re-run after freeing space resumes."""
+
+    def __init__(self, path: Path, detail: str = "") -> None:
+        super().__init__(f"no space left on the device of {Path(path).parent} while writing {path}{detail}; "
+                         "free some space and run the same command again (finished items are kept)")
+
+
+#: Room kept free beyond a writer's estimate (metadata, the manifest, other processes).
+FREE_SPACE_MARGIN_BYTES = 16 << 20
+
+
+def require_free_space(path: Path, needed_bytes: int) -> None:
+    """Refuse to start writing ``path`` unless its filesystem has ``needed_bytes`` free.
+
+    For writers that cannot fail cleanly on a full disk (HDF5 may crash the process): check before.
+    """
+    folder = Path(path).parent
+    while not folder.exists():
+        folder = folder.parent
+    free = shutil.disk_usage(folder).free
+    if free < needed_bytes:
+        raise DiskFullError(path, f" ({free / 2**20:.1f} MiB free, about {needed_bytes / 2**20:.1f} MiB needed)")
+
+
+def _remove_quietly(path: Path) -> None:
+    # Best effort, on the way out of an error: a failure to clean up (a read-only store) must not hide
+    # the error that got us here. What is left is a temporary no stage trusts; the item's next run removes it.
+    with contextlib.suppress(OSError):
+        if path.is_dir():
+            shutil.rmtree(path)
+        else:
+            path.unlink(missing_ok=True)
+
+
 @contextlib.contextmanager
 def atomic_path(final_path: Path) -> Iterator[Path]:
     """Yield a temporary path beside ``final_path``; on success fsync it and rename it into place.
 
-    On any error the temporary file is removed and ``final_path`` is left as it was.
+    On any error the temporary file is removed and ``final_path`` is left as it was; a full disk is a
+    :class:`DiskFullError` that names the file.
     """
     final_path.parent.mkdir(parents=True, exist_ok=True)
     tmp_path = final_path.with_name(f".{final_path.name}{TMP_MARKER}{uuid.uuid4().hex[:8]}")
@@ -69,8 +113,12 @@ def atomic_path(final_path: Path) -> Iterator[Path]:
         with open(tmp_path, "rb+") as handle:
             os.fsync(handle.fileno())
         os.replace(tmp_path, final_path)
+    except OSError as error:
+        if error.errno == errno.ENOSPC:
+            raise DiskFullError(final_path) from None
+        raise
     finally:
-        tmp_path.unlink(missing_ok=True)
+        _remove_quietly(tmp_path)
 
 
 @contextlib.contextmanager
@@ -83,9 +131,12 @@ def atomic_dir(final_dir: Path) -> Iterator[Path]:
         if final_dir.exists():
             shutil.rmtree(final_dir)
         os.replace(tmp_dir, final_dir)
+    except OSError as error:
+        if error.errno == errno.ENOSPC:
+            raise DiskFullError(final_dir) from None
+        raise
     finally:
-        if tmp_dir.exists():
-            shutil.rmtree(tmp_dir)
+        _remove_quietly(tmp_dir)
 
 
 def atomic_write_text(path: Path, text: str) -> None:
@@ -93,8 +144,24 @@ def atomic_write_text(path: Path, text: str) -> None:
         tmp.write_text(text)
 
 
+def json_safe(value: Any) -> Any:
+    """``value`` with every NaN or infinite float as None: strict JSON (browsers, jq) has no NaN."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {key: json_safe(item) for key, item in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [json_safe(item) for item in value]
+    return value
+
+
+def json_text(value: Any, indent: int | None = 2) -> str:
+    """Strict JSON with sorted keys (NaN and inf as null)."""
+    return json.dumps(json_safe(value), indent=indent, sort_keys=True, allow_nan=False)
+
+
 def write_json(path: Path, value: Any) -> None:
-    atomic_write_text(path, json.dumps(value, indent=2, sort_keys=True) + "\n")
+    atomic_write_text(path, json_text(value) + "\n")
 
 
 def file_sha256(path: Path) -> str:
@@ -103,6 +170,12 @@ def file_sha256(path: Path) -> str:
         for block in iter(lambda: handle.read(1 << 20), b""):
             digest.update(block)
     return digest.hexdigest()
+
+
+@functools.lru_cache(maxsize=4096)
+def _sha256_of(path: str, size_bytes: int, mtime_ns: int) -> str:
+    """A file's hash, hashed once per process for one (size, modification time)."""
+    return file_sha256(Path(path))
 
 
 @dataclass(frozen=True)
@@ -131,23 +204,50 @@ class ArtifactSpec:
 
 @dataclass(frozen=True)
 class FileEntry:
-    """A file of an artifact, relative to its folder, with the size and SHA-256 it had when recorded."""
+    """A file of an artifact, relative to its folder, with the size, SHA-256 and modification time it had
+    when recorded."""
 
     path: str
     size_bytes: int
     sha256: str
+    mtime_ns: int | None = None  # None: recorded by a version that kept no time (always re-hashed)
 
     def to_json(self) -> dict[str, Any]:
-        return {"path": self.path, "size_bytes": self.size_bytes, "sha256": self.sha256}
+        value: dict[str, Any] = {"path": self.path, "size_bytes": self.size_bytes, "sha256": self.sha256}
+        if self.mtime_ns is not None:
+            value["mtime_ns"] = self.mtime_ns
+        return value
 
     @classmethod
     def from_json(cls, value: Any) -> FileEntry:
-        return cls(path=str(value["path"]), size_bytes=int(value["size_bytes"]), sha256=str(value["sha256"]))
+        mtime = value.get("mtime_ns")
+        return cls(path=str(value["path"]), size_bytes=int(value["size_bytes"]), sha256=str(value["sha256"]),
+                   mtime_ns=int(mtime) if mtime is not None else None)
+
+    def problem(self, root: Path, rehash: bool = False) -> str | None:
+        """Why the file at ``root/path`` is not the one recorded, or None if it is.
+
+        Cheap when nothing changed: the size and modification time are compared, and only a file whose time
+        differs (changed in place, copied, touched) is hashed again (``rehash``: always, for silent bit rot).
+        """
+        path = root / self.path
+        try:
+            stat = path.stat()
+        except FileNotFoundError:
+            return f"{path}: missing"
+        if not path.is_file():
+            return f"{path}: not a file"
+        if stat.st_size != self.size_bytes:
+            return f"{path}: {stat.st_size} bytes, {self.size_bytes} recorded: changed since it was written"
+        if rehash or stat.st_mtime_ns != self.mtime_ns:
+            digest = file_sha256(path) if rehash else _sha256_of(str(path), stat.st_size, stat.st_mtime_ns)
+            if digest != self.sha256:
+                return f"{path}: content changed since it was written (SHA-256 {digest[:12]}…, {self.sha256[:12]}… recorded)"
+        return None
 
     def is_present(self, root: Path) -> bool:
-        """There, with its recorded size (hashing every file on every check would cost a re-read of the artifact)."""
-        path = root / self.path
-        return path.is_file() and path.stat().st_size == self.size_bytes
+        """There as recorded (see :meth:`problem`)."""
+        return self.problem(root) is None
 
 
 @dataclass(frozen=True)
@@ -218,6 +318,14 @@ class Manifest:
     def items_with(self, status: str) -> list[str]:
         return [item for item, state in self.items.items() if state.status == status]
 
+    def content_digest(self) -> str:
+        """What the artifact holds, as one hash: its done items and what their records say of them (pairs,
+        counts), without times. A consumer's id includes it, so changed data gives a new downstream artifact;
+        it does not depend on the code version, so a new commit alone does not."""
+        done = {item: {key: value for key, value in state.details.items() if key not in VOLATILE_DETAILS}
+                for item, state in self.items.items() if state.status == "done"}
+        return content_hash({"id": self.id, "items": done}, length=16)
+
     def has_stage_file(self, path: str) -> bool:
         return any(entry.path == path for entry in self.stage_files)
 
@@ -255,6 +363,26 @@ class Manifest:
         )
 
 
+@dataclass(frozen=True)
+class InputArtifact:
+    """An artifact a stage reads, as found when the stage started: where it is and what its manifest said."""
+
+    path: Path
+    manifest: Manifest
+
+    @property
+    def id(self) -> str:
+        return self.path.name
+
+    @property
+    def digest(self) -> str:
+        return self.manifest.content_digest()
+
+    def damaged_files(self) -> list[str]:
+        """The recorded files that are not as recorded (cheap: sizes and times, hashes where a time differs)."""
+        return [problem for entry in self.manifest.files if (problem := entry.problem(self.path))]
+
+
 def read_manifest_file(path: Path) -> Manifest:
     """The manifest at ``path``; a clear error if it is missing or not a manifest."""
     try:
@@ -265,8 +393,17 @@ def read_manifest_file(path: Path) -> Manifest:
         raise PipelineError(f"{path}: unreadable manifest ({type(error).__name__}: {error})") from None
 
 
+@dataclass(frozen=True)
+class VerifyReport:
+    """What :meth:`Artifact.verify` found: the damaged files (none: all as recorded) and how much it hashed."""
+
+    path: Path
+    problems: tuple[str, ...]
+    bytes_hashed: int
+
+
 class Artifact:
-    """One stage output folder. Create with :meth:`Store.open`."""
+    """One stage output folder. Create with :meth:`Store.open` (or :meth:`Store.existing`)."""
 
     def __init__(self, path: Path, spec: ArtifactSpec) -> None:
         self.path = path
@@ -292,9 +429,35 @@ class Artifact:
         return _read_record(self.item_record_path(item))
 
     def item_is_done(self, item: str) -> bool:
-        """Done means: recorded done, and every file it recorded is there with its recorded size."""
+        """Done means: recorded done, and every file it recorded is there as recorded (size, else hash)."""
         record = self.read_item(item)
         return record is not None and record.status == "done" and all(entry.is_present(self.path) for entry in record.files)
+
+    @contextlib.contextmanager
+    def item_lock(self, item: str, wait: bool = True) -> Iterator[None]:
+        """Hold the item's writer lock: one process writes an item at a time (shards, identical runs).
+
+        ``wait`` False: a :class:`PipelineError` saying which process holds it, instead of waiting.
+        """
+        path = self.item_record_path(item).with_suffix(".lock")
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with open(path, "a+") as handle:
+            try:
+                fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                handle.seek(0)
+                holder = handle.read().strip() or "another process"
+                if not wait:
+                    raise PipelineError(f"{self.path}: {item} is being written by {holder}; wait for it to end or stop it") from None
+                fcntl.flock(handle, fcntl.LOCK_EX)
+            handle.seek(0)
+            handle.truncate()
+            handle.write(f"process {os.getpid()} on {platform.node()} since {utc_now()}\n")
+            handle.flush()
+            try:
+                yield
+            finally:
+                fcntl.flock(handle, fcntl.LOCK_UN)
 
     def write_item(
         self,
@@ -312,7 +475,9 @@ class Artifact:
         return record
 
     def _file_entry(self, path: Path) -> FileEntry:
-        return FileEntry(path=path.relative_to(self.path).as_posix(), size_bytes=path.stat().st_size, sha256=file_sha256(path))
+        stat = path.stat()
+        return FileEntry(path=path.relative_to(self.path).as_posix(), size_bytes=stat.st_size,
+                         sha256=_sha256_of(str(path), stat.st_size, stat.st_mtime_ns), mtime_ns=stat.st_mtime_ns)
 
     def item_records(self) -> dict[str, ItemRecord]:
         records = {}
@@ -333,9 +498,19 @@ class Artifact:
 
     @contextlib.contextmanager
     def lock(self) -> Iterator[None]:
-        """An exclusive lock on the artifact, for the read-modify-write of its manifest."""
-        self.path.mkdir(parents=True, exist_ok=True)
-        with open(self.path / ".lock", "w") as handle:
+        """An exclusive lock on the artifact, for the read-modify-write of its manifest.
+
+        In a store this process cannot write (a cluster's read-only dataset store) there is nothing to
+        guard: reading a finished artifact takes no lock, and a write would fail with its own clear error.
+        """
+        try:
+            handle = open(self.path / ".lock", "a")
+        except OSError as error:
+            if error.errno not in (errno.EROFS, errno.EACCES, errno.EPERM):
+                raise
+            yield
+            return
+        with handle:
             fcntl.flock(handle, fcntl.LOCK_EX)
             try:
                 yield
@@ -343,15 +518,20 @@ class Artifact:
                 fcntl.flock(handle, fcntl.LOCK_UN)
 
     def update_manifest(
-        self, expected_items: Sequence[str], extra_files: Sequence[Path] | None = None, write: bool = True
+        self, expected_items: Sequence[str], extra_files: Sequence[Path] | None = None, write: bool = True,
+        finalized: bool = True, stage_entries: Sequence[FileEntry] | None = None,
     ) -> Manifest:
         """Rebuild manifest.json from the item records. Call under :meth:`lock`.
 
         ``extra_files`` are the stage's own files beside the items (an index, a report); None keeps the
-        previous ones that are still there with their recorded size. ``write=False`` only returns it (for a
-        process that reads an artifact another process records).
+        previous ones (``stage_entries``: these records of them, as they are). ``write=False`` only returns it (for a process that
+        reads an artifact another process records). ``finalized=False``: the stage's own files could not be
+        written, so the artifact is not complete even when every item is done.
         """
-        previous = self.read_manifest()
+        try:
+            previous = self.read_manifest()
+        except PipelineError:  # a damaged summary: rebuilt from the records, which are the truth
+            previous = None
         records = self.item_records()
         items: dict[str, ItemState] = {}
         for item in expected_items:
@@ -364,11 +544,19 @@ class Artifact:
                 items[item] = ItemState("failed", error=record.error)
         statuses = {state.status for state in items.values()}
         status: ArtifactStatus = "failed" if "failed" in statuses else ("incomplete" if "missing" in statuses else "complete")
+        if status == "complete" and not finalized:
+            status = "incomplete"
         files = [entry for item, state in items.items() if state.status == "done" for entry in records[item].files]
-        if extra_files is None:
-            stage_files = [entry for entry in (previous.stage_files if previous else ()) if entry.is_present(self.path)]
+        if stage_entries is not None:
+            stage_files = list(stage_entries)
+        elif extra_files is None:
+            # Kept even when one went missing (a report deleted by hand): then the artifact is not complete,
+            # and its stage's next run writes the file again.
+            stage_files = list(previous.stage_files) if previous else []
         else:
             stage_files = [self._file_entry(path) for path in extra_files]
+        if status == "complete" and any(entry.problem(self.path) for entry in stage_files):
+            status = "incomplete"
         files.extend(stage_files)
         manifest = Manifest(
             stage=self.spec.stage,
@@ -385,9 +573,64 @@ class Artifact:
             stage_files=tuple(stage_files),
             size_bytes=sum(entry.size_bytes for entry in files),
         )
-        if write:
-            write_json(self.manifest_path, manifest.to_json())
+        if not write:
+            return manifest
+        if previous is not None and _content(previous) == _content(manifest):
+            return previous  # nothing changed: nothing written (a finished artifact needs no write access)
+        write_json(self.manifest_path, manifest.to_json())
         return manifest
+
+    def verify(self, expected_items: Sequence[str] | None = None) -> VerifyReport:
+        """Hash every recorded file again (silent bit rot, edits that kept size and time); say what is bad.
+
+        A done item with a bad file is recorded failed, so that the next run of its stage redoes it; a stage
+        file (index, report, submission) that is bad is dropped from the manifest, so the next run writes it
+        again. Call under :meth:`lock`.
+        """
+        problems: list[str] = []
+        hashed = 0
+        for item, record in self.item_records().items():
+            if record.status != "done":
+                continue
+            hashed += sum(entry.size_bytes for entry in record.files)
+            bad = [problem for entry in record.files if (problem := entry.problem(self.path, rehash=True))]
+            if bad:
+                problems += bad
+                self.write_item(item, "failed", error=f"verify found {len(bad)} damaged file(s), first {bad[0]}; "
+                                                      "the next run of the stage redoes this item", details={"damaged": bad})
+        try:
+            manifest = self.read_manifest()
+        except PipelineError as error:
+            manifest, problems = None, [*problems, str(error)]
+        if manifest is not None:
+            hashed += sum(entry.size_bytes for entry in manifest.stage_files)
+            checked = [(entry, entry.problem(self.path, rehash=True)) for entry in manifest.stage_files]
+            problems += [problem for _, problem in checked if problem]
+            items = list(expected_items) if expected_items is not None else list(manifest.items)
+            # A bad stage file keeps its record without a time, so every later check hashes it and finds it bad:
+            # the artifact is incomplete until its stage writes the file again.
+            entries = [dataclasses.replace(entry, mtime_ns=None) if problem else entry for entry, problem in checked]
+            self.update_manifest(items, stage_entries=entries)
+        return VerifyReport(self.path, tuple(problems), hashed)
+
+    def stage_files_intact(self) -> bool:
+        """Whether every stage file the manifest lists is still there as recorded (a report deleted by hand is not)."""
+        try:
+            manifest = self.read_manifest()
+        except PipelineError:
+            return False
+        return manifest is not None and all(entry.problem(self.path) is None for entry in manifest.stage_files)
+
+    def remove_stage_temporaries(self) -> int:
+        """Delete the temporaries of stage files (``.<name>.tmp-*`` in the artifact's folder) a killed run left.
+
+        Call under :meth:`lock`: stage files are written under it, so none of these is being written now.
+        """
+        removed = 0
+        for path in self.path.glob(f".*{TMP_MARKER}*"):
+            _remove_quietly(path)
+            removed += 1
+        return removed
 
     def remove_temporaries(self, final_paths: list[Path]) -> int:
         """Delete the temporaries a killed run left for these final paths; return how many.
@@ -404,6 +647,14 @@ class Artifact:
                     path.unlink(missing_ok=True)
                 removed += 1
         return removed
+
+
+def _content(manifest: Manifest) -> dict[str, Any]:
+    """What a manifest says, without when and by which code it was last summed up."""
+    value = manifest.to_json()
+    for key in ("updated", "code_version"):
+        value.pop(key)
+    return value
 
 
 def _read_record(path: Path) -> ItemRecord | None:
@@ -466,7 +717,12 @@ class Store:
 
     def open(self, spec: ArtifactSpec) -> Artifact:
         path = self.root / spec.stage / spec.artifact_id
-        path.mkdir(parents=True, exist_ok=True)
+        if not path.is_dir():
+            try:
+                path.mkdir(parents=True, exist_ok=True)
+            except OSError as error:
+                raise PipelineError(f"{path}: cannot create the {spec.stage} artifact ({error.strerror}); "
+                                    "this store is not writable here: run where it is, or use another --store") from None
         return Artifact(path, spec)
 
     def find(self, stage: str, artifact_id: str) -> Path:
@@ -474,6 +730,14 @@ class Store:
         if not (path / "manifest.json").is_file():
             raise ConfigError(f"{path}: no {stage} artifact with id {artifact_id} in store {self.root}")
         return path
+
+    def existing(self, path: Path) -> Artifact:
+        """The artifact at ``path`` (``<store>/<stage>/<id>/``), from its manifest."""
+        manifest = read_manifest_file(path / "manifest.json")
+        spec = ArtifactSpec(manifest.stage, dict(manifest.config), dict(manifest.inputs), manifest.schema_version)
+        if spec.artifact_id != path.name:
+            raise PipelineError(f"{path}: its manifest describes artifact {spec.artifact_id}, not {path.name}")
+        return Artifact(path, spec)
 
     def manifest(self, stage: str, artifact_id: str) -> Manifest | None:
         """The manifest of ``<stage>/<id>``, or None if there is no such artifact."""
@@ -519,6 +783,7 @@ __all__ = [
     "ArtifactSpec",
     "ArtifactSummary",
     "FileEntry",
+    "InputArtifact",
     "ItemRecord",
     "ItemState",
     "Manifest",

@@ -36,6 +36,9 @@ def check_mask_file(path: Path) -> Path:
         raise InputError(path, "mask_file not found (the official av2 scene-flow mask archive, a .zip)")
     if not zipfile.is_zipfile(path):
         raise InputError(path, "mask_file is not a zip archive")
+    with zipfile.ZipFile(path) as masks:
+        if not any(name.endswith(".feather") for name in masks.namelist()):
+            raise InputError(path, "holds no masks (<log_id>/<timestamp_ns>.feather): a submission would be empty")
     return path
 
 
@@ -95,9 +98,11 @@ def pack_submission(artifact_path: Path, official_masks: Path | None) -> list[Pa
     written: list[Path] = []
     if mask_zip is None:
         mask_zip = artifact_path / MASKS_ZIP
-        with atomic_path(mask_zip) as tmp, zipfile.ZipFile(tmp, "w") as archive:
-            for path in sorted((artifact_path / "masks").glob("*/*.feather")):
-                archive.write(path, arcname=f"{path.parent.name}/{path.name}")
+        with atomic_path(mask_zip) as tmp:
+            with zipfile.ZipFile(tmp, "w") as archive:
+                for path in sorted((artifact_path / "masks").glob("*/*.feather")):
+                    archive.write(path, arcname=f"{path.parent.name}/{path.name}")
+            canonical_zip(tmp)
         written.append(mask_zip)
     output = artifact_path / SUBMISSION_ZIP
     messages = io.StringIO()
@@ -107,8 +112,26 @@ def pack_submission(artifact_path: Path, official_masks: Path | None) -> list[Pa
         if not valid:
             problem = messages.getvalue().strip().splitlines()
             raise PipelineError(f"{output}: av2's submission check failed: {problem[-1] if problem else 'no reason given'}")
+        canonical_zip(tmp)
     written.append(output)
     return written
+
+
+#: The member time of every zip this project writes: the same content gives the same bytes.
+ZIP_TIME = (1980, 1, 1, 0, 0, 0)
+
+
+def canonical_zip(path: Path) -> None:
+    """Rewrite a zip with its members sorted and one fixed time, keeping names, bytes and compression."""
+    with zipfile.ZipFile(path) as source:
+        members = sorted(source.infolist(), key=lambda info: info.filename)
+        contents = [(info, source.read(info)) for info in members]
+    with zipfile.ZipFile(path, "w") as target:
+        for info, data in contents:
+            canonical = zipfile.ZipInfo(info.filename, date_time=ZIP_TIME)
+            canonical.compress_type = info.compress_type
+            canonical.external_attr = 0o644 << 16
+            target.writestr(canonical, data)
 
 
 __all__ = ["MASKS_ZIP", "SUBMISSION_ZIP", "check_mask_file", "pack_submission", "submission_pairs", "write_submission_file"]

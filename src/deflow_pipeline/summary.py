@@ -2,11 +2,13 @@
 
 Written by the eval stage, read by the report and by anyone comparing runs; one typed record, so a reader
 never indexes nested dicts by strings. Official metrics keep av2's own result names (``"EPE 3-Way Average"``).
+A value that is undefined (a subset without points) is NaN here and ``null`` in the file, which is strict JSON.
 """
 
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -16,6 +18,11 @@ from deflow_pipeline.metrics.bucketed import BucketedSummary
 from deflow_pipeline.store import write_json
 
 METRICS_FILE = "metrics.json"
+
+
+def number(value: Any) -> float:
+    """A float from metrics.json, where an undefined value (no points of that kind) is null."""
+    return math.nan if value is None else float(value)
 
 
 @dataclass(frozen=True)
@@ -64,8 +71,8 @@ class RunSummary:
     @classmethod
     def from_json(cls, value: Any) -> RunSummary:
         return cls(str(value["name"]), str(value["reference"]), str(value["infer_artifact"]), value.get("train_artifact"),
-                   {str(k): float(v) for k, v in value["official"].items()}, BucketedSummary.from_json(value["bucketed"]),
-                   tuple(DistanceBin(float(r["from_m"]), float(r["to_m"]), bool(r["dynamic"]), int(r["points"]), float(r["epe_m"]))
+                   {str(k): number(v) for k, v in value["official"].items()}, BucketedSummary.from_json(value["bucketed"]),
+                   tuple(DistanceBin(float(r["from_m"]), float(r["to_m"]), bool(r["dynamic"]), int(r["points"]), number(r["epe_m"]))
                          for r in value["error_by_distance"]), int(value["evaluated_points"]))
 
 
@@ -81,11 +88,14 @@ class EvalSummary:
     runs: tuple[RunSummary, ...]
     code_version: dict[str, Any]
     av2_version: str
+    #: Inputs read although not complete (``--allow-incomplete``), each "stage id: status"; empty normally.
+    incomplete_inputs: tuple[str, ...] = ()
 
     def to_json(self) -> dict[str, Any]:
         return {"schema_version": self.schema_version, "eval_artifact": self.eval_artifact, "data_artifact": self.data_artifact,
                 "subset": self.subset, "evaluated_pairs": self.evaluated_pairs, "runs": [run.to_json() for run in self.runs],
-                "code_version": dict(self.code_version), "av2_version": self.av2_version}
+                "code_version": dict(self.code_version), "av2_version": self.av2_version,
+                "incomplete_inputs": list(self.incomplete_inputs)}
 
     def write(self, path: Path) -> None:
         write_json(path, self.to_json())
@@ -97,7 +107,7 @@ class EvalSummary:
             return cls(int(value["schema_version"]), str(value["eval_artifact"]), str(value["data_artifact"]),
                        str(value["subset"]), int(value["evaluated_pairs"]),
                        tuple(RunSummary.from_json(run) for run in value["runs"]), dict(value["code_version"]),
-                       str(value["av2_version"]))
+                       str(value["av2_version"]), tuple(str(entry) for entry in value.get("incomplete_inputs", ())))
         except FileNotFoundError:
             raise InputError(path, "missing") from None
         except (OSError, ValueError, KeyError, TypeError, AttributeError) as error:

@@ -22,15 +22,20 @@ class Workspace:
     Args:
         store: the artifact store.
         data_manifest: the dataset declarations; default ``$DEFLOW_DATA_MANIFEST``, else ./data_manifest.yaml.
+        allow_incomplete: whether inputs that are incomplete or failed may be read (see references).
     """
 
     store: Store = field(default_factory=Store)
     data_manifest: Path = field(default_factory=lambda: resolve_manifest_path(None))
+    #: Let stages read inputs that are not complete (``--allow-incomplete``); reports then say so.
+    allow_incomplete: bool = False
 
     @classmethod
-    def at(cls, store: Store | Path | str | None = None, data_manifest: Path | str | None = None) -> Workspace:
+    def at(cls, store: Store | Path | str | None = None, data_manifest: Path | str | None = None,
+           allow_incomplete: bool = False) -> Workspace:
         """A workspace from a store (or its root) and a data-manifest path, each defaulted as documented."""
-        return cls(store if isinstance(store, Store) else Store(store), resolve_manifest_path(data_manifest).absolute())
+        return cls(store if isinstance(store, Store) else Store(store), resolve_manifest_path(data_manifest).absolute(),
+                   allow_incomplete)
 
     @functools.cached_property
     def datasets(self) -> dict[str, Dataset]:

@@ -98,8 +98,11 @@ class BucketedSummary:
 
     @classmethod
     def from_json(cls, value: Any) -> BucketedSummary:
-        return cls(float(value["mean_dynamic_normalized_epe"]), float(value["mean_static_epe"]),
-                   {str(meta): ClassBuckets(float(c["static_epe"]), float(c["dynamic_normalized_epe"]), int(c["static_points"]),
+        def number(x: Any) -> float:  # null in the file: undefined (no points of that kind)
+            return math.nan if x is None else float(x)
+
+        return cls(number(value["mean_dynamic_normalized_epe"]), number(value["mean_static_epe"]),
+                   {str(meta): ClassBuckets(number(c["static_epe"]), number(c["dynamic_normalized_epe"]), int(c["static_points"]),
                                             int(c["dynamic_points"])) for meta, c in value["classes"].items()})
 
 

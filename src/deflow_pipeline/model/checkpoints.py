@@ -13,6 +13,7 @@ while older releases and this project use the ego frame.
 
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 from typing import Any, Literal
 
@@ -20,9 +21,9 @@ import torch
 from pydantic import ValidationError
 
 from deflow_pipeline.config import format_validation_error
-from deflow_pipeline.errors import InputError
+from deflow_pipeline.errors import InputError, PipelineError
 from deflow_pipeline.model.deflow import ModelConfig, SceneFlowModel
-from deflow_pipeline.store import atomic_path
+from deflow_pipeline.store import DiskFullError, atomic_path, require_free_space
 from deflow_pipeline.version import code_version
 
 CHECKPOINT_FORMAT = "deflow-pipeline-checkpoint"
@@ -33,9 +34,23 @@ UP_LIDAR_IN_EGO_M = (1.35018, 0.0, 1.64042)
 
 
 def save_checkpoint(path: Path, payload: dict[str, Any]) -> None:
-    """Write atomically (temporary file, then rename)."""
-    with atomic_path(Path(path)) as tmp:
-        torch.save(payload, tmp)
+    """Write atomically (temporary file, then rename). Never writes non-finite weights; a full disk is one
+    clear error (torch's own is a C++ assertion)."""
+    path = Path(path)
+    tensors = {k: v for k, v in payload.get("state_dict", {}).items() if torch.is_tensor(v) and v.is_floating_point()}
+    bad = [k for k, v in tensors.items() if not bool(torch.isfinite(v).all())]
+    if bad:
+        raise PipelineError(f"{path}: not written: {len(bad)} of {len(tensors)} weight tensors hold NaN/inf, first {bad[0]} "
+                            "(the training diverged)")
+    size = sum(v.numel() * v.element_size() for v in payload.get("state_dict", {}).values() if torch.is_tensor(v))
+    require_free_space(path, 3 * size + (16 << 20))  # the weights, the optimizer's two moments, and room
+    with atomic_path(path) as tmp:
+        try:
+            torch.save(payload, tmp)
+        except RuntimeError as error:  # torch reports a full disk as a failed write in its zip writer
+            if shutil.disk_usage(tmp.parent).free < (1 << 20) or "write" in str(error).lower():
+                raise DiskFullError(path) from None
+            raise
 
 
 def make_checkpoint(
@@ -72,12 +87,18 @@ def read_checkpoint(path: Path) -> dict[str, Any]:
 def load_model(path: Path) -> tuple[SceneFlowModel, dict[str, Any]]:
     """The model of a checkpoint, in eval mode, and the checkpoint's payload."""
     payload = read_checkpoint(path)
+    if not isinstance(payload.get("model_config"), dict) or not isinstance(payload.get("state_dict"), dict):
+        raise InputError(path, "checkpoint lacks model_config or state_dict (import the authors' .ckpt with import-checkpoint)")
     try:
         config = ModelConfig.model_validate(payload["model_config"])
     except ValidationError as error:
         raise InputError(path, format_validation_error(error, "model_config")) from None
     model = SceneFlowModel(config)
-    model.load_state_dict(payload["state_dict"])
+    try:
+        model.load_state_dict(payload["state_dict"])
+    except RuntimeError as error:  # missing, unexpected or mis-shaped tensors
+        first = str(error).strip().splitlines()[0:2]
+        raise InputError(path, f"its weights do not fit its model_config ({' '.join(line.strip() for line in first)[:300]})") from None
     return model.eval(), payload
 
 

@@ -11,9 +11,10 @@ from dataclasses import dataclass
 from typing import Literal
 
 import torch
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import Field, model_validator
 from torch import Tensor, nn
 
+from deflow_pipeline.config import StrictModel
 from deflow_pipeline.model.decoders import GRUDecoder, LinearDecoder
 from deflow_pipeline.model.pillars import PillarFeatureNet, gather_from_image, scatter_to_image
 from deflow_pipeline.model.unet import FastFlow3DUNet
@@ -22,10 +23,9 @@ from deflow_pipeline.model.voxelize import PillarGrid, voxelize
 PILLAR_CHANNELS = 32
 
 
-class ModelConfig(BaseModel):
+class ModelConfig(StrictModel):
     """The network. Defaults are the paper's configuration (0.2 m pillars, ±51.2 m, 512 × 512, 4 GRU steps)."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
 
     decoder: Literal["gru", "linear"] = Field("gru", description="gru: DeFlow; linear: FastFlow3D's decoder")
     gru_iterations: int = Field(4, ge=1, le=64)

@@ -30,7 +30,7 @@ from deflow_pipeline.references import resolve_data
 from deflow_pipeline.report import write_report
 from deflow_pipeline.specs import EVAL_SCHEMA_VERSION, EvalConfig, InferConfig, eval_spec
 from deflow_pipeline.stages.infer import InferStage
-from deflow_pipeline.store import ArtifactSpec, Manifest, atomic_path
+from deflow_pipeline.store import ArtifactSpec, InputArtifact, Manifest, atomic_path
 from deflow_pipeline.summary import METRICS_FILE, DistanceBin, EvalSummary, EvaluatedRun, RunSummary
 from deflow_pipeline.version import code_version, library_versions
 from deflow_pipeline.workspace import Workspace
@@ -39,42 +39,52 @@ from deflow_pipeline.workspace import Workspace
 @dataclass(frozen=True)
 class EvalPlan:
     config: EvalConfig
-    data_path: Path
+    data: InputArtifact
     index: pd.DataFrame
     runs: list[EvaluatedRun]  # the ego-motion baseline first
     evaluated: dict[str, set[int]]  # t0 of the evaluated pairs, by log
     workspace: Workspace
+
+    @property
+    def incomplete_inputs(self) -> list[str]:
+        """Inputs read although not complete (allowed by --allow-incomplete): the report names them."""
+        found = [] if self.data.manifest.status == "complete" else [f"preprocess {self.data.id}: {self.data.manifest.status}"]
+        for run in self.runs:
+            manifest = self.workspace.store.manifest("train", run.train_artifact.name) if run.train_artifact else None
+            if manifest is not None and manifest.status != "complete":
+                found.append(f"train {manifest.id}: {manifest.status} (the checkpoint of {run.name} is not its final one)")
+        return found
 
 
 class EvalStage(Stage[EvalConfig, EvalPlan]):
     name = "eval"
     config_type = EvalConfig
 
-    def _data(self, config: EvalConfig, workspace: Workspace) -> tuple[Path, pd.DataFrame]:
-        data_path = resolve_data(config.data, workspace)
-        index = read_index(data_path)
+    def _data(self, config: EvalConfig, workspace: Workspace) -> tuple[InputArtifact, pd.DataFrame]:
+        data = resolve_data(config.data, workspace)
+        index = read_index(data.path)
         if not bool(index["labelled"].all()):
-            raise InputError(data_path, "has no flow labels (an unlabelled split): nothing to evaluate against")
-        return data_path, index
+            raise InputError(data.path, "has no flow labels (an unlabelled split): nothing to evaluate against")
+        return data, index
 
-    def _runs(self, config: EvalConfig, data_path: Path, workspace: Workspace) -> list[EvaluatedRun]:
+    def _runs(self, config: EvalConfig, data: InputArtifact, workspace: Workspace) -> list[EvaluatedRun]:
         """Each run's infer artifact (opened, not predicted) and what its reference resolved to."""
         runs = []
         for reference in config.all_runs:
-            target = open_target(InferStage(), _infer_config(data_path, reference), workspace)
+            target = open_target(InferStage(), _infer_config(data, reference), workspace)
             predictor = target.context.predictor
             runs.append(EvaluatedRun(predictor.name, reference, target.artifact.path, predictor.train_artifact))
         return runs
 
     def spec(self, config: EvalConfig, workspace: Workspace) -> ArtifactSpec:
-        data_path, _ = self._data(config, workspace)
-        return eval_spec(config, data_path, [run.infer_path for run in self._runs(config, data_path, workspace)])
+        data, _ = self._data(config, workspace)
+        return eval_spec(config, data, [run.infer_path for run in self._runs(config, data, workspace)])
 
     def open(self, config: EvalConfig, workspace: Workspace) -> Target[EvalPlan]:
-        data_path, index = self._data(config, workspace)
-        runs = self._runs(config, data_path, workspace)
-        artifact = workspace.store.open(eval_spec(config, data_path, [run.infer_path for run in runs]))
-        plan = EvalPlan(config, data_path, index, runs, _evaluated_pairs(index, config.subset), workspace)
+        data, index = self._data(config, workspace)
+        runs = self._runs(config, data, workspace)
+        artifact = workspace.store.open(eval_spec(config, data, [run.infer_path for run in runs]))
+        plan = EvalPlan(config, data, index, runs, _evaluated_pairs(index, config.subset), workspace)
         return Target(artifact, tuple(sorted(set(index["log_id"]))), plan)
 
     @contextlib.contextmanager
@@ -86,13 +96,13 @@ class EvalStage(Stage[EvalConfig, EvalPlan]):
         infer_options = RunOptions(device=options.device, batch_size=options.batch_size, progress=options.progress,
                                    shard=options.shard, finalize_only=options.finalize_only)
         for run in plan.runs:
-            predicted = run_stage(InferStage(), _infer_config(plan.data_path, run.reference), plan.workspace, infer_options)
+            predicted = run_stage(InferStage(), _infer_config(plan.data, run.reference), plan.workspace, infer_options)
             unpredicted = [log_id for log_id in needed if predicted.manifest.items[log_id].status != "done"]
             if unpredicted:
                 problems = "; ".join(predicted.failed.values()) or f"{len(unpredicted)} log(s) not predicted, first {unpredicted[0]}"
                 raise PipelineError(f"{predicted.artifact_path}: predictions of {run.reference} are {predicted.status}: {problems}")
         files = dict(zip(plan.index["log_id"], plan.index["file"]))
-        yield lambda log_id: _evaluate_log(log_id, plan.data_path / files[log_id], plan, target)
+        yield lambda log_id: _evaluate_log(log_id, plan.data.path / files[log_id], plan, target)
 
     def is_finalized(self, target: Target[EvalPlan], manifest: Manifest) -> bool:
         return manifest.has_stage_file(METRICS_FILE)
@@ -100,7 +110,7 @@ class EvalStage(Stage[EvalConfig, EvalPlan]):
     def finalize(self, target: Target[EvalPlan], manifest: Manifest) -> Sequence[Path]:
         plan = target.context
         summary = summarize_artifact(target, list(target.items))
-        return write_report(target.artifact.path, summary, plan.runs, plan.config, plan.data_path, plan.evaluated)
+        return write_report(target.artifact.path, summary, plan.runs, plan.config, plan.data.path, plan.evaluated)
 
     def summarize(self, target: Target[EvalPlan], manifest: Manifest) -> tuple[str, list[str], dict[str, Any]]:
         if manifest.status != "complete" or not manifest.has_stage_file(METRICS_FILE):
@@ -119,8 +129,8 @@ class EvalStage(Stage[EvalConfig, EvalPlan]):
         return "", lines, {"summary": summary, "runs": target.context.runs}
 
 
-def _infer_config(data_path: Path, reference: str) -> InferConfig:
-    return InferConfig(data=data_path.name, checkpoint=reference)
+def _infer_config(data: InputArtifact, reference: str) -> InferConfig:
+    return InferConfig(data=data.id, checkpoint=reference)
 
 
 def _evaluated_pairs(index: pd.DataFrame, subset: str) -> dict[str, set[int]]:
@@ -206,12 +216,13 @@ def summarize_artifact(target: Target[EvalPlan], logs: list[str]) -> EvalSummary
     return EvalSummary(
         schema_version=EVAL_SCHEMA_VERSION,
         eval_artifact=artifact.id,
-        data_artifact=plan.data_path.name,
+        data_artifact=plan.data.id,
         subset=plan.config.subset,
         evaluated_pairs=num_pairs,
         runs=tuple(summaries),
         code_version=code_version(),
         av2_version=library_versions()["av2"],
+        incomplete_inputs=tuple(plan.incomplete_inputs),
     )
 
 

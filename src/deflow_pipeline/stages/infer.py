@@ -28,14 +28,24 @@ from deflow_pipeline.av2log import LIDAR_SUBDIR, read_lidar_sweep
 from deflow_pipeline.config import canonical_json
 from deflow_pipeline.data import PairDataset, collate_pairs, pair_sample
 from deflow_pipeline.distributed import select_device
-from deflow_pipeline.errors import ConfigError, InputError
+from deflow_pipeline.errors import ConfigError, InputError, PipelineError
 from deflow_pipeline.kernel import ItemResult, ItemWork, RunOptions, Stage, StageRun, Target, run_stage
 from deflow_pipeline.pairs import FramePair, pairs_by_log, read_index
 from deflow_pipeline.predictions import PREDICTIONS_SCHEMA_VERSION, PairPrediction, write_log_predictions
 from deflow_pipeline.predictor import Predictor
 from deflow_pipeline.references import resolve_data, resolve_predictor
 from deflow_pipeline.specs import InferConfig, InferRunConfig, infer_spec
-from deflow_pipeline.store import ArtifactSpec, Manifest, atomic_dir, atomic_path, file_sha256, read_manifest_file
+from deflow_pipeline.store import (
+    FREE_SPACE_MARGIN_BYTES,
+    ArtifactSpec,
+    InputArtifact,
+    Manifest,
+    atomic_dir,
+    atomic_path,
+    file_sha256,
+    read_manifest_file,
+    require_free_space,
+)
 from deflow_pipeline.submission import SUBMISSION_ZIP, check_mask_file, pack_submission, submission_pairs, write_submission_file
 from deflow_pipeline.version import code_version
 from deflow_pipeline.workspace import Workspace
@@ -46,16 +56,20 @@ class InferPlan:
     """What the predictions of one predictor on one preprocess artifact need, resolved once per run."""
 
     config: InferConfig
-    data_path: Path
+    data: InputArtifact
     predictor: Predictor
     official_masks: Path | None
     index: pd.DataFrame
     workspace: Workspace
 
+    @property
+    def data_path(self) -> Path:
+        return self.data.path
+
 
 @dataclass(frozen=True)
 class _Resolved:
-    data_path: Path
+    data: InputArtifact
     predictor: Predictor
     official_masks: Path | None
 
@@ -66,12 +80,12 @@ class InferStage(Stage[InferConfig, InferPlan]):
     progress_unit = "pair"
 
     def _resolve(self, config: InferConfig, workspace: Workspace) -> _Resolved:
-        data_path = resolve_data(config.data, workspace)
+        data = resolve_data(config.data, workspace)
         predictor = resolve_predictor(config.checkpoint, workspace)
         official_masks = check_mask_file(Path(config.mask_file)) if config.mask_file is not None else None
         if official_masks is not None and not config.full_flow:
             raise ConfigError("infer: mask_file needs full_flow: true (the official masks cover ground points too)")
-        return _Resolved(data_path, predictor, official_masks)
+        return _Resolved(data, predictor, official_masks)
 
     def spec(self, config: InferConfig, workspace: Workspace) -> ArtifactSpec:
         resolved = self._resolve(config, workspace)
@@ -79,20 +93,17 @@ class InferStage(Stage[InferConfig, InferPlan]):
 
     def _spec(self, config: InferConfig, resolved: _Resolved) -> ArtifactSpec:
         masks_sha256 = file_sha256(resolved.official_masks) if resolved.official_masks else None
-        return infer_spec(config, resolved.data_path, resolved.predictor.identity, masks_sha256)
+        return infer_spec(config, resolved.data, resolved.predictor.identity, masks_sha256)
 
     def open(self, config: InferConfig, workspace: Workspace) -> Target[InferPlan]:
         resolved = self._resolve(config, workspace)
-        # Predictions of a partial split would make a wrong official subset (it counts pairs over the split).
-        status = read_manifest_file(resolved.data_path / "manifest.json").status
-        if status != "complete":
-            raise ConfigError(f"{resolved.data_path}: the preprocess artifact is {status}; finish it first (re-run its preprocess)")
-        index = read_index(resolved.data_path)
+        index = read_index(resolved.data.path)
         artifact = workspace.store.open(self._spec(config, resolved))
         predictor = resolved.predictor
-        InferRunConfig(config.to_dict(), str(resolved.data_path), predictor.name, predictor.identity,
-                       str(predictor.train_artifact) if predictor.train_artifact else None).write(artifact.path)
-        plan = InferPlan(config, resolved.data_path, predictor, resolved.official_masks, index, workspace)
+        # What the references resolved to, by id: the same artifact gives the same file whatever it was named.
+        InferRunConfig({**config.to_dict(), "data": resolved.data.id}, resolved.data.id, predictor.name, predictor.identity,
+                       predictor.train_artifact.name if predictor.train_artifact else None).write_if_changed(artifact.path)
+        plan = InferPlan(config, resolved.data, predictor, resolved.official_masks, index, workspace)
         return Target(artifact, tuple(sorted(set(index["log_id"]))), plan)
 
     def item_weight(self, target: Target[InferPlan], item: str) -> int:
@@ -116,9 +127,9 @@ class InferStage(Stage[InferConfig, InferPlan]):
             raw_split_dir=_raw_split_dir(plan.data_path, plan.workspace) if plan.config.full_flow else None,
             subset=submission_pairs(pairs_by_log(plan.index), plan.official_masks) if plan.config.submission else set(),
             file_attrs={"schema_version": PREDICTIONS_SCHEMA_VERSION, "artifact_id": target.artifact.id,
-                        "data_artifact_id": plan.data_path.name, "predictor": predictor.name,
+                        "data_artifact_id": plan.data.id, "predictor": predictor.name,
                         "predictor_identity": canonical_json(predictor.identity),
-                        "config": canonical_json(plan.config.to_dict()), "code_version": canonical_json(code_version())},
+                        "config": canonical_json(target.artifact.spec.config), "code_version": canonical_json(code_version())},
             artifact_path=target.artifact.path,
         )
         yield lambda log_id: run.log(target, log_id)
@@ -164,6 +175,9 @@ class _LogPredictor:
         submission_dir = artifact.path / "submission" / log_id
         masks_dir = artifact.path / "masks" / log_id
         artifact.remove_temporaries([output, submission_dir, masks_dir, artifact.item_record_path(log_id)])
+        pairs_file = self.plan.data_path / str(self.plan.index.loc[self.plan.index["log_id"] == log_id, "file"].iloc[0])
+        # HDF5 cannot fail cleanly on a full disk: predictions (and full flow) take at most about the pairs' size.
+        require_free_space(output, 2 * pairs_file.stat().st_size + FREE_SPACE_MARGIN_BYTES)
         with atomic_path(output) as tmp, atomic_dir(submission_dir) as tmp_submission, atomic_dir(masks_dir) as tmp_masks:
             tmp_submission.mkdir(parents=True)
             tmp_masks.mkdir(parents=True)
@@ -191,6 +205,10 @@ class _LogPredictor:
             offsets = np.cumsum([0] + [len(pair.pc0_ego1_m) for pair in pairs])
             for b, pair in enumerate(pairs):
                 pair_residual = residual_np[offsets[b] : offsets[b + 1]]
+                bad = int((~np.isfinite(pair_residual).all(axis=1)).sum())
+                if bad:
+                    raise PipelineError(f"{self.predictor.name}: NaN/inf flow for {bad} of {len(pair_residual)} points of pair "
+                                        f"{pair.log_id}/{pair.timestamp_ns_0}: nothing is written for this log")
                 full = full_flow(pair, pair_residual, self.raw_split_dir) if self.raw_split_dir is not None else None
                 yield pair, PairPrediction(
                     timestamp_ns_0=pair.timestamp_ns_0,

@@ -24,7 +24,7 @@ from deflow_pipeline.kernel import ItemResult, RunOptions, Stage, StageRun, Targ
 from deflow_pipeline.labels import scene_flow_labels
 from deflow_pipeline.pairs import INDEX_FILE, PAIRS_SCHEMA_VERSION, FramePair, write_index, write_log_pairs
 from deflow_pipeline.specs import PreprocessConfig, preprocess_spec
-from deflow_pipeline.store import Artifact, ArtifactSpec, Manifest, atomic_path
+from deflow_pipeline.store import FREE_SPACE_MARGIN_BYTES, Artifact, ArtifactSpec, Manifest, atomic_path, require_free_space
 from deflow_pipeline.version import code_version, library_versions
 from deflow_pipeline.workspace import Workspace
 
@@ -63,6 +63,10 @@ class PreprocessStage(Stage[PreprocessConfig, PreprocessPlan]):
             raise InputError(entry.log_dir, f"log id {entry.log_id!r} is not a safe file name")
         artifact.remove_temporaries([output_path, artifact.item_record_path(entry.log_id)])
         av2_log = AV2Log.open(entry.log_dir, plan.labelled)
+        # HDF5 cannot fail cleanly on a full disk (it may crash the process): make sure the file fits first.
+        # Measured on the AV2 excerpt: 1.26 MiB of pairs per 0.97 MiB sweep file; ask for twice the raw size.
+        raw_bytes = sum(av2_log.sweep_path(int(t)).stat().st_size for t in av2_log.sweep_timestamps_ns)
+        require_free_space(output_path, 2 * raw_bytes + FREE_SPACE_MARGIN_BYTES)
         attrs = {**plan.file_attrs, "log_id": entry.log_id, "city": av2_log.city}
         counters = {"nonfinite_points_dropped": 0}
         with atomic_path(output_path) as tmp_path:

@@ -17,6 +17,8 @@ import contextlib
 import functools
 import logging
 import math
+import os
+import shutil
 import signal
 import sys
 import time
@@ -32,7 +34,7 @@ from tqdm import tqdm
 
 from deflow_pipeline.data import EffectiveBatchPlan, PairBatch, PairDataset, check_labelled, collate_pairs
 from deflow_pipeline.distributed import Distributed, process_rank, select_device
-from deflow_pipeline.errors import ConfigError, PipelineError
+from deflow_pipeline.errors import ConfigError, InputError, PipelineError
 from deflow_pipeline.kernel import (
     EXIT_INTERRUPTED,
     ItemInterrupted,
@@ -51,18 +53,21 @@ from deflow_pipeline.model.deflow import SceneFlowModel, count_parameters
 from deflow_pipeline.model.losses import batch_loss
 from deflow_pipeline.references import resolve_data
 from deflow_pipeline.specs import RUN_CONFIG_FILE, TrainConfig, TrainRunConfig, train_spec
-from deflow_pipeline.store import ArtifactSpec, Manifest, stage_artifact
+from deflow_pipeline.store import ArtifactSpec, InputArtifact, Manifest, stage_artifact
 from deflow_pipeline.workspace import Workspace
 
 ITEM = "model"
+FRESH_DIR = ".fresh"
+#: A step whose loss or gradient is NaN/inf is skipped; this many in a row end the run with an error.
+MAX_NONFINITE_STEPS_IN_A_ROW = 5
 log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
 class TrainPlan:
     config: TrainConfig
-    train_path: Path
-    val_path: Path | None
+    train: InputArtifact
+    val: InputArtifact | None
 
 
 class TrainStage(Stage[TrainConfig, TrainPlan]):
@@ -72,18 +77,18 @@ class TrainStage(Stage[TrainConfig, TrainPlan]):
     progress_unit = "model"
     distributed = True
 
-    def _paths(self, config: TrainConfig, workspace: Workspace) -> tuple[Path, Path | None]:
-        train_path = resolve_data(config.train_data, workspace)
-        val_path = resolve_data(config.val_data, workspace) if config.val_data else None
-        return train_path, val_path
+    def _inputs(self, config: TrainConfig, workspace: Workspace) -> tuple[InputArtifact, InputArtifact | None]:
+        train = resolve_data(config.train_data, workspace)
+        val = resolve_data(config.val_data, workspace) if config.val_data else None
+        return train, val
 
     def spec(self, config: TrainConfig, workspace: Workspace) -> ArtifactSpec:
-        return train_spec(config, *self._paths(config, workspace))
+        return train_spec(config, *self._inputs(config, workspace))
 
     def open(self, config: TrainConfig, workspace: Workspace) -> Target[TrainPlan]:
-        train_path, val_path = self._paths(config, workspace)
-        artifact = workspace.store.open(train_spec(config, train_path, val_path))
-        return Target(artifact, (ITEM,), TrainPlan(config, train_path, val_path), records=process_rank() == 0)
+        train, val = self._inputs(config, workspace)
+        artifact = workspace.store.open(train_spec(config, train, val))
+        return Target(artifact, (ITEM,), TrainPlan(config, train, val), records=process_rank() == 0)
 
     @contextlib.contextmanager
     def prepare(self, target: Target[TrainPlan], options: RunOptions, todo: Sequence[str]) -> Iterator[ItemWork]:
@@ -141,8 +146,9 @@ class _Training:
 
     def __init__(self, target: Target[TrainPlan], options: RunOptions, ctx: Distributed, device: torch.device) -> None:
         self.artifact, self.config, self.options, self.ctx, self.device = target.artifact, target.context.config, options, ctx, device
+        self.plan = target.context
         config = self.config
-        self.workers = options.workers if options.workers is not None else (0 if device.type == "cpu" else 4)
+        self.workers = _worker_count(options.workers, device, announce=options.announce and ctx.is_main)
         per_device_total = config.batch_size_per_device * ctx.world_size
         if config.effective_batch_size % per_device_total:
             raise ConfigError(
@@ -150,7 +156,8 @@ class _Training:
                 f"{config.batch_size_per_device} × {ctx.world_size} device(s)"
             )
         self.accumulation = config.effective_batch_size // per_device_total
-        train_path, val_path = target.context.train_path, target.context.val_path
+        train_path = target.context.train.path
+        val_path = target.context.val.path if target.context.val else None
         if options.stage_data is not None:  # read from node-local disk; the artifact ids stay those of the store
             train_path = stage_artifact(train_path, options.stage_data)
             val_path = stage_artifact(val_path, options.stage_data) if val_path else None
@@ -168,18 +175,23 @@ class _Training:
         self.total_steps = self.batches.steps_per_epoch * config.epochs
         if config.max_steps is not None:
             self.total_steps = min(self.total_steps, config.max_steps)
-        self.checkpoints = self.artifact.path / "checkpoints"
-        self.metrics_path = self.artifact.path / METRICS_FILE
+        # Start over (--force, or a finished run whose files were damaged) beside the old result, in .fresh/,
+        # and put it in place only when complete: a killed forced run loses nothing. Otherwise resume in place.
+        record = self.artifact.read_item(ITEM)
+        self.fresh = options.force or (record is not None and (record.status == "done" or bool(record.details.get("damaged"))))
+        self.work_dir = self.artifact.path / FRESH_DIR if self.fresh else self.artifact.path
+        self.checkpoints = self.work_dir / "checkpoints"
+        self.metrics_path = self.work_dir / METRICS_FILE
 
     def run(self) -> ItemResult:
         config, ctx, batches, device = self.config, self.ctx, self.batches, self.device
         last_path, best_path = self.checkpoints / "last.pt", self.checkpoints / "best.pt"
         if ctx.is_main:
-            if self.options.force:  # start over: nothing of the previous run may be resumed or trusted
-                for path in (last_path, best_path, self.metrics_path, self.artifact.item_record_path(ITEM)):
-                    path.unlink(missing_ok=True)
+            if self.fresh:
+                shutil.rmtree(self.work_dir, ignore_errors=True)
+            self.checkpoints.mkdir(parents=True, exist_ok=True)
             TrainRunConfig(config.to_dict(), str(self.train_path), str(self.val_path) if self.val_path else None,
-                           ctx.world_size, self.accumulation, str(device)).write(self.artifact.path)
+                           ctx.world_size, self.accumulation, str(device)).write(self.work_dir)
         ctx.barrier()
 
         torch.manual_seed(config.seed)
@@ -187,12 +199,15 @@ class _Training:
         optimizer = torch.optim.Adam(model.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay)
         start, best_value = 0, None
         if last_path.is_file():
-            payload = read_checkpoint(last_path)
-            model.load_state_dict(payload["state_dict"])
-            optimizer.load_state_dict(payload["training"]["optimizer"])
-            start = int(payload["training"]["step"])
-            best_value = payload["training"].get("best_value")
-            torch.set_rng_state(payload["training"]["torch_rng_state"])
+            try:
+                payload = read_checkpoint(last_path)
+                model.load_state_dict(payload["state_dict"])
+                optimizer.load_state_dict(payload["training"]["optimizer"])
+                start = int(payload["training"]["step"])
+                best_value = payload["training"].get("best_value")
+                torch.set_rng_state(payload["training"]["torch_rng_state"])
+            except (InputError, KeyError, TypeError, ValueError, RuntimeError) as error:
+                raise InputError(last_path, f"cannot resume from it ({error}); run train again with --force to start over") from None
         if ctx.is_main:
             truncate_metrics(self.metrics_path, start)
             self._announce(model, start, resumed=last_path.is_file())
@@ -219,6 +234,7 @@ class _Training:
         bar = tqdm(total=self.total_steps, initial=start, desc="train", unit="step", disable=not (self.options.progress and ctx.is_main))
         micro: Iterator[PairBatch] | None = None
         last_validated = None
+        skipped_steps = bad_in_a_row = 0
         with _StopFlag() as stop:
             for step in range(start, self.total_steps):  # step: the 0-based index of the optimizer step taken now
                 epoch, position = divmod(step, batches.steps_per_epoch)
@@ -227,15 +243,26 @@ class _Training:
                         self.train_set, batch_sampler=list(batches.micro_batches(epoch, ctx.rank, position)),
                         collate_fn=collate_pairs, num_workers=self.workers, pin_memory=device.type == "cuda"))
                 started = time.perf_counter()
-                loss, grad_norm = self._step(network, ddp, model, optimizer, micro, autocast)
+                loss, grad_norm, finite = self._step(network, ddp, model, optimizer, micro, autocast)
                 steps_done = step + 1
+                if not finite:
+                    skipped_steps += 1
+                    bad_in_a_row += 1
+                    log.warning("train step %d: non-finite loss %s or gradient norm %s: step skipped", steps_done, loss, grad_norm)
+                    if bad_in_a_row >= MAX_NONFINITE_STEPS_IN_A_ROW:
+                        raise PipelineError(
+                            f"training diverged: {bad_in_a_row} steps in a row up to step {steps_done} had a non-finite loss "
+                            f"or gradient (last loss {loss}); lower learning_rate or check the data ({self.train_path})")
+                else:
+                    bad_in_a_row = 0
                 seconds = time.perf_counter() - started
                 bar.update(1)
                 bar.set_postfix(loss=f"{loss:.4f}")
                 if ctx.is_main and (steps_done % config.log_every_steps == 0 or steps_done == self.total_steps):
                     append_metrics(self.metrics_path, {
                         "kind": "train", "step": steps_done, "epoch": epoch, "loss": loss, "grad_norm": grad_norm,
-                        "learning_rate": optimizer.param_groups[0]["lr"], "pairs_per_s": batches.effective_batch / seconds})
+                        "learning_rate": optimizer.param_groups[0]["lr"], "pairs_per_s": batches.effective_batch / seconds,
+                        "skipped_steps": skipped_steps})
                     if writer is not None:
                         writer.add_scalar("train/loss", loss, steps_done)
                 end_of_epoch = steps_done % batches.steps_per_epoch == 0 or steps_done == self.total_steps
@@ -272,15 +299,26 @@ class _Training:
         steps_done = max(start, self.total_steps)
         if ctx.is_main and self.val_set is None:
             save_checkpoint(best_path, make_checkpoint(model, source={"kind": "train", "artifact_id": self.artifact.id, "step": steps_done}))
-        files = sorted(p for p in (last_path, best_path, self.metrics_path, self.artifact.path / RUN_CONFIG_FILE) if p.is_file())
+        names = ("checkpoints/last.pt", "checkpoints/best.pt", METRICS_FILE, RUN_CONFIG_FILE)
+        if ctx.is_main and self.fresh:  # the new run is complete: now it replaces the old one
+            for name in names:
+                if (self.work_dir / name).is_file():
+                    (self.artifact.path / name).parent.mkdir(parents=True, exist_ok=True)
+                    os.replace(self.work_dir / name, self.artifact.path / name)
+            shutil.rmtree(self.work_dir, ignore_errors=True)
+        files = sorted(self.artifact.path / name for name in names if (self.artifact.path / name).is_file())
         details = {"steps": steps_done, "best_metric": config.best_metric, "best_value": best_value,
                    "effective_batch_size": batches.effective_batch, "world_size": ctx.world_size,
-                   "accumulation_steps": self.accumulation, "parameters": count_parameters(model), "validated_at": last_validated}
+                   "accumulation_steps": self.accumulation, "parameters": count_parameters(model), "validated_at": last_validated,
+                   "skipped_steps": skipped_steps,
+                   "incomplete_inputs": [f"preprocess {data.id}: {data.manifest.status}" for data in (self.plan.train, self.plan.val)
+                                         if data is not None and data.manifest.status != "complete"]}
         return files, details
 
     def _step(self, network: torch.nn.Module, ddp: DistributedDataParallel | None, model: SceneFlowModel,
-              optimizer: torch.optim.Optimizer, micro: Iterator[PairBatch], autocast: Any) -> tuple[float, float]:
-        """One optimizer step over ``accumulation`` micro-batches; returns (loss, gradient norm before clipping)."""
+              optimizer: torch.optim.Optimizer, micro: Iterator[PairBatch], autocast: Any) -> tuple[float, float, bool]:
+        """One optimizer step over ``accumulation`` micro-batches; returns (loss, gradient norm before clipping,
+        whether the step was taken: not when any process saw a non-finite loss or gradient)."""
         config = self.config
         model.train()
         loss_total = 0.0
@@ -297,9 +335,12 @@ class _Training:
             loss_total += float(loss.detach())
         max_norm = config.grad_clip_norm if config.grad_clip_norm is not None else math.inf
         grad_norm = float(torch.nn.utils.clip_grad_norm_(model.parameters(), max_norm))
-        optimizer.step()
+        # A NaN/inf loss or gradient would poison every weight: skip the update (all ranks alike).
+        finite = not self.ctx.any(not (math.isfinite(loss_total) and math.isfinite(grad_norm)))
+        if finite:
+            optimizer.step()
         optimizer.zero_grad(set_to_none=True)
-        return loss_total, grad_norm
+        return loss_total, grad_norm, finite
 
     def _announce(self, model: SceneFlowModel, start: int, resumed: bool) -> None:
         message = (
@@ -311,6 +352,20 @@ class _Training:
         log.info(message)
         if self.options.announce:
             print(message, file=sys.stderr, flush=True)
+
+
+def _worker_count(requested: int | None, device: torch.device, announce: bool) -> int:
+    """DataLoader workers: as asked, but never more than this machine's cores (each worker is a process)."""
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    if requested is None:
+        return 0 if device.type == "cpu" else min(4, cores)
+    if requested > cores:
+        message = f"train: --workers {requested} is more than the {cores} core(s) here; using {cores}"
+        log.warning(message)
+        if announce:
+            print(message, file=sys.stderr, flush=True)
+        return cores
+    return requested
 
 
 @torch.no_grad()

@@ -2,16 +2,17 @@
 
 from __future__ import annotations
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import Field, field_validator
+
+from deflow_pipeline.config import StrictModel
 
 #: Bump when the generator's output changes for the same settings: it is part of the dataset identity.
 SYNTH_VERSION = 1
 
 
-class LidarConfig(BaseModel):
+class LidarConfig(StrictModel):
     """Two spinning units like AV2's: laser_number 0..B/2-1 upper unit, B/2..B-1 lower unit."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
 
     num_beams: int = Field(64, ge=2, le=128, description="total beams, split evenly over the two units")
     azimuth_steps: int = Field(1500, ge=90, le=7200, description="firings per revolution per beam")
@@ -26,10 +27,9 @@ class LidarConfig(BaseModel):
         return value
 
 
-class SynthConfig(BaseModel):
+class SynthConfig(StrictModel):
     """How many logs of what kind. Deterministic: the same settings give byte-identical logs."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
 
     seed: int = Field(0, ge=0)
     logs: dict[str, int] = Field(default_factory=lambda: {"train": 4, "val": 1}, description="logs per split")

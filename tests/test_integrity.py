@@ -1,0 +1,588 @@
+"""Nothing silently wrong: verified files, checked inputs and settings, results never lost, clear failures.
+
+Each test reproduces a case in which an earlier version gave a wrong result with exit 0, lost a model, or
+died with a raw traceback. Grouped by theme: verification, non-finite numbers, incomplete and changed
+inputs, results kept, one-line errors, full and read-only stores, concurrency and resources, file formats.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+import zipfile
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+import torch
+import yaml
+from click.testing import CliRunner
+from conftest import REPO, DatasetFactory, h5_content
+
+from deflow_pipeline.cli import main
+from deflow_pipeline.errors import ConfigError, InputError, PipelineError
+from deflow_pipeline.inference import predict
+from deflow_pipeline.kernel import RunOptions
+from deflow_pipeline.model.checkpoints import make_checkpoint, save_checkpoint
+from deflow_pipeline.model.deflow import ModelConfig, SceneFlowModel
+from deflow_pipeline.pairs import iter_pairs
+from deflow_pipeline.references import resolve_data, resolve_predictor, train_artifact_id
+from deflow_pipeline.specs import EvalConfig, InferConfig, PreprocessConfig, TrainConfig
+from deflow_pipeline.stages.eval import evaluate
+from deflow_pipeline.stages.infer import infer
+from deflow_pipeline.stages.preprocess import preprocess
+from deflow_pipeline.stages.synth import synth
+from deflow_pipeline.stages.train import _worker_count, train
+from deflow_pipeline.store import Store
+from deflow_pipeline.workspace import Workspace
+
+CONFIG = PreprocessConfig(dataset="synthetic", split="val")
+CPU = RunOptions(device="cpu")
+MINI = {"seed": 5, "logs": {"train": 2, "val": 1}, "sweeps_per_log": 4, "num_structures": 4,
+        "lidar": {"azimuth_steps": 180, "num_beams": 16}}  # fmt: skip
+TINY_TRAIN = {"train_data": "mini/train", "val_data": "mini/val", "epochs": 1, "effective_batch_size": 2,
+              "batch_size_per_device": 1, "checkpoint_every_steps": 1, "log_every_steps": 1,
+              "model": {"voxel_size_m": 3.2, "point_cloud_range_m": [-25.6, -25.6, -3.0, 25.6, 25.6, 3.0],
+                        "gru_iterations": 1}}  # fmt: skip
+
+
+def cli(*args: str | Path) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "deflow_pipeline", *map(str, args)], capture_output=True, text=True,
+                          timeout=600, cwd=REPO)
+
+
+def keep_time(path: Path, change: object) -> None:
+    """Apply ``change`` to a file and give it back its modification time: damage the cheap check cannot see."""
+    stat = path.stat()
+    change(path)  # type: ignore[operator]
+    os.utime(path, ns=(stat.st_atime_ns, stat.st_mtime_ns))
+
+
+def rewrite_flow_in_place(path: Path) -> None:
+    with h5py.File(path, "r+") as handle:  # same size: HDF5 rewrites the chunk where it is
+        group = handle[sorted(handle.keys(), key=int)[0]]
+        group["flow"][...] = group["flow"][()] + 1.0
+
+
+@pytest.fixture
+def pairs(make_dataset: DatasetFactory, tmp_path: Path) -> tuple[Workspace, Path]:
+    """Two AV2-format logs preprocessed: the workspace and the artifact."""
+    workspace = Workspace.at(Store(tmp_path / "store"), make_dataset({"log-a": 3, "log-b": 3}))
+    run = preprocess(CONFIG, workspace)
+    assert run.status == "complete"
+    return workspace, run.artifact_path
+
+
+@pytest.fixture(scope="module")
+def mini(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A synthetic dataset, generated and preprocessed, and a pipeline file that trains a tiny model on it."""
+    folder = tmp_path_factory.mktemp("mini")
+    (folder / "data_manifest.yaml").write_text(yaml.safe_dump({"schema_version": 1, "datasets": {"mini": {"kind": "synthetic", "generator": MINI}}}))
+    workspace = Workspace.at(Store(folder / "store"), folder / "data_manifest.yaml")
+    assert synth("mini", workspace).status == "complete"
+    for split in ("train", "val"):
+        assert preprocess(PreprocessConfig(dataset="mini", split=split), workspace).status == "complete"
+    (folder / "pipeline.yaml").write_text(yaml.safe_dump({"train": TINY_TRAIN}))
+    return folder
+
+
+def mini_workspace(mini: Path, name: str, allow_incomplete: bool = False) -> Workspace:
+    """A store of its own that shares the mini data (by symlinks) but nothing trained."""
+    store = mini / name
+    if not store.exists():
+        (store / "preprocess").mkdir(parents=True)
+        for path in (mini / "store" / "preprocess").iterdir():
+            (store / "preprocess" / path.name).symlink_to(path)
+        (store / "synth").symlink_to(mini / "store" / "synth")
+    return Workspace.at(Store(store), mini / "data_manifest.yaml", allow_incomplete)
+
+
+# -- recorded hashes are checked ------------------------------------------------------------------------
+
+
+def test_a_pairs_file_changed_in_place_is_refused_downstream_and_redone(pairs: tuple[Workspace, Path]) -> None:
+    workspace, artifact = pairs
+    victim = artifact / "data" / "log-a.h5"
+    before = h5_content(victim)
+    rewrite_flow_in_place(victim)
+    with pytest.raises(InputError, match=rf"log-a.h5: content changed since it was written.*verify {artifact.name}"):
+        resolve_data(artifact.name, workspace)  # what train, infer and eval read
+    again = preprocess(CONFIG, workspace)
+    assert again.processed == ("log-a",) and again.skipped == ("log-b",) and again.status == "complete"
+    assert h5_content(victim) == before
+
+
+def test_verify_finds_damage_the_cheap_check_cannot_see(pairs: tuple[Workspace, Path]) -> None:
+    workspace, artifact = pairs
+    keep_time(artifact / "data" / "log-b.h5", rewrite_flow_in_place)  # bit rot: same size, same time
+    assert preprocess(CONFIG, workspace).processed == ()  # trusted by size and time
+    store = ["--store", str(workspace.store.root), "--data-manifest", str(workspace.data_manifest)]
+    found = CliRunner().invoke(main, [*store, "verify"])
+    assert found.exit_code == 1, found.output
+    assert "1 damaged file(s)" in found.output and "log-b.h5: content changed" in found.output and "MiB/s" in found.output
+    redone = preprocess(CONFIG, workspace)
+    assert redone.processed == ("log-b",) and redone.status == "complete"
+    assert CliRunner().invoke(main, [*store, "verify", artifact.name]).exit_code == 0
+
+
+@pytest.mark.slow
+def test_a_damaged_checkpoint_is_refused_and_retrained(mini: Path) -> None:
+    workspace = mini_workspace(mini, "damaged-checkpoint")
+    config = TrainConfig.model_validate(TINY_TRAIN)
+    first = train(config, workspace, CPU)
+    best = first.artifact_path / "checkpoints" / "best.pt"
+    data = bytearray(best.read_bytes())
+    data[len(data) // 2] ^= 0xFF  # a flipped byte inside a tensor
+    best.write_bytes(bytes(data))
+    with pytest.raises(InputError, match="best.pt: content changed since it was written"):
+        resolve_predictor(first.artifact_id, workspace)
+    again = train(config, workspace, CPU)
+    assert again.processed == ("model",) and again.status == "complete"  # redone from the start, not trusted
+    assert resolve_predictor(first.artifact_id, workspace).model is not None
+
+
+# -- non-finite numbers ---------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(("key", "value"), [("weight_decay", float("inf")), ("learning_rate", float("nan")), ("epochs", True),
+                                            ("max_steps", False)])
+def test_settings_are_finite_numbers_not_booleans(key: str, value: object) -> None:
+    with pytest.raises(ConfigError, match=rf"key '{key}'"):
+        TrainConfig.build({**TINY_TRAIN, key: value}, "test")
+    with pytest.raises(ValueError, match="finite|boolean"):
+        ModelConfig.model_validate({"voxel_size_m": float("inf")})
+
+
+def test_a_checkpoint_is_never_written_with_non_finite_weights(tmp_path: Path) -> None:
+    model = SceneFlowModel(ModelConfig(voxel_size_m=3.2, point_cloud_range_m=(-25.6, -25.6, -3.0, 25.6, 25.6, 3.0)))
+    with torch.no_grad():
+        next(model.parameters()).fill_(float("nan"))
+    with pytest.raises(PipelineError, match="not written: 1 of .* weight tensors hold NaN/inf"):
+        save_checkpoint(tmp_path / "nan.pt", make_checkpoint(model))
+    assert not list(tmp_path.iterdir())
+
+
+@pytest.mark.slow
+def test_non_finite_steps_are_skipped_and_a_diverged_run_fails(mini: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import deflow_pipeline.stages.train as stage
+
+    real = stage.batch_loss
+    calls = {"n": 0}
+
+    def sometimes_nan(*args: object) -> torch.Tensor:
+        calls["n"] += 1
+        loss = real(*args)  # type: ignore[arg-type]
+        return loss * float("nan") if calls["n"] in (3, 4) else loss  # step 2 (2 micro-batches a step) is NaN
+
+    monkeypatch.setattr(stage, "batch_loss", sometimes_nan)
+    config = TrainConfig.model_validate({**TINY_TRAIN, "max_steps": 3})
+    run = train(config, mini_workspace(mini, "nan-steps"), CPU)
+    assert run.status == "complete" and run.details["skipped_steps"] == 1
+    lines = (run.artifact_path / "metrics.jsonl").read_text().splitlines()
+    assert "NaN" not in "".join(lines) and any('"loss": null' in line for line in lines)  # strict JSON
+
+    monkeypatch.setattr(stage, "batch_loss", lambda *args: real(*args) * float("nan"))
+    diverged = train(TrainConfig.model_validate({**TINY_TRAIN, "epochs": 3, "max_steps": 6}), mini_workspace(mini, "nan-all"), CPU)
+    assert diverged.status == "failed" and "training diverged: 5 steps in a row" in diverged.failed["model"]
+    for checkpoint in (diverged.artifact_path / "checkpoints").glob("*.pt"):  # skipped steps never touched the weights
+        assert all(torch.isfinite(v).all() for v in torch.load(checkpoint, weights_only=True)["state_dict"].values())
+
+
+def test_infer_refuses_non_finite_predictions_naming_the_pair(pairs: tuple[Workspace, Path], tmp_path: Path) -> None:
+    workspace, artifact = pairs
+    model = SceneFlowModel(ModelConfig(voxel_size_m=3.2, point_cloud_range_m=(-51.2, -51.2, -3.0, 51.2, 51.2, 3.0)))
+    with torch.no_grad():
+        for parameter in model.parameters():
+            parameter.fill_(float("nan"))
+    torch.save(make_checkpoint(model), tmp_path / "broken.pt")  # written around save_checkpoint's refusal
+    run = infer(InferConfig(data=artifact.name, checkpoint=str(tmp_path / "broken.pt")), workspace, CPU)
+    assert run.status == "failed" and "submission" not in {p.name for p in run.artifact_path.iterdir() if p.suffix == ".zip"}
+    assert "NaN/inf flow for" in run.failed["log-a"] and "of pair log-a/" in run.failed["log-a"]
+
+
+def test_an_eval_is_complete_only_with_its_report(pairs: tuple[Workspace, Path], monkeypatch: pytest.MonkeyPatch) -> None:
+    import deflow_pipeline.stages.eval as stage
+
+    workspace, artifact = pairs
+
+    def broken_report(*args: object) -> list[Path]:
+        raise RuntimeError("a figure could not be drawn")
+
+    monkeypatch.setattr(stage, "write_report", broken_report)
+    with pytest.raises(RuntimeError, match="could not be drawn"):
+        evaluate(EvalConfig(data=artifact.name, subset="all", bev_pairs=0), workspace, CPU)
+    (eval_dir,) = (workspace.store.root / "eval").iterdir()
+    assert json.loads((eval_dir / "manifest.json").read_text())["status"] == "incomplete"
+    monkeypatch.undo()
+    run = evaluate(EvalConfig(data=artifact.name, subset="all", bev_pairs=0), workspace, CPU)
+    assert run.status == "complete" and (run.artifact_path / "report.md").is_file() and run.processed == ()
+
+
+# -- incomplete and changed inputs ----------------------------------------------------------------------
+
+
+def test_a_failed_input_is_refused_unless_allowed(make_dataset: DatasetFactory, tmp_path: Path) -> None:
+    manifest = make_dataset({"log-a": 3, "log-b": 3})
+    (manifest.parent / "sensor" / "val" / "log-b" / "annotations.feather").unlink()
+    workspace = Workspace.at(Store(tmp_path / "store"), manifest)
+    data = preprocess(CONFIG, workspace)
+    assert data.status == "failed"
+    with pytest.raises(ConfigError, match=r"the preprocess artifact is failed \(1 done, 1 failed\); first failure: .*"
+                                          r"annotations.feather: missing\. Complete it with `deflow-pipeline preprocess"):
+        resolve_data(data.artifact_id, workspace)
+    allowed = Workspace.at(workspace.store, manifest, allow_incomplete=True)
+    assert resolve_data(data.artifact_id, allowed).manifest.status == "failed"
+    run = evaluate(EvalConfig(data=data.artifact_id, subset="all", bev_pairs=0), allowed, CPU)
+    assert run.status == "complete" and run.details["summary"].incomplete_inputs == (f"preprocess {data.artifact_id}: failed",)
+    assert "Warning: incomplete inputs" in (run.artifact_path / "report.md").read_text()
+
+
+@pytest.mark.slow
+def test_an_unfinished_training_is_not_evaluated_as_final(mini: Path) -> None:
+    workspace = mini_workspace(mini, "unfinished")
+    run = train(TrainConfig.model_validate(TINY_TRAIN), workspace, CPU)
+    (run.artifact_path / "items" / "model.json").unlink()  # as if killed after its checkpoints, before its record
+    artifact = workspace.store.existing(run.artifact_path)
+    with artifact.lock():
+        artifact.update_manifest(["model"])
+    with pytest.raises(ConfigError, match=r"the train artifact is incomplete \(1 missing\)"):
+        evaluate(EvalConfig(data="mini/val", runs=[run.artifact_id], subset="all", bev_pairs=0), workspace, CPU)
+    allowed = mini_workspace(mini, "unfinished", allow_incomplete=True)
+    report = evaluate(EvalConfig(data="mini/val", runs=[run.artifact_id], subset="all", bev_pairs=0), allowed, CPU)
+    assert any(entry.startswith(f"train {run.artifact_id}: incomplete") for entry in report.details["summary"].incomplete_inputs)
+
+
+def test_new_data_gives_downstream_artifacts_new_ids(make_dataset: DatasetFactory, tmp_path: Path) -> None:
+    manifest = make_dataset({"log-a": 3, "log-b": 3})
+    workspace = Workspace.at(Store(tmp_path / "store"), manifest)
+    first = preprocess(CONFIG, workspace)
+    config = TrainConfig.model_validate({**TINY_TRAIN, "train_data": first.artifact_id, "val_data": None})
+    before = train_artifact_id(config, workspace)
+    shutil.copytree(manifest.parent / "sensor" / "val" / "log-b", manifest.parent / "sensor" / "val" / "log-c", symlinks=True)
+    second = preprocess(CONFIG, workspace)
+    assert second.artifact_id == first.artifact_id and second.processed == ("log-c",)  # the same split, one more log
+    assert train_artifact_id(config, workspace) != before  # a model of 4 pairs is not the model of 6
+
+
+# -- results are never lost -----------------------------------------------------------------------------
+
+
+@pytest.mark.slow
+def test_force_keeps_the_old_model_until_the_new_one_is_complete(mini: Path) -> None:
+    workspace = mini_workspace(mini, "forced")
+    config = TrainConfig.model_validate({**TINY_TRAIN, "epochs": 3})
+    run = train(config, workspace, CPU)
+    best = run.artifact_path / "checkpoints" / "best.pt"
+    old = best.read_bytes()
+    command = [sys.executable, "-m", "deflow_pipeline", "--store", str(workspace.store.root), "--data-manifest",
+               str(workspace.data_manifest), "train", "--config", str(mini / "pipeline.yaml"), "--device", "cpu", "--force"]
+    (mini / "pipeline.yaml").write_text(yaml.safe_dump({"train": {**TINY_TRAIN, "epochs": 3}}))
+    process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=REPO)
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and not list((run.artifact_path / ".fresh").rglob("last.pt")):
+        time.sleep(0.05)
+    process.send_signal(signal.SIGKILL)
+    process.wait()
+    (mini / "pipeline.yaml").write_text(yaml.safe_dump({"train": TINY_TRAIN}))
+    assert best.read_bytes() == old and json.loads((run.artifact_path / "manifest.json").read_text())["status"] == "complete"
+    assert train(config, workspace, CPU).processed == ()  # still done: nothing was lost
+
+    best.unlink()  # deleted by hand
+    again = train(config, workspace, CPU)
+    assert again.processed == ("model",) and best.is_file()
+
+
+# -- one line that names the file, never a traceback ----------------------------------------------------
+
+
+def test_damaged_files_are_one_line_errors(pairs: tuple[Workspace, Path], tmp_path: Path) -> None:
+    workspace, artifact = pairs
+    store = ["--store", str(workspace.store.root), "--data-manifest", str(workspace.data_manifest)]
+    victim = artifact / "data" / "log-a.h5"
+
+    def flip_inside_a_chunk(path: Path) -> None:
+        with h5py.File(path, "r") as handle:
+            offset = handle[sorted(handle.keys(), key=int)[0]]["pc0"].id.get_chunk_info(0).byte_offset
+        data = bytearray(path.read_bytes())
+        for k in range(64):
+            data[offset + 16 + k] ^= 0xFF
+        path.write_bytes(bytes(data))
+
+    keep_time(victim, flip_inside_a_chunk)
+    with pytest.raises(InputError, match=r"log-a.h5: pair \d+ cannot be read .* the file is damaged"):
+        list(iter_pairs(victim))
+    result = CliRunner().invoke(main, [*store, "eval", "--data", artifact.name, "--subset", "all", "--device", "cpu"])
+    assert result.exit_code == 2 and "log-a.h5: pair" in result.output and "Traceback" not in result.output
+
+    (artifact / "index.parquet").write_bytes(b"garbage")
+    result = CliRunner().invoke(main, [*store, "infer", "--data", artifact.name, "--checkpoint", "ego-motion"])
+    assert result.exit_code == 2 and "index.parquet" in result.output and "Traceback" not in result.output
+
+    (artifact / "manifest.json").write_text("{garbage")
+    result = CliRunner().invoke(main, [*store, "infer", "--data", artifact.name, "--checkpoint", "ego-motion"])
+    assert result.exit_code == 2 and "manifest.json: unreadable manifest" in result.output
+    assert "unreadable" in CliRunner().invoke(main, [*store, "artifacts"]).output
+    rebuilt = CliRunner().invoke(main, [*store, "preprocess", "--dataset", "synthetic", "--split", "val", "--force"])
+    assert rebuilt.exit_code == 0, rebuilt.output  # the manifest is a summary: rebuilt from the item records
+    assert json.loads((artifact / "manifest.json").read_text())["status"] == "complete"
+
+    for record in ("{}", "[]"):  # an item record that is not one: the item is redone
+        (artifact / "items" / "log-b.json").write_text(record)
+        assert preprocess(CONFIG, workspace).processed == ("log-b",)
+
+    for text in ("null", "[1, 2]", '{"id": "x"}'):  # store manifests that are not manifests
+        (artifact / "manifest.json").write_text(text)
+        for command in ("artifacts", "status"):
+            shown = CliRunner().invoke(main, [*store, command, "--no-slurm"] if command == "status" else [*store, command])
+            assert shown.exit_code == 0 and "unreadable" in shown.output and "Traceback" not in shown.output
+
+
+def test_bad_checkpoints_configs_and_arguments_are_one_line_errors(tmp_path: Path) -> None:
+    model = SceneFlowModel(ModelConfig(voxel_size_m=3.2, point_cloud_range_m=(-25.6, -25.6, -3.0, 25.6, 25.6, 3.0)))
+    payload = make_checkpoint(model)
+    payload["state_dict"] = {"unknown.weight": torch.zeros(2)}
+    torch.save(payload, tmp_path / "keys.pt")
+    torch.save({k: v for k, v in make_checkpoint(model).items() if k != "model_config"}, tmp_path / "config.pt")
+    points = np.random.default_rng(0).uniform(-20, 20, (500, 3))
+    with pytest.raises(InputError, match="keys.pt: its weights do not fit its model_config"):
+        predict(points, points, checkpoint=tmp_path / "keys.pt")
+    with pytest.raises(InputError, match="config.pt: checkpoint lacks model_config"):
+        predict(points, points, checkpoint=tmp_path / "config.pt")
+    (tmp_path / "binary.yaml").write_bytes(b"\xff\xfe\x00train:")
+    with pytest.raises(ConfigError, match="binary.yaml: not a text file"):
+        TrainConfig.load(tmp_path / "binary.yaml")
+    with pytest.raises(ConfigError, match="device 'tpu'"):
+        predict(points, points, checkpoint="ego-motion", device="tpu")
+    if not torch.cuda.is_available():
+        with pytest.raises(ConfigError, match="no CUDA device"):
+            predict(points, points, checkpoint="ego-motion", device="cuda")
+    with pytest.raises(InputError, match="ego1_SE3_ego0: expected a .4, 4. matrix of numbers"):
+        predict(points, points, "eye", checkpoint="ego-motion")  # type: ignore[arg-type]
+    with pytest.raises(InputError, match="pc0: has coordinates beyond"):
+        predict(points * 1e300, points, checkpoint="ego-motion")
+
+
+@pytest.mark.parametrize("name", ["scaled", "sheared", "reflected", "bottom row"])
+def test_predict_refuses_a_motion_that_is_not_rigid(name: str) -> None:
+    motion = np.eye(4)
+    if name == "scaled":
+        motion[:3, :3] *= 1.1
+    elif name == "sheared":
+        motion[0, 1] = 0.3
+    elif name == "reflected":
+        motion[2, 2] = -1.0
+    else:
+        motion[3] = 7.0
+    points = np.random.default_rng(1).uniform(-20, 20, (100, 3))
+    with pytest.raises(InputError, match="ego1_SE3_ego0: (is not a rigid motion|last row must be)"):
+        predict(points, points, motion, checkpoint="ego-motion")
+
+
+@pytest.mark.slow
+def test_a_corrupt_last_checkpoint_says_how_to_start_over(mini: Path) -> None:
+    workspace = mini_workspace(mini, "corrupt-last")
+    config = TrainConfig.model_validate(TINY_TRAIN)
+    artifact = workspace.store.root / "train" / train_artifact_id(config, workspace)
+    (artifact / "checkpoints").mkdir(parents=True)
+    (artifact / "checkpoints" / "last.pt").write_bytes(b"not a checkpoint")
+    run = train(config, workspace, CPU)
+    assert run.status == "failed" and "last.pt" in run.failed["model"] and "--force" in run.failed["model"]
+
+
+# -- a full disk, a read-only store ---------------------------------------------------------------------
+
+
+def _mount(*args: str) -> None:
+    done = subprocess.run(["mount", *args], capture_output=True, text=True)
+    if done.returncode != 0:
+        if os.environ.get("DEFLOW_REQUIRE_MOUNTS"):
+            raise AssertionError(f"mount {' '.join(args)}: {done.stderr.strip()}")
+        pytest.skip(f"cannot mount here ({done.stderr.strip()[:80]}); CI runs this as root")
+
+
+@pytest.fixture
+def small_disk(tmp_path: Path):
+    folder = tmp_path / "disk"
+    folder.mkdir()
+    _mount("-t", "tmpfs", "-o", "size=3m", "tmpfs", str(folder))
+    yield folder
+    subprocess.run(["umount", "-l", str(folder)], check=False)
+
+
+def test_a_full_disk_is_one_line_and_the_rerun_completes(make_dataset: DatasetFactory, small_disk: Path) -> None:
+    manifest = make_dataset({"log-a": 3, "log-b": 3})
+    result = cli("--store", small_disk / "store", "--data-manifest", manifest, "preprocess", "--dataset", "synthetic",
+                 "--split", "val", "--jobs", "2")
+    assert result.returncode == 1, result.stderr
+    assert "no space left on the device of" in result.stdout and "Traceback" not in result.stdout + result.stderr
+    assert len(result.stderr.splitlines()) < 10
+    assert not [p for p in small_disk.rglob("*") if ".tmp-" in p.name]
+    subprocess.run(["mount", "-o", "remount,size=64m", str(small_disk)], check=True)
+    again = cli("--store", small_disk / "store", "--data-manifest", manifest, "preprocess", "--dataset", "synthetic", "--split", "val")
+    assert again.returncode == 0 and "complete (2/2 logs done" in again.stdout
+
+
+def test_a_full_disk_while_saving_a_checkpoint_is_one_error(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import deflow_pipeline.store as store
+
+    model = SceneFlowModel(ModelConfig(voxel_size_m=3.2, point_cloud_range_m=(-25.6, -25.6, -3.0, 25.6, 25.6, 3.0)))
+    monkeypatch.setattr(store.shutil, "disk_usage", lambda path: shutil._ntuple_diskusage(10 << 20, 10 << 20, 1 << 20))
+    with pytest.raises(PipelineError, match=r"no space left on the device of .* while writing .*last.pt \(1.0 MiB free"):
+        save_checkpoint(tmp_path / "last.pt", make_checkpoint(model))
+    assert not list(tmp_path.iterdir())
+
+
+def test_finished_artifacts_are_read_from_a_read_only_store(pairs: tuple[Workspace, Path], tmp_path: Path) -> None:
+    workspace, artifact = pairs
+    infer(InferConfig(data=artifact.name, checkpoint="ego-motion"), workspace, CPU)
+    evaluate(EvalConfig(data=artifact.name, subset="all"), workspace, CPU)
+    read_only = tmp_path / "read-only"
+    read_only.mkdir()
+    _mount("--bind", "-o", "ro", str(workspace.store.root), str(read_only))
+    try:
+        store = ["--store", str(read_only), "--data-manifest", str(workspace.data_manifest)]
+        for command in (["preprocess", "--dataset", "synthetic", "--split", "val"],
+                        ["infer", "--data", artifact.name, "--checkpoint", "ego-motion", "--device", "cpu"],
+                        ["eval", "--data", artifact.name, "--subset", "all", "--device", "cpu"]):
+            result = cli(*store, *command)
+            assert result.returncode == 0, (command, result.stdout, result.stderr)
+            assert "0 processed" in result.stdout
+        result = cli(*store, "preprocess", "--dataset", "synthetic", "--split", "val", "--force")
+        assert result.returncode == 2 and "cannot be written here (read-only)" in result.stderr and "Traceback" not in result.stderr
+    finally:
+        subprocess.run(["umount", "-l", str(read_only)], check=False)
+
+
+# -- resources and concurrency --------------------------------------------------------------------------
+
+
+def test_workers_are_capped_by_the_cores() -> None:
+    cores = len(os.sched_getaffinity(0))
+    assert _worker_count(99999, torch.device("cpu"), announce=False) == cores
+    assert _worker_count(None, torch.device("cpu"), announce=False) == 0
+    assert _worker_count(1, torch.device("cpu"), announce=False) == 1
+
+
+def _children(pid: int) -> list[int]:
+    found = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            if int(fields[1]) == pid:
+                found.append(int(entry.name))
+    return found
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = (Path("/proc") / str(pid) / "stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
+@pytest.mark.slow
+def test_workers_stop_when_their_parent_is_killed(make_dataset: DatasetFactory, tmp_path: Path) -> None:
+    manifest = make_dataset({f"log-{k}": 12 for k in range(6)})
+    command = [sys.executable, "-m", "deflow_pipeline", "--store", str(tmp_path / "store"), "--data-manifest", str(manifest),
+               "preprocess", "--dataset", "synthetic", "--split", "val", "--jobs", "2"]
+    process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=REPO)
+    deadline, workers = time.monotonic() + 120, []
+    while time.monotonic() < deadline and len(list((tmp_path / "store").rglob(".*.h5.tmp-*"))) < 2:  # both at work
+        time.sleep(0.05)
+    workers = [pid for child in _children(process.pid) for pid in [child, *_children(child)]]
+    assert workers, "no worker processes found"
+    process.send_signal(signal.SIGKILL)
+    process.wait()
+    deadline = time.monotonic() + 20
+    while time.monotonic() < deadline and any(_alive(pid) for pid in workers):
+        time.sleep(0.2)
+    survivors = {pid: (Path("/proc") / str(pid) / "cmdline").read_bytes()[:120] for pid in workers if _alive(pid)}
+    assert not survivors, f"workers outlived their parent: {survivors}"
+
+
+@pytest.mark.slow
+def test_identical_forced_runs_at_once_both_succeed(make_dataset: DatasetFactory, tmp_path: Path) -> None:
+    manifest = make_dataset({"log-a": 6, "log-b": 6})
+    reference = preprocess(CONFIG, Workspace.at(Store(tmp_path / "reference"), manifest))
+    command = [sys.executable, "-m", "deflow_pipeline", "--store", str(tmp_path / "store"), "--data-manifest", str(manifest),
+               "preprocess", "--dataset", "synthetic", "--split", "val", "--force"]
+    processes = [subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO) for _ in range(2)]
+    outputs = [process.communicate(timeout=300) for process in processes]
+    assert [process.returncode for process in processes] == [0, 0], outputs
+    artifact = tmp_path / "store" / "preprocess" / reference.artifact_id
+    assert json.loads((artifact / "manifest.json").read_text())["status"] == "complete"
+    for log_id in ("log-a", "log-b"):
+        assert h5_content(artifact / "data" / f"{log_id}.h5") == h5_content(reference.artifact_path / "data" / f"{log_id}.h5")
+    assert not [p for p in artifact.rglob("*") if ".tmp-" in p.name]
+
+
+@pytest.mark.slow
+def test_a_second_training_of_one_artifact_says_who_holds_it(mini: Path) -> None:
+    workspace = mini_workspace(mini, "two-trainings")
+    config = TrainConfig.model_validate({**TINY_TRAIN, "epochs": 20})
+    (mini / "long.yaml").write_text(yaml.safe_dump({"train": {**TINY_TRAIN, "epochs": 20}}))
+    artifact = workspace.store.root / "train" / train_artifact_id(config, workspace)
+    command = [sys.executable, "-m", "deflow_pipeline", "--store", str(workspace.store.root), "--data-manifest",
+               str(workspace.data_manifest), "train", "--config", str(mini / "long.yaml"), "--device", "cpu"]
+    process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=REPO)
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and not (artifact / "metrics.jsonl").is_file():
+            time.sleep(0.05)
+        second = train(config, workspace, CPU)
+        assert second.status != "complete" and f"is being written by process {process.pid}" in second.failed["model"]
+    finally:
+        process.kill()
+        process.wait()
+    lines = [json.loads(line) for line in (artifact / "metrics.jsonl").read_text().splitlines()]
+    steps = [entry["step"] for entry in lines if entry["kind"] == "train"]
+    assert steps == sorted(set(steps))  # one writer: no step logged twice
+
+
+# -- file formats: strict JSON, canonical bytes ---------------------------------------------------------
+
+
+def test_outputs_are_strict_json_and_canonical(pairs: tuple[Workspace, Path], tmp_path: Path, make_dataset: DatasetFactory) -> None:
+    workspace, artifact = pairs
+    run = evaluate(EvalConfig(data=artifact.name, subset="all", bev_pairs=0), workspace, CPU)
+
+    def no_constants(name: str) -> None:
+        raise AssertionError(f"metrics.json holds {name}")
+
+    json.loads((run.artifact_path / "metrics.json").read_text(), parse_constant=no_constants)
+    (run.artifact_path / "report.md").unlink()
+    (run.artifact_path / ".metrics.csv.tmp-deadbeef").write_text("left by a killed run")
+    again = evaluate(EvalConfig(data=artifact.name, subset="all", bev_pairs=0), workspace, CPU)
+    assert (again.artifact_path / "report.md").is_file() and not list(again.artifact_path.glob(".*.tmp-*"))
+
+    # One artifact id, one content: named by DATASET/SPLIT or by id, in another store, at another time.
+    elsewhere = Workspace.at(Store(tmp_path / "elsewhere"), workspace.data_manifest)
+    preprocess(CONFIG, elsewhere)
+    time.sleep(2.1)  # zip times have a 2-second resolution
+    by_name = infer(InferConfig(data="synthetic/val", checkpoint="ego-motion"), elsewhere, CPU)
+    by_id = infer(InferConfig(data=artifact.name, checkpoint="ego-motion"), workspace, CPU)
+    assert by_name.artifact_id == by_id.artifact_id
+    for name in ("submission.zip", "masks.zip"):
+        assert (by_name.artifact_path / name).read_bytes() == (by_id.artifact_path / name).read_bytes(), name
+    with h5py.File(by_name.artifact_path / "data" / "log-a.h5") as a, h5py.File(by_id.artifact_path / "data" / "log-a.h5") as b:
+        assert a.attrs["config"] == b.attrs["config"]
+    with zipfile.ZipFile(by_id.artifact_path / "submission.zip") as archive:
+        assert {info.date_time for info in archive.infolist()} == {(1980, 1, 1, 0, 0, 0)}
+
+
+def test_an_empty_official_mask_archive_is_refused(pairs: tuple[Workspace, Path], tmp_path: Path) -> None:
+    workspace, artifact = pairs
+    with zipfile.ZipFile(tmp_path / "empty.zip", "w"):
+        pass
+    with pytest.raises(InputError, match="empty.zip: holds no masks"):
+        infer(InferConfig(data=artifact.name, checkpoint="ego-motion", mask_file=str(tmp_path / "empty.zip")), workspace, CPU)
