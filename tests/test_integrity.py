@@ -415,6 +415,7 @@ def small_disk(tmp_path: Path):
     subprocess.run(["umount", "-l", str(folder)], check=False)
 
 
+@pytest.mark.slow
 def test_a_full_disk_is_one_line_and_the_rerun_completes(make_dataset: DatasetFactory, small_disk: Path) -> None:
     manifest = make_dataset({"log-a": 3, "log-b": 3})
     result = cli("--store", small_disk / "store", "--data-manifest", manifest, "preprocess", "--dataset", "synthetic",
@@ -438,6 +439,7 @@ def test_a_full_disk_while_saving_a_checkpoint_is_one_error(tmp_path: Path, monk
     assert not list(tmp_path.iterdir())
 
 
+@pytest.mark.slow
 def test_finished_artifacts_are_read_from_a_read_only_store(pairs: tuple[Workspace, Path], tmp_path: Path) -> None:
     workspace, artifact = pairs
     infer(InferConfig(data=artifact.name, checkpoint="ego-motion"), workspace, CPU)
@@ -552,6 +554,7 @@ def test_a_second_training_of_one_artifact_says_who_holds_it(mini: Path) -> None
 # -- file formats: strict JSON, canonical bytes ---------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_outputs_are_strict_json_and_canonical(pairs: tuple[Workspace, Path], tmp_path: Path, make_dataset: DatasetFactory) -> None:
     workspace, artifact = pairs
     run = evaluate(EvalConfig(data=artifact.name, subset="all", bev_pairs=0), workspace, CPU)

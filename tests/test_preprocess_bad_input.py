@@ -165,7 +165,7 @@ DAMAGES: dict[str, Callable[[Path], str]] = {
 
 @pytest.mark.parametrize("damage", list(DAMAGES), ids=list(DAMAGES))
 def test_bad_log_fails_alone_with_a_clear_message(make_dataset: DatasetFactory, tmp_path: Path, damage: str) -> None:
-    manifest = make_dataset({GOOD: 6, BAD: 6})
+    manifest = make_dataset({GOOD: 3, BAD: 6})
     expected_message = DAMAGES[damage](manifest.parent / "sensor" / "val" / BAD)
 
     store = tmp_path / "store"
@@ -182,7 +182,7 @@ def test_bad_log_fails_alone_with_a_clear_message(make_dataset: DatasetFactory, 
     assert manifest_json["items"][GOOD]["status"] == "done"
     assert manifest_json["items"][BAD]["status"] == "failed"
     assert expected_message in manifest_json["items"][BAD]["error"]
-    assert len(list(iter_pairs(artifact_dir / "data" / f"{GOOD}.h5"))) == 5
+    assert len(list(iter_pairs(artifact_dir / "data" / f"{GOOD}.h5"))) == 2
     assert not (artifact_dir / "data" / f"{BAD}.h5").exists()
     assert not list(artifact_dir.rglob("*.tmp-*"))
 

@@ -128,6 +128,8 @@ class Stage(ABC, Generic[C, X]):
     #: Write the stage's own files even when some items failed or are missing (preprocess: the index of
     #: the done logs); other stages write them only for a complete artifact.
     finalize_incomplete: ClassVar[bool] = False
+    #: What the progress bar counts (see :meth:`item_weight`).
+    progress_unit: ClassVar[str] = "log"
 
     @abstractmethod
     def spec(self, config: C, workspace: Workspace) -> ArtifactSpec:
@@ -163,8 +165,6 @@ class Stage(ABC, Generic[C, X]):
     def item_weight(self, target: Target[X], item: str) -> int:
         """An item's share of the progress bar (pairs of a log, say); 1 by default."""
         return 1
-
-    progress_unit: ClassVar[str] = "log"
 
     def summarize(self, target: Target[X], manifest: Manifest) -> tuple[str, list[str], dict[str, Any]]:
         """The stage's headline count, its own lines and its own results, for :class:`StageRun`."""
@@ -241,7 +241,9 @@ def _finish(stage: Stage[C, X], target: Target[X], changed: bool) -> Manifest:
             try:
                 files = stage.finalize(target, manifest)
             except BaseException:
-                artifact.update_manifest(target.items, extra_files=[], finalized=False)
+                # Not complete without its files. If even this cannot be written, the first error is the one to see.
+                with contextlib.suppress(OSError, PipelineError):
+                    artifact.update_manifest(target.items, extra_files=[], finalized=False)
                 raise
             return artifact.update_manifest(target.items, extra_files=None if files is None else list(files))
         return artifact.update_manifest(target.items)

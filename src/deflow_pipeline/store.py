@@ -106,16 +106,15 @@ def atomic_path(final_path: Path) -> Iterator[Path]:
     On any error the temporary file is removed and ``final_path`` is left as it was; a full disk is a
     :class:`DiskFullError` that names the file.
     """
-    final_path.parent.mkdir(parents=True, exist_ok=True)
     tmp_path = final_path.with_name(f".{final_path.name}{TMP_MARKER}{uuid.uuid4().hex[:8]}")
     try:
+        final_path.parent.mkdir(parents=True, exist_ok=True)
         yield tmp_path
         with open(tmp_path, "rb+") as handle:
             os.fsync(handle.fileno())
         os.replace(tmp_path, final_path)
     except OSError as error:
-        if error.errno == errno.ENOSPC:
-            raise DiskFullError(final_path) from None
+        _raise_clearly(error, final_path)
         raise
     finally:
         _remove_quietly(tmp_path)
@@ -124,19 +123,27 @@ def atomic_path(final_path: Path) -> Iterator[Path]:
 @contextlib.contextmanager
 def atomic_dir(final_dir: Path) -> Iterator[Path]:
     """Yield a temporary folder beside ``final_dir``; on success it replaces ``final_dir`` whole."""
-    final_dir.parent.mkdir(parents=True, exist_ok=True)
     tmp_dir = final_dir.with_name(f".{final_dir.name}{TMP_MARKER}{uuid.uuid4().hex[:8]}")
     try:
+        final_dir.parent.mkdir(parents=True, exist_ok=True)
         yield tmp_dir
         if final_dir.exists():
             shutil.rmtree(final_dir)
         os.replace(tmp_dir, final_dir)
     except OSError as error:
-        if error.errno == errno.ENOSPC:
-            raise DiskFullError(final_dir) from None
+        _raise_clearly(error, final_dir)
         raise
     finally:
         _remove_quietly(tmp_dir)
+
+
+def _raise_clearly(error: OSError, path: Path) -> None:
+    """A full disk or a store that cannot be written is the user's to fix: one line that names the file."""
+    if error.errno == errno.ENOSPC:
+        raise DiskFullError(path) from None
+    if error.errno in (errno.EROFS, errno.EACCES, errno.EPERM):
+        raise PipelineError(f"{path}: cannot be written ({error.strerror}): this store is read-only here; run where "
+                            "it can be written, or use another --store") from None
 
 
 def atomic_write_text(path: Path, text: str) -> None:
