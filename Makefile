@@ -8,8 +8,11 @@ BIN := $(VENV)/bin
 TORCH ?= torch==2.13.0
 TORCH_PIP_ARGS ?=
 
-DATASET ?= av2-sample
-SPLIT ?= val
+# DATASET/SPLIT: given, they override a config's; not given, a CONFIG's own dataset and split count (without a
+# CONFIG, preprocess defaults to the AV2 excerpt's val split). SET: config overrides, e.g. SET="learning_rate=2e-4".
+DATASET ?=
+SPLIT ?=
+SET ?=
 JOBS ?= 1
 SHARD ?= 0/1
 CONFIG ?=
@@ -23,6 +26,8 @@ SUBMIT = $(CLI) submit --slurm-config $(SLURM_CONFIG)
 
 CLI = $(BIN)/deflow-pipeline $(if $(STORE),--store $(STORE))
 CONFIG_ARG = $(if $(CONFIG),--config $(CONFIG))
+SET_ARGS = $(foreach setting,$(SET),--set $(setting))
+PREPROCESS_DATA = $(if $(CONFIG),$(if $(DATASET),--dataset $(DATASET)) $(if $(SPLIT),--split $(SPLIT)),--dataset $(or $(DATASET),av2-sample) --split $(or $(SPLIT),val))
 
 .PHONY: install test lint preprocess synth train infer eval status demo artifacts bench clean
 
@@ -53,9 +58,9 @@ lint: install
 
 preprocess: install
 ifeq ($(BACKEND),slurm)
-	$(SUBMIT) preprocess --config $(or $(CONFIG),$(SLURM_CONFIG)) --dataset $(DATASET) --split $(SPLIT)
+	$(SUBMIT) preprocess --config $(or $(CONFIG),$(SLURM_CONFIG)) $(if $(DATASET),--dataset $(DATASET)) $(if $(SPLIT),--split $(SPLIT))
 else
-	$(CLI) preprocess --dataset $(DATASET) --split $(SPLIT) --jobs $(JOBS) --shard $(SHARD) $(CONFIG_ARG)
+	$(CLI) preprocess $(PREPROCESS_DATA) --jobs $(JOBS) --shard $(SHARD) $(CONFIG_ARG) $(SET_ARGS)
 endif
 
 artifacts: install
@@ -84,14 +89,14 @@ demo: install
 	@echo "and AV2 submission.zip files (the excerpt's test log: infer/<id>/submission.zip)."
 
 synth: install
-	$(CLI) synth --dataset $(DATASET) --jobs $(JOBS)
+	$(CLI) synth --dataset $(or $(DATASET),demo) --jobs $(JOBS)
 
 TRAIN_CONFIG ?= pipelines/demo.yaml
 train: install
 ifeq ($(BACKEND),slurm)
 	$(SUBMIT) train --config $(or $(CONFIG),$(TRAIN_CONFIG))
 else
-	$(CLI) train --config $(or $(CONFIG),$(TRAIN_CONFIG))
+	$(CLI) train --config $(or $(CONFIG),$(TRAIN_CONFIG)) $(SET_ARGS)
 endif
 
 INFER_CONFIG ?= pipelines/demo.yaml
@@ -99,12 +104,12 @@ DATA ?=
 CHECKPOINT ?=
 # make infer [CONFIG=...] [DATA=DATASET/SPLIT|id] [CHECKPOINT=ego-motion|train id|file]
 infer: install
-	$(if $(filter slurm,$(BACKEND)),$(SUBMIT) infer,$(CLI) infer) --config $(or $(CONFIG),$(INFER_CONFIG)) $(if $(DATA),--data $(DATA)) $(if $(CHECKPOINT),--checkpoint $(CHECKPOINT))
+	$(if $(filter slurm,$(BACKEND)),$(SUBMIT) infer,$(CLI) infer $(SET_ARGS)) --config $(or $(CONFIG),$(INFER_CONFIG)) $(if $(DATA),--data $(DATA)) $(if $(CHECKPOINT),--checkpoint $(CHECKPOINT))
 
 EVAL_CONFIG ?= pipelines/demo.yaml
 # make eval [CONFIG=...] [DATA=...] [CHECKPOINT=...]: the report lands in <store>/eval/<id>/report.md
 eval: install
-	$(if $(filter slurm,$(BACKEND)),$(SUBMIT) eval,$(CLI) eval) --config $(or $(CONFIG),$(EVAL_CONFIG)) $(if $(DATA),--data $(DATA)) $(if $(CHECKPOINT),--checkpoint $(CHECKPOINT))
+	$(if $(filter slurm,$(BACKEND)),$(SUBMIT) eval,$(CLI) eval $(SET_ARGS)) --config $(or $(CONFIG),$(EVAL_CONFIG)) $(if $(DATA),--data $(DATA)) $(if $(CHECKPOINT),--checkpoint $(CHECKPOINT))
 
 bench: install
 	PYTHONPATH=tests $(BIN)/python bench/preprocess.py

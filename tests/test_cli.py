@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import subprocess
 from pathlib import Path
 
+import yaml
 from click.testing import CliRunner
 from conftest import REPO_MANIFEST
 
@@ -47,3 +49,40 @@ def test_pipeline_config_in_repo_is_valid(tmp_path: Path) -> None:
     config = REPO_MANIFEST.parent / "pipelines" / "preprocess.yaml"
     result = run("--store", str(tmp_path), "--data-manifest", str(REPO_MANIFEST), "preprocess", "--config", str(config))
     assert result.exit_code == 0, result.output
+
+
+def test_set_overrides_are_typed_validated_and_suggest_the_nearest_key(tmp_path: Path) -> None:
+    store = str(tmp_path / "store")
+    config = REPO_MANIFEST.parent / "pipelines" / "demo.yaml"
+    result = run("--store", store, "train", "--config", str(config), "--set", "learnin_rate=2e-4")
+    assert result.exit_code == 2 and "key 'learnin_rate': unknown key (did you mean learning_rate?)" in result.output
+    result = run("--store", store, "train", "--config", str(config), "--set", "model.voxel_size=0.5")
+    assert result.exit_code == 2 and "did you mean model.voxel_size_m?" in result.output
+    result = run("--store", store, "train", "--config", str(config), "--set", "epochs=true")
+    assert result.exit_code == 2 and "key 'epochs'" in result.output and "not a boolean" in result.output
+    result = run("--store", store, "train", "--config", str(config), "--set", "no-equals-sign")
+    assert result.exit_code == 2 and "expected KEY=VALUE" in result.output
+
+
+def test_dry_run_prints_the_resolved_config_and_id_and_does_nothing(tmp_path: Path) -> None:
+    store = tmp_path / "store"
+    base = ["--store", str(store), "--data-manifest", str(REPO_MANIFEST), "preprocess", "--dataset", "av2-sample", "--split", "val"]
+    dry = run(*base, "--set", "ground_height_threshold_m=0.25", "--set", "compression_level=4", "--dry-run")
+    assert dry.exit_code == 0, dry.output
+    resolved = yaml.safe_load(dry.output)["preprocess"]
+    assert resolved["ground_height_threshold_m"] == 0.25 and resolved["compression_level"] == 4 and resolved["split"] == "val"
+    assert "(not made yet); dry run, nothing done" in dry.output and not store.exists()
+    done = run(*base, "--set", "ground_height_threshold_m=0.25", "--set", "compression_level=4")
+    assert done.exit_code == 0 and dry.output.split("# preprocess artifact ")[1].split(":")[0] in done.output
+
+
+def test_make_passes_dataset_and_split_only_when_asked() -> None:
+    def planned(*variables: str) -> str:
+        done = subprocess.run(["make", "-n", "preprocess", *variables], capture_output=True, text=True, cwd=REPO_MANIFEST.parent)
+        (line,) = [line for line in done.stdout.splitlines() if " preprocess " in line and "deflow-pipeline" in line]
+        return line
+
+    assert "--dataset" not in planned("CONFIG=pipelines/preprocess.yaml")  # the file's own dataset and split count
+    assert "--dataset av2 --split train" in planned("CONFIG=pipelines/preprocess.yaml", "DATASET=av2", "SPLIT=train")
+    assert "--dataset av2-sample --split val" in planned()
+    assert "--set a=1 --set b.c=2" in planned("SET=a=1 b.c=2")

@@ -12,13 +12,14 @@ from pathlib import Path
 from typing import Any
 
 import click
+import yaml
 
 from deflow_pipeline import __version__
 from deflow_pipeline.datasets import Shard
 from deflow_pipeline.errors import PipelineError
 from deflow_pipeline.kernel import EXIT_INTERRUPTED, RunOptions, describe, run_stage
 from deflow_pipeline.slurm import SlurmConfig
-from deflow_pipeline.stages import STAGE_NAMES
+from deflow_pipeline.stages import STAGE_NAMES, get_stage
 from deflow_pipeline.store import Store
 from deflow_pipeline.workspace import Workspace
 
@@ -56,17 +57,24 @@ def _show_progress(choice: bool | None) -> bool:
     return sys.stderr.isatty() if choice is None else choice
 
 
-def _run(name: str, workspace: Workspace, config_path: Path | None, overrides: dict[str, Any], options: RunOptions) -> None:
-    """Run stage ``name`` with the config of ``config_path`` (its section) and ``overrides``; print its summary.
+def _run(name: str, workspace: Workspace, config_path: Path | None, overrides: dict[str, Any], options: RunOptions,
+         settings: tuple[str, ...] = (), dry_run: bool = False) -> None:
+    """Run stage ``name`` with the config of ``config_path`` (its section), ``overrides`` and ``settings``
+    (``--set``); print its summary. ``dry_run``: print the resolved config and the artifact id instead.
 
     Exits 75 when a signal stopped it (run again to resume), 1 if an item failed (the others' results are kept)
     or, for a finalizer, if the artifact is not complete.
     """
-    from deflow_pipeline.distributed import process_rank
-    from deflow_pipeline.stages import get_stage
+    from deflow_pipeline.distributed import process_rank  # imports torch: only for the commands that run a stage
 
     stage = get_stage(name)
-    config = stage.config_type.load(config_path, overrides)
+    config = stage.config_type.load(config_path, overrides, settings)
+    if dry_run:
+        spec = stage.spec(config, workspace)
+        click.echo(yaml.safe_dump({stage.config_type.section or name: config.to_dict()}, sort_keys=True).rstrip())
+        click.echo(f"# {name} artifact {spec.artifact_id}: {workspace.store.root / spec.stage / spec.artifact_id}"
+                   f" ({'exists' if workspace.store.manifest(spec.stage, spec.artifact_id) else 'not made yet'}); dry run, nothing done")
+        return
     run = run_stage(stage, config, workspace, options)
     if process_rank() != 0:  # one summary per job, from rank 0
         return
@@ -75,6 +83,19 @@ def _run(name: str, workspace: Workspace, config_path: Path | None, overrides: d
         sys.exit(EXIT_INTERRUPTED)
     if run.failed or (options.finalize_only and run.status != "complete"):
         sys.exit(1)
+
+
+def _config_options(command: Callable[..., Any]) -> Callable[..., Any]:
+    """--set and --dry-run, for every stage that reads a config."""
+    options = [
+        click.option("--set", "settings", multiple=True, metavar="KEY=VALUE",
+                     help="Override one config key (repeatable; dotted for nested keys, the value read as YAML), "
+                          "e.g. --set learning_rate=2e-4 --set model.voxel_size_m=0.1."),
+        click.option("--dry-run", is_flag=True, help="Print the resolved config and the artifact id it makes; run nothing."),
+    ]
+    for option in reversed(options):
+        command = option(command)
+    return command
 
 
 def _item_options(command: Callable[..., Any]) -> Callable[..., Any]:
@@ -146,11 +167,12 @@ def main(ctx: click.Context, store_root: Path | None, data_manifest: Path | None
 @click.option("--split", help="Split to preprocess, e.g. train, val, test (overrides the config).")
 @click.option("--jobs", "-j", default=1, show_default=True, type=click.IntRange(min=1), help="Parallel worker processes.")
 @_item_options
+@_config_options
 @click.pass_obj
 @_user_errors
 def preprocess(
     workspace: Workspace, config_path: Path | None, dataset: str | None, split: str | None, jobs: int,
-    shard_text: str, force: bool, finalize: bool, progress: bool | None,
+    shard_text: str, force: bool, finalize: bool, progress: bool | None, settings: tuple[str, ...], dry_run: bool,
 ) -> None:
     """Raw AV2 logs -> ground-removed, ego-compensated HDF5 frame pairs with flow labels.
 
@@ -158,7 +180,7 @@ def preprocess(
     """
     options = RunOptions(shard=Shard.parse(shard_text), jobs=jobs, force=force, progress=_show_progress(progress),
                          finalize_only=finalize)
-    _run("preprocess", workspace, config_path, {"dataset": dataset, "split": split}, options)
+    _run("preprocess", workspace, config_path, {"dataset": dataset, "split": split}, options, settings, dry_run)
 
 
 @main.command()
@@ -189,11 +211,13 @@ def synth(workspace: Workspace, dataset: str, jobs: int, force: bool, progress: 
               help="Copy the preprocess artifacts to this node-local folder first and read them there (e.g. $TMPDIR).")
 @click.option("--progress/--no-progress", default=None, help="Progress bar [default: on a terminal].")
 @ALLOW_INCOMPLETE
+@_config_options
 @click.pass_obj
 @_user_errors
 def train(
     workspace: Workspace, config_path: Path, device: str, workers: int | None, max_steps: int | None, force: bool,
     compile_model: bool, tensorboard: bool, stage_data: Path | None, progress: bool | None, allow_incomplete: bool,
+    settings: tuple[str, ...], dry_run: bool,
 ) -> None:
     """Train DeFlow or FastFlow3D from preprocess artifacts; re-running resumes from the last checkpoint.
 
@@ -203,7 +227,8 @@ def train(
     """
     options = RunOptions(device=device, workers=workers, force=force, compile=compile_model, tensorboard=tensorboard,
                          announce=True, progress=_show_progress(progress), stage_data=stage_data)
-    _run("train", _allowing_incomplete(workspace, allow_incomplete), config_path, {"max_steps": max_steps}, options)
+    _run("train", _allowing_incomplete(workspace, allow_incomplete), config_path, {"max_steps": max_steps}, options,
+         settings, dry_run)
 
 
 @main.command()
@@ -212,11 +237,13 @@ def train(
 @click.option("--checkpoint", help="ego-motion, a train artifact id (ID, ID:best, ID:last) or a checkpoint file (overrides the config).")
 @click.option("--mask-file", type=click.Path(dir_okay=False), help="The official av2 mask archive, for a test-split submission.")
 @_prediction_options
+@_config_options
 @click.pass_obj
 @_user_errors
 def infer(
     workspace: Workspace, config_path: Path | None, data: str | None, checkpoint: str | None, mask_file: str | None,
     allow_incomplete: bool, device: str, batch_size: int, shard_text: str, force: bool, finalize: bool, progress: bool | None,
+    settings: tuple[str, ...], dry_run: bool,
 ) -> None:
     """Predicted flow for every pair of a preprocess artifact, and the AV2 challenge submission.zip.
 
@@ -226,7 +253,7 @@ def infer(
     options = RunOptions(device=device, batch_size=batch_size, shard=Shard.parse(shard_text), force=force,
                          progress=_show_progress(progress), finalize_only=finalize)
     _run("infer", _allowing_incomplete(workspace, allow_incomplete), config_path,
-         {"data": data, "checkpoint": checkpoint, "mask_file": mask_file}, options)
+         {"data": data, "checkpoint": checkpoint, "mask_file": mask_file}, options, settings, dry_run)
 
 
 @main.command("eval")
@@ -237,11 +264,13 @@ def infer(
                    "the ego-motion baseline is always added.")
 @click.option("--subset", type=click.Choice(["official", "all"]), help="official: av2's every-5th-pair subset (overrides the config).")
 @_prediction_options
+@_config_options
 @click.pass_obj
 @_user_errors
 def eval_command(
     workspace: Workspace, config_path: Path | None, data: str | None, checkpoints: tuple[str, ...], subset: str | None,
     allow_incomplete: bool, device: str, batch_size: int, shard_text: str, force: bool, finalize: bool, progress: bool | None,
+    settings: tuple[str, ...], dry_run: bool,
 ) -> None:
     """Official AV2 metrics of runs beside the ego-motion baseline, and a report with figures.
 
@@ -251,7 +280,7 @@ def eval_command(
     options = RunOptions(device=device, batch_size=batch_size, shard=Shard.parse(shard_text), force=force,
                          progress=_show_progress(progress), finalize_only=finalize)
     _run("eval", _allowing_incomplete(workspace, allow_incomplete), config_path,
-         {"data": data, "subset": subset, "runs": list(checkpoints) or None}, options)
+         {"data": data, "subset": subset, "runs": list(checkpoints) or None}, options, settings, dry_run)
 
 
 @main.command()
@@ -281,7 +310,6 @@ def submit(
     missing or failed. `deflow-pipeline status` shows the result per shard.
     """
     from deflow_pipeline.slurm import submit as submit_stage
-    from deflow_pipeline.stages import get_stage
 
     slurm = SlurmConfig.load(slurm_config or config_path)
     if shards is not None:

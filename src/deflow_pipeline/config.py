@@ -7,9 +7,12 @@ A config's identity is its canonical JSON (sorted keys, defaults filled in), has
 
 from __future__ import annotations
 
+import copy
+import difflib
 import hashlib
 import json
-from collections.abc import Mapping
+import re
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any, ClassVar, TypeVar, get_args
 
@@ -73,11 +76,14 @@ class StageConfig(StrictModel):
         try:
             return cls.model_validate(dict(values))
         except ValidationError as error:
-            raise ConfigError(format_validation_error(error, source)) from None
+            raise ConfigError(format_validation_error(error, source, cls)) from None
 
     @classmethod
-    def load(cls: type[C], path: Path | None, overrides: Mapping[str, Any] | None = None) -> C:
-        """Read the ``section`` of pipeline file ``path`` (optional), apply non-None ``overrides``."""
+    def load(
+        cls: type[C], path: Path | None, overrides: Mapping[str, Any] | None = None, settings: Sequence[str] = ()
+    ) -> C:
+        """Read the ``section`` of pipeline file ``path`` (optional), apply non-None ``overrides``, then
+        ``settings`` (``--set key.path=value``, values typed as YAML reads them)."""
         values: dict[str, Any] = {}
         source = "command-line options"
         if path is not None:
@@ -95,7 +101,36 @@ class StageConfig(StrictModel):
             values.update(section)
             source = f"{path} [{cls.section}] with command-line options"
         values.update({k: v for k, v in (overrides or {}).items() if v is not None})
+        if settings:
+            values = merge_settings(values, settings)
+            source += f" and --set {' '.join(settings)}"
         return cls.build(values, source)
+
+
+def merge_settings(values: Mapping[str, Any], settings: Sequence[str]) -> dict[str, Any]:
+    """``values`` with each ``key.path=value`` applied; the value is read as YAML (``2e-4``, ``[1, 2]``, ``null``)."""
+    merged = copy.deepcopy(dict(values))
+    for setting in settings:
+        key, equals, text = setting.partition("=")
+        parts = key.strip().split(".")
+        if not equals or not all(parts):
+            raise ConfigError(f"--set {setting!r}: expected KEY=VALUE, e.g. learning_rate=2e-4 or model.voxel_size_m=0.1")
+        try:
+            value = yaml.safe_load(text) if text.strip() else ""
+        except yaml.YAMLError as error:
+            raise ConfigError(f"--set {setting!r}: the value is not valid YAML ({error})") from None
+        if isinstance(value, str) and _FLOAT_TEXT.fullmatch(value):
+            value = float(value)  # YAML 1.1 reads 2e-4 (no dot) as text; as a setting it is a number
+        target = merged
+        for part in parts[:-1]:
+            if not isinstance(target.get(part, {}), dict):
+                raise ConfigError(f"--set {setting!r}: '{part}' is not a group of settings")
+            target = target.setdefault(part, {})
+        target[parts[-1]] = value
+    return merged
+
+
+_FLOAT_TEXT = re.compile(r"[-+]?(\d+\.?\d*|\.\d+)[eE][-+]?\d+")
 
 
 #: Pipeline-file sections: one per stage config (see ``deflow_pipeline.specs``) and the cluster resources.
@@ -125,13 +160,23 @@ def read_yaml_mapping(path: Path) -> dict[str, Any]:
     return document
 
 
-def format_validation_error(error: ValidationError, source: str) -> str:
-    """One line per problem: ``<source>: key 'a.b': <what is wrong>``."""
+def _known_keys(model: type[BaseModel] | None, path: Sequence[Any]) -> list[str]:
+    """The keys a settings model accepts at ``path`` (through nested models), or none if unknown."""
+    for part in path:
+        field = model.model_fields.get(str(part)) if model is not None else None
+        nested = field.annotation if field is not None else None
+        model = nested if isinstance(nested, type) and issubclass(nested, BaseModel) else None
+    return sorted(model.model_fields) if model is not None else []
+
+
+def format_validation_error(error: ValidationError, source: str, model: type[BaseModel] | None = None) -> str:
+    """One line per problem: ``<source>: key 'a.b': <what is wrong>``; an unknown key names the nearest known one."""
     lines = []
     for problem in error.errors():
         key = ".".join(str(part) for part in problem["loc"]) or "<root>"
         if problem["type"] == "extra_forbidden":
-            message = "unknown key"
+            near = difflib.get_close_matches(str(problem["loc"][-1]), _known_keys(model, problem["loc"][:-1]), n=1, cutoff=0.6)
+            message = "unknown key" + (f" (did you mean {'.'.join([*map(str, problem['loc'][:-1]), near[0]])}?)" if near else "")
         elif problem["type"] == "missing":
             message = "required but not given"
         else:

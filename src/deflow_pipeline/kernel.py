@@ -296,27 +296,25 @@ def guarded(artifact: Artifact, noun: str, item: str, work: ItemWork, force: boo
     """
     if parent_pid is not None and parent_pid != os.getpid():
         _exit_with_parent()
-    try:
-        lock = artifact.item_lock(item, wait=wait)
-        lock.__enter__()
-    except PipelineError as busy:  # another process holds it and we do not wait: its record is not ours to write
-        return _Outcome(item, f"{noun} {item}: {busy}")
-    try:
-        if not force and artifact.item_is_done(item):
-            return _Outcome(item, skipped=True)
-        files, details = work(item)
-        artifact.write_item(item, "done", files=files, details=details)
-        return _Outcome(item)
-    except ItemInterrupted:
-        raise
-    except PipelineError as error:  # bad input: the message names the file
-        message = f"{noun} {item}: {error}"
-        artifact.write_item(item, "failed", error=message)
-    except Exception as error:  # a bug: record it with its traceback, keep the other items
-        message = f"{noun} {item}: unexpected {type(error).__name__}: {error}"
-        artifact.write_item(item, "failed", error=message, details={"traceback": traceback.format_exc()})
-    finally:
-        lock.__exit__(None, None, None)
+    with contextlib.ExitStack() as held:
+        try:
+            held.enter_context(artifact.item_lock(item, wait=wait))
+        except PipelineError as busy:  # another process holds it and we do not wait: its record is not ours to write
+            return _Outcome(item, f"{noun} {item}: {busy}")
+        try:
+            if not force and artifact.item_is_done(item):
+                return _Outcome(item, skipped=True)
+            files, details = work(item)
+            artifact.write_item(item, "done", files=files, details=details)
+            return _Outcome(item)
+        except ItemInterrupted:
+            raise
+        except PipelineError as error:  # bad input: the message names the file
+            message = f"{noun} {item}: {error}"
+            artifact.write_item(item, "failed", error=message)
+        except Exception as error:  # a bug: record it with its traceback, keep the other items
+            message = f"{noun} {item}: unexpected {type(error).__name__}: {error}"
+            artifact.write_item(item, "failed", error=message, details={"traceback": traceback.format_exc()})
     return _Outcome(item, message)
 
 

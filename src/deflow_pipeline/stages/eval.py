@@ -20,7 +20,7 @@ import numpy as np
 import pandas as pd
 
 from deflow_pipeline.errors import InputError, PipelineError
-from deflow_pipeline.kernel import ItemResult, ItemWork, RunOptions, Stage, StageRun, Target, open_target, run_stage
+from deflow_pipeline.kernel import ItemResult, ItemWork, RunOptions, Stage, StageRun, Target, run_stage
 from deflow_pipeline.labels import DYNAMIC_THRESHOLD_M
 from deflow_pipeline.metrics.bucketed import bucket_stats, summarize_buckets
 from deflow_pipeline.metrics.official import evaluation_points, frame_rows, official_subset, summarize
@@ -68,12 +68,12 @@ class EvalStage(Stage[EvalConfig, EvalPlan]):
         return data, index
 
     def _runs(self, config: EvalConfig, data: InputArtifact, workspace: Workspace) -> list[EvaluatedRun]:
-        """Each run's infer artifact (opened, not predicted) and what its reference resolved to."""
+        """Each run's infer artifact (identified, not opened nor predicted) and what its reference resolved to."""
         runs = []
         for reference in config.all_runs:
-            target = open_target(InferStage(), _infer_config(data, reference), workspace)
-            predictor = target.context.predictor
-            runs.append(EvaluatedRun(predictor.name, reference, target.artifact.path, predictor.train_artifact))
+            spec, predictor = InferStage().spec_and_predictor(_infer_config(data, reference), workspace)
+            path = workspace.store.root / spec.stage / spec.artifact_id
+            runs.append(EvaluatedRun(predictor.name, reference, path, predictor.train_artifact))
         return runs
 
     def spec(self, config: EvalConfig, workspace: Workspace) -> ArtifactSpec:

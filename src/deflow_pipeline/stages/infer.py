@@ -88,8 +88,12 @@ class InferStage(Stage[InferConfig, InferPlan]):
         return _Resolved(data, predictor, official_masks)
 
     def spec(self, config: InferConfig, workspace: Workspace) -> ArtifactSpec:
+        return self.spec_and_predictor(config, workspace)[0]
+
+    def spec_and_predictor(self, config: InferConfig, workspace: Workspace) -> tuple[ArtifactSpec, Predictor]:
+        """The artifact's identity and the predictor it names, without opening anything."""
         resolved = self._resolve(config, workspace)
-        return self._spec(config, resolved)
+        return self._spec(config, resolved), resolved.predictor
 
     def _spec(self, config: InferConfig, resolved: _Resolved) -> ArtifactSpec:
         masks_sha256 = file_sha256(resolved.official_masks) if resolved.official_masks else None
