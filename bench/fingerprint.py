@@ -31,7 +31,7 @@ import pandas as pd
 
 REPO = Path(__file__).resolve().parents[1]
 #: Keys whose values say when or by which commit something ran, not what it holds.
-VOLATILE_KEYS = {"created", "updated", "finished", "seconds", "code_version", "traceback", "size_bytes", "pairs_per_s"}
+VOLATILE_KEYS = {"created", "updated", "finished", "seconds", "code_version", "traceback", "size_bytes", "pairs_per_s", "wall_time", "elapsed_s"}
 STEPS = [
     ["synth", "--dataset", "demo", "--jobs", "2"],
     ["preprocess", "--dataset", "demo", "--split", "train", "--jobs", "2"],

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import subprocess
+import sys
 from pathlib import Path
 
 import yaml
@@ -86,3 +87,34 @@ def test_make_passes_dataset_and_split_only_when_asked() -> None:
     assert "--dataset av2 --split train" in planned("CONFIG=pipelines/preprocess.yaml", "DATASET=av2", "SPLIT=train")
     assert "--dataset av2-sample --split val" in planned()
     assert "--set a=1 --set b.c=2" in planned("SET=a=1 b.c=2")
+
+
+def test_a_log_file_gets_progress_lines_not_a_bar(tmp_path: Path) -> None:
+    done = subprocess.run([sys.executable, "-m", "deflow_pipeline", "--store", str(tmp_path), "--data-manifest", str(REPO_MANIFEST),
+                           "preprocess", "--dataset", "av2-sample", "--split", "val", "--progress-every", "0"],
+                          capture_output=True, text=True, cwd=REPO_MANIFEST.parent)  # stderr is a pipe, not a terminal
+    assert done.returncode == 0, done.stderr
+    (line,) = [line for line in done.stderr.splitlines() if line.startswith("[preprocess]")]
+    assert "1/1 logs (100.0 %)" in line and "logs/s" in line and "elapsed 0:00:0" in line and "ETA 0:00:00" in line
+    assert "\r" not in done.stderr
+    quiet = subprocess.run([sys.executable, "-m", "deflow_pipeline", "--store", str(tmp_path), "--data-manifest", str(REPO_MANIFEST),
+                            "preprocess", "--dataset", "av2-sample", "--split", "val", "--force", "--no-progress"],
+                           capture_output=True, text=True, cwd=REPO_MANIFEST.parent)
+    assert quiet.returncode == 0 and "[preprocess]" not in quiet.stderr
+
+
+def test_progress_lines_come_at_the_interval_with_the_stages_figures() -> None:
+    import io
+    import time as clock
+
+    from deflow_pipeline.progress import Progress
+
+    stream = io.StringIO()
+    with Progress(10, "train", "step", "lines", interval_s=0.2, initial=4, stream=stream) as bar:
+        bar.update(1, loss=0.51234, lr=4e-4)  # too soon for a line
+        clock.sleep(0.25)
+        bar.update(1, loss=0.4)  # now one
+        bar.update(1)
+    lines = stream.getvalue().splitlines()
+    assert len(lines) == 2 and lines[0].startswith("[train] 6/10 steps (60.0 %)") and "loss 0.4, lr 0.0004" in lines[0]
+    assert lines[1].startswith("[train] 7/10 steps (70.0 %)") and "ETA 0:00:0" in lines[1]

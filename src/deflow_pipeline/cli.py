@@ -18,6 +18,7 @@ from deflow_pipeline import __version__
 from deflow_pipeline.datasets import Shard
 from deflow_pipeline.errors import PipelineError
 from deflow_pipeline.kernel import EXIT_INTERRUPTED, RunOptions, describe, run_stage
+from deflow_pipeline.progress import DEFAULT_INTERVAL_S, ProgressMode, progress_mode
 from deflow_pipeline.slurm import SlurmConfig
 from deflow_pipeline.stages import STAGE_NAMES, get_stage
 from deflow_pipeline.store import Store
@@ -52,9 +53,15 @@ def _user_errors(command: Callable[..., Any]) -> Callable[..., Any]:
     return wrapper
 
 
-def _show_progress(choice: bool | None) -> bool:
-    """--progress/--no-progress, else a bar only when stderr is a terminal."""
-    return sys.stderr.isatty() if choice is None else choice
+def _show_progress(choice: bool | None) -> ProgressMode:
+    """--no-progress: none; else a bar on a terminal, and a plain line every --progress-every seconds elsewhere."""
+    return progress_mode(choice)
+
+
+PROGRESS = click.option("--progress/--no-progress", default=None,
+                        help="Progress [default: a bar on a terminal, else a line every --progress-every seconds].")
+PROGRESS_EVERY = click.option("--progress-every", "progress_every", default=DEFAULT_INTERVAL_S, show_default=True,
+                              type=click.FloatRange(min=0), help="Seconds between progress lines in a log file.")
 
 
 def _run(name: str, workspace: Workspace, config_path: Path | None, overrides: dict[str, Any], options: RunOptions,
@@ -105,7 +112,8 @@ def _item_options(command: Callable[..., Any]) -> Callable[..., Any]:
         click.option("--force", is_flag=True, help="Redo logs that are already done."),
         click.option("--finalize", is_flag=True,
                      help="Process no log: merge what the shards wrote (a cluster array's last job); exit 1 unless complete."),
-        click.option("--progress/--no-progress", default=None, help="Progress bar [default: on a terminal]."),
+        PROGRESS,
+        PROGRESS_EVERY,
     ]
     for option in reversed(options):
         command = option(command)
@@ -172,14 +180,15 @@ def main(ctx: click.Context, store_root: Path | None, data_manifest: Path | None
 @_user_errors
 def preprocess(
     workspace: Workspace, config_path: Path | None, dataset: str | None, split: str | None, jobs: int,
-    shard_text: str, force: bool, finalize: bool, progress: bool | None, settings: tuple[str, ...], dry_run: bool,
+    shard_text: str, force: bool, finalize: bool, progress: bool | None, progress_every: float, settings: tuple[str, ...],
+    dry_run: bool,
 ) -> None:
     """Raw AV2 logs -> ground-removed, ego-compensated HDF5 frame pairs with flow labels.
 
     Exits 1 if any log failed (the others are kept; re-run to redo only the failed ones).
     """
     options = RunOptions(shard=Shard.parse(shard_text), jobs=jobs, force=force, progress=_show_progress(progress),
-                         finalize_only=finalize)
+                         progress_interval_s=progress_every, finalize_only=finalize)
     _run("preprocess", workspace, config_path, {"dataset": dataset, "split": split}, options, settings, dry_run)
 
 
@@ -187,16 +196,18 @@ def preprocess(
 @click.option("--dataset", required=True, help="A synthetic dataset declared in the data manifest, e.g. demo.")
 @click.option("--jobs", "-j", default=1, show_default=True, type=click.IntRange(min=1), help="Parallel worker processes.")
 @click.option("--force", is_flag=True, help="Regenerate logs that are already done.")
-@click.option("--progress/--no-progress", default=None, help="Progress bar [default: on a terminal].")
+@PROGRESS
+@PROGRESS_EVERY
 @click.pass_obj
 @_user_errors
-def synth(workspace: Workspace, dataset: str, jobs: int, force: bool, progress: bool | None) -> None:
+def synth(workspace: Workspace, dataset: str, jobs: int, force: bool, progress: bool | None, progress_every: float) -> None:
     """Generate a synthetic dataset as true AV2 sensor logs (ray-cast lidar, poses, cuboids, map).
 
     The settings come from the dataset's 'generator' entry in the data manifest; the logs go to
     <store>/synth/<id>/sensor/<split>/<log_id>/, where preprocess finds them.
     """
-    _run("synth", workspace, None, {"dataset": dataset}, RunOptions(jobs=jobs, force=force, progress=_show_progress(progress)))
+    _run("synth", workspace, None, {"dataset": dataset}, RunOptions(jobs=jobs, force=force, progress=_show_progress(progress),
+                                                                    progress_interval_s=progress_every))
 
 
 @main.command()
@@ -209,15 +220,16 @@ def synth(workspace: Workspace, dataset: str, jobs: int, force: bool, progress: 
 @click.option("--tensorboard", is_flag=True, help="Also write TensorBoard logs (needs the tensorboard package).")
 @click.option("--stage-data", type=click.Path(file_okay=False, path_type=Path),
               help="Copy the preprocess artifacts to this node-local folder first and read them there (e.g. $TMPDIR).")
-@click.option("--progress/--no-progress", default=None, help="Progress bar [default: on a terminal].")
+@PROGRESS
+@PROGRESS_EVERY
 @ALLOW_INCOMPLETE
 @_config_options
 @click.pass_obj
 @_user_errors
 def train(
     workspace: Workspace, config_path: Path, device: str, workers: int | None, max_steps: int | None, force: bool,
-    compile_model: bool, tensorboard: bool, stage_data: Path | None, progress: bool | None, allow_incomplete: bool,
-    settings: tuple[str, ...], dry_run: bool,
+    compile_model: bool, tensorboard: bool, stage_data: Path | None, progress: bool | None, progress_every: float,
+    allow_incomplete: bool, settings: tuple[str, ...], dry_run: bool,
 ) -> None:
     """Train DeFlow or FastFlow3D from preprocess artifacts; re-running resumes from the last checkpoint.
 
@@ -226,7 +238,8 @@ def train(
     Exits 75 when stopped by SIGTERM/SIGUSR1 after saving a checkpoint.
     """
     options = RunOptions(device=device, workers=workers, force=force, compile=compile_model, tensorboard=tensorboard,
-                         announce=True, progress=_show_progress(progress), stage_data=stage_data)
+                         announce=True, progress=_show_progress(progress), progress_interval_s=progress_every,
+                         stage_data=stage_data)
     _run("train", _allowing_incomplete(workspace, allow_incomplete), config_path, {"max_steps": max_steps}, options,
          settings, dry_run)
 
@@ -243,7 +256,7 @@ def train(
 def infer(
     workspace: Workspace, config_path: Path | None, data: str | None, checkpoint: str | None, mask_file: str | None,
     allow_incomplete: bool, device: str, batch_size: int, shard_text: str, force: bool, finalize: bool, progress: bool | None,
-    settings: tuple[str, ...], dry_run: bool,
+    progress_every: float, settings: tuple[str, ...], dry_run: bool,
 ) -> None:
     """Predicted flow for every pair of a preprocess artifact, and the AV2 challenge submission.zip.
 
@@ -251,7 +264,7 @@ def infer(
     point of t0), submission/ and submission.zip (checked by av2's own validator).
     """
     options = RunOptions(device=device, batch_size=batch_size, shard=Shard.parse(shard_text), force=force,
-                         progress=_show_progress(progress), finalize_only=finalize)
+                         progress=_show_progress(progress), progress_interval_s=progress_every, finalize_only=finalize)
     _run("infer", _allowing_incomplete(workspace, allow_incomplete), config_path,
          {"data": data, "checkpoint": checkpoint, "mask_file": mask_file}, options, settings, dry_run)
 
@@ -270,7 +283,7 @@ def infer(
 def eval_command(
     workspace: Workspace, config_path: Path | None, data: str | None, checkpoints: tuple[str, ...], subset: str | None,
     allow_incomplete: bool, device: str, batch_size: int, shard_text: str, force: bool, finalize: bool, progress: bool | None,
-    settings: tuple[str, ...], dry_run: bool,
+    progress_every: float, settings: tuple[str, ...], dry_run: bool,
 ) -> None:
     """Official AV2 metrics of runs beside the ego-motion baseline, and a report with figures.
 
@@ -278,7 +291,7 @@ def eval_command(
     metrics.json, metrics.csv, report.md and figures/.
     """
     options = RunOptions(device=device, batch_size=batch_size, shard=Shard.parse(shard_text), force=force,
-                         progress=_show_progress(progress), finalize_only=finalize)
+                         progress=_show_progress(progress), progress_interval_s=progress_every, finalize_only=finalize)
     _run("eval", _allowing_incomplete(workspace, allow_incomplete), config_path,
          {"data": data, "subset": subset, "runs": list(checkpoints) or None}, options, settings, dry_run)
 

@@ -31,11 +31,11 @@ from pathlib import Path
 from typing import Any, ClassVar, Generic, TypeVar
 
 from joblib import Parallel, delayed
-from tqdm import tqdm
 
 from deflow_pipeline.config import StageConfig
 from deflow_pipeline.datasets import Shard
 from deflow_pipeline.errors import PipelineError
+from deflow_pipeline.progress import DEFAULT_INTERVAL_S, Progress, ProgressMode
 from deflow_pipeline.store import Artifact, ArtifactSpec, ArtifactStatus, Manifest
 from deflow_pipeline.workspace import Workspace
 
@@ -62,7 +62,8 @@ class RunOptions:
     shard: Shard = field(default_factory=Shard)
     jobs: int = 1
     force: bool = False
-    progress: bool = False
+    progress: ProgressMode = "off"  # a bar (terminal), a line every progress_interval_s (log file), or nothing
+    progress_interval_s: float = DEFAULT_INTERVAL_S
     finalize_only: bool = False  # run no item: merge what the shards wrote (a cluster array's last job)
     device: str = "auto"
     batch_size: int = 1  # pairs per forward pass (infer, eval)
@@ -261,7 +262,7 @@ def _run_items(stage: Stage[C, X], target: Target[X], work: ItemWork, todo: list
     jobs = options.jobs if stage.parallel else 1
     weights = {item: stage.item_weight(target, item) for item in todo}
     outcomes: list[_Outcome] = []
-    with tqdm(total=sum(weights.values()), desc=stage.name, unit=stage.progress_unit, disable=not options.progress) as bar:
+    with Progress(sum(weights.values()), stage.name, stage.progress_unit, options.progress, options.progress_interval_s) as bar:
         if not target.records:  # a process that does not record: errors propagate to its launcher
             for item in todo:
                 work(item)

@@ -135,7 +135,7 @@ def _submit_array(stage: Stage[Any, Any], config: StageConfig, slurm: SlurmConfi
     folder, stamp = _slurm_folder(artifact)
     config_file = folder / f"{stage.name}-config.yaml"
     atomic_write_text(config_file, yaml.safe_dump({config.section: config.to_dict()}, sort_keys=True))
-    command = _command(slurm, workspace, stage.name, ["--config", str(config_file.resolve()), "--no-progress"]
+    command = _command(slurm, workspace, stage.name, ["--config", str(config_file.resolve())]
                        + (["--jobs", '"${SLURM_CPUS_PER_TASK:-1}"'] if stage.parallel else []))
     values = {"stage": stage.name, "shards": str(shards), "job_name": f"deflow-{stage.name}-{artifact.id[:8]}",
               "log_dir": str((folder / "logs").resolve()), "setup": "\n".join(slurm.setup), "workdir": shlex.quote(str(Path.cwd())),
@@ -174,7 +174,7 @@ def _submit_distributed(
     folder, stamp = _slurm_folder(artifact)
     config_file = folder / f"{stage.name}-config.yaml"
     atomic_write_text(config_file, yaml.safe_dump({config.section: config.to_dict()}, sort_keys=True))
-    arguments = ["--config", str(config_file.resolve()), "--no-progress", "--device", device]
+    arguments = ["--config", str(config_file.resolve()), "--device", device]
     if slurm.stage_data_to:
         arguments += ["--stage-data", slurm.stage_data_to]  # expanded by the job's shell, on the node
     options = job.sbatch_lines() + [f"#SBATCH --nodes={job.nodes}", f"#SBATCH --ntasks-per-node={tasks}"]

@@ -94,6 +94,7 @@ class EvalStage(Stage[EvalConfig, EvalPlan]):
         logs = list(target.items)
         needed = logs if (options.finalize_only or options.shard.count == 1) else options.shard.select(logs)
         infer_options = RunOptions(device=options.device, batch_size=options.batch_size, progress=options.progress,
+                                   progress_interval_s=options.progress_interval_s,
                                    shard=options.shard, finalize_only=options.finalize_only)
         for run in plan.runs:
             predicted = run_stage(InferStage(), _infer_config(plan.data, run.reference), plan.workspace, infer_options)

@@ -30,7 +30,6 @@ from typing import Any
 import torch
 from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader
-from tqdm import tqdm
 
 from deflow_pipeline.data import EffectiveBatchPlan, PairBatch, PairDataset, check_labelled, collate_pairs
 from deflow_pipeline.distributed import Distributed, process_rank, select_device
@@ -51,9 +50,10 @@ from deflow_pipeline.metrics_log import METRICS_FILE, append_metrics, truncate_m
 from deflow_pipeline.model.checkpoints import make_checkpoint, read_checkpoint, save_checkpoint
 from deflow_pipeline.model.deflow import SceneFlowModel, count_parameters
 from deflow_pipeline.model.losses import batch_loss
+from deflow_pipeline.progress import Progress
 from deflow_pipeline.references import resolve_data
 from deflow_pipeline.specs import RUN_CONFIG_FILE, TrainConfig, TrainRunConfig, train_spec
-from deflow_pipeline.store import ArtifactSpec, InputArtifact, Manifest, stage_artifact
+from deflow_pipeline.store import ArtifactSpec, InputArtifact, Manifest, stage_artifact, utc_now
 from deflow_pipeline.workspace import Workspace
 
 ITEM = "model"
@@ -208,10 +208,15 @@ class _Training:
                 torch.set_rng_state(payload["training"]["torch_rng_state"])
             except (InputError, KeyError, TypeError, ValueError, RuntimeError) as error:
                 raise InputError(last_path, f"cannot resume from it ({error}); run train again with --force to start over") from None
+        run_started = time.monotonic()
+
+        def log_row(entry: dict[str, Any]) -> None:  # every row says when, in wall time and since this run began
+            append_metrics(self.metrics_path, {**entry, "wall_time": utc_now(), "elapsed_s": round(time.monotonic() - run_started, 3)})
+
         if ctx.is_main:
             truncate_metrics(self.metrics_path, start)
             self._announce(model, start, resumed=last_path.is_file())
-            append_metrics(self.metrics_path, {"kind": "start", "step": start, "effective_batch_size": batches.effective_batch,
+            log_row({"kind": "start", "step": start, "effective_batch_size": batches.effective_batch,
                                                "batch_size_per_device": config.batch_size_per_device,
                                                "world_size": ctx.world_size, "accumulation_steps": self.accumulation})
         network: torch.nn.Module = model
@@ -231,7 +236,8 @@ class _Training:
                               "torch_rng_state": torch.get_rng_state(), "epoch": steps_done // batches.steps_per_epoch}))
             ctx.barrier()
 
-        bar = tqdm(total=self.total_steps, initial=start, desc="train", unit="step", disable=not (self.options.progress and ctx.is_main))
+        bar = Progress(self.total_steps, "train", "step", self.options.progress if ctx.is_main else "off",
+                       self.options.progress_interval_s, initial=start)
         micro: Iterator[PairBatch] | None = None
         last_validated = None
         skipped_steps = bad_in_a_row = 0
@@ -256,10 +262,9 @@ class _Training:
                 else:
                     bad_in_a_row = 0
                 seconds = time.perf_counter() - started
-                bar.update(1)
-                bar.set_postfix(loss=f"{loss:.4f}")
+                bar.update(1, loss=loss, lr=optimizer.param_groups[0]["lr"])
                 if ctx.is_main and (steps_done % config.log_every_steps == 0 or steps_done == self.total_steps):
-                    append_metrics(self.metrics_path, {
+                    log_row({
                         "kind": "train", "step": steps_done, "epoch": epoch, "loss": loss, "grad_norm": grad_norm,
                         "learning_rate": optimizer.param_groups[0]["lr"], "pairs_per_s": batches.effective_batch / seconds,
                         "skipped_steps": skipped_steps})
@@ -267,10 +272,10 @@ class _Training:
                         writer.add_scalar("train/loss", loss, steps_done)
                 end_of_epoch = steps_done % batches.steps_per_epoch == 0 or steps_done == self.total_steps
                 if end_of_epoch and self.val_set is not None:
-                    metrics = _validate(model, self.val_set, device, self.workers) if ctx.is_main else {}
+                    metrics = _validate(model, self.val_set, device, self.workers, self.options) if ctx.is_main else {}
                     last_validated = steps_done
                     if ctx.is_main:
-                        append_metrics(self.metrics_path, {"kind": "val", "step": steps_done, "epoch": epoch, **metrics})
+                        log_row({"kind": "val", "step": steps_done, "epoch": epoch, **metrics})
                         value = metrics.get(config.best_metric, math.nan)
                         lower = LOWER_IS_BETTER[config.best_metric]
                         if not math.isnan(value) and (best_value is None or (value < best_value if lower else value > best_value)):
@@ -369,19 +374,26 @@ def _worker_count(requested: int | None, device: torch.device, announce: bool) -
 
 
 @torch.no_grad()
-def _validate(model: SceneFlowModel, dataset: PairDataset, device: torch.device, num_workers: int) -> dict[str, float]:
+def _validate(model: SceneFlowModel, dataset: PairDataset, device: torch.device, num_workers: int,
+              options: RunOptions) -> dict[str, float]:
     """Official AV2 metrics (av2's functions) over every validation pair, point-weighted."""
     model.eval()
     rows = []
     loader = DataLoader(dataset, batch_size=1, collate_fn=collate_pairs, num_workers=num_workers)
+    with Progress(len(dataset), "validate", "pair", options.progress, options.progress_interval_s) as bar:
+        rows = list(_validation_rows(model, loader, device, bar))
+    model.train()
+    return summarize(rows)
+
+
+def _validation_rows(model: SceneFlowModel, loader: DataLoader[Any], device: torch.device, bar: Progress) -> Iterator[Any]:
     for batch in loader:
         batch = batch.to(device)
         output = model(batch.pc0, batch.pc0_batch, batch.pc1, batch.pc1_batch, batch.batch_size)
-        rows.append(frame_rows(
+        yield frame_rows(
             batch.pc0.cpu().numpy(), batch.ego1_SE3_ego0[0].cpu().numpy(), output.flow_residual_m.float().cpu().numpy(),
-            batch.flow.cpu().numpy(), batch.flow_is_valid.cpu().numpy(), batch.flow_category.cpu().numpy()))  # type: ignore[union-attr]
-    model.train()
-    return summarize(rows)
+            batch.flow.cpu().numpy(), batch.flow_is_valid.cpu().numpy(), batch.flow_category.cpu().numpy())  # type: ignore[union-attr]
+        bar.update(1)
 
 
 def _tensorboard(folder: Path) -> Any:
