@@ -262,7 +262,9 @@ def _run_items(stage: Stage[C, X], target: Target[X], work: ItemWork, todo: list
     jobs = options.jobs if stage.parallel else 1
     weights = {item: stage.item_weight(target, item) for item in todo}
     outcomes: list[_Outcome] = []
-    with Progress(sum(weights.values()), stage.name, stage.progress_unit, options.progress, options.progress_interval_s) as bar:
+    # A distributed stage's one item reports its own progress (training steps): no second bar over items.
+    mode = "off" if stage.distributed else options.progress
+    with Progress(sum(weights.values()), stage.name, stage.progress_unit, mode, options.progress_interval_s) as bar:
         if not target.records:  # a process that does not record: errors propagate to its launcher
             for item in todo:
                 work(item)

@@ -51,7 +51,7 @@ from deflow_pipeline.version import code_version
 from deflow_pipeline.workspace import Workspace
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class InferPlan:
     """What the predictions of one predictor on one preprocess artifact need, resolved once per run."""
 
@@ -65,6 +65,12 @@ class InferPlan:
     @property
     def data_path(self) -> Path:
         return self.data.path
+
+    @functools.cached_property
+    def logs(self) -> dict[str, tuple[str, int]]:
+        """Each log's pairs file and pair count, from the index read once (not a scan of it per log)."""
+        grouped = self.index.groupby("log_id")["file"]
+        return {str(log_id): (str(files.iloc[0]), len(files)) for log_id, files in grouped}
 
 
 @dataclass(frozen=True)
@@ -111,7 +117,7 @@ class InferStage(Stage[InferConfig, InferPlan]):
         return Target(artifact, tuple(sorted(set(index["log_id"]))), plan)
 
     def item_weight(self, target: Target[InferPlan], item: str) -> int:
-        return int((target.context.index["log_id"] == item).sum())
+        return target.context.logs[item][1]
 
     @contextlib.contextmanager
     def prepare(self, target: Target[InferPlan], options: RunOptions, todo: Sequence[str]) -> Iterator[ItemWork]:
@@ -179,7 +185,7 @@ class _LogPredictor:
         submission_dir = artifact.path / "submission" / log_id
         masks_dir = artifact.path / "masks" / log_id
         artifact.remove_temporaries([output, submission_dir, masks_dir, artifact.item_record_path(log_id)])
-        pairs_file = self.plan.data_path / str(self.plan.index.loc[self.plan.index["log_id"] == log_id, "file"].iloc[0])
+        pairs_file = self.plan.data_path / self.plan.logs[log_id][0]
         # HDF5 cannot fail cleanly on a full disk: predictions (and full flow) take at most about the pairs' size.
         require_free_space(output, 2 * pairs_file.stat().st_size + FREE_SPACE_MARGIN_BYTES)
         with atomic_path(output) as tmp, atomic_dir(submission_dir) as tmp_submission, atomic_dir(masks_dir) as tmp_masks:
