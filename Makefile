@@ -29,7 +29,7 @@ CONFIG_ARG = $(if $(CONFIG),--config $(CONFIG))
 SET_ARGS = $(foreach setting,$(SET),--set $(setting))
 PREPROCESS_DATA = $(if $(CONFIG),$(if $(DATASET),--dataset $(DATASET)) $(if $(SPLIT),--split $(SPLIT)),--dataset $(or $(DATASET),av2-sample) --split $(or $(SPLIT),val))
 
-.PHONY: install test lint preprocess synth train infer eval status demo artifacts bench clean
+.PHONY: install test lint preprocess synth train infer eval pipeline status demo artifacts bench clean
 
 install: $(VENV)/.installed
 
@@ -47,7 +47,7 @@ $(VENV)/.crosscheck: $(VENV)/.installed
 	@ldconfig -p | grep -q libusb-1.0 || { [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null && \
 		apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libusb-1.0-0 >/dev/null; } || \
 		echo "note: libusb-1.0-0 is missing (install it as root); the bucketed cross-check test will be skipped"
-	$(BIN)/python -m pip install --quiet -e '.[dev,crosscheck,viewer]'
+	$(BIN)/python -m pip install --quiet -e '.[dev,crosscheck,viewer,tracking]'
 	touch $@
 
 test: install $(VENV)/.crosscheck
@@ -111,12 +111,24 @@ EVAL_CONFIG ?= pipelines/demo.yaml
 eval: install
 	$(if $(filter slurm,$(BACKEND)),$(SUBMIT) eval,$(CLI) eval $(SET_ARGS)) --config $(or $(CONFIG),$(EVAL_CONFIG)) $(if $(DATA),--data $(DATA)) $(if $(CHECKPOINT),--checkpoint $(CHECKPOINT))
 
+# make pipeline [CONFIG=pipelines/demo.yaml] [BACKEND=slurm]: every stage the file names, in order (on SLURM: jobs
+# chained by afterok; run again after a failure to resume from the failed step).
+PIPELINE_CONFIG ?= pipelines/demo.yaml
+pipeline: install
+ifeq ($(BACKEND),slurm)
+	$(SUBMIT) pipeline --config $(or $(CONFIG),$(PIPELINE_CONFIG))
+else
+	$(CLI) pipeline --config $(or $(CONFIG),$(PIPELINE_CONFIG)) --jobs $(JOBS)
+endif
+
 bench: install
 	PYTHONPATH=tests $(BIN)/python bench/preprocess.py
 	$(BIN)/python bench/synth.py
 	$(BIN)/python bench/store.py
 	$(BIN)/python bench/model.py
 	PYTHONPATH=tests $(BIN)/python bench/infer_eval.py
+	PYTHONPATH=tests $(BIN)/python bench/codecs.py
+	PYTHONPATH=tests $(BIN)/python bench/loader.py
 
 clean:
 	rm -rf $(VENV) build src/*.egg-info .pytest_cache

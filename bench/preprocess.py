@@ -69,12 +69,13 @@ def main() -> None:
     parser.add_argument("--jobs", type=int, default=2)
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--profile", action="store_true", help="print the top functions of one log to stderr")
+    parser.add_argument("--compression", default=PreprocessConfig.model_fields["compression"].default)
     args = parser.parse_args()
 
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp)
         manifest = build(root / "data", args.logs, args.sweeps)
-        config = PreprocessConfig(dataset="bench", split="val")
+        config = PreprocessConfig(dataset="bench", split="val", compression=args.compression)
         pairs_per_log = args.sweeps - 1
 
         # One process, one log: seconds per pair (the first run warms imports and caches).
@@ -103,7 +104,7 @@ def main() -> None:
         parallel_s = time.perf_counter() - started
         assert result.status == "complete", result.failed
         rss_workers_mib = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
-        output_mib = result.manifest["size_bytes"] / 2**20
+        output_mib = result.manifest.size_bytes / 2**20
         # Memory is bounded by one log: a process doing all logs peaks where one doing a single log does.
         rss_one_log_mib = peak_rss_mib(manifest, root / "store4", f"0/{args.logs}")
         rss_all_logs_mib = peak_rss_mib(manifest, root / "store5", "0/1")
@@ -113,6 +114,7 @@ def main() -> None:
         json.dumps(
             {
                 "benchmark": "preprocess",
+                "compression": args.compression,
                 "machine": {"cpus": os.cpu_count(), "python": sys.version.split()[0]},
                 "logs": args.logs,
                 "sweeps_per_log": args.sweeps,

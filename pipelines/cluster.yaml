@@ -16,6 +16,9 @@ train:
   checkpoint_every_steps: 500
   log_every_steps: 50
   bf16: true
+  val_subset: official                     # av2's every-5th pair (~4.7k of ~23.5k), spread over all 4 ranks
+  val_batch_size: 8
+  tracking: {tensorboard: true, wandb: true}   # W&B offline: `wandb sync <artifact>/wandb/offline-run-*` later
 eval:
   data: av2/val
   runs: [pipelines/cluster.yaml]           # the model the train section above makes; the baseline is added

@@ -17,6 +17,7 @@ train:
   batch_size_per_device: 2
   checkpoint_every_steps: 20
   log_every_steps: 5
+  val_subset: all                          # the demo split is small: validate on every pair
 infer:
   data: demo/val
   checkpoint: pipelines/demo.yaml          # the model this file's train section makes

@@ -5,5 +5,5 @@ preprocess:
   ground_height_threshold_m: 0.3 # av2: ground if |z - h(x,y)| <= 0.3 m, or below the surface
   cuboid_expansion_m: 0.2        # av2: cuboids grow 0.2 m in length and width before the interior test
   nonfinite_points: drop         # drop | error: points with NaN/inf coordinates
-  compression: gzip              # gzip | lzf | none
-  compression_level: 1
+  compression: blosc2-lz4        # blosc2-lz4 | blosc2-zstd | gzip | lzf | none (bench/codecs.py)
+  compression_level: 1           # gzip only

@@ -11,3 +11,4 @@ train:
   grad_clip_norm: 5.0
   checkpoint_every_steps: 500
   log_every_steps: 50
+  val_subset: official                     # av2's every-5th val pair, as eval scores it; all: every pair

@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import json
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import h5py
@@ -75,13 +78,16 @@ def test_matches_av2_flow_labels_and_ground(val_artifact: Path, av2_reference) -
     np.testing.assert_array_equal(pair.pc1_ego1_m, raw1[pair.pc1_index].astype(np.float32))
 
 
+BLOSC2_FILTER_ID = "32026"  # HDF5's registered filter id of Blosc2
+
+
 def test_file_records_versions_and_provenance(val_artifact: Path) -> None:
     manifest = json.loads((val_artifact / "manifest.json").read_text())
     with h5py.File(val_artifact / "data" / f"{VAL_LOG_ID}.h5", "r") as handle:
         attrs = dict(handle.attrs)
         (group_name,) = list(handle.keys())
         group_attrs = dict(handle[group_name].attrs)
-        assert handle[group_name]["pc0"].compression == "gzip"
+        assert BLOSC2_FILTER_ID in handle[group_name]["pc0"]._filters  # the default codec: Blosc2 LZ4 (hdf5plugin)
     assert attrs["schema_version"] == PAIRS_SCHEMA_VERSION == manifest["schema_version"]
     assert attrs["log_id"] == VAL_LOG_ID and attrs["split"] == "val" and attrs["city"] == "PIT"
     assert attrs["artifact_id"] == manifest["id"] == val_artifact.name
@@ -129,3 +135,15 @@ def test_train_split_single_sweep_log_fails_clearly(tmp_path: Path) -> None:
     assert not (result.artifact_path / "data" / "adcf7d18-0510-35b0-a2fa-b4cea13a6d76.h5").exists()
     manifest = json.loads((result.artifact_path / "manifest.json").read_text())
     assert manifest["items"]["adcf7d18-0510-35b0-a2fa-b4cea13a6d76"]["error"] == error
+
+
+def test_a_reader_without_the_codec_plugin_is_told_which_package_to_install(val_artifact: Path) -> None:
+    # hdf5plugin hidden and no HDF5 plugin path: as in an environment that has h5py only.
+    script = ("import sys; sys.modules['hdf5plugin'] = None\n"
+              "from deflow_pipeline.errors import InputError\nfrom deflow_pipeline.pairs import iter_pairs\n"
+              f"try:\n    next(iter_pairs(__import__('pathlib').Path({str(val_artifact / 'data' / f'{VAL_LOG_ID}.h5')!r})))\n"
+              "except InputError as error:\n    print(error)\n")
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120,
+                          env={**os.environ, "HDF5_PLUGIN_PATH": str(val_artifact / "no-plugins-here")})
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert f"{VAL_LOG_ID}.h5" in done.stdout and "pip install hdf5plugin" in done.stdout and "Traceback" not in done.stderr

@@ -253,6 +253,46 @@ def test_training_under_srun_two_tasks_and_requeue_after_a_preemption_signal(clu
             assert (ours[key] - value).abs().max() <= 1e-5, key
 
 
+def _chain_jobs(output: str, store: Path) -> list[str]:
+    (record,) = [json.loads(line) for line in (next((store / "pipelines").iterdir()) / "submissions.jsonl").read_text().splitlines()][-1:]
+    return [job for step in record["steps"] for job in step["job_ids"].values()]
+
+
+@pytest.mark.slow
+def test_a_pipeline_file_runs_as_one_chain_of_jobs_and_resumes_from_a_failed_step(cluster: dict[str, str], workspace: Path) -> None:
+    manifest = workspace / "chain_manifest.yaml"
+    manifest.write_text(yaml.safe_dump({"schema_version": 1, "datasets": {"mini": {"kind": "synthetic", "generator": MINI}}}))
+    slurm = yaml.safe_load((workspace / "pipeline.yaml").read_text())["slurm"]
+    slurm["synth"] = {"shards": 2, "cpus_per_task": 1, "mem": "2G"}
+    (workspace / "chain.yaml").write_text(yaml.safe_dump({
+        "train": {**TRAIN, "train_data": "mini/train", "val_data": None},
+        "eval": {"data": "mini/train", "runs": ["chain.yaml"], "subset": "all", "bev_pairs": 0}, "slurm": slurm}))
+    store = workspace / "store-chain"
+
+    # First try: the training asks for a GPU this node does not have, so it fails and the eval after it is cancelled.
+    first = cli(cluster, workspace, store, "submit", "pipeline", "--config", "chain.yaml", "--device", "cuda", manifest=manifest)
+    assert first.returncode == 0, first.stderr
+    assert [line.split(":")[0].strip() for line in first.stdout.splitlines()[1:]] == ["synth mini", "preprocess mini/train", "train", "eval"]
+    assert "preprocess mini/train: submitted before its inputs exist" in first.stdout
+    wait_for(cluster, _chain_jobs(first.stdout, store), timeout_s=400)
+    assert (store / "preprocess").is_dir() and not (store / "eval").exists()  # eval never ran
+    status = cli(cluster, workspace, store, "status", manifest=manifest)
+    assert "pipeline " in status.stdout and "  train: train " in status.stdout, status.stdout
+
+    # Again, on CPU: synth and preprocess are complete and skipped; train runs, then eval.
+    again = cli(cluster, workspace, store, "submit", "pipeline", "--config", "chain.yaml", "--device", "cpu", manifest=manifest)
+    assert again.returncode == 0, again.stderr
+    assert "synth mini: complete" in again.stdout and "preprocess mini/train: complete" in again.stdout
+    assert "train: submitted" in again.stdout and "eval: submitted before its inputs exist" in again.stdout
+    wait_for(cluster, _chain_jobs(again.stdout, store), timeout_s=400)
+    (evaluation,) = list((store / "eval").iterdir())
+    report = json.loads((evaluation / "metrics.json").read_text())
+    assert json.loads((evaluation / "manifest.json").read_text())["status"] == "complete" and len(report["runs"]) == 2
+
+    done = cli(cluster, workspace, store, "submit", "pipeline", "--config", "chain.yaml", "--device", "cpu", manifest=manifest)
+    assert done.returncode == 0 and done.stdout.count(": complete, nothing submitted") == 4, done.stdout
+
+
 def test_dry_run_scripts_carry_resources_and_fixed_shard_count(workspace: Path, tmp_path: Path) -> None:
     """No SLURM needed: the scripts a submission would run, and the shard count an artifact keeps."""
     store = Store(tmp_path / "store")
@@ -274,3 +314,49 @@ def test_dry_run_scripts_carry_resources_and_fixed_shard_count(workspace: Path, 
     changed = slurm.model_copy(update={"preprocess": slurm.preprocess.model_copy(update={"shards": 5})})
     second = submit("preprocess", config, changed, Workspace.at(store, manifest), dry_run=True)
     assert second.shards == 3 and second.array_indices == [0, 2]  # the first count stays; shard 1 is done
+
+
+def test_a_pipeline_file_is_a_chain_of_steps_each_after_what_it_reads(workspace: Path, tmp_path: Path) -> None:
+    from deflow_pipeline.pipeline import pipeline_steps
+
+    steps = pipeline_steps(REPO / "pipelines" / "demo.yaml", Workspace.at(Store(tmp_path / "store"), REPO / "data_manifest.yaml"))
+    assert [(step.key, step.needs) for step in steps] == [
+        ("synth demo", ()),
+        ("preprocess demo/train", ("synth demo",)),
+        ("preprocess demo/val", ("synth demo",)),
+        ("train", ("preprocess demo/train", "preprocess demo/val")),
+        ("infer", ("preprocess demo/val", "train")),
+        ("eval", ("preprocess demo/val", "train", "infer")),
+    ]
+    cluster_steps = pipeline_steps(REPO / "pipelines" / "cluster.yaml", Workspace.at(Store(tmp_path / "store"), REPO / "data_manifest.yaml"))
+    assert [step.key for step in cluster_steps] == ["preprocess av2/train", "preprocess av2/val", "train", "eval"]
+
+
+@pytest.mark.slow
+def test_the_local_pipeline_command_runs_the_chain_and_then_has_nothing_left(workspace: Path, tmp_path: Path) -> None:
+    manifest = tmp_path / "mini_manifest.yaml"
+    manifest.write_text(yaml.safe_dump({"schema_version": 1, "datasets": {"mini": {"kind": "synthetic", "generator": MINI}}}))
+    (tmp_path / "chain.yaml").write_text(yaml.safe_dump({
+        "train": {**TRAIN, "train_data": "mini/train", "val_data": None, "epochs": 1},
+        "eval": {"data": "mini/train", "runs": ["chain.yaml"], "subset": "all", "bev_pairs": 0}}))
+    command = [sys.executable, "-m", "deflow_pipeline", "--store", str(tmp_path / "store"), "--data-manifest", str(manifest),
+               "pipeline", "--config", "chain.yaml", "--device", "cpu"]
+    first = subprocess.run(command, capture_output=True, text=True, cwd=tmp_path, timeout=600)
+    assert first.returncode == 0, first.stderr[-3000:]
+    assert [line for line in first.stdout.splitlines() if line.startswith("==")] == [
+        "== synth mini", "== preprocess mini/train", "== train", "== eval"]
+    (evaluation,) = list((tmp_path / "store" / "eval").iterdir())
+    assert len(json.loads((evaluation / "metrics.json").read_text())["runs"]) == 2
+    again = subprocess.run(command, capture_output=True, text=True, cwd=tmp_path, timeout=600)
+    assert again.returncode == 0 and again.stdout.count(" 0 processed, ") == 4, again.stdout
+    # Tracking through a submission: --set reaches the job's config; where curves go does not change the id.
+    base = command[:7]
+    dry = subprocess.run([*base, "submit", "train", "--config", "chain.yaml", "--set", "epochs=2", "--set", "tracking.wandb=true",
+                          "--set", "tracking.run_name=chain-r1", "--dry-run"], capture_output=True, text=True, cwd=tmp_path, timeout=300)
+    plain = subprocess.run([*base, "train", "--config", "chain.yaml", "--set", "epochs=2", "--dry-run"], capture_output=True,
+                           text=True, cwd=tmp_path, timeout=300)
+    assert dry.returncode == 0 and plain.returncode == 0, dry.stderr + plain.stderr
+    artifact_id = plain.stdout.split("# train artifact ")[1].split(":")[0]
+    (config_file,) = (tmp_path / "store" / "train" / artifact_id / "slurm").glob("*-train-config.yaml")
+    assert yaml.safe_load(config_file.read_text())["train"]["tracking"] == {
+        "tensorboard": False, "wandb": True, "wandb_project": "deflow-pipeline", "wandb_mode": "offline", "run_name": "chain-r1"}

@@ -214,3 +214,110 @@ def test_config_errors(workspace: Path, tmp_path: Path) -> None:
         train(TrainConfig.model_validate(TRAIN), Workspace.at(empty, workspace / "data_manifest.yaml"), RunOptions(device="cpu"))
     with pytest.raises(ConfigError, match="give a preprocess artifact id or DATASET/SPLIT"):
         train(TrainConfig.model_validate({**TRAIN, "train_data": "nonsense"}), Workspace.at(empty, workspace / "data_manifest.yaml"), RunOptions(device="cpu"))
+
+
+def _val_rows(artifact: Path) -> list[dict]:
+    return [{k: v for k, v in row.items() if k not in ("wall_time", "elapsed_s")} for row in read_metrics(artifact) if row["kind"] == "val"]
+
+
+@pytest.mark.slow
+def test_a_signal_during_validation_stops_it_and_the_resumed_run_validates_first(reference, workspace: Path, monkeypatch) -> None:
+    import deflow_pipeline.validation as validation
+
+    store = copy_store(workspace, "preempted-in-validation")
+    calls = {"n": 0}
+    original = validation._batch_rows
+
+    def signalling(model, batch, device):  # the 2nd validation's first batch: a preemption notice arrives
+        calls["n"] += 1
+        if calls["n"] == 2:
+            os.kill(os.getpid(), signal.SIGUSR1)
+        return original(model, batch, device)
+
+    monkeypatch.setattr(validation, "_batch_rows", signalling)
+    run_workspace = Workspace.at(Store(store), workspace / "data_manifest.yaml")
+    stopped = train(TrainConfig.model_validate(TRAIN), run_workspace, RunOptions(device="cpu", workers=0))
+    assert stopped.interrupted and stopped.status != "complete"
+    artifact = store / "train" / reference.artifact_id
+    training = read_checkpoint(artifact / "checkpoints" / "last.pt")["training"]
+    assert training["step"] == 8 and training["validation_pending"] is True  # epoch 2 ended, its validation did not
+    assert [row["step"] for row in _val_rows(artifact)] == [4]
+    monkeypatch.setattr(validation, "_batch_rows", original)
+    finished = train(TrainConfig.model_validate(TRAIN), run_workspace, RunOptions(device="cpu", workers=0))
+    assert finished.status == "complete"
+    assert _val_rows(artifact) == _val_rows(reference.artifact_path)  # the interrupted validation ran on resume
+    assert_same_parameters(weights(artifact), weights(reference.artifact_path))
+    assert_same_parameters(read_checkpoint(artifact / "checkpoints" / "best.pt")["state_dict"],
+                           read_checkpoint(reference.artifact_path / "checkpoints" / "best.pt")["state_dict"])
+
+
+def _tensorboard_scalars(folder: Path) -> dict[str, dict[int, float]]:
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    (run,) = [path for path in folder.iterdir() if path.is_dir()]
+    events = EventAccumulator(str(run), size_guidance={"scalars": 0})
+    events.Reload()
+    return {tag: {e.step: e.value for e in events.Scalars(tag)} for tag in events.Tags()["scalars"]}
+
+
+def _wandb_history(folder: Path) -> tuple[str, list[dict]]:
+    """The run name and history rows of an offline W&B run, read from its .wandb file (a leveldb-style log of
+    protobuf records in 32 KiB blocks, after a 7-byte header)."""
+    import struct
+
+    from wandb.proto import wandb_internal_pb2
+
+    (path,) = folder.glob("wandb/offline-run-*/run-*.wandb")
+    data, position, chunks, records = path.read_bytes(), 7, [], []
+    while position + 7 <= len(data):
+        left = 32768 - position % 32768
+        if left < 7:
+            position += left
+            continue
+        _, length, kind = struct.unpack("<IHB", data[position:position + 7])
+        position += 7
+        if length == 0 and kind == 0:
+            position += left - 7
+            continue
+        chunks.append(data[position:position + length])
+        position += length
+        if kind in (1, 4):  # a full record, or the last part of one
+            records.append(b"".join(chunks))
+            chunks = []
+    name, history = "", []
+    for raw in records:
+        record = wandb_internal_pb2.Record()
+        record.ParseFromString(raw)
+        kind = record.WhichOneof("record_type")
+        if kind == "run":
+            name = record.run.display_name
+        elif kind == "history":
+            history.append({item.key or "/".join(item.nested_key): json.loads(item.value_json) for item in record.history.item})
+    return name, history
+
+
+@pytest.mark.slow
+def test_tensorboard_and_wandb_offline_hold_the_curves_of_metrics_jsonl(reference, workspace: Path) -> None:
+    pytest.importorskip("tensorboard")
+    pytest.importorskip("wandb")
+    store = copy_store(workspace, "tracked")
+    config = TrainConfig.model_validate({**TRAIN, "tracking": {"tensorboard": True, "wandb": True, "run_name": "mini-gru2"}})
+    run = train(config, Workspace.at(Store(store), workspace / "data_manifest.yaml"), RunOptions(device="cpu", workers=0))
+    assert run.status == "complete" and run.artifact_id == reference.artifact_id  # where curves go is not what is trained
+    artifact = run.artifact_path
+    rows = read_metrics(artifact)
+    train_rows = [row for row in rows if row["kind"] == "train"]
+    val_rows = [row for row in rows if row["kind"] == "val"]
+    scalars = _tensorboard_scalars(artifact / "tensorboard")
+    for name in ("loss", "learning_rate", "grad_norm", "pairs_per_s"):
+        assert scalars[f"train/{name}"] == pytest.approx({row["step"]: row[name] for row in train_rows}, rel=1e-6), name
+    assert scalars["val/EPE 3-Way Average"] == pytest.approx({row["step"]: row["EPE 3-Way Average"] for row in val_rows}, rel=1e-6)
+    name, history = _wandb_history(artifact)
+    assert name == "mini-gru2"
+    logged = {row["_step"]: row for row in history}
+    for row in train_rows:
+        assert logged[row["step"]]["train/loss"] == pytest.approx(row["loss"], rel=1e-12)
+        assert logged[row["step"]]["train/learning_rate"] == row["learning_rate"]
+    for row in val_rows:
+        assert logged[row["step"]]["val/Dynamic IoU"] == pytest.approx(row["Dynamic IoU"], rel=1e-12)
+    assert_same_parameters(weights(artifact), weights(reference.artifact_path))

@@ -16,7 +16,7 @@ import yaml
 
 from deflow_pipeline import __version__
 from deflow_pipeline.datasets import Shard
-from deflow_pipeline.errors import PipelineError
+from deflow_pipeline.errors import ConfigError, PipelineError
 from deflow_pipeline.kernel import EXIT_INTERRUPTED, RunOptions, describe, run_stage
 from deflow_pipeline.progress import DEFAULT_INTERVAL_S, ProgressMode, progress_mode
 from deflow_pipeline.slurm import SlurmConfig
@@ -195,19 +195,19 @@ def preprocess(
 @main.command()
 @click.option("--dataset", required=True, help="A synthetic dataset declared in the data manifest, e.g. demo.")
 @click.option("--jobs", "-j", default=1, show_default=True, type=click.IntRange(min=1), help="Parallel worker processes.")
-@click.option("--force", is_flag=True, help="Regenerate logs that are already done.")
-@PROGRESS
-@PROGRESS_EVERY
+@_item_options
 @click.pass_obj
 @_user_errors
-def synth(workspace: Workspace, dataset: str, jobs: int, force: bool, progress: bool | None, progress_every: float) -> None:
+def synth(workspace: Workspace, dataset: str, jobs: int, shard_text: str, force: bool, finalize: bool, progress: bool | None,
+          progress_every: float) -> None:
     """Generate a synthetic dataset as true AV2 sensor logs (ray-cast lidar, poses, cuboids, map).
 
     The settings come from the dataset's 'generator' entry in the data manifest; the logs go to
     <store>/synth/<id>/sensor/<split>/<log_id>/, where preprocess finds them.
     """
-    _run("synth", workspace, None, {"dataset": dataset}, RunOptions(jobs=jobs, force=force, progress=_show_progress(progress),
-                                                                    progress_interval_s=progress_every))
+    options = RunOptions(shard=Shard.parse(shard_text), jobs=jobs, force=force, progress=_show_progress(progress),
+                         progress_interval_s=progress_every, finalize_only=finalize)
+    _run("synth", workspace, None, {"dataset": dataset}, options)
 
 
 @main.command()
@@ -217,7 +217,9 @@ def synth(workspace: Workspace, dataset: str, jobs: int, force: bool, progress: 
 @click.option("--max-steps", type=click.IntRange(min=1), help="Override the config's max_steps (changes the artifact id).")
 @click.option("--force", is_flag=True, help="Start over instead of resuming.")
 @click.option("--compile", "compile_model", is_flag=True, help="torch.compile the model (CUDA).")
-@click.option("--tensorboard", is_flag=True, help="Also write TensorBoard logs (needs the tensorboard package).")
+@click.option("--tensorboard", is_flag=True, help="Also write TensorBoard curves (= --set tracking.tensorboard=true).")
+@click.option("--wandb", is_flag=True, help="Also write W&B curves, offline (= --set tracking.wandb=true).")
+@click.option("--collective-timeout", type=click.FloatRange(min=1), help="Seconds a DDP collective may wait [default: PyTorch's].")
 @click.option("--stage-data", type=click.Path(file_okay=False, path_type=Path),
               help="Copy the preprocess artifacts to this node-local folder first and read them there (e.g. $TMPDIR).")
 @PROGRESS
@@ -228,8 +230,8 @@ def synth(workspace: Workspace, dataset: str, jobs: int, force: bool, progress: 
 @_user_errors
 def train(
     workspace: Workspace, config_path: Path, device: str, workers: int | None, max_steps: int | None, force: bool,
-    compile_model: bool, tensorboard: bool, stage_data: Path | None, progress: bool | None, progress_every: float,
-    allow_incomplete: bool, settings: tuple[str, ...], dry_run: bool,
+    compile_model: bool, tensorboard: bool, wandb: bool, collective_timeout: float | None, stage_data: Path | None,
+    progress: bool | None, progress_every: float, allow_incomplete: bool, settings: tuple[str, ...], dry_run: bool,
 ) -> None:
     """Train DeFlow or FastFlow3D from preprocess artifacts; re-running resumes from the last checkpoint.
 
@@ -237,11 +239,12 @@ def train(
     (each SLURM task becomes a rank).
     Exits 75 when stopped by SIGTERM/SIGUSR1 after saving a checkpoint.
     """
-    options = RunOptions(device=device, workers=workers, force=force, compile=compile_model, tensorboard=tensorboard,
-                         announce=True, progress=_show_progress(progress), progress_interval_s=progress_every,
-                         stage_data=stage_data)
+    options = RunOptions(device=device, workers=workers, force=force, compile=compile_model, announce=True,
+                         progress=_show_progress(progress), progress_interval_s=progress_every, stage_data=stage_data,
+                         collective_timeout_s=collective_timeout)
+    tracking = (("tracking.tensorboard=true",) if tensorboard else ()) + (("tracking.wandb=true",) if wandb else ())
     _run("train", _allowing_incomplete(workspace, allow_incomplete), config_path, {"max_steps": max_steps}, options,
-         settings, dry_run)
+         settings + tracking, dry_run)
 
 
 @main.command()
@@ -297,7 +300,32 @@ def eval_command(
 
 
 @main.command()
-@click.argument("stage", type=click.Choice(CLUSTER_STAGES))
+@click.option("--config", "config_path", required=True, type=click.Path(dir_okay=False, path_type=Path),
+              help="Pipeline YAML file: every stage section it has, in order.")
+@click.option("--jobs", "-j", default=1, show_default=True, type=click.IntRange(min=1), help="Worker processes (synth, preprocess).")
+@click.option("--device", default="auto", show_default=True, help="auto, cpu or cuda (train, infer, eval).")
+@PROGRESS
+@PROGRESS_EVERY
+@click.pass_obj
+@_user_errors
+def pipeline(workspace: Workspace, config_path: Path, jobs: int, device: str, progress: bool | None, progress_every: float) -> None:
+    """Run every stage of a pipeline file here, in order: synth and preprocess of every split it reads, train,
+    infer, eval (what is complete is skipped). `submit pipeline` runs the same chain on SLURM."""
+    from deflow_pipeline.pipeline import pipeline_steps
+
+    options = RunOptions(jobs=jobs, device=device, announce=True, progress=_show_progress(progress), progress_interval_s=progress_every)
+    for step in pipeline_steps(config_path, workspace):
+        click.echo(f"== {step.key}")
+        run = run_stage(get_stage(step.stage), step.config, workspace, options)
+        click.echo(describe(run))
+        if run.interrupted:
+            sys.exit(EXIT_INTERRUPTED)
+        if run.failed:
+            raise PipelineError(f"{step.key} failed for {len(run.failed)} item(s): the later steps were not run; fix it and run again")
+
+
+@main.command()
+@click.argument("stage", type=click.Choice([*CLUSTER_STAGES, "pipeline"]))
 @click.option("--config", "config_path", required=True, type=click.Path(dir_okay=False, path_type=Path),
               help="Pipeline YAML file: the stage's section, and the 'slurm' section for resources.")
 @click.option("--dataset", help="preprocess: dataset (overrides the config).")
@@ -309,28 +337,40 @@ def eval_command(
 @click.option("--shards", type=click.IntRange(min=1), help="Array tasks over the logs (overrides slurm.<stage>.shards; "
               "an artifact keeps the count it was first submitted with).")
 @click.option("--device", default="auto", show_default=True, help="train: auto, cpu or cuda.")
+@click.option("--set", "settings", multiple=True, metavar="KEY=VALUE",
+              help="Override one key of the stage's config, as the stage commands do (e.g. --set tracking.wandb=true).")
 @click.option("--dry-run", is_flag=True, help="Write the sbatch scripts, submit nothing.")
 @click.pass_obj
 @_user_errors
 def submit(
     workspace: Workspace, stage: str, config_path: Path, dataset: str | None, split: str | None, data: str | None,
-    checkpoints: tuple[str, ...], slurm_config: Path | None, shards: int | None, device: str, dry_run: bool,
+    checkpoints: tuple[str, ...], slurm_config: Path | None, shards: int | None, device: str, settings: tuple[str, ...],
+    dry_run: bool,
 ) -> None:
-    """Run a stage on SLURM: an array over log shards and a finalizer (preprocess, infer, eval), or one
-    training job that requeues itself when preempted.
+    """Run a stage on SLURM: an array over log shards and a finalizer (synth, preprocess, infer, eval), or one
+    training job that requeues itself when preempted. `pipeline`: every stage the file names, as jobs chained
+    by afterok (synth, preprocess of every split it reads, train, infer, eval).
 
     Judged by the artifact's manifest: submitting the same batch again submits only the shards with logs
-    missing or failed. `deflow-pipeline status` shows the result per shard.
+    missing or failed, and a pipeline resumes from the step that failed. `deflow-pipeline status` shows the
+    result per shard and the chain.
     """
     from deflow_pipeline.slurm import submit as submit_stage
+    from deflow_pipeline.slurm import submit_pipeline
 
     slurm = SlurmConfig.load(slurm_config or config_path)
+    if stage == "pipeline":
+        if dataset or split or data or checkpoints or shards or settings:
+            raise ConfigError("submit pipeline takes its stages' settings from --config only (no --dataset/--split/--data/"
+                              "--checkpoint/--shards/--set)")
+        click.echo(submit_pipeline(config_path, slurm, workspace, device, dry_run).describe())
+        return
     if shards is not None:
         slurm = slurm.model_copy(update={stage: getattr(slurm, stage).model_copy(update={"shards": shards})})
     config_type = get_stage(stage).config_type
     given = {"dataset": dataset, "split": split, "data": data, "checkpoint": checkpoints[-1] if checkpoints else None,
              "runs": list(checkpoints) or None}
-    config = config_type.load(config_path, {key: value for key, value in given.items() if key in config_type.model_fields})
+    config = config_type.load(config_path, {key: value for key, value in given.items() if key in config_type.model_fields}, settings)
     click.echo(submit_stage(stage, config, slurm, workspace, device, dry_run).describe())
 
 
@@ -353,6 +393,11 @@ def status(workspace: Workspace, artifact_ids: tuple[str, ...], stage: str | Non
             click.echo(f"{summary.stage} {summary.id}: unreadable manifest {summary.path}")
             continue
         click.echo(status_report(summary.path, query_slurm=not no_slurm))
+    if not artifact_ids and stage is None:
+        from deflow_pipeline.slurm import pipeline_status
+
+        for line in pipeline_status(store.root, query_slurm=not no_slurm):
+            click.echo(line)
 
 
 @main.command()

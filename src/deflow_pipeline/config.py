@@ -63,12 +63,18 @@ class StageConfig(StrictModel):
 
     #: The section of a pipeline YAML file this config is read from.
     section: ClassVar[str] = ""
+    #: Keys that say how a run is watched, not what it makes: recorded, but not part of the artifact id.
+    not_in_identity: ClassVar[tuple[str, ...]] = ()
 
     def to_dict(self) -> dict[str, Any]:
         return self.model_dump(mode="json")
 
+    def identity(self) -> dict[str, Any]:
+        """What the artifact id hashes: every key but ``not_in_identity``."""
+        return {key: value for key, value in self.to_dict().items() if key not in self.not_in_identity}
+
     def config_hash(self) -> str:
-        return content_hash(self.to_dict())
+        return content_hash(self.identity())
 
     @classmethod
     def build(cls: type[C], values: Mapping[str, Any], source: str) -> C:

@@ -48,18 +48,33 @@ class PairBatch:
 
 
 class PairDataset(Dataset[dict[str, Any]]):
-    """The pairs of a preprocess artifact's done logs, in index order (log, then time)."""
+    """The pairs of a preprocess artifact's done logs, in index order (log, then time).
+
+    The index is held as a few numpy columns (a log number, a group name, a t0 timestamp per pair), not as
+    Python objects: a DataLoader worker touching a list of 110k tuples would copy every page of it (reference
+    counts are writes), an array's pages stay shared with the parent (``bench/loader.py`` measures both).
+    """
 
     def __init__(self, artifact_path: Path) -> None:
         self.artifact_path = Path(artifact_path)
         index = read_index(self.artifact_path)
-        self.items: list[tuple[str, str, str]] = list(zip(index["file"], index["group"], index["log_id"]))
+        self.files, file_numbers = np.unique(np.asarray(index["file"], dtype=str), return_inverse=True)
+        self.file_numbers = file_numbers.astype(np.int32)
+        self.groups = np.asarray(index["group"], dtype=np.bytes_)
+        self.log_names, log_numbers = np.unique(np.asarray(index["log_id"], dtype=str), return_inverse=True)
+        self.log_numbers = log_numbers.astype(np.int32)
+        self.timestamps_ns_0 = np.asarray(index["timestamp_ns_0"], dtype=np.int64)
         self.labelled = bool(index["labelled"].all()) if len(index) else False
         self._handles: dict[str, h5py.File] = {}
         self._pid = os.getpid()
 
     def __len__(self) -> int:
-        return len(self.items)
+        return len(self.file_numbers)
+
+    @property
+    def log_ids(self) -> np.ndarray:
+        """The log id of every pair (a new array; the dataset keeps one number per pair)."""
+        return self.log_names[self.log_numbers]
 
     def _handle(self, relative: str) -> h5py.File:
         if self._pid != os.getpid():  # a forked worker: never reuse the parent's handles
@@ -69,7 +84,7 @@ class PairDataset(Dataset[dict[str, Any]]):
         return self._handles[relative]
 
     def pair(self, index: int) -> FramePair:
-        relative, group, _ = self.items[index]
+        relative, group = str(self.files[self.file_numbers[index]]), self.groups[index].decode()
         return read_pair(self.artifact_path / relative, group, self._handle(relative))
 
     def __getitem__(self, index: int) -> dict[str, Any]:

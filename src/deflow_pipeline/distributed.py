@@ -6,7 +6,9 @@ A job of several processes is started by ``torchrun`` (which sets RANK, WORLD_SI
 
 from __future__ import annotations
 
+import datetime as dt
 import os
+from typing import Any
 
 import torch
 import torch.distributed as dist
@@ -59,14 +61,19 @@ class Distributed:
         self.rank = int(os.environ.get("RANK", "0"))
         self.local_rank = int(os.environ.get("LOCAL_RANK", "0"))
         self.started = False
+        self.device = torch.device("cpu")  # where collective tensors live: NCCL takes CUDA tensors only
 
     @property
     def is_main(self) -> bool:
         return self.rank == 0
 
-    def start(self, device: torch.device) -> None:
+    def start(self, device: torch.device, timeout_s: float | None = None) -> None:
+        """Join the job's process group; ``timeout_s``: how long a collective may wait (None: PyTorch's default,
+        10 minutes for NCCL). Every collective here is short: no process waits while another works for long."""
+        self.device = device
         if self.world_size > 1 and not dist.is_initialized():
-            dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
+            timeout = dt.timedelta(seconds=timeout_s) if timeout_s is not None else None
+            dist.init_process_group("nccl" if device.type == "cuda" else "gloo", timeout=timeout)
             self.started = True
 
     def barrier(self) -> None:
@@ -77,9 +84,17 @@ class Distributed:
         """Whether ``flag`` is set in any process (all processes must call this together)."""
         if self.world_size == 1:
             return flag
-        value = torch.tensor([1 if flag else 0], dtype=torch.int64)
+        value = torch.tensor([1 if flag else 0], dtype=torch.int64, device=self.device)
         dist.all_reduce(value, op=dist.ReduceOp.MAX)
         return bool(value.item())
+
+    def gather(self, value: Any) -> list[Any]:
+        """Every process's ``value`` (picklable), in rank order, in every process."""
+        if self.world_size == 1:
+            return [value]
+        values: list[Any] = [None] * self.world_size
+        dist.all_gather_object(values, value)
+        return values
 
     def stop(self) -> None:
         if self.started:

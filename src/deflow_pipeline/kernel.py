@@ -56,7 +56,7 @@ class RunOptions:
 
     Each stage reads the options that concern it: ``jobs`` (synth, preprocess: worker processes over
     logs), ``device`` and ``batch_size`` (infer, eval: forward passes), ``workers``, ``compile``,
-    ``tensorboard``, ``stage_data`` and ``announce`` (train).
+    ``collective_timeout_s``, ``stage_data`` and ``announce`` (train).
     """
 
     shard: Shard = field(default_factory=Shard)
@@ -69,7 +69,7 @@ class RunOptions:
     batch_size: int = 1  # pairs per forward pass (infer, eval)
     workers: int | None = None  # train: DataLoader workers; None: 0 on CPU, 4 on GPU
     compile: bool = False
-    tensorboard: bool = False
+    collective_timeout_s: float | None = None  # train, several processes: a collective's timeout (None: PyTorch's)
     stage_data: Path | None = None  # train: copy the preprocess artifacts to this node-local folder first
     announce: bool = False  # train: print the run's plan (effective batch split, steps) to stderr
 
@@ -139,6 +139,10 @@ class Stage(ABC, Generic[C, X]):
     @abstractmethod
     def open(self, config: C, workspace: Workspace) -> Target[X]:
         """Resolve what the items need, cheaply (no model on a device): also used to plan cluster jobs."""
+
+    def command_arguments(self, config: C, config_file: Path) -> list[str]:
+        """The command-line arguments that make a job run ``config`` (written to ``config_file``)."""
+        return ["--config", str(config_file)]
 
     def run_item(self, target: Target[X], item: str) -> ItemResult:
         """Do one item: write its files (atomically) and return them with the details to record.

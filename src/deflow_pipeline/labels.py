@@ -57,7 +57,9 @@ def points_in_cuboid_candidates(
     """For each cuboid, the indices of points within ``radii_m`` of its centre in xy (a superset of its interior)."""
     if len(centres_xy_m) == 0 or len(points_xy_m) == 0:
         return [np.zeros(0, np.intp) for _ in range(len(centres_xy_m))]
-    tree = cKDTree(points_xy_m)
+    # An unbalanced, uncompacted tree builds in half the time (~20 instead of ~37 ms for 99k points) and
+    # answers the same ball queries: a tree is built once per sweep and queried only ~100 times.
+    tree = cKDTree(points_xy_m, balanced_tree=False, compact_nodes=False)
     found = tree.query_ball_point(centres_xy_m, r=radii_m, return_sorted=True)
     return [np.asarray(indices, dtype=np.intp) for indices in found]
 

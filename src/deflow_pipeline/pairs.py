@@ -20,12 +20,16 @@ import numpy as np
 import pandas as pd
 from numpy.typing import NDArray
 
-from deflow_pipeline.errors import InputError
+from deflow_pipeline.errors import ConfigError, InputError
 from deflow_pipeline.geometry import SE3
 
 PAIRS_SCHEMA_VERSION = 1
 INDEX_FILE = "index.parquet"
-Compression = Literal["gzip", "lzf", "none"]
+#: gzip and lzf come with h5py; the Blosc2 codecs (byte shuffle, then LZ4 or Zstd, one thread) need the
+#: ``hdf5plugin`` package, to write and to read. bench/codecs.py measures them side by side.
+Compression = Literal["gzip", "lzf", "none", "blosc2-lz4", "blosc2-zstd"]
+COMPRESSIONS: tuple[str, ...] = ("gzip", "lzf", "none", "blosc2-lz4", "blosc2-zstd")
+PLUGIN_HINT = "pip install hdf5plugin (or 'deflow-pipeline[codecs]'), which registers the Blosc2 codecs for h5py"
 
 
 @dataclass(frozen=True)
@@ -117,13 +121,33 @@ def write_log_pairs(
 
 
 def dataset_options(compression: Compression = "gzip", compression_level: int = 1) -> dict[str, Any]:
-    """h5py dataset options: the filter (with shuffle, which helps float data), and no creation times."""
+    """h5py dataset options: the filter (with shuffle, which helps float data), and no creation times.
+
+    ``compression_level`` is gzip's level (1-9); the Blosc2 codecs use their own default level (5).
+    """
     options: dict[str, Any] = {"track_times": False}
-    if compression != "none":
+    if compression.startswith("blosc2-"):
+        hdf5plugin = _hdf5plugin(f"compression {compression}")
+        options.update(hdf5plugin.Blosc2(cname=compression.removeprefix("blosc2-"), clevel=5, filters=hdf5plugin.Blosc2.SHUFFLE))
+    elif compression != "none":
         options.update(compression=compression, shuffle=True)
         if compression == "gzip":
             options["compression_opts"] = compression_level
     return options
+
+
+def _hdf5plugin(purpose: str) -> Any:
+    try:
+        import hdf5plugin
+    except ImportError:
+        raise ConfigError(f"{purpose} needs the hdf5plugin package: {PLUGIN_HINT}") from None
+    return hdf5plugin
+
+
+def register_plugins() -> None:
+    """Make the Blosc2 codecs readable when hdf5plugin is installed (importing it registers them)."""
+    with contextlib.suppress(ImportError):
+        import hdf5plugin  # noqa: F401
 
 
 def create_dataset(group: h5py.Group, name: str, array: NDArray[Any], options: dict[str, Any]) -> None:
@@ -141,7 +165,7 @@ def read_pair(path: Path, group_name: str, handle: h5py.File | None = None) -> F
             return read_pair(path, group_name, own)
     if group_name not in handle:
         raise InputError(path, f"has no pair group '{group_name}'")
-    with damaged_data_is_an_input_error(path, group_name):
+    with damaged_data_is_an_input_error(path, group_name, handle.get(group_name)):
         group = handle[group_name]
         labelled = "flow" in group
         return FramePair(
@@ -159,13 +183,26 @@ def read_pair(path: Path, group_name: str, handle: h5py.File | None = None) -> F
 
 
 @contextlib.contextmanager
-def damaged_data_is_an_input_error(path: Path, group_name: str) -> Iterator[None]:
-    """A group HDF5 cannot read (a damaged compressed chunk, a missing dataset) is an error naming the file."""
+def damaged_data_is_an_input_error(path: Path, group_name: str, group: h5py.Group | None = None) -> Iterator[None]:
+    """A group HDF5 cannot read (a damaged compressed chunk, a missing dataset) is an error naming the file;
+    one whose codec is not installed here (Blosc2 without hdf5plugin) says which package to install."""
     try:
         yield
     except (OSError, KeyError, ValueError) as error:
+        if group is not None and _unavailable_filters(group):
+            raise InputError(path, f"pair {group_name} was written with a codec this installation cannot read "
+                                   f"(HDF5 filter {', '.join(_unavailable_filters(group))}): {PLUGIN_HINT}") from None
         raise InputError(path, f"pair {group_name} cannot be read ({type(error).__name__}: {str(error)[:200]}): the file is "
                                "damaged; `deflow-pipeline verify` marks it, and the stage that wrote it then redoes it") from None
+
+
+def _unavailable_filters(group: h5py.Group) -> list[str]:
+    """The HDF5 filter ids the group's datasets use that no installed filter provides."""
+    missing: set[str] = set()
+    with contextlib.suppress(OSError, KeyError, ValueError):
+        for dataset in group.values():
+            missing |= {str(fid) for fid in dataset._filters if str(fid).isdigit() and not h5py.h5z.filter_avail(int(fid))}
+    return sorted(missing)
 
 
 def open_pairs_file(path: Path) -> h5py.File:
@@ -175,6 +212,7 @@ def open_pairs_file(path: Path) -> h5py.File:
 
 def open_versioned(path: Path, schema_version: int, what: str) -> h5py.File:
     """Open an HDF5 file of ours read-only; refuse it unless its ``schema_version`` is the one we read."""
+    register_plugins()
     try:
         handle = h5py.File(path, "r")
     except OSError as error:

@@ -17,6 +17,7 @@ import shlex
 import shutil
 import subprocess
 import sys
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -25,10 +26,11 @@ from typing import Any
 import yaml
 from pydantic import Field
 
-from deflow_pipeline.config import StageConfig, StrictModel
+from deflow_pipeline.config import StageConfig, StrictModel, content_hash
 from deflow_pipeline.datasets import Shard
 from deflow_pipeline.errors import PipelineError
 from deflow_pipeline.kernel import Stage, open_target
+from deflow_pipeline.pipeline import pipeline_steps
 from deflow_pipeline.stages import get_stage
 from deflow_pipeline.store import Artifact, atomic_write_text, utc_now
 from deflow_pipeline.workspace import Workspace
@@ -76,6 +78,7 @@ class SlurmConfig(StageConfig):
     python: str | None = Field(None, description="the interpreter jobs run; default: the one submitting")
     stage_data_to: str | None = Field(None, description="train: copy the data to this node-local folder, e.g. $TMPDIR")
     signal_seconds: int = Field(300, ge=10, description="train: USR1 this long before the time limit (save, requeue)")
+    synth: JobResources = Field(default_factory=lambda: JobResources(shards=4, cpus_per_task=4, mem="8G"))
     preprocess: JobResources = Field(default_factory=lambda: JobResources(shards=16, cpus_per_task=4, mem="8G"))
     infer: JobResources = Field(default_factory=lambda: JobResources(shards=8, cpus_per_task=4, mem="16G"))
     eval: JobResources = Field(default_factory=lambda: JobResources(shards=8, cpus_per_task=4, mem="16G"))
@@ -111,70 +114,91 @@ class Submission:
 
 
 def submit(
-    stage_name: str, config: StageConfig, slurm: SlurmConfig, workspace: Workspace, device: str = "auto", dry_run: bool = False
+    stage_name: str, config: StageConfig, slurm: SlurmConfig, workspace: Workspace, device: str = "auto", dry_run: bool = False,
+    after: list[str] | tuple[str, ...] = (),
 ) -> Submission:
     """Submit what is left of ``stage_name``'s artifact for ``config``: an array over its shards and a finalizer,
-    or (a distributed stage: train) one job whose tasks are its ranks."""
+    or (a distributed stage: train) one job whose tasks are its ranks. ``after``: job ids it must wait for
+    (``afterok``). Raises ConfigError when the artifact cannot be opened yet (an input is missing or incomplete)."""
     stage = get_stage(stage_name)
-    if stage.distributed:
-        return _submit_distributed(stage, config, slurm, workspace, device, dry_run)
-    return _submit_array(stage, config, slurm, workspace, dry_run)
-
-
-def _submit_array(stage: Stage[Any, Any], config: StageConfig, slurm: SlurmConfig, workspace: Workspace, dry_run: bool) -> Submission:
-    """Submit the shards of ``stage`` that are not done, then its finalizer; return what was submitted."""
     target = open_target(stage, config, workspace)
-    artifact, logs = target.artifact, list(target.items)
+    artifact = target.artifact
+    if stage.distributed:
+        if all(artifact.item_is_done(item) for item in target.items):
+            return Submission(stage.name, artifact.path, 1, distributed=True)  # trained already: nothing to submit
+        folder, stamp = _slurm_folder(artifact.path)
+        submission = _distributed_jobs(stage, config, slurm, workspace, device, dry_run, after, folder, stamp, artifact.path, artifact.id)
+    else:
+        logs = list(target.items)
+        shards = _shard_count(artifact, getattr(slurm, stage.name).shards)
+        todo = [index for index in range(shards)
+                if any(not artifact.item_is_done(log_id) for log_id in Shard(index, shards).select(logs))]
+        manifest = artifact.read_manifest()
+        if not todo and manifest is not None and manifest.status == "complete" and stage.is_finalized(target, manifest):
+            return Submission(stage.name, artifact.path, shards)
+        folder, stamp = _slurm_folder(artifact.path)
+        submission = _array_jobs(stage, config, slurm, workspace, dry_run, after, folder, stamp, artifact.path, artifact.id, shards, todo)
+    _record(artifact.path, submission)
+    return submission
+
+
+def submit_deferred(
+    stage_name: str, config: StageConfig, slurm: SlurmConfig, workspace: Workspace, folder: Path, device: str = "auto",
+    dry_run: bool = False, after: list[str] | tuple[str, ...] = (),
+) -> Submission:
+    """Submit ``stage_name`` for ``config`` before its inputs exist: every shard (or the training), after the
+    jobs ``after``. Each job resolves the artifact itself when it starts; scripts and logs go to ``folder``."""
+    stage = get_stage(stage_name)
+    _, stamp = _slurm_folder(folder, logs_inside=False)
+    name = f"{stage.name}-{content_hash(config.identity(), 8)}"
+    if stage.distributed:
+        return _distributed_jobs(stage, config, slurm, workspace, device, dry_run, after, folder, stamp, folder, name)
+    shards = getattr(slurm, stage.name).shards
+    return _array_jobs(stage, config, slurm, workspace, dry_run, after, folder, stamp, folder, name, shards, list(range(shards)))
+
+
+def _array_jobs(
+    stage: Stage[Any, Any], config: StageConfig, slurm: SlurmConfig, workspace: Workspace, dry_run: bool, after: Sequence[str],
+    folder: Path, stamp: str, where: Path, name: str, shards: int, todo: list[int],
+) -> Submission:
+    """Write and submit the array over shards ``todo`` (if any), then the finalizer (afterok)."""
     resources_: JobResources = getattr(slurm, stage.name)
-    shards = _shard_count(artifact, resources_.shards)
-    todo = [index for index in range(shards)
-            if any(not artifact.item_is_done(log_id) for log_id in Shard(index, shards).select(logs))]
-    manifest = artifact.read_manifest()
-    if not todo and manifest is not None and manifest.status == "complete" and stage.is_finalized(target, manifest):
-        return Submission(stage.name, artifact.path, shards)
-    folder, stamp = _slurm_folder(artifact)
-    config_file = folder / f"{stage.name}-config.yaml"
+    config_file = folder / f"{stamp}-{stage.name}-config.yaml"
     atomic_write_text(config_file, yaml.safe_dump({config.section: config.to_dict()}, sort_keys=True))
-    command = _command(slurm, workspace, stage.name, ["--config", str(config_file.resolve())]
+    command = _command(slurm, workspace, stage.name, stage.command_arguments(config, config_file.resolve())
                        + (["--jobs", '"${SLURM_CPUS_PER_TASK:-1}"'] if stage.parallel else []))
-    values = {"stage": stage.name, "shards": str(shards), "job_name": f"deflow-{stage.name}-{artifact.id[:8]}",
+    values = {"stage": stage.name, "shards": str(shards), "job_name": f"deflow-{stage.name}-{name[-8:]}",
               "log_dir": str((folder / "logs").resolve()), "setup": "\n".join(slurm.setup), "workdir": shlex.quote(str(Path.cwd())),
               "command": command}
     scripts, job_ids = [], {}
-    dependency: list[str] = []
+    dependency = _dependency(after)
     if todo:
         array = _ranges(todo) + (f"%{resources_.array_parallelism}" if resources_.array_parallelism else "")
         script = folder / f"{stamp}-{stage.name}-array.sbatch"
         _write_script(script, "array.sbatch", {**values, "array": array, "sbatch_options": "\n".join(resources_.array_lines())})
         scripts.append(script)
         if not dry_run:
-            job_ids["array"] = _sbatch(script)
-            dependency = [f"--dependency=afterok:{job_ids['array']}"]
+            job_ids["array"] = _sbatch(script, dependency)
+            dependency = _dependency([job_ids["array"]])
     finalize = folder / f"{stamp}-{stage.name}-finalize.sbatch"
     finalizer_options = resources_.sbatch_lines(finalizer=True) + ["#SBATCH --cpus-per-task=1"]
     _write_script(finalize, "finalize.sbatch", {**values, "sbatch_options": "\n".join(finalizer_options)})
     scripts.append(finalize)
     if not dry_run:
         job_ids["finalize"] = _sbatch(finalize, dependency)
-    submission = Submission(stage.name, artifact.path, shards, todo, job_ids, scripts, dry_run)
-    _record(artifact, submission)
-    return submission
+    return Submission(stage.name, where, shards, todo, job_ids, scripts, dry_run)
 
 
-def _submit_distributed(
-    stage: Stage[Any, Any], config: StageConfig, slurm: SlurmConfig, workspace: Workspace, device: str, dry_run: bool
+def _distributed_jobs(
+    stage: Stage[Any, Any], config: StageConfig, slurm: SlurmConfig, workspace: Workspace, device: str, dry_run: bool,
+    after: Sequence[str], folder: Path, stamp: str, where: Path, name: str,
 ) -> Submission:
-    """Submit a training as one job (several nodes possible); it requeues itself when preempted."""
-    target = open_target(stage, config, workspace)
-    artifact = target.artifact
-    if all(artifact.item_is_done(item) for item in target.items):
-        return Submission(stage.name, artifact.path, 1, distributed=True)  # trained already: nothing to submit
+    """Write and submit a training as one job (several nodes possible); it requeues itself when preempted."""
     job: JobResources = getattr(slurm, stage.name)
     tasks = job.tasks_per_node or max(job.gpus_per_node, 1)
-    folder, stamp = _slurm_folder(artifact)
-    config_file = folder / f"{stage.name}-config.yaml"
+    config_file = folder / f"{stamp}-{stage.name}-config.yaml"
     atomic_write_text(config_file, yaml.safe_dump({config.section: config.to_dict()}, sort_keys=True))
-    arguments = ["--config", str(config_file.resolve()), "--device", device]
+    arguments = [*stage.command_arguments(config, config_file.resolve()), "--device", device]
     if slurm.stage_data_to:
         arguments += ["--stage-data", slurm.stage_data_to]  # expanded by the job's shell, on the node
     options = job.sbatch_lines() + [f"#SBATCH --nodes={job.nodes}", f"#SBATCH --ntasks-per-node={tasks}"]
@@ -182,14 +206,98 @@ def _submit_distributed(
         options.append(f"#SBATCH --gpus-per-node={job.gpus_per_node}")
     script = folder / f"{stamp}-{stage.name}.sbatch"
     _write_script(script, "train.sbatch", {
-        "job_name": f"deflow-{stage.name}-{artifact.id[:8]}", "log_dir": str((folder / "logs").resolve()),
+        "job_name": f"deflow-{stage.name}-{name[-8:]}", "log_dir": str((folder / "logs").resolve()),
         "nodes": str(job.nodes), "tasks_per_node": str(tasks), "signal_seconds": str(slurm.signal_seconds),
         "sbatch_options": "\n".join(options), "setup": "\n".join(slurm.setup), "workdir": shlex.quote(str(Path.cwd())),
         "command": _command(slurm, workspace, stage.name, arguments)})
-    job_ids = {} if dry_run else {stage.name: _sbatch(script)}
-    submission = Submission(stage.name, artifact.path, 1, [], job_ids, [script], dry_run, distributed=True)
-    _record(artifact, submission)
-    return submission
+    job_ids = {} if dry_run else {stage.name: _sbatch(script, _dependency(after))}
+    return Submission(stage.name, where, 1, [], job_ids, [script], dry_run, distributed=True)
+
+
+def _dependency(after: Sequence[str]) -> list[str]:
+    """sbatch options to start after every job of ``after`` succeeded, and to be cancelled if one fails
+    (else a dependent job would wait forever with DependencyNeverSatisfied)."""
+    return [f"--dependency=afterok:{':'.join(after)}", "--kill-on-invalid-dep=yes"] if after else []
+
+
+@dataclass(frozen=True)
+class PipelineSubmission:
+    """What ``submit pipeline`` did for each step of a pipeline file's chain."""
+
+    config_path: Path
+    folder: Path  # <store>/pipelines/<name>/: the chain's record, and the scripts of steps submitted before their inputs
+    steps: list[dict[str, Any]]
+    dry_run: bool
+
+    def describe(self) -> str:
+        verb = "would submit" if self.dry_run else "submitted"
+        lines = [f"pipeline {self.config_path}: {len(self.steps)} steps (record: {self.folder / SUBMISSIONS_FILE})"]
+        for step in self.steps:
+            jobs = ", ".join(f"{role} {job}" for role, job in step["job_ids"].items())
+            after = f" after {', '.join(step['after'])}" if step["after"] else ""
+            where = step["artifact"] or "its id is known once its inputs are made"
+            state = {"complete": "complete, nothing submitted", "submitted": f"{verb} ({jobs or 'dry run'}){after}",
+                     "deferred": f"{verb} before its inputs exist ({jobs or 'dry run'}){after}"}[step["state"]]
+            lines.append(f"  {step['key']}: {state}; {where}")
+        return "\n".join(lines)
+
+
+def submit_pipeline(config_path: Path, slurm: SlurmConfig, workspace: Workspace, device: str = "auto", dry_run: bool = False) -> PipelineSubmission:
+    """Submit every step of ``config_path``'s chain that is not complete, each after the jobs of the steps it reads.
+
+    A step whose artifact can be opened (its inputs are complete) is submitted as ``submit`` would: only its
+    shards with logs missing or failed. A step whose inputs are still to be made is submitted whole, after
+    the jobs that make them, and resolves its artifact when it starts. So after a failure (the dependent jobs
+    are cancelled), the same command resumes from the failed step.
+    """
+    config_path = Path(config_path)
+    steps = pipeline_steps(config_path, workspace)
+    folder = workspace.store.root / "pipelines" / f"{config_path.stem}-{content_hash(str(config_path.resolve()), 8)}"
+    folder.mkdir(parents=True, exist_ok=True)
+    last_jobs: dict[str, list[str]] = {}  # step key -> the job ids a dependent step waits for
+    pending: set[str] = set()  # steps with something submitted (their artifacts are not complete yet)
+    records = []
+    for step in steps:
+        after = sorted({job for need in step.needs for job in last_jobs.get(need, [])})
+        waits = any(need in pending for need in step.needs)
+        if waits:
+            submission, state = submit_deferred(step.stage, step.config, slurm, workspace, folder, device, dry_run, after), "deferred"
+        else:
+            submission = submit(step.stage, step.config, slurm, workspace, device, dry_run, after)
+            state = "submitted" if submission.scripts else "complete"
+        if state != "complete":
+            pending.add(step.key)
+            final = submission.job_ids.get("finalize") or submission.job_ids.get(step.stage)
+            last_jobs[step.key] = [final] if final else []
+        records.append({"key": step.key, "stage": step.stage, "state": state, "after": after, "job_ids": submission.job_ids,
+                        "artifact": None if state == "deferred" else str(submission.artifact_path),
+                        "scripts": [str(path) for path in submission.scripts]})
+    result = PipelineSubmission(config_path, folder, records, dry_run)
+    with open(folder / SUBMISSIONS_FILE, "a") as handle:
+        handle.write(json.dumps({"submitted": utc_now(), "config": str(config_path.resolve()), "dry_run": dry_run,
+                                 "steps": records}, sort_keys=True) + "\n")
+    return result
+
+
+def pipeline_status(store_root: Path, query_slurm: bool = True) -> list[str]:
+    """The latest chain submitted for each pipeline file, each step with the state SLURM gives its jobs."""
+    lines = []
+    for record_path in sorted((store_root / "pipelines").glob(f"*/{SUBMISSIONS_FILE}")):
+        entries = [json.loads(line) for line in record_path.read_text().splitlines() if line.strip()]
+        latest = next((entry for entry in reversed(entries) if not entry["dry_run"]), None)
+        if latest is None:
+            continue
+        jobs = [job for step in latest["steps"] for job in step["job_ids"].values()]
+        states = queue_states(jobs) if jobs and query_slurm else {}
+        lines.append(f"pipeline {latest['config']} (submitted {latest['submitted']}):")
+        for step in latest["steps"]:
+            if step["state"] == "complete":
+                lines.append(f"  {step['key']}: complete")
+                continue
+            unknown = "not queued (ended: see its artifact)" if query_slurm else "(SLURM not asked)"
+            shown = ", ".join(f"{role} {job} {states.get(job, unknown)}" for role, job in step["job_ids"].items())
+            lines.append(f"  {step['key']}: {shown}" + (f" (after {', '.join(step['after'])})" if step["after"] else ""))
+    return lines
 
 
 def read_submissions(artifact_path: Path) -> list[dict[str, Any]]:
@@ -222,8 +330,9 @@ def _shard_count(artifact: Artifact, configured: int) -> int:
     return previous[0] if previous else configured
 
 
-def _slurm_folder(artifact: Artifact) -> tuple[Path, str]:
-    folder = artifact.path / "slurm"
+def _slurm_folder(path: Path, logs_inside: bool = True) -> tuple[Path, str]:
+    """An artifact's ``slurm/`` folder (or ``path`` itself) with its ``logs/``, and a time stamp for file names."""
+    folder = path / "slurm" if logs_inside else path
     (folder / "logs").mkdir(parents=True, exist_ok=True)
     return folder, utc_now().replace(":", "").replace("+0000", "Z")
 
@@ -256,12 +365,12 @@ def _sbatch(script: Path, options: list[str] | tuple[str, ...] = ()) -> str:
     return done.stdout.strip().split(";")[0]
 
 
-def _record(artifact: Artifact, submission: Submission) -> None:
+def _record(artifact_path: Path, submission: Submission) -> None:
     entry = {"submitted": utc_now(), "stage": submission.stage, "shards": submission.shards,
              "array_indices": submission.array_indices, "job_ids": submission.job_ids,
              "scripts": [str(p) for p in submission.scripts], "dry_run": submission.dry_run,
              "distributed": submission.distributed}
-    with open(artifact.path / "slurm" / SUBMISSIONS_FILE, "a") as handle:
+    with open(artifact_path / "slurm" / SUBMISSIONS_FILE, "a") as handle:
         handle.write(json.dumps(entry, sort_keys=True) + "\n")
 
 
@@ -277,4 +386,5 @@ def _ranges(indices: list[int]) -> str:
     return ",".join(parts)
 
 
-__all__ = ["JobResources", "SlurmConfig", "Submission", "queue_states", "read_submissions", "submit"]
+__all__ = ["JobResources", "PipelineSubmission", "SlurmConfig", "Submission", "pipeline_status", "queue_states",
+           "read_submissions", "submit", "submit_deferred", "submit_pipeline"]

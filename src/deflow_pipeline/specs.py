@@ -29,6 +29,8 @@ from deflow_pipeline.model.losses import LossName
 from deflow_pipeline.pairs import PAIRS_SCHEMA_VERSION, Compression
 from deflow_pipeline.predictions import PREDICTIONS_SCHEMA_VERSION
 from deflow_pipeline.store import ArtifactSpec, InputArtifact, json_safe, write_json
+from deflow_pipeline.tracking import TrackingConfig
+from deflow_pipeline.validation import ValSubset
 from deflow_pipeline.version import library_versions
 
 TRAIN_SCHEMA_VERSION = 1
@@ -36,6 +38,16 @@ EVAL_SCHEMA_VERSION = 2  # 2: strict JSON (null for undefined metrics), incomple
 #: The ego-motion-only predictor: zero residual flow. Every eval report shows it beside the runs.
 EGO_MOTION = "ego-motion"
 RUN_CONFIG_FILE = "config.json"
+
+
+# -- synth -------------------------------------------------------------------------------------------------
+
+
+class SynthRequest(StageConfig):
+    """Which synthetic dataset to generate; its settings are the dataset's ``generator`` entry in the data
+    manifest (so there is no ``synth:`` section in a pipeline file)."""
+
+    dataset: str
 
 
 # -- preprocess --------------------------------------------------------------------------------------------
@@ -54,8 +66,10 @@ class PreprocessConfig(StageConfig):
     cuboid_expansion_m: float = Field(BOUNDING_BOX_EXPANSION_M, ge=0, le=5)
     #: Points with NaN/inf coordinates: dropped and counted per sweep, or fail the log.
     nonfinite_points: Literal["drop", "error"] = "drop"
-    compression: Compression = "gzip"
-    #: gzip level: 1 writes about 20% faster than 4 for files about 4% larger (bench/preprocess.py).
+    #: Blosc2 LZ4 (hdf5plugin): 5x faster to write and 3x faster to read than gzip level 1, for files 21% larger
+    #: (bench/codecs.py; docs/decisions.md).
+    compression: Compression = "blosc2-lz4"
+    #: gzip's level only: 1 writes about 20% faster than 4 for files about 4% larger (bench/preprocess.py).
     compression_level: int = Field(1, ge=1, le=9)
 
 
@@ -73,9 +87,10 @@ def preprocess_spec(config: PreprocessConfig, dataset: Dataset) -> ArtifactSpec:
 
 
 class TrainConfig(StageConfig):
-    """What is trained, on what, how. Every key is part of the artifact id."""
+    """What is trained, on what, how. Every key but ``tracking`` (where curves go) is part of the artifact id."""
 
     section = "train"
+    not_in_identity = ("tracking",)
 
     train_data: str = Field(description="a preprocess artifact id, or DATASET/SPLIT (default preprocess settings)")
     val_data: str | None = Field(None, description="as train_data; None: no validation, last.pt is also best.pt")
@@ -93,6 +108,12 @@ class TrainConfig(StageConfig):
     log_every_steps: int = Field(10, ge=1)
     best_metric: Literal["EPE 3-Way Average", "Dynamic IoU"] = "EPE 3-Way Average"
     bf16: bool = Field(False, description="bfloat16 autocast on CUDA (ignored on CPU)")
+    val_every_epochs: int = Field(1, ge=1, description="validate at the end of every Nth epoch (and after the last step)")
+    val_every_steps: int | None = Field(None, ge=1, description="validate every N optimizer steps instead of at epoch ends")
+    #: official: av2's every-5th-pair subset of the split, as the eval stage scores it (5x faster on AV2 val).
+    val_subset: ValSubset = "official"
+    val_batch_size: int = Field(4, ge=1, description="pairs per forward pass in validation, per device")
+    tracking: TrackingConfig = Field(default_factory=TrackingConfig)
 
     @model_validator(mode="after")
     def _batches(self) -> TrainConfig:
@@ -101,14 +122,24 @@ class TrainConfig(StageConfig):
                 f"effective_batch_size {self.effective_batch_size} is not a multiple of "
                 f"batch_size_per_device {self.batch_size_per_device}"
             )
+        if self.val_every_steps is not None and self.val_every_epochs != 1:
+            raise ValueError("set val_every_steps or val_every_epochs, not both")
         return self
+
+    def validates_after(self, steps_done: int, steps_per_epoch: int, total_steps: int) -> bool:
+        """Whether a validation follows optimizer step ``steps_done`` (1-based): always after the last one."""
+        if steps_done == total_steps:
+            return True
+        if self.val_every_steps is not None:
+            return steps_done % self.val_every_steps == 0
+        return steps_done % (steps_per_epoch * self.val_every_epochs) == 0
 
 
 def train_spec(config: TrainConfig, train: InputArtifact, val: InputArtifact | None) -> ArtifactSpec:
     """The identity of the model ``config`` trains on these preprocess artifacts (by id and content)."""
     return ArtifactSpec(
         stage="train",
-        config=config.to_dict(),
+        config=config.identity(),
         inputs={"train": train.id, "val": val.id if val else None,
                 "train_content": train.digest, "val_content": val.digest if val else None},
         schema_version=TRAIN_SCHEMA_VERSION,
@@ -258,6 +289,7 @@ __all__ = [
     "InferConfig",
     "InferRunConfig",
     "PreprocessConfig",
+    "SynthRequest",
     "TrainConfig",
     "TrainRunConfig",
     "eval_spec",

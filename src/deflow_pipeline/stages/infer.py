@@ -129,7 +129,7 @@ class InferStage(Stage[InferConfig, InferPlan]):
         predictor = plan.predictor.to(device)
         dataset = PairDataset(plan.data_path)
         positions: dict[str, list[int]] = {}
-        for position, (_, _, log_id) in enumerate(dataset.items):
+        for position, log_id in enumerate(dataset.log_ids.tolist()):
             positions.setdefault(log_id, []).append(position)
         run = _LogPredictor(
             plan=plan, predictor=predictor, device=device, dataset=dataset, positions=positions,

@@ -10,24 +10,18 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
-from deflow_pipeline.config import StageConfig
 from deflow_pipeline.datasets import Dataset
 from deflow_pipeline.errors import ConfigError
 from deflow_pipeline.kernel import ItemResult, RunOptions, Stage, StageRun, Target, run_stage
+from deflow_pipeline.specs import SynthRequest
 from deflow_pipeline.store import ArtifactSpec, Manifest, atomic_dir
 from deflow_pipeline.synth.config import SynthConfig
 from deflow_pipeline.synth.scene import build_scene, log_id_for
 from deflow_pipeline.synth.writer import write_log
 from deflow_pipeline.workspace import Workspace
-
-
-class SynthRequest(StageConfig):
-    """Which synthetic dataset to generate; its settings are the dataset's ``generator`` entry in the data
-    manifest (so there is no ``synth:`` section in a pipeline file)."""
-
-    dataset: str
 
 
 @dataclass(frozen=True)
@@ -76,6 +70,9 @@ class SynthStage(Stage[SynthRequest, SynthPlan]):
         artifact = workspace.store.open(self.spec(config, workspace))
         return Target(artifact, tuple(job.log_id for job in jobs), SynthPlan(_generator(dataset), {job.log_id: job for job in jobs}))
 
+    def command_arguments(self, config: SynthRequest, config_file: Path) -> list[str]:
+        return ["--dataset", config.dataset]  # its settings live in the data manifest, not in a config file
+
     def run_item(self, target: Target[SynthPlan], item: str) -> ItemResult:
         started = time.perf_counter()
         job, generator, artifact = target.context.jobs[item], target.context.generator, target.artifact
@@ -105,4 +102,4 @@ def synth(dataset: str, workspace: Workspace | None = None, options: RunOptions 
     return run_stage(SynthStage(), SynthRequest(dataset=dataset), workspace or Workspace.at(), options)
 
 
-__all__ = ["SynthStage", "planned_logs", "synth"]
+__all__ = ["SynthRequest", "SynthStage", "planned_logs", "synth"]

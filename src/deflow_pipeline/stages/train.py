@@ -6,7 +6,11 @@ CPU, NCCL on GPUs; ``deflow_pipeline.distributed``). The effective batch is a co
 Checkpoints (``checkpoints/last.pt`` every ``checkpoint_every_steps`` and at each epoch end, ``best.pt`` by the
 validation metric) hold the model, optimizer, step and best score: a re-run of the same command resumes from
 ``last.pt`` and, on CPU with a fixed seed, ends with the same weights as an uninterrupted run. SIGTERM or
-SIGUSR1 (cluster preemption) saves ``last.pt`` at the next step boundary and exits with code 75.
+SIGUSR1 (cluster preemption) saves ``last.pt`` at the next step boundary, or within one batch of a validation
+(which the resumed run then does first), and exits with code 75.
+
+Validation (``deflow_pipeline.validation``) runs on every rank, each on its share of the pairs; curves go to
+``metrics.jsonl`` and, when the config's ``tracking`` asks, to TensorBoard and W&B (``deflow_pipeline.tracking``).
 
 The artifact has one item, ``model``; every process of a DDP job works on it, rank 0 records it.
 """
@@ -24,7 +28,6 @@ import sys
 import time
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import torch
@@ -45,7 +48,7 @@ from deflow_pipeline.kernel import (
     Target,
     run_stage,
 )
-from deflow_pipeline.metrics.official import LOWER_IS_BETTER, frame_rows, summarize
+from deflow_pipeline.metrics.official import LOWER_IS_BETTER
 from deflow_pipeline.metrics_log import METRICS_FILE, append_metrics, truncate_metrics
 from deflow_pipeline.model.checkpoints import make_checkpoint, read_checkpoint, save_checkpoint
 from deflow_pipeline.model.deflow import SceneFlowModel, count_parameters
@@ -54,6 +57,8 @@ from deflow_pipeline.progress import Progress
 from deflow_pipeline.references import resolve_data
 from deflow_pipeline.specs import RUN_CONFIG_FILE, TrainConfig, TrainRunConfig, train_spec
 from deflow_pipeline.store import ArtifactSpec, InputArtifact, Manifest, stage_artifact, utc_now
+from deflow_pipeline.tracking import Tracker, default_run_name
+from deflow_pipeline.validation import validate, validation_pairs
 from deflow_pipeline.workspace import Workspace
 
 ITEM = "model"
@@ -97,7 +102,7 @@ class TrainStage(Stage[TrainConfig, TrainPlan]):
             return
         ctx = Distributed()
         device = select_device(options.device, ctx.local_rank)
-        ctx.start(device)
+        ctx.start(device, options.collective_timeout_s)
         # On CPU, deterministic kernels (serial index_add/index_put accumulation) make runs, and resumed runs,
         # bit-identical; without them threads sum in varying order (~1e-7 drift per step). GPUs keep the fast ones.
         was_deterministic = torch.are_deterministic_algorithms_enabled()
@@ -165,8 +170,10 @@ class _Training:
         self.train_set = PairDataset(train_path)
         check_labelled(self.train_set, "train")
         self.val_set = PairDataset(val_path) if val_path else None
+        self.val_positions: list[int] = []
         if self.val_set is not None:
             check_labelled(self.val_set, "validation")
+            self.val_positions = validation_pairs(self.val_set, config.val_subset)
         self.batches = EffectiveBatchPlan(len(self.train_set), config.batch_size_per_device, ctx.world_size,
                                           self.accumulation, config.seed)
         if self.batches.steps_per_epoch == 0:
@@ -197,7 +204,7 @@ class _Training:
         torch.manual_seed(config.seed)
         model = SceneFlowModel(config.model).to(device)
         optimizer = torch.optim.Adam(model.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay)
-        start, best_value = 0, None
+        start, best_value, validation_pending = 0, None, False
         if last_path.is_file():
             try:
                 payload = read_checkpoint(last_path)
@@ -205,6 +212,7 @@ class _Training:
                 optimizer.load_state_dict(payload["training"]["optimizer"])
                 start = int(payload["training"]["step"])
                 best_value = payload["training"].get("best_value")
+                validation_pending = bool(payload["training"].get("validation_pending", False))
                 torch.set_rng_state(payload["training"]["torch_rng_state"])
             except (InputError, KeyError, TypeError, ValueError, RuntimeError) as error:
                 raise InputError(last_path, f"cannot resume from it ({error}); run train again with --force to start over") from None
@@ -225,16 +233,50 @@ class _Training:
             network = ddp = DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
         if self.options.compile:
             network = torch.compile(network)  # type: ignore[assignment]
-        writer = _tensorboard(self.artifact.path) if self.options.tensorboard and ctx.is_main else None
+        tracker = self._tracker(model) if ctx.is_main and config.tracking.enabled else None
         autocast = torch.autocast("cuda", dtype=torch.bfloat16) if (config.bf16 and device.type == "cuda") else contextlib.nullcontext()
 
-        def save_last(steps_done: int) -> None:
+        def save_last(steps_done: int, pending: bool = False) -> None:
             if ctx.is_main:
                 save_checkpoint(last_path, make_checkpoint(
                     model, source={"kind": "train", "artifact_id": self.artifact.id},
                     training={"step": steps_done, "optimizer": optimizer.state_dict(), "best_value": best_value,
-                              "torch_rng_state": torch.get_rng_state(), "epoch": steps_done // batches.steps_per_epoch}))
+                              "torch_rng_state": torch.get_rng_state(), "epoch": steps_done // batches.steps_per_epoch,
+                              "validation_pending": pending}))
             ctx.barrier()
+
+        def run_validation(steps_done: int, stop: _StopFlag) -> bool:
+            """Validate on every rank, log, keep best.pt; False when a signal stopped it (nothing recorded)."""
+            nonlocal best_value, last_validated
+            assert self.val_set is not None
+            metrics = validate(model, self.val_set, self.val_positions, device, ctx, config.val_batch_size, self.workers,
+                               self.options.progress, self.options.progress_interval_s, lambda: stop.signal is not None)
+            if metrics is None:
+                return False
+            last_validated = steps_done
+            if ctx.is_main:
+                epoch = (steps_done - 1) // batches.steps_per_epoch
+                log_row({"kind": "val", "step": steps_done, "epoch": epoch, "pairs": len(self.val_positions), **metrics})
+                value = metrics.get(config.best_metric, math.nan)
+                lower = LOWER_IS_BETTER[config.best_metric]
+                if not math.isnan(value) and (best_value is None or (value < best_value if lower else value > best_value)):
+                    best_value = value
+                    save_checkpoint(best_path, make_checkpoint(
+                        model, source={"kind": "train", "artifact_id": self.artifact.id, "step": steps_done,
+                                       config.best_metric: value}))
+                if tracker is not None:
+                    tracker.log({f"val/{name}": number for name, number in metrics.items()}, steps_done)
+            ctx.barrier()
+            return True
+
+        def interrupted(steps_done: int, pending: bool, save: bool = True) -> ItemInterrupted:
+            if save:
+                save_last(steps_done, pending)
+            bar.close()
+            if tracker is not None:
+                tracker.close()
+            where = " during its validation" if pending else ""
+            return ItemInterrupted(f"stopped by a signal at step {steps_done}/{self.total_steps}{where}; checkpoint saved")
 
         bar = Progress(self.total_steps, "train", "step", self.options.progress if ctx.is_main else "off",
                        self.options.progress_interval_s, initial=start)
@@ -242,6 +284,10 @@ class _Training:
         last_validated = None
         skipped_steps = bad_in_a_row = 0
         with _StopFlag() as stop:
+            if validation_pending and self.val_set is not None:  # the interrupted run stopped in this validation
+                if not run_validation(start, stop):
+                    raise interrupted(start, pending=True)
+                save_last(start)
             for step in range(start, self.total_steps):  # step: the 0-based index of the optimizer step taken now
                 epoch, position = divmod(step, batches.steps_per_epoch)
                 if micro is None or position == 0:  # a new epoch (or the resumed one): its seeded order from here
@@ -264,42 +310,23 @@ class _Training:
                 seconds = time.perf_counter() - started
                 bar.update(1, loss=loss, lr=optimizer.param_groups[0]["lr"])
                 if ctx.is_main and (steps_done % config.log_every_steps == 0 or steps_done == self.total_steps):
-                    log_row({
-                        "kind": "train", "step": steps_done, "epoch": epoch, "loss": loss, "grad_norm": grad_norm,
-                        "learning_rate": optimizer.param_groups[0]["lr"], "pairs_per_s": batches.effective_batch / seconds,
-                        "skipped_steps": skipped_steps})
-                    if writer is not None:
-                        writer.add_scalar("train/loss", loss, steps_done)
+                    figures = {"loss": loss, "grad_norm": grad_norm, "learning_rate": optimizer.param_groups[0]["lr"],
+                               "pairs_per_s": batches.effective_batch / seconds, **_device_memory(device)}
+                    log_row({"kind": "train", "step": steps_done, "epoch": epoch, **figures, "skipped_steps": skipped_steps})
+                    if tracker is not None:
+                        tracker.log({f"train/{name}": value for name, value in figures.items()}, steps_done)
                 end_of_epoch = steps_done % batches.steps_per_epoch == 0 or steps_done == self.total_steps
-                if end_of_epoch and self.val_set is not None:
-                    metrics = _validate(model, self.val_set, device, self.workers, self.options) if ctx.is_main else {}
-                    last_validated = steps_done
-                    if ctx.is_main:
-                        log_row({"kind": "val", "step": steps_done, "epoch": epoch, **metrics})
-                        value = metrics.get(config.best_metric, math.nan)
-                        lower = LOWER_IS_BETTER[config.best_metric]
-                        if not math.isnan(value) and (best_value is None or (value < best_value if lower else value > best_value)):
-                            best_value = value
-                            save_checkpoint(best_path, make_checkpoint(
-                                model, source={"kind": "train", "artifact_id": self.artifact.id, "step": steps_done,
-                                               config.best_metric: value}))
-                        if writer is not None:
-                            for name, number in metrics.items():
-                                writer.add_scalar(f"val/{name}", number, steps_done)
-                    ctx.barrier()
+                if self.val_set is not None and config.validates_after(steps_done, batches.steps_per_epoch, self.total_steps):
+                    if not run_validation(steps_done, stop):
+                        raise interrupted(steps_done, pending=True)
                 saved = end_of_epoch or steps_done % config.checkpoint_every_steps == 0
                 if saved:
                     save_last(steps_done)
                 if ctx.any(stop.signal is not None):
-                    if not saved:
-                        save_last(steps_done)
-                    bar.close()
-                    if writer is not None:
-                        writer.close()
-                    raise ItemInterrupted(f"stopped by a signal at step {steps_done}/{self.total_steps}; checkpoint saved")
+                    raise interrupted(steps_done, pending=False, save=not saved)
         bar.close()
-        if writer is not None:
-            writer.close()
+        if tracker is not None:
+            tracker.close()
 
         steps_done = max(start, self.total_steps)
         if ctx.is_main and self.val_set is None:
@@ -347,6 +374,14 @@ class _Training:
         optimizer.zero_grad(set_to_none=True)
         return loss_total, grad_norm, finite
 
+    def _tracker(self, model: SceneFlowModel) -> Tracker:
+        config = self.config
+        name = config.tracking.run_name or default_run_name(
+            config.loss, config.model.decoder, config.model.gru_iterations, config.model.voxel_size_m, self.artifact.id)
+        run_config = {**config.to_dict(), "artifact_id": self.artifact.id, "world_size": self.ctx.world_size,
+                      "accumulation_steps": self.accumulation, "parameters": count_parameters(model)}
+        return Tracker(config.tracking, self.artifact.path, name, self.artifact.id[:32], run_config)
+
     def _announce(self, model: SceneFlowModel, start: int, resumed: bool) -> None:
         message = (
             f"train {self.artifact.path}: {count_parameters(model):,} parameters on {self.device}; effective batch "
@@ -373,35 +408,13 @@ def _worker_count(requested: int | None, device: torch.device, announce: bool) -
     return requested
 
 
-@torch.no_grad()
-def _validate(model: SceneFlowModel, dataset: PairDataset, device: torch.device, num_workers: int,
-              options: RunOptions) -> dict[str, float]:
-    """Official AV2 metrics (av2's functions) over every validation pair, point-weighted."""
-    model.eval()
-    rows = []
-    loader = DataLoader(dataset, batch_size=1, collate_fn=collate_pairs, num_workers=num_workers)
-    with Progress(len(dataset), "validate", "pair", options.progress, options.progress_interval_s) as bar:
-        rows = list(_validation_rows(model, loader, device, bar))
-    model.train()
-    return summarize(rows)
-
-
-def _validation_rows(model: SceneFlowModel, loader: DataLoader[Any], device: torch.device, bar: Progress) -> Iterator[Any]:
-    for batch in loader:
-        batch = batch.to(device)
-        output = model(batch.pc0, batch.pc0_batch, batch.pc1, batch.pc1_batch, batch.batch_size)
-        yield frame_rows(
-            batch.pc0.cpu().numpy(), batch.ego1_SE3_ego0[0].cpu().numpy(), output.flow_residual_m.float().cpu().numpy(),
-            batch.flow.cpu().numpy(), batch.flow_is_valid.cpu().numpy(), batch.flow_category.cpu().numpy())  # type: ignore[union-attr]
-        bar.update(1)
-
-
-def _tensorboard(folder: Path) -> Any:
-    try:
-        from torch.utils.tensorboard import SummaryWriter
-    except ImportError:
-        raise PipelineError("--tensorboard needs the tensorboard package: pip install tensorboard") from None
-    return SummaryWriter(str(folder / "tensorboard"))
+def _device_memory(device: torch.device) -> dict[str, float]:
+    """Peak GPU memory since the last row (MiB), for the curves; nothing on CPU."""
+    if device.type != "cuda":
+        return {}
+    peak = torch.cuda.max_memory_allocated(device) / 2**20
+    torch.cuda.reset_peak_memory_stats(device)
+    return {"gpu_memory_peak_mib": peak}
 
 
 def train(config: TrainConfig, workspace: Workspace | None = None, options: RunOptions = RunOptions()) -> StageRun:

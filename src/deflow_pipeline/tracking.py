@@ -1,0 +1,92 @@
+"""Experiment tracking: training curves in TensorBoard and Weights & Biases, beside ``metrics.jsonl``.
+
+``metrics.jsonl`` is always written and is the record; the trackers only show it. Both write to files inside
+the train artifact (``tensorboard/``, ``wandb/``) and need no network: W&B runs in offline mode by default
+(``wandb sync <artifact>/wandb/offline-run-*`` uploads a run later, from a machine that has network).
+Both are in the ``tracking`` extra (``pip install 'deflow-pipeline[tracking]'``). Which trackers run is
+not part of the artifact id: turning one on for a resumed run changes nothing it trains.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import Field
+
+from deflow_pipeline.config import StrictModel
+from deflow_pipeline.errors import PipelineError
+
+TENSORBOARD_DIR = "tensorboard"
+WANDB_DIR = "wandb"
+
+
+class TrackingConfig(StrictModel):
+    """Where a training's curves go, besides ``metrics.jsonl`` (a train config's ``tracking:`` section)."""
+
+    tensorboard: bool = False
+    wandb: bool = False
+    wandb_project: str = Field("deflow-pipeline", min_length=1)
+    #: offline: written to the artifact's wandb/ folder, synced later; online needs network and a login.
+    wandb_mode: Literal["offline", "online"] = "offline"
+    #: Shown in both trackers; default: loss, decoder, voxel size and the artifact id (e.g. deflow-gru4-0.2m-1a2b3c4d).
+    run_name: str | None = Field(None, min_length=1)
+
+    @property
+    def enabled(self) -> bool:
+        return self.tensorboard or self.wandb
+
+
+class Tracker:
+    """The trackers a :class:`TrackingConfig` asks for, logging scalars by optimizer step (rank 0 only)."""
+
+    def __init__(self, config: TrackingConfig, folder: Path, run_name: str, run_id: str, run_config: dict[str, Any]) -> None:
+        self.run_name = run_name
+        self._tensorboard: Any = None
+        self._wandb: Any = None
+        if config.tensorboard:
+            try:
+                from torch.utils.tensorboard import SummaryWriter
+            except ImportError:
+                raise PipelineError("tracking.tensorboard needs the tensorboard package: "
+                                    "pip install 'deflow-pipeline[tracking]'") from None
+            self._tensorboard = SummaryWriter(str(folder / TENSORBOARD_DIR / run_name))
+        if config.wandb:
+            try:
+                import wandb
+            except ImportError:
+                raise PipelineError("tracking.wandb needs the wandb package: pip install 'deflow-pipeline[tracking]'") from None
+            (folder / WANDB_DIR).mkdir(parents=True, exist_ok=True)
+            # A resumed run continues the same W&B run id; no console capture, no system-metrics thread.
+            os.environ.setdefault("WANDB_SILENT", "true")
+            self._wandb = wandb.init(
+                project=config.wandb_project, name=run_name, id=run_id, resume="allow", dir=str(folder),
+                mode=config.wandb_mode, config=run_config,
+                settings=wandb.Settings(console="off", x_disable_stats=True, silent=True))
+
+    def log(self, values: dict[str, float | None], step: int) -> None:
+        """Scalars by name (``train/loss``, ``val/EPE 3-Way Average``); None values (undefined metrics) are skipped."""
+        scalars = {name: float(value) for name, value in values.items() if value is not None}
+        if self._tensorboard is not None:
+            for name, value in scalars.items():
+                self._tensorboard.add_scalar(name, value, step)
+        if self._wandb is not None:
+            self._wandb.log(scalars, step=step)
+
+    def close(self) -> None:
+        if self._tensorboard is not None:
+            self._tensorboard.close()
+            self._tensorboard = None
+        if self._wandb is not None:
+            self._wandb.finish()
+            self._wandb = None
+
+
+def default_run_name(loss: str, decoder: str, gru_iterations: int, voxel_size_m: float, artifact_id: str) -> str:
+    """A name a person can read in a list of runs, unique by the artifact id's first 8 characters."""
+    decoder_text = f"gru{gru_iterations}" if decoder == "gru" else decoder
+    return f"{loss}-{decoder_text}-{voxel_size_m:g}m-{artifact_id[:8]}"
+
+
+__all__ = ["TENSORBOARD_DIR", "WANDB_DIR", "Tracker", "TrackingConfig", "default_run_name"]
