@@ -29,7 +29,7 @@ INDEX_FILE = "index.parquet"
 #: ``hdf5plugin`` package, to write and to read. bench/codecs.py measures them side by side.
 Compression = Literal["gzip", "lzf", "none", "blosc2-lz4", "blosc2-zstd"]
 COMPRESSIONS: tuple[str, ...] = ("gzip", "lzf", "none", "blosc2-lz4", "blosc2-zstd")
-PLUGIN_HINT = "pip install hdf5plugin (or 'deflow-pipeline[codecs]'), which registers the Blosc2 codecs for h5py"
+PLUGIN_HINT = "pip install hdf5plugin (a dependency of deflow-pipeline), which registers the Blosc2 codecs for h5py"
 
 
 @dataclass(frozen=True)
