@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 import zipfile
@@ -16,18 +17,19 @@ import pytest
 import torch
 import yaml
 from av2.evaluation.scene_flow.eval import evaluate_zip, results_to_dict
-from av2.evaluation.scene_flow.make_annotation_files import write_annotation
+from av2.evaluation.scene_flow.make_annotation_files import make_annotation_files
 from av2.evaluation.scene_flow.make_mask_files import make_mask_files
 from conftest import REPO, SHARED, VAL_LOG
 
 import deflow_pipeline
+from deflow_pipeline.av2_rigid import rigid_flow_float32
 from deflow_pipeline.av2log import read_lidar_sweep
 from deflow_pipeline.errors import ConfigError, InputError
 from deflow_pipeline.kernel import RunOptions
 from deflow_pipeline.metrics.official import evaluation_points
 from deflow_pipeline.model.checkpoints import make_checkpoint, save_checkpoint
 from deflow_pipeline.model.deflow import ModelConfig, SceneFlowModel
-from deflow_pipeline.pairs import iter_pairs
+from deflow_pipeline.pairs import iter_pairs, read_pair
 from deflow_pipeline.predictions import open_predictions_file, read_prediction
 from deflow_pipeline.report import rerun_entity
 from deflow_pipeline.stages.eval import EvalConfig, evaluate
@@ -79,25 +81,41 @@ def test_our_masks_and_subset_equal_av2s_mask_files(workspace: dict[str, Path], 
             assert 0 < expected.sum() < len(expected)
 
 
-def test_eval_equals_av2s_evaluator_on_the_submission_and_av2_written_annotations(workspace: dict[str, Path], tmp_path: Path) -> None:
+def av2_annotations(data_dir: Path, name: str, split: str, masks: Path, out: Path) -> Path:
+    """av2's own annotation files (``make_annotation_files``: its loader, its float32 labels) for a split."""
+    if split != "val":  # av2's make_annotation_files reads split "val" whatever it is given
+        raise ValueError("av2's make_annotation_files makes val annotations only")
+    with torch.no_grad():  # av2's loader and kornia (see REFERENCE §2)
+        make_annotation_files(str(out), str(masks), str(data_dir), name, split)
+    return out
+
+
+def test_our_ground_truth_equals_av2s_own_annotation_files(workspace: dict[str, Path], tmp_path: Path) -> None:
+    artifact = _infer(workspace, "ego-motion")
+    annotations = av2_annotations(workspace["synth"].parent, workspace["synth"].name, "val", artifact / "masks.zip", tmp_path / "gt")
+    files = sorted(annotations.glob("*/*.feather"))
+    assert len(files) == 3
+    for path in files:
+        pair = read_pair(workspace["data"] / "data" / f"{path.parent.name}.h5", path.stem)
+        assert pair.flow_av2_m is not None and pair.flow_is_dynamic_av2 is not None and pair.flow_is_valid is not None
+        points = evaluation_points(pair.pc0_ego0_m, pair.ego1_SE3_ego0_av2)
+        use = points.evaluated
+        theirs = pd.read_feather(path)
+        np.testing.assert_array_equal(pair.flow_av2_m[use], theirs[["flow_tx_m", "flow_ty_m", "flow_tz_m"]].to_numpy(), err_msg=path.name)
+        np.testing.assert_array_equal(pair.flow_is_dynamic_av2[use], theirs["is_dynamic"].to_numpy())
+        np.testing.assert_array_equal(pair.flow_is_valid[use], theirs["is_valid"].to_numpy())
+        np.testing.assert_array_equal(pair.flow_category[use], theirs["category_indices"].to_numpy())
+        np.testing.assert_array_equal(points.is_close[use], theirs["is_close"].to_numpy())
+        assert theirs["is_dynamic"].any() and (~theirs["is_dynamic"]).any()
+
+
+def test_eval_equals_av2s_evaluator_on_the_submission_and_av2s_own_annotation_files(workspace: dict[str, Path], tmp_path: Path) -> None:
     store = Store(workspace["store"])
     result = evaluate(EvalConfig(data="mini/val", runs=[str(workspace["checkpoint"])]), Workspace.at(store, workspace["manifest"]), CPU)  # type: ignore[arg-type]
     assert result.status == "complete" and "summary" in result.details
     assert [run.reference for run in result.details["runs"]] == ["ego-motion", str(workspace["checkpoint"])]
-
-    annotations = tmp_path / "annotations"
-    annotations.mkdir()
-    with zipfile.ZipFile(result.details["runs"][1].infer_path / "masks.zip") as masks:
-        subset = {(name.split("/")[0], int(name.split("/")[1][:-8])) for name in masks.namelist()}
-    for pair in (p for path in sorted((workspace["data"] / "data").glob("*.h5")) for p in iter_pairs(path)):
-        if (pair.log_id, pair.timestamp_ns_0) not in subset:
-            continue
-        points = evaluation_points(pair.pc0_ego1_m, pair.ego1_SE3_ego0)
-        use = points.evaluated
-        assert pair.flow_residual_m is not None and pair.flow_is_valid is not None and pair.flow_category is not None
-        write_annotation(pair.flow_category[use], points.is_close[use],
-                         np.linalg.norm(pair.flow_residual_m[use], axis=1) >= 0.05, pair.flow_is_valid[use],
-                         points.rigid_flow_m[use] + pair.flow_residual_m[use], (pair.log_id, pair.timestamp_ns_0), annotations)
+    annotations = av2_annotations(workspace["synth"].parent, workspace["synth"].name, "val",
+                                  result.details["runs"][1].infer_path / "masks.zip", tmp_path / "annotations")
     for run, entry in zip(result.details["runs"], result.details["summary"].runs):
         theirs = results_to_dict(evaluate_zip(annotations, run.infer_path / "submission.zip"))
         ours = entry.official
@@ -150,12 +168,14 @@ def test_full_flow_covers_every_raw_point_and_ground_gets_the_rigid_flow(workspa
     sweep = read_lidar_sweep(workspace["synth"] / "sensor" / "val" / pair.log_id / "sensors" / "lidar" / f"{pair.timestamp_ns_0}.feather",
                              pair.timestamp_ns_0)
     assert prediction.full_flow_m is not None and len(prediction.full_flow_m) == sweep.num_points_raw
-    rigid = pair.rigid_flow_m(sweep.xyz_ego_m.astype(np.float64))
+    rigid = pair.rigid_flow_m(sweep.xyz_ego_m.astype(np.float64))  # the exact one: av2's float32 one is within 1 mm
     ground = np.ones(sweep.num_points_raw, dtype=bool)
     ground[pair.pc0_index] = False
     assert ground.sum() > 1000
-    np.testing.assert_allclose(prediction.full_flow_m[ground], rigid[ground], atol=1e-6)
-    np.testing.assert_allclose(prediction.full_flow_m[pair.pc0_index], rigid[pair.pc0_index] + prediction.flow_residual_m, atol=1e-5)
+    np.testing.assert_allclose(prediction.full_flow_m[ground], rigid[ground], atol=2e-3)
+    np.testing.assert_allclose(prediction.full_flow_m[pair.pc0_index], rigid[pair.pc0_index] + prediction.flow_residual_m, atol=2e-3)
+    av2_rigid = rigid_flow_float32(pair.ego1_SE3_ego0_av2, sweep.xyz_ego_m)  # what the submission files build on
+    np.testing.assert_array_equal(prediction.full_flow_m[ground], av2_rigid[ground])
     assert np.abs(prediction.flow_residual_m).max() > 0  # the (untrained) model does predict something
     assert not prediction.in_range.all()  # the small model's ±25.6 m range leaves far points out ...
     assert np.all(prediction.flow_residual_m[~prediction.in_range] == 0)  # ... with the ego motion alone
@@ -167,11 +187,11 @@ def test_predict_api_matches_the_infer_stage(workspace: dict[str, Path]) -> None
     pair = next(iter_pairs(data_file))
     with open_predictions_file(artifact / "data" / data_file.name) as handle:
         expected = read_prediction(artifact / "data" / data_file.name, pair.group_name, handle, full_flow=True)
-    points_ego0 = evaluation_points(pair.pc0_ego1_m, pair.ego1_SE3_ego0).points_ego0_m
+    points_ego0 = pair.pc0_ego0_m.astype(np.float64)
     flow = deflow_pipeline.predict(points_ego0, pair.pc1_ego1_m, pair.ego1_SE3_ego0, checkpoint=workspace["checkpoint"])
     assert expected.full_flow_m is not None
     np.testing.assert_allclose(flow.residual_flow_m, expected.flow_residual_m, atol=2e-5)
-    np.testing.assert_allclose(flow.flow_m, expected.full_flow_m[pair.pc0_index], atol=5e-5)
+    np.testing.assert_allclose(flow.flow_m, expected.full_flow_m[pair.pc0_index], atol=2e-3)  # exact vs av2's float32 rigid part
     assert flow.is_dynamic.dtype == bool and flow.in_range.dtype == bool
 
     baseline = deflow_pipeline.predict(points_ego0, pair.pc1_ego1_m, pair.ego1_SE3_ego0, checkpoint="ego-motion")
@@ -267,3 +287,44 @@ def test_rerun_recording_holds_points_labels_and_predictions(workspace: dict[str
     for entity in (b"pc0", b"pc1", b"flow/labels", b"flow/ego-motion", f"flow/{rerun_entity(result.details['runs'][1].name)}".encode()):
         assert entity in content, entity
     assert not list((result.artifact_path / "figures").glob("bev_*.png"))
+
+
+def test_on_the_real_pair_the_baseline_reproduces_av2s_rigid_flow_example_on_av2s_files(tmp_path: Path) -> None:
+    """av2's example submission (its loader's float32 ego motion as the flow, nothing dynamic), scored by av2's
+    evaluator against av2's annotation files, equals our ego-motion baseline's metrics.json; a model's too."""
+    from av2.evaluation.scene_flow.utils import get_eval_point_mask, get_eval_subset, write_output_file
+    from av2.torch.data_loaders.scene_flow import SceneFlowDataloader
+    from kornia.geometry.linalg import transform_points
+
+    store, manifest = Store(tmp_path / "store"), REPO / "data_manifest.yaml"
+    preprocess(PreprocessConfig(dataset="av2-sample", split="val"), Workspace.at(store, manifest))
+    torch.manual_seed(0)
+    checkpoint = tmp_path / "model.pt"
+    save_checkpoint(checkpoint, make_checkpoint(SceneFlowModel(SMALL_MODEL)))
+    result = evaluate(EvalConfig(data="av2-sample/val", runs=[str(checkpoint)], subset="all", bev_pairs=0),
+                      Workspace.at(store, manifest), CPU)
+    assert result.status == "complete"
+    masks = result.details["runs"][0].infer_path / "masks.zip"
+    annotations = av2_annotations(SHARED / "data", "av2-sample", "val", masks, tmp_path / "annotations")
+
+    example = tmp_path / "example"
+    with torch.no_grad():
+        loader = SceneFlowDataloader(SHARED / "data", "av2-sample", "val")
+        for index in get_eval_subset(loader):
+            sweep_0, _, ego1_SE3_ego0, _ = loader[index]
+            pc = sweep_0.lidar.as_tensor()[:, :3]
+            rigid = transform_points(ego1_SE3_ego0.matrix(), pc[None])[0] - pc
+            mask = get_eval_point_mask(sweep_0.sweep_uuid, masks)
+            write_output_file(rigid[mask].numpy(), np.zeros(int(mask.sum()), dtype=bool), sweep_0.sweep_uuid, example)
+    shutil.make_archive(str(tmp_path / "example"), "zip", example)
+    theirs = results_to_dict(evaluate_zip(annotations, tmp_path / "example.zip"))
+    ours = result.details["summary"].runs[0].official
+    for key, value in theirs.items():
+        np.testing.assert_allclose(ours[key], value, rtol=1e-9, atol=1e-12, err_msg=key)
+    # The figures av2's example gives on av2's files (and our own earlier submission did not: BS 0.000823).
+    assert ours["EPE/Background/Static"] == 0 and round(ours["EPE/Foreground/Dynamic"], 7) == 0.6737204
+    assert round(ours["EPE 3-Way Average"], 7) == 0.2266548 and round(ours["Accuracy Relax/Foreground/Dynamic"], 7) == 0.0252886
+    for run, entry in zip(result.details["runs"], result.details["summary"].runs):
+        scored = results_to_dict(evaluate_zip(annotations, run.infer_path / "submission.zip"))
+        for key, value in scored.items():
+            np.testing.assert_allclose(entry.official[key], value, rtol=1e-9, atol=1e-12, err_msg=f"{run.name}: {key}")

@@ -87,7 +87,7 @@ def test_file_records_versions_and_provenance(val_artifact: Path) -> None:
         attrs = dict(handle.attrs)
         (group_name,) = list(handle.keys())
         group_attrs = dict(handle[group_name].attrs)
-        assert BLOSC2_FILTER_ID in handle[group_name]["pc0"]._filters  # the default codec: Blosc2 LZ4 (hdf5plugin)
+        assert BLOSC2_FILTER_ID in handle[group_name]["pc0_ego0"]._filters  # the default codec: Blosc2 LZ4 (hdf5plugin)
     assert attrs["schema_version"] == PAIRS_SCHEMA_VERSION == manifest["schema_version"]
     assert attrs["log_id"] == VAL_LOG_ID and attrs["split"] == "val" and attrs["city"] == "PIT"
     assert attrs["artifact_id"] == manifest["id"] == val_artifact.name
@@ -124,7 +124,7 @@ def test_test_split_has_unlabelled_pairs_with_the_same_points(tmp_path: Path, va
     np.testing.assert_array_equal(test_pair.pc1_index, val_pair.pc1_index)
     with h5py.File(result.artifact_path / "data" / f"{VAL_LOG_ID}.h5", "r") as handle:
         group = handle[test_pair.group_name]
-        assert "flow" not in group and "pc0" in group
+        assert "flow" not in group and "flow_av2" not in group and "pc0_ego0" in group and "ego_motion_av2" in group
 
 
 def test_train_split_single_sweep_log_fails_clearly(tmp_path: Path) -> None:

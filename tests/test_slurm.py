@@ -221,15 +221,19 @@ def test_training_under_srun_two_tasks_and_requeue_after_a_preemption_signal(clu
         time.sleep(0.5)
     subprocess.run(["scancel", "--signal=USR1", job], check=True, env=cluster)  # what SLURM sends before a preemption
     signalled = time.monotonic()
-    deadline, empty_polls = signalled + 400, 0
-    while empty_polls < 3:  # squeue can miss a job for a moment while it is requeued and started again
+    deadline = signalled + 400
+
+    def trained() -> bool:  # squeue can show no job for many seconds while one is requeued: ask the record
+        path = artifact / "items" / "model.json"
+        return path.is_file() and json.loads(path.read_text()).get("status") == "done"
+
+    while not trained():
         assert time.monotonic() < deadline, "the job did not finish"
         queued = subprocess.run(["squeue", "-h", "-j", job, "-o", "%T %r"], capture_output=True, text=True, env=cluster)
-        state = queued.stdout.strip()
-        empty_polls = empty_polls + 1 if (queued.returncode == 0 and not state) else 0
-        if state == "PENDING BeginTime":  # requeued: SLURM holds a requeued job ~2 min; the test need not wait
+        if queued.stdout.strip() == "PENDING BeginTime":  # requeued: SLURM holds a requeued job ~2 min; no need to wait
             subprocess.run(["scontrol", "update", f"JobId={job}", "StartTime=now"], env=cluster, capture_output=True)
         time.sleep(1)
+    wait_for(cluster, [job])
     print(f"signal to the end of the requeued job: {time.monotonic() - signalled:.0f} s")
     log = "\n".join(path.read_text() for path in (artifact / "slurm" / "logs").iterdir())
     assert "requeueing job" in log, log

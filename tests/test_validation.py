@@ -55,7 +55,7 @@ SCRIPT = textwrap.dedent("""
         if ctx.rank == 0:
             time.sleep(delay_s * 8)
         ctx.barrier()
-    dataset = PairDataset(Path(data))
+    dataset = PairDataset(Path(data), av2=True)
     metrics = validate(Slow(model), dataset, list(range(len(dataset))), torch.device("cpu"), ctx, batch_size)
     if ctx.rank == 0:
         out.write_text(json.dumps(metrics))
@@ -79,7 +79,7 @@ def val_data(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def one_process_metrics(val_data: Path, batch_size: int) -> dict[str, float]:
     torch.manual_seed(0)
     model = SceneFlowModel(ModelConfig(**MODEL))
-    dataset = PairDataset(val_data)
+    dataset = PairDataset(val_data, av2=True)
     metrics = validate(model, dataset, list(range(len(dataset))), torch.device("cpu"), Distributed(), batch_size)
     assert metrics is not None
     return metrics

@@ -121,6 +121,7 @@ class AV2Log:
         ground: GroundHeightLayer,
         cuboids_by_timestamp: dict[int, Cuboids] | None,
         raster_path: Path | None = None,
+        pose_quaternions_wxyz: NDArray[np.float64] | None = None,
     ) -> None:
         self.log_dir = log_dir
         self.log_id = log_dir.name
@@ -129,6 +130,7 @@ class AV2Log:
         self._pose_timestamps_ns = pose_timestamps_ns
         self._pose_rotations = pose_rotations
         self._pose_translations_m = pose_translations_m
+        self._pose_quaternions_wxyz = pose_quaternions_wxyz
         self._ground = ground
         self._raster_path = raster_path or log_dir / MAP_SUBDIR
         self._cuboids_by_timestamp = cuboids_by_timestamp
@@ -160,7 +162,7 @@ class AV2Log:
             raise InputError(
                 lidar_dir, f"holds {len(sweep_timestamps_ns)} sweep(s); a frame pair needs at least 2"
             )
-        pose_timestamps_ns, rotations, translations_m = _read_poses(log_dir / POSES_FILE)
+        pose_timestamps_ns, quaternions, translations_m = _read_poses(log_dir / POSES_FILE)
         present = np.isin(sweep_timestamps_ns, pose_timestamps_ns)
         if not present.all():
             missing = sweep_timestamps_ns[~present]
@@ -171,16 +173,27 @@ class AV2Log:
             )
         ground, city, raster_path = _read_ground_raster(log_dir / MAP_SUBDIR)
         cuboids = _read_annotations(log_dir / ANNOTATIONS_FILE) if labelled else None
-        return cls(log_dir, city, sweep_timestamps_ns, pose_timestamps_ns, rotations, translations_m, ground, cuboids,
-                   raster_path)
+        return cls(log_dir, city, sweep_timestamps_ns, pose_timestamps_ns, quaternions_to_rotations(quaternions), translations_m,
+                   ground, cuboids, raster_path, quaternions)
 
     # -- per-sweep access --------------------------------------------------------------------------------
 
-    def city_SE3_ego(self, timestamp_ns: int) -> SE3:
+    def _pose_row(self, timestamp_ns: int) -> int:
         k = int(np.searchsorted(self._pose_timestamps_ns, timestamp_ns))
         if k == len(self._pose_timestamps_ns) or self._pose_timestamps_ns[k] != timestamp_ns:
             raise InputError(self.log_dir / POSES_FILE, f"no pose for timestamp {timestamp_ns}")
+        return k
+
+    def city_SE3_ego(self, timestamp_ns: int) -> SE3:
+        k = self._pose_row(timestamp_ns)
         return SE3(self._pose_rotations[k], self._pose_translations_m[k])
+
+    def city_pose_wxyz(self, timestamp_ns: int) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """The pose file's own values at a timestamp: quaternion (w, x, y, z) and translation (m, city frame)."""
+        if self._pose_quaternions_wxyz is None:
+            raise InputError(self.log_dir / POSES_FILE, "the log was opened without its pose quaternions")
+        k = self._pose_row(timestamp_ns)
+        return self._pose_quaternions_wxyz[k], self._pose_translations_m[k]
 
     def cuboids(self, timestamp_ns: int) -> Cuboids:
         """The sweep's cuboids (none annotated: empty). Only for labelled logs."""
@@ -284,7 +297,7 @@ def _read_poses(path: Path) -> tuple[NDArray[np.int64], NDArray[np.float64], NDA
         keep = np.ones(len(timestamps), dtype=bool)
         keep[repeated] = False  # identical repeats: one is enough
         timestamps, quaternions, translations = timestamps[keep], quaternions[keep], translations[keep]
-    return timestamps, quaternions_to_rotations(quaternions), translations
+    return timestamps, quaternions, translations
 
 
 def _read_ground_raster(map_dir: Path) -> tuple[GroundHeightLayer, str, Path]:

@@ -38,6 +38,11 @@ class PairBatch:
     flow_category: Tensor | None  # (N0,)
     batch_size: int
     keys: list[tuple[str, str]]  # (log_id, group) of each pair
+    # av2's convention, for validation with av2's ground truth (a dataset opened with av2=True); else None
+    pc0_ego0: Tensor | None = None  # (N0, 3) the sweep file's values, ego frame t0
+    ego1_SE3_ego0_av2: Tensor | None = None  # (B, 4, 4) float32
+    flow_av2: Tensor | None = None  # (N0, 3) av2's full flow (float16 values)
+    flow_is_dynamic_av2: Tensor | None = None  # (N0,)
 
     def to(self, device: torch.device | str) -> PairBatch:
         moved = {}
@@ -55,8 +60,10 @@ class PairDataset(Dataset[dict[str, Any]]):
     counts are writes), an array's pages stay shared with the parent (``bench/loader.py`` measures both).
     """
 
-    def __init__(self, artifact_path: Path) -> None:
+    def __init__(self, artifact_path: Path, av2: bool = False) -> None:
+        """``av2``: also read av2's convention (validation, inference); training does without it."""
         self.artifact_path = Path(artifact_path)
+        self.av2 = av2
         index = read_index(self.artifact_path)
         self.files, file_numbers = np.unique(np.asarray(index["file"], dtype=str), return_inverse=True)
         self.file_numbers = file_numbers.astype(np.int32)
@@ -85,7 +92,7 @@ class PairDataset(Dataset[dict[str, Any]]):
 
     def pair(self, index: int) -> FramePair:
         relative, group = str(self.files[self.file_numbers[index]]), self.groups[index].decode()
-        return read_pair(self.artifact_path / relative, group, self._handle(relative))
+        return read_pair(self.artifact_path / relative, group, self._handle(relative), av2=self.av2)
 
     def __getitem__(self, index: int) -> dict[str, Any]:
         return pair_sample(self.pair(index))
@@ -101,6 +108,10 @@ def pair_sample(pair: FramePair) -> dict[str, Any]:
         "flow": pair.flow_residual_m,
         "flow_is_valid": pair.flow_is_valid,
         "flow_category": pair.flow_category,
+        "pc0_ego0": pair.pc0_ego0_m,
+        "ego1_SE3_ego0_av2": pair.ego1_SE3_ego0_av2,
+        "flow_av2": pair.flow_av2_m,
+        "flow_is_dynamic_av2": pair.flow_is_dynamic_av2,
     }
 
 
@@ -113,6 +124,8 @@ def collate_pairs(samples: list[dict[str, Any]]) -> PairBatch:
         return torch.cat([torch.full((len(s[name]),), b, dtype=torch.int64) for b, s in enumerate(samples)])
 
     labelled = all(s["flow"] is not None for s in samples)
+    av2 = all(s.get("ego1_SE3_ego0_av2") is not None for s in samples)
+    av2_labelled = av2 and all(s.get("flow_av2") is not None for s in samples)
     return PairBatch(
         pc0=cat("pc0", torch.float32),
         pc0_batch=batch_index("pc0"),
@@ -124,6 +137,10 @@ def collate_pairs(samples: list[dict[str, Any]]) -> PairBatch:
         flow_category=cat("flow_category", torch.int64) if labelled else None,
         batch_size=len(samples),
         keys=[s["key"] for s in samples],
+        pc0_ego0=cat("pc0_ego0", torch.float32) if av2 else None,
+        ego1_SE3_ego0_av2=torch.from_numpy(np.stack([s["ego1_SE3_ego0_av2"] for s in samples])) if av2 else None,
+        flow_av2=cat("flow_av2", torch.float32) if av2_labelled else None,
+        flow_is_dynamic_av2=cat("flow_is_dynamic_av2", torch.bool) if av2_labelled else None,
     )
 
 

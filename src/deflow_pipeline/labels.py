@@ -10,6 +10,10 @@ Only cuboids with ``num_interior_pts >= 1`` count, and a track uuid repeated wit
 position in the order and its last row's values (as av2 builds a dict). This is exactly the logic of
 ``av2.torch.structures.flow.Flow.from_sweep_pair``, computed in float64 and restricted to candidate points
 found with a k-d tree instead of testing every point against every box.
+
+Given av2's own float32 rigid flow (``deflow_pipeline.av2_rigid``), the labels also carry the full flow and
+``is_dynamic`` in av2's arithmetic, as its annotation files hold them: the rigid flow for points in no cuboid,
+``float32(position at t1) − float32(p)`` for points in one, and ``‖flow − rigid‖ ≥ 0.05`` in float32.
 """
 
 from __future__ import annotations
@@ -21,6 +25,7 @@ from av2.evaluation.scene_flow.constants import SCENE_FLOW_DYNAMIC_THRESHOLD
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
+from deflow_pipeline.av2_rigid import is_dynamic_float32
 from deflow_pipeline.av2log import Cuboids
 from deflow_pipeline.geometry import SE3
 
@@ -38,6 +43,8 @@ class FlowLabels:
     flow_residual_m: NDArray[np.float32]  # (N, 3) position at t1 minus ego1_SE3_ego0·p, ego frame t1
     is_valid: NDArray[np.bool_]  # (N,)
     category_index: NDArray[np.uint8]  # (N,) 0 background, 1..30 av2 categories
+    flow_av2_m: NDArray[np.float32] | None = None  # (N, 3) av2's full flow (float32 arithmetic), ego frame t0 → t1
+    is_dynamic_av2: NDArray[np.bool_] | None = None  # (N,) av2's is_dynamic
 
     @property
     def is_dynamic(self) -> NDArray[np.bool_]:
@@ -70,14 +77,19 @@ def scene_flow_labels(
     cuboids1: Cuboids,
     ego1_SE3_ego0: SE3,
     expansion_m: float = BOUNDING_BOX_EXPANSION_M,
+    rigid_flow_av2_m: NDArray[np.float32] | None = None,
 ) -> FlowLabels:
-    """Label points of sweep t0 (ego frame t0, metres) with their flow to t1; see the module docstring."""
+    """Label points of sweep t0 (ego frame t0, metres) with their flow to t1; see the module docstring.
+
+    ``rigid_flow_av2_m``: av2's float32 rigid flow of the points; given, the av2-arithmetic flow is made too.
+    """
     points = np.asarray(points_ego0_m, dtype=np.float64)
     count = len(points)
     points_ego1 = ego1_SE3_ego0.transform_points(points)
     position_t1 = points_ego1.copy()
     is_valid = np.ones(count, dtype=bool)
     category_index = np.zeros(count, dtype=np.uint8)
+    flow_av2 = None if rigid_flow_av2_m is None else np.array(rigid_flow_av2_m, dtype=np.float32)
 
     cuboids0 = cuboids0.select(cuboids0.num_interior_pts >= 1)
     cuboids1 = cuboids1.select(cuboids1.num_interior_pts >= 1)
@@ -107,10 +119,15 @@ def scene_flow_labels(
                 ego1_SE3_obj1 = cuboids1.ego_SE3_object(rows1[track])
                 ego1_SE3_ego0_by_object = ego1_SE3_obj1.compose(ego0_SE3_obj0.inverse())
                 position_t1[inside] = ego1_SE3_ego0_by_object.transform_points(points[inside])
+                if flow_av2 is not None:  # av2: float32(moved point) - float32(point), in float32
+                    flow_av2[inside] = position_t1[inside].astype(np.float32) - points[inside].astype(np.float32)
             else:
                 is_valid[inside] = False
     return FlowLabels(
         flow_residual_m=(position_t1 - points_ego1).astype(np.float32),
         is_valid=is_valid,
         category_index=category_index,
+        flow_av2_m=flow_av2,
+        is_dynamic_av2=None if flow_av2 is None or rigid_flow_av2_m is None
+        else is_dynamic_float32(flow_av2, rigid_flow_av2_m, DYNAMIC_THRESHOLD_M),
     )

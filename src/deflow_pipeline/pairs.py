@@ -23,7 +23,10 @@ from numpy.typing import NDArray
 from deflow_pipeline.errors import ConfigError, InputError
 from deflow_pipeline.geometry import SE3
 
-PAIRS_SCHEMA_VERSION = 1
+#: 2: av2's float32 convention beside ours (ego_motion_av2, flow_av2, flow_is_dynamic_av2: what av2's annotation
+#: files hold), for an evaluation equal to av2's on its own files; pc0 stored as the sweep file's float16 values
+#: (ego frame t0, ``pc0_ego0``) and moved by ``ego_motion`` when read.
+PAIRS_SCHEMA_VERSION = 2
 INDEX_FILE = "index.parquet"
 #: gzip and lzf come with h5py; the Blosc2 codecs (byte shuffle, then LZ4 or Zstd, one thread) need the
 #: ``hdf5plugin`` package, to write and to read. bench/codecs.py measures them side by side.
@@ -51,6 +54,11 @@ class FramePair:
     flow_residual_m: NDArray[np.float32] | None = None  # (N0, 3) pc0 + flow = position at t1
     flow_is_valid: NDArray[np.bool_] | None = None  # (N0,)
     flow_category: NDArray[np.uint8] | None = None  # (N0,)
+    # av2's convention (evaluation and submissions; deflow_pipeline.av2_rigid). None when not read.
+    pc0_ego0_m: NDArray[np.float16] | None = None  # (N0, 3) the sweep file's own values, ego frame t0
+    ego1_SE3_ego0_av2: NDArray[np.float32] | None = None  # (4, 4) av2's float32 composition of the poses
+    flow_av2_m: NDArray[np.float16] | None = None  # (N0, 3) av2's full flow as its annotation files hold it
+    flow_is_dynamic_av2: NDArray[np.bool_] | None = None  # (N0,) av2's is_dynamic
 
     @property
     def is_labelled(self) -> bool:
@@ -102,17 +110,23 @@ def write_log_pairs(
             handle.attrs[key] = value
         for pair in pairs:
             group = handle.create_group(pair.group_name, track_order=True)
+            if pair.pc0_ego0_m is None or pair.ego1_SE3_ego0_av2 is None:
+                raise ValueError(f"pair {pair.group_name} lacks av2's convention (pc0_ego0_m, ego1_SE3_ego0_av2)")
+            # pc0 in the ego frame of t1 is pc0_ego0 moved by ego_motion: not stored (its float32 digits would cost
+            # 0.95 MiB a pair compressed); pc1 is float32 of the file's float16 values, whose zero bytes compress away.
             arrays: dict[str, NDArray[Any]] = {
-                "pc0": pair.pc0_ego1_m,
+                "pc0_ego0": pair.pc0_ego0_m,
                 "pc1": pair.pc1_ego1_m,
                 "pc0_index": pair.pc0_index,
                 "pc1_index": pair.pc1_index,
             }
             if pair.is_labelled:
-                arrays.update(flow=pair.flow_residual_m, flow_is_valid=pair.flow_is_valid, flow_category=pair.flow_category)  # type: ignore[arg-type]
+                arrays.update(flow=pair.flow_residual_m, flow_is_valid=pair.flow_is_valid, flow_category=pair.flow_category,  # type: ignore[arg-type]
+                              flow_av2=pair.flow_av2_m, flow_is_dynamic_av2=pair.flow_is_dynamic_av2)  # type: ignore[arg-type]
             for name, array in arrays.items():
                 create_dataset(group, name, array, options)
             group.create_dataset("ego_motion", data=pair.ego1_SE3_ego0.astype(np.float64), track_times=False)
+            group.create_dataset("ego_motion_av2", data=pair.ego1_SE3_ego0_av2.astype(np.float32), track_times=False)
             for name in _GROUP_ATTRS:
                 group.attrs[name] = np.int64(getattr(pair, name))
             rows.append(pair.index_row())
@@ -158,28 +172,47 @@ def create_dataset(group: h5py.Group, name: str, array: NDArray[Any], options: d
         group.create_dataset(name, data=array, chunks=array.shape, **options)
 
 
-def read_pair(path: Path, group_name: str, handle: h5py.File | None = None) -> FramePair:
-    """Read one pair; pass an open ``handle`` to read many pairs from one file."""
+def read_pair(path: Path, group_name: str, handle: h5py.File | None = None, av2: bool = True) -> FramePair:
+    """Read one pair; pass an open ``handle`` to read many pairs from one file. ``av2=False`` skips av2's
+    convention (what training needs: a third less to read and decompress)."""
     if handle is None:
         with open_pairs_file(path) as own:
-            return read_pair(path, group_name, own)
+            return read_pair(path, group_name, own, av2)
     if group_name not in handle:
         raise InputError(path, f"has no pair group '{group_name}'")
     with damaged_data_is_an_input_error(path, group_name, handle.get(group_name)):
         group = handle[group_name]
         labelled = "flow" in group
+        pc0_ego0, ego_motion = group["pc0_ego0"][()], group["ego_motion"][()]
         return FramePair(
             log_id=str(handle.attrs["log_id"]),
             **{name: int(group.attrs[name]) for name in _GROUP_ATTRS},
-            pc0_ego1_m=group["pc0"][()],
+            pc0_ego1_m=moved_points(ego_motion, pc0_ego0),
             pc1_ego1_m=group["pc1"][()],
             pc0_index=group["pc0_index"][()],
             pc1_index=group["pc1_index"][()],
-            ego1_SE3_ego0=group["ego_motion"][()],
+            ego1_SE3_ego0=ego_motion,
             flow_residual_m=group["flow"][()] if labelled else None,
             flow_is_valid=group["flow_is_valid"][()] if labelled else None,
             flow_category=group["flow_category"][()] if labelled else None,
+            pc0_ego0_m=pc0_ego0,
+            ego1_SE3_ego0_av2=group["ego_motion_av2"][()] if av2 else None,
+            flow_av2_m=group["flow_av2"][()] if av2 and labelled else None,
+            flow_is_dynamic_av2=group["flow_is_dynamic_av2"][()] if av2 and labelled else None,
         )
+
+
+def moved_points(ego1_SE3_ego0: NDArray[np.float64], points_ego0_m: NDArray[np.floating]) -> NDArray[np.float32]:
+    """Points of t0 in the ego frame of t1 (float64 maths, float32 result): how a pair's pc0 is made from pc0_ego0.
+
+    torch's matmul rather than numpy's: in a DataLoader worker torch keeps to one thread, while numpy's BLAS
+    starts threads of its own in every worker and, on a machine with few cores, halved the loader's rate.
+    """
+    import torch  # the loader's library; pairs.py is otherwise torch-free
+
+    matrix = torch.from_numpy(np.asarray(ego1_SE3_ego0, dtype=np.float64))
+    points = torch.from_numpy(np.asarray(points_ego0_m)).to(torch.float64)
+    return (points @ matrix[:3, :3].T + matrix[:3, 3]).to(torch.float32).numpy()
 
 
 @contextlib.contextmanager

@@ -172,7 +172,8 @@ def _bev_figures(
     for file, log_id, t0 in _bev_pairs(data_path, evaluated, count):
         pair = read_pair(data_path / file, str(t0))
         assert pair.flow_residual_m is not None and pair.flow_is_valid is not None
-        points = evaluation_points(pair.pc0_ego1_m, pair.ego1_SE3_ego0)
+        assert pair.pc0_ego0_m is not None and pair.ego1_SE3_ego0_av2 is not None
+        points = evaluation_points(pair.pc0_ego0_m, pair.ego1_SE3_ego0_av2)
         use = points.evaluated & pair.flow_is_valid
         panels: list[tuple[str, Any, str]] = [("labels (residual flow)", pair.flow_residual_m[use], "flow")]
         for run in models:

@@ -22,7 +22,7 @@ from numpy.typing import NDArray
 
 from deflow_pipeline.errors import InputError, PipelineError
 from deflow_pipeline.labels import DYNAMIC_THRESHOLD_M
-from deflow_pipeline.metrics.official import evaluation_points, official_subset
+from deflow_pipeline.metrics.official import evaluation_points, official_subset, submitted_flow
 from deflow_pipeline.pairs import FramePair
 from deflow_pipeline.store import atomic_path
 
@@ -81,9 +81,10 @@ def write_submission_file(
         residual_raw[pair.pc0_index] = residual_m
         flow, residual_rows = full_flow_m[mask], residual_raw[mask]
     else:
-        points = evaluation_points(pair.pc0_ego1_m, pair.ego1_SE3_ego0)
+        assert pair.pc0_ego0_m is not None and pair.ego1_SE3_ego0_av2 is not None, "read the pair with av2's convention"
+        points = evaluation_points(pair.pc0_ego0_m, pair.ego1_SE3_ego0_av2)
         use = points.evaluated  # pc0_index is ascending, so these rows are in file order, as av2's mask
-        flow, residual_rows = points.rigid_flow_m[use] + residual_m[use], residual_m[use]
+        flow, residual_rows = submitted_flow(points.rigid_flow_m[use], residual_m[use]), residual_m[use]
         mask = np.zeros(pair.num_points_raw_0, dtype=bool)
         mask[pair.pc0_index[use]] = True
         pd.DataFrame({"mask": mask}).to_feather(masks_dir / f"{pair.timestamp_ns_0}.feather")

@@ -20,7 +20,7 @@ from torch.utils.data import DataLoader
 
 from deflow_pipeline.data import PairDataset, collate_pairs
 from deflow_pipeline.distributed import Distributed
-from deflow_pipeline.metrics.official import frame_rows, official_subset, summarize
+from deflow_pipeline.metrics.official import evaluation_points, frame_rows, official_subset, summarize
 from deflow_pipeline.progress import Progress, ProgressMode
 
 ValSubset = Literal["official", "all"]
@@ -100,14 +100,18 @@ def _batch_rows(model: torch.nn.Module, batch: Any, device: torch.device) -> lis
     """av2's rows for each pair of a batch, in batch order."""
     batch = batch.to(device)
     output = model(batch.pc0, batch.pc0_batch, batch.pc1, batch.pc1_batch, batch.batch_size)
+    if batch.flow_av2 is None:
+        raise ValueError("validation needs av2's ground truth: open the dataset with PairDataset(path, av2=True)")
     owner = batch.pc0_batch.cpu().numpy()
-    pc0, predicted = batch.pc0.cpu().numpy(), output.flow_residual_m.float().cpu().numpy()
-    flow, valid, category = batch.flow.cpu().numpy(), batch.flow_is_valid.cpu().numpy(), batch.flow_category.cpu().numpy()
-    ego_motion = batch.ego1_SE3_ego0.cpu().numpy()
+    pc0_ego0, predicted = batch.pc0_ego0.cpu().numpy(), output.flow_residual_m.float().cpu().numpy()
+    flow, dynamic = batch.flow_av2.cpu().numpy(), batch.flow_is_dynamic_av2.cpu().numpy()
+    valid, category = batch.flow_is_valid.cpu().numpy(), batch.flow_category.cpu().numpy()
+    ego_motion = batch.ego1_SE3_ego0_av2.cpu().numpy()
     rows = []
     for b in range(batch.batch_size):
         mine = np.flatnonzero(owner == b)
-        rows.append(frame_rows(pc0[mine], ego_motion[b], predicted[mine], flow[mine], valid[mine], category[mine]))
+        points = evaluation_points(pc0_ego0[mine], ego_motion[b])
+        rows.append(frame_rows(points, predicted[mine], flow[mine], dynamic[mine], valid[mine], category[mine]))
     return rows
 
 

@@ -1,16 +1,20 @@
 """The AV2 2023 scene-flow challenge metrics, by av2's own functions (``av2.evaluation.scene_flow.eval``).
 
 Per frame, :func:`frame_rows` selects the official evaluation points (non-ground, ``|x|, |y| <= 50 m`` in the
-ego frame of t0) and calls av2's ``compute_metrics`` on full flows (rigid + residual); :func:`summarize`
-then calls av2's ``results_to_dict``, which weights every subset by its point count over all frames. Nothing
-here re-implements a metric: only the selection of points and the conversion from our residual flows.
+ego frame of t0) and calls av2's ``compute_metrics`` on full flows; :func:`summarize` then calls av2's
+``results_to_dict``, which weights every subset by its point count over all frames. Nothing here
+re-implements a metric: only the selection of points and the conversion from our residual flows.
 
-Two details make the numbers equal those of av2's evaluator on submission files:
+Three details make the numbers equal those of av2's evaluator on its own annotation files and our
+``submission.zip``:
 
-- the official annotation and prediction files store flows as float16, so both flows are rounded to float16
-  before the metric (this moves EPE by about 1e-4 m);
-- the official subset of a split is every 5th pair of av2's ``SceneFlowDataloader`` order (logs sorted by id,
-  then time), counted over the whole split, not per log (``av2.evaluation.scene_flow.utils.get_eval_subset``).
+- the ground truth is av2's: its float32 full flow and ``is_dynamic`` (``deflow_pipeline.av2_rigid``; stored
+  at preprocess as ``flow_av2``), not our float64 labels, whose background flow differs by up to ~1 mm;
+- a prediction's full flow is av2's float32 rigid flow plus the predicted residual (:func:`submitted_flow`),
+  exactly what the submission files hold, so a background point predicted with zero residual scores 0;
+- both flows are float16, as the official files store them; the official subset of a split is every 5th
+  pair of av2's ``SceneFlowDataloader`` order (logs by id, then time), counted over the whole split, not per
+  log (``av2.evaluation.scene_flow.utils.get_eval_subset``).
 """
 
 from __future__ import annotations
@@ -25,7 +29,7 @@ from av2.evaluation.scene_flow.constants import FOREGROUND_BACKGROUND_BREAKDOWN
 from av2.evaluation.scene_flow.eval import compute_metrics, results_to_dict
 from numpy.typing import NDArray
 
-from deflow_pipeline.geometry import SE3
+from deflow_pipeline.av2_rigid import rigid_flow_float32
 from deflow_pipeline.labels import DYNAMIC_THRESHOLD_M
 
 EVAL_RANGE_M = 50.0  # av2.evaluation.scene_flow.utils.compute_eval_point_mask
@@ -39,58 +43,51 @@ LOWER_IS_BETTER = {"EPE 3-Way Average": True, "Dynamic IoU": False}
 
 @dataclass(frozen=True)
 class EvaluationPoints:
-    """Where a pair's pc0 points were at t0, and which of them the official evaluation uses."""
+    """Where a pair's pc0 points were at t0, av2's rigid flow of each, and which of them av2 evaluates."""
 
-    points_ego0_m: NDArray[np.float64]  # (N0, 3) ego frame of t0
-    rigid_flow_m: NDArray[np.float64]  # (N0, 3) ego1_SE3_ego0·p − p
+    points_ego0_m: NDArray[np.float64]  # (N0, 3) ego frame of t0: the sweep file's values
+    rigid_flow_m: NDArray[np.float32]  # (N0, 3) av2's float32 ego1_SE3_ego0·p − p
     evaluated: NDArray[np.bool_]  # (N0,) |x|, |y| <= 50 m (pc0 holds non-ground points only)
     is_close: NDArray[np.bool_]  # (N0,) |x|, |y| <= 35 m
 
 
-def evaluation_points(pc0_ego1_m: NDArray[np.floating], ego1_SE3_ego0: NDArray[np.float64]) -> EvaluationPoints:
-    """Recover t0 coordinates from a pair's pc0 (stored in the ego frame of t1) and apply av2's range tests.
-
-    av2 tests the sweep file's float16 coordinates. Undoing the ego motion in float64 lands within ~1e-5 m of
-    them, far less than half a float16 step near the 35 m and 50 m limits (1/64 m), so rounding to float16
-    gives back exactly the file's values there and the masks equal av2's, point for point.
-    """
-    pc0 = np.asarray(pc0_ego1_m, dtype=np.float64)
-    points_ego0 = SE3.from_matrix(ego1_SE3_ego0).inverse().transform_points(pc0)
-    file_xy = points_ego0[:, :2].astype(np.float16).astype(np.float64)
+def evaluation_points(pc0_ego0_m: NDArray[np.floating], ego1_SE3_ego0_av2: NDArray[np.float32]) -> EvaluationPoints:
+    """av2's range tests and rigid flow for a pair's pc0, from the sweep file's own coordinates (ego frame t0)."""
+    points = np.asarray(pc0_ego0_m).astype(np.float64)
+    xy = np.abs(points[:, :2])
     return EvaluationPoints(
-        points_ego0_m=points_ego0,
-        rigid_flow_m=pc0 - points_ego0,
-        evaluated=np.all(np.abs(file_xy) <= EVAL_RANGE_M, axis=1),
-        is_close=np.all(np.abs(file_xy) <= CLOSE_RANGE_M, axis=1),
+        points_ego0_m=points,
+        rigid_flow_m=rigid_flow_float32(ego1_SE3_ego0_av2, points),
+        evaluated=np.all(xy <= EVAL_RANGE_M, axis=1),
+        is_close=np.all(xy <= CLOSE_RANGE_M, axis=1),
     )
 
 
-def as_submitted(flow_m: NDArray[np.floating]) -> NDArray[np.float64]:
-    """A flow as the official files hold it: float16 (then float64 for the metric maths)."""
-    return np.asarray(flow_m).astype(np.float16).astype(np.float64)
+def submitted_flow(rigid_flow_m: NDArray[np.float32], residual_m: NDArray[np.floating]) -> NDArray[np.float16]:
+    """A prediction's full flow as the submission files hold it: av2's rigid flow + residual, in float32, as float16."""
+    return (np.asarray(rigid_flow_m, np.float32) + np.asarray(residual_m, np.float32)).astype(np.float16)
 
 
 def frame_rows(
-    pc0_ego1_m: NDArray[np.floating],
-    ego1_SE3_ego0: NDArray[np.float64],
+    points: EvaluationPoints,
     predicted_residual_m: NDArray[np.floating],
-    target_residual_m: NDArray[np.floating],
+    target_flow_m: NDArray[np.floating],
+    target_is_dynamic: NDArray[np.bool_],
     is_valid: NDArray[np.bool_],
     category: NDArray[np.integer],
-    points: EvaluationPoints | None = None,
 ) -> dict[str, list[Any]]:
-    """av2's per-subset rows for one frame pair; all arrays are over the pair's (non-ground) pc0 points."""
-    points = points or evaluation_points(pc0_ego1_m, ego1_SE3_ego0)
+    """av2's per-subset rows for one frame pair; arrays are over the pair's (non-ground) pc0 points.
+
+    ``target_flow_m`` and ``target_is_dynamic``: av2's ground truth (the pair's ``flow_av2``, ``flow_is_dynamic_av2``).
+    """
     use = points.evaluated
-    predicted = np.asarray(predicted_residual_m, dtype=np.float64)[use]
-    target = np.asarray(target_residual_m, dtype=np.float64)[use]
-    rigid = points.rigid_flow_m[use]
+    predicted = np.asarray(predicted_residual_m, dtype=np.float32)[use]
     return compute_metrics(
-        pred_flow=as_submitted(rigid + predicted),
+        pred_flow=submitted_flow(points.rigid_flow_m[use], predicted).astype(np.float64),
         pred_dynamic=np.linalg.norm(predicted, axis=1) >= DYNAMIC_THRESHOLD_M,
-        gts=as_submitted(rigid + target),
+        gts=np.asarray(target_flow_m)[use].astype(np.float16).astype(np.float64),
         category_indices=np.asarray(category)[use].astype(int),
-        is_dynamic=np.linalg.norm(target, axis=1) >= DYNAMIC_THRESHOLD_M,
+        is_dynamic=np.asarray(target_is_dynamic)[use].astype(bool),
         is_close=points.is_close[use],
         is_valid=np.asarray(is_valid)[use].astype(bool),
         metric_categories=FOREGROUND_BACKGROUND_BREAKDOWN,

@@ -21,7 +21,6 @@ import pandas as pd
 
 from deflow_pipeline.errors import InputError, PipelineError
 from deflow_pipeline.kernel import ItemResult, ItemWork, RunOptions, Stage, StageRun, Target, run_stage
-from deflow_pipeline.labels import DYNAMIC_THRESHOLD_M
 from deflow_pipeline.metrics.bucketed import bucket_stats, summarize_buckets
 from deflow_pipeline.metrics.official import evaluation_points, frame_rows, official_subset, summarize
 from deflow_pipeline.pairs import iter_pairs, pairs_by_log, read_index
@@ -155,18 +154,20 @@ def _evaluate_log(log_id: str, pairs_path: Path, plan: EvalPlan, target: Target[
             if pair.timestamp_ns_0 not in timestamps:
                 continue
             assert pair.flow_residual_m is not None and pair.flow_is_valid is not None and pair.flow_category is not None
-            points = evaluation_points(pair.pc0_ego1_m, pair.ego1_SE3_ego0)
+            assert pair.pc0_ego0_m is not None and pair.ego1_SE3_ego0_av2 is not None
+            assert pair.flow_av2_m is not None and pair.flow_is_dynamic_av2 is not None
+            points = evaluation_points(pair.pc0_ego0_m, pair.ego1_SE3_ego0_av2)
             use = points.evaluated & pair.flow_is_valid
             distance = np.linalg.norm(points.points_ego0_m[use, :2], axis=1)
-            dynamic = np.linalg.norm(pair.flow_residual_m[use], axis=1) >= DYNAMIC_THRESHOLD_M
+            dynamic = pair.flow_is_dynamic_av2[use]
             for name, handle in opened.items():
                 prediction = read_prediction(paths[name], pair.group_name, handle)
                 if len(prediction.flow_residual_m) != len(pair.pc0_ego1_m):
                     raise InputError(paths[name], f"prediction of pair {pair.group_name} has {len(prediction.flow_residual_m)} "
                                                   f"points, the pair {len(pair.pc0_ego1_m)}: made from other data")
                 predicted = prediction.flow_residual_m
-                rows = pd.DataFrame(frame_rows(pair.pc0_ego1_m, pair.ego1_SE3_ego0, predicted, pair.flow_residual_m,
-                                               pair.flow_is_valid, pair.flow_category, points))
+                rows = pd.DataFrame(frame_rows(points, predicted, pair.flow_av2_m, pair.flow_is_dynamic_av2,
+                                               pair.flow_is_valid, pair.flow_category))
                 buckets = bucket_stats(points.points_ego0_m[use], predicted[use], pair.flow_residual_m[use], pair.flow_category[use])
                 error = np.linalg.norm(predicted[use] - pair.flow_residual_m[use], axis=1)
                 bins = np.floor(distance / plan.config.distance_bin_m).astype(int)

@@ -24,6 +24,7 @@ import numpy as np
 import pandas as pd
 import torch
 
+from deflow_pipeline.av2_rigid import rigid_flow_float32
 from deflow_pipeline.av2log import LIDAR_SUBDIR, read_lidar_sweep
 from deflow_pipeline.config import canonical_json
 from deflow_pipeline.data import PairDataset, collate_pairs, pair_sample
@@ -127,7 +128,7 @@ class InferStage(Stage[InferConfig, InferPlan]):
             return
         device = select_device(options.device)
         predictor = plan.predictor.to(device)
-        dataset = PairDataset(plan.data_path)
+        dataset = PairDataset(plan.data_path, av2=True)  # submissions need av2's rigid flow
         positions: dict[str, list[int]] = {}
         for position, log_id in enumerate(dataset.log_ids.tolist()):
             positions.setdefault(log_id, []).append(position)
@@ -240,17 +241,18 @@ def _raw_split_dir(data_path: Path, workspace: Workspace) -> Path:
 
 
 def full_flow(pair: FramePair, residual_m: np.ndarray, raw_split_dir: Path) -> np.ndarray:
-    """AV2's full flow of every row of sweep file t0: rigid for all, plus the residual for the kept points."""
+    """AV2's full flow of every row of sweep file t0: av2's float32 rigid flow for all (as its annotation files
+    have it), plus the residual for the kept points, in float32 (what the submission files then hold as float16)."""
+    assert pair.ego1_SE3_ego0_av2 is not None, "read the pair with av2's convention"
     path = raw_split_dir / pair.log_id / LIDAR_SUBDIR / f"{pair.timestamp_ns_0}.feather"
     sweep = read_lidar_sweep(path, pair.timestamp_ns_0)
     if sweep.num_points_raw != pair.num_points_raw_0:
         raise InputError(path, f"has {sweep.num_points_raw} rows, but the pair was made from {pair.num_points_raw_0}: "
                                "the raw data changed since preprocessing")
-    full = np.full((sweep.num_points_raw, 3), np.nan, dtype=np.float64)
-    xyz = sweep.xyz_ego_m.astype(np.float64)
-    full[sweep.row_index] = pair.rigid_flow_m(xyz)
-    full[pair.pc0_index] += residual_m
-    return full.astype(np.float32)
+    full = np.full((sweep.num_points_raw, 3), np.nan, dtype=np.float32)
+    full[sweep.row_index] = rigid_flow_float32(pair.ego1_SE3_ego0_av2, sweep.xyz_ego_m)
+    full[pair.pc0_index] = full[pair.pc0_index] + np.asarray(residual_m, dtype=np.float32)
+    return full
 
 
 def infer(config: InferConfig, workspace: Workspace | None = None, options: RunOptions = RunOptions()) -> StageRun:

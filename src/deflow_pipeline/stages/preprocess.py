@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 
+from deflow_pipeline.av2_rigid import city_SE3_ego_float32, ego1_SE3_ego0_float32, rigid_flow_float32
 from deflow_pipeline.av2log import AV2Log, LidarSweep, NonFinitePolicy
 from deflow_pipeline.config import canonical_json
 from deflow_pipeline.datasets import LOG_ID_PATTERN, LogEntry
@@ -22,7 +23,7 @@ from deflow_pipeline.errors import InputError
 from deflow_pipeline.geometry import SE3
 from deflow_pipeline.kernel import ItemResult, RunOptions, Stage, StageRun, Target, run_stage
 from deflow_pipeline.labels import scene_flow_labels
-from deflow_pipeline.pairs import INDEX_FILE, PAIRS_SCHEMA_VERSION, FramePair, write_index, write_log_pairs
+from deflow_pipeline.pairs import INDEX_FILE, PAIRS_SCHEMA_VERSION, FramePair, moved_points, write_index, write_log_pairs
 from deflow_pipeline.specs import PreprocessConfig, preprocess_spec
 from deflow_pipeline.store import FREE_SPACE_MARGIN_BYTES, Artifact, ArtifactSpec, Manifest, atomic_path, require_free_space
 from deflow_pipeline.version import code_version, library_versions
@@ -138,6 +139,7 @@ def _file_attrs(config: PreprocessConfig, artifact: Artifact, labelled: bool) ->
 class _PreparedSweep:
     sweep: LidarSweep
     city_SE3_ego: SE3
+    city_SE3_ego_av2: Any  # av2's float32 pose (kornia Se3)
     keep: np.ndarray  # (N,) bool, non-ground
 
 
@@ -146,7 +148,8 @@ def _prepare(av2_log: AV2Log, timestamp_ns: int, config: PreprocessConfig) -> _P
     sweep = av2_log.read_sweep(timestamp_ns, nonfinite=nonfinite)
     city_SE3_ego = av2_log.city_SE3_ego(timestamp_ns)
     is_ground = av2_log.is_ground(city_SE3_ego.transform_points(sweep.xyz_ego_m), config.ground_height_threshold_m)
-    return _PreparedSweep(sweep=sweep, city_SE3_ego=city_SE3_ego, keep=~is_ground)
+    return _PreparedSweep(sweep=sweep, city_SE3_ego=city_SE3_ego, city_SE3_ego_av2=city_SE3_ego_float32(*av2_log.city_pose_wxyz(timestamp_ns)),
+                          keep=~is_ground)
 
 
 def iter_log_pairs(av2_log: AV2Log, config: PreprocessConfig, counters: dict[str, int] | None = None) -> Iterator[FramePair]:
@@ -162,16 +165,21 @@ def iter_log_pairs(av2_log: AV2Log, config: PreprocessConfig, counters: dict[str
             )
         ego1_SE3_ego0 = s1.city_SE3_ego.inverse().compose(s0.city_SE3_ego)
         points0_ego0 = s0.sweep.xyz_ego_m[s0.keep].astype(np.float64)
+        # av2's float32 ego motion and rigid flow (its annotation files' convention), over the whole sweep as av2 does.
+        ego1_SE3_ego0_av2 = ego1_SE3_ego0_float32(s0.city_SE3_ego_av2, s1.city_SE3_ego_av2)
+        rigid_av2 = rigid_flow_float32(ego1_SE3_ego0_av2, s0.sweep.xyz_ego_m)[s0.keep]
         labels = None
         if av2_log.is_labelled:
             labels = scene_flow_labels(
-                points0_ego0, av2_log.cuboids(t0), av2_log.cuboids(t1), ego1_SE3_ego0, config.cuboid_expansion_m
+                points0_ego0, av2_log.cuboids(t0), av2_log.cuboids(t1), ego1_SE3_ego0, config.cuboid_expansion_m, rigid_av2
             )
         yield FramePair(
             log_id=av2_log.log_id,
             timestamp_ns_0=t0,
             timestamp_ns_1=t1,
-            pc0_ego1_m=ego1_SE3_ego0.transform_points(points0_ego0).astype(np.float32),
+            pc0_ego1_m=moved_points(ego1_SE3_ego0.as_matrix(), s0.sweep.xyz_ego_m[s0.keep]),  # as readers make it
+            pc0_ego0_m=s0.sweep.xyz_ego_m[s0.keep].astype(np.float16),
+            ego1_SE3_ego0_av2=ego1_SE3_ego0_av2,
             pc1_ego1_m=s1.sweep.xyz_ego_m[s1.keep],
             pc0_index=s0.sweep.row_index[s0.keep],
             pc1_index=s1.sweep.row_index[s1.keep],
@@ -183,6 +191,8 @@ def iter_log_pairs(av2_log: AV2Log, config: PreprocessConfig, counters: dict[str
             flow_residual_m=labels.flow_residual_m if labels else None,
             flow_is_valid=labels.is_valid if labels else None,
             flow_category=labels.category_index if labels else None,
+            flow_av2_m=labels.flow_av2_m.astype(np.float16) if labels and labels.flow_av2_m is not None else None,
+            flow_is_dynamic_av2=labels.is_dynamic_av2 if labels else None,
         )
         previous = s1
 

@@ -169,7 +169,7 @@ class _Training:
         self.train_path, self.val_path = train_path, val_path
         self.train_set = PairDataset(train_path)
         check_labelled(self.train_set, "train")
-        self.val_set = PairDataset(val_path) if val_path else None
+        self.val_set = PairDataset(val_path, av2=True) if val_path else None  # scored on av2's ground truth, as eval does
         self.val_positions: list[int] = []
         if self.val_set is not None:
             check_labelled(self.val_set, "validation")
