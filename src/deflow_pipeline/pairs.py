@@ -54,8 +54,8 @@ class FramePair:
     flow_residual_m: NDArray[np.float32] | None = None  # (N0, 3) pc0 + flow = position at t1
     flow_is_valid: NDArray[np.bool_] | None = None  # (N0,)
     flow_category: NDArray[np.uint8] | None = None  # (N0,)
+    pc0_ego0_m: NDArray[np.float16] | None = None  # (N0, 3) the sweep file's own values, ego frame t0 (always read)
     # av2's convention (evaluation and submissions; deflow_pipeline.av2_rigid). None when not read.
-    pc0_ego0_m: NDArray[np.float16] | None = None  # (N0, 3) the sweep file's own values, ego frame t0
     ego1_SE3_ego0_av2: NDArray[np.float32] | None = None  # (4, 4) av2's float32 composition of the poses
     flow_av2_m: NDArray[np.float16] | None = None  # (N0, 3) av2's full flow as its annotation files hold it
     flow_is_dynamic_av2: NDArray[np.bool_] | None = None  # (N0,) av2's is_dynamic
@@ -174,7 +174,7 @@ def create_dataset(group: h5py.Group, name: str, array: NDArray[Any], options: d
 
 def read_pair(path: Path, group_name: str, handle: h5py.File | None = None, av2: bool = True) -> FramePair:
     """Read one pair; pass an open ``handle`` to read many pairs from one file. ``av2=False`` skips av2's
-    convention (what training needs: a third less to read and decompress)."""
+    ground truth and ego motion (``ego_motion_av2``, ``flow_av2``, ``flow_is_dynamic_av2``): training needs none."""
     if handle is None:
         with open_pairs_file(path) as own:
             return read_pair(path, group_name, own, av2)
