@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 import json
 import os
 import shutil
@@ -32,7 +33,7 @@ from deflow_pipeline.model.deflow import ModelConfig, SceneFlowModel
 from deflow_pipeline.pairs import iter_pairs, read_pair
 from deflow_pipeline.predictions import open_predictions_file, read_prediction
 from deflow_pipeline.report import rerun_entity
-from deflow_pipeline.stages.eval import EvalConfig, evaluate
+from deflow_pipeline.stages.eval import EvalConfig, EvalStage, evaluate
 from deflow_pipeline.stages.infer import InferConfig, infer
 from deflow_pipeline.stages.preprocess import PreprocessConfig, preprocess
 from deflow_pipeline.stages.synth import synth
@@ -280,9 +281,14 @@ def test_cli_infer_and_eval_errors_are_clear(workspace: dict[str, Path]) -> None
 
 def test_rerun_recording_holds_points_labels_and_predictions(workspace: dict[str, Path]) -> None:
     pytest.importorskip("rerun", reason="rerun-sdk is the optional 'viewer' extra (`make test` installs it)")
-    config = EvalConfig(data="mini/val", runs=[str(workspace["checkpoint"])], rerun=True, bev_pairs=0)
+    config = EvalConfig(data="mini/val", runs=[str(workspace["checkpoint"])], rerun=True, rerun_pairs=1, bev_pairs=0, subset="all")
     result = evaluate(config, Workspace.at(Store(workspace["store"]), workspace["manifest"]), CPU)  # type: ignore[arg-type]
     content = (result.artifact_path / "recording.rrd").read_bytes()
+    report = (result.artifact_path / "report.md").read_text()
+    assert "A rerun recording of 1 pair(s) is `recording.rrd`" in report and f"rerun {result.artifact_path / 'recording.rrd'}" in report
+    more = evaluate(config.model_copy(update={"rerun_pairs": 3}), Workspace.at(Store(workspace["store"]), workspace["manifest"]), CPU)
+    assert more.artifact_id == result.artifact_id  # a presentation setting
+    assert (more.artifact_path / "recording.rrd").stat().st_size > 2 * len(content)  # three pairs, not one
     assert content[:4] == b"RRF2"  # rerun's file magic
     for entity in (b"pc0", b"pc1", b"flow/labels", b"flow/ego-motion", f"flow/{rerun_entity(result.details['runs'][1].name)}".encode()):
         assert entity in content, entity
@@ -328,3 +334,152 @@ def test_on_the_real_pair_the_baseline_reproduces_av2s_rigid_flow_example_on_av2
         scored = results_to_dict(evaluate_zip(annotations, run.infer_path / "submission.zip"))
         for key, value in scored.items():
             np.testing.assert_allclose(entry.official[key], value, rtol=1e-9, atol=1e-12, err_msg=f"{run.name}: {key}")
+    # av2's example as a submission, on av2's annotation files, beside our runs: av2's figures again, and the
+    # 2024 metric of its background 0 (its rigid part removed with the float32 ego motion that made it).
+    beside = evaluate(EvalConfig(data="av2-sample/val", runs=[str(checkpoint)], submissions=[str(tmp_path / "example.zip")],
+                                 annotations=str(annotations), subset="all", bev_pairs=0), Workspace.at(store, manifest), CPU)
+    assert beside.status == "complete", beside.failed
+    *ours_runs, example_run = beside.details["summary"].runs
+    for key, value in theirs.items():
+        np.testing.assert_allclose(example_run.official[key], value, rtol=1e-9, atol=1e-12, err_msg=key)
+    for mine, before in zip(ours_runs, result.details["summary"].runs):
+        assert mine.official == pytest.approx(before.official, rel=1e-12, nan_ok=True)
+    assert example_run.bucketed.classes["BACKGROUND"].static_epe < 1e-4
+
+
+def _rewrite_zip(source: Path, target: Path, change: dict[str, bytes | None]) -> Path:
+    """A copy of a zip with members replaced (bytes) or left out (None)."""
+    with zipfile.ZipFile(source) as old, zipfile.ZipFile(target, "w") as new:
+        for name in old.namelist():
+            content = change.get(name, old.read(name))
+            if content is not None:
+                new.writestr(name, content)
+    return target
+
+
+def _feather_bytes(frame: pd.DataFrame) -> bytes:
+    buffer = io.BytesIO()
+    frame.to_feather(buffer)
+    return buffer.getvalue()
+
+
+def test_someone_elses_submission_on_av2s_annotation_files_beside_our_runs(workspace: dict[str, Path], tmp_path: Path) -> None:
+    """A submission archive from elsewhere, scored against av2's own annotation files in one report with our model:
+    equal to av2's evaluate_zip, and to the model it was made from."""
+    ws = Workspace.at(Store(workspace["store"]), workspace["manifest"])
+    model_infer = _infer(workspace, str(workspace["checkpoint"]))
+    theirs_zip = tmp_path / "elsewhere" / "their-entry.zip"
+    theirs_zip.parent.mkdir()
+    shutil.copy(model_infer / "submission.zip", theirs_zip)
+    annotations = av2_annotations(workspace["synth"].parent, workspace["synth"].name, "val", model_infer / "masks.zip", tmp_path / "gt")
+    result = evaluate(EvalConfig(data="mini/val", runs=[str(workspace["checkpoint"])], submissions=[str(theirs_zip)],
+                                 annotations=str(annotations), bev_pairs=1), ws, CPU)
+    assert result.status == "complete", result.failed
+    baseline, model, submitted = result.details["summary"].runs
+    assert submitted.name == "their-entry.zip" and result.details["summary"].subset == "annotations"
+    assert result.details["summary"].evaluated_pairs == 3
+    expected = results_to_dict(evaluate_zip(annotations, theirs_zip))
+    for key, value in expected.items():
+        np.testing.assert_allclose(submitted.official[key], value, rtol=1e-9, atol=1e-12, err_msg=key)
+        np.testing.assert_allclose(model.official[key], value, rtol=1e-9, atol=1e-12, err_msg=key)
+    # The 2024 metric of the archive: its residual is float16 full flow − av2's float32 rigid flow.
+    for meta, values in model.bucketed.classes.items():
+        np.testing.assert_allclose(submitted.bucketed.classes[meta].static_epe, values.static_epe, atol=2e-3, equal_nan=True, err_msg=meta)
+    report = (result.artifact_path / "report.md").read_text()
+    assert "| **their-entry.zip** |" in report and "submission `their-entry.zip`" in report
+    assert "the given annotation files" in report
+    assert len(list((result.artifact_path / "figures").glob("bev_*.png"))) == 1
+    # The id follows the archive's content, not its place; another archive is another evaluation.
+    moved = tmp_path / "their-entry.zip"
+    shutil.copy(theirs_zip, moved)
+    spec = EvalStage().spec(EvalConfig(data="mini/val", runs=[str(workspace["checkpoint"])], submissions=[str(moved)],
+                                       annotations=str(annotations), bev_pairs=1), ws)
+    assert spec.artifact_id == result.artifact_id
+
+
+def test_a_wrong_submission_archive_or_annotation_folder_is_an_error_naming_the_file(workspace: dict[str, Path], tmp_path: Path) -> None:
+    ws = Workspace.at(Store(workspace["store"]), workspace["manifest"])
+    good = _infer(workspace, "ego-motion") / "submission.zip"
+    with zipfile.ZipFile(good) as archive:
+        first = sorted(archive.namelist())[0]
+        frame = pd.read_feather(io.BytesIO(archive.read(first)))
+    cases = {
+        "missing": ({first: None}, f"has no prediction for 1 of the 3 evaluated frames, first {first}"),
+        "float32": ({first: _feather_bytes(frame.astype({"flow_tx_m": np.float32}))},
+                    f"{first}: column flow_tx_m is float32, av2's format needs float16"),
+        "rows": ({first: _feather_bytes(frame.iloc[:-1].reset_index(drop=True))},
+                 f"{first} has {len(frame) - 1} rows, the frame {len(frame)} evaluated points"),
+        "columns": ({first: _feather_bytes(frame.drop(columns=["is_dynamic"]))}, f"{first} lacks column(s) is_dynamic"),
+        "garbage": ({first: b"not feather"}, f"{first} is not a feather file"),
+    }
+    for name, (change, message) in cases.items():
+        bad = _rewrite_zip(good, tmp_path / f"{name}.zip", change)
+        try:
+            result = evaluate(EvalConfig(data="mini/val", submissions=[str(bad)], bev_pairs=0), ws, CPU)
+        except InputError as error:
+            text = str(error)
+        else:  # a frame's problem fails that log's item, naming the archive; the other logs are evaluated
+            assert result.status == "failed", name
+            (text,) = result.failed.values()
+            assert len(result.processed) == 2, name
+        assert str(bad) in text and message in text, f"{name}: {text}"
+    not_zip = tmp_path / "entry.zip"
+    not_zip.write_text("hello")
+    with pytest.raises(InputError, match="not a zip archive"):
+        evaluate(EvalConfig(data="mini/val", submissions=[str(not_zip)], bev_pairs=0), ws, CPU)
+    with pytest.raises(InputError, match="submission archive not found"):
+        evaluate(EvalConfig(data="mini/val", submissions=[str(tmp_path / "none.zip")], bev_pairs=0), ws, CPU)
+    # Annotation files of frames the data does not have, or of other points, are refused by name too.
+    other = tmp_path / "annotations" / "not-a-log-of-ours"
+    other.mkdir(parents=True)
+    frame.to_feather(other / "315966265259836000.feather")
+    with pytest.raises(InputError, match="holds 1 frame\\(s\\) the data .* has no pair for, first not-a-log-of-ours/315966265259836000"):
+        evaluate(EvalConfig(data="mini/val", annotations=str(tmp_path / "annotations"), bev_pairs=0), ws, CPU)
+    base = [sys.executable, "-m", "deflow_pipeline", "--store", str(workspace["store"]), "--data-manifest", str(workspace["manifest"])]
+    cli = subprocess.run([*base, "eval", "--data", "mini/val", "--submission", str(tmp_path / "missing.zip"), "--device", "cpu"],
+                         capture_output=True, text=True, env={**os.environ, "PYTHONPATH": str(REPO / "src")})
+    assert cli.returncode == 2 and str(tmp_path / "missing.zip") in cli.stderr and "Traceback" not in cli.stderr, cli.stderr
+
+
+def test_a_presentation_setting_redraws_the_report_and_evaluates_nothing_again(workspace: dict[str, Path]) -> None:
+    ws = Workspace.at(Store(workspace["store"]), workspace["manifest"])
+    config = EvalConfig(data="mini/val", runs=[str(workspace["checkpoint"])], subset="all", bev_pairs=1, distance_bin_m=5)
+    first = evaluate(config, ws, CPU)
+    stats = {path: path.stat().st_mtime_ns for path in (first.artifact_path / "stats").glob("*.parquet")}
+    records = {path: path.read_bytes() for path in (first.artifact_path / "items").glob("*.json")}
+    metrics = (first.artifact_path / "metrics.json").read_text()
+    redrawn = evaluate(config.model_copy(update={"bev_pairs": 3, "distance_bin_m": 10}), ws, CPU)
+    assert redrawn.artifact_id == first.artifact_id and redrawn.processed == ()
+    assert {path: path.stat().st_mtime_ns for path in stats} == stats  # no log evaluated again
+    assert {path: path.read_bytes() for path in records} == records
+    assert (redrawn.artifact_path / "metrics.json").read_text() == metrics
+    assert len(list((redrawn.artifact_path / "figures").glob("bev_*.png"))) == 3
+    assert json.loads((redrawn.artifact_path / "report.json").read_text())["presentation"]["distance_bin_m"] == 10
+    manifest = json.loads((redrawn.artifact_path / "manifest.json").read_text())
+    assert manifest["status"] == "complete" and sum("bev_" in entry["path"] for entry in manifest["stage_files"]) == 3
+    # Fewer pictures: the old ones go, from the folder and the manifest.
+    fewer = evaluate(config.model_copy(update={"bev_pairs": 0}), ws, CPU)
+    assert not list((fewer.artifact_path / "figures").glob("bev_*.png"))
+    # The same presentation again: nothing is redrawn.
+    report = fewer.artifact_path / "report.md"
+    written = report.stat().st_mtime_ns
+    evaluate(config.model_copy(update={"bev_pairs": 0}), ws, CPU)
+    assert report.stat().st_mtime_ns == written
+
+
+def test_the_distance_table_counts_every_labelled_point_and_the_figures_show_the_model_grid(workspace: dict[str, Path]) -> None:
+    result = evaluate(EvalConfig(data="mini/val", runs=[str(workspace["checkpoint"])], subset="all", bev_pairs=1),
+                      Workspace.at(Store(workspace["store"]), workspace["manifest"]), CPU)
+    distances = np.concatenate([np.linalg.norm(pair.pc0_ego0_m[pair.flow_is_valid, :2].astype(np.float64), axis=1)
+                                for path in sorted((workspace["data"] / "data").glob("*.h5")) for pair in iter_pairs(path)])
+    counts = np.histogram(distances, bins=[0, 35, 50, 75, 100, np.inf])[0]
+    report = (result.artifact_path / "report.md").read_text()
+    (row,) = [line for line in report.splitlines() if line.startswith("| points (dynamic) |")]
+    assert [int(cell.split(" (")[0].replace(",", "")) for cell in row.strip("|").split("|")[1:]] == list(counts)
+    assert counts[0] > 0 and counts[1] > 0  # points inside and beyond the small model's 25.6 m grid
+    model = result.details["runs"][1]
+    assert model.grid_xy_m == (-25.6, 25.6, -25.6, 25.6)
+    summary = result.details["summary"].runs
+    beyond = [(a.epe_m, b.epe_m) for a, b in zip(summary[0].error_by_distance, summary[1].error_by_distance)
+              if a.from_m >= 25.6 * np.sqrt(2) + 1]
+    assert beyond and all(a == pytest.approx(b) for a, b in beyond)  # outside its grid a model is the baseline

@@ -321,3 +321,18 @@ def test_tensorboard_and_wandb_offline_hold_the_curves_of_metrics_jsonl(referenc
     for row in val_rows:
         assert logged[row["step"]]["val/Dynamic IoU"] == pytest.approx(row["Dynamic IoU"], rel=1e-12)
     assert_same_parameters(weights(artifact), weights(reference.artifact_path))
+
+
+@pytest.mark.slow
+def test_the_report_marks_best_pt_and_warns_when_it_was_chosen_on_the_evaluated_split(reference, workspace: Path) -> None:
+    from deflow_pipeline.stages.eval import EvalConfig, evaluate
+
+    ws = Workspace.at(Store(reference.artifact_path.parent.parent), workspace / "data_manifest.yaml")
+    best_step = min((m for m in read_metrics(reference.artifact_path) if m["kind"] == "val"), key=lambda m: m["EPE 3-Way Average"])["step"]
+    on_val = evaluate(EvalConfig(data="mini/val", runs=[reference.artifact_id], subset="all", bev_pairs=0), ws, RunOptions(device="cpu"))
+    report = (on_val.artifact_path / "report.md").read_text()
+    assert f"`:best` was chosen on this very split (step {best_step}, EPE 3-Way Average" in report
+    assert (on_val.artifact_path / "figures" / "training_curves.png").read_bytes()[:4] == b"\x89PNG"
+    for data, run in (("mini/train", reference.artifact_id), ("mini/val", f"{reference.artifact_id}:last")):
+        other = evaluate(EvalConfig(data=data, runs=[run], subset="all", bev_pairs=0), ws, RunOptions(device="cpu"))
+        assert "was chosen on this very split" not in (other.artifact_path / "report.md").read_text(), (data, run)

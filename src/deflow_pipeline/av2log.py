@@ -204,13 +204,26 @@ class AV2Log:
     def read_sweep(self, timestamp_ns: int, nonfinite: NonFinitePolicy = "drop") -> LidarSweep:
         return read_lidar_sweep(self.sweep_path(timestamp_ns), timestamp_ns, nonfinite)
 
-    def is_ground(self, points_city_m: NDArray[np.float64], threshold_m: float) -> NDArray[np.bool_]:
-        """av2's ground rule on city-frame points: ``|z - h(x, y)| <= threshold`` or ``z < h``; NaN h: not ground.
+    def is_ground(
+        self, points_city_m: NDArray[np.float64], threshold_m: float, cell: Literal["truncate", "nearest"] = "truncate"
+    ) -> NDArray[np.bool_]:
+        """The ground rule on city-frame points: ``|z - h(x, y)| <= threshold`` or ``z < h``; NaN h: not ground.
 
+        ``cell`` is how a point finds its raster cell: ``truncate`` is av2's (``get_ground_height_at_xy`` casts
+        the raster coordinates to integers), ``nearest`` the 2024 challenge loader's (it rounds them); near a
+        kerb the two cells differ by more than 0.1 m of height (14 points of the excerpt's sweep).
         A raster with no height under most of the points (2.5 % of an AV2 sweep's points lack one) is not this
         log's map: it would remove no ground, silently, so it is an error.
         """
-        height_m = self._ground.get_ground_height_at_xy(points_city_m)
+        if cell == "truncate":
+            height_m = self._ground.get_ground_height_at_xy(points_city_m)
+        else:
+            layer = self._ground
+            raster_xy = np.round(layer.array_Sim2_city.transform_point_cloud(points_city_m[:, :2])).astype(np.int64)
+            inside = (raster_xy[:, 0] >= 0) & (raster_xy[:, 0] < layer.array.shape[1]) & (raster_xy[:, 1] >= 0) & (
+                raster_xy[:, 1] < layer.array.shape[0])
+            height_m = np.full(len(points_city_m), np.nan)
+            height_m[inside] = layer.array[raster_xy[inside, 1], raster_xy[inside, 0]]
         covered = float(np.isfinite(height_m).mean()) if len(height_m) else 1.0
         if covered < MIN_GROUND_COVERAGE:
             raise InputError(self._raster_path, f"gives a ground height for only {covered:.0%} of a sweep's points "

@@ -279,24 +279,33 @@ def infer(
               help="A run to evaluate (repeatable): train artifact id, ID:last, or checkpoint file. Replaces the config's runs; "
                    "the ego-motion baseline is always added.")
 @click.option("--subset", type=click.Choice(["official", "all"]), help="official: av2's every-5th-pair subset (overrides the config).")
+@click.option("--submission", "submissions", multiple=True, type=click.Path(dir_okay=False, path_type=Path),
+              help="A submission archive in av2's format (repeatable): anyone's predictions, evaluated beside the runs. "
+                   "Replaces the config's submissions.")
+@click.option("--annotations", type=click.Path(file_okay=False, path_type=Path),
+              help="A folder of av2's annotation files (make_annotation_files): the ground truth and frames of the 2023 metrics.")
 @_prediction_options
 @_config_options
 @click.pass_obj
 @_user_errors
 def eval_command(
     workspace: Workspace, config_path: Path | None, data: str | None, checkpoints: tuple[str, ...], subset: str | None,
+    submissions: tuple[Path, ...], annotations: Path | None,
     allow_incomplete: bool, device: str, batch_size: int, shard_text: str, force: bool, finalize: bool, progress: bool | None,
     progress_every: float, settings: tuple[str, ...], dry_run: bool,
 ) -> None:
-    """Official AV2 metrics of runs beside the ego-motion baseline, and a report with figures.
+    """Official AV2 metrics of runs and submissions beside the ego-motion baseline, and a report with figures.
 
     Predicts what is not predicted yet (infer artifacts are reused), then writes <store>/eval/<id>/:
-    metrics.json, metrics.csv, report.md and figures/.
+    metrics.json, metrics.csv, report.md and figures/. Presentation settings (--set eval.bev_pairs=4, ...)
+    redraw the report of an evaluation already made, without evaluating again.
     """
     options = RunOptions(device=device, batch_size=batch_size, shard=Shard.parse(shard_text), force=force,
                          progress=_show_progress(progress), progress_interval_s=progress_every, finalize_only=finalize)
     _run("eval", _allowing_incomplete(workspace, allow_incomplete), config_path,
-         {"data": data, "subset": subset, "runs": list(checkpoints) or None}, options, settings, dry_run)
+         {"data": data, "subset": subset, "runs": list(checkpoints) or None,
+          "submissions": [str(path) for path in submissions] or None,
+          "annotations": str(annotations) if annotations else None}, options, settings, dry_run)
 
 
 @main.command()

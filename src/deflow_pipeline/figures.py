@@ -1,46 +1,97 @@
 """Figures of the eval report (matplotlib, no display needed): bird's-eye-view flow, error by distance, training curves.
 
-Flow colours follow the optical-flow convention the paper's figures use: the hue is the direction of the
-residual flow in the x-y plane, the saturation its speed (white = static), on a dark background so that
-static points stay visible. A colour wheel in each image gives the key.
+Flow colours are the optical-flow colour wheel used across the field (Baker et al., "A Database and
+Evaluation Methodology for Optical Flow", the Middlebury convention): 55 hues in six ramps (red→yellow 15,
+yellow→green 6, green→cyan 4, cyan→blue 11, blue→magenta 13, magenta→red 6), the hue from the direction of
+the x-y residual flow as drawn, white at rest and full colour at the figure's speed scale, darker beyond it.
+The scale is the scene's: the 10th percentile of its labelled moving points' speed (at least 1 m/s, at
+most 10 m/s), so that nine in ten moving points are in full colour and a walking pedestrian beside fast
+cars is coloured, not white (on the excerpt's pair: 1.4 m/s; cars there move at 8 m/s, pedestrians at 1);
+the wheel in each panel states it.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import matplotlib
 
 matplotlib.use("Agg")  # files only; never needs a display
-import matplotlib.colors as mcolors  # noqa: E402
+import matplotlib.patches as mpatches  # noqa: E402
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from numpy.typing import NDArray  # noqa: E402
 
 from deflow_pipeline.store import atomic_path  # noqa: E402
-from deflow_pipeline.summary import RunSummary  # noqa: E402
+from deflow_pipeline.summary import DistanceBin  # noqa: E402
 
 BACKGROUND = "#1b1b1b"
-SPEED_FOR_FULL_COLOUR_M = 1.0  # metres per pair (10 m/s): full saturation at and above
+MIN_FULL_COLOUR_SPEED_M = 0.1  # metres per pair (1 m/s): the colour scale never goes below it
+MAX_FULL_COLOUR_SPEED_M = 1.0  # (10 m/s) nor above it
+SCALE_PERCENTILE = 10  # of the moving points' speeds: full colour from there on
+MOVING_SPEED_M = 0.05  # av2's dynamic threshold: the points whose speeds set the scale
+#: The wheel's six ramps: (colours in the ramp, the channel that rises or falls, the one held at full).
+_RAMPS = (15, 6, 4, 11, 13, 6)
+EGO_LENGTH_M, EGO_WIDTH_M = 4.8, 2.0  # a typical car, drawn at the origin of the ego frame
 
 
-def flow_colours(flow_m: NDArray[np.floating], full_speed_m: float = SPEED_FOR_FULL_COLOUR_M) -> NDArray[np.float64]:
-    """RGB (N, 3) for flows (N, 3): hue from the x-y direction, saturation from the speed."""
+def colour_wheel() -> NDArray[np.float64]:
+    """The (55, 3) RGB colours of the wheel, in [0, 1], counter-clockwise from red."""
+    ry, yg, gc, cb, bm, mr = _RAMPS
+    rising = [np.arange(n) / n for n in _RAMPS]
+    falling = [1 - r for r in rising]
+    parts = [
+        np.stack([np.ones(ry), rising[0], np.zeros(ry)], axis=1),  # red → yellow
+        np.stack([falling[1], np.ones(yg), np.zeros(yg)], axis=1),  # yellow → green
+        np.stack([np.zeros(gc), np.ones(gc), rising[2]], axis=1),  # green → cyan
+        np.stack([np.zeros(cb), falling[3], np.ones(cb)], axis=1),  # cyan → blue
+        np.stack([rising[4], np.zeros(bm), np.ones(bm)], axis=1),  # blue → magenta
+        np.stack([np.ones(mr), np.zeros(mr), falling[5]], axis=1),  # magenta → red
+    ]
+    return np.concatenate(parts)
+
+
+def flow_colours(flow_m: NDArray[np.floating], full_speed_m: float) -> NDArray[np.float64]:
+    """RGB (N, 3) for flows (N, 2 or 3) drawn with x to the right and y up; full colour at ``full_speed_m``.
+
+    As in the Middlebury code, the angle is taken in image coordinates (down is +v), so the colour is that of
+    the arrow one sees: drawn to the right red, up violet, to the left cyan, down yellow. Faster than the
+    scale, the full colour darkens (x0.75).
+    """
     flow = np.asarray(flow_m, dtype=np.float64)
-    hue = (np.arctan2(flow[:, 1], flow[:, 0]) / (2 * np.pi)) % 1.0
-    saturation = np.clip(np.linalg.norm(flow[:, :2], axis=1) / full_speed_m, 0.0, 1.0)
-    return mcolors.hsv_to_rgb(np.stack([hue, saturation, np.ones_like(hue)], axis=1))
+    u, v = flow[:, 0], -flow[:, 1]  # plotted y up = image v down
+    wheel = colour_wheel()
+    radius = np.hypot(u, v) / full_speed_m
+    position = (np.arctan2(-v, -u) / np.pi + 1) / 2 * (len(wheel) - 1)
+    k0 = np.floor(position).astype(int) % len(wheel)
+    k1 = (k0 + 1) % len(wheel)
+    fraction = (position - np.floor(position))[:, None]
+    colour = (1 - fraction) * wheel[k0] + fraction * wheel[k1]
+    inside = radius <= 1
+    colour[inside] = 1 - radius[inside, None] * (1 - colour[inside])
+    colour[~inside] *= 0.75
+    return np.clip(colour, 0.0, 1.0)
 
 
-def _colour_wheel(ax: Any, full_speed_m: float) -> None:
-    grid = np.linspace(-1.0, 1.0, 101)
+def scene_speed_scale(label_flow_m: NDArray[np.floating]) -> float:
+    """The speed (metres per pair) of full colour for a scene: the 10th percentile of its moving labels' speed."""
+    speed = np.linalg.norm(np.asarray(label_flow_m, dtype=np.float64)[:, :2], axis=1)
+    moving = speed[speed >= MOVING_SPEED_M]
+    scale = np.percentile(moving, SCALE_PERCENTILE) if len(moving) else MIN_FULL_COLOUR_SPEED_M
+    return float(np.clip(scale, MIN_FULL_COLOUR_SPEED_M, MAX_FULL_COLOUR_SPEED_M))
+
+
+def _colour_wheel_inset(ax: Any, full_speed_m: float) -> None:
+    grid = np.linspace(-1.0, 1.0, 121)
     x, y = np.meshgrid(grid, grid)
-    flows = np.stack([x.ravel(), y.ravel(), np.zeros(x.size)], axis=1) * full_speed_m
-    image = flow_colours(flows, full_speed_m).reshape(101, 101, 3)
-    image[np.hypot(x, y) > 1.0] = mcolors.to_rgb(BACKGROUND)
+    flows = np.stack([x.ravel(), y.ravel()], axis=1) * full_speed_m
+    image = flow_colours(flows, full_speed_m).reshape(len(grid), len(grid), 3)
+    image[np.hypot(x, y) > 1.0] = matplotlib.colors.to_rgb(BACKGROUND)
     ax.imshow(image, origin="lower", extent=(-1, 1, -1, 1))
-    ax.set_xlabel(f"edge: {full_speed_m * 10:g} m/s", fontsize=6, color="white", labelpad=1)
+    ax.set_title(f"{full_speed_m * 10:.2g} m/s", fontsize=6, color="white", pad=1)
     ax.set_xticks([])
     ax.set_yticks([])
     for spine in ax.spines.values():
@@ -49,89 +100,184 @@ def _colour_wheel(ax: Any, full_speed_m: float) -> None:
 
 def _save(fig: Any, path: Path) -> Path:
     with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png", dpi=110, facecolor=fig.get_facecolor())
+        fig.savefig(tmp, format="png", dpi=110, facecolor=fig.get_facecolor(), bbox_inches="tight")
     plt.close(fig)
     return path
+
+
+@dataclass(frozen=True)
+class BevPanel:
+    """One bird's-eye-view panel: residual flows (N, 3) coloured by the wheel, or errors (N,) in metres."""
+
+    title: str
+    values: NDArray[np.floating]
+    kind: str  # "flow" or "error"
+    grid_xy_m: tuple[float, float, float, float] | None = None  # the model's grid, drawn when given
 
 
 def bev_flow_figure(
     path: Path,
     points_ego0_m: NDArray[np.floating],
-    panels: list[tuple[str, NDArray[np.floating], str]],
+    panels: Sequence[BevPanel],
     title: str,
+    full_speed_m: float,
     extent_m: float = 50.0,
     max_error_m: float = 0.5,
 ) -> Path:
-    """One row of bird's-eye views of the same points; each panel is (title, values, kind).
-
-    kind ``flow``: values are (N, 3) residual flows, coloured by the wheel; kind ``error``: values are (N,)
-    end-point errors in metres, coloured from purple to yellow up to ``max_error_m``.
-    """
+    """One row of bird's-eye views of the same points (ego frame t0, x forward, y left, metres)."""
     points = np.asarray(points_ego0_m)
-    fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 4.6), squeeze=False, facecolor=BACKGROUND)
-    for ax, (name, values, kind) in zip(axes[0], panels):
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.4 * len(panels), 4.8), squeeze=False, facecolor=BACKGROUND)
+    for ax, panel in zip(axes[0], panels):
         ax.set_facecolor(BACKGROUND)
-        if kind == "flow":
-            ax.scatter(points[:, 0], points[:, 1], c=flow_colours(values), s=0.4, linewidths=0, rasterized=True)
-            inset = ax.inset_axes((0.76, 0.02, 0.22, 0.22))
-            _colour_wheel(inset, SPEED_FOR_FULL_COLOUR_M)
+        if panel.kind == "flow":
+            ax.scatter(points[:, 0], points[:, 1], c=flow_colours(panel.values, full_speed_m), s=0.4, linewidths=0, rasterized=True)
+            _colour_wheel_inset(ax.inset_axes((0.77, 0.02, 0.21, 0.21)), full_speed_m)
         else:
-            shown = ax.scatter(points[:, 0], points[:, 1], c=np.clip(values, 0, max_error_m), cmap="viridis", vmin=0,
+            shown = ax.scatter(points[:, 0], points[:, 1], c=np.clip(panel.values, 0, max_error_m), cmap="viridis", vmin=0,
                                vmax=max_error_m, s=0.4, linewidths=0, rasterized=True)
             bar = fig.colorbar(shown, ax=ax, fraction=0.046, pad=0.02)
             bar.set_label("end-point error (m)", color="white", fontsize=8)
             bar.ax.tick_params(colors="white", labelsize=7)
+        if panel.grid_xy_m is not None:
+            x_min, x_max, y_min, y_max = panel.grid_xy_m
+            ax.add_patch(mpatches.Rectangle((x_min, y_min), x_max - x_min, y_max - y_min, fill=False, ls="--", lw=0.8,
+                                            ec="#d0d0d0", label="model grid"))
+            ax.text(x_min + 1, y_max - 1, "model grid", color="#d0d0d0", fontsize=6, va="top")
+        _ego_marker(ax)
         ax.set_xlim(-extent_m, extent_m)
         ax.set_ylim(-extent_m, extent_m)
         ax.set_aspect("equal")
-        ax.set_title(name, color="white", fontsize=9)
+        ax.set_title(panel.title, color="white", fontsize=9)
         ax.tick_params(colors="#9a9a9a", labelsize=7)
-        ax.set_xlabel("x (m, ego frame t0)", color="#9a9a9a", fontsize=7)
+        ax.set_xlabel("x (m), forward", color="#9a9a9a", fontsize=7)
+        ax.set_ylabel("y (m), left", color="#9a9a9a", fontsize=7)
     fig.suptitle(title, color="white", fontsize=10)
     fig.tight_layout()
     return _save(fig, path)
 
 
-def error_by_distance_figure(path: Path, runs: list[RunSummary], bin_m: float) -> Path:
-    """Mean EPE against distance from the ego vehicle, per run; dashed: labelled-dynamic points only."""
-    fig, ax = plt.subplots(figsize=(7, 4))
-    for index, run in enumerate(runs):
-        colour = f"C{index}"
+def _ego_marker(ax: Any) -> None:
+    """The ego vehicle at the origin, its heading +x."""
+    ax.add_patch(mpatches.Rectangle((-EGO_LENGTH_M / 2, -EGO_WIDTH_M / 2), EGO_LENGTH_M, EGO_WIDTH_M, fc="none", ec="white", lw=0.8))
+    ax.add_patch(mpatches.Polygon([(EGO_LENGTH_M / 2, 0), (0.5, EGO_WIDTH_M / 2), (0.5, -EGO_WIDTH_M / 2)], fc="white", ec="none"))
+
+
+@dataclass(frozen=True)
+class DistanceCurve:
+    """One run's error by distance (per-metre bins from metrics.json) and its model's grid."""
+
+    name: str
+    bins: tuple[DistanceBin, ...]
+    grid_half_extent_m: float | None  # the grid's smallest half-side in x-y: beyond, the model may predict 0
+
+
+def rebin(bins: Sequence[DistanceBin], edges_m: Sequence[float], dynamic: bool | None) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
+    """Mean EPE and point count between consecutive edges (the last may be inf); NaN where no point."""
+    sums, counts = np.zeros(len(edges_m) - 1), np.zeros(len(edges_m) - 1, dtype=np.int64)
+    for row in bins:
+        if dynamic is not None and row.dynamic != dynamic:
+            continue
+        k = int(np.searchsorted(edges_m, row.from_m, side="right")) - 1
+        if 0 <= k < len(counts):
+            sums[k] += row.epe_m * row.points
+            counts[k] += row.points
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(counts > 0, sums / np.maximum(counts, 1), np.nan), counts
+
+
+def error_by_distance_figure(path: Path, curves: Sequence[DistanceCurve], bin_m: float) -> Path:
+    """Mean EPE against distance (top, log axis; dashed: labelled-dynamic points) and points per bin (bottom).
+
+    Empty bins and bins of zero error are gaps: never zeros on the log axis nor lines drawn across them.
+    """
+    top = max((row.to_m for curve in curves for row in curve.bins), default=bin_m)
+    edges = np.arange(0.0, np.ceil(top / bin_m) * bin_m + bin_m / 2, bin_m)
+    centres = (edges[:-1] + edges[1:]) / 2
+    fig, (ax, counts_ax) = plt.subplots(2, 1, figsize=(8.5, 5.6), sharex=True, gridspec_kw={"height_ratios": [3, 1.2]})
+    for index, curve in enumerate(curves):
         for dynamic, style in ((None, "-"), (True, "--")):
-            bins: dict[float, list[float]] = {}
-            for row in run.error_by_distance:
-                if dynamic is not None and row.dynamic != dynamic:
-                    continue
-                entry = bins.setdefault(row.from_m + bin_m / 2, [0.0, 0.0])
-                entry[0] += row.epe_m * row.points
-                entry[1] += row.points
-            if not bins:
-                continue
-            centres = sorted(bins)
-            label = run.name + (" (dynamic points)" if dynamic else "")
-            ax.plot(centres, [bins[c][0] / bins[c][1] for c in centres], style, color=colour, marker="o", ms=3, label=label)
-    ax.set_xlabel("distance from the ego vehicle (m, x-y plane)")
+            epe, _ = rebin(curve.bins, edges, dynamic)
+            epe[epe <= 0] = np.nan  # an exact 0 (the baseline on static points) has no place on a log axis: a gap
+            if np.isfinite(epe).any():
+                ax.plot(centres, epe, style, color=f"C{index}", marker="o", ms=3,
+                        label=curve.name + (" (dynamic points)" if dynamic else " (all points)"))
+    if curves:
+        _, everything = rebin(curves[0].bins, edges, None)
+        _, dynamic_counts = rebin(curves[0].bins, edges, True)
+        counts_ax.bar(centres, np.where(everything > 0, everything, np.nan), width=bin_m * 0.9, color="#9a9a9a", label="all")
+        counts_ax.bar(centres, np.where(dynamic_counts > 0, dynamic_counts, np.nan), width=bin_m * 0.5, color="C3", label="dynamic")
+        counts_ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
+    for extent in sorted({curve.grid_half_extent_m for curve in curves if curve.grid_half_extent_m is not None}):
+        for axis in (ax, counts_ax):
+            axis.axvline(extent, color="#555555", ls=":", lw=1)
+        ax.text(extent, 1.0, f" model grid edge ({extent:g} m)", transform=ax.get_xaxis_transform(), fontsize=7, va="top", color="#555555")
     ax.set_ylabel("mean end-point error (m)")
     ax.set_yscale("log")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=7)
-    ax.set_title("Error against distance (official evaluation points)")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
+    ax.set_title("Error against distance (every labelled non-ground point of t0)")
+    counts_ax.set_yscale("log")
+    counts_ax.set_ylabel("points")
+    counts_ax.set_xlabel("distance from the ego vehicle (m, x-y plane, ego frame t0)")
+    counts_ax.grid(alpha=0.3)
     fig.tight_layout()
     return _save(fig, path)
 
 
-def training_curves_figure(path: Path, curves: dict[str, list[dict[str, Any]]]) -> Path:
-    """Training loss and validation EPE 3-way against the step, one line per run (metrics.jsonl entries)."""
-    fig, (loss_ax, val_ax) = plt.subplots(1, 2, figsize=(10, 4))
-    for index, (name, entries) in enumerate(curves.items()):
-        train = [e for e in entries if e.get("kind") == "train"]
-        val = [e for e in entries if e.get("kind") == "val" and e.get("EPE 3-Way Average") is not None]
-        loss_ax.plot([e["step"] for e in train], [e["loss"] for e in train], color=f"C{index + 1}", label=name)
-        val_ax.plot([e["step"] for e in val], [e["EPE 3-Way Average"] for e in val], color=f"C{index + 1}", marker="o",
-                    ms=3, label=f"{name}: EPE 3-way")
-        val_ax.plot([e["step"] for e in val], [e.get("EPE/Foreground/Dynamic", np.nan) for e in val], "--",
-                    color=f"C{index + 1}", label=f"{name}: EPE FD")
+def smoothed(values: Sequence[float], weight: float = 0.9) -> NDArray[np.float64]:
+    """Exponential moving average with the start bias removed (as TensorBoard's smoothing)."""
+    out, average, norm = [], 0.0, 0.0
+    for value in values:
+        average = weight * average + (1 - weight) * value
+        norm = weight * norm + (1 - weight)
+        out.append(average / norm)
+    return np.asarray(out)
+
+
+@dataclass(frozen=True)
+class TrainingCurve:
+    """One run's metrics.jsonl entries and how its best checkpoint was chosen."""
+
+    name: str
+    entries: list[dict[str, Any]]
+    best_metric: str  # av2's name of the metric best.pt was chosen by
+    lower_is_better: bool
+
+
+def best_val_entry(curve: TrainingCurve) -> dict[str, Any] | None:
+    """The validation entry best.pt was saved at (the first best, as training keeps it)."""
+    best = None
+    for entry in curve.entries:
+        value = entry.get(curve.best_metric) if entry.get("kind") == "val" else None
+        if value is None:
+            continue
+        if best is None or (value < best[curve.best_metric] if curve.lower_is_better else value > best[curve.best_metric]):
+            best = entry
+    return best
+
+
+def training_curves_figure(path: Path, curves: Sequence[TrainingCurve]) -> Path:
+    """Training loss (smoothed; raw faint) and validation metrics against the step; a star marks best.pt."""
+    fig, (loss_ax, val_ax) = plt.subplots(1, 2, figsize=(11, 4))
+    for index, curve in enumerate(curves):
+        colour = f"C{index + 1}"
+        train = [e for e in curve.entries if e.get("kind") == "train" and e.get("loss") is not None]
+        steps, loss = [e["step"] for e in train], [e["loss"] for e in train]
+        loss_ax.plot(steps, loss, color=colour, alpha=0.25, lw=0.8)
+        loss_ax.plot(steps, smoothed(loss), color=colour, label=f"{curve.name} (smoothed)")
+        val = [e for e in curve.entries if e.get("kind") == "val" and e.get("EPE 3-Way Average") is not None]
+        val_ax.plot([e["step"] for e in val], [e["EPE 3-Way Average"] for e in val], color=colour, marker="o", ms=3,
+                    label=f"{curve.name}: EPE 3-way")
+        val_ax.plot([e["step"] for e in val], [e.get("EPE/Foreground/Dynamic", np.nan) for e in val], "--", color=colour,
+                    label=f"{curve.name}: EPE FD")
+        best = best_val_entry(curve)
+        if best is not None and curve.best_metric in ("EPE 3-Way Average", "EPE/Foreground/Dynamic"):
+            val_ax.plot([best["step"]], [best[curve.best_metric]], "*", color="black", ms=11, zorder=5,
+                        label=f"{curve.name}: best.pt (step {best['step']})")
+        elif best is not None:
+            val_ax.axvline(best["step"], color=colour, ls=":", label=f"{curve.name}: best.pt (step {best['step']})")
     loss_ax.set(xlabel="optimizer step", ylabel="training loss", title="Training loss")
+    loss_ax.set_yscale("log")
     val_ax.set(xlabel="optimizer step", ylabel="metres", title="Validation (av2 metrics)")
     for ax in (loss_ax, val_ax):
         ax.grid(alpha=0.3)

@@ -50,6 +50,14 @@ class FlowLabels:
     def is_dynamic(self) -> NDArray[np.bool_]:
         return np.linalg.norm(self.flow_residual_m, axis=1) >= DYNAMIC_THRESHOLD_M
 
+    def rows(self, chosen: slice) -> FlowLabels:
+        """The labels of some of the points (each point's label depends on that point alone)."""
+        return FlowLabels(
+            self.flow_residual_m[chosen], self.is_valid[chosen], self.category_index[chosen],
+            None if self.flow_av2_m is None else self.flow_av2_m[chosen],
+            None if self.is_dynamic_av2 is None else self.is_dynamic_av2[chosen],
+        )
+
 
 def _track_rows(cuboids: Cuboids) -> dict[str, int]:
     rows: dict[str, int] = {}

@@ -13,7 +13,7 @@ import contextlib
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, ClassVar, Literal
 
 import h5py
 import numpy as np
@@ -26,13 +26,39 @@ from deflow_pipeline.geometry import SE3
 #: 2: av2's float32 convention beside ours (ego_motion_av2, flow_av2, flow_is_dynamic_av2: what av2's annotation
 #: files hold), for an evaluation equal to av2's on its own files; pc0 stored as the sweep file's float16 values
 #: (ego frame t0, ``pc0_ego0``) and moved by ``ego_motion`` when read.
-PAIRS_SCHEMA_VERSION = 2
+#: 3: the 2024 challenge's point set (group ``challenge2024``: its ground rule on pc0, and the labelled points
+#: it evaluates that av2's ground rule removes), for the bucketed metric as the challenge computes it.
+PAIRS_SCHEMA_VERSION = 3
 INDEX_FILE = "index.parquet"
 #: gzip and lzf come with h5py; the Blosc2 codecs (byte shuffle, then LZ4 or Zstd, one thread) need the
 #: ``hdf5plugin`` package, to write and to read. bench/codecs.py measures them side by side.
 Compression = Literal["gzip", "lzf", "none", "blosc2-lz4", "blosc2-zstd"]
 COMPRESSIONS: tuple[str, ...] = ("gzip", "lzf", "none", "blosc2-lz4", "blosc2-zstd")
 PLUGIN_HINT = "pip install hdf5plugin (a dependency of deflow-pipeline), which registers the Blosc2 codecs for h5py"
+
+
+@dataclass(frozen=True)
+class Challenge2024Points:
+    """What the 2024 challenge's loader (``bucketed-scene-flow-eval``) keeps of sweep t0 beyond this pair's pc0.
+
+    Its ground rule differs from av2's (0.4 m, nearest raster cell; :mod:`deflow_pipeline.metrics.bucketed`):
+    it removes some pc0 points, and keeps a few points that av2's rule (and so pc0) removes. Those ``extra``
+    points are stored with their labels; a model never sees them, and they are scored with residual 0.
+    """
+
+    pc0_is_ground: NDArray[np.bool_]  # (N0,) pc0 points the challenge's ground rule removes
+    extra_ego0_m: NDArray[np.float16]  # (M, 3) the sweep file's values, ego frame t0
+    extra_index: NDArray[np.int32]  # (M,) their rows in sweep file t0
+    extra_flow_residual_m: NDArray[np.float32]  # (M, 3) labels as ``flow``
+    extra_flow_is_valid: NDArray[np.bool_]  # (M,)
+    extra_flow_category: NDArray[np.uint8]  # (M,)
+
+    DATASETS: ClassVar[tuple[str, ...]] = ("pc0_is_ground", "extra_ego0", "extra_index", "extra_flow", "extra_flow_is_valid", "extra_flow_category")
+
+    def arrays(self) -> dict[str, NDArray[Any]]:
+        values = (self.pc0_is_ground, self.extra_ego0_m, self.extra_index, self.extra_flow_residual_m,
+                  self.extra_flow_is_valid, self.extra_flow_category)
+        return dict(zip(self.DATASETS, values))
 
 
 @dataclass(frozen=True)
@@ -59,6 +85,7 @@ class FramePair:
     ego1_SE3_ego0_av2: NDArray[np.float32] | None = None  # (4, 4) av2's float32 composition of the poses
     flow_av2_m: NDArray[np.float16] | None = None  # (N0, 3) av2's full flow as its annotation files hold it
     flow_is_dynamic_av2: NDArray[np.bool_] | None = None  # (N0,) av2's is_dynamic
+    challenge2024: Challenge2024Points | None = None  # labelled pairs, read with av2=True
 
     @property
     def is_labelled(self) -> bool:
@@ -125,6 +152,12 @@ def write_log_pairs(
                               flow_av2=pair.flow_av2_m, flow_is_dynamic_av2=pair.flow_is_dynamic_av2)  # type: ignore[arg-type]
             for name, array in arrays.items():
                 create_dataset(group, name, array, options)
+            if pair.is_labelled:
+                if pair.challenge2024 is None:
+                    raise ValueError(f"labelled pair {pair.group_name} lacks the 2024 challenge's point set")
+                challenge = group.create_group("challenge2024", track_order=True)
+                for name, array in pair.challenge2024.arrays().items():
+                    create_dataset(challenge, name, array, options)
             group.create_dataset("ego_motion", data=pair.ego1_SE3_ego0.astype(np.float64), track_times=False)
             group.create_dataset("ego_motion_av2", data=pair.ego1_SE3_ego0_av2.astype(np.float32), track_times=False)
             for name in _GROUP_ATTRS:
@@ -173,8 +206,9 @@ def create_dataset(group: h5py.Group, name: str, array: NDArray[Any], options: d
 
 
 def read_pair(path: Path, group_name: str, handle: h5py.File | None = None, av2: bool = True) -> FramePair:
-    """Read one pair; pass an open ``handle`` to read many pairs from one file. ``av2=False`` skips av2's
-    ground truth and ego motion (``ego_motion_av2``, ``flow_av2``, ``flow_is_dynamic_av2``): training needs none."""
+    """Read one pair; pass an open ``handle`` to read many pairs from one file. ``av2=False`` skips the
+    evaluation's ground truth (``ego_motion_av2``, ``flow_av2``, ``flow_is_dynamic_av2``, ``challenge2024``):
+    training needs none of it."""
     if handle is None:
         with open_pairs_file(path) as own:
             return read_pair(path, group_name, own, av2)
@@ -199,7 +233,12 @@ def read_pair(path: Path, group_name: str, handle: h5py.File | None = None, av2:
             ego1_SE3_ego0_av2=group["ego_motion_av2"][()] if av2 else None,
             flow_av2_m=group["flow_av2"][()] if av2 and labelled else None,
             flow_is_dynamic_av2=group["flow_is_dynamic_av2"][()] if av2 and labelled else None,
+            challenge2024=_read_challenge(group["challenge2024"]) if av2 and labelled else None,
         )
+
+
+def _read_challenge(group: h5py.Group) -> Challenge2024Points:
+    return Challenge2024Points(*(group[name][()] for name in Challenge2024Points.DATASETS))
 
 
 def moved_points(ego1_SE3_ego0: NDArray[np.float64], points_ego0_m: NDArray[np.floating]) -> NDArray[np.float32]:
@@ -233,7 +272,9 @@ def _unavailable_filters(group: h5py.Group) -> list[str]:
     """The HDF5 filter ids the group's datasets use that no installed filter provides."""
     missing: set[str] = set()
     with contextlib.suppress(OSError, KeyError, ValueError):
-        for dataset in group.values():
+        datasets: list[h5py.Dataset] = []
+        group.visititems(lambda _, node: datasets.append(node) if isinstance(node, h5py.Dataset) else None)
+        for dataset in datasets:
             missing |= {str(fid) for fid in dataset._filters if str(fid).isdigit() and not h5py.h5z.filter_avail(int(fid))}
     return sorted(missing)
 

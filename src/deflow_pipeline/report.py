@@ -1,9 +1,16 @@
-"""The eval artifact's readable outputs: metrics.json, metrics.csv, report.md and its figures."""
+"""The eval artifact's readable outputs: metrics.json, metrics.csv, report.md, its figures, a rerun recording.
+
+Everything here is drawn from the summed stats (metrics.json) and the stored pairs and predictions; nothing
+is evaluated. ``report.json`` records the presentation settings the report was drawn with, written last: the
+eval stage redraws the report when they change (and only then), without evaluating again.
+"""
 
 from __future__ import annotations
 
+import json
 import math
 import re
+import shlex
 from pathlib import Path
 from typing import Any
 
@@ -11,15 +18,31 @@ import numpy as np
 import pandas as pd
 
 from deflow_pipeline.errors import PipelineError
-from deflow_pipeline.figures import bev_flow_figure, error_by_distance_figure, flow_colours, training_curves_figure
-from deflow_pipeline.metrics.bucketed import META_CLASSES
-from deflow_pipeline.metrics.official import HEADLINE, evaluation_points
+from deflow_pipeline.figures import (
+    BevPanel,
+    DistanceCurve,
+    TrainingCurve,
+    best_val_entry,
+    bev_flow_figure,
+    error_by_distance_figure,
+    flow_colours,
+    rebin,
+    scene_speed_scale,
+    training_curves_figure,
+)
+from deflow_pipeline.metrics.bucketed import CHALLENGE_GROUND_THRESHOLD_M, CHALLENGE_RANGE_XYZ_M, META_CLASSES
+from deflow_pipeline.metrics.official import HEADLINE, LOWER_IS_BETTER, evaluation_points
 from deflow_pipeline.metrics_log import read_metrics
 from deflow_pipeline.pairs import read_index, read_pair
-from deflow_pipeline.predictions import open_predictions_file, read_prediction
-from deflow_pipeline.specs import EGO_MOTION, EvalConfig
-from deflow_pipeline.store import atomic_path, atomic_write_text
+from deflow_pipeline.run_predictions import log_predictions
+from deflow_pipeline.specs import EGO_MOTION, EVAL_SCHEMA_VERSION, EvalConfig
+from deflow_pipeline.store import InputArtifact, atomic_path, atomic_write_text, read_manifest_file, write_json
 from deflow_pipeline.summary import METRICS_FILE, EvalSummary, EvaluatedRun
+
+PRESENTATION_FILE = "report.json"
+RECORDING_FILE = "recording.rrd"
+#: The distance table's bins (metres, x-y plane, ego frame t0), as the authors' evaluation prints them.
+DISTANCE_TABLE_EDGES_M = (0.0, 35.0, 50.0, 75.0, 100.0, math.inf)
 
 #: The paper's column names for av2's results.
 PAPER_COLUMNS = {
@@ -27,6 +50,8 @@ PAPER_COLUMNS = {
     "EPE/Foreground/Static": "EPE FS", "Dynamic IoU": "Dynamic IoU",
     "Accuracy Relax/Foreground/Dynamic": "AccRelax FD", "Accuracy Strict/Foreground/Dynamic": "AccStrict FD",
 }  # fmt: skip
+_SUBSETS = {"official": "av2 official subset: every 5th pair of the split", "all": "every pair",
+            "annotations": "the frames of the given annotation files"}
 PUBLISHED = {"DeFlow (paper, AV2 test)": {"EPE 3-Way Average": 0.0534, "EPE/Foreground/Dynamic": 0.1340,
                                           "EPE/Background/Static": 0.0029, "EPE/Foreground/Static": 0.0232,
                                           "Dynamic IoU": 0.6289}}  # fmt: skip
@@ -55,37 +80,114 @@ def metrics_frame(summary: EvalSummary) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
+def presentation_matches(artifact_path: Path, config: EvalConfig) -> bool:
+    """Whether the report on disk was drawn with ``config``'s presentation settings."""
+    try:
+        return json.loads((Path(artifact_path) / PRESENTATION_FILE).read_text())["presentation"] == config.presentation()
+    except (OSError, ValueError, KeyError, TypeError):
+        return False
+
+
 def write_report(
-    artifact_path: Path, summary: EvalSummary, runs: list[EvaluatedRun], config: EvalConfig, data_path: Path,
+    artifact_path: Path, summary: EvalSummary, runs: list[EvaluatedRun], config: EvalConfig, data: InputArtifact,
     evaluated: dict[str, set[int]],
 ) -> list[Path]:
-    """Write the summary files and figures into the eval artifact; return their paths."""
+    """Write the summary files, figures and report into the eval artifact (the old drawing removed); return their paths."""
     figures_dir = artifact_path / "figures"
+    for old in [*figures_dir.glob("*.png"), artifact_path / RECORDING_FILE, artifact_path / PRESENTATION_FILE]:
+        old.unlink(missing_ok=True)
     written = [artifact_path / METRICS_FILE, artifact_path / "metrics.csv"]
     summary.write(written[0])
     frame = metrics_frame(summary)
     atomic_write_text(written[1], frame.to_csv(index=False))
 
-    figures: list[tuple[str, Path]] = []
-    for name, path in _bev_figures(figures_dir, runs, data_path, evaluated, config.bev_pairs):
-        figures.append((name, path))
-    figures.append(("Error against distance", error_by_distance_figure(figures_dir / "error_by_distance.png",
-                                                                        list(summary.runs), config.distance_bin_m)))
-    curves = {run.name: read_metrics(run.train_artifact) for run in runs if run.train_artifact is not None}
-    curves = {name: entries for name, entries in curves.items() if entries}
-    if curves:
-        figures.append(("Training curves", training_curves_figure(figures_dir / "training_curves.png", curves)))
+    figures: list[tuple[str, Path]] = list(_bev_figures(figures_dir, runs, data.path, evaluated, config.bev_pairs))
+    grids = {run.name: _half_extent(run.grid_xy_m) for run in runs}
+    curves = [DistanceCurve(entry.name, entry.error_by_distance, grids.get(entry.name)) for entry in summary.runs]
+    figures.append(("Error against distance", error_by_distance_figure(figures_dir / "error_by_distance.png", curves,
+                                                                        config.distance_bin_m)))
+    training = [curve for run in runs if (curve := _training_curve(run)) is not None]
+    if training:
+        figures.append(("Training curves", training_curves_figure(figures_dir / "training_curves.png", training)))
     written += [path for _, path in figures]
+    recording = None
     if config.rerun:
-        written.append(_rerun_recording(artifact_path / "recording.rrd", runs, data_path, evaluated))
+        recording = _rerun_recording(artifact_path / RECORDING_FILE, runs, data.path, evaluated, config.rerun_pairs)
+        written.append(recording[0])
 
     report = artifact_path / "report.md"
-    atomic_write_text(report, _markdown(summary, runs, figures, artifact_path))
+    notes = _training_notes(runs, training, data)
+    atomic_write_text(report, _markdown(summary, runs, figures, artifact_path, notes, recording))
     written.append(report)
+    # Last: a report killed half-drawn has no record of its presentation, so the next run draws it again.
+    write_json(artifact_path / PRESENTATION_FILE, {"schema_version": EVAL_SCHEMA_VERSION, "presentation": config.presentation()})
+    written.append(artifact_path / PRESENTATION_FILE)
     return written
 
 
-def _markdown(summary: EvalSummary, runs: list[EvaluatedRun], figures: list[tuple[str, Path]], root: Path) -> str:
+def _half_extent(grid_xy_m: tuple[float, float, float, float] | None) -> float | None:
+    """The grid's smallest distance from the ego vehicle to an edge, in x-y (metres)."""
+    if grid_xy_m is None:
+        return None
+    x_min, x_max, y_min, y_max = grid_xy_m
+    return float(min(-x_min, x_max, -y_min, y_max))
+
+
+def _training_curve(run: EvaluatedRun) -> TrainingCurve | None:
+    if run.train_artifact is None:
+        return None
+    entries = read_metrics(run.train_artifact)
+    if not entries:
+        return None
+    metric = str(_train_manifest_value(run.train_artifact, "config", "best_metric") or "EPE 3-Way Average")
+    return TrainingCurve(run.name, entries, metric, LOWER_IS_BETTER.get(metric, True))
+
+
+def _train_manifest_value(train_artifact: Path, section: str, key: str) -> Any:
+    try:
+        manifest = read_manifest_file(train_artifact / "manifest.json")
+    except PipelineError:
+        return None
+    return dict(getattr(manifest, section)).get(key)
+
+
+def _training_notes(runs: list[EvaluatedRun], curves: list[TrainingCurve], data: InputArtifact) -> list[str]:
+    """A warning for each run whose best.pt was chosen on the very split this report evaluates."""
+    notes = []
+    by_name = {curve.name: curve for curve in curves}
+    for run in runs:
+        if run.train_artifact is None or not run.name.endswith(":best"):
+            continue
+        if _train_manifest_value(run.train_artifact, "inputs", "val") != data.id:
+            continue
+        curve = by_name.get(run.name)
+        best = best_val_entry(curve) if curve else None
+        at = f" (step {best['step']}, {curve.best_metric} {best[curve.best_metric]:.4f})" if best and curve else ""
+        notes.append(f"**{run.name}**: `:best` was chosen on this very split{at}, by the validation of its training run: "
+                     "its scores here are optimistic (the checkpoint was selected on the evaluated data). Evaluate on "
+                     "another split, or the `:last` checkpoint, for an unbiased figure.")
+    return notes
+
+
+def _distance_table(summary: EvalSummary) -> str:
+    edges = list(DISTANCE_TABLE_EDGES_M)
+    names = [f"{edges[k]:g}–{edges[k + 1]:g} m" if math.isfinite(edges[k + 1]) else f"{edges[k]:g}+ m" for k in range(len(edges) - 1)]
+    if not summary.runs:
+        return ""
+    _, counts = rebin(summary.runs[0].error_by_distance, edges, None)
+    _, dynamic_counts = rebin(summary.runs[0].error_by_distance, edges, True)
+    rows = [["points (dynamic)"] + [f"{c:,} ({d:,})" for c, d in zip(counts, dynamic_counts)]]
+    for entry in summary.runs:
+        everything, _ = rebin(entry.error_by_distance, edges, None)
+        dynamic, _ = rebin(entry.error_by_distance, edges, True)
+        rows.append([f"**{entry.name}**"] + [f"{_number(a)} / {_number(d)}" for a, d in zip(everything, dynamic)])
+    return _table(["mean EPE (m): all / dynamic"] + names, rows)
+
+
+def _markdown(
+    summary: EvalSummary, runs: list[EvaluatedRun], figures: list[tuple[str, Path]], root: Path, notes: list[str],
+    recording: tuple[Path, int] | None,
+) -> str:
     entries = summary.runs
     paper_rows = [[f"**{e.name}**"] + [_number(e.official.get(key)) for key in HEADLINE] for e in entries]
     paper_rows += [[f"_{name}_"] + [_number(values.get(key)) for key in HEADLINE] for name, values in PUBLISHED.items()]
@@ -113,12 +215,14 @@ def _markdown(summary: EvalSummary, runs: list[EvaluatedRun], figures: list[tupl
         *([f"> **Warning: incomplete inputs** (read with `--allow-incomplete`): {'; '.join(summary.incomplete_inputs)}. "
            "These numbers are not those of the finished inputs.", ""] if summary.incomplete_inputs else []),
         f"Data: preprocess artifact `{summary.data_artifact}`, {summary.evaluated_pairs} frame pairs "
-        f"({'av2 official subset: every 5th pair of the split' if summary.subset == 'official' else 'every pair'}), "
+        f"({_SUBSETS.get(summary.subset, summary.subset)}), "
         f"{entries[0].evaluated_points if entries else 0:,} evaluated points (non-ground, |x|, |y| ≤ 50 m, valid label).",
         f"Metrics by av2 {summary.av2_version}'s own functions (`av2.evaluation.scene_flow.eval`), point-weighted over "
-        "all frames, flows rounded to float16 as in the official files. Eval artifact "
-        f"`{summary.eval_artifact}`, code {summary.code_version.get('git_commit', '?')}.",
+        "all frames, flows rounded to float16 as in the official files, on "
+        f"{'the given annotation files' if summary.subset == 'annotations' else 'av2' + chr(39) + 's ground truth (its float32 convention)'}. "
+        f"Eval artifact `{summary.eval_artifact}`, code {summary.code_version.get('git_commit', '?')}.",
         "",
+        *([f"> {note}" for note in notes] + [""] if notes else []),
         "## AV2 2023 challenge metrics (the paper's table)",
         "",
         "EPE in metres (lower is better), Dynamic IoU and accuracies as fractions (higher is better). "
@@ -132,19 +236,33 @@ def _markdown(summary: EvalSummary, runs: list[EvaluatedRun], figures: list[tupl
         "",
         "## AV2 2024 challenge metric: bucketed normalized EPE",
         "",
-        "Per meta-class: dynamic normalized EPE / static EPE (m). Points within ||xy||∞ < 35 m. "
-        "Lower is better; the ego-motion baseline's dynamic score is 1 by construction.",
+        "Per meta-class: dynamic normalized EPE / static EPE (m). Lower is better; the ego-motion baseline's dynamic "
+        "score is 1 by construction. On the challenge's own point set (the `bucketed-scene-flow-eval` loader's "
+        f"defaults): its ground rule ({CHALLENGE_GROUND_THRESHOLD_M:g} m, nearest raster cell), |x|, |y| < "
+        f"{CHALLENGE_RANGE_XYZ_M[0]:g} m and |z| < {CHALLENGE_RANGE_XYZ_M[2]:g} m, then ||xy||∞ < 35 m, all in the ego "
+        "frame of t1; residual flows (a submission's rigid part removed with av2's float32 ego motion, which made it).",
         "",
         _table(["run", "mean dynamic"] + list(META_CLASSES), bucket_rows),
         "",
         _table(["meta-class", "dynamic / static points"], points),
         "",
+        "## Error against distance",
+        "",
+        "Every labelled non-ground point of t0, by x-y distance from the ego vehicle (ego frame t0), against this "
+        "project's labels; beyond av2's 50 m box only models predict (a submission holds no rows there, so its "
+        "residual is 0, like the baseline's).",
+        "",
+        _distance_table(summary),
+        "",
         "## Runs",
         "",
         _table(["run", "reference", "predictions", "trained by"],
-               [[r.name, f"`{r.reference}`", f"`infer/{r.infer_path.name}`", f"`train/{r.train_artifact.name}`" if r.train_artifact else "–"]
+               [[r.name, f"`{r.reference}`", r.source, f"`train/{r.train_artifact.name}`" if r.train_artifact else "–"]
                 for r in runs]),
         "",
+        *([f"A rerun recording of {recording[1]} pair(s) is `{recording[0].name}` (the `rerun_pairs` first evaluated pairs, "
+           f"spread over the split); open it with `rerun {shlex.quote(str(recording[0]))}` (pip install rerun-sdk).", ""]
+          if recording else []),
         "## Figures",
         "",
     ]
@@ -167,23 +285,25 @@ def _bev_pairs(data_path: Path, evaluated: dict[str, set[int]], count: int) -> l
 def _bev_figures(
     figures_dir: Path, runs: list[EvaluatedRun], data_path: Path, evaluated: dict[str, set[int]], count: int
 ) -> list[tuple[str, Path]]:
+    """Per drawn pair: the labels, then each run's prediction and error (all runs but the baseline)."""
     figures = []
-    models = [run for run in runs if run.reference != EGO_MOTION] or runs[:1]
+    shown = [run for run in runs if run.reference != EGO_MOTION] or runs[:1]
     for file, log_id, t0 in _bev_pairs(data_path, evaluated, count):
         pair = read_pair(data_path / file, str(t0))
         assert pair.flow_residual_m is not None and pair.flow_is_valid is not None
         assert pair.pc0_ego0_m is not None and pair.ego1_SE3_ego0_av2 is not None
         points = evaluation_points(pair.pc0_ego0_m, pair.ego1_SE3_ego0_av2)
         use = points.evaluated & pair.flow_is_valid
-        panels: list[tuple[str, Any, str]] = [("labels (residual flow)", pair.flow_residual_m[use], "flow")]
-        for run in models:
-            path = run.infer_path / "data" / f"{log_id}.h5"
-            with open_predictions_file(path) as handle:
-                predicted = read_prediction(path, str(t0), handle).flow_residual_m[use]
-            panels.append((f"{run.name}: prediction", predicted, "flow"))
-            panels.append((f"{run.name}: error", np.linalg.norm(predicted - pair.flow_residual_m[use], axis=1), "error"))
+        labels = pair.flow_residual_m[use]
+        panels = [BevPanel("labels (residual flow)", labels, "flow")]
+        for run in shown:
+            with log_predictions(run, log_id) as reader:
+                predicted = reader.read(pair, points).residual_m[use]
+            panels.append(BevPanel(f"{run.name}: prediction", predicted, "flow", run.grid_xy_m))
+            panels.append(BevPanel(f"{run.name}: error", np.linalg.norm(predicted - labels, axis=1), "error", run.grid_xy_m))
         out = figures_dir / f"bev_{log_id}_{t0}.png"
-        bev_flow_figure(out, points.points_ego0_m[use], panels, f"log {log_id}, t0 = {t0} (bird's-eye view, ego frame t0)")
+        bev_flow_figure(out, points.points_ego0_m[use], panels, f"log {log_id}, t0 = {t0} (bird's-eye view, ego frame t0)",
+                        full_speed_m=scene_speed_scale(labels))
         figures.append((f"Bird's-eye view: {log_id} at {t0}", out))
     return figures
 
@@ -193,26 +313,31 @@ def rerun_entity(name: str) -> str:
     return re.sub(r"[^A-Za-z0-9_-]+", "_", name)
 
 
-def _rerun_recording(path: Path, runs: list[EvaluatedRun], data_path: Path, evaluated: dict[str, set[int]]) -> Path:
-    """A rerun-sdk recording of the evaluated pairs: points, labelled and predicted flow as arrows."""
+def _rerun_recording(
+    path: Path, runs: list[EvaluatedRun], data_path: Path, evaluated: dict[str, set[int]], max_pairs: int
+) -> tuple[Path, int]:
+    """A rerun-sdk recording of up to ``max_pairs`` evaluated pairs (spread over the split): points, labelled
+    and predicted flow as arrows. About 6 MB a pair: the cap keeps it from growing to the size of the split."""
     try:
         import rerun as rr  # optional: the 'viewer' extra
     except ImportError:
         raise PipelineError("eval rerun: true needs the rerun-sdk package: pip install rerun-sdk") from None
 
     recording = rr.RecordingStream("deflow-pipeline-eval")
-    for frame, (file, log_id, t0) in enumerate(_bev_pairs(data_path, evaluated, 10**9)):
+    chosen = _bev_pairs(data_path, evaluated, max_pairs)
+    for frame, (file, log_id, t0) in enumerate(chosen):
         pair = read_pair(data_path / file, str(t0))
-        assert pair.flow_residual_m is not None
+        assert pair.flow_residual_m is not None and pair.pc0_ego0_m is not None and pair.ego1_SE3_ego0_av2 is not None
+        points = evaluation_points(pair.pc0_ego0_m, pair.ego1_SE3_ego0_av2)
+        scale = scene_speed_scale(pair.flow_residual_m)
         recording.set_time("pair", sequence=frame)
-        recording.log("pc0", rr.Points3D(pair.pc0_ego1_m, colors=flow_colours(pair.flow_residual_m)))
+        recording.log("pc0", rr.Points3D(pair.pc0_ego1_m, colors=flow_colours(pair.flow_residual_m, scale)))
         recording.log("pc1", rr.Points3D(pair.pc1_ego1_m, colors=[120, 120, 120]))
         recording.log("flow/labels", rr.Arrows3D(origins=pair.pc0_ego1_m, vectors=pair.flow_residual_m))
         for run in runs:
-            prediction_path = run.infer_path / "data" / f"{log_id}.h5"
-            with open_predictions_file(prediction_path) as handle:
-                predicted = read_prediction(prediction_path, str(t0), handle).flow_residual_m
+            with log_predictions(run, log_id) as reader:
+                predicted = reader.read(pair, points).residual_m
             recording.log(f"flow/{rerun_entity(run.name)}", rr.Arrows3D(origins=pair.pc0_ego1_m, vectors=predicted))
     with atomic_path(path) as tmp:
         recording.save(str(tmp))
-    return path
+    return path, len(chosen)

@@ -20,7 +20,7 @@ from typing import Any, Literal
 
 from pydantic import Field, field_validator, model_validator
 
-from deflow_pipeline.config import StageConfig
+from deflow_pipeline.config import StageConfig, content_hash
 from deflow_pipeline.datasets import Dataset
 from deflow_pipeline.errors import InputError
 from deflow_pipeline.labels import BOUNDING_BOX_EXPANSION_M
@@ -28,13 +28,16 @@ from deflow_pipeline.model.deflow import ModelConfig
 from deflow_pipeline.model.losses import LossName
 from deflow_pipeline.pairs import PAIRS_SCHEMA_VERSION, Compression
 from deflow_pipeline.predictions import PREDICTIONS_SCHEMA_VERSION
-from deflow_pipeline.store import ArtifactSpec, InputArtifact, json_safe, write_json
+from deflow_pipeline.store import ArtifactSpec, InputArtifact, file_sha256, json_safe, write_json
 from deflow_pipeline.tracking import TrackingConfig
 from deflow_pipeline.validation import ValSubset
 from deflow_pipeline.version import library_versions
 
 TRAIN_SCHEMA_VERSION = 1
-EVAL_SCHEMA_VERSION = 2  # 2: strict JSON (null for undefined metrics), incomplete inputs listed
+#: 2: strict JSON (null for undefined metrics), incomplete inputs listed. 3: the bucketed metric on the 2024
+#: challenge's point set; error by distance over every labelled pc0 point, in 1 m bins; submissions and
+#: annotation files as inputs.
+EVAL_SCHEMA_VERSION = 3
 #: The ego-motion-only predictor: zero residual flow. Every eval report shows it beside the runs.
 EGO_MOTION = "ego-motion"
 RUN_CONFIG_FILE = "config.json"
@@ -239,39 +242,81 @@ class InferRunConfig:
 
 
 class EvalConfig(StageConfig):
-    """What is evaluated, on what. Every key is part of the artifact id."""
+    """What is evaluated, on what, and how the report shows it.
+
+    The metrics' keys (data, runs, submissions, annotations, subset) make the artifact id; the presentation's
+    (bev_pairs, distance_bin_m, rerun, rerun_pairs) do not: changing one redraws the report from the stored
+    metrics, without evaluating again.
+    """
 
     section = "eval"
+    not_in_identity = ("bev_pairs", "distance_bin_m", "rerun", "rerun_pairs")
 
     data: str = Field(description="a labelled preprocess artifact id, or DATASET/SPLIT")
     runs: list[str] = Field(default_factory=list, description="predictor references; the ego-motion baseline is always added")
+    submissions: list[str] = Field(default_factory=list, description="submission archives in av2's format (.zip), evaluated beside the runs")
+    annotations: str | None = Field(None, description="a folder of av2's annotation files: the 2023 metrics' ground truth "
+                                                      "and frames instead of the data's own")
     subset: Literal["official", "all"] = Field("official", description="official: av2's every-5th-pair subset")
-    distance_bin_m: float = Field(5.0, gt=0, le=50, description="bin width of the error-against-distance figure")
+    distance_bin_m: int = Field(5, ge=1, le=50, description="bin width of the error-against-distance figure (whole metres)")
     bev_pairs: int = Field(2, ge=0, le=20, description="pairs drawn as bird's-eye-view flow images")
     rerun: bool = Field(False, description="also write a rerun-sdk recording (needs the rerun-sdk package)")
+    rerun_pairs: int = Field(10, ge=1, le=1000, description="pairs in the rerun recording (about 6 MB each)")
 
-    @field_validator("runs")
+    @field_validator("runs", "submissions")
     @classmethod
-    def _unique(cls, runs: list[str]) -> list[str]:
-        if len(set(runs)) != len(runs):
-            raise ValueError("runs lists a predictor twice")
-        return runs
+    def _unique(cls, values: list[str]) -> list[str]:
+        if len(set(values)) != len(values):
+            raise ValueError("lists an entry twice")
+        return values
+
+    @field_validator("submissions")
+    @classmethod
+    def _distinct_names(cls, values: list[str]) -> list[str]:
+        names = [Path(value).name for value in values]
+        if len(set(names)) != len(names):
+            raise ValueError("two submissions have the same file name: the report names runs by it")
+        return values
 
     @property
     def all_runs(self) -> list[str]:
         return [EGO_MOTION] + [run for run in self.runs if run != EGO_MOTION]
 
+    def presentation(self) -> dict[str, Any]:
+        """The settings that only change how the report shows the metrics."""
+        return {key: value for key, value in self.to_dict().items() if key in self.not_in_identity}
+
 
 def eval_spec(config: EvalConfig, data: InputArtifact, infer_paths: list[Path]) -> ArtifactSpec:
-    """The identity of an evaluation of these infer artifacts (in run order) against labelled data."""
-    settings = {key: value for key, value in config.to_dict().items() if key not in ("data", "runs")}
+    """The identity of an evaluation of these infer artifacts (in run order) and submissions against labelled data.
+
+    Submissions and annotation files count by content (their SHA-256), not by where they lie.
+    """
+    paths = ("data", "runs", "submissions", "annotations")
+    settings = {key: value for key, value in config.identity().items() if key not in paths}
     return ArtifactSpec(
         stage="eval",
         config=settings,
         inputs={"data": data.id, "data_content": data.digest, "predictions": [path.name for path in infer_paths],
+                "submissions": [_file_digest(Path(path), "submission archive") for path in config.submissions],
+                "annotations": None if config.annotations is None else _folder_digest(Path(config.annotations)),
                 "av2": library_versions()["av2"]},  # the metric code is av2's: its version is part of the meaning
         schema_version=EVAL_SCHEMA_VERSION,
     )
+
+
+def _file_digest(path: Path, what: str) -> str:
+    if not path.is_file():
+        raise InputError(path, f"{what} not found")
+    return file_sha256(path)
+
+
+def _folder_digest(path: Path) -> str:
+    """One hash of every feather file under a folder: names and contents."""
+    if not path.is_dir():
+        raise InputError(path, "annotations folder not found (av2's make_annotation_files output)")
+    files = sorted(path.rglob("*.feather"))
+    return content_hash([[file.relative_to(path).as_posix(), file_sha256(file)] for file in files], length=64)
 
 
 def _read_json(path: Path) -> Any:

@@ -5,6 +5,10 @@ selects, the full flow as float16 and ``is_dynamic``; av2's own ``write_output_f
 pair comes from the official mask archive (the test split) or is made here exactly as av2's
 ``make_mask_files`` makes it (non-ground points within ``|x|, |y| <= 50 m``). ``submission.zip`` is packed and
 checked by av2's ``make_submission_archive``.
+
+The other way round, :class:`SubmissionArchive` reads anyone's submission archive and :class:`AnnotationFiles`
+a folder of av2's annotation files (``make_annotation_files``), each frame checked as av2's validator checks
+it (names, columns, dtypes, row counts), so a wrong file is an error that names it, not a traceback.
 """
 
 from __future__ import annotations
@@ -13,6 +17,7 @@ import contextlib
 import io
 import zipfile
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -22,7 +27,7 @@ from numpy.typing import NDArray
 
 from deflow_pipeline.errors import InputError, PipelineError
 from deflow_pipeline.labels import DYNAMIC_THRESHOLD_M
-from deflow_pipeline.metrics.official import evaluation_points, official_subset, submitted_flow
+from deflow_pipeline.metrics.official import GroundTruthRows, SubmittedRows, evaluation_points, official_subset, submitted_flow
 from deflow_pipeline.pairs import FramePair
 from deflow_pipeline.store import atomic_path
 
@@ -135,4 +140,105 @@ def canonical_zip(path: Path) -> None:
             target.writestr(canonical, data)
 
 
-__all__ = ["MASKS_ZIP", "SUBMISSION_ZIP", "check_mask_file", "pack_submission", "submission_pairs", "write_submission_file"]
+FLOW_COLUMNS = ("flow_tx_m", "flow_ty_m", "flow_tz_m")  # av2.evaluation.scene_flow.constants.FLOW_COLUMNS
+ANNOTATION_COLUMNS = ("category_indices", "is_close", "is_dynamic", "is_valid", *FLOW_COLUMNS)
+
+
+def _frame_name(log_id: str, timestamp_ns: int) -> str:
+    return f"{log_id}/{timestamp_ns}.feather"
+
+
+def _frames_of(names: list[str], where: Path) -> set[tuple[str, int]]:
+    frames = set()
+    for name in names:
+        log_id, _, file = name.rpartition("/")
+        stem = file.removesuffix(".feather")
+        if not log_id or "/" in log_id or not file.endswith(".feather") or not stem.isdigit():
+            raise InputError(where, f"member {name!r} is not <log_id>/<timestamp_ns>.feather")
+        frames.add((log_id, int(stem)))
+    return frames
+
+
+def _read_frame(where: Path, name: str, source: Any, columns: tuple[str, ...], rows: int) -> pd.DataFrame:
+    """One frame file, with the columns and row count asked for; any problem names the file and the frame."""
+    try:
+        frame = pd.read_feather(source)
+    except (OSError, ValueError) as error:  # pyarrow's ArrowInvalid is a ValueError
+        raise InputError(where, f"{name} is not a feather file ({type(error).__name__}: {str(error)[:200]})") from None
+    missing = [column for column in columns if column not in frame.columns]
+    if missing:
+        raise InputError(where, f"{name} lacks column(s) {', '.join(missing)} (has {', '.join(map(str, frame.columns))})")
+    if len(frame) != rows:
+        raise InputError(where, f"{name} has {len(frame)} rows, the frame {rows} evaluated points: made with another "
+                                "mask or from other data")
+    return frame
+
+
+def _require_dtype(where: Path, name: str, frame: pd.DataFrame, columns: tuple[str, ...], dtype: Any) -> None:
+    for column in columns:
+        if frame[column].dtype != dtype:
+            raise InputError(where, f"{name}: column {column} is {frame[column].dtype}, av2's format needs {np.dtype(dtype)}")
+
+
+class SubmissionArchive:
+    """A submission archive in av2's format (this project's, the authors' code's, any leaderboard entry's).
+
+    Members ``<log_id>/<timestamp_ns>.feather`` hold, for the rows of av2's evaluation mask, ``flow_tx_m``,
+    ``flow_ty_m``, ``flow_tz_m`` (float16, full flow: ego motion included) and ``is_dynamic`` (bool).
+    """
+
+    def __init__(self, path: Path) -> None:
+        self.path = Path(path)
+        if not self.path.is_file():
+            raise InputError(self.path, "submission archive not found")
+        if not zipfile.is_zipfile(self.path):
+            raise InputError(self.path, "not a zip archive (a submission is av2's <log_id>/<timestamp_ns>.feather files, zipped)")
+        self._zip = zipfile.ZipFile(self.path)
+        self.frames = _frames_of([name for name in self._zip.namelist() if not name.endswith("/")], self.path)
+
+    def require(self, frames: set[tuple[str, int]]) -> None:
+        """Every evaluated frame must have a prediction (av2's evaluator would skip it and score the rest)."""
+        missing = sorted(frames - self.frames)
+        if missing:
+            raise InputError(self.path, f"has no prediction for {len(missing)} of the {len(frames)} evaluated frames, "
+                                        f"first {_frame_name(*missing[0])}")
+
+    def read(self, log_id: str, timestamp_ns: int, rows: int) -> SubmittedRows:
+        name = _frame_name(log_id, timestamp_ns)
+        with self._zip.open(name) as member:
+            frame = _read_frame(self.path, name, io.BytesIO(member.read()), (*FLOW_COLUMNS, "is_dynamic"), rows)
+        _require_dtype(self.path, name, frame, FLOW_COLUMNS, np.float16)
+        _require_dtype(self.path, name, frame, ("is_dynamic",), np.bool_)
+        return SubmittedRows(frame[list(FLOW_COLUMNS)].to_numpy(), frame["is_dynamic"].to_numpy())
+
+    def close(self) -> None:
+        self._zip.close()
+
+
+class AnnotationFiles:
+    """A folder of av2's annotation files (``make_annotation_files``): ``<log_id>/<timestamp_ns>.feather`` with,
+    per evaluated point, the full flow (float16), ``category_indices``, ``is_dynamic``, ``is_close``, ``is_valid``."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = Path(path)
+        if not self.path.is_dir():
+            raise InputError(self.path, "annotations folder not found (av2's make_annotation_files output)")
+        names = sorted(file.relative_to(self.path).as_posix() for file in self.path.rglob("*.feather"))
+        if not names:
+            raise InputError(self.path, "holds no annotation files (<log_id>/<timestamp_ns>.feather)")
+        self.frames = _frames_of(names, self.path)
+
+    def read(self, log_id: str, timestamp_ns: int, rows: int) -> GroundTruthRows:
+        name = _frame_name(log_id, timestamp_ns)
+        frame = _read_frame(self.path, name, self.path / name, ANNOTATION_COLUMNS, rows)
+        _require_dtype(self.path, name, frame, FLOW_COLUMNS, np.float16)
+        _require_dtype(self.path, name, frame, ("is_close", "is_dynamic", "is_valid"), np.bool_)
+        return GroundTruthRows(flow_m=frame[list(FLOW_COLUMNS)].to_numpy(), category=frame["category_indices"].to_numpy().astype(np.uint8),
+                               is_dynamic=frame["is_dynamic"].to_numpy(), is_close=frame["is_close"].to_numpy(),
+                               is_valid=frame["is_valid"].to_numpy())
+
+
+__all__ = [
+    "MASKS_ZIP", "SUBMISSION_ZIP", "AnnotationFiles", "SubmissionArchive", "check_mask_file", "pack_submission",
+    "submission_pairs", "write_submission_file",
+]  # fmt: skip

@@ -27,12 +27,27 @@ def number(value: Any) -> float:
 
 @dataclass(frozen=True)
 class EvaluatedRun:
-    """One run an evaluation compares: its label, the reference it was named by, its predictions, its training."""
+    """One run an evaluation compares: its label, the reference it was named by, its predictions, its training.
+
+    Predictions come from an infer artifact (``infer_path``: a model of ours or the ego-motion baseline) or
+    from a submission archive in av2's format (``submission``: anyone's).
+    """
 
     name: str
     reference: str
-    infer_path: Path
+    infer_path: Path | None
     train_artifact: Path | None
+    submission: Path | None = None
+    #: The model's grid in x-y (x_min, x_max, y_min, y_max; metres, ego frame t1): outside it, residual 0.
+    grid_xy_m: tuple[float, float, float, float] | None = None
+
+    @property
+    def source(self) -> str:
+        """Where the predictions are, as the report names them."""
+        if self.submission is not None:
+            return f"submission `{self.submission.name}`"
+        assert self.infer_path is not None
+        return f"`infer/{self.infer_path.name}`"
 
 
 @dataclass(frozen=True)
@@ -55,7 +70,7 @@ class RunSummary:
 
     name: str
     reference: str
-    infer_artifact: str
+    infer_artifact: str  # the infer artifact id, or "submission:<sha256>" for a submission archive
     train_artifact: str | None
     official: dict[str, float]  # av2's results_to_dict, by av2's names
     bucketed: BucketedSummary

@@ -20,7 +20,14 @@ from torch.utils.data import DataLoader
 
 from deflow_pipeline.data import PairDataset, collate_pairs
 from deflow_pipeline.distributed import Distributed
-from deflow_pipeline.metrics.official import evaluation_points, frame_rows, official_subset, summarize
+from deflow_pipeline.metrics.official import (
+    evaluation_points,
+    frame_rows,
+    ground_truth_rows,
+    official_subset,
+    submission_rows,
+    summarize,
+)
 from deflow_pipeline.progress import Progress, ProgressMode
 
 ValSubset = Literal["official", "all"]
@@ -111,7 +118,8 @@ def _batch_rows(model: torch.nn.Module, batch: Any, device: torch.device) -> lis
     for b in range(batch.batch_size):
         mine = np.flatnonzero(owner == b)
         points = evaluation_points(pc0_ego0[mine], ego_motion[b])
-        rows.append(frame_rows(points, predicted[mine], flow[mine], dynamic[mine], valid[mine], category[mine]))
+        rows.append(frame_rows(submission_rows(points, predicted[mine]),
+                               ground_truth_rows(points, flow[mine], dynamic[mine], valid[mine], category[mine])))
     return rows
 
 

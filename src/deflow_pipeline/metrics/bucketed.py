@@ -1,14 +1,26 @@
 """The 2024 AV2 scene-flow challenge metric: bucketed normalized EPE (the ``bucketed-scene-flow-eval`` package).
 
-Points (the official evaluation points with a valid label, inside ``||xy||∞ < 35 m`` of the ego frame at t0)
-are grouped by meta-class and by the speed of their **residual** label (metres per 0.1 s pair) into buckets
-with edges 0, 0.04, …, 2.0, ∞. Per meta-class, the static error is the mean EPE of bucket [0, 0.04); the
-dynamic error is the mean over the other non-empty buckets of (mean EPE / mean label speed) of the bucket.
+**Points** are those the challenge's own loader keeps (:func:`challenge_points`; the package's defaults,
+``bucketed_scene_flow_eval.datasets.argoverse2``): its ground rule (``|z − h| <= 0.4 m`` or below ground,
+``h`` from the raster cell *nearest* to the point), its range (``|x|, |y| < 48 m``, ``|z| < 2.5 m``, strict,
+in the **ego frame of t1**), a valid label, and ``||xy||∞ < 35 m`` in the ego frame of t1. That is not av2's
+2023 point set (0.3 m, truncated raster cell, ``|x|, |y| <= 50 m`` in the ego frame of t0): on the excerpt's
+pair the 2.5 m height cut alone drops 22,119 background points.
+
+**Flows** are residual (ego motion removed), as the package takes them: labels are ours (float64
+arithmetic, exact ego motion), predictions a model's residual. A prediction in av2's submission format
+(full flow, made with av2's float32 ego motion) has that rigid part removed with the same float32 ego motion
+(:func:`deflow_pipeline.metrics.official.submitted_residual`), so a background point predicted static scores 0.
+
+Points are grouped by meta-class and by the speed of their **residual** label (metres per 0.1 s pair) into
+buckets with edges 0, 0.04, …, 2.0, ∞. Per meta-class, the static error is the mean EPE of bucket [0, 0.04);
+the dynamic error is the mean over the other non-empty buckets of (mean EPE / mean label speed) of the bucket.
 Everything is point-weighted over all frames. The headline is the mean dynamic normalized EPE over the
 meta-classes that have dynamic points: lower is better, and a zero-residual prediction scores 1.0.
 
 Classes outside the meta-classes (road signs, cones, bollards, sign trailers, animals) are not evaluated,
-as in the package. A test checks these numbers against the package on the same arrays.
+as in the package. Tests check these numbers against the package on the same arrays, and against the
+package's own loader and evaluator run end to end on the raw logs.
 """
 
 from __future__ import annotations
@@ -22,7 +34,13 @@ import pandas as pd
 from av2.evaluation.scene_flow.constants import CATEGORY_TO_INDEX
 from numpy.typing import NDArray
 
-DISTANCE_LIMIT_M = 35.0  # strict: ||xy||∞ < 35 m
+from deflow_pipeline.pairs import Challenge2024Points
+
+DISTANCE_LIMIT_M = 35.0  # strict: ||xy||∞ < 35 m, ego frame of t1
+#: The challenge loader's ground rule (its GROUND_HEIGHT_THRESHOLD, nearest raster cell) and range (its
+#: DEFAULT_POINT_CLOUD_RANGE, strict bounds, ego frame of t1).
+CHALLENGE_GROUND_THRESHOLD_M = 0.4
+CHALLENGE_RANGE_XYZ_M = (48.0, 48.0, 2.5)
 #: Bucket edges in metres per pair (0.1 s): 51 edges from 0 to 2.0 (20 m/s), then one bucket above.
 SPEED_EDGES_M = np.concatenate([np.linspace(0.0, 2.0, 51), [np.inf]])
 NUM_BUCKETS = len(SPEED_EDGES_M) - 1
@@ -41,17 +59,61 @@ META_CLASSES: dict[str, tuple[int, ...]] = {
 STATS_COLUMNS = ("meta_class", "bucket", "count", "epe_sum", "speed_sum")
 
 
+@dataclass(frozen=True)
+class ChallengePoints:
+    """The points of one pair that the 2024 challenge scores: selected pc0 points first, then extra points."""
+
+    points_ego1_m: NDArray[np.float64]  # (K, 3) ego frame of t1
+    from_pc0: NDArray[np.bool_]  # (N0,) which pc0 points
+    num_extra: int  # extra points (removed by av2's ground rule, so never predicted: residual 0) at the end
+    target_residual_m: NDArray[np.float32]  # (K, 3)
+    category: NDArray[np.uint8]  # (K,)
+
+    def predicted(self, pc0_residual_m: NDArray[np.floating]) -> NDArray[np.float64]:
+        """(K, 3) a prediction over pc0's points, as scored here."""
+        chosen = np.asarray(pc0_residual_m, dtype=np.float64)[self.from_pc0]
+        return np.concatenate([chosen, np.zeros((self.num_extra, 3))])
+
+
+def challenge_points(
+    pc0_ego0_m: NDArray[np.floating],
+    flow_residual_m: NDArray[np.float32],
+    flow_is_valid: NDArray[np.bool_],
+    flow_category: NDArray[np.uint8],
+    challenge: Challenge2024Points,
+    ego1_SE3_ego0: NDArray[np.float64],
+) -> ChallengePoints:
+    """The challenge loader's point set of a pair (see the module docstring), from what preprocess stored."""
+    rotation, translation = np.asarray(ego1_SE3_ego0)[:3, :3], np.asarray(ego1_SE3_ego0)[:3, 3]
+    limit = np.array(CHALLENGE_RANGE_XYZ_M)
+
+    def kept(points_ego0: NDArray[np.floating], valid: NDArray[np.bool_]) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
+        points_ego1 = np.asarray(points_ego0, dtype=np.float64) @ rotation.T + translation
+        return points_ego1, np.all(np.abs(points_ego1) < limit, axis=1) & valid
+
+    pc0_ego1, from_pc0 = kept(pc0_ego0_m, flow_is_valid & ~challenge.pc0_is_ground)
+    extra_ego1, from_extra = kept(challenge.extra_ego0_m, challenge.extra_flow_is_valid)
+    return ChallengePoints(
+        points_ego1_m=np.concatenate([pc0_ego1[from_pc0], extra_ego1[from_extra]]),
+        from_pc0=from_pc0,
+        num_extra=int(from_extra.sum()),
+        target_residual_m=np.concatenate([flow_residual_m[from_pc0], challenge.extra_flow_residual_m[from_extra]]),
+        category=np.concatenate([flow_category[from_pc0], challenge.extra_flow_category[from_extra]]),
+    )
+
+
 def bucket_stats(
-    points_ego0_m: NDArray[np.floating],
+    points_m: NDArray[np.floating],
     predicted_residual_m: NDArray[np.floating],
     target_residual_m: NDArray[np.floating],
     category: NDArray[np.integer],
 ) -> pd.DataFrame:
-    """Sums per (meta-class, speed bucket) for one frame's evaluated, valid points (N, 3) / (N,).
+    """Sums per (meta-class, speed bucket) for one frame's scored points (N, 3) / (N,), ``points_m`` in the frame
+    whose 35 m box counts (the challenge's: ego frame t1, :attr:`ChallengePoints.points_ego1_m`).
 
     Sums (not means) so that frames, logs and shards combine by addition.
     """
-    near = np.max(np.abs(np.asarray(points_ego0_m)[:, :2]), axis=1) < DISTANCE_LIMIT_M
+    near = np.max(np.abs(np.asarray(points_m)[:, :2]), axis=1) < DISTANCE_LIMIT_M
     target = np.asarray(target_residual_m, dtype=np.float64)[near]
     error = np.linalg.norm(np.asarray(predicted_residual_m, dtype=np.float64)[near] - target, axis=1)
     speed = np.linalg.norm(target, axis=1)

@@ -10,7 +10,7 @@ Three details make the numbers equal those of av2's evaluator on its own annotat
 
 - the ground truth is av2's: its float32 full flow and ``is_dynamic`` (``deflow_pipeline.av2_rigid``; stored
   at preprocess as ``flow_av2``), not our float64 labels, whose background flow differs by up to ~1 mm;
-- a prediction's full flow is av2's float32 rigid flow plus the predicted residual (:func:`submitted_flow`),
+- a prediction's full flow is av2's float32 rigid flow plus the predicted residual (:func:`submission_rows`),
   exactly what the submission files hold, so a background point predicted with zero residual scores 0;
 - both flows are float16, as the official files store them; the official subset of a split is every 5th
   pair of av2's ``SceneFlowDataloader`` order (logs by id, then time), counted over the whole split, not per
@@ -68,28 +68,68 @@ def submitted_flow(rigid_flow_m: NDArray[np.float32], residual_m: NDArray[np.flo
     return (np.asarray(rigid_flow_m, np.float32) + np.asarray(residual_m, np.float32)).astype(np.float16)
 
 
-def frame_rows(
+@dataclass(frozen=True)
+class SubmittedRows:
+    """A pair's prediction as a submission file holds it: one row per evaluated point, in sweep-file order."""
+
+    flow_m: NDArray[np.float16]  # (K, 3) full flow, ego frame t0, metres per pair
+    is_dynamic: NDArray[np.bool_]  # (K,)
+
+
+@dataclass(frozen=True)
+class GroundTruthRows:
+    """av2's ground truth of a pair as an annotation file holds it: one row per evaluated point."""
+
+    flow_m: NDArray[np.float16]  # (K, 3) full flow
+    category: NDArray[np.uint8]  # (K,) av2's scene-flow category index
+    is_dynamic: NDArray[np.bool_]
+    is_close: NDArray[np.bool_]
+    is_valid: NDArray[np.bool_]
+
+
+def submission_rows(points: EvaluationPoints, residual_m: NDArray[np.floating]) -> SubmittedRows:
+    """What a submission file holds for a predicted residual over pc0 (N0, 3)."""
+    residual = np.asarray(residual_m, dtype=np.float32)[points.evaluated]
+    return SubmittedRows(submitted_flow(points.rigid_flow_m[points.evaluated], residual),
+                         np.linalg.norm(residual, axis=1) >= DYNAMIC_THRESHOLD_M)
+
+
+def submitted_residual(points: EvaluationPoints, rows: SubmittedRows) -> NDArray[np.float32]:
+    """(N0, 3) the residual a submission predicts: its full flow minus av2's float32 rigid flow, the ego motion
+    it was made with (so a background point submitted static is 0 to float16 rounding); 0 outside its rows."""
+    residual = np.zeros(points.rigid_flow_m.shape, dtype=np.float32)
+    residual[points.evaluated] = rows.flow_m.astype(np.float32) - points.rigid_flow_m[points.evaluated]
+    return residual
+
+
+def ground_truth_rows(
     points: EvaluationPoints,
-    predicted_residual_m: NDArray[np.floating],
     target_flow_m: NDArray[np.floating],
     target_is_dynamic: NDArray[np.bool_],
     is_valid: NDArray[np.bool_],
     category: NDArray[np.integer],
-) -> dict[str, list[Any]]:
-    """av2's per-subset rows for one frame pair; arrays are over the pair's (non-ground) pc0 points.
-
-    ``target_flow_m`` and ``target_is_dynamic``: av2's ground truth (the pair's ``flow_av2``, ``flow_is_dynamic_av2``).
-    """
+) -> GroundTruthRows:
+    """av2's annotation rows of a pair from arrays over its pc0 (the pair's ``flow_av2``, ``flow_is_dynamic_av2``)."""
     use = points.evaluated
-    predicted = np.asarray(predicted_residual_m, dtype=np.float32)[use]
-    return compute_metrics(
-        pred_flow=submitted_flow(points.rigid_flow_m[use], predicted).astype(np.float64),
-        pred_dynamic=np.linalg.norm(predicted, axis=1) >= DYNAMIC_THRESHOLD_M,
-        gts=np.asarray(target_flow_m)[use].astype(np.float16).astype(np.float64),
-        category_indices=np.asarray(category)[use].astype(int),
+    return GroundTruthRows(
+        flow_m=np.asarray(target_flow_m)[use].astype(np.float16),
+        category=np.asarray(category)[use].astype(np.uint8),
         is_dynamic=np.asarray(target_is_dynamic)[use].astype(bool),
         is_close=points.is_close[use],
         is_valid=np.asarray(is_valid)[use].astype(bool),
+    )
+
+
+def frame_rows(prediction: SubmittedRows, truth: GroundTruthRows) -> dict[str, list[Any]]:
+    """av2's per-subset rows for one frame pair (``compute_metrics``, as its ``evaluate_predictions`` calls it)."""
+    return compute_metrics(
+        pred_flow=prediction.flow_m.astype(np.float64),
+        pred_dynamic=prediction.is_dynamic.astype(bool),
+        gts=truth.flow_m.astype(np.float64),
+        category_indices=truth.category.astype(np.uint8),
+        is_dynamic=truth.is_dynamic,
+        is_close=truth.is_close,
+        is_valid=truth.is_valid,
         metric_categories=FOREGROUND_BACKGROUND_BREAKDOWN,
     )
 

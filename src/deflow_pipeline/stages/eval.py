@@ -1,10 +1,13 @@
 """The eval stage: official AV2 metrics of every run beside the ego-motion baseline, and a readable report.
 
-Items are logs. A run's predictions come from the infer stage (made if missing, reused if done); each log's
-item writes ``stats/<log_id>.parquet``: per run and pair, av2's per-frame metric rows (``compute_metrics``
-on the official points), the bucketed-metric sums and EPE sums by distance. When every log is done, they
-are summed into ``metrics.json`` (av2's ``results_to_dict``: point-weighted over all frames), ``metrics.csv``,
-``report.md`` and ``figures/``.
+Items are logs. A run's predictions come from the infer stage (made if missing, reused if done) or from a
+submission archive in av2's format (anyone's); the ground truth of the 2023 metrics is the data's own (av2's
+convention, stored at preprocess) or a folder of av2's annotation files. Each log's item writes
+``stats/<log_id>.parquet``: per run and pair, av2's per-frame metric rows (``compute_metrics`` on the official
+points), the bucketed-metric sums on the 2024 challenge's points and EPE sums per metre of distance. When
+every log is done, they are summed into ``metrics.json`` (av2's ``results_to_dict``: point-weighted over all
+frames), ``metrics.csv``, then drawn into ``report.md`` and ``figures/``. The drawing is apart from the metrics:
+a presentation setting changed redraws the report from the stored stats, evaluating nothing again.
 """
 
 from __future__ import annotations
@@ -21,18 +24,22 @@ import pandas as pd
 
 from deflow_pipeline.errors import InputError, PipelineError
 from deflow_pipeline.kernel import ItemResult, ItemWork, RunOptions, Stage, StageRun, Target, run_stage
-from deflow_pipeline.metrics.bucketed import bucket_stats, summarize_buckets
-from deflow_pipeline.metrics.official import evaluation_points, frame_rows, official_subset, summarize
+from deflow_pipeline.metrics.bucketed import bucket_stats, challenge_points, summarize_buckets
+from deflow_pipeline.metrics.official import evaluation_points, frame_rows, ground_truth_rows, official_subset, summarize
 from deflow_pipeline.pairs import iter_pairs, pairs_by_log, read_index
-from deflow_pipeline.predictions import open_predictions_file, read_prediction
 from deflow_pipeline.references import resolve_data
-from deflow_pipeline.report import write_report
+from deflow_pipeline.report import PRESENTATION_FILE, presentation_matches, write_report
+from deflow_pipeline.run_predictions import log_predictions
 from deflow_pipeline.specs import EVAL_SCHEMA_VERSION, EvalConfig, InferConfig, eval_spec
 from deflow_pipeline.stages.infer import InferStage
-from deflow_pipeline.store import ArtifactSpec, InputArtifact, Manifest, atomic_path
+from deflow_pipeline.store import ArtifactSpec, InputArtifact, Manifest, atomic_path, file_sha256
+from deflow_pipeline.submission import AnnotationFiles, SubmissionArchive
 from deflow_pipeline.summary import METRICS_FILE, DistanceBin, EvalSummary, EvaluatedRun, RunSummary
 from deflow_pipeline.version import code_version, library_versions
 from deflow_pipeline.workspace import Workspace
+
+#: Error by distance is stored per metre (x-y plane, ego frame t0): the report bins it as it likes.
+DISTANCE_STATS_BIN_M = 1
 
 
 @dataclass(frozen=True)
@@ -40,9 +47,10 @@ class EvalPlan:
     config: EvalConfig
     data: InputArtifact
     index: pd.DataFrame
-    runs: list[EvaluatedRun]  # the ego-motion baseline first
+    runs: list[EvaluatedRun]  # the ego-motion baseline first, then the runs, then the submissions
     evaluated: dict[str, set[int]]  # t0 of the evaluated pairs, by log
     workspace: Workspace
+    annotations: AnnotationFiles | None  # av2's annotation files, when they are the ground truth
 
     @property
     def incomplete_inputs(self) -> list[str]:
@@ -67,23 +75,29 @@ class EvalStage(Stage[EvalConfig, EvalPlan]):
         return data, index
 
     def _runs(self, config: EvalConfig, data: InputArtifact, workspace: Workspace) -> list[EvaluatedRun]:
-        """Each run's infer artifact (identified, not opened nor predicted) and what its reference resolved to."""
+        """Each run's infer artifact (identified, not opened nor predicted) and what its reference resolved to;
+        then each submission archive."""
         runs = []
         for reference in config.all_runs:
             spec, predictor = InferStage().spec_and_predictor(_infer_config(data, reference), workspace)
             path = workspace.store.root / spec.stage / spec.artifact_id
-            runs.append(EvaluatedRun(predictor.name, reference, path, predictor.train_artifact))
+            runs.append(EvaluatedRun(predictor.name, reference, path, predictor.train_artifact, grid_xy_m=predictor.grid_xy_m))
+        for submission in config.submissions:
+            path = Path(submission).resolve()
+            runs.append(EvaluatedRun(path.name, submission, None, None, submission=path))
         return runs
 
     def spec(self, config: EvalConfig, workspace: Workspace) -> ArtifactSpec:
         data, _ = self._data(config, workspace)
-        return eval_spec(config, data, [run.infer_path for run in self._runs(config, data, workspace)])
+        return eval_spec(config, data, [run.infer_path for run in self._runs(config, data, workspace) if run.infer_path])
 
     def open(self, config: EvalConfig, workspace: Workspace) -> Target[EvalPlan]:
         data, index = self._data(config, workspace)
         runs = self._runs(config, data, workspace)
-        artifact = workspace.store.open(eval_spec(config, data, [run.infer_path for run in runs]))
-        plan = EvalPlan(config, data, index, runs, _evaluated_pairs(index, config.subset), workspace)
+        artifact = workspace.store.open(eval_spec(config, data, [run.infer_path for run in runs if run.infer_path]))
+        annotations = AnnotationFiles(Path(config.annotations)) if config.annotations is not None else None
+        evaluated = _evaluated_pairs(index, config.subset) if annotations is None else _annotated_pairs(index, annotations, data)
+        plan = EvalPlan(config, data, index, runs, evaluated, workspace, annotations)
         return Target(artifact, tuple(sorted(set(index["log_id"]))), plan)
 
     @contextlib.contextmanager
@@ -95,7 +109,13 @@ class EvalStage(Stage[EvalConfig, EvalPlan]):
         infer_options = RunOptions(device=options.device, batch_size=options.batch_size, progress=options.progress,
                                    progress_interval_s=options.progress_interval_s,
                                    shard=options.shard, finalize_only=options.finalize_only)
+        frames = {(log_id, t0) for log_id, timestamps in plan.evaluated.items() for t0 in timestamps}
         for run in plan.runs:
+            if run.submission is not None:
+                archive = SubmissionArchive(run.submission)
+                archive.require(frames)
+                archive.close()
+                continue
             predicted = run_stage(InferStage(), _infer_config(plan.data, run.reference), plan.workspace, infer_options)
             unpredicted = [log_id for log_id in needed if predicted.manifest.items[log_id].status != "done"]
             if unpredicted:
@@ -105,12 +125,15 @@ class EvalStage(Stage[EvalConfig, EvalPlan]):
         yield lambda log_id: _evaluate_log(log_id, plan.data.path / files[log_id], plan, target)
 
     def is_finalized(self, target: Target[EvalPlan], manifest: Manifest) -> bool:
-        return manifest.has_stage_file(METRICS_FILE)
+        """The metrics are written and the report drawn with this config's presentation settings."""
+        return manifest.has_stage_file(METRICS_FILE) and manifest.has_stage_file(PRESENTATION_FILE) and presentation_matches(
+            target.artifact.path, target.context.config)
 
     def finalize(self, target: Target[EvalPlan], manifest: Manifest) -> Sequence[Path]:
+        """Sum the logs' stats (reading them, computing nothing per point), then draw the report."""
         plan = target.context
         summary = summarize_artifact(target, list(target.items))
-        return write_report(target.artifact.path, summary, plan.runs, plan.config, plan.data.path, plan.evaluated)
+        return write_report(target.artifact.path, summary, plan.runs, plan.config, plan.data, plan.evaluated)
 
     def summarize(self, target: Target[EvalPlan], manifest: Manifest) -> tuple[str, list[str], dict[str, Any]]:
         if manifest.status != "complete" or not manifest.has_stage_file(METRICS_FILE):
@@ -142,42 +165,50 @@ def _evaluated_pairs(index: pd.DataFrame, subset: str) -> dict[str, set[int]]:
     return by_log
 
 
+def _annotated_pairs(index: pd.DataFrame, annotations: AnnotationFiles, data: InputArtifact) -> dict[str, set[int]]:
+    """The frames of av2's annotation files, each of which must be a pair of the data."""
+    ours = {(str(log_id), int(t0)) for log_id, t0 in zip(index["log_id"], index["timestamp_ns_0"])}
+    unknown = sorted(annotations.frames - ours)
+    if unknown:
+        raise InputError(annotations.path, f"holds {len(unknown)} frame(s) the data {data.id} has no pair for, first "
+                                           f"{unknown[0][0]}/{unknown[0][1]}.feather: annotations of another split")
+    by_log: dict[str, set[int]] = {}
+    for log_id, t0 in annotations.frames:
+        by_log.setdefault(log_id, set()).add(t0)
+    return by_log
+
+
 def _evaluate_log(log_id: str, pairs_path: Path, plan: EvalPlan, target: Target[EvalPlan]) -> ItemResult:
     artifact, timestamps = target.artifact, plan.evaluated.get(log_id, set())
     output = artifact.path / "stats" / f"{log_id}.parquet"
     artifact.remove_temporaries([output, artifact.item_record_path(log_id)])
-    paths = {run.name: (run.infer_path / "data" / f"{log_id}.h5") for run in plan.runs}
     tables: list[pd.DataFrame] = []
-    opened = {name: open_predictions_file(path) for name, path in paths.items()}
-    try:
+    with contextlib.ExitStack() as stack:
+        readers = [stack.enter_context(log_predictions(run, log_id)) for run in plan.runs] if timestamps else []
         for pair in iter_pairs(pairs_path):
             if pair.timestamp_ns_0 not in timestamps:
                 continue
             assert pair.flow_residual_m is not None and pair.flow_is_valid is not None and pair.flow_category is not None
-            assert pair.pc0_ego0_m is not None and pair.ego1_SE3_ego0_av2 is not None
+            assert pair.pc0_ego0_m is not None and pair.ego1_SE3_ego0_av2 is not None and pair.challenge2024 is not None
             assert pair.flow_av2_m is not None and pair.flow_is_dynamic_av2 is not None
             points = evaluation_points(pair.pc0_ego0_m, pair.ego1_SE3_ego0_av2)
-            use = points.evaluated & pair.flow_is_valid
-            distance = np.linalg.norm(points.points_ego0_m[use, :2], axis=1)
-            dynamic = pair.flow_is_dynamic_av2[use]
-            for name, handle in opened.items():
-                prediction = read_prediction(paths[name], pair.group_name, handle)
-                if len(prediction.flow_residual_m) != len(pair.pc0_ego1_m):
-                    raise InputError(paths[name], f"prediction of pair {pair.group_name} has {len(prediction.flow_residual_m)} "
-                                                  f"points, the pair {len(pair.pc0_ego1_m)}: made from other data")
-                predicted = prediction.flow_residual_m
-                rows = pd.DataFrame(frame_rows(points, predicted, pair.flow_av2_m, pair.flow_is_dynamic_av2,
-                                               pair.flow_is_valid, pair.flow_category))
-                buckets = bucket_stats(points.points_ego0_m[use], predicted[use], pair.flow_residual_m[use], pair.flow_category[use])
-                error = np.linalg.norm(predicted[use] - pair.flow_residual_m[use], axis=1)
-                bins = np.floor(distance / plan.config.distance_bin_m).astype(int)
-                by_distance = pd.DataFrame({"bin": bins, "epe": error, "dynamic": dynamic}).groupby(["bin", "dynamic"]).agg(
-                    count=("epe", "size"), epe_sum=("epe", "sum")).reset_index()
+            truth = (plan.annotations.read(log_id, pair.timestamp_ns_0, int(points.evaluated.sum())) if plan.annotations
+                     else ground_truth_rows(points, pair.flow_av2_m, pair.flow_is_dynamic_av2, pair.flow_is_valid, pair.flow_category))
+            scored = challenge_points(pair.pc0_ego0_m, pair.flow_residual_m, pair.flow_is_valid, pair.flow_category,
+                                      pair.challenge2024, pair.ego1_SE3_ego0)
+            # Error by distance: every labelled pc0 point, also beyond av2's 50 m box (where a model's grid ends).
+            valid = pair.flow_is_valid
+            bins = np.floor(np.linalg.norm(points.points_ego0_m[valid, :2], axis=1) / DISTANCE_STATS_BIN_M).astype(int)
+            for run, reader in zip(plan.runs, readers):
+                prediction = reader.read(pair, points)
+                rows = pd.DataFrame(frame_rows(prediction.rows, truth))
+                buckets = bucket_stats(scored.points_ego1_m, scored.predicted(prediction.residual_m), scored.target_residual_m,
+                                       scored.category)
+                error = np.linalg.norm(prediction.residual_m[valid] - pair.flow_residual_m[valid], axis=1)
+                by_distance = pd.DataFrame({"bin": bins, "epe": error, "dynamic": pair.flow_is_dynamic_av2[valid]}).groupby(
+                    ["bin", "dynamic"]).agg(count=("epe", "size"), epe_sum=("epe", "sum")).reset_index()
                 for table, kind in ((rows, "official"), (buckets, "bucketed"), (by_distance, "distance")):
-                    tables.append(table.assign(kind=kind, run=name, timestamp_ns=pair.timestamp_ns_0))
-    finally:
-        for handle in opened.values():
-            handle.close()
+                    tables.append(table.assign(kind=kind, run=run.name, timestamp_ns=pair.timestamp_ns_0))
     found = {int(t) for table in tables for t in table["timestamp_ns"].unique()} if tables else set()
     missing = sorted(timestamps - found)
     if missing:
@@ -200,11 +231,11 @@ def summarize_artifact(target: Target[EvalPlan], logs: list[str]) -> EvalSummary
         official = mine[mine["kind"] == "official"].rename(columns={"timestamp_ns": "Example"})
         buckets = mine[mine["kind"] == "bucketed"]
         distance = mine[mine["kind"] == "distance"].groupby(["bin", "dynamic"])[["count", "epe_sum"]].sum().reset_index()
-        bin_m = plan.config.distance_bin_m
+        bin_m = DISTANCE_STATS_BIN_M
         summaries.append(RunSummary(
             name=run.name,
             reference=run.reference,
-            infer_artifact=run.infer_path.name,
+            infer_artifact=run.infer_path.name if run.infer_path else f"submission:{file_sha256(run.submission)}" if run.submission else "",
             train_artifact=run.train_artifact.name if run.train_artifact else None,
             official=summarize(official) if len(official) else {},
             bucketed=summarize_buckets(buckets),
@@ -219,7 +250,7 @@ def summarize_artifact(target: Target[EvalPlan], logs: list[str]) -> EvalSummary
         schema_version=EVAL_SCHEMA_VERSION,
         eval_artifact=artifact.id,
         data_artifact=plan.data.id,
-        subset=plan.config.subset,
+        subset="annotations" if plan.annotations is not None else plan.config.subset,
         evaluated_pairs=num_pairs,
         runs=tuple(summaries),
         code_version=code_version(),

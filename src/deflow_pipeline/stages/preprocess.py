@@ -23,7 +23,16 @@ from deflow_pipeline.errors import InputError
 from deflow_pipeline.geometry import SE3
 from deflow_pipeline.kernel import ItemResult, RunOptions, Stage, StageRun, Target, run_stage
 from deflow_pipeline.labels import scene_flow_labels
-from deflow_pipeline.pairs import INDEX_FILE, PAIRS_SCHEMA_VERSION, FramePair, moved_points, write_index, write_log_pairs
+from deflow_pipeline.metrics.bucketed import CHALLENGE_GROUND_THRESHOLD_M
+from deflow_pipeline.pairs import (
+    INDEX_FILE,
+    PAIRS_SCHEMA_VERSION,
+    Challenge2024Points,
+    FramePair,
+    moved_points,
+    write_index,
+    write_log_pairs,
+)
 from deflow_pipeline.specs import PreprocessConfig, preprocess_spec
 from deflow_pipeline.store import FREE_SPACE_MARGIN_BYTES, Artifact, ArtifactSpec, Manifest, atomic_path, require_free_space
 from deflow_pipeline.version import code_version, library_versions
@@ -141,15 +150,18 @@ class _PreparedSweep:
     city_SE3_ego: SE3
     city_SE3_ego_av2: Any  # av2's float32 pose (kornia Se3)
     keep: np.ndarray  # (N,) bool, non-ground
+    is_ground_2024: np.ndarray  # (N,) bool, ground by the 2024 challenge's rule
 
 
 def _prepare(av2_log: AV2Log, timestamp_ns: int, config: PreprocessConfig) -> _PreparedSweep:
     nonfinite: NonFinitePolicy = config.nonfinite_points
     sweep = av2_log.read_sweep(timestamp_ns, nonfinite=nonfinite)
     city_SE3_ego = av2_log.city_SE3_ego(timestamp_ns)
-    is_ground = av2_log.is_ground(city_SE3_ego.transform_points(sweep.xyz_ego_m), config.ground_height_threshold_m)
+    points_city_m = city_SE3_ego.transform_points(sweep.xyz_ego_m)
+    is_ground = av2_log.is_ground(points_city_m, config.ground_height_threshold_m)
+    is_ground_2024 = av2_log.is_ground(points_city_m, CHALLENGE_GROUND_THRESHOLD_M, cell="nearest")
     return _PreparedSweep(sweep=sweep, city_SE3_ego=city_SE3_ego, city_SE3_ego_av2=city_SE3_ego_float32(*av2_log.city_pose_wxyz(timestamp_ns)),
-                          keep=~is_ground)
+                          keep=~is_ground, is_ground_2024=is_ground_2024)
 
 
 def iter_log_pairs(av2_log: AV2Log, config: PreprocessConfig, counters: dict[str, int] | None = None) -> Iterator[FramePair]:
@@ -164,14 +176,25 @@ def iter_log_pairs(av2_log: AV2Log, config: PreprocessConfig, counters: dict[str
                 s0.sweep.num_points_nonfinite if previous is None else 0
             )
         ego1_SE3_ego0 = s1.city_SE3_ego.inverse().compose(s0.city_SE3_ego)
-        points0_ego0 = s0.sweep.xyz_ego_m[s0.keep].astype(np.float64)
         # av2's float32 ego motion and rigid flow (its annotation files' convention), over the whole sweep as av2 does.
         ego1_SE3_ego0_av2 = ego1_SE3_ego0_float32(s0.city_SE3_ego_av2, s1.city_SE3_ego_av2)
-        rigid_av2 = rigid_flow_float32(ego1_SE3_ego0_av2, s0.sweep.xyz_ego_m)[s0.keep]
-        labels = None
+        rigid_av2 = rigid_flow_float32(ego1_SE3_ego0_av2, s0.sweep.xyz_ego_m)
+        # The 2024 challenge also scores a few points av2's ground rule removes: labelled in the same call as pc0.
+        extra = ~s0.keep & ~s0.is_ground_2024
+        rows = np.concatenate([np.flatnonzero(s0.keep), np.flatnonzero(extra)])
+        num_pc0 = int(s0.keep.sum())
+        labels, challenge = None, None
         if av2_log.is_labelled:
-            labels = scene_flow_labels(
-                points0_ego0, av2_log.cuboids(t0), av2_log.cuboids(t1), ego1_SE3_ego0, config.cuboid_expansion_m, rigid_av2
+            both = scene_flow_labels(s0.sweep.xyz_ego_m[rows].astype(np.float64), av2_log.cuboids(t0), av2_log.cuboids(t1),
+                                     ego1_SE3_ego0, config.cuboid_expansion_m, rigid_av2[rows])
+            labels, extra_labels = both.rows(slice(0, num_pc0)), both.rows(slice(num_pc0, None))
+            challenge = Challenge2024Points(
+                pc0_is_ground=s0.is_ground_2024[s0.keep],
+                extra_ego0_m=s0.sweep.xyz_ego_m[extra].astype(np.float16),
+                extra_index=s0.sweep.row_index[extra],
+                extra_flow_residual_m=extra_labels.flow_residual_m,
+                extra_flow_is_valid=extra_labels.is_valid,
+                extra_flow_category=extra_labels.category_index,
             )
         yield FramePair(
             log_id=av2_log.log_id,
@@ -193,6 +216,7 @@ def iter_log_pairs(av2_log: AV2Log, config: PreprocessConfig, counters: dict[str
             flow_category=labels.category_index if labels else None,
             flow_av2_m=labels.flow_av2_m.astype(np.float16) if labels and labels.flow_av2_m is not None else None,
             flow_is_dynamic_av2=labels.is_dynamic_av2 if labels else None,
+            challenge2024=challenge,
         )
         previous = s1
 
