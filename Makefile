@@ -29,7 +29,7 @@ CONFIG_ARG = $(if $(CONFIG),--config $(CONFIG))
 SET_ARGS = $(foreach setting,$(SET),--set $(setting))
 PREPROCESS_DATA = $(if $(CONFIG),$(if $(DATASET),--dataset $(DATASET)) $(if $(SPLIT),--split $(SPLIT)),--dataset $(or $(DATASET),av2-sample) --split $(or $(SPLIT),val))
 
-.PHONY: install test lint preprocess synth train infer eval pipeline status demo artifacts bench clean
+.PHONY: install test lint preprocess pseudolabel synth train infer eval pipeline status demo artifacts bench clean
 
 install: $(VENV)/.installed
 
@@ -47,7 +47,7 @@ $(VENV)/.crosscheck: $(VENV)/.installed
 	@ldconfig -p | grep -q libusb-1.0 || { [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null && \
 		apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libusb-1.0-0 >/dev/null; } || \
 		echo "note: libusb-1.0-0 is missing (install it as root); the bucketed cross-check test will be skipped"
-	$(BIN)/python -m pip install --quiet -e '.[dev,crosscheck,viewer,tracking]'
+	$(BIN)/python -m pip install --quiet -e '.[dev,crosscheck,viewer,tracking,seflow]'
 	touch $@
 
 test: install $(VENV)/.crosscheck
@@ -61,6 +61,20 @@ ifeq ($(BACKEND),slurm)
 	$(SUBMIT) preprocess --config $(or $(CONFIG),$(SLURM_CONFIG)) $(if $(DATASET),--dataset $(DATASET)) $(if $(SPLIT),--split $(SPLIT))
 else
 	$(CLI) preprocess $(PREPROCESS_DATA) --jobs $(JOBS) --shard $(SHARD) $(CONFIG_ARG) $(SET_ARGS)
+endif
+
+# SeFlow's pseudo-labels of a preprocessed split (labelled or not): make pseudolabel DATASET=av2 SPLIT=train
+$(VENV)/.seflow: $(VENV)/.installed
+	$(BIN)/python -m pip install --quiet -e '.[seflow]'
+	touch $@
+
+PSEUDOLABEL_DATA = $(if $(DATASET),--data $(DATASET)/$(or $(SPLIT),train))
+
+pseudolabel: install $(VENV)/.seflow
+ifeq ($(BACKEND),slurm)
+	$(SUBMIT) pseudolabel --config $(or $(CONFIG),$(SLURM_CONFIG)) $(if $(DATASET),--set data=$(DATASET)/$(or $(SPLIT),train))
+else
+	$(CLI) pseudolabel $(PSEUDOLABEL_DATA) --jobs $(JOBS) --shard $(SHARD) $(CONFIG_ARG) $(SET_ARGS)
 endif
 
 artifacts: install

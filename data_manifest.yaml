@@ -13,6 +13,18 @@ datasets:
       sweeps_per_log: 5
       num_moving_agents: 24
       lidar: {azimuth_steps: 600}   # about 32k points per sweep
+  seflow-demo:
+    kind: synthetic
+    version: "1"
+    description: >-
+      Synthetic scenes with longer logs for self-supervision: DUFOMap needs a log's many sweeps to see the
+      space a mover leaves empty (pipelines/seflow-demo.yaml).
+    generator:
+      seed: 7
+      logs: {train: 12, val: 3}
+      sweeps_per_log: 16
+      num_moving_agents: 24
+      lidar: {azimuth_steps: 600}
   av2-sample:
     kind: av2-sensor            # <root>/sensor/<split>/<log_id>/ as in the AV2 sensor dataset
     root: ../shared/data/av2-sample

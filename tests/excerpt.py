@@ -47,6 +47,10 @@ def tile_log(
     _link(source_log_dir / POSES_FILE, log_dir / POSES_FILE)
     if labelled:
         _link(source_log_dir / ANNOTATIONS_FILE, log_dir / ANNOTATIONS_FILE)
+    if (source_log_dir / "calibration").is_dir():  # the lidars' poses (the pseudolabel stage casts rays from them)
+        (log_dir / "calibration").mkdir(exist_ok=True)
+        for path in sorted((source_log_dir / "calibration").iterdir()):
+            _link(path, log_dir / "calibration" / path.name)
     (log_dir / MAP_SUBDIR).mkdir(exist_ok=True)
     for path in sorted((source_log_dir / MAP_SUBDIR).iterdir()):
         _link(path, log_dir / MAP_SUBDIR / path.name)

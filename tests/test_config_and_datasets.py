@@ -72,7 +72,7 @@ def test_manifest_errors_are_one_line(tmp_path: Path) -> None:
         load_datasets(bad)
     with pytest.raises(ConfigError) as error:
         get_dataset("nope", REPO_MANIFEST)
-    assert "\n" not in str(error.value) and "(declared: av2, av2-sample, demo)" in str(error.value)
+    assert "\n" not in str(error.value) and "(declared: av2, av2-sample, demo, seflow-demo)" in str(error.value)
 
 
 def test_a_manifest_reached_through_a_symlink_finds_its_relative_root(tmp_path: Path) -> None:

@@ -190,6 +190,7 @@ def test_bad_log_fails_alone_with_a_clear_message(make_dataset: DatasetFactory, 
 def test_log_without_calibration_folder_is_fine(make_dataset: DatasetFactory, tmp_path: Path) -> None:
     manifest = make_dataset({GOOD: 4})
     log_dir = manifest.parent / "sensor" / "val" / GOOD
+    shutil.rmtree(log_dir / "calibration")  # preprocess never needs it (the pseudolabel stage does)
     assert (VAL_LOG / "calibration").is_dir() and not (log_dir / "calibration").exists()
     result = preprocess(PreprocessConfig(dataset="synthetic", split="val"), Workspace.at(Store(tmp_path / "s"), manifest))
     assert result.status == "complete" and result.processed == (GOOD,)

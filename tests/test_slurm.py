@@ -334,6 +334,12 @@ def test_a_pipeline_file_is_a_chain_of_steps_each_after_what_it_reads(workspace:
     ]
     cluster_steps = pipeline_steps(REPO / "pipelines" / "cluster.yaml", Workspace.at(Store(tmp_path / "store"), REPO / "data_manifest.yaml"))
     assert [step.key for step in cluster_steps] == ["preprocess av2/train", "preprocess av2/val", "train", "eval"]
+    # A self-supervised run: its pseudo-labels after the preprocessing of its train data, the training after them.
+    seflow = pipeline_steps(REPO / "pipelines" / "seflow.yaml", Workspace.at(Store(tmp_path / "store"), REPO / "data_manifest.yaml"))
+    assert [(step.key, step.needs) for step in seflow] == [
+        ("preprocess av2/train", ()), ("preprocess av2/val", ()), ("pseudolabel", ("preprocess av2/train",)),
+        ("train", ("preprocess av2/train", "preprocess av2/val", "pseudolabel")), ("eval", ("preprocess av2/val", "train")),
+    ]
 
 
 @pytest.mark.slow

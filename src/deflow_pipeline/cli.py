@@ -193,6 +193,28 @@ def preprocess(
 
 
 @main.command()
+@click.option("--config", "config_path", type=click.Path(dir_okay=False, path_type=Path), help="Pipeline YAML file (its 'pseudolabel' section).")
+@click.option("--data", help="Preprocess artifact id or DATASET/SPLIT, labelled or not (overrides the config).")
+@click.option("--jobs", "-j", default=1, show_default=True, type=click.IntRange(min=1), help="Parallel worker processes.")
+@_item_options
+@_config_options
+@click.pass_obj
+@_user_errors
+def pseudolabel(
+    workspace: Workspace, config_path: Path | None, data: str | None, jobs: int, shard_text: str, force: bool, finalize: bool,
+    progress: bool | None, progress_every: float, settings: tuple[str, ...], dry_run: bool,
+) -> None:
+    """SeFlow's self-supervision labels (DUFOMap dynamic/static, HDBSCAN clusters) for preprocessed pairs.
+
+    Reads the pairs and their raw logs, never a flow label; writes <store>/pseudolabel/<id>/data/<log_id>.h5,
+    which `train` reads for `loss: seflow`. Exits 1 if any log failed (the others are kept).
+    """
+    options = RunOptions(shard=Shard.parse(shard_text), jobs=jobs, force=force, progress=_show_progress(progress),
+                         progress_interval_s=progress_every, finalize_only=finalize)
+    _run("pseudolabel", workspace, config_path, {"data": data}, options, settings, dry_run)
+
+
+@main.command()
 @click.option("--dataset", required=True, help="A synthetic dataset declared in the data manifest, e.g. demo.")
 @click.option("--jobs", "-j", default=1, show_default=True, type=click.IntRange(min=1), help="Parallel worker processes.")
 @_item_options

@@ -140,7 +140,7 @@ _FLOAT_TEXT = re.compile(r"[-+]?(\d+\.?\d*|\.\d+)[eE][-+]?\d+")
 
 
 #: Pipeline-file sections: one per stage config (see ``deflow_pipeline.specs``) and the cluster resources.
-KNOWN_SECTIONS: frozenset[str] = frozenset({"preprocess", "train", "infer", "eval", "slurm"})
+KNOWN_SECTIONS: frozenset[str] = frozenset({"preprocess", "pseudolabel", "train", "infer", "eval", "slurm"})
 #: Sections people write by analogy that mean nothing here, and where their settings belong instead.
 SECTION_HINTS = {
     "synth": "a synthetic dataset's settings are the 'generator' entry of its dataset in data_manifest.yaml",

@@ -20,6 +20,7 @@ from torch.utils.data import Dataset
 
 from deflow_pipeline.errors import InputError
 from deflow_pipeline.pairs import FramePair, open_pairs_file, read_index, read_pair
+from deflow_pipeline.pseudolabels import open_pseudolabels_file, read_pair_pseudolabels
 
 os.environ.setdefault("HDF5_USE_FILE_LOCKING", "FALSE")  # shared cluster filesystems refuse HDF5 locks
 
@@ -43,6 +44,9 @@ class PairBatch:
     ego1_SE3_ego0_av2: Tensor | None = None  # (B, 4, 4) float32
     flow_av2: Tensor | None = None  # (N0, 3) av2's full flow (float16 values)
     flow_is_dynamic_av2: Tensor | None = None  # (N0,)
+    # SeFlow's pseudo-labels (a dataset opened with pseudolabels=...): cluster id, 0 = static; else None
+    pc0_cluster: Tensor | None = None  # (N0,)
+    pc1_cluster: Tensor | None = None  # (N1,)
 
     def to(self, device: torch.device | str) -> PairBatch:
         moved = {}
@@ -60,10 +64,13 @@ class PairDataset(Dataset[dict[str, Any]]):
     counts are writes), an array's pages stay shared with the parent (``bench/loader.py`` measures both).
     """
 
-    def __init__(self, artifact_path: Path, av2: bool = False) -> None:
-        """``av2``: also read av2's convention (validation, inference); training does without it."""
+    def __init__(self, artifact_path: Path, av2: bool = False, pseudolabels: Path | None = None, labels: bool = True) -> None:
+        """``av2``: also read av2's convention (validation, inference); training does without it.
+        ``pseudolabels``: a pseudolabel artifact of these pairs, read beside them; ``labels=False``: no flow label."""
         self.artifact_path = Path(artifact_path)
         self.av2 = av2
+        self.pseudolabels = Path(pseudolabels) if pseudolabels is not None else None
+        self.read_labels = labels
         index = read_index(self.artifact_path)
         self.files, file_numbers = np.unique(np.asarray(index["file"], dtype=str), return_inverse=True)
         self.file_numbers = file_numbers.astype(np.int32)
@@ -83,19 +90,28 @@ class PairDataset(Dataset[dict[str, Any]]):
         """The log id of every pair (a new array; the dataset keeps one number per pair)."""
         return self.log_names[self.log_numbers]
 
-    def _handle(self, relative: str) -> h5py.File:
+    def _handle(self, relative: str, root: Path | None = None) -> h5py.File:
         if self._pid != os.getpid():  # a forked worker: never reuse the parent's handles
             self._handles, self._pid = {}, os.getpid()
-        if relative not in self._handles:
-            self._handles[relative] = open_pairs_file(self.artifact_path / relative)
-        return self._handles[relative]
+        key = relative if root is None else f"{root}/{relative}"
+        if key not in self._handles:
+            self._handles[key] = (open_pairs_file(self.artifact_path / relative) if root is None
+                                  else open_pseudolabels_file(root / relative))
+        return self._handles[key]
 
     def pair(self, index: int) -> FramePair:
         relative, group = str(self.files[self.file_numbers[index]]), self.groups[index].decode()
-        return read_pair(self.artifact_path / relative, group, self._handle(relative), av2=self.av2)
+        return read_pair(self.artifact_path / relative, group, self._handle(relative), av2=self.av2, labels=self.read_labels)
 
     def __getitem__(self, index: int) -> dict[str, Any]:
-        return pair_sample(self.pair(index))
+        pair = self.pair(index)
+        sample = pair_sample(pair)
+        if self.pseudolabels is not None:
+            relative = str(self.files[self.file_numbers[index]])
+            labels = read_pair_pseudolabels(self.pseudolabels / relative, pair.group_name, self._handle(relative, self.pseudolabels),
+                                            len(pair.pc0_ego1_m), len(pair.pc1_ego1_m))
+            sample.update(pc0_cluster=labels.pc0_cluster, pc1_cluster=labels.pc1_cluster)
+        return sample
 
 
 def pair_sample(pair: FramePair) -> dict[str, Any]:
@@ -126,6 +142,7 @@ def collate_pairs(samples: list[dict[str, Any]]) -> PairBatch:
     labelled = all(s["flow"] is not None for s in samples)
     av2 = all(s.get("ego1_SE3_ego0_av2") is not None for s in samples)
     av2_labelled = av2 and all(s.get("flow_av2") is not None for s in samples)
+    pseudolabelled = all(s.get("pc0_cluster") is not None for s in samples)
     return PairBatch(
         pc0=cat("pc0", torch.float32),
         pc0_batch=batch_index("pc0"),
@@ -141,6 +158,8 @@ def collate_pairs(samples: list[dict[str, Any]]) -> PairBatch:
         ego1_SE3_ego0_av2=torch.from_numpy(np.stack([s["ego1_SE3_ego0_av2"] for s in samples])) if av2 else None,
         flow_av2=cat("flow_av2", torch.float32) if av2_labelled else None,
         flow_is_dynamic_av2=cat("flow_is_dynamic_av2", torch.bool) if av2_labelled else None,
+        pc0_cluster=cat("pc0_cluster", torch.int64) if pseudolabelled else None,
+        pc1_cluster=cat("pc1_cluster", torch.int64) if pseudolabelled else None,
     )
 
 

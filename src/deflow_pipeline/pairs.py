@@ -132,9 +132,7 @@ def write_log_pairs(
     """
     options = dataset_options(compression, compression_level)
     rows = []
-    with h5py.File(path, "w", track_order=True) as handle:
-        for key, value in sorted(file_attrs.items()):
-            handle.attrs[key] = value
+    with new_log_file(path, file_attrs) as handle:
         for pair in pairs:
             group = handle.create_group(pair.group_name, track_order=True)
             if pair.pc0_ego0_m is None or pair.ego1_SE3_ego0_av2 is None:
@@ -163,8 +161,18 @@ def write_log_pairs(
             for name in _GROUP_ATTRS:
                 group.attrs[name] = np.int64(getattr(pair, name))
             rows.append(pair.index_row())
-        handle.attrs["num_pairs"] = len(rows)
     return rows
+
+
+@contextlib.contextmanager
+def new_log_file(path: Path, file_attrs: dict[str, Any]) -> Iterator[h5py.File]:
+    """A new per-log HDF5 file (pairs, predictions, pseudo-labels): these attributes first, then the caller's
+    groups (one per pair, in order); ``num_pairs`` is written last, from the groups."""
+    with h5py.File(path, "w", track_order=True) as handle:
+        for key, value in sorted(file_attrs.items()):
+            handle.attrs[key] = value
+        yield handle
+        handle.attrs["num_pairs"] = len(handle)
 
 
 def dataset_options(compression: Compression = "gzip", compression_level: int = 1) -> dict[str, Any]:
@@ -205,18 +213,19 @@ def create_dataset(group: h5py.Group, name: str, array: NDArray[Any], options: d
         group.create_dataset(name, data=array, chunks=array.shape, **options)
 
 
-def read_pair(path: Path, group_name: str, handle: h5py.File | None = None, av2: bool = True) -> FramePair:
+def read_pair(path: Path, group_name: str, handle: h5py.File | None = None, av2: bool = True, labels: bool = True) -> FramePair:
     """Read one pair; pass an open ``handle`` to read many pairs from one file. ``av2=False`` skips the
     evaluation's ground truth (``ego_motion_av2``, ``flow_av2``, ``flow_is_dynamic_av2``, ``challenge2024``):
-    training needs none of it."""
+    training needs none of it. ``labels=False`` reads no flow label at all, as if the split had none
+    (self-supervised training: it cannot use what it is not given)."""
     if handle is None:
         with open_pairs_file(path) as own:
-            return read_pair(path, group_name, own, av2)
+            return read_pair(path, group_name, own, av2, labels)
     if group_name not in handle:
         raise InputError(path, f"has no pair group '{group_name}'")
     with damaged_data_is_an_input_error(path, group_name, handle.get(group_name)):
         group = handle[group_name]
-        labelled = "flow" in group
+        labelled = labels and "flow" in group
         pc0_ego0, ego_motion = group["pc0_ego0"][()], group["ego_motion"][()]
         return FramePair(
             log_id=str(handle.attrs["log_id"]),

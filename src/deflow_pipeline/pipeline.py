@@ -5,7 +5,9 @@ A pipeline file (``pipelines/*.yaml``) has a section per stage. The chain it imp
 - ``synth`` of every synthetic dataset a preprocess step reads;
 - ``preprocess`` of its own section, and of every ``DATASET/SPLIT`` that train, infer or eval read (with
   default settings, which is what such a reference means), each once;
-- ``train``, after the preprocessing of its train and val data;
+- ``pseudolabel`` of its own section, or (without one) of a SeFlow run's train data with default settings,
+  after the preprocessing of its data;
+- ``train``, after the preprocessing of its train and val data (and the pseudo-labels of a SeFlow run);
 - ``infer``, after its data, and after ``train`` when its checkpoint names a pipeline file;
 - ``eval``, after its data, ``train`` (when a run names a pipeline file) and ``infer`` (the same predictions).
 
@@ -21,11 +23,11 @@ from pathlib import Path
 from deflow_pipeline.config import StageConfig, read_yaml_mapping
 from deflow_pipeline.errors import ConfigError
 from deflow_pipeline.references import ARTIFACT_ID
-from deflow_pipeline.specs import EvalConfig, InferConfig, PreprocessConfig, SynthRequest, TrainConfig
+from deflow_pipeline.specs import EvalConfig, InferConfig, PreprocessConfig, PseudolabelConfig, SynthRequest, TrainConfig
 from deflow_pipeline.workspace import Workspace
 
 #: The stages a pipeline file may have sections for, in the order they run.
-PIPELINE_STAGES = ("preprocess", "train", "infer", "eval")
+PIPELINE_STAGES = ("preprocess", "pseudolabel", "train", "infer", "eval")
 
 
 @dataclass(frozen=True)
@@ -46,6 +48,7 @@ def pipeline_steps(path: Path, workspace: Workspace) -> list[PipelineStep]:
         raise ConfigError(f"{path}: no stage section ({', '.join(PIPELINE_STAGES)}): nothing to run")
     configs = {
         "preprocess": PreprocessConfig.load(path) if "preprocess" in named else None,
+        "pseudolabel": PseudolabelConfig.load(path) if "pseudolabel" in named else None,
         "train": TrainConfig.load(path) if "train" in named else None,
         "infer": InferConfig.load(path) if "infer" in named else None,
         "eval": EvalConfig.load(path) if "eval" in named else None,
@@ -64,8 +67,16 @@ def pipeline_steps(path: Path, workspace: Workspace) -> list[PipelineStep]:
         _add_preprocess(preprocessing, own)
     later: list[PipelineStep] = []
     train = configs["train"]
+    labelling = configs["pseudolabel"]
+    self_supervised = isinstance(train, TrainConfig) and train.loss == "seflow" and train.pseudolabels is None
+    if labelling is None and self_supervised:
+        assert isinstance(train, TrainConfig)
+        labelling = PseudolabelConfig(data=train.train_data)
+    if isinstance(labelling, PseudolabelConfig):
+        later.append(PipelineStep("pseudolabel", "pseudolabel", labelling, data_step(labelling.data)))
     if isinstance(train, TrainConfig):
-        later.append(PipelineStep("train", "train", train, data_step(train.train_data) + data_step(train.val_data)))
+        labels = ("pseudolabel",) if self_supervised else ()
+        later.append(PipelineStep("train", "train", train, data_step(train.train_data) + data_step(train.val_data) + labels))
     infer = configs["infer"]
     if isinstance(infer, InferConfig):
         model = ("train",) if train is not None and _names_a_pipeline(infer.checkpoint) else ()

@@ -17,7 +17,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from deflow_pipeline.errors import InputError
-from deflow_pipeline.pairs import create_dataset, damaged_data_is_an_input_error, dataset_options, open_versioned
+from deflow_pipeline.pairs import create_dataset, damaged_data_is_an_input_error, dataset_options, new_log_file, open_versioned
 
 PREDICTIONS_SCHEMA_VERSION = 1
 
@@ -44,9 +44,7 @@ def write_log_predictions(path: Path, file_attrs: dict[str, Any], predictions: I
     """Write a log's predictions (consumed one at a time) to a new file; return how many pairs."""
     options = dataset_options("gzip", 1)
     count = 0
-    with h5py.File(path, "w", track_order=True) as handle:
-        for key, value in sorted(file_attrs.items()):
-            handle.attrs[key] = value
+    with new_log_file(path, file_attrs) as handle:
         for prediction in predictions:
             group = handle.create_group(prediction.group_name, track_order=True)
             create_dataset(group, "flow", prediction.flow_residual_m.astype(np.float32), options)
@@ -56,7 +54,6 @@ def write_log_predictions(path: Path, file_attrs: dict[str, Any], predictions: I
             for name in ("timestamp_ns_0", "timestamp_ns_1", "num_points_raw_0"):
                 group.attrs[name] = np.int64(getattr(prediction, name))
             count += 1
-        handle.attrs["num_pairs"] = count
     return count
 
 

@@ -26,7 +26,15 @@ from pathlib import Path
 
 from deflow_pipeline.errors import ConfigError, InputError
 from deflow_pipeline.predictor import Predictor, checkpoint_predictor, checkpoint_source, ego_motion_predictor
-from deflow_pipeline.specs import EGO_MOTION, PreprocessConfig, TrainConfig, preprocess_spec, train_spec
+from deflow_pipeline.specs import (
+    EGO_MOTION,
+    PreprocessConfig,
+    PseudolabelConfig,
+    TrainConfig,
+    preprocess_spec,
+    pseudolabel_spec,
+    train_spec,
+)
 from deflow_pipeline.store import InputArtifact, read_manifest_file
 from deflow_pipeline.workspace import Workspace
 
@@ -79,11 +87,33 @@ def resolve_data(reference: str, workspace: Workspace) -> InputArtifact:
     raise ConfigError(f"data {reference!r}: give a preprocess artifact id or DATASET/SPLIT, e.g. demo/train")
 
 
+def resolve_pseudolabels(config: TrainConfig, train: InputArtifact, workspace: Workspace) -> InputArtifact | None:
+    """A SeFlow run's pseudo-labels of its train data: the artifact ``pseudolabels`` names, or the one the default
+    pseudolabel settings make from ``train``; None for other losses."""
+    if config.loss != "seflow":
+        return None
+    command = f"deflow-pipeline pseudolabel --data {config.train_data}"
+    if config.pseudolabels is None:
+        path = workspace.store.root / "pseudolabel" / pseudolabel_spec(PseudolabelConfig(data=train.id), train).artifact_id
+        if workspace.store.manifest("pseudolabel", path.name) is None:
+            raise ConfigError(f"{path}: loss seflow needs the pseudo-labels of {config.train_data}, which do not exist: "
+                              f"run `{command}` first (or give pseudolabels: <artifact id>)")
+    else:
+        if not ARTIFACT_ID.fullmatch(config.pseudolabels):
+            raise ConfigError(f"pseudolabels {config.pseudolabels!r}: give a pseudolabel artifact id (16 hex digits) or nothing")
+        path = workspace.store.find("pseudolabel", config.pseudolabels)
+    found = checked_input(path, workspace, command)
+    if found.manifest.inputs.get("data") != train.id:
+        raise ConfigError(f"{path}: these pseudo-labels were made from preprocess artifact {found.manifest.inputs.get('data')}, "
+                          f"not from train_data {train.id}")
+    return found
+
+
 def train_artifact_id(config: TrainConfig, workspace: Workspace) -> str:
     """The id of the train artifact ``config`` makes (its data must be preprocessed already)."""
     train = resolve_data(config.train_data, workspace)
     val = resolve_data(config.val_data, workspace) if config.val_data else None
-    return train_spec(config, train, val).artifact_id
+    return train_spec(config, train, val, resolve_pseudolabels(config, train, workspace)).artifact_id
 
 
 def resolve_predictor(reference: str, workspace: Workspace | None = None) -> Predictor:

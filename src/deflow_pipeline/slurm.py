@@ -80,6 +80,7 @@ class SlurmConfig(StageConfig):
     signal_seconds: int = Field(300, ge=10, description="train: USR1 this long before the time limit (save, requeue)")
     synth: JobResources = Field(default_factory=lambda: JobResources(shards=4, cpus_per_task=4, mem="8G"))
     preprocess: JobResources = Field(default_factory=lambda: JobResources(shards=16, cpus_per_task=4, mem="8G"))
+    pseudolabel: JobResources = Field(default_factory=lambda: JobResources(shards=16, cpus_per_task=2, mem="8G"))
     infer: JobResources = Field(default_factory=lambda: JobResources(shards=8, cpus_per_task=4, mem="16G"))
     eval: JobResources = Field(default_factory=lambda: JobResources(shards=8, cpus_per_task=4, mem="16G"))
     train: JobResources = Field(default_factory=lambda: JobResources(gpus_per_node=1, cpus_per_task=8, mem="32G"))

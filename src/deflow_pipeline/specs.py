@@ -18,20 +18,22 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import Field, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from deflow_pipeline.config import StageConfig, content_hash
 from deflow_pipeline.datasets import Dataset
+from deflow_pipeline.dufomap_labels import ClusterSettings, DufomapSettings
 from deflow_pipeline.errors import InputError
 from deflow_pipeline.labels import BOUNDING_BOX_EXPANSION_M
 from deflow_pipeline.model.deflow import ModelConfig
 from deflow_pipeline.model.losses import LossName
 from deflow_pipeline.pairs import PAIRS_SCHEMA_VERSION, Compression
 from deflow_pipeline.predictions import PREDICTIONS_SCHEMA_VERSION
+from deflow_pipeline.pseudolabels import PSEUDOLABELS_SCHEMA_VERSION
 from deflow_pipeline.store import ArtifactSpec, InputArtifact, file_sha256, json_safe, write_json
 from deflow_pipeline.tracking import TrackingConfig
 from deflow_pipeline.validation import ValSubset
-from deflow_pipeline.version import library_versions
+from deflow_pipeline.version import library_versions, package_version
 
 TRAIN_SCHEMA_VERSION = 1
 #: 2: strict JSON (null for undefined metrics), incomplete inputs listed. 3: the bucketed metric on the 2024
@@ -86,6 +88,49 @@ def preprocess_spec(config: PreprocessConfig, dataset: Dataset) -> ArtifactSpec:
     )
 
 
+# -- pseudolabel -------------------------------------------------------------------------------------------
+
+
+class PseudolabelConfig(StageConfig):
+    """SeFlow's pseudo-labels of a preprocess artifact (any split, labelled or not) from its raw logs.
+
+    Every key but ``dufomap_threads`` is part of the artifact id."""
+
+    section = "pseudolabel"
+    not_in_identity = ("dufomap_threads",)
+
+    data: str = Field(description="a preprocess artifact id, or DATASET/SPLIT (default preprocess settings)")
+    dufomap: DufomapSettings = Field(default_factory=DufomapSettings)
+    clustering: ClusterSettings = Field(default_factory=ClusterSettings)
+    min_sweeps: int = Field(5, ge=2, description="a log with fewer sweeps fails: its map cannot tell moving from static")
+    dufomap_threads: int = Field(1, ge=0, le=256, description="DUFOMap's threads per log (0: all cores)")
+
+
+def pseudolabel_spec(config: PseudolabelConfig, data: InputArtifact) -> ArtifactSpec:
+    """The identity of the pseudo-labels ``config`` makes from a preprocess artifact (by id and content)."""
+    settings = {key: value for key, value in config.identity().items() if key != "data"}
+    return ArtifactSpec(
+        stage="pseudolabel",
+        config=settings,
+        inputs={"data": data.id, "data_content": data.digest, "dufomap": package_version("dufomap"),
+                "hdbscan": package_version("hdbscan")},
+        schema_version=PSEUDOLABELS_SCHEMA_VERSION,
+    )
+
+
+class SeFlowLossConfig(BaseModel):
+    """SeFlow's loss: its four terms' weights (all 1 in the reference), the chamfer truncation, the dynamic gate."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    chamfer: float = Field(1.0, ge=0)
+    dynamic_chamfer: float = Field(1.0, ge=0)
+    static: float = Field(1.0, ge=0)
+    cluster: float = Field(1.0, ge=0)
+    truncate_m: float = Field(2.0, gt=0, description="chamfer distances above this are dropped (2 m: 20 m/s)")
+    dynamic_gate_points: int = Field(256, ge=0, description="dynamic terms only when both sweeps have more dynamic points")
+
+
 # -- train -------------------------------------------------------------------------------------------------
 
 
@@ -117,6 +162,18 @@ class TrainConfig(StageConfig):
     val_subset: ValSubset = "official"
     val_batch_size: int = Field(4, ge=1, description="pairs per forward pass in validation, per device")
     tracking: TrackingConfig = Field(default_factory=TrackingConfig)
+    #: loss seflow only: the pseudo-labels (a pseudolabel artifact id of train_data; None: the one the default
+    #: pseudolabel settings make) and the loss's settings. Neither is in the id of another loss's run.
+    pseudolabels: str | None = Field(None, description="loss seflow: pseudolabel artifact id (None: default settings)")
+    seflow: SeFlowLossConfig = Field(default_factory=lambda: SeFlowLossConfig())
+
+    def identity(self) -> dict[str, Any]:
+        """Every key but tracking; the SeFlow keys only for a SeFlow run (other runs keep their ids)."""
+        found = super().identity()
+        if self.loss != "seflow":
+            found.pop("pseudolabels", None)
+            found.pop("seflow", None)
+        return found
 
     @model_validator(mode="after")
     def _batches(self) -> TrainConfig:
@@ -127,6 +184,8 @@ class TrainConfig(StageConfig):
             )
         if self.val_every_steps is not None and self.val_every_epochs != 1:
             raise ValueError("set val_every_steps or val_every_epochs, not both")
+        if self.pseudolabels is not None and self.loss != "seflow":
+            raise ValueError(f"pseudolabels are read by loss: seflow only (this config's loss is {self.loss})")
         return self
 
     def validates_after(self, steps_done: int, steps_per_epoch: int, total_steps: int) -> bool:
@@ -138,15 +197,16 @@ class TrainConfig(StageConfig):
         return steps_done % (steps_per_epoch * self.val_every_epochs) == 0
 
 
-def train_spec(config: TrainConfig, train: InputArtifact, val: InputArtifact | None) -> ArtifactSpec:
-    """The identity of the model ``config`` trains on these preprocess artifacts (by id and content)."""
-    return ArtifactSpec(
-        stage="train",
-        config=config.identity(),
-        inputs={"train": train.id, "val": val.id if val else None,
-                "train_content": train.digest, "val_content": val.digest if val else None},
-        schema_version=TRAIN_SCHEMA_VERSION,
-    )
+def train_spec(
+    config: TrainConfig, train: InputArtifact, val: InputArtifact | None, pseudolabels: InputArtifact | None = None,
+) -> ArtifactSpec:
+    """The identity of the model ``config`` trains on these preprocess artifacts (by id and content), and on
+    these pseudo-labels for a SeFlow run."""
+    inputs = {"train": train.id, "val": val.id if val else None,
+              "train_content": train.digest, "val_content": val.digest if val else None}
+    if pseudolabels is not None:
+        inputs.update(pseudolabels=pseudolabels.id, pseudolabels_content=pseudolabels.digest)
+    return ArtifactSpec(stage="train", config=config.identity(), inputs=inputs, schema_version=TRAIN_SCHEMA_VERSION)
 
 
 @dataclass(frozen=True)
@@ -334,11 +394,14 @@ __all__ = [
     "InferConfig",
     "InferRunConfig",
     "PreprocessConfig",
+    "PseudolabelConfig",
+    "SeFlowLossConfig",
     "SynthRequest",
     "TrainConfig",
     "TrainRunConfig",
     "eval_spec",
     "infer_spec",
     "preprocess_spec",
+    "pseudolabel_spec",
     "train_spec",
 ]

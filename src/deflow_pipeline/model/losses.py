@@ -14,7 +14,8 @@ from typing import Literal
 import torch
 from torch import Tensor
 
-LossName = Literal["deflow", "fastflow3d", "zeroflow"]
+#: seflow: self-supervised (model/seflow_loss.py), from points and pseudo-labels, never the labelled flow.
+LossName = Literal["deflow", "fastflow3d", "zeroflow", "seflow"]
 FRAME_PERIOD_S = 0.1
 #: DeFlow's speed groups (m/s): < 0.4, 0.4–1.0, > 1.0.
 DEFLOW_SPEED_EDGES_MPS = (0.4, 1.0)

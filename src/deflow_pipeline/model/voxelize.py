@@ -30,6 +30,12 @@ class PillarGrid:
         return int(round((self.range_max_m[1] - self.range_min_m[1]) / self.voxel_size_m[1]))
 
 
+def in_grid(points: Tensor, grid: PillarGrid) -> Tensor:
+    """(N,) whether each point (N, 3) lies in the grid: ``range_min <= p < range_max`` in float32."""
+    points = points.to(torch.float32)
+    return ((points >= points.new_tensor(grid.range_min_m)) & (points < points.new_tensor(grid.range_max_m))).all(dim=1)
+
+
 @dataclass(frozen=True)
 class Voxelized:
     """The in-range points of a ragged batch, and the pillars they fall into."""
@@ -61,7 +67,7 @@ def voxelize(points: Tensor, batch_index: Tensor, grid: PillarGrid) -> Voxelized
     low = points.new_tensor(grid.range_min_m)
     high = points.new_tensor(grid.range_max_m)
     size = points.new_tensor(grid.voxel_size_m)
-    in_range = ((points >= low) & (points < high)).all(dim=1)
+    in_range = in_grid(points, grid)
     kept = points[in_range]
     cell_xyz = torch.floor((kept - low) / size).to(torch.int64)
     # A point just below range_max can still round up into the cell past the edge: keep the grid closed.

@@ -15,6 +15,7 @@ from deflow_pipeline.kernel import Stage
 _STAGES = {
     "synth": ("deflow_pipeline.stages.synth", "SynthStage"),
     "preprocess": ("deflow_pipeline.stages.preprocess", "PreprocessStage"),
+    "pseudolabel": ("deflow_pipeline.stages.pseudolabel", "PseudolabelStage"),
     "train": ("deflow_pipeline.stages.train", "TrainStage"),
     "infer": ("deflow_pipeline.stages.infer", "InferStage"),
     "eval": ("deflow_pipeline.stages.eval", "EvalStage"),

@@ -53,8 +53,10 @@ from deflow_pipeline.metrics_log import METRICS_FILE, append_metrics, truncate_m
 from deflow_pipeline.model.checkpoints import make_checkpoint, read_checkpoint, save_checkpoint
 from deflow_pipeline.model.deflow import SceneFlowModel, count_parameters
 from deflow_pipeline.model.losses import batch_loss
+from deflow_pipeline.model.seflow_loss import SeFlowWeights, seflow_batch_loss
+from deflow_pipeline.model.voxelize import in_grid
 from deflow_pipeline.progress import Progress
-from deflow_pipeline.references import resolve_data
+from deflow_pipeline.references import resolve_data, resolve_pseudolabels
 from deflow_pipeline.specs import RUN_CONFIG_FILE, TrainConfig, TrainRunConfig, train_spec
 from deflow_pipeline.store import ArtifactSpec, InputArtifact, Manifest, stage_artifact, utc_now
 from deflow_pipeline.tracking import Tracker, default_run_name
@@ -73,6 +75,7 @@ class TrainPlan:
     config: TrainConfig
     train: InputArtifact
     val: InputArtifact | None
+    pseudolabels: InputArtifact | None = None  # loss seflow
 
 
 class TrainStage(Stage[TrainConfig, TrainPlan]):
@@ -82,18 +85,18 @@ class TrainStage(Stage[TrainConfig, TrainPlan]):
     progress_unit = "model"
     distributed = True
 
-    def _inputs(self, config: TrainConfig, workspace: Workspace) -> tuple[InputArtifact, InputArtifact | None]:
+    def _inputs(self, config: TrainConfig, workspace: Workspace) -> tuple[InputArtifact, InputArtifact | None, InputArtifact | None]:
         train = resolve_data(config.train_data, workspace)
         val = resolve_data(config.val_data, workspace) if config.val_data else None
-        return train, val
+        return train, val, resolve_pseudolabels(config, train, workspace)
 
     def spec(self, config: TrainConfig, workspace: Workspace) -> ArtifactSpec:
         return train_spec(config, *self._inputs(config, workspace))
 
     def open(self, config: TrainConfig, workspace: Workspace) -> Target[TrainPlan]:
-        train, val = self._inputs(config, workspace)
-        artifact = workspace.store.open(train_spec(config, train, val))
-        return Target(artifact, (ITEM,), TrainPlan(config, train, val), records=process_rank() == 0)
+        train, val, pseudolabels = self._inputs(config, workspace)
+        artifact = workspace.store.open(train_spec(config, train, val, pseudolabels))
+        return Target(artifact, (ITEM,), TrainPlan(config, train, val, pseudolabels), records=process_rank() == 0)
 
     @contextlib.contextmanager
     def prepare(self, target: Target[TrainPlan], options: RunOptions, todo: Sequence[str]) -> Iterator[ItemWork]:
@@ -167,8 +170,14 @@ class _Training:
             train_path = stage_artifact(train_path, options.stage_data)
             val_path = stage_artifact(val_path, options.stage_data) if val_path else None
         self.train_path, self.val_path = train_path, val_path
-        self.train_set = PairDataset(train_path)
-        check_labelled(self.train_set, "train")
+        if target.context.pseudolabels is not None:
+            # Self-supervised: the pairs without any flow label (the split may have none), and the pseudo-labels.
+            self.train_set = PairDataset(train_path, labels=False, pseudolabels=target.context.pseudolabels.path)
+            if len(self.train_set) == 0:
+                raise InputError(train_path, "train data has no pairs")
+        else:
+            self.train_set = PairDataset(train_path)
+            check_labelled(self.train_set, "train")
         self.val_set = PairDataset(val_path, av2=True) if val_path else None  # scored on av2's ground truth, as eval does
         self.val_positions: list[int] = []
         if self.val_set is not None:
@@ -360,9 +369,18 @@ class _Training:
             sync = ddp.no_sync() if (ddp is not None and a < self.accumulation - 1) else contextlib.nullcontext()
             with sync, autocast:
                 output = network(batch.pc0, batch.pc0_batch, batch.pc1, batch.pc1_batch, batch.batch_size)
-                use = output.in_range & batch.flow_is_valid  # type: ignore[operator]
-                loss = batch_loss(config.loss, output.flow_residual_m.float(), batch.flow, use,  # type: ignore[arg-type]
-                                  batch.flow_category, batch.pc0_batch, batch.batch_size) / self.accumulation  # type: ignore[arg-type]
+                if config.loss == "seflow":
+                    settings = config.seflow
+                    assert batch.pc0_cluster is not None and batch.pc1_cluster is not None
+                    loss = seflow_batch_loss(
+                        batch.pc0, output.flow_residual_m.float(), output.in_range, batch.pc0_batch, batch.pc0_cluster,
+                        batch.pc1, in_grid(batch.pc1, model.grid), batch.pc1_batch, batch.pc1_cluster, batch.batch_size,
+                        SeFlowWeights(settings.chamfer, settings.dynamic_chamfer, settings.static, settings.cluster),
+                        settings.truncate_m ** 2, settings.dynamic_gate_points) / self.accumulation
+                else:
+                    use = output.in_range & batch.flow_is_valid  # type: ignore[operator]
+                    loss = batch_loss(config.loss, output.flow_residual_m.float(), batch.flow, use,  # type: ignore[arg-type]
+                                      batch.flow_category, batch.pc0_batch, batch.batch_size) / self.accumulation  # type: ignore[arg-type]
                 loss.backward()
             loss_total += float(loss.detach())
         max_norm = config.grad_clip_norm if config.grad_clip_norm is not None else math.inf

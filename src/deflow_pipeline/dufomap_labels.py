@@ -1,0 +1,154 @@
+"""SeFlow's pseudo-labels of a log: DUFOMap's dynamic/static label per point, HDBSCAN's cluster of the dynamic ones.
+
+DUFOMap (the ``dufomap`` package) builds one map per log: every sweep is ray-cast into it from the lidar's
+origin in the world frame, all points included (ground too), cropped to ``min_range_m < ‖p‖ < max_range_m``
+from the sensor; voxels seen empty at any time are *void*. After its clustering pass, a point is dynamic when
+its voxel is void. The world frame is the log's first ego pose (city coordinates are kilometres; the map holds
+float32). The ray origin is AV2's ``up_lidar`` (``calibration/egovehicle_SE3_sensor.feather``): the two AV2
+units differ by 0.115 m in height and under 5 mm across, and a height offset does not change the labels,
+while the 1.35 m lever arm from the ego origin would (in turns).
+
+Labels follow the SeFlow reference (docs: its data preparation): dynamic only off the ground and inside the
+integrated range (points nearer than ``min_range_m`` lie in voxels rays crossed, and would read dynamic);
+then, per sweep, HDBSCAN on the dynamic points (``min_cluster_size`` 20, ``cluster_selection_epsilon`` 0.7 m):
+cluster ids from 1, HDBSCAN's noise 0 like static; a sweep with fewer dynamic points than ``min_cluster_size``
+has no clusters. Everything is deterministic for the same input.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+from numpy.typing import NDArray
+from pydantic import BaseModel, ConfigDict, Field
+
+from deflow_pipeline.av2log import AV2Log
+from deflow_pipeline.errors import InputError
+from deflow_pipeline.geometry import SE3
+
+CALIBRATION_FILE = Path("calibration") / "egovehicle_SE3_sensor.feather"
+RAY_ORIGIN_SENSOR = "up_lidar"
+
+
+class DufomapSettings(BaseModel):
+    """DUFOMap's settings as the SeFlow reference (v1) gives them."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    resolution_m: float = Field(0.2, gt=0, le=2, description="voxel edge")
+    inflate_hits_m: float = Field(0.2, ge=0, le=2, description="d_s: hit inflation distance")
+    inflate_unknown_voxels: int = Field(1, ge=0, le=10, description="d_p: unknown inflation, in voxels")
+    min_range_m: float = Field(2.0, ge=0, description="points nearer to the lidar are not integrated, and not labelled dynamic")
+    max_range_m: float = Field(50.0, gt=0, description="points farther are not integrated, and not labelled dynamic")
+    cluster_depth: int = Field(0, ge=0, le=10, description="DUFOMap's clustering depth (0: leaf voxels)")
+    cluster_min_voxels: int = Field(20, ge=1, description="void clusters with fewer voxels are dropped")
+    cluster_max_distance_m: float = Field(0.2, gt=0, description="linking distance of DUFOMap's clustering")
+
+
+class ClusterSettings(BaseModel):
+    """HDBSCAN (the ``hdbscan`` package) on each sweep's dynamic points, as the SeFlow reference sets it."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    min_cluster_size: int = Field(20, ge=2)
+    cluster_selection_epsilon_m: float = Field(0.7, ge=0)
+    min_samples: int | None = Field(None, ge=1, description="None: min_cluster_size, as HDBSCAN's default")
+
+
+@dataclass(frozen=True)
+class SweepLabels:
+    """One sweep's pseudo-labels, over the rows of its sweep file."""
+
+    timestamp_ns: int
+    dynamic: NDArray[np.uint8]  # (R,) 1: DUFOMap dynamic (off the ground, in range), else 0
+    cluster: NDArray[np.int16]  # (R,) 0: static, noise or no clustering; k >= 1: a dynamic cluster
+
+
+@dataclass(frozen=True)
+class LogLabelTiming:
+    dufomap_s: float
+    cluster_s: float
+
+
+def ray_origin(log_dir: Path) -> SE3:
+    """``ego_SE3_up_lidar`` from the log's calibration file, with a clear error when it is missing."""
+    path = log_dir / CALIBRATION_FILE
+    if not path.is_file():
+        raise InputError(path, f"missing: DUFOMap casts rays from the lidar ({RAY_ORIGIN_SENSOR}), whose pose it gives")
+    try:
+        table = pd.read_feather(path)
+        row = table[table["sensor_name"] == RAY_ORIGIN_SENSOR].iloc[0]
+        values = [float(row[name]) for name in ("qw", "qx", "qy", "qz", "tx_m", "ty_m", "tz_m")]
+    except (OSError, ValueError, KeyError, IndexError) as error:
+        raise InputError(path, f"has no {RAY_ORIGIN_SENSOR} row with qw..qz, tx_m..tz_m ({type(error).__name__}: {error})") from None
+    return SE3.from_quaternion(*values)
+
+
+def label_log(
+    log: AV2Log, non_ground_rows: dict[int, NDArray[np.int32]], dufomap: DufomapSettings, cluster: ClusterSettings,
+    min_sweeps: int, threads: int = 1,
+) -> tuple[list[SweepLabels], LogLabelTiming]:
+    """Pseudo-labels of every sweep in ``non_ground_rows`` (timestamp → the sweep's non-ground rows)."""
+    # DUFOMap logs its settings through glog at INFO for every map: errors only (set before the import).
+    os.environ.setdefault("GLOG_minloglevel", "2")
+    from dufomap import dufomap as Dufomap  # the optional 'seflow' extra
+
+    timestamps = sorted(int(t) for t in log.sweep_timestamps_ns)
+    if len(timestamps) < min_sweeps:
+        raise InputError(log.log_dir, f"has {len(timestamps)} sweep(s); a DUFOMap map needs at least min_sweeps = "
+                                      f"{min_sweeps} to tell moving from static")
+    ego_SE3_sensor = ray_origin(log.log_dir)
+    world_SE3_city = log.city_SE3_ego(timestamps[0]).inverse()
+    started = time.perf_counter()
+    mapper = Dufomap(dufomap.resolution_m, dufomap.inflate_hits_m, dufomap.inflate_unknown_voxels, num_threads=threads)
+    mapper.setCluster(dufomap.cluster_depth, dufomap.cluster_min_voxels, dufomap.cluster_max_distance_m)
+    sweeps, poses = {}, {}
+    for t in timestamps:
+        sweep = log.read_sweep(t)
+        world_SE3_sensor = world_SE3_city.compose(log.city_SE3_ego(t)).compose(ego_SE3_sensor)
+        points_sensor = ego_SE3_sensor.inverse().transform_points(sweep.xyz_ego_m.astype(np.float64))
+        distance = np.linalg.norm(points_sensor, axis=1)
+        integrated = (distance > dufomap.min_range_m) & (distance < dufomap.max_range_m)
+        mapper.run(points_sensor[integrated], world_SE3_sensor.as_matrix(), cloud_transform=True)
+        sweeps[t], poses[t] = (sweep, points_sensor, integrated), world_SE3_sensor
+    mapper.oncePropagateCluster(if_propagate=True, if_cluster=True)
+    void = {}
+    for t in non_ground_rows:
+        sweep, points_sensor, integrated = sweeps[t]
+        void[t] = (np.asarray(mapper.segment(points_sensor, poses[t].as_matrix(), cloud_transform=True)) > 0) & integrated
+    dufomap_s = time.perf_counter() - started
+    started = time.perf_counter()
+    labels = []
+    for t, rows in sorted(non_ground_rows.items()):
+        sweep = sweeps[t][0]
+        raw_rows = sweep.row_index  # finite rows; pairs' indices refer to file rows
+        dynamic = np.zeros(sweep.num_points_raw, dtype=np.uint8)
+        position = np.searchsorted(raw_rows, rows)
+        on = void[t][position]
+        dynamic[rows[on]] = 1
+        clusters = np.zeros(sweep.num_points_raw, dtype=np.int16)
+        moving_rows = rows[on]
+        clusters[moving_rows] = cluster_ids(sweep.xyz_ego_m[position[on]].astype(np.float64), cluster)
+        labels.append(SweepLabels(t, dynamic, clusters))
+    return labels, LogLabelTiming(dufomap_s, time.perf_counter() - started)
+
+
+def cluster_ids(points_m: NDArray[np.float64], settings: ClusterSettings) -> NDArray[np.int16]:
+    """HDBSCAN cluster of each point, from 1; noise 0; all 0 when there are fewer points than a cluster needs."""
+    if len(points_m) < settings.min_cluster_size:
+        return np.zeros(len(points_m), dtype=np.int16)
+    # The ``hdbscan`` package (scikit-learn-contrib, the reference's): scikit-learn 1.9.1's own HDBSCAN raised a
+    # TypeError inside its epsilon search on 6 of 12 synthetic logs (docs/decisions.md, issue 14).
+    import hdbscan  # the optional 'seflow' extra
+
+    found = hdbscan.HDBSCAN(min_cluster_size=settings.min_cluster_size, min_samples=settings.min_samples,
+                            cluster_selection_epsilon=settings.cluster_selection_epsilon_m).fit_predict(points_m)
+    return (np.asarray(found) + 1).astype(np.int16)
+
+
+__all__ = ["ClusterSettings", "DufomapSettings", "LogLabelTiming", "SweepLabels", "cluster_ids", "label_log", "ray_origin"]

@@ -1,0 +1,73 @@
+"""The HDF5 contract of the pseudolabel stage: SeFlow's per-point labels beside a preprocess artifact's pairs.
+
+One file per log, ``data/<log_id>.h5``; one group per frame pair, named by t0's timestamp_ns like the pairs
+file, holding for the pair's pc0 and pc1 points (same order as the pairs file) DUFOMap's dynamic label and
+the HDBSCAN cluster id (docs/hdf5-schema.md, "Pseudo-labels"). Bump :data:`PSEUDOLABELS_SCHEMA_VERSION`
+whenever a dataset's name, dtype or meaning changes: it is part of every pseudolabel artifact id.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+from numpy.typing import NDArray
+
+from deflow_pipeline.errors import InputError
+from deflow_pipeline.pairs import create_dataset, damaged_data_is_an_input_error, dataset_options, new_log_file, open_versioned
+
+PSEUDOLABELS_SCHEMA_VERSION = 1
+_DATASETS = ("pc0_dynamic", "pc0_cluster", "pc1_dynamic", "pc1_cluster")
+
+
+@dataclass(frozen=True)
+class PairPseudoLabels:
+    """One pair's pseudo-labels: 1 = DUFOMap dynamic; cluster 0 = static (or noise), k >= 1 a dynamic cluster."""
+
+    timestamp_ns_0: int
+    pc0_dynamic: NDArray[np.uint8]  # (N0,)
+    pc0_cluster: NDArray[np.int16]  # (N0,)
+    pc1_dynamic: NDArray[np.uint8]  # (N1,)
+    pc1_cluster: NDArray[np.int16]  # (N1,)
+
+    @property
+    def group_name(self) -> str:
+        return str(self.timestamp_ns_0)
+
+
+def write_log_pseudolabels(path: Path, file_attrs: dict[str, Any], pairs: Iterable[PairPseudoLabels]) -> int:
+    """Write a log's pseudo-labels to a new file; return how many pairs."""
+    options = dataset_options("gzip", 1)
+    count = 0
+    with new_log_file(path, file_attrs) as handle:
+        for pair in pairs:
+            group = handle.create_group(pair.group_name, track_order=True)
+            for name in _DATASETS:
+                create_dataset(group, name, getattr(pair, name), options)
+            count += 1
+    return count
+
+
+def open_pseudolabels_file(path: Path) -> h5py.File:
+    return open_versioned(path, PSEUDOLABELS_SCHEMA_VERSION, "pseudo-labels")
+
+
+def read_pair_pseudolabels(path: Path, group_name: str, handle: h5py.File, num_points_0: int, num_points_1: int) -> PairPseudoLabels:
+    """One pair's pseudo-labels; a missing pair or other point counts are errors that name the file."""
+    if group_name not in handle:
+        raise InputError(path, f"has no pseudo-labels for the pair at t0 = {group_name}")
+    with damaged_data_is_an_input_error(path, group_name, handle.get(group_name)):
+        group = handle[group_name]
+        labels = PairPseudoLabels(int(group_name), *(group[name][()] for name in _DATASETS))
+    if len(labels.pc0_cluster) != num_points_0 or len(labels.pc1_cluster) != num_points_1:
+        raise InputError(path, f"pseudo-labels of pair {group_name} cover {len(labels.pc0_cluster)} + {len(labels.pc1_cluster)} "
+                               f"points, the pair {num_points_0} + {num_points_1}: made from other data")
+    return labels
+
+
+__all__ = ["PSEUDOLABELS_SCHEMA_VERSION", "PairPseudoLabels", "open_pseudolabels_file", "read_pair_pseudolabels",
+           "write_log_pseudolabels"]

@@ -1,0 +1,126 @@
+"""The pseudolabel stage: SeFlow's self-supervision labels for every pair of a preprocess artifact, from raw logs.
+
+Items are logs. A log's item reads its pairs (which points were kept, in which order) and its raw log (every
+sweep, the poses, the lidar's calibration), builds one DUFOMap map of the whole log, labels each kept point
+dynamic or static, clusters each sweep's dynamic points with HDBSCAN, and writes ``data/<log_id>.h5``
+(``deflow_pipeline.pseudolabels``), then its record. Labelled or not, the split's flow labels are never read.
+A log DUFOMap or HDBSCAN cannot handle fails alone, with its reason; re-running redoes only what is missing.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from deflow_pipeline.av2log import AV2Log
+from deflow_pipeline.config import canonical_json
+from deflow_pipeline.datasets import LogEntry
+from deflow_pipeline.dufomap_labels import label_log
+from deflow_pipeline.errors import ConfigError, InputError
+from deflow_pipeline.kernel import ItemResult, RunOptions, Stage, StageRun, Target, run_stage
+from deflow_pipeline.pairs import open_pairs_file, read_index, read_pair
+from deflow_pipeline.pseudolabels import PSEUDOLABELS_SCHEMA_VERSION, PairPseudoLabels, write_log_pseudolabels
+from deflow_pipeline.references import resolve_data
+from deflow_pipeline.specs import PseudolabelConfig, pseudolabel_spec
+from deflow_pipeline.store import ArtifactSpec, InputArtifact, Manifest, atomic_path
+from deflow_pipeline.version import code_version, package_version
+from deflow_pipeline.workspace import Workspace
+
+
+@dataclass(frozen=True)
+class PseudolabelPlan:
+    config: PseudolabelConfig
+    data: InputArtifact
+    index: pd.DataFrame
+    logs: dict[str, LogEntry]  # the raw logs, by id
+    file_attrs: dict[str, Any]
+
+
+class PseudolabelStage(Stage[PseudolabelConfig, PseudolabelPlan]):
+    name = "pseudolabel"
+    config_type = PseudolabelConfig
+    parallel = True
+
+    def spec(self, config: PseudolabelConfig, workspace: Workspace) -> ArtifactSpec:
+        return pseudolabel_spec(config, resolve_data(config.data, workspace))
+
+    def open(self, config: PseudolabelConfig, workspace: Workspace) -> Target[PseudolabelPlan]:
+        _require_packages()
+        data = resolve_data(config.data, workspace)
+        index = read_index(data.path)
+        source = data.manifest.inputs.get("dataset") or {}
+        dataset, split = source.get("name"), source.get("split")
+        if not dataset or not split:
+            raise InputError(data.path, "its manifest names no dataset and split: the raw logs cannot be found")
+        logs = {entry.log_id: entry for entry in workspace.dataset(str(dataset)).list_logs(str(split))}
+        missing = sorted(set(index["log_id"]) - set(logs))
+        if missing:
+            raise InputError(data.path, f"holds log {missing[0]}, which dataset {dataset}/{split} no longer has: "
+                                        "the raw logs are needed for DUFOMap's map")
+        artifact = workspace.store.open(pseudolabel_spec(config, data))
+        attrs = {"schema_version": PSEUDOLABELS_SCHEMA_VERSION, "artifact_id": artifact.id, "data_artifact": data.id,
+                 "config": canonical_json(config.identity()), "code_version": canonical_json(code_version()),
+                 "dufomap_version": package_version("dufomap"), "hdbscan_version": package_version("hdbscan")}
+        plan = PseudolabelPlan(config, data, index, logs, attrs)
+        return Target(artifact, tuple(sorted(set(index["log_id"]))), plan)
+
+    def run_item(self, target: Target[PseudolabelPlan], item: str) -> ItemResult:
+        plan, artifact = target.context, target.artifact
+        output = artifact.path / "data" / f"{item}.h5"
+        artifact.remove_temporaries([output, artifact.item_record_path(item)])
+        file = plan.data.path / str(plan.index.loc[plan.index["log_id"] == item, "file"].iloc[0])
+        pairs = []
+        with open_pairs_file(file) as handle:
+            for name in sorted(handle.keys(), key=int):
+                pair = read_pair(file, name, handle, av2=False)
+                pairs.append((pair.timestamp_ns_0, pair.timestamp_ns_1, pair.pc0_index, pair.pc1_index))
+        non_ground = {t0: rows0 for t0, _, rows0, _ in pairs} | {t1: rows1 for _, t1, _, rows1 in pairs}
+        log = AV2Log.open(plan.logs[item].log_dir, False)
+        config = plan.config
+        sweeps, timing = label_log(log, non_ground, config.dufomap, config.clustering, config.min_sweeps, config.dufomap_threads)
+        by_time = {labels.timestamp_ns: labels for labels in sweeps}
+        results = [PairPseudoLabels(t0, by_time[t0].dynamic[rows0], by_time[t0].cluster[rows0],
+                                    by_time[t1].dynamic[rows1], by_time[t1].cluster[rows1]) for t0, t1, rows0, rows1 in pairs]
+        with atomic_path(output) as tmp:
+            write_log_pseudolabels(tmp, {**plan.file_attrs, "log_id": item}, results)
+        points = sum(len(r.pc0_dynamic) for r in results)
+        details = {
+            "num_pairs": len(results),
+            "pc0_points": points,
+            "pc0_dynamic_share": round(sum(int(r.pc0_dynamic.sum()) for r in results) / max(points, 1), 6),
+            "pc0_clustered_share": round(sum(int((r.pc0_cluster > 0).sum()) for r in results) / max(points, 1), 6),
+            "clusters_per_sweep": round(float(np.mean([len(np.unique(s.cluster[s.cluster > 0])) for s in sweeps])), 3),
+            "dufomap_s": round(timing.dufomap_s, 3),
+            "cluster_s": round(timing.cluster_s, 3),
+        }
+        return [output], details
+
+    def summarize(self, target: Target[PseudolabelPlan], manifest: Manifest) -> tuple[str, list[str], dict[str, Any]]:
+        done = [state.details for state in manifest.items.values() if state.status == "done"]
+        if not done:
+            return "", [], {}
+        pairs = sum(d.get("num_pairs", 0) for d in done)
+        share = sum(d.get("pc0_dynamic_share", 0.0) * d.get("pc0_points", 0) for d in done) / max(sum(d.get("pc0_points", 0) for d in done), 1)
+        seconds = sum(d.get("dufomap_s", 0.0) + d.get("cluster_s", 0.0) for d in done)
+        return f"{pairs} pairs", [f"DUFOMap dynamic: {share:.2%} of the pc0 points; {seconds / max(pairs, 1):.3f} s/pair "
+                                  f"(DUFOMap and HDBSCAN)"], {"pairs": pairs}
+
+
+def _require_packages() -> None:
+    for module, package in (("dufomap", "dufomap"), ("hdbscan", "hdbscan")):
+        try:
+            __import__(module)
+        except ImportError:
+            raise ConfigError(f"the pseudolabel stage needs the {package} package: pip install 'deflow-pipeline[seflow]' "
+                              "(or `make pseudolabel`, which installs it)") from None
+
+
+def pseudolabel(config: PseudolabelConfig, workspace: Workspace | None = None, options: RunOptions = RunOptions()) -> StageRun:
+    """Pseudo-label this shard's logs of ``config.data``; skip logs already done unless ``force``."""
+    return run_stage(PseudolabelStage(), config, workspace or Workspace.at(), options)
+
+
+__all__ = ["PseudolabelConfig", "PseudolabelStage", "pseudolabel"]
