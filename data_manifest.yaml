@@ -27,7 +27,7 @@ datasets:
       lidar: {azimuth_steps: 600}
   av2-sample:
     kind: av2-sensor            # <root>/sensor/<split>/<log_id>/ as in the AV2 sensor dataset
-    root: ../shared/data/av2-sample
+    root: data/av2-sample      # in this repository, with its NOTICE.md
     version: "excerpt-1"
     description: >-
       Real AV2 excerpt (CC BY-NC-SA 4.0, see its NOTICE.md): one labelled val frame pair, its unlabelled

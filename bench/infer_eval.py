@@ -35,7 +35,7 @@ from deflow_pipeline.store import Store
 from deflow_pipeline.workspace import Workspace
 
 REPO = Path(__file__).resolve().parents[1]
-SOURCE_LOG = REPO.parent / "shared/data/av2-sample/sensor/val/7fab2350-7eaf-3b7e-a39d-6937a4c1bede"
+SOURCE_LOG = REPO / "data/av2-sample/sensor/val/7fab2350-7eaf-3b7e-a39d-6937a4c1bede"
 CONFIGS = {
     "demo": ModelConfig.model_validate(yaml.safe_load((REPO / "pipelines/demo.yaml").read_text())["train"]["model"]),
     "paper": ModelConfig(),

@@ -30,7 +30,7 @@ from deflow_pipeline.store import Store
 from deflow_pipeline.workspace import Workspace
 
 REPO = Path(__file__).resolve().parents[1]
-SOURCE_LOG = REPO.parent / "shared/data/av2-sample/sensor/val/7fab2350-7eaf-3b7e-a39d-6937a4c1bede"
+SOURCE_LOG = REPO / "data/av2-sample/sensor/val/7fab2350-7eaf-3b7e-a39d-6937a4c1bede"
 
 
 def build(root: Path, num_logs: int, num_sweeps: int) -> Path:

@@ -11,14 +11,15 @@ import pytest
 from excerpt import tile_log
 
 REPO = Path(__file__).resolve().parents[1]
-SHARED = REPO.parent / "shared"
-SAMPLE_ROOT = SHARED / "data" / "av2-sample"
+SHARED = REPO.parent / "shared"  # the reference documents and the local SLURM tools, beside the repository
+DATA_ROOT = REPO / "data"  # the AV2 excerpt ships inside the repository (its NOTICE.md: CC BY-NC-SA 4.0)
+SAMPLE_ROOT = DATA_ROOT / "av2-sample"
 VAL_LOG_ID = "7fab2350-7eaf-3b7e-a39d-6937a4c1bede"
 VAL_LOG = SAMPLE_ROOT / "sensor" / "val" / VAL_LOG_ID
 REPO_MANIFEST = REPO / "data_manifest.yaml"
 
 if not VAL_LOG.is_dir():  # pragma: no cover - a broken checkout, not a test outcome
-    raise RuntimeError(f"the AV2 excerpt is expected at {SAMPLE_ROOT} (../shared beside the repo)")
+    raise RuntimeError(f"the AV2 excerpt is expected at {SAMPLE_ROOT} (it is part of the repository)")
 
 
 def write_manifest(root: Path, name: str = "synthetic", splits: tuple[str, ...] = ("val",), extra: str = "") -> Path:

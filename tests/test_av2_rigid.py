@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 from av2.torch.data_loaders.scene_flow import SceneFlowDataloader
-from conftest import SHARED, VAL_LOG
+from conftest import DATA_ROOT, VAL_LOG
 from kornia.geometry.linalg import transform_points
 
 from deflow_pipeline.av2_rigid import city_SE3_ego_float32, ego1_SE3_ego0_float32, is_dynamic_float32, rigid_flow_float32
@@ -14,7 +14,7 @@ from deflow_pipeline.av2log import AV2Log
 
 def test_ego_motion_rigid_flow_and_is_dynamic_equal_av2s_on_the_real_pair() -> None:
     with torch.no_grad():  # av2's loader and kornia (see REFERENCE §2)
-        sweep_0, sweep_1, ego1_SE3_ego0, flow = SceneFlowDataloader(SHARED / "data", "av2-sample", "val")[0]
+        sweep_0, sweep_1, ego1_SE3_ego0, flow = SceneFlowDataloader(DATA_ROOT, "av2-sample", "val")[0]
         pc = sweep_0.lidar.as_tensor()[:, :3]
         theirs_rigid = (transform_points(ego1_SE3_ego0.matrix(), pc[None])[0] - pc).numpy()
     log = AV2Log.open(VAL_LOG, labelled=True)

@@ -49,7 +49,7 @@ def get_dataset(name: str, manifest: Path) -> object:
 
 def test_repo_manifest_declares_the_excerpt() -> None:
     dataset = get_dataset("av2-sample", REPO_MANIFEST)
-    assert dataset.root.samefile(SAMPLE_ROOT)  # ../shared may be a symlink: the same folder, not the same path
+    assert dataset.root.samefile(SAMPLE_ROOT)  # the same folder, whatever the path
     assert [log.log_id for log in dataset.list_logs("val")] == ["7fab2350-7eaf-3b7e-a39d-6937a4c1bede"]
     assert dataset.is_labelled("val") and not dataset.is_labelled("test")
     assert "root" not in dataset.identity("val")

@@ -20,7 +20,7 @@ import yaml
 from av2.evaluation.scene_flow.eval import evaluate_zip, results_to_dict
 from av2.evaluation.scene_flow.make_annotation_files import make_annotation_files
 from av2.evaluation.scene_flow.make_mask_files import make_mask_files
-from conftest import REPO, SHARED, VAL_LOG
+from conftest import DATA_ROOT, REPO, VAL_LOG
 
 import deflow_pipeline
 from deflow_pipeline.av2_rigid import rigid_flow_float32
@@ -231,7 +231,7 @@ def test_test_split_submission_with_the_official_mask_archive(tmp_path: Path) ->
     preprocess(PreprocessConfig(dataset="av2-sample", split="test"), Workspace.at(store, manifest))
     masks = tmp_path / "official_masks.zip"
     with torch.no_grad():
-        make_mask_files(str(masks), str(SHARED / "data"), "av2-sample", "test")
+        make_mask_files(str(masks), str(DATA_ROOT), "av2-sample", "test")
     artifact = infer(InferConfig(data="av2-sample/test", checkpoint="ego-motion", mask_file=str(masks)), Workspace.at(store, manifest), CPU)
     assert artifact.status == "complete" and artifact.details["submission"] is not None
     with zipfile.ZipFile(masks) as official, zipfile.ZipFile(artifact.details["submission"]) as submitted:
@@ -256,7 +256,7 @@ def test_real_pair_masks_equal_av2s_and_full_flow_is_read_from_the_raw_log(tmp_p
     artifact = infer(InferConfig(data="av2-sample/val", checkpoint="ego-motion"), Workspace.at(store, manifest), CPU).artifact_path
     official = tmp_path / "masks.zip"
     with torch.no_grad():
-        make_mask_files(str(official), str(SHARED / "data"), "av2-sample", "val")
+        make_mask_files(str(official), str(DATA_ROOT), "av2-sample", "val")
     with zipfile.ZipFile(official) as theirs, zipfile.ZipFile(artifact / "masks.zip") as ours:
         (name,) = theirs.namelist()
         np.testing.assert_array_equal(pd.read_feather(ours.open(name))["mask"], pd.read_feather(theirs.open(name))["mask"])
@@ -311,11 +311,11 @@ def test_on_the_real_pair_the_baseline_reproduces_av2s_rigid_flow_example_on_av2
                       Workspace.at(store, manifest), CPU)
     assert result.status == "complete"
     masks = result.details["runs"][0].infer_path / "masks.zip"
-    annotations = av2_annotations(SHARED / "data", "av2-sample", "val", masks, tmp_path / "annotations")
+    annotations = av2_annotations(DATA_ROOT, "av2-sample", "val", masks, tmp_path / "annotations")
 
     example = tmp_path / "example"
     with torch.no_grad():
-        loader = SceneFlowDataloader(SHARED / "data", "av2-sample", "val")
+        loader = SceneFlowDataloader(DATA_ROOT, "av2-sample", "val")
         for index in get_eval_subset(loader):
             sweep_0, _, ego1_SE3_ego0, _ = loader[index]
             pc = sweep_0.lidar.as_tensor()[:, :3]
