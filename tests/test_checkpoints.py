@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import re
 from pathlib import Path
 
@@ -26,6 +27,10 @@ REFERENCE = SHARED / "docs" / "reference-state-dict.md"
 
 def documented_layout(decoder: str) -> dict[str, tuple[int, ...]]:
     """The authors' keys and shapes as listed in reference-state-dict.md (independent of our mapping)."""
+    if not REFERENCE.is_file():  # a clone alone: the listing lives in ../shared (CI has it beside the clone)
+        if os.environ.get("DEFLOW_REQUIRE_CROSSCHECK"):
+            raise FileNotFoundError(REFERENCE)
+        pytest.skip(f"the authors' state-dict listing {REFERENCE} is not beside this clone")
     text = REFERENCE.read_text()
     gru_part, linear_part = text.split("## FastFlow3D head")
     rows = {key: tuple(int(n) for n in re.findall(r"\d+", shape)) for key, shape in re.findall(r"\| `([^`]+)` \| \(([^)]*)\) \|", gru_part)}
