@@ -29,7 +29,7 @@ CONFIG_ARG = $(if $(CONFIG),--config $(CONFIG))
 SET_ARGS = $(foreach setting,$(SET),--set $(setting))
 PREPROCESS_DATA = $(if $(CONFIG),$(if $(DATASET),--dataset $(DATASET)) $(if $(SPLIT),--split $(SPLIT)),--dataset $(or $(DATASET),av2-sample) --split $(or $(SPLIT),val))
 
-.PHONY: install test lint preprocess pseudolabel synth train infer eval pipeline status demo artifacts bench clean
+.PHONY: install test lint preprocess pseudolabel synth benchmark train infer eval pipeline status demo artifacts bench clean
 
 install: $(VENV)/.installed
 
@@ -104,6 +104,27 @@ demo: install
 
 synth: install
 	$(CLI) synth --dataset $(or $(DATASET),demo) --jobs $(JOBS)
+
+# The benchmark (docs/benchmark.md): the `bench` dataset, the paper's ablations as pipelines/benchmark/*.yaml,
+# every run scored on bench-holdout/val (unseen scenes) in one eval, and docs/benchmark-results.md written from those artifacts.
+# Done runs are reused, so it resumes where a killed one stopped. BENCH_PARALLEL=2 trains two runs at a time
+# with one thread each (on 2 cores: 1.3x the throughput of one run on both).
+BENCH_PARALLEL ?= 1
+BENCH_RUNS = deflow-gru8 deflow deflow-seed1 seflow gru-fastflow3d-loss deflow-gru2 fastflow3d fastflow3d-seed1 \
+	linear-deflow-loss linear-zeroflow-loss
+BENCH_THREADS = $(if $(filter 1,$(BENCH_PARALLEL)),,OMP_NUM_THREADS=1)
+
+benchmark: install $(VENV)/.seflow
+	$(CLI) synth --dataset bench --jobs 2
+	$(CLI) preprocess --dataset bench --split train --jobs 2
+	$(CLI) preprocess --dataset bench --split val --jobs 2
+	$(CLI) preprocess --dataset bench --split test --jobs 2
+	$(CLI) synth --dataset bench-holdout --jobs 2
+	$(CLI) preprocess --dataset bench-holdout --split val --jobs 2
+	$(CLI) preprocess --dataset av2-sample --split val
+	$(CLI) pseudolabel --config pipelines/benchmark/seflow.yaml --jobs 2
+	printf '%s\n' $(BENCH_RUNS) | xargs -P $(BENCH_PARALLEL) -I{} env $(BENCH_THREADS) $(CLI) train --config pipelines/benchmark/{}.yaml
+	$(BIN)/python bench/benchmark_report.py $(if $(STORE),--store $(STORE))
 
 TRAIN_CONFIG ?= pipelines/demo.yaml
 train: install

@@ -25,6 +25,36 @@ datasets:
       sweeps_per_log: 16
       num_moving_agents: 24
       lidar: {azimuth_steps: 600}
+  bench:
+    kind: synthetic
+    version: "1"
+    description: >-
+      The benchmark's scenes (docs/benchmark.md): AV2's mix of static structure, parked cars and few movers,
+      many short logs so that a model generalises rather than memorises.
+    generator:
+      seed: 100
+      logs: {train: 40, val: 8, test: 8}  # 200 training pairs from 40 scenes; val picks best.pt; test: unlabelled, as AV2's
+      sweeps_per_log: 6              # enough for DUFOMap's map of a log (the SeFlow run)
+      num_moving_agents: 3           # with the clutter below: 2-3 % of the scored points move, as on AV2
+      num_parked_vehicles: 8
+      num_structures: 120
+      num_vegetation: 600
+      lidar: {azimuth_steps: 900}    # about 55k points per sweep (AV2 excerpt: 99k)
+  bench-holdout:
+    kind: synthetic
+    version: "1"
+    description: >-
+      The scenes the benchmark scores: bench's generator with another seed, so no run saw them in training or
+      in choosing its best.pt (tests/test_benchmark.py holds the two generators equal but for seed and logs).
+    generator:
+      seed: 101
+      logs: {val: 8}
+      sweeps_per_log: 6
+      num_moving_agents: 3
+      num_parked_vehicles: 8
+      num_structures: 120
+      num_vegetation: 600
+      lidar: {azimuth_steps: 900}
   av2-sample:
     kind: av2-sensor            # <root>/sensor/<split>/<log_id>/ as in the AV2 sensor dataset
     root: data/av2-sample      # in this repository, with its NOTICE.md

@@ -3,7 +3,7 @@
 Renders and writes logs at the default settings (64 beams, 1500 firings per beam and revolution, 100 m):
 seconds per sweep in one process, points per sweep, and the whole `synth` stage with --jobs workers.
 
-    python bench/synth.py [--sweeps 20] [--logs 4] [--jobs 2]
+    python bench/synth.py [--sweeps 20] [--logs 4] [--jobs 2] [--generator-of bench]
 """
 
 from __future__ import annotations
@@ -34,8 +34,14 @@ def main() -> None:
     parser.add_argument("--sweeps", type=int, default=20)
     parser.add_argument("--logs", type=int, default=4)
     parser.add_argument("--jobs", type=int, default=2)
+    parser.add_argument("--generator-of", metavar="DATASET", default=None,
+                        help="the generator settings of this data_manifest.yaml dataset (e.g. bench) instead of the defaults")
     args = parser.parse_args()
-    config = SynthConfig(sweeps_per_log=args.sweeps, logs={"train": args.logs})
+    settings = {}
+    if args.generator_of:
+        settings = yaml.safe_load(Path("data_manifest.yaml").read_text())["datasets"][args.generator_of]["generator"]
+    generator = {**settings, "sweeps_per_log": args.sweeps, "logs": {"train": args.logs}}
+    config = SynthConfig(**generator)
 
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp)
@@ -56,13 +62,12 @@ def main() -> None:
         log_s = time.perf_counter() - started
 
         manifest = root / "data_manifest.yaml"
-        generator = {"logs": {"train": args.logs}, "sweeps_per_log": args.sweeps}
         manifest.write_text(yaml.safe_dump({"schema_version": 1, "datasets": {"bench": {"kind": "synthetic", "generator": generator}}}))
         started = time.perf_counter()
         result = synth("bench", Workspace.at(Store(root / "store"), manifest), RunOptions(jobs=args.jobs))
         stage_s = time.perf_counter() - started
         assert result.status == "complete", result.failed
-        size_mib = result.manifest["size_bytes"] / 2**20
+        size_mib = result.manifest.size_bytes / 2**20
 
     total_sweeps = args.logs * args.sweeps
     print(

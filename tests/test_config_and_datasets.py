@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
+import yaml
 from conftest import REPO_MANIFEST, SAMPLE_ROOT
 
 from deflow_pipeline.datasets import Shard, load_datasets
@@ -72,7 +73,8 @@ def test_manifest_errors_are_one_line(tmp_path: Path) -> None:
         load_datasets(bad)
     with pytest.raises(ConfigError) as error:
         get_dataset("nope", REPO_MANIFEST)
-    assert "\n" not in str(error.value) and "(declared: av2, av2-sample, demo, seflow-demo)" in str(error.value)
+    declared = ", ".join(sorted(yaml.safe_load(REPO_MANIFEST.read_text())["datasets"]))
+    assert "\n" not in str(error.value) and f"(declared: {declared})" in str(error.value) and "av2-sample" in declared
 
 
 def test_a_manifest_reached_through_a_symlink_finds_its_relative_root(tmp_path: Path) -> None:

@@ -101,9 +101,12 @@ class Dataset:
         """The synth artifact that holds this (synthetic) dataset's logs."""
         if self.generator is None:
             raise ConfigError(f"{self.manifest_path}: dataset '{self.name}' is not synthetic")
+        config = self.generator.model_dump(mode="json")
+        if config["num_vegetation"] == 0:  # the key came later: datasets without vegetation keep their ids
+            del config["num_vegetation"]
         return ArtifactSpec(
             stage=SYNTH_STAGE,
-            config=self.generator.model_dump(mode="json"),
+            config=config,
             inputs={"dataset": {"name": self.name, "version": self.version, "unlabelled": list(self.unlabelled_splits)}},
             schema_version=SYNTH_VERSION,
         )

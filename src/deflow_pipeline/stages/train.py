@@ -37,6 +37,7 @@ from torch.utils.data import DataLoader
 from deflow_pipeline.data import EffectiveBatchPlan, PairBatch, PairDataset, check_labelled, collate_pairs
 from deflow_pipeline.distributed import Distributed, process_rank, select_device
 from deflow_pipeline.errors import ConfigError, InputError, PipelineError
+from deflow_pipeline.host_memory import peak_rss_mib, release_freed_memory
 from deflow_pipeline.kernel import (
     EXIT_INTERRUPTED,
     ItemInterrupted,
@@ -320,7 +321,8 @@ class _Training:
                 bar.update(1, loss=loss, lr=optimizer.param_groups[0]["lr"])
                 if ctx.is_main and (steps_done % config.log_every_steps == 0 or steps_done == self.total_steps):
                     figures = {"loss": loss, "grad_norm": grad_norm, "learning_rate": optimizer.param_groups[0]["lr"],
-                               "pairs_per_s": batches.effective_batch / seconds, **_device_memory(device)}
+                               "pairs_per_s": batches.effective_batch / seconds, "host_peak_rss_mib": round(peak_rss_mib()),
+                               **_device_memory(device)}
                     log_row({"kind": "train", "step": steps_done, "epoch": epoch, **figures, "skipped_steps": skipped_steps})
                     if tracker is not None:
                         tracker.log({f"train/{name}": value for name, value in figures.items()}, steps_done)
@@ -390,6 +392,7 @@ class _Training:
         if finite:
             optimizer.step()
         optimizer.zero_grad(set_to_none=True)
+        release_freed_memory()  # else the heap grows for the whole run (host_memory.py)
         return loss_total, grad_norm, finite
 
     def _tracker(self, model: SceneFlowModel) -> Tracker:

@@ -37,6 +37,7 @@ class SynthConfig(StrictModel):
     num_moving_agents: int = Field(14, ge=0, le=200)
     num_parked_vehicles: int = Field(8, ge=0, le=200)
     num_structures: int = Field(16, ge=0, le=400, description="buildings, walls and poles (not annotated)")
+    num_vegetation: int = Field(0, ge=0, le=1000, description="bushes and trees (not annotated)")
     lidar: LidarConfig = Field(default_factory=LidarConfig)
     city: str = Field("SYN", pattern=r"^[A-Z]{3}$", description="city code in the map file names")
 

@@ -10,6 +10,7 @@ Generator, so a seed fixes the scene.
 from __future__ import annotations
 
 import uuid
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Literal
 
@@ -24,7 +25,9 @@ MANEUVERS: tuple[Maneuver, ...] = ("straight", "turning", "stopping")
 LIDAR_PERIOD_NS = 100_000_000  # 10 Hz
 POSE_PERIOD_NS = 10_000_000  # 100 Hz, plus every lidar timestamp exactly
 TRAJECTORY_DT_S = 0.005
-STRUCTURE_KINDS = ("BUILDING", "WALL", "POLE")  # background: not annotated
+STRUCTURE_KINDS = ("BUILDING", "WALL", "POLE")
+VEGETATION_KINDS = ("TRUNK", "CANOPY", "BUSH")
+BACKGROUND_KINDS = STRUCTURE_KINDS + VEGETATION_KINDS  # not annotated, like AV2's background
 
 # Road layout, lateral offsets d in metres (positive to the left of the ego's direction of travel).
 SAME_DIRECTION_LANES = (0.0, 3.5)
@@ -130,21 +133,25 @@ class Trajectory:
 
 @dataclass(frozen=True)
 class SceneObject:
-    """A box: an annotated agent (av2 category) or a background structure (BUILDING, WALL, POLE)."""
+    """A box: an annotated agent (av2 category) or background (a structure or vegetation, BACKGROUND_KINDS).
+
+    A box stands on the terrain, or floats ``base_height_m`` above it (a tree's canopy above its trunk).
+    """
 
     category: str
     size_lwh_m: NDArray[np.float64]  # (3,)
     trajectory: Trajectory
     track_uuid: str
     intensity: int
+    base_height_m: float = 0.0
 
     @property
     def annotated(self) -> bool:
-        return self.category not in STRUCTURE_KINDS
+        return self.category not in BACKGROUND_KINDS
 
     def city_SE3_object(self, terrain: Terrain, t_s: float) -> SE3:
         xy, yaw = self.trajectory.at(t_s)
-        z = float(terrain.height_m(xy)) + self.size_lwh_m[2] / 2
+        z = float(terrain.height_m(xy)) + self.base_height_m + self.size_lwh_m[2] / 2
         c, s = np.cos(float(yaw)), np.sin(float(yaw))
         rotation = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
         return SE3(rotation, np.array([xy[0], xy[1], z]))
@@ -273,27 +280,71 @@ def _discs(size_lwh_m: NDArray[np.float64]) -> tuple[NDArray[np.float64], float]
 
 
 class _Placer:
-    """Accepts boxes only if they never come within a margin of any box accepted before (at check times)."""
+    """Accepts boxes only if they never come within a margin of any box accepted before (at check times).
+
+    Each accepted footprint keeps its bounding box (grown by its disc radius), so that a candidate is only
+    compared disc by disc with footprints whose boxes come within reach: the same decisions as comparing
+    with all of them, in time that does not grow with the hundreds of static boxes of a cluttered scene.
+    A footprint that never moves keeps one time step instead of all of them (the same gaps).
+    """
 
     def __init__(self, check_times_s: NDArray[np.float64], margin_m: float = 0.4) -> None:
         self.times = check_times_s
         self.margin = margin_m
-        self.accepted: list[tuple[NDArray[np.float64], float]] = []  # (T, D, 2) disc centres, radius
+        self.accepted: list[tuple[NDArray[np.float64], float]] = []  # (T or 1, D, 2) disc centres, radius
+        self._boxes = np.empty((0, 4))  # (A, 4) min x, min y, max x, max y of the discs' union
 
     def _footprint(self, trajectory: Trajectory, size: NDArray[np.float64]) -> tuple[NDArray[np.float64], float]:
         xy, yaw = trajectory.at(self.times)
         offsets, radius = _discs(size)
         direction = np.stack([np.cos(yaw), np.sin(yaw)], axis=-1)  # (T, 2)
-        return xy[:, None, :] + offsets[None, :, None] * direction[:, None, :], radius
+        centres = xy[:, None, :] + offsets[None, :, None] * direction[:, None, :]
+        if np.all(centres == centres[:1]):
+            centres = centres[:1]
+        return centres, radius
 
     def try_add(self, trajectory: Trajectory, size: NDArray[np.float64]) -> bool:
         centres, radius = self._footprint(trajectory, size)
-        for other, other_radius in self.accepted:
+        flat = centres.reshape(-1, 2)
+        box = np.concatenate([flat.min(axis=0) - radius, flat.max(axis=0) + radius])
+        near = np.flatnonzero(
+            np.all(self._boxes[:, :2] < box[2:] + self.margin, axis=1) & np.all(self._boxes[:, 2:] > box[:2] - self.margin, axis=1)
+        )
+        for k in near:
+            other, other_radius = self.accepted[k]
             gaps = np.linalg.norm(centres[:, :, None, :] - other[:, None, :, :], axis=-1)
             if np.any(gaps < radius + other_radius + self.margin):
                 return False
         self.accepted.append((centres, radius))
+        self._boxes = np.vstack([self._boxes, box[None]])
         return True
+
+
+#: Where vegetation grows (lateral offset ranges, m): the verges between sidewalk and buildings, and the
+#: yards behind the first row of buildings (where a gap between buildings lets the lidar see it).
+VEGETATION_BANDS_M = ((-9.4, -7.8), (14.4, 15.9), (-24.0, -10.0), (16.5, 30.0))
+
+
+def _add_vegetation(
+    rng: np.random.Generator, ego_s0: float, static_at: Callable[..., Trajectory], add: Callable[..., bool], objects: list[SceneObject]
+) -> bool:
+    """One bush or tree (a canopy on a trunk) at a random free spot; False if the spot was taken."""
+    low, high = VEGETATION_BANDS_M[rng.integers(len(VEGETATION_BANDS_M))]
+    s, d = ego_s0 + rng.uniform(-70, 110), rng.uniform(low, high)
+    yaw = rng.uniform(-np.pi, np.pi)
+    if rng.uniform() < 0.5:
+        size = np.array([rng.uniform(1.0, 6.0), rng.uniform(0.6, 1.8), rng.uniform(0.8, 2.5)])
+        return add("BUSH", size, static_at(s, d, yaw), rng.uniform(20, 70))
+    trunk_height_m = rng.uniform(1.8, 3.0)
+    crown = rng.uniform(2.0, 5.0)
+    canopy = np.array([crown, crown * rng.uniform(0.7, 1.0), rng.uniform(2.0, 5.0)])
+    trajectory = static_at(s, d, yaw)
+    # The canopy's footprint claims the space (the trunk stands inside it, so it needs no check of its own).
+    if not add("CANOPY", canopy, trajectory, rng.uniform(20, 70), trunk_height_m):
+        return False
+    trunk = np.array([rng.uniform(0.25, 0.5)] * 2 + [trunk_height_m])
+    objects.append(SceneObject("TRUNK", trunk, trajectory, _random_uuid(rng), int(rng.uniform(30, 90))))
+    return True
 
 
 def build_scene(config: SynthConfig, split: str, index: int) -> Scene:
@@ -321,10 +372,12 @@ def build_scene(config: SynthConfig, split: str, index: int) -> Scene:
 
     objects: list[SceneObject] = []
 
-    def add(category: str, size: NDArray[np.float64], trajectory: Trajectory, intensity: float) -> bool:
+    def add(category: str, size: NDArray[np.float64], trajectory: Trajectory, intensity: float, base_height_m: float = 0.0) -> bool:
         if not placer.try_add(trajectory, size):
             return False
-        objects.append(SceneObject(category, size, trajectory, _random_uuid(rng), int(np.clip(intensity, 0, 255))))
+        objects.append(
+            SceneObject(category, size, trajectory, _random_uuid(rng), int(np.clip(intensity, 0, 255)), base_height_m)
+        )
         return True
 
     def static_at(s: float, d: float, yaw_offset: float = 0.0) -> Trajectory:
@@ -389,6 +442,12 @@ def build_scene(config: SynthConfig, split: str, index: int) -> Scene:
                 xy, heading = road.pose(s, lane)
                 trajectory = Trajectory(times, xy, np.unwrap(heading + (np.pi if direction < 0 else 0.0)))
             if add(category, size, trajectory, rng.uniform(5, 90)):
+                break
+
+    # Vegetation last, so that a dataset without it draws the same scene as before it existed.
+    for _ in range(config.num_vegetation):
+        for _attempt in range(30):
+            if _add_vegetation(rng, ego_s0, static_at, add, objects):
                 break
 
     ego_path = ego.at(np.linspace(0.0, duration_s, 50))[0]

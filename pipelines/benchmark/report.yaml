@@ -1,0 +1,17 @@
+# The benchmark's report (docs/benchmark.md): every benchmark run scored on bench-holdout/val, scenes no run saw
+# in training or model selection, beside the ego-motion baseline.  make benchmark runs everything it needs.
+eval:
+  data: bench-holdout/val
+  subset: all
+  runs:
+    - pipelines/benchmark/fastflow3d.yaml
+    - pipelines/benchmark/fastflow3d-seed1.yaml
+    - pipelines/benchmark/deflow.yaml
+    - pipelines/benchmark/deflow-seed1.yaml
+    - pipelines/benchmark/gru-fastflow3d-loss.yaml
+    - pipelines/benchmark/linear-zeroflow-loss.yaml
+    - pipelines/benchmark/linear-deflow-loss.yaml
+    - pipelines/benchmark/deflow-gru2.yaml
+    - pipelines/benchmark/deflow-gru8.yaml
+    - pipelines/benchmark/seflow.yaml
+  bev_pairs: 2

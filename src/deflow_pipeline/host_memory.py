@@ -1,0 +1,41 @@
+"""Host memory of a training process: handing freed heap memory back to the system, and the peak so far.
+
+Every training step allocates and frees tensors of new sizes (ragged point sets), and glibc's allocator keeps
+freed space in its heaps for reuse; with sizes that never repeat, reuse fails and the heap keeps growing.
+Measured on the ``bench`` data (CPU, 1 m pillars, two pairs per micro-batch): a DeFlow run's resident memory
+grew for the whole run, to 8.5 GiB after 300 steps, with about 1 GiB live; two such runs and a third one
+exhausted a 24 GiB machine (the kernel killed one). ``malloc_trim(0)`` after each step returns the free pages:
+the same run peaked at 3.1 GiB (docs/decisions.md, issue 15). Elsewhere (not glibc) it does nothing.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import functools
+import resource
+import sys
+from typing import Any
+
+
+@functools.cache
+def _malloc_trim() -> Any:
+    """glibc's ``malloc_trim``, or None where the C library has none (musl, macOS, Windows)."""
+    if not sys.platform.startswith("linux"):
+        return None
+    return getattr(ctypes.CDLL(None), "malloc_trim", None)  # the process's own symbols include its C library
+
+
+def release_freed_memory() -> None:
+    """Give the heap's free pages back to the system (cheap: a few ms on a multi-GiB heap)."""
+    trim = _malloc_trim()
+    if trim is not None:
+        trim(0)
+
+
+def peak_rss_mib() -> float:
+    """The most resident memory this process has had so far, MiB (Linux reports KiB, macOS bytes)."""
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return peak / 2**20 if sys.platform == "darwin" else peak / 2**10
+
+
+__all__ = ["peak_rss_mib", "release_freed_memory"]
