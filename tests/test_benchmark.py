@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import yaml
 
+from deflow_pipeline.pairs import iter_pairs
 from deflow_pipeline.pipeline import pipeline_steps
 from deflow_pipeline.specs import EvalConfig, TrainConfig
 from deflow_pipeline.split_stats import split_stats
@@ -138,8 +139,6 @@ def excerpt_pairs(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def test_split_statistics_count_av2s_own_dynamic_flags_on_the_excerpt(excerpt_pairs: Path) -> None:
-    from deflow_pipeline.pairs import iter_pairs
-
     stats = split_stats(excerpt_pairs)
     (pair,) = [pair for path in sorted((excerpt_pairs / "data").rglob("*.h5")) for pair in iter_pairs(path)]
     close = pair.flow_is_valid & np.all(np.abs(pair.pc0_ego1_m[:, :2]) <= 35, axis=1)
