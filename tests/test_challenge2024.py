@@ -76,7 +76,7 @@ def _noisy_submission(data: Path, out: Path) -> Path:
             angle = rng.normal(0, 0.2)
             rotation = np.array([[np.cos(angle), -np.sin(angle), 0], [np.sin(angle), np.cos(angle), 0], [0, 0, 1]])
             residual = pair.flow_residual_m @ rotation.T * rng.uniform(0.6, 1.2) + rng.normal(0, 0.03, pair.flow_residual_m.shape)
-            rows = submission_rows(evaluation_points(pair.pc0_ego0_m, pair.ego1_SE3_ego0_av2), residual)
+            rows = submission_rows(evaluation_points(pair.pc0_ego0_m, pair.ego1_SE3_ego0_av2, pair.pc0_rows), residual)
             write_output_file(rows.flow_m, rows.is_dynamic, (pair.log_id, pair.timestamp_ns_0), folder)
     return Path(shutil.make_archive(str(out / "noisy"), "zip", folder))
 
@@ -131,7 +131,7 @@ def test_the_challenge_s_own_loader_and_evaluator_find_our_points_and_numbers(so
     def converted(pair: Any) -> np.ndarray:  # what our eval scores for the archive: full flow − av2's rigid flow
         from deflow_pipeline.submission import SubmissionArchive
 
-        points = evaluation_points(pair.pc0_ego0_m, pair.ego1_SE3_ego0_av2)
+        points = evaluation_points(pair.pc0_ego0_m, pair.ego1_SE3_ego0_av2, pair.pc0_rows)
         archive = SubmissionArchive(submission)
         rows = archive.read(pair.log_id, pair.timestamp_ns_0, int(points.evaluated.sum()))
         archive.close()
@@ -156,7 +156,7 @@ def test_the_challenge_s_own_loader_and_evaluator_find_our_points_and_numbers(so
             chosen = challenge_points(pair.pc0_ego0_m, pair.flow_residual_m, pair.flow_is_valid, pair.flow_category,
                                       pair.challenge2024, pair.ego1_SE3_ego0)
             extras += chosen.num_extra
-            assert len(chosen.points_ego1_m) < int(evaluation_points(pair.pc0_ego0_m, pair.ego1_SE3_ego0_av2).evaluated.sum()) - 20_000
+            assert len(chosen.points_ego1_m) < int(evaluation_points(pair.pc0_ego0_m, pair.ego1_SE3_ego0_av2, pair.pc0_rows).evaluated.sum()) - 20_000
         assert extras > 0
 
 

@@ -26,5 +26,6 @@ def test_forked_workers_read_what_one_process_reads(tmp_path, make_dataset) -> N
     for indices, batch in zip(order, loader):
         expected = serial[indices[0]]
         assert batch.keys == [expected["key"]]
+        # the same bytes read from the same file in a worker and in the parent: no arithmetic, so exact
         torch.testing.assert_close(batch.pc0, torch.from_numpy(expected["pc0"]).float(), rtol=0, atol=0)
         np.testing.assert_array_equal(batch.flow.numpy(), expected["flow"])

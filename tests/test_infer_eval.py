@@ -99,9 +99,11 @@ def test_our_ground_truth_equals_av2s_own_annotation_files(workspace: dict[str, 
     for path in files:
         pair = read_pair(workspace["data"] / "data" / f"{path.parent.name}.h5", path.stem)
         assert pair.flow_av2_m is not None and pair.flow_is_dynamic_av2 is not None and pair.flow_is_valid is not None
-        points = evaluation_points(pair.pc0_ego0_m, pair.ego1_SE3_ego0_av2)
+        points = evaluation_points(pair.pc0_ego0_m, pair.ego1_SE3_ego0_av2, pair.pc0_rows)
         use = points.evaluated
         theirs = pd.read_feather(path)
+        # Bit for bit by construction (av2's and kornia's own functions on av2's arrays: deflow_pipeline.av2_rigid and
+        # labels), so on any CPU; validity and category are float64 decisions, equal away from cuboid faces.
         np.testing.assert_array_equal(pair.flow_av2_m[use], theirs[["flow_tx_m", "flow_ty_m", "flow_tz_m"]].to_numpy(), err_msg=path.name)
         np.testing.assert_array_equal(pair.flow_is_dynamic_av2[use], theirs["is_dynamic"].to_numpy())
         np.testing.assert_array_equal(pair.flow_is_valid[use], theirs["is_valid"].to_numpy())
@@ -176,7 +178,7 @@ def test_full_flow_covers_every_raw_point_and_ground_gets_the_rigid_flow(workspa
     np.testing.assert_allclose(prediction.full_flow_m[ground], rigid[ground], atol=2e-3)
     np.testing.assert_allclose(prediction.full_flow_m[pair.pc0_index], rigid[pair.pc0_index] + prediction.flow_residual_m, atol=2e-3)
     av2_rigid = rigid_flow_float32(pair.ego1_SE3_ego0_av2, sweep.xyz_ego_m)  # what the submission files build on
-    np.testing.assert_array_equal(prediction.full_flow_m[ground], av2_rigid[ground])
+    np.testing.assert_array_equal(prediction.full_flow_m[ground], av2_rigid[ground])  # the same function on the same sweep
     assert np.abs(prediction.flow_residual_m).max() > 0  # the (untrained) model does predict something
     assert not prediction.in_range.all()  # the small model's ±25.6 m range leaves far points out ...
     assert np.all(prediction.flow_residual_m[~prediction.in_range] == 0)  # ... with the ego motion alone
@@ -328,6 +330,8 @@ def test_on_the_real_pair_the_baseline_reproduces_av2s_rigid_flow_example_on_av2
     for key, value in theirs.items():
         np.testing.assert_allclose(ours[key], value, rtol=1e-9, atol=1e-12, err_msg=key)
     # The figures av2's example gives on av2's files (and our own earlier submission did not: BS 0.000823).
+    # BS is exactly 0 by construction (our rigid flow is av2's, bit for bit); the others to 7 decimals, as av2's
+    # example prints them: numpy's SIMD sums may differ by ~1e-16 between CPUs, far below that.
     assert ours["EPE/Background/Static"] == 0 and round(ours["EPE/Foreground/Dynamic"], 7) == 0.6737204
     assert round(ours["EPE 3-Way Average"], 7) == 0.2266548 and round(ours["Accuracy Relax/Foreground/Dynamic"], 7) == 0.0252886
     for run, entry in zip(result.details["runs"], result.details["summary"].runs):

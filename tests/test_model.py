@@ -113,6 +113,8 @@ def test_voxel_cells_use_float32_true_division() -> None:
     expected = np.floor((points16[:, 0].astype(np.float32) - low) / np.float32(0.2)).astype(np.int64)
     float64_cells = np.floor((points16[:, 0].astype(np.float64) - -51.2) / 0.2).astype(np.int64)
     assert (expected != float64_cells).sum() > 10  # the convention matters on float16 data
+    # one float32 subtraction and division per point, then floor: IEEE correctly-rounded elementwise operations, which
+    # every CPU (and SIMD width) rounds alike, so the cells are equal exactly
     np.testing.assert_array_equal((ours.point_cell % grid.width).numpy(), expected.clip(0, grid.width - 1))
 
 

@@ -52,12 +52,13 @@ def test_matches_av2_flow_labels_and_ground(val_artifact: Path, av2_reference) -
     raw1 = raw_xyz(pair.timestamp_ns_1)
     assert pair.num_points_raw_0 == len(raw0) == len(sweep0.lidar.as_tensor())
 
-    # Ground decisions: the kept points are exactly av2's non-ground points (up to threshold ties).
+    # Ground decisions: the kept points are av2's non-ground points, bit for bit by construction (av2's float32
+    # city points from kornia, av2's height lookup and comparisons: deflow_pipeline.av2_rigid), threshold ties included.
     for kept_index, raw, sweep in ((pair.pc0_index, raw0, sweep0), (pair.pc1_index, raw1, sweep1)):
         kept = np.zeros(len(raw), dtype=bool)
         kept[kept_index] = True
         av2_non_ground = ~sweep.is_ground.numpy()
-        assert (kept != av2_non_ground).sum() <= 5
+        np.testing.assert_array_equal(kept, av2_non_ground)
         assert 0.5 * len(raw) < kept.sum() < len(raw)  # the excerpt has both ground and objects
 
     # Full flow of every kept point = rigid + residual, against av2's label.
@@ -65,8 +66,11 @@ def test_matches_av2_flow_labels_and_ground(val_artifact: Path, av2_reference) -
     position_t1 = pair.pc0_ego1_m.astype(np.float64) + pair.flow_residual_m
     full_flow = position_t1 - raw0[index]
     np.testing.assert_allclose(full_flow, flow.flow.numpy()[index], atol=2e-3)
+    # Validity and category are decisions on float64 geometry, equal to av2's for every point farther than float64
+    # rounding (~1e-13 m) from a cuboid face: no point of the excerpt is that close, so they are equal here.
     np.testing.assert_array_equal(pair.flow_is_valid, flow.is_valid.numpy()[index])
     np.testing.assert_array_equal(pair.flow_category, flow.category_indices.numpy()[index])
+    # our float64 labels' dynamic flag (not av2's float32 one, stored apart) may differ at the 0.05 m threshold
     dynamic = np.linalg.norm(pair.flow_residual_m, axis=1) >= 0.05
     assert (dynamic != flow.is_dynamic.numpy()[index]).sum() <= 5
     assert dynamic.sum() > 100 and (pair.flow_category > 0).sum() > 1000  # a scene with moving objects
@@ -75,7 +79,7 @@ def test_matches_av2_flow_labels_and_ground(val_artifact: Path, av2_reference) -
     np.testing.assert_allclose(pair.ego1_SE3_ego0, ego1_SE3_ego0.matrix().numpy().reshape(4, 4), atol=2e-3)
     rigid = pair.rigid_flow_m(raw0[index])
     np.testing.assert_allclose(pair.pc0_ego1_m, raw0[index] + rigid, atol=1e-4)
-    np.testing.assert_array_equal(pair.pc1_ego1_m, raw1[pair.pc1_index].astype(np.float32))
+    np.testing.assert_array_equal(pair.pc1_ego1_m, raw1[pair.pc1_index].astype(np.float32))  # stored, not computed
 
 
 BLOSC2_FILTER_ID = "32026"  # HDF5's registered filter id of Blosc2

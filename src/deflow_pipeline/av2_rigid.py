@@ -1,12 +1,23 @@
-"""The ego motion and rigid flow exactly as av2's annotation files carry them (float32), beside our float64 ones.
+"""av2's float32 arithmetic (ego motion, rigid flow, city points, ``is_dynamic``), by av2's and kornia's own code.
 
 av2 builds each city pose with ``SE3_from_frame`` (``av2/torch/structures/utils.py``), which casts the
 quaternion and the translation to float32, and composes ``ego1_SE3_ego0`` in float32 (kornia). Near a city
 translation of (5223.8, 2385.4, 69.1) m float32 resolves ~0.5 mm, so av2's ego motion differs from the exact
 (float64) one by up to ~1 mm; ``Flow.from_sweep_pair`` gives every point in no cuboid that rigid flow, and
-``make_annotation_files`` writes it. Training labels here stay float64; the evaluation's ground truth and the
-rigid part of a submission use these functions, which call av2's and kornia's own code, so that they equal
-av2's files bit for bit and a background point predicted with zero residual scores exactly 0.
+``make_annotation_files`` writes it. Training labels here stay float64; the evaluation's ground truth, the
+rigid part of a submission and the ground test of av2's masks use these functions.
+
+**Equal by construction, on any CPU.** kornia's ``transform_points`` is a batched float32 matrix product, and
+BLAS picks its kernel by processor (AVX2 or AVX-512, x86 or arm64), by memory layout (a transposed or strided
+operand takes another kernel) and by matrix size: the same points can round differently by one float32 ulp
+(7.6e-6 m at 50 m from the sensor) between two calls that look alike. So nothing here re-implements that
+product: every function calls kornia's (or av2's) own function on the tensor av2 itself builds, of the same
+shape, dtype and layout: the whole sweep, ``(1, N_raw, 3)`` float32, C-ordered, every point at its own row of
+the sweep file. A caller that holds only some rows (pc0, the non-ground points) passes :class:`SweepRows`;
+the other rows are filled with zeros, which cannot change a kept row's result (a matrix product's row depends
+on that row alone; BLAS kernels branch on shapes and layouts, never on values). The result then equals what
+av2's loader computes *on the same machine*; av2's own files made on another machine may differ by that ulp
+(tests compare against av2's code run here, which is what the claim is about).
 """
 
 from __future__ import annotations
@@ -18,11 +29,26 @@ import pandas as pd
 import torch
 from av2.torch import QWXYZ_COLUMNS, TRANSLATION_COLUMNS
 from av2.torch.structures.utils import SE3_from_frame
+from kornia.geometry.linalg import transform_points
 from numpy.typing import NDArray
 
-#: kornia's batched matmul picks another kernel below about a thousand points, whose float32 rounding can
-#: differ from the one av2 ran on a whole sweep; shorter inputs are padded to this many rows.
-_MIN_ROWS = 4096
+from deflow_pipeline.geometry import SweepRows
+
+
+def _as_sweep(values: NDArray[np.floating], rows: SweepRows | None, what: str) -> torch.Tensor:
+    """``(N_raw, 3)`` float32, C-ordered, each value at its sweep row (zeros elsewhere): the tensor av2 holds."""
+    values = np.asarray(values)
+    if rows is None:
+        return torch.from_numpy(np.ascontiguousarray(values, dtype=np.float32))
+    rows.check(values, what)
+    sweep = np.zeros((rows.num_rows, 3), dtype=np.float32)
+    sweep[rows.row_index] = values
+    return torch.from_numpy(sweep)
+
+
+def _rows(sweep_values: torch.Tensor, rows: SweepRows | None) -> NDArray[Any]:
+    values = sweep_values.numpy()
+    return values if rows is None else values[rows.row_index]
 
 
 def city_SE3_ego_float32(quat_wxyz: NDArray[np.float64], translation_m: NDArray[np.float64]) -> Any:
@@ -37,39 +63,46 @@ def ego1_SE3_ego0_float32(city_SE3_ego0: Any, city_SE3_ego1: Any) -> NDArray[np.
         return city_SE3_ego1.inverse()._mul_se3(city_SE3_ego0).matrix()[0].numpy().astype(np.float32)
 
 
-def rigid_flow_float32(ego1_SE3_ego0_av2: NDArray[np.float32], points_ego0_m: NDArray[np.floating]) -> NDArray[np.float32]:
-    """av2's rigid flow ``ego1_SE3_ego0·p − p`` in float32 of points in the ego frame of t0 (as the sweep file holds them)."""
-    points = np.asarray(points_ego0_m, dtype=np.float32)
-    count = len(points)
-    if count < _MIN_ROWS:
-        points = np.concatenate([points, np.zeros((_MIN_ROWS - count, 3), dtype=np.float32)])
-    matrix = np.asarray(ego1_SE3_ego0_av2, dtype=np.float32)
-    if not np.array_equal(matrix[3], np.array([0, 0, 0, 1], dtype=np.float32)):
-        raise ValueError(f"not a rigid motion (last row {matrix[3]})")
-    with torch.no_grad():
-        pc = torch.from_numpy(points)
-        homogeneous = torch.from_numpy(np.concatenate([points, np.ones((len(points), 1), np.float32)], axis=1))[None]
-        # kornia's transform_points (what av2 calls) is this padding and batched matmul, then a scaling by
-        # 1 / (w + 1e-8); for a rigid motion w is exactly 1, and 1 + 1e-8 is 1 in float32, so the scaling changes
-        # nothing. It is most of the time, though (40 of 42 ms for a sweep): a test checks equality with kornia.
-        moved = torch.bmm(homogeneous, torch.from_numpy(matrix)[None].permute(0, 2, 1))[0, :, :3]
-        flow = (moved - pc).float().numpy()
-    return flow[:count]
+def _check_rigid(matrix: NDArray[np.float32]) -> torch.Tensor:
+    matrix = np.ascontiguousarray(matrix, dtype=np.float32)
+    if matrix.shape != (4, 4) or not np.array_equal(matrix[3], np.array([0, 0, 0, 1], dtype=np.float32)):
+        raise ValueError(f"not a rigid motion (a (4, 4) matrix with last row 0 0 0 1): {matrix.tolist()}")
+    return torch.from_numpy(matrix)[None]
 
 
-def is_dynamic_float32(flow_m: NDArray[np.float32], rigid_flow_m: NDArray[np.float32], threshold_m: float) -> NDArray[np.bool_]:
-    """av2's ``is_dynamic``: ``‖flow − rigid‖ ≥ threshold``, computed as av2 does (float32, torch's vector norm).
+def rigid_flow_float32(
+    ego1_SE3_ego0_av2: NDArray[np.float32], points_ego0_m: NDArray[np.floating], rows: SweepRows | None = None,
+) -> NDArray[np.float32]:
+    """av2's rigid flow ``ego1_SE3_ego0·p − p`` in float32 of points in the ego frame of t0 (the sweep file's values).
 
-    Only rows whose flow is not the rigid flow can be dynamic (the others' difference is exactly 0): the norm is
-    taken of those alone, row by row as av2's.
+    ``rows``: where the points sit in their sweep file; without it the points are the whole sweep. Computed as
+    ``Flow.from_sweep_pair`` does: kornia's ``transform_points`` on the whole sweep, then the difference.
     """
-    flow, rigid = np.asarray(flow_m, np.float32), np.asarray(rigid_flow_m, np.float32)
-    moved = np.flatnonzero(np.any(flow != rigid, axis=1))
-    dynamic = np.zeros(len(flow), dtype=bool)
+    matrix = _check_rigid(ego1_SE3_ego0_av2)
     with torch.no_grad():
-        residual = torch.from_numpy(flow[moved]) - torch.from_numpy(rigid[moved])
-        dynamic[moved] = (torch.linalg.vector_norm(residual, dim=-1) >= threshold_m).numpy()
-    return dynamic
+        pc = _as_sweep(points_ego0_m, rows, "rigid flow")
+        flow = (transform_points(matrix, pc[None])[0] - pc).float()
+    return _rows(flow, rows)
 
 
-__all__ = ["city_SE3_ego_float32", "ego1_SE3_ego0_float32", "is_dynamic_float32", "rigid_flow_float32"]
+def city_points_float32(city_SE3_ego_av2: Any, points_ego_m: NDArray[np.floating], rows: SweepRows | None = None) -> NDArray[np.float32]:
+    """Sweep points in the city frame as av2's loader has them for its ground test (``Sweep.from_rust``): float32."""
+    with torch.no_grad():
+        pc = _as_sweep(points_ego_m, rows, "city points")
+        city = transform_points(city_SE3_ego_av2.matrix(), pc[None])[0]
+    return _rows(city, rows)
+
+
+def is_dynamic_float32(
+    flow_m: NDArray[np.float32], rigid_flow_m: NDArray[np.float32], threshold_m: float, rows: SweepRows | None = None,
+) -> NDArray[np.bool_]:
+    """av2's ``is_dynamic``: ``‖flow − rigid‖ ≥ threshold``, as ``Flow.from_sweep_pair`` computes it (float32,
+    torch's vector norm over the whole sweep; rows not given have flow = rigid flow = 0, so norm 0)."""
+    with torch.no_grad():
+        flow, rigid = _as_sweep(flow_m, rows, "flow"), _as_sweep(rigid_flow_m, rows, "rigid flow")
+        dynamic = torch.linalg.vector_norm(flow - rigid, dim=-1) >= threshold_m
+    return _rows(dynamic, rows)
+
+
+__all__ = ["city_SE3_ego_float32", "city_points_float32", "ego1_SE3_ego0_float32", "is_dynamic_float32",
+           "rigid_flow_float32"]

@@ -205,9 +205,13 @@ class AV2Log:
         return read_lidar_sweep(self.sweep_path(timestamp_ns), timestamp_ns, nonfinite)
 
     def is_ground(
-        self, points_city_m: NDArray[np.float64], threshold_m: float, cell: Literal["truncate", "nearest"] = "truncate"
+        self, points_city_m: NDArray[np.floating], threshold_m: float, cell: Literal["truncate", "nearest"] = "truncate"
     ) -> NDArray[np.bool_]:
         """The ground rule on city-frame points: ``|z - h(x, y)| <= threshold`` or ``z < h``; NaN h: not ground.
+
+        With ``truncate`` and av2's float32 city points (``av2_rigid.city_points_float32``) this is av2's own
+        ``get_ground_points_boolean``: its height lookup, then the same two comparisons on the same dtypes
+        (elementwise IEEE arithmetic, which rounds alike on every CPU), the threshold a parameter.
 
         ``cell`` is how a point finds its raster cell: ``truncate`` is av2's (``get_ground_height_at_xy`` casts
         the raster coordinates to integers), ``nearest`` the 2024 challenge loader's (it rounds them); near a

@@ -44,6 +44,8 @@ class PairBatch:
     ego1_SE3_ego0_av2: Tensor | None = None  # (B, 4, 4) float32
     flow_av2: Tensor | None = None  # (N0, 3) av2's full flow (float16 values)
     flow_is_dynamic_av2: Tensor | None = None  # (N0,)
+    pc0_index: Tensor | None = None  # (N0,) row of each pc0 point in its sweep file t0
+    num_points_raw_0: Tensor | None = None  # (B,) rows of each pair's sweep file t0
     # SeFlow's pseudo-labels (a dataset opened with pseudolabels=...): cluster id, 0 = static; else None
     pc0_cluster: Tensor | None = None  # (N0,)
     pc1_cluster: Tensor | None = None  # (N1,)
@@ -128,6 +130,8 @@ def pair_sample(pair: FramePair) -> dict[str, Any]:
         "ego1_SE3_ego0_av2": pair.ego1_SE3_ego0_av2,
         "flow_av2": pair.flow_av2_m,
         "flow_is_dynamic_av2": pair.flow_is_dynamic_av2,
+        "pc0_index": pair.pc0_index,
+        "num_points_raw_0": pair.num_points_raw_0,
     }
 
 
@@ -158,6 +162,8 @@ def collate_pairs(samples: list[dict[str, Any]]) -> PairBatch:
         ego1_SE3_ego0_av2=torch.from_numpy(np.stack([s["ego1_SE3_ego0_av2"] for s in samples])) if av2 else None,
         flow_av2=cat("flow_av2", torch.float32) if av2_labelled else None,
         flow_is_dynamic_av2=cat("flow_is_dynamic_av2", torch.bool) if av2_labelled else None,
+        pc0_index=cat("pc0_index", torch.int64) if av2 else None,
+        num_points_raw_0=torch.tensor([s["num_points_raw_0"] for s in samples], dtype=torch.int64) if av2 else None,
         pc0_cluster=cat("pc0_cluster", torch.int64) if pseudolabelled else None,
         pc1_cluster=cat("pc1_cluster", torch.int64) if pseudolabelled else None,
     )

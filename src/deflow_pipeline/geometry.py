@@ -8,12 +8,30 @@ is composed and applied in float64.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from av2.geometry.geometry import quat_to_mat
 from numpy.typing import NDArray
 
 Float64 = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class SweepRows:
+    """Where some points sit in their sweep file: the row of each, and how many rows the file has.
+
+    av2 computes over whole sweeps; arithmetic that must round as av2's does (``deflow_pipeline.av2_rigid``)
+    places a subset of points back at their rows first."""
+
+    row_index: NDArray[np.integer]  # (K,) ascending rows of the sweep file
+    num_rows: int  # rows of the sweep file (N_raw)
+
+    def check(self, values: NDArray[Any], what: str) -> None:
+        if len(values) != len(self.row_index):
+            raise ValueError(f"{what}: {len(values)} rows for {len(self.row_index)} sweep rows")
+        if len(self.row_index) and (self.row_index.min() < 0 or self.row_index.max() >= self.num_rows):
+            raise ValueError(f"{what}: sweep rows outside 0..{self.num_rows - 1}")
 
 
 @dataclass(frozen=True)

@@ -13,7 +13,11 @@ found with a k-d tree instead of testing every point against every box.
 
 Given av2's own float32 rigid flow (``deflow_pipeline.av2_rigid``), the labels also carry the full flow and
 ``is_dynamic`` in av2's arithmetic, as its annotation files hold them: the rigid flow for points in no cuboid,
-``float32(position at t1) − float32(p)`` for points in one, and ``‖flow − rigid‖ ≥ 0.05`` in float32.
+``float32(position at t1) − float32(p)`` for points in one, and ``‖flow − rigid‖ ≥ 0.05`` in float32. Those are
+computed by av2's own code (its ``SE3`` composition and ``transform_point_cloud``, torch's vector norm) on the
+arrays av2 builds: given the whole sweep, a cuboid's interior points are av2's ``obj_pts`` (same rows, same
+order, float32, C-ordered), so the result equals av2's on any CPU; which points are interior is decided here in
+float64 (equal to av2's but for points within float64 rounding of a face, ~1e-13 m: none in any test's data).
 """
 
 from __future__ import annotations
@@ -22,10 +26,11 @@ from dataclasses import dataclass
 
 import numpy as np
 from av2.evaluation.scene_flow.constants import SCENE_FLOW_DYNAMIC_THRESHOLD
+from av2.geometry.se3 import SE3 as Av2SE3
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
-from deflow_pipeline.av2_rigid import is_dynamic_float32
+from deflow_pipeline.av2_rigid import SweepRows, is_dynamic_float32
 from deflow_pipeline.av2log import Cuboids
 from deflow_pipeline.geometry import SE3
 
@@ -50,7 +55,7 @@ class FlowLabels:
     def is_dynamic(self) -> NDArray[np.bool_]:
         return np.linalg.norm(self.flow_residual_m, axis=1) >= DYNAMIC_THRESHOLD_M
 
-    def rows(self, chosen: slice) -> FlowLabels:
+    def rows(self, chosen: slice | NDArray[np.intp]) -> FlowLabels:
         """The labels of some of the points (each point's label depends on that point alone)."""
         return FlowLabels(
             self.flow_residual_m[chosen], self.is_valid[chosen], self.category_index[chosen],
@@ -86,12 +91,16 @@ def scene_flow_labels(
     ego1_SE3_ego0: SE3,
     expansion_m: float = BOUNDING_BOX_EXPANSION_M,
     rigid_flow_av2_m: NDArray[np.float32] | None = None,
+    sweep_rows: SweepRows | None = None,
 ) -> FlowLabels:
     """Label points of sweep t0 (ego frame t0, metres) with their flow to t1; see the module docstring.
 
     ``rigid_flow_av2_m``: av2's float32 rigid flow of the points; given, the av2-arithmetic flow is made too.
+    ``sweep_rows``: the points' rows in their sweep file (default: they are the whole file). For av2's
+    arithmetic bit for bit, pass every finite point of the sweep and select rows afterwards (:meth:`FlowLabels.rows`).
     """
     points = np.asarray(points_ego0_m, dtype=np.float64)
+    points_float32 = points.astype(np.float32)  # the sweep file's float16 values: exact in both
     count = len(points)
     points_ego1 = ego1_SE3_ego0.transform_points(points)
     position_t1 = points_ego1.copy()
@@ -127,8 +136,11 @@ def scene_flow_labels(
                 ego1_SE3_obj1 = cuboids1.ego_SE3_object(rows1[track])
                 ego1_SE3_ego0_by_object = ego1_SE3_obj1.compose(ego0_SE3_obj0.inverse())
                 position_t1[inside] = ego1_SE3_ego0_by_object.transform_points(points[inside])
-                if flow_av2 is not None:  # av2: float32(moved point) - float32(point), in float32
-                    flow_av2[inside] = position_t1[inside].astype(np.float32) - points[inside].astype(np.float32)
+                if flow_av2 is not None:  # av2's own composition and transform of its float32 obj_pts
+                    c1_SE3_c0 = Av2SE3(ego1_SE3_obj1.rotation, ego1_SE3_obj1.translation).compose(
+                        Av2SE3(ego0_SE3_obj0.rotation, ego0_SE3_obj0.translation).inverse())
+                    obj_pts = points_float32[inside]
+                    flow_av2[inside] = c1_SE3_c0.transform_point_cloud(obj_pts).astype(np.float32) - obj_pts
             else:
                 is_valid[inside] = False
     return FlowLabels(
@@ -137,5 +149,5 @@ def scene_flow_labels(
         category_index=category_index,
         flow_av2_m=flow_av2,
         is_dynamic_av2=None if flow_av2 is None or rigid_flow_av2_m is None
-        else is_dynamic_float32(flow_av2, rigid_flow_av2_m, DYNAMIC_THRESHOLD_M),
+        else is_dynamic_float32(flow_av2, rigid_flow_av2_m, DYNAMIC_THRESHOLD_M, sweep_rows),
     )

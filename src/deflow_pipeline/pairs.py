@@ -21,14 +21,18 @@ import pandas as pd
 from numpy.typing import NDArray
 
 from deflow_pipeline.errors import ConfigError, InputError
-from deflow_pipeline.geometry import SE3
+from deflow_pipeline.geometry import SE3, SweepRows
 
 #: 2: av2's float32 convention beside ours (ego_motion_av2, flow_av2, flow_is_dynamic_av2: what av2's annotation
 #: files hold), for an evaluation equal to av2's on its own files; pc0 stored as the sweep file's float16 values
 #: (ego frame t0, ``pc0_ego0``) and moved by ``ego_motion`` when read.
 #: 3: the 2024 challenge's point set (group ``challenge2024``: its ground rule on pc0, and the labelled points
 #: it evaluates that av2's ground rule removes), for the bucketed metric as the challenge computes it.
-PAIRS_SCHEMA_VERSION = 3
+#: 4: pc0 is non-ground by av2's ground test in av2's own float32 arithmetic (it was float64: one point of the
+#: excerpt's 99,229 moved across the 0.3 m threshold), and the av2-convention arrays (flow_av2,
+#: flow_is_dynamic_av2, the rigid flow under them) are computed over the whole sweep by av2's and kornia's own
+#: functions, so that they equal av2's on any CPU (deflow_pipeline.av2_rigid).
+PAIRS_SCHEMA_VERSION = 4
 INDEX_FILE = "index.parquet"
 #: gzip and lzf come with h5py; the Blosc2 codecs (byte shuffle, then LZ4 or Zstd, one thread) need the
 #: ``hdf5plugin`` package, to write and to read. bench/codecs.py measures them side by side.
@@ -94,6 +98,11 @@ class FramePair:
     @property
     def group_name(self) -> str:
         return str(self.timestamp_ns_0)
+
+    @property
+    def pc0_rows(self) -> SweepRows:
+        """Where pc0's points sit in sweep file t0 (av2's arithmetic runs over whole sweeps)."""
+        return SweepRows(self.pc0_index, self.num_points_raw_0)
 
     def rigid_flow_m(self, points_ego0_m: NDArray[np.floating]) -> NDArray[np.float64]:
         """Ego-motion flow ``ego1_SE3_ego0·p − p`` of points in ego frame t0."""

@@ -292,7 +292,7 @@ def _bev_figures(
         pair = read_pair(data_path / file, str(t0))
         assert pair.flow_residual_m is not None and pair.flow_is_valid is not None
         assert pair.pc0_ego0_m is not None and pair.ego1_SE3_ego0_av2 is not None
-        points = evaluation_points(pair.pc0_ego0_m, pair.ego1_SE3_ego0_av2)
+        points = evaluation_points(pair.pc0_ego0_m, pair.ego1_SE3_ego0_av2, pair.pc0_rows)
         use = points.evaluated & pair.flow_is_valid
         labels = pair.flow_residual_m[use]
         panels = [BevPanel("labels (residual flow)", labels, "flow")]
@@ -328,7 +328,7 @@ def _rerun_recording(
     for frame, (file, log_id, t0) in enumerate(chosen):
         pair = read_pair(data_path / file, str(t0))
         assert pair.flow_residual_m is not None and pair.pc0_ego0_m is not None and pair.ego1_SE3_ego0_av2 is not None
-        points = evaluation_points(pair.pc0_ego0_m, pair.ego1_SE3_ego0_av2)
+        points = evaluation_points(pair.pc0_ego0_m, pair.ego1_SE3_ego0_av2, pair.pc0_rows)
         scale = scene_speed_scale(pair.flow_residual_m)
         recording.set_time("pair", sequence=frame)
         recording.log("pc0", rr.Points3D(pair.pc0_ego1_m, colors=flow_colours(pair.flow_residual_m, scale)))

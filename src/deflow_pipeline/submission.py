@@ -87,7 +87,7 @@ def write_submission_file(
         flow, residual_rows = full_flow_m[mask], residual_raw[mask]
     else:
         assert pair.pc0_ego0_m is not None and pair.ego1_SE3_ego0_av2 is not None, "read the pair with av2's convention"
-        points = evaluation_points(pair.pc0_ego0_m, pair.ego1_SE3_ego0_av2)
+        points = evaluation_points(pair.pc0_ego0_m, pair.ego1_SE3_ego0_av2, pair.pc0_rows)
         use = points.evaluated  # pc0_index is ascending, so these rows are in file order, as av2's mask
         flow, residual_rows = submitted_flow(points.rigid_flow_m[use], residual_m[use]), residual_m[use]
         mask = np.zeros(pair.num_points_raw_0, dtype=bool)

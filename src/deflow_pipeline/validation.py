@@ -20,6 +20,7 @@ from torch.utils.data import DataLoader
 
 from deflow_pipeline.data import PairDataset, collate_pairs
 from deflow_pipeline.distributed import Distributed
+from deflow_pipeline.geometry import SweepRows
 from deflow_pipeline.metrics.official import (
     evaluation_points,
     frame_rows,
@@ -114,10 +115,11 @@ def _batch_rows(model: torch.nn.Module, batch: Any, device: torch.device) -> lis
     flow, dynamic = batch.flow_av2.cpu().numpy(), batch.flow_is_dynamic_av2.cpu().numpy()
     valid, category = batch.flow_is_valid.cpu().numpy(), batch.flow_category.cpu().numpy()
     ego_motion = batch.ego1_SE3_ego0_av2.cpu().numpy()
+    pc0_index, num_rows = batch.pc0_index.cpu().numpy(), batch.num_points_raw_0.cpu().numpy()
     rows = []
     for b in range(batch.batch_size):
         mine = np.flatnonzero(owner == b)
-        points = evaluation_points(pc0_ego0[mine], ego_motion[b])
+        points = evaluation_points(pc0_ego0[mine], ego_motion[b], SweepRows(pc0_index[mine], int(num_rows[b])))
         rows.append(frame_rows(submission_rows(points, predicted[mine]),
                                ground_truth_rows(points, flow[mine], dynamic[mine], valid[mine], category[mine])))
     return rows

@@ -30,6 +30,7 @@ from av2.evaluation.scene_flow.eval import compute_metrics, results_to_dict
 from numpy.typing import NDArray
 
 from deflow_pipeline.av2_rigid import rigid_flow_float32
+from deflow_pipeline.geometry import SweepRows
 from deflow_pipeline.labels import DYNAMIC_THRESHOLD_M
 
 EVAL_RANGE_M = 50.0  # av2.evaluation.scene_flow.utils.compute_eval_point_mask
@@ -51,13 +52,19 @@ class EvaluationPoints:
     is_close: NDArray[np.bool_]  # (N0,) |x|, |y| <= 35 m
 
 
-def evaluation_points(pc0_ego0_m: NDArray[np.floating], ego1_SE3_ego0_av2: NDArray[np.float32]) -> EvaluationPoints:
-    """av2's range tests and rigid flow for a pair's pc0, from the sweep file's own coordinates (ego frame t0)."""
+def evaluation_points(
+    pc0_ego0_m: NDArray[np.floating], ego1_SE3_ego0_av2: NDArray[np.float32], pc0_rows: SweepRows,
+) -> EvaluationPoints:
+    """av2's range tests and rigid flow for a pair's pc0, from the sweep file's own coordinates (ego frame t0).
+
+    ``pc0_rows``: pc0's rows in sweep file t0 (``FramePair.pc0_rows``): the rigid flow is computed over the
+    sweep's rows as av2 computes it, so it rounds as av2's on any CPU (``deflow_pipeline.av2_rigid``).
+    """
     points = np.asarray(pc0_ego0_m).astype(np.float64)
     xy = np.abs(points[:, :2])
     return EvaluationPoints(
         points_ego0_m=points,
-        rigid_flow_m=rigid_flow_float32(ego1_SE3_ego0_av2, points),
+        rigid_flow_m=rigid_flow_float32(ego1_SE3_ego0_av2, points, pc0_rows),
         evaluated=np.all(xy <= EVAL_RANGE_M, axis=1),
         is_close=np.all(xy <= CLOSE_RANGE_M, axis=1),
     )

@@ -191,7 +191,7 @@ def _evaluate_log(log_id: str, pairs_path: Path, plan: EvalPlan, target: Target[
             assert pair.flow_residual_m is not None and pair.flow_is_valid is not None and pair.flow_category is not None
             assert pair.pc0_ego0_m is not None and pair.ego1_SE3_ego0_av2 is not None and pair.challenge2024 is not None
             assert pair.flow_av2_m is not None and pair.flow_is_dynamic_av2 is not None
-            points = evaluation_points(pair.pc0_ego0_m, pair.ego1_SE3_ego0_av2)
+            points = evaluation_points(pair.pc0_ego0_m, pair.ego1_SE3_ego0_av2, pair.pc0_rows)
             truth = (plan.annotations.read(log_id, pair.timestamp_ns_0, int(points.evaluated.sum())) if plan.annotations
                      else ground_truth_rows(points, pair.flow_av2_m, pair.flow_is_dynamic_av2, pair.flow_is_valid, pair.flow_category))
             scored = challenge_points(pair.pc0_ego0_m, pair.flow_residual_m, pair.flow_is_valid, pair.flow_category,

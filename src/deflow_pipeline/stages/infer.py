@@ -30,6 +30,7 @@ from deflow_pipeline.config import canonical_json
 from deflow_pipeline.data import PairDataset, collate_pairs, pair_sample
 from deflow_pipeline.distributed import select_device
 from deflow_pipeline.errors import ConfigError, InputError, PipelineError
+from deflow_pipeline.geometry import SweepRows
 from deflow_pipeline.kernel import ItemResult, ItemWork, RunOptions, Stage, StageRun, Target, run_stage
 from deflow_pipeline.pairs import FramePair, pairs_by_log, read_index
 from deflow_pipeline.predictions import PREDICTIONS_SCHEMA_VERSION, PairPrediction, write_log_predictions
@@ -250,7 +251,7 @@ def full_flow(pair: FramePair, residual_m: np.ndarray, raw_split_dir: Path) -> n
         raise InputError(path, f"has {sweep.num_points_raw} rows, but the pair was made from {pair.num_points_raw_0}: "
                                "the raw data changed since preprocessing")
     full = np.full((sweep.num_points_raw, 3), np.nan, dtype=np.float32)
-    full[sweep.row_index] = rigid_flow_float32(pair.ego1_SE3_ego0_av2, sweep.xyz_ego_m)
+    full[sweep.row_index] = rigid_flow_float32(pair.ego1_SE3_ego0_av2, sweep.xyz_ego_m, SweepRows(sweep.row_index, sweep.num_points_raw))
     full[pair.pc0_index] = full[pair.pc0_index] + np.asarray(residual_m, dtype=np.float32)
     return full
 

@@ -15,12 +15,12 @@ from typing import Any
 
 import numpy as np
 
-from deflow_pipeline.av2_rigid import city_SE3_ego_float32, ego1_SE3_ego0_float32, rigid_flow_float32
+from deflow_pipeline.av2_rigid import city_points_float32, city_SE3_ego_float32, ego1_SE3_ego0_float32, rigid_flow_float32
 from deflow_pipeline.av2log import AV2Log, LidarSweep, NonFinitePolicy
 from deflow_pipeline.config import canonical_json
 from deflow_pipeline.datasets import LOG_ID_PATTERN, LogEntry
 from deflow_pipeline.errors import InputError
-from deflow_pipeline.geometry import SE3
+from deflow_pipeline.geometry import SE3, SweepRows
 from deflow_pipeline.kernel import ItemResult, RunOptions, Stage, StageRun, Target, run_stage
 from deflow_pipeline.labels import scene_flow_labels
 from deflow_pipeline.metrics.bucketed import CHALLENGE_GROUND_THRESHOLD_M
@@ -149,18 +149,26 @@ class _PreparedSweep:
     sweep: LidarSweep
     city_SE3_ego: SE3
     city_SE3_ego_av2: Any  # av2's float32 pose (kornia Se3)
-    keep: np.ndarray  # (N,) bool, non-ground
+    keep: np.ndarray  # (N,) bool, non-ground by av2's rule, in av2's float32 arithmetic
     is_ground_2024: np.ndarray  # (N,) bool, ground by the 2024 challenge's rule
+
+    @property
+    def rows(self) -> SweepRows:
+        return SweepRows(self.sweep.row_index, self.sweep.num_points_raw)
 
 
 def _prepare(av2_log: AV2Log, timestamp_ns: int, config: PreprocessConfig) -> _PreparedSweep:
     nonfinite: NonFinitePolicy = config.nonfinite_points
     sweep = av2_log.read_sweep(timestamp_ns, nonfinite=nonfinite)
     city_SE3_ego = av2_log.city_SE3_ego(timestamp_ns)
-    points_city_m = city_SE3_ego.transform_points(sweep.xyz_ego_m)
-    is_ground = av2_log.is_ground(points_city_m, config.ground_height_threshold_m)
-    is_ground_2024 = av2_log.is_ground(points_city_m, CHALLENGE_GROUND_THRESHOLD_M, cell="nearest")
-    return _PreparedSweep(sweep=sweep, city_SE3_ego=city_SE3_ego, city_SE3_ego_av2=city_SE3_ego_float32(*av2_log.city_pose_wxyz(timestamp_ns)),
+    city_SE3_ego_av2 = city_SE3_ego_float32(*av2_log.city_pose_wxyz(timestamp_ns))
+    # av2's ground test as its loader runs it (float32 city points from kornia, then the raster): a point within
+    # float32 rounding of the threshold is ground here exactly when it is in av2's masks and annotation files.
+    points_city_av2 = city_points_float32(city_SE3_ego_av2, sweep.xyz_ego_m, SweepRows(sweep.row_index, sweep.num_points_raw))
+    is_ground = av2_log.is_ground(points_city_av2, config.ground_height_threshold_m)
+    # The 2024 challenge's loader works in float64 (its own poses): so does its rule here.
+    is_ground_2024 = av2_log.is_ground(city_SE3_ego.transform_points(sweep.xyz_ego_m), CHALLENGE_GROUND_THRESHOLD_M, cell="nearest")
+    return _PreparedSweep(sweep=sweep, city_SE3_ego=city_SE3_ego, city_SE3_ego_av2=city_SE3_ego_av2,
                           keep=~is_ground, is_ground_2024=is_ground_2024)
 
 
@@ -178,16 +186,15 @@ def iter_log_pairs(av2_log: AV2Log, config: PreprocessConfig, counters: dict[str
         ego1_SE3_ego0 = s1.city_SE3_ego.inverse().compose(s0.city_SE3_ego)
         # av2's float32 ego motion and rigid flow (its annotation files' convention), over the whole sweep as av2 does.
         ego1_SE3_ego0_av2 = ego1_SE3_ego0_float32(s0.city_SE3_ego_av2, s1.city_SE3_ego_av2)
-        rigid_av2 = rigid_flow_float32(ego1_SE3_ego0_av2, s0.sweep.xyz_ego_m)
-        # The 2024 challenge also scores a few points av2's ground rule removes: labelled in the same call as pc0.
+        rigid_av2 = rigid_flow_float32(ego1_SE3_ego0_av2, s0.sweep.xyz_ego_m, s0.rows)
+        # The 2024 challenge also scores a few points av2's ground rule removes: labelled beside pc0.
         extra = ~s0.keep & ~s0.is_ground_2024
-        rows = np.concatenate([np.flatnonzero(s0.keep), np.flatnonzero(extra)])
-        num_pc0 = int(s0.keep.sum())
         labels, challenge = None, None
         if av2_log.is_labelled:
-            both = scene_flow_labels(s0.sweep.xyz_ego_m[rows].astype(np.float64), av2_log.cuboids(t0), av2_log.cuboids(t1),
-                                     ego1_SE3_ego0, config.cuboid_expansion_m, rigid_av2[rows])
-            labels, extra_labels = both.rows(slice(0, num_pc0)), both.rows(slice(num_pc0, None))
+            # Labelled over the whole sweep, as av2 does, so that its float32 arithmetic sees av2's own arrays.
+            every = scene_flow_labels(s0.sweep.xyz_ego_m.astype(np.float64), av2_log.cuboids(t0), av2_log.cuboids(t1),
+                                      ego1_SE3_ego0, config.cuboid_expansion_m, rigid_av2, s0.rows)
+            labels, extra_labels = every.rows(np.flatnonzero(s0.keep)), every.rows(np.flatnonzero(extra))
             challenge = Challenge2024Points(
                 pc0_is_ground=s0.is_ground_2024[s0.keep],
                 extra_ego0_m=s0.sweep.xyz_ego_m[extra].astype(np.float16),
