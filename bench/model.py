@@ -1,8 +1,9 @@
 """Benchmark the model and its data loader on CPU; prints one JSON object.
 
 - paper configuration (0.2 m, ±51.2 m, 512², 4 GRU steps) on the real AV2 excerpt pair (about 62k points
-  per frame in range after ground removal): forward and forward+backward seconds per pair, the share of
-  the non-convolution parts (voxelization, pillar net, scatter, gather, decoder), peak memory;
+  per frame in range after ground removal): forward seconds per pair and its parts (voxelization, pillar net,
+  scatter, U-Net, gather, decoder); one training step (batch 1) by phase (forward, loss, backward, clipping
+  and Adam) in the U-Net layout chosen per pass, and the same step with channels-last everywhere; peak memory;
 - the demo configuration (1 m, ±32 m, 64²) on a demo pair (needs `make demo`'s artifacts, else skipped);
 - the data loader's pairs/s against the training step rate.
 
@@ -18,14 +19,15 @@ import resource
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import torch
 from torch.utils.data import DataLoader
 
 from deflow_pipeline.data import PairDataset, collate_pairs
-from deflow_pipeline.model import ModelConfig, SceneFlowModel
-from deflow_pipeline.model.losses import batch_loss
+from deflow_pipeline.model import ModelConfig, SceneFlowModel, unet
+from deflow_pipeline.model.losses import batch_loss, loss_targets
 from deflow_pipeline.model.pillars import gather_from_image, scatter_to_image
 from deflow_pipeline.model.voxelize import voxelize
 from deflow_pipeline.references import find_preprocessed
@@ -34,6 +36,7 @@ from deflow_pipeline.store import Store
 from deflow_pipeline.workspace import Workspace
 
 REPO = Path(__file__).resolve().parents[1]
+CHOOSE_LAYOUT = unet.use_channels_last
 
 
 def best_of(repeats: int, function) -> float:
@@ -80,18 +83,44 @@ def measure(config: ModelConfig, batch, repeats: int) -> dict[str, object]:
     total = sum(mean.values())
     model.train()
 
-    def step() -> None:
+    optimizer = torch.optim.Adam(model.parameters(), lr=2e-4)
+
+    def step() -> dict[str, float]:
+        """One optimizer step as the train stage takes it, timed by phase."""
+        times, started = {}, time.perf_counter()
         output = model(batch.pc0, batch.pc0_batch, batch.pc1, batch.pc1_batch, 1)
-        batch_loss("deflow", output.flow_residual_m, batch.flow, output.in_range & batch.flow_is_valid,
-                   batch.flow_category, batch.pc0_batch, 1).backward()
+        times["forward_s"], started = time.perf_counter() - started, time.perf_counter()
+        target, use = loss_targets(output.in_range, batch.flow, batch.flow_is_valid, "zero_residual")
+        loss = batch_loss("deflow", output.flow_residual_m, target, use, batch.flow_category, batch.pc0_batch, 1)
+        times["loss_s"], started = time.perf_counter() - started, time.perf_counter()
+        loss.backward()
+        times["backward_s"], started = time.perf_counter() - started, time.perf_counter()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 0.3125)
+        optimizer.step()
+        optimizer.zero_grad(set_to_none=True)
+        times["clip_and_adam_s"] = time.perf_counter() - started
+        return times
+
+    def best_step(layout: Callable[[torch.Tensor], bool]) -> dict[str, float]:
+        unet.use_channels_last = layout  # the U-Net asks this module-level function for its layout
+        try:
+            runs = [step() for _ in range(repeats + 1)][1:]  # the first warms up
+        finally:
+            unet.use_channels_last = CHOOSE_LAYOUT
+        return min(runs, key=lambda parts: sum(parts.values()))
 
     torch.use_deterministic_algorithms(True, warn_only=True)  # as the train stage runs on CPU
-    train_s = best_of(repeats, step)
+    chosen = best_step(CHOOSE_LAYOUT)
+    channels_last = best_step(lambda image: True)  # the layout every pass used before it was chosen per pass
     torch.use_deterministic_algorithms(False)
+    train_s = sum(chosen.values())
     return {
         "points_pc0": len(batch.pc0), "points_pc0_in_range": in_range, "grid": f"{model.grid.width}x{model.grid.height}",
         "forward_s_per_pair": round(forward_s, 3),
         "forward_backward_s_per_pair": round(train_s, 3),
+        "train_step_s": {key: round(value, 3) for key, value in chosen.items()},
+        "train_step_channels_last_s": round(sum(channels_last.values()), 3),
+        "train_step_speedup_over_channels_last": round(sum(channels_last.values()) / train_s, 2),
         "sections_s": {key: round(value, 3) for key, value in mean.items()},
         "non_convolution_share_of_forward": round((total - mean["unet_s"]) / total, 3),
     }
@@ -127,12 +156,12 @@ def main() -> None:
     except Exception as error:  # no demo artifacts: report and go on
         result["demo_config"] = f"skipped: {error}"
     else:
-        demo_batch = collate_pairs([PairDataset(demo)[0]])
+        demo_batch = collate_pairs([PairDataset(demo.path)[0]])
         demo_config = ModelConfig(voxel_size_m=1.0, point_cloud_range_m=(-32.0, -32.0, -3.0, 32.0, 32.0, 3.0))
         result["demo_config"] = measure(demo_config, demo_batch, args.repeats)
         train_pairs_per_s = 1 / result["demo_config"]["forward_backward_s_per_pair"]  # type: ignore[index]
         for workers in (0, 2):
-            rate = loader_rate(demo, workers, 60)
+            rate = loader_rate(demo.path, workers, 60)
             result[f"loader_pairs_per_s_workers{workers}"] = round(rate, 1)
         result["loader_over_demo_train_rate"] = round(result["loader_pairs_per_s_workers2"] / train_pairs_per_s, 1)  # type: ignore[operator]
         paper_rate = 1 / result["paper_config_real_pair"]["forward_backward_s_per_pair"]  # type: ignore[index]

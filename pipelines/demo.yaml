@@ -18,6 +18,9 @@ train:
   checkpoint_every_steps: 20
   log_every_steps: 5
   val_subset: all                          # the demo split is small: validate on every pair
+  # The authors' recipe otherwise, but best.pt by the 2023 metric the demo's table leads with: on 24 val pairs the
+  # 2024 metric (the default choice) swings by 0.17 between validations and picked a step 14 % worse on EPE 3-way.
+  best_metric: EPE 3-Way Average
 infer:
   data: demo/val
   checkpoint: pipelines/demo.yaml          # the model this file's train section makes

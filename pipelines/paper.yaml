@@ -8,7 +8,7 @@ train:
   epochs: 50
   effective_batch_size: 80
   batch_size_per_device: 10
-  grad_clip_norm: 5.0
+  grad_clip_norm: 0.5                      # the paper's 5.0 on the sum of 10 pairs per GPU, in mean-loss units (5.0 / 10)
   checkpoint_every_steps: 500
   log_every_steps: 50
   val_subset: official                     # av2's every-5th val pair, as eval scores it; all: every pair

@@ -8,7 +8,7 @@ train:
   epochs: 15
   effective_batch_size: 64                 # 16 per GPU x 4 GPUs (or 8 per GPU x 4 GPUs x 2 accumulation)
   batch_size_per_device: 16
-  grad_clip_norm: 5.0
+  grad_clip_norm: 0.3125                      # the authors' 5.0 on the sum of 16 pairs per GPU, in mean-loss units (5.0 / 16)
   checkpoint_every_steps: 500
   log_every_steps: 50
   val_subset: official                     # av2's every-5th val pair, as eval scores it; all: every pair

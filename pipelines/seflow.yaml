@@ -20,7 +20,7 @@ train:
   epochs: 9
   effective_batch_size: 64
   batch_size_per_device: 16
-  grad_clip_norm: 5.0
+  grad_clip_norm: 0.3125                      # SeFlow's 5.0 on the sum of 16 pairs per GPU, in mean-loss units (5.0 / 16)
   val_every_epochs: 3
 eval:
   data: av2/val

@@ -17,6 +17,7 @@ import yaml
 from deflow_pipeline.data import EffectiveBatchPlan
 from deflow_pipeline.errors import ConfigError
 from deflow_pipeline.kernel import EXIT_INTERRUPTED, RunOptions
+from deflow_pipeline.metrics.bucketed import BUCKETED_METRIC
 from deflow_pipeline.metrics_log import read_metrics
 from deflow_pipeline.model.checkpoints import load_model, read_checkpoint
 from deflow_pipeline.stages.preprocess import PreprocessConfig, preprocess
@@ -102,10 +103,12 @@ def test_train_writes_a_complete_artifact(reference, workspace: Path) -> None:
     assert [m["epoch"] for m in val_entries] == [0, 1, 2] and "EPE 3-Way Average" in val_entries[0]
     (start,) = [m for m in metrics if m["kind"] == "start"]
     assert (start["effective_batch_size"], start["world_size"], start["accumulation_steps"]) == (2, 1, 2)
-    best = min(m["EPE 3-Way Average"] for m in val_entries)
+    # best.pt by the authors' choice: the lowest 2024 challenge metric of the validations
+    assert reference.details["best_metric"] == BUCKETED_METRIC
+    best = min(m[BUCKETED_METRIC] for m in val_entries)
     assert reference.details["best_value"] == pytest.approx(best)
     model, payload = load_model(artifact / "checkpoints" / "best.pt")
-    assert payload["source"]["EPE 3-Way Average"] == pytest.approx(best)
+    assert payload["source"][BUCKETED_METRIC] == pytest.approx(best)
     manifest = json.loads((artifact / "manifest.json").read_text())
     assert manifest["status"] == "complete" and manifest["items"]["model"]["details"]["effective_batch_size"] == 2
     assert manifest["inputs"]["train"] and json.loads((artifact / "config.json").read_text())["train"]["epochs"] == 3
@@ -328,10 +331,10 @@ def test_the_report_marks_best_pt_and_warns_when_it_was_chosen_on_the_evaluated_
     from deflow_pipeline.stages.eval import EvalConfig, evaluate
 
     ws = Workspace.at(Store(reference.artifact_path.parent.parent), workspace / "data_manifest.yaml")
-    best_step = min((m for m in read_metrics(reference.artifact_path) if m["kind"] == "val"), key=lambda m: m["EPE 3-Way Average"])["step"]
+    best_step = min((m for m in read_metrics(reference.artifact_path) if m["kind"] == "val"), key=lambda m: m[BUCKETED_METRIC])["step"]
     on_val = evaluate(EvalConfig(data="mini/val", runs=[reference.artifact_id], subset="all", bev_pairs=0), ws, RunOptions(device="cpu"))
     report = (on_val.artifact_path / "report.md").read_text()
-    assert f"`:best` was chosen on this very split (step {best_step}, EPE 3-Way Average" in report
+    assert f"`:best` was chosen on this very split (step {best_step}, {BUCKETED_METRIC}" in report
     assert (on_val.artifact_path / "figures" / "training_curves.png").read_bytes()[:4] == b"\x89PNG"
     for data, run in (("mini/train", reference.artifact_id), ("mini/val", f"{reference.artifact_id}:last")):
         other = evaluate(EvalConfig(data=data, runs=[run], subset="all", bev_pairs=0), ws, RunOptions(device="cpu"))

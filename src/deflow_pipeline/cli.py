@@ -237,6 +237,8 @@ def synth(workspace: Workspace, dataset: str, jobs: int, shard_text: str, force:
 @click.option("--device", default="auto", show_default=True, help="auto, cpu or cuda (under torchrun: one GPU per process).")
 @click.option("--workers", type=click.IntRange(min=0), help="DataLoader worker processes [default: 0 on CPU, 4 on GPU].")
 @click.option("--max-steps", type=click.IntRange(min=1), help="Override the config's max_steps (changes the artifact id).")
+@click.option("--init-from", help="Fine-tune: start from this checkpoint (a .pt file, a train id ID[:best|:last], a pipeline "
+                                  "file) with a fresh optimizer (= --set init_from=...; its SHA-256 enters the id).")
 @click.option("--force", is_flag=True, help="Start over instead of resuming.")
 @click.option("--compile", "compile_model", is_flag=True, help="torch.compile the model (CUDA).")
 @click.option("--tensorboard", is_flag=True, help="Also write TensorBoard curves (= --set tracking.tensorboard=true).")
@@ -251,8 +253,8 @@ def synth(workspace: Workspace, dataset: str, jobs: int, shard_text: str, force:
 @click.pass_obj
 @_user_errors
 def train(
-    workspace: Workspace, config_path: Path, device: str, workers: int | None, max_steps: int | None, force: bool,
-    compile_model: bool, tensorboard: bool, wandb: bool, collective_timeout: float | None, stage_data: Path | None,
+    workspace: Workspace, config_path: Path, device: str, workers: int | None, max_steps: int | None, init_from: str | None,
+    force: bool, compile_model: bool, tensorboard: bool, wandb: bool, collective_timeout: float | None, stage_data: Path | None,
     progress: bool | None, progress_every: float, allow_incomplete: bool, settings: tuple[str, ...], dry_run: bool,
 ) -> None:
     """Train DeFlow or FastFlow3D from preprocess artifacts; re-running resumes from the last checkpoint.
@@ -265,7 +267,7 @@ def train(
                          progress=_show_progress(progress), progress_interval_s=progress_every, stage_data=stage_data,
                          collective_timeout_s=collective_timeout)
     tracking = (("tracking.tensorboard=true",) if tensorboard else ()) + (("tracking.wandb=true",) if wandb else ())
-    _run("train", _allowing_incomplete(workspace, allow_incomplete), config_path, {"max_steps": max_steps}, options,
+    _run("train", _allowing_incomplete(workspace, allow_incomplete), config_path, {"max_steps": max_steps, "init_from": init_from}, options,
          settings + tracking, dry_run)
 
 

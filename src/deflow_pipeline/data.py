@@ -19,7 +19,7 @@ from torch import Tensor
 from torch.utils.data import Dataset
 
 from deflow_pipeline.errors import InputError
-from deflow_pipeline.pairs import FramePair, open_pairs_file, read_index, read_pair
+from deflow_pipeline.pairs import Challenge2024Points, FramePair, open_pairs_file, read_index, read_pair
 from deflow_pipeline.pseudolabels import open_pseudolabels_file, read_pair_pseudolabels
 
 os.environ.setdefault("HDF5_USE_FILE_LOCKING", "FALSE")  # shared cluster filesystems refuse HDF5 locks
@@ -46,6 +46,7 @@ class PairBatch:
     flow_is_dynamic_av2: Tensor | None = None  # (N0,)
     pc0_index: Tensor | None = None  # (N0,) row of each pc0 point in its sweep file t0
     num_points_raw_0: Tensor | None = None  # (B,) rows of each pair's sweep file t0
+    challenge2024: list[Challenge2024Points] | None = None  # each pair's 2024 challenge points (labelled, av2=True)
     # SeFlow's pseudo-labels (a dataset opened with pseudolabels=...): cluster id, 0 = static; else None
     pc0_cluster: Tensor | None = None  # (N0,)
     pc1_cluster: Tensor | None = None  # (N1,)
@@ -132,6 +133,7 @@ def pair_sample(pair: FramePair) -> dict[str, Any]:
         "flow_is_dynamic_av2": pair.flow_is_dynamic_av2,
         "pc0_index": pair.pc0_index,
         "num_points_raw_0": pair.num_points_raw_0,
+        "challenge2024": pair.challenge2024,
     }
 
 
@@ -164,6 +166,7 @@ def collate_pairs(samples: list[dict[str, Any]]) -> PairBatch:
         flow_is_dynamic_av2=cat("flow_is_dynamic_av2", torch.bool) if av2_labelled else None,
         pc0_index=cat("pc0_index", torch.int64) if av2 else None,
         num_points_raw_0=torch.tensor([s["num_points_raw_0"] for s in samples], dtype=torch.int64) if av2 else None,
+        challenge2024=[s["challenge2024"] for s in samples] if all(s.get("challenge2024") is not None for s in samples) else None,
         pc0_cluster=cat("pc0_cluster", torch.int64) if pseudolabelled else None,
         pc1_cluster=cat("pc1_cluster", torch.int64) if pseudolabelled else None,
     )

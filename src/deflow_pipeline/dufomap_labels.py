@@ -40,7 +40,7 @@ class DufomapSettings(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    resolution_m: float = Field(0.2, gt=0, le=2, description="voxel edge")
+    resolution_m: float = Field(0.2, gt=0, le=2, description="voxel edge (m): 0.2 as the SeFlow paper, 0.15 as the authors' code since September 2025")
     inflate_hits_m: float = Field(0.2, ge=0, le=2, description="d_s: hit inflation distance")
     inflate_unknown_voxels: int = Field(1, ge=0, le=10, description="d_p: unknown inflation, in voxels")
     min_range_m: float = Field(2.0, ge=0, description="points nearer to the lidar are not integrated, and not labelled dynamic")

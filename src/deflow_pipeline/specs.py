@@ -20,16 +20,19 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
+from deflow_pipeline.augment import AugmentConfig
 from deflow_pipeline.config import StageConfig, content_hash
 from deflow_pipeline.datasets import Dataset
 from deflow_pipeline.dufomap_labels import ClusterSettings, DufomapSettings
 from deflow_pipeline.errors import InputError
 from deflow_pipeline.labels import BOUNDING_BOX_EXPANSION_M
-from deflow_pipeline.model.deflow import ModelConfig
-from deflow_pipeline.model.losses import LossName
+from deflow_pipeline.metrics.bucketed import BUCKETED_METRIC
+from deflow_pipeline.model.deflow import ModelConfig, WeightInit
+from deflow_pipeline.model.losses import InvalidPoints, LossName
 from deflow_pipeline.pairs import PAIRS_SCHEMA_VERSION, Compression
 from deflow_pipeline.predictions import PREDICTIONS_SCHEMA_VERSION
 from deflow_pipeline.pseudolabels import PSEUDOLABELS_SCHEMA_VERSION
+from deflow_pipeline.schedule import ScheduleConfig
 from deflow_pipeline.store import ArtifactSpec, InputArtifact, file_sha256, json_safe, write_json
 from deflow_pipeline.tracking import TrackingConfig
 from deflow_pipeline.validation import ValSubset
@@ -133,6 +136,9 @@ class SeFlowLossConfig(BaseModel):
 
 # -- train -------------------------------------------------------------------------------------------------
 
+#: The validation metrics best.pt can be chosen by: the 2024 challenge's (metrics.bucketed.BUCKETED_METRIC), av2's.
+BestMetric = Literal["Bucketed Mean Dynamic Normalized EPE", "EPE 3-Way Average", "Dynamic IoU"]
+
 
 class TrainConfig(StageConfig):
     """What is trained, on what, how. Every key but ``tracking`` (where curves go) is part of the artifact id."""
@@ -150,11 +156,28 @@ class TrainConfig(StageConfig):
     max_steps: int | None = Field(None, ge=1, description="stop after this many optimizer steps (smoke runs)")
     effective_batch_size: int = Field(16, ge=1, description="pairs per optimizer step, over all devices")
     batch_size_per_device: int = Field(4, ge=1)
-    grad_clip_norm: float | None = Field(5.0, gt=0)
+    #: The largest gradient norm of the **mean** per-pair loss over the effective batch (None: no clipping).
+    #: The authors clip at 5.0 the gradient of the **sum** over each GPU's 16 pairs (after DDP's average over
+    #: GPUs), which is 16 × ours: their 5.0 is 5.0 / 16 = 0.3125 here, and it clips from the first step.
+    grad_clip_norm: float | None = Field(0.3125, gt=0, description="max gradient norm of the mean per-pair loss "
+                                         "(the authors' 5.0 on the sum of 16 pairs = 0.3125)")
+    weight_init: WeightInit = Field("xavier_uniform", description="xavier_uniform (the authors': zero biases, GRU gates "
+                                    "as PyTorch builds them) or pytorch (PyTorch's defaults)")
+    sync_batchnorm: bool = Field(True, description="under DDP on GPUs, BatchNorm statistics over all devices (as the "
+                                 "authors); torch's SyncBatchNorm runs on GPUs only, so CPU (gloo) runs keep per-device ones")
+    #: Points whose track is absent at t1 (av2's is_valid False): the authors keep them in the loss with a
+    #: residual label of 0 (their ego motion); "exclude" leaves them out, as av2's metric does.
+    invalid_points: InvalidPoints = "zero_residual"
+    schedule: ScheduleConfig = Field(default_factory=ScheduleConfig)
+    augment: AugmentConfig = Field(default_factory=AugmentConfig)
+    #: Fine-tuning: start from these weights (a checkpoint path, a train artifact ID[:best|:last], a pipeline
+    #: file) with a fresh optimizer. The checkpoint's SHA-256, not its path, is part of the train id.
+    init_from: str | None = Field(None, description="fine-tune from this checkpoint (path, train id, pipeline file)")
     seed: int = Field(0, ge=0)
     checkpoint_every_steps: int = Field(200, ge=1)
     log_every_steps: int = Field(10, ge=1)
-    best_metric: Literal["EPE 3-Way Average", "Dynamic IoU"] = "EPE 3-Way Average"
+    #: Which validation metric picks best.pt. The authors': the 2024 challenge's mean dynamic normalized EPE.
+    best_metric: BestMetric = BUCKETED_METRIC
     bf16: bool = Field(False, description="bfloat16 autocast on CUDA (ignored on CPU)")
     val_every_epochs: int = Field(1, ge=1, description="validate at the end of every Nth epoch (and after the last step)")
     val_every_steps: int | None = Field(None, ge=1, description="validate every N optimizer steps instead of at epoch ends")
@@ -168,11 +191,17 @@ class TrainConfig(StageConfig):
     seflow: SeFlowLossConfig = Field(default_factory=lambda: SeFlowLossConfig())
 
     def identity(self) -> dict[str, Any]:
-        """Every key but tracking; the SeFlow keys only for a SeFlow run (other runs keep their ids)."""
+        """Every key but tracking; the SeFlow keys only for a SeFlow run, a schedule and augmentation only when
+        used; ``init_from`` by content (the spec's ``init`` input), not by path."""
         found = super().identity()
         if self.loss != "seflow":
             found.pop("pseudolabels", None)
             found.pop("seflow", None)
+        if self.schedule.kind == "constant":
+            found.pop("schedule", None)
+        if not self.augment.enabled:
+            found.pop("augment", None)
+        found.pop("init_from", None)
         return found
 
     @model_validator(mode="after")
@@ -199,13 +228,16 @@ class TrainConfig(StageConfig):
 
 def train_spec(
     config: TrainConfig, train: InputArtifact, val: InputArtifact | None, pseudolabels: InputArtifact | None = None,
+    init_sha256: str | None = None,
 ) -> ArtifactSpec:
-    """The identity of the model ``config`` trains on these preprocess artifacts (by id and content), and on
-    these pseudo-labels for a SeFlow run."""
+    """The identity of the model ``config`` trains on these preprocess artifacts (by id and content), on these
+    pseudo-labels for a SeFlow run, and from the checkpoint of this SHA-256 when fine-tuning."""
     inputs = {"train": train.id, "val": val.id if val else None,
               "train_content": train.digest, "val_content": val.digest if val else None}
     if pseudolabels is not None:
         inputs.update(pseudolabels=pseudolabels.id, pseudolabels_content=pseudolabels.digest)
+    if init_sha256 is not None:
+        inputs.update(init_sha256=init_sha256)
     return ArtifactSpec(stage="train", config=config.identity(), inputs=inputs, schema_version=TRAIN_SCHEMA_VERSION)
 
 

@@ -1,4 +1,5 @@
-"""Validation during training: av2's official metrics over the validation pairs, spread over every rank.
+"""Validation during training: av2's official metrics and the 2024 challenge's bucketed metric over the
+validation pairs, spread over every rank.
 
 On AV2 val (~23.5k pairs at ~20 pairs/s on one GPU) a validation on rank 0 alone takes ~20 minutes while the
 other ranks wait in a collective, past NCCL's default 10-minute timeout. Here every rank validates its own
@@ -15,12 +16,15 @@ from dataclasses import dataclass
 from typing import Any, Literal
 
 import numpy as np
+import pandas as pd
 import torch
 from torch.utils.data import DataLoader
 
 from deflow_pipeline.data import PairDataset, collate_pairs
 from deflow_pipeline.distributed import Distributed
 from deflow_pipeline.geometry import SweepRows
+from deflow_pipeline.metrics.bucketed import BUCKETED_METRIC, STATS_COLUMNS, bucket_stats, challenge_points, summarize_buckets
+from deflow_pipeline.metrics.official import LOWER_IS_BETTER as OFFICIAL_LOWER_IS_BETTER
 from deflow_pipeline.metrics.official import (
     evaluation_points,
     frame_rows,
@@ -32,6 +36,8 @@ from deflow_pipeline.metrics.official import (
 from deflow_pipeline.progress import Progress, ProgressMode
 
 ValSubset = Literal["official", "all"]
+#: Every metric best.pt can be chosen by, and which way is better.
+LOWER_IS_BETTER = {**OFFICIAL_LOWER_IS_BETTER, BUCKETED_METRIC: True}
 Rows = dict[str, list[Any]]
 
 
@@ -74,7 +80,8 @@ def validate(
     progress_interval_s: float = 30.0,
     should_stop: Callable[[], bool] = lambda: False,
 ) -> dict[str, float] | None:
-    """Official AV2 metrics (av2's functions, point-weighted) over ``positions``, in every process of ``ctx``.
+    """Official AV2 metrics (av2's functions, point-weighted) and the 2024 challenge's mean dynamic normalized
+    EPE (key :data:`BUCKETED_METRIC`) over ``positions``, in every process of ``ctx``.
 
     All processes must call it together. Returns None, in every process, when ``should_stop()`` became true
     in any of them (checked after every round).
@@ -82,7 +89,7 @@ def validate(
     share = ValidationShare.of(positions, batch_size, ctx.rank, ctx.world_size)
     was_training = model.training
     model.eval()
-    rows: list[tuple[int, Rows]] = []
+    rows: list[tuple[int, tuple[Rows, pd.DataFrame]]] = []
     loader = iter(DataLoader(dataset, batch_sampler=[list(batch) for batch in share.batches], collate_fn=collate_pairs,
                              num_workers=workers if share.batches else 0))
     bar = Progress(len(positions), "validate", "pair", progress if ctx.is_main else "off", progress_interval_s)
@@ -101,28 +108,38 @@ def validate(
     if stopped:
         return None
     gathered = sorted((row for share_rows in ctx.gather(rows) for row in share_rows), key=lambda item: item[0])
-    return summarize(pair_rows for _, pair_rows in gathered)
+    metrics = summarize(pair_rows for _, (pair_rows, _) in gathered)
+    # The 2024 challenge's metric on its own point set (as the eval stage scores it), from every pair's sums.
+    buckets = [pair_buckets for _, (_, pair_buckets) in gathered]
+    stats = pd.concat(buckets, ignore_index=True) if buckets else pd.DataFrame(columns=list(STATS_COLUMNS))
+    metrics[BUCKETED_METRIC] = summarize_buckets(stats).mean_dynamic_normalized_epe
+    return metrics
 
 
-def _batch_rows(model: torch.nn.Module, batch: Any, device: torch.device) -> list[Rows]:
-    """av2's rows for each pair of a batch, in batch order."""
+def _batch_rows(model: torch.nn.Module, batch: Any, device: torch.device) -> list[tuple[Rows, pd.DataFrame]]:
+    """av2's rows and the 2024 metric's bucket sums for each pair of a batch, in batch order."""
     batch = batch.to(device)
     output = model(batch.pc0, batch.pc0_batch, batch.pc1, batch.pc1_batch, batch.batch_size)
-    if batch.flow_av2 is None:
-        raise ValueError("validation needs av2's ground truth: open the dataset with PairDataset(path, av2=True)")
+    if batch.flow_av2 is None or batch.challenge2024 is None or batch.flow is None:
+        raise ValueError("validation needs av2's ground truth: open a labelled dataset with PairDataset(path, av2=True)")
     owner = batch.pc0_batch.cpu().numpy()
     pc0_ego0, predicted = batch.pc0_ego0.cpu().numpy(), output.flow_residual_m.float().cpu().numpy()
     flow, dynamic = batch.flow_av2.cpu().numpy(), batch.flow_is_dynamic_av2.cpu().numpy()
     valid, category = batch.flow_is_valid.cpu().numpy(), batch.flow_category.cpu().numpy()
-    ego_motion = batch.ego1_SE3_ego0_av2.cpu().numpy()
+    ego_motion, exact_ego_motion = batch.ego1_SE3_ego0_av2.cpu().numpy(), batch.ego1_SE3_ego0.cpu().numpy()
     pc0_index, num_rows = batch.pc0_index.cpu().numpy(), batch.num_points_raw_0.cpu().numpy()
+    labels = batch.flow.cpu().numpy()
     rows = []
     for b in range(batch.batch_size):
         mine = np.flatnonzero(owner == b)
         points = evaluation_points(pc0_ego0[mine], ego_motion[b], SweepRows(pc0_index[mine], int(num_rows[b])))
-        rows.append(frame_rows(submission_rows(points, predicted[mine]),
-                               ground_truth_rows(points, flow[mine], dynamic[mine], valid[mine], category[mine])))
+        official = frame_rows(submission_rows(points, predicted[mine]),
+                              ground_truth_rows(points, flow[mine], dynamic[mine], valid[mine], category[mine]))
+        scored = challenge_points(pc0_ego0[mine], labels[mine], valid[mine], category[mine].astype(np.uint8),
+                                  batch.challenge2024[b], exact_ego_motion[b])
+        buckets = bucket_stats(scored.points_ego1_m, scored.predicted(predicted[mine]), scored.target_residual_m, scored.category)
+        rows.append((official, buckets))
     return rows
 
 
-__all__ = ["ValSubset", "ValidationShare", "validate", "validation_pairs"]
+__all__ = ["LOWER_IS_BETTER", "ValSubset", "ValidationShare", "validate", "validation_pairs"]

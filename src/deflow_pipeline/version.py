@@ -8,7 +8,7 @@ from importlib import metadata
 from pathlib import Path
 
 #: The package version; pyproject.toml holds the same (a test checks they agree).
-__version__ = "0.6.0"
+__version__ = "0.7.0"
 
 
 @functools.lru_cache(maxsize=1)

@@ -16,8 +16,12 @@ its nearest point of Y:
   under-estimation inside big objects); the loss is the mean over the members of all such clusters of
   ‖f − g_k‖. No usable cluster: 0 (the reference puts a constant there, which has no gradient either).
 
-The total is the weighted sum; the batch loss is the mean over pairs, as for the supervised losses (the
-reference sums over the batch, which only rescales the learning rate). Nearest neighbours are searched on
+The total is the weighted sum; the batch loss is the mean over pairs, as for the supervised losses. The
+reference's 2024 release (the SeFlow paper's code, "V1") sums the total over the batch, which only rescales the
+learning rate; its current code (OpenSceneFlow since 2025, "V2") reduces each term its own way (chamfer averaged
+over samples, the dynamic chamfer over samples passing the gate, the static term summed over samples, the
+cluster term over all cluster points of the batch), which also reweights the terms against each other. This
+follows the paper's per-pair loss, averaged. Nearest neighbours are searched on
 detached coordinates (a k-d tree on the CPU, chunked ``torch.cdist`` on a GPU); the distances are then taken
 in torch, so gradients flow through the matched points exactly as through a chamfer kernel.
 """

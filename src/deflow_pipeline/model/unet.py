@@ -6,6 +6,20 @@ import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
 
+#: From this many pillars on, CPU inference is faster in channels-last memory (bench/model.py).
+CHANNELS_LAST_MIN_CPU_CELLS = 512 * 512
+
+
+def use_channels_last(image: Tensor) -> bool:
+    """The memory layout of the U-Net's activations, chosen per pass by measurement (bench/model.py, 2-core CPU):
+    CPU training is 1.85× faster in the default (channels-first) layout at 512² (U-Net forward + backward 9.0 s
+    against 16.7 s: oneDNN's channels-last convolution backward is slow) and 1.08× at 64²; CPU inference is 5 %
+    faster channels-last at 512² but 1.7× slower at 64². GPUs take channels-last (what their kernels prefer).
+    The layout changes float rounding only (~1e-6 relative), never the maths."""
+    if image.is_cuda:
+        return True
+    return not torch.is_grad_enabled() and image.shape[-2] * image.shape[-1] >= CHANNELS_LAST_MIN_CPU_CELLS
+
 
 class ConvBlock(nn.Module):
     """Conv 3×3 → BatchNorm2d → GELU; the norm is skipped for a 1 × 1 output (batch statistics of one value)."""
@@ -66,9 +80,9 @@ class FastFlow3DUNet(nn.Module):
         return features  # full, 1/2, 1/4, 1/8 resolution
 
     def forward(self, image0: Tensor, image1: Tensor) -> Tensor:
-        # Channels-last tensors make the convolutions about 15 % faster on CPU (oneDNN) and suit GPUs.
-        image0 = image0.contiguous(memory_format=torch.channels_last)
-        image1 = image1.contiguous(memory_format=torch.channels_last)
+        if use_channels_last(image0):
+            image0 = image0.contiguous(memory_format=torch.channels_last)
+            image1 = image1.contiguous(memory_format=torch.channels_last)
         # The encoder runs on each frame separately (as trained: separate batch statistics), then each
         # scale is concatenated [pc0, pc1].
         fused = [torch.cat(pair, dim=1) for pair in zip(self.encode(image0), self.encode(image1))]

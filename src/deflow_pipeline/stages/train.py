@@ -34,6 +34,7 @@ import torch
 from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader
 
+from deflow_pipeline.augment import augment_batch
 from deflow_pipeline.data import EffectiveBatchPlan, PairBatch, PairDataset, check_labelled, collate_pairs
 from deflow_pipeline.distributed import Distributed, process_rank, select_device
 from deflow_pipeline.errors import ConfigError, InputError, PipelineError
@@ -49,19 +50,20 @@ from deflow_pipeline.kernel import (
     Target,
     run_stage,
 )
-from deflow_pipeline.metrics.official import LOWER_IS_BETTER
 from deflow_pipeline.metrics_log import METRICS_FILE, append_metrics, truncate_metrics
 from deflow_pipeline.model.checkpoints import make_checkpoint, read_checkpoint, save_checkpoint
-from deflow_pipeline.model.deflow import SceneFlowModel, count_parameters
-from deflow_pipeline.model.losses import batch_loss
+from deflow_pipeline.model.deflow import SceneFlowModel, count_parameters, initialize_weights
+from deflow_pipeline.model.losses import batch_loss, loss_targets
 from deflow_pipeline.model.seflow_loss import SeFlowWeights, seflow_batch_loss
 from deflow_pipeline.model.voxelize import in_grid
+from deflow_pipeline.predictor import Predictor
 from deflow_pipeline.progress import Progress
-from deflow_pipeline.references import resolve_data, resolve_pseudolabels
+from deflow_pipeline.references import resolve_data, resolve_predictor, resolve_pseudolabels
+from deflow_pipeline.schedule import learning_rate_at
 from deflow_pipeline.specs import RUN_CONFIG_FILE, TrainConfig, TrainRunConfig, train_spec
 from deflow_pipeline.store import ArtifactSpec, InputArtifact, Manifest, stage_artifact, utc_now
 from deflow_pipeline.tracking import Tracker, default_run_name
-from deflow_pipeline.validation import validate, validation_pairs
+from deflow_pipeline.validation import LOWER_IS_BETTER, validate, validation_pairs
 from deflow_pipeline.workspace import Workspace
 
 ITEM = "model"
@@ -77,6 +79,7 @@ class TrainPlan:
     train: InputArtifact
     val: InputArtifact | None
     pseudolabels: InputArtifact | None = None  # loss seflow
+    init: Predictor | None = None  # fine-tuning: the checkpoint the weights start from
 
 
 class TrainStage(Stage[TrainConfig, TrainPlan]):
@@ -86,18 +89,17 @@ class TrainStage(Stage[TrainConfig, TrainPlan]):
     progress_unit = "model"
     distributed = True
 
-    def _inputs(self, config: TrainConfig, workspace: Workspace) -> tuple[InputArtifact, InputArtifact | None, InputArtifact | None]:
+    def _inputs(self, config: TrainConfig, workspace: Workspace) -> TrainPlan:
         train = resolve_data(config.train_data, workspace)
         val = resolve_data(config.val_data, workspace) if config.val_data else None
-        return train, val, resolve_pseudolabels(config, train, workspace)
+        return TrainPlan(config, train, val, resolve_pseudolabels(config, train, workspace), _init_checkpoint(config, workspace))
 
     def spec(self, config: TrainConfig, workspace: Workspace) -> ArtifactSpec:
-        return train_spec(config, *self._inputs(config, workspace))
+        return _spec_of(self._inputs(config, workspace))
 
     def open(self, config: TrainConfig, workspace: Workspace) -> Target[TrainPlan]:
-        train, val, pseudolabels = self._inputs(config, workspace)
-        artifact = workspace.store.open(train_spec(config, train, val, pseudolabels))
-        return Target(artifact, (ITEM,), TrainPlan(config, train, val, pseudolabels), records=process_rank() == 0)
+        plan = self._inputs(config, workspace)
+        return Target(workspace.store.open(_spec_of(plan)), (ITEM,), plan, records=process_rank() == 0)
 
     @contextlib.contextmanager
     def prepare(self, target: Target[TrainPlan], options: RunOptions, todo: Sequence[str]) -> Iterator[ItemWork]:
@@ -128,6 +130,29 @@ class TrainStage(Stage[TrainConfig, TrainPlan]):
         notes = [f"trained to step {details.get('steps')}/{details.get('steps')}{best_text}",
                  "files: checkpoints/last.pt, checkpoints/best.pt, metrics.jsonl"]
         return "", notes, details
+
+
+def _spec_of(plan: TrainPlan) -> ArtifactSpec:
+    return train_spec(plan.config, plan.train, plan.val, plan.pseudolabels, plan.init.identity["sha256"] if plan.init else None)
+
+
+def _init_checkpoint(config: TrainConfig, workspace: Workspace) -> Predictor | None:
+    """The checkpoint ``init_from`` names, checked to fit ``config.model`` and the frame training feeds it."""
+    if config.init_from is None:
+        return None
+    init = resolve_predictor(config.init_from, workspace)
+    if init.model is None:
+        raise ConfigError(f"init_from {config.init_from!r}: the ego-motion baseline has no weights; give a checkpoint")
+    where = f"init_from {config.init_from!r}"
+    if init.identity.get("points_frame", "ego") != "ego":
+        raise ConfigError(f"{where}: its weights expect points in the upper lidar's frame, and training feeds the ego "
+                          "frame; to fine-tune it in the ego frame anyway (its first steps then learn the 1.35 m shift), "
+                          "import the authors' checkpoint again with --points-frame ego")
+    theirs, ours = init.model.config.model_dump(mode="json"), config.model.model_dump(mode="json")
+    if theirs != ours:
+        differing = ", ".join(f"model.{key} {ours[key]!r} (checkpoint: {theirs[key]!r})" for key in ours if ours[key] != theirs.get(key))
+        raise ConfigError(f"{where}: the checkpoint's model differs from this config's: {differing}; set the model to match")
+    return init
 
 
 class _StopFlag:
@@ -212,10 +237,16 @@ class _Training:
         ctx.barrier()
 
         torch.manual_seed(config.seed)
-        model = SceneFlowModel(config.model).to(device)
+        model = initialize_weights(SceneFlowModel(config.model), config.weight_init)
+        if self.plan.init is not None and self.plan.init.model is not None:  # fine-tuning: its weights, a fresh optimizer
+            model.load_state_dict(self.plan.init.model.state_dict())
+        if ctx.world_size > 1 and config.sync_batchnorm and device.type == "cuda":  # torch's SyncBatchNorm: GPUs only
+            model = torch.nn.SyncBatchNorm.convert_sync_batchnorm(model)  # type: ignore[assignment]
+        model = model.to(device)
         optimizer = torch.optim.Adam(model.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay)
         start, best_value, validation_pending = 0, None, False
-        if last_path.is_file():
+        resumed = last_path.is_file()
+        if resumed:
             try:
                 payload = read_checkpoint(last_path)
                 model.load_state_dict(payload["state_dict"])
@@ -233,7 +264,7 @@ class _Training:
 
         if ctx.is_main:
             truncate_metrics(self.metrics_path, start)
-            self._announce(model, start, resumed=last_path.is_file())
+            self._announce(model, start, resumed=resumed)
             log_row({"kind": "start", "step": start, "effective_batch_size": batches.effective_batch,
                                                "batch_size_per_device": config.batch_size_per_device,
                                                "world_size": ctx.world_size, "accumulation_steps": self.accumulation})
@@ -265,7 +296,7 @@ class _Training:
                 return False
             last_validated = steps_done
             if ctx.is_main:
-                epoch = (steps_done - 1) // batches.steps_per_epoch
+                epoch = max(0, steps_done - 1) // batches.steps_per_epoch
                 log_row({"kind": "val", "step": steps_done, "epoch": epoch, "pairs": len(self.val_positions), **metrics})
                 value = metrics.get(config.best_metric, math.nan)
                 lower = LOWER_IS_BETTER[config.best_metric]
@@ -294,7 +325,10 @@ class _Training:
         last_validated = None
         skipped_steps = bad_in_a_row = 0
         with _StopFlag() as stop:
-            if validation_pending and self.val_set is not None:  # the interrupted run stopped in this validation
+            # A fine-tuning run validates its starting weights first (step 0), and so does a resumed run that
+            # was stopped in a validation.
+            starting = self.plan.init is not None and not resumed  # a resumed run did it (last.pt is saved after it)
+            if (validation_pending or starting) and self.val_set is not None:
                 if not run_validation(start, stop):
                     raise interrupted(start, pending=True)
                 save_last(start)
@@ -305,7 +339,9 @@ class _Training:
                         self.train_set, batch_sampler=list(batches.micro_batches(epoch, ctx.rank, position)),
                         collate_fn=collate_pairs, num_workers=self.workers, pin_memory=device.type == "cuda"))
                 started = time.perf_counter()
-                loss, grad_norm, finite = self._step(network, ddp, model, optimizer, micro, autocast)
+                for group in optimizer.param_groups:  # the schedule is a function of the step: resumed runs agree
+                    group["lr"] = learning_rate_at(step, batches.steps_per_epoch, config.epochs, config.learning_rate, config.schedule)
+                loss, grad_norm, finite = self._step(network, ddp, model, optimizer, micro, autocast, step)
                 steps_done = step + 1
                 if not finite:
                     skipped_steps += 1
@@ -359,14 +395,15 @@ class _Training:
         return files, details
 
     def _step(self, network: torch.nn.Module, ddp: DistributedDataParallel | None, model: SceneFlowModel,
-              optimizer: torch.optim.Optimizer, micro: Iterator[PairBatch], autocast: Any) -> tuple[float, float, bool]:
+              optimizer: torch.optim.Optimizer, micro: Iterator[PairBatch], autocast: Any, step: int) -> tuple[float, float, bool]:
         """One optimizer step over ``accumulation`` micro-batches; returns (loss, gradient norm before clipping,
         whether the step was taken: not when any process saw a non-finite loss or gradient)."""
         config = self.config
         model.train()
         loss_total = 0.0
         for a in range(self.accumulation):
-            batch = next(micro).to(self.device)
+            # Augmentation draws by (seed, step, this rank's micro-batch): reproducible, and different on each rank.
+            batch = augment_batch(next(micro), config.augment, config.seed, step, self.ctx.rank * self.accumulation + a).to(self.device)
             # Gradients are all-reduced once per step, on its last micro-batch.
             sync = ddp.no_sync() if (ddp is not None and a < self.accumulation - 1) else contextlib.nullcontext()
             with sync, autocast:
@@ -380,9 +417,10 @@ class _Training:
                         SeFlowWeights(settings.chamfer, settings.dynamic_chamfer, settings.static, settings.cluster),
                         settings.truncate_m ** 2, settings.dynamic_gate_points) / self.accumulation
                 else:
-                    use = output.in_range & batch.flow_is_valid  # type: ignore[operator]
-                    loss = batch_loss(config.loss, output.flow_residual_m.float(), batch.flow, use,  # type: ignore[arg-type]
-                                      batch.flow_category, batch.pc0_batch, batch.batch_size) / self.accumulation  # type: ignore[arg-type]
+                    assert batch.flow is not None and batch.flow_is_valid is not None and batch.flow_category is not None
+                    target, use = loss_targets(output.in_range, batch.flow, batch.flow_is_valid, config.invalid_points)
+                    loss = batch_loss(config.loss, output.flow_residual_m.float(), target, use, batch.flow_category,
+                                      batch.pc0_batch, batch.batch_size) / self.accumulation
                 loss.backward()
             loss_total += float(loss.detach())
         max_norm = config.grad_clip_norm if config.grad_clip_norm is not None else math.inf

@@ -1,0 +1,72 @@
+"""Training-time augmentation of frame pairs: random height, random flip, jitter (the authors' three options).
+
+Each is off unless asked (the authors' DeFlow recipe uses none). They act on a training batch after it is
+read: the same change is applied to pc0 and pc1 of a pair, and to its flow label where the change is not a
+translation, so the label still says where each point goes. The draws are seeded by (seed, step,
+micro-batch): a resumed run augments its steps exactly as an uninterrupted one.
+
+- **random height** (probability ``height_p``): both clouds shifted by one ``dz ~ U(−height_range_m,
+  +height_range_m)``; residual flow is unchanged by a common translation.
+- **random flip** (probability ``flip_p``, for x and for y independently): the axis is mirrored in pc0, pc1
+  and the flow.
+- **jitter** (``jitter_sigma_m`` > 0): independent Gaussian noise on every point of pc0 and pc1; labels unchanged.
+
+The authors' draws (probability 0.8 for height, 0.2 for flip, σ 0.01 m for jitter) are what a user who turns
+them on would pick; the height range of ±0.5 m is this project's choice (the reference gives none).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import torch
+from pydantic import BaseModel, ConfigDict, Field
+
+from deflow_pipeline.data import PairBatch
+
+
+class AugmentConfig(BaseModel):
+    """The train config's ``augment:`` section (part of the train id only when something is on)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    height_p: float = Field(0.0, ge=0, le=1, description="probability of a random height shift per pair (authors': 0.8)")
+    height_range_m: float = Field(0.5, gt=0, le=5, description="the shift is uniform in ±this (m)")
+    flip_p: float = Field(0.0, ge=0, le=1, description="probability of mirroring x, and of mirroring y, per pair (authors': 0.2)")
+    jitter_sigma_m: float = Field(0.0, ge=0, le=0.5, description="Gaussian noise on every point (m; authors': 0.01)")
+
+    @property
+    def enabled(self) -> bool:
+        return self.height_p > 0 or self.flip_p > 0 or self.jitter_sigma_m > 0
+
+
+def augment_batch(batch: PairBatch, config: AugmentConfig, seed: int, step: int, micro_batch: int) -> PairBatch:
+    """A new batch with each pair augmented as ``config`` says (the input is not changed)."""
+    if not config.enabled:
+        return batch
+    rng = np.random.default_rng(np.random.SeedSequence([seed, step, micro_batch]))
+    size = batch.batch_size
+    shift_z = np.where(rng.random(size) < config.height_p, rng.uniform(-config.height_range_m, config.height_range_m, size), 0.0)
+    sign = np.ones((size, 3))
+    sign[:, 0] = np.where(rng.random(size) < config.flip_p, -1.0, 1.0)
+    sign[:, 1] = np.where(rng.random(size) < config.flip_p, -1.0, 1.0)
+    offset = np.zeros((size, 3))
+    offset[:, 2] = shift_z
+    generator = torch.Generator().manual_seed(int(rng.integers(2**62)))
+
+    def moved(points: torch.Tensor, owner: torch.Tensor) -> torch.Tensor:
+        per_point_sign = torch.from_numpy(sign).to(points)[owner]
+        out = points * per_point_sign + torch.from_numpy(offset).to(points)[owner]
+        if config.jitter_sigma_m > 0:
+            noise = torch.randn(points.shape, generator=generator, dtype=points.dtype) * config.jitter_sigma_m
+            out = out + noise.to(points.device)
+        return out
+
+    flow = batch.flow
+    if flow is not None:
+        flow = flow * torch.from_numpy(sign).to(flow)[batch.pc0_batch]
+    return dataclasses.replace(batch, pc0=moved(batch.pc0, batch.pc0_batch), pc1=moved(batch.pc1, batch.pc1_batch), flow=flow)
+
+
+__all__ = ["AugmentConfig", "augment_batch"]

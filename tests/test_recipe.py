@@ -1,0 +1,231 @@
+"""The authors' training recipe: initialisation, clipping scale, invalid points, schedules, augmentation,
+fine-tuning from a checkpoint, and a model that can fit one pair (the overfit check)."""
+
+from __future__ import annotations
+
+import math
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import yaml
+
+from deflow_pipeline.augment import AugmentConfig, augment_batch
+from deflow_pipeline.data import PairDataset, collate_pairs
+from deflow_pipeline.errors import ConfigError
+from deflow_pipeline.kernel import RunOptions
+from deflow_pipeline.metrics.bucketed import BUCKETED_METRIC
+from deflow_pipeline.metrics_log import read_metrics
+from deflow_pipeline.model.decoders import ConvGRU
+from deflow_pipeline.model.deflow import ModelConfig, SceneFlowModel, initialize_weights
+from deflow_pipeline.model.losses import loss_targets
+from deflow_pipeline.schedule import ScheduleConfig, learning_rate_at
+from deflow_pipeline.stages.eval import EvalConfig, evaluate
+from deflow_pipeline.stages.preprocess import PreprocessConfig, preprocess
+from deflow_pipeline.stages.synth import synth
+from deflow_pipeline.stages.train import TrainConfig, TrainStage, train
+from deflow_pipeline.store import Store
+from deflow_pipeline.workspace import Workspace
+
+CPU = RunOptions(device="cpu", workers=0)
+SMALL_MODEL = {"voxel_size_m": 1.6, "point_cloud_range_m": [-25.6, -25.6, -3.0, 25.6, 25.6, 3.0], "gru_iterations": 2}
+GENERATORS = {
+    # 8 train pairs, 4 val pairs
+    "mini": {"seed": 11, "logs": {"train": 2, "val": 1}, "sweeps_per_log": 5, "num_structures": 6,
+             "lidar": {"azimuth_steps": 240, "num_beams": 32}},
+    # one pair, for the overfit check
+    "one": {"seed": 3, "logs": {"train": 1}, "sweeps_per_log": 2, "num_structures": 6, "num_moving_agents": 10,
+            "lidar": {"azimuth_steps": 240, "num_beams": 32}},
+}  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def workspace(tmp_path_factory: pytest.TempPathFactory) -> Workspace:
+    folder = tmp_path_factory.mktemp("recipe")
+    manifest = folder / "data_manifest.yaml"
+    datasets = {name: {"kind": "synthetic", "generator": generator} for name, generator in GENERATORS.items()}
+    manifest.write_text(yaml.safe_dump({"schema_version": 1, "datasets": datasets}))
+    workspace = Workspace.at(Store(folder / "store"), manifest)
+    for name, generator in GENERATORS.items():
+        assert synth(name, workspace).status == "complete"
+        for split in generator["logs"]:
+            assert preprocess(PreprocessConfig(dataset=name, split=split), workspace).status == "complete"
+    return workspace
+
+
+def _config(**settings: object) -> TrainConfig:
+    base = {"train_data": "mini/train", "val_data": "mini/val", "model": SMALL_MODEL, "learning_rate": 1e-3, "epochs": 1,
+            "effective_batch_size": 2, "batch_size_per_device": 1, "log_every_steps": 1, "val_subset": "all"}
+    return TrainConfig(**{**base, **settings})  # type: ignore[arg-type]
+
+
+def test_the_authors_initialisation_spares_only_the_gru_gates() -> None:
+    torch.manual_seed(0)
+    model = initialize_weights(SceneFlowModel(ModelConfig(**SMALL_MODEL)), "xavier_uniform")  # type: ignore[arg-type]
+    gates = {id(m) for m in model.modules() if isinstance(m, ConvGRU) for m in m.children()}
+    checked = 0
+    for module in model.modules():
+        if not isinstance(module, (torch.nn.Conv2d, torch.nn.Linear)):
+            continue
+        fan_in, fan_out = torch.nn.init._calculate_fan_in_and_fan_out(module.weight)
+        xavier_bound = math.sqrt(6.0 / (fan_in + fan_out))
+        if id(module) in gates:  # PyTorch's default: kaiming-uniform(a=√5), bound 1/√fan_in, and a non-zero bias
+            assert module.weight.abs().max() <= 1 / math.sqrt(fan_in) + 1e-7 and module.bias.abs().max() > 0
+        else:
+            assert module.weight.abs().max() <= xavier_bound + 1e-7
+            assert module.weight.abs().max() > 0.9 * xavier_bound  # drawn over the whole xavier range
+            assert module.bias is None or torch.count_nonzero(module.bias) == 0
+            checked += 1
+    assert checked > 30 and len(gates) == 3
+    untouched = SceneFlowModel(ModelConfig(**SMALL_MODEL))  # type: ignore[arg-type]
+    assert initialize_weights(untouched, "pytorch") is untouched
+
+
+def test_schedules_follow_the_epoch_and_a_constant_rate_is_the_default() -> None:
+    assert all(learning_rate_at(step, 10, 20, 2e-4, ScheduleConfig()) == 2e-4 for step in range(200))
+    cosine = ScheduleConfig(kind="warmup_cosine", warmup_epochs=2, warmup_start_ratio=0.1, min_ratio=0.0)
+    rates = [learning_rate_at(step, 10, 12, 1.0, cosine) for step in range(120)]
+    assert rates[:10] == [0.1] * 10 and rates[10] == pytest.approx(0.55) and rates[20] == 1.0  # warmup, per epoch
+    assert all(a >= b for a, b in zip(rates[20:], rates[21:]))  # then it only decays
+    assert rates[-1] == pytest.approx((1 + math.cos(math.pi * 9 / 10)) / 2)
+    step = ScheduleConfig(kind="step", step_epochs=3, gamma=0.5)
+    assert [learning_rate_at(e * 10, 10, 9, 1.0, step) for e in range(9)] == [1, 1, 1, 0.5, 0.5, 0.5, 0.25, 0.25, 0.25]
+
+
+def test_schedule_augmentation_and_init_enter_the_train_id_only_when_used(workspace: Workspace, tmp_path: Path) -> None:
+    stage = TrainStage()
+    plain = stage.spec(_config(), workspace).artifact_id
+    assert stage.spec(_config(schedule={"kind": "constant", "gamma": 0.5}), workspace).artifact_id == plain
+    assert stage.spec(_config(augment={"height_range_m": 2.0}), workspace).artifact_id == plain  # all probabilities 0
+    assert stage.spec(_config(schedule={"kind": "step"}), workspace).artifact_id != plain
+    assert stage.spec(_config(augment={"flip_p": 0.2}), workspace).artifact_id != plain
+    # init_from: by content. The same checkpoint at another path gives the same id; other weights another.
+    first, second = tmp_path / "a.pt", tmp_path / "b.pt"
+    from deflow_pipeline.model.checkpoints import make_checkpoint, save_checkpoint
+
+    torch.manual_seed(0)
+    save_checkpoint(first, make_checkpoint(SceneFlowModel(ModelConfig(**SMALL_MODEL))))  # type: ignore[arg-type]
+    shutil.copy(first, tmp_path / "copy.pt")
+    torch.manual_seed(1)
+    save_checkpoint(second, make_checkpoint(SceneFlowModel(ModelConfig(**SMALL_MODEL))))  # type: ignore[arg-type]
+    tuned = stage.spec(_config(init_from=str(first)), workspace).artifact_id
+    assert tuned != plain
+    assert stage.spec(_config(init_from=str(tmp_path / "copy.pt")), workspace).artifact_id == tuned
+    assert stage.spec(_config(init_from=str(second)), workspace).artifact_id not in (plain, tuned)
+    with pytest.raises(ConfigError, match=r"model.gru_iterations 4 \(checkpoint: 2\)"):
+        stage.spec(_config(init_from=str(first), model={**SMALL_MODEL, "gru_iterations": 4}), workspace)
+    with pytest.raises(ConfigError, match="the ego-motion baseline has no weights"):
+        stage.spec(_config(init_from="ego-motion"), workspace)
+
+
+def test_invalid_points_enter_the_loss_with_the_ego_motion_as_the_authors_do(workspace: Workspace) -> None:
+    # mini/val: 4 pairs, 5 points of a mover that leaves the scene (no track at t1), 36 m away
+    wide = {**SMALL_MODEL, "point_cloud_range_m": [-38.4, -38.4, -3.0, 38.4, 38.4, 3.0]}
+    settings = {"train_data": "mini/val", "val_data": None, "model": wide, "effective_batch_size": 4, "batch_size_per_device": 4,
+                "max_steps": 1, "loss": "fastflow3d"}
+    dataset = PairDataset(workspace.store.root / "preprocess" / TrainStage()._inputs(_config(**settings), workspace).train.id)
+    batch = collate_pairs([dataset[k] for k in range(len(dataset))])
+    assert batch.flow is not None and batch.flow_is_valid is not None
+    invalid = ~batch.flow_is_valid
+    assert invalid.sum() > 0 and batch.pc0[invalid].abs().max() < 38.4  # inside the model's grid
+    in_range = torch.ones_like(invalid)
+    in_range[:5] = False
+    target, use = loss_targets(in_range, batch.flow, batch.flow_is_valid, "zero_residual")
+    assert torch.equal(use, in_range) and torch.count_nonzero(target[invalid]) == 0
+    torch.testing.assert_close(target[~invalid], batch.flow[~invalid], rtol=0, atol=0)
+    target, use = loss_targets(in_range, batch.flow, batch.flow_is_valid, "exclude")
+    assert torch.equal(use, in_range & batch.flow_is_valid) and target is batch.flow
+    # Through the trainer: the first step's loss (same weights, same pairs) moves with the setting. CPU training is
+    # deterministic here, so were the setting ignored the two losses would be equal to the last bit.
+    losses = {}
+    for setting in ("zero_residual", "exclude"):
+        run = train(_config(**settings, invalid_points=setting), workspace, CPU)
+        losses[setting] = next(row["loss"] for row in read_metrics(run.artifact_path) if row["kind"] == "train")
+    assert losses["zero_residual"] != losses["exclude"], losses
+
+
+def test_augmentation_keeps_each_label_on_its_point_and_is_reproducible(workspace: Workspace) -> None:
+    dataset = PairDataset(workspace.store.root / "preprocess" / TrainStage()._inputs(_config(), workspace).train.id)
+    batch = collate_pairs([dataset[0], dataset[1]])
+    assert batch.flow is not None
+    assert augment_batch(batch, AugmentConfig(), 0, 0, 0) is batch  # off: the very same batch
+    config = AugmentConfig(height_p=1.0, flip_p=0.5)
+    seen_flips = set()
+    for step in range(8):
+        moved = augment_batch(batch, config, 0, step, 0)
+        again = augment_batch(batch, config, 0, step, 0)
+        assert torch.equal(moved.pc0, again.pc0) and torch.equal(moved.flow, again.flow)  # type: ignore[arg-type]
+        for b in range(batch.batch_size):
+            mine0, mine1 = batch.pc0_batch == b, batch.pc1_batch == b
+            sign = torch.sign(moved.flow[mine0][:, :2] * batch.flow[mine0][:, :2]).mode(dim=0).values  # type: ignore[index]
+            seen_flips.add(tuple(sign.tolist()))
+            # pc0 + flow (where each point goes) moves exactly as pc0 and pc1 do: the label stays on its point
+            target, target_moved = batch.pc0[mine0] + batch.flow[mine0], moved.pc0[mine0] + moved.flow[mine0]  # type: ignore[index]
+            z_shift = moved.pc1[mine1][0, 2] - batch.pc1[mine1][0, 2]
+            expected = target * torch.tensor([sign[0], sign[1], 1.0]) + torch.tensor([0.0, 0.0, float(z_shift)])
+            torch.testing.assert_close(target_moved, expected, atol=1e-5, rtol=0)
+            assert 0 < abs(float(z_shift)) <= 0.5 + 1e-6
+    assert len(seen_flips) >= 3  # both axes are flipped, separately
+    jittered = augment_batch(batch, AugmentConfig(jitter_sigma_m=0.01), 0, 0, 0)
+    noise = (jittered.pc0 - batch.pc0).numpy()
+    assert 0.008 < noise.std() < 0.012 and torch.equal(jittered.flow, batch.flow)  # type: ignore[arg-type]
+
+
+@pytest.mark.slow
+def test_fine_tuning_starts_from_the_checkpoint_and_its_step_0_validation_equals_eval(workspace: Workspace) -> None:
+    base = train(_config(), workspace, CPU)
+    assert base.status == "complete"
+    checkpoint = base.artifact_path / "checkpoints" / "last.pt"
+    tuned = train(_config(init_from=str(checkpoint), max_steps=1, val_batch_size=1), workspace, CPU)
+    assert tuned.status == "complete" and tuned.artifact_id != base.artifact_id
+    rows = [row for row in read_metrics(tuned.artifact_path) if row["kind"] == "val"]
+    assert [row["step"] for row in rows] == [0, 1]
+    result = evaluate(EvalConfig(data="mini/val", subset="all", runs=[str(checkpoint)], bev_pairs=0), workspace, CPU)
+    assert result.status == "complete"
+    evaluated = next(run for run in result.details["summary"].runs if run.name != "ego-motion")
+    # The same weights and points; validation runs its model in batches of val_batch_size (1 here) as eval does,
+    # so the figures agree to float rounding of the summed errors.
+    for name, value in evaluated.official.items():
+        assert rows[0][name] == pytest.approx(value, rel=1e-6, abs=1e-9, nan_ok=True), name
+    assert rows[0][BUCKETED_METRIC] == pytest.approx(evaluated.bucketed.mean_dynamic_normalized_epe, rel=1e-6)
+
+
+@pytest.mark.slow
+def test_a_few_dozen_steps_overfit_one_pair(workspace: Workspace) -> None:
+    """A broken loss, optimiser step or label alignment fails here: 40 steps on one pair must fit it.
+
+    Measured on this pair (the recipe's defaults, lr 4e-4, batch 1): EPE FD 0.187 m after 40 steps against the
+    ego-motion baseline's 0.812 (0.23×), 0.085 m after 100 steps at lr 1e-3. The bound, 0.35×, leaves room for
+    another CPU's rounding; an untrained or mis-aligned model stays near 1×.
+    """
+    config = TrainConfig(train_data="one/train", val_data="one/train", model=SMALL_MODEL, learning_rate=4e-4,  # type: ignore[arg-type]
+                         epochs=40, effective_batch_size=1, batch_size_per_device=1, val_every_epochs=40, val_subset="all")
+    run = train(config, workspace, CPU)
+    assert run.status == "complete"
+    result = evaluate(EvalConfig(data="one/train", subset="all", runs=[f"{run.artifact_id}:last"], bev_pairs=0), workspace, CPU)
+    runs = {entry.name == "ego-motion": entry.official for entry in result.details["summary"].runs}
+    baseline, fitted = runs[True]["EPE/Foreground/Dynamic"], runs[False]["EPE/Foreground/Dynamic"]
+    assert baseline > 0.2  # the pair has movers to fit
+    assert fitted < 0.35 * baseline, (fitted, baseline)
+    assert np.isfinite(runs[False]["EPE 3-Way Average"])
+
+
+def test_train_init_from_on_the_command_line_is_the_config_key(workspace: Workspace, tmp_path: Path) -> None:
+    from click.testing import CliRunner
+
+    from deflow_pipeline.cli import main
+    from deflow_pipeline.model.checkpoints import make_checkpoint, save_checkpoint
+
+    checkpoint = tmp_path / "start.pt"
+    save_checkpoint(checkpoint, make_checkpoint(SceneFlowModel(ModelConfig(**SMALL_MODEL))))  # type: ignore[arg-type]
+    pipeline = tmp_path / "pipeline.yaml"
+    pipeline.write_text(yaml.safe_dump({"train": _config().to_dict()}))
+    prefix = ["--store", str(workspace.store.root), "--data-manifest", str(workspace.data_manifest), "train", "--config", str(pipeline)]
+    result = CliRunner().invoke(main, [*prefix, "--init-from", str(checkpoint), "--dry-run"])
+    assert result.exit_code == 0, result.output
+    expected = TrainStage().spec(_config(init_from=str(checkpoint)), workspace).artifact_id
+    assert f"init_from: {checkpoint}" in result.output and f"train artifact {expected}" in result.output
+    missing = CliRunner().invoke(main, [*prefix, "--init-from", str(tmp_path / "none.pt"), "--dry-run"])
+    assert missing.exit_code == 2 and "none.pt" in missing.output and "Traceback" not in missing.output
