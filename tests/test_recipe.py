@@ -35,6 +35,9 @@ GENERATORS = {
     # 8 train pairs, 4 val pairs
     "mini": {"seed": 11, "logs": {"train": 2, "val": 1}, "sweeps_per_log": 5, "num_structures": 6,
              "lidar": {"azimuth_steps": 240, "num_beams": 32}},
+    # a world where nothing moves (parked cars only): the 2024 metric is undefined on it
+    "still": {"seed": 5, "logs": {"val": 1}, "sweeps_per_log": 3, "num_structures": 6, "num_moving_agents": 0,
+              "num_parked_vehicles": 6, "lidar": {"azimuth_steps": 240, "num_beams": 32}},
     # one pair, for the overfit check
     "one": {"seed": 3, "logs": {"train": 1}, "sweeps_per_log": 2, "num_structures": 6, "num_moving_agents": 10,
             "lidar": {"azimuth_steps": 240, "num_beams": 32}},
@@ -229,3 +232,14 @@ def test_train_init_from_on_the_command_line_is_the_config_key(workspace: Worksp
     assert f"init_from: {checkpoint}" in result.output and f"train artifact {expected}" in result.output
     missing = CliRunner().invoke(main, [*prefix, "--init-from", str(tmp_path / "none.pt"), "--dry-run"])
     assert missing.exit_code == 2 and "none.pt" in missing.output and "Traceback" not in missing.output
+
+
+def test_best_pt_exists_when_the_best_metric_is_undefined_on_the_validation_split(workspace: Workspace) -> None:
+    run = train(_config(val_data="still/val", max_steps=2, val_every_steps=1), workspace, CPU)
+    assert run.status == "complete"
+    rows = [row for row in read_metrics(run.artifact_path) if row["kind"] == "val"]
+    assert len(rows) == 2 and all(row[BUCKETED_METRIC] is None or math.isnan(row[BUCKETED_METRIC]) for row in rows)
+    # the split is scored, only nothing in it moves (so av2's EPE 3-way, a mean with the dynamic EPE, is undefined too)
+    assert math.isfinite(rows[-1]["EPE/Background/Static"]) and rows[-1]["EPE/Foreground/Dynamic"] is None
+    best = torch.load(run.artifact_path / "checkpoints" / "best.pt", weights_only=True)
+    assert best["source"]["step"] == 2 and best["source"][BUCKETED_METRIC] is None and run.details["best_value"] is None

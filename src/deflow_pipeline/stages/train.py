@@ -300,11 +300,15 @@ class _Training:
                 log_row({"kind": "val", "step": steps_done, "epoch": epoch, "pairs": len(self.val_positions), **metrics})
                 value = metrics.get(config.best_metric, math.nan)
                 lower = LOWER_IS_BETTER[config.best_metric]
-                if not math.isnan(value) and (best_value is None or (value < best_value if lower else value > best_value)):
-                    best_value = value
+                # An undefined value (NaN: the 2024 metric of a split where nothing moves) never replaces a defined
+                # best; while none is defined, best.pt holds the latest validated weights, so that it always exists.
+                defined = not math.isnan(value)
+                if (defined and (best_value is None or (value < best_value if lower else value > best_value))) or (
+                        not defined and best_value is None):
+                    best_value = value if defined else None
                     save_checkpoint(best_path, make_checkpoint(
                         model, source={"kind": "train", "artifact_id": self.artifact.id, "step": steps_done,
-                                       config.best_metric: value}))
+                                       config.best_metric: value if defined else None}))
                 if tracker is not None:
                     tracker.log({f"val/{name}": number for name, number in metrics.items()}, steps_done)
             ctx.barrier()
