@@ -21,6 +21,7 @@ from deflow_pipeline.metrics_log import read_metrics
 from deflow_pipeline.model.decoders import ConvGRU
 from deflow_pipeline.model.deflow import ModelConfig, SceneFlowModel, initialize_weights
 from deflow_pipeline.model.losses import loss_targets
+from deflow_pipeline.references import train_artifact_id
 from deflow_pipeline.schedule import ScheduleConfig, learning_rate_at
 from deflow_pipeline.stages.eval import EvalConfig, evaluate
 from deflow_pipeline.stages.preprocess import PreprocessConfig, preprocess
@@ -116,6 +117,7 @@ def test_schedule_augmentation_and_init_enter_the_train_id_only_when_used(worksp
     tuned = stage.spec(_config(init_from=str(first)), workspace).artifact_id
     assert tuned != plain
     assert stage.spec(_config(init_from=str(tmp_path / "copy.pt")), workspace).artifact_id == tuned
+    assert train_artifact_id(_config(init_from=str(first)), workspace) == tuned  # what `--checkpoint FILE.yaml` resolves
     assert stage.spec(_config(init_from=str(second)), workspace).artifact_id not in (plain, tuned)
     with pytest.raises(ConfigError, match=r"model.gru_iterations 4 \(checkpoint: 2\)"):
         stage.spec(_config(init_from=str(first), model={**SMALL_MODEL, "gru_iterations": 4}), workspace)

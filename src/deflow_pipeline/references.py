@@ -110,10 +110,12 @@ def resolve_pseudolabels(config: TrainConfig, train: InputArtifact, workspace: W
 
 
 def train_artifact_id(config: TrainConfig, workspace: Workspace) -> str:
-    """The id of the train artifact ``config`` makes (its data must be preprocessed already)."""
+    """The id of the train artifact ``config`` makes (its data must be preprocessed already; a fine-tuning
+    config's checkpoint must exist: its SHA-256 is part of the id)."""
     train = resolve_data(config.train_data, workspace)
     val = resolve_data(config.val_data, workspace) if config.val_data else None
-    return train_spec(config, train, val, resolve_pseudolabels(config, train, workspace)).artifact_id
+    init = resolve_predictor(config.init_from, workspace).identity.get("sha256") if config.init_from else None
+    return train_spec(config, train, val, resolve_pseudolabels(config, train, workspace), init).artifact_id
 
 
 def resolve_predictor(reference: str, workspace: Workspace | None = None) -> Predictor:
