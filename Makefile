@@ -110,8 +110,11 @@ synth: install
 # Done runs are reused, so it resumes where a killed one stopped. BENCH_PARALLEL=2 trains two runs at a time
 # with one thread each (on 2 cores: 1.3x the throughput of one run on both).
 BENCH_PARALLEL ?= 1
-BENCH_RUNS = deflow-gru8 deflow deflow-seed1 seflow gru-fastflow3d-loss deflow-gru2 fastflow3d fastflow3d-seed1 \
-	linear-deflow-loss linear-zeroflow-loss
+# The headline runs first (their three seeds give the spread every verdict is read against), DeFlow beside FastFlow3D,
+# and the ablations longest first: two at a time finish near together, and a run cut short by the clock leaves
+# the headline done.
+BENCH_RUNS = deflow fastflow3d fastflow3d-seed1 fastflow3d-seed2 deflow-seed1 deflow-seed2 \
+	deflow-gru8 gru-fastflow3d-loss deflow-gru2 seflow linear-deflow-loss linear-zeroflow-loss
 BENCH_THREADS = $(if $(filter 1,$(BENCH_PARALLEL)),,OMP_NUM_THREADS=1)
 
 benchmark: install $(VENV)/.seflow

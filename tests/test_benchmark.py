@@ -41,8 +41,8 @@ def test_every_benchmark_run_shares_data_budget_and_optimiser_and_the_report_sco
         assert differing <= ABLATED | {"pseudolabels", "seflow"}, (name, differing)
         assert config.model.voxel_size_m == runs["deflow"].model.voxel_size_m  # "at the same resolution"
         assert config.model.point_cloud_range_m == runs["deflow"].model.point_cloud_range_m
-    assert {runs[name].seed for name in ("deflow", "deflow-seed1")} == {0, 1}
-    assert {runs[name].seed for name in ("fastflow3d", "fastflow3d-seed1")} == {0, 1}
+    for headline in ("deflow", "fastflow3d"):  # three seeds each: the spread every verdict is read against
+        assert [runs[name].seed for name in (headline, f"{headline}-seed1", f"{headline}-seed2")] == [0, 1, 2]
     assert [runs[name].model.gru_iterations for name in ("deflow-gru2", "deflow", "deflow-gru8")] == [2, 4, 8]
     assert {runs[name].loss for name in ("fastflow3d", "linear-zeroflow-loss", "linear-deflow-loss")} == {"fastflow3d", "zeroflow", "deflow"}
 

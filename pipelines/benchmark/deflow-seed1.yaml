@@ -1,4 +1,4 @@
-# Benchmark run (docs/benchmark.md): DeFlow, second seed (the spread of the headline pair).
+# Benchmark run (docs/benchmark.md): DeFlow, second seed (three seeds give the spread of the headline runs).
 # Every benchmark run shares the data, resolution, optimiser and budget of this file; only the named parts differ.
 train:
   train_data: bench/train

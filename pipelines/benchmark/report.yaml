@@ -6,8 +6,10 @@ eval:
   runs:
     - pipelines/benchmark/fastflow3d.yaml
     - pipelines/benchmark/fastflow3d-seed1.yaml
+    - pipelines/benchmark/fastflow3d-seed2.yaml
     - pipelines/benchmark/deflow.yaml
     - pipelines/benchmark/deflow-seed1.yaml
+    - pipelines/benchmark/deflow-seed2.yaml
     - pipelines/benchmark/gru-fastflow3d-loss.yaml
     - pipelines/benchmark/linear-zeroflow-loss.yaml
     - pipelines/benchmark/linear-deflow-loss.yaml
