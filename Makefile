@@ -163,6 +163,7 @@ bench: install
 	PYTHONPATH=tests $(BIN)/python bench/preprocess.py
 	$(BIN)/python bench/synth.py
 	$(BIN)/python bench/store.py
+	$(BIN)/python bench/startup.py
 	$(BIN)/python bench/model.py
 	PYTHONPATH=tests $(BIN)/python bench/infer_eval.py
 	PYTHONPATH=tests $(BIN)/python bench/codecs.py

@@ -30,7 +30,7 @@ import torch
 from deflow_pipeline.data import PairDataset, collate_pairs
 from deflow_pipeline.kernel import RunOptions
 from deflow_pipeline.metrics_log import read_metrics
-from deflow_pipeline.model import ModelConfig, SceneFlowModel
+from deflow_pipeline.model.deflow import ModelConfig, SceneFlowModel
 from deflow_pipeline.model.losses import batch_loss
 from deflow_pipeline.stages.preprocess import PreprocessConfig, preprocess
 from deflow_pipeline.stages.synth import synth

@@ -26,7 +26,8 @@ import torch
 from torch.utils.data import DataLoader
 
 from deflow_pipeline.data import PairDataset, collate_pairs
-from deflow_pipeline.model import ModelConfig, SceneFlowModel, unet
+from deflow_pipeline.model import unet
+from deflow_pipeline.model.deflow import ModelConfig, SceneFlowModel
 from deflow_pipeline.model.losses import batch_loss, loss_targets
 from deflow_pipeline.model.pillars import gather_from_image, scatter_to_image
 from deflow_pipeline.model.voxelize import voxelize

@@ -14,7 +14,7 @@ from conftest import REPO
 
 import deflow_pipeline
 from deflow_pipeline.kernel import Stage
-from deflow_pipeline.stages import STAGE_NAMES, get_stage
+from deflow_pipeline.stages import STAGE_NAMES, STAGES, get_stage
 
 PACKAGE = REPO / "src" / "deflow_pipeline"
 #: The layer above the stages: it may import them (and holds no stage logic).
@@ -94,7 +94,8 @@ def test_every_stage_offers_the_kernel_interface() -> None:
     names = set()
     for name in STAGE_NAMES:
         stage = get_stage(name)
-        assert isinstance(stage, Stage) and stage.name == name and stage.config_type is not None
+        assert isinstance(stage, Stage) and stage.name == name and stage.config_type is STAGES[name].config_type
+        assert set(STAGES[name].reads) <= set(STAGE_NAMES)
         names.add(stage.config_type.section or name)
     assert names == set(STAGE_NAMES)
 

@@ -13,7 +13,6 @@ from conftest import SHARED
 
 from deflow_pipeline.cli import main
 from deflow_pipeline.errors import InputError
-from deflow_pipeline.model import ModelConfig, SceneFlowModel
 from deflow_pipeline.model.checkpoints import (
     authors_key_map,
     import_authors_checkpoint,
@@ -21,6 +20,7 @@ from deflow_pipeline.model.checkpoints import (
     make_checkpoint,
     save_checkpoint,
 )
+from deflow_pipeline.model.deflow import ModelConfig, SceneFlowModel
 
 REFERENCE = SHARED / "docs" / "reference-state-dict.md"
 

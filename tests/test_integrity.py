@@ -32,7 +32,8 @@ from deflow_pipeline.kernel import RunOptions
 from deflow_pipeline.model.checkpoints import make_checkpoint, save_checkpoint
 from deflow_pipeline.model.deflow import ModelConfig, SceneFlowModel
 from deflow_pipeline.pairs import iter_pairs
-from deflow_pipeline.references import resolve_data, resolve_predictor, train_artifact_id
+from deflow_pipeline.predictor import resolve_predictor
+from deflow_pipeline.references import resolve_data, train_artifact_id
 from deflow_pipeline.specs import EvalConfig, InferConfig, PreprocessConfig, TrainConfig
 from deflow_pipeline.stages.eval import evaluate
 from deflow_pipeline.stages.infer import infer

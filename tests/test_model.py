@@ -7,9 +7,8 @@ import pytest
 import torch
 from pydantic import ValidationError
 
-from deflow_pipeline.model import ModelConfig, SceneFlowModel
 from deflow_pipeline.model.decoders import ConvGRU
-from deflow_pipeline.model.deflow import count_parameters
+from deflow_pipeline.model.deflow import ModelConfig, SceneFlowModel, count_parameters
 from deflow_pipeline.model.voxelize import voxelize
 
 SMALL = ModelConfig(voxel_size_m=1.6, point_cloud_range_m=(-25.6, -25.6, -3.0, 25.6, 25.6, 3.0))

@@ -16,13 +16,14 @@ from deflow_pipeline.augment import AugmentConfig, augment_batch
 from deflow_pipeline.data import PairDataset, collate_pairs
 from deflow_pipeline.errors import ConfigError
 from deflow_pipeline.kernel import RunOptions
-from deflow_pipeline.metrics.bucketed import BUCKETED_METRIC
+from deflow_pipeline.metrics.selection import best_validation, improves
 from deflow_pipeline.metrics_log import read_metrics
 from deflow_pipeline.model.decoders import ConvGRU
 from deflow_pipeline.model.deflow import ModelConfig, SceneFlowModel, initialize_weights
 from deflow_pipeline.model.losses import loss_targets
 from deflow_pipeline.references import train_artifact_id
 from deflow_pipeline.schedule import ScheduleConfig, learning_rate_at
+from deflow_pipeline.settings.training import BUCKETED_METRIC
 from deflow_pipeline.stages.eval import EvalConfig, evaluate
 from deflow_pipeline.stages.preprocess import PreprocessConfig, preprocess
 from deflow_pipeline.stages.synth import synth
@@ -245,3 +246,16 @@ def test_best_pt_exists_when_the_best_metric_is_undefined_on_the_validation_spli
     assert math.isfinite(rows[-1]["EPE/Background/Static"]) and rows[-1]["EPE/Foreground/Dynamic"] is None
     best = torch.load(run.artifact_path / "checkpoints" / "best.pt", weights_only=True)
     assert best["source"]["step"] == 2 and best["source"][BUCKETED_METRIC] is None and run.details["best_value"] is None
+    # the reports mark best.pt by the rule training kept it by
+    assert best_validation(read_metrics(run.artifact_path), BUCKETED_METRIC)["step"] == 2  # type: ignore[index]
+
+
+def test_best_pt_rule_an_undefined_value_stands_in_until_a_defined_one_and_never_replaces_it() -> None:
+    values = [math.nan, 0.9, None, 0.7, 0.8, math.nan]
+    entries = [{"kind": "val", "step": step, BUCKETED_METRIC: v, "Dynamic IoU": v} for step, v in enumerate(values)]
+    entries.insert(2, {"kind": "train", "step": 1, BUCKETED_METRIC: 0.1})  # not a validation: never the best
+    assert best_validation(entries, BUCKETED_METRIC)["step"] == 3  # type: ignore[index]
+    assert best_validation(entries, "Dynamic IoU")["step"] == 1  # higher is better  # type: ignore[index]
+    assert best_validation([], BUCKETED_METRIC) is None
+    assert improves(math.nan, None, BUCKETED_METRIC) and not improves(math.nan, 0.5, BUCKETED_METRIC)
+    assert not improves(0.5, 0.5, BUCKETED_METRIC)  # a tie keeps the first best, as training keeps it

@@ -17,9 +17,9 @@ import yaml
 from deflow_pipeline.data import EffectiveBatchPlan
 from deflow_pipeline.errors import ConfigError
 from deflow_pipeline.kernel import EXIT_INTERRUPTED, RunOptions
-from deflow_pipeline.metrics.bucketed import BUCKETED_METRIC
 from deflow_pipeline.metrics_log import read_metrics
 from deflow_pipeline.model.checkpoints import load_model, read_checkpoint
+from deflow_pipeline.settings.training import BUCKETED_METRIC
 from deflow_pipeline.stages.preprocess import PreprocessConfig, preprocess
 from deflow_pipeline.stages.synth import synth
 from deflow_pipeline.stages.train import TrainConfig, train

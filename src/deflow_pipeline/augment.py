@@ -21,24 +21,9 @@ import dataclasses
 
 import numpy as np
 import torch
-from pydantic import BaseModel, ConfigDict, Field
 
 from deflow_pipeline.data import PairBatch
-
-
-class AugmentConfig(BaseModel):
-    """The train config's ``augment:`` section (part of the train id only when something is on)."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
-    height_p: float = Field(0.0, ge=0, le=1, description="probability of a random height shift per pair (authors': 0.8)")
-    height_range_m: float = Field(0.5, gt=0, le=5, description="the shift is uniform in ±this (m)")
-    flip_p: float = Field(0.0, ge=0, le=1, description="probability of mirroring x, and of mirroring y, per pair (authors': 0.2)")
-    jitter_sigma_m: float = Field(0.0, ge=0, le=0.5, description="Gaussian noise on every point (m; authors': 0.01)")
-
-    @property
-    def enabled(self) -> bool:
-        return self.height_p > 0 or self.flip_p > 0 or self.jitter_sigma_m > 0
+from deflow_pipeline.settings.training import AugmentConfig
 
 
 def augment_batch(batch: PairBatch, config: AugmentConfig, seed: int, step: int, micro_batch: int) -> PairBatch:

@@ -20,7 +20,7 @@ from deflow_pipeline.errors import ConfigError, PipelineError
 from deflow_pipeline.kernel import EXIT_INTERRUPTED, RunOptions, describe, run_stage
 from deflow_pipeline.progress import DEFAULT_INTERVAL_S, ProgressMode, progress_mode
 from deflow_pipeline.slurm import SlurmConfig
-from deflow_pipeline.stages import STAGE_NAMES, get_stage
+from deflow_pipeline.stages import STAGE_NAMES, STAGES, artifact_spec, get_stage
 from deflow_pipeline.store import Store
 from deflow_pipeline.workspace import Workspace
 
@@ -72,17 +72,17 @@ def _run(name: str, workspace: Workspace, config_path: Path | None, overrides: d
     Exits 75 when a signal stopped it (run again to resume), 1 if an item failed (the others' results are kept)
     or, for a finalizer, if the artifact is not complete.
     """
-    from deflow_pipeline.distributed import process_rank  # imports torch: only for the commands that run a stage
-
-    stage = get_stage(name)
-    config = stage.config_type.load(config_path, overrides, settings)
+    config_type = STAGES[name].config_type
+    config = config_type.load(config_path, overrides, settings)
     if dry_run:
-        spec = stage.spec(config, workspace)
-        click.echo(yaml.safe_dump({stage.config_type.section or name: config.to_dict()}, sort_keys=True).rstrip())
+        spec = artifact_spec(name, config, workspace)
+        click.echo(yaml.safe_dump({config_type.section or name: config.to_dict()}, sort_keys=True).rstrip())
         click.echo(f"# {name} artifact {spec.artifact_id}: {workspace.store.root / spec.stage / spec.artifact_id}"
                    f" ({'exists' if workspace.store.manifest(spec.stage, spec.artifact_id) else 'not made yet'}); dry run, nothing done")
         return
-    run = run_stage(stage, config, workspace, options)
+    from deflow_pipeline.distributed import process_rank  # imports torch: only for the commands that run a stage
+
+    run = run_stage(get_stage(name), config, workspace, options)
     if process_rank() != 0:  # one summary per job, from rank 0
         return
     click.echo(describe(run))
@@ -400,7 +400,7 @@ def submit(
         return
     if shards is not None:
         slurm = slurm.model_copy(update={stage: getattr(slurm, stage).model_copy(update={"shards": shards})})
-    config_type = get_stage(stage).config_type
+    config_type = STAGES[stage].config_type
     given = {"dataset": dataset, "split": split, "data": data, "checkpoint": checkpoints[-1] if checkpoints else None,
              "runs": list(checkpoints) or None}
     config = config_type.load(config_path, {key: value for key, value in given.items() if key in config_type.model_fields}, settings)

@@ -25,6 +25,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from numpy.typing import NDArray  # noqa: E402
 
+from deflow_pipeline.metrics.selection import best_validation  # noqa: E402
 from deflow_pipeline.store import atomic_path  # noqa: E402
 from deflow_pipeline.summary import DistanceBin  # noqa: E402
 
@@ -236,24 +237,16 @@ def smoothed(values: Sequence[float], weight: float = 0.9) -> NDArray[np.float64
 
 @dataclass(frozen=True)
 class TrainingCurve:
-    """One run's metrics.jsonl entries and how its best checkpoint was chosen."""
+    """One run's metrics.jsonl entries and the metric its best checkpoint was chosen by."""
 
     name: str
     entries: list[dict[str, Any]]
-    best_metric: str  # av2's name of the metric best.pt was chosen by
-    lower_is_better: bool
+    best_metric: str  # the name of the metric best.pt was chosen by (metrics.selection.LOWER_IS_BETTER)
 
 
 def best_val_entry(curve: TrainingCurve) -> dict[str, Any] | None:
-    """The validation entry best.pt was saved at (the first best, as training keeps it)."""
-    best = None
-    for entry in curve.entries:
-        value = entry.get(curve.best_metric) if entry.get("kind") == "val" else None
-        if value is None:
-            continue
-        if best is None or (value < best[curve.best_metric] if curve.lower_is_better else value > best[curve.best_metric]):
-            best = entry
-    return best
+    """The validation entry best.pt was saved at, by training's own rule."""
+    return best_validation(curve.entries, curve.best_metric)
 
 
 def training_curves_figure(path: Path, curves: Sequence[TrainingCurve]) -> Path:

@@ -18,7 +18,7 @@ from deflow_pipeline.distributed import select_device
 from deflow_pipeline.errors import InputError
 from deflow_pipeline.geometry import SE3
 from deflow_pipeline.labels import DYNAMIC_THRESHOLD_M
-from deflow_pipeline.references import resolve_predictor
+from deflow_pipeline.predictor import resolve_predictor
 from deflow_pipeline.workspace import Workspace
 
 

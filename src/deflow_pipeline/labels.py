@@ -33,9 +33,8 @@ from scipy.spatial import cKDTree
 from deflow_pipeline.av2_rigid import SweepRows, is_dynamic_float32
 from deflow_pipeline.av2log import Cuboids
 from deflow_pipeline.geometry import SE3
+from deflow_pipeline.settings.formats import BOUNDING_BOX_EXPANSION_M
 
-#: av2's cuboid enlargement (length and width only), ``av2.torch.structures.flow.BOUNDING_BOX_EXPANSION``.
-BOUNDING_BOX_EXPANSION_M = 0.2
 #: av2's dynamic threshold on ``||flow - rigid flow||``: 0.05 m per 0.1 s pair, i.e. 0.5 m/s. The one
 #: definition in this project (labels, predictions, submissions, metrics), taken from av2 so it cannot drift.
 DYNAMIC_THRESHOLD_M: float = float(SCENE_FLOW_DYNAMIC_THRESHOLD)

@@ -13,7 +13,7 @@ import contextlib
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, ClassVar, Literal
+from typing import Any, ClassVar
 
 import h5py
 import numpy as np
@@ -22,21 +22,9 @@ from numpy.typing import NDArray
 
 from deflow_pipeline.errors import ConfigError, InputError
 from deflow_pipeline.geometry import SE3, SweepRows
+from deflow_pipeline.settings.formats import PAIRS_SCHEMA_VERSION, Compression
 
-#: 2: av2's float32 convention beside ours (ego_motion_av2, flow_av2, flow_is_dynamic_av2: what av2's annotation
-#: files hold), for an evaluation equal to av2's on its own files; pc0 stored as the sweep file's float16 values
-#: (ego frame t0, ``pc0_ego0``) and moved by ``ego_motion`` when read.
-#: 3: the 2024 challenge's point set (group ``challenge2024``: its ground rule on pc0, and the labelled points
-#: it evaluates that av2's ground rule removes), for the bucketed metric as the challenge computes it.
-#: 4: pc0 is non-ground by av2's ground test in av2's own float32 arithmetic (it was float64: one point of the
-#: excerpt's 99,229 moved across the 0.3 m threshold), and the av2-convention arrays (flow_av2,
-#: flow_is_dynamic_av2, the rigid flow under them) are computed over the whole sweep by av2's and kornia's own
-#: functions, so that they equal av2's on any CPU (deflow_pipeline.av2_rigid).
-PAIRS_SCHEMA_VERSION = 4
 INDEX_FILE = "index.parquet"
-#: gzip and lzf come with h5py; the Blosc2 codecs (byte shuffle, then LZ4 or Zstd, one thread) need the
-#: ``hdf5plugin`` package, to write and to read. bench/codecs.py measures them side by side.
-Compression = Literal["gzip", "lzf", "none", "blosc2-lz4", "blosc2-zstd"]
 COMPRESSIONS: tuple[str, ...] = ("gzip", "lzf", "none", "blosc2-lz4", "blosc2-zstd")
 PLUGIN_HINT = "pip install hdf5plugin (a dependency of deflow-pipeline), which registers the Blosc2 codecs for h5py"
 

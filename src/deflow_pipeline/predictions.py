@@ -18,8 +18,7 @@ from numpy.typing import NDArray
 
 from deflow_pipeline.errors import InputError
 from deflow_pipeline.pairs import create_dataset, damaged_data_is_an_input_error, dataset_options, new_log_file, open_versioned
-
-PREDICTIONS_SCHEMA_VERSION = 1
+from deflow_pipeline.settings.formats import PREDICTIONS_SCHEMA_VERSION
 
 
 @dataclass(frozen=True)

@@ -4,7 +4,7 @@ A predictor maps a frame pair, both clouds in the ego frame of t1 (``pc0`` alrea
 to the **residual** flow of each pc0 point: ``pc0 + residual`` is where the point is at t1. The full AV2 flow
 adds the rigid (ego-motion) flow ``ego1_SE3_ego0·p − p``. The baseline predicts a zero residual, so its full
 flow is the ego motion alone: the trivial score every report shows beside the model. Predictors are named
-by references (``deflow_pipeline.references``).
+by references (``deflow_pipeline.references``), which :func:`resolve_predictor` loads.
 """
 
 from __future__ import annotations
@@ -18,8 +18,10 @@ import torch
 
 from deflow_pipeline.model.checkpoints import UP_LIDAR_IN_EGO_M, load_model
 from deflow_pipeline.model.deflow import SceneFlowModel
+from deflow_pipeline.references import resolve_checkpoint
 from deflow_pipeline.specs import EGO_MOTION
 from deflow_pipeline.store import file_sha256
+from deflow_pipeline.workspace import Workspace
 
 
 @dataclass(frozen=True)
@@ -85,10 +87,25 @@ def checkpoint_source(path: Path) -> dict[str, Any]:
     return dict(_load_model_cached(path.resolve(), path.stat().st_mtime_ns)[1].get("source", {}))
 
 
+def resolve_predictor(reference: str, workspace: Workspace | None = None) -> Predictor:
+    """The predictor a reference names (``references``: the baseline, a train artifact, a pipeline file, a file)."""
+    workspace = workspace or Workspace.at()
+    found = resolve_checkpoint(reference, workspace)
+    if found.path is None:
+        return ego_motion_predictor()
+    train_artifact = found.train_artifact
+    if train_artifact is None:  # a checkpoint file: its own record may name the run that made it
+        source = checkpoint_source(found.path)
+        if source.get("kind") == "train" and source.get("artifact_id"):
+            candidate = workspace.store.root / "train" / str(source["artifact_id"])
+            train_artifact = candidate if (candidate / "manifest.json").is_file() else None
+    return checkpoint_predictor(found.path, found.label, train_artifact)
+
+
 @functools.lru_cache(maxsize=4)
 def _load_model_cached(path: Path, mtime_ns: int) -> tuple[SceneFlowModel, dict[str, Any]]:
     """Models by (path, modification time): repeated ``predict`` calls do not re-read the file."""
     return load_model(path)
 
 
-__all__ = ["EGO_MOTION", "Predictor", "checkpoint_predictor", "ego_motion_predictor"]
+__all__ = ["EGO_MOTION", "Predictor", "checkpoint_predictor", "ego_motion_predictor", "resolve_predictor"]

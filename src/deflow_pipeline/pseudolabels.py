@@ -19,8 +19,8 @@ from numpy.typing import NDArray
 
 from deflow_pipeline.errors import InputError
 from deflow_pipeline.pairs import create_dataset, damaged_data_is_an_input_error, dataset_options, new_log_file, open_versioned
+from deflow_pipeline.settings.formats import PSEUDOLABELS_SCHEMA_VERSION
 
-PSEUDOLABELS_SCHEMA_VERSION = 1
 _DATASETS = ("pc0_dynamic", "pc0_cluster", "pc1_dynamic", "pc1_cluster")
 
 

@@ -22,20 +22,21 @@ Predictors (``--checkpoint``, ``runs``):
 from __future__ import annotations
 
 import re
+from dataclasses import dataclass
 from pathlib import Path
 
 from deflow_pipeline.errors import ConfigError, InputError
-from deflow_pipeline.predictor import Predictor, checkpoint_predictor, checkpoint_source, ego_motion_predictor
 from deflow_pipeline.specs import (
     EGO_MOTION,
     PreprocessConfig,
     PseudolabelConfig,
+    SynthRequest,
     TrainConfig,
     preprocess_spec,
     pseudolabel_spec,
     train_spec,
 )
-from deflow_pipeline.store import InputArtifact, read_manifest_file
+from deflow_pipeline.store import ArtifactSpec, InputArtifact, file_sha256, read_manifest_file
 from deflow_pipeline.workspace import Workspace
 
 ARTIFACT_ID = re.compile(r"[0-9a-f]{16}")
@@ -109,52 +110,89 @@ def resolve_pseudolabels(config: TrainConfig, train: InputArtifact, workspace: W
     return found
 
 
-def train_artifact_id(config: TrainConfig, workspace: Workspace) -> str:
-    """The id of the train artifact ``config`` makes (its data must be preprocessed already; a fine-tuning
-    config's checkpoint must exist: its SHA-256 is part of the id)."""
+def synth_artifact_spec(config: SynthRequest, workspace: Workspace) -> ArtifactSpec:
+    """The synth artifact that holds a synthetic dataset's logs."""
+    dataset = workspace.dataset(config.dataset, must_exist=False)
+    if dataset.generator is None:
+        raise ConfigError(f"{dataset.manifest_path}: dataset '{dataset.name}' is {dataset.kind}, not synthetic")
+    return dataset.synth_spec
+
+
+def preprocess_artifact_spec(config: PreprocessConfig, workspace: Workspace) -> ArtifactSpec:
+    """The preprocess artifact ``config`` makes of its dataset split."""
+    return preprocess_spec(config, workspace.dataset(config.dataset))
+
+
+def pseudolabel_artifact_spec(config: PseudolabelConfig, workspace: Workspace) -> ArtifactSpec:
+    """The pseudolabel artifact ``config`` makes of its (complete) preprocess artifact."""
+    return pseudolabel_spec(config, resolve_data(config.data, workspace))
+
+
+def train_artifact_spec(config: TrainConfig, workspace: Workspace) -> ArtifactSpec:
+    """The train artifact ``config`` makes (its data must be preprocessed already; a fine-tuning config's
+    checkpoint must exist: its SHA-256 is part of the id)."""
     train = resolve_data(config.train_data, workspace)
     val = resolve_data(config.val_data, workspace) if config.val_data else None
-    init = resolve_predictor(config.init_from, workspace).identity.get("sha256") if config.init_from else None
-    return train_spec(config, train, val, resolve_pseudolabels(config, train, workspace), init).artifact_id
+    init_path = resolve_checkpoint(config.init_from, workspace).path if config.init_from else None
+    init = file_sha256(init_path) if init_path is not None else None
+    return train_spec(config, train, val, resolve_pseudolabels(config, train, workspace), init)
 
 
-def resolve_predictor(reference: str, workspace: Workspace | None = None) -> Predictor:
-    """The predictor a reference names (see the module docstring), with a clear error if there is none."""
+def train_artifact_id(config: TrainConfig, workspace: Workspace) -> str:
+    """The id of the train artifact ``config`` makes (:func:`train_artifact_spec`)."""
+    return train_artifact_spec(config, workspace).artifact_id
+
+
+@dataclass(frozen=True)
+class CheckpointReference:
+    """What a predictor reference names, found without loading a model (``predictor.resolve_predictor`` loads it)."""
+
+    path: Path | None  # the checkpoint file; None: the ego-motion baseline
+    label: str  # names it in tables: "ego-motion", "0944158d22772b7a:best", a file name
+    train_artifact: Path | None  # the train artifact the reference named, if it named one
+
+
+def resolve_checkpoint(reference: str, workspace: Workspace | None = None) -> CheckpointReference:
+    """The checkpoint a reference names (see the module docstring), with a clear error if there is none."""
     reference = str(reference).strip()
     workspace = workspace or Workspace.at()
     if reference == EGO_MOTION:
-        return ego_motion_predictor()
+        return CheckpointReference(None, EGO_MOTION, None)
     pipeline_match = _PIPELINE_REFERENCE.fullmatch(reference)
     if pipeline_match:
         config = TrainConfig.load(Path(pipeline_match["path"]))
         reference = train_artifact_id(config, workspace) + (f":{pipeline_match['which']}" if pipeline_match["which"] else "")
     train_match = _TRAIN_REFERENCE.fullmatch(reference)
-    train_artifact = None
-    if train_match:
-        train_artifact = workspace.store.find("train", train_match["id"])
-        which = train_match["which"] or "best"
-        path = train_artifact / "checkpoints" / f"{which}.pt"
-        if not path.is_file():
-            raise ConfigError(f"{path}: train artifact {train_match['id']} has no {which} checkpoint yet (train it first)")
-        config = train_artifact / "config.json"
-        trained = checked_input(train_artifact, workspace, f"deflow-pipeline train --config <its pipeline file> (its config: {config})")
-        recorded = [entry for entry in trained.manifest.files if entry.path == f"checkpoints/{which}.pt"]
-        if recorded and (problem := recorded[0].problem(train_artifact)):  # an incomplete run's checkpoint is not recorded
-            raise InputError(path, f"{problem}: run `deflow-pipeline verify {train_match['id']}` and train again")
-        label = f"{train_match['id']}:{which}"
-    else:
+    if not train_match:
         path = Path(reference)
         if not path.is_file():
             raise ConfigError(
                 f"checkpoint {reference!r}: no such file; give {EGO_MOTION!r}, a train artifact id (ID, ID:best, "
                 "ID:last), a pipeline file with a train section, or a checkpoint path"
             )
-        label = path.name
-        source = checkpoint_source(path)
-        if source.get("kind") == "train" and source.get("artifact_id"):
-            candidate = workspace.store.root / "train" / str(source["artifact_id"])
-            train_artifact = candidate if (candidate / "manifest.json").is_file() else None
-    return checkpoint_predictor(path, label, train_artifact)
+        return CheckpointReference(path, path.name, None)
+    train_artifact = workspace.store.find("train", train_match["id"])
+    which = train_match["which"] or "best"
+    path = train_artifact / "checkpoints" / f"{which}.pt"
+    if not path.is_file():
+        raise ConfigError(f"{path}: train artifact {train_match['id']} has no {which} checkpoint yet (train it first)")
+    config_file = train_artifact / "config.json"
+    trained = checked_input(train_artifact, workspace, f"deflow-pipeline train --config <its pipeline file> (its config: {config_file})")
+    recorded = [entry for entry in trained.manifest.files if entry.path == f"checkpoints/{which}.pt"]
+    if recorded and (problem := recorded[0].problem(train_artifact)):  # an incomplete run's checkpoint is not recorded
+        raise InputError(path, f"{problem}: run `deflow-pipeline verify {train_match['id']}` and train again")
+    return CheckpointReference(path, f"{train_match['id']}:{which}", train_artifact)
 
 
-__all__ = ["checked_input", "find_preprocessed", "resolve_data", "resolve_predictor", "train_artifact_id"]
+__all__ = [
+    "CheckpointReference",
+    "checked_input",
+    "find_preprocessed",
+    "preprocess_artifact_spec",
+    "pseudolabel_artifact_spec",
+    "resolve_checkpoint",
+    "resolve_data",
+    "synth_artifact_spec",
+    "train_artifact_id",
+    "train_artifact_spec",
+]

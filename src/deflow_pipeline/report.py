@@ -31,7 +31,7 @@ from deflow_pipeline.figures import (
     training_curves_figure,
 )
 from deflow_pipeline.metrics.bucketed import CHALLENGE_GROUND_THRESHOLD_M, CHALLENGE_RANGE_XYZ_M, META_CLASSES
-from deflow_pipeline.metrics.official import HEADLINE, LOWER_IS_BETTER, evaluation_points
+from deflow_pipeline.metrics.official import HEADLINE, evaluation_points
 from deflow_pipeline.metrics_log import read_metrics
 from deflow_pipeline.pairs import read_index, read_pair
 from deflow_pipeline.run_predictions import log_predictions
@@ -140,7 +140,7 @@ def _training_curve(run: EvaluatedRun) -> TrainingCurve | None:
     if not entries:
         return None
     metric = str(_train_manifest_value(run.train_artifact, "config", "best_metric") or "EPE 3-Way Average")
-    return TrainingCurve(run.name, entries, metric, LOWER_IS_BETTER.get(metric, True))
+    return TrainingCurve(run.name, entries, metric)
 
 
 def _train_manifest_value(train_artifact: Path, section: str, key: str) -> Any:

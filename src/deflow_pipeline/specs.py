@@ -20,22 +20,22 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
-from deflow_pipeline.augment import AugmentConfig
 from deflow_pipeline.config import StageConfig, content_hash
 from deflow_pipeline.datasets import Dataset
-from deflow_pipeline.dufomap_labels import ClusterSettings, DufomapSettings
 from deflow_pipeline.errors import InputError
-from deflow_pipeline.labels import BOUNDING_BOX_EXPANSION_M
-from deflow_pipeline.metrics.bucketed import BUCKETED_METRIC
-from deflow_pipeline.model.deflow import ModelConfig, WeightInit
-from deflow_pipeline.model.losses import InvalidPoints, LossName
-from deflow_pipeline.pairs import PAIRS_SCHEMA_VERSION, Compression
-from deflow_pipeline.predictions import PREDICTIONS_SCHEMA_VERSION
-from deflow_pipeline.pseudolabels import PSEUDOLABELS_SCHEMA_VERSION
+from deflow_pipeline.model.config import InvalidPoints, LossName, ModelConfig, WeightInit
 from deflow_pipeline.schedule import ScheduleConfig
+from deflow_pipeline.settings.formats import (
+    BOUNDING_BOX_EXPANSION_M,
+    PAIRS_SCHEMA_VERSION,
+    PREDICTIONS_SCHEMA_VERSION,
+    PSEUDOLABELS_SCHEMA_VERSION,
+    Compression,
+)
+from deflow_pipeline.settings.pseudolabels import ClusterSettings, DufomapSettings
+from deflow_pipeline.settings.training import BUCKETED_METRIC, AugmentConfig, BestMetric, ValSubset
 from deflow_pipeline.store import ArtifactSpec, InputArtifact, file_sha256, json_safe, write_json
 from deflow_pipeline.tracking import TrackingConfig
-from deflow_pipeline.validation import ValSubset
 from deflow_pipeline.version import library_versions, package_version
 
 TRAIN_SCHEMA_VERSION = 1
@@ -136,8 +136,6 @@ class SeFlowLossConfig(BaseModel):
 
 # -- train -------------------------------------------------------------------------------------------------
 
-#: The validation metrics best.pt can be chosen by: the 2024 challenge's (metrics.bucketed.BUCKETED_METRIC), av2's.
-BestMetric = Literal["Bucketed Mean Dynamic Normalized EPE", "EPE 3-Way Average", "Dynamic IoU"]
 
 
 class TrainConfig(StageConfig):

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -23,8 +23,7 @@ from torch.utils.data import DataLoader
 from deflow_pipeline.data import PairDataset, collate_pairs
 from deflow_pipeline.distributed import Distributed
 from deflow_pipeline.geometry import SweepRows
-from deflow_pipeline.metrics.bucketed import BUCKETED_METRIC, STATS_COLUMNS, bucket_stats, challenge_points, summarize_buckets
-from deflow_pipeline.metrics.official import LOWER_IS_BETTER as OFFICIAL_LOWER_IS_BETTER
+from deflow_pipeline.metrics.bucketed import STATS_COLUMNS, bucket_stats, challenge_points, summarize_buckets
 from deflow_pipeline.metrics.official import (
     evaluation_points,
     frame_rows,
@@ -34,10 +33,8 @@ from deflow_pipeline.metrics.official import (
     summarize,
 )
 from deflow_pipeline.progress import Progress, ProgressMode
+from deflow_pipeline.settings.training import BUCKETED_METRIC, ValSubset
 
-ValSubset = Literal["official", "all"]
-#: Every metric best.pt can be chosen by, and which way is better.
-LOWER_IS_BETTER = {**OFFICIAL_LOWER_IS_BETTER, BUCKETED_METRIC: True}
 Rows = dict[str, list[Any]]
 
 
@@ -142,4 +139,4 @@ def _batch_rows(model: torch.nn.Module, batch: Any, device: torch.device) -> lis
     return rows
 
 
-__all__ = ["LOWER_IS_BETTER", "ValSubset", "ValidationShare", "validate", "validation_pairs"]
+__all__ = ["ValSubset", "ValidationShare", "validate", "validation_pairs"]

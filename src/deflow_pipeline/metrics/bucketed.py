@@ -57,8 +57,6 @@ META_CLASSES: dict[str, tuple[int, ...]] = {
     meta: tuple(CATEGORY_TO_INDEX[name] for name in names) for meta, names in _META_CLASS_NAMES.items()
 }
 STATS_COLUMNS = ("meta_class", "bucket", "count", "epe_sum", "speed_sum")
-#: The mean dynamic normalized EPE as validation reports it beside av2's metric names (lower is better).
-BUCKETED_METRIC = "Bucketed Mean Dynamic Normalized EPE"
 
 
 @dataclass(frozen=True)

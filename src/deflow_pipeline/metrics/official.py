@@ -39,7 +39,6 @@ OFFICIAL_SUBSET_STRIDE = 5  # av2.evaluation.scene_flow.utils.get_eval_subset: e
 #: The paper's table, in its order (av2's result names).
 HEADLINE = ("EPE 3-Way Average", "EPE/Foreground/Dynamic", "EPE/Foreground/Static", "EPE/Background/Static",
             "Dynamic IoU", "Accuracy Relax/Foreground/Dynamic", "Accuracy Strict/Foreground/Dynamic")  # fmt: skip
-LOWER_IS_BETTER = {"EPE 3-Way Average": True, "Dynamic IoU": False}
 
 
 @dataclass(frozen=True)

@@ -4,11 +4,11 @@
     pillars.py    the pillar feature net and the scatter to a pseudo-image
     unet.py       the FastFlow3D U-Net backbone
     decoders.py   the GRU point decoder (DeFlow) and the linear decoder (FastFlow3D)
-    deflow.py     the whole model and its config
+    config.py     the model config, loss names and the pillar grid: torch-free, for configs and ids
+    deflow.py     the whole model
     losses.py     DeFlow, FastFlow3D and ZeroFlow losses
     checkpoints.py  this project's checkpoint format, and import of the authors' checkpoints
+
+Importing this package loads nothing: ``model.config`` is read by every config and the command line without
+torch, the network modules load torch when imported.
 """
-
-from deflow_pipeline.model.deflow import ModelConfig, SceneFlowModel
-
-__all__ = ["ModelConfig", "SceneFlowModel"]

@@ -8,51 +8,17 @@ never sees: their flow is the ego motion alone).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Literal
 
 import torch
-from pydantic import Field, model_validator
 from torch import Tensor, nn
 
-from deflow_pipeline.config import StrictModel
+from deflow_pipeline.model.config import ModelConfig, WeightInit
 from deflow_pipeline.model.decoders import ConvGRU, GRUDecoder, LinearDecoder
 from deflow_pipeline.model.pillars import PillarFeatureNet, gather_from_image, scatter_to_image
 from deflow_pipeline.model.unet import FastFlow3DUNet
-from deflow_pipeline.model.voxelize import PillarGrid, voxelize
+from deflow_pipeline.model.voxelize import voxelize
 
 PILLAR_CHANNELS = 32
-
-
-class ModelConfig(StrictModel):
-    """The network. Defaults are the paper's configuration (0.2 m pillars, ±51.2 m, 512 × 512, 4 GRU steps)."""
-
-
-    decoder: Literal["gru", "linear"] = Field("gru", description="gru: DeFlow; linear: FastFlow3D's decoder")
-    gru_iterations: int = Field(4, ge=1, le=64)
-    voxel_size_m: float = Field(0.2, gt=0, le=10, description="pillar side (x and y)")
-    #: [x_min, y_min, z_min, x_max, y_max, z_max] in metres, ego frame of t1.
-    point_cloud_range_m: tuple[float, float, float, float, float, float] = (-51.2, -51.2, -3.0, 51.2, 51.2, 3.0)
-
-    @model_validator(mode="after")
-    def _grid_divisible_by_8(self) -> ModelConfig:
-        low, high = self.point_cloud_range_m[:3], self.point_cloud_range_m[3:]
-        if any(hi <= lo for lo, hi in zip(low, high)):
-            raise ValueError("point_cloud_range_m needs max > min on every axis")
-        for axis, (lo, hi) in zip("xy", zip(low[:2], high[:2])):
-            cells = (hi - lo) / self.voxel_size_m
-            if abs(cells - round(cells)) > 1e-6:
-                raise ValueError(f"the {axis} range {hi - lo:g} m is not a whole number of {self.voxel_size_m:g} m pillars")
-            if round(cells) % 8:
-                raise ValueError(
-                    f"the grid has {round(cells)} cells along {axis}; it must be divisible by 8 "
-                    "(the U-Net has three stride-2 stages)"
-                )
-        return self
-
-    @property
-    def grid(self) -> PillarGrid:
-        low, high = self.point_cloud_range_m[:3], self.point_cloud_range_m[3:]
-        return PillarGrid(low, high, (self.voxel_size_m, self.voxel_size_m, high[2] - low[2]))
 
 
 @dataclass(frozen=True)
@@ -97,9 +63,6 @@ class SceneFlowModel(nn.Module):
 
 def count_parameters(model: nn.Module) -> int:
     return sum(parameter.numel() for parameter in model.parameters())
-
-
-WeightInit = Literal["xavier_uniform", "pytorch"]
 
 
 def initialize_weights(model: SceneFlowModel, scheme: WeightInit) -> SceneFlowModel:

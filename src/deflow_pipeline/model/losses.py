@@ -9,13 +9,12 @@ and gradient accumulation the gradient is then the mean over all pairs of the ef
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Literal
 
 import torch
 from torch import Tensor
 
-#: seflow: self-supervised (model/seflow_loss.py), from points and pseudo-labels, never the labelled flow.
-LossName = Literal["deflow", "fastflow3d", "zeroflow", "seflow"]
+from deflow_pipeline.model.config import InvalidPoints, LossName
+
 FRAME_PERIOD_S = 0.1
 #: DeFlow's speed groups (m/s): < 0.4, 0.4–1.0, > 1.0.
 DEFLOW_SPEED_EDGES_MPS = (0.4, 1.0)
@@ -50,8 +49,6 @@ LOSSES: dict[str, Callable[[Tensor, Tensor, Tensor], Tensor]] = {
     "zeroflow": zeroflow_loss,
 }
 
-
-InvalidPoints = Literal["zero_residual", "exclude"]
 
 
 def loss_targets(in_range: Tensor, flow_m: Tensor, is_valid: Tensor, invalid_points: InvalidPoints) -> tuple[Tensor, Tensor]:

@@ -5,7 +5,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from deflow_pipeline.model.voxelize import PillarGrid, Voxelized, scatter_mean
+from deflow_pipeline.model.config import PillarGrid
+from deflow_pipeline.model.voxelize import Voxelized, scatter_mean
 
 PILLAR_FEATURES = 9  # xyz, xyz - pillar mean, xyz - pillar centre (in this order)
 

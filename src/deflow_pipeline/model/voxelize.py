@@ -12,22 +12,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-
-@dataclass(frozen=True)
-class PillarGrid:
-    """Grid geometry in the ego frame of t1 (metres)."""
-
-    range_min_m: tuple[float, float, float]
-    range_max_m: tuple[float, float, float]
-    voxel_size_m: tuple[float, float, float]
-
-    @property
-    def width(self) -> int:  # cells along x
-        return int(round((self.range_max_m[0] - self.range_min_m[0]) / self.voxel_size_m[0]))
-
-    @property
-    def height(self) -> int:  # cells along y
-        return int(round((self.range_max_m[1] - self.range_min_m[1]) / self.voxel_size_m[1]))
+from deflow_pipeline.model.config import PillarGrid
 
 
 def in_grid(points: Tensor, grid: PillarGrid) -> Tensor:

@@ -34,8 +34,8 @@ from deflow_pipeline.geometry import SweepRows
 from deflow_pipeline.kernel import ItemResult, ItemWork, RunOptions, Stage, StageRun, Target, run_stage
 from deflow_pipeline.pairs import FramePair, pairs_by_log, read_index
 from deflow_pipeline.predictions import PREDICTIONS_SCHEMA_VERSION, PairPrediction, write_log_predictions
-from deflow_pipeline.predictor import Predictor
-from deflow_pipeline.references import resolve_data, resolve_predictor
+from deflow_pipeline.predictor import Predictor, resolve_predictor
+from deflow_pipeline.references import resolve_data
 from deflow_pipeline.specs import InferConfig, InferRunConfig, infer_spec
 from deflow_pipeline.store import (
     FREE_SPACE_MARGIN_BYTES,

@@ -33,7 +33,8 @@ from deflow_pipeline.pairs import (
     write_index,
     write_log_pairs,
 )
-from deflow_pipeline.specs import PreprocessConfig, preprocess_spec
+from deflow_pipeline.references import preprocess_artifact_spec
+from deflow_pipeline.specs import PreprocessConfig
 from deflow_pipeline.store import FREE_SPACE_MARGIN_BYTES, Artifact, ArtifactSpec, Manifest, atomic_path, require_free_space
 from deflow_pipeline.version import code_version, library_versions
 from deflow_pipeline.workspace import Workspace
@@ -54,7 +55,7 @@ class PreprocessStage(Stage[PreprocessConfig, PreprocessPlan]):
     finalize_incomplete = True  # the index of the done logs, whatever failed
 
     def spec(self, config: PreprocessConfig, workspace: Workspace) -> ArtifactSpec:
-        return preprocess_spec(config, workspace.dataset(config.dataset))
+        return preprocess_artifact_spec(config, workspace)
 
     def open(self, config: PreprocessConfig, workspace: Workspace) -> Target[PreprocessPlan]:
         dataset = workspace.dataset(config.dataset)

@@ -23,7 +23,7 @@ from deflow_pipeline.errors import ConfigError, InputError
 from deflow_pipeline.kernel import ItemResult, RunOptions, Stage, StageRun, Target, run_stage
 from deflow_pipeline.pairs import open_pairs_file, read_index, read_pair
 from deflow_pipeline.pseudolabels import PSEUDOLABELS_SCHEMA_VERSION, PairPseudoLabels, write_log_pseudolabels
-from deflow_pipeline.references import resolve_data
+from deflow_pipeline.references import pseudolabel_artifact_spec, resolve_data
 from deflow_pipeline.specs import PseudolabelConfig, pseudolabel_spec
 from deflow_pipeline.store import ArtifactSpec, InputArtifact, Manifest, atomic_path
 from deflow_pipeline.version import code_version, package_version
@@ -45,7 +45,7 @@ class PseudolabelStage(Stage[PseudolabelConfig, PseudolabelPlan]):
     parallel = True
 
     def spec(self, config: PseudolabelConfig, workspace: Workspace) -> ArtifactSpec:
-        return pseudolabel_spec(config, resolve_data(config.data, workspace))
+        return pseudolabel_artifact_spec(config, workspace)
 
     def open(self, config: PseudolabelConfig, workspace: Workspace) -> Target[PseudolabelPlan]:
         _require_packages()

@@ -16,6 +16,7 @@ from typing import Any
 from deflow_pipeline.datasets import Dataset
 from deflow_pipeline.errors import ConfigError
 from deflow_pipeline.kernel import ItemResult, RunOptions, Stage, StageRun, Target, run_stage
+from deflow_pipeline.references import synth_artifact_spec
 from deflow_pipeline.specs import SynthRequest
 from deflow_pipeline.store import ArtifactSpec, Manifest, atomic_dir
 from deflow_pipeline.synth.config import SynthConfig
@@ -60,9 +61,7 @@ class SynthStage(Stage[SynthRequest, SynthPlan]):
     parallel = True
 
     def spec(self, config: SynthRequest, workspace: Workspace) -> ArtifactSpec:
-        dataset = workspace.dataset(config.dataset, must_exist=False)
-        _generator(dataset)
-        return dataset.synth_spec
+        return synth_artifact_spec(config, workspace)
 
     def open(self, config: SynthRequest, workspace: Workspace) -> Target[SynthPlan]:
         dataset = workspace.dataset(config.dataset, must_exist=False)

@@ -50,20 +50,21 @@ from deflow_pipeline.kernel import (
     Target,
     run_stage,
 )
+from deflow_pipeline.metrics.selection import improves
 from deflow_pipeline.metrics_log import METRICS_FILE, append_metrics, truncate_metrics
 from deflow_pipeline.model.checkpoints import make_checkpoint, read_checkpoint, save_checkpoint
 from deflow_pipeline.model.deflow import SceneFlowModel, count_parameters, initialize_weights
 from deflow_pipeline.model.losses import batch_loss, loss_targets
 from deflow_pipeline.model.seflow_loss import SeFlowWeights, seflow_batch_loss
 from deflow_pipeline.model.voxelize import in_grid
-from deflow_pipeline.predictor import Predictor
+from deflow_pipeline.predictor import Predictor, resolve_predictor
 from deflow_pipeline.progress import Progress
-from deflow_pipeline.references import resolve_data, resolve_predictor, resolve_pseudolabels
+from deflow_pipeline.references import resolve_data, resolve_pseudolabels
 from deflow_pipeline.schedule import learning_rate_at
 from deflow_pipeline.specs import RUN_CONFIG_FILE, TrainConfig, TrainRunConfig, train_spec
 from deflow_pipeline.store import ArtifactSpec, InputArtifact, Manifest, stage_artifact, utc_now
 from deflow_pipeline.tracking import Tracker, default_run_name
-from deflow_pipeline.validation import LOWER_IS_BETTER, validate, validation_pairs
+from deflow_pipeline.validation import validate, validation_pairs
 from deflow_pipeline.workspace import Workspace
 
 ITEM = "model"
@@ -95,7 +96,7 @@ class TrainStage(Stage[TrainConfig, TrainPlan]):
         return TrainPlan(config, train, val, resolve_pseudolabels(config, train, workspace), _init_checkpoint(config, workspace))
 
     def spec(self, config: TrainConfig, workspace: Workspace) -> ArtifactSpec:
-        return _spec_of(self._inputs(config, workspace))
+        return _spec_of(self._inputs(config, workspace))  # the init checkpoint checked against the config
 
     def open(self, config: TrainConfig, workspace: Workspace) -> Target[TrainPlan]:
         plan = self._inputs(config, workspace)
@@ -299,16 +300,11 @@ class _Training:
                 epoch = max(0, steps_done - 1) // batches.steps_per_epoch
                 log_row({"kind": "val", "step": steps_done, "epoch": epoch, "pairs": len(self.val_positions), **metrics})
                 value = metrics.get(config.best_metric, math.nan)
-                lower = LOWER_IS_BETTER[config.best_metric]
-                # An undefined value (NaN: the 2024 metric of a split where nothing moves) never replaces a defined
-                # best; while none is defined, best.pt holds the latest validated weights, so that it always exists.
-                defined = not math.isnan(value)
-                if (defined and (best_value is None or (value < best_value if lower else value > best_value))) or (
-                        not defined and best_value is None):
-                    best_value = value if defined else None
+                if improves(value, best_value, config.best_metric):  # the rule every report marks best.pt by
+                    best_value = None if math.isnan(value) else value
                     save_checkpoint(best_path, make_checkpoint(
                         model, source={"kind": "train", "artifact_id": self.artifact.id, "step": steps_done,
-                                       config.best_metric: value if defined else None}))
+                                       config.best_metric: best_value}))
                 if tracker is not None:
                     tracker.log({f"val/{name}": number for name, number in metrics.items()}, steps_done)
             ctx.barrier()

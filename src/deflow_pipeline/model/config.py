@@ -1,0 +1,71 @@
+"""The network's settings, torch-free: what a model config, a loss name and the weight initialisation may be,
+and the pillar grid they define. A config file, the command line and the artifact ids read these without
+loading torch; the modules beside this one build the network from them."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+from pydantic import Field, model_validator
+
+from deflow_pipeline.config import StrictModel
+
+#: seflow: self-supervised (model/seflow_loss.py), from points and pseudo-labels, never the labelled flow.
+LossName = Literal["deflow", "fastflow3d", "zeroflow", "seflow"]
+#: Points whose track is absent at t1 in a supervised loss: the authors' residual 0, or left out (model/losses.py).
+InvalidPoints = Literal["zero_residual", "exclude"]
+#: The authors' initialisation or PyTorch's (model/deflow.py: initialize_weights).
+WeightInit = Literal["xavier_uniform", "pytorch"]
+
+
+@dataclass(frozen=True)
+class PillarGrid:
+    """Grid geometry in the ego frame of t1 (metres)."""
+
+    range_min_m: tuple[float, float, float]
+    range_max_m: tuple[float, float, float]
+    voxel_size_m: tuple[float, float, float]
+
+    @property
+    def width(self) -> int:  # cells along x
+        return int(round((self.range_max_m[0] - self.range_min_m[0]) / self.voxel_size_m[0]))
+
+    @property
+    def height(self) -> int:  # cells along y
+        return int(round((self.range_max_m[1] - self.range_min_m[1]) / self.voxel_size_m[1]))
+
+
+class ModelConfig(StrictModel):
+    """The network. Defaults are the paper's configuration (0.2 m pillars, ±51.2 m, 512 × 512, 4 GRU steps)."""
+
+
+    decoder: Literal["gru", "linear"] = Field("gru", description="gru: DeFlow; linear: FastFlow3D's decoder")
+    gru_iterations: int = Field(4, ge=1, le=64)
+    voxel_size_m: float = Field(0.2, gt=0, le=10, description="pillar side (x and y)")
+    #: [x_min, y_min, z_min, x_max, y_max, z_max] in metres, ego frame of t1.
+    point_cloud_range_m: tuple[float, float, float, float, float, float] = (-51.2, -51.2, -3.0, 51.2, 51.2, 3.0)
+
+    @model_validator(mode="after")
+    def _grid_divisible_by_8(self) -> ModelConfig:
+        low, high = self.point_cloud_range_m[:3], self.point_cloud_range_m[3:]
+        if any(hi <= lo for lo, hi in zip(low, high)):
+            raise ValueError("point_cloud_range_m needs max > min on every axis")
+        for axis, (lo, hi) in zip("xy", zip(low[:2], high[:2])):
+            cells = (hi - lo) / self.voxel_size_m
+            if abs(cells - round(cells)) > 1e-6:
+                raise ValueError(f"the {axis} range {hi - lo:g} m is not a whole number of {self.voxel_size_m:g} m pillars")
+            if round(cells) % 8:
+                raise ValueError(
+                    f"the grid has {round(cells)} cells along {axis}; it must be divisible by 8 "
+                    "(the U-Net has three stride-2 stages)"
+                )
+        return self
+
+    @property
+    def grid(self) -> PillarGrid:
+        low, high = self.point_cloud_range_m[:3], self.point_cloud_range_m[3:]
+        return PillarGrid(low, high, (self.voxel_size_m, self.voxel_size_m, high[2] - low[2]))
+
+
+__all__ = ["InvalidPoints", "LossName", "ModelConfig", "PillarGrid", "WeightInit"]

@@ -1,0 +1,37 @@
+"""The versions of the per-log HDF5 files the stages write, the codecs they may be compressed with, and the
+av2 constant the labels are built with.
+
+A reader refuses a file of another version (``pairs.open_versioned``); a stage config records the version in
+its artifact id, so that a change of format makes new artifacts instead of reusing old ones.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+#: The frame pairs (preprocess; pairs.py). 1: the first format.
+#: 2: av2's float32 convention beside ours (ego_motion_av2, flow_av2, flow_is_dynamic_av2: what av2's annotation
+#: files hold), for an evaluation equal to av2's on its own files; pc0 stored as the sweep file's float16 values
+#: (ego frame t0, ``pc0_ego0``) and moved by ``ego_motion`` when read.
+#: 3: the 2024 challenge's point set (group ``challenge2024``: its ground rule on pc0, and the labelled points
+#: it evaluates that av2's ground rule removes), for the bucketed metric as the challenge computes it.
+#: 4: pc0 is non-ground by av2's ground test in av2's own float32 arithmetic (it was float64: one point of the
+#: excerpt's 99,229 moved across the 0.3 m threshold), and the av2-convention arrays (flow_av2,
+#: flow_is_dynamic_av2, the rigid flow under them) are computed over the whole sweep by av2's and kornia's own
+#: functions, so that they equal av2's on any CPU (deflow_pipeline.av2_rigid).
+PAIRS_SCHEMA_VERSION = 4
+#: Predicted flow (infer; predictions.py).
+PREDICTIONS_SCHEMA_VERSION = 1
+#: SeFlow's pseudo-labels (pseudolabel; pseudolabels.py).
+PSEUDOLABELS_SCHEMA_VERSION = 1
+
+#: gzip and lzf come with h5py; the Blosc2 codecs (byte shuffle, then LZ4 or Zstd, one thread) need the
+#: ``hdf5plugin`` package, to write and to read. bench/codecs.py measures them side by side.
+Compression = Literal["gzip", "lzf", "none", "blosc2-lz4", "blosc2-zstd"]
+
+
+#: Labels (labels.py): av2's cuboid enlargement (length and width only), ``av2.torch.structures.flow.BOUNDING_BOX_EXPANSION``.
+BOUNDING_BOX_EXPANSION_M = 0.2
+
+
+__all__ = ["BOUNDING_BOX_EXPANSION_M", "PAIRS_SCHEMA_VERSION", "PREDICTIONS_SCHEMA_VERSION", "PSEUDOLABELS_SCHEMA_VERSION", "Compression"]
