@@ -12,19 +12,25 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import pandas as pd
+import matplotlib
 
-from deflow_pipeline.figures import TrainingCurve, best_val_entry
-from deflow_pipeline.metrics_log import read_metrics
-from deflow_pipeline.references import resolve_data, train_artifact_id
-from deflow_pipeline.specs import EvalConfig, TrainConfig
-from deflow_pipeline.split_stats import SplitStats, split_stats
-from deflow_pipeline.stages.eval import evaluate
-from deflow_pipeline.workspace import Workspace
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import pandas as pd  # noqa: E402
+
+from deflow_pipeline.comparison import SeedSummary, better_verdict, largest_swing, near_verdict, seed_spread, validation_curve  # noqa: E402
+from deflow_pipeline.metrics.selection import best_validation  # noqa: E402
+from deflow_pipeline.metrics_log import read_metrics  # noqa: E402
+from deflow_pipeline.references import resolve_data, train_artifact_id  # noqa: E402
+from deflow_pipeline.specs import EvalConfig, TrainConfig  # noqa: E402
+from deflow_pipeline.split_stats import SplitStats, split_stats  # noqa: E402
+from deflow_pipeline.stages.eval import evaluate  # noqa: E402
+from deflow_pipeline.workspace import Workspace  # noqa: E402
 
 METRICS = ("EPE 3-Way Average", "EPE/Foreground/Dynamic", "EPE/Foreground/Static", "EPE/Background/Static",
            "Dynamic IoU", "Bucketed mean dynamic normalized EPE")  # fmt: skip
@@ -35,19 +41,26 @@ METRIC_HEADS = ("EPE 3-way", "EPE FD", "EPE FS", "EPE BS", "Dyn. IoU", "bucketed
 #: iterations" (DeFlow); SeFlow (ECCV 2024) has no val row for the full model beside DeFlow's, so none here.
 PAPER: dict[str, tuple[float, float, float, float] | None] = {
     "fastflow3d": (0.0852, 0.2326, 0.0206, 0.0025),
-    "fastflow3d-seed1": (0.0852, 0.2326, 0.0206, 0.0025),
     "gru-fastflow3d-loss": (0.0564, 0.1309, 0.0337, 0.0045),
     "linear-zeroflow-loss": (0.0843, 0.2112, 0.0202, 0.0201),
     "linear-deflow-loss": (0.0787, 0.2045, 0.0277, 0.0041),
     "deflow-gru2": (0.0528, 0.1222, 0.0308, 0.0055),
     "deflow": (0.0516, 0.1212, 0.0289, 0.0047),
-    "deflow-seed1": (0.0516, 0.1212, 0.0289, 0.0047),
     "deflow-gru8": (0.0517, 0.1214, 0.0295, 0.0042),
     "seflow": None,
 }
 
-#: The paper's findings as (claim, kind, run, other run(s), metric). "better": the run's score is lower than every
-#: other's by more than the seed spread of the headline runs; "near": within that spread of the other's.
+#: The headline models and their runs, one per seed: their spread is what every verdict is read against.
+SEEDS = {"deflow": ("deflow", "deflow-seed1", "deflow-seed2"), "fastflow3d": ("fastflow3d", "fastflow3d-seed1", "fastflow3d-seed2")}
+
+#: The benchmark's aims for a recipe that converges: the seed spread of EPE 3-way (m), DeFlow's EPE FD over the
+#: ego-motion baseline's on the held-out scenes, the largest EPE FD change (m) between consecutive validations
+#: once past the first two epochs.
+AIM_SPREAD_M, AIM_FD_RATIO, AIM_SWING_M = 0.01, 0.35, 0.05
+
+#: The paper's findings as (claim, kind, run, other run(s), metric). A headline model is its seeds' mean.
+#: "better": the run's score is lower than every other's by more than the seed spread of the headline models;
+#: "near": within that spread of the other's.
 FINDINGS = (
     ("DeFlow beats FastFlow3D (each with its own loss)", "better", "deflow", ("fastflow3d",), "EPE 3-Way Average"),
     ("the GRU decoder beats the linear one (both with FastFlow3D's loss)", "better", "gru-fastflow3d-loss", ("fastflow3d",),
@@ -88,7 +101,7 @@ class Run:
         return max(peaks) / 1024 if peaks else None
 
     def best(self) -> dict[str, Any] | None:
-        return best_val_entry(TrainingCurve(self.name, self.entries, self.config.best_metric, self.config.best_metric != "Dynamic IoU"))
+        return best_validation(self.entries, self.config.best_metric)
 
 
 def _runs(config: EvalConfig, workspace: Workspace) -> list[Run]:
@@ -101,6 +114,16 @@ def _runs(config: EvalConfig, workspace: Workspace) -> list[Run]:
     return runs
 
 
+def _trained_only(config: EvalConfig, workspace: Workspace) -> tuple[EvalConfig, list[str]]:
+    """The report's config with only the runs whose training is complete, and the names of the others (a
+    benchmark cut short by its budget is reported for what it holds, and says what it lacks)."""
+    trained, untrained = [], []
+    for reference in config.runs:
+        manifest = workspace.store.manifest("train", train_artifact_id(TrainConfig.load(Path(reference)), workspace))
+        (trained if manifest is not None and manifest.status == "complete" else untrained).append(reference)
+    return config.model_copy(update={"runs": trained}), [Path(reference).stem for reference in untrained]
+
+
 def _row_of(metrics: pd.DataFrame, train_id: str) -> pd.Series:
     rows = metrics[metrics["run"].str.contains(train_id, regex=False)]
     if len(rows) != 1:
@@ -108,14 +131,51 @@ def _row_of(metrics: pd.DataFrame, train_id: str) -> pd.Series:
     return rows.iloc[0]
 
 
-def _seed_mean(rows: dict[str, pd.Series], name: str) -> str:
-    """A headline run's two seeds as mean ± half their difference, for EPE 3-way and EPE FD."""
-    parts = []
-    for metric, label in (("EPE 3-Way Average", "3-way"), ("EPE/Foreground/Dynamic", "FD")):
-        a, b = float(rows[name][metric]), float(rows[f"{name}-seed1"][metric])
-        parts.append(f"{label} {(a + b) / 2:.4f} ± {abs(a - b) / 2:.4f}")
+def _seeds(rows: dict[str, pd.Series], metric: str) -> dict[str, SeedSummary]:
+    """Each headline model over those of its seeds that were scored."""
+    return {model: SeedSummary(tuple(float(rows[name][metric]) for name in names if name in rows))
+            for model, names in SEEDS.items() if any(name in rows for name in names)}
 
-    return f"{name} over its two seeds: " + ", ".join(parts) + "."
+
+def _score(rows: dict[str, pd.Series], name: str, metric: str) -> float:
+    """A run's score; a headline model's is its seeds' mean."""
+    return _seeds(rows, metric)[name].mean if name in SEEDS else float(rows[name][metric])
+
+
+def _model_of(name: str) -> str:
+    """The headline model a seed's run belongs to (its own name for every other run)."""
+    return next((model for model, names in SEEDS.items() if name in names), name)
+
+
+def _shown(name: str, seeds: dict[str, SeedSummary]) -> str:
+    return f"{name} (mean of {len(seeds[name].values)} seeds)" if name in seeds else name
+
+
+def _yes(met: bool) -> str:
+    return "**yes**" if met else "**no**"
+
+
+CURVES_FIGURE = "benchmark-curves.png"
+
+
+def _curves_figure(path: Path, runs: list[Run]) -> None:
+    """Validation EPE FD and EPE 3-way after each epoch: the headline models' seeds in colour, the ablations grey."""
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    colours = {"deflow": "C0", "fastflow3d": "C1"}
+    for r in runs:
+        model = _model_of(r.name)
+        style = ({"color": colours[model], "lw": 1.6, "marker": "o", "ms": 3, "label": r.name} if model in SEEDS
+                 else {"color": "0.6", "lw": 0.9, "ls": "--", "label": None})
+        for ax, metric in zip(axes, ("EPE/Foreground/Dynamic", "EPE 3-Way Average")):
+            curve = validation_curve(r.entries, metric)
+            ax.plot(range(1, len(curve) + 1), curve, **style)
+    for ax, title in zip(axes, ("Validation EPE FD", "Validation EPE 3-way")):
+        ax.set(xlabel="epoch", ylabel="metres", title=f"{title} (bench/val; ablations grey)")
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 def _fmt(value: Any, digits: int = 4) -> str:
@@ -145,7 +205,7 @@ def _evaluated(config: EvalConfig, workspace: Workspace) -> tuple[Path, str]:
 
 def _fit_table(fit: Path, workspace: Workspace, rows: dict[str, pd.Series], baseline_fd: float) -> list[str]:
     """The headline runs on their own training scenes beside their scores on unseen ones."""
-    config = EvalConfig.load(fit)
+    config, _ = _trained_only(EvalConfig.load(fit), workspace)
     path, artifact_id = _evaluated(config, workspace)
     metrics = pd.read_csv(path / "metrics.csv")
     train_baseline_fd = float(metrics[metrics["run"] == "ego-motion"].iloc[0]["EPE/Foreground/Dynamic"])
@@ -165,7 +225,7 @@ def _fit_table(fit: Path, workspace: Workspace, rows: dict[str, pd.Series], base
 
 
 def write_results(report: Path, fit: Path, out: Path, workspace: Workspace) -> None:
-    config = EvalConfig.load(report)
+    config, untrained = _trained_only(EvalConfig.load(report), workspace)
     artifact_path, artifact_id = _evaluated(config, workspace)
     summary = json.loads((artifact_path / "metrics.json").read_text())
     metrics = pd.read_csv(artifact_path / "metrics.csv")
@@ -210,46 +270,69 @@ def write_results(report: Path, fit: Path, out: Path, workspace: Workspace) -> N
         model = r.config.model
         decoder = f"GRU ×{model.gru_iterations}" if model.decoder == "gru" else model.decoder
         best = r.best()
-        paper = PAPER.get(r.name)
+        paper = PAPER.get(_model_of(r.name))
         lines.append(
             f"| {r.name} | {decoder} | {r.config.loss} | {r.config.seed} | {r.config.epochs} | `{r.train_id}` | {r.minutes:.1f} | {_fmt(r.peak_host_gib, 1)} | "
             f"{best['step'] if best else '–'} | " + " | ".join(_fmt(rows[r.name][m], 3 if "Bucketed" in m else 4) for m in METRICS)
             + f" | {float(rows[r.name]['EPE/Foreground/Dynamic']) / baseline_fd:.2f} | {_fmt(paper[0] if paper else None)} |"
         )
+    if untrained:
+        lines += ["", f"Not trained with this recipe (the CPU budget of the re-run did not hold them; docs/benchmark.md): "
+                      f"{', '.join(untrained)}. The findings that need them are left out below."]
 
-    spread = max(
-        (abs(float(rows[a]["EPE 3-Way Average"]) - float(rows[b]["EPE 3-Way Average"]))
-         for a, b in (("deflow", "deflow-seed1"), ("fastflow3d", "fastflow3d-seed1")) if a in rows and b in rows),
-        default=0.0,
-    )
+    three_way, fd = _seeds(rows, "EPE 3-Way Average"), _seeds(rows, "EPE/Foreground/Dynamic")
+    spread = seed_spread(three_way.values())
+    lines += ["", "## Seeds: what changing only the seed does", "",
+              "Each headline model trained with seeds 0, 1 and 2 (nothing else differs), scored on bench-holdout/val. "
+              "Mean ± sample standard deviation; spread: the largest difference between two seeds. The largest "
+              f"3-way spread, **{spread:.4f} m**, is what every verdict below is read against.", "",
+              "| model | seeds | EPE 3-way | 3-way spread | EPE FD | FD spread | FD/baseline (each seed) |", "|---|---|---|---|---|---|---|"]
+    for model, summary in three_way.items():
+        ratios = ", ".join(f"{v / baseline_fd:.2f}" for v in fd[model].values)
+        lines.append(f"| {model} | {len(summary.values)} | {summary.mean:.4f} ± {summary.std:.4f} | {summary.spread:.4f} | "
+                     f"{fd[model].mean:.4f} ± {fd[model].std:.4f} | {fd[model].spread:.4f} | {ratios} |")
+
     lines += ["", "## The paper's findings here", "",
-              f"Seed spread (largest 3-way difference between the two seeds of a headline run): {spread:.4f} m. "
-              + " ".join(_seed_mean(rows, name) for name in ("deflow", "fastflow3d") if name in rows and f"{name}-seed1" in rows), "",
+              "A headline model's score is its seeds' mean; \"yes\" only where the difference exceeds the seed spread.", "",
               "| the paper found | metric | here | reproduces |", "|---|---|---|---|"]
     for claim, kind, run_name, others, metric in FINDINGS:
-        if run_name not in rows or any(o not in rows for o in others):
+        if not all(name in rows or name in three_way for name in (run_name, *others)):
             continue
-        mine = float(rows[run_name][metric])
-        theirs = [float(rows[o][metric]) for o in others]
-        margin = min(theirs) - mine
-        if kind == "near":
-            verdict = "yes" if abs(margin) <= spread else "no"
-        else:
-            verdict = "yes" if margin > spread else ("same direction, within the seed spread" if margin > 0 else "no")
-        shown = f"{run_name} {mine:.4f} vs " + ", ".join(f"{o} {v:.4f}" for o, v in zip(others, theirs))
+        mine = _score(rows, run_name, metric)
+        theirs = [_score(rows, o, metric) for o in others]
+        verdict = near_verdict(mine, theirs, spread) if kind == "near" else better_verdict(mine, theirs, spread)
+        shown = f"{_shown(run_name, three_way)} {mine:.4f} vs " + ", ".join(
+            f"{_shown(o, three_way)} {v:.4f}" for o, v in zip(others, theirs))
         lines.append(f"| {claim} | {metric} | {shown} | {verdict} |")
 
+    swings = {r.name: largest_swing(validation_curve(r.entries, "EPE/Foreground/Dynamic"), after=2) for r in runs}
+    deflow_ratio = fd["deflow"].mean / baseline_fd if "deflow" in fd else float("nan")
+    worst_swing = max(swings.items(), key=lambda item: -1.0 if math.isnan(item[1]) else item[1])
+    lines += ["", "## Does the recipe converge? The aims", "",
+              "| aim | measured | met |", "|---|---|---|",
+              f"| seed spread of EPE 3-way at most {AIM_SPREAD_M} m | "
+              + ", ".join(f"{m} {s.spread:.4f} m" for m, s in three_way.items()) + f" | {_yes(spread <= AIM_SPREAD_M)} |",
+              f"| DeFlow's EPE FD at most {AIM_FD_RATIO}× the ego-motion baseline's (held-out scenes) | "
+              f"{deflow_ratio:.2f}× (seed mean; each seed "
+              + ", ".join(f"{v / baseline_fd:.2f}" for v in fd.get("deflow", SeedSummary((float("nan"),))).values)
+              + f") | {_yes(deflow_ratio <= AIM_FD_RATIO)} |",
+              f"| no validation EPE FD change above {AIM_SWING_M} m between consecutive epochs after the first two | "
+              f"largest: {worst_swing[0]} {worst_swing[1]:.3f} m | {_yes(all(v <= AIM_SWING_M for v in swings.values()))} |"]
+
+    figure = out.parent / CURVES_FIGURE
+    _curves_figure(figure, runs)
     lines += ["", "## Learning curves: validation on bench/val after each epoch", "",
-              "EPE FD (m) / EPE 3-way (m) at each validation; the last column is the change of EPE FD over the last "
-              "two epochs (a curve that flattens has a change near 0).", ""]
-    epochs = max(len(r.val) for r in runs)
-    lines += ["| run | " + " | ".join(f"epoch {k + 1}" for k in range(epochs)) + " | last change |",
+              f"![validation EPE FD and EPE 3-way after each epoch, every run]({CURVES_FIGURE})", "",
+              "EPE FD (m) / EPE 3-way (m) at each validation; \"largest swing\": the largest EPE FD change between "
+              "consecutive epochs from epoch 2→3 on (a curve that has settled has one near 0).", ""]
+    epochs = max(len(validation_curve(r.entries, "EPE 3-Way Average")) for r in runs)
+    lines += ["| run | " + " | ".join(f"epoch {k + 1}" for k in range(epochs)) + " | largest swing |",
               "|---|" + "---|" * (epochs + 1)]
     for r in runs:
-        cells = [f"{e['EPE/Foreground/Dynamic']:.3f} / {e['EPE 3-Way Average']:.4f}" for e in r.val]
+        curve_fd, curve_3way = validation_curve(r.entries, "EPE/Foreground/Dynamic"), validation_curve(r.entries, "EPE 3-Way Average")
+        cells = [f"{a:.3f} / {b:.4f}" for a, b in zip(curve_fd, curve_3way)]
         cells += ["–"] * (epochs - len(cells))
-        change = r.val[-1]["EPE/Foreground/Dynamic"] - r.val[-2]["EPE/Foreground/Dynamic"] if len(r.val) > 1 else float("nan")
-        lines.append(f"| {r.name} | " + " | ".join(cells) + f" | {change:+.3f} |")
+        lines.append(f"| {r.name} | " + " | ".join(cells) + f" | {swings[r.name]:.3f} |")
     lines += _fit_table(fit, workspace, rows, baseline_fd)
     report_md = artifact_path / "report.md"
     shown_path = report_md.relative_to(Path.cwd()) if report_md.is_relative_to(Path.cwd()) else report_md
