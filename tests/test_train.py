@@ -94,6 +94,7 @@ def reference(workspace: Path):
 @pytest.mark.slow
 def test_train_writes_a_complete_artifact(reference, workspace: Path) -> None:
     assert reference.status == "complete" and reference.processed == ("model",) and reference.details["steps"] == 12
+    assert reference.notes[0].startswith("trained 12 steps, best ") and "resumed" not in reference.notes[0]
     artifact = reference.artifact_path
     metrics = read_metrics(artifact)
     train_entries = [m for m in metrics if m["kind"] == "train"]
@@ -145,7 +146,9 @@ def test_killed_training_resumes_to_the_same_weights(reference, workspace: Path)
     assert 4 <= killed_at < 12
     resumed = subprocess.run(cli(workspace, store), capture_output=True, text=True, timeout=600)
     assert resumed.returncode == 0, resumed.stderr
-    assert "complete (1/1 models done)" in resumed.stdout and "trained to step 12/12" in resumed.stdout
+    assert "complete (1/1 models done)" in resumed.stdout
+    # the summary says how the 12 steps were taken: resumed from the checkpoint the killed run left
+    assert f"trained 12 steps, resumed at step {killed_at}" in resumed.stdout
     assert_same_parameters(weights(last.parent.parent), weights(reference.artifact_path))
     steps = [m["step"] for m in read_metrics(last.parent.parent) if m["kind"] == "train"]
     assert steps == list(range(1, 13))  # the resumed run rewrote what the killed one had logged after its checkpoint

@@ -22,7 +22,7 @@ from numpy.typing import NDArray
 
 from deflow_pipeline.errors import ConfigError, InputError
 from deflow_pipeline.geometry import SE3, SweepRows
-from deflow_pipeline.settings.formats import PAIRS_SCHEMA_VERSION, Compression
+from deflow_pipeline.settings.formats import DEFAULT_COMPRESSION, PAIRS_SCHEMA_VERSION, Compression
 
 INDEX_FILE = "index.parquet"
 COMPRESSIONS: tuple[str, ...] = ("gzip", "lzf", "none", "blosc2-lz4", "blosc2-zstd")
@@ -120,7 +120,7 @@ def write_log_pairs(
     path: Path,
     file_attrs: dict[str, Any],
     pairs: Iterable[FramePair],
-    compression: Compression = "gzip",
+    compression: Compression = DEFAULT_COMPRESSION,
     compression_level: int = 1,
 ) -> list[dict[str, Any]]:
     """Write pairs (consumed one at a time) to a new HDF5 file; return their index rows.
@@ -172,7 +172,7 @@ def new_log_file(path: Path, file_attrs: dict[str, Any]) -> Iterator[h5py.File]:
         handle.attrs["num_pairs"] = len(handle)
 
 
-def dataset_options(compression: Compression = "gzip", compression_level: int = 1) -> dict[str, Any]:
+def dataset_options(compression: Compression = DEFAULT_COMPRESSION, compression_level: int = 1) -> dict[str, Any]:
     """h5py dataset options: the filter (with shuffle, which helps float data), and no creation times.
 
     ``compression_level`` is gzip's level (1-9); the Blosc2 codecs use their own default level (5).

@@ -41,7 +41,7 @@ class PairPrediction:
 
 def write_log_predictions(path: Path, file_attrs: dict[str, Any], predictions: Iterable[PairPrediction]) -> int:
     """Write a log's predictions (consumed one at a time) to a new file; return how many pairs."""
-    options = dataset_options("gzip", 1)
+    options = dataset_options()  # the default codec of every per-log file
     count = 0
     with new_log_file(path, file_attrs) as handle:
         for prediction in predictions:

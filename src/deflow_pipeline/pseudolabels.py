@@ -41,7 +41,7 @@ class PairPseudoLabels:
 
 def write_log_pseudolabels(path: Path, file_attrs: dict[str, Any], pairs: Iterable[PairPseudoLabels]) -> int:
     """Write a log's pseudo-labels to a new file; return how many pairs."""
-    options = dataset_options("gzip", 1)
+    options = dataset_options()  # the default codec of every per-log file
     count = 0
     with new_log_file(path, file_attrs) as handle:
         for pair in pairs:

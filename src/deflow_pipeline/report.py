@@ -1,4 +1,5 @@
-"""The eval artifact's readable outputs: metrics.json, metrics.csv, report.md, its figures, a rerun recording.
+"""The eval artifact's readable outputs, drawn from its metrics.json (which the eval stage writes): metrics.csv,
+report.md, its figures, a rerun recording.
 
 Everything here is drawn from the summed stats (metrics.json) and the stored pairs and predictions; nothing
 is evaluated. ``report.json`` records the presentation settings the report was drawn with, written last: the
@@ -37,7 +38,7 @@ from deflow_pipeline.pairs import read_index, read_pair
 from deflow_pipeline.run_predictions import log_predictions
 from deflow_pipeline.specs import EGO_MOTION, EVAL_SCHEMA_VERSION, EvalConfig
 from deflow_pipeline.store import InputArtifact, atomic_path, atomic_write_text, read_manifest_file, write_json
-from deflow_pipeline.summary import METRICS_FILE, EvalSummary, EvaluatedRun
+from deflow_pipeline.summary import EvalSummary, EvaluatedRun
 
 PRESENTATION_FILE = "report.json"
 RECORDING_FILE = "recording.rrd"
@@ -92,14 +93,13 @@ def write_report(
     artifact_path: Path, summary: EvalSummary, runs: list[EvaluatedRun], config: EvalConfig, data: InputArtifact,
     evaluated: dict[str, set[int]],
 ) -> list[Path]:
-    """Write the summary files, figures and report into the eval artifact (the old drawing removed); return their paths."""
+    """Draw ``summary`` (the eval stage's metrics.json) into the eval artifact: metrics.csv, the figures and
+    report.md (the old drawing removed first); return their paths. Nothing here computes a metric."""
     figures_dir = artifact_path / "figures"
     for old in [*figures_dir.glob("*.png"), artifact_path / RECORDING_FILE, artifact_path / PRESENTATION_FILE]:
         old.unlink(missing_ok=True)
-    written = [artifact_path / METRICS_FILE, artifact_path / "metrics.csv"]
-    summary.write(written[0])
-    frame = metrics_frame(summary)
-    atomic_write_text(written[1], frame.to_csv(index=False))
+    written = [artifact_path / "metrics.csv"]
+    atomic_write_text(written[0], metrics_frame(summary).to_csv(index=False))
 
     figures: list[tuple[str, Path]] = list(_bev_figures(figures_dir, runs, data.path, evaluated, config.bev_pairs))
     grids = {run.name: _half_extent(run.grid_xy_m) for run in runs}

@@ -27,6 +27,7 @@ from deflow_pipeline.model.config import InvalidPoints, LossName, ModelConfig, W
 from deflow_pipeline.schedule import ScheduleConfig
 from deflow_pipeline.settings.formats import (
     BOUNDING_BOX_EXPANSION_M,
+    DEFAULT_COMPRESSION,
     PAIRS_SCHEMA_VERSION,
     PREDICTIONS_SCHEMA_VERSION,
     PSEUDOLABELS_SCHEMA_VERSION,
@@ -76,7 +77,7 @@ class PreprocessConfig(StageConfig):
     nonfinite_points: Literal["drop", "error"] = "drop"
     #: Blosc2 LZ4 (hdf5plugin): 5x faster to write and 3x faster to read than gzip level 1, for files 21% larger
     #: (bench/codecs.py; docs/decisions.md).
-    compression: Compression = "blosc2-lz4"
+    compression: Compression = DEFAULT_COMPRESSION
     #: gzip's level only: 1 writes about 20% faster than 4 for files about 4% larger (bench/preprocess.py).
     compression_level: int = Field(1, ge=1, le=9)
 

@@ -28,10 +28,13 @@ PSEUDOLABELS_SCHEMA_VERSION = 1
 #: gzip and lzf come with h5py; the Blosc2 codecs (byte shuffle, then LZ4 or Zstd, one thread) need the
 #: ``hdf5plugin`` package, to write and to read. bench/codecs.py measures them side by side.
 Compression = Literal["gzip", "lzf", "none", "blosc2-lz4", "blosc2-zstd"]
+#: The one default of every per-log file (pairs, predictions, pseudo-labels): Blosc2 LZ4 writes a pair about 4x
+#: and reads it 2.5-3x faster than gzip level 1, for 21 % more disk (bench/codecs.py; docs/decisions.md).
+DEFAULT_COMPRESSION: Compression = "blosc2-lz4"
 
 
 #: Labels (labels.py): av2's cuboid enlargement (length and width only), ``av2.torch.structures.flow.BOUNDING_BOX_EXPANSION``.
 BOUNDING_BOX_EXPANSION_M = 0.2
 
 
-__all__ = ["BOUNDING_BOX_EXPANSION_M", "PAIRS_SCHEMA_VERSION", "PREDICTIONS_SCHEMA_VERSION", "PSEUDOLABELS_SCHEMA_VERSION", "Compression"]
+__all__ = ["BOUNDING_BOX_EXPANSION_M", "PAIRS_SCHEMA_VERSION", "PREDICTIONS_SCHEMA_VERSION", "PSEUDOLABELS_SCHEMA_VERSION", "Compression", "DEFAULT_COMPRESSION"]

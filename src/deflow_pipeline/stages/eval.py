@@ -133,7 +133,9 @@ class EvalStage(Stage[EvalConfig, EvalPlan]):
         """Sum the logs' stats (reading them, computing nothing per point), then draw the report."""
         plan = target.context
         summary = summarize_artifact(target, list(target.items))
-        return write_report(target.artifact.path, summary, plan.runs, plan.config, plan.data, plan.evaluated)
+        metrics = target.artifact.path / METRICS_FILE
+        summary.write(metrics)  # the stage's result; the report only draws from it
+        return [metrics, *write_report(target.artifact.path, summary, plan.runs, plan.config, plan.data, plan.evaluated)]
 
     def summarize(self, target: Target[EvalPlan], manifest: Manifest) -> tuple[str, list[str], dict[str, Any]]:
         if manifest.status != "complete" or not manifest.has_stage_file(METRICS_FILE):

@@ -50,9 +50,7 @@ from deflow_pipeline.kernel import (
     Target,
     run_stage,
 )
-from deflow_pipeline.metrics.selection import improves
-from deflow_pipeline.metrics_log import METRICS_FILE, append_metrics, truncate_metrics
-from deflow_pipeline.model.checkpoints import make_checkpoint, read_checkpoint, save_checkpoint
+from deflow_pipeline.metrics_log import METRICS_FILE, read_metrics, truncate_metrics
 from deflow_pipeline.model.deflow import SceneFlowModel, count_parameters, initialize_weights
 from deflow_pipeline.model.losses import batch_loss, loss_targets
 from deflow_pipeline.model.seflow_loss import SeFlowWeights, seflow_batch_loss
@@ -62,9 +60,12 @@ from deflow_pipeline.progress import Progress
 from deflow_pipeline.references import resolve_data, resolve_pseudolabels
 from deflow_pipeline.schedule import learning_rate_at
 from deflow_pipeline.specs import RUN_CONFIG_FILE, TrainConfig, TrainRunConfig, train_spec
-from deflow_pipeline.store import ArtifactSpec, InputArtifact, Manifest, stage_artifact, utc_now
+from deflow_pipeline.store import ArtifactSpec, InputArtifact, Manifest, stage_artifact
 from deflow_pipeline.tracking import Tracker, default_run_name
-from deflow_pipeline.validation import validate, validation_pairs
+from deflow_pipeline.training.checkpointer import Checkpointer, TrainState
+from deflow_pipeline.training.run_log import RunLog
+from deflow_pipeline.training.validator import Validator
+from deflow_pipeline.validation import validation_pairs
 from deflow_pipeline.workspace import Workspace
 
 ITEM = "model"
@@ -128,7 +129,11 @@ class TrainStage(Stage[TrainConfig, TrainPlan]):
         details = dict(state.details)
         best = details.get("best_value")
         best_text = f", best {details.get('best_metric')} {best:.4f}" if best is not None else ""
-        notes = [f"trained to step {details.get('steps')}/{details.get('steps')}{best_text}",
+        # How the steps were taken, from the run's own log: one process, or resumed where a stopped one left off.
+        starts = [entry["step"] for entry in read_metrics(target.artifact.path) if entry.get("kind") == "start"]
+        resumed = f", resumed at step {', '.join(str(step) for step in starts[1:])}" if len(starts) > 1 else ""
+        skipped = f", {details['skipped_steps']} skipped (non-finite loss)" if details.get("skipped_steps") else ""
+        notes = [f"trained {details.get('steps')} steps{resumed}{skipped}{best_text}",
                  "files: checkpoints/last.pt, checkpoints/best.pt, metrics.jsonl"]
         return "", notes, details
 
@@ -205,16 +210,18 @@ class _Training:
         else:
             self.train_set = PairDataset(train_path)
             check_labelled(self.train_set, "train")
-        self.val_set = PairDataset(val_path, av2=True) if val_path else None  # scored on av2's ground truth, as eval does
-        self.val_positions: list[int] = []
-        if self.val_set is not None:
-            check_labelled(self.val_set, "validation")
-            self.val_positions = validation_pairs(self.val_set, config.val_subset)
         self.batches = EffectiveBatchPlan(len(self.train_set), config.batch_size_per_device, ctx.world_size,
                                           self.accumulation, config.seed)
         if self.batches.steps_per_epoch == 0:
             raise ConfigError(f"{train_path}: {len(self.train_set)} pairs are fewer than one effective batch of "
                               f"{self.batches.effective_batch}")
+        self.validator: Validator | None = None
+        if val_path:
+            val_set = PairDataset(val_path, av2=True)  # scored on av2's ground truth, as eval does
+            check_labelled(val_set, "validation")
+            self.validator = Validator(val_set, validation_pairs(val_set, config.val_subset), config.best_metric,
+                                       config.val_batch_size, self.workers, options.progress,
+                                       options.progress_interval_s, self.batches.steps_per_epoch)
         self.total_steps = self.batches.steps_per_epoch * config.epochs
         if config.max_steps is not None:
             self.total_steps = min(self.total_steps, config.max_steps)
@@ -227,157 +234,146 @@ class _Training:
         self.metrics_path = self.work_dir / METRICS_FILE
 
     def run(self) -> ItemResult:
-        config, ctx, batches, device = self.config, self.ctx, self.batches, self.device
-        last_path, best_path = self.checkpoints / "last.pt", self.checkpoints / "best.pt"
-        if ctx.is_main:
+        """The loop over optimizer steps, from where last.pt left off (one comment per phase)."""
+        config, ctx, batches = self.config, self.ctx, self.batches
+        self._open_work_dir()
+        model, optimizer = self._model_and_optimizer()
+        checkpointer = Checkpointer(self.checkpoints, self.artifact.id, ctx, batches.steps_per_epoch)
+        state = checkpointer.resume(model, optimizer)
+        run_log = self._open_log(model, state) if ctx.is_main else None
+        network, ddp = self._wrapped(model)
+        autocast = torch.autocast("cuda", dtype=torch.bfloat16) if (config.bf16 and self.device.type == "cuda") else contextlib.nullcontext()
+        bar = Progress(self.total_steps, "train", "step", self.options.progress if ctx.is_main else "off",
+                       self.options.progress_interval_s, initial=state.step)
+
+        def stopped(in_validation: bool, save: bool = True) -> ItemInterrupted:
+            state.validation_pending = in_validation
+            if save:
+                checkpointer.save_last(model, optimizer, state)
+            bar.close()
+            if run_log is not None:
+                run_log.close()
+            where = " during its validation" if in_validation else ""
+            return ItemInterrupted(f"stopped by a signal at step {state.step}/{self.total_steps}{where}; checkpoint saved")
+
+        with _StopFlag() as stop:
+            validate = (functools.partial(self.validator, model, state, self.device, ctx, checkpointer, run_log,
+                                          lambda: stop.signal is not None) if self.validator is not None else None)
+            # A fine-tuning run validates its starting weights first (step 0); a run stopped in a validation redoes it.
+            if validate is not None and (state.validation_pending or (self.plan.init is not None and state.resumed_from is None)):
+                if not validate():
+                    raise stopped(in_validation=True)
+                state.validation_pending = False
+                checkpointer.save_last(model, optimizer, state)
+            state.validation_pending = False
+            micro: Iterator[PairBatch] | None = None
+            for step in range(state.step, self.total_steps):  # step: the 0-based index of the optimizer step taken now
+                epoch, position = divmod(step, batches.steps_per_epoch)
+                # Data: each epoch's seeded order, from the position a resumed run starts at.
+                if micro is None or position == 0:
+                    micro = self._micro_batches(epoch, position)
+                # Learning rate: a function of the step (the schedule), so a resumed run agrees.
+                for group in optimizer.param_groups:
+                    group["lr"] = learning_rate_at(step, batches.steps_per_epoch, config.epochs, config.learning_rate, config.schedule)
+                # Forward, backward, clip, update: skipped where any rank saw a non-finite loss or gradient.
+                started = time.perf_counter()
+                loss, grad_norm, finite = self._step(network, ddp, model, optimizer, micro, autocast, step)
+                state.step = step + 1
+                self._count_nonfinite(state, finite, loss, grad_norm)
+                # Log: the progress line every step, a metrics.jsonl row every log_every_steps.
+                bar.update(1, loss=loss, lr=optimizer.param_groups[0]["lr"])
+                if run_log is not None and (state.step % config.log_every_steps == 0 or state.step == self.total_steps):
+                    self._log_step(run_log, state, epoch, loss, grad_norm, optimizer, time.perf_counter() - started)
+                # Validate, keeping best.pt.
+                if validate is not None and config.validates_after(state.step, batches.steps_per_epoch, self.total_steps):
+                    if not validate():
+                        raise stopped(in_validation=True)
+                # Checkpoint last.pt at each epoch end and every checkpoint_every_steps.
+                end_of_epoch = state.step % batches.steps_per_epoch == 0 or state.step == self.total_steps
+                saved = end_of_epoch or state.step % config.checkpoint_every_steps == 0
+                if saved:
+                    checkpointer.save_last(model, optimizer, state)
+                # Stop here when a signal reached any rank: last.pt holds this step.
+                if ctx.any(stop.signal is not None):
+                    raise stopped(in_validation=False, save=not saved)
+        bar.close()
+        if run_log is not None:
+            run_log.close()
+        return self._finish(model, checkpointer, state)
+
+    def _open_work_dir(self) -> None:
+        """The folder the run writes in (rank 0 makes it), with the run's own config beside the checkpoints."""
+        if self.ctx.is_main:
             if self.fresh:
                 shutil.rmtree(self.work_dir, ignore_errors=True)
             self.checkpoints.mkdir(parents=True, exist_ok=True)
-            TrainRunConfig(config.to_dict(), str(self.train_path), str(self.val_path) if self.val_path else None,
-                           ctx.world_size, self.accumulation, str(device)).write(self.work_dir)
-        ctx.barrier()
+            TrainRunConfig(self.config.to_dict(), str(self.train_path), str(self.val_path) if self.val_path else None,
+                           self.ctx.world_size, self.accumulation, str(self.device)).write(self.work_dir)
+        self.ctx.barrier()
 
+    def _model_and_optimizer(self) -> tuple[SceneFlowModel, torch.optim.Optimizer]:
+        """The seeded model (or the fine-tuned checkpoint's weights) on the device, and a fresh Adam."""
+        config = self.config
         torch.manual_seed(config.seed)
         model = initialize_weights(SceneFlowModel(config.model), config.weight_init)
         if self.plan.init is not None and self.plan.init.model is not None:  # fine-tuning: its weights, a fresh optimizer
             model.load_state_dict(self.plan.init.model.state_dict())
-        if ctx.world_size > 1 and config.sync_batchnorm and device.type == "cuda":  # torch's SyncBatchNorm: GPUs only
+        if self.ctx.world_size > 1 and config.sync_batchnorm and self.device.type == "cuda":  # torch's SyncBatchNorm: GPUs only
             model = torch.nn.SyncBatchNorm.convert_sync_batchnorm(model)  # type: ignore[assignment]
-        model = model.to(device)
-        optimizer = torch.optim.Adam(model.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay)
-        start, best_value, validation_pending = 0, None, False
-        resumed = last_path.is_file()
-        if resumed:
-            try:
-                payload = read_checkpoint(last_path)
-                model.load_state_dict(payload["state_dict"])
-                optimizer.load_state_dict(payload["training"]["optimizer"])
-                start = int(payload["training"]["step"])
-                best_value = payload["training"].get("best_value")
-                validation_pending = bool(payload["training"].get("validation_pending", False))
-                torch.set_rng_state(payload["training"]["torch_rng_state"])
-            except (InputError, KeyError, TypeError, ValueError, RuntimeError) as error:
-                raise InputError(last_path, f"cannot resume from it ({error}); run train again with --force to start over") from None
-        run_started = time.monotonic()
+        model = model.to(self.device)
+        return model, torch.optim.Adam(model.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay)
 
-        def log_row(entry: dict[str, Any]) -> None:  # every row says when, in wall time and since this run began
-            append_metrics(self.metrics_path, {**entry, "wall_time": utc_now(), "elapsed_s": round(time.monotonic() - run_started, 3)})
+    def _open_log(self, model: SceneFlowModel, state: TrainState) -> RunLog:
+        """metrics.jsonl cut back to the resumed step, and its "start" row; the tracker when asked for."""
+        truncate_metrics(self.metrics_path, state.step)
+        self._announce(model, state.step, resumed=state.resumed_from is not None)
+        run_log = RunLog(self.metrics_path, self._tracker(model) if self.config.tracking.enabled else None)
+        run_log.row({"kind": "start", "step": state.step, "effective_batch_size": self.batches.effective_batch,
+                     "batch_size_per_device": self.config.batch_size_per_device, "world_size": self.ctx.world_size,
+                     "accumulation_steps": self.accumulation})
+        return run_log
 
-        if ctx.is_main:
-            truncate_metrics(self.metrics_path, start)
-            self._announce(model, start, resumed=resumed)
-            log_row({"kind": "start", "step": start, "effective_batch_size": batches.effective_batch,
-                                               "batch_size_per_device": config.batch_size_per_device,
-                                               "world_size": ctx.world_size, "accumulation_steps": self.accumulation})
+    def _wrapped(self, model: SceneFlowModel) -> tuple[torch.nn.Module, DistributedDataParallel | None]:
+        """What the step calls: the model, under DDP with several processes, compiled when asked."""
         network: torch.nn.Module = model
         ddp: DistributedDataParallel | None = None
-        if ctx.world_size > 1:
-            network = ddp = DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
+        if self.ctx.world_size > 1:
+            network = ddp = DistributedDataParallel(model, device_ids=[self.device.index] if self.device.type == "cuda" else None)
         if self.options.compile:
             network = torch.compile(network)  # type: ignore[assignment]
-        tracker = self._tracker(model) if ctx.is_main and config.tracking.enabled else None
-        autocast = torch.autocast("cuda", dtype=torch.bfloat16) if (config.bf16 and device.type == "cuda") else contextlib.nullcontext()
+        return network, ddp
 
-        def save_last(steps_done: int, pending: bool = False) -> None:
-            if ctx.is_main:
-                save_checkpoint(last_path, make_checkpoint(
-                    model, source={"kind": "train", "artifact_id": self.artifact.id},
-                    training={"step": steps_done, "optimizer": optimizer.state_dict(), "best_value": best_value,
-                              "torch_rng_state": torch.get_rng_state(), "epoch": steps_done // batches.steps_per_epoch,
-                              "validation_pending": pending}))
-            ctx.barrier()
+    def _micro_batches(self, epoch: int, position: int) -> Iterator[PairBatch]:
+        return iter(DataLoader(self.train_set, batch_sampler=list(self.batches.micro_batches(epoch, self.ctx.rank, position)),
+                               collate_fn=collate_pairs, num_workers=self.workers, pin_memory=self.device.type == "cuda"))
 
-        def run_validation(steps_done: int, stop: _StopFlag) -> bool:
-            """Validate on every rank, log, keep best.pt; False when a signal stopped it (nothing recorded)."""
-            nonlocal best_value, last_validated
-            assert self.val_set is not None
-            metrics = validate(model, self.val_set, self.val_positions, device, ctx, config.val_batch_size, self.workers,
-                               self.options.progress, self.options.progress_interval_s, lambda: stop.signal is not None)
-            if metrics is None:
-                return False
-            last_validated = steps_done
-            if ctx.is_main:
-                epoch = max(0, steps_done - 1) // batches.steps_per_epoch
-                log_row({"kind": "val", "step": steps_done, "epoch": epoch, "pairs": len(self.val_positions), **metrics})
-                value = metrics.get(config.best_metric, math.nan)
-                if improves(value, best_value, config.best_metric):  # the rule every report marks best.pt by
-                    best_value = None if math.isnan(value) else value
-                    save_checkpoint(best_path, make_checkpoint(
-                        model, source={"kind": "train", "artifact_id": self.artifact.id, "step": steps_done,
-                                       config.best_metric: best_value}))
-                if tracker is not None:
-                    tracker.log({f"val/{name}": number for name, number in metrics.items()}, steps_done)
-            ctx.barrier()
-            return True
+    def _count_nonfinite(self, state: TrainState, finite: bool, loss: float, grad_norm: float) -> None:
+        """A skipped step is counted and warned of; too many in a row end the run (it diverged)."""
+        if finite:
+            state.bad_in_a_row = 0
+            return
+        state.skipped_steps += 1
+        state.bad_in_a_row += 1
+        log.warning("train step %d: non-finite loss %s or gradient norm %s: step skipped", state.step, loss, grad_norm)
+        if state.bad_in_a_row >= MAX_NONFINITE_STEPS_IN_A_ROW:
+            raise PipelineError(
+                f"training diverged: {state.bad_in_a_row} steps in a row up to step {state.step} had a non-finite loss "
+                f"or gradient (last loss {loss}); lower learning_rate or check the data ({self.train_path})")
 
-        def interrupted(steps_done: int, pending: bool, save: bool = True) -> ItemInterrupted:
-            if save:
-                save_last(steps_done, pending)
-            bar.close()
-            if tracker is not None:
-                tracker.close()
-            where = " during its validation" if pending else ""
-            return ItemInterrupted(f"stopped by a signal at step {steps_done}/{self.total_steps}{where}; checkpoint saved")
+    def _log_step(self, run_log: RunLog, state: TrainState, epoch: int, loss: float, grad_norm: float,
+                  optimizer: torch.optim.Optimizer, seconds: float) -> None:
+        figures = {"loss": loss, "grad_norm": grad_norm, "learning_rate": optimizer.param_groups[0]["lr"],
+                   "pairs_per_s": self.batches.effective_batch / seconds, "host_peak_rss_mib": round(peak_rss_mib()),
+                   **_device_memory(self.device)}
+        run_log.row({"kind": "train", "step": state.step, "epoch": epoch, **figures, "skipped_steps": state.skipped_steps})
+        run_log.curves("train", figures, state.step)
 
-        bar = Progress(self.total_steps, "train", "step", self.options.progress if ctx.is_main else "off",
-                       self.options.progress_interval_s, initial=start)
-        micro: Iterator[PairBatch] | None = None
-        last_validated = None
-        skipped_steps = bad_in_a_row = 0
-        with _StopFlag() as stop:
-            # A fine-tuning run validates its starting weights first (step 0), and so does a resumed run that
-            # was stopped in a validation.
-            starting = self.plan.init is not None and not resumed  # a resumed run did it (last.pt is saved after it)
-            if (validation_pending or starting) and self.val_set is not None:
-                if not run_validation(start, stop):
-                    raise interrupted(start, pending=True)
-                save_last(start)
-            for step in range(start, self.total_steps):  # step: the 0-based index of the optimizer step taken now
-                epoch, position = divmod(step, batches.steps_per_epoch)
-                if micro is None or position == 0:  # a new epoch (or the resumed one): its seeded order from here
-                    micro = iter(DataLoader(
-                        self.train_set, batch_sampler=list(batches.micro_batches(epoch, ctx.rank, position)),
-                        collate_fn=collate_pairs, num_workers=self.workers, pin_memory=device.type == "cuda"))
-                started = time.perf_counter()
-                for group in optimizer.param_groups:  # the schedule is a function of the step: resumed runs agree
-                    group["lr"] = learning_rate_at(step, batches.steps_per_epoch, config.epochs, config.learning_rate, config.schedule)
-                loss, grad_norm, finite = self._step(network, ddp, model, optimizer, micro, autocast, step)
-                steps_done = step + 1
-                if not finite:
-                    skipped_steps += 1
-                    bad_in_a_row += 1
-                    log.warning("train step %d: non-finite loss %s or gradient norm %s: step skipped", steps_done, loss, grad_norm)
-                    if bad_in_a_row >= MAX_NONFINITE_STEPS_IN_A_ROW:
-                        raise PipelineError(
-                            f"training diverged: {bad_in_a_row} steps in a row up to step {steps_done} had a non-finite loss "
-                            f"or gradient (last loss {loss}); lower learning_rate or check the data ({self.train_path})")
-                else:
-                    bad_in_a_row = 0
-                seconds = time.perf_counter() - started
-                bar.update(1, loss=loss, lr=optimizer.param_groups[0]["lr"])
-                if ctx.is_main and (steps_done % config.log_every_steps == 0 or steps_done == self.total_steps):
-                    figures = {"loss": loss, "grad_norm": grad_norm, "learning_rate": optimizer.param_groups[0]["lr"],
-                               "pairs_per_s": batches.effective_batch / seconds, "host_peak_rss_mib": round(peak_rss_mib()),
-                               **_device_memory(device)}
-                    log_row({"kind": "train", "step": steps_done, "epoch": epoch, **figures, "skipped_steps": skipped_steps})
-                    if tracker is not None:
-                        tracker.log({f"train/{name}": value for name, value in figures.items()}, steps_done)
-                end_of_epoch = steps_done % batches.steps_per_epoch == 0 or steps_done == self.total_steps
-                if self.val_set is not None and config.validates_after(steps_done, batches.steps_per_epoch, self.total_steps):
-                    if not run_validation(steps_done, stop):
-                        raise interrupted(steps_done, pending=True)
-                saved = end_of_epoch or steps_done % config.checkpoint_every_steps == 0
-                if saved:
-                    save_last(steps_done)
-                if ctx.any(stop.signal is not None):
-                    raise interrupted(steps_done, pending=False, save=not saved)
-        bar.close()
-        if tracker is not None:
-            tracker.close()
-
-        steps_done = max(start, self.total_steps)
-        if ctx.is_main and self.val_set is None:
-            save_checkpoint(best_path, make_checkpoint(model, source={"kind": "train", "artifact_id": self.artifact.id, "step": steps_done}))
+    def _finish(self, model: SceneFlowModel, checkpointer: Checkpointer, state: TrainState) -> ItemResult:
+        """The finished run's files in place (a fresh run replaces the old one only now), and its record."""
+        config, ctx = self.config, self.ctx
+        steps_done = max(state.step, self.total_steps)
+        if ctx.is_main and self.validator is None:
+            checkpointer.save_best(model, steps_done)
         names = ("checkpoints/last.pt", "checkpoints/best.pt", METRICS_FILE, RUN_CONFIG_FILE)
         if ctx.is_main and self.fresh:  # the new run is complete: now it replaces the old one
             for name in names:
@@ -386,10 +382,10 @@ class _Training:
                     os.replace(self.work_dir / name, self.artifact.path / name)
             shutil.rmtree(self.work_dir, ignore_errors=True)
         files = sorted(self.artifact.path / name for name in names if (self.artifact.path / name).is_file())
-        details = {"steps": steps_done, "best_metric": config.best_metric, "best_value": best_value,
-                   "effective_batch_size": batches.effective_batch, "world_size": ctx.world_size,
-                   "accumulation_steps": self.accumulation, "parameters": count_parameters(model), "validated_at": last_validated,
-                   "skipped_steps": skipped_steps,
+        details = {"steps": steps_done, "best_metric": config.best_metric, "best_value": state.best_value,
+                   "effective_batch_size": self.batches.effective_batch, "world_size": ctx.world_size,
+                   "accumulation_steps": self.accumulation, "parameters": count_parameters(model),
+                   "validated_at": state.last_validated, "skipped_steps": state.skipped_steps,
                    "incomplete_inputs": [f"preprocess {data.id}: {data.manifest.status}" for data in (self.plan.train, self.plan.val)
                                          if data is not None and data.manifest.status != "complete"]}
         return files, details
