@@ -32,7 +32,8 @@ from deflow_pipeline.figures import (
     training_curves_figure,
 )
 from deflow_pipeline.metrics.bucketed import CHALLENGE_GROUND_THRESHOLD_M, CHALLENGE_RANGE_XYZ_M, META_CLASSES
-from deflow_pipeline.metrics.official import HEADLINE, evaluation_points
+from deflow_pipeline.metrics.official import HEADLINE
+from deflow_pipeline.metrics.scoring import evaluation_points_of
 from deflow_pipeline.metrics_log import read_metrics
 from deflow_pipeline.pairs import read_index, read_pair
 from deflow_pipeline.run_predictions import log_predictions
@@ -291,8 +292,7 @@ def _bev_figures(
     for file, log_id, t0 in _bev_pairs(data_path, evaluated, count):
         pair = read_pair(data_path / file, str(t0))
         assert pair.flow_residual_m is not None and pair.flow_is_valid is not None
-        assert pair.pc0_ego0_m is not None and pair.ego1_SE3_ego0_av2 is not None
-        points = evaluation_points(pair.pc0_ego0_m, pair.ego1_SE3_ego0_av2, pair.pc0_rows)
+        points = evaluation_points_of(pair)
         use = points.evaluated & pair.flow_is_valid
         labels = pair.flow_residual_m[use]
         panels = [BevPanel("labels (residual flow)", labels, "flow")]
@@ -327,8 +327,8 @@ def _rerun_recording(
     chosen = _bev_pairs(data_path, evaluated, max_pairs)
     for frame, (file, log_id, t0) in enumerate(chosen):
         pair = read_pair(data_path / file, str(t0))
-        assert pair.flow_residual_m is not None and pair.pc0_ego0_m is not None and pair.ego1_SE3_ego0_av2 is not None
-        points = evaluation_points(pair.pc0_ego0_m, pair.ego1_SE3_ego0_av2, pair.pc0_rows)
+        assert pair.flow_residual_m is not None
+        points = evaluation_points_of(pair)
         scale = scene_speed_scale(pair.flow_residual_m)
         recording.set_time("pair", sequence=frame)
         recording.log("pc0", rr.Points3D(pair.pc0_ego1_m, colors=flow_colours(pair.flow_residual_m, scale)))

@@ -27,7 +27,8 @@ from numpy.typing import NDArray
 
 from deflow_pipeline.errors import InputError, PipelineError
 from deflow_pipeline.labels import DYNAMIC_THRESHOLD_M
-from deflow_pipeline.metrics.official import GroundTruthRows, SubmittedRows, evaluation_points, official_subset, submitted_flow
+from deflow_pipeline.metrics.official import GroundTruthRows, SubmittedRows, official_subset, submitted_flow
+from deflow_pipeline.metrics.scoring import evaluation_points_of
 from deflow_pipeline.pairs import FramePair
 from deflow_pipeline.store import atomic_path
 
@@ -86,8 +87,7 @@ def write_submission_file(
         residual_raw[pair.pc0_index] = residual_m
         flow, residual_rows = full_flow_m[mask], residual_raw[mask]
     else:
-        assert pair.pc0_ego0_m is not None and pair.ego1_SE3_ego0_av2 is not None, "read the pair with av2's convention"
-        points = evaluation_points(pair.pc0_ego0_m, pair.ego1_SE3_ego0_av2, pair.pc0_rows)
+        points = evaluation_points_of(pair)
         use = points.evaluated  # pc0_index is ascending, so these rows are in file order, as av2's mask
         flow, residual_rows = submitted_flow(points.rigid_flow_m[use], residual_m[use]), residual_m[use]
         mask = np.zeros(pair.num_points_raw_0, dtype=bool)

@@ -23,15 +23,12 @@ from torch.utils.data import DataLoader
 from deflow_pipeline.data import PairDataset, collate_pairs
 from deflow_pipeline.distributed import Distributed
 from deflow_pipeline.geometry import SweepRows
-from deflow_pipeline.metrics.bucketed import STATS_COLUMNS, bucket_stats, challenge_points, summarize_buckets
+from deflow_pipeline.metrics.bucketed import STATS_COLUMNS, summarize_buckets
 from deflow_pipeline.metrics.official import (
-    evaluation_points,
-    frame_rows,
-    ground_truth_rows,
     official_subset,
-    submission_rows,
     summarize,
 )
+from deflow_pipeline.metrics.scoring import scoring_pair
 from deflow_pipeline.progress import Progress, ProgressMode
 from deflow_pipeline.settings.training import BUCKETED_METRIC, ValSubset
 
@@ -129,13 +126,10 @@ def _batch_rows(model: torch.nn.Module, batch: Any, device: torch.device) -> lis
     rows = []
     for b in range(batch.batch_size):
         mine = np.flatnonzero(owner == b)
-        points = evaluation_points(pc0_ego0[mine], ego_motion[b], SweepRows(pc0_index[mine], int(num_rows[b])))
-        official = frame_rows(submission_rows(points, predicted[mine]),
-                              ground_truth_rows(points, flow[mine], dynamic[mine], valid[mine], category[mine]))
-        scored = challenge_points(pc0_ego0[mine], labels[mine], valid[mine], category[mine].astype(np.uint8),
-                                  batch.challenge2024[b], exact_ego_motion[b])
-        buckets = bucket_stats(scored.points_ego1_m, scored.predicted(predicted[mine]), scored.target_residual_m, scored.category)
-        rows.append((official, buckets))
+        pair = scoring_pair(pc0_ego0[mine], SweepRows(pc0_index[mine], int(num_rows[b])), exact_ego_motion[b], ego_motion[b],
+                            labels[mine], flow[mine], dynamic[mine], valid[mine], category[mine], batch.challenge2024[b])
+        scores = pair.score(predicted[mine])
+        rows.append((scores.official, scores.buckets))
     return rows
 
 

@@ -13,20 +13,21 @@ a presentation setting changed redraws the report from the stored stats, evaluat
 from __future__ import annotations
 
 import contextlib
+import functools
 import math
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import pandas as pd
 
 from deflow_pipeline.errors import InputError, PipelineError
 from deflow_pipeline.kernel import ItemResult, ItemWork, RunOptions, Stage, StageRun, Target, run_stage
-from deflow_pipeline.metrics.bucketed import bucket_stats, challenge_points, summarize_buckets
-from deflow_pipeline.metrics.official import evaluation_points, frame_rows, ground_truth_rows, official_subset, summarize
-from deflow_pipeline.pairs import iter_pairs, pairs_by_log, read_index
+from deflow_pipeline.metrics.bucketed import summarize_buckets
+from deflow_pipeline.metrics.official import EvaluationPoints, GroundTruthRows, official_subset, summarize
+from deflow_pipeline.metrics.scoring import DISTANCE_STATS_BIN_M, scoring_pair_of
+from deflow_pipeline.pairs import FramePair, iter_pairs, pairs_by_log, read_index
 from deflow_pipeline.references import resolve_data
 from deflow_pipeline.report import PRESENTATION_FILE, presentation_matches, write_report
 from deflow_pipeline.run_predictions import log_predictions
@@ -37,9 +38,6 @@ from deflow_pipeline.submission import AnnotationFiles, SubmissionArchive
 from deflow_pipeline.summary import METRICS_FILE, DistanceBin, EvalSummary, EvaluatedRun, RunSummary
 from deflow_pipeline.version import code_version, library_versions
 from deflow_pipeline.workspace import Workspace
-
-#: Error by distance is stored per metre (x-y plane, ego frame t0): the report bins it as it likes.
-DISTANCE_STATS_BIN_M = 1
 
 
 @dataclass(frozen=True)
@@ -180,6 +178,10 @@ def _annotated_pairs(index: pd.DataFrame, annotations: AnnotationFiles, data: In
     return by_log
 
 
+def _annotation_rows(annotations: AnnotationFiles, pair: FramePair, points: EvaluationPoints) -> GroundTruthRows:
+    return annotations.read(pair.log_id, pair.timestamp_ns_0, int(points.evaluated.sum()))
+
+
 def _evaluate_log(log_id: str, pairs_path: Path, plan: EvalPlan, target: Target[EvalPlan]) -> ItemResult:
     artifact, timestamps = target.artifact, plan.evaluated.get(log_id, set())
     output = artifact.path / "stats" / f"{log_id}.parquet"
@@ -190,26 +192,13 @@ def _evaluate_log(log_id: str, pairs_path: Path, plan: EvalPlan, target: Target[
         for pair in iter_pairs(pairs_path):
             if pair.timestamp_ns_0 not in timestamps:
                 continue
-            assert pair.flow_residual_m is not None and pair.flow_is_valid is not None and pair.flow_category is not None
-            assert pair.pc0_ego0_m is not None and pair.ego1_SE3_ego0_av2 is not None and pair.challenge2024 is not None
-            assert pair.flow_av2_m is not None and pair.flow_is_dynamic_av2 is not None
-            points = evaluation_points(pair.pc0_ego0_m, pair.ego1_SE3_ego0_av2, pair.pc0_rows)
-            truth = (plan.annotations.read(log_id, pair.timestamp_ns_0, int(points.evaluated.sum())) if plan.annotations
-                     else ground_truth_rows(points, pair.flow_av2_m, pair.flow_is_dynamic_av2, pair.flow_is_valid, pair.flow_category))
-            scored = challenge_points(pair.pc0_ego0_m, pair.flow_residual_m, pair.flow_is_valid, pair.flow_category,
-                                      pair.challenge2024, pair.ego1_SE3_ego0)
-            # Error by distance: every labelled pc0 point, also beyond av2's 50 m box (where a model's grid ends).
-            valid = pair.flow_is_valid
-            bins = np.floor(np.linalg.norm(points.points_ego0_m[valid, :2], axis=1) / DISTANCE_STATS_BIN_M).astype(int)
+            read_truth = functools.partial(_annotation_rows, plan.annotations, pair) if plan.annotations else None
+            scoring = scoring_pair_of(pair, read_truth)
             for run, reader in zip(plan.runs, readers):
-                prediction = reader.read(pair, points)
-                rows = pd.DataFrame(frame_rows(prediction.rows, truth))
-                buckets = bucket_stats(scored.points_ego1_m, scored.predicted(prediction.residual_m), scored.target_residual_m,
-                                       scored.category)
-                error = np.linalg.norm(prediction.residual_m[valid] - pair.flow_residual_m[valid], axis=1)
-                by_distance = pd.DataFrame({"bin": bins, "epe": error, "dynamic": pair.flow_is_dynamic_av2[valid]}).groupby(
-                    ["bin", "dynamic"]).agg(count=("epe", "size"), epe_sum=("epe", "sum")).reset_index()
-                for table, kind in ((rows, "official"), (buckets, "bucketed"), (by_distance, "distance")):
+                prediction = reader.read(pair, scoring.points)
+                scores = scoring.score(prediction.residual_m, prediction.rows)
+                for table, kind in ((pd.DataFrame(scores.official), "official"), (scores.buckets, "bucketed"),
+                                    (scores.distance, "distance")):
                     tables.append(table.assign(kind=kind, run=run.name, timestamp_ns=pair.timestamp_ns_0))
     found = {int(t) for table in tables for t in table["timestamp_ns"].unique()} if tables else set()
     missing = sorted(timestamps - found)

@@ -1,0 +1,123 @@
+"""The one scoring core: a labelled pair prepared for scoring once, then any prediction scored against it.
+
+Validation during training, the eval stage, the submission writer and the report all start from
+:func:`scoring_pair` (or :func:`evaluation_points_of` where only the points are needed): which pc0 points av2
+evaluates and their rigid flow, av2's ground-truth rows, the 2024 challenge's point set and each labelled
+point's distance bin are computed in this one place, and :meth:`ScoringPair.score` gives every number a
+pair contributes: av2's ``compute_metrics`` rows, the bucketed metric's sums and the error by distance.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import pandas as pd
+from numpy.typing import NDArray
+
+from deflow_pipeline.geometry import SweepRows
+from deflow_pipeline.metrics.bucketed import ChallengePoints, bucket_stats, challenge_points
+from deflow_pipeline.metrics.official import (
+    EvaluationPoints,
+    GroundTruthRows,
+    SubmittedRows,
+    evaluation_points,
+    frame_rows,
+    ground_truth_rows,
+    submission_rows,
+)
+from deflow_pipeline.pairs import Challenge2024Points, FramePair
+
+#: Reads a pair's ground-truth rows for its evaluated points (e.g. from av2's annotation files).
+Truth = Callable[[EvaluationPoints], GroundTruthRows]
+#: Error by distance is kept per metre (x-y plane, ego frame t0): a report bins it as it likes.
+DISTANCE_STATS_BIN_M = 1
+
+
+@dataclass(frozen=True)
+class PairScores:
+    """What one prediction of one pair contributes to a split's metrics (sums, so pairs add up)."""
+
+    official: dict[str, list[Any]]  # av2's compute_metrics rows (its subsets and counts)
+    buckets: pd.DataFrame  # the 2024 metric's sums per (meta-class, speed bucket)
+    distance: pd.DataFrame  # EPE count and sum per (1 m distance bin, av2's dynamic flag) over the labelled points
+
+
+@dataclass(frozen=True)
+class ScoringPair:
+    """A labelled pair, prepared once for scoring any number of predictions of it."""
+
+    points: EvaluationPoints  # av2's evaluated pc0 points and their float32 rigid flow
+    truth: GroundTruthRows  # av2's ground-truth rows of those points (or an annotation file's)
+    challenge: ChallengePoints  # the 2024 challenge's point set
+    target_residual_m: NDArray[np.float32]  # (N0, 3) the label, residual to the ego motion
+    is_valid: NDArray[np.bool_]  # (N0,)
+    distance_bin: NDArray[np.int64]  # (V,) per valid point: its distance from the ego origin (x-y, t0), in bins
+    is_dynamic_valid: NDArray[np.bool_]  # (V,) av2's dynamic flag of the valid points
+
+    def score(self, residual_m: NDArray[np.floating], rows: SubmittedRows | None = None) -> PairScores:
+        """Score a predicted residual over pc0 (N0, 3); ``rows``: the submission rows it came as, when it
+        came as a submission (else they are made from the residual, as the infer stage writes them)."""
+        residual = np.asarray(residual_m)
+        rows = rows if rows is not None else submission_rows(self.points, residual)
+        buckets = bucket_stats(self.challenge.points_ego1_m, self.challenge.predicted(residual),
+                               self.challenge.target_residual_m, self.challenge.category)
+        error = np.linalg.norm(residual[self.is_valid] - self.target_residual_m[self.is_valid], axis=1)
+        distance = pd.DataFrame({"bin": self.distance_bin, "epe": error, "dynamic": self.is_dynamic_valid}).groupby(
+            ["bin", "dynamic"]).agg(count=("epe", "size"), epe_sum=("epe", "sum")).reset_index()
+        return PairScores(frame_rows(rows, self.truth), buckets, distance)
+
+
+def scoring_pair(
+    pc0_ego0_m: NDArray[np.floating],
+    pc0_rows: SweepRows,
+    ego1_SE3_ego0: NDArray[np.float64],
+    ego1_SE3_ego0_av2: NDArray[np.float32],
+    flow_residual_m: NDArray[np.float32],
+    flow_av2_m: NDArray[np.floating],
+    flow_is_dynamic_av2: NDArray[np.bool_],
+    flow_is_valid: NDArray[np.bool_],
+    flow_category: NDArray[np.integer],
+    challenge2024: Challenge2024Points,
+    truth: Truth | None = None,
+) -> ScoringPair:
+    """A pair's arrays (as preprocess stored them: pc0 in the ego frame of t0) prepared for scoring.
+
+    ``truth``: reads av2's ground-truth rows of the evaluated points from elsewhere (an annotation file); by
+    default they are made from the pair's own av2-convention label (``flow_av2_m``, ``flow_is_dynamic_av2``).
+    """
+    points = evaluation_points(pc0_ego0_m, ego1_SE3_ego0_av2, pc0_rows)
+    valid = np.asarray(flow_is_valid, dtype=bool)
+    return ScoringPair(
+        points=points,
+        truth=truth(points) if truth is not None else ground_truth_rows(points, flow_av2_m, flow_is_dynamic_av2, valid, flow_category),
+        challenge=challenge_points(pc0_ego0_m, flow_residual_m, valid, np.asarray(flow_category).astype(np.uint8),
+                                   challenge2024, ego1_SE3_ego0),
+        target_residual_m=np.asarray(flow_residual_m),
+        is_valid=valid,
+        distance_bin=np.floor(np.linalg.norm(points.points_ego0_m[valid, :2], axis=1) / DISTANCE_STATS_BIN_M).astype(np.int64),
+        is_dynamic_valid=np.asarray(flow_is_dynamic_av2, dtype=bool)[valid],
+    )
+
+
+def evaluation_points_of(pair: FramePair) -> EvaluationPoints:
+    """av2's evaluated points of a pair read with av2's convention (``av2=True``)."""
+    if pair.pc0_ego0_m is None or pair.ego1_SE3_ego0_av2 is None:
+        raise ValueError(f"pair {pair.log_id}/{pair.timestamp_ns_0}: read it with av2's convention (av2=True) to score it")
+    return evaluation_points(pair.pc0_ego0_m, pair.ego1_SE3_ego0_av2, pair.pc0_rows)
+
+
+def scoring_pair_of(pair: FramePair, truth: Truth | None = None) -> ScoringPair:
+    """:func:`scoring_pair` of a labelled pair read with av2's convention."""
+    if (pair.pc0_ego0_m is None or pair.ego1_SE3_ego0_av2 is None or pair.flow_residual_m is None or pair.flow_av2_m is None
+            or pair.flow_is_dynamic_av2 is None or pair.flow_is_valid is None or pair.flow_category is None
+            or pair.challenge2024 is None):
+        raise ValueError(f"pair {pair.log_id}/{pair.timestamp_ns_0}: read a labelled pair with av2's convention to score it")
+    return scoring_pair(pair.pc0_ego0_m, pair.pc0_rows, pair.ego1_SE3_ego0, pair.ego1_SE3_ego0_av2, pair.flow_residual_m,
+                        pair.flow_av2_m, pair.flow_is_dynamic_av2, pair.flow_is_valid, pair.flow_category,
+                        pair.challenge2024, truth)
+
+
+__all__ = ["DISTANCE_STATS_BIN_M", "PairScores", "ScoringPair", "Truth", "evaluation_points_of", "scoring_pair", "scoring_pair_of"]

@@ -1,0 +1,59 @@
+"""The scoring core on the real excerpt pair: one preparation, any number of predictions scored against it."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import REPO
+
+from deflow_pipeline.metrics.bucketed import DISTANCE_LIMIT_M
+from deflow_pipeline.metrics.official import ground_truth_rows
+from deflow_pipeline.metrics.scoring import scoring_pair_of
+from deflow_pipeline.pairs import FramePair, iter_pairs
+from deflow_pipeline.stages.preprocess import PreprocessConfig, preprocess
+from deflow_pipeline.store import Store
+from deflow_pipeline.workspace import Workspace
+
+
+@pytest.fixture(scope="module")
+def pair(tmp_path_factory: pytest.TempPathFactory) -> FramePair:
+    store = Store(tmp_path_factory.mktemp("scoring") / "store")
+    run = preprocess(PreprocessConfig(dataset="av2-sample", split="val"), Workspace.at(store, REPO / "data_manifest.yaml"))
+    (path,) = sorted(Path(run.artifact_path, "data").glob("*.h5"))
+    (only,) = list(iter_pairs(path))
+    return only
+
+
+def test_the_error_by_distance_counts_every_labelled_point_once(pair: FramePair) -> None:
+    scoring = scoring_pair_of(pair)
+    assert pair.flow_residual_m is not None and pair.flow_is_valid is not None
+    valid = pair.flow_is_valid
+    perfect = scoring.score(pair.flow_residual_m).distance
+    assert int(perfect["count"].sum()) == int(valid.sum()) and float(perfect["epe_sum"].abs().max()) == 0.0
+    still = scoring.score(np.zeros_like(pair.flow_residual_m)).distance  # the ego-motion baseline
+    assert float(still["epe_sum"].sum()) == pytest.approx(float(np.linalg.norm(pair.flow_residual_m[valid], axis=1).sum()))
+    # beyond av2's 50 m box too (a model's grid ends there; the report shows how error grows with distance)
+    assert int(still["bin"].max()) >= 50
+    # the 2024 metric's sums: the challenge's points inside its 35 m box (ego frame t1), of its meta-classes
+    buckets, baseline = scoring.score(pair.flow_residual_m).buckets, scoring.score(np.zeros_like(pair.flow_residual_m)).buckets
+    near = np.max(np.abs(scoring.challenge.points_ego1_m[:, :2]), axis=1) < DISTANCE_LIMIT_M
+    assert 0 < int(buckets["count"].sum()) <= int(near.sum()) and buckets["count"].sum() == baseline["count"].sum()
+    assert float(buckets["epe_sum"].sum()) < 0.1 * float(baseline["epe_sum"].sum())
+
+
+def test_a_given_truth_replaces_the_pairs_own_and_sees_the_evaluated_points(pair: FramePair) -> None:
+    seen = []
+
+    def annotation_rows(points):  # as the eval stage reads av2's annotation files
+        seen.append(int(points.evaluated.sum()))
+        assert pair.flow_av2_m is not None and pair.flow_is_dynamic_av2 is not None
+        assert pair.flow_is_valid is not None and pair.flow_category is not None
+        return ground_truth_rows(points, np.zeros_like(pair.flow_av2_m), np.zeros_like(pair.flow_is_dynamic_av2),
+                                 pair.flow_is_valid, pair.flow_category)
+
+    own, given = scoring_pair_of(pair), scoring_pair_of(pair, annotation_rows)
+    assert seen == [int(own.points.evaluated.sum())]
+    assert float(np.abs(given.truth.flow_m.astype(np.float32)).max()) == 0.0
+    assert float(np.abs(own.truth.flow_m.astype(np.float32)).max()) > 1.0  # the pair's own: cars move
