@@ -55,6 +55,7 @@ test: install $(VENV)/.crosscheck
 
 lint: install
 	$(BIN)/ruff check src tests bench
+	$(BIN)/python -m mypy  # src/, as pyproject's [tool.mypy] says (the pydantic plugin reads the configs' fields)
 
 preprocess: install
 ifeq ($(BACKEND),slurm)

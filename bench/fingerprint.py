@@ -29,9 +29,14 @@ import h5py
 import numpy as np
 import pandas as pd
 
+from deflow_pipeline.pairs import register_plugins
+
+register_plugins()  # the files are Blosc2-compressed: h5py reads them only with hdf5plugin's filters registered
+
 REPO = Path(__file__).resolve().parents[1]
 #: Keys whose values say when or by which commit something ran, not what it holds.
-VOLATILE_KEYS = {"created", "updated", "finished", "seconds", "code_version", "traceback", "size_bytes", "pairs_per_s", "wall_time", "elapsed_s"}
+VOLATILE_KEYS = {"created", "updated", "finished", "seconds", "code_version", "traceback", "size_bytes", "pairs_per_s", "wall_time", "elapsed_s",
+                 "host_peak_rss_mib", "gpu_memory_peak_mib"}  # memory peaks: what the machine did, not what was made
 STEPS = [
     ["synth", "--dataset", "demo", "--jobs", "2"],
     ["preprocess", "--dataset", "demo", "--split", "train", "--jobs", "2"],
@@ -117,7 +122,8 @@ def fingerprint(store: Path) -> dict[str, dict[str, str]]:
     result: dict[str, dict[str, str]] = {}
     for manifest in sorted(store.glob("*/*/manifest.json")):
         artifact = manifest.parent
-        files = sorted(p for p in artifact.rglob("*") if p.is_file() and not p.name.startswith(".")
+        # Lock files hold who held the lock last (a process id), not content.
+        files = sorted(p for p in artifact.rglob("*") if p.is_file() and not p.name.startswith(".") and p.suffix != ".lock"
                        and "slurm" not in p.relative_to(artifact).parts)
         result[f"{artifact.parent.name}/{artifact.name}"] = {p.relative_to(artifact).as_posix(): file_digest(p) for p in files}
     return result

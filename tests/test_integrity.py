@@ -431,10 +431,10 @@ def test_a_full_disk_is_one_line_and_the_rerun_completes(make_dataset: DatasetFa
 
 
 def test_a_full_disk_while_saving_a_checkpoint_is_one_error(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    import deflow_pipeline.store as store
+    import deflow_pipeline.store.files as store_files
 
     model = SceneFlowModel(ModelConfig(voxel_size_m=3.2, point_cloud_range_m=(-25.6, -25.6, -3.0, 25.6, 25.6, 3.0)))
-    monkeypatch.setattr(store.shutil, "disk_usage", lambda path: shutil._ntuple_diskusage(10 << 20, 10 << 20, 1 << 20))
+    monkeypatch.setattr(store_files.shutil, "disk_usage", lambda path: shutil._ntuple_diskusage(10 << 20, 10 << 20, 1 << 20))
     with pytest.raises(PipelineError, match=r"no space left on the device of .* while writing .*last.pt \(1.0 MiB free"):
         save_checkpoint(tmp_path / "last.pt", make_checkpoint(model))
     assert not list(tmp_path.iterdir())

@@ -290,7 +290,8 @@ def _check_rigid(path: Path, what: str, quaternions: NDArray[np.float64], transl
     if len(bad):
         raise InputError(path, f"{len(bad)} {what} quaternion(s) are not unit rotations, first at {labels[bad[0]]} "
                                f"(qw, qx, qy, qz norm {norms[bad[0]]:.3g})")
-    far = np.flatnonzero(np.abs(translations_m).max(axis=1) > MAX_COORDINATE_M) if len(translations_m) else []
+    far = (np.flatnonzero(np.abs(translations_m).max(axis=1) > MAX_COORDINATE_M) if len(translations_m)
+           else np.zeros(0, dtype=np.intp))
     if len(far):
         raise InputError(path, f"{len(far)} {what} translation(s) beyond {MAX_COORDINATE_M:.0e} m, first at {labels[far[0]]}")
 

@@ -52,7 +52,7 @@ class PairBatch:
     pc1_cluster: Tensor | None = None  # (N1,)
 
     def to(self, device: torch.device | str) -> PairBatch:
-        moved = {}
+        moved: dict[str, Any] = {}
         for item in fields(self):
             value = getattr(self, item.name)
             moved[item.name] = value.to(device, non_blocking=True) if isinstance(value, Tensor) else value

@@ -172,7 +172,7 @@ class DistanceCurve:
     grid_half_extent_m: float | None  # the grid's smallest half-side in x-y: beyond, the model may predict 0
 
 
-def rebin(bins: Sequence[DistanceBin], edges_m: Sequence[float], dynamic: bool | None) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
+def rebin(bins: Sequence[DistanceBin], edges_m: Sequence[float] | NDArray[np.float64], dynamic: bool | None) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
     """Mean EPE and point count between consecutive edges (the last may be inf); NaN where no point."""
     sums, counts = np.zeros(len(edges_m) - 1), np.zeros(len(edges_m) - 1, dtype=np.int64)
     for row in bins:

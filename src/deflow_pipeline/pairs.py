@@ -142,9 +142,13 @@ def write_log_pairs(
                 "pc0_index": pair.pc0_index,
                 "pc1_index": pair.pc1_index,
             }
+            labels = {"flow": pair.flow_residual_m, "flow_is_valid": pair.flow_is_valid, "flow_category": pair.flow_category,
+                      "flow_av2": pair.flow_av2_m, "flow_is_dynamic_av2": pair.flow_is_dynamic_av2}
             if pair.is_labelled:
-                arrays.update(flow=pair.flow_residual_m, flow_is_valid=pair.flow_is_valid, flow_category=pair.flow_category,  # type: ignore[arg-type]
-                              flow_av2=pair.flow_av2_m, flow_is_dynamic_av2=pair.flow_is_dynamic_av2)  # type: ignore[arg-type]
+                missing = [name for name, array in labels.items() if array is None]
+                if missing:
+                    raise ValueError(f"labelled pair {pair.group_name} lacks {', '.join(missing)}")
+                arrays.update({name: array for name, array in labels.items() if array is not None})
             for name, array in arrays.items():
                 create_dataset(group, name, array, options)
             if pair.is_labelled:

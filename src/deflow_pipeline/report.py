@@ -275,8 +275,8 @@ def _markdown(
 def _bev_pairs(data_path: Path, evaluated: dict[str, set[int]], count: int) -> list[tuple[str, str, int]]:
     """``count`` evaluated pairs spread over the split: (pairs file, log_id, t0)."""
     index = read_index(data_path)
-    chosen = [(row.file, row.log_id, int(row.timestamp_ns_0)) for row in index.itertuples()
-              if int(row.timestamp_ns_0) in evaluated.get(row.log_id, ())]
+    chosen = [(str(file), str(log_id), int(t0)) for file, log_id, t0 in zip(index["file"], index["log_id"], index["timestamp_ns_0"])
+              if int(t0) in evaluated.get(str(log_id), ())]
     if not chosen or count == 0:
         return []
     picks = np.unique(np.linspace(0, len(chosen) - 1, min(count, len(chosen))).round().astype(int))

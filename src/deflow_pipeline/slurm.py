@@ -56,7 +56,8 @@ class JobResources(StrictModel):
     extra_sbatch: list[str] = Field(default_factory=list, description="more sbatch options, e.g. --constraint=a100")
 
     def sbatch_lines(self, finalizer: bool = False) -> list[str]:
-        options = {"partition": self.partition, "account": self.account, "qos": self.qos, "time": self.time, "mem": self.mem}
+        options: dict[str, str | int | None] = {"partition": self.partition, "account": self.account, "qos": self.qos,
+                                                "time": self.time, "mem": self.mem}
         if not finalizer:  # a finalizer merges files: one CPU, but the stage's memory (it loads what the stage loads)
             options["cpus-per-task"] = self.cpus_per_task
         lines = [f"#SBATCH --{name}={value}" for name, value in options.items() if value is not None]

@@ -3,7 +3,7 @@ validation is run and which of its metrics keeps best.pt."""
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Final, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -11,7 +11,7 @@ from pydantic import BaseModel, ConfigDict, Field
 ValSubset = Literal["official", "all"]
 
 #: The mean dynamic normalized EPE as validation reports it beside av2's metric names (lower is better).
-BUCKETED_METRIC = "Bucketed Mean Dynamic Normalized EPE"
+BUCKETED_METRIC: Final = "Bucketed Mean Dynamic Normalized EPE"
 #: The validation metrics best.pt can be chosen by, and which way is better: the 2024 challenge's, av2's.
 LOWER_IS_BETTER: dict[str, bool] = {BUCKETED_METRIC: True, "EPE 3-Way Average": True, "Dynamic IoU": False}
 BestMetric = Literal["Bucketed Mean Dynamic Normalized EPE", "EPE 3-Way Average", "Dynamic IoU"]

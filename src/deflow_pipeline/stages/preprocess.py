@@ -103,7 +103,7 @@ class PreprocessStage(Stage[PreprocessConfig, PreprocessPlan]):
     def finalize(self, target: Target[PreprocessPlan], manifest: Manifest) -> Sequence[Path]:
         """Rebuild index.parquet from the done logs' records (one row per pair, with its file)."""
         artifact = target.artifact
-        rows = []
+        rows: list[dict[str, Any]] = []
         for log_id in manifest.items_with("done"):
             record = artifact.read_item(log_id)
             if record is None:

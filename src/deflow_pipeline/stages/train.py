@@ -319,7 +319,7 @@ class _Training:
         if self.plan.init is not None and self.plan.init.model is not None:  # fine-tuning: its weights, a fresh optimizer
             model.load_state_dict(self.plan.init.model.state_dict())
         if self.ctx.world_size > 1 and config.sync_batchnorm and self.device.type == "cuda":  # torch's SyncBatchNorm: GPUs only
-            model = torch.nn.SyncBatchNorm.convert_sync_batchnorm(model)  # type: ignore[assignment]
+            model = torch.nn.SyncBatchNorm.convert_sync_batchnorm(model)
         model = model.to(self.device)
         return model, torch.optim.Adam(model.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay)
 

@@ -60,8 +60,8 @@ class RayPattern:
         table = np.interp(np.linspace(0, 31, per_unit), np.arange(32), UNIT_ELEVATIONS_DEG)
         elevations = np.concatenate([table, -table[::-1] - DOWN_PITCH_DEG])  # (B,)
         azimuths = np.arange(config.azimuth_steps) * (2 * np.pi / config.azimuth_steps)
-        beam, column = np.meshgrid(np.arange(config.num_beams), np.arange(config.azimuth_steps), indexing="ij")
-        beam, column = beam.ravel(), column.ravel()
+        beam_grid, column_grid = np.meshgrid(np.arange(config.num_beams), np.arange(config.azimuth_steps), indexing="ij")
+        beam, column = beam_grid.ravel(), column_grid.ravel()
         elevation = np.deg2rad(elevations[beam])
         azimuth = azimuths[column]
         directions = np.stack(
@@ -117,14 +117,14 @@ def render_sweep(scene: Scene, pattern: RayPattern, config: LidarConfig, timesta
             continue
         corners_object = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)]) * half
         corners_ego = ego_SE3_city.compose(city_SE3_object).transform_points(corners_object)
-        rays = []
+        unit_rays: list[NDArray[np.intp]] = []
         for unit, origin in enumerate((UP_LIDAR_XYZ_M, DOWN_LIDAR_XYZ_M)):
             columns = _azimuth_columns(corners_ego[:, :2] - origin[:2], steps)
             if columns is None:
-                rays.append(np.flatnonzero(pattern.unit == unit))
+                unit_rays.append(np.flatnonzero(pattern.unit == unit))
             else:
-                rays.append((unit_beams[unit][:, None] * steps + columns[None, :]).ravel())
-        candidates = np.concatenate(rays)
+                unit_rays.append((unit_beams[unit][:, None] * steps + columns[None, :]).ravel())
+        candidates = np.concatenate(unit_rays)
         # Slab test in the object frame (yaw-only boxes: rotation is about z).
         rotation_t = city_SE3_object.rotation.T
         o_local = (origins_city[candidates] - city_SE3_object.translation) @ rotation_t.T

@@ -123,7 +123,7 @@ class Trajectory:
     def at(self, t_s: float | NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         x = np.interp(t_s, self.times_s, self.xy_m[:, 0])
         y = np.interp(t_s, self.times_s, self.xy_m[:, 1])
-        return np.stack([x, y], axis=-1), np.interp(t_s, self.times_s, self.yaw_rad)
+        return np.stack([x, y], axis=-1), np.asarray(np.interp(t_s, self.times_s, self.yaw_rad), dtype=np.float64)
 
     @classmethod
     def static(cls, times_s: NDArray[np.float64], xy_m: NDArray[np.float64], yaw_rad: float) -> Trajectory:

@@ -1,0 +1,186 @@
+"""The artifact store: versioned, content-addressed stage outputs that resume item by item.
+
+Layout::
+
+    <store>/<stage>/<id>/
+        manifest.json        what made it (config, inputs, code and schema versions) and what it holds
+        items/<item>.json    one record per item (per log for preprocess): done with its files, or failed
+        ...                  the stage's files
+
+The id hashes the stage, its config, the identity of its inputs and its schema version, so the same
+request gives the same folder and any change gives a new one. Item records are the source of truth and
+each is written by the process that did the item, so parallel workers and cluster shards never share a
+file; ``manifest.json`` is a summary rebuilt from them under a lock. Every file is written under a
+temporary name and renamed into place when complete: a killed run leaves no file that looks finished.
+
+The package, one concern a module: ``files`` (atomic writes, JSON, hashes), ``records`` (the artifact's
+identity, item records and manifest), ``artifact`` (one artifact's lifecycle) and, here, the :class:`Store`
+(a folder of artifacts). Its names are importable from ``deflow_pipeline.store``.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+from deflow_pipeline.errors import ConfigError, PipelineError
+from deflow_pipeline.store.artifact import (
+    Artifact,
+    VerifyReport,
+    stage_artifact,
+)
+from deflow_pipeline.store.files import (
+    FREE_SPACE_MARGIN_BYTES,
+    TMP_MARKER,
+    DiskFullError,
+    atomic_dir,
+    atomic_path,
+    atomic_write_text,
+    file_sha256,
+    json_safe,
+    json_text,
+    require_free_space,
+    utc_now,
+    write_json,
+)
+from deflow_pipeline.store.records import (
+    MANIFEST_SCHEMA_VERSION,
+    SAFE_NAME_PATTERN,
+    VOLATILE_DETAILS,
+    ArtifactSpec,
+    ArtifactStatus,
+    FileEntry,
+    InputArtifact,
+    ItemRecord,
+    ItemState,
+    ItemStatus,
+    Manifest,
+    read_manifest_file,
+)
+
+STORE_ENV = "DEFLOW_STORE"
+DEFAULT_STORE = Path("artifacts")
+
+
+def resolve_store_root(root: Path | str | None = None) -> Path:
+    """The store root: the given one, else ``$DEFLOW_STORE``, else ./artifacts."""
+    if root is None:
+        root = os.environ.get(STORE_ENV) or DEFAULT_STORE
+    return Path(root)
+
+
+@dataclass(frozen=True)
+class ArtifactSummary:
+    stage: str
+    id: str
+    status: str
+    size_bytes: int
+    created: str
+    description: str
+    path: Path
+
+
+class Store:
+    """A folder of artifacts, ``<root>/<stage>/<id>/``."""
+
+    def __init__(self, root: Path | str | None = None) -> None:
+        self.root = resolve_store_root(root)
+
+    def open(self, spec: ArtifactSpec) -> Artifact:
+        path = self.root / spec.stage / spec.artifact_id
+        if not path.is_dir():
+            try:
+                path.mkdir(parents=True, exist_ok=True)
+            except OSError as error:
+                raise PipelineError(f"{path}: cannot create the {spec.stage} artifact ({error.strerror}); "
+                                    "this store is not writable here: run where it is, or use another --store") from None
+        return Artifact(path, spec)
+
+    def find(self, stage: str, artifact_id: str) -> Path:
+        path = self.root / stage / artifact_id
+        if not (path / "manifest.json").is_file():
+            raise ConfigError(f"{path}: no {stage} artifact with id {artifact_id} in store {self.root}")
+        return path
+
+    def existing(self, path: Path) -> Artifact:
+        """The artifact at ``path`` (``<store>/<stage>/<id>/``), from its manifest."""
+        manifest = read_manifest_file(path / "manifest.json")
+        spec = ArtifactSpec(manifest.stage, dict(manifest.config), dict(manifest.inputs), manifest.schema_version)
+        if spec.artifact_id != path.name:
+            raise PipelineError(f"{path}: its manifest describes artifact {spec.artifact_id}, not {path.name}")
+        return Artifact(path, spec)
+
+    def manifest(self, stage: str, artifact_id: str) -> Manifest | None:
+        """The manifest of ``<stage>/<id>``, or None if there is no such artifact."""
+        path = self.root / stage / artifact_id / "manifest.json"
+        return read_manifest_file(path) if path.is_file() else None
+
+    def list(self) -> list[ArtifactSummary]:
+        summaries: list[ArtifactSummary] = []
+        if not self.root.is_dir():
+            return summaries
+        for manifest_path in sorted(self.root.glob("*/*/manifest.json")):
+            try:
+                manifest = read_manifest_file(manifest_path)
+            except PipelineError:
+                summaries.append(
+                    ArtifactSummary(
+                        manifest_path.parent.parent.name, manifest_path.parent.name, "unreadable", 0, "", "",
+                        manifest_path.parent,
+                    )
+                )
+                continue
+            inputs = manifest.inputs
+            dataset = inputs.get("dataset") or {}
+            description = "/".join(str(dataset[key]) for key in ("name", "split") if key in dataset)
+            if not description and inputs.get("train"):
+                description = f"train={inputs['train']} val={inputs.get('val')}"
+            summaries.append(
+                ArtifactSummary(
+                    stage=manifest.stage,
+                    id=manifest.id,
+                    status=manifest.status,
+                    size_bytes=manifest.size_bytes,
+                    created=manifest.created,
+                    description=description,
+                    path=manifest_path.parent,
+                )
+            )
+        return summaries
+
+
+__all__ = [
+    "Artifact",
+    "ArtifactSpec",
+    "ArtifactStatus",
+    "ArtifactSummary",
+    "DEFAULT_STORE",
+    "DiskFullError",
+    "FREE_SPACE_MARGIN_BYTES",
+    "FileEntry",
+    "InputArtifact",
+    "ItemRecord",
+    "ItemState",
+    "ItemStatus",
+    "MANIFEST_SCHEMA_VERSION",
+    "Manifest",
+    "SAFE_NAME_PATTERN",
+    "STORE_ENV",
+    "Store",
+    "TMP_MARKER",
+    "VOLATILE_DETAILS",
+    "VerifyReport",
+    "atomic_dir",
+    "atomic_path",
+    "atomic_write_text",
+    "file_sha256",
+    "json_safe",
+    "json_text",
+    "read_manifest_file",
+    "require_free_space",
+    "resolve_store_root",
+    "stage_artifact",
+    "utc_now",
+    "write_json",
+]

@@ -1,0 +1,340 @@
+"""One artifact's lifecycle: open it, record its items (each by the process that did it), rebuild its
+manifest under a lock, verify its files, and stage a complete one onto node-local disk."""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import errno
+import fcntl
+import hashlib
+import json
+import os
+import platform
+import shutil
+from collections.abc import Iterator, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from deflow_pipeline.errors import PipelineError
+from deflow_pipeline.store.files import TMP_MARKER, _remove_quietly, _sha256_of, atomic_dir, utc_now, write_json
+from deflow_pipeline.store.records import (
+    SAFE_NAME_PATTERN,
+    ArtifactSpec,
+    ArtifactStatus,
+    FileEntry,
+    ItemRecord,
+    ItemState,
+    ItemStatus,
+    Manifest,
+    read_manifest_file,
+)
+from deflow_pipeline.version import code_version
+
+
+@dataclass(frozen=True)
+class VerifyReport:
+    """What :meth:`Artifact.verify` found: the damaged files (none: all as recorded) and how much it hashed."""
+
+    path: Path
+    problems: tuple[str, ...]
+    bytes_hashed: int
+
+
+class Artifact:
+    """One stage output folder. Create with :meth:`Store.open` (or :meth:`Store.existing`)."""
+
+    def __init__(self, path: Path, spec: ArtifactSpec) -> None:
+        self.path = path
+        self.spec = spec
+
+    @property
+    def id(self) -> str:
+        return self.spec.artifact_id
+
+    @property
+    def manifest_path(self) -> Path:
+        return self.path / "manifest.json"
+
+    def item_record_path(self, item: str) -> Path:
+        """``items/<item>.json``; an item whose name is no safe file name is filed under a hash of it."""
+        if SAFE_NAME_PATTERN.fullmatch(item):
+            return self.path / "items" / f"{item}.json"
+        return self.path / "items" / f"_unsafe-{hashlib.sha256(item.encode()).hexdigest()[:16]}.json"
+
+    # -- items -------------------------------------------------------------------------------------------
+
+    def read_item(self, item: str) -> ItemRecord | None:
+        return _read_record(self.item_record_path(item))
+
+    def item_is_done(self, item: str) -> bool:
+        """Done means: recorded done, and every file it recorded is there as recorded (size, else hash)."""
+        record = self.read_item(item)
+        return record is not None and record.status == "done" and all(entry.is_present(self.path) for entry in record.files)
+
+    @contextlib.contextmanager
+    def item_lock(self, item: str, wait: bool = True) -> Iterator[None]:
+        """Hold the item's writer lock: one process writes an item at a time (shards, identical runs).
+
+        ``wait`` False: a :class:`PipelineError` saying which process holds it, instead of waiting.
+        """
+        path = self.item_record_path(item).with_suffix(".lock")
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with open(path, "a+") as handle:
+            try:
+                fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                handle.seek(0)
+                holder = handle.read().strip() or "another process"
+                if not wait:
+                    raise PipelineError(f"{self.path}: {item} is being written by {holder}; wait for it to end or stop it") from None
+                fcntl.flock(handle, fcntl.LOCK_EX)
+            handle.seek(0)
+            handle.truncate()
+            handle.write(f"process {os.getpid()} on {platform.node()} since {utc_now()}\n")
+            handle.flush()
+            try:
+                yield
+            finally:
+                fcntl.flock(handle, fcntl.LOCK_UN)
+
+    def write_item(
+        self,
+        item: str,
+        status: ItemStatus,
+        *,
+        files: list[Path] | tuple[Path, ...] = (),
+        error: str | None = None,
+        details: Mapping[str, Any] | None = None,
+    ) -> ItemRecord:
+        """Record an item's outcome; ``files`` (absolute, inside the artifact) must already be in place."""
+        record = ItemRecord(item=item, status=status, error=error, files=tuple(self._file_entry(path) for path in files),
+                            details=dict(details or {}), finished=utc_now())
+        write_json(self.item_record_path(item), record.to_json())
+        return record
+
+    def _file_entry(self, path: Path) -> FileEntry:
+        stat = path.stat()
+        return FileEntry(path=path.relative_to(self.path).as_posix(), size_bytes=stat.st_size,
+                         sha256=_sha256_of(str(path), stat.st_size, stat.st_mtime_ns), mtime_ns=stat.st_mtime_ns)
+
+    def item_records(self) -> dict[str, ItemRecord]:
+        records = {}
+        items_dir = self.path / "items"
+        if items_dir.is_dir():
+            for path in sorted(items_dir.glob("*.json")):
+                record = _read_record(path)
+                if record is not None:
+                    records[record.item] = record
+        return records
+
+    # -- manifest ----------------------------------------------------------------------------------------
+
+    def read_manifest(self) -> Manifest | None:
+        if not self.manifest_path.is_file():
+            return None
+        return read_manifest_file(self.manifest_path)
+
+    @contextlib.contextmanager
+    def lock(self) -> Iterator[None]:
+        """An exclusive lock on the artifact, for the read-modify-write of its manifest.
+
+        In a store this process cannot write (a cluster's read-only dataset store) there is nothing to
+        guard: reading a finished artifact takes no lock, and a write would fail with its own clear error.
+        """
+        try:
+            handle = open(self.path / ".lock", "a")
+        except OSError as error:
+            if error.errno not in (errno.EROFS, errno.EACCES, errno.EPERM):
+                raise
+            yield
+            return
+        with handle:
+            fcntl.flock(handle, fcntl.LOCK_EX)
+            try:
+                yield
+            finally:
+                fcntl.flock(handle, fcntl.LOCK_UN)
+
+    def update_manifest(
+        self, expected_items: Sequence[str], extra_files: Sequence[Path] | None = None, write: bool = True,
+        finalized: bool = True, stage_entries: Sequence[FileEntry] | None = None,
+    ) -> Manifest:
+        """Rebuild manifest.json from the item records. Call under :meth:`lock`.
+
+        ``extra_files`` are the stage's own files beside the items (an index, a report); None keeps the
+        previous ones (``stage_entries``: these records of them, as they are). ``write=False`` only returns it (for a process that
+        reads an artifact another process records). ``finalized=False``: the stage's own files could not be
+        written, so the artifact is not complete even when every item is done.
+        """
+        try:
+            previous = self.read_manifest()
+        except PipelineError:  # a damaged summary: rebuilt from the records, which are the truth
+            previous = None
+        records = self.item_records()
+        items: dict[str, ItemState] = {}
+        for item in expected_items:
+            record = records.get(item)
+            if record is None or (record.status == "done" and not all(e.is_present(self.path) for e in record.files)):
+                items[item] = ItemState("missing")
+            elif record.status == "done":
+                items[item] = ItemState("done", details=record.details)
+            else:
+                items[item] = ItemState("failed", error=record.error)
+        statuses = {state.status for state in items.values()}
+        status: ArtifactStatus = "failed" if "failed" in statuses else ("incomplete" if "missing" in statuses else "complete")
+        if status == "complete" and not finalized:
+            status = "incomplete"
+        files = [entry for item, state in items.items() if state.status == "done" for entry in records[item].files]
+        if stage_entries is not None:
+            stage_files = list(stage_entries)
+        elif extra_files is None:
+            # Kept even when one went missing (a report deleted by hand): then the artifact is not complete,
+            # and its stage's next run writes the file again.
+            stage_files = list(previous.stage_files) if previous else []
+        else:
+            stage_files = [self._file_entry(path) for path in extra_files]
+        if status == "complete" and any(entry.problem(self.path) for entry in stage_files):
+            status = "incomplete"
+        files.extend(stage_files)
+        manifest = Manifest(
+            stage=self.spec.stage,
+            id=self.id,
+            schema_version=self.spec.schema_version,
+            config=self.spec.config,
+            inputs=self.spec.inputs,
+            code_version=code_version(),
+            created=previous.created if previous else utc_now(),
+            updated=utc_now(),
+            status=status,
+            items=items,
+            files=tuple(sorted(files, key=lambda entry: entry.path)),
+            stage_files=tuple(stage_files),
+            size_bytes=sum(entry.size_bytes for entry in files),
+        )
+        if not write:
+            return manifest
+        if previous is not None and _content(previous) == _content(manifest):
+            return previous  # nothing changed: nothing written (a finished artifact needs no write access)
+        write_json(self.manifest_path, manifest.to_json())
+        return manifest
+
+    def verify(self, expected_items: Sequence[str] | None = None) -> VerifyReport:
+        """Hash every recorded file again (silent bit rot, edits that kept size and time); say what is bad.
+
+        A done item with a bad file is recorded failed, so that the next run of its stage redoes it; a stage
+        file (index, report, submission) that is bad is dropped from the manifest, so the next run writes it
+        again. Call under :meth:`lock`.
+        """
+        problems: list[str] = []
+        hashed = 0
+        for item, record in self.item_records().items():
+            if record.status != "done":
+                continue
+            hashed += sum(entry.size_bytes for entry in record.files)
+            bad = [problem for entry in record.files if (problem := entry.problem(self.path, rehash=True))]
+            if bad:
+                problems += bad
+                self.write_item(item, "failed", error=f"verify found {len(bad)} damaged file(s), first {bad[0]}; "
+                                                      "the next run of the stage redoes this item", details={"damaged": bad})
+        try:
+            manifest = self.read_manifest()
+        except PipelineError as error:
+            manifest, problems = None, [*problems, str(error)]
+        if manifest is not None:
+            hashed += sum(entry.size_bytes for entry in manifest.stage_files)
+            checked = [(entry, entry.problem(self.path, rehash=True)) for entry in manifest.stage_files]
+            problems += [problem for _, problem in checked if problem]
+            items = list(expected_items) if expected_items is not None else list(manifest.items)
+            # A bad stage file keeps its record without a time, so every later check hashes it and finds it bad:
+            # the artifact is incomplete until its stage writes the file again.
+            entries = [dataclasses.replace(entry, mtime_ns=None) if problem else entry for entry, problem in checked]
+            self.update_manifest(items, stage_entries=entries)
+        return VerifyReport(self.path, tuple(problems), hashed)
+
+    def stage_files_intact(self) -> bool:
+        """Whether every stage file the manifest lists is still there as recorded (a report deleted by hand is not)."""
+        try:
+            manifest = self.read_manifest()
+        except PipelineError:
+            return False
+        return manifest is not None and all(entry.problem(self.path) is None for entry in manifest.stage_files)
+
+    def remove_stage_temporaries(self) -> int:
+        """Delete the temporaries of stage files (``.<name>.tmp-*`` in the artifact's folder) a killed run left.
+
+        Call under :meth:`lock`: stage files are written under it, so none of these is being written now.
+        """
+        removed = 0
+        for path in self.path.glob(f".*{TMP_MARKER}*"):
+            _remove_quietly(path)
+            removed += 1
+        return removed
+
+    def remove_temporaries(self, final_paths: list[Path]) -> int:
+        """Delete the temporaries a killed run left for these final paths; return how many.
+
+        Only an item's own paths are cleaned, by the process that is about to redo that item, so a
+        cluster shard never deletes the file another shard is writing.
+        """
+        removed = 0
+        for final_path in final_paths:
+            for path in final_path.parent.glob(f".{final_path.name}{TMP_MARKER}*"):
+                if path.is_dir():
+                    shutil.rmtree(path)
+                else:
+                    path.unlink(missing_ok=True)
+                removed += 1
+        return removed
+
+
+def _content(manifest: Manifest) -> dict[str, Any]:
+    """What a manifest says, without when and by which code it was last summed up."""
+    value = manifest.to_json()
+    for key in ("updated", "code_version"):
+        value.pop(key)
+    return value
+
+
+def _read_record(path: Path) -> ItemRecord | None:
+    """An item record, or None when there is none or it is unreadable (the item is then redone)."""
+    try:
+        return ItemRecord.from_json(json.loads(path.read_text()))
+    except FileNotFoundError:
+        return None
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        return None
+
+
+def stage_artifact(source: Path, staging_root: Path) -> Path:
+    """Copy a complete artifact to ``staging_root/<stage>/<id>/`` (node-local disk) once; return the copy.
+
+    Shared cluster filesystems are slow for many small random reads; a training job reads its data from a
+    node-local copy instead. Processes of one node share the copy: the first makes it under a lock, the
+    others wait and reuse it; a copy whose files do not match the source's manifest is made again.
+    """
+    source = Path(source)
+    manifest_text = (source / "manifest.json").read_text()
+    manifest = read_manifest_file(source / "manifest.json")
+    if manifest.status != "complete":
+        raise PipelineError(f"{source}: only a complete artifact can be staged (it is {manifest.status})")
+    destination = Path(staging_root) / source.parent.name / source.name
+    destination.parent.mkdir(parents=True, exist_ok=True)
+
+    def matches() -> bool:
+        if not (destination / "manifest.json").is_file() or (destination / "manifest.json").read_text() != manifest_text:
+            return False
+        return all(entry.is_present(destination) for entry in manifest.files)
+
+    with open(destination.parent / f".{source.name}.lock", "w") as handle:
+        fcntl.flock(handle, fcntl.LOCK_EX)
+        if not matches():
+            with atomic_dir(destination) as tmp:
+                for entry in manifest.files:
+                    (tmp / entry.path).parent.mkdir(parents=True, exist_ok=True)
+                    shutil.copyfile(source / entry.path, tmp / entry.path)
+                (tmp / "manifest.json").write_text(manifest_text)
+    return destination
+
+

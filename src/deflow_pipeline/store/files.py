@@ -1,0 +1,149 @@
+"""Writing files safely: every file under a temporary name, renamed into place when complete (a killed run
+leaves no file that looks finished); a full disk as one clear error; JSON that round-trips; file hashes."""
+
+from __future__ import annotations
+
+import contextlib
+import datetime as dt
+import errno
+import functools
+import hashlib
+import json
+import math
+import os
+import shutil
+import uuid
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+from deflow_pipeline.errors import PipelineError
+
+TMP_MARKER = ".tmp-"
+
+
+def utc_now() -> str:
+    return dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds")
+
+
+class DiskFullError(PipelineError):
+    """No space left where a file is written: say where, and that a re-run after freeing space resumes."""
+
+    def __init__(self, path: Path, detail: str = "") -> None:
+        super().__init__(f"no space left on the device of {Path(path).parent} while writing {path}{detail}; "
+                         "free some space and run the same command again (finished items are kept)")
+
+
+#: Room kept free beyond a writer's estimate (metadata, the manifest, other processes).
+FREE_SPACE_MARGIN_BYTES = 16 << 20
+
+
+def require_free_space(path: Path, needed_bytes: int) -> None:
+    """Refuse to start writing ``path`` unless its filesystem has ``needed_bytes`` free.
+
+    For writers that cannot fail cleanly on a full disk (HDF5 may crash the process): check before.
+    """
+    folder = Path(path).parent
+    while not folder.exists():
+        folder = folder.parent
+    free = shutil.disk_usage(folder).free
+    if free < needed_bytes:
+        raise DiskFullError(path, f" ({free / 2**20:.1f} MiB free, about {needed_bytes / 2**20:.1f} MiB needed)")
+
+
+def _remove_quietly(path: Path) -> None:
+    # Best effort, on the way out of an error: a failure to clean up (a read-only store) must not hide
+    # the error that got us here. What is left is a temporary no stage trusts; the item's next run removes it.
+    with contextlib.suppress(OSError):
+        if path.is_dir():
+            shutil.rmtree(path)
+        else:
+            path.unlink(missing_ok=True)
+
+
+@contextlib.contextmanager
+def atomic_path(final_path: Path) -> Iterator[Path]:
+    """Yield a temporary path beside ``final_path``; on success fsync it and rename it into place.
+
+    On any error the temporary file is removed and ``final_path`` is left as it was; a full disk is a
+    :class:`DiskFullError` that names the file.
+    """
+    tmp_path = final_path.with_name(f".{final_path.name}{TMP_MARKER}{uuid.uuid4().hex[:8]}")
+    try:
+        final_path.parent.mkdir(parents=True, exist_ok=True)
+        yield tmp_path
+        with open(tmp_path, "rb+") as handle:
+            os.fsync(handle.fileno())
+        os.replace(tmp_path, final_path)
+    except OSError as error:
+        _raise_clearly(error, final_path)
+        raise
+    finally:
+        _remove_quietly(tmp_path)
+
+
+@contextlib.contextmanager
+def atomic_dir(final_dir: Path) -> Iterator[Path]:
+    """Yield a temporary folder beside ``final_dir``; on success it replaces ``final_dir`` whole."""
+    tmp_dir = final_dir.with_name(f".{final_dir.name}{TMP_MARKER}{uuid.uuid4().hex[:8]}")
+    try:
+        final_dir.parent.mkdir(parents=True, exist_ok=True)
+        yield tmp_dir
+        if final_dir.exists():
+            shutil.rmtree(final_dir)
+        os.replace(tmp_dir, final_dir)
+    except OSError as error:
+        _raise_clearly(error, final_dir)
+        raise
+    finally:
+        _remove_quietly(tmp_dir)
+
+
+def _raise_clearly(error: OSError, path: Path) -> None:
+    """A full disk or a store that cannot be written is the user's to fix: one line that names the file."""
+    if error.errno == errno.ENOSPC:
+        raise DiskFullError(path) from None
+    if error.errno in (errno.EROFS, errno.EACCES, errno.EPERM):
+        raise PipelineError(f"{path}: cannot be written ({error.strerror}): this store is read-only here; run where "
+                            "it can be written, or use another --store") from None
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    with atomic_path(path) as tmp:
+        tmp.write_text(text)
+
+
+def json_safe(value: Any) -> Any:
+    """``value`` with every NaN or infinite float as None: strict JSON (browsers, jq) has no NaN."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {key: json_safe(item) for key, item in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [json_safe(item) for item in value]
+    return value
+
+
+def json_text(value: Any, indent: int | None = 2) -> str:
+    """Strict JSON with sorted keys (NaN and inf as null)."""
+    return json.dumps(json_safe(value), indent=indent, sort_keys=True, allow_nan=False)
+
+
+def write_json(path: Path, value: Any) -> None:
+    atomic_write_text(path, json_text(value) + "\n")
+
+
+def file_sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+@functools.lru_cache(maxsize=4096)
+def _sha256_of(path: str, size_bytes: int, mtime_ns: int) -> str:
+    """A file's hash, hashed once per process for one (size, modification time)."""
+    return file_sha256(Path(path))
+
+

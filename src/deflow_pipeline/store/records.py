@@ -1,0 +1,239 @@
+"""The records on disk: an artifact's identity (ArtifactSpec), ``items/<item>.json`` (ItemRecord) and
+``manifest.json`` (Manifest, rebuilt from the records), each a frozen dataclass read and written here."""
+
+from __future__ import annotations
+
+import json
+import re
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+from deflow_pipeline.config import content_hash
+from deflow_pipeline.errors import PipelineError
+from deflow_pipeline.store.files import _sha256_of, file_sha256
+
+MANIFEST_SCHEMA_VERSION = 1
+#: Names that may become file names inside an artifact: no separators, no leading dot, no "..".
+SAFE_NAME_PATTERN = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
+
+#: Item details that say how long or where, not what: left out of an artifact's content digest.
+VOLATILE_DETAILS = frozenset({"seconds", "traceback"})
+
+ItemStatus = Literal["done", "failed"]
+ArtifactStatus = Literal["complete", "incomplete", "failed"]
+
+
+@dataclass(frozen=True)
+class ArtifactSpec:
+    """What identifies an artifact: stage, config, inputs and the schema version of what it writes."""
+
+    stage: str
+    config: dict[str, Any]
+    inputs: dict[str, Any]
+    schema_version: int
+
+    @property
+    def artifact_id(self) -> str:
+        return content_hash(
+            {
+                "stage": self.stage,
+                "config": self.config,
+                "inputs": self.inputs,
+                "schema_version": self.schema_version,
+            }
+        )
+
+
+@dataclass(frozen=True)
+class FileEntry:
+    """A file of an artifact, relative to its folder, with the size, SHA-256 and modification time it had
+    when recorded."""
+
+    path: str
+    size_bytes: int
+    sha256: str
+    mtime_ns: int | None = None  # None: recorded by a version that kept no time (always re-hashed)
+
+    def to_json(self) -> dict[str, Any]:
+        value: dict[str, Any] = {"path": self.path, "size_bytes": self.size_bytes, "sha256": self.sha256}
+        if self.mtime_ns is not None:
+            value["mtime_ns"] = self.mtime_ns
+        return value
+
+    @classmethod
+    def from_json(cls, value: Any) -> FileEntry:
+        mtime = value.get("mtime_ns")
+        return cls(path=str(value["path"]), size_bytes=int(value["size_bytes"]), sha256=str(value["sha256"]),
+                   mtime_ns=int(mtime) if mtime is not None else None)
+
+    def problem(self, root: Path, rehash: bool = False) -> str | None:
+        """Why the file at ``root/path`` is not the one recorded, or None if it is.
+
+        Cheap when nothing changed: the size and modification time are compared, and only a file whose time
+        differs (changed in place, copied, touched) is hashed again (``rehash``: always, for silent bit rot).
+        """
+        path = root / self.path
+        try:
+            stat = path.stat()
+        except FileNotFoundError:
+            return f"{path}: missing"
+        if not path.is_file():
+            return f"{path}: not a file"
+        if stat.st_size != self.size_bytes:
+            return f"{path}: {stat.st_size} bytes, {self.size_bytes} recorded: changed since it was written"
+        if rehash or stat.st_mtime_ns != self.mtime_ns:
+            digest = file_sha256(path) if rehash else _sha256_of(str(path), stat.st_size, stat.st_mtime_ns)
+            if digest != self.sha256:
+                return f"{path}: content changed since it was written (SHA-256 {digest[:12]}…, {self.sha256[:12]}… recorded)"
+        return None
+
+    def is_present(self, root: Path) -> bool:
+        """There as recorded (see :meth:`problem`)."""
+        return self.problem(root) is None
+
+
+@dataclass(frozen=True)
+class ItemRecord:
+    """``items/<item>.json``: one item's outcome, written by the process that did it."""
+
+    item: str
+    status: ItemStatus
+    error: str | None = None
+    files: tuple[FileEntry, ...] = ()
+    details: Mapping[str, Any] = field(default_factory=dict)
+    finished: str = ""
+
+    def to_json(self) -> dict[str, Any]:
+        return {"item": self.item, "status": self.status, "error": self.error,
+                "files": [entry.to_json() for entry in self.files], "details": dict(self.details), "finished": self.finished}
+
+    @classmethod
+    def from_json(cls, value: Any) -> ItemRecord:
+        """Raises KeyError, TypeError or ValueError for a record that is not one."""
+        status = value["status"]
+        if status not in ("done", "failed"):
+            raise ValueError(f"status {status!r}")
+        return cls(item=str(value["item"]), status=status, error=value.get("error"),
+                   files=tuple(FileEntry.from_json(entry) for entry in value.get("files", [])),
+                   details=dict(value.get("details") or {}), finished=str(value.get("finished", "")))
+
+
+@dataclass(frozen=True)
+class ItemState:
+    """An item as the manifest sums it up: done (with its details), failed (with its error) or missing."""
+
+    status: Literal["done", "failed", "missing"]
+    details: Mapping[str, Any] = field(default_factory=dict)
+    error: str | None = None
+
+    def to_json(self) -> dict[str, Any]:
+        if self.status == "done":
+            return {"status": "done", "details": dict(self.details)}
+        if self.status == "failed":
+            return {"status": "failed", "error": self.error}
+        return {"status": "missing"}
+
+    @classmethod
+    def from_json(cls, value: Any) -> ItemState:
+        return cls(status=value["status"], details=dict(value.get("details") or {}), error=value.get("error"))
+
+
+@dataclass(frozen=True)
+class Manifest:
+    """``manifest.json``: what made an artifact and what it holds, rebuilt from the item records."""
+
+    stage: str
+    id: str
+    schema_version: int
+    config: Mapping[str, Any]
+    inputs: Mapping[str, Any]
+    code_version: Mapping[str, Any]
+    created: str
+    updated: str
+    status: ArtifactStatus
+    items: Mapping[str, ItemState]
+    files: tuple[FileEntry, ...]
+    stage_files: tuple[FileEntry, ...]
+    size_bytes: int
+    manifest_schema_version: int = MANIFEST_SCHEMA_VERSION
+
+    def items_with(self, status: str) -> list[str]:
+        return [item for item, state in self.items.items() if state.status == status]
+
+    def content_digest(self) -> str:
+        """What the artifact holds, as one hash: its done items and what their records say of them (pairs,
+        counts), without times. A consumer's id includes it, so changed data gives a new downstream artifact;
+        it does not depend on the code version, so a new commit alone does not."""
+        done = {item: {key: value for key, value in state.details.items() if key not in VOLATILE_DETAILS}
+                for item, state in self.items.items() if state.status == "done"}
+        return content_hash({"id": self.id, "items": done}, length=16)
+
+    def has_stage_file(self, path: str) -> bool:
+        return any(entry.path == path for entry in self.stage_files)
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "manifest_schema_version": self.manifest_schema_version,
+            "stage": self.stage,
+            "id": self.id,
+            "schema_version": self.schema_version,
+            "config": dict(self.config),
+            "inputs": dict(self.inputs),
+            "code_version": dict(self.code_version),
+            "created": self.created,
+            "updated": self.updated,
+            "status": self.status,
+            "items": {item: state.to_json() for item, state in self.items.items()},
+            "files": [entry.to_json() for entry in self.files],
+            "stage_files": [entry.to_json() for entry in self.stage_files],
+            "size_bytes": self.size_bytes,
+        }
+
+    @classmethod
+    def from_json(cls, value: Any) -> Manifest:
+        """Raises KeyError, TypeError or ValueError for a document that is not a manifest."""
+        return cls(
+            stage=str(value["stage"]), id=str(value["id"]), schema_version=int(value["schema_version"]),
+            config=dict(value.get("config") or {}), inputs=dict(value.get("inputs") or {}),
+            code_version=dict(value.get("code_version") or {}), created=str(value.get("created", "")),
+            updated=str(value.get("updated", "")), status=value["status"],
+            items={str(k): ItemState.from_json(v) for k, v in (value.get("items") or {}).items()},
+            files=tuple(FileEntry.from_json(e) for e in value.get("files", [])),
+            stage_files=tuple(FileEntry.from_json(e) for e in value.get("stage_files", [])),
+            size_bytes=int(value.get("size_bytes", 0)),
+            manifest_schema_version=int(value.get("manifest_schema_version", MANIFEST_SCHEMA_VERSION)),
+        )
+
+
+@dataclass(frozen=True)
+class InputArtifact:
+    """An artifact a stage reads, as found when the stage started: where it is and what its manifest said."""
+
+    path: Path
+    manifest: Manifest
+
+    @property
+    def id(self) -> str:
+        return self.path.name
+
+    @property
+    def digest(self) -> str:
+        return self.manifest.content_digest()
+
+    def damaged_files(self) -> list[str]:
+        """The recorded files that are not as recorded (cheap: sizes and times, hashes where a time differs)."""
+        return [problem for entry in self.manifest.files if (problem := entry.problem(self.path))]
+
+
+def read_manifest_file(path: Path) -> Manifest:
+    """The manifest at ``path``; a clear error if it is missing or not a manifest."""
+    try:
+        return Manifest.from_json(json.loads(Path(path).read_text()))
+    except FileNotFoundError:
+        raise PipelineError(f"{path}: no manifest (not an artifact of this store)") from None
+    except (OSError, ValueError, KeyError, TypeError, AttributeError) as error:
+        raise PipelineError(f"{path}: unreadable manifest ({type(error).__name__}: {error})") from None
+
+
