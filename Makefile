@@ -112,9 +112,10 @@ synth: install
 # with one thread each (on 2 cores: 1.3x the throughput of one run on both).
 BENCH_PARALLEL ?= 1
 # The headline runs first (their three seeds give the spread every verdict is read against), DeFlow beside FastFlow3D,
-# and the ablations longest first: two at a time finish near together, and a run cut short by the clock leaves
-# the headline done.
+# then FastFlow3D with one element of the authors' recipe changed at a time (docs/benchmark.md: why), then the
+# ablations longest first: two at a time finish near together, and a run cut short by the clock leaves the headline done.
 BENCH_RUNS = deflow fastflow3d fastflow3d-seed1 fastflow3d-seed2 deflow-seed1 deflow-seed2 \
+	fastflow3d-pytorch-init fastflow3d-clip5 fastflow3d-invalid-excluded \
 	deflow-gru8 gru-fastflow3d-loss deflow-gru2 seflow linear-deflow-loss linear-zeroflow-loss
 BENCH_THREADS = $(if $(filter 1,$(BENCH_PARALLEL)),,OMP_NUM_THREADS=1)
 

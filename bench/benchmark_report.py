@@ -53,6 +53,13 @@ PAPER: dict[str, tuple[float, float, float, float] | None] = {
 #: The headline models and their runs, one per seed: their spread is what every verdict is read against.
 SEEDS = {"deflow": ("deflow", "deflow-seed1", "deflow-seed2"), "fastflow3d": ("fastflow3d", "fastflow3d-seed1", "fastflow3d-seed2")}
 
+#: FastFlow3D with one element of the authors' recipe changed: (run, what changed).
+RECIPE_RUNS = (
+    ("fastflow3d-pytorch-init", "PyTorch's initialisation (the authors': xavier-uniform, zero bias)"),
+    ("fastflow3d-clip5", "gradient clipping at 5.0 on the mean loss (the authors' scale: 0.3125)"),
+    ("fastflow3d-invalid-excluded", "points absent at t1 left out of the loss (the authors': a zero residual)"),
+)
+
 #: The benchmark's aims for a recipe that converges: the seed spread of EPE 3-way (m), DeFlow's EPE FD over the
 #: ego-motion baseline's on the held-out scenes, the largest EPE FD change (m) between consecutive validations
 #: once past the first two epochs.
@@ -304,6 +311,19 @@ def write_results(report: Path, fit: Path, out: Path, workspace: Workspace) -> N
         shown = f"{_shown(run_name, three_way)} {mine:.4f} vs " + ", ".join(
             f"{_shown(o, three_way)} {v:.4f}" for o, v in zip(others, theirs))
         lines.append(f"| {claim} | {metric} | {shown} | {verdict} |")
+
+    recipe = [(name, what) for name, what in RECIPE_RUNS if name in rows]
+    if recipe and "fastflow3d" in three_way:
+        reference_3way, reference_fd = three_way["fastflow3d"].mean, fd["fastflow3d"].mean
+        lines += ["", "## FastFlow3D under the authors' recipe, one element at a time", "",
+                  f"Each run changes one element of the recipe against `fastflow3d` (its {len(three_way['fastflow3d'].values)} "
+                  f"seeds' mean: 3-way {reference_3way:.4f}, FD {reference_fd:.4f} m); \"better\" only beyond the seed spread.", "",
+                  "| run | what changes | EPE 3-way | EPE FD | FD/baseline | Dyn. IoU | better than the recipe |", "|---|---|---|---|---|---|---|"]
+        for name, what in recipe:
+            row = rows[name]
+            verdict = better_verdict(float(row["EPE 3-Way Average"]), [reference_3way], spread)
+            lines.append(f"| {name} | {what} | {_fmt(row['EPE 3-Way Average'])} | {_fmt(row['EPE/Foreground/Dynamic'])} | "
+                         f"{float(row['EPE/Foreground/Dynamic']) / baseline_fd:.2f} | {_fmt(row['Dynamic IoU'])} | {verdict} |")
 
     swings = {r.name: largest_swing(validation_curve(r.entries, "EPE/Foreground/Dynamic"), after=2) for r in runs}
     deflow_ratio = fd["deflow"].mean / baseline_fd if "deflow" in fd else float("nan")

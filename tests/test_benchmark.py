@@ -27,6 +27,8 @@ BENCHMARK = REPO / "pipelines" / "benchmark"
 EVALS = ("report", "train-fit")  # the benchmark's eval configs; every other file is a run
 #: What each benchmark run may change against the headline DeFlow run; everything else must be equal.
 ABLATED = {"model", "loss", "seed"}
+#: The elements of the authors' recipe the FastFlow3D recipe runs change, one each.
+RECIPE = {"weight_init", "grad_clip_norm", "invalid_points"}
 
 
 def _runs() -> dict[str, TrainConfig]:
@@ -38,12 +40,16 @@ def test_every_benchmark_run_shares_data_budget_and_optimiser_and_the_report_sco
     reference = runs["deflow"].identity()
     for name, config in runs.items():
         differing = {key for key, value in config.identity().items() if reference.get(key) != value}
-        assert differing <= ABLATED | {"pseudolabels", "seflow"}, (name, differing)
+        assert differing <= ABLATED | RECIPE | {"pseudolabels", "seflow"}, (name, differing)
         assert config.model.voxel_size_m == runs["deflow"].model.voxel_size_m  # "at the same resolution"
         assert config.model.point_cloud_range_m == runs["deflow"].model.point_cloud_range_m
     for headline in ("deflow", "fastflow3d"):  # three seeds each: the spread every verdict is read against
         assert [runs[name].seed for name in (headline, f"{headline}-seed1", f"{headline}-seed2")] == [0, 1, 2]
     assert [runs[name].model.gru_iterations for name in ("deflow-gru2", "deflow", "deflow-gru8")] == [2, 4, 8]
+    baseline = runs["fastflow3d"].identity()
+    changed = {name: {key for key, value in config.identity().items() if baseline.get(key) != value}
+               for name, config in runs.items() if name.startswith("fastflow3d-") and "seed" not in name}
+    assert sorted(changed.values(), key=sorted) == [{"grad_clip_norm"}, {"invalid_points"}, {"weight_init"}], changed
     assert {runs[name].loss for name in ("fastflow3d", "linear-zeroflow-loss", "linear-deflow-loss")} == {"fastflow3d", "zeroflow", "deflow"}
 
     report = EvalConfig.load(BENCHMARK / "report.yaml")

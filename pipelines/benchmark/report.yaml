@@ -7,6 +7,9 @@ eval:
     - pipelines/benchmark/fastflow3d.yaml
     - pipelines/benchmark/fastflow3d-seed1.yaml
     - pipelines/benchmark/fastflow3d-seed2.yaml
+    - pipelines/benchmark/fastflow3d-pytorch-init.yaml
+    - pipelines/benchmark/fastflow3d-clip5.yaml
+    - pipelines/benchmark/fastflow3d-invalid-excluded.yaml
     - pipelines/benchmark/deflow.yaml
     - pipelines/benchmark/deflow-seed1.yaml
     - pipelines/benchmark/deflow-seed2.yaml

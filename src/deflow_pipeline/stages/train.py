@@ -265,7 +265,7 @@ class _Training:
                     raise stopped(in_validation=True)
                 state.validation_pending = False
                 checkpointer.save_last(model, optimizer, state)
-            state.validation_pending = False
+            state.validation_pending = False  # (also when there is no validation split to redo it on)
             micro: Iterator[PairBatch] | None = None
             for step in range(state.step, self.total_steps):  # step: the 0-based index of the optimizer step taken now
                 epoch, position = divmod(step, batches.steps_per_epoch)
