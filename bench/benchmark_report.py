@@ -166,18 +166,20 @@ CURVES_FIGURE = "benchmark-curves.png"
 
 
 def _curves_figure(path: Path, runs: list[Run]) -> None:
-    """Validation EPE FD and EPE 3-way after each epoch: the headline models' seeds in colour, the ablations grey."""
+    """Validation EPE FD and EPE 3-way after each epoch: the headline models in colour (a line style per seed),
+    every other run grey."""
     fig, axes = plt.subplots(1, 2, figsize=(11, 4))
     colours = {"deflow": "C0", "fastflow3d": "C1"}
     for r in runs:
         model = _model_of(r.name)
-        style = ({"color": colours[model], "lw": 1.6, "marker": "o", "ms": 3, "label": r.name} if model in SEEDS
+        seed_style = ("-", "--", ":")[SEEDS[model].index(r.name)] if model in SEEDS else "-"
+        style = ({"color": colours[model], "lw": 1.6, "ls": seed_style, "marker": "o", "ms": 3, "label": r.name} if model in SEEDS
                  else {"color": "0.6", "lw": 0.9, "ls": "--", "label": None})
         for ax, metric in zip(axes, ("EPE/Foreground/Dynamic", "EPE 3-Way Average")):
             curve = validation_curve(r.entries, metric)
             ax.plot(range(1, len(curve) + 1), curve, **style)
     for ax, title in zip(axes, ("Validation EPE FD", "Validation EPE 3-way")):
-        ax.set(xlabel="epoch", ylabel="metres", title=f"{title} (bench/val; ablations grey)")
+        ax.set(xlabel="epoch", ylabel="metres", title=f"{title} (bench/val; other runs grey)")
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=7)
     fig.tight_layout()
