@@ -53,9 +53,10 @@ $(VENV)/.crosscheck: $(VENV)/.installed
 test: install $(VENV)/.crosscheck
 	$(BIN)/python -m pytest $(PYTEST_ARGS)
 
+# ruff, then mypy on src/ as pyproject's [tool.mypy] says (the pydantic plugin reads the configs' fields).
 lint: install
 	$(BIN)/ruff check src tests bench
-	$(BIN)/python -m mypy  # src/, as pyproject's [tool.mypy] says (the pydantic plugin reads the configs' fields)
+	$(BIN)/python -m mypy
 
 preprocess: install
 ifeq ($(BACKEND),slurm)
@@ -115,7 +116,7 @@ BENCH_PARALLEL ?= 1
 # then FastFlow3D with one element of the authors' recipe changed at a time (docs/benchmark.md: why), then the
 # ablations longest first: two at a time finish near together, and a run cut short by the clock leaves the headline done.
 BENCH_RUNS = deflow fastflow3d fastflow3d-seed1 fastflow3d-seed2 deflow-seed1 deflow-seed2 \
-	fastflow3d-pytorch-init fastflow3d-clip5 fastflow3d-invalid-excluded \
+	fastflow3d-pytorch-init fastflow3d-clip5 fastflow3d-invalid-excluded fastflow3d-pytorch-init-seed1 fastflow3d-pytorch-init-seed2 \
 	deflow-gru8 gru-fastflow3d-loss deflow-gru2 seflow linear-deflow-loss linear-zeroflow-loss
 BENCH_THREADS = $(if $(filter 1,$(BENCH_PARALLEL)),,OMP_NUM_THREADS=1)
 

@@ -50,8 +50,10 @@ PAPER: dict[str, tuple[float, float, float, float] | None] = {
     "seflow": None,
 }
 
-#: The headline models and their runs, one per seed: their spread is what every verdict is read against.
-SEEDS = {"deflow": ("deflow", "deflow-seed1", "deflow-seed2"), "fastflow3d": ("fastflow3d", "fastflow3d-seed1", "fastflow3d-seed2")}
+#: The models trained with three seeds, and their runs, one per seed: their spread is what every verdict is read
+#: against. The headline models, and FastFlow3D with PyTorch's initialisation (the recipe element that mattered).
+SEEDS = {"deflow": ("deflow", "deflow-seed1", "deflow-seed2"), "fastflow3d": ("fastflow3d", "fastflow3d-seed1", "fastflow3d-seed2"),
+         "fastflow3d-pytorch-init": ("fastflow3d-pytorch-init", "fastflow3d-pytorch-init-seed1", "fastflow3d-pytorch-init-seed2")}
 
 #: FastFlow3D with one element of the authors' recipe changed: (run, what changed).
 RECIPE_RUNS = (
@@ -169,7 +171,7 @@ def _curves_figure(path: Path, runs: list[Run]) -> None:
     """Validation EPE FD and EPE 3-way after each epoch: the headline models in colour (a line style per seed),
     every other run grey."""
     fig, axes = plt.subplots(1, 2, figsize=(11, 4))
-    colours = {"deflow": "C0", "fastflow3d": "C1"}
+    colours = {"deflow": "C0", "fastflow3d": "C1", "fastflow3d-pytorch-init": "C2"}
     for r in runs:
         model = _model_of(r.name)
         seed_style = ("-", "--", ":")[SEEDS[model].index(r.name)] if model in SEEDS else "-"
@@ -292,7 +294,7 @@ def write_results(report: Path, fit: Path, out: Path, workspace: Workspace) -> N
     three_way, fd = _seeds(rows, "EPE 3-Way Average"), _seeds(rows, "EPE/Foreground/Dynamic")
     spread = seed_spread(three_way.values())
     lines += ["", "## Seeds: what changing only the seed does", "",
-              "Each headline model trained with seeds 0, 1 and 2 (nothing else differs), scored on bench-holdout/val. "
+              "Each model here trained with seeds 0, 1 and 2 (nothing else differs), scored on bench-holdout/val. "
               "Mean ± sample standard deviation; spread: the largest difference between two seeds. The largest "
               f"3-way spread, **{spread:.4f} m**, is what every verdict below is read against.", "",
               "| model | seeds | EPE 3-way | 3-way spread | EPE FD | FD spread | FD/baseline (each seed) |", "|---|---|---|---|---|---|---|"]
@@ -319,13 +321,14 @@ def write_results(report: Path, fit: Path, out: Path, workspace: Workspace) -> N
         reference_3way, reference_fd = three_way["fastflow3d"].mean, fd["fastflow3d"].mean
         lines += ["", "## FastFlow3D under the authors' recipe, one element at a time", "",
                   f"Each run changes one element of the recipe against `fastflow3d` (its {len(three_way['fastflow3d'].values)} "
-                  f"seeds' mean: 3-way {reference_3way:.4f}, FD {reference_fd:.4f} m); \"better\" only beyond the seed spread.", "",
+                  f"seeds' mean: 3-way {reference_3way:.4f}, FD {reference_fd:.4f} m); a run with seeds is their mean; "
+                  "\"better\" only beyond the seed spread.", "",
                   "| run | what changes | EPE 3-way | EPE FD | FD/baseline | Dyn. IoU | better than the recipe |", "|---|---|---|---|---|---|---|"]
         for name, what in recipe:
-            row = rows[name]
-            verdict = better_verdict(float(row["EPE 3-Way Average"]), [reference_3way], spread)
-            lines.append(f"| {name} | {what} | {_fmt(row['EPE 3-Way Average'])} | {_fmt(row['EPE/Foreground/Dynamic'])} | "
-                         f"{float(row['EPE/Foreground/Dynamic']) / baseline_fd:.2f} | {_fmt(row['Dynamic IoU'])} | {verdict} |")
+            mine = {metric: _score(rows, name, metric) for metric in ("EPE 3-Way Average", "EPE/Foreground/Dynamic", "Dynamic IoU")}
+            verdict = better_verdict(mine["EPE 3-Way Average"], [reference_3way], spread)
+            lines.append(f"| {_shown(name, three_way)} | {what} | {mine['EPE 3-Way Average']:.4f} | {mine['EPE/Foreground/Dynamic']:.4f} | "
+                         f"{mine['EPE/Foreground/Dynamic'] / baseline_fd:.2f} | {mine['Dynamic IoU']:.4f} | {verdict} |")
 
     swings = {r.name: largest_swing(validation_curve(r.entries, "EPE/Foreground/Dynamic"), after=2) for r in runs}
     deflow_ratio = fd["deflow"].mean / baseline_fd if "deflow" in fd else float("nan")

@@ -1,6 +1,6 @@
 # The FastFlow3D baseline (linear decoder, FastFlow3D loss) at the recommended recipe.
 # On the synthetic benchmark (1 m pillars, 300 steps) this recipe's FastFlow3D collapsed to predicting no motion in
-# 3 of 3 seeds, and `weight_init: pytorch` avoided it in a first run (docs/benchmark.md); not measured at this scale.
+# 3 of 3 seeds, and with `weight_init: pytorch` none of 3 did (docs/benchmark.md); not measured at this scale.
 train:
   train_data: av2/train
   val_data: av2/val

@@ -43,7 +43,7 @@ def test_every_benchmark_run_shares_data_budget_and_optimiser_and_the_report_sco
         assert differing <= ABLATED | RECIPE | {"pseudolabels", "seflow"}, (name, differing)
         assert config.model.voxel_size_m == runs["deflow"].model.voxel_size_m  # "at the same resolution"
         assert config.model.point_cloud_range_m == runs["deflow"].model.point_cloud_range_m
-    for headline in ("deflow", "fastflow3d"):  # three seeds each: the spread every verdict is read against
+    for headline in ("deflow", "fastflow3d", "fastflow3d-pytorch-init"):  # three seeds each: the spread verdicts are read against
         assert [runs[name].seed for name in (headline, f"{headline}-seed1", f"{headline}-seed2")] == [0, 1, 2]
     assert [runs[name].model.gru_iterations for name in ("deflow-gru2", "deflow", "deflow-gru8")] == [2, 4, 8]
     baseline = runs["fastflow3d"].identity()

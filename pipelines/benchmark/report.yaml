@@ -8,6 +8,8 @@ eval:
     - pipelines/benchmark/fastflow3d-seed1.yaml
     - pipelines/benchmark/fastflow3d-seed2.yaml
     - pipelines/benchmark/fastflow3d-pytorch-init.yaml
+    - pipelines/benchmark/fastflow3d-pytorch-init-seed1.yaml
+    - pipelines/benchmark/fastflow3d-pytorch-init-seed2.yaml
     - pipelines/benchmark/fastflow3d-clip5.yaml
     - pipelines/benchmark/fastflow3d-invalid-excluded.yaml
     - pipelines/benchmark/deflow.yaml
