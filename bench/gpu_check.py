@@ -75,8 +75,8 @@ def throughput(pair: dict[str, Any], device: torch.device, bf16: bool, compiled:
     def step() -> None:
         with autocast:
             output = network(many.pc0, many.pc0_batch, many.pc1, many.pc1_batch, batch)
-            loss = batch_loss("deflow", output.flow_residual_m.float(), many.flow, output.in_range & many.flow_is_valid,
-                              many.flow_category, many.pc0_batch, batch)
+            loss = batch_loss("deflow", output.flow_residual_m.float(), many.labels.flow_residual_m, output.in_range & many.labels.is_valid,
+                              many.labels.category, many.pc0_batch, batch)
         loss.backward()
         optimizer.step()
         optimizer.zero_grad(set_to_none=True)

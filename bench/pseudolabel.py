@@ -60,12 +60,12 @@ def main() -> None:
     for path in sorted((data.artifact_path / "data").glob("*.h5")):
         with open_pseudolabels_file(labels.artifact_path / "data" / path.name) as handle:
             for pair in iter_pairs(path):
-                assert pair.flow_residual_m is not None and pair.flow_is_valid is not None and pair.flow_category is not None
-                valid = pair.flow_is_valid
-                speed = np.linalg.norm(pair.flow_residual_m, axis=1)[valid] * 10  # m/s
+                assert pair.labels is not None
+                valid = pair.labels.is_valid
+                speed = np.linalg.norm(pair.labels.flow_residual_m, axis=1)[valid] * 10  # m/s
                 dynamic_all.append(handle[pair.group_name]["pc0_dynamic"][()][valid] > 0)
                 truth_all.append(speed >= 0.5)
-                category_all.append(pair.flow_category[valid])
+                category_all.append(pair.labels.category[valid])
                 speed_all.append(speed)
     dynamic, truth, category, speed = (np.concatenate(v) for v in (dynamic_all, truth_all, category_all, speed_all))
     by_class = {NAMES[int(c)]: _rates(dynamic[category == c], truth[category == c]) for c in np.unique(category[truth])}

@@ -48,7 +48,7 @@ slurm:
     time: "02:00:00"
   eval:
     shards: 16
-    gpus_per_node: 1                       # eval predicts what is missing first
+    gpus_per_node: 0                       # reads the infer steps' predictions (a lone `submit eval` makes missing ones here)
     cpus_per_task: 8
     mem: 32G
     time: "02:00:00"

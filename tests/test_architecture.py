@@ -17,8 +17,9 @@ from deflow_pipeline.kernel import Stage
 from deflow_pipeline.stages import STAGE_NAMES, STAGES, get_stage
 
 PACKAGE = REPO / "src" / "deflow_pipeline"
-#: The layer above the stages: it may import them (and holds no stage logic).
-TOP = {"deflow_pipeline.cli", "deflow_pipeline.slurm", "deflow_pipeline.__main__"}
+#: The layer above the stages: it may import them (and holds no stage logic): the chain a pipeline file
+#: declares, its cluster jobs, the command line.
+TOP = {"deflow_pipeline.pipeline", "deflow_pipeline.cli", "deflow_pipeline.slurm", "deflow_pipeline.__main__"}
 
 
 def _module_name(path: Path) -> str:

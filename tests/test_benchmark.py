@@ -66,7 +66,8 @@ def test_every_benchmark_run_shares_data_budget_and_optimiser_and_the_report_sco
     assert listed is not None and sorted(listed.group(1).replace("\\\n", " ").split()) == sorted(runs)
     # Every file is a valid pipeline (the SeFlow run chains its pseudo-labels).
     workspace = Workspace.at(Store(REPO / "no-store"), REPO / "data_manifest.yaml")
-    assert [step.stage for step in pipeline_steps(BENCHMARK / "seflow.yaml", workspace)][-2:] == ["pseudolabel", "train"]
+    steps = pipeline_steps(BENCHMARK / "seflow.yaml", workspace)
+    assert steps[-1].stage == "train" and "pseudolabel" in steps[-1].needs and "pseudolabel" in [step.key for step in steps[:-1]]
 
 
 def test_the_benchmark_generator_draws_avs_mix_of_static_clutter_and_few_movers() -> None:
@@ -147,9 +148,9 @@ def excerpt_pairs(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def test_split_statistics_count_av2s_own_dynamic_flags_on_the_excerpt(excerpt_pairs: Path) -> None:
     stats = split_stats(excerpt_pairs)
     (pair,) = [pair for path in sorted((excerpt_pairs / "data").rglob("*.h5")) for pair in iter_pairs(path)]
-    close = pair.flow_is_valid & np.all(np.abs(pair.pc0_ego1_m[:, :2]) <= 35, axis=1)
+    close = pair.labels.is_valid & np.all(np.abs(pair.pc0_ego1_m[:, :2]) <= 35, axis=1)
     # av2's is_dynamic flag (made by av2's own recipe from the same labels) agrees with the speed rule.
-    assert stats.dynamic_share * stats.scored_points_per_pair == pytest.approx(int(pair.flow_is_dynamic_av2[close].sum()))
+    assert stats.dynamic_share * stats.scored_points_per_pair == pytest.approx(int(pair.av2_truth.is_dynamic[close].sum()))
     assert stats.pairs == 1 and stats.raw_points_per_sweep == pair.num_points_raw_0
     assert 0.05 < stats.foreground_share < 0.2 and 0.01 < stats.dynamic_share < 0.05
     assert max(stats.category_share_of_foreground, key=stats.category_share_of_foreground.get) == "REGULAR_VEHICLE"

@@ -49,10 +49,10 @@ def frames(tmp_path_factory: pytest.TempPathFactory) -> list[tuple[np.ndarray, n
     out = []
     for path in sorted((artifact / "data").glob("*.h5")):
         for pair in iter_pairs(path):
-            assert pair.flow_residual_m is not None and pair.flow_is_valid is not None and pair.flow_category is not None
+            assert pair.labels is not None
             points = evaluation_points(pair.pc0_ego0_m, pair.ego1_SE3_ego0_av2, pair.pc0_rows)
-            use = points.evaluated & pair.flow_is_valid
-            out.append((points.points_ego0_m[use], pair.flow_residual_m[use].astype(np.float64), pair.flow_category[use]))
+            use = points.evaluated & pair.labels.is_valid
+            out.append((points.points_ego0_m[use], pair.labels.flow_residual_m[use].astype(np.float64), pair.labels.category[use]))
     return out
 
 

@@ -72,10 +72,10 @@ def _noisy_submission(data: Path, out: Path) -> Path:
     folder = out / "noisy"
     for path in sorted((data / "data").glob("*.h5")):
         for pair in iter_pairs(path):
-            assert pair.flow_residual_m is not None and pair.pc0_ego0_m is not None and pair.ego1_SE3_ego0_av2 is not None
+            assert pair.labels is not None
             angle = rng.normal(0, 0.2)
             rotation = np.array([[np.cos(angle), -np.sin(angle), 0], [np.sin(angle), np.cos(angle), 0], [0, 0, 1]])
-            residual = pair.flow_residual_m @ rotation.T * rng.uniform(0.6, 1.2) + rng.normal(0, 0.03, pair.flow_residual_m.shape)
+            residual = pair.labels.flow_residual_m @ rotation.T * rng.uniform(0.6, 1.2) + rng.normal(0, 0.03, pair.labels.flow_residual_m.shape)
             rows = submission_rows(evaluation_points(pair.pc0_ego0_m, pair.ego1_SE3_ego0_av2, pair.pc0_rows), residual)
             write_output_file(rows.flow_m, rows.is_dynamic, (pair.log_id, pair.timestamp_ns_0), folder)
     return Path(shutil.make_archive(str(out / "noisy"), "zip", folder))
@@ -152,8 +152,8 @@ def test_the_challenge_s_own_loader_and_evaluator_find_our_points_and_numbers(so
         # points av2's ground rule removes, which the challenge keeps (14 in the sweep; some in range).
         extras = 0
         for pair in iter_pairs(next((data / "data").glob("*.h5"))):
-            assert pair.challenge2024 is not None and pair.flow_residual_m is not None
-            chosen = challenge_points(pair.pc0_ego0_m, pair.flow_residual_m, pair.flow_is_valid, pair.flow_category,
+            assert pair.challenge2024 is not None and pair.labels is not None
+            chosen = challenge_points(pair.pc0_ego0_m, pair.labels.flow_residual_m, pair.labels.is_valid, pair.labels.category,
                                       pair.challenge2024, pair.ego1_SE3_ego0)
             extras += chosen.num_extra
             assert len(chosen.points_ego1_m) < int(evaluation_points(pair.pc0_ego0_m, pair.ego1_SE3_ego0_av2, pair.pc0_rows).evaluated.sum()) - 20_000

@@ -27,5 +27,5 @@ def test_forked_workers_read_what_one_process_reads(tmp_path, make_dataset) -> N
         expected = serial[indices[0]]
         assert batch.keys == [expected["key"]]
         # the same bytes read from the same file in a worker and in the parent: no arithmetic, so exact
-        torch.testing.assert_close(batch.pc0, torch.from_numpy(expected["pc0"]).float(), rtol=0, atol=0)
-        np.testing.assert_array_equal(batch.flow.numpy(), expected["flow"])
+        torch.testing.assert_close(batch.pc0, torch.from_numpy(expected["pair"].pc0_ego1_m).float(), rtol=0, atol=0)
+        np.testing.assert_array_equal(batch.require_labels().flow_residual_m.numpy(), expected["pair"].require_labels().flow_residual_m)

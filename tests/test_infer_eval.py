@@ -98,16 +98,16 @@ def test_our_ground_truth_equals_av2s_own_annotation_files(workspace: dict[str, 
     assert len(files) == 3
     for path in files:
         pair = read_pair(workspace["data"] / "data" / f"{path.parent.name}.h5", path.stem)
-        assert pair.flow_av2_m is not None and pair.flow_is_dynamic_av2 is not None and pair.flow_is_valid is not None
+        assert pair.av2_truth is not None and pair.labels is not None
         points = evaluation_points(pair.pc0_ego0_m, pair.ego1_SE3_ego0_av2, pair.pc0_rows)
         use = points.evaluated
         theirs = pd.read_feather(path)
         # Bit for bit by construction (av2's and kornia's own functions on av2's arrays: deflow_pipeline.av2_rigid and
         # labels), so on any CPU; validity and category are float64 decisions, equal away from cuboid faces.
-        np.testing.assert_array_equal(pair.flow_av2_m[use], theirs[["flow_tx_m", "flow_ty_m", "flow_tz_m"]].to_numpy(), err_msg=path.name)
-        np.testing.assert_array_equal(pair.flow_is_dynamic_av2[use], theirs["is_dynamic"].to_numpy())
-        np.testing.assert_array_equal(pair.flow_is_valid[use], theirs["is_valid"].to_numpy())
-        np.testing.assert_array_equal(pair.flow_category[use], theirs["category_indices"].to_numpy())
+        np.testing.assert_array_equal(pair.av2_truth.flow_m[use], theirs[["flow_tx_m", "flow_ty_m", "flow_tz_m"]].to_numpy(), err_msg=path.name)
+        np.testing.assert_array_equal(pair.av2_truth.is_dynamic[use], theirs["is_dynamic"].to_numpy())
+        np.testing.assert_array_equal(pair.labels.is_valid[use], theirs["is_valid"].to_numpy())
+        np.testing.assert_array_equal(pair.labels.category[use], theirs["category_indices"].to_numpy())
         np.testing.assert_array_equal(points.is_close[use], theirs["is_close"].to_numpy())
         assert theirs["is_dynamic"].any() and (~theirs["is_dynamic"]).any()
 
@@ -474,7 +474,7 @@ def test_a_presentation_setting_redraws_the_report_and_evaluates_nothing_again(w
 def test_the_distance_table_counts_every_labelled_point_and_the_figures_show_the_model_grid(workspace: dict[str, Path]) -> None:
     result = evaluate(EvalConfig(data="mini/val", runs=[str(workspace["checkpoint"])], subset="all", bev_pairs=1),
                       Workspace.at(Store(workspace["store"]), workspace["manifest"]), CPU)
-    distances = np.concatenate([np.linalg.norm(pair.pc0_ego0_m[pair.flow_is_valid, :2].astype(np.float64), axis=1)
+    distances = np.concatenate([np.linalg.norm(pair.pc0_ego0_m[pair.labels.is_valid, :2].astype(np.float64), axis=1)
                                 for path in sorted((workspace["data"] / "data").glob("*.h5")) for pair in iter_pairs(path)])
     counts = np.histogram(distances, bins=[0, 35, 50, 75, 100, np.inf])[0]
     report = (result.artifact_path / "report.md").read_text()

@@ -16,7 +16,8 @@ import torch
 from av2.torch.data_loaders.scene_flow import SceneFlowDataloader
 from conftest import REPO_MANIFEST, SAMPLE_ROOT, VAL_LOG, VAL_LOG_ID
 
-from deflow_pipeline.pairs import PAIRS_SCHEMA_VERSION, iter_pairs, read_index
+from deflow_pipeline.errors import PipelineError
+from deflow_pipeline.pairs import LABELS_ONLY, NO_PARTS, PAIRS_SCHEMA_VERSION, iter_pairs, read_index, read_pair
 from deflow_pipeline.stages.preprocess import PreprocessConfig, preprocess
 from deflow_pipeline.store import Store
 from deflow_pipeline.workspace import Workspace
@@ -63,17 +64,17 @@ def test_matches_av2_flow_labels_and_ground(val_artifact: Path, av2_reference) -
 
     # Full flow of every kept point = rigid + residual, against av2's label.
     index = pair.pc0_index
-    position_t1 = pair.pc0_ego1_m.astype(np.float64) + pair.flow_residual_m
+    position_t1 = pair.pc0_ego1_m.astype(np.float64) + pair.labels.flow_residual_m
     full_flow = position_t1 - raw0[index]
     np.testing.assert_allclose(full_flow, flow.flow.numpy()[index], atol=2e-3)
     # Validity and category are decisions on float64 geometry, equal to av2's for every point farther than float64
     # rounding (~1e-13 m) from a cuboid face: no point of the excerpt is that close, so they are equal here.
-    np.testing.assert_array_equal(pair.flow_is_valid, flow.is_valid.numpy()[index])
-    np.testing.assert_array_equal(pair.flow_category, flow.category_indices.numpy()[index])
+    np.testing.assert_array_equal(pair.labels.is_valid, flow.is_valid.numpy()[index])
+    np.testing.assert_array_equal(pair.labels.category, flow.category_indices.numpy()[index])
     # our float64 labels' dynamic flag (not av2's float32 one, stored apart) may differ at the 0.05 m threshold
-    dynamic = np.linalg.norm(pair.flow_residual_m, axis=1) >= 0.05
+    dynamic = np.linalg.norm(pair.labels.flow_residual_m, axis=1) >= 0.05
     assert (dynamic != flow.is_dynamic.numpy()[index]).sum() <= 5
-    assert dynamic.sum() > 100 and (pair.flow_category > 0).sum() > 1000  # a scene with moving objects
+    assert dynamic.sum() > 100 and (pair.labels.category > 0).sum() > 1000  # a scene with moving objects
 
     # Frames: pc0 is sweep t0 moved by the ego motion, pc1 is sweep t1 unchanged.
     np.testing.assert_allclose(pair.ego1_SE3_ego0, ego1_SE3_ego0.matrix().numpy().reshape(4, 4), atol=2e-3)
@@ -117,13 +118,32 @@ def test_index_lists_pairs_without_opening_files(val_artifact: Path) -> None:
     assert row["num_points_0"] == len(pair.pc0_ego1_m) and row["num_points_1"] == len(pair.pc1_ego1_m)
 
 
+def test_a_reader_gets_the_parts_it_asks_for_and_a_clear_error_for_one_it_did_not(val_artifact: Path) -> None:
+    path = val_artifact / "data" / f"{VAL_LOG_ID}.h5"
+    (full,) = list(iter_pairs(path))
+    (bare,) = list(iter_pairs(path, parts=NO_PARTS))  # inference, self-supervised training
+    (labelled,) = list(iter_pairs(path, parts=LABELS_ONLY))  # training
+    assert full.labels is not None and full.av2_truth is not None and full.challenge2024 is not None
+    assert bare.labels is None and bare.av2_truth is None and bare.challenge2024 is None
+    assert labelled.labels is not None and labelled.av2_truth is None and labelled.challenge2024 is None
+    np.testing.assert_array_equal(labelled.labels.flow_residual_m, full.labels.flow_residual_m)
+    for name in ("pc0_ego0_m", "pc0_ego1_m", "pc1_ego1_m", "pc0_index", "ego1_SE3_ego0", "ego1_SE3_ego0_av2"):
+        np.testing.assert_array_equal(getattr(bare, name), getattr(full, name), err_msg=name)  # whatever the parts
+    with pytest.raises(PipelineError, match=f"pair {VAL_LOG_ID}/{full.group_name} has no flow labels"):
+        bare.require_labels()
+    with pytest.raises(PipelineError, match="has no av2 ground truth"):
+        labelled.require_av2_truth()
+    with pytest.raises(ValueError, match="unknown pair part"):
+        read_pair(path, full.group_name, parts={"flow"})  # type: ignore[arg-type]
+
+
 def test_test_split_has_unlabelled_pairs_with_the_same_points(tmp_path: Path, val_artifact: Path) -> None:
     result = preprocess(PreprocessConfig(dataset="av2-sample", split="test"), Workspace.at(Store(tmp_path), REPO_MANIFEST))
     assert result.status == "complete"
     assert result.artifact_id != val_artifact.name
     (test_pair,) = list(iter_pairs(result.artifact_path / "data" / f"{VAL_LOG_ID}.h5"))
     (val_pair,) = list(iter_pairs(val_artifact / "data" / f"{VAL_LOG_ID}.h5"))
-    assert not test_pair.is_labelled and test_pair.flow_residual_m is None
+    assert not test_pair.is_labelled and test_pair.labels is None and test_pair.av2_truth is None
     np.testing.assert_array_equal(test_pair.pc0_ego1_m, val_pair.pc0_ego1_m)
     np.testing.assert_array_equal(test_pair.pc1_index, val_pair.pc1_index)
     with h5py.File(result.artifact_path / "data" / f"{VAL_LOG_ID}.h5", "r") as handle:

@@ -67,8 +67,8 @@ def test_dufomap_labels_match_the_synthetic_truth_deterministically_and_resume(w
             mine = labels[f"{path.stem}/{pair.group_name}"]
             assert len(mine["pc0_dynamic"]) == len(pair.pc0_ego1_m) and len(mine["pc1_cluster"]) == len(pair.pc1_ego1_m)
             assert set(np.unique(mine["pc0_cluster"][mine["pc0_dynamic"] == 0])) <= {0}  # clusters only of dynamic points
-            assert pair.flow_residual_m is not None and pair.flow_is_valid is not None
-            truth = (np.linalg.norm(pair.flow_residual_m, axis=1) >= 0.05) & pair.flow_is_valid
+            assert pair.labels is not None
+            truth = (np.linalg.norm(pair.labels.flow_residual_m, axis=1) >= 0.05) & pair.labels.is_valid
             dynamic = mine["pc0_dynamic"] > 0
             hits, wrong, missed = hits + int((dynamic & truth).sum()), wrong + int((dynamic & ~truth).sum()), missed + int((~dynamic & truth).sum())
     precision, recall = hits / (hits + wrong), hits / (hits + missed)

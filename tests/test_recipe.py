@@ -133,16 +133,16 @@ def test_invalid_points_enter_the_loss_with_the_ego_motion_as_the_authors_do(wor
                 "max_steps": 1, "loss": "fastflow3d"}
     dataset = PairDataset(workspace.store.root / "preprocess" / TrainStage()._inputs(_config(**settings), workspace).train.id)
     batch = collate_pairs([dataset[k] for k in range(len(dataset))])
-    assert batch.flow is not None and batch.flow_is_valid is not None
-    invalid = ~batch.flow_is_valid
+    assert batch.labels is not None
+    invalid = ~batch.labels.is_valid
     assert invalid.sum() > 0 and batch.pc0[invalid].abs().max() < 38.4  # inside the model's grid
     in_range = torch.ones_like(invalid)
     in_range[:5] = False
-    target, use = loss_targets(in_range, batch.flow, batch.flow_is_valid, "zero_residual")
+    target, use = loss_targets(in_range, batch.labels.flow_residual_m, batch.labels.is_valid, "zero_residual")
     assert torch.equal(use, in_range) and torch.count_nonzero(target[invalid]) == 0
-    torch.testing.assert_close(target[~invalid], batch.flow[~invalid], rtol=0, atol=0)
-    target, use = loss_targets(in_range, batch.flow, batch.flow_is_valid, "exclude")
-    assert torch.equal(use, in_range & batch.flow_is_valid) and target is batch.flow
+    torch.testing.assert_close(target[~invalid], batch.labels.flow_residual_m[~invalid], rtol=0, atol=0)
+    target, use = loss_targets(in_range, batch.labels.flow_residual_m, batch.labels.is_valid, "exclude")
+    assert torch.equal(use, in_range & batch.labels.is_valid) and target is batch.labels.flow_residual_m
     # Through the trainer: the first step's loss (same weights, same pairs) moves with the setting. CPU training is
     # deterministic here, so were the setting ignored the two losses would be equal to the last bit.
     losses = {}
@@ -155,20 +155,20 @@ def test_invalid_points_enter_the_loss_with_the_ego_motion_as_the_authors_do(wor
 def test_augmentation_keeps_each_label_on_its_point_and_is_reproducible(workspace: Workspace) -> None:
     dataset = PairDataset(workspace.store.root / "preprocess" / TrainStage()._inputs(_config(), workspace).train.id)
     batch = collate_pairs([dataset[0], dataset[1]])
-    assert batch.flow is not None
+    assert batch.labels is not None
     assert augment_batch(batch, AugmentConfig(), 0, 0, 0) is batch  # off: the very same batch
     config = AugmentConfig(height_p=1.0, flip_p=0.5)
     seen_flips = set()
     for step in range(8):
         moved = augment_batch(batch, config, 0, step, 0)
         again = augment_batch(batch, config, 0, step, 0)
-        assert torch.equal(moved.pc0, again.pc0) and torch.equal(moved.flow, again.flow)  # type: ignore[arg-type]
+        assert torch.equal(moved.pc0, again.pc0) and torch.equal(moved.labels.flow_residual_m, again.labels.flow_residual_m)  # type: ignore[union-attr]
         for b in range(batch.batch_size):
             mine0, mine1 = batch.pc0_batch == b, batch.pc1_batch == b
-            sign = torch.sign(moved.flow[mine0][:, :2] * batch.flow[mine0][:, :2]).mode(dim=0).values  # type: ignore[index]
+            sign = torch.sign(moved.labels.flow_residual_m[mine0][:, :2] * batch.labels.flow_residual_m[mine0][:, :2]).mode(dim=0).values  # type: ignore[index]
             seen_flips.add(tuple(sign.tolist()))
             # pc0 + flow (where each point goes) moves exactly as pc0 and pc1 do: the label stays on its point
-            target, target_moved = batch.pc0[mine0] + batch.flow[mine0], moved.pc0[mine0] + moved.flow[mine0]  # type: ignore[index]
+            target, target_moved = batch.pc0[mine0] + batch.labels.flow_residual_m[mine0], moved.pc0[mine0] + moved.labels.flow_residual_m[mine0]  # type: ignore[index]
             z_shift = moved.pc1[mine1][0, 2] - batch.pc1[mine1][0, 2]
             expected = target * torch.tensor([sign[0], sign[1], 1.0]) + torch.tensor([0.0, 0.0, float(z_shift)])
             torch.testing.assert_close(target_moved, expected, atol=1e-5, rtol=0)
@@ -176,7 +176,7 @@ def test_augmentation_keeps_each_label_on_its_point_and_is_reproducible(workspac
     assert len(seen_flips) >= 3  # both axes are flipped, separately
     jittered = augment_batch(batch, AugmentConfig(jitter_sigma_m=0.01), 0, 0, 0)
     noise = (jittered.pc0 - batch.pc0).numpy()
-    assert 0.008 < noise.std() < 0.012 and torch.equal(jittered.flow, batch.flow)  # type: ignore[arg-type]
+    assert 0.008 < noise.std() < 0.012 and torch.equal(jittered.labels.flow_residual_m, batch.labels.flow_residual_m)  # type: ignore[arg-type]
 
 
 @pytest.mark.slow

@@ -276,10 +276,12 @@ def test_a_pipeline_file_runs_as_one_chain_of_jobs_and_resumes_from_a_failed_ste
     # First try: the training asks for a GPU this node does not have, so it fails and the eval after it is cancelled.
     first = cli(cluster, workspace, store, "submit", "pipeline", "--config", "chain.yaml", "--device", "cuda", manifest=manifest)
     assert first.returncode == 0, first.stderr
-    assert [line.split(":")[0].strip() for line in first.stdout.splitlines()[1:]] == ["synth mini", "preprocess mini/train", "train", "eval"]
+    assert [line.split(":")[0].strip() for line in first.stdout.splitlines()[1:]] == [
+        "synth mini", "preprocess mini/train", "train", "infer ego-motion", "infer chain.yaml", "eval"]
     assert "preprocess mini/train: submitted before its inputs exist" in first.stdout
     wait_for(cluster, _chain_jobs(first.stdout, store), timeout_s=400)
     assert (store / "preprocess").is_dir() and not (store / "eval").exists()  # eval never ran
+    assert len(list((store / "infer").iterdir())) == 1  # the baseline's predictions, which need no training
     status = cli(cluster, workspace, store, "status", manifest=manifest)
     assert "pipeline " in status.stdout and "  train: train " in status.stdout, status.stdout
 
@@ -287,6 +289,7 @@ def test_a_pipeline_file_runs_as_one_chain_of_jobs_and_resumes_from_a_failed_ste
     again = cli(cluster, workspace, store, "submit", "pipeline", "--config", "chain.yaml", "--device", "cpu", manifest=manifest)
     assert again.returncode == 0, again.stderr
     assert "synth mini: complete" in again.stdout and "preprocess mini/train: complete" in again.stdout
+    assert "infer ego-motion: complete" in again.stdout and "infer chain.yaml: submitted before its inputs exist" in again.stdout
     assert "train: submitted" in again.stdout and "eval: submitted before its inputs exist" in again.stdout
     wait_for(cluster, _chain_jobs(again.stdout, store), timeout_s=400)
     (evaluation,) = list((store / "eval").iterdir())
@@ -294,7 +297,7 @@ def test_a_pipeline_file_runs_as_one_chain_of_jobs_and_resumes_from_a_failed_ste
     assert json.loads((evaluation / "manifest.json").read_text())["status"] == "complete" and len(report["runs"]) == 2
 
     done = cli(cluster, workspace, store, "submit", "pipeline", "--config", "chain.yaml", "--device", "cpu", manifest=manifest)
-    assert done.returncode == 0 and done.stdout.count(": complete, nothing submitted") == 4, done.stdout
+    assert done.returncode == 0 and done.stdout.count(": complete, nothing submitted") == 6, done.stdout
 
 
 def test_dry_run_scripts_carry_resources_and_fixed_shard_count(workspace: Path, tmp_path: Path) -> None:
@@ -330,16 +333,23 @@ def test_a_pipeline_file_is_a_chain_of_steps_each_after_what_it_reads(workspace:
         ("preprocess demo/val", ("synth demo",)),
         ("train", ("preprocess demo/train", "preprocess demo/val")),
         ("infer", ("preprocess demo/val", "train")),
-        ("eval", ("preprocess demo/val", "train", "infer")),
+        # eval reads each run's predictions: the infer section's (the same model on the same data) and the baseline's.
+        ("infer ego-motion", ("preprocess demo/val",)),
+        ("eval", ("preprocess demo/val", "infer ego-motion", "infer")),
     ]
     cluster_steps = pipeline_steps(REPO / "pipelines" / "cluster.yaml", Workspace.at(Store(tmp_path / "store"), REPO / "data_manifest.yaml"))
-    assert [step.key for step in cluster_steps] == ["preprocess av2/train", "preprocess av2/val", "train", "eval"]
+    assert [step.key for step in cluster_steps] == ["preprocess av2/train", "preprocess av2/val", "train", "infer ego-motion",
+                                                    "infer pipelines/cluster.yaml", "eval"]
     # A self-supervised run: its pseudo-labels after the preprocessing of its train data, the training after them.
     seflow = pipeline_steps(REPO / "pipelines" / "seflow.yaml", Workspace.at(Store(tmp_path / "store"), REPO / "data_manifest.yaml"))
     assert [(step.key, step.needs) for step in seflow] == [
-        ("preprocess av2/train", ()), ("preprocess av2/val", ()), ("pseudolabel", ("preprocess av2/train",)),
-        ("train", ("preprocess av2/train", "preprocess av2/val", "pseudolabel")), ("eval", ("preprocess av2/val", "train")),
+        ("preprocess av2/train", ()), ("pseudolabel", ("preprocess av2/train",)), ("preprocess av2/val", ()),
+        ("train", ("preprocess av2/train", "preprocess av2/val", "pseudolabel")),
+        ("infer ego-motion", ("preprocess av2/val",)), ("infer pipelines/seflow.yaml", ("preprocess av2/val", "train")),
+        ("eval", ("preprocess av2/val", "infer ego-motion", "infer pipelines/seflow.yaml")),
     ]
+    # A step is one per stage and config: two sections that read the same split share its preprocessing.
+    assert len({(step.stage, step.config.config_hash()) for step in steps + cluster_steps}) == len(steps) + len(cluster_steps)
 
 
 @pytest.mark.slow
@@ -354,11 +364,11 @@ def test_the_local_pipeline_command_runs_the_chain_and_then_has_nothing_left(wor
     first = subprocess.run(command, capture_output=True, text=True, cwd=tmp_path, timeout=600)
     assert first.returncode == 0, first.stderr[-3000:]
     assert [line for line in first.stdout.splitlines() if line.startswith("==")] == [
-        "== synth mini", "== preprocess mini/train", "== train", "== eval"]
+        "== synth mini", "== preprocess mini/train", "== train", "== infer ego-motion", "== infer chain.yaml", "== eval"]
     (evaluation,) = list((tmp_path / "store" / "eval").iterdir())
     assert len(json.loads((evaluation / "metrics.json").read_text())["runs"]) == 2
     again = subprocess.run(command, capture_output=True, text=True, cwd=tmp_path, timeout=600)
-    assert again.returncode == 0 and again.stdout.count(" 0 processed, ") == 4, again.stdout
+    assert again.returncode == 0 and again.stdout.count(" 0 processed, ") == 6, again.stdout
     # Tracking through a submission: --set reaches the job's config; where curves go does not change the id.
     base = command[:7]
     dry = subprocess.run([*base, "submit", "train", "--config", "chain.yaml", "--set", "epochs=2", "--set", "tracking.wandb=true",

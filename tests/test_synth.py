@@ -197,9 +197,9 @@ def test_preprocess_runs_unchanged_on_generated_logs(generated) -> None:
     assert result.status == "complete" and len(result.processed) == 2
     pairs = [pair for path in sorted((result.artifact_path / "data").glob("*.h5")) for pair in iter_pairs(path)]
     assert len(pairs) == 6
-    dynamic = np.concatenate([np.linalg.norm(pair.flow_residual_m, axis=1) >= 0.05 for pair in pairs])
+    dynamic = np.concatenate([np.linalg.norm(pair.labels.flow_residual_m, axis=1) >= 0.05 for pair in pairs])
     assert dynamic.sum() > 50 and (~dynamic).sum() > 1000
-    assert all(pair.flow_is_valid.mean() > 0.95 for pair in pairs)
+    assert all(pair.labels.is_valid.mean() > 0.95 for pair in pairs)
     manifest_json = json.loads((result.artifact_path / "manifest.json").read_text())
     assert manifest_json["inputs"]["dataset"]["generator"] == generated[0].artifact_id
 

@@ -17,6 +17,7 @@ import yaml
 from deflow_pipeline.data import PairDataset
 from deflow_pipeline.distributed import Distributed
 from deflow_pipeline.model.deflow import ModelConfig, SceneFlowModel
+from deflow_pipeline.pairs import ALL_PARTS
 from deflow_pipeline.stages.preprocess import PreprocessConfig, preprocess
 from deflow_pipeline.stages.synth import synth
 from deflow_pipeline.store import Store
@@ -33,6 +34,7 @@ SCRIPT = textwrap.dedent("""
     from pathlib import Path
     import torch
     from deflow_pipeline.data import PairDataset
+from deflow_pipeline.pairs import ALL_PARTS
     from deflow_pipeline.distributed import Distributed
     from deflow_pipeline.model.deflow import ModelConfig, SceneFlowModel
     from deflow_pipeline.validation import validate
@@ -55,7 +57,7 @@ SCRIPT = textwrap.dedent("""
         if ctx.rank == 0:
             time.sleep(delay_s * 8)
         ctx.barrier()
-    dataset = PairDataset(Path(data), av2=True)
+    dataset = PairDataset(Path(data), ALL_PARTS)
     metrics = validate(Slow(model), dataset, list(range(len(dataset))), torch.device("cpu"), ctx, batch_size)
     if ctx.rank == 0:
         out.write_text(json.dumps(metrics))
@@ -79,7 +81,7 @@ def val_data(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def one_process_metrics(val_data: Path, batch_size: int) -> dict[str, float]:
     torch.manual_seed(0)
     model = SceneFlowModel(ModelConfig(**MODEL))
-    dataset = PairDataset(val_data, av2=True)
+    dataset = PairDataset(val_data, ALL_PARTS)
     metrics = validate(model, dataset, list(range(len(dataset))), torch.device("cpu"), Distributed(), batch_size)
     assert metrics is not None
     return metrics

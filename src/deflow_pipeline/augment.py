@@ -48,10 +48,11 @@ def augment_batch(batch: PairBatch, config: AugmentConfig, seed: int, step: int,
             out = out + noise.to(points.device)
         return out
 
-    flow = batch.flow
-    if flow is not None:
-        flow = flow * torch.from_numpy(sign).to(flow)[batch.pc0_batch]
-    return dataclasses.replace(batch, pc0=moved(batch.pc0, batch.pc0_batch), pc1=moved(batch.pc1, batch.pc1_batch), flow=flow)
+    labels = batch.labels
+    if labels is not None:  # a flip flips the flow; a shift or jitter moves both sweeps' points alike
+        flipped = labels.flow_residual_m * torch.from_numpy(sign).to(labels.flow_residual_m)[batch.pc0_batch]
+        labels = dataclasses.replace(labels, flow_residual_m=flipped)
+    return dataclasses.replace(batch, pc0=moved(batch.pc0, batch.pc0_batch), pc1=moved(batch.pc1, batch.pc1_batch), labels=labels)
 
 
 __all__ = ["AugmentConfig", "augment_batch"]

@@ -20,7 +20,7 @@ from deflow_pipeline.errors import ConfigError, PipelineError
 from deflow_pipeline.kernel import EXIT_INTERRUPTED, RunOptions, describe, run_stage
 from deflow_pipeline.progress import DEFAULT_INTERVAL_S, ProgressMode, progress_mode
 from deflow_pipeline.slurm import SlurmConfig
-from deflow_pipeline.stages import STAGE_NAMES, STAGES, artifact_spec, get_stage
+from deflow_pipeline.stages import STAGE_NAMES, STAGES, artifact_spec, get_stage, run_with_inputs
 from deflow_pipeline.store import Store
 from deflow_pipeline.workspace import Workspace
 
@@ -64,10 +64,31 @@ PROGRESS_EVERY = click.option("--progress-every", "progress_every", default=DEFA
                               type=click.FloatRange(min=0), help="Seconds between progress lines in a log file.")
 
 
-def _run(name: str, workspace: Workspace, config_path: Path | None, overrides: dict[str, Any], options: RunOptions,
-         settings: tuple[str, ...] = (), dry_run: bool = False) -> None:
+#: The command-line parameters that are run options, by :class:`RunOptions` field: the one place a command's
+#: flags become how a stage runs.
+_RUN_OPTION_PARAMETERS = {
+    "shard": "shard_text", "jobs": "jobs", "force": "force", "progress": "progress", "progress_interval_s": "progress_every",
+    "finalize_only": "finalize", "device": "device", "batch_size": "batch_size", "workers": "workers",
+    "compile": "compile_model", "collective_timeout_s": "collective_timeout", "stage_data": "stage_data",
+}
+
+
+def _run_options(**fixed: Any) -> RunOptions:
+    """The run options of the command being run: its flags (those it has), then ``fixed``."""
+    parameters = click.get_current_context().params
+    given = {field: parameters[name] for field, name in _RUN_OPTION_PARAMETERS.items() if name in parameters}
+    if "shard" in given:
+        given["shard"] = Shard.parse(given["shard"])
+    given["progress"] = _show_progress(given.get("progress"))
+    return RunOptions(**{**given, **fixed})
+
+
+def _run(name: str, workspace: Workspace, config_path: Path | None, overrides: dict[str, Any],
+         settings: tuple[str, ...] = (), dry_run: bool = False, **fixed_options: Any) -> None:
     """Run stage ``name`` with the config of ``config_path`` (its section), ``overrides`` and ``settings``
-    (``--set``); print its summary. ``dry_run``: print the resolved config and the artifact id instead.
+    (``--set``), after the inputs it makes on demand (eval: the predictions); print its summary. The run
+    options are the command's flags (:func:`_run_options`). ``dry_run``: print the resolved config and the
+    artifact id instead.
 
     Exits 75 when a signal stopped it (run again to resume), 1 if an item failed (the others' results are kept)
     or, for a finalizer, if the artifact is not complete.
@@ -82,7 +103,8 @@ def _run(name: str, workspace: Workspace, config_path: Path | None, overrides: d
         return
     from deflow_pipeline.distributed import process_rank  # imports torch: only for the commands that run a stage
 
-    run = run_stage(get_stage(name), config, workspace, options)
+    options = _run_options(**fixed_options)
+    run = run_with_inputs(name, config, workspace, options)
     if process_rank() != 0:  # one summary per job, from rank 0
         return
     click.echo(describe(run))
@@ -187,9 +209,7 @@ def preprocess(
 
     Exits 1 if any log failed (the others are kept; re-run to redo only the failed ones).
     """
-    options = RunOptions(shard=Shard.parse(shard_text), jobs=jobs, force=force, progress=_show_progress(progress),
-                         progress_interval_s=progress_every, finalize_only=finalize)
-    _run("preprocess", workspace, config_path, {"dataset": dataset, "split": split}, options, settings, dry_run)
+    _run("preprocess", workspace, config_path, {"dataset": dataset, "split": split}, settings, dry_run)
 
 
 @main.command()
@@ -209,9 +229,7 @@ def pseudolabel(
     Reads the pairs and their raw logs, never a flow label; writes <store>/pseudolabel/<id>/data/<log_id>.h5,
     which `train` reads for `loss: seflow`. Exits 1 if any log failed (the others are kept).
     """
-    options = RunOptions(shard=Shard.parse(shard_text), jobs=jobs, force=force, progress=_show_progress(progress),
-                         progress_interval_s=progress_every, finalize_only=finalize)
-    _run("pseudolabel", workspace, config_path, {"data": data}, options, settings, dry_run)
+    _run("pseudolabel", workspace, config_path, {"data": data}, settings, dry_run)
 
 
 @main.command()
@@ -227,9 +245,7 @@ def synth(workspace: Workspace, dataset: str, jobs: int, shard_text: str, force:
     The settings come from the dataset's 'generator' entry in the data manifest; the logs go to
     <store>/synth/<id>/sensor/<split>/<log_id>/, where preprocess finds them.
     """
-    options = RunOptions(shard=Shard.parse(shard_text), jobs=jobs, force=force, progress=_show_progress(progress),
-                         progress_interval_s=progress_every, finalize_only=finalize)
-    _run("synth", workspace, None, {"dataset": dataset}, options)
+    _run("synth", workspace, None, {"dataset": dataset})
 
 
 @main.command()
@@ -263,12 +279,9 @@ def train(
     (each SLURM task becomes a rank).
     Exits 75 when stopped by SIGTERM/SIGUSR1 after saving a checkpoint.
     """
-    options = RunOptions(device=device, workers=workers, force=force, compile=compile_model, announce=True,
-                         progress=_show_progress(progress), progress_interval_s=progress_every, stage_data=stage_data,
-                         collective_timeout_s=collective_timeout)
     tracking = (("tracking.tensorboard=true",) if tensorboard else ()) + (("tracking.wandb=true",) if wandb else ())
-    _run("train", _allowing_incomplete(workspace, allow_incomplete), config_path, {"max_steps": max_steps, "init_from": init_from}, options,
-         settings + tracking, dry_run)
+    _run("train", _allowing_incomplete(workspace, allow_incomplete), config_path, {"max_steps": max_steps, "init_from": init_from},
+         settings + tracking, dry_run, announce=True)
 
 
 @main.command()
@@ -290,10 +303,8 @@ def infer(
     Writes <store>/infer/<id>/: data/<log>.h5 (residual flow of the kept points, full flow of every raw
     point of t0), submission/ and submission.zip (checked by av2's own validator).
     """
-    options = RunOptions(device=device, batch_size=batch_size, shard=Shard.parse(shard_text), force=force,
-                         progress=_show_progress(progress), progress_interval_s=progress_every, finalize_only=finalize)
     _run("infer", _allowing_incomplete(workspace, allow_incomplete), config_path,
-         {"data": data, "checkpoint": checkpoint, "mask_file": mask_file}, options, settings, dry_run)
+         {"data": data, "checkpoint": checkpoint, "mask_file": mask_file}, settings, dry_run)
 
 
 @main.command("eval")
@@ -324,12 +335,10 @@ def eval_command(
     metrics.json, metrics.csv, report.md and figures/. Presentation settings (--set eval.bev_pairs=4, ...)
     redraw the report of an evaluation already made, without evaluating again.
     """
-    options = RunOptions(device=device, batch_size=batch_size, shard=Shard.parse(shard_text), force=force,
-                         progress=_show_progress(progress), progress_interval_s=progress_every, finalize_only=finalize)
     _run("eval", _allowing_incomplete(workspace, allow_incomplete), config_path,
          {"data": data, "subset": subset, "runs": list(checkpoints) or None,
           "submissions": [str(path) for path in submissions] or None,
-          "annotations": str(annotations) if annotations else None}, options, settings, dry_run)
+          "annotations": str(annotations) if annotations else None}, settings, dry_run)
 
 
 @main.command()
@@ -346,8 +355,8 @@ def pipeline(workspace: Workspace, config_path: Path, jobs: int, device: str, pr
     infer, eval (what is complete is skipped). `submit pipeline` runs the same chain on SLURM."""
     from deflow_pipeline.pipeline import pipeline_steps
 
-    options = RunOptions(jobs=jobs, device=device, announce=True, progress=_show_progress(progress), progress_interval_s=progress_every)
-    for step in pipeline_steps(config_path, workspace):
+    options = _run_options(announce=True)
+    for step in pipeline_steps(config_path, workspace):  # in order: a step's inputs are earlier steps
         click.echo(f"== {step.key}")
         run = run_stage(get_stage(step.stage), step.config, workspace, options)
         click.echo(describe(run))

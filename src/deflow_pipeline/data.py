@@ -7,7 +7,7 @@ before a fork. A batch is ragged: points of all pairs concatenated, with a per-p
 from __future__ import annotations
 
 import os
-from collections.abc import Iterator
+from collections.abc import Collection, Iterator
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
@@ -18,45 +18,84 @@ import torch
 from torch import Tensor
 from torch.utils.data import Dataset
 
-from deflow_pipeline.errors import InputError
-from deflow_pipeline.pairs import Challenge2024Points, FramePair, open_pairs_file, read_index, read_pair
+from deflow_pipeline.errors import InputError, PipelineError
+from deflow_pipeline.pairs import LABELS_ONLY, Challenge2024Points, FramePair, PairPart, open_pairs_file, read_index, read_pair
 from deflow_pipeline.pseudolabels import open_pseudolabels_file, read_pair_pseudolabels
 
 os.environ.setdefault("HDF5_USE_FILE_LOCKING", "FALSE")  # shared cluster filesystems refuse HDF5 locks
 
 
 @dataclass
+class BatchLabels:
+    """The flow labels of a batch's pc0 points (:class:`~deflow_pipeline.pairs.PairLabels`, concatenated)."""
+
+    flow_residual_m: Tensor  # (N0, 3) float32, metres per pair
+    is_valid: Tensor  # (N0,) bool
+    category: Tensor  # (N0,) int64
+
+
+@dataclass
+class BatchTruth:
+    """What scoring a batch on av2's ground truth needs (validation), as the eval stage scores a pair."""
+
+    pc0_ego0_m: Tensor  # (N0, 3) float32 of the sweep file's float16 values, ego frame t0
+    ego1_SE3_ego0_av2: Tensor  # (B, 4, 4) float32
+    pc0_index: Tensor  # (N0,) int64 row of each pc0 point in its sweep file t0
+    num_points_raw_0: Tensor  # (B,) int64 rows of each pair's sweep file t0
+    flow_m: Tensor  # (N0, 3) float32 of av2's float16 full flow
+    is_dynamic: Tensor  # (N0,) bool
+    challenge2024: list[Challenge2024Points]  # each pair's
+
+
+@dataclass
+class BatchClusters:
+    """SeFlow's pseudo-labels of a batch: a cluster id per point, 0 = static (``deflow_pipeline.pseudolabels``)."""
+
+    pc0: Tensor  # (N0,) int64
+    pc1: Tensor  # (N1,) int64
+
+
+@dataclass
 class PairBatch:
-    """A ragged batch of ``batch_size`` frame pairs (ego frame of t1, metres)."""
+    """A ragged batch of ``batch_size`` frame pairs (ego frame of t1, metres) and the parts its pairs were read
+    with: ``labels`` (training, validation), ``truth`` (validation), ``clusters`` (SeFlow); None when not read."""
 
     pc0: Tensor  # (N0, 3)
     pc0_batch: Tensor  # (N0,) pair index
     pc1: Tensor  # (N1, 3)
     pc1_batch: Tensor  # (N1,)
     ego1_SE3_ego0: Tensor  # (B, 4, 4) float64
-    flow: Tensor | None  # (N0, 3) residual labels
-    flow_is_valid: Tensor | None  # (N0,)
-    flow_category: Tensor | None  # (N0,)
     batch_size: int
     keys: list[tuple[str, str]]  # (log_id, group) of each pair
-    # av2's convention, for validation with av2's ground truth (a dataset opened with av2=True); else None
-    pc0_ego0: Tensor | None = None  # (N0, 3) the sweep file's values, ego frame t0
-    ego1_SE3_ego0_av2: Tensor | None = None  # (B, 4, 4) float32
-    flow_av2: Tensor | None = None  # (N0, 3) av2's full flow (float16 values)
-    flow_is_dynamic_av2: Tensor | None = None  # (N0,)
-    pc0_index: Tensor | None = None  # (N0,) row of each pc0 point in its sweep file t0
-    num_points_raw_0: Tensor | None = None  # (B,) rows of each pair's sweep file t0
-    challenge2024: list[Challenge2024Points] | None = None  # each pair's 2024 challenge points (labelled, av2=True)
-    # SeFlow's pseudo-labels (a dataset opened with pseudolabels=...): cluster id, 0 = static; else None
-    pc0_cluster: Tensor | None = None  # (N0,)
-    pc1_cluster: Tensor | None = None  # (N1,)
+    labels: BatchLabels | None = None
+    truth: BatchTruth | None = None
+    clusters: BatchClusters | None = None
 
     def to(self, device: torch.device | str) -> PairBatch:
-        moved: dict[str, Any] = {}
-        for item in fields(self):
-            value = getattr(self, item.name)
-            moved[item.name] = value.to(device, non_blocking=True) if isinstance(value, Tensor) else value
-        return PairBatch(**moved)
+        return _moved(self, device)
+
+    def require_labels(self) -> BatchLabels:
+        if self.labels is None:
+            raise PipelineError(f"batch of {self.keys[0][0]}/{self.keys[0][1]}...: its pairs were read without flow labels")
+        return self.labels
+
+    def require_clusters(self) -> BatchClusters:
+        if self.clusters is None:
+            raise PipelineError(f"batch of {self.keys[0][0]}/{self.keys[0][1]}...: its pairs were read without pseudo-labels")
+        return self.clusters
+
+
+def _moved(record: Any, device: torch.device | str) -> Any:
+    """A batch (or one of its parts) with every tensor on ``device``."""
+    values: dict[str, Any] = {}
+    for item in fields(record):
+        value = getattr(record, item.name)
+        if isinstance(value, Tensor):
+            value = value.to(device, non_blocking=True)
+        elif isinstance(value, (BatchLabels, BatchTruth, BatchClusters)):
+            value = _moved(value, device)
+        values[item.name] = value
+    return type(record)(**values)
 
 
 class PairDataset(Dataset[dict[str, Any]]):
@@ -67,13 +106,13 @@ class PairDataset(Dataset[dict[str, Any]]):
     counts are writes), an array's pages stay shared with the parent (``bench/loader.py`` measures both).
     """
 
-    def __init__(self, artifact_path: Path, av2: bool = False, pseudolabels: Path | None = None, labels: bool = True) -> None:
-        """``av2``: also read av2's convention (validation, inference); training does without it.
-        ``pseudolabels``: a pseudolabel artifact of these pairs, read beside them; ``labels=False``: no flow label."""
+    def __init__(self, artifact_path: Path, parts: Collection[PairPart] = LABELS_ONLY, pseudolabels: Path | None = None) -> None:
+        """``parts``: what to read of each pair beyond its points (:func:`~deflow_pipeline.pairs.read_pair`):
+        training its labels, validation everything, inference and self-supervised training nothing.
+        ``pseudolabels``: a pseudolabel artifact of these pairs, read beside them."""
         self.artifact_path = Path(artifact_path)
-        self.av2 = av2
+        self.parts = frozenset(parts)
         self.pseudolabels = Path(pseudolabels) if pseudolabels is not None else None
-        self.read_labels = labels
         index = read_index(self.artifact_path)
         self.files, file_numbers = np.unique(np.asarray(index["file"], dtype=str), return_inverse=True)
         self.file_numbers = file_numbers.astype(np.int32)
@@ -104,7 +143,7 @@ class PairDataset(Dataset[dict[str, Any]]):
 
     def pair(self, index: int) -> FramePair:
         relative, group = str(self.files[self.file_numbers[index]]), self.groups[index].decode()
-        return read_pair(self.artifact_path / relative, group, self._handle(relative), av2=self.av2, labels=self.read_labels)
+        return read_pair(self.artifact_path / relative, group, self._handle(relative), parts=self.parts)
 
     def __getitem__(self, index: int) -> dict[str, Any]:
         pair = self.pair(index)
@@ -113,62 +152,59 @@ class PairDataset(Dataset[dict[str, Any]]):
             relative = str(self.files[self.file_numbers[index]])
             labels = read_pair_pseudolabels(self.pseudolabels / relative, pair.group_name, self._handle(relative, self.pseudolabels),
                                             len(pair.pc0_ego1_m), len(pair.pc1_ego1_m))
-            sample.update(pc0_cluster=labels.pc0_cluster, pc1_cluster=labels.pc1_cluster)
+            sample["clusters"] = (labels.pc0_cluster, labels.pc1_cluster)
         return sample
 
 
 def pair_sample(pair: FramePair) -> dict[str, Any]:
-    """What :func:`collate_pairs` takes: the arrays of one pair."""
-    return {
-        "key": (pair.log_id, pair.group_name),
-        "pc0": pair.pc0_ego1_m,
-        "pc1": pair.pc1_ego1_m,
-        "ego1_SE3_ego0": pair.ego1_SE3_ego0,
-        "flow": pair.flow_residual_m,
-        "flow_is_valid": pair.flow_is_valid,
-        "flow_category": pair.flow_category,
-        "pc0_ego0": pair.pc0_ego0_m,
-        "ego1_SE3_ego0_av2": pair.ego1_SE3_ego0_av2,
-        "flow_av2": pair.flow_av2_m,
-        "flow_is_dynamic_av2": pair.flow_is_dynamic_av2,
-        "pc0_index": pair.pc0_index,
-        "num_points_raw_0": pair.num_points_raw_0,
-        "challenge2024": pair.challenge2024,
-    }
+    """What :func:`collate_pairs` takes: one pair and the parts it was read with (plain data: it crosses from a
+    DataLoader worker by pickle)."""
+    return {"key": (pair.log_id, pair.group_name), "pair": pair, "clusters": None}
 
 
 def collate_pairs(samples: list[dict[str, Any]]) -> PairBatch:
-    """Concatenate pairs of any sizes; no point is dropped or padded."""
-    def cat(name: str, dtype: torch.dtype) -> Tensor:
-        return torch.from_numpy(np.concatenate([s[name] for s in samples])).to(dtype)
+    """Concatenate pairs of any sizes; no point is dropped or padded. A part is in the batch when every pair has it."""
+    pairs: list[FramePair] = [sample["pair"] for sample in samples]
 
-    def batch_index(name: str) -> Tensor:
-        return torch.cat([torch.full((len(s[name]),), b, dtype=torch.int64) for b, s in enumerate(samples)])
+    def cat(arrays: list[np.ndarray], dtype: torch.dtype) -> Tensor:
+        return torch.from_numpy(np.concatenate(arrays)).to(dtype)
 
-    labelled = all(s["flow"] is not None for s in samples)
-    av2 = all(s.get("ego1_SE3_ego0_av2") is not None for s in samples)
-    av2_labelled = av2 and all(s.get("flow_av2") is not None for s in samples)
-    pseudolabelled = all(s.get("pc0_cluster") is not None for s in samples)
+    def stack(arrays: list[np.ndarray]) -> Tensor:
+        return torch.from_numpy(np.stack(arrays))
+
+    def batch_index(arrays: list[np.ndarray]) -> Tensor:
+        return torch.cat([torch.full((len(array),), b, dtype=torch.int64) for b, array in enumerate(arrays)])
+
+    pc0, pc1 = [pair.pc0_ego1_m for pair in pairs], [pair.pc1_ego1_m for pair in pairs]
+    labels = [pair.labels for pair in pairs]
+    truth = [(pair, pair.av2_truth, pair.challenge2024) for pair in pairs]
+    clusters = [sample.get("clusters") for sample in samples]
     return PairBatch(
-        pc0=cat("pc0", torch.float32),
-        pc0_batch=batch_index("pc0"),
-        pc1=cat("pc1", torch.float32),
-        pc1_batch=batch_index("pc1"),
-        ego1_SE3_ego0=torch.from_numpy(np.stack([s["ego1_SE3_ego0"] for s in samples])),
-        flow=cat("flow", torch.float32) if labelled else None,
-        flow_is_valid=cat("flow_is_valid", torch.bool) if labelled else None,
-        flow_category=cat("flow_category", torch.int64) if labelled else None,
+        pc0=cat(pc0, torch.float32),
+        pc0_batch=batch_index(pc0),
+        pc1=cat(pc1, torch.float32),
+        pc1_batch=batch_index(pc1),
+        ego1_SE3_ego0=stack([pair.ego1_SE3_ego0 for pair in pairs]),
         batch_size=len(samples),
-        keys=[s["key"] for s in samples],
-        pc0_ego0=cat("pc0_ego0", torch.float32) if av2 else None,
-        ego1_SE3_ego0_av2=torch.from_numpy(np.stack([s["ego1_SE3_ego0_av2"] for s in samples])) if av2 else None,
-        flow_av2=cat("flow_av2", torch.float32) if av2_labelled else None,
-        flow_is_dynamic_av2=cat("flow_is_dynamic_av2", torch.bool) if av2_labelled else None,
-        pc0_index=cat("pc0_index", torch.int64) if av2 else None,
-        num_points_raw_0=torch.tensor([s["num_points_raw_0"] for s in samples], dtype=torch.int64) if av2 else None,
-        challenge2024=[s["challenge2024"] for s in samples] if all(s.get("challenge2024") is not None for s in samples) else None,
-        pc0_cluster=cat("pc0_cluster", torch.int64) if pseudolabelled else None,
-        pc1_cluster=cat("pc1_cluster", torch.int64) if pseudolabelled else None,
+        keys=[sample["key"] for sample in samples],
+        labels=BatchLabels(
+            flow_residual_m=cat([part.flow_residual_m for part in labels if part], torch.float32),
+            is_valid=cat([part.is_valid for part in labels if part], torch.bool),
+            category=cat([part.category for part in labels if part], torch.int64),
+        ) if all(labels) else None,
+        truth=BatchTruth(
+            pc0_ego0_m=cat([pair.pc0_ego0_m for pair in pairs], torch.float32),
+            ego1_SE3_ego0_av2=stack([pair.ego1_SE3_ego0_av2 for pair in pairs]),
+            pc0_index=cat([pair.pc0_index for pair in pairs], torch.int64),
+            num_points_raw_0=torch.tensor([pair.num_points_raw_0 for pair in pairs], dtype=torch.int64),
+            flow_m=cat([av2.flow_m for _, av2, _ in truth if av2], torch.float32),
+            is_dynamic=cat([av2.is_dynamic for _, av2, _ in truth if av2], torch.bool),
+            challenge2024=[points for _, _, points in truth if points],
+        ) if all(av2 and points for _, av2, points in truth) else None,
+        clusters=BatchClusters(
+            pc0=cat([part[0] for part in clusters if part], torch.int64),
+            pc1=cat([part[1] for part in clusters if part], torch.int64),
+        ) if all(part is not None for part in clusters) else None,
     )
 
 

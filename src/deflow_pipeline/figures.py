@@ -25,6 +25,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from numpy.typing import NDArray  # noqa: E402
 
+from deflow_pipeline.metrics.names import MetricName  # noqa: E402
 from deflow_pipeline.metrics.selection import best_validation  # noqa: E402
 from deflow_pipeline.store import atomic_path  # noqa: E402
 from deflow_pipeline.summary import DistanceBin  # noqa: E402
@@ -258,13 +259,13 @@ def training_curves_figure(path: Path, curves: Sequence[TrainingCurve]) -> Path:
         steps, loss = [e["step"] for e in train], [e["loss"] for e in train]
         loss_ax.plot(steps, loss, color=colour, alpha=0.25, lw=0.8)
         loss_ax.plot(steps, smoothed(loss), color=colour, label=f"{curve.name} (smoothed)")
-        val = [e for e in curve.entries if e.get("kind") == "val" and e.get("EPE 3-Way Average") is not None]
-        val_ax.plot([e["step"] for e in val], [e["EPE 3-Way Average"] for e in val], color=colour, marker="o", ms=3,
+        val = [e for e in curve.entries if e.get("kind") == "val" and e.get(MetricName.EPE_3WAY) is not None]
+        val_ax.plot([e["step"] for e in val], [e[MetricName.EPE_3WAY] for e in val], color=colour, marker="o", ms=3,
                     label=f"{curve.name}: EPE 3-way")
-        val_ax.plot([e["step"] for e in val], [e.get("EPE/Foreground/Dynamic", np.nan) for e in val], "--", color=colour,
+        val_ax.plot([e["step"] for e in val], [e.get(MetricName.EPE_FOREGROUND_DYNAMIC, np.nan) for e in val], "--", color=colour,
                     label=f"{curve.name}: EPE FD")
         best = best_val_entry(curve)
-        if best is not None and curve.best_metric in ("EPE 3-Way Average", "EPE/Foreground/Dynamic"):
+        if best is not None and curve.best_metric in (MetricName.EPE_3WAY, MetricName.EPE_FOREGROUND_DYNAMIC):
             val_ax.plot([best["step"]], [best[curve.best_metric]], "*", color="black", ms=11, zorder=5,
                         label=f"{curve.name}: best.pt (step {best['step']})")
         elif best is not None:

@@ -10,17 +10,17 @@ part of every preprocess artifact id, so old and new files are never mixed.
 from __future__ import annotations
 
 import contextlib
-from collections.abc import Iterable, Iterator
+from collections.abc import Collection, Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import Any, ClassVar, Literal, get_args
 
 import h5py
 import numpy as np
 import pandas as pd
 from numpy.typing import NDArray
 
-from deflow_pipeline.errors import ConfigError, InputError
+from deflow_pipeline.errors import ConfigError, InputError, PipelineError
 from deflow_pipeline.geometry import SE3, SweepRows
 from deflow_pipeline.settings.formats import DEFAULT_COMPRESSION, PAIRS_SCHEMA_VERSION, Compression
 
@@ -54,34 +54,78 @@ class Challenge2024Points:
 
 
 @dataclass(frozen=True)
+class PairLabels:
+    """Our flow labels of a pair's pc0 (the training target): float64 arithmetic on the exact poses
+    (:mod:`deflow_pipeline.labels`). Residual flow: pc0 + flow = the point's position at t1, ego frame t1."""
+
+    flow_residual_m: NDArray[np.float32]  # (N0, 3) metres per pair
+    is_valid: NDArray[np.bool_]  # (N0,) False: in a cuboid whose track ends at t0
+    category: NDArray[np.uint8]  # (N0,) av2's category index, 0 = background
+
+
+@dataclass(frozen=True)
+class Av2Truth:
+    """av2's ground truth of a pair's pc0, as its annotation files hold it (its float32 arithmetic:
+    :mod:`deflow_pipeline.av2_rigid`): what the official metrics are computed against."""
+
+    flow_m: NDArray[np.float16]  # (N0, 3) full flow, ego frame t0, metres per pair
+    is_dynamic: NDArray[np.bool_]  # (N0,)
+
+
+#: The parts of a pair beyond its points and poses, which a reader asks for by name (:func:`read_pair`):
+#: training reads ``labels``, self-supervised training and inference none, evaluation all three.
+PairPart = Literal["labels", "av2_truth", "challenge2024"]
+ALL_PARTS: frozenset[PairPart] = frozenset(get_args(PairPart))
+LABELS_ONLY: frozenset[PairPart] = frozenset({"labels"})
+NO_PARTS: frozenset[PairPart] = frozenset()
+
+
+@dataclass(frozen=True)
 class FramePair:
-    """One frame pair. Points are in the ego frame of t1 (metres); flows are metres per pair (about 0.1 s)."""
+    """One frame pair: its points and poses, and the parts it was read with (None: not stored, an unlabelled
+    split, or not asked for). Points are in the ego frame of t1 unless named ``_ego0``; metres; flows are metres
+    per pair (about 0.1 s)."""
 
     log_id: str
     timestamp_ns_0: int
     timestamp_ns_1: int
-    pc0_ego1_m: NDArray[np.float32]  # (N0, 3) non-ground points of t0, moved by ego1_SE3_ego0
+    pc0_ego0_m: NDArray[np.float16]  # (N0, 3) non-ground points of t0: the sweep file's own values, ego frame t0
+    pc0_ego1_m: NDArray[np.float32]  # (N0, 3) the same, moved by ego1_SE3_ego0
     pc1_ego1_m: NDArray[np.float32]  # (N1, 3) non-ground points of t1
     pc0_index: NDArray[np.int32]  # (N0,) row of each pc0 point in sweep file t0
     pc1_index: NDArray[np.int32]  # (N1,) row of each pc1 point in sweep file t1
-    ego1_SE3_ego0: NDArray[np.float64]  # (4, 4)
+    ego1_SE3_ego0: NDArray[np.float64]  # (4, 4) exact composition of the poses
+    ego1_SE3_ego0_av2: NDArray[np.float32]  # (4, 4) av2's float32 composition (its rigid flow, submissions)
     num_points_raw_0: int
     num_points_raw_1: int
     num_points_nonfinite_0: int = 0
     num_points_nonfinite_1: int = 0
-    flow_residual_m: NDArray[np.float32] | None = None  # (N0, 3) pc0 + flow = position at t1
-    flow_is_valid: NDArray[np.bool_] | None = None  # (N0,)
-    flow_category: NDArray[np.uint8] | None = None  # (N0,)
-    pc0_ego0_m: NDArray[np.float16] | None = None  # (N0, 3) the sweep file's own values, ego frame t0 (always read)
-    # av2's convention (evaluation and submissions; deflow_pipeline.av2_rigid). None when not read.
-    ego1_SE3_ego0_av2: NDArray[np.float32] | None = None  # (4, 4) av2's float32 composition of the poses
-    flow_av2_m: NDArray[np.float16] | None = None  # (N0, 3) av2's full flow as its annotation files hold it
-    flow_is_dynamic_av2: NDArray[np.bool_] | None = None  # (N0,) av2's is_dynamic
-    challenge2024: Challenge2024Points | None = None  # labelled pairs, read with av2=True
+    labels: PairLabels | None = None
+    av2_truth: Av2Truth | None = None  # labelled pairs
+    challenge2024: Challenge2024Points | None = None  # labelled pairs
 
     @property
     def is_labelled(self) -> bool:
-        return self.flow_residual_m is not None
+        return self.labels is not None
+
+    def require_labels(self) -> PairLabels:
+        """The flow labels, or an error naming the pair (a stage reading labels checks the split first)."""
+        if self.labels is None:
+            raise PipelineError(f"pair {self.log_id}/{self.group_name} has no flow labels: an unlabelled split, or read "
+                                "without the 'labels' part")
+        return self.labels
+
+    def require_av2_truth(self) -> Av2Truth:
+        if self.av2_truth is None:
+            raise PipelineError(f"pair {self.log_id}/{self.group_name} has no av2 ground truth: an unlabelled split, or "
+                                "read without the 'av2_truth' part")
+        return self.av2_truth
+
+    def require_challenge2024(self) -> Challenge2024Points:
+        if self.challenge2024 is None:
+            raise PipelineError(f"pair {self.log_id}/{self.group_name} has no 2024 challenge points: an unlabelled split, "
+                                "or read without the 'challenge2024' part")
+        return self.challenge2024
 
     @property
     def group_name(self) -> str:
@@ -132,8 +176,6 @@ def write_log_pairs(
     with new_log_file(path, file_attrs) as handle:
         for pair in pairs:
             group = handle.create_group(pair.group_name, track_order=True)
-            if pair.pc0_ego0_m is None or pair.ego1_SE3_ego0_av2 is None:
-                raise ValueError(f"pair {pair.group_name} lacks av2's convention (pc0_ego0_m, ego1_SE3_ego0_av2)")
             # pc0 in the ego frame of t1 is pc0_ego0 moved by ego_motion: not stored (its float32 digits would cost
             # 0.95 MiB a pair compressed); pc1 is float32 of the file's float16 values, whose zero bytes compress away.
             arrays: dict[str, NDArray[Any]] = {
@@ -142,20 +184,15 @@ def write_log_pairs(
                 "pc0_index": pair.pc0_index,
                 "pc1_index": pair.pc1_index,
             }
-            labels = {"flow": pair.flow_residual_m, "flow_is_valid": pair.flow_is_valid, "flow_category": pair.flow_category,
-                      "flow_av2": pair.flow_av2_m, "flow_is_dynamic_av2": pair.flow_is_dynamic_av2}
-            if pair.is_labelled:
-                missing = [name for name, array in labels.items() if array is None]
-                if missing:
-                    raise ValueError(f"labelled pair {pair.group_name} lacks {', '.join(missing)}")
-                arrays.update({name: array for name, array in labels.items() if array is not None})
+            if pair.labels is not None:  # a labelled pair has every labelled part: the evaluation reads them all
+                labels, truth, points_2024 = pair.labels, pair.require_av2_truth(), pair.require_challenge2024()
+                arrays.update({"flow": labels.flow_residual_m, "flow_is_valid": labels.is_valid, "flow_category": labels.category,
+                               "flow_av2": truth.flow_m, "flow_is_dynamic_av2": truth.is_dynamic})
             for name, array in arrays.items():
                 create_dataset(group, name, array, options)
-            if pair.is_labelled:
-                if pair.challenge2024 is None:
-                    raise ValueError(f"labelled pair {pair.group_name} lacks the 2024 challenge's point set")
+            if pair.labels is not None:
                 challenge = group.create_group("challenge2024", track_order=True)
-                for name, array in pair.challenge2024.arrays().items():
+                for name, array in points_2024.arrays().items():
                     create_dataset(challenge, name, array, options)
             group.create_dataset("ego_motion", data=pair.ego1_SE3_ego0.astype(np.float64), track_times=False)
             group.create_dataset("ego_motion_av2", data=pair.ego1_SE3_ego0_av2.astype(np.float32), track_times=False)
@@ -214,36 +251,37 @@ def create_dataset(group: h5py.Group, name: str, array: NDArray[Any], options: d
         group.create_dataset(name, data=array, chunks=array.shape, **options)
 
 
-def read_pair(path: Path, group_name: str, handle: h5py.File | None = None, av2: bool = True, labels: bool = True) -> FramePair:
-    """Read one pair; pass an open ``handle`` to read many pairs from one file. ``av2=False`` skips the
-    evaluation's ground truth (``ego_motion_av2``, ``flow_av2``, ``flow_is_dynamic_av2``, ``challenge2024``):
-    training needs none of it. ``labels=False`` reads no flow label at all, as if the split had none
-    (self-supervised training: it cannot use what it is not given)."""
+def read_pair(path: Path, group_name: str, handle: h5py.File | None = None, *, parts: Collection[PairPart] = ALL_PARTS) -> FramePair:
+    """Read one pair: its points and poses, and the ``parts`` asked for that it has (an unlabelled pair has none);
+    pass an open ``handle`` to read many pairs from one file. Training reads ``{"labels"}``; a self-supervised
+    run none (it cannot use what it is not given); evaluation all."""
     if handle is None:
         with open_pairs_file(path) as own:
-            return read_pair(path, group_name, own, av2, labels)
+            return read_pair(path, group_name, own, parts=parts)
     if group_name not in handle:
         raise InputError(path, f"has no pair group '{group_name}'")
+    unknown = set(parts) - ALL_PARTS
+    if unknown:
+        raise ValueError(f"unknown pair part(s) {sorted(unknown)}: the parts are {sorted(ALL_PARTS)}")
     with damaged_data_is_an_input_error(path, group_name, handle.get(group_name)):
         group = handle[group_name]
-        labelled = labels and "flow" in group
+        labelled = "flow" in group
         pc0_ego0, ego_motion = group["pc0_ego0"][()], group["ego_motion"][()]
         return FramePair(
             log_id=str(handle.attrs["log_id"]),
             **{name: int(group.attrs[name]) for name in _GROUP_ATTRS},
+            pc0_ego0_m=pc0_ego0,
             pc0_ego1_m=moved_points(ego_motion, pc0_ego0),
             pc1_ego1_m=group["pc1"][()],
             pc0_index=group["pc0_index"][()],
             pc1_index=group["pc1_index"][()],
             ego1_SE3_ego0=ego_motion,
-            flow_residual_m=group["flow"][()] if labelled else None,
-            flow_is_valid=group["flow_is_valid"][()] if labelled else None,
-            flow_category=group["flow_category"][()] if labelled else None,
-            pc0_ego0_m=pc0_ego0,
-            ego1_SE3_ego0_av2=group["ego_motion_av2"][()] if av2 else None,
-            flow_av2_m=group["flow_av2"][()] if av2 and labelled else None,
-            flow_is_dynamic_av2=group["flow_is_dynamic_av2"][()] if av2 and labelled else None,
-            challenge2024=_read_challenge(group["challenge2024"]) if av2 and labelled else None,
+            ego1_SE3_ego0_av2=group["ego_motion_av2"][()],
+            labels=(PairLabels(group["flow"][()], group["flow_is_valid"][()], group["flow_category"][()])
+                    if labelled and "labels" in parts else None),
+            av2_truth=(Av2Truth(group["flow_av2"][()], group["flow_is_dynamic_av2"][()])
+                       if labelled and "av2_truth" in parts else None),
+            challenge2024=_read_challenge(group["challenge2024"]) if labelled and "challenge2024" in parts else None,
         )
 
 
@@ -308,11 +346,11 @@ def open_versioned(path: Path, schema_version: int, what: str) -> h5py.File:
     return handle
 
 
-def iter_pairs(path: Path) -> Iterator[FramePair]:
-    """Every pair of a file, in time order."""
+def iter_pairs(path: Path, *, parts: Collection[PairPart] = ALL_PARTS) -> Iterator[FramePair]:
+    """Every pair of a file, in time order, with ``parts`` (:func:`read_pair`)."""
     with open_pairs_file(path) as handle:
         for name in sorted(handle.keys(), key=int):
-            yield read_pair(path, name, handle)
+            yield read_pair(path, name, handle, parts=parts)
 
 
 # -- the pair index -------------------------------------------------------------------------------------

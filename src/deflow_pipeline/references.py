@@ -41,7 +41,7 @@ from deflow_pipeline.workspace import Workspace
 
 ARTIFACT_ID = re.compile(r"[0-9a-f]{16}")
 _TRAIN_REFERENCE = re.compile(r"^(?P<id>[0-9a-f]{16})(?::(?P<which>best|last))?$")
-_PIPELINE_REFERENCE = re.compile(r"^(?P<path>.+\.ya?ml)(?::(?P<which>best|last))?$")
+PIPELINE_REFERENCE = re.compile(r"^(?P<path>.+\.ya?ml)(?::(?P<which>best|last))?$")
 
 
 def find_preprocessed(dataset_name: str, split: str, workspace: Workspace) -> InputArtifact:
@@ -158,7 +158,7 @@ def resolve_checkpoint(reference: str, workspace: Workspace | None = None) -> Ch
     workspace = workspace or Workspace.at()
     if reference == EGO_MOTION:
         return CheckpointReference(None, EGO_MOTION, None)
-    pipeline_match = _PIPELINE_REFERENCE.fullmatch(reference)
+    pipeline_match = PIPELINE_REFERENCE.fullmatch(reference)
     if pipeline_match:
         config = TrainConfig.load(Path(pipeline_match["path"]))
         reference = train_artifact_id(config, workspace) + (f":{pipeline_match['which']}" if pipeline_match["which"] else "")
@@ -185,6 +185,8 @@ def resolve_checkpoint(reference: str, workspace: Workspace | None = None) -> Ch
 
 
 __all__ = [
+    "ARTIFACT_ID",
+    "PIPELINE_REFERENCE",
     "CheckpointReference",
     "checked_input",
     "find_preprocessed",

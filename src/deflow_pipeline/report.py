@@ -32,10 +32,11 @@ from deflow_pipeline.figures import (
     training_curves_figure,
 )
 from deflow_pipeline.metrics.bucketed import CHALLENGE_GROUND_THRESHOLD_M, CHALLENGE_RANGE_XYZ_M, META_CLASSES
+from deflow_pipeline.metrics.names import MetricName
 from deflow_pipeline.metrics.official import HEADLINE
 from deflow_pipeline.metrics.scoring import evaluation_points_of
 from deflow_pipeline.metrics_log import read_metrics
-from deflow_pipeline.pairs import read_index, read_pair
+from deflow_pipeline.pairs import LABELS_ONLY, read_index, read_pair
 from deflow_pipeline.run_predictions import log_predictions
 from deflow_pipeline.specs import EGO_MOTION, EVAL_SCHEMA_VERSION, EvalConfig
 from deflow_pipeline.store import InputArtifact, atomic_path, atomic_write_text, read_manifest_file, write_json
@@ -48,15 +49,15 @@ DISTANCE_TABLE_EDGES_M = (0.0, 35.0, 50.0, 75.0, 100.0, math.inf)
 
 #: The paper's column names for av2's results.
 PAPER_COLUMNS = {
-    "EPE 3-Way Average": "EPE 3-way", "EPE/Foreground/Dynamic": "EPE FD", "EPE/Background/Static": "EPE BS",
-    "EPE/Foreground/Static": "EPE FS", "Dynamic IoU": "Dynamic IoU",
-    "Accuracy Relax/Foreground/Dynamic": "AccRelax FD", "Accuracy Strict/Foreground/Dynamic": "AccStrict FD",
+    MetricName.EPE_3WAY: "EPE 3-way", MetricName.EPE_FOREGROUND_DYNAMIC: "EPE FD", MetricName.EPE_BACKGROUND_STATIC: "EPE BS",
+    MetricName.EPE_FOREGROUND_STATIC: "EPE FS", MetricName.DYNAMIC_IOU: "Dynamic IoU",
+    MetricName.ACCURACY_RELAX_FOREGROUND_DYNAMIC: "AccRelax FD", MetricName.ACCURACY_STRICT_FOREGROUND_DYNAMIC: "AccStrict FD",
 }  # fmt: skip
 _SUBSETS = {"official": "av2 official subset: every 5th pair of the split", "all": "every pair",
             "annotations": "the frames of the given annotation files"}
-PUBLISHED = {"DeFlow (paper, AV2 test)": {"EPE 3-Way Average": 0.0534, "EPE/Foreground/Dynamic": 0.1340,
-                                          "EPE/Background/Static": 0.0029, "EPE/Foreground/Static": 0.0232,
-                                          "Dynamic IoU": 0.6289}}  # fmt: skip
+PUBLISHED = {"DeFlow (paper, AV2 test)": {MetricName.EPE_3WAY: 0.0534, MetricName.EPE_FOREGROUND_DYNAMIC: 0.1340,
+                                          MetricName.EPE_BACKGROUND_STATIC: 0.0029, MetricName.EPE_FOREGROUND_STATIC: 0.0232,
+                                          MetricName.DYNAMIC_IOU: 0.6289}}  # fmt: skip
 
 
 def _number(value: Any, digits: int = 4) -> str:
@@ -140,7 +141,7 @@ def _training_curve(run: EvaluatedRun) -> TrainingCurve | None:
     entries = read_metrics(run.train_artifact)
     if not entries:
         return None
-    metric = str(_train_manifest_value(run.train_artifact, "config", "best_metric") or "EPE 3-Way Average")
+    metric = str(_train_manifest_value(run.train_artifact, "config", "best_metric") or MetricName.EPE_3WAY)
     return TrainingCurve(run.name, entries, metric)
 
 
@@ -290,11 +291,11 @@ def _bev_figures(
     figures = []
     shown = [run for run in runs if run.reference != EGO_MOTION] or runs[:1]
     for file, log_id, t0 in _bev_pairs(data_path, evaluated, count):
-        pair = read_pair(data_path / file, str(t0))
-        assert pair.flow_residual_m is not None and pair.flow_is_valid is not None
+        pair = read_pair(data_path / file, str(t0), parts=LABELS_ONLY)
+        labelled = pair.require_labels()
         points = evaluation_points_of(pair)
-        use = points.evaluated & pair.flow_is_valid
-        labels = pair.flow_residual_m[use]
+        use = points.evaluated & labelled.is_valid
+        labels = labelled.flow_residual_m[use]
         panels = [BevPanel("labels (residual flow)", labels, "flow")]
         for run in shown:
             with log_predictions(run, log_id) as reader:
@@ -326,14 +327,14 @@ def _rerun_recording(
     recording = rr.RecordingStream("deflow-pipeline-eval")
     chosen = _bev_pairs(data_path, evaluated, max_pairs)
     for frame, (file, log_id, t0) in enumerate(chosen):
-        pair = read_pair(data_path / file, str(t0))
-        assert pair.flow_residual_m is not None
+        pair = read_pair(data_path / file, str(t0), parts=LABELS_ONLY)
+        labels = pair.require_labels().flow_residual_m
         points = evaluation_points_of(pair)
-        scale = scene_speed_scale(pair.flow_residual_m)
+        scale = scene_speed_scale(labels)
         recording.set_time("pair", sequence=frame)
-        recording.log("pc0", rr.Points3D(pair.pc0_ego1_m, colors=flow_colours(pair.flow_residual_m, scale)))
+        recording.log("pc0", rr.Points3D(pair.pc0_ego1_m, colors=flow_colours(labels, scale)))
         recording.log("pc1", rr.Points3D(pair.pc1_ego1_m, colors=[120, 120, 120]))
-        recording.log("flow/labels", rr.Arrows3D(origins=pair.pc0_ego1_m, vectors=pair.flow_residual_m))
+        recording.log("flow/labels", rr.Arrows3D(origins=pair.pc0_ego1_m, vectors=labels))
         for run in runs:
             with log_predictions(run, log_id) as reader:
                 predicted = reader.read(pair, points).residual_m

@@ -23,6 +23,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 from deflow_pipeline.config import StageConfig, content_hash
 from deflow_pipeline.datasets import Dataset
 from deflow_pipeline.errors import InputError
+from deflow_pipeline.metrics.names import MetricName
 from deflow_pipeline.model.config import InvalidPoints, LossName, ModelConfig, WeightInit
 from deflow_pipeline.schedule import ScheduleConfig
 from deflow_pipeline.settings.formats import (
@@ -34,7 +35,7 @@ from deflow_pipeline.settings.formats import (
     Compression,
 )
 from deflow_pipeline.settings.pseudolabels import ClusterSettings, DufomapSettings
-from deflow_pipeline.settings.training import BUCKETED_METRIC, AugmentConfig, BestMetric, ValSubset
+from deflow_pipeline.settings.training import AugmentConfig, BestMetric, ValSubset
 from deflow_pipeline.store import ArtifactSpec, InputArtifact, file_sha256, json_safe, write_json
 from deflow_pipeline.tracking import TrackingConfig
 from deflow_pipeline.version import library_versions, package_version
@@ -176,7 +177,7 @@ class TrainConfig(StageConfig):
     checkpoint_every_steps: int = Field(200, ge=1)
     log_every_steps: int = Field(10, ge=1)
     #: Which validation metric picks best.pt. The authors': the 2024 challenge's mean dynamic normalized EPE.
-    best_metric: BestMetric = BUCKETED_METRIC
+    best_metric: BestMetric = MetricName.BUCKETED_DYNAMIC_NORMALIZED_EPE
     bf16: bool = Field(False, description="bfloat16 autocast on CUDA (ignored on CPU)")
     val_every_epochs: int = Field(1, ge=1, description="validate at the end of every Nth epoch (and after the last step)")
     val_every_steps: int | None = Field(None, ge=1, description="validate every N optimizer steps instead of at epoch ends")

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 from av2.evaluation.scene_flow.constants import CATEGORY_TO_INDEX
 
-from deflow_pipeline.pairs import iter_pairs, read_index
+from deflow_pipeline.pairs import LABELS_ONLY, iter_pairs, read_index
 
 CLOSE_BOX_M = 35.0
 DYNAMIC_SPEED_MPS = 0.5
@@ -61,18 +61,18 @@ def split_stats(artifact_path: Path) -> SplitStats:
     categories: Counter[str] = Counter()
     speeds = np.zeros(len(SPEED_BIN_EDGES_MPS), dtype=np.int64)
     for relative in sorted(set(index["file"])):
-        for pair in iter_pairs(artifact_path / relative):
-            if not pair.is_labelled:
+        for pair in iter_pairs(artifact_path / relative, parts=LABELS_ONLY):
+            if pair.labels is None:
                 continue
-            assert pair.flow_residual_m is not None and pair.flow_is_valid is not None and pair.flow_category is not None
+            labels = pair.labels
             pairs += 1
             raw += pair.num_points_raw_0
             nonground += len(pair.pc0_ego1_m)
             xy = pair.pc0_ego1_m[:, :2]
-            use = pair.flow_is_valid & np.all(np.abs(xy) <= CLOSE_BOX_M, axis=1)
+            use = labels.is_valid & np.all(np.abs(xy) <= CLOSE_BOX_M, axis=1)
             dt_s = (pair.timestamp_ns_1 - pair.timestamp_ns_0) / 1e9
-            speed_mps = np.linalg.norm(pair.flow_residual_m[use], axis=1) / dt_s
-            category = pair.flow_category[use]
+            speed_mps = np.linalg.norm(labels.flow_residual_m[use], axis=1) / dt_s
+            category = labels.category[use]
             moving = speed_mps > DYNAMIC_SPEED_MPS
             scored += int(use.sum())
             foreground += int((category > 0).sum())

@@ -27,7 +27,7 @@ from numpy.typing import NDArray
 
 from deflow_pipeline.errors import InputError, PipelineError
 from deflow_pipeline.labels import DYNAMIC_THRESHOLD_M
-from deflow_pipeline.metrics.official import GroundTruthRows, SubmittedRows, official_subset, submitted_flow
+from deflow_pipeline.metrics.official import GroundTruthRows, SubmittedRows, official_subset, submission_rows
 from deflow_pipeline.metrics.scoring import evaluation_points_of
 from deflow_pipeline.pairs import FramePair
 from deflow_pipeline.store import atomic_path
@@ -85,17 +85,18 @@ def write_submission_file(
                                              f"the sweep {pair.num_points_raw_0}")
         residual_raw = np.zeros((pair.num_points_raw_0, 3), dtype=np.float32)
         residual_raw[pair.pc0_index] = residual_m
-        flow, residual_rows = full_flow_m[mask], residual_raw[mask]
+        rows = SubmittedRows(full_flow_m[mask].astype(np.float16),
+                             np.linalg.norm(residual_raw[mask], axis=1) >= DYNAMIC_THRESHOLD_M)
     else:
         points = evaluation_points_of(pair)
-        use = points.evaluated  # pc0_index is ascending, so these rows are in file order, as av2's mask
-        flow, residual_rows = submitted_flow(points.rigid_flow_m[use], residual_m[use]), residual_m[use]
+        # The rows the evaluation scores for this residual (one definition: official.submission_rows); pc0_index
+        # is ascending, so they are in file order, as av2's mask.
+        rows = submission_rows(points, residual_m)
         mask = np.zeros(pair.num_points_raw_0, dtype=bool)
-        mask[pair.pc0_index[use]] = True
+        mask[pair.pc0_index[points.evaluated]] = True
         pd.DataFrame({"mask": mask}).to_feather(masks_dir / f"{pair.timestamp_ns_0}.feather")
     # av2's writer puts the file at <output_dir>/<log_id>/<timestamp>.feather: aim it at our temporary folder.
-    write_output_file(flow, np.linalg.norm(residual_rows, axis=1) >= DYNAMIC_THRESHOLD_M,
-                      (submission_dir.name, pair.timestamp_ns_0), submission_dir.parent)
+    write_output_file(rows.flow_m, rows.is_dynamic, (submission_dir.name, pair.timestamp_ns_0), submission_dir.parent)
 
 
 def pack_submission(artifact_path: Path, official_masks: Path | None) -> list[Path]:

@@ -29,6 +29,7 @@ from deflow_pipeline.metrics.official import (
     summarize,
 )
 from deflow_pipeline.metrics.scoring import scoring_pair
+from deflow_pipeline.pairs import Av2Truth, PairLabels
 from deflow_pipeline.progress import Progress, ProgressMode
 from deflow_pipeline.settings.training import BUCKETED_METRIC, ValSubset
 
@@ -114,20 +115,22 @@ def _batch_rows(model: torch.nn.Module, batch: Any, device: torch.device) -> lis
     """av2's rows and the 2024 metric's bucket sums for each pair of a batch, in batch order."""
     batch = batch.to(device)
     output = model(batch.pc0, batch.pc0_batch, batch.pc1, batch.pc1_batch, batch.batch_size)
-    if batch.flow_av2 is None or batch.challenge2024 is None or batch.flow is None:
-        raise ValueError("validation needs av2's ground truth: open a labelled dataset with PairDataset(path, av2=True)")
+    if batch.labels is None or batch.truth is None:
+        raise ValueError("validation needs av2's ground truth: open a labelled dataset with PairDataset(path, ALL_PARTS)")
+    labelled, truth = batch.labels, batch.truth
     owner = batch.pc0_batch.cpu().numpy()
-    pc0_ego0, predicted = batch.pc0_ego0.cpu().numpy(), output.flow_residual_m.float().cpu().numpy()
-    flow, dynamic = batch.flow_av2.cpu().numpy(), batch.flow_is_dynamic_av2.cpu().numpy()
-    valid, category = batch.flow_is_valid.cpu().numpy(), batch.flow_category.cpu().numpy()
-    ego_motion, exact_ego_motion = batch.ego1_SE3_ego0_av2.cpu().numpy(), batch.ego1_SE3_ego0.cpu().numpy()
-    pc0_index, num_rows = batch.pc0_index.cpu().numpy(), batch.num_points_raw_0.cpu().numpy()
-    labels = batch.flow.cpu().numpy()
+    pc0_ego0, predicted = truth.pc0_ego0_m.cpu().numpy(), output.flow_residual_m.float().cpu().numpy()
+    flow, dynamic = truth.flow_m.cpu().numpy(), truth.is_dynamic.cpu().numpy()
+    labels, valid, category = (labelled.flow_residual_m.cpu().numpy(), labelled.is_valid.cpu().numpy(),
+                               labelled.category.cpu().numpy())
+    ego_motion, exact_ego_motion = truth.ego1_SE3_ego0_av2.cpu().numpy(), batch.ego1_SE3_ego0.cpu().numpy()
+    pc0_index, num_rows = truth.pc0_index.cpu().numpy(), truth.num_points_raw_0.cpu().numpy()
     rows = []
     for b in range(batch.batch_size):
         mine = np.flatnonzero(owner == b)
         pair = scoring_pair(pc0_ego0[mine], SweepRows(pc0_index[mine], int(num_rows[b])), exact_ego_motion[b], ego_motion[b],
-                            labels[mine], flow[mine], dynamic[mine], valid[mine], category[mine], batch.challenge2024[b])
+                            PairLabels(labels[mine], valid[mine], category[mine]), Av2Truth(flow[mine], dynamic[mine]),
+                            truth.challenge2024[b])
         scores = pair.score(predicted[mine])
         rows.append((scores.official, scores.buckets))
     return rows

@@ -32,13 +32,15 @@ from numpy.typing import NDArray
 from deflow_pipeline.av2_rigid import rigid_flow_float32
 from deflow_pipeline.geometry import SweepRows
 from deflow_pipeline.labels import DYNAMIC_THRESHOLD_M
+from deflow_pipeline.metrics.names import MetricName
 
 EVAL_RANGE_M = 50.0  # av2.evaluation.scene_flow.utils.compute_eval_point_mask
 CLOSE_RANGE_M = 35.0  # av2's CLOSE_DISTANCE_THRESHOLD: "close" = inside the 70 m × 70 m box
 OFFICIAL_SUBSET_STRIDE = 5  # av2.evaluation.scene_flow.utils.get_eval_subset: every 5th pair
 #: The paper's table, in its order (av2's result names).
-HEADLINE = ("EPE 3-Way Average", "EPE/Foreground/Dynamic", "EPE/Foreground/Static", "EPE/Background/Static",
-            "Dynamic IoU", "Accuracy Relax/Foreground/Dynamic", "Accuracy Strict/Foreground/Dynamic")  # fmt: skip
+HEADLINE = (MetricName.EPE_3WAY, MetricName.EPE_FOREGROUND_DYNAMIC, MetricName.EPE_FOREGROUND_STATIC,
+            MetricName.EPE_BACKGROUND_STATIC, MetricName.DYNAMIC_IOU, MetricName.ACCURACY_RELAX_FOREGROUND_DYNAMIC,
+            MetricName.ACCURACY_STRICT_FOREGROUND_DYNAMIC)  # fmt: skip
 
 
 @dataclass(frozen=True)

@@ -28,7 +28,7 @@ from deflow_pipeline.metrics.official import (
     ground_truth_rows,
     submission_rows,
 )
-from deflow_pipeline.pairs import Challenge2024Points, FramePair
+from deflow_pipeline.pairs import Av2Truth, Challenge2024Points, FramePair, PairLabels
 
 #: Reads a pair's ground-truth rows for its evaluated points (e.g. from av2's annotation files).
 Truth = Callable[[EvaluationPoints], GroundTruthRows]
@@ -75,49 +75,38 @@ def scoring_pair(
     pc0_rows: SweepRows,
     ego1_SE3_ego0: NDArray[np.float64],
     ego1_SE3_ego0_av2: NDArray[np.float32],
-    flow_residual_m: NDArray[np.float32],
-    flow_av2_m: NDArray[np.floating],
-    flow_is_dynamic_av2: NDArray[np.bool_],
-    flow_is_valid: NDArray[np.bool_],
-    flow_category: NDArray[np.integer],
+    labels: PairLabels,
+    av2_truth: Av2Truth,
     challenge2024: Challenge2024Points,
     truth: Truth | None = None,
 ) -> ScoringPair:
-    """A pair's arrays (as preprocess stored them: pc0 in the ego frame of t0) prepared for scoring.
+    """A pair's points and parts (as preprocess stored them: pc0 in the ego frame of t0) prepared for scoring.
 
     ``truth``: reads av2's ground-truth rows of the evaluated points from elsewhere (an annotation file); by
-    default they are made from the pair's own av2-convention label (``flow_av2_m``, ``flow_is_dynamic_av2``).
+    default they are made from the pair's own ``av2_truth``.
     """
     points = evaluation_points(pc0_ego0_m, ego1_SE3_ego0_av2, pc0_rows)
-    valid = np.asarray(flow_is_valid, dtype=bool)
+    valid, category = np.asarray(labels.is_valid, dtype=bool), np.asarray(labels.category).astype(np.uint8)
     return ScoringPair(
         points=points,
-        truth=truth(points) if truth is not None else ground_truth_rows(points, flow_av2_m, flow_is_dynamic_av2, valid, flow_category),
-        challenge=challenge_points(pc0_ego0_m, flow_residual_m, valid, np.asarray(flow_category).astype(np.uint8),
-                                   challenge2024, ego1_SE3_ego0),
-        target_residual_m=np.asarray(flow_residual_m),
+        truth=truth(points) if truth is not None else ground_truth_rows(points, av2_truth.flow_m, av2_truth.is_dynamic, valid, category),
+        challenge=challenge_points(pc0_ego0_m, labels.flow_residual_m, valid, category, challenge2024, ego1_SE3_ego0),
+        target_residual_m=np.asarray(labels.flow_residual_m),
         is_valid=valid,
         distance_bin=np.floor(np.linalg.norm(points.points_ego0_m[valid, :2], axis=1) / DISTANCE_STATS_BIN_M).astype(np.int64),
-        is_dynamic_valid=np.asarray(flow_is_dynamic_av2, dtype=bool)[valid],
+        is_dynamic_valid=np.asarray(av2_truth.is_dynamic, dtype=bool)[valid],
     )
 
 
 def evaluation_points_of(pair: FramePair) -> EvaluationPoints:
-    """av2's evaluated points of a pair read with av2's convention (``av2=True``)."""
-    if pair.pc0_ego0_m is None or pair.ego1_SE3_ego0_av2 is None:
-        raise ValueError(f"pair {pair.log_id}/{pair.timestamp_ns_0}: read it with av2's convention (av2=True) to score it")
+    """av2's evaluated points of a pair (any pair: labelled or not, whatever parts it was read with)."""
     return evaluation_points(pair.pc0_ego0_m, pair.ego1_SE3_ego0_av2, pair.pc0_rows)
 
 
 def scoring_pair_of(pair: FramePair, truth: Truth | None = None) -> ScoringPair:
-    """:func:`scoring_pair` of a labelled pair read with av2's convention."""
-    if (pair.pc0_ego0_m is None or pair.ego1_SE3_ego0_av2 is None or pair.flow_residual_m is None or pair.flow_av2_m is None
-            or pair.flow_is_dynamic_av2 is None or pair.flow_is_valid is None or pair.flow_category is None
-            or pair.challenge2024 is None):
-        raise ValueError(f"pair {pair.log_id}/{pair.timestamp_ns_0}: read a labelled pair with av2's convention to score it")
-    return scoring_pair(pair.pc0_ego0_m, pair.pc0_rows, pair.ego1_SE3_ego0, pair.ego1_SE3_ego0_av2, pair.flow_residual_m,
-                        pair.flow_av2_m, pair.flow_is_dynamic_av2, pair.flow_is_valid, pair.flow_category,
-                        pair.challenge2024, truth)
+    """:func:`scoring_pair` of a labelled pair read with every part (an error naming the pair otherwise)."""
+    return scoring_pair(pair.pc0_ego0_m, pair.pc0_rows, pair.ego1_SE3_ego0, pair.ego1_SE3_ego0_av2, pair.require_labels(),
+                        pair.require_av2_truth(), pair.require_challenge2024(), truth)
 
 
 __all__ = ["DISTANCE_STATS_BIN_M", "PairScores", "ScoringPair", "Truth", "evaluation_points_of", "scoring_pair", "scoring_pair_of"]

@@ -7,14 +7,17 @@ from typing import Final, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from deflow_pipeline.metrics.names import MetricName
+
 #: Which validation pairs: every pair, or av2's every-5th-pair subset (as the eval stage uses).
 ValSubset = Literal["official", "all"]
 
 #: The mean dynamic normalized EPE as validation reports it beside av2's metric names (lower is better).
-BUCKETED_METRIC: Final = "Bucketed Mean Dynamic Normalized EPE"
+BUCKETED_METRIC: Final[str] = MetricName.BUCKETED_DYNAMIC_NORMALIZED_EPE.value
 #: The validation metrics best.pt can be chosen by, and which way is better: the 2024 challenge's, av2's.
-LOWER_IS_BETTER: dict[str, bool] = {BUCKETED_METRIC: True, "EPE 3-Way Average": True, "Dynamic IoU": False}
-BestMetric = Literal["Bucketed Mean Dynamic Normalized EPE", "EPE 3-Way Average", "Dynamic IoU"]
+LOWER_IS_BETTER: dict[str, bool] = {BUCKETED_METRIC: True, MetricName.EPE_3WAY: True, MetricName.DYNAMIC_IOU: False}
+#: What ``best_metric`` accepts: a config writes the name (pydantic reads it as the member).
+BestMetric = Literal[MetricName.BUCKETED_DYNAMIC_NORMALIZED_EPE, MetricName.EPE_3WAY, MetricName.DYNAMIC_IOU]
 
 
 class AugmentConfig(BaseModel):

@@ -1,6 +1,7 @@
-"""The stages and what each declares: its config, the stages whose artifacts it reads, and how the id of the
-artifact a config makes is found. The command line, pipeline files and cluster submission all read this one
-registry.
+"""The stages and what each declares: its config, the stage runs whose artifacts a config reads, and how the id
+of the artifact a config makes is found. The command line, pipeline files (``deflow_pipeline.pipeline``) and
+cluster submission all read this one registry, and :func:`run_with_inputs` is how a stage command runs: first
+the inputs it makes on demand (eval's predictions), through the same registry, then the stage.
 
 Importing a stage's implementation loads what it needs (torch, av2); the registry imports it on first use
 (:func:`get_stage`), so that help, status, listings and the dry runs of the stages whose ids need no model
@@ -13,12 +14,16 @@ from __future__ import annotations
 
 import importlib
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+from pathlib import Path
 from typing import Any
 
 from deflow_pipeline.config import StageConfig
-from deflow_pipeline.kernel import Stage
+from deflow_pipeline.errors import PipelineError
+from deflow_pipeline.kernel import RunOptions, Stage, StageRun, run_stage
 from deflow_pipeline.references import (
+    ARTIFACT_ID,
+    PIPELINE_REFERENCE,
     preprocess_artifact_spec,
     pseudolabel_artifact_spec,
     synth_artifact_spec,
@@ -39,6 +44,20 @@ Identify = Callable[[Any, Workspace], ArtifactSpec]
 
 
 @dataclass(frozen=True)
+class Upstream:
+    """A stage run whose artifact a config reads, as the config names it (a ``DATASET/SPLIT``, a pipeline file,
+    a run to evaluate); an input named by artifact id exists or is an error, and is no step of anything."""
+
+    stage: str
+    config: StageConfig
+    key: str  # names the step in a chain, e.g. "preprocess demo/val", "infer ego-motion"
+    on_demand: bool = False  # the stage's own command makes it when missing (eval's predictions)
+
+
+Inputs = Callable[[Any, Workspace], tuple[Upstream, ...]]
+
+
+@dataclass(frozen=True)
 class StageEntry:
     """One stage as the registry declares it."""
 
@@ -47,6 +66,60 @@ class StageEntry:
     implementation: str  # "module:Class", imported on first use
     reads: tuple[str, ...]  # the stages whose artifacts its inputs are
     identify: Identify | None  # the artifact a config makes, without the implementation; None: ask it
+    inputs: Inputs  # the stage runs a config reads (``reads`` are their stages)
+    key: Callable[[Any], str]  # names a step of this stage made from its pipeline-file section
+
+
+def _preprocessed(reference: str | None) -> tuple[Upstream, ...]:
+    """The preprocess run that makes ``DATASET/SPLIT`` with default settings (what such a reference means)."""
+    if reference is None or ARTIFACT_ID.fullmatch(reference) or reference.count("/") != 1:
+        return ()
+    dataset, split = reference.split("/")
+    return (Upstream("preprocess", PreprocessConfig(dataset=dataset, split=split), f"preprocess {reference}"),)
+
+
+def _trained(reference: str | None) -> tuple[Upstream, ...]:
+    """The training a pipeline-file reference names (``pipelines/demo.yaml``, ``...:last``), read from that file."""
+    match = PIPELINE_REFERENCE.fullmatch(reference) if reference else None
+    return (Upstream("train", TrainConfig.load(Path(match["path"])), f"train {match['path']}"),) if match else ()
+
+
+def _preprocess_key(config: PreprocessConfig) -> str:
+    default = PreprocessConfig(dataset=config.dataset, split=config.split)
+    return f"preprocess {config.dataset}/{config.split}" + ("" if config == default else f" ({config.config_hash()[:8]})")
+
+
+def _synth_inputs(config: SynthRequest, workspace: Workspace) -> tuple[Upstream, ...]:
+    return ()
+
+
+def _preprocess_inputs(config: PreprocessConfig, workspace: Workspace) -> tuple[Upstream, ...]:
+    """A synthetic dataset's logs come from its synth artifact."""
+    if workspace.dataset(config.dataset, must_exist=False).generator is None:
+        return ()
+    return (Upstream("synth", SynthRequest(dataset=config.dataset), f"synth {config.dataset}"),)
+
+
+def _pseudolabel_inputs(config: PseudolabelConfig, workspace: Workspace) -> tuple[Upstream, ...]:
+    return _preprocessed(config.data)
+
+
+def _train_inputs(config: TrainConfig, workspace: Workspace) -> tuple[Upstream, ...]:
+    """Its data; a SeFlow run's default pseudo-labels of its train data; the model it fine-tunes, if a pipeline
+    file names it."""
+    labels = ((Upstream("pseudolabel", PseudolabelConfig(data=config.train_data), "pseudolabel"),)
+              if config.loss == "seflow" and config.pseudolabels is None else ())
+    return _preprocessed(config.train_data) + _preprocessed(config.val_data) + labels + _trained(config.init_from)
+
+
+def _infer_inputs(config: InferConfig, workspace: Workspace) -> tuple[Upstream, ...]:
+    return _preprocessed(config.data) + _trained(config.checkpoint)
+
+
+def _eval_inputs(config: EvalConfig, workspace: Workspace) -> tuple[Upstream, ...]:
+    """Its data, and each run's predictions: made by eval's own command when missing, reused when done."""
+    return _preprocessed(config.data) + tuple(
+        Upstream("infer", InferConfig(data=config.data, checkpoint=run), f"infer {run}", on_demand=True) for run in config.all_runs)
 
 
 def _train_spec(config: TrainConfig, workspace: Workspace) -> ArtifactSpec:
@@ -56,12 +129,18 @@ def _train_spec(config: TrainConfig, workspace: Workspace) -> ArtifactSpec:
 
 #: In the order a pipeline runs them.
 STAGES: dict[str, StageEntry] = {entry.name: entry for entry in (
-    StageEntry("synth", SynthRequest, "deflow_pipeline.stages.synth:SynthStage", (), synth_artifact_spec),
-    StageEntry("preprocess", PreprocessConfig, "deflow_pipeline.stages.preprocess:PreprocessStage", ("synth",), preprocess_artifact_spec),
-    StageEntry("pseudolabel", PseudolabelConfig, "deflow_pipeline.stages.pseudolabel:PseudolabelStage", ("preprocess",), pseudolabel_artifact_spec),
-    StageEntry("train", TrainConfig, "deflow_pipeline.stages.train:TrainStage", ("preprocess", "pseudolabel", "train"), _train_spec),
-    StageEntry("infer", InferConfig, "deflow_pipeline.stages.infer:InferStage", ("preprocess", "train"), None),
-    StageEntry("eval", EvalConfig, "deflow_pipeline.stages.eval:EvalStage", ("preprocess", "train", "infer"), None),
+    StageEntry("synth", SynthRequest, "deflow_pipeline.stages.synth:SynthStage", (), synth_artifact_spec,
+               _synth_inputs, lambda config: f"synth {config.dataset}"),
+    StageEntry("preprocess", PreprocessConfig, "deflow_pipeline.stages.preprocess:PreprocessStage", ("synth",),
+               preprocess_artifact_spec, _preprocess_inputs, _preprocess_key),
+    StageEntry("pseudolabel", PseudolabelConfig, "deflow_pipeline.stages.pseudolabel:PseudolabelStage", ("preprocess",),
+               pseudolabel_artifact_spec, _pseudolabel_inputs, lambda config: "pseudolabel"),
+    StageEntry("train", TrainConfig, "deflow_pipeline.stages.train:TrainStage", ("preprocess", "pseudolabel", "train"),
+               _train_spec, _train_inputs, lambda config: "train"),
+    StageEntry("infer", InferConfig, "deflow_pipeline.stages.infer:InferStage", ("preprocess", "train"), None,
+               _infer_inputs, lambda config: "infer"),
+    StageEntry("eval", EvalConfig, "deflow_pipeline.stages.eval:EvalStage", ("preprocess", "infer"), None,
+               _eval_inputs, lambda config: "eval"),
 )}  # fmt: skip
 STAGE_NAMES = tuple(STAGES)
 
@@ -79,4 +158,20 @@ def artifact_spec(name: str, config: StageConfig, workspace: Workspace) -> Artif
     return identify(config, workspace) if identify is not None else get_stage(name).spec(config, workspace)
 
 
-__all__ = ["STAGES", "STAGE_NAMES", "StageEntry", "artifact_spec", "get_stage"]
+def run_with_inputs(name: str, config: StageConfig, workspace: Workspace, options: RunOptions) -> StageRun:
+    """Run stage ``name`` for ``config``, after the inputs it makes on demand (each through this function, with the
+    same shard and options but ``force``: forcing an evaluation redoes the evaluation, not the predictions).
+
+    An input that fails stops here, naming it: the stage would refuse it anyway, less clearly.
+    """
+    for upstream in STAGES[name].inputs(config, workspace):
+        if not upstream.on_demand:
+            continue
+        made = run_with_inputs(upstream.stage, upstream.config, workspace, replace(options, force=False))
+        if made.failed or made.interrupted:
+            problems = "; ".join(made.failed.values()) or "interrupted"
+            raise PipelineError(f"{made.artifact_path}: {upstream.key} for {name} is {made.status}: {problems}")
+    return run_stage(get_stage(name), config, workspace, options)
+
+
+__all__ = ["STAGES", "STAGE_NAMES", "StageEntry", "Upstream", "artifact_spec", "get_stage", "run_with_inputs"]

@@ -1,8 +1,9 @@
 """The eval stage: official AV2 metrics of every run beside the ego-motion baseline, and a readable report.
 
-Items are logs. A run's predictions come from the infer stage (made if missing, reused if done) or from a
-submission archive in av2's format (anyone's); the ground truth of the 2023 metrics is the data's own (av2's
-convention, stored at preprocess) or a folder of av2's annotation files. Each log's item writes
+Items are logs. A run's predictions are an infer artifact, an input the registry declares
+(``deflow_pipeline.stages``: the eval command makes it first when missing, a pipeline makes it as a step of
+its own), or a submission archive in av2's format (anyone's); the ground truth of the 2023 metrics is the
+data's own (av2's convention, stored at preprocess) or a folder of av2's annotation files. Each log's item writes
 ``stats/<log_id>.parquet``: per run and pair, av2's per-frame metric rows (``compute_metrics`` on the official
 points), the bucketed-metric sums on the 2024 challenge's points and EPE sums per metre of distance. When
 every log is done, they are summed into ``metrics.json`` (av2's ``results_to_dict``: point-weighted over all
@@ -23,16 +24,17 @@ from typing import Any
 import pandas as pd
 
 from deflow_pipeline.errors import InputError, PipelineError
-from deflow_pipeline.kernel import ItemResult, ItemWork, RunOptions, Stage, StageRun, Target, run_stage
+from deflow_pipeline.kernel import ItemResult, ItemWork, RunOptions, Stage, StageRun, Target
 from deflow_pipeline.metrics.bucketed import summarize_buckets
+from deflow_pipeline.metrics.names import MetricName
 from deflow_pipeline.metrics.official import EvaluationPoints, GroundTruthRows, official_subset, summarize
 from deflow_pipeline.metrics.scoring import DISTANCE_STATS_BIN_M, scoring_pair_of
 from deflow_pipeline.pairs import FramePair, iter_pairs, pairs_by_log, read_index
+from deflow_pipeline.predictor import resolve_predictor
 from deflow_pipeline.references import resolve_data
 from deflow_pipeline.report import PRESENTATION_FILE, presentation_matches, write_report
 from deflow_pipeline.run_predictions import log_predictions
-from deflow_pipeline.specs import EVAL_SCHEMA_VERSION, EvalConfig, InferConfig, eval_spec
-from deflow_pipeline.stages.infer import InferStage
+from deflow_pipeline.specs import EVAL_SCHEMA_VERSION, EvalConfig, InferConfig, eval_spec, infer_spec
 from deflow_pipeline.store import ArtifactSpec, InputArtifact, Manifest, atomic_path, file_sha256
 from deflow_pipeline.submission import AnnotationFiles, SubmissionArchive
 from deflow_pipeline.summary import METRICS_FILE, DistanceBin, EvalSummary, EvaluatedRun, RunSummary
@@ -77,7 +79,9 @@ class EvalStage(Stage[EvalConfig, EvalPlan]):
         then each submission archive."""
         runs = []
         for reference in config.all_runs:
-            spec, predictor = InferStage().spec_and_predictor(_infer_config(data, reference), workspace)
+            predictor = resolve_predictor(reference, workspace)
+            # The artifact the registry's infer input of this run makes (stages._eval_inputs): default settings.
+            spec = infer_spec(InferConfig(data=data.id, checkpoint=reference), data, predictor.identity, None)
             path = workspace.store.root / spec.stage / spec.artifact_id
             runs.append(EvaluatedRun(predictor.name, reference, path, predictor.train_artifact, grid_xy_m=predictor.grid_xy_m))
         for submission in config.submissions:
@@ -100,25 +104,19 @@ class EvalStage(Stage[EvalConfig, EvalPlan]):
 
     @contextlib.contextmanager
     def prepare(self, target: Target[EvalPlan], options: RunOptions, todo: Sequence[str]) -> Iterator[ItemWork]:
-        """First the predictions: a shard predicts (if needed) its own logs; the whole split only at the end."""
+        """Check the predictions first: every run's for the logs this run evaluates (a shard's own; all of them
+        to finalize), each submission's for every evaluated frame."""
         plan = target.context
         logs = list(target.items)
         needed = logs if (options.finalize_only or options.shard.count == 1) else options.shard.select(logs)
-        infer_options = RunOptions(device=options.device, batch_size=options.batch_size, progress=options.progress,
-                                   progress_interval_s=options.progress_interval_s,
-                                   shard=options.shard, finalize_only=options.finalize_only)
         frames = {(log_id, t0) for log_id, timestamps in plan.evaluated.items() for t0 in timestamps}
         for run in plan.runs:
             if run.submission is not None:
                 archive = SubmissionArchive(run.submission)
                 archive.require(frames)
                 archive.close()
-                continue
-            predicted = run_stage(InferStage(), _infer_config(plan.data, run.reference), plan.workspace, infer_options)
-            unpredicted = [log_id for log_id in needed if predicted.manifest.items[log_id].status != "done"]
-            if unpredicted:
-                problems = "; ".join(predicted.failed.values()) or f"{len(unpredicted)} log(s) not predicted, first {unpredicted[0]}"
-                raise PipelineError(f"{predicted.artifact_path}: predictions of {run.reference} are {predicted.status}: {problems}")
+            elif run.infer_path is not None:
+                _require_predictions(run, needed, plan.workspace)
         files = dict(zip(plan.index["log_id"], plan.index["file"]))
         yield lambda log_id: _evaluate_log(log_id, plan.data.path / files[log_id], plan, target)
 
@@ -143,17 +141,28 @@ class EvalStage(Stage[EvalConfig, EvalPlan]):
         for run in summary.runs:
             official = run.official
             lines.append(
-                f"  {run.name:<34} EPE 3-way {official.get('EPE 3-Way Average', math.nan):.4f}  "
-                f"FD {official.get('EPE/Foreground/Dynamic', math.nan):.4f}  "
-                f"Dynamic IoU {official.get('Dynamic IoU', math.nan):.3f}  "
+                f"  {run.name:<34} EPE 3-way {official.get(MetricName.EPE_3WAY, math.nan):.4f}  "
+                f"FD {official.get(MetricName.EPE_FOREGROUND_DYNAMIC, math.nan):.4f}  "
+                f"Dynamic IoU {official.get(MetricName.DYNAMIC_IOU, math.nan):.3f}  "
                 f"bucketed dyn. norm. EPE {run.bucketed.mean_dynamic_normalized_epe:.3f}"
             )
         lines.append(f"report: {target.artifact.path / 'report.md'}")
         return "", lines, {"summary": summary, "runs": target.context.runs}
 
 
-def _infer_config(data: InputArtifact, reference: str) -> InferConfig:
-    return InferConfig(data=data.id, checkpoint=reference)
+def _require_predictions(run: EvaluatedRun, logs: Sequence[str], workspace: Workspace) -> None:
+    """``run``'s infer artifact has predicted ``logs`` (incomplete is allowed: a shard's logs may be all it has)."""
+    assert run.infer_path is not None
+    manifest = workspace.store.manifest("infer", run.infer_path.name)
+    command = f"deflow-pipeline infer --data <the data> --checkpoint {run.reference}"
+    if manifest is None:
+        raise InputError(run.infer_path, f"the predictions of {run.reference} do not exist: run `{command}` first "
+                                         "(the eval command makes them)")
+    missing = [log_id for log_id in logs if log_id not in manifest.items or manifest.items[log_id].status != "done"]
+    if missing:
+        failed = [str(manifest.items[log_id].error) for log_id in missing if log_id in manifest.items and manifest.items[log_id].error]
+        raise PipelineError(f"{run.infer_path}: predictions of {run.reference} are {manifest.status}: "
+                            + ("; ".join(failed) if failed else f"{len(missing)} log(s) not predicted, first {missing[0]}"))
 
 
 def _evaluated_pairs(index: pd.DataFrame, subset: str) -> dict[str, set[int]]:
@@ -251,8 +260,11 @@ def summarize_artifact(target: Target[EvalPlan], logs: list[str]) -> EvalSummary
 
 
 def evaluate(config: EvalConfig, workspace: Workspace | None = None, options: RunOptions = RunOptions()) -> StageRun:
-    """Evaluate every run on this shard's logs; write the summary and report when all logs are done."""
-    return run_stage(EvalStage(), config, workspace or Workspace.at(), options)
+    """Evaluate every run on this shard's logs (predicting first what is not predicted yet); write the summary
+    and report when all logs are done."""
+    from deflow_pipeline.stages import run_with_inputs  # the registry imports this module
+
+    return run_with_inputs("eval", config, workspace or Workspace.at(), options)
 
 
 __all__ = ["EvalConfig", "EvalStage", "evaluate"]

@@ -32,7 +32,7 @@ from deflow_pipeline.distributed import select_device
 from deflow_pipeline.errors import ConfigError, InputError, PipelineError
 from deflow_pipeline.geometry import SweepRows
 from deflow_pipeline.kernel import ItemResult, ItemWork, RunOptions, Stage, StageRun, Target, run_stage
-from deflow_pipeline.pairs import FramePair, pairs_by_log, read_index
+from deflow_pipeline.pairs import NO_PARTS, FramePair, pairs_by_log, read_index
 from deflow_pipeline.predictions import PREDICTIONS_SCHEMA_VERSION, PairPrediction, write_log_predictions
 from deflow_pipeline.predictor import Predictor, resolve_predictor
 from deflow_pipeline.references import resolve_data
@@ -129,7 +129,7 @@ class InferStage(Stage[InferConfig, InferPlan]):
             return
         device = select_device(options.device)
         predictor = plan.predictor.to(device)
-        dataset = PairDataset(plan.data_path, av2=True)  # submissions need av2's rigid flow
+        dataset = PairDataset(plan.data_path, NO_PARTS)  # points and poses: no label is read to predict
         positions: dict[str, list[int]] = {}
         for position, log_id in enumerate(dataset.log_ids.tolist()):
             positions.setdefault(log_id, []).append(position)
@@ -244,7 +244,6 @@ def _raw_split_dir(data_path: Path, workspace: Workspace) -> Path:
 def full_flow(pair: FramePair, residual_m: np.ndarray, raw_split_dir: Path) -> np.ndarray:
     """AV2's full flow of every row of sweep file t0: av2's float32 rigid flow for all (as its annotation files
     have it), plus the residual for the kept points, in float32 (what the submission files then hold as float16)."""
-    assert pair.ego1_SE3_ego0_av2 is not None, "read the pair with av2's convention"
     path = raw_split_dir / pair.log_id / LIDAR_SUBDIR / f"{pair.timestamp_ns_0}.feather"
     sweep = read_lidar_sweep(path, pair.timestamp_ns_0)
     if sweep.num_points_raw != pair.num_points_raw_0:

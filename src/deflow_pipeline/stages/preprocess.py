@@ -22,13 +22,15 @@ from deflow_pipeline.datasets import LOG_ID_PATTERN, LogEntry
 from deflow_pipeline.errors import InputError
 from deflow_pipeline.geometry import SE3, SweepRows
 from deflow_pipeline.kernel import ItemResult, RunOptions, Stage, StageRun, Target, run_stage
-from deflow_pipeline.labels import scene_flow_labels
+from deflow_pipeline.labels import FlowLabels, scene_flow_labels
 from deflow_pipeline.metrics.bucketed import CHALLENGE_GROUND_THRESHOLD_M
 from deflow_pipeline.pairs import (
     INDEX_FILE,
     PAIRS_SCHEMA_VERSION,
+    Av2Truth,
     Challenge2024Points,
     FramePair,
+    PairLabels,
     moved_points,
     write_index,
     write_log_pairs,
@@ -219,14 +221,17 @@ def iter_log_pairs(av2_log: AV2Log, config: PreprocessConfig, counters: dict[str
             num_points_raw_1=s1.sweep.num_points_raw,
             num_points_nonfinite_0=s0.sweep.num_points_nonfinite,
             num_points_nonfinite_1=s1.sweep.num_points_nonfinite,
-            flow_residual_m=labels.flow_residual_m if labels else None,
-            flow_is_valid=labels.is_valid if labels else None,
-            flow_category=labels.category_index if labels else None,
-            flow_av2_m=labels.flow_av2_m.astype(np.float16) if labels and labels.flow_av2_m is not None else None,
-            flow_is_dynamic_av2=labels.is_dynamic_av2 if labels else None,
+            labels=PairLabels(labels.flow_residual_m, labels.is_valid, labels.category_index) if labels else None,
+            av2_truth=_av2_truth(labels) if labels else None,
             challenge2024=challenge,
         )
         previous = s1
+
+
+def _av2_truth(labels: FlowLabels) -> Av2Truth:
+    if labels.flow_av2_m is None or labels.is_dynamic_av2 is None:
+        raise ValueError("labels made without av2's rigid flow: preprocessing always gives it")
+    return Av2Truth(labels.flow_av2_m.astype(np.float16), labels.is_dynamic_av2)
 
 
 __all__ = ["PreprocessConfig", "PreprocessStage", "iter_log_pairs", "preprocess"]

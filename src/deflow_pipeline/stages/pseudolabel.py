@@ -21,7 +21,7 @@ from deflow_pipeline.datasets import LogEntry
 from deflow_pipeline.dufomap_labels import label_log
 from deflow_pipeline.errors import ConfigError, InputError
 from deflow_pipeline.kernel import ItemResult, RunOptions, Stage, StageRun, Target, run_stage
-from deflow_pipeline.pairs import open_pairs_file, read_index, read_pair
+from deflow_pipeline.pairs import NO_PARTS, open_pairs_file, read_index, read_pair
 from deflow_pipeline.pseudolabels import PSEUDOLABELS_SCHEMA_VERSION, PairPseudoLabels, write_log_pseudolabels
 from deflow_pipeline.references import pseudolabel_artifact_spec, resolve_data
 from deflow_pipeline.specs import PseudolabelConfig, pseudolabel_spec
@@ -75,7 +75,7 @@ class PseudolabelStage(Stage[PseudolabelConfig, PseudolabelPlan]):
         pairs = []
         with open_pairs_file(file) as handle:
             for name in sorted(handle.keys(), key=int):
-                pair = read_pair(file, name, handle, av2=False)
+                pair = read_pair(file, name, handle, parts=NO_PARTS)
                 pairs.append((pair.timestamp_ns_0, pair.timestamp_ns_1, pair.pc0_index, pair.pc1_index))
         non_ground = {t0: rows0 for t0, _, rows0, _ in pairs} | {t1: rows1 for _, t1, _, rows1 in pairs}
         log = AV2Log.open(plan.logs[item].log_dir, False)

@@ -55,6 +55,7 @@ from deflow_pipeline.model.deflow import SceneFlowModel, count_parameters, initi
 from deflow_pipeline.model.losses import batch_loss, loss_targets
 from deflow_pipeline.model.seflow_loss import SeFlowWeights, seflow_batch_loss
 from deflow_pipeline.model.voxelize import in_grid
+from deflow_pipeline.pairs import ALL_PARTS, NO_PARTS
 from deflow_pipeline.predictor import Predictor, resolve_predictor
 from deflow_pipeline.progress import Progress
 from deflow_pipeline.references import resolve_data, resolve_pseudolabels
@@ -204,7 +205,7 @@ class _Training:
         self.train_path, self.val_path = train_path, val_path
         if target.context.pseudolabels is not None:
             # Self-supervised: the pairs without any flow label (the split may have none), and the pseudo-labels.
-            self.train_set = PairDataset(train_path, labels=False, pseudolabels=target.context.pseudolabels.path)
+            self.train_set = PairDataset(train_path, NO_PARTS, pseudolabels=target.context.pseudolabels.path)
             if len(self.train_set) == 0:
                 raise InputError(train_path, "train data has no pairs")
         else:
@@ -217,9 +218,9 @@ class _Training:
                               f"{self.batches.effective_batch}")
         self.validator: Validator | None = None
         if val_path:
-            val_set = PairDataset(val_path, av2=True)  # scored on av2's ground truth, as eval does
+            val_set = PairDataset(val_path, ALL_PARTS)  # scored on av2's ground truth, as eval does
             check_labelled(val_set, "validation")
-            self.validator = Validator(val_set, validation_pairs(val_set, config.val_subset), config.best_metric,
+            self.validator = Validator(val_set, validation_pairs(val_set, config.val_subset), config.best_metric.value,
                                        config.val_batch_size, self.workers, options.progress,
                                        options.progress_interval_s, self.batches.steps_per_epoch)
         self.total_steps = self.batches.steps_per_epoch * config.epochs
@@ -382,7 +383,7 @@ class _Training:
                     os.replace(self.work_dir / name, self.artifact.path / name)
             shutil.rmtree(self.work_dir, ignore_errors=True)
         files = sorted(self.artifact.path / name for name in names if (self.artifact.path / name).is_file())
-        details = {"steps": steps_done, "best_metric": config.best_metric, "best_value": state.best_value,
+        details = {"steps": steps_done, "best_metric": config.best_metric.value, "best_value": state.best_value,
                    "effective_batch_size": self.batches.effective_batch, "world_size": ctx.world_size,
                    "accumulation_steps": self.accumulation, "parameters": count_parameters(model),
                    "validated_at": state.last_validated, "skipped_steps": state.skipped_steps,
@@ -406,16 +407,16 @@ class _Training:
                 output = network(batch.pc0, batch.pc0_batch, batch.pc1, batch.pc1_batch, batch.batch_size)
                 if config.loss == "seflow":
                     settings = config.seflow
-                    assert batch.pc0_cluster is not None and batch.pc1_cluster is not None
+                    clusters = batch.require_clusters()
                     loss = seflow_batch_loss(
-                        batch.pc0, output.flow_residual_m.float(), output.in_range, batch.pc0_batch, batch.pc0_cluster,
-                        batch.pc1, in_grid(batch.pc1, model.grid), batch.pc1_batch, batch.pc1_cluster, batch.batch_size,
+                        batch.pc0, output.flow_residual_m.float(), output.in_range, batch.pc0_batch, clusters.pc0,
+                        batch.pc1, in_grid(batch.pc1, model.grid), batch.pc1_batch, clusters.pc1, batch.batch_size,
                         SeFlowWeights(settings.chamfer, settings.dynamic_chamfer, settings.static, settings.cluster),
                         settings.truncate_m ** 2, settings.dynamic_gate_points) / self.accumulation
                 else:
-                    assert batch.flow is not None and batch.flow_is_valid is not None and batch.flow_category is not None
-                    target, use = loss_targets(output.in_range, batch.flow, batch.flow_is_valid, config.invalid_points)
-                    loss = batch_loss(config.loss, output.flow_residual_m.float(), target, use, batch.flow_category,
+                    labels = batch.require_labels()
+                    target, use = loss_targets(output.in_range, labels.flow_residual_m, labels.is_valid, config.invalid_points)
+                    loss = batch_loss(config.loss, output.flow_residual_m.float(), target, use, labels.category,
                                       batch.pc0_batch, batch.batch_size) / self.accumulation
                 loss.backward()
             loss_total += float(loss.detach())
