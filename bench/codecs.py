@@ -18,7 +18,8 @@ from pathlib import Path
 
 import h5py
 
-from deflow_pipeline.pairs import COMPRESSIONS, dataset_options, iter_pairs, read_pair, write_log_pairs
+from deflow_pipeline.contracts.logfile import COMPRESSIONS, dataset_options
+from deflow_pipeline.contracts.pairs import iter_pairs, read_pair, write_log_pairs
 from deflow_pipeline.stages.preprocess import PreprocessConfig, preprocess
 from deflow_pipeline.store import Store
 from deflow_pipeline.workspace import Workspace

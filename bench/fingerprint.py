@@ -29,7 +29,7 @@ import h5py
 import numpy as np
 import pandas as pd
 
-from deflow_pipeline.pairs import register_plugins
+from deflow_pipeline.contracts.logfile import register_plugins
 
 register_plugins()  # the files are Blosc2-compressed: h5py reads them only with hdf5plugin's filters registered
 

@@ -85,7 +85,7 @@ def main() -> None:
 
 @torch.no_grad()
 def _forward_seconds(model: SceneFlowModel, artifact: Path) -> float:
-    from deflow_pipeline.data import PairDataset, collate_pairs
+    from deflow_pipeline.training.data import PairDataset, collate_pairs
 
     dataset = PairDataset(artifact)
     batch = collate_pairs([dataset[0]])

@@ -18,8 +18,8 @@ import numpy as np
 import yaml
 from av2.evaluation.scene_flow.constants import CATEGORY_TO_INDEX
 
-from deflow_pipeline.pairs import iter_pairs
-from deflow_pipeline.pseudolabels import open_pseudolabels_file
+from deflow_pipeline.contracts.pairs import iter_pairs
+from deflow_pipeline.contracts.pseudolabels import open_pseudolabels_file
 from deflow_pipeline.stages.preprocess import PreprocessConfig, preprocess
 from deflow_pipeline.stages.pseudolabel import PseudolabelConfig, pseudolabel
 from deflow_pipeline.stages.synth import synth

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow.feather as feather
 
-from deflow_pipeline.av2log import ANNOTATIONS_FILE, LIDAR_SUBDIR, MAP_SUBDIR, POSES_FILE
+from deflow_pipeline.contracts.av2log import ANNOTATIONS_FILE, LIDAR_SUBDIR, MAP_SUBDIR, POSES_FILE
 
 
 def tile_log(

@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 import yaml
 
-from deflow_pipeline.pairs import iter_pairs
+from deflow_pipeline.contracts.pairs import iter_pairs
+from deflow_pipeline.evaluation.split_stats import split_stats
 from deflow_pipeline.pipeline import pipeline_steps
 from deflow_pipeline.specs import EvalConfig, TrainConfig
-from deflow_pipeline.split_stats import split_stats
 from deflow_pipeline.stages.preprocess import PreprocessConfig, preprocess
 from deflow_pipeline.stages.synth import synth
 from deflow_pipeline.store import Store

@@ -11,9 +11,9 @@ import pandas as pd
 import pytest
 import yaml
 
+from deflow_pipeline.contracts.pairs import iter_pairs
 from deflow_pipeline.metrics.bucketed import META_CLASSES, bucket_stats, summarize_buckets
 from deflow_pipeline.metrics.official import evaluation_points
-from deflow_pipeline.pairs import iter_pairs
 from deflow_pipeline.stages.preprocess import PreprocessConfig, preprocess
 from deflow_pipeline.stages.synth import synth
 from deflow_pipeline.store import Store

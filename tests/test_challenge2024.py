@@ -24,12 +24,12 @@ import yaml
 from av2.evaluation.scene_flow.utils import write_output_file
 from conftest import REPO, SAMPLE_ROOT
 
-from deflow_pipeline.av2log import AV2Log
+from deflow_pipeline.contracts.av2log import AV2Log
+from deflow_pipeline.contracts.pairs import Challenge2024Points, iter_pairs
 from deflow_pipeline.kernel import RunOptions
-from deflow_pipeline.labels import scene_flow_labels
+from deflow_pipeline.labelling.labels import scene_flow_labels
 from deflow_pipeline.metrics.bucketed import SPEED_EDGES_M, challenge_points
 from deflow_pipeline.metrics.official import evaluation_points, submission_rows, submitted_residual
-from deflow_pipeline.pairs import Challenge2024Points, iter_pairs
 from deflow_pipeline.stages.eval import EvalConfig, evaluate
 from deflow_pipeline.stages.preprocess import PreprocessConfig, preprocess
 from deflow_pipeline.stages.synth import synth
@@ -129,7 +129,7 @@ def test_the_challenge_s_own_loader_and_evaluator_find_our_points_and_numbers(so
     stats = pd.concat([pd.read_parquet(path) for path in sorted((result.artifact_path / "stats").glob("*.parquet"))])
 
     def converted(pair: Any) -> np.ndarray:  # what our eval scores for the archive: full flow − av2's rigid flow
-        from deflow_pipeline.submission import SubmissionArchive
+        from deflow_pipeline.evaluation.submission import SubmissionArchive
 
         points = evaluation_points(pair.pc0_ego0_m, pair.ego1_SE3_ego0_av2, pair.pc0_rows)
         archive = SubmissionArchive(submission)

@@ -6,7 +6,14 @@ import math
 
 import pytest
 
-from deflow_pipeline.comparison import SeedSummary, better_verdict, largest_swing, near_verdict, seed_spread, validation_curve
+from deflow_pipeline.evaluation.comparison import (
+    SeedSummary,
+    better_verdict,
+    largest_swing,
+    near_verdict,
+    seed_spread,
+    validation_curve,
+)
 
 
 def test_a_models_seeds_give_mean_sample_std_and_spread() -> None:

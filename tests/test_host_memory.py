@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from deflow_pipeline.host_memory import _malloc_trim, peak_rss_mib, release_freed_memory
+from deflow_pipeline.training.host_memory import _malloc_trim, peak_rss_mib, release_freed_memory
 
 
 def _rss_mib() -> float:

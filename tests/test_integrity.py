@@ -26,13 +26,13 @@ from click.testing import CliRunner
 from conftest import REPO, DatasetFactory, h5_content
 
 from deflow_pipeline.cli import main
+from deflow_pipeline.contracts.pairs import iter_pairs
 from deflow_pipeline.errors import ConfigError, InputError, PipelineError
-from deflow_pipeline.inference import predict
+from deflow_pipeline.inference.api import predict
+from deflow_pipeline.inference.predictor import resolve_predictor
 from deflow_pipeline.kernel import RunOptions
 from deflow_pipeline.model.checkpoints import make_checkpoint, save_checkpoint
 from deflow_pipeline.model.deflow import ModelConfig, SceneFlowModel
-from deflow_pipeline.pairs import iter_pairs
-from deflow_pipeline.predictor import resolve_predictor
 from deflow_pipeline.references import resolve_data, train_artifact_id
 from deflow_pipeline.specs import EvalConfig, InferConfig, PreprocessConfig, TrainConfig
 from deflow_pipeline.stages.eval import evaluate

@@ -16,8 +16,8 @@ import torch
 from av2.torch.data_loaders.scene_flow import SceneFlowDataloader
 from conftest import REPO_MANIFEST, SAMPLE_ROOT, VAL_LOG, VAL_LOG_ID
 
+from deflow_pipeline.contracts.pairs import LABELS_ONLY, NO_PARTS, PAIRS_SCHEMA_VERSION, iter_pairs, read_index, read_pair
 from deflow_pipeline.errors import PipelineError
-from deflow_pipeline.pairs import LABELS_ONLY, NO_PARTS, PAIRS_SCHEMA_VERSION, iter_pairs, read_index, read_pair
 from deflow_pipeline.stages.preprocess import PreprocessConfig, preprocess
 from deflow_pipeline.store import Store
 from deflow_pipeline.workspace import Workspace
@@ -54,7 +54,7 @@ def test_matches_av2_flow_labels_and_ground(val_artifact: Path, av2_reference) -
     assert pair.num_points_raw_0 == len(raw0) == len(sweep0.lidar.as_tensor())
 
     # Ground decisions: the kept points are av2's non-ground points, bit for bit by construction (av2's float32
-    # city points from kornia, av2's height lookup and comparisons: deflow_pipeline.av2_rigid), threshold ties included.
+    # city points from kornia, av2's height lookup and comparisons: deflow_pipeline.labelling.av2_rigid), threshold ties included.
     for kept_index, raw, sweep in ((pair.pc0_index, raw0, sweep0), (pair.pc1_index, raw1, sweep1)):
         kept = np.zeros(len(raw), dtype=bool)
         kept[kept_index] = True
@@ -164,7 +164,7 @@ def test_train_split_single_sweep_log_fails_clearly(tmp_path: Path) -> None:
 def test_a_reader_without_the_codec_plugin_is_told_which_package_to_install(val_artifact: Path) -> None:
     # hdf5plugin hidden and no HDF5 plugin path: as in an environment that has h5py only.
     script = ("import sys; sys.modules['hdf5plugin'] = None\n"
-              "from deflow_pipeline.errors import InputError\nfrom deflow_pipeline.pairs import iter_pairs\n"
+              "from deflow_pipeline.errors import InputError\nfrom deflow_pipeline.contracts.pairs import iter_pairs\n"
               f"try:\n    next(iter_pairs(__import__('pathlib').Path({str(val_artifact / 'data' / f'{VAL_LOG_ID}.h5')!r})))\n"
               "except InputError as error:\n    print(error)\n")
     done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120,

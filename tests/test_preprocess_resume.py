@@ -14,7 +14,7 @@ import pytest
 from conftest import DatasetFactory, h5_content
 from excerpt import materialize
 
-from deflow_pipeline import av2log
+from deflow_pipeline.contracts import av2log
 from deflow_pipeline.datasets import Shard
 from deflow_pipeline.kernel import RunOptions
 from deflow_pipeline.stages.preprocess import PreprocessConfig, preprocess

@@ -12,23 +12,23 @@ import pytest
 import torch
 import yaml
 
-from deflow_pipeline.augment import AugmentConfig, augment_batch
-from deflow_pipeline.data import PairDataset, collate_pairs
 from deflow_pipeline.errors import ConfigError
 from deflow_pipeline.kernel import RunOptions
 from deflow_pipeline.metrics.selection import best_validation, improves
-from deflow_pipeline.metrics_log import read_metrics
 from deflow_pipeline.model.decoders import ConvGRU
 from deflow_pipeline.model.deflow import ModelConfig, SceneFlowModel, initialize_weights
 from deflow_pipeline.model.losses import loss_targets
 from deflow_pipeline.references import train_artifact_id
-from deflow_pipeline.schedule import ScheduleConfig, learning_rate_at
 from deflow_pipeline.settings.training import BUCKETED_METRIC
 from deflow_pipeline.stages.eval import EvalConfig, evaluate
 from deflow_pipeline.stages.preprocess import PreprocessConfig, preprocess
 from deflow_pipeline.stages.synth import synth
 from deflow_pipeline.stages.train import TrainConfig, TrainStage, train
 from deflow_pipeline.store import Store
+from deflow_pipeline.training.augment import AugmentConfig, augment_batch
+from deflow_pipeline.training.data import PairDataset, collate_pairs
+from deflow_pipeline.training.metrics_log import read_metrics
+from deflow_pipeline.training.schedule import ScheduleConfig, learning_rate_at
 from deflow_pipeline.workspace import Workspace
 
 CPU = RunOptions(device="cpu", workers=0)

@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 from conftest import REPO
 
+from deflow_pipeline.contracts.pairs import FramePair, iter_pairs
 from deflow_pipeline.metrics.bucketed import DISTANCE_LIMIT_M
 from deflow_pipeline.metrics.official import ground_truth_rows
 from deflow_pipeline.metrics.scoring import scoring_pair_of
-from deflow_pipeline.pairs import FramePair, iter_pairs
 from deflow_pipeline.stages.preprocess import PreprocessConfig, preprocess
 from deflow_pipeline.store import Store
 from deflow_pipeline.workspace import Workspace

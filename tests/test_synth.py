@@ -16,8 +16,8 @@ from av2.map.map_api import ArgoverseStaticMap, GroundHeightLayer
 from av2.torch.data_loaders.scene_flow import SceneFlowDataloader
 from av2.utils.io import read_city_SE3_ego, read_lidar_sweep
 
+from deflow_pipeline.contracts.pairs import iter_pairs
 from deflow_pipeline.errors import ConfigError
-from deflow_pipeline.pairs import iter_pairs
 from deflow_pipeline.stages.preprocess import PreprocessConfig, preprocess
 from deflow_pipeline.stages.synth import synth
 from deflow_pipeline.store import Store

@@ -14,16 +14,16 @@ import pytest
 import torch
 import yaml
 
-from deflow_pipeline.data import EffectiveBatchPlan
 from deflow_pipeline.errors import ConfigError
 from deflow_pipeline.kernel import EXIT_INTERRUPTED, RunOptions
-from deflow_pipeline.metrics_log import read_metrics
 from deflow_pipeline.model.checkpoints import load_model, read_checkpoint
 from deflow_pipeline.settings.training import BUCKETED_METRIC
 from deflow_pipeline.stages.preprocess import PreprocessConfig, preprocess
 from deflow_pipeline.stages.synth import synth
 from deflow_pipeline.stages.train import TrainConfig, train
 from deflow_pipeline.store import Store
+from deflow_pipeline.training.data import EffectiveBatchPlan
+from deflow_pipeline.training.metrics_log import read_metrics
 from deflow_pipeline.workspace import Workspace
 
 GENERATOR = {"seed": 11, "logs": {"train": 2, "val": 1}, "sweeps_per_log": 5, "num_structures": 6,
@@ -228,7 +228,7 @@ def _val_rows(artifact: Path) -> list[dict]:
 
 @pytest.mark.slow
 def test_a_signal_during_validation_stops_it_and_the_resumed_run_validates_first(reference, workspace: Path, monkeypatch) -> None:
-    import deflow_pipeline.validation as validation
+    import deflow_pipeline.training.validation as validation
 
     store = copy_store(workspace, "preempted-in-validation")
     calls = {"n": 0}

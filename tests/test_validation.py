@@ -14,14 +14,14 @@ import pytest
 import torch
 import yaml
 
-from deflow_pipeline.data import PairDataset
-from deflow_pipeline.distributed import Distributed
+from deflow_pipeline.contracts.pairs import ALL_PARTS
 from deflow_pipeline.model.deflow import ModelConfig, SceneFlowModel
-from deflow_pipeline.pairs import ALL_PARTS
 from deflow_pipeline.stages.preprocess import PreprocessConfig, preprocess
 from deflow_pipeline.stages.synth import synth
 from deflow_pipeline.store import Store
-from deflow_pipeline.validation import ValidationShare, validate, validation_pairs
+from deflow_pipeline.training.data import PairDataset
+from deflow_pipeline.training.distributed import Distributed
+from deflow_pipeline.training.validation import ValidationShare, validate, validation_pairs
 from deflow_pipeline.workspace import Workspace
 
 GENERATOR = {"seed": 5, "logs": {"val": 2}, "sweeps_per_log": 5, "num_structures": 6,
@@ -33,11 +33,11 @@ SCRIPT = textwrap.dedent("""
     import json, sys, time
     from pathlib import Path
     import torch
-    from deflow_pipeline.data import PairDataset
-from deflow_pipeline.pairs import ALL_PARTS
-    from deflow_pipeline.distributed import Distributed
+    from deflow_pipeline.training.data import PairDataset
+from deflow_pipeline.contracts.pairs import ALL_PARTS
+    from deflow_pipeline.training.distributed import Distributed
     from deflow_pipeline.model.deflow import ModelConfig, SceneFlowModel
-    from deflow_pipeline.validation import validate
+    from deflow_pipeline.training.validation import validate
 
     data, out, mode, timeout_s, batch_size, delay_s = sys.argv[1], Path(sys.argv[2]), sys.argv[3], float(sys.argv[4]), int(sys.argv[5]), float(sys.argv[6])
     ctx = Distributed()

@@ -7,15 +7,15 @@ from typing import TYPE_CHECKING, Any
 from deflow_pipeline.version import __version__
 
 if TYPE_CHECKING:
-    from deflow_pipeline.inference import FlowPrediction, predict
+    from deflow_pipeline.inference.api import FlowPrediction, predict
 
 
 def __getattr__(name: str) -> Any:
     # ``deflow_pipeline.predict`` without importing torch for ``import deflow_pipeline`` alone.
     if name in ("predict", "FlowPrediction"):
-        from deflow_pipeline import inference
+        from deflow_pipeline.inference import api
 
-        return getattr(inference, name)
+        return getattr(api, name)
     raise AttributeError(f"module 'deflow_pipeline' has no attribute {name!r}")
 
 

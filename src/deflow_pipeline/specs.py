@@ -25,7 +25,6 @@ from deflow_pipeline.datasets import Dataset
 from deflow_pipeline.errors import InputError
 from deflow_pipeline.metrics.names import MetricName
 from deflow_pipeline.model.config import InvalidPoints, LossName, ModelConfig, WeightInit
-from deflow_pipeline.schedule import ScheduleConfig
 from deflow_pipeline.settings.formats import (
     BOUNDING_BOX_EXPANSION_M,
     DEFAULT_COMPRESSION,
@@ -37,7 +36,8 @@ from deflow_pipeline.settings.formats import (
 from deflow_pipeline.settings.pseudolabels import ClusterSettings, DufomapSettings
 from deflow_pipeline.settings.training import AugmentConfig, BestMetric, ValSubset
 from deflow_pipeline.store import ArtifactSpec, InputArtifact, file_sha256, json_safe, write_json
-from deflow_pipeline.tracking import TrackingConfig
+from deflow_pipeline.training.schedule import ScheduleConfig
+from deflow_pipeline.training.tracking import TrackingConfig
 from deflow_pipeline.version import library_versions, package_version
 
 TRAIN_SCHEMA_VERSION = 1

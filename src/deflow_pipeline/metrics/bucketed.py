@@ -34,7 +34,7 @@ import pandas as pd
 from av2.evaluation.scene_flow.constants import CATEGORY_TO_INDEX
 from numpy.typing import NDArray
 
-from deflow_pipeline.pairs import Challenge2024Points
+from deflow_pipeline.contracts.pairs import Challenge2024Points
 
 DISTANCE_LIMIT_M = 35.0  # strict: ||xy||∞ < 35 m, ego frame of t1
 #: The challenge loader's ground rule (its GROUND_HEIGHT_THRESHOLD, nearest raster cell) and range (its

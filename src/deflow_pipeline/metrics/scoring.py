@@ -17,7 +17,8 @@ import numpy as np
 import pandas as pd
 from numpy.typing import NDArray
 
-from deflow_pipeline.geometry import SweepRows
+from deflow_pipeline.contracts.pairs import Av2Truth, Challenge2024Points, FramePair, PairLabels
+from deflow_pipeline.labelling.geometry import SweepRows
 from deflow_pipeline.metrics.bucketed import ChallengePoints, bucket_stats, challenge_points
 from deflow_pipeline.metrics.official import (
     EvaluationPoints,
@@ -28,7 +29,6 @@ from deflow_pipeline.metrics.official import (
     ground_truth_rows,
     submission_rows,
 )
-from deflow_pipeline.pairs import Av2Truth, Challenge2024Points, FramePair, PairLabels
 
 #: Reads a pair's ground-truth rows for its evaluated points (e.g. from av2's annotation files).
 Truth = Callable[[EvaluationPoints], GroundTruthRows]

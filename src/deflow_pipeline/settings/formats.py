@@ -1,7 +1,7 @@
 """The versions of the per-log HDF5 files the stages write, the codecs they may be compressed with, and the
 av2 constant the labels are built with.
 
-A reader refuses a file of another version (``pairs.open_versioned``); a stage config records the version in
+A reader refuses a file of another version (``logfile.LogFileFormat.open``); a stage config records the version in
 its artifact id, so that a change of format makes new artifacts instead of reusing old ones.
 """
 
@@ -18,7 +18,7 @@ from typing import Literal
 #: 4: pc0 is non-ground by av2's ground test in av2's own float32 arithmetic (it was float64: one point of the
 #: excerpt's 99,229 moved across the 0.3 m threshold), and the av2-convention arrays (flow_av2,
 #: flow_is_dynamic_av2, the rigid flow under them) are computed over the whole sweep by av2's and kornia's own
-#: functions, so that they equal av2's on any CPU (deflow_pipeline.av2_rigid).
+#: functions, so that they equal av2's on any CPU (deflow_pipeline.labelling.av2_rigid).
 PAIRS_SCHEMA_VERSION = 4
 #: Predicted flow (infer; predictions.py).
 PREDICTIONS_SCHEMA_VERSION = 1

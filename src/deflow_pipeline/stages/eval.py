@@ -23,21 +23,21 @@ from typing import Any
 
 import pandas as pd
 
+from deflow_pipeline.contracts.pairs import FramePair, iter_pairs, pairs_by_log, read_index
 from deflow_pipeline.errors import InputError, PipelineError
+from deflow_pipeline.evaluation.report import PRESENTATION_FILE, presentation_matches, write_report
+from deflow_pipeline.evaluation.run_predictions import log_predictions
+from deflow_pipeline.evaluation.submission import AnnotationFiles, SubmissionArchive
+from deflow_pipeline.evaluation.summary import METRICS_FILE, DistanceBin, EvalSummary, EvaluatedRun, RunSummary
+from deflow_pipeline.inference.predictor import resolve_predictor
 from deflow_pipeline.kernel import ItemResult, ItemWork, RunOptions, Stage, StageRun, Target
 from deflow_pipeline.metrics.bucketed import summarize_buckets
 from deflow_pipeline.metrics.names import MetricName
 from deflow_pipeline.metrics.official import EvaluationPoints, GroundTruthRows, official_subset, summarize
 from deflow_pipeline.metrics.scoring import DISTANCE_STATS_BIN_M, scoring_pair_of
-from deflow_pipeline.pairs import FramePair, iter_pairs, pairs_by_log, read_index
-from deflow_pipeline.predictor import resolve_predictor
 from deflow_pipeline.references import resolve_data
-from deflow_pipeline.report import PRESENTATION_FILE, presentation_matches, write_report
-from deflow_pipeline.run_predictions import log_predictions
 from deflow_pipeline.specs import EVAL_SCHEMA_VERSION, EvalConfig, InferConfig, eval_spec, infer_spec
 from deflow_pipeline.store import ArtifactSpec, InputArtifact, Manifest, atomic_path, file_sha256
-from deflow_pipeline.submission import AnnotationFiles, SubmissionArchive
-from deflow_pipeline.summary import METRICS_FILE, DistanceBin, EvalSummary, EvaluatedRun, RunSummary
 from deflow_pipeline.version import code_version, library_versions
 from deflow_pipeline.workspace import Workspace
 

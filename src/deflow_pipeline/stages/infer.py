@@ -3,7 +3,7 @@
 Items are logs, as in preprocess: ``data/<log_id>.h5`` holds each pair's residual flow for its kept points
 and (``full_flow``) AV2's full flow for every row of sweep file t0, read from the raw log; pairs of the
 official subset also get a submission file ``submission/<log_id>/<t0>.feather`` written by av2's own writer,
-and the evaluation mask ``masks/<log_id>/<t0>.feather`` in av2's mask format (``deflow_pipeline.submission``).
+and the evaluation mask ``masks/<log_id>/<t0>.feather`` in av2's mask format (``deflow_pipeline.evaluation.submission``).
 When every log is done, ``submission.zip`` is packed and checked by av2's ``make_submission_archive``
 against the mask archive: the official one (``mask_file``, for the test split) or ``masks.zip``, ours.
 
@@ -24,17 +24,22 @@ import numpy as np
 import pandas as pd
 import torch
 
-from deflow_pipeline.av2_rigid import rigid_flow_float32
-from deflow_pipeline.av2log import LIDAR_SUBDIR, read_lidar_sweep
 from deflow_pipeline.config import canonical_json
-from deflow_pipeline.data import PairDataset, collate_pairs, pair_sample
-from deflow_pipeline.distributed import select_device
+from deflow_pipeline.contracts.av2log import LIDAR_SUBDIR, read_lidar_sweep
+from deflow_pipeline.contracts.pairs import NO_PARTS, FramePair, pairs_by_log, read_index
+from deflow_pipeline.contracts.predictions import PairPrediction, write_log_predictions
 from deflow_pipeline.errors import ConfigError, InputError, PipelineError
-from deflow_pipeline.geometry import SweepRows
+from deflow_pipeline.evaluation.submission import (
+    SUBMISSION_ZIP,
+    check_mask_file,
+    pack_submission,
+    submission_pairs,
+    write_submission_file,
+)
+from deflow_pipeline.inference.predictor import Predictor, resolve_predictor
 from deflow_pipeline.kernel import ItemResult, ItemWork, RunOptions, Stage, StageRun, Target, run_stage
-from deflow_pipeline.pairs import NO_PARTS, FramePair, pairs_by_log, read_index
-from deflow_pipeline.predictions import PREDICTIONS_SCHEMA_VERSION, PairPrediction, write_log_predictions
-from deflow_pipeline.predictor import Predictor, resolve_predictor
+from deflow_pipeline.labelling.av2_rigid import rigid_flow_float32
+from deflow_pipeline.labelling.geometry import SweepRows
 from deflow_pipeline.references import resolve_data
 from deflow_pipeline.specs import InferConfig, InferRunConfig, infer_spec
 from deflow_pipeline.store import (
@@ -48,7 +53,8 @@ from deflow_pipeline.store import (
     read_manifest_file,
     require_free_space,
 )
-from deflow_pipeline.submission import SUBMISSION_ZIP, check_mask_file, pack_submission, submission_pairs, write_submission_file
+from deflow_pipeline.training.data import PairDataset, collate_pairs, pair_sample
+from deflow_pipeline.training.distributed import select_device
 from deflow_pipeline.version import code_version
 from deflow_pipeline.workspace import Workspace
 
@@ -138,7 +144,7 @@ class InferStage(Stage[InferConfig, InferPlan]):
             batch_size=options.batch_size,
             raw_split_dir=_raw_split_dir(plan.data_path, plan.workspace) if plan.config.full_flow else None,
             subset=submission_pairs(pairs_by_log(plan.index), plan.official_masks) if plan.config.submission else set(),
-            file_attrs={"schema_version": PREDICTIONS_SCHEMA_VERSION, "artifact_id": target.artifact.id,
+            file_attrs={"artifact_id": target.artifact.id,
                         "data_artifact_id": plan.data.id, "predictor": predictor.name,
                         "predictor_identity": canonical_json(predictor.identity),
                         "config": canonical_json(target.artifact.spec.config), "code_version": canonical_json(code_version())},

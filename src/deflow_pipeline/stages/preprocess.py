@@ -15,18 +15,10 @@ from typing import Any
 
 import numpy as np
 
-from deflow_pipeline.av2_rigid import city_points_float32, city_SE3_ego_float32, ego1_SE3_ego0_float32, rigid_flow_float32
-from deflow_pipeline.av2log import AV2Log, LidarSweep, NonFinitePolicy
 from deflow_pipeline.config import canonical_json
-from deflow_pipeline.datasets import LOG_ID_PATTERN, LogEntry
-from deflow_pipeline.errors import InputError
-from deflow_pipeline.geometry import SE3, SweepRows
-from deflow_pipeline.kernel import ItemResult, RunOptions, Stage, StageRun, Target, run_stage
-from deflow_pipeline.labels import FlowLabels, scene_flow_labels
-from deflow_pipeline.metrics.bucketed import CHALLENGE_GROUND_THRESHOLD_M
-from deflow_pipeline.pairs import (
+from deflow_pipeline.contracts.av2log import AV2Log, LidarSweep, NonFinitePolicy
+from deflow_pipeline.contracts.pairs import (
     INDEX_FILE,
-    PAIRS_SCHEMA_VERSION,
     Av2Truth,
     Challenge2024Points,
     FramePair,
@@ -35,6 +27,18 @@ from deflow_pipeline.pairs import (
     write_index,
     write_log_pairs,
 )
+from deflow_pipeline.datasets import LOG_ID_PATTERN, LogEntry
+from deflow_pipeline.errors import InputError
+from deflow_pipeline.kernel import ItemResult, RunOptions, Stage, StageRun, Target, run_stage
+from deflow_pipeline.labelling.av2_rigid import (
+    city_points_float32,
+    city_SE3_ego_float32,
+    ego1_SE3_ego0_float32,
+    rigid_flow_float32,
+)
+from deflow_pipeline.labelling.geometry import SE3, SweepRows
+from deflow_pipeline.labelling.labels import FlowLabels, scene_flow_labels
+from deflow_pipeline.metrics.bucketed import CHALLENGE_GROUND_THRESHOLD_M
 from deflow_pipeline.references import preprocess_artifact_spec
 from deflow_pipeline.specs import PreprocessConfig
 from deflow_pipeline.store import FREE_SPACE_MARGIN_BYTES, Artifact, ArtifactSpec, Manifest, atomic_path, require_free_space
@@ -134,7 +138,6 @@ def preprocess(config: PreprocessConfig, workspace: Workspace | None = None, opt
 
 def _file_attrs(config: PreprocessConfig, artifact: Artifact, labelled: bool) -> dict[str, Any]:
     return {
-        "schema_version": PAIRS_SCHEMA_VERSION,
         "dataset": config.dataset,
         "split": config.split,
         "labelled": labelled,

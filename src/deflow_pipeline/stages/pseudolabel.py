@@ -3,7 +3,7 @@
 Items are logs. A log's item reads its pairs (which points were kept, in which order) and its raw log (every
 sweep, the poses, the lidar's calibration), builds one DUFOMap map of the whole log, labels each kept point
 dynamic or static, clusters each sweep's dynamic points with HDBSCAN, and writes ``data/<log_id>.h5``
-(``deflow_pipeline.pseudolabels``), then its record. Labelled or not, the split's flow labels are never read.
+(``deflow_pipeline.contracts.pseudolabels``), then its record. Labelled or not, the split's flow labels are never read.
 A log DUFOMap or HDBSCAN cannot handle fails alone, with its reason; re-running redoes only what is missing.
 """
 
@@ -15,14 +15,14 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from deflow_pipeline.av2log import AV2Log
 from deflow_pipeline.config import canonical_json
+from deflow_pipeline.contracts.av2log import AV2Log
+from deflow_pipeline.contracts.pairs import NO_PARTS, open_pairs_file, read_index, read_pair
+from deflow_pipeline.contracts.pseudolabels import PairPseudoLabels, write_log_pseudolabels
 from deflow_pipeline.datasets import LogEntry
-from deflow_pipeline.dufomap_labels import label_log
 from deflow_pipeline.errors import ConfigError, InputError
 from deflow_pipeline.kernel import ItemResult, RunOptions, Stage, StageRun, Target, run_stage
-from deflow_pipeline.pairs import NO_PARTS, open_pairs_file, read_index, read_pair
-from deflow_pipeline.pseudolabels import PSEUDOLABELS_SCHEMA_VERSION, PairPseudoLabels, write_log_pseudolabels
+from deflow_pipeline.labelling.dufomap_labels import label_log
 from deflow_pipeline.references import pseudolabel_artifact_spec, resolve_data
 from deflow_pipeline.specs import PseudolabelConfig, pseudolabel_spec
 from deflow_pipeline.store import ArtifactSpec, InputArtifact, Manifest, atomic_path
@@ -61,7 +61,7 @@ class PseudolabelStage(Stage[PseudolabelConfig, PseudolabelPlan]):
             raise InputError(data.path, f"holds log {missing[0]}, which dataset {dataset}/{split} no longer has: "
                                         "the raw logs are needed for DUFOMap's map")
         artifact = workspace.store.open(pseudolabel_spec(config, data))
-        attrs = {"schema_version": PSEUDOLABELS_SCHEMA_VERSION, "artifact_id": artifact.id, "data_artifact": data.id,
+        attrs = {"artifact_id": artifact.id, "data_artifact": data.id,
                  "config": canonical_json(config.identity()), "code_version": canonical_json(code_version()),
                  "dufomap_version": package_version("dufomap"), "hdbscan_version": package_version("hdbscan")}
         plan = PseudolabelPlan(config, data, index, logs, attrs)

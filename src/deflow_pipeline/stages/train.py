@@ -1,7 +1,7 @@
 """The train stage: DeFlow (or FastFlow3D) from preprocess artifacts, on CPU or GPUs, resumable.
 
 One loop for every setting: one process, or DistributedDataParallel under ``torchrun`` or ``srun`` (gloo on
-CPU, NCCL on GPUs; ``deflow_pipeline.distributed``). The effective batch is a config value; per-device batch
+CPU, NCCL on GPUs; ``deflow_pipeline.training.distributed``). The effective batch is a config value; per-device batch
 × devices × accumulation must equal it, so the same config means the same training on 1 or 8 devices.
 Checkpoints (``checkpoints/last.pt`` every ``checkpoint_every_steps`` and at each epoch end, ``best.pt`` by the
 validation metric) hold the model, optimizer, step and best score: a re-run of the same command resumes from
@@ -9,8 +9,8 @@ validation metric) hold the model, optimizer, step and best score: a re-run of t
 SIGUSR1 (cluster preemption) saves ``last.pt`` at the next step boundary, or within one batch of a validation
 (which the resumed run then does first), and exits with code 75.
 
-Validation (``deflow_pipeline.validation``) runs on every rank, each on its share of the pairs; curves go to
-``metrics.jsonl`` and, when the config's ``tracking`` asks, to TensorBoard and W&B (``deflow_pipeline.tracking``).
+Validation (``deflow_pipeline.training.validation``) runs on every rank, each on its share of the pairs; curves go to
+``metrics.jsonl`` and, when the config's ``tracking`` asks, to TensorBoard and W&B (``deflow_pipeline.training.tracking``).
 
 The artifact has one item, ``model``; every process of a DDP job works on it, rank 0 records it.
 """
@@ -34,11 +34,9 @@ import torch
 from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader
 
-from deflow_pipeline.augment import augment_batch
-from deflow_pipeline.data import EffectiveBatchPlan, PairBatch, PairDataset, check_labelled, collate_pairs
-from deflow_pipeline.distributed import Distributed, process_rank, select_device
+from deflow_pipeline.contracts.pairs import ALL_PARTS, NO_PARTS
 from deflow_pipeline.errors import ConfigError, InputError, PipelineError
-from deflow_pipeline.host_memory import peak_rss_mib, release_freed_memory
+from deflow_pipeline.inference.predictor import Predictor, resolve_predictor
 from deflow_pipeline.kernel import (
     EXIT_INTERRUPTED,
     ItemInterrupted,
@@ -50,23 +48,25 @@ from deflow_pipeline.kernel import (
     Target,
     run_stage,
 )
-from deflow_pipeline.metrics_log import METRICS_FILE, read_metrics, truncate_metrics
 from deflow_pipeline.model.deflow import SceneFlowModel, count_parameters, initialize_weights
 from deflow_pipeline.model.losses import batch_loss, loss_targets
 from deflow_pipeline.model.seflow_loss import SeFlowWeights, seflow_batch_loss
 from deflow_pipeline.model.voxelize import in_grid
-from deflow_pipeline.pairs import ALL_PARTS, NO_PARTS
-from deflow_pipeline.predictor import Predictor, resolve_predictor
 from deflow_pipeline.progress import Progress
 from deflow_pipeline.references import resolve_data, resolve_pseudolabels
-from deflow_pipeline.schedule import learning_rate_at
 from deflow_pipeline.specs import RUN_CONFIG_FILE, TrainConfig, TrainRunConfig, train_spec
 from deflow_pipeline.store import ArtifactSpec, InputArtifact, Manifest, stage_artifact
-from deflow_pipeline.tracking import Tracker, default_run_name
+from deflow_pipeline.training.augment import augment_batch
 from deflow_pipeline.training.checkpointer import Checkpointer, TrainState
+from deflow_pipeline.training.data import EffectiveBatchPlan, PairBatch, PairDataset, check_labelled, collate_pairs
+from deflow_pipeline.training.distributed import Distributed, process_rank, select_device
+from deflow_pipeline.training.host_memory import peak_rss_mib, release_freed_memory
+from deflow_pipeline.training.metrics_log import METRICS_FILE, read_metrics, truncate_metrics
 from deflow_pipeline.training.run_log import RunLog
+from deflow_pipeline.training.schedule import learning_rate_at
+from deflow_pipeline.training.tracking import Tracker, default_run_name
+from deflow_pipeline.training.validation import validation_pairs
 from deflow_pipeline.training.validator import Validator
-from deflow_pipeline.validation import validation_pairs
 from deflow_pipeline.workspace import Workspace
 
 ITEM = "model"

@@ -14,10 +14,10 @@ from typing import Any
 
 import torch
 
-from deflow_pipeline.distributed import Distributed
 from deflow_pipeline.errors import InputError
 from deflow_pipeline.model.checkpoints import make_checkpoint, read_checkpoint, save_checkpoint
 from deflow_pipeline.model.deflow import SceneFlowModel
+from deflow_pipeline.training.distributed import Distributed
 
 
 @dataclass

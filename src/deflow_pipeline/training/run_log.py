@@ -6,9 +6,9 @@ import time
 from pathlib import Path
 from typing import Any
 
-from deflow_pipeline.metrics_log import append_metrics
 from deflow_pipeline.store import utc_now
-from deflow_pipeline.tracking import Tracker
+from deflow_pipeline.training.metrics_log import append_metrics
+from deflow_pipeline.training.tracking import Tracker
 
 
 class RunLog:

@@ -1,4 +1,4 @@
-"""Validation during training: score the model (deflow_pipeline.validation), log the row, keep best.pt."""
+"""Validation during training: score the model (deflow_pipeline.training.validation), log the row, keep best.pt."""
 
 from __future__ import annotations
 
@@ -8,14 +8,14 @@ from dataclasses import dataclass
 
 import torch
 
-from deflow_pipeline.data import PairDataset
-from deflow_pipeline.distributed import Distributed
 from deflow_pipeline.metrics.selection import improves
 from deflow_pipeline.model.deflow import SceneFlowModel
 from deflow_pipeline.progress import ProgressMode
 from deflow_pipeline.training.checkpointer import Checkpointer, TrainState
+from deflow_pipeline.training.data import PairDataset
+from deflow_pipeline.training.distributed import Distributed
 from deflow_pipeline.training.run_log import RunLog
-from deflow_pipeline.validation import validate
+from deflow_pipeline.training.validation import validate
 
 
 @dataclass(frozen=True)

@@ -13,12 +13,12 @@ import numpy as np
 import torch
 from numpy.typing import NDArray
 
-from deflow_pipeline.av2log import MAX_COORDINATE_M
-from deflow_pipeline.distributed import select_device
+from deflow_pipeline.contracts.av2log import MAX_COORDINATE_M
 from deflow_pipeline.errors import InputError
-from deflow_pipeline.geometry import SE3
-from deflow_pipeline.labels import DYNAMIC_THRESHOLD_M
-from deflow_pipeline.predictor import resolve_predictor
+from deflow_pipeline.inference.predictor import resolve_predictor
+from deflow_pipeline.labelling.geometry import SE3
+from deflow_pipeline.labelling.labels import DYNAMIC_THRESHOLD_M
+from deflow_pipeline.training.distributed import select_device
 from deflow_pipeline.workspace import Workspace
 
 

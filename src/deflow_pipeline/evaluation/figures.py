@@ -25,10 +25,10 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from numpy.typing import NDArray  # noqa: E402
 
+from deflow_pipeline.evaluation.summary import DistanceBin  # noqa: E402
 from deflow_pipeline.metrics.names import MetricName  # noqa: E402
 from deflow_pipeline.metrics.selection import best_validation  # noqa: E402
 from deflow_pipeline.store import atomic_path  # noqa: E402
-from deflow_pipeline.summary import DistanceBin  # noqa: E402
 
 BACKGROUND = "#1b1b1b"
 MIN_FULL_COLOUR_SPEED_M = 0.1  # metres per pair (1 m/s): the colour scale never goes below it

@@ -16,9 +16,10 @@ import h5py
 import numpy as np
 from numpy.typing import NDArray
 
-from deflow_pipeline.errors import InputError
-from deflow_pipeline.pairs import create_dataset, damaged_data_is_an_input_error, dataset_options, new_log_file, open_versioned
+from deflow_pipeline.contracts.logfile import LogFileFormat
 from deflow_pipeline.settings.formats import PREDICTIONS_SCHEMA_VERSION
+
+PREDICTIONS_FILE = LogFileFormat("predictions", "prediction", PREDICTIONS_SCHEMA_VERSION)
 
 
 @dataclass(frozen=True)
@@ -41,31 +42,25 @@ class PairPrediction:
 
 def write_log_predictions(path: Path, file_attrs: dict[str, Any], predictions: Iterable[PairPrediction]) -> int:
     """Write a log's predictions (consumed one at a time) to a new file; return how many pairs."""
-    options = dataset_options()  # the default codec of every per-log file
     count = 0
-    with new_log_file(path, file_attrs) as handle:
+    with PREDICTIONS_FILE.create(path, file_attrs) as writer:
         for prediction in predictions:
-            group = handle.create_group(prediction.group_name, track_order=True)
-            create_dataset(group, "flow", prediction.flow_residual_m.astype(np.float32), options)
-            create_dataset(group, "in_range", prediction.in_range.astype(bool), options)
+            arrays = {"flow": prediction.flow_residual_m.astype(np.float32), "in_range": prediction.in_range.astype(bool)}
             if prediction.full_flow_m is not None:
-                create_dataset(group, "full_flow", prediction.full_flow_m.astype(np.float32), options)
-            for name in ("timestamp_ns_0", "timestamp_ns_1", "num_points_raw_0"):
-                group.attrs[name] = np.int64(getattr(prediction, name))
+                arrays["full_flow"] = prediction.full_flow_m.astype(np.float32)
+            writer.add(prediction.group_name, arrays, {name: getattr(prediction, name)
+                                                       for name in ("timestamp_ns_0", "timestamp_ns_1", "num_points_raw_0")})
             count += 1
     return count
 
 
 def open_predictions_file(path: Path) -> h5py.File:
-    return open_versioned(path, PREDICTIONS_SCHEMA_VERSION, "predictions")
+    return PREDICTIONS_FILE.open(path)
 
 
 def read_prediction(path: Path, group_name: str, handle: h5py.File, full_flow: bool = False) -> PairPrediction:
     """One pair's prediction from an open file; a missing pair is an error that names the file and pair."""
-    if group_name not in handle:
-        raise InputError(path, f"has no prediction for the pair at t0 = {group_name} (a frame without a prediction)")
-    with damaged_data_is_an_input_error(path, group_name):
-        group = handle[group_name]
+    with PREDICTIONS_FILE.group(path, handle, group_name) as group:
         return PairPrediction(
             timestamp_ns_0=int(group.attrs["timestamp_ns_0"]),
             timestamp_ns_1=int(group.attrs["timestamp_ns_1"]),

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 from av2.evaluation.scene_flow.constants import CATEGORY_TO_INDEX
 
-from deflow_pipeline.pairs import LABELS_ONLY, iter_pairs, read_index
+from deflow_pipeline.contracts.pairs import LABELS_ONLY, iter_pairs, read_index
 
 CLOSE_BOX_M = 35.0
 DYNAMIC_SPEED_MPS = 0.5

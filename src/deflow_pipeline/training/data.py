@@ -18,16 +18,24 @@ import torch
 from torch import Tensor
 from torch.utils.data import Dataset
 
+from deflow_pipeline.contracts.pairs import (
+    LABELS_ONLY,
+    Challenge2024Points,
+    FramePair,
+    PairPart,
+    open_pairs_file,
+    read_index,
+    read_pair,
+)
+from deflow_pipeline.contracts.pseudolabels import open_pseudolabels_file, read_pair_pseudolabels
 from deflow_pipeline.errors import InputError, PipelineError
-from deflow_pipeline.pairs import LABELS_ONLY, Challenge2024Points, FramePair, PairPart, open_pairs_file, read_index, read_pair
-from deflow_pipeline.pseudolabels import open_pseudolabels_file, read_pair_pseudolabels
 
 os.environ.setdefault("HDF5_USE_FILE_LOCKING", "FALSE")  # shared cluster filesystems refuse HDF5 locks
 
 
 @dataclass
 class BatchLabels:
-    """The flow labels of a batch's pc0 points (:class:`~deflow_pipeline.pairs.PairLabels`, concatenated)."""
+    """The flow labels of a batch's pc0 points (:class:`~deflow_pipeline.contracts.pairs.PairLabels`, concatenated)."""
 
     flow_residual_m: Tensor  # (N0, 3) float32, metres per pair
     is_valid: Tensor  # (N0,) bool
@@ -49,7 +57,7 @@ class BatchTruth:
 
 @dataclass
 class BatchClusters:
-    """SeFlow's pseudo-labels of a batch: a cluster id per point, 0 = static (``deflow_pipeline.pseudolabels``)."""
+    """SeFlow's pseudo-labels of a batch: a cluster id per point, 0 = static (``deflow_pipeline.contracts.pseudolabels``)."""
 
     pc0: Tensor  # (N0,) int64
     pc1: Tensor  # (N1,) int64
@@ -107,7 +115,7 @@ class PairDataset(Dataset[dict[str, Any]]):
     """
 
     def __init__(self, artifact_path: Path, parts: Collection[PairPart] = LABELS_ONLY, pseudolabels: Path | None = None) -> None:
-        """``parts``: what to read of each pair beyond its points (:func:`~deflow_pipeline.pairs.read_pair`):
+        """``parts``: what to read of each pair beyond its points (:func:`~deflow_pipeline.contracts.pairs.read_pair`):
         training its labels, validation everything, inference and self-supervised training nothing.
         ``pseudolabels``: a pseudolabel artifact of these pairs, read beside them."""
         self.artifact_path = Path(artifact_path)

@@ -9,7 +9,6 @@ part of every preprocess artifact id, so old and new files are never mixed.
 
 from __future__ import annotations
 
-import contextlib
 from collections.abc import Collection, Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -20,13 +19,13 @@ import numpy as np
 import pandas as pd
 from numpy.typing import NDArray
 
-from deflow_pipeline.errors import ConfigError, InputError, PipelineError
-from deflow_pipeline.geometry import SE3, SweepRows
+from deflow_pipeline.contracts.logfile import LogFileFormat
+from deflow_pipeline.errors import InputError, PipelineError
+from deflow_pipeline.labelling.geometry import SE3, SweepRows
 from deflow_pipeline.settings.formats import DEFAULT_COMPRESSION, PAIRS_SCHEMA_VERSION, Compression
 
 INDEX_FILE = "index.parquet"
-COMPRESSIONS: tuple[str, ...] = ("gzip", "lzf", "none", "blosc2-lz4", "blosc2-zstd")
-PLUGIN_HINT = "pip install hdf5plugin (a dependency of deflow-pipeline), which registers the Blosc2 codecs for h5py"
+PAIRS_FILE = LogFileFormat("pairs", "pair", PAIRS_SCHEMA_VERSION)
 
 
 @dataclass(frozen=True)
@@ -56,7 +55,7 @@ class Challenge2024Points:
 @dataclass(frozen=True)
 class PairLabels:
     """Our flow labels of a pair's pc0 (the training target): float64 arithmetic on the exact poses
-    (:mod:`deflow_pipeline.labels`). Residual flow: pc0 + flow = the point's position at t1, ego frame t1."""
+    (:mod:`deflow_pipeline.labelling.labels`). Residual flow: pc0 + flow = the point's position at t1, ego frame t1."""
 
     flow_residual_m: NDArray[np.float32]  # (N0, 3) metres per pair
     is_valid: NDArray[np.bool_]  # (N0,) False: in a cuboid whose track ends at t0
@@ -66,7 +65,7 @@ class PairLabels:
 @dataclass(frozen=True)
 class Av2Truth:
     """av2's ground truth of a pair's pc0, as its annotation files hold it (its float32 arithmetic:
-    :mod:`deflow_pipeline.av2_rigid`): what the official metrics are computed against."""
+    :mod:`deflow_pipeline.labelling.av2_rigid`): what the official metrics are computed against."""
 
     flow_m: NDArray[np.float16]  # (N0, 3) full flow, ego frame t0, metres per pair
     is_dynamic: NDArray[np.bool_]  # (N0,)
@@ -171,84 +170,24 @@ def write_log_pairs(
 
     No creation times are stored, so the same pairs give the same file content.
     """
-    options = dataset_options(compression, compression_level)
     rows = []
-    with new_log_file(path, file_attrs) as handle:
+    with PAIRS_FILE.create(path, file_attrs, compression, compression_level) as writer:
         for pair in pairs:
-            group = handle.create_group(pair.group_name, track_order=True)
             # pc0 in the ego frame of t1 is pc0_ego0 moved by ego_motion: not stored (its float32 digits would cost
             # 0.95 MiB a pair compressed); pc1 is float32 of the file's float16 values, whose zero bytes compress away.
-            arrays: dict[str, NDArray[Any]] = {
-                "pc0_ego0": pair.pc0_ego0_m,
-                "pc1": pair.pc1_ego1_m,
-                "pc0_index": pair.pc0_index,
-                "pc1_index": pair.pc1_index,
-            }
+            arrays: dict[str, NDArray[Any]] = {"pc0_ego0": pair.pc0_ego0_m, "pc1": pair.pc1_ego1_m,
+                                               "pc0_index": pair.pc0_index, "pc1_index": pair.pc1_index}
+            subgroups = {}
             if pair.labels is not None:  # a labelled pair has every labelled part: the evaluation reads them all
-                labels, truth, points_2024 = pair.labels, pair.require_av2_truth(), pair.require_challenge2024()
+                labels, truth = pair.labels, pair.require_av2_truth()
                 arrays.update({"flow": labels.flow_residual_m, "flow_is_valid": labels.is_valid, "flow_category": labels.category,
                                "flow_av2": truth.flow_m, "flow_is_dynamic_av2": truth.is_dynamic})
-            for name, array in arrays.items():
-                create_dataset(group, name, array, options)
-            if pair.labels is not None:
-                challenge = group.create_group("challenge2024", track_order=True)
-                for name, array in points_2024.arrays().items():
-                    create_dataset(challenge, name, array, options)
-            group.create_dataset("ego_motion", data=pair.ego1_SE3_ego0.astype(np.float64), track_times=False)
-            group.create_dataset("ego_motion_av2", data=pair.ego1_SE3_ego0_av2.astype(np.float32), track_times=False)
-            for name in _GROUP_ATTRS:
-                group.attrs[name] = np.int64(getattr(pair, name))
+                subgroups["challenge2024"] = pair.require_challenge2024().arrays()
+            writer.add(pair.group_name, arrays, {name: getattr(pair, name) for name in _GROUP_ATTRS}, subgroups,
+                       small={"ego_motion": pair.ego1_SE3_ego0.astype(np.float64),
+                              "ego_motion_av2": pair.ego1_SE3_ego0_av2.astype(np.float32)})
             rows.append(pair.index_row())
     return rows
-
-
-@contextlib.contextmanager
-def new_log_file(path: Path, file_attrs: dict[str, Any]) -> Iterator[h5py.File]:
-    """A new per-log HDF5 file (pairs, predictions, pseudo-labels): these attributes first, then the caller's
-    groups (one per pair, in order); ``num_pairs`` is written last, from the groups."""
-    with h5py.File(path, "w", track_order=True) as handle:
-        for key, value in sorted(file_attrs.items()):
-            handle.attrs[key] = value
-        yield handle
-        handle.attrs["num_pairs"] = len(handle)
-
-
-def dataset_options(compression: Compression = DEFAULT_COMPRESSION, compression_level: int = 1) -> dict[str, Any]:
-    """h5py dataset options: the filter (with shuffle, which helps float data), and no creation times.
-
-    ``compression_level`` is gzip's level (1-9); the Blosc2 codecs use their own default level (5).
-    """
-    options: dict[str, Any] = {"track_times": False}
-    if compression.startswith("blosc2-"):
-        hdf5plugin = _hdf5plugin(f"compression {compression}")
-        options.update(hdf5plugin.Blosc2(cname=compression.removeprefix("blosc2-"), clevel=5, filters=hdf5plugin.Blosc2.SHUFFLE))
-    elif compression != "none":
-        options.update(compression=compression, shuffle=True)
-        if compression == "gzip":
-            options["compression_opts"] = compression_level
-    return options
-
-
-def _hdf5plugin(purpose: str) -> Any:
-    try:
-        import hdf5plugin
-    except ImportError:
-        raise ConfigError(f"{purpose} needs the hdf5plugin package: {PLUGIN_HINT}") from None
-    return hdf5plugin
-
-
-def register_plugins() -> None:
-    """Make the Blosc2 codecs readable when hdf5plugin is installed (importing it registers them)."""
-    with contextlib.suppress(ImportError):
-        import hdf5plugin  # noqa: F401
-
-
-def create_dataset(group: h5py.Group, name: str, array: NDArray[Any], options: dict[str, Any]) -> None:
-    """One dataset, one chunk. Filters need chunked storage and refuse empty chunks: empty arrays are stored plainly."""
-    if len(array) == 0:
-        group.create_dataset(name, data=array, track_times=False)
-    else:
-        group.create_dataset(name, data=array, chunks=array.shape, **options)
 
 
 def read_pair(path: Path, group_name: str, handle: h5py.File | None = None, *, parts: Collection[PairPart] = ALL_PARTS) -> FramePair:
@@ -258,13 +197,10 @@ def read_pair(path: Path, group_name: str, handle: h5py.File | None = None, *, p
     if handle is None:
         with open_pairs_file(path) as own:
             return read_pair(path, group_name, own, parts=parts)
-    if group_name not in handle:
-        raise InputError(path, f"has no pair group '{group_name}'")
     unknown = set(parts) - ALL_PARTS
     if unknown:
         raise ValueError(f"unknown pair part(s) {sorted(unknown)}: the parts are {sorted(ALL_PARTS)}")
-    with damaged_data_is_an_input_error(path, group_name, handle.get(group_name)):
-        group = handle[group_name]
+    with PAIRS_FILE.group(path, handle, group_name) as group:
         labelled = "flow" in group
         pc0_ego0, ego_motion = group["pc0_ego0"][()], group["ego_motion"][()]
         return FramePair(
@@ -302,48 +238,9 @@ def moved_points(ego1_SE3_ego0: NDArray[np.float64], points_ego0_m: NDArray[np.f
     return (points @ matrix[:3, :3].T + matrix[:3, 3]).to(torch.float32).numpy()
 
 
-@contextlib.contextmanager
-def damaged_data_is_an_input_error(path: Path, group_name: str, group: h5py.Group | None = None) -> Iterator[None]:
-    """A group HDF5 cannot read (a damaged compressed chunk, a missing dataset) is an error naming the file;
-    one whose codec is not installed here (Blosc2 without hdf5plugin) says which package to install."""
-    try:
-        yield
-    except (OSError, KeyError, ValueError) as error:
-        if group is not None and _unavailable_filters(group):
-            raise InputError(path, f"pair {group_name} was written with a codec this installation cannot read "
-                                   f"(HDF5 filter {', '.join(_unavailable_filters(group))}): {PLUGIN_HINT}") from None
-        raise InputError(path, f"pair {group_name} cannot be read ({type(error).__name__}: {str(error)[:200]}): the file is "
-                               "damaged; `deflow-pipeline verify` marks it, and the stage that wrote it then redoes it") from None
-
-
-def _unavailable_filters(group: h5py.Group) -> list[str]:
-    """The HDF5 filter ids the group's datasets use that no installed filter provides."""
-    missing: set[str] = set()
-    with contextlib.suppress(OSError, KeyError, ValueError):
-        datasets: list[h5py.Dataset] = []
-        group.visititems(lambda _, node: datasets.append(node) if isinstance(node, h5py.Dataset) else None)
-        for dataset in datasets:
-            missing |= {str(fid) for fid in dataset._filters if str(fid).isdigit() and not h5py.h5z.filter_avail(int(fid))}
-    return sorted(missing)
-
-
 def open_pairs_file(path: Path) -> h5py.File:
     """Open a pairs file read-only, checking its schema version."""
-    return open_versioned(path, PAIRS_SCHEMA_VERSION, "pairs")
-
-
-def open_versioned(path: Path, schema_version: int, what: str) -> h5py.File:
-    """Open an HDF5 file of ours read-only; refuse it unless its ``schema_version`` is the one we read."""
-    register_plugins()
-    try:
-        handle = h5py.File(path, "r")
-    except OSError as error:
-        raise InputError(path, f"not a readable HDF5 file ({error})") from None
-    version = handle.attrs.get("schema_version")
-    if version != schema_version:
-        handle.close()
-        raise InputError(path, f"{what} schema version {version}, this code reads {schema_version}")
-    return handle
+    return PAIRS_FILE.open(path)
 
 
 def iter_pairs(path: Path, *, parts: Collection[PairPart] = ALL_PARTS) -> Iterator[FramePair]:

@@ -18,8 +18,9 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from deflow_pipeline.contracts.pairs import LABELS_ONLY, read_index, read_pair
 from deflow_pipeline.errors import PipelineError
-from deflow_pipeline.figures import (
+from deflow_pipeline.evaluation.figures import (
     BevPanel,
     DistanceCurve,
     TrainingCurve,
@@ -31,16 +32,15 @@ from deflow_pipeline.figures import (
     scene_speed_scale,
     training_curves_figure,
 )
+from deflow_pipeline.evaluation.run_predictions import log_predictions
+from deflow_pipeline.evaluation.summary import EvalSummary, EvaluatedRun
 from deflow_pipeline.metrics.bucketed import CHALLENGE_GROUND_THRESHOLD_M, CHALLENGE_RANGE_XYZ_M, META_CLASSES
 from deflow_pipeline.metrics.names import MetricName
 from deflow_pipeline.metrics.official import HEADLINE
 from deflow_pipeline.metrics.scoring import evaluation_points_of
-from deflow_pipeline.metrics_log import read_metrics
-from deflow_pipeline.pairs import LABELS_ONLY, read_index, read_pair
-from deflow_pipeline.run_predictions import log_predictions
 from deflow_pipeline.specs import EGO_MOTION, EVAL_SCHEMA_VERSION, EvalConfig
 from deflow_pipeline.store import InputArtifact, atomic_path, atomic_write_text, read_manifest_file, write_json
-from deflow_pipeline.summary import EvalSummary, EvaluatedRun
+from deflow_pipeline.training.metrics_log import read_metrics
 
 PRESENTATION_FILE = "report.json"
 RECORDING_FILE = "recording.rrd"

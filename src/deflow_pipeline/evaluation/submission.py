@@ -25,11 +25,11 @@ from av2.evaluation.scene_flow.make_submission_archive import make_submission_ar
 from av2.evaluation.scene_flow.utils import write_output_file
 from numpy.typing import NDArray
 
+from deflow_pipeline.contracts.pairs import FramePair
 from deflow_pipeline.errors import InputError, PipelineError
-from deflow_pipeline.labels import DYNAMIC_THRESHOLD_M
+from deflow_pipeline.labelling.labels import DYNAMIC_THRESHOLD_M
 from deflow_pipeline.metrics.official import GroundTruthRows, SubmittedRows, official_subset, submission_rows
 from deflow_pipeline.metrics.scoring import evaluation_points_of
-from deflow_pipeline.pairs import FramePair
 from deflow_pipeline.store import atomic_path
 
 SUBMISSION_ZIP = "submission.zip"

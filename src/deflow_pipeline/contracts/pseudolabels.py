@@ -17,9 +17,11 @@ import h5py
 import numpy as np
 from numpy.typing import NDArray
 
+from deflow_pipeline.contracts.logfile import LogFileFormat
 from deflow_pipeline.errors import InputError
-from deflow_pipeline.pairs import create_dataset, damaged_data_is_an_input_error, dataset_options, new_log_file, open_versioned
 from deflow_pipeline.settings.formats import PSEUDOLABELS_SCHEMA_VERSION
+
+PSEUDOLABELS_FILE = LogFileFormat("pseudo-labels", "pseudo-labels", PSEUDOLABELS_SCHEMA_VERSION)
 
 _DATASETS = ("pc0_dynamic", "pc0_cluster", "pc1_dynamic", "pc1_cluster")
 
@@ -41,27 +43,21 @@ class PairPseudoLabels:
 
 def write_log_pseudolabels(path: Path, file_attrs: dict[str, Any], pairs: Iterable[PairPseudoLabels]) -> int:
     """Write a log's pseudo-labels to a new file; return how many pairs."""
-    options = dataset_options()  # the default codec of every per-log file
     count = 0
-    with new_log_file(path, file_attrs) as handle:
+    with PSEUDOLABELS_FILE.create(path, file_attrs) as writer:
         for pair in pairs:
-            group = handle.create_group(pair.group_name, track_order=True)
-            for name in _DATASETS:
-                create_dataset(group, name, getattr(pair, name), options)
+            writer.add(pair.group_name, {name: getattr(pair, name) for name in _DATASETS})
             count += 1
     return count
 
 
 def open_pseudolabels_file(path: Path) -> h5py.File:
-    return open_versioned(path, PSEUDOLABELS_SCHEMA_VERSION, "pseudo-labels")
+    return PSEUDOLABELS_FILE.open(path)
 
 
 def read_pair_pseudolabels(path: Path, group_name: str, handle: h5py.File, num_points_0: int, num_points_1: int) -> PairPseudoLabels:
     """One pair's pseudo-labels; a missing pair or other point counts are errors that name the file."""
-    if group_name not in handle:
-        raise InputError(path, f"has no pseudo-labels for the pair at t0 = {group_name}")
-    with damaged_data_is_an_input_error(path, group_name, handle.get(group_name)):
-        group = handle[group_name]
+    with PSEUDOLABELS_FILE.group(path, handle, group_name) as group:
         labels = PairPseudoLabels(int(group_name), *(group[name][()] for name in _DATASETS))
     if len(labels.pc0_cluster) != num_points_0 or len(labels.pc1_cluster) != num_points_1:
         raise InputError(path, f"pseudo-labels of pair {group_name} cover {len(labels.pc0_cluster)} + {len(labels.pc1_cluster)} "

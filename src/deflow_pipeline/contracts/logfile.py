@@ -1,0 +1,159 @@
+"""The one scaffold of the per-log HDF5 files the stages hand each other: pairs (preprocess), predictions
+(infer), pseudo-labels (pseudolabel). Each is a :class:`LogFileFormat`, and this module is all of them share:
+
+- a file per log, its attributes first (``schema_version`` among them, written here), then a group per frame
+  pair named by t0's timestamp_ns in time order, then ``num_pairs`` from the groups;
+- every array a single chunk with one compression default (:data:`DEFAULT_COMPRESSION`, Blosc2 LZ4 with
+  shuffle), empty arrays stored plainly (filters refuse empty chunks), no creation times (the same content
+  gives the same bytes);
+- a reader that refuses another schema version, and turns a damaged or missing group into an error naming
+  the file (and, for a codec not installed here, the package to install).
+"""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+from numpy.typing import NDArray
+
+from deflow_pipeline.errors import ConfigError, InputError
+from deflow_pipeline.settings.formats import DEFAULT_COMPRESSION, Compression
+
+COMPRESSIONS: tuple[str, ...] = ("gzip", "lzf", "none", "blosc2-lz4", "blosc2-zstd")
+PLUGIN_HINT = "pip install hdf5plugin (a dependency of deflow-pipeline), which registers the Blosc2 codecs for h5py"
+
+
+@dataclass(frozen=True)
+class LogFileFormat:
+    """One per-log HDF5 contract: what its files hold, in messages, and the schema version they carry."""
+
+    what: str  # "pairs", "predictions", "pseudo-labels"
+    group_noun: str  # what one group holds: "pair", "prediction", "pseudo-labels"
+    schema_version: int
+
+    @contextlib.contextmanager
+    def create(self, path: Path, file_attrs: Mapping[str, Any], compression: Compression = DEFAULT_COMPRESSION,
+               compression_level: int = 1) -> Iterator[LogFileWriter]:
+        """A new file at ``path`` (the caller's temporary path: the store renames it once complete)."""
+        with h5py.File(path, "w", track_order=True) as handle:
+            for key, value in sorted({**file_attrs, "schema_version": self.schema_version}.items()):
+                handle.attrs[key] = value
+            yield LogFileWriter(handle, dataset_options(compression, compression_level))
+            handle.attrs["num_pairs"] = len(handle)
+
+    def open(self, path: Path) -> h5py.File:
+        """Open a file read-only; refuse it unless it is of this contract's schema version."""
+        register_plugins()
+        try:
+            handle = h5py.File(path, "r")
+        except OSError as error:
+            raise InputError(path, f"not a readable HDF5 file ({error})") from None
+        version = handle.attrs.get("schema_version")
+        if version != self.schema_version:
+            handle.close()
+            raise InputError(path, f"{self.what} schema version {version}, this code reads {self.schema_version}")
+        return handle
+
+    @contextlib.contextmanager
+    def group(self, path: Path, handle: h5py.File, group_name: str) -> Iterator[h5py.Group]:
+        """The group of the pair at t0 = ``group_name``; a missing or damaged one is an error naming the file."""
+        if group_name not in handle:
+            raise InputError(path, f"has no {self.group_noun} at t0 = {group_name}")
+        with damaged_data_is_an_input_error(path, group_name, handle.get(group_name)):
+            yield handle[group_name]
+
+
+class LogFileWriter:
+    """Writes one file's pair groups, in the order given (time order)."""
+
+    def __init__(self, handle: h5py.File, options: dict[str, Any]) -> None:
+        self._handle, self._options = handle, options
+
+    def add(self, group_name: str, arrays: Mapping[str, NDArray[Any]], attrs: Mapping[str, int] = {},
+            subgroups: Mapping[str, Mapping[str, NDArray[Any]]] = {}, small: Mapping[str, NDArray[Any]] = {}) -> None:
+        """A pair's group: ``arrays`` compressed, then ``subgroups`` of arrays, then ``small`` ones uncompressed
+        (a pose matrix gains nothing from a filter), then integer ``attrs``."""
+        group = self._handle.create_group(group_name, track_order=True)
+        for name, array in arrays.items():
+            create_dataset(group, name, array, self._options)
+        for subgroup_name, subgroup_arrays in subgroups.items():
+            subgroup = group.create_group(subgroup_name, track_order=True)
+            for name, array in subgroup_arrays.items():
+                create_dataset(subgroup, name, array, self._options)
+        for name, array in small.items():
+            group.create_dataset(name, data=array, track_times=False)
+        for name, value in attrs.items():
+            group.attrs[name] = np.int64(value)
+
+
+def dataset_options(compression: Compression = DEFAULT_COMPRESSION, compression_level: int = 1) -> dict[str, Any]:
+    """h5py dataset options: the filter (with shuffle, which helps float data), and no creation times.
+
+    ``compression_level`` is gzip's level (1-9); the Blosc2 codecs use their own default level (5).
+    """
+    options: dict[str, Any] = {"track_times": False}
+    if compression.startswith("blosc2-"):
+        hdf5plugin = _hdf5plugin(f"compression {compression}")
+        options.update(hdf5plugin.Blosc2(cname=compression.removeprefix("blosc2-"), clevel=5, filters=hdf5plugin.Blosc2.SHUFFLE))
+    elif compression != "none":
+        options.update(compression=compression, shuffle=True)
+        if compression == "gzip":
+            options["compression_opts"] = compression_level
+    return options
+
+
+def _hdf5plugin(purpose: str) -> Any:
+    try:
+        import hdf5plugin
+    except ImportError:
+        raise ConfigError(f"{purpose} needs the hdf5plugin package: {PLUGIN_HINT}") from None
+    return hdf5plugin
+
+
+def register_plugins() -> None:
+    """Make the Blosc2 codecs readable when hdf5plugin is installed (importing it registers them)."""
+    with contextlib.suppress(ImportError):
+        import hdf5plugin  # noqa: F401
+
+
+def create_dataset(group: h5py.Group, name: str, array: NDArray[Any], options: dict[str, Any]) -> None:
+    """One dataset, one chunk. Filters need chunked storage and refuse empty chunks: empty arrays are stored plainly."""
+    if len(array) == 0:
+        group.create_dataset(name, data=array, track_times=False)
+    else:
+        group.create_dataset(name, data=array, chunks=array.shape, **options)
+
+
+@contextlib.contextmanager
+def damaged_data_is_an_input_error(path: Path, group_name: str, group: h5py.Group | None = None) -> Iterator[None]:
+    """A group HDF5 cannot read (a damaged compressed chunk, a missing dataset) is an error naming the file;
+    one whose codec is not installed here (Blosc2 without hdf5plugin) says which package to install."""
+    try:
+        yield
+    except (OSError, KeyError, ValueError) as error:
+        if group is not None and _unavailable_filters(group):
+            raise InputError(path, f"pair {group_name} was written with a codec this installation cannot read "
+                                   f"(HDF5 filter {', '.join(_unavailable_filters(group))}): {PLUGIN_HINT}") from None
+        raise InputError(path, f"pair {group_name} cannot be read ({type(error).__name__}: {str(error)[:200]}): the file is "
+                               "damaged; `deflow-pipeline verify` marks it, and the stage that wrote it then redoes it") from None
+
+
+def _unavailable_filters(group: h5py.Group) -> list[str]:
+    """The HDF5 filter ids the group's datasets use that no installed filter provides."""
+    missing: set[str] = set()
+    with contextlib.suppress(OSError, KeyError, ValueError):
+        datasets: list[h5py.Dataset] = []
+        group.visititems(lambda _, node: datasets.append(node) if isinstance(node, h5py.Dataset) else None)
+        for dataset in datasets:
+            missing |= {str(fid) for fid in dataset._filters if str(fid).isdigit() and not h5py.h5z.filter_avail(int(fid))}
+    return sorted(missing)
+
+
+__all__ = ["COMPRESSIONS", "PLUGIN_HINT", "LogFileFormat", "LogFileWriter", "create_dataset", "damaged_data_is_an_input_error",
+           "dataset_options", "register_plugins"]
