@@ -28,6 +28,7 @@ from conftest import REPO, DatasetFactory, h5_content
 from deflow_pipeline.cli import main
 from deflow_pipeline.contracts.pairs import iter_pairs
 from deflow_pipeline.errors import ConfigError, InputError, PipelineError
+from deflow_pipeline.faults import FAULT_VARIABLE
 from deflow_pipeline.inference.api import predict
 from deflow_pipeline.inference.predictor import resolve_predictor
 from deflow_pipeline.kernel import RunOptions
@@ -284,12 +285,9 @@ def test_force_keeps_the_old_model_until_the_new_one_is_complete(mini: Path) -> 
     command = [sys.executable, "-m", "deflow_pipeline", "--store", str(workspace.store.root), "--data-manifest",
                str(workspace.data_manifest), "train", "--config", str(mini / "pipeline.yaml"), "--device", "cpu", "--force"]
     (mini / "pipeline.yaml").write_text(yaml.safe_dump({"train": {**TINY_TRAIN, "epochs": 3}}))
-    process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=REPO)
-    deadline = time.monotonic() + 120
-    while time.monotonic() < deadline and not list((run.artifact_path / ".fresh").rglob("last.pt")):
-        time.sleep(0.05)
-    process.send_signal(signal.SIGKILL)
-    process.wait()
+    # Killed (SIGKILL) right after the new run's first last.pt, which it keeps beside the old model (.fresh/).
+    killed = subprocess.run(command, capture_output=True, text=True, timeout=300, cwd=REPO, env={**os.environ, FAULT_VARIABLE: "checkpoint-saved:1"})
+    assert killed.returncode == -signal.SIGKILL and list((run.artifact_path / ".fresh").rglob("last.pt")), killed.stderr[-2000:]
     (mini / "pipeline.yaml").write_text(yaml.safe_dump({"train": TINY_TRAIN}))
     assert best.read_bytes() == old and json.loads((run.artifact_path / "manifest.json").read_text())["status"] == "complete"
     assert train(config, workspace, CPU).processed == ()  # still done: nothing was lost

@@ -7,7 +7,6 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -16,6 +15,7 @@ from excerpt import materialize
 
 from deflow_pipeline.contracts import av2log
 from deflow_pipeline.datasets import Shard
+from deflow_pipeline.faults import FAULT_VARIABLE
 from deflow_pipeline.kernel import RunOptions
 from deflow_pipeline.stages.preprocess import PreprocessConfig, preprocess
 from deflow_pipeline.store import Store
@@ -39,17 +39,10 @@ def test_killed_run_resumes_to_identical_content(make_dataset: DatasetFactory, t
         sys.executable, "-m", "deflow_pipeline", "--store", str(store), "--data-manifest", str(manifest),
         "preprocess", "--dataset", "synthetic", "--split", "val",
     ]  # fmt: skip
-    process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     data_dir = store / "preprocess" / reference.artifact_id / "data"
-    deadline = time.monotonic() + 120
-    # Kill while the second log's file is being written: one log done, one half-written.
-    while time.monotonic() < deadline and process.poll() is None:
-        if (data_dir / "log-0.h5").exists() and list(data_dir.glob(".log-1.h5.tmp-*")):
-            break
-        time.sleep(0.005)
-    assert process.poll() is None, "the run finished before it could be killed"
-    process.send_signal(signal.SIGKILL)
-    process.wait()
+    # Killed (SIGKILL) right after the first pair of the second log: one log done (24 pairs), one half-written.
+    killed = subprocess.run(command, capture_output=True, text=True, timeout=300, env={**os.environ, FAULT_VARIABLE: "pair-written:25"})
+    assert killed.returncode == -signal.SIGKILL, killed.stderr[-2000:]
 
     artifact = store / "preprocess" / reference.artifact_id
     assert list(data_dir.glob(".log-1.h5.tmp-*")), "a half-written temporary was expected"

@@ -15,6 +15,7 @@ import torch
 import yaml
 
 from deflow_pipeline.errors import ConfigError
+from deflow_pipeline.faults import FAULT_VARIABLE
 from deflow_pipeline.kernel import EXIT_INTERRUPTED, RunOptions
 from deflow_pipeline.model.checkpoints import load_model, read_checkpoint
 from deflow_pipeline.settings.training import BUCKETED_METRIC
@@ -132,16 +133,11 @@ def test_training_from_node_local_copies_gives_the_same_artifact_and_weights(ref
 @pytest.mark.slow
 def test_killed_training_resumes_to_the_same_weights(reference, workspace: Path) -> None:
     store = copy_store(workspace, "killed")
-    process = subprocess.Popen(cli(workspace, store), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     last = store / "train" / reference.artifact_id / "checkpoints" / "last.pt"
-    deadline = time.monotonic() + 300
-    while time.monotonic() < deadline and process.poll() is None:
-        if last.is_file() and read_checkpoint(last)["training"]["step"] >= 4:
-            break
-        time.sleep(0.05)
-    assert process.poll() is None, "training finished before it could be killed"
-    process.send_signal(signal.SIGKILL)
-    process.wait()
+    # Killed (SIGKILL: no handler runs) right after its third last.pt: an exact place, whatever the machine's load.
+    killed = subprocess.run(cli(workspace, store), capture_output=True, text=True, timeout=600,
+                            env={**os.environ, FAULT_VARIABLE: "checkpoint-saved:3"})
+    assert killed.returncode == -signal.SIGKILL, killed.stderr[-2000:]
     killed_at = read_checkpoint(last)["training"]["step"]
     assert 4 <= killed_at < 12
     resumed = subprocess.run(cli(workspace, store), capture_output=True, text=True, timeout=600)

@@ -34,7 +34,7 @@ SCRIPT = textwrap.dedent("""
     from pathlib import Path
     import torch
     from deflow_pipeline.training.data import PairDataset
-from deflow_pipeline.contracts.pairs import ALL_PARTS
+    from deflow_pipeline.contracts.pairs import ALL_PARTS
     from deflow_pipeline.training.distributed import Distributed
     from deflow_pipeline.model.deflow import ModelConfig, SceneFlowModel
     from deflow_pipeline.training.validation import validate

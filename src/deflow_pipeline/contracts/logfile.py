@@ -23,6 +23,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from deflow_pipeline.errors import ConfigError, InputError
+from deflow_pipeline.faults import fault_point
 from deflow_pipeline.settings.formats import DEFAULT_COMPRESSION, Compression
 
 COMPRESSIONS: tuple[str, ...] = ("gzip", "lzf", "none", "blosc2-lz4", "blosc2-zstd")
@@ -90,6 +91,7 @@ class LogFileWriter:
             group.create_dataset(name, data=array, track_times=False)
         for name, value in attrs.items():
             group.attrs[name] = np.int64(value)
+        fault_point("pair-written")
 
 
 def dataset_options(compression: Compression = DEFAULT_COMPRESSION, compression_level: int = 1) -> dict[str, Any]:

@@ -15,6 +15,7 @@ from typing import Any
 import torch
 
 from deflow_pipeline.errors import InputError
+from deflow_pipeline.faults import fault_point
 from deflow_pipeline.model.checkpoints import make_checkpoint, read_checkpoint, save_checkpoint
 from deflow_pipeline.model.deflow import SceneFlowModel
 from deflow_pipeline.training.distributed import Distributed
@@ -65,6 +66,7 @@ class Checkpointer:
                 training={"step": state.step, "optimizer": optimizer.state_dict(), "best_value": state.best_value,
                           "torch_rng_state": torch.get_rng_state(), "epoch": state.step // self.steps_per_epoch,
                           "validation_pending": state.validation_pending}))
+            fault_point("checkpoint-saved")
         self.ctx.barrier()
 
     def save_best(self, model: SceneFlowModel, step: int, **record: Any) -> None:

@@ -1,0 +1,39 @@
+"""Deterministic faults, for the tests of what a killed run leaves behind (a power cut, an OOM kill, ``scancel``).
+
+``DEFLOW_FAULT=<point>:<n>`` makes the process kill itself with SIGKILL (no handler, no cleanup, as the kernel
+would) the n-th time it passes ``<point>``:
+
+- ``pair-written``: a pair's group was written into a per-log file that is not yet complete (its temporary);
+- ``checkpoint-saved``: a training's ``last.pt`` was saved.
+
+So a test kills a run at an exact place instead of polling files and racing the machine's load. Unset (as it
+always is outside those tests), :func:`fault_point` returns at once.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+from collections import Counter
+
+FAULT_VARIABLE = "DEFLOW_FAULT"
+FAULT_POINTS = ("pair-written", "checkpoint-saved")
+_passed: Counter[str] = Counter()
+
+
+def fault_point(point: str) -> None:
+    """Die here if ``DEFLOW_FAULT`` names this point and this is the n-th pass."""
+    spec = os.environ.get(FAULT_VARIABLE)
+    if not spec:
+        return
+    name, _, count = spec.partition(":")
+    if name not in FAULT_POINTS:
+        raise ValueError(f"{FAULT_VARIABLE}={spec!r}: the fault points are {', '.join(FAULT_POINTS)}")
+    if name != point:
+        return
+    _passed[point] += 1
+    if _passed[point] == int(count or 1):
+        os.kill(os.getpid(), signal.SIGKILL)
+
+
+__all__ = ["FAULT_POINTS", "FAULT_VARIABLE", "fault_point"]
