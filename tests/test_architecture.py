@@ -104,3 +104,10 @@ def test_every_stage_offers_the_kernel_interface() -> None:
 def test_package_version_matches_pyproject() -> None:
     declared = re.search(r'^version = "([^"]+)"$', (REPO / "pyproject.toml").read_text(), re.MULTILINE)
     assert declared is not None and declared.group(1) == deflow_pipeline.__version__
+
+
+def test_the_architecture_page_shows_the_registrys_graph() -> None:
+    from deflow_pipeline.stages import stage_graph
+
+    page = (REPO / "docs" / "architecture.md").read_text()
+    assert f"```text\n{stage_graph()}\n```" in page, "docs/architecture.md: redraw the stage graph from stages.stage_graph()"

@@ -300,6 +300,21 @@ def test_a_pipeline_file_runs_as_one_chain_of_jobs_and_resumes_from_a_failed_ste
     assert done.returncode == 0 and done.stdout.count(": complete, nothing submitted") == 6, done.stdout
 
 
+def test_deferred_steps_of_one_stage_keep_their_own_scripts_and_configs(tmp_path: Path) -> None:
+    from deflow_pipeline.slurm import SlurmConfig, submit_pipeline
+
+    # Both splits' preprocessing wait for synth, both predictions for their inputs: four deferred steps, two
+    # stages, written in the same second into the chain's one folder.
+    workspace = Workspace.at(Store(tmp_path / "store"), REPO / "data_manifest.yaml")
+    chain = submit_pipeline(REPO / "pipelines" / "demo.yaml", SlurmConfig.load(REPO / "pipelines" / "demo.yaml"), workspace,
+                            dry_run=True)
+    configs = [yaml.safe_load(path.read_text()) for path in sorted(chain.folder.glob("*-config.yaml"))]
+    assert sorted(config["preprocess"]["split"] for config in configs if "preprocess" in config) == ["train", "val"]
+    assert sorted(config["infer"]["checkpoint"] for config in configs if "infer" in config) == ["ego-motion", "pipelines/demo.yaml"]
+    scripts = [step["scripts"] for step in chain.steps if step["state"] == "deferred"]
+    assert len({script for step_scripts in scripts for script in step_scripts}) == sum(map(len, scripts))
+
+
 def test_dry_run_scripts_carry_resources_and_fixed_shard_count(workspace: Path, tmp_path: Path) -> None:
     """No SLURM needed: the scripts a submission would run, and the shard count an artifact keeps."""
     store = Store(tmp_path / "store")

@@ -153,6 +153,9 @@ def submit_deferred(
     stage = get_stage(stage_name)
     _, stamp = _slurm_folder(folder, logs_inside=False)
     name = f"{stage.name}-{content_hash(config.identity(), 8)}"
+    # Several deferred steps of one stage share the chain's folder and second (two splits' preprocessing, each
+    # run's predictions): the config's hash keeps their scripts and config files apart.
+    stamp = f"{stamp}-{name[-8:]}"
     if stage.distributed:
         return _distributed_jobs(stage, config, slurm, workspace, device, dry_run, after, folder, stamp, folder, name)
     shards = getattr(slurm, stage.name).shards

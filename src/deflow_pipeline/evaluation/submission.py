@@ -25,8 +25,11 @@ from av2.evaluation.scene_flow.make_submission_archive import make_submission_ar
 from av2.evaluation.scene_flow.utils import write_output_file
 from numpy.typing import NDArray
 
+from deflow_pipeline.contracts.av2log import LIDAR_SUBDIR, read_lidar_sweep
 from deflow_pipeline.contracts.pairs import FramePair
 from deflow_pipeline.errors import InputError, PipelineError
+from deflow_pipeline.labelling.av2_rigid import rigid_flow_float32
+from deflow_pipeline.labelling.geometry import SweepRows
 from deflow_pipeline.labelling.labels import DYNAMIC_THRESHOLD_M
 from deflow_pipeline.metrics.official import GroundTruthRows, SubmittedRows, official_subset, submission_rows
 from deflow_pipeline.metrics.scoring import evaluation_points_of
@@ -97,6 +100,20 @@ def write_submission_file(
         pd.DataFrame({"mask": mask}).to_feather(masks_dir / f"{pair.timestamp_ns_0}.feather")
     # av2's writer puts the file at <output_dir>/<log_id>/<timestamp>.feather: aim it at our temporary folder.
     write_output_file(rows.flow_m, rows.is_dynamic, (submission_dir.name, pair.timestamp_ns_0), submission_dir.parent)
+
+
+def full_flow(pair: FramePair, residual_m: np.ndarray, raw_split_dir: Path) -> np.ndarray:
+    """AV2's full flow of every row of sweep file t0: av2's float32 rigid flow for all (as its annotation files
+    have it), plus the residual for the kept points, in float32 (what the submission files then hold as float16)."""
+    path = raw_split_dir / pair.log_id / LIDAR_SUBDIR / f"{pair.timestamp_ns_0}.feather"
+    sweep = read_lidar_sweep(path, pair.timestamp_ns_0)
+    if sweep.num_points_raw != pair.num_points_raw_0:
+        raise InputError(path, f"has {sweep.num_points_raw} rows, but the pair was made from {pair.num_points_raw_0}: "
+                               "the raw data changed since preprocessing")
+    full = np.full((sweep.num_points_raw, 3), np.nan, dtype=np.float32)
+    full[sweep.row_index] = rigid_flow_float32(pair.ego1_SE3_ego0_av2, sweep.xyz_ego_m, SweepRows(sweep.row_index, sweep.num_points_raw))
+    full[pair.pc0_index] = full[pair.pc0_index] + np.asarray(residual_m, dtype=np.float32)
+    return full
 
 
 def pack_submission(artifact_path: Path, official_masks: Path | None) -> list[Path]:

@@ -158,6 +158,14 @@ def artifact_spec(name: str, config: StageConfig, workspace: Workspace) -> Artif
     return identify(config, workspace) if identify is not None else get_stage(name).spec(config, workspace)
 
 
+def stage_graph() -> str:
+    """The registry as text (docs/architecture.md shows it, and a test holds the two equal): each stage and the
+    stages whose artifacts it reads."""
+    width = max(len(name) for name in STAGES)
+    return "\n".join(f"{name:<{width}}  <- {', '.join(entry.reads) or '(raw data, the data manifest)'}"
+                     for name, entry in STAGES.items())
+
+
 def run_with_inputs(name: str, config: StageConfig, workspace: Workspace, options: RunOptions) -> StageRun:
     """Run stage ``name`` for ``config``, after the inputs it makes on demand (each through this function, with the
     same shard and options but ``force``: forcing an evaluation redoes the evaluation, not the predictions).
@@ -174,4 +182,4 @@ def run_with_inputs(name: str, config: StageConfig, workspace: Workspace, option
     return run_stage(get_stage(name), config, workspace, options)
 
 
-__all__ = ["STAGES", "STAGE_NAMES", "StageEntry", "Upstream", "artifact_spec", "get_stage", "run_with_inputs"]
+__all__ = ["STAGES", "STAGE_NAMES", "StageEntry", "Upstream", "artifact_spec", "get_stage", "run_with_inputs", "stage_graph"]

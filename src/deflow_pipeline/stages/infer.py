@@ -25,21 +25,19 @@ import pandas as pd
 import torch
 
 from deflow_pipeline.config import canonical_json
-from deflow_pipeline.contracts.av2log import LIDAR_SUBDIR, read_lidar_sweep
 from deflow_pipeline.contracts.pairs import NO_PARTS, FramePair, pairs_by_log, read_index
 from deflow_pipeline.contracts.predictions import PairPrediction, write_log_predictions
 from deflow_pipeline.errors import ConfigError, InputError, PipelineError
 from deflow_pipeline.evaluation.submission import (
     SUBMISSION_ZIP,
     check_mask_file,
+    full_flow,
     pack_submission,
     submission_pairs,
     write_submission_file,
 )
 from deflow_pipeline.inference.predictor import Predictor, resolve_predictor
 from deflow_pipeline.kernel import ItemResult, ItemWork, RunOptions, Stage, StageRun, Target, run_stage
-from deflow_pipeline.labelling.av2_rigid import rigid_flow_float32
-from deflow_pipeline.labelling.geometry import SweepRows
 from deflow_pipeline.references import resolve_data
 from deflow_pipeline.specs import InferConfig, InferRunConfig, infer_spec
 from deflow_pipeline.store import (
@@ -245,20 +243,6 @@ def _raw_split_dir(data_path: Path, workspace: Workspace) -> Path:
     if not dataset.get("name"):
         raise InputError(data_path / "manifest.json", "does not name the dataset it was made from")
     return workspace.dataset(dataset["name"]).split_dir(dataset["split"])
-
-
-def full_flow(pair: FramePair, residual_m: np.ndarray, raw_split_dir: Path) -> np.ndarray:
-    """AV2's full flow of every row of sweep file t0: av2's float32 rigid flow for all (as its annotation files
-    have it), plus the residual for the kept points, in float32 (what the submission files then hold as float16)."""
-    path = raw_split_dir / pair.log_id / LIDAR_SUBDIR / f"{pair.timestamp_ns_0}.feather"
-    sweep = read_lidar_sweep(path, pair.timestamp_ns_0)
-    if sweep.num_points_raw != pair.num_points_raw_0:
-        raise InputError(path, f"has {sweep.num_points_raw} rows, but the pair was made from {pair.num_points_raw_0}: "
-                               "the raw data changed since preprocessing")
-    full = np.full((sweep.num_points_raw, 3), np.nan, dtype=np.float32)
-    full[sweep.row_index] = rigid_flow_float32(pair.ego1_SE3_ego0_av2, sweep.xyz_ego_m, SweepRows(sweep.row_index, sweep.num_points_raw))
-    full[pair.pc0_index] = full[pair.pc0_index] + np.asarray(residual_m, dtype=np.float32)
-    return full
 
 
 def infer(config: InferConfig, workspace: Workspace | None = None, options: RunOptions = RunOptions()) -> StageRun:
