@@ -38,6 +38,27 @@ def write_manifest(root: Path, name: str = "synthetic", splits: tuple[str, ...] 
 DatasetFactory = Callable[..., Path]
 
 
+@pytest.fixture(scope="session")
+def excerpt_store(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A store holding the real excerpt's val split, preprocessed once per test process: every test that only
+    reads the excerpt's pairs shares it (tests that change a store make their own)."""
+    from deflow_pipeline.stages.preprocess import PreprocessConfig, preprocess
+    from deflow_pipeline.store import Store
+    from deflow_pipeline.workspace import Workspace
+
+    root = tmp_path_factory.mktemp("excerpt") / "store"
+    run = preprocess(PreprocessConfig(dataset="av2-sample", split="val"), Workspace.at(Store(root), REPO_MANIFEST))
+    assert run.status == "complete", run.failed
+    return root
+
+
+@pytest.fixture(scope="session")
+def excerpt_val(excerpt_store: Path) -> Path:
+    """The preprocess artifact of the excerpt's val split (in :func:`excerpt_store`)."""
+    (artifact,) = (excerpt_store / "preprocess").iterdir()
+    return artifact
+
+
 @pytest.fixture
 def make_dataset(tmp_path: Path) -> DatasetFactory:
     """``make_dataset({"log-a": 12, "log-b": 6})`` → manifest path of dataset 'synthetic', split 'val'.

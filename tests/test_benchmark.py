@@ -140,9 +140,8 @@ def test_the_placer_s_shortcut_accepts_exactly_what_comparing_every_pair_accepts
 
 
 @pytest.fixture(scope="module")
-def excerpt_pairs(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    store = Store(tmp_path_factory.mktemp("stats") / "store")
-    return preprocess(PreprocessConfig(dataset="av2-sample", split="val"), Workspace.at(store, REPO / "data_manifest.yaml")).artifact_path
+def excerpt_pairs(excerpt_val: Path) -> Path:
+    return excerpt_val
 
 
 def test_split_statistics_count_av2s_own_dynamic_flags_on_the_excerpt(excerpt_pairs: Path) -> None:

@@ -24,11 +24,8 @@ from deflow_pipeline.workspace import Workspace
 
 
 @pytest.fixture(scope="module")
-def val_artifact(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    store = Store(tmp_path_factory.mktemp("store"))
-    result = preprocess(PreprocessConfig(dataset="av2-sample", split="val"), Workspace.at(store, REPO_MANIFEST))
-    assert result.status == "complete", result.failed
-    return result.artifact_path
+def val_artifact(excerpt_val: Path) -> Path:
+    return excerpt_val
 
 
 @pytest.fixture(scope="module")

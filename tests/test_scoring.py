@@ -6,22 +6,16 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import REPO
 
 from deflow_pipeline.contracts.pairs import FramePair, iter_pairs
 from deflow_pipeline.metrics.bucketed import DISTANCE_LIMIT_M
 from deflow_pipeline.metrics.official import ground_truth_rows
 from deflow_pipeline.metrics.scoring import scoring_pair_of
-from deflow_pipeline.stages.preprocess import PreprocessConfig, preprocess
-from deflow_pipeline.store import Store
-from deflow_pipeline.workspace import Workspace
 
 
 @pytest.fixture(scope="module")
-def pair(tmp_path_factory: pytest.TempPathFactory) -> FramePair:
-    store = Store(tmp_path_factory.mktemp("scoring") / "store")
-    run = preprocess(PreprocessConfig(dataset="av2-sample", split="val"), Workspace.at(store, REPO / "data_manifest.yaml"))
-    (path,) = sorted(Path(run.artifact_path, "data").glob("*.h5"))
+def pair(excerpt_val: Path) -> FramePair:
+    (path,) = sorted(Path(excerpt_val, "data").glob("*.h5"))
     (only,) = list(iter_pairs(path))
     return only
 

@@ -12,7 +12,6 @@ import pytest
 from conftest import REPO
 
 from deflow_pipeline.references import train_artifact_id
-from deflow_pipeline.stages.preprocess import PreprocessConfig, preprocess
 from deflow_pipeline.stages.train import TrainConfig, TrainStage
 from deflow_pipeline.store import Store
 from deflow_pipeline.workspace import Workspace
@@ -35,10 +34,8 @@ def _probe(*args: str) -> dict[str, object]:
 
 
 @pytest.fixture(scope="module")
-def store(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    root = tmp_path_factory.mktemp("startup") / "store"
-    assert preprocess(PreprocessConfig(dataset="av2-sample", split="val"), Workspace.at(Store(root), REPO / "data_manifest.yaml")).status == "complete"
-    return root
+def store(excerpt_store: Path) -> Path:
+    return excerpt_store
 
 
 def test_importing_the_settings_and_the_command_line_loads_no_heavy_library() -> None:

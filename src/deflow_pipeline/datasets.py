@@ -96,12 +96,16 @@ class Dataset:
     manifest_path: Path
     generator: SynthConfig | None = None
 
+    def require_generator(self) -> SynthConfig:
+        """A synthetic dataset's generator settings; for any other dataset, an error naming the manifest."""
+        if self.generator is None:
+            raise ConfigError(f"{self.manifest_path}: dataset '{self.name}' is {self.kind}, not synthetic")
+        return self.generator
+
     @property
     def synth_spec(self) -> ArtifactSpec:
         """The synth artifact that holds this (synthetic) dataset's logs."""
-        if self.generator is None:
-            raise ConfigError(f"{self.manifest_path}: dataset '{self.name}' is not synthetic")
-        config = self.generator.model_dump(mode="json")
+        config = self.require_generator().model_dump(mode="json")
         if config["num_vegetation"] == 0:  # the key came later: datasets without vegetation keep their ids
             del config["num_vegetation"]
         return ArtifactSpec(

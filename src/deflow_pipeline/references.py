@@ -112,10 +112,7 @@ def resolve_pseudolabels(config: TrainConfig, train: InputArtifact, workspace: W
 
 def synth_artifact_spec(config: SynthRequest, workspace: Workspace) -> ArtifactSpec:
     """The synth artifact that holds a synthetic dataset's logs."""
-    dataset = workspace.dataset(config.dataset, must_exist=False)
-    if dataset.generator is None:
-        raise ConfigError(f"{dataset.manifest_path}: dataset '{dataset.name}' is {dataset.kind}, not synthetic")
-    return dataset.synth_spec
+    return workspace.dataset(config.dataset, must_exist=False).synth_spec
 
 
 def preprocess_artifact_spec(config: PreprocessConfig, workspace: Workspace) -> ArtifactSpec:

@@ -14,7 +14,6 @@ from pathlib import Path
 from typing import Any
 
 from deflow_pipeline.datasets import Dataset
-from deflow_pipeline.errors import ConfigError
 from deflow_pipeline.kernel import ItemResult, RunOptions, Stage, StageRun, Target, run_stage
 from deflow_pipeline.references import synth_artifact_spec
 from deflow_pipeline.specs import SynthRequest
@@ -41,18 +40,12 @@ class SynthPlan:
 
 def planned_logs(dataset: Dataset) -> list[LogJob]:
     """Every log the generator settings ask for, in split then index order."""
-    generator = _generator(dataset)
+    generator = dataset.require_generator()
     return [
         LogJob(split, index, log_id_for(generator.seed, split, index), dataset.is_labelled(split))
         for split, count in sorted(generator.logs.items())
         for index in range(count)
     ]
-
-
-def _generator(dataset: Dataset) -> SynthConfig:
-    if dataset.generator is None:
-        raise ConfigError(f"{dataset.manifest_path}: dataset '{dataset.name}' is {dataset.kind}, not synthetic")
-    return dataset.generator
 
 
 class SynthStage(Stage[SynthRequest, SynthPlan]):
@@ -67,7 +60,7 @@ class SynthStage(Stage[SynthRequest, SynthPlan]):
         dataset = workspace.dataset(config.dataset, must_exist=False)
         jobs = planned_logs(dataset)
         artifact = workspace.store.open(self.spec(config, workspace))
-        return Target(artifact, tuple(job.log_id for job in jobs), SynthPlan(_generator(dataset), {job.log_id: job for job in jobs}))
+        return Target(artifact, tuple(job.log_id for job in jobs), SynthPlan(dataset.require_generator(), {job.log_id: job for job in jobs}))
 
     def command_arguments(self, config: SynthRequest, config_file: Path) -> list[str]:
         return ["--dataset", config.dataset]  # its settings live in the data manifest, not in a config file
