@@ -30,7 +30,7 @@ CONFIG_ARG = $(if $(CONFIG),--config $(CONFIG))
 SET_ARGS = $(foreach setting,$(SET),--set $(setting))
 PREPROCESS_DATA = $(if $(CONFIG),$(if $(DATASET),--dataset $(DATASET)) $(if $(SPLIT),--split $(SPLIT)),--dataset $(or $(DATASET),av2-sample) --split $(or $(SPLIT),val))
 
-.PHONY: install test lint preprocess pseudolabel synth benchmark train infer eval pipeline status demo artifacts bench clean
+.PHONY: install extras test lint preprocess pseudolabel synth benchmark train infer eval pipeline status demo artifacts bench clean
 
 install: $(VENV)/.installed
 
@@ -50,6 +50,12 @@ $(VENV)/.crosscheck: $(VENV)/.installed
 		echo "note: libusb-1.0-0 is missing (install it as root); the bucketed cross-check test will be skipped"
 	$(BIN)/python -m pip install --quiet -e '.[dev,crosscheck,viewer,tracking,seflow]'
 	touch $@
+
+# An optional part of the install, as a setting that needs it says: make extras EXTRAS=tracking (TensorBoard, W&B),
+# seflow (DUFOMap, HDBSCAN), viewer (rerun); several at once: EXTRAS=tracking,viewer
+extras: install
+	@test -n "$(EXTRAS)" || { echo "make extras EXTRAS=<tracking|seflow|viewer>[,...]"; exit 2; }
+	$(BIN)/python -m pip install --quiet -e '.[$(EXTRAS)]'
 
 test: install $(VENV)/.crosscheck
 	$(BIN)/python -m pytest $(PYTEST_ARGS)

@@ -141,7 +141,8 @@ def _trained_only(config: EvalConfig, workspace: Workspace) -> tuple[EvalConfig,
 
 
 def _row_of(metrics: pd.DataFrame, train_id: str) -> pd.Series:
-    rows = metrics[metrics["run"].str.contains(train_id, regex=False)]
+    rows = metrics[metrics["train_artifact"] == train_id] if "train_artifact" in metrics else metrics[
+        metrics["run"].str.contains(train_id, regex=False)]  # runs are named by their config now, the id beside
     if len(rows) != 1:
         raise SystemExit(f"eval metrics.csv: {len(rows)} rows for train artifact {train_id}")
     return rows.iloc[0]

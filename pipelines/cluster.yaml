@@ -1,6 +1,7 @@
 # The whole AV2 pipeline on a SLURM cluster: `deflow-pipeline submit STAGE --config pipelines/cluster.yaml`.
 # Stage sections are as elsewhere (they decide the artifact ids); the slurm section only says how to run them.
 # Nothing site-specific is built in: set partition/account/qos (and setup) for your cluster.
+# Its training writes TensorBoard and W&B curves: `make extras EXTRAS=tracking` first (a submission checks it).
 preprocess:
   dataset: av2
   split: train                             # --split val / test on the command line for the others

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -27,8 +28,8 @@ def test_preprocess_then_list_artifacts(tmp_path: Path) -> None:
     listing = run("artifacts", env=env)
     assert listing.exit_code == 0
     header, row = listing.output.strip().splitlines()
-    assert header.split() == ["STAGE", "ID", "STATUS", "SIZE", "CREATED", "INPUT"]
-    assert row.split()[0] == "preprocess" and row.split()[2] == "complete" and row.endswith("av2-sample/val")
+    assert header.split() == ["STAGE", "ID", "NAME", "STATUS", "SIZE", "CREATED", "INPUT"]
+    assert row.split()[0] == "preprocess" and row.split()[3] == "complete" and row.endswith("av2-sample/val")
 
 
 def test_config_file_and_user_errors(tmp_path: Path) -> None:
@@ -118,3 +119,75 @@ def test_progress_lines_come_at_the_interval_with_the_stages_figures() -> None:
     lines = stream.getvalue().splitlines()
     assert len(lines) == 2 and lines[0].startswith("[train] 6/10 steps (60.0 %)") and "loss 0.4, lr 0.0004" in lines[0]
     assert lines[1].startswith("[train] 7/10 steps (70.0 %)") and "ETA 0:00:0" in lines[1]
+
+
+def test_a_setting_whose_package_is_missing_fails_before_anything_is_written_or_queued(tmp_path: Path, monkeypatch) -> None:
+    from deflow_pipeline.settings import extras
+
+    monkeypatch.setattr(extras, "installed", lambda module: module not in {"wandb", "tensorboard", "rerun"})
+    config = tmp_path / "cluster-like.yaml"
+    config.write_text(yaml.safe_dump({"train": {"train_data": "demo/train", "tracking": {"tensorboard": True, "wandb": True}},
+                                      "eval": {"data": "demo/val", "rerun": True}}))
+    store = tmp_path / "store"
+    base = ["--store", str(store), "--data-manifest", str(REPO_MANIFEST)]
+    for command in (["train", "--config", str(config)], ["train", "--config", str(config), "--dry-run"],
+                    ["submit", "train", "--config", str(config), "--dry-run"], ["pipeline", "--config", str(config)],
+                    ["submit", "pipeline", "--config", str(config), "--dry-run"]):
+        result = CliRunner().invoke(main, [*base, *command])
+        assert result.exit_code == 2, (command, result.output)
+        # every missing package at once, and the one command that installs them
+        assert "tracking.tensorboard: true needs the tensorboard package" in result.output, command
+        assert "tracking.wandb: true needs the wandb package" in result.output and "make extras EXTRAS=tracking" in result.output
+    eval_run = CliRunner().invoke(main, [*base, "eval", "--config", str(config)])
+    assert eval_run.exit_code == 2 and "rerun: true needs the rerun package (the 'viewer' extra)" in eval_run.output
+    assert not [path for path in store.rglob("*") if path.is_dir() and path.name in {"train", "eval", "synth", "preprocess", "pipelines"}]
+
+
+def test_every_set_example_of_every_help_is_a_key_its_stage_accepts() -> None:
+    import re
+
+    from deflow_pipeline.stages import STAGES
+
+    bases = {"pseudolabel": REPO_MANIFEST.parent / "pipelines" / "seflow-demo.yaml"}
+    checked = 0
+    for name, entry in STAGES.items():
+        if name == "synth":
+            continue
+        shown = run(name, "--help")
+        assert shown.exit_code == 0, shown.output
+        found = [example.rstrip(".") for example in re.findall(r"--set ([\w.]+=[^\s,);]+)", " ".join(shown.output.split()))]
+        examples = [example for example in found if example != "KEY=VALUE" and not example.endswith("=")]  # "init_from=..."
+        assert examples, f"{name} --help shows no --set example"
+        for example in examples:
+            entry.config_type.load(bases.get(name, REPO_MANIFEST.parent / "pipelines" / "demo.yaml"), {}, [example])  # refused: raises
+            checked += 1
+    assert checked >= 10
+
+
+def test_another_tools_key_value_habit_is_answered_with_the_set_form_and_the_key_meant(tmp_path: Path) -> None:
+    result = run("train", "--config", str(REPO_MANIFEST.parent / "pipelines" / "demo.yaml"), "optimizer.lr=2e-4", "epochs=3")
+    assert result.exit_code == 2
+    assert "a setting is given as --set KEY=VALUE, e.g. --set learning_rate=2e-4" in result.output
+    assert "--set epochs=3" in result.output and "unexpected extra argument" not in result.output
+
+
+def test_eval_tells_every_wrong_reference_at_once(tmp_path: Path) -> None:
+    result = run("--store", str(tmp_path / "store"), "--data-manifest", str(REPO_MANIFEST), "eval", "--data", "nosuch/val",
+                 "--checkpoint", "0123456789abcdef", "--checkpoint", str(tmp_path / "no.pt"))
+    assert result.exit_code == 2 and "eval: 3 problems" in result.output, result.output
+    assert "dataset 'nosuch' is not declared" in result.output and "no train artifact with id 0123456789abcdef" in result.output
+    assert "no.pt': no such file" in result.output
+
+
+def test_a_run_is_named_by_its_pipeline_file_unless_it_says_otherwise_and_the_name_is_not_in_its_id(tmp_path: Path) -> None:
+    from deflow_pipeline.references import run_name
+    from deflow_pipeline.specs import TrainConfig
+
+    (tmp_path / "ablation-gru2.yaml").write_text(yaml.safe_dump({"train": {"train_data": "demo/train", "model": {"gru_iterations": 2}}}))
+    config = TrainConfig.load(tmp_path / "ablation-gru2.yaml")
+    assert config.name == "ablation-gru2"
+    assert TrainConfig.load(tmp_path / "ablation-gru2.yaml", settings=["name=GRU x2"]).name == "GRU x2"
+    assert config.config_hash() == TrainConfig.load(tmp_path / "ablation-gru2.yaml", settings=["name=other"]).config_hash()
+    (tmp_path / "artifact").mkdir()
+    (tmp_path / "artifact" / "config.json").write_text(json.dumps({"train": config.to_dict(), "resolved": {}}))
+    assert run_name(tmp_path / "artifact") == "ablation-gru2" and run_name(tmp_path / "nothing") is None

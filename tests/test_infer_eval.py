@@ -142,6 +142,25 @@ def test_eval_equals_av2s_evaluator_on_the_submission_and_av2s_own_annotation_fi
     assert {"metrics.json", "metrics.csv", "report.md"} <= {entry["path"] for entry in manifest["files"]}
 
 
+def test_compare_puts_the_runs_of_several_evaluations_side_by_side(workspace: dict[str, Path], tmp_path: Path) -> None:
+    from click.testing import CliRunner
+
+    from deflow_pipeline.cli import main
+
+    ws = Workspace.at(Store(workspace["store"]), workspace["manifest"])
+    every = evaluate(EvalConfig(data="mini/val", subset="all", bev_pairs=0, runs=[str(workspace["checkpoint"])]), ws, CPU)  # type: ignore[arg-type]
+    official = evaluate(EvalConfig(data="mini/val", subset="official", bev_pairs=0), ws, CPU)  # type: ignore[arg-type]
+    shown = CliRunner().invoke(main, ["--store", str(workspace["store"]), "--data-manifest", str(workspace["manifest"]), "compare",
+                                      every.artifact_id, official.artifact_id, "--csv", str(tmp_path / "runs.csv")])
+    assert shown.exit_code == 0, shown.output
+    table = pd.read_csv(tmp_path / "runs.csv")
+    assert list(table["eval"]) == [every.artifact_id] * 2 + [official.artifact_id]
+    assert list(table["pairs"]) == [12, 12, 3] and table.iloc[0]["run"] == "ego-motion"
+    summary = every.details["summary"]
+    assert table.iloc[1]["EPE 3-Way Average"] == pytest.approx(summary.runs[1].official["EPE 3-Way Average"])
+    assert f"| {summary.runs[1].name} | `{every.artifact_id}` |" in shown.output
+
+
 def test_ego_motion_baseline_scores_zero_residual(workspace: dict[str, Path]) -> None:
     result = evaluate(EvalConfig(data="mini/val", subset="all"), Workspace.at(Store(workspace["store"]), workspace["manifest"]), CPU)  # type: ignore[arg-type]
     assert "summary" in result.details and [run.name for run in result.details["summary"].runs] == ["ego-motion"]
@@ -295,6 +314,26 @@ def test_rerun_recording_holds_points_labels_and_predictions(workspace: dict[str
     for entity in (b"pc0", b"pc1", b"flow/labels", b"flow/ego-motion", f"flow/{rerun_entity(result.details['runs'][1].name)}".encode()):
         assert entity in content, entity
     assert not list((result.artifact_path / "figures").glob("bev_*.png"))
+
+
+def test_view_writes_one_pairs_recording_with_every_runs_flow_and_says_how_to_open_it(workspace: dict[str, Path]) -> None:
+    pytest.importorskip("rerun", reason="rerun-sdk is the optional 'viewer' extra (`make test` installs it)")
+    from click.testing import CliRunner
+
+    from deflow_pipeline.cli import main
+
+    ws = Workspace.at(Store(workspace["store"]), workspace["manifest"])
+    result = evaluate(EvalConfig(data="mini/val", runs=[str(workspace["checkpoint"])], bev_pairs=0, subset="all"), ws, CPU)  # type: ignore[arg-type]
+    base = ["--store", str(workspace["store"]), "--data-manifest", str(workspace["manifest"]), "view", result.artifact_id]
+    shown = CliRunner().invoke(main, [*base, "--pair", "2"])
+    assert shown.exit_code == 0, shown.output
+    path = result.artifact_path / "view" / "pair-2.rrd"
+    assert f"open it with: rerun {path}" in shown.output and "1 pair(s)" in shown.output
+    content = path.read_bytes()
+    for entity in (b"flow/labels", b"flow/ego-motion", f"flow/{rerun_entity(result.details['runs'][1].name)}".encode()):
+        assert entity in content, entity
+    wrong = CliRunner().invoke(main, [*base, "--pair", "12"])
+    assert wrong.exit_code == 2 and "has pairs 0 to 11" in wrong.output
 
 
 def test_on_the_real_pair_the_baseline_reproduces_av2s_rigid_flow_example_on_av2s_files(tmp_path: Path) -> None:

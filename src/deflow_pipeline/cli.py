@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import functools
 import logging
+import shlex
+import subprocess
 import sys
 import time
 from collections.abc import Callable
@@ -20,7 +23,7 @@ from deflow_pipeline.errors import ConfigError, PipelineError
 from deflow_pipeline.kernel import EXIT_INTERRUPTED, RunOptions, describe, run_stage
 from deflow_pipeline.progress import DEFAULT_INTERVAL_S, ProgressMode, progress_mode
 from deflow_pipeline.slurm import SlurmConfig
-from deflow_pipeline.stages import STAGE_NAMES, STAGES, artifact_spec, get_stage, run_with_inputs
+from deflow_pipeline.stages import STAGE_NAMES, STAGES, artifact_spec, get_stage, preflight, run_with_inputs
 from deflow_pipeline.store import Store
 from deflow_pipeline.workspace import Workspace
 
@@ -95,6 +98,7 @@ def _run(name: str, workspace: Workspace, config_path: Path | None, overrides: d
     """
     config_type = STAGES[name].config_type
     config = config_type.load(config_path, overrides, settings)
+    preflight(name, config)  # a setting whose package is not installed fails here, before anything is written
     if dry_run:
         spec = artifact_spec(name, config, workspace)
         click.echo(yaml.safe_dump({config_type.section or name: config.to_dict()}, sort_keys=True).rstrip())
@@ -114,17 +118,68 @@ def _run(name: str, workspace: Workspace, config_path: Path | None, overrides: d
         sys.exit(1)
 
 
-def _config_options(command: Callable[..., Any]) -> Callable[..., Any]:
-    """--set and --dry-run, for every stage that reads a config."""
-    options = [
-        click.option("--set", "settings", multiple=True, metavar="KEY=VALUE",
-                     help="Override one config key (repeatable; dotted for nested keys, the value read as YAML), "
-                          "e.g. --set learning_rate=2e-4 --set model.voxel_size_m=0.1."),
-        click.option("--dry-run", is_flag=True, help="Print the resolved config and the artifact id it makes; run nothing."),
-    ]
-    for option in reversed(options):
-        command = option(command)
-    return command
+def _config_options(*examples: str) -> Callable[[Callable[..., Any]], Callable[..., Any]]:
+    """--set and --dry-run, for every stage that reads a config; ``examples``: keys of that stage's config (a
+    test holds every example of every --help to its config)."""
+    shown = " ".join(f"--set {example}" for example in examples)
+
+    def decorate(command: Callable[..., Any]) -> Callable[..., Any]:
+        options = [
+            click.option("--set", "settings", multiple=True, metavar="KEY=VALUE",
+                         help="Override one config key (repeatable; dotted for nested keys, the value read as YAML), "
+                              f"e.g. {shown}."),
+            click.option("--dry-run", is_flag=True, help="Print the resolved config and the artifact id it makes; run nothing."),
+        ]
+        for option in reversed(options):
+            command = option(command)
+        return command
+
+    return decorate
+
+
+#: Another tool's names for our keys (OpenSceneFlow's and Lightning's habits), suggested for a bare KEY=VALUE.
+_KEY_HABITS = {"lr": "learning_rate", "optimizer.lr": "learning_rate", "max_epochs": "epochs", "batch_size": "batch_size_per_device",
+               "voxel_size": "model.voxel_size_m", "num_iters": "model.gru_iterations", "seed_everything": "seed"}
+
+
+def _config_keys(model: type[Any], prefix: str = "") -> list[str]:
+    """Every dotted key of a config type (through its nested sections)."""
+    keys = []
+    for name, field in model.model_fields.items():
+        nested = field.annotation
+        if isinstance(nested, type) and hasattr(nested, "model_fields"):
+            keys += _config_keys(nested, f"{prefix}{name}.")
+        keys.append(f"{prefix}{name}")
+    return keys
+
+
+class StageCommand(click.Command):
+    """A stage's command: a bare ``KEY=VALUE`` argument (``train optimizer.lr=2e-4``, another tool's habit) is
+    answered with the ``--set`` form and the key meant, not with click's bare "unexpected extra argument"."""
+
+    def parse_args(self, ctx: click.Context, args: list[str]) -> list[str]:
+        ctx.allow_extra_args = True
+        rest = super().parse_args(ctx, args)
+        if ctx.args:
+            raise click.UsageError(_unexpected(str(self.name), list(ctx.args)), ctx)
+        return rest
+
+
+def _unexpected(stage: str, arguments: list[str]) -> str:
+    lines = []
+    keys = _config_keys(STAGES[stage].config_type) if stage in STAGES else []
+    for argument in arguments:
+        key, equals, value = argument.partition("=")
+        if not equals:
+            lines.append(f"unexpected argument {argument!r}")
+            continue
+        near = [_KEY_HABITS[key]] if _KEY_HABITS.get(key) in keys else (
+            difflib.get_close_matches(key, keys, n=1, cutoff=0.5)
+            or difflib.get_close_matches(key.rpartition(".")[2], keys, n=1, cutoff=0.5))
+        meant = near[0] if near else key
+        lines.append(f"unexpected argument {argument!r}: a setting is given as --set KEY=VALUE, e.g. --set {meant}={value}"
+                     + (f" ({meant!r} is the nearest key of {stage}'s config)" if near and meant != key else ""))
+    return "\n".join(lines)
 
 
 def _item_options(command: Callable[..., Any]) -> Callable[..., Any]:
@@ -191,13 +246,13 @@ def main(ctx: click.Context, store_root: Path | None, data_manifest: Path | None
     ctx.obj = Workspace.at(Store(store_root), data_manifest)
 
 
-@main.command()
+@main.command(cls=StageCommand)
 @click.option("--config", "config_path", type=click.Path(dir_okay=False, path_type=Path), help="Pipeline YAML file (its 'preprocess' section).")
 @click.option("--dataset", help="Dataset name from the data manifest (overrides the config).")
 @click.option("--split", help="Split to preprocess, e.g. train, val, test (overrides the config).")
 @click.option("--jobs", "-j", default=1, show_default=True, type=click.IntRange(min=1), help="Parallel worker processes.")
 @_item_options
-@_config_options
+@_config_options("ground_height_threshold_m=0.25", "nonfinite_points=error")
 @click.pass_obj
 @_user_errors
 def preprocess(
@@ -212,12 +267,12 @@ def preprocess(
     _run("preprocess", workspace, config_path, {"dataset": dataset, "split": split}, settings, dry_run)
 
 
-@main.command()
+@main.command(cls=StageCommand)
 @click.option("--config", "config_path", type=click.Path(dir_okay=False, path_type=Path), help="Pipeline YAML file (its 'pseudolabel' section).")
 @click.option("--data", help="Preprocess artifact id or DATASET/SPLIT, labelled or not (overrides the config).")
 @click.option("--jobs", "-j", default=1, show_default=True, type=click.IntRange(min=1), help="Parallel worker processes.")
 @_item_options
-@_config_options
+@_config_options("dufomap.resolution_m=0.15", "min_sweeps=10")
 @click.pass_obj
 @_user_errors
 def pseudolabel(
@@ -248,7 +303,7 @@ def synth(workspace: Workspace, dataset: str, jobs: int, shard_text: str, force:
     _run("synth", workspace, None, {"dataset": dataset})
 
 
-@main.command()
+@main.command(cls=StageCommand)
 @click.option("--config", "config_path", required=True, type=click.Path(dir_okay=False, path_type=Path), help="Pipeline YAML file (its 'train' section).")
 @click.option("--device", default="auto", show_default=True, help="auto, cpu or cuda (under torchrun: one GPU per process).")
 @click.option("--workers", type=click.IntRange(min=0), help="DataLoader worker processes [default: 0 on CPU, 4 on GPU].")
@@ -265,7 +320,7 @@ def synth(workspace: Workspace, dataset: str, jobs: int, shard_text: str, force:
 @PROGRESS
 @PROGRESS_EVERY
 @ALLOW_INCOMPLETE
-@_config_options
+@_config_options("learning_rate=2e-4", "model.voxel_size_m=0.1")
 @click.pass_obj
 @_user_errors
 def train(
@@ -284,13 +339,13 @@ def train(
          settings + tracking, dry_run, announce=True)
 
 
-@main.command()
+@main.command(cls=StageCommand)
 @click.option("--config", "config_path", type=click.Path(dir_okay=False, path_type=Path), help="Pipeline YAML file (its 'infer' section).")
 @click.option("--data", help="Preprocess artifact id or DATASET/SPLIT (overrides the config).")
 @click.option("--checkpoint", help="ego-motion, a train artifact id (ID, ID:best, ID:last) or a checkpoint file (overrides the config).")
 @click.option("--mask-file", type=click.Path(dir_okay=False), help="The official av2 mask archive, for a test-split submission.")
 @_prediction_options
-@_config_options
+@_config_options("full_flow=false", "submission=false")
 @click.pass_obj
 @_user_errors
 def infer(
@@ -307,7 +362,7 @@ def infer(
          {"data": data, "checkpoint": checkpoint, "mask_file": mask_file}, settings, dry_run)
 
 
-@main.command("eval")
+@main.command("eval", cls=StageCommand)
 @click.option("--config", "config_path", type=click.Path(dir_okay=False, path_type=Path), help="Pipeline YAML file (its 'eval' section).")
 @click.option("--data", help="Labelled preprocess artifact id or DATASET/SPLIT (overrides the config).")
 @click.option("--checkpoint", "checkpoints", multiple=True,
@@ -320,7 +375,7 @@ def infer(
 @click.option("--annotations", type=click.Path(file_okay=False, path_type=Path),
               help="A folder of av2's annotation files (make_annotation_files): the ground truth and frames of the 2023 metrics.")
 @_prediction_options
-@_config_options
+@_config_options("bev_pairs=4", "subset=all")
 @click.pass_obj
 @_user_errors
 def eval_command(
@@ -332,7 +387,7 @@ def eval_command(
     """Official AV2 metrics of runs and submissions beside the ego-motion baseline, and a report with figures.
 
     Predicts what is not predicted yet (infer artifacts are reused), then writes <store>/eval/<id>/:
-    metrics.json, metrics.csv, report.md and figures/. Presentation settings (--set eval.bev_pairs=4, ...)
+    metrics.json, metrics.csv, report.md and figures/. Presentation settings (--set bev_pairs=4, ...)
     redraw the report of an evaluation already made, without evaluating again.
     """
     _run("eval", _allowing_incomplete(workspace, allow_incomplete), config_path,
@@ -356,7 +411,10 @@ def pipeline(workspace: Workspace, config_path: Path, jobs: int, device: str, pr
     from deflow_pipeline.pipeline import pipeline_steps
 
     options = _run_options(announce=True)
-    for step in pipeline_steps(config_path, workspace):  # in order: a step's inputs are earlier steps
+    steps = pipeline_steps(config_path, workspace)
+    for step in steps:  # every step's packages before the first runs: not a failure an hour in
+        preflight(step.stage, step.config, step.key)
+    for step in steps:  # in order: a step's inputs are earlier steps
         click.echo(f"== {step.key}")
         run = run_stage(get_stage(step.stage), step.config, workspace, options)
         click.echo(describe(run))
@@ -481,6 +539,43 @@ def verify(workspace: Workspace, artifact_ids: tuple[str, ...], stage: str | Non
         sys.exit(1)
 
 
+@main.command()
+@click.argument("eval_ids", nargs=-1, required=True)
+@click.option("--csv", "csv_path", type=click.Path(dir_okay=False, path_type=Path), help="Also write the table as CSV here.")
+@click.pass_obj
+@_user_errors
+def compare(workspace: Workspace, eval_ids: tuple[str, ...], csv_path: Path | None) -> None:
+    """Runs of several eval artifacts side by side (an ablation evaluated piece by piece): one Markdown table,
+    a row per run and evaluation, from each metrics.json; nothing is evaluated again."""
+    from deflow_pipeline.evaluation.compare import compare_evaluations, comparison_markdown, write_comparison
+
+    frame = compare_evaluations(eval_ids, workspace.store)
+    click.echo(comparison_markdown(frame))
+    if csv_path is not None:
+        click.echo(f"# written: {write_comparison(frame, csv_path)}")
+
+
+@main.command()
+@click.argument("eval_id")
+@click.option("--pair", type=click.IntRange(min=0), help="The pair to show (its place in the data's index, from 0).")
+@click.option("--max-pairs", default=10, show_default=True, type=click.IntRange(1, 1000),
+              help="Without --pair: this many pairs spread over the split (about 6 MB each).")
+@click.option("--open", "open_viewer", is_flag=True, help="Start the rerun viewer on it (needs a display).")
+@click.pass_obj
+@_user_errors
+def view(workspace: Workspace, eval_id: str, pair: int | None, max_pairs: int, open_viewer: bool) -> None:
+    """An evaluation's pairs in the rerun 3-D viewer: points, the labels and every run's flow (the 'viewer'
+    extra). Writes <eval artifact>/view/*.rrd and prints how to open it."""
+    from deflow_pipeline.evaluation.view import write_view
+    from deflow_pipeline.settings.extras import Needs, require
+
+    require("view", [Needs("the viewer", "viewer", "rerun")])
+    path, count = write_view(workspace.store, eval_id, pair, max_pairs)
+    click.echo(f"{count} pair(s): {path}\nopen it with: rerun {shlex.quote(str(path))}")
+    if open_viewer:
+        subprocess.Popen(["rerun", str(path)])
+
+
 @main.command("import-checkpoint")
 @click.argument("path", type=click.Path(dir_okay=False, path_type=Path))
 @click.option("--output", "-o", required=True, type=click.Path(dir_okay=False, path_type=Path), help="Where to write our checkpoint.")
@@ -509,9 +604,9 @@ def artifacts(workspace: Workspace, stage: str | None) -> None:
     if not rows:
         click.echo(f"no artifacts in {store.root}")
         return
-    header = ("STAGE", "ID", "STATUS", "SIZE", "CREATED", "INPUT")
+    header = ("STAGE", "ID", "NAME", "STATUS", "SIZE", "CREATED", "INPUT")
     table = [header] + [
-        (s.stage, s.id, s.status, _human_bytes(s.size_bytes), s.created, s.description) for s in rows
+        (s.stage, s.id, s.name or "-", s.status, _human_bytes(s.size_bytes), s.created, s.description) for s in rows
     ]
     widths = [max(len(row[i]) for row in table) for i in range(len(header))]
     for row in table:

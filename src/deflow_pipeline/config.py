@@ -107,6 +107,8 @@ class StageConfig(StrictModel):
             values.update(section)
             source = f"{path} [{cls.section}] with command-line options"
         values.update({k: v for k, v in (overrides or {}).items() if v is not None})
+        if path is not None and "name" in cls.model_fields and values.get("name") is None:
+            values["name"] = Path(path).stem  # a run is called by its pipeline file unless it says otherwise
         if settings:
             values = merge_settings(values, settings)
             source += f" and --set {' '.join(settings)}"

@@ -132,6 +132,9 @@ class Stage(ABC, Generic[C, X]):
     #: What the progress bar counts (see :meth:`item_weight`).
     progress_unit: ClassVar[str] = "log"
 
+    def check_references(self, config: C, workspace: Workspace) -> None:
+        """Check what the config names before its inputs are made (eval: its data and every run, all at once)."""
+
     @abstractmethod
     def spec(self, config: C, workspace: Workspace) -> ArtifactSpec:
         """The identity of the artifact ``config`` makes (resolving its references in ``workspace``)."""

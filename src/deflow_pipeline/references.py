@@ -21,6 +21,7 @@ Predictors (``--checkpoint``, ``runs``):
 
 from __future__ import annotations
 
+import json
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -28,6 +29,7 @@ from pathlib import Path
 from deflow_pipeline.errors import ConfigError, InputError
 from deflow_pipeline.specs import (
     EGO_MOTION,
+    RUN_CONFIG_FILE,
     PreprocessConfig,
     PseudolabelConfig,
     SynthRequest,
@@ -145,8 +147,9 @@ class CheckpointReference:
     """What a predictor reference names, found without loading a model (``predictor.resolve_predictor`` loads it)."""
 
     path: Path | None  # the checkpoint file; None: the ego-motion baseline
-    label: str  # names it in tables: "ego-motion", "0944158d22772b7a:best", a file name
+    label: str  # names it in tables: "ego-motion", "demo:best" (the run's name), "0944158d22772b7a:best", a file name
     train_artifact: Path | None  # the train artifact the reference named, if it named one
+    named: bool = False  # the label is the run's readable name (else an id or a file name)
 
 
 def resolve_checkpoint(reference: str, workspace: Workspace | None = None) -> CheckpointReference:
@@ -178,7 +181,17 @@ def resolve_checkpoint(reference: str, workspace: Workspace | None = None) -> Ch
     recorded = [entry for entry in trained.manifest.files if entry.path == f"checkpoints/{which}.pt"]
     if recorded and (problem := recorded[0].problem(train_artifact)):  # an incomplete run's checkpoint is not recorded
         raise InputError(path, f"{problem}: run `deflow-pipeline verify {train_match['id']}` and train again")
-    return CheckpointReference(path, f"{train_match['id']}:{which}", train_artifact)
+    name = run_name(train_artifact)
+    return CheckpointReference(path, f"{name or train_match['id']}:{which}", train_artifact, named=name is not None)
+
+
+def run_name(train_artifact: Path) -> str | None:
+    """The readable name a train artifact's config gives its run (``TrainConfig.name``), if any."""
+    try:
+        value = json.loads((train_artifact / RUN_CONFIG_FILE).read_text())["train"].get("name")
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        return None
+    return str(value) if value else None
 
 
 __all__ = [
@@ -190,6 +203,7 @@ __all__ = [
     "preprocess_artifact_spec",
     "pseudolabel_artifact_spec",
     "resolve_checkpoint",
+    "run_name",
     "resolve_data",
     "synth_artifact_spec",
     "train_artifact_id",

@@ -31,7 +31,7 @@ from deflow_pipeline.datasets import Shard
 from deflow_pipeline.errors import PipelineError
 from deflow_pipeline.kernel import Stage, open_target
 from deflow_pipeline.pipeline import pipeline_steps
-from deflow_pipeline.stages import get_stage
+from deflow_pipeline.stages import get_stage, preflight
 from deflow_pipeline.store import Artifact, atomic_write_text, utc_now
 from deflow_pipeline.workspace import Workspace
 
@@ -122,6 +122,7 @@ def submit(
     """Submit what is left of ``stage_name``'s artifact for ``config``: an array over its shards and a finalizer,
     or (a distributed stage: train) one job whose tasks are its ranks. ``after``: job ids it must wait for
     (``afterok``). Raises ConfigError when the artifact cannot be opened yet (an input is missing or incomplete)."""
+    preflight(stage_name, config)  # the node would fail after queueing: fail here, before anything is written
     stage = get_stage(stage_name)
     target = open_target(stage, config, workspace)
     artifact = target.artifact
@@ -257,6 +258,8 @@ def submit_pipeline(config_path: Path, slurm: SlurmConfig, workspace: Workspace,
     """
     config_path = Path(config_path)
     steps = pipeline_steps(config_path, workspace)
+    for step in steps:  # every step's packages first: nothing is submitted for a chain that would fail on a node
+        preflight(step.stage, step.config, step.key)
     folder = workspace.store.root / "pipelines" / f"{config_path.stem}-{content_hash(str(config_path.resolve()), 8)}"
     folder.mkdir(parents=True, exist_ok=True)
     last_jobs: dict[str, list[str]] = {}  # step key -> the job ids a dependent step waits for

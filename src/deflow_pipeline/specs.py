@@ -141,11 +141,14 @@ class SeFlowLossConfig(BaseModel):
 
 
 class TrainConfig(StageConfig):
-    """What is trained, on what, how. Every key but ``tracking`` (where curves go) is part of the artifact id."""
+    """What is trained, on what, how. Every key but ``tracking`` (where curves go) and ``name`` is part of the
+    artifact id."""
 
     section = "train"
-    not_in_identity = ("tracking",)
+    not_in_identity = ("tracking", "name")
 
+    #: How reports, legends and listings call the run (beside its id); default: the pipeline file's stem.
+    name: str | None = Field(None, min_length=1, max_length=80, description="a readable name for reports (not in the id)")
     train_data: str = Field(description="a preprocess artifact id, or DATASET/SPLIT (default preprocess settings)")
     val_data: str | None = Field(None, description="as train_data; None: no validation, last.pt is also best.pt")
     model: ModelConfig = Field(default_factory=ModelConfig)
@@ -342,7 +345,7 @@ class EvalConfig(StageConfig):
     """
 
     section = "eval"
-    not_in_identity = ("bev_pairs", "distance_bin_m", "rerun", "rerun_pairs")
+    not_in_identity = ("bev_pairs", "distance_bin_m", "distance_max_m", "rerun", "rerun_pairs")
 
     data: str = Field(description="a labelled preprocess artifact id, or DATASET/SPLIT")
     runs: list[str] = Field(default_factory=list, description="predictor references; the ego-motion baseline is always added")
@@ -351,6 +354,7 @@ class EvalConfig(StageConfig):
                                                       "and frames instead of the data's own")
     subset: Literal["official", "all"] = Field("official", description="official: av2's every-5th-pair subset")
     distance_bin_m: int = Field(5, ge=1, le=50, description="bin width of the error-against-distance figure (whole metres)")
+    distance_max_m: int = Field(50, ge=5, le=300, description="its x axis (av2 scores |x|, |y| <= 50 m)")
     bev_pairs: int = Field(2, ge=0, le=20, description="pairs drawn as bird's-eye-view flow images")
     rerun: bool = Field(False, description="also write a rerun-sdk recording (needs the rerun-sdk package)")
     rerun_pairs: int = Field(10, ge=1, le=1000, description="pairs in the rerun recording (about 6 MB each)")

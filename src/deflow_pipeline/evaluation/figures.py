@@ -4,10 +4,13 @@ Flow colours are the optical-flow colour wheel used across the field (Baker et a
 Evaluation Methodology for Optical Flow", the Middlebury convention): 55 hues in six ramps (red→yellow 15,
 yellow→green 6, green→cyan 4, cyan→blue 11, blue→magenta 13, magenta→red 6), the hue from the direction of
 the x-y residual flow as drawn, white at rest and full colour at the figure's speed scale, darker beyond it.
-The scale is the scene's: the 10th percentile of its labelled moving points' speed (at least 1 m/s, at
-most 10 m/s), so that nine in ten moving points are in full colour and a walking pedestrian beside fast
-cars is coloured, not white (on the excerpt's pair: 1.4 m/s; cars there move at 8 m/s, pedestrians at 1);
-the wheel in each panel states it.
+The scale is the scene's: the 90th percentile of its labelled moving points' speed (at least 1 m/s, at
+most 20 m/s), so that speeds stay readable across the scene (a car at 8 m/s beside a pedestrian at 1 m/s are
+two shades, not both full colour, as a low percentile made them); the wheel in each panel states the scale.
+
+The wheel is written here (20 lines, checked against the Middlebury convention by ``tests``), not taken from
+the ``flow_vis`` package: that package adds only this function, and a dependency for it would be one more
+pin for every user; the colours are the same convention.
 """
 
 from __future__ import annotations
@@ -32,8 +35,8 @@ from deflow_pipeline.store import atomic_path  # noqa: E402
 
 BACKGROUND = "#1b1b1b"
 MIN_FULL_COLOUR_SPEED_M = 0.1  # metres per pair (1 m/s): the colour scale never goes below it
-MAX_FULL_COLOUR_SPEED_M = 1.0  # (10 m/s) nor above it
-SCALE_PERCENTILE = 10  # of the moving points' speeds: full colour from there on
+MAX_FULL_COLOUR_SPEED_M = 2.0  # (20 m/s) nor above it
+SCALE_PERCENTILE = 90  # of the moving points' speeds: full colour from there on
 MOVING_SPEED_M = 0.05  # av2's dynamic threshold: the points whose speeds set the scale
 #: The wheel's six ramps: (colours in the ramp, the channel that rises or falls, the one held at full).
 _RAMPS = (15, 6, 4, 11, 13, 6)
@@ -79,7 +82,7 @@ def flow_colours(flow_m: NDArray[np.floating], full_speed_m: float) -> NDArray[n
 
 
 def scene_speed_scale(label_flow_m: NDArray[np.floating]) -> float:
-    """The speed (metres per pair) of full colour for a scene: the 10th percentile of its moving labels' speed."""
+    """The speed (metres per pair) of full colour for a scene: the 90th percentile of its moving labels' speed."""
     speed = np.linalg.norm(np.asarray(label_flow_m, dtype=np.float64)[:, :2], axis=1)
     moving = speed[speed >= MOVING_SPEED_M]
     scale = np.percentile(moving, SCALE_PERCENTILE) if len(moving) else MIN_FULL_COLOUR_SPEED_M
@@ -120,42 +123,54 @@ class BevPanel:
 def bev_flow_figure(
     path: Path,
     points_ego0_m: NDArray[np.floating],
-    panels: Sequence[BevPanel],
+    rows: Sequence[Sequence[BevPanel]],
     title: str,
     full_speed_m: float,
     extent_m: float = 50.0,
     max_error_m: float = 0.5,
 ) -> Path:
-    """One row of bird's-eye views of the same points (ego frame t0, x forward, y left, metres)."""
+    """Bird's-eye views of the same points (ego frame t0, x forward, y left, metres): a row per run (its
+    labels, prediction and error), every panel the same size (colour bars sit beside, not inside, a panel)."""
     points = np.asarray(points_ego0_m)
-    fig, axes = plt.subplots(1, len(panels), figsize=(4.4 * len(panels), 4.8), squeeze=False, facecolor=BACKGROUND)
-    for ax, panel in zip(axes[0], panels):
-        ax.set_facecolor(BACKGROUND)
-        if panel.kind == "flow":
-            ax.scatter(points[:, 0], points[:, 1], c=flow_colours(panel.values, full_speed_m), s=0.4, linewidths=0, rasterized=True)
-            _colour_wheel_inset(ax.inset_axes((0.77, 0.02, 0.21, 0.21)), full_speed_m)
-        else:
-            shown = ax.scatter(points[:, 0], points[:, 1], c=np.clip(panel.values, 0, max_error_m), cmap="viridis", vmin=0,
-                               vmax=max_error_m, s=0.4, linewidths=0, rasterized=True)
-            bar = fig.colorbar(shown, ax=ax, fraction=0.046, pad=0.02)
-            bar.set_label("end-point error (m)", color="white", fontsize=8)
-            bar.ax.tick_params(colors="white", labelsize=7)
-        if panel.grid_xy_m is not None:
-            x_min, x_max, y_min, y_max = panel.grid_xy_m
-            ax.add_patch(mpatches.Rectangle((x_min, y_min), x_max - x_min, y_max - y_min, fill=False, ls="--", lw=0.8,
-                                            ec="#d0d0d0", label="model grid"))
-            ax.text(x_min + 1, y_max - 1, "model grid", color="#d0d0d0", fontsize=6, va="top")
-        _ego_marker(ax)
-        ax.set_xlim(-extent_m, extent_m)
-        ax.set_ylim(-extent_m, extent_m)
-        ax.set_aspect("equal")
-        ax.set_title(panel.title, color="white", fontsize=9)
-        ax.tick_params(colors="#9a9a9a", labelsize=7)
-        ax.set_xlabel("x (m), forward", color="#9a9a9a", fontsize=7)
-        ax.set_ylabel("y (m), left", color="#9a9a9a", fontsize=7)
+    columns = max(len(row) for row in rows)
+    fig, axes = plt.subplots(len(rows), columns, figsize=(4.4 * columns, 4.6 * len(rows)), squeeze=False, facecolor=BACKGROUND)
+    for r, row in enumerate(rows):
+        for c in range(columns):
+            ax = axes[r][c]
+            if c >= len(row):
+                ax.set_visible(False)
+                continue
+            _bev_panel(fig, ax, points, row[c], full_speed_m, extent_m, max_error_m)
     fig.suptitle(title, color="white", fontsize=10)
     fig.tight_layout()
     return _save(fig, path)
+
+
+def _bev_panel(fig: Any, ax: Any, points: NDArray[np.floating], panel: BevPanel, full_speed_m: float, extent_m: float,
+               max_error_m: float) -> None:
+    ax.set_facecolor(BACKGROUND)
+    if panel.kind == "flow":
+        ax.scatter(points[:, 0], points[:, 1], c=flow_colours(panel.values, full_speed_m), s=0.4, linewidths=0, rasterized=True)
+        _colour_wheel_inset(ax.inset_axes((0.77, 0.02, 0.21, 0.21)), full_speed_m)
+    else:
+        shown = ax.scatter(points[:, 0], points[:, 1], c=np.clip(panel.values, 0, max_error_m), cmap="viridis", vmin=0,
+                           vmax=max_error_m, s=0.4, linewidths=0, rasterized=True)
+        bar = fig.colorbar(shown, cax=ax.inset_axes((0.03, 0.04, 0.03, 0.35)))  # inside: the panel keeps its width
+        bar.set_label("end-point error (m)", color="white", fontsize=7)
+        bar.ax.tick_params(colors="white", labelsize=6)
+    if panel.grid_xy_m is not None:
+        x_min, x_max, y_min, y_max = panel.grid_xy_m
+        ax.add_patch(mpatches.Rectangle((x_min, y_min), x_max - x_min, y_max - y_min, fill=False, ls="--", lw=0.8,
+                                        ec="#d0d0d0", label="model grid"))
+        ax.text(x_min + 1, y_max - 1, "model grid", color="#d0d0d0", fontsize=6, va="top")
+    _ego_marker(ax)
+    ax.set_xlim(-extent_m, extent_m)
+    ax.set_ylim(-extent_m, extent_m)
+    ax.set_aspect("equal")
+    ax.set_title(panel.title, color="white", fontsize=9)
+    ax.tick_params(colors="#9a9a9a", labelsize=7)
+    ax.set_xlabel("x (m), forward", color="#9a9a9a", fontsize=7)
+    ax.set_ylabel("y (m), left", color="#9a9a9a", fontsize=7)
 
 
 def _ego_marker(ax: Any) -> None:
@@ -187,37 +202,55 @@ def rebin(bins: Sequence[DistanceBin], edges_m: Sequence[float] | NDArray[np.flo
         return np.where(counts > 0, sums / np.maximum(counts, 1), np.nan), counts
 
 
-def error_by_distance_figure(path: Path, curves: Sequence[DistanceCurve], bin_m: float) -> Path:
-    """Mean EPE against distance (top, log axis; dashed: labelled-dynamic points) and points per bin (bottom).
+#: A bin of fewer points is not drawn: its mean swings by orders of magnitude beside bins of 10^4 points.
+MIN_POINTS_PER_BIN = 50
 
-    Empty bins and bins of zero error are gaps: never zeros on the log axis nor lines drawn across them.
+
+def drawn_errors(bins: Sequence[DistanceBin], edges_m: NDArray[np.float64], dynamic: bool | None) -> NDArray[np.float64]:
+    """The means the figure draws: NaN (a gap) for a bin of fewer than MIN_POINTS_PER_BIN points or an exact 0
+    (the baseline on static points), which has no place on a log axis."""
+    epe, counts = rebin(bins, edges_m, dynamic)
+    epe[(epe <= 0) | (counts < MIN_POINTS_PER_BIN)] = np.nan
+    return epe
+
+
+def error_by_distance_figure(path: Path, curves: Sequence[DistanceCurve], bin_m: float, max_distance_m: float = 50.0) -> Path:
+    """Mean EPE against distance (top, log axis; a run's colour for all its points, a lighter one and dashes for
+    its labelled-dynamic points) and points per bin (bottom), to ``max_distance_m`` (av2 scores |x|, |y| <= 50 m).
+
+    Bins with fewer than :data:`MIN_POINTS_PER_BIN` points, empty ones and exact zeros are gaps: never zeros on
+    the log axis nor lines drawn across them.
     """
     top = max((row.to_m for curve in curves for row in curve.bins), default=bin_m)
     edges = np.arange(0.0, np.ceil(top / bin_m) * bin_m + bin_m / 2, bin_m)
     centres = (edges[:-1] + edges[1:]) / 2
     fig, (ax, counts_ax) = plt.subplots(2, 1, figsize=(8.5, 5.6), sharex=True, gridspec_kw={"height_ratios": [3, 1.2]})
+    palette = plt.get_cmap("tab20")
     for index, curve in enumerate(curves):
-        for dynamic, style in ((None, "-"), (True, "--")):
-            epe, _ = rebin(curve.bins, edges, dynamic)
-            epe[epe <= 0] = np.nan  # an exact 0 (the baseline on static points) has no place on a log axis: a gap
+        for dynamic, style, shade in ((None, "-", 0), (True, "--", 1)):
+            epe = drawn_errors(curve.bins, edges, dynamic)
             if np.isfinite(epe).any():
-                ax.plot(centres, epe, style, color=f"C{index}", marker="o", ms=3,
+                ax.plot(centres, epe, style, color=palette((2 * index + shade) % 20), marker="o", ms=3,
                         label=curve.name + (" (dynamic points)" if dynamic else " (all points)"))
     if curves:
         _, everything = rebin(curves[0].bins, edges, None)
         _, dynamic_counts = rebin(curves[0].bins, edges, True)
         counts_ax.bar(centres, np.where(everything > 0, everything, np.nan), width=bin_m * 0.9, color="#9a9a9a", label="all")
         counts_ax.bar(centres, np.where(dynamic_counts > 0, dynamic_counts, np.nan), width=bin_m * 0.5, color="C3", label="dynamic")
+        counts_ax.axhline(MIN_POINTS_PER_BIN, color="#555555", lw=0.8, ls=":")
         counts_ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     for extent in sorted({curve.grid_half_extent_m for curve in curves if curve.grid_half_extent_m is not None}):
+        if extent > max_distance_m:
+            continue
         for axis in (ax, counts_ax):
             axis.axvline(extent, color="#555555", ls=":", lw=1)
         ax.text(extent, 1.0, f" model grid edge ({extent:g} m)", transform=ax.get_xaxis_transform(), fontsize=7, va="top", color="#555555")
+    ax.set_xlim(0, max_distance_m)
     ax.set_ylabel("mean end-point error (m)")
     ax.set_yscale("log")
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
-    ax.set_title("Error against distance (every labelled non-ground point of t0)")
+    ax.set_title(f"Error against distance (labelled non-ground points of t0; bins of >= {MIN_POINTS_PER_BIN} points)")
     counts_ax.set_yscale("log")
     counts_ax.set_ylabel("points")
     counts_ax.set_xlabel("distance from the ego vehicle (m, x-y plane, ego frame t0)")

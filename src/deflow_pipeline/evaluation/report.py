@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from deflow_pipeline.contracts.pairs import LABELS_ONLY, read_index, read_pair
+from deflow_pipeline.contracts.pairs import LABELS_ONLY, pairs_by_log, read_index, read_pair
 from deflow_pipeline.errors import PipelineError
 from deflow_pipeline.evaluation.figures import (
     BevPanel,
@@ -64,7 +64,8 @@ def _number(value: Any, digits: int = 4) -> str:
     return "–" if value is None or (isinstance(value, float) and math.isnan(value)) else f"{value:.{digits}f}"
 
 
-def _table(header: list[str], rows: list[list[str]]) -> str:
+def markdown_table(header: list[str], rows: list[list[str]]) -> str:
+    """A Markdown table (GitHub's pipe form)."""
     lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
     return "\n".join(lines + ["| " + " | ".join(row) + " |" for row in rows])
 
@@ -73,7 +74,7 @@ def metrics_frame(summary: EvalSummary) -> pd.DataFrame:
     """One row per run: every av2 result and the bucketed summary (metrics.csv)."""
     rows = []
     for run in summary.runs:
-        row = {"run": run.name, "infer_artifact": run.infer_artifact, **run.official,
+        row = {"run": run.name, "infer_artifact": run.infer_artifact, "train_artifact": run.train_artifact or "", **run.official,
                "Bucketed mean dynamic normalized EPE": run.bucketed.mean_dynamic_normalized_epe,
                "Bucketed mean static EPE": run.bucketed.mean_static_epe}
         for meta, values in run.bucketed.classes.items():
@@ -107,7 +108,8 @@ def write_report(
     grids = {run.name: _half_extent(run.grid_xy_m) for run in runs}
     curves = [DistanceCurve(entry.name, entry.error_by_distance, grids.get(entry.name)) for entry in summary.runs]
     figures.append(("Error against distance", error_by_distance_figure(figures_dir / "error_by_distance.png", curves,
-                                                                        config.distance_bin_m)))
+                                                                        config.distance_bin_m,
+                                                                        config.distance_max_m)))
     training = [curve for run in runs if (curve := _training_curve(run)) is not None]
     if training:
         figures.append(("Training curves", training_curves_figure(figures_dir / "training_curves.png", training)))
@@ -183,7 +185,7 @@ def _distance_table(summary: EvalSummary) -> str:
         everything, _ = rebin(entry.error_by_distance, edges, None)
         dynamic, _ = rebin(entry.error_by_distance, edges, True)
         rows.append([f"**{entry.name}**"] + [f"{_number(a)} / {_number(d)}" for a, d in zip(everything, dynamic)])
-    return _table(["mean EPE (m): all / dynamic"] + names, rows)
+    return markdown_table(["mean EPE (m): all / dynamic"] + names, rows)
 
 
 def _markdown(
@@ -230,11 +232,11 @@ def _markdown(
         "EPE in metres (lower is better), Dynamic IoU and accuracies as fractions (higher is better). "
         "The published row is the paper's AV2 **test** result, for scale only: it is not this data.",
         "",
-        _table(["run"] + [f"{PAPER_COLUMNS[k]}" for k in HEADLINE], paper_rows),
+        markdown_table(["run"] + [f"{PAPER_COLUMNS[k]}" for k in HEADLINE], paper_rows),
         "",
         "### Close (|x|, |y| ≤ 35 m) and far",
         "",
-        _table(["run", "subset", "EPE close", "EPE far", "AccStrict", "AccRelax", "angle error (rad)"], breakdown_rows),
+        markdown_table(["run", "subset", "EPE close", "EPE far", "AccStrict", "AccRelax", "angle error (rad)"], breakdown_rows),
         "",
         "## AV2 2024 challenge metric: bucketed normalized EPE",
         "",
@@ -244,9 +246,9 @@ def _markdown(
         f"{CHALLENGE_RANGE_XYZ_M[0]:g} m and |z| < {CHALLENGE_RANGE_XYZ_M[2]:g} m, then ||xy||∞ < 35 m, all in the ego "
         "frame of t1; residual flows (a submission's rigid part removed with av2's float32 ego motion, which made it).",
         "",
-        _table(["run", "mean dynamic"] + list(META_CLASSES), bucket_rows),
+        markdown_table(["run", "mean dynamic"] + list(META_CLASSES), bucket_rows),
         "",
-        _table(["meta-class", "dynamic / static points"], points),
+        markdown_table(["meta-class", "dynamic / static points"], points),
         "",
         "## Error against distance",
         "",
@@ -258,7 +260,7 @@ def _markdown(
         "",
         "## Runs",
         "",
-        _table(["run", "reference", "predictions", "trained by"],
+        markdown_table(["run", "reference", "predictions", "trained by"],
                [[r.name, f"`{r.reference}`", r.source, f"`train/{r.train_artifact.name}`" if r.train_artifact else "–"]
                 for r in runs]),
         "",
@@ -284,6 +286,12 @@ def _bev_pairs(data_path: Path, evaluated: dict[str, set[int]], count: int) -> l
     return [chosen[i] for i in picks]
 
 
+def _pair_time(data_path: Path, log_id: str, t0: int) -> str:
+    """``pair 12 at 1.20 s``: the pair's place in its log and its time from the log's first sweep."""
+    starts = [int(t) for t in sorted(pairs_by_log(read_index(data_path)).get(log_id, [t0]))]
+    return f"pair {starts.index(t0)} at {(t0 - starts[0]) / 1e9:.2f} s" if t0 in starts else f"t0 = {t0}"
+
+
 def _bev_figures(
     figures_dir: Path, runs: list[EvaluatedRun], data_path: Path, evaluated: dict[str, set[int]], count: int
 ) -> list[tuple[str, Path]]:
@@ -296,16 +304,18 @@ def _bev_figures(
         points = evaluation_points_of(pair)
         use = points.evaluated & labelled.is_valid
         labels = labelled.flow_residual_m[use]
-        panels = [BevPanel("labels (residual flow)", labels, "flow")]
-        for run in shown:
+        rows = []
+        for run in shown:  # a row per run: the labels, its prediction, its error
             with log_predictions(run, log_id) as reader:
                 predicted = reader.read(pair, points).residual_m[use]
-            panels.append(BevPanel(f"{run.name}: prediction", predicted, "flow", run.grid_xy_m))
-            panels.append(BevPanel(f"{run.name}: error", np.linalg.norm(predicted - labels, axis=1), "error", run.grid_xy_m))
+            rows.append([BevPanel("labels (residual flow)", labels, "flow"),
+                         BevPanel(f"{run.name}: prediction", predicted, "flow", run.grid_xy_m),
+                         BevPanel(f"{run.name}: error", np.linalg.norm(predicted - labels, axis=1), "error", run.grid_xy_m)])
         out = figures_dir / f"bev_{log_id}_{t0}.png"
-        bev_flow_figure(out, points.points_ego0_m[use], panels, f"log {log_id}, t0 = {t0} (bird's-eye view, ego frame t0)",
+        when = _pair_time(data_path, log_id, t0)
+        bev_flow_figure(out, points.points_ego0_m[use], rows, f"log {log_id[:8]}, {when} (bird's-eye view, ego frame t0)",
                         full_speed_m=scene_speed_scale(labels))
-        figures.append((f"Bird's-eye view: {log_id} at {t0}", out))
+        figures.append((f"Bird's-eye view: log {log_id[:8]}, {when}", out))
     return figures
 
 
@@ -319,13 +329,18 @@ def _rerun_recording(
 ) -> tuple[Path, int]:
     """A rerun-sdk recording of up to ``max_pairs`` evaluated pairs (spread over the split): points, labelled
     and predicted flow as arrows. About 6 MB a pair: the cap keeps it from growing to the size of the split."""
+    return rerun_recording(path, runs, data_path, _bev_pairs(data_path, evaluated, max_pairs))
+
+
+def rerun_recording(path: Path, runs: list[EvaluatedRun], data_path: Path, chosen: list[tuple[str, str, int]]) -> tuple[Path, int]:
+    """A rerun-sdk recording of the ``chosen`` pairs (pairs file, log_id, t0): pc0 coloured by its labels, pc1,
+    and the labelled and every run's predicted flow as arrows, a time step per pair."""
     try:
         import rerun as rr  # optional: the 'viewer' extra
     except ImportError:
         raise PipelineError("eval rerun: true needs the rerun-sdk package: pip install rerun-sdk") from None
 
     recording = rr.RecordingStream("deflow-pipeline-eval")
-    chosen = _bev_pairs(data_path, evaluated, max_pairs)
     for frame, (file, log_id, t0) in enumerate(chosen):
         pair = read_pair(data_path / file, str(t0), parts=LABELS_ONLY)
         labels = pair.require_labels().flow_residual_m

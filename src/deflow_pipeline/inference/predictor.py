@@ -28,7 +28,7 @@ from deflow_pipeline.workspace import Workspace
 class Predictor:
     """Something that predicts residual flow. ``identity`` is what artifact ids hash for it."""
 
-    name: str  # short label for tables: "ego-motion", "deflow@0944158d22772b7a:best", a file name
+    name: str  # short label for tables: "ego-motion", "demo:best", "deflow@0944158d22772b7a:best", a file name
     identity: dict[str, Any]
     model: SceneFlowModel | None = None  # None: the ego-motion baseline
     points_offset_m: tuple[float, float, float] = (0.0, 0.0, 0.0)  # subtracted from points before the model
@@ -67,8 +67,9 @@ def ego_motion_predictor() -> Predictor:
     return Predictor(name=EGO_MOTION, identity={"kind": EGO_MOTION})
 
 
-def checkpoint_predictor(path: Path, label: str, train_artifact: Path | None) -> Predictor:
-    """The model of a checkpoint file in this project's format; ``label`` names it in tables."""
+def checkpoint_predictor(path: Path, label: str, train_artifact: Path | None, named: bool = False) -> Predictor:
+    """The model of a checkpoint file in this project's format; ``label`` names it in tables (``named``: it is the
+    run's readable name, shown as it is; else prefixed by the model kind, e.g. ``deflow@0944158d22772b7a:best``)."""
     model, payload = _load_model_cached(path.resolve(), path.stat().st_mtime_ns)
     offset = UP_LIDAR_IN_EGO_M if payload.get("points_frame") == "up_lidar" else (0.0, 0.0, 0.0)
     identity = {
@@ -78,7 +79,7 @@ def checkpoint_predictor(path: Path, label: str, train_artifact: Path | None) ->
         "points_frame": payload.get("points_frame", "ego"),
     }
     kind = "deflow" if model.config.decoder == "gru" else "fastflow3d"
-    return Predictor(name=f"{kind}@{label}", identity=identity, model=model, points_offset_m=offset,
+    return Predictor(name=label if named else f"{kind}@{label}", identity=identity, model=model, points_offset_m=offset,
                      train_artifact=train_artifact)
 
 
@@ -99,7 +100,7 @@ def resolve_predictor(reference: str, workspace: Workspace | None = None) -> Pre
         if source.get("kind") == "train" and source.get("artifact_id"):
             candidate = workspace.store.root / "train" / str(source["artifact_id"])
             train_artifact = candidate if (candidate / "manifest.json").is_file() else None
-    return checkpoint_predictor(found.path, found.label, train_artifact)
+    return checkpoint_predictor(found.path, found.label, train_artifact, found.named)
 
 
 @functools.lru_cache(maxsize=4)

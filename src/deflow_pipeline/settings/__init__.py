@@ -7,5 +7,6 @@ settings from here; nothing here imports them.
     formats.py       the per-log HDF5 files' schema versions and codecs, av2's label constants
     training.py      augmentation, validation subsets, the metrics best.pt is chosen by
     pseudolabels.py  DUFOMap's and HDBSCAN's settings
+    extras.py        the optional installs (tracking, seflow, viewer) and the settings that need them
     (model/config.py holds the network's settings beside the network)
 """

@@ -29,6 +29,7 @@ from deflow_pipeline.references import (
     synth_artifact_spec,
     train_artifact_spec,
 )
+from deflow_pipeline.settings.extras import Needs, require
 from deflow_pipeline.specs import (
     EvalConfig,
     InferConfig,
@@ -68,6 +69,20 @@ class StageEntry:
     identify: Identify | None  # the artifact a config makes, without the implementation; None: ask it
     inputs: Inputs  # the stage runs a config reads (``reads`` are their stages)
     key: Callable[[Any], str]  # names a step of this stage made from its pipeline-file section
+    needs: Callable[[Any], tuple[Needs, ...]] = lambda config: ()  # the optional packages its settings need
+
+
+def _train_needs(config: TrainConfig) -> tuple[Needs, ...]:
+    return ((Needs("tracking.tensorboard: true", "tracking", "tensorboard"),) if config.tracking.tensorboard else ()) + (
+        (Needs("tracking.wandb: true", "tracking", "wandb"),) if config.tracking.wandb else ())
+
+
+def _pseudolabel_needs(config: PseudolabelConfig) -> tuple[Needs, ...]:
+    return (Needs("the pseudolabel stage (DUFOMap)", "seflow", "dufomap"), Needs("the pseudolabel stage (HDBSCAN)", "seflow", "hdbscan"))
+
+
+def _eval_needs(config: EvalConfig) -> tuple[Needs, ...]:
+    return (Needs("rerun: true", "viewer", "rerun"),) if config.rerun else ()
 
 
 def _preprocessed(reference: str | None) -> tuple[Upstream, ...]:
@@ -134,13 +149,13 @@ STAGES: dict[str, StageEntry] = {entry.name: entry for entry in (
     StageEntry("preprocess", PreprocessConfig, "deflow_pipeline.stages.preprocess:PreprocessStage", ("synth",),
                preprocess_artifact_spec, _preprocess_inputs, _preprocess_key),
     StageEntry("pseudolabel", PseudolabelConfig, "deflow_pipeline.stages.pseudolabel:PseudolabelStage", ("preprocess",),
-               pseudolabel_artifact_spec, _pseudolabel_inputs, lambda config: "pseudolabel"),
+               pseudolabel_artifact_spec, _pseudolabel_inputs, lambda config: "pseudolabel", _pseudolabel_needs),
     StageEntry("train", TrainConfig, "deflow_pipeline.stages.train:TrainStage", ("preprocess", "pseudolabel", "train"),
-               _train_spec, _train_inputs, lambda config: "train"),
+               _train_spec, _train_inputs, lambda config: "train", _train_needs),
     StageEntry("infer", InferConfig, "deflow_pipeline.stages.infer:InferStage", ("preprocess", "train"), None,
                _infer_inputs, lambda config: "infer"),
     StageEntry("eval", EvalConfig, "deflow_pipeline.stages.eval:EvalStage", ("preprocess", "infer"), None,
-               _eval_inputs, lambda config: "eval"),
+               _eval_inputs, lambda config: "eval", _eval_needs),
 )}  # fmt: skip
 STAGE_NAMES = tuple(STAGES)
 
@@ -166,12 +181,21 @@ def stage_graph() -> str:
                      for name, entry in STAGES.items())
 
 
+def preflight(name: str, config: StageConfig, what: str | None = None) -> None:
+    """Refuse a run of stage ``name`` whose settings need a package that is not installed, before anything is
+    opened, written or queued (``settings.extras``)."""
+    require(what or name, STAGES[name].needs(config))
+
+
 def run_with_inputs(name: str, config: StageConfig, workspace: Workspace, options: RunOptions) -> StageRun:
     """Run stage ``name`` for ``config``, after the inputs it makes on demand (each through this function, with the
     same shard and options but ``force``: forcing an evaluation redoes the evaluation, not the predictions).
 
     An input that fails stops here, naming it: the stage would refuse it anyway, less clearly.
     """
+    preflight(name, config)
+    stage = get_stage(name)
+    stage.check_references(config, workspace)
     for upstream in STAGES[name].inputs(config, workspace):
         if not upstream.on_demand:
             continue
@@ -179,7 +203,8 @@ def run_with_inputs(name: str, config: StageConfig, workspace: Workspace, option
         if made.failed or made.interrupted:
             problems = "; ".join(made.failed.values()) or "interrupted"
             raise PipelineError(f"{made.artifact_path}: {upstream.key} for {name} is {made.status}: {problems}")
-    return run_stage(get_stage(name), config, workspace, options)
+    return run_stage(stage, config, workspace, options)
 
 
-__all__ = ["STAGES", "STAGE_NAMES", "StageEntry", "Upstream", "artifact_spec", "get_stage", "run_with_inputs", "stage_graph"]
+__all__ = ["STAGES", "STAGE_NAMES", "StageEntry", "Upstream", "artifact_spec", "get_stage", "preflight", "run_with_inputs",
+           "stage_graph"]

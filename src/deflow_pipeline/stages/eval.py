@@ -24,7 +24,7 @@ from typing import Any
 import pandas as pd
 
 from deflow_pipeline.contracts.pairs import FramePair, iter_pairs, pairs_by_log, read_index
-from deflow_pipeline.errors import InputError, PipelineError
+from deflow_pipeline.errors import ConfigError, InputError, PipelineError
 from deflow_pipeline.evaluation.report import PRESENTATION_FILE, presentation_matches, write_report
 from deflow_pipeline.evaluation.run_predictions import log_predictions
 from deflow_pipeline.evaluation.submission import AnnotationFiles, SubmissionArchive
@@ -35,7 +35,7 @@ from deflow_pipeline.metrics.bucketed import summarize_buckets
 from deflow_pipeline.metrics.names import MetricName
 from deflow_pipeline.metrics.official import EvaluationPoints, GroundTruthRows, official_subset, summarize
 from deflow_pipeline.metrics.scoring import DISTANCE_STATS_BIN_M, scoring_pair_of
-from deflow_pipeline.references import resolve_data
+from deflow_pipeline.references import resolve_checkpoint, resolve_data
 from deflow_pipeline.specs import EVAL_SCHEMA_VERSION, EvalConfig, InferConfig, eval_spec, infer_spec
 from deflow_pipeline.store import ArtifactSpec, InputArtifact, Manifest, atomic_path, file_sha256
 from deflow_pipeline.version import code_version, library_versions
@@ -67,7 +67,23 @@ class EvalStage(Stage[EvalConfig, EvalPlan]):
     name = "eval"
     config_type = EvalConfig
 
+    def check_references(self, config: EvalConfig, workspace: Workspace) -> None:
+        """Every reference of the config (data, runs) resolved, before its predictions are made: what is wrong
+        is told at once, not one problem per try."""
+        problems: list[PipelineError] = []
+        for check in [functools.partial(resolve_data, config.data, workspace)] + [
+                functools.partial(resolve_checkpoint, reference, workspace) for reference in config.runs]:
+            try:
+                check()
+            except PipelineError as error:
+                problems.append(error)
+        if len(problems) == 1:
+            raise problems[0]
+        if problems:
+            raise ConfigError(f"eval: {len(problems)} problems:\n  " + "\n  ".join(str(problem) for problem in problems))
+
     def _data(self, config: EvalConfig, workspace: Workspace) -> tuple[InputArtifact, pd.DataFrame]:
+        self.check_references(config, workspace)
         data = resolve_data(config.data, workspace)
         index = read_index(data.path)
         if not bool(index["labelled"].all()):
@@ -77,13 +93,16 @@ class EvalStage(Stage[EvalConfig, EvalPlan]):
     def _runs(self, config: EvalConfig, data: InputArtifact, workspace: Workspace) -> list[EvaluatedRun]:
         """Each run's infer artifact (identified, not opened nor predicted) and what its reference resolved to;
         then each submission archive."""
-        runs = []
+        runs: list[EvaluatedRun] = []
         for reference in config.all_runs:
             predictor = resolve_predictor(reference, workspace)
             # The artifact the registry's infer input of this run makes (stages._eval_inputs): default settings.
             spec = infer_spec(InferConfig(data=data.id, checkpoint=reference), data, predictor.identity, None)
             path = workspace.store.root / spec.stage / spec.artifact_id
-            runs.append(EvaluatedRun(predictor.name, reference, path, predictor.train_artifact, grid_xy_m=predictor.grid_xy_m))
+            name = predictor.name
+            if name in {run.name for run in runs}:  # two runs named alike (one pipeline file, other settings)
+                name = f"{name} ({(predictor.train_artifact.name if predictor.train_artifact else spec.artifact_id)[:8]})"
+            runs.append(EvaluatedRun(name, reference, path, predictor.train_artifact, grid_xy_m=predictor.grid_xy_m))
         for submission in config.submissions:
             path = Path(submission).resolve()
             runs.append(EvaluatedRun(path.name, submission, None, None, submission=path))

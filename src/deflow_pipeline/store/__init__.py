@@ -20,6 +20,7 @@ identity, item records and manifest), ``artifact`` (one artifact's lifecycle) an
 
 from __future__ import annotations
 
+import json
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -79,6 +80,16 @@ class ArtifactSummary:
     created: str
     description: str
     path: Path
+    name: str = ""  # the readable name its config.json gives it (a training's run, an infer's predictor)
+
+
+def _readable_name(artifact_path: Path) -> str:
+    """A training's run name or an infer artifact's predictor, from its config.json ("" when it has none)."""
+    try:
+        value = json.loads((artifact_path / "config.json").read_text())
+        return str((value.get("train") or {}).get("name") or (value.get("resolved") or {}).get("predictor") or "")
+    except (OSError, ValueError, AttributeError):
+        return ""
 
 
 class Store:
@@ -145,6 +156,7 @@ class Store:
                     created=manifest.created,
                     description=description,
                     path=manifest_path.parent,
+                    name=_readable_name(manifest_path.parent),
                 )
             )
         return summaries

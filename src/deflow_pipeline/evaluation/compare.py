@@ -1,0 +1,50 @@
+"""Runs of several evaluations side by side (an ablation's runs, evaluated one by one): one row per run and
+evaluation, from each eval artifact's metrics.json; nothing is evaluated again.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from pathlib import Path
+
+import pandas as pd
+
+from deflow_pipeline.evaluation.report import markdown_table
+from deflow_pipeline.evaluation.summary import METRICS_FILE, EvalSummary
+from deflow_pipeline.metrics.names import MetricName
+from deflow_pipeline.store import Store
+
+#: The columns compared: the paper's table, and the 2024 challenge's metric.
+COMPARED = (MetricName.EPE_3WAY, MetricName.EPE_FOREGROUND_DYNAMIC, MetricName.EPE_FOREGROUND_STATIC,
+            MetricName.EPE_BACKGROUND_STATIC, MetricName.DYNAMIC_IOU, MetricName.BUCKETED_DYNAMIC_NORMALIZED_EPE)
+
+
+def compare_evaluations(eval_ids: Sequence[str], store: Store) -> pd.DataFrame:
+    """One row per run of each evaluation, in the order given (each evaluation's baseline first)."""
+    rows = []
+    for eval_id in eval_ids:
+        summary = EvalSummary.read(store.find("eval", eval_id) / METRICS_FILE)
+        for run in summary.runs:
+            values = {**run.official, MetricName.BUCKETED_DYNAMIC_NORMALIZED_EPE: run.bucketed.mean_dynamic_normalized_epe}
+            rows.append({"run": run.name, "eval": summary.eval_artifact, "data": summary.data_artifact, "subset": summary.subset,
+                         "pairs": summary.evaluated_pairs, "train_artifact": run.train_artifact or "",
+                         **{str(metric): values.get(metric, math.nan) for metric in COMPARED}})
+    return pd.DataFrame(rows)
+
+
+def comparison_markdown(frame: pd.DataFrame) -> str:
+    header = ["run", "eval", "data", "subset", "pairs", *[str(metric) for metric in COMPARED]]
+    return markdown_table(header, [[str(row["run"]), f"`{row['eval']}`", f"`{row['data']}`", str(row["subset"]), str(row["pairs"]),
+                                    *[f"{row[str(metric)]:.4f}" for metric in COMPARED]] for _, row in frame.iterrows()])
+
+
+def write_comparison(frame: pd.DataFrame, csv_path: Path) -> Path:
+    from deflow_pipeline.store import atomic_path
+
+    with atomic_path(Path(csv_path)) as tmp:
+        frame.to_csv(tmp, index=False)
+    return Path(csv_path)
+
+
+__all__ = ["COMPARED", "compare_evaluations", "comparison_markdown", "write_comparison"]

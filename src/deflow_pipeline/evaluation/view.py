@@ -1,0 +1,54 @@
+"""``deflow-pipeline view``: an evaluation's pairs in the rerun 3-D viewer, the labels beside every run's flow.
+
+It reads what the eval artifact names (its data, each run's predictions; metrics.json) and writes a recording
+of the pairs asked for under ``<eval artifact>/view/``, capped as the report's (about 6 MB a pair); opening it
+needs a display, so by default it prints the command that opens it.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from deflow_pipeline.contracts.pairs import read_index
+from deflow_pipeline.errors import ConfigError
+from deflow_pipeline.evaluation.report import rerun_recording
+from deflow_pipeline.evaluation.summary import METRICS_FILE, EvalSummary, EvaluatedRun
+from deflow_pipeline.store import Store
+
+VIEW_DIR = "view"
+
+
+def evaluated_runs(summary: EvalSummary, store: Store) -> list[EvaluatedRun]:
+    """The runs of an evaluation as its metrics.json names them: infer artifacts, or submission archives."""
+    runs = []
+    for run in summary.runs:
+        if run.infer_artifact.startswith("submission:"):
+            runs.append(EvaluatedRun(run.name, run.reference, None, None, submission=Path(run.reference)))
+        else:
+            train = store.root / "train" / run.train_artifact if run.train_artifact else None
+            runs.append(EvaluatedRun(run.name, run.reference, store.find("infer", run.infer_artifact), train))
+    return runs
+
+
+def write_view(store: Store, eval_id: str, pair: int | None = None, max_pairs: int = 10) -> tuple[Path, int]:
+    """A recording of pair ``pair`` (its place in the data's index, from 0) or of ``max_pairs`` pairs spread over
+    the split; returns its path and how many pairs it holds."""
+    artifact = store.find("eval", eval_id)
+    summary = EvalSummary.read(artifact / METRICS_FILE)
+    data_path = store.find("preprocess", summary.data_artifact)
+    index = read_index(data_path)
+    rows = list(zip(index["file"].astype(str), index["log_id"].astype(str), index["timestamp_ns_0"].astype(int)))
+    if pair is not None:
+        if not 0 <= pair < len(rows):
+            raise ConfigError(f"--pair {pair}: the data {summary.data_artifact} has pairs 0 to {len(rows) - 1}")
+        chosen, name = [rows[pair]], f"pair-{pair}.rrd"
+    else:
+        picks = np.unique(np.linspace(0, len(rows) - 1, min(max_pairs, len(rows))).round().astype(int))
+        chosen, name = [rows[k] for k in picks], f"pairs-{len(picks)}.rrd"
+    (artifact / VIEW_DIR).mkdir(exist_ok=True)
+    return rerun_recording(artifact / VIEW_DIR / name, evaluated_runs(summary, store), data_path, chosen)
+
+
+__all__ = ["VIEW_DIR", "evaluated_runs", "write_view"]

@@ -1,0 +1,52 @@
+"""The report's figures, drawn from arrays alone: their scale, layout and what they leave out."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib.image
+import numpy as np
+
+from deflow_pipeline.evaluation.figures import (
+    MIN_POINTS_PER_BIN,
+    BevPanel,
+    DistanceCurve,
+    bev_flow_figure,
+    colour_wheel,
+    drawn_errors,
+    error_by_distance_figure,
+    flow_colours,
+    scene_speed_scale,
+)
+from deflow_pipeline.evaluation.summary import DistanceBin
+
+
+def test_the_colour_scale_tells_a_walking_pedestrian_from_a_car_and_keeps_the_middlebury_directions() -> None:
+    rng = np.random.default_rng(0)
+    cars = np.c_[rng.normal(0.8, 0.02, 900), np.zeros(900), np.zeros(900)]  # 8 m/s, a metre per pair is 10 m/s
+    walkers = np.c_[rng.normal(0.1, 0.01, 100), np.zeros(100), np.zeros(100)]  # 1 m/s
+    scale = scene_speed_scale(np.r_[cars, walkers, np.zeros((5000, 3))])
+    assert 0.75 < scale < 0.9  # full colour at the cars' speed: the walkers a pale shade, not the same colour
+    car, walker = flow_colours(np.array([[0.8, 0, 0], [0.1, 0, 0]]), scale)
+    assert car[0] > 0.9 and car[1] < 0.3 and walker.min() > 0.8  # red to the right; the walker nearly white
+    assert len(colour_wheel()) == 55 and np.allclose(flow_colours(np.array([[0.0, 0.0, 0.0]]), scale), 1.0)
+
+
+def test_a_bev_figure_has_a_row_per_run_and_panels_of_one_size(tmp_path: Path) -> None:
+    rng = np.random.default_rng(1)
+    points = rng.uniform(-40, 40, (2000, 3))
+    flow = rng.normal(0, 0.3, (2000, 3))
+    runs = [[BevPanel("labels", flow, "flow"), BevPanel(f"{name}: prediction", flow * 0.9, "flow"),
+             BevPanel(f"{name}: error", np.linalg.norm(flow * 0.1, axis=1), "error")] for name in ("a", "b")]
+    image = matplotlib.image.imread(bev_flow_figure(tmp_path / "bev.png", points, runs, "log 1, pair 0 at 0.00 s", 0.5))
+    height, width = image.shape[:2]
+    assert 0.55 < height / width < 0.85  # 2 rows of 3 panels, not 5 panels in one row (about 0.2)
+
+
+def test_the_distance_figure_leaves_out_bins_too_small_to_mean_anything(tmp_path: Path) -> None:
+    bins = tuple(DistanceBin(from_m=d, to_m=d + 1, dynamic=False, points=count, epe_m=epe)
+                 for d, count, epe in ((3, 10_000, 0.05), (20, 10_000, 0.08), (45, MIN_POINTS_PER_BIN - 1, 5.0)))
+    drawn = drawn_errors(bins, np.arange(0.0, 51.0, 5.0), None)
+    assert np.isfinite(drawn[[0, 4]]).all() and np.isnan(drawn[9])  # 49 points at 45 m: a gap, not a spike to 5 m
+    path = error_by_distance_figure(tmp_path / "d.png", [DistanceCurve("a:best", bins, 25.6)], 5, max_distance_m=50)
+    assert path.is_file() and matplotlib.image.imread(path).shape[1] > 500
