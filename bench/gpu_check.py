@@ -133,7 +133,7 @@ def main() -> None:
         store = Store(args.store or Path(tmp) / "store")
         excerpt = Workspace.at(store, REPO / "data_manifest.yaml")
         pair = PairDataset(preprocess(PreprocessConfig(dataset="av2-sample", split="val"), excerpt).artifact_path)[0]
-        result["points_pc0"], result["points_pc1"] = int(len(pair["pc0"])), int(len(pair["pc1"]))
+        result["points_pc0"], result["points_pc1"] = int(len(pair["pair"].pc0_ego1_m)), int(len(pair["pair"].pc1_ego1_m))
         for precision in ("fp32", "bf16"):
             for compiled in (False, True):
                 key = f"{precision}_compile_{'on' if compiled else 'off'}"

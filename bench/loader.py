@@ -121,7 +121,8 @@ def main() -> None:
     print(json.dumps({
         "benchmark": "loader",
         "machine": {"cpus": os.cpu_count(), "python": sys.version.split()[0]},
-        "compression": args.compression, "pairs": len(dataset), "points_pc0": int(len(sample["pc0"])), "points_pc1": int(len(sample["pc1"])),
+        "compression": args.compression, "pairs": len(dataset), "points_pc0": int(len(sample["pair"].pc0_ego1_m)),
+        "points_pc1": int(len(sample["pair"].pc1_ego1_m)),
         "batch": args.batch, "pairs_per_s_by_workers": rates, "memory_by_index_size": memory,
     }, indent=2))
 

@@ -30,7 +30,7 @@ def artifact_content(artifact_dir: Path) -> dict[str, object]:
 
 @pytest.mark.slow
 def test_killed_run_resumes_to_identical_content(make_dataset: DatasetFactory, tmp_path: Path) -> None:
-    manifest = make_dataset({f"log-{k}": 25 for k in range(4)})
+    manifest = make_dataset({f"log-{k}": 5 for k in range(3)})  # the kill is placed exactly: short logs suffice
     reference = preprocess(CONFIG, Workspace.at(Store(tmp_path / "reference"), manifest))
     assert reference.status == "complete"
 
@@ -40,8 +40,8 @@ def test_killed_run_resumes_to_identical_content(make_dataset: DatasetFactory, t
         "preprocess", "--dataset", "synthetic", "--split", "val",
     ]  # fmt: skip
     data_dir = store / "preprocess" / reference.artifact_id / "data"
-    # Killed (SIGKILL) right after the first pair of the second log: one log done (24 pairs), one half-written.
-    killed = subprocess.run(command, capture_output=True, text=True, timeout=300, env={**os.environ, FAULT_VARIABLE: "pair-written:25"})
+    # Killed (SIGKILL) right after the first pair of the second log: one log done (4 pairs), one half-written.
+    killed = subprocess.run(command, capture_output=True, text=True, timeout=300, env={**os.environ, FAULT_VARIABLE: "pair-written:5"})
     assert killed.returncode == -signal.SIGKILL, killed.stderr[-2000:]
 
     artifact = store / "preprocess" / reference.artifact_id

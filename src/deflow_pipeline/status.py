@@ -7,7 +7,7 @@ from pathlib import Path
 
 from deflow_pipeline.datasets import Shard
 from deflow_pipeline.slurm import queue_states, read_submissions
-from deflow_pipeline.store import read_manifest_file
+from deflow_pipeline.store import read_manifest_file, readable_name
 
 STATES = ("done", "failed", "missing")
 
@@ -19,7 +19,8 @@ def status_report(artifact_path: Path, query_slurm: bool = True) -> str:
     submissions = read_submissions(artifact_path)
     shards = submissions[-1]["shards"] if submissions else 1
     counts = {state: len(manifest.items_with(state)) for state in STATES}
-    lines = [f"{manifest.stage} {manifest.id}: {manifest.status} ({counts['done']} done, {counts['failed']} failed, "
+    name = readable_name(artifact_path)
+    lines = [f"{manifest.stage} {manifest.id}{f' ({name})' if name else ''}: {manifest.status} ({counts['done']} done, {counts['failed']} failed, "
              f"{counts['missing']} missing of {len(items)}) {artifact_path}"]
     names = sorted(items)
     for index in range(shards):

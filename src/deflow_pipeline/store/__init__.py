@@ -83,7 +83,7 @@ class ArtifactSummary:
     name: str = ""  # the readable name its config.json gives it (a training's run, an infer's predictor)
 
 
-def _readable_name(artifact_path: Path) -> str:
+def readable_name(artifact_path: Path) -> str:
     """A training's run name or an infer artifact's predictor, from its config.json ("" when it has none)."""
     try:
         value = json.loads((artifact_path / "config.json").read_text())
@@ -156,13 +156,14 @@ class Store:
                     created=manifest.created,
                     description=description,
                     path=manifest_path.parent,
-                    name=_readable_name(manifest_path.parent),
+                    name=readable_name(manifest_path.parent),
                 )
             )
         return summaries
 
 
 __all__ = [
+    "readable_name",
     "Artifact",
     "ArtifactSpec",
     "ArtifactStatus",
