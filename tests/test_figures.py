@@ -15,7 +15,10 @@ from deflow_pipeline.evaluation.figures import (
     colour_wheel,
     drawn_errors,
     error_by_distance_figure,
+    TrainingCurve,
     flow_colours,
+    moving_focus,
+    training_curves_figure,
     scene_speed_scale,
 )
 from deflow_pipeline.evaluation.summary import DistanceBin
@@ -38,7 +41,8 @@ def test_a_bev_figure_has_a_row_per_run_and_panels_of_one_size(tmp_path: Path) -
     flow = rng.normal(0, 0.3, (2000, 3))
     runs = [[BevPanel("labels", flow, "flow"), BevPanel(f"{name}: prediction", flow * 0.9, "flow"),
              BevPanel(f"{name}: error", np.linalg.norm(flow * 0.1, axis=1), "error")] for name in ("a", "b")]
-    image = matplotlib.image.imread(bev_flow_figure(tmp_path / "bev.png", points, runs, "log 1, pair 0 at 0.00 s", 0.5))
+    image = matplotlib.image.imread(bev_flow_figure(tmp_path / "bev.png", points, runs, "log 1, pair 0 at 0.00 s", 0.5,
+                                                    focus_xy_m=(10.0, -5.0)))
     height, width = image.shape[:2]
     assert 0.55 < height / width < 0.85  # 2 rows of 3 panels, not 5 panels in one row (about 0.2)
 
@@ -50,3 +54,22 @@ def test_the_distance_figure_leaves_out_bins_too_small_to_mean_anything(tmp_path
     assert np.isfinite(drawn[[0, 4]]).all() and np.isnan(drawn[9])  # 49 points at 45 m: a gap, not a spike to 5 m
     path = error_by_distance_figure(tmp_path / "d.png", [DistanceCurve("a:best", bins, 25.6)], 5, max_distance_m=50)
     assert path.is_file() and matplotlib.image.imread(path).shape[1] > 500
+
+
+def test_the_zoom_finds_where_most_movers_are() -> None:
+    rng = np.random.default_rng(2)
+    ground = rng.uniform(-50, 50, (20_000, 3))
+    car = rng.normal((22.0, -7.0, 0.5), 0.6, (400, 3))  # a car's points, a few pixels in a 100 m view
+    walker = rng.normal((-30.0, 12.0, 0.5), 0.2, (30, 3))
+    flow = np.r_[np.zeros((20_000, 3)), np.tile([0.8, 0.0, 0.0], (400, 1)), np.tile([0.1, 0.0, 0.0], (30, 1))]
+    x, y = moving_focus(np.r_[ground, car, walker], flow)  # type: ignore[misc]
+    assert abs(x - 22.0) < 2.5 and abs(y + 7.0) < 2.5
+    assert moving_focus(ground, np.zeros((20_000, 3))) is None
+
+
+def test_the_training_curves_show_the_learning_rate_and_the_epoch(tmp_path: Path) -> None:
+    entries = [{"kind": "train", "step": k, "epoch": (k - 1) // 10, "loss": 1.0 / k, "learning_rate": 2e-4 * (1 - k / 40)}
+               for k in range(1, 41)] + [{"kind": "val", "step": 10 * e, "epoch": e - 1, "EPE 3-Way Average": 0.3 / e} for e in (1, 2, 3, 4)]
+    path = training_curves_figure(tmp_path / "curves.png", [TrainingCurve("demo:best", entries, "EPE 3-Way Average")])
+    height, width = matplotlib.image.imread(path).shape[:2]
+    assert width > 2.8 * height  # three panels: loss, validation, learning rate

@@ -120,6 +120,24 @@ class BevPanel:
     grid_xy_m: tuple[float, float, float, float] | None = None  # the model's grid, drawn when given
 
 
+ZOOM_HALF_SIDE_M = 6.0  # the zoomed inset: a 12 m square, about a car and what is around it
+ZOOM_CELL_M = 4.0  # moving points are counted in cells of this side to find where most of them are
+
+
+def moving_focus(points_ego0_m: NDArray[np.floating], label_flow_m: NDArray[np.floating]) -> tuple[float, float] | None:
+    """The centre (x, y; metres, ego frame t0) of the cell holding the most labelled moving points: where a mover
+    is, a few pixels in a 100 m view; None when nothing moves."""
+    points = np.asarray(points_ego0_m, dtype=np.float64)[:, :2]
+    moving = np.linalg.norm(np.asarray(label_flow_m, dtype=np.float64)[:, :2], axis=1) >= MOVING_SPEED_M
+    if not moving.any():
+        return None
+    cells, counts = np.unique(np.floor(points[moving] / ZOOM_CELL_M).astype(np.int64), axis=0, return_counts=True)
+    busiest = cells[int(np.argmax(counts))]
+    inside = np.all(np.floor(points[moving] / ZOOM_CELL_M).astype(np.int64) == busiest, axis=1)
+    centre = points[moving][inside].mean(axis=0)
+    return float(centre[0]), float(centre[1])
+
+
 def bev_flow_figure(
     path: Path,
     points_ego0_m: NDArray[np.floating],
@@ -128,9 +146,11 @@ def bev_flow_figure(
     full_speed_m: float,
     extent_m: float = 50.0,
     max_error_m: float = 0.5,
+    focus_xy_m: tuple[float, float] | None = None,
 ) -> Path:
     """Bird's-eye views of the same points (ego frame t0, x forward, y left, metres): a row per run (its
-    labels, prediction and error), every panel the same size (colour bars sit beside, not inside, a panel)."""
+    labels, prediction and error), every panel the same size (colour bars inside, not beside, a panel); with
+    ``focus_xy_m``, each panel also zooms on that point (:func:`moving_focus`) in an inset, its square marked."""
     points = np.asarray(points_ego0_m)
     columns = max(len(row) for row in rows)
     fig, axes = plt.subplots(len(rows), columns, figsize=(4.4 * columns, 4.6 * len(rows)), squeeze=False, facecolor=BACKGROUND)
@@ -141,6 +161,8 @@ def bev_flow_figure(
                 ax.set_visible(False)
                 continue
             _bev_panel(fig, ax, points, row[c], full_speed_m, extent_m, max_error_m)
+            if focus_xy_m is not None:
+                _zoom_inset(ax, points, row[c], full_speed_m, max_error_m, focus_xy_m)
     fig.suptitle(title, color="white", fontsize=10)
     fig.tight_layout()
     return _save(fig, path)
@@ -171,6 +193,27 @@ def _bev_panel(fig: Any, ax: Any, points: NDArray[np.floating], panel: BevPanel,
     ax.tick_params(colors="#9a9a9a", labelsize=7)
     ax.set_xlabel("x (m), forward", color="#9a9a9a", fontsize=7)
     ax.set_ylabel("y (m), left", color="#9a9a9a", fontsize=7)
+
+
+def _zoom_inset(ax: Any, points: NDArray[np.floating], panel: BevPanel, full_speed_m: float, max_error_m: float,
+                focus_xy_m: tuple[float, float]) -> None:
+    x, y = focus_xy_m
+    half = ZOOM_HALF_SIDE_M
+    ax.add_patch(mpatches.Rectangle((x - half, y - half), 2 * half, 2 * half, fill=False, ec="white", lw=0.7))
+    inset = ax.inset_axes((0.02, 0.62, 0.36, 0.36))
+    near = np.all(np.abs(points[:, :2] - np.array([x, y])) <= half, axis=1)
+    colours = (flow_colours(panel.values[near], full_speed_m) if panel.kind == "flow"
+               else plt.get_cmap("viridis")(np.clip(np.asarray(panel.values)[near] / max_error_m, 0, 1)))
+    inset.set_facecolor(BACKGROUND)
+    inset.scatter(points[near, 0], points[near, 1], c=colours, s=2.0, linewidths=0, rasterized=True)
+    inset.set_xlim(x - half, x + half)
+    inset.set_ylim(y - half, y + half)
+    inset.set_aspect("equal")
+    inset.set_xticks([])
+    inset.set_yticks([])
+    for spine in inset.spines.values():
+        spine.set_color("white")
+    inset.set_title(f"zoom ({2 * half:g} m)", fontsize=6, color="white", pad=1)
 
 
 def _ego_marker(ax: Any) -> None:
@@ -283,15 +326,28 @@ def best_val_entry(curve: TrainingCurve) -> dict[str, Any] | None:
     return best_validation(curve.entries, curve.best_metric)
 
 
+def _steps_per_epoch(entries: Sequence[dict[str, Any]]) -> float | None:
+    """Optimizer steps per epoch, from the train rows' step and epoch (None when they cannot tell)."""
+    rows = [e for e in entries if e.get("kind") == "train" and e.get("epoch") is not None and e.get("step")]
+    if not rows:
+        return None
+    epochs = max(int(e["epoch"]) for e in rows) + 1
+    return max(int(e["step"]) for e in rows) / epochs if epochs > 0 else None
+
+
 def training_curves_figure(path: Path, curves: Sequence[TrainingCurve]) -> Path:
-    """Training loss (smoothed; raw faint) and validation metrics against the step; a star marks best.pt."""
-    fig, (loss_ax, val_ax) = plt.subplots(1, 2, figsize=(11, 4))
+    """Training loss (smoothed; raw faint), validation metrics (a star marks best.pt) and the learning rate
+    against the optimizer step, with the epoch on top where every run has the same steps per epoch."""
+    fig, (loss_ax, val_ax, lr_ax) = plt.subplots(1, 3, figsize=(15, 4))
     for index, curve in enumerate(curves):
         colour = f"C{index + 1}"
         train = [e for e in curve.entries if e.get("kind") == "train" and e.get("loss") is not None]
         steps, loss = [e["step"] for e in train], [e["loss"] for e in train]
         loss_ax.plot(steps, loss, color=colour, alpha=0.25, lw=0.8)
         loss_ax.plot(steps, smoothed(loss), color=colour, label=f"{curve.name} (smoothed)")
+        rates = [(e["step"], e["learning_rate"]) for e in train if e.get("learning_rate") is not None]
+        if rates:
+            lr_ax.plot(*zip(*rates), color=colour, label=curve.name)
         val = [e for e in curve.entries if e.get("kind") == "val" and e.get(MetricName.EPE_3WAY) is not None]
         val_ax.plot([e["step"] for e in val], [e[MetricName.EPE_3WAY] for e in val], color=colour, marker="o", ms=3,
                     label=f"{curve.name}: EPE 3-way")
@@ -306,8 +362,15 @@ def training_curves_figure(path: Path, curves: Sequence[TrainingCurve]) -> Path:
     loss_ax.set(xlabel="optimizer step", ylabel="training loss", title="Training loss")
     loss_ax.set_yscale("log")
     val_ax.set(xlabel="optimizer step", ylabel="metres", title="Validation (av2 metrics)")
-    for ax in (loss_ax, val_ax):
+    lr_ax.set(xlabel="optimizer step", ylabel="learning rate", title="Learning rate")
+    per_epoch = {_steps_per_epoch(curve.entries) for curve in curves}
+    if len(per_epoch) == 1 and (spe := per_epoch.pop()):
+        for ax in (loss_ax, val_ax, lr_ax):
+            top = ax.secondary_xaxis("top", functions=(lambda step, spe=spe: step / spe, lambda epoch, spe=spe: epoch * spe))
+            top.set_xlabel("epoch", fontsize=8)
+    for ax in (loss_ax, val_ax, lr_ax):
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=7)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=7)
     fig.tight_layout()
     return _save(fig, path)

@@ -28,6 +28,7 @@ from deflow_pipeline.evaluation.figures import (
     bev_flow_figure,
     error_by_distance_figure,
     flow_colours,
+    moving_focus,
     rebin,
     scene_speed_scale,
     training_curves_figure,
@@ -314,7 +315,7 @@ def _bev_figures(
         out = figures_dir / f"bev_{log_id}_{t0}.png"
         when = _pair_time(data_path, log_id, t0)
         bev_flow_figure(out, points.points_ego0_m[use], rows, f"log {log_id[:8]}, {when} (bird's-eye view, ego frame t0)",
-                        full_speed_m=scene_speed_scale(labels))
+                        full_speed_m=scene_speed_scale(labels), focus_xy_m=moving_focus(points.points_ego0_m[use], labels))
         figures.append((f"Bird's-eye view: log {log_id[:8]}, {when}", out))
     return figures
 
