@@ -191,3 +191,10 @@ def test_a_run_is_named_by_its_pipeline_file_unless_it_says_otherwise_and_the_na
     (tmp_path / "artifact").mkdir()
     (tmp_path / "artifact" / "config.json").write_text(json.dumps({"train": config.to_dict(), "resolved": {}}))
     assert run_name(tmp_path / "artifact") == "ablation-gru2" and run_name(tmp_path / "nothing") is None
+
+
+def test_every_command_that_reads_a_checked_input_has_the_flag_its_refusal_suggests() -> None:
+    # references.checked_input refuses an incomplete input suggesting --allow-incomplete: every stage that reads one
+    for command in ("pseudolabel", "train", "infer", "eval"):
+        shown = run(command, "--help")
+        assert "--allow-incomplete" in shown.output, command

@@ -77,6 +77,25 @@ def test_manifest_errors_are_one_line(tmp_path: Path) -> None:
     assert "\n" not in str(error.value) and f"(declared: {declared})" in str(error.value) and "av2-sample" in declared
 
 
+def test_a_split_name_cannot_escape_the_store_and_a_key_given_twice_is_refused(tmp_path: Path) -> None:
+    escaping = tmp_path / "escape.yaml"
+    escaping.write_text(yaml.safe_dump({"schema_version": 1, "datasets": {"tiny": {
+        "kind": "synthetic", "generator": {"logs": {"../../../../../escaped-split": 1}}}}}))
+    with pytest.raises(ConfigError, match=r"split name\(s\) '../../../../../escaped-split': letters, digits"):
+        load_datasets(escaping)
+    for split in (".hidden", "a/b", "..", "x..y"):
+        escaping.write_text(yaml.safe_dump({"schema_version": 1, "datasets": {"raw": {"kind": "av2-sensor", "root": ".", "splits": [split]}}}))
+        with pytest.raises(ConfigError, match="split name"):
+            load_datasets(escaping)
+    twice = tmp_path / "twice.yaml"
+    twice.write_text("train:\n  train_data: demo/train\n  epochs: 2\n  epochs: 5\n")
+    with pytest.raises(ConfigError, match=r"twice.yaml: key 'epochs' is given twice \(lines 3 and 4\)"):
+        TrainConfig.load(twice)
+    twice.write_text("train:\n  train_data: demo/train\ntrain:\n  epochs: 5\n")
+    with pytest.raises(ConfigError, match="key 'train' is given twice"):
+        TrainConfig.load(twice)
+
+
 def test_a_manifest_reached_through_a_symlink_finds_its_relative_root(tmp_path: Path) -> None:
     (tmp_path / "real" / "data" / "sensor" / "val" / "log-a").mkdir(parents=True)
     (tmp_path / "real" / "m.yaml").write_text("schema_version: 1\ndatasets:\n  x:\n    kind: av2-sensor\n    root: data\n    splits: [val]\n")

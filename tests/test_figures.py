@@ -11,15 +11,15 @@ from deflow_pipeline.evaluation.figures import (
     MIN_POINTS_PER_BIN,
     BevPanel,
     DistanceCurve,
+    TrainingCurve,
     bev_flow_figure,
     colour_wheel,
     drawn_errors,
     error_by_distance_figure,
-    TrainingCurve,
     flow_colours,
     moving_focus,
-    training_curves_figure,
     scene_speed_scale,
+    training_curves_figure,
 )
 from deflow_pipeline.evaluation.summary import DistanceBin
 

@@ -454,6 +454,11 @@ def test_a_wrong_submission_archive_or_annotation_folder_is_an_error_naming_the_
                  f"{first} has {len(frame) - 1} rows, the frame {len(frame)} evaluated points"),
         "columns": ({first: _feather_bytes(frame.drop(columns=["is_dynamic"]))}, f"{first} lacks column(s) is_dynamic"),
         "garbage": ({first: b"not feather"}, f"{first} is not a feather file"),
+        # a NaN row would be skipped by av2's metrics (a better score), an infinite one overflow them
+        "nan": ({first: _feather_bytes(frame.assign(flow_tx_m=frame["flow_tx_m"].where(frame.index != 0, np.float16("nan"))))},
+                f"{first}: 1 of {len(frame)} rows have a NaN or infinite flow"),
+        "inf": ({first: _feather_bytes(frame.assign(flow_ty_m=np.full(len(frame), np.inf, np.float16)))},
+                f"{first}: {len(frame)} of {len(frame)} rows have a NaN or infinite flow"),
     }
     for name, (change, message) in cases.items():
         bad = _rewrite_zip(good, tmp_path / f"{name}.zip", change)

@@ -173,3 +173,16 @@ def test_concurrent_shard_processes_share_one_artifact(make_dataset: DatasetFact
     manifest_json = json.loads((artifact / "manifest.json").read_text())
     assert manifest_json["status"] == "complete"
     assert artifact_content(artifact) == artifact_content(whole.artifact_path)
+
+
+def test_jobs_are_capped_at_the_cores_with_a_warning(make_dataset: DatasetFactory, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    import os
+
+    from deflow_pipeline.kernel import RunOptions, job_count
+
+    cores = len(os.sched_getaffinity(0))
+    assert job_count("preprocess", 1000, 3) == min(3, cores) and job_count("preprocess", 2, 1) == 1
+    assert f"preprocess: --jobs 1000 is more than the {cores} core(s) here; using {cores}" in capsys.readouterr().err
+    manifest = make_dataset({"log-a": 3, "log-b": 3})
+    run = preprocess(CONFIG, Workspace.at(Store(tmp_path), manifest), RunOptions(jobs=1000))
+    assert run.status == "complete" and "--jobs 1000 is more than" in capsys.readouterr().err

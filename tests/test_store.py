@@ -130,3 +130,19 @@ def test_slurm_tasks_become_ranks_only_inside_a_multi_task_step() -> None:
     batch_script = {k: v for k, v in step.items() if k != "SLURM_STEP_ID"}
     assert not slurm_ranks_to_env(batch_script) and "RANK" not in batch_script
     assert not slurm_ranks_to_env({**step, "SLURM_NTASKS": "1"})
+
+
+def test_no_time_enters_the_content_digest_that_downstream_ids_hash(tmp_path: Path) -> None:
+    """A re-run item (the same labels, other timings) must give the same digest: else every SeFlow model id
+    would change when a pseudo-label log is redone (pseudolabel records ``dufomap_s`` and ``cluster_s``)."""
+    digests = []
+    for attempt, details in enumerate([
+        {"num_pairs": 3, "pc0_points": 900, "dufomap_s": 1.25, "cluster_s": 0.5, "seconds": 2.0},
+        {"num_pairs": 3, "pc0_points": 900, "dufomap_s": 7.5, "cluster_s": 0.1, "seconds": 9.0},
+        {"num_pairs": 4, "pc0_points": 900, "dufomap_s": 1.25, "cluster_s": 0.5, "seconds": 2.0},  # other content
+    ]):
+        artifact = Store(tmp_path / str(attempt)).open(spec())
+        artifact.write_item("log", "done", details=details)
+        with artifact.lock():
+            digests.append(artifact.update_manifest(["log"]).content_digest())
+    assert digests[0] == digests[1] != digests[2]

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -338,3 +339,20 @@ def test_the_report_marks_best_pt_and_warns_when_it_was_chosen_on_the_evaluated_
     for data, run in (("mini/train", reference.artifact_id), ("mini/val", f"{reference.artifact_id}:last")):
         other = evaluate(EvalConfig(data=data, runs=[run], subset="all", bev_pairs=0), ws, RunOptions(device="cpu"))
         assert "was chosen on this very split" not in (other.artifact_path / "report.md").read_text(), (data, run)
+
+
+@pytest.mark.slow
+def test_a_bit_flipped_best_pt_of_the_same_size_and_time_is_refused_by_its_content(reference, workspace: Path) -> None:
+    from deflow_pipeline.errors import InputError
+    from deflow_pipeline.inference.predictor import resolve_predictor
+
+    store = workspace / "bitrot"
+    shutil.copytree(workspace / "reference", store, symlinks=True)
+    best = store / "train" / reference.artifact_id / "checkpoints" / "best.pt"
+    recorded = best.stat()
+    data = bytearray(best.read_bytes())
+    data[len(data) // 2] ^= 0x01  # a weight's bit: the file keeps its size
+    best.write_bytes(bytes(data))
+    os.utime(best, ns=(recorded.st_atime_ns, recorded.st_mtime_ns))  # and its time: the cheap check trusts it
+    with pytest.raises(InputError, match=r"best.pt: content changed since the training wrote it"):
+        resolve_predictor(f"{reference.artifact_id}:best", Workspace.at(Store(store), workspace / "data_manifest.yaml"))

@@ -272,19 +272,20 @@ def preprocess(
 @click.option("--data", help="Preprocess artifact id or DATASET/SPLIT, labelled or not (overrides the config).")
 @click.option("--jobs", "-j", default=1, show_default=True, type=click.IntRange(min=1), help="Parallel worker processes.")
 @_item_options
+@ALLOW_INCOMPLETE
 @_config_options("dufomap.resolution_m=0.15", "min_sweeps=10")
 @click.pass_obj
 @_user_errors
 def pseudolabel(
     workspace: Workspace, config_path: Path | None, data: str | None, jobs: int, shard_text: str, force: bool, finalize: bool,
-    progress: bool | None, progress_every: float, settings: tuple[str, ...], dry_run: bool,
+    progress: bool | None, progress_every: float, allow_incomplete: bool, settings: tuple[str, ...], dry_run: bool,
 ) -> None:
     """SeFlow's self-supervision labels (DUFOMap dynamic/static, HDBSCAN clusters) for preprocessed pairs.
 
     Reads the pairs and their raw logs, never a flow label; writes <store>/pseudolabel/<id>/data/<log_id>.h5,
     which `train` reads for `loss: seflow`. Exits 1 if any log failed (the others are kept).
     """
-    _run("pseudolabel", workspace, config_path, {"data": data}, settings, dry_run)
+    _run("pseudolabel", _allowing_incomplete(workspace, allow_incomplete), config_path, {"data": data}, settings, dry_run)
 
 
 @main.command()

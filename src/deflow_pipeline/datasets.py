@@ -53,6 +53,12 @@ class _DatasetEntry(StrictModel):
 
     @model_validator(mode="after")
     def _kind_fields(self) -> _DatasetEntry:
+        # Split names become folder names (raw data, the store's synth logs) as log ids do: none may escape them.
+        named = [*(self.splits or ()), *self.unlabelled_splits, *self.logs, *(self.generator.logs if self.generator else ())]
+        unsafe = sorted({split for split in named if not SAFE_NAME_PATTERN.fullmatch(split) or ".." in split})
+        if unsafe:
+            raise ValueError(f"split name(s) {', '.join(map(repr, unsafe))}: letters, digits, '.', '_' and '-' only, "
+                             "not starting with '.' (a split is a folder)")
         if self.kind == "av2-sensor":
             if self.root is None or self.splits is None:
                 raise ValueError("an av2-sensor dataset needs 'root' and 'splits'")

@@ -21,6 +21,7 @@ import contextlib
 import functools
 import logging
 import os
+import sys
 import threading
 import time
 import traceback
@@ -264,9 +265,20 @@ class _Outcome:
     skipped: bool = False  # done by another process while this one waited for the item
 
 
+def job_count(stage: str, requested: int, items: int) -> int:
+    """Worker processes: as asked, but never more than the cores here (a warning says so: each is a process of
+    the stage's full memory) nor than the items to do."""
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    if requested > cores:
+        message = f"{stage}: --jobs {requested} is more than the {cores} core(s) here; using {cores}"
+        log.warning(message)
+        print(message, file=sys.stderr, flush=True)
+    return max(1, min(requested, cores, items))
+
+
 def _run_items(stage: Stage[C, X], target: Target[X], work: ItemWork, todo: list[str], options: RunOptions) -> list[_Outcome]:
     """Each item guarded, with one progress bar; in ``options.jobs`` processes where the stage allows it."""
-    jobs = options.jobs if stage.parallel else 1
+    jobs = job_count(stage.name, options.jobs, len(todo)) if stage.parallel else 1
     weights = {item: stage.item_weight(target, item) for item in todo}
     outcomes: list[_Outcome] = []
     # A distributed stage's one item reports its own progress (training steps): no second bar over items.

@@ -227,7 +227,12 @@ class SubmissionArchive:
             frame = _read_frame(self.path, name, io.BytesIO(member.read()), (*FLOW_COLUMNS, "is_dynamic"), rows)
         _require_dtype(self.path, name, frame, FLOW_COLUMNS, np.float16)
         _require_dtype(self.path, name, frame, ("is_dynamic",), np.bool_)
-        return SubmittedRows(frame[list(FLOW_COLUMNS)].to_numpy(), frame["is_dynamic"].to_numpy())
+        flow = frame[list(FLOW_COLUMNS)].to_numpy()
+        bad = int((~np.isfinite(flow).all(axis=1)).sum())
+        if bad:  # av2's metrics would skip a NaN row (a better score) or overflow on an infinite one
+            raise InputError(self.path, f"{name}: {bad} of {len(flow)} rows have a NaN or infinite flow: a submission's "
+                                        "flows must be finite")
+        return SubmittedRows(flow, frame["is_dynamic"].to_numpy())
 
     def close(self) -> None:
         self._zip.close()

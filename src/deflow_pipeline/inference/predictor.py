@@ -16,11 +16,12 @@ from typing import Any
 
 import torch
 
+from deflow_pipeline.errors import InputError
 from deflow_pipeline.model.checkpoints import UP_LIDAR_IN_EGO_M, load_model
 from deflow_pipeline.model.deflow import SceneFlowModel
 from deflow_pipeline.references import resolve_checkpoint
 from deflow_pipeline.specs import EGO_MOTION
-from deflow_pipeline.store import file_sha256
+from deflow_pipeline.store import file_sha256, read_manifest_file
 from deflow_pipeline.workspace import Workspace
 
 
@@ -100,7 +101,21 @@ def resolve_predictor(reference: str, workspace: Workspace | None = None) -> Pre
         if source.get("kind") == "train" and source.get("artifact_id"):
             candidate = workspace.store.root / "train" / str(source["artifact_id"])
             train_artifact = candidate if (candidate / "manifest.json").is_file() else None
-    return checkpoint_predictor(found.path, found.label, train_artifact, found.named)
+    predictor = checkpoint_predictor(found.path, found.label, train_artifact, found.named)
+    if found.train_artifact is not None:
+        _require_recorded_content(found.path, found.train_artifact, str(predictor.identity["sha256"]))
+    return predictor
+
+
+def _require_recorded_content(path: Path, train_artifact: Path, sha256: str) -> None:
+    """The checkpoint's content is what its training recorded: the id of what it predicts hashes the file,
+    which a flipped bit (same size, same time: the cheap check passes) would change silently."""
+    manifest = read_manifest_file(train_artifact / "manifest.json")
+    relative = path.relative_to(train_artifact).as_posix()
+    recorded = [entry.sha256 for entry in manifest.files if entry.path == relative]
+    if recorded and recorded[0] != sha256:
+        raise InputError(path, f"content changed since the training wrote it (SHA-256 {sha256[:12]}…, {recorded[0][:12]}… "
+                               f"recorded): run `deflow-pipeline verify {train_artifact.name}`, then train it again")
 
 
 @functools.lru_cache(maxsize=4)

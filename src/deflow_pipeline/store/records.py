@@ -18,8 +18,13 @@ MANIFEST_SCHEMA_VERSION = 1
 #: Names that may become file names inside an artifact: no separators, no leading dot, no "..".
 SAFE_NAME_PATTERN = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
 
-#: Item details that say how long or where, not what: left out of an artifact's content digest.
+#: Item details that say how long or where, not what: left out of an artifact's content digest, as is every
+#: detail named ``*_s`` (a duration: pseudolabel's ``dufomap_s``, ``cluster_s``), so that no time enters an id.
 VOLATILE_DETAILS = frozenset({"seconds", "traceback"})
+
+
+def is_volatile_detail(key: str) -> bool:
+    return key in VOLATILE_DETAILS or key.endswith("_s")
 
 ItemStatus = Literal["done", "failed"]
 ArtifactStatus = Literal["complete", "incomplete", "failed"]
@@ -166,7 +171,7 @@ class Manifest:
         """What the artifact holds, as one hash: its done items and what their records say of them (pairs,
         counts), without times. A consumer's id includes it, so changed data gives a new downstream artifact;
         it does not depend on the code version, so a new commit alone does not."""
-        done = {item: {key: value for key, value in state.details.items() if key not in VOLATILE_DETAILS}
+        done = {item: {key: value for key, value in state.details.items() if not is_volatile_detail(key)}
                 for item, state in self.items.items() if state.status == "done"}
         return content_hash({"id": self.id, "items": done}, length=16)
 
