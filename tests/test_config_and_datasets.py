@@ -96,6 +96,23 @@ def test_a_split_name_cannot_escape_the_store_and_a_key_given_twice_is_refused(t
         TrainConfig.load(twice)
 
 
+def test_a_mapping_given_by_set_changes_the_keys_it_names_and_keeps_the_others() -> None:
+    demo = Path(__file__).resolve().parents[1] / "pipelines" / "demo.yaml"
+    given = TrainConfig.load(demo)
+    changed = TrainConfig.load(demo, settings=["model={decoder: linear}"])
+    assert changed.model.decoder == "linear" and changed.model.voxel_size_m == given.model.voxel_size_m == 1.0
+    assert changed.model.point_cloud_range_m == given.model.point_cloud_range_m
+
+
+def test_values_that_would_fail_an_hour_in_are_refused_at_validation_naming_the_key() -> None:
+    demo = Path(__file__).resolve().parents[1] / "pipelines" / "demo.yaml"
+    for setting, message in (("model.voxel_size_m=0.001", "cells along x"), ("seed=99999999999999999999999", "key 'seed'"),
+                             ("epochs=99999999999999999999999", "key 'epochs'"),
+                             ("model.point_cloud_range_m=[-1.0e300, -1.0e300, -3, 1.0e300, 1.0e300, 3]", "beyond ±1000 m")):
+        with pytest.raises(ConfigError, match=message):
+            TrainConfig.load(demo, settings=[setting])
+
+
 def test_a_manifest_reached_through_a_symlink_finds_its_relative_root(tmp_path: Path) -> None:
     (tmp_path / "real" / "data" / "sensor" / "val" / "log-a").mkdir(parents=True)
     (tmp_path / "real" / "m.yaml").write_text("schema_version: 1\ndatasets:\n  x:\n    kind: av2-sensor\n    root: data\n    splits: [val]\n")

@@ -460,6 +460,17 @@ def test_a_wrong_submission_archive_or_annotation_folder_is_an_error_naming_the_
         "inf": ({first: _feather_bytes(frame.assign(flow_ty_m=np.full(len(frame), np.inf, np.float16)))},
                 f"{first}: {len(frame)} of {len(frame)} rows have a NaN or infinite flow"),
     }
+    # a flipped byte inside a member's compressed data: its CRC fails when it is read
+    rotten = tmp_path / "rotten.zip"
+    rotten.write_bytes(good.read_bytes())
+    with zipfile.ZipFile(good) as archive:
+        info = archive.getinfo(first)
+    data = bytearray(rotten.read_bytes())
+    data[info.header_offset + 30 + len(info.filename) + info.compress_size // 2] ^= 0xFF
+    rotten.write_bytes(bytes(data))
+    result = evaluate(EvalConfig(data="mini/val", submissions=[str(rotten)], bev_pairs=0), ws, CPU)
+    (text,) = result.failed.values()
+    assert str(rotten) in text and f"{first} cannot be read from the archive" in text and "unexpected" not in text
     for name, (change, message) in cases.items():
         bad = _rewrite_zip(good, tmp_path / f"{name}.zip", change)
         try:

@@ -456,6 +456,9 @@ def test_finished_artifacts_are_read_from_a_read_only_store(pairs: tuple[Workspa
             assert "0 processed" in result.stdout
         result = cli(*store, "preprocess", "--dataset", "synthetic", "--split", "val", "--force")
         assert result.returncode == 2 and "cannot be written here (read-only)" in result.stderr and "Traceback" not in result.stderr
+        # a presentation setting asks for the report to be drawn again: one line, not an OSError's traceback
+        redraw = cli(*store, "eval", "--data", artifact.name, "--subset", "all", "--device", "cpu", "--set", "bev_pairs=3")
+        assert redraw.returncode == 2 and "own files are to be written again" in redraw.stderr and "Traceback" not in redraw.stderr
     finally:
         subprocess.run(["umount", "-l", str(read_only)], check=False)
 

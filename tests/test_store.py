@@ -146,3 +146,16 @@ def test_no_time_enters_the_content_digest_that_downstream_ids_hash(tmp_path: Pa
         with artifact.lock():
             digests.append(artifact.update_manifest(["log"]).content_digest())
     assert digests[0] == digests[1] != digests[2]
+
+
+def test_a_record_copied_over_another_items_record_is_not_taken_as_done(tmp_path: Path) -> None:
+    artifact = Store(tmp_path).open(spec())
+    for item in ("a", "b"):
+        data = artifact.path / f"{item}.bin"
+        data.write_bytes(item.encode())
+        artifact.write_item(item, "done", files=[data])
+    (artifact.path / "items" / "b.json").write_text((artifact.path / "items" / "a.json").read_text())  # names item a
+    assert artifact.item_is_done("a") and not artifact.item_is_done("b")  # b is redone, not stuck "missing" forever
+    with artifact.lock():
+        manifest = artifact.update_manifest(["a", "b"])
+    assert manifest.items["a"].status == "done" and manifest.items["b"].status == "missing"

@@ -54,3 +54,16 @@ def test_a_damaged_last_pt_is_refused_by_name_with_the_way_out(tmp_path: Path) -
     (tmp_path / "last.pt").write_bytes(b"not a checkpoint")
     with pytest.raises(InputError, match=r"last\.pt.*--force"):
         Checkpointer(tmp_path, "0123456789abcdef", Distributed(), steps_per_epoch=4).resume(*_model_and_optimizer(0))
+
+
+def test_a_last_pt_whose_weights_a_flipped_bit_made_non_finite_is_damaged_not_diverged(tmp_path: Path) -> None:
+    model, optimizer = _model_and_optimizer(0)
+    checkpointer = Checkpointer(tmp_path, "0123456789abcdef", Distributed(), steps_per_epoch=4)
+    checkpointer.save_last(model, optimizer, TrainState(step=2))
+    payload = torch.load(tmp_path / "last.pt", weights_only=True)
+    name = next(key for key, value in payload["state_dict"].items() if value.is_floating_point())
+    payload["state_dict"][name].view(-1)[0] = float("nan")  # what an exponent bit flipped to all ones gives
+    torch.save(payload, tmp_path / "last.pt")
+    with pytest.raises(InputError, match=rf"last\.pt: cannot resume from it \(the file is damaged: non-finite values in 1 weight\(s\), "
+                                         rf"first {name}\); run train again with --force"):
+        checkpointer.resume(*_model_and_optimizer(1))

@@ -134,7 +134,19 @@ def merge_settings(values: Mapping[str, Any], settings: Sequence[str]) -> dict[s
             if not isinstance(target.get(part, {}), dict):
                 raise ConfigError(f"--set {setting!r}: '{part}' is not a group of settings")
             target = target.setdefault(part, {})
-        target[parts[-1]] = value
+        if isinstance(value, dict) and isinstance(target.get(parts[-1]), dict):
+            # A mapping sets the keys it names and keeps the others: --set 'model={decoder: linear}' changes the
+            # decoder, not the whole model section back to its defaults (the pillar size would go with it).
+            target[parts[-1]] = _merged_mapping(target[parts[-1]], value)
+        else:
+            target[parts[-1]] = value
+    return merged
+
+
+def _merged_mapping(base: Mapping[str, Any], changes: Mapping[str, Any]) -> dict[str, Any]:
+    merged = dict(base)
+    for key, value in changes.items():
+        merged[key] = _merged_mapping(merged[key], value) if isinstance(value, dict) and isinstance(merged.get(key), dict) else value
     return merged
 
 

@@ -246,6 +246,9 @@ def _finish(stage: Stage[C, X], target: Target[X], changed: bool) -> Manifest:
         items_done = len(manifest.items_with("done")) == len(manifest.items)
         due = items_done or stage.finalize_incomplete
         if due and (changed or not intact or not stage.is_finalized(target, manifest)):
+            if not os.access(artifact.path, os.W_OK):  # a redraw (eval's report) on a read-only store: say so
+                raise PipelineError(f"{artifact.path}: the {stage.name} artifact's own files are to be written again, and "
+                                    "this store cannot be written here (read-only); run the stage where it can")
             artifact.remove_stage_temporaries()
             try:
                 files = stage.finalize(target, manifest)

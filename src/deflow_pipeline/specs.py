@@ -155,8 +155,8 @@ class TrainConfig(StageConfig):
     loss: LossName = "deflow"
     learning_rate: float = Field(2e-4, gt=0, le=1)
     weight_decay: float = Field(0.0, ge=0)
-    epochs: int = Field(15, ge=1)
-    max_steps: int | None = Field(None, ge=1, description="stop after this many optimizer steps (smoke runs)")
+    epochs: int = Field(15, ge=1, le=100_000)
+    max_steps: int | None = Field(None, ge=1, le=100_000_000, description="stop after this many optimizer steps (smoke runs)")
     effective_batch_size: int = Field(16, ge=1, description="pairs per optimizer step, over all devices")
     batch_size_per_device: int = Field(4, ge=1)
     #: The largest gradient norm of the **mean** per-pair loss over the effective batch (None: no clipping).
@@ -176,7 +176,7 @@ class TrainConfig(StageConfig):
     #: Fine-tuning: start from these weights (a checkpoint path, a train artifact ID[:best|:last], a pipeline
     #: file) with a fresh optimizer. The checkpoint's SHA-256, not its path, is part of the train id.
     init_from: str | None = Field(None, description="fine-tune from this checkpoint (path, train id, pipeline file)")
-    seed: int = Field(0, ge=0)
+    seed: int = Field(0, ge=0, lt=2**32, description="numpy's and torch's seeds are 32-bit")
     checkpoint_every_steps: int = Field(200, ge=1)
     log_every_steps: int = Field(10, ge=1)
     #: Which validation metric picks best.pt. The authors': the 2024 challenge's mean dynamic normalized EPE.

@@ -16,6 +16,7 @@ from __future__ import annotations
 import contextlib
 import io
 import zipfile
+import zlib
 from pathlib import Path
 from typing import Any
 
@@ -211,7 +212,10 @@ class SubmissionArchive:
             raise InputError(self.path, "submission archive not found")
         if not zipfile.is_zipfile(self.path):
             raise InputError(self.path, "not a zip archive (a submission is av2's <log_id>/<timestamp_ns>.feather files, zipped)")
-        self._zip = zipfile.ZipFile(self.path)
+        try:
+            self._zip = zipfile.ZipFile(self.path)
+        except (zipfile.BadZipFile, OSError) as error:
+            raise InputError(self.path, f"a damaged zip archive ({error})") from None
         self.frames = _frames_of([name for name in self._zip.namelist() if not name.endswith("/")], self.path)
 
     def require(self, frames: set[tuple[str, int]]) -> None:
@@ -223,8 +227,13 @@ class SubmissionArchive:
 
     def read(self, log_id: str, timestamp_ns: int, rows: int) -> SubmittedRows:
         name = _frame_name(log_id, timestamp_ns)
-        with self._zip.open(name) as member:
-            frame = _read_frame(self.path, name, io.BytesIO(member.read()), (*FLOW_COLUMNS, "is_dynamic"), rows)
+        try:
+            with self._zip.open(name) as member:
+                content = member.read()
+        except (zipfile.BadZipFile, zlib.error, OSError, EOFError) as error:  # a damaged archive: a bad CRC, truncated data
+            raise InputError(self.path, f"{name} cannot be read from the archive ({type(error).__name__}: {error}): "
+                                        "the archive is damaged; make it again") from None
+        frame = _read_frame(self.path, name, io.BytesIO(content), (*FLOW_COLUMNS, "is_dynamic"), rows)
         _require_dtype(self.path, name, frame, FLOW_COLUMNS, np.float16)
         _require_dtype(self.path, name, frame, ("is_dynamic",), np.bool_)
         flow = frame[list(FLOW_COLUMNS)].to_numpy()

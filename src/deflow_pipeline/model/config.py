@@ -36,6 +36,11 @@ class PillarGrid:
         return int(round((self.range_max_m[1] - self.range_min_m[1]) / self.voxel_size_m[1]))
 
 
+#: Bounds a config is refused beyond, at validation (a dry run), not by an allocation that fails an hour in.
+MAX_RANGE_M = 1000.0
+MAX_GRID_CELLS = 2048
+
+
 class ModelConfig(StrictModel):
     """The network. Defaults are the paper's configuration (0.2 m pillars, ±51.2 m, 512 × 512, 4 GRU steps)."""
 
@@ -51,10 +56,15 @@ class ModelConfig(StrictModel):
         low, high = self.point_cloud_range_m[:3], self.point_cloud_range_m[3:]
         if any(hi <= lo for lo, hi in zip(low, high)):
             raise ValueError("point_cloud_range_m needs max > min on every axis")
+        if any(abs(value) > MAX_RANGE_M for value in self.point_cloud_range_m):
+            raise ValueError(f"point_cloud_range_m reaches beyond ±{MAX_RANGE_M:g} m: no lidar sees that far")
         for axis, (lo, hi) in zip("xy", zip(low[:2], high[:2])):
             cells = (hi - lo) / self.voxel_size_m
             if abs(cells - round(cells)) > 1e-6:
                 raise ValueError(f"the {axis} range {hi - lo:g} m is not a whole number of {self.voxel_size_m:g} m pillars")
+            if round(cells) > MAX_GRID_CELLS:
+                raise ValueError(f"the grid has {round(cells)} cells along {axis} ({self.voxel_size_m:g} m pillars); at most "
+                                 f"{MAX_GRID_CELLS} (a 2048 x 2048 grid's activations already take tens of GB)")
             if round(cells) % 8:
                 raise ValueError(
                     f"the grid has {round(cells)} cells along {axis}; it must be divisible by 8 "

@@ -66,7 +66,10 @@ class Artifact:
     # -- items -------------------------------------------------------------------------------------------
 
     def read_item(self, item: str) -> ItemRecord | None:
-        return _read_record(self.item_record_path(item))
+        """The item's record; None when there is none, it is unreadable, or it is another item's (a record copied
+        over this one): the item is then redone, never taken as done."""
+        record = _read_record(self.item_record_path(item))
+        return record if record is not None and record.item == item else None
 
     def item_is_done(self, item: str) -> bool:
         """Done means: recorded done, and every file it recorded is there as recorded (size, else hash)."""
@@ -125,7 +128,7 @@ class Artifact:
         if items_dir.is_dir():
             for path in sorted(items_dir.glob("*.json")):
                 record = _read_record(path)
-                if record is not None:
+                if record is not None and self.item_record_path(record.item) == path:  # not a record copied over another
                     records[record.item] = record
         return records
 

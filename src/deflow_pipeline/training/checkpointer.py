@@ -54,6 +54,12 @@ class Checkpointer:
             state = TrainState(step=int(training["step"]), best_value=training.get("best_value"),
                                validation_pending=bool(training.get("validation_pending", False)))
             torch.set_rng_state(training["torch_rng_state"])
+            # A training never saves non-finite weights (a non-finite step is skipped): such weights are a
+            # damaged file (a flipped bit), not a run that diverged, and resuming from them would make it diverge.
+            damaged = [name for name, tensor in payload["state_dict"].items()
+                       if torch.is_tensor(tensor) and tensor.is_floating_point() and not bool(torch.isfinite(tensor).all())]
+            if damaged:
+                raise ValueError(f"the file is damaged: non-finite values in {len(damaged)} weight(s), first {damaged[0]}")
         except (InputError, KeyError, TypeError, ValueError, RuntimeError) as error:
             raise InputError(self.last_path, f"cannot resume from it ({error}); run train again with --force to start over") from None
         state.resumed_from = state.step
