@@ -206,6 +206,27 @@ def test_infer_refuses_non_finite_predictions_naming_the_pair(pairs: tuple[Works
     run = infer(InferConfig(data=artifact.name, checkpoint=str(tmp_path / "broken.pt")), workspace, CPU)
     assert run.status == "failed" and "submission" not in {p.name for p in run.artifact_path.iterdir() if p.suffix == ".zip"}
     assert "NaN/inf flow for" in run.failed["log-a"] and "of pair log-a/" in run.failed["log-a"]
+    # predict() refuses them too, instead of returning NaN flow
+    points = np.random.default_rng(0).uniform(-20, 20, (500, 3))
+    with pytest.raises(PipelineError, match=r"NaN/inf flow for \d+ of 500 points: the checkpoint's weights are not finite"):
+        predict(points, points, checkpoint=tmp_path / "broken.pt")
+
+
+def test_predict_takes_a_torch_device_and_says_what_is_wrong_with_a_motion() -> None:
+    points = np.random.default_rng(2).uniform(-20, 20, (100, 3))
+    assert predict(points, points, checkpoint="ego-motion", device=torch.device("cpu")).flow_m.shape == (100, 3)
+    far = np.eye(4)
+    far[0, 3] = 1e9
+    with pytest.raises(InputError, match=r"moves the ego vehicle by 1e\+09 m between two sweeps"):
+        predict(points, points, far, checkpoint="ego-motion")
+    scaled = np.eye(4)
+    scaled[:3, :3] *= 1.1
+    with pytest.raises(InputError, match=r"not orthonormal .* up to 0.21.*determinant 1.331"):
+        predict(points, points, scaled, checkpoint="ego-motion")
+    nan = np.eye(4)
+    nan[1, 2] = np.nan
+    with pytest.raises(InputError, match=r"has NaN or inf entries at \[\[1, 2\]\]"):
+        predict(points, points, nan, checkpoint="ego-motion")
 
 
 def test_an_eval_is_complete_only_with_its_report(pairs: tuple[Workspace, Path], monkeypatch: pytest.MonkeyPatch) -> None:

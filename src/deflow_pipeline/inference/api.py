@@ -14,12 +14,15 @@ import torch
 from numpy.typing import NDArray
 
 from deflow_pipeline.contracts.av2log import MAX_COORDINATE_M
-from deflow_pipeline.errors import InputError
+from deflow_pipeline.errors import InputError, PipelineError
 from deflow_pipeline.inference.predictor import resolve_predictor
 from deflow_pipeline.labelling.geometry import SE3
 from deflow_pipeline.labelling.labels import DYNAMIC_THRESHOLD_M
 from deflow_pipeline.training.distributed import select_device
 from deflow_pipeline.workspace import Workspace
+
+#: A larger ego motion between two consecutive sweeps (10 Hz) is a wrong matrix, not a fast car.
+MAX_MOTION_M = 50.0
 
 
 @dataclass(frozen=True)
@@ -39,7 +42,7 @@ def predict(
     ego1_SE3_ego0: NDArray[np.floating] | None = None,
     *,
     checkpoint: str | Path,
-    device: str = "cpu",
+    device: str | torch.device = "cpu",
     workspace: Workspace | None = None,
 ) -> FlowPrediction:
     """Scene flow of ``pc0`` (N0, 3) towards ``pc1`` (N1, 3), both in metres, each in the ego frame of its sweep.
@@ -54,7 +57,8 @@ def predict(
     points1 = _points(pc1, "pc1")
     motion = np.eye(4) if ego1_SE3_ego0 is None else _rigid_transform(ego1_SE3_ego0)
     pc0_ego1 = SE3.from_matrix(motion).transform_points(points0)
-    torch_device = select_device(device)
+    torch_device = select_device(device.type if isinstance(device, torch.device) else device,
+                                 device.index or 0 if isinstance(device, torch.device) else 0)
     predictor = resolve_predictor(str(checkpoint), workspace).to(torch_device)
     device = str(torch_device)
     residual, in_range = predictor.residual_flow(
@@ -65,6 +69,10 @@ def predict(
         1,
     )
     residual_np = residual.cpu().numpy().astype(np.float32)
+    bad = int((~np.isfinite(residual_np).all(axis=1)).sum())
+    if bad:  # as infer refuses its own: a model with damaged (NaN) weights predicts NaN, never a number to use
+        raise PipelineError(f"{predictor.name}: NaN/inf flow for {bad} of {len(residual_np)} points: the checkpoint's "
+                            "weights are not finite (a diverged or damaged model)")
     return FlowPrediction(
         flow_m=(pc0_ego1 - points0 + residual_np).astype(np.float32),
         residual_flow_m=residual_np,
@@ -79,15 +87,24 @@ def _rigid_transform(value: object) -> NDArray[np.float64]:
         motion = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError):
         raise InputError("ego1_SE3_ego0", f"expected a (4, 4) matrix of numbers, got {type(value).__name__} {value!r:.40}") from None
-    if motion.shape != (4, 4) or not np.isfinite(motion).all():
-        raise InputError("ego1_SE3_ego0", f"expected a finite (4, 4) matrix, got shape {motion.shape}")
+    if motion.shape != (4, 4):
+        raise InputError("ego1_SE3_ego0", f"expected a (4, 4) matrix, got shape {motion.shape}")
+    if not np.isfinite(motion).all():
+        raise InputError("ego1_SE3_ego0", f"has NaN or inf entries at {np.argwhere(~np.isfinite(motion)).tolist()}")
+    if np.abs(motion[:3, 3]).max() > MAX_MOTION_M:
+        raise InputError("ego1_SE3_ego0", f"moves the ego vehicle by {np.linalg.norm(motion[:3, 3]):.3g} m between two sweeps "
+                                          f"(at most {MAX_MOTION_M:g} m: about 0.1 s at highway speed is 3 m)")
     rotation = motion[:3, :3]
     if not np.allclose(motion[3], [0.0, 0.0, 0.0, 1.0], atol=1e-9):
         raise InputError("ego1_SE3_ego0", f"last row must be [0, 0, 0, 1], got {motion[3].tolist()}")
-    if not np.allclose(rotation.T @ rotation, np.eye(3), atol=1e-5) or np.linalg.det(rotation) <= 0:
-        raise InputError("ego1_SE3_ego0", "is not a rigid motion: its 3×3 part must be a rotation (orthonormal, "
-                                          f"determinant +1; got determinant {np.linalg.det(rotation):.4g}), not a scale, "
-                                          "shear or reflection")
+    determinant = float(np.linalg.det(rotation))
+    if determinant <= 0:
+        raise InputError("ego1_SE3_ego0", f"is not a rigid motion: its 3×3 part has determinant {determinant:.4g} (a "
+                                          "reflection); a rotation's is +1")
+    off = float(np.abs(rotation.T @ rotation - np.eye(3)).max())
+    if off > 1e-5:
+        raise InputError("ego1_SE3_ego0", f"is not a rigid motion: its 3×3 part is not orthonormal (R^T R differs from "
+                                          f"the identity by up to {off:.3g}: a scale or shear), determinant {determinant:.4g}")
     return motion
 
 
