@@ -205,7 +205,7 @@ def test_infer_refuses_non_finite_predictions_naming_the_pair(pairs: tuple[Works
     torch.save(make_checkpoint(model), tmp_path / "broken.pt")  # written around save_checkpoint's refusal
     run = infer(InferConfig(data=artifact.name, checkpoint=str(tmp_path / "broken.pt")), workspace, CPU)
     assert run.status == "failed" and "submission" not in {p.name for p in run.artifact_path.iterdir() if p.suffix == ".zip"}
-    assert "NaN/inf flow for" in run.failed["log-a"] and "of pair log-a/" in run.failed["log-a"]
+    assert "NaN/inf flow (or beyond float16's 65504 m) for" in run.failed["log-a"] and "of pair log-a/" in run.failed["log-a"]
     # predict() refuses them too, instead of returning NaN flow
     points = np.random.default_rng(0).uniform(-20, 20, (500, 3))
     with pytest.raises(PipelineError, match=r"NaN/inf flow for \d+ of 500 points: the checkpoint's weights are not finite"):

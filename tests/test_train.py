@@ -356,3 +356,11 @@ def test_a_bit_flipped_best_pt_of_the_same_size_and_time_is_refused_by_its_conte
     os.utime(best, ns=(recorded.st_atime_ns, recorded.st_mtime_ns))  # and its time: the cheap check trusts it
     with pytest.raises(InputError, match=r"best.pt: content changed since the training wrote it"):
         resolve_predictor(f"{reference.artifact_id}:best", Workspace.at(Store(store), workspace / "data_manifest.yaml"))
+
+
+@pytest.mark.slow
+def test_a_run_whose_steps_were_mostly_skipped_is_not_complete(workspace: Path) -> None:
+    store = copy_store(workspace, "diverged")
+    config = TrainConfig.model_validate({**TRAIN, "learning_rate": 1.0, "grad_clip_norm": None, "val_data": None})
+    run = train(config, Workspace.at(Store(store), workspace / "data_manifest.yaml"), RunOptions(device="cpu", workers=0))
+    assert run.status != "complete" and "training diverged" in run.failed["model"], run.failed

@@ -221,10 +221,12 @@ class _LogPredictor:
             offsets = np.cumsum([0] + [len(pair.pc0_ego1_m) for pair in pairs])
             for b, pair in enumerate(pairs):
                 pair_residual = residual_np[offsets[b] : offsets[b + 1]]
-                bad = int((~np.isfinite(pair_residual).all(axis=1)).sum())
+                # Finite in float32 is not enough: the submission files are float16, whose largest value is 65504 m.
+                bad = int((~np.isfinite(pair_residual.astype(np.float16)).all(axis=1)).sum())
                 if bad:
-                    raise PipelineError(f"{self.predictor.name}: NaN/inf flow for {bad} of {len(pair_residual)} points of pair "
-                                        f"{pair.log_id}/{pair.timestamp_ns_0}: nothing is written for this log")
+                    raise PipelineError(f"{self.predictor.name}: NaN/inf flow (or beyond float16's 65504 m) for {bad} of "
+                                        f"{len(pair_residual)} points of pair {pair.log_id}/{pair.timestamp_ns_0}: nothing is "
+                                        "written for this log (a diverged or damaged model)")
                 full = full_flow(pair, pair_residual, self.raw_split_dir) if self.raw_split_dir is not None else None
                 yield pair, PairPrediction(
                     timestamp_ns_0=pair.timestamp_ns_0,

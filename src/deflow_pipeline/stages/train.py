@@ -373,6 +373,11 @@ class _Training:
         """The finished run's files in place (a fresh run replaces the old one only now), and its record."""
         config, ctx = self.config, self.ctx
         steps_done = max(state.step, self.total_steps)
+        ran = steps_done - (state.resumed_from or 0)
+        if ran > 0 and state.skipped_steps * 2 > ran:  # not a trained model: never complete, never read downstream
+            raise PipelineError(
+                f"training diverged: {state.skipped_steps} of the {ran} steps of this run had a non-finite loss or gradient "
+                f"and were skipped; lower learning_rate (or set grad_clip_norm) and train again with --force")
         if ctx.is_main and self.validator is None:
             checkpointer.save_best(model, steps_done)
         names = ("checkpoints/last.pt", "checkpoints/best.pt", METRICS_FILE, RUN_CONFIG_FILE)
