@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 from pathlib import Path
 
 import pytest
@@ -159,3 +160,22 @@ def test_a_record_copied_over_another_items_record_is_not_taken_as_done(tmp_path
     with artifact.lock():
         manifest = artifact.update_manifest(["a", "b"])
     assert manifest.items["a"].status == "done" and manifest.items["b"].status == "missing"
+
+
+def test_a_worker_tells_a_live_run_from_a_killed_one_a_reaped_one_and_a_zombie() -> None:
+    import subprocess
+    import sys
+    import time
+
+    from deflow_pipeline.kernel import process_alive
+
+    assert process_alive(os.getpid())
+    reaped = subprocess.Popen([sys.executable, "-c", "pass"])
+    reaped.wait()
+    assert not process_alive(reaped.pid)
+    zombie = subprocess.Popen([sys.executable, "-c", "pass"])  # exits, not waited for: a zombie
+    deadline = time.monotonic() + 30
+    while process_alive(zombie.pid) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert not process_alive(zombie.pid)  # killed (or exited) and not yet reaped: not alive for its workers
+    zombie.wait()

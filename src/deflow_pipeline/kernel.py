@@ -320,7 +320,7 @@ def guarded(artifact: Artifact, noun: str, item: str, work: ItemWork, force: boo
     one that waited skips an item the other finished, unless ``force``.
     """
     if parent_pid is not None and parent_pid != os.getpid():
-        _exit_with_parent()
+        _exit_with_parent(parent_pid)
     with contextlib.ExitStack() as held:
         try:
             held.enter_context(artifact.item_lock(item, wait=wait))
@@ -346,20 +346,39 @@ def guarded(artifact: Artifact, noun: str, item: str, work: ItemWork, force: boo
 _watching_parent = False
 
 
-def _exit_with_parent() -> None:
-    """In a worker process: end it when its parent dies (a killed run must not leave workers writing)."""
+def _exit_with_parent(parent_pid: int) -> None:
+    """In a worker process: end it when the run that started it (``parent_pid``, recorded before the workers
+    were made) dies: a killed run must not leave workers writing. The pid is the one recorded, not the worker's
+    parent now: a worker whose run was killed before its first item is already reparented (to PID 1 or a
+    subreaper), and watching that would watch forever."""
     global _watching_parent
     if _watching_parent:
         return
     _watching_parent = True
-    parent = os.getppid()
 
     def watch() -> None:
-        while os.getppid() == parent:
+        while process_alive(parent_pid):
             time.sleep(0.5)
-        os._exit(70)  # the parent is gone: stop now; what this worker was writing stays a temporary
+        os._exit(70)  # the run is gone: stop now; what this worker was writing stays a temporary
 
+    if not process_alive(parent_pid):
+        os._exit(70)
     threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
+
+
+def process_alive(pid: int) -> bool:
+    """Whether process ``pid`` runs (a zombie, killed and not yet reaped, does not)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's process: it exists
+        return True
+    try:
+        state = (Path("/proc") / str(pid) / "stat").read_text().rsplit(")", 1)[1].split()[0]
+    except (OSError, IndexError):
+        return True  # no /proc (not Linux): the signal test is all there is
+    return state != "Z"
 
 
 def describe(run: StageRun) -> str:
