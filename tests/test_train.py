@@ -364,3 +364,20 @@ def test_a_run_whose_steps_were_mostly_skipped_is_not_complete(workspace: Path) 
     config = TrainConfig.model_validate({**TRAIN, "learning_rate": 1.0, "grad_clip_norm": None, "val_data": None})
     run = train(config, Workspace.at(Store(store), workspace / "data_manifest.yaml"), RunOptions(device="cpu", workers=0))
     assert run.status != "complete" and "training diverged" in run.failed["model"], run.failed
+
+
+@pytest.mark.slow
+def test_a_garbage_line_in_the_log_never_costs_the_trained_checkpoints(reference, workspace: Path) -> None:
+    store = workspace / "garbage-log"
+    shutil.copytree(workspace / "reference", store, symlinks=True)
+    artifact = store / "train" / reference.artifact_id
+    best, last = (artifact / "checkpoints" / name for name in ("best.pt", "last.pt"))
+    before = best.read_bytes(), last.read_bytes()
+    with open(artifact / "metrics.jsonl", "a") as handle:
+        handle.write('{"kind": "train", "step": \x00garbage\n')  # a torn or tampered last line
+    again = train(TrainConfig.model_validate(TRAIN), Workspace.at(Store(store), workspace / "data_manifest.yaml"),
+                  RunOptions(device="cpu", workers=0))
+    assert again.status == "complete", again.failed
+    assert (best.read_bytes(), last.read_bytes()) == before  # nothing was trained again
+    steps = [m["step"] for m in read_metrics(artifact) if m["kind"] == "train"]
+    assert steps == list(range(1, 13))

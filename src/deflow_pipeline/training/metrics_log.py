@@ -7,10 +7,13 @@ log of an interrupted and resumed run equals that of an uninterrupted one.
 from __future__ import annotations
 
 import json
+import logging
 from pathlib import Path
 from typing import Any
 
 from deflow_pipeline.store import atomic_write_text, json_text
+
+log = logging.getLogger(__name__)
 
 METRICS_FILE = "metrics.jsonl"
 
@@ -30,14 +33,34 @@ def truncate_metrics(path: Path, step: int) -> None:
     def keep(entry: dict[str, Any]) -> bool:
         return entry["step"] < step or (entry["step"] == step and entry["kind"] != "start")
 
-    kept = [line for line in path.read_text().splitlines() if line.strip() and keep(json.loads(line))]
+    kept = [json_text(entry, indent=None) for entry in _entries(path) if keep(entry)]
     atomic_write_text(path, "".join(line + "\n" for line in kept))
 
 
 def read_metrics(artifact_path: Path) -> list[dict[str, Any]]:
     """Every entry of a train artifact's metrics log, in order (none if it has no log)."""
     path = Path(artifact_path) / METRICS_FILE
-    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()] if path.is_file() else []
+    return _entries(path) if path.is_file() else []
+
+
+def _entries(path: Path) -> list[dict[str, Any]]:
+    """The log's entries; a line that is not one (torn by a kill mid-write, garbage appended) is left out with a
+    warning, never a reason to lose the run: the checkpoints, not the log, hold the training."""
+    entries, bad = [], 0
+    for line in path.read_text(errors="replace").splitlines():
+        if not line.strip():
+            continue
+        try:
+            entry = json.loads(line)
+        except ValueError:
+            entry = None
+        if isinstance(entry, dict) and isinstance(entry.get("step"), int) and isinstance(entry.get("kind"), str):
+            entries.append(entry)
+        else:
+            bad += 1
+    if bad:
+        log.warning("%s: %d line(s) are not log entries (left out)", path, bad)
+    return entries
 
 
 __all__ = ["METRICS_FILE", "append_metrics", "read_metrics", "truncate_metrics"]
