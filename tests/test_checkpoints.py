@@ -123,5 +123,22 @@ def test_checkpoints_load_with_weights_only(tmp_path: Path) -> None:
         torch.testing.assert_close(loaded.state_dict()[key], value)
     assert payload["points_frame"] == "ego" and not loaded.training
     torch.save({**make_checkpoint(model), "extra": NotATensor()}, tmp_path / "pickled.pt")
-    with pytest.raises(InputError, match="not a readable checkpoint"):
+    with pytest.raises(InputError, match="holds objects beyond tensors and plain data"):
         load_model(tmp_path / "pickled.pt")  # arbitrary pickled objects are refused
+
+
+class _RunsCode:
+    def __reduce__(self):  # unpickled, this would call os.getcwd: any callable could be here
+        return (os.getcwd, ())
+
+
+def test_a_checkpoint_holding_code_is_refused_without_advice_to_load_it_unsafely(tmp_path: Path) -> None:
+    from deflow_pipeline.errors import InputError
+    from deflow_pipeline.model.checkpoints import import_authors_checkpoint, read_checkpoint
+
+    path = tmp_path / "their.pt"
+    torch.save({"state_dict": {"model.x": torch.zeros(1)}, "hook": _RunsCode()}, path)
+    for reader in (read_checkpoint, lambda p: import_authors_checkpoint(p, "ego")):
+        with pytest.raises(InputError) as error:
+            reader(path)
+        assert "never unpickled here" in str(error.value) and "weights_only" not in str(error.value)

@@ -13,6 +13,7 @@ while older releases and this project use the ego frame.
 
 from __future__ import annotations
 
+import pickle
 import shutil
 from pathlib import Path
 from typing import Any, Literal
@@ -68,15 +69,25 @@ def make_checkpoint(
     }
 
 
+def _safe_load(path: Path) -> Any:
+    """``torch.load`` with ``weights_only=True`` (tensors and plain data only), its errors as one line. A file
+    that holds other objects is refused as such, without torch's own advice to load it unsafely: a checkpoint
+    from elsewhere that needs code to be run is exactly what must not be loaded."""
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError:
+        raise InputError(path, "not a checkpoint this project reads: it holds objects beyond tensors and plain data, "
+                               "which are never unpickled here (they could run code)") from None
+    except Exception as error:  # torch raises many types for bad files; all mean "not a checkpoint we read"
+        raise InputError(path, f"not a readable checkpoint ({type(error).__name__}: {str(error)[:200]})") from None
+
+
 def read_checkpoint(path: Path) -> dict[str, Any]:
     """Read one of our checkpoints (``weights_only=True``), with clear errors."""
     path = Path(path)
     if not path.is_file():
         raise InputError(path, "checkpoint not found")
-    try:
-        payload = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as error:  # torch raises many types for bad files; all mean "not a checkpoint we read"
-        raise InputError(path, f"not a readable checkpoint ({type(error).__name__}: {str(error)[:200]})") from None
+    payload = _safe_load(path)
     if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
         raise InputError(path, "not a deflow-pipeline checkpoint (import the authors' .ckpt with import-checkpoint)")
     if payload.get("format_version") != CHECKPOINT_FORMAT_VERSION:
@@ -170,10 +181,7 @@ def import_authors_checkpoint(path: Path, points_frame: PointsFrame) -> dict[str
     path = Path(path)
     if not path.is_file():
         raise InputError(path, "checkpoint not found")
-    try:
-        raw = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as error:  # see read_checkpoint
-        raise InputError(path, f"not a readable checkpoint ({type(error).__name__}: {str(error)[:200]})") from None
+    raw = _safe_load(path)
     if not isinstance(raw, dict) or not isinstance(raw.get("state_dict"), dict):
         raise InputError(path, "not a PyTorch Lightning checkpoint: no 'state_dict'")
     theirs = {key.removeprefix("model."): value for key, value in raw["state_dict"].items() if key.startswith("model.")}
