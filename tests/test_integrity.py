@@ -131,6 +131,17 @@ def test_verify_finds_damage_the_cheap_check_cannot_see(pairs: tuple[Workspace, 
     redone = preprocess(CONFIG, workspace)
     assert redone.processed == ("log-b",) and redone.status == "complete"
     assert CliRunner().invoke(main, [*store, "verify", artifact.name]).exit_code == 0
+    # a folder copied by hand inside the store: reported, and the rest is still checked
+    copy = artifact.with_name(artifact.name + ".bak")
+    shutil.copytree(artifact, copy)
+    try:
+        checked = CliRunner().invoke(main, [*store, "verify"])
+        assert checked.exit_code == 1 and f"{artifact.name}.bak: NOT AN ARTIFACT" in checked.output, checked.output
+        assert f"preprocess {artifact.name}: ok" in checked.output
+        listing = CliRunner().invoke(main, [*store, "artifacts"])
+        assert f"{artifact.name}.bak (a copy of {artifact.name}: not an artifact)" in listing.output
+    finally:
+        shutil.rmtree(copy)
 
 
 @pytest.mark.slow

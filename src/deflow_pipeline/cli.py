@@ -524,6 +524,11 @@ def verify(workspace: Workspace, artifact_ids: tuple[str, ...], stage: str | Non
                        f"(the stage's next run rebuilds it from the item records)")
             damaged += 1
             continue
+        if summary.path.name != summary.id:  # a folder copied by hand (ID.bak): not an artifact of the store
+            click.echo(f"{summary.stage} {summary.path.name}: NOT AN ARTIFACT: its manifest is artifact {summary.id}'s "
+                       "(a copy of its folder?); move it out of the store")
+            damaged += 1
+            continue
         artifact = store.existing(summary.path)
         with artifact.lock():
             report = artifact.verify()
@@ -607,7 +612,8 @@ def artifacts(workspace: Workspace, stage: str | None) -> None:
         return
     header = ("STAGE", "ID", "NAME", "STATUS", "SIZE", "CREATED", "INPUT")
     table = [header] + [
-        (s.stage, s.id, s.name or "-", s.status, _human_bytes(s.size_bytes), s.created, s.description) for s in rows
+        (s.stage, s.id if s.path.name == s.id else f"{s.path.name} (a copy of {s.id}: not an artifact)", s.name or "-",
+         s.status, _human_bytes(s.size_bytes), s.created, s.description) for s in rows
     ]
     widths = [max(len(row[i]) for row in table) for i in range(len(header))]
     for row in table:
