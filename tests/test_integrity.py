@@ -623,3 +623,18 @@ def test_an_empty_official_mask_archive_is_refused(pairs: tuple[Workspace, Path]
         pass
     with pytest.raises(InputError, match="empty.zip: holds no masks"):
         infer(InferConfig(data=artifact.name, checkpoint="ego-motion", mask_file=str(tmp_path / "empty.zip")), workspace, CPU)
+
+
+def test_a_hand_edited_manifest_is_not_trusted_by_a_consumer(pairs: tuple[Workspace, Path]) -> None:
+    workspace, artifact = pairs
+    manifest_path = artifact / "manifest.json"
+    original = manifest_path.read_text()
+    edited = json.loads(original)
+    item = next(iter(edited["items"]))
+    edited["items"][item]["details"]["num_pairs"] += 6  # valid JSON, a valid manifest: a lie about the content
+    try:
+        manifest_path.write_text(json.dumps(edited, indent=2, sort_keys=True))
+        with pytest.raises(InputError, match=r"manifest.json: does not match the artifact's item records"):
+            infer(InferConfig(data=artifact.name, checkpoint="ego-motion"), workspace, CPU)
+    finally:
+        manifest_path.write_text(original)

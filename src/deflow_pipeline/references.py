@@ -72,6 +72,12 @@ def checked_input(path: Path, workspace: Workspace, command: str) -> InputArtifa
     if damaged:
         raise InputError(path, f"{len(damaged)} file(s) changed since they were recorded, first {damaged[0]}. "
                                f"Run `deflow-pipeline verify {artifact.id}`, then `{command}` to redo them")
+    # The manifest sums up the item records, which are the truth: a manifest that says otherwise (edited by hand)
+    # would enter every downstream id through its digest.
+    rebuilt = workspace.store.existing(path).update_manifest(list(manifest.items), write=False)
+    if {item: state.to_json() for item, state in rebuilt.items.items()} != {item: state.to_json() for item, state in manifest.items.items()}:
+        raise InputError(path / "manifest.json", "does not match the artifact's item records (edited by hand?): run "
+                                                 f"`{command}`, which rebuilds it from them")
     return artifact
 
 
