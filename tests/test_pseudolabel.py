@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import shutil
@@ -122,6 +123,14 @@ def test_bad_logs_fail_alone_with_their_reason(make_dataset: DatasetFactory, tmp
     assert result.status == "failed" and result.processed == ("long",)
     assert "has 3 sweep(s); a DUFOMap map needs at least min_sweeps = 5" in result.failed["short"]
     assert "calibration/egovehicle_SE3_sensor.feather: missing" in result.failed["uncalibrated"]
+    # A SeFlow run on these incomplete labels, allowed: it trains on the log that has them, and records why.
+    allowed = dataclasses.replace(ws, allow_incomplete=True)
+    config = TrainConfig.model_validate({"train_data": "synthetic/val", "model": MODEL, "loss": "seflow", "epochs": 1,
+                                         "effective_batch_size": 1, "batch_size_per_device": 1, "log_every_steps": 1})
+    run = train(config, allowed, RunOptions(device="cpu", workers=0))
+    assert run.status == "complete", run.failed
+    assert run.manifest.items["model"].details["steps"] == 5  # the long log's 5 pairs, not the 12 of all three logs
+    assert run.manifest.items["model"].details["incomplete_inputs"] == [f"pseudolabel {result.artifact_id}: failed"]
     # Nothing integrated (a range no point has): no dynamic point, no cluster, and a complete artifact.
     empty = pseudolabel(PseudolabelConfig(data="synthetic/val", dufomap=DufomapSettings(min_range_m=0.0, max_range_m=0.5),
                                           min_sweeps=2), ws)

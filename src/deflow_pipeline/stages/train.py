@@ -205,9 +205,15 @@ class _Training:
         self.train_path, self.val_path = train_path, val_path
         if target.context.pseudolabels is not None:
             # Self-supervised: the pairs without any flow label (the split may have none), and the pseudo-labels.
-            self.train_set = PairDataset(train_path, NO_PARTS, pseudolabels=target.context.pseudolabels.path)
+            labelled = target.context.pseudolabels
+            # An incomplete pseudolabel artifact (--allow-incomplete): train on the logs it has labels for, and say so.
+            logs = labelled.manifest.items_with("done") if labelled.manifest.status != "complete" else None
+            if logs is not None:
+                log.warning("train: pseudo-labels of %d of %d logs are done (%s): training on those logs only",
+                            len(logs), len(labelled.manifest.items), labelled.path)
+            self.train_set = PairDataset(train_path, NO_PARTS, pseudolabels=labelled.path, logs=logs)
             if len(self.train_set) == 0:
-                raise InputError(train_path, "train data has no pairs")
+                raise InputError(train_path, "train data has no pairs" + (" with pseudo-labels" if logs is not None else ""))
         else:
             self.train_set = PairDataset(train_path)
             check_labelled(self.train_set, "train")
@@ -392,7 +398,8 @@ class _Training:
                    "effective_batch_size": self.batches.effective_batch, "world_size": ctx.world_size,
                    "accumulation_steps": self.accumulation, "parameters": count_parameters(model),
                    "validated_at": state.last_validated, "skipped_steps": state.skipped_steps,
-                   "incomplete_inputs": [f"preprocess {data.id}: {data.manifest.status}" for data in (self.plan.train, self.plan.val)
+                   "incomplete_inputs": [f"{data.manifest.stage} {data.id}: {data.manifest.status}"
+                                         for data in (self.plan.train, self.plan.val, self.plan.pseudolabels)
                                          if data is not None and data.manifest.status != "complete"]}
         return files, details
 

@@ -114,14 +114,17 @@ class PairDataset(Dataset[dict[str, Any]]):
     counts are writes), an array's pages stay shared with the parent (``bench/loader.py`` measures both).
     """
 
-    def __init__(self, artifact_path: Path, parts: Collection[PairPart] = LABELS_ONLY, pseudolabels: Path | None = None) -> None:
+    def __init__(self, artifact_path: Path, parts: Collection[PairPart] = LABELS_ONLY, pseudolabels: Path | None = None,
+                 logs: Collection[str] | None = None) -> None:
         """``parts``: what to read of each pair beyond its points (:func:`~deflow_pipeline.contracts.pairs.read_pair`):
         training its labels, validation everything, inference and self-supervised training nothing.
-        ``pseudolabels``: a pseudolabel artifact of these pairs, read beside them."""
+        ``pseudolabels``: a pseudolabel artifact of these pairs, read beside them; ``logs``: only these logs' pairs."""
         self.artifact_path = Path(artifact_path)
         self.parts = frozenset(parts)
         self.pseudolabels = Path(pseudolabels) if pseudolabels is not None else None
         index = read_index(self.artifact_path)
+        if logs is not None:  # only these logs' pairs (those an incomplete pseudolabel artifact has labels for)
+            index = index[index["log_id"].astype(str).isin(set(logs))].reset_index(drop=True)
         self.files, file_numbers = np.unique(np.asarray(index["file"], dtype=str), return_inverse=True)
         self.file_numbers = file_numbers.astype(np.int32)
         self.groups = np.asarray(index["group"], dtype=np.bytes_)
