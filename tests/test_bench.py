@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 from pathlib import Path
 
@@ -21,7 +22,8 @@ def test_the_gpu_check_runs_on_cpu_and_reports_every_part(tmp_path: Path) -> Non
     out = tmp_path / "check.json"
     done = subprocess.run([str(REPO / "bench" / "gpu_check.sh"), "--quick", "--device", "cpu", "--train-seconds", "2",
                            "--data-manifest", str(manifest), "--demo-dataset", "tiny", "--store", str(tmp_path / "store"),
-                           "--out", str(out)], capture_output=True, text=True, timeout=600, cwd=tmp_path)
+                           "--out", str(out)], capture_output=True, text=True, timeout=1300, cwd=tmp_path,
+                          env={**os.environ, "GPU_CHECK_TIMEOUT_S": "1200"})  # its budget is a GPU session's; here a loaded CPU
     assert done.returncode == 0, done.stderr[-3000:]
     printed = json.loads(done.stdout)
     assert printed == json.loads(out.read_text())
