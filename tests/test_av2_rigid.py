@@ -20,6 +20,7 @@ from conftest import DATA_ROOT, VAL_LOG
 from kornia.geometry.linalg import transform_points
 
 from deflow_pipeline.contracts.av2log import AV2Log
+from deflow_pipeline.geometry import SweepRows
 from deflow_pipeline.labelling.av2_rigid import (
     city_points_float32,
     city_SE3_ego_float32,
@@ -27,7 +28,6 @@ from deflow_pipeline.labelling.av2_rigid import (
     is_dynamic_float32,
     rigid_flow_float32,
 )
-from deflow_pipeline.labelling.geometry import SweepRows
 from deflow_pipeline.labelling.labels import DYNAMIC_THRESHOLD_M
 
 

@@ -14,7 +14,7 @@ from av2.torch.structures.utils import SE3_from_frame
 from scipy.spatial.transform import Rotation
 
 from deflow_pipeline.contracts.av2log import Cuboids
-from deflow_pipeline.labelling.geometry import SE3
+from deflow_pipeline.geometry import SE3
 from deflow_pipeline.labelling.labels import scene_flow_labels
 
 CATEGORIES = ["REGULAR_VEHICLE", "PEDESTRIAN", "BICYCLIST", "BUS", "BOX_TRUCK", "WHEELED_DEVICE"]
@@ -70,7 +70,7 @@ def make_scene(seed: int) -> tuple[pd.DataFrame, pd.DataFrame, pd.DataFrame, dic
 def ours(points: pd.DataFrame, cuboids0: pd.DataFrame, cuboids1: pd.DataFrame, city0: dict, city1: dict):
     def to_cuboids(frame: pd.DataFrame) -> Cuboids:
         from deflow_pipeline.contracts.av2log import CATEGORY_TO_INDEX
-        from deflow_pipeline.labelling.geometry import quaternions_to_rotations
+        from deflow_pipeline.geometry import quaternions_to_rotations
 
         return Cuboids(
             track_uuid=tuple(frame["track_uuid"]),

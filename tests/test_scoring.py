@@ -55,8 +55,8 @@ def test_a_given_truth_replaces_the_pairs_own_and_sees_the_evaluated_points(pair
 def test_the_metric_names_are_the_keys_av2_and_validation_write_and_the_configs_accept(pair: FramePair) -> None:
     from typing import get_args
 
-    from deflow_pipeline.metrics.names import MetricName
     from deflow_pipeline.metrics.official import summarize
+    from deflow_pipeline.settings.metric_names import MetricName
     from deflow_pipeline.settings.training import LOWER_IS_BETTER, BestMetric
 
     scoring = scoring_pair_of(pair)

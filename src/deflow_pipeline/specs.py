@@ -23,7 +23,6 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 from deflow_pipeline.config import StageConfig, content_hash
 from deflow_pipeline.datasets import Dataset
 from deflow_pipeline.errors import InputError
-from deflow_pipeline.metrics.names import MetricName
 from deflow_pipeline.model.config import InvalidPoints, LossName, ModelConfig, WeightInit
 from deflow_pipeline.settings.formats import (
     BOUNDING_BOX_EXPANSION_M,
@@ -33,6 +32,7 @@ from deflow_pipeline.settings.formats import (
     PSEUDOLABELS_SCHEMA_VERSION,
     Compression,
 )
+from deflow_pipeline.settings.metric_names import MetricName
 from deflow_pipeline.settings.pseudolabels import ClusterSettings, DufomapSettings
 from deflow_pipeline.settings.training import AugmentConfig, BestMetric, ValSubset
 from deflow_pipeline.store import ArtifactSpec, InputArtifact, file_sha256, json_safe, write_json

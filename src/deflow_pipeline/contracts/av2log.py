@@ -22,7 +22,7 @@ from av2.map.map_api import GroundHeightLayer
 from numpy.typing import NDArray
 
 from deflow_pipeline.errors import InputError
-from deflow_pipeline.labelling.geometry import SE3, quaternions_to_rotations
+from deflow_pipeline.geometry import SE3, quaternions_to_rotations
 
 LIDAR_SUBDIR = Path("sensors") / "lidar"
 POSES_FILE = "city_SE3_egovehicle.feather"

@@ -21,7 +21,7 @@ from numpy.typing import NDArray
 
 from deflow_pipeline.contracts.logfile import LogFileFormat
 from deflow_pipeline.errors import InputError, PipelineError
-from deflow_pipeline.labelling.geometry import SE3, SweepRows
+from deflow_pipeline.geometry import SE3, SweepRows
 from deflow_pipeline.settings.formats import DEFAULT_COMPRESSION, PAIRS_SCHEMA_VERSION, Compression
 
 INDEX_FILE = "index.parquet"

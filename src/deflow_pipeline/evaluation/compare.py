@@ -12,7 +12,7 @@ import pandas as pd
 
 from deflow_pipeline.evaluation.report import markdown_table
 from deflow_pipeline.evaluation.summary import METRICS_FILE, EvalSummary
-from deflow_pipeline.metrics.names import MetricName
+from deflow_pipeline.settings.metric_names import MetricName
 from deflow_pipeline.store import Store
 
 #: The columns compared: the paper's table, and the 2024 challenge's metric.

@@ -29,8 +29,8 @@ import numpy as np  # noqa: E402
 from numpy.typing import NDArray  # noqa: E402
 
 from deflow_pipeline.evaluation.summary import DistanceBin  # noqa: E402
-from deflow_pipeline.metrics.names import MetricName  # noqa: E402
 from deflow_pipeline.metrics.selection import best_validation  # noqa: E402
+from deflow_pipeline.settings.metric_names import MetricName  # noqa: E402
 from deflow_pipeline.store import atomic_path  # noqa: E402
 
 BACKGROUND = "#1b1b1b"

@@ -35,10 +35,11 @@ from deflow_pipeline.evaluation.figures import (
 )
 from deflow_pipeline.evaluation.run_predictions import log_predictions
 from deflow_pipeline.evaluation.summary import EvalSummary, EvaluatedRun
-from deflow_pipeline.metrics.bucketed import CHALLENGE_GROUND_THRESHOLD_M, CHALLENGE_RANGE_XYZ_M, META_CLASSES
-from deflow_pipeline.metrics.names import MetricName
+from deflow_pipeline.metrics.bucketed import CHALLENGE_RANGE_XYZ_M, META_CLASSES
 from deflow_pipeline.metrics.official import HEADLINE
 from deflow_pipeline.metrics.scoring import evaluation_points_of
+from deflow_pipeline.settings.formats import CHALLENGE_GROUND_THRESHOLD_M
+from deflow_pipeline.settings.metric_names import MetricName
 from deflow_pipeline.specs import EGO_MOTION, EVAL_SCHEMA_VERSION, EvalConfig
 from deflow_pipeline.store import InputArtifact, atomic_path, atomic_write_text, read_manifest_file, write_json
 from deflow_pipeline.training.metrics_log import read_metrics

@@ -29,8 +29,8 @@ from numpy.typing import NDArray
 from deflow_pipeline.contracts.av2log import LIDAR_SUBDIR, read_lidar_sweep
 from deflow_pipeline.contracts.pairs import FramePair
 from deflow_pipeline.errors import InputError, PipelineError
+from deflow_pipeline.geometry import SweepRows
 from deflow_pipeline.labelling.av2_rigid import rigid_flow_float32
-from deflow_pipeline.labelling.geometry import SweepRows
 from deflow_pipeline.labelling.labels import DYNAMIC_THRESHOLD_M
 from deflow_pipeline.metrics.official import GroundTruthRows, SubmittedRows, official_subset, submission_rows
 from deflow_pipeline.metrics.scoring import evaluation_points_of

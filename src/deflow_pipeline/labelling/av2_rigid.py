@@ -32,7 +32,7 @@ from av2.torch.structures.utils import SE3_from_frame
 from kornia.geometry.linalg import transform_points
 from numpy.typing import NDArray
 
-from deflow_pipeline.labelling.geometry import SweepRows
+from deflow_pipeline.geometry import SweepRows
 
 
 def _as_sweep(values: NDArray[np.floating], rows: SweepRows | None, what: str) -> torch.Tensor:

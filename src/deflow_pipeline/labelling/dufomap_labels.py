@@ -28,7 +28,7 @@ from numpy.typing import NDArray
 
 from deflow_pipeline.contracts.av2log import AV2Log
 from deflow_pipeline.errors import InputError
-from deflow_pipeline.labelling.geometry import SE3
+from deflow_pipeline.geometry import SE3
 from deflow_pipeline.settings.pseudolabels import ClusterSettings, DufomapSettings
 
 CALIBRATION_FILE = Path("calibration") / "egovehicle_SE3_sensor.feather"

@@ -11,22 +11,34 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
 from deflow_pipeline.contracts.av2log import AV2Log, LidarSweep, NonFinitePolicy
 from deflow_pipeline.contracts.pairs import Av2Truth, Challenge2024Points, FramePair, PairLabels, moved_points
+from deflow_pipeline.geometry import SE3, SweepRows
 from deflow_pipeline.labelling.av2_rigid import (
     city_points_float32,
     city_SE3_ego_float32,
     ego1_SE3_ego0_float32,
     rigid_flow_float32,
 )
-from deflow_pipeline.labelling.geometry import SE3, SweepRows
 from deflow_pipeline.labelling.labels import FlowLabels, scene_flow_labels
-from deflow_pipeline.metrics.bucketed import CHALLENGE_GROUND_THRESHOLD_M
-from deflow_pipeline.specs import PreprocessConfig
+from deflow_pipeline.settings.formats import CHALLENGE_GROUND_THRESHOLD_M
+
+
+class PairRecipe(Protocol):
+    """The settings the builder reads (a ``PreprocessConfig`` has them; the library needs no stage config)."""
+
+    @property
+    def ground_height_threshold_m(self) -> float: ...
+
+    @property
+    def cuboid_expansion_m(self) -> float: ...
+
+    @property
+    def nonfinite_points(self) -> NonFinitePolicy: ...
 
 
 @dataclass(frozen=True)
@@ -42,7 +54,7 @@ class _PreparedSweep:
         return SweepRows(self.sweep.row_index, self.sweep.num_points_raw)
 
 
-def _prepare(av2_log: AV2Log, timestamp_ns: int, config: PreprocessConfig) -> _PreparedSweep:
+def _prepare(av2_log: AV2Log, timestamp_ns: int, config: PairRecipe) -> _PreparedSweep:
     nonfinite: NonFinitePolicy = config.nonfinite_points
     sweep = av2_log.read_sweep(timestamp_ns, nonfinite=nonfinite)
     city_SE3_ego = av2_log.city_SE3_ego(timestamp_ns)
@@ -57,7 +69,7 @@ def _prepare(av2_log: AV2Log, timestamp_ns: int, config: PreprocessConfig) -> _P
                           keep=~is_ground, is_ground_2024=is_ground_2024)
 
 
-def iter_log_pairs(av2_log: AV2Log, config: PreprocessConfig, counters: dict[str, int] | None = None) -> Iterator[FramePair]:
+def iter_log_pairs(av2_log: AV2Log, config: PairRecipe, counters: dict[str, int] | None = None) -> Iterator[FramePair]:
     """The log's consecutive pairs, one at a time; each sweep is read and ground-tested once."""
     timestamps = [int(t) for t in av2_log.sweep_timestamps_ns]
     previous: _PreparedSweep | None = None
@@ -116,4 +128,4 @@ def _av2_truth(labels: FlowLabels) -> Av2Truth:
     return Av2Truth(labels.flow_av2_m.astype(np.float16), labels.is_dynamic_av2)
 
 
-__all__ = ["iter_log_pairs"]
+__all__ = ["PairRecipe", "iter_log_pairs"]

@@ -31,8 +31,8 @@ from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
 from deflow_pipeline.contracts.av2log import Cuboids
+from deflow_pipeline.geometry import SE3
 from deflow_pipeline.labelling.av2_rigid import SweepRows, is_dynamic_float32
-from deflow_pipeline.labelling.geometry import SE3
 from deflow_pipeline.settings.formats import BOUNDING_BOX_EXPANSION_M
 
 #: av2's dynamic threshold on ``||flow - rigid flow||``: 0.05 m per 0.1 s pair, i.e. 0.5 m/s. The one

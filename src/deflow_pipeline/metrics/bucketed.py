@@ -37,9 +37,8 @@ from numpy.typing import NDArray
 from deflow_pipeline.contracts.pairs import Challenge2024Points
 
 DISTANCE_LIMIT_M = 35.0  # strict: ||xy||∞ < 35 m, ego frame of t1
-#: The challenge loader's ground rule (its GROUND_HEIGHT_THRESHOLD, nearest raster cell) and range (its
-#: DEFAULT_POINT_CLOUD_RANGE, strict bounds, ego frame of t1).
-CHALLENGE_GROUND_THRESHOLD_M = 0.4
+#: The challenge loader's range (its DEFAULT_POINT_CLOUD_RANGE, strict bounds, ego frame of t1); its ground rule
+#: is settings.formats.CHALLENGE_GROUND_THRESHOLD_M (preprocess applies it).
 CHALLENGE_RANGE_XYZ_M = (48.0, 48.0, 2.5)
 #: Bucket edges in metres per pair (0.1 s): 51 edges from 0 to 2.0 (20 m/s), then one bucket above.
 SPEED_EDGES_M = np.concatenate([np.linspace(0.0, 2.0, 51), [np.inf]])

@@ -29,10 +29,10 @@ from av2.evaluation.scene_flow.constants import FOREGROUND_BACKGROUND_BREAKDOWN
 from av2.evaluation.scene_flow.eval import compute_metrics, results_to_dict
 from numpy.typing import NDArray
 
+from deflow_pipeline.geometry import SweepRows
 from deflow_pipeline.labelling.av2_rigid import rigid_flow_float32
-from deflow_pipeline.labelling.geometry import SweepRows
 from deflow_pipeline.labelling.labels import DYNAMIC_THRESHOLD_M
-from deflow_pipeline.metrics.names import MetricName
+from deflow_pipeline.settings.metric_names import MetricName
 
 EVAL_RANGE_M = 50.0  # av2.evaluation.scene_flow.utils.compute_eval_point_mask
 CLOSE_RANGE_M = 35.0  # av2's CLOSE_DISTANCE_THRESHOLD: "close" = inside the 70 m × 70 m box

@@ -18,7 +18,7 @@ import pandas as pd
 from numpy.typing import NDArray
 
 from deflow_pipeline.contracts.pairs import Av2Truth, Challenge2024Points, FramePair, PairLabels
-from deflow_pipeline.labelling.geometry import SweepRows
+from deflow_pipeline.geometry import SweepRows
 from deflow_pipeline.metrics.bucketed import ChallengePoints, bucket_stats, challenge_points
 from deflow_pipeline.metrics.official import (
     EvaluationPoints,

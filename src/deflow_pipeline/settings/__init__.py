@@ -8,5 +8,6 @@ settings from here; nothing here imports them.
     training.py      augmentation, validation subsets, the metrics best.pt is chosen by
     pseudolabels.py  DUFOMap's and HDBSCAN's settings
     extras.py        the optional installs (tracking, seflow, viewer) and the settings that need them
+    metric_names.py  the metrics' names (an enum): results, reports and configs spell them alike
     (model/config.py holds the network's settings beside the network)
 """

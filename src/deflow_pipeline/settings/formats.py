@@ -35,6 +35,9 @@ DEFAULT_COMPRESSION: Compression = "blosc2-lz4"
 
 #: Labels (labels.py): av2's cuboid enlargement (length and width only), ``av2.torch.structures.flow.BOUNDING_BOX_EXPANSION``.
 BOUNDING_BOX_EXPANSION_M = 0.2
+#: The 2024 challenge loader's ground rule (its GROUND_HEIGHT_THRESHOLD, nearest raster cell): preprocess stores
+#: the points it keeps beyond av2's rule, the bucketed metric scores them (metrics/bucketed.py).
+CHALLENGE_GROUND_THRESHOLD_M = 0.4
 
 
-__all__ = ["BOUNDING_BOX_EXPANSION_M", "PAIRS_SCHEMA_VERSION", "PREDICTIONS_SCHEMA_VERSION", "PSEUDOLABELS_SCHEMA_VERSION", "Compression", "DEFAULT_COMPRESSION"]
+__all__ = ["BOUNDING_BOX_EXPANSION_M", "CHALLENGE_GROUND_THRESHOLD_M", "PAIRS_SCHEMA_VERSION", "PREDICTIONS_SCHEMA_VERSION", "PSEUDOLABELS_SCHEMA_VERSION", "Compression", "DEFAULT_COMPRESSION"]

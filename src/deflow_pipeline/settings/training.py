@@ -7,7 +7,7 @@ from typing import Final, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from deflow_pipeline.metrics.names import MetricName
+from deflow_pipeline.settings.metric_names import MetricName
 
 #: Which validation pairs: every pair, or av2's every-5th-pair subset (as the eval stage uses).
 ValSubset = Literal["official", "all"]

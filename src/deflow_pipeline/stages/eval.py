@@ -32,10 +32,10 @@ from deflow_pipeline.evaluation.summary import METRICS_FILE, DistanceBin, EvalSu
 from deflow_pipeline.inference.predictor import resolve_predictor
 from deflow_pipeline.kernel import ItemResult, ItemWork, RunOptions, Stage, StageRun, Target
 from deflow_pipeline.metrics.bucketed import summarize_buckets
-from deflow_pipeline.metrics.names import MetricName
 from deflow_pipeline.metrics.official import EvaluationPoints, GroundTruthRows, official_subset, summarize
 from deflow_pipeline.metrics.scoring import DISTANCE_STATS_BIN_M, scoring_pair_of
 from deflow_pipeline.references import resolve_checkpoint, resolve_data
+from deflow_pipeline.settings.metric_names import MetricName
 from deflow_pipeline.specs import EVAL_SCHEMA_VERSION, EvalConfig, InferConfig, eval_spec, infer_spec
 from deflow_pipeline.store import ArtifactSpec, InputArtifact, Manifest, atomic_path, file_sha256
 from deflow_pipeline.version import code_version, library_versions

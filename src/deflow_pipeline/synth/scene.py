@@ -17,7 +17,7 @@ from typing import Literal
 import numpy as np
 from numpy.typing import NDArray
 
-from deflow_pipeline.labelling.geometry import SE3
+from deflow_pipeline.geometry import SE3
 from deflow_pipeline.synth.config import SynthConfig
 
 Maneuver = Literal["straight", "turning", "stopping"]

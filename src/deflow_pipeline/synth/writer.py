@@ -20,7 +20,7 @@ import pyarrow as pa
 import pyarrow.feather as feather
 from numpy.typing import NDArray
 
-from deflow_pipeline.labelling.geometry import SE3
+from deflow_pipeline.geometry import SE3
 from deflow_pipeline.synth.config import SynthConfig
 from deflow_pipeline.synth.lidar import DOWN_LIDAR_XYZ_M, UP_LIDAR_XYZ_M, RayPattern, RenderedSweep, render_sweep
 from deflow_pipeline.synth.scene import Scene

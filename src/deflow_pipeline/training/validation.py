@@ -21,7 +21,7 @@ import torch
 from torch.utils.data import DataLoader
 
 from deflow_pipeline.contracts.pairs import Av2Truth, PairLabels
-from deflow_pipeline.labelling.geometry import SweepRows
+from deflow_pipeline.geometry import SweepRows
 from deflow_pipeline.metrics.bucketed import STATS_COLUMNS, summarize_buckets
 from deflow_pipeline.metrics.official import (
     official_subset,

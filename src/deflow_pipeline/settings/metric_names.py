@@ -3,7 +3,7 @@
 keys of ``av2.evaluation.scene_flow.eval.results_to_dict``), ours for the 2024 challenge's mean. A ``StrEnum``:
 each member is its string, so metrics.json, the CSV and the configs read the same as before there was one.
 
-Imports nothing: the settings layer (best.pt's metric) and the torch-free report read it.
+Imports nothing: best.pt's metric (settings/training.py), the metrics and the report read it.
 """
 
 from __future__ import annotations
