@@ -20,7 +20,7 @@ def test_the_gpu_check_runs_on_cpu_and_reports_every_part(tmp_path: Path) -> Non
     manifest = tmp_path / "data_manifest.yaml"
     manifest.write_text(yaml.safe_dump({"schema_version": 1, "datasets": {"tiny": {"kind": "synthetic", "generator": GENERATOR}}}))
     out = tmp_path / "check.json"
-    done = subprocess.run([str(REPO / "bench" / "gpu_check.sh"), "--quick", "--device", "cpu", "--train-seconds", "2",
+    done = subprocess.run([str(REPO / "bench" / "gpu_check.sh"), "--quick", "--device", "cpu", "--train-seconds", "2", "--batch", "1",
                            "--data-manifest", str(manifest), "--demo-dataset", "tiny", "--store", str(tmp_path / "store"),
                            "--out", str(out)], capture_output=True, text=True, timeout=1300, cwd=tmp_path,
                           env={**os.environ, "GPU_CHECK_TIMEOUT_S": "1200"})  # its budget is a GPU session's; here a loaded CPU
