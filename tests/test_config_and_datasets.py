@@ -39,6 +39,12 @@ def test_unknown_and_invalid_keys_name_the_file_and_key(tmp_path: Path) -> None:
     path.write_text("preprocces:\n  dataset: d\n")
     with pytest.raises(ConfigError, match="unknown section"):
         PreprocessConfig.load(path)
+    path.write_text("")  # an empty file: say so, not only which key is missing
+    with pytest.raises(ConfigError, match=r"p.yaml is empty.*key 'dataset': required"):
+        PreprocessConfig.load(path)
+    path.write_text("train:\n  epochs: 1\n")
+    with pytest.raises(ConfigError, match=r"p.yaml has no 'preprocess' section \(it has: train\)"):
+        PreprocessConfig.load(path)
     path.write_text("preprocess: [1, 2\n")
     with pytest.raises(ConfigError, match="not valid YAML"):
         PreprocessConfig.load(path)

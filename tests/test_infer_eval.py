@@ -37,6 +37,7 @@ from deflow_pipeline.stages.eval import EvalConfig, EvalStage, evaluate
 from deflow_pipeline.stages.infer import InferConfig, infer
 from deflow_pipeline.stages.preprocess import PreprocessConfig, preprocess
 from deflow_pipeline.stages.synth import synth
+from deflow_pipeline.status import status_report
 from deflow_pipeline.store import Store, json_text
 from deflow_pipeline.workspace import Workspace
 
@@ -482,6 +483,17 @@ def test_a_wrong_submission_archive_or_annotation_folder_is_an_error_naming_the_
             (text,) = result.failed.values()
             assert len(result.processed) == 2, name
         assert str(bad) in text and message in text, f"{name}: {text}"
+    cut = tmp_path / "cut.zip"  # a copy or download that stopped half-way: no end record
+    cut.write_bytes(good.read_bytes()[: good.stat().st_size // 2])
+    with pytest.raises(InputError, match="cut.zip: a zip archive cut short"):
+        evaluate(EvalConfig(data="mini/val", submissions=[str(cut)], bev_pairs=0), ws, CPU)
+    # The same damage to an infer artifact's own submission.zip: status and artifacts no longer call it complete.
+    original = good.read_bytes()
+    good.write_bytes(cut.read_bytes())
+    report = status_report(good.parent, query_slurm=False)
+    assert "damaged" in report and "submission.zip" in report, report
+    assert {summary.id: summary.status for summary in ws.store.list()}[good.parent.name] == "damaged"
+    good.write_bytes(original)
     not_zip = tmp_path / "entry.zip"
     not_zip.write_text("hello")
     with pytest.raises(InputError, match="not a zip archive"):

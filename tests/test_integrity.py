@@ -24,6 +24,7 @@ import torch
 import yaml
 from click.testing import CliRunner
 from conftest import REPO, DatasetFactory, h5_content
+from excerpt import materialize
 
 from deflow_pipeline.cli import main
 from deflow_pipeline.contracts.pairs import iter_pairs
@@ -329,6 +330,54 @@ def test_force_keeps_the_old_model_until_the_new_one_is_complete(mini: Path) -> 
     assert again.processed == ("model",) and best.is_file()
 
 
+def test_a_failing_forced_run_keeps_what_the_complete_artifact_had(pairs: tuple[Workspace, Path]) -> None:
+    """--force replaces an item only with a new result: an item whose new run fails keeps its previous one, so a
+    complete artifact stays complete and what downstream read from it stays readable (preprocess and infer)."""
+    workspace, artifact = pairs
+    kept_pairs, index = (artifact / "data" / "log-b.h5").read_bytes(), (artifact / "index.parquet").read_bytes()
+    first_infer = infer(InferConfig(data=artifact.name, checkpoint="ego-motion"), workspace, CPU)
+    kept_flow = (first_infer.artifact_path / "data" / "log-b.h5").read_bytes()
+    sweep = sorted((workspace.data_manifest.parent / "sensor/val/log-b/sensors/lidar").glob("*.feather"))[1]
+    good_sweep = sweep.read_bytes()
+    materialize(sweep).write_bytes(good_sweep[:500])
+    forced = preprocess(CONFIG, workspace, RunOptions(force=True))
+    assert forced.processed == ("log-a",) and list(forced.failed) == ["log-b"]
+    assert "the previous result is kept" in forced.failed["log-b"] and str(sweep) in forced.failed["log-b"]
+    assert forced.status == "complete" and forced.artifact_id == artifact.name
+    assert (artifact / "data" / "log-b.h5").read_bytes() == kept_pairs and (artifact / "index.parquet").read_bytes() == index
+    assert infer(InferConfig(data=artifact.name, checkpoint="ego-motion"), workspace, CPU).processed == ()  # still readable
+    sweep.write_bytes(good_sweep)
+
+    # A forced infer over pairs damaged in a way the cheap check cannot see (same size and time): log-b fails,
+    # its predictions stay, and the infer artifact stays complete.
+    keep_time(artifact / "data" / "log-b.h5", lambda path: path.write_bytes(b"\0" * 8 + path.read_bytes()[8:]))
+    forced_infer = infer(InferConfig(data=artifact.name, checkpoint="ego-motion"), workspace,
+                         RunOptions(device="cpu", force=True))
+    assert forced_infer.processed == ("log-a",) and list(forced_infer.failed) == ["log-b"], forced_infer.failed
+    assert forced_infer.status == "complete" and "the previous result is kept" in forced_infer.failed["log-b"]
+    assert (first_infer.artifact_path / "data" / "log-b.h5").read_bytes() == kept_flow
+
+
+def test_a_done_record_that_lists_no_file_is_not_trusted(pairs: tuple[Workspace, Path]) -> None:
+    """A record edited to say done with no file, its pairs file deleted: not done for the stage, damaged for
+    status and verify, incomplete for a consumer, and redone by the next run."""
+    workspace, artifact = pairs
+    store = ["--store", str(workspace.store.root), "--data-manifest", str(workspace.data_manifest)]
+    record_path = artifact / "items" / "log-b.json"
+    record = json.loads(record_path.read_text())
+    record_path.write_text(json.dumps({**record, "files": []}))
+    (artifact / "data" / "log-b.h5").unlink()
+    status = CliRunner().invoke(main, [*store, "status", "--no-slurm"])
+    assert "damaged" in status.output and "log-b.h5: missing" in status.output, status.output
+    assert "damaged" in CliRunner().invoke(main, [*store, "artifacts"]).output
+    with pytest.raises(InputError, match="log-b.h5: missing"):
+        infer(InferConfig(data=artifact.name, checkpoint="ego-motion"), workspace, CPU)
+    verified = CliRunner().invoke(main, [*store, "verify", artifact.name])
+    assert verified.exit_code == 1 and "log-b: recorded done but lists no file" in verified.output, verified.output
+    again = preprocess(CONFIG, workspace)
+    assert again.processed == ("log-b",) and again.status == "complete" and (artifact / "data" / "log-b.h5").is_file()
+
+
 # -- one line that names the file, never a traceback ----------------------------------------------------
 
 
@@ -358,6 +407,9 @@ def test_damaged_files_are_one_line_errors(pairs: tuple[Workspace, Path], tmp_pa
     (artifact / "manifest.json").write_text("{garbage")
     result = CliRunner().invoke(main, [*store, "infer", "--data", artifact.name, "--checkpoint", "ego-motion"])
     assert result.exit_code == 2 and "manifest.json: unreadable manifest" in result.output
+    assert "`deflow-pipeline preprocess` with the settings that made it rebuilds it" in result.output, result.output
+    result = CliRunner().invoke(main, [*store, "infer", "--data", "synthetic/val", "--checkpoint", "ego-motion"])
+    assert "run `deflow-pipeline preprocess --dataset synthetic --split val`, which rebuilds it" in result.output, result.output
     assert "unreadable" in CliRunner().invoke(main, [*store, "artifacts"]).output
     rebuilt = CliRunner().invoke(main, [*store, "preprocess", "--dataset", "synthetic", "--split", "val", "--force"])
     assert rebuilt.exit_code == 0, rebuilt.output  # the manifest is a summary: rebuilt from the item records
@@ -488,6 +540,7 @@ def test_finished_artifacts_are_read_from_a_read_only_store(pairs: tuple[Workspa
             assert "0 processed" in result.stdout
         result = cli(*store, "preprocess", "--dataset", "synthetic", "--split", "val", "--force")
         assert result.returncode == 2 and "cannot be written here (read-only)" in result.stderr and "Traceback" not in result.stderr
+        assert "--force redoes 2 log(s)" in result.stderr and "not done" not in result.stderr, result.stderr
         # a presentation setting asks for the report to be drawn again: one line, not an OSError's traceback
         redraw = cli(*store, "eval", "--data", artifact.name, "--subset", "all", "--device", "cpu", "--set", "bev_pairs=3")
         assert redraw.returncode == 2 and "own files are to be written again" in redraw.stderr and "Traceback" not in redraw.stderr

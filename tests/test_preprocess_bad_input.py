@@ -129,6 +129,14 @@ def garbage_sim2(log_dir: Path) -> str:
     return f"{sim2.name}: not a Sim(2) transform"
 
 
+def zero_scale_sim2(log_dir: Path) -> str:
+    (sim2,) = (log_dir / "map").glob("*___img_Sim2_city.json")
+    value = json.loads(sim2.read_text())
+    sim2.unlink()
+    sim2.write_text(json.dumps({**value, "s": 0}))
+    return f"{sim2.name}: not a Sim(2) transform (its scale s must be a finite number > 0, not 0)"
+
+
 def negative_cuboid(log_dir: Path) -> str:
     path = materialize(log_dir / "annotations.feather")
     frame = feather.read_feather(path)
@@ -149,6 +157,7 @@ DAMAGES: dict[str, Callable[[Path], str]] = {
     "pose beyond float32": far_pose,
     "2x2 ground raster": tiny_raster,
     "garbage Sim(2) JSON": garbage_sim2,
+    "Sim(2) of scale 0": zero_scale_sim2,
     "negative cuboid size": negative_cuboid,
     "duplicate sweep timestamp": duplicate_sweep_time,
     "truncated sweep": truncate_sweep,

@@ -19,6 +19,7 @@ from deflow_pipeline.faults import FAULT_VARIABLE
 from deflow_pipeline.kernel import RunOptions
 from deflow_pipeline.stages.preprocess import PreprocessConfig, preprocess
 from deflow_pipeline.store import Store
+from deflow_pipeline.store.files import temporary_path
 from deflow_pipeline.workspace import Workspace
 
 CONFIG = PreprocessConfig(dataset="synthetic", split="val")
@@ -55,6 +56,30 @@ def test_killed_run_resumes_to_identical_content(make_dataset: DatasetFactory, t
     for path in (artifact / "data").glob("*.h5"):  # byte for byte, too: no timestamps in the files
         assert path.read_bytes() == (reference.artifact_path / "data" / path.name).read_bytes()
     assert (artifact / "index.parquet").read_bytes() == (reference.artifact_path / "index.parquet").read_bytes()
+
+
+@pytest.mark.slow
+def test_temporaries_a_killed_run_left_go_when_the_stage_next_runs(make_dataset: DatasetFactory, tmp_path: Path) -> None:
+    """A killed `--force` leaves the temporary of a log that is still done (its old file is intact): the next
+    run, which redoes nothing, removes it; a temporary a live process is writing stays."""
+    manifest = make_dataset({f"log-{k}": 5 for k in range(3)})
+    store = tmp_path / "store"
+    first = preprocess(CONFIG, Workspace.at(Store(store), manifest))
+    data_dir = first.artifact_path / "data"
+    command = [sys.executable, "-m", "deflow_pipeline", "--store", str(store), "--data-manifest", str(manifest),
+               "preprocess", "--dataset", "synthetic", "--split", "val", "--force"]  # fmt: skip
+    killed = subprocess.run(command, capture_output=True, text=True, timeout=300, env={**os.environ, FAULT_VARIABLE: "pair-written:5"})
+    assert killed.returncode == -signal.SIGKILL, killed.stderr[-2000:]
+    (left,) = data_dir.glob(".log-1.h5.tmp-*")
+    aged = data_dir / ".log-2.h5.tmp-0a1b2c3d"  # named as an older version named them: no writer recorded
+    aged.write_bytes(b"x")
+    os.utime(aged, (0, 0))
+    live = temporary_path(data_dir / "log-0.h5")  # as named while this (live) process writes it
+    live.write_bytes(b"partial")
+    again = preprocess(CONFIG, Workspace.at(Store(store), manifest))
+    assert again.processed == () and again.status == "complete"
+    assert not left.exists() and not aged.exists() and live.exists()
+    assert sorted(path.name for path in first.artifact_path.rglob("*.tmp-*")) == [live.name]
 
 
 def test_rerun_skips_done_logs_and_force_redoes_them(make_dataset: DatasetFactory, tmp_path: Path) -> None:

@@ -50,18 +50,20 @@ def test_items_and_manifest_status(tmp_path: Path) -> None:
     data = artifact.path / "a.bin"
     data.write_bytes(b"12345")
     artifact.write_item("a", "done", files=[data], details={"n": 1})
-    artifact.write_item("b", "done")
+    (artifact.path / "b.bin").write_bytes(b"b")
+    artifact.write_item("b", "done", files=[artifact.path / "b.bin"])
     assert artifact.item_is_done("a") and not artifact.item_is_done("c")
     with artifact.lock():
         manifest = artifact.update_manifest(expected)
     assert manifest.status == "incomplete" and manifest.items["c"].to_json() == {"status": "missing"}
-    assert [entry.to_json() for entry in manifest.files] == [{"path": "a.bin", "size_bytes": 5, "sha256": hashlib.sha256(b"12345").hexdigest(),
-                                                             "mtime_ns": data.stat().st_mtime_ns}]
+    assert [entry.to_json() for entry in manifest.files][0] == {"path": "a.bin", "size_bytes": 5, "sha256": hashlib.sha256(b"12345").hexdigest(),
+                                                               "mtime_ns": data.stat().st_mtime_ns}
+    assert [entry.path for entry in manifest.files] == ["a.bin", "b.bin"]
     artifact.write_item("c", "failed", error="log c: sensors/lidar/1.feather: truncated")
     with artifact.lock():
         manifest = artifact.update_manifest(expected)
     assert manifest.status == "failed" and "truncated" in (manifest.items["c"].error or "")
-    artifact.write_item("c", "done")
+    artifact.write_item("c", "done", files=[artifact.path / "b.bin"])
     data.write_bytes(b"1234")  # the file no longer matches its record: the item is redone
     assert not artifact.item_is_done("a")
     with artifact.lock():
@@ -143,7 +145,8 @@ def test_no_time_enters_the_content_digest_that_downstream_ids_hash(tmp_path: Pa
         {"num_pairs": 4, "pc0_points": 900, "dufomap_s": 1.25, "cluster_s": 0.5, "seconds": 2.0},  # other content
     ]):
         artifact = Store(tmp_path / str(attempt)).open(spec())
-        artifact.write_item("log", "done", details=details)
+        (artifact.path / "log.h5").write_bytes(b"labels")
+        artifact.write_item("log", "done", files=[artifact.path / "log.h5"], details=details)
         with artifact.lock():
             digests.append(artifact.update_manifest(["log"]).content_digest())
     assert digests[0] == digests[1] != digests[2]
@@ -162,12 +165,22 @@ def test_a_record_copied_over_another_items_record_is_not_taken_as_done(tmp_path
     assert manifest.items["a"].status == "done" and manifest.items["b"].status == "missing"
 
 
+def test_a_done_record_must_list_the_files_of_its_item(tmp_path: Path) -> None:
+    artifact = Store(tmp_path).open(spec())
+    artifact.write_item("a", "done", details={"num_pairs": 3})  # every stage's item writes a file: this says none
+    assert not artifact.item_is_done("a")
+    with artifact.lock():
+        assert artifact.update_manifest(["a"]).items["a"].status == "missing"
+        report = artifact.verify(["a"])
+    assert report.problems == ("a: recorded done but lists no file",)
+
+
 def test_a_worker_tells_a_live_run_from_a_killed_one_a_reaped_one_and_a_zombie() -> None:
     import subprocess
     import sys
     import time
 
-    from deflow_pipeline.kernel import process_alive
+    from deflow_pipeline.store import process_alive
 
     assert process_alive(os.getpid())
     reaped = subprocess.Popen([sys.executable, "-c", "pass"])

@@ -212,3 +212,15 @@ def test_synthetic_dataset_errors(tmp_path: Path) -> None:
     with pytest.raises(ConfigError) as error:
         synth("tiny", Workspace.at(Store(tmp_path / "s"), bad))
     assert "generator.lidar.num_beams" in str(error.value) and "generator.lidar.azimuth_step': unknown key" in str(error.value)
+
+
+def test_a_damaged_synthetic_sweep_says_that_synth_restores_it(tmp_path: Path) -> None:
+    manifest = write_synth_manifest(tmp_path, {**SMALL, "logs": {"val": 1}, "sweeps_per_log": 3})
+    workspace = Workspace.at(Store(tmp_path / "store"), manifest)
+    made = synth("tiny", workspace)
+    sweep = sorted(made.artifact_path.glob("sensor/val/*/sensors/lidar/*.feather"))[1]
+    sweep.write_bytes(sweep.read_bytes()[:300])
+    (error,) = preprocess(PreprocessConfig(dataset="tiny", split="val"), workspace).failed.values()
+    assert str(sweep) in error and "a synthetic log: `deflow-pipeline synth --dataset tiny` restores it" in error, error
+    assert synth("tiny", workspace).processed == (sweep.parents[2].name,)
+    assert preprocess(PreprocessConfig(dataset="tiny", split="val"), workspace).status == "complete"

@@ -106,6 +106,10 @@ class StageConfig(StrictModel):
                 raise ConfigError(f"{path}: section '{cls.section}' must be a mapping of keys to values")
             values.update(section)
             source = f"{path} [{cls.section}] with command-line options"
+            if not document:  # a missing key alone would hide that the whole file is empty
+                source = f"{path} is empty; {source}"
+            elif cls.section not in document:
+                source = f"{path} has no '{cls.section}' section (it has: {', '.join(sorted(document))}); {source}"
         values.update({k: v for k, v in (overrides or {}).items() if v is not None})
         if path is not None and "name" in cls.model_fields and values.get("name") is None:
             values["name"] = Path(path).stem  # a run is called by its pipeline file unless it says otherwise

@@ -37,7 +37,7 @@ from deflow_pipeline.config import StageConfig
 from deflow_pipeline.datasets import Shard
 from deflow_pipeline.errors import PipelineError
 from deflow_pipeline.progress import DEFAULT_INTERVAL_S, Progress, ProgressMode
-from deflow_pipeline.store import Artifact, ArtifactSpec, ArtifactStatus, Manifest
+from deflow_pipeline.store import Artifact, ArtifactSpec, ArtifactStatus, Manifest, process_alive
 from deflow_pipeline.workspace import Workspace
 
 log = logging.getLogger(__name__)
@@ -194,6 +194,10 @@ def run_stage(stage: Stage[C, X], config: C, workspace: Workspace, options: RunO
     started = time.perf_counter()
     target = open_target(stage, config, workspace)
     artifact = target.artifact
+    if target.records and os.access(artifact.path, os.W_OK):  # what killed runs left, also beside done items
+        removed = artifact.remove_stale_temporaries()
+        if removed:
+            log.info("%s %s: removed %d temporary file(s) of killed runs", stage.name, artifact.path, removed)
     mine = [] if options.finalize_only else options.shard.select(list(target.items))
     todo = [item for item in mine if options.force or not artifact.item_is_done(item)]
     log.info("%s %s: %d %s(s) in shard %s, %d to do", stage.name, artifact.path, len(mine), stage.item_noun,
@@ -294,8 +298,10 @@ def _run_items(stage: Stage[C, X], target: Target[X], work: ItemWork, todo: list
                 bar.update(weights[item])
             return outcomes
         if not os.access(target.artifact.path, os.W_OK):
-            raise PipelineError(f"{target.artifact.path}: {len(todo)} {stage.item_noun}(s) are not done, first {todo[0]}, "
-                                "and this store cannot be written here (read-only); run the stage where it can")
+            asked = (f"--force redoes {len(todo)} {stage.item_noun}(s)" if options.force
+                     else f"{len(todo)} {stage.item_noun}(s) are not done")
+            raise PipelineError(f"{target.artifact.path}: {asked}, first {todo[0]}, and this store cannot be written "
+                                "here (read-only); run the stage where it can")
         guard = functools.partial(guarded, target.artifact, stage.item_noun, work=work, force=options.force,
                                   wait=not stage.distributed, parent_pid=os.getpid())
         results: Iterator[_Outcome]
@@ -326,8 +332,9 @@ def guarded(artifact: Artifact, noun: str, item: str, work: ItemWork, force: boo
             held.enter_context(artifact.item_lock(item, wait=wait))
         except PipelineError as busy:  # another process holds it and we do not wait: its record is not ours to write
             return _Outcome(item, f"{noun} {item}: {busy}")
+        done_before = artifact.item_is_done(item)
         try:
-            if not force and artifact.item_is_done(item):
+            if not force and done_before:
                 return _Outcome(item, skipped=True)
             files, details = work(item)
             artifact.write_item(item, "done", files=files, details=details)
@@ -335,12 +342,21 @@ def guarded(artifact: Artifact, noun: str, item: str, work: ItemWork, force: boo
         except ItemInterrupted:
             raise
         except PipelineError as error:  # bad input: the message names the file
-            message = f"{noun} {item}: {error}"
-            artifact.write_item(item, "failed", error=message)
+            message = _record_failure(artifact, item, f"{noun} {item}: {error}", {}, done_before)
         except Exception as error:  # a bug: record it with its traceback, keep the other items
-            message = f"{noun} {item}: unexpected {type(error).__name__}: {error}"
-            artifact.write_item(item, "failed", error=message, details={"traceback": traceback.format_exc()})
+            message = _record_failure(artifact, item, f"{noun} {item}: unexpected {type(error).__name__}: {error}",
+                                      {"traceback": traceback.format_exc()}, done_before)
     return _Outcome(item, message)
+
+
+def _record_failure(artifact: Artifact, item: str, message: str, details: dict[str, Any], done_before: bool) -> str:
+    """Record a failed item, unless it was done before this (forced) run and its files are still the ones
+    recorded: a forced run replaces an item only with a new result, so a complete artifact stays complete when a
+    redo fails (the run still reports the failure and exits 1). Returns the message to report."""
+    if done_before and artifact.item_is_done(item):  # the work failed before it replaced any of the item's files
+        return f"{message}; the previous result is kept (--force replaces an item only when its new run succeeds)"
+    artifact.write_item(item, "failed", error=message, details=details)
+    return message
 
 
 _watching_parent = False
@@ -364,21 +380,6 @@ def _exit_with_parent(parent_pid: int) -> None:
     if not process_alive(parent_pid):
         os._exit(70)
     threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
-
-
-def process_alive(pid: int) -> bool:
-    """Whether process ``pid`` runs (a zombie, killed and not yet reaped, does not)."""
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:  # another user's process: it exists
-        return True
-    try:
-        state = (Path("/proc") / str(pid) / "stat").read_text().rsplit(")", 1)[1].split()[0]
-    except (OSError, IndexError):
-        return True  # no /proc (not Linux): the signal test is all there is
-    return state != "Z"
 
 
 def describe(run: StageRun) -> str:

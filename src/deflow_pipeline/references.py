@@ -52,14 +52,14 @@ def find_preprocessed(dataset_name: str, split: str, workspace: Workspace) -> In
     spec = preprocess_spec(config, workspace.dataset(dataset_name))
     path = workspace.store.root / "preprocess" / spec.artifact_id
     command = f"deflow-pipeline preprocess --dataset {dataset_name} --split {split}"
-    if workspace.store.manifest("preprocess", spec.artifact_id) is None:
+    if not (path / "manifest.json").is_file():
         raise ConfigError(f"{path}: the preprocess artifact of {dataset_name}/{split} does not exist: run `{command}` first")
     return checked_input(path, workspace, command)
 
 
 def checked_input(path: Path, workspace: Workspace, command: str) -> InputArtifact:
     """The artifact at ``path`` as an input: complete (unless allowed otherwise) and with intact files."""
-    manifest = read_manifest_file(path / "manifest.json")
+    manifest = read_manifest_file(path / "manifest.json", rebuild=command)
     if manifest.status != "complete" and not workspace.allow_incomplete:
         counts = ", ".join(f"{len(manifest.items_with(state))} {state}" for state in ("done", "failed", "missing")
                            if manifest.items_with(state))

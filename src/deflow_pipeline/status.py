@@ -20,8 +20,14 @@ def status_report(artifact_path: Path, query_slurm: bool = True) -> str:
     shards = submissions[-1]["shards"] if submissions else 1
     counts = {state: len(manifest.items_with(state)) for state in STATES}
     name = readable_name(artifact_path)
-    lines = [f"{manifest.stage} {manifest.id}{f' ({name})' if name else ''}: {manifest.status} ({counts['done']} done, {counts['failed']} failed, "
+    # The manifest's word is from its last run: a file deleted or cut short since then is said here, not hidden.
+    damaged = manifest.plainly_damaged(artifact_path)
+    state = "damaged" if damaged and manifest.status == "complete" else manifest.status
+    lines = [f"{manifest.stage} {manifest.id}{f' ({name})' if name else ''}: {state} ({counts['done']} done, {counts['failed']} failed, "
              f"{counts['missing']} missing of {len(items)}) {artifact_path}"]
+    if damaged:
+        lines.append(f"  damaged: {len(damaged)} file(s) missing or changed since recorded, first {damaged[0]}; "
+                     f"run `deflow-pipeline verify {manifest.id}`, then its stage again, which redoes them")
     names = sorted(items)
     for index in range(shards):
         mine = Shard(index, shards).select(names)

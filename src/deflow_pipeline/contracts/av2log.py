@@ -8,6 +8,8 @@ The calibration folder is never read: sweeps are already in the ego frame.
 
 from __future__ import annotations
 
+import json
+import math
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -327,8 +329,12 @@ def _read_ground_raster(map_dir: Path) -> tuple[GroundHeightLayer, str, Path]:
     if len(sim2_files) != 1:
         raise InputError(map_dir, f"needs exactly one raster transform {SIM2_GLOB} (found {len(sim2_files)})")
     try:
+        scale = json.loads(sim2_files[0].read_text()).get("s")
+        if not isinstance(scale, (int, float)) or isinstance(scale, bool) or not math.isfinite(scale) or scale <= 0:
+            # av2 divides by it (a ZeroDivisionError that names no file)
+            raise InputError(sim2_files[0], f"not a Sim(2) transform (its scale s must be a finite number > 0, not {scale!r})")
         Sim2.from_json(sim2_files[0])
-    except (OSError, ValueError, KeyError, TypeError, AttributeError) as error:
+    except (OSError, ValueError, KeyError, TypeError, AttributeError, ArithmeticError) as error:
         raise InputError(sim2_files[0], f"not a Sim(2) transform (JSON with R, t, s: {type(error).__name__}: {error})") from None
     try:
         ground = GroundHeightLayer.from_file(map_dir)

@@ -211,6 +211,11 @@ class SubmissionArchive:
         if not self.path.is_file():
             raise InputError(self.path, "submission archive not found")
         if not zipfile.is_zipfile(self.path):
+            with open(self.path, "rb") as handle:
+                starts_as_zip = handle.read(4) == b"PK\x03\x04"
+            if starts_as_zip:  # its members' headers are there, the directory at its end is not
+                raise InputError(self.path, "a zip archive cut short: it starts as one but has no end record (a copy or "
+                                            "download that stopped); copy or make it again")
             raise InputError(self.path, "not a zip archive (a submission is av2's <log_id>/<timestamp_ns>.feather files, zipped)")
         try:
             self._zip = zipfile.ZipFile(self.path)

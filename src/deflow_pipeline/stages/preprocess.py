@@ -37,6 +37,8 @@ class PreprocessPlan:
     logs: dict[str, LogEntry]  # by log id
     labelled: bool
     file_attrs: dict[str, Any]  # written into every pairs file
+    #: Said after an input file's error: how to get the file back ("" when only the user can: real AV2 data).
+    restore_hint: str = ""
 
 
 class PreprocessStage(Stage[PreprocessConfig, PreprocessPlan]):
@@ -53,10 +55,21 @@ class PreprocessStage(Stage[PreprocessConfig, PreprocessPlan]):
         logs = dataset.list_logs(config.split)
         labelled = dataset.is_labelled(config.split)
         artifact = workspace.store.open(self.spec(config, workspace))
-        plan = PreprocessPlan(config, {entry.log_id: entry for entry in logs}, labelled, _file_attrs(config, artifact, labelled))
+        # A synthetic log is the store's own output: its stage redoes a log whose files changed (size or time).
+        hint = (f"; a synthetic log: `deflow-pipeline synth --dataset {config.dataset}` restores it (after damage that "
+                "kept a file's size and time, run `deflow-pipeline verify` first)") if dataset.kind == "synthetic" else ""
+        plan = PreprocessPlan(config, {entry.log_id: entry for entry in logs}, labelled, _file_attrs(config, artifact, labelled), hint)
         return Target(artifact, tuple(entry.log_id for entry in logs), plan)
 
     def run_item(self, target: Target[PreprocessPlan], item: str) -> ItemResult:
+        try:
+            return self._log(target, item)
+        except InputError as error:
+            if not target.context.restore_hint:
+                raise
+            raise InputError(error.path, error.problem + target.context.restore_hint) from None
+
+    def _log(self, target: Target[PreprocessPlan], item: str) -> ItemResult:
         plan, artifact = target.context, target.artifact
         entry = plan.logs[item]
         started = time.perf_counter()

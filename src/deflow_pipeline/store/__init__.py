@@ -41,6 +41,7 @@ from deflow_pipeline.store.files import (
     file_sha256,
     json_safe,
     json_text,
+    process_alive,
     require_free_space,
     utc_now,
     write_json,
@@ -147,11 +148,12 @@ class Store:
             description = "/".join(str(dataset[key]) for key in ("name", "split") if key in dataset)
             if not description and inputs.get("train"):
                 description = f"train={inputs['train']} val={inputs.get('val')}"
+            damaged = manifest.status == "complete" and bool(manifest.plainly_damaged(manifest_path.parent))
             summaries.append(
                 ArtifactSummary(
                     stage=manifest.stage,
                     id=manifest.id,
-                    status=manifest.status,
+                    status="damaged" if damaged else manifest.status,
                     size_bytes=manifest.size_bytes,
                     created=manifest.created,
                     description=description,
@@ -182,6 +184,7 @@ __all__ = [
     "STORE_ENV",
     "Store",
     "TMP_MARKER",
+    "process_alive",
     "VOLATILE_DETAILS",
     "VerifyReport",
     "atomic_dir",

@@ -18,7 +18,15 @@ from pathlib import Path
 from typing import Any
 
 from deflow_pipeline.errors import PipelineError
-from deflow_pipeline.store.files import TMP_MARKER, _remove_quietly, _sha256_of, atomic_dir, utc_now, write_json
+from deflow_pipeline.store.files import (
+    TMP_MARKER,
+    _remove_quietly,
+    _sha256_of,
+    atomic_dir,
+    temporary_is_stale,
+    utc_now,
+    write_json,
+)
 from deflow_pipeline.store.records import (
     SAFE_NAME_PATTERN,
     ArtifactSpec,
@@ -72,9 +80,13 @@ class Artifact:
         return record if record is not None and record.item == item else None
 
     def item_is_done(self, item: str) -> bool:
-        """Done means: recorded done, and every file it recorded is there as recorded (size, else hash)."""
-        record = self.read_item(item)
-        return record is not None and record.status == "done" and all(entry.is_present(self.path) for entry in record.files)
+        """Done means: recorded done, with its files, each there as recorded (size, else hash)."""
+        return self._is_done(self.read_item(item))
+
+    def _is_done(self, record: ItemRecord | None) -> bool:
+        # Every stage's item writes at least one file: a done record that lists none was edited, not written.
+        return (record is not None and record.status == "done" and bool(record.files)
+                and all(entry.is_present(self.path) for entry in record.files))
 
     @contextlib.contextmanager
     def item_lock(self, item: str, wait: bool = True) -> Iterator[None]:
@@ -179,7 +191,7 @@ class Artifact:
         items: dict[str, ItemState] = {}
         for item in expected_items:
             record = records.get(item)
-            if record is None or (record.status == "done" and not all(e.is_present(self.path) for e in record.files)):
+            if record is None or (record.status == "done" and not self._is_done(record)):
                 items[item] = ItemState("missing")
             elif record.status == "done":
                 items[item] = ItemState("done", details=record.details)
@@ -237,6 +249,8 @@ class Artifact:
                 continue
             hashed += sum(entry.size_bytes for entry in record.files)
             bad = [problem for entry in record.files if (problem := entry.problem(self.path, rehash=True))]
+            if not record.files:
+                bad = [f"{item}: recorded done but lists no file"]
             if bad:
                 problems += bad
                 self.write_item(item, "failed", error=f"verify found {len(bad)} damaged file(s), first {bad[0]}; "
@@ -273,6 +287,18 @@ class Artifact:
         for path in self.path.glob(f".*{TMP_MARKER}*"):
             _remove_quietly(path)
             removed += 1
+        return removed
+
+    def remove_stale_temporaries(self) -> int:
+        """Delete every temporary in the artifact that no live process writes (see :func:`temporary_is_stale`):
+        what killed runs left, also of items that are done and never redone. Returns how many."""
+        removed = 0
+        for folder, subfolders, files in os.walk(self.path):
+            for name in [*subfolders, *files]:
+                if name.startswith(".") and TMP_MARKER in name and temporary_is_stale(Path(folder) / name):
+                    _remove_quietly(Path(folder) / name)
+                    removed += 1
+            subfolders[:] = [name for name in subfolders if TMP_MARKER not in name]  # a temporary folder is one
         return removed
 
     def remove_temporaries(self, final_paths: list[Path]) -> int:

@@ -11,7 +11,10 @@ import hashlib
 import json
 import math
 import os
+import platform
+import re
 import shutil
+import time
 import uuid
 from collections.abc import Iterator
 from pathlib import Path
@@ -20,6 +23,13 @@ from typing import Any
 from deflow_pipeline.errors import PipelineError
 
 TMP_MARKER = ".tmp-"
+#: This machine in a temporary's name (a store may be shared by the nodes of a cluster).
+HOST = re.sub(r"[^A-Za-z0-9.-]", "-", platform.node())[:64] or "host"
+#: A temporary's writer, as its name records it: ``.<name>.tmp-<8 hex>.<pid>@<host>``.
+_WRITER = re.compile(rf"{re.escape(TMP_MARKER)}[0-9a-f]{{8}}\.(\d+)@([A-Za-z0-9.-]+)$")
+#: A temporary whose writer cannot be asked (another machine's, or named by an older version) is stale when
+#: untouched this long: far longer than any one file takes to write.
+STALE_AFTER_S = 24 * 3600.0
 
 
 def utc_now() -> str:
@@ -61,6 +71,40 @@ def _remove_quietly(path: Path) -> None:
             path.unlink(missing_ok=True)
 
 
+def temporary_path(final_path: Path) -> Path:
+    """A fresh temporary name beside ``final_path`` that records its writer (process and machine), so that a later
+    run can tell the temporary of a killed run from one being written (:func:`temporary_is_stale`)."""
+    return final_path.with_name(f".{final_path.name}{TMP_MARKER}{uuid.uuid4().hex[:8]}.{os.getpid()}@{HOST}")
+
+
+def temporary_is_stale(path: Path, now_s: float | None = None) -> bool:
+    """Whether no live process writes the temporary ``path``: its writer (on this machine) is gone; or, for one
+    whose writer cannot be asked, it is untouched for :data:`STALE_AFTER_S`."""
+    writer = _WRITER.search(path.name)
+    if writer is not None and writer[2] == HOST:
+        return not process_alive(int(writer[1]))
+    try:
+        age_s = (time.time() if now_s is None else now_s) - path.lstat().st_mtime
+    except FileNotFoundError:
+        return False
+    return age_s > STALE_AFTER_S
+
+
+def process_alive(pid: int) -> bool:
+    """Whether process ``pid`` runs (a zombie, killed and not yet reaped, does not)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's process: it exists
+        return True
+    try:
+        state = (Path("/proc") / str(pid) / "stat").read_text().rsplit(")", 1)[1].split()[0]
+    except (OSError, IndexError):
+        return True  # no /proc (not Linux): the signal test is all there is
+    return state != "Z"
+
+
 @contextlib.contextmanager
 def atomic_path(final_path: Path) -> Iterator[Path]:
     """Yield a temporary path beside ``final_path``; on success fsync it and rename it into place.
@@ -68,7 +112,7 @@ def atomic_path(final_path: Path) -> Iterator[Path]:
     On any error the temporary file is removed and ``final_path`` is left as it was; a full disk is a
     :class:`DiskFullError` that names the file.
     """
-    tmp_path = final_path.with_name(f".{final_path.name}{TMP_MARKER}{uuid.uuid4().hex[:8]}")
+    tmp_path = temporary_path(final_path)
     try:
         final_path.parent.mkdir(parents=True, exist_ok=True)
         yield tmp_path
@@ -85,7 +129,7 @@ def atomic_path(final_path: Path) -> Iterator[Path]:
 @contextlib.contextmanager
 def atomic_dir(final_dir: Path) -> Iterator[Path]:
     """Yield a temporary folder beside ``final_dir``; on success it replaces ``final_dir`` whole."""
-    tmp_dir = final_dir.with_name(f".{final_dir.name}{TMP_MARKER}{uuid.uuid4().hex[:8]}")
+    tmp_dir = temporary_path(final_dir)
     try:
         final_dir.parent.mkdir(parents=True, exist_ok=True)
         yield tmp_dir

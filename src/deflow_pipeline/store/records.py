@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import json
+import os
 import re
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -80,6 +81,20 @@ class FileEntry:
         differs (changed in place, copied, touched) is hashed again (``rehash``: always, for silent bit rot).
         """
         path = root / self.path
+        seen = self.size_problem(root)
+        if isinstance(seen, str):
+            return seen
+        stat = seen
+        if rehash or stat.st_mtime_ns != self.mtime_ns:
+            digest = file_sha256(path) if rehash else _sha256_of(str(path), stat.st_size, stat.st_mtime_ns)
+            if digest != self.sha256:
+                return f"{path}: content changed since it was written (SHA-256 {digest[:12]}…, {self.sha256[:12]}… recorded)"
+        return None
+
+    def size_problem(self, root: Path) -> str | os.stat_result:
+        """Why the file is plainly not the one recorded (missing, not a file, another size), else its stat: what a
+        listing of the whole store can afford to check (no file is read)."""
+        path = root / self.path
         try:
             stat = path.stat()
         except FileNotFoundError:
@@ -88,11 +103,7 @@ class FileEntry:
             return f"{path}: not a file"
         if stat.st_size != self.size_bytes:
             return f"{path}: {stat.st_size} bytes, {self.size_bytes} recorded: changed since it was written"
-        if rehash or stat.st_mtime_ns != self.mtime_ns:
-            digest = file_sha256(path) if rehash else _sha256_of(str(path), stat.st_size, stat.st_mtime_ns)
-            if digest != self.sha256:
-                return f"{path}: content changed since it was written (SHA-256 {digest[:12]}…, {self.sha256[:12]}… recorded)"
-        return None
+        return stat
 
     def is_present(self, root: Path) -> bool:
         """There as recorded (see :meth:`problem`)."""
@@ -175,6 +186,10 @@ class Manifest:
                 for item, state in self.items.items() if state.status == "done"}
         return content_hash({"id": self.id, "items": done}, length=16)
 
+    def plainly_damaged(self, root: Path) -> list[str]:
+        """The recorded files under ``root`` that are missing or of another size (no file is read: for listings)."""
+        return [seen for entry in self.files if isinstance(seen := entry.size_problem(root), str)]
+
     def has_stage_file(self, path: str) -> bool:
         return any(entry.path == path for entry in self.stage_files)
 
@@ -232,13 +247,17 @@ class InputArtifact:
         return [problem for entry in self.manifest.files if (problem := entry.problem(self.path))]
 
 
-def read_manifest_file(path: Path) -> Manifest:
-    """The manifest at ``path``; a clear error if it is missing or not a manifest."""
+def read_manifest_file(path: Path, rebuild: str | None = None) -> Manifest:
+    """The manifest at ``path``; a clear error if it is missing or not a manifest, naming ``rebuild`` (the command
+    that rebuilds it, when the caller knows it)."""
     try:
         return Manifest.from_json(json.loads(Path(path).read_text()))
     except FileNotFoundError:
         raise PipelineError(f"{path}: no manifest (not an artifact of this store)") from None
     except (OSError, ValueError, KeyError, TypeError, AttributeError) as error:
-        raise PipelineError(f"{path}: unreadable manifest ({type(error).__name__}: {error})") from None
+        stage = Path(path).parent.parent.name  # <store>/<stage>/<id>/manifest.json
+        command = f"run `{rebuild}`, which" if rebuild else f"`deflow-pipeline {stage}` with the settings that made it"
+        raise PipelineError(f"{path}: unreadable manifest ({type(error).__name__}: {error}); it sums up the item records: "
+                            f"{command} rebuilds it") from None
 
 
