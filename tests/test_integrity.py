@@ -202,6 +202,11 @@ def test_non_finite_steps_are_skipped_and_a_diverged_run_fails(mini: Path, monke
     assert "NaN" not in "".join(lines) and any('"loss": null' in line for line in lines)  # strict JSON
 
     monkeypatch.setattr(stage, "batch_loss", lambda *args: real(*args) * float("nan"))
+    best = (run.artifact_path / "checkpoints" / "best.pt").read_bytes()
+    forced = train(config, mini_workspace(mini, "nan-steps"), RunOptions(device="cpu", force=True))  # diverges: the model stays
+    assert forced.status == "complete" and "training diverged" in forced.failed["model"]
+    assert "the previous result is kept" in forced.failed["model"]
+    assert (run.artifact_path / "checkpoints" / "best.pt").read_bytes() == best
     diverged = train(TrainConfig.model_validate({**TINY_TRAIN, "epochs": 3, "max_steps": 6}), mini_workspace(mini, "nan-all"), CPU)
     assert diverged.status == "failed" and "training diverged: 5 steps in a row" in diverged.failed["model"]
     for checkpoint in (diverged.artifact_path / "checkpoints").glob("*.pt"):  # skipped steps never touched the weights
@@ -324,6 +329,7 @@ def test_force_keeps_the_old_model_until_the_new_one_is_complete(mini: Path) -> 
     (mini / "pipeline.yaml").write_text(yaml.safe_dump({"train": TINY_TRAIN}))
     assert best.read_bytes() == old and json.loads((run.artifact_path / "manifest.json").read_text())["status"] == "complete"
     assert train(config, workspace, CPU).processed == ()  # still done: nothing was lost
+    assert not (run.artifact_path / ".fresh").exists()  # and the killed run's checkpoints are gone
 
     best.unlink()  # deleted by hand
     again = train(config, workspace, CPU)

@@ -55,7 +55,7 @@ from deflow_pipeline.model.voxelize import in_grid
 from deflow_pipeline.progress import Progress
 from deflow_pipeline.references import resolve_data, resolve_pseudolabels
 from deflow_pipeline.specs import RUN_CONFIG_FILE, TrainConfig, TrainRunConfig, train_spec
-from deflow_pipeline.store import ArtifactSpec, InputArtifact, Manifest, stage_artifact
+from deflow_pipeline.store import Artifact, ArtifactSpec, InputArtifact, Manifest, stage_artifact
 from deflow_pipeline.training.augment import augment_batch
 from deflow_pipeline.training.checkpointer import Checkpointer, TrainState
 from deflow_pipeline.training.data import EffectiveBatchPlan, PairBatch, PairDataset, check_labelled, collate_pairs
@@ -107,6 +107,7 @@ class TrainStage(Stage[TrainConfig, TrainPlan]):
     @contextlib.contextmanager
     def prepare(self, target: Target[TrainPlan], options: RunOptions, todo: Sequence[str]) -> Iterator[ItemWork]:
         if not todo:  # trained already: no process group, no device
+            _remove_abandoned_fresh_run(target.artifact)
             yield functools.partial(self.run_item, target)
             return
         ctx = Distributed()
@@ -137,6 +138,16 @@ class TrainStage(Stage[TrainConfig, TrainPlan]):
         notes = [f"trained {details.get('steps')} steps{resumed}{skipped}{best_text}",
                  "files: checkpoints/last.pt, checkpoints/best.pt, metrics.jsonl"]
         return "", notes, details
+
+
+def _remove_abandoned_fresh_run(artifact: Artifact) -> None:
+    """A forced run killed before it completed leaves its .fresh/ (checkpoints: 100 MiB and more) beside the model
+    it would have replaced; once no process trains this artifact it is only garbage (a new --force starts over)."""
+    fresh = artifact.path / FRESH_DIR
+    if not fresh.is_dir() or not os.access(artifact.path, os.W_OK):
+        return
+    with contextlib.suppress(PipelineError), artifact.item_lock(ITEM, wait=False):  # held: a run is at work there
+        shutil.rmtree(fresh, ignore_errors=True)
 
 
 def _spec_of(plan: TrainPlan) -> ArtifactSpec:
