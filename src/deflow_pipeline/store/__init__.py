@@ -165,7 +165,6 @@ class Store:
 
 
 __all__ = [
-    "readable_name",
     "Artifact",
     "ArtifactSpec",
     "ArtifactStatus",
@@ -184,7 +183,6 @@ __all__ = [
     "STORE_ENV",
     "Store",
     "TMP_MARKER",
-    "process_alive",
     "VOLATILE_DETAILS",
     "VerifyReport",
     "atomic_dir",
@@ -193,7 +191,9 @@ __all__ = [
     "file_sha256",
     "json_safe",
     "json_text",
+    "process_alive",
     "read_manifest_file",
+    "readable_name",
     "require_free_space",
     "resolve_store_root",
     "stage_artifact",

@@ -81,29 +81,31 @@ class FileEntry:
         differs (changed in place, copied, touched) is hashed again (``rehash``: always, for silent bit rot).
         """
         path = root / self.path
-        seen = self.size_problem(root)
-        if isinstance(seen, str):
-            return seen
-        stat = seen
+        problem, stat = self._stat(path)
+        if stat is None:
+            return problem
         if rehash or stat.st_mtime_ns != self.mtime_ns:
             digest = file_sha256(path) if rehash else _sha256_of(str(path), stat.st_size, stat.st_mtime_ns)
             if digest != self.sha256:
                 return f"{path}: content changed since it was written (SHA-256 {digest[:12]}…, {self.sha256[:12]}… recorded)"
         return None
 
-    def size_problem(self, root: Path) -> str | os.stat_result:
-        """Why the file is plainly not the one recorded (missing, not a file, another size), else its stat: what a
+    def size_problem(self, root: Path) -> str | None:
+        """Why the file is plainly not the one recorded (missing, not a file, another size), or None: what a
         listing of the whole store can afford to check (no file is read)."""
-        path = root / self.path
+        return self._stat(root / self.path)[0]
+
+    def _stat(self, path: Path) -> tuple[str | None, os.stat_result | None]:
+        """(the plain problem, None) or (None, the file's stat)."""
         try:
             stat = path.stat()
         except FileNotFoundError:
-            return f"{path}: missing"
+            return f"{path}: missing", None
         if not path.is_file():
-            return f"{path}: not a file"
+            return f"{path}: not a file", None
         if stat.st_size != self.size_bytes:
-            return f"{path}: {stat.st_size} bytes, {self.size_bytes} recorded: changed since it was written"
-        return stat
+            return f"{path}: {stat.st_size} bytes, {self.size_bytes} recorded: changed since it was written", None
+        return None, stat
 
     def is_present(self, root: Path) -> bool:
         """There as recorded (see :meth:`problem`)."""
@@ -188,7 +190,7 @@ class Manifest:
 
     def plainly_damaged(self, root: Path) -> list[str]:
         """The recorded files under ``root`` that are missing or of another size (no file is read: for listings)."""
-        return [seen for entry in self.files if isinstance(seen := entry.size_problem(root), str)]
+        return [problem for entry in self.files if (problem := entry.size_problem(root))]
 
     def has_stage_file(self, path: str) -> bool:
         return any(entry.path == path for entry in self.stage_files)
