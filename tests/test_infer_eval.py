@@ -491,8 +491,8 @@ def test_a_wrong_submission_archive_or_annotation_folder_is_an_error_naming_the_
     original = good.read_bytes()
     good.write_bytes(cut.read_bytes())
     report = status_report(good.parent, query_slurm=False)
-    assert "damaged" in report and "submission.zip" in report, report
-    assert {summary.id: summary.status for summary in ws.store.list()}[good.parent.name] == "damaged"
+    assert report.startswith(f"infer {good.parent.name} (ego-motion): damaged") and "submission.zip" in report, report
+    assert {summary.id: (summary.name, summary.status) for summary in ws.store.list()}[good.parent.name] == ("ego-motion", "damaged")
     good.write_bytes(original)
     not_zip = tmp_path / "entry.zip"
     not_zip.write_text("hello")
