@@ -697,3 +697,28 @@ def test_a_hand_edited_manifest_is_not_trusted_by_a_consumer(pairs: tuple[Worksp
             infer(InferConfig(data=artifact.name, checkpoint="ego-motion"), workspace, CPU)
     finally:
         manifest_path.write_text(original)
+
+
+def test_an_input_is_compared_with_its_records_once_per_command(pairs: tuple[Workspace, Path], monkeypatch: pytest.MonkeyPatch) -> None:
+    """An eval names its data from several places; the comparison reads every record (0.5 ms a log): once is enough,
+    until the manifest or the records change."""
+    from deflow_pipeline.store import Artifact
+
+    workspace, artifact = pairs
+    reads = {"n": 0}
+    real = Artifact.item_records
+
+    def counted(self: Artifact) -> dict[str, object]:
+        reads["n"] += 1
+        return real(self)
+
+    monkeypatch.setattr(Artifact, "item_records", counted)
+    for _ in range(3):
+        resolve_data(artifact.name, workspace)
+    assert reads["n"] == 1
+    manifest_path = artifact / "manifest.json"
+    edited = json.loads(manifest_path.read_text())
+    edited["items"]["log-a"]["details"]["num_pairs"] += 6
+    manifest_path.write_text(json.dumps(edited, indent=2, sort_keys=True))
+    with pytest.raises(InputError, match="does not match the artifact's item records"):
+        resolve_data(artifact.name, workspace)

@@ -74,8 +74,13 @@ def checked_input(path: Path, workspace: Workspace, command: str) -> InputArtifa
                                f"Run `deflow-pipeline verify {artifact.id}`, then `{command}` to redo them")
     # The manifest sums up the item records, which are the truth: a manifest that says otherwise (edited by hand)
     # would enter every downstream id through its digest.
-    rebuilt = workspace.store.existing(path).update_manifest(list(manifest.items), write=False)
-    if {item: state.to_json() for item, state in rebuilt.items.items()} != {item: state.to_json() for item, state in manifest.items.items()}:
+    manifest_stat, records = (path / "manifest.json").stat(), path / "items"
+    key = (str(path), manifest_stat.st_mtime_ns, manifest_stat.st_size, records.stat().st_mtime_ns if records.is_dir() else -1)
+    if key not in workspace.records_match:
+        rebuilt = workspace.store.existing(path).update_manifest(list(manifest.items), write=False)
+        workspace.records_match[key] = ({item: state.to_json() for item, state in rebuilt.items.items()}
+                                        == {item: state.to_json() for item, state in manifest.items.items()})
+    if not workspace.records_match[key]:
         raise InputError(path / "manifest.json", "does not match the artifact's item records (edited by hand?): run "
                                                  f"`{command}`, which rebuilds it from them")
     return artifact
