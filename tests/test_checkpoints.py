@@ -21,6 +21,7 @@ from deflow_pipeline.model.checkpoints import (
     save_checkpoint,
 )
 from deflow_pipeline.model.deflow import ModelConfig, SceneFlowModel
+from deflow_pipeline.store import file_sha256
 
 REFERENCE = SHARED / "docs" / "reference-state-dict.md"
 
@@ -125,6 +126,15 @@ def test_checkpoints_load_with_weights_only(tmp_path: Path) -> None:
     torch.save({**make_checkpoint(model), "extra": NotATensor()}, tmp_path / "pickled.pt")
     with pytest.raises(InputError, match="holds objects beyond tensors and plain data"):
         load_model(tmp_path / "pickled.pt")  # arbitrary pickled objects are refused
+
+
+def test_a_checkpoint_saved_twice_is_the_same_bytes(tmp_path: Path) -> None:
+    """torch.save names the records inside the archive after the file it writes, here a temporary: the bytes must
+    not depend on which process wrote it (a resumed or redone run must give the same file)."""
+    model = SceneFlowModel(ModelConfig(voxel_size_m=3.2, point_cloud_range_m=(-25.6, -25.6, -3.0, 25.6, 25.6, 3.0)))
+    save_checkpoint(tmp_path / "a" / "best.pt", make_checkpoint(model))
+    save_checkpoint(tmp_path / "b" / "best.pt", make_checkpoint(model))
+    assert file_sha256(tmp_path / "a" / "best.pt") == file_sha256(tmp_path / "b" / "best.pt")  # a hash: a diff of 27 MiB is no message
 
 
 class _RunsCode:

@@ -42,7 +42,7 @@ from deflow_pipeline.stages.infer import infer
 from deflow_pipeline.stages.preprocess import preprocess
 from deflow_pipeline.stages.synth import synth
 from deflow_pipeline.stages.train import _worker_count, train
-from deflow_pipeline.store import Store
+from deflow_pipeline.store import Store, file_sha256
 from deflow_pipeline.workspace import Workspace
 
 CONFIG = PreprocessConfig(dataset="synthetic", split="val")
@@ -202,11 +202,11 @@ def test_non_finite_steps_are_skipped_and_a_diverged_run_fails(mini: Path, monke
     assert "NaN" not in "".join(lines) and any('"loss": null' in line for line in lines)  # strict JSON
 
     monkeypatch.setattr(stage, "batch_loss", lambda *args: real(*args) * float("nan"))
-    best = (run.artifact_path / "checkpoints" / "best.pt").read_bytes()
+    best = file_sha256(run.artifact_path / "checkpoints" / "best.pt")
     forced = train(config, mini_workspace(mini, "nan-steps"), RunOptions(device="cpu", force=True))  # diverges: the model stays
     assert forced.status == "complete" and "training diverged" in forced.failed["model"]
     assert "the previous result is kept" in forced.failed["model"]
-    assert (run.artifact_path / "checkpoints" / "best.pt").read_bytes() == best
+    assert file_sha256(run.artifact_path / "checkpoints" / "best.pt") == best
     diverged = train(TrainConfig.model_validate({**TINY_TRAIN, "epochs": 3, "max_steps": 6}), mini_workspace(mini, "nan-all"), CPU)
     assert diverged.status == "failed" and "training diverged: 5 steps in a row" in diverged.failed["model"]
     for checkpoint in (diverged.artifact_path / "checkpoints").glob("*.pt"):  # skipped steps never touched the weights
@@ -319,7 +319,7 @@ def test_force_keeps_the_old_model_until_the_new_one_is_complete(mini: Path) -> 
     config = TrainConfig.model_validate({**TINY_TRAIN, "epochs": 3})
     run = train(config, workspace, CPU)
     best = run.artifact_path / "checkpoints" / "best.pt"
-    old = best.read_bytes()
+    old = file_sha256(best)
     command = [sys.executable, "-m", "deflow_pipeline", "--store", str(workspace.store.root), "--data-manifest",
                str(workspace.data_manifest), "train", "--config", str(mini / "pipeline.yaml"), "--device", "cpu", "--force"]
     (mini / "pipeline.yaml").write_text(yaml.safe_dump({"train": {**TINY_TRAIN, "epochs": 3}}))
@@ -327,7 +327,7 @@ def test_force_keeps_the_old_model_until_the_new_one_is_complete(mini: Path) -> 
     killed = subprocess.run(command, capture_output=True, text=True, timeout=300, cwd=REPO, env={**os.environ, FAULT_VARIABLE: "checkpoint-saved:1"})
     assert killed.returncode == -signal.SIGKILL and list((run.artifact_path / ".fresh").rglob("last.pt")), killed.stderr[-2000:]
     (mini / "pipeline.yaml").write_text(yaml.safe_dump({"train": TINY_TRAIN}))
-    assert best.read_bytes() == old and json.loads((run.artifact_path / "manifest.json").read_text())["status"] == "complete"
+    assert file_sha256(best) == old and json.loads((run.artifact_path / "manifest.json").read_text())["status"] == "complete"
     assert train(config, workspace, CPU).processed == ()  # still done: nothing was lost
     assert not (run.artifact_path / ".fresh").exists()  # and the killed run's checkpoints are gone
 

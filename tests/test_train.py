@@ -23,7 +23,7 @@ from deflow_pipeline.settings.training import BUCKETED_METRIC
 from deflow_pipeline.stages.preprocess import PreprocessConfig, preprocess
 from deflow_pipeline.stages.synth import synth
 from deflow_pipeline.stages.train import TrainConfig, train
-from deflow_pipeline.store import Store
+from deflow_pipeline.store import Store, file_sha256
 from deflow_pipeline.training.data import EffectiveBatchPlan
 from deflow_pipeline.training.metrics_log import read_metrics
 from deflow_pipeline.workspace import Workspace
@@ -372,12 +372,13 @@ def test_a_garbage_line_in_the_log_never_costs_the_trained_checkpoints(reference
     shutil.copytree(workspace / "reference", store, symlinks=True)
     artifact = store / "train" / reference.artifact_id
     best, last = (artifact / "checkpoints" / name for name in ("best.pt", "last.pt"))
-    before = best.read_bytes(), last.read_bytes()
+    before = file_sha256(best), file_sha256(last)  # hashes: a failing diff of 27 MiB files is no message
     with open(artifact / "metrics.jsonl", "a") as handle:
         handle.write('{"kind": "train", "step": \x00garbage\n')  # a torn or tampered last line
     again = train(TrainConfig.model_validate(TRAIN), Workspace.at(Store(store), workspace / "data_manifest.yaml"),
                   RunOptions(device="cpu", workers=0))
-    assert again.status == "complete", again.failed
-    assert (best.read_bytes(), last.read_bytes()) == before  # nothing was trained again
+    assert again.status == "complete" and again.processed == (), again.failed  # nothing was trained again
+    assert (file_sha256(best), file_sha256(last)) == before
+    assert "garbage" not in (artifact / "metrics.jsonl").read_text()  # the log rebuilt from its intact entries
     steps = [m["step"] for m in read_metrics(artifact) if m["kind"] == "train"]
     assert steps == list(range(1, 13))

@@ -61,7 +61,7 @@ from deflow_pipeline.training.checkpointer import Checkpointer, TrainState
 from deflow_pipeline.training.data import EffectiveBatchPlan, PairBatch, PairDataset, check_labelled, collate_pairs
 from deflow_pipeline.training.distributed import Distributed, process_rank, select_device
 from deflow_pipeline.training.host_memory import peak_rss_mib, release_freed_memory
-from deflow_pipeline.training.metrics_log import METRICS_FILE, read_metrics, truncate_metrics
+from deflow_pipeline.training.metrics_log import METRICS_FILE, read_metrics, rewrite_intact, truncate_metrics
 from deflow_pipeline.training.run_log import RunLog
 from deflow_pipeline.training.schedule import learning_rate_at
 from deflow_pipeline.training.tracking import Tracker, default_run_name
@@ -106,6 +106,10 @@ class TrainStage(Stage[TrainConfig, TrainPlan]):
 
     @contextlib.contextmanager
     def prepare(self, target: Target[TrainPlan], options: RunOptions, todo: Sequence[str]) -> Iterator[ItemWork]:
+        finished = None if (options.force or not todo) else _finished_run(target.artifact, target.records)
+        if finished is not None:  # trained, only its log was damaged: the log rebuilt, the model kept
+            yield lambda item: finished
+            return
         if not todo:  # trained already: no process group, no device
             _remove_abandoned_fresh_run(target.artifact)
             yield functools.partial(self.run_item, target)
@@ -138,6 +142,31 @@ class TrainStage(Stage[TrainConfig, TrainPlan]):
         notes = [f"trained {details.get('steps')} steps{resumed}{skipped}{best_text}",
                  "files: checkpoints/last.pt, checkpoints/best.pt, metrics.jsonl"]
         return "", notes, details
+
+
+def _finished_run(artifact: Artifact, records: bool) -> ItemResult | None:
+    """The files and details of a finished training whose only damage is to metrics.jsonl (a torn or appended
+    line): the checkpoints, not the log, hold the training, so it is never trained again for that. The process
+    that records rebuilds the log from its intact entries and records the run done again. None: not such a run."""
+    record = artifact.read_item(ITEM)
+    if record is None or record.status != "done" or not (artifact.path / METRICS_FILE).is_file():
+        return None
+    held = [entry for entry in record.files if entry.path != METRICS_FILE]
+    if not held or not all(entry.is_present(artifact.path) for entry in held):
+        return None
+    files = [artifact.path / entry.path for entry in record.files]
+    if records:
+        try:
+            with artifact.item_lock(ITEM, wait=False):
+                dropped = rewrite_intact(artifact.path / METRICS_FILE)
+                artifact.write_item(ITEM, "done", files=files, details=record.details)
+        except PipelineError:  # another process holds the run: the usual path says who
+            return None
+        message = (f"train {artifact.path}: {METRICS_FILE} had {dropped} line(s) that are not log entries: rebuilt from "
+                   "the intact ones; the trained model is kept")
+        log.warning(message)
+        print(message, file=sys.stderr, flush=True)
+    return files, dict(record.details)
 
 
 def _remove_abandoned_fresh_run(artifact: Artifact) -> None:

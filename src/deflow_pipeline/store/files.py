@@ -23,10 +23,12 @@ from typing import Any
 from deflow_pipeline.errors import PipelineError
 
 TMP_MARKER = ".tmp-"
-#: This machine in a temporary's name (a store may be shared by the nodes of a cluster).
-HOST = re.sub(r"[^A-Za-z0-9.-]", "-", platform.node())[:64] or "host"
-#: A temporary's writer, as its name records it: ``.<name>.tmp-<8 hex>.<pid>@<host>``.
-_WRITER = re.compile(rf"{re.escape(TMP_MARKER)}[0-9a-f]{{8}}\.(\d+)@([A-Za-z0-9.-]+)$")
+#: This machine in a temporary's name (a store may be shared by the nodes of a cluster). No dot: what follows
+#: the final name's own suffix must stay one extension, as some writers derive content from the name's stem
+#: (torch.save names the records inside a checkpoint after it: the bytes must not depend on the writer).
+HOST = re.sub(r"[^A-Za-z0-9-]", "-", platform.node())[:64] or "host"
+#: A temporary's writer, as its name records it: ``.<name>.tmp-<8 hex>-<pid>@<host>``.
+_WRITER = re.compile(rf"{re.escape(TMP_MARKER)}[0-9a-f]{{8}}-(\d+)@([A-Za-z0-9-]+)$")
 #: A temporary whose writer cannot be asked (another machine's, or named by an older version) is stale when
 #: untouched this long: far longer than any one file takes to write.
 STALE_AFTER_S = 24 * 3600.0
@@ -74,7 +76,7 @@ def _remove_quietly(path: Path) -> None:
 def temporary_path(final_path: Path) -> Path:
     """A fresh temporary name beside ``final_path`` that records its writer (process and machine), so that a later
     run can tell the temporary of a killed run from one being written (:func:`temporary_is_stale`)."""
-    return final_path.with_name(f".{final_path.name}{TMP_MARKER}{uuid.uuid4().hex[:8]}.{os.getpid()}@{HOST}")
+    return final_path.with_name(f".{final_path.name}{TMP_MARKER}{uuid.uuid4().hex[:8]}-{os.getpid()}@{HOST}")
 
 
 def temporary_is_stale(path: Path, now_s: float | None = None) -> bool:

@@ -37,6 +37,14 @@ def truncate_metrics(path: Path, step: int) -> None:
     atomic_write_text(path, "".join(line + "\n" for line in kept))
 
 
+def rewrite_intact(path: Path) -> int:
+    """Rewrite the log from its entries alone (lines that are not entries dropped); return how many were dropped."""
+    text = path.read_text(errors="replace")
+    kept = [json_text(entry, indent=None) + "\n" for entry in _entries(path)]
+    atomic_write_text(path, "".join(kept))
+    return sum(1 for line in text.splitlines() if line.strip()) - len(kept)
+
+
 def read_metrics(artifact_path: Path) -> list[dict[str, Any]]:
     """Every entry of a train artifact's metrics log, in order (none if it has no log)."""
     path = Path(artifact_path) / METRICS_FILE
@@ -63,4 +71,4 @@ def _entries(path: Path) -> list[dict[str, Any]]:
     return entries
 
 
-__all__ = ["METRICS_FILE", "append_metrics", "read_metrics", "truncate_metrics"]
+__all__ = ["METRICS_FILE", "append_metrics", "read_metrics", "rewrite_intact", "truncate_metrics"]
