@@ -18,8 +18,9 @@ SHARD ?= 0/1
 CONFIG ?=
 STORE ?=
 # loadfile: a test file runs on one worker, so the SLURM tests share one local cluster (its ports are fixed);
+# --no-loadscope-reorder: the files in tests/conftest.py's order, longest first (xdist would order them by test count);
 # --durations: the 15 slowest tests are listed at the end, where a slower suite shows first
-PYTEST_ARGS ?= -n 2 --dist loadfile --durations=15
+PYTEST_ARGS ?= -n 2 --dist loadfile --no-loadscope-reorder --durations=15
 # BACKEND=slurm submits the stage to SLURM (resources: SLURM_CONFIG's slurm section) instead of running it here.
 BACKEND ?= local
 SLURM_CONFIG ?= pipelines/cluster.yaml

@@ -22,6 +22,17 @@ if not VAL_LOG.is_dir():  # pragma: no cover - a broken checkout, not a test out
     raise RuntimeError(f"the AV2 excerpt is expected at {SAMPLE_ROOT} (it is part of the repository)")
 
 
+# The files that take longest (CI's --durations), first: with `--dist loadfile --no-loadscope-reorder` a worker takes
+# the next file in this order, so the longest start at once instead of ending the run alone on one worker.
+LONGEST_FIRST = ("test_slurm.py", "test_train.py", "test_bench.py", "test_recipe.py", "test_pseudolabel.py", "test_validation.py",
+                 "test_integrity.py")
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    rank = {name: k for k, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: each file keeps its own order
+
+
 def write_manifest(root: Path, name: str = "synthetic", splits: tuple[str, ...] = ("val",), extra: str = "") -> Path:
     path = root / "data_manifest.yaml"
     path.write_text(

@@ -26,6 +26,7 @@ from deflow_pipeline.stages.synth import synth
 from deflow_pipeline.stages.train import TrainConfig, TrainStage, train
 from deflow_pipeline.store import Store
 from deflow_pipeline.training.augment import AugmentConfig, augment_batch
+from deflow_pipeline.training.checkpointer import Checkpointer
 from deflow_pipeline.training.data import PairDataset, collate_pairs
 from deflow_pipeline.training.metrics_log import read_metrics
 from deflow_pipeline.training.schedule import ScheduleConfig, learning_rate_at
@@ -199,7 +200,7 @@ def test_fine_tuning_starts_from_the_checkpoint_and_its_step_0_validation_equals
 
 
 @pytest.mark.slow
-def test_a_few_dozen_steps_overfit_one_pair(workspace: Workspace) -> None:
+def test_a_few_dozen_steps_overfit_one_pair(workspace: Workspace, monkeypatch: pytest.MonkeyPatch) -> None:
     """A broken loss, optimiser step or label alignment fails here: 40 steps on one pair must fit it.
 
     Measured on this pair (the recipe's defaults, lr 4e-4, batch 1): EPE FD 0.187 m after 40 steps against the
@@ -207,9 +208,16 @@ def test_a_few_dozen_steps_overfit_one_pair(workspace: Workspace) -> None:
     another CPU's rounding; an untrained or mis-aligned model stays near 1×.
     """
     config = TrainConfig(train_data="one/train", val_data="one/train", model=SMALL_MODEL, learning_rate=4e-4,  # type: ignore[arg-type]
-                         epochs=40, effective_batch_size=1, batch_size_per_device=1, val_every_epochs=40, val_subset="all")
+                         epochs=40, effective_batch_size=1, batch_size_per_device=1, val_every_epochs=40, val_subset="all",
+                         checkpoint_every_steps=15)
+    saved_at: list[int] = []
+    save_last = Checkpointer.save_last
+    monkeypatch.setattr(Checkpointer, "save_last", lambda self, model, optimizer, state: (saved_at.append(state.step),
+                                                                                         save_last(self, model, optimizer, state)))
     run = train(config, workspace, CPU)
     assert run.status == "complete"
+    # last.pt every 15 steps and at the end (after the validation), not after each of the 40 one-pair epochs.
+    assert saved_at == [15, 30, 40]
     result = evaluate(EvalConfig(data="one/train", subset="all", runs=[f"{run.artifact_id}:last"], bev_pairs=0), workspace, CPU)
     runs = {entry.name == "ego-motion": entry.official for entry in result.details["summary"].runs}
     baseline, fitted = runs[True]["EPE/Foreground/Dynamic"], runs[False]["EPE/Foreground/Dynamic"]

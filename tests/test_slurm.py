@@ -207,7 +207,7 @@ def test_training_under_srun_two_tasks_and_requeue_after_a_preemption_signal(clu
     store = workspace / "store-train"
     synth("mini", Workspace.at(Store(store), manifest))
     preprocess(PreprocessConfig(dataset="mini", split="train"), Workspace.at(Store(store), manifest))
-    config = TrainConfig.model_validate({**TRAIN, "train_data": "mini/train", "val_data": None, "epochs": 4, "checkpoint_every_steps": 4})
+    config = TrainConfig.model_validate({**TRAIN, "train_data": "mini/train", "val_data": None, "epochs": 2, "checkpoint_every_steps": 2})
     (workspace / "long.yaml").write_text(yaml.safe_dump({"train": config.to_dict(), "slurm": yaml.safe_load(
         (workspace / "pipeline.yaml").read_text())["slurm"]}))
 
@@ -239,8 +239,9 @@ def test_training_under_srun_two_tasks_and_requeue_after_a_preemption_signal(clu
     assert "requeueing job" in log, log
     starts = [e for e in map(json.loads, (artifact / "metrics.jsonl").read_text().splitlines()) if e["kind"] == "start"]
     assert len(starts) == 2 and starts[1]["step"] > 0 and {s["world_size"] for s in starts} == {2}
+    assert {s["cpu_threads"] for s in starts} == {1}  # a rank's threads are its --cpus-per-task, not the node's cores
     record = json.loads((artifact / "items" / "model.json").read_text())
-    assert record["status"] == "done" and record["details"]["world_size"] == 2 and record["details"]["steps"] == 16
+    assert record["status"] == "done" and record["details"]["world_size"] == 2 and record["details"]["steps"] == 8
 
     again = cli(cluster, workspace, store, "submit", "train", "--config", "long.yaml", manifest=manifest)
     assert again.returncode == 0 and "trained already: nothing submitted" in again.stdout
@@ -268,6 +269,7 @@ def test_a_pipeline_file_runs_as_one_chain_of_jobs_and_resumes_from_a_failed_ste
     manifest.write_text(yaml.safe_dump({"schema_version": 1, "datasets": {"mini": {"kind": "synthetic", "generator": MINI}}}))
     slurm = yaml.safe_load((workspace / "pipeline.yaml").read_text())["slurm"]
     slurm["synth"] = {"shards": 2, "cpus_per_task": 1, "mem": "2G"}
+    slurm["infer"] = {"shards": 2, "cpus_per_task": 1, "mem": "2G"}  # the default (8 shards of 16G) runs one task at a time here
     (workspace / "chain.yaml").write_text(yaml.safe_dump({
         "train": {**TRAIN, "train_data": "mini/train", "val_data": None},
         "eval": {"data": "mini/train", "runs": ["chain.yaml"], "subset": "all", "bev_pairs": 0}, "slurm": slurm}))
@@ -327,7 +329,8 @@ def test_dry_run_scripts_carry_resources_and_fixed_shard_count(workspace: Path, 
     array_script = first.scripts[0].read_text()
     for expected in ("#SBATCH --array=0-2%2", "#SBATCH --partition=cpu", "#SBATCH --time=01:00:00", "#SBATCH --cpus-per-task=8",
                      "#SBATCH --mem=16G", "#SBATCH --constraint=ssd", "source /opt/venv/bin/activate",
-                     '--shard "${SLURM_ARRAY_TASK_ID}/3"', '--jobs "${SLURM_CPUS_PER_TASK:-1}"'):
+                     '--shard "${SLURM_ARRAY_TASK_ID}/3"', '--jobs "${SLURM_CPUS_PER_TASK:-1}"',
+                     'export OMP_NUM_THREADS="${OMP_NUM_THREADS:-${SLURM_CPUS_PER_TASK:-1}}"'):
         assert expected in array_script, expected
     assert "--finalize" in first.scripts[1].read_text() and "--array" not in first.scripts[1].read_text()
     subprocess.run(["bash", "-n", str(first.scripts[0])], check=True)  # valid shell

@@ -9,4 +9,6 @@ set -euo pipefail
 {{setup}}
 cd {{workdir}}
 export HDF5_USE_FILE_LOCKING=FALSE
+# torch and BLAS otherwise start a thread per core of the node, beyond what the job was given (unless set).
+export OMP_NUM_THREADS="${OMP_NUM_THREADS:-${SLURM_CPUS_PER_TASK:-1}}"
 {{command}} --shard "${SLURM_ARRAY_TASK_ID}/{{shards}}"

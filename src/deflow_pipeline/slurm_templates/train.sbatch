@@ -12,6 +12,8 @@ set -uo pipefail
 {{setup}}
 cd {{workdir}}
 export HDF5_USE_FILE_LOCKING=FALSE
+# torch and BLAS otherwise start a thread per core of the node, beyond what the job was given (unless set).
+export OMP_NUM_THREADS="${OMP_NUM_THREADS:-${SLURM_CPUS_PER_TASK:-1}}"
 export MASTER_ADDR=$(scontrol show hostnames "$SLURM_JOB_NODELIST" | head -n 1)
 export MASTER_PORT=$(( 29500 + SLURM_JOB_ID % 1000 ))
 # --wait: every rank stops at the same step (the stop flag is all-reduced) and exits 75 within seconds; a

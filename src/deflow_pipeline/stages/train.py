@@ -3,9 +3,9 @@
 One loop for every setting: one process, or DistributedDataParallel under ``torchrun`` or ``srun`` (gloo on
 CPU, NCCL on GPUs; ``deflow_pipeline.training.distributed``). The effective batch is a config value; per-device batch
 × devices × accumulation must equal it, so the same config means the same training on 1 or 8 devices.
-Checkpoints (``checkpoints/last.pt`` every ``checkpoint_every_steps`` and at each epoch end, ``best.pt`` by the
-validation metric) hold the model, optimizer, step and best score: a re-run of the same command resumes from
-``last.pt`` and, on CPU with a fixed seed, ends with the same weights as an uninterrupted run. SIGTERM or
+Checkpoints (``checkpoints/last.pt`` every ``checkpoint_every_steps``, after each validation and at the end,
+``best.pt`` by the validation metric) hold the model, optimizer, step and best score: a re-run of the same
+command resumes from ``last.pt`` and, on CPU with a fixed seed, ends with the same weights as an uninterrupted run. SIGTERM or
 SIGUSR1 (cluster preemption) saves ``last.pt`` at the next step boundary, or within one batch of a validation
 (which the resumed run then does first), and exits with code 75.
 
@@ -332,12 +332,12 @@ class _Training:
                 if run_log is not None and (state.step % config.log_every_steps == 0 or state.step == self.total_steps):
                     self._log_step(run_log, state, epoch, loss, grad_norm, optimizer, time.perf_counter() - started)
                 # Validate, keeping best.pt.
-                if validate is not None and config.validates_after(state.step, batches.steps_per_epoch, self.total_steps):
-                    if not validate():
-                        raise stopped(in_validation=True)
-                # Checkpoint last.pt at each epoch end and every checkpoint_every_steps.
-                end_of_epoch = state.step % batches.steps_per_epoch == 0 or state.step == self.total_steps
-                saved = end_of_epoch or state.step % config.checkpoint_every_steps == 0
+                validated = validate is not None and config.validates_after(state.step, batches.steps_per_epoch, self.total_steps)
+                if validated and validate is not None and not validate():
+                    raise stopped(in_validation=True)
+                # Checkpoint last.pt every checkpoint_every_steps, after a validation (its best score with the weights
+                # best.pt now holds) and at the end; not at every epoch end: a small dataset's epochs are a few steps.
+                saved = validated or state.step % config.checkpoint_every_steps == 0 or state.step == self.total_steps
                 if saved:
                     checkpointer.save_last(model, optimizer, state)
                 # Stop here when a signal reached any rank: last.pt holds this step.
@@ -377,7 +377,7 @@ class _Training:
         run_log = RunLog(self.metrics_path, self._tracker(model) if self.config.tracking.enabled else None)
         run_log.row({"kind": "start", "step": state.step, "effective_batch_size": self.batches.effective_batch,
                      "batch_size_per_device": self.config.batch_size_per_device, "world_size": self.ctx.world_size,
-                     "accumulation_steps": self.accumulation})
+                     "accumulation_steps": self.accumulation, "cpu_threads": torch.get_num_threads()})
         return run_log
 
     def _wrapped(self, model: SceneFlowModel) -> tuple[torch.nn.Module, DistributedDataParallel | None]:
