@@ -19,6 +19,7 @@ from pathlib import Path
 
 import pandas as pd
 import pytest
+import torch
 import yaml
 from conftest import REPO, SHARED, VAL_LOG, write_manifest
 from excerpt import tile_log
@@ -227,11 +228,16 @@ def test_training_under_srun_two_tasks_and_requeue_after_a_preemption_signal(clu
         path = artifact / "items" / "model.json"
         return path.is_file() and json.loads(path.read_text()).get("status") == "done"
 
+    hurried = False
     while not trained():
         assert time.monotonic() < deadline, "the job did not finish"
         queued = subprocess.run(["squeue", "-h", "-j", job, "-o", "%T %r"], capture_output=True, text=True, env=cluster)
-        if queued.stdout.strip() == "PENDING BeginTime":  # requeued: SLURM holds a requeued job ~2 min; no need to wait
-            subprocess.run(["scontrol", "update", f"JobId={job}", "StartTime=now"], env=cluster, capture_output=True)
+        if queued.stdout.strip() == "PENDING BeginTime" and not hurried:
+            # Requeued: SLURM holds the job until the killed run's job credential expires (~2 min). Not "now": a
+            # start within the second of the requeue meets that credential still revoked, and SLURM kills the job
+            # for good ("Job credential revoked", seen here once in a few runs).
+            subprocess.run(["scontrol", "update", f"JobId={job}", "StartTime=now+5"], env=cluster, capture_output=True)
+            hurried = True
         time.sleep(1)
     wait_for(cluster, [job])
     print(f"signal to the end of the requeued job: {time.monotonic() - signalled:.0f} s")
@@ -250,7 +256,13 @@ def test_training_under_srun_two_tasks_and_requeue_after_a_preemption_signal(clu
     local_store = Store(store.with_name("store-train-local"))
     synth("mini", Workspace.at(local_store, manifest))
     preprocess(PreprocessConfig(dataset="mini", split="train"), Workspace.at(local_store, manifest))
-    reference = train(config, Workspace.at(local_store, manifest), RunOptions(device="cpu", workers=0))
+    # With the ranks' thread count (their --cpus-per-task: 1): the thread count changes float summation order.
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        reference = train(config, Workspace.at(local_store, manifest), RunOptions(device="cpu", workers=0))
+    finally:
+        torch.set_num_threads(threads)
     theirs = read_checkpoint(reference.artifact_path / "checkpoints" / "last.pt")["state_dict"]
     ours = read_checkpoint(artifact / "checkpoints" / "last.pt")["state_dict"]
     for key, value in theirs.items():
