@@ -31,7 +31,7 @@ CONFIG_ARG = $(if $(CONFIG),--config $(CONFIG))
 SET_ARGS = $(foreach setting,$(SET),--set $(setting))
 PREPROCESS_DATA = $(if $(CONFIG),$(if $(DATASET),--dataset $(DATASET)) $(if $(SPLIT),--split $(SPLIT)),--dataset $(or $(DATASET),av2-sample) --split $(or $(SPLIT),val))
 
-.PHONY: install extras test lint preprocess pseudolabel synth benchmark train infer eval pipeline status demo artifacts bench clean
+.PHONY: install extras test test-quick lint preprocess pseudolabel synth benchmark train infer eval pipeline status demo artifacts bench clean
 
 install: $(VENV)/.installed
 
@@ -58,8 +58,13 @@ extras: install
 	@test -n "$(EXTRAS)" || { echo "make extras EXTRAS=<tracking|seflow|viewer>[,...]"; exit 2; }
 	$(BIN)/python -m pip install --quiet -e '.[$(EXTRAS)]'
 
-test: install $(VENV)/.crosscheck
-	$(BIN)/python -m pytest $(PYTEST_ARGS)
+# The whole suite in two tiers: the quick one first (a broken build fails in minutes), then the slow one.
+test: test-quick
+	$(BIN)/python -m pytest $(PYTEST_ARGS) -m slow
+
+# The quick tier: the tests not marked slow (no stage in a subprocess, no training beyond a few steps), in parallel.
+test-quick: install $(VENV)/.crosscheck
+	$(BIN)/python -m pytest -n 2 -m "not slow" --durations=10
 
 # ruff, then mypy on src/ as pyproject's [tool.mypy] says (the pydantic plugin reads the configs' fields).
 lint: install

@@ -35,7 +35,7 @@ from deflow_pipeline.evaluation.split_stats import SplitStats, split_stats  # no
 from deflow_pipeline.metrics.selection import best_validation  # noqa: E402
 from deflow_pipeline.references import resolve_data, train_artifact_id  # noqa: E402
 from deflow_pipeline.specs import EvalConfig, TrainConfig  # noqa: E402
-from deflow_pipeline.stages.eval import evaluate  # noqa: E402
+from deflow_pipeline.stages import evaluate  # noqa: E402
 from deflow_pipeline.training.metrics_log import read_metrics  # noqa: E402
 from deflow_pipeline.workspace import Workspace  # noqa: E402
 

@@ -11,6 +11,12 @@ Two fingerprints that are equal prove two code versions write the same artifacts
 
     python bench/fingerprint.py --output new.json
     python bench/fingerprint.py --compare old.json new.json
+    python bench/fingerprint.py --data-stages --pinned-ids tests/pinned_ids.json   # what CI runs
+
+``--pinned-ids`` also checks that each artifact id the file pins for the demo is the id this run made (the ids
+hash configs and input ids, never file contents, so they are the same on every machine); file contents are
+compared between two code versions on one machine (``--compare``), since synthetic points may round
+differently on another CPU.
 """
 
 from __future__ import annotations
@@ -129,9 +135,9 @@ def fingerprint(store: Path) -> dict[str, dict[str, str]]:
     return result
 
 
-def run(store: Path) -> dict[str, dict[str, str]]:
+def run(store: Path, steps: list[list[str]]) -> dict[str, dict[str, str]]:
     executable = Path(sys.executable).parent / "deflow-pipeline"
-    for step in STEPS:
+    for step in steps:
         command = [str(executable), "--store", str(store), "--data-manifest", str(REPO / "data_manifest.yaml"), *step]
         done = subprocess.run(command, capture_output=True, text=True, cwd=REPO)
         if done.returncode != 0:
@@ -154,6 +160,8 @@ def main() -> None:
     parser.add_argument("--output", type=Path, help="write the fingerprint here (default: print it)")
     parser.add_argument("--store", type=Path, help="run into this store (default: a temporary folder)")
     parser.add_argument("--compare", nargs=2, type=Path, metavar=("OLD", "NEW"), help="compare two fingerprint files")
+    parser.add_argument("--data-stages", action="store_true", help="only the demo's data stages (synth, preprocess)")
+    parser.add_argument("--pinned-ids", type=Path, help="a JSON file whose 'demo' entry pins these artifacts' ids")
     args = parser.parse_args()
     if args.compare:
         old, new = (json.loads(path.read_text()) for path in args.compare)
@@ -164,7 +172,18 @@ def main() -> None:
             print("  " + line)
         raise SystemExit(1 if problems else 0)
     with tempfile.TemporaryDirectory() as folder:
-        printed = json.dumps(run(args.store or Path(folder) / "store"), indent=1, sort_keys=True)
+        made = run(args.store or Path(folder) / "store", STEPS[:3] if args.data_stages else STEPS)
+    printed = json.dumps(made, indent=1, sort_keys=True)
+    if args.pinned_ids:
+        pinned = json.loads(args.pinned_ids.read_text())["demo"]
+        ids = {key.split("/")[0]: set() for key in made}
+        for key in made:
+            ids[key.split("/")[0]].add(key.split("/")[1])
+        wrong = {name: value for name, value in pinned.items() if value not in ids.get(name.split()[0], set())}
+        if wrong:
+            raise SystemExit(f"pinned ids not made ({args.pinned_ids}): {wrong}; made: {sorted(made)}. A changed id is a "
+                             "decision: write it in docs/decisions.md and update the file")
+        print(f"{len(pinned)} pinned ids made", file=sys.stderr)
     if args.output:
         args.output.write_text(printed + "\n")
     else:

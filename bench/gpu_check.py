@@ -8,7 +8,9 @@
    preemption signal (SIGUSR1), as a cluster would, and reports its steps, pairs/s and loss.
 
 What needs CUDA (bf16, compile, GPU memory) is reported as skipped on a machine without it, so the same
-command runs, shorter, on a laptop: ``bench/gpu_check.sh --quick``. Paper (RTX 3090, 0.2 m): 20.49 FPS, 2,878 MiB.
+command runs, shorter, on a laptop: ``bench/gpu_check.sh --quick``; ``--model-from pipelines/demo.yaml`` takes a
+pipeline file's (smaller) model instead of the paper's, which is how the test suite runs the check's logic in
+seconds. Paper (RTX 3090, 0.2 m): 20.49 FPS, 2,878 MiB.
 """
 
 from __future__ import annotations
@@ -60,9 +62,10 @@ def timed(device: torch.device, function: Any, warmup: int, iterations: int) -> 
     return seconds, (torch.cuda.max_memory_allocated(device) / 2**20 if device.type == "cuda" else None)
 
 
-def throughput(pair: dict[str, Any], device: torch.device, bf16: bool, compiled: bool, batch: int, warmup: int, iterations: int) -> dict[str, Any]:
+def throughput(pair: dict[str, Any], model_config: ModelConfig, device: torch.device, bf16: bool, compiled: bool, batch: int,
+               warmup: int, iterations: int) -> dict[str, Any]:
     torch.manual_seed(0)
-    model = SceneFlowModel(ModelConfig()).to(device)
+    model = SceneFlowModel(model_config).to(device)
     network = torch.compile(model) if compiled else model
     optimizer = torch.optim.Adam(model.parameters(), lr=2e-4)
     autocast = torch.autocast("cuda", dtype=torch.bfloat16) if bf16 else contextlib.nullcontext()
@@ -89,18 +92,42 @@ def throughput(pair: dict[str, Any], device: torch.device, bf16: bool, compiled:
             "train_pairs_per_s": round(batch / step_s, 2), "train_peak_mib": _round(step_mib), "train_batch": batch}
 
 
-def timed_training(name: str, data: str, workspace: Workspace, device: str, seconds: float, batch: int) -> dict[str, Any]:
+class _Preemption:
+    """SIGUSR1 to this process ``seconds`` after the start, then every half second until the training returns: the
+    stage takes the signal only once its loop runs (its setup can outlast ``seconds`` on a loaded machine), and a
+    signal that comes before is ignored here instead of ending the process (Python's default for SIGUSR1)."""
+
+    def __init__(self, seconds: float) -> None:
+        self.seconds, self.done = seconds, threading.Event()
+
+    def _send(self) -> None:
+        if not self.done.wait(self.seconds):
+            while not self.done.is_set():
+                os.kill(os.getpid(), signal.SIGUSR1)
+                self.done.wait(0.5)
+
+    def __enter__(self) -> _Preemption:
+        self.previous = signal.signal(signal.SIGUSR1, signal.SIG_IGN)
+        self.thread = threading.Thread(target=self._send, daemon=True)
+        self.thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.done.set()
+        self.thread.join()
+        signal.signal(signal.SIGUSR1, self.previous)
+
+
+def timed_training(name: str, data: str, workspace: Workspace, device: str, seconds: float, batch: int,
+                   model_config: ModelConfig) -> dict[str, Any]:
     """The train stage on ``data`` (recommended recipe, no validation), stopped by SIGUSR1 after ``seconds``."""
     recipe = TrainConfig.load(REPO / "pipelines" / "recommended.yaml")
     config = TrainConfig.model_validate({**recipe.to_dict(), "train_data": data, "val_data": None, "epochs": 1000,
+                                         "model": model_config.model_dump(mode="json"),
                                          "effective_batch_size": batch, "batch_size_per_device": batch, "log_every_steps": 1})
-    timer = threading.Timer(seconds, os.kill, (os.getpid(), signal.SIGUSR1))
     started = time.perf_counter()
-    timer.start()
-    try:
+    with _Preemption(seconds):
         run = train(config, workspace, RunOptions(device=device, workers=None if device != "cpu" else 0))
-    finally:
-        timer.cancel()
     wall_s = time.perf_counter() - started
     rows = [row for row in read_metrics(run.artifact_path) if row["kind"] == "train"]
     steps = rows[-1]["step"] if rows else 0
@@ -120,7 +147,10 @@ def main() -> None:
     parser.add_argument("--demo-dataset", default="demo", help="the synthetic dataset of the second training")
     parser.add_argument("--store", type=Path, default=None, help="where the data is made [a temporary folder]")
     parser.add_argument("--out", type=Path, default=None, help="also write the JSON here")
+    parser.add_argument("--model-from", type=Path, default=None,
+                        help="a pipeline file whose train section's model is measured [the paper's model]")
     args = parser.parse_args()
+    model_config = TrainConfig.load(args.model_from).model if args.model_from else ModelConfig()
     cuda = torch.cuda.is_available() and args.device != "cpu"
     device = torch.device("cuda" if cuda else "cpu")
     batch = args.batch or (16 if cuda else 2)
@@ -128,7 +158,8 @@ def main() -> None:
     train_seconds = args.train_seconds or (5.0 if args.quick else 120.0)
     result: dict[str, Any] = {
         "check": "gpu", "device": torch.cuda.get_device_name(device) if cuda else "cpu", "torch": torch.__version__,
-        "cuda": torch.version.cuda, "cpus": os.cpu_count(), "code_version": code_version(), "paper": PAPER}
+        "cuda": torch.version.cuda, "cpus": os.cpu_count(), "code_version": code_version(), "paper": PAPER,
+        "model": model_config.model_dump(mode="json")}
     with tempfile.TemporaryDirectory() as tmp:
         store = Store(args.store or Path(tmp) / "store")
         excerpt = Workspace.at(store, REPO / "data_manifest.yaml")
@@ -141,14 +172,15 @@ def main() -> None:
                     result[key] = SKIPPED
                     continue
                 started = time.perf_counter()
-                result[key] = throughput(pair, device, precision == "bf16", compiled, batch, warmup, iterations)
+                result[key] = throughput(pair, model_config, device, precision == "bf16", compiled, batch, warmup, iterations)
                 result[key]["seconds"] = round(time.perf_counter() - started, 1)
         demo = Workspace.at(store, args.data_manifest)
         synth(args.demo_dataset, demo, RunOptions(jobs=min(8, os.cpu_count() or 1)))
         preprocess(PreprocessConfig(dataset=args.demo_dataset, split="train"), demo, RunOptions(jobs=min(8, os.cpu_count() or 1)))
         result["training"] = [
-            timed_training("av2-sample/val", "av2-sample/val", excerpt, device.type, train_seconds, 1),
-            timed_training(f"{args.demo_dataset}/train", f"{args.demo_dataset}/train", demo, device.type, train_seconds, batch),
+            timed_training("av2-sample/val", "av2-sample/val", excerpt, device.type, train_seconds, 1, model_config),
+            timed_training(f"{args.demo_dataset}/train", f"{args.demo_dataset}/train", demo, device.type, train_seconds, batch,
+                           model_config),
         ]
     text = json.dumps(result, indent=2)
     print(text)

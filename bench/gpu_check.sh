@@ -5,4 +5,5 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PYTHON=${PYTHON:-.venv/bin/python}
+# GPU_CHECK_TIMEOUT_S=0: no limit (GNU timeout)
 exec timeout "${GPU_CHECK_TIMEOUT_S:-480}" "$PYTHON" bench/gpu_check.py "$@"

@@ -28,7 +28,8 @@ from excerpt import tile_log
 from deflow_pipeline.kernel import RunOptions
 from deflow_pipeline.model.checkpoints import make_checkpoint, save_checkpoint
 from deflow_pipeline.model.deflow import ModelConfig, SceneFlowModel
-from deflow_pipeline.stages.eval import EvalConfig, evaluate
+from deflow_pipeline.stages import evaluate
+from deflow_pipeline.stages.eval import EvalConfig
 from deflow_pipeline.stages.infer import InferConfig, infer
 from deflow_pipeline.stages.preprocess import PreprocessConfig, preprocess
 from deflow_pipeline.store import Store

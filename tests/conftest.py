@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import subprocess
+import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import h5py
 import numpy as np
@@ -103,3 +106,15 @@ def h5_content(path: Path) -> dict[str, object]:
 
 def _plain(value: object) -> object:
     return value.tolist() if isinstance(value, np.ndarray) else value
+
+
+def wait_until(condition: Callable[[], bool], what: str, process: subprocess.Popen[Any] | None = None, poll_s: float = 0.05) -> None:
+    """Poll until ``condition()`` holds. No deadline: a test waits for an event, never for an amount of time (how
+    fast this machine is today is no test outcome; CI's own time limit ends a hang). A ``process`` that ends before
+    the event fails the wait, with its exit code."""
+    while not condition():
+        if process is not None and process.poll() is not None:
+            if condition():
+                return
+            raise AssertionError(f"{what}: the process ended (exit {process.returncode}) first")
+        time.sleep(poll_s)

@@ -1,7 +1,8 @@
 """The layering of the package, read from its own source: no import circle, and only the top layer imports stages.
 
 Every ``import``/``from ... import`` of a ``deflow_pipeline`` module counts, also those inside functions (a
-lazy import is still a dependency), except those under ``if TYPE_CHECKING:``.
+lazy import is still a dependency), except those under ``if TYPE_CHECKING:``; so does a module named in a string
+that is imported by name (the registry's ``"deflow_pipeline.stages.eval:EvalStage"``, ``importlib.import_module``).
 """
 
 from __future__ import annotations
@@ -20,6 +21,9 @@ PACKAGE = REPO / "src" / "deflow_pipeline"
 #: The layer above the stages: it may import them (and holds no stage logic): the chain a pipeline file
 #: declares, its cluster jobs, the command line.
 TOP = {"deflow_pipeline.pipeline", "deflow_pipeline.cli", "deflow_pipeline.slurm", "deflow_pipeline.__main__"}
+
+
+NAMED_MODULE = re.compile(r"deflow_pipeline(\.[a-z_0-9]+)+(:[A-Za-z_][A-Za-z_0-9]*)?")
 
 
 def _module_name(path: Path) -> str:
@@ -42,6 +46,9 @@ def _imports(path: Path) -> set[str]:
             # ``from deflow_pipeline import inference`` imports a module, not a name
             found |= {f"{node.module}.{alias.name}" for alias in node.names
                       if (PACKAGE.parent / node.module.replace(".", "/") / f"{alias.name}.py").is_file()}
+    # Modules imported by name at run time: a string constant that names one of ours ("pkg.module" or "pkg.module:Name").
+    found |= {node.value.split(":")[0] for node in ast.walk(tree) if isinstance(node, ast.Constant) and isinstance(node.value, str)
+              and NAMED_MODULE.fullmatch(node.value)}
     return found
 
 
@@ -89,6 +96,8 @@ def test_only_the_top_layer_imports_stages() -> None:
 def test_a_circle_would_be_found() -> None:  # the checker itself
     assert _cycle({"a": {"b"}, "b": {"c"}, "c": {"a"}}) == ["a", "b", "c", "a"]
     assert _cycle({"a": {"b"}, "b": set()}) is None
+    # the registry's names count as imports: the stages package reaches each stage module
+    assert {f"deflow_pipeline.stages.{name}" for name in STAGE_NAMES} <= import_graph()["deflow_pipeline.stages"]
 
 
 def test_every_stage_offers_the_kernel_interface() -> None:

@@ -108,9 +108,10 @@ def test_is_dynamic_and_the_ground_test_equal_av2s_flags(av2_pair: dict[str, obj
     city = city_points_float32(city_SE3_ego_float32(*log.city_pose_wxyz(t0)), np.asfortranarray(lidar[:, :3]))
     ours = log.is_ground(city, 0.3)
     np.testing.assert_array_equal(ours, sweep_0.is_ground.numpy())  # type: ignore[attr-defined]
-    # The float64 test disagrees near the threshold on this sweep: why av2's own arithmetic is used for its flags.
+    # The float64 test may disagree near the threshold (why av2's own arithmetic is used for its flags): how many
+    # points do depends on how this CPU's kernels round av2's float32 product, so only a bound is asserted.
     exact = log.is_ground(log.city_SE3_ego(t0).transform_points(lidar[:, :3].astype(np.float64)), 0.3)
-    assert 0 < int((exact != ours).sum()) < 10
+    assert int((exact != ours).sum()) < 10
 
 
 def test_a_subset_that_does_not_fit_its_sweep_is_refused() -> None:

@@ -70,6 +70,7 @@ def test_every_benchmark_run_shares_data_budget_and_optimiser_and_the_report_sco
     assert steps[-1].stage == "train" and "pseudolabel" in steps[-1].needs and "pseudolabel" in [step.key for step in steps[:-1]]
 
 
+@pytest.mark.slow
 def test_the_benchmark_generator_draws_avs_mix_of_static_clutter_and_few_movers() -> None:
     generator = yaml.safe_load((REPO / "data_manifest.yaml").read_text())["datasets"]["bench"]["generator"]
     config = SynthConfig(**{**generator, "logs": {"train": 3}})

@@ -30,7 +30,8 @@ from deflow_pipeline.kernel import RunOptions
 from deflow_pipeline.labelling.labels import scene_flow_labels
 from deflow_pipeline.metrics.bucketed import SPEED_EDGES_M, challenge_points
 from deflow_pipeline.metrics.official import evaluation_points, submission_rows, submitted_residual
-from deflow_pipeline.stages.eval import EvalConfig, evaluate
+from deflow_pipeline.stages import evaluate
+from deflow_pipeline.stages.eval import EvalConfig
 from deflow_pipeline.stages.preprocess import PreprocessConfig, preprocess
 from deflow_pipeline.stages.synth import synth
 from deflow_pipeline.store import Store

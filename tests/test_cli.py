@@ -7,6 +7,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 import yaml
 from click.testing import CliRunner
 from conftest import REPO_MANIFEST
@@ -90,6 +91,7 @@ def test_make_passes_dataset_and_split_only_when_asked() -> None:
     assert "--set a=1 --set b.c=2" in planned("SET=a=1 b.c=2")
 
 
+@pytest.mark.slow
 def test_a_log_file_gets_progress_lines_not_a_bar(tmp_path: Path) -> None:
     done = subprocess.run([sys.executable, "-m", "deflow_pipeline", "--store", str(tmp_path), "--data-manifest", str(REPO_MANIFEST),
                            "preprocess", "--dataset", "av2-sample", "--split", "val", "--progress-every", "0"],
@@ -106,14 +108,14 @@ def test_a_log_file_gets_progress_lines_not_a_bar(tmp_path: Path) -> None:
 
 def test_progress_lines_come_at_the_interval_with_the_stages_figures() -> None:
     import io
-    import time as clock
 
     from deflow_pipeline.progress import Progress
 
-    stream = io.StringIO()
-    with Progress(10, "train", "step", "lines", interval_s=0.2, initial=4, stream=stream) as bar:
+    stream, now = io.StringIO(), [100.0]
+    with Progress(10, "train", "step", "lines", interval_s=0.2, initial=4, stream=stream, clock=lambda: now[0]) as bar:
+        now[0] += 0.1
         bar.update(1, loss=0.51234, lr=4e-4)  # too soon for a line
-        clock.sleep(0.25)
+        now[0] += 0.15
         bar.update(1, loss=0.4)  # now one
         bar.update(1)
     lines = stream.getvalue().splitlines()

@@ -33,7 +33,8 @@ from deflow_pipeline.labelling.av2_rigid import rigid_flow_float32
 from deflow_pipeline.metrics.official import evaluation_points
 from deflow_pipeline.model.checkpoints import make_checkpoint, save_checkpoint
 from deflow_pipeline.model.deflow import ModelConfig, SceneFlowModel
-from deflow_pipeline.stages.eval import EvalConfig, EvalStage, evaluate
+from deflow_pipeline.stages import artifact_spec, evaluate
+from deflow_pipeline.stages.eval import EvalConfig
 from deflow_pipeline.stages.infer import InferConfig, infer
 from deflow_pipeline.stages.preprocess import PreprocessConfig, preprocess
 from deflow_pipeline.stages.synth import synth
@@ -337,6 +338,7 @@ def test_view_writes_one_pairs_recording_with_every_runs_flow_and_says_how_to_op
     assert wrong.exit_code == 2 and "has pairs 0 to 11" in wrong.output
 
 
+@pytest.mark.slow
 def test_on_the_real_pair_the_baseline_reproduces_av2s_rigid_flow_example_on_av2s_files(tmp_path: Path) -> None:
     """av2's example submission (its loader's float32 ego motion as the flow, nothing dynamic), scored by av2's
     evaluator against av2's annotation files, equals our ego-motion baseline's metrics.json; a model's too."""
@@ -436,7 +438,7 @@ def test_someone_elses_submission_on_av2s_annotation_files_beside_our_runs(works
     # The id follows the archive's content, not its place; another archive is another evaluation.
     moved = tmp_path / "their-entry.zip"
     shutil.copy(theirs_zip, moved)
-    spec = EvalStage().spec(EvalConfig(data="mini/val", runs=[str(workspace["checkpoint"])], submissions=[str(moved)],
+    spec = artifact_spec("eval", EvalConfig(data="mini/val", runs=[str(workspace["checkpoint"])], submissions=[str(moved)],
                                        annotations=str(annotations), bev_pairs=1), ws)
     assert spec.artifact_id == result.artifact_id
 

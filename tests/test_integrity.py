@@ -23,7 +23,7 @@ import pytest
 import torch
 import yaml
 from click.testing import CliRunner
-from conftest import REPO, DatasetFactory, h5_content
+from conftest import REPO, DatasetFactory, h5_content, wait_until
 from excerpt import materialize
 
 from deflow_pipeline.cli import main
@@ -37,7 +37,7 @@ from deflow_pipeline.model.checkpoints import make_checkpoint, save_checkpoint
 from deflow_pipeline.model.deflow import ModelConfig, SceneFlowModel
 from deflow_pipeline.references import resolve_data, train_artifact_id
 from deflow_pipeline.specs import EvalConfig, InferConfig, PreprocessConfig, TrainConfig
-from deflow_pipeline.stages.eval import evaluate
+from deflow_pipeline.stages import evaluate
 from deflow_pipeline.stages.infer import infer
 from deflow_pipeline.stages.preprocess import preprocess
 from deflow_pipeline.stages.synth import synth
@@ -56,8 +56,7 @@ TINY_TRAIN = {"train_data": "mini/train", "val_data": "mini/val", "epochs": 1, "
 
 
 def cli(*args: str | Path) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "deflow_pipeline", *map(str, args)], capture_output=True, text=True,
-                          timeout=600, cwd=REPO)
+    return subprocess.run([sys.executable, "-m", "deflow_pipeline", *map(str, args)], capture_output=True, text=True, cwd=REPO)
 
 
 def keep_time(path: Path, change: object) -> None:
@@ -324,7 +323,7 @@ def test_force_keeps_the_old_model_until_the_new_one_is_complete(mini: Path) -> 
                str(workspace.data_manifest), "train", "--config", str(mini / "pipeline.yaml"), "--device", "cpu", "--force"]
     (mini / "pipeline.yaml").write_text(yaml.safe_dump({"train": {**TINY_TRAIN, "epochs": 3}}))
     # Killed (SIGKILL) right after the new run's first last.pt, which it keeps beside the old model (.fresh/).
-    killed = subprocess.run(command, capture_output=True, text=True, timeout=300, cwd=REPO, env={**os.environ, FAULT_VARIABLE: "checkpoint-saved:1"})
+    killed = subprocess.run(command, capture_output=True, text=True, cwd=REPO, env={**os.environ, FAULT_VARIABLE: "checkpoint-saved:1"})
     assert killed.returncode == -signal.SIGKILL and list((run.artifact_path / ".fresh").rglob("last.pt")), killed.stderr[-2000:]
     (mini / "pipeline.yaml").write_text(yaml.safe_dump({"train": TINY_TRAIN}))
     assert file_sha256(best) == old and json.loads((run.artifact_path / "manifest.json").read_text())["status"] == "complete"
@@ -591,18 +590,13 @@ def test_workers_stop_when_their_parent_is_killed(make_dataset: DatasetFactory, 
     command = [sys.executable, "-m", "deflow_pipeline", "--store", str(tmp_path / "store"), "--data-manifest", str(manifest),
                "preprocess", "--dataset", "synthetic", "--split", "val", "--jobs", "2"]
     process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=REPO)
-    deadline, workers = time.monotonic() + 120, []
-    while time.monotonic() < deadline and len(list((tmp_path / "store").rglob(".*.h5.tmp-*"))) < 2:  # both at work
-        time.sleep(0.05)
+    wait_until(lambda: len(list((tmp_path / "store").rglob(".*.h5.tmp-*"))) >= 2, "both workers at work", process)
     workers = [pid for child in _children(process.pid) for pid in [child, *_children(child)]]
     assert workers, "no worker processes found"
     process.send_signal(signal.SIGKILL)
     process.wait()
-    deadline = time.monotonic() + 20
-    while time.monotonic() < deadline and any(_alive(pid) for pid in workers):
-        time.sleep(0.2)
-    survivors = {pid: (Path("/proc") / str(pid) / "cmdline").read_bytes()[:120] for pid in workers if _alive(pid)}
-    assert not survivors, f"workers outlived their parent: {survivors}"
+    # A worker that outlived its parent would go on writing the 12-pair log: it would not end by itself here.
+    wait_until(lambda: not any(_alive(pid) for pid in workers), "the workers' end after their parent was killed", poll_s=0.2)
 
 
 @pytest.mark.slow
@@ -612,7 +606,7 @@ def test_identical_forced_runs_at_once_both_succeed(make_dataset: DatasetFactory
     command = [sys.executable, "-m", "deflow_pipeline", "--store", str(tmp_path / "store"), "--data-manifest", str(manifest),
                "preprocess", "--dataset", "synthetic", "--split", "val", "--force"]
     processes = [subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO) for _ in range(2)]
-    outputs = [process.communicate(timeout=300) for process in processes]
+    outputs = [process.communicate() for process in processes]
     assert [process.returncode for process in processes] == [0, 0], outputs
     artifact = tmp_path / "store" / "preprocess" / reference.artifact_id
     assert json.loads((artifact / "manifest.json").read_text())["status"] == "complete"
@@ -631,9 +625,7 @@ def test_a_second_training_of_one_artifact_says_who_holds_it(mini: Path) -> None
                str(workspace.data_manifest), "train", "--config", str(mini / "long.yaml"), "--device", "cpu"]
     process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=REPO)
     try:
-        deadline = time.monotonic() + 120
-        while time.monotonic() < deadline and not (artifact / "metrics.jsonl").is_file():
-            time.sleep(0.05)
+        wait_until((artifact / "metrics.jsonl").is_file, "the first training's log", process)
         second = train(config, workspace, CPU)
         assert second.status != "complete" and f"is being written by process {process.pid}" in second.failed["model"]
     finally:

@@ -164,7 +164,7 @@ def test_a_reader_without_the_codec_plugin_is_told_which_package_to_install(val_
               "from deflow_pipeline.errors import InputError\nfrom deflow_pipeline.contracts.pairs import iter_pairs\n"
               f"try:\n    next(iter_pairs(__import__('pathlib').Path({str(val_artifact / 'data' / f'{VAL_LOG_ID}.h5')!r})))\n"
               "except InputError as error:\n    print(error)\n")
-    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120,
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
                           env={**os.environ, "HDF5_PLUGIN_PATH": str(val_artifact / "no-plugins-here")})
     assert done.returncode == 0, done.stderr[-2000:]
     assert f"{VAL_LOG_ID}.h5" in done.stdout and "pip install hdf5plugin" in done.stdout and "Traceback" not in done.stderr

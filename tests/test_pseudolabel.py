@@ -18,7 +18,8 @@ from deflow_pipeline.contracts.pseudolabels import open_pseudolabels_file
 from deflow_pipeline.errors import ConfigError
 from deflow_pipeline.kernel import RunOptions
 from deflow_pipeline.labelling.dufomap_labels import ClusterSettings, DufomapSettings, cluster_ids
-from deflow_pipeline.stages.eval import EvalConfig, evaluate
+from deflow_pipeline.stages import evaluate
+from deflow_pipeline.stages.eval import EvalConfig
 from deflow_pipeline.stages.preprocess import PreprocessConfig, preprocess
 from deflow_pipeline.stages.pseudolabel import PseudolabelConfig, pseudolabel
 from deflow_pipeline.stages.synth import synth
@@ -88,6 +89,7 @@ def test_dufomap_labels_match_the_synthetic_truth_deterministically_and_resume(w
     assert redo.processed == (victim.stem,) and h5_content(victim) == h5_content(result.artifact_path / "data" / victim.name)
 
 
+@pytest.mark.slow
 def test_a_self_supervised_run_trains_on_an_unlabelled_split_and_is_scored_like_any_run(workspace: Workspace) -> None:
     config = TrainConfig.model_validate({"train_data": "self/train", "val_data": "self/val", "model": MODEL, "loss": "seflow",
                                          "learning_rate": 1e-3, "epochs": 1, "effective_batch_size": 2,
@@ -113,6 +115,7 @@ def test_a_self_supervised_run_trains_on_an_unlabelled_split_and_is_scored_like_
     assert "seflow" not in config.model_copy(update={"loss": "deflow"}).identity()
 
 
+@pytest.mark.slow
 def test_bad_logs_fail_alone_with_their_reason(make_dataset: DatasetFactory, tmp_path: Path) -> None:
     manifest = make_dataset({"short": 3, "long": 6, "uncalibrated": 6})
     ws = Workspace.at(Store(tmp_path / "store"), manifest)

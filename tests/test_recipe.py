@@ -20,7 +20,8 @@ from deflow_pipeline.model.deflow import ModelConfig, SceneFlowModel, initialize
 from deflow_pipeline.model.losses import loss_targets
 from deflow_pipeline.references import train_artifact_id
 from deflow_pipeline.settings.training import BUCKETED_METRIC
-from deflow_pipeline.stages.eval import EvalConfig, evaluate
+from deflow_pipeline.stages import artifact_spec, evaluate
+from deflow_pipeline.stages.eval import EvalConfig
 from deflow_pipeline.stages.preprocess import PreprocessConfig, preprocess
 from deflow_pipeline.stages.synth import synth
 from deflow_pipeline.stages.train import TrainConfig, TrainStage, train
@@ -101,12 +102,11 @@ def test_schedules_follow_the_epoch_and_a_constant_rate_is_the_default() -> None
 
 
 def test_schedule_augmentation_and_init_enter_the_train_id_only_when_used(workspace: Workspace, tmp_path: Path) -> None:
-    stage = TrainStage()
-    plain = stage.spec(_config(), workspace).artifact_id
-    assert stage.spec(_config(schedule={"kind": "constant", "gamma": 0.5}), workspace).artifact_id == plain
-    assert stage.spec(_config(augment={"height_range_m": 2.0}), workspace).artifact_id == plain  # all probabilities 0
-    assert stage.spec(_config(schedule={"kind": "step"}), workspace).artifact_id != plain
-    assert stage.spec(_config(augment={"flip_p": 0.2}), workspace).artifact_id != plain
+    plain = artifact_spec("train", _config(), workspace).artifact_id
+    assert artifact_spec("train", _config(schedule={"kind": "constant", "gamma": 0.5}), workspace).artifact_id == plain
+    assert artifact_spec("train", _config(augment={"height_range_m": 2.0}), workspace).artifact_id == plain  # all probabilities 0
+    assert artifact_spec("train", _config(schedule={"kind": "step"}), workspace).artifact_id != plain
+    assert artifact_spec("train", _config(augment={"flip_p": 0.2}), workspace).artifact_id != plain
     # init_from: by content. The same checkpoint at another path gives the same id; other weights another.
     first, second = tmp_path / "a.pt", tmp_path / "b.pt"
     from deflow_pipeline.model.checkpoints import make_checkpoint, save_checkpoint
@@ -116,15 +116,15 @@ def test_schedule_augmentation_and_init_enter_the_train_id_only_when_used(worksp
     shutil.copy(first, tmp_path / "copy.pt")
     torch.manual_seed(1)
     save_checkpoint(second, make_checkpoint(SceneFlowModel(ModelConfig(**SMALL_MODEL))))  # type: ignore[arg-type]
-    tuned = stage.spec(_config(init_from=str(first)), workspace).artifact_id
+    tuned = artifact_spec("train", _config(init_from=str(first)), workspace).artifact_id
     assert tuned != plain
-    assert stage.spec(_config(init_from=str(tmp_path / "copy.pt")), workspace).artifact_id == tuned
+    assert artifact_spec("train", _config(init_from=str(tmp_path / "copy.pt")), workspace).artifact_id == tuned
     assert train_artifact_id(_config(init_from=str(first)), workspace) == tuned  # what `--checkpoint FILE.yaml` resolves
-    assert stage.spec(_config(init_from=str(second)), workspace).artifact_id not in (plain, tuned)
+    assert artifact_spec("train", _config(init_from=str(second)), workspace).artifact_id not in (plain, tuned)
     with pytest.raises(ConfigError, match=r"model.gru_iterations 4 \(checkpoint: 2\)"):
-        stage.spec(_config(init_from=str(first), model={**SMALL_MODEL, "gru_iterations": 4}), workspace)
+        artifact_spec("train", _config(init_from=str(first), model={**SMALL_MODEL, "gru_iterations": 4}), workspace)
     with pytest.raises(ConfigError, match="the ego-motion baseline has no weights"):
-        stage.spec(_config(init_from="ego-motion"), workspace)
+        artifact_spec("train", _config(init_from="ego-motion"), workspace)
 
 
 def test_invalid_points_enter_the_loss_with_the_ego_motion_as_the_authors_do(workspace: Workspace) -> None:
@@ -239,7 +239,7 @@ def test_train_init_from_on_the_command_line_is_the_config_key(workspace: Worksp
     prefix = ["--store", str(workspace.store.root), "--data-manifest", str(workspace.data_manifest), "train", "--config", str(pipeline)]
     result = CliRunner().invoke(main, [*prefix, "--init-from", str(checkpoint), "--dry-run"])
     assert result.exit_code == 0, result.output
-    expected = TrainStage().spec(_config(init_from=str(checkpoint)), workspace).artifact_id
+    expected = artifact_spec("train", _config(init_from=str(checkpoint)), workspace).artifact_id
     assert f"init_from: {checkpoint}" in result.output and f"train artifact {expected}" in result.output
     missing = CliRunner().invoke(main, [*prefix, "--init-from", str(tmp_path / "none.pt"), "--dry-run"])
     assert missing.exit_code == 2 and "none.pt" in missing.output and "Traceback" not in missing.output

@@ -21,14 +21,15 @@ import pandas as pd
 import pytest
 import torch
 import yaml
-from conftest import REPO, SHARED, VAL_LOG, write_manifest
+from conftest import REPO, SHARED, VAL_LOG, wait_until, write_manifest
 from excerpt import tile_log
 
 from deflow_pipeline.datasets import Shard
 from deflow_pipeline.kernel import RunOptions
 from deflow_pipeline.model.checkpoints import read_checkpoint
 from deflow_pipeline.slurm import SlurmConfig, read_submissions, submit
-from deflow_pipeline.stages.eval import EvalConfig, evaluate
+from deflow_pipeline.stages import evaluate
+from deflow_pipeline.stages.eval import EvalConfig
 from deflow_pipeline.stages.preprocess import PreprocessConfig, preprocess
 from deflow_pipeline.stages.synth import synth
 from deflow_pipeline.stages.train import TrainConfig, train
@@ -58,10 +59,10 @@ def cluster() -> Iterator[dict[str, str]]:
     folder.chmod(0o755)
     env = {**os.environ, "LOCAL_SLURM_CPUS": "8", "LOCAL_SLURM_MINJOBAGE": "5", "SLURM_CONF": str(folder / "slurm.conf")}
     for attempt in range(3):  # a cluster stopped just before may hold its ports for a few seconds
-        started = subprocess.run(["bash", str(START), str(folder)], capture_output=True, text=True, env=env, timeout=600)
+        started = subprocess.run(["bash", str(START), str(folder)], capture_output=True, text=True, env=env)
         if started.returncode == 0:
             break
-        subprocess.run(["bash", str(STOP), str(folder)], capture_output=True, text=True, env=env, timeout=120)
+        subprocess.run(["bash", str(STOP), str(folder)], capture_output=True, text=True, env=env)
         time.sleep(5 * (attempt + 1))
     else:
         reason = (started.stderr.strip() or started.stdout.strip()).splitlines()[-1:] or ["no output"]
@@ -75,7 +76,7 @@ def cluster() -> Iterator[dict[str, str]]:
     try:
         yield env
     finally:
-        subprocess.run(["bash", str(STOP), str(folder)], capture_output=True, text=True, env=env, timeout=120)
+        subprocess.run(["bash", str(STOP), str(folder)], capture_output=True, text=True, env=env)
         shutil.rmtree(folder, ignore_errors=True)
 
 
@@ -101,18 +102,18 @@ def workspace(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def cli(env: dict[str, str], workspace: Path, store: Path, *args: str, manifest: Path | None = None) -> subprocess.CompletedProcess[str]:
     command = [sys.executable, "-m", "deflow_pipeline", "--store", str(store), "--data-manifest",
                str(manifest or workspace / "data" / "data_manifest.yaml"), *args]
-    return subprocess.run(command, capture_output=True, text=True, env=env, cwd=workspace, timeout=300)
+    return subprocess.run(command, capture_output=True, text=True, env=env, cwd=workspace)
 
 
-def wait_for(env: dict[str, str], job_ids: list[str], timeout_s: float = 300) -> None:
-    """Until SLURM has none of these jobs pending or running."""
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
+def wait_for(env: dict[str, str], job_ids: list[str]) -> None:
+    """Until SLURM has none of these jobs pending or running (no deadline: a slow machine's jobs end later; a job
+    that fails ends too, and the test's assertions on its artifacts say how)."""
+
+    def ended() -> bool:
         queued = subprocess.run(["squeue", "-h", "-j", ",".join(job_ids), "-o", "%i %T"], capture_output=True, text=True, env=env)
-        if queued.returncode == 0 and not queued.stdout.strip():
-            return
-        time.sleep(1)
-    raise AssertionError(f"jobs {job_ids} still queued after {timeout_s} s")
+        return queued.returncode == 0 and not queued.stdout.strip()
+
+    wait_until(ended, f"jobs {job_ids}", poll_s=1)
 
 
 def job_states(env: dict[str, str]) -> dict[str, str]:
@@ -216,21 +217,26 @@ def test_training_under_srun_two_tasks_and_requeue_after_a_preemption_signal(clu
     assert submitted.returncode == 0, submitted.stderr
     artifact = next((store / "train").iterdir())
     job = read_submissions(artifact)[-1]["job_ids"]["train"]
-    deadline = time.monotonic() + 240
-    while not (artifact / "checkpoints" / "last.pt").is_file():
-        assert time.monotonic() < deadline, "no checkpoint appeared"
-        time.sleep(0.5)
+    def running_or_done() -> bool:
+        queued = subprocess.run(["squeue", "-h", "-j", job, "-o", "%T"], capture_output=True, text=True, env=cluster)
+        return (artifact / "checkpoints" / "last.pt").is_file() or (queued.returncode == 0 and not queued.stdout.strip())
+
+    wait_until(running_or_done, "the job's first checkpoint", poll_s=0.5)
+    assert (artifact / "checkpoints" / "last.pt").is_file(), "the job ended without a checkpoint"
     subprocess.run(["scancel", "--signal=USR1", job], check=True, env=cluster)  # what SLURM sends before a preemption
     signalled = time.monotonic()
-    deadline = signalled + 400
 
     def trained() -> bool:  # squeue can show no job for many seconds while one is requeued: ask the record
         path = artifact / "items" / "model.json"
         return path.is_file() and json.loads(path.read_text()).get("status") == "done"
 
+    def ended_for_good() -> bool:  # the job's final state (scontrol keeps a finished job for MinJobAge, 300 s)
+        shown = subprocess.run(["scontrol", "-o", "show", "job", job], capture_output=True, text=True, env=cluster)
+        return any(f"JobState={state} " in shown.stdout for state in ("COMPLETED", "FAILED", "CANCELLED", "TIMEOUT", "NODE_FAIL"))
+
     hurried = False
     while not trained():
-        assert time.monotonic() < deadline, "the job did not finish"
+        assert not ended_for_good() or trained(), "the requeued job ended without training the model"
         queued = subprocess.run(["squeue", "-h", "-j", job, "-o", "%T %r"], capture_output=True, text=True, env=cluster)
         if queued.stdout.strip() == "PENDING BeginTime" and not hurried:
             # Requeued: SLURM holds the job until the killed run's job credential expires (~2 min). Not "now": a
@@ -293,7 +299,7 @@ def test_a_pipeline_file_runs_as_one_chain_of_jobs_and_resumes_from_a_failed_ste
     assert [line.split(":")[0].strip() for line in first.stdout.splitlines()[1:]] == [
         "synth mini", "preprocess mini/train", "train", "infer ego-motion", "infer chain.yaml", "eval"]
     assert "preprocess mini/train: submitted before its inputs exist" in first.stdout
-    wait_for(cluster, _chain_jobs(first.stdout, store), timeout_s=400)
+    wait_for(cluster, _chain_jobs(first.stdout, store))
     assert (store / "preprocess").is_dir() and not (store / "eval").exists()  # eval never ran
     assert len(list((store / "infer").iterdir())) == 1  # the baseline's predictions, which need no training
     status = cli(cluster, workspace, store, "status", manifest=manifest)
@@ -305,7 +311,7 @@ def test_a_pipeline_file_runs_as_one_chain_of_jobs_and_resumes_from_a_failed_ste
     assert "synth mini: complete" in again.stdout and "preprocess mini/train: complete" in again.stdout
     assert "infer ego-motion: complete" in again.stdout and "infer chain.yaml: submitted before its inputs exist" in again.stdout
     assert "train: submitted" in again.stdout and "eval: submitted before its inputs exist" in again.stdout
-    wait_for(cluster, _chain_jobs(again.stdout, store), timeout_s=400)
+    wait_for(cluster, _chain_jobs(again.stdout, store))
     (evaluation,) = list((store / "eval").iterdir())
     report = json.loads((evaluation / "metrics.json").read_text())
     assert json.loads((evaluation / "manifest.json").read_text())["status"] == "complete" and len(report["runs"]) == 2
@@ -391,20 +397,20 @@ def test_the_local_pipeline_command_runs_the_chain_and_then_has_nothing_left(wor
         "eval": {"data": "mini/train", "runs": ["chain.yaml"], "subset": "all", "bev_pairs": 0}}))
     command = [sys.executable, "-m", "deflow_pipeline", "--store", str(tmp_path / "store"), "--data-manifest", str(manifest),
                "pipeline", "--config", "chain.yaml", "--device", "cpu"]
-    first = subprocess.run(command, capture_output=True, text=True, cwd=tmp_path, timeout=600)
+    first = subprocess.run(command, capture_output=True, text=True, cwd=tmp_path)
     assert first.returncode == 0, first.stderr[-3000:]
     assert [line for line in first.stdout.splitlines() if line.startswith("==")] == [
         "== synth mini", "== preprocess mini/train", "== train", "== infer ego-motion", "== infer chain.yaml", "== eval"]
     (evaluation,) = list((tmp_path / "store" / "eval").iterdir())
     assert len(json.loads((evaluation / "metrics.json").read_text())["runs"]) == 2
-    again = subprocess.run(command, capture_output=True, text=True, cwd=tmp_path, timeout=600)
+    again = subprocess.run(command, capture_output=True, text=True, cwd=tmp_path)
     assert again.returncode == 0 and again.stdout.count(" 0 processed, ") == 6, again.stdout
     # Tracking through a submission: --set reaches the job's config; where curves go does not change the id.
     base = command[:7]
     dry = subprocess.run([*base, "submit", "train", "--config", "chain.yaml", "--set", "epochs=2", "--set", "tracking.wandb=true",
-                          "--set", "tracking.run_name=chain-r1", "--dry-run"], capture_output=True, text=True, cwd=tmp_path, timeout=300)
+                          "--set", "tracking.run_name=chain-r1", "--dry-run"], capture_output=True, text=True, cwd=tmp_path)
     plain = subprocess.run([*base, "train", "--config", "chain.yaml", "--set", "epochs=2", "--dry-run"], capture_output=True,
-                           text=True, cwd=tmp_path, timeout=300)
+                           text=True, cwd=tmp_path)
     assert dry.returncode == 0 and plain.returncode == 0, dry.stderr + plain.stderr
     artifact_id = plain.stdout.split("# train artifact ")[1].split(":")[0]
     (config_file,) = (tmp_path / "store" / "train" / artifact_id / "slurm").glob("*-train-config.yaml")

@@ -8,6 +8,7 @@ import os
 from pathlib import Path
 
 import pytest
+from conftest import wait_until
 
 from deflow_pipeline.store import ArtifactSpec, Store, atomic_path
 from deflow_pipeline.workspace import Workspace
@@ -178,7 +179,6 @@ def test_a_done_record_must_list_the_files_of_its_item(tmp_path: Path) -> None:
 def test_a_worker_tells_a_live_run_from_a_killed_one_a_reaped_one_and_a_zombie() -> None:
     import subprocess
     import sys
-    import time
 
     from deflow_pipeline.store import process_alive
 
@@ -187,8 +187,5 @@ def test_a_worker_tells_a_live_run_from_a_killed_one_a_reaped_one_and_a_zombie()
     reaped.wait()
     assert not process_alive(reaped.pid)
     zombie = subprocess.Popen([sys.executable, "-c", "pass"])  # exits, not waited for: a zombie
-    deadline = time.monotonic() + 30
-    while process_alive(zombie.pid) and time.monotonic() < deadline:
-        time.sleep(0.05)
-    assert not process_alive(zombie.pid)  # killed (or exited) and not yet reaped: not alive for its workers
+    wait_until(lambda: not process_alive(zombie.pid), "an exited, unreaped process counted dead")  # not alive for its workers
     zombie.wait()

@@ -8,12 +8,12 @@ import shutil
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
 import torch
 import yaml
+from conftest import wait_until
 
 from deflow_pipeline.errors import ConfigError
 from deflow_pipeline.faults import FAULT_VARIABLE
@@ -136,12 +136,12 @@ def test_killed_training_resumes_to_the_same_weights(reference, workspace: Path)
     store = copy_store(workspace, "killed")
     last = store / "train" / reference.artifact_id / "checkpoints" / "last.pt"
     # Killed (SIGKILL: no handler runs) right after its third last.pt: an exact place, whatever the machine's load.
-    killed = subprocess.run(cli(workspace, store), capture_output=True, text=True, timeout=600,
+    killed = subprocess.run(cli(workspace, store), capture_output=True, text=True,
                             env={**os.environ, FAULT_VARIABLE: "checkpoint-saved:3"})
     assert killed.returncode == -signal.SIGKILL, killed.stderr[-2000:]
     killed_at = read_checkpoint(last)["training"]["step"]
     assert 4 <= killed_at < 12
-    resumed = subprocess.run(cli(workspace, store), capture_output=True, text=True, timeout=600)
+    resumed = subprocess.run(cli(workspace, store), capture_output=True, text=True)
     assert resumed.returncode == 0, resumed.stderr
     assert "complete (1/1 models done)" in resumed.stdout
     # the summary says how the 12 steps were taken: resumed from the checkpoint the killed run left
@@ -157,17 +157,13 @@ def test_preemption_signal_saves_a_checkpoint_and_exits_75(reference, workspace:
     store = copy_store(workspace, f"preempted-{signal_number}")
     process = subprocess.Popen(cli(workspace, store), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     metrics = store / "train" / reference.artifact_id / "metrics.jsonl"
-    deadline = time.monotonic() + 300
-    while time.monotonic() < deadline and process.poll() is None:
-        if metrics.is_file() and metrics.read_text().count('"kind": "train"') >= 3:
-            break
-        time.sleep(0.05)
+    wait_until(lambda: metrics.is_file() and metrics.read_text().count('"kind": "train"') >= 3, "3 logged steps", process)
     process.send_signal(signal_number)
-    _, _ = process.communicate(timeout=300)
+    process.communicate()
     assert process.returncode == EXIT_INTERRUPTED
     step = read_checkpoint(metrics.parent / "checkpoints" / "last.pt")["training"]["step"]
     assert 3 <= step < 12
-    finished = subprocess.run(cli(workspace, store), capture_output=True, text=True, timeout=600)
+    finished = subprocess.run(cli(workspace, store), capture_output=True, text=True)
     assert finished.returncode == 0, finished.stderr
     assert_same_parameters(weights(metrics.parent), weights(reference.artifact_path))
 
@@ -182,7 +178,7 @@ def test_two_processes_with_ddp_match_one_process(reference, workspace: Path) ->
     # torchrun would give each process one thread; the reference ran with this process's count, and the
     # thread count changes float summation order.
     env = {**os.environ, "OMP_NUM_THREADS": str(torch.get_num_threads())}
-    completed = subprocess.run(command, capture_output=True, text=True, timeout=900, env=env)
+    completed = subprocess.run(command, capture_output=True, text=True, env=env)
     assert completed.returncode == 0, completed.stderr[-3000:]
     artifact = store / "train" / reference.artifact_id
     details = json.loads((artifact / "manifest.json").read_text())["items"]["model"]["details"]
@@ -328,7 +324,8 @@ def test_tensorboard_and_wandb_offline_hold_the_curves_of_metrics_jsonl(referenc
 
 @pytest.mark.slow
 def test_the_report_marks_best_pt_and_warns_when_it_was_chosen_on_the_evaluated_split(reference, workspace: Path) -> None:
-    from deflow_pipeline.stages.eval import EvalConfig, evaluate
+    from deflow_pipeline.stages import evaluate
+    from deflow_pipeline.stages.eval import EvalConfig
 
     ws = Workspace.at(Store(reference.artifact_path.parent.parent), workspace / "data_manifest.yaml")
     best_step = min((m for m in read_metrics(reference.artifact_path) if m["kind"] == "val"), key=lambda m: m[BUCKETED_METRIC])["step"]

@@ -93,7 +93,7 @@ def torchrun(tmp_path: Path, val_data: Path, mode: str, timeout_s: float, batch_
     command = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", str(script),
                str(val_data), str(tmp_path / "metrics.json"), mode, str(timeout_s), str(batch_size), str(delay_s), json.dumps(MODEL)]
     env = {**os.environ, "OMP_NUM_THREADS": str(torch.get_num_threads())}
-    return subprocess.run(command, capture_output=True, text=True, timeout=300, env=env)
+    return subprocess.run(command, capture_output=True, text=True, env=env)
 
 
 def same_metrics(a: dict[str, float], b: dict[str, float]) -> bool:
@@ -135,11 +135,12 @@ def test_two_gloo_processes_give_the_metrics_of_one(val_data: Path, tmp_path: Pa
 
 @pytest.mark.slow
 def test_a_slow_validation_never_makes_a_rank_wait_past_a_short_timeout(val_data: Path, tmp_path: Path) -> None:
-    # 8 pairs at 1 s each: 8 s of validation, 4 s per rank; no collective waits longer than one batch (1 s).
-    done = torchrun(tmp_path, val_data, "validate", 3, 1, 1.0)
+    # 8 pairs at 2 s each: 16 s of validation, 8 s per rank; no collective waits longer than one batch (2 s), so a
+    # 6 s collective timeout holds with 4 s to spare for a loaded machine, while a wait for a whole rank's share fails.
+    done = torchrun(tmp_path, val_data, "validate", 6, 1, 2.0)
     assert done.returncode == 0, done.stderr[-3000:]
     assert same_metrics(json.loads((tmp_path / "metrics.json").read_text()), one_process_metrics(val_data, 1))
-    # The control: rank 0 busy for 8 s while rank 1 waits in a barrier exceeds the 3 s timeout and fails.
+    # The control: rank 0 busy for 16 s while rank 1 waits in a barrier exceeds the 6 s timeout and fails.
     (tmp_path / "metrics.json").unlink()
-    control = torchrun(tmp_path, val_data, "busy-rank-0", 3, 1, 1.0)
+    control = torchrun(tmp_path, val_data, "busy-rank-0", 6, 1, 2.0)
     assert control.returncode != 0 and not (tmp_path / "metrics.json").exists()

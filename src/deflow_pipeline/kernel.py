@@ -37,7 +37,7 @@ from deflow_pipeline.config import StageConfig
 from deflow_pipeline.datasets import Shard
 from deflow_pipeline.errors import PipelineError
 from deflow_pipeline.progress import DEFAULT_INTERVAL_S, Progress, ProgressMode
-from deflow_pipeline.store import Artifact, ArtifactSpec, ArtifactStatus, Manifest, process_alive
+from deflow_pipeline.store import Artifact, ArtifactStatus, Manifest, process_alive
 from deflow_pipeline.workspace import Workspace
 
 log = logging.getLogger(__name__)
@@ -135,10 +135,6 @@ class Stage(ABC, Generic[C, X]):
 
     def check_references(self, config: C, workspace: Workspace) -> None:
         """Check what the config names before its inputs are made (eval: its data and every run, all at once)."""
-
-    @abstractmethod
-    def spec(self, config: C, workspace: Workspace) -> ArtifactSpec:
-        """The identity of the artifact ``config`` makes (resolving its references in ``workspace``)."""
 
     @abstractmethod
     def open(self, config: C, workspace: Workspace) -> Target[X]:

@@ -12,6 +12,7 @@ from __future__ import annotations
 import datetime as dt
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Literal, TextIO
 
@@ -41,10 +42,11 @@ class Progress:
     interval_s: float = DEFAULT_INTERVAL_S
     initial: int = 0
     stream: TextIO | None = None
+    clock: Callable[[], float] = time.monotonic  # seconds; a test gives its own
 
     def __post_init__(self) -> None:
         self.done = self._printed = self.initial
-        self.started = self._last_line = time.monotonic()
+        self.started = self._last_line = self.clock()
         self.figures: dict[str, Any] = {}
         self._bar = tqdm(total=self.total, initial=self.initial, desc=self.desc, unit=self.unit, file=self.stream,
                          disable=self.mode != "bar")
@@ -62,7 +64,7 @@ class Progress:
         self._bar.update(count)
         if figures:
             self._bar.set_postfix({key: _short(value) for key, value in figures.items()}, refresh=False)
-        if self.mode == "lines" and time.monotonic() - self._last_line >= self.interval_s:
+        if self.mode == "lines" and self.clock() - self._last_line >= self.interval_s:
             self._line()
 
     def close(self) -> None:
@@ -72,7 +74,7 @@ class Progress:
 
     def line(self) -> str:
         """The progress line as it would be written now."""
-        elapsed = time.monotonic() - self.started
+        elapsed = self.clock() - self.started
         rate = (self.done - self.initial) / elapsed if elapsed > 0 else 0.0
         left = (self.total - self.done) / rate if rate > 0 else None
         share = f" ({100 * self.done / self.total:.1f} %)" if self.total else ""
@@ -83,7 +85,7 @@ class Progress:
 
     def _line(self) -> None:
         print(self.line(), file=self.stream or sys.stderr, flush=True)
-        self._last_line, self._printed = time.monotonic(), self.done
+        self._last_line, self._printed = self.clock(), self.done
 
 
 def _clock(seconds: float) -> str:

@@ -23,17 +23,29 @@ from __future__ import annotations
 
 import json
 import re
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
+from pydantic import ValidationError
+
+from deflow_pipeline.config import format_validation_error
+from deflow_pipeline.contracts.checkpoint_header import UP_LIDAR_IN_EGO_M, read_checkpoint_header
+from deflow_pipeline.contracts.mask_archive import check_mask_file
 from deflow_pipeline.errors import ConfigError, InputError
+from deflow_pipeline.model.config import ModelConfig
 from deflow_pipeline.specs import (
     EGO_MOTION,
     RUN_CONFIG_FILE,
+    EvalConfig,
+    InferConfig,
     PreprocessConfig,
     PseudolabelConfig,
     SynthRequest,
     TrainConfig,
+    eval_spec,
+    infer_spec,
     preprocess_spec,
     pseudolabel_spec,
     train_spec,
@@ -123,6 +135,9 @@ def resolve_pseudolabels(config: TrainConfig, train: InputArtifact, workspace: W
     return found
 
 
+# -- one id function per stage: the artifact a config makes, found without torch and without opening it ------------
+
+
 def synth_artifact_spec(config: SynthRequest, workspace: Workspace) -> ArtifactSpec:
     """The synth artifact that holds a synthetic dataset's logs."""
     return workspace.dataset(config.dataset, must_exist=False).synth_spec
@@ -140,17 +155,64 @@ def pseudolabel_artifact_spec(config: PseudolabelConfig, workspace: Workspace) -
 
 def train_artifact_spec(config: TrainConfig, workspace: Workspace) -> ArtifactSpec:
     """The train artifact ``config`` makes (its data must be preprocessed already; a fine-tuning config's
-    checkpoint must exist: its SHA-256 is part of the id)."""
+    checkpoint must exist and fit its model: its SHA-256 is part of the id)."""
     train = resolve_data(config.train_data, workspace)
     val = resolve_data(config.val_data, workspace) if config.val_data else None
-    init_path = resolve_checkpoint(config.init_from, workspace).path if config.init_from else None
-    init = file_sha256(init_path) if init_path is not None else None
-    return train_spec(config, train, val, resolve_pseudolabels(config, train, workspace), init)
+    init = init_checkpoint(config, workspace)
+    return train_spec(config, train, val, resolve_pseudolabels(config, train, workspace), init.identity["sha256"] if init else None)
+
+
+def infer_artifact_spec(config: InferConfig, workspace: Workspace) -> ArtifactSpec:
+    """The predictions ``config`` makes: of one predictor (by what it is, not how it was named) on one artifact."""
+    if config.mask_file is not None and not config.full_flow:
+        raise ConfigError("infer: mask_file needs full_flow: true (the official masks cover ground points too)")
+    masks = check_mask_file(Path(config.mask_file)) if config.mask_file is not None else None
+    return infer_spec(config, resolve_data(config.data, workspace), describe_predictor(config.checkpoint, workspace).identity,
+                      file_sha256(masks) if masks is not None else None)
+
+
+def evaluated_infer_config(data: InputArtifact, run: str) -> InferConfig:
+    """The predictions eval reads for one of its runs: infer's default settings (the registry's on-demand input)."""
+    return InferConfig(data=data.id, checkpoint=run)
+
+
+def eval_artifact_spec(config: EvalConfig, workspace: Workspace) -> ArtifactSpec:
+    """The evaluation ``config`` makes: of each run's predictions (infer's ids, in run order) and each submission."""
+    data = resolve_data(config.data, workspace)
+    predictions = [workspace.store.root / "infer" / infer_artifact_spec(evaluated_infer_config(data, run), workspace).artifact_id
+                   for run in config.all_runs]
+    return eval_spec(config, data, predictions)
+
+
+#: Stage name -> its id function (the registry's ``identify``; every caller asks it, by stage name).
+IDENTIFY: dict[str, Callable[[Any, Workspace], ArtifactSpec]] = {
+    "synth": synth_artifact_spec, "preprocess": preprocess_artifact_spec, "pseudolabel": pseudolabel_artifact_spec,
+    "train": train_artifact_spec, "infer": infer_artifact_spec, "eval": eval_artifact_spec,
+}
 
 
 def train_artifact_id(config: TrainConfig, workspace: Workspace) -> str:
     """The id of the train artifact ``config`` makes (:func:`train_artifact_spec`)."""
     return train_artifact_spec(config, workspace).artifact_id
+
+
+def init_checkpoint(config: TrainConfig, workspace: Workspace) -> PredictorReference | None:
+    """The checkpoint ``init_from`` names, checked to fit ``config.model`` and the frame training feeds it."""
+    if config.init_from is None:
+        return None
+    init = describe_predictor(config.init_from, workspace)
+    where = f"init_from {config.init_from!r}"
+    if init.model_config is None:
+        raise ConfigError(f"{where}: the ego-motion baseline has no weights; give a checkpoint")
+    if init.identity.get("points_frame", "ego") != "ego":
+        raise ConfigError(f"{where}: its weights expect points in the upper lidar's frame, and training feeds the ego "
+                          "frame; to fine-tune it in the ego frame anyway (its first steps then learn the 1.35 m shift), "
+                          "import the authors' checkpoint again with --points-frame ego")
+    theirs, ours = init.model_config.model_dump(mode="json"), config.model.model_dump(mode="json")
+    if theirs != ours:
+        differing = ", ".join(f"model.{key} {ours[key]!r} (checkpoint: {theirs[key]!r})" for key in ours if ours[key] != theirs.get(key))
+        raise ConfigError(f"{where}: the checkpoint's model differs from this config's: {differing}; set the model to match")
+    return init
 
 
 @dataclass(frozen=True)
@@ -196,6 +258,64 @@ def resolve_checkpoint(reference: str, workspace: Workspace | None = None) -> Ch
     return CheckpointReference(path, f"{name or train_match['id']}:{which}", train_artifact, named=name is not None)
 
 
+@dataclass(frozen=True)
+class PredictorReference:
+    """A predictor as a reference names it, read without torch (its checkpoint's header, not its weights):
+    ``identity`` is what artifact ids hash for it (what it is, not how it was named)."""
+
+    name: str  # short label for tables: "ego-motion", "demo:best", "deflow@0944158d22772b7a:best", a file name
+    identity: dict[str, Any]
+    checkpoint: Path | None  # None: the ego-motion baseline
+    train_artifact: Path | None  # the run that made the checkpoint, when known (for training curves)
+    model_config: ModelConfig | None = None
+    points_offset_m: tuple[float, float, float] = (0.0, 0.0, 0.0)  # subtracted from points before the model
+
+    @property
+    def grid_xy_m(self) -> tuple[float, float, float, float] | None:
+        """The model's grid in x-y (x_min, x_max, y_min, y_max; metres, ego frame t1); None for the baseline."""
+        if self.model_config is None:
+            return None
+        x_min, y_min, _, x_max, y_max, _ = self.model_config.point_cloud_range_m
+        dx, dy, _ = self.points_offset_m
+        return (x_min + dx, x_max + dx, y_min + dy, y_max + dy)
+
+
+def describe_predictor(reference: str, workspace: Workspace | None = None) -> PredictorReference:
+    """The predictor a reference names (the baseline, a train artifact, a pipeline file, a file), its checkpoint's
+    content checked against what its training recorded; ``inference.predictor.resolve_predictor`` loads the model."""
+    workspace = workspace or Workspace.at()
+    found = resolve_checkpoint(reference, workspace)
+    if found.path is None:
+        return PredictorReference(EGO_MOTION, {"kind": EGO_MOTION}, None, None)
+    header = read_checkpoint_header(found.path)
+    train_artifact = found.train_artifact
+    if train_artifact is None and header.source.get("kind") == "train" and header.source.get("artifact_id"):
+        candidate = workspace.store.root / "train" / str(header.source["artifact_id"])  # a file its own record names
+        train_artifact = candidate if (candidate / "manifest.json").is_file() else None
+    try:
+        model_config = ModelConfig.model_validate(header.model_config)
+    except ValidationError as error:
+        raise InputError(found.path, format_validation_error(error, "model_config")) from None
+    sha256 = file_sha256(found.path)
+    if found.train_artifact is not None:
+        _require_recorded_content(found.path, found.train_artifact, sha256)
+    identity = {"kind": "checkpoint", "sha256": sha256, "model_config": header.model_config, "points_frame": header.points_frame}
+    kind = "deflow" if model_config.decoder == "gru" else "fastflow3d"
+    return PredictorReference(found.label if found.named else f"{kind}@{found.label}", identity, found.path, train_artifact,
+                              model_config, UP_LIDAR_IN_EGO_M if header.points_frame == "up_lidar" else (0.0, 0.0, 0.0))
+
+
+def _require_recorded_content(path: Path, train_artifact: Path, sha256: str) -> None:
+    """The checkpoint's content is what its training recorded: the id of what it predicts hashes the file,
+    which a flipped bit (same size, same time: the cheap check passes) would change silently."""
+    manifest = read_manifest_file(train_artifact / "manifest.json")
+    relative = path.relative_to(train_artifact).as_posix()
+    recorded = [entry.sha256 for entry in manifest.files if entry.path == relative]
+    if recorded and recorded[0] != sha256:
+        raise InputError(path, f"content changed since the training wrote it (SHA-256 {sha256[:12]}…, {recorded[0][:12]}… "
+                               f"recorded): run `deflow-pipeline verify {train_artifact.name}`, then train it again")
+
+
 def run_name(train_artifact: Path) -> str | None:
     """The readable name a train artifact's config gives its run (``TrainConfig.name``), if any."""
     try:
@@ -207,10 +327,17 @@ def run_name(train_artifact: Path) -> str | None:
 
 __all__ = [
     "ARTIFACT_ID",
+    "IDENTIFY",
     "PIPELINE_REFERENCE",
     "CheckpointReference",
+    "PredictorReference",
+    "describe_predictor",
     "checked_input",
+    "eval_artifact_spec",
+    "evaluated_infer_config",
     "find_preprocessed",
+    "infer_artifact_spec",
+    "init_checkpoint",
     "preprocess_artifact_spec",
     "pseudolabel_artifact_spec",
     "resolve_checkpoint",

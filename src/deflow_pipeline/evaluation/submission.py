@@ -27,6 +27,7 @@ from av2.evaluation.scene_flow.utils import write_output_file
 from numpy.typing import NDArray
 
 from deflow_pipeline.contracts.av2log import LIDAR_SUBDIR, read_lidar_sweep
+from deflow_pipeline.contracts.mask_archive import check_mask_file
 from deflow_pipeline.contracts.pairs import FramePair
 from deflow_pipeline.errors import InputError, PipelineError
 from deflow_pipeline.geometry import SweepRows
@@ -38,18 +39,6 @@ from deflow_pipeline.store import atomic_path
 
 SUBMISSION_ZIP = "submission.zip"
 MASKS_ZIP = "masks.zip"
-
-
-def check_mask_file(path: Path) -> Path:
-    """The official av2 mask archive, or a clear error if it is not one."""
-    if not path.is_file():
-        raise InputError(path, "mask_file not found (the official av2 scene-flow mask archive, a .zip)")
-    if not zipfile.is_zipfile(path):
-        raise InputError(path, "mask_file is not a zip archive")
-    with zipfile.ZipFile(path) as masks:
-        if not any(name.endswith(".feather") for name in masks.namelist()):
-            raise InputError(path, "holds no masks (<log_id>/<timestamp_ns>.feather): a submission would be empty")
-    return path
 
 
 def submission_pairs(pairs_by_log: dict[str, list[int]], official_masks: Path | None) -> set[tuple[str, int]]:

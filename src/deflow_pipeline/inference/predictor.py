@@ -16,12 +16,10 @@ from typing import Any
 
 import torch
 
-from deflow_pipeline.errors import InputError
-from deflow_pipeline.model.checkpoints import UP_LIDAR_IN_EGO_M, load_model
+from deflow_pipeline.model.checkpoints import load_model
 from deflow_pipeline.model.deflow import SceneFlowModel
-from deflow_pipeline.references import resolve_checkpoint
+from deflow_pipeline.references import describe_predictor
 from deflow_pipeline.specs import EGO_MOTION
-from deflow_pipeline.store import file_sha256, read_manifest_file
 from deflow_pipeline.workspace import Workspace
 
 
@@ -68,54 +66,14 @@ def ego_motion_predictor() -> Predictor:
     return Predictor(name=EGO_MOTION, identity={"kind": EGO_MOTION})
 
 
-def checkpoint_predictor(path: Path, label: str, train_artifact: Path | None, named: bool = False) -> Predictor:
-    """The model of a checkpoint file in this project's format; ``label`` names it in tables (``named``: it is the
-    run's readable name, shown as it is; else prefixed by the model kind, e.g. ``deflow@0944158d22772b7a:best``)."""
-    model, payload = _load_model_cached(path.resolve(), path.stat().st_mtime_ns)
-    offset = UP_LIDAR_IN_EGO_M if payload.get("points_frame") == "up_lidar" else (0.0, 0.0, 0.0)
-    identity = {
-        "kind": "checkpoint",
-        "sha256": file_sha256(path),
-        "model_config": payload["model_config"],
-        "points_frame": payload.get("points_frame", "ego"),
-    }
-    kind = "deflow" if model.config.decoder == "gru" else "fastflow3d"
-    return Predictor(name=label if named else f"{kind}@{label}", identity=identity, model=model, points_offset_m=offset,
-                     train_artifact=train_artifact)
-
-
-def checkpoint_source(path: Path) -> dict[str, Any]:
-    """The ``source`` entry of a checkpoint (which train artifact made it, if any)."""
-    return dict(_load_model_cached(path.resolve(), path.stat().st_mtime_ns)[1].get("source", {}))
-
-
 def resolve_predictor(reference: str, workspace: Workspace | None = None) -> Predictor:
-    """The predictor a reference names (``references``: the baseline, a train artifact, a pipeline file, a file)."""
-    workspace = workspace or Workspace.at()
-    found = resolve_checkpoint(reference, workspace)
-    if found.path is None:
+    """The predictor a reference names (``references.describe_predictor``), its model loaded."""
+    described = describe_predictor(reference, workspace)
+    if described.checkpoint is None:
         return ego_motion_predictor()
-    train_artifact = found.train_artifact
-    if train_artifact is None:  # a checkpoint file: its own record may name the run that made it
-        source = checkpoint_source(found.path)
-        if source.get("kind") == "train" and source.get("artifact_id"):
-            candidate = workspace.store.root / "train" / str(source["artifact_id"])
-            train_artifact = candidate if (candidate / "manifest.json").is_file() else None
-    predictor = checkpoint_predictor(found.path, found.label, train_artifact, found.named)
-    if found.train_artifact is not None:
-        _require_recorded_content(found.path, found.train_artifact, str(predictor.identity["sha256"]))
-    return predictor
-
-
-def _require_recorded_content(path: Path, train_artifact: Path, sha256: str) -> None:
-    """The checkpoint's content is what its training recorded: the id of what it predicts hashes the file,
-    which a flipped bit (same size, same time: the cheap check passes) would change silently."""
-    manifest = read_manifest_file(train_artifact / "manifest.json")
-    relative = path.relative_to(train_artifact).as_posix()
-    recorded = [entry.sha256 for entry in manifest.files if entry.path == relative]
-    if recorded and recorded[0] != sha256:
-        raise InputError(path, f"content changed since the training wrote it (SHA-256 {sha256[:12]}…, {recorded[0][:12]}… "
-                               f"recorded): run `deflow-pipeline verify {train_artifact.name}`, then train it again")
+    path = described.checkpoint
+    model, _ = _load_model_cached(path.resolve(), path.stat().st_mtime_ns)
+    return Predictor(described.name, described.identity, model, described.points_offset_m, described.train_artifact)
 
 
 @functools.lru_cache(maxsize=4)
@@ -124,4 +82,4 @@ def _load_model_cached(path: Path, mtime_ns: int) -> tuple[SceneFlowModel, dict[
     return load_model(path)
 
 
-__all__ = ["EGO_MOTION", "Predictor", "checkpoint_predictor", "ego_motion_predictor", "resolve_predictor"]
+__all__ = ["EGO_MOTION", "Predictor", "ego_motion_predictor", "resolve_predictor"]

@@ -22,16 +22,13 @@ import torch
 from pydantic import ValidationError
 
 from deflow_pipeline.config import format_validation_error
+from deflow_pipeline.contracts.checkpoint_header import CHECKPOINT_FORMAT, CHECKPOINT_FORMAT_VERSION
 from deflow_pipeline.errors import InputError, PipelineError
 from deflow_pipeline.model.deflow import ModelConfig, SceneFlowModel
 from deflow_pipeline.store import DiskFullError, atomic_path, require_free_space
 from deflow_pipeline.version import code_version
 
-CHECKPOINT_FORMAT = "deflow-pipeline-checkpoint"
-CHECKPOINT_FORMAT_VERSION = 1
 PointsFrame = Literal["ego", "up_lidar"]
-#: The upper lidar's origin in the ego frame of AV2's vehicles (metres), for checkpoints trained in its frame.
-UP_LIDAR_IN_EGO_M = (1.35018, 0.0, 1.64042)
 
 
 def save_checkpoint(path: Path, payload: dict[str, Any]) -> None:

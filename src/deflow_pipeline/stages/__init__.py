@@ -4,10 +4,10 @@ cluster submission all read this one registry, and :func:`run_with_inputs` is ho
 the inputs it makes on demand (eval's predictions), through the same registry, then the stage.
 
 Importing a stage's implementation loads what it needs (torch, av2); the registry imports it on first use
-(:func:`get_stage`), so that help, status, listings and the dry runs of the stages whose ids need no model
-load neither. infer's and eval's ids hash what a checkpoint file records (its model settings), which only
-torch reads, and a fine-tuning config's checkpoint is checked against its model: those dry runs load the
-implementation.
+(:func:`get_stage`). A stage's id is one function (``references.IDENTIFY``) that needs neither: a checkpoint's
+model settings, which infer's and eval's ids hash and a fine-tuning config is checked against, are read from
+its header without torch (``contracts.checkpoint_header``), so help, status, listings and every dry run start
+without the heavy libraries.
 """
 
 from __future__ import annotations
@@ -21,14 +21,7 @@ from typing import Any
 from deflow_pipeline.config import StageConfig
 from deflow_pipeline.errors import PipelineError
 from deflow_pipeline.kernel import RunOptions, Stage, StageRun, run_stage
-from deflow_pipeline.references import (
-    ARTIFACT_ID,
-    PIPELINE_REFERENCE,
-    preprocess_artifact_spec,
-    pseudolabel_artifact_spec,
-    synth_artifact_spec,
-    train_artifact_spec,
-)
+from deflow_pipeline.references import ARTIFACT_ID, IDENTIFY, PIPELINE_REFERENCE
 from deflow_pipeline.settings.extras import Needs, require
 from deflow_pipeline.specs import (
     EvalConfig,
@@ -66,7 +59,7 @@ class StageEntry:
     config_type: type[StageConfig]
     implementation: str  # "module:Class", imported on first use
     reads: tuple[str, ...]  # the stages whose artifacts its inputs are
-    identify: Identify | None  # the artifact a config makes, without the implementation; None: ask it
+    identify: Identify  # the artifact a config makes (``references.IDENTIFY``: torch-free, nothing opened)
     inputs: Inputs  # the stage runs a config reads (``reads`` are their stages)
     key: Callable[[Any], str]  # names a step of this stage made from its pipeline-file section
     needs: Callable[[Any], tuple[Needs, ...]] = lambda config: ()  # the optional packages its settings need
@@ -137,24 +130,19 @@ def _eval_inputs(config: EvalConfig, workspace: Workspace) -> tuple[Upstream, ..
         Upstream("infer", InferConfig(data=config.data, checkpoint=run), f"infer {run}", on_demand=True) for run in config.all_runs)
 
 
-def _train_spec(config: TrainConfig, workspace: Workspace) -> ArtifactSpec:
-    # A fine-tuning config's checkpoint is checked against its model settings, which torch reads: the stage does it.
-    return train_artifact_spec(config, workspace) if config.init_from is None else get_stage("train").spec(config, workspace)
-
-
 #: In the order a pipeline runs them.
 STAGES: dict[str, StageEntry] = {entry.name: entry for entry in (
-    StageEntry("synth", SynthRequest, "deflow_pipeline.stages.synth:SynthStage", (), synth_artifact_spec,
+    StageEntry("synth", SynthRequest, "deflow_pipeline.stages.synth:SynthStage", (), IDENTIFY["synth"],
                _synth_inputs, lambda config: f"synth {config.dataset}"),
     StageEntry("preprocess", PreprocessConfig, "deflow_pipeline.stages.preprocess:PreprocessStage", ("synth",),
-               preprocess_artifact_spec, _preprocess_inputs, _preprocess_key),
+               IDENTIFY["preprocess"], _preprocess_inputs, _preprocess_key),
     StageEntry("pseudolabel", PseudolabelConfig, "deflow_pipeline.stages.pseudolabel:PseudolabelStage", ("preprocess",),
-               pseudolabel_artifact_spec, _pseudolabel_inputs, lambda config: "pseudolabel", _pseudolabel_needs),
+               IDENTIFY["pseudolabel"], _pseudolabel_inputs, lambda config: "pseudolabel", _pseudolabel_needs),
     StageEntry("train", TrainConfig, "deflow_pipeline.stages.train:TrainStage", ("preprocess", "pseudolabel", "train"),
-               _train_spec, _train_inputs, lambda config: "train", _train_needs),
-    StageEntry("infer", InferConfig, "deflow_pipeline.stages.infer:InferStage", ("preprocess", "train"), None,
+               IDENTIFY["train"], _train_inputs, lambda config: "train", _train_needs),
+    StageEntry("infer", InferConfig, "deflow_pipeline.stages.infer:InferStage", ("preprocess", "train"), IDENTIFY["infer"],
                _infer_inputs, lambda config: "infer"),
-    StageEntry("eval", EvalConfig, "deflow_pipeline.stages.eval:EvalStage", ("preprocess", "infer"), None,
+    StageEntry("eval", EvalConfig, "deflow_pipeline.stages.eval:EvalStage", ("preprocess", "infer"), IDENTIFY["eval"],
                _eval_inputs, lambda config: "eval", _eval_needs),
 )}  # fmt: skip
 STAGE_NAMES = tuple(STAGES)
@@ -168,9 +156,8 @@ def get_stage(name: str) -> Stage[Any, Any]:
 
 
 def artifact_spec(name: str, config: StageConfig, workspace: Workspace) -> ArtifactSpec:
-    """The artifact stage ``name`` makes from ``config``: what a dry run prints."""
-    identify = STAGES[name].identify
-    return identify(config, workspace) if identify is not None else get_stage(name).spec(config, workspace)
+    """The artifact stage ``name`` makes from ``config``: what a dry run prints, what a pipeline chains on."""
+    return STAGES[name].identify(config, workspace)
 
 
 def stage_graph() -> str:
@@ -206,5 +193,11 @@ def run_with_inputs(name: str, config: StageConfig, workspace: Workspace, option
     return run_stage(stage, config, workspace, options)
 
 
-__all__ = ["STAGES", "STAGE_NAMES", "StageEntry", "Upstream", "artifact_spec", "get_stage", "preflight", "run_with_inputs",
-           "stage_graph"]
+def evaluate(config: EvalConfig, workspace: Workspace | None = None, options: RunOptions = RunOptions()) -> StageRun:
+    """Evaluate every run on this shard's logs (predicting first what is not predicted yet); write the summary
+    and report when all logs are done. (Here, not in the eval module: it runs eval's inputs through the registry.)"""
+    return run_with_inputs("eval", config, workspace or Workspace.at(), options)
+
+
+__all__ = ["STAGES", "STAGE_NAMES", "StageEntry", "Upstream", "artifact_spec", "evaluate", "get_stage", "preflight",
+           "run_with_inputs", "stage_graph"]

@@ -29,15 +29,21 @@ from deflow_pipeline.evaluation.report import PRESENTATION_FILE, presentation_ma
 from deflow_pipeline.evaluation.run_predictions import log_predictions
 from deflow_pipeline.evaluation.submission import AnnotationFiles, SubmissionArchive
 from deflow_pipeline.evaluation.summary import METRICS_FILE, DistanceBin, EvalSummary, EvaluatedRun, RunSummary
-from deflow_pipeline.inference.predictor import resolve_predictor
-from deflow_pipeline.kernel import ItemResult, ItemWork, RunOptions, Stage, StageRun, Target
+from deflow_pipeline.kernel import ItemResult, ItemWork, RunOptions, Stage, Target
 from deflow_pipeline.metrics.bucketed import summarize_buckets
 from deflow_pipeline.metrics.official import EvaluationPoints, GroundTruthRows, official_subset, summarize
 from deflow_pipeline.metrics.scoring import DISTANCE_STATS_BIN_M, scoring_pair_of
-from deflow_pipeline.references import resolve_checkpoint, resolve_data
+from deflow_pipeline.references import (
+    describe_predictor,
+    eval_artifact_spec,
+    evaluated_infer_config,
+    infer_artifact_spec,
+    resolve_checkpoint,
+    resolve_data,
+)
 from deflow_pipeline.settings.metric_names import MetricName
-from deflow_pipeline.specs import EVAL_SCHEMA_VERSION, EvalConfig, InferConfig, eval_spec, infer_spec
-from deflow_pipeline.store import ArtifactSpec, InputArtifact, Manifest, atomic_path, file_sha256
+from deflow_pipeline.specs import EVAL_SCHEMA_VERSION, EvalConfig
+from deflow_pipeline.store import InputArtifact, Manifest, atomic_path, file_sha256
 from deflow_pipeline.version import code_version, library_versions
 from deflow_pipeline.workspace import Workspace
 
@@ -95,9 +101,9 @@ class EvalStage(Stage[EvalConfig, EvalPlan]):
         then each submission archive."""
         runs: list[EvaluatedRun] = []
         for reference in config.all_runs:
-            predictor = resolve_predictor(reference, workspace)
+            predictor = describe_predictor(reference, workspace)  # its checkpoint's header: no model is loaded
             # The artifact the registry's infer input of this run makes (stages._eval_inputs): default settings.
-            spec = infer_spec(InferConfig(data=data.id, checkpoint=reference), data, predictor.identity, None)
+            spec = infer_artifact_spec(evaluated_infer_config(data, reference), workspace)
             path = workspace.store.root / spec.stage / spec.artifact_id
             name = predictor.name
             if name in {run.name for run in runs}:  # two runs named alike (one pipeline file, other settings)
@@ -108,14 +114,10 @@ class EvalStage(Stage[EvalConfig, EvalPlan]):
             runs.append(EvaluatedRun(path.name, submission, None, None, submission=path))
         return runs
 
-    def spec(self, config: EvalConfig, workspace: Workspace) -> ArtifactSpec:
-        data, _ = self._data(config, workspace)
-        return eval_spec(config, data, [run.infer_path for run in self._runs(config, data, workspace) if run.infer_path])
-
     def open(self, config: EvalConfig, workspace: Workspace) -> Target[EvalPlan]:
         data, index = self._data(config, workspace)
         runs = self._runs(config, data, workspace)
-        artifact = workspace.store.open(eval_spec(config, data, [run.infer_path for run in runs if run.infer_path]))
+        artifact = workspace.store.open(eval_artifact_spec(config, workspace))
         annotations = AnnotationFiles(Path(config.annotations)) if config.annotations is not None else None
         evaluated = _evaluated_pairs(index, config.subset) if annotations is None else _annotated_pairs(index, annotations, data)
         plan = EvalPlan(config, data, index, runs, evaluated, workspace, annotations)
@@ -278,12 +280,4 @@ def summarize_artifact(target: Target[EvalPlan], logs: list[str]) -> EvalSummary
     )
 
 
-def evaluate(config: EvalConfig, workspace: Workspace | None = None, options: RunOptions = RunOptions()) -> StageRun:
-    """Evaluate every run on this shard's logs (predicting first what is not predicted yet); write the summary
-    and report when all logs are done."""
-    from deflow_pipeline.stages import run_with_inputs  # the registry imports this module
-
-    return run_with_inputs("eval", config, workspace or Workspace.at(), options)
-
-
-__all__ = ["EvalConfig", "EvalStage", "evaluate"]
+__all__ = ["EvalConfig", "EvalStage"]

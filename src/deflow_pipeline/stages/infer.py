@@ -27,10 +27,9 @@ import torch
 from deflow_pipeline.config import canonical_json
 from deflow_pipeline.contracts.pairs import NO_PARTS, FramePair, pairs_by_log, read_index
 from deflow_pipeline.contracts.predictions import PairPrediction, write_log_predictions
-from deflow_pipeline.errors import ConfigError, InputError, PipelineError
+from deflow_pipeline.errors import InputError, PipelineError
 from deflow_pipeline.evaluation.submission import (
     SUBMISSION_ZIP,
-    check_mask_file,
     full_flow,
     pack_submission,
     submission_pairs,
@@ -38,16 +37,14 @@ from deflow_pipeline.evaluation.submission import (
 )
 from deflow_pipeline.inference.predictor import Predictor, resolve_predictor
 from deflow_pipeline.kernel import ItemResult, ItemWork, RunOptions, Stage, StageRun, Target, run_stage
-from deflow_pipeline.references import resolve_data
-from deflow_pipeline.specs import InferConfig, InferRunConfig, infer_spec
+from deflow_pipeline.references import infer_artifact_spec, resolve_data
+from deflow_pipeline.specs import InferConfig, InferRunConfig
 from deflow_pipeline.store import (
     FREE_SPACE_MARGIN_BYTES,
-    ArtifactSpec,
     InputArtifact,
     Manifest,
     atomic_dir,
     atomic_path,
-    file_sha256,
     read_manifest_file,
     require_free_space,
 )
@@ -79,47 +76,21 @@ class InferPlan:
         return {str(log_id): (str(files.iloc[0]), len(files)) for log_id, files in grouped}
 
 
-@dataclass(frozen=True)
-class _Resolved:
-    data: InputArtifact
-    predictor: Predictor
-    official_masks: Path | None
-
-
 class InferStage(Stage[InferConfig, InferPlan]):
     name = "infer"
     config_type = InferConfig
     progress_unit = "pair"
 
-    def _resolve(self, config: InferConfig, workspace: Workspace) -> _Resolved:
+    def open(self, config: InferConfig, workspace: Workspace) -> Target[InferPlan]:
+        artifact = workspace.store.open(infer_artifact_spec(config, workspace))  # the mask file checked there
         data = resolve_data(config.data, workspace)
         predictor = resolve_predictor(config.checkpoint, workspace)
-        official_masks = check_mask_file(Path(config.mask_file)) if config.mask_file is not None else None
-        if official_masks is not None and not config.full_flow:
-            raise ConfigError("infer: mask_file needs full_flow: true (the official masks cover ground points too)")
-        return _Resolved(data, predictor, official_masks)
-
-    def spec(self, config: InferConfig, workspace: Workspace) -> ArtifactSpec:
-        return self.spec_and_predictor(config, workspace)[0]
-
-    def spec_and_predictor(self, config: InferConfig, workspace: Workspace) -> tuple[ArtifactSpec, Predictor]:
-        """The artifact's identity and the predictor it names, without opening anything."""
-        resolved = self._resolve(config, workspace)
-        return self._spec(config, resolved), resolved.predictor
-
-    def _spec(self, config: InferConfig, resolved: _Resolved) -> ArtifactSpec:
-        masks_sha256 = file_sha256(resolved.official_masks) if resolved.official_masks else None
-        return infer_spec(config, resolved.data, resolved.predictor.identity, masks_sha256)
-
-    def open(self, config: InferConfig, workspace: Workspace) -> Target[InferPlan]:
-        resolved = self._resolve(config, workspace)
-        index = read_index(resolved.data.path)
-        artifact = workspace.store.open(self._spec(config, resolved))
-        predictor = resolved.predictor
+        index = read_index(data.path)
         # What the references resolved to, by id: the same artifact gives the same file whatever it was named.
-        InferRunConfig({**config.to_dict(), "data": resolved.data.id}, resolved.data.id, predictor.name, predictor.identity,
+        InferRunConfig({**config.to_dict(), "data": data.id}, data.id, predictor.name, predictor.identity,
                        predictor.train_artifact.name if predictor.train_artifact else None).write_if_changed(artifact.path)
-        plan = InferPlan(config, resolved.data, predictor, resolved.official_masks, index, workspace)
+        official_masks = Path(config.mask_file) if config.mask_file is not None else None
+        plan = InferPlan(config, data, predictor, official_masks, index, workspace)
         return Target(artifact, tuple(sorted(set(index["log_id"]))), plan)
 
     def item_weight(self, target: Target[InferPlan], item: str) -> int:

@@ -26,7 +26,7 @@ from deflow_pipeline.kernel import ItemResult, RunOptions, Stage, StageRun, Targ
 from deflow_pipeline.labelling.frame_pairs import iter_log_pairs
 from deflow_pipeline.references import preprocess_artifact_spec
 from deflow_pipeline.specs import PreprocessConfig
-from deflow_pipeline.store import FREE_SPACE_MARGIN_BYTES, Artifact, ArtifactSpec, Manifest, atomic_path, require_free_space
+from deflow_pipeline.store import FREE_SPACE_MARGIN_BYTES, Artifact, Manifest, atomic_path, require_free_space
 from deflow_pipeline.version import code_version, library_versions
 from deflow_pipeline.workspace import Workspace
 
@@ -47,14 +47,11 @@ class PreprocessStage(Stage[PreprocessConfig, PreprocessPlan]):
     parallel = True
     finalize_incomplete = True  # the index of the done logs, whatever failed
 
-    def spec(self, config: PreprocessConfig, workspace: Workspace) -> ArtifactSpec:
-        return preprocess_artifact_spec(config, workspace)
-
     def open(self, config: PreprocessConfig, workspace: Workspace) -> Target[PreprocessPlan]:
         dataset = workspace.dataset(config.dataset)
         logs = dataset.list_logs(config.split)
         labelled = dataset.is_labelled(config.split)
-        artifact = workspace.store.open(self.spec(config, workspace))
+        artifact = workspace.store.open(preprocess_artifact_spec(config, workspace))
         # A synthetic log is the store's own output: its stage redoes a log whose files changed (size or time).
         hint = (f"; a synthetic log: `deflow-pipeline synth --dataset {config.dataset}` restores it (after damage that "
                 "kept a file's size and time, run `deflow-pipeline verify` first)") if dataset.kind == "synthetic" else ""

@@ -24,8 +24,8 @@ from deflow_pipeline.errors import ConfigError, InputError
 from deflow_pipeline.kernel import ItemResult, RunOptions, Stage, StageRun, Target, run_stage
 from deflow_pipeline.labelling.dufomap_labels import label_log
 from deflow_pipeline.references import pseudolabel_artifact_spec, resolve_data
-from deflow_pipeline.specs import PseudolabelConfig, pseudolabel_spec
-from deflow_pipeline.store import ArtifactSpec, InputArtifact, Manifest, atomic_path
+from deflow_pipeline.specs import PseudolabelConfig
+from deflow_pipeline.store import InputArtifact, Manifest, atomic_path
 from deflow_pipeline.version import code_version, package_version
 from deflow_pipeline.workspace import Workspace
 
@@ -44,9 +44,6 @@ class PseudolabelStage(Stage[PseudolabelConfig, PseudolabelPlan]):
     config_type = PseudolabelConfig
     parallel = True
 
-    def spec(self, config: PseudolabelConfig, workspace: Workspace) -> ArtifactSpec:
-        return pseudolabel_artifact_spec(config, workspace)
-
     def open(self, config: PseudolabelConfig, workspace: Workspace) -> Target[PseudolabelPlan]:
         _require_packages()
         data = resolve_data(config.data, workspace)
@@ -60,7 +57,7 @@ class PseudolabelStage(Stage[PseudolabelConfig, PseudolabelPlan]):
         if missing:
             raise InputError(data.path, f"holds log {missing[0]}, which dataset {dataset}/{split} no longer has: "
                                         "the raw logs are needed for DUFOMap's map")
-        artifact = workspace.store.open(pseudolabel_spec(config, data))
+        artifact = workspace.store.open(pseudolabel_artifact_spec(config, workspace))
         attrs = {"artifact_id": artifact.id, "data_artifact": data.id,
                  "config": canonical_json(config.identity()), "code_version": canonical_json(code_version()),
                  "dufomap_version": package_version("dufomap"), "hdbscan_version": package_version("hdbscan")}

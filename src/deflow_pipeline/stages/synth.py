@@ -17,7 +17,7 @@ from deflow_pipeline.datasets import Dataset
 from deflow_pipeline.kernel import ItemResult, RunOptions, Stage, StageRun, Target, run_stage
 from deflow_pipeline.references import synth_artifact_spec
 from deflow_pipeline.specs import SynthRequest
-from deflow_pipeline.store import ArtifactSpec, Manifest, atomic_dir
+from deflow_pipeline.store import Manifest, atomic_dir
 from deflow_pipeline.synth.config import SynthConfig
 from deflow_pipeline.synth.scene import build_scene, log_id_for
 from deflow_pipeline.synth.writer import write_log
@@ -53,13 +53,10 @@ class SynthStage(Stage[SynthRequest, SynthPlan]):
     config_type = SynthRequest
     parallel = True
 
-    def spec(self, config: SynthRequest, workspace: Workspace) -> ArtifactSpec:
-        return synth_artifact_spec(config, workspace)
-
     def open(self, config: SynthRequest, workspace: Workspace) -> Target[SynthPlan]:
         dataset = workspace.dataset(config.dataset, must_exist=False)
         jobs = planned_logs(dataset)
-        artifact = workspace.store.open(self.spec(config, workspace))
+        artifact = workspace.store.open(synth_artifact_spec(config, workspace))
         return Target(artifact, tuple(job.log_id for job in jobs), SynthPlan(dataset.require_generator(), {job.log_id: job for job in jobs}))
 
     def command_arguments(self, config: SynthRequest, config_file: Path) -> list[str]:

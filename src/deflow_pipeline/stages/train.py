@@ -53,9 +53,9 @@ from deflow_pipeline.model.losses import batch_loss, loss_targets
 from deflow_pipeline.model.seflow_loss import SeFlowWeights, seflow_batch_loss
 from deflow_pipeline.model.voxelize import in_grid
 from deflow_pipeline.progress import Progress
-from deflow_pipeline.references import resolve_data, resolve_pseudolabels
-from deflow_pipeline.specs import RUN_CONFIG_FILE, TrainConfig, TrainRunConfig, train_spec
-from deflow_pipeline.store import Artifact, ArtifactSpec, InputArtifact, Manifest, stage_artifact
+from deflow_pipeline.references import resolve_data, resolve_pseudolabels, train_artifact_spec
+from deflow_pipeline.specs import RUN_CONFIG_FILE, TrainConfig, TrainRunConfig
+from deflow_pipeline.store import Artifact, InputArtifact, Manifest, stage_artifact
 from deflow_pipeline.training.augment import augment_batch
 from deflow_pipeline.training.checkpointer import Checkpointer, TrainState
 from deflow_pipeline.training.data import EffectiveBatchPlan, PairBatch, PairDataset, check_labelled, collate_pairs
@@ -92,17 +92,13 @@ class TrainStage(Stage[TrainConfig, TrainPlan]):
     progress_unit = "model"
     distributed = True
 
-    def _inputs(self, config: TrainConfig, workspace: Workspace) -> TrainPlan:
+    def open(self, config: TrainConfig, workspace: Workspace) -> Target[TrainPlan]:
+        artifact = workspace.store.open(train_artifact_spec(config, workspace))  # the init checkpoint checked there
         train = resolve_data(config.train_data, workspace)
         val = resolve_data(config.val_data, workspace) if config.val_data else None
-        return TrainPlan(config, train, val, resolve_pseudolabels(config, train, workspace), _init_checkpoint(config, workspace))
-
-    def spec(self, config: TrainConfig, workspace: Workspace) -> ArtifactSpec:
-        return _spec_of(self._inputs(config, workspace))  # the init checkpoint checked against the config
-
-    def open(self, config: TrainConfig, workspace: Workspace) -> Target[TrainPlan]:
-        plan = self._inputs(config, workspace)
-        return Target(workspace.store.open(_spec_of(plan)), (ITEM,), plan, records=process_rank() == 0)
+        init = resolve_predictor(config.init_from, workspace) if config.init_from else None
+        plan = TrainPlan(config, train, val, resolve_pseudolabels(config, train, workspace), init)
+        return Target(artifact, (ITEM,), plan, records=process_rank() == 0)
 
     @contextlib.contextmanager
     def prepare(self, target: Target[TrainPlan], options: RunOptions, todo: Sequence[str]) -> Iterator[ItemWork]:
@@ -177,29 +173,6 @@ def _remove_abandoned_fresh_run(artifact: Artifact) -> None:
         return
     with contextlib.suppress(PipelineError), artifact.item_lock(ITEM, wait=False):  # held: a run is at work there
         shutil.rmtree(fresh, ignore_errors=True)
-
-
-def _spec_of(plan: TrainPlan) -> ArtifactSpec:
-    return train_spec(plan.config, plan.train, plan.val, plan.pseudolabels, plan.init.identity["sha256"] if plan.init else None)
-
-
-def _init_checkpoint(config: TrainConfig, workspace: Workspace) -> Predictor | None:
-    """The checkpoint ``init_from`` names, checked to fit ``config.model`` and the frame training feeds it."""
-    if config.init_from is None:
-        return None
-    init = resolve_predictor(config.init_from, workspace)
-    if init.model is None:
-        raise ConfigError(f"init_from {config.init_from!r}: the ego-motion baseline has no weights; give a checkpoint")
-    where = f"init_from {config.init_from!r}"
-    if init.identity.get("points_frame", "ego") != "ego":
-        raise ConfigError(f"{where}: its weights expect points in the upper lidar's frame, and training feeds the ego "
-                          "frame; to fine-tune it in the ego frame anyway (its first steps then learn the 1.35 m shift), "
-                          "import the authors' checkpoint again with --points-frame ego")
-    theirs, ours = init.model.config.model_dump(mode="json"), config.model.model_dump(mode="json")
-    if theirs != ours:
-        differing = ", ".join(f"model.{key} {ours[key]!r} (checkpoint: {theirs[key]!r})" for key in ours if ours[key] != theirs.get(key))
-        raise ConfigError(f"{where}: the checkpoint's model differs from this config's: {differing}; set the model to match")
-    return init
 
 
 class _StopFlag:

@@ -1,0 +1,93 @@
+"""What one of this project's checkpoint files says about itself, read without torch and without running code.
+
+A checkpoint (``deflow_pipeline.model.checkpoints``) is ``torch.save``'s zip: ``<name>/data.pkl`` holds the
+payload dict, each tensor a reference to a storage file beside it. Artifact ids hash what a checkpoint *is*
+(its SHA-256, model settings and points frame), so naming an artifact must not need torch (a dry run, a status
+line, eval naming the predictions it reads). This reader unpickles ``data.pkl`` with every tensor replaced by a
+placeholder: it admits plain containers and numbers, treats torch's tensor-rebuilding names as placeholders
+(they are only called here, never imported), and refuses anything else, exactly where ``torch.load(...,
+weights_only=True)`` would. Loading the weights stays torch's job.
+"""
+
+from __future__ import annotations
+
+import collections
+import io
+import pickle
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from deflow_pipeline.errors import InputError
+
+CHECKPOINT_FORMAT = "deflow-pipeline-checkpoint"
+CHECKPOINT_FORMAT_VERSION = 1
+#: The upper lidar's origin in the ego frame of AV2's vehicles (metres), for checkpoints trained in its frame.
+UP_LIDAR_IN_EGO_M = (1.35018, 0.0, 1.64042)
+#: The plain types a payload may hold besides tensors (what torch's weights_only loader admits of them).
+_PLAIN = {("collections", "OrderedDict"): collections.OrderedDict, ("builtins", "set"): set, ("builtins", "frozenset"): frozenset}
+
+
+@dataclass(frozen=True)
+class CheckpointHeader:
+    """The payload of a checkpoint without its tensors."""
+
+    path: Path
+    model_config: dict[str, Any]
+    points_frame: str  # "ego" | "up_lidar": the frame the weights expect their input points in
+    source: dict[str, Any]  # which train artifact (or file) made it
+
+
+class _Tensor:
+    """Stands for a tensor (or a storage, or torch's own small records): only that there was one."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        pass
+
+    def __setstate__(self, state: Any) -> None:
+        pass
+
+
+class _HeaderUnpickler(pickle.Unpickler):
+    def find_class(self, module: str, name: str) -> Any:
+        if (module, name) in _PLAIN:
+            return _PLAIN[(module, name)]
+        if module == "torch" or module.startswith("torch."):  # tensor rebuilders, dtypes, storage types
+            return _Tensor
+        raise pickle.UnpicklingError(f"{module}.{name}")
+
+    def persistent_load(self, pid: Any) -> Any:
+        return _Tensor()
+
+
+def read_checkpoint_header(path: Path) -> CheckpointHeader:
+    """The header of one of our checkpoints; an :class:`InputError` naming the file for anything else."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(path, "checkpoint not found")
+    try:
+        with zipfile.ZipFile(path) as archive:
+            names = [name for name in archive.namelist() if name.endswith("/data.pkl") and name.count("/") == 1]
+            if len(names) != 1:
+                raise InputError(path, "not a checkpoint torch.save wrote (no single <name>/data.pkl inside)")
+            payload = _HeaderUnpickler(io.BytesIO(archive.read(names[0]))).load()
+    except zipfile.BadZipFile:
+        raise InputError(path, "not a readable checkpoint (not the zip file torch.save writes)") from None
+    except pickle.UnpicklingError:
+        raise InputError(path, "not a checkpoint this project reads: it holds objects beyond tensors and plain data, "
+                               "which are never unpickled here (they could run code)") from None
+    except (EOFError, ValueError, TypeError, AttributeError, IndexError, KeyError, OSError) as error:
+        raise InputError(path, f"not a readable checkpoint ({type(error).__name__}: {str(error)[:200]})") from None
+    if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
+        raise InputError(path, "not a deflow-pipeline checkpoint (import the authors' .ckpt with import-checkpoint)")
+    if payload.get("format_version") != CHECKPOINT_FORMAT_VERSION:
+        raise InputError(path, f"checkpoint format version {payload.get('format_version')}, this code reads {CHECKPOINT_FORMAT_VERSION}")
+    if not isinstance(payload.get("model_config"), dict):
+        raise InputError(path, "checkpoint lacks model_config (import the authors' .ckpt with import-checkpoint)")
+    source = payload.get("source")
+    return CheckpointHeader(path, dict(payload["model_config"]), str(payload.get("points_frame", "ego")),
+                            dict(source) if isinstance(source, dict) else {})
+
+
+__all__ = ["CHECKPOINT_FORMAT", "CHECKPOINT_FORMAT_VERSION", "UP_LIDAR_IN_EGO_M", "CheckpointHeader", "read_checkpoint_header"]

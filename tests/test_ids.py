@@ -1,0 +1,99 @@
+"""Artifact ids: one function per stage (``references.IDENTIFY``), pinned to the values they had, and found without
+torch: a checkpoint's header is read as torch reads it, without its tensors and without running code."""
+
+from __future__ import annotations
+
+import io
+import json
+import pickle
+import zipfile
+from pathlib import Path
+
+import pytest
+import torch
+from conftest import REPO
+
+from deflow_pipeline.contracts.checkpoint_header import read_checkpoint_header
+from deflow_pipeline.errors import InputError
+from deflow_pipeline.model.checkpoints import make_checkpoint, read_checkpoint, save_checkpoint
+from deflow_pipeline.model.deflow import ModelConfig, SceneFlowModel
+from deflow_pipeline.references import IDENTIFY, describe_predictor
+from deflow_pipeline.specs import EvalConfig, InferConfig, PreprocessConfig, SynthRequest, TrainConfig
+from deflow_pipeline.stages import STAGES, artifact_spec
+from deflow_pipeline.store import Store
+from deflow_pipeline.workspace import Workspace
+
+PINNED = json.loads((REPO / "tests" / "pinned_ids.json").read_text())
+
+
+def _excerpt_configs() -> dict[str, tuple[str, object]]:
+    demo = TrainConfig.load(REPO / "pipelines" / "demo.yaml")
+    return {
+        "synth demo": ("synth", SynthRequest(dataset="demo")),
+        "preprocess av2-sample/val": ("preprocess", PreprocessConfig(dataset="av2-sample", split="val")),
+        "preprocess av2-sample/test": ("preprocess", PreprocessConfig(dataset="av2-sample", split="test")),
+        "train pipelines/demo.yaml on av2-sample/val": ("train", TrainConfig.model_validate(
+            {**demo.to_dict(), "train_data": "av2-sample/val", "val_data": "av2-sample/val"})),
+        "infer ego-motion av2-sample/val": ("infer", InferConfig(data="av2-sample/val", checkpoint="ego-motion")),
+        "eval ego-motion av2-sample/val": ("eval", EvalConfig(data="av2-sample/val", runs=[], subset="all")),
+    }
+
+
+def test_the_excerpts_artifact_ids_are_pinned(excerpt_store: Path) -> None:
+    workspace = Workspace.at(Store(excerpt_store), REPO / "data_manifest.yaml")
+    made = {name: artifact_spec(stage, config, workspace).artifact_id for name, (stage, config) in _excerpt_configs().items()}
+    assert made == PINNED["excerpt"], "an id moved: if that is meant, say why in docs/decisions.md and update tests/pinned_ids.json"
+
+
+def test_every_stage_has_one_id_function_the_registry_and_the_stages_ask() -> None:
+    assert {name: entry.identify for name, entry in STAGES.items()} == IDENTIFY
+    # No stage implementation computes an id of its own: each opens what the registry's function names.
+    for path in (REPO / "src" / "deflow_pipeline" / "stages").glob("*.py"):
+        source = path.read_text()
+        assert "_spec(config" not in source.replace("artifact_spec(config", ""), path.name
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """One of our checkpoints as training writes it: weights, and the training state (optimizer, RNG states)."""
+    torch.manual_seed(0)
+    model = SceneFlowModel(ModelConfig(voxel_size_m=1.6, point_cloud_range_m=(-25.6, -25.6, -3.0, 25.6, 25.6, 3.0)))
+    optimizer = torch.optim.Adam(model.parameters())
+    path = tmp_path_factory.mktemp("checkpoint") / "last.pt"
+    save_checkpoint(path, make_checkpoint(model, source={"kind": "train", "artifact_id": "0" * 16}, training={
+        "optimizer": optimizer.state_dict(), "step": 3, "torch_rng": torch.get_rng_state()}))
+    return path
+
+
+def test_a_checkpoints_header_is_what_torch_reads_and_the_predictor_identity_is_the_loaded_ones(checkpoint: Path) -> None:
+    header, payload = read_checkpoint_header(checkpoint), read_checkpoint(checkpoint)
+    assert header.model_config == payload["model_config"] and header.points_frame == payload["points_frame"] == "ego"
+    assert header.source == payload["source"]
+    from deflow_pipeline.inference.predictor import resolve_predictor
+
+    assert describe_predictor(str(checkpoint)).identity == resolve_predictor(str(checkpoint)).identity
+
+
+def test_a_header_that_would_run_code_or_is_no_checkpoint_is_one_line(checkpoint: Path, tmp_path: Path) -> None:
+    with zipfile.ZipFile(checkpoint) as archive:
+        members = {name: archive.read(name) for name in archive.namelist()}
+    (pickled,) = [name for name in members if name.endswith("/data.pkl")]
+
+    class Runs:
+        def __reduce__(self) -> tuple[object, tuple[str]]:
+            return (print, ("ran",))
+
+    crafted = tmp_path / "crafted.pt"
+    with zipfile.ZipFile(crafted, "w") as archive:
+        for name, data in members.items():
+            archive.writestr(name, pickle.dumps({"format": "deflow-pipeline-checkpoint", "x": Runs()}) if name == pickled else data)
+    with pytest.raises(InputError, match="crafted.pt: not a checkpoint this project reads: it holds objects beyond"):
+        read_checkpoint_header(crafted)
+    (tmp_path / "text.pt").write_text("not a zip")
+    with pytest.raises(InputError, match="text.pt: not a readable checkpoint"):
+        read_checkpoint_header(tmp_path / "text.pt")
+    buffer = io.BytesIO()
+    torch.save({"state_dict": {}}, buffer)
+    (tmp_path / "theirs.pt").write_bytes(buffer.getvalue())
+    with pytest.raises(InputError, match="theirs.pt: not a deflow-pipeline checkpoint"):
+        read_checkpoint_header(tmp_path / "theirs.pt")
