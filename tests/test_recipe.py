@@ -18,13 +18,13 @@ from deflow_pipeline.metrics.selection import best_validation, improves
 from deflow_pipeline.model.decoders import ConvGRU
 from deflow_pipeline.model.deflow import ModelConfig, SceneFlowModel, initialize_weights
 from deflow_pipeline.model.losses import loss_targets
-from deflow_pipeline.references import train_artifact_id
+from deflow_pipeline.references import resolve_data, train_artifact_id
 from deflow_pipeline.settings.training import BUCKETED_METRIC
 from deflow_pipeline.stages import artifact_spec, evaluate
 from deflow_pipeline.stages.eval import EvalConfig
 from deflow_pipeline.stages.preprocess import PreprocessConfig, preprocess
 from deflow_pipeline.stages.synth import synth
-from deflow_pipeline.stages.train import TrainConfig, TrainStage, train
+from deflow_pipeline.stages.train import TrainConfig, train
 from deflow_pipeline.store import Store
 from deflow_pipeline.training.augment import AugmentConfig, augment_batch
 from deflow_pipeline.training.checkpointer import Checkpointer
@@ -132,7 +132,7 @@ def test_invalid_points_enter_the_loss_with_the_ego_motion_as_the_authors_do(wor
     wide = {**SMALL_MODEL, "point_cloud_range_m": [-38.4, -38.4, -3.0, 38.4, 38.4, 3.0]}
     settings = {"train_data": "mini/val", "val_data": None, "model": wide, "effective_batch_size": 4, "batch_size_per_device": 4,
                 "max_steps": 1, "loss": "fastflow3d"}
-    dataset = PairDataset(workspace.store.root / "preprocess" / TrainStage()._inputs(_config(**settings), workspace).train.id)
+    dataset = PairDataset(workspace.store.root / "preprocess" / resolve_data(_config(**settings).train_data, workspace).id)
     batch = collate_pairs([dataset[k] for k in range(len(dataset))])
     assert batch.labels is not None
     invalid = ~batch.labels.is_valid
@@ -154,7 +154,7 @@ def test_invalid_points_enter_the_loss_with_the_ego_motion_as_the_authors_do(wor
 
 
 def test_augmentation_keeps_each_label_on_its_point_and_is_reproducible(workspace: Workspace) -> None:
-    dataset = PairDataset(workspace.store.root / "preprocess" / TrainStage()._inputs(_config(), workspace).train.id)
+    dataset = PairDataset(workspace.store.root / "preprocess" / resolve_data(_config().train_data, workspace).id)
     batch = collate_pairs([dataset[0], dataset[1]])
     assert batch.labels is not None
     assert augment_batch(batch, AugmentConfig(), 0, 0, 0) is batch  # off: the very same batch

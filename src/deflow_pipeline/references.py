@@ -17,6 +17,9 @@ Predictors (``--checkpoint``, ``runs``):
 - a pipeline file with a ``train`` section (``pipelines/demo.yaml``, optionally ``...yaml:last``): the run that
   section makes, so a pipeline file can name its own model before it is trained;
 - a path to a checkpoint file in this project's format (``import-checkpoint`` converts the authors').
+
+Here too, because resolving a pipeline-file reference needs one: each stage's id function (:data:`IDENTIFY`),
+the artifact a config makes, found without torch and without opening anything.
 """
 
 from __future__ import annotations

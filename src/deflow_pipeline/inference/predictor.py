@@ -33,15 +33,6 @@ class Predictor:
     points_offset_m: tuple[float, float, float] = (0.0, 0.0, 0.0)  # subtracted from points before the model
     train_artifact: Path | None = None  # the run that made the checkpoint, when known (for training curves)
 
-    @property
-    def grid_xy_m(self) -> tuple[float, float, float, float] | None:
-        """The model's grid in x-y (x_min, x_max, y_min, y_max; metres, ego frame t1); None for the baseline."""
-        if self.model is None:
-            return None
-        x_min, y_min, _, x_max, y_max, _ = self.model.config.point_cloud_range_m
-        dx, dy, _ = self.points_offset_m
-        return (x_min + dx, x_max + dx, y_min + dy, y_max + dy)
-
     def to(self, device: torch.device) -> Predictor:
         if self.model is not None:
             self.model.to(device)

@@ -20,12 +20,9 @@ from __future__ import annotations
 import contextlib
 import functools
 import logging
-import math
 import os
 import shutil
-import signal
 import sys
-import time
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -49,9 +46,6 @@ from deflow_pipeline.kernel import (
     run_stage,
 )
 from deflow_pipeline.model.deflow import SceneFlowModel, count_parameters, initialize_weights
-from deflow_pipeline.model.losses import batch_loss, loss_targets
-from deflow_pipeline.model.seflow_loss import SeFlowWeights, seflow_batch_loss
-from deflow_pipeline.model.voxelize import in_grid
 from deflow_pipeline.progress import Progress
 from deflow_pipeline.references import resolve_data, resolve_pseudolabels, train_artifact_spec
 from deflow_pipeline.specs import RUN_CONFIG_FILE, TrainConfig, TrainRunConfig
@@ -60,7 +54,7 @@ from deflow_pipeline.training.augment import augment_batch
 from deflow_pipeline.training.checkpointer import Checkpointer, TrainState
 from deflow_pipeline.training.data import EffectiveBatchPlan, PairBatch, PairDataset, check_labelled, collate_pairs
 from deflow_pipeline.training.distributed import Distributed, process_rank, select_device
-from deflow_pipeline.training.host_memory import peak_rss_mib, release_freed_memory
+from deflow_pipeline.training.loop import LoopSetup, choose_objective, train_loop
 from deflow_pipeline.training.metrics_log import METRICS_FILE, read_metrics, rewrite_intact, truncate_metrics
 from deflow_pipeline.training.run_log import RunLog
 from deflow_pipeline.training.schedule import learning_rate_at
@@ -71,8 +65,6 @@ from deflow_pipeline.workspace import Workspace
 
 ITEM = "model"
 FRESH_DIR = ".fresh"
-#: A step whose loss or gradient is NaN/inf is skipped; this many in a row end the run with an error.
-MAX_NONFINITE_STEPS_IN_A_ROW = 5
 log = logging.getLogger(__name__)
 
 
@@ -175,26 +167,6 @@ def _remove_abandoned_fresh_run(artifact: Artifact) -> None:
         shutil.rmtree(fresh, ignore_errors=True)
 
 
-class _StopFlag:
-    """Set by SIGTERM/SIGUSR1; the loop saves and stops at the next step boundary."""
-
-    def __init__(self) -> None:
-        self.signal: int | None = None
-        self._previous: dict[int, Any] = {}
-
-    def __enter__(self) -> _StopFlag:
-        for number in (signal.SIGTERM, signal.SIGUSR1):
-            self._previous[number] = signal.signal(number, self._handle)
-        return self
-
-    def _handle(self, number: int, frame: Any) -> None:
-        self.signal = number
-
-    def __exit__(self, *exc: Any) -> None:
-        for number, handler in self._previous.items():
-            signal.signal(number, handler)
-
-
 class _Training:
     """One process's share of one training run: data, model, optimizer, and the loop over steps."""
 
@@ -254,7 +226,8 @@ class _Training:
         self.metrics_path = self.work_dir / METRICS_FILE
 
     def run(self) -> ItemResult:
-        """The loop over optimizer steps, from where last.pt left off (one comment per phase)."""
+        """Wire the loop (``training.loop``): the model and optimizer from last.pt or fresh, this rank's batches, the
+        objective, the checkpointer and the validation; then run it and put the result in place."""
         config, ctx, batches = self.config, self.ctx, self.batches
         self._open_work_dir()
         model, optimizer = self._model_and_optimizer()
@@ -262,63 +235,34 @@ class _Training:
         state = checkpointer.resume(model, optimizer)
         run_log = self._open_log(model, state) if ctx.is_main else None
         network, ddp = self._wrapped(model)
-        autocast = torch.autocast("cuda", dtype=torch.bfloat16) if (config.bf16 and self.device.type == "cuda") else contextlib.nullcontext()
-        bar = Progress(self.total_steps, "train", "step", self.options.progress if ctx.is_main else "off",
-                       self.options.progress_interval_s, initial=state.step)
-
-        def stopped(in_validation: bool, save: bool = True) -> ItemInterrupted:
-            state.validation_pending = in_validation
-            if save:
-                checkpointer.save_last(model, optimizer, state)
-            bar.close()
+        validator = self.validator
+        setup = LoopSetup(
+            model=model, network=network, ddp=ddp, optimizer=optimizer,
+            objective=choose_objective(config.loss, model, config.invalid_points, config.seflow),
+            micro_batches=self._micro_batches,
+            # Augmentation draws by (seed, step, micro-batch): reproducible, and different on each rank.
+            augment=lambda batch, step, index: augment_batch(batch, config.augment, config.seed, step, index),
+            learning_rate=lambda step: learning_rate_at(step, batches.steps_per_epoch, config.epochs, config.learning_rate, config.schedule),
+            checkpointer=checkpointer,
+            validate=(None if validator is None else
+                      lambda state, stopped: validator(model, state, self.device, ctx, checkpointer, run_log, stopped)),
+            validates_after=lambda done: config.validates_after(done, batches.steps_per_epoch, self.total_steps),
+            validate_first=self.plan.init is not None and state.resumed_from is None,
+            ctx=ctx, device=self.device,
+            autocast=torch.autocast("cuda", dtype=torch.bfloat16) if (config.bf16 and self.device.type == "cuda") else contextlib.nullcontext(),
+            accumulation=self.accumulation, steps_per_epoch=batches.steps_per_epoch, effective_batch=batches.effective_batch,
+            total_steps=self.total_steps, log_every_steps=config.log_every_steps, checkpoint_every_steps=config.checkpoint_every_steps,
+            grad_clip_norm=config.grad_clip_norm, run_log=run_log, data_path=self.train_path,
+            bar=Progress(self.total_steps, "train", "step", self.options.progress if ctx.is_main else "off",
+                         self.options.progress_interval_s, initial=state.step))
+        try:
+            stopped = train_loop(setup, state)
+        finally:
+            setup.bar.close()
             if run_log is not None:
                 run_log.close()
-            where = " during its validation" if in_validation else ""
-            return ItemInterrupted(f"stopped by a signal at step {state.step}/{self.total_steps}{where}; checkpoint saved")
-
-        with _StopFlag() as stop:
-            validate = (functools.partial(self.validator, model, state, self.device, ctx, checkpointer, run_log,
-                                          lambda: stop.signal is not None) if self.validator is not None else None)
-            # A fine-tuning run validates its starting weights first (step 0); a run stopped in a validation redoes it.
-            if validate is not None and (state.validation_pending or (self.plan.init is not None and state.resumed_from is None)):
-                if not validate():
-                    raise stopped(in_validation=True)
-                state.validation_pending = False
-                checkpointer.save_last(model, optimizer, state)
-            state.validation_pending = False  # (also when there is no validation split to redo it on)
-            micro: Iterator[PairBatch] | None = None
-            for step in range(state.step, self.total_steps):  # step: the 0-based index of the optimizer step taken now
-                epoch, position = divmod(step, batches.steps_per_epoch)
-                # Data: each epoch's seeded order, from the position a resumed run starts at.
-                if micro is None or position == 0:
-                    micro = self._micro_batches(epoch, position)
-                # Learning rate: a function of the step (the schedule), so a resumed run agrees.
-                for group in optimizer.param_groups:
-                    group["lr"] = learning_rate_at(step, batches.steps_per_epoch, config.epochs, config.learning_rate, config.schedule)
-                # Forward, backward, clip, update: skipped where any rank saw a non-finite loss or gradient.
-                started = time.perf_counter()
-                loss, grad_norm, finite = self._step(network, ddp, model, optimizer, micro, autocast, step)
-                state.step = step + 1
-                self._count_nonfinite(state, finite, loss, grad_norm)
-                # Log: the progress line every step, a metrics.jsonl row every log_every_steps.
-                bar.update(1, loss=loss, lr=optimizer.param_groups[0]["lr"])
-                if run_log is not None and (state.step % config.log_every_steps == 0 or state.step == self.total_steps):
-                    self._log_step(run_log, state, epoch, loss, grad_norm, optimizer, time.perf_counter() - started)
-                # Validate, keeping best.pt.
-                validated = validate is not None and config.validates_after(state.step, batches.steps_per_epoch, self.total_steps)
-                if validated and validate is not None and not validate():
-                    raise stopped(in_validation=True)
-                # Checkpoint last.pt every checkpoint_every_steps, after a validation (its best score with the weights
-                # best.pt now holds) and at the end; not at every epoch end: a small dataset's epochs are a few steps.
-                saved = validated or state.step % config.checkpoint_every_steps == 0 or state.step == self.total_steps
-                if saved:
-                    checkpointer.save_last(model, optimizer, state)
-                # Stop here when a signal reached any rank: last.pt holds this step.
-                if ctx.any(stop.signal is not None):
-                    raise stopped(in_validation=False, save=not saved)
-        bar.close()
-        if run_log is not None:
-            run_log.close()
+        if stopped is not None:
+            raise ItemInterrupted(stopped)
         return self._finish(model, checkpointer, state)
 
     def _open_work_dir(self) -> None:
@@ -367,27 +311,6 @@ class _Training:
         return iter(DataLoader(self.train_set, batch_sampler=list(self.batches.micro_batches(epoch, self.ctx.rank, position)),
                                collate_fn=collate_pairs, num_workers=self.workers, pin_memory=self.device.type == "cuda"))
 
-    def _count_nonfinite(self, state: TrainState, finite: bool, loss: float, grad_norm: float) -> None:
-        """A skipped step is counted and warned of; too many in a row end the run (it diverged)."""
-        if finite:
-            state.bad_in_a_row = 0
-            return
-        state.skipped_steps += 1
-        state.bad_in_a_row += 1
-        log.warning("train step %d: non-finite loss %s or gradient norm %s: step skipped", state.step, loss, grad_norm)
-        if state.bad_in_a_row >= MAX_NONFINITE_STEPS_IN_A_ROW:
-            raise PipelineError(
-                f"training diverged: {state.bad_in_a_row} steps in a row up to step {state.step} had a non-finite loss "
-                f"or gradient (last loss {loss}); lower learning_rate or check the data ({self.train_path})")
-
-    def _log_step(self, run_log: RunLog, state: TrainState, epoch: int, loss: float, grad_norm: float,
-                  optimizer: torch.optim.Optimizer, seconds: float) -> None:
-        figures = {"loss": loss, "grad_norm": grad_norm, "learning_rate": optimizer.param_groups[0]["lr"],
-                   "pairs_per_s": self.batches.effective_batch / seconds, "host_peak_rss_mib": round(peak_rss_mib()),
-                   **_device_memory(self.device)}
-        run_log.row({"kind": "train", "step": state.step, "epoch": epoch, **figures, "skipped_steps": state.skipped_steps})
-        run_log.curves("train", figures, state.step)
-
     def _finish(self, model: SceneFlowModel, checkpointer: Checkpointer, state: TrainState) -> ItemResult:
         """The finished run's files in place (a fresh run replaces the old one only now), and its record."""
         config, ctx = self.config, self.ctx
@@ -415,45 +338,6 @@ class _Training:
                                          for data in (self.plan.train, self.plan.val, self.plan.pseudolabels)
                                          if data is not None and data.manifest.status != "complete"]}
         return files, details
-
-    def _step(self, network: torch.nn.Module, ddp: DistributedDataParallel | None, model: SceneFlowModel,
-              optimizer: torch.optim.Optimizer, micro: Iterator[PairBatch], autocast: Any, step: int) -> tuple[float, float, bool]:
-        """One optimizer step over ``accumulation`` micro-batches; returns (loss, gradient norm before clipping,
-        whether the step was taken: not when any process saw a non-finite loss or gradient)."""
-        config = self.config
-        model.train()
-        loss_total = 0.0
-        for a in range(self.accumulation):
-            # Augmentation draws by (seed, step, this rank's micro-batch): reproducible, and different on each rank.
-            batch = augment_batch(next(micro), config.augment, config.seed, step, self.ctx.rank * self.accumulation + a).to(self.device)
-            # Gradients are all-reduced once per step, on its last micro-batch.
-            sync = ddp.no_sync() if (ddp is not None and a < self.accumulation - 1) else contextlib.nullcontext()
-            with sync, autocast:
-                output = network(batch.pc0, batch.pc0_batch, batch.pc1, batch.pc1_batch, batch.batch_size)
-                if config.loss == "seflow":
-                    settings = config.seflow
-                    clusters = batch.require_clusters()
-                    loss = seflow_batch_loss(
-                        batch.pc0, output.flow_residual_m.float(), output.in_range, batch.pc0_batch, clusters.pc0,
-                        batch.pc1, in_grid(batch.pc1, model.grid), batch.pc1_batch, clusters.pc1, batch.batch_size,
-                        SeFlowWeights(settings.chamfer, settings.dynamic_chamfer, settings.static, settings.cluster),
-                        settings.truncate_m ** 2, settings.dynamic_gate_points) / self.accumulation
-                else:
-                    labels = batch.require_labels()
-                    target, use = loss_targets(output.in_range, labels.flow_residual_m, labels.is_valid, config.invalid_points)
-                    loss = batch_loss(config.loss, output.flow_residual_m.float(), target, use, labels.category,
-                                      batch.pc0_batch, batch.batch_size) / self.accumulation
-                loss.backward()
-            loss_total += float(loss.detach())
-        max_norm = config.grad_clip_norm if config.grad_clip_norm is not None else math.inf
-        grad_norm = float(torch.nn.utils.clip_grad_norm_(model.parameters(), max_norm))
-        # A NaN/inf loss or gradient would poison every weight: skip the update (all ranks alike).
-        finite = not self.ctx.any(not (math.isfinite(loss_total) and math.isfinite(grad_norm)))
-        if finite:
-            optimizer.step()
-        optimizer.zero_grad(set_to_none=True)
-        release_freed_memory()  # else the heap grows for the whole run (host_memory.py)
-        return loss_total, grad_norm, finite
 
     def _tracker(self, model: SceneFlowModel) -> Tracker:
         config = self.config
@@ -487,15 +371,6 @@ def _worker_count(requested: int | None, device: torch.device, announce: bool) -
             print(message, file=sys.stderr, flush=True)
         return cores
     return requested
-
-
-def _device_memory(device: torch.device) -> dict[str, float]:
-    """Peak GPU memory since the last row (MiB), for the curves; nothing on CPU."""
-    if device.type != "cuda":
-        return {}
-    peak = torch.cuda.max_memory_allocated(device) / 2**20
-    torch.cuda.reset_peak_memory_stats(device)
-    return {"gpu_memory_peak_mib": peak}
 
 
 def train(config: TrainConfig, workspace: Workspace | None = None, options: RunOptions = RunOptions()) -> StageRun:
