@@ -176,14 +176,14 @@ else
 endif
 
 bench: install
-	PYTHONPATH=tests $(BIN)/python bench/preprocess.py
+	$(BIN)/python bench/preprocess.py
 	$(BIN)/python bench/synth.py
 	$(BIN)/python bench/store.py
 	$(BIN)/python bench/startup.py
 	$(BIN)/python bench/model.py
-	PYTHONPATH=tests $(BIN)/python bench/infer_eval.py
-	PYTHONPATH=tests $(BIN)/python bench/codecs.py
-	PYTHONPATH=tests $(BIN)/python bench/loader.py
+	$(BIN)/python bench/infer_eval.py
+	$(BIN)/python bench/codecs.py
+	$(BIN)/python bench/loader.py
 
 clean:
 	rm -rf $(VENV) build src/*.egg-info .pytest_cache

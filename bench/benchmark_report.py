@@ -23,6 +23,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import pandas as pd  # noqa: E402
 
+from deflow_pipeline.contracts.metrics_log import read_metrics  # noqa: E402
 from deflow_pipeline.evaluation.comparison import (  # noqa: E402
     SeedSummary,
     better_verdict,
@@ -36,7 +37,6 @@ from deflow_pipeline.metrics.selection import best_validation  # noqa: E402
 from deflow_pipeline.references import resolve_data, train_artifact_id  # noqa: E402
 from deflow_pipeline.specs import EvalConfig, TrainConfig  # noqa: E402
 from deflow_pipeline.stages import evaluate  # noqa: E402
-from deflow_pipeline.training.metrics_log import read_metrics  # noqa: E402
 from deflow_pipeline.workspace import Workspace  # noqa: E402
 
 METRICS = ("EPE 3-Way Average", "EPE/Foreground/Dynamic", "EPE/Foreground/Static", "EPE/Background/Static",

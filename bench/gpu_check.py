@@ -29,6 +29,8 @@ from typing import Any
 
 import torch
 
+from deflow_pipeline.batches import PairDataset, collate_pairs
+from deflow_pipeline.contracts.metrics_log import read_metrics
 from deflow_pipeline.kernel import RunOptions
 from deflow_pipeline.model.deflow import ModelConfig, SceneFlowModel
 from deflow_pipeline.model.losses import batch_loss
@@ -36,8 +38,6 @@ from deflow_pipeline.stages.preprocess import PreprocessConfig, preprocess
 from deflow_pipeline.stages.synth import synth
 from deflow_pipeline.stages.train import TrainConfig, train
 from deflow_pipeline.store import Store
-from deflow_pipeline.training.data import PairDataset, collate_pairs
-from deflow_pipeline.training.metrics_log import read_metrics
 from deflow_pipeline.version import code_version
 from deflow_pipeline.workspace import Workspace
 

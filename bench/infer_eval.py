@@ -23,7 +23,6 @@ from pathlib import Path
 
 import torch
 import yaml
-from excerpt import tile_log
 
 from deflow_pipeline.kernel import RunOptions
 from deflow_pipeline.model.checkpoints import make_checkpoint, save_checkpoint
@@ -33,6 +32,7 @@ from deflow_pipeline.stages.eval import EvalConfig
 from deflow_pipeline.stages.infer import InferConfig, infer
 from deflow_pipeline.stages.preprocess import PreprocessConfig, preprocess
 from deflow_pipeline.store import Store
+from deflow_pipeline.synth.tiled import tile_log
 from deflow_pipeline.workspace import Workspace
 
 REPO = Path(__file__).resolve().parents[1]
@@ -86,7 +86,7 @@ def main() -> None:
 
 @torch.no_grad()
 def _forward_seconds(model: SceneFlowModel, artifact: Path) -> float:
-    from deflow_pipeline.training.data import PairDataset, collate_pairs
+    from deflow_pipeline.batches import PairDataset, collate_pairs
 
     dataset = PairDataset(artifact)
     batch = collate_pairs([dataset[0]])

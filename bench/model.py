@@ -25,6 +25,7 @@ from pathlib import Path
 import torch
 from torch.utils.data import DataLoader
 
+from deflow_pipeline.batches import PairDataset, collate_pairs
 from deflow_pipeline.model import unet
 from deflow_pipeline.model.deflow import ModelConfig, SceneFlowModel
 from deflow_pipeline.model.losses import batch_loss, loss_targets
@@ -33,7 +34,6 @@ from deflow_pipeline.model.voxelize import voxelize
 from deflow_pipeline.references import find_preprocessed
 from deflow_pipeline.stages.preprocess import PreprocessConfig, preprocess
 from deflow_pipeline.store import Store
-from deflow_pipeline.training.data import PairDataset, collate_pairs
 from deflow_pipeline.workspace import Workspace
 
 REPO = Path(__file__).resolve().parents[1]

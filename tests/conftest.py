@@ -11,7 +11,8 @@ from typing import Any
 import h5py
 import numpy as np
 import pytest
-from excerpt import tile_log
+
+from deflow_pipeline.synth.tiled import tile_log
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared"  # the reference documents and the local SLURM tools, beside the repository

@@ -11,6 +11,7 @@ fails here on some processor, as the old one did on AMD EPYC with a Fortran-orde
 from __future__ import annotations
 
 from collections.abc import Iterator
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -122,3 +123,20 @@ def test_a_subset_that_does_not_fit_its_sweep_is_refused() -> None:
         rigid_flow_float32(matrix, np.zeros((1, 3)), SweepRows(np.array([5]), 5))
     with pytest.raises(ValueError, match="not a rigid motion"):
         rigid_flow_float32(np.zeros((4, 4), np.float32), np.zeros((1, 3)))
+
+
+def test_the_geometry_bases_rotations_are_av2s_without_importing_it() -> None:
+    # geometry.quat_to_mat runs av2's operations (scipy's Rotation on the scalar-last order): equal by construction.
+    from av2.geometry.geometry import quat_to_mat as av2_quat_to_mat
+
+    from deflow_pipeline import geometry
+    from deflow_pipeline.geometry import quat_to_mat, quaternions_to_rotations
+
+    poses = AV2Log.open(VAL_LOG, labelled=True)
+    quaternions = np.concatenate([np.random.default_rng(0).normal(size=(100, 4)), np.array([[1.0, 0, 0, 0]])])
+    quaternions /= np.linalg.norm(quaternions, axis=1, keepdims=True)
+    real = np.array([poses.city_pose_wxyz(int(t))[0] for t in poses.sweep_timestamps_ns])  # the excerpt's poses
+    quaternions = np.concatenate([quaternions, real])
+    np.testing.assert_array_equal(quat_to_mat(quaternions), av2_quat_to_mat(quaternions))
+    np.testing.assert_array_equal(quaternions_to_rotations(quaternions), av2_quat_to_mat(quaternions))
+    assert "av2" not in "".join(line for line in Path(geometry.__file__).read_text().splitlines() if "import" in line)

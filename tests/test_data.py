@@ -7,9 +7,9 @@ import pytest
 import torch
 from torch.utils.data import DataLoader
 
+from deflow_pipeline.batches import PairDataset, collate_pairs
 from deflow_pipeline.stages.preprocess import PreprocessConfig, preprocess
 from deflow_pipeline.store import Store
-from deflow_pipeline.training.data import PairDataset, collate_pairs
 from deflow_pipeline.workspace import Workspace
 
 

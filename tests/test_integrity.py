@@ -24,7 +24,6 @@ import torch
 import yaml
 from click.testing import CliRunner
 from conftest import REPO, DatasetFactory, h5_content, wait_until
-from excerpt import materialize
 
 from deflow_pipeline.cli import main
 from deflow_pipeline.contracts.pairs import iter_pairs
@@ -43,6 +42,7 @@ from deflow_pipeline.stages.preprocess import preprocess
 from deflow_pipeline.stages.synth import synth
 from deflow_pipeline.stages.train import _worker_count, train
 from deflow_pipeline.store import Store, file_sha256
+from deflow_pipeline.synth.tiled import materialize
 from deflow_pipeline.workspace import Workspace
 
 CONFIG = PreprocessConfig(dataset="synthetic", split="val")

@@ -13,6 +13,7 @@ import pytest
 import yaml
 from conftest import DatasetFactory, h5_content
 
+from deflow_pipeline.contracts.metrics_log import read_metrics
 from deflow_pipeline.contracts.pairs import iter_pairs
 from deflow_pipeline.contracts.pseudolabels import open_pseudolabels_file
 from deflow_pipeline.errors import ConfigError
@@ -25,7 +26,6 @@ from deflow_pipeline.stages.pseudolabel import PseudolabelConfig, pseudolabel
 from deflow_pipeline.stages.synth import synth
 from deflow_pipeline.stages.train import TrainConfig, train
 from deflow_pipeline.store import Store
-from deflow_pipeline.training.metrics_log import read_metrics
 from deflow_pipeline.workspace import Workspace
 
 pytest.importorskip("dufomap", reason="the pseudolabel stage's 'seflow' extra (`make test` installs it)")

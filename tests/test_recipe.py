@@ -12,6 +12,8 @@ import pytest
 import torch
 import yaml
 
+from deflow_pipeline.batches import PairDataset, collate_pairs
+from deflow_pipeline.contracts.metrics_log import read_metrics
 from deflow_pipeline.errors import ConfigError
 from deflow_pipeline.kernel import RunOptions
 from deflow_pipeline.metrics.selection import best_validation, improves
@@ -19,7 +21,7 @@ from deflow_pipeline.model.decoders import ConvGRU
 from deflow_pipeline.model.deflow import ModelConfig, SceneFlowModel, initialize_weights
 from deflow_pipeline.model.losses import loss_targets
 from deflow_pipeline.references import resolve_data, train_artifact_id
-from deflow_pipeline.settings.training import BUCKETED_METRIC
+from deflow_pipeline.settings.training import BUCKETED_METRIC, ScheduleConfig
 from deflow_pipeline.stages import artifact_spec, evaluate
 from deflow_pipeline.stages.eval import EvalConfig
 from deflow_pipeline.stages.preprocess import PreprocessConfig, preprocess
@@ -28,9 +30,7 @@ from deflow_pipeline.stages.train import TrainConfig, train
 from deflow_pipeline.store import Store
 from deflow_pipeline.training.augment import AugmentConfig, augment_batch
 from deflow_pipeline.training.checkpointer import Checkpointer
-from deflow_pipeline.training.data import PairDataset, collate_pairs
-from deflow_pipeline.training.metrics_log import read_metrics
-from deflow_pipeline.training.schedule import ScheduleConfig, learning_rate_at
+from deflow_pipeline.training.schedule import learning_rate_at
 from deflow_pipeline.workspace import Workspace
 
 CPU = RunOptions(device="cpu", workers=0)

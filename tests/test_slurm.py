@@ -22,7 +22,6 @@ import pytest
 import torch
 import yaml
 from conftest import REPO, SHARED, VAL_LOG, wait_until, write_manifest
-from excerpt import tile_log
 
 from deflow_pipeline.datasets import Shard
 from deflow_pipeline.kernel import RunOptions
@@ -34,6 +33,7 @@ from deflow_pipeline.stages.preprocess import PreprocessConfig, preprocess
 from deflow_pipeline.stages.synth import synth
 from deflow_pipeline.stages.train import TrainConfig, train
 from deflow_pipeline.store import Store
+from deflow_pipeline.synth.tiled import tile_log
 from deflow_pipeline.workspace import Workspace
 
 # One cluster per machine (fixed ports): `make test` runs with --dist loadfile, so this file stays on one worker.

@@ -96,10 +96,10 @@ def test_store_root_from_env(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) ->
 def test_staging_copies_a_complete_artifact_once_and_redoes_a_damaged_copy(tmp_path: Path) -> None:
     from conftest import REPO_MANIFEST
 
+    from deflow_pipeline.batches import PairDataset
     from deflow_pipeline.errors import PipelineError
     from deflow_pipeline.stages.preprocess import PreprocessConfig, preprocess
     from deflow_pipeline.store import stage_artifact
-    from deflow_pipeline.training.data import PairDataset
 
     source = preprocess(PreprocessConfig(dataset="av2-sample", split="val"), Workspace.at(Store(tmp_path / "store"), REPO_MANIFEST)).artifact_path
     local = tmp_path / "node-local"
@@ -123,7 +123,7 @@ def test_staging_copies_a_complete_artifact_once_and_redoes_a_damaged_copy(tmp_p
 
 
 def test_slurm_tasks_become_ranks_only_inside_a_multi_task_step() -> None:
-    from deflow_pipeline.training.distributed import slurm_ranks_to_env
+    from deflow_pipeline.devices import slurm_ranks_to_env
 
     step = {"SLURM_STEP_ID": "0", "SLURM_NTASKS": "4", "SLURM_PROCID": "3", "SLURM_LOCALID": "1", "SLURM_JOB_ID": "1234"}
     env = dict(step)

@@ -15,6 +15,8 @@ import torch
 import yaml
 from conftest import wait_until
 
+from deflow_pipeline.batches import EffectiveBatchPlan
+from deflow_pipeline.contracts.metrics_log import read_metrics
 from deflow_pipeline.errors import ConfigError
 from deflow_pipeline.faults import FAULT_VARIABLE
 from deflow_pipeline.kernel import EXIT_INTERRUPTED, RunOptions
@@ -24,8 +26,6 @@ from deflow_pipeline.stages.preprocess import PreprocessConfig, preprocess
 from deflow_pipeline.stages.synth import synth
 from deflow_pipeline.stages.train import TrainConfig, train
 from deflow_pipeline.store import Store, file_sha256
-from deflow_pipeline.training.data import EffectiveBatchPlan
-from deflow_pipeline.training.metrics_log import read_metrics
 from deflow_pipeline.workspace import Workspace
 
 GENERATOR = {"seed": 11, "logs": {"train": 2, "val": 1}, "sweeps_per_log": 5, "num_structures": 6,

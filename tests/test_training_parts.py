@@ -8,11 +8,11 @@ from pathlib import Path
 import pytest
 import torch
 
+from deflow_pipeline.devices import Distributed
 from deflow_pipeline.errors import InputError
 from deflow_pipeline.model.checkpoints import read_checkpoint
 from deflow_pipeline.model.deflow import ModelConfig, SceneFlowModel
 from deflow_pipeline.training.checkpointer import Checkpointer, TrainState
-from deflow_pipeline.training.distributed import Distributed
 
 SMALL = ModelConfig(voxel_size_m=1.6, point_cloud_range_m=(-25.6, -25.6, -3.0, 25.6, 25.6, 3.0), gru_iterations=2)
 

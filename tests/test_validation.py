@@ -14,13 +14,13 @@ import pytest
 import torch
 import yaml
 
+from deflow_pipeline.batches import PairDataset
 from deflow_pipeline.contracts.pairs import ALL_PARTS
+from deflow_pipeline.devices import Distributed
 from deflow_pipeline.model.deflow import ModelConfig, SceneFlowModel
 from deflow_pipeline.stages.preprocess import PreprocessConfig, preprocess
 from deflow_pipeline.stages.synth import synth
 from deflow_pipeline.store import Store
-from deflow_pipeline.training.data import PairDataset
-from deflow_pipeline.training.distributed import Distributed
 from deflow_pipeline.training.validation import ValidationShare, validate, validation_pairs
 from deflow_pipeline.workspace import Workspace
 
@@ -33,9 +33,9 @@ SCRIPT = textwrap.dedent("""
     import json, sys, time
     from pathlib import Path
     import torch
-    from deflow_pipeline.training.data import PairDataset
+    from deflow_pipeline.batches import PairDataset
     from deflow_pipeline.contracts.pairs import ALL_PARTS
-    from deflow_pipeline.training.distributed import Distributed
+    from deflow_pipeline.devices import Distributed
     from deflow_pipeline.model.deflow import ModelConfig, SceneFlowModel
     from deflow_pipeline.training.validation import validate
 

@@ -105,7 +105,7 @@ def _run(name: str, workspace: Workspace, config_path: Path | None, overrides: d
         click.echo(f"# {name} artifact {spec.artifact_id}: {workspace.store.root / spec.stage / spec.artifact_id}"
                    f" ({'exists' if workspace.store.manifest(spec.stage, spec.artifact_id) else 'not made yet'}); dry run, nothing done")
         return
-    from deflow_pipeline.training.distributed import process_rank  # imports torch: only for the commands that run a stage
+    from deflow_pipeline.devices import process_rank  # imports torch: only for the commands that run a stage
 
     options = _run_options(**fixed_options)
     run = run_with_inputs(name, config, workspace, options)

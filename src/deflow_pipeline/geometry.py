@@ -11,8 +11,8 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from av2.geometry.geometry import quat_to_mat
 from numpy.typing import NDArray
+from scipy.spatial.transform import Rotation
 
 Float64 = NDArray[np.float64]
 
@@ -79,3 +79,9 @@ def quaternions_to_rotations(quaternions_wxyz: Float64) -> Float64:
     if len(quaternions_wxyz) == 0:
         return np.zeros((0, 3, 3), dtype=np.float64)
     return np.asarray(quat_to_mat(np.asarray(quaternions_wxyz, dtype=np.float64)), dtype=np.float64)
+
+
+def quat_to_mat(quat_wxyz: Float64) -> Float64:
+    """(..., 4) scalar-first quaternions to (..., 3, 3) rotation matrices: the operations of av2's own
+    ``quat_to_mat`` (scipy's ``Rotation`` on the scalar-last order), so every pose is av2's to the bit."""
+    return np.asarray(Rotation.from_quat(quat_wxyz[..., [1, 2, 3, 0]]).as_matrix(), dtype=np.float64)

@@ -34,10 +34,8 @@ from deflow_pipeline.settings.formats import (
 )
 from deflow_pipeline.settings.metric_names import MetricName
 from deflow_pipeline.settings.pseudolabels import ClusterSettings, DufomapSettings
-from deflow_pipeline.settings.training import AugmentConfig, BestMetric, ValSubset
+from deflow_pipeline.settings.training import AugmentConfig, BestMetric, ScheduleConfig, TrackingConfig, ValSubset
 from deflow_pipeline.store import ArtifactSpec, InputArtifact, file_sha256, json_safe, write_json
-from deflow_pipeline.training.schedule import ScheduleConfig
-from deflow_pipeline.training.tracking import TrackingConfig
 from deflow_pipeline.version import library_versions, package_version
 
 TRAIN_SCHEMA_VERSION = 1

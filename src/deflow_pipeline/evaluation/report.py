@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from deflow_pipeline.contracts.metrics_log import read_metrics
 from deflow_pipeline.contracts.pairs import LABELS_ONLY, pairs_by_log, read_index, read_pair
 from deflow_pipeline.errors import PipelineError
 from deflow_pipeline.evaluation.figures import (
@@ -42,7 +43,6 @@ from deflow_pipeline.settings.formats import CHALLENGE_GROUND_THRESHOLD_M
 from deflow_pipeline.settings.metric_names import MetricName
 from deflow_pipeline.specs import EGO_MOTION, EVAL_SCHEMA_VERSION, EvalConfig
 from deflow_pipeline.store import InputArtifact, atomic_path, atomic_write_text, read_manifest_file, write_json
-from deflow_pipeline.training.metrics_log import read_metrics
 
 PRESENTATION_FILE = "report.json"
 RECORDING_FILE = "recording.rrd"

@@ -14,11 +14,11 @@ import torch
 from numpy.typing import NDArray
 
 from deflow_pipeline.contracts.av2log import MAX_COORDINATE_M
+from deflow_pipeline.devices import select_device
 from deflow_pipeline.errors import InputError, PipelineError
 from deflow_pipeline.geometry import SE3
 from deflow_pipeline.inference.predictor import resolve_predictor
 from deflow_pipeline.labelling.labels import DYNAMIC_THRESHOLD_M
-from deflow_pipeline.training.distributed import select_device
 from deflow_pipeline.workspace import Workspace
 
 #: A larger ego motion between two consecutive sweeps (10 Hz) is a wrong matrix, not a fast car.

@@ -1,5 +1,5 @@
-"""The train stage's settings that are not the network's (that is model/config.py): augmentation, how
-validation is run and which of its metrics keeps best.pt."""
+"""The train stage's settings that are not the network's (that is model/config.py): augmentation, the
+learning-rate schedule, how validation is run and which of its metrics keeps best.pt, and experiment tracking."""
 
 from __future__ import annotations
 
@@ -7,6 +7,7 @@ from typing import Final, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from deflow_pipeline.config import StrictModel
 from deflow_pipeline.settings.metric_names import MetricName
 
 #: Which validation pairs: every pair, or av2's every-5th-pair subset (as the eval stage uses).
@@ -35,4 +36,37 @@ class AugmentConfig(BaseModel):
         return self.height_p > 0 or self.flip_p > 0 or self.jitter_sigma_m > 0
 
 
-__all__ = ["BUCKETED_METRIC", "LOWER_IS_BETTER", "AugmentConfig", "BestMetric", "ValSubset"]
+ScheduleKind = Literal["constant", "warmup_cosine", "step"]
+
+
+class ScheduleConfig(BaseModel):
+    """The train config's ``schedule:`` section (part of the train id only when ``kind`` is not constant)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    kind: ScheduleKind = Field("constant", description="constant | warmup_cosine | step")
+    warmup_epochs: int = Field(1, ge=0, description="warmup_cosine: epochs of linear warmup")
+    warmup_start_ratio: float = Field(0.01, ge=0, le=1, description="warmup_cosine: first epoch's rate / learning_rate")
+    min_ratio: float = Field(0.0, ge=0, le=1, description="warmup_cosine: the last epoch's floor / learning_rate")
+    step_epochs: int = Field(5, ge=1, description="step: multiply the rate by gamma every this many epochs")
+    gamma: float = Field(0.1, gt=0, le=1, description="step: the decay factor")
+
+
+class TrackingConfig(StrictModel):
+    """Where a training's curves go, besides ``metrics.jsonl`` (a train config's ``tracking:`` section)."""
+
+    tensorboard: bool = False
+    wandb: bool = False
+    wandb_project: str = Field("deflow-pipeline", min_length=1)
+    #: offline: written to the artifact's wandb/ folder, synced later; online needs network and a login.
+    wandb_mode: Literal["offline", "online"] = "offline"
+    #: Shown in both trackers; default: loss, decoder, voxel size and the artifact id (e.g. deflow-gru4-0.2m-1a2b3c4d).
+    run_name: str | None = Field(None, min_length=1)
+
+    @property
+    def enabled(self) -> bool:
+        return self.tensorboard or self.wandb
+
+
+__all__ = ["BUCKETED_METRIC", "LOWER_IS_BETTER", "AugmentConfig", "BestMetric", "ScheduleConfig", "ScheduleKind", "TrackingConfig",
+           "ValSubset"]

@@ -24,10 +24,10 @@ from typing import Any
 import pandas as pd
 
 from deflow_pipeline.contracts.pairs import FramePair, iter_pairs, pairs_by_log, read_index
+from deflow_pipeline.contracts.submission import AnnotationFiles, SubmissionArchive
 from deflow_pipeline.errors import ConfigError, InputError, PipelineError
 from deflow_pipeline.evaluation.report import PRESENTATION_FILE, presentation_matches, write_report
 from deflow_pipeline.evaluation.run_predictions import log_predictions
-from deflow_pipeline.evaluation.submission import AnnotationFiles, SubmissionArchive
 from deflow_pipeline.evaluation.summary import METRICS_FILE, DistanceBin, EvalSummary, EvaluatedRun, RunSummary
 from deflow_pipeline.kernel import ItemResult, ItemWork, RunOptions, Stage, Target
 from deflow_pipeline.metrics.bucketed import summarize_buckets

@@ -3,7 +3,7 @@
 Items are logs, as in preprocess: ``data/<log_id>.h5`` holds each pair's residual flow for its kept points
 and (``full_flow``) AV2's full flow for every row of sweep file t0, read from the raw log; pairs of the
 official subset also get a submission file ``submission/<log_id>/<t0>.feather`` written by av2's own writer,
-and the evaluation mask ``masks/<log_id>/<t0>.feather`` in av2's mask format (``deflow_pipeline.evaluation.submission``).
+and the evaluation mask ``masks/<log_id>/<t0>.feather`` in av2's mask format (``deflow_pipeline.contracts.submission``).
 When every log is done, ``submission.zip`` is packed and checked by av2's ``make_submission_archive``
 against the mask archive: the official one (``mask_file``, for the test split) or ``masks.zip``, ours.
 
@@ -24,17 +24,19 @@ import numpy as np
 import pandas as pd
 import torch
 
+from deflow_pipeline.batches import PairDataset, collate_pairs, pair_sample
 from deflow_pipeline.config import canonical_json
 from deflow_pipeline.contracts.pairs import NO_PARTS, FramePair, pairs_by_log, read_index
 from deflow_pipeline.contracts.predictions import PairPrediction, write_log_predictions
-from deflow_pipeline.errors import InputError, PipelineError
-from deflow_pipeline.evaluation.submission import (
+from deflow_pipeline.contracts.submission import (
     SUBMISSION_ZIP,
     full_flow,
     pack_submission,
     submission_pairs,
     write_submission_file,
 )
+from deflow_pipeline.devices import select_device
+from deflow_pipeline.errors import InputError, PipelineError
 from deflow_pipeline.inference.predictor import Predictor, resolve_predictor
 from deflow_pipeline.kernel import ItemResult, ItemWork, RunOptions, Stage, StageRun, Target, run_stage
 from deflow_pipeline.references import infer_artifact_spec, resolve_data
@@ -48,8 +50,6 @@ from deflow_pipeline.store import (
     read_manifest_file,
     require_free_space,
 )
-from deflow_pipeline.training.data import PairDataset, collate_pairs, pair_sample
-from deflow_pipeline.training.distributed import select_device
 from deflow_pipeline.version import code_version
 from deflow_pipeline.workspace import Workspace
 

@@ -1,7 +1,7 @@
 """The train stage: DeFlow (or FastFlow3D) from preprocess artifacts, on CPU or GPUs, resumable.
 
 One loop for every setting: one process, or DistributedDataParallel under ``torchrun`` or ``srun`` (gloo on
-CPU, NCCL on GPUs; ``deflow_pipeline.training.distributed``). The effective batch is a config value; per-device batch
+CPU, NCCL on GPUs; ``deflow_pipeline.devices``). The effective batch is a config value; per-device batch
 × devices × accumulation must equal it, so the same config means the same training on 1 or 8 devices.
 Checkpoints (``checkpoints/last.pt`` every ``checkpoint_every_steps``, after each validation and at the end,
 ``best.pt`` by the validation metric) hold the model, optimizer, step and best score: a re-run of the same
@@ -31,9 +31,11 @@ import torch
 from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader
 
+from deflow_pipeline.batches import EffectiveBatchPlan, PairBatch, PairDataset, check_labelled, collate_pairs
+from deflow_pipeline.contracts.metrics_log import METRICS_FILE, read_metrics, rewrite_intact, truncate_metrics
 from deflow_pipeline.contracts.pairs import ALL_PARTS, NO_PARTS
+from deflow_pipeline.devices import Distributed, process_rank, select_device
 from deflow_pipeline.errors import ConfigError, InputError, PipelineError
-from deflow_pipeline.inference.predictor import Predictor, resolve_predictor
 from deflow_pipeline.kernel import (
     EXIT_INTERRUPTED,
     ItemInterrupted,
@@ -45,17 +47,15 @@ from deflow_pipeline.kernel import (
     Target,
     run_stage,
 )
+from deflow_pipeline.model.checkpoints import load_model
 from deflow_pipeline.model.deflow import SceneFlowModel, count_parameters, initialize_weights
 from deflow_pipeline.progress import Progress
-from deflow_pipeline.references import resolve_data, resolve_pseudolabels, train_artifact_spec
+from deflow_pipeline.references import init_checkpoint, resolve_data, resolve_pseudolabels, train_artifact_spec
 from deflow_pipeline.specs import RUN_CONFIG_FILE, TrainConfig, TrainRunConfig
 from deflow_pipeline.store import Artifact, InputArtifact, Manifest, stage_artifact
 from deflow_pipeline.training.augment import augment_batch
 from deflow_pipeline.training.checkpointer import Checkpointer, TrainState
-from deflow_pipeline.training.data import EffectiveBatchPlan, PairBatch, PairDataset, check_labelled, collate_pairs
-from deflow_pipeline.training.distributed import Distributed, process_rank, select_device
 from deflow_pipeline.training.loop import LoopSetup, choose_objective, train_loop
-from deflow_pipeline.training.metrics_log import METRICS_FILE, read_metrics, rewrite_intact, truncate_metrics
 from deflow_pipeline.training.run_log import RunLog
 from deflow_pipeline.training.schedule import learning_rate_at
 from deflow_pipeline.training.tracking import Tracker, default_run_name
@@ -74,7 +74,7 @@ class TrainPlan:
     train: InputArtifact
     val: InputArtifact | None
     pseudolabels: InputArtifact | None = None  # loss seflow
-    init: Predictor | None = None  # fine-tuning: the checkpoint the weights start from
+    init: SceneFlowModel | None = None  # fine-tuning: the model of the checkpoint the weights start from
 
 
 class TrainStage(Stage[TrainConfig, TrainPlan]):
@@ -88,7 +88,8 @@ class TrainStage(Stage[TrainConfig, TrainPlan]):
         artifact = workspace.store.open(train_artifact_spec(config, workspace))  # the init checkpoint checked there
         train = resolve_data(config.train_data, workspace)
         val = resolve_data(config.val_data, workspace) if config.val_data else None
-        init = resolve_predictor(config.init_from, workspace) if config.init_from else None
+        described = init_checkpoint(config, workspace)  # checked to fit the config's model
+        init = load_model(described.checkpoint)[0] if described is not None and described.checkpoint is not None else None
         plan = TrainPlan(config, train, val, resolve_pseudolabels(config, train, workspace), init)
         return Target(artifact, (ITEM,), plan, records=process_rank() == 0)
 
@@ -280,8 +281,8 @@ class _Training:
         config = self.config
         torch.manual_seed(config.seed)
         model = initialize_weights(SceneFlowModel(config.model), config.weight_init)
-        if self.plan.init is not None and self.plan.init.model is not None:  # fine-tuning: its weights, a fresh optimizer
-            model.load_state_dict(self.plan.init.model.state_dict())
+        if self.plan.init is not None:  # fine-tuning: its weights, a fresh optimizer
+            model.load_state_dict(self.plan.init.state_dict())
         if self.ctx.world_size > 1 and config.sync_batchnorm and self.device.type == "cuda":  # torch's SyncBatchNorm: GPUs only
             model = torch.nn.SyncBatchNorm.convert_sync_batchnorm(model)
         model = model.to(self.device)

@@ -22,8 +22,8 @@ import dataclasses
 import numpy as np
 import torch
 
+from deflow_pipeline.batches import PairBatch
 from deflow_pipeline.settings.training import AugmentConfig
-from deflow_pipeline.training.data import PairBatch
 
 
 def augment_batch(batch: PairBatch, config: AugmentConfig, seed: int, step: int, micro_batch: int) -> PairBatch:

@@ -14,11 +14,11 @@ from typing import Any
 
 import torch
 
+from deflow_pipeline.devices import Distributed
 from deflow_pipeline.errors import InputError
 from deflow_pipeline.faults import fault_point
 from deflow_pipeline.model.checkpoints import make_checkpoint, read_checkpoint, save_checkpoint
 from deflow_pipeline.model.deflow import SceneFlowModel
-from deflow_pipeline.training.distributed import Distributed
 
 
 @dataclass

@@ -26,6 +26,8 @@ import torch
 from torch import Tensor
 from torch.nn.parallel import DistributedDataParallel
 
+from deflow_pipeline.batches import PairBatch
+from deflow_pipeline.devices import Distributed
 from deflow_pipeline.errors import PipelineError
 from deflow_pipeline.model.config import InvalidPoints, LossName
 from deflow_pipeline.model.deflow import ModelOutput, SceneFlowModel
@@ -34,8 +36,6 @@ from deflow_pipeline.model.seflow_loss import SeFlowWeights, seflow_batch_loss
 from deflow_pipeline.model.voxelize import in_grid
 from deflow_pipeline.progress import Progress
 from deflow_pipeline.training.checkpointer import Checkpointer, TrainState
-from deflow_pipeline.training.data import PairBatch
-from deflow_pipeline.training.distributed import Distributed
 from deflow_pipeline.training.host_memory import peak_rss_mib, release_freed_memory
 from deflow_pipeline.training.run_log import RunLog
 

@@ -6,8 +6,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from deflow_pipeline.contracts.metrics_log import append_metrics
 from deflow_pipeline.store import utc_now
-from deflow_pipeline.training.metrics_log import append_metrics
 from deflow_pipeline.training.tracking import Tracker
 
 

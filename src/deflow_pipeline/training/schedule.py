@@ -9,24 +9,8 @@ the rate is constant within an epoch.
 from __future__ import annotations
 
 import math
-from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field
-
-ScheduleKind = Literal["constant", "warmup_cosine", "step"]
-
-
-class ScheduleConfig(BaseModel):
-    """The train config's ``schedule:`` section (part of the train id only when ``kind`` is not constant)."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
-    kind: ScheduleKind = Field("constant", description="constant | warmup_cosine | step")
-    warmup_epochs: int = Field(1, ge=0, description="warmup_cosine: epochs of linear warmup")
-    warmup_start_ratio: float = Field(0.01, ge=0, le=1, description="warmup_cosine: first epoch's rate / learning_rate")
-    min_ratio: float = Field(0.0, ge=0, le=1, description="warmup_cosine: the last epoch's floor / learning_rate")
-    step_epochs: int = Field(5, ge=1, description="step: multiply the rate by gamma every this many epochs")
-    gamma: float = Field(0.1, gt=0, le=1, description="step: the decay factor")
+from deflow_pipeline.settings.training import ScheduleConfig
 
 
 def learning_rate_at(step: int, steps_per_epoch: int, epochs: int, base_lr: float, schedule: ScheduleConfig) -> float:
@@ -50,4 +34,4 @@ def learning_rate_at(step: int, steps_per_epoch: int, epochs: int, base_lr: floa
     return floor + (base_lr - floor) * (1 + math.cos(math.pi * (epoch - warmup) / span)) / 2
 
 
-__all__ = ["ScheduleConfig", "ScheduleKind", "learning_rate_at"]
+__all__ = ["learning_rate_at"]

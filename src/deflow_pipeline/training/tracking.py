@@ -11,31 +11,13 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
-from pydantic import Field
-
-from deflow_pipeline.config import StrictModel
 from deflow_pipeline.errors import PipelineError
+from deflow_pipeline.settings.training import TrackingConfig
 
 TENSORBOARD_DIR = "tensorboard"
 WANDB_DIR = "wandb"
-
-
-class TrackingConfig(StrictModel):
-    """Where a training's curves go, besides ``metrics.jsonl`` (a train config's ``tracking:`` section)."""
-
-    tensorboard: bool = False
-    wandb: bool = False
-    wandb_project: str = Field("deflow-pipeline", min_length=1)
-    #: offline: written to the artifact's wandb/ folder, synced later; online needs network and a login.
-    wandb_mode: Literal["offline", "online"] = "offline"
-    #: Shown in both trackers; default: loss, decoder, voxel size and the artifact id (e.g. deflow-gru4-0.2m-1a2b3c4d).
-    run_name: str | None = Field(None, min_length=1)
-
-    @property
-    def enabled(self) -> bool:
-        return self.tensorboard or self.wandb
 
 
 class Tracker:
@@ -89,4 +71,4 @@ def default_run_name(loss: str, decoder: str, gru_iterations: int, voxel_size_m:
     return f"{loss}-{decoder_text}-{voxel_size_m:g}m-{artifact_id[:8]}"
 
 
-__all__ = ["TENSORBOARD_DIR", "WANDB_DIR", "Tracker", "TrackingConfig", "default_run_name"]
+__all__ = ["TENSORBOARD_DIR", "WANDB_DIR", "Tracker", "default_run_name"]

@@ -20,7 +20,9 @@ import pandas as pd
 import torch
 from torch.utils.data import DataLoader
 
+from deflow_pipeline.batches import PairDataset, collate_pairs
 from deflow_pipeline.contracts.pairs import Av2Truth, PairLabels
+from deflow_pipeline.devices import Distributed
 from deflow_pipeline.geometry import SweepRows
 from deflow_pipeline.metrics.bucketed import STATS_COLUMNS, summarize_buckets
 from deflow_pipeline.metrics.official import (
@@ -30,8 +32,6 @@ from deflow_pipeline.metrics.official import (
 from deflow_pipeline.metrics.scoring import scoring_pair
 from deflow_pipeline.progress import Progress, ProgressMode
 from deflow_pipeline.settings.training import BUCKETED_METRIC, ValSubset
-from deflow_pipeline.training.data import PairDataset, collate_pairs
-from deflow_pipeline.training.distributed import Distributed
 
 Rows = dict[str, list[Any]]
 

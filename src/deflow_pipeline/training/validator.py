@@ -8,12 +8,12 @@ from dataclasses import dataclass
 
 import torch
 
+from deflow_pipeline.batches import PairDataset
+from deflow_pipeline.devices import Distributed
 from deflow_pipeline.metrics.selection import improves
 from deflow_pipeline.model.deflow import SceneFlowModel
 from deflow_pipeline.progress import ProgressMode
 from deflow_pipeline.training.checkpointer import Checkpointer, TrainState
-from deflow_pipeline.training.data import PairDataset
-from deflow_pipeline.training.distributed import Distributed
 from deflow_pipeline.training.run_log import RunLog
 from deflow_pipeline.training.validation import validate
 
