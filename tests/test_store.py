@@ -189,3 +189,16 @@ def test_a_worker_tells_a_live_run_from_a_killed_one_a_reaped_one_and_a_zombie()
     zombie = subprocess.Popen([sys.executable, "-c", "pass"])  # exits, not waited for: a zombie
     wait_until(lambda: not process_alive(zombie.pid), "an exited, unreaped process counted dead")  # not alive for its workers
     zombie.wait()
+
+
+def test_statuses_are_one_word_list_each_and_a_record_holds_only_an_outcome() -> None:
+    from deflow_pipeline.store import ArtifactStatus, ItemStatus
+    from deflow_pipeline.store.records import ItemRecord
+
+    assert [str(status) for status in ItemStatus] == ["done", "failed", "missing"]
+    assert [str(status) for status in ArtifactStatus] == ["complete", "incomplete", "failed"]
+    record = ItemRecord.from_json({"item": "a", "status": "done", "files": [], "details": {}})
+    assert record.status is ItemStatus.DONE and json.loads(json.dumps(record.to_json()))["status"] == "done"
+    for word in ("missing", "finished"):  # missing is the manifest's word for no record, never a record's
+        with pytest.raises(ValueError):
+            ItemRecord.from_json({"item": "a", "status": word})

@@ -17,7 +17,8 @@ import yaml
 from deflow_pipeline.batches import PairDataset
 from deflow_pipeline.contracts.pairs import ALL_PARTS
 from deflow_pipeline.devices import Distributed
-from deflow_pipeline.model.deflow import ModelConfig, SceneFlowModel
+from deflow_pipeline.model.deflow import ModelConfig, ModelOutput, SceneFlowModel
+from deflow_pipeline.settings.training import BUCKETED_METRIC
 from deflow_pipeline.stages.preprocess import PreprocessConfig, preprocess
 from deflow_pipeline.stages.synth import synth
 from deflow_pipeline.store import Store
@@ -144,3 +145,31 @@ def test_a_slow_validation_never_makes_a_rank_wait_past_a_short_timeout(val_data
     (tmp_path / "metrics.json").unlink()
     control = torchrun(tmp_path, val_data, "busy-rank-0", 6, 1, 2.0)
     assert control.returncode != 0 and not (tmp_path / "metrics.json").exists()
+
+
+class _NoMotion(torch.nn.Module):
+    """Predicts a zero residual everywhere: the ego-motion baseline as a model."""
+
+    def forward(self, pc0: torch.Tensor, pc0_batch: torch.Tensor, pc1: torch.Tensor, pc1_batch: torch.Tensor, batch_size: int) -> ModelOutput:
+        return ModelOutput(torch.zeros_like(pc0), torch.ones(len(pc0), dtype=torch.bool))
+
+
+def test_validation_scores_and_sums_as_eval_does(excerpt_store: Path) -> None:
+    # The same pairs (one subset rule), each scored by eval's own ScoringPair and summed by eval's own function:
+    # validation of a model that predicts the ego motion gives the eval stage's numbers for the baseline, exactly.
+    from conftest import REPO_MANIFEST
+
+    from deflow_pipeline.evaluation.summary import METRICS_FILE, EvalSummary
+    from deflow_pipeline.specs import EvalConfig
+    from deflow_pipeline.stages import evaluate
+
+    workspace = Workspace.at(Store(excerpt_store), REPO_MANIFEST)
+    (data,) = (excerpt_store / "preprocess").iterdir()
+    dataset = PairDataset(data, ALL_PARTS)
+    ctx = Distributed()
+    ours = validate(_NoMotion(), dataset, validation_pairs(dataset, "all"), torch.device("cpu"), ctx)
+    run = evaluate(EvalConfig(data=data.name, runs=[], subset="all", bev_pairs=0), workspace)
+    (baseline,) = EvalSummary.read(run.artifact_path / METRICS_FILE).runs
+    assert ours is not None and ours.keys() == {*baseline.official, BUCKETED_METRIC}
+    assert same_metrics({k: v for k, v in ours.items() if k != BUCKETED_METRIC}, dict(baseline.official))
+    assert ours[BUCKETED_METRIC] == baseline.bucketed.mean_dynamic_normalized_epe

@@ -20,7 +20,6 @@ from torch.utils.data import Dataset
 
 from deflow_pipeline.contracts.pairs import (
     LABELS_ONLY,
-    Challenge2024Points,
     FramePair,
     PairPart,
     open_pairs_file,
@@ -43,19 +42,6 @@ class BatchLabels:
 
 
 @dataclass
-class BatchTruth:
-    """What scoring a batch on av2's ground truth needs (validation), as the eval stage scores a pair."""
-
-    pc0_ego0_m: Tensor  # (N0, 3) float32 of the sweep file's float16 values, ego frame t0
-    ego1_SE3_ego0_av2: Tensor  # (B, 4, 4) float32
-    pc0_index: Tensor  # (N0,) int64 row of each pc0 point in its sweep file t0
-    num_points_raw_0: Tensor  # (B,) int64 rows of each pair's sweep file t0
-    flow_m: Tensor  # (N0, 3) float32 of av2's float16 full flow
-    is_dynamic: Tensor  # (N0,) bool
-    challenge2024: list[Challenge2024Points]  # each pair's
-
-
-@dataclass
 class BatchClusters:
     """SeFlow's pseudo-labels of a batch: a cluster id per point, 0 = static (``deflow_pipeline.contracts.pseudolabels``)."""
 
@@ -66,7 +52,8 @@ class BatchClusters:
 @dataclass
 class PairBatch:
     """A ragged batch of ``batch_size`` frame pairs (ego frame of t1, metres) and the parts its pairs were read
-    with: ``labels`` (training, validation), ``truth`` (validation), ``clusters`` (SeFlow); None when not read."""
+    with: ``labels`` (training), ``clusters`` (SeFlow); None when not read. (Validation scores the pairs themselves,
+    as eval does: ``training.validation.collate_scored``.)"""
 
     pc0: Tensor  # (N0, 3)
     pc0_batch: Tensor  # (N0,) pair index
@@ -76,7 +63,6 @@ class PairBatch:
     batch_size: int
     keys: list[tuple[str, str]]  # (log_id, group) of each pair
     labels: BatchLabels | None = None
-    truth: BatchTruth | None = None
     clusters: BatchClusters | None = None
 
     def to(self, device: torch.device | str) -> PairBatch:
@@ -100,7 +86,7 @@ def _moved(record: Any, device: torch.device | str) -> Any:
         value = getattr(record, item.name)
         if isinstance(value, Tensor):
             value = value.to(device, non_blocking=True)
-        elif isinstance(value, (BatchLabels, BatchTruth, BatchClusters)):
+        elif isinstance(value, (BatchLabels, BatchClusters)):
             value = _moved(value, device)
         values[item.name] = value
     return type(record)(**values)
@@ -188,7 +174,6 @@ def collate_pairs(samples: list[dict[str, Any]]) -> PairBatch:
 
     pc0, pc1 = [pair.pc0_ego1_m for pair in pairs], [pair.pc1_ego1_m for pair in pairs]
     labels = [pair.labels for pair in pairs]
-    truth = [(pair, pair.av2_truth, pair.challenge2024) for pair in pairs]
     clusters = [sample.get("clusters") for sample in samples]
     return PairBatch(
         pc0=cat(pc0, torch.float32),
@@ -203,15 +188,6 @@ def collate_pairs(samples: list[dict[str, Any]]) -> PairBatch:
             is_valid=cat([part.is_valid for part in labels if part], torch.bool),
             category=cat([part.category for part in labels if part], torch.int64),
         ) if all(labels) else None,
-        truth=BatchTruth(
-            pc0_ego0_m=cat([pair.pc0_ego0_m for pair in pairs], torch.float32),
-            ego1_SE3_ego0_av2=stack([pair.ego1_SE3_ego0_av2 for pair in pairs]),
-            pc0_index=cat([pair.pc0_index for pair in pairs], torch.int64),
-            num_points_raw_0=torch.tensor([pair.num_points_raw_0 for pair in pairs], dtype=torch.int64),
-            flow_m=cat([av2.flow_m for _, av2, _ in truth if av2], torch.float32),
-            is_dynamic=cat([av2.is_dynamic for _, av2, _ in truth if av2], torch.bool),
-            challenge2024=[points for _, _, points in truth if points],
-        ) if all(av2 and points for _, av2, points in truth) else None,
         clusters=BatchClusters(
             pc0=cat([part[0] for part in clusters if part], torch.int64),
             pc1=cat([part[1] for part in clusters if part], torch.int64),

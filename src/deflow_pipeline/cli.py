@@ -22,9 +22,10 @@ from deflow_pipeline.datasets import Shard
 from deflow_pipeline.errors import ConfigError, PipelineError
 from deflow_pipeline.kernel import EXIT_INTERRUPTED, RunOptions, describe, run_stage
 from deflow_pipeline.progress import DEFAULT_INTERVAL_S, ProgressMode, progress_mode
+from deflow_pipeline.settings.training import Subset
 from deflow_pipeline.slurm import SlurmConfig
 from deflow_pipeline.stages import STAGE_NAMES, STAGES, artifact_spec, get_stage, preflight, run_with_inputs
-from deflow_pipeline.store import Store
+from deflow_pipeline.store import ArtifactStatus, Store
 from deflow_pipeline.workspace import Workspace
 
 #: The stages a cluster runs: those the pipeline file's slurm section has resources for.
@@ -114,7 +115,7 @@ def _run(name: str, workspace: Workspace, config_path: Path | None, overrides: d
     click.echo(describe(run))
     if run.interrupted:
         sys.exit(EXIT_INTERRUPTED)
-    if run.failed or (options.finalize_only and run.status != "complete"):
+    if run.failed or (options.finalize_only and run.status != ArtifactStatus.COMPLETE):
         sys.exit(1)
 
 
@@ -369,7 +370,7 @@ def infer(
 @click.option("--checkpoint", "checkpoints", multiple=True,
               help="A run to evaluate (repeatable): train artifact id, ID:last, or checkpoint file. Replaces the config's runs; "
                    "the ego-motion baseline is always added.")
-@click.option("--subset", type=click.Choice(["official", "all"]), help="official: av2's every-5th-pair subset (overrides the config).")
+@click.option("--subset", type=click.Choice([subset.value for subset in Subset]), help="official: av2's every-5th-pair subset (overrides the config).")
 @click.option("--submission", "submissions", multiple=True, type=click.Path(dir_okay=False, path_type=Path),
               help="A submission archive in av2's format (repeatable): anyone's predictions, evaluated beside the runs. "
                    "Replaces the config's submissions.")

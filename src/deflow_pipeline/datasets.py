@@ -24,7 +24,7 @@ from pydantic import Field, ValidationError, model_validator
 
 from deflow_pipeline.config import StrictModel, format_validation_error, read_yaml_mapping
 from deflow_pipeline.errors import ConfigError, PipelineError
-from deflow_pipeline.store import SAFE_NAME_PATTERN, ArtifactSpec, Store, read_manifest_file
+from deflow_pipeline.store import SAFE_NAME_PATTERN, ArtifactSpec, ArtifactStatus, Store, read_manifest_file
 from deflow_pipeline.synth.config import SYNTH_VERSION, SynthConfig
 
 SYNTH_STAGE = "synth"
@@ -224,7 +224,7 @@ def require_dataset(datasets: dict[str, Dataset], name: str, manifest_path: Path
     dataset = datasets[name]
     if must_exist and dataset.generator is not None:
         status = _synth_status(dataset.root)
-        if status != "complete":
+        if status != ArtifactStatus.COMPLETE:
             state = "has not been generated" if status is None else f"is {status}"
             raise ConfigError(
                 f"{dataset.manifest_path}: synthetic dataset '{name}' {state} in {dataset.root.parent.parent}: "

@@ -37,7 +37,7 @@ from deflow_pipeline.config import StageConfig
 from deflow_pipeline.datasets import Shard
 from deflow_pipeline.errors import PipelineError
 from deflow_pipeline.progress import DEFAULT_INTERVAL_S, Progress, ProgressMode
-from deflow_pipeline.store import Artifact, ArtifactStatus, Manifest, process_alive
+from deflow_pipeline.store import Artifact, ArtifactStatus, ItemStatus, Manifest, process_alive
 from deflow_pipeline.workspace import Workspace
 
 log = logging.getLogger(__name__)
@@ -243,7 +243,7 @@ def _finish(stage: Stage[C, X], target: Target[X], changed: bool) -> Manifest:
     with artifact.lock():
         intact = artifact.stage_files_intact()
         manifest = artifact.update_manifest(target.items, write=False)
-        items_done = len(manifest.items_with("done")) == len(manifest.items)
+        items_done = len(manifest.items_with(ItemStatus.DONE)) == len(manifest.items)
         due = items_done or stage.finalize_incomplete
         if due and (changed or not intact or not stage.is_finalized(target, manifest)):
             if not os.access(artifact.path, os.W_OK):  # a redraw (eval's report) on a read-only store: say so
@@ -333,7 +333,7 @@ def guarded(artifact: Artifact, noun: str, item: str, work: ItemWork, force: boo
             if not force and done_before:
                 return _Outcome(item, skipped=True)
             files, details = work(item)
-            artifact.write_item(item, "done", files=files, details=details)
+            artifact.write_item(item, ItemStatus.DONE, files=files, details=details)
             return _Outcome(item)
         except ItemInterrupted:
             raise
@@ -351,7 +351,7 @@ def _record_failure(artifact: Artifact, item: str, message: str, details: dict[s
     redo fails (the run still reports the failure and exits 1). Returns the message to report."""
     if done_before and artifact.item_is_done(item):  # the work failed before it replaced any of the item's files
         return f"{message}; the previous result is kept (--force replaces an item only when its new run succeeds)"
-    artifact.write_item(item, "failed", error=message, details=details)
+    artifact.write_item(item, ItemStatus.FAILED, error=message, details=details)
     return message
 
 
@@ -380,7 +380,7 @@ def _exit_with_parent(parent_pid: int) -> None:
 
 def describe(run: StageRun) -> str:
     """The summary of a run that every stage prints: the artifact's state, this run's counts, the stage's lines."""
-    done = len(run.manifest.items_with("done"))
+    done = len(run.manifest.items_with(ItemStatus.DONE))
     headline = f", {run.headline}" if run.headline else ""
     state = "interrupted (run again to resume)" if run.interrupted else run.status
     lines = [

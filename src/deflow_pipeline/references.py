@@ -53,7 +53,7 @@ from deflow_pipeline.specs import (
     pseudolabel_spec,
     train_spec,
 )
-from deflow_pipeline.store import ArtifactSpec, InputArtifact, file_sha256, read_manifest_file
+from deflow_pipeline.store import ArtifactSpec, ArtifactStatus, InputArtifact, ItemStatus, file_sha256, read_manifest_file
 from deflow_pipeline.workspace import Workspace
 
 ARTIFACT_ID = re.compile(r"[0-9a-f]{16}")
@@ -75,10 +75,10 @@ def find_preprocessed(dataset_name: str, split: str, workspace: Workspace) -> In
 def checked_input(path: Path, workspace: Workspace, command: str) -> InputArtifact:
     """The artifact at ``path`` as an input: complete (unless allowed otherwise) and with intact files."""
     manifest = read_manifest_file(path / "manifest.json", rebuild=command)
-    if manifest.status != "complete" and not workspace.allow_incomplete:
-        counts = ", ".join(f"{len(manifest.items_with(state))} {state}" for state in ("done", "failed", "missing")
+    if manifest.status != ArtifactStatus.COMPLETE and not workspace.allow_incomplete:
+        counts = ", ".join(f"{len(manifest.items_with(state))} {state}" for state in ItemStatus
                            if manifest.items_with(state))
-        failed = manifest.items_with("failed")
+        failed = manifest.items_with(ItemStatus.FAILED)
         reason = f"; first failure: {manifest.items[failed[0]].error}" if failed else ""
         raise ConfigError(f"{path}: the {manifest.stage} artifact is {manifest.status} ({counts}){reason}. "
                           f"Complete it with `{command}` (or pass --allow-incomplete to use it as it is)")

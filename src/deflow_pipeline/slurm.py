@@ -19,6 +19,7 @@ import subprocess
 import sys
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from enum import StrEnum
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -32,7 +33,7 @@ from deflow_pipeline.errors import PipelineError
 from deflow_pipeline.kernel import Stage, open_target
 from deflow_pipeline.pipeline import pipeline_steps
 from deflow_pipeline.stages import get_stage, preflight
-from deflow_pipeline.store import Artifact, atomic_write_text, utc_now
+from deflow_pipeline.store import Artifact, ArtifactStatus, atomic_write_text, utc_now
 from deflow_pipeline.workspace import Workspace
 
 SUBMISSIONS_FILE = "submissions.jsonl"
@@ -87,6 +88,15 @@ class SlurmConfig(StageConfig):
     train: JobResources = Field(default_factory=lambda: JobResources(gpus_per_node=1, cpus_per_task=8, mem="32G"))
 
 
+
+class StepState(StrEnum):
+    """A step of a submitted chain: its artifact complete (nothing submitted), its jobs submitted, or submitted
+    before its inputs exist (it resolves its artifact when it starts)."""
+
+    COMPLETE = "complete"
+    SUBMITTED = "submitted"
+    DEFERRED = "deferred"
+
 @dataclass(frozen=True)
 class Submission:
     stage: str
@@ -137,7 +147,7 @@ def submit(
         todo = [index for index in range(shards)
                 if any(not artifact.item_is_done(log_id) for log_id in Shard(index, shards).select(logs))]
         manifest = artifact.read_manifest()
-        if not todo and manifest is not None and manifest.status == "complete" and stage.is_finalized(target, manifest):
+        if not todo and manifest is not None and manifest.status == ArtifactStatus.COMPLETE and stage.is_finalized(target, manifest):
             return Submission(stage.name, artifact.path, shards)
         folder, stamp = _slurm_folder(artifact.path)
         submission = _array_jobs(stage, config, slurm, workspace, dry_run, after, folder, stamp, artifact.path, artifact.id, shards, todo)
@@ -242,8 +252,8 @@ class PipelineSubmission:
             jobs = ", ".join(f"{role} {job}" for role, job in step["job_ids"].items())
             after = f" after {', '.join(step['after'])}" if step["after"] else ""
             where = step["artifact"] or "its id is known once its inputs are made"
-            state = {"complete": "complete, nothing submitted", "submitted": f"{verb} ({jobs or 'dry run'}){after}",
-                     "deferred": f"{verb} before its inputs exist ({jobs or 'dry run'}){after}"}[step["state"]]
+            state = {StepState.COMPLETE: "complete, nothing submitted", StepState.SUBMITTED: f"{verb} ({jobs or 'dry run'}){after}",
+                     StepState.DEFERRED: f"{verb} before its inputs exist ({jobs or 'dry run'}){after}"}[StepState(step["state"])]
             lines.append(f"  {step['key']}: {state}; {where}")
         return "\n".join(lines)
 
@@ -269,16 +279,16 @@ def submit_pipeline(config_path: Path, slurm: SlurmConfig, workspace: Workspace,
         after = sorted({job for need in step.needs for job in last_jobs.get(need, [])})
         waits = any(need in pending for need in step.needs)
         if waits:
-            submission, state = submit_deferred(step.stage, step.config, slurm, workspace, folder, device, dry_run, after), "deferred"
+            submission, state = submit_deferred(step.stage, step.config, slurm, workspace, folder, device, dry_run, after), StepState.DEFERRED
         else:
             submission = submit(step.stage, step.config, slurm, workspace, device, dry_run, after)
-            state = "submitted" if submission.scripts else "complete"
-        if state != "complete":
+            state = StepState.SUBMITTED if submission.scripts else StepState.COMPLETE
+        if state is not StepState.COMPLETE:
             pending.add(step.key)
             final = submission.job_ids.get("finalize") or submission.job_ids.get(step.stage)
             last_jobs[step.key] = [final] if final else []
         records.append({"key": step.key, "stage": step.stage, "state": state, "after": after, "job_ids": submission.job_ids,
-                        "artifact": None if state == "deferred" else str(submission.artifact_path),
+                        "artifact": None if state is StepState.DEFERRED else str(submission.artifact_path),
                         "scripts": [str(path) for path in submission.scripts]})
     result = PipelineSubmission(config_path, folder, records, dry_run)
     with open(folder / SUBMISSIONS_FILE, "a") as handle:
@@ -299,7 +309,7 @@ def pipeline_status(store_root: Path, query_slurm: bool = True) -> list[str]:
         states = queue_states(jobs) if jobs and query_slurm else {}
         lines.append(f"pipeline {latest['config']} (submitted {latest['submitted']}):")
         for step in latest["steps"]:
-            if step["state"] == "complete":
+            if step["state"] == StepState.COMPLETE:
                 lines.append(f"  {step['key']}: complete")
                 continue
             unknown = "not queued (ended: see its artifact)" if query_slurm else "(SLURM not asked)"

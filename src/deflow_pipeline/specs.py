@@ -34,7 +34,7 @@ from deflow_pipeline.settings.formats import (
 )
 from deflow_pipeline.settings.metric_names import MetricName
 from deflow_pipeline.settings.pseudolabels import ClusterSettings, DufomapSettings
-from deflow_pipeline.settings.training import AugmentConfig, BestMetric, ScheduleConfig, TrackingConfig, ValSubset
+from deflow_pipeline.settings.training import AugmentConfig, BestMetric, ScheduleConfig, Subset, TrackingConfig
 from deflow_pipeline.store import ArtifactSpec, InputArtifact, file_sha256, json_safe, write_json
 from deflow_pipeline.version import library_versions, package_version
 
@@ -183,7 +183,7 @@ class TrainConfig(StageConfig):
     val_every_epochs: int = Field(1, ge=1, description="validate at the end of every Nth epoch (and after the last step)")
     val_every_steps: int | None = Field(None, ge=1, description="validate every N optimizer steps instead of at epoch ends")
     #: official: av2's every-5th-pair subset of the split, as the eval stage scores it (5x faster on AV2 val).
-    val_subset: ValSubset = "official"
+    val_subset: Subset = Subset.OFFICIAL
     val_batch_size: int = Field(4, ge=1, description="pairs per forward pass in validation, per device")
     tracking: TrackingConfig = Field(default_factory=TrackingConfig)
     #: loss seflow only: the pseudo-labels (a pseudolabel artifact id of train_data; None: the one the default
@@ -350,7 +350,7 @@ class EvalConfig(StageConfig):
     submissions: list[str] = Field(default_factory=list, description="submission archives in av2's format (.zip), evaluated beside the runs")
     annotations: str | None = Field(None, description="a folder of av2's annotation files: the 2023 metrics' ground truth "
                                                       "and frames instead of the data's own")
-    subset: Literal["official", "all"] = Field("official", description="official: av2's every-5th-pair subset")
+    subset: Subset = Field(Subset.OFFICIAL, description="official: av2's every-5th-pair subset")
     distance_bin_m: int = Field(5, ge=1, le=50, description="bin width of the error-against-distance figure (whole metres)")
     distance_max_m: int = Field(50, ge=5, le=300, description="its x axis (av2 scores |x|, |y| <= 50 m)")
     bev_pairs: int = Field(2, ge=0, le=20, description="pairs drawn as bird's-eye-view flow images")

@@ -20,7 +20,7 @@ from deflow_pipeline.contracts.pairs import FramePair
 from deflow_pipeline.contracts.predictions import open_predictions_file, read_prediction
 from deflow_pipeline.contracts.submission import SubmissionArchive
 from deflow_pipeline.errors import InputError
-from deflow_pipeline.evaluation.summary import EvaluatedRun
+from deflow_pipeline.evaluation.summary import EvaluatedRun, SubmittedRun
 from deflow_pipeline.metrics.official import EvaluationPoints, SubmittedRows, submission_rows, submitted_residual
 
 
@@ -38,9 +38,8 @@ class LogPredictions:
 
     @property
     def path(self) -> Path:
-        if self._archive is not None:
-            return self._archive.path
-        assert self.run.infer_path is not None
+        if isinstance(self.run, SubmittedRun):
+            return self.run.submission
         return self.run.infer_path / "data" / f"{self.log_id}.h5"
 
     def read(self, pair: FramePair, points: EvaluationPoints) -> ScoredPrediction:
@@ -57,14 +56,13 @@ class LogPredictions:
 
 @contextlib.contextmanager
 def log_predictions(run: EvaluatedRun, log_id: str) -> Iterator[LogPredictions]:
-    if run.submission is not None:
+    if isinstance(run, SubmittedRun):
         archive = SubmissionArchive(run.submission)
         try:
             yield LogPredictions(run, log_id, None, archive)
         finally:
             archive.close()
         return
-    assert run.infer_path is not None
     with open_predictions_file(run.infer_path / "data" / f"{log_id}.h5") as handle:
         yield LogPredictions(run, log_id, handle, None)
 

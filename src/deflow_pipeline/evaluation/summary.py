@@ -15,7 +15,7 @@ from typing import Any
 
 from deflow_pipeline.errors import InputError
 from deflow_pipeline.metrics.bucketed import BucketedSummary
-from deflow_pipeline.store import write_json
+from deflow_pipeline.store import file_sha256, write_json
 
 METRICS_FILE = "metrics.json"
 
@@ -25,29 +25,53 @@ def number(value: Any) -> float:
     return math.nan if value is None else float(value)
 
 
-@dataclass(frozen=True)
-class EvaluatedRun:
-    """One run an evaluation compares: its label, the reference it was named by, its predictions, its training.
+#: How metrics.json names a submission's predictions: this prefix and the archive's SHA-256 (else an infer id).
+SUBMISSION_PREFIX = "submission:"
 
-    Predictions come from an infer artifact (``infer_path``: a model of ours or the ego-motion baseline) or
-    from a submission archive in av2's format (``submission``: anyone's).
-    """
+
+@dataclass(frozen=True)
+class PredictedRun:
+    """A run an evaluation compares whose predictions are an infer artifact (a model of ours or the ego-motion
+    baseline): its label, the reference it was named by, its predictions, its training."""
 
     name: str
     reference: str
-    infer_path: Path | None
-    train_artifact: Path | None
-    submission: Path | None = None
+    infer_path: Path
+    train_artifact: Path | None = None
     #: The model's grid in x-y (x_min, x_max, y_min, y_max; metres, ego frame t1): outside it, residual 0.
     grid_xy_m: tuple[float, float, float, float] | None = None
 
     @property
     def source(self) -> str:
         """Where the predictions are, as the report names them."""
-        if self.submission is not None:
-            return f"submission `{self.submission.name}`"
-        assert self.infer_path is not None
         return f"`infer/{self.infer_path.name}`"
+
+    @property
+    def predictions_id(self) -> str:
+        return self.infer_path.name
+
+
+@dataclass(frozen=True)
+class SubmittedRun:
+    """A run an evaluation compares whose predictions are a submission archive in av2's format (anyone's)."""
+
+    name: str
+    reference: str
+    submission: Path
+    train_artifact: None = None
+    grid_xy_m: None = None
+
+    @property
+    def source(self) -> str:
+        return f"submission `{self.submission.name}`"
+
+    @property
+    def predictions_id(self) -> str:
+        return SUBMISSION_PREFIX + file_sha256(self.submission)
+
+
+#: One run an evaluation compares: tell the two apart by type (``isinstance``), never by a field being None.
+EvaluatedRun = PredictedRun | SubmittedRun
 
 
 @dataclass(frozen=True)
@@ -70,12 +94,16 @@ class RunSummary:
 
     name: str
     reference: str
-    infer_artifact: str  # the infer artifact id, or "submission:<sha256>" for a submission archive
+    infer_artifact: str  # the infer artifact id, or SUBMISSION_PREFIX + the archive's SHA-256 for a submission
     train_artifact: str | None
     official: dict[str, float]  # av2's results_to_dict, by av2's names
     bucketed: BucketedSummary
     error_by_distance: tuple[DistanceBin, ...]
     evaluated_points: int
+
+    @property
+    def is_submission(self) -> bool:
+        return self.infer_artifact.startswith(SUBMISSION_PREFIX)
 
     def to_json(self) -> dict[str, Any]:
         return {"name": self.name, "reference": self.reference, "infer_artifact": self.infer_artifact,
@@ -129,4 +157,4 @@ class EvalSummary:
             raise InputError(path, f"not an eval summary ({type(error).__name__}: {error})") from None
 
 
-__all__ = ["METRICS_FILE", "DistanceBin", "EvalSummary", "EvaluatedRun", "RunSummary"]
+__all__ = ["METRICS_FILE", "SUBMISSION_PREFIX", "DistanceBin", "EvalSummary", "EvaluatedRun", "PredictedRun", "RunSummary", "SubmittedRun"]

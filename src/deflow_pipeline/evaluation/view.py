@@ -14,7 +14,7 @@ import numpy as np
 from deflow_pipeline.contracts.pairs import read_index
 from deflow_pipeline.errors import ConfigError
 from deflow_pipeline.evaluation.report import rerun_recording
-from deflow_pipeline.evaluation.summary import METRICS_FILE, EvalSummary, EvaluatedRun
+from deflow_pipeline.evaluation.summary import METRICS_FILE, EvalSummary, EvaluatedRun, PredictedRun, SubmittedRun
 from deflow_pipeline.store import Store
 
 VIEW_DIR = "view"
@@ -22,13 +22,13 @@ VIEW_DIR = "view"
 
 def evaluated_runs(summary: EvalSummary, store: Store) -> list[EvaluatedRun]:
     """The runs of an evaluation as its metrics.json names them: infer artifacts, or submission archives."""
-    runs = []
+    runs: list[EvaluatedRun] = []
     for run in summary.runs:
-        if run.infer_artifact.startswith("submission:"):
-            runs.append(EvaluatedRun(run.name, run.reference, None, None, submission=Path(run.reference)))
+        if run.is_submission:
+            runs.append(SubmittedRun(run.name, run.reference, Path(run.reference)))
         else:
             train = store.root / "train" / run.train_artifact if run.train_artifact else None
-            runs.append(EvaluatedRun(run.name, run.reference, store.find("infer", run.infer_artifact), train))
+            runs.append(PredictedRun(run.name, run.reference, store.find("infer", run.infer_artifact), train))
     return runs
 
 

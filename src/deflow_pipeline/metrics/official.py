@@ -19,7 +19,7 @@ Three details make the numbers equal those of av2's evaluator on its own annotat
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -33,6 +33,7 @@ from deflow_pipeline.geometry import SweepRows
 from deflow_pipeline.labelling.av2_rigid import rigid_flow_float32
 from deflow_pipeline.labelling.labels import DYNAMIC_THRESHOLD_M
 from deflow_pipeline.settings.metric_names import MetricName
+from deflow_pipeline.settings.training import Subset
 
 EVAL_RANGE_M = 50.0  # av2.evaluation.scene_flow.utils.compute_eval_point_mask
 CLOSE_RANGE_M = 35.0  # av2's CLOSE_DISTANCE_THRESHOLD: "close" = inside the 70 m × 70 m box
@@ -146,6 +147,17 @@ def summarize(rows: Iterable[dict[str, list[Any]]] | pd.DataFrame) -> dict[str, 
     """Whole-dataset metrics from the rows of every frame, as av2 reports them (NaN for empty subsets)."""
     frame = rows if isinstance(rows, pd.DataFrame) else pd.concat([pd.DataFrame(r) for r in rows], ignore_index=True)
     return {key: float(value) for key, value in results_to_dict(frame).items()}
+
+
+def evaluated_pairs(pairs_per_log: Mapping[str, Sequence[int]], subset: Subset) -> dict[str, set[int]]:
+    """The one subset rule of validation and eval: per log, the t0 timestamps of the pairs scored (every pair, or
+    :func:`official_subset`'s of the whole split)."""
+    chosen = (official_subset(list(pairs_per_log.items())) if Subset(subset) is Subset.OFFICIAL
+              else {(log_id, int(t0)) for log_id, timestamps in pairs_per_log.items() for t0 in timestamps})
+    by_log: dict[str, set[int]] = {}
+    for log_id, t0 in chosen:
+        by_log.setdefault(log_id, set()).add(t0)
+    return by_log
 
 
 def official_subset(pairs_per_log: Sequence[tuple[str, Sequence[int]]]) -> set[tuple[str, int]]:

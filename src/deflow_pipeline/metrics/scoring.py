@@ -9,7 +9,7 @@ pair contributes: av2's ``compute_metrics`` rows, the bucketed metric's sums and
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -19,7 +19,14 @@ from numpy.typing import NDArray
 
 from deflow_pipeline.contracts.pairs import Av2Truth, Challenge2024Points, FramePair, PairLabels
 from deflow_pipeline.geometry import SweepRows
-from deflow_pipeline.metrics.bucketed import ChallengePoints, bucket_stats, challenge_points
+from deflow_pipeline.metrics.bucketed import (
+    STATS_COLUMNS,
+    BucketedSummary,
+    ChallengePoints,
+    bucket_stats,
+    challenge_points,
+    summarize_buckets,
+)
 from deflow_pipeline.metrics.official import (
     EvaluationPoints,
     GroundTruthRows,
@@ -28,6 +35,7 @@ from deflow_pipeline.metrics.official import (
     frame_rows,
     ground_truth_rows,
     submission_rows,
+    summarize,
 )
 
 #: Reads a pair's ground-truth rows for its evaluated points (e.g. from av2's annotation files).
@@ -98,6 +106,19 @@ def scoring_pair(
     )
 
 
+def split_metrics(official_rows: pd.DataFrame, buckets: pd.DataFrame) -> tuple[dict[str, float], BucketedSummary]:
+    """The one summing of a split's pair scores, for validation and eval alike: av2's metrics from every pair's
+    ``official`` rows (``results_to_dict``; empty without rows) and the bucketed metric from every pair's sums."""
+    return (summarize(official_rows) if len(official_rows) else {}), summarize_buckets(buckets)
+
+
+def split_scores(scores: Sequence[PairScores]) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """The pair scores of a split as the two tables :func:`split_metrics` sums, in the order given."""
+    official = pd.concat([pd.DataFrame(score.official) for score in scores], ignore_index=True) if scores else pd.DataFrame()
+    buckets = pd.concat([score.buckets for score in scores], ignore_index=True) if scores else pd.DataFrame(columns=list(STATS_COLUMNS))
+    return official, buckets
+
+
 def evaluation_points_of(pair: FramePair) -> EvaluationPoints:
     """av2's evaluated points of a pair (any pair: labelled or not, whatever parts it was read with)."""
     return evaluation_points(pair.pc0_ego0_m, pair.ego1_SE3_ego0_av2, pair.pc0_rows)
@@ -109,4 +130,5 @@ def scoring_pair_of(pair: FramePair, truth: Truth | None = None) -> ScoringPair:
                         pair.require_av2_truth(), pair.require_challenge2024(), truth)
 
 
-__all__ = ["DISTANCE_STATS_BIN_M", "PairScores", "ScoringPair", "Truth", "evaluation_points_of", "scoring_pair", "scoring_pair_of"]
+__all__ = ["DISTANCE_STATS_BIN_M", "PairScores", "ScoringPair", "Truth", "evaluation_points_of", "scoring_pair", "scoring_pair_of",
+           "split_metrics", "split_scores"]

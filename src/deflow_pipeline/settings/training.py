@@ -3,6 +3,7 @@ learning-rate schedule, how validation is run and which of its metrics keeps bes
 
 from __future__ import annotations
 
+from enum import StrEnum
 from typing import Final, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
@@ -10,8 +11,13 @@ from pydantic import BaseModel, ConfigDict, Field
 from deflow_pipeline.config import StrictModel
 from deflow_pipeline.settings.metric_names import MetricName
 
-#: Which validation pairs: every pair, or av2's every-5th-pair subset (as the eval stage uses).
-ValSubset = Literal["official", "all"]
+
+class Subset(StrEnum):
+    """Which pairs of a split are scored (validation and eval alike): av2's every-5th-pair subset, or every pair."""
+
+    OFFICIAL = "official"
+    ALL = "all"
+
 
 #: The mean dynamic normalized EPE as validation reports it beside av2's metric names (lower is better).
 BUCKETED_METRIC: Final[str] = MetricName.BUCKETED_DYNAMIC_NORMALIZED_EPE.value
@@ -69,4 +75,4 @@ class TrackingConfig(StrictModel):
 
 
 __all__ = ["BUCKETED_METRIC", "LOWER_IS_BETTER", "AugmentConfig", "BestMetric", "ScheduleConfig", "ScheduleKind", "TrackingConfig",
-           "ValSubset"]
+           "Subset"]

@@ -28,11 +28,18 @@ from deflow_pipeline.contracts.submission import AnnotationFiles, SubmissionArch
 from deflow_pipeline.errors import ConfigError, InputError, PipelineError
 from deflow_pipeline.evaluation.report import PRESENTATION_FILE, presentation_matches, write_report
 from deflow_pipeline.evaluation.run_predictions import log_predictions
-from deflow_pipeline.evaluation.summary import METRICS_FILE, DistanceBin, EvalSummary, EvaluatedRun, RunSummary
+from deflow_pipeline.evaluation.summary import (
+    METRICS_FILE,
+    DistanceBin,
+    EvalSummary,
+    EvaluatedRun,
+    PredictedRun,
+    RunSummary,
+    SubmittedRun,
+)
 from deflow_pipeline.kernel import ItemResult, ItemWork, RunOptions, Stage, Target
-from deflow_pipeline.metrics.bucketed import summarize_buckets
-from deflow_pipeline.metrics.official import EvaluationPoints, GroundTruthRows, official_subset, summarize
-from deflow_pipeline.metrics.scoring import DISTANCE_STATS_BIN_M, scoring_pair_of
+from deflow_pipeline.metrics.official import EvaluationPoints, GroundTruthRows, evaluated_pairs
+from deflow_pipeline.metrics.scoring import DISTANCE_STATS_BIN_M, scoring_pair_of, split_metrics
 from deflow_pipeline.references import (
     describe_predictor,
     eval_artifact_spec,
@@ -43,7 +50,7 @@ from deflow_pipeline.references import (
 )
 from deflow_pipeline.settings.metric_names import MetricName
 from deflow_pipeline.specs import EVAL_SCHEMA_VERSION, EvalConfig
-from deflow_pipeline.store import InputArtifact, Manifest, atomic_path, file_sha256
+from deflow_pipeline.store import ArtifactStatus, InputArtifact, ItemStatus, Manifest, atomic_path
 from deflow_pipeline.version import code_version, library_versions
 from deflow_pipeline.workspace import Workspace
 
@@ -61,10 +68,10 @@ class EvalPlan:
     @property
     def incomplete_inputs(self) -> list[str]:
         """Inputs read although not complete (allowed by --allow-incomplete): the report names them."""
-        found = [] if self.data.manifest.status == "complete" else [f"preprocess {self.data.id}: {self.data.manifest.status}"]
+        found = [] if self.data.manifest.status == ArtifactStatus.COMPLETE else [f"preprocess {self.data.id}: {self.data.manifest.status}"]
         for run in self.runs:
             manifest = self.workspace.store.manifest("train", run.train_artifact.name) if run.train_artifact else None
-            if manifest is not None and manifest.status != "complete":
+            if manifest is not None and manifest.status != ArtifactStatus.COMPLETE:
                 found.append(f"train {manifest.id}: {manifest.status} (the checkpoint of {run.name} is not its final one)")
         return found
 
@@ -108,10 +115,10 @@ class EvalStage(Stage[EvalConfig, EvalPlan]):
             name = predictor.name
             if name in {run.name for run in runs}:  # two runs named alike (one pipeline file, other settings)
                 name = f"{name} ({(predictor.train_artifact.name if predictor.train_artifact else spec.artifact_id)[:8]})"
-            runs.append(EvaluatedRun(name, reference, path, predictor.train_artifact, grid_xy_m=predictor.grid_xy_m))
+            runs.append(PredictedRun(name, reference, path, predictor.train_artifact, grid_xy_m=predictor.grid_xy_m))
         for submission in config.submissions:
             path = Path(submission).resolve()
-            runs.append(EvaluatedRun(path.name, submission, None, None, submission=path))
+            runs.append(SubmittedRun(path.name, submission, path))
         return runs
 
     def open(self, config: EvalConfig, workspace: Workspace) -> Target[EvalPlan]:
@@ -119,7 +126,7 @@ class EvalStage(Stage[EvalConfig, EvalPlan]):
         runs = self._runs(config, data, workspace)
         artifact = workspace.store.open(eval_artifact_spec(config, workspace))
         annotations = AnnotationFiles(Path(config.annotations)) if config.annotations is not None else None
-        evaluated = _evaluated_pairs(index, config.subset) if annotations is None else _annotated_pairs(index, annotations, data)
+        evaluated = evaluated_pairs(pairs_by_log(index), config.subset) if annotations is None else _annotated_pairs(index, annotations, data)
         plan = EvalPlan(config, data, index, runs, evaluated, workspace, annotations)
         return Target(artifact, tuple(sorted(set(index["log_id"]))), plan)
 
@@ -132,11 +139,11 @@ class EvalStage(Stage[EvalConfig, EvalPlan]):
         needed = logs if (options.finalize_only or options.shard.count == 1) else options.shard.select(logs)
         frames = {(log_id, t0) for log_id, timestamps in plan.evaluated.items() for t0 in timestamps}
         for run in plan.runs:
-            if run.submission is not None:
+            if isinstance(run, SubmittedRun):
                 archive = SubmissionArchive(run.submission)
                 archive.require(frames)
                 archive.close()
-            elif run.infer_path is not None:
+            else:
                 _require_predictions(run, needed, plan.workspace)
         files = dict(zip(plan.index["log_id"], plan.index["file"]))
         yield lambda log_id: _evaluate_log(log_id, plan.data.path / files[log_id], plan, target)
@@ -155,7 +162,7 @@ class EvalStage(Stage[EvalConfig, EvalPlan]):
         return [metrics, *write_report(target.artifact.path, summary, plan.runs, plan.config, plan.data, plan.evaluated)]
 
     def summarize(self, target: Target[EvalPlan], manifest: Manifest) -> tuple[str, list[str], dict[str, Any]]:
-        if manifest.status != "complete" or not manifest.has_stage_file(METRICS_FILE):
+        if manifest.status != ArtifactStatus.COMPLETE or not manifest.has_stage_file(METRICS_FILE):
             return "", [], {}
         summary = EvalSummary.read(target.artifact.path / METRICS_FILE)
         lines = [f"{summary.evaluated_pairs} pairs ({summary.subset} subset):"]
@@ -171,28 +178,18 @@ class EvalStage(Stage[EvalConfig, EvalPlan]):
         return "", lines, {"summary": summary, "runs": target.context.runs}
 
 
-def _require_predictions(run: EvaluatedRun, logs: Sequence[str], workspace: Workspace) -> None:
+def _require_predictions(run: PredictedRun, logs: Sequence[str], workspace: Workspace) -> None:
     """``run``'s infer artifact has predicted ``logs`` (incomplete is allowed: a shard's logs may be all it has)."""
-    assert run.infer_path is not None
     manifest = workspace.store.manifest("infer", run.infer_path.name)
     command = f"deflow-pipeline infer --data <the data> --checkpoint {run.reference}"
     if manifest is None:
         raise InputError(run.infer_path, f"the predictions of {run.reference} do not exist: run `{command}` first "
                                          "(the eval command makes them)")
-    missing = [log_id for log_id in logs if log_id not in manifest.items or manifest.items[log_id].status != "done"]
+    missing = [log_id for log_id in logs if log_id not in manifest.items or manifest.items[log_id].status != ItemStatus.DONE]
     if missing:
         failed = [str(manifest.items[log_id].error) for log_id in missing if log_id in manifest.items and manifest.items[log_id].error]
         raise PipelineError(f"{run.infer_path}: predictions of {run.reference} are {manifest.status}: "
                             + ("; ".join(failed) if failed else f"{len(missing)} log(s) not predicted, first {missing[0]}"))
-
-
-def _evaluated_pairs(index: pd.DataFrame, subset: str) -> dict[str, set[int]]:
-    pairs = pairs_by_log(index)
-    chosen = official_subset(list(pairs.items())) if subset == "official" else {(k, t) for k, v in pairs.items() for t in v}
-    by_log: dict[str, set[int]] = {}
-    for log_id, t0 in chosen:
-        by_log.setdefault(log_id, set()).add(t0)
-    return by_log
 
 
 def _annotated_pairs(index: pd.DataFrame, annotations: AnnotationFiles, data: InputArtifact) -> dict[str, set[int]]:
@@ -251,15 +248,16 @@ def summarize_artifact(target: Target[EvalPlan], logs: list[str]) -> EvalSummary
         mine = frame[frame["run"] == run.name]
         official = mine[mine["kind"] == "official"].rename(columns={"timestamp_ns": "Example"})
         buckets = mine[mine["kind"] == "bucketed"]
+        official_metrics, bucketed = split_metrics(official, buckets)
         distance = mine[mine["kind"] == "distance"].groupby(["bin", "dynamic"])[["count", "epe_sum"]].sum().reset_index()
         bin_m = DISTANCE_STATS_BIN_M
         summaries.append(RunSummary(
             name=run.name,
             reference=run.reference,
-            infer_artifact=run.infer_path.name if run.infer_path else f"submission:{file_sha256(run.submission)}" if run.submission else "",
+            infer_artifact=run.predictions_id,
             train_artifact=run.train_artifact.name if run.train_artifact else None,
-            official=summarize(official) if len(official) else {},
-            bucketed=summarize_buckets(buckets),
+            official=official_metrics,
+            bucketed=bucketed,
             error_by_distance=tuple(
                 DistanceBin(from_m=int(row["bin"]) * bin_m, to_m=(int(row["bin"]) + 1) * bin_m, dynamic=bool(row["dynamic"]),
                             points=int(row["count"]), epe_m=row["epe_sum"] / row["count"])

@@ -43,7 +43,9 @@ from deflow_pipeline.references import infer_artifact_spec, resolve_data
 from deflow_pipeline.specs import InferConfig, InferRunConfig
 from deflow_pipeline.store import (
     FREE_SPACE_MARGIN_BYTES,
+    ArtifactStatus,
     InputArtifact,
+    ItemStatus,
     Manifest,
     atomic_dir,
     atomic_path,
@@ -130,10 +132,10 @@ class InferStage(Stage[InferConfig, InferPlan]):
         return pack_submission(target.artifact.path, target.context.official_masks)
 
     def summarize(self, target: Target[InferPlan], manifest: Manifest) -> tuple[str, list[str], dict[str, Any]]:
-        pairs = sum(state.details.get("num_pairs", 0) for state in manifest.items.values() if state.status == "done")
+        pairs = sum(state.details.get("num_pairs", 0) for state in manifest.items.values() if state.status == ItemStatus.DONE)
         notes = [f"predictor: {target.context.predictor.name}"]
         submission = None
-        if manifest.status == "complete" and manifest.has_stage_file(SUBMISSION_ZIP):
+        if manifest.status == ArtifactStatus.COMPLETE and manifest.has_stage_file(SUBMISSION_ZIP):
             submission = target.artifact.path / SUBMISSION_ZIP
             notes.append(f"submission: {submission} (checked by av2's make_submission_archive)")
         return f"{pairs} pairs", notes, {"predictor": target.context.predictor.name, "submission": submission}

@@ -26,7 +26,7 @@ from deflow_pipeline.kernel import ItemResult, RunOptions, Stage, StageRun, Targ
 from deflow_pipeline.labelling.frame_pairs import iter_log_pairs
 from deflow_pipeline.references import preprocess_artifact_spec
 from deflow_pipeline.specs import PreprocessConfig
-from deflow_pipeline.store import FREE_SPACE_MARGIN_BYTES, Artifact, Manifest, atomic_path, require_free_space
+from deflow_pipeline.store import FREE_SPACE_MARGIN_BYTES, Artifact, ItemStatus, Manifest, atomic_path, require_free_space
 from deflow_pipeline.version import code_version, library_versions
 from deflow_pipeline.workspace import Workspace
 
@@ -99,13 +99,13 @@ class PreprocessStage(Stage[PreprocessConfig, PreprocessPlan]):
         return [output_path], details
 
     def is_finalized(self, target: Target[PreprocessPlan], manifest: Manifest) -> bool:
-        return manifest.has_stage_file(INDEX_FILE) or not manifest.items_with("done")
+        return manifest.has_stage_file(INDEX_FILE) or not manifest.items_with(ItemStatus.DONE)
 
     def finalize(self, target: Target[PreprocessPlan], manifest: Manifest) -> Sequence[Path]:
         """Rebuild index.parquet from the done logs' records (one row per pair, with its file)."""
         artifact = target.artifact
         rows: list[dict[str, Any]] = []
-        for log_id in manifest.items_with("done"):
+        for log_id in manifest.items_with(ItemStatus.DONE):
             record = artifact.read_item(log_id)
             if record is None:
                 continue
@@ -118,7 +118,7 @@ class PreprocessStage(Stage[PreprocessConfig, PreprocessPlan]):
         return [path]
 
     def summarize(self, target: Target[PreprocessPlan], manifest: Manifest) -> tuple[str, list[str], dict[str, Any]]:
-        pairs = sum(state.details.get("num_pairs", 0) for state in manifest.items.values() if state.status == "done")
+        pairs = sum(state.details.get("num_pairs", 0) for state in manifest.items.values() if state.status == ItemStatus.DONE)
         return f"{pairs} pairs", [], {"pairs": pairs}
 
 

@@ -25,7 +25,7 @@ from deflow_pipeline.kernel import ItemResult, RunOptions, Stage, StageRun, Targ
 from deflow_pipeline.labelling.dufomap_labels import label_log
 from deflow_pipeline.references import pseudolabel_artifact_spec, resolve_data
 from deflow_pipeline.specs import PseudolabelConfig
-from deflow_pipeline.store import InputArtifact, Manifest, atomic_path
+from deflow_pipeline.store import InputArtifact, ItemStatus, Manifest, atomic_path
 from deflow_pipeline.version import code_version, package_version
 from deflow_pipeline.workspace import Workspace
 
@@ -96,7 +96,7 @@ class PseudolabelStage(Stage[PseudolabelConfig, PseudolabelPlan]):
         return [output], details
 
     def summarize(self, target: Target[PseudolabelPlan], manifest: Manifest) -> tuple[str, list[str], dict[str, Any]]:
-        done = [state.details for state in manifest.items.values() if state.status == "done"]
+        done = [state.details for state in manifest.items.values() if state.status == ItemStatus.DONE]
         if not done:
             return "", [], {}
         pairs = sum(d.get("num_pairs", 0) for d in done)

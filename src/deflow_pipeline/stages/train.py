@@ -52,7 +52,7 @@ from deflow_pipeline.model.deflow import SceneFlowModel, count_parameters, initi
 from deflow_pipeline.progress import Progress
 from deflow_pipeline.references import init_checkpoint, resolve_data, resolve_pseudolabels, train_artifact_spec
 from deflow_pipeline.specs import RUN_CONFIG_FILE, TrainConfig, TrainRunConfig
-from deflow_pipeline.store import Artifact, InputArtifact, Manifest, stage_artifact
+from deflow_pipeline.store import Artifact, ArtifactStatus, InputArtifact, ItemStatus, Manifest, stage_artifact
 from deflow_pipeline.training.augment import augment_batch
 from deflow_pipeline.training.checkpointer import Checkpointer, TrainState
 from deflow_pipeline.training.loop import LoopSetup, choose_objective, train_loop
@@ -119,7 +119,7 @@ class TrainStage(Stage[TrainConfig, TrainPlan]):
 
     def summarize(self, target: Target[TrainPlan], manifest: Manifest) -> tuple[str, list[str], dict[str, Any]]:
         state = manifest.items.get(ITEM)
-        if state is None or state.status != "done":
+        if state is None or state.status != ItemStatus.DONE:
             return "", [], {}
         details = dict(state.details)
         best = details.get("best_value")
@@ -138,7 +138,7 @@ def _finished_run(artifact: Artifact, records: bool) -> ItemResult | None:
     line): the checkpoints, not the log, hold the training, so it is never trained again for that. The process
     that records rebuilds the log from its intact entries and records the run done again. None: not such a run."""
     record = artifact.read_item(ITEM)
-    if record is None or record.status != "done" or not (artifact.path / METRICS_FILE).is_file():
+    if record is None or record.status != ItemStatus.DONE or not (artifact.path / METRICS_FILE).is_file():
         return None
     held = [entry for entry in record.files if entry.path != METRICS_FILE]
     if not held or not all(entry.is_present(artifact.path) for entry in held):
@@ -148,7 +148,7 @@ def _finished_run(artifact: Artifact, records: bool) -> ItemResult | None:
         try:
             with artifact.item_lock(ITEM, wait=False):
                 dropped = rewrite_intact(artifact.path / METRICS_FILE)
-                artifact.write_item(ITEM, "done", files=files, details=record.details)
+                artifact.write_item(ITEM, ItemStatus.DONE, files=files, details=record.details)
         except PipelineError:  # another process holds the run: the usual path says who
             return None
         message = (f"train {artifact.path}: {METRICS_FILE} had {dropped} line(s) that are not log entries: rebuilt from "
@@ -193,7 +193,7 @@ class _Training:
             # Self-supervised: the pairs without any flow label (the split may have none), and the pseudo-labels.
             labelled = target.context.pseudolabels
             # An incomplete pseudolabel artifact (--allow-incomplete): train on the logs it has labels for, and say so.
-            logs = labelled.manifest.items_with("done") if labelled.manifest.status != "complete" else None
+            logs = labelled.manifest.items_with(ItemStatus.DONE) if labelled.manifest.status != ArtifactStatus.COMPLETE else None
             if logs is not None:
                 log.warning("train: pseudo-labels of %d of %d logs are done (%s): training on those logs only",
                             len(logs), len(labelled.manifest.items), labelled.path)
@@ -221,7 +221,7 @@ class _Training:
         # Start over (--force, or a finished run whose files were damaged) beside the old result, in .fresh/,
         # and put it in place only when complete: a killed forced run loses nothing. Otherwise resume in place.
         record = self.artifact.read_item(ITEM)
-        self.fresh = options.force or (record is not None and (record.status == "done" or bool(record.details.get("damaged"))))
+        self.fresh = options.force or (record is not None and (record.status == ItemStatus.DONE or bool(record.details.get("damaged"))))
         self.work_dir = self.artifact.path / FRESH_DIR if self.fresh else self.artifact.path
         self.checkpoints = self.work_dir / "checkpoints"
         self.metrics_path = self.work_dir / METRICS_FILE
@@ -337,7 +337,7 @@ class _Training:
                    "validated_at": state.last_validated, "skipped_steps": state.skipped_steps,
                    "incomplete_inputs": [f"{data.manifest.stage} {data.id}: {data.manifest.status}"
                                          for data in (self.plan.train, self.plan.val, self.plan.pseudolabels)
-                                         if data is not None and data.manifest.status != "complete"]}
+                                         if data is not None and data.manifest.status != ArtifactStatus.COMPLETE]}
         return files, details
 
     def _tracker(self, model: SceneFlowModel) -> Tracker:

@@ -148,7 +148,7 @@ class Store:
             description = "/".join(str(dataset[key]) for key in ("name", "split") if key in dataset)
             if not description and inputs.get("train"):
                 description = f"train={inputs['train']} val={inputs.get('val')}"
-            damaged = manifest.status == "complete" and bool(manifest.plainly_damaged(manifest_path.parent))
+            damaged = manifest.status == ArtifactStatus.COMPLETE and bool(manifest.plainly_damaged(manifest_path.parent))
             summaries.append(
                 ArtifactSummary(
                     stage=manifest.stage,

@@ -85,7 +85,7 @@ class Artifact:
 
     def _is_done(self, record: ItemRecord | None) -> bool:
         # Every stage's item writes at least one file: a done record that lists none was edited, not written.
-        return (record is not None and record.status == "done" and bool(record.files)
+        return (record is not None and record.status == ItemStatus.DONE and bool(record.files)
                 and all(entry.is_present(self.path) for entry in record.files))
 
     @contextlib.contextmanager
@@ -191,17 +191,18 @@ class Artifact:
         items: dict[str, ItemState] = {}
         for item in expected_items:
             record = records.get(item)
-            if record is None or (record.status == "done" and not self._is_done(record)):
-                items[item] = ItemState("missing")
-            elif record.status == "done":
-                items[item] = ItemState("done", details=record.details)
+            if record is None or (record.status == ItemStatus.DONE and not self._is_done(record)):
+                items[item] = ItemState(ItemStatus.MISSING)
+            elif record.status == ItemStatus.DONE:
+                items[item] = ItemState(ItemStatus.DONE, details=record.details)
             else:
-                items[item] = ItemState("failed", error=record.error)
+                items[item] = ItemState(ItemStatus.FAILED, error=record.error)
         statuses = {state.status for state in items.values()}
-        status: ArtifactStatus = "failed" if "failed" in statuses else ("incomplete" if "missing" in statuses else "complete")
-        if status == "complete" and not finalized:
-            status = "incomplete"
-        files = [entry for item, state in items.items() if state.status == "done" for entry in records[item].files]
+        status = (ArtifactStatus.FAILED if ItemStatus.FAILED in statuses else
+                  ArtifactStatus.INCOMPLETE if ItemStatus.MISSING in statuses else ArtifactStatus.COMPLETE)
+        if status is ArtifactStatus.COMPLETE and not finalized:
+            status = ArtifactStatus.INCOMPLETE
+        files = [entry for item, state in items.items() if state.status == ItemStatus.DONE for entry in records[item].files]
         if stage_entries is not None:
             stage_files = list(stage_entries)
         elif extra_files is None:
@@ -210,8 +211,8 @@ class Artifact:
             stage_files = list(previous.stage_files) if previous else []
         else:
             stage_files = [self._file_entry(path) for path in extra_files]
-        if status == "complete" and any(entry.problem(self.path) for entry in stage_files):
-            status = "incomplete"
+        if status is ArtifactStatus.COMPLETE and any(entry.problem(self.path) for entry in stage_files):
+            status = ArtifactStatus.INCOMPLETE
         files.extend(stage_files)
         manifest = Manifest(
             stage=self.spec.stage,
@@ -245,7 +246,7 @@ class Artifact:
         problems: list[str] = []
         hashed = 0
         for item, record in self.item_records().items():
-            if record.status != "done":
+            if record.status != ItemStatus.DONE:
                 continue
             hashed += sum(entry.size_bytes for entry in record.files)
             bad = [problem for entry in record.files if (problem := entry.problem(self.path, rehash=True))]
@@ -253,7 +254,7 @@ class Artifact:
                 bad = [f"{item}: recorded done but lists no file"]
             if bad:
                 problems += bad
-                self.write_item(item, "failed", error=f"verify found {len(bad)} damaged file(s), first {bad[0]}; "
+                self.write_item(item, ItemStatus.FAILED, error=f"verify found {len(bad)} damaged file(s), first {bad[0]}; "
                                                       "the next run of the stage redoes this item", details={"damaged": bad})
         try:
             manifest = self.read_manifest()
@@ -346,7 +347,7 @@ def stage_artifact(source: Path, staging_root: Path) -> Path:
     source = Path(source)
     manifest_text = (source / "manifest.json").read_text()
     manifest = read_manifest_file(source / "manifest.json")
-    if manifest.status != "complete":
+    if manifest.status != ArtifactStatus.COMPLETE:
         raise PipelineError(f"{source}: only a complete artifact can be staged (it is {manifest.status})")
     destination = Path(staging_root) / source.parent.name / source.name
     destination.parent.mkdir(parents=True, exist_ok=True)

@@ -8,8 +8,9 @@ import os
 import re
 from collections.abc import Mapping
 from dataclasses import dataclass, field
+from enum import StrEnum
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 from deflow_pipeline.config import content_hash
 from deflow_pipeline.errors import PipelineError
@@ -27,8 +28,22 @@ VOLATILE_DETAILS = frozenset({"seconds", "traceback"})
 def is_volatile_detail(key: str) -> bool:
     return key in VOLATILE_DETAILS or key.endswith("_s")
 
-ItemStatus = Literal["done", "failed"]
-ArtifactStatus = Literal["complete", "incomplete", "failed"]
+class ItemStatus(StrEnum):
+    """An item's outcome: a record says ``done`` or ``failed``; the manifest also sums up ``missing`` (no record, or
+    a done record whose files are not there)."""
+
+    DONE = "done"
+    FAILED = "failed"
+    MISSING = "missing"
+
+
+class ArtifactStatus(StrEnum):
+    """An artifact as its manifest sums it up: every item done and the stage's files written, some item not done
+    yet, or some item failed."""
+
+    COMPLETE = "complete"
+    INCOMPLETE = "incomplete"
+    FAILED = "failed"
 
 
 @dataclass(frozen=True)
@@ -130,8 +145,8 @@ class ItemRecord:
     @classmethod
     def from_json(cls, value: Any) -> ItemRecord:
         """Raises KeyError, TypeError or ValueError for a record that is not one."""
-        status = value["status"]
-        if status not in ("done", "failed"):
+        status = ItemStatus(value["status"])  # ValueError for a word that is none
+        if status is ItemStatus.MISSING:
             raise ValueError(f"status {status!r}")
         return cls(item=str(value["item"]), status=status, error=value.get("error"),
                    files=tuple(FileEntry.from_json(entry) for entry in value.get("files", [])),
@@ -142,20 +157,20 @@ class ItemRecord:
 class ItemState:
     """An item as the manifest sums it up: done (with its details), failed (with its error) or missing."""
 
-    status: Literal["done", "failed", "missing"]
+    status: ItemStatus
     details: Mapping[str, Any] = field(default_factory=dict)
     error: str | None = None
 
     def to_json(self) -> dict[str, Any]:
-        if self.status == "done":
-            return {"status": "done", "details": dict(self.details)}
-        if self.status == "failed":
-            return {"status": "failed", "error": self.error}
-        return {"status": "missing"}
+        if self.status is ItemStatus.DONE:
+            return {"status": ItemStatus.DONE.value, "details": dict(self.details)}
+        if self.status is ItemStatus.FAILED:
+            return {"status": ItemStatus.FAILED.value, "error": self.error}
+        return {"status": ItemStatus.MISSING.value}
 
     @classmethod
     def from_json(cls, value: Any) -> ItemState:
-        return cls(status=value["status"], details=dict(value.get("details") or {}), error=value.get("error"))
+        return cls(status=ItemStatus(value["status"]), details=dict(value.get("details") or {}), error=value.get("error"))
 
 
 @dataclass(frozen=True)
@@ -177,7 +192,7 @@ class Manifest:
     size_bytes: int
     manifest_schema_version: int = MANIFEST_SCHEMA_VERSION
 
-    def items_with(self, status: str) -> list[str]:
+    def items_with(self, status: ItemStatus) -> list[str]:
         return [item for item, state in self.items.items() if state.status == status]
 
     def content_digest(self) -> str:
@@ -185,7 +200,7 @@ class Manifest:
         counts), without times. A consumer's id includes it, so changed data gives a new downstream artifact;
         it does not depend on the code version, so a new commit alone does not."""
         done = {item: {key: value for key, value in state.details.items() if not is_volatile_detail(key)}
-                for item, state in self.items.items() if state.status == "done"}
+                for item, state in self.items.items() if state.status is ItemStatus.DONE}
         return content_hash({"id": self.id, "items": done}, length=16)
 
     def plainly_damaged(self, root: Path) -> list[str]:
@@ -220,7 +235,7 @@ class Manifest:
             stage=str(value["stage"]), id=str(value["id"]), schema_version=int(value["schema_version"]),
             config=dict(value.get("config") or {}), inputs=dict(value.get("inputs") or {}),
             code_version=dict(value.get("code_version") or {}), created=str(value.get("created", "")),
-            updated=str(value.get("updated", "")), status=value["status"],
+            updated=str(value.get("updated", "")), status=ArtifactStatus(value["status"]),
             items={str(k): ItemState.from_json(v) for k, v in (value.get("items") or {}).items()},
             files=tuple(FileEntry.from_json(e) for e in value.get("files", [])),
             stage_files=tuple(FileEntry.from_json(e) for e in value.get("stage_files", [])),

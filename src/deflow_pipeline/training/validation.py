@@ -15,37 +15,26 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
-import numpy as np
-import pandas as pd
 import torch
 from torch.utils.data import DataLoader
 
-from deflow_pipeline.batches import PairDataset, collate_pairs
-from deflow_pipeline.contracts.pairs import Av2Truth, PairLabels
+from deflow_pipeline.batches import PairBatch, PairDataset, collate_pairs
 from deflow_pipeline.devices import Distributed
-from deflow_pipeline.geometry import SweepRows
-from deflow_pipeline.metrics.bucketed import STATS_COLUMNS, summarize_buckets
-from deflow_pipeline.metrics.official import (
-    official_subset,
-    summarize,
-)
-from deflow_pipeline.metrics.scoring import scoring_pair
+from deflow_pipeline.metrics.official import evaluated_pairs
+from deflow_pipeline.metrics.scoring import PairScores, ScoringPair, scoring_pair_of, split_metrics, split_scores
 from deflow_pipeline.progress import Progress, ProgressMode
-from deflow_pipeline.settings.training import BUCKETED_METRIC, ValSubset
-
-Rows = dict[str, list[Any]]
+from deflow_pipeline.settings.training import BUCKETED_METRIC, Subset
 
 
-def validation_pairs(dataset: PairDataset, subset: ValSubset) -> list[int]:
-    """The dataset positions validated: every pair, or av2's every-5th-pair subset (as the eval stage uses)."""
-    if subset == "all":
-        return list(range(len(dataset)))
+def validation_pairs(dataset: PairDataset, subset: Subset) -> list[int]:
+    """The dataset positions validated: the pairs eval scores with the same ``subset`` (one rule,
+    ``metrics.official.evaluated_pairs``)."""
     keys = list(zip(dataset.log_ids.tolist(), dataset.timestamps_ns_0.tolist()))
     per_log: dict[str, list[int]] = {}
     for log_id, t0 in keys:
         per_log.setdefault(log_id, []).append(t0)
-    chosen = official_subset(list(per_log.items()))
-    return [position for position, key in enumerate(keys) if key in chosen]
+    chosen = evaluated_pairs(per_log, subset)
+    return [position for position, (log_id, t0) in enumerate(keys) if t0 in chosen.get(log_id, ())]
 
 
 @dataclass(frozen=True)
@@ -62,6 +51,12 @@ class ValidationShare:
         return cls(tuple(all_batches[rank::world_size]), rounds)
 
 
+def collate_scored(samples: list[dict[str, Any]]) -> tuple[PairBatch, list[ScoringPair]]:
+    """A batch for the model and each pair prepared for scoring as eval prepares it (``scoring_pair_of``, in the
+    loader's worker): the truth is never turned into tensors and back."""
+    return collate_pairs(samples), [scoring_pair_of(sample["pair"]) for sample in samples]
+
+
 @torch.no_grad()
 def validate(
     model: torch.nn.Module,
@@ -76,7 +71,8 @@ def validate(
     should_stop: Callable[[], bool] = lambda: False,
 ) -> dict[str, float] | None:
     """Official AV2 metrics (av2's functions, point-weighted) and the 2024 challenge's mean dynamic normalized
-    EPE (key :data:`BUCKETED_METRIC`) over ``positions``, in every process of ``ctx``.
+    EPE (key :data:`BUCKETED_METRIC`) over ``positions``, in every process of ``ctx``: each pair scored and the
+    split summed by eval's own functions (``metrics.scoring``).
 
     All processes must call it together. Returns None, in every process, when ``should_stop()`` became true
     in any of them (checked after every round).
@@ -84,15 +80,15 @@ def validate(
     share = ValidationShare.of(positions, batch_size, ctx.rank, ctx.world_size)
     was_training = model.training
     model.eval()
-    rows: list[tuple[int, tuple[Rows, pd.DataFrame]]] = []
-    loader = iter(DataLoader(dataset, batch_sampler=[list(batch) for batch in share.batches], collate_fn=collate_pairs,
+    scores: list[tuple[int, PairScores]] = []
+    loader = iter(DataLoader(dataset, batch_sampler=[list(batch) for batch in share.batches], collate_fn=collate_scored,
                              num_workers=workers if share.batches else 0))
     bar = Progress(len(positions), "validate", "pair", progress if ctx.is_main else "off", progress_interval_s)
     stopped = False
     for round_number in range(share.rounds):
         if round_number < len(share.batches):
-            batch_positions = share.batches[round_number]
-            rows.extend(zip(batch_positions, _batch_rows(model, next(loader), device)))
+            batch, scoring = next(loader)
+            scores.extend(zip(share.batches[round_number], _batch_scores(model, batch, scoring, device)))
         # Rank 0 sees its own rounds; the others advance at the same pace, so this is the split's progress.
         bar.update(min(ctx.world_size * batch_size, len(positions) - bar.done))
         if ctx.any(should_stop()):
@@ -102,38 +98,17 @@ def validate(
     model.train(was_training)
     if stopped:
         return None
-    gathered = sorted((row for share_rows in ctx.gather(rows) for row in share_rows), key=lambda item: item[0])
-    metrics = summarize(pair_rows for _, (pair_rows, _) in gathered)
-    # The 2024 challenge's metric on its own point set (as the eval stage scores it), from every pair's sums.
-    buckets = [pair_buckets for _, (_, pair_buckets) in gathered]
-    stats = pd.concat(buckets, ignore_index=True) if buckets else pd.DataFrame(columns=list(STATS_COLUMNS))
-    metrics[BUCKETED_METRIC] = summarize_buckets(stats).mean_dynamic_normalized_epe
-    return metrics
+    gathered = sorted((row for share_rows in ctx.gather(scores) for row in share_rows), key=lambda item: item[0])
+    official, bucketed = split_metrics(*split_scores([pair_scores for _, pair_scores in gathered]))
+    return {**official, BUCKETED_METRIC: bucketed.mean_dynamic_normalized_epe}
 
 
-def _batch_rows(model: torch.nn.Module, batch: Any, device: torch.device) -> list[tuple[Rows, pd.DataFrame]]:
-    """av2's rows and the 2024 metric's bucket sums for each pair of a batch, in batch order."""
+def _batch_scores(model: torch.nn.Module, batch: PairBatch, scoring: list[ScoringPair], device: torch.device) -> list[PairScores]:
+    """Each pair of a batch scored on the model's prediction, in batch order."""
     batch = batch.to(device)
     output = model(batch.pc0, batch.pc0_batch, batch.pc1, batch.pc1_batch, batch.batch_size)
-    if batch.labels is None or batch.truth is None:
-        raise ValueError("validation needs av2's ground truth: open a labelled dataset with PairDataset(path, ALL_PARTS)")
-    labelled, truth = batch.labels, batch.truth
-    owner = batch.pc0_batch.cpu().numpy()
-    pc0_ego0, predicted = truth.pc0_ego0_m.cpu().numpy(), output.flow_residual_m.float().cpu().numpy()
-    flow, dynamic = truth.flow_m.cpu().numpy(), truth.is_dynamic.cpu().numpy()
-    labels, valid, category = (labelled.flow_residual_m.cpu().numpy(), labelled.is_valid.cpu().numpy(),
-                               labelled.category.cpu().numpy())
-    ego_motion, exact_ego_motion = truth.ego1_SE3_ego0_av2.cpu().numpy(), batch.ego1_SE3_ego0.cpu().numpy()
-    pc0_index, num_rows = truth.pc0_index.cpu().numpy(), truth.num_points_raw_0.cpu().numpy()
-    rows = []
-    for b in range(batch.batch_size):
-        mine = np.flatnonzero(owner == b)
-        pair = scoring_pair(pc0_ego0[mine], SweepRows(pc0_index[mine], int(num_rows[b])), exact_ego_motion[b], ego_motion[b],
-                            PairLabels(labels[mine], valid[mine], category[mine]), Av2Truth(flow[mine], dynamic[mine]),
-                            truth.challenge2024[b])
-        scores = pair.score(predicted[mine])
-        rows.append((scores.official, scores.buckets))
-    return rows
+    owner, predicted = batch.pc0_batch.cpu().numpy(), output.flow_residual_m.float().cpu().numpy()
+    return [pair.score(predicted[owner == b]) for b, pair in enumerate(scoring)]
 
 
-__all__ = ["ValSubset", "ValidationShare", "validate", "validation_pairs"]
+__all__ = ["ValidationShare", "collate_scored", "validate", "validation_pairs"]
