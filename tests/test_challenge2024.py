@@ -130,7 +130,7 @@ def test_the_challenge_s_own_loader_and_evaluator_find_our_points_and_numbers(so
     stats = pd.concat([pd.read_parquet(path) for path in sorted((result.artifact_path / "stats").glob("*.parquet"))])
 
     def converted(pair: Any) -> np.ndarray:  # what our eval scores for the archive: full flow − av2's rigid flow
-        from deflow_pipeline.contracts.submission import SubmissionArchive
+        from deflow_pipeline.submission import SubmissionArchive
 
         points = evaluation_points(pair.pc0_ego0_m, pair.ego1_SE3_ego0_av2, pair.pc0_rows)
         archive = SubmissionArchive(submission)

@@ -443,6 +443,7 @@ def test_someone_elses_submission_on_av2s_annotation_files_beside_our_runs(works
     assert spec.artifact_id == result.artifact_id
 
 
+@pytest.mark.slow
 def test_a_wrong_submission_archive_or_annotation_folder_is_an_error_naming_the_file(workspace: dict[str, Path], tmp_path: Path) -> None:
     ws = Workspace.at(Store(workspace["store"]), workspace["manifest"])
     good = _infer(workspace, "ego-motion") / "submission.zip"
@@ -514,6 +515,7 @@ def test_a_wrong_submission_archive_or_annotation_folder_is_an_error_naming_the_
     assert cli.returncode == 2 and str(tmp_path / "missing.zip") in cli.stderr and "Traceback" not in cli.stderr, cli.stderr
 
 
+@pytest.mark.slow
 def test_a_presentation_setting_redraws_the_report_and_evaluates_nothing_again(workspace: dict[str, Path]) -> None:
     ws = Workspace.at(Store(workspace["store"]), workspace["manifest"])
     config = EvalConfig(data="mini/val", runs=[str(workspace["checkpoint"])], subset="all", bev_pairs=1, distance_bin_m=5)

@@ -183,7 +183,7 @@ def test_a_checkpoint_is_never_written_with_non_finite_weights(tmp_path: Path) -
 
 @pytest.mark.slow
 def test_non_finite_steps_are_skipped_and_a_diverged_run_fails(mini: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    import deflow_pipeline.stages.train as stage
+    import deflow_pipeline.training.loop as stage  # the supervised objective calls its batch_loss
 
     real = stage.batch_loss
     calls = {"n": 0}

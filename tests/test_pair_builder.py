@@ -11,12 +11,12 @@ from conftest import SAMPLE_ROOT, VAL_LOG, VAL_LOG_ID
 
 from deflow_pipeline.contracts.av2log import LIDAR_SUBDIR, AV2Log, read_lidar_sweep
 from deflow_pipeline.contracts.pairs import FramePair, iter_pairs, write_log_pairs
-from deflow_pipeline.contracts.submission import full_flow
 from deflow_pipeline.errors import InputError
 from deflow_pipeline.geometry import SE3, SweepRows
 from deflow_pipeline.labelling.av2_rigid import rigid_flow_float32
 from deflow_pipeline.labelling.frame_pairs import iter_log_pairs
 from deflow_pipeline.specs import PreprocessConfig
+from deflow_pipeline.submission import full_flow
 
 
 @pytest.fixture(scope="module")

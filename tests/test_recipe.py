@@ -127,6 +127,7 @@ def test_schedule_augmentation_and_init_enter_the_train_id_only_when_used(worksp
         artifact_spec("train", _config(init_from="ego-motion"), workspace)
 
 
+@pytest.mark.slow
 def test_invalid_points_enter_the_loss_with_the_ego_motion_as_the_authors_do(workspace: Workspace) -> None:
     # mini/val: 4 pairs, 5 points of a mover that leaves the scene (no track at t1), 36 m away
     wide = {**SMALL_MODEL, "point_cloud_range_m": [-38.4, -38.4, -3.0, 38.4, 38.4, 3.0]}

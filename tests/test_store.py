@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 from conftest import wait_until
 
-from deflow_pipeline.store import ArtifactSpec, Store, atomic_path
+from deflow_pipeline.store import ArtifactSpec, Store, atomic_path, verify_artifact
 from deflow_pipeline.workspace import Workspace
 
 
@@ -172,7 +172,7 @@ def test_a_done_record_must_list_the_files_of_its_item(tmp_path: Path) -> None:
     assert not artifact.item_is_done("a")
     with artifact.lock():
         assert artifact.update_manifest(["a"]).items["a"].status == "missing"
-        report = artifact.verify(["a"])
+        report = verify_artifact(artifact, ["a"])
     assert report.problems == ("a: recorded done but lists no file",)
 
 

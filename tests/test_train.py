@@ -225,15 +225,15 @@ def test_a_signal_during_validation_stops_it_and_the_resumed_run_validates_first
 
     store = copy_store(workspace, "preempted-in-validation")
     calls = {"n": 0}
-    original = validation._batch_rows
+    original = validation._batch_scores
 
-    def signalling(model, batch, device):  # the 2nd validation's first batch: a preemption notice arrives
+    def signalling(model, batch, scoring, device):  # the 2nd validation's first batch: a preemption notice arrives
         calls["n"] += 1
         if calls["n"] == 2:
             os.kill(os.getpid(), signal.SIGUSR1)
-        return original(model, batch, device)
+        return original(model, batch, scoring, device)
 
-    monkeypatch.setattr(validation, "_batch_rows", signalling)
+    monkeypatch.setattr(validation, "_batch_scores", signalling)
     run_workspace = Workspace.at(Store(store), workspace / "data_manifest.yaml")
     stopped = train(TrainConfig.model_validate(TRAIN), run_workspace, RunOptions(device="cpu", workers=0))
     assert stopped.interrupted and stopped.status != "complete"
@@ -241,7 +241,7 @@ def test_a_signal_during_validation_stops_it_and_the_resumed_run_validates_first
     training = read_checkpoint(artifact / "checkpoints" / "last.pt")["training"]
     assert training["step"] == 8 and training["validation_pending"] is True  # epoch 2 ended, its validation did not
     assert [row["step"] for row in _val_rows(artifact)] == [4]
-    monkeypatch.setattr(validation, "_batch_rows", original)
+    monkeypatch.setattr(validation, "_batch_scores", original)
     finished = train(TrainConfig.model_validate(TRAIN), run_workspace, RunOptions(device="cpu", workers=0))
     assert finished.status == "complete"
     assert _val_rows(artifact) == _val_rows(reference.artifact_path)  # the interrupted validation ran on resume

@@ -25,7 +25,7 @@ from deflow_pipeline.progress import DEFAULT_INTERVAL_S, ProgressMode, progress_
 from deflow_pipeline.settings.training import Subset
 from deflow_pipeline.slurm import SlurmConfig
 from deflow_pipeline.stages import STAGE_NAMES, STAGES, artifact_spec, get_stage, preflight, run_with_inputs
-from deflow_pipeline.store import ArtifactStatus, Store
+from deflow_pipeline.store import ArtifactStatus, Store, verify_artifact
 from deflow_pipeline.workspace import Workspace
 
 #: The stages a cluster runs: those the pipeline file's slurm section has resources for.
@@ -532,7 +532,7 @@ def verify(workspace: Workspace, artifact_ids: tuple[str, ...], stage: str | Non
             continue
         artifact = store.existing(summary.path)
         with artifact.lock():
-            report = artifact.verify()
+            report = verify_artifact(artifact)
         hashed += report.bytes_hashed
         damaged += len(report.problems)
         click.echo(f"{summary.stage} {summary.id}: " + ("ok" if not report.problems else f"{len(report.problems)} damaged file(s)"))

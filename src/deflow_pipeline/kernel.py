@@ -37,7 +37,15 @@ from deflow_pipeline.config import StageConfig
 from deflow_pipeline.datasets import Shard
 from deflow_pipeline.errors import PipelineError
 from deflow_pipeline.progress import DEFAULT_INTERVAL_S, Progress, ProgressMode
-from deflow_pipeline.store import Artifact, ArtifactStatus, ItemStatus, Manifest, process_alive
+from deflow_pipeline.store import (
+    Artifact,
+    ArtifactStatus,
+    ItemStatus,
+    Manifest,
+    process_alive,
+    remove_stage_temporaries,
+    remove_stale_temporaries,
+)
 from deflow_pipeline.workspace import Workspace
 
 log = logging.getLogger(__name__)
@@ -191,7 +199,7 @@ def run_stage(stage: Stage[C, X], config: C, workspace: Workspace, options: RunO
     target = open_target(stage, config, workspace)
     artifact = target.artifact
     if target.records and os.access(artifact.path, os.W_OK):  # what killed runs left, also beside done items
-        removed = artifact.remove_stale_temporaries()
+        removed = remove_stale_temporaries(artifact.path)
         if removed:
             log.info("%s %s: removed %d temporary file(s) of killed runs", stage.name, artifact.path, removed)
     mine = [] if options.finalize_only else options.shard.select(list(target.items))
@@ -249,7 +257,7 @@ def _finish(stage: Stage[C, X], target: Target[X], changed: bool) -> Manifest:
             if not os.access(artifact.path, os.W_OK):  # a redraw (eval's report) on a read-only store: say so
                 raise PipelineError(f"{artifact.path}: the {stage.name} artifact's own files are to be written again, and "
                                     "this store cannot be written here (read-only); run the stage where it can")
-            artifact.remove_stage_temporaries()
+            remove_stage_temporaries(artifact.path)
             try:
                 files = stage.finalize(target, manifest)
             except BaseException:

@@ -18,10 +18,10 @@ from numpy.typing import NDArray
 
 from deflow_pipeline.contracts.pairs import FramePair
 from deflow_pipeline.contracts.predictions import open_predictions_file, read_prediction
-from deflow_pipeline.contracts.submission import SubmissionArchive
 from deflow_pipeline.errors import InputError
 from deflow_pipeline.evaluation.summary import EvaluatedRun, SubmittedRun
 from deflow_pipeline.metrics.official import EvaluationPoints, SubmittedRows, submission_rows, submitted_residual
+from deflow_pipeline.submission import SubmissionArchive
 
 
 @dataclass(frozen=True)

@@ -24,7 +24,6 @@ from typing import Any
 import pandas as pd
 
 from deflow_pipeline.contracts.pairs import FramePair, iter_pairs, pairs_by_log, read_index
-from deflow_pipeline.contracts.submission import AnnotationFiles, SubmissionArchive
 from deflow_pipeline.errors import ConfigError, InputError, PipelineError
 from deflow_pipeline.evaluation.report import PRESENTATION_FILE, presentation_matches, write_report
 from deflow_pipeline.evaluation.run_predictions import log_predictions
@@ -50,7 +49,8 @@ from deflow_pipeline.references import (
 )
 from deflow_pipeline.settings.metric_names import MetricName
 from deflow_pipeline.specs import EVAL_SCHEMA_VERSION, EvalConfig
-from deflow_pipeline.store import ArtifactStatus, InputArtifact, ItemStatus, Manifest, atomic_path
+from deflow_pipeline.store import ArtifactStatus, InputArtifact, ItemStatus, Manifest, atomic_path, remove_temporaries
+from deflow_pipeline.submission import AnnotationFiles, SubmissionArchive
 from deflow_pipeline.version import code_version, library_versions
 from deflow_pipeline.workspace import Workspace
 
@@ -212,7 +212,7 @@ def _annotation_rows(annotations: AnnotationFiles, pair: FramePair, points: Eval
 def _evaluate_log(log_id: str, pairs_path: Path, plan: EvalPlan, target: Target[EvalPlan]) -> ItemResult:
     artifact, timestamps = target.artifact, plan.evaluated.get(log_id, set())
     output = artifact.path / "stats" / f"{log_id}.parquet"
-    artifact.remove_temporaries([output, artifact.item_record_path(log_id)])
+    remove_temporaries([output, artifact.item_record_path(log_id)])
     tables: list[pd.DataFrame] = []
     with contextlib.ExitStack() as stack:
         readers = [stack.enter_context(log_predictions(run, log_id)) for run in plan.runs] if timestamps else []

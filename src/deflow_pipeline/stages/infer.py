@@ -3,7 +3,7 @@
 Items are logs, as in preprocess: ``data/<log_id>.h5`` holds each pair's residual flow for its kept points
 and (``full_flow``) AV2's full flow for every row of sweep file t0, read from the raw log; pairs of the
 official subset also get a submission file ``submission/<log_id>/<t0>.feather`` written by av2's own writer,
-and the evaluation mask ``masks/<log_id>/<t0>.feather`` in av2's mask format (``deflow_pipeline.contracts.submission``).
+and the evaluation mask ``masks/<log_id>/<t0>.feather`` in av2's mask format (``deflow_pipeline.submission``).
 When every log is done, ``submission.zip`` is packed and checked by av2's ``make_submission_archive``
 against the mask archive: the official one (``mask_file``, for the test split) or ``masks.zip``, ours.
 
@@ -28,13 +28,6 @@ from deflow_pipeline.batches import PairDataset, collate_pairs, pair_sample
 from deflow_pipeline.config import canonical_json
 from deflow_pipeline.contracts.pairs import NO_PARTS, FramePair, pairs_by_log, read_index
 from deflow_pipeline.contracts.predictions import PairPrediction, write_log_predictions
-from deflow_pipeline.contracts.submission import (
-    SUBMISSION_ZIP,
-    full_flow,
-    pack_submission,
-    submission_pairs,
-    write_submission_file,
-)
 from deflow_pipeline.devices import select_device
 from deflow_pipeline.errors import InputError, PipelineError
 from deflow_pipeline.inference.predictor import Predictor, resolve_predictor
@@ -50,7 +43,15 @@ from deflow_pipeline.store import (
     atomic_dir,
     atomic_path,
     read_manifest_file,
+    remove_temporaries,
     require_free_space,
+)
+from deflow_pipeline.submission import (
+    SUBMISSION_ZIP,
+    full_flow,
+    pack_submission,
+    submission_pairs,
+    write_submission_file,
 )
 from deflow_pipeline.version import code_version
 from deflow_pipeline.workspace import Workspace
@@ -163,7 +164,7 @@ class _LogPredictor:
         output = artifact.path / "data" / f"{log_id}.h5"
         submission_dir = artifact.path / "submission" / log_id
         masks_dir = artifact.path / "masks" / log_id
-        artifact.remove_temporaries([output, submission_dir, masks_dir, artifact.item_record_path(log_id)])
+        remove_temporaries([output, submission_dir, masks_dir, artifact.item_record_path(log_id)])
         pairs_file = self.plan.data_path / self.plan.logs[log_id][0]
         # HDF5 cannot fail cleanly on a full disk: predictions (and full flow) take at most about the pairs' size.
         require_free_space(output, 2 * pairs_file.stat().st_size + FREE_SPACE_MARGIN_BYTES)

@@ -26,7 +26,15 @@ from deflow_pipeline.kernel import ItemResult, RunOptions, Stage, StageRun, Targ
 from deflow_pipeline.labelling.frame_pairs import iter_log_pairs
 from deflow_pipeline.references import preprocess_artifact_spec
 from deflow_pipeline.specs import PreprocessConfig
-from deflow_pipeline.store import FREE_SPACE_MARGIN_BYTES, Artifact, ItemStatus, Manifest, atomic_path, require_free_space
+from deflow_pipeline.store import (
+    FREE_SPACE_MARGIN_BYTES,
+    Artifact,
+    ItemStatus,
+    Manifest,
+    atomic_path,
+    remove_temporaries,
+    require_free_space,
+)
 from deflow_pipeline.version import code_version, library_versions
 from deflow_pipeline.workspace import Workspace
 
@@ -73,7 +81,7 @@ class PreprocessStage(Stage[PreprocessConfig, PreprocessPlan]):
         output_path = artifact.path / "data" / f"{entry.log_id}.h5"
         if not LOG_ID_PATTERN.fullmatch(entry.log_id):
             raise InputError(entry.log_dir, f"log id {entry.log_id!r} is not a safe file name")
-        artifact.remove_temporaries([output_path, artifact.item_record_path(entry.log_id)])
+        remove_temporaries([output_path, artifact.item_record_path(entry.log_id)])
         av2_log = AV2Log.open(entry.log_dir, plan.labelled)
         # HDF5 cannot fail cleanly on a full disk (it may crash the process): make sure the file fits first.
         # Measured on the AV2 excerpt: 1.26 MiB of pairs per 0.97 MiB sweep file; ask for twice the raw size.

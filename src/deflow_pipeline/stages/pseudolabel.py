@@ -25,7 +25,7 @@ from deflow_pipeline.kernel import ItemResult, RunOptions, Stage, StageRun, Targ
 from deflow_pipeline.labelling.dufomap_labels import label_log
 from deflow_pipeline.references import pseudolabel_artifact_spec, resolve_data
 from deflow_pipeline.specs import PseudolabelConfig
-from deflow_pipeline.store import InputArtifact, ItemStatus, Manifest, atomic_path
+from deflow_pipeline.store import InputArtifact, ItemStatus, Manifest, atomic_path, remove_temporaries
 from deflow_pipeline.version import code_version, package_version
 from deflow_pipeline.workspace import Workspace
 
@@ -67,7 +67,7 @@ class PseudolabelStage(Stage[PseudolabelConfig, PseudolabelPlan]):
     def run_item(self, target: Target[PseudolabelPlan], item: str) -> ItemResult:
         plan, artifact = target.context, target.artifact
         output = artifact.path / "data" / f"{item}.h5"
-        artifact.remove_temporaries([output, artifact.item_record_path(item)])
+        remove_temporaries([output, artifact.item_record_path(item)])
         file = plan.data.path / str(plan.index.loc[plan.index["log_id"] == item, "file"].iloc[0])
         pairs = []
         with open_pairs_file(file) as handle:

@@ -17,7 +17,7 @@ from deflow_pipeline.datasets import Dataset
 from deflow_pipeline.kernel import ItemResult, RunOptions, Stage, StageRun, Target, run_stage
 from deflow_pipeline.references import synth_artifact_spec
 from deflow_pipeline.specs import SynthRequest
-from deflow_pipeline.store import Manifest, atomic_dir
+from deflow_pipeline.store import Manifest, atomic_dir, remove_temporaries
 from deflow_pipeline.synth.config import SynthConfig
 from deflow_pipeline.synth.scene import build_scene, log_id_for
 from deflow_pipeline.synth.writer import write_log
@@ -66,7 +66,7 @@ class SynthStage(Stage[SynthRequest, SynthPlan]):
         started = time.perf_counter()
         job, generator, artifact = target.context.jobs[item], target.context.generator, target.artifact
         log_dir = artifact.path / "sensor" / job.split / job.log_id
-        artifact.remove_temporaries([log_dir, artifact.item_record_path(job.log_id)])
+        remove_temporaries([log_dir, artifact.item_record_path(job.log_id)])
         scene = build_scene(generator, job.split, job.index)
         with atomic_dir(log_dir) as tmp_dir:
             written = write_log(scene, generator, tmp_dir, labelled=job.labelled)

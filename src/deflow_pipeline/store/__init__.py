@@ -30,6 +30,7 @@ from deflow_pipeline.store.artifact import (
     Artifact,
     VerifyReport,
     stage_artifact,
+    verify_artifact,
 )
 from deflow_pipeline.store.files import (
     FREE_SPACE_MARGIN_BYTES,
@@ -42,6 +43,9 @@ from deflow_pipeline.store.files import (
     json_safe,
     json_text,
     process_alive,
+    remove_stage_temporaries,
+    remove_stale_temporaries,
+    remove_temporaries,
     require_free_space,
     utc_now,
     write_json,
@@ -194,9 +198,13 @@ __all__ = [
     "process_alive",
     "read_manifest_file",
     "readable_name",
+    "remove_stage_temporaries",
+    "remove_stale_temporaries",
+    "remove_temporaries",
     "require_free_space",
     "resolve_store_root",
     "stage_artifact",
+    "verify_artifact",
     "utc_now",
     "write_json",
 ]

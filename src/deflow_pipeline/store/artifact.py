@@ -19,11 +19,8 @@ from typing import Any
 
 from deflow_pipeline.errors import PipelineError
 from deflow_pipeline.store.files import (
-    TMP_MARKER,
-    _remove_quietly,
     _sha256_of,
     atomic_dir,
-    temporary_is_stale,
     utc_now,
     write_json,
 )
@@ -236,41 +233,6 @@ class Artifact:
         write_json(self.manifest_path, manifest.to_json())
         return manifest
 
-    def verify(self, expected_items: Sequence[str] | None = None) -> VerifyReport:
-        """Hash every recorded file again (silent bit rot, edits that kept size and time); say what is bad.
-
-        A done item with a bad file is recorded failed, so that the next run of its stage redoes it; a stage
-        file (index, report, submission) that is bad is dropped from the manifest, so the next run writes it
-        again. Call under :meth:`lock`.
-        """
-        problems: list[str] = []
-        hashed = 0
-        for item, record in self.item_records().items():
-            if record.status != ItemStatus.DONE:
-                continue
-            hashed += sum(entry.size_bytes for entry in record.files)
-            bad = [problem for entry in record.files if (problem := entry.problem(self.path, rehash=True))]
-            if not record.files:
-                bad = [f"{item}: recorded done but lists no file"]
-            if bad:
-                problems += bad
-                self.write_item(item, ItemStatus.FAILED, error=f"verify found {len(bad)} damaged file(s), first {bad[0]}; "
-                                                      "the next run of the stage redoes this item", details={"damaged": bad})
-        try:
-            manifest = self.read_manifest()
-        except PipelineError as error:
-            manifest, problems = None, [*problems, str(error)]
-        if manifest is not None:
-            hashed += sum(entry.size_bytes for entry in manifest.stage_files)
-            checked = [(entry, entry.problem(self.path, rehash=True)) for entry in manifest.stage_files]
-            problems += [problem for _, problem in checked if problem]
-            items = list(expected_items) if expected_items is not None else list(manifest.items)
-            # A bad stage file keeps its record without a time, so every later check hashes it and finds it bad:
-            # the artifact is incomplete until its stage writes the file again.
-            entries = [dataclasses.replace(entry, mtime_ns=None) if problem else entry for entry, problem in checked]
-            self.update_manifest(items, stage_entries=entries)
-        return VerifyReport(self.path, tuple(problems), hashed)
-
     def stage_files_intact(self) -> bool:
         """Whether every stage file the manifest lists is still there as recorded (a report deleted by hand is not)."""
         try:
@@ -279,44 +241,40 @@ class Artifact:
             return False
         return manifest is not None and all(entry.problem(self.path) is None for entry in manifest.stage_files)
 
-    def remove_stage_temporaries(self) -> int:
-        """Delete the temporaries of stage files (``.<name>.tmp-*`` in the artifact's folder) a killed run left.
+def verify_artifact(artifact: Artifact, expected_items: Sequence[str] | None = None) -> VerifyReport:
+    """Hash every recorded file again (silent bit rot, edits that kept size and time); say what is bad.
 
-        Call under :meth:`lock`: stage files are written under it, so none of these is being written now.
-        """
-        removed = 0
-        for path in self.path.glob(f".*{TMP_MARKER}*"):
-            _remove_quietly(path)
-            removed += 1
-        return removed
-
-    def remove_stale_temporaries(self) -> int:
-        """Delete every temporary in the artifact that no live process writes (see :func:`temporary_is_stale`):
-        what killed runs left, also of items that are done and never redone. Returns how many."""
-        removed = 0
-        for folder, subfolders, files in os.walk(self.path):
-            for name in [*subfolders, *files]:
-                if name.startswith(".") and TMP_MARKER in name and temporary_is_stale(Path(folder) / name):
-                    _remove_quietly(Path(folder) / name)
-                    removed += 1
-            subfolders[:] = [name for name in subfolders if TMP_MARKER not in name]  # a temporary folder is one
-        return removed
-
-    def remove_temporaries(self, final_paths: list[Path]) -> int:
-        """Delete the temporaries a killed run left for these final paths; return how many.
-
-        Only an item's own paths are cleaned, by the process that is about to redo that item, so a
-        cluster shard never deletes the file another shard is writing.
-        """
-        removed = 0
-        for final_path in final_paths:
-            for path in final_path.parent.glob(f".{final_path.name}{TMP_MARKER}*"):
-                if path.is_dir():
-                    shutil.rmtree(path)
-                else:
-                    path.unlink(missing_ok=True)
-                removed += 1
-        return removed
+    A done item with a bad file is recorded failed, so that the next run of its stage redoes it; a stage
+    file (index, report, submission) that is bad is dropped from the manifest, so the next run writes it
+    again. Call under the artifact's lock.
+    """
+    problems: list[str] = []
+    hashed = 0
+    for item, record in artifact.item_records().items():
+        if record.status != ItemStatus.DONE:
+            continue
+        hashed += sum(entry.size_bytes for entry in record.files)
+        bad = [problem for entry in record.files if (problem := entry.problem(artifact.path, rehash=True))]
+        if not record.files:
+            bad = [f"{item}: recorded done but lists no file"]
+        if bad:
+            problems += bad
+            artifact.write_item(item, ItemStatus.FAILED, error=f"verify found {len(bad)} damaged file(s), first {bad[0]}; "
+                                                  "the next run of the stage redoes this item", details={"damaged": bad})
+    try:
+        manifest = artifact.read_manifest()
+    except PipelineError as error:
+        manifest, problems = None, [*problems, str(error)]
+    if manifest is not None:
+        hashed += sum(entry.size_bytes for entry in manifest.stage_files)
+        checked = [(entry, entry.problem(artifact.path, rehash=True)) for entry in manifest.stage_files]
+        problems += [problem for _, problem in checked if problem]
+        items = list(expected_items) if expected_items is not None else list(manifest.items)
+        # A bad stage file keeps its record without a time, so every later check hashes it and finds it bad:
+        # the artifact is incomplete until its stage writes the file again.
+        entries = [dataclasses.replace(entry, mtime_ns=None) if problem else entry for entry, problem in checked]
+        artifact.update_manifest(items, stage_entries=entries)
+    return VerifyReport(artifact.path, tuple(problems), hashed)
 
 
 def _content(manifest: Manifest) -> dict[str, Any]:

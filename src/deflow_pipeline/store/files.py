@@ -193,3 +193,43 @@ def _sha256_of(path: str, size_bytes: int, mtime_ns: int) -> str:
     return file_sha256(Path(path))
 
 
+def remove_stage_temporaries(folder: Path) -> int:
+    """Delete the temporaries of stage files (``.<name>.tmp-*`` in an artifact's ``folder``) a killed run left.
+
+    Call under the artifact's lock: stage files are written under it, so none of these is being written now.
+    """
+    removed = 0
+    for path in folder.glob(f".*{TMP_MARKER}*"):
+        _remove_quietly(path)
+        removed += 1
+    return removed
+
+
+def remove_stale_temporaries(folder: Path) -> int:
+    """Delete every temporary under an artifact's ``folder`` that no live process writes (see :func:`temporary_is_stale`):
+    what killed runs left, also of items that are done and never redone. Returns how many."""
+    removed = 0
+    for inside, subfolders, files in os.walk(folder):
+        for name in [*subfolders, *files]:
+            if name.startswith(".") and TMP_MARKER in name and temporary_is_stale(Path(inside) / name):
+                _remove_quietly(Path(inside) / name)
+                removed += 1
+        subfolders[:] = [name for name in subfolders if TMP_MARKER not in name]  # a temporary folder is one
+    return removed
+
+
+def remove_temporaries(final_paths: list[Path]) -> int:
+    """Delete the temporaries a killed run left for these final paths; return how many.
+
+    Only an item's own paths are cleaned, by the process that is about to redo that item, so a
+    cluster shard never deletes the file another shard is writing.
+    """
+    removed = 0
+    for final_path in final_paths:
+        for path in final_path.parent.glob(f".{final_path.name}{TMP_MARKER}*"):
+            if path.is_dir():
+                shutil.rmtree(path)
+            else:
+                path.unlink(missing_ok=True)
+            removed += 1
+    return removed
