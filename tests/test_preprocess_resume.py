@@ -118,6 +118,7 @@ def test_failed_log_is_redone_after_repair(make_dataset: DatasetFactory, tmp_pat
     assert second.status == "complete"
 
 
+@pytest.mark.slow
 def test_shards_cover_every_log_once_and_match_a_single_run(make_dataset: DatasetFactory, tmp_path: Path) -> None:
     logs = {f"log-{k}": 2 + k % 2 for k in range(5)}
     manifest = make_dataset(logs)
@@ -200,6 +201,7 @@ def test_concurrent_shard_processes_share_one_artifact(make_dataset: DatasetFact
     assert artifact_content(artifact) == artifact_content(whole.artifact_path)
 
 
+@pytest.mark.slow
 def test_jobs_are_capped_at_the_cores_with_a_warning(make_dataset: DatasetFactory, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     import os
 

@@ -61,6 +61,15 @@ class _HeaderUnpickler(pickle.Unpickler):
         return _Tensor()
 
 
+def require_our_format(path: Path, payload: Any) -> None:
+    """A payload of this project's checkpoint format and version (torch's loader and this reader alike), else an
+    :class:`InputError` naming the file."""
+    if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
+        raise InputError(path, "not a deflow-pipeline checkpoint (import the authors' .ckpt with import-checkpoint)")
+    if payload.get("format_version") != CHECKPOINT_FORMAT_VERSION:
+        raise InputError(path, f"checkpoint format version {payload.get('format_version')}, this code reads {CHECKPOINT_FORMAT_VERSION}")
+
+
 def read_checkpoint_header(path: Path) -> CheckpointHeader:
     """The header of one of our checkpoints; an :class:`InputError` naming the file for anything else."""
     path = Path(path)
@@ -79,10 +88,7 @@ def read_checkpoint_header(path: Path) -> CheckpointHeader:
                                "which are never unpickled here (they could run code)") from None
     except (EOFError, ValueError, TypeError, AttributeError, IndexError, KeyError, OSError) as error:
         raise InputError(path, f"not a readable checkpoint ({type(error).__name__}: {str(error)[:200]})") from None
-    if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
-        raise InputError(path, "not a deflow-pipeline checkpoint (import the authors' .ckpt with import-checkpoint)")
-    if payload.get("format_version") != CHECKPOINT_FORMAT_VERSION:
-        raise InputError(path, f"checkpoint format version {payload.get('format_version')}, this code reads {CHECKPOINT_FORMAT_VERSION}")
+    require_our_format(path, payload)
     if not isinstance(payload.get("model_config"), dict):
         raise InputError(path, "checkpoint lacks model_config (import the authors' .ckpt with import-checkpoint)")
     source = payload.get("source")
@@ -90,4 +96,5 @@ def read_checkpoint_header(path: Path) -> CheckpointHeader:
                             dict(source) if isinstance(source, dict) else {})
 
 
-__all__ = ["CHECKPOINT_FORMAT", "CHECKPOINT_FORMAT_VERSION", "UP_LIDAR_IN_EGO_M", "CheckpointHeader", "read_checkpoint_header"]
+__all__ = ["CHECKPOINT_FORMAT", "CHECKPOINT_FORMAT_VERSION", "UP_LIDAR_IN_EGO_M", "CheckpointHeader", "read_checkpoint_header",
+           "require_our_format"]

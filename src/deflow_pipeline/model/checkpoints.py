@@ -22,7 +22,7 @@ import torch
 from pydantic import ValidationError
 
 from deflow_pipeline.config import format_validation_error
-from deflow_pipeline.contracts.checkpoint_header import CHECKPOINT_FORMAT, CHECKPOINT_FORMAT_VERSION
+from deflow_pipeline.contracts.checkpoint_header import CHECKPOINT_FORMAT, CHECKPOINT_FORMAT_VERSION, require_our_format
 from deflow_pipeline.errors import InputError, PipelineError
 from deflow_pipeline.model.deflow import ModelConfig, SceneFlowModel
 from deflow_pipeline.store import DiskFullError, atomic_path, require_free_space
@@ -85,10 +85,7 @@ def read_checkpoint(path: Path) -> dict[str, Any]:
     if not path.is_file():
         raise InputError(path, "checkpoint not found")
     payload = _safe_load(path)
-    if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
-        raise InputError(path, "not a deflow-pipeline checkpoint (import the authors' .ckpt with import-checkpoint)")
-    if payload.get("format_version") != CHECKPOINT_FORMAT_VERSION:
-        raise InputError(path, f"checkpoint format version {payload.get('format_version')}, this code reads {CHECKPOINT_FORMAT_VERSION}")
+    require_our_format(path, payload)
     return payload
 
 
