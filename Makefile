@@ -31,7 +31,7 @@ CONFIG_ARG = $(if $(CONFIG),--config $(CONFIG))
 SET_ARGS = $(foreach setting,$(SET),--set $(setting))
 PREPROCESS_DATA = $(if $(CONFIG),$(if $(DATASET),--dataset $(DATASET)) $(if $(SPLIT),--split $(SPLIT)),--dataset $(or $(DATASET),av2-sample) --split $(or $(SPLIT),val))
 
-.PHONY: install extras test test-quick lint preprocess pseudolabel synth benchmark train infer eval pipeline status demo artifacts bench clean
+.PHONY: install extras test test-quick lint export-osf preprocess pseudolabel synth benchmark train infer eval pipeline status demo artifacts bench clean
 
 install: $(VENV)/.installed
 
@@ -174,6 +174,13 @@ ifeq ($(BACKEND),slurm)
 else
 	$(CLI) pipeline --config $(or $(CONFIG),$(PIPELINE_CONFIG)) --jobs $(JOBS)
 endif
+
+# The authors' per-log HDF5 layout of a preprocessed split: make export-osf DATA=av2/val OUT=/data/osf-sensor
+OUT ?=
+POINTS_FRAME ?= up_lidar
+export-osf: install
+	@test -n "$(DATA)" -a -n "$(OUT)" || { echo "make export-osf DATA=DATASET/SPLIT OUT=DIR [POINTS_FRAME=up_lidar|ego]"; exit 2; }
+	$(CLI) export-osf --data $(DATA) --out $(OUT) --points-frame $(POINTS_FRAME)
 
 bench: install
 	$(BIN)/python bench/preprocess.py

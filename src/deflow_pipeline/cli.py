@@ -600,6 +600,30 @@ def import_checkpoint(path: Path, output: Path, points_frame: str) -> None:
                f"range {config['point_cloud_range_m']}, points frame {points_frame}")
 
 
+@main.command("export-osf")
+@click.option("--data", required=True, help="The preprocessed split to export: DATASET/SPLIT or a preprocess artifact id.")
+@click.option("--out", required=True, type=click.Path(file_okay=False, path_type=Path), help="Writes OUT/<split>/<log_id>.h5 and the index files.")
+@click.option("--points-frame", type=click.Choice(["up_lidar", "ego"]), default="up_lidar", show_default=True,
+              help="up_lidar: the upper lidar's frame with ego poses, as the authors' released data and weights since "
+                   "mid-2024 (their pose quirk); ego: the ego frame, as their older releases and this project.")
+@click.option("--mask-file", type=click.Path(dir_okay=False, path_type=Path),
+              help="The official av2 mask archive, for eval_mask (default: av2's rule, on every split but train).")
+@click.pass_obj
+@_user_errors
+def export_osf_command(workspace: Workspace, data: str, out: Path, points_frame: str, mask_file: Path | None) -> None:
+    """Write a preprocessed split in the authors' (OpenSceneFlow) per-log HDF5 layout: whole sweeps read again from
+    the raw logs with the artifact's settings, av2's flow labels, their index files (docs/hdf5-schema.md)."""
+    from deflow_pipeline.osf import export_osf
+    from deflow_pipeline.references import resolve_data
+
+    result = export_osf(resolve_data(data, workspace), workspace, out, points_frame, mask_file)  # type: ignore[arg-type]
+    click.echo(f"export-osf {result.split_dir}: {len(result.logs)} log(s), {result.sweeps} sweep(s), points frame {points_frame}")
+    for log_id, problem in result.failed.items():
+        click.echo(f"  failed {log_id}: {problem}", err=True)
+    if result.failed:
+        raise SystemExit(1)
+
+
 @main.command()
 @click.option("--stage", help="Only artifacts of this stage.")
 @click.pass_obj

@@ -3,7 +3,8 @@
 Everything a log needs for all its frame pairs is loaded by :meth:`AV2Log.open` (poses, annotations and
 the ground raster once per log); each sweep file is read by :meth:`AV2Log.read_sweep` when asked. Every
 problem with the files becomes an :class:`~deflow_pipeline.errors.InputError` that names the file.
-The calibration folder is never read: sweeps are already in the ego frame.
+Sweeps are already in the ego frame; the calibration is read only where a sensor's pose is asked for
+(:func:`ego_SE3_sensor`: DUFOMap's ray origin, the authors' points frame).
 """
 
 from __future__ import annotations
@@ -238,6 +239,35 @@ class AV2Log:
         z_m = points_city_m[:, 2]
         with np.errstate(invalid="ignore"):  # NaN heights compare False: not ground, as in av2
             return (np.abs(z_m - height_m) <= threshold_m) | (z_m < height_m)
+
+
+CALIBRATION_FILE = Path("calibration") / "egovehicle_SE3_sensor.feather"
+
+
+def ego_SE3_sensor(log_dir: Path, sensor: str, why: str) -> SE3:
+    """A sensor's pose in the ego frame (``up_lidar``: the upper lidar) from the log's calibration file; ``why``
+    says in the error what needs it."""
+    path = log_dir / CALIBRATION_FILE
+    if not path.is_file():
+        raise InputError(path, f"missing: {why} needs the pose of the sensor {sensor}, which it gives")
+    try:
+        table = feather.read_table(path).to_pandas()
+        row = table[table["sensor_name"] == sensor].iloc[0]
+        values = [float(row[name]) for name in ("qw", "qx", "qy", "qz", "tx_m", "ty_m", "tz_m")]
+    except (OSError, ValueError, KeyError, IndexError, pa.ArrowException) as error:
+        raise InputError(path, f"has no {sensor} row with qw..qz, tx_m..tz_m ({type(error).__name__}: {error})") from None
+    return SE3.from_quaternion(*values)
+
+
+def read_lidar_details(path: Path, row_index: NDArray[np.int32]) -> tuple[NDArray[np.uint8], NDArray[np.int64]]:
+    """``laser_number`` and ``offset_ns`` of the given rows of a sweep file (the points' lidar and time offset)."""
+    table = read_feather(path, ("laser_number", "offset_ns"))
+    try:
+        laser = table.column("laser_number").to_numpy().astype(np.uint8)
+        offset = table.column("offset_ns").to_numpy().astype(np.int64)
+    except (pa.ArrowException, ValueError) as error:
+        raise InputError(path, f"laser_number, offset_ns are not plain integers ({error})") from None
+    return laser[row_index], offset[row_index]
 
 
 def read_lidar_sweep(path: Path, timestamp_ns: int, nonfinite: NonFinitePolicy = "drop") -> LidarSweep:

@@ -23,15 +23,13 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import pandas as pd
 from numpy.typing import NDArray
 
-from deflow_pipeline.contracts.av2log import AV2Log
+from deflow_pipeline.contracts.av2log import AV2Log, ego_SE3_sensor
 from deflow_pipeline.errors import InputError
 from deflow_pipeline.geometry import SE3
 from deflow_pipeline.settings.pseudolabels import ClusterSettings, DufomapSettings
 
-CALIBRATION_FILE = Path("calibration") / "egovehicle_SE3_sensor.feather"
 RAY_ORIGIN_SENSOR = "up_lidar"
 
 
@@ -53,17 +51,8 @@ class LogLabelTiming:
 
 
 def ray_origin(log_dir: Path) -> SE3:
-    """``ego_SE3_up_lidar`` from the log's calibration file, with a clear error when it is missing."""
-    path = log_dir / CALIBRATION_FILE
-    if not path.is_file():
-        raise InputError(path, f"missing: DUFOMap casts rays from the lidar ({RAY_ORIGIN_SENSOR}), whose pose it gives")
-    try:
-        table = pd.read_feather(path)
-        row = table[table["sensor_name"] == RAY_ORIGIN_SENSOR].iloc[0]
-        values = [float(row[name]) for name in ("qw", "qx", "qy", "qz", "tx_m", "ty_m", "tz_m")]
-    except (OSError, ValueError, KeyError, IndexError) as error:
-        raise InputError(path, f"has no {RAY_ORIGIN_SENSOR} row with qw..qz, tx_m..tz_m ({type(error).__name__}: {error})") from None
-    return SE3.from_quaternion(*values)
+    """``ego_SE3_up_lidar``: where DUFOMap casts its rays from."""
+    return ego_SE3_sensor(log_dir, RAY_ORIGIN_SENSOR, "DUFOMap (it casts rays from the lidar)")
 
 
 def label_log(

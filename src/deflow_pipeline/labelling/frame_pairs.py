@@ -42,7 +42,9 @@ class PairRecipe(Protocol):
 
 
 @dataclass(frozen=True)
-class _PreparedSweep:
+class PreparedSweep:
+    """One sweep read and ground-tested as every pair that holds it sees it."""
+
     sweep: LidarSweep
     city_SE3_ego: SE3
     city_SE3_ego_av2: Any  # av2's float32 pose (kornia Se3)
@@ -54,7 +56,7 @@ class _PreparedSweep:
         return SweepRows(self.sweep.row_index, self.sweep.num_points_raw)
 
 
-def _prepare(av2_log: AV2Log, timestamp_ns: int, config: PairRecipe) -> _PreparedSweep:
+def prepare_sweep(av2_log: AV2Log, timestamp_ns: int, config: PairRecipe) -> PreparedSweep:
     nonfinite: NonFinitePolicy = config.nonfinite_points
     sweep = av2_log.read_sweep(timestamp_ns, nonfinite=nonfinite)
     city_SE3_ego = av2_log.city_SE3_ego(timestamp_ns)
@@ -65,17 +67,17 @@ def _prepare(av2_log: AV2Log, timestamp_ns: int, config: PairRecipe) -> _Prepare
     is_ground = av2_log.is_ground(points_city_av2, config.ground_height_threshold_m)
     # The 2024 challenge's loader works in float64 (its own poses): so does its rule here.
     is_ground_2024 = av2_log.is_ground(city_SE3_ego.transform_points(sweep.xyz_ego_m), CHALLENGE_GROUND_THRESHOLD_M, cell="nearest")
-    return _PreparedSweep(sweep=sweep, city_SE3_ego=city_SE3_ego, city_SE3_ego_av2=city_SE3_ego_av2,
+    return PreparedSweep(sweep=sweep, city_SE3_ego=city_SE3_ego, city_SE3_ego_av2=city_SE3_ego_av2,
                           keep=~is_ground, is_ground_2024=is_ground_2024)
 
 
 def iter_log_pairs(av2_log: AV2Log, config: PairRecipe, counters: dict[str, int] | None = None) -> Iterator[FramePair]:
     """The log's consecutive pairs, one at a time; each sweep is read and ground-tested once."""
     timestamps = [int(t) for t in av2_log.sweep_timestamps_ns]
-    previous: _PreparedSweep | None = None
+    previous: PreparedSweep | None = None
     for t0, t1 in zip(timestamps[:-1], timestamps[1:]):
-        s0 = previous if previous is not None else _prepare(av2_log, t0, config)
-        s1 = _prepare(av2_log, t1, config)
+        s0 = previous if previous is not None else prepare_sweep(av2_log, t0, config)
+        s1 = prepare_sweep(av2_log, t1, config)
         if counters is not None:
             counters["nonfinite_points_dropped"] += s1.sweep.num_points_nonfinite + (
                 s0.sweep.num_points_nonfinite if previous is None else 0
@@ -128,4 +130,4 @@ def _av2_truth(labels: FlowLabels) -> Av2Truth:
     return Av2Truth(labels.flow_av2_m.astype(np.float16), labels.is_dynamic_av2)
 
 
-__all__ = ["PairRecipe", "iter_log_pairs"]
+__all__ = ["PairRecipe", "PreparedSweep", "iter_log_pairs", "prepare_sweep"]

@@ -49,6 +49,10 @@ class FlowLabels:
     category_index: NDArray[np.uint8]  # (N,) 0 background, 1..30 av2 categories
     flow_av2_m: NDArray[np.float32] | None = None  # (N, 3) av2's full flow (float32 arithmetic), ego frame t0 → t1
     is_dynamic_av2: NDArray[np.bool_] | None = None  # (N,) av2's is_dynamic
+    #: The track of the cuboid each point is in, where that track is also annotated at t1: an index into ``tracks``
+    #: (the uuids), −1 for none (the per-object id multi-frame losses and the authors' ``flow_instance_id`` use).
+    track_index: NDArray[np.int32] | None = None
+    tracks: tuple[str, ...] = ()
 
     @property
     def is_dynamic(self) -> NDArray[np.bool_]:
@@ -60,6 +64,7 @@ class FlowLabels:
             self.flow_residual_m[chosen], self.is_valid[chosen], self.category_index[chosen],
             None if self.flow_av2_m is None else self.flow_av2_m[chosen],
             None if self.is_dynamic_av2 is None else self.is_dynamic_av2[chosen],
+            None if self.track_index is None else self.track_index[chosen], self.tracks,
         )
 
 
@@ -105,6 +110,7 @@ def scene_flow_labels(
     position_t1 = points_ego1.copy()
     is_valid = np.ones(count, dtype=bool)
     category_index = np.zeros(count, dtype=np.uint8)
+    track_index = np.full(count, -1, dtype=np.int32)
     flow_av2 = None if rigid_flow_av2_m is None else np.array(rigid_flow_av2_m, dtype=np.float32)
 
     cuboids0 = cuboids0.select(cuboids0.num_interior_pts >= 1)
@@ -135,6 +141,7 @@ def scene_flow_labels(
                 ego1_SE3_obj1 = cuboids1.ego_SE3_object(rows1[track])
                 ego1_SE3_ego0_by_object = ego1_SE3_obj1.compose(ego0_SE3_obj0.inverse())
                 position_t1[inside] = ego1_SE3_ego0_by_object.transform_points(points[inside])
+                track_index[inside] = k
                 if flow_av2 is not None:  # av2's own composition and transform of its float32 obj_pts
                     c1_SE3_c0 = Av2SE3(ego1_SE3_obj1.rotation, ego1_SE3_obj1.translation).compose(
                         Av2SE3(ego0_SE3_obj0.rotation, ego0_SE3_obj0.translation).inverse())
@@ -149,4 +156,6 @@ def scene_flow_labels(
         flow_av2_m=flow_av2,
         is_dynamic_av2=None if flow_av2 is None or rigid_flow_av2_m is None
         else is_dynamic_float32(flow_av2, rigid_flow_av2_m, DYNAMIC_THRESHOLD_M, sweep_rows),
+        track_index=track_index,
+        tracks=tuple(track for track, _ in rows0),
     )
