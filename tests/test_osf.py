@@ -155,3 +155,8 @@ def test_a_log_that_cannot_be_exported_fails_alone_and_the_command_says_so(make_
     assert "Traceback" not in done.stderr
     assert sorted(path.name for path in (tmp_path / "out" / "val").iterdir()) == [
         "index_eval.pkl", "index_flow.pkl", "index_total.pkl", "log-a.h5"]
+    (tmp_path / "file").write_text("")
+    unwritable = subprocess.run([sys.executable, "-m", "deflow_pipeline", "--store", str(store), "--data-manifest", str(manifest),
+                                 "export-osf", "--data", "synthetic/val", "--out", str(tmp_path / "file" / "out")],
+                                capture_output=True, text=True, cwd=REPO)
+    assert unwritable.returncode != 0 and "file/out/val: cannot be made" in unwritable.stderr and "Traceback" not in unwritable.stderr

@@ -203,7 +203,10 @@ def export_osf(data: InputArtifact, workspace: Workspace, out: Path, points_fram
     else:
         chosen = set() if split == "train" else official_subset(list(pairs.items()))
     split_dir = Path(out) / str(split)
-    split_dir.mkdir(parents=True, exist_ok=True)
+    try:
+        split_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        raise InputError(split_dir, f"cannot be made ({error.strerror})") from None
     total, flow, evaluation, failed, done, sweeps = [], [], [], {}, [], 0
     for log_id in sorted(pairs):
         try:
