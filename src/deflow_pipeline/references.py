@@ -24,6 +24,7 @@ the artifact a config makes, found without torch and without opening anything.
 
 from __future__ import annotations
 
+import functools
 import json
 import re
 from collections.abc import Callable
@@ -299,13 +300,26 @@ def describe_predictor(reference: str, workspace: Workspace | None = None) -> Pr
         model_config = ModelConfig.model_validate(header.model_config)
     except ValidationError as error:
         raise InputError(found.path, format_validation_error(error, "model_config")) from None
-    sha256 = file_sha256(found.path)
+    sha256 = _checkpoint_sha256(found.path)
     if found.train_artifact is not None:
         _require_recorded_content(found.path, found.train_artifact, sha256)
     identity = {"kind": "checkpoint", "sha256": sha256, "model_config": header.model_config, "points_frame": header.points_frame}
     kind = "deflow" if model_config.decoder == "gru" else "fastflow3d"
     return PredictorReference(found.label if found.named else f"{kind}@{found.label}", identity, found.path, train_artifact,
                               model_config, UP_LIDAR_IN_EGO_M if header.points_frame == "up_lidar" else (0.0, 0.0, 0.0))
+
+
+def _checkpoint_sha256(path: Path) -> str:
+    """A checkpoint's SHA-256, hashed once per command: an eval, a training's id and its plan each name the same
+    checkpoint (80 MB and more) several times. Keyed by the file's size and change time as well as its path: any
+    write, also one that restores the modification time, changes the change time."""
+    stat = path.stat()
+    return _sha256_of(path.resolve(), stat.st_size, stat.st_mtime_ns, stat.st_ctime_ns)
+
+
+@functools.lru_cache(maxsize=16)
+def _sha256_of(path: Path, size: int, mtime_ns: int, ctime_ns: int) -> str:
+    return file_sha256(path)
 
 
 def _require_recorded_content(path: Path, train_artifact: Path, sha256: str) -> None:
