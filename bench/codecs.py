@@ -34,8 +34,12 @@ def excerpt_pair(root: Path):  # type: ignore[no-untyped-def]
 
 
 def measure(pair, compression: str, folder: Path, pairs: int, repeats: int) -> dict[str, float]:  # type: ignore[no-untyped-def]
-    copies = [dataclasses.replace(pair, timestamp_ns_0=pair.timestamp_ns_0 + k, timestamp_ns_1=pair.timestamp_ns_1 + k)
-              for k in range(pairs)]
+    step = pair.sweep1.timestamp_ns - pair.sweep0.timestamp_ns  # copies that chain: copy k's t1 is copy k+1's t0
+
+    def at(sweep, k):  # type: ignore[no-untyped-def]
+        return dataclasses.replace(sweep, timestamp_ns=pair.sweep0.timestamp_ns + k * step)
+
+    copies = [dataclasses.replace(pair, sweep0=at(pair.sweep0, k), sweep1=at(pair.sweep1, k + 1)) for k in range(pairs)]
     path = folder / f"{compression}.h5"
     write_s, read_s = [], []
     for _ in range(repeats):

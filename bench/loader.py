@@ -2,7 +2,8 @@
 
 1. Throughput: real-size pairs (the AV2 excerpt's sweeps tiled into --logs logs of --sweeps sweeps,
    preprocessed with the default settings) read through ``PairDataset`` + ``collate_pairs`` in a torch
-   DataLoader, batches of --batch pairs, with 0 (in the main process), 1, 2 and 4 worker processes.
+   DataLoader, batches of --batch pairs, with 0 (in the main process), 1, 2 and 4 worker processes; then
+   windows of --frames frames (the pair and its history, each frame moved into the ego frame of t1).
 2. Memory at AV2 scale: an index of 110,000 pairs (the real pairs repeated under 700 log ids) against one of
    1,000: the dataset object's own size (tracemalloc), and each DataLoader worker's unique memory (USS)
    after it has read pairs, measured with psutil.
@@ -107,12 +108,16 @@ def main() -> None:
     parser.add_argument("--batch", type=int, default=4)
     parser.add_argument("--epochs", type=int, default=2)
     parser.add_argument("--workers", default="0,1,2,4")
+    parser.add_argument("--frames", type=int, default=5, help="frames of a window (DeltaFlow and Flow4D read 5)")
+    parser.add_argument("--window-workers", default="1,2")
     parser.add_argument("--compression", default=PreprocessConfig.model_fields["compression"].default)
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         artifact = build(Path(tmp) / "data", args.logs, args.sweeps, args.compression)
         dataset = PairDataset(artifact)
         rates = {str(w): round(throughput(dataset, int(w), args.batch, args.epochs), 1) for w in args.workers.split(",")}
+        windows = PairDataset(artifact, num_frames=args.frames)
+        window_rates = {str(w): round(throughput(windows, int(w), args.batch, args.epochs), 1) for w in args.window_workers.split(",")}
         scaled = {n: scaled_copy(artifact, Path(tmp) / f"scaled-{n}", n) for n in (1_000, 110_000)}
         memory = {str(n): {"dataset_kib": round(dataset_bytes(path) / 1024, 1), "worker_uss_mib": round(worker_uss_mib(path), 1)}
                   for n, path in scaled.items()}
@@ -124,6 +129,7 @@ def main() -> None:
         "compression": args.compression, "pairs": len(dataset), "points_pc0": int(len(sample["pair"].pc0_ego1_m)),
         "points_pc1": int(len(sample["pair"].pc1_ego1_m)),
         "batch": args.batch, "pairs_per_s_by_workers": rates, "memory_by_index_size": memory,
+        "frames": args.frames, "windows": len(windows), "windows_per_s_by_workers": window_rates,
     }, indent=2))
 
 

@@ -151,7 +151,7 @@ def test_split_statistics_count_av2s_own_dynamic_flags_on_the_excerpt(excerpt_pa
     close = pair.labels.is_valid & np.all(np.abs(pair.pc0_ego1_m[:, :2]) <= 35, axis=1)
     # av2's is_dynamic flag (made by av2's own recipe from the same labels) agrees with the speed rule.
     assert stats.dynamic_share * stats.scored_points_per_pair == pytest.approx(int(pair.av2_truth.is_dynamic[close].sum()))
-    assert stats.pairs == 1 and stats.raw_points_per_sweep == pair.num_points_raw_0
+    assert stats.pairs == 1 and stats.raw_points_per_sweep == pair.sweep0.num_points_raw
     assert 0.05 < stats.foreground_share < 0.2 and 0.01 < stats.dynamic_share < 0.05
     assert max(stats.category_share_of_foreground, key=stats.category_share_of_foreground.get) == "REGULAR_VEHICLE"
     assert sum(stats.speed_share_of_dynamic.values()) == pytest.approx(1.0)

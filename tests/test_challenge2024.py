@@ -78,7 +78,7 @@ def _noisy_submission(data: Path, out: Path) -> Path:
             rotation = np.array([[np.cos(angle), -np.sin(angle), 0], [np.sin(angle), np.cos(angle), 0], [0, 0, 1]])
             residual = pair.labels.flow_residual_m @ rotation.T * rng.uniform(0.6, 1.2) + rng.normal(0, 0.03, pair.labels.flow_residual_m.shape)
             rows = submission_rows(evaluation_points(pair.pc0_ego0_m, pair.ego1_SE3_ego0_av2, pair.pc0_rows), residual)
-            write_output_file(rows.flow_m, rows.is_dynamic, (pair.log_id, pair.timestamp_ns_0), folder)
+            write_output_file(rows.flow_m, rows.is_dynamic, (pair.log_id, pair.sweep0.timestamp_ns), folder)
     return Path(shutil.make_archive(str(out / "noisy"), "zip", folder))
 
 
@@ -90,13 +90,13 @@ def _package_results(split_dir: Path, cache: Path, data: Path, residual_of: Any,
                                                eval_type="bucketed_epe", eval_args={"output_path": tmp / "out"},
                                                cache_root=tmp / "index", use_cache=False)
     evaluator = dataset.evaluator()
-    pairs = {(path.stem, pair.timestamp_ns_0): pair for path in sorted((data / "data").glob("*.h5")) for pair in iter_pairs(path)}
+    pairs = {(path.stem, pair.sweep0.timestamp_ns): pair for path in sorted((data / "data").glob("*.h5")) for pair in iter_pairs(path)}
     flow_type = importlib.import_module("bucketed_scene_flow_eval.datastructures").EgoLidarFlow
     assert len(dataset) == len(pairs)
     for index in range(len(dataset)):
         frame = dataset[index][0]
         pair = pairs[(frame.log_id, int(frame.log_timestamp))]
-        residual = np.zeros((pair.num_points_raw_0, 3), dtype=np.float32)
+        residual = np.zeros((pair.sweep0.num_points_raw, 3), dtype=np.float32)
         residual[pair.pc0_index] = residual_of(pair)
         evaluator.eval(flow_type(full_flow=residual, mask=np.ones(len(residual), dtype=bool)), frame)
     results = evaluator.compute_results(save_results=False)
@@ -134,7 +134,7 @@ def test_the_challenge_s_own_loader_and_evaluator_find_our_points_and_numbers(so
 
         points = evaluation_points(pair.pc0_ego0_m, pair.ego1_SE3_ego0_av2, pair.pc0_rows)
         archive = SubmissionArchive(submission)
-        rows = archive.read(pair.log_id, pair.timestamp_ns_0, int(points.evaluated.sum()))
+        rows = archive.read(pair.log_id, pair.sweep0.timestamp_ns, int(points.evaluated.sum()))
         archive.close()
         return submitted_residual(points, rows)
 

@@ -189,8 +189,8 @@ def test_full_flow_covers_every_raw_point_and_ground_gets_the_rigid_flow(workspa
     path = artifact / "data" / data_file.name
     with open_predictions_file(path) as handle:
         prediction = read_prediction(path, pair.group_name, handle, full_flow=True)
-    sweep = read_lidar_sweep(workspace["synth"] / "sensor" / "val" / pair.log_id / "sensors" / "lidar" / f"{pair.timestamp_ns_0}.feather",
-                             pair.timestamp_ns_0)
+    sweep = read_lidar_sweep(workspace["synth"] / "sensor" / "val" / pair.log_id / "sensors" / "lidar" / f"{pair.sweep0.timestamp_ns}.feather",
+                             pair.sweep0.timestamp_ns)
     assert prediction.full_flow_m is not None and len(prediction.full_flow_m) == sweep.num_points_raw
     rigid = pair.rigid_flow_m(sweep.xyz_ego_m.astype(np.float64))  # the exact one: av2's float32 one is within 1 mm
     ground = np.ones(sweep.num_points_raw, dtype=bool)

@@ -393,7 +393,7 @@ def test_damaged_files_are_one_line_errors(pairs: tuple[Workspace, Path], tmp_pa
 
     def flip_inside_a_chunk(path: Path) -> None:
         with h5py.File(path, "r") as handle:
-            offset = handle[sorted(handle.keys(), key=int)[0]]["pc0_ego0"].id.get_chunk_info(0).byte_offset
+            offset = handle[sorted(handle.keys(), key=int)[0]]["points"].id.get_chunk_info(0).byte_offset
         data = bytearray(path.read_bytes())
         for k in range(64):
             data[offset + 16 + k] ^= 0xFF

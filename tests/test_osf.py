@@ -16,6 +16,7 @@ import torch
 from conftest import DATA_ROOT, REPO, REPO_MANIFEST, VAL_LOG, VAL_LOG_ID, DatasetFactory
 
 from deflow_pipeline.contracts.av2log import AV2Log, ego_SE3_sensor
+from deflow_pipeline.kernel import RunOptions
 from deflow_pipeline.osf import export_osf
 from deflow_pipeline.references import resolve_data
 from deflow_pipeline.stages.preprocess import PreprocessConfig, preprocess
@@ -101,8 +102,8 @@ def test_points_poses_and_flows_are_av2s(exported: dict[str, Path], av2_pair: tu
         np.testing.assert_allclose(export[t0]["pose"], sweep_0.city_SE3_ego.matrix()[0].numpy(), rtol=0, atol=1e-3)
         composed = np.linalg.inv(export[t1]["pose"].astype(np.float64)) @ export[t0]["pose"].astype(np.float64)
         np.testing.assert_allclose(export[t0]["ego_motion"], composed, atol=2e-3)
-        # ego_motion is the exact composition; av2's float32 one (its city poses in float32) is ~1 mm away.
-        np.testing.assert_allclose(export[t0]["ego_motion"], ego1_SE3_ego0.matrix()[0].numpy(), atol=2e-3)
+        # ego_motion is av2's own (float32 city poses, as its labels' rigid part): what its loader gives, exactly.
+        np.testing.assert_array_equal(export[t0]["ego_motion"], ego1_SE3_ego0.matrix()[0].numpy())
         # av2's labels exactly: its total flow, validity, categories and ground flags; its evaluation mask.
         np.testing.assert_array_equal(export[t0]["flow"], flow.flow.numpy())
         np.testing.assert_array_equal(export[t0]["flow_is_valid"], flow.is_valid.numpy())
@@ -160,3 +161,106 @@ def test_a_log_that_cannot_be_exported_fails_alone_and_the_command_says_so(make_
                                  "export-osf", "--data", "synthetic/val", "--out", str(tmp_path / "file" / "out")],
                                 capture_output=True, text=True, cwd=REPO)
     assert unwritable.returncode != 0 and "file/out/val: cannot be made" in unwritable.stderr and "Traceback" not in unwritable.stderr
+
+
+def _osf_manifest(tmp_path: Path, root: Path, extra: str = "") -> Path:
+    """The repository's datasets, and ``osf``: an osf-h5 dataset at ``root`` (``<root>/val/<log_id>.h5``)."""
+    import yaml
+
+    document = yaml.safe_load(REPO_MANIFEST.read_text())
+    for entry in document["datasets"].values():
+        if "root" in entry:
+            entry["root"] = str((REPO_MANIFEST.parent / entry["root"]).resolve())
+    document["datasets"]["osf"] = {"kind": "osf-h5", "root": str(root), "splits": ["val"], **yaml.safe_load(extra or "{}")}
+    path = tmp_path / "data_manifest.yaml"
+    path.write_text(yaml.safe_dump(document))
+    return path
+
+
+def test_their_files_import_as_the_same_pairs_and_the_baseline_scores_as_on_the_original(
+        exported: dict[str, Path], excerpt_store: Path, tmp_path: Path) -> None:
+    from deflow_pipeline.contracts.pairs import iter_pairs
+    from deflow_pipeline.stages import evaluate
+    from deflow_pipeline.stages.eval import EvalConfig
+    from deflow_pipeline.stages.infer import InferConfig, infer
+
+    cpu = RunOptions(device="cpu")
+    original_ws = Workspace.at(Store(tmp_path / "original"), REPO_MANIFEST)
+    original = preprocess(PreprocessConfig(dataset="av2-sample", split="val"), original_ws)
+    workspace = Workspace.at(Store(tmp_path / "store"), _osf_manifest(tmp_path, exported["ego"].parent))
+    imported = preprocess(PreprocessConfig(dataset="osf", split="val"), workspace)
+    assert imported.status == "complete", imported.failed
+    record = imported.manifest.items[VAL_LOG_ID].details
+    assert record["points_frame"] == "ego" and record["imported"].startswith("labels: the file's, not re-derived")
+    (ours,) = iter_pairs(original.artifact_path / "data" / f"{VAL_LOG_ID}.h5")
+    (theirs,) = iter_pairs(imported.artifact_path / "data" / f"{VAL_LOG_ID}.h5")
+    # Points, rows and poses as the original store holds them (the ego-frame export's float32 is float16 exactly).
+    for sweep in ("sweep0", "sweep1"):
+        a, b = getattr(ours, sweep), getattr(theirs, sweep)
+        assert b.points_m.dtype == np.float16 and a.points_m.tobytes() == b.points_m.tobytes()
+        assert np.array_equal(a.row_index, b.row_index) and a.num_points_raw == b.num_points_raw
+        np.testing.assert_allclose(b.city_SE3_ego, a.city_SE3_ego, rtol=0, atol=1e-3)  # their pose is float32
+    # av2's convention exactly: the file's ego motion is av2's, its flow av2's labels; our labels within av2's rounding.
+    assert np.array_equal(theirs.ego1_SE3_ego0_av2, ours.ego1_SE3_ego0_av2)
+    assert theirs.av2_truth is not None and ours.av2_truth is not None and theirs.labels is not None and ours.labels is not None
+    assert np.array_equal(theirs.av2_truth.flow_m, ours.av2_truth.flow_m)
+    assert np.array_equal(theirs.av2_truth.is_dynamic, ours.av2_truth.is_dynamic)
+    for name in ("is_valid", "category", "instance_id"):
+        assert np.array_equal(getattr(theirs.labels, name), getattr(ours.labels, name)), name
+    np.testing.assert_allclose(theirs.labels.flow_residual_m, ours.labels.flow_residual_m, rtol=0, atol=2e-3)
+
+    # The ego-motion baseline: inferred and evaluated from the import, av2's metrics equal the original's.
+    scores = {}
+    for name, ws, data in (("original", original_ws, "av2-sample/val"), ("imported", workspace, "osf/val")):
+        assert infer(InferConfig(data=data, checkpoint="ego-motion"), ws, cpu).status == "complete"
+        result = evaluate(EvalConfig(data=data, subset="all", bev_pairs=0), ws, cpu)  # type: ignore[arg-type]
+        assert result.status == "complete", result.failed
+        scores[name] = result.details["summary"].runs[0].official
+        report = (result.artifact_path / "report.md").read_text()
+        assert ("Data imported from the authors' per-log files (1 log(s), points frame ego): labels: the file's, not "
+                "re-derived" in report) == (name == "imported")
+    assert scores["imported"] == scores["original"] and len(scores["original"]) > 10
+
+
+def test_the_points_frame_is_the_files_or_declared_and_empty_groups_are_skipped(exported: dict[str, Path], tmp_path: Path) -> None:
+    import shutil
+
+    root = tmp_path / "theirs"
+    shutil.copytree(exported["up_lidar"], root / "val")
+    (path,) = sorted((root / "val").glob("*.h5"))
+    with h5py.File(path, "r+") as handle:
+        last = max(int(name) for name in handle)
+        handle.create_group(str(last + 100_000_000))  # their writer leaves one after a sweep of < 256 points
+        lidar, ground = (handle[str(last)][key][()] for key in ("lidar", "ground_mask"))
+    workspace = Workspace.at(Store(tmp_path / "store"), _osf_manifest(tmp_path, root))
+    run = preprocess(PreprocessConfig(dataset="osf", split="val"), workspace)
+    assert run.status == "complete", run.failed
+    details = run.manifest.items[VAL_LOG_ID].details
+    assert details["points_frame"] == "up_lidar" and details["empty_groups_skipped"] == 1 and details["num_pairs"] == 1
+    from deflow_pipeline.contracts.pairs import iter_pairs
+
+    (pair,) = iter_pairs(run.artifact_path / "data" / f"{VAL_LOG_ID}.h5")
+    assert pair.sweep1.points_m.dtype == np.float32 and np.array_equal(pair.sweep1.points_m, lidar[~ground])
+    # Inference from it: the data's frame is the import's, and the full flow covers every row of their lidar array.
+    from deflow_pipeline.contracts.predictions import open_predictions_file, read_prediction
+    from deflow_pipeline.references import UP_LIDAR_IN_EGO_M, data_points_frame, points_offset_m, resolve_data
+    from deflow_pipeline.stages.infer import InferConfig, infer
+
+    assert data_points_frame(resolve_data("osf/val", workspace)) == "up_lidar"
+    assert points_offset_m("up_lidar", "up_lidar") == points_offset_m("ego", "ego") == (0.0, 0.0, 0.0)
+    assert points_offset_m("up_lidar", "ego") == UP_LIDAR_IN_EGO_M == tuple(-v for v in points_offset_m("ego", "up_lidar"))
+    predicted = infer(InferConfig(data="osf/val", checkpoint="ego-motion"), workspace, RunOptions(device="cpu"))
+    assert predicted.status == "complete", predicted.failed
+    predictions = predicted.artifact_path / "data" / f"{VAL_LOG_ID}.h5"
+    with open_predictions_file(predictions) as handle:
+        prediction = read_prediction(predictions, pair.group_name, handle, full_flow=True)
+    with h5py.File(path, "r") as handle:
+        assert prediction.full_flow_m is not None and len(prediction.full_flow_m) == len(handle[str(pair.sweep0.timestamp_ns)]["lidar"])
+    # A file that does not say its frame: the manifest must declare it, and a declaration cannot contradict a file.
+    with h5py.File(path, "r+") as handle:
+        del handle.attrs["points_frame"]
+    failed = preprocess(PreprocessConfig(dataset="osf", split="val"), workspace, RunOptions(force=True))
+    assert "does not say the frame of its points: declare `points_frame: up_lidar`" in failed.failed[VAL_LOG_ID]
+    declared = Workspace.at(Store(tmp_path / "store"), _osf_manifest(tmp_path, root, "points_frame: up_lidar"))
+    again = preprocess(PreprocessConfig(dataset="osf", split="val"), declared)
+    assert again.status == "complete" and again.artifact_id != run.artifact_id  # the declaration is part of the id

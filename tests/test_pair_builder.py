@@ -28,8 +28,8 @@ def built() -> FramePair:
 def test_the_builder_makes_a_whole_labelled_pair_and_the_contract_keeps_it_as_it_is(built: FramePair, tmp_path: Path) -> None:
     pair = built
     assert pair.labels is not None and pair.av2_truth is not None and pair.challenge2024 is not None
-    sweep = read_lidar_sweep(VAL_LOG / LIDAR_SUBDIR / f"{pair.timestamp_ns_0}.feather", pair.timestamp_ns_0)
-    assert pair.num_points_raw_0 == sweep.num_points_raw and 0.2 * sweep.num_points_raw < len(pair.pc0_index) < sweep.num_points_raw
+    sweep = read_lidar_sweep(VAL_LOG / LIDAR_SUBDIR / f"{pair.sweep0.timestamp_ns}.feather", pair.sweep0.timestamp_ns)
+    assert pair.sweep0.num_points_raw == sweep.num_points_raw and 0.2 * sweep.num_points_raw < len(pair.pc0_index) < sweep.num_points_raw
     assert np.all(np.diff(pair.pc0_index) > 0)  # sweep-file order, as av2's masks
     moved = SE3.from_matrix(pair.ego1_SE3_ego0).transform_points(pair.pc0_ego0_m.astype(np.float64))
     np.testing.assert_allclose(pair.pc0_ego1_m, moved, atol=1e-4)  # pc0 in the ego frame of t1
@@ -51,7 +51,7 @@ def test_full_flow_gives_every_raw_row_av2s_rigid_flow_and_the_kept_points_their
     residual = np.zeros((len(pair.pc0_index), 3), np.float32)
     residual[:, 0] = 0.25
     full = full_flow(pair, residual, SAMPLE_ROOT / "sensor" / "val")
-    sweep = read_lidar_sweep(VAL_LOG / LIDAR_SUBDIR / f"{pair.timestamp_ns_0}.feather", pair.timestamp_ns_0)
+    sweep = read_lidar_sweep(VAL_LOG / LIDAR_SUBDIR / f"{pair.sweep0.timestamp_ns}.feather", pair.sweep0.timestamp_ns)
     rigid = np.full((sweep.num_points_raw, 3), np.nan, np.float32)
     rigid[sweep.row_index] = rigid_flow_float32(pair.ego1_SE3_ego0_av2, sweep.xyz_ego_m, SweepRows(sweep.row_index, sweep.num_points_raw))
     kept = np.zeros(sweep.num_points_raw, bool)
@@ -60,4 +60,4 @@ def test_full_flow_gives_every_raw_row_av2s_rigid_flow_and_the_kept_points_their
     np.testing.assert_array_equal(full[~kept], rigid[~kept])  # ground points: av2's float32 rigid flow, as its files
     np.testing.assert_array_equal(full[kept], rigid[kept] + residual)  # the kept points: plus the prediction
     with pytest.raises(InputError, match="the raw data changed since preprocessing"):
-        full_flow(dataclasses.replace(pair, num_points_raw_0=pair.num_points_raw_0 + 1), residual, SAMPLE_ROOT / "sensor" / "val")
+        full_flow(dataclasses.replace(pair, sweep0=dataclasses.replace(pair.sweep0, num_points_raw=pair.sweep0.num_points_raw + 1)), residual, SAMPLE_ROOT / "sensor" / "val")

@@ -46,9 +46,9 @@ def raw_xyz(timestamp_ns: int) -> np.ndarray:
 def test_matches_av2_flow_labels_and_ground(val_artifact: Path, av2_reference) -> None:
     sweep0, sweep1, ego1_SE3_ego0, flow = av2_reference
     (pair,) = list(iter_pairs(val_artifact / "data" / f"{VAL_LOG_ID}.h5"))
-    raw0 = raw_xyz(pair.timestamp_ns_0)
-    raw1 = raw_xyz(pair.timestamp_ns_1)
-    assert pair.num_points_raw_0 == len(raw0) == len(sweep0.lidar.as_tensor())
+    raw0 = raw_xyz(pair.sweep0.timestamp_ns)
+    raw1 = raw_xyz(pair.sweep1.timestamp_ns)
+    assert pair.sweep0.num_points_raw == len(raw0) == len(sweep0.lidar.as_tensor())
 
     # Ground decisions: the kept points are av2's non-ground points, bit for bit by construction (av2's float32
     # city points from kornia, av2's height lookup and comparisons: deflow_pipeline.labelling.av2_rigid), threshold ties included.
@@ -87,17 +87,17 @@ def test_file_records_versions_and_provenance(val_artifact: Path) -> None:
     manifest = json.loads((val_artifact / "manifest.json").read_text())
     with h5py.File(val_artifact / "data" / f"{VAL_LOG_ID}.h5", "r") as handle:
         attrs = dict(handle.attrs)
-        (group_name,) = list(handle.keys())
+        group_name, last_name = sorted(handle.keys(), key=int)  # a group per sweep
         group_attrs = dict(handle[group_name].attrs)
-        assert BLOSC2_FILTER_ID in handle[group_name]["pc0_ego0"]._filters  # the default codec: Blosc2 LZ4 (hdf5plugin)
+        assert BLOSC2_FILTER_ID in handle[group_name]["points"]._filters  # the default codec: Blosc2 LZ4 (hdf5plugin)
     assert attrs["schema_version"] == PAIRS_SCHEMA_VERSION == manifest["schema_version"]
     assert attrs["log_id"] == VAL_LOG_ID and attrs["split"] == "val" and attrs["city"] == "PIT"
     assert attrs["artifact_id"] == manifest["id"] == val_artifact.name
     assert json.loads(attrs["config"]) == manifest["config"]
     assert json.loads(attrs["code_version"])["package"] == manifest["code_version"]["package"]
     assert attrs["av2_version"] == "0.3.6"
-    assert group_name == str(group_attrs["timestamp_ns_0"])
-    assert group_attrs["timestamp_ns_1"] > group_attrs["timestamp_ns_0"]
+    assert group_name == str(group_attrs["timestamp_ns"]) and last_name == str(group_attrs["next_timestamp_ns"])
+    assert group_attrs["next_timestamp_ns"] > group_attrs["timestamp_ns"]
     assert manifest["stage"] == "preprocess" and manifest["status"] == "complete"
     assert manifest["items"][VAL_LOG_ID]["status"] == "done"
     sizes = {entry["path"]: entry["size_bytes"] for entry in manifest["files"]}
@@ -111,7 +111,7 @@ def test_index_lists_pairs_without_opening_files(val_artifact: Path) -> None:
     assert len(index) == 1
     row = index.iloc[0]
     assert row["log_id"] == VAL_LOG_ID and row["file"] == f"data/{VAL_LOG_ID}.h5"
-    assert (row["timestamp_ns_0"], row["timestamp_ns_1"]) == (pair.timestamp_ns_0, pair.timestamp_ns_1)
+    assert (row["timestamp_ns_0"], row["timestamp_ns_1"]) == (pair.sweep0.timestamp_ns, pair.sweep1.timestamp_ns)
     assert row["num_points_0"] == len(pair.pc0_ego1_m) and row["num_points_1"] == len(pair.pc1_ego1_m)
 
 
@@ -145,7 +145,7 @@ def test_test_split_has_unlabelled_pairs_with_the_same_points(tmp_path: Path, va
     np.testing.assert_array_equal(test_pair.pc1_index, val_pair.pc1_index)
     with h5py.File(result.artifact_path / "data" / f"{VAL_LOG_ID}.h5", "r") as handle:
         group = handle[test_pair.group_name]
-        assert "flow" not in group and "flow_av2" not in group and "pc0_ego0" in group and "ego_motion_av2" in group
+        assert "flow" not in group and "flow_av2" not in group and "points" in group and "ego_motion_av2" in group
 
 
 def test_train_split_single_sweep_log_fails_clearly(tmp_path: Path) -> None:

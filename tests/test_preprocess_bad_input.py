@@ -217,8 +217,8 @@ def test_nonfinite_points_are_dropped_and_counted(make_dataset: DatasetFactory, 
     result = preprocess(PreprocessConfig(dataset="synthetic", split="val"), Workspace.at(Store(tmp_path / "s"), manifest))
     assert result.status == "complete"
     first, second = list(iter_pairs(result.artifact_path / "data" / f"{GOOD}.h5"))
-    assert first.num_points_nonfinite_1 == 3 and second.num_points_nonfinite_0 == 3
-    assert first.num_points_nonfinite_0 == 0
+    assert first.sweep1.num_points_nonfinite == 3 and second.sweep0.num_points_nonfinite == 3
+    assert first.sweep0.num_points_nonfinite == 0
     assert not np.isin(bad_rows, first.pc1_index).any() and not np.isin(bad_rows, second.pc0_index).any()
     assert np.isfinite(second.pc0_ego1_m).all() and np.isfinite(second.labels.flow_residual_m).all()
     assert result.manifest.items[GOOD].details["nonfinite_points_dropped"] == 3

@@ -41,8 +41,8 @@ def test_killed_run_resumes_to_identical_content(make_dataset: DatasetFactory, t
         "preprocess", "--dataset", "synthetic", "--split", "val",
     ]  # fmt: skip
     data_dir = store / "preprocess" / reference.artifact_id / "data"
-    # Killed (SIGKILL) right after the first pair of the second log: one log done (4 pairs), one half-written.
-    killed = subprocess.run(command, capture_output=True, text=True, env={**os.environ, FAULT_VARIABLE: "pair-written:5"})
+    # Killed (SIGKILL) right after the first group of the second log: one log done (5 sweeps), one half-written.
+    killed = subprocess.run(command, capture_output=True, text=True, env={**os.environ, FAULT_VARIABLE: "group-written:6"})
     assert killed.returncode == -signal.SIGKILL, killed.stderr[-2000:]
 
     artifact = store / "preprocess" / reference.artifact_id
@@ -68,7 +68,7 @@ def test_temporaries_a_killed_run_left_go_when_the_stage_next_runs(make_dataset:
     data_dir = first.artifact_path / "data"
     command = [sys.executable, "-m", "deflow_pipeline", "--store", str(store), "--data-manifest", str(manifest),
                "preprocess", "--dataset", "synthetic", "--split", "val", "--force"]  # fmt: skip
-    killed = subprocess.run(command, capture_output=True, text=True, env={**os.environ, FAULT_VARIABLE: "pair-written:5"})
+    killed = subprocess.run(command, capture_output=True, text=True, env={**os.environ, FAULT_VARIABLE: "group-written:6"})
     assert killed.returncode == -signal.SIGKILL, killed.stderr[-2000:]
     (left,) = data_dir.glob(".log-1.h5.tmp-*")
     aged = data_dir / ".log-2.h5.tmp-0a1b2c3d"  # named as an older version named them: no writer recorded

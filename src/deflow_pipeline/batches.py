@@ -1,4 +1,5 @@
-"""Training data: frame pairs from a preprocess artifact, batched without padding, in a seeded order.
+"""Training data: frame pairs (or windows of N frames) from a preprocess artifact, batched without padding, in a
+seeded order.
 
 HDF5 files are opened lazily inside each process that reads them (DataLoader workers included), never
 before a fork. A batch is ragged: points of all pairs concatenated, with a per-point pair index.
@@ -25,6 +26,8 @@ from deflow_pipeline.contracts.pairs import (
     open_pairs_file,
     read_index,
     read_pair,
+    read_window,
+    window_pairs,
 )
 from deflow_pipeline.contracts.pseudolabels import open_pseudolabels_file, read_pair_pseudolabels
 from deflow_pipeline.errors import InputError, PipelineError
@@ -64,6 +67,9 @@ class PairBatch:
     keys: list[tuple[str, str]]  # (log_id, group) of each pair
     labels: BatchLabels | None = None
     clusters: BatchClusters | None = None
+    #: Windows of N frames: the N-2 frames before pc0, oldest first, each ``(points (M, 3), pair index (M,))`` in
+    #: the ego frame of t1 (``contracts.pairs.read_window``); empty for pairs.
+    history: tuple[tuple[Tensor, Tensor], ...] = ()
 
     def to(self, device: torch.device | str) -> PairBatch:
         return _moved(self, device)
@@ -86,6 +92,8 @@ def _moved(record: Any, device: torch.device | str) -> Any:
         value = getattr(record, item.name)
         if isinstance(value, Tensor):
             value = value.to(device, non_blocking=True)
+        elif item.name == "history":
+            value = tuple((points.to(device, non_blocking=True), batch.to(device, non_blocking=True)) for points, batch in value)
         elif isinstance(value, (BatchLabels, BatchClusters)):
             value = _moved(value, device)
         values[item.name] = value
@@ -101,16 +109,21 @@ class PairDataset(Dataset[dict[str, Any]]):
     """
 
     def __init__(self, artifact_path: Path, parts: Collection[PairPart] = LABELS_ONLY, pseudolabels: Path | None = None,
-                 logs: Collection[str] | None = None) -> None:
+                 logs: Collection[str] | None = None, num_frames: int = 2, whole_windows: bool = True) -> None:
         """``parts``: what to read of each pair beyond its points (:func:`~deflow_pipeline.contracts.pairs.read_pair`):
         training its labels, validation everything, inference and self-supervised training nothing.
-        ``pseudolabels``: a pseudolabel artifact of these pairs, read beside them; ``logs``: only these logs' pairs."""
+        ``pseudolabels``: a pseudolabel artifact of these pairs, read beside them; ``logs``: only these logs' pairs.
+        ``num_frames`` > 2 reads windows (the pair and its N-2 frames of history); ``whole_windows``: only the pairs
+        whose window lies inside its log (training's rule), else every pair, history repeating at a log's start."""
         self.artifact_path = Path(artifact_path)
         self.parts = frozenset(parts)
         self.pseudolabels = Path(pseudolabels) if pseudolabels is not None else None
+        self.num_frames = num_frames
         index = read_index(self.artifact_path)
         if logs is not None:  # only these logs' pairs (those an incomplete pseudolabel artifact has labels for)
             index = index[index["log_id"].astype(str).isin(set(logs))].reset_index(drop=True)
+        if num_frames > 2 and whole_windows:
+            index = window_pairs(index, num_frames)
         self.files, file_numbers = np.unique(np.asarray(index["file"], dtype=str), return_inverse=True)
         self.file_numbers = file_numbers.astype(np.int32)
         self.groups = np.asarray(index["group"], dtype=np.bytes_)
@@ -143,8 +156,15 @@ class PairDataset(Dataset[dict[str, Any]]):
         return read_pair(self.artifact_path / relative, group, self._handle(relative), parts=self.parts)
 
     def __getitem__(self, index: int) -> dict[str, Any]:
-        pair = self.pair(index)
-        sample = pair_sample(pair)
+        if self.num_frames > 2:
+            relative, group = str(self.files[self.file_numbers[index]]), self.groups[index].decode()
+            window = read_window(self.artifact_path / relative, group, self.num_frames, self._handle(relative), parts=self.parts)
+            pair = window.pair
+            sample = pair_sample(pair)
+            sample["history"] = [frame.points_ego1_m for frame in window.history]
+        else:
+            pair = self.pair(index)
+            sample = pair_sample(pair)
         if self.pseudolabels is not None:
             relative = str(self.files[self.file_numbers[index]])
             labels = read_pair_pseudolabels(self.pseudolabels / relative, pair.group_name, self._handle(relative, self.pseudolabels),
@@ -155,8 +175,9 @@ class PairDataset(Dataset[dict[str, Any]]):
 
 def pair_sample(pair: FramePair) -> dict[str, Any]:
     """What :func:`collate_pairs` takes: one pair and the parts it was read with (plain data: it crosses from a
-    DataLoader worker by pickle)."""
-    return {"key": (pair.log_id, pair.group_name), "pair": pair, "clusters": None}
+    DataLoader worker by pickle). The pair's points in the ego frame of t1 are made here, in the worker."""
+    pair.pc0_ego1_m, pair.pc1_ego1_m  # noqa: B018 (cached on the pair: computed by the worker, not the training process)
+    return {"key": (pair.log_id, pair.group_name), "pair": pair, "clusters": None, "history": []}
 
 
 def collate_pairs(samples: list[dict[str, Any]]) -> PairBatch:
@@ -175,6 +196,9 @@ def collate_pairs(samples: list[dict[str, Any]]) -> PairBatch:
     pc0, pc1 = [pair.pc0_ego1_m for pair in pairs], [pair.pc1_ego1_m for pair in pairs]
     labels = [pair.labels for pair in pairs]
     clusters = [sample.get("clusters") for sample in samples]
+    depth = min(len(sample.get("history", [])) for sample in samples)
+    history = tuple((cat(frames := [sample["history"][k] for sample in samples], torch.float32), batch_index(frames))
+                    for k in range(depth))
     return PairBatch(
         pc0=cat(pc0, torch.float32),
         pc0_batch=batch_index(pc0),
@@ -192,6 +216,7 @@ def collate_pairs(samples: list[dict[str, Any]]) -> PairBatch:
             pc0=cat([part[0] for part in clusters if part], torch.int64),
             pc1=cat([part[1] for part in clusters if part], torch.int64),
         ) if all(part is not None for part in clusters) else None,
+        history=history,
     )
 
 

@@ -1,11 +1,13 @@
 """Declared datasets (``data_manifest.yaml``): where each lives, its splits and logs, and shards of a split.
 
-Two kinds, both laid out as AV2's sensor dataset, ``<root>/sensor/<split>/<log_id>/``:
-- ``av2-sensor``: AV2 data on disk; relative roots resolve against the manifest file's folder, so the
-  manifest works from any working directory.
-- ``synthetic``: logs made by ``deflow-pipeline synth`` from the entry's ``generator`` settings. Their root
-  is the synth artifact in the store, ``<store>/synth/<id>/``, so generated data is versioned like any stage
-  output and found again from the settings alone.
+Three kinds:
+- ``av2-sensor``: AV2 data on disk, laid out as AV2's sensor dataset, ``<root>/sensor/<split>/<log_id>/``;
+  relative roots resolve against the manifest file's folder, so the manifest works from any working directory.
+- ``synthetic``: logs in that layout made by ``deflow-pipeline synth`` from the entry's ``generator`` settings.
+  Their root is the synth artifact in the store, ``<store>/synth/<id>/``, so generated data is versioned like
+  any stage output and found again from the settings alone.
+- ``osf-h5``: AV2 preprocessed by the authors' code (or ``deflow-pipeline export-osf``), one file per log,
+  ``<root>/<split>/<log_id>.h5`` (``deflow_pipeline.labelling.osf_pairs``); a log's "folder" is its file.
 A dataset's *identity* (what artifact ids hash) is its name, kind, declared version, split, declared log
 list and, for synthetic data, the generator's artifact id; never its root: the same data mounted at another
 path on a cluster node gives the same artifact ids.
@@ -39,8 +41,10 @@ LOG_ID_PATTERN = SAFE_NAME_PATTERN
 
 class _DatasetEntry(StrictModel):
 
-    kind: Literal["av2-sensor", "synthetic"]
+    kind: Literal["av2-sensor", "synthetic", "osf-h5"]
     root: str | None = None
+    #: osf-h5 only: the frame of the files' points where a file does not say (their released data: up_lidar).
+    points_frame: Literal["ego", "up_lidar"] | None = None
     version: str = "1"
     description: str = ""
     splits: list[str] | None = Field(None, min_length=1)
@@ -59,9 +63,11 @@ class _DatasetEntry(StrictModel):
         if unsafe:
             raise ValueError(f"split name(s) {', '.join(map(repr, unsafe))}: letters, digits, '.', '_' and '-' only, "
                              "not starting with '.' (a split is a folder)")
-        if self.kind == "av2-sensor":
+        if self.points_frame is not None and self.kind != "osf-h5":
+            raise ValueError("'points_frame' is only for osf-h5 datasets (AV2 sweeps are in the ego frame)")
+        if self.kind in ("av2-sensor", "osf-h5"):
             if self.root is None or self.splits is None:
-                raise ValueError("an av2-sensor dataset needs 'root' and 'splits'")
+                raise ValueError(f"an {self.kind} dataset needs 'root' and 'splits'")
             if self.generator is not None:
                 raise ValueError("'generator' is only for synthetic datasets")
         else:
@@ -101,6 +107,7 @@ class Dataset:
     declared_logs: dict[str, tuple[str, ...]]
     manifest_path: Path
     generator: SynthConfig | None = None
+    points_frame: str | None = None  # osf-h5: declared for files that do not say
 
     def require_generator(self) -> SynthConfig:
         """A synthetic dataset's generator settings; for any other dataset, an error naming the manifest."""
@@ -123,7 +130,7 @@ class Dataset:
 
     def split_dir(self, split: str) -> Path:
         self.check_split(split)
-        return self.root / "sensor" / split
+        return self.root / split if self.kind == "osf-h5" else self.root / "sensor" / split
 
     def check_split(self, split: str) -> None:
         if split not in self.splits:
@@ -138,7 +145,10 @@ class Dataset:
     def identity(self, split: str) -> dict[str, Any]:
         """What artifact ids hash for this dataset split: everything but the root."""
         self.check_split(split)
+        # osf-h5 adds its declared frame (it changes what the points mean); the other kinds keep their ids.
+        declared = {"points_frame": self.points_frame} if self.kind == "osf-h5" else {}
         return {
+            **declared,
             "name": self.name,
             "kind": self.kind,
             "version": self.version,
@@ -152,7 +162,7 @@ class Dataset:
         """The split's logs, sorted by id.
 
         Declared log lists are taken as given (a missing or malformed one fails later, as that log's error);
-        otherwise every non-hidden folder of the split is a log.
+        otherwise every non-hidden folder of the split is a log (of an osf-h5 split: every ``<log_id>.h5``).
         """
         split_dir = self.split_dir(split)
         if not split_dir.is_dir():
@@ -160,6 +170,11 @@ class Dataset:
                 f"{self.manifest_path}: dataset '{self.name}' split '{split}': folder {split_dir} does not exist"
             )
         declared = self.declared_logs.get(split)
+        if self.kind == "osf-h5":
+            names = sorted(set(declared)) if declared else sorted(
+                entry.name[: -len(".h5")] for entry in os.scandir(split_dir)
+                if entry.is_file() and entry.name.endswith(".h5") and not entry.name.startswith("."))
+            return [LogEntry(log_id=name, log_dir=split_dir / f"{name}.h5") for name in names]
         if declared:
             names = sorted(set(declared))
         else:
@@ -205,6 +220,7 @@ def load_datasets(path: Path | str | None = None, store: Store | None = None) ->
             declared_logs={split: tuple(logs) for split, logs in entry.logs.items()},
             manifest_path=manifest_path,
             generator=entry.generator,
+            points_frame=entry.points_frame,
         )
         if entry.generator is not None:
             root = store.root / SYNTH_STAGE / dataset.synth_spec.artifact_id

@@ -3,7 +3,8 @@
 ``DEFLOW_FAULT=<point>:<n>`` makes the process kill itself with SIGKILL (no handler, no cleanup, as the kernel
 would) the n-th time it passes ``<point>``:
 
-- ``pair-written``: a pair's group was written into a per-log file that is not yet complete (its temporary);
+- ``group-written``: a group (a sweep, a prediction, pseudo-labels) was written into a per-log file that is not yet
+  complete (its temporary);
 - ``checkpoint-saved``: a training's ``last.pt`` was saved.
 
 So a test kills a run at an exact place instead of polling files and racing the machine's load. Unset (as it
@@ -17,7 +18,7 @@ import signal
 from collections import Counter
 
 FAULT_VARIABLE = "DEFLOW_FAULT"
-FAULT_POINTS = ("pair-written", "checkpoint-saved")
+FAULT_POINTS = ("group-written", "checkpoint-saved")
 _passed: Counter[str] = Counter()
 
 

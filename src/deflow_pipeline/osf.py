@@ -14,7 +14,7 @@ per sweep of the log in time order, named by its ``timestamp_ns``; ``index_total
 ``flow``                 float32 N×3  labelled sweeps with a successor: **total** flow to the next sweep, av2's
                                       own float32 labels (what its annotation files hold), ego frame t0 → t1
 ``flow_is_valid``, ``flow_category_indices``, ``flow_instance_id``  bool, uint8, int16 N (0: no object)
-``ego_motion``           float32 4×4  ``ego1_SE3_ego0``, the exact composition of the poses, as float32
+``ego_motion``           float32 4×4  ``ego1_SE3_ego0`` as av2 composes it (float32 poses), which its labels use
 ``eval_mask``            bool N×1     val/test pairs av2 evaluates: the official mask archive's, or av2's rule
 ======================== ============ ======================================================================
 
@@ -29,10 +29,10 @@ given only to points of a cuboid whose track is annotated at the next sweep too.
 from __future__ import annotations
 
 import pickle
-from collections.abc import Iterable, Iterator, Sequence
-from dataclasses import dataclass, field
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import h5py
 import numpy as np
@@ -43,36 +43,16 @@ from deflow_pipeline.contracts.av2log import AV2Log, ego_SE3_sensor, read_lidar_
 from deflow_pipeline.contracts.mask_archive import check_mask_file
 from deflow_pipeline.errors import InputError, PipelineError
 from deflow_pipeline.labelling.av2_rigid import ego1_SE3_ego0_float32, rigid_flow_float32
-from deflow_pipeline.labelling.frame_pairs import PairRecipe, PreparedSweep, prepare_sweep
+from deflow_pipeline.labelling.frame_pairs import InstanceIds, PairRecipe, PreparedSweep, prepare_sweep
 from deflow_pipeline.labelling.labels import scene_flow_labels
+from deflow_pipeline.labelling.osf_pairs import POINTS_FRAME_ATTR, WRITER, WRITER_ATTR, OsfPointsFrame
 from deflow_pipeline.metrics.official import EVAL_RANGE_M, official_subset
 from deflow_pipeline.store import InputArtifact, atomic_path
 from deflow_pipeline.version import code_version
 from deflow_pipeline.workspace import Workspace
 
-OsfPointsFrame = Literal["ego", "up_lidar"]
-#: The root attributes of a file this project wrote: its writer, and the frame of its points.
-WRITER_ATTR, POINTS_FRAME_ATTR = "written_by", "points_frame"
-WRITER = "deflow-pipeline export-osf"
 UP_LIDAR: OsfPointsFrame = "up_lidar"
 INDEX_TOTAL, INDEX_FLOW, INDEX_EVAL = "index_total.pkl", "index_flow.pkl", "index_eval.pkl"
-
-
-@dataclass
-class InstanceIds:
-    """A log's track uuids as the authors number them: 1 + the order of first annotation (0: no object)."""
-
-    ids: dict[str, int] = field(default_factory=dict)
-
-    def see(self, tracks: Sequence[str]) -> None:
-        for track in tracks:
-            self.ids.setdefault(track, len(self.ids) + 1)
-
-    def of(self, track_index: NDArray[np.int32], tracks: Sequence[str]) -> NDArray[np.int16]:
-        lookup = np.array([0, *(self.ids[track] for track in tracks)], dtype=np.int64)
-        if lookup.max() > np.iinfo(np.int16).max:
-            raise PipelineError(f"{len(self.ids)} tracks in one log: more than int16 instance ids hold")
-        return lookup[track_index + 1].astype(np.int16)
 
 
 def _points_in_frame(prepared: PreparedSweep, ego_SE3_lidar: Any | None) -> NDArray[np.float32]:
@@ -118,7 +98,9 @@ def log_groups(log: AV2Log, recipe: PairRecipe, points_frame: OsfPointsFrame, ev
                 "flow_is_valid": labels.is_valid,
                 "flow_category_indices": labels.category_index,
                 "flow_instance_id": instances.of(labels.track_index, labels.tracks),
-                "ego_motion": ego1_SE3_ego0.as_matrix().astype(np.float32),
+                # av2's float32 ego motion, the one its labels' rigid part was made with: flow − (ego_motion·p − p)
+                # is then the residual av2's own files imply, and an import of this file scores as the original.
+                "ego_motion": ego1_SE3_ego0_av2,
             })
         if following is not None and t0 in evaluated:
             if eval_masks is not None:

@@ -117,6 +117,26 @@ def resolve_data(reference: str, workspace: Workspace) -> InputArtifact:
     raise ConfigError(f"data {reference!r}: give a preprocess artifact id or DATASET/SPLIT, e.g. demo/train")
 
 
+def data_points_frame(data: InputArtifact) -> str:
+    """The frame of a preprocess artifact's points, from its logs' records: ``ego`` (AV2 and synthetic logs,
+    ego-frame imports) or ``up_lidar`` (an import of the authors' released files); one frame per artifact."""
+    frames = {str(state.details.get("points_frame", "ego")) for state in data.manifest.items.values()
+              if state.status == ItemStatus.DONE}
+    if len(frames) > 1:
+        raise InputError(data.path / "manifest.json", f"its logs' points are in different frames ({', '.join(sorted(frames))}): "
+                                                      "declare the files of each frame as a dataset of their own")
+    return frames.pop() if frames else "ego"
+
+
+def points_offset_m(checkpoint_frame: str, data_frame: str) -> tuple[float, float, float]:
+    """What to subtract from the data's points before a model whose weights expect ``checkpoint_frame``: the
+    upper lidar sits at ``UP_LIDAR_IN_EGO_M`` in the ego frame (the authors' frame quirk is a shift of the origin)."""
+    if checkpoint_frame == data_frame:
+        return (0.0, 0.0, 0.0)
+    sign = 1.0 if checkpoint_frame == "up_lidar" else -1.0
+    return (sign * UP_LIDAR_IN_EGO_M[0], sign * UP_LIDAR_IN_EGO_M[1], sign * UP_LIDAR_IN_EGO_M[2])
+
+
 def resolve_pseudolabels(config: TrainConfig, train: InputArtifact, workspace: Workspace) -> InputArtifact | None:
     """A SeFlow run's pseudo-labels of its train data: the artifact ``pseudolabels`` names, or the one the default
     pseudolabel settings make from ``train``; None for other losses."""
@@ -200,6 +220,9 @@ def train_artifact_id(config: TrainConfig, workspace: Workspace) -> str:
     return train_artifact_spec(config, workspace).artifact_id
 
 
+FRAME_NAMES = {"ego": "ego frame", "up_lidar": "upper lidar's frame"}
+
+
 def init_checkpoint(config: TrainConfig, workspace: Workspace) -> PredictorReference | None:
     """The checkpoint ``init_from`` names, checked to fit ``config.model`` and the frame training feeds it."""
     if config.init_from is None:
@@ -208,10 +231,12 @@ def init_checkpoint(config: TrainConfig, workspace: Workspace) -> PredictorRefer
     where = f"init_from {config.init_from!r}"
     if init.model_config is None:
         raise ConfigError(f"{where}: the ego-motion baseline has no weights; give a checkpoint")
-    if init.identity.get("points_frame", "ego") != "ego":
-        raise ConfigError(f"{where}: its weights expect points in the upper lidar's frame, and training feeds the ego "
-                          "frame; to fine-tune it in the ego frame anyway (its first steps then learn the 1.35 m shift), "
-                          "import the authors' checkpoint again with --points-frame ego")
+    data_frame = data_points_frame(resolve_data(config.train_data, workspace))
+    weights_frame = init.identity.get("points_frame", "ego")
+    if weights_frame != data_frame:
+        raise ConfigError(f"{where}: its weights expect points in the {FRAME_NAMES[weights_frame]}, and the training data "
+                          f"holds them in the {FRAME_NAMES[data_frame]}; to fine-tune it on this data anyway (its first steps "
+                          f"then learn the 1.35 m shift), import the authors' checkpoint again with --points-frame {data_frame}")
     theirs, ours = init.model_config.model_dump(mode="json"), config.model.model_dump(mode="json")
     if theirs != ours:
         differing = ", ".join(f"model.{key} {ours[key]!r} (checkpoint: {theirs[key]!r})" for key in ours if ours[key] != theirs.get(key))
@@ -284,9 +309,10 @@ class PredictorReference:
         return (x_min + dx, x_max + dx, y_min + dy, y_max + dy)
 
 
-def describe_predictor(reference: str, workspace: Workspace | None = None) -> PredictorReference:
+def describe_predictor(reference: str, workspace: Workspace | None = None, data_frame: str = "ego") -> PredictorReference:
     """The predictor a reference names (the baseline, a train artifact, a pipeline file, a file), its checkpoint's
-    content checked against what its training recorded; ``inference.predictor.resolve_predictor`` loads the model."""
+    content checked against what its training recorded; ``inference.predictor.resolve_predictor`` loads the model.
+    ``data_frame``: the frame of the points it will be given (:func:`data_points_frame`), for its offset."""
     workspace = workspace or Workspace.at()
     found = resolve_checkpoint(reference, workspace)
     if found.path is None:
@@ -306,7 +332,7 @@ def describe_predictor(reference: str, workspace: Workspace | None = None) -> Pr
     identity = {"kind": "checkpoint", "sha256": sha256, "model_config": header.model_config, "points_frame": header.points_frame}
     kind = "deflow" if model_config.decoder == "gru" else "fastflow3d"
     return PredictorReference(found.label if found.named else f"{kind}@{found.label}", identity, found.path, train_artifact,
-                              model_config, UP_LIDAR_IN_EGO_M if header.points_frame == "up_lidar" else (0.0, 0.0, 0.0))
+                              model_config, points_offset_m(header.points_frame, data_frame))
 
 
 def _checkpoint_sha256(path: Path) -> str:

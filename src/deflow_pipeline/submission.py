@@ -33,6 +33,7 @@ from deflow_pipeline.errors import InputError, PipelineError
 from deflow_pipeline.geometry import SweepRows
 from deflow_pipeline.labelling.av2_rigid import rigid_flow_float32
 from deflow_pipeline.labelling.labels import DYNAMIC_THRESHOLD_M
+from deflow_pipeline.labelling.osf_pairs import read_osf_sweep
 from deflow_pipeline.metrics.official import GroundTruthRows, SubmittedRows, official_subset, submission_rows
 from deflow_pipeline.metrics.scoring import evaluation_points_of
 from deflow_pipeline.store import atomic_path
@@ -72,11 +73,11 @@ def write_submission_file(
         if full_flow_m is None:
             raise PipelineError("official masks cover ground points too: the full flow is needed (full_flow: true)")
         with zipfile.ZipFile(official_masks) as masks:
-            mask = pd.read_feather(masks.open(f"{pair.log_id}/{pair.timestamp_ns_0}.feather")).to_numpy().astype(bool).ravel()
-        if len(mask) != pair.num_points_raw_0:
-            raise InputError(official_masks, f"mask of {pair.log_id}/{pair.timestamp_ns_0} has {len(mask)} rows, "
-                                             f"the sweep {pair.num_points_raw_0}")
-        residual_raw = np.zeros((pair.num_points_raw_0, 3), dtype=np.float32)
+            mask = pd.read_feather(masks.open(f"{pair.log_id}/{pair.sweep0.timestamp_ns}.feather")).to_numpy().astype(bool).ravel()
+        if len(mask) != pair.sweep0.num_points_raw:
+            raise InputError(official_masks, f"mask of {pair.log_id}/{pair.sweep0.timestamp_ns} has {len(mask)} rows, "
+                                             f"the sweep {pair.sweep0.num_points_raw}")
+        residual_raw = np.zeros((pair.sweep0.num_points_raw, 3), dtype=np.float32)
         residual_raw[pair.pc0_index] = residual_m
         rows = SubmittedRows(full_flow_m[mask].astype(np.float16),
                              np.linalg.norm(residual_raw[mask], axis=1) >= DYNAMIC_THRESHOLD_M)
@@ -85,20 +86,25 @@ def write_submission_file(
         # The rows the evaluation scores for this residual (one definition: official.submission_rows); pc0_index
         # is ascending, so they are in file order, as av2's mask.
         rows = submission_rows(points, residual_m)
-        mask = np.zeros(pair.num_points_raw_0, dtype=bool)
+        mask = np.zeros(pair.sweep0.num_points_raw, dtype=bool)
         mask[pair.pc0_index[points.evaluated]] = True
-        pd.DataFrame({"mask": mask}).to_feather(masks_dir / f"{pair.timestamp_ns_0}.feather")
+        pd.DataFrame({"mask": mask}).to_feather(masks_dir / f"{pair.sweep0.timestamp_ns}.feather")
     # av2's writer puts the file at <output_dir>/<log_id>/<timestamp>.feather: aim it at our temporary folder.
-    write_output_file(rows.flow_m, rows.is_dynamic, (submission_dir.name, pair.timestamp_ns_0), submission_dir.parent)
+    write_output_file(rows.flow_m, rows.is_dynamic, (submission_dir.name, pair.sweep0.timestamp_ns), submission_dir.parent)
 
 
 def full_flow(pair: FramePair, residual_m: np.ndarray, raw_split_dir: Path) -> np.ndarray:
     """AV2's full flow of every row of sweep file t0: av2's float32 rigid flow for all (as its annotation files
-    have it), plus the residual for the kept points, in float32 (what the submission files then hold as float16)."""
-    path = raw_split_dir / pair.log_id / LIDAR_SUBDIR / f"{pair.timestamp_ns_0}.feather"
-    sweep = read_lidar_sweep(path, pair.timestamp_ns_0)
-    if sweep.num_points_raw != pair.num_points_raw_0:
-        raise InputError(path, f"has {sweep.num_points_raw} rows, but the pair was made from {pair.num_points_raw_0}: "
+    have it), plus the residual for the kept points, in float32 (what the submission files then hold as float16).
+    ``raw_split_dir``: an AV2 split folder, or an osf-h5 split folder (``<log_id>.h5``, the sweep its group's lidar)."""
+    imported = raw_split_dir / f"{pair.log_id}.h5"
+    if imported.is_file():
+        path, sweep = imported, read_osf_sweep(imported, pair.sweep0.timestamp_ns)
+    else:
+        path = raw_split_dir / pair.log_id / LIDAR_SUBDIR / f"{pair.sweep0.timestamp_ns}.feather"
+        sweep = read_lidar_sweep(path, pair.sweep0.timestamp_ns)
+    if sweep.num_points_raw != pair.sweep0.num_points_raw:
+        raise InputError(path, f"has {sweep.num_points_raw} rows, but the pair was made from {pair.sweep0.num_points_raw}: "
                                "the raw data changed since preprocessing")
     full = np.full((sweep.num_points_raw, 3), np.nan, dtype=np.float32)
     full[sweep.row_index] = rigid_flow_float32(pair.ego1_SE3_ego0_av2, sweep.xyz_ego_m, SweepRows(sweep.row_index, sweep.num_points_raw))

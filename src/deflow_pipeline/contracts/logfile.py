@@ -2,7 +2,8 @@
 (infer), pseudo-labels (pseudolabel). Each is a :class:`LogFileFormat`, and this module is all of them share:
 
 - a file per log, its attributes first (``schema_version`` among them, written here), then a group per frame
-  pair named by t0's timestamp_ns in time order, then ``num_pairs`` from the groups;
+  pair (the preprocessed store: per sweep, a pair's group being its t0's) named by t0's timestamp_ns in time
+  order, then ``num_pairs`` from the groups;
 - every array a single chunk with one compression default (:data:`DEFAULT_COMPRESSION`, Blosc2 LZ4 with
   shuffle), empty arrays stored plainly (filters refuse empty chunks), no creation times (the same content
   gives the same bytes);
@@ -45,8 +46,9 @@ class LogFileFormat:
         with h5py.File(path, "w", track_order=True) as handle:
             for key, value in sorted({**file_attrs, "schema_version": self.schema_version}.items()):
                 handle.attrs[key] = value
-            yield LogFileWriter(handle, dataset_options(compression, compression_level))
-            handle.attrs["num_pairs"] = len(handle)
+            writer = LogFileWriter(handle, dataset_options(compression, compression_level))
+            yield writer
+            handle.attrs["num_pairs"] = writer.num_pairs
 
     def open(self, path: Path) -> h5py.File:
         """Open a file read-only; refuse it unless it is of this contract's schema version."""
@@ -75,11 +77,14 @@ class LogFileWriter:
 
     def __init__(self, handle: h5py.File, options: dict[str, Any]) -> None:
         self._handle, self._options = handle, options
+        self.num_pairs = 0
 
     def add(self, group_name: str, arrays: Mapping[str, NDArray[Any]], attrs: Mapping[str, int] = {},
-            subgroups: Mapping[str, Mapping[str, NDArray[Any]]] = {}, small: Mapping[str, NDArray[Any]] = {}) -> None:
+            subgroups: Mapping[str, Mapping[str, NDArray[Any]]] = {}, small: Mapping[str, NDArray[Any]] = {},
+            is_pair: bool = True) -> None:
         """A pair's group: ``arrays`` compressed, then ``subgroups`` of arrays, then ``small`` ones uncompressed
-        (a pose matrix gains nothing from a filter), then integer ``attrs``."""
+        (a pose matrix gains nothing from a filter), then integer ``attrs``. ``is_pair``: False for a log's last
+        sweep, which starts no pair."""
         group = self._handle.create_group(group_name, track_order=True)
         for name, array in arrays.items():
             create_dataset(group, name, array, self._options)
@@ -91,7 +96,8 @@ class LogFileWriter:
             group.create_dataset(name, data=array, track_times=False)
         for name, value in attrs.items():
             group.attrs[name] = np.int64(value)
-        fault_point("pair-written")
+        self.num_pairs += is_pair
+        fault_point("group-written")
 
 
 def dataset_options(compression: Compression = DEFAULT_COMPRESSION, compression_level: int = 1) -> dict[str, Any]:

@@ -1,14 +1,19 @@
-"""The HDF5 frame-pair contract between preprocess and every later stage (see docs/hdf5-schema.md).
+"""The preprocessed store between preprocess and every later stage: one HDF5 file per log, a group per sweep
+(docs/hdf5-schema.md), read as frame pairs and as windows of N frames.
 
-One file per log, ``<log_id>.h5``; one group per consecutive sweep pair, named by t0's timestamp_ns.
-``index.parquet`` beside the files lists every pair (its file, group, timestamps and point counts), so a
-reader need not open each file to know what an artifact holds.
+Each sweep is stored once: its non-ground points as the sweep file holds them, their raw rows and its pose;
+a sweep with a successor also holds its labels towards that successor and the ego motion to it. A pair is a
+sweep and its successor (:func:`read_pair`); a window of N frames at sweep k is sweeps k-(N-2) .. k, k+1, every
+one moved into the ego frame of k+1 (:func:`read_window`). ``index.parquet`` beside the files lists every pair
+(its file, group, timestamps, point counts and position in its log), so a reader need not open each file to know
+what an artifact holds, nor which windows a given N allows (:func:`window_pairs`).
 Bump :data:`PAIRS_SCHEMA_VERSION` whenever a dataset's name, dtype, frame or meaning changes: the version is
 part of every preprocess artifact id, so old and new files are never mixed.
 """
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Collection, Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -60,6 +65,9 @@ class PairLabels:
     flow_residual_m: NDArray[np.float32]  # (N0, 3) metres per pair
     is_valid: NDArray[np.bool_]  # (N0,) False: in a cuboid whose track ends at t0
     category: NDArray[np.uint8]  # (N0,) av2's category index, 0 = background
+    #: (N0,) the cuboid's track as a per-log integer (1 + the order the log's tracks are first annotated, as the
+    #: authors number them), 0 for none; only points of a track annotated at t1 too. None: read without it.
+    instance_id: NDArray[np.int16] | None = None
 
 
 @dataclass(frozen=True)
@@ -80,28 +88,62 @@ NO_PARTS: frozenset[PairPart] = frozenset()
 
 
 @dataclass(frozen=True)
+class SweepRecord:
+    """One sweep as the store holds it: its non-ground points in its own frame, where they sit in the sweep
+    file, and its pose. Metres."""
+
+    timestamp_ns: int
+    #: (N, 3) non-ground points as the source holds them: float16 from an AV2 sweep file (its own values), float32
+    #: from an import whose values float16 cannot hold; the sweep's own frame (``points_frame`` of the artifact).
+    points_m: NDArray[np.float16] | NDArray[np.float32]
+    row_index: NDArray[np.int32]  # (N,) row of each point in the sweep file
+    city_SE3_ego: NDArray[np.float64]  # (4, 4) the sweep's pose, float64
+    num_points_raw: int  # rows of the sweep file
+    num_points_nonfinite: int = 0  # rows dropped for NaN/inf coordinates
+
+    @property
+    def rows(self) -> SweepRows:
+        """Where the points sit in the sweep file (av2's arithmetic runs over whole sweeps)."""
+        return SweepRows(self.row_index, self.num_points_raw)
+
+
+@dataclass(frozen=True)
 class FramePair:
-    """One frame pair: its points and poses, and the parts it was read with (None: not stored, an unlabelled
-    split, or not asked for). Points are in the ego frame of t1 unless named ``_ego0``; metres; flows are metres
-    per pair (about 0.1 s)."""
+    """One frame pair: two consecutive sweeps of a log, the ego motion between them, and the parts it was read
+    with (None: not stored, an unlabelled split, or not asked for). ``pc0``/``pc1`` are the two sweeps' points in
+    the ego frame of t1; metres; flows are metres per pair (about 0.1 s)."""
 
     log_id: str
-    timestamp_ns_0: int
-    timestamp_ns_1: int
-    pc0_ego0_m: NDArray[np.float16]  # (N0, 3) non-ground points of t0: the sweep file's own values, ego frame t0
-    pc0_ego1_m: NDArray[np.float32]  # (N0, 3) the same, moved by ego1_SE3_ego0
-    pc1_ego1_m: NDArray[np.float32]  # (N1, 3) non-ground points of t1
-    pc0_index: NDArray[np.int32]  # (N0,) row of each pc0 point in sweep file t0
-    pc1_index: NDArray[np.int32]  # (N1,) row of each pc1 point in sweep file t1
+    sweep0: SweepRecord
+    sweep1: SweepRecord
     ego1_SE3_ego0: NDArray[np.float64]  # (4, 4) exact composition of the poses
     ego1_SE3_ego0_av2: NDArray[np.float32]  # (4, 4) av2's float32 composition (its rigid flow, submissions)
-    num_points_raw_0: int
-    num_points_raw_1: int
-    num_points_nonfinite_0: int = 0
-    num_points_nonfinite_1: int = 0
     labels: PairLabels | None = None
     av2_truth: Av2Truth | None = None  # labelled pairs
     challenge2024: Challenge2024Points | None = None  # labelled pairs
+
+    @property
+    def pc0_ego0_m(self) -> NDArray[np.floating]:
+        """(N0, 3) sweep t0's points as stored, ego frame t0 (av2's range tests and rigid flow start here)."""
+        return self.sweep0.points_m
+
+    @functools.cached_property
+    def pc0_ego1_m(self) -> NDArray[np.float32]:
+        """(N0, 3) sweep t0's points moved by ``ego1_SE3_ego0`` (:func:`moved_points`)."""
+        return moved_points(self.ego1_SE3_ego0, self.sweep0.points_m)
+
+    @functools.cached_property
+    def pc1_ego1_m(self) -> NDArray[np.float32]:
+        """(N1, 3) sweep t1's points, float32 (exactly the stored values)."""
+        return self.sweep1.points_m.astype(np.float32)
+
+    @property
+    def pc0_index(self) -> NDArray[np.int32]:
+        return self.sweep0.row_index
+
+    @property
+    def pc1_index(self) -> NDArray[np.int32]:
+        return self.sweep1.row_index
 
     @property
     def is_labelled(self) -> bool:
@@ -128,35 +170,65 @@ class FramePair:
 
     @property
     def group_name(self) -> str:
-        return str(self.timestamp_ns_0)
+        return str(self.sweep0.timestamp_ns)
 
     @property
     def pc0_rows(self) -> SweepRows:
         """Where pc0's points sit in sweep file t0 (av2's arithmetic runs over whole sweeps)."""
-        return SweepRows(self.pc0_index, self.num_points_raw_0)
+        return self.sweep0.rows
 
     def rigid_flow_m(self, points_ego0_m: NDArray[np.floating]) -> NDArray[np.float64]:
         """Ego-motion flow ``ego1_SE3_ego0·p − p`` of points in ego frame t0."""
         return SE3.from_matrix(self.ego1_SE3_ego0).transform_points(points_ego0_m) - points_ego0_m
 
-    def index_row(self) -> dict[str, Any]:
+    def index_row(self, position: int) -> dict[str, Any]:
+        """The pair's row of the index; ``position``: t0's place among its log's sweeps (0 for the first)."""
         return {
             "log_id": self.log_id,
             "group": self.group_name,
-            "timestamp_ns_0": self.timestamp_ns_0,
-            "timestamp_ns_1": self.timestamp_ns_1,
-            "num_points_0": int(len(self.pc0_ego1_m)),
-            "num_points_1": int(len(self.pc1_ego1_m)),
-            "num_points_raw_0": self.num_points_raw_0,
-            "num_points_raw_1": self.num_points_raw_1,
+            "timestamp_ns_0": self.sweep0.timestamp_ns,
+            "timestamp_ns_1": self.sweep1.timestamp_ns,
+            "num_points_0": int(len(self.sweep0.points_m)),
+            "num_points_1": int(len(self.sweep1.points_m)),
+            "num_points_raw_0": self.sweep0.num_points_raw,
+            "num_points_raw_1": self.sweep1.num_points_raw,
+            "position": position,
             "labelled": self.is_labelled,
         }
 
 
-_GROUP_ATTRS = (
-    "timestamp_ns_0", "timestamp_ns_1", "num_points_raw_0", "num_points_raw_1",
-    "num_points_nonfinite_0", "num_points_nonfinite_1",
-)  # fmt: skip
+@dataclass(frozen=True)
+class WindowFrame:
+    """One frame of a window: a sweep, moved into the ego frame of the window's last frame (t1)."""
+
+    sweep: SweepRecord
+    points_ego1_m: NDArray[np.float32]  # (N, 3) the sweep's points in the ego frame of t1
+    ego1_SE3_ego: NDArray[np.float64]  # (4, 4) inverse(city_SE3_ego(t1)) ∘ city_SE3_ego(this sweep), float64
+    time_offset_s: float  # this sweep's time minus t1's, seconds (0 for t1, about -0.1 for t0)
+    is_repeat: bool  # history before the log's start: its first sweep again (the authors' evaluation rule)
+
+
+@dataclass(frozen=True)
+class FrameWindow:
+    """N frames ending at a pair: sweeps k-(N-2) .. k, k+1 oldest first, every one in the ego frame of t1 = k+1;
+    ``pair`` is frames k, k+1 as :func:`read_pair` reads them (the flow target is its labels, over pc0)."""
+
+    pair: FramePair
+    frames: tuple[WindowFrame, ...]
+
+    @property
+    def num_frames(self) -> int:
+        return len(self.frames)
+
+    @property
+    def history(self) -> tuple[WindowFrame, ...]:
+        """The frames before pc0, oldest first (empty for a window of 2)."""
+        return self.frames[:-2]
+
+
+# The store's datasets: per sweep, then towards the successor (the pair whose t0 it is).
+_SWEEP_ATTRS = ("timestamp_ns", "num_points_raw", "num_points_nonfinite")
+_NEXT, _PREVIOUS = "next_timestamp_ns", "previous_timestamp_ns"
 
 
 def write_log_pairs(
@@ -166,34 +238,51 @@ def write_log_pairs(
     compression: Compression = DEFAULT_COMPRESSION,
     compression_level: int = 1,
 ) -> list[dict[str, Any]]:
-    """Write pairs (consumed one at a time) to a new HDF5 file; return their index rows.
+    """Write a log's consecutive pairs (consumed one at a time) to a new file, each sweep once; return the pairs'
+    index rows. The pairs must chain: each one's sweep 0 is the previous one's sweep 1.
 
     No creation times are stored, so the same pairs give the same file content.
     """
-    rows = []
+    rows: list[dict[str, Any]] = []
     with PAIRS_FILE.create(path, file_attrs, compression, compression_level) as writer:
+        previous: FramePair | None = None
         for pair in pairs:
-            # pc0 in the ego frame of t1 is pc0_ego0 moved by ego_motion: not stored (its float32 digits would cost
-            # 0.95 MiB a pair compressed); pc1 is float32 of the file's float16 values, whose zero bytes compress away.
-            arrays: dict[str, NDArray[Any]] = {"pc0_ego0": pair.pc0_ego0_m, "pc1": pair.pc1_ego1_m,
-                                               "pc0_index": pair.pc0_index, "pc1_index": pair.pc1_index}
-            subgroups = {}
+            if previous is not None and previous.sweep1.timestamp_ns != pair.sweep0.timestamp_ns:
+                raise ValueError(f"pair {pair.group_name} does not follow pair {previous.group_name}: a log's pairs chain")
+            arrays, subgroups = _sweep_arrays(pair.sweep0), {}
             if pair.labels is not None:  # a labelled pair has every labelled part: the evaluation reads them all
                 labels, truth = pair.labels, pair.require_av2_truth()
+                instance = labels.instance_id if labels.instance_id is not None else np.zeros(len(labels.is_valid), np.int16)
                 arrays.update({"flow": labels.flow_residual_m, "flow_is_valid": labels.is_valid, "flow_category": labels.category,
-                               "flow_av2": truth.flow_m, "flow_is_dynamic_av2": truth.is_dynamic})
+                               "flow_instance_id": instance, "flow_av2": truth.flow_m, "flow_is_dynamic_av2": truth.is_dynamic})
                 subgroups["challenge2024"] = pair.require_challenge2024().arrays()
-            writer.add(pair.group_name, arrays, {name: getattr(pair, name) for name in _GROUP_ATTRS}, subgroups,
-                       small={"ego_motion": pair.ego1_SE3_ego0.astype(np.float64),
+            links = {_NEXT: pair.sweep1.timestamp_ns} | ({_PREVIOUS: previous.sweep0.timestamp_ns} if previous else {})
+            writer.add(pair.group_name, arrays, {**_sweep_attrs(pair.sweep0), **links}, subgroups,
+                       small={"city_SE3_ego": pair.sweep0.city_SE3_ego.astype(np.float64),
+                              "ego_motion": pair.ego1_SE3_ego0.astype(np.float64),
                               "ego_motion_av2": pair.ego1_SE3_ego0_av2.astype(np.float32)})
-            rows.append(pair.index_row())
+            rows.append(pair.index_row(len(rows)))
+            previous = pair
+        if previous is not None:  # the last sweep: no successor, no labels
+            writer.add(str(previous.sweep1.timestamp_ns), _sweep_arrays(previous.sweep1),
+                       {**_sweep_attrs(previous.sweep1), _PREVIOUS: previous.sweep0.timestamp_ns},
+                       small={"city_SE3_ego": previous.sweep1.city_SE3_ego.astype(np.float64)}, is_pair=False)
     return rows
 
 
+def _sweep_arrays(sweep: SweepRecord) -> dict[str, NDArray[Any]]:
+    return {"points": sweep.points_m, "row_index": sweep.row_index}
+
+
+def _sweep_attrs(sweep: SweepRecord) -> dict[str, int]:
+    return {name: getattr(sweep, name) for name in _SWEEP_ATTRS}
+
+
 def read_pair(path: Path, group_name: str, handle: h5py.File | None = None, *, parts: Collection[PairPart] = ALL_PARTS) -> FramePair:
-    """Read one pair: its points and poses, and the ``parts`` asked for that it has (an unlabelled pair has none);
-    pass an open ``handle`` to read many pairs from one file. Training reads ``{"labels"}``; a self-supervised
-    run none (it cannot use what it is not given); evaluation all."""
+    """Read one pair, the sweep at t0 = ``group_name`` and its successor: their points and poses, and the
+    ``parts`` asked for that it has (an unlabelled pair has none); pass an open ``handle`` to read many pairs from
+    one file. Training reads ``{"labels"}``; a self-supervised run none (it cannot use what it is not given);
+    evaluation all."""
     if handle is None:
         with open_pairs_file(path) as own:
             return read_pair(path, group_name, own, parts=parts)
@@ -201,24 +290,63 @@ def read_pair(path: Path, group_name: str, handle: h5py.File | None = None, *, p
     if unknown:
         raise ValueError(f"unknown pair part(s) {sorted(unknown)}: the parts are {sorted(ALL_PARTS)}")
     with PAIRS_FILE.group(path, handle, group_name) as group:
+        if _NEXT not in group.attrs:
+            raise InputError(path, f"sweep {group_name} is its log's last: it starts no pair")
         labelled = "flow" in group
-        pc0_ego0, ego_motion = group["pc0_ego0"][()], group["ego_motion"][()]
+        sweep1 = _read_sweep(path, handle, str(int(group.attrs[_NEXT])))
         return FramePair(
             log_id=str(handle.attrs["log_id"]),
-            **{name: int(group.attrs[name]) for name in _GROUP_ATTRS},
-            pc0_ego0_m=pc0_ego0,
-            pc0_ego1_m=moved_points(ego_motion, pc0_ego0),
-            pc1_ego1_m=group["pc1"][()],
-            pc0_index=group["pc0_index"][()],
-            pc1_index=group["pc1_index"][()],
-            ego1_SE3_ego0=ego_motion,
+            sweep0=_sweep_of(group),
+            sweep1=sweep1,
+            ego1_SE3_ego0=group["ego_motion"][()],
             ego1_SE3_ego0_av2=group["ego_motion_av2"][()],
-            labels=(PairLabels(group["flow"][()], group["flow_is_valid"][()], group["flow_category"][()])
+            labels=(PairLabels(group["flow"][()], group["flow_is_valid"][()], group["flow_category"][()], group["flow_instance_id"][()])
                     if labelled and "labels" in parts else None),
             av2_truth=(Av2Truth(group["flow_av2"][()], group["flow_is_dynamic_av2"][()])
                        if labelled and "av2_truth" in parts else None),
             challenge2024=_read_challenge(group["challenge2024"]) if labelled and "challenge2024" in parts else None,
         )
+
+
+def _read_sweep(path: Path, handle: h5py.File, group_name: str) -> SweepRecord:
+    with PAIRS_FILE.group(path, handle, group_name) as group:
+        return _sweep_of(group)
+
+
+def _sweep_of(group: h5py.Group) -> SweepRecord:
+    return SweepRecord(**{name: int(group.attrs[name]) for name in _SWEEP_ATTRS}, points_m=group["points"][()],
+                       row_index=group["row_index"][()], city_SE3_ego=group["city_SE3_ego"][()])
+
+
+def read_window(path: Path, group_name: str, num_frames: int, handle: h5py.File | None = None, *,
+                parts: Collection[PairPart] = ALL_PARTS) -> FrameWindow:
+    """The window of ``num_frames`` (≥ 2) ending at the pair at t0 = ``group_name``: sweeps k-(N-2) .. k, k+1,
+    oldest first, each moved into the ego frame of t1 by the float64 composition of the poses
+    (``inverse(city_SE3_ego(t1)) ∘ city_SE3_ego(frame)``). History before the log's first sweep repeats that
+    sweep (the authors' evaluation rule; training draws only windows inside the log: :func:`window_pairs`)."""
+    if num_frames < 2:
+        raise ValueError(f"a window has at least 2 frames, not {num_frames}")
+    if handle is None:
+        with open_pairs_file(path) as own:
+            return read_window(path, group_name, num_frames, own, parts=parts)
+    pair = read_pair(path, group_name, handle, parts=parts)
+    history: list[tuple[SweepRecord, bool]] = []
+    current, repeat = pair.sweep0, False
+    for _ in range(num_frames - 2):  # newest first, walking back through the links
+        with PAIRS_FILE.group(path, handle, str(current.timestamp_ns)) as group:
+            previous = group.attrs.get(_PREVIOUS)
+        if previous is not None and not repeat:
+            current = _read_sweep(path, handle, str(int(previous)))
+        else:
+            repeat = True
+        history.append((current, repeat))
+    ego1_SE3_city = SE3.from_matrix(pair.sweep1.city_SE3_ego).inverse()
+    frames = []
+    for sweep, is_repeat in [*reversed(history), (pair.sweep0, False), (pair.sweep1, False)]:
+        ego1_SE3_ego = ego1_SE3_city.compose(SE3.from_matrix(sweep.city_SE3_ego)).as_matrix()
+        frames.append(WindowFrame(sweep, moved_points(ego1_SE3_ego, sweep.points_m), ego1_SE3_ego,
+                                  (sweep.timestamp_ns - pair.sweep1.timestamp_ns) / 1e9, is_repeat))
+    return FrameWindow(pair, tuple(frames))
 
 
 def _read_challenge(group: h5py.Group) -> Challenge2024Points:
@@ -228,14 +356,20 @@ def _read_challenge(group: h5py.Group) -> Challenge2024Points:
 def moved_points(ego1_SE3_ego0: NDArray[np.float64], points_ego0_m: NDArray[np.floating]) -> NDArray[np.float32]:
     """Points of t0 in the ego frame of t1 (float64 maths, float32 result): how a pair's pc0 is made from pc0_ego0.
 
-    torch's matmul rather than numpy's: in a DataLoader worker torch keeps to one thread, while numpy's BLAS
-    starts threads of its own in every worker and, on a machine with few cores, halved the loader's rate.
+    Element by element (``x·r₀ + y·r₁ + z·r₂ + t``, in that order), not a matrix product: a BLAS kernel's rounding
+    depends on the processor, and this is the same on every IEEE CPU. torch rather than numpy: in a DataLoader
+    worker torch keeps to one thread, while numpy starts threads of its own in every worker.
     """
     import torch  # the loader's library; pairs.py is otherwise torch-free
 
     matrix = torch.from_numpy(np.asarray(ego1_SE3_ego0, dtype=np.float64))
     points = torch.from_numpy(np.asarray(points_ego0_m)).to(torch.float64)
-    return (points @ matrix[:3, :3].T + matrix[:3, 3]).to(torch.float32).numpy()
+    rotation, translation = matrix[:3, :3], matrix[:3, 3]
+    moved = points[:, 0:1] * rotation[:, 0]  # in place from here: the same sums in the same order, fewer arrays
+    moved += points[:, 1:2] * rotation[:, 1]
+    moved += points[:, 2:3] * rotation[:, 2]
+    moved += translation
+    return moved.to(torch.float32).numpy()
 
 
 def open_pairs_file(path: Path) -> h5py.File:
@@ -247,7 +381,8 @@ def iter_pairs(path: Path, *, parts: Collection[PairPart] = ALL_PARTS) -> Iterat
     """Every pair of a file, in time order, with ``parts`` (:func:`read_pair`)."""
     with open_pairs_file(path) as handle:
         for name in sorted(handle.keys(), key=int):
-            yield read_pair(path, name, handle, parts=parts)
+            if _NEXT in handle[name].attrs:
+                yield read_pair(path, name, handle, parts=parts)
 
 
 # -- the pair index -------------------------------------------------------------------------------------
@@ -271,10 +406,16 @@ def read_index(artifact_path: Path) -> pd.DataFrame:
     except (OSError, ValueError) as error:  # pyarrow's ArrowInvalid is a ValueError
         raise InputError(path, f"not a readable pair index ({type(error).__name__}: {str(error)[:200]}); run the "
                                "preprocess stage again to rebuild it") from None
-    missing = sorted({"log_id", "group", "timestamp_ns_0", "file", "labelled"} - set(index.columns))
+    missing = sorted({"log_id", "group", "timestamp_ns_0", "position", "file", "labelled"} - set(index.columns))
     if missing:
         raise InputError(path, f"not a pair index: no column(s) {', '.join(missing)}")
     return index
+
+
+def window_pairs(index: pd.DataFrame, num_frames: int) -> pd.DataFrame:
+    """The pairs of an index whose window of ``num_frames`` lies wholly inside its log (the authors' training
+    rule): those with at least N-2 sweeps before t0. Evaluation reads every pair (history repeats at a log's start)."""
+    return index[index["position"] >= num_frames - 2].reset_index(drop=True)
 
 
 def pairs_by_log(index: pd.DataFrame) -> dict[str, list[int]]:

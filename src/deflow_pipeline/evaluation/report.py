@@ -122,7 +122,7 @@ def write_report(
         written.append(recording[0])
 
     report = artifact_path / "report.md"
-    notes = _training_notes(runs, training, data)
+    notes = _data_notes(data) + _training_notes(runs, training, data)
     atomic_write_text(report, _markdown(summary, runs, figures, artifact_path, notes, recording))
     written.append(report)
     # Last: a report killed half-drawn has no record of its presentation, so the next run draws it again.
@@ -155,6 +155,17 @@ def _train_manifest_value(train_artifact: Path, section: str, key: str) -> Any:
     except PipelineError:
         return None
     return dict(getattr(manifest, section)).get(key)
+
+
+def _data_notes(data: InputArtifact) -> list[str]:
+    """What the data's own records say it lacks: an import of the authors' files (its labels are theirs)."""
+    records = [state.details for state in data.manifest.items.values() if state.details.get("imported")]
+    if not records:
+        return []
+    frames = sorted({str(details.get("points_frame")) for details in records})
+    return [f"Data imported from the authors' per-log files ({len(records)} log(s), points frame {', '.join(frames)}): "
+            f"{records[0]['imported']}. The 2024 bucketed metric here scores the files' non-ground points, not the "
+            "challenge's own point set."]
 
 
 def _training_notes(runs: list[EvaluatedRun], curves: list[TrainingCurve], data: InputArtifact) -> list[str]:

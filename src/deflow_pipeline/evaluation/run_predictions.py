@@ -44,7 +44,7 @@ class LogPredictions:
 
     def read(self, pair: FramePair, points: EvaluationPoints) -> ScoredPrediction:
         if self._archive is not None:
-            rows = self._archive.read(pair.log_id, pair.timestamp_ns_0, int(points.evaluated.sum()))
+            rows = self._archive.read(pair.log_id, pair.sweep0.timestamp_ns, int(points.evaluated.sum()))
             return ScoredPrediction(submitted_residual(points, rows), rows)
         assert self._handle is not None
         residual = read_prediction(self.path, pair.group_name, self._handle).flow_residual_m

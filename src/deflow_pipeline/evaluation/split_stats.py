@@ -66,11 +66,11 @@ def split_stats(artifact_path: Path) -> SplitStats:
                 continue
             labels = pair.labels
             pairs += 1
-            raw += pair.num_points_raw_0
+            raw += pair.sweep0.num_points_raw
             nonground += len(pair.pc0_ego1_m)
             xy = pair.pc0_ego1_m[:, :2]
             use = labels.is_valid & np.all(np.abs(xy) <= CLOSE_BOX_M, axis=1)
-            dt_s = (pair.timestamp_ns_1 - pair.timestamp_ns_0) / 1e9
+            dt_s = (pair.sweep1.timestamp_ns - pair.sweep0.timestamp_ns) / 1e9
             speed_mps = np.linalg.norm(labels.flow_residual_m[use], axis=1) / dt_s
             category = labels.category[use]
             moving = speed_mps > DYNAMIC_SPEED_MPS

@@ -57,9 +57,10 @@ def ego_motion_predictor() -> Predictor:
     return Predictor(name=EGO_MOTION, identity={"kind": EGO_MOTION})
 
 
-def resolve_predictor(reference: str, workspace: Workspace | None = None) -> Predictor:
-    """The predictor a reference names (``references.describe_predictor``), its model loaded."""
-    described = describe_predictor(reference, workspace)
+def resolve_predictor(reference: str, workspace: Workspace | None = None, data_frame: str = "ego") -> Predictor:
+    """The predictor a reference names (``references.describe_predictor``), its model loaded, for points in
+    ``data_frame``."""
+    described = describe_predictor(reference, workspace, data_frame)
     if described.checkpoint is None:
         return ego_motion_predictor()
     path = described.checkpoint

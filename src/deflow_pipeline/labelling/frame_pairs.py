@@ -9,14 +9,16 @@ challenge's point set. The preprocess stage writes what this yields (:mod:`deflo
 
 from __future__ import annotations
 
-from collections.abc import Iterator
-from dataclasses import dataclass
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 import numpy as np
+from numpy.typing import NDArray
 
 from deflow_pipeline.contracts.av2log import AV2Log, LidarSweep, NonFinitePolicy
-from deflow_pipeline.contracts.pairs import Av2Truth, Challenge2024Points, FramePair, PairLabels, moved_points
+from deflow_pipeline.contracts.pairs import Av2Truth, Challenge2024Points, FramePair, PairLabels, SweepRecord
+from deflow_pipeline.errors import PipelineError
 from deflow_pipeline.geometry import SE3, SweepRows
 from deflow_pipeline.labelling.av2_rigid import (
     city_points_float32,
@@ -55,6 +57,30 @@ class PreparedSweep:
     def rows(self) -> SweepRows:
         return SweepRows(self.sweep.row_index, self.sweep.num_points_raw)
 
+    def record(self) -> SweepRecord:
+        """What the store keeps of the sweep: its non-ground points (the file's float16 values), rows and pose."""
+        return SweepRecord(timestamp_ns=self.sweep.timestamp_ns, points_m=self.sweep.xyz_ego_m[self.keep].astype(np.float16),
+                           row_index=self.sweep.row_index[self.keep], city_SE3_ego=self.city_SE3_ego.as_matrix(),
+                           num_points_raw=self.sweep.num_points_raw, num_points_nonfinite=self.sweep.num_points_nonfinite)
+
+
+@dataclass
+class InstanceIds:
+    """A log's track uuids as the authors number them: 1 + the order of first annotation (0: no object)."""
+
+    ids: dict[str, int] = field(default_factory=dict)
+
+    def see(self, tracks: Sequence[str]) -> None:
+        for track in tracks:
+            self.ids.setdefault(track, len(self.ids) + 1)
+
+    def of(self, track_index: NDArray[np.int32], tracks: Sequence[str]) -> NDArray[np.int16]:
+        """The id of each point's track (``track_index`` into ``tracks``, -1 for none)."""
+        lookup = np.array([0, *(self.ids[track] for track in tracks)], dtype=np.int64)
+        if lookup.max() > np.iinfo(np.int16).max:
+            raise PipelineError(f"{len(self.ids)} tracks in one log: more than int16 instance ids hold")
+        return lookup[track_index + 1].astype(np.int16)
+
 
 def prepare_sweep(av2_log: AV2Log, timestamp_ns: int, config: PairRecipe) -> PreparedSweep:
     nonfinite: NonFinitePolicy = config.nonfinite_points
@@ -75,6 +101,7 @@ def iter_log_pairs(av2_log: AV2Log, config: PairRecipe, counters: dict[str, int]
     """The log's consecutive pairs, one at a time; each sweep is read and ground-tested once."""
     timestamps = [int(t) for t in av2_log.sweep_timestamps_ns]
     previous: PreparedSweep | None = None
+    instances = InstanceIds()
     for t0, t1 in zip(timestamps[:-1], timestamps[1:]):
         s0 = previous if previous is not None else prepare_sweep(av2_log, t0, config)
         s1 = prepare_sweep(av2_log, t1, config)
@@ -90,6 +117,7 @@ def iter_log_pairs(av2_log: AV2Log, config: PairRecipe, counters: dict[str, int]
         extra = ~s0.keep & ~s0.is_ground_2024
         labels, challenge = None, None
         if av2_log.is_labelled:
+            instances.see(av2_log.cuboids(t0).track_uuid)
             # Labelled over the whole sweep, as av2 does, so that its float32 arithmetic sees av2's own arrays.
             every = scene_flow_labels(s0.sweep.xyz_ego_m.astype(np.float64), av2_log.cuboids(t0), av2_log.cuboids(t1),
                                       ego1_SE3_ego0, config.cuboid_expansion_m, rigid_av2, s0.rows)
@@ -104,24 +132,22 @@ def iter_log_pairs(av2_log: AV2Log, config: PairRecipe, counters: dict[str, int]
             )
         yield FramePair(
             log_id=av2_log.log_id,
-            timestamp_ns_0=t0,
-            timestamp_ns_1=t1,
-            pc0_ego1_m=moved_points(ego1_SE3_ego0.as_matrix(), s0.sweep.xyz_ego_m[s0.keep]),  # as readers make it
-            pc0_ego0_m=s0.sweep.xyz_ego_m[s0.keep].astype(np.float16),
-            ego1_SE3_ego0_av2=ego1_SE3_ego0_av2,
-            pc1_ego1_m=s1.sweep.xyz_ego_m[s1.keep],
-            pc0_index=s0.sweep.row_index[s0.keep],
-            pc1_index=s1.sweep.row_index[s1.keep],
+            sweep0=s0.record(),
+            sweep1=s1.record(),
             ego1_SE3_ego0=ego1_SE3_ego0.as_matrix(),
-            num_points_raw_0=s0.sweep.num_points_raw,
-            num_points_raw_1=s1.sweep.num_points_raw,
-            num_points_nonfinite_0=s0.sweep.num_points_nonfinite,
-            num_points_nonfinite_1=s1.sweep.num_points_nonfinite,
-            labels=PairLabels(labels.flow_residual_m, labels.is_valid, labels.category_index) if labels else None,
+            ego1_SE3_ego0_av2=ego1_SE3_ego0_av2,
+            labels=(PairLabels(labels.flow_residual_m, labels.is_valid, labels.category_index, instances.of(_tracks(labels), labels.tracks))
+                    if labels else None),
             av2_truth=_av2_truth(labels) if labels else None,
             challenge2024=challenge,
         )
         previous = s1
+
+
+def _tracks(labels: FlowLabels) -> NDArray[np.int32]:
+    if labels.track_index is None:
+        raise ValueError("labels made without tracks: scene_flow_labels always gives them")
+    return labels.track_index
 
 
 def _av2_truth(labels: FlowLabels) -> Av2Truth:
@@ -130,4 +156,4 @@ def _av2_truth(labels: FlowLabels) -> Av2Truth:
     return Av2Truth(labels.flow_av2_m.astype(np.float16), labels.is_dynamic_av2)
 
 
-__all__ = ["PairRecipe", "PreparedSweep", "iter_log_pairs", "prepare_sweep"]
+__all__ = ["InstanceIds", "PairRecipe", "PreparedSweep", "iter_log_pairs", "prepare_sweep"]

@@ -19,7 +19,9 @@ from typing import Literal
 #: excerpt's 99,229 moved across the 0.3 m threshold), and the av2-convention arrays (flow_av2,
 #: flow_is_dynamic_av2, the rigid flow under them) are computed over the whole sweep by av2's and kornia's own
 #: functions, so that they equal av2's on any CPU (deflow_pipeline.labelling.av2_rigid).
-PAIRS_SCHEMA_VERSION = 4
+#: 5: one group per sweep, each stored once (its points, rows and pose ``city_SE3_ego``; towards its successor the
+#: ego motions and labels, and a per-point instance id), read as pairs and as N-frame windows.
+PAIRS_SCHEMA_VERSION = 5
 #: Predicted flow (infer; predictions.py).
 PREDICTIONS_SCHEMA_VERSION = 1
 #: SeFlow's pseudo-labels (pseudolabel; pseudolabels.py).

@@ -40,6 +40,7 @@ from deflow_pipeline.kernel import ItemResult, ItemWork, RunOptions, Stage, Targ
 from deflow_pipeline.metrics.official import EvaluationPoints, GroundTruthRows, evaluated_pairs
 from deflow_pipeline.metrics.scoring import DISTANCE_STATS_BIN_M, scoring_pair_of, split_metrics
 from deflow_pipeline.references import (
+    data_points_frame,
     describe_predictor,
     eval_artifact_spec,
     evaluated_infer_config,
@@ -107,8 +108,9 @@ class EvalStage(Stage[EvalConfig, EvalPlan]):
         """Each run's infer artifact (identified, not opened nor predicted) and what its reference resolved to;
         then each submission archive."""
         runs: list[EvaluatedRun] = []
+        frame = data_points_frame(data)
         for reference in config.all_runs:
-            predictor = describe_predictor(reference, workspace)  # its checkpoint's header: no model is loaded
+            predictor = describe_predictor(reference, workspace, frame)  # its checkpoint's header: no model is loaded
             # The artifact the registry's infer input of this run makes (stages._eval_inputs): default settings.
             spec = infer_artifact_spec(evaluated_infer_config(data, reference), workspace)
             path = workspace.store.root / spec.stage / spec.artifact_id
@@ -206,7 +208,7 @@ def _annotated_pairs(index: pd.DataFrame, annotations: AnnotationFiles, data: In
 
 
 def _annotation_rows(annotations: AnnotationFiles, pair: FramePair, points: EvaluationPoints) -> GroundTruthRows:
-    return annotations.read(pair.log_id, pair.timestamp_ns_0, int(points.evaluated.sum()))
+    return annotations.read(pair.log_id, pair.sweep0.timestamp_ns, int(points.evaluated.sum()))
 
 
 def _evaluate_log(log_id: str, pairs_path: Path, plan: EvalPlan, target: Target[EvalPlan]) -> ItemResult:
@@ -217,7 +219,7 @@ def _evaluate_log(log_id: str, pairs_path: Path, plan: EvalPlan, target: Target[
     with contextlib.ExitStack() as stack:
         readers = [stack.enter_context(log_predictions(run, log_id)) for run in plan.runs] if timestamps else []
         for pair in iter_pairs(pairs_path):
-            if pair.timestamp_ns_0 not in timestamps:
+            if pair.sweep0.timestamp_ns not in timestamps:
                 continue
             read_truth = functools.partial(_annotation_rows, plan.annotations, pair) if plan.annotations else None
             scoring = scoring_pair_of(pair, read_truth)
@@ -226,7 +228,7 @@ def _evaluate_log(log_id: str, pairs_path: Path, plan: EvalPlan, target: Target[
                 scores = scoring.score(prediction.residual_m, prediction.rows)
                 for table, kind in ((pd.DataFrame(scores.official), "official"), (scores.buckets, "bucketed"),
                                     (scores.distance, "distance")):
-                    tables.append(table.assign(kind=kind, run=run.name, timestamp_ns=pair.timestamp_ns_0))
+                    tables.append(table.assign(kind=kind, run=run.name, timestamp_ns=pair.sweep0.timestamp_ns))
     found = {int(t) for table in tables for t in table["timestamp_ns"].unique()} if tables else set()
     missing = sorted(timestamps - found)
     if missing:

@@ -32,7 +32,7 @@ from deflow_pipeline.devices import select_device
 from deflow_pipeline.errors import InputError, PipelineError
 from deflow_pipeline.inference.predictor import Predictor, resolve_predictor
 from deflow_pipeline.kernel import ItemResult, ItemWork, RunOptions, Stage, StageRun, Target, run_stage
-from deflow_pipeline.references import infer_artifact_spec, resolve_data
+from deflow_pipeline.references import data_points_frame, infer_artifact_spec, resolve_data
 from deflow_pipeline.specs import InferConfig, InferRunConfig
 from deflow_pipeline.store import (
     FREE_SPACE_MARGIN_BYTES,
@@ -87,7 +87,7 @@ class InferStage(Stage[InferConfig, InferPlan]):
     def open(self, config: InferConfig, workspace: Workspace) -> Target[InferPlan]:
         artifact = workspace.store.open(infer_artifact_spec(config, workspace))  # the mask file checked there
         data = resolve_data(config.data, workspace)
-        predictor = resolve_predictor(config.checkpoint, workspace)
+        predictor = resolve_predictor(config.checkpoint, workspace, data_points_frame(data))
         index = read_index(data.path)
         # What the references resolved to, by id: the same artifact gives the same file whatever it was named.
         InferRunConfig({**config.to_dict(), "data": data.id}, data.id, predictor.name, predictor.identity,
@@ -174,7 +174,7 @@ class _LogPredictor:
 
             def written(predicted: Iterator[tuple[FramePair, PairPrediction]]) -> Iterator[PairPrediction]:
                 for pair, prediction in predicted:
-                    if (pair.log_id, pair.timestamp_ns_0) in self.subset:
+                    if (pair.log_id, pair.sweep0.timestamp_ns) in self.subset:
                         write_submission_file(pair, prediction.flow_residual_m, prediction.full_flow_m,
                                               self.plan.official_masks, tmp_submission, tmp_masks)
                     yield prediction
@@ -199,15 +199,15 @@ class _LogPredictor:
                 bad = int((~np.isfinite(pair_residual.astype(np.float16)).all(axis=1)).sum())
                 if bad:
                     raise PipelineError(f"{self.predictor.name}: NaN/inf flow (or beyond float16's 65504 m) for {bad} of "
-                                        f"{len(pair_residual)} points of pair {pair.log_id}/{pair.timestamp_ns_0}: nothing is "
+                                        f"{len(pair_residual)} points of pair {pair.log_id}/{pair.sweep0.timestamp_ns}: nothing is "
                                         "written for this log (a diverged or damaged model)")
                 full = full_flow(pair, pair_residual, self.raw_split_dir) if self.raw_split_dir is not None else None
                 yield pair, PairPrediction(
-                    timestamp_ns_0=pair.timestamp_ns_0,
-                    timestamp_ns_1=pair.timestamp_ns_1,
+                    timestamp_ns_0=pair.sweep0.timestamp_ns,
+                    timestamp_ns_1=pair.sweep1.timestamp_ns,
                     flow_residual_m=pair_residual,
                     in_range=in_range_np[offsets[b] : offsets[b + 1]],
-                    num_points_raw_0=pair.num_points_raw_0,
+                    num_points_raw_0=pair.sweep0.num_points_raw,
                     full_flow_m=full,
                 )
 

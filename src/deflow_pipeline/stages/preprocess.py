@@ -1,7 +1,9 @@
-"""The preprocess stage: raw AV2 logs → ground-removed, ego-compensated HDF5 frame pairs with flow labels.
+"""The preprocess stage: raw AV2 logs (or the authors' preprocessed files) → the per-sweep store of ground-removed
+sweeps with flow labels, read as frame pairs and windows (:mod:`deflow_pipeline.contracts.pairs`).
 
-Each log is one item of the artifact: its pairs go to ``data/<log_id>.h5`` (written under a temporary name,
-renamed when complete), then its record to ``items/<log_id>.json``. A log that fails records its error and
+Each log is one item of the artifact: its sweeps go to ``data/<log_id>.h5`` (written under a temporary name,
+renamed when complete), then its record to ``items/<log_id>.json``. An ``osf-h5`` dataset's files are imported
+as they are (:mod:`deflow_pipeline.labelling.osf_pairs`: their labels, not re-derived; the files say so). A log that fails records its error and
 the others go on. ``index.parquet`` lists every pair of every done log, so readers need not open each file.
 """
 
@@ -24,6 +26,7 @@ from deflow_pipeline.datasets import LOG_ID_PATTERN, LogEntry
 from deflow_pipeline.errors import InputError
 from deflow_pipeline.kernel import ItemResult, RunOptions, Stage, StageRun, Target, run_stage
 from deflow_pipeline.labelling.frame_pairs import iter_log_pairs
+from deflow_pipeline.labelling.osf_pairs import IMPORT_NOTE, ImportCounts, file_points_frame, iter_osf_pairs
 from deflow_pipeline.references import preprocess_artifact_spec
 from deflow_pipeline.specs import PreprocessConfig
 from deflow_pipeline.store import (
@@ -45,6 +48,8 @@ class PreprocessPlan:
     logs: dict[str, LogEntry]  # by log id
     labelled: bool
     file_attrs: dict[str, Any]  # written into every pairs file
+    kind: str = "av2-sensor"  # the dataset's kind: osf-h5 logs are imported files
+    declared_points_frame: str | None = None  # osf-h5: for files that do not say
     #: Said after an input file's error: how to get the file back ("" when only the user can: real AV2 data).
     restore_hint: str = ""
 
@@ -63,7 +68,8 @@ class PreprocessStage(Stage[PreprocessConfig, PreprocessPlan]):
         # A synthetic log is the store's own output: its stage redoes a log whose files changed (size or time).
         hint = (f"; a synthetic log: `deflow-pipeline synth --dataset {config.dataset}` restores it (after damage that "
                 "kept a file's size and time, run `deflow-pipeline verify` first)") if dataset.kind == "synthetic" else ""
-        plan = PreprocessPlan(config, {entry.log_id: entry for entry in logs}, labelled, _file_attrs(config, artifact, labelled), hint)
+        plan = PreprocessPlan(config, {entry.log_id: entry for entry in logs}, labelled, _file_attrs(config, artifact, labelled),
+                              dataset.kind, dataset.points_frame, hint)
         return Target(artifact, tuple(entry.log_id for entry in logs), plan)
 
     def run_item(self, target: Target[PreprocessPlan], item: str) -> ItemResult:
@@ -82,24 +88,33 @@ class PreprocessStage(Stage[PreprocessConfig, PreprocessPlan]):
         if not LOG_ID_PATTERN.fullmatch(entry.log_id):
             raise InputError(entry.log_dir, f"log id {entry.log_id!r} is not a safe file name")
         remove_temporaries([output_path, artifact.item_record_path(entry.log_id)])
-        av2_log = AV2Log.open(entry.log_dir, plan.labelled)
+        counters: dict[str, Any] = {"nonfinite_points_dropped": 0}
+        if plan.kind == "osf-h5":
+            if not entry.log_dir.is_file():
+                raise InputError(entry.log_dir, "no such file")
+            frame = file_points_frame(entry.log_dir, plan.declared_points_frame)  # type: ignore[arg-type]
+            counts = ImportCounts()
+            raw_bytes = entry.log_dir.stat().st_size
+            attrs = {**plan.file_attrs, "log_id": entry.log_id, "city": "", "points_frame": frame, "imported": IMPORT_NOTE}
+            pairs = iter_osf_pairs(entry.log_dir, entry.log_id, plan.labelled, counts, plan.config.nonfinite_points)
+            source = {"city": "", "points_frame": frame, "imported": IMPORT_NOTE}
+        else:
+            av2_log = AV2Log.open(entry.log_dir, plan.labelled)
+            # Measured on the AV2 excerpt: about 1 MiB of store per 0.97 MiB sweep file; ask for twice the raw size.
+            raw_bytes = sum(av2_log.sweep_path(int(t)).stat().st_size for t in av2_log.sweep_timestamps_ns)
+            attrs = {**plan.file_attrs, "log_id": entry.log_id, "city": av2_log.city, "points_frame": "ego"}
+            pairs = iter_log_pairs(av2_log, plan.config, counters)
+            source = {"city": av2_log.city, "points_frame": "ego"}
         # HDF5 cannot fail cleanly on a full disk (it may crash the process): make sure the file fits first.
-        # Measured on the AV2 excerpt: 1.26 MiB of pairs per 0.97 MiB sweep file; ask for twice the raw size.
-        raw_bytes = sum(av2_log.sweep_path(int(t)).stat().st_size for t in av2_log.sweep_timestamps_ns)
         require_free_space(output_path, 2 * raw_bytes + FREE_SPACE_MARGIN_BYTES)
-        attrs = {**plan.file_attrs, "log_id": entry.log_id, "city": av2_log.city}
-        counters = {"nonfinite_points_dropped": 0}
         with atomic_path(output_path) as tmp_path:
-            rows = write_log_pairs(
-                tmp_path,
-                attrs,
-                iter_log_pairs(av2_log, plan.config, counters),
-                compression=plan.config.compression,
-                compression_level=plan.config.compression_level,
-            )
+            rows = write_log_pairs(tmp_path, attrs, pairs, compression=plan.config.compression,
+                                   compression_level=plan.config.compression_level)
+        if plan.kind == "osf-h5":
+            counters.update(nonfinite_points_dropped=counts.nonfinite_points_dropped, empty_groups_skipped=counts.empty_groups_skipped)
         details = {
             "num_pairs": len(rows),
-            "city": av2_log.city,
+            **source,
             "pairs": rows,
             "seconds": round(time.perf_counter() - started, 3),
             **counters,

@@ -17,7 +17,7 @@ import pandas as pd
 
 from deflow_pipeline.config import canonical_json
 from deflow_pipeline.contracts.av2log import AV2Log
-from deflow_pipeline.contracts.pairs import NO_PARTS, open_pairs_file, read_index, read_pair
+from deflow_pipeline.contracts.pairs import NO_PARTS, iter_pairs, read_index
 from deflow_pipeline.contracts.pseudolabels import PairPseudoLabels, write_log_pseudolabels
 from deflow_pipeline.datasets import LogEntry
 from deflow_pipeline.errors import ConfigError, InputError
@@ -69,11 +69,8 @@ class PseudolabelStage(Stage[PseudolabelConfig, PseudolabelPlan]):
         output = artifact.path / "data" / f"{item}.h5"
         remove_temporaries([output, artifact.item_record_path(item)])
         file = plan.data.path / str(plan.index.loc[plan.index["log_id"] == item, "file"].iloc[0])
-        pairs = []
-        with open_pairs_file(file) as handle:
-            for name in sorted(handle.keys(), key=int):
-                pair = read_pair(file, name, handle, parts=NO_PARTS)
-                pairs.append((pair.timestamp_ns_0, pair.timestamp_ns_1, pair.pc0_index, pair.pc1_index))
+        pairs = [(pair.sweep0.timestamp_ns, pair.sweep1.timestamp_ns, pair.pc0_index, pair.pc1_index)
+                 for pair in iter_pairs(file, parts=NO_PARTS)]
         non_ground = {t0: rows0 for t0, _, rows0, _ in pairs} | {t1: rows1 for _, t1, _, rows1 in pairs}
         log = AV2Log.open(plan.logs[item].log_dir, False)
         config = plan.config

@@ -47,10 +47,10 @@ from deflow_pipeline.kernel import (
     Target,
     run_stage,
 )
-from deflow_pipeline.model.checkpoints import load_model
+from deflow_pipeline.model.checkpoints import PointsFrame, load_model
 from deflow_pipeline.model.deflow import SceneFlowModel, count_parameters, initialize_weights
 from deflow_pipeline.progress import Progress
-from deflow_pipeline.references import init_checkpoint, resolve_data, resolve_pseudolabels, train_artifact_spec
+from deflow_pipeline.references import data_points_frame, init_checkpoint, resolve_data, resolve_pseudolabels, train_artifact_spec
 from deflow_pipeline.specs import RUN_CONFIG_FILE, TrainConfig, TrainRunConfig
 from deflow_pipeline.store import Artifact, ArtifactStatus, InputArtifact, ItemStatus, Manifest, stage_artifact
 from deflow_pipeline.training.augment import augment_batch
@@ -75,6 +75,7 @@ class TrainPlan:
     val: InputArtifact | None
     pseudolabels: InputArtifact | None = None  # loss seflow
     init: SceneFlowModel | None = None  # fine-tuning: the model of the checkpoint the weights start from
+    points_frame: PointsFrame = "ego"  # the data's (an import of the authors' files may be up_lidar): the weights'
 
 
 class TrainStage(Stage[TrainConfig, TrainPlan]):
@@ -90,7 +91,11 @@ class TrainStage(Stage[TrainConfig, TrainPlan]):
         val = resolve_data(config.val_data, workspace) if config.val_data else None
         described = init_checkpoint(config, workspace)  # checked to fit the config's model
         init = load_model(described.checkpoint)[0] if described is not None and described.checkpoint is not None else None
-        plan = TrainPlan(config, train, val, resolve_pseudolabels(config, train, workspace), init)
+        frame = data_points_frame(train)
+        if val is not None and data_points_frame(val) != frame:
+            raise ConfigError(f"val_data {config.val_data!r} holds points in the {data_points_frame(val)} frame, train_data "
+                              f"{config.train_data!r} in the {frame} frame: validate on data of the training's frame")
+        plan = TrainPlan(config, train, val, resolve_pseudolabels(config, train, workspace), init, frame)  # type: ignore[arg-type]
         return Target(artifact, (ITEM,), plan, records=process_rank() == 0)
 
     @contextlib.contextmanager
@@ -232,7 +237,7 @@ class _Training:
         config, ctx, batches = self.config, self.ctx, self.batches
         self._open_work_dir()
         model, optimizer = self._model_and_optimizer()
-        checkpointer = Checkpointer(self.checkpoints, self.artifact.id, ctx, batches.steps_per_epoch)
+        checkpointer = Checkpointer(self.checkpoints, self.artifact.id, ctx, batches.steps_per_epoch, self.plan.points_frame)
         state = checkpointer.resume(model, optimizer)
         run_log = self._open_log(model, state) if ctx.is_main else None
         network, ddp = self._wrapped(model)

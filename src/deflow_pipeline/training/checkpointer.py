@@ -17,7 +17,7 @@ import torch
 from deflow_pipeline.devices import Distributed
 from deflow_pipeline.errors import InputError
 from deflow_pipeline.faults import fault_point
-from deflow_pipeline.model.checkpoints import make_checkpoint, read_checkpoint, save_checkpoint
+from deflow_pipeline.model.checkpoints import PointsFrame, make_checkpoint, read_checkpoint, save_checkpoint
 from deflow_pipeline.model.deflow import SceneFlowModel
 
 
@@ -38,9 +38,10 @@ class TrainState:
 class Checkpointer:
     """``last.pt`` and ``best.pt`` of one run, in ``folder``."""
 
-    def __init__(self, folder: Path, artifact_id: str, ctx: Distributed, steps_per_epoch: int) -> None:
+    def __init__(self, folder: Path, artifact_id: str, ctx: Distributed, steps_per_epoch: int, points_frame: PointsFrame = "ego") -> None:
         self.last_path, self.best_path = folder / "last.pt", folder / "best.pt"
         self.artifact_id, self.ctx, self.steps_per_epoch = artifact_id, ctx, steps_per_epoch
+        self.points_frame = points_frame  # the training data's: what the weights expect
 
     def resume(self, model: SceneFlowModel, optimizer: torch.optim.Optimizer) -> TrainState:
         """The state last.pt holds, with the model, optimizer and torch RNG set from it; a new state if none."""
@@ -68,7 +69,7 @@ class Checkpointer:
     def save_last(self, model: SceneFlowModel, optimizer: torch.optim.Optimizer, state: TrainState) -> None:
         if self.ctx.is_main:
             save_checkpoint(self.last_path, make_checkpoint(
-                model, source=self._source(),
+                model, self.points_frame, source=self._source(),
                 training={"step": state.step, "optimizer": optimizer.state_dict(), "best_value": state.best_value,
                           "torch_rng_state": torch.get_rng_state(), "epoch": state.step // self.steps_per_epoch,
                           "validation_pending": state.validation_pending}))
@@ -77,7 +78,8 @@ class Checkpointer:
 
     def save_best(self, model: SceneFlowModel, step: int, **record: Any) -> None:
         """best.pt: the weights at ``step``, and what chose them (rank 0 only; no barrier)."""
-        save_checkpoint(self.best_path, make_checkpoint(model, source={**self._source(), "step": step, **record}))
+        save_checkpoint(self.best_path, make_checkpoint(model, self.points_frame,
+                                                         source={**self._source(), "step": step, **record}))
 
     def _source(self) -> dict[str, Any]:
         return {"kind": "train", "artifact_id": self.artifact_id}

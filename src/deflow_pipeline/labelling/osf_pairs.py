@@ -1,0 +1,173 @@
+"""Reading the authors' (OpenSceneFlow) per-log HDF5 files: a log's sweeps as this project's frame pairs.
+
+Their layout (``../shared/docs/multiframe-reference.md`` §1, written by ``deflow-pipeline export-osf`` too): one
+top-level group per sweep named by its timestamp, holding the whole sweep (``lidar`` float32 N×3,
+``ground_mask``, ``pose`` = ``city_SE3_ego`` float32) and, for a labelled sweep with a successor, its **total**
+flow to the next sweep with ``flow_is_valid``, ``flow_category_indices``, ``flow_instance_id`` and
+``ego_motion`` (float32 ``ego1_SE3_ego0``).
+
+What their files do not hold is made from what they do, and said so (:data:`IMPORT_NOTE`): raw rows are rows of
+their ``lidar`` array; ``ego_motion`` is taken as av2's float32 ego motion (``export-osf`` writes av2's, the one
+its labels were made with) and, as float64, as the exact one; the residual label is the file's total flow minus
+that rigid flow; av2's truth is the file's flow as float16 and av2's dynamic test on it; the 2024 challenge's
+point set is the file's ground mask (its own ground rule and the extra points it keeps cannot be made without the
+map). An empty group (their writer leaves one after a sweep of < 256 points) is skipped and counted.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import h5py
+import numpy as np
+from numpy.typing import NDArray
+
+from deflow_pipeline.contracts.av2log import LidarSweep
+from deflow_pipeline.contracts.pairs import Av2Truth, Challenge2024Points, FramePair, PairLabels, SweepRecord
+from deflow_pipeline.errors import InputError
+from deflow_pipeline.geometry import SE3, SweepRows
+from deflow_pipeline.labelling.av2_rigid import is_dynamic_float32, rigid_flow_float32
+from deflow_pipeline.labelling.labels import DYNAMIC_THRESHOLD_M
+
+OsfPointsFrame = Literal["ego", "up_lidar"]
+#: The root attributes of a file this project wrote: its writer, and the frame of its points.
+WRITER_ATTR, POINTS_FRAME_ATTR = "written_by", "points_frame"
+WRITER = "deflow-pipeline export-osf"
+#: What an imported artifact says of its labels (its files' attributes, the preprocess record, the report).
+IMPORT_NOTE = ("labels: the file's, not re-derived (residual = its total flow minus its ego motion's rigid flow; "
+               "av2's truth = its flow as float16); raw rows: rows of its lidar arrays; 2024 point set: its ground mask")
+_REQUIRED = ("lidar", "ground_mask", "pose")
+_LABELS = ("flow", "flow_is_valid", "flow_category_indices", "ego_motion")
+
+
+@dataclass
+class ImportCounts:
+    empty_groups_skipped: int = 0
+    nonfinite_points_dropped: int = 0
+
+
+def file_points_frame(path: Path, declared: OsfPointsFrame | None) -> OsfPointsFrame:
+    """The frame of a file's points: what its root says (files ``export-osf`` wrote), else the manifest's
+    ``points_frame``; neither is an error naming the file."""
+    try:
+        with h5py.File(path, "r") as handle:
+            written = handle.attrs.get(POINTS_FRAME_ATTR)
+    except OSError as error:
+        raise InputError(path, f"not a readable HDF5 file ({error})") from None
+    if written is not None:
+        frame = str(written)
+        if frame not in ("ego", "up_lidar"):
+            raise InputError(path, f"points_frame {frame!r}: expected 'ego' or 'up_lidar'")
+        if declared is not None and declared != frame:
+            raise InputError(path, f"says its points are in the {frame} frame, the data manifest declares {declared}")
+        return frame  # type: ignore[return-value]
+    if declared is None:
+        raise InputError(path, "does not say the frame of its points: declare `points_frame: up_lidar` (the authors' "
+                               "released data since mid-2024) or `ego` for the dataset in the data manifest")
+    return declared
+
+
+def iter_osf_pairs(path: Path, log_id: str, labelled: bool, counts: ImportCounts, nonfinite: str = "drop") -> Iterator[FramePair]:
+    """The log's consecutive pairs from one of their files, in time order (pairs never span an empty group)."""
+    try:
+        handle = h5py.File(path, "r")
+    except OSError as error:
+        raise InputError(path, f"not a readable HDF5 file ({error})") from None
+    with handle:
+        names = [name for name in handle if isinstance(handle[name], h5py.Group)]
+        if not all(name.isdigit() for name in names):
+            raise InputError(path, f"group(s) {sorted(n for n in names if not n.isdigit())[:3]} are not timestamps")
+        previous: tuple[h5py.Group, SweepRecord] | None = None
+        for name in sorted(names, key=int):
+            group = handle[name]
+            if len(group) == 0:
+                counts.empty_groups_skipped += 1
+                previous = None
+                continue
+            sweep = _sweep(path, group, counts, nonfinite)
+            if previous is not None:
+                yield _pair(path, log_id, previous[0], previous[1], sweep, labelled)
+            previous = (group, sweep)
+
+
+def read_osf_sweep(path: Path, timestamp_ns: int) -> LidarSweep:
+    """One sweep of their file as a raw sweep: its finite points (in the file's frame) and their rows."""
+    try:
+        handle = h5py.File(path, "r")
+    except OSError as error:
+        raise InputError(path, f"not a readable HDF5 file ({error})") from None
+    with handle:
+        if str(timestamp_ns) not in handle:
+            raise InputError(path, f"has no sweep {timestamp_ns}")
+        xyz = _array(path, handle[str(timestamp_ns)], "lidar")[:, :3].astype(np.float32)
+    finite = np.isfinite(xyz).all(axis=1)
+    return LidarSweep(timestamp_ns, xyz[finite], np.flatnonzero(finite).astype(np.int32), len(xyz), int((~finite).sum()))
+
+
+def _array(path: Path, group: h5py.Group, key: str) -> NDArray[Any]:
+    if key not in group:
+        raise InputError(path, f"sweep {group.name.lstrip('/')} has no {key!r}")
+    try:
+        return np.asarray(group[key][()])
+    except (OSError, ValueError) as error:
+        raise InputError(path, f"sweep {group.name.lstrip('/')}: {key!r} cannot be read ({error})") from None
+
+
+def _sweep(path: Path, group: h5py.Group, counts: ImportCounts, nonfinite: str) -> SweepRecord:
+    name = group.name.lstrip("/")
+    lidar, ground, pose = (_array(path, group, key) for key in _REQUIRED)
+    if lidar.ndim != 2 or lidar.shape[1] < 3 or ground.reshape(-1).shape != (len(lidar),) or pose.shape != (4, 4):
+        raise InputError(path, f"sweep {name}: lidar {lidar.shape}, ground_mask {ground.shape}, pose {pose.shape}: expected "
+                               "(N, 3), (N,) and (4, 4)")
+    xyz = lidar[:, :3].astype(np.float32)
+    finite = np.isfinite(xyz).all(axis=1)
+    if not finite.all() and nonfinite == "error":
+        raise InputError(path, f"sweep {name}: {int((~finite).sum())} points with NaN/inf coordinates")
+    counts.nonfinite_points_dropped += int((~finite).sum())
+    keep = finite & ~ground.reshape(-1).astype(bool)
+    points = xyz[keep]
+    as_half = points.astype(np.float16)  # an AV2 sweep's own values in the ego frame: float16 holds them exactly
+    stored = as_half if np.array_equal(as_half.astype(np.float32), points) else points
+    return SweepRecord(timestamp_ns=int(name), points_m=stored, row_index=np.flatnonzero(keep).astype(np.int32),
+                       city_SE3_ego=pose.astype(np.float64), num_points_raw=len(xyz),
+                       num_points_nonfinite=int((~finite).sum()))
+
+
+def _pair(path: Path, log_id: str, group0: h5py.Group, sweep0: SweepRecord, sweep1: SweepRecord, labelled: bool) -> FramePair:
+    name = group0.name.lstrip("/")
+    if "ego_motion" in group0:
+        motion_av2 = _array(path, group0, "ego_motion").astype(np.float32)
+    else:  # an unlabelled sweep: the poses' composition
+        ego1_SE3_ego0 = SE3.from_matrix(sweep1.city_SE3_ego).inverse().compose(SE3.from_matrix(sweep0.city_SE3_ego))
+        motion_av2 = ego1_SE3_ego0.as_matrix().astype(np.float32)
+    motion = motion_av2.astype(np.float64)
+    if not labelled:
+        return FramePair(log_id, sweep0, sweep1, motion, motion_av2)
+    missing = [key for key in _LABELS if key not in group0]
+    if missing:
+        raise InputError(path, f"sweep {name} of a labelled split has no {', '.join(missing)}")
+    rows = sweep0.row_index
+    flow_total = _array(path, group0, "flow").astype(np.float32)[rows]
+    valid = _array(path, group0, "flow_is_valid").reshape(-1).astype(bool)[rows]
+    category = _array(path, group0, "flow_category_indices").reshape(-1).astype(np.uint8)[rows]
+    instance = (_array(path, group0, "flow_instance_id").reshape(-1).astype(np.int16)[rows] if "flow_instance_id" in group0
+                else np.zeros(len(rows), np.int16))
+    points = sweep0.points_m.astype(np.float64)
+    residual = (flow_total.astype(np.float64) - (points @ motion[:3, :3].T + motion[:3, 3] - points)).astype(np.float32)
+    sweep_rows = SweepRows(rows, sweep0.num_points_raw)
+    rigid_av2 = rigid_flow_float32(motion_av2, sweep0.points_m.astype(np.float32), sweep_rows)
+    count = len(rows)
+    return FramePair(
+        log_id, sweep0, sweep1, motion, motion_av2,
+        labels=PairLabels(residual, valid, category, instance),
+        av2_truth=Av2Truth(flow_total.astype(np.float16), is_dynamic_float32(flow_total, rigid_av2, DYNAMIC_THRESHOLD_M, sweep_rows)),
+        challenge2024=Challenge2024Points(np.zeros(count, bool), np.zeros((0, 3), np.float16), np.zeros(0, np.int32),
+                                          np.zeros((0, 3), np.float32), np.zeros(0, bool), np.zeros(0, np.uint8)),
+    )
+
+
+__all__ = ["read_osf_sweep", "IMPORT_NOTE", "POINTS_FRAME_ATTR", "WRITER", "WRITER_ATTR", "ImportCounts", "OsfPointsFrame", "file_points_frame",
+           "iter_osf_pairs"]
