@@ -60,7 +60,10 @@ def test_set_overrides_are_typed_validated_and_suggest_the_nearest_key(tmp_path:
     result = run("--store", store, "train", "--config", str(config), "--set", "learnin_rate=2e-4")
     assert result.exit_code == 2 and "key 'learnin_rate': unknown key (did you mean learning_rate?)" in result.output
     result = run("--store", store, "train", "--config", str(config), "--set", "model.voxel_size=0.5")
-    assert result.exit_code == 2 and "did you mean model.voxel_size_m?" in result.output
+    assert result.exit_code == 2 and "key 'model.voxel_size': unknown key (did you mean model.voxel_size_m?)" in result.output
+    deltaflow = REPO_MANIFEST.parent / "pipelines" / "deltaflow-demo.yaml"  # a model told apart by its name: the same help
+    result = run("--store", store, "train", "--config", str(deltaflow), "--set", "model.num_frame=3")
+    assert result.exit_code == 2 and "key 'model.num_frame': unknown key (did you mean model.num_frames?)" in result.output
     result = run("--store", store, "train", "--config", str(config), "--set", "epochs=true")
     assert result.exit_code == 2 and "key 'epochs'" in result.output and "not a boolean" in result.output
     result = run("--store", store, "train", "--config", str(config), "--set", "no-equals-sign")

@@ -41,3 +41,32 @@ def test_batch_loss_is_the_mean_over_pairs() -> None:
     assert predicted.grad is not None and predicted.grad[4].abs().sum() == 0
     empty = batch_loss("zeroflow", predicted, target, torch.zeros(5, dtype=torch.bool), category, batch, 2)
     assert empty.item() == 0.0 and empty.requires_grad
+
+
+def test_deltaflow_loss_adds_the_category_and_instance_terms_as_the_authors_write_them() -> None:
+    from av2.evaluation.scene_flow.constants import CATEGORY_TO_INDEX
+
+    from deflow_pipeline.model.losses import deltaflow_loss
+    from deflow_pipeline.settings.metric_names import CATEGORY_INDEX
+
+    assert CATEGORY_INDEX == CATEGORY_TO_INDEX  # the torch-free copy of av2's numbering
+    car, pedestrian, sign = CATEGORY_TO_INDEX["REGULAR_VEHICLE"], CATEGORY_TO_INDEX["PEDESTRIAN"], CATEGORY_TO_INDEX["SIGN"]
+    epe = torch.tensor([0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7], dtype=torch.float64)
+    speed = torch.tensor([0.0, 0.2, 3.0, 5.0, 0.7, 2.0, 0.1], dtype=torch.float64)  # m/s
+    category = torch.tensor([0, sign, car, car, pedestrian, pedestrian, 0])
+    instance = torch.tensor([0, 0, 1, 1, 2, 2, 0], dtype=torch.int16)
+    # By hand: a sign is BACKGROUND (weight 0.1); groups <0.4, 0.4-1.0, >1.0 m/s weigh 0.1, 0.4, 0.5.
+    deflow = (0.1 + 0.2 + 0.7) / 3 + 0.5 + (0.3 + 0.4 + 0.6) / 3
+    category_term = 0.1 * (0.1 * (0.1 + 0.2 + 0.7) / 3) + 1.0 * (0.5 * (0.3 + 0.4) / 2) + 2.0 * (0.4 * 0.5 + 0.5 * 0.6)
+    # Instances: 0 (no object, counted as theirs is) has mean speed 0.1 m/s: skipped; 1 (car) and 2 (pedestrian) count.
+    e1, e2 = (0.3 + 0.4) / 2, (0.5 + 0.6) / 2
+    instance_term = (1.0 * e1 * torch.exp(torch.tensor(e1)) + 2.0 * e2 * torch.exp(torch.tensor(e2))) / 2
+    expected = deflow + category_term + instance_term.double()
+    torch.testing.assert_close(deltaflow_loss(epe, speed, category, instance), expected)
+    # Id 0 is an instance too: fast background points (mean speed above 0.4 m/s) add their own term.
+    fast = torch.tensor([3.0, 3.0, 3.0, 5.0, 0.7, 2.0, 3.0], dtype=torch.float64)
+    deflow = 0.5 + (0.1 + 0.2 + 0.3 + 0.4 + 0.6 + 0.7) / 6
+    category_term = 0.1 * (0.5 * (0.1 + 0.2 + 0.7) / 3) + 1.0 * (0.5 * (0.3 + 0.4) / 2) + 2.0 * (0.4 * 0.5 + 0.5 * 0.6)
+    e0 = (0.1 + 0.2 + 0.7) / 3
+    instance_term = sum(w * e * torch.exp(torch.tensor(e, dtype=torch.float64)) for w, e in ((0.1, e0), (1.0, e1), (2.0, e2))) / 3
+    torch.testing.assert_close(deltaflow_loss(epe, fast, category, instance), deflow + category_term + instance_term)

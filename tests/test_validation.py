@@ -150,7 +150,7 @@ def test_a_slow_validation_never_makes_a_rank_wait_past_a_short_timeout(val_data
 class _NoMotion(torch.nn.Module):
     """Predicts a zero residual everywhere: the ego-motion baseline as a model."""
 
-    def forward(self, pc0: torch.Tensor, pc0_batch: torch.Tensor, pc1: torch.Tensor, pc1_batch: torch.Tensor, batch_size: int) -> ModelOutput:
+    def forward(self, pc0: torch.Tensor, pc0_batch: torch.Tensor, pc1: torch.Tensor, pc1_batch: torch.Tensor, batch_size: int, history: object = ()) -> ModelOutput:
         return ModelOutput(torch.zeros_like(pc0), torch.ones(len(pc0), dtype=torch.bool))
 
 

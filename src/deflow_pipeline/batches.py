@@ -42,6 +42,7 @@ class BatchLabels:
     flow_residual_m: Tensor  # (N0, 3) float32, metres per pair
     is_valid: Tensor  # (N0,) bool
     category: Tensor  # (N0,) int64
+    instance: Tensor | None = None  # (N0,) int64, the store's per-log object ids (0: none); None if a pair lacks them
 
 
 @dataclass
@@ -211,6 +212,8 @@ def collate_pairs(samples: list[dict[str, Any]]) -> PairBatch:
             flow_residual_m=cat([part.flow_residual_m for part in labels if part], torch.float32),
             is_valid=cat([part.is_valid for part in labels if part], torch.bool),
             category=cat([part.category for part in labels if part], torch.int64),
+            instance=(cat([part.instance_id for part in labels if part and part.instance_id is not None], torch.int64)
+                      if all(part is not None and part.instance_id is not None for part in labels) else None),
         ) if all(labels) else None,
         clusters=BatchClusters(
             pc0=cat([part[0] for part in clusters if part], torch.int64),

@@ -12,6 +12,7 @@ import difflib
 import hashlib
 import json
 import re
+import typing
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any, ClassVar, TypeVar, get_args
@@ -205,23 +206,50 @@ def read_yaml_mapping(path: Path) -> dict[str, Any]:
     return document
 
 
+#: A tagged union's members are tagged ``name:<value>`` (model.config.AnyModelConfig): pydantic puts the tag into an
+#: error's location, where a person never wrote it.
+UNION_TAG_PREFIX = "name:"
+
+
+def _models_in(annotation: Any) -> list[type[BaseModel]]:
+    """The settings models an annotation names: itself, or the members of a (tagged, annotated) union."""
+    if isinstance(annotation, type) and issubclass(annotation, BaseModel):
+        return [annotation]
+    return [model for arg in typing.get_args(annotation) for model in _models_in(arg)]
+
+
 def _known_keys(model: type[BaseModel] | None, path: Sequence[Any]) -> list[str]:
-    """The keys a settings model accepts at ``path`` (through nested models), or none if unknown."""
+    """The keys a settings model accepts at ``path`` (through nested models and tagged unions), or none if unknown."""
+    candidates: list[type[BaseModel]] = [model] if model is not None else []
     for part in path:
-        field = model.model_fields.get(str(part)) if model is not None else None
-        nested = field.annotation if field is not None else None
-        model = nested if isinstance(nested, type) and issubclass(nested, BaseModel) else None
-    return sorted(model.model_fields) if model is not None else []
+        text = str(part)
+        if text.startswith(UNION_TAG_PREFIX):  # the member a union's tag names
+            tag = text[len(UNION_TAG_PREFIX):]
+            candidates = [m for m in candidates if tag in _literal_values(m.model_fields.get("name"))] or candidates[:1]
+            continue
+        fields = [m.model_fields.get(text) for m in candidates[:1]]
+        candidates = _models_in(fields[0].annotation) if fields and fields[0] is not None else []
+    return sorted(candidates[0].model_fields) if len(candidates) == 1 else []
+
+
+def _literal_values(field: Any) -> set[str]:
+    """The values a ``name`` field's Literal allows (no field: none)."""
+    if field is None:
+        return set()
+    annotation = field.annotation
+    return {str(value) for arg in (annotation, *typing.get_args(annotation)) if typing.get_origin(arg) is typing.Literal
+            for value in typing.get_args(arg)}
 
 
 def format_validation_error(error: ValidationError, source: str, model: type[BaseModel] | None = None) -> str:
     """One line per problem: ``<source>: key 'a.b': <what is wrong>``; an unknown key names the nearest known one."""
     lines = []
     for problem in error.errors():
-        key = ".".join(str(part) for part in problem["loc"]) or "<root>"
+        shown = [str(part) for part in problem["loc"] if not str(part).startswith(UNION_TAG_PREFIX)]
+        key = ".".join(shown) or "<root>"
         if problem["type"] == "extra_forbidden":
             near = difflib.get_close_matches(str(problem["loc"][-1]), _known_keys(model, problem["loc"][:-1]), n=1, cutoff=0.6)
-            message = "unknown key" + (f" (did you mean {'.'.join([*map(str, problem['loc'][:-1]), near[0]])}?)" if near else "")
+            message = "unknown key" + (f" (did you mean {'.'.join([*shown[:-1], near[0]])}?)" if near else "")
         elif problem["type"] == "missing":
             message = "required but not given"
         else:

@@ -38,7 +38,7 @@ from deflow_pipeline.config import format_validation_error
 from deflow_pipeline.contracts.checkpoint_header import UP_LIDAR_IN_EGO_M, read_checkpoint_header
 from deflow_pipeline.contracts.mask_archive import check_mask_file
 from deflow_pipeline.errors import ConfigError, InputError
-from deflow_pipeline.model.config import ModelConfig
+from deflow_pipeline.model.config import DeltaFlowConfig, ModelConfig, parse_model_config
 from deflow_pipeline.specs import (
     EGO_MOTION,
     RUN_CONFIG_FILE,
@@ -296,7 +296,7 @@ class PredictorReference:
     identity: dict[str, Any]
     checkpoint: Path | None  # None: the ego-motion baseline
     train_artifact: Path | None  # the run that made the checkpoint, when known (for training curves)
-    model_config: ModelConfig | None = None
+    model_config: ModelConfig | DeltaFlowConfig | None = None
     points_offset_m: tuple[float, float, float] = (0.0, 0.0, 0.0)  # subtracted from points before the model
 
     @property
@@ -323,14 +323,14 @@ def describe_predictor(reference: str, workspace: Workspace | None = None, data_
         candidate = workspace.store.root / "train" / str(header.source["artifact_id"])  # a file its own record names
         train_artifact = candidate if (candidate / "manifest.json").is_file() else None
     try:
-        model_config = ModelConfig.model_validate(header.model_config)
+        model_config = parse_model_config(header.model_config)
     except ValidationError as error:
         raise InputError(found.path, format_validation_error(error, "model_config")) from None
     sha256 = _checkpoint_sha256(found.path)
     if found.train_artifact is not None:
         _require_recorded_content(found.path, found.train_artifact, sha256)
     identity = {"kind": "checkpoint", "sha256": sha256, "model_config": header.model_config, "points_frame": header.points_frame}
-    kind = "deflow" if model_config.decoder == "gru" else "fastflow3d"
+    kind = model_config.label
     return PredictorReference(found.label if found.named else f"{kind}@{found.label}", identity, found.path, train_artifact,
                               model_config, points_offset_m(header.points_frame, data_frame))
 

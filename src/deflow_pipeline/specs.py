@@ -23,7 +23,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 from deflow_pipeline.config import StageConfig, content_hash
 from deflow_pipeline.datasets import Dataset
 from deflow_pipeline.errors import InputError
-from deflow_pipeline.model.config import InvalidPoints, LossName, ModelConfig, WeightInit
+from deflow_pipeline.model.config import AnyModelConfig, InvalidPoints, LossName, ModelConfig, WeightInit
 from deflow_pipeline.settings.formats import (
     BOUNDING_BOX_EXPANSION_M,
     DEFAULT_COMPRESSION,
@@ -149,7 +149,7 @@ class TrainConfig(StageConfig):
     name: str | None = Field(None, min_length=1, max_length=80, description="a readable name for reports (not in the id)")
     train_data: str = Field(description="a preprocess artifact id, or DATASET/SPLIT (default preprocess settings)")
     val_data: str | None = Field(None, description="as train_data; None: no validation, last.pt is also best.pt")
-    model: ModelConfig = Field(default_factory=ModelConfig)
+    model: AnyModelConfig = Field(default_factory=ModelConfig)
     loss: LossName = "deflow"
     learning_rate: float = Field(2e-4, gt=0, le=1)
     weight_decay: float = Field(0.0, ge=0)

@@ -1,4 +1,4 @@
-"""The one-call API: ``deflow_pipeline.predict(pc0, pc1, ego1_SE3_ego0, checkpoint=...)``.
+"""The one-call API: ``deflow_pipeline.predict(pc0, pc1, ego1_SE3_ego0, *, history=[...], checkpoint=...)``.
 
 The checkpoint is any predictor reference (``deflow_pipeline.references``): ``ego-motion``, a train artifact
 id, a pipeline file with a train section, or a checkpoint file.
@@ -6,6 +6,7 @@ id, a pipeline file with a train section, or a checkpoint file.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -41,11 +42,18 @@ def predict(
     pc1: NDArray[np.floating],
     ego1_SE3_ego0: NDArray[np.floating] | None = None,
     *,
+    history: Sequence[tuple[NDArray[np.floating], NDArray[np.floating]]] = (),
     checkpoint: str | Path,
     device: str | torch.device = "cpu",
     workspace: Workspace | None = None,
 ) -> FlowPrediction:
     """Scene flow of ``pc0`` (N0, 3) towards ``pc1`` (N1, 3), both in metres, each in the ego frame of its sweep.
+
+    ``history``: for a multi-frame model (DeltaFlow of N frames), the sweeps before pc0, **newest first**, each
+    ``(points_k (M, 3) in the ego frame of its own sweep, ego1_SE3_egok (4, 4) from that frame to the ego frame of
+    t1)``, ground removed as for pc0. A two-frame model refuses a history; an N-frame model given fewer than
+    N − 2 repeats the oldest one given (as the authors' evaluation repeats a log's first sweep), and given none
+    repeats pc0.
 
     ``ego1_SE3_ego0`` (4, 4) maps ego frame t0 to ego frame t1 (``inverse(city_SE3_ego1) @ city_SE3_ego0``);
     None means both clouds are already in one frame (no ego motion). Remove ground points first, as the
@@ -61,12 +69,23 @@ def predict(
                                  device.index or 0 if isinstance(device, torch.device) else 0)
     predictor = resolve_predictor(str(checkpoint), workspace).to(torch_device)
     device = str(torch_device)
+    wanted = predictor.num_frames - 2
+    if history and wanted == 0:
+        raise InputError("history", f"{predictor.name} reads two frames: it takes no history ({len(history)} frame(s) given)")
+    if len(history) > wanted:
+        raise InputError("history", f"{predictor.name} reads {predictor.num_frames} frames: at most {wanted} history frame(s), "
+                                    f"not {len(history)}")
+    frames = [SE3.from_matrix(_rigid_transform(motion)).transform_points(_points(points, f"history[{k}]"))
+              for k, (points, motion) in enumerate(history)] or ([pc0_ego1] if wanted else [])
+    frames += frames[-1:] * (wanted - len(frames))  # the oldest given, repeated
     residual, in_range = predictor.residual_flow(
         torch.from_numpy(pc0_ego1.astype(np.float32)).to(device),
         torch.zeros(len(points0), dtype=torch.int64, device=device),
         torch.from_numpy(points1.astype(np.float32)).to(device),
         torch.zeros(len(points1), dtype=torch.int64, device=device),
         1,
+        [(torch.from_numpy(frame.astype(np.float32)).to(device), torch.zeros(len(frame), dtype=torch.int64, device=device))
+         for frame in reversed(frames)],  # the model takes them oldest first
     )
     residual_np = residual.cpu().numpy().astype(np.float32)
     bad = int((~np.isfinite(residual_np).all(axis=1)).sum())
@@ -112,6 +131,7 @@ def _points(value: NDArray[np.floating], name: str) -> NDArray[np.float64]:
     array = np.asarray(value)
     if array.ndim != 2 or array.shape[1] != 3 or not np.issubdtype(array.dtype, np.number):
         raise InputError(name, f"expected an (N, 3) array of x, y, z in metres, got shape {array.shape} {array.dtype}")
+    array = array.astype(np.float64)  # float16 points (a sweep file's) compared with the limit without overflow
     if len(array) == 0:
         raise InputError(name, "is empty")
     if not np.isfinite(array).all():

@@ -10,6 +10,7 @@ by references (``deflow_pipeline.references``), which :func:`resolve_predictor` 
 from __future__ import annotations
 
 import functools
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -17,7 +18,7 @@ from typing import Any
 import torch
 
 from deflow_pipeline.model.checkpoints import load_model
-from deflow_pipeline.model.deflow import SceneFlowModel
+from deflow_pipeline.model.registry import FlowModel
 from deflow_pipeline.references import describe_predictor
 from deflow_pipeline.specs import EGO_MOTION
 from deflow_pipeline.workspace import Workspace
@@ -29,7 +30,7 @@ class Predictor:
 
     name: str  # short label for tables: "ego-motion", "demo:best", "deflow@0944158d22772b7a:best", a file name
     identity: dict[str, Any]
-    model: SceneFlowModel | None = None  # None: the ego-motion baseline
+    model: FlowModel | None = None  # None: the ego-motion baseline
     points_offset_m: tuple[float, float, float] = (0.0, 0.0, 0.0)  # subtracted from points before the model
     train_artifact: Path | None = None  # the run that made the checkpoint, when known (for training curves)
 
@@ -38,9 +39,15 @@ class Predictor:
             self.model.to(device)
         return self
 
+    @property
+    def num_frames(self) -> int:
+        """Frames a prediction reads: 2, or a multi-frame model's N (the pair and N − 2 sweeps before it)."""
+        return 2 if self.model is None else self.model.config.num_frames
+
     @torch.no_grad()
     def residual_flow(
-        self, pc0: torch.Tensor, pc0_batch: torch.Tensor, pc1: torch.Tensor, pc1_batch: torch.Tensor, batch_size: int
+        self, pc0: torch.Tensor, pc0_batch: torch.Tensor, pc1: torch.Tensor, pc1_batch: torch.Tensor, batch_size: int,
+        history: Sequence[tuple[torch.Tensor, torch.Tensor]] = (),
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """``(residual (N0, 3) float32 m, in_range (N0,) bool)`` for a ragged batch in the ego frame of t1.
 
@@ -49,7 +56,8 @@ class Predictor:
         if self.model is None:
             return torch.zeros_like(pc0), torch.ones(len(pc0), dtype=torch.bool, device=pc0.device)
         offset = torch.tensor(self.points_offset_m, dtype=pc0.dtype, device=pc0.device)
-        output = self.model(pc0 - offset, pc0_batch, pc1 - offset, pc1_batch, batch_size)
+        output = self.model(pc0 - offset, pc0_batch, pc1 - offset, pc1_batch, batch_size,
+                            [(points - offset, owner) for points, owner in history])
         return output.flow_residual_m.float(), output.in_range
 
 
@@ -69,7 +77,7 @@ def resolve_predictor(reference: str, workspace: Workspace | None = None, data_f
 
 
 @functools.lru_cache(maxsize=4)
-def _load_model_cached(path: Path, mtime_ns: int) -> tuple[SceneFlowModel, dict[str, Any]]:
+def _load_model_cached(path: Path, mtime_ns: int) -> tuple[FlowModel, dict[str, Any]]:
     """Models by (path, modification time): repeated ``predict`` calls do not re-read the file."""
     return load_model(path)
 

@@ -31,10 +31,10 @@ from typing import Any
 
 import numpy as np
 import pandas as pd
-from av2.evaluation.scene_flow.constants import CATEGORY_TO_INDEX
 from numpy.typing import NDArray
 
 from deflow_pipeline.contracts.pairs import Challenge2024Points
+from deflow_pipeline.settings.metric_names import META_CLASS_CATEGORIES
 
 DISTANCE_LIMIT_M = 35.0  # strict: ||xy||∞ < 35 m, ego frame of t1
 #: The challenge loader's range (its DEFAULT_POINT_CLOUD_RANGE, strict bounds, ego frame of t1); its ground rule
@@ -43,18 +43,8 @@ CHALLENGE_RANGE_XYZ_M = (48.0, 48.0, 2.5)
 #: Bucket edges in metres per pair (0.1 s): 51 edges from 0 to 2.0 (20 m/s), then one bucket above.
 SPEED_EDGES_M = np.concatenate([np.linspace(0.0, 2.0, 51), [np.inf]])
 NUM_BUCKETS = len(SPEED_EDGES_M) - 1
-_META_CLASS_NAMES: dict[str, tuple[str, ...]] = {
-    "BACKGROUND": ("NONE",),
-    "CAR": ("REGULAR_VEHICLE",),
-    "OTHER_VEHICLES": ("BOX_TRUCK", "LARGE_VEHICLE", "RAILED_VEHICLE", "TRUCK", "TRUCK_CAB", "VEHICULAR_TRAILER",
-                       "ARTICULATED_BUS", "BUS", "SCHOOL_BUS"),
-    "PEDESTRIAN": ("PEDESTRIAN", "STROLLER", "WHEELCHAIR", "OFFICIAL_SIGNALER"),
-    "WHEELED_VRU": ("BICYCLE", "BICYCLIST", "MOTORCYCLE", "MOTORCYCLIST", "WHEELED_DEVICE", "WHEELED_RIDER"),
-}  # fmt: skip
-#: Meta-class → av2 scene-flow category indices (0 = background).
-META_CLASSES: dict[str, tuple[int, ...]] = {
-    meta: tuple(CATEGORY_TO_INDEX[name] for name in names) for meta, names in _META_CLASS_NAMES.items()
-}
+#: Meta-class → av2 scene-flow category indices (0 = background); the names in settings.metric_names.
+META_CLASSES: dict[str, tuple[int, ...]] = META_CLASS_CATEGORIES
 STATS_COLUMNS = ("meta_class", "bucket", "count", "epe_sum", "speed_sum")
 
 

@@ -1,4 +1,5 @@
-"""Checkpoints: this project's format, and import of the authors' (OpenSceneFlow) DeFlow/FastFlow3D checkpoints.
+"""Checkpoints: this project's format, and import of the authors' (OpenSceneFlow) DeFlow, FastFlow3D and DeltaFlow
+checkpoints.
 
 Our checkpoint is a plain dict saved with ``torch.save`` and always read with ``weights_only=True``::
 
@@ -24,7 +25,10 @@ from pydantic import ValidationError
 from deflow_pipeline.config import format_validation_error
 from deflow_pipeline.contracts.checkpoint_header import CHECKPOINT_FORMAT, CHECKPOINT_FORMAT_VERSION, require_our_format
 from deflow_pipeline.errors import InputError, PipelineError
-from deflow_pipeline.model.deflow import ModelConfig, SceneFlowModel
+from deflow_pipeline.model.config import DeltaFlowConfig, ModelConfig, parse_model_config
+from deflow_pipeline.model.deflow import SceneFlowModel
+from deflow_pipeline.model.minkunet import MINKUNET_LAYERS, MINKUNET_PLANES
+from deflow_pipeline.model.registry import FlowModel, build_model
 from deflow_pipeline.store import DiskFullError, atomic_path, require_free_space
 from deflow_pipeline.version import code_version
 
@@ -52,7 +56,7 @@ def save_checkpoint(path: Path, payload: dict[str, Any]) -> None:
 
 
 def make_checkpoint(
-    model: SceneFlowModel, points_frame: PointsFrame = "ego", source: dict[str, Any] | None = None, **extra: Any
+    model: FlowModel, points_frame: PointsFrame = "ego", source: dict[str, Any] | None = None, **extra: Any
 ) -> dict[str, Any]:
     return {
         "format": CHECKPOINT_FORMAT,
@@ -89,16 +93,16 @@ def read_checkpoint(path: Path) -> dict[str, Any]:
     return payload
 
 
-def load_model(path: Path) -> tuple[SceneFlowModel, dict[str, Any]]:
+def load_model(path: Path) -> tuple[FlowModel, dict[str, Any]]:
     """The model of a checkpoint, in eval mode, and the checkpoint's payload."""
     payload = read_checkpoint(path)
     if not isinstance(payload.get("model_config"), dict) or not isinstance(payload.get("state_dict"), dict):
         raise InputError(path, "checkpoint lacks model_config or state_dict (import the authors' .ckpt with import-checkpoint)")
     try:
-        config = ModelConfig.model_validate(payload["model_config"])
+        config = parse_model_config(payload["model_config"])
     except ValidationError as error:
         raise InputError(path, format_validation_error(error, "model_config")) from None
-    model = SceneFlowModel(config)
+    model = build_model(config)
     try:
         model.load_state_dict(payload["state_dict"])
     except RuntimeError as error:  # missing, unexpected or mis-shaped tensors
@@ -181,6 +185,8 @@ def import_authors_checkpoint(path: Path, points_frame: PointsFrame) -> dict[str
     theirs = {key.removeprefix("model."): value for key, value in raw["state_dict"].items() if key.startswith("model.")}
     if not theirs:
         raise InputError(path, "no 'model.'-prefixed keys in its state_dict")
+    if any(key.startswith("pc2voxel.") for key in theirs):
+        return _import_deltaflow(path, raw, theirs, points_frame)
     decoder: Literal["gru", "linear"] = "gru" if any(key.startswith("head.gru.") for key in theirs) else "linear"
     try:
         config = ModelConfig(decoder=decoder, **_their_config(raw.get("hyper_parameters"), path))
@@ -213,3 +219,53 @@ def import_authors_checkpoint(path: Path, points_frame: PointsFrame) -> dict[str
     return make_checkpoint(
         model, points_frame=points_frame, source={"kind": "authors-lightning", "path": str(path.resolve())}
     )
+
+
+def _deltaflow_config(hyper_parameters: Any, theirs: dict[str, Any], path: Path) -> DeltaFlowConfig:
+    """DeltaFlow's settings from ``hyper_parameters['cfg']['model']['target']`` (their key sheet §6); the head
+    from the keys (a GRU or the point head). Settings not stored are the leaderboard model's."""
+    cfg = hyper_parameters.get("cfg") if isinstance(hyper_parameters, dict) else None
+    model_cfg = cfg.get("model") if isinstance(cfg, dict) else None
+    target = model_cfg.get("target") if isinstance(model_cfg, dict) else None
+    target = target if isinstance(target, dict) else {}
+    settings: dict[str, Any] = {"name": "deltaflow", "decoder": "gru" if any(k.startswith("flowdecoder.gru.") for k in theirs) else "point"}
+    if "voxel_size" in target:
+        voxel = [float(v) for v in target["voxel_size"]]
+        if len(set(voxel)) != 1:
+            raise InputError(path, f"voxel size {voxel}: DeltaFlow here takes cubic voxels")
+        settings["voxel_size_m"] = voxel[0]
+    if "point_cloud_range" in target:
+        settings["point_cloud_range_m"] = tuple(float(v) for v in target["point_cloud_range"])
+    for theirs_key, ours in (("num_frames", "num_frames"), ("decay_factor", "decay_factor")):
+        if theirs_key in target:
+            settings[ours] = target[theirs_key]
+    planes, layers = target.get("planes"), target.get("num_layer")
+    if planes is not None and tuple(planes) != MINKUNET_PLANES:
+        raise InputError(path, f"backbone planes {list(planes)}: this project builds {list(MINKUNET_PLANES)}")
+    if layers is not None:
+        known = {tuple(v): name for name, v in MINKUNET_LAYERS.items()}
+        if tuple(layers) not in known:
+            raise InputError(path, f"backbone num_layer {list(layers)}: known are {sorted(map(list, known))}")
+        settings["backbone"] = known[tuple(layers)]
+    try:
+        return DeltaFlowConfig.model_validate(settings)
+    except ValidationError as error:
+        raise InputError(path, format_validation_error(error, "hyper_parameters.cfg.model.target")) from None
+
+
+def _import_deltaflow(path: Path, raw: dict[str, Any], theirs: dict[str, Any], points_frame: PointsFrame) -> dict[str, Any]:
+    """Their DeltaFlow: our modules carry their names, so the keys map to themselves; any missing, unexpected or
+    mis-shaped key is refused, naming it."""
+    config = _deltaflow_config(raw.get("hyper_parameters"), theirs, path)
+    model = build_model(config)
+    ours = model.state_dict()
+    missing, unexpected = sorted(set(ours) - set(theirs)), sorted(set(theirs) - set(ours))
+    if missing or unexpected:
+        parts = ([f"{len(missing)} missing key(s), first model.{missing[0]}"] if missing else []) + (
+            [f"{len(unexpected)} unexpected key(s), first model.{unexpected[0]}"] if unexpected else [])
+        raise InputError(path, f"not a DeltaFlow checkpoint of the known layout: {'; '.join(parts)}")
+    for key, target in ours.items():
+        if tuple(theirs[key].shape) != tuple(target.shape):
+            raise InputError(path, f"model.{key} has shape {tuple(theirs[key].shape)}, expected {tuple(target.shape)}")
+    model.load_state_dict({key: theirs[key].to(target.dtype) for key, target in ours.items()})
+    return make_checkpoint(model, points_frame=points_frame, source={"kind": "authors-lightning", "path": str(path.resolve())})

@@ -5,14 +5,15 @@ loading torch; the modules beside this one build the network from them."""
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Literal
+from typing import Annotated, Any, Literal
 
-from pydantic import Field, model_validator
+from pydantic import Discriminator, Field, Tag, TypeAdapter, model_validator
 
-from deflow_pipeline.config import StrictModel
+from deflow_pipeline.config import UNION_TAG_PREFIX, StrictModel
 
 #: seflow: self-supervised (model/seflow_loss.py), from points and pseudo-labels, never the labelled flow.
-LossName = Literal["deflow", "fastflow3d", "zeroflow", "seflow"]
+#: deltaflow: DeFlow's plus DeltaFlow's category and instance terms (model/losses.py).
+LossName = Literal["deflow", "fastflow3d", "zeroflow", "seflow", "deltaflow"]
 #: Points whose track is absent at t1 in a supervised loss: the authors' residual 0, or left out (model/losses.py).
 InvalidPoints = Literal["zero_residual", "exclude"]
 #: The authors' initialisation or PyTorch's (model/deflow.py: initialize_weights).
@@ -42,8 +43,10 @@ MAX_GRID_CELLS = 2048
 
 
 class ModelConfig(StrictModel):
-    """The network. Defaults are the paper's configuration (0.2 m pillars, ±51.2 m, 512 × 512, 4 GRU steps)."""
+    """DeFlow or FastFlow3D. Defaults are the paper's configuration (0.2 m pillars, ±51.2 m, 512 × 512, 4 GRU steps)."""
 
+    #: The registry's name (``name: deltaflow`` picks :class:`DeltaFlowConfig`); implied, so not part of any id.
+    name: Literal["deflow"] | None = Field(None, exclude=True)
 
     decoder: Literal["gru", "linear"] = Field("gru", description="gru: DeFlow; linear: FastFlow3D's decoder")
     gru_iterations: int = Field(4, ge=1, le=64)
@@ -77,5 +80,79 @@ class ModelConfig(StrictModel):
         low, high = self.point_cloud_range_m[:3], self.point_cloud_range_m[3:]
         return PillarGrid(low, high, (self.voxel_size_m, self.voxel_size_m, high[2] - low[2]))
 
+    @property
+    def num_frames(self) -> int:
+        return 2
 
-__all__ = ["InvalidPoints", "LossName", "ModelConfig", "PillarGrid", "WeightInit"]
+    @property
+    def label(self) -> str:
+        return "deflow" if self.decoder == "gru" else "fastflow3d"
+
+
+#: The authors' DeltaFlow backbones (``conf/model/deltaflow.yaml``): MinkUNet-18, -34 and the one-layer one.
+Backbone = Literal["minkunet18", "minkunet34", "minkunet-1layer"]
+
+
+class DeltaFlowConfig(StrictModel):
+    """DeltaFlow (model/deltaflow.py). Defaults are the authors' leaderboard model: 0.15 m voxels over ±38.4 m and
+    z ±3 m (512 × 512 × 40), 5 frames, decay 0.4, MinkUNet-18, the point head."""
+
+    name: Literal["deltaflow"]
+    voxel_size_m: float = Field(0.15, gt=0, le=10, description="voxel side (x, y and z)")
+    #: [x_min, y_min, z_min, x_max, y_max, z_max] in metres, ego frame of t1.
+    point_cloud_range_m: tuple[float, float, float, float, float, float] = (-38.4, -38.4, -3.0, 38.4, 38.4, 3.0)
+    num_frames: int = Field(5, ge=2, le=16, description="frames read: the pair and num_frames - 2 sweeps before it")
+    decay_factor: float = Field(0.4, gt=0, le=1, description="λ: frame i before t1 weighs λ^i in the Δ input")
+    backbone: Backbone = "minkunet18"
+    decoder: Literal["point", "gru"] = Field("point", description="point: the authors' default head; gru: their DeFlow-style head")
+
+    @model_validator(mode="after")
+    def _whole_grid(self) -> DeltaFlowConfig:
+        low, high = self.point_cloud_range_m[:3], self.point_cloud_range_m[3:]
+        for axis, lo, hi in zip("xyz", low, high):
+            if hi <= lo:
+                raise ValueError("point_cloud_range_m needs max > min on every axis")
+            if max(abs(lo), abs(hi)) > MAX_RANGE_M:
+                raise ValueError(f"point_cloud_range_m reaches beyond ±{MAX_RANGE_M:g} m: no lidar sees that far")
+            cells = (hi - lo) / self.voxel_size_m
+            if abs(cells - round(cells)) > 1e-6:
+                raise ValueError(f"the {axis} range {hi - lo:g} m is not a whole number of {self.voxel_size_m:g} m voxels")
+            if round(cells) > MAX_GRID_CELLS or round(cells) < 16:
+                raise ValueError(f"the grid has {round(cells)} voxels along {axis}: between 16 (four stride-2 levels) and "
+                                 f"{MAX_GRID_CELLS}")
+        return self
+
+    @property
+    def grid_shape(self) -> tuple[int, int, int]:
+        low, high = self.point_cloud_range_m[:3], self.point_cloud_range_m[3:]
+        return tuple(int(round((h - lo) / self.voxel_size_m)) for lo, h in zip(low, high))  # type: ignore[return-value]
+
+    @property
+    def grid(self) -> PillarGrid:
+        """The grid's bounds (a point is in range when inside them, as for DeFlow's pillars)."""
+        low, high = self.point_cloud_range_m[:3], self.point_cloud_range_m[3:]
+        return PillarGrid(low, high, (self.voxel_size_m,) * 3)
+
+    @property
+    def label(self) -> str:
+        return "deltaflow"
+
+
+def _model_name(value: Any) -> str:
+    name = value.get("name") if isinstance(value, dict) else getattr(value, "name", None)
+    return f"{UNION_TAG_PREFIX}deltaflow" if name == "deltaflow" else f"{UNION_TAG_PREFIX}deflow"
+
+
+#: Any model's config, told apart by ``name`` (absent: DeFlow or FastFlow3D, as every config before DeltaFlow).
+AnyModelConfig = Annotated[Annotated[ModelConfig, Tag(f"{UNION_TAG_PREFIX}deflow")]
+                           | Annotated[DeltaFlowConfig, Tag(f"{UNION_TAG_PREFIX}deltaflow")], Discriminator(_model_name)]
+_ANY_MODEL: TypeAdapter[ModelConfig | DeltaFlowConfig] = TypeAdapter(AnyModelConfig)  # type: ignore[arg-type]
+
+
+def parse_model_config(value: Any) -> ModelConfig | DeltaFlowConfig:
+    """A model config from plain data (a checkpoint's header, a pipeline file's ``model:``)."""
+    return _ANY_MODEL.validate_python(value)
+
+
+__all__ = ["AnyModelConfig", "Backbone", "DeltaFlowConfig", "InvalidPoints", "LossName", "ModelConfig", "PillarGrid", "WeightInit",
+           "parse_model_config"]

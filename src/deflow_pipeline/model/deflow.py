@@ -7,6 +7,7 @@ never sees: their flow is the ego motion alone).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import torch
@@ -32,7 +33,7 @@ class SceneFlowModel(nn.Module):
 
     def __init__(self, config: ModelConfig | None = None) -> None:
         super().__init__()
-        self.config = config or ModelConfig()
+        self.config: ModelConfig = config or ModelConfig()
         self.grid = self.config.grid
         self.pillar_net = PillarFeatureNet(PILLAR_CHANNELS)
         self.backbone = FastFlow3DUNet(PILLAR_CHANNELS)
@@ -42,8 +43,12 @@ class SceneFlowModel(nn.Module):
         else:
             self.decoder = LinearDecoder(feature_channels, 128)
 
-    def forward(self, pc0: Tensor, pc0_batch: Tensor, pc1: Tensor, pc1_batch: Tensor, batch_size: int) -> ModelOutput:
-        """pc0, pc1: (N, 3) points in the ego frame of t1; *_batch: (N,) pair index in [0, batch_size)."""
+    def forward(self, pc0: Tensor, pc0_batch: Tensor, pc1: Tensor, pc1_batch: Tensor, batch_size: int,
+                history: Sequence[tuple[Tensor, Tensor]] = ()) -> ModelOutput:
+        """pc0, pc1: (N, 3) points in the ego frame of t1; *_batch: (N,) pair index in [0, batch_size). A two-frame
+        model: ``history`` (frames before pc0) must be empty."""
+        if len(history):
+            raise ValueError(f"DeFlow reads two frames; it was given {len(history)} history frame(s)")
         voxels0 = voxelize(pc0, pc0_batch, self.grid)
         voxels1 = voxelize(pc1, pc1_batch, self.grid)
         image0 = scatter_to_image(self.pillar_net(voxels0), voxels0, self.grid, batch_size)

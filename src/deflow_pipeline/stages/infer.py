@@ -24,7 +24,7 @@ import numpy as np
 import pandas as pd
 import torch
 
-from deflow_pipeline.batches import PairDataset, collate_pairs, pair_sample
+from deflow_pipeline.batches import PairDataset, collate_pairs
 from deflow_pipeline.config import canonical_json
 from deflow_pipeline.contracts.pairs import NO_PARTS, FramePair, pairs_by_log, read_index
 from deflow_pipeline.contracts.predictions import PairPrediction, write_log_predictions
@@ -107,7 +107,8 @@ class InferStage(Stage[InferConfig, InferPlan]):
             return
         device = select_device(options.device)
         predictor = plan.predictor.to(device)
-        dataset = PairDataset(plan.data_path, NO_PARTS)  # points and poses: no label is read to predict
+        # Points and poses, no label; a multi-frame model's windows for every pair (history repeats at a log's start).
+        dataset = PairDataset(plan.data_path, NO_PARTS, num_frames=predictor.num_frames, whole_windows=False)
         positions: dict[str, list[int]] = {}
         for position, log_id in enumerate(dataset.log_ids.tolist()):
             positions.setdefault(log_id, []).append(position)
@@ -188,9 +189,11 @@ class _LogPredictor:
     def predict(self, positions: list[int]) -> Iterator[tuple[FramePair, PairPrediction]]:
         """Each pair with its prediction, ``batch_size`` pairs per forward pass. Writes nothing."""
         for start in range(0, len(positions), self.batch_size):
-            pairs = [self.dataset.pair(position) for position in positions[start : start + self.batch_size]]
-            batch = collate_pairs([pair_sample(pair) for pair in pairs]).to(self.device)
-            residual, in_range = self.predictor.residual_flow(batch.pc0, batch.pc0_batch, batch.pc1, batch.pc1_batch, batch.batch_size)
+            samples = [self.dataset[position] for position in positions[start : start + self.batch_size]]  # windows too
+            pairs: list[FramePair] = [sample["pair"] for sample in samples]
+            batch = collate_pairs(samples).to(self.device)
+            residual, in_range = self.predictor.residual_flow(batch.pc0, batch.pc0_batch, batch.pc1, batch.pc1_batch, batch.batch_size,
+                                                              batch.history)
             residual_np, in_range_np = residual.cpu().numpy(), in_range.cpu().numpy()
             offsets = np.cumsum([0] + [len(pair.pc0_ego1_m) for pair in pairs])
             for b, pair in enumerate(pairs):

@@ -49,6 +49,8 @@ from deflow_pipeline.kernel import (
 )
 from deflow_pipeline.model.checkpoints import PointsFrame, load_model
 from deflow_pipeline.model.deflow import SceneFlowModel, count_parameters, initialize_weights
+from deflow_pipeline.model.registry import FlowModel, build_model
+from deflow_pipeline.model.sparse import convert_sync_batchnorm
 from deflow_pipeline.progress import Progress
 from deflow_pipeline.references import data_points_frame, init_checkpoint, resolve_data, resolve_pseudolabels, train_artifact_spec
 from deflow_pipeline.specs import RUN_CONFIG_FILE, TrainConfig, TrainRunConfig
@@ -74,7 +76,7 @@ class TrainPlan:
     train: InputArtifact
     val: InputArtifact | None
     pseudolabels: InputArtifact | None = None  # loss seflow
-    init: SceneFlowModel | None = None  # fine-tuning: the model of the checkpoint the weights start from
+    init: FlowModel | None = None  # fine-tuning: the model of the checkpoint the weights start from
     points_frame: PointsFrame = "ego"  # the data's (an import of the authors' files may be up_lidar): the weights'
 
 
@@ -202,11 +204,11 @@ class _Training:
             if logs is not None:
                 log.warning("train: pseudo-labels of %d of %d logs are done (%s): training on those logs only",
                             len(logs), len(labelled.manifest.items), labelled.path)
-            self.train_set = PairDataset(train_path, NO_PARTS, pseudolabels=labelled.path, logs=logs)
+            self.train_set = PairDataset(train_path, NO_PARTS, pseudolabels=labelled.path, logs=logs, num_frames=config.model.num_frames)
             if len(self.train_set) == 0:
                 raise InputError(train_path, "train data has no pairs" + (" with pseudo-labels" if logs is not None else ""))
         else:
-            self.train_set = PairDataset(train_path)
+            self.train_set = PairDataset(train_path, num_frames=config.model.num_frames)  # windows wholly inside a log
             check_labelled(self.train_set, "train")
         self.batches = EffectiveBatchPlan(len(self.train_set), config.batch_size_per_device, ctx.world_size,
                                           self.accumulation, config.seed)
@@ -215,7 +217,8 @@ class _Training:
                               f"{self.batches.effective_batch}")
         self.validator: Validator | None = None
         if val_path:
-            val_set = PairDataset(val_path, ALL_PARTS)  # scored on av2's ground truth, as eval does
+            # Scored on av2's ground truth, as eval does: every pair (history repeats at a log's start, as in eval).
+            val_set = PairDataset(val_path, ALL_PARTS, num_frames=config.model.num_frames, whole_windows=False)
             check_labelled(val_set, "validation")
             self.validator = Validator(val_set, validation_pairs(val_set, config.val_subset), config.best_metric.value,
                                        config.val_batch_size, self.workers, options.progress,
@@ -281,19 +284,21 @@ class _Training:
                            self.ctx.world_size, self.accumulation, str(self.device)).write(self.work_dir)
         self.ctx.barrier()
 
-    def _model_and_optimizer(self) -> tuple[SceneFlowModel, torch.optim.Optimizer]:
+    def _model_and_optimizer(self) -> tuple[FlowModel, torch.optim.Optimizer]:
         """The seeded model (or the fine-tuned checkpoint's weights) on the device, and a fresh Adam."""
         config = self.config
         torch.manual_seed(config.seed)
-        model = initialize_weights(SceneFlowModel(config.model), config.weight_init)
+        model = build_model(config.model)
+        if isinstance(model, SceneFlowModel):  # the authors' DeFlow initialisation; DeltaFlow keeps PyTorch's, as theirs
+            model = initialize_weights(model, config.weight_init)
         if self.plan.init is not None:  # fine-tuning: its weights, a fresh optimizer
             model.load_state_dict(self.plan.init.state_dict())
         if self.ctx.world_size > 1 and config.sync_batchnorm and self.device.type == "cuda":  # torch's SyncBatchNorm: GPUs only
-            model = torch.nn.SyncBatchNorm.convert_sync_batchnorm(model)
+            model = convert_sync_batchnorm(model)  # type: ignore[assignment]
         model = model.to(self.device)
         return model, torch.optim.Adam(model.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay)
 
-    def _open_log(self, model: SceneFlowModel, state: TrainState) -> RunLog:
+    def _open_log(self, model: FlowModel, state: TrainState) -> RunLog:
         """metrics.jsonl cut back to the resumed step, and its "start" row; the tracker when asked for."""
         truncate_metrics(self.metrics_path, state.step)
         self._announce(model, state.step, resumed=state.resumed_from is not None)
@@ -303,7 +308,7 @@ class _Training:
                      "accumulation_steps": self.accumulation, "cpu_threads": torch.get_num_threads()})
         return run_log
 
-    def _wrapped(self, model: SceneFlowModel) -> tuple[torch.nn.Module, DistributedDataParallel | None]:
+    def _wrapped(self, model: FlowModel) -> tuple[torch.nn.Module, DistributedDataParallel | None]:
         """What the step calls: the model, under DDP with several processes, compiled when asked."""
         network: torch.nn.Module = model
         ddp: DistributedDataParallel | None = None
@@ -317,7 +322,7 @@ class _Training:
         return iter(DataLoader(self.train_set, batch_sampler=list(self.batches.micro_batches(epoch, self.ctx.rank, position)),
                                collate_fn=collate_pairs, num_workers=self.workers, pin_memory=self.device.type == "cuda"))
 
-    def _finish(self, model: SceneFlowModel, checkpointer: Checkpointer, state: TrainState) -> ItemResult:
+    def _finish(self, model: FlowModel, checkpointer: Checkpointer, state: TrainState) -> ItemResult:
         """The finished run's files in place (a fresh run replaces the old one only now), and its record."""
         config, ctx = self.config, self.ctx
         steps_done = max(state.step, self.total_steps)
@@ -345,15 +350,14 @@ class _Training:
                                          if data is not None and data.manifest.status != ArtifactStatus.COMPLETE]}
         return files, details
 
-    def _tracker(self, model: SceneFlowModel) -> Tracker:
+    def _tracker(self, model: FlowModel) -> Tracker:
         config = self.config
-        name = config.tracking.run_name or default_run_name(
-            config.loss, config.model.decoder, config.model.gru_iterations, config.model.voxel_size_m, self.artifact.id)
+        name = config.tracking.run_name or default_run_name(config.loss, config.model, self.artifact.id)
         run_config = {**config.to_dict(), "artifact_id": self.artifact.id, "world_size": self.ctx.world_size,
                       "accumulation_steps": self.accumulation, "parameters": count_parameters(model)}
         return Tracker(config.tracking, self.artifact.path, name, self.artifact.id[:32], run_config)
 
-    def _announce(self, model: SceneFlowModel, start: int, resumed: bool) -> None:
+    def _announce(self, model: FlowModel, start: int, resumed: bool) -> None:
         message = (
             f"train {self.artifact.path}: {count_parameters(model):,} parameters on {self.device}; effective batch "
             f"{self.batches.effective_batch} = {self.config.batch_size_per_device} per device × {self.ctx.world_size} "

@@ -5,6 +5,8 @@ read: the same change is applied to pc0 and pc1 of a pair, and to its flow label
 translation, so the label still says where each point goes. The draws are seeded by (seed, step,
 micro-batch): a resumed run augments its steps exactly as an uninterrupted one.
 
+Every frame of a window (its history too) moves with its pair.
+
 - **random height** (probability ``height_p``): both clouds shifted by one ``dz ~ U(−height_range_m,
   +height_range_m)``; residual flow is unchanged by a common translation.
 - **random flip** (probability ``flip_p``, for x and for y independently): the axis is mirrored in pc0, pc1
@@ -52,7 +54,9 @@ def augment_batch(batch: PairBatch, config: AugmentConfig, seed: int, step: int,
     if labels is not None:  # a flip flips the flow; a shift or jitter moves both sweeps' points alike
         flipped = labels.flow_residual_m * torch.from_numpy(sign).to(labels.flow_residual_m)[batch.pc0_batch]
         labels = dataclasses.replace(labels, flow_residual_m=flipped)
-    return dataclasses.replace(batch, pc0=moved(batch.pc0, batch.pc0_batch), pc1=moved(batch.pc1, batch.pc1_batch), labels=labels)
+    history = tuple((moved(points, owner), owner) for points, owner in batch.history)
+    return dataclasses.replace(batch, pc0=moved(batch.pc0, batch.pc0_batch), pc1=moved(batch.pc1, batch.pc1_batch), labels=labels,
+                               history=history)
 
 
 __all__ = ["AugmentConfig", "augment_batch"]

@@ -18,7 +18,7 @@ from deflow_pipeline.devices import Distributed
 from deflow_pipeline.errors import InputError
 from deflow_pipeline.faults import fault_point
 from deflow_pipeline.model.checkpoints import PointsFrame, make_checkpoint, read_checkpoint, save_checkpoint
-from deflow_pipeline.model.deflow import SceneFlowModel
+from deflow_pipeline.model.registry import FlowModel
 
 
 @dataclass
@@ -43,7 +43,7 @@ class Checkpointer:
         self.artifact_id, self.ctx, self.steps_per_epoch = artifact_id, ctx, steps_per_epoch
         self.points_frame = points_frame  # the training data's: what the weights expect
 
-    def resume(self, model: SceneFlowModel, optimizer: torch.optim.Optimizer) -> TrainState:
+    def resume(self, model: FlowModel, optimizer: torch.optim.Optimizer) -> TrainState:
         """The state last.pt holds, with the model, optimizer and torch RNG set from it; a new state if none."""
         if not self.last_path.is_file():
             return TrainState()
@@ -66,7 +66,7 @@ class Checkpointer:
         state.resumed_from = state.step
         return state
 
-    def save_last(self, model: SceneFlowModel, optimizer: torch.optim.Optimizer, state: TrainState) -> None:
+    def save_last(self, model: FlowModel, optimizer: torch.optim.Optimizer, state: TrainState) -> None:
         if self.ctx.is_main:
             save_checkpoint(self.last_path, make_checkpoint(
                 model, self.points_frame, source=self._source(),
@@ -76,7 +76,7 @@ class Checkpointer:
             fault_point("checkpoint-saved")
         self.ctx.barrier()
 
-    def save_best(self, model: SceneFlowModel, step: int, **record: Any) -> None:
+    def save_best(self, model: FlowModel, step: int, **record: Any) -> None:
         """best.pt: the weights at ``step``, and what chose them (rank 0 only; no barrier)."""
         save_checkpoint(self.best_path, make_checkpoint(model, self.points_frame,
                                                          source={**self._source(), "step": step, **record}))

@@ -30,8 +30,9 @@ from deflow_pipeline.batches import PairBatch
 from deflow_pipeline.devices import Distributed
 from deflow_pipeline.errors import PipelineError
 from deflow_pipeline.model.config import InvalidPoints, LossName
-from deflow_pipeline.model.deflow import ModelOutput, SceneFlowModel
+from deflow_pipeline.model.deflow import ModelOutput
 from deflow_pipeline.model.losses import batch_loss, loss_targets
+from deflow_pipeline.model.registry import FlowModel
 from deflow_pipeline.model.seflow_loss import SeFlowWeights, seflow_batch_loss
 from deflow_pipeline.model.voxelize import in_grid
 from deflow_pipeline.progress import Progress
@@ -47,7 +48,7 @@ log = logging.getLogger(__name__)
 Objective = Callable[[PairBatch, ModelOutput], Tensor]
 
 
-def choose_objective(loss: LossName, model: SceneFlowModel, invalid_points: InvalidPoints, seflow: Any) -> Objective:
+def choose_objective(loss: LossName, model: FlowModel, invalid_points: InvalidPoints, seflow: Any) -> Objective:
     """The loss a run trains with, chosen once before the loop: a supervised loss on the flow labels, or SeFlow's
     on the pseudo-labels (``seflow``: the config's SeFlow settings)."""
     if loss == "seflow":
@@ -64,7 +65,8 @@ def choose_objective(loss: LossName, model: SceneFlowModel, invalid_points: Inva
     def supervised(batch: PairBatch, output: ModelOutput) -> Tensor:
         labels = batch.require_labels()
         target, use = loss_targets(output.in_range, labels.flow_residual_m, labels.is_valid, invalid_points)
-        return batch_loss(loss, output.flow_residual_m.float(), target, use, labels.category, batch.pc0_batch, batch.batch_size)
+        return batch_loss(loss, output.flow_residual_m.float(), target, use, labels.category, batch.pc0_batch, batch.batch_size,
+                          labels.instance)
 
     return supervised
 
@@ -73,7 +75,7 @@ def choose_objective(loss: LossName, model: SceneFlowModel, invalid_points: Inva
 class LoopSetup:
     """Everything the loop reads, built once by the stage."""
 
-    model: SceneFlowModel  # the weights, on ``device``
+    model: FlowModel  # the weights, on ``device``
     network: torch.nn.Module  # what a step calls: the model, under DDP with several processes, compiled if asked
     ddp: DistributedDataParallel | None
     optimizer: torch.optim.Optimizer
@@ -157,7 +159,7 @@ def train_loop(s: LoopSetup, state: TrainState) -> str | None:
                 batch = s.augment(next(micro), step, s.ctx.rank * s.accumulation + a).to(s.device)
                 sync = s.ddp.no_sync() if (s.ddp is not None and a < s.accumulation - 1) else contextlib.nullcontext()
                 with sync, s.autocast:
-                    output = s.network(batch.pc0, batch.pc0_batch, batch.pc1, batch.pc1_batch, batch.batch_size)
+                    output = s.network(batch.pc0, batch.pc0_batch, batch.pc1, batch.pc1_batch, batch.batch_size, batch.history)
                     micro_loss = s.objective(batch, output) / s.accumulation
                     micro_loss.backward()
                 loss += float(micro_loss.detach())

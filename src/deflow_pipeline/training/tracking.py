@@ -65,10 +65,14 @@ class Tracker:
             self._wandb = None
 
 
-def default_run_name(loss: str, decoder: str, gru_iterations: int, voxel_size_m: float, artifact_id: str) -> str:
-    """A name a person can read in a list of runs, unique by the artifact id's first 8 characters."""
-    decoder_text = f"gru{gru_iterations}" if decoder == "gru" else decoder
-    return f"{loss}-{decoder_text}-{voxel_size_m:g}m-{artifact_id[:8]}"
+def default_run_name(loss: str, model: Any, artifact_id: str) -> str:
+    """A name a person can read in a list of runs, unique by the artifact id's first 8 characters (``model``: its
+    config, DeFlow's or DeltaFlow's)."""
+    if getattr(model, "name", None) == "deltaflow":
+        kind = f"deltaflow{model.num_frames}"
+    else:
+        kind = f"gru{model.gru_iterations}" if model.decoder == "gru" else model.decoder
+    return f"{loss}-{kind}-{model.voxel_size_m:g}m-{artifact_id[:8]}"
 
 
 __all__ = ["TENSORBOARD_DIR", "WANDB_DIR", "Tracker", "default_run_name"]

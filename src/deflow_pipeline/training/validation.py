@@ -106,7 +106,7 @@ def validate(
 def _batch_scores(model: torch.nn.Module, batch: PairBatch, scoring: list[ScoringPair], device: torch.device) -> list[PairScores]:
     """Each pair of a batch scored on the model's prediction, in batch order."""
     batch = batch.to(device)
-    output = model(batch.pc0, batch.pc0_batch, batch.pc1, batch.pc1_batch, batch.batch_size)
+    output = model(batch.pc0, batch.pc0_batch, batch.pc1, batch.pc1_batch, batch.batch_size, batch.history)
     owner, predicted = batch.pc0_batch.cpu().numpy(), output.flow_residual_m.float().cpu().numpy()
     return [pair.score(predicted[owner == b]) for b, pair in enumerate(scoring)]
 

@@ -11,7 +11,7 @@ import torch
 from deflow_pipeline.batches import PairDataset
 from deflow_pipeline.devices import Distributed
 from deflow_pipeline.metrics.selection import improves
-from deflow_pipeline.model.deflow import SceneFlowModel
+from deflow_pipeline.model.registry import FlowModel
 from deflow_pipeline.progress import ProgressMode
 from deflow_pipeline.training.checkpointer import Checkpointer, TrainState
 from deflow_pipeline.training.run_log import RunLog
@@ -31,7 +31,7 @@ class Validator:
     progress_interval_s: float
     steps_per_epoch: int
 
-    def __call__(self, model: SceneFlowModel, state: TrainState, device: torch.device, ctx: Distributed,
+    def __call__(self, model: FlowModel, state: TrainState, device: torch.device, ctx: Distributed,
                  checkpointer: Checkpointer, run_log: RunLog | None, stopped: Callable[[], bool]) -> bool:
         """Validate at ``state.step`` on every rank, log it, keep best.pt if it improves; False when a signal
         stopped it (nothing recorded then)."""

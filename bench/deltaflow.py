@@ -1,0 +1,139 @@
+"""Benchmark DeltaFlow against DeFlow on CPU, on the real AV2 excerpt pair; prints one JSON object.
+
+At the authors' leaderboard configuration (0.15 m voxels, ±38.4 m, z ±3 m: 512 × 512 × 40, MinkUNet-18, the point
+head, 5 frames; the excerpt has one pair, so the window is the log-start one: its history repeats pc0, as
+evaluation does there) and DeFlow's paper configuration on the same pair: forward seconds (no gradients), one
+training step (forward, loss, backward, Adam), and how much of a forward pass builds rulebooks (the sparse
+convolutions' neighbour tables) against the convolutions' products, at 1 and 2 threads; the voxel counts per level.
+
+    python bench/deltaflow.py [--repeats 1] [--threads 1,2] [--frames 5]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import torch
+
+from deflow_pipeline.batches import PairDataset, collate_pairs
+from deflow_pipeline.model import sparse
+from deflow_pipeline.model.config import DeltaFlowConfig, ModelConfig
+from deflow_pipeline.model.losses import batch_loss
+from deflow_pipeline.model.registry import build_model
+from deflow_pipeline.stages.preprocess import PreprocessConfig, preprocess
+from deflow_pipeline.store import Store
+from deflow_pipeline.workspace import Workspace
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def best_of(repeats: int, function: Callable[[], object]) -> float:
+    times = []
+    for _ in range(repeats + 1):  # the first run warms up
+        started = time.perf_counter()
+        function()
+        times.append(time.perf_counter() - started)
+    return min(times[1:])
+
+
+def excerpt_batch(root: Path, frames: int):  # type: ignore[no-untyped-def]
+    run = preprocess(PreprocessConfig(dataset="av2-sample", split="val"), Workspace.at(Store(root), REPO / "data_manifest.yaml"))
+    dataset = PairDataset(run.artifact_path, num_frames=frames, whole_windows=False)
+    return collate_pairs([dataset[0]])
+
+
+def timed_rulebooks() -> tuple[dict[str, float], Callable[[], None]]:
+    """Count the seconds spent building the submanifold rulebooks (the neighbour tables, one per level; the strided
+    ones are a division and a unique); returns the tally and an undo."""
+    tally = {"rulebook_s": 0.0}
+    original_subm = sparse.submanifold_rulebook
+
+    def subm(voxels):  # type: ignore[no-untyped-def]
+        started = time.perf_counter()
+        result = original_subm(voxels)
+        tally["rulebook_s"] += time.perf_counter() - started
+        return result
+
+    sparse.submanifold_rulebook = subm  # type: ignore[assignment]
+
+    def undo() -> None:
+        sparse.submanifold_rulebook = original_subm  # type: ignore[assignment]
+
+    return tally, undo
+
+
+def measure(model: torch.nn.Module, batch, repeats: int) -> dict[str, float]:  # type: ignore[no-untyped-def]
+    model.eval()
+
+    def forward() -> None:
+        with torch.no_grad():
+            model(batch.pc0, batch.pc0_batch, batch.pc1, batch.pc1_batch, 1, batch.history)
+
+    optimizer = torch.optim.Adam(model.parameters(), lr=1e-4)
+
+    def step() -> None:
+        model.train()
+        output = model(batch.pc0, batch.pc0_batch, batch.pc1, batch.pc1_batch, 1, batch.history)
+        labels = batch.require_labels()
+        loss = batch_loss("deflow", output.flow_residual_m, labels.flow_residual_m, output.in_range, labels.category,
+                          batch.pc0_batch, 1)
+        loss.backward()
+        optimizer.step()
+        optimizer.zero_grad(set_to_none=True)
+
+    result = {"forward_s": round(best_of(repeats, forward), 3), "train_step_s": round(best_of(repeats, step), 3)}
+    if hasattr(model, "encode"):  # DeltaFlow
+        tally, undo = timed_rulebooks()
+        started = time.perf_counter()
+        forward()
+        total = time.perf_counter() - started
+        undo()
+        result["forward_rulebook_share"] = round(tally["rulebook_s"] / total, 3)
+    return result
+
+
+def level_voxels(model: torch.nn.Module, batch) -> list[int]:  # type: ignore[no-untyped-def]
+    counts: list[int] = []
+    hooks = [getattr(model.backbone, name).register_forward_hook(lambda m, a, out: counts.append(len(out.coords)))
+             for name in ("conv_input", "stage1", "stage2", "stage3", "stage4")]
+    with torch.no_grad():
+        model.eval()(batch.pc0, batch.pc0_batch, batch.pc1, batch.pc1_batch, 1, batch.history)
+    for hook in hooks:
+        hook.remove()
+    return counts
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--repeats", type=int, default=1)
+    parser.add_argument("--threads", default="1,2")
+    parser.add_argument("--frames", type=int, default=5)
+    args = parser.parse_args()
+    with tempfile.TemporaryDirectory() as tmp:
+        window = excerpt_batch(Path(tmp) / "store", args.frames)
+        pair = excerpt_batch(Path(tmp) / "store", 2)
+    torch.manual_seed(0)
+    deltaflow = build_model(DeltaFlowConfig(name="deltaflow", num_frames=args.frames))
+    deflow = build_model(ModelConfig())
+    results: dict[str, object] = {}
+    for threads in (int(t) for t in args.threads.split(",")):
+        torch.set_num_threads(threads)
+        results[f"{threads}_threads"] = {"deltaflow": measure(deltaflow, window, args.repeats), "deflow": measure(deflow, pair, args.repeats)}
+    print(json.dumps({
+        "benchmark": "deltaflow",
+        "machine": {"cpus": os.cpu_count(), "python": sys.version.split()[0], "torch": torch.__version__},
+        "points_pc0": len(window.pc0), "points_pc1": len(window.pc1), "frames": args.frames,
+        "voxels_per_level": level_voxels(deltaflow, window),
+        "timings": results,
+    }, indent=2))
+
+
+if __name__ == "__main__":
+    main()

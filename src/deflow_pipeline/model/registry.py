@@ -1,0 +1,23 @@
+"""The models by name: the network a model config builds (``name`` absent: DeFlow or FastFlow3D; ``deltaflow``).
+
+Every model takes a ragged batch in the ego frame of t1, ``(pc0, pc0_batch, pc1, pc1_batch, batch_size,
+history)``, ``history`` being the frames before pc0 (oldest first; empty for a two-frame model), and returns a
+``ModelOutput``: the residual flow of each pc0 point, zero outside its grid.
+"""
+
+from __future__ import annotations
+
+from deflow_pipeline.model.config import DeltaFlowConfig, ModelConfig
+from deflow_pipeline.model.deflow import SceneFlowModel
+from deflow_pipeline.model.deltaflow import DeltaFlow
+
+FlowModel = SceneFlowModel | DeltaFlow
+
+
+def build_model(config: ModelConfig | DeltaFlowConfig) -> FlowModel:
+    if isinstance(config, DeltaFlowConfig):
+        return DeltaFlow(config)
+    return SceneFlowModel(config)
+
+
+__all__ = ["FlowModel", "build_model"]

@@ -1,0 +1,260 @@
+"""DeltaFlow in plain PyTorch: the authors' checkpoint keys and shapes, spconv's level shapes, the Δ input, and a
+model whose output for a sample does not depend on the batch around it."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import pytest
+import torch
+
+from deflow_pipeline.model.config import DeltaFlowConfig
+from deflow_pipeline.model.deltaflow import DeltaFlow, count_parameters
+from deflow_pipeline.model.sparse import strided_shape
+
+KEY_SHEET = Path(__file__).resolve().parents[2] / "shared" / "docs" / "reference-state-dict-deltaflow.md"
+SMALL = DeltaFlowConfig(name="deltaflow", voxel_size_m=0.25, point_cloud_range_m=(-8.0, -8.0, -2.0, 8.0, 8.0, 2.0), num_frames=4)
+
+
+def key_sheet(section: str) -> dict[str, tuple[int, ...]]:
+    """Every key and shape the reference's tables list, for the default head (``"point"``) or the GRU head."""
+    text = KEY_SHEET.read_text()
+    gru_at = text.index("### GRU head variant")
+    body = text[:gru_at] if section == "point" else text[gru_at:]
+    keys: dict[str, tuple[int, ...]] = {}
+    for name, shape in re.findall(r"^\| `([^`]+)`(?: \+ `\.num_batches_tracked`)? \| ([^|]+) \|", body, re.MULTILINE):
+        if not name.startswith(("pc2voxel", "backbone", "flowdecoder")) or not shape.strip().startswith("("):
+            continue  # the summary table's rows: counts, not shapes
+        if "{" in name:
+            stem = name[: name.index("{")]
+            size = tuple(int(v) for v in re.findall(r"\d+", shape.split("×")[0]))
+            for part in ("weight", "bias", "running_mean", "running_var"):
+                keys[stem + part] = size
+            keys[stem + "num_batches_tracked"] = ()
+        else:
+            keys[name] = tuple(int(v) for v in re.findall(r"\d+", shape))
+    return keys
+
+
+def test_the_state_dict_is_the_authors_key_for_key_and_shape_for_shape() -> None:
+    for decoder, entries, parameters in (("point", 316, 19_938_339), ("gru", 322, 19_939_923)):
+        model = DeltaFlow(DeltaFlowConfig(name="deltaflow", decoder=decoder))
+        ours = {name: tuple(value.shape) for name, value in model.state_dict().items()}
+        sheet = key_sheet("point")
+        if decoder == "gru":
+            sheet = {k: v for k, v in sheet.items() if not k.startswith("flowdecoder")} | key_sheet("gru")
+        assert len(ours) == entries and count_parameters(model) == parameters
+        assert ours == sheet
+    assert count_parameters(DeltaFlow().backbone) == 19_936_944
+
+
+def test_the_levels_follow_spconvs_output_size_rule() -> None:
+    shapes = [DeltaFlowConfig(name="deltaflow").grid_shape]
+    for _ in range(4):
+        shapes.append(strided_shape(shapes[-1]))
+    assert shapes == [(512, 512, 40), (256, 256, 20), (128, 128, 10), (64, 64, 5), (32, 32, 2)]
+
+
+def _frames(seed: int, count: int, num_frames: int) -> list[torch.Tensor]:
+    """Points on a few planes and boxes, like a lidar's surfaces (a random cloud would fill every level)."""
+    generator = torch.Generator().manual_seed(seed)
+    frames = []
+    for k in range(num_frames):
+        ground = torch.rand(count, 3, generator=generator) * torch.tensor([16.0, 16.0, 0.0]) - torch.tensor([8.0, 8.0, 1.5])
+        box = torch.rand(count // 4, 3, generator=generator) * torch.tensor([2.0, 1.0, 1.5]) + torch.tensor([0.3 * k, 2.0, -1.5])
+        outside = torch.tensor([[30.0, 0.0, 0.0], [0.0, 0.0, 9.0]])
+        frames.append(torch.cat([ground, box, outside]))
+    return frames  # oldest first; the last is t1
+
+
+def test_the_delta_input_is_the_decay_weighted_mean_of_differences_from_t1() -> None:
+    torch.manual_seed(0)
+    model = DeltaFlow(SMALL).eval()
+    frames = _frames(1, 400, SMALL.num_frames)
+    captured: dict[str, torch.Tensor] = {}
+    model.backbone.register_forward_hook(lambda module, args, output: captured.update(features=args[0].features, coords=args[0].coords))
+    history, pc0, pc1 = frames[:-2], frames[-2], frames[-1]
+    zeros = [torch.zeros(len(f), dtype=torch.int64) for f in frames]
+    out = model(pc0, zeros[-2], pc1, zeros[-1], 1, [(f, z) for f, z in zip(history, zeros)])
+    # Independently: each frame's voxel features by key, then D(v) = Σ λ^i (F_t1(v) − F_i(v)) / (N − 1).
+    with torch.no_grad():
+        encoded = [model.encode(f) for f in frames]
+    by_key = [dict(zip(e.voxel_keys.tolist(), e.voxel_features)) for e in encoded]
+    t1, earlier = by_key[-1], by_key[-2::-1]  # i = 0: pc0, i = 1: the sweep before, ...
+    union = sorted(set().union(*by_key))
+    zero = torch.zeros(16)
+    expected = torch.stack([sum(SMALL.decay_factor**i * (t1.get(v, zero) - frame.get(v, zero)) for i, frame in enumerate(earlier))
+                            / (SMALL.num_frames - 1) for v in union])
+    torch.testing.assert_close(captured["features"], expected, rtol=0, atol=1e-6)
+    x, y, z = SMALL.grid_shape
+    assert captured["coords"][:, 1:].tolist() == [[v // (y * z), v // z % y, v % z] for v in union]  # (x, y, z) order
+    # pc0's two points off the grid get no flow; the others do.
+    assert out.in_range.tolist() == [True] * (len(pc0) - 2) + [False, False]
+    assert float(out.flow_residual_m.detach()[~out.in_range].abs().max()) == 0.0
+    assert float(out.flow_residual_m.detach()[out.in_range].abs().max()) > 0
+
+
+def test_a_samples_flow_does_not_depend_on_the_batch_around_it_and_history_is_counted() -> None:
+    torch.manual_seed(0)
+    model = DeltaFlow(SMALL).eval()
+    a, b = _frames(2, 300, SMALL.num_frames), _frames(3, 250, SMALL.num_frames)
+
+    def run(samples: list[list[torch.Tensor]]) -> torch.Tensor:
+        def frame(k: int) -> tuple[torch.Tensor, torch.Tensor]:
+            return (torch.cat([s[k] for s in samples]),
+                    torch.cat([torch.full((len(s[k]),), n, dtype=torch.int64) for n, s in enumerate(samples)]))
+        history = [frame(k) for k in range(SMALL.num_frames - 2)]
+        (pc0, b0), (pc1, b1) = frame(SMALL.num_frames - 2), frame(SMALL.num_frames - 1)
+        with torch.no_grad():
+            return model(pc0, b0, pc1, b1, len(samples), history).flow_residual_m
+
+    together = run([a, b])
+    torch.testing.assert_close(together, torch.cat([run([a]), run([b])]), rtol=0, atol=1e-5)
+    with pytest.raises(ValueError, match="takes 2 history frame"):
+        model(a[2], torch.zeros(len(a[2]), dtype=torch.int64), a[3], torch.zeros(len(a[3]), dtype=torch.int64), 1, [])
+
+
+def their_deltaflow_checkpoint(path: Path, decoder: str = "point", drop: str | None = None, reshape: str | None = None,
+                               num_frames: int = 5) -> dict[str, torch.Tensor]:
+    """A Lightning checkpoint laid out as the authors' (key sheet §2, §6): every key of the sheet under ``model.``,
+    the architecture in ``hyper_parameters['cfg']['model']['target']``."""
+    generator = torch.Generator().manual_seed(0)
+    sheet = key_sheet("point")
+    if decoder == "gru":
+        sheet = {k: v for k, v in sheet.items() if not k.startswith("flowdecoder")} | key_sheet("gru")
+    state = {}
+    for key, shape in sheet.items():
+        if key.endswith("num_batches_tracked"):
+            state[f"model.{key}"] = torch.tensor(11)
+        elif key.endswith("running_var"):
+            state[f"model.{key}"] = torch.rand(shape, generator=generator) + 0.5
+        else:
+            state[f"model.{key}"] = torch.randn(shape, generator=generator) * 0.05
+    if drop:
+        del state[f"model.{drop}"]
+    if reshape:
+        state[f"model.{reshape}"] = torch.zeros(5)
+    target = {"voxel_size": [0.15, 0.15, 0.15], "point_cloud_range": [-38.4, -38.4, -3, 38.4, 38.4, 3], "num_frames": num_frames,
+              "decay_factor": 0.4, "planes": [16, 32, 64, 128, 256, 256, 128, 64, 32, 16], "num_layer": [2] * 9,
+              "decoder_option": "default" if decoder == "point" else "deflow"}
+    torch.save({"state_dict": state, "hyper_parameters": {"cfg": {"model": {"target": target}}}, "epoch": 19}, path)
+    return state
+
+
+@pytest.mark.parametrize("decoder", ["point", "gru"])
+def test_their_deltaflow_checkpoint_imports_every_key(tmp_path: Path, decoder: str) -> None:
+    from click.testing import CliRunner
+
+    from deflow_pipeline.cli import main
+    from deflow_pipeline.model.checkpoints import load_model
+
+    source = their_deltaflow_checkpoint(tmp_path / "deltaflow-av2.ckpt", decoder, num_frames=5)
+    result = CliRunner().invoke(main, ["import-checkpoint", str(tmp_path / "deltaflow-av2.ckpt"), "-o", str(tmp_path / "ours.pt"),
+                                       "--points-frame", "up_lidar"])
+    assert result.exit_code == 0, result.output
+    model, payload = load_model(tmp_path / "ours.pt")
+    assert isinstance(model, DeltaFlow) and payload["points_frame"] == "up_lidar"
+    assert payload["model_config"] == DeltaFlowConfig(name="deltaflow", decoder=decoder).model_dump(mode="json")
+    for key, value in model.state_dict().items():
+        assert torch.equal(value, source[f"model.{key}"].to(value.dtype)), key
+
+
+@pytest.mark.parametrize(("damage", "message"), [
+    ({"drop": "backbone.up2.1.0.downsample.0.bias"}, "1 missing key(s), first model.backbone.up2.1.0.downsample.0.bias"),
+    ({"reshape": "backbone.stage3.0.net.0.weight"}, "model.backbone.stage3.0.net.0.weight has shape (5,), expected (128, 2, 2, 2, 128)"),
+])
+def test_a_wrong_or_partial_deltaflow_checkpoint_is_refused_naming_the_key(tmp_path: Path, damage: dict, message: str) -> None:
+    from deflow_pipeline.errors import InputError
+    from deflow_pipeline.model.checkpoints import import_authors_checkpoint
+
+    their_deltaflow_checkpoint(tmp_path / "bad.ckpt", **damage)
+    with pytest.raises(InputError) as error:
+        import_authors_checkpoint(tmp_path / "bad.ckpt", "ego")
+    assert str(tmp_path / "bad.ckpt") in str(error.value) and message in str(error.value)
+
+
+MINI = {"seed": 12, "logs": {"train": 2, "val": 1}, "sweeps_per_log": 6, "num_structures": 6,
+        "lidar": {"azimuth_steps": 240, "num_beams": 32}}  # fmt: skip
+TRAIN = {"train_data": "mini/train", "val_data": "mini/val", "loss": "deltaflow",
+         "model": {"name": "deltaflow", "num_frames": 5, "voxel_size_m": 1.0, "backbone": "minkunet-1layer",
+                   "point_cloud_range_m": [-16.0, -16.0, -8.0, 16.0, 16.0, 8.0]},
+         "learning_rate": 1e-3, "epochs": 1, "effective_batch_size": 2, "batch_size_per_device": 1, "log_every_steps": 1,
+         "val_subset": "all", "augment": {"height_p": 0.5, "flip_p": 0.5}}
+
+
+@pytest.mark.slow
+def test_deltaflow_trains_infers_and_evaluates_on_windows_and_predict_gives_what_infer_gives(tmp_path: Path) -> None:
+    import numpy as np
+    import yaml
+
+    import deflow_pipeline
+    from deflow_pipeline.contracts.pairs import read_index, read_window
+    from deflow_pipeline.contracts.predictions import open_predictions_file, read_prediction
+    from deflow_pipeline.kernel import RunOptions
+    from deflow_pipeline.model.checkpoints import read_checkpoint
+    from deflow_pipeline.stages import evaluate
+    from deflow_pipeline.stages.eval import EvalConfig
+    from deflow_pipeline.stages.infer import InferConfig, infer
+    from deflow_pipeline.stages.preprocess import PreprocessConfig, preprocess
+    from deflow_pipeline.stages.synth import synth
+    from deflow_pipeline.stages.train import TrainConfig, train
+    from deflow_pipeline.store import Store
+    from deflow_pipeline.workspace import Workspace
+
+    manifest = tmp_path / "data_manifest.yaml"
+    manifest.write_text(yaml.safe_dump({"schema_version": 1, "datasets": {"mini": {"kind": "synthetic", "generator": MINI}}}))
+    workspace = Workspace.at(Store(tmp_path / "store"), manifest)
+    assert synth("mini", workspace).status == "complete"
+    for split in ("train", "val"):
+        assert preprocess(PreprocessConfig(dataset="mini", split=split), workspace).status == "complete"
+    cpu = RunOptions(device="cpu", workers=0)
+    trained = train(TrainConfig.model_validate(TRAIN), workspace, cpu)
+    assert trained.status == "complete", trained.failed
+    best = trained.artifact_path / "checkpoints" / "best.pt"
+    header = read_checkpoint(best)
+    assert header["model_config"]["name"] == "deltaflow" and header["model_config"]["num_frames"] == 5
+    predicted = infer(InferConfig(data="mini/val", checkpoint=str(best)), workspace, cpu)
+    assert predicted.status == "complete", predicted.failed
+    evaluated = evaluate(EvalConfig(data="mini/val", subset="all", bev_pairs=0, runs=[str(best)]), workspace, cpu)  # type: ignore[arg-type]
+    assert evaluated.status == "complete" and [run.name for run in evaluated.details["summary"].runs] == ["ego-motion", "deltaflow@best.pt"]
+
+    # Every val pair is predicted, the first ones too (their history repeats the log's first sweep); the one-call API
+    # given the same frames (newest first, each in its own ego frame with its transform) gives the same flow.
+    from deflow_pipeline.references import resolve_data
+
+    data = resolve_data("mini/val", workspace).path
+    index = read_index(data)
+    assert evaluated.details["summary"].evaluated_pairs == len(index) == 5
+    (path,) = sorted((data / "data").glob("*.h5"))
+    for position in (0, 4):  # at the log's start (3 repeats) and with a whole window
+        group = str(index["group"][position])
+        window = read_window(path, group, 5, parts=())
+        with open_predictions_file(predicted.artifact_path / "data" / path.name) as handle:
+            expected = read_prediction(predicted.artifact_path / "data" / path.name, group, handle)
+        history = [(frame.sweep.points_m.astype(np.float64), frame.ego1_SE3_ego) for frame in reversed(window.history)
+                   if not frame.is_repeat]
+        pair = window.pair
+        flow = deflow_pipeline.predict(pair.pc0_ego0_m.astype(np.float64), pair.pc1_ego1_m, pair.ego1_SE3_ego0, history=history,
+                                       checkpoint=best, workspace=workspace)
+        assert len(history) == (0 if position == 0 else 3)
+        np.testing.assert_allclose(flow.residual_flow_m, expected.flow_residual_m, atol=2e-5)
+    with pytest.raises(Exception, match="at most 3 history frame"):
+        deflow_pipeline.predict(pair.pc0_ego0_m, pair.pc1_ego1_m, pair.ego1_SE3_ego0, history=history * 2, checkpoint=best,
+                                workspace=workspace)
+
+
+def test_on_the_real_pair_every_level_holds_the_voxels_the_authors_model_holds(excerpt_val: Path) -> None:
+    """The reference ran the authors' model (spconv, their voxelizer) on the excerpt pair with 2 frames at 0.3 m
+    (256 × 256 × 20) and counted the active voxels per level: 12,754 → 4,439 → 1,499 → 297 → 128 (key sheet §4).
+    The same counts here mean the same voxelization, the same Δ support and spconv's output-size rule."""
+    from deflow_pipeline.batches import PairDataset, collate_pairs
+
+    model = DeltaFlow(DeltaFlowConfig(name="deltaflow", num_frames=2, voxel_size_m=0.3)).eval()
+    batch = collate_pairs([PairDataset(excerpt_val)[0]])
+    counts: list[int] = []
+    for name in ("conv_input", "stage1", "stage2", "stage3", "stage4"):
+        getattr(model.backbone, name).register_forward_hook(lambda module, args, out: counts.append(len(out.coords)))
+    with torch.no_grad():
+        model(batch.pc0, batch.pc0_batch, batch.pc1, batch.pc1_batch, 1)
+    assert counts == [12_754, 4_439, 1_499, 297, 128]
