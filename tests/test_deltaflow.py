@@ -183,10 +183,89 @@ TRAIN = {"train_data": "mini/train", "val_data": "mini/val", "loss": "deltaflow"
          "val_subset": "all", "augment": {"height_p": 0.5, "flip_p": 0.5}}
 
 
-@pytest.mark.slow
-def test_deltaflow_trains_infers_and_evaluates_on_windows_and_predict_gives_what_infer_gives(tmp_path: Path) -> None:
-    import numpy as np
+@pytest.fixture(scope="module")
+def mini(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A folder with a data manifest of the 'mini' synthetic dataset, generated and preprocessed into ``store``."""
     import yaml
+
+    from deflow_pipeline.stages.preprocess import PreprocessConfig, preprocess
+    from deflow_pipeline.stages.synth import synth
+    from deflow_pipeline.store import Store
+    from deflow_pipeline.workspace import Workspace
+
+    folder = tmp_path_factory.mktemp("deltaflow")
+    manifest = folder / "data_manifest.yaml"
+    manifest.write_text(yaml.safe_dump({"schema_version": 1, "datasets": {"mini": {"kind": "synthetic", "generator": MINI}}}))
+    workspace = Workspace.at(Store(folder / "store"), manifest)
+    assert synth("mini", workspace).status == "complete"
+    for split in ("train", "val"):
+        assert preprocess(PreprocessConfig(dataset="mini", split=split), workspace).status == "complete"
+    (folder / "pipeline.yaml").write_text(yaml.safe_dump({"train": {**TRAIN, "epochs": 2, "checkpoint_every_steps": 1}}))
+    return folder
+
+
+def _fresh_store(folder: Path, name: str) -> Path:
+    """A store holding the preprocessed data (by symlinks) and nothing trained."""
+    store = folder / name
+    (store / "preprocess").mkdir(parents=True)
+    for path in (folder / "store" / "preprocess").iterdir():
+        (store / "preprocess" / path.name).symlink_to(path)
+    (store / "synth").symlink_to(folder / "store" / "synth")
+    return store
+
+
+def _train_command(folder: Path, store: Path) -> list[str]:
+    import sys
+
+    return [sys.executable, "-m", "deflow_pipeline", "--store", str(store), "--data-manifest", str(folder / "data_manifest.yaml"),
+            "train", "--config", str(folder / "pipeline.yaml"), "--workers", "0", "--device", "cpu"]
+
+
+@pytest.mark.slow
+def test_deltaflow_resumes_and_runs_on_two_processes_to_the_same_weights(mini: Path) -> None:
+    """Killed after its first last.pt, it resumes to the weights of an uninterrupted run; two DDP processes of one
+    window each equal one process accumulating two (the encoder's statistics are per frame and sample either way)."""
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    from deflow_pipeline.faults import FAULT_VARIABLE
+    from deflow_pipeline.model.checkpoints import read_checkpoint
+
+    def trained(name: str, env: dict[str, str] | None = None, ddp: bool = False) -> subprocess.CompletedProcess[str]:
+        store = mini / name
+        command = _train_command(mini, store)
+        if ddp:
+            command = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", "-m", "deflow_pipeline",
+                       *command[3:]]
+        return subprocess.run(command, capture_output=True, text=True, env={**os.environ, **(env or {})})
+
+    threads = {"OMP_NUM_THREADS": str(torch.get_num_threads())}
+    stores = {name: _fresh_store(mini, name) for name in ("one", "killed", "ddp")}
+    assert trained("one", threads).returncode == 0
+    killed = trained("killed", {**threads, FAULT_VARIABLE: "checkpoint-saved:1"})
+    assert killed.returncode == -signal.SIGKILL, killed.stderr[-2000:]
+    resumed = trained("killed", threads)
+    assert resumed.returncode == 0 and "resumed at step 1" in resumed.stdout, resumed.stderr[-2000:]
+    ddp = trained("ddp", threads, ddp=True)
+    assert ddp.returncode == 0, ddp.stderr[-3000:]
+
+    def weights(name: str) -> dict[str, torch.Tensor]:
+        (artifact,) = (stores[name] / "train").iterdir()
+        return read_checkpoint(artifact / "checkpoints" / "last.pt")["state_dict"]
+
+    reference = weights("one")
+    for name, atol in (("killed", 0.0), ("ddp", 1e-6)):
+        other = weights(name)
+        for key, value in reference.items():
+            if value.is_floating_point() and "running_" not in key:
+                torch.testing.assert_close(other[key], value, rtol=0, atol=atol, msg=f"{name}: {key}")
+
+
+@pytest.mark.slow
+def test_deltaflow_trains_infers_and_evaluates_on_windows_and_predict_gives_what_infer_gives(mini: Path) -> None:
+    import numpy as np
 
     import deflow_pipeline
     from deflow_pipeline.contracts.pairs import read_index, read_window
@@ -196,18 +275,11 @@ def test_deltaflow_trains_infers_and_evaluates_on_windows_and_predict_gives_what
     from deflow_pipeline.stages import evaluate
     from deflow_pipeline.stages.eval import EvalConfig
     from deflow_pipeline.stages.infer import InferConfig, infer
-    from deflow_pipeline.stages.preprocess import PreprocessConfig, preprocess
-    from deflow_pipeline.stages.synth import synth
     from deflow_pipeline.stages.train import TrainConfig, train
     from deflow_pipeline.store import Store
     from deflow_pipeline.workspace import Workspace
 
-    manifest = tmp_path / "data_manifest.yaml"
-    manifest.write_text(yaml.safe_dump({"schema_version": 1, "datasets": {"mini": {"kind": "synthetic", "generator": MINI}}}))
-    workspace = Workspace.at(Store(tmp_path / "store"), manifest)
-    assert synth("mini", workspace).status == "complete"
-    for split in ("train", "val"):
-        assert preprocess(PreprocessConfig(dataset="mini", split=split), workspace).status == "complete"
+    workspace = Workspace.at(Store(_fresh_store(mini, "stages")), mini / "data_manifest.yaml")
     cpu = RunOptions(device="cpu", workers=0)
     trained = train(TrainConfig.model_validate(TRAIN), workspace, cpu)
     assert trained.status == "complete", trained.failed
@@ -239,7 +311,9 @@ def test_deltaflow_trains_infers_and_evaluates_on_windows_and_predict_gives_what
                                        checkpoint=best, workspace=workspace)
         assert len(history) == (0 if position == 0 else 3)
         np.testing.assert_allclose(flow.residual_flow_m, expected.flow_residual_m, atol=2e-5)
-    with pytest.raises(Exception, match="at most 3 history frame"):
+    from deflow_pipeline.errors import InputError
+
+    with pytest.raises(InputError, match="at most 3 history frame"):
         deflow_pipeline.predict(pair.pc0_ego0_m, pair.pc1_ego1_m, pair.ego1_SE3_ego0, history=history * 2, checkpoint=best,
                                 workspace=workspace)
 

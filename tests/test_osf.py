@@ -229,17 +229,25 @@ def test_the_points_frame_is_the_files_or_declared_and_empty_groups_are_skipped(
     shutil.copytree(exported["up_lidar"], root / "val")
     (path,) = sorted((root / "val").glob("*.h5"))
     with h5py.File(path, "r+") as handle:
-        last = max(int(name) for name in handle)
-        handle.create_group(str(last + 100_000_000))  # their writer leaves one after a sweep of < 256 points
+        first, last = sorted(int(name) for name in handle)
+        step = last - first
+        # Their writer leaves an empty group after a sweep of < 256 points; here one inside the log and one at its end,
+        # the log's two sweeps again after the gap: two chains of one pair each.
+        handle.create_group(str(last + step))
+        for k, source in ((2, first), (3, last)):
+            handle.copy(handle[str(source)], str(last + k * step))
+        handle.create_group(str(last + 4 * step))
         lidar, ground = (handle[str(last)][key][()] for key in ("lidar", "ground_mask"))
     workspace = Workspace.at(Store(tmp_path / "store"), _osf_manifest(tmp_path, root))
     run = preprocess(PreprocessConfig(dataset="osf", split="val"), workspace)
     assert run.status == "complete", run.failed
     details = run.manifest.items[VAL_LOG_ID].details
-    assert details["points_frame"] == "up_lidar" and details["empty_groups_skipped"] == 1 and details["num_pairs"] == 1
+    assert details["points_frame"] == "up_lidar" and details["empty_groups_skipped"] == 2 and details["num_pairs"] == 2
+    # A pair never spans the gap, and each chain's windows start at its first sweep.
+    assert [(row["timestamp_ns_0"], row["position"]) for row in details["pairs"]] == [(first, 0), (last + 2 * step, 0)]
     from deflow_pipeline.contracts.pairs import iter_pairs
 
-    (pair,) = iter_pairs(run.artifact_path / "data" / f"{VAL_LOG_ID}.h5")
+    pair, _ = iter_pairs(run.artifact_path / "data" / f"{VAL_LOG_ID}.h5")
     assert pair.sweep1.points_m.dtype == np.float32 and np.array_equal(pair.sweep1.points_m, lidar[~ground])
     # Inference from it: the data's frame is the import's, and the full flow covers every row of their lidar array.
     from deflow_pipeline.contracts.predictions import open_predictions_file, read_prediction

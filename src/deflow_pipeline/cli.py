@@ -261,7 +261,8 @@ def preprocess(
     shard_text: str, force: bool, finalize: bool, progress: bool | None, progress_every: float, settings: tuple[str, ...],
     dry_run: bool,
 ) -> None:
-    """Raw AV2 logs -> ground-removed, ego-compensated HDF5 frame pairs with flow labels.
+    """Raw AV2 logs (or the authors' per-log HDF5 files, an osf-h5 dataset) -> the per-sweep store of ground-removed
+    sweeps with flow labels, read as frame pairs and N-frame windows.
 
     Exits 1 if any log failed (the others are kept; re-run to redo only the failed ones).
     """
@@ -330,7 +331,7 @@ def train(
     force: bool, compile_model: bool, tensorboard: bool, wandb: bool, collective_timeout: float | None, stage_data: Path | None,
     progress: bool | None, progress_every: float, allow_incomplete: bool, settings: tuple[str, ...], dry_run: bool,
 ) -> None:
-    """Train DeFlow or FastFlow3D from preprocess artifacts; re-running resumes from the last checkpoint.
+    """Train DeFlow, FastFlow3D or DeltaFlow from preprocess artifacts; re-running resumes from the last checkpoint.
 
     Several devices: torchrun --nproc_per_node N -m deflow_pipeline train --config ..., or srun -n N
     (each SLURM task becomes a rank).
@@ -590,14 +591,18 @@ def view(workspace: Workspace, eval_id: str, pair: int | None, max_pairs: int, o
               help="Frame the weights were trained in: the authors' AV2 data is in the upper lidar's frame since mid-2024, the ego frame before.")
 @_user_errors
 def import_checkpoint(path: Path, output: Path, points_frame: str) -> None:
-    """Convert the authors' DeFlow/FastFlow3D Lightning checkpoint (.ckpt) into this project's format."""
+    """Convert the authors' DeFlow, FastFlow3D or DeltaFlow Lightning checkpoint (.ckpt) into this project's format."""
     from deflow_pipeline.model.checkpoints import import_authors_checkpoint, save_checkpoint
 
     payload = import_authors_checkpoint(path, points_frame)  # type: ignore[arg-type]
     save_checkpoint(output, payload)
     config = payload["model_config"]
-    click.echo(f"imported {path} -> {output}: decoder {config['decoder']}, voxel {config['voxel_size_m']} m, "
-               f"range {config['point_cloud_range_m']}, points frame {points_frame}")
+    from deflow_pipeline.model.config import parse_model_config
+
+    model = parse_model_config(config)
+    frames = f"{model.num_frames} frames, " if model.num_frames > 2 else ""
+    click.echo(f"imported {path} -> {output}: {model.label}, {frames}decoder {config['decoder']}, voxel "
+               f"{config['voxel_size_m']} m, range {config['point_cloud_range_m']}, points frame {points_frame}")
 
 
 @main.command("export-osf")

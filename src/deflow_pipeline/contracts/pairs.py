@@ -182,7 +182,7 @@ class FramePair:
         return SE3.from_matrix(self.ego1_SE3_ego0).transform_points(points_ego0_m) - points_ego0_m
 
     def index_row(self, position: int) -> dict[str, Any]:
-        """The pair's row of the index; ``position``: t0's place among its log's sweeps (0 for the first)."""
+        """The pair's row of the index; ``position``: t0's place in its chain of consecutive sweeps (0 for the first)."""
         return {
             "log_id": self.log_id,
             "group": self.group_name,
@@ -239,16 +239,27 @@ def write_log_pairs(
     compression_level: int = 1,
 ) -> list[dict[str, Any]]:
     """Write a log's consecutive pairs (consumed one at a time) to a new file, each sweep once; return the pairs'
-    index rows. The pairs must chain: each one's sweep 0 is the previous one's sweep 1.
+    index rows. Pairs chain (each one's sweep 0 is the previous one's sweep 1); a pair that does not starts a new
+    chain (an import whose file skips a sweep), and the windows of a chain never reach into the one before it.
 
     No creation times are stored, so the same pairs give the same file content.
     """
     rows: list[dict[str, Any]] = []
     with PAIRS_FILE.create(path, file_attrs, compression, compression_level) as writer:
+
+        def end_chain(last: FramePair) -> None:  # the chain's last sweep: no successor, no labels
+            writer.add(str(last.sweep1.timestamp_ns), _sweep_arrays(last.sweep1),
+                       {**_sweep_attrs(last.sweep1), _PREVIOUS: last.sweep0.timestamp_ns},
+                       small={"city_SE3_ego": last.sweep1.city_SE3_ego.astype(np.float64)}, is_pair=False)
+
         previous: FramePair | None = None
+        position = 0  # of t0 in its chain
         for pair in pairs:
             if previous is not None and previous.sweep1.timestamp_ns != pair.sweep0.timestamp_ns:
-                raise ValueError(f"pair {pair.group_name} does not follow pair {previous.group_name}: a log's pairs chain")
+                if pair.sweep0.timestamp_ns <= previous.sweep1.timestamp_ns:
+                    raise ValueError(f"pair {pair.group_name} comes after pair {previous.group_name}: pairs are written in time order")
+                end_chain(previous)
+                previous, position = None, 0
             arrays, subgroups = _sweep_arrays(pair.sweep0), {}
             if pair.labels is not None:  # a labelled pair has every labelled part: the evaluation reads them all
                 labels, truth = pair.labels, pair.require_av2_truth()
@@ -261,12 +272,10 @@ def write_log_pairs(
                        small={"city_SE3_ego": pair.sweep0.city_SE3_ego.astype(np.float64),
                               "ego_motion": pair.ego1_SE3_ego0.astype(np.float64),
                               "ego_motion_av2": pair.ego1_SE3_ego0_av2.astype(np.float32)})
-            rows.append(pair.index_row(len(rows)))
-            previous = pair
-        if previous is not None:  # the last sweep: no successor, no labels
-            writer.add(str(previous.sweep1.timestamp_ns), _sweep_arrays(previous.sweep1),
-                       {**_sweep_attrs(previous.sweep1), _PREVIOUS: previous.sweep0.timestamp_ns},
-                       small={"city_SE3_ego": previous.sweep1.city_SE3_ego.astype(np.float64)}, is_pair=False)
+            rows.append(pair.index_row(position))
+            previous, position = pair, position + 1
+        if previous is not None:
+            end_chain(previous)
     return rows
 
 
