@@ -32,8 +32,9 @@ import torch
 from deflow_pipeline.batches import PairDataset, collate_pairs
 from deflow_pipeline.contracts.metrics_log import read_metrics
 from deflow_pipeline.kernel import RunOptions
-from deflow_pipeline.model.deflow import ModelConfig, SceneFlowModel
+from deflow_pipeline.model.config import DeltaFlowConfig, ModelConfig
 from deflow_pipeline.model.losses import batch_loss
+from deflow_pipeline.model.registry import build_model
 from deflow_pipeline.stages.preprocess import PreprocessConfig, preprocess
 from deflow_pipeline.stages.synth import synth
 from deflow_pipeline.stages.train import TrainConfig, train
@@ -62,22 +63,24 @@ def timed(device: torch.device, function: Any, warmup: int, iterations: int) -> 
     return seconds, (torch.cuda.max_memory_allocated(device) / 2**20 if device.type == "cuda" else None)
 
 
-def throughput(pair: dict[str, Any], model_config: ModelConfig, device: torch.device, bf16: bool, compiled: bool, batch: int,
-               warmup: int, iterations: int) -> dict[str, Any]:
+def throughput(pair: dict[str, Any], model_config: ModelConfig | DeltaFlowConfig, device: torch.device, bf16: bool, compiled: bool,
+               batch: int, warmup: int, iterations: int) -> dict[str, Any]:
     torch.manual_seed(0)
-    model = SceneFlowModel(model_config).to(device)
+    model = build_model(model_config).to(device)
     network = torch.compile(model) if compiled else model
     optimizer = torch.optim.Adam(model.parameters(), lr=2e-4)
     autocast = torch.autocast("cuda", dtype=torch.bfloat16) if bf16 else contextlib.nullcontext()
+    # A multi-frame model: the window at a log's start (the excerpt has one pair), its history pc0 repeated.
+    pair = {**pair, "history": [pair["pair"].pc0_ego1_m] * (model_config.num_frames - 2)}
     one, many = collate_pairs([pair]).to(device), collate_pairs([pair] * batch).to(device)
 
     def infer() -> None:
         with torch.no_grad(), autocast:
-            network(one.pc0, one.pc0_batch, one.pc1, one.pc1_batch, 1)
+            network(one.pc0, one.pc0_batch, one.pc1, one.pc1_batch, 1, one.history)
 
     def step() -> None:
         with autocast:
-            output = network(many.pc0, many.pc0_batch, many.pc1, many.pc1_batch, batch)
+            output = network(many.pc0, many.pc0_batch, many.pc1, many.pc1_batch, batch, many.history)
             loss = batch_loss("deflow", output.flow_residual_m.float(), many.labels.flow_residual_m, output.in_range & many.labels.is_valid,
                               many.labels.category, many.pc0_batch, batch)
         loss.backward()
@@ -119,7 +122,7 @@ class _Preemption:
 
 
 def timed_training(name: str, data: str, workspace: Workspace, device: str, seconds: float, batch: int,
-                   model_config: ModelConfig) -> dict[str, Any]:
+                   model_config: ModelConfig | DeltaFlowConfig) -> dict[str, Any]:
     """The train stage on ``data`` (recommended recipe, no validation), stopped by SIGUSR1 after ``seconds``."""
     recipe = TrainConfig.load(REPO / "pipelines" / "recommended.yaml")
     config = TrainConfig.model_validate({**recipe.to_dict(), "train_data": data, "val_data": None, "epochs": 1000,
@@ -177,11 +180,11 @@ def main() -> None:
         demo = Workspace.at(store, args.data_manifest)
         synth(args.demo_dataset, demo, RunOptions(jobs=min(8, os.cpu_count() or 1)))
         preprocess(PreprocessConfig(dataset=args.demo_dataset, split="train"), demo, RunOptions(jobs=min(8, os.cpu_count() or 1)))
-        result["training"] = [
-            timed_training("av2-sample/val", "av2-sample/val", excerpt, device.type, train_seconds, 1, model_config),
+        # The excerpt's one pair is no training window of a multi-frame model: it trains on the demo logs only.
+        result["training"] = ([timed_training("av2-sample/val", "av2-sample/val", excerpt, device.type, train_seconds, 1, model_config)]
+                              if model_config.num_frames == 2 else []) + [
             timed_training(f"{args.demo_dataset}/train", f"{args.demo_dataset}/train", demo, device.type, train_seconds, batch,
-                           model_config),
-        ]
+                           model_config)]
     text = json.dumps(result, indent=2)
     print(text)
     if args.out:

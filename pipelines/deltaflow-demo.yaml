@@ -1,5 +1,6 @@
-# DeltaFlow on the synthetic `demo` dataset, small enough for a laptop CPU: 5 frames (a demo log of 5 sweeps gives
-# one training window), 1 m voxels, the one-layer MinkUNet. pipelines/deltaflow.yaml is the authors' leaderboard run.
+# DeltaFlow on the synthetic `demo` dataset, small enough for a laptop CPU (3 minutes on 2 cores): 5 frames (a demo
+# log of 5 sweeps gives one training window: 36), 1 m voxels, the one-layer MinkUNet, as many steps as the demo
+# DeFlow (180). pipelines/deltaflow.yaml is the authors' leaderboard run.
 preprocess:
   dataset: demo
   split: train
@@ -15,7 +16,7 @@ train:
     backbone: minkunet-1layer
   loss: deltaflow
   learning_rate: 0.0004
-  epochs: 5
+  epochs: 20
   effective_batch_size: 4
   batch_size_per_device: 2
   checkpoint_every_steps: 20

@@ -123,3 +123,31 @@ def test_an_empty_batch_and_a_missing_rulebook_are_handled() -> None:
     assert SparseConv3d(4, 2, "a").double()(empty).features.shape == (0, 2)
     with pytest.raises(ValueError, match="no strided convolution of that name"):
         SparseInverseConv3d(4, 2, "b").double()(random_voxels(4, 4), random_voxels(4, 4))
+
+
+def test_where_spconv_is_installed_it_gives_the_same_outputs() -> None:
+    """spconv (``pip install spconv``) is no dependency: where present, its layers with our weights give our outputs
+    (at one thread: its CPU scatter races at more)."""
+    spconv = pytest.importorskip("spconv.pytorch")
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        voxels = random_voxels(5, 4, count=150)
+        ours = [SubMConv3d(4, 6).double(), SparseConv3d(6, 3, "a").double(), SparseInverseConv3d(3, 2, "a").double()]
+        theirs = [spconv.SubMConv3d(4, 6, 3, bias=False, indice_key="s", algo=spconv.ConvAlgo.Native),
+                  spconv.SparseConv3d(6, 3, 2, 2, bias=False, indice_key="a", algo=spconv.ConvAlgo.Native),
+                  spconv.SparseInverseConv3d(3, 2, 2, bias=False, indice_key="a", algo=spconv.ConvAlgo.Native)]
+        for mine, other in zip(ours, theirs):
+            other.double()
+            with torch.no_grad():
+                other.weight.copy_(mine.weight)
+        a = ours[0](voxels)
+        out = ours[2](ours[1](a), a)
+        x = spconv.SparseConvTensor(voxels.features.detach(), voxels.coords.int(), list(SHAPE), voxels.batch_size)
+        for layer in theirs:
+            x = layer(x)
+        reference = dict(zip(map(tuple, x.indices.tolist()), x.features.detach()))
+        expected = torch.stack([reference[tuple(c)] for c in voxels.coords.int().tolist()])
+        torch.testing.assert_close(out.features.detach(), expected, rtol=0, atol=1e-12)
+    finally:
+        torch.set_num_threads(before)

@@ -146,7 +146,7 @@ def _model_name(value: Any) -> str:
 #: Any model's config, told apart by ``name`` (absent: DeFlow or FastFlow3D, as every config before DeltaFlow).
 AnyModelConfig = Annotated[Annotated[ModelConfig, Tag(f"{UNION_TAG_PREFIX}deflow")]
                            | Annotated[DeltaFlowConfig, Tag(f"{UNION_TAG_PREFIX}deltaflow")], Discriminator(_model_name)]
-_ANY_MODEL: TypeAdapter[ModelConfig | DeltaFlowConfig] = TypeAdapter(AnyModelConfig)  # type: ignore[arg-type]
+_ANY_MODEL: TypeAdapter[ModelConfig | DeltaFlowConfig] = TypeAdapter(AnyModelConfig)
 
 
 def parse_model_config(value: Any) -> ModelConfig | DeltaFlowConfig:

@@ -2,9 +2,11 @@
 
 A :class:`SparseVoxels` is a set of active voxels of a batch, ``coords`` (M, 4) = (sample, x, y, z), with their
 features (M, C). Three convolutions, each a rulebook (which input row feeds which output row through which
-kernel tap) built by looking voxel keys up in a sorted key list, as a table of each output row's input row per tap (−1: none), then per
-tap a gather (a missing input reads a zero row) and a matrix product, summed over the taps in tap order. No
-scatter: each output value is the same sum in the same order at any thread count, and the gathers are dense.
+kernel tap) built by looking voxel keys up in a sorted key list, as each tap's (output row, input row) pairs, then per tap a gather, a matrix
+product and an ``index_add`` onto the output rows. Within a tap an output row appears at most once, so no two
+threads ever add into one value: each output is the same sum in the same order, tap after tap, at any thread
+count (spconv's CPU scatter races at 2 threads). At one thread the results equal spconv's bit for bit, and the
+speed is about the same (``bench/sparse_conv.py``).
 
 - :class:`SubMConv3d` (kernel 3, or 1): the output rows are the input rows (submanifold); kernel 1 reproduces
   spconv's product ``features @ weight.view(in, out)``, a re-reading of its stored buffer, not its transpose
@@ -64,38 +66,63 @@ def lookup(sorted_keys: Tensor, order: Tensor, queries: Tensor) -> Tensor:
 
 @dataclass(frozen=True)
 class Rulebook:
-    """Per output row and kernel tap, the input row it reads (−1: none); taps in (kx, ky, kz) row-major order."""
+    """Per kernel tap (in (kx, ky, kz) row-major order), the output rows it feeds and the input row each reads:
+    within a tap an output row appears at most once."""
 
-    table: Tensor  # (M_out, T) int64
+    pairs: tuple[tuple[Tensor, Tensor], ...]  # per tap: (output rows, input rows)
+    num_out: int
+
+    @classmethod
+    def from_table(cls, table: Tensor) -> Rulebook:
+        """From a table (M_out, T) of each output row's input row per tap, −1 for none."""
+        pairs = []
+        for tap in range(table.shape[1]):
+            rows_out = torch.nonzero(table[:, tap] >= 0).squeeze(1)
+            pairs.append((rows_out, table[rows_out, tap]))
+        return cls(tuple(pairs), len(table))
 
 
 def _apply(rulebook: Rulebook, features: Tensor, weight: Tensor) -> Tensor:
-    """Σ over taps of W_tap · in(table[:, tap]); ``weight`` (out, taps..., in)."""
+    """Σ over taps of W_tap · in, tap after tap: ``out[rows_out] += in[rows_in] @ W_tapᵀ`` (each output row at most
+    once per tap); ``weight`` (out, taps..., in)."""
     out_channels = weight.shape[0]
     taps = weight.reshape(out_channels, -1, weight.shape[-1])  # (out, T, in)
-    padded = torch.cat([features, features.new_zeros((1, features.shape[1]))])  # row −1: the zero row
-    out = features.new_zeros((len(rulebook.table), out_channels))
-    for tap in range(rulebook.table.shape[1]):
-        rows = rulebook.table[:, tap]
-        out = out + padded[rows] @ taps[:, tap].t()
+    out = features.new_zeros((rulebook.num_out, out_channels))
+    for tap, (rows_out, rows_in) in enumerate(rulebook.pairs):
+        if len(rows_out):
+            out = out.index_add(0, rows_out, features[rows_in] @ taps[:, tap].t())
     return out
 
 
 def submanifold_rulebook(voxels: SparseVoxels) -> Rulebook:
-    """The 27 taps of a 3×3×3 submanifold convolution: input v + (a−1, b−1, c−1) feeds output v."""
+    """The 27 taps of a 3×3×3 submanifold convolution: input v + (a−1, b−1, c−1) feeds output v.
+
+    A neighbour's key is the voxel's plus the offset's (keys are row-major in (sample, x, y, z)), looked up in the
+    sorted keys; tap 26 − t is tap t mirrored (w = v + o exactly when v = w − o), so half the taps are searched.
+    """
     keys = voxels.keys()
     sorted_keys, order = torch.sort(keys)
-    limits = torch.tensor(voxels.shape, device=keys.device)
-    columns = []
-    for a in (-1, 0, 1):
-        for b in (-1, 0, 1):
-            for c in (-1, 0, 1):
-                neighbour = voxels.coords + torch.tensor([0, a, b, c], device=keys.device)
-                inside = ((neighbour[:, 1:] >= 0) & (neighbour[:, 1:] < limits)).all(dim=1)
-                rows = torch.full_like(keys, -1)
-                rows[inside] = lookup(sorted_keys, order, voxel_keys(neighbour[inside], voxels.shape))
-                columns.append(rows)
-    return Rulebook(torch.stack(columns, dim=1) if columns else torch.zeros((0, 27), dtype=torch.int64))
+    count = len(keys)
+    _, size_y, size_z = voxels.shape
+    axes = voxels.coords[:, 1:].unbind(1)
+    pairs: list[tuple[Tensor, Tensor] | None] = [None] * 27
+    every = torch.arange(count, device=keys.device)
+    pairs[13] = (every, every)  # the centre tap: every voxel reads itself
+    offsets = [(a, b, c) for a in (-1, 0, 1) for b in (-1, 0, 1) for c in (-1, 0, 1)]
+    for tap, offset in enumerate(offsets[:13]):
+        inside = torch.ones(count, dtype=torch.bool, device=keys.device)
+        for step, coordinate, limit in zip(offset, axes, voxels.shape):
+            if step < 0:
+                inside &= coordinate > 0
+            elif step > 0:
+                inside &= coordinate < limit - 1
+        queries = keys + (offset[0] * size_y + offset[1]) * size_z + offset[2]
+        position = torch.searchsorted(sorted_keys, queries).clamp_(max=max(count - 1, 0))
+        found = inside & (sorted_keys[position] == queries) if count else inside
+        rows_out = torch.nonzero(found).squeeze(1)
+        rows_in = order[position[rows_out]]
+        pairs[tap], pairs[26 - tap] = (rows_out, rows_in), (rows_in, rows_out)
+    return Rulebook(tuple(pair for pair in pairs if pair is not None), count)
 
 
 class SubMConv3d(nn.Module):
@@ -136,15 +163,6 @@ def strided_shape(shape: tuple[int, int, int]) -> tuple[int, int, int]:
     return tuple((n - 2) // 2 + 1 for n in shape)  # type: ignore[return-value]
 
 
-@dataclass(frozen=True)
-class DownRulebook:
-    """A strided convolution's rulebook: each fine row's parent (−1: beyond the coarse grid) and its tap."""
-
-    parent: Tensor  # (M_fine,) row of the coarse voxel, or -1
-    tap: Tensor  # (M_fine,) 0..7: (v_x mod 2, v_y mod 2, v_z mod 2) row-major
-    fine_shape: tuple[int, int, int]
-
-
 class SparseConv3d(nn.Module):
     """Kernel 2, stride 2, no bias: output voxel ``floor(v / 2)`` where it lies on the coarse grid; its rulebook is
     kept on the output as ``down:<name>`` for the :class:`SparseInverseConv3d` of that name."""
@@ -160,20 +178,16 @@ class SparseConv3d(nn.Module):
         parent_coords = voxels.coords.clone()
         parent_coords[:, 1:] = torch.div(voxels.coords[:, 1:], 2, rounding_mode="floor")
         inside = (parent_coords[:, 1:] < torch.tensor(coarse_shape, device=parent_coords.device)).all(dim=1)
-        keys = voxel_keys(parent_coords[inside], coarse_shape)
-        coarse_keys, inverse = torch.unique(keys, sorted=True, return_inverse=True)
-        parent = torch.full((len(voxels.coords),), -1, dtype=torch.int64, device=keys.device)
-        parent[inside] = inverse
-        remainder = voxels.coords[:, 1:] - 2 * parent_coords[:, 1:]
-        tap = (remainder[:, 0] * 4 + remainder[:, 1] * 2 + remainder[:, 2]).to(torch.int64)
-        rulebook = DownRulebook(parent, tap, voxels.shape)
-        children = torch.full((len(coarse_keys), 8), -1, dtype=torch.int64, device=keys.device)  # one child per tap
-        rows = torch.nonzero(inside).squeeze(1)
-        children[parent[rows], tap[rows]] = rows
-        out = _apply(Rulebook(children), voxels.features, self.weight)
+        rows = torch.nonzero(inside).squeeze(1)  # fine rows with a parent on the coarse grid
+        coarse_keys, parent = torch.unique(voxel_keys(parent_coords[rows], coarse_shape), sorted=True, return_inverse=True)
+        remainder = voxels.coords[rows, 1:] - 2 * parent_coords[rows, 1:]
+        tap = remainder[:, 0] * 4 + remainder[:, 1] * 2 + remainder[:, 2]  # (v_x mod 2, v_y mod 2, v_z mod 2) row-major
+        # Each coarse voxel has at most one child per tap: the tap's pairs (coarse row, fine row).
+        rulebook = Rulebook(tuple((parent[tap == t], rows[tap == t]) for t in range(8)), len(coarse_keys))
+        out = _apply(rulebook, voxels.features, self.weight)
         coords = _coords_of(coarse_keys, coarse_shape)
-        rulebooks = {**voxels.rulebooks, f"down:{self.name}": rulebook}
-        rulebooks = {key: value for key, value in rulebooks.items() if not key.startswith("subm:")}  # another level
+        rulebooks = {key: value for key, value in voxels.rulebooks.items() if not key.startswith("subm:")}  # another level
+        rulebooks[f"down:{self.name}"] = Rulebook(tuple((fine, coarse) for coarse, fine in rulebook.pairs), len(voxels.coords))
         return SparseVoxels(out, coords, coarse_shape, voxels.batch_size, rulebooks)
 
 
@@ -195,15 +209,9 @@ class SparseInverseConv3d(nn.Module):
     def forward(self, voxels: SparseVoxels, fine: SparseVoxels) -> SparseVoxels:
         """``fine``: the voxels the strided convolution was given (their rows and rulebooks come back)."""
         rulebook = voxels.rulebooks.get(f"down:{self.name}")
-        if not isinstance(rulebook, DownRulebook):
+        if not isinstance(rulebook, Rulebook):
             raise ValueError(f"inverse convolution {self.name!r}: no strided convolution of that name came before it")
-        # Every tap's product of every coarse row, then each fine row picks its parent's at its own tap (a row
-        # whose parent was dropped reads the zero row): one product, no scatter.
-        out_channels, in_channels = self.weight.shape[0], self.weight.shape[-1]
-        products = voxels.features @ self.weight.permute(1, 2, 3, 0, 4).reshape(8 * out_channels, in_channels).t()
-        products = torch.cat([products, products.new_zeros((1, 8 * out_channels))]).reshape(-1, 8, out_channels)
-        parent = torch.where(rulebook.parent >= 0, rulebook.parent, torch.full_like(rulebook.parent, len(voxels.features)))
-        return fine.with_features(products[parent, rulebook.tap])
+        return fine.with_features(_apply(rulebook, voxels.features, self.weight))  # the strided pairs, reversed
 
 
 def _init(weight: Tensor, bias: Tensor | None, fan_in: int) -> None:
@@ -248,5 +256,5 @@ class SparseReLU(nn.Module):
         return voxels.with_features(torch.relu(voxels.features))
 
 
-__all__ = ["DownRulebook", "Rulebook", "SparseBatchNorm", "SparseSyncBatchNorm", "convert_sync_batchnorm", "SparseConv3d", "SparseInverseConv3d", "SparseReLU", "SparseVoxels",
+__all__ = ["Rulebook", "SparseBatchNorm", "SparseSyncBatchNorm", "convert_sync_batchnorm", "SparseConv3d", "SparseInverseConv3d", "SparseReLU", "SparseVoxels",
            "SubMConv3d", "lookup", "strided_shape", "submanifold_rulebook", "voxel_keys"]

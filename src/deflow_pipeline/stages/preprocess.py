@@ -2,9 +2,10 @@
 sweeps with flow labels, read as frame pairs and windows (:mod:`deflow_pipeline.contracts.pairs`).
 
 Each log is one item of the artifact: its sweeps go to ``data/<log_id>.h5`` (written under a temporary name,
-renamed when complete), then its record to ``items/<log_id>.json``. An ``osf-h5`` dataset's files are imported
-as they are (:mod:`deflow_pipeline.labelling.osf_pairs`: their labels, not re-derived; the files say so). A log that fails records its error and
-the others go on. ``index.parquet`` lists every pair of every done log, so readers need not open each file.
+renamed when complete), then its record to ``items/<log_id>.json``. An ``osf-h5`` dataset's files are imported as
+they are (:mod:`deflow_pipeline.labelling.osf_pairs`: their labels, not re-derived; the files say so). A log that
+fails records its error and the others go on. ``index.parquet`` lists every pair of every done log, so readers need
+not open each file.
 """
 
 from __future__ import annotations
