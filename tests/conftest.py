@@ -119,3 +119,31 @@ def wait_until(condition: Callable[[], bool], what: str, process: subprocess.Pop
                 return
             raise AssertionError(f"{what}: the process ended (exit {process.returncode}) first")
         time.sleep(poll_s)
+
+
+def copy_store(folder: Path, name: str) -> Path:
+    """``folder/name``: a fresh store holding ``folder/store``'s preprocessed data and synthetic logs (by symlinks),
+    nothing trained."""
+    store = folder / name
+    (store / "preprocess").mkdir(parents=True)
+    for path in (folder / "store" / "preprocess").iterdir():
+        (store / "preprocess" / path.name).symlink_to(path)
+    (store / "synth").symlink_to(folder / "store" / "synth")
+    return store
+
+
+def lightning_state(layout: dict[str, tuple[int, ...]], seed: int = 0) -> dict[str, Any]:
+    """A Lightning ``state_dict`` of random weights with these keys and shapes under ``model.``, as the authors'
+    checkpoints hold them (batch-norm counters, positive running variances)."""
+    import torch
+
+    generator = torch.Generator().manual_seed(seed)
+    state: dict[str, Any] = {}
+    for key, shape in layout.items():
+        if key.endswith("num_batches_tracked"):
+            state[f"model.{key}"] = torch.tensor(7)
+        elif key.endswith("running_var"):
+            state[f"model.{key}"] = torch.rand(shape, generator=generator) + 0.5
+        else:
+            state[f"model.{key}"] = torch.randn(shape, generator=generator) * 0.05
+    return state

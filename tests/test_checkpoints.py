@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 import torch
 from click.testing import CliRunner
-from conftest import SHARED
+from conftest import SHARED, lightning_state
 
 from deflow_pipeline.cli import main
 from deflow_pipeline.errors import InputError
@@ -42,15 +42,7 @@ def documented_layout(decoder: str) -> dict[str, tuple[int, ...]]:
 
 
 def authors_checkpoint(path: Path, decoder: str, seed: int = 0, drop: str | None = None, reshape: str | None = None) -> dict[str, torch.Tensor]:
-    generator = torch.Generator().manual_seed(seed)
-    state = {}
-    for key, shape in documented_layout(decoder).items():
-        if key.endswith("num_batches_tracked"):
-            state[f"model.{key}"] = torch.tensor(7)
-        elif key.endswith("running_var"):
-            state[f"model.{key}"] = torch.rand(shape, generator=generator) + 0.5
-        else:
-            state[f"model.{key}"] = torch.randn(shape, generator=generator) * 0.05
+    state = lightning_state(documented_layout(decoder), seed)
     if drop:
         del state[f"model.{drop}"]
     if reshape:

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from conftest import copy_store, lightning_state
 
 from deflow_pipeline.model.config import DeltaFlowConfig
 from deflow_pipeline.model.deltaflow import DeltaFlow, count_parameters
@@ -119,18 +120,10 @@ def their_deltaflow_checkpoint(path: Path, decoder: str = "point", drop: str | N
                                num_frames: int = 5) -> dict[str, torch.Tensor]:
     """A Lightning checkpoint laid out as the authors' (key sheet §2, §6): every key of the sheet under ``model.``,
     the architecture in ``hyper_parameters['cfg']['model']['target']``."""
-    generator = torch.Generator().manual_seed(0)
     sheet = key_sheet("point")
     if decoder == "gru":
         sheet = {k: v for k, v in sheet.items() if not k.startswith("flowdecoder")} | key_sheet("gru")
-    state = {}
-    for key, shape in sheet.items():
-        if key.endswith("num_batches_tracked"):
-            state[f"model.{key}"] = torch.tensor(11)
-        elif key.endswith("running_var"):
-            state[f"model.{key}"] = torch.rand(shape, generator=generator) + 0.5
-        else:
-            state[f"model.{key}"] = torch.randn(shape, generator=generator) * 0.05
+    state = lightning_state(sheet)
     if drop:
         del state[f"model.{drop}"]
     if reshape:
@@ -204,16 +197,6 @@ def mini(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return folder
 
 
-def _fresh_store(folder: Path, name: str) -> Path:
-    """A store holding the preprocessed data (by symlinks) and nothing trained."""
-    store = folder / name
-    (store / "preprocess").mkdir(parents=True)
-    for path in (folder / "store" / "preprocess").iterdir():
-        (store / "preprocess" / path.name).symlink_to(path)
-    (store / "synth").symlink_to(folder / "store" / "synth")
-    return store
-
-
 def _train_command(folder: Path, store: Path) -> list[str]:
     import sys
 
@@ -242,7 +225,7 @@ def test_deltaflow_resumes_and_runs_on_two_processes_to_the_same_weights(mini: P
         return subprocess.run(command, capture_output=True, text=True, env={**os.environ, **(env or {})})
 
     threads = {"OMP_NUM_THREADS": str(torch.get_num_threads())}
-    stores = {name: _fresh_store(mini, name) for name in ("one", "killed", "ddp")}
+    stores = {name: copy_store(mini, name) for name in ("one", "killed", "ddp")}
     assert trained("one", threads).returncode == 0
     killed = trained("killed", {**threads, FAULT_VARIABLE: "checkpoint-saved:1"})
     assert killed.returncode == -signal.SIGKILL, killed.stderr[-2000:]
@@ -279,7 +262,7 @@ def test_deltaflow_trains_infers_and_evaluates_on_windows_and_predict_gives_what
     from deflow_pipeline.store import Store
     from deflow_pipeline.workspace import Workspace
 
-    workspace = Workspace.at(Store(_fresh_store(mini, "stages")), mini / "data_manifest.yaml")
+    workspace = Workspace.at(Store(copy_store(mini, "stages")), mini / "data_manifest.yaml")
     cpu = RunOptions(device="cpu", workers=0)
     trained = train(TrainConfig.model_validate(TRAIN), workspace, cpu)
     assert trained.status == "complete", trained.failed

@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 import torch
 import yaml
-from conftest import wait_until
+from conftest import copy_store, wait_until
 
 from deflow_pipeline.batches import EffectiveBatchPlan
 from deflow_pipeline.contracts.metrics_log import read_metrics
@@ -55,16 +55,6 @@ def workspace(tmp_path_factory: pytest.TempPathFactory) -> Path:
         assert preprocess(PreprocessConfig(dataset="mini", split=split), Workspace.at(store, manifest)).status == "complete"
     (folder / "pipeline.yaml").write_text(yaml.safe_dump({"train": TRAIN}))
     return folder
-
-
-def copy_store(workspace: Path, name: str) -> Path:
-    """A fresh store holding the preprocessed data (by symlinks) but no training."""
-    store = workspace / name
-    (store / "preprocess").mkdir(parents=True)
-    for path in (workspace / "store" / "preprocess").iterdir():
-        (store / "preprocess" / path.name).symlink_to(path)
-    (store / "synth").symlink_to(workspace / "store" / "synth")
-    return store
 
 
 def cli(workspace: Path, store: Path, *extra: str) -> list[str]:
