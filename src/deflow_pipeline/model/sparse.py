@@ -2,8 +2,8 @@
 
 A :class:`SparseVoxels` is a set of active voxels of a batch, ``coords`` (M, 4) = (sample, x, y, z), with their
 features (M, C). Three convolutions, each a rulebook (which input row feeds which output row through which
-kernel tap) built by looking voxel keys up in a sorted key list, as each tap's (output row, input row) pairs, then per tap a gather, a matrix
-product and an ``index_add`` onto the output rows. Within a tap an output row appears at most once, so no two
+kernel tap) built by looking voxel keys up in a sorted key list, as each tap's (output row, input row) pairs;
+then per tap a gather, a matrix product and an ``index_add`` onto the output rows. Within a tap an output row appears at most once, so no two
 threads ever add into one value: each output is the same sum in the same order, tap after tap, at any thread
 count (spconv's CPU scatter races at 2 threads). At one thread the results equal spconv's bit for bit, and the
 speed is about the same (``bench/sparse_conv.py``).
@@ -71,15 +71,6 @@ class Rulebook:
 
     pairs: tuple[tuple[Tensor, Tensor], ...]  # per tap: (output rows, input rows)
     num_out: int
-
-    @classmethod
-    def from_table(cls, table: Tensor) -> Rulebook:
-        """From a table (M_out, T) of each output row's input row per tap, −1 for none."""
-        pairs = []
-        for tap in range(table.shape[1]):
-            rows_out = torch.nonzero(table[:, tap] >= 0).squeeze(1)
-            pairs.append((rows_out, table[rows_out, tap]))
-        return cls(tuple(pairs), len(table))
 
 
 def _apply(rulebook: Rulebook, features: Tensor, weight: Tensor) -> Tensor:
