@@ -2,13 +2,15 @@
 
 Per pair: each sweep read once (non-finite rows dropped or refused), ground removed by av2's own float32 test
 on the map's raster, ``ego1_SE3_ego0`` composed exactly from the city poses (and av2's float32
-``ego1_SE3_ego0_av2``), pc0 moved to the ego frame of t1, and for a labelled log every point of sweep t0
+``ego1_SE3_ego0_av2``), each sweep's record (its kept points, rows and pose) made once, and for a labelled log
+every point of sweep t0
 labelled by av2's recipe (:mod:`deflow_pipeline.labelling.labels`): our labels, av2's truth, and the 2024
 challenge's point set. The preprocess stage writes what this yields (:mod:`deflow_pipeline.contracts.pairs`).
 """
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol
@@ -57,8 +59,10 @@ class PreparedSweep:
     def rows(self) -> SweepRows:
         return SweepRows(self.sweep.row_index, self.sweep.num_points_raw)
 
+    @functools.cached_property
     def record(self) -> SweepRecord:
-        """What the store keeps of the sweep: its non-ground points (the file's float16 values), rows and pose."""
+        """What the store keeps of the sweep: its non-ground points (the file's float16 values), rows and pose;
+        made once, though two pairs hold the sweep."""
         return SweepRecord(timestamp_ns=self.sweep.timestamp_ns, points_m=self.sweep.xyz_ego_m[self.keep].astype(np.float16),
                            row_index=self.sweep.row_index[self.keep], city_SE3_ego=self.city_SE3_ego.as_matrix(),
                            num_points_raw=self.sweep.num_points_raw, num_points_nonfinite=self.sweep.num_points_nonfinite)
@@ -132,8 +136,8 @@ def iter_log_pairs(av2_log: AV2Log, config: PairRecipe, counters: dict[str, int]
             )
         yield FramePair(
             log_id=av2_log.log_id,
-            sweep0=s0.record(),
-            sweep1=s1.record(),
+            sweep0=s0.record,
+            sweep1=s1.record,
             ego1_SE3_ego0=ego1_SE3_ego0.as_matrix(),
             ego1_SE3_ego0_av2=ego1_SE3_ego0_av2,
             labels=(PairLabels(labels.flow_residual_m, labels.is_valid, labels.category_index, instances.of(_tracks(labels), labels.tracks))
