@@ -112,6 +112,12 @@ def test_a_samples_flow_does_not_depend_on_the_batch_around_it_and_history_is_co
 
     together = run([a, b])
     torch.testing.assert_close(together, torch.cat([run([a]), run([b])]), rtol=0, atol=1e-5)
+    from deflow_pipeline.model.deflow import SceneFlowModel
+
+    deflow = SceneFlowModel().eval()
+    with pytest.raises(ValueError, match="DeFlow reads two frames; it was given 1 history frame"):
+        deflow(a[2], torch.zeros(len(a[2]), dtype=torch.int64), a[3], torch.zeros(len(a[3]), dtype=torch.int64), 1,
+               [(a[1], torch.zeros(len(a[1]), dtype=torch.int64))])
     with pytest.raises(ValueError, match="takes 2 history frame"):
         model(a[2], torch.zeros(len(a[2]), dtype=torch.int64), a[3], torch.zeros(len(a[3]), dtype=torch.int64), 1, [])
 

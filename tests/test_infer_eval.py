@@ -221,6 +221,9 @@ def test_predict_api_matches_the_infer_stage(workspace: dict[str, Path]) -> None
     baseline = deflow_pipeline.predict(points_ego0, pair.pc1_ego1_m, pair.ego1_SE3_ego0, checkpoint="ego-motion")
     np.testing.assert_allclose(baseline.flow_m, pair.pc0_ego1_m - points_ego0, atol=1e-5)
     assert not baseline.is_dynamic.any()
+    with pytest.raises(InputError, match="history: .* reads two frames: it takes no history"):
+        deflow_pipeline.predict(points_ego0, pair.pc1_ego1_m, pair.ego1_SE3_ego0, history=[(points_ego0, np.eye(4))],
+                                checkpoint=workspace["checkpoint"])
     with pytest.raises(InputError, match="pc1: expected an \\(N, 3\\) array"):
         deflow_pipeline.predict(points_ego0, pair.pc1_ego1_m[:, :2], checkpoint="ego-motion")
     with pytest.raises(ConfigError, match="no such file"):

@@ -265,6 +265,9 @@ def test_the_points_frame_is_the_files_or_declared_and_empty_groups_are_skipped(
     with h5py.File(path, "r") as handle:
         assert prediction.full_flow_m is not None and len(prediction.full_flow_m) == len(handle[str(pair.sweep0.timestamp_ns)]["lidar"])
     # A file that does not say its frame: the manifest must declare it, and a declaration cannot contradict a file.
+    contradicting = Workspace.at(Store(tmp_path / "other"), _osf_manifest(tmp_path, root, "points_frame: ego"))
+    refused = preprocess(PreprocessConfig(dataset="osf", split="val"), contradicting)
+    assert "says its points are in the up_lidar frame, the data manifest declares ego" in refused.failed[VAL_LOG_ID]
     with h5py.File(path, "r+") as handle:
         del handle.attrs["points_frame"]
     failed = preprocess(PreprocessConfig(dataset="osf", split="val"), workspace, RunOptions(force=True))
