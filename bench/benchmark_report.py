@@ -34,6 +34,7 @@ from deflow_pipeline.evaluation.comparison import (  # noqa: E402
 )
 from deflow_pipeline.evaluation.split_stats import SplitStats, split_stats  # noqa: E402
 from deflow_pipeline.metrics.selection import best_validation  # noqa: E402
+from deflow_pipeline.model.config import DeltaFlowConfig  # noqa: E402
 from deflow_pipeline.references import resolve_data, train_artifact_id  # noqa: E402
 from deflow_pipeline.specs import EvalConfig, TrainConfig  # noqa: E402
 from deflow_pipeline.stages import evaluate  # noqa: E402
@@ -60,7 +61,9 @@ PAPER: dict[str, tuple[float, float, float, float] | None] = {
 #: The models trained with three seeds, and their runs, one per seed: their spread is what every verdict is read
 #: against. The headline models, and FastFlow3D with PyTorch's initialisation (the recipe element that mattered).
 SEEDS = {"deflow": ("deflow", "deflow-seed1", "deflow-seed2"), "fastflow3d": ("fastflow3d", "fastflow3d-seed1", "fastflow3d-seed2"),
-         "fastflow3d-pytorch-init": ("fastflow3d-pytorch-init", "fastflow3d-pytorch-init-seed1", "fastflow3d-pytorch-init-seed2")}
+         "fastflow3d-pytorch-init": ("fastflow3d-pytorch-init", "fastflow3d-pytorch-init-seed1", "fastflow3d-pytorch-init-seed2"),
+         "deltaflow": ("deltaflow", "deltaflow-seed1", "deltaflow-seed2"),
+         "deltaflow-2frames": ("deltaflow-2frames", "deltaflow-2frames-seed1", "deltaflow-2frames-seed2")}
 
 #: FastFlow3D with one element of the authors' recipe changed: (run, what changed).
 RECIPE_RUNS = (
@@ -75,8 +78,8 @@ RECIPE_RUNS = (
 AIM_SPREAD_M, AIM_FD_RATIO, AIM_SWING_M = 0.01, 0.35, 0.05
 
 #: The paper's findings as (claim, kind, run, other run(s), metric). A headline model is its seeds' mean.
-#: "better": the run's score is lower than every other's by more than the seed spread of the headline models;
-#: "near": within that spread of the other's.
+#: "better": the run's score is lower than every other's by more than the largest seed spread of the headline
+#: models in that metric; "near": within that spread of the other's.
 FINDINGS = (
     ("DeFlow beats FastFlow3D (each with its own loss)", "better", "deflow", ("fastflow3d",), "EPE 3-Way Average"),
     ("the GRU decoder beats the linear one (both with FastFlow3D's loss)", "better", "gru-fastflow3d-loss", ("fastflow3d",),
@@ -86,6 +89,12 @@ FINDINGS = (
     ("4 GRU iterations beat 2 and 8", "better", "deflow", ("deflow-gru2", "deflow-gru8"), "EPE 3-Way Average"),
     ("SeFlow without labels comes near its supervised twin (2 iterations)", "near", "seflow", ("deflow-gru2",),
      "EPE 3-Way Average"),
+    ("DeltaFlow: more frames, lower dynamic error (5 frames against 2)", "better", "deltaflow", ("deltaflow-2frames",),
+     "EPE/Foreground/Dynamic"),
+    ("DeltaFlow: more frames, lower dynamic error (5 frames against 2)", "better", "deltaflow", ("deltaflow-2frames",),
+     "Bucketed mean dynamic normalized EPE"),
+    ("DeltaFlow beats DeFlow (the 2024 board's metric)", "better", "deltaflow", ("deflow",),
+     "Bucketed mean dynamic normalized EPE"),
 )  # fmt: skip
 
 
@@ -168,6 +177,14 @@ def _shown(name: str, seeds: dict[str, SeedSummary]) -> str:
     return f"{name} (mean of {len(seeds[name].values)} seeds)" if name in seeds else name
 
 
+def _network(config: TrainConfig) -> str:
+    """The table's network column: DeFlow's decoder, or DeltaFlow's backbone, frames and head."""
+    model = config.model
+    if isinstance(model, DeltaFlowConfig):
+        return f"DeltaFlow {model.backbone}, {model.num_frames} frames, {model.decoder} head"
+    return f"GRU ×{model.gru_iterations}" if model.decoder == "gru" else model.decoder
+
+
 def _yes(met: bool) -> str:
     return "**yes**" if met else "**no**"
 
@@ -179,7 +196,7 @@ def _curves_figure(path: Path, runs: list[Run]) -> None:
     """Validation EPE FD and EPE 3-way after each epoch: the headline models in colour (a line style per seed),
     every other run grey."""
     fig, axes = plt.subplots(1, 2, figsize=(11, 4))
-    colours = {"deflow": "C0", "fastflow3d": "C1", "fastflow3d-pytorch-init": "C2"}
+    colours = {"deflow": "C0", "fastflow3d": "C1", "fastflow3d-pytorch-init": "C2", "deltaflow": "C3", "deltaflow-2frames": "C4"}
     for r in runs:
         model = _model_of(r.name)
         seed_style = ("-", "--", ":")[SEEDS[model].index(r.name)] if model in SEEDS else "-"
@@ -279,15 +296,14 @@ def write_results(report: Path, fit: Path, out: Path, workspace: Workspace) -> N
         "runs beside it; peak host GiB: the trainer's peak resident memory (– where it ran before the trainer "
         "logged it and returned freed memory after each step).",
         "",
-        "| run | decoder | loss | seed | epochs | train artifact | minutes | peak host GiB | best step | "
+        "| run | network | loss | seed | epochs | train artifact | minutes | peak host GiB | best step | "
         + " | ".join(METRIC_HEADS) + " | FD/baseline | paper 3-way |",
         "|---|---|---|---|---|---|---|---|---|" + "---|" * (len(METRICS) + 2),
         "| ego-motion baseline | – | – | – | – | – | – | – | – | " + " | ".join(_fmt(baseline[m], 3 if "Bucketed" in m else 4) for m in METRICS)
         + " | 1.00 | – |",
     ]
     for r in runs:
-        model = r.config.model
-        decoder = f"GRU ×{model.gru_iterations}" if model.decoder == "gru" else model.decoder
+        decoder = _network(r.config)
         best = r.best()
         paper = PAPER.get(_model_of(r.name))
         lines.append(
@@ -304,7 +320,8 @@ def write_results(report: Path, fit: Path, out: Path, workspace: Workspace) -> N
     lines += ["", "## Seeds: what changing only the seed does", "",
               "Each model here trained with seeds 0, 1 and 2 (nothing else differs), scored on bench-holdout/val. "
               "Mean ± sample standard deviation; spread: the largest difference between two seeds. The largest "
-              f"3-way spread, **{spread:.4f} m**, is what every verdict below is read against.", "",
+              f"3-way spread, **{spread:.4f} m**, is what every 3-way verdict below is read against (a verdict in "
+              "another metric: the largest spread in that metric).", "",
               "| model | seeds | EPE 3-way | 3-way spread | EPE FD | FD spread | FD/baseline (each seed) |", "|---|---|---|---|---|---|---|"]
     for model, summary in three_way.items():
         ratios = ", ".join(f"{v / baseline_fd:.2f}" for v in fd[model].values)
@@ -319,10 +336,11 @@ def write_results(report: Path, fit: Path, out: Path, workspace: Workspace) -> N
             continue
         mine = _score(rows, run_name, metric)
         theirs = [_score(rows, o, metric) for o in others]
-        verdict = near_verdict(mine, theirs, spread) if kind == "near" else better_verdict(mine, theirs, spread)
+        metric_spread = seed_spread(_seeds(rows, metric).values())  # the spread in the metric the claim is read in
+        verdict = near_verdict(mine, theirs, metric_spread) if kind == "near" else better_verdict(mine, theirs, metric_spread)
         shown = f"{_shown(run_name, three_way)} {mine:.4f} vs " + ", ".join(
             f"{_shown(o, three_way)} {v:.4f}" for o, v in zip(others, theirs))
-        lines.append(f"| {claim} | {metric} | {shown} | {verdict} |")
+        lines.append(f"| {claim} | {metric} (seed spread {metric_spread:.4f}) | {shown} | {verdict} |")
 
     recipe = [(name, what) for name, what in RECIPE_RUNS if name in rows]
     if recipe and "fastflow3d" in three_way:
@@ -346,9 +364,8 @@ def write_results(report: Path, fit: Path, out: Path, workspace: Workspace) -> N
               f"| seed spread of EPE 3-way at most {AIM_SPREAD_M} m | "
               + ", ".join(f"{m} {s.spread:.4f} m" for m, s in three_way.items()) + f" | {_yes(spread <= AIM_SPREAD_M)} |",
               f"| DeFlow's EPE FD at most {AIM_FD_RATIO}× the ego-motion baseline's (held-out scenes) | "
-              f"{deflow_ratio:.2f}× (seed mean; each seed "
-              + ", ".join(f"{v / baseline_fd:.2f}" for v in fd.get("deflow", SeedSummary((float("nan"),))).values)
-              + f") | {_yes(deflow_ratio <= AIM_FD_RATIO)} |",
+              + (f"{deflow_ratio:.2f}× (seed mean; each seed " + ", ".join(f"{v / baseline_fd:.2f}" for v in fd["deflow"].values)
+                 + f") | {_yes(deflow_ratio <= AIM_FD_RATIO)} |" if "deflow" in fd else "DeFlow not trained in this run | – |"),
               f"| no validation EPE FD change above {AIM_SWING_M} m between consecutive epochs after the first two | "
               f"largest: {worst_swing[0]} {worst_swing[1]:.3f} m | {_yes(all(v <= AIM_SWING_M for v in swings.values()))} |"]
 

@@ -4,9 +4,11 @@ At the authors' leaderboard configuration (0.15 m voxels, ±38.4 m, z ±3 m: 512
 head, 5 frames; the excerpt has one pair, so the window is the log-start one: its history repeats pc0, as
 evaluation does there) and DeFlow's paper configuration on the same pair: forward seconds (no gradients), one
 training step (forward, loss, backward, Adam), and how much of a forward pass builds rulebooks (the sparse
-convolutions' neighbour tables) against the convolutions' products, at 1 and 2 threads; the voxel counts per level.
+convolutions' neighbour tables) against the convolutions' products, at 1 and 2 threads; the voxel counts per level;
+and what a training step holds in memory per batch size (weights, gradients and Adam's two moments; the tensors
+autograd keeps for the backward pass), which estimates a GPU's need where none is lent.
 
-    python bench/deltaflow.py [--repeats 1] [--threads 1,2] [--frames 5]
+    python bench/deltaflow.py [--repeats 1] [--threads 1,2] [--frames 5] [--batch-sizes 1,2]
 """
 
 from __future__ import annotations
@@ -43,10 +45,11 @@ def best_of(repeats: int, function: Callable[[], object]) -> float:
     return min(times[1:])
 
 
-def excerpt_batch(root: Path, frames: int):  # type: ignore[no-untyped-def]
+def excerpt_batch(root: Path, frames: int, copies: int = 1):  # type: ignore[no-untyped-def]
+    """The excerpt's pair (its window of ``frames``), ``copies`` times in one batch."""
     run = preprocess(PreprocessConfig(dataset="av2-sample", split="val"), Workspace.at(Store(root), REPO / "data_manifest.yaml"))
     dataset = PairDataset(run.artifact_path, num_frames=frames, whole_windows=False)
-    return collate_pairs([dataset[0]])
+    return collate_pairs([dataset[0]] * copies)
 
 
 def timed_rulebooks() -> tuple[dict[str, float], Callable[[], None]]:
@@ -99,6 +102,27 @@ def measure(model: torch.nn.Module, batch, repeats: int) -> dict[str, float]:  #
     return result
 
 
+def step_memory_mib(model: torch.nn.Module, batch) -> dict[str, float]:  # type: ignore[no-untyped-def]
+    """A training step's memory in MiB: the weights with their gradients and Adam's moments (4 float32 copies),
+    and the tensors saved for backward, each storage counted once. On a GPU add the CUDA context (about 0.5 GiB)
+    and the allocator's slack; the forward's transient buffers come and go within that."""
+    storages: dict[int, int] = {}
+    weights = {p.untyped_storage().data_ptr() for p in model.parameters()}  # saved too, but counted once, above
+
+    def keep(tensor: torch.Tensor) -> torch.Tensor:
+        storage = tensor.untyped_storage()
+        if storage.data_ptr() not in weights:
+            storages[storage.data_ptr()] = storage.nbytes()
+        return tensor
+
+    model.train()
+    with torch.autograd.graph.saved_tensors_hooks(keep, lambda tensor: tensor):
+        output = model(batch.pc0, batch.pc0_batch, batch.pc1, batch.pc1_batch, batch.batch_size, batch.history)
+    parameters = sum(p.numel() * p.element_size() for p in model.parameters())
+    del output
+    return {"weights_grads_adam_mib": round(4 * parameters / 2**20, 1), "saved_for_backward_mib": round(sum(storages.values()) / 2**20, 1)}
+
+
 def level_voxels(model: torch.nn.Module, batch) -> list[int]:  # type: ignore[no-untyped-def]
     counts: list[int] = []
     hooks = [getattr(model.backbone, name).register_forward_hook(lambda m, a, out: counts.append(len(out.coords)))
@@ -115,10 +139,14 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=1)
     parser.add_argument("--threads", default="1,2")
     parser.add_argument("--frames", type=int, default=5)
+    parser.add_argument("--batch-sizes", default="1,2", help="batch sizes of the memory estimate (copies of the window)")
     args = parser.parse_args()
+    sizes = [int(b) for b in args.batch_sizes.split(",")]
     with tempfile.TemporaryDirectory() as tmp:
         window = excerpt_batch(Path(tmp) / "store", args.frames)
         pair = excerpt_batch(Path(tmp) / "store", 2)
+        windows = {b: excerpt_batch(Path(tmp) / "store", args.frames, copies=b) for b in sizes}
+        pairs = {b: excerpt_batch(Path(tmp) / "store", 2, copies=b) for b in sizes}
     torch.manual_seed(0)
     deltaflow = build_model(DeltaFlowConfig(name="deltaflow", num_frames=args.frames))
     deflow = build_model(ModelConfig())
@@ -132,6 +160,8 @@ def main() -> None:
         "points_pc0": len(window.pc0), "points_pc1": len(window.pc1), "frames": args.frames,
         "voxels_per_level": level_voxels(deltaflow, window),
         "timings": results,
+        "step_memory_by_batch_size": {b: {"deltaflow": step_memory_mib(deltaflow, windows[b]), "deflow": step_memory_mib(deflow, pairs[b])}
+                                      for b in sizes},
     }, indent=2))
 
 

@@ -5,7 +5,9 @@ timed spconv: a submanifold 16 → 32 convolution (its rulebook built), a second
 strided one 32 → 64, the inverse back, and forward + backward of that chain; at one thread (spconv's CPU scatter
 races at more). Where spconv is installed (``pip install spconv``; its CPU backward needs
 ``spconv.pytorch.ops.get_current_stream`` to return 0, done here), the same layers with the same weights are
-run in it and their outputs compared; otherwise only ours are timed.
+run in it and their outputs compared; otherwise only ours are timed. Last, where building the rulebook (a
+level's neighbour table, built once and reused by its convolutions) would dominate: its time against one
+submanifold convolution's products on the same voxels, C → C channels for C from 4 to 128.
 
     python bench/sparse_conv.py [--repeats 3]
 """
@@ -19,7 +21,7 @@ from collections.abc import Callable
 
 import torch
 
-from deflow_pipeline.model.sparse import SparseConv3d, SparseInverseConv3d, SparseVoxels, SubMConv3d
+from deflow_pipeline.model.sparse import SparseConv3d, SparseInverseConv3d, SparseVoxels, SubMConv3d, submanifold_rulebook
 
 SHAPE = (512, 512, 40)
 
@@ -107,6 +109,19 @@ def main() -> None:
         }
         result["ours_over_spconv"] = {key: round(timings["ours"][key] / value, 2) for key, value in timings["spconv"].items()}
     result["timings"] = {who: {k: round(v, 4) for k, v in values.items()} for who, values in timings.items()}
+    voxels = SparseVoxels(features, coords, SHAPE, 1)
+    rulebook_s = best_of(args.repeats, lambda: submanifold_rulebook(voxels))
+    products = {}
+    for channels in (4, 8, 16, 32, 64, 128):
+        layer = SubMConv3d(channels, channels, rulebook="built")  # reads the rulebook kept on its input: products only
+        given = SparseVoxels(torch.randn(len(coords), channels), coords, SHAPE, 1, {"subm:built": submanifold_rulebook(voxels)})
+        with torch.no_grad():
+            products[channels] = best_of(args.repeats, lambda layer=layer, given=given: layer(given))
+    result["rulebook_against_products"] = {
+        "rulebook_s": round(rulebook_s, 4),
+        "products_s_by_channels": {c: round(t, 4) for c, t in products.items()},
+        "rulebook_over_products": {c: round(rulebook_s / t, 2) for c, t in products.items()},
+    }
     print(json.dumps(result, indent=2))
 
 

@@ -38,12 +38,24 @@ def _runs() -> dict[str, TrainConfig]:
 def test_every_benchmark_run_shares_data_budget_and_optimiser_and_the_report_scores_each_on_unseen_data() -> None:
     runs = _runs()
     reference = runs["deflow"].identity()
+    generator = yaml.safe_load((REPO / "data_manifest.yaml").read_text())["datasets"]["bench"]["generator"]
     for name, config in runs.items():
         differing = {key for key, value in config.identity().items() if reference.get(key) != value}
-        assert differing <= ABLATED | RECIPE | {"pseudolabels", "seflow"}, (name, differing)
         assert config.model.voxel_size_m == runs["deflow"].model.voxel_size_m  # "at the same resolution"
+        if name.startswith("deltaflow"):
+            # DeltaFlow reads the same x-y grid for as many optimizer steps; its z range is the one change of grid
+            # (four stride-2 levels need 16 voxels), and a 5-frame window needs 3 sweeps before t0 (fewer per log).
+            assert differing <= ABLATED | {"epochs", "val_every_steps"}, (name, differing)
+            assert config.model.point_cloud_range_m[:2] + config.model.point_cloud_range_m[3:5] == (-32.0, -32.0, 32.0, 32.0)
+            windows = generator["logs"]["train"] * (generator["sweeps_per_log"] - 1 - (config.model.num_frames - 2))
+            assert windows // config.effective_batch_size * config.epochs == 200 // 4 * runs["deflow"].epochs, name
+            assert config.val_every_steps == 200 // 4  # validations where deflow.yaml's epochs end
+            continue
+        assert differing <= ABLATED | RECIPE | {"pseudolabels", "seflow"}, (name, differing)
         assert config.model.point_cloud_range_m == runs["deflow"].model.point_cloud_range_m
-    for headline in ("deflow", "fastflow3d", "fastflow3d-pytorch-init"):  # three seeds each: the spread verdicts are read against
+    assert {runs[name].model.num_frames for name in runs if name.startswith("deltaflow-2frames")} == {2}
+    assert {runs[name].model.num_frames for name in runs if name.startswith("deltaflow") and "2frames" not in name} == {5}
+    for headline in ("deflow", "fastflow3d", "fastflow3d-pytorch-init", "deltaflow", "deltaflow-2frames"):  # three seeds each: the spread verdicts are read against
         assert [runs[name].seed for name in (headline, f"{headline}-seed1", f"{headline}-seed2")] == [0, 1, 2]
     assert [runs[name].model.gru_iterations for name in ("deflow-gru2", "deflow", "deflow-gru8")] == [2, 4, 8]
     baseline = runs["fastflow3d"].identity()

@@ -306,6 +306,27 @@ def test_deltaflow_trains_infers_and_evaluates_on_windows_and_predict_gives_what
         deflow_pipeline.predict(pair.pc0_ego0_m, pair.pc1_ego1_m, pair.ego1_SE3_ego0, history=history * 2, checkpoint=best,
                                 workspace=workspace)
 
+    # Fine-tuning from best.pt: its step-0 validation is the eval of best.pt (windows batched one by one, as eval
+    # does); `compare` tables the evaluation and `view` records its pairs with the DeltaFlow run's flow.
+    from deflow_pipeline.contracts.metrics_log import read_metrics
+    from deflow_pipeline.evaluation.compare import compare_evaluations
+    from deflow_pipeline.evaluation.view import write_view
+    from deflow_pipeline.settings.training import BUCKETED_METRIC
+
+    tuned = train(TrainConfig.model_validate({**TRAIN, "init_from": str(best), "max_steps": 1, "val_batch_size": 1}), workspace, cpu)
+    assert tuned.status == "complete", tuned.failed
+    rows = [row for row in read_metrics(tuned.artifact_path) if row["kind"] == "val"]
+    assert [row["step"] for row in rows] == [0, 1]
+    scored = next(run for run in evaluated.details["summary"].runs if run.name != "ego-motion")
+    for name, value in scored.official.items():
+        assert rows[0][name] == pytest.approx(value, rel=1e-6, abs=1e-9, nan_ok=True), name
+    assert rows[0][BUCKETED_METRIC] == pytest.approx(scored.bucketed.mean_dynamic_normalized_epe, rel=1e-6)
+    table = compare_evaluations([evaluated.artifact_id], workspace.store)
+    assert list(table["run"]) == ["ego-motion", "deltaflow@best.pt"]
+    assert table.iloc[1]["EPE 3-Way Average"] == pytest.approx(scored.official["EPE 3-Way Average"])
+    recording, count = write_view(workspace.store, evaluated.artifact_id, pair=4)
+    assert count == 1 and recording.stat().st_size > 10_000
+
 
 def test_on_the_real_pair_every_level_holds_the_voxels_the_authors_model_holds(excerpt_val: Path) -> None:
     """The reference ran the authors' model (spconv, their voxelizer) on the excerpt pair with 2 frames at 0.3 m

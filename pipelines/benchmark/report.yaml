@@ -21,4 +21,10 @@ eval:
     - pipelines/benchmark/deflow-gru2.yaml
     - pipelines/benchmark/deflow-gru8.yaml
     - pipelines/benchmark/seflow.yaml
+    - pipelines/benchmark/deltaflow.yaml
+    - pipelines/benchmark/deltaflow-seed1.yaml
+    - pipelines/benchmark/deltaflow-seed2.yaml
+    - pipelines/benchmark/deltaflow-2frames.yaml
+    - pipelines/benchmark/deltaflow-2frames-seed1.yaml
+    - pipelines/benchmark/deltaflow-2frames-seed2.yaml
   bev_pairs: 2

@@ -7,4 +7,6 @@ eval:
   runs:
     - pipelines/benchmark/deflow.yaml
     - pipelines/benchmark/fastflow3d.yaml
+    - pipelines/benchmark/deltaflow.yaml
+    - pipelines/benchmark/deltaflow-2frames.yaml
   bev_pairs: 1
