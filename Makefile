@@ -25,6 +25,10 @@ PYTEST_ARGS ?= -n 2 --dist loadfile --no-loadscope-reorder --durations=15
 BACKEND ?= local
 SLURM_CONFIG ?= pipelines/cluster.yaml
 SUBMIT = $(CLI) submit --slurm-config $(SLURM_CONFIG)
+# A stage's command: here, or queued on SLURM with the very same arguments (tests/test_cli.py compares the two);
+# only how it runs differs (here: --jobs/--shard; there: the slurm section's shards and resources).
+RUN = $(if $(filter slurm,$(BACKEND)),$(SUBMIT),$(CLI))
+HERE_ONLY = $(if $(filter slurm,$(BACKEND)),,--jobs $(JOBS) --shard $(SHARD))
 
 CLI = $(BIN)/deflow-pipeline $(if $(STORE),--store $(STORE))
 CONFIG_ARG = $(if $(CONFIG),--config $(CONFIG))
@@ -72,11 +76,7 @@ lint: install
 	$(BIN)/python -m mypy
 
 preprocess: install
-ifeq ($(BACKEND),slurm)
-	$(SUBMIT) preprocess --config $(or $(CONFIG),$(SLURM_CONFIG)) $(if $(DATASET),--dataset $(DATASET)) $(if $(SPLIT),--split $(SPLIT))
-else
-	$(CLI) preprocess $(PREPROCESS_DATA) --jobs $(JOBS) --shard $(SHARD) $(CONFIG_ARG) $(SET_ARGS)
-endif
+	$(RUN) preprocess $(PREPROCESS_DATA) $(CONFIG_ARG) $(SET_ARGS) $(HERE_ONLY)
 
 # SeFlow's pseudo-labels of a preprocessed split (labelled or not): make pseudolabel DATASET=av2 SPLIT=train
 $(VENV)/.seflow: $(VENV)/.installed
@@ -86,11 +86,7 @@ $(VENV)/.seflow: $(VENV)/.installed
 PSEUDOLABEL_DATA = $(if $(DATASET),--data $(DATASET)/$(or $(SPLIT),train))
 
 pseudolabel: install $(VENV)/.seflow
-ifeq ($(BACKEND),slurm)
-	$(SUBMIT) pseudolabel --config $(or $(CONFIG),$(SLURM_CONFIG)) $(if $(DATASET),--set data=$(DATASET)/$(or $(SPLIT),train))
-else
-	$(CLI) pseudolabel $(PSEUDOLABEL_DATA) --jobs $(JOBS) --shard $(SHARD) $(CONFIG_ARG) $(SET_ARGS)
-endif
+	$(RUN) pseudolabel $(PSEUDOLABEL_DATA) $(CONFIG_ARG) $(SET_ARGS) $(HERE_ONLY)
 
 artifacts: install
 	$(CLI) artifacts
@@ -110,7 +106,7 @@ demo: install
 	$(CLI) preprocess --dataset av2-sample --split val
 	$(CLI) preprocess --dataset av2-sample --split test
 	$(CLI) eval --data av2-sample/val --subset all --checkpoint pipelines/demo.yaml
-	$(CLI) infer --data av2-sample/test --checkpoint pipelines/demo.yaml
+	$(CLI) infer --data av2-sample/test --checkpoint pipelines/demo.yaml --own-masks
 	$(CLI) artifacts
 	$(CLI) eval --config pipelines/demo.yaml
 	@echo "demo done (store: $(or $(STORE),artifacts)): the demo model's report is the eval/<id>/report.md just above;"
@@ -126,9 +122,11 @@ synth: install
 # with one thread each (on 2 cores: 1.3x the throughput of one run on both).
 BENCH_PARALLEL ?= 1
 # The headline runs first (their three seeds give the spread every verdict is read against), DeFlow beside FastFlow3D,
-# then FastFlow3D with one element of the authors' recipe changed at a time (docs/benchmark.md: why), then the
-# ablations longest first: two at a time finish near together, and a run cut short by the clock leaves the headline done.
+# then DeltaFlow with 5 and 2 frames (three seeds each), then FastFlow3D with one element of the authors' recipe
+# changed at a time (docs/benchmark.md: why), then the ablations longest first: two at a time finish near
+# together, and a run cut short by the clock leaves the headline done.
 BENCH_RUNS = deflow fastflow3d fastflow3d-seed1 fastflow3d-seed2 deflow-seed1 deflow-seed2 \
+	deltaflow deltaflow-2frames deltaflow-seed1 deltaflow-2frames-seed1 deltaflow-seed2 deltaflow-2frames-seed2 \
 	fastflow3d-pytorch-init fastflow3d-clip5 fastflow3d-invalid-excluded fastflow3d-pytorch-init-seed1 fastflow3d-pytorch-init-seed2 \
 	deflow-gru8 gru-fastflow3d-loss deflow-gru2 seflow linear-deflow-loss linear-zeroflow-loss
 BENCH_THREADS = $(if $(filter 1,$(BENCH_PARALLEL)),,OMP_NUM_THREADS=1)
@@ -147,33 +145,25 @@ benchmark: install $(VENV)/.seflow
 
 TRAIN_CONFIG ?= pipelines/demo.yaml
 train: install
-ifeq ($(BACKEND),slurm)
-	$(SUBMIT) train --config $(or $(CONFIG),$(TRAIN_CONFIG))
-else
-	$(CLI) train --config $(or $(CONFIG),$(TRAIN_CONFIG)) $(SET_ARGS)
-endif
+	$(RUN) train --config $(or $(CONFIG),$(TRAIN_CONFIG)) $(SET_ARGS)
 
 INFER_CONFIG ?= pipelines/demo.yaml
 DATA ?=
 CHECKPOINT ?=
 # make infer [CONFIG=...] [DATA=DATASET/SPLIT|id] [CHECKPOINT=ego-motion|train id|file]
 infer: install
-	$(if $(filter slurm,$(BACKEND)),$(SUBMIT) infer,$(CLI) infer $(SET_ARGS)) --config $(or $(CONFIG),$(INFER_CONFIG)) $(if $(DATA),--data $(DATA)) $(if $(CHECKPOINT),--checkpoint $(CHECKPOINT))
+	$(RUN) infer --config $(or $(CONFIG),$(INFER_CONFIG)) $(if $(DATA),--data $(DATA)) $(if $(CHECKPOINT),--checkpoint $(CHECKPOINT)) $(SET_ARGS)
 
 EVAL_CONFIG ?= pipelines/demo.yaml
 # make eval [CONFIG=...] [DATA=...] [CHECKPOINT=...]: the report lands in <store>/eval/<id>/report.md
 eval: install
-	$(if $(filter slurm,$(BACKEND)),$(SUBMIT) eval,$(CLI) eval $(SET_ARGS)) --config $(or $(CONFIG),$(EVAL_CONFIG)) $(if $(DATA),--data $(DATA)) $(if $(CHECKPOINT),--checkpoint $(CHECKPOINT))
+	$(RUN) eval --config $(or $(CONFIG),$(EVAL_CONFIG)) $(if $(DATA),--data $(DATA)) $(if $(CHECKPOINT),--checkpoint $(CHECKPOINT)) $(SET_ARGS)
 
 # make pipeline [CONFIG=pipelines/demo.yaml] [BACKEND=slurm]: every stage the file names, in order (on SLURM: jobs
 # chained by afterok; run again after a failure to resume from the failed step).
 PIPELINE_CONFIG ?= pipelines/demo.yaml
 pipeline: install
-ifeq ($(BACKEND),slurm)
-	$(SUBMIT) pipeline --config $(or $(CONFIG),$(PIPELINE_CONFIG))
-else
-	$(CLI) pipeline --config $(or $(CONFIG),$(PIPELINE_CONFIG)) --jobs $(JOBS)
-endif
+	$(RUN) pipeline --config $(or $(CONFIG),$(PIPELINE_CONFIG)) $(if $(filter slurm,$(BACKEND)),,--jobs $(JOBS))
 
 # The authors' per-log HDF5 layout of a preprocessed split: make export-osf DATA=av2/val OUT=/data/osf-sensor
 OUT ?=

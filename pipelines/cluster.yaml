@@ -27,12 +27,23 @@ slurm:
   setup: []                                # e.g. ["module load cuda/12.4"]; jobs run the submitting interpreter
   stage_data_to: $TMPDIR                   # train reads a node-local copy of the pairs (expanded on the node)
   signal_seconds: 300                      # USR1 5 min before the time limit: checkpoint, requeue, resume
+  # Every job needs a time limit (a submission without one is refused): the partition's default is no plan.
   preprocess:                              # one 64-core node: 8 tasks x 8 cores at a time, 64 shards of ~11 logs
     partition: null
     shards: 64
     array_parallelism: 8
     cpus_per_task: 8
     mem: 16G
+    time: "01:00:00"
+  pseudolabel:                             # SeFlow's pseudo-labels (make pseudolabel BACKEND=slurm)
+    shards: 16
+    cpus_per_task: 2
+    mem: 8G
+    time: "04:00:00"
+  synth:                                   # synthetic logs (demo-sized datasets)
+    shards: 4
+    cpus_per_task: 4
+    mem: 8G
     time: "01:00:00"
   train:                                   # one node with 4 GPUs
     nodes: 1

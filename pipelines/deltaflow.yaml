@@ -38,6 +38,7 @@ train:
 infer:
   data: av2/val
   checkpoint: pipelines/deltaflow.yaml
+  subset: official                         # the pairs the eval below scores (subset: all predicts every val pair)
 eval:
   data: av2/val
   runs: [pipelines/deltaflow.yaml]

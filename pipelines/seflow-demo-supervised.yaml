@@ -1,5 +1,5 @@
 # The supervised twin of pipelines/seflow-demo.yaml: the same network, data and steps, trained on the
-# labels SeFlow never reads, for the comparison in docs/self-supervision.md.
+# labels SeFlow never reads, for the comparison in docs/manual.md (Self-supervised training).
 train:
   train_data: seflow-demo/train
   val_data: seflow-demo/val

@@ -29,8 +29,8 @@ def test_preprocess_then_list_artifacts(tmp_path: Path) -> None:
     listing = run("artifacts", env=env)
     assert listing.exit_code == 0
     header, row = listing.output.strip().splitlines()
-    assert header.split() == ["STAGE", "ID", "NAME", "STATUS", "SIZE", "CREATED", "INPUT"]
-    assert row.split()[0] == "preprocess" and row.split()[3] == "complete" and row.endswith("av2-sample/val")
+    assert header.split() == ["STAGE", "ID", "NAME", "STATUS", "SIZE", "CREATED", "INPUT", "TRAINING"]
+    assert row.split()[0] == "preprocess" and row.split()[3] == "complete" and row.split()[-2:] == ["av2-sample/val", "-"]
 
 
 def test_config_file_and_user_errors(tmp_path: Path) -> None:
@@ -132,7 +132,8 @@ def test_a_setting_whose_package_is_missing_fails_before_anything_is_written_or_
     monkeypatch.setattr(extras, "installed", lambda module: module not in {"wandb", "tensorboard", "rerun"})
     config = tmp_path / "cluster-like.yaml"
     config.write_text(yaml.safe_dump({"train": {"train_data": "demo/train", "tracking": {"tensorboard": True, "wandb": True}},
-                                      "eval": {"data": "demo/val", "rerun": True}}))
+                                      "eval": {"data": "demo/val", "rerun": True},
+                                      "slurm": {stage: {"time": "01:00:00"} for stage in ("preprocess", "train", "infer", "eval")}}))
     store = tmp_path / "store"
     base = ["--store", str(store), "--data-manifest", str(REPO_MANIFEST)]
     for command in (["train", "--config", str(config)], ["train", "--config", str(config), "--dry-run"],
@@ -169,11 +170,48 @@ def test_every_set_example_of_every_help_is_a_key_its_stage_accepts() -> None:
     assert checked >= 10
 
 
-def test_another_tools_key_value_habit_is_answered_with_the_set_form_and_the_key_meant(tmp_path: Path) -> None:
-    result = run("train", "--config", str(REPO_MANIFEST.parent / "pipelines" / "demo.yaml"), "optimizer.lr=2e-4", "epochs=3")
-    assert result.exit_code == 2
-    assert "a setting is given as --set KEY=VALUE, e.g. --set learning_rate=2e-4" in result.output
-    assert "--set epochs=3" in result.output and "unexpected extra argument" not in result.output
+@pytest.mark.parametrize("habit", ["optimizer.lr=2e-4", "lr=2e-4", "epochs=3", "+max_epoch=3", "max_epochs=3", "num_workers=2",
+                                   "voxel_size=0.5", "seed_everything=7", "batch_size=2", "gpus=4", "no_such_thing=1"])
+def test_another_tools_habit_is_answered_with_what_the_command_accepts(excerpt_store: Path, habit: str) -> None:
+    """Once `num_workers=4` and `gpus=4` were answered with --set num_workers/--set gpus (then refused), `+max_epoch=3`
+    with max_steps. Every suggestion is fed back here: the command takes it."""
+    import re
+
+    store = str(excerpt_store)
+    demo = str(REPO_MANIFEST.parent / "pipelines" / "demo.yaml")
+    result = run("--store", store, "train", "--config", demo, habit)
+    assert result.exit_code == 2 and "unexpected extra argument" not in result.output, result.output
+    settings = [found for found in re.findall(r"--set (\S+)", result.output) if found != "KEY=VALUE:"]
+    flag = re.search(r"the flag (--\S+ \S+)", result.output)
+    if habit.startswith(("gpus", "no_such")):
+        assert not settings and flag is None
+        assert "torchrun --nproc_per_node" in result.output or "--dry-run prints them all" in result.output
+        return
+    assert len(settings) + (flag is not None) == 1, result.output
+    given = ["--set", settings[0]] if settings else flag[1].split()  # type: ignore[index]
+    again = run("--store", store, "--data-manifest", str(REPO_MANIFEST), "train", "--config", demo, "--set", "train_data=av2-sample/val",
+                "--set", "val_data=null", *given, "--dry-run")
+    assert again.exit_code == 0, (given, again.output)
+    if settings:  # the value reached the key meant
+        resolved = yaml.safe_load(again.output.split("\n# ")[0])["train"]
+        key, _, value = settings[0].partition("=")
+        for part in key.split("."):
+            resolved = resolved[part]
+        assert float(resolved) == float(habit.rpartition("=")[2]) == float(value)
+
+
+def test_a_wrong_key_given_with_set_gets_the_key_meant_and_a_section_check_one_line(tmp_path: Path) -> None:
+    """`--set lr` got no suggestion (a bare lr= did); a bad effective batch printed the whole config; a bad best_metric
+    Python's enum reprs."""
+    demo = str(REPO_MANIFEST.parent / "pipelines" / "demo.yaml")
+    lr = run("train", "--config", demo, "--set", "lr=2e-4", "--dry-run")
+    assert lr.exit_code == 2 and "key 'lr': unknown key (did you mean learning_rate?)" in lr.output
+    batch = run("train", "--config", demo, "--set", "effective_batch_size=5", "--dry-run")
+    assert batch.exit_code == 2 and batch.output.count("\n") == 1 and "train_data" not in batch.output, batch.output
+    assert "effective_batch_size 5 is not a multiple of batch_size_per_device 2" in batch.output
+    metric = run("train", "--config", demo, "--set", "best_metric=epe", "--dry-run")
+    assert metric.exit_code == 2 and "<MetricName" not in metric.output
+    assert "Input should be 'Bucketed Mean Dynamic Normalized EPE', 'EPE 3-Way Average' or 'Dynamic IoU'" in metric.output
 
 
 def test_eval_tells_every_wrong_reference_at_once(tmp_path: Path) -> None:
@@ -203,3 +241,84 @@ def test_every_command_that_reads_a_checked_input_has_the_flag_its_refusal_sugge
     for command in ("pseudolabel", "train", "infer", "eval"):
         shown = run(command, "--help")
         assert "--allow-incomplete" in shown.output, command
+
+
+def _stage_command(target: str, backend: str, *variables: str) -> list[str]:
+    """The deflow-pipeline command ``make -n TARGET`` would run, from the stage name on (a submission's
+    ``submit --slurm-config FILE`` taken off), and the options only a local run takes (--jobs, --shard)."""
+    done = subprocess.run(["make", "-n", target, f"BACKEND={backend}", *variables], capture_output=True, text=True,
+                          cwd=REPO_MANIFEST.parent)
+    assert done.returncode == 0, done.stderr
+    (line,) = [line for line in done.stdout.splitlines() if "deflow-pipeline" in line and f" {target} " in f"{line} "]
+    words = line.split()
+    words = words[words.index(target):]
+    if backend == "slurm":
+        head = line.split()[: line.split().index(target)]
+        assert head[-3:] == ["submit", "--slurm-config", "pipelines/cluster.yaml"], head
+        return words
+    here = []
+    while words:
+        word = words.pop(0)
+        if word in ("--jobs", "--shard"):
+            words.pop(0)
+            continue
+        here.append(word)
+    return here
+
+
+@pytest.mark.parametrize(("target", "variables"), [
+    ("train", ('SET=learning_rate=2e-4 epochs=3', "CONFIG=pipelines/demo.yaml")),
+    ("eval", ("SET=subset=all", "DATA=demo/val", "CHECKPOINT=ego-motion")),
+    ("infer", ("SET=batch_size=4", "DATA=demo/val")),
+    ("preprocess", ("SET=workers=2", "DATASET=demo", "SPLIT=train")),
+    ("pseudolabel", ("SET=min_sweeps=3", "DATASET=demo")),
+    ("pipeline", ("CONFIG=pipelines/demo.yaml",)),
+])
+def test_what_make_queues_on_slurm_is_what_it_runs_here(target: str, variables: tuple[str, ...]) -> None:
+    """`make X BACKEND=slurm` once dropped every SET= override: the job ran the defaults. Both backends now pass the
+    same stage arguments; only how it runs differs (here: --jobs/--shard; there: the slurm section)."""
+    here, queued = _stage_command(target, "local", *variables), _stage_command(target, "slurm", *variables)
+    assert here == queued
+    settings = [value for variable in variables if variable.startswith("SET=") for value in variable[4:].split()]
+    assert [here[k + 1] for k, word in enumerate(here) if word == "--set"] == settings
+
+
+def test_an_id_is_taken_by_its_first_digits_where_it_is_unique(tmp_path: Path) -> None:
+    """Ids had to be typed in full (16 hex digits); now, as git takes a commit's, any unique start of 4 or more."""
+    import shutil
+
+    store = tmp_path / "store"
+    base = ["--store", str(store), "--data-manifest", str(REPO_MANIFEST)]
+    assert run(*base, "preprocess", "--dataset", "av2-sample", "--split", "val").exit_code == 0
+    (data_id,) = [path.name for path in (store / "preprocess").iterdir()]
+    by_name = run(*base, "eval", "--data", "av2-sample/val", "--subset", "all", "--set", "bev_pairs=0")
+    by_prefix = run(*base, "eval", "--data", data_id[:6], "--subset", "all", "--set", "bev_pairs=0")
+    assert by_name.exit_code == 0 and by_prefix.exit_code == 0, by_prefix.output
+    (eval_id,) = [path.name for path in (store / "eval").iterdir()]  # the same artifact
+    assert f"eval artifact {eval_id}" in by_prefix.output
+    compared = run(*base, "compare", eval_id[:5])
+    assert compared.exit_code == 0 and "ego-motion" in compared.output
+    status = run(*base, "status", "--no-slurm", data_id[:4])
+    assert status.exit_code == 0 and data_id in status.output and eval_id not in status.output
+    # Two ids with that start: refused, naming both.
+    twin = store / "preprocess" / (data_id[:4] + "0" * 12 if data_id[4:] != "0" * 12 else data_id[:4] + "1" * 12)
+    shutil.copytree(store / "preprocess" / data_id, twin)
+    ambiguous = run(*base, "eval", "--data", data_id[:4], "--subset", "all")
+    assert ambiguous.exit_code == 2 and f"preprocess id {data_id[:4]} is ambiguous" in ambiguous.output
+    assert data_id in ambiguous.output and twin.name in ambiguous.output
+
+
+def test_a_run_is_named_by_its_pipeline_file_and_what_changed_it(excerpt_store: Path) -> None:
+    """Six runs once all listed as `demo`: the name now carries each --set and the checkpoint fine-tuned from."""
+    from deflow_pipeline.config import run_label
+
+    demo = str(REPO_MANIFEST.parent / "pipelines" / "demo.yaml")
+    dry = run("--store", str(excerpt_store), "--data-manifest", str(REPO_MANIFEST), "train", "--config", demo,
+              "--set", "train_data=av2-sample/val", "--set", "val_data=null", "--set", "learning_rate=2e-4", "--dry-run")
+    assert dry.exit_code == 0, dry.output
+    assert yaml.safe_load(dry.output.split("\n# ")[0])["train"]["name"] == "demo train_data=av2-sample/val val_data=null learning_rate=2e-4"
+    assert run_label("demo", [], "0125651c9d3e4f5a:last") == "demo from 0125651c:last"
+    assert run_label("demo", ["epochs=3", "name=x"], "/data/ours.pt") == "demo epochs=3 from ours.pt"
+    named = run("--store", str(excerpt_store), "train", "--config", demo, "--set", "name=mine", "--set", "train_data=av2-sample/val",
+                "--set", "val_data=null", "--dry-run")
+    assert yaml.safe_load(named.output.split("\n# ")[0])["train"]["name"] == "mine"  # a name given is kept

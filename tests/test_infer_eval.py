@@ -274,6 +274,16 @@ def test_test_split_submission_with_the_official_mask_archive(tmp_path: Path) ->
     with pytest.raises(InputError, match="mask_file not found"):
         infer(InferConfig(data="av2-sample/test", checkpoint="ego-motion", mask_file=str(tmp_path / "none.zip")), Workspace.at(store, manifest), CPU)
 
+    # Without the official archive a test-split submission is refused (it once packed against our masks without a
+    # word), before any artifact is made; --own-masks packs it against ours and the run says so.
+    made = sorted(path.name for path in (store.root / "infer").iterdir())
+    with pytest.raises(ConfigError, match="needs the official mask archive .* --own-masks"):
+        infer(InferConfig(data="av2-sample/test", checkpoint="ego-motion"), Workspace.at(store, manifest), CPU)
+    assert sorted(path.name for path in (store.root / "infer").iterdir()) == made
+    own = infer(InferConfig(data="av2-sample/test", checkpoint="ego-motion", own_masks=True), Workspace.at(store, manifest), CPU)
+    assert own.status == "complete" and (own.artifact_path / "masks.zip").is_file()
+    assert any("own masks (--own-masks): a local check, not a leaderboard entry" in note for note in own.notes)
+
 
 def test_real_pair_masks_equal_av2s_and_full_flow_is_read_from_the_raw_log(tmp_path: Path) -> None:
     store = Store(tmp_path / "store")
@@ -339,6 +349,38 @@ def test_view_writes_one_pairs_recording_with_every_runs_flow_and_says_how_to_op
         assert entity in content, entity
     wrong = CliRunner().invoke(main, [*base, "--pair", "12"])
     assert wrong.exit_code == 2 and "has pairs 0 to 11" in wrong.output
+
+
+def test_an_official_subset_eval_predicts_only_the_pairs_it_scores(workspace: dict[str, Path]) -> None:
+    """It once predicted all 12 pairs to score 3 (at AV2 scale five times the inference needed). Now its runs'
+    infer artifacts hold the scored pairs alone, and the scores equal those read from every pair's predictions."""
+    ws = Workspace.at(Store(workspace["store"]), workspace["manifest"])
+    runs = [str(workspace["checkpoint"])]
+    official = evaluate(EvalConfig(data="mini/val", runs=runs, bev_pairs=1, subset="official"), ws, CPU)  # type: ignore[arg-type]
+    assert official.status == "complete" and official.details["summary"].evaluated_pairs == 3
+    for run in official.details["runs"]:
+        predicted = 0
+        for path in sorted((run.infer_path / "data").glob("*.h5")):
+            with h5py.File(path, "r") as handle:
+                predicted += len(handle.keys())
+        assert predicted == 3, run.name
+    # The same scores as from an every-pair infer artifact (the one an eval of every pair reads), for each run.
+    everything = _infer(workspace, runs[0])
+    assert everything not in {run.infer_path for run in official.details["runs"]}
+    scored = {run.name: run.official for run in official.details["summary"].runs}
+    rescored = evaluate(EvalConfig(data="mini/val", runs=runs, bev_pairs=0, subset="official",  # type: ignore[arg-type]
+                                   submissions=[str(everything / "submission.zip")]), ws, CPU)
+    assert rescored.artifact_id != official.artifact_id
+    submitted = next(run for run in rescored.details["summary"].runs if run.is_submission)
+    for metric, value in scored[official.details["runs"][1].name].items():
+        assert submitted.official[metric] == pytest.approx(value, rel=1e-3, abs=1e-4, nan_ok=True), metric  # float16 files
+    # view shows only the pairs the eval scored (the others have no predictions in its artifacts).
+    pytest.importorskip("rerun", reason="rerun-sdk is the optional 'viewer' extra (`make test` installs it)")
+    from deflow_pipeline.evaluation.view import write_view
+
+    assert write_view(ws.store, official.artifact_id, max_pairs=10)[1] == 3
+    with pytest.raises(ConfigError, match="not in it: give one of \\[0, 5, 10\\]"):
+        write_view(ws.store, official.artifact_id, pair=1)
 
 
 @pytest.mark.slow

@@ -155,7 +155,8 @@ def test_clusters_of_few_points_and_of_two_blobs() -> None:
 def test_the_stage_runs_as_a_slurm_array_over_log_shards(workspace: Workspace) -> None:
     from deflow_pipeline.slurm import SlurmConfig, submit
 
-    planned = submit("pseudolabel", PseudolabelConfig(data="self/train", min_sweeps=3), SlurmConfig(), workspace, dry_run=True)  # not made yet
+    resources = SlurmConfig.model_validate({"pseudolabel": {"time": "01:00:00"}})
+    planned = submit("pseudolabel", PseudolabelConfig(data="self/train", min_sweeps=3), resources, workspace, dry_run=True)  # not made yet
     assert planned.dry_run and not planned.distributed
     script = "\n".join(path.read_text() for path in planned.scripts)
     assert "pseudolabel" in script and "--shard" in script and "--jobs" in script

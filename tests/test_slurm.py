@@ -16,6 +16,7 @@ import tempfile
 import time
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import pandas as pd
 import pytest
@@ -92,9 +93,9 @@ def workspace(tmp_path_factory: pytest.TempPathFactory) -> Path:
         "preprocess": {"dataset": "synthetic", "split": "val"},
         "eval": {"data": "synthetic/val", "subset": "all", "bev_pairs": 1},
         "train": TRAIN,
-        "slurm": {"preprocess": {"shards": 2, "cpus_per_task": 1, "mem": "2G"},
-                  "eval": {"shards": 2, "cpus_per_task": 1, "mem": "2G"},
-                  "train": {"tasks_per_node": 2, "cpus_per_task": 1, "mem": "4G"}, "signal_seconds": 10},
+        "slurm": {"preprocess": {"shards": 2, "cpus_per_task": 1, "mem": "2G", "time": "00:10:00"},
+                  "eval": {"shards": 2, "cpus_per_task": 1, "mem": "2G", "time": "00:10:00"},
+                  "train": {"tasks_per_node": 2, "cpus_per_task": 1, "mem": "4G", "time": "00:10:00"}, "signal_seconds": 10},
     }))
     return folder
 
@@ -177,6 +178,19 @@ def test_preprocess_array_fails_one_shard_then_the_resubmission_completes_it_as_
 
     nothing = cli(cluster, workspace, store, "submit", "preprocess", "--config", "pipeline.yaml")
     assert nothing.returncode == 0 and "every shard is done" in nothing.stdout and len(read_submissions(artifact)) == 2
+
+
+@pytest.mark.slow
+def test_a_partition_slurm_lacks_is_refused_before_anything_is_queued(cluster: dict[str, str], workspace: Path, tmp_path: Path) -> None:
+    store = tmp_path / "store"
+    for partition, refused in (("nosuch", True), ("debug", False)):
+        resources = tmp_path / f"{partition}.yaml"
+        resources.write_text(yaml.safe_dump({"slurm": {"preprocess": {"partition": partition, "time": "00:10:00", "shards": 2}}}))
+        done = cli(cluster, workspace, store, "submit", "preprocess", "--config", "pipeline.yaml", "--slurm-config", str(resources),
+                   "--dry-run")
+        assert done.returncode == (2 if refused else 0), done.stdout + done.stderr
+        assert ("slurm.preprocess.partition 'nosuch': SLURM has no such partition" in done.stdout + done.stderr) == refused, done.stderr
+    assert not store.exists()
 
 
 @pytest.mark.slow
@@ -286,8 +300,8 @@ def test_a_pipeline_file_runs_as_one_chain_of_jobs_and_resumes_from_a_failed_ste
     manifest = workspace / "chain_manifest.yaml"
     manifest.write_text(yaml.safe_dump({"schema_version": 1, "datasets": {"mini": {"kind": "synthetic", "generator": MINI}}}))
     slurm = yaml.safe_load((workspace / "pipeline.yaml").read_text())["slurm"]
-    slurm["synth"] = {"shards": 2, "cpus_per_task": 1, "mem": "2G"}
-    slurm["infer"] = {"shards": 2, "cpus_per_task": 1, "mem": "2G"}  # the default (8 shards of 16G) runs one task at a time here
+    slurm["synth"] = {"shards": 2, "cpus_per_task": 1, "mem": "2G", "time": "00:10:00"}
+    slurm["infer"] = {"shards": 2, "cpus_per_task": 1, "mem": "2G", "time": "00:10:00"}  # the default (8 shards of 16G) runs one task at a time here
     (workspace / "chain.yaml").write_text(yaml.safe_dump({
         "train": {**TRAIN, "train_data": "mini/train", "val_data": None},
         "eval": {"data": "mini/train", "runs": ["chain.yaml"], "subset": "all", "bev_pairs": 0}, "slurm": slurm}))
@@ -326,8 +340,9 @@ def test_deferred_steps_of_one_stage_keep_their_own_scripts_and_configs(tmp_path
     # Both splits' preprocessing wait for synth, both predictions for their inputs: four deferred steps, two
     # stages, written in the same second into the chain's one folder.
     workspace = Workspace.at(Store(tmp_path / "store"), REPO / "data_manifest.yaml")
-    chain = submit_pipeline(REPO / "pipelines" / "demo.yaml", SlurmConfig.load(REPO / "pipelines" / "demo.yaml"), workspace,
-                            dry_run=True)
+    timed = {stage: {"time": "01:00:00"} for stage in ("synth", "preprocess", "train", "infer", "eval")}
+    chain = submit_pipeline(REPO / "pipelines" / "demo.yaml", SlurmConfig.model_validate(timed), workspace, dry_run=True)
+    assert not (tmp_path / "store").exists(), "a dry run wrote to the store"
     configs = [yaml.safe_load(path.read_text()) for path in sorted(chain.folder.glob("*-config.yaml"))]
     assert sorted(config["preprocess"]["split"] for config in configs if "preprocess" in config) == ["train", "val"]
     assert sorted(config["infer"]["checkpoint"] for config in configs if "infer" in config) == ["ego-motion", "pipelines/demo.yaml"]
@@ -344,6 +359,8 @@ def test_dry_run_scripts_carry_resources_and_fixed_shard_count(workspace: Path, 
                                                        "mem": "16G", "array_parallelism": 2, "extra_sbatch": ["--constraint=ssd"]}})
     config = PreprocessConfig(dataset="synthetic", split="val")
     first = submit("preprocess", config, slurm, Workspace.at(store, manifest), dry_run=True)
+    assert not store.root.exists() or not any(store.root.iterdir()), "a dry run wrote to the store"
+    assert not first.scripts[0].is_relative_to(store.root)
     array_script = first.scripts[0].read_text()
     for expected in ("#SBATCH --array=0-2%2", "#SBATCH --partition=cpu", "#SBATCH --time=01:00:00", "#SBATCH --cpus-per-task=8",
                      "#SBATCH --mem=16G", "#SBATCH --constraint=ssd", "source /opt/venv/bin/activate",
@@ -353,10 +370,64 @@ def test_dry_run_scripts_carry_resources_and_fixed_shard_count(workspace: Path, 
     assert "--finalize" in first.scripts[1].read_text() and "--array" not in first.scripts[1].read_text()
     subprocess.run(["bash", "-n", str(first.scripts[0])], check=True)  # valid shell
 
+    # The shards left: those with a log not done (a dry run fixes no shard count; a submission does, test above).
     preprocess(config, Workspace.at(store, manifest), RunOptions(shard=Shard(1, 3)))
-    changed = slurm.model_copy(update={"preprocess": slurm.preprocess.model_copy(update={"shards": 5})})
-    second = submit("preprocess", config, changed, Workspace.at(store, manifest), dry_run=True)
-    assert second.shards == 3 and second.array_indices == [0, 2]  # the first count stays; shard 1 is done
+    second = submit("preprocess", config, slurm, Workspace.at(store, manifest), dry_run=True)
+    assert second.shards == 3 and second.array_indices == [0, 2]  # shard 1 is done
+    listed = sorted(path.name for path in store.root.rglob("*"))
+    submit("preprocess", config, slurm, Workspace.at(store, manifest), dry_run=True)
+    assert sorted(path.name for path in store.root.rglob("*")) == listed  # the artifact as the local run left it
+
+
+def test_a_submission_the_node_would_refuse_is_refused_before_anything_is_written(tmp_path: Path) -> None:
+    """Found by a new user: demo.yaml (effective batch 4) with cluster.yaml's 4 ranks × 2 a device was queued and
+    would have failed on the node; a file without a slurm section got SLURM's defaults, no time limit; a dry run,
+    and a start on a missing GPU, each left an incomplete artifact behind."""
+    from click.testing import CliRunner
+
+    from deflow_pipeline.cli import main
+
+    store = tmp_path / "store"
+
+    def submit_(*args: str) -> Any:
+        return CliRunner().invoke(main, ["--store", str(store), "--data-manifest", str(REPO / "data_manifest.yaml"), "submit", *args])
+
+    def listed() -> list[Path]:
+        return sorted(path.relative_to(store) for path in store.rglob("*"))
+
+    assert CliRunner().invoke(main, ["--store", str(store), "preprocess", "--dataset", "av2-sample", "--split", "val"]).exit_code == 0
+    before = listed()
+    cluster_file = REPO / "pipelines" / "cluster.yaml"
+    refused = submit_("train", "--config", "pipelines/demo.yaml", "--slurm-config", str(cluster_file), "--dry-run")
+    assert refused.exit_code == 2 and refused.output.count("\n") == 1, refused.output
+    assert "effective_batch_size 4 is not a multiple of batch_size_per_device 2 × 4 device(s) = 8" in refused.output
+    assert "--set effective_batch_size=8" in refused.output
+    fixed = submit_("train", "--config", "pipelines/demo.yaml", "--slurm-config", str(cluster_file), "--set", "effective_batch_size=8",
+                    "--set", "train_data=av2-sample/val", "--set", "val_data=null", "--dry-run")
+    assert fixed.exit_code == 0, fixed.output
+    assert "would submit the train job" in fixed.output and listed() == before, "a dry run wrote to the store"
+
+    bare = submit_("train", "--config", "pipelines/demo.yaml", "--dry-run")
+    assert bare.exit_code == 2 and "pipelines/demo.yaml: no 'slurm' section" in bare.output
+    untimed = tmp_path / "untimed.yaml"
+    untimed.write_text(yaml.safe_dump({"slurm": {"preprocess": {"shards": 2}}}))
+    for args, message in ((("--slurm-config", str(untimed)), "slurm.preprocess.time is not set"),
+                          (("--slurm-config", str(cluster_file), "--set", "compression_level=4"), None)):
+        result = submit_("preprocess", "--dataset", "av2-sample", "--split", "val", *args, "--dry-run")
+        assert (result.exit_code, message is None or message in result.output) == (2 if message else 0, True), result.output
+    assert listed() == before
+    # The stage command with --device cuda on a machine without one: refused before the artifact is opened.
+    if not torch.cuda.is_available():
+        cuda = CliRunner().invoke(main, ["--store", str(store), "eval", "--data", "av2-sample/val", "--device", "cuda"])
+        assert cuda.exit_code == 2 and "device cuda: no CUDA device is available" in cuda.output
+        assert listed() == before
+
+
+def test_slurm_time_limits_read_as_sbatch_reads_them() -> None:
+    from deflow_pipeline.slurm import time_limit_s
+
+    assert [time_limit_s(text) for text in ("30", "10:00", "01:00:00", "2-00", "1-12:30", "1-00:00:01", "UNLIMITED", "4h", "")] == [
+        1800, 600, 3600, 172800, 131400, 86401, -1, None, None]
 
 
 def test_a_pipeline_file_is_a_chain_of_steps_each_after_what_it_reads(workspace: Path, tmp_path: Path) -> None:
@@ -384,6 +455,14 @@ def test_a_pipeline_file_is_a_chain_of_steps_each_after_what_it_reads(workspace:
         ("infer ego-motion", ("preprocess av2/val",)), ("infer pipelines/seflow.yaml", ("preprocess av2/val", "train")),
         ("eval", ("preprocess av2/val", "infer ego-motion", "infer pipelines/seflow.yaml")),
     ]
+    # The multi-frame recipe is the same chain: its windows come from the same per-sweep preprocessing.
+    deltaflow = pipeline_steps(REPO / "pipelines" / "deltaflow.yaml", Workspace.at(Store(tmp_path / "store"), REPO / "data_manifest.yaml"))
+    assert [(step.key, step.needs) for step in deltaflow] == [
+        ("preprocess av2/train", ()), ("preprocess av2/val", ()), ("train", ("preprocess av2/train", "preprocess av2/val")),
+        ("infer", ("preprocess av2/val", "train")), ("infer ego-motion", ("preprocess av2/val",)),
+        ("eval", ("preprocess av2/val", "infer ego-motion", "infer")),
+    ]
+    assert deltaflow[2].config.model.name == "deltaflow" and deltaflow[2].config.model.num_frames == 5
     # A step is one per stage and config: two sections that read the same split share its preprocessing.
     assert len({(step.stage, step.config.config_hash()) for step in steps + cluster_steps}) == len(steps) + len(cluster_steps)
 
@@ -394,7 +473,8 @@ def test_the_local_pipeline_command_runs_the_chain_and_then_has_nothing_left(wor
     manifest.write_text(yaml.safe_dump({"schema_version": 1, "datasets": {"mini": {"kind": "synthetic", "generator": MINI}}}))
     (tmp_path / "chain.yaml").write_text(yaml.safe_dump({
         "train": {**TRAIN, "train_data": "mini/train", "val_data": None, "epochs": 1},
-        "eval": {"data": "mini/train", "runs": ["chain.yaml"], "subset": "all", "bev_pairs": 0}}))
+        "eval": {"data": "mini/train", "runs": ["chain.yaml"], "subset": "all", "bev_pairs": 0},
+        "slurm": {"train": {"time": "00:10:00"}}}))
     command = [sys.executable, "-m", "deflow_pipeline", "--store", str(tmp_path / "store"), "--data-manifest", str(manifest),
                "pipeline", "--config", "chain.yaml", "--device", "cpu"]
     first = subprocess.run(command, capture_output=True, text=True, cwd=tmp_path)
@@ -412,7 +492,8 @@ def test_the_local_pipeline_command_runs_the_chain_and_then_has_nothing_left(wor
     plain = subprocess.run([*base, "train", "--config", "chain.yaml", "--set", "epochs=2", "--dry-run"], capture_output=True,
                            text=True, cwd=tmp_path)
     assert dry.returncode == 0 and plain.returncode == 0, dry.stderr + plain.stderr
-    artifact_id = plain.stdout.split("# train artifact ")[1].split(":")[0]
-    (config_file,) = (tmp_path / "store" / "train" / artifact_id / "slurm").glob("*-train-config.yaml")
+    assert dry.stdout.split("train artifact ")[1].split(":")[0] == plain.stdout.split("# train artifact ")[1].split(":")[0]
+    script = Path(dry.stdout.split("script: ")[1].split()[0])
+    (config_file,) = script.parent.glob("*-train-config.yaml")
     assert yaml.safe_load(config_file.read_text())["train"]["tracking"] == {
         "tensorboard": False, "wandb": True, "wandb_project": "deflow-pipeline", "wandb_mode": "offline", "run_name": "chain-r1"}

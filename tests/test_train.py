@@ -131,11 +131,19 @@ def test_killed_training_resumes_to_the_same_weights(reference, workspace: Path)
     assert killed.returncode == -signal.SIGKILL, killed.stderr[-2000:]
     killed_at = read_checkpoint(last)["training"]["step"]
     assert 4 <= killed_at < 12
+    # status and the listing once said "incomplete / missing model" and 0 B beside a last.pt: now where it can go on.
+    listing_command = [*cli(workspace, store)[:7], "artifacts", "--stage", "train"]
+    (row,) = subprocess.run(listing_command, capture_output=True, text=True).stdout.strip().splitlines()[1:]
+    assert f"resumable at step {killed_at}" in row and " 0 B " not in row and f"{killed_at} steps" in row, row
+    status = subprocess.run([*cli(workspace, store)[:7], "status", "--no-slurm", reference.artifact_id[:6]], capture_output=True, text=True)
+    assert f"resumable at step {killed_at} (last.pt, " in status.stdout, status.stdout
     resumed = subprocess.run(cli(workspace, store), capture_output=True, text=True)
     assert resumed.returncode == 0, resumed.stderr
     assert "complete (1/1 models done)" in resumed.stdout
     # the summary says how the 12 steps were taken: resumed from the checkpoint the killed run left
     assert f"trained 12 steps, resumed at step {killed_at}" in resumed.stdout
+    (row,) = subprocess.run(listing_command, capture_output=True, text=True).stdout.strip().splitlines()[1:]
+    assert " complete " in row and "12 steps; best " in row and "at step " in row, row
     assert_same_parameters(weights(last.parent.parent), weights(reference.artifact_path))
     steps = [m["step"] for m in read_metrics(last.parent.parent) if m["kind"] == "train"]
     assert steps == list(range(1, 13))  # the resumed run rewrote what the killed one had logged after its checkpoint
@@ -326,6 +334,12 @@ def test_the_report_marks_best_pt_and_warns_when_it_was_chosen_on_the_evaluated_
     for data, run in (("mini/train", reference.artifact_id), ("mini/val", f"{reference.artifact_id}:last")):
         other = evaluate(EvalConfig(data=data, runs=[run], subset="all", bev_pairs=0), ws, RunOptions(device="cpu"))
         assert "was chosen on this very split" not in (other.artifact_path / "report.md").read_text(), (data, run)
+    # Two runs of one name (the second is shown with its id): each is warned of, by its checkpoint, not its name.
+    twice = evaluate(EvalConfig(data="mini/val", runs=[reference.artifact_id, f"{reference.artifact_id}:best"], subset="all",
+                                bev_pairs=0), ws, RunOptions(device="cpu"))
+    names = [run.name for run in twice.details["summary"].runs][1:]
+    assert len(set(names)) == 2 and names[1].startswith(f"{names[0]} ("), names
+    assert (twice.artifact_path / "report.md").read_text().count("was chosen on this very split") == 2
 
 
 @pytest.mark.slow

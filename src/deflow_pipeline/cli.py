@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-import difflib
 import functools
 import logging
 import shlex
@@ -18,6 +17,7 @@ import click
 import yaml
 
 from deflow_pipeline import __version__
+from deflow_pipeline.config import nearest_key
 from deflow_pipeline.datasets import Shard
 from deflow_pipeline.errors import ConfigError, PipelineError
 from deflow_pipeline.kernel import EXIT_INTERRUPTED, RunOptions, describe, run_stage
@@ -25,7 +25,7 @@ from deflow_pipeline.progress import DEFAULT_INTERVAL_S, ProgressMode, progress_
 from deflow_pipeline.settings.training import Subset
 from deflow_pipeline.slurm import SlurmConfig
 from deflow_pipeline.stages import STAGE_NAMES, STAGES, artifact_spec, get_stage, preflight, run_with_inputs
-from deflow_pipeline.store import ArtifactStatus, Store, verify_artifact
+from deflow_pipeline.store import ArtifactStatus, Store, matches_id, verify_artifact
 from deflow_pipeline.workspace import Workspace
 
 #: The stages a cluster runs: those the pipeline file's slurm section has resources for.
@@ -138,9 +138,12 @@ def _config_options(*examples: str) -> Callable[[Callable[..., Any]], Callable[.
     return decorate
 
 
-#: Another tool's names for our keys (OpenSceneFlow's and Lightning's habits), suggested for a bare KEY=VALUE.
-_KEY_HABITS = {"lr": "learning_rate", "optimizer.lr": "learning_rate", "max_epochs": "epochs", "batch_size": "batch_size_per_device",
-               "voxel_size": "model.voxel_size_m", "num_iters": "model.gru_iterations", "seed_everything": "seed"}
+#: Run options other tools take as settings: the flag that does it here (suggested only where the command has it).
+_FLAG_HABITS = {"num_workers": "--workers", "workers": "--workers", "accelerator": "--device", "device": "--device",
+                "batch_size": "--batch-size", "devices": "--device"}
+#: What sets the number of GPUs here (no setting does: the launcher's processes are the ranks).
+_GPUS = ("one process per GPU: torchrun --nproc_per_node N -m deflow_pipeline ... (or, on SLURM, slurm.train.gpus_per_node "
+         "in the pipeline file); the effective batch stays effective_batch_size")
 
 
 def _config_keys(model: type[Any], prefix: str = "") -> list[str]:
@@ -156,17 +159,19 @@ def _config_keys(model: type[Any], prefix: str = "") -> list[str]:
 
 class StageCommand(click.Command):
     """A stage's command: a bare ``KEY=VALUE`` argument (``train optimizer.lr=2e-4``, another tool's habit) is
-    answered with the ``--set`` form and the key meant, not with click's bare "unexpected extra argument"."""
+    answered with what does it here (the ``--set`` key meant, or the flag), not with click's bare "unexpected extra
+    argument"; every suggestion is one the command accepts (a test feeds them back)."""
 
     def parse_args(self, ctx: click.Context, args: list[str]) -> list[str]:
         ctx.allow_extra_args = True
         rest = super().parse_args(ctx, args)
         if ctx.args:
-            raise click.UsageError(_unexpected(str(self.name), list(ctx.args)), ctx)
+            flags = {name for param in self.params for name in getattr(param, "opts", [])}
+            raise click.UsageError(_unexpected(str(self.name), list(ctx.args), flags), ctx)
         return rest
 
 
-def _unexpected(stage: str, arguments: list[str]) -> str:
+def _unexpected(stage: str, arguments: list[str], flags: set[str]) -> str:
     lines = []
     keys = _config_keys(STAGES[stage].config_type) if stage in STAGES else []
     for argument in arguments:
@@ -174,12 +179,19 @@ def _unexpected(stage: str, arguments: list[str]) -> str:
         if not equals:
             lines.append(f"unexpected argument {argument!r}")
             continue
-        near = [_KEY_HABITS[key]] if _KEY_HABITS.get(key) in keys else (
-            difflib.get_close_matches(key, keys, n=1, cutoff=0.5)
-            or difflib.get_close_matches(key.rpartition(".")[2], keys, n=1, cutoff=0.5))
-        meant = near[0] if near else key
-        lines.append(f"unexpected argument {argument!r}: a setting is given as --set KEY=VALUE, e.g. --set {meant}={value}"
-                     + (f" ({meant!r} is the nearest key of {stage}'s config)" if near and meant != key else ""))
+        bare = key.lstrip("+~")
+        meant = nearest_key(bare, keys)
+        flag = _FLAG_HABITS.get(bare)
+        if meant is not None:
+            note = f" ({meant!r} is the nearest key of {stage}'s config)" if meant != bare else ""
+            lines.append(f"unexpected argument {argument!r}: a setting is given as --set KEY=VALUE: --set {meant}={value}{note}")
+        elif flag in flags:
+            lines.append(f"unexpected argument {argument!r}: here that is the flag {flag} {value}")
+        elif bare in ("gpus", "num_gpus", "devices", "nproc_per_node"):
+            lines.append(f"unexpected argument {argument!r}: no setting sets the GPUs; {_GPUS}")
+        else:
+            lines.append(f"unexpected argument {argument!r}: {stage}'s config has no key like {bare!r} (--dry-run prints "
+                         f"them all; `deflow-pipeline {stage} --help` lists the flags)")
     return "\n".join(lines)
 
 
@@ -347,13 +359,15 @@ def train(
 @click.option("--data", help="Preprocess artifact id or DATASET/SPLIT (overrides the config).")
 @click.option("--checkpoint", help="ego-motion, a train artifact id (ID, ID:best, ID:last) or a checkpoint file (overrides the config).")
 @click.option("--mask-file", type=click.Path(dir_okay=False), help="The official av2 mask archive, for a test-split submission.")
+@click.option("--own-masks", is_flag=True, help="A test split without --mask-file: pack submission.zip against this project's "
+              "masks, for a local check (= --set own_masks=true; not what a leaderboard scores).")
 @_prediction_options
 @_config_options("full_flow=false", "submission=false")
 @click.pass_obj
 @_user_errors
 def infer(
     workspace: Workspace, config_path: Path | None, data: str | None, checkpoint: str | None, mask_file: str | None,
-    allow_incomplete: bool, device: str, batch_size: int, shard_text: str, force: bool, finalize: bool, progress: bool | None,
+    own_masks: bool, allow_incomplete: bool, device: str, batch_size: int, shard_text: str, force: bool, finalize: bool, progress: bool | None,
     progress_every: float, settings: tuple[str, ...], dry_run: bool,
 ) -> None:
     """Predicted flow for every pair of a preprocess artifact, and the AV2 challenge submission.zip.
@@ -362,7 +376,7 @@ def infer(
     point of t0), submission/ and submission.zip (checked by av2's own validator).
     """
     _run("infer", _allowing_incomplete(workspace, allow_incomplete), config_path,
-         {"data": data, "checkpoint": checkpoint, "mask_file": mask_file}, settings, dry_run)
+         {"data": data, "checkpoint": checkpoint, "mask_file": mask_file, "own_masks": own_masks or None}, settings, dry_run)
 
 
 @main.command("eval", cls=StageCommand)
@@ -429,8 +443,9 @@ def pipeline(workspace: Workspace, config_path: Path, jobs: int, device: str, pr
 
 @main.command()
 @click.argument("stage", type=click.Choice([*CLUSTER_STAGES, "pipeline"]))
-@click.option("--config", "config_path", required=True, type=click.Path(dir_okay=False, path_type=Path),
-              help="Pipeline YAML file: the stage's section, and the 'slurm' section for resources.")
+@click.option("--config", "config_path", type=click.Path(dir_okay=False, path_type=Path),
+              help="Pipeline YAML file: the stage's section, and the 'slurm' section for resources (unless --slurm-config); "
+                   "without it the stage's config is the options and --set alone, as for the stage's own command.")
 @click.option("--dataset", help="preprocess: dataset (overrides the config).")
 @click.option("--split", help="preprocess: split (overrides the config).")
 @click.option("--data", help="infer, eval: preprocess artifact id or DATASET/SPLIT (overrides the config).")
@@ -461,8 +476,13 @@ def submit(
     from deflow_pipeline.slurm import submit as submit_stage
     from deflow_pipeline.slurm import submit_pipeline
 
-    slurm = SlurmConfig.load(slurm_config or config_path)
+    if slurm_config is None and config_path is None:
+        raise ConfigError("submit needs --slurm-config FILE or --config FILE: a pipeline file's 'slurm' section says what the "
+                          "jobs ask for (pipelines/cluster.yaml shows every key)")
+    slurm = SlurmConfig.from_file(slurm_config or config_path)
     if stage == "pipeline":
+        if config_path is None:
+            raise ConfigError("submit pipeline needs --config: the pipeline file whose stages it queues")
         if dataset or split or data or checkpoints or shards or settings:
             raise ConfigError("submit pipeline takes its stages' settings from --config only (no --dataset/--split/--data/"
                               "--checkpoint/--shards/--set)")
@@ -488,7 +508,7 @@ def status(workspace: Workspace, artifact_ids: tuple[str, ...], stage: str | Non
     from deflow_pipeline.status import status_report
 
     store = workspace.store
-    rows = [s for s in store.list() if (stage is None or s.stage == stage) and (not artifact_ids or s.id in artifact_ids)]
+    rows = [s for s in store.list() if (stage is None or s.stage == stage) and (not artifact_ids or matches_id(s.id, artifact_ids))]
     if artifact_ids and not rows:
         raise PipelineError(f"no artifact {', '.join(artifact_ids)} in store {store.root}")
     for summary in rows:
@@ -516,7 +536,7 @@ def verify(workspace: Workspace, artifact_ids: tuple[str, ...], stage: str | Non
     was damaged. Without ids: every artifact in the store.
     """
     store = workspace.store
-    rows = [s for s in store.list() if (stage is None or s.stage == stage) and (not artifact_ids or s.id in artifact_ids)]
+    rows = [s for s in store.list() if (stage is None or s.stage == stage) and (not artifact_ids or matches_id(s.id, artifact_ids))]
     if artifact_ids and not rows:
         raise PipelineError(f"no artifact {', '.join(artifact_ids)} in store {store.root}")
     damaged, hashed, started = 0, 0, time.perf_counter()
@@ -640,11 +660,17 @@ def artifacts(workspace: Workspace, stage: str | None) -> None:
     if not rows:
         click.echo(f"no artifacts in {store.root}")
         return
-    header = ("STAGE", "ID", "NAME", "STATUS", "SIZE", "CREATED", "INPUT")
-    table = [header] + [
-        (s.stage, s.id if s.path.name == s.id else f"{s.path.name} (a copy of {s.id}: not an artifact)", s.name or "-",
-         s.status, _human_bytes(s.size_bytes), s.created, s.description) for s in rows
-    ]
+    from deflow_pipeline.status import training_progress
+
+    header = ("STAGE", "ID", "NAME", "STATUS", "SIZE", "CREATED", "INPUT", "TRAINING")
+    table = [header]
+    for s in rows:
+        # A training's own word: "resumable at step N" beats the manifest's "failed" of an earlier start.
+        progress = training_progress(s.path) if s.stage == "train" else None
+        status = (progress.state or s.status) if progress is not None else s.status
+        size = s.size_bytes + (progress.last_bytes if progress is not None and not progress.done else 0)  # last.pt, unrecorded
+        table.append((s.stage, s.id if s.path.name == s.id else f"{s.path.name} (a copy of {s.id}: not an artifact)", s.name or "-",
+                      status, _human_bytes(size), s.created, s.description, progress.summary() if progress is not None else "-"))
     widths = [max(len(row[i]) for row in table) for i in range(len(header))]
     for row in table:
         click.echo("  ".join(cell.ljust(width) for cell, width in zip(row, widths)).rstrip())

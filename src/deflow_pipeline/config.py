@@ -112,12 +112,25 @@ class StageConfig(StrictModel):
             elif cls.section not in document:
                 source = f"{path} has no '{cls.section}' section (it has: {', '.join(sorted(document))}); {source}"
         values.update({k: v for k, v in (overrides or {}).items() if v is not None})
-        if path is not None and "name" in cls.model_fields and values.get("name") is None:
-            values["name"] = Path(path).stem  # a run is called by its pipeline file unless it says otherwise
+        named = path is not None and "name" in cls.model_fields and values.get("name") is None
         if settings:
             values = merge_settings(values, settings)
             source += f" and --set {' '.join(settings)}"
+        if named and values.get("name") is None:  # a run is called by its pipeline file and what changed it
+            values["name"] = run_label(Path(path).stem, settings, values.get("init_from"))  # type: ignore[arg-type]
         return cls.build(values, source)
+
+
+def run_label(stem: str, settings: Sequence[str], init_from: Any = None) -> str:
+    """A run's readable name: its pipeline file's stem, each ``--set`` that changed it, and the checkpoint it was
+    fine-tuned from (an id by its first 8 digits, a file by its name): ``demo lr=2e-4``, ``demo from 0125651c``."""
+    parts = [stem, *(setting.strip() for setting in settings if not setting.strip().startswith(("name=", "init_from=")))]
+    if init_from:
+        reference = str(init_from)
+        head, colon, which = reference.partition(":")
+        shown = (head[:8] + (colon + which if which in ("best", "last") else "")) if re.fullmatch(r"[0-9a-f]{16}", head) else Path(reference).name
+        parts.append(f"from {shown}")
+    return " ".join(parts)
 
 
 def merge_settings(values: Mapping[str, Any], settings: Sequence[str]) -> dict[str, Any]:
@@ -241,6 +254,30 @@ def _literal_values(field: Any) -> set[str]:
             for value in typing.get_args(arg)}
 
 
+#: Other tools' names for our keys (OpenSceneFlow's, Lightning's and Hydra's habits), suggested where they are given.
+KEY_HABITS = {"lr": "learning_rate", "optimizer.lr": "learning_rate", "max_epochs": "epochs", "max_epoch": "epochs",
+              "epoch": "epochs", "batch_size": "batch_size_per_device", "voxel_size": "model.voxel_size_m",
+              "num_iters": "model.gru_iterations", "seed_everything": "seed", "num_frames": "model.num_frames"}
+
+
+def nearest_key(key: str, keys: Sequence[str]) -> str | None:
+    """The config key meant by ``key``: another tool's name for it, else the closest spelling (None: none near)."""
+    key = key.lstrip("+~")  # Hydra's add and delete prefixes
+    habit = KEY_HABITS.get(key)
+    if habit is not None and (habit in keys or habit.partition(".")[0] in keys):
+        return habit
+    if key in keys:
+        return key
+    near = difflib.get_close_matches(key, keys, n=1, cutoff=0.6) or difflib.get_close_matches(key.rpartition(".")[2], keys, n=1, cutoff=0.6)
+    return near[0] if near else None
+
+
+def _plain_enums(message: str) -> str:
+    """pydantic names an enum member by its repr (``<MetricName.EPE_3WAY: 'EPE 3-Way Average'>``): its value is what
+    a config file holds."""
+    return re.sub(r"<\w+\.\w+: ('[^']*')>", r"\1", message)
+
+
 def format_validation_error(error: ValidationError, source: str, model: type[BaseModel] | None = None) -> str:
     """One line per problem: ``<source>: key 'a.b': <what is wrong>``; an unknown key names the nearest known one."""
     lines = []
@@ -248,13 +285,15 @@ def format_validation_error(error: ValidationError, source: str, model: type[Bas
         shown = [str(part) for part in problem["loc"] if not str(part).startswith(UNION_TAG_PREFIX)]
         key = ".".join(shown) or "<root>"
         if problem["type"] == "extra_forbidden":
-            near = difflib.get_close_matches(str(problem["loc"][-1]), _known_keys(model, problem["loc"][:-1]), n=1, cutoff=0.6)
-            message = "unknown key" + (f" (did you mean {'.'.join([*shown[:-1], near[0]])}?)" if near else "")
+            known = _known_keys(model, problem["loc"][:-1])
+            near = nearest_key(str(problem["loc"][-1]), known)
+            message = "unknown key" + (f" (did you mean {'.'.join([*shown[:-1], near])}?)" if near else "")
         elif problem["type"] == "missing":
             message = "required but not given"
         else:
-            message = problem["msg"]
-            if "input" in problem and problem["type"] not in ("missing",):
+            message = _plain_enums(problem["msg"])
+            # A check of the whole section (no key) would quote the whole config: its message names what is wrong.
+            if "input" in problem and shown:
                 message += f" (got {problem['input']!r})"
-        lines.append(f"{source}: key '{key}': {message}")
+        lines.append(f"{source}: key '{key}': {message}" if shown else f"{source}: {message.removeprefix('Value error, ')}")
     return "\n".join(lines)

@@ -16,17 +16,23 @@ import torch.distributed as dist
 from deflow_pipeline.errors import ConfigError
 
 
+def check_device(choice: str) -> str:
+    """``choice`` (auto, cpu or cuda) as the device it picks here, "cpu" or "cuda"; a ConfigError for one this
+    machine lacks. Stages ask it before they open an artifact, so a wrong --device leaves nothing behind."""
+    if choice == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    if choice == "cuda" and not torch.cuda.is_available():
+        raise ConfigError("device cuda: no CUDA device is available (use --device cpu)")
+    if choice not in ("cpu", "cuda"):
+        raise ConfigError(f"device {choice!r}: use auto, cpu or cuda")
+    return choice
+
+
 def select_device(choice: str, local_rank: int = 0) -> torch.device:
     """auto (CUDA if present), cpu or cuda; under torchrun, the process's own GPU."""
-    if choice == "auto":
-        choice = "cuda" if torch.cuda.is_available() else "cpu"
-    if choice == "cuda":
-        if not torch.cuda.is_available():
-            raise ConfigError("device cuda: no CUDA device is available (use --device cpu)")
+    if check_device(choice) == "cuda":
         torch.cuda.set_device(local_rank)
         return torch.device("cuda", local_rank)
-    if choice != "cpu":
-        raise ConfigError(f"device {choice!r}: use auto, cpu or cuda")
     return torch.device("cpu")
 
 

@@ -39,6 +39,7 @@ from deflow_pipeline.contracts.checkpoint_header import UP_LIDAR_IN_EGO_M, read_
 from deflow_pipeline.contracts.mask_archive import check_mask_file
 from deflow_pipeline.errors import ConfigError, InputError
 from deflow_pipeline.model.config import DeltaFlowConfig, ModelConfig, parse_model_config
+from deflow_pipeline.settings.training import Subset
 from deflow_pipeline.specs import (
     EGO_MOTION,
     RUN_CONFIG_FILE,
@@ -54,11 +55,18 @@ from deflow_pipeline.specs import (
     pseudolabel_spec,
     train_spec,
 )
-from deflow_pipeline.store import ArtifactSpec, ArtifactStatus, InputArtifact, ItemStatus, file_sha256, read_manifest_file
+from deflow_pipeline.store import (
+    ID_PREFIX,
+    ArtifactSpec,
+    ArtifactStatus,
+    InputArtifact,
+    ItemStatus,
+    file_sha256,
+    read_manifest_file,
+)
 from deflow_pipeline.workspace import Workspace
 
-ARTIFACT_ID = re.compile(r"[0-9a-f]{16}")
-_TRAIN_REFERENCE = re.compile(r"^(?P<id>[0-9a-f]{16})(?::(?P<which>best|last))?$")
+_TRAIN_REFERENCE = re.compile(r"^(?P<id>[0-9a-f]{4,16})(?::(?P<which>best|last))?$")  # an id or its start
 PIPELINE_REFERENCE = re.compile(r"^(?P<path>.+\.ya?ml)(?::(?P<which>best|last))?$")
 
 
@@ -103,8 +111,8 @@ def checked_input(path: Path, workspace: Workspace, command: str) -> InputArtifa
 
 
 def resolve_data(reference: str, workspace: Workspace) -> InputArtifact:
-    """A preprocess artifact by id, or by DATASET/SPLIT with default preprocess settings."""
-    if ARTIFACT_ID.fullmatch(reference):
+    """A preprocess artifact by id (or its first digits, 4 at least), or by DATASET/SPLIT with default settings."""
+    if ID_PREFIX.fullmatch(reference):
         path = workspace.store.find("preprocess", reference)
         manifest = read_manifest_file(path / "manifest.json")
         dataset = manifest.inputs.get("dataset") or {}
@@ -149,7 +157,7 @@ def resolve_pseudolabels(config: TrainConfig, train: InputArtifact, workspace: W
             raise ConfigError(f"{path}: loss seflow needs the pseudo-labels of {config.train_data}, which do not exist: "
                               f"run `{command}` first (or give pseudolabels: <artifact id>)")
     else:
-        if not ARTIFACT_ID.fullmatch(config.pseudolabels):
+        if not ID_PREFIX.fullmatch(config.pseudolabels):
             raise ConfigError(f"pseudolabels {config.pseudolabels!r}: give a pseudolabel artifact id (16 hex digits) or nothing")
         path = workspace.store.find("pseudolabel", config.pseudolabels)
     found = checked_input(path, workspace, command)
@@ -182,6 +190,10 @@ def train_artifact_spec(config: TrainConfig, workspace: Workspace) -> ArtifactSp
     checkpoint must exist and fit its model: its SHA-256 is part of the id)."""
     train = resolve_data(config.train_data, workspace)
     val = resolve_data(config.val_data, workspace) if config.val_data else None
+    # An id's first digits name the artifact its whole id names: the same run, the same id.
+    config = config.model_copy(update={key: found.id for key, given, found in (("train_data", config.train_data, train),
+                                                                               ("val_data", config.val_data, val))
+                                       if found is not None and given != found.id and ID_PREFIX.fullmatch(str(given))})
     init = init_checkpoint(config, workspace)
     return train_spec(config, train, val, resolve_pseudolabels(config, train, workspace), init.identity["sha256"] if init else None)
 
@@ -195,15 +207,17 @@ def infer_artifact_spec(config: InferConfig, workspace: Workspace) -> ArtifactSp
                       file_sha256(masks) if masks is not None else None)
 
 
-def evaluated_infer_config(data: InputArtifact, run: str) -> InferConfig:
-    """The predictions eval reads for one of its runs: infer's default settings (the registry's on-demand input)."""
-    return InferConfig(data=data.id, checkpoint=run)
+def evaluated_infer_config(data: str, run: str, config: EvalConfig) -> InferConfig:
+    """The predictions eval reads for one of its runs (the registry's on-demand input): infer's default settings on
+    the pairs it scores (the official subset's alone: at AV2 scale a fifth of the inference)."""
+    subset = Subset.ALL if config.annotations is not None else config.subset
+    return InferConfig(data=data, checkpoint=run, subset=subset)
 
 
 def eval_artifact_spec(config: EvalConfig, workspace: Workspace) -> ArtifactSpec:
     """The evaluation ``config`` makes: of each run's predictions (infer's ids, in run order) and each submission."""
     data = resolve_data(config.data, workspace)
-    predictions = [workspace.store.root / "infer" / infer_artifact_spec(evaluated_infer_config(data, run), workspace).artifact_id
+    predictions = [workspace.store.root / "infer" / infer_artifact_spec(evaluated_infer_config(data.id, run, config), workspace).artifact_id
                    for run in config.all_runs]
     return eval_spec(config, data, predictions)
 
@@ -265,7 +279,7 @@ def resolve_checkpoint(reference: str, workspace: Workspace | None = None) -> Ch
         config = TrainConfig.load(Path(pipeline_match["path"]))
         reference = train_artifact_id(config, workspace) + (f":{pipeline_match['which']}" if pipeline_match["which"] else "")
     train_match = _TRAIN_REFERENCE.fullmatch(reference)
-    if not train_match:
+    if not train_match or (len(train_match["id"]) < 16 and Path(reference).is_file()):  # a file named like an id's start
         path = Path(reference)
         if not path.is_file():
             raise ConfigError(
@@ -274,17 +288,18 @@ def resolve_checkpoint(reference: str, workspace: Workspace | None = None) -> Ch
             )
         return CheckpointReference(path, path.name, None)
     train_artifact = workspace.store.find("train", train_match["id"])
+    artifact_id = train_artifact.name  # the whole id, also when its start was given
     which = train_match["which"] or "best"
     path = train_artifact / "checkpoints" / f"{which}.pt"
     if not path.is_file():
-        raise ConfigError(f"{path}: train artifact {train_match['id']} has no {which} checkpoint yet (train it first)")
+        raise ConfigError(f"{path}: train artifact {artifact_id} has no {which} checkpoint yet (train it first)")
     config_file = train_artifact / "config.json"
     trained = checked_input(train_artifact, workspace, f"deflow-pipeline train --config <its pipeline file> (its config: {config_file})")
     recorded = [entry for entry in trained.manifest.files if entry.path == f"checkpoints/{which}.pt"]
     if recorded and (problem := recorded[0].problem(train_artifact)):  # an incomplete run's checkpoint is not recorded
-        raise InputError(path, f"{problem}: run `deflow-pipeline verify {train_match['id']}` and train again")
+        raise InputError(path, f"{problem}: run `deflow-pipeline verify {artifact_id}` and train again")
     name = run_name(train_artifact)
-    return CheckpointReference(path, f"{name or train_match['id']}:{which}", train_artifact, named=name is not None)
+    return CheckpointReference(path, f"{name or artifact_id}:{which}", train_artifact, named=name is not None)
 
 
 @dataclass(frozen=True)
@@ -369,7 +384,6 @@ def run_name(train_artifact: Path) -> str | None:
 
 
 __all__ = [
-    "ARTIFACT_ID",
     "IDENTIFY",
     "PIPELINE_REFERENCE",
     "CheckpointReference",

@@ -7,16 +7,21 @@ followed by a finalizer job (``afterok``) that merges the shards' records into t
 batch submitted again therefore re-runs only what is not done. Training is one job of one or more nodes
 whose SLURM tasks are the DDP ranks; it requeues itself after a preemption signal and resumes.
 
-Scripts, their logs and a record of each submission live in the artifact, under ``slurm/``.
+Scripts, their logs and a record of each submission live in the artifact, under ``slurm/``. A dry run writes
+its scripts to a temporary folder and nothing to the store. Before anything is written or queued, the
+submission is checked as the node would check it: a time limit for every job (within its partition's, where
+``sinfo`` can tell), a partition that exists, and for training an effective batch that the ranks divide.
 """
 
 from __future__ import annotations
 
 import json
+import re
 import shlex
 import shutil
 import subprocess
 import sys
+import tempfile
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from enum import StrEnum
@@ -27,9 +32,9 @@ from typing import Any
 import yaml
 from pydantic import Field
 
-from deflow_pipeline.config import StageConfig, StrictModel, content_hash
+from deflow_pipeline.config import StageConfig, StrictModel, content_hash, read_yaml_mapping
 from deflow_pipeline.datasets import Shard
-from deflow_pipeline.errors import PipelineError
+from deflow_pipeline.errors import ConfigError, PipelineError
 from deflow_pipeline.kernel import Stage, open_target
 from deflow_pipeline.pipeline import pipeline_steps
 from deflow_pipeline.stages import get_stage, preflight
@@ -87,6 +92,65 @@ class SlurmConfig(StageConfig):
     eval: JobResources = Field(default_factory=lambda: JobResources(shards=8, cpus_per_task=4, mem="16G"))
     train: JobResources = Field(default_factory=lambda: JobResources(gpus_per_node=1, cpus_per_task=8, mem="32G"))
 
+    @classmethod
+    def from_file(cls, path: Path) -> SlurmConfig:
+        """The ``slurm`` section of pipeline file ``path``; a file without one is refused (its jobs would run
+        with SLURM's defaults: no time limit of ours, any partition)."""
+        if not isinstance(read_yaml_mapping(path).get(cls.section), dict):
+            raise ConfigError(f"{path}: no 'slurm' section to say what the jobs ask for (partition, time, GPUs); add one "
+                              "(pipelines/cluster.yaml shows every key) or give --slurm-config FILE")
+        return cls.load(path)
+
+    def ranks(self) -> int:
+        """DDP ranks of a training job: its SLURM tasks over all nodes."""
+        return self.train.nodes * (self.train.tasks_per_node or max(self.train.gpus_per_node, 1))
+
+
+#: sbatch's --time formats: minutes, MM:SS, HH:MM:SS, D-HH, D-HH:MM, D-HH:MM:SS.
+_TIME = re.compile(r"^(?:(\d+)-)?(\d+)(?::(\d+))?(?::(\d+))?$")
+
+
+def time_limit_s(text: str) -> int | None:
+    """Seconds of a SLURM time limit (None: not one of sbatch's formats); "infinite"/"UNLIMITED" is -1."""
+    if text.strip().lower() in ("infinite", "unlimited"):
+        return -1
+    match = _TIME.fullmatch(text.strip())
+    if match is None:
+        return None
+    days, first, second, third = match.groups()
+    if days is not None:  # D-HH[:MM[:SS]]
+        return int(days) * 86400 + int(first) * 3600 + int(second or 0) * 60 + int(third or 0)
+    if third is not None:
+        return int(first) * 3600 + int(second) * 60 + int(third)
+    if second is not None:
+        return int(first) * 60 + int(second)
+    return int(first) * 60
+
+
+def check_submission(stage_name: str, config: StageConfig, slurm: SlurmConfig) -> None:
+    """Refuse what the node would refuse after queueing: a job without a time limit or with one SLURM cannot read,
+    a partition SLURM does not have or whose limit is shorter, a training whose effective batch the job's ranks
+    do not divide."""
+    job: JobResources = getattr(slurm, stage_name)
+    where = f"slurm.{stage_name}"
+    if job.time is None:
+        raise ConfigError(f"{where}.time is not set: the job would get the partition's default limit, which its "
+                          "checkpoints and requeue cannot plan for; set it, e.g. time: \"04:00:00\"")
+    seconds = time_limit_s(job.time)
+    if seconds is None or seconds == 0:
+        raise ConfigError(f"{where}.time {job.time!r} is not a SLURM time limit (minutes, HH:MM:SS or D-HH:MM:SS)")
+    if job.partition is not None and shutil.which("sinfo") is not None:
+        shown = subprocess.run(["sinfo", "-h", "-p", job.partition, "-o", "%l"], capture_output=True, text=True)
+        limits = [time_limit_s(line) for line in shown.stdout.split()] if shown.returncode == 0 else []
+        if not limits and (shown.returncode == 0 or "partition" in shown.stderr.lower()):
+            raise ConfigError(f"{where}.partition {job.partition!r}: SLURM has no such partition (sinfo lists the ones it has)")
+        longest = max((limit for limit in limits if limit is not None), default=-1)
+        if longest != -1 and seconds > longest:
+            raise ConfigError(f"{where}.time {job.time} is longer than partition {job.partition}'s limit "
+                              f"({shown.stdout.split()[0]}): SLURM would leave the job pending")
+    if stage_name == "train":
+        config.accumulation_for(slurm.ranks())  # type: ignore[attr-defined]
+
 
 
 class StepState(StrEnum):
@@ -133,7 +197,10 @@ def submit(
     or (a distributed stage: train) one job whose tasks are its ranks. ``after``: job ids it must wait for
     (``afterok``). Raises ConfigError when the artifact cannot be opened yet (an input is missing or incomplete)."""
     preflight(stage_name, config)  # the node would fail after queueing: fail here, before anything is written
+    check_submission(stage_name, config, slurm)
     stage = get_stage(stage_name)
+    if dry_run:
+        return _dry_run(stage, config, slurm, workspace, device, after)
     target = open_target(stage, config, workspace)
     artifact = target.artifact
     if stage.distributed:
@@ -155,12 +222,38 @@ def submit(
     return submission
 
 
+def _dry_run(stage: Stage[Any, Any], config: StageConfig, slurm: SlurmConfig, workspace: Workspace, device: str,
+             after: Sequence[str]) -> Submission:
+    """What ``submit`` would queue, its scripts in a temporary folder; the store is read, never written (an
+    artifact the planning had to create, still empty, is removed again)."""
+    target = stage.open(config, workspace)
+    artifact = target.artifact
+    fresh = not any(artifact.path.iterdir())
+    try:
+        folder, stamp = _slurm_folder(Path(tempfile.mkdtemp(prefix=f"deflow-{stage.name}-dry-run-")), logs_inside=False)
+        if stage.distributed:
+            if all(artifact.item_is_done(item) for item in target.items):
+                return Submission(stage.name, artifact.path, 1, distributed=True, dry_run=True)
+            return _distributed_jobs(stage, config, slurm, workspace, device, True, after, folder, stamp, artifact.path, artifact.id)
+        shards = _shard_count(artifact, getattr(slurm, stage.name).shards)
+        logs = list(target.items)
+        todo = [index for index in range(shards)
+                if any(not artifact.item_is_done(log_id) for log_id in Shard(index, shards).select(logs))]
+        return _array_jobs(stage, config, slurm, workspace, True, after, folder, stamp, artifact.path, artifact.id, shards, todo)
+    finally:
+        if fresh:  # the artifact's folder, and its stage's and the store's if they are empty now
+            for folder in (artifact.path, artifact.path.parent, workspace.store.root):
+                if folder.is_dir() and not any(folder.iterdir()):
+                    folder.rmdir()
+
+
 def submit_deferred(
     stage_name: str, config: StageConfig, slurm: SlurmConfig, workspace: Workspace, folder: Path, device: str = "auto",
     dry_run: bool = False, after: list[str] | tuple[str, ...] = (),
 ) -> Submission:
     """Submit ``stage_name`` for ``config`` before its inputs exist: every shard (or the training), after the
     jobs ``after``. Each job resolves the artifact itself when it starts; scripts and logs go to ``folder``."""
+    check_submission(stage_name, config, slurm)
     stage = get_stage(stage_name)
     _, stamp = _slurm_folder(folder, logs_inside=False)
     name = f"{stage.name}-{content_hash(config.identity(), 8)}"
@@ -268,9 +361,13 @@ def submit_pipeline(config_path: Path, slurm: SlurmConfig, workspace: Workspace,
     """
     config_path = Path(config_path)
     steps = pipeline_steps(config_path, workspace)
-    for step in steps:  # every step's packages first: nothing is submitted for a chain that would fail on a node
+    for step in steps:  # every step's packages, then resources: nothing is queued for a chain that would fail on a node
         preflight(step.stage, step.config, step.key)
-    folder = workspace.store.root / "pipelines" / f"{config_path.stem}-{content_hash(str(config_path.resolve()), 8)}"
+    for step in steps:
+        check_submission(step.stage, step.config, slurm)
+    name = f"{config_path.stem}-{content_hash(str(config_path.resolve()), 8)}"
+    folder = (Path(tempfile.mkdtemp(prefix=f"deflow-pipeline-dry-run-{name}-")) if dry_run
+              else workspace.store.root / "pipelines" / name)
     folder.mkdir(parents=True, exist_ok=True)
     last_jobs: dict[str, list[str]] = {}  # step key -> the job ids a dependent step waits for
     pending: set[str] = set()  # steps with something submitted (their artifacts are not complete yet)

@@ -22,7 +22,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 
 from deflow_pipeline.config import StageConfig, content_hash
 from deflow_pipeline.datasets import Dataset
-from deflow_pipeline.errors import InputError
+from deflow_pipeline.errors import ConfigError, InputError
 from deflow_pipeline.model.config import AnyModelConfig, InvalidPoints, LossName, ModelConfig, WeightInit
 from deflow_pipeline.settings.formats import (
     BOUNDING_BOX_EXPANSION_M,
@@ -205,6 +205,18 @@ class TrainConfig(StageConfig):
         found.pop("init_from", None)
         return found
 
+    def accumulation_for(self, world_size: int) -> int:
+        """Micro-batches per optimizer step on each of ``world_size`` ranks; a ConfigError when the effective batch
+        is not a whole number of ``batch_size_per_device × world_size`` (the run and a SLURM submission ask this)."""
+        per_step = self.batch_size_per_device * world_size
+        if self.effective_batch_size % per_step:
+            raise ConfigError(
+                f"effective_batch_size {self.effective_batch_size} is not a multiple of batch_size_per_device "
+                f"{self.batch_size_per_device} × {world_size} device(s) = {per_step}: set effective_batch_size to a "
+                f"multiple of {per_step} (e.g. --set effective_batch_size={per_step * max(1, round(self.effective_batch_size / per_step))})"
+            )
+        return self.effective_batch_size // per_step
+
     @model_validator(mode="after")
     def _batches(self) -> TrainConfig:
         if self.effective_batch_size % self.batch_size_per_device:
@@ -283,11 +295,18 @@ class InferConfig(StageConfig):
     full_flow: bool = Field(True, description="also store AV2's full flow of every raw point of t0 (reads the raw sweeps)")
     submission: bool = Field(True, description="write the AV2 challenge submission files and submission.zip")
     mask_file: str | None = Field(None, description="the official av2 mask archive (test split); default: our masks")
+    subset: Subset = Field(Subset.ALL, description="all: every pair; official: only av2's every-5th pairs of the split (what an "
+                                                 "official-subset eval scores), and the submission's")
+    own_masks: bool = Field(False, description="an unlabelled (test) split without mask_file: pack submission.zip against "
+                                               "this project's own masks, for a local check; the leaderboard's are the official ones")
 
 
 def infer_spec(config: InferConfig, data: InputArtifact, predictor_identity: dict[str, Any], mask_sha256: str | None) -> ArtifactSpec:
     """The identity of the predictions of one predictor (by what it is, not how it was named) on one artifact."""
-    settings = {key: value for key, value in config.to_dict().items() if key not in ("data", "checkpoint", "mask_file")}
+    # The references by what they resolve to; own_masks permits, it changes no file (the masks used are mask_file's).
+    # Every pair (the default) is what every infer artifact held before the subset existed: its id stays.
+    settings = {key: value for key, value in config.to_dict().items() if key not in ("data", "checkpoint", "mask_file", "own_masks")
+                and not (key == "subset" and value == Subset.ALL)}
     return ArtifactSpec(
         stage="infer",
         config=settings,

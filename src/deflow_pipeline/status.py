@@ -3,11 +3,64 @@ grouped by the shards of its latest cluster submission, and the state of that su
 
 from __future__ import annotations
 
+import json
+from dataclasses import dataclass
 from pathlib import Path
 
+from deflow_pipeline.contracts.checkpoint_header import read_checkpoint_header
+from deflow_pipeline.contracts.metrics_log import read_metrics
 from deflow_pipeline.datasets import Shard
+from deflow_pipeline.errors import InputError
+from deflow_pipeline.metrics.selection import best_validation
 from deflow_pipeline.slurm import queue_states, read_submissions
 from deflow_pipeline.store import ArtifactStatus, ItemStatus, read_manifest_file, readable_name
+
+
+@dataclass(frozen=True)
+class TrainingProgress:
+    """Where a train artifact's run stands, from its files: last.pt's step, metrics.jsonl's validations, its record."""
+
+    done: bool  # the model item is recorded done
+    step: int | None  # the steps last.pt holds (None: no last.pt yet)
+    last_bytes: int
+    best_metric: str
+    best: dict | None  # the validation best.pt was saved at
+
+    @property
+    def state(self) -> str:
+        """The word the listing shows: complete, or "resumable at step N" when a last.pt can carry a run on
+        (after a stop, a kill or a failure alike), else the manifest's own."""
+        if self.done:
+            return "complete"
+        return f"resumable at step {self.step}" if self.step is not None else ""
+
+    def summary(self) -> str:
+        """Steps and the best validation, e.g. "180 steps; best EPE 3-Way Average 0.1858 at step 160"."""
+        parts = [f"{self.step} steps" if self.step is not None else "no checkpoint yet"]
+        if self.best is not None and self.best.get(self.best_metric) is not None:
+            parts.append(f"best {self.best_metric} {float(self.best[self.best_metric]):.4f} at step {self.best['step']}")
+        return "; ".join(parts)
+
+
+def training_progress(artifact_path: Path) -> TrainingProgress | None:
+    """A train artifact's progress (None for another stage's artifact or an unreadable one)."""
+    manifest_path = artifact_path / "manifest.json"
+    try:
+        manifest = read_manifest_file(manifest_path)
+        metric = str(json.loads((artifact_path / "config.json").read_text())["train"]["best_metric"])
+    except (InputError, OSError, ValueError, KeyError, TypeError):
+        return None
+    if manifest.stage != "train":
+        return None
+    last = artifact_path / "checkpoints" / "last.pt"
+    step, size = None, 0
+    if last.is_file():
+        try:
+            step, size = read_checkpoint_header(last).training_step, last.stat().st_size
+        except InputError:  # cut short by a kill: the run redoes it
+            pass
+    done = any(state.status is ItemStatus.DONE for state in manifest.items.values())
+    return TrainingProgress(done, step, size, metric, best_validation(read_metrics(artifact_path), metric))
 
 
 def status_report(artifact_path: Path, query_slurm: bool = True) -> str:
@@ -26,6 +79,12 @@ def status_report(artifact_path: Path, query_slurm: bool = True) -> str:
     if damaged:
         lines.append(f"  damaged: {len(damaged)} file(s) missing or changed since recorded, first {damaged[0]}; "
                      f"run `deflow-pipeline verify {manifest.id}`, then its stage again, which redoes them")
+    progress = training_progress(artifact_path)
+    if progress is not None:
+        lines.append(f"  training: {progress.summary()}"
+                     + ("" if progress.done or progress.step is None else
+                        f"; resumable at step {progress.step} (last.pt, {progress.last_bytes / 2**20:.0f} MiB): run the same "
+                        "train command again to go on"))
     names = sorted(items)
     for index in range(shards):
         mine = Shard(index, shards).select(names)
@@ -46,4 +105,4 @@ def status_report(artifact_path: Path, query_slurm: bool = True) -> str:
     return "\n".join(lines)
 
 
-__all__ = ["status_report"]
+__all__ = ["TrainingProgress", "status_report", "training_progress"]

@@ -37,6 +37,7 @@ class CheckpointHeader:
     model_config: dict[str, Any]
     points_frame: str  # "ego" | "up_lidar": the frame the weights expect their input points in
     source: dict[str, Any]  # which train artifact (or file) made it
+    training_step: int | None = None  # a last.pt's optimizer steps done (None: no training state, e.g. best.pt)
 
 
 class _Tensor:
@@ -92,8 +93,10 @@ def read_checkpoint_header(path: Path) -> CheckpointHeader:
     if not isinstance(payload.get("model_config"), dict):
         raise InputError(path, "checkpoint lacks model_config (import the authors' .ckpt with import-checkpoint)")
     source = payload.get("source")
+    training = payload.get("training")
+    step = training.get("step") if isinstance(training, dict) else None
     return CheckpointHeader(path, dict(payload["model_config"]), str(payload.get("points_frame", "ego")),
-                            dict(source) if isinstance(source, dict) else {})
+                            dict(source) if isinstance(source, dict) else {}, step if isinstance(step, int) else None)
 
 
 __all__ = ["CHECKPOINT_FORMAT", "CHECKPOINT_FORMAT_VERSION", "UP_LIDAR_IN_EGO_M", "CheckpointHeader", "read_checkpoint_header",

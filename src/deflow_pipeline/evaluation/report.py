@@ -35,7 +35,7 @@ from deflow_pipeline.evaluation.figures import (
     training_curves_figure,
 )
 from deflow_pipeline.evaluation.run_predictions import log_predictions
-from deflow_pipeline.evaluation.summary import EvalSummary, EvaluatedRun
+from deflow_pipeline.evaluation.summary import EvalSummary, EvaluatedRun, PredictedRun
 from deflow_pipeline.metrics.bucketed import CHALLENGE_RANGE_XYZ_M, META_CLASSES
 from deflow_pipeline.metrics.official import HEADLINE
 from deflow_pipeline.metrics.scoring import evaluation_points_of
@@ -173,7 +173,8 @@ def _training_notes(runs: list[EvaluatedRun], curves: list[TrainingCurve], data:
     notes = []
     by_name = {curve.name: curve for curve in curves}
     for run in runs:
-        if run.train_artifact is None or not run.name.endswith(":best"):
+        # By the checkpoint, not the name: a second run of one name is shown "demo:best (1beed144)".
+        if not isinstance(run, PredictedRun) or run.train_artifact is None or not run.chosen_best:
             continue
         if _train_manifest_value(run.train_artifact, "inputs", "val") != data.id:
             continue

@@ -40,6 +40,8 @@ class PredictedRun:
     train_artifact: Path | None = None
     #: The model's grid in x-y (x_min, x_max, y_min, y_max; metres, ego frame t1): outside it, residual 0.
     grid_xy_m: tuple[float, float, float, float] | None = None
+    #: Its checkpoint is its training's best.pt (chosen by validation; whatever the run is called in tables).
+    chosen_best: bool = False
 
     @property
     def source(self) -> str:

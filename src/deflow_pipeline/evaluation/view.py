@@ -11,10 +11,12 @@ from pathlib import Path
 
 import numpy as np
 
-from deflow_pipeline.contracts.pairs import read_index
+from deflow_pipeline.contracts.pairs import pairs_by_log, read_index
 from deflow_pipeline.errors import ConfigError
 from deflow_pipeline.evaluation.report import rerun_recording
 from deflow_pipeline.evaluation.summary import METRICS_FILE, EvalSummary, EvaluatedRun, PredictedRun, SubmittedRun
+from deflow_pipeline.metrics.official import evaluated_pairs
+from deflow_pipeline.settings.training import Subset
 from deflow_pipeline.store import Store
 
 VIEW_DIR = "view"
@@ -40,11 +42,18 @@ def write_view(store: Store, eval_id: str, pair: int | None = None, max_pairs: i
     data_path = store.find("preprocess", summary.data_artifact)
     index = read_index(data_path)
     rows = list(zip(index["file"].astype(str), index["log_id"].astype(str), index["timestamp_ns_0"].astype(int)))
+    # The pairs it scored, which are those predicted for it (an official-subset eval's predictions hold no other).
+    scored = evaluated_pairs(pairs_by_log(index), Subset.OFFICIAL) if summary.subset == Subset.OFFICIAL else None
     if pair is not None:
         if not 0 <= pair < len(rows):
             raise ConfigError(f"--pair {pair}: the data {summary.data_artifact} has pairs 0 to {len(rows) - 1}")
+        if scored is not None and rows[pair][2] not in scored.get(rows[pair][1], set()):
+            raise ConfigError(f"--pair {pair}: eval {eval_id} scored the official subset, and pair {pair} is not in it: "
+                              f"give one of {[k for k, row in enumerate(rows) if row[2] in scored.get(row[1], set())][:10]}")
         chosen, name = [rows[pair]], f"pair-{pair}.rrd"
     else:
+        if scored is not None:
+            rows = [row for row in rows if row[2] in scored.get(row[1], set())]
         picks = np.unique(np.linspace(0, len(rows) - 1, min(max_pairs, len(rows))).round().astype(int))
         chosen, name = [rows[k] for k in picks], f"pairs-{len(picks)}.rrd"
     (artifact / VIEW_DIR).mkdir(exist_ok=True)

@@ -21,7 +21,7 @@ from typing import Any
 from deflow_pipeline.config import StageConfig
 from deflow_pipeline.errors import PipelineError
 from deflow_pipeline.kernel import RunOptions, Stage, StageRun, run_stage
-from deflow_pipeline.references import ARTIFACT_ID, IDENTIFY, PIPELINE_REFERENCE
+from deflow_pipeline.references import IDENTIFY, PIPELINE_REFERENCE, evaluated_infer_config
 from deflow_pipeline.settings.extras import Needs, require
 from deflow_pipeline.specs import (
     EvalConfig,
@@ -31,7 +31,7 @@ from deflow_pipeline.specs import (
     SynthRequest,
     TrainConfig,
 )
-from deflow_pipeline.store import ArtifactSpec
+from deflow_pipeline.store import ID_PREFIX, ArtifactSpec
 from deflow_pipeline.workspace import Workspace
 
 Identify = Callable[[Any, Workspace], ArtifactSpec]
@@ -80,7 +80,7 @@ def _eval_needs(config: EvalConfig) -> tuple[Needs, ...]:
 
 def _preprocessed(reference: str | None) -> tuple[Upstream, ...]:
     """The preprocess run that makes ``DATASET/SPLIT`` with default settings (what such a reference means)."""
-    if reference is None or ARTIFACT_ID.fullmatch(reference) or reference.count("/") != 1:
+    if reference is None or ID_PREFIX.fullmatch(reference) or reference.count("/") != 1:
         return ()
     dataset, split = reference.split("/")
     return (Upstream("preprocess", PreprocessConfig(dataset=dataset, split=split), f"preprocess {reference}"),)
@@ -127,7 +127,7 @@ def _infer_inputs(config: InferConfig, workspace: Workspace) -> tuple[Upstream, 
 def _eval_inputs(config: EvalConfig, workspace: Workspace) -> tuple[Upstream, ...]:
     """Its data, and each run's predictions: made by eval's own command when missing, reused when done."""
     return _preprocessed(config.data) + tuple(
-        Upstream("infer", InferConfig(data=config.data, checkpoint=run), f"infer {run}", on_demand=True) for run in config.all_runs)
+        Upstream("infer", evaluated_infer_config(config.data, run, config), f"infer {run}", on_demand=True) for run in config.all_runs)
 
 
 #: In the order a pipeline runs them.
@@ -181,6 +181,9 @@ def run_with_inputs(name: str, config: StageConfig, workspace: Workspace, option
     An input that fails stops here, naming it: the stage would refuse it anyway, less clearly.
     """
     preflight(name, config)
+    from deflow_pipeline.devices import check_device  # (torch: not imported before a stage runs)
+
+    check_device(options.device)  # before any artifact is opened: a missing GPU leaves nothing half-made
     stage = get_stage(name)
     stage.check_references(config, workspace)
     for upstream in STAGES[name].inputs(config, workspace):

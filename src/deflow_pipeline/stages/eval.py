@@ -111,13 +111,14 @@ class EvalStage(Stage[EvalConfig, EvalPlan]):
         frame = data_points_frame(data)
         for reference in config.all_runs:
             predictor = describe_predictor(reference, workspace, frame)  # its checkpoint's header: no model is loaded
-            # The artifact the registry's infer input of this run makes (stages._eval_inputs): default settings.
-            spec = infer_artifact_spec(evaluated_infer_config(data, reference), workspace)
+            # The artifact the registry's infer input of this run makes (stages._eval_inputs): the pairs scored.
+            spec = infer_artifact_spec(evaluated_infer_config(data.id, reference, config), workspace)
             path = workspace.store.root / spec.stage / spec.artifact_id
             name = predictor.name
             if name in {run.name for run in runs}:  # two runs named alike (one pipeline file, other settings)
                 name = f"{name} ({(predictor.train_artifact.name if predictor.train_artifact else spec.artifact_id)[:8]})"
-            runs.append(PredictedRun(name, reference, path, predictor.train_artifact, grid_xy_m=predictor.grid_xy_m))
+            best = predictor.checkpoint is not None and predictor.checkpoint.name == "best.pt"
+            runs.append(PredictedRun(name, reference, path, predictor.train_artifact, grid_xy_m=predictor.grid_xy_m, chosen_best=best))
         for submission in config.submissions:
             path = Path(submission).resolve()
             runs.append(SubmittedRun(path.name, submission, path))

@@ -29,9 +29,10 @@ from deflow_pipeline.config import canonical_json
 from deflow_pipeline.contracts.pairs import NO_PARTS, FramePair, pairs_by_log, read_index
 from deflow_pipeline.contracts.predictions import PairPrediction, write_log_predictions
 from deflow_pipeline.devices import select_device
-from deflow_pipeline.errors import InputError, PipelineError
+from deflow_pipeline.errors import ConfigError, InputError, PipelineError
 from deflow_pipeline.inference.predictor import Predictor, resolve_predictor
 from deflow_pipeline.kernel import ItemResult, ItemWork, RunOptions, Stage, StageRun, Target, run_stage
+from deflow_pipeline.metrics.official import evaluated_pairs
 from deflow_pipeline.references import data_points_frame, infer_artifact_spec, resolve_data
 from deflow_pipeline.specs import InferConfig, InferRunConfig
 from deflow_pipeline.store import (
@@ -73,9 +74,22 @@ class InferPlan:
         return self.data.path
 
     @functools.cached_property
+    def submitted(self) -> set[tuple[str, int]]:
+        """The (log_id, t0) of the pairs that go into the submission (none without one)."""
+        return submission_pairs(pairs_by_log(self.index), self.official_masks) if self.config.submission else set()
+
+    @functools.cached_property
+    def predicted(self) -> set[tuple[str, int]]:
+        """The pairs predicted: the subset's (every pair, or av2's every-5th of the split) and the submission's."""
+        chosen = evaluated_pairs(pairs_by_log(self.index), self.config.subset)
+        return {(log_id, t0) for log_id, timestamps in chosen.items() for t0 in timestamps} | self.submitted
+
+    @functools.cached_property
     def logs(self) -> dict[str, tuple[str, int]]:
-        """Each log's pairs file and pair count, from the index read once (not a scan of it per log)."""
-        grouped = self.index.groupby("log_id")["file"]
+        """Each log with a pair to predict: its pairs file and how many, from the index read once."""
+        wanted = self.index[[(str(log_id), int(t0)) in self.predicted
+                             for log_id, t0 in zip(self.index["log_id"], self.index["timestamp_ns_0"])]]
+        grouped = wanted.groupby("log_id")["file"]
         return {str(log_id): (str(files.iloc[0]), len(files)) for log_id, files in grouped}
 
 
@@ -85,16 +99,22 @@ class InferStage(Stage[InferConfig, InferPlan]):
     progress_unit = "pair"
 
     def open(self, config: InferConfig, workspace: Workspace) -> Target[InferPlan]:
-        artifact = workspace.store.open(infer_artifact_spec(config, workspace))  # the mask file checked there
         data = resolve_data(config.data, workspace)
-        predictor = resolve_predictor(config.checkpoint, workspace, data_points_frame(data))
         index = read_index(data.path)
+        if config.submission and config.mask_file is None and not config.own_masks and not bool(index["labelled"].all()):
+            # A test split's submission packed against our masks would be refused by the board, or worse, scored
+            # on other points than it predicted: that needs saying, not a default.
+            raise ConfigError(f"infer on {config.data}: an unlabelled split's submission.zip is what a leaderboard takes, so it "
+                              "needs the official mask archive (--mask-file <masks.zip from the challenge>); --own-masks packs it "
+                              "against this project's masks instead, for a local check (the artifact records it)")
+        artifact = workspace.store.open(infer_artifact_spec(config, workspace))  # the mask file checked there
+        predictor = resolve_predictor(config.checkpoint, workspace, data_points_frame(data))
         # What the references resolved to, by id: the same artifact gives the same file whatever it was named.
         InferRunConfig({**config.to_dict(), "data": data.id}, data.id, predictor.name, predictor.identity,
                        predictor.train_artifact.name if predictor.train_artifact else None).write_if_changed(artifact.path)
         official_masks = Path(config.mask_file) if config.mask_file is not None else None
         plan = InferPlan(config, data, predictor, official_masks, index, workspace)
-        return Target(artifact, tuple(sorted(set(index["log_id"]))), plan)
+        return Target(artifact, tuple(sorted(plan.logs)), plan)
 
     def item_weight(self, target: Target[InferPlan], item: str) -> int:
         return target.context.logs[item][1]
@@ -109,14 +129,15 @@ class InferStage(Stage[InferConfig, InferPlan]):
         predictor = plan.predictor.to(device)
         # Points and poses, no label; a multi-frame model's windows for every pair (history repeats at a log's start).
         dataset = PairDataset(plan.data_path, NO_PARTS, num_frames=predictor.num_frames, whole_windows=False)
-        positions: dict[str, list[int]] = {}
-        for position, log_id in enumerate(dataset.log_ids.tolist()):
-            positions.setdefault(log_id, []).append(position)
+        positions: dict[str, list[int]] = {}  # the predicted pairs' places in the data (windows read around them)
+        for position, (log_id, t0) in enumerate(zip(dataset.log_ids.tolist(), dataset.timestamps_ns_0.tolist())):
+            if (log_id, t0) in plan.predicted:
+                positions.setdefault(log_id, []).append(position)
         run = _LogPredictor(
             plan=plan, predictor=predictor, device=device, dataset=dataset, positions=positions,
             batch_size=options.batch_size,
             raw_split_dir=_raw_split_dir(plan.data_path, plan.workspace) if plan.config.full_flow else None,
-            subset=submission_pairs(pairs_by_log(plan.index), plan.official_masks) if plan.config.submission else set(),
+            subset=plan.submitted,
             file_attrs={"artifact_id": target.artifact.id,
                         "data_artifact_id": plan.data.id, "predictor": predictor.name,
                         "predictor_identity": canonical_json(predictor.identity),
@@ -140,6 +161,8 @@ class InferStage(Stage[InferConfig, InferPlan]):
         if manifest.status == ArtifactStatus.COMPLETE and manifest.has_stage_file(SUBMISSION_ZIP):
             submission = target.artifact.path / SUBMISSION_ZIP
             notes.append(f"submission: {submission} (checked by av2's make_submission_archive)")
+            if target.context.official_masks is None and target.context.config.own_masks:
+                notes.append("packed against this project's own masks (--own-masks): a local check, not a leaderboard entry")
         return f"{pairs} pairs", notes, {"predictor": target.context.predictor.name, "submission": submission}
 
 

@@ -183,13 +183,7 @@ class _Training:
         self.plan = target.context
         config = self.config
         self.workers = _worker_count(options.workers, device, announce=options.announce and ctx.is_main)
-        per_device_total = config.batch_size_per_device * ctx.world_size
-        if config.effective_batch_size % per_device_total:
-            raise ConfigError(
-                f"effective_batch_size {config.effective_batch_size} is not a multiple of batch_size_per_device "
-                f"{config.batch_size_per_device} × {ctx.world_size} device(s)"
-            )
-        self.accumulation = config.effective_batch_size // per_device_total
+        self.accumulation = config.accumulation_for(ctx.world_size)
         train_path = target.context.train.path
         val_path = target.context.val.path if target.context.val else None
         if options.stage_data is not None:  # read from node-local disk; the artifact ids stay those of the store

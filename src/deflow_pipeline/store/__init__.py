@@ -22,6 +22,8 @@ from __future__ import annotations
 
 import json
 import os
+import re
+from collections.abc import Collection
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -97,6 +99,15 @@ def readable_name(artifact_path: Path) -> str:
         return ""
 
 
+#: An artifact id (16 hex digits) or the start of one, 4 digits at least.
+ID_PREFIX = re.compile(r"[0-9a-f]{4,16}")
+
+
+def matches_id(artifact_id: str, wanted: Collection[str]) -> bool:
+    """Whether ``artifact_id`` is one of ``wanted`` or starts with one of them (commands that list artifacts)."""
+    return any(artifact_id.startswith(prefix) for prefix in wanted)
+
+
 class Store:
     """A folder of artifacts, ``<root>/<stage>/<id>/``."""
 
@@ -114,10 +125,20 @@ class Store:
         return Artifact(path, spec)
 
     def find(self, stage: str, artifact_id: str) -> Path:
+        """The artifact of ``stage`` with this id, or with the one id that starts with it (4 hex digits or more, as
+        git takes a commit's); an unknown or ambiguous prefix is a ConfigError naming the candidates."""
         path = self.root / stage / artifact_id
-        if not (path / "manifest.json").is_file():
-            raise ConfigError(f"{path}: no {stage} artifact with id {artifact_id} in store {self.root}")
-        return path
+        if (path / "manifest.json").is_file():
+            return path
+        if ID_PREFIX.fullmatch(artifact_id) and (self.root / stage).is_dir():
+            found = sorted(entry for entry in (self.root / stage).iterdir()
+                           if entry.name.startswith(artifact_id) and (entry / "manifest.json").is_file())
+            if len(found) == 1:
+                return found[0]
+            if found:
+                raise ConfigError(f"{stage} id {artifact_id} is ambiguous in store {self.root}: "
+                                  f"{', '.join(entry.name for entry in found[:5])}{' …' if len(found) > 5 else ''}; give more digits")
+        raise ConfigError(f"{path}: no {stage} artifact with id {artifact_id} in store {self.root}")
 
     def existing(self, path: Path) -> Artifact:
         """The artifact at ``path`` (``<store>/<stage>/<id>/``), from its manifest."""
