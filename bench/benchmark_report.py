@@ -189,7 +189,9 @@ def _yes(met: bool) -> str:
     return "**yes**" if met else "**no**"
 
 
-CURVES_FIGURE = "benchmark-curves.png"
+def curves_figure_name(out: Path) -> str:
+    """The learning-curve figure beside a results file: benchmark-results.md → benchmark-curves.png."""
+    return f"{out.stem.removesuffix('-results')}-curves.png"
 
 
 def _curves_figure(path: Path, runs: list[Run]) -> None:
@@ -276,7 +278,8 @@ def write_results(report: Path, fit: Path, out: Path, workspace: Workspace) -> N
         f"Written by `bench/benchmark_report.py` from eval artifact `{artifact_id}` (data: preprocess artifact "
         f"`{summary['data_artifact']}`, {summary['evaluated_pairs']} pairs of bench-holdout/val; code {summary['code_version']['git_commit'][:10]}"
         f"{' with local changes' if summary['code_version'].get('git_dirty') else ''}, package {summary['code_version']['package']}). "
-        "Do not edit: `make benchmark` rewrites it. What the runs are and what the tables mean: [benchmark.md](benchmark.md).",
+        f"Do not edit: {'`make benchmark` rewrites it' if out.name == 'benchmark-results.md' else f'`python bench/benchmark_report.py --out {out}` rewrites it'}. "
+        "What the runs are and what the tables mean: [benchmark.md](benchmark.md).",
         "",
         "## Data: the benchmark's splits beside the real AV2 excerpt",
         "",
@@ -369,10 +372,10 @@ def write_results(report: Path, fit: Path, out: Path, workspace: Workspace) -> N
               f"| no validation EPE FD change above {AIM_SWING_M} m between consecutive epochs after the first two | "
               f"largest: {worst_swing[0]} {worst_swing[1]:.3f} m | {_yes(all(v <= AIM_SWING_M for v in swings.values()))} |"]
 
-    figure = out.parent / CURVES_FIGURE
+    figure = out.parent / curves_figure_name(out)
     _curves_figure(figure, runs)
     lines += ["", "## Learning curves: validation on bench/val after each epoch", "",
-              f"![validation EPE FD and EPE 3-way after each epoch, every run]({CURVES_FIGURE})", "",
+              f"![validation EPE FD and EPE 3-way after each epoch, every run]({figure.name})", "",
               "EPE FD (m) / EPE 3-way (m) at each validation; \"largest swing\": the largest EPE FD change between "
               "consecutive epochs from epoch 2→3 on (a curve that has settled has one near 0).", ""]
     epochs = max(len(validation_curve(r.entries, "EPE 3-Way Average")) for r in runs)

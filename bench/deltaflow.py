@@ -8,7 +8,7 @@ convolutions' neighbour tables) against the convolutions' products, at 1 and 2 t
 and what a training step holds in memory per batch size (weights, gradients and Adam's two moments; the tensors
 autograd keeps for the backward pass), which estimates a GPU's need where none is lent.
 
-    python bench/deltaflow.py [--repeats 1] [--threads 1,2] [--frames 5] [--batch-sizes 1,2]
+    python bench/deltaflow.py [--repeats 1] [--threads 1,2] [--frames 5] [--batch-sizes 1,2] [--memory-only]
 """
 
 from __future__ import annotations
@@ -140,6 +140,7 @@ def main() -> None:
     parser.add_argument("--threads", default="1,2")
     parser.add_argument("--frames", type=int, default=5)
     parser.add_argument("--batch-sizes", default="1,2", help="batch sizes of the memory estimate (copies of the window)")
+    parser.add_argument("--memory-only", dest="timed", action="store_false", help="the memory estimate alone, no timing")
     args = parser.parse_args()
     sizes = [int(b) for b in args.batch_sizes.split(",")]
     with tempfile.TemporaryDirectory() as tmp:
@@ -151,7 +152,7 @@ def main() -> None:
     deltaflow = build_model(DeltaFlowConfig(name="deltaflow", num_frames=args.frames))
     deflow = build_model(ModelConfig())
     results: dict[str, object] = {}
-    for threads in (int(t) for t in args.threads.split(",")):
+    for threads in (int(t) for t in args.threads.split(",")) if args.timed else ():
         torch.set_num_threads(threads)
         results[f"{threads}_threads"] = {"deltaflow": measure(deltaflow, window, args.repeats), "deflow": measure(deflow, pair, args.repeats)}
     print(json.dumps({

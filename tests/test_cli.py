@@ -200,6 +200,13 @@ def test_another_tools_habit_is_answered_with_what_the_command_accepts(excerpt_s
         assert float(resolved) == float(habit.rpartition("=")[2]) == float(value)
 
 
+def test_a_run_option_habit_is_answered_with_the_flag_that_command_has() -> None:
+    preprocess = run("preprocess", "--dataset", "av2-sample", "--split", "val", "num_workers=4")
+    assert preprocess.exit_code == 2 and "here that is the flag --jobs 4" in preprocess.output
+    evaluation = run("eval", "--data", "av2-sample/val", "batch_size=4")
+    assert evaluation.exit_code == 2 and "here that is the flag --batch-size 4" in evaluation.output
+
+
 def test_a_wrong_key_given_with_set_gets_the_key_meant_and_a_section_check_one_line(tmp_path: Path) -> None:
     """`--set lr` got no suggestion (a bare lr= did); a bad effective batch printed the whole config; a bad best_metric
     Python's enum reprs."""
@@ -322,3 +329,14 @@ def test_a_run_is_named_by_its_pipeline_file_and_what_changed_it(excerpt_store: 
     named = run("--store", str(excerpt_store), "train", "--config", demo, "--set", "name=mine", "--set", "train_data=av2-sample/val",
                 "--set", "val_data=null", "--dry-run")
     assert yaml.safe_load(named.output.split("\n# ")[0])["train"]["name"] == "mine"  # a name given is kept
+
+
+def test_pipeline_dry_run_lists_its_steps_and_writes_nothing(tmp_path: Path) -> None:
+    store = tmp_path / "store"
+    demo = str(REPO_MANIFEST.parent / "pipelines" / "demo.yaml")
+    dry = run("--store", str(store), "--data-manifest", str(REPO_MANIFEST), "pipeline", "--config", demo, "--dry-run")
+    assert dry.exit_code == 0, dry.output
+    lines = dry.output.strip().splitlines()
+    assert lines[0].startswith("== synth demo: synth artifact ") and lines[0].endswith("(not made yet)")
+    assert lines[1] == "== preprocess demo/train: after synth demo (its id is known once they are made)"
+    assert lines[-1] == "# dry run, nothing done" and len(lines) == 8 and not store.exists()

@@ -44,7 +44,22 @@ def test_a_bev_figure_has_a_row_per_run_and_panels_of_one_size(tmp_path: Path) -
     image = matplotlib.image.imread(bev_flow_figure(tmp_path / "bev.png", points, runs, "log 1, pair 0 at 0.00 s", 0.5,
                                                     focus_xy_m=(10.0, -5.0)))
     height, width = image.shape[:2]
-    assert 0.55 < height / width < 0.85  # 2 rows of 3 panels, not 5 panels in one row (about 0.2)
+    # 2 runs of 3 panels, each with its row of zooms below (an inset once hid a quarter of every panel): 4 rows
+    assert 1.1 < height / width < 1.7, height / width
+
+
+def test_a_zero_error_stands_out_from_the_background_and_a_large_one_from_a_small_one() -> None:
+    """Near-zero errors were viridis' dark purple on the dark grey background: the static structure vanished."""
+    from matplotlib.colors import to_rgb
+
+    from deflow_pipeline.evaluation.figures import BACKGROUND, ERROR_COLOURS
+
+    def luminance(rgb: tuple[float, ...]) -> float:
+        return 0.2126 * rgb[0] + 0.7152 * rgb[1] + 0.0722 * rgb[2]
+
+    background, zero, top = to_rgb(BACKGROUND), ERROR_COLOURS(0.0)[:3], ERROR_COLOURS(1.0)[:3]
+    assert luminance(zero) - luminance(background) > 0.35
+    assert top[0] > 0.8 and top[1] < 0.2  # red at the scale's top, grey at its bottom
 
 
 def test_the_distance_figure_leaves_out_bins_too_small_to_mean_anything(tmp_path: Path) -> None:

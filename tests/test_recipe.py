@@ -8,6 +8,7 @@ import shutil
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 import pytest
 import torch
 import yaml
@@ -198,6 +199,25 @@ def test_fine_tuning_starts_from_the_checkpoint_and_its_step_0_validation_equals
     for name, value in evaluated.official.items():
         assert rows[0][name] == pytest.approx(value, rel=1e-6, abs=1e-9, nan_ok=True), name
     assert rows[0][BUCKETED_METRIC] == pytest.approx(evaluated.bucketed.mean_dynamic_normalized_epe, rel=1e-6)
+
+    # `curves` draws the fine-tune on from its parent's step (it once started at 0 over its parent's steps), and
+    # tells the two runs apart by their ids; a constant learning rate gets no panel of its own.
+    import matplotlib.image
+
+    from deflow_pipeline.evaluation.curves import curves_table, run_curves, write_curves
+    from deflow_pipeline.model.checkpoints import read_checkpoint
+
+    parent_step = read_checkpoint(checkpoint)["training"]["step"]
+    runs = run_curves([base.artifact_id[:6], tuned.artifact_id[:6]], workspace.store)
+    assert [run.curve.start_step for run in runs] == [0, parent_step]
+    assert runs[0].curve.name != runs[1].curve.name
+    table = curves_table(runs)
+    tuned_rows = table[table["train_artifact"] == tuned.artifact_id]
+    assert list(tuned_rows[tuned_rows["kind"] == "val"]["step"]) == [parent_step, parent_step + 1]
+    assert f"fine-tuned from step {parent_step}" in runs[1].summary()
+    figure, csv = write_curves(runs, workspace.store.root / "curves.png", workspace.store.root / "curves.csv")
+    height, width = matplotlib.image.imread(figure).shape[:2]
+    assert width < 2.7 * height and len(pd.read_csv(csv)) == len(table)  # two panels: the rate is constant here
 
 
 @pytest.mark.slow

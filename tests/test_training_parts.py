@@ -67,3 +67,14 @@ def test_a_last_pt_whose_weights_a_flipped_bit_made_non_finite_is_damaged_not_di
     with pytest.raises(InputError, match=rf"last\.pt: cannot resume from it \(the file is damaged: non-finite values in 1 weight\(s\), "
                                          rf"first {name}\); run train again with --force"):
         checkpointer.resume(*_model_and_optimizer(1))
+
+
+def test_a_validation_prints_its_figures_where_it_is_computed() -> None:
+    """Validation metrics were only in metrics.jsonl; the training's log now says them, and what became of best.pt."""
+    from deflow_pipeline.training.validator import validation_line
+
+    metrics = {"EPE 3-Way Average": 0.18583, "EPE/Foreground/Dynamic": 0.47521, "Dynamic IoU": 0.5831,
+               "Bucketed Mean Dynamic Normalized EPE": float("nan")}
+    line = validation_line(40, metrics, "EPE 3-Way Average", improved=True)
+    assert line == "[validate] step 40: EPE 3-way 0.1858, FD 0.4752, Dynamic IoU 0.5831; best.pt saved (best EPE 3-Way Average)"
+    assert validation_line(50, {}, "Dynamic IoU", improved=False) == "[validate] step 50: no metric defined; best.pt kept"

@@ -139,8 +139,8 @@ def _config_options(*examples: str) -> Callable[[Callable[..., Any]], Callable[.
 
 
 #: Run options other tools take as settings: the flag that does it here (suggested only where the command has it).
-_FLAG_HABITS = {"num_workers": "--workers", "workers": "--workers", "accelerator": "--device", "device": "--device",
-                "batch_size": "--batch-size", "devices": "--device"}
+_FLAG_HABITS = {"num_workers": ("--workers", "--jobs"), "workers": ("--workers", "--jobs"), "jobs": ("--jobs",),
+                "accelerator": ("--device",), "device": ("--device",), "batch_size": ("--batch-size",)}
 #: What sets the number of GPUs here (no setting does: the launcher's processes are the ranks).
 _GPUS = ("one process per GPU: torchrun --nproc_per_node N -m deflow_pipeline ... (or, on SLURM, slurm.train.gpus_per_node "
          "in the pipeline file); the effective batch stays effective_batch_size")
@@ -181,11 +181,11 @@ def _unexpected(stage: str, arguments: list[str], flags: set[str]) -> str:
             continue
         bare = key.lstrip("+~")
         meant = nearest_key(bare, keys)
-        flag = _FLAG_HABITS.get(bare)
+        flag = next((flag for flag in _FLAG_HABITS.get(bare, ()) if flag in flags), None)
         if meant is not None:
             note = f" ({meant!r} is the nearest key of {stage}'s config)" if meant != bare else ""
             lines.append(f"unexpected argument {argument!r}: a setting is given as --set KEY=VALUE: --set {meant}={value}{note}")
-        elif flag in flags:
+        elif flag is not None:
             lines.append(f"unexpected argument {argument!r}: here that is the flag {flag} {value}")
         elif bare in ("gpus", "num_gpus", "devices", "nproc_per_node"):
             lines.append(f"unexpected argument {argument!r}: no setting sets the GPUs; {_GPUS}")
@@ -418,19 +418,37 @@ def eval_command(
               help="Pipeline YAML file: every stage section it has, in order.")
 @click.option("--jobs", "-j", default=1, show_default=True, type=click.IntRange(min=1), help="Worker processes (synth, preprocess).")
 @click.option("--device", default="auto", show_default=True, help="auto, cpu or cuda (train, infer, eval).")
+@click.option("--dry-run", is_flag=True, help="Print each step, its artifact id where its inputs exist, and whether it is done; run nothing.")
 @PROGRESS
 @PROGRESS_EVERY
 @click.pass_obj
 @_user_errors
-def pipeline(workspace: Workspace, config_path: Path, jobs: int, device: str, progress: bool | None, progress_every: float) -> None:
+def pipeline(workspace: Workspace, config_path: Path, jobs: int, device: str, dry_run: bool, progress: bool | None,
+             progress_every: float) -> None:
     """Run every stage of a pipeline file here, in order: synth and preprocess of every split it reads, train,
-    infer, eval (what is complete is skipped). `submit pipeline` runs the same chain on SLURM."""
+    infer, eval (what is complete is skipped). `submit pipeline` runs the same chain on SLURM. No --set: the
+    file's infer and eval sections name its training by the file, so a setting given here would part them; copy
+    the file instead."""
+    from deflow_pipeline.devices import check_device
     from deflow_pipeline.pipeline import pipeline_steps
 
-    options = _run_options(announce=True)
     steps = pipeline_steps(config_path, workspace)
     for step in steps:  # every step's packages before the first runs: not a failure an hour in
         preflight(step.stage, step.config, step.key)
+    if dry_run:
+        for step in steps:
+            try:
+                spec = artifact_spec(step.stage, step.config, workspace)
+            except ConfigError:  # its inputs are made by an earlier step
+                click.echo(f"== {step.key}: after {', '.join(step.needs)} (its id is known once they are made)")
+                continue
+            manifest = workspace.store.manifest(spec.stage, spec.artifact_id)
+            state = manifest.status if manifest is not None else "not made yet"
+            click.echo(f"== {step.key}: {spec.stage} artifact {spec.artifact_id} ({state})")
+        click.echo("# dry run, nothing done")
+        return
+    options = _run_options(announce=True)
+    check_device(device)  # a missing GPU is said now, not after the data steps
     for step in steps:  # in order: a step's inputs are earlier steps
         click.echo(f"== {step.key}")
         run = run_stage(get_stage(step.stage), step.config, workspace, options)
@@ -565,6 +583,25 @@ def verify(workspace: Workspace, artifact_ids: tuple[str, ...], stage: str | Non
     if damaged:
         click.echo("damaged items are recorded failed: run their stages again to redo them")
         sys.exit(1)
+
+
+@main.command()
+@click.argument("train_ids", nargs=-1, required=True)
+@click.option("--out", "figure", type=click.Path(dir_okay=False, path_type=Path), default=Path("curves.png"), show_default=True,
+              help="The figure: loss, validation and (when it changes) learning rate against the step.")
+@click.option("--csv", "csv_path", type=click.Path(dir_okay=False, path_type=Path), help="Also write every logged row as CSV here.")
+@click.pass_obj
+@_user_errors
+def curves(workspace: Workspace, train_ids: tuple[str, ...], figure: Path, csv_path: Path | None) -> None:
+    """Training runs side by side, from their metrics.jsonl: steps and best validation of each, and one figure
+    (a fine-tune drawn on from its parent's step). TRAIN_IDS: train artifact ids, or their unique starts."""
+    from deflow_pipeline.evaluation.curves import run_curves, write_curves
+
+    runs = run_curves(list(train_ids), workspace.store)
+    for run in runs:
+        click.echo(run.summary())
+    for path in write_curves(runs, figure, csv_path):
+        click.echo(f"# written: {path}")
 
 
 @main.command()

@@ -71,6 +71,14 @@ def require_our_format(path: Path, payload: Any) -> None:
         raise InputError(path, f"checkpoint format version {payload.get('format_version')}, this code reads {CHECKPOINT_FORMAT_VERSION}")
 
 
+def checkpoint_step(path: Path) -> int:
+    """The optimizer step a checkpoint's weights were saved at: last.pt's training step, best.pt's source step
+    (0 for an import or a file without either)."""
+    header = read_checkpoint_header(path)
+    step = header.training_step if header.training_step is not None else header.source.get("step")
+    return int(step) if isinstance(step, int) else 0
+
+
 def read_checkpoint_header(path: Path) -> CheckpointHeader:
     """The header of one of our checkpoints; an :class:`InputError` naming the file for anything else."""
     path = Path(path)
@@ -99,5 +107,5 @@ def read_checkpoint_header(path: Path) -> CheckpointHeader:
                             dict(source) if isinstance(source, dict) else {}, step if isinstance(step, int) else None)
 
 
-__all__ = ["CHECKPOINT_FORMAT", "CHECKPOINT_FORMAT_VERSION", "UP_LIDAR_IN_EGO_M", "CheckpointHeader", "read_checkpoint_header",
+__all__ = ["CHECKPOINT_FORMAT", "CHECKPOINT_FORMAT_VERSION", "UP_LIDAR_IN_EGO_M", "CheckpointHeader", "checkpoint_step", "read_checkpoint_header",
            "require_our_format"]

@@ -23,6 +23,7 @@ from typing import Any
 import matplotlib
 
 matplotlib.use("Agg")  # files only; never needs a display
+import matplotlib.colors  # noqa: E402
 import matplotlib.patches as mpatches  # noqa: E402
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
@@ -34,6 +35,9 @@ from deflow_pipeline.settings.metric_names import MetricName  # noqa: E402
 from deflow_pipeline.store import atomic_path  # noqa: E402
 
 BACKGROUND = "#1b1b1b"
+#: End-point error on that background: grey at zero (static structure stays visible, not viridis' dark purple on
+#: dark grey), through amber, to red at the scale's top.
+ERROR_COLOURS = matplotlib.colors.LinearSegmentedColormap.from_list("error", ["#8c8c8c", "#ffd54f", "#ff7043", "#d50000"])
 MIN_FULL_COLOUR_SPEED_M = 0.1  # metres per pair (1 m/s): the colour scale never goes below it
 MAX_FULL_COLOUR_SPEED_M = 2.0  # (20 m/s) nor above it
 SCALE_PERCENTILE = 90  # of the moving points' speeds: full colour from there on
@@ -150,19 +154,24 @@ def bev_flow_figure(
 ) -> Path:
     """Bird's-eye views of the same points (ego frame t0, x forward, y left, metres): a row per run (its
     labels, prediction and error), every panel the same size (colour bars inside, not beside, a panel); with
-    ``focus_xy_m``, each panel also zooms on that point (:func:`moving_focus`) in an inset, its square marked."""
+    ``focus_xy_m``, each panel's zoom on that point (:func:`moving_focus`) is a panel of its own in the row below
+    (an inset hid a quarter of the view), its square marked above."""
     points = np.asarray(points_ego0_m)
     columns = max(len(row) for row in rows)
-    fig, axes = plt.subplots(len(rows), columns, figsize=(4.4 * columns, 4.6 * len(rows)), squeeze=False, facecolor=BACKGROUND)
+    per_run = 2 if focus_xy_m is not None else 1
+    fig, axes = plt.subplots(per_run * len(rows), columns, figsize=(4.4 * columns, 4.6 * per_run * len(rows)), squeeze=False,
+                             facecolor=BACKGROUND)
     for r, row in enumerate(rows):
         for c in range(columns):
-            ax = axes[r][c]
+            ax = axes[per_run * r][c]
             if c >= len(row):
                 ax.set_visible(False)
+                if focus_xy_m is not None:
+                    axes[per_run * r + 1][c].set_visible(False)
                 continue
             _bev_panel(fig, ax, points, row[c], full_speed_m, extent_m, max_error_m)
             if focus_xy_m is not None:
-                _zoom_inset(ax, points, row[c], full_speed_m, max_error_m, focus_xy_m)
+                _zoom_panel(ax, axes[per_run * r + 1][c], points, row[c], full_speed_m, max_error_m, focus_xy_m)
     fig.suptitle(title, color="white", fontsize=10)
     fig.tight_layout()
     return _save(fig, path)
@@ -175,7 +184,7 @@ def _bev_panel(fig: Any, ax: Any, points: NDArray[np.floating], panel: BevPanel,
         ax.scatter(points[:, 0], points[:, 1], c=flow_colours(panel.values, full_speed_m), s=0.4, linewidths=0, rasterized=True)
         _colour_wheel_inset(ax.inset_axes((0.77, 0.02, 0.21, 0.21)), full_speed_m)
     else:
-        shown = ax.scatter(points[:, 0], points[:, 1], c=np.clip(panel.values, 0, max_error_m), cmap="viridis", vmin=0,
+        shown = ax.scatter(points[:, 0], points[:, 1], c=np.clip(panel.values, 0, max_error_m), cmap=ERROR_COLOURS, vmin=0,
                            vmax=max_error_m, s=0.4, linewidths=0, rasterized=True)
         bar = fig.colorbar(shown, cax=ax.inset_axes((0.03, 0.04, 0.03, 0.35)))  # inside: the panel keeps its width
         bar.set_label("end-point error (m)", color="white", fontsize=7)
@@ -195,17 +204,18 @@ def _bev_panel(fig: Any, ax: Any, points: NDArray[np.floating], panel: BevPanel,
     ax.set_ylabel("y (m), left", color="#9a9a9a", fontsize=7)
 
 
-def _zoom_inset(ax: Any, points: NDArray[np.floating], panel: BevPanel, full_speed_m: float, max_error_m: float,
+def _zoom_panel(ax: Any, inset: Any, points: NDArray[np.floating], panel: BevPanel, full_speed_m: float, max_error_m: float,
                 focus_xy_m: tuple[float, float]) -> None:
+    """The 12 m square around ``focus_xy_m`` of panel ``ax``, drawn in ``inset`` (the panel below it)."""
     x, y = focus_xy_m
     half = ZOOM_HALF_SIDE_M
     ax.add_patch(mpatches.Rectangle((x - half, y - half), 2 * half, 2 * half, fill=False, ec="white", lw=0.7))
-    inset = ax.inset_axes((0.02, 0.62, 0.36, 0.36))
     near = np.all(np.abs(points[:, :2] - np.array([x, y])) <= half, axis=1)
     colours = (flow_colours(panel.values[near], full_speed_m) if panel.kind == "flow"
-               else plt.get_cmap("viridis")(np.clip(np.asarray(panel.values)[near] / max_error_m, 0, 1)))
+               else ERROR_COLOURS(np.clip(np.asarray(panel.values)[near] / max_error_m, 0, 1)))
     inset.set_facecolor(BACKGROUND)
-    inset.scatter(points[near, 0], points[near, 1], c=colours, s=2.0, linewidths=0, rasterized=True)
+    inset.set_title(f"{panel.title}: the {2 * half:g} m square at ({x:.0f}, {y:.0f}) m", color="white", fontsize=8)
+    inset.scatter(points[near, 0], points[near, 1], c=colours, s=6.0, linewidths=0, rasterized=True)
     inset.set_xlim(x - half, x + half)
     inset.set_ylim(y - half, y + half)
     inset.set_aspect("equal")
@@ -213,7 +223,6 @@ def _zoom_inset(ax: Any, points: NDArray[np.floating], panel: BevPanel, full_spe
     inset.set_yticks([])
     for spine in inset.spines.values():
         spine.set_color("white")
-    inset.set_title(f"zoom ({2 * half:g} m)", fontsize=6, color="white", pad=1)
 
 
 def _ego_marker(ax: Any) -> None:
@@ -320,6 +329,15 @@ class TrainingCurve:
     entries: list[dict[str, Any]]
     best_metric: str  # the name of the metric best.pt was chosen by (metrics.selection.LOWER_IS_BETTER)
 
+    @property
+    def start_step(self) -> int:
+        """0, or for a fine-tune the step of the checkpoint it started from: drawn from there on, after its parent."""
+        starts = [entry for entry in self.entries if entry.get("kind") == "start"]
+        return int(starts[0].get("init_step", 0)) if starts else 0
+
+    def learning_rates(self) -> list[tuple[int, float]]:
+        return [(e["step"], e["learning_rate"]) for e in self.entries if e.get("kind") == "train" and e.get("learning_rate") is not None]
+
 
 def best_val_entry(curve: TrainingCurve) -> dict[str, Any] | None:
     """The validation entry best.pt was saved at, by training's own rule."""
@@ -336,39 +354,44 @@ def _steps_per_epoch(entries: Sequence[dict[str, Any]]) -> float | None:
 
 
 def training_curves_figure(path: Path, curves: Sequence[TrainingCurve]) -> Path:
-    """Training loss (smoothed; raw faint), validation metrics (a star marks best.pt) and the learning rate
-    against the optimizer step, with the epoch on top where every run has the same steps per epoch."""
-    fig, (loss_ax, val_ax, lr_ax) = plt.subplots(1, 3, figsize=(15, 4))
+    """Training loss (smoothed; raw faint), validation metrics (best.pt marked in each run's colour) and, only when
+    it changes, the learning rate, against the optimizer step; a fine-tune from its parent's step on; the epoch on
+    top where every run has the same steps per epoch and starts at 0."""
+    schedule = any(len({rate for _, rate in curve.learning_rates()}) > 1 for curve in curves)
+    fig, axes = plt.subplots(1, 3 if schedule else 2, figsize=(15 if schedule else 10, 4))
+    loss_ax, val_ax = axes[0], axes[1]
     for index, curve in enumerate(curves):
-        colour = f"C{index + 1}"
+        colour, offset = f"C{index + 1}", curve.start_step
         train = [e for e in curve.entries if e.get("kind") == "train" and e.get("loss") is not None]
-        steps, loss = [e["step"] for e in train], [e["loss"] for e in train]
+        steps, loss = [offset + e["step"] for e in train], [e["loss"] for e in train]
         loss_ax.plot(steps, loss, color=colour, alpha=0.25, lw=0.8)
-        loss_ax.plot(steps, smoothed(loss), color=colour, label=f"{curve.name} (smoothed)")
-        rates = [(e["step"], e["learning_rate"]) for e in train if e.get("learning_rate") is not None]
-        if rates:
-            lr_ax.plot(*zip(*rates), color=colour, label=curve.name)
+        loss_ax.plot(steps, smoothed(loss), color=colour, label=f"{curve.name} (smoothed)" + (f", from step {offset}" if offset else ""))
+        if schedule and (rates := curve.learning_rates()):
+            axes[2].plot([offset + step for step, _ in rates], [rate for _, rate in rates], color=colour, label=curve.name)
         val = [e for e in curve.entries if e.get("kind") == "val" and e.get(MetricName.EPE_3WAY) is not None]
-        val_ax.plot([e["step"] for e in val], [e[MetricName.EPE_3WAY] for e in val], color=colour, marker="o", ms=3,
-                    label=f"{curve.name}: EPE 3-way")
-        val_ax.plot([e["step"] for e in val], [e.get(MetricName.EPE_FOREGROUND_DYNAMIC, np.nan) for e in val], "--", color=colour,
+        val_steps = [offset + e["step"] for e in val]
+        val_ax.plot(val_steps, [e[MetricName.EPE_3WAY] for e in val], color=colour, marker="o", ms=3, label=f"{curve.name}: EPE 3-way")
+        val_ax.plot(val_steps, [e.get(MetricName.EPE_FOREGROUND_DYNAMIC, np.nan) for e in val], "--", color=colour,
                     label=f"{curve.name}: EPE FD")
         best = best_val_entry(curve)
         if best is not None and curve.best_metric in (MetricName.EPE_3WAY, MetricName.EPE_FOREGROUND_DYNAMIC):
-            val_ax.plot([best["step"]], [best[curve.best_metric]], "*", color="black", ms=11, zorder=5,
-                        label=f"{curve.name}: best.pt (step {best['step']})")
+            val_ax.plot([offset + best["step"]], [best[curve.best_metric]], "*", color=colour, mec="black", ms=13, zorder=5,
+                        label=f"{curve.name}: best.pt (step {offset + best['step']})")
         elif best is not None:
-            val_ax.axvline(best["step"], color=colour, ls=":", label=f"{curve.name}: best.pt (step {best['step']})")
+            val_ax.axvline(offset + best["step"], color=colour, ls=":", label=f"{curve.name}: best.pt (step {offset + best['step']})")
     loss_ax.set(xlabel="optimizer step", ylabel="training loss", title="Training loss")
     loss_ax.set_yscale("log")
-    val_ax.set(xlabel="optimizer step", ylabel="metres", title="Validation (av2 metrics)")
-    lr_ax.set(xlabel="optimizer step", ylabel="learning rate", title="Learning rate")
+    constant = sorted({rate for curve in curves for _, rate in curve.learning_rates()})
+    val_ax.set(xlabel="optimizer step", ylabel="metres", title="Validation (av2 metrics)"
+               + ("" if schedule or not constant else f"; learning rate {constant[0]:g} throughout"))
+    if schedule:
+        axes[2].set(xlabel="optimizer step", ylabel="learning rate", title="Learning rate")
     per_epoch = {_steps_per_epoch(curve.entries) for curve in curves}
-    if len(per_epoch) == 1 and (spe := per_epoch.pop()):
-        for ax in (loss_ax, val_ax, lr_ax):
+    if len(per_epoch) == 1 and (spe := per_epoch.pop()) and not any(curve.start_step for curve in curves):
+        for ax in axes:
             top = ax.secondary_xaxis("top", functions=(lambda step, spe=spe: step / spe, lambda epoch, spe=spe: epoch * spe))
             top.set_xlabel("epoch", fontsize=8)
-    for ax in (loss_ax, val_ax, lr_ax):
+    for ax in axes:
         ax.grid(alpha=0.3)
         if ax.get_legend_handles_labels()[0]:
             ax.legend(fontsize=7)

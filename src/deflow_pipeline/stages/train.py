@@ -32,6 +32,7 @@ from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader
 
 from deflow_pipeline.batches import EffectiveBatchPlan, PairBatch, PairDataset, check_labelled, collate_pairs
+from deflow_pipeline.contracts.checkpoint_header import checkpoint_step
 from deflow_pipeline.contracts.metrics_log import METRICS_FILE, read_metrics, rewrite_intact, truncate_metrics
 from deflow_pipeline.contracts.pairs import ALL_PARTS, NO_PARTS
 from deflow_pipeline.devices import Distributed, process_rank, select_device
@@ -78,6 +79,7 @@ class TrainPlan:
     pseudolabels: InputArtifact | None = None  # loss seflow
     init: FlowModel | None = None  # fine-tuning: the model of the checkpoint the weights start from
     points_frame: PointsFrame = "ego"  # the data's (an import of the authors' files may be up_lidar): the weights'
+    init_step: int = 0  # fine-tuning: the step its checkpoint was saved at (its curves go on from there)
 
 
 class TrainStage(Stage[TrainConfig, TrainPlan]):
@@ -93,11 +95,12 @@ class TrainStage(Stage[TrainConfig, TrainPlan]):
         val = resolve_data(config.val_data, workspace) if config.val_data else None
         described = init_checkpoint(config, workspace)  # checked to fit the config's model
         init = load_model(described.checkpoint)[0] if described is not None and described.checkpoint is not None else None
+        init_step = checkpoint_step(described.checkpoint) if described is not None and described.checkpoint is not None else 0
         frame = data_points_frame(train)
         if val is not None and data_points_frame(val) != frame:
             raise ConfigError(f"val_data {config.val_data!r} holds points in the {data_points_frame(val)} frame, train_data "
                               f"{config.train_data!r} in the {frame} frame: validate on data of the training's frame")
-        plan = TrainPlan(config, train, val, resolve_pseudolabels(config, train, workspace), init, frame)  # type: ignore[arg-type]
+        plan = TrainPlan(config, train, val, resolve_pseudolabels(config, train, workspace), init, frame, init_step)  # type: ignore[arg-type]
         return Target(artifact, (ITEM,), plan, records=process_rank() == 0)
 
     @contextlib.contextmanager
@@ -299,7 +302,8 @@ class _Training:
         run_log = RunLog(self.metrics_path, self._tracker(model) if self.config.tracking.enabled else None)
         run_log.row({"kind": "start", "step": state.step, "effective_batch_size": self.batches.effective_batch,
                      "batch_size_per_device": self.config.batch_size_per_device, "world_size": self.ctx.world_size,
-                     "accumulation_steps": self.accumulation, "cpu_threads": torch.get_num_threads()})
+                     "accumulation_steps": self.accumulation, "cpu_threads": torch.get_num_threads(),
+                     **({"init_step": self.plan.init_step} if self.plan.init is not None else {})})
         return run_log
 
     def _wrapped(self, model: FlowModel) -> tuple[torch.nn.Module, DistributedDataParallel | None]:
