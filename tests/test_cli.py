@@ -340,3 +340,18 @@ def test_pipeline_dry_run_lists_its_steps_and_writes_nothing(tmp_path: Path) -> 
     assert lines[0].startswith("== synth demo: synth artifact ") and lines[0].endswith("(not made yet)")
     assert lines[1] == "== preprocess demo/train: after synth demo (its id is known once they are made)"
     assert lines[-1] == "# dry run, nothing done" and len(lines) == 8 and not store.exists()
+
+
+def test_a_stage_that_does_not_exist_and_an_unwritable_csv_are_errors_not_silence(tmp_path: Path) -> None:
+    """`artifacts --stage bogus` said "no artifacts" and `verify --stage bogus` exited 0; `compare --csv
+    /dev/null/x.csv` ended in FileExistsError."""
+    for command in ("artifacts", "verify", "status"):
+        result = run("--store", str(tmp_path / "store"), command, "--stage", "bogus")
+        assert result.exit_code == 2 and "'bogus' is not one of" in result.output, (command, result.output)
+    store = tmp_path / "store"
+    base = ["--store", str(store), "--data-manifest", str(REPO_MANIFEST)]
+    assert run(*base, "preprocess", "--dataset", "av2-sample", "--split", "val").exit_code == 0
+    assert run(*base, "eval", "--data", "av2-sample/val", "--subset", "all", "--set", "bev_pairs=0").exit_code == 0
+    (eval_id,) = [path.name for path in (store / "eval").iterdir()]
+    written = run(*base, "compare", eval_id, "--csv", "/dev/null/x.csv")
+    assert written.exit_code == 2 and written.output.startswith("error: --csv /dev/null/x.csv: cannot write there"), written.output

@@ -94,7 +94,7 @@ def test_a_split_name_cannot_escape_the_store_and_a_key_given_twice_is_refused(t
     escaping = tmp_path / "escape.yaml"
     escaping.write_text(yaml.safe_dump({"schema_version": 1, "datasets": {"tiny": {
         "kind": "synthetic", "generator": {"logs": {"../../../../../escaped-split": 1}}}}}))
-    with pytest.raises(ConfigError, match=r"split name\(s\) '../../../../../escaped-split': letters, digits"):
+    with pytest.raises(ConfigError, match=r"split name\(s\) '../../../../../escaped-split': ASCII letters \(a-z, A-Z\), digits"):
         load_datasets(escaping)
     for split in (".hidden", "a/b", "..", "x..y"):
         escaping.write_text(yaml.safe_dump({"schema_version": 1, "datasets": {"raw": {"kind": "av2-sensor", "root": ".", "splits": [split]}}}))

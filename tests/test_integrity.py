@@ -172,6 +172,40 @@ def test_settings_are_finite_numbers_not_booleans(key: str, value: object) -> No
         ModelConfig.model_validate({"voxel_size_m": float("inf")})
 
 
+@pytest.mark.parametrize(("section", "key", "value"), [("augment", "flip_p", True), ("augment", "jitter_sigma_m", float("nan")),
+                                                       ("schedule", "warmup_epochs", True), ("seflow", "chamfer", True)])
+def test_nested_settings_take_no_boolean_nor_non_finite_number_either(section: str, key: str, value: object) -> None:
+    """Round three: booleans passed in nested sections (augment.flip_p=true was 1.0) though the docs promised none."""
+    with pytest.raises(ConfigError, match=rf"key '{section}.{key}': .*(boolean|finite)"):
+        TrainConfig.build({**TINY_TRAIN, section: {key: value}}, "test")
+
+
+def test_unclear_answers_of_round_three_now_say_what_is_wrong() -> None:
+    """`--set augment=off` spoke of "number or text" (augment is a section); a warm-up longer than the run was taken
+    silently; a split 'ünï' was refused saying "letters" are allowed (only ASCII ones are); a run named with '|' or
+    a line break broke the report's and compare's tables."""
+    from deflow_pipeline.datasets import _DatasetEntry
+    from deflow_pipeline.evaluation.report import markdown_table
+
+    with pytest.raises(ConfigError, match="key 'augment': is a section of settings .*, not a boolean"):
+        TrainConfig.build({**TINY_TRAIN, "augment": False}, "test")
+    with pytest.raises(ConfigError, match="schedule.warmup_epochs 3 is not shorter than the run's epochs 3"):
+        TrainConfig.build({**TINY_TRAIN, "epochs": 3, "schedule": {"kind": "warmup_cosine", "warmup_epochs": 3}}, "test")
+    TrainConfig.build({**TINY_TRAIN, "epochs": 4, "schedule": {"kind": "warmup_cosine", "warmup_epochs": 3}}, "test")
+    with pytest.raises(ValueError, match="'ünï': ASCII letters"):
+        _DatasetEntry.model_validate({"kind": "av2-sensor", "root": "x", "splits": ["ünï"]})
+    table = markdown_table(["run", "EPE"], [["theirs|v2\nfinal", "0.1"]])
+    assert table.splitlines()[2] == "| theirs\\|v2 final | 0.1 |" and len(table.splitlines()) == 3
+
+
+def test_a_generators_logs_per_split_are_numbers_not_booleans() -> None:
+    from deflow_pipeline.synth.config import SynthConfig
+
+    with pytest.raises(ValueError, match="entry 'val' must be a number or text, not a boolean"):
+        SynthConfig.model_validate({"logs": {"val": True}})
+    assert SynthConfig.model_validate({"logs": {"val": 2}}).logs == {"val": 2}
+
+
 def test_a_checkpoint_is_never_written_with_non_finite_weights(tmp_path: Path) -> None:
     model = SceneFlowModel(ModelConfig(voxel_size_m=3.2, point_cloud_range_m=(-25.6, -25.6, -3.0, 25.6, 25.6, 3.0)))
     with torch.no_grad():

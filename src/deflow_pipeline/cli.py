@@ -517,7 +517,7 @@ def submit(
 
 @main.command()
 @click.argument("artifact_ids", nargs=-1)
-@click.option("--stage", help="Only artifacts of this stage.")
+@click.option("--stage", type=click.Choice(STAGE_NAMES), help="Only artifacts of this stage.")
 @click.option("--no-slurm", is_flag=True, help="Do not ask SLURM for the state of submitted jobs.")
 @click.pass_obj
 @_user_errors
@@ -543,7 +543,7 @@ def status(workspace: Workspace, artifact_ids: tuple[str, ...], stage: str | Non
 
 @main.command()
 @click.argument("artifact_ids", nargs=-1)
-@click.option("--stage", help="Only artifacts of this stage.")
+@click.option("--stage", type=click.Choice(STAGE_NAMES), help="Only artifacts of this stage.")
 @click.pass_obj
 @_user_errors
 def verify(workspace: Workspace, artifact_ids: tuple[str, ...], stage: str | None) -> None:
@@ -615,9 +615,10 @@ def compare(workspace: Workspace, eval_ids: tuple[str, ...], csv_path: Path | No
     from deflow_pipeline.evaluation.compare import compare_evaluations, comparison_markdown, write_comparison
 
     frame = compare_evaluations(eval_ids, workspace.store)
+    written = write_comparison(frame, csv_path) if csv_path is not None else None  # a bad path said before the table
     click.echo(comparison_markdown(frame))
-    if csv_path is not None:
-        click.echo(f"# written: {write_comparison(frame, csv_path)}")
+    if written is not None:
+        click.echo(f"# written: {written}")
 
 
 @main.command()
@@ -687,7 +688,7 @@ def export_osf_command(workspace: Workspace, data: str, out: Path, points_frame:
 
 
 @main.command()
-@click.option("--stage", help="Only artifacts of this stage.")
+@click.option("--stage", type=click.Choice(STAGE_NAMES), help="Only artifacts of this stage.")
 @click.pass_obj
 @_user_errors
 def artifacts(workspace: Workspace, stage: str | None) -> None:

@@ -54,8 +54,19 @@ class StrictModel(BaseModel):
     @classmethod
     def _no_booleans_for_numbers(cls, value: Any, info: ValidationInfo) -> Any:
         field = cls.model_fields.get(info.field_name or "")
-        if isinstance(value, bool) and field is not None and not _accepts_bool(field.annotation):
+        if field is None or _accepts_bool(field.annotation):
+            return value
+        if isinstance(value, bool):
+            if isinstance(field.annotation, type) and issubclass(field.annotation, BaseModel):  # YAML's off/no is false
+                raise ValueError("is a section of settings (a mapping of keys to values), not a boolean; e.g. "
+                                 f"{info.field_name}: {{{next(iter(field.annotation.model_fields))}: ...}}")
             raise ValueError("must be a number or text, not a boolean (true/false)")
+        # A mapping or list of numbers (a generator's logs per split, a range): its entries neither.
+        if typing.get_origin(field.annotation) in (dict, list, tuple):
+            entries = value.items() if isinstance(value, dict) else enumerate(value) if isinstance(value, (list, tuple)) else ()
+            for key, entry in entries:
+                if isinstance(entry, bool):
+                    raise ValueError(f"entry {key!r} must be a number or text, not a boolean (true/false)")
         return value
 
 
@@ -291,9 +302,9 @@ def format_validation_error(error: ValidationError, source: str, model: type[Bas
         elif problem["type"] == "missing":
             message = "required but not given"
         else:
-            message = _plain_enums(problem["msg"])
+            message = _plain_enums(problem["msg"]).removeprefix("Value error, ")
             # A check of the whole section (no key) would quote the whole config: its message names what is wrong.
             if "input" in problem and shown:
                 message += f" (got {problem['input']!r})"
-        lines.append(f"{source}: key '{key}': {message}" if shown else f"{source}: {message.removeprefix('Value error, ')}")
+        lines.append(f"{source}: key '{key}': {message}" if shown else f"{source}: {message}")
     return "\n".join(lines)

@@ -34,7 +34,7 @@ SYNTH_STAGE = "synth"
 DEFAULT_DATA_MANIFEST = Path("data_manifest.yaml")
 DATA_MANIFEST_ENV = "DEFLOW_DATA_MANIFEST"
 
-#: Log ids become file names: letters, digits, '.', '_' and '-', not starting with '.', so none can escape
+#: Log ids become file names: ASCII letters, digits, '.', '_' and '-', not starting with '.', so none can escape
 #: the output folder (``..``, ``/``) or hide in it.
 LOG_ID_PATTERN = SAFE_NAME_PATTERN
 
@@ -61,8 +61,8 @@ class _DatasetEntry(StrictModel):
         named = [*(self.splits or ()), *self.unlabelled_splits, *self.logs, *(self.generator.logs if self.generator else ())]
         unsafe = sorted({split for split in named if not SAFE_NAME_PATTERN.fullmatch(split) or ".." in split})
         if unsafe:
-            raise ValueError(f"split name(s) {', '.join(map(repr, unsafe))}: letters, digits, '.', '_' and '-' only, "
-                             "not starting with '.' (a split is a folder)")
+            raise ValueError(f"split name(s) {', '.join(map(repr, unsafe))}: ASCII letters (a-z, A-Z), digits, '.', '_' and "
+                             "'-' only, at most 128, not starting with '.' (a split is a folder)")
         if self.points_frame is not None and self.kind != "osf-h5":
             raise ValueError("'points_frame' is only for osf-h5 datasets (AV2 sweeps are in the ego frame)")
         if self.kind in ("av2-sensor", "osf-h5"):

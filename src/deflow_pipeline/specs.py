@@ -18,9 +18,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import Field, field_validator, model_validator
 
-from deflow_pipeline.config import StageConfig, content_hash
+from deflow_pipeline.config import StageConfig, StrictModel, content_hash
 from deflow_pipeline.datasets import Dataset
 from deflow_pipeline.errors import ConfigError, InputError
 from deflow_pipeline.model.config import AnyModelConfig, InvalidPoints, LossName, ModelConfig, WeightInit
@@ -121,10 +121,8 @@ def pseudolabel_spec(config: PseudolabelConfig, data: InputArtifact) -> Artifact
     )
 
 
-class SeFlowLossConfig(BaseModel):
+class SeFlowLossConfig(StrictModel):
     """SeFlow's loss: its four terms' weights (all 1 in the reference), the chamfer truncation, the dynamic gate."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
 
     chamfer: float = Field(1.0, ge=0)
     dynamic_chamfer: float = Field(1.0, ge=0)
@@ -228,6 +226,9 @@ class TrainConfig(StageConfig):
             raise ValueError("set val_every_steps or val_every_epochs, not both")
         if self.pseudolabels is not None and self.loss != "seflow":
             raise ValueError(f"pseudolabels are read by loss: seflow only (this config's loss is {self.loss})")
+        if self.schedule.kind == "warmup_cosine" and self.schedule.warmup_epochs >= self.epochs:
+            raise ValueError(f"schedule.warmup_epochs {self.schedule.warmup_epochs} is not shorter than the run's epochs "
+                             f"{self.epochs}: the rate would never reach learning_rate nor decay")
         return self
 
     def validates_after(self, steps_done: int, steps_per_epoch: int, total_steps: int) -> bool:

@@ -40,10 +40,15 @@ def comparison_markdown(frame: pd.DataFrame) -> str:
 
 
 def write_comparison(frame: pd.DataFrame, csv_path: Path) -> Path:
+    """The table as CSV at ``csv_path``; a path that cannot be written is a ConfigError naming it."""
+    from deflow_pipeline.errors import ConfigError
     from deflow_pipeline.store import atomic_path
 
-    with atomic_path(Path(csv_path)) as tmp:
-        frame.to_csv(tmp, index=False)
+    try:
+        with atomic_path(Path(csv_path)) as tmp:
+            frame.to_csv(tmp, index=False)
+    except OSError as error:
+        raise ConfigError(f"--csv {csv_path}: cannot write there ({error.strerror or error})") from None
     return Path(csv_path)
 
 

@@ -75,12 +75,15 @@ def curves_table(runs: list[RunCurve]) -> pd.DataFrame:
 
 def write_curves(runs: list[RunCurve], figure: Path, csv: Path | None = None) -> list[Path]:
     """The figure (and the table) of these runs; returns what was written."""
-    figure.parent.mkdir(parents=True, exist_ok=True)
-    written = [training_curves_figure(figure, [run.curve for run in runs])]
-    if csv is not None:
-        csv.parent.mkdir(parents=True, exist_ok=True)
-        curves_table(runs).to_csv(csv, index=False)
-        written.append(csv)
+    try:
+        figure.parent.mkdir(parents=True, exist_ok=True)
+        written = [training_curves_figure(figure, [run.curve for run in runs])]
+        if csv is not None:
+            csv.parent.mkdir(parents=True, exist_ok=True)
+            curves_table(runs).to_csv(csv, index=False)
+            written.append(csv)
+    except OSError as error:
+        raise ConfigError(f"{error.filename or figure}: cannot write there ({error.strerror or error})") from None
     return written
 
 

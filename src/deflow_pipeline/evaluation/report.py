@@ -66,10 +66,15 @@ def _number(value: Any, digits: int = 4) -> str:
     return "–" if value is None or (isinstance(value, float) and math.isnan(value)) else f"{value:.{digits}f}"
 
 
+def markdown_cell(text: str) -> str:
+    """A cell's text as one table cell: a '|' escaped, line breaks (a run or file may be named with them) as spaces."""
+    return " ".join(str(text).split()).replace("|", "\\|")
+
+
 def markdown_table(header: list[str], rows: list[list[str]]) -> str:
-    """A Markdown table (GitHub's pipe form)."""
-    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
-    return "\n".join(lines + ["| " + " | ".join(row) + " |" for row in rows])
+    """A Markdown table (GitHub's pipe form); every cell through :func:`markdown_cell`."""
+    lines = ["| " + " | ".join(map(markdown_cell, header)) + " |", "|" + "|".join("---" for _ in header) + "|"]
+    return "\n".join(lines + ["| " + " | ".join(map(markdown_cell, row)) + " |" for row in rows])
 
 
 def metrics_frame(summary: EvalSummary) -> pd.DataFrame:

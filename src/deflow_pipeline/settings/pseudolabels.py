@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
+
+from deflow_pipeline.config import StrictModel
 
 
-class DufomapSettings(BaseModel):
+class DufomapSettings(StrictModel):
     """DUFOMap's settings as the SeFlow reference (v1) gives them."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
 
     resolution_m: float = Field(0.2, gt=0, le=2, description="voxel edge (m): 0.2 as the SeFlow paper, 0.15 as the authors' code since September 2025")
     inflate_hits_m: float = Field(0.2, ge=0, le=2, description="d_s: hit inflation distance")
@@ -20,10 +20,8 @@ class DufomapSettings(BaseModel):
     cluster_max_distance_m: float = Field(0.2, gt=0, description="linking distance of DUFOMap's clustering")
 
 
-class ClusterSettings(BaseModel):
+class ClusterSettings(StrictModel):
     """HDBSCAN (the ``hdbscan`` package) on each sweep's dynamic points, as the SeFlow reference sets it."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
 
     min_cluster_size: int = Field(20, ge=2)
     cluster_selection_epsilon_m: float = Field(0.7, ge=0)

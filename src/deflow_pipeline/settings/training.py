@@ -6,7 +6,7 @@ from __future__ import annotations
 from enum import StrEnum
 from typing import Final, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
 
 from deflow_pipeline.config import StrictModel
 from deflow_pipeline.settings.metric_names import MetricName
@@ -27,10 +27,8 @@ LOWER_IS_BETTER: dict[str, bool] = {BUCKETED_METRIC: True, MetricName.EPE_3WAY: 
 BestMetric = Literal[MetricName.BUCKETED_DYNAMIC_NORMALIZED_EPE, MetricName.EPE_3WAY, MetricName.DYNAMIC_IOU]
 
 
-class AugmentConfig(BaseModel):
+class AugmentConfig(StrictModel):
     """The train config's ``augment:`` section (part of the train id only when something is on)."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
 
     height_p: float = Field(0.0, ge=0, le=1, description="probability of a random height shift per pair (authors': 0.8)")
     height_range_m: float = Field(0.5, gt=0, le=5, description="the shift is uniform in ±this (m)")
@@ -45,10 +43,8 @@ class AugmentConfig(BaseModel):
 ScheduleKind = Literal["constant", "warmup_cosine", "step"]
 
 
-class ScheduleConfig(BaseModel):
+class ScheduleConfig(StrictModel):
     """The train config's ``schedule:`` section (part of the train id only when ``kind`` is not constant)."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
 
     kind: ScheduleKind = Field("constant", description="constant | warmup_cosine | step")
     warmup_epochs: int = Field(1, ge=0, description="warmup_cosine: epochs of linear warmup")
