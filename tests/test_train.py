@@ -150,15 +150,16 @@ def test_killed_training_resumes_to_the_same_weights(reference, workspace: Path)
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("signal_number", [signal.SIGTERM, signal.SIGUSR1], ids=["SIGTERM", "SIGUSR1"])
+@pytest.mark.parametrize("signal_number", [signal.SIGTERM, signal.SIGUSR1, signal.SIGINT], ids=["SIGTERM", "SIGUSR1", "SIGINT"])
 def test_preemption_signal_saves_a_checkpoint_and_exits_75(reference, workspace: Path, signal_number: int) -> None:
     store = copy_store(workspace, f"preempted-{signal_number}")
     process = subprocess.Popen(cli(workspace, store), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     metrics = store / "train" / reference.artifact_id / "metrics.jsonl"
     wait_until(lambda: metrics.is_file() and metrics.read_text().count('"kind": "train"') >= 3, "3 logged steps", process)
     process.send_signal(signal_number)
-    process.communicate()
-    assert process.returncode == EXIT_INTERRUPTED
+    _, stderr = process.communicate()
+    assert process.returncode == EXIT_INTERRUPTED, stderr[-2000:]
+    assert "run the same command again to resume" in stderr and "Aborted!" not in stderr  # Ctrl-C ended as "Aborted!"
     step = read_checkpoint(metrics.parent / "checkpoints" / "last.pt")["training"]["step"]
     assert 3 <= step < 12
     finished = subprocess.run(cli(workspace, store), capture_output=True, text=True)

@@ -103,18 +103,21 @@ class LoopSetup:
 
 
 class StopFlag:
-    """Set by SIGTERM/SIGUSR1; the loop saves and stops at the next step boundary."""
+    """Set by SIGTERM/SIGUSR1 (a cluster's preemption) or SIGINT (Ctrl-C); the loop saves and stops at the next
+    step boundary and the command says how to resume (exit 75). A second Ctrl-C stops at once, as Python would."""
 
     def __init__(self) -> None:
         self.signal: int | None = None
         self._previous: dict[int, Any] = {}
 
     def __enter__(self) -> StopFlag:
-        for number in (signal.SIGTERM, signal.SIGUSR1):
+        for number in (signal.SIGTERM, signal.SIGUSR1, signal.SIGINT):
             self._previous[number] = signal.signal(number, self._handle)
         return self
 
     def _handle(self, number: int, frame: Any) -> None:
+        if number == signal.SIGINT and self.signal is not None:
+            raise KeyboardInterrupt
         self.signal = number
 
     def __exit__(self, *exc: Any) -> None:
