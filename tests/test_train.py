@@ -150,7 +150,8 @@ def test_killed_training_resumes_to_the_same_weights(reference, workspace: Path)
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("signal_number", [signal.SIGTERM, signal.SIGUSR1, signal.SIGINT], ids=["SIGTERM", "SIGUSR1", "SIGINT"])
+# SIGUSR1 (SLURM's warning before a time limit) is sent to a real job in tests/test_slurm.py.
+@pytest.mark.parametrize("signal_number", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])
 def test_preemption_signal_saves_a_checkpoint_and_exits_75(reference, workspace: Path, signal_number: int) -> None:
     store = copy_store(workspace, f"preempted-{signal_number}")
     process = subprocess.Popen(cli(workspace, store), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
