@@ -158,7 +158,7 @@ def resolve_pseudolabels(config: TrainConfig, train: InputArtifact, workspace: W
                               f"run `{command}` first (or give pseudolabels: <artifact id>)")
     else:
         if not ID_PREFIX.fullmatch(config.pseudolabels):
-            raise ConfigError(f"pseudolabels {config.pseudolabels!r}: give a pseudolabel artifact id (16 hex digits) or nothing")
+            raise ConfigError(f"pseudolabels {config.pseudolabels!r}: give a pseudolabel artifact id (or its first 4+ hex digits) or nothing")
         path = workspace.store.find("pseudolabel", config.pseudolabels)
     found = checked_input(path, workspace, command)
     if found.manifest.inputs.get("data") != train.id:

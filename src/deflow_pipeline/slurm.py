@@ -35,7 +35,7 @@ from pydantic import Field
 from deflow_pipeline.config import StageConfig, StrictModel, content_hash, read_yaml_mapping
 from deflow_pipeline.datasets import Shard
 from deflow_pipeline.errors import ConfigError, PipelineError
-from deflow_pipeline.kernel import Stage, open_target
+from deflow_pipeline.kernel import Stage, Target, open_target
 from deflow_pipeline.pipeline import pipeline_steps
 from deflow_pipeline.stages import get_stage, preflight
 from deflow_pipeline.store import Artifact, ArtifactStatus, atomic_write_text, utc_now
@@ -209,10 +209,7 @@ def submit(
         folder, stamp = _slurm_folder(artifact.path)
         submission = _distributed_jobs(stage, config, slurm, workspace, device, dry_run, after, folder, stamp, artifact.path, artifact.id)
     else:
-        logs = list(target.items)
-        shards = _shard_count(artifact, getattr(slurm, stage.name).shards)
-        todo = [index for index in range(shards)
-                if any(not artifact.item_is_done(log_id) for log_id in Shard(index, shards).select(logs))]
+        shards, todo = _shards_to_do(target, slurm, stage.name)
         manifest = artifact.read_manifest()
         if not todo and manifest is not None and manifest.status == ArtifactStatus.COMPLETE and stage.is_finalized(target, manifest):
             return Submission(stage.name, artifact.path, shards)
@@ -235,16 +232,21 @@ def _dry_run(stage: Stage[Any, Any], config: StageConfig, slurm: SlurmConfig, wo
             if all(artifact.item_is_done(item) for item in target.items):
                 return Submission(stage.name, artifact.path, 1, distributed=True, dry_run=True)
             return _distributed_jobs(stage, config, slurm, workspace, device, True, after, folder, stamp, artifact.path, artifact.id)
-        shards = _shard_count(artifact, getattr(slurm, stage.name).shards)
-        logs = list(target.items)
-        todo = [index for index in range(shards)
-                if any(not artifact.item_is_done(log_id) for log_id in Shard(index, shards).select(logs))]
+        shards, todo = _shards_to_do(target, slurm, stage.name)
         return _array_jobs(stage, config, slurm, workspace, True, after, folder, stamp, artifact.path, artifact.id, shards, todo)
     finally:
         if fresh:  # the artifact's folder, and its stage's and the store's if they are empty now
-            for folder in (artifact.path, artifact.path.parent, workspace.store.root):
-                if folder.is_dir() and not any(folder.iterdir()):
-                    folder.rmdir()
+            for made in (artifact.path, artifact.path.parent, workspace.store.root):
+                if made.is_dir() and not any(made.iterdir()):
+                    made.rmdir()
+
+
+def _shards_to_do(target: Target[Any], slurm: SlurmConfig, stage_name: str) -> tuple[int, list[int]]:
+    """The artifact's shard count (the first submission's, else the slurm section's) and the shards with a log
+    not done."""
+    artifact, logs = target.artifact, list(target.items)
+    shards = _shard_count(artifact, getattr(slurm, stage_name).shards)
+    return shards, [index for index in range(shards) if any(not artifact.item_is_done(log) for log in Shard(index, shards).select(logs))]
 
 
 def submit_deferred(
