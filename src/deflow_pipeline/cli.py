@@ -430,21 +430,14 @@ def pipeline(workspace: Workspace, config_path: Path, jobs: int, device: str, dr
     file's infer and eval sections name its training by the file, so a setting given here would part them; copy
     the file instead."""
     from deflow_pipeline.devices import check_device
-    from deflow_pipeline.pipeline import pipeline_steps
+    from deflow_pipeline.pipeline import pipeline_steps, planned_steps
 
     steps = pipeline_steps(config_path, workspace)
     for step in steps:  # every step's packages before the first runs: not a failure an hour in
         preflight(step.stage, step.config, step.key)
     if dry_run:
-        for step in steps:
-            try:
-                spec = artifact_spec(step.stage, step.config, workspace)
-            except ConfigError:  # its inputs are made by an earlier step
-                click.echo(f"== {step.key}: after {', '.join(step.needs)} (its id is known once they are made)")
-                continue
-            manifest = workspace.store.manifest(spec.stage, spec.artifact_id)
-            state = manifest.status if manifest is not None else "not made yet"
-            click.echo(f"== {step.key}: {spec.stage} artifact {spec.artifact_id} ({state})")
+        for line in planned_steps(steps, workspace):
+            click.echo(line)
         click.echo("# dry run, nothing done")
         return
     options = _run_options(announce=True)

@@ -25,7 +25,7 @@ from pathlib import Path
 
 from deflow_pipeline.config import StageConfig, read_yaml_mapping
 from deflow_pipeline.errors import ConfigError
-from deflow_pipeline.stages import STAGES, Upstream
+from deflow_pipeline.stages import STAGES, Upstream, artifact_spec
 from deflow_pipeline.workspace import Workspace
 
 #: The stages a pipeline file may have sections for, in the order they run (synth has none: its settings are
@@ -56,6 +56,20 @@ def pipeline_steps(path: Path, workspace: Workspace) -> list[PipelineStep]:
     return chain.steps
 
 
+def planned_steps(steps: list[PipelineStep], workspace: Workspace) -> list[str]:
+    """A line per step for a dry run: its artifact id and state where its inputs exist, else what it waits for."""
+    lines = []
+    for step in steps:
+        try:
+            spec = artifact_spec(step.stage, step.config, workspace)
+        except ConfigError:  # its inputs are made by an earlier step
+            lines.append(f"== {step.key}: after {', '.join(step.needs)} (its id is known once they are made)")
+            continue
+        manifest = workspace.store.manifest(spec.stage, spec.artifact_id)
+        lines.append(f"== {step.key}: {spec.stage} artifact {spec.artifact_id} ({manifest.status if manifest else 'not made yet'})")
+    return lines
+
+
 class _Chain:
     """Steps in the order they can run, one per (stage, config)."""
 
@@ -76,4 +90,4 @@ class _Chain:
         return key
 
 
-__all__ = ["PIPELINE_STAGES", "PipelineStep", "pipeline_steps"]
+__all__ = ["PIPELINE_STAGES", "PipelineStep", "pipeline_steps", "planned_steps"]
