@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from deflow_pipeline.contracts.checkpoint_header import read_checkpoint_header
 from deflow_pipeline.contracts.metrics_log import read_metrics
@@ -24,7 +25,7 @@ class TrainingProgress:
     step: int | None  # the steps last.pt holds (None: no last.pt yet)
     last_bytes: int
     best_metric: str
-    best: dict | None  # the validation best.pt was saved at
+    best: dict[str, Any] | None  # the validation best.pt was saved at
 
     @property
     def state(self) -> str:
