@@ -24,6 +24,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import pandas as pd  # noqa: E402
 
 from deflow_pipeline.contracts.metrics_log import read_metrics  # noqa: E402
+from deflow_pipeline.errors import ConfigError  # noqa: E402
 from deflow_pipeline.evaluation.comparison import (  # noqa: E402
     SeedSummary,
     better_verdict,
@@ -144,7 +145,10 @@ def _trained_only(config: EvalConfig, workspace: Workspace) -> tuple[EvalConfig,
     benchmark cut short by its budget is reported for what it holds, and says what it lacks)."""
     trained, untrained = [], []
     for reference in config.runs:
-        manifest = workspace.store.manifest("train", train_artifact_id(TrainConfig.load(Path(reference)), workspace))
+        try:
+            manifest = workspace.store.manifest("train", train_artifact_id(TrainConfig.load(Path(reference)), workspace))
+        except ConfigError:  # an input it needs is not made (the SeFlow run's pseudo-labels): not trained either
+            manifest = None
         (trained if manifest is not None and manifest.status == "complete" else untrained).append(reference)
     return config.model_copy(update={"runs": trained}), [Path(reference).stem for reference in untrained]
 
