@@ -318,8 +318,9 @@ def test_deltaflow_trains_infers_and_evaluates_on_windows_and_predict_gives_what
     rows = [row for row in read_metrics(tuned.artifact_path) if row["kind"] == "val"]
     assert [row["step"] for row in rows] == [0, 1]
     scored = next(run for run in evaluated.details["summary"].runs if run.name != "ego-motion")
-    for name, value in scored.official.items():
-        assert rows[0][name] == pytest.approx(value, rel=1e-6, abs=1e-9, nan_ok=True), name
+    for name, value in scored.official.items():  # metrics.jsonl holds an undefined value (NaN) as null
+        logged = float("nan") if rows[0][name] is None else rows[0][name]
+        assert logged == pytest.approx(value, rel=1e-6, abs=1e-9, nan_ok=True), name
     assert rows[0][BUCKETED_METRIC] == pytest.approx(scored.bucketed.mean_dynamic_normalized_epe, rel=1e-6)
     table = compare_evaluations([evaluated.artifact_id], workspace.store)
     assert list(table["run"]) == ["ego-motion", "deltaflow@best.pt"]
