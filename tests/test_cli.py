@@ -355,3 +355,18 @@ def test_a_stage_that_does_not_exist_and_an_unwritable_csv_are_errors_not_silenc
     (eval_id,) = [path.name for path in (store / "eval").iterdir()]
     written = run(*base, "compare", eval_id, "--csv", "/dev/null/x.csv")
     assert written.exit_code == 2 and written.output.startswith("error: --csv /dev/null/x.csv: cannot write there"), written.output
+
+
+def test_an_id_never_leads_out_of_the_store(tmp_path: Path) -> None:
+    """Round three: `view ../../s1/eval/<id>` wrote into another store and `compare` read any path."""
+    stores = {name: tmp_path / name for name in ("mine", "other")}
+    base = {name: ["--store", str(path), "--data-manifest", str(REPO_MANIFEST)] for name, path in stores.items()}
+    assert run(*base["other"], "preprocess", "--dataset", "av2-sample", "--split", "val").exit_code == 0
+    assert run(*base["other"], "eval", "--data", "av2-sample/val", "--subset", "all", "--set", "bev_pairs=0").exit_code == 0
+    (eval_id,) = [path.name for path in (stores["other"] / "eval").iterdir()]
+    before = sorted(path.relative_to(tmp_path) for path in tmp_path.rglob("*"))
+    escape = f"../../other/eval/{eval_id}"
+    for command in (["view", escape, "--pair", "0"], ["compare", escape], ["curves", escape]):
+        result = run(*base["mine"], *command)
+        assert result.exit_code == 2 and "not an artifact id" in result.output, (command, result.output)
+    assert sorted(path.relative_to(tmp_path) for path in tmp_path.rglob("*")) == before

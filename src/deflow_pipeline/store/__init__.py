@@ -126,7 +126,11 @@ class Store:
 
     def find(self, stage: str, artifact_id: str) -> Path:
         """The artifact of ``stage`` with this id, or with the one id that starts with it (4 hex digits or more, as
-        git takes a commit's); an unknown or ambiguous prefix is a ConfigError naming the candidates."""
+        git takes a commit's); an unknown or ambiguous prefix is a ConfigError naming the candidates. Anything else
+        (a path: ``../../other/eval/<id>``) is refused: an id never leads out of this store."""
+        if not ID_PREFIX.fullmatch(str(artifact_id)):
+            raise ConfigError(f"{stage} id {str(artifact_id)[:80]!r}: not an artifact id (16 hex digits, or 4 or more of its "
+                              f"first) of store {self.root}; a path names no artifact here")
         path = self.root / stage / artifact_id
         if (path / "manifest.json").is_file():
             return path
