@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 import os
 import re
 from pathlib import Path
 
+import omegaconf  # the dev extra: to write checkpoints as the authors' trainer does
 import pytest
 import torch
 from click.testing import CliRunner
@@ -144,3 +147,66 @@ def test_a_checkpoint_holding_code_is_refused_without_advice_to_load_it_unsafely
         with pytest.raises(InputError) as error:
             reader(path)
         assert "never unpickled here" in str(error.value) and "weights_only" not in str(error.value)
+
+
+@dataclasses.dataclass
+class TheirStructuredConfig:
+    """A structured config: its pickle names this class, which is never imported by the reader."""
+
+    lr: float = 1e-3
+
+
+def lightning_file(path: Path, state: dict, cfg: object, hyper_parameters: object | None = None) -> None:
+    """A checkpoint as the authors' trainer writes it: Lightning 2.0's top level (reference-state-dict-deltaflow.md
+    §6), ``hyper_parameters['cfg']`` an omegaconf DictConfig, the callbacks' and optimizer's tensors beside it."""
+    torch.save({
+        "epoch": 14, "global_step": 1000, "pytorch-lightning_version": "2.0.1", "state_dict": state,
+        "loops": {"fit_loop": {"state_dict": {}, "epoch_progress": {"total": {"ready": 15, "completed": 14}}}},
+        "callbacks": {"ModelCheckpoint{'monitor': 'val/Dynamic/Mean', 'mode': 'min'}": {
+            "monitor": "val/Dynamic/Mean", "best_model_score": torch.tensor(0.21), "best_model_path": "/their/ckpt/best.ckpt",
+            "best_k_models": {"/their/ckpt/best.ckpt": torch.tensor(0.21)}}},
+        "optimizer_states": [{"state": {0: {"step": torch.tensor(1000.0), "exp_avg": torch.zeros(3)}},
+                              "param_groups": [{"lr": 2e-4, "betas": (0.9, 0.999), "params": [0]}]}],
+        "lr_schedulers": [], "hparams_name": "kwargs",
+        "hyper_parameters": hyper_parameters if hyper_parameters is not None else {"cfg": cfg, "eval": False},
+    }, path)
+
+
+def test_a_checkpoint_their_lightning_trainer_wrote_imports_with_its_omegaconf_config(tmp_path: Path) -> None:
+    """Their trainer saves the Hydra config as an omegaconf DictConfig, with interpolations such as
+    ``voxel_size: ${voxel_size}``: it is read as plain data (omegaconf is never run) and its settings used."""
+    state = lightning_state(documented_layout("gru"), seed=5)
+    cfg = omegaconf.OmegaConf.create({
+        "voxel_size": [0.4, 0.4, 6], "point_cloud_range": [-51.2, -51.2, -3, 51.2, 51.2, 3], "lr": 2e-4, "output": "deflow-0",
+        "model": {"name": "deflow", "target": {"_target_": "src.models.DeFlow", "voxel_size": "${voxel_size}",
+                                               "point_cloud_range": "${point_cloud_range}", "num_iters": 2,
+                                               "grid_feature_size": [256, 256], "decoder_option": "gru"}},
+    })
+    omegaconf.OmegaConf.set_struct(cfg, True)
+    lightning_file(tmp_path / "theirs.ckpt", state, cfg)
+    result = CliRunner().invoke(main, ["import-checkpoint", str(tmp_path / "theirs.ckpt"), "-o", str(tmp_path / "ours.pt"), "--points-frame", "up_lidar"])
+    assert result.exit_code == 0, result.output
+    model, payload = load_model(tmp_path / "ours.pt")
+    assert payload["model_config"]["voxel_size_m"] == 0.4 and payload["model_config"]["gru_iterations"] == 2  # through ${...}
+    for their_key, our_key in authors_key_map("gru").items():
+        torch.testing.assert_close(model.state_dict()[our_key].reshape(state[f"model.{their_key}"].shape), state[f"model.{their_key}"])
+
+
+def test_a_crafted_lightning_checkpoint_is_one_line_naming_what_is_wrong(tmp_path: Path) -> None:
+    state = lightning_state(documented_layout("gru"))
+    cases = {
+        "not a tensor": ({**state, "model.head.decoder.0.bias": "text"}, {"voxel_size": [0.2, 0.2, 6]}),
+        "voxel_size is 'abc', not 3 numbers": (state, {"voxel_size": "abc"}),
+        "model.target.num_iters is 'four', not a whole number": (state, {"model": {"target": {"num_iters": "four"}}}),
+        "point_cloud_range is [None, None, None, None, None, None], not 6 numbers": (state, {"point_cloud_range": [None] * 6}),
+        "model.target.voxel_size is '${nowhere}', not 3 numbers": (state, omegaconf.OmegaConf.create({"model": {"target": {"voxel_size": "${nowhere}"}}})),
+        "first: test_checkpoints.TheirStructuredConfig": (state, omegaconf.OmegaConf.structured(TheirStructuredConfig)),
+        "nests deeper than 64 levels": (state, functools.reduce(lambda inner, _: {"a": inner}, range(100), {})),
+    }
+    for number, (message, (tensors, cfg)) in enumerate(cases.items()):
+        path = tmp_path / f"crafted{number}.ckpt"
+        lightning_file(path, tensors, cfg)
+        result = CliRunner().invoke(main, ["import-checkpoint", str(path), "-o", str(tmp_path / "x.pt"), "--points-frame", "ego"])
+        assert result.exit_code == 2 and message in result.output and str(path) in result.output, (message, result.output)
+        assert len(result.output.strip().splitlines()) == 1 and "Traceback" not in result.output
+        assert not (tmp_path / "x.pt").exists()

@@ -6,6 +6,7 @@ say which file (or config key) is wrong and what is wrong with it. Anything else
 
 from __future__ import annotations
 
+import reprlib
 from pathlib import Path
 
 
@@ -29,3 +30,13 @@ class InputError(PipelineError):
         self.path = Path(path)
         self.problem = problem
         super().__init__(f"{self.path}: {problem}")
+
+
+def brief(value: object, limit: int = 80) -> str:
+    """``repr(value)`` cut to ``limit`` characters: an error names a bad value, never prints a huge one whole (a
+    YAML alias bomb, a crafted checkpoint)."""
+    shortener = reprlib.Repr()  # keyword arguments only from Python 3.12
+    shortener.maxlevel, shortener.maxdict, shortener.maxlist, shortener.maxtuple, shortener.maxset = 3, 6, 6, 6, 6
+    shortener.maxstring = shortener.maxother = limit
+    text = shortener.repr(value)  # never the whole repr first: that alone may take gigabytes
+    return text if len(text) <= limit else f"{text[:limit]}…"

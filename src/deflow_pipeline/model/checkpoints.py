@@ -15,6 +15,7 @@ while older releases and this project use the ego frame.
 from __future__ import annotations
 
 import pickle
+import re
 import shutil
 from pathlib import Path
 from typing import Any, Literal
@@ -24,9 +25,10 @@ from pydantic import ValidationError
 
 from deflow_pipeline.config import format_validation_error
 from deflow_pipeline.contracts.checkpoint_header import CHECKPOINT_FORMAT, CHECKPOINT_FORMAT_VERSION, require_our_format
-from deflow_pipeline.errors import InputError, PipelineError
+from deflow_pipeline.errors import InputError, PipelineError, brief
 from deflow_pipeline.model.config import DeltaFlowConfig, ModelConfig, parse_model_config
 from deflow_pipeline.model.deflow import SceneFlowModel
+from deflow_pipeline.model.lightning_checkpoint import CheckpointStructureError, load_lightning_checkpoint
 from deflow_pipeline.model.minkunet import MINKUNET_LAYERS, MINKUNET_PLANES
 from deflow_pipeline.model.registry import FlowModel, build_model
 from deflow_pipeline.store import DiskFullError, atomic_path, require_free_space
@@ -70,15 +72,20 @@ def make_checkpoint(
     }
 
 
-def _safe_load(path: Path) -> Any:
-    """``torch.load`` with ``weights_only=True`` (tensors and plain data only), its errors as one line. A file
-    that holds other objects is refused as such, without torch's own advice to load it unsafely: a checkpoint
-    from elsewhere that needs code to be run is exactly what must not be loaded."""
+def _safe_load(path: Path, authors: bool = False) -> Any:
+    """``torch.load`` with ``weights_only=True`` (tensors and plain data only; for the authors' files also
+    omegaconf's containers, read as plain data), its errors as one line. A file that holds other objects is
+    refused as such, without torch's own advice to load it unsafely: a checkpoint from elsewhere that needs code
+    to be run is exactly what must not be loaded."""
     try:
-        return torch.load(path, map_location="cpu", weights_only=True)
-    except pickle.UnpicklingError:
-        raise InputError(path, "not a checkpoint this project reads: it holds objects beyond tensors and plain data, "
-                               "which are never unpickled here (they could run code)") from None
+        return load_lightning_checkpoint(path) if authors else torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as error:
+        named = re.search(r"GLOBAL (\S+)|unrecognized function (\S+)|but got (<[^>]+>)", str(error))
+        first = f" (first: {next(g for g in named.groups() if g)})" if named else ""
+        raise InputError(path, "not a checkpoint this project reads: it holds objects beyond tensors and plain data"
+                               f"{first}, which are never unpickled here (they could run code)") from None
+    except CheckpointStructureError as error:
+        raise InputError(path, f"not a checkpoint this project reads: {error}") from None
     except Exception as error:  # torch raises many types for bad files; all mean "not a checkpoint we read"
         raise InputError(path, f"not a readable checkpoint ({type(error).__name__}: {str(error)[:200]})") from None
 
@@ -148,26 +155,61 @@ def authors_key_map(decoder: Literal["gru", "linear"]) -> dict[str, str]:
     return mapping
 
 
+def _numbers(path: Path, key: str, value: Any, length: int | None = None) -> list[float]:
+    """A stored setting that must be a list of numbers, else one line naming it (a crafted file's text or nesting
+    would otherwise surface as torch's or Python's ValueError/TypeError)."""
+    if (not isinstance(value, (list, tuple)) or (length is not None and len(value) != length)
+            or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value)):
+        count = f"{length} numbers" if length else "a list of numbers"
+        raise InputError(path, f"hyper_parameters.cfg: {key} is {brief(value)}, not {count}")
+    return [float(v) for v in value]
+
+
+def _integer(path: Path, key: str, value: Any) -> int:
+    if not isinstance(value, int) or isinstance(value, bool):
+        raise InputError(path, f"hyper_parameters.cfg: {key} is {brief(value)}, not a whole number")
+    return value
+
+
+def _section(value: Any, key: str) -> dict[str, Any]:
+    section = value.get(key) if isinstance(value, dict) else None
+    return section if isinstance(section, dict) else {}
+
+
 def _their_config(hyper_parameters: Any, path: Path) -> dict[str, Any]:
     """Model settings from ``hyper_parameters.cfg`` where present (voxel size, range, iterations)."""
     settings: dict[str, Any] = {}
-    cfg = hyper_parameters.get("cfg") if isinstance(hyper_parameters, dict) else None
-    if not isinstance(cfg, dict):
-        return settings
-    model_cfg = cfg.get("model", {}) if isinstance(cfg.get("model"), dict) else {}
-    target = model_cfg.get("target", {}) if isinstance(model_cfg.get("target"), dict) else {}
+    cfg = _section(hyper_parameters, "cfg")
+    target = _section(_section(cfg, "model"), "target")
+    voxel_key = "model.target.voxel_size" if "voxel_size" in target else "voxel_size"
+    range_key = "model.target.point_cloud_range" if "point_cloud_range" in target else "point_cloud_range"
     voxel = target.get("voxel_size", cfg.get("voxel_size"))
     grid_range = target.get("point_cloud_range", cfg.get("point_cloud_range"))
     if voxel is not None:
-        voxel = [float(v) for v in voxel]
+        voxel = _numbers(path, voxel_key, voxel, 3)
         if voxel[0] != voxel[1]:
             raise InputError(path, f"non-square pillars {voxel[:2]} are not supported")
         settings["voxel_size_m"] = voxel[0]
     if grid_range is not None:
-        settings["point_cloud_range_m"] = tuple(float(v) for v in grid_range)
+        settings["point_cloud_range_m"] = tuple(_numbers(path, range_key, grid_range, 6))
     if "num_iters" in target:
-        settings["gru_iterations"] = int(target["num_iters"])
+        settings["gru_iterations"] = _integer(path, "model.target.num_iters", target["num_iters"])
     return settings
+
+
+def _their_model_tensors(path: Path, raw: Any) -> dict[str, torch.Tensor]:
+    """Their ``state_dict``'s ``model.`` entries without the prefix, each a tensor, else one line."""
+    if not isinstance(raw, dict) or not isinstance(raw.get("state_dict"), dict):
+        raise InputError(path, "not a PyTorch Lightning checkpoint: no 'state_dict'")
+    theirs = {key.removeprefix("model."): value for key, value in raw["state_dict"].items()
+              if isinstance(key, str) and key.startswith("model.")}
+    if not theirs:
+        raise InputError(path, "no 'model.'-prefixed keys in its state_dict")
+    not_tensors = [key for key, value in theirs.items() if not torch.is_tensor(value)]
+    if not_tensors:
+        raise InputError(path, f"state_dict entry model.{not_tensors[0]} is {brief(theirs[not_tensors[0]], 40)}, not a tensor "
+                               f"({len(not_tensors)} such)")
+    return theirs
 
 
 def import_authors_checkpoint(path: Path, points_frame: PointsFrame) -> dict[str, Any]:
@@ -179,12 +221,8 @@ def import_authors_checkpoint(path: Path, points_frame: PointsFrame) -> dict[str
     path = Path(path)
     if not path.is_file():
         raise InputError(path, "checkpoint not found")
-    raw = _safe_load(path)
-    if not isinstance(raw, dict) or not isinstance(raw.get("state_dict"), dict):
-        raise InputError(path, "not a PyTorch Lightning checkpoint: no 'state_dict'")
-    theirs = {key.removeprefix("model."): value for key, value in raw["state_dict"].items() if key.startswith("model.")}
-    if not theirs:
-        raise InputError(path, "no 'model.'-prefixed keys in its state_dict")
+    raw = _safe_load(path, authors=True)
+    theirs = _their_model_tensors(path, raw)
     if any(key.startswith("pc2voxel.") for key in theirs):
         return _import_deltaflow(path, raw, theirs, points_frame)
     decoder: Literal["gru", "linear"] = "gru" if any(key.startswith("head.gru.") for key in theirs) else "linear"
@@ -224,29 +262,28 @@ def import_authors_checkpoint(path: Path, points_frame: PointsFrame) -> dict[str
 def _deltaflow_config(hyper_parameters: Any, theirs: dict[str, Any], path: Path) -> DeltaFlowConfig:
     """DeltaFlow's settings from ``hyper_parameters['cfg']['model']['target']`` (their key sheet §6); the head
     from the keys (a GRU or the point head). Settings not stored are the leaderboard model's."""
-    cfg = hyper_parameters.get("cfg") if isinstance(hyper_parameters, dict) else None
-    model_cfg = cfg.get("model") if isinstance(cfg, dict) else None
-    target = model_cfg.get("target") if isinstance(model_cfg, dict) else None
-    target = target if isinstance(target, dict) else {}
+    target = _section(_section(_section(hyper_parameters, "cfg"), "model"), "target")
     settings: dict[str, Any] = {"name": "deltaflow", "decoder": "gru" if any(k.startswith("flowdecoder.gru.") for k in theirs) else "point"}
     if "voxel_size" in target:
-        voxel = [float(v) for v in target["voxel_size"]]
+        voxel = _numbers(path, "model.target.voxel_size", target["voxel_size"], 3)
         if len(set(voxel)) != 1:
             raise InputError(path, f"voxel size {voxel}: DeltaFlow here takes cubic voxels")
         settings["voxel_size_m"] = voxel[0]
     if "point_cloud_range" in target:
-        settings["point_cloud_range_m"] = tuple(float(v) for v in target["point_cloud_range"])
+        settings["point_cloud_range_m"] = tuple(_numbers(path, "model.target.point_cloud_range", target["point_cloud_range"], 6))
     for theirs_key, ours in (("num_frames", "num_frames"), ("decay_factor", "decay_factor")):
         if theirs_key in target:
             settings[ours] = target[theirs_key]
     planes, layers = target.get("planes"), target.get("num_layer")
-    if planes is not None and tuple(planes) != MINKUNET_PLANES:
+    planes = None if planes is None else tuple(int(v) for v in _numbers(path, "model.target.planes", planes))
+    layers = None if layers is None else tuple(int(v) for v in _numbers(path, "model.target.num_layer", layers))
+    if planes is not None and planes != MINKUNET_PLANES:
         raise InputError(path, f"backbone planes {list(planes)}: this project builds {list(MINKUNET_PLANES)}")
     if layers is not None:
         known = {tuple(v): name for name, v in MINKUNET_LAYERS.items()}
-        if tuple(layers) not in known:
+        if layers not in known:
             raise InputError(path, f"backbone num_layer {list(layers)}: known are {sorted(map(list, known))}")
-        settings["backbone"] = known[tuple(layers)]
+        settings["backbone"] = known[layers]
     try:
         return DeltaFlowConfig.model_validate(settings)
     except ValidationError as error:

@@ -1,0 +1,129 @@
+"""Reading the authors' Lightning ``.ckpt`` files without running code.
+
+Their trainer (OpenSceneFlow, Lightning 2.0) saves ``hyper_parameters['cfg']`` as an omegaconf ``DictConfig``: a
+tree of ``DictConfig``/``ListConfig`` containers and value nodes, each pickled as its class plus a state dict
+(``_content`` for a container, ``_val`` for a value) and metadata that names types (``typing.Any``,
+``builtins.dict``). ``torch.load(..., weights_only=True)`` refuses those classes, and loading with
+``weights_only=False`` would run whatever a downloaded file names. Here the omegaconf names are allowlisted for
+the one load, bound to inert stand-ins of this module (omegaconf itself is never imported, so it need not be
+installed): they only receive their state, which is then turned into plain dicts, lists and values. Any other
+class still ends the load with torch's refusal.
+"""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+from typing import Any
+
+import torch
+
+#: omegaconf's pickled classes (2.0 to 2.3): containers, value nodes and their metadata records.
+_OMEGACONF_CLASSES = (
+    "omegaconf.dictconfig.DictConfig", "omegaconf.listconfig.ListConfig",
+    "omegaconf.base.Metadata", "omegaconf.base.ContainerMetadata",
+    "omegaconf.nodes.AnyNode", "omegaconf.nodes.StringNode", "omegaconf.nodes.IntegerNode",
+    "omegaconf.nodes.FloatNode", "omegaconf.nodes.BooleanNode", "omegaconf.nodes.BytesNode",
+)
+#: The types omegaconf's metadata names (``ref_type``, ``object_type``, ``key_type``, ``element_type``).
+_TYPE_NAMES = ("typing.Any", "builtins.dict", "builtins.list", "builtins.str", "builtins.int", "builtins.float",
+               "builtins.bool", "builtins.bytes", "builtins.object")
+#: A whole interpolation naming another key, e.g. ``${voxel_size}`` (resolvers such as ``${oc.env:X}`` are not).
+_INTERPOLATION = re.compile(r"^\$\{([A-Za-z_][A-Za-z0-9_]*(?:\.[A-Za-z0-9_]+)*)\}$")
+_MAX_DEPTH = 64  # a config nests a few levels; a crafted file nesting deeper is refused, not a RecursionError
+
+
+class _OmegaNode:
+    """Stands for a pickled omegaconf object: keeps its state, runs nothing."""
+
+    state: dict[str, Any]
+
+    def __setstate__(self, state: Any) -> None:
+        self.state = state if isinstance(state, dict) else {}
+
+
+class _TypeName:
+    """Stands for a type named in omegaconf's metadata."""
+
+    def __init__(self, name: str) -> None:
+        self.name = name
+
+
+def _empty_mapping(*_args: Any) -> dict[str, Any]:
+    """Stands for ``collections.defaultdict`` (omegaconf's resolver cache, always empty in a saved file)."""
+    return {}
+
+
+class CheckpointStructureError(ValueError):
+    """A checkpoint's omegaconf tree is deeper than any config (a crafted file)."""
+
+
+def _plain(value: Any, depth: int = 0) -> Any:
+    if depth > _MAX_DEPTH:
+        raise CheckpointStructureError(f"its config nests deeper than {_MAX_DEPTH} levels")
+    if isinstance(value, _OmegaNode):
+        if "_content" in value.state:  # a container: a dict or list of nodes, or None / "???" / an interpolation
+            return _plain(value.state["_content"], depth + 1)
+        return _plain(value.state.get("_val"), depth + 1)
+    if isinstance(value, _TypeName):
+        return value.name
+    if isinstance(value, dict):
+        return {key: _plain(item, depth + 1) for key, item in value.items()}
+    if isinstance(value, (list, tuple)):
+        return type(value)(_plain(item, depth + 1) for item in value)
+    return value
+
+
+def _lookup(root: Any, dotted: str) -> tuple[bool, Any]:
+    node = root
+    for part in dotted.split("."):
+        if isinstance(node, dict) and part in node:
+            node = node[part]
+        elif isinstance(node, list) and part.isdigit() and int(part) < len(node):
+            node = node[int(part)]
+        else:
+            return False, None
+    return True, node
+
+
+def _resolve(value: Any, root: Any, depth: int = 0) -> Any:
+    """Replace each whole-value ``${a.b}`` by the value at ``a.b`` of ``root`` (chains followed, a cycle or a
+    missing key left as the text it is)."""
+    if depth > _MAX_DEPTH:
+        return value
+    if isinstance(value, dict):
+        return {key: _resolve(item, root, depth + 1) for key, item in value.items()}
+    if isinstance(value, list):
+        return [_resolve(item, root, depth + 1) for item in value]
+    if isinstance(value, str) and (match := _INTERPOLATION.match(value)):
+        found, target = _lookup(root, match.group(1))
+        return _resolve(target, root, depth + 1) if found else value
+    return value
+
+
+def _omegaconf_roots_resolved(payload: Any, depth: int = 0) -> Any:
+    """Plain data for every omegaconf tree in ``payload``, each resolved against its own root."""
+    if depth > _MAX_DEPTH:
+        raise CheckpointStructureError(f"it nests deeper than {_MAX_DEPTH} levels")
+    if isinstance(payload, _OmegaNode):
+        tree = _plain(payload)
+        return _resolve(tree, tree)
+    if isinstance(payload, dict):
+        return {key: _omegaconf_roots_resolved(item, depth + 1) for key, item in payload.items()}
+    if isinstance(payload, (list, tuple)):
+        return type(payload)(_omegaconf_roots_resolved(item, depth + 1) for item in payload)
+    return payload
+
+
+def load_lightning_checkpoint(path: Path) -> Any:
+    """``torch.load(path, weights_only=True)`` admitting omegaconf's containers as plain data. Raises what
+    ``torch.load`` raises (``pickle.UnpicklingError`` for any other class) and :class:`CheckpointStructureError`."""
+    allowed: list[Any] = [(_OmegaNode, name) for name in _OMEGACONF_CLASSES]
+    allowed += [(_TypeName(name), name) for name in _TYPE_NAMES]
+    allowed.append((_empty_mapping, "collections.defaultdict"))
+    with torch.serialization.safe_globals(allowed):
+        raw = torch.load(path, map_location="cpu", weights_only=True)
+    return _omegaconf_roots_resolved(raw)
+
+
+__all__ = ["CheckpointStructureError", "load_lightning_checkpoint"]
