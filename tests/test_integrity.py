@@ -41,7 +41,7 @@ from deflow_pipeline.stages.infer import infer
 from deflow_pipeline.stages.preprocess import preprocess
 from deflow_pipeline.stages.synth import synth
 from deflow_pipeline.stages.train import _worker_count, train
-from deflow_pipeline.store import Store, file_sha256
+from deflow_pipeline.store import ItemStatus, Store, file_sha256
 from deflow_pipeline.synth.tiled import materialize
 from deflow_pipeline.workspace import Workspace
 
@@ -145,6 +145,83 @@ def test_verify_finds_damage_the_cheap_check_cannot_see(pairs: tuple[Workspace, 
 
 
 @pytest.mark.slow
+def test_a_symbolic_link_in_an_artifact_is_never_followed_out_of_it(pairs: tuple[Workspace, Path], tmp_path: Path) -> None:
+    """Round three: a symlinked data file was trusted and `verify` said ok; a symlinked submission/ folder was
+    deleted and rewritten by `infer --force` (a file of the folder it pointed to was lost)."""
+    workspace, artifact = pairs
+    store = ["--store", str(workspace.store.root), "--data-manifest", str(workspace.data_manifest)]
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    shutil.move(artifact / "data" / "log-a.h5", elsewhere / "log-a.h5")  # the same bytes, outside the artifact
+    (artifact / "data" / "log-a.h5").symlink_to(elsewhere / "log-a.h5")
+    found = CliRunner().invoke(main, [*store, "verify", artifact.name])
+    assert found.exit_code == 1 and "log-a.h5: a symbolic link (to " in found.output and "never followed out of it" in found.output
+    with pytest.raises(PipelineError, match="a symbolic link"):
+        resolve_data(artifact.name, workspace)  # what train, infer and eval read
+    refused = CliRunner().invoke(main, [*store, "preprocess", "--dataset", "synthetic", "--split", "val", "--force"])
+    assert refused.exit_code == 2 and "a symbolic link" in refused.output and "nothing was written" in refused.output
+    assert (elsewhere / "log-a.h5").is_file() and (artifact / "data" / "log-a.h5").is_symlink()
+    (artifact / "data" / "log-a.h5").unlink()
+    assert preprocess(CONFIG, workspace).processed == ("log-a",)
+
+    first = infer(InferConfig(data=artifact.name, checkpoint="ego-motion"), workspace, CPU)
+    assert first.status == "complete" and (first.artifact_path / "submission" / "log-a").is_dir()
+    shutil.move(first.artifact_path / "submission", elsewhere / "submission")
+    (elsewhere / "submission" / "log-a" / "precious.txt").write_text("not the pipeline's")
+    (first.artifact_path / "submission").symlink_to(elsewhere / "submission")
+    with pytest.raises(PipelineError, match="submission: a symbolic link"):
+        infer(InferConfig(data=artifact.name, checkpoint="ego-motion"), workspace, RunOptions(device="cpu", force=True))
+    assert (elsewhere / "submission" / "log-a" / "precious.txt").read_text() == "not the pipeline's"
+
+
+def _store_points_outside(h5_path: Path, kind: str, outside: Path) -> None:
+    """Replace the first group's points by the same numbers read from another file, as ``kind`` does."""
+    import hdf5plugin  # noqa: F401  (the pairs' codec)
+
+    with h5py.File(h5_path, "r+") as handle:
+        group = handle[sorted(handle.keys(), key=int)[0]]
+        points = group["points"][()]
+        del group["points"]
+        if kind == "external storage":
+            outside.write_bytes(points.tobytes())
+            group.create_dataset("points", shape=points.shape, dtype=points.dtype, external=[(str(outside), 0, points.nbytes)])
+            return
+        if kind == "soft link":  # to another sweep's points in the same file
+            group["points"] = h5py.SoftLink(f"/{sorted(handle.keys(), key=int)[1]}/points")
+            return
+        with h5py.File(outside, "w") as other:
+            other.create_dataset("points", data=points)
+        if kind == "external link":
+            group["points"] = h5py.ExternalLink(str(outside), "/points")
+        else:
+            layout = h5py.VirtualLayout(shape=points.shape, dtype=points.dtype)
+            layout[:] = h5py.VirtualSource(str(outside), "points", shape=points.shape)
+            group.create_virtual_dataset("points", layout)
+
+
+@pytest.mark.parametrize("kind", ["external link", "virtual dataset", "external storage", "soft link"])
+def test_a_store_file_that_reads_data_from_another_file_is_refused(pairs: tuple[Workspace, Path], tmp_path: Path, kind: str) -> None:
+    """Round three: a pairs file given an external link or a virtual dataset, its record re-signed, made infer and
+    eval read a file outside the store (their numbers changed under the same id) and `verify` said ok."""
+    workspace, artifact = pairs
+    _store_points_outside(artifact / "data" / "log-a.h5", kind, tmp_path / "outside.bin")
+    stored = workspace.store.existing(artifact)
+    record = stored.read_item("log-a")
+    assert record is not None
+    stored.write_item("log-a", ItemStatus.DONE, files=[artifact / entry.path for entry in record.files], details=record.details)
+    with stored.lock():
+        assert stored.update_manifest(["log-a", "log-b"]).status == "complete"  # re-signed: the hashes vouch for it
+    said = {"external link": "is an external link to", "virtual dataset": "is a virtual dataset over",
+            "external storage": "keeps its data in the external file", "soft link": "is a soft link to"}[kind]
+    with pytest.raises(InputError, match=rf"log-a.h5: /\d+/points {said} .*never a link out of the file"):
+        next(iter_pairs(artifact / "data" / "log-a.h5"))
+    run = infer(InferConfig(data=artifact.name, checkpoint="ego-motion"), workspace, CPU)
+    assert list(run.failed) == ["log-a"] and "never a link out of the file" in run.failed["log-a"], run.failed
+    store = ["--store", str(workspace.store.root), "--data-manifest", str(workspace.data_manifest)]
+    found = CliRunner().invoke(main, [*store, "verify", artifact.name])
+    assert found.exit_code == 1 and "1 damaged file(s)" in found.output and "log-a.h5: /" in found.output and said in found.output, found.output
+
+
 def test_a_damaged_checkpoint_is_refused_and_retrained(mini: Path) -> None:
     workspace = mini_workspace(mini, "damaged-checkpoint")
     config = TrainConfig.model_validate(TINY_TRAIN)

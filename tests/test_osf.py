@@ -275,3 +275,21 @@ def test_the_points_frame_is_the_files_or_declared_and_empty_groups_are_skipped(
     declared = Workspace.at(Store(tmp_path / "store"), _osf_manifest(tmp_path, root, "points_frame: up_lidar"))
     again = preprocess(PreprocessConfig(dataset="osf", split="val"), declared)
     assert again.status == "complete" and again.artifact_id != run.artifact_id  # the declaration is part of the id
+
+
+def test_their_file_with_a_link_to_another_file_is_refused_before_it_is_read(exported: dict[str, Path], tmp_path: Path) -> None:
+    """A file from elsewhere that reads its lidar from a third file through an external link: refused, one line."""
+    import shutil
+
+    root = tmp_path / "theirs"
+    shutil.copytree(exported["up_lidar"], root / "val")
+    (path,) = sorted((root / "val").glob("*.h5"))
+    with h5py.File(path, "r+") as handle:
+        first = sorted(handle, key=int)[0]
+        with h5py.File(tmp_path / "third.h5", "w") as third:
+            third.create_dataset("lidar", data=handle[first]["lidar"][()])
+        del handle[first]["lidar"]
+        handle[first]["lidar"] = h5py.ExternalLink(str(tmp_path / "third.h5"), "/lidar")
+    workspace = Workspace.at(Store(tmp_path / "store"), _osf_manifest(tmp_path, root))
+    run = preprocess(PreprocessConfig(dataset="osf", split="val"), workspace)
+    assert run.status == "failed" and f"/{first}/lidar is an external link to {tmp_path / 'third.h5'}:/lidar" in run.failed[VAL_LOG_ID]

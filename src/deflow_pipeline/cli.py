@@ -546,6 +546,8 @@ def verify(workspace: Workspace, artifact_ids: tuple[str, ...], stage: str | Non
     stage file (index, report, submission) is written again by the stage's next run. Exits 1 if anything
     was damaged. Without ids: every artifact in the store.
     """
+    from deflow_pipeline.contracts.logfile import hdf5_storage_problem
+
     store = workspace.store
     rows = [s for s in store.list() if (stage is None or s.stage == stage) and (not artifact_ids or matches_id(s.id, artifact_ids))]
     if artifact_ids and not rows:
@@ -564,7 +566,7 @@ def verify(workspace: Workspace, artifact_ids: tuple[str, ...], stage: str | Non
             continue
         artifact = store.existing(summary.path)
         with artifact.lock():
-            report = verify_artifact(artifact)
+            report = verify_artifact(artifact, content_problem=lambda path: hdf5_storage_problem(path) if path.suffix == ".h5" else None)
         hashed += report.bytes_hashed
         damaged += len(report.problems)
         click.echo(f"{summary.stage} {summary.id}: " + ("ok" if not report.problems else f"{len(report.problems)} damaged file(s)"))

@@ -21,6 +21,7 @@ from typing import Any
 
 import h5py
 import numpy as np
+from h5py import h5d, h5i, h5l, h5o
 from numpy.typing import NDArray
 
 from deflow_pipeline.errors import ConfigError, InputError
@@ -69,7 +70,64 @@ class LogFileFormat:
         if group_name not in handle:
             raise InputError(path, f"has no {self.group_noun} at t0 = {group_name}")
         with damaged_data_is_an_input_error(path, group_name, handle.get(group_name)):
+            if (problem := storage_outside(handle, group_name)) is not None:
+                raise InputError(path, problem)
             yield handle[group_name]
+
+
+def storage_outside(parent: h5py.Group, name: str) -> str | None:
+    """Why member ``name`` of ``parent`` (a group searched down, or a dataset) reads data from outside its file, or
+    None. Our writers make only hard links and contiguous or chunked data; a soft or external link, a virtual
+    dataset or external raw storage would make a reader open another file than the one recorded and hashed
+    (a record re-signed, the numbers changed under the same id). One walk of the links in HDF5 and one property
+    list per dataset: about 1 ms for a pair's group (~20 datasets), which every read of it pays."""
+    where = f"{parent.name.rstrip('/')}/{name}"
+    if parent.id.links.get_info(name.encode()).type != h5l.TYPE_HARD:
+        return _describe_link(parent, name, where)
+    member = h5o.open(parent.id, name.encode())
+    objects = [(where, member)]
+    if h5i.get_type(member) == h5i.GROUP:
+        links: list[tuple[bytes, int]] = []
+        member.links.visit(lambda inner, info: links.append((inner, info.type)), info=True)  # one walk, in HDF5
+        for inner, kind in links:
+            if kind != h5l.TYPE_HARD:
+                parent_path, _, leaf = f"{where}/{inner.decode()}".rpartition("/")
+                return _describe_link(parent.file[parent_path], leaf, f"{parent_path}/{leaf}")
+        objects = [(f"{where}/{inner.decode()}", h5o.open(member, inner)) for inner, _ in links]
+    for object_path, dataset in objects:
+        if h5i.get_type(dataset) != h5i.DATASET:
+            continue
+        properties = dataset.get_create_plist()
+        if properties.get_layout() == h5d.VIRTUAL:
+            sources = sorted({properties.get_virtual_filename(k) for k in range(properties.get_virtual_count())})
+            return f"{object_path} is a virtual dataset over {', '.join(sources[:3])}: {_OWN_DATA}"
+        if properties.get_external_count():
+            return f"{object_path} keeps its data in the external file {properties.get_external(0)[0].decode()!r}: {_OWN_DATA}"
+    return None
+
+
+def _describe_link(parent: h5py.Group, name: str, where: str) -> str:
+    link = parent.get(name, getlink=True)
+    if isinstance(link, h5py.ExternalLink):
+        return f"{where} is an external link to {link.filename}:{link.path}: {_OWN_DATA}"
+    return f"{where} is a soft link to {getattr(link, 'path', '?')}: {_OWN_DATA}"
+
+
+def hdf5_storage_problem(path: Path) -> str | None:
+    """For ``verify``: the first member of an HDF5 file that reads data from outside it, or None (None too for a
+    file HDF5 cannot open: its hash says whether it is the one recorded)."""
+    register_plugins()
+    try:
+        with h5py.File(path, "r") as handle:
+            for name in handle:
+                if (problem := storage_outside(handle, name)) is not None:
+                    return f"{path}: {problem}"
+    except OSError:
+        return None
+    return None
+
+
+_OWN_DATA = "this project's files hold their own data, never a link out of the file"
 
 
 class LogFileWriter:

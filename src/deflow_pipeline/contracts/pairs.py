@@ -25,7 +25,7 @@ import pandas as pd
 from numpy.typing import NDArray
 
 from deflow_pipeline.contracts.logfile import LogFileFormat
-from deflow_pipeline.errors import InputError, PipelineError
+from deflow_pipeline.errors import InputError, PipelineError, brief
 from deflow_pipeline.geometry import SE3, SweepRows
 from deflow_pipeline.settings.formats import DEFAULT_COMPRESSION, PAIRS_SCHEMA_VERSION, Compression
 
@@ -389,7 +389,10 @@ def open_pairs_file(path: Path) -> h5py.File:
 def iter_pairs(path: Path, *, parts: Collection[PairPart] = ALL_PARTS) -> Iterator[FramePair]:
     """Every pair of a file, in time order, with ``parts`` (:func:`read_pair`)."""
     with open_pairs_file(path) as handle:
-        for name in sorted(handle.keys(), key=int):
+        names = list(handle.keys())
+        if foreign := [name for name in names if not name.isdigit()]:
+            raise InputError(path, f"holds {brief(foreign[0])}, not a sweep's group (named by its timestamp_ns)")
+        for name in sorted(names, key=int):
             if _NEXT in handle[name].attrs:
                 yield read_pair(path, name, handle, parts=parts)
 

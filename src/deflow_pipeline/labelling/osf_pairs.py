@@ -26,6 +26,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from deflow_pipeline.contracts.av2log import LidarSweep
+from deflow_pipeline.contracts.logfile import storage_outside
 from deflow_pipeline.contracts.pairs import Av2Truth, Challenge2024Points, FramePair, PairLabels, SweepRecord
 from deflow_pipeline.errors import InputError
 from deflow_pipeline.geometry import SE3, SweepRows
@@ -77,6 +78,9 @@ def iter_osf_pairs(path: Path, log_id: str, labelled: bool, counts: ImportCounts
     except OSError as error:
         raise InputError(path, f"not a readable HDF5 file ({error})") from None
     with handle:
+        for name in handle:  # before any member is opened: opening follows a link into another file
+            if (problem := storage_outside(handle, name)) is not None:
+                raise InputError(path, problem)
         names = [name for name in handle if isinstance(handle[name], h5py.Group)]
         if not all(name.isdigit() for name in names):
             raise InputError(path, f"group(s) {sorted(n for n in names if not n.isdigit())[:3]} are not timestamps")
@@ -102,6 +106,8 @@ def read_osf_sweep(path: Path, timestamp_ns: int) -> LidarSweep:
     with handle:
         if str(timestamp_ns) not in handle:
             raise InputError(path, f"has no sweep {timestamp_ns}")
+        if (problem := storage_outside(handle, str(timestamp_ns))) is not None:
+            raise InputError(path, problem)
         xyz = _array(path, handle[str(timestamp_ns)], "lidar")[:, :3].astype(np.float32)
     finite = np.isfinite(xyz).all(axis=1)
     return LidarSweep(timestamp_ns, xyz[finite], np.flatnonzero(finite).astype(np.int32), len(xyz), int((~finite).sum()))

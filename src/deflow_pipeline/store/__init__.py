@@ -49,6 +49,7 @@ from deflow_pipeline.store.files import (
     remove_stale_temporaries,
     remove_temporaries,
     require_free_space,
+    symbolic_links,
     utc_now,
     write_json,
 )
@@ -64,6 +65,7 @@ from deflow_pipeline.store.records import (
     ItemState,
     ItemStatus,
     Manifest,
+    link_problem,
     read_manifest_file,
 )
 
@@ -122,6 +124,10 @@ class Store:
             except OSError as error:
                 raise PipelineError(f"{path}: cannot create the {spec.stage} artifact ({error.strerror}); "
                                     "this store is not writable here: run where it is, or use another --store") from None
+        links = symbolic_links(path)
+        if links:  # a stage writes and deletes inside its artifact: through a link, that would be elsewhere
+            more = f" (and {len(links) - 1} more)" if len(links) > 1 else ""
+            raise PipelineError(f"{link_problem(links[0])}{more}; nothing was written")
         return Artifact(path, spec)
 
     def find(self, stage: str, artifact_id: str) -> Path:

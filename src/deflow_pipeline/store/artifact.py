@@ -12,7 +12,7 @@ import json
 import os
 import platform
 import shutil
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -241,8 +241,11 @@ class Artifact:
             return False
         return manifest is not None and all(entry.problem(self.path) is None for entry in manifest.stage_files)
 
-def verify_artifact(artifact: Artifact, expected_items: Sequence[str] | None = None) -> VerifyReport:
+def verify_artifact(artifact: Artifact, expected_items: Sequence[str] | None = None,
+                    content_problem: Callable[[Path], str | None] | None = None) -> VerifyReport:
     """Hash every recorded file again (silent bit rot, edits that kept size and time); say what is bad.
+    ``content_problem``: what the caller's file formats make wrong beyond the hash (an HDF5 file that reads data
+    from another file: a re-signed record would vouch for its own bytes only), or None.
 
     A done item with a bad file is recorded failed, so that the next run of its stage redoes it; a stage
     file (index, report, submission) that is bad is dropped from the manifest, so the next run writes it
@@ -254,7 +257,7 @@ def verify_artifact(artifact: Artifact, expected_items: Sequence[str] | None = N
         if record.status != ItemStatus.DONE:
             continue
         hashed += sum(entry.size_bytes for entry in record.files)
-        bad = [problem for entry in record.files if (problem := entry.problem(artifact.path, rehash=True))]
+        bad = [problem for entry in record.files if (problem := _entry_problem(artifact.path, entry, content_problem))]
         if not record.files:
             bad = [f"{item}: recorded done but lists no file"]
         if bad:
@@ -267,7 +270,7 @@ def verify_artifact(artifact: Artifact, expected_items: Sequence[str] | None = N
         manifest, problems = None, [*problems, str(error)]
     if manifest is not None:
         hashed += sum(entry.size_bytes for entry in manifest.stage_files)
-        checked = [(entry, entry.problem(artifact.path, rehash=True)) for entry in manifest.stage_files]
+        checked = [(entry, _entry_problem(artifact.path, entry, content_problem)) for entry in manifest.stage_files]
         problems += [problem for _, problem in checked if problem]
         items = list(expected_items) if expected_items is not None else list(manifest.items)
         # A bad stage file keeps its record without a time, so every later check hashes it and finds it bad:
@@ -275,6 +278,13 @@ def verify_artifact(artifact: Artifact, expected_items: Sequence[str] | None = N
         entries = [dataclasses.replace(entry, mtime_ns=None) if problem else entry for entry, problem in checked]
         artifact.update_manifest(items, stage_entries=entries)
     return VerifyReport(artifact.path, tuple(problems), hashed)
+
+
+def _entry_problem(root: Path, entry: FileEntry, content_problem: Callable[[Path], str | None] | None) -> str | None:
+    problem = entry.problem(root, rehash=True)
+    if problem is None and content_problem is not None:
+        problem = content_problem(root / entry.path)
+    return problem
 
 
 def _content(manifest: Manifest) -> dict[str, Any]:

@@ -63,6 +63,14 @@ def require_free_space(path: Path, needed_bytes: int) -> None:
         raise DiskFullError(path, f" ({free / 2**20:.1f} MiB free, about {needed_bytes / 2**20:.1f} MiB needed)")
 
 
+def symbolic_links(folder: Path) -> list[Path]:
+    """Every symbolic link inside ``folder``, none followed (a linked folder is listed, not entered)."""
+    links = []
+    for inside, subfolders, names in os.walk(folder):
+        links += [Path(inside) / name for name in (*subfolders, *names) if (Path(inside) / name).is_symlink()]
+    return sorted(links)
+
+
 def _remove_quietly(path: Path) -> None:
     # Best effort, on the way out of an error: a failure to clean up (a read-only store) must not hide
     # the error that got us here. What is left is a temporary no stage trusts; the item's next run removes it.

@@ -67,6 +67,27 @@ class ArtifactSpec:
         )
 
 
+def link_inside(root: Path, path: Path) -> Path | None:
+    """The first symbolic link on the way from ``root`` (itself not checked: a store may link whole artifacts)
+    down to ``path``, or None."""
+    relative = path.relative_to(root).parts
+    for depth in range(1, len(relative) + 1):
+        step = root.joinpath(*relative[:depth])
+        if step.is_symlink():
+            return step
+    return None
+
+
+def link_problem(link: Path) -> str:
+    """What is wrong with a symbolic link inside an artifact (a file trusted there, a folder written through)."""
+    try:
+        target = os.readlink(link)
+    except OSError:
+        target = "?"
+    return (f"{link}: a symbolic link (to {target}): an artifact's files are never followed out of it; "
+            "remove the link, and the stage's next run writes the file in its place")
+
+
 @dataclass(frozen=True)
 class FileEntry:
     """A file of an artifact, relative to its folder, with the size, SHA-256 and modification time it had
@@ -112,6 +133,9 @@ class FileEntry:
 
     def _stat(self, path: Path) -> tuple[str | None, os.stat_result | None]:
         """(the plain problem, None) or (None, the file's stat)."""
+        root = path.parents[len(Path(self.path).parts) - 1]
+        if (link := link_inside(root, path)) is not None:
+            return link_problem(link), None
         try:
             stat = path.stat()
         except FileNotFoundError:
