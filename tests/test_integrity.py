@@ -7,6 +7,7 @@ inputs, results kept, one-line errors, full and read-only stores, concurrency an
 
 from __future__ import annotations
 
+import io
 import json
 import os
 import shutil
@@ -26,6 +27,7 @@ from click.testing import CliRunner
 from conftest import REPO, DatasetFactory, h5_content, wait_until
 
 from deflow_pipeline.cli import main
+from deflow_pipeline.config import read_yaml_mapping
 from deflow_pipeline.contracts.pairs import iter_pairs
 from deflow_pipeline.errors import ConfigError, InputError, PipelineError
 from deflow_pipeline.faults import FAULT_VARIABLE
@@ -273,6 +275,30 @@ def test_unclear_answers_of_round_three_now_say_what_is_wrong() -> None:
         _DatasetEntry.model_validate({"kind": "av2-sensor", "root": "x", "splits": ["ünï"]})
     table = markdown_table(["run", "EPE"], [["theirs|v2\nfinal", "0.1"]])
     assert table.splitlines()[2] == "| theirs\\|v2 final | 0.1 |" and len(table.splitlines()) == 3
+
+
+def test_a_yaml_alias_bomb_is_refused_and_no_error_prints_a_whole_bad_value(tmp_path: Path) -> None:
+    """Round three: a 900-byte YAML alias bomb gave a 254 MB one-line error (1.1 GB, 30 s; one level more: nothing
+    after 120 s)."""
+    lines = ["a0: &a0 [x, x, x, x, x, x, x, x, x, x]"]
+    lines += [f"a{i}: &a{i} [{', '.join([f'*a{i - 1}'] * 10)}]" for i in range(1, 10)]  # 10^10 values
+    bomb = tmp_path / "bomb.yaml"
+    bomb.write_text("\n".join([*lines, "train: {epochs: *a9}"]) + "\n")
+    assert bomb.stat().st_size < 900
+    for document in (bomb, tmp_path / "cycle.yaml"):
+        (tmp_path / "cycle.yaml").write_text("train: &loop {epochs: 3, more: *loop}\n")
+        result = CliRunner().invoke(main, ["train", "--config", str(document), "--dry-run"])
+        assert result.exit_code == 2 and str(document) in result.output and len(result.output) < 400, result.output[:500]
+    assert "expand it to more than 100,000 values" in CliRunner().invoke(main, ["train", "--config", str(bomb), "--dry-run"]).output
+    (tmp_path / "shared.yaml").write_text("base: &b {epochs: 3}\ntrain: *b\n")  # an alias of a few values is fine
+    assert read_yaml_mapping(tmp_path / "shared.yaml")["train"] == {"epochs": 3}
+    # A long bad value is named, not printed whole; a thousand bad keys are twenty lines.
+    with pytest.raises(ConfigError) as error:
+        TrainConfig.build({**TINY_TRAIN, "learning_rate": "9" * 100_000}, "test")
+    assert len(str(error.value)) < 400 and "999..." in str(error.value)
+    with pytest.raises(ConfigError) as error:
+        TrainConfig.build({**TINY_TRAIN, **{f"unknown_{k}": k for k in range(1000)}}, "test")
+    assert len(str(error.value).splitlines()) == 21 and str(error.value).endswith("… and 980 more problem(s)")
 
 
 def test_a_generators_logs_per_split_are_numbers_not_booleans() -> None:
@@ -825,3 +851,35 @@ def test_an_input_is_compared_with_its_records_once_per_command(pairs: tuple[Wor
     manifest_path.write_text(json.dumps(edited, indent=2, sort_keys=True))
     with pytest.raises(InputError, match="does not match the artifact's item records"):
         resolve_data(artifact.name, workspace)
+
+
+def test_a_submission_zip_bomb_is_refused_before_it_is_inflated(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Round three: a 1.5 MB archive took 3.8 GB of memory in `eval --submission` (a good one 0.68 GB), a 6 MB one
+    ended in MemoryError. A member may declare no more than a frame of its points can take; members are counted."""
+    import tracemalloc
+
+    import pandas as pd
+
+    from deflow_pipeline import submission
+    from deflow_pipeline.submission import SubmissionArchive
+
+    rows = 1000
+    frame = pd.DataFrame({**{c: np.zeros(rows, np.float16) for c in ("flow_tx_m", "flow_ty_m", "flow_tz_m")}, "is_dynamic": np.zeros(rows, bool)})
+    good = io.BytesIO()
+    frame.to_feather(good)
+    assert len(good.getvalue()) <= submission.frame_file_bound_bytes(rows)  # what av2's format takes fits the bound
+    path = tmp_path / "bomb.zip"
+    with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED) as archive:
+        archive.writestr("log-a/1.feather", good.getvalue())
+        archive.writestr("log-a/2.feather", good.getvalue() + b"\0" * (64 << 20))  # 64 MiB of zeros: 64 KiB zipped
+    assert path.stat().st_size < 200 << 10
+    opened = SubmissionArchive(path)
+    assert opened.read("log-a", 1, rows).flow_m.shape == (rows, 3)
+    tracemalloc.start()
+    with pytest.raises(InputError, match=rf"bomb.zip: log-a/2.feather declares 67,1\d\d,\d\d\d bytes uncompressed; a frame of 1,000 evaluated points takes at most"):
+        opened.read("log-a", 2, rows)
+    assert tracemalloc.get_traced_memory()[1] < 8 << 20  # nothing inflated
+    tracemalloc.stop()
+    monkeypatch.setattr(submission, "MAX_SUBMISSION_MEMBERS", 1)
+    with pytest.raises(InputError, match="bomb.zip: holds 2 members; a submission has one per evaluated frame"):
+        SubmissionArchive(path)

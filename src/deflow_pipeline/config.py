@@ -20,7 +20,7 @@ from typing import Any, ClassVar, TypeVar, get_args
 import yaml
 from pydantic import BaseModel, ConfigDict, ValidationError, ValidationInfo, field_validator
 
-from deflow_pipeline.errors import ConfigError
+from deflow_pipeline.errors import ConfigError, brief
 
 C = TypeVar("C", bound="StageConfig")
 
@@ -153,7 +153,7 @@ def merge_settings(values: Mapping[str, Any], settings: Sequence[str]) -> dict[s
         if not equals or not all(parts):
             raise ConfigError(f"--set {setting!r}: expected KEY=VALUE, e.g. learning_rate=2e-4 or model.voxel_size_m=0.1")
         try:
-            value = yaml.safe_load(text) if text.strip() else ""
+            value = yaml.load(text, Loader=_UniqueKeyLoader) if text.strip() else ""  # noqa: S506 - a SafeLoader
         except yaml.YAMLError as error:
             raise ConfigError(f"--set {setting!r}: the value is not valid YAML ({error})") from None
         if isinstance(value, str) and _FLOAT_TEXT.fullmatch(value):
@@ -194,9 +194,51 @@ class _DuplicateKey(yaml.YAMLError):
     pass
 
 
+class _TooLarge(yaml.YAMLError):
+    pass
+
+
+#: The values a config document may expand to through its aliases (each alias counted at every use).
+MAX_YAML_NODES = 100_000
+
+
+def _expanded_nodes(root: yaml.Node) -> int:
+    """How many values ``root`` holds with every alias expanded: each node's count computed once (memoised, in the
+    order of a walk without recursion), so a bomb is measured in the time of its size on disk. Stops counting
+    past the limit."""
+    counts: dict[int, int] = {}
+    entered: set[int] = set()
+    stack: list[tuple[yaml.Node, bool]] = [(root, False)]
+    while stack:
+        node, children_done = stack.pop()
+        if id(node) in counts:
+            continue
+        if not children_done and id(node) in entered:  # reached again below itself: a cycle
+            raise _TooLarge("a value holds itself through an alias (&name with *name inside it): it has no end; "
+                            "write the values out")
+        entered.add(id(node))
+        children = ([n for pair in node.value for n in pair] if isinstance(node, yaml.MappingNode)
+                    else list(node.value) if isinstance(node, yaml.SequenceNode) else [])
+        if not children_done:
+            stack.append((node, True))
+            stack.extend((child, False) for child in children if id(child) not in counts)
+            continue
+        counts[id(node)] = min(1 + sum(counts.get(id(child), 0) for child in children), MAX_YAML_NODES + 1)
+    return counts[id(root)]
+
+
 class _UniqueKeyLoader(yaml.SafeLoader):
     """YAML's safe loader, refusing a key given twice in one mapping (two ``epochs:``, a second ``train:``):
-    YAML keeps the last one silently, so a setting written above would be ignored without a word."""
+    YAML keeps the last one silently, so a setting written above would be ignored without a word. It also refuses
+    a document whose aliases expand it past :data:`MAX_YAML_NODES` values (a 900-byte "billion laughs" is
+    billions): YAML shares an aliased value, but validating, hashing or printing the config walks it whole."""
+
+    def construct_document(self, node: yaml.Node) -> Any:
+        expanded = _expanded_nodes(node)
+        if expanded > MAX_YAML_NODES:
+            raise _TooLarge(f"its aliases (*name) expand it to more than {MAX_YAML_NODES:,} values; a config is a few hundred: "
+                            "write the values out, or use fewer aliases")
+        return super().construct_document(node)
 
     def construct_mapping(self, node: yaml.MappingNode, deep: bool = False) -> dict[Any, Any]:
         seen: dict[Any, Any] = {}
@@ -219,7 +261,7 @@ def read_yaml_mapping(path: Path) -> dict[str, Any]:
         raise ConfigError(f"{path}: not a text file (a YAML file is UTF-8 text)") from None
     try:
         document = yaml.load(text, Loader=_UniqueKeyLoader)  # noqa: S506 - a SafeLoader that refuses duplicate keys
-    except _DuplicateKey as error:
+    except (_DuplicateKey, _TooLarge) as error:
         raise ConfigError(f"{path}: {error}") from None
     except yaml.YAMLError as error:
         raise ConfigError(f"{path}: not valid YAML ({error})") from None
@@ -303,8 +345,15 @@ def format_validation_error(error: ValidationError, source: str, model: type[Bas
             message = "required but not given"
         else:
             message = _plain_enums(problem["msg"]).removeprefix("Value error, ")
+            message = message if len(message) <= 300 else message[:300] + "…"
             # A check of the whole section (no key) would quote the whole config: its message names what is wrong.
             if "input" in problem and shown:
-                message += f" (got {problem['input']!r})"
-        lines.append(f"{source}: key '{key}': {message}" if shown else f"{source}: {message}")
+                message += f" (got {brief(problem['input'])})"
+        lines.append(f"{source}: key '{key[:200]}': {message}" if shown else f"{source}: {message}")
+    if len(lines) > MAX_ERROR_LINES:
+        lines[MAX_ERROR_LINES:] = [f"{source}: … and {len(lines) - MAX_ERROR_LINES} more problem(s)"]
     return "\n".join(lines)
+
+
+#: An error lists this many problems at most (a document of a thousand bad keys is one screen, not a thousand lines).
+MAX_ERROR_LINES = 20

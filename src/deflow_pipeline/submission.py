@@ -158,6 +158,17 @@ FLOW_COLUMNS = ("flow_tx_m", "flow_ty_m", "flow_tz_m")  # av2.evaluation.scene_f
 ANNOTATION_COLUMNS = ("category_indices", "is_close", "is_dynamic", "is_valid", *FLOW_COLUMNS)
 
 
+#: The members a submission archive may hold: av2's test split evaluates about 6,000 frames, its val split fewer.
+MAX_SUBMISSION_MEMBERS = 100_000
+
+
+def frame_file_bound_bytes(rows: int) -> int:
+    """The most a frame file of ``rows`` points can take uncompressed: four columns of at most 8 bytes a row
+    (av2's float16 and bool take 7 bytes; float32 or float64 is refused by dtype after reading) and 64 KiB of
+    Arrow's schema, metadata and padding."""
+    return 32 * rows + (64 << 10)
+
+
 def _frame_name(log_id: str, timestamp_ns: int) -> str:
     return f"{log_id}/{timestamp_ns}.feather"
 
@@ -216,6 +227,9 @@ class SubmissionArchive:
             self._zip = zipfile.ZipFile(self.path)
         except (zipfile.BadZipFile, OSError) as error:
             raise InputError(self.path, f"a damaged zip archive ({error})") from None
+        if len(self._zip.infolist()) > MAX_SUBMISSION_MEMBERS:
+            raise InputError(self.path, f"holds {len(self._zip.infolist()):,} members; a submission has one per evaluated frame "
+                                        f"(av2's test split: about 6,000), at most {MAX_SUBMISSION_MEMBERS:,} are read")
         self.frames = _frames_of([name for name in self._zip.namelist() if not name.endswith("/")], self.path)
 
     def require(self, frames: set[tuple[str, int]]) -> None:
@@ -227,9 +241,14 @@ class SubmissionArchive:
 
     def read(self, log_id: str, timestamp_ns: int, rows: int) -> SubmittedRows:
         name = _frame_name(log_id, timestamp_ns)
+        limit = frame_file_bound_bytes(rows)
+        declared = self._zip.getinfo(name).file_size
+        if declared > limit:  # refused before a byte is inflated: a 1.5 MB archive can declare gigabytes
+            raise InputError(self.path, f"{name} declares {declared:,} bytes uncompressed; a frame of {rows:,} evaluated points "
+                                        f"takes at most {limit:,}: not a submission file")
         try:
             with self._zip.open(name) as member:
-                content = member.read()
+                content = member.read(limit + 1)  # zipfile stops at the declared size; this bounds it once more
         except (zipfile.BadZipFile, zlib.error, OSError, EOFError) as error:  # a damaged archive: a bad CRC, truncated data
             raise InputError(self.path, f"{name} cannot be read from the archive ({type(error).__name__}: {error}): "
                                         "the archive is damaged; make it again") from None
