@@ -876,7 +876,7 @@ def test_a_submission_zip_bomb_is_refused_before_it_is_inflated(tmp_path: Path, 
     opened = SubmissionArchive(path)
     assert opened.read("log-a", 1, rows).flow_m.shape == (rows, 3)
     tracemalloc.start()
-    with pytest.raises(InputError, match=rf"bomb.zip: log-a/2.feather declares 67,1\d\d,\d\d\d bytes uncompressed; a frame of 1,000 evaluated points takes at most"):
+    with pytest.raises(InputError, match=r"bomb.zip: log-a/2.feather declares 67,1\d\d,\d\d\d bytes uncompressed; a frame of 1,000 evaluated points takes at most"):
         opened.read("log-a", 2, rows)
     assert tracemalloc.get_traced_memory()[1] < 8 << 20  # nothing inflated
     tracemalloc.stop()

@@ -5,6 +5,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import shutil
 from pathlib import Path
 
 import pytest
@@ -104,7 +105,7 @@ def test_staging_copies_a_complete_artifact_once_and_redoes_a_damaged_copy(tmp_p
     source = preprocess(PreprocessConfig(dataset="av2-sample", split="val"), Workspace.at(Store(tmp_path / "store"), REPO_MANIFEST)).artifact_path
     local = tmp_path / "node-local"
     copy = stage_artifact(source, local)
-    assert copy == local / "preprocess" / source.name
+    assert copy == local / "deflow-staged" / "preprocess" / source.name
     assert len(PairDataset(copy)) == len(PairDataset(source)) == 1
     for name in ("index.parquet", *(f"data/{p.name}" for p in (source / "data").iterdir())):
         assert (copy / name).read_bytes() == (source / name).read_bytes()
@@ -120,6 +121,37 @@ def test_staging_copies_a_complete_artifact_once_and_redoes_a_damaged_copy(tmp_p
     (source / "manifest.json").write_text(json.dumps({**manifest, "status": "incomplete"}))
     with pytest.raises(PipelineError, match="only a complete artifact can be staged"):
         stage_artifact(source, tmp_path / "elsewhere")
+
+
+def test_staging_into_a_store_leaves_its_artifacts_and_lost_records_are_not_called_done(tmp_path: Path) -> None:
+    """Round three: `train --stage-data` pointed at another store replaced that store's preprocess artifact by a copy
+    without its items/ records (its next run redid everything), and `verify` and `status` still said ok and
+    complete."""
+    from click.testing import CliRunner
+    from conftest import REPO_MANIFEST
+
+    from deflow_pipeline.cli import main
+    from deflow_pipeline.stages.preprocess import PreprocessConfig, preprocess
+    from deflow_pipeline.status import status_report
+    from deflow_pipeline.store import stage_artifact
+
+    config = PreprocessConfig(dataset="av2-sample", split="val")
+    source = preprocess(config, Workspace.at(Store(tmp_path / "store"), REPO_MANIFEST)).artifact_path
+    other = Workspace.at(Store(tmp_path / "other"), REPO_MANIFEST)
+    theirs = preprocess(config, other).artifact_path
+    records = sorted(path.name for path in (theirs / "items").iterdir())
+    stage_artifact(source, tmp_path / "other")  # the other store's root: its artifact stays as it is
+    assert sorted(path.name for path in (theirs / "items").iterdir()) == records
+    assert preprocess(config, other).processed == ()
+
+    shutil.rmtree(theirs / "items")  # what the staging did before: the records gone, the summary still "complete"
+    assert status_report(theirs, query_slurm=False).startswith(f"preprocess {theirs.name}: damaged")
+    assert {summary.id: summary.status for summary in other.store.list()}[theirs.name] == "damaged"
+    found = CliRunner().invoke(main, ["--store", str(tmp_path / "other"), "--data-manifest", str(REPO_MANIFEST), "verify"])
+    assert found.exit_code == 1 and "missing, though manifest.json calls" in found.output, found.output
+    assert status_report(theirs, query_slurm=False).startswith(f"preprocess {theirs.name}: incomplete")
+    assert preprocess(config, other).processed != ()  # redone, and complete again
+    assert status_report(theirs, query_slurm=False).startswith(f"preprocess {theirs.name}: complete")
 
 
 def test_slurm_tasks_become_ranks_only_inside_a_multi_task_step() -> None:

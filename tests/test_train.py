@@ -115,8 +115,8 @@ def test_training_from_node_local_copies_gives_the_same_artifact_and_weights(ref
     staged = train(TrainConfig.model_validate(TRAIN), Workspace.at(Store(store), workspace / "data_manifest.yaml"), RunOptions(device="cpu", workers=0, stage_data=tmp_path / "node"))
     assert staged.artifact_id == reference.artifact_id and staged.status == "complete"
     resolved = json.loads((staged.artifact_path / "config.json").read_text())["resolved"]
-    assert resolved["train_artifact"].startswith(str(tmp_path / "node" / "preprocess"))
-    assert sorted(p.name for p in (tmp_path / "node" / "preprocess").iterdir() if not p.name.startswith(".")) == sorted(
+    assert resolved["train_artifact"].startswith(str(tmp_path / "node" / "deflow-staged" / "preprocess"))
+    assert sorted(p.name for p in (tmp_path / "node" / "deflow-staged" / "preprocess").iterdir() if not p.name.startswith(".")) == sorted(
         {Path(resolved["train_artifact"]).name, Path(resolved["val_artifact"]).name})
     assert_same_parameters(weights(staged.artifact_path), weights(reference.artifact_path))
 

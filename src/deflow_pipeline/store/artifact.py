@@ -7,7 +7,6 @@ import contextlib
 import dataclasses
 import errno
 import fcntl
-import hashlib
 import json
 import os
 import platform
@@ -25,7 +24,6 @@ from deflow_pipeline.store.files import (
     write_json,
 )
 from deflow_pipeline.store.records import (
-    SAFE_NAME_PATTERN,
     ArtifactSpec,
     ArtifactStatus,
     FileEntry,
@@ -33,6 +31,7 @@ from deflow_pipeline.store.records import (
     ItemState,
     ItemStatus,
     Manifest,
+    item_record_file,
     read_manifest_file,
 )
 from deflow_pipeline.version import code_version
@@ -63,10 +62,8 @@ class Artifact:
         return self.path / "manifest.json"
 
     def item_record_path(self, item: str) -> Path:
-        """``items/<item>.json``; an item whose name is no safe file name is filed under a hash of it."""
-        if SAFE_NAME_PATTERN.fullmatch(item):
-            return self.path / "items" / f"{item}.json"
-        return self.path / "items" / f"_unsafe-{hashlib.sha256(item.encode()).hexdigest()[:16]}.json"
+        """``items/<item>.json`` (:func:`item_record_file`)."""
+        return item_record_file(self.path, item)
 
     # -- items -------------------------------------------------------------------------------------------
 
@@ -253,7 +250,8 @@ def verify_artifact(artifact: Artifact, expected_items: Sequence[str] | None = N
     """
     problems: list[str] = []
     hashed = 0
-    for item, record in artifact.item_records().items():
+    records = artifact.item_records()
+    for item, record in records.items():
         if record.status != ItemStatus.DONE:
             continue
         hashed += sum(entry.size_bytes for entry in record.files)
@@ -269,6 +267,10 @@ def verify_artifact(artifact: Artifact, expected_items: Sequence[str] | None = N
     except PipelineError as error:
         manifest, problems = None, [*problems, str(error)]
     if manifest is not None:
+        # The records are the truth the manifest sums up: a done item without its record (the records deleted, a
+        # folder copied without them) is not done, whatever the summary says.
+        problems += [f"{artifact.item_record_path(item)}: missing, though manifest.json calls {item} done; the stage's "
+                     "next run redoes it" for item in manifest.unrecorded_done_items(artifact.path)]
         hashed += sum(entry.size_bytes for entry in manifest.stage_files)
         checked = [(entry, _entry_problem(artifact.path, entry, content_problem)) for entry in manifest.stage_files]
         problems += [problem for _, problem in checked if problem]
@@ -305,8 +307,14 @@ def _read_record(path: Path) -> ItemRecord | None:
         return None
 
 
+#: The folder of ``--stage-data DIR`` that copies go into: never ``DIR/<stage>/<id>``, which in a store (a
+#: mistyped path, another store's root) is an artifact a copy would replace without its item records.
+STAGED_FOLDER = "deflow-staged"
+
+
 def stage_artifact(source: Path, staging_root: Path) -> Path:
-    """Copy a complete artifact to ``staging_root/<stage>/<id>/`` (node-local disk) once; return the copy.
+    """Copy a complete artifact to ``staging_root/deflow-staged/<stage>/<id>/`` (node-local disk) once; return the
+    copy.
 
     Shared cluster filesystems are slow for many small random reads; a training job reads its data from a
     node-local copy instead. Processes of one node share the copy: the first makes it under a lock, the
@@ -317,7 +325,9 @@ def stage_artifact(source: Path, staging_root: Path) -> Path:
     manifest = read_manifest_file(source / "manifest.json")
     if manifest.status != ArtifactStatus.COMPLETE:
         raise PipelineError(f"{source}: only a complete artifact can be staged (it is {manifest.status})")
-    destination = Path(staging_root) / source.parent.name / source.name
+    destination = Path(staging_root) / STAGED_FOLDER / source.parent.name / source.name
+    if destination.resolve() == source.resolve():
+        raise PipelineError(f"{source}: --stage-data {staging_root} would copy the artifact onto itself")
     destination.parent.mkdir(parents=True, exist_ok=True)
 
     def matches() -> bool:

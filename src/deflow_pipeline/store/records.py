@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import re
@@ -65,6 +66,13 @@ class ArtifactSpec:
                 "schema_version": self.schema_version,
             }
         )
+
+
+def item_record_file(artifact_path: Path, item: str) -> Path:
+    """``items/<item>.json``; an item whose name is no safe file name is filed under a hash of it."""
+    if SAFE_NAME_PATTERN.fullmatch(item):
+        return artifact_path / "items" / f"{item}.json"
+    return artifact_path / "items" / f"_unsafe-{hashlib.sha256(item.encode()).hexdigest()[:16]}.json"
 
 
 def link_inside(root: Path, path: Path) -> Path | None:
@@ -228,8 +236,17 @@ class Manifest:
         return content_hash({"id": self.id, "items": done}, length=16)
 
     def plainly_damaged(self, root: Path) -> list[str]:
-        """The recorded files under ``root`` that are missing or of another size (no file is read: for listings)."""
-        return [problem for entry in self.files if (problem := entry.size_problem(root))]
+        """The recorded files under ``root`` that are missing or of another size, and the done items whose record is
+        gone (no file is read: for listings)."""
+        return ([problem for entry in self.files if (problem := entry.size_problem(root))]
+                + [f"{item_record_file(root, item)}: missing, though manifest.json calls {item} done"
+                   for item in self.unrecorded_done_items(root)])
+
+    def unrecorded_done_items(self, root: Path) -> list[str]:
+        """The items this summary calls done whose record file is not there (the records are the truth it sums up:
+        deleted, or a folder copied without them). One stat each."""
+        return [item for item, state in self.items.items()
+                if state.status == ItemStatus.DONE and not item_record_file(root, item).is_file()]
 
     def has_stage_file(self, path: str) -> bool:
         return any(entry.path == path for entry in self.stage_files)
