@@ -166,6 +166,10 @@ def test_preemption_signal_saves_a_checkpoint_and_exits_75(reference, workspace:
     finished = subprocess.run(cli(workspace, store), capture_output=True, text=True)
     assert finished.returncode == 0, finished.stderr
     assert_same_parameters(weights(metrics.parent), weights(reference.artifact_path))
+    # Round three: the resumed run's last.pt held another RNG state than the uninterrupted run's, so what was built
+    # from `ID:last` got another id. Both checkpoints are now the same bytes however the run was interrupted.
+    for name in ("last.pt", "best.pt"):
+        assert file_sha256(metrics.parent / "checkpoints" / name) == file_sha256(reference.artifact_path / "checkpoints" / name), name
 
 
 @pytest.mark.slow

@@ -5,7 +5,7 @@ Our checkpoint is a plain dict saved with ``torch.save`` and always read with ``
 
     {"format": "deflow-pipeline-checkpoint", "format_version": 1, "model_config": {...},
      "points_frame": "ego" | "up_lidar", "state_dict": {...}, "source": {...}, "code_version": {...},
-     "training": {...} (train checkpoints only: optimizer, step, epoch, RNG states)}
+     "training": {...} (train checkpoints only: optimizer, step, epoch; no RNG state, see training.checkpointer)}
 
 ``points_frame`` records which frame the weights expect their input points in: since mid-2024 the authors'
 AV2 preprocessing stores points in the upper lidar's frame (the ego frame shifted by about (−1.35, 0, −1.64) m)
@@ -14,9 +14,11 @@ while older releases and this project use the ego frame.
 
 from __future__ import annotations
 
+import collections
 import pickle
 import re
 import shutil
+import sys
 from pathlib import Path
 from typing import Any, Literal
 
@@ -50,11 +52,25 @@ def save_checkpoint(path: Path, payload: dict[str, Any]) -> None:
     require_free_space(path, 3 * size + (16 << 20))  # the weights, the optimizer's two moments, and room
     with atomic_path(path) as tmp:
         try:
-            torch.save(payload, tmp)
+            torch.save(_canonical(payload), tmp)
         except RuntimeError as error:  # torch reports a full disk as a failed write in its zip writer
             if shutil.disk_usage(tmp.parent).free < (1 << 20) or "write" in str(error).lower():
                 raise DiskFullError(path) from None
             raise
+
+
+def _canonical(value: Any) -> Any:
+    """The payload rebuilt so that its pickle depends on its content only: pickle writes an object seen before as a
+    reference to it, so the same keys as one shared string (a literal) or as equal strings (read back from a
+    resumed run's last.pt) give other bytes. Every string interned and every container new makes equal payloads
+    equal files (tensors kept: their storages are shared or not by what they are)."""
+    if isinstance(value, str):
+        return sys.intern(value)
+    if type(value) in (dict, collections.OrderedDict):
+        return type(value)((_canonical(key), _canonical(item)) for key, item in value.items())
+    if type(value) in (list, tuple):
+        return type(value)(_canonical(item) for item in value)
+    return value
 
 
 def make_checkpoint(

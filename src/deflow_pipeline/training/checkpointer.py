@@ -1,7 +1,10 @@
 """Where a training run is, and the two checkpoints that keep it.
 
 ``last.pt`` holds everything a stopped run needs to go on as if it had never stopped: the weights, the
-optimizer, the torch RNG state and the :class:`TrainState`. ``best.pt`` holds the weights of the best
+optimizer and the :class:`TrainState`. No RNG state: every random draw of a training comes from a generator
+seeded by (seed, step, micro-batch) (``training.augment``, the batch plan), so none is needed, and torch's global
+state, which a data loader's start draws from, would differ between a run stopped and resumed and one that ran
+through: the same weights in files of other bytes, and another id for what is built from ``ID:last``. ``best.pt`` holds the weights of the best
 validation so far (metrics.selection's rule). Both are written by rank 0 only, atomically
 (``save_checkpoint``); every rank waits for the write, so no rank runs ahead of a checkpoint.
 """
@@ -44,7 +47,7 @@ class Checkpointer:
         self.points_frame = points_frame  # the training data's: what the weights expect
 
     def resume(self, model: FlowModel, optimizer: torch.optim.Optimizer) -> TrainState:
-        """The state last.pt holds, with the model, optimizer and torch RNG set from it; a new state if none."""
+        """The state last.pt holds, with the model and optimizer set from it; a new state if none."""
         if not self.last_path.is_file():
             return TrainState()
         try:
@@ -54,7 +57,6 @@ class Checkpointer:
             optimizer.load_state_dict(training["optimizer"])
             state = TrainState(step=int(training["step"]), best_value=training.get("best_value"),
                                validation_pending=bool(training.get("validation_pending", False)))
-            torch.set_rng_state(training["torch_rng_state"])
             # A training never saves non-finite weights (a non-finite step is skipped): such weights are a
             # damaged file (a flipped bit), not a run that diverged, and resuming from them would make it diverge.
             damaged = [name for name, tensor in payload["state_dict"].items()
@@ -71,7 +73,7 @@ class Checkpointer:
             save_checkpoint(self.last_path, make_checkpoint(
                 model, self.points_frame, source=self._source(),
                 training={"step": state.step, "optimizer": optimizer.state_dict(), "best_value": state.best_value,
-                          "torch_rng_state": torch.get_rng_state(), "epoch": state.step // self.steps_per_epoch,
+                          "epoch": state.step // self.steps_per_epoch,
                           "validation_pending": state.validation_pending}))
             fault_point("checkpoint-saved")
         self.ctx.barrier()
