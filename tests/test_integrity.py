@@ -20,6 +20,8 @@ from pathlib import Path
 
 import h5py
 import numpy as np
+import pyarrow as pa
+import pyarrow.feather
 import pytest
 import torch
 import yaml
@@ -302,10 +304,13 @@ def test_a_yaml_alias_bomb_is_refused_and_no_error_prints_a_whole_bad_value(tmp_
 
 
 def test_a_generators_logs_per_split_are_numbers_not_booleans() -> None:
+    """Round three: `logs: {val: true}` passed as 1, and `logs: {val: 1000000000}` made synth hang without output."""
     from deflow_pipeline.synth.config import SynthConfig
 
     with pytest.raises(ValueError, match="entry 'val' must be a number or text, not a boolean"):
         SynthConfig.model_validate({"logs": {"val": True}})
+    with pytest.raises(ValueError, match="split 'val': 1,000,000,000 logs; at most 10,000 are generated per split"):
+        SynthConfig.model_validate({"logs": {"val": 1_000_000_000}})
     assert SynthConfig.model_validate({"logs": {"val": 2}}).logs == {"val": 2}
 
 
@@ -446,6 +451,29 @@ def test_new_data_gives_downstream_artifacts_new_ids(make_dataset: DatasetFactor
     assert train_artifact_id(config, workspace) != before  # a model of 4 pairs is not the model of 6
 
 
+def test_raw_files_changed_in_place_are_said_not_reused_silently(pairs: tuple[Workspace, Path]) -> None:
+    """Round three: AV2 raw files changed in place were reused without a word ("0 processed, 1 already done").
+    The dataset's root stays out of ids (data may move), so each log records its input files' size, time and hash."""
+    workspace, artifact = pairs
+    sweep = sorted((workspace.data_manifest.parent / "sensor/val/log-a/sensors/lidar").glob("*.feather"))[1]
+    materialize(sweep)  # a file of its own (the test logs share the excerpt's sweeps)
+    untouched = preprocess(CONFIG, workspace)
+    assert untouched.processed == () and not any("WARNING" in note for note in untouched.notes)
+    copied = sweep.read_bytes()
+    sweep.write_bytes(copied)  # the same bytes, a new time (a copy without its times; a regenerated log)
+    assert not any("WARNING" in note for note in preprocess(CONFIG, workspace).notes)
+    table = pa.feather.read_table(sweep)
+    pa.feather.write_feather(table.set_column(0, "x", pa.array(np.asarray(table["x"]) + np.float16(1.0))), sweep)  # changed in place
+    run = preprocess(CONFIG, workspace)
+    assert run.processed == () and run.details["changed_raw_logs"] == ["log-a"]
+    (note,) = [note for note in run.notes if "WARNING" in note]
+    assert "the raw files of 1 done log(s) changed since they were preprocessed, first log-a:" in note and sweep.name in note
+    assert "--force" in note
+    redone = preprocess(CONFIG, workspace, RunOptions(force=True))
+    assert redone.details["changed_raw_logs"] == [] and not any("WARNING" in note for note in redone.notes)
+    sweep.write_bytes(copied)
+
+
 # -- results are never lost -----------------------------------------------------------------------------
 
 
@@ -566,6 +594,23 @@ def test_damaged_files_are_one_line_errors(pairs: tuple[Workspace, Path], tmp_pa
         for command in ("artifacts", "status"):
             shown = CliRunner().invoke(main, [*store, command, "--no-slurm"] if command == "status" else [*store, command])
             assert shown.exit_code == 0 and "unreadable" in shown.output and "Traceback" not in shown.output
+
+
+def test_pipelines_that_start_from_themselves_and_too_long_stores_are_one_line(mini: Path, tmp_path: Path) -> None:
+    """Round three: a pipeline whose init_from names itself (or two that name each other) gave a 3,000-line
+    RecursionError; a 4,039-character store path `OSError: File name too long`."""
+    base = ["--store", str(mini / "store"), "--data-manifest", str(mini / "data_manifest.yaml")]
+    (tmp_path / "self.yaml").write_text(yaml.safe_dump({"train": {**TINY_TRAIN, "init_from": str(tmp_path / "self.yaml")}}))
+    (tmp_path / "a.yaml").write_text(yaml.safe_dump({"train": {**TINY_TRAIN, "init_from": f"{tmp_path / 'b.yaml'}:last"}}))
+    (tmp_path / "b.yaml").write_text(yaml.safe_dump({"train": {**TINY_TRAIN, "init_from": str(tmp_path / "a.yaml")}}))
+    for name, chain in (("self.yaml", "self.yaml → self.yaml"), ("a.yaml", "b.yaml → a.yaml → b.yaml")):
+        result = CliRunner().invoke(main, [*base, "train", "--config", str(tmp_path / name), "--dry-run"])
+        assert result.exit_code == 2 and "starts from itself through init_from" in result.output, result.output[-500:]
+        assert chain in result.output and len(result.output.splitlines()) == 1
+    for store in (tmp_path / ("x" * 300), Path("/".join([str(tmp_path), *["d" * 250] * 16]))):
+        result = CliRunner().invoke(main, ["--store", str(store), "artifacts"])
+        assert result.exit_code == 2 and len(result.output.splitlines()) == 1 and "Traceback" not in result.output, result.output[-300:]
+        assert "a file system takes names of at most 255" in result.output or "past the 4,096 a path may have" in result.output
 
 
 def test_bad_checkpoints_configs_and_arguments_are_one_line_errors(tmp_path: Path) -> None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import errno
 import functools
 import logging
 import shlex
@@ -52,6 +53,12 @@ def _user_errors(command: Callable[..., Any]) -> Callable[..., Any]:
             return command(*args, **kwargs)
         except PipelineError as error:
             click.echo(f"error: {error}", err=True)
+            sys.exit(2)
+        except OSError as error:
+            if error.errno != errno.ENAMETOOLONG:
+                raise
+            # A path the user chose (an --out, a config's file) past the file system's limits: theirs to shorten.
+            click.echo(f"error: {str(error.filename)[:120]}…: {error.strerror} (a name may have 255 bytes, a path 4,096)", err=True)
             sys.exit(2)
 
     return wrapper
@@ -256,7 +263,11 @@ def main(ctx: click.Context, store_root: Path | None, data_manifest: Path | None
     """
     level = logging.WARNING - 10 * min(verbose, 2)
     logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    ctx.obj = Workspace.at(Store(store_root), data_manifest)
+    try:
+        ctx.obj = Workspace.at(Store(store_root), data_manifest)
+    except PipelineError as error:  # a --store the file system cannot hold
+        click.echo(f"error: {error}", err=True)
+        sys.exit(2)
 
 
 @main.command(cls=StageCommand)

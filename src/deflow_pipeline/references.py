@@ -24,6 +24,7 @@ the artifact a config makes, found without torch and without opening anything.
 
 from __future__ import annotations
 
+import contextvars
 import functools
 import json
 import re
@@ -268,6 +269,10 @@ class CheckpointReference:
     named: bool = False  # the label is the run's readable name (else an id or a file name)
 
 
+#: The pipeline files whose train section is being resolved, outermost first (``init_from`` may name one).
+_PIPELINES_BEING_RESOLVED: contextvars.ContextVar[tuple[Path, ...]] = contextvars.ContextVar("pipelines", default=())
+
+
 def resolve_checkpoint(reference: str, workspace: Workspace | None = None) -> CheckpointReference:
     """The checkpoint a reference names (see the module docstring), with a clear error if there is none."""
     reference = str(reference).strip()
@@ -276,8 +281,19 @@ def resolve_checkpoint(reference: str, workspace: Workspace | None = None) -> Ch
         return CheckpointReference(None, EGO_MOTION, None)
     pipeline_match = PIPELINE_REFERENCE.fullmatch(reference)
     if pipeline_match:
-        config = TrainConfig.load(Path(pipeline_match["path"]))
-        reference = train_artifact_id(config, workspace) + (f":{pipeline_match['which']}" if pipeline_match["which"] else "")
+        pipeline_file = Path(pipeline_match["path"])
+        chain = _PIPELINES_BEING_RESOLVED.get()
+        key = pipeline_file.resolve()
+        if key in chain:  # its training starts from a run that starts from it: no run is first
+            names = " → ".join(path.name for path in (*chain[chain.index(key):], key))
+            raise ConfigError(f"{pipeline_file}: its train section starts from itself through init_from ({names}); "
+                              "name a train artifact id or a checkpoint file to start from")
+        token = _PIPELINES_BEING_RESOLVED.set((*chain, key))
+        try:
+            config = TrainConfig.load(pipeline_file)
+            reference = train_artifact_id(config, workspace) + (f":{pipeline_match['which']}" if pipeline_match["which"] else "")
+        finally:
+            _PIPELINES_BEING_RESOLVED.reset(token)
     train_match = _TRAIN_REFERENCE.fullmatch(reference)
     if not train_match or (len(train_match["id"]) < 16 and Path(reference).is_file()):  # a file named like an id's start
         path = Path(reference)

@@ -149,6 +149,14 @@ class AV2Log:
     def sweep_path(self, timestamp_ns: int) -> Path:
         return self.lidar_dir / f"{timestamp_ns}.feather"
 
+    def input_files(self) -> list[Path]:
+        """The files of the log its pairs are made from: the sweeps, the poses, the annotations (labelled), the
+        ground raster and its transform. Not the cameras, which take gigabytes and are never read."""
+        map_dir = self._raster_path.parent
+        files = [self.sweep_path(int(t)) for t in self.sweep_timestamps_ns] + [self.log_dir / POSES_FILE]
+        files += [self.log_dir / ANNOTATIONS_FILE] if self.is_labelled else []
+        return files + [self._raster_path, *sorted(map_dir.glob(SIM2_GLOB))]
+
     # -- loading -----------------------------------------------------------------------------------------
 
     @classmethod

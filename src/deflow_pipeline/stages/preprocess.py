@@ -10,6 +10,7 @@ not open each file.
 
 from __future__ import annotations
 
+import json
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -33,9 +34,13 @@ from deflow_pipeline.specs import PreprocessConfig
 from deflow_pipeline.store import (
     FREE_SPACE_MARGIN_BYTES,
     Artifact,
+    FileEntry,
     ItemStatus,
     Manifest,
     atomic_path,
+    atomic_write_text,
+    file_entry,
+    json_text,
     remove_temporaries,
     require_free_space,
 )
@@ -88,7 +93,7 @@ class PreprocessStage(Stage[PreprocessConfig, PreprocessPlan]):
         output_path = artifact.path / "data" / f"{entry.log_id}.h5"
         if not LOG_ID_PATTERN.fullmatch(entry.log_id):
             raise InputError(entry.log_dir, f"log id {entry.log_id!r} is not a safe file name")
-        remove_temporaries([output_path, artifact.item_record_path(entry.log_id)])
+        remove_temporaries([output_path, artifact.path / RAW_FILES_DIR / f"{entry.log_id}.json", artifact.item_record_path(entry.log_id)])
         counters: dict[str, Any] = {"nonfinite_points_dropped": 0}
         if plan.kind == "osf-h5":
             if not entry.log_dir.is_file():
@@ -99,6 +104,7 @@ class PreprocessStage(Stage[PreprocessConfig, PreprocessPlan]):
             attrs = {**plan.file_attrs, "log_id": entry.log_id, "city": "", "points_frame": frame, "imported": IMPORT_NOTE}
             pairs = iter_osf_pairs(entry.log_dir, entry.log_id, plan.labelled, counts, plan.config.nonfinite_points)
             source = {"city": "", "points_frame": frame, "imported": IMPORT_NOTE}
+            inputs = [entry.log_dir]
         else:
             av2_log = AV2Log.open(entry.log_dir, plan.labelled)
             # Measured on the AV2 excerpt: about 1 MiB of store per 0.97 MiB sweep file; ask for twice the raw size.
@@ -106,11 +112,17 @@ class PreprocessStage(Stage[PreprocessConfig, PreprocessPlan]):
             attrs = {**plan.file_attrs, "log_id": entry.log_id, "city": av2_log.city, "points_frame": "ego"}
             pairs = iter_log_pairs(av2_log, plan.config, counters)
             source = {"city": av2_log.city, "points_frame": "ego"}
+            inputs = av2_log.input_files()
+        # What the log is made from, taken before it is read (written once its pairs are): the root stays out of
+        # ids (data may move), so a file changed in place would otherwise be reused without a word.
+        raw_entries = [file_entry(path, _raw_root(entry)).to_json() for path in inputs]
         # HDF5 cannot fail cleanly on a full disk (it may crash the process): make sure the file fits first.
         require_free_space(output_path, 2 * raw_bytes + FREE_SPACE_MARGIN_BYTES)
         with atomic_path(output_path) as tmp_path:
             rows = write_log_pairs(tmp_path, attrs, pairs, compression=plan.config.compression,
                                    compression_level=plan.config.compression_level)
+        raw_record = artifact.path / RAW_FILES_DIR / f"{entry.log_id}.json"  # (:func:`changed_raw_files`)
+        atomic_write_text(raw_record, json_text(raw_entries))
         if plan.kind == "osf-h5":
             counters.update(nonfinite_points_dropped=counts.nonfinite_points_dropped, empty_groups_skipped=counts.empty_groups_skipped)
         details = {
@@ -120,7 +132,7 @@ class PreprocessStage(Stage[PreprocessConfig, PreprocessPlan]):
             "seconds": round(time.perf_counter() - started, 3),
             **counters,
         }
-        return [output_path], details
+        return [output_path, raw_record], details
 
     def is_finalized(self, target: Target[PreprocessPlan], manifest: Manifest) -> bool:
         return manifest.has_stage_file(INDEX_FILE) or not manifest.items_with(ItemStatus.DONE)
@@ -143,7 +155,14 @@ class PreprocessStage(Stage[PreprocessConfig, PreprocessPlan]):
 
     def summarize(self, target: Target[PreprocessPlan], manifest: Manifest) -> tuple[str, list[str], dict[str, Any]]:
         pairs = sum(state.details.get("num_pairs", 0) for state in manifest.items.values() if state.status == ItemStatus.DONE)
-        return f"{pairs} pairs", [], {"pairs": pairs}
+        changed = changed_raw_files(target, manifest)
+        notes = []
+        if changed:
+            log_id, problem = next(iter(changed.items()))
+            notes.append(f"WARNING: the raw files of {len(changed)} done log(s) changed since they were preprocessed, first "
+                         f"{log_id}: {problem}; the artifact holds what they were: run again with --force to redo them "
+                         "(and the stages downstream with --force: their ids do not follow the data's place or time)")
+        return f"{pairs} pairs", notes, {"pairs": pairs, "changed_raw_logs": sorted(changed)}
 
 
 def preprocess(config: PreprocessConfig, workspace: Workspace | None = None, options: RunOptions = RunOptions()) -> StageRun:
@@ -153,6 +172,34 @@ def preprocess(config: PreprocessConfig, workspace: Workspace | None = None, opt
     records (what a cluster's finalizer job runs after the array), which is what each run also does at its end.
     """
     return run_stage(PreprocessStage(), config, workspace or Workspace.at(), options)
+
+
+#: Per log, ``raw/<log_id>.json``: each input file (relative to the log's folder) with its size, time and SHA-256.
+RAW_FILES_DIR = "raw"
+
+
+def _raw_root(entry: LogEntry) -> Path:
+    return entry.log_dir if entry.log_dir.is_dir() else entry.log_dir.parent  # a folder (AV2) or a file (osf-h5)
+
+
+def changed_raw_files(target: Target[PreprocessPlan], manifest: Manifest) -> dict[str, str]:
+    """The done logs whose input files are not those recorded when they were made, with the first difference: a
+    stat per file, and a hash only of one whose time changed and size did not (a copy, a regenerated synthetic log
+    of the same bytes: not a change)."""
+    changed = {}
+    for log_id in manifest.items_with(ItemStatus.DONE):
+        entry = target.context.logs.get(log_id)
+        try:
+            recorded = [FileEntry.from_json(value) for value in json.loads((target.artifact.path / RAW_FILES_DIR / f"{log_id}.json").read_text())]
+        except (OSError, ValueError, KeyError, TypeError):  # made by a version that kept no record (or gone): nothing to compare
+            continue
+        if entry is None:
+            continue
+        root = _raw_root(entry)
+        problem = next((problem for value in recorded if (problem := value.problem(root, follow_links=True)) is not None), None)
+        if problem is not None:
+            changed[log_id] = problem
+    return changed
 
 
 def _file_attrs(config: PreprocessConfig, artifact: Artifact, labelled: bool) -> dict[str, Any]:

@@ -65,6 +65,7 @@ from deflow_pipeline.store.records import (
     ItemState,
     ItemStatus,
     Manifest,
+    file_entry,
     link_problem,
     read_manifest_file,
 )
@@ -77,7 +78,27 @@ def resolve_store_root(root: Path | str | None = None) -> Path:
     """The store root: the given one, else ``$DEFLOW_STORE``, else ./artifacts."""
     if root is None:
         root = os.environ.get(STORE_ENV) or DEFAULT_STORE
-    return Path(root)
+    path = Path(root)
+    _require_short_enough(path)
+    return path
+
+
+#: Linux's limits on a path and on one of its names (bytes); artifacts add up to this many bytes below the root
+#: (``<stage>/<id>/<folder>/.<log_id>.h5.tmp-<writer>``).
+PATH_MAX_BYTES, NAME_MAX_BYTES, BELOW_ROOT_BYTES = 4096, 255, 256
+
+
+def _require_short_enough(root: Path) -> None:
+    """A store whose paths the file system refuses is one line now, not ``OSError: File name too long`` deep in a
+    stage (or a store that works until the first log with a long id)."""
+    too_long = [part for part in root.parts if len(os.fsencode(part)) > NAME_MAX_BYTES]
+    if too_long:
+        raise ConfigError(f"store {str(root)[:80]}…: its folder name {too_long[0][:40]}… is {len(os.fsencode(too_long[0])):,} bytes; "
+                          f"a file system takes names of at most {NAME_MAX_BYTES}")
+    length = len(os.fsencode(str(root.absolute())))
+    if length + BELOW_ROOT_BYTES > PATH_MAX_BYTES:
+        raise ConfigError(f"store {str(root)[:80]}…: its path is {length:,} bytes, and its artifacts' files add up to "
+                          f"{BELOW_ROOT_BYTES} below it: past the {PATH_MAX_BYTES:,} a path may have; use a shorter --store")
 
 
 @dataclass(frozen=True)
@@ -223,6 +244,7 @@ __all__ = [
     "atomic_dir",
     "atomic_path",
     "atomic_write_text",
+    "file_entry",
     "file_sha256",
     "json_safe",
     "json_text",

@@ -18,7 +18,6 @@ from typing import Any
 
 from deflow_pipeline.errors import PipelineError
 from deflow_pipeline.store.files import (
-    _sha256_of,
     atomic_dir,
     utc_now,
     write_json,
@@ -31,6 +30,7 @@ from deflow_pipeline.store.records import (
     ItemState,
     ItemStatus,
     Manifest,
+    file_entry,
     item_record_file,
     read_manifest_file,
 )
@@ -124,9 +124,7 @@ class Artifact:
         return record
 
     def _file_entry(self, path: Path) -> FileEntry:
-        stat = path.stat()
-        return FileEntry(path=path.relative_to(self.path).as_posix(), size_bytes=stat.st_size,
-                         sha256=_sha256_of(str(path), stat.st_size, stat.st_mtime_ns), mtime_ns=stat.st_mtime_ns)
+        return file_entry(path, self.path)
 
     def item_records(self) -> dict[str, ItemRecord]:
         records = {}

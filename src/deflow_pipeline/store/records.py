@@ -68,6 +68,13 @@ class ArtifactSpec:
         )
 
 
+def file_entry(path: Path, root: Path) -> FileEntry:
+    """The record of the file ``path`` as it is now, named relative to ``root``."""
+    stat = path.stat()
+    return FileEntry(path=path.relative_to(root).as_posix(), size_bytes=stat.st_size,
+                     sha256=_sha256_of(str(path), stat.st_size, stat.st_mtime_ns), mtime_ns=stat.st_mtime_ns)
+
+
 def item_record_file(artifact_path: Path, item: str) -> Path:
     """``items/<item>.json``; an item whose name is no safe file name is filed under a hash of it."""
     if SAFE_NAME_PATTERN.fullmatch(item):
@@ -118,14 +125,15 @@ class FileEntry:
         return cls(path=str(value["path"]), size_bytes=int(value["size_bytes"]), sha256=str(value["sha256"]),
                    mtime_ns=int(mtime) if mtime is not None else None)
 
-    def problem(self, root: Path, rehash: bool = False) -> str | None:
+    def problem(self, root: Path, rehash: bool = False, follow_links: bool = False) -> str | None:
         """Why the file at ``root/path`` is not the one recorded, or None if it is.
 
         Cheap when nothing changed: the size and modification time are compared, and only a file whose time
         differs (changed in place, copied, touched) is hashed again (``rehash``: always, for silent bit rot).
+        A symbolic link on the way is a problem in an artifact; ``follow_links`` for files of elsewhere (raw data).
         """
         path = root / self.path
-        problem, stat = self._stat(path)
+        problem, stat = self._stat(path, follow_links)
         if stat is None:
             return problem
         if rehash or stat.st_mtime_ns != self.mtime_ns:
@@ -139,10 +147,10 @@ class FileEntry:
         listing of the whole store can afford to check (no file is read)."""
         return self._stat(root / self.path)[0]
 
-    def _stat(self, path: Path) -> tuple[str | None, os.stat_result | None]:
+    def _stat(self, path: Path, follow_links: bool = False) -> tuple[str | None, os.stat_result | None]:
         """(the plain problem, None) or (None, the file's stat)."""
         root = path.parents[len(Path(self.path).parts) - 1]
-        if (link := link_inside(root, path)) is not None:
+        if not follow_links and (link := link_inside(root, path)) is not None:
             return link_problem(link), None
         try:
             stat = path.stat()

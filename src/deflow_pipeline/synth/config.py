@@ -27,6 +27,10 @@ class LidarConfig(StrictModel):
         return value
 
 
+#: The most logs a generator makes per split.
+MAX_LOGS_PER_SPLIT = 10_000
+
+
 class SynthConfig(StrictModel):
     """How many logs of what kind. Deterministic: the same settings give byte-identical logs."""
 
@@ -47,4 +51,7 @@ class SynthConfig(StrictModel):
         for split, count in value.items():
             if count < 0:
                 raise ValueError(f"split {split!r}: log count must be >= 0")
+            if count > MAX_LOGS_PER_SPLIT:  # a billion was taken, and synth listed names for hours without a word
+                raise ValueError(f"split {split!r}: {count:,} logs; at most {MAX_LOGS_PER_SPLIT:,} are generated per split "
+                                 "(AV2's train split has 700)")
         return value
