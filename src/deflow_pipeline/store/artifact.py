@@ -248,8 +248,7 @@ def verify_artifact(artifact: Artifact, expected_items: Sequence[str] | None = N
     """
     problems: list[str] = []
     hashed = 0
-    records = artifact.item_records()
-    for item, record in records.items():
+    for item, record in artifact.item_records().items():
         if record.status != ItemStatus.DONE:
             continue
         hashed += sum(entry.size_bytes for entry in record.files)
