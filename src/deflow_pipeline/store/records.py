@@ -7,6 +7,7 @@ import hashlib
 import json
 import os
 import re
+import stat as statmod
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from enum import StrEnum
@@ -82,17 +83,6 @@ def item_record_file(artifact_path: Path, item: str) -> Path:
     return artifact_path / "items" / f"_unsafe-{hashlib.sha256(item.encode()).hexdigest()[:16]}.json"
 
 
-def link_inside(root: Path, path: Path) -> Path | None:
-    """The first symbolic link on the way from ``root`` (itself not checked: a store may link whole artifacts)
-    down to ``path``, or None."""
-    relative = path.relative_to(root).parts
-    for depth in range(1, len(relative) + 1):
-        step = root.joinpath(*relative[:depth])
-        if step.is_symlink():
-            return step
-    return None
-
-
 def link_problem(link: Path) -> str:
     """What is wrong with a symbolic link inside an artifact (a file trusted there, a folder written through)."""
     try:
@@ -149,18 +139,31 @@ class FileEntry:
 
     def _stat(self, path: Path, follow_links: bool = False) -> tuple[str | None, os.stat_result | None]:
         """(the plain problem, None) or (None, the file's stat)."""
-        root = path.parents[len(Path(self.path).parts) - 1]
-        if not follow_links and (link := link_inside(root, path)) is not None:
-            return link_problem(link), None
         try:
-            stat = path.stat()
+            stat = os.stat(path) if follow_links else os.lstat(path)  # one call: lstat says a link as what it is
         except FileNotFoundError:
             return f"{path}: missing", None
-        if not path.is_file():
+        if not follow_links and (link := self._link_on_the_way(path, stat)) is not None:
+            return link_problem(link), None
+        if not statmod.S_ISREG(stat.st_mode):
             return f"{path}: not a file", None
         if stat.st_size != self.size_bytes:
             return f"{path}: {stat.st_size} bytes, {self.size_bytes} recorded: changed since it was written", None
         return None, stat
+
+    def _link_on_the_way(self, path: Path, lstat: os.stat_result) -> Path | None:
+        """The file itself if it is a symbolic link, else the first folder between the artifact and it that is one
+        (strings and one lstat a folder: this runs for every file of every listing)."""
+        if statmod.S_ISLNK(lstat.st_mode):
+            return path
+        text = str(path)
+        root = text[: len(text) - len(self.path)]
+        folders = self.path.split("/")[:-1]
+        for depth in range(1, len(folders) + 1):
+            folder = root + "/".join(folders[:depth])
+            if os.path.islink(folder):
+                return Path(folder)
+        return None
 
     def is_present(self, root: Path) -> bool:
         """There as recorded (see :meth:`problem`)."""
