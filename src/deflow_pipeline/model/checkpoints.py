@@ -64,7 +64,7 @@ def _canonical(value: Any) -> Any:
     reference to it, so the same keys as one shared string (a literal) or as equal strings (read back from a
     resumed run's last.pt) give other bytes. Every string interned and every container new makes equal payloads
     equal files (tensors kept: their storages are shared or not by what they are)."""
-    if isinstance(value, str):
+    if type(value) is str:  # (a subclass, numpy's str_, cannot be interned: kept as it is)
         return sys.intern(value)
     if type(value) in (dict, collections.OrderedDict):
         return type(value)((_canonical(key), _canonical(item)) for key, item in value.items())
