@@ -113,7 +113,7 @@ class PreprocessStage(Stage[PreprocessConfig, PreprocessPlan]):
             pairs = iter_log_pairs(av2_log, plan.config, counters)
             source = {"city": av2_log.city, "points_frame": "ego"}
             inputs = av2_log.input_files()
-        # What the log is made from, taken before it is read (written once its pairs are): the root stays out of
+        # What the log is made from, taken before its sweeps are read (written once its pairs are): the root stays out of
         # ids (data may move), so a file changed in place would otherwise be reused without a word.
         raw_entries = [file_entry(path, _raw_root(entry)).to_json() for path in inputs]
         # HDF5 cannot fail cleanly on a full disk (it may crash the process): make sure the file fits first.
