@@ -148,7 +148,6 @@ def test_verify_finds_damage_the_cheap_check_cannot_see(pairs: tuple[Workspace, 
         shutil.rmtree(copy)
 
 
-@pytest.mark.slow
 def test_a_symbolic_link_in_an_artifact_is_never_followed_out_of_it(pairs: tuple[Workspace, Path], tmp_path: Path) -> None:
     """Round three: a symlinked data file was trusted and `verify` said ok; a symlinked submission/ folder was
     deleted and rewritten by `infer --force` (a file of the folder it pointed to was lost)."""
@@ -226,6 +225,7 @@ def test_a_store_file_that_reads_data_from_another_file_is_refused(pairs: tuple[
     assert found.exit_code == 1 and "1 damaged file(s)" in found.output and "log-a.h5: /" in found.output and said in found.output, found.output
 
 
+@pytest.mark.slow
 def test_a_damaged_checkpoint_is_refused_and_retrained(mini: Path) -> None:
     workspace = mini_workspace(mini, "damaged-checkpoint")
     config = TrainConfig.model_validate(TINY_TRAIN)
@@ -596,13 +596,15 @@ def test_damaged_files_are_one_line_errors(pairs: tuple[Workspace, Path], tmp_pa
             assert shown.exit_code == 0 and "unreadable" in shown.output and "Traceback" not in shown.output
 
 
-def test_pipelines_that_start_from_themselves_and_too_long_stores_are_one_line(mini: Path, tmp_path: Path) -> None:
+def test_pipelines_that_start_from_themselves_and_too_long_stores_are_one_line(pairs: tuple[Workspace, Path], tmp_path: Path) -> None:
     """Round three: a pipeline whose init_from names itself (or two that name each other) gave a 3,000-line
     RecursionError; a 4,039-character store path `OSError: File name too long`."""
-    base = ["--store", str(mini / "store"), "--data-manifest", str(mini / "data_manifest.yaml")]
-    (tmp_path / "self.yaml").write_text(yaml.safe_dump({"train": {**TINY_TRAIN, "init_from": str(tmp_path / "self.yaml")}}))
-    (tmp_path / "a.yaml").write_text(yaml.safe_dump({"train": {**TINY_TRAIN, "init_from": f"{tmp_path / 'b.yaml'}:last"}}))
-    (tmp_path / "b.yaml").write_text(yaml.safe_dump({"train": {**TINY_TRAIN, "init_from": str(tmp_path / "a.yaml")}}))
+    workspace, _ = pairs
+    base = ["--store", str(workspace.store.root), "--data-manifest", str(workspace.data_manifest)]
+    train = {**TINY_TRAIN, "train_data": "synthetic/val", "val_data": "synthetic/val"}
+    (tmp_path / "self.yaml").write_text(yaml.safe_dump({"train": {**train, "init_from": str(tmp_path / "self.yaml")}}))
+    (tmp_path / "a.yaml").write_text(yaml.safe_dump({"train": {**train, "init_from": f"{tmp_path / 'b.yaml'}:last"}}))
+    (tmp_path / "b.yaml").write_text(yaml.safe_dump({"train": {**train, "init_from": str(tmp_path / "a.yaml")}}))
     for name, chain in (("self.yaml", "self.yaml → self.yaml"), ("a.yaml", "b.yaml → a.yaml → b.yaml")):
         result = CliRunner().invoke(main, [*base, "train", "--config", str(tmp_path / name), "--dry-run"])
         assert result.exit_code == 2 and "starts from itself through init_from" in result.output, result.output[-500:]
