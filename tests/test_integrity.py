@@ -472,6 +472,8 @@ def test_raw_files_changed_in_place_are_said_not_reused_silently(pairs: tuple[Wo
     redone = preprocess(CONFIG, workspace, RunOptions(force=True))
     assert redone.details["changed_raw_logs"] == [] and not any("WARNING" in note for note in redone.notes)
     sweep.write_bytes(copied)
+    sweep.unlink()  # raw data deleted once preprocessed (or not mounted here): nothing to compare, no warning
+    assert preprocess(CONFIG, workspace).details["changed_raw_logs"] == []
 
 
 # -- results are never lost -----------------------------------------------------------------------------

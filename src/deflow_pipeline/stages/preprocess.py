@@ -185,7 +185,7 @@ def _raw_root(entry: LogEntry) -> Path:
 def changed_raw_files(target: Target[PreprocessPlan], manifest: Manifest) -> dict[str, str]:
     """The done logs whose input files are not those recorded when they were made, with the first difference: a
     stat per file, and a hash only of one whose time changed and size did not (a copy, a regenerated synthetic log
-    of the same bytes: not a change)."""
+    of the same bytes: not a change). Files no longer there are not compared."""
     changed = {}
     for log_id in manifest.items_with(ItemStatus.DONE):
         entry = target.context.logs.get(log_id)
@@ -196,7 +196,10 @@ def changed_raw_files(target: Target[PreprocessPlan], manifest: Manifest) -> dic
         if entry is None:
             continue
         root = _raw_root(entry)
-        problem = next((problem for value in recorded if (problem := value.problem(root, follow_links=True)) is not None), None)
+        # A file that is gone says nothing about what the log holds: raw data is often deleted once preprocessed,
+        # or not mounted where a later stage runs. Only a file that is there and differs is a change.
+        problem = next((problem for value in recorded
+                        if (root / value.path).exists() and (problem := value.problem(root, follow_links=True)) is not None), None)
         if problem is not None:
             changed[log_id] = problem
     return changed
