@@ -462,6 +462,8 @@ def test_raw_files_changed_in_place_are_said_not_reused_silently(pairs: tuple[Wo
     copied = sweep.read_bytes()
     sweep.write_bytes(copied)  # the same bytes, a new time (a copy without its times; a regenerated log)
     assert not any("WARNING" in note for note in preprocess(CONFIG, workspace).notes)
+    record = {entry["path"]: entry for entry in json.loads((artifact / "raw" / "log-a.json").read_text())}
+    assert record[f"sensors/lidar/{sweep.name}"]["mtime_ns"] == sweep.stat().st_mtime_ns  # hashed once, not every run
     table = pa.feather.read_table(sweep)
     pa.feather.write_feather(table.set_column(0, "x", pa.array(np.asarray(table["x"]) + np.float16(1.0))), sweep)  # changed in place
     run = preprocess(CONFIG, workspace)

@@ -10,6 +10,8 @@ not open each file.
 
 from __future__ import annotations
 
+import contextlib
+import dataclasses
 import json
 import time
 from collections.abc import Sequence
@@ -40,6 +42,7 @@ from deflow_pipeline.store import (
     atomic_path,
     atomic_write_text,
     file_entry,
+    file_sha256,
     json_text,
     remove_temporaries,
     require_free_space,
@@ -121,8 +124,8 @@ class PreprocessStage(Stage[PreprocessConfig, PreprocessPlan]):
         with atomic_path(output_path) as tmp_path:
             rows = write_log_pairs(tmp_path, attrs, pairs, compression=plan.config.compression,
                                    compression_level=plan.config.compression_level)
-        raw_record = artifact.path / RAW_FILES_DIR / f"{entry.log_id}.json"  # (:func:`changed_raw_files`)
-        atomic_write_text(raw_record, json_text(raw_entries))
+        # Not one of the item's files: a record of its inputs, which :func:`changed_raw_files` keeps up to date.
+        atomic_write_text(artifact.path / RAW_FILES_DIR / f"{entry.log_id}.json", json_text(raw_entries))
         if plan.kind == "osf-h5":
             counters.update(nonfinite_points_dropped=counts.nonfinite_points_dropped, empty_groups_skipped=counts.empty_groups_skipped)
         details = {
@@ -132,7 +135,7 @@ class PreprocessStage(Stage[PreprocessConfig, PreprocessPlan]):
             "seconds": round(time.perf_counter() - started, 3),
             **counters,
         }
-        return [output_path, raw_record], details
+        return [output_path], details
 
     def is_finalized(self, target: Target[PreprocessPlan], manifest: Manifest) -> bool:
         return manifest.has_stage_file(INDEX_FILE) or not manifest.items_with(ItemStatus.DONE)
@@ -174,7 +177,8 @@ def preprocess(config: PreprocessConfig, workspace: Workspace | None = None, opt
     return run_stage(PreprocessStage(), config, workspace or Workspace.at(), options)
 
 
-#: Per log, ``raw/<log_id>.json``: each input file (relative to the log's folder) with its size, time and SHA-256.
+#: Per log, ``raw/<log_id>.json``: each input file (relative to the log's folder) with its size, time and SHA-256
+#: (beside the item's files, not one of them: its times are brought up to date when a copy changed only those).
 RAW_FILES_DIR = "raw"
 
 
@@ -183,26 +187,51 @@ def _raw_root(entry: LogEntry) -> Path:
 
 
 def changed_raw_files(target: Target[PreprocessPlan], manifest: Manifest) -> dict[str, str]:
-    """The done logs whose input files are not those recorded when they were made, with the first difference: a
-    stat per file, and a hash only of one whose time changed and size did not (a copy, a regenerated synthetic log
-    of the same bytes: not a change). Files no longer there are not compared."""
+    """The done logs whose input files are not those recorded when they were made, with the first difference.
+
+    A stat per file; a file whose time changed and size did not is hashed, and if its bytes are the recorded ones
+    (a copy that did not keep times, a regenerated synthetic log) its record takes the new time, so the next run
+    does not hash it again. A file no longer there says nothing about what the log holds (raw data deleted once
+    preprocessed, or not mounted where a later stage runs) and is not compared.
+    """
     changed = {}
     for log_id in manifest.items_with(ItemStatus.DONE):
         entry = target.context.logs.get(log_id)
+        path = target.artifact.path / RAW_FILES_DIR / f"{log_id}.json"
         try:
-            recorded = [FileEntry.from_json(value) for value in json.loads((target.artifact.path / RAW_FILES_DIR / f"{log_id}.json").read_text())]
-        except (OSError, ValueError, KeyError, TypeError):  # made by a version that kept no record (or gone): nothing to compare
+            recorded = [FileEntry.from_json(value) for value in json.loads(path.read_text())]
+        except (OSError, ValueError, KeyError, TypeError):  # made by a version that kept no record: nothing to compare
             continue
         if entry is None:
             continue
-        root = _raw_root(entry)
-        # A file that is gone says nothing about what the log holds: raw data is often deleted once preprocessed,
-        # or not mounted where a later stage runs. Only a file that is there and differs is a change.
-        problem = next((problem for value in recorded
-                        if (root / value.path).exists() and (problem := value.problem(root, follow_links=True)) is not None), None)
+        problem, now = _compare_raw(_raw_root(entry), recorded)
         if problem is not None:
             changed[log_id] = problem
+        elif now != recorded:
+            with contextlib.suppress(OSError):  # a store this process cannot write: checked again next time
+                atomic_write_text(path, json_text([value.to_json() for value in now]))
     return changed
+
+
+def _compare_raw(root: Path, recorded: list[FileEntry]) -> tuple[str | None, list[FileEntry]]:
+    """(the first difference or None, the records with the times of files whose bytes are unchanged)."""
+    now = []
+    for value in recorded:
+        path = root / value.path
+        try:
+            stat = path.stat()
+        except FileNotFoundError:
+            now.append(value)
+            continue
+        if stat.st_size != value.size_bytes:
+            return f"{path}: {stat.st_size:,} bytes, {value.size_bytes:,} when the log was made", recorded
+        if stat.st_mtime_ns != value.mtime_ns:
+            digest = file_sha256(path)
+            if digest != value.sha256:
+                return f"{path}: its content changed (SHA-256 {digest[:12]}…, {value.sha256[:12]}… when the log was made)", recorded
+            value = dataclasses.replace(value, mtime_ns=stat.st_mtime_ns)
+        now.append(value)
+    return None, now
 
 
 def _file_attrs(config: PreprocessConfig, artifact: Artifact, labelled: bool) -> dict[str, Any]:
