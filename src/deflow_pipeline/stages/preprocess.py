@@ -42,7 +42,6 @@ from deflow_pipeline.store import (
     atomic_path,
     atomic_write_text,
     file_entry,
-    file_sha256,
     json_text,
     remove_temporaries,
     require_free_space,
@@ -218,19 +217,12 @@ def _compare_raw(root: Path, recorded: list[FileEntry]) -> tuple[str | None, lis
     now = []
     for value in recorded:
         path = root / value.path
-        try:
-            stat = path.stat()
-        except FileNotFoundError:
+        if not path.exists():
             now.append(value)
             continue
-        if stat.st_size != value.size_bytes:
-            return f"{path}: {stat.st_size:,} bytes, {value.size_bytes:,} when the log was made", recorded
-        if stat.st_mtime_ns != value.mtime_ns:
-            digest = file_sha256(path)
-            if digest != value.sha256:
-                return f"{path}: its content changed (SHA-256 {digest[:12]}…, {value.sha256[:12]}… when the log was made)", recorded
-            value = dataclasses.replace(value, mtime_ns=stat.st_mtime_ns)
-        now.append(value)
+        if (problem := value.problem(root, follow_links=True)) is not None:  # a new time alone: hashed there
+            return problem, recorded
+        now.append(dataclasses.replace(value, mtime_ns=path.stat().st_mtime_ns))
     return None, now
 
 
