@@ -35,7 +35,7 @@ CONFIG_ARG = $(if $(CONFIG),--config $(CONFIG))
 SET_ARGS = $(foreach setting,$(SET),--set $(setting))
 PREPROCESS_DATA = $(if $(CONFIG),$(if $(DATASET),--dataset $(DATASET)) $(if $(SPLIT),--split $(SPLIT)),--dataset $(or $(DATASET),av2-sample) --split $(or $(SPLIT),val))
 
-.PHONY: install extras test test-quick lint export-osf preprocess pseudolabel synth benchmark train infer eval pipeline status demo artifacts bench clean
+.PHONY: install extras test test-quick lint export-osf preprocess pseudolabel synth benchmark train infer eval pipeline status demo demo-figures cpu-matrix artifacts bench clean
 
 install: $(VENV)/.installed
 
@@ -112,6 +112,15 @@ demo: install
 	@echo "demo done (store: $(or $(STORE),artifacts)): the demo model's report is the eval/<id>/report.md just above;"
 	@echo "synth/ holds the synthetic AV2 logs, preprocess/ the frame pairs, train/ the model, infer/ the predictions"
 	@echo "and AV2 submission.zip files (the excerpt's test log: infer/<id>/submission.zip)."
+
+# The README's demo table (bench/demo_figures.py): the demo trained under the CPU settings it samples, then make
+# demo timed from a fresh store; and the training-outcome tests over the whole CPU matrix (docs/cpu-matrix.md).
+demo-figures: install
+	$(BIN)/python bench/demo_figures.py measure
+	$(BIN)/python bench/demo_figures.py time
+
+cpu-matrix: install
+	$(BIN)/python bench/cpu_matrix.py --write docs/cpu-matrix.md
 
 synth: install
 	$(CLI) synth --dataset $(or $(DATASET),demo) --jobs $(JOBS)

@@ -1,6 +1,6 @@
 # DeltaFlow on the synthetic `demo` dataset, small enough for a laptop CPU (3 minutes on 2 cores): 5 frames (a demo
-# log of 5 sweeps gives one training window: 36), 1 m voxels, the one-layer MinkUNet, as many steps as the demo
-# DeFlow (180). pipelines/deltaflow.yaml is the authors' leaderboard run.
+# log of 5 sweeps gives one training window: 36), 1 m voxels, the one-layer MinkUNet, 180 steps (the demo DeFlow's
+# until issue 41 made that one shorter). pipelines/deltaflow.yaml is the authors' leaderboard run.
 preprocess:
   dataset: demo
   split: train

@@ -1,5 +1,5 @@
 # DeltaFlow as the authors trained their AV2 leaderboard model (0.113 mean dynamic normalized EPE on the 2024
-# test board; ../shared/docs/multiframe-reference.md §2): 10 GPUs × 2 windows of 5 frames, 20 epochs, Adam 2e-4
+# test board; OpenSceneFlow's README.md at commit 848bf86): 10 GPUs × 2 windows of 5 frames, 20 epochs, Adam 2e-4
 # (their command gives the rate twice; Hydra keeps the last), 2 warm-up epochs then cosine to a tenth, their three
 # augmentations, clipping, SyncBatchNorm under DDP. On one GPU: effective_batch_size 20 with accumulation.
 preprocess:

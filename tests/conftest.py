@@ -2,9 +2,16 @@
 
 from __future__ import annotations
 
+import importlib.abc
+import json
+import os
+import shutil
 import subprocess
+import sys
+import tempfile
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -15,7 +22,8 @@ import pytest
 from deflow_pipeline.synth.tiled import tile_log
 
 REPO = Path(__file__).resolve().parents[1]
-SHARED = REPO.parent / "shared"  # the reference documents and the local SLURM tools, beside the repository
+SHARED = REPO.parent / "shared"  # the local SLURM tools (and reference notes) beside a developer's clone; never needed
+FIXTURES = REPO / "tests" / "fixtures"
 DATA_ROOT = REPO / "data"  # the AV2 excerpt ships inside the repository (its NOTICE.md: CC BY-NC-SA 4.0)
 SAMPLE_ROOT = DATA_ROOT / "av2-sample"
 VAL_LOG_ID = "7fab2350-7eaf-3b7e-a39d-6937a4c1bede"
@@ -24,6 +32,54 @@ REPO_MANIFEST = REPO / "data_manifest.yaml"
 
 if not VAL_LOG.is_dir():  # pragma: no cover - a broken checkout, not a test outcome
     raise RuntimeError(f"the AV2 excerpt is expected at {SAMPLE_ROOT} (it is part of the repository)")
+
+
+#: The top-level modules of pyproject's optional extras (viewer, tracking, seflow, crosscheck). With
+#: DEFLOW_TEST_WITHOUT_EXTRAS=1 they cannot be imported or found, as in an install without them: every test that needs
+#: one must skip with its reason (CI runs the quick tier so in a clone with nothing beside it).
+OPTIONAL_MODULES = frozenset({"rerun", "tensorboard", "wandb", "dufomap", "dufomap_bind", "hdbscan", "bucketed_scene_flow_eval"})
+
+
+class _WithoutExtras(importlib.abc.MetaPathFinder):
+    def find_spec(self, name: str, path: object = None, target: object = None) -> None:
+        if name.partition(".")[0] in OPTIONAL_MODULES:
+            raise ModuleNotFoundError(f"No module named {name!r} (hidden: DEFLOW_TEST_WITHOUT_EXTRAS)", name=name)
+        return None
+
+
+if os.environ.get("DEFLOW_TEST_WITHOUT_EXTRAS") == "1":
+    sys.meta_path.insert(0, _WithoutExtras())
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    """The session's temporary files go to a folder of its own, and whatever is left there at the end that pytest
+    did not make is debris: the session fails naming it (a test cleans up what it makes; a stage writes nothing
+    outside its artifact). xdist's workers inherit the folder from the controller, which does the check."""
+    if hasattr(config, "workerinput") or os.environ.get("DEFLOW_TEST_TMPDIR"):
+        return
+    folder = Path(tempfile.mkdtemp(prefix="deflow-tests-"))
+    (folder / CACHES).mkdir()
+    os.environ.update({"TMPDIR": str(folder), "DEFLOW_TEST_TMPDIR": str(folder),
+                       # torch's compiler cache is torch's, not a test's: kept apart, removed with the folder
+                       "TORCHINDUCTOR_CACHE_DIR": str(folder / CACHES / "torchinductor")})
+    tempfile.tempdir = None  # gettempdir() reads TMPDIR again
+    config.stash[_TMP_FOLDER] = folder
+
+
+def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:
+    folder = session.config.stash.get(_TMP_FOLDER, None)
+    if folder is None:
+        return
+    debris = sorted(path.name for path in folder.iterdir() if not path.name.startswith("pytest-of-") and path.name != CACHES)
+    if debris:
+        session.exitstatus = pytest.ExitCode.TESTS_FAILED
+        print(f"\nthe tests left {len(debris)} file(s) or folder(s) in the temporary folder {folder}: {', '.join(debris[:20])}", file=sys.stderr)
+    elif exitstatus == 0:
+        shutil.rmtree(folder, ignore_errors=True)
+
+
+CACHES = "caches"
+_TMP_FOLDER = pytest.StashKey[Path]()
 
 
 # The files that take longest (CI's --durations), first: with `--dist loadfile --no-loadscope-reorder` a worker takes
@@ -35,6 +91,51 @@ LONGEST_FIRST = ("test_slurm.py", "test_train.py", "test_bench.py", "test_recipe
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
     rank = {name: k for k, name in enumerate(LONGEST_FIRST)}
     items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: each file keeps its own order
+    for item in items:  # a bound on training is held to the CPU matrix only if it is marked and goes through `outcome`
+        marked, recorded = item.get_closest_marker("training_outcome") is not None, "outcome" in getattr(item, "fixturenames", ())
+        if marked != recorded:
+            raise pytest.UsageError(f"{item.nodeid}: a test that asserts a training outcome is marked training_outcome and "
+                                    "asserts it through the `outcome` fixture, both or neither")
+
+
+@dataclass
+class Outcomes:
+    """What a ``training_outcome`` test measured, each against its bound. Under bench/cpu_matrix.py each value is also
+    written to ``$DEFLOW_OUTCOMES`` (one JSON line, with the CPU setting), so the matrix's spread is measured, not
+    remembered."""
+
+    test: str
+    measured: list[str] = field(default_factory=list)
+
+    def below(self, outcome: str, value: float, bound: float) -> None:
+        self.measured.append(outcome)
+        sink = os.environ.get("DEFLOW_OUTCOMES")
+        if sink:
+            line = {"test": self.test, "outcome": outcome, "value": value, "bound": bound, "relation": "<",
+                    "setting": os.environ.get("DEFLOW_CPU_SETTING", "unnamed")}
+            with open(sink, "a") as handle:  # one short line per write: appends from parallel runs stay whole
+                handle.write(json.dumps(line) + "\n")
+        assert value < bound, f"{outcome}: {value:.4f}, not below its bound {bound:.4f} (the CPU matrix's spread: docs/cpu-matrix.md)"
+
+
+@pytest.fixture
+def outcome(request: pytest.FixtureRequest) -> Iterator[Outcomes]:
+    """The one way a test asserts a training outcome (see :class:`Outcomes`)."""
+    recorder = Outcomes(request.node.name)
+    yield recorder
+    if not recorder.measured:
+        pytest.fail(f"{request.node.nodeid} is marked training_outcome but asserted no outcome")
+
+
+@pytest.fixture
+def own_tmpdir(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
+    """This test's temporary folder for what it starts (subprocesses too): a dry run's scripts are left for the
+    reader by design, so a test of one keeps them inside its own folder, which pytest removes."""
+    folder = tmp_path / "tmp"
+    folder.mkdir()
+    monkeypatch.setenv("TMPDIR", str(folder))
+    monkeypatch.setattr(tempfile, "tempdir", None)
+    return folder
 
 
 def write_manifest(root: Path, name: str = "synthetic", splits: tuple[str, ...] = ("val",), extra: str = "") -> Path:
@@ -130,6 +231,13 @@ def copy_store(folder: Path, name: str) -> Path:
         (store / "preprocess" / path.name).symlink_to(path)
     (store / "synth").symlink_to(folder / "store" / "synth")
     return store
+
+
+def authors_layout(name: str) -> dict[str, tuple[int, ...]]:
+    """The key → shape listing ``name`` of the authors' released state dicts (``tests/fixtures/README.md``):
+    ``deflow_gru``, ``deflow_linear``, ``deltaflow_point`` (the whole dict) or ``deltaflow_gru_head`` (its head)."""
+    listing = json.loads((FIXTURES / "authors_state_dicts.json").read_text())[name]
+    return {key: tuple(shape) for key, shape in listing.items()}
 
 
 def lightning_state(layout: dict[str, tuple[int, ...]], seed: int = 0) -> dict[str, Any]:

@@ -34,7 +34,8 @@ from deflow_pipeline.labelling.labels import DYNAMIC_THRESHOLD_M
 
 @pytest.fixture(scope="module")
 def av2_pair() -> dict[str, object]:
-    """av2's loader on the real pair: its sweeps, ego motion, flow and ground flags (REFERENCE §2)."""
+    """av2's loader on the real pair: its sweeps, ego motion, flow and ground flags (av2's `SceneFlowDataloader`, av2-api's
+    src/av2/torch/data_loaders/scene_flow.py)."""
     with torch.no_grad():
         sweep_0, sweep_1, ego1_SE3_ego0, flow = SceneFlowDataloader(DATA_ROOT, "av2-sample", "val")[0]
         lidar = sweep_0.lidar.as_tensor()  # (N, 5): x, y, z, intensity, offset

@@ -5,14 +5,13 @@ from __future__ import annotations
 import dataclasses
 import functools
 import os
-import re
 from pathlib import Path
 
 import omegaconf  # the dev extra: to write checkpoints as the authors' trainer does
 import pytest
 import torch
 from click.testing import CliRunner
-from conftest import SHARED, lightning_state
+from conftest import authors_layout, lightning_state
 
 from deflow_pipeline.cli import main
 from deflow_pipeline.errors import InputError
@@ -26,22 +25,10 @@ from deflow_pipeline.model.checkpoints import (
 from deflow_pipeline.model.deflow import ModelConfig, SceneFlowModel
 from deflow_pipeline.store import file_sha256
 
-REFERENCE = SHARED / "docs" / "reference-state-dict.md"
-
 
 def documented_layout(decoder: str) -> dict[str, tuple[int, ...]]:
-    """The authors' keys and shapes as listed in reference-state-dict.md (independent of our mapping)."""
-    if not REFERENCE.is_file():  # a clone alone: the listing lives in ../shared (CI has it beside the clone)
-        if os.environ.get("DEFLOW_REQUIRE_CROSSCHECK"):
-            raise FileNotFoundError(REFERENCE)
-        pytest.skip(f"the authors' state-dict listing {REFERENCE} is not beside this clone")
-    text = REFERENCE.read_text()
-    gru_part, linear_part = text.split("## FastFlow3D head")
-    rows = {key: tuple(int(n) for n in re.findall(r"\d+", shape)) for key, shape in re.findall(r"\| `([^`]+)` \| \(([^)]*)\) \|", gru_part)}
-    if decoder == "linear":
-        rows = {k: v for k, v in rows.items() if not k.startswith("head.")}
-        rows.update({key: tuple(int(n) for n in re.findall(r"\d+", shape)) for key, shape in re.findall(r"\| `([^`]+)` \| \(([^)]*)\) \|", linear_part)})
-    return rows
+    """The authors' keys and shapes (``tests/fixtures/authors_state_dicts.json``, independent of our mapping)."""
+    return authors_layout("deflow_gru" if decoder == "gru" else "deflow_linear")
 
 
 def authors_checkpoint(path: Path, decoder: str, seed: int = 0, drop: str | None = None, reshape: str | None = None) -> dict[str, torch.Tensor]:

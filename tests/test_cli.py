@@ -14,6 +14,9 @@ from conftest import REPO_MANIFEST
 
 from deflow_pipeline.cli import main
 
+# What these tests start (dry runs that leave their scripts for the reader, torchrun's log folders) stays in each test's own folder.
+pytestmark = pytest.mark.usefixtures("own_tmpdir")
+
 
 def run(*args: str, env: dict[str, str] | None = None):
     return CliRunner().invoke(main, list(args), env=env)
@@ -329,6 +332,33 @@ def test_a_run_is_named_by_its_pipeline_file_and_what_changed_it(excerpt_store: 
     named = run("--store", str(excerpt_store), "train", "--config", demo, "--set", "name=mine", "--set", "train_data=av2-sample/val",
                 "--set", "val_data=null", "--dry-run")
     assert yaml.safe_load(named.output.split("\n# ")[0])["train"]["name"] == "mine"  # a name given is kept
+
+
+def test_a_generated_name_never_refuses_a_run_and_lists_what_changed_the_id(excerpt_store: Path) -> None:
+    """Round four: five --set (or two and --wandb --tensorboard) ended in 'name: at most 80 characters'; --max-steps
+    was missing from the name and tracking.* was in it."""
+    from deflow_pipeline.config import NAME_LIMIT
+
+    demo = str(REPO_MANIFEST.parent / "pipelines" / "demo.yaml")
+    base = ("--store", str(excerpt_store), "--data-manifest", str(REPO_MANIFEST), "train", "--config", demo)
+
+    def name_of(*arguments: str) -> str:
+        dry = run(*base, *arguments, "--dry-run")
+        assert dry.exit_code == 0, dry.output
+        return str(yaml.safe_load(dry.output.split("\n# ")[0])["train"]["name"])
+
+    five = name_of("--set", "train_data=av2-sample/val", "--set", "val_data=null", "--set", "max_steps=1",
+                   "--set", "effective_batch_size=1", "--set", "batch_size_per_device=1")
+    assert len(five) <= NAME_LIMIT and five.startswith("demo train_data=av2-sample/val val_data=null") and five.endswith(" more"), five
+    tracked = name_of("--set", "train_data=av2-sample/val", "--set", "val_data=null", "--wandb", "--tensorboard", "--max-steps", "3")
+    assert tracked == "demo max_steps=3 train_data=av2-sample/val val_data=null", tracked  # what made the id, nothing else
+    # a setting to the file's own value changes no id, and a key set twice shows its last value once
+    same = name_of("--set", "train_data=av2-sample/val", "--set", "val_data=null", "--set", "learning_rate=1e-3",
+                   "--set", "learning_rate=2e-4", "--set", f"epochs={yaml.safe_load(Path(demo).read_text())['train']['epochs']}")
+    assert same == "demo train_data=av2-sample/val val_data=null learning_rate=2e-4", same
+    # a name written by hand past the limit is still refused, naming the key
+    long = run(*base, "--set", "name=" + "x" * (NAME_LIMIT + 1), "--set", "train_data=av2-sample/val", "--set", "val_data=null", "--dry-run")
+    assert long.exit_code == 2 and "'name'" in long.output and "80 characters" in long.output, long.output
 
 
 def test_pipeline_dry_run_lists_its_steps_and_writes_nothing(tmp_path: Path) -> None:

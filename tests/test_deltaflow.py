@@ -3,39 +3,26 @@ model whose output for a sample does not depend on the batch around it."""
 
 from __future__ import annotations
 
-import re
 from pathlib import Path
 
 import pytest
 import torch
-from conftest import copy_store, lightning_state
+from conftest import authors_layout, copy_store, lightning_state
 
 from deflow_pipeline.model.config import DeltaFlowConfig
 from deflow_pipeline.model.deltaflow import DeltaFlow, count_parameters
 from deflow_pipeline.model.sparse import strided_shape
 
-KEY_SHEET = Path(__file__).resolve().parents[2] / "shared" / "docs" / "reference-state-dict-deltaflow.md"
+# What these tests start (dry runs that leave their scripts for the reader, torchrun's log folders) stays in each test's own folder.
+pytestmark = pytest.mark.usefixtures("own_tmpdir")
+
 SMALL = DeltaFlowConfig(name="deltaflow", voxel_size_m=0.25, point_cloud_range_m=(-8.0, -8.0, -2.0, 8.0, 8.0, 2.0), num_frames=4)
 
 
 def key_sheet(section: str) -> dict[str, tuple[int, ...]]:
-    """Every key and shape the reference's tables list, for the default head (``"point"``) or the GRU head."""
-    text = KEY_SHEET.read_text()
-    gru_at = text.index("### GRU head variant")
-    body = text[:gru_at] if section == "point" else text[gru_at:]
-    keys: dict[str, tuple[int, ...]] = {}
-    for name, shape in re.findall(r"^\| `([^`]+)`(?: \+ `\.num_batches_tracked`)? \| ([^|]+) \|", body, re.MULTILINE):
-        if not name.startswith(("pc2voxel", "backbone", "flowdecoder")) or not shape.strip().startswith("("):
-            continue  # the summary table's rows: counts, not shapes
-        if "{" in name:
-            stem = name[: name.index("{")]
-            size = tuple(int(v) for v in re.findall(r"\d+", shape.split("×")[0]))
-            for part in ("weight", "bias", "running_mean", "running_var"):
-                keys[stem + part] = size
-            keys[stem + "num_batches_tracked"] = ()
-        else:
-            keys[name] = tuple(int(v) for v in re.findall(r"\d+", shape))
-    return keys
+    """Every key and shape of the authors' DeltaFlow state dict (``tests/fixtures/authors_state_dicts.json``): the
+    default head's whole dict (``"point"``), or the GRU head's ``flowdecoder`` keys that replace its head's."""
+    return authors_layout("deltaflow_point" if section == "point" else "deltaflow_gru_head")
 
 
 def test_the_state_dict_is_the_authors_key_for_key_and_shape_for_shape() -> None:
@@ -343,3 +330,22 @@ def test_on_the_real_pair_every_level_holds_the_voxels_the_authors_model_holds(e
     with torch.no_grad():
         model(batch.pc0, batch.pc0_batch, batch.pc1, batch.pc1_batch, 1)
     assert counts == [12_754, 4_439, 1_499, 297, 128]
+
+
+def test_init_from_a_checkpoint_of_another_architecture_is_one_line(excerpt_store: Path, tmp_path: Path) -> None:
+    """Round four: DeltaFlow fine-tuned from a DeFlow checkpoint (and the reverse) ended in KeyError tracebacks."""
+    from click.testing import CliRunner
+
+    from deflow_pipeline.cli import main
+    from deflow_pipeline.model.checkpoints import make_checkpoint, save_checkpoint
+    from deflow_pipeline.model.deflow import SceneFlowModel
+
+    save_checkpoint(tmp_path / "deflow.pt", make_checkpoint(SceneFlowModel()))
+    save_checkpoint(tmp_path / "deltaflow.pt", make_checkpoint(DeltaFlow(SMALL)))
+    pipelines = Path(__file__).resolve().parents[1] / "pipelines"
+    for config, checkpoint, theirs, ours in (("demo.yaml", "deltaflow.pt", "deltaflow", "deflow"),
+                                             ("deltaflow-demo.yaml", "deflow.pt", "deflow", "deltaflow")):
+        result = CliRunner().invoke(main, ["--store", str(excerpt_store), "train", "--config", str(pipelines / config), "--init-from",
+                                           str(tmp_path / checkpoint), "--set", "train_data=av2-sample/val", "--set", "val_data=null", "--dry-run"])
+        assert result.exit_code == 2 and len(result.output.strip().splitlines()) == 1, result.output
+        assert f"the checkpoint is a {theirs} model and this config trains a {ours}" in result.output, result.output

@@ -4,6 +4,7 @@ package names exists."""
 
 from __future__ import annotations
 
+import json
 import re
 from pathlib import Path
 
@@ -43,17 +44,60 @@ def test_every_relative_link_of_the_readme_and_docs_leads_to_a_file_and_heading(
 
 
 def test_every_document_a_pipeline_file_or_module_names_exists() -> None:
-    named = re.compile(r"(\.\./shared/)?(docs/[\w.-]+\.md)")
+    named = re.compile(r"docs/[\w.-]+\.md")
     sources = [*sorted((REPO / "pipelines").rglob("*.yaml")), *sorted((REPO / "src").rglob("*.py")), REPO / "Makefile"]
-    dead = []
-    for source in sources:
-        for shared, name in named.findall(source.read_text()):
-            if not ((REPO.parent / "shared" if shared else REPO) / name).exists() and not (shared and not (REPO.parent / "shared").exists()):
-                dead.append(f"{source.relative_to(REPO)}: {shared}{name}")
+    dead = [f"{source.relative_to(REPO)}: {name}" for source in sources for name in named.findall(source.read_text())
+            if not (REPO / name).exists()]
     assert not dead, "\n".join(dead)
+
+
+def test_nothing_a_reader_follows_cites_a_folder_beside_the_clone() -> None:
+    """A user's clone has nothing beside it: the code, docs, pipeline files and tests cite the repository's own files
+    or a public repository by file, never ``../shared`` (a developer's notes, absent from every clone)."""
+    sources = [*DOCS, *sorted((REPO / "pipelines").rglob("*.yaml")), *sorted((REPO / "src").rglob("*.py")),
+               *sorted((REPO / "bench").glob("*")), *sorted((REPO / "tests" / "fixtures").glob("*.md")), REPO / "Makefile",
+               REPO / "data_manifest.yaml", REPO / "pyproject.toml"]
+    cited = [f"{source.relative_to(REPO)}:{number}" for source in sources if source.is_file()
+             for number, line in enumerate(source.read_text(errors="replace").splitlines(), 1) if "../shared" in line]
+    assert not cited, "\n".join(cited)
 
 
 def test_the_anchor_rule_reads_headings_as_the_readme_links_them() -> None:
     assert heading_anchor("The benchmark: the paper's ablations on synthetic data") == "the-benchmark-the-papers-ablations-on-synthetic-data"
     assert heading_anchor("DeltaFlow (multi-frame)") == "deltaflow-multi-frame"
     assert heading_anchor("`make demo` and `make test`") == "make-demo-and-make-test"
+
+
+def _bench_module(name: str):  # type: ignore[no-untyped-def]
+    """A bench/ script as a module (bench/ is scripts, not a package: each imports its neighbours by name)."""
+    import importlib.util
+    import sys
+
+    for module in ("cpu_matrix", name):
+        if module not in sys.modules:
+            spec = importlib.util.spec_from_file_location(module, REPO / "bench" / f"{module}.py")
+            assert spec is not None and spec.loader is not None
+            sys.modules[module] = importlib.util.module_from_spec(spec)
+            spec.loader.exec_module(sys.modules[module])
+    return sys.modules[name]
+
+
+def test_the_readmes_demo_table_is_the_measured_one_and_the_check_would_catch_a_stale_one() -> None:
+    """Round four: the README's demo table was typed in, and stale on the very CPU kind it was measured on."""
+    demo = _bench_module("demo_figures")
+    record = json.loads((REPO / "docs" / "demo-figures.json").read_text())
+    assert demo.readme_block() == demo.table(record), "README.md's demo table: run `python bench/demo_figures.py write`"
+    reference = record["settings"][record["reference"]]
+    assert demo.outside(reference, record) == [] and demo.outside(record["timed_figures"], record) == []
+    # The figures the README gave before (34d8e35, "demo DeFlow (AMD EPYC, 2 threads)"), held to today's tolerances.
+    stale = {"EPE 3-Way Average": 0.1858, "EPE/Foreground/Dynamic": 0.4752, "Dynamic IoU": 0.583,
+             "Bucketed mean dynamic normalized EPE": 0.905}
+    shifted = json.loads(json.dumps(reference))
+    shifted["demo_val"]["model"].update(stale)
+    assert demo.outside(shifted, record), "the check passes a table that is not what the demo gives"
+    # One figure moved past its tolerance is one line naming it.
+    tolerance = demo.tolerances(record)["excerpt"]["model"]["EPE/Foreground/Dynamic"]
+    moved = json.loads(json.dumps(reference))
+    moved["excerpt"]["model"]["EPE/Foreground/Dynamic"] += 1.5 * tolerance
+    (line,) = demo.outside(moved, record)
+    assert line.startswith("demo DeFlow, the real excerpt pair: EPE FD"), line

@@ -73,7 +73,7 @@ def _infer(ws: dict[str, Path], checkpoint: str, **config: object) -> Path:
 def test_our_masks_and_subset_equal_av2s_mask_files(workspace: dict[str, Path], tmp_path: Path) -> None:
     artifact = _infer(workspace, "ego-motion")
     official = tmp_path / "masks.zip"
-    with torch.no_grad():  # av2's loader and kornia (see REFERENCE §2)
+    with torch.no_grad():  # av2's loader with kornia 0.9 needs it (a non-leaf requires_grad)
         make_mask_files(str(official), str(workspace["synth"].parent), workspace["synth"].name, "val")
     with zipfile.ZipFile(official) as theirs, zipfile.ZipFile(artifact / "masks.zip") as ours:
         assert sorted(theirs.namelist()) == sorted(ours.namelist())
@@ -88,7 +88,7 @@ def av2_annotations(data_dir: Path, name: str, split: str, masks: Path, out: Pat
     """av2's own annotation files (``make_annotation_files``: its loader, its float32 labels) for a split."""
     if split != "val":  # av2's make_annotation_files reads split "val" whatever it is given
         raise ValueError("av2's make_annotation_files makes val annotations only")
-    with torch.no_grad():  # av2's loader and kornia (see REFERENCE §2)
+    with torch.no_grad():  # av2's loader with kornia 0.9 needs it (a non-leaf requires_grad)
         make_annotation_files(str(out), str(masks), str(data_dir), name, split)
     return out
 
@@ -114,6 +114,7 @@ def test_our_ground_truth_equals_av2s_own_annotation_files(workspace: dict[str, 
         assert theirs["is_dynamic"].any() and (~theirs["is_dynamic"]).any()
 
 
+@pytest.mark.slow  # a whole infer and eval (or several)
 def test_eval_equals_av2s_evaluator_on_the_submission_and_av2s_own_annotation_files(workspace: dict[str, Path], tmp_path: Path) -> None:
     store = Store(workspace["store"])
     result = evaluate(EvalConfig(data="mini/val", runs=[str(workspace["checkpoint"])]), Workspace.at(store, workspace["manifest"]), CPU)  # type: ignore[arg-type]
@@ -144,6 +145,7 @@ def test_eval_equals_av2s_evaluator_on_the_submission_and_av2s_own_annotation_fi
     assert {"metrics.json", "metrics.csv", "report.md"} <= {entry["path"] for entry in manifest["files"]}
 
 
+@pytest.mark.slow  # a whole infer and eval (or several)
 def test_compare_puts_the_runs_of_several_evaluations_side_by_side(workspace: dict[str, Path], tmp_path: Path) -> None:
     from click.testing import CliRunner
 
@@ -454,6 +456,7 @@ def _feather_bytes(frame: pd.DataFrame) -> bytes:
     return buffer.getvalue()
 
 
+@pytest.mark.slow  # a whole infer and eval (or several)
 def test_someone_elses_submission_on_av2s_annotation_files_beside_our_runs(workspace: dict[str, Path], tmp_path: Path) -> None:
     """A submission archive from elsewhere, scored against av2's own annotation files in one report with our model:
     equal to av2's evaluate_zip, and to the model it was made from."""

@@ -33,7 +33,7 @@ def test_the_builder_makes_a_whole_labelled_pair_and_the_contract_keeps_it_as_it
     assert np.all(np.diff(pair.pc0_index) > 0)  # sweep-file order, as av2's masks
     moved = SE3.from_matrix(pair.ego1_SE3_ego0).transform_points(pair.pc0_ego0_m.astype(np.float64))
     np.testing.assert_allclose(pair.pc0_ego1_m, moved, atol=1e-4)  # pc0 in the ego frame of t1
-    # av2's float32 composition of the same poses: its float32 city translations move it by up to ~1 mm (REFERENCE §2)
+    # av2's float32 composition of the same poses: its float32 city translations move it by up to ~1 mm (av2's SE3_from_frame casts city poses to float32)
     assert 0 < np.abs(pair.ego1_SE3_ego0_av2 - pair.ego1_SE3_ego0).max() < 2e-3
 
     write_log_pairs(tmp_path / "log.h5", {"log_id": VAL_LOG_ID}, [pair])

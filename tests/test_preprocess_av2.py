@@ -33,7 +33,7 @@ def av2_reference():
     """av2's own sweeps, ground decisions and flow labels for the val pair."""
     loader = SceneFlowDataloader(SAMPLE_ROOT.parent, SAMPLE_ROOT.name, "val")
     assert len(loader) == 1
-    with torch.no_grad():  # kornia 0.8 needs no autograd here; see REFERENCE §2
+    with torch.no_grad():  # kornia 0.9 breaks av2's loader under autograd (a non-leaf requires_grad)
         sweep0, sweep1, ego1_SE3_ego0, flow = loader[0]
     return sweep0, sweep1, ego1_SE3_ego0, flow
 

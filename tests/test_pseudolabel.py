@@ -19,6 +19,7 @@ from deflow_pipeline.contracts.pseudolabels import open_pseudolabels_file
 from deflow_pipeline.errors import ConfigError
 from deflow_pipeline.kernel import RunOptions
 from deflow_pipeline.labelling.dufomap_labels import ClusterSettings, DufomapSettings, cluster_ids
+from deflow_pipeline.settings.extras import installed
 from deflow_pipeline.stages import evaluate
 from deflow_pipeline.stages.eval import EvalConfig
 from deflow_pipeline.stages.preprocess import PreprocessConfig, preprocess
@@ -28,7 +29,8 @@ from deflow_pipeline.stages.train import TrainConfig, train
 from deflow_pipeline.store import Store
 from deflow_pipeline.workspace import Workspace
 
-pytest.importorskip("dufomap", reason="the pseudolabel stage's 'seflow' extra (`make test` installs it)")
+# Found, not imported: the stage's own first import is what quiets the native library's log files.
+pytestmark = pytest.mark.skipif(not installed("dufomap"), reason="the pseudolabel stage's 'seflow' extra (`make test` installs it)")
 
 GENERATOR = {"seed": 4, "logs": {"train": 2, "val": 1}, "sweeps_per_log": 10, "num_moving_agents": 16,
              "lidar": {"azimuth_steps": 300, "num_beams": 32}}  # fmt: skip

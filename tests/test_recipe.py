@@ -1,5 +1,5 @@
 """The authors' training recipe: initialisation, clipping scale, invalid points, schedules, augmentation,
-fine-tuning from a checkpoint, and a model that can fit one pair (the overfit check)."""
+and fine-tuning from a checkpoint (the overfit check: tests/test_training_outcomes.py)."""
 
 from __future__ import annotations
 
@@ -7,7 +7,6 @@ import math
 import shutil
 from pathlib import Path
 
-import numpy as np
 import pandas as pd
 import pytest
 import torch
@@ -30,7 +29,6 @@ from deflow_pipeline.stages.synth import synth
 from deflow_pipeline.stages.train import TrainConfig, train
 from deflow_pipeline.store import Store
 from deflow_pipeline.training.augment import AugmentConfig, augment_batch
-from deflow_pipeline.training.checkpointer import Checkpointer
 from deflow_pipeline.training.schedule import learning_rate_at
 from deflow_pipeline.workspace import Workspace
 
@@ -43,9 +41,6 @@ GENERATORS = {
     # a world where nothing moves (parked cars only): the 2024 metric is undefined on it
     "still": {"seed": 5, "logs": {"val": 1}, "sweeps_per_log": 3, "num_structures": 6, "num_moving_agents": 0,
               "num_parked_vehicles": 6, "lidar": {"azimuth_steps": 240, "num_beams": 32}},
-    # one pair, for the overfit check
-    "one": {"seed": 3, "logs": {"train": 1}, "sweeps_per_log": 2, "num_structures": 6, "num_moving_agents": 10,
-            "lidar": {"azimuth_steps": 240, "num_beams": 32}},
 }  # fmt: skip
 
 
@@ -220,33 +215,6 @@ def test_fine_tuning_starts_from_the_checkpoint_and_its_step_0_validation_equals
     assert width < 2.7 * height and len(pd.read_csv(csv)) == len(table)  # two panels: the rate is constant here
 
 
-@pytest.mark.slow
-def test_a_few_dozen_steps_overfit_one_pair(workspace: Workspace, monkeypatch: pytest.MonkeyPatch) -> None:
-    """A broken loss, optimiser step or label alignment fails here: 40 steps on one pair must fit it.
-
-    Measured on this pair (the recipe's defaults, lr 4e-4, batch 1): EPE FD 0.187 m after 40 steps against the
-    ego-motion baseline's 0.812 (0.23×), 0.085 m after 100 steps at lr 1e-3. The bound, 0.35×, leaves room for
-    another CPU's rounding; an untrained or mis-aligned model stays near 1×.
-    """
-    config = TrainConfig(train_data="one/train", val_data="one/train", model=SMALL_MODEL, learning_rate=4e-4,  # type: ignore[arg-type]
-                         epochs=40, effective_batch_size=1, batch_size_per_device=1, val_every_epochs=40, val_subset="all",
-                         checkpoint_every_steps=15)
-    saved_at: list[int] = []
-    save_last = Checkpointer.save_last
-    monkeypatch.setattr(Checkpointer, "save_last", lambda self, model, optimizer, state: (saved_at.append(state.step),
-                                                                                         save_last(self, model, optimizer, state)))
-    run = train(config, workspace, CPU)
-    assert run.status == "complete"
-    # last.pt every 15 steps and at the end (after the validation), not after each of the 40 one-pair epochs.
-    assert saved_at == [15, 30, 40]
-    result = evaluate(EvalConfig(data="one/train", subset="all", runs=[f"{run.artifact_id}:last"], bev_pairs=0), workspace, CPU)
-    runs = {entry.name == "ego-motion": entry.official for entry in result.details["summary"].runs}
-    baseline, fitted = runs[True]["EPE/Foreground/Dynamic"], runs[False]["EPE/Foreground/Dynamic"]
-    assert baseline > 0.2  # the pair has movers to fit
-    assert fitted < 0.35 * baseline, (fitted, baseline)
-    assert np.isfinite(runs[False]["EPE 3-Way Average"])
-
-
 def test_train_init_from_on_the_command_line_is_the_config_key(workspace: Workspace, tmp_path: Path) -> None:
     from click.testing import CliRunner
 
@@ -266,6 +234,7 @@ def test_train_init_from_on_the_command_line_is_the_config_key(workspace: Worksp
     assert missing.exit_code == 2 and "none.pt" in missing.output and "Traceback" not in missing.output
 
 
+@pytest.mark.slow  # trains
 def test_best_pt_exists_when_the_best_metric_is_undefined_on_the_validation_split(workspace: Workspace) -> None:
     run = train(_config(val_data="still/val", max_steps=2, val_every_steps=1), workspace, CPU)
     assert run.status == "complete"

@@ -37,6 +37,9 @@ from deflow_pipeline.store import Store
 from deflow_pipeline.synth.tiled import tile_log
 from deflow_pipeline.workspace import Workspace
 
+# What these tests start (dry runs that leave their scripts for the reader, torchrun's log folders) stays in each test's own folder.
+pytestmark = pytest.mark.usefixtures("own_tmpdir")
+
 # One cluster per machine (fixed ports): `make test` runs with --dist loadfile, so this file stays on one worker.
 START = SHARED / "tools" / "slurm" / "start_slurm.sh"
 STOP = SHARED / "tools" / "slurm" / "stop_slurm.sh"
@@ -53,6 +56,8 @@ TRAIN = {
 @pytest.fixture(scope="module")
 def cluster() -> Iterator[dict[str, str]]:
     """A running single-node SLURM; the environment that reaches it."""
+    if not START.is_file() and not os.environ.get("DEFLOW_REQUIRE_SLURM"):  # a clone alone: a developer's scripts
+        pytest.skip(f"SLURM cannot start here: the scripts that start a local one ({START.parent}) are not beside this clone")
     if shutil.which("apt-get") is None and shutil.which("slurmctld") is None and not os.environ.get("DEFLOW_REQUIRE_SLURM"):
         pytest.skip("SLURM cannot start here: no slurmctld and no apt-get to install it")
     # munged wants every folder above its socket searchable by all: pytest's own temporary folders are not.
@@ -334,7 +339,7 @@ def test_a_pipeline_file_runs_as_one_chain_of_jobs_and_resumes_from_a_failed_ste
     assert done.returncode == 0 and done.stdout.count(": complete, nothing submitted") == 6, done.stdout
 
 
-def test_deferred_steps_of_one_stage_keep_their_own_scripts_and_configs(tmp_path: Path) -> None:
+def test_deferred_steps_of_one_stage_keep_their_own_scripts_and_configs(tmp_path: Path, own_tmpdir: Path) -> None:
     from deflow_pipeline.slurm import SlurmConfig, submit_pipeline
 
     # Both splits' preprocessing wait for synth, both predictions for their inputs: four deferred steps, two
@@ -348,9 +353,14 @@ def test_deferred_steps_of_one_stage_keep_their_own_scripts_and_configs(tmp_path
     assert sorted(config["infer"]["checkpoint"] for config in configs if "infer" in config) == ["ego-motion", "pipelines/demo.yaml"]
     scripts = [step["scripts"] for step in chain.steps if step["state"] == "deferred"]
     assert len({script for step_scripts in scripts for script in step_scripts}) == sum(map(len, scripts))
+    # It says where its scripts are, and that those folders are temporary (round four: 18 were left in /tmp).
+    described = chain.describe()
+    assert "a dry run: the record and the scripts above are in" in described and "temporary folder" in described
+    assert all(f"script: {script}" in described for step_scripts in scripts for script in step_scripts)
+    assert chain.folder.parent == own_tmpdir
 
 
-def test_dry_run_scripts_carry_resources_and_fixed_shard_count(workspace: Path, tmp_path: Path) -> None:
+def test_dry_run_scripts_carry_resources_and_fixed_shard_count(workspace: Path, tmp_path: Path, own_tmpdir: Path) -> None:
     """No SLURM needed: the scripts a submission would run, and the shard count an artifact keeps."""
     store = Store(tmp_path / "store")
     manifest = workspace / "data" / "data_manifest.yaml"
@@ -361,6 +371,7 @@ def test_dry_run_scripts_carry_resources_and_fixed_shard_count(workspace: Path, 
     first = submit("preprocess", config, slurm, Workspace.at(store, manifest), dry_run=True)
     assert not store.root.exists() or not any(store.root.iterdir()), "a dry run wrote to the store"
     assert not first.scripts[0].is_relative_to(store.root)
+    assert f"temporary folder {first.scripts[0].parent}" in first.describe()
     array_script = first.scripts[0].read_text()
     for expected in ("#SBATCH --array=0-2%2", "#SBATCH --partition=cpu", "#SBATCH --time=01:00:00", "#SBATCH --cpus-per-task=8",
                      "#SBATCH --mem=16G", "#SBATCH --constraint=ssd", "source /opt/venv/bin/activate",
@@ -377,10 +388,15 @@ def test_dry_run_scripts_carry_resources_and_fixed_shard_count(workspace: Path, 
     listed = sorted(path.name for path in store.root.rglob("*"))
     submit("preprocess", config, slurm, Workspace.at(store, manifest), dry_run=True)
     assert sorted(path.name for path in store.root.rglob("*")) == listed  # the artifact as the local run left it
+    # Nothing to queue: no temporary folder is left for nothing.
+    preprocess(config, Workspace.at(store, manifest))
+    before = sorted(own_tmpdir.iterdir())
+    done = submit("preprocess", config, slurm, Workspace.at(store, manifest), dry_run=True)
+    assert not done.scripts and sorted(own_tmpdir.iterdir()) == before
 
 
-def test_a_submission_the_node_would_refuse_is_refused_before_anything_is_written(tmp_path: Path) -> None:
-    """Found by a new user: demo.yaml (effective batch 4) with cluster.yaml's 4 ranks × 2 a device was queued and
+def test_a_submission_the_node_would_refuse_is_refused_before_anything_is_written(tmp_path: Path, own_tmpdir: Path) -> None:
+    """Found by a new user: demo.yaml (then effective batch 4; now 2) with cluster.yaml's 4 ranks × 2 a device was queued and
     would have failed on the node; a file without a slurm section got SLURM's defaults, no time limit; a dry run,
     and a start on a missing GPU, each left an incomplete artifact behind."""
     from click.testing import CliRunner
@@ -400,7 +416,7 @@ def test_a_submission_the_node_would_refuse_is_refused_before_anything_is_writte
     cluster_file = REPO / "pipelines" / "cluster.yaml"
     refused = submit_("train", "--config", "pipelines/demo.yaml", "--slurm-config", str(cluster_file), "--dry-run")
     assert refused.exit_code == 2 and refused.output.count("\n") == 1, refused.output
-    assert "effective_batch_size 4 is not a multiple of batch_size_per_device 2 × 4 device(s) = 8" in refused.output
+    assert "effective_batch_size 2 is not a multiple of batch_size_per_device 2 × 4 device(s) = 8" in refused.output
     assert "--set effective_batch_size=8" in refused.output
     fixed = submit_("train", "--config", "pipelines/demo.yaml", "--slurm-config", str(cluster_file), "--set", "effective_batch_size=8",
                     "--set", "train_data=av2-sample/val", "--set", "val_data=null", "--dry-run")

@@ -28,6 +28,9 @@ from deflow_pipeline.stages.train import TrainConfig, train
 from deflow_pipeline.store import Store, file_sha256
 from deflow_pipeline.workspace import Workspace
 
+# What these tests start (dry runs that leave their scripts for the reader, torchrun's log folders) stays in each test's own folder.
+pytestmark = pytest.mark.usefixtures("own_tmpdir")
+
 GENERATOR = {"seed": 11, "logs": {"train": 2, "val": 1}, "sweeps_per_log": 5, "num_structures": 6,
              "lidar": {"azimuth_steps": 240, "num_beams": 32}}  # fmt: skip
 TRAIN = {

@@ -25,6 +25,9 @@ from deflow_pipeline.store import Store
 from deflow_pipeline.training.validation import ValidationShare, validate, validation_pairs
 from deflow_pipeline.workspace import Workspace
 
+# What these tests start (dry runs that leave their scripts for the reader, torchrun's log folders) stays in each test's own folder.
+pytestmark = pytest.mark.usefixtures("own_tmpdir")
+
 GENERATOR = {"seed": 5, "logs": {"val": 2}, "sweeps_per_log": 5, "num_structures": 6,
              "lidar": {"azimuth_steps": 240, "num_beams": 32}}  # fmt: skip
 MODEL = {"voxel_size_m": 1.6, "point_cloud_range_m": [-25.6, -25.6, -3.0, 25.6, 25.6, 3.0], "gru_iterations": 2}

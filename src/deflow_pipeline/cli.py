@@ -641,6 +641,7 @@ def view(workspace: Workspace, eval_id: str, pair: int | None, max_pairs: int, o
     from deflow_pipeline.evaluation.view import write_view
     from deflow_pipeline.settings.extras import Needs, require
 
+    workspace.store.find("eval", eval_id)  # a wrong id is the answer before a missing package: it would be wrong anyway
     require("view", [Needs("the viewer", "viewer", "rerun")])
     path, count = write_view(workspace.store, eval_id, pair, max_pairs)
     click.echo(f"{count} pair(s): {path}\nopen it with: rerun {shlex.quote(str(path))}")

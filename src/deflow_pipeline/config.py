@@ -122,26 +122,62 @@ class StageConfig(StrictModel):
                 source = f"{path} is empty; {source}"
             elif cls.section not in document:
                 source = f"{path} has no '{cls.section}' section (it has: {', '.join(sorted(document))}); {source}"
-        values.update({k: v for k, v in (overrides or {}).items() if v is not None})
+        from_file = copy.deepcopy(values)
+        flags = {k: v for k, v in (overrides or {}).items() if v is not None}
+        values.update(flags)
         named = path is not None and "name" in cls.model_fields and values.get("name") is None
         if settings:
             values = merge_settings(values, settings)
             source += f" and --set {' '.join(settings)}"
         if named and values.get("name") is None:  # a run is called by its pipeline file and what changed it
-            values["name"] = run_label(Path(path).stem, settings, values.get("init_from"))  # type: ignore[arg-type]
+            changes = [f"{key}={value}" for key, value in flags.items() if from_file.get(key) != value] + list(settings)
+            values["name"] = run_label(Path(path).stem, _identity_changes(changes, from_file, cls.not_in_identity),  # type: ignore[arg-type]
+                                       values.get("init_from"))
         return cls.build(values, source)
 
 
-def run_label(stem: str, settings: Sequence[str], init_from: Any = None) -> str:
-    """A run's readable name: its pipeline file's stem, each ``--set`` that changed it, and the checkpoint it was
-    fine-tuned from (an id by its first 8 digits, a file by its name): ``demo lr=2e-4``, ``demo from 0125651c``."""
-    parts = [stem, *(setting.strip() for setting in settings if not setting.strip().startswith(("name=", "init_from=")))]
+def _identity_changes(changes: Sequence[str], from_file: Mapping[str, Any], not_in_identity: Sequence[str]) -> list[str]:
+    """The ``key=value`` changes that can change an artifact id: none of a key outside it (``tracking.wandb``,
+    ``name``), none that sets the value the file already has. A key set twice counts once, as its last value."""
+    last: dict[str, str] = {}
+    for change in changes:
+        key, _, text = change.strip().partition("=")
+        if key.split(".")[0].strip() in not_in_identity:
+            continue
+        try:
+            unchanged = merge_settings(from_file, [change]) == dict(from_file)
+        except ConfigError:  # a flag's value that is no YAML (a path with ': ' in it) changes what it sets
+            unchanged = False
+        if unchanged:
+            last.pop(key, None)
+            continue
+        last.pop(key, None)  # the latest setting of a key stands, in its place
+        last[key] = change.strip()
+    return list(last.values())
+
+
+#: The most characters of a run's name: a name written by hand is refused past it, a generated one shortened to it.
+NAME_LIMIT = 80
+
+
+def run_label(stem: str, changes: Sequence[str], init_from: Any = None) -> str:
+    """A run's readable name: its pipeline file's stem, each change that made its id (``--set`` and flags such as
+    ``--max-steps``), and the checkpoint it was fine-tuned from (an id by its first 8 digits, a file by its name):
+    ``demo lr=2e-4``, ``demo from 0125651c``. Past :data:`NAME_LIMIT` characters the last changes give way to
+    ``+N more`` (the id, not the name, tells runs apart; ``--dry-run`` prints every setting)."""
+    parts = [change.strip() for change in changes if not change.strip().startswith(("name=", "init_from="))]
     if init_from:
         reference = str(init_from)
         head, colon, which = reference.partition(":")
         shown = (head[:8] + (colon + which if which in ("best", "last") else "")) if re.fullmatch(r"[0-9a-f]{16}", head) else Path(reference).name
         parts.append(f"from {shown}")
-    return " ".join(parts)
+    stem = stem if len(stem) <= NAME_LIMIT else stem[: NAME_LIMIT - 1] + "…"
+    for kept in range(len(parts), -1, -1):
+        more = f" +{len(parts) - kept} more" if kept < len(parts) else ""
+        label = " ".join([stem, *parts[:kept]]) + more
+        if len(label) <= NAME_LIMIT:
+            return label
+    return stem[: NAME_LIMIT - len(more) - 1] + "…" + more
 
 
 def merge_settings(values: Mapping[str, Any], settings: Sequence[str]) -> dict[str, Any]:

@@ -1,6 +1,6 @@
 """The authors' (OpenSceneFlow) per-log HDF5 layout, written from a preprocessed split: what their tools read.
 
-Their layout (``../shared/docs/multiframe-reference.md`` §1): ``DIR/<split>/<log_id>.h5``, one top-level group
+Their layout (OpenSceneFlow's ``dataprocess/extract_av2.py``; docs/hdf5-schema.md): ``DIR/<split>/<log_id>.h5``, one top-level group
 per sweep of the log in time order, named by its ``timestamp_ns``; ``index_total.pkl`` (every group),
 ``index_flow.pkl`` (the groups with a ``flow``) and, for val/test, ``index_eval.pkl`` (those with an
 ``eval_mask``) beside the files, each a list of ``[log_id, timestamp]``. A group holds the **whole** sweep

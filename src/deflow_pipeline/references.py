@@ -252,9 +252,13 @@ def init_checkpoint(config: TrainConfig, workspace: Workspace) -> PredictorRefer
         raise ConfigError(f"{where}: its weights expect points in the {FRAME_NAMES[weights_frame]}, and the training data "
                           f"holds them in the {FRAME_NAMES[data_frame]}; to fine-tune it on this data anyway (its first steps "
                           f"then learn the 1.35 m shift), import the authors' checkpoint again with --points-frame {data_frame}")
+    if type(init.model_config) is not type(config.model):  # another architecture: no key-by-key list means anything
+        raise ConfigError(f"{where}: the checkpoint is a {init.model_config.label} model and this config trains a "
+                          f"{config.model.label}; fine-tune from a checkpoint of the same model, or set the model to match")
     theirs, ours = init.model_config.model_dump(mode="json"), config.model.model_dump(mode="json")
     if theirs != ours:
-        differing = ", ".join(f"model.{key} {ours[key]!r} (checkpoint: {theirs[key]!r})" for key in ours if ours[key] != theirs.get(key))
+        differing = ", ".join(f"model.{key} {ours.get(key)!r} (checkpoint: {theirs.get(key)!r})"
+                              for key in sorted(set(ours) | set(theirs)) if ours.get(key) != theirs.get(key))
         raise ConfigError(f"{where}: the checkpoint's model differs from this config's: {differing}; set the model to match")
     return init
 

@@ -186,6 +186,9 @@ class Submission:
         else:
             lines.append("  every shard is done and the artifact is complete: nothing submitted")
         lines += [f"  script: {path}" for path in self.scripts]
+        if self.dry_run and self.scripts:
+            lines.append(f"  (a dry run: these scripts are in the temporary folder {self.scripts[0].parent}, left for you to read; "
+                         "delete it when done. Nothing was queued or written to the store.)")
         return "\n".join(lines)
 
 
@@ -227,13 +230,18 @@ def _dry_run(stage: Stage[Any, Any], config: StageConfig, slurm: SlurmConfig, wo
     artifact = target.artifact
     fresh = not any(artifact.path.iterdir())
     try:
-        folder, stamp = _slurm_folder(Path(tempfile.mkdtemp(prefix=f"deflow-{stage.name}-dry-run-")), logs_inside=False)
-        if stage.distributed:
-            if all(artifact.item_is_done(item) for item in target.items):
-                return Submission(stage.name, artifact.path, 1, distributed=True, dry_run=True)
-            return _distributed_jobs(stage, config, slurm, workspace, device, True, after, folder, stamp, artifact.path, artifact.id)
-        shards, todo = _shards_to_do(target, slurm, stage.name)
-        return _array_jobs(stage, config, slurm, workspace, True, after, folder, stamp, artifact.path, artifact.id, shards, todo)
+        scratch = Path(tempfile.mkdtemp(prefix=f"deflow-{stage.name}-dry-run-"))
+        folder, stamp = _slurm_folder(scratch, logs_inside=False)
+        if stage.distributed and all(artifact.item_is_done(item) for item in target.items):
+            planned = Submission(stage.name, artifact.path, 1, distributed=True, dry_run=True)
+        elif stage.distributed:
+            planned = _distributed_jobs(stage, config, slurm, workspace, device, True, after, folder, stamp, artifact.path, artifact.id)
+        else:
+            shards, todo = _shards_to_do(target, slurm, stage.name)
+            planned = _array_jobs(stage, config, slurm, workspace, True, after, folder, stamp, artifact.path, artifact.id, shards, todo)
+        if not planned.scripts:  # nothing to queue: no folder is left behind for nothing
+            shutil.rmtree(scratch, ignore_errors=True)
+        return planned
     finally:
         if fresh:  # the artifact's folder, and its stage's and the store's if they are empty now
             for made in (artifact.path, artifact.path.parent, workspace.store.root):
@@ -350,6 +358,12 @@ class PipelineSubmission:
             state = {StepState.COMPLETE: "complete, nothing submitted", StepState.SUBMITTED: f"{verb} ({jobs or 'dry run'}){after}",
                      StepState.DEFERRED: f"{verb} before its inputs exist ({jobs or 'dry run'}){after}"}[StepState(step["state"])]
             lines.append(f"  {step['key']}: {state}; {where}")
+            if self.dry_run:
+                lines += [f"    script: {path}" for path in step["scripts"]]
+        if self.dry_run:
+            folders = sorted({str(self.folder), *(str(Path(path).parent) for step in self.steps for path in step["scripts"])})
+            lines.append(f"(a dry run: the record and the scripts above are in {len(folders)} temporary folder(s), "
+                         f"{', '.join(folders)}, left for you to read; delete them when done. Nothing was queued or written to the store.)")
         return "\n".join(lines)
 
 

@@ -20,7 +20,7 @@ from typing import Any, Literal
 
 from pydantic import Field, field_validator, model_validator
 
-from deflow_pipeline.config import StageConfig, StrictModel, content_hash
+from deflow_pipeline.config import NAME_LIMIT, StageConfig, StrictModel, content_hash
 from deflow_pipeline.datasets import Dataset
 from deflow_pipeline.errors import ConfigError, InputError
 from deflow_pipeline.model.config import AnyModelConfig, InvalidPoints, LossName, ModelConfig, WeightInit
@@ -144,7 +144,7 @@ class TrainConfig(StageConfig):
     not_in_identity = ("tracking", "name")
 
     #: How reports, legends and listings call the run (beside its id); default: the pipeline file's stem.
-    name: str | None = Field(None, min_length=1, max_length=80, description="a readable name for reports (not in the id)")
+    name: str | None = Field(None, min_length=1, max_length=NAME_LIMIT, description="a readable name for reports (not in the id)")
     train_data: str = Field(description="a preprocess artifact id, or DATASET/SPLIT (default preprocess settings)")
     val_data: str | None = Field(None, description="as train_data; None: no validation, last.pt is also best.pt")
     model: AnyModelConfig = Field(default_factory=ModelConfig)

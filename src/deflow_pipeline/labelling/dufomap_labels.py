@@ -55,14 +55,23 @@ def ray_origin(log_dir: Path) -> SE3:
     return ego_SE3_sensor(log_dir, RAY_ORIGIN_SENSOR, "DUFOMap (it casts rays from the lidar)")
 
 
+def _dufomap_class() -> type:
+    """DUFOMap's mapper, its native logging quiet. glog writes a log file per process into the temporary folder
+    (``/tmp/dufomap_cpp.*.INFO.*``) and DUFOMap logs its settings at INFO for every map: glog reads these variables
+    when the library loads, so they are set before its first import, and only errors reach stderr, never a file."""
+    os.environ.setdefault("GLOG_minloglevel", "2")
+    os.environ.setdefault("GLOG_logtostderr", "1")
+    from dufomap import dufomap  # the optional 'seflow' extra
+
+    return dufomap  # type: ignore[no-any-return]
+
+
 def label_log(
     log: AV2Log, non_ground_rows: dict[int, NDArray[np.int32]], dufomap: DufomapSettings, cluster: ClusterSettings,
     min_sweeps: int, threads: int = 1,
 ) -> tuple[list[SweepLabels], LogLabelTiming]:
     """Pseudo-labels of every sweep in ``non_ground_rows`` (timestamp → the sweep's non-ground rows)."""
-    # DUFOMap logs its settings through glog at INFO for every map: errors only (set before the import).
-    os.environ.setdefault("GLOG_minloglevel", "2")
-    from dufomap import dufomap as Dufomap  # the optional 'seflow' extra
+    Dufomap = _dufomap_class()
 
     timestamps = sorted(int(t) for t in log.sweep_timestamps_ns)
     if len(timestamps) < min_sweeps:

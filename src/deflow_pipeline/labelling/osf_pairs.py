@@ -1,6 +1,6 @@
 """Reading the authors' (OpenSceneFlow) per-log HDF5 files: a log's sweeps as this project's frame pairs.
 
-Their layout (``../shared/docs/multiframe-reference.md`` §1, written by ``deflow-pipeline export-osf`` too): one
+Their layout (OpenSceneFlow's ``dataprocess/extract_av2.py``; docs/hdf5-schema.md, written by ``export-osf`` too): one
 top-level group per sweep named by its timestamp, holding the whole sweep (``lidar`` float32 N×3,
 ``ground_mask``, ``pose`` = ``city_SE3_ego`` float32) and, for a labelled sweep with a successor, its **total**
 flow to the next sweep with ``flow_is_valid``, ``flow_category_indices``, ``flow_instance_id`` and

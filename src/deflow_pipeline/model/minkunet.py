@@ -11,7 +11,8 @@ Widths ``cs = planes[1:]`` (MinkUNet-18: planes 16, 32, 64, 128, 256, 256, 128, 
 
 A residual block is submanifold 3 → BN → ReLU → submanifold 3 → BN, plus a shortcut (identity, or a 1×1 convolution
 with bias and BN where the width changes), then ReLU. Module names follow the authors' checkpoint keys
-(``../shared/docs/reference-state-dict-deltaflow.md`` §2), so their weights load without renaming.
+(OpenSceneFlow's ``src/models/deltaflow.py``; every key and shape is in ``tests/fixtures/authors_state_dicts.json``),
+so their weights load without renaming.
 """
 
 from __future__ import annotations
