@@ -24,6 +24,7 @@ from deflow_pipeline.errors import ConfigError, InputError
 from deflow_pipeline.kernel import ItemResult, RunOptions, Stage, StageRun, Target, run_stage
 from deflow_pipeline.labelling.dufomap_labels import label_log
 from deflow_pipeline.references import pseudolabel_artifact_spec, resolve_data
+from deflow_pipeline.settings.extras import installed
 from deflow_pipeline.specs import PseudolabelConfig
 from deflow_pipeline.store import InputArtifact, ItemStatus, Manifest, atomic_path, remove_temporaries
 from deflow_pipeline.version import code_version, package_version
@@ -104,10 +105,9 @@ class PseudolabelStage(Stage[PseudolabelConfig, PseudolabelPlan]):
 
 
 def _require_packages() -> None:
+    # Found, not imported: DUFOMap's native logging is set as it loads (labelling/dufomap_labels.py), at first use.
     for module, package in (("dufomap", "dufomap"), ("hdbscan", "hdbscan")):
-        try:
-            __import__(module)
-        except ImportError:
+        if not installed(module):
             raise ConfigError(f"the pseudolabel stage needs the {package} package: pip install 'deflow-pipeline[seflow]' "
                               "(or `make pseudolabel`, which installs it)") from None
 
