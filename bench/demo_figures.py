@@ -136,7 +136,7 @@ def table(record: dict[str, Any]) -> str:
               f"{record['load_after']:.1f} after: {record['load_note']}). The figures are the plain run's "
               f"({record['reference']}); ± is {MARGIN:g} × the largest distance from them of the {len(record['settings']) - 1} other "
               "settings, each one axis of the CPU matrix changed (1 thread, oneDNN's SSE4.1 kernels, ATen's default ones: "
-              "[docs/robustness.md](docs/robustness.md#the-cpu-matrix)); a figure without ± is the same under every setting. "
+              "[docs/robustness.md](docs/robustness.md#the-cpu-matrix-issue-41)); a figure without ± is the same under every setting. "
               "CI runs `make demo` and fails when a figure falls outside.",
               "", END]
     return "\n".join(lines)

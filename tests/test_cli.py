@@ -338,6 +338,7 @@ def test_a_generated_name_never_refuses_a_run_and_lists_what_changed_the_id(exce
     """Round four: five --set (or two and --wandb --tensorboard) ended in 'name: at most 80 characters'; --max-steps
     was missing from the name and tracking.* was in it."""
     from deflow_pipeline.config import NAME_LIMIT
+    from deflow_pipeline.settings.extras import installed
 
     demo = str(REPO_MANIFEST.parent / "pipelines" / "demo.yaml")
     base = ("--store", str(excerpt_store), "--data-manifest", str(REPO_MANIFEST), "train", "--config", demo)
@@ -350,8 +351,11 @@ def test_a_generated_name_never_refuses_a_run_and_lists_what_changed_the_id(exce
     five = name_of("--set", "train_data=av2-sample/val", "--set", "val_data=null", "--set", "max_steps=1",
                    "--set", "effective_batch_size=1", "--set", "batch_size_per_device=1")
     assert len(five) <= NAME_LIMIT and five.startswith("demo train_data=av2-sample/val val_data=null") and five.endswith(" more"), five
-    tracked = name_of("--set", "train_data=av2-sample/val", "--set", "val_data=null", "--wandb", "--tensorboard", "--max-steps", "3")
+    tracked = name_of("--set", "train_data=av2-sample/val", "--set", "val_data=null", "--set", "tracking.run_name=r1", "--max-steps", "3")
     assert tracked == "demo max_steps=3 train_data=av2-sample/val val_data=null", tracked  # what made the id, nothing else
+    if installed("wandb") and installed("tensorboard"):  # the 'tracking' extra: the flags' settings are refused without it
+        flagged = name_of("--set", "train_data=av2-sample/val", "--set", "val_data=null", "--wandb", "--tensorboard", "--max-steps", "3")
+        assert flagged == tracked, flagged
     # a setting to the file's own value changes no id, and a key set twice shows its last value once
     same = name_of("--set", "train_data=av2-sample/val", "--set", "val_data=null", "--set", "learning_rate=1e-3",
                    "--set", "learning_rate=2e-4", "--set", f"epochs={yaml.safe_load(Path(demo).read_text())['train']['epochs']}")

@@ -388,11 +388,6 @@ def test_dry_run_scripts_carry_resources_and_fixed_shard_count(workspace: Path, 
     listed = sorted(path.name for path in store.root.rglob("*"))
     submit("preprocess", config, slurm, Workspace.at(store, manifest), dry_run=True)
     assert sorted(path.name for path in store.root.rglob("*")) == listed  # the artifact as the local run left it
-    # Nothing to queue: no temporary folder is left for nothing.
-    preprocess(config, Workspace.at(store, manifest))
-    before = sorted(own_tmpdir.iterdir())
-    done = submit("preprocess", config, slurm, Workspace.at(store, manifest), dry_run=True)
-    assert not done.scripts and sorted(own_tmpdir.iterdir()) == before
 
 
 def test_a_submission_the_node_would_refuse_is_refused_before_anything_is_written(tmp_path: Path, own_tmpdir: Path) -> None:

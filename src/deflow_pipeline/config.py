@@ -141,18 +141,16 @@ def _identity_changes(changes: Sequence[str], from_file: Mapping[str, Any], not_
     ``name``), none that sets the value the file already has. A key set twice counts once, as its last value."""
     last: dict[str, str] = {}
     for change in changes:
-        key, _, text = change.strip().partition("=")
-        if key.split(".")[0].strip() in not_in_identity:
+        key = change.strip().partition("=")[0].strip()
+        if key.split(".")[0] in not_in_identity:
             continue
         try:
             unchanged = merge_settings(from_file, [change]) == dict(from_file)
         except ConfigError:  # a flag's value that is no YAML (a path with ': ' in it) changes what it sets
             unchanged = False
-        if unchanged:
-            last.pop(key, None)
-            continue
         last.pop(key, None)  # the latest setting of a key stands, in its place
-        last[key] = change.strip()
+        if not unchanged:
+            last[key] = change.strip()
     return list(last.values())
 
 

@@ -63,7 +63,7 @@ def _dufomap_class() -> type:
     os.environ.setdefault("GLOG_logtostderr", "1")
     from dufomap import dufomap  # the optional 'seflow' extra
 
-    return dufomap  # type: ignore[no-any-return]
+    return dufomap
 
 
 def label_log(
