@@ -231,17 +231,22 @@ def main() -> int:
         FIGURES_JSON.write_text(json.dumps(record, indent=1, sort_keys=True) + "\n")
         print(f"wrote {FIGURES_JSON}; now `time`, which writes README.md's table")
         return 0
+    timed_file = args.folder.resolve() / "timed.json"
+    if args.action == "time":  # its own file first: it may finish before `measure` does
+        timed_file.write_text(json.dumps(time_demo(args.folder.resolve()), indent=1, sort_keys=True) + "\n")
+        print(f"wrote {timed_file}")
+        if not FIGURES_JSON.is_file():
+            print("run `write` once `measure` has written its figures")
+            return 0
     record = json.loads(FIGURES_JSON.read_text())
-    if args.action == "time":
-        record.update(time_demo(args.folder.resolve()))
-        FIGURES_JSON.write_text(json.dumps(record, indent=1, sort_keys=True) + "\n")
+    if args.action in ("time", "write"):
+        if timed_file.is_file():
+            record.update(json.loads(timed_file.read_text()))
+            FIGURES_JSON.write_text(json.dumps(record, indent=1, sort_keys=True) + "\n")
         write_readme(record)
         different = outside(record["timed_figures"], record)
-        print(f"wrote {FIGURES_JSON} and README.md's demo table" + "".join(f"\n  not as measured: {line}" for line in different))
+        print("wrote README.md's demo table" + "".join(f"\n  make demo's figure not as measured: {line}" for line in different))
         return 1 if different else 0
-    if args.action == "write":
-        write_readme(record)
-        return 0
     problems = [] if readme_block() == table(record) else [f"{README}'s demo table is not the one {FIGURES_JSON.name} gives: run `python bench/demo_figures.py write`"]
     problems += outside(figures(args.store.resolve()), record)
     for line in problems:
