@@ -130,10 +130,13 @@ def table(record: dict[str, Any]) -> str:
             value, allowed = reference[evaluation][run][metric], tolerance[evaluation][run][metric]
             cells.append("–" if math.isnan(value) else f"{value:.{digits}f}" + (f" ± {allowed:.{digits}f}" if allowed > 10.0**-digits else ""))
         lines.append(f"| {label} | " + " | ".join(cells) + " |")
-    minutes, seconds = divmod(round(record["make_demo_seconds"]), 60)
-    lines += ["", f"Measured by `python bench/demo_figures.py measure` on {record['machine']}, {record['date']}: `make demo` from a "
-              f"fresh store took {minutes} min {seconds:02d} s (load average {record['load_before']:.1f} before, "
-              f"{record['load_after']:.1f} after: {record['load_note']}). The figures are the plain run's "
+    if "make_demo_seconds" in record:
+        minutes, seconds = divmod(round(record["make_demo_seconds"]), 60)
+        timed = (f"`make demo` from a fresh store took {minutes} min {seconds:02d} s (`python bench/demo_figures.py time`; "
+                 f"load average {record['load_before']:.1f} before, {record['load_after']:.1f} after: {record['load_note']})")
+    else:
+        timed = "`make demo` not timed yet (`python bench/demo_figures.py time`)"
+    lines += ["", f"Measured by `python bench/demo_figures.py measure` on {record['machine']}, {record['date']}; {timed}. The figures are the plain run's "
               f"({record['reference']}); ± is {MARGIN:g} × the largest distance from them of the {len(record['settings']) - 1} other "
               "settings, each one axis of the CPU matrix changed (1 thread, oneDNN's SSE4.1 kernels, ATen's default ones: "
               "[docs/robustness.md](docs/robustness.md#the-cpu-matrix-issue-41)); a figure without ± is the same under every setting. "
@@ -244,7 +247,7 @@ def main() -> int:
             record.update(json.loads(timed_file.read_text()))
             FIGURES_JSON.write_text(json.dumps(record, indent=1, sort_keys=True) + "\n")
         write_readme(record)
-        different = outside(record["timed_figures"], record)
+        different = outside(record["timed_figures"], record) if "timed_figures" in record else []
         print("wrote README.md's demo table" + "".join(f"\n  make demo's figure not as measured: {line}" for line in different))
         return 1 if different else 0
     problems = [] if readme_block() == table(record) else [f"{README}'s demo table is not the one {FIGURES_JSON.name} gives: run `python bench/demo_figures.py write`"]

@@ -88,7 +88,7 @@ def test_the_readmes_demo_table_is_the_measured_one_and_the_check_would_catch_a_
     record = json.loads((REPO / "docs" / "demo-figures.json").read_text())
     assert demo.readme_block() == demo.table(record), "README.md's demo table: run `python bench/demo_figures.py write`"
     reference = record["settings"][record["reference"]]
-    assert demo.outside(reference, record) == [] and demo.outside(record["timed_figures"], record) == []
+    assert demo.outside(reference, record) == [] and demo.outside(record.get("timed_figures", reference), record) == []
     # The figures the README gave before (34d8e35, "demo DeFlow (AMD EPYC, 2 threads)"), held to today's tolerances.
     stale = {"EPE 3-Way Average": 0.1858, "EPE/Foreground/Dynamic": 0.4752, "Dynamic IoU": 0.583,
              "Bucketed mean dynamic normalized EPE": 0.905}
