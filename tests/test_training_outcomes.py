@@ -26,8 +26,8 @@ SMALL_MODEL = {"voxel_size_m": 1.6, "point_cloud_range_m": [-25.6, -25.6, -3.0, 
 #: One pair with movers to fit.
 ONE_PAIR = {"seed": 3, "logs": {"train": 1}, "sweeps_per_log": 2, "num_structures": 6, "num_moving_agents": 10,
             "lidar": {"azimuth_steps": 240, "num_beams": 32}}  # fmt: skip
-#: The overfit check's bound on EPE FD over the baseline's: the largest ratio the CPU matrix measured (0.477, oneDNN's
-#: SSE4.1 kernels at 2 threads; 0.206 the smallest) times 1.25, rounded up to 0.05 (docs/cpu-matrix.md, robustness.md).
+#: The overfit check's bound on EPE FD over the baseline's: the largest ratio the CPU matrix measured times 1.25,
+#: rounded up to 0.05 (docs/cpu-matrix.md lists what each setting measured).
 OVERFIT_BOUND = 0.6
 
 
