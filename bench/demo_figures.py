@@ -137,8 +137,8 @@ def table(record: dict[str, Any]) -> str:
     else:
         timed = "`make demo` not timed yet (`python bench/demo_figures.py time`)"
     lines += ["", f"Measured by `python bench/demo_figures.py measure` on {record['machine']}, {record['date']}; {timed}. The figures are the plain run's "
-              f"({record['reference']}); ± is {MARGIN:g} × the largest distance from them of the {len(record['settings']) - 1} other "
-              "settings, each one axis of the CPU matrix changed (1 thread, oneDNN's SSE4.1 kernels, ATen's default ones: "
+              f"(`{record['reference']}`); ± is {MARGIN:g} × the largest distance from them of the other settings, each one axis of "
+              f"the CPU matrix changed ({', '.join(f'`{name}`' for name in record['settings'] if name != record['reference'])}; "
               "[docs/robustness.md](docs/robustness.md#the-cpu-matrix-issue-41)); a figure without ± is the same under every setting. "
               "CI runs `make demo` and fails when a figure falls outside.",
               "", END]
@@ -181,11 +181,12 @@ def _data_store(folder: Path) -> Path:
 def _run_setting(setting: CpuSetting, base: Path, folder: Path) -> dict[str, Any]:
     """The demo's training and evaluations under ``setting``, in a store sharing ``base``'s data."""
     store = folder / setting.name.replace("/", "_")
-    shutil.rmtree(store, ignore_errors=True)
-    (store / "preprocess").mkdir(parents=True)
+    (store / "preprocess").mkdir(parents=True, exist_ok=True)  # a store a killed measurement left is resumed
     for path in (base / "preprocess").iterdir():
-        (store / "preprocess" / path.name).symlink_to(path.resolve())
-    (store / "synth").symlink_to((base / "synth").resolve())
+        if not (store / "preprocess" / path.name).exists():
+            (store / "preprocess" / path.name).symlink_to(path.resolve())
+    if not (store / "synth").exists():
+        (store / "synth").symlink_to((base / "synth").resolve())
     env = setting.environment()
     _cli(store, "train", "--config", "pipelines/demo.yaml", env=env)
     for arguments in evaluations().values():
@@ -193,9 +194,9 @@ def _run_setting(setting: CpuSetting, base: Path, folder: Path) -> dict[str, Any
     return figures(store)
 
 
-def measure(folder: Path, parallel: int) -> dict[str, Any]:
-    """Every figure under each demo setting (the first is the reference)."""
-    settings = demo_settings()
+def measure(folder: Path, parallel: int, only: list[str] | None = None) -> dict[str, Any]:
+    """Every figure under each demo setting (the first is the reference), or under those of ``only``."""
+    settings = [s for s in demo_settings() if only is None or s.name in only]
     base = _data_store(folder)
     results: dict[str, Any] = {}
     with ThreadPoolExecutor(parallel) as pool:
@@ -228,9 +229,14 @@ def main() -> int:
     parser.add_argument("--folder", type=Path, default=REPO / "bench-data" / "demo-figures", help="measure: where the stores go")
     parser.add_argument("--parallel", type=int, default=2, help="measure: settings trained at a time (results do not depend on it)")
     parser.add_argument("--store", type=Path, default=REPO / "artifacts", help="check: the store make demo filled")
+    parser.add_argument("--settings", help="measure: only these settings (comma-separated names; the reference first)")
     args = parser.parse_args()
     if args.action == "measure":
-        record = measure(args.folder.resolve(), args.parallel)
+        record = measure(args.folder.resolve(), args.parallel, args.settings.split(",") if args.settings else None)
+        if args.settings and FIGURES_JSON.is_file():  # more settings for the same record (its reference stays)
+            kept = json.loads(FIGURES_JSON.read_text())
+            kept["settings"].update(record["settings"])
+            record = kept
         FIGURES_JSON.write_text(json.dumps(record, indent=1, sort_keys=True) + "\n")
         print(f"wrote {FIGURES_JSON}; now `time`, which writes README.md's table")
         return 0
