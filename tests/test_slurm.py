@@ -108,7 +108,8 @@ def workspace(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def cli(env: dict[str, str], workspace: Path, store: Path, *args: str, manifest: Path | None = None) -> subprocess.CompletedProcess[str]:
     command = [sys.executable, "-m", "deflow_pipeline", "--store", str(store), "--data-manifest",
                str(manifest or workspace / "data" / "data_manifest.yaml"), *args]
-    return subprocess.run(command, capture_output=True, text=True, env=env, cwd=workspace)
+    here = {"TMPDIR": os.environ["TMPDIR"]} if "TMPDIR" in os.environ else {}  # the test's own (own_tmpdir), not the cluster's
+    return subprocess.run(command, capture_output=True, text=True, env={**env, **here}, cwd=workspace)
 
 
 def wait_for(env: dict[str, str], job_ids: list[str]) -> None:
