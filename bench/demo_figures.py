@@ -133,7 +133,7 @@ def table(record: dict[str, Any]) -> str:
     if "make_demo_seconds" in record:
         minutes, seconds = divmod(round(record["make_demo_seconds"]), 60)
         timed = (f"`make demo` from a fresh store took {minutes} min {seconds:02d} s (`python bench/demo_figures.py time`; "
-                 f"load average {record['load_before']:.1f} before, {record['load_after']:.1f} after: {record['load_note']})")
+                 f"1-minute load average {record['load_before']:.1f} before, {record['load_after']:.1f} after: {_load_note(record)})")
     else:
         timed = "`make demo` not timed yet (`python bench/demo_figures.py time`)"
     lines += ["", f"Measured by `python bench/demo_figures.py measure` on {record['machine']}, {record['date']}; {timed}. The figures are the plain run's "
@@ -143,6 +143,11 @@ def table(record: dict[str, Any]) -> str:
               "CI runs `make demo` and fails when a figure falls outside.",
               "", END]
     return "\n".join(lines)
+
+
+def _load_note(record: dict[str, Any]) -> str:
+    """What the load says: the last minute's average at the end is the demo's own (its 2 threads) unless more ran."""
+    return "nothing else ran" if record["load_after"] < 2.5 else "other work shared the 2 cores"
 
 
 def write_readme(record: dict[str, Any]) -> None:
@@ -219,8 +224,7 @@ def time_demo(folder: Path) -> dict[str, Any]:
     load_after = os.getloadavg()[0]
     if done.returncode != 0:
         raise SystemExit(f"make demo failed (exit {done.returncode}):\n{done.stdout[-3000:]}{done.stderr[-3000:]}")
-    return {"make_demo_seconds": seconds, "load_before": load_before, "load_after": load_after, "timed_figures": figures(store),
-            "load_note": "nothing else ran" if max(load_before, load_after) < 2.5 else "other work shared the 2 cores"}
+    return {"make_demo_seconds": seconds, "load_before": load_before, "load_after": load_after, "timed_figures": figures(store)}
 
 
 def main() -> int:
