@@ -28,6 +28,13 @@ from dataclasses import dataclass
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
+#: The variables that choose kernels and threads: a plain run has none of them set.
+CPU_VARIABLES = ("ATEN_CPU_CAPABILITY", "ONEDNN_MAX_CPU_ISA", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+def plain_environment() -> dict[str, str]:
+    """This process's environment without the variables that choose kernels and threads (what a plain run gets)."""
+    return {key: value for key, value in os.environ.items() if key not in CPU_VARIABLES}
 
 
 @dataclass(frozen=True)
@@ -44,7 +51,7 @@ class CpuSetting:
 
     def environment(self) -> dict[str, str]:
         """The process environment that selects these kernels (the parent's, with this setting's variables)."""
-        env = {key: value for key, value in os.environ.items() if key not in ("ATEN_CPU_CAPABILITY", "ONEDNN_MAX_CPU_ISA")}
+        env = plain_environment()
         env.update({"ATEN_CPU_CAPABILITY": self.kernels, "OMP_NUM_THREADS": str(self.threads), "MKL_NUM_THREADS": str(self.threads)})
         if self.onednn != "native":
             env["ONEDNN_MAX_CPU_ISA"] = self.onednn
@@ -54,8 +61,8 @@ class CpuSetting:
 def native_kernels() -> str:
     """The best ATen capability of this CPU (what a run with no setting gets)."""
     probe = "import torch; print(torch.backends.cpu.get_cpu_capability())"
-    env = {key: value for key, value in os.environ.items() if key != "ATEN_CPU_CAPABILITY"}
-    return subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True, env=env).stdout.strip().lower()
+    return subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True,
+                          env=plain_environment()).stdout.strip().lower()
 
 
 def matrix() -> list[CpuSetting]:

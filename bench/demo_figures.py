@@ -32,7 +32,7 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
-from cpu_matrix import CpuSetting, machine, matrix
+from cpu_matrix import CpuSetting, machine, matrix, plain_environment
 
 REPO = Path(__file__).resolve().parents[1]
 FIGURES_JSON = REPO / "docs" / "demo-figures.json"
@@ -216,7 +216,7 @@ def time_demo(folder: Path) -> dict[str, Any]:
     must be the reference setting's (a plain run here is that setting)."""
     store = folder / "timed"
     shutil.rmtree(store, ignore_errors=True)
-    plain = {key: value for key, value in os.environ.items() if key not in ("ATEN_CPU_CAPABILITY", "ONEDNN_MAX_CPU_ISA", "OMP_NUM_THREADS")}
+    plain = plain_environment()
     load_before = os.getloadavg()[0]
     started = time.monotonic()
     done = subprocess.run(["make", "demo", f"STORE={store}"], cwd=REPO, env=plain, capture_output=True, text=True)
