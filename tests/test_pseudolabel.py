@@ -154,7 +154,7 @@ def test_clusters_of_few_points_and_of_two_blobs() -> None:
     assert set(ids[:40]) == {ids[0]} and set(ids[40:]) == {ids[40]} and ids[0] != ids[40] and min(ids) >= 1
 
 
-def test_the_stage_runs_as_a_slurm_array_over_log_shards(workspace: Workspace) -> None:
+def test_the_stage_runs_as_a_slurm_array_over_log_shards(workspace: Workspace, own_tmpdir: Path) -> None:  # a dry run's scripts
     from deflow_pipeline.slurm import SlurmConfig, submit
 
     resources = SlurmConfig.model_validate({"pseudolabel": {"time": "01:00:00"}})
