@@ -131,11 +131,15 @@ synth: install
 # with one thread each (on 2 cores: 1.3x the throughput of one run on both).
 BENCH_PARALLEL ?= 1
 # The headline runs first (their three seeds give the spread every verdict is read against), DeFlow beside FastFlow3D,
-# then DeltaFlow with 5 and 2 frames (three seeds each), then FastFlow3D with one element of the authors' recipe
+# then DeltaFlow's rows beside DeFlow on their z range (three seeds each, then one seed of 0.5 m voxels and of equal
+# CPU time), then FastFlow3D with one element of the authors' recipe
 # changed at a time (docs/benchmark.md: why), then the ablations longest first: two at a time finish near
 # together, and a run cut short by the clock leaves the headline done.
 BENCH_RUNS = deflow fastflow3d fastflow3d-seed1 fastflow3d-seed2 deflow-seed1 deflow-seed2 \
-	deltaflow deltaflow-2frames deltaflow-seed1 deltaflow-2frames-seed1 deltaflow-seed2 deltaflow-2frames-seed2 \
+	deflow-z8 deltaflow deltaflow-2frames deltaflow-deflow-loss deltaflow-authors-init \
+	deflow-z8-seed1 deltaflow-seed1 deltaflow-2frames-seed1 deltaflow-deflow-loss-seed1 deltaflow-authors-init-seed1 \
+	deflow-z8-seed2 deltaflow-seed2 deltaflow-2frames-seed2 deltaflow-deflow-loss-seed2 deltaflow-authors-init-seed2 \
+	deltaflow-0.5m deltaflow-equal-compute \
 	fastflow3d-pytorch-init fastflow3d-clip5 fastflow3d-invalid-excluded fastflow3d-pytorch-init-seed1 fastflow3d-pytorch-init-seed2 \
 	deflow-gru8 gru-fastflow3d-loss deflow-gru2 seflow linear-deflow-loss linear-zeroflow-loss
 BENCH_THREADS = $(if $(filter 1,$(BENCH_PARALLEL)),,OMP_NUM_THREADS=1)
@@ -151,6 +155,8 @@ benchmark: install $(VENV)/.seflow
 	$(CLI) pseudolabel --config pipelines/benchmark/seflow.yaml --jobs 2
 	printf '%s\n' $(BENCH_RUNS) | xargs -P $(BENCH_PARALLEL) -I{} env $(BENCH_THREADS) $(CLI) train --config pipelines/benchmark/{}.yaml
 	$(BIN)/python bench/benchmark_report.py $(if $(STORE),--store $(STORE))
+	$(BIN)/python bench/benchmark_report.py --report pipelines/benchmark/report-deltaflow.yaml \
+		--fit pipelines/benchmark/train-fit-deltaflow.yaml --out docs/benchmark-deltaflow-results.md $(if $(STORE),--store $(STORE))
 
 TRAIN_CONFIG ?= pipelines/demo.yaml
 train: install

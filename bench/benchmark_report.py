@@ -26,12 +26,14 @@ import pandas as pd  # noqa: E402
 from deflow_pipeline.contracts.metrics_log import read_metrics  # noqa: E402
 from deflow_pipeline.errors import ConfigError  # noqa: E402
 from deflow_pipeline.evaluation.comparison import (  # noqa: E402
+    COMPONENTS,
     SeedSummary,
     better_verdict,
     largest_swing,
     near_verdict,
     seed_spread,
     validation_curve,
+    worse_components,
 )
 from deflow_pipeline.evaluation.split_stats import SplitStats, split_stats  # noqa: E402
 from deflow_pipeline.metrics.selection import best_validation  # noqa: E402
@@ -63,8 +65,22 @@ PAPER: dict[str, tuple[float, float, float, float] | None] = {
 #: against. The headline models, and FastFlow3D with PyTorch's initialisation (the recipe element that mattered).
 SEEDS = {"deflow": ("deflow", "deflow-seed1", "deflow-seed2"), "fastflow3d": ("fastflow3d", "fastflow3d-seed1", "fastflow3d-seed2"),
          "fastflow3d-pytorch-init": ("fastflow3d-pytorch-init", "fastflow3d-pytorch-init-seed1", "fastflow3d-pytorch-init-seed2"),
+         "deflow-z8": ("deflow-z8", "deflow-z8-seed1", "deflow-z8-seed2"),
          "deltaflow": ("deltaflow", "deltaflow-seed1", "deltaflow-seed2"),
-         "deltaflow-2frames": ("deltaflow-2frames", "deltaflow-2frames-seed1", "deltaflow-2frames-seed2")}
+         "deltaflow-2frames": ("deltaflow-2frames", "deltaflow-2frames-seed1", "deltaflow-2frames-seed2"),
+         "deltaflow-deflow-loss": ("deltaflow-deflow-loss", "deltaflow-deflow-loss-seed1", "deltaflow-deflow-loss-seed2"),
+         "deltaflow-authors-init": ("deltaflow-authors-init", "deltaflow-authors-init-seed1", "deltaflow-authors-init-seed2")}
+
+#: DeltaFlow's rows beside DeFlow on the same z range (deflow-z8): (model or run, what it changes).
+DELTAFLOW_ROWS = (
+    ("deflow-z8", "DeFlow (GRU ×4, DeFlow's loss) on DeltaFlow's z range, ±8 m: the reference"),
+    ("deltaflow", "DeltaFlow, 5 frames, its own loss; PyTorch's init, the head's BatchNorm over the batch"),
+    ("deltaflow-2frames", "as deltaflow, 2 frames"),
+    ("deltaflow-deflow-loss", "as deltaflow, DeFlow's loss (the authors' leaderboard command's)"),
+    ("deltaflow-authors-init", "as deltaflow, the authors' xavier init and per-sample head BatchNorm"),
+    ("deltaflow-equal-compute", "as deltaflow, trained for DeFlow's CPU time"),
+    ("deltaflow-0.5m", "as deltaflow, 0.5 m voxels: an 8 m/s mover crosses a voxel between frames"),
+)
 
 #: FastFlow3D with one element of the authors' recipe changed: (run, what changed).
 RECIPE_RUNS = (
@@ -94,8 +110,13 @@ FINDINGS = (
      "EPE/Foreground/Dynamic"),
     ("DeltaFlow: more frames, lower dynamic error (5 frames against 2)", "better", "deltaflow", ("deltaflow-2frames",),
      "Bucketed mean dynamic normalized EPE"),
-    ("DeltaFlow beats DeFlow (the 2024 board's metric)", "better", "deltaflow", ("deflow",),
+    ("DeltaFlow beats DeFlow (the 2024 board's metric; the same z range)", "better", "deltaflow", ("deflow-z8",),
      "Bucketed mean dynamic normalized EPE"),
+    ("DeltaFlow beats DeFlow with DeFlow's loss (the architecture alone)", "better", "deltaflow-deflow-loss", ("deflow-z8",),
+     "Bucketed mean dynamic normalized EPE"),
+    ("DeltaFlow beats DeFlow at equal CPU time", "better", "deltaflow-equal-compute", ("deflow-z8",),
+     "Bucketed mean dynamic normalized EPE"),
+    ("DeltaFlow beats DeFlow at 0.5 m voxels", "better", "deltaflow-0.5m", ("deflow-z8",), "Bucketed mean dynamic normalized EPE"),
 )  # fmt: skip
 
 
@@ -202,7 +223,8 @@ def _curves_figure(path: Path, runs: list[Run]) -> None:
     """Validation EPE FD and EPE 3-way after each epoch: the headline models in colour (a line style per seed),
     every other run grey."""
     fig, axes = plt.subplots(1, 2, figsize=(11, 4))
-    colours = {"deflow": "C0", "fastflow3d": "C1", "fastflow3d-pytorch-init": "C2", "deltaflow": "C3", "deltaflow-2frames": "C4"}
+    colours = {"deflow": "C0", "fastflow3d": "C1", "fastflow3d-pytorch-init": "C2", "deltaflow": "C3", "deltaflow-2frames": "C4",
+               "deflow-z8": "C5", "deltaflow-deflow-loss": "C6", "deltaflow-authors-init": "C7"}
     for r in runs:
         model = _model_of(r.name)
         seed_style = ("-", "--", ":")[SEEDS[model].index(r.name)] if model in SEEDS else "-"
@@ -266,7 +288,7 @@ def _fit_table(fit: Path, workspace: Workspace, rows: dict[str, pd.Series], base
     return lines
 
 
-def write_results(report: Path, fit: Path, out: Path, workspace: Workspace) -> None:
+def write_results(report: Path, fit: Path | None, out: Path, workspace: Workspace) -> None:
     config, untrained = _trained_only(EvalConfig.load(report), workspace)
     artifact_path, artifact_id = _evaluated(config, workspace)
     summary = json.loads((artifact_path / "metrics.json").read_text())
@@ -335,9 +357,32 @@ def write_results(report: Path, fit: Path, out: Path, workspace: Workspace) -> N
         lines.append(f"| {model} | {len(summary.values)} | {summary.mean:.4f} ± {summary.std:.4f} | {summary.spread:.4f} | "
                      f"{fd[model].mean:.4f} ± {fd[model].std:.4f} | {fd[model].spread:.4f} | {ratios} |")
 
+    present = [(name, what) for name, what in DELTAFLOW_ROWS if name in rows or name in three_way]
+    if present:
+        by_name = {r.name: r for r in runs}
+        lines += ["", "## DeltaFlow beside DeFlow: loss, recipe, compute and voxel size apart", "",
+                  "Every row on the same scored points and the same z range (±8 m) as `deflow-z8`; a model with seeds is their "
+                  "mean ± sample standard deviation; steps and CPU minutes are each run's (its seeds' range).", "",
+                  "| model | what changes | seeds | EPE 3-way | EPE FD | EPE BS | Dyn. IoU | bucketed dyn. | steps | CPU minutes a run |",
+                  "|---|---|---|---|---|---|---|---|---|---|"]
+        for name, what in present:
+            members = [n for n in SEEDS.get(name, (name,)) if n in rows]
+
+            def cell(metric: str, digits: int = 4, members: list[str] = members) -> str:
+                summary = SeedSummary(tuple(float(rows[n][metric]) for n in members))
+                return f"{summary.mean:.{digits}f}" + (f" ± {summary.std:.{digits}f}" if len(members) > 1 else "")
+
+            minutes = [by_name[n].minutes for n in members]
+            steps = sorted({max(int(e.get("step", 0)) for e in by_name[n].entries) for n in members})
+            lines.append(f"| {name} | {what} | {len(members)} | {cell('EPE 3-Way Average')} | {cell('EPE/Foreground/Dynamic')} | "
+                         f"{cell('EPE/Background/Static')} | {cell('Dynamic IoU', 3)} | {cell('Bucketed mean dynamic normalized EPE', 3)} | "
+                         f"{', '.join(map(str, steps))} | {min(minutes):.1f}–{max(minutes):.1f} |")
+
     lines += ["", "## The paper's findings here", "",
-              "A headline model's score is its seeds' mean; \"yes\" only where the difference exceeds the seed spread.", "",
-              "| the paper found | metric | here | reproduces |", "|---|---|---|---|"]
+              "A headline model's score is its seeds' mean. \"Holds beyond the spread\": the difference exceeds the largest "
+              "seed spread in that metric; \"same direction within it\": it does not; \"does not hold\": the other way "
+              "round, with the parts of the 2023 metric where the model said to be better is worse by more than 10 %.", "",
+              "| the paper found | metric | here | reproduces | why not |", "|---|---|---|---|---|"]
     for claim, kind, run_name, others, metric in FINDINGS:
         if not all(name in rows or name in three_way for name in (run_name, *others)):
             continue
@@ -347,7 +392,13 @@ def write_results(report: Path, fit: Path, out: Path, workspace: Workspace) -> N
         verdict = near_verdict(mine, theirs, metric_spread) if kind == "near" else better_verdict(mine, theirs, metric_spread)
         shown = f"{_shown(run_name, three_way)} {mine:.4f} vs " + ", ".join(
             f"{_shown(o, three_way)} {v:.4f}" for o, v in zip(others, theirs))
-        lines.append(f"| {claim} | {metric} (seed spread {metric_spread:.4f}) | {shown} | {verdict} |")
+        why = "–"
+        if verdict == "does not hold":
+            parts = {m: _score(rows, run_name, m) for m, _, _ in COMPONENTS}
+            reference = {m: _score(rows, others[0], m) for m, _, _ in COMPONENTS}
+            worse = worse_components(parts, reference)
+            why = (f"{run_name} is worse in " + ", ".join(worse)) if worse else "no part of the 2023 metric is worse by 10 %"
+        lines.append(f"| {claim} | {metric} (seed spread {metric_spread:.4f}) | {shown} | {verdict} | {why} |")
 
     recipe = [(name, what) for name, what in RECIPE_RUNS if name in rows]
     if recipe and "fastflow3d" in three_way:
@@ -390,7 +441,8 @@ def write_results(report: Path, fit: Path, out: Path, workspace: Workspace) -> N
         cells = [f"{a:.3f} / {b:.4f}" for a, b in zip(curve_fd, curve_3way)]
         cells += ["–"] * (epochs - len(cells))
         lines.append(f"| {r.name} | " + " | ".join(cells) + f" | {swings[r.name]:.3f} |")
-    lines += _fit_table(fit, workspace, rows, baseline_fd)
+    if fit is not None:
+        lines += _fit_table(fit, workspace, rows, baseline_fd)
     report_md = artifact_path / "report.md"
     shown_path = report_md.relative_to(Path.cwd()) if report_md.is_relative_to(Path.cwd()) else report_md
     lines += ["", f"The eval report with its figures: `{shown_path}` (in the store, not in git).", ""]
@@ -401,11 +453,11 @@ def write_results(report: Path, fit: Path, out: Path, workspace: Workspace) -> N
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--report", type=Path, default=Path("pipelines/benchmark/report.yaml"))
-    parser.add_argument("--fit", type=Path, default=Path("pipelines/benchmark/train-fit.yaml"))
+    parser.add_argument("--fit", default="pipelines/benchmark/train-fit.yaml", help="the fit table's eval config; none: no fit table")
     parser.add_argument("--out", type=Path, default=Path("docs/benchmark-results.md"))
     parser.add_argument("--store", type=Path, default=None)
     args = parser.parse_args()
-    write_results(args.report, args.fit, args.out, Workspace.at(args.store))
+    write_results(args.report, None if args.fit == "none" else Path(args.fit), args.out, Workspace.at(args.store))
 
 
 if __name__ == "__main__":

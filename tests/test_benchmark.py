@@ -24,11 +24,14 @@ from deflow_pipeline.workspace import Workspace
 
 REPO = Path(__file__).resolve().parents[1]
 BENCHMARK = REPO / "pipelines" / "benchmark"
-EVALS = ("report", "train-fit")  # the benchmark's eval configs; every other file is a run
+EVALS = ("report", "train-fit", "report-deltaflow", "train-fit-deltaflow")  # the eval configs; every other file is a run
 #: What each benchmark run may change against the headline DeFlow run; everything else must be equal.
 ABLATED = {"model", "loss", "seed"}
 #: The elements of the authors' recipe the FastFlow3D recipe runs change, one each.
 RECIPE = {"weight_init", "grad_clip_norm", "invalid_points"}
+#: DeltaFlow's benchmark recipe against DeFlow's: PyTorch's init (or the authors'), the authors' clipping rule, every
+#: pair an epoch (the history padded as evaluation pads it), and the equal-compute run's epochs.
+DELTAFLOW_RECIPE = {"weight_init", "grad_clip_norm", "grad_clip_sum_norm", "train_windows", "epochs"}
 
 
 def _runs() -> dict[str, TrainConfig]:
@@ -39,23 +42,33 @@ def test_every_benchmark_run_shares_data_budget_and_optimiser_and_the_report_sco
     runs = _runs()
     reference = runs["deflow"].identity()
     generator = yaml.safe_load((REPO / "data_manifest.yaml").read_text())["datasets"]["bench"]["generator"]
+    pairs = generator["logs"]["train"] * (generator["sweeps_per_log"] - 1)  # DeFlow's pairs; padded windows: as many
     for name, config in runs.items():
         differing = {key for key, value in config.identity().items() if reference.get(key) != value}
-        assert config.model.voxel_size_m == runs["deflow"].model.voxel_size_m  # "at the same resolution"
-        if name.startswith("deltaflow"):
-            # DeltaFlow reads the same x-y grid for as many optimizer steps; its z range is the one change of grid
-            # (four stride-2 levels need 16 voxels), and a 5-frame window needs 3 sweeps before t0 (fewer per log).
-            assert differing <= ABLATED | {"epochs", "val_every_steps"}, (name, differing)
-            assert config.model.point_cloud_range_m[:2] + config.model.point_cloud_range_m[3:5] == (-32.0, -32.0, 32.0, 32.0)
-            windows = generator["logs"]["train"] * (generator["sweeps_per_log"] - 1 - (config.model.num_frames - 2))
-            assert windows // config.effective_batch_size * config.epochs == 200 // 4 * runs["deflow"].epochs, name
-            assert config.val_every_steps == 200 // 4  # validations where deflow.yaml's epochs end
+        grid = config.model.point_cloud_range_m
+        if name.startswith(("deltaflow", "deflow-z8")):
+            # DeltaFlow's grid is DeFlow's in x-y, z ±8 m (four stride-2 levels need 16 voxels); deflow-z8 is DeFlow on
+            # that z range, so the two face the same points. Every DeltaFlow epoch reads every pair (padded history).
+            assert differing <= ABLATED | DELTAFLOW_RECIPE, (name, differing)
+            assert grid == (-32.0, -32.0, -8.0, 32.0, 32.0, 8.0), name
+            assert config.model.voxel_size_m == (0.5 if name == "deltaflow-0.5m" else 1.0), name
+            if config.model.num_frames > 2:
+                assert config.train_windows == "padded" and config.clip_norm_of_mean == 2.5, name
+            steps = pairs // config.effective_batch_size * config.epochs
+            deflow_steps = pairs // runs["deflow"].effective_batch_size * runs["deflow"].epochs
+            assert steps == (1100 if name == "deltaflow-equal-compute" else deflow_steps), name
             continue
+        assert config.model.voxel_size_m == runs["deflow"].model.voxel_size_m  # "at the same resolution"
         assert differing <= ABLATED | RECIPE | {"pseudolabels", "seflow"}, (name, differing)
-        assert config.model.point_cloud_range_m == runs["deflow"].model.point_cloud_range_m
+        assert grid == runs["deflow"].model.point_cloud_range_m
     assert {runs[name].model.num_frames for name in runs if name.startswith("deltaflow-2frames")} == {2}
     assert {runs[name].model.num_frames for name in runs if name.startswith("deltaflow") and "2frames" not in name} == {5}
-    for headline in ("deflow", "fastflow3d", "fastflow3d-pytorch-init", "deltaflow", "deltaflow-2frames"):  # three seeds each: the spread verdicts are read against
+    assert {runs[name].loss for name in runs if name.startswith("deltaflow-deflow-loss")} == {"deflow"}
+    assert {(runs[name].weight_init, runs[name].model.head_norm) for name in runs if name.startswith("deltaflow-authors-init")} == {  # type: ignore[union-attr]
+        ("xavier_uniform", "per_sample")}
+    headlines = ("deflow", "fastflow3d", "fastflow3d-pytorch-init", "deflow-z8", "deltaflow", "deltaflow-2frames", "deltaflow-deflow-loss",
+                 "deltaflow-authors-init")
+    for headline in headlines:  # three seeds each: the spread verdicts are read against
         assert [runs[name].seed for name in (headline, f"{headline}-seed1", f"{headline}-seed2")] == [0, 1, 2]
     assert [runs[name].model.gru_iterations for name in ("deflow-gru2", "deflow", "deflow-gru8")] == [2, 4, 8]
     baseline = runs["fastflow3d"].identity()
@@ -66,6 +79,9 @@ def test_every_benchmark_run_shares_data_budget_and_optimiser_and_the_report_sco
 
     report = EvalConfig.load(BENCHMARK / "report.yaml")
     assert sorted(Path(run).stem for run in report.runs) == sorted(runs)
+    deltaflow_report = EvalConfig.load(BENCHMARK / "report-deltaflow.yaml")
+    assert sorted(Path(run).stem for run in deltaflow_report.runs) == sorted(n for n in runs if n.startswith(("deltaflow", "deflow-z8")))
+    assert deltaflow_report.model_dump() == report.model_copy(update={"runs": deltaflow_report.runs}).model_dump()
     fit = EvalConfig.load(BENCHMARK / "train-fit.yaml")
     assert fit.data == "bench/train" and {Path(run).stem for run in fit.runs} <= set(runs)
     assert report.data == "bench-holdout/val" and {config.val_data for config in runs.values()} == {"bench/val"}

@@ -13,6 +13,7 @@ from deflow_pipeline.evaluation.comparison import (
     near_verdict,
     seed_spread,
     validation_curve,
+    worse_components,
 )
 
 
@@ -28,11 +29,19 @@ def test_a_models_seeds_give_mean_sample_std_and_spread() -> None:
 
 
 def test_a_difference_counts_only_beyond_the_seed_spread() -> None:
-    assert better_verdict(0.10, [0.15, 0.20], spread=0.03) == "yes"
-    assert better_verdict(0.10, [0.12, 0.20], spread=0.03) == "same direction, within the seed spread"
-    assert better_verdict(0.10, [0.09, 0.20], spread=0.03) == "no"  # one of the others is better
-    assert better_verdict(0.10, [0.13], spread=0.03) == "same direction, within the seed spread"  # equal to the spread
+    assert better_verdict(0.10, [0.15, 0.20], spread=0.03) == "holds beyond the spread"
+    assert better_verdict(0.10, [0.12, 0.20], spread=0.03) == "same direction within it"
+    assert better_verdict(0.10, [0.09, 0.20], spread=0.03) == "does not hold"  # one of the others is better
+    assert better_verdict(0.10, [0.13], spread=0.03) == "same direction within it"  # equal to the spread
     assert near_verdict(0.11, [0.10], spread=0.02) == "yes" and near_verdict(0.13, [0.10], spread=0.02) == "no"
+
+
+def test_a_claim_that_does_not_hold_says_which_parts_of_the_metric_are_worse() -> None:
+    deltaflow = {"EPE/Foreground/Dynamic": 0.35, "EPE/Foreground/Static": 0.031, "EPE/Background/Static": 0.093, "Dynamic IoU": 0.05}
+    deflow = {"EPE/Foreground/Dynamic": 0.38, "EPE/Foreground/Static": 0.0175, "EPE/Background/Static": 0.022, "Dynamic IoU": 0.28}
+    assert worse_components(deltaflow, deflow) == ["EPE FS 0.031 against 0.018", "EPE BS 0.093 against 0.022",
+                                                   "Dynamic IoU 0.050 against 0.280"]  # FD is better: not named
+    assert worse_components(deflow, deflow) == []
 
 
 def test_validation_swing_is_read_from_the_logged_validations_after_the_first_epochs() -> None:

@@ -109,6 +109,70 @@ def test_a_samples_flow_does_not_depend_on_the_batch_around_it_and_history_is_co
         model(a[2], torch.zeros(len(a[2]), dtype=torch.int64), a[3], torch.zeros(len(a[3]), dtype=torch.int64), 1, [])
 
 
+@pytest.mark.parametrize("decoder", ["point", "gru"])
+def test_xavier_initialises_every_linear_as_the_authors_and_leaves_sparse_convs_and_gru_gates_as_built(decoder: str) -> None:
+    """The authors' trainer applies xavier-uniform (zero bias) to every Linear and Conv2d of any model: for DeltaFlow the
+    encoder's Linear 9→16 and the head's Linears; their GRU head's Conv1d gates and spconv's layers keep their own."""
+    import math
+
+    from deflow_pipeline.model.init import initialize_weights
+    from deflow_pipeline.model.sparse import SparseConv3d, SparseInverseConv3d, SubMConv3d
+    from deflow_pipeline.stages.train import TrainConfig, seeded_model
+
+    config = SMALL.model_copy(update={"decoder": decoder})
+    torch.manual_seed(3)
+    built = DeltaFlow(config)
+    model = seeded_model(TrainConfig(train_data="x/train", model=config, seed=3))  # the train stage's: xavier by default
+    before = dict(built.named_parameters())
+    linears = 0
+    for name, module in model.named_modules():
+        if isinstance(module, torch.nn.Linear):
+            bound = math.sqrt(6 / (module.in_features + module.out_features))  # xavier-uniform's
+            assert module.weight.abs().max() <= bound and module.weight.abs().max() > 0.8 * bound, name
+            assert module.bias is None or not module.bias.any(), name
+            # PyTorch's own bound, U(±1/√fan_in), is narrower for these shapes: the weights were redrawn
+            assert module.weight.abs().max() > 1 / math.sqrt(module.in_features), name
+            linears += 1
+        elif isinstance(module, (SubMConv3d, SparseConv3d, SparseInverseConv3d, torch.nn.Conv1d)):
+            for key, value in module.named_parameters(prefix=name):
+                assert torch.equal(value, before[key]), key  # as built: spconv's kaiming-uniform, PyTorch's Conv1d
+            if not isinstance(module, torch.nn.Conv1d):
+                fan_in = module.weight[0].numel()  # in × k³
+                assert module.weight.abs().max() <= 1 / math.sqrt(fan_in) + 1e-7, name
+    assert linears == 3  # the encoder's 9→16, the head's 32→32 and 32→3
+    assert initialize_weights(built, "pytorch") is built
+
+
+def test_the_head_gives_each_sample_of_a_batch_the_output_it_gives_that_sample_alone() -> None:
+    """per_sample (the authors'): in training the head's BatchNorm sees one sample's points, as their head's loop over the
+    batch; pooled: the micro-batch's. The backbone is held still here (its BatchNorm pools the batch in theirs too)."""
+
+    class Still(torch.nn.Module):  # voxel features through unchanged: only the head's statistics can mix samples
+        def forward(self, voxels):  # type: ignore[no-untyped-def]
+            return voxels
+
+    a, b = _frames(5, 300, 2), _frames(6, 250, 2)
+
+    def flows(head_norm: str) -> tuple[torch.Tensor, torch.Tensor]:
+        torch.manual_seed(0)
+        model = DeltaFlow(SMALL.model_copy(update={"num_frames": 2, "head_norm": head_norm})).train()
+        model.backbone = Still()  # type: ignore[assignment]
+
+        def run(samples: list[list[torch.Tensor]]) -> torch.Tensor:
+            def frame(k: int) -> tuple[torch.Tensor, torch.Tensor]:
+                return (torch.cat([s[k] for s in samples]),
+                        torch.cat([torch.full((len(s[k]),), n, dtype=torch.int64) for n, s in enumerate(samples)]))
+            (pc0, b0), (pc1, b1) = frame(0), frame(1)
+            return model(pc0, b0, pc1, b1, len(samples)).flow_residual_m.detach()
+
+        return run([a, b]), torch.cat([run([a]), run([b])])
+
+    together, alone = flows("per_sample")
+    torch.testing.assert_close(together, alone, rtol=0, atol=1e-5)
+    together, alone = flows("pooled")
+    assert (together - alone).abs().max() > 1e-3  # the micro-batch's statistics: each sample's output moves
+
+
 def their_deltaflow_checkpoint(path: Path, decoder: str = "point", drop: str | None = None, reshape: str | None = None,
                                num_frames: int = 5) -> dict[str, torch.Tensor]:
     """A Lightning checkpoint laid out as the authors' (key sheet §2, §6): every key of the sheet under ``model.``,

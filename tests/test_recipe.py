@@ -18,7 +18,8 @@ from deflow_pipeline.errors import ConfigError
 from deflow_pipeline.kernel import RunOptions
 from deflow_pipeline.metrics.selection import best_validation, improves
 from deflow_pipeline.model.decoders import ConvGRU
-from deflow_pipeline.model.deflow import ModelConfig, SceneFlowModel, initialize_weights
+from deflow_pipeline.model.deflow import ModelConfig, SceneFlowModel
+from deflow_pipeline.model.init import initialize_weights
 from deflow_pipeline.model.losses import loss_targets
 from deflow_pipeline.references import resolve_data, train_artifact_id
 from deflow_pipeline.settings.training import BUCKETED_METRIC, ScheduleConfig
@@ -88,11 +89,14 @@ def test_the_authors_initialisation_spares_only_the_gru_gates() -> None:
 
 def test_schedules_follow_the_epoch_and_a_constant_rate_is_the_default() -> None:
     assert all(learning_rate_at(step, 10, 20, 2e-4, ScheduleConfig()) == 2e-4 for step in range(200))
-    cosine = ScheduleConfig(kind="warmup_cosine", warmup_epochs=2, warmup_start_ratio=0.1, min_ratio=0.0)
-    rates = [learning_rate_at(step, 10, 12, 1.0, cosine) for step in range(120)]
-    assert rates[:10] == [0.1] * 10 and rates[10] == pytest.approx(0.55) and rates[20] == 1.0  # warmup, per epoch
-    assert all(a >= b for a, b in zip(rates[20:], rates[21:]))  # then it only decays
-    assert rates[-1] == pytest.approx((1 + math.cos(math.pi * 9 / 10)) / 2)
+    # The authors' WarmupCosLR at their DeltaFlow recipe: 2 warm-up epochs of 20, a floor of a tenth.
+    cosine = ScheduleConfig(kind="warmup_cosine", warmup_epochs=2, min_ratio=0.1)
+    rates = [learning_rate_at(epoch * 10, 10, 20, 1.0, cosine) for epoch in range(20)]
+    assert rates[:3] == [0.5, 1.0, 1.0]  # lr·(e+1)/2, then the cosine's start (ours were 0.5, 0.75 before)
+    assert rates[11] == pytest.approx(0.55) and rates[19] == pytest.approx(0.1 + 0.45 * (1 + math.cos(math.pi * 17 / 18)))
+    assert all(a >= b for a, b in zip(rates[2:], rates[3:]))  # then it only decays
+    within = [learning_rate_at(step, 10, 20, 1.0, cosine) for step in range(30, 40)]
+    assert within == [rates[3]] * 10  # per epoch, as theirs
     step = ScheduleConfig(kind="step", step_epochs=3, gamma=0.5)
     assert [learning_rate_at(e * 10, 10, 9, 1.0, step) for e in range(9)] == [1, 1, 1, 0.5, 0.5, 0.5, 0.25, 0.25, 0.25]
 
@@ -100,7 +104,7 @@ def test_schedules_follow_the_epoch_and_a_constant_rate_is_the_default() -> None
 def test_schedule_augmentation_and_init_enter_the_train_id_only_when_used(workspace: Workspace, tmp_path: Path) -> None:
     plain = artifact_spec("train", _config(), workspace).artifact_id
     assert artifact_spec("train", _config(schedule={"kind": "constant", "gamma": 0.5}), workspace).artifact_id == plain
-    assert artifact_spec("train", _config(augment={"height_range_m": 2.0}), workspace).artifact_id == plain  # all probabilities 0
+    assert artifact_spec("train", _config(augment={"height_range_m": [0.0, 2.0]}), workspace).artifact_id == plain  # all p 0
     assert artifact_spec("train", _config(schedule={"kind": "step"}), workspace).artifact_id != plain
     assert artifact_spec("train", _config(augment={"flip_p": 0.2}), workspace).artifact_id != plain
     # init_from: by content. The same checkpoint at another path gives the same id; other weights another.
@@ -170,11 +174,20 @@ def test_augmentation_keeps_each_label_on_its_point_and_is_reproducible(workspac
             z_shift = moved.pc1[mine1][0, 2] - batch.pc1[mine1][0, 2]
             expected = target * torch.tensor([sign[0], sign[1], 1.0]) + torch.tensor([0.0, 0.0, float(z_shift)])
             torch.testing.assert_close(target_moved, expected, atol=1e-5, rtol=0)
-            assert 0 < abs(float(z_shift)) <= 0.5 + 1e-6
+            assert -0.5 - 1e-6 <= float(z_shift) <= 2.0 + 1e-6 and float(z_shift) != 0
     assert len(seen_flips) >= 3  # both axes are flipped, separately
     jittered = augment_batch(batch, AugmentConfig(jitter_sigma_m=0.01), 0, 0, 0)
     noise = (jittered.pc0 - batch.pc0).numpy()
     assert 0.008 < noise.std() < 0.012 and torch.equal(jittered.labels.flow_residual_m, batch.labels.flow_residual_m)  # type: ignore[arg-type]
+    # The authors clip each component at ±0.05 m: at σ = clip a third of the draws are cut to the bound (1e-5: float32's
+    # spacing at the tens of metres the points lie at, where the noise is read back as a difference).
+    clipped = (augment_batch(batch, AugmentConfig(jitter_sigma_m=0.05), 0, 0, 0).pc0 - batch.pc0).abs()
+    assert float(clipped.max()) <= 0.05 + 1e-5 and 0.25 < float((clipped > 0.05 - 1e-5).float().mean()) < 0.4
+    # Their height range is [-0.5, 2.0] m: the shifts drawn over many pairs span it, up more often than down.
+    shifts = [float(augment_batch(batch, AugmentConfig(height_p=1.0), 0, step, 0).pc1[0, 2] - batch.pc1[0, 2]) for step in range(64)]
+    assert -0.5 - 1e-6 <= min(shifts) < 0 < 1.5 < max(shifts) <= 2.0 + 1e-6 and sum(s > 0 for s in shifts) > 40
+    with pytest.raises(ValueError, match="low < high"):
+        AugmentConfig(height_range_m=(1.0, -1.0))
 
 
 @pytest.mark.slow

@@ -21,10 +21,21 @@ eval:
     - pipelines/benchmark/deflow-gru2.yaml
     - pipelines/benchmark/deflow-gru8.yaml
     - pipelines/benchmark/seflow.yaml
+    - pipelines/benchmark/deflow-z8.yaml
+    - pipelines/benchmark/deflow-z8-seed1.yaml
+    - pipelines/benchmark/deflow-z8-seed2.yaml
     - pipelines/benchmark/deltaflow.yaml
     - pipelines/benchmark/deltaflow-seed1.yaml
     - pipelines/benchmark/deltaflow-seed2.yaml
     - pipelines/benchmark/deltaflow-2frames.yaml
     - pipelines/benchmark/deltaflow-2frames-seed1.yaml
     - pipelines/benchmark/deltaflow-2frames-seed2.yaml
+    - pipelines/benchmark/deltaflow-0.5m.yaml
+    - pipelines/benchmark/deltaflow-authors-init.yaml
+    - pipelines/benchmark/deltaflow-authors-init-seed1.yaml
+    - pipelines/benchmark/deltaflow-authors-init-seed2.yaml
+    - pipelines/benchmark/deltaflow-deflow-loss.yaml
+    - pipelines/benchmark/deltaflow-deflow-loss-seed1.yaml
+    - pipelines/benchmark/deltaflow-deflow-loss-seed2.yaml
+    - pipelines/benchmark/deltaflow-equal-compute.yaml
   bev_pairs: 2

@@ -160,6 +160,12 @@ class TrainConfig(StageConfig):
     #: GPUs), which is 16 × ours: their 5.0 is 5.0 / 16 = 0.3125 here, and it clips from the first step.
     grad_clip_norm: float | None = Field(0.3125, gt=0, description="max gradient norm of the mean per-pair loss "
                                          "(the authors' 5.0 on the sum of 16 pairs = 0.3125)")
+    #: The authors' rule as they write it (Lightning's gradient_clip_val): a bound on the gradient of the **sum**
+    #: of each device's windows, averaged over devices. That gradient is batch_size_per_device × the mean's, so it
+    #: clips the mean loss at this / batch_size_per_device: the bound follows the windows per device. Set this or
+    #: grad_clip_norm, not both.
+    grad_clip_sum_norm: float | None = Field(None, gt=0, description="the authors' clip on the gradient of the sum of each "
+                                             "device's windows (5.0 in their recipes); replaces grad_clip_norm")
     weight_init: WeightInit = Field("xavier_uniform", description="xavier_uniform (the authors': zero biases, GRU gates "
                                     "as PyTorch builds them) or pytorch (PyTorch's defaults)")
     sync_batchnorm: bool = Field(True, description="under DDP on GPUs, BatchNorm statistics over all devices (as the "
@@ -167,6 +173,11 @@ class TrainConfig(StageConfig):
     #: Points whose track is absent at t1 (av2's is_valid False): the authors keep them in the loss with a
     #: residual label of 0 (their ego motion); "exclude" leaves them out, as av2's metric does.
     invalid_points: InvalidPoints = "zero_residual"
+    #: Which windows of N > 2 frames an epoch trains on: those whose history lies inside the log (the authors' rule:
+    #: their loader clamps an index to the first whole window), or every pair, its history repeating the log's first
+    #: sweep as evaluation does (``padded``). Not in the id when whole.
+    train_windows: Literal["whole", "padded"] = Field("whole", description="whole: windows inside a log (the authors'); "
+                                                      "padded: every pair, history repeated at a log's start as in eval")
     schedule: ScheduleConfig = Field(default_factory=ScheduleConfig)
     augment: AugmentConfig = Field(default_factory=AugmentConfig)
     #: Fine-tuning: start from these weights (a checkpoint path, a train artifact ID[:best|:last], a pipeline
@@ -201,7 +212,20 @@ class TrainConfig(StageConfig):
         if not self.augment.enabled:
             found.pop("augment", None)
         found.pop("init_from", None)
+        if self.grad_clip_sum_norm is None:
+            found.pop("grad_clip_sum_norm", None)
+        else:  # the bound in use is the sum rule's; the default grad_clip_norm is not read
+            found.pop("grad_clip_norm", None)
+        if self.train_windows == "whole":
+            found.pop("train_windows", None)
         return found
+
+    @property
+    def clip_norm_of_mean(self) -> float | None:
+        """The largest gradient norm of the mean per-pair loss the loop allows (None: no clipping)."""
+        if self.grad_clip_sum_norm is not None:
+            return self.grad_clip_sum_norm / self.batch_size_per_device
+        return self.grad_clip_norm
 
     def accumulation_for(self, world_size: int) -> int:
         """Micro-batches per optimizer step on each of ``world_size`` ranks; a ConfigError when the effective batch
@@ -222,6 +246,12 @@ class TrainConfig(StageConfig):
                 f"effective_batch_size {self.effective_batch_size} is not a multiple of "
                 f"batch_size_per_device {self.batch_size_per_device}"
             )
+        if self.grad_clip_sum_norm is not None and "grad_clip_norm" in self.model_fields_set:
+            raise ValueError("set grad_clip_sum_norm (the authors' bound on the sum of each device's windows) or grad_clip_norm "
+                             "(a bound on the mean loss), not both")
+        if self.train_windows == "padded" and self.model.num_frames <= 2:
+            raise ValueError(f"train_windows: padded pads the history of windows of more than 2 frames; this model reads "
+                             f"{self.model.num_frames}")
         if self.val_every_steps is not None and self.val_every_epochs != 1:
             raise ValueError("set val_every_steps or val_every_epochs, not both")
         if self.pseudolabels is not None and self.loss != "seflow":

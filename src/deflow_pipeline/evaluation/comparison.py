@@ -9,11 +9,11 @@ from __future__ import annotations
 
 import math
 import statistics
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, Literal
 
-Verdict = Literal["yes", "same direction, within the seed spread", "no"]
+Verdict = Literal["holds beyond the spread", "same direction within it", "does not hold"]
 
 
 @dataclass(frozen=True)
@@ -43,11 +43,28 @@ def seed_spread(summaries: Iterable[SeedSummary]) -> float:
 
 
 def better_verdict(mine: float, others: Sequence[float], spread: float) -> Verdict:
-    """Whether a lower-is-better score beats every other one: "yes" only by more than the seed spread."""
+    """Whether a lower-is-better score beats every other one: beyond the seed spread, within it, or not at all."""
     margin = min(others) - mine
     if margin > spread:
-        return "yes"
-    return "same direction, within the seed spread" if margin > 0 else "no"
+        return "holds beyond the spread"
+    return "same direction within it" if margin > 0 else "does not hold"
+
+
+#: The parts of av2's 2023 metric a "why" names, each with its short name and whether higher is better.
+COMPONENTS = (("EPE/Foreground/Dynamic", "EPE FD", False), ("EPE/Foreground/Static", "EPE FS", False),
+              ("EPE/Background/Static", "EPE BS", False), ("Dynamic IoU", "Dynamic IoU", True))
+
+
+def worse_components(mine: Mapping[str, float], other: Mapping[str, float], relative: float = 0.1) -> list[str]:
+    """Where a model that was claimed better is worse than the other, component by component: a "why" for a claim
+    that does not hold. A component counts when it is worse by more than ``relative`` of the other's value."""
+    found = []
+    for metric, short, higher_is_better in COMPONENTS:
+        a, b = float(mine[metric]), float(other[metric])
+        worse = a < b * (1 - relative) if higher_is_better else a > b * (1 + relative)
+        if worse:
+            found.append(f"{short} {a:.3f} against {b:.3f}")
+    return found
 
 
 def near_verdict(mine: float, others: Sequence[float], spread: float) -> Literal["yes", "no"]:
@@ -75,4 +92,4 @@ def largest_swing(curve: Sequence[float], after: int) -> float:
     return max(changes) if changes and not any(math.isnan(c) for c in changes) else math.nan
 
 
-__all__ = ["SeedSummary", "Verdict", "better_verdict", "largest_swing", "near_verdict", "seed_spread", "validation_curve"]
+__all__ = ["COMPONENTS", "SeedSummary", "Verdict", "better_verdict", "worse_components", "largest_swing", "near_verdict", "seed_spread", "validation_curve"]

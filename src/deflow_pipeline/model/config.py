@@ -16,8 +16,11 @@ from deflow_pipeline.config import UNION_TAG_PREFIX, StrictModel
 LossName = Literal["deflow", "fastflow3d", "zeroflow", "seflow", "deltaflow"]
 #: Points whose track is absent at t1 in a supervised loss: the authors' residual 0, or left out (model/losses.py).
 InvalidPoints = Literal["zero_residual", "exclude"]
-#: The authors' initialisation or PyTorch's (model/deflow.py: initialize_weights).
+#: The authors' initialisation or PyTorch's (model/init.py: initialize_weights).
 WeightInit = Literal["xavier_uniform", "pytorch"]
+#: DeltaFlow's head in training: BatchNorm statistics of each sample alone (the authors' head loops over the batch)
+#: or of the whole micro-batch at once. In evaluation both use the running statistics: the outputs are the same.
+HeadNorm = Literal["per_sample", "pooled"]
 
 
 @dataclass(frozen=True)
@@ -105,6 +108,8 @@ class DeltaFlowConfig(StrictModel):
     decay_factor: float = Field(0.4, gt=0, le=1, description="λ: frame i before t1 weighs λ^i in the Δ input")
     backbone: Backbone = "minkunet18"
     decoder: Literal["point", "gru"] = Field("point", description="point: the authors' default head; gru: their DeFlow-style head")
+    head_norm: HeadNorm = Field("per_sample", description="training only: the head's BatchNorm over each sample (the "
+                                "authors') or over the micro-batch at once")
 
     @model_validator(mode="after")
     def _whole_grid(self) -> DeltaFlowConfig:
@@ -154,5 +159,5 @@ def parse_model_config(value: Any) -> ModelConfig | DeltaFlowConfig:
     return _ANY_MODEL.validate_python(value)
 
 
-__all__ = ["AnyModelConfig", "Backbone", "DeltaFlowConfig", "InvalidPoints", "LossName", "ModelConfig", "PillarGrid", "WeightInit",
+__all__ = ["AnyModelConfig", "Backbone", "DeltaFlowConfig", "HeadNorm", "InvalidPoints", "LossName", "ModelConfig", "PillarGrid", "WeightInit",
            "parse_model_config"]

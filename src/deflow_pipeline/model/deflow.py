@@ -13,8 +13,8 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
-from deflow_pipeline.model.config import ModelConfig, WeightInit
-from deflow_pipeline.model.decoders import ConvGRU, GRUDecoder, LinearDecoder
+from deflow_pipeline.model.config import ModelConfig
+from deflow_pipeline.model.decoders import GRUDecoder, LinearDecoder
 from deflow_pipeline.model.pillars import PillarFeatureNet, gather_from_image, scatter_to_image
 from deflow_pipeline.model.unet import FastFlow3DUNet
 from deflow_pipeline.model.voxelize import voxelize
@@ -68,18 +68,3 @@ class SceneFlowModel(nn.Module):
 
 def count_parameters(model: nn.Module) -> int:
     return sum(parameter.numel() for parameter in model.parameters())
-
-
-def initialize_weights(model: SceneFlowModel, scheme: WeightInit) -> SceneFlowModel:
-    """The authors' initialisation (``xavier_uniform``): every Conv2d and Linear weight xavier-uniform, every bias
-    zero, except the GRU's gates, which keep PyTorch's default (theirs are 1×1 Conv1d layers they leave alone;
-    PyTorch draws a Conv1d(192, 128, 1) and a Linear(192, 128) from the same distribution). ``pytorch``: as built."""
-    if scheme == "pytorch":
-        return model
-    gates = {id(module) for module in model.modules() if isinstance(module, ConvGRU) for module in module.children()}
-    for module in model.modules():
-        if isinstance(module, (nn.Conv2d, nn.Linear)) and id(module) not in gates:
-            nn.init.xavier_uniform_(module.weight)
-            if module.bias is not None:
-                nn.init.zeros_(module.bias)
-    return model

@@ -12,7 +12,9 @@ voxel's feature is its points' mean. The Δ input on the union of all frames' vo
 (0 where a frame has no point), one 16-channel sparse tensor whatever N is. The U-Net's output at a pc0 point's
 voxel, with the point's own feature, gives its residual flow (the point head, or the GRU head option). Frames are
 ordered by number, never by name (the authors sort frame keys as strings, which misorders ten or more). The head
-gathers by voxel row, not through a dense grid (theirs: 640 MiB a sample at the leaderboard grid).
+gathers by voxel row, not through a dense grid (theirs: 640 MiB a sample at the leaderboard grid). In training the
+head runs once per sample, as the authors' loops over the batch, so its BatchNorm sees one sample's statistics
+(``head_norm: per_sample``); ``pooled`` runs it once over the micro-batch.
 """
 
 from __future__ import annotations
@@ -159,7 +161,10 @@ class DeltaFlow(nn.Module):
             rows.append(row + start)
             point_features.append(frame.point_features)
             masks.append((b, frame.in_range))
-        residual = self.flowdecoder(features[torch.cat(rows)], torch.cat(point_features))
+        if self.training and settings.head_norm == "per_sample":  # the authors' head runs once per sample
+            residual = torch.cat([self.flowdecoder(features[row], point) for row, point in zip(rows, point_features)])
+        else:
+            residual = self.flowdecoder(features[torch.cat(rows)], torch.cat(point_features))
         offset = 0
         for b, mask in masks:
             where = torch.nonzero(pc0_batch == b).squeeze(1)[mask]

@@ -6,7 +6,7 @@ from __future__ import annotations
 from enum import StrEnum
 from typing import Final, Literal
 
-from pydantic import Field
+from pydantic import Field, model_validator
 
 from deflow_pipeline.config import StrictModel
 from deflow_pipeline.settings.metric_names import MetricName
@@ -31,9 +31,18 @@ class AugmentConfig(StrictModel):
     """The train config's ``augment:`` section (part of the train id only when something is on)."""
 
     height_p: float = Field(0.0, ge=0, le=1, description="probability of a random height shift per pair (authors': 0.8)")
-    height_range_m: float = Field(0.5, gt=0, le=5, description="the shift is uniform in ±this (m)")
+    #: The authors' range: up more than down, since some datasets' origin sits near the ground (their note).
+    height_range_m: tuple[float, float] = Field((-0.5, 2.0), description="the shift is uniform in [low, high] (m; authors': -0.5, 2.0)")
     flip_p: float = Field(0.0, ge=0, le=1, description="probability of mirroring x, and of mirroring y, per pair (authors': 0.2)")
     jitter_sigma_m: float = Field(0.0, ge=0, le=0.5, description="Gaussian noise on every point (m; authors': 0.01)")
+    jitter_clip_m: float = Field(0.05, gt=0, le=0.5, description="each noise component clipped to ±this (m; authors': 0.05)")
+
+    @model_validator(mode="after")
+    def _height_range(self) -> AugmentConfig:
+        low, high = self.height_range_m
+        if not (-5 <= low < high <= 5):
+            raise ValueError(f"augment.height_range_m [{low:g}, {high:g}] must be [low, high] with low < high, within ±5 m")
+        return self
 
     @property
     def enabled(self) -> bool:
@@ -47,8 +56,7 @@ class ScheduleConfig(StrictModel):
     """The train config's ``schedule:`` section (part of the train id only when ``kind`` is not constant)."""
 
     kind: ScheduleKind = Field("constant", description="constant | warmup_cosine | step")
-    warmup_epochs: int = Field(1, ge=0, description="warmup_cosine: epochs of linear warmup")
-    warmup_start_ratio: float = Field(0.01, ge=0, le=1, description="warmup_cosine: first epoch's rate / learning_rate")
+    warmup_epochs: int = Field(1, ge=0, description="warmup_cosine: epochs of linear warmup (epoch e < W: lr·(e+1)/W)")
     min_ratio: float = Field(0.0, ge=0, le=1, description="warmup_cosine: the last epoch's floor / learning_rate")
     step_epochs: int = Field(5, ge=1, description="step: multiply the rate by gamma every this many epochs")
     gamma: float = Field(0.1, gt=0, le=1, description="step: the decay factor")

@@ -49,7 +49,8 @@ from deflow_pipeline.kernel import (
     run_stage,
 )
 from deflow_pipeline.model.checkpoints import PointsFrame, load_model
-from deflow_pipeline.model.deflow import SceneFlowModel, count_parameters, initialize_weights
+from deflow_pipeline.model.deflow import count_parameters
+from deflow_pipeline.model.init import initialize_weights
 from deflow_pipeline.model.registry import FlowModel, build_model
 from deflow_pipeline.model.sparse import convert_sync_batchnorm
 from deflow_pipeline.progress import Progress
@@ -201,11 +202,12 @@ class _Training:
             if logs is not None:
                 log.warning("train: pseudo-labels of %d of %d logs are done (%s): training on those logs only",
                             len(logs), len(labelled.manifest.items), labelled.path)
-            self.train_set = PairDataset(train_path, NO_PARTS, pseudolabels=labelled.path, logs=logs, num_frames=config.model.num_frames)
+            self.train_set = PairDataset(train_path, NO_PARTS, pseudolabels=labelled.path, logs=logs, num_frames=config.model.num_frames,
+                                         whole_windows=config.train_windows == "whole")
             if len(self.train_set) == 0:
                 raise InputError(train_path, "train data has no pairs" + (" with pseudo-labels" if logs is not None else ""))
         else:
-            self.train_set = PairDataset(train_path, num_frames=config.model.num_frames)  # windows wholly inside a log
+            self.train_set = PairDataset(train_path, num_frames=config.model.num_frames, whole_windows=config.train_windows == "whole")
             check_labelled(self.train_set, "train")
         self.batches = EffectiveBatchPlan(len(self.train_set), config.batch_size_per_device, ctx.world_size,
                                           self.accumulation, config.seed)
@@ -258,7 +260,7 @@ class _Training:
             autocast=torch.autocast("cuda", dtype=torch.bfloat16) if (config.bf16 and self.device.type == "cuda") else contextlib.nullcontext(),
             accumulation=self.accumulation, steps_per_epoch=batches.steps_per_epoch, effective_batch=batches.effective_batch,
             total_steps=self.total_steps, log_every_steps=config.log_every_steps, checkpoint_every_steps=config.checkpoint_every_steps,
-            grad_clip_norm=config.grad_clip_norm, run_log=run_log, data_path=self.train_path,
+            grad_clip_norm=config.clip_norm_of_mean, run_log=run_log, data_path=self.train_path,
             bar=Progress(self.total_steps, "train", "step", self.options.progress if ctx.is_main else "off",
                          self.options.progress_interval_s, initial=state.step))
         try:
@@ -284,10 +286,7 @@ class _Training:
     def _model_and_optimizer(self) -> tuple[FlowModel, torch.optim.Optimizer]:
         """The seeded model (or the fine-tuned checkpoint's weights) on the device, and a fresh Adam."""
         config = self.config
-        torch.manual_seed(config.seed)
-        model = build_model(config.model)
-        if isinstance(model, SceneFlowModel):  # the authors' DeFlow initialisation; DeltaFlow keeps PyTorch's, as theirs
-            model = initialize_weights(model, config.weight_init)
+        model = seeded_model(config)
         if self.plan.init is not None:  # fine-tuning: its weights, a fresh optimizer
             model.load_state_dict(self.plan.init.state_dict())
         if self.ctx.world_size > 1 and config.sync_batchnorm and self.device.type == "cuda":  # torch's SyncBatchNorm: GPUs only
@@ -386,4 +385,11 @@ def train(config: TrainConfig, workspace: Workspace | None = None, options: RunO
     return run_stage(TrainStage(), config, workspace or Workspace.at(), options)
 
 
-__all__ = ["EXIT_INTERRUPTED", "TrainConfig", "TrainStage", "train"]
+def seeded_model(config: TrainConfig) -> FlowModel:
+    """The network a run starts from: built under its seed, then initialised as ``weight_init`` says (the authors'
+    trainer applies its rule to every model it builds, DeltaFlow too)."""
+    torch.manual_seed(config.seed)
+    return initialize_weights(build_model(config.model), config.weight_init)  # type: ignore[return-value]
+
+
+__all__ = ["EXIT_INTERRUPTED", "seeded_model", "TrainConfig", "TrainStage", "train"]

@@ -16,8 +16,8 @@ from deflow_pipeline.settings.training import ScheduleConfig
 def learning_rate_at(step: int, steps_per_epoch: int, epochs: int, base_lr: float, schedule: ScheduleConfig) -> float:
     """The rate of optimizer step ``step`` (0-based) of a run of ``epochs`` epochs of ``steps_per_epoch`` steps.
 
-    warmup_cosine: epoch e < W rises linearly from ``warmup_start_ratio·lr`` (e = 0) to ``lr`` (e = W); after
-    it, ``floor + (lr − floor)·(1 + cos(π·(e − W)/(E − W)))/2``, so the last epoch is near the floor.
+    warmup_cosine: the authors' WarmupCosLR. Epoch e < W: ``lr·(e + 1)/W`` (W = 2: 0.5·lr, then lr); from e = W,
+    ``floor + (lr − floor)·(1 + cos(π·(e − W)/(E − W)))/2``, so epoch W is at lr and the last near the floor.
     step: ``lr · gamma^⌊e / step_epochs⌋``.
     """
     epoch = step // max(1, steps_per_epoch)
@@ -27,8 +27,7 @@ def learning_rate_at(step: int, steps_per_epoch: int, epochs: int, base_lr: floa
         return base_lr * schedule.gamma ** (epoch // schedule.step_epochs)
     warmup = schedule.warmup_epochs
     if epoch < warmup:
-        start = schedule.warmup_start_ratio * base_lr
-        return start + (base_lr - start) * epoch / warmup
+        return base_lr * (epoch + 1) / warmup
     floor = schedule.min_ratio * base_lr
     span = max(1, epochs - warmup)
     return floor + (base_lr - floor) * (1 + math.cos(math.pi * (epoch - warmup) / span)) / 2
