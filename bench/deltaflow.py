@@ -5,7 +5,7 @@ head, 5 frames; the excerpt has one pair, so the window is the log-start one: it
 evaluation does there) and DeFlow's paper configuration on the same pair: forward seconds (no gradients), one
 training step (forward, loss, backward, Adam), and how much of a forward pass builds rulebooks (the sparse
 convolutions' neighbour tables) against the convolutions' products, at 1 and 2 threads; the voxel counts per level;
-and what a training step holds in memory per batch size (weights, gradients and Adam's two moments; the tensors
+the loss at initialisation under the authors' xavier and PyTorch's; and what a training step holds in memory per batch size (weights, gradients and Adam's two moments; the tensors
 autograd keeps for the backward pass), which estimates a GPU's need where none is lent.
 
     python bench/deltaflow.py [--repeats 1] [--threads 1,2] [--frames 5] [--batch-sizes 1,2] [--memory-only]
@@ -29,8 +29,11 @@ from deflow_pipeline.model import sparse
 from deflow_pipeline.model.config import DeltaFlowConfig, ModelConfig
 from deflow_pipeline.model.losses import batch_loss
 from deflow_pipeline.model.registry import build_model
+from deflow_pipeline.specs import TrainConfig
 from deflow_pipeline.stages.preprocess import PreprocessConfig, preprocess
+from deflow_pipeline.stages.train import seeded_model
 from deflow_pipeline.store import Store
+from deflow_pipeline.training.loop import choose_objective
 from deflow_pipeline.workspace import Workspace
 
 REPO = Path(__file__).resolve().parents[1]
@@ -134,6 +137,22 @@ def level_voxels(model: torch.nn.Module, batch) -> list[int]:  # type: ignore[no
     return counts
 
 
+def loss_at_init(window, frames: int) -> dict[str, float]:  # type: ignore[no-untyped-def]
+    """The training loss of the excerpt's window before any step (each loss a DeltaFlow recipe may take, as the train
+    loop computes it) under each initialisation, the model built as the train stage builds it."""
+    found: dict[str, float] = {}
+    for scheme in ("xavier_uniform", "pytorch"):
+        config = TrainConfig(train_data="av2-sample/val", model=DeltaFlowConfig(name="deltaflow", num_frames=frames),
+                             weight_init=scheme)  # type: ignore[arg-type]
+        model = seeded_model(config).train()
+        with torch.no_grad():
+            output = model(window.pc0, window.pc0_batch, window.pc1, window.pc1_batch, 1, window.history)
+            for loss in ("deflow", "deltaflow"):
+                objective = choose_objective(loss, model, config.invalid_points, config.seflow)  # type: ignore[arg-type]
+                found[f"{scheme}/{loss}"] = round(float(objective(window, output)), 3)
+    return found
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--repeats", type=int, default=1)
@@ -160,6 +179,7 @@ def main() -> None:
         "machine": {"cpus": os.cpu_count(), "python": sys.version.split()[0], "torch": torch.__version__},
         "points_pc0": len(window.pc0), "points_pc1": len(window.pc1), "frames": args.frames,
         "voxels_per_level": level_voxels(deltaflow, window),
+        "loss_at_init": loss_at_init(window, args.frames),
         "timings": results,
         "step_memory_by_batch_size": {b: {"deltaflow": step_memory_mib(deltaflow, windows[b]), "deflow": step_memory_mib(deflow, pairs[b])}
                                       for b in sizes},

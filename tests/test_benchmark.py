@@ -183,6 +183,10 @@ def test_split_statistics_count_av2s_own_dynamic_flags_on_the_excerpt(excerpt_pa
     assert 0.05 < stats.foreground_share < 0.2 and 0.01 < stats.dynamic_share < 0.05
     assert max(stats.category_share_of_foreground, key=stats.category_share_of_foreground.get) == "REGULAR_VEHICLE"
     assert sum(stats.speed_share_of_dynamic.values()) == pytest.approx(1.0)
+    # The points a ±3 m grid never predicts: counted in the ego frame of t1, over the same scored points.
+    high = close & (pair.pc0_ego1_m[:, 2] > 3.0)
+    assert stats.above_grid_share * stats.scored_points_per_pair == pytest.approx(int(high.sum())) and high.sum() > 100
+    assert stats.above_grid_static_share == pytest.approx(1 - int(pair.av2_truth.is_dynamic[high].sum()) / int(high.sum()))
 
 
 def test_split_statistics_of_a_world_where_nothing_moves(tmp_path: Path) -> None:

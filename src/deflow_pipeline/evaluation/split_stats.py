@@ -19,6 +19,8 @@ from deflow_pipeline.contracts.pairs import LABELS_ONLY, iter_pairs, read_index
 
 CLOSE_BOX_M = 35.0
 DYNAMIC_SPEED_MPS = 0.5
+#: The top of DeFlow's default grid (z, ego frame of t1): a scored point above it is never predicted by such a model.
+DEFLOW_GRID_TOP_M = 3.0
 #: Upper edges (m/s) of the speed histogram of dynamic points; the last bin is open.
 SPEED_BIN_EDGES_MPS = (0.5, 2.0, 5.0, 10.0, 20.0)
 INDEX_TO_CATEGORY = {index: name for name, index in CATEGORY_TO_INDEX.items()}
@@ -34,6 +36,8 @@ class SplitStats:
     scored_points_per_pair: float
     foreground_share: float  # annotated-object points / scored points
     dynamic_share: float  # points faster than 0.5 m/s / scored points
+    above_grid_share: float  # points above z = 3 m (DeFlow's grid top) / scored points
+    above_grid_static_share: float  # of those, the share that does not move
     category_share_of_foreground: dict[str, float]  # av2 category -> share of foreground scored points
     speed_share_of_dynamic: dict[str, float]  # "a-b m/s" -> share of dynamic scored points
 
@@ -46,6 +50,8 @@ class SplitStats:
             "scored points / pair": round(self.scored_points_per_pair),
             "foreground share": self.foreground_share,
             "dynamic share": self.dynamic_share,
+            "share above z 3 m": self.above_grid_share,
+            "static share of those": self.above_grid_static_share,
         }
 
 
@@ -57,7 +63,7 @@ def speed_bin_labels() -> list[str]:
 def split_stats(artifact_path: Path) -> SplitStats:
     """Stats of every labelled pair of a preprocess artifact (its ``index.parquet`` names the files)."""
     index = read_index(artifact_path)
-    raw = nonground = scored = foreground = dynamic = pairs = 0
+    raw = nonground = scored = foreground = dynamic = pairs = above = above_static = 0
     categories: Counter[str] = Counter()
     speeds = np.zeros(len(SPEED_BIN_EDGES_MPS), dtype=np.int64)
     for relative in sorted(set(index["file"])):
@@ -75,6 +81,9 @@ def split_stats(artifact_path: Path) -> SplitStats:
             category = labels.category[use]
             moving = speed_mps > DYNAMIC_SPEED_MPS
             scored += int(use.sum())
+            high = pair.pc0_ego1_m[use][:, 2] > DEFLOW_GRID_TOP_M
+            above += int(high.sum())
+            above_static += int((high & ~moving).sum())
             foreground += int((category > 0).sum())
             dynamic += int(moving.sum())
             names, counts = np.unique(category[category > 0], return_counts=True)
@@ -90,6 +99,8 @@ def split_stats(artifact_path: Path) -> SplitStats:
         scored_points_per_pair=scored / pairs,
         foreground_share=foreground / max(scored, 1),
         dynamic_share=dynamic / max(scored, 1),
+        above_grid_share=above / max(scored, 1),
+        above_grid_static_share=above_static / max(above, 1),
         category_share_of_foreground={name: count / max(foreground, 1) for name, count in categories.most_common()},
         speed_share_of_dynamic=dict(zip(speed_bin_labels(), (speeds / max(dynamic, 1)).tolist())),
     )
