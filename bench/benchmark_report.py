@@ -199,7 +199,10 @@ def _model_of(name: str) -> str:
 
 
 def _shown(name: str, seeds: dict[str, SeedSummary]) -> str:
-    return f"{name} (mean of {len(seeds[name].values)} seeds)" if name in seeds else name
+    if name not in seeds:
+        return name
+    count = len(seeds[name].values)
+    return f"{name} (mean of {count} seeds)" if count > 1 else f"{name} (1 seed)"
 
 
 def _network(config: TrainConfig) -> str:
@@ -208,6 +211,12 @@ def _network(config: TrainConfig) -> str:
     if isinstance(model, DeltaFlowConfig):
         return f"DeltaFlow {model.backbone}, {model.num_frames} frames, {model.decoder} head"
     return f"GRU ×{model.gru_iterations}" if model.decoder == "gru" else model.decoder
+
+
+def _span(values: list[float]) -> str:
+    """One value, or the range of several (minutes, one decimal)."""
+    low, high = f"{min(values):.1f}", f"{max(values):.1f}"
+    return low if low == high else f"{low}–{high}"
 
 
 def _yes(met: bool) -> str:
@@ -347,7 +356,8 @@ def write_results(report: Path, fit: Path | None, out: Path, workspace: Workspac
     three_way, fd = _seeds(rows, "EPE 3-Way Average"), _seeds(rows, "EPE/Foreground/Dynamic")
     spread = seed_spread(three_way.values())
     lines += ["", "## Seeds: what changing only the seed does", "",
-              "Each model here trained with seeds 0, 1 and 2 (nothing else differs), scored on bench-holdout/val. "
+              "Each model here trains with seeds 0, 1 and 2 (nothing else differs; the seeds column says how many this file "
+              "holds), scored on bench-holdout/val. "
               "Mean ± sample standard deviation; spread: the largest difference between two seeds. The largest "
               f"3-way spread, **{spread:.4f} m**, is what every 3-way verdict below is read against (a verdict in "
               "another metric: the largest spread in that metric).", "",
@@ -376,7 +386,7 @@ def write_results(report: Path, fit: Path | None, out: Path, workspace: Workspac
             steps = sorted({max(int(e.get("step", 0)) for e in by_name[n].entries) for n in members})
             lines.append(f"| {name} | {what} | {len(members)} | {cell('EPE 3-Way Average')} | {cell('EPE/Foreground/Dynamic')} | "
                          f"{cell('EPE/Background/Static')} | {cell('Dynamic IoU', 3)} | {cell('Bucketed mean dynamic normalized EPE', 3)} | "
-                         f"{', '.join(map(str, steps))} | {min(minutes):.1f}–{max(minutes):.1f} |")
+                         f"{', '.join(map(str, steps))} | {_span(minutes)} |")
 
     lines += ["", "## The paper's findings here", "",
               "A headline model's score is its seeds' mean. \"Holds beyond the spread\": the difference exceeds the largest "
