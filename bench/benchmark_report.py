@@ -307,13 +307,14 @@ def write_results(report: Path, fit: Path | None, out: Path, workspace: Workspac
     rows = {r.name: _row_of(metrics, r.train_id) for r in runs}
     baseline_fd = float(baseline["EPE/Foreground/Dynamic"])
 
+    rewrite = f"`python bench/benchmark_report.py --report {report} --fit {fit or 'none'} --out {out}`"
     lines = [
         "# Benchmark results (generated)",
         "",
         f"Written by `bench/benchmark_report.py` from eval artifact `{artifact_id}` (data: preprocess artifact "
         f"`{summary['data_artifact']}`, {summary['evaluated_pairs']} pairs of bench-holdout/val; code {summary['code_version']['git_commit'][:10]}"
         f"{' with local changes' if summary['code_version'].get('git_dirty') else ''}, package {summary['code_version']['package']}). "
-        f"Do not edit: {'`make benchmark` rewrites it' if out.name == 'benchmark-results.md' else f'`python bench/benchmark_report.py --out {out}` rewrites it'}. "
+        f"Do not edit: `make benchmark` rewrites it ({rewrite}). "
         "What the runs are and what the tables mean: [benchmark.md](benchmark.md).",
         "",
         "## Data: the benchmark's splits beside the real AV2 excerpt",
