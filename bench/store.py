@@ -4,8 +4,11 @@
 - the cheap check (size and modification time, the check every run and every consumer makes) per file;
 - a re-hash after a file's time changed (a copy, a touch, an edit);
 - the scan for symbolic links a stage makes of its artifact before it writes, per 1,000 files;
-- the check that a pairs file's group reads nothing from another file (every read pays it), against reading a
-  pair, on the real excerpt preprocessed into a temporary store.
+- the check that a pairs file's members read nothing from another file (once per file opened), against reading a
+  pair, on the real excerpt preprocessed into a temporary store;
+- the store's bytes per pair against the authors' layout (export-osf's files of the same logs) on a synthetic
+  workload (2 val logs x 16 sweeps, generator seed 3, 6 movers, 600 azimuth steps), and what a 5-frame window
+  costs there: the sweep groups it opens and the time to read it.
 
     python bench/store.py [--mib 256] [--files 2000]
 """
@@ -58,6 +61,7 @@ def main() -> None:
         assert symbolic_links(root) == []
         results["symlink_scan_ms_per_1000_files"] = round((time.perf_counter() - started) / args.files * 1e6, 2)
         results.update(_hdf5_checks(root / "store"))
+        results.update(_store_size(root / "size"))
     print(json.dumps(results, indent=2))
 
 
@@ -82,6 +86,57 @@ def _hdf5_checks(store: Path, repeats: int = 20) -> dict[str, float]:
             assert storage_outside(handle, first) is None and storage_outside(handle, second) is None
         check_ms = (time.perf_counter() - started) / repeats / 2 * 1e3
     return {"read_pair_ms": round(pair_ms, 2), "storage_check_ms_per_group": round(check_ms, 3)}
+
+
+def _store_size(root: Path, repeats: int = 20) -> dict[str, float]:
+    import yaml
+
+    from deflow_pipeline.contracts import pairs
+    from deflow_pipeline.contracts.pairs import open_pairs_file, read_index, read_window, window_pairs
+    from deflow_pipeline.osf import export_osf
+    from deflow_pipeline.references import resolve_data
+    from deflow_pipeline.stages.preprocess import PreprocessConfig, preprocess
+    from deflow_pipeline.stages.synth import synth
+    from deflow_pipeline.store import Store
+    from deflow_pipeline.workspace import Workspace
+
+    generator = {"seed": 3, "logs": {"val": 2}, "sweeps_per_log": 16, "num_moving_agents": 6, "lidar": {"azimuth_steps": 600}}
+    root.mkdir(parents=True)
+    (root / "manifest.yaml").write_text(yaml.safe_dump({"schema_version": 1, "datasets": {"size": {"kind": "synthetic", "generator": generator}}}))
+    workspace = Workspace.at(Store(root / "store"), root / "manifest.yaml")
+    synth("size", workspace)
+    run = preprocess(PreprocessConfig(dataset="size", split="val"), workspace)
+    index = read_index(run.artifact_path)
+    ours = sum(path.stat().st_size for path in (run.artifact_path / "data").glob("*.h5"))
+    exported = export_osf(resolve_data("size/val", workspace), root / "osf")
+    theirs = sum(path.stat().st_size for path in exported.split_dir.glob("*.h5"))
+    window = window_pairs(index, 5).iloc[0]
+    path = run.artifact_path / str(window["file"])
+    opened: list[str] = []
+    with open_pairs_file(path) as handle:
+        original, pairs.PAIRS_FILE = pairs.PAIRS_FILE, _Counting(pairs.PAIRS_FILE, opened)  # type: ignore[assignment]
+        try:
+            read_window(path, str(window["group"]), 5, handle)
+        finally:
+            pairs.PAIRS_FILE = original
+        started = time.perf_counter()
+        for _ in range(repeats):
+            read_window(path, str(window["group"]), 5, handle)
+        window_ms = (time.perf_counter() - started) / repeats * 1e3
+    return {"store_bytes_per_pair": round(ours / len(index)), "authors_layout_bytes_per_pair": round(theirs / len(index)),
+            "store_to_authors_bytes": round(ours / theirs, 3), "window5_groups_opened": len(opened),
+            "window5_read_ms": round(window_ms, 2)}
+
+
+class _Counting:
+    """A pairs file format that counts the groups a read opens."""
+
+    def __init__(self, inner, opened: list[str]) -> None:  # type: ignore[no-untyped-def]
+        self.inner, self.opened = inner, opened
+
+    def group(self, path, handle, name):  # type: ignore[no-untyped-def]
+        self.opened.append(name)
+        return self.inner.group(path, handle, name)
 
 
 if __name__ == "__main__":

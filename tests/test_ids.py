@@ -97,3 +97,20 @@ def test_a_header_that_would_run_code_or_is_no_checkpoint_is_one_line(checkpoint
     (tmp_path / "theirs.pt").write_bytes(buffer.getvalue())
     with pytest.raises(InputError, match="theirs.pt: not a deflow-pipeline checkpoint"):
         read_checkpoint_header(tmp_path / "theirs.pt")
+
+
+def test_an_evaluations_id_is_the_same_whatever_order_its_runs_are_named_in(excerpt_store: Path, checkpoint: Path,
+                                                                              tmp_path: Path) -> None:
+    """Named in another order, the same runs are the same evaluation: no second id, no work redone."""
+    torch.manual_seed(1)
+    other = tmp_path / "other.pt"
+    model = SceneFlowModel(ModelConfig(voxel_size_m=1.6, point_cloud_range_m=(-25.6, -25.6, -3.0, 25.6, 25.6, 3.0)))
+    save_checkpoint(other, make_checkpoint(model, source={"kind": "train", "artifact_id": "1" * 16}))
+    workspace = Workspace.at(Store(excerpt_store), REPO / "data_manifest.yaml")
+
+    def eval_id(*runs: Path) -> str:
+        return artifact_spec("eval", EvalConfig(data="av2-sample/val", runs=[str(run) for run in runs], subset="all"),
+                             workspace).artifact_id
+
+    assert eval_id(checkpoint, other) == eval_id(other, checkpoint)
+    assert len({eval_id(checkpoint, other), eval_id(checkpoint), eval_id(other)}) == 3  # the runs themselves still count

@@ -183,23 +183,23 @@ def _store_points_outside(h5_path: Path, kind: str, outside: Path) -> None:
 
     with h5py.File(h5_path, "r+") as handle:
         group = handle[sorted(handle.keys(), key=int)[0]]
-        points = group["points"][()]
-        del group["points"]
+        points = group["lidar"][()]
+        del group["lidar"]
         if kind == "external storage":
             outside.write_bytes(points.tobytes())
-            group.create_dataset("points", shape=points.shape, dtype=points.dtype, external=[(str(outside), 0, points.nbytes)])
+            group.create_dataset("lidar", shape=points.shape, dtype=points.dtype, external=[(str(outside), 0, points.nbytes)])
             return
         if kind == "soft link":  # to another sweep's points in the same file
-            group["points"] = h5py.SoftLink(f"/{sorted(handle.keys(), key=int)[1]}/points")
+            group["lidar"] = h5py.SoftLink(f"/{sorted(handle.keys(), key=int)[1]}/lidar")
             return
         with h5py.File(outside, "w") as other:
-            other.create_dataset("points", data=points)
+            other.create_dataset("lidar", data=points)
         if kind == "external link":
-            group["points"] = h5py.ExternalLink(str(outside), "/points")
+            group["lidar"] = h5py.ExternalLink(str(outside), "/lidar")
         else:
             layout = h5py.VirtualLayout(shape=points.shape, dtype=points.dtype)
-            layout[:] = h5py.VirtualSource(str(outside), "points", shape=points.shape)
-            group.create_virtual_dataset("points", layout)
+            layout[:] = h5py.VirtualSource(str(outside), "lidar", shape=points.shape)
+            group.create_virtual_dataset("lidar", layout)
 
 
 @pytest.mark.parametrize("kind", ["external link", "virtual dataset", "external storage", "soft link"])
@@ -216,7 +216,7 @@ def test_a_store_file_that_reads_data_from_another_file_is_refused(pairs: tuple[
         assert stored.update_manifest(["log-a", "log-b"]).status == "complete"  # re-signed: the hashes vouch for it
     said = {"external link": "is an external link to", "virtual dataset": "is a virtual dataset over",
             "external storage": "keeps its data in the external file", "soft link": "is a soft link to"}[kind]
-    with pytest.raises(InputError, match=rf"log-a.h5: /\d+/points {said} .*never a link out of the file"):
+    with pytest.raises(InputError, match=rf"log-a.h5: /\d+/lidar {said} .*never a link out of the file"):
         next(iter_pairs(artifact / "data" / "log-a.h5"))
     run = infer(InferConfig(data=artifact.name, checkpoint="ego-motion"), workspace, CPU)
     assert list(run.failed) == ["log-a"] and "never a link out of the file" in run.failed["log-a"], run.failed
@@ -562,7 +562,7 @@ def test_damaged_files_are_one_line_errors(pairs: tuple[Workspace, Path], tmp_pa
 
     def flip_inside_a_chunk(path: Path) -> None:
         with h5py.File(path, "r") as handle:
-            offset = handle[sorted(handle.keys(), key=int)[0]]["points"].id.get_chunk_info(0).byte_offset
+            offset = handle[sorted(handle.keys(), key=int)[0]]["lidar"].id.get_chunk_info(0).byte_offset
         data = bytearray(path.read_bytes())
         for k in range(64):
             data[offset + 16 + k] ^= 0xFF

@@ -63,7 +63,7 @@ def exported(excerpt_store: Path, tmp_path_factory: pytest.TempPathFactory) -> d
     data = resolve_data("av2-sample/val", workspace)
     out = {frame: tmp_path_factory.mktemp(f"osf-{frame}") for frame in ("up_lidar", "ego")}
     for frame, folder in out.items():
-        result = export_osf(data, workspace, folder, frame)  # type: ignore[arg-type]
+        result = export_osf(data, folder, frame)  # type: ignore[arg-type]
         assert result.failed == {} and result.logs == (VAL_LOG_ID,) and result.sweeps == 2
     return {frame: folder / "val" for frame, folder in out.items()}
 
@@ -132,7 +132,7 @@ def test_an_unlabelled_split_gets_eval_masks_from_the_official_archive(tmp_path:
         frame = tmp_path / "mask.feather"
         pd.DataFrame({"mask": mask}).to_feather(frame)
         handle.write(frame, f"{VAL_LOG_ID}/{t0}.feather")
-    result = export_osf(resolve_data("av2-sample/test", workspace), workspace, tmp_path / "out", "ego", archive)
+    result = export_osf(resolve_data("av2-sample/test", workspace), tmp_path / "out", "ego", archive)
     logs, _, indexes = read_their_layout(result.split_dir)
     groups = logs[VAL_LOG_ID]
     assert all("flow" not in group for group in groups.values()) and indexes["index_flow.pkl"] == []
@@ -144,15 +144,15 @@ def test_an_unlabelled_split_gets_eval_masks_from_the_official_archive(tmp_path:
 def test_a_log_that_cannot_be_exported_fails_alone_and_the_command_says_so(make_dataset: DatasetFactory, tmp_path: Path) -> None:
     manifest = make_dataset({"log-a": 3, "log-b": 3})
     store = tmp_path / "store"
-    preprocess(PreprocessConfig(dataset="synthetic", split="val"), Workspace.at(Store(store), manifest))
     calibration = manifest.parent / "sensor" / "val" / "log-b" / "calibration"
-    for path in calibration.iterdir():
+    for path in calibration.iterdir():  # the store then holds no lidar mounting of log-b: no up_lidar frame for it
         path.unlink()
+    preprocess(PreprocessConfig(dataset="synthetic", split="val"), Workspace.at(Store(store), manifest))
     done = subprocess.run([sys.executable, "-m", "deflow_pipeline", "--store", str(store), "--data-manifest", str(manifest),
                            "export-osf", "--data", "synthetic/val", "--out", str(tmp_path / "out")],
                           capture_output=True, text=True, cwd=REPO)
     assert done.returncode == 1, done.stderr
-    assert "1 log(s), 3 sweep(s)" in done.stdout and "failed log-b: " in done.stderr and "egovehicle_SE3_sensor.feather: missing" in done.stderr
+    assert "1 log(s), 3 sweep(s)" in done.stdout and "failed log-b: " in done.stderr and "holds no lidar mounting" in done.stderr
     assert "Traceback" not in done.stderr
     assert sorted(path.name for path in (tmp_path / "out" / "val").iterdir()) == [
         "index_eval.pkl", "index_flow.pkl", "index_total.pkl", "log-a.h5"]

@@ -7,11 +7,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import SAMPLE_ROOT, VAL_LOG, VAL_LOG_ID
+from conftest import VAL_LOG, VAL_LOG_ID
 
 from deflow_pipeline.contracts.av2log import LIDAR_SUBDIR, AV2Log, read_lidar_sweep
 from deflow_pipeline.contracts.pairs import FramePair, iter_pairs, write_log_pairs
-from deflow_pipeline.errors import InputError
 from deflow_pipeline.geometry import SE3, SweepRows
 from deflow_pipeline.labelling.av2_rigid import rigid_flow_float32
 from deflow_pipeline.labelling.frame_pairs import iter_log_pairs
@@ -46,11 +45,13 @@ def test_the_builder_makes_a_whole_labelled_pair_and_the_contract_keeps_it_as_it
                                           err_msg=f"{part}.{field.name}")
 
 
-def test_full_flow_gives_every_raw_row_av2s_rigid_flow_and_the_kept_points_their_residual(built: FramePair) -> None:
-    pair = built
+def test_full_flow_gives_every_raw_row_av2s_rigid_flow_and_the_kept_points_their_residual(built: FramePair, tmp_path: Path) -> None:
+    """From the store's whole sweep alone: the raw sweep file is read here only to hold it to av2's own arithmetic."""
+    write_log_pairs(tmp_path / "log.h5", {"log_id": VAL_LOG_ID}, [built])
+    (pair,) = list(iter_pairs(tmp_path / "log.h5", parts=()))
     residual = np.zeros((len(pair.pc0_index), 3), np.float32)
     residual[:, 0] = 0.25
-    full = full_flow(pair, residual, SAMPLE_ROOT / "sensor" / "val")
+    full = full_flow(pair, residual)
     sweep = read_lidar_sweep(VAL_LOG / LIDAR_SUBDIR / f"{pair.sweep0.timestamp_ns}.feather", pair.sweep0.timestamp_ns)
     rigid = np.full((sweep.num_points_raw, 3), np.nan, np.float32)
     rigid[sweep.row_index] = rigid_flow_float32(pair.ego1_SE3_ego0_av2, sweep.xyz_ego_m, SweepRows(sweep.row_index, sweep.num_points_raw))
@@ -59,5 +60,3 @@ def test_full_flow_gives_every_raw_row_av2s_rigid_flow_and_the_kept_points_their
     assert full.shape == (sweep.num_points_raw, 3) and full.dtype == np.float32 and (~kept).sum() > 1000
     np.testing.assert_array_equal(full[~kept], rigid[~kept])  # ground points: av2's float32 rigid flow, as its files
     np.testing.assert_array_equal(full[kept], rigid[kept] + residual)  # the kept points: plus the prediction
-    with pytest.raises(InputError, match="the raw data changed since preprocessing"):
-        full_flow(dataclasses.replace(pair, sweep0=dataclasses.replace(pair.sweep0, num_points_raw=pair.sweep0.num_points_raw + 1)), residual, SAMPLE_ROOT / "sensor" / "val")

@@ -89,15 +89,15 @@ def test_file_records_versions_and_provenance(val_artifact: Path) -> None:
         attrs = dict(handle.attrs)
         group_name, last_name = sorted(handle.keys(), key=int)  # a group per sweep
         group_attrs = dict(handle[group_name].attrs)
-        assert BLOSC2_FILTER_ID in handle[group_name]["points"]._filters  # the default codec: Blosc2 LZ4 (hdf5plugin)
+        assert BLOSC2_FILTER_ID in handle[group_name]["lidar"]._filters  # the default codec: Blosc2 LZ4 (hdf5plugin)
     assert attrs["schema_version"] == PAIRS_SCHEMA_VERSION == manifest["schema_version"]
     assert attrs["log_id"] == VAL_LOG_ID and attrs["split"] == "val" and attrs["city"] == "PIT"
     assert attrs["artifact_id"] == manifest["id"] == val_artifact.name
     assert json.loads(attrs["config"]) == manifest["config"]
     assert json.loads(attrs["code_version"])["package"] == manifest["code_version"]["package"]
     assert attrs["av2_version"] == "0.3.6"
-    assert group_name == str(group_attrs["timestamp_ns"]) and last_name == str(group_attrs["next_timestamp_ns"])
-    assert group_attrs["next_timestamp_ns"] > group_attrs["timestamp_ns"]
+    assert last_name == str(group_attrs["next_timestamp_ns"])
+    assert group_attrs["next_timestamp_ns"] > int(group_name)
     assert manifest["stage"] == "preprocess" and manifest["status"] == "complete"
     assert manifest["items"][VAL_LOG_ID]["status"] == "done"
     sizes = {entry["path"]: entry["size_bytes"] for entry in manifest["files"]}
@@ -145,7 +145,7 @@ def test_test_split_has_unlabelled_pairs_with_the_same_points(tmp_path: Path, va
     np.testing.assert_array_equal(test_pair.pc1_index, val_pair.pc1_index)
     with h5py.File(result.artifact_path / "data" / f"{VAL_LOG_ID}.h5", "r") as handle:
         group = handle[test_pair.group_name]
-        assert "flow" not in group and "flow_av2" not in group and "points" in group and "ego_motion_av2" in group
+        assert "flow" not in group and "flow_av2_moved" not in group and "lidar" in group and "ego_motion_av2" in group
 
 
 def test_train_split_single_sweep_log_fails_clearly(tmp_path: Path) -> None:

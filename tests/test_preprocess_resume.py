@@ -148,9 +148,9 @@ def test_each_input_file_is_read_once_per_log(make_dataset: DatasetFactory, tmp_
     original_read = av2log.read_feather
     original_raster = av2log.GroundHeightLayer.from_file
 
-    def counting_read(path: Path, columns: tuple[str, ...]):
+    def counting_read(path: Path, columns: tuple[str, ...], optional: tuple[str, ...] = ()):
         reads.append(path.name)
-        return original_read(path, columns)
+        return original_read(path, columns, optional)
 
     def counting_raster(map_dir: Path):
         reads.append("ground raster")

@@ -121,13 +121,12 @@ def test_a_self_supervised_run_trains_on_an_unlabelled_split_and_is_scored_like_
 def test_bad_logs_fail_alone_with_their_reason(make_dataset: DatasetFactory, tmp_path: Path) -> None:
     manifest = make_dataset({"short": 3, "long": 6, "uncalibrated": 6})
     ws = Workspace.at(Store(tmp_path / "store"), manifest)
+    shutil.rmtree(tmp_path / "data" / "sensor" / "val" / "uncalibrated" / "calibration")  # the store keeps no mounting then
     preprocess(PreprocessConfig(dataset="synthetic", split="val"), ws)
-    calibration = tmp_path / "data" / "sensor" / "val" / "uncalibrated" / "calibration"
-    shutil.rmtree(calibration)
     result = pseudolabel(PseudolabelConfig(data="synthetic/val"), ws)
     assert result.status == "failed" and result.processed == ("long",)
     assert "has 3 sweep(s); a DUFOMap map needs at least min_sweeps = 5" in result.failed["short"]
-    assert "calibration/egovehicle_SE3_sensor.feather: missing" in result.failed["uncalibrated"]
+    assert "uncalibrated.h5: holds no lidar mounting" in result.failed["uncalibrated"]
     # A SeFlow run on these incomplete labels, allowed: it trains on the log that has them, and records why.
     allowed = dataclasses.replace(ws, allow_incomplete=True)
     config = TrainConfig.model_validate({"train_data": "synthetic/val", "model": MODEL, "loss": "seflow", "epochs": 1,

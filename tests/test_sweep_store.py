@@ -13,11 +13,9 @@ import yaml
 from scipy.spatial.transform import Rotation
 
 from deflow_pipeline.contracts.pairs import (
-    Av2Truth,
-    Challenge2024Points,
     FramePair,
-    PairLabels,
     SweepRecord,
+    SweepTruth,
     iter_pairs,
     read_index,
     read_window,
@@ -68,8 +66,25 @@ def attrs_of(pair: FramePair) -> list[int]:
             pair.sweep0.num_points_nonfinite, pair.sweep1.num_points_nonfinite]
 
 
+def _whole(timestamp_ns: int, points: np.ndarray, rows: np.ndarray, num_rows: int, nonfinite: int, pose: np.ndarray,
+           extra: tuple[np.ndarray, np.ndarray] | None = None) -> SweepRecord:
+    """A whole sweep around the points schema 4 kept: the other rows ground at the origin (the 2024 point set's extra
+    rows at their stored places), the first ``nonfinite`` of the rest NaN."""
+    lidar = np.zeros((num_rows, 3), np.float16)
+    ground = np.ones(num_rows, bool)
+    lidar[rows], ground[rows] = points, False
+    taken = set(rows.tolist())
+    if extra is not None:
+        lidar[extra[1]] = extra[0]
+        taken |= set(extra[1].tolist())
+    others = [row for row in range(num_rows) if row not in taken][:nonfinite]
+    lidar[others], ground[others] = np.nan, False
+    return SweepRecord(timestamp_ns, lidar, ground, pose)
+
+
 def pairs_from_fixture(log_id: str, groups: dict[str, dict[str, np.ndarray]]) -> list[FramePair]:
-    """The fixture's pairs of one log as records, sweeps built from what schema 4 stored (pc1 as float16: lossless)."""
+    """The fixture's pairs of one log as records, whole sweeps built around what schema 4 stored (pc1 as float16:
+    lossless) and every row's labels holding the stored ones at their rows (av2's flow as its float16 values)."""
     poses = groups["pose"]
     pairs = []
     for t0 in sorted((g for g in groups if g != "pose"), key=int):
@@ -77,24 +92,38 @@ def pairs_from_fixture(log_id: str, groups: dict[str, dict[str, np.ndarray]]) ->
         stamp0, stamp1, raw0, raw1, nonfinite0, nonfinite1 = (int(v) for v in a["attrs"])
         pc1_half = a["pc1_ego1_m"].astype(np.float16)
         assert np.array_equal(pc1_half.astype(np.float32), a["pc1_ego1_m"])  # pc1 was the sweep file's float16 values
-        labels = truth = challenge = None
-        if "labels.flow_residual_m" in a:
-            labels = PairLabels(a["labels.flow_residual_m"], a["labels.is_valid"], a["labels.category"])
-            truth = Av2Truth(a["av2_truth.flow_m"], a["av2_truth.is_dynamic"])
-            challenge = Challenge2024Points(*(a[f"challenge2024.{name}"] for name in Challenge2024Points.DATASETS))
+        truth = None
+        rows0 = a["pc0_index"]
+        extra = (a["challenge2024.extra_ego0"], a["challenge2024.extra_index"]) if "labels.flow_residual_m" in a else None
+        sweep0 = _whole(stamp0, a["pc0_ego0_m"], rows0, raw0, nonfinite0, poses[str(stamp0)], extra)
+        if extra is not None:
+            def every(values: np.ndarray, at_extra: np.ndarray, fill: object = 0, raw0: int = raw0, rows0: np.ndarray = rows0,
+                      extra_rows: np.ndarray = extra[1]) -> np.ndarray:
+                full = np.full((raw0, *values.shape[1:]), fill, dtype=values.dtype)
+                full[rows0], full[extra_rows] = values, at_extra
+                return full
+
+            g24 = sweep0.ground_mask.copy()
+            g24[rows0], g24[extra[1]] = a["challenge2024.pc0_is_ground"], False
+            dynamic = np.zeros(raw0, bool)
+            dynamic[rows0] = a["av2_truth.is_dynamic"]
+            truth = SweepTruth(every(a["labels.flow_residual_m"], a["challenge2024.extra_flow"]),
+                               every(a["labels.is_valid"], a["challenge2024.extra_flow_is_valid"], True),
+                               every(a["labels.category"], a["challenge2024.extra_flow_category"]),
+                               np.zeros(raw0, np.int16), g24, rows0.astype(np.int32), a["av2_truth.flow_m"].astype(np.float32), dynamic)
         pairs.append(FramePair(
             log_id=log_id,
-            sweep0=SweepRecord(stamp0, a["pc0_ego0_m"], a["pc0_index"], poses[str(stamp0)], raw0, nonfinite0),
-            sweep1=SweepRecord(stamp1, pc1_half, a["pc1_index"], poses[str(stamp1)], raw1, nonfinite1),
-            ego1_SE3_ego0=a["ego1_SE3_ego0"], ego1_SE3_ego0_av2=a["ego1_SE3_ego0_av2"],
-            labels=labels, av2_truth=truth, challenge2024=challenge,
+            sweep0=sweep0,
+            sweep1=_whole(stamp1, pc1_half, a["pc1_index"], raw1, nonfinite1, poses[str(stamp1)]),
+            ego1_SE3_ego0=a["ego1_SE3_ego0"], ego1_SE3_ego0_av2=a["ego1_SE3_ego0_av2"], sweep_truth=truth,
         ))
     return pairs
 
 
 def test_every_pair_reads_back_bit_for_bit_as_the_schema_4_reader_gave_it(tmp_path: Path) -> None:
-    """Bit-exact on any CPU by construction: the store copies arrays, and the one computed array (pc0 moved into
-    the ego frame of t1) is element-by-element float64 arithmetic, which IEEE fixes (``pairs.moved_points``)."""
+    """Bit-exact on any CPU by construction: the store copies arrays, the one computed array (pc0 moved into the ego
+    frame of t1) is element-by-element float64 arithmetic, which IEEE fixes (``pairs.moved_points``), and av2's flow
+    of the kept rows is stored as it is here (av2's rigid flow, computed by the reader, fills only other rows)."""
     compared = 0
     for name, groups in fixture_logs().items():
         log_id = name.split("/")[-1]
@@ -239,9 +268,12 @@ def test_each_sweep_is_stored_once(excerpt_val: Path) -> None:
         assert sorted(handle) == [str(pair.sweep0.timestamp_ns), str(pair.sweep1.timestamp_ns)]
         first, last = (handle[name] for name in sorted(handle, key=int))
         assert "flow" in first and "flow" not in last and "ego_motion" not in last
-        assert first["points"].dtype == np.float16 and last["points"].dtype == np.float16
-        assert int(first.attrs["next_timestamp_ns"]) == int(last.attrs["timestamp_ns"])
-        assert int(last.attrs["previous_timestamp_ns"]) == int(first.attrs["timestamp_ns"])
+        assert first["lidar"].dtype == np.float16 and last["lidar"].dtype == np.float16
+        # Whole sweeps: every row of the sweep file, the kept ones by the ground mask.
+        assert first["lidar"].shape == (pair.sweep0.num_points_raw, 3) and first["ground_mask"].shape == (pair.sweep0.num_points_raw,)
+        assert first["flow"].shape == first["lidar"].shape and 0 < len(pair.pc0_index) < pair.sweep0.num_points_raw
+        assert int(first.attrs["next_timestamp_ns"]) == int(last.name.lstrip("/"))
+        assert int(last.attrs["previous_timestamp_ns"]) == int(first.name.lstrip("/"))
         assert handle.attrs["num_pairs"] == 1 and handle.attrs["points_frame"] == "ego"
     assert dataclasses.is_dataclass(pair.sweep0) and pair.labels is not None and pair.labels.instance_id is not None
     # Instance ids: per-log integers for points of a cuboid annotated at both sweeps, 0 elsewhere.

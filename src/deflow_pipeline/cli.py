@@ -307,7 +307,7 @@ def pseudolabel(
 ) -> None:
     """SeFlow's self-supervision labels (DUFOMap dynamic/static, HDBSCAN clusters) for preprocessed pairs.
 
-    Reads the pairs and their raw logs, never a flow label; writes <store>/pseudolabel/<id>/data/<log_id>.h5,
+    Reads the store's whole sweeps, never a flow label nor a raw log; writes <store>/pseudolabel/<id>/data/<log_id>.h5,
     which `train` reads for `loss: seflow`. Exits 1 if any log failed (the others are kept).
     """
     _run("pseudolabel", _allowing_incomplete(workspace, allow_incomplete), config_path, {"data": data}, settings, dry_run)
@@ -681,12 +681,12 @@ def import_checkpoint(path: Path, output: Path, points_frame: str) -> None:
 @click.pass_obj
 @_user_errors
 def export_osf_command(workspace: Workspace, data: str, out: Path, points_frame: str, mask_file: Path | None) -> None:
-    """Write a preprocessed split in the authors' (OpenSceneFlow) per-log HDF5 layout: whole sweeps read again from
-    the raw logs with the artifact's settings, av2's flow labels, their index files (docs/hdf5-schema.md)."""
+    """Write a preprocessed split in the authors' (OpenSceneFlow) per-log HDF5 layout from the store alone: its whole
+    sweeps, av2's flow labels, their index files (docs/hdf5-schema.md)."""
     from deflow_pipeline.osf import export_osf
     from deflow_pipeline.references import resolve_data
 
-    result = export_osf(resolve_data(data, workspace), workspace, out, points_frame, mask_file)  # type: ignore[arg-type]
+    result = export_osf(resolve_data(data, workspace), out, points_frame, mask_file)  # type: ignore[arg-type]
     click.echo(f"export-osf {result.split_dir}: {len(result.logs)} log(s), {result.sweeps} sweep(s), points frame {points_frame}")
     for log_id, problem in result.failed.items():
         click.echo(f"  failed {log_id}: {problem}", err=True)

@@ -1,4 +1,4 @@
-"""The authors' (OpenSceneFlow) per-log HDF5 layout, written from a preprocessed split: what their tools read.
+"""The authors' (OpenSceneFlow) per-log HDF5 layout, written from a preprocess artifact alone: what their tools read.
 
 Their layout (OpenSceneFlow's ``dataprocess/extract_av2.py``; docs/hdf5-schema.md): ``DIR/<split>/<log_id>.h5``, one top-level group
 per sweep of the log in time order, named by its ``timestamp_ns``; ``index_total.pkl`` (every group),
@@ -36,81 +36,85 @@ from typing import Any
 
 import h5py
 import numpy as np
-import pandas as pd
 from numpy.typing import NDArray
 
-from deflow_pipeline.contracts.av2log import AV2Log, ego_SE3_sensor, read_lidar_details
-from deflow_pipeline.contracts.mask_archive import check_mask_file
+from deflow_pipeline.contracts.mask_archive import MaskArchive
+from deflow_pipeline.contracts.pairs import (
+    EGO_SE3_UP_LIDAR_ATTR,
+    av2_rigid_flow_m,
+    open_pairs_file,
+    read_index,
+    read_pair,
+    read_sweep,
+)
 from deflow_pipeline.errors import InputError, PipelineError
-from deflow_pipeline.labelling.av2_rigid import ego1_SE3_ego0_float32, rigid_flow_float32
-from deflow_pipeline.labelling.frame_pairs import InstanceIds, PairRecipe, PreparedSweep, prepare_sweep
-from deflow_pipeline.labelling.labels import scene_flow_labels
+from deflow_pipeline.geometry import SE3
 from deflow_pipeline.labelling.osf_pairs import POINTS_FRAME_ATTR, WRITER, WRITER_ATTR, OsfPointsFrame
 from deflow_pipeline.metrics.official import EVAL_RANGE_M, official_subset
 from deflow_pipeline.store import InputArtifact, atomic_path
 from deflow_pipeline.version import code_version
-from deflow_pipeline.workspace import Workspace
 
 UP_LIDAR: OsfPointsFrame = "up_lidar"
 INDEX_TOTAL, INDEX_FLOW, INDEX_EVAL = "index_total.pkl", "index_flow.pkl", "index_eval.pkl"
 
 
-def _points_in_frame(prepared: PreparedSweep, ego_SE3_lidar: Any | None) -> NDArray[np.float32]:
-    xyz = prepared.sweep.xyz_ego_m
-    if ego_SE3_lidar is None:
-        return xyz.astype(np.float32)
-    return ego_SE3_lidar.inverse().transform_points(xyz).astype(np.float32)
+def _frame_change(path: Path, handle: h5py.File, points_frame: OsfPointsFrame) -> SE3 | None:
+    """What moves the store's points into ``points_frame`` (None: they are in it already)."""
+    stored = str(handle.attrs.get("points_frame", "ego"))
+    if stored == points_frame:
+        return None
+    mounting = handle.attrs.get(EGO_SE3_UP_LIDAR_ATTR)
+    if mounting is None:
+        raise InputError(path, f"its points are in the {stored} frame and it holds no lidar mounting "
+                               f"({EGO_SE3_UP_LIDAR_ATTR}) to write them in the {points_frame} frame: export with "
+                               f"--points-frame {stored}")
+    ego_SE3_lidar = SE3.from_matrix(np.asarray(mounting, dtype=np.float64))
+    return ego_SE3_lidar.inverse() if points_frame == UP_LIDAR else ego_SE3_lidar
 
 
-def log_groups(log: AV2Log, recipe: PairRecipe, points_frame: OsfPointsFrame, eval_masks: dict[int, NDArray[np.bool_]] | None,
+def log_groups(path: Path, points_frame: OsfPointsFrame, eval_masks: MaskArchive | None,
                evaluated: set[int]) -> Iterator[tuple[int, dict[str, NDArray[Any]]]]:
-    """Every sweep of a log as the authors' group, ``(timestamp_ns, {dataset: array})``, one at a time in time order.
+    """Every sweep of a log's pairs file as the authors' group, ``(timestamp_ns, {dataset: array})``, one at a time in
+    time order: the sweep's finite rows, and towards its successor av2's full float32 flow (its rigid flow, with the
+    rows the store keeps av2's own flow of) and labels.
 
-    ``evaluated``: the t0 of the log's pairs av2 evaluates (val/test); their ``eval_mask`` is ``eval_masks[t0]``
+    ``evaluated``: the t0 of the log's pairs av2 evaluates (val/test); their ``eval_mask`` is the archive's
     (over the sweep file's rows) where given, else av2's rule (non-ground within ±50 m in x and y).
     """
-    ego_SE3_lidar = ego_SE3_sensor(log.log_dir, UP_LIDAR, "the up_lidar points frame") if points_frame == UP_LIDAR else None
-    timestamps = [int(t) for t in log.sweep_timestamps_ns]
-    instances = InstanceIds()
-    current = prepare_sweep(log, timestamps[0], recipe)
-    for k, t0 in enumerate(timestamps):
-        following = prepare_sweep(log, timestamps[k + 1], recipe) if k + 1 < len(timestamps) else None
-        sweep = current.sweep
-        laser, offset_ns = read_lidar_details(log.sweep_path(t0), sweep.row_index)
-        group: dict[str, NDArray[Any]] = {
-            "lidar": _points_in_frame(current, ego_SE3_lidar),
-            "ground_mask": ~current.keep,
-            "pose": current.city_SE3_ego.as_matrix().astype(np.float32),
-            "lidar_id": np.where(laser < 32, 1, 2).astype(np.uint8),
-            "lidar_dt": (offset_ns / 1e9).astype(np.float32),
-        }
-        if log.is_labelled:
-            instances.see(log.cuboids(t0).track_uuid)
-        if following is not None and log.is_labelled:
-            ego1_SE3_ego0 = following.city_SE3_ego.inverse().compose(current.city_SE3_ego)
-            ego1_SE3_ego0_av2 = ego1_SE3_ego0_float32(current.city_SE3_ego_av2, following.city_SE3_ego_av2)
-            rigid_av2 = rigid_flow_float32(ego1_SE3_ego0_av2, sweep.xyz_ego_m, current.rows)
-            labels = scene_flow_labels(sweep.xyz_ego_m.astype(np.float64), log.cuboids(t0), log.cuboids(timestamps[k + 1]),
-                                       ego1_SE3_ego0, recipe.cuboid_expansion_m, rigid_av2, current.rows)
-            assert labels.flow_av2_m is not None and labels.track_index is not None
-            group.update({
-                "flow": labels.flow_av2_m.astype(np.float32),
-                "flow_is_valid": labels.is_valid,
-                "flow_category_indices": labels.category_index,
-                "flow_instance_id": instances.of(labels.track_index, labels.tracks),
-                # av2's float32 ego motion, the one its labels' rigid part was made with: flow − (ego_motion·p − p)
-                # is then the residual av2's own files imply, and an import of this file scores as the original.
-                "ego_motion": ego1_SE3_ego0_av2,
-            })
-        if following is not None and t0 in evaluated:
-            if eval_masks is not None:
-                mask = eval_masks[t0][sweep.row_index]
-            else:
-                mask = current.keep & np.all(np.abs(sweep.xyz_ego_m[:, :2].astype(np.float64)) <= EVAL_RANGE_M, axis=1)
-            group["eval_mask"] = mask.reshape(-1, 1)
-        yield t0, group
-        if following is not None:
-            current = following
+    with open_pairs_file(path) as handle:
+        log_id, change = str(handle.attrs["log_id"]), _frame_change(path, handle, points_frame)
+        for name in sorted(handle, key=int):
+            has_next = "next_timestamp_ns" in handle[name].attrs
+            pair = read_pair(path, name, handle, parts={"sweep_truth"}) if has_next else None
+            sweep = pair.sweep0 if pair is not None else read_sweep(path, int(name), handle)[0]
+            finite = sweep.finite_rows.row_index
+            xyz = sweep.lidar_m[finite].astype(np.float32)
+            group: dict[str, NDArray[Any]] = {
+                "lidar": xyz if change is None else change.transform_points(xyz).astype(np.float32),
+                "ground_mask": sweep.ground_mask[finite],
+                "pose": sweep.city_SE3_ego.astype(np.float32),
+            }
+            if sweep.lidar_id is not None and sweep.lidar_dt_s is not None:
+                group.update(lidar_id=sweep.lidar_id[finite], lidar_dt=sweep.lidar_dt_s[finite])
+            if pair is not None and pair.sweep_truth is not None:
+                truth = pair.sweep_truth
+                group.update({
+                    "flow": truth.av2_full_flow_m(av2_rigid_flow_m(sweep, pair.ego1_SE3_ego0_av2))[finite],
+                    "flow_is_valid": truth.is_valid[finite],
+                    "flow_category_indices": truth.category[finite],
+                    "flow_instance_id": truth.instance_id[finite],
+                    # av2's float32 ego motion, the one its labels' rigid part was made with: flow − (ego_motion·p − p)
+                    # is then the residual av2's own files imply, and an import of this file scores as the original.
+                    "ego_motion": pair.ego1_SE3_ego0_av2,
+                })
+            if pair is not None and sweep.timestamp_ns in evaluated:
+                if eval_masks is not None:
+                    mask = eval_masks.mask(log_id, sweep.timestamp_ns, sweep.num_points_raw)[finite]
+                else:
+                    kept = ~sweep.ground_mask[finite]
+                    mask = kept & np.all(np.abs(xyz[:, :2].astype(np.float64)) <= EVAL_RANGE_M, axis=1)
+                group["eval_mask"] = mask.reshape(-1, 1)
+            yield sweep.timestamp_ns, group
 
 
 def write_log_file(path: Path, log_id: str, groups: Iterable[tuple[int, dict[str, NDArray[Any]]]],
@@ -136,22 +140,6 @@ def _write_index(path: Path, entries: list[list[str]]) -> None:
         tmp.write_bytes(pickle.dumps(entries, protocol=4))
 
 
-def _official_masks(mask_file: Path | None) -> dict[tuple[str, int], NDArray[np.bool_]] | None:
-    if mask_file is None:
-        return None
-    import zipfile
-
-    check_mask_file(mask_file)
-    masks: dict[tuple[str, int], NDArray[np.bool_]] = {}
-    with zipfile.ZipFile(mask_file) as archive:
-        for name in archive.namelist():
-            if not name.endswith(".feather"):
-                continue
-            log_id, stem = name[: -len(".feather")].split("/")[-2:]
-            masks[(log_id, int(stem))] = pd.read_feather(archive.open(name)).to_numpy().astype(bool).ravel()
-    return masks
-
-
 @dataclass(frozen=True)
 class ExportResult:
     split_dir: Path
@@ -160,28 +148,21 @@ class ExportResult:
     sweeps: int
 
 
-def export_osf(data: InputArtifact, workspace: Workspace, out: Path, points_frame: OsfPointsFrame = UP_LIDAR,
+def export_osf(data: InputArtifact, out: Path, points_frame: OsfPointsFrame = UP_LIDAR,
                mask_file: Path | None = None) -> ExportResult:
-    """Write the authors' layout of the split that preprocess artifact ``data`` was made from, into
-    ``out/<split>/``: its logs, read again from the raw data with that artifact's settings. A log that fails is
-    named in the result and the others are written; the index files list what was written."""
-    from deflow_pipeline.contracts.pairs import read_index
-    from deflow_pipeline.specs import PreprocessConfig
-
-    source = data.manifest.inputs.get("dataset") or {}
-    dataset_name, split = source.get("name"), source.get("split")
-    if not dataset_name or not split:
-        raise InputError(data.path, "its manifest names no dataset and split: the raw logs cannot be found")
-    recipe = PreprocessConfig.model_validate(dict(data.manifest.config))
-    dataset = workspace.dataset(str(dataset_name))
-    raw = {entry.log_id: entry for entry in dataset.list_logs(str(split))}
+    """Write the authors' layout of preprocess artifact ``data`` into ``out/<split>/``, from its files alone (no raw
+    log is read). A log that fails is named in the result and the others are written; the index files list what
+    was written."""
+    split = (data.manifest.inputs.get("dataset") or {}).get("split")
+    if not split:
+        raise InputError(data.path, "its manifest names no split: the authors' layout files a log under its split")
     index = read_index(data.path)
     pairs = {str(log_id): sorted(int(t) for t in group["timestamp_ns_0"]) for log_id, group in index.groupby("log_id")}
-    labelled = dataset.is_labelled(str(split))
-    official = _official_masks(mask_file)
+    files = {str(log_id): str(group["file"].iloc[0]) for log_id, group in index.groupby("log_id")}
+    official = MaskArchive(Path(mask_file)) if mask_file is not None else None
     # The pairs av2 evaluates get an eval_mask (val and test, as the authors write them): the archive's, else av2's.
     if official is not None:
-        chosen = set(official)
+        chosen = official.frames
     else:
         chosen = set() if split == "train" else official_subset(list(pairs.items()))
     split_dir = Path(out) / str(split)
@@ -192,13 +173,9 @@ def export_osf(data: InputArtifact, workspace: Workspace, out: Path, points_fram
     total, flow, evaluation, failed, done, sweeps = [], [], [], {}, [], 0
     for log_id in sorted(pairs):
         try:
-            if log_id not in raw:
-                raise InputError(dataset.split_dir(str(split)) / log_id, "no such raw log: it is needed for the whole sweeps")
-            log = AV2Log.open(raw[log_id].log_dir, labelled=labelled)
             evaluated = {t0 for name, t0 in chosen if name == log_id}
-            masks = {t0: mask for (name, t0), mask in official.items() if name == log_id} if official is not None else None
-            groups = write_log_file(split_dir / f"{log_id}.h5", log_id, log_groups(log, recipe, points_frame, masks, evaluated),
-                                    points_frame)
+            groups = write_log_file(split_dir / f"{log_id}.h5", log_id,
+                                    log_groups(data.path / files[log_id], points_frame, official, evaluated), points_frame)
         except PipelineError as error:
             failed[log_id] = str(error)
             continue
@@ -214,5 +191,5 @@ def export_osf(data: InputArtifact, workspace: Workspace, out: Path, points_fram
     return ExportResult(split_dir, tuple(done), failed, sweeps)
 
 
-__all__ = ["INDEX_EVAL", "INDEX_FLOW", "INDEX_TOTAL", "POINTS_FRAME_ATTR", "WRITER", "WRITER_ATTR", "ExportResult", "InstanceIds",
+__all__ = ["INDEX_EVAL", "INDEX_FLOW", "INDEX_TOTAL", "POINTS_FRAME_ATTR", "WRITER", "WRITER_ATTR", "ExportResult",
            "OsfPointsFrame", "export_osf", "log_groups", "write_log_file"]

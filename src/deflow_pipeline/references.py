@@ -74,7 +74,8 @@ PIPELINE_REFERENCE = re.compile(r"^(?P<path>.+\.ya?ml)(?::(?P<which>best|last))?
 def find_preprocessed(dataset_name: str, split: str, workspace: Workspace) -> InputArtifact:
     """The preprocess artifact of a dataset split with default settings, checked as every input is."""
     config = PreprocessConfig(dataset=dataset_name, split=split)
-    spec = preprocess_spec(config, workspace.dataset(dataset_name))
+    # The id needs the manifest's entry, not its data: later stages read the store alone, the raw data may be gone.
+    spec = preprocess_spec(config, workspace.dataset(dataset_name, must_exist=False))
     path = workspace.store.root / "preprocess" / spec.artifact_id
     command = f"deflow-pipeline preprocess --dataset {dataset_name} --split {split}"
     if not (path / "manifest.json").is_file():

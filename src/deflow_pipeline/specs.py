@@ -95,7 +95,7 @@ def preprocess_spec(config: PreprocessConfig, dataset: Dataset) -> ArtifactSpec:
 
 
 class PseudolabelConfig(StageConfig):
-    """SeFlow's pseudo-labels of a preprocess artifact (any split, labelled or not) from its raw logs.
+    """SeFlow's pseudo-labels of a preprocess artifact (any split, labelled or not), from its whole sweeps.
 
     Every key but ``dufomap_threads`` is part of the artifact id."""
 
@@ -323,7 +323,7 @@ class InferConfig(StageConfig):
 
     data: str = Field(description="a preprocess artifact id, or DATASET/SPLIT (default preprocess settings)")
     checkpoint: str = Field(description="ego-motion, a train artifact id (ID, ID:best, ID:last) or a checkpoint file")
-    full_flow: bool = Field(True, description="also store AV2's full flow of every raw point of t0 (reads the raw sweeps)")
+    full_flow: bool = Field(True, description="also store AV2's full flow of every raw point of t0 (from the store's whole sweeps)")
     submission: bool = Field(True, description="write the AV2 challenge submission files and submission.zip")
     mask_file: str | None = Field(None, description="the official av2 mask archive (test split); default: our masks")
     subset: Subset = Field(Subset.ALL, description="all: every pair; official: only av2's every-5th pairs of the split (what an "
@@ -432,7 +432,8 @@ class EvalConfig(StageConfig):
 
 
 def eval_spec(config: EvalConfig, data: InputArtifact, infer_paths: list[Path]) -> ArtifactSpec:
-    """The identity of an evaluation of these infer artifacts (in run order) and submissions against labelled data.
+    """The identity of an evaluation of these infer artifacts and submissions against labelled data: a set, so the
+    order the runs are named in changes no id (the artifact lists them in the order that first made it).
 
     Submissions and annotation files count by content (their SHA-256), not by where they lie.
     """
@@ -441,8 +442,8 @@ def eval_spec(config: EvalConfig, data: InputArtifact, infer_paths: list[Path]) 
     return ArtifactSpec(
         stage="eval",
         config=settings,
-        inputs={"data": data.id, "data_content": data.digest, "predictions": [path.name for path in infer_paths],
-                "submissions": [_file_digest(Path(path), "submission archive") for path in config.submissions],
+        inputs={"data": data.id, "data_content": data.digest, "predictions": sorted(path.name for path in infer_paths),
+                "submissions": sorted(_file_digest(Path(path), "submission archive") for path in config.submissions),
                 "annotations": None if config.annotations is None else _folder_digest(Path(config.annotations)),
                 "av2": library_versions()["av2"]},  # the metric code is av2's: its version is part of the meaning
         schema_version=EVAL_SCHEMA_VERSION,

@@ -26,14 +26,10 @@ from av2.evaluation.scene_flow.make_submission_archive import make_submission_ar
 from av2.evaluation.scene_flow.utils import write_output_file
 from numpy.typing import NDArray
 
-from deflow_pipeline.contracts.av2log import LIDAR_SUBDIR, read_lidar_sweep
-from deflow_pipeline.contracts.mask_archive import check_mask_file
-from deflow_pipeline.contracts.pairs import FramePair
+from deflow_pipeline.contracts.mask_archive import MaskArchive, check_mask_file
+from deflow_pipeline.contracts.pairs import FramePair, av2_rigid_flow_m
 from deflow_pipeline.errors import InputError, PipelineError
-from deflow_pipeline.geometry import SweepRows
-from deflow_pipeline.labelling.av2_rigid import rigid_flow_float32
 from deflow_pipeline.labelling.labels import DYNAMIC_THRESHOLD_M
-from deflow_pipeline.labelling.osf_pairs import read_osf_sweep
 from deflow_pipeline.metrics.official import GroundTruthRows, SubmittedRows, official_subset, submission_rows
 from deflow_pipeline.metrics.scoring import evaluation_points_of
 from deflow_pipeline.store import atomic_path
@@ -42,28 +38,20 @@ SUBMISSION_ZIP = "submission.zip"
 MASKS_ZIP = "masks.zip"
 
 
-def submission_pairs(pairs_by_log: dict[str, list[int]], official_masks: Path | None) -> set[tuple[str, int]]:
+def submission_pairs(pairs_by_log: dict[str, list[int]], official_masks: MaskArchive | None) -> set[tuple[str, int]]:
     """The pairs that go into the submission: the official mask archive's, else av2's every-5th rule."""
     if official_masks is None:
         return official_subset(list(pairs_by_log.items()))
     ours = {(log_id, t0) for log_id, timestamps in pairs_by_log.items() for t0 in timestamps}
-    with zipfile.ZipFile(official_masks) as masks:
-        names = [name for name in masks.namelist() if name.endswith(".feather")]
-    wanted = set()
-    for name in names:
-        log_id, _, stem = name.rpartition("/")
-        if not stem[: -len(".feather")].isdigit():
-            raise InputError(official_masks, f"member {name!r} is not <log_id>/<timestamp_ns>.feather")
-        wanted.add((log_id, int(stem[: -len(".feather")])))
-    missing = sorted(wanted - ours)
+    missing = sorted(official_masks.frames - ours)
     if missing:
-        raise InputError(official_masks, f"asks for {len(missing)} pair(s) the data does not have, first {missing[0]}")
-    return wanted
+        raise InputError(official_masks.path, f"asks for {len(missing)} pair(s) the data does not have, first {missing[0]}")
+    return official_masks.frames
 
 
 def write_submission_file(
     pair: FramePair, residual_m: NDArray[np.float32], full_flow_m: NDArray[np.float32] | None,
-    official_masks: Path | None, submission_dir: Path, masks_dir: Path,
+    official_masks: MaskArchive | None, submission_dir: Path, masks_dir: Path,
 ) -> None:
     """One pair's prediction in the challenge format (float16 flow, bool is_dynamic; the masked rows only).
 
@@ -72,11 +60,7 @@ def write_submission_file(
     if official_masks is not None:
         if full_flow_m is None:
             raise PipelineError("official masks cover ground points too: the full flow is needed (full_flow: true)")
-        with zipfile.ZipFile(official_masks) as masks:
-            mask = pd.read_feather(masks.open(f"{pair.log_id}/{pair.sweep0.timestamp_ns}.feather")).to_numpy().astype(bool).ravel()
-        if len(mask) != pair.sweep0.num_points_raw:
-            raise InputError(official_masks, f"mask of {pair.log_id}/{pair.sweep0.timestamp_ns} has {len(mask)} rows, "
-                                             f"the sweep {pair.sweep0.num_points_raw}")
+        mask = official_masks.mask(pair.log_id, pair.sweep0.timestamp_ns, pair.sweep0.num_points_raw)
         residual_raw = np.zeros((pair.sweep0.num_points_raw, 3), dtype=np.float32)
         residual_raw[pair.pc0_index] = residual_m
         rows = SubmittedRows(full_flow_m[mask].astype(np.float16),
@@ -93,28 +77,19 @@ def write_submission_file(
     write_output_file(rows.flow_m, rows.is_dynamic, (submission_dir.name, pair.sweep0.timestamp_ns), submission_dir.parent)
 
 
-def full_flow(pair: FramePair, residual_m: np.ndarray, raw_split_dir: Path) -> np.ndarray:
-    """AV2's full flow of every row of sweep file t0: av2's float32 rigid flow for all (as its annotation files
-    have it), plus the residual for the kept points, in float32 (what the submission files then hold as float16).
-    ``raw_split_dir``: an AV2 split folder, or an osf-h5 split folder (``<log_id>.h5``, the sweep its group's lidar)."""
-    imported = raw_split_dir / f"{pair.log_id}.h5"
-    if imported.is_file():
-        path, sweep = imported, read_osf_sweep(imported, pair.sweep0.timestamp_ns)
-    else:
-        path = raw_split_dir / pair.log_id / LIDAR_SUBDIR / f"{pair.sweep0.timestamp_ns}.feather"
-        sweep = read_lidar_sweep(path, pair.sweep0.timestamp_ns)
-    if sweep.num_points_raw != pair.sweep0.num_points_raw:
-        raise InputError(path, f"has {sweep.num_points_raw} rows, but the pair was made from {pair.sweep0.num_points_raw}: "
-                               "the raw data changed since preprocessing")
-    full = np.full((sweep.num_points_raw, 3), np.nan, dtype=np.float32)
-    full[sweep.row_index] = rigid_flow_float32(pair.ego1_SE3_ego0_av2, sweep.xyz_ego_m, SweepRows(sweep.row_index, sweep.num_points_raw))
+def full_flow(pair: FramePair, residual_m: np.ndarray) -> np.ndarray:
+    """AV2's full flow of every row of sweep file t0, from the store: av2's float32 rigid flow for all (as its
+    annotation files have it), plus the residual for the kept points, in float32 (what the submission files then
+    hold as float16); NaN for rows with non-finite coordinates."""
+    full = av2_rigid_flow_m(pair.sweep0, pair.ego1_SE3_ego0_av2)
+    full[~pair.sweep0.is_finite] = np.nan
     full[pair.pc0_index] = full[pair.pc0_index] + np.asarray(residual_m, dtype=np.float32)
     return full
 
 
-def pack_submission(artifact_path: Path, official_masks: Path | None) -> list[Path]:
+def pack_submission(artifact_path: Path, official_masks: MaskArchive | None) -> list[Path]:
     """masks.zip (unless official masks are given), then submission.zip through av2's validator."""
-    mask_zip = official_masks
+    mask_zip = official_masks.path if official_masks is not None else None
     written: list[Path] = []
     if mask_zip is None:
         mask_zip = artifact_path / MASKS_ZIP

@@ -50,8 +50,9 @@ MAX_COORDINATE_M = 1e7
 MIN_GROUND_COVERAGE = 0.5
 
 
-def read_feather(path: Path, columns: tuple[str, ...]) -> pa.Table:
-    """Read the named columns of a feather file; a missing, truncated or foreign file is an InputError."""
+def read_feather(path: Path, columns: tuple[str, ...], optional: tuple[str, ...] = ()) -> pa.Table:
+    """Read the named columns of a feather file (and those of ``optional`` it has); a missing, truncated or foreign
+    file is an InputError."""
     if not path.is_file():
         raise InputError(path, "missing")
     try:
@@ -61,7 +62,7 @@ def read_feather(path: Path, columns: tuple[str, ...]) -> pa.Table:
     missing = [name for name in columns if name not in table.column_names]
     if missing:
         raise InputError(path, f"lacks column(s) {', '.join(missing)} (has {', '.join(table.column_names)})")
-    return table.select(list(columns))
+    return table.select([*columns, *(name for name in optional if name in table.column_names)])
 
 
 @dataclass(frozen=True)
@@ -108,6 +109,8 @@ class LidarSweep:
     row_index: NDArray[np.int32]  # (N,) row of each point in the sweep file
     num_points_raw: int  # rows in the file
     num_points_nonfinite: int  # rows dropped for NaN/inf coordinates
+    laser_number: NDArray[np.uint8] | None = None  # (R,) every row of the file: which laser (< 32: the upper lidar)
+    offset_ns: NDArray[np.int64] | None = None  # (R,) every row: the point's time in the sweep
 
 
 class AV2Log:
@@ -155,7 +158,14 @@ class AV2Log:
         map_dir = self._raster_path.parent
         files = [self.sweep_path(int(t)) for t in self.sweep_timestamps_ns] + [self.log_dir / POSES_FILE]
         files += [self.log_dir / ANNOTATIONS_FILE] if self.is_labelled else []
+        files += [self.log_dir / CALIBRATION_FILE] if (self.log_dir / CALIBRATION_FILE).is_file() else []
         return files + [self._raster_path, *sorted(map_dir.glob(SIM2_GLOB))]
+
+    def ego_SE3_up_lidar(self) -> SE3 | None:
+        """The upper lidar's mounting, from the log's calibration (None for a log without that file)."""
+        if not (self.log_dir / CALIBRATION_FILE).is_file():
+            return None
+        return ego_SE3_sensor(self.log_dir, "up_lidar", "the store (it keeps the lidar's mounting)")
 
     # -- loading -----------------------------------------------------------------------------------------
 
@@ -267,20 +277,20 @@ def ego_SE3_sensor(log_dir: Path, sensor: str, why: str) -> SE3:
     return SE3.from_quaternion(*values)
 
 
-def read_lidar_details(path: Path, row_index: NDArray[np.int32]) -> tuple[NDArray[np.uint8], NDArray[np.int64]]:
-    """``laser_number`` and ``offset_ns`` of the given rows of a sweep file (the points' lidar and time offset)."""
-    table = read_feather(path, ("laser_number", "offset_ns"))
+def _lidar_details(path: Path, table: pa.Table) -> tuple[NDArray[np.uint8], NDArray[np.int64]]:
+    """``laser_number`` and ``offset_ns`` of every row of a sweep file (the points' lidar and time offset)."""
     try:
         laser = table.column("laser_number").to_numpy().astype(np.uint8)
         offset = table.column("offset_ns").to_numpy().astype(np.int64)
     except (pa.ArrowException, ValueError) as error:
         raise InputError(path, f"laser_number, offset_ns are not plain integers ({error})") from None
-    return laser[row_index], offset[row_index]
+    return laser, offset
 
 
 def read_lidar_sweep(path: Path, timestamp_ns: int, nonfinite: NonFinitePolicy = "drop") -> LidarSweep:
-    """The finite points of a sweep file ``<timestamp_ns>.feather``; NaN/inf rows dropped (or an error)."""
-    table = read_feather(path, LIDAR_XYZ_COLUMNS)
+    """The finite points of a sweep file ``<timestamp_ns>.feather`` (NaN/inf rows dropped, or an error), and every
+    row's laser and time offset; the file is read once."""
+    table = read_feather(path, LIDAR_XYZ_COLUMNS, optional=("laser_number", "offset_ns"))
     try:
         xyz = np.stack([table.column(name).to_numpy() for name in LIDAR_XYZ_COLUMNS], axis=1)
     except (pa.ArrowException, ValueError) as error:
@@ -298,12 +308,15 @@ def read_lidar_sweep(path: Path, timestamp_ns: int, nonfinite: NonFinitePolicy =
         raise InputError(path, f"{num_nonfinite} point(s) with NaN/inf coordinates (or beyond {MAX_COORDINATE_M:.0e} m)")
     if num_nonfinite == num_raw:
         raise InputError(path, "holds no points with finite coordinates")
+    laser, offset = _lidar_details(path, table) if "offset_ns" in table.column_names and "laser_number" in table.column_names else (None, None)
     return LidarSweep(
         timestamp_ns=int(timestamp_ns),
         xyz_ego_m=xyz[finite].astype(np.float32),
         row_index=np.flatnonzero(finite).astype(np.int32),
         num_points_raw=num_raw,
         num_points_nonfinite=num_nonfinite,
+        laser_number=laser,
+        offset_ns=offset,
     )
 
 

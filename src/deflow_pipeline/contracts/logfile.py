@@ -52,7 +52,8 @@ class LogFileFormat:
             handle.attrs["num_pairs"] = writer.num_pairs
 
     def open(self, path: Path) -> h5py.File:
-        """Open a file read-only; refuse it unless it is of this contract's schema version."""
+        """Open a file read-only; refuse it unless it is of this contract's schema version and every member holds its
+        own data (checked once here, for every group any later read of this handle opens)."""
         register_plugins()
         try:
             handle = h5py.File(path, "r")
@@ -62,16 +63,21 @@ class LogFileFormat:
         if version != self.schema_version:
             handle.close()
             raise InputError(path, f"{self.what} schema version {version}, this code reads {self.schema_version}")
+        for name in handle:
+            with damaged_data_is_an_input_error(path, name):
+                problem = storage_outside(handle, name)
+            if problem is not None:
+                handle.close()
+                raise InputError(path, problem)
         return handle
 
     @contextlib.contextmanager
     def group(self, path: Path, handle: h5py.File, group_name: str) -> Iterator[h5py.Group]:
-        """The group of the pair at t0 = ``group_name``; a missing or damaged one is an error naming the file."""
+        """The group of the pair at t0 = ``group_name`` of a file :meth:`open` opened; a missing or damaged one is an
+        error naming the file."""
         if group_name not in handle:
             raise InputError(path, f"has no {self.group_noun} at t0 = {group_name}")
         with damaged_data_is_an_input_error(path, group_name, handle.get(group_name)):
-            if (problem := storage_outside(handle, group_name)) is not None:
-                raise InputError(path, problem)
             yield handle[group_name]
 
 
@@ -80,7 +86,7 @@ def storage_outside(parent: h5py.Group, name: str) -> str | None:
     None. Our writers make only hard links and contiguous or chunked data; a soft or external link, a virtual
     dataset or external raw storage would make a reader open another file than the one recorded and hashed
     (a record re-signed, the numbers changed under the same id). One walk of the links in HDF5 and one property
-    list per dataset: about 1 ms for a pair's group (~20 datasets), which every read of it pays."""
+    list per dataset, for every member once per file opened (bench/store.py times it)."""
     where = f"{parent.name.rstrip('/')}/{name}"
     if parent.id.links.get_info(name.encode()).type != h5l.TYPE_HARD:
         return _describe_link(parent, name, where)

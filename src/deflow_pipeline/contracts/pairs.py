@@ -80,31 +80,134 @@ class Av2Truth:
 
 
 #: The parts of a pair beyond its points and poses, which a reader asks for by name (:func:`read_pair`):
-#: training reads ``labels``, self-supervised training and inference none, evaluation all three.
-PairPart = Literal["labels", "av2_truth", "challenge2024"]
-ALL_PARTS: frozenset[PairPart] = frozenset(get_args(PairPart))
+#: training reads ``labels``, self-supervised training and inference none, evaluation the first three, an export all.
+PairPart = Literal["labels", "av2_truth", "challenge2024", "sweep_truth"]
+KNOWN_PARTS: frozenset[PairPart] = frozenset(get_args(PairPart))
+ALL_PARTS: frozenset[PairPart] = frozenset({"labels", "av2_truth", "challenge2024"})  # what an evaluation reads
 LABELS_ONLY: frozenset[PairPart] = frozenset({"labels"})
 NO_PARTS: frozenset[PairPart] = frozenset()
 
 
 @dataclass(frozen=True)
 class SweepRecord:
-    """One sweep as the store holds it: its non-ground points in its own frame, where they sit in the sweep
-    file, and its pose. Metres."""
+    """One sweep as the store holds it: every row of its sweep file, av2's ground mask over them, and its pose.
+    The sweep's *points* are its kept rows, finite and not ground (what pairs and windows read). Metres."""
 
     timestamp_ns: int
-    #: (N, 3) non-ground points as the source holds them: float16 from an AV2 sweep file (its own values), float32
-    #: from an import whose values float16 cannot hold; the sweep's own frame (``points_frame`` of the artifact).
-    points_m: NDArray[np.float16] | NDArray[np.float32]
-    row_index: NDArray[np.int32]  # (N,) row of each point in the sweep file
+    #: (R, 3) every row of the sweep file in the sweep's own frame (``points_frame`` of the artifact): float16 from
+    #: an AV2 sweep file (its own values), float32 from an import whose values float16 cannot hold; NaN where the
+    #: file's coordinates are not finite.
+    lidar_m: NDArray[np.float16] | NDArray[np.float32]
+    ground_mask: NDArray[np.bool_]  # (R,) av2's ground rule (False at non-finite rows)
     city_SE3_ego: NDArray[np.float64]  # (4, 4) the sweep's pose, float64
-    num_points_raw: int  # rows of the sweep file
-    num_points_nonfinite: int = 0  # rows dropped for NaN/inf coordinates
+    lidar_id: NDArray[np.uint8] | None = None  # (R,) 1: the upper lidar (laser < 32), 2: the lower; None: not known
+    lidar_dt_s: NDArray[np.float32] | None = None  # (R,) each point's time offset in the sweep, seconds
+
+    @property
+    def num_points_raw(self) -> int:
+        """Rows of the sweep file."""
+        return len(self.lidar_m)
+
+    @functools.cached_property
+    def is_finite(self) -> NDArray[np.bool_]:
+        return np.asarray(np.isfinite(self.lidar_m).all(axis=1))
+
+    @property
+    def num_points_nonfinite(self) -> int:
+        """Rows dropped for NaN/inf coordinates."""
+        return int(len(self.lidar_m) - np.count_nonzero(self.is_finite))
+
+    @functools.cached_property
+    def row_index(self) -> NDArray[np.int32]:
+        """(N,) the kept rows, ascending: finite and not ground."""
+        return np.flatnonzero(self.is_finite & ~self.ground_mask).astype(np.int32)
+
+    @functools.cached_property
+    def points_m(self) -> NDArray[np.float16] | NDArray[np.float32]:
+        """(N, 3) the kept rows' points, as stored."""
+        return self.lidar_m[self.row_index]
 
     @property
     def rows(self) -> SweepRows:
         """Where the points sit in the sweep file (av2's arithmetic runs over whole sweeps)."""
         return SweepRows(self.row_index, self.num_points_raw)
+
+    @property
+    def finite_rows(self) -> SweepRows:
+        """Every finite row: the sweep av2's loader builds (ground too)."""
+        return SweepRows(np.flatnonzero(self.is_finite).astype(np.int32), self.num_points_raw)
+
+
+def whole_sweep(timestamp_ns: int, num_rows: int, finite_rows: NDArray[np.integer], xyz_m: NDArray[np.floating],
+                is_ground: NDArray[np.bool_], city_SE3_ego: NDArray[np.float64], lidar_id: NDArray[np.uint8] | None = None,
+                lidar_dt_s: NDArray[np.float32] | None = None) -> SweepRecord:
+    """A sweep record from its finite rows (``xyz_m``, ``is_ground`` over them): the other rows become NaN; float16
+    when it holds every value exactly (an AV2 sweep file's own values), else float32."""
+    lidar = np.full((num_rows, 3), np.nan, dtype=np.float32)
+    lidar[finite_rows] = xyz_m
+    half = lidar.astype(np.float16)
+    exact = np.array_equal(half.astype(np.float32), lidar, equal_nan=True)
+    ground = np.zeros(num_rows, dtype=bool)
+    ground[finite_rows] = is_ground
+    return SweepRecord(int(timestamp_ns), half if exact else lidar, ground, np.asarray(city_SE3_ego, dtype=np.float64),
+                       lidar_id, lidar_dt_s)
+
+
+@dataclass(frozen=True)
+class SweepTruth:
+    """Sweep t0's labels towards t1 over every row of its sweep file (0, True, 0, 0 at non-finite rows): what a
+    pair's labels and 2024 point set are taken from, and what an export of the whole sweep writes."""
+
+    flow_residual_m: NDArray[np.float32]  # (R, 3) as PairLabels.flow_residual_m
+    is_valid: NDArray[np.bool_]  # (R,)
+    category: NDArray[np.uint8]  # (R,)
+    instance_id: NDArray[np.int16]  # (R,)
+    is_ground_2024: NDArray[np.bool_]  # (R,) the 2024 challenge's ground rule
+    #: (K,) the rows whose av2 full flow is not av2's float32 rigid flow (points of a cuboid tracked to t1), and
+    #: (K, 3) that flow in float32: av2's full flow of every row is its rigid flow with these rows replaced, exactly.
+    av2_moved_rows: NDArray[np.int32]
+    av2_moved_flow_m: NDArray[np.float32]
+    is_dynamic_av2: NDArray[np.bool_]  # (R,) av2's ``is_dynamic`` (its float32 test of that flow against the rigid one)
+
+    #: The group's datasets, in field order but ``is_ground_2024`` (``challenge2024/ground_mask``).
+    DATASETS: ClassVar[tuple[str, ...]] = ("flow", "flow_is_valid", "flow_category", "flow_instance_id",
+                                           "flow_av2_moved_rows", "flow_av2_moved", "flow_is_dynamic_av2")
+
+    def arrays(self) -> dict[str, NDArray[Any]]:
+        return dict(zip(self.DATASETS, (self.flow_residual_m, self.is_valid, self.category, self.instance_id,
+                                        self.av2_moved_rows, self.av2_moved_flow_m, self.is_dynamic_av2)))
+
+    def labels(self, sweep: SweepRecord) -> PairLabels:
+        rows = sweep.row_index
+        return PairLabels(self.flow_residual_m[rows], self.is_valid[rows], self.category[rows], self.instance_id[rows])
+
+    def challenge2024(self, sweep: SweepRecord) -> Challenge2024Points:
+        """The 2024 point set: pc0's points its rule calls ground, and the finite rows it keeps that av2's removed."""
+        extra = np.flatnonzero(sweep.is_finite & sweep.ground_mask & ~self.is_ground_2024).astype(np.int32)
+        return Challenge2024Points(self.is_ground_2024[sweep.row_index], sweep.lidar_m[extra].astype(np.float16), extra,
+                                   self.flow_residual_m[extra], self.is_valid[extra], self.category[extra])
+
+    def av2_full_flow_m(self, rigid_flow_m: NDArray[np.float32]) -> NDArray[np.float32]:
+        """av2's full float32 flow of every row, given av2's float32 rigid flow of every row (:func:`av2_rigid_flow_m`)."""
+        full = np.array(rigid_flow_m, dtype=np.float32)
+        full[self.av2_moved_rows] = self.av2_moved_flow_m
+        return full
+
+    def av2_truth(self, sweep: SweepRecord, ego1_SE3_ego0_av2: NDArray[np.float32]) -> Av2Truth:
+        """av2's truth of the kept rows, as its annotation files hold it (float16 flow)."""
+        full = self.av2_full_flow_m(av2_rigid_flow_m(sweep, ego1_SE3_ego0_av2))
+        return Av2Truth(full[sweep.row_index].astype(np.float16), self.is_dynamic_av2[sweep.row_index])
+
+
+def av2_rigid_flow_m(sweep: SweepRecord, ego1_SE3_ego0_av2: NDArray[np.float32]) -> NDArray[np.float32]:
+    """(R, 3) av2's float32 rigid flow of every finite row of the sweep (0 at the others): the one place the store's
+    readers compute it, by av2's and kornia's own code over the sweep av2's loader builds (labelling.av2_rigid)."""
+    from deflow_pipeline.labelling.av2_rigid import rigid_flow_float32  # torch and kornia: only readers of av2's truth
+
+    finite = sweep.finite_rows
+    rigid = np.zeros((sweep.num_points_raw, 3), dtype=np.float32)
+    rigid[finite.row_index] = rigid_flow_float32(ego1_SE3_ego0_av2, sweep.lidar_m[finite.row_index].astype(np.float32), finite)
+    return rigid
 
 
 @dataclass(frozen=True)
@@ -121,6 +224,7 @@ class FramePair:
     labels: PairLabels | None = None
     av2_truth: Av2Truth | None = None  # labelled pairs
     challenge2024: Challenge2024Points | None = None  # labelled pairs
+    sweep_truth: SweepTruth | None = None  # labelled pairs: every row's labels (the writer's input, an export's)
 
     @property
     def pc0_ego0_m(self) -> NDArray[np.floating]:
@@ -227,8 +331,10 @@ class FrameWindow:
 
 
 # The store's datasets: per sweep, then towards the successor (the pair whose t0 it is).
-_SWEEP_ATTRS = ("timestamp_ns", "num_points_raw", "num_points_nonfinite")
 _NEXT, _PREVIOUS = "next_timestamp_ns", "previous_timestamp_ns"
+_CHALLENGE = "challenge2024"
+#: The file attribute holding ``ego_SE3_up_lidar`` (4, 4) float64, where the log's calibration gives it.
+EGO_SE3_UP_LIDAR_ATTR = "ego_SE3_up_lidar"
 
 
 def write_log_pairs(
@@ -241,6 +347,7 @@ def write_log_pairs(
     """Write a log's consecutive pairs (consumed one at a time) to a new file, each sweep once; return the pairs'
     index rows. Pairs chain (each one's sweep 0 is the previous one's sweep 1); a pair that does not starts a new
     chain (an import whose file skips a sweep), and the windows of a chain never reach into the one before it.
+    A labelled pair brings its ``sweep_truth`` (every row's labels; its other parts are views of it).
 
     No creation times are stored, so the same pairs give the same file content.
     """
@@ -248,8 +355,7 @@ def write_log_pairs(
     with PAIRS_FILE.create(path, file_attrs, compression, compression_level) as writer:
 
         def end_chain(last: FramePair) -> None:  # the chain's last sweep: no successor, no labels
-            writer.add(str(last.sweep1.timestamp_ns), _sweep_arrays(last.sweep1),
-                       {**_sweep_attrs(last.sweep1), _PREVIOUS: last.sweep0.timestamp_ns},
+            writer.add(str(last.sweep1.timestamp_ns), _sweep_arrays(last.sweep1), {_PREVIOUS: last.sweep0.timestamp_ns},
                        small={"city_SE3_ego": last.sweep1.city_SE3_ego.astype(np.float64)}, is_pair=False)
 
         previous: FramePair | None = None
@@ -261,14 +367,11 @@ def write_log_pairs(
                 end_chain(previous)
                 previous, position = None, 0
             arrays, subgroups = _sweep_arrays(pair.sweep0), {}
-            if pair.labels is not None:  # a labelled pair has every labelled part: the evaluation reads them all
-                labels, truth = pair.labels, pair.require_av2_truth()
-                instance = labels.instance_id if labels.instance_id is not None else np.zeros(len(labels.is_valid), np.int16)
-                arrays.update({"flow": labels.flow_residual_m, "flow_is_valid": labels.is_valid, "flow_category": labels.category,
-                               "flow_instance_id": instance, "flow_av2": truth.flow_m, "flow_is_dynamic_av2": truth.is_dynamic})
-                subgroups["challenge2024"] = pair.require_challenge2024().arrays()
+            if pair.sweep_truth is not None:  # a labelled pair has every labelled part: the evaluation reads them all
+                subgroups[_CHALLENGE] = {"ground_mask": pair.sweep_truth.is_ground_2024}
+                arrays.update(pair.sweep_truth.arrays())
             links = {_NEXT: pair.sweep1.timestamp_ns} | ({_PREVIOUS: previous.sweep0.timestamp_ns} if previous else {})
-            writer.add(pair.group_name, arrays, {**_sweep_attrs(pair.sweep0), **links}, subgroups,
+            writer.add(pair.group_name, arrays, links, subgroups,
                        small={"city_SE3_ego": pair.sweep0.city_SE3_ego.astype(np.float64),
                               "ego_motion": pair.ego1_SE3_ego0.astype(np.float64),
                               "ego_motion_av2": pair.ego1_SE3_ego0_av2.astype(np.float32)})
@@ -280,51 +383,65 @@ def write_log_pairs(
 
 
 def _sweep_arrays(sweep: SweepRecord) -> dict[str, NDArray[Any]]:
-    return {"points": sweep.points_m, "row_index": sweep.row_index}
-
-
-def _sweep_attrs(sweep: SweepRecord) -> dict[str, int]:
-    return {name: getattr(sweep, name) for name in _SWEEP_ATTRS}
+    optional = {"lidar_id": sweep.lidar_id, "lidar_dt": sweep.lidar_dt_s}
+    return {"lidar": sweep.lidar_m, "ground_mask": sweep.ground_mask} | {k: v for k, v in optional.items() if v is not None}
 
 
 def read_pair(path: Path, group_name: str, handle: h5py.File | None = None, *, parts: Collection[PairPart] = ALL_PARTS) -> FramePair:
     """Read one pair, the sweep at t0 = ``group_name`` and its successor: their points and poses, and the
     ``parts`` asked for that it has (an unlabelled pair has none); pass an open ``handle`` to read many pairs from
     one file. Training reads ``{"labels"}``; a self-supervised run none (it cannot use what it is not given);
-    evaluation all."""
+    evaluation :data:`ALL_PARTS`; an export ``sweep_truth`` too."""
     if handle is None:
         with open_pairs_file(path) as own:
             return read_pair(path, group_name, own, parts=parts)
-    unknown = set(parts) - ALL_PARTS
+    return _read_pair(path, handle, group_name, parts)[0]
+
+
+def _read_pair(path: Path, handle: h5py.File, group_name: str, parts: Collection[PairPart]) -> tuple[FramePair, int | None]:
+    """The pair and the timestamp of the sweep before t0 (None at a chain's start)."""
+    unknown = set(parts) - KNOWN_PARTS
     if unknown:
-        raise ValueError(f"unknown pair part(s) {sorted(unknown)}: the parts are {sorted(ALL_PARTS)}")
+        raise ValueError(f"unknown pair part(s) {sorted(unknown)}: the parts are {sorted(KNOWN_PARTS)}")
     with PAIRS_FILE.group(path, handle, group_name) as group:
         if _NEXT not in group.attrs:
             raise InputError(path, f"sweep {group_name} is its log's last: it starts no pair")
-        labelled = "flow" in group
-        sweep1 = _read_sweep(path, handle, str(int(group.attrs[_NEXT])))
-        return FramePair(
-            log_id=str(handle.attrs["log_id"]),
-            sweep0=_sweep_of(group),
-            sweep1=sweep1,
-            ego1_SE3_ego0=group["ego_motion"][()],
-            ego1_SE3_ego0_av2=group["ego_motion_av2"][()],
-            labels=(PairLabels(group["flow"][()], group["flow_is_valid"][()], group["flow_category"][()], group["flow_instance_id"][()])
-                    if labelled and "labels" in parts else None),
-            av2_truth=(Av2Truth(group["flow_av2"][()], group["flow_is_dynamic_av2"][()])
-                       if labelled and "av2_truth" in parts else None),
-            challenge2024=_read_challenge(group["challenge2024"]) if labelled and "challenge2024" in parts else None,
-        )
-
-
-def _read_sweep(path: Path, handle: h5py.File, group_name: str) -> SweepRecord:
-    with PAIRS_FILE.group(path, handle, group_name) as group:
-        return _sweep_of(group)
+        sweep0, previous = _sweep_of(group), group.attrs.get(_PREVIOUS)
+        labels = challenge = truth = av2 = None
+        if "flow" in group:
+            wanted = set(parts)
+            if wanted & {"av2_truth", "challenge2024", "sweep_truth"}:
+                flow, valid, category, instance, moved_rows, moved_flow, dynamic = (group[name][()] for name in SweepTruth.DATASETS)
+                truth = SweepTruth(flow, valid, category, instance, group[_CHALLENGE]["ground_mask"][()], moved_rows, moved_flow, dynamic)
+                labels = truth.labels(sweep0) if "labels" in wanted else None
+                challenge = truth.challenge2024(sweep0) if "challenge2024" in wanted else None
+                av2 = truth.av2_truth(sweep0, group["ego_motion_av2"][()]) if "av2_truth" in wanted else None
+            elif "labels" in wanted:  # the 2024, av2 and export arrays stay unread
+                rows = sweep0.row_index
+                labels = PairLabels(*(group[name][()][rows] for name in SweepTruth.DATASETS[:4]))
+        motions = (group["ego_motion"][()], group["ego_motion_av2"][()])
+        next_name = str(int(group.attrs[_NEXT]))
+    with PAIRS_FILE.group(path, handle, next_name) as group:
+        sweep1 = _sweep_of(group)
+    pair = FramePair(
+        log_id=str(handle.attrs["log_id"]), sweep0=sweep0, sweep1=sweep1, ego1_SE3_ego0=motions[0], ego1_SE3_ego0_av2=motions[1],
+        labels=labels, av2_truth=av2, challenge2024=challenge,
+        sweep_truth=truth if "sweep_truth" in parts else None,
+    )
+    return pair, None if previous is None else int(previous)
 
 
 def _sweep_of(group: h5py.Group) -> SweepRecord:
-    return SweepRecord(**{name: int(group.attrs[name]) for name in _SWEEP_ATTRS}, points_m=group["points"][()],
-                       row_index=group["row_index"][()], city_SE3_ego=group["city_SE3_ego"][()])
+    return SweepRecord(int(group.name.rsplit("/", 1)[-1]), group["lidar"][()], group["ground_mask"][()], group["city_SE3_ego"][()],
+                       group["lidar_id"][()] if "lidar_id" in group else None,
+                       group["lidar_dt"][()] if "lidar_dt" in group else None)
+
+
+def read_sweep(path: Path, timestamp_ns: int, handle: h5py.File) -> tuple[SweepRecord, int | None]:
+    """One sweep of an open file, and the timestamp of the sweep before it (None at a chain's start)."""
+    with PAIRS_FILE.group(path, handle, str(timestamp_ns)) as group:
+        previous = group.attrs.get(_PREVIOUS)
+        return _sweep_of(group), None if previous is None else int(previous)
 
 
 def read_window(path: Path, group_name: str, num_frames: int, handle: h5py.File | None = None, *,
@@ -332,34 +449,32 @@ def read_window(path: Path, group_name: str, num_frames: int, handle: h5py.File 
     """The window of ``num_frames`` (≥ 2) ending at the pair at t0 = ``group_name``: sweeps k-(N-2) .. k, k+1,
     oldest first, each moved into the ego frame of t1 by the float64 composition of the poses
     (``inverse(city_SE3_ego(t1)) ∘ city_SE3_ego(frame)``). History before the log's first sweep repeats that
-    sweep (the authors' evaluation rule; training draws only windows inside the log: :func:`window_pairs`)."""
+    sweep (the authors' evaluation rule; training draws only windows inside the log: :func:`window_pairs`).
+    Each sweep's group is opened once."""
     if num_frames < 2:
         raise ValueError(f"a window has at least 2 frames, not {num_frames}")
     if handle is None:
         with open_pairs_file(path) as own:
             return read_window(path, group_name, num_frames, own, parts=parts)
-    pair = read_pair(path, group_name, handle, parts=parts)
+    pair, previous = _read_pair(path, handle, group_name, parts)
     history: list[tuple[SweepRecord, bool]] = []
-    current, repeat = pair.sweep0, False
+    current = pair.sweep0
     for _ in range(num_frames - 2):  # newest first, walking back through the links
-        with PAIRS_FILE.group(path, handle, str(current.timestamp_ns)) as group:
-            previous = group.attrs.get(_PREVIOUS)
-        if previous is not None and not repeat:
-            current = _read_sweep(path, handle, str(int(previous)))
+        if previous is not None:
+            current, previous = read_sweep(path, previous, handle)
+            history.append((current, False))
         else:
-            repeat = True
-        history.append((current, repeat))
+            history.append((current, True))
     ego1_SE3_city = SE3.from_matrix(pair.sweep1.city_SE3_ego).inverse()
     frames = []
-    for sweep, is_repeat in [*reversed(history), (pair.sweep0, False), (pair.sweep1, False)]:
+    for sweep, is_repeat in reversed(history):
         ego1_SE3_ego = ego1_SE3_city.compose(SE3.from_matrix(sweep.city_SE3_ego)).as_matrix()
         frames.append(WindowFrame(sweep, moved_points(ego1_SE3_ego, sweep.points_m), ego1_SE3_ego,
                                   (sweep.timestamp_ns - pair.sweep1.timestamp_ns) / 1e9, is_repeat))
+    for sweep, points in ((pair.sweep0, pair.pc0_ego1_m), (pair.sweep1, pair.pc1_ego1_m)):  # moved once, shared with the pair
+        ego1_SE3_ego = ego1_SE3_city.compose(SE3.from_matrix(sweep.city_SE3_ego)).as_matrix()
+        frames.append(WindowFrame(sweep, points, ego1_SE3_ego, (sweep.timestamp_ns - pair.sweep1.timestamp_ns) / 1e9, False))
     return FrameWindow(pair, tuple(frames))
-
-
-def _read_challenge(group: h5py.Group) -> Challenge2024Points:
-    return Challenge2024Points(*(group[name][()] for name in Challenge2024Points.DATASETS))
 
 
 def moved_points(ego1_SE3_ego0: NDArray[np.float64], points_ego0_m: NDArray[np.floating]) -> NDArray[np.float32]:

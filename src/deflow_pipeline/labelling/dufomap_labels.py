@@ -4,7 +4,7 @@ DUFOMap (the ``dufomap`` package) builds one map per log: every sweep is ray-cas
 origin in the world frame, all points included (ground too), cropped to ``min_range_m < ‖p‖ < max_range_m``
 from the sensor; voxels seen empty at any time are *void*. After its clustering pass, a point is dynamic when
 its voxel is void. The world frame is the log's first ego pose (city coordinates are kilometres; the map holds
-float32). The ray origin is AV2's ``up_lidar`` (``calibration/egovehicle_SE3_sensor.feather``): the two AV2
+float32). The ray origin is AV2's ``up_lidar`` (the store keeps its mounting from ``calibration/egovehicle_SE3_sensor.feather``): the two AV2
 units differ by 0.115 m in height and under 5 mm across, and a height offset does not change the labels,
 while the 1.35 m lever arm from the ego origin would (in turns).
 
@@ -19,13 +19,14 @@ from __future__ import annotations
 
 import os
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 from numpy.typing import NDArray
 
-from deflow_pipeline.contracts.av2log import AV2Log, ego_SE3_sensor
+from deflow_pipeline.contracts.pairs import SweepRecord
 from deflow_pipeline.errors import InputError
 from deflow_pipeline.geometry import SE3
 from deflow_pipeline.settings.pseudolabels import ClusterSettings, DufomapSettings
@@ -50,11 +51,6 @@ class LogLabelTiming:
     cluster_s: float
 
 
-def ray_origin(log_dir: Path) -> SE3:
-    """``ego_SE3_up_lidar``: where DUFOMap casts its rays from."""
-    return ego_SE3_sensor(log_dir, RAY_ORIGIN_SENSOR, "DUFOMap (it casts rays from the lidar)")
-
-
 def _dufomap_class() -> type:
     """DUFOMap's mapper, its native logging quiet. glog writes a log file per process into the temporary folder
     (``/tmp/dufomap_cpp.*.INFO.*``) and DUFOMap logs its settings at INFO for every map: glog reads these variables
@@ -67,49 +63,44 @@ def _dufomap_class() -> type:
 
 
 def label_log(
-    log: AV2Log, non_ground_rows: dict[int, NDArray[np.int32]], dufomap: DufomapSettings, cluster: ClusterSettings,
+    where: Path, sweeps: Sequence[SweepRecord], ego_SE3_sensor: SE3, dufomap: DufomapSettings, cluster: ClusterSettings,
     min_sweeps: int, threads: int = 1,
 ) -> tuple[list[SweepLabels], LogLabelTiming]:
-    """Pseudo-labels of every sweep in ``non_ground_rows`` (timestamp → the sweep's non-ground rows)."""
+    """Pseudo-labels of every sweep of a log (``sweeps`` in time order, as the store holds them: every finite point
+    goes into the map, the kept ones are labelled); ``ego_SE3_sensor``: the ray origin; ``where`` names the log."""
     Dufomap = _dufomap_class()
 
-    timestamps = sorted(int(t) for t in log.sweep_timestamps_ns)
-    if len(timestamps) < min_sweeps:
-        raise InputError(log.log_dir, f"has {len(timestamps)} sweep(s); a DUFOMap map needs at least min_sweeps = "
-                                      f"{min_sweeps} to tell moving from static")
-    ego_SE3_sensor = ray_origin(log.log_dir)
-    world_SE3_city = log.city_SE3_ego(timestamps[0]).inverse()
+    if len(sweeps) < min_sweeps:
+        raise InputError(where, f"has {len(sweeps)} sweep(s); a DUFOMap map needs at least min_sweeps = "
+                                f"{min_sweeps} to tell moving from static")
+    world_SE3_city = SE3.from_matrix(sweeps[0].city_SE3_ego).inverse()
     started = time.perf_counter()
     mapper = Dufomap(dufomap.resolution_m, dufomap.inflate_hits_m, dufomap.inflate_unknown_voxels, num_threads=threads)
     mapper.setCluster(dufomap.cluster_depth, dufomap.cluster_min_voxels, dufomap.cluster_max_distance_m)
-    sweeps, poses = {}, {}
-    for t in timestamps:
-        sweep = log.read_sweep(t)
-        world_SE3_sensor = world_SE3_city.compose(log.city_SE3_ego(t)).compose(ego_SE3_sensor)
-        points_sensor = ego_SE3_sensor.inverse().transform_points(sweep.xyz_ego_m.astype(np.float64))
+    prepared = []
+    for sweep in sweeps:
+        finite = sweep.finite_rows.row_index
+        world_SE3_sensor = world_SE3_city.compose(SE3.from_matrix(sweep.city_SE3_ego)).compose(ego_SE3_sensor)
+        points_sensor = ego_SE3_sensor.inverse().transform_points(sweep.lidar_m[finite].astype(np.float64))
         distance = np.linalg.norm(points_sensor, axis=1)
         integrated = (distance > dufomap.min_range_m) & (distance < dufomap.max_range_m)
         mapper.run(points_sensor[integrated], world_SE3_sensor.as_matrix(), cloud_transform=True)
-        sweeps[t], poses[t] = (sweep, points_sensor, integrated), world_SE3_sensor
+        prepared.append((sweep, finite, points_sensor, integrated, world_SE3_sensor))
     mapper.oncePropagateCluster(if_propagate=True, if_cluster=True)
-    void = {}
-    for t in non_ground_rows:
-        sweep, points_sensor, integrated = sweeps[t]
-        void[t] = (np.asarray(mapper.segment(points_sensor, poses[t].as_matrix(), cloud_transform=True)) > 0) & integrated
+    void = [(np.asarray(mapper.segment(points, pose.as_matrix(), cloud_transform=True)) > 0) & integrated
+            for _, _, points, integrated, pose in prepared]
     dufomap_s = time.perf_counter() - started
     started = time.perf_counter()
     labels = []
-    for t, rows in sorted(non_ground_rows.items()):
-        sweep = sweeps[t][0]
-        raw_rows = sweep.row_index  # finite rows; pairs' indices refer to file rows
+    for (sweep, finite, _, _, _), void_of_finite in zip(prepared, void):
+        rows = sweep.row_index  # the kept rows (non-ground): only they are labelled
+        position = np.searchsorted(finite, rows)
+        on = void_of_finite[position]
         dynamic = np.zeros(sweep.num_points_raw, dtype=np.uint8)
-        position = np.searchsorted(raw_rows, rows)
-        on = void[t][position]
         dynamic[rows[on]] = 1
         clusters = np.zeros(sweep.num_points_raw, dtype=np.int16)
-        moving_rows = rows[on]
-        clusters[moving_rows] = cluster_ids(sweep.xyz_ego_m[position[on]].astype(np.float64), cluster)
-        labels.append(SweepLabels(t, dynamic, clusters))
+        clusters[rows[on]] = cluster_ids(sweep.lidar_m[rows[on]].astype(np.float64), cluster)
+        labels.append(SweepLabels(sweep.timestamp_ns, dynamic, clusters))
     return labels, LogLabelTiming(dufomap_s, time.perf_counter() - started)
 
 
@@ -126,4 +117,4 @@ def cluster_ids(points_m: NDArray[np.float64], settings: ClusterSettings) -> NDA
     return (np.asarray(found) + 1).astype(np.int16)
 
 
-__all__ = ["ClusterSettings", "DufomapSettings", "LogLabelTiming", "SweepLabels", "cluster_ids", "label_log", "ray_origin"]
+__all__ = ["ClusterSettings", "DufomapSettings", "LogLabelTiming", "SweepLabels", "cluster_ids", "label_log"]

@@ -19,7 +19,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from deflow_pipeline.contracts.av2log import AV2Log, LidarSweep, NonFinitePolicy
-from deflow_pipeline.contracts.pairs import Av2Truth, Challenge2024Points, FramePair, PairLabels, SweepRecord
+from deflow_pipeline.contracts.pairs import FramePair, SweepRecord, SweepTruth, whole_sweep
 from deflow_pipeline.errors import PipelineError
 from deflow_pipeline.geometry import SE3, SweepRows
 from deflow_pipeline.labelling.av2_rigid import (
@@ -59,13 +59,32 @@ class PreparedSweep:
     def rows(self) -> SweepRows:
         return SweepRows(self.sweep.row_index, self.sweep.num_points_raw)
 
+    lidar_id: NDArray[np.uint8] | None  # (R,) every row: 1 for the upper lidar (laser < 32), else 2
+    lidar_dt_s: NDArray[np.float32] | None  # (R,) every row: offset_ns / 1e9
+
     @functools.cached_property
     def record(self) -> SweepRecord:
-        """What the store keeps of the sweep: its non-ground points (the file's float16 values), rows and pose;
-        made once, though two pairs hold the sweep."""
-        return SweepRecord(timestamp_ns=self.sweep.timestamp_ns, points_m=self.sweep.xyz_ego_m[self.keep].astype(np.float16),
-                           row_index=self.sweep.row_index[self.keep], city_SE3_ego=self.city_SE3_ego.as_matrix(),
-                           num_points_raw=self.sweep.num_points_raw, num_points_nonfinite=self.sweep.num_points_nonfinite)
+        """What the store keeps of the sweep: every row (the file's float16 values), av2's ground mask, the lidar
+        details and the pose; made once, though two pairs hold the sweep."""
+        sweep = self.sweep
+        return whole_sweep(sweep.timestamp_ns, sweep.num_points_raw, sweep.row_index, sweep.xyz_ego_m, ~self.keep,
+                           self.city_SE3_ego.as_matrix(), self.lidar_id, self.lidar_dt_s)
+
+    def truth(self, labels: FlowLabels, instance_id: NDArray[np.int16]) -> SweepTruth:
+        """Labels of the sweep's finite rows (every one, ground too) placed at their rows of the sweep file."""
+        rows, count = self.sweep.row_index, self.sweep.num_points_raw
+
+        def every_row(values: NDArray[Any], fill: Any = 0) -> NDArray[Any]:
+            full = np.full((count, *values.shape[1:]), fill, dtype=values.dtype)
+            full[rows] = values
+            return full
+
+        assert labels.track_index is not None and labels.flow_av2_m is not None
+        moved = np.flatnonzero(labels.track_index >= 0)
+        assert labels.is_dynamic_av2 is not None
+        return SweepTruth(every_row(labels.flow_residual_m), every_row(labels.is_valid, True), every_row(labels.category_index),
+                          every_row(instance_id), every_row(self.is_ground_2024, False), rows[moved].astype(np.int32),
+                          labels.flow_av2_m[moved].astype(np.float32), every_row(labels.is_dynamic_av2, False))
 
 
 @dataclass
@@ -97,8 +116,11 @@ def prepare_sweep(av2_log: AV2Log, timestamp_ns: int, config: PairRecipe) -> Pre
     is_ground = av2_log.is_ground(points_city_av2, config.ground_height_threshold_m)
     # The 2024 challenge's loader works in float64 (its own poses): so does its rule here.
     is_ground_2024 = av2_log.is_ground(city_SE3_ego.transform_points(sweep.xyz_ego_m), CHALLENGE_GROUND_THRESHOLD_M, cell="nearest")
-    return PreparedSweep(sweep=sweep, city_SE3_ego=city_SE3_ego, city_SE3_ego_av2=city_SE3_ego_av2,
-                          keep=~is_ground, is_ground_2024=is_ground_2024)
+    laser, offset_ns = sweep.laser_number, sweep.offset_ns  # None: a sweep file without them
+    return PreparedSweep(sweep=sweep, city_SE3_ego=city_SE3_ego, city_SE3_ego_av2=city_SE3_ego_av2, keep=~is_ground,
+                         is_ground_2024=is_ground_2024,
+                         lidar_id=None if laser is None else np.where(laser < 32, 1, 2).astype(np.uint8),
+                         lidar_dt_s=None if offset_ns is None else (offset_ns / 1e9).astype(np.float32))
 
 
 def iter_log_pairs(av2_log: AV2Log, config: PairRecipe, counters: dict[str, int] | None = None) -> Iterator[FramePair]:
@@ -117,33 +139,25 @@ def iter_log_pairs(av2_log: AV2Log, config: PairRecipe, counters: dict[str, int]
         # av2's float32 ego motion and rigid flow (its annotation files' convention), over the whole sweep as av2 does.
         ego1_SE3_ego0_av2 = ego1_SE3_ego0_float32(s0.city_SE3_ego_av2, s1.city_SE3_ego_av2)
         rigid_av2 = rigid_flow_float32(ego1_SE3_ego0_av2, s0.sweep.xyz_ego_m, s0.rows)
-        # The 2024 challenge also scores a few points av2's ground rule removes: labelled beside pc0.
-        extra = ~s0.keep & ~s0.is_ground_2024
-        labels, challenge = None, None
+        truth = None
         if av2_log.is_labelled:
             instances.see(av2_log.cuboids(t0).track_uuid)
             # Labelled over the whole sweep, as av2 does, so that its float32 arithmetic sees av2's own arrays.
             every = scene_flow_labels(s0.sweep.xyz_ego_m.astype(np.float64), av2_log.cuboids(t0), av2_log.cuboids(t1),
                                       ego1_SE3_ego0, config.cuboid_expansion_m, rigid_av2, s0.rows)
-            labels, extra_labels = every.rows(np.flatnonzero(s0.keep)), every.rows(np.flatnonzero(extra))
-            challenge = Challenge2024Points(
-                pc0_is_ground=s0.is_ground_2024[s0.keep],
-                extra_ego0_m=s0.sweep.xyz_ego_m[extra].astype(np.float16),
-                extra_index=s0.sweep.row_index[extra],
-                extra_flow_residual_m=extra_labels.flow_residual_m,
-                extra_flow_is_valid=extra_labels.is_valid,
-                extra_flow_category=extra_labels.category_index,
-            )
+            truth = s0.truth(every, instances.of(_tracks(every), every.tracks))
+        record0 = s0.record
         yield FramePair(
             log_id=av2_log.log_id,
-            sweep0=s0.record,
+            sweep0=record0,
             sweep1=s1.record,
             ego1_SE3_ego0=ego1_SE3_ego0.as_matrix(),
             ego1_SE3_ego0_av2=ego1_SE3_ego0_av2,
-            labels=(PairLabels(labels.flow_residual_m, labels.is_valid, labels.category_index, instances.of(_tracks(labels), labels.tracks))
-                    if labels else None),
-            av2_truth=_av2_truth(labels) if labels else None,
-            challenge2024=challenge,
+            # The pair's labels and 2024 point set are the reader's views of the sweep's labels: the same by construction.
+            labels=truth.labels(record0) if truth is not None else None,
+            av2_truth=truth.av2_truth(record0, ego1_SE3_ego0_av2) if truth is not None else None,
+            challenge2024=truth.challenge2024(record0) if truth is not None else None,
+            sweep_truth=truth,
         )
         previous = s1
 
@@ -152,12 +166,6 @@ def _tracks(labels: FlowLabels) -> NDArray[np.int32]:
     if labels.track_index is None:
         raise ValueError("labels made without tracks: scene_flow_labels always gives them")
     return labels.track_index
-
-
-def _av2_truth(labels: FlowLabels) -> Av2Truth:
-    if labels.flow_av2_m is None or labels.is_dynamic_av2 is None:
-        raise ValueError("labels made without av2's rigid flow: preprocessing always gives it")
-    return Av2Truth(labels.flow_av2_m.astype(np.float16), labels.is_dynamic_av2)
 
 
 __all__ = ["InstanceIds", "PairRecipe", "PreparedSweep", "iter_log_pairs", "prepare_sweep"]

@@ -25,12 +25,11 @@ import h5py
 import numpy as np
 from numpy.typing import NDArray
 
-from deflow_pipeline.contracts.av2log import LidarSweep
 from deflow_pipeline.contracts.logfile import storage_outside
-from deflow_pipeline.contracts.pairs import Av2Truth, Challenge2024Points, FramePair, PairLabels, SweepRecord
+from deflow_pipeline.contracts.pairs import FramePair, SweepRecord, SweepTruth, av2_rigid_flow_m, whole_sweep
 from deflow_pipeline.errors import InputError
-from deflow_pipeline.geometry import SE3, SweepRows
-from deflow_pipeline.labelling.av2_rigid import is_dynamic_float32, rigid_flow_float32
+from deflow_pipeline.geometry import SE3
+from deflow_pipeline.labelling.av2_rigid import is_dynamic_float32
 from deflow_pipeline.labelling.labels import DYNAMIC_THRESHOLD_M
 
 OsfPointsFrame = Literal["ego", "up_lidar"]
@@ -97,22 +96,6 @@ def iter_osf_pairs(path: Path, log_id: str, labelled: bool, counts: ImportCounts
             previous = (group, sweep)
 
 
-def read_osf_sweep(path: Path, timestamp_ns: int) -> LidarSweep:
-    """One sweep of their file as a raw sweep: its finite points (in the file's frame) and their rows."""
-    try:
-        handle = h5py.File(path, "r")
-    except OSError as error:
-        raise InputError(path, f"not a readable HDF5 file ({error})") from None
-    with handle:
-        if str(timestamp_ns) not in handle:
-            raise InputError(path, f"has no sweep {timestamp_ns}")
-        if (problem := storage_outside(handle, str(timestamp_ns))) is not None:
-            raise InputError(path, problem)
-        xyz = _array(path, handle[str(timestamp_ns)], "lidar")[:, :3].astype(np.float32)
-    finite = np.isfinite(xyz).all(axis=1)
-    return LidarSweep(timestamp_ns, xyz[finite], np.flatnonzero(finite).astype(np.int32), len(xyz), int((~finite).sum()))
-
-
 def _array(path: Path, group: h5py.Group, key: str) -> NDArray[Any]:
     if key not in group:
         raise InputError(path, f"sweep {group.name.lstrip('/')} has no {key!r}")
@@ -133,13 +116,14 @@ def _sweep(path: Path, group: h5py.Group, counts: ImportCounts, nonfinite: str) 
     if not finite.all() and nonfinite == "error":
         raise InputError(path, f"sweep {name}: {int((~finite).sum())} points with NaN/inf coordinates")
     counts.nonfinite_points_dropped += int((~finite).sum())
-    keep = finite & ~ground.reshape(-1).astype(bool)
-    points = xyz[keep]
-    as_half = points.astype(np.float16)  # an AV2 sweep's own values in the ego frame: float16 holds them exactly
-    stored = as_half if np.array_equal(as_half.astype(np.float32), points) else points
-    return SweepRecord(timestamp_ns=int(name), points_m=stored, row_index=np.flatnonzero(keep).astype(np.int32),
-                       city_SE3_ego=pose.astype(np.float64), num_points_raw=len(xyz),
-                       num_points_nonfinite=int((~finite).sum()))
+    rows = np.flatnonzero(finite)
+    details = {key: _array(path, group, key).reshape(-1) if key in group else None for key in ("lidar_id", "lidar_dt")}
+    for key, values in details.items():
+        if values is not None and len(values) != len(xyz):
+            raise InputError(path, f"sweep {name}: {key} has {len(values)} values for {len(xyz)} points")
+    lidar_id, lidar_dt = details["lidar_id"], details["lidar_dt"]
+    return whole_sweep(int(name), len(xyz), rows, xyz[rows], ground.reshape(-1).astype(bool)[rows], pose.astype(np.float64),
+                       None if lidar_id is None else lidar_id.astype(np.uint8), None if lidar_dt is None else lidar_dt.astype(np.float32))
 
 
 def _pair(path: Path, log_id: str, group0: h5py.Group, sweep0: SweepRecord, sweep1: SweepRecord, labelled: bool) -> FramePair:
@@ -155,25 +139,28 @@ def _pair(path: Path, log_id: str, group0: h5py.Group, sweep0: SweepRecord, swee
     missing = [key for key in _LABELS if key not in group0]
     if missing:
         raise InputError(path, f"sweep {name} of a labelled split has no {', '.join(missing)}")
-    rows = sweep0.row_index
-    flow_total = _array(path, group0, "flow").astype(np.float32)[rows]
-    valid = _array(path, group0, "flow_is_valid").reshape(-1).astype(bool)[rows]
-    category = _array(path, group0, "flow_category_indices").reshape(-1).astype(np.uint8)[rows]
-    instance = (_array(path, group0, "flow_instance_id").reshape(-1).astype(np.int16)[rows] if "flow_instance_id" in group0
-                else np.zeros(len(rows), np.int16))
-    points = sweep0.points_m.astype(np.float64)
-    residual = (flow_total.astype(np.float64) - (points @ motion[:3, :3].T + motion[:3, 3] - points)).astype(np.float32)
-    sweep_rows = SweepRows(rows, sweep0.num_points_raw)
-    rigid_av2 = rigid_flow_float32(motion_av2, sweep0.points_m.astype(np.float32), sweep_rows)
-    count = len(rows)
-    return FramePair(
-        log_id, sweep0, sweep1, motion, motion_av2,
-        labels=PairLabels(residual, valid, category, instance),
-        av2_truth=Av2Truth(flow_total.astype(np.float16), is_dynamic_float32(flow_total, rigid_av2, DYNAMIC_THRESHOLD_M, sweep_rows)),
-        challenge2024=Challenge2024Points(np.zeros(count, bool), np.zeros((0, 3), np.float16), np.zeros(0, np.int32),
-                                          np.zeros((0, 3), np.float32), np.zeros(0, bool), np.zeros(0, np.uint8)),
-    )
+    count, finite = sweep0.num_points_raw, sweep0.finite_rows
+    flow = _array(path, group0, "flow").astype(np.float32)
+    valid = _array(path, group0, "flow_is_valid").reshape(-1).astype(bool)
+    category = _array(path, group0, "flow_category_indices").reshape(-1).astype(np.uint8)
+    instance = (_array(path, group0, "flow_instance_id").reshape(-1).astype(np.int16) if "flow_instance_id" in group0
+                else np.zeros(count, np.int16))
+    if not (len(flow) == len(valid) == len(category) == len(instance) == count):
+        raise InputError(path, f"sweep {name}: flow, flow_is_valid, flow_category_indices, flow_instance_id have "
+                               f"{len(flow)}, {len(valid)}, {len(category)}, {len(instance)} rows for {count} points")
+    residual = np.zeros((count, 3), np.float32)
+    for rows in (sweep0.row_index, np.setdiff1d(finite.row_index, sweep0.row_index)):  # pc0's rows as pc0 alone
+        points = sweep0.lidar_m[rows].astype(np.float64)
+        residual[rows] = (flow[rows].astype(np.float64) - (points @ motion[:3, :3].T + motion[:3, 3] - points)).astype(np.float32)
+    rigid_av2 = av2_rigid_flow_m(sweep0, motion_av2)
+    moved = np.flatnonzero(sweep0.is_finite & np.any(flow != rigid_av2, axis=1)).astype(np.int32)
+    dynamic = np.zeros(count, bool)
+    dynamic[finite.row_index] = is_dynamic_float32(flow[finite.row_index], rigid_av2[finite.row_index], DYNAMIC_THRESHOLD_M, finite)
+    # Their ground mask is the 2024 point set's ground: its own rule and the extra points it keeps need the map.
+    truth = SweepTruth(residual, valid, category, instance, sweep0.ground_mask.copy(), moved, flow[moved], dynamic)
+    return FramePair(log_id, sweep0, sweep1, motion, motion_av2, labels=truth.labels(sweep0),
+                     av2_truth=truth.av2_truth(sweep0, motion_av2), challenge2024=truth.challenge2024(sweep0), sweep_truth=truth)
 
 
-__all__ = ["read_osf_sweep", "IMPORT_NOTE", "POINTS_FRAME_ATTR", "WRITER", "WRITER_ATTR", "ImportCounts", "OsfPointsFrame", "file_points_frame",
+__all__ = ["IMPORT_NOTE", "POINTS_FRAME_ATTR", "WRITER", "WRITER_ATTR", "ImportCounts", "OsfPointsFrame", "file_points_frame",
            "iter_osf_pairs"]

@@ -21,7 +21,9 @@ from typing import Literal
 #: functions, so that they equal av2's on any CPU (deflow_pipeline.labelling.av2_rigid).
 #: 5: one group per sweep, each stored once (its points, rows and pose ``city_SE3_ego``; towards its successor the
 #: ego motions and labels, and a per-point instance id), read as pairs and as N-frame windows.
-PAIRS_SCHEMA_VERSION = 5
+#: 6: each sweep whole (every row of its sweep file, with av2's ground mask and the lidar's id and time offset per
+#: point), its labels over every row, and the lidar's mounting: no later stage reads the raw logs.
+PAIRS_SCHEMA_VERSION = 6
 #: Predicted flow (infer; predictions.py).
 PREDICTIONS_SCHEMA_VERSION = 1
 #: SeFlow's pseudo-labels (pseudolabel; pseudolabels.py).

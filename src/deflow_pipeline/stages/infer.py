@@ -1,7 +1,7 @@
 """The infer stage: predicted flow for every pair of a preprocess artifact, and the AV2 submission archive.
 
 Items are logs, as in preprocess: ``data/<log_id>.h5`` holds each pair's residual flow for its kept points
-and (``full_flow``) AV2's full flow for every row of sweep file t0, read from the raw log; pairs of the
+and (``full_flow``) AV2's full flow for every row of sweep file t0, from the store's whole sweep; pairs of the
 official subset also get a submission file ``submission/<log_id>/<t0>.feather`` written by av2's own writer,
 and the evaluation mask ``masks/<log_id>/<t0>.feather`` in av2's mask format (``deflow_pipeline.submission``).
 When every log is done, ``submission.zip`` is packed and checked by av2's ``make_submission_archive``
@@ -26,10 +26,11 @@ import torch
 
 from deflow_pipeline.batches import PairDataset, collate_pairs
 from deflow_pipeline.config import canonical_json
+from deflow_pipeline.contracts.mask_archive import MaskArchive
 from deflow_pipeline.contracts.pairs import NO_PARTS, FramePair, pairs_by_log, read_index
 from deflow_pipeline.contracts.predictions import PairPrediction, write_log_predictions
 from deflow_pipeline.devices import select_device
-from deflow_pipeline.errors import ConfigError, InputError, PipelineError
+from deflow_pipeline.errors import ConfigError, PipelineError
 from deflow_pipeline.inference.predictor import Predictor, resolve_predictor
 from deflow_pipeline.kernel import ItemResult, ItemWork, RunOptions, Stage, StageRun, Target, run_stage
 from deflow_pipeline.metrics.official import evaluated_pairs
@@ -43,7 +44,6 @@ from deflow_pipeline.store import (
     Manifest,
     atomic_dir,
     atomic_path,
-    read_manifest_file,
     remove_temporaries,
     require_free_space,
 )
@@ -65,7 +65,7 @@ class InferPlan:
     config: InferConfig
     data: InputArtifact
     predictor: Predictor
-    official_masks: Path | None
+    official_masks: MaskArchive | None
     index: pd.DataFrame
     workspace: Workspace
 
@@ -112,7 +112,7 @@ class InferStage(Stage[InferConfig, InferPlan]):
         # What the references resolved to, by id: the same artifact gives the same file whatever it was named.
         InferRunConfig({**config.to_dict(), "data": data.id}, data.id, predictor.name, predictor.identity,
                        predictor.train_artifact.name if predictor.train_artifact else None).write_if_changed(artifact.path)
-        official_masks = Path(config.mask_file) if config.mask_file is not None else None
+        official_masks = MaskArchive(Path(config.mask_file)) if config.mask_file is not None else None
         plan = InferPlan(config, data, predictor, official_masks, index, workspace)
         return Target(artifact, tuple(sorted(plan.logs)), plan)
 
@@ -136,7 +136,7 @@ class InferStage(Stage[InferConfig, InferPlan]):
         run = _LogPredictor(
             plan=plan, predictor=predictor, device=device, dataset=dataset, positions=positions,
             batch_size=options.batch_size,
-            raw_split_dir=_raw_split_dir(plan.data_path, plan.workspace) if plan.config.full_flow else None,
+            full_flow=plan.config.full_flow,
             subset=plan.submitted,
             file_attrs={"artifact_id": target.artifact.id,
                         "data_artifact_id": plan.data.id, "predictor": predictor.name,
@@ -176,7 +176,7 @@ class _LogPredictor:
     dataset: PairDataset
     positions: dict[str, list[int]]
     batch_size: int
-    raw_split_dir: Path | None
+    full_flow: bool
     subset: set[tuple[str, int]]
     file_attrs: dict[str, Any]
     artifact_path: Path
@@ -227,7 +227,7 @@ class _LogPredictor:
                     raise PipelineError(f"{self.predictor.name}: NaN/inf flow (or beyond float16's 65504 m) for {bad} of "
                                         f"{len(pair_residual)} points of pair {pair.log_id}/{pair.sweep0.timestamp_ns}: nothing is "
                                         "written for this log (a diverged or damaged model)")
-                full = full_flow(pair, pair_residual, self.raw_split_dir) if self.raw_split_dir is not None else None
+                full = full_flow(pair, pair_residual) if self.full_flow else None
                 yield pair, PairPrediction(
                     timestamp_ns_0=pair.sweep0.timestamp_ns,
                     timestamp_ns_1=pair.sweep1.timestamp_ns,
@@ -236,15 +236,6 @@ class _LogPredictor:
                     num_points_raw_0=pair.sweep0.num_points_raw,
                     full_flow_m=full,
                 )
-
-
-def _raw_split_dir(data_path: Path, workspace: Workspace) -> Path:
-    """The raw split folder the preprocess artifact was made from (for the full flow of ground points)."""
-    manifest = read_manifest_file(data_path / "manifest.json")
-    dataset = manifest.inputs.get("dataset") or {}
-    if not dataset.get("name"):
-        raise InputError(data_path / "manifest.json", "does not name the dataset it was made from")
-    return workspace.dataset(dataset["name"]).split_dir(dataset["split"])
 
 
 def infer(config: InferConfig, workspace: Workspace | None = None, options: RunOptions = RunOptions()) -> StageRun:

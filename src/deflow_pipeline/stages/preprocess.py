@@ -22,6 +22,7 @@ from typing import Any
 from deflow_pipeline.config import canonical_json
 from deflow_pipeline.contracts.av2log import AV2Log
 from deflow_pipeline.contracts.pairs import (
+    EGO_SE3_UP_LIDAR_ATTR,
     INDEX_FILE,
     write_index,
     write_log_pairs,
@@ -109,9 +110,11 @@ class PreprocessStage(Stage[PreprocessConfig, PreprocessPlan]):
             inputs = [entry.log_dir]
         else:
             av2_log = AV2Log.open(entry.log_dir, plan.labelled)
-            # Measured on the AV2 excerpt: about 1 MiB of store per 0.97 MiB sweep file; ask for twice the raw size.
+            # The store holds each sweep whole, compressed (docs/hdf5-schema.md gives its size): twice the raw size is ample.
             raw_bytes = sum(av2_log.sweep_path(int(t)).stat().st_size for t in av2_log.sweep_timestamps_ns)
             attrs = {**plan.file_attrs, "log_id": entry.log_id, "city": av2_log.city, "points_frame": "ego"}
+            if (mounting := av2_log.ego_SE3_up_lidar()) is not None:  # what DUFOMap's rays and an up_lidar export need
+                attrs[EGO_SE3_UP_LIDAR_ATTR] = mounting.as_matrix()
             pairs = iter_log_pairs(av2_log, plan.config, counters)
             source = {"city": av2_log.city, "points_frame": "ego"}
             inputs = av2_log.input_files()

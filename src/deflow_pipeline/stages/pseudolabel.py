@@ -1,7 +1,7 @@
-"""The pseudolabel stage: SeFlow's self-supervision labels for every pair of a preprocess artifact, from raw logs.
+"""The pseudolabel stage: SeFlow's self-supervision labels for every pair of a preprocess artifact, from the store.
 
-Items are logs. A log's item reads its pairs (which points were kept, in which order) and its raw log (every
-sweep, the poses, the lidar's calibration), builds one DUFOMap map of the whole log, labels each kept point
+Items are logs. A log's item reads its sweeps from the store (each whole, its kept points, its pose, and the
+lidar's mounting), builds one DUFOMap map of the whole log, labels each kept point
 dynamic or static, clusters each sweep's dynamic points with HDBSCAN, and writes ``data/<log_id>.h5``
 (``deflow_pipeline.contracts.pseudolabels``), then its record. Labelled or not, the split's flow labels are never read.
 A log DUFOMap or HDBSCAN cannot handle fails alone, with its reason; re-running redoes only what is missing.
@@ -16,11 +16,10 @@ import numpy as np
 import pandas as pd
 
 from deflow_pipeline.config import canonical_json
-from deflow_pipeline.contracts.av2log import AV2Log
-from deflow_pipeline.contracts.pairs import NO_PARTS, iter_pairs, read_index
+from deflow_pipeline.contracts.pairs import EGO_SE3_UP_LIDAR_ATTR, open_pairs_file, read_index, read_sweep
 from deflow_pipeline.contracts.pseudolabels import PairPseudoLabels, write_log_pseudolabels
-from deflow_pipeline.datasets import LogEntry
 from deflow_pipeline.errors import ConfigError, InputError
+from deflow_pipeline.geometry import SE3
 from deflow_pipeline.kernel import ItemResult, RunOptions, Stage, StageRun, Target, run_stage
 from deflow_pipeline.labelling.dufomap_labels import label_log
 from deflow_pipeline.references import pseudolabel_artifact_spec, resolve_data
@@ -36,7 +35,6 @@ class PseudolabelPlan:
     config: PseudolabelConfig
     data: InputArtifact
     index: pd.DataFrame
-    logs: dict[str, LogEntry]  # the raw logs, by id
     file_attrs: dict[str, Any]
 
 
@@ -49,20 +47,11 @@ class PseudolabelStage(Stage[PseudolabelConfig, PseudolabelPlan]):
         _require_packages()
         data = resolve_data(config.data, workspace)
         index = read_index(data.path)
-        source = data.manifest.inputs.get("dataset") or {}
-        dataset, split = source.get("name"), source.get("split")
-        if not dataset or not split:
-            raise InputError(data.path, "its manifest names no dataset and split: the raw logs cannot be found")
-        logs = {entry.log_id: entry for entry in workspace.dataset(str(dataset)).list_logs(str(split))}
-        missing = sorted(set(index["log_id"]) - set(logs))
-        if missing:
-            raise InputError(data.path, f"holds log {missing[0]}, which dataset {dataset}/{split} no longer has: "
-                                        "the raw logs are needed for DUFOMap's map")
         artifact = workspace.store.open(pseudolabel_artifact_spec(config, workspace))
         attrs = {"artifact_id": artifact.id, "data_artifact": data.id,
                  "config": canonical_json(config.identity()), "code_version": canonical_json(code_version()),
                  "dufomap_version": package_version("dufomap"), "hdbscan_version": package_version("hdbscan")}
-        plan = PseudolabelPlan(config, data, index, logs, attrs)
+        plan = PseudolabelPlan(config, data, index, attrs)
         return Target(artifact, tuple(sorted(set(index["log_id"]))), plan)
 
     def run_item(self, target: Target[PseudolabelPlan], item: str) -> ItemResult:
@@ -70,15 +59,21 @@ class PseudolabelStage(Stage[PseudolabelConfig, PseudolabelPlan]):
         output = artifact.path / "data" / f"{item}.h5"
         remove_temporaries([output, artifact.item_record_path(item)])
         file = plan.data.path / str(plan.index.loc[plan.index["log_id"] == item, "file"].iloc[0])
-        pairs = [(pair.sweep0.timestamp_ns, pair.sweep1.timestamp_ns, pair.pc0_index, pair.pc1_index)
-                 for pair in iter_pairs(file, parts=NO_PARTS)]
-        non_ground = {t0: rows0 for t0, _, rows0, _ in pairs} | {t1: rows1 for _, t1, _, rows1 in pairs}
-        log = AV2Log.open(plan.logs[item].log_dir, False)
+        with open_pairs_file(file) as handle:
+            mounting = handle.attrs.get(EGO_SE3_UP_LIDAR_ATTR)
+            if mounting is None:
+                raise InputError(file, f"holds no lidar mounting ({EGO_SE3_UP_LIDAR_ATTR}: an import of the authors' files has "
+                                       "none): DUFOMap casts its rays from the lidar")
+            records = [read_sweep(file, int(name), handle)[0] for name in sorted(handle, key=int)]
         config = plan.config
-        sweeps, timing = label_log(log, non_ground, config.dufomap, config.clustering, config.min_sweeps, config.dufomap_threads)
+        sweeps, timing = label_log(file, records, SE3.from_matrix(np.asarray(mounting, dtype=np.float64)), config.dufomap,
+                                   config.clustering, config.min_sweeps, config.dufomap_threads)
         by_time = {labels.timestamp_ns: labels for labels in sweeps}
-        results = [PairPseudoLabels(t0, by_time[t0].dynamic[rows0], by_time[t0].cluster[rows0],
-                                    by_time[t1].dynamic[rows1], by_time[t1].cluster[rows1]) for t0, t1, rows0, rows1 in pairs]
+        rows = {record.timestamp_ns: record.row_index for record in records}
+        log_pairs = plan.index[plan.index["log_id"] == item]
+        results = [PairPseudoLabels(t0, by_time[t0].dynamic[rows[t0]], by_time[t0].cluster[rows[t0]],
+                                    by_time[t1].dynamic[rows[t1]], by_time[t1].cluster[rows[t1]])
+                   for t0, t1 in zip(log_pairs["timestamp_ns_0"].astype(int), log_pairs["timestamp_ns_1"].astype(int))]
         with atomic_path(output) as tmp:
             write_log_pseudolabels(tmp, {**plan.file_attrs, "log_id": item}, results)
         points = sum(len(r.pc0_dynamic) for r in results)
