@@ -19,7 +19,7 @@ from pathlib import Path
 import h5py
 
 from deflow_pipeline.contracts.logfile import COMPRESSIONS, dataset_options
-from deflow_pipeline.contracts.pairs import iter_pairs, read_pair, write_log_pairs
+from deflow_pipeline.contracts.pairs import KNOWN_PARTS, iter_pairs, read_pair, write_log_pairs
 from deflow_pipeline.stages.preprocess import PreprocessConfig, preprocess
 from deflow_pipeline.store import Store
 from deflow_pipeline.workspace import Workspace
@@ -30,7 +30,7 @@ REPO = Path(__file__).resolve().parents[1]
 def excerpt_pair(root: Path):  # type: ignore[no-untyped-def]
     run = preprocess(PreprocessConfig(dataset="av2-sample", split="val"), Workspace.at(Store(root / "store"), REPO / "data_manifest.yaml"))
     (path,) = sorted((run.artifact_path / "data").glob("*.h5"))
-    return next(iter_pairs(path))
+    return next(iter_pairs(path, parts=KNOWN_PARTS))  # every row's labels too: what the writer writes
 
 
 def measure(pair, compression: str, folder: Path, pairs: int, repeats: int) -> dict[str, float]:  # type: ignore[no-untyped-def]

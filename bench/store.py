@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import tempfile
 import time
 from pathlib import Path
@@ -123,9 +124,25 @@ def _store_size(root: Path, repeats: int = 20) -> dict[str, float]:
         for _ in range(repeats):
             read_window(path, str(window["group"]), 5, handle)
         window_ms = (time.perf_counter() - started) / repeats * 1e3
+    from deflow_pipeline.kernel import RunOptions
+    from deflow_pipeline.specs import EvalConfig
+    from deflow_pipeline.stages import eval as eval_stage
+    from deflow_pipeline.stages import evaluate
+
+    read: list[str] = []
+    original_read = eval_stage.read_pair
+    eval_stage.read_pair = lambda path, name, *a, **k: read.append(name) or original_read(path, name, *a, **k)  # type: ignore[assignment]
+    evaluate(EvalConfig(data="size/val", runs=[], bev_pairs=0), workspace, RunOptions(device="cpu"))  # its predictions first
+    shutil.rmtree(root / "store" / "eval")
+    read.clear()
+    started = time.perf_counter()
+    evaluate(EvalConfig(data="size/val", runs=[], bev_pairs=0), workspace, RunOptions(device="cpu"))
+    eval_s = time.perf_counter() - started
+    eval_stage.read_pair = original_read  # type: ignore[assignment]
     return {"store_bytes_per_pair": round(ours / len(index)), "authors_layout_bytes_per_pair": round(theirs / len(index)),
             "store_to_authors_bytes": round(ours / theirs, 3), "window5_groups_opened": len(opened),
-            "window5_read_ms": round(window_ms, 2)}
+            "window5_read_ms": round(window_ms, 2), "eval_pairs": len(index), "eval_pairs_read": len(read),
+            "eval_ego_motion_official_subset_s": round(eval_s, 2)}
 
 
 class _Counting:

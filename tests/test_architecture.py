@@ -120,3 +120,13 @@ def test_the_architecture_page_shows_the_registrys_graph() -> None:
 
     page = (REPO / "docs" / "architecture.md").read_text()
     assert f"```text\n{stage_graph()}\n```" in page, "docs/architecture.md: redraw the stage graph from stages.stage_graph()"
+
+
+def test_every_package_index_lists_its_modules() -> None:
+    """A package's ``__init__`` docstring is its index: every module of the package is named there, and nothing else."""
+    for init in sorted(PACKAGE.rglob("__init__.py")):
+        if init.parent == PACKAGE or init.parent.name == "stages":  # the package root and the stage registry say more
+            continue
+        listed = set(re.findall(r"\b([a-z_0-9]+)\.py\b", ast.get_docstring(ast.parse(init.read_text())) or ""))
+        modules = {path.stem for path in init.parent.glob("*.py") if path.name != "__init__.py"}
+        assert listed == modules, (init.parent.name, sorted(modules - listed), sorted(listed - modules))

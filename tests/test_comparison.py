@@ -6,7 +6,7 @@ import math
 
 import pytest
 
-from deflow_pipeline.evaluation.comparison import (
+from comparison import (  # bench/comparison.py (pytest puts bench/ on the path)
     SeedSummary,
     better_verdict,
     largest_swing,

@@ -10,6 +10,7 @@ import pytest
 import yaml
 from conftest import DatasetFactory, h5_content
 
+from deflow_pipeline.contracts.pairs import read_index
 from deflow_pipeline.kernel import RunOptions
 from deflow_pipeline.osf import export_osf
 from deflow_pipeline.references import resolve_data
@@ -69,3 +70,30 @@ def test_every_stage_after_preprocess_gives_the_same_files_with_the_raw_logs_mov
     assert len([name for name in beside if name.startswith("osf/")]) == 2 * 4  # a log file and three index files each
     for name in beside:
         assert away[name] == beside[name], name
+
+
+def test_readers_read_what_they_use(make_dataset: DatasetFactory, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """eval reads only the pairs it scores (the official subset: a fifth), a window of 5 opens 5 sweep groups (each
+    once), and a file's link check runs once per open, not per group read."""
+    from deflow_pipeline.contracts import logfile, pairs
+    from deflow_pipeline.stages import eval as eval_stage
+
+    manifest = make_dataset({"log-a": 11})  # 10 pairs: av2's every-5th rule scores 2
+    workspace = Workspace.at(Store(tmp_path / "store"), manifest)
+    data = preprocess(PreprocessConfig(dataset="synthetic", split="val"), workspace).artifact_path
+    read: list[str] = []
+    original_read = eval_stage.read_pair
+    monkeypatch.setattr(eval_stage, "read_pair", lambda path, name, *args, **kwargs: read.append(name) or original_read(path, name, *args, **kwargs))
+    evaluated = evaluate(EvalConfig(data="synthetic/val", bev_pairs=0), workspace, CPU)
+    assert evaluated.status == "complete" and evaluated.manifest.items["log-a"].details["evaluated_pairs"] == 2 == len(read)
+
+    opened: list[str] = []
+    checked: list[str] = []
+    original_group, original_check = pairs.PAIRS_FILE.group, logfile.storage_outside
+    monkeypatch.setattr(logfile, "storage_outside", lambda parent, name: checked.append(name) or original_check(parent, name))
+    path = data / "data" / "log-a.h5"
+    with pairs.open_pairs_file(path) as handle:
+        assert len(checked) == 11  # every sweep's group, once, at the open
+        monkeypatch.setattr(pairs.LogFileFormat, "group", lambda self, p, h, name: opened.append(name) or original_group(p, h, name))
+        window = pairs.read_window(path, str(read_index(data)["group"].iloc[6]), 5, handle)
+    assert len(opened) == 5 == len(set(opened)) == window.num_frames and len(checked) == 11

@@ -86,7 +86,7 @@ def log_groups(path: Path, points_frame: OsfPointsFrame, eval_masks: MaskArchive
         for name in sorted(handle, key=int):
             has_next = "next_timestamp_ns" in handle[name].attrs
             pair = read_pair(path, name, handle, parts={"sweep_truth"}) if has_next else None
-            sweep = pair.sweep0 if pair is not None else read_sweep(path, int(name), handle)[0]
+            sweep = pair.sweep0 if pair is not None else read_sweep(path, int(name), handle, details=True)[0]
             finite = sweep.finite_rows.row_index
             xyz = sweep.lidar_m[finite].astype(np.float32)
             group: dict[str, NDArray[Any]] = {

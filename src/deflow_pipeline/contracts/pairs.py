@@ -194,9 +194,15 @@ class SweepTruth:
         return full
 
     def av2_truth(self, sweep: SweepRecord, ego1_SE3_ego0_av2: NDArray[np.float32]) -> Av2Truth:
-        """av2's truth of the kept rows, as its annotation files hold it (float16 flow)."""
-        full = self.av2_full_flow_m(av2_rigid_flow_m(sweep, ego1_SE3_ego0_av2))
-        return Av2Truth(full[sweep.row_index].astype(np.float16), self.is_dynamic_av2[sweep.row_index])
+        """av2's truth of the kept rows, as its annotation files hold it (float16 flow). The rigid flow of the kept rows
+        alone: av2's arithmetic gives each row of the sweep's tensor a result of its own (labelling.av2_rigid)."""
+        from deflow_pipeline.labelling.av2_rigid import rigid_flow_float32  # torch and kornia: only readers of av2's truth
+
+        rows = sweep.row_index
+        full = rigid_flow_float32(ego1_SE3_ego0_av2, sweep.points_m.astype(np.float32), sweep.rows)
+        moved = np.isin(self.av2_moved_rows, rows, assume_unique=True)
+        full[np.searchsorted(rows, self.av2_moved_rows[moved])] = self.av2_moved_flow_m[moved]
+        return Av2Truth(full.astype(np.float16), self.is_dynamic_av2[rows])
 
 
 def av2_rigid_flow_m(sweep: SweepRecord, ego1_SE3_ego0_av2: NDArray[np.float32]) -> NDArray[np.float32]:
@@ -406,7 +412,7 @@ def _read_pair(path: Path, handle: h5py.File, group_name: str, parts: Collection
     with PAIRS_FILE.group(path, handle, group_name) as group:
         if _NEXT not in group.attrs:
             raise InputError(path, f"sweep {group_name} is its log's last: it starts no pair")
-        sweep0, previous = _sweep_of(group), group.attrs.get(_PREVIOUS)
+        sweep0, previous = _sweep_of(group, "sweep_truth" in parts), group.attrs.get(_PREVIOUS)
         labels = challenge = truth = av2 = None
         if "flow" in group:
             wanted = set(parts)
@@ -422,7 +428,7 @@ def _read_pair(path: Path, handle: h5py.File, group_name: str, parts: Collection
         motions = (group["ego_motion"][()], group["ego_motion_av2"][()])
         next_name = str(int(group.attrs[_NEXT]))
     with PAIRS_FILE.group(path, handle, next_name) as group:
-        sweep1 = _sweep_of(group)
+        sweep1 = _sweep_of(group, "sweep_truth" in parts)
     pair = FramePair(
         log_id=str(handle.attrs["log_id"]), sweep0=sweep0, sweep1=sweep1, ego1_SE3_ego0=motions[0], ego1_SE3_ego0_av2=motions[1],
         labels=labels, av2_truth=av2, challenge2024=challenge,
@@ -431,17 +437,19 @@ def _read_pair(path: Path, handle: h5py.File, group_name: str, parts: Collection
     return pair, None if previous is None else int(previous)
 
 
-def _sweep_of(group: h5py.Group) -> SweepRecord:
+def _sweep_of(group: h5py.Group, details: bool = False) -> SweepRecord:
+    """The sweep; its per-point lidar id and time offset only with ``details`` (an export's: no model reads them)."""
+    lidar_id, lidar_dt = ((group[name][()] if details and name in group else None) for name in ("lidar_id", "lidar_dt"))
     return SweepRecord(int(group.name.rsplit("/", 1)[-1]), group["lidar"][()], group["ground_mask"][()], group["city_SE3_ego"][()],
-                       group["lidar_id"][()] if "lidar_id" in group else None,
-                       group["lidar_dt"][()] if "lidar_dt" in group else None)
+                       lidar_id, lidar_dt)
 
 
-def read_sweep(path: Path, timestamp_ns: int, handle: h5py.File) -> tuple[SweepRecord, int | None]:
-    """One sweep of an open file, and the timestamp of the sweep before it (None at a chain's start)."""
+def read_sweep(path: Path, timestamp_ns: int, handle: h5py.File, details: bool = False) -> tuple[SweepRecord, int | None]:
+    """One sweep of an open file (``details``: with its lidar ids and time offsets), and the timestamp of the sweep
+    before it (None at a chain's start)."""
     with PAIRS_FILE.group(path, handle, str(timestamp_ns)) as group:
         previous = group.attrs.get(_PREVIOUS)
-        return _sweep_of(group), None if previous is None else int(previous)
+        return _sweep_of(group, details), None if previous is None else int(previous)
 
 
 def read_window(path: Path, group_name: str, num_frames: int, handle: h5py.File | None = None, *,

@@ -10,8 +10,11 @@
     minkunet.py   DeltaFlow's sparse U-Net
     deltaflow.py  DeltaFlow: per-frame voxel features, the Δ input, the U-Net, the point or GRU head
     registry.py   the network a model config builds
+    init.py       the authors' weight initialisation, one rule for every model
     losses.py     DeFlow, FastFlow3D, ZeroFlow and DeltaFlow losses
+    seflow_loss.py  SeFlow's self-supervised loss
     checkpoints.py  this project's checkpoint format, and import of the authors' checkpoints
+    lightning_checkpoint.py  an authors' Lightning checkpoint read with its config, no code run
 
 Importing this package loads nothing: ``model.config`` is read by every config and the command line without
 torch, the network modules load torch when imported.

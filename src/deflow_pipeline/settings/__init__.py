@@ -9,5 +9,5 @@ settings from here; nothing here imports them.
     pseudolabels.py  DUFOMap's and HDBSCAN's settings
     extras.py        the optional installs (tracking, seflow, viewer) and the settings that need them
     metric_names.py  the metrics' names (an enum): results, reports and configs spell them alike
-    (model/config.py holds the network's settings beside the network)
+    (the network's settings live beside the network, in the model package)
 """

@@ -23,7 +23,7 @@ from typing import Any
 
 import pandas as pd
 
-from deflow_pipeline.contracts.pairs import FramePair, iter_pairs, pairs_by_log, read_index
+from deflow_pipeline.contracts.pairs import FramePair, open_pairs_file, pairs_by_log, read_index, read_pair
 from deflow_pipeline.errors import ConfigError, InputError, PipelineError
 from deflow_pipeline.evaluation.report import PRESENTATION_FILE, presentation_matches, write_report
 from deflow_pipeline.evaluation.run_predictions import log_predictions
@@ -219,9 +219,9 @@ def _evaluate_log(log_id: str, pairs_path: Path, plan: EvalPlan, target: Target[
     tables: list[pd.DataFrame] = []
     with contextlib.ExitStack() as stack:
         readers = [stack.enter_context(log_predictions(run, log_id)) for run in plan.runs] if timestamps else []
-        for pair in iter_pairs(pairs_path):
-            if pair.sweep0.timestamp_ns not in timestamps:
-                continue
+        handle = stack.enter_context(open_pairs_file(pairs_path)) if timestamps else None
+        for t0 in sorted(timestamps):  # only the pairs scored: the official subset is a fifth of them
+            pair = read_pair(pairs_path, str(t0), handle)
             read_truth = functools.partial(_annotation_rows, plan.annotations, pair) if plan.annotations else None
             scoring = scoring_pair_of(pair, read_truth)
             for run, reader in zip(plan.runs, readers):
@@ -230,10 +230,6 @@ def _evaluate_log(log_id: str, pairs_path: Path, plan: EvalPlan, target: Target[
                 for table, kind in ((pd.DataFrame(scores.official), "official"), (scores.buckets, "bucketed"),
                                     (scores.distance, "distance")):
                     tables.append(table.assign(kind=kind, run=run.name, timestamp_ns=pair.sweep0.timestamp_ns))
-    found = {int(t) for table in tables for t in table["timestamp_ns"].unique()} if tables else set()
-    missing = sorted(timestamps - found)
-    if missing:
-        raise InputError(pairs_path, f"has no pair at t0 = {missing[0]} that the evaluation subset lists")
     frame = pd.concat(tables, ignore_index=True) if tables else pd.DataFrame({"kind": [], "run": [], "timestamp_ns": []})
     frame.columns = [str(getattr(column, "value", column)) for column in frame.columns]  # av2 names columns by enums
     with atomic_path(output) as tmp:

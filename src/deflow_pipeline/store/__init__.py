@@ -13,9 +13,12 @@ each is written by the process that did the item, so parallel workers and cluste
 file; ``manifest.json`` is a summary rebuilt from them under a lock. Every file is written under a
 temporary name and renamed into place when complete: a killed run leaves no file that looks finished.
 
-The package, one concern a module: ``files`` (atomic writes, JSON, hashes), ``records`` (the artifact's
-identity, item records and manifest), ``artifact`` (one artifact's lifecycle) and, here, the :class:`Store`
-(a folder of artifacts). Its names are importable from ``deflow_pipeline.store``.
+The package, one concern a module, its names importable from ``deflow_pipeline.store``:
+
+    files.py     atomic writes, JSON, hashes
+    records.py   the artifact's identity, item records and manifest
+    artifact.py  one artifact's lifecycle
+    (here)       the :class:`Store`, a folder of artifacts
 """
 
 from __future__ import annotations
