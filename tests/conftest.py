@@ -19,7 +19,11 @@ import h5py
 import numpy as np
 import pytest
 
+from deflow_pipeline.kernel import RunOptions as _RunOptions
+from deflow_pipeline.specs import PreprocessConfig as _PreprocessConfig
+from deflow_pipeline.store import Store
 from deflow_pipeline.synth.tiled import tile_log
+from deflow_pipeline.workspace import Workspace
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared"  # the local SLURM tools (and reference notes) beside a developer's clone; never needed
@@ -85,7 +89,7 @@ _TMP_FOLDER = pytest.StashKey[Path]()
 # The files that take longest (CI's --durations), first: with `--dist loadfile --no-loadscope-reorder` a worker takes
 # the next file in this order, so the longest start at once instead of ending the run alone on one worker.
 LONGEST_FIRST = ("test_slurm.py", "test_train.py", "test_bench.py", "test_recipe.py", "test_pseudolabel.py", "test_validation.py",
-                 "test_integrity.py")
+                 "test_changed_inputs.py", "test_disks_and_processes.py")
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
@@ -255,3 +259,72 @@ def lightning_state(layout: dict[str, tuple[int, ...]], seed: int = 0) -> dict[s
         else:
             state[f"model.{key}"] = torch.randn(shape, generator=generator) * 0.05
     return state
+
+
+# -- what the robustness tests share (test_verification, test_nonfinite, test_changed_inputs, ...) ---------------
+
+CONFIG = _PreprocessConfig(dataset="synthetic", split="val")
+CPU = _RunOptions(device="cpu")
+MINI = {"seed": 5, "logs": {"train": 2, "val": 1}, "sweeps_per_log": 4, "num_structures": 4,
+        "lidar": {"azimuth_steps": 180, "num_beams": 16}}  # fmt: skip
+TINY_TRAIN = {"train_data": "mini/train", "val_data": "mini/val", "epochs": 1, "effective_batch_size": 2,
+              "batch_size_per_device": 1, "checkpoint_every_steps": 1, "log_every_steps": 1,
+              "model": {"voxel_size_m": 3.2, "point_cloud_range_m": [-25.6, -25.6, -3.0, 25.6, 25.6, 3.0],
+                        "gru_iterations": 1}}  # fmt: skip
+
+
+def cli(*args: str | Path) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "deflow_pipeline", *map(str, args)], capture_output=True, text=True, cwd=REPO)
+
+
+def keep_time(path: Path, change: object) -> None:
+    """Apply ``change`` to a file and give it back its modification time: damage the cheap check cannot see."""
+    stat = path.stat()
+    change(path)  # type: ignore[operator]
+    os.utime(path, ns=(stat.st_atime_ns, stat.st_mtime_ns))
+
+
+def rewrite_flow_in_place(path: Path) -> None:
+    with h5py.File(path, "r+") as handle:  # same size: HDF5 rewrites the chunk where it is
+        group = handle[sorted(handle.keys(), key=int)[0]]
+        group["flow"][...] = group["flow"][()] + 1.0
+
+
+@pytest.fixture
+def pairs(make_dataset: DatasetFactory, tmp_path: Path) -> tuple[Workspace, Path]:
+    """Two AV2-format logs preprocessed: the workspace and the artifact."""
+    from deflow_pipeline.stages.preprocess import preprocess
+
+    workspace = Workspace.at(Store(tmp_path / "store"), make_dataset({"log-a": 3, "log-b": 3}))
+    run = preprocess(CONFIG, workspace)
+    assert run.status == "complete"
+    return workspace, run.artifact_path
+
+
+@pytest.fixture(scope="session")
+def mini(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A synthetic dataset, generated and preprocessed, and a pipeline file that trains a tiny model on it."""
+    import yaml
+
+    from deflow_pipeline.stages.preprocess import preprocess
+    from deflow_pipeline.stages.synth import synth
+
+    folder = tmp_path_factory.mktemp("mini")
+    (folder / "data_manifest.yaml").write_text(yaml.safe_dump({"schema_version": 1, "datasets": {"mini": {"kind": "synthetic", "generator": MINI}}}))
+    workspace = Workspace.at(Store(folder / "store"), folder / "data_manifest.yaml")
+    assert synth("mini", workspace).status == "complete"
+    for split in ("train", "val"):
+        assert preprocess(_PreprocessConfig(dataset="mini", split=split), workspace).status == "complete"
+    (folder / "pipeline.yaml").write_text(yaml.safe_dump({"train": TINY_TRAIN}))
+    return folder
+
+
+def mini_workspace(mini: Path, name: str, allow_incomplete: bool = False) -> Workspace:
+    """A store of its own that shares the mini data (by symlinks) but nothing trained."""
+    store = mini / name
+    if not store.exists():
+        (store / "preprocess").mkdir(parents=True)
+        for path in (mini / "store" / "preprocess").iterdir():
+            (store / "preprocess" / path.name).symlink_to(path)
+        (store / "synth").symlink_to(mini / "store" / "synth")
+    return Workspace.at(Store(store), mini / "data_manifest.yaml", allow_incomplete)

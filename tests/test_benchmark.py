@@ -9,9 +9,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
+from split_stats import split_stats  # bench/split_stats.py (pytest puts bench/ on the path)
 
 from deflow_pipeline.contracts.pairs import iter_pairs
-from split_stats import split_stats  # bench/split_stats.py (pytest puts bench/ on the path)
 from deflow_pipeline.pipeline import pipeline_steps
 from deflow_pipeline.specs import EvalConfig, TrainConfig
 from deflow_pipeline.stages.preprocess import PreprocessConfig, preprocess

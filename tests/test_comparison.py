@@ -5,7 +5,6 @@ from __future__ import annotations
 import math
 
 import pytest
-
 from comparison import (  # bench/comparison.py (pytest puts bench/ on the path)
     SeedSummary,
     better_verdict,

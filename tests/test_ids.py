@@ -1,4 +1,4 @@
-"""Artifact ids: one function per stage (``references.IDENTIFY``), pinned to the values they had, and found without
+"""Artifact ids: one resolution per stage (``references.RESOLVE``), pinned to the values they had, and found without
 torch: a checkpoint's header is read as torch reads it, without its tensors and without running code."""
 
 from __future__ import annotations
@@ -6,6 +6,7 @@ from __future__ import annotations
 import io
 import json
 import pickle
+import shutil
 import zipfile
 from pathlib import Path
 
@@ -17,7 +18,7 @@ from deflow_pipeline.contracts.checkpoint_header import read_checkpoint_header
 from deflow_pipeline.errors import InputError
 from deflow_pipeline.model.checkpoints import make_checkpoint, read_checkpoint, save_checkpoint
 from deflow_pipeline.model.deflow import ModelConfig, SceneFlowModel
-from deflow_pipeline.references import IDENTIFY, describe_predictor
+from deflow_pipeline.references import RESOLVE, describe_predictor
 from deflow_pipeline.specs import EvalConfig, InferConfig, PreprocessConfig, SynthRequest, TrainConfig
 from deflow_pipeline.stages import STAGES, artifact_spec
 from deflow_pipeline.store import Store
@@ -45,12 +46,35 @@ def test_the_excerpts_artifact_ids_are_pinned(excerpt_store: Path) -> None:
     assert made == PINNED["excerpt"], "an id moved: if that is meant, say why in docs/decisions.md and update tests/pinned_ids.json"
 
 
-def test_every_stage_has_one_id_function_the_registry_and_the_stages_ask() -> None:
-    assert {name: entry.identify for name, entry in STAGES.items()} == IDENTIFY
-    # No stage implementation computes an id of its own: each opens what the registry's function names.
-    for path in (REPO / "src" / "deflow_pipeline" / "stages").glob("*.py"):
-        source = path.read_text()
-        assert "_spec(config" not in source.replace("artifact_spec(config", ""), path.name
+def test_every_stage_has_one_resolution_the_registry_and_the_stages_ask() -> None:
+    assert {name: entry.resolve for name, entry in STAGES.items()} == RESOLVE
+    # No stage implementation resolves a reference or computes an id of its own: each opens what its request holds.
+    for name in STAGES:
+        source = (REPO / "src" / "deflow_pipeline" / "stages" / f"{name}.py").read_text()
+        assert f"return {RESOLVE[name].__name__}(config, workspace)" in source, name
+        for call in ("resolve_data(", "describe_predictor(", "resolve_checkpoint(", "_spec(config"):
+            assert call not in source, (name, call)
+
+
+def test_an_evaluation_resolves_its_references_once(excerpt_store: Path, checkpoint: Path, tmp_path: Path,
+                                                    monkeypatch: pytest.MonkeyPatch) -> None:
+    """One resolution per command: the checkpoint an eval names (and infers with first) is hashed once, the data's
+    records read once, with no cache to make repetition cheap."""
+    from deflow_pipeline import references
+    from deflow_pipeline.kernel import RunOptions
+    from deflow_pipeline.stages import evaluate
+
+    hashed: list[Path] = []
+    checked: list[Path] = []
+    original_hash, original_check = references.file_sha256, references.checked_input
+    monkeypatch.setattr(references, "file_sha256", lambda path: hashed.append(Path(path)) or original_hash(path))
+    monkeypatch.setattr(references, "checked_input", lambda path, *args: checked.append(Path(path)) or original_check(path, *args))
+    shutil.copytree(excerpt_store, tmp_path / "store")  # the shared store stays as it is
+    workspace = Workspace.at(Store(tmp_path / "store"), REPO / "data_manifest.yaml")
+    run = evaluate(EvalConfig(data="av2-sample/val", runs=[str(checkpoint)], subset="all", bev_pairs=0), workspace,
+                   RunOptions(device="cpu"))
+    assert run.status == "complete", run.failed
+    assert hashed.count(checkpoint) == 1 and len(checked) == 1, (hashed, checked)
 
 
 @pytest.fixture(scope="module")

@@ -29,7 +29,7 @@ from abc import ABC, abstractmethod
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, ClassVar, Generic, TypeVar
+from typing import TYPE_CHECKING, Any, ClassVar, Generic, TypeVar
 
 from joblib import Parallel, delayed
 
@@ -47,6 +47,9 @@ from deflow_pipeline.store import (
     remove_stale_temporaries,
 )
 from deflow_pipeline.workspace import Workspace
+
+if TYPE_CHECKING:  # the kernel runs any stage: which inputs a config names is the references' business
+    from deflow_pipeline.references import Request
 
 log = logging.getLogger(__name__)
 
@@ -141,12 +144,14 @@ class Stage(ABC, Generic[C, X]):
     #: What the progress bar counts (see :meth:`item_weight`).
     progress_unit: ClassVar[str] = "log"
 
-    def check_references(self, config: C, workspace: Workspace) -> None:
-        """Check what the config names before its inputs are made (eval: its data and every run, all at once)."""
+    @abstractmethod
+    def resolve(self, config: C, workspace: Workspace) -> Request:
+        """What ``config`` reads and makes, found once and torch-free (the stage's ``references.RESOLVE`` entry)."""
 
     @abstractmethod
-    def open(self, config: C, workspace: Workspace) -> Target[X]:
-        """Resolve what the items need, cheaply (no model on a device): also used to plan cluster jobs."""
+    def open(self, request: Request, workspace: Workspace) -> Target[X]:
+        """Open the artifact ``request`` names and what its items need, cheaply (no model on a device): also used to
+        plan cluster jobs."""
 
     def command_arguments(self, config: C, config_file: Path) -> list[str]:
         """The command-line arguments that make a job run ``config`` (written to ``config_file``)."""
@@ -184,19 +189,22 @@ class Stage(ABC, Generic[C, X]):
         return "", [], {}
 
 
-def open_target(stage: Stage[C, X], config: C, workspace: Workspace) -> Target[X]:
-    """Open the artifact ``config`` makes and list its items in its manifest (as a run would)."""
-    target = stage.open(config, workspace)
+def open_target(stage: Stage[C, X], config: C, workspace: Workspace, request: Request | None = None) -> Target[X]:
+    """Open the artifact ``config`` makes (``request``: its resolution, when the caller has it) and list its items in
+    its manifest (as a run would)."""
+    target = stage.open(request or stage.resolve(config, workspace), workspace)
     if target.records:
         with target.artifact.lock():
             target.artifact.update_manifest(target.items)
     return target
 
 
-def run_stage(stage: Stage[C, X], config: C, workspace: Workspace, options: RunOptions = RunOptions()) -> StageRun:
-    """Run this shard's items of ``stage`` that are not done yet (all of them with ``force``), then finalize."""
+def run_stage(stage: Stage[C, X], config: C, workspace: Workspace, options: RunOptions = RunOptions(),
+              request: Request | None = None) -> StageRun:
+    """Run this shard's items of ``stage`` that are not done yet (all of them with ``force``), then finalize;
+    ``request``: the config's resolution, when the caller has it."""
     started = time.perf_counter()
-    target = open_target(stage, config, workspace)
+    target = open_target(stage, config, workspace, request)
     artifact = target.artifact
     if target.records and os.access(artifact.path, os.W_OK):  # what killed runs left, also beside done items
         removed = remove_stale_temporaries(artifact.path)

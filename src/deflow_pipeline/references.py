@@ -18,18 +18,17 @@ Predictors (``--checkpoint``, ``runs``):
   section makes, so a pipeline file can name its own model before it is trained;
 - a path to a checkpoint file in this project's format (``import-checkpoint`` converts the authors').
 
-Here too, because resolving a pipeline-file reference needs one: each stage's id function (:data:`IDENTIFY`),
-the artifact a config makes, found without torch and without opening anything.
+Here too, because resolving a pipeline-file reference needs one: each stage's resolution (:data:`RESOLVE`), the
+artifact a config makes and the inputs it reads, found once, without torch and without opening a model.
 """
 
 from __future__ import annotations
 
 import contextvars
-import functools
 import json
 import re
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -38,7 +37,7 @@ from pydantic import ValidationError
 from deflow_pipeline.config import format_validation_error
 from deflow_pipeline.contracts.checkpoint_header import UP_LIDAR_IN_EGO_M, read_checkpoint_header
 from deflow_pipeline.contracts.mask_archive import check_mask_file
-from deflow_pipeline.errors import ConfigError, InputError
+from deflow_pipeline.errors import ConfigError, InputError, PipelineError
 from deflow_pipeline.model.config import DeltaFlowConfig, ModelConfig, parse_model_config
 from deflow_pipeline.settings.training import Subset
 from deflow_pipeline.specs import (
@@ -100,13 +99,8 @@ def checked_input(path: Path, workspace: Workspace, command: str) -> InputArtifa
                                f"Run `deflow-pipeline verify {artifact.id}`, then `{command}` to redo them")
     # The manifest sums up the item records, which are the truth: a manifest that says otherwise (edited by hand)
     # would enter every downstream id through its digest.
-    manifest_stat, records = (path / "manifest.json").stat(), path / "items"
-    key = (str(path), manifest_stat.st_mtime_ns, manifest_stat.st_size, records.stat().st_mtime_ns if records.is_dir() else -1)
-    if key not in workspace.records_match:
-        rebuilt = workspace.store.existing(path).update_manifest(list(manifest.items), write=False)
-        workspace.records_match[key] = ({item: state.to_json() for item, state in rebuilt.items.items()}
-                                        == {item: state.to_json() for item, state in manifest.items.items()})
-    if not workspace.records_match[key]:
+    rebuilt = workspace.store.existing(path).update_manifest(list(manifest.items), write=False)
+    if {item: state.to_json() for item, state in rebuilt.items.items()} != {item: state.to_json() for item, state in manifest.items.items()}:
         raise InputError(path / "manifest.json", "does not match the artifact's item records (edited by hand?): run "
                                                  f"`{command}`, which rebuilds it from them")
     return artifact
@@ -169,25 +163,45 @@ def resolve_pseudolabels(config: TrainConfig, train: InputArtifact, workspace: W
     return found
 
 
-# -- one id function per stage: the artifact a config makes, found without torch and without opening it ------------
+# -- one resolution per stage: what a config reads and makes, found once, without torch ----------------------------
 
 
-def synth_artifact_spec(config: SynthRequest, workspace: Workspace) -> ArtifactSpec:
+@dataclass(frozen=True)
+class Request:
+    """A stage's config resolved once: the artifact it makes (``spec``), the artifacts it reads (found and checked,
+    by role: ``data``, ``train``, ``val``, ``pseudolabels``), the predictors it names (described from their
+    checkpoints' headers) and, for eval, the requests of the predictions it makes first. A stage opens its artifact
+    from it (``kernel.Stage.open``); nothing resolves the same config again."""
+
+    config: Any
+    spec: ArtifactSpec
+    inputs: dict[str, InputArtifact] = field(default_factory=dict)
+    predictors: tuple[PredictorReference, ...] = ()
+    predictions: tuple[Request, ...] = ()
+
+    @property
+    def path(self) -> Path:
+        """Where the artifact is (or will be), relative to the store's root."""
+        return Path(self.spec.stage) / self.spec.artifact_id
+
+
+def resolve_synth(config: SynthRequest, workspace: Workspace) -> Request:
     """The synth artifact that holds a synthetic dataset's logs."""
-    return workspace.dataset(config.dataset, must_exist=False).synth_spec
+    return Request(config, workspace.dataset(config.dataset, must_exist=False).synth_spec)
 
 
-def preprocess_artifact_spec(config: PreprocessConfig, workspace: Workspace) -> ArtifactSpec:
+def resolve_preprocess(config: PreprocessConfig, workspace: Workspace) -> Request:
     """The preprocess artifact ``config`` makes of its dataset split."""
-    return preprocess_spec(config, workspace.dataset(config.dataset))
+    return Request(config, preprocess_spec(config, workspace.dataset(config.dataset)))
 
 
-def pseudolabel_artifact_spec(config: PseudolabelConfig, workspace: Workspace) -> ArtifactSpec:
+def resolve_pseudolabel(config: PseudolabelConfig, workspace: Workspace) -> Request:
     """The pseudolabel artifact ``config`` makes of its (complete) preprocess artifact."""
-    return pseudolabel_spec(config, resolve_data(config.data, workspace))
+    data = resolve_data(config.data, workspace)
+    return Request(config, pseudolabel_spec(config, data), {"data": data})
 
 
-def train_artifact_spec(config: TrainConfig, workspace: Workspace) -> ArtifactSpec:
+def resolve_train(config: TrainConfig, workspace: Workspace) -> Request:
     """The train artifact ``config`` makes (its data must be preprocessed already; a fine-tuning config's
     checkpoint must exist and fit its model: its SHA-256 is part of the id)."""
     train = resolve_data(config.train_data, workspace)
@@ -196,17 +210,27 @@ def train_artifact_spec(config: TrainConfig, workspace: Workspace) -> ArtifactSp
     config = config.model_copy(update={key: found.id for key, given, found in (("train_data", config.train_data, train),
                                                                                ("val_data", config.val_data, val))
                                        if found is not None and given != found.id and ID_PREFIX.fullmatch(str(given))})
-    init = init_checkpoint(config, workspace)
-    return train_spec(config, train, val, resolve_pseudolabels(config, train, workspace), init.identity["sha256"] if init else None)
+    if val is not None and data_points_frame(val) != data_points_frame(train):
+        raise ConfigError(f"val_data {config.val_data!r} holds points in the {data_points_frame(val)} frame, train_data "
+                          f"{config.train_data!r} in the {data_points_frame(train)} frame: validate on data of the training's frame")
+    init = init_checkpoint(config, train, workspace)
+    labels = resolve_pseudolabels(config, train, workspace)
+    inputs = {"train": train} | ({"val": val} if val is not None else {}) | ({"pseudolabels": labels} if labels is not None else {})
+    return Request(config, train_spec(config, train, val, labels, init.identity["sha256"] if init else None), inputs,
+                   (init,) if init is not None else ())
 
 
-def infer_artifact_spec(config: InferConfig, workspace: Workspace) -> ArtifactSpec:
-    """The predictions ``config`` makes: of one predictor (by what it is, not how it was named) on one artifact."""
+def resolve_infer(config: InferConfig, workspace: Workspace, data: InputArtifact | None = None,
+                  predictor: PredictorReference | None = None) -> Request:
+    """The predictions ``config`` makes: of one predictor (by what it is, not how it was named) on one artifact;
+    ``data`` and ``predictor``: already resolved (an evaluation's runs share its data)."""
     if config.mask_file is not None and not config.full_flow:
         raise ConfigError("infer: mask_file needs full_flow: true (the official masks cover ground points too)")
     masks = check_mask_file(Path(config.mask_file)) if config.mask_file is not None else None
-    return infer_spec(config, resolve_data(config.data, workspace), describe_predictor(config.checkpoint, workspace).identity,
-                      file_sha256(masks) if masks is not None else None)
+    data = data or resolve_data(config.data, workspace)
+    predictor = predictor or describe_predictor(config.checkpoint, workspace, data_points_frame(data))
+    spec = infer_spec(config, data, predictor.identity, file_sha256(masks) if masks is not None else None)
+    return Request(config, spec, {"data": data}, (predictor,))
 
 
 def evaluated_infer_config(data: str, run: str, config: EvalConfig) -> InferConfig:
@@ -216,38 +240,57 @@ def evaluated_infer_config(data: str, run: str, config: EvalConfig) -> InferConf
     return InferConfig(data=data, checkpoint=run, subset=subset)
 
 
-def eval_artifact_spec(config: EvalConfig, workspace: Workspace) -> ArtifactSpec:
-    """The evaluation ``config`` makes: of each run's predictions (infer's ids, in run order) and each submission."""
-    data = resolve_data(config.data, workspace)
-    predictions = [workspace.store.root / "infer" / infer_artifact_spec(evaluated_infer_config(data.id, run, config), workspace).artifact_id
-                   for run in config.all_runs]
-    return eval_spec(config, data, predictions)
+def resolve_eval(config: EvalConfig, workspace: Workspace) -> Request:
+    """The evaluation ``config`` makes, of each run's predictions and each submission. Every reference (the data,
+    each run) is resolved before any is refused: what is wrong is told at once, not one problem per try."""
+    problems: list[PipelineError] = []
+    data: InputArtifact | None = None
+    try:
+        data = resolve_data(config.data, workspace)
+    except PipelineError as error:
+        problems.append(error)
+    predictors = []
+    for reference in config.all_runs:
+        try:
+            predictors.append(describe_predictor(reference, workspace, data_points_frame(data) if data else "ego"))
+        except PipelineError as error:
+            problems.append(error)
+    if len(problems) == 1:
+        raise problems[0]
+    if problems:
+        raise ConfigError(f"eval: {len(problems)} problems:\n  " + "\n  ".join(str(problem) for problem in problems))
+    assert data is not None
+    predictions = tuple(resolve_infer(evaluated_infer_config(data.id, reference, config), workspace, data, predictor)
+                        for reference, predictor in zip(config.all_runs, predictors))
+    spec = eval_spec(config, data, [workspace.store.root / request.path for request in predictions])
+    return Request(config, spec, {"data": data}, tuple(predictors), predictions)
 
 
-#: Stage name -> its id function (the registry's ``identify``; every caller asks it, by stage name).
-IDENTIFY: dict[str, Callable[[Any, Workspace], ArtifactSpec]] = {
-    "synth": synth_artifact_spec, "preprocess": preprocess_artifact_spec, "pseudolabel": pseudolabel_artifact_spec,
-    "train": train_artifact_spec, "infer": infer_artifact_spec, "eval": eval_artifact_spec,
+#: Stage name -> its resolution (the registry's; every caller asks it, by stage name).
+RESOLVE: dict[str, Callable[[Any, Workspace], Request]] = {
+    "synth": resolve_synth, "preprocess": resolve_preprocess, "pseudolabel": resolve_pseudolabel,
+    "train": resolve_train, "infer": resolve_infer, "eval": resolve_eval,
 }
 
 
 def train_artifact_id(config: TrainConfig, workspace: Workspace) -> str:
-    """The id of the train artifact ``config`` makes (:func:`train_artifact_spec`)."""
-    return train_artifact_spec(config, workspace).artifact_id
+    """The id of the train artifact ``config`` makes (:func:`resolve_train`)."""
+    return resolve_train(config, workspace).spec.artifact_id
 
 
 FRAME_NAMES = {"ego": "ego frame", "up_lidar": "upper lidar's frame"}
 
 
-def init_checkpoint(config: TrainConfig, workspace: Workspace) -> PredictorReference | None:
-    """The checkpoint ``init_from`` names, checked to fit ``config.model`` and the frame training feeds it."""
+def init_checkpoint(config: TrainConfig, train: InputArtifact, workspace: Workspace) -> PredictorReference | None:
+    """The checkpoint ``init_from`` names, checked to fit ``config.model`` and the frame of ``train``, the data
+    training feeds it."""
     if config.init_from is None:
         return None
     init = describe_predictor(config.init_from, workspace)
     where = f"init_from {config.init_from!r}"
     if init.model_config is None:
         raise ConfigError(f"{where}: the ego-motion baseline has no weights; give a checkpoint")
-    data_frame = data_points_frame(resolve_data(config.train_data, workspace))
+    data_frame = data_points_frame(train)
     weights_frame = init.identity.get("points_frame", "ego")
     if weights_frame != data_frame:
         raise ConfigError(f"{where}: its weights expect points in the {FRAME_NAMES[weights_frame]}, and the training data "
@@ -362,26 +405,13 @@ def describe_predictor(reference: str, workspace: Workspace | None = None, data_
         model_config = parse_model_config(header.model_config)
     except ValidationError as error:
         raise InputError(found.path, format_validation_error(error, "model_config")) from None
-    sha256 = _checkpoint_sha256(found.path)
+    sha256 = file_sha256(found.path)
     if found.train_artifact is not None:
         _require_recorded_content(found.path, found.train_artifact, sha256)
     identity = {"kind": "checkpoint", "sha256": sha256, "model_config": header.model_config, "points_frame": header.points_frame}
     kind = model_config.label
     return PredictorReference(found.label if found.named else f"{kind}@{found.label}", identity, found.path, train_artifact,
                               model_config, points_offset_m(header.points_frame, data_frame))
-
-
-def _checkpoint_sha256(path: Path) -> str:
-    """A checkpoint's SHA-256, hashed once per command: an eval, a training's id and its plan each name the same
-    checkpoint (80 MB and more) several times. Keyed by the file's size and change time as well as its path: any
-    write, also one that restores the modification time, changes the change time."""
-    stat = path.stat()
-    return _sha256_of(path.resolve(), stat.st_size, stat.st_mtime_ns, stat.st_ctime_ns)
-
-
-@functools.lru_cache(maxsize=16)
-def _sha256_of(path: Path, size: int, mtime_ns: int, ctime_ns: int) -> str:
-    return file_sha256(path)
 
 
 def _require_recorded_content(path: Path, train_artifact: Path, sha256: str) -> None:
@@ -405,23 +435,8 @@ def run_name(train_artifact: Path) -> str | None:
 
 
 __all__ = [
-    "IDENTIFY",
-    "PIPELINE_REFERENCE",
-    "CheckpointReference",
-    "PredictorReference",
-    "describe_predictor",
-    "checked_input",
-    "eval_artifact_spec",
-    "evaluated_infer_config",
-    "find_preprocessed",
-    "infer_artifact_spec",
-    "init_checkpoint",
-    "preprocess_artifact_spec",
-    "pseudolabel_artifact_spec",
-    "resolve_checkpoint",
-    "run_name",
-    "resolve_data",
-    "synth_artifact_spec",
-    "train_artifact_id",
-    "train_artifact_spec",
-]
+    "PIPELINE_REFERENCE", "RESOLVE", "CheckpointReference", "PredictorReference", "Request", "checked_input",
+    "describe_predictor", "evaluated_infer_config", "find_preprocessed", "init_checkpoint", "resolve_checkpoint",
+    "resolve_data", "resolve_eval", "resolve_infer", "resolve_preprocess", "resolve_pseudolabel", "resolve_synth",
+    "resolve_train", "run_name", "train_artifact_id",
+]  # fmt: skip

@@ -226,7 +226,7 @@ def _dry_run(stage: Stage[Any, Any], config: StageConfig, slurm: SlurmConfig, wo
              after: Sequence[str]) -> Submission:
     """What ``submit`` would queue, its scripts in a temporary folder; the store is read, never written (an
     artifact the planning had to create, still empty, is removed again)."""
-    target = stage.open(config, workspace)
+    target = stage.open(stage.resolve(config, workspace), workspace)
     artifact = target.artifact
     fresh = not any(artifact.path.iterdir())
     try:

@@ -42,13 +42,6 @@ class Workspace:
         """Every declared dataset (synthetic roots resolved in this store), parsed on first use."""
         return load_datasets(self.data_manifest, self.store)
 
-    @functools.cached_property
-    def records_match(self) -> dict[tuple[str, int, int, int], bool]:
-        """Whether an input's manifest matched its item records, by the artifact folder and the stamps (modification
-        times, size) of its manifest and records folder: checked once per command, not once per reference to it
-        (an eval names its data from several places; the check reads every record)."""
-        return {}
-
     def dataset(self, name: str, must_exist: bool = True) -> Dataset:
         """One declared dataset (whose data exists, unless ``must_exist`` is False), or a one-line error."""
         return require_dataset(self.datasets, name, self.data_manifest, must_exist)

@@ -19,7 +19,7 @@ import torch
 
 from deflow_pipeline.model.checkpoints import load_model
 from deflow_pipeline.model.registry import FlowModel
-from deflow_pipeline.references import describe_predictor
+from deflow_pipeline.references import PredictorReference, describe_predictor
 from deflow_pipeline.specs import EGO_MOTION
 from deflow_pipeline.workspace import Workspace
 
@@ -68,7 +68,11 @@ def ego_motion_predictor() -> Predictor:
 def resolve_predictor(reference: str, workspace: Workspace | None = None, data_frame: str = "ego") -> Predictor:
     """The predictor a reference names (``references.describe_predictor``), its model loaded, for points in
     ``data_frame``."""
-    described = describe_predictor(reference, workspace, data_frame)
+    return load_predictor(describe_predictor(reference, workspace, data_frame))
+
+
+def load_predictor(described: PredictorReference) -> Predictor:
+    """The predictor a reference was described as (``references.describe_predictor``), its model loaded."""
     if described.checkpoint is None:
         return ego_motion_predictor()
     path = described.checkpoint
@@ -82,4 +86,4 @@ def _load_model_cached(path: Path, mtime_ns: int) -> tuple[FlowModel, dict[str, 
     return load_model(path)
 
 
-__all__ = ["EGO_MOTION", "Predictor", "ego_motion_predictor", "resolve_predictor"]
+__all__ = ["EGO_MOTION", "Predictor", "ego_motion_predictor", "load_predictor", "resolve_predictor"]

@@ -4,10 +4,11 @@ cluster submission all read this one registry, and :func:`run_with_inputs` is ho
 the inputs it makes on demand (eval's predictions), through the same registry, then the stage.
 
 Importing a stage's implementation loads what it needs (torch, av2); the registry imports it on first use
-(:func:`get_stage`). A stage's id is one function (``references.IDENTIFY``) that needs neither: a checkpoint's
-model settings, which infer's and eval's ids hash and a fine-tuning config is checked against, are read from
-its header without torch (``contracts.checkpoint_header``), so help, status, listings and every dry run start
-without the heavy libraries.
+(:func:`get_stage`). A stage's resolution is one function (``references.RESOLVE``) that needs neither, called once
+per run: the artifact a config makes, the inputs it reads and the predictors it names (a checkpoint's model
+settings, which infer's and eval's ids hash and a fine-tuning config is checked against, are read from its header
+without torch: ``contracts.checkpoint_header``), so help, status, listings and every dry run start without the
+heavy libraries.
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ from typing import Any
 from deflow_pipeline.config import StageConfig
 from deflow_pipeline.errors import PipelineError
 from deflow_pipeline.kernel import RunOptions, Stage, StageRun, run_stage
-from deflow_pipeline.references import IDENTIFY, PIPELINE_REFERENCE, evaluated_infer_config
+from deflow_pipeline.references import PIPELINE_REFERENCE, RESOLVE, Request, evaluated_infer_config
 from deflow_pipeline.settings.extras import Needs, require
 from deflow_pipeline.specs import (
     EvalConfig,
@@ -34,7 +35,7 @@ from deflow_pipeline.specs import (
 from deflow_pipeline.store import ID_PREFIX, ArtifactSpec
 from deflow_pipeline.workspace import Workspace
 
-Identify = Callable[[Any, Workspace], ArtifactSpec]
+Resolve = Callable[[Any, Workspace], Request]
 
 
 @dataclass(frozen=True)
@@ -59,7 +60,7 @@ class StageEntry:
     config_type: type[StageConfig]
     implementation: str  # "module:Class", imported on first use
     reads: tuple[str, ...]  # the stages whose artifacts its inputs are
-    identify: Identify  # the artifact a config makes (``references.IDENTIFY``: torch-free, nothing opened)
+    resolve: Resolve  # what a config reads and makes (``references.RESOLVE``: torch-free, no model loaded)
     inputs: Inputs  # the stage runs a config reads (``reads`` are their stages)
     key: Callable[[Any], str]  # names a step of this stage made from its pipeline-file section
     needs: Callable[[Any], tuple[Needs, ...]] = lambda config: ()  # the optional packages its settings need
@@ -132,17 +133,17 @@ def _eval_inputs(config: EvalConfig, workspace: Workspace) -> tuple[Upstream, ..
 
 #: In the order a pipeline runs them.
 STAGES: dict[str, StageEntry] = {entry.name: entry for entry in (
-    StageEntry("synth", SynthRequest, "deflow_pipeline.stages.synth:SynthStage", (), IDENTIFY["synth"],
+    StageEntry("synth", SynthRequest, "deflow_pipeline.stages.synth:SynthStage", (), RESOLVE["synth"],
                _synth_inputs, lambda config: f"synth {config.dataset}"),
     StageEntry("preprocess", PreprocessConfig, "deflow_pipeline.stages.preprocess:PreprocessStage", ("synth",),
-               IDENTIFY["preprocess"], _preprocess_inputs, _preprocess_key),
+               RESOLVE["preprocess"], _preprocess_inputs, _preprocess_key),
     StageEntry("pseudolabel", PseudolabelConfig, "deflow_pipeline.stages.pseudolabel:PseudolabelStage", ("preprocess",),
-               IDENTIFY["pseudolabel"], _pseudolabel_inputs, lambda config: "pseudolabel", _pseudolabel_needs),
+               RESOLVE["pseudolabel"], _pseudolabel_inputs, lambda config: "pseudolabel", _pseudolabel_needs),
     StageEntry("train", TrainConfig, "deflow_pipeline.stages.train:TrainStage", ("preprocess", "pseudolabel", "train"),
-               IDENTIFY["train"], _train_inputs, lambda config: "train", _train_needs),
-    StageEntry("infer", InferConfig, "deflow_pipeline.stages.infer:InferStage", ("preprocess", "train"), IDENTIFY["infer"],
+               RESOLVE["train"], _train_inputs, lambda config: "train", _train_needs),
+    StageEntry("infer", InferConfig, "deflow_pipeline.stages.infer:InferStage", ("preprocess", "train"), RESOLVE["infer"],
                _infer_inputs, lambda config: "infer"),
-    StageEntry("eval", EvalConfig, "deflow_pipeline.stages.eval:EvalStage", ("preprocess", "infer"), IDENTIFY["eval"],
+    StageEntry("eval", EvalConfig, "deflow_pipeline.stages.eval:EvalStage", ("preprocess", "infer"), RESOLVE["eval"],
                _eval_inputs, lambda config: "eval", _eval_needs),
 )}  # fmt: skip
 STAGE_NAMES = tuple(STAGES)
@@ -157,7 +158,7 @@ def get_stage(name: str) -> Stage[Any, Any]:
 
 def artifact_spec(name: str, config: StageConfig, workspace: Workspace) -> ArtifactSpec:
     """The artifact stage ``name`` makes from ``config``: what a dry run prints, what a pipeline chains on."""
-    return STAGES[name].identify(config, workspace)
+    return STAGES[name].resolve(config, workspace).spec
 
 
 def stage_graph() -> str:
@@ -175,8 +176,9 @@ def preflight(name: str, config: StageConfig, what: str | None = None) -> None:
 
 
 def run_with_inputs(name: str, config: StageConfig, workspace: Workspace, options: RunOptions) -> StageRun:
-    """Run stage ``name`` for ``config``, after the inputs it makes on demand (each through this function, with the
-    same shard and options but ``force``: forcing an evaluation redoes the evaluation, not the predictions).
+    """Run stage ``name`` for ``config``, after the inputs it makes on demand (eval's predictions, with the same shard
+    and options but ``force``: forcing an evaluation redoes the evaluation, not the predictions). The config is
+    resolved once, here (every reference checked before anything is made), and its resolution runs every step.
 
     An input that fails stops here, naming it: the stage would refuse it anyway, less clearly.
     """
@@ -184,16 +186,13 @@ def run_with_inputs(name: str, config: StageConfig, workspace: Workspace, option
     from deflow_pipeline.devices import check_device  # (torch: not imported before a stage runs)
 
     check_device(options.device)  # before any artifact is opened: a missing GPU leaves nothing half-made
-    stage = get_stage(name)
-    stage.check_references(config, workspace)
-    for upstream in STAGES[name].inputs(config, workspace):
-        if not upstream.on_demand:
-            continue
-        made = run_with_inputs(upstream.stage, upstream.config, workspace, replace(options, force=False))
+    request = STAGES[name].resolve(config, workspace)
+    for predictions in request.predictions:
+        made = run_stage(get_stage("infer"), predictions.config, workspace, replace(options, force=False), predictions)
         if made.failed or made.interrupted:
             problems = "; ".join(made.failed.values()) or "interrupted"
-            raise PipelineError(f"{made.artifact_path}: {upstream.key} for {name} is {made.status}: {problems}")
-    return run_stage(stage, config, workspace, options)
+            raise PipelineError(f"{made.artifact_path}: infer {predictions.config.checkpoint} for {name} is {made.status}: {problems}")
+    return run_stage(get_stage(name), config, workspace, options, request)
 
 
 def evaluate(config: EvalConfig, workspace: Workspace | None = None, options: RunOptions = RunOptions()) -> StageRun:

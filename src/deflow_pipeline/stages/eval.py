@@ -24,7 +24,7 @@ from typing import Any
 import pandas as pd
 
 from deflow_pipeline.contracts.pairs import FramePair, open_pairs_file, pairs_by_log, read_index, read_pair
-from deflow_pipeline.errors import ConfigError, InputError, PipelineError
+from deflow_pipeline.errors import InputError, PipelineError
 from deflow_pipeline.evaluation.report import PRESENTATION_FILE, presentation_matches, write_report
 from deflow_pipeline.evaluation.run_predictions import log_predictions
 from deflow_pipeline.evaluation.summary import (
@@ -39,15 +39,7 @@ from deflow_pipeline.evaluation.summary import (
 from deflow_pipeline.kernel import ItemResult, ItemWork, RunOptions, Stage, Target
 from deflow_pipeline.metrics.official import EvaluationPoints, GroundTruthRows, evaluated_pairs
 from deflow_pipeline.metrics.scoring import DISTANCE_STATS_BIN_M, scoring_pair_of, split_metrics
-from deflow_pipeline.references import (
-    data_points_frame,
-    describe_predictor,
-    eval_artifact_spec,
-    evaluated_infer_config,
-    infer_artifact_spec,
-    resolve_checkpoint,
-    resolve_data,
-)
+from deflow_pipeline.references import Request, resolve_eval
 from deflow_pipeline.settings.metric_names import MetricName
 from deflow_pipeline.specs import EVAL_SCHEMA_VERSION, EvalConfig
 from deflow_pipeline.store import ArtifactStatus, InputArtifact, ItemStatus, Manifest, atomic_path, remove_temporaries
@@ -81,53 +73,17 @@ class EvalStage(Stage[EvalConfig, EvalPlan]):
     name = "eval"
     config_type = EvalConfig
 
-    def check_references(self, config: EvalConfig, workspace: Workspace) -> None:
-        """Every reference of the config (data, runs) resolved, before its predictions are made: what is wrong
-        is told at once, not one problem per try."""
-        problems: list[PipelineError] = []
-        for check in [functools.partial(resolve_data, config.data, workspace)] + [
-                functools.partial(resolve_checkpoint, reference, workspace) for reference in config.runs]:
-            try:
-                check()
-            except PipelineError as error:
-                problems.append(error)
-        if len(problems) == 1:
-            raise problems[0]
-        if problems:
-            raise ConfigError(f"eval: {len(problems)} problems:\n  " + "\n  ".join(str(problem) for problem in problems))
+    def resolve(self, config: EvalConfig, workspace: Workspace) -> Request:
+        return resolve_eval(config, workspace)
 
-    def _data(self, config: EvalConfig, workspace: Workspace) -> tuple[InputArtifact, pd.DataFrame]:
-        self.check_references(config, workspace)
-        data = resolve_data(config.data, workspace)
+    def open(self, request: Request, workspace: Workspace) -> Target[EvalPlan]:
+        config: EvalConfig = request.config
+        data = request.inputs["data"]
         index = read_index(data.path)
         if not bool(index["labelled"].all()):
             raise InputError(data.path, "has no flow labels (an unlabelled split): nothing to evaluate against")
-        return data, index
-
-    def _runs(self, config: EvalConfig, data: InputArtifact, workspace: Workspace) -> list[EvaluatedRun]:
-        """Each run's infer artifact (identified, not opened nor predicted) and what its reference resolved to;
-        then each submission archive."""
-        runs: list[EvaluatedRun] = []
-        frame = data_points_frame(data)
-        for reference in config.all_runs:
-            predictor = describe_predictor(reference, workspace, frame)  # its checkpoint's header: no model is loaded
-            # The artifact the registry's infer input of this run makes (stages._eval_inputs): the pairs scored.
-            spec = infer_artifact_spec(evaluated_infer_config(data.id, reference, config), workspace)
-            path = workspace.store.root / spec.stage / spec.artifact_id
-            name = predictor.name
-            if name in {run.name for run in runs}:  # two runs named alike (one pipeline file, other settings)
-                name = f"{name} ({(predictor.train_artifact.name if predictor.train_artifact else spec.artifact_id)[:8]})"
-            best = predictor.checkpoint is not None and predictor.checkpoint.name == "best.pt"
-            runs.append(PredictedRun(name, reference, path, predictor.train_artifact, grid_xy_m=predictor.grid_xy_m, chosen_best=best))
-        for submission in config.submissions:
-            path = Path(submission).resolve()
-            runs.append(SubmittedRun(path.name, submission, path))
-        return runs
-
-    def open(self, config: EvalConfig, workspace: Workspace) -> Target[EvalPlan]:
-        data, index = self._data(config, workspace)
-        runs = self._runs(config, data, workspace)
-        artifact = workspace.store.open(eval_artifact_spec(config, workspace))
+        runs = _runs(request, workspace)
+        artifact = workspace.store.open(request.spec)
         annotations = AnnotationFiles(Path(config.annotations)) if config.annotations is not None else None
         evaluated = evaluated_pairs(pairs_by_log(index), config.subset) if annotations is None else _annotated_pairs(index, annotations, data)
         plan = EvalPlan(config, data, index, runs, evaluated, workspace, annotations)
@@ -179,6 +135,23 @@ class EvalStage(Stage[EvalConfig, EvalPlan]):
             )
         lines.append(f"report: {target.artifact.path / 'report.md'}")
         return "", lines, {"summary": summary, "runs": target.context.runs}
+
+
+def _runs(request: Request, workspace: Workspace) -> list[EvaluatedRun]:
+    """Each run's infer artifact (identified, not opened nor predicted) and what its reference resolved to; then each
+    submission archive."""
+    runs: list[EvaluatedRun] = []
+    for reference, predictor, predictions in zip(request.config.all_runs, request.predictors, request.predictions):
+        name = predictor.name
+        if name in {run.name for run in runs}:  # two runs named alike (one pipeline file, other settings)
+            name = f"{name} ({(predictor.train_artifact.name if predictor.train_artifact else predictions.spec.artifact_id)[:8]})"
+        best = predictor.checkpoint is not None and predictor.checkpoint.name == "best.pt"
+        runs.append(PredictedRun(name, reference, workspace.store.root / predictions.path, predictor.train_artifact,
+                                 grid_xy_m=predictor.grid_xy_m, chosen_best=best))
+    for submission in request.config.submissions:
+        path = Path(submission).resolve()
+        runs.append(SubmittedRun(path.name, submission, path))
+    return runs
 
 
 def _require_predictions(run: PredictedRun, logs: Sequence[str], workspace: Workspace) -> None:

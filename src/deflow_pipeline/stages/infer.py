@@ -31,10 +31,10 @@ from deflow_pipeline.contracts.pairs import NO_PARTS, FramePair, pairs_by_log, r
 from deflow_pipeline.contracts.predictions import PairPrediction, write_log_predictions
 from deflow_pipeline.devices import select_device
 from deflow_pipeline.errors import ConfigError, PipelineError
-from deflow_pipeline.inference.predictor import Predictor, resolve_predictor
+from deflow_pipeline.inference.predictor import Predictor, load_predictor
 from deflow_pipeline.kernel import ItemResult, ItemWork, RunOptions, Stage, StageRun, Target, run_stage
 from deflow_pipeline.metrics.official import evaluated_pairs
-from deflow_pipeline.references import data_points_frame, infer_artifact_spec, resolve_data
+from deflow_pipeline.references import Request, resolve_infer
 from deflow_pipeline.specs import InferConfig, InferRunConfig
 from deflow_pipeline.store import (
     FREE_SPACE_MARGIN_BYTES,
@@ -98,8 +98,12 @@ class InferStage(Stage[InferConfig, InferPlan]):
     config_type = InferConfig
     progress_unit = "pair"
 
-    def open(self, config: InferConfig, workspace: Workspace) -> Target[InferPlan]:
-        data = resolve_data(config.data, workspace)
+    def resolve(self, config: InferConfig, workspace: Workspace) -> Request:
+        return resolve_infer(config, workspace)
+
+    def open(self, request: Request, workspace: Workspace) -> Target[InferPlan]:
+        config: InferConfig = request.config
+        data = request.inputs["data"]
         index = read_index(data.path)
         if config.submission and config.mask_file is None and not config.own_masks and not bool(index["labelled"].all()):
             # A test split's submission packed against our masks would be refused by the board, or worse, scored
@@ -107,8 +111,8 @@ class InferStage(Stage[InferConfig, InferPlan]):
             raise ConfigError(f"infer on {config.data}: an unlabelled split's submission.zip is what a leaderboard takes, so it "
                               "needs the official mask archive (--mask-file <masks.zip from the challenge>); --own-masks packs it "
                               "against this project's masks instead, for a local check (the artifact records it)")
-        artifact = workspace.store.open(infer_artifact_spec(config, workspace))  # the mask file checked there
-        predictor = resolve_predictor(config.checkpoint, workspace, data_points_frame(data))
+        artifact = workspace.store.open(request.spec)  # the mask file checked by the resolution
+        predictor = load_predictor(request.predictors[0])
         # What the references resolved to, by id: the same artifact gives the same file whatever it was named.
         InferRunConfig({**config.to_dict(), "data": data.id}, data.id, predictor.name, predictor.identity,
                        predictor.train_artifact.name if predictor.train_artifact else None).write_if_changed(artifact.path)

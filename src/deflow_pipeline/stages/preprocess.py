@@ -32,7 +32,7 @@ from deflow_pipeline.errors import InputError
 from deflow_pipeline.kernel import ItemResult, RunOptions, Stage, StageRun, Target, run_stage
 from deflow_pipeline.labelling.frame_pairs import iter_log_pairs
 from deflow_pipeline.labelling.osf_pairs import IMPORT_NOTE, ImportCounts, file_points_frame, iter_osf_pairs
-from deflow_pipeline.references import preprocess_artifact_spec
+from deflow_pipeline.references import Request, resolve_preprocess
 from deflow_pipeline.specs import PreprocessConfig
 from deflow_pipeline.store import (
     FREE_SPACE_MARGIN_BYTES,
@@ -69,11 +69,15 @@ class PreprocessStage(Stage[PreprocessConfig, PreprocessPlan]):
     parallel = True
     finalize_incomplete = True  # the index of the done logs, whatever failed
 
-    def open(self, config: PreprocessConfig, workspace: Workspace) -> Target[PreprocessPlan]:
+    def resolve(self, config: PreprocessConfig, workspace: Workspace) -> Request:
+        return resolve_preprocess(config, workspace)
+
+    def open(self, request: Request, workspace: Workspace) -> Target[PreprocessPlan]:
+        config: PreprocessConfig = request.config
         dataset = workspace.dataset(config.dataset)
         logs = dataset.list_logs(config.split)
         labelled = dataset.is_labelled(config.split)
-        artifact = workspace.store.open(preprocess_artifact_spec(config, workspace))
+        artifact = workspace.store.open(request.spec)
         # A synthetic log is the store's own output: its stage redoes a log whose files changed (size or time).
         hint = (f"; a synthetic log: `deflow-pipeline synth --dataset {config.dataset}` restores it (after damage that "
                 "kept a file's size and time, run `deflow-pipeline verify` first)") if dataset.kind == "synthetic" else ""

@@ -22,7 +22,7 @@ from deflow_pipeline.errors import ConfigError, InputError
 from deflow_pipeline.geometry import SE3
 from deflow_pipeline.kernel import ItemResult, RunOptions, Stage, StageRun, Target, run_stage
 from deflow_pipeline.labelling.dufomap_labels import label_log
-from deflow_pipeline.references import pseudolabel_artifact_spec, resolve_data
+from deflow_pipeline.references import Request, resolve_pseudolabel
 from deflow_pipeline.settings.extras import installed
 from deflow_pipeline.specs import PseudolabelConfig
 from deflow_pipeline.store import InputArtifact, ItemStatus, Manifest, atomic_path, remove_temporaries
@@ -43,11 +43,15 @@ class PseudolabelStage(Stage[PseudolabelConfig, PseudolabelPlan]):
     config_type = PseudolabelConfig
     parallel = True
 
-    def open(self, config: PseudolabelConfig, workspace: Workspace) -> Target[PseudolabelPlan]:
+    def resolve(self, config: PseudolabelConfig, workspace: Workspace) -> Request:
+        return resolve_pseudolabel(config, workspace)
+
+    def open(self, request: Request, workspace: Workspace) -> Target[PseudolabelPlan]:
         _require_packages()
-        data = resolve_data(config.data, workspace)
+        config: PseudolabelConfig = request.config
+        data = request.inputs["data"]
         index = read_index(data.path)
-        artifact = workspace.store.open(pseudolabel_artifact_spec(config, workspace))
+        artifact = workspace.store.open(request.spec)
         attrs = {"artifact_id": artifact.id, "data_artifact": data.id,
                  "config": canonical_json(config.identity()), "code_version": canonical_json(code_version()),
                  "dufomap_version": package_version("dufomap"), "hdbscan_version": package_version("hdbscan")}

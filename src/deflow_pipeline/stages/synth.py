@@ -15,7 +15,7 @@ from typing import Any
 
 from deflow_pipeline.datasets import Dataset
 from deflow_pipeline.kernel import ItemResult, RunOptions, Stage, StageRun, Target, run_stage
-from deflow_pipeline.references import synth_artifact_spec
+from deflow_pipeline.references import Request, resolve_synth
 from deflow_pipeline.specs import SynthRequest
 from deflow_pipeline.store import Manifest, atomic_dir, remove_temporaries
 from deflow_pipeline.synth.config import SynthConfig
@@ -53,10 +53,13 @@ class SynthStage(Stage[SynthRequest, SynthPlan]):
     config_type = SynthRequest
     parallel = True
 
-    def open(self, config: SynthRequest, workspace: Workspace) -> Target[SynthPlan]:
-        dataset = workspace.dataset(config.dataset, must_exist=False)
+    def resolve(self, config: SynthRequest, workspace: Workspace) -> Request:
+        return resolve_synth(config, workspace)
+
+    def open(self, request: Request, workspace: Workspace) -> Target[SynthPlan]:
+        dataset = workspace.dataset(request.config.dataset, must_exist=False)
         jobs = planned_logs(dataset)
-        artifact = workspace.store.open(synth_artifact_spec(config, workspace))
+        artifact = workspace.store.open(request.spec)
         return Target(artifact, tuple(job.log_id for job in jobs), SynthPlan(dataset.require_generator(), {job.log_id: job for job in jobs}))
 
     def command_arguments(self, config: SynthRequest, config_file: Path) -> list[str]:

@@ -54,7 +54,7 @@ from deflow_pipeline.model.init import initialize_weights
 from deflow_pipeline.model.registry import FlowModel, build_model
 from deflow_pipeline.model.sparse import convert_sync_batchnorm
 from deflow_pipeline.progress import Progress
-from deflow_pipeline.references import data_points_frame, init_checkpoint, resolve_data, resolve_pseudolabels, train_artifact_spec
+from deflow_pipeline.references import Request, data_points_frame, resolve_train
 from deflow_pipeline.specs import RUN_CONFIG_FILE, TrainConfig, TrainRunConfig
 from deflow_pipeline.store import Artifact, ArtifactStatus, InputArtifact, ItemStatus, Manifest, stage_artifact
 from deflow_pipeline.training.augment import augment_batch
@@ -90,18 +90,17 @@ class TrainStage(Stage[TrainConfig, TrainPlan]):
     progress_unit = "model"
     distributed = True
 
-    def open(self, config: TrainConfig, workspace: Workspace) -> Target[TrainPlan]:
-        artifact = workspace.store.open(train_artifact_spec(config, workspace))  # the init checkpoint checked there
-        train = resolve_data(config.train_data, workspace)
-        val = resolve_data(config.val_data, workspace) if config.val_data else None
-        described = init_checkpoint(config, workspace)  # checked to fit the config's model
-        init = load_model(described.checkpoint)[0] if described is not None and described.checkpoint is not None else None
-        init_step = checkpoint_step(described.checkpoint) if described is not None and described.checkpoint is not None else 0
-        frame = data_points_frame(train)
-        if val is not None and data_points_frame(val) != frame:
-            raise ConfigError(f"val_data {config.val_data!r} holds points in the {data_points_frame(val)} frame, train_data "
-                              f"{config.train_data!r} in the {frame} frame: validate on data of the training's frame")
-        plan = TrainPlan(config, train, val, resolve_pseudolabels(config, train, workspace), init, frame, init_step)  # type: ignore[arg-type]
+    def resolve(self, config: TrainConfig, workspace: Workspace) -> Request:
+        return resolve_train(config, workspace)
+
+    def open(self, request: Request, workspace: Workspace) -> Target[TrainPlan]:
+        config: TrainConfig = request.config
+        artifact = workspace.store.open(request.spec)
+        train, val = request.inputs["train"], request.inputs.get("val")
+        checkpoint = request.predictors[0].checkpoint if request.predictors else None  # checked to fit the config's model
+        init = load_model(checkpoint)[0] if checkpoint is not None else None
+        init_step = checkpoint_step(checkpoint) if checkpoint is not None else 0
+        plan = TrainPlan(config, train, val, request.inputs.get("pseudolabels"), init, data_points_frame(train), init_step)  # type: ignore[arg-type]
         return Target(artifact, (ITEM,), plan, records=process_rank() == 0)
 
     @contextlib.contextmanager
