@@ -22,9 +22,6 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import pandas as pd  # noqa: E402
-
-from deflow_pipeline.contracts.metrics_log import read_metrics  # noqa: E402
-from deflow_pipeline.errors import ConfigError  # noqa: E402
 from comparison import (  # noqa: E402  (bench/comparison.py, beside this script)
     COMPONENTS,
     SeedSummary,
@@ -36,6 +33,9 @@ from comparison import (  # noqa: E402  (bench/comparison.py, beside this script
     worse_components,
 )
 from split_stats import SplitStats, split_stats  # noqa: E402  (bench/split_stats.py)
+
+from deflow_pipeline.contracts.metrics_log import read_metrics  # noqa: E402
+from deflow_pipeline.errors import ConfigError  # noqa: E402
 from deflow_pipeline.metrics.selection import best_validation  # noqa: E402
 from deflow_pipeline.model.config import DeltaFlowConfig  # noqa: E402
 from deflow_pipeline.references import resolve_data, train_artifact_id  # noqa: E402

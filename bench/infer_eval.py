@@ -23,6 +23,7 @@ from pathlib import Path
 
 import torch
 import yaml
+from tiled import tile_log  # bench/tiled.py, beside this script
 
 from deflow_pipeline.kernel import RunOptions
 from deflow_pipeline.model.checkpoints import make_checkpoint, save_checkpoint
@@ -32,7 +33,6 @@ from deflow_pipeline.stages.eval import EvalConfig
 from deflow_pipeline.stages.infer import InferConfig, infer
 from deflow_pipeline.stages.preprocess import PreprocessConfig, preprocess
 from deflow_pipeline.store import Store
-from deflow_pipeline.synth.tiled import tile_log
 from deflow_pipeline.workspace import Workspace
 
 REPO = Path(__file__).resolve().parents[1]

@@ -26,13 +26,13 @@ from pathlib import Path
 
 import pandas as pd
 import psutil
+from tiled import tile_log  # bench/tiled.py, beside this script
 from torch.utils.data import DataLoader
 
 from deflow_pipeline.batches import PairDataset, collate_pairs
 from deflow_pipeline.contracts.pairs import INDEX_FILE, read_index
 from deflow_pipeline.stages.preprocess import PreprocessConfig, preprocess
 from deflow_pipeline.store import Store
-from deflow_pipeline.synth.tiled import tile_log
 from deflow_pipeline.workspace import Workspace
 
 REPO = Path(__file__).resolve().parents[1]

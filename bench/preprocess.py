@@ -21,11 +21,12 @@ import tempfile
 import time
 from pathlib import Path
 
+from tiled import tile_log  # bench/tiled.py, beside this script
+
 from deflow_pipeline.datasets import Shard
 from deflow_pipeline.kernel import RunOptions
 from deflow_pipeline.stages.preprocess import PreprocessConfig, preprocess
 from deflow_pipeline.store import Store
-from deflow_pipeline.synth.tiled import tile_log
 from deflow_pipeline.workspace import Workspace
 
 REPO = Path(__file__).resolve().parents[1]

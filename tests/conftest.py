@@ -18,11 +18,11 @@ from typing import Any
 import h5py
 import numpy as np
 import pytest
+from tiled import tile_log  # bench/tiled.py (pytest puts bench/ on the path)
 
 from deflow_pipeline.kernel import RunOptions as _RunOptions
 from deflow_pipeline.specs import PreprocessConfig as _PreprocessConfig
 from deflow_pipeline.store import Store
-from deflow_pipeline.synth.tiled import tile_log
 from deflow_pipeline.workspace import Workspace
 
 REPO = Path(__file__).resolve().parents[1]

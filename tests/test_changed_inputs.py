@@ -28,6 +28,7 @@ from conftest import (
     keep_time,
     mini_workspace,
 )
+from tiled import materialize  # bench/tiled.py (pytest puts bench/ on the path)
 
 from deflow_pipeline.cli import main
 from deflow_pipeline.errors import ConfigError, InputError
@@ -40,7 +41,6 @@ from deflow_pipeline.stages.infer import infer
 from deflow_pipeline.stages.preprocess import preprocess
 from deflow_pipeline.stages.train import train
 from deflow_pipeline.store import Store, file_sha256
-from deflow_pipeline.synth.tiled import materialize
 from deflow_pipeline.workspace import Workspace
 
 # -- incomplete and changed inputs ----------------------------------------------------------------------

@@ -14,12 +14,12 @@ import pyarrow.feather as feather
 import pytest
 from click.testing import CliRunner
 from conftest import VAL_LOG, DatasetFactory
+from tiled import materialize  # bench/tiled.py (pytest puts bench/ on the path)
 
 from deflow_pipeline.cli import main
 from deflow_pipeline.contracts.pairs import iter_pairs
 from deflow_pipeline.stages.preprocess import PreprocessConfig, preprocess
 from deflow_pipeline.store import Store
-from deflow_pipeline.synth.tiled import materialize
 from deflow_pipeline.workspace import Workspace
 
 GOOD, BAD = "log-good", "log-bad"

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import pytest
 from conftest import DatasetFactory, h5_content
+from tiled import materialize  # bench/tiled.py (pytest puts bench/ on the path)
 
 from deflow_pipeline.contracts import av2log
 from deflow_pipeline.datasets import Shard
@@ -19,7 +20,6 @@ from deflow_pipeline.kernel import RunOptions
 from deflow_pipeline.stages.preprocess import PreprocessConfig, preprocess
 from deflow_pipeline.store import Store
 from deflow_pipeline.store.files import temporary_path
-from deflow_pipeline.synth.tiled import materialize
 from deflow_pipeline.workspace import Workspace
 
 CONFIG = PreprocessConfig(dataset="synthetic", split="val")

@@ -23,6 +23,7 @@ import pytest
 import torch
 import yaml
 from conftest import REPO, SHARED, VAL_LOG, wait_until, write_manifest
+from tiled import tile_log  # bench/tiled.py (pytest puts bench/ on the path)
 
 from deflow_pipeline.datasets import Shard
 from deflow_pipeline.kernel import RunOptions
@@ -34,7 +35,6 @@ from deflow_pipeline.stages.preprocess import PreprocessConfig, preprocess
 from deflow_pipeline.stages.synth import synth
 from deflow_pipeline.stages.train import TrainConfig, train
 from deflow_pipeline.store import Store
-from deflow_pipeline.synth.tiled import tile_log
 from deflow_pipeline.workspace import Workspace
 
 # What these tests start (dry runs that leave their scripts for the reader, torchrun's log folders) stays in each test's own folder.

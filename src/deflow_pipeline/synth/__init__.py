@@ -4,5 +4,4 @@
     lidar.py    a spinning two-unit lidar ray-cast against the terrain and the oriented boxes
     writer.py   one log on disk in the AV2 sensor layout (sweeps, poses, annotations, map, calibration)
     config.py   the generator's settings
-    tiled.py    logs tiled from the real AV2 excerpt's sweeps (tests and benchmarks at AV2's density)
 """
