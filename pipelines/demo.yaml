@@ -12,7 +12,7 @@ train:
     point_cloud_range_m: [-32.0, -32.0, -3.0, 32.0, 32.0, 3.0]
   loss: deflow
   learning_rate: 0.0004
-  # 144 steps of 2 pairs (288 pairs seen): a few minutes on a laptop, and CI runs it whole (docs/decisions.md, issue 41)
+  # 144 steps of 2 pairs (288 pairs seen): a few minutes on a laptop, and CI runs it whole (docs/decisions.md, Training)
   epochs: 2
   effective_batch_size: 2
   batch_size_per_device: 2

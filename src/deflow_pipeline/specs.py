@@ -74,10 +74,9 @@ class PreprocessConfig(StageConfig):
     cuboid_expansion_m: float = Field(BOUNDING_BOX_EXPANSION_M, ge=0, le=5)
     #: Points with NaN/inf coordinates: dropped and counted per sweep, or fail the log.
     nonfinite_points: Literal["drop", "error"] = "drop"
-    #: Blosc2 LZ4 (hdf5plugin): 5x faster to write and 3x faster to read than gzip level 1, for files 21% larger
-    #: (bench/codecs.py; docs/decisions.md).
+    #: Blosc2 LZ4 (hdf5plugin) by default: faster to write and read than gzip, for larger files (bench/codecs.py).
     compression: Compression = DEFAULT_COMPRESSION
-    #: gzip's level only: 1 writes about 20% faster than 4 for files about 4% larger (bench/preprocess.py).
+    #: gzip's level only: higher levels write slower for slightly smaller files (bench/codecs.py).
     compression_level: int = Field(1, ge=1, le=9)
 
 

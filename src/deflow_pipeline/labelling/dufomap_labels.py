@@ -109,7 +109,7 @@ def cluster_ids(points_m: NDArray[np.float64], settings: ClusterSettings) -> NDA
     if len(points_m) < settings.min_cluster_size:
         return np.zeros(len(points_m), dtype=np.int16)
     # The ``hdbscan`` package (scikit-learn-contrib, the reference's): scikit-learn 1.9.1's own HDBSCAN raised a
-    # TypeError inside its epsilon search on 6 of 12 synthetic logs (docs/decisions.md, issue 14).
+    # TypeError inside its epsilon search on some synthetic logs (docs/decisions.md, SeFlow).
     import hdbscan  # the optional 'seflow' extra
 
     found = hdbscan.HDBSCAN(min_cluster_size=settings.min_cluster_size, min_samples=settings.min_samples,

@@ -5,7 +5,7 @@ loading torch; the modules beside this one build the network from them."""
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Literal, cast
 
 from pydantic import Discriminator, Field, Tag, TypeAdapter, model_validator
 
@@ -151,7 +151,8 @@ def _model_name(value: Any) -> str:
 #: Any model's config, told apart by ``name`` (absent: DeFlow or FastFlow3D, as every config before DeltaFlow).
 AnyModelConfig = Annotated[Annotated[ModelConfig, Tag(f"{UNION_TAG_PREFIX}deflow")]
                            | Annotated[DeltaFlowConfig, Tag(f"{UNION_TAG_PREFIX}deltaflow")], Discriminator(_model_name)]
-_ANY_MODEL: TypeAdapter[ModelConfig | DeltaFlowConfig] = TypeAdapter(AnyModelConfig)
+# Through Any: mypy versions differ on whether an Annotated union is a type it may be given.
+_ANY_MODEL: TypeAdapter[ModelConfig | DeltaFlowConfig] = TypeAdapter(cast(Any, AnyModelConfig))
 
 
 def parse_model_config(value: Any) -> ModelConfig | DeltaFlowConfig:

@@ -32,8 +32,8 @@ PSEUDOLABELS_SCHEMA_VERSION = 1
 #: gzip and lzf come with h5py; the Blosc2 codecs (byte shuffle, then LZ4 or Zstd, one thread) need the
 #: ``hdf5plugin`` package, to write and to read. bench/codecs.py measures them side by side.
 Compression = Literal["gzip", "lzf", "none", "blosc2-lz4", "blosc2-zstd"]
-#: The one default of every per-log file (pairs, predictions, pseudo-labels): Blosc2 LZ4 writes a pair about 4x
-#: and reads it 2.5-3x faster than gzip level 1, for 21 % more disk (bench/codecs.py; docs/decisions.md).
+#: The one default of every per-log file (pairs, predictions, pseudo-labels): Blosc2 LZ4 writes and reads a pair
+#: several times faster than gzip, for somewhat more disk (bench/codecs.py prints the figures; docs/decisions.md).
 DEFAULT_COMPRESSION: Compression = "blosc2-lz4"
 
 

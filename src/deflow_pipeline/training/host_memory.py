@@ -1,11 +1,10 @@
 """Host memory of a training process: handing freed heap memory back to the system, and the peak so far.
 
 Every training step allocates and frees tensors of new sizes (ragged point sets), and glibc's allocator keeps
-freed space in its heaps for reuse; with sizes that never repeat, reuse fails and the heap keeps growing.
-Measured on the ``bench`` data (CPU, 1 m pillars, two pairs per micro-batch): a DeFlow run's resident memory
-grew for the whole run, to 8.5 GiB after 300 steps, with about 1 GiB live; two such runs and a third one
-exhausted a 24 GiB machine (the kernel killed one). ``malloc_trim(0)`` after each step returns the free pages:
-the same run peaked at 3.1 GiB (docs/decisions.md, issue 15). Elsewhere (not glibc) it does nothing.
+freed space in its heaps for reuse; with sizes that never repeat, reuse fails and the heap keeps growing for the
+whole run (three CPU trainings side by side exhausted a 24 GiB machine). ``malloc_trim(0)`` after each step
+returns the free pages (docs/decisions.md, Training; the benchmark's tables give each run's peak). Elsewhere (not
+glibc) it does nothing.
 """
 
 from __future__ import annotations
