@@ -4,7 +4,7 @@ Data: logs tiled from the real AV2 excerpt (99k-point sweeps, about 62k non-grou
 bench/preprocess.py. Models are untrained (speed does not depend on the weights) at the demo configuration
 (pipelines/demo.yaml: 1 m pillars, ±32 m) and the paper configuration (0.2 m, ±51.2 m, 512²).
 
-- infer pairs/s: the whole stage (read pairs, forward pass, full flow of every raw point from the raw sweep,
+- infer pairs/s: the whole stage (read pairs, forward pass, full flow of every raw point from the whole sweep,
   HDF5 writes, submission files, av2's submission check), and the forward pass alone;
 - eval pairs/s: the eval stage's per-log work on existing predictions (read, av2's metric functions, bucketed
   and distance sums, per-log tables) for the ego-motion baseline with and without one model; the summary,

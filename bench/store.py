@@ -86,7 +86,22 @@ def _hdf5_checks(store: Path, repeats: int = 20) -> dict[str, float]:
         for _ in range(repeats):
             assert storage_outside(handle, first) is None and storage_outside(handle, second) is None
         check_ms = (time.perf_counter() - started) / repeats / 2 * 1e3
-    return {"read_pair_ms": round(pair_ms, 2), "storage_check_ms_per_group": round(check_ms, 3)}
+    test = preprocess(PreprocessConfig(dataset="av2-sample", split="test"), Workspace.at(store, manifest))
+    (unlabelled,) = sorted((test.artifact_path / "data").glob("*.h5"))
+    return {"read_pair_ms": round(pair_ms, 2), "storage_check_ms_per_group": round(check_ms, 3),
+            # A sweep as the store holds it (the README's disk table scales these to AV2's splits): the excerpt's.
+            "excerpt_labelled_sweep_mib": round(_group_bytes(path, first) / 2**20, 3),
+            "excerpt_unlabelled_sweep_mib": round(_group_bytes(unlabelled, first) / 2**20, 3)}
+
+
+def _group_bytes(path: Path, group: str) -> int:
+    """The bytes a sweep's group takes in its file: its datasets' storage, subgroups included."""
+    import h5py
+
+    sizes: list[int] = []
+    with h5py.File(path, "r") as handle:
+        handle[group].visititems(lambda _, node: sizes.append(node.id.get_storage_size()) if isinstance(node, h5py.Dataset) else None)
+    return sum(sizes)
 
 
 def _store_size(root: Path, repeats: int = 20) -> dict[str, float]:
