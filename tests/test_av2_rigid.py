@@ -1,6 +1,6 @@
 """av2's float32 arithmetic, as this project computes it, equals av2's own code run on the same machine.
 
-Bit for bit by construction (``deflow_pipeline.labelling.av2_rigid``): the same kornia / av2 functions on tensors of the
+Bit for bit by construction (``deflow_pipeline.av2_rigid``): the same kornia / av2 functions on tensors of the
 shape, dtype and layout av2 builds. These tests hold that on any CPU by feeding the inputs every way a caller
 might hold them (C-ordered, Fortran-ordered, a strided view of the sweep's columns, a subset of rows placed
 back at their sweep rows) under 1 and 2 torch threads: an implementation that let the input's layout or size
@@ -20,15 +20,15 @@ from av2.torch.data_loaders.scene_flow import SceneFlowDataloader
 from conftest import DATA_ROOT, VAL_LOG
 from kornia.geometry.linalg import transform_points
 
-from deflow_pipeline.contracts.av2log import AV2Log
-from deflow_pipeline.geometry import SweepRows
-from deflow_pipeline.labelling.av2_rigid import (
+from deflow_pipeline.av2_rigid import (
     city_points_float32,
     city_SE3_ego_float32,
     ego1_SE3_ego0_float32,
     is_dynamic_float32,
     rigid_flow_float32,
 )
+from deflow_pipeline.contracts.av2log import AV2Log
+from deflow_pipeline.geometry import SweepRows
 from deflow_pipeline.labelling.labels import DYNAMIC_THRESHOLD_M
 
 

@@ -23,13 +23,13 @@ from av2.evaluation.scene_flow.make_mask_files import make_mask_files
 from conftest import DATA_ROOT, REPO, VAL_LOG
 
 import deflow_pipeline
+from deflow_pipeline.av2_rigid import rigid_flow_float32
 from deflow_pipeline.contracts.av2log import read_lidar_sweep
 from deflow_pipeline.contracts.pairs import iter_pairs, read_pair
 from deflow_pipeline.contracts.predictions import open_predictions_file, read_prediction
 from deflow_pipeline.errors import ConfigError, InputError
 from deflow_pipeline.evaluation.report import rerun_entity
 from deflow_pipeline.kernel import RunOptions
-from deflow_pipeline.labelling.av2_rigid import rigid_flow_float32
 from deflow_pipeline.metrics.official import evaluation_points
 from deflow_pipeline.model.checkpoints import make_checkpoint, save_checkpoint
 from deflow_pipeline.model.deflow import ModelConfig, SceneFlowModel
@@ -104,7 +104,7 @@ def test_our_ground_truth_equals_av2s_own_annotation_files(workspace: dict[str, 
         points = evaluation_points(pair.pc0_ego0_m, pair.ego1_SE3_ego0_av2, pair.pc0_rows)
         use = points.evaluated
         theirs = pd.read_feather(path)
-        # Bit for bit by construction (av2's and kornia's own functions on av2's arrays: deflow_pipeline.labelling.av2_rigid and
+        # Bit for bit by construction (av2's and kornia's own functions on av2's arrays: deflow_pipeline.av2_rigid and
         # labels), so on any CPU; validity and category are float64 decisions, equal away from cuboid faces.
         np.testing.assert_array_equal(pair.av2_truth.flow_m[use], theirs[["flow_tx_m", "flow_ty_m", "flow_tz_m"]].to_numpy(), err_msg=path.name)
         np.testing.assert_array_equal(pair.av2_truth.is_dynamic[use], theirs["is_dynamic"].to_numpy())

@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 from conftest import VAL_LOG, VAL_LOG_ID
 
+from deflow_pipeline.av2_rigid import rigid_flow_float32
 from deflow_pipeline.contracts.av2log import LIDAR_SUBDIR, AV2Log, read_lidar_sweep
 from deflow_pipeline.contracts.pairs import FramePair, iter_pairs, write_log_pairs
 from deflow_pipeline.geometry import SE3, SweepRows
-from deflow_pipeline.labelling.av2_rigid import rigid_flow_float32
 from deflow_pipeline.labelling.frame_pairs import iter_log_pairs
 from deflow_pipeline.specs import PreprocessConfig
 from deflow_pipeline.submission import full_flow

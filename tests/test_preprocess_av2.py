@@ -51,7 +51,7 @@ def test_matches_av2_flow_labels_and_ground(val_artifact: Path, av2_reference) -
     assert pair.sweep0.num_points_raw == len(raw0) == len(sweep0.lidar.as_tensor())
 
     # Ground decisions: the kept points are av2's non-ground points, bit for bit by construction (av2's float32
-    # city points from kornia, av2's height lookup and comparisons: deflow_pipeline.labelling.av2_rigid), threshold ties included.
+    # city points from kornia, av2's height lookup and comparisons: deflow_pipeline.av2_rigid), threshold ties included.
     for kept_index, raw, sweep in ((pair.pc0_index, raw0, sweep0), (pair.pc1_index, raw1, sweep1)):
         kept = np.zeros(len(raw), dtype=bool)
         kept[kept_index] = True

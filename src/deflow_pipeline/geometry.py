@@ -21,7 +21,7 @@ Float64 = NDArray[np.float64]
 class SweepRows:
     """Where some points sit in their sweep file: the row of each, and how many rows the file has.
 
-    av2 computes over whole sweeps; arithmetic that must round as av2's does (``deflow_pipeline.labelling.av2_rigid``)
+    av2 computes over whole sweeps; arithmetic that must round as av2's does (``deflow_pipeline.av2_rigid``)
     places a subset of points back at their rows first."""
 
     row_index: NDArray[np.integer]  # (K,) ascending rows of the sweep file

@@ -73,7 +73,7 @@ class PairLabels:
 @dataclass(frozen=True)
 class Av2Truth:
     """av2's ground truth of a pair's pc0, as its annotation files hold it (its float32 arithmetic:
-    :mod:`deflow_pipeline.labelling.av2_rigid`): what the official metrics are computed against."""
+    :mod:`deflow_pipeline.av2_rigid`): what the official metrics are computed against."""
 
     flow_m: NDArray[np.float16]  # (N0, 3) full flow, ego frame t0, metres per pair
     is_dynamic: NDArray[np.bool_]  # (N0,)
@@ -195,8 +195,8 @@ class SweepTruth:
 
     def av2_truth(self, sweep: SweepRecord, ego1_SE3_ego0_av2: NDArray[np.float32]) -> Av2Truth:
         """av2's truth of the kept rows, as its annotation files hold it (float16 flow). The rigid flow of the kept rows
-        alone: av2's arithmetic gives each row of the sweep's tensor a result of its own (labelling.av2_rigid)."""
-        from deflow_pipeline.labelling.av2_rigid import rigid_flow_float32  # torch and kornia: only readers of av2's truth
+        alone: av2's arithmetic gives each row of the sweep's tensor a result of its own (av2_rigid)."""
+        from deflow_pipeline.av2_rigid import rigid_flow_float32  # torch and kornia: only readers of av2's truth
 
         rows = sweep.row_index
         full = rigid_flow_float32(ego1_SE3_ego0_av2, sweep.points_m.astype(np.float32), sweep.rows)
@@ -207,8 +207,8 @@ class SweepTruth:
 
 def av2_rigid_flow_m(sweep: SweepRecord, ego1_SE3_ego0_av2: NDArray[np.float32]) -> NDArray[np.float32]:
     """(R, 3) av2's float32 rigid flow of every finite row of the sweep (0 at the others): the one place the store's
-    readers compute it, by av2's and kornia's own code over the sweep av2's loader builds (labelling.av2_rigid)."""
-    from deflow_pipeline.labelling.av2_rigid import rigid_flow_float32  # torch and kornia: only readers of av2's truth
+    readers compute it, by av2's and kornia's own code over the sweep av2's loader builds (av2_rigid)."""
+    from deflow_pipeline.av2_rigid import rigid_flow_float32  # torch and kornia: only readers of av2's truth
 
     finite = sweep.finite_rows
     rigid = np.zeros((sweep.num_points_raw, 3), dtype=np.float32)

@@ -18,16 +18,16 @@ from typing import Any, Protocol
 import numpy as np
 from numpy.typing import NDArray
 
-from deflow_pipeline.contracts.av2log import AV2Log, LidarSweep, NonFinitePolicy
-from deflow_pipeline.contracts.pairs import FramePair, SweepRecord, SweepTruth, whole_sweep
-from deflow_pipeline.errors import PipelineError
-from deflow_pipeline.geometry import SE3, SweepRows
-from deflow_pipeline.labelling.av2_rigid import (
+from deflow_pipeline.av2_rigid import (
     city_points_float32,
     city_SE3_ego_float32,
     ego1_SE3_ego0_float32,
     rigid_flow_float32,
 )
+from deflow_pipeline.contracts.av2log import AV2Log, LidarSweep, NonFinitePolicy
+from deflow_pipeline.contracts.pairs import FramePair, SweepRecord, SweepTruth, whole_sweep
+from deflow_pipeline.errors import PipelineError
+from deflow_pipeline.geometry import SE3, SweepRows
 from deflow_pipeline.labelling.labels import FlowLabels, scene_flow_labels
 from deflow_pipeline.settings.formats import CHALLENGE_GROUND_THRESHOLD_M
 

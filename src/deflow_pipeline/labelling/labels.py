@@ -11,7 +11,7 @@ position in the order and its last row's values (as av2 builds a dict). This is 
 ``av2.torch.structures.flow.Flow.from_sweep_pair``, computed in float64 and restricted to candidate points
 found with a k-d tree instead of testing every point against every box.
 
-Given av2's own float32 rigid flow (``deflow_pipeline.labelling.av2_rigid``), the labels also carry the full flow and
+Given av2's own float32 rigid flow (``deflow_pipeline.av2_rigid``), the labels also carry the full flow and
 ``is_dynamic`` in av2's arithmetic, as its annotation files hold them: the rigid flow for points in no cuboid,
 ``float32(position at t1) − float32(p)`` for points in one, and ``‖flow − rigid‖ ≥ 0.05`` in float32. Those are
 computed by av2's own code (its ``SE3`` composition and ``transform_point_cloud``, torch's vector norm) on the
@@ -30,9 +30,9 @@ from av2.geometry.se3 import SE3 as Av2SE3
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
+from deflow_pipeline.av2_rigid import SweepRows, is_dynamic_float32
 from deflow_pipeline.contracts.av2log import Cuboids
 from deflow_pipeline.geometry import SE3
-from deflow_pipeline.labelling.av2_rigid import SweepRows, is_dynamic_float32
 from deflow_pipeline.settings.formats import BOUNDING_BOX_EXPANSION_M
 
 #: av2's dynamic threshold on ``||flow - rigid flow||``: 0.05 m per 0.1 s pair, i.e. 0.5 m/s. The one

@@ -25,11 +25,11 @@ import h5py
 import numpy as np
 from numpy.typing import NDArray
 
+from deflow_pipeline.av2_rigid import is_dynamic_float32
 from deflow_pipeline.contracts.logfile import storage_outside
 from deflow_pipeline.contracts.pairs import FramePair, SweepRecord, SweepTruth, av2_rigid_flow_m, whole_sweep
 from deflow_pipeline.errors import InputError
 from deflow_pipeline.geometry import SE3
-from deflow_pipeline.labelling.av2_rigid import is_dynamic_float32
 from deflow_pipeline.labelling.labels import DYNAMIC_THRESHOLD_M
 
 OsfPointsFrame = Literal["ego", "up_lidar"]

@@ -8,7 +8,7 @@ re-implements a metric: only the selection of points and the conversion from our
 Three details make the numbers equal those of av2's evaluator on its own annotation files and our
 ``submission.zip``:
 
-- the ground truth is av2's: its float32 full flow and ``is_dynamic`` (``deflow_pipeline.labelling.av2_rigid``; stored
+- the ground truth is av2's: its float32 full flow and ``is_dynamic`` (``deflow_pipeline.av2_rigid``; stored
   at preprocess as ``flow_av2``), not our float64 labels, whose background flow differs by up to ~1 mm;
 - a prediction's full flow is av2's float32 rigid flow plus the predicted residual (:func:`submission_rows`),
   exactly what the submission files hold, so a background point predicted with zero residual scores 0;
@@ -29,8 +29,8 @@ from av2.evaluation.scene_flow.constants import FOREGROUND_BACKGROUND_BREAKDOWN
 from av2.evaluation.scene_flow.eval import compute_metrics, results_to_dict
 from numpy.typing import NDArray
 
+from deflow_pipeline.av2_rigid import rigid_flow_float32
 from deflow_pipeline.geometry import SweepRows
-from deflow_pipeline.labelling.av2_rigid import rigid_flow_float32
 from deflow_pipeline.labelling.labels import DYNAMIC_THRESHOLD_M
 from deflow_pipeline.settings.metric_names import MetricName
 from deflow_pipeline.settings.training import Subset
@@ -60,7 +60,7 @@ def evaluation_points(
     """av2's range tests and rigid flow for a pair's pc0, from the sweep file's own coordinates (ego frame t0).
 
     ``pc0_rows``: pc0's rows in sweep file t0 (``FramePair.pc0_rows``): the rigid flow is computed over the
-    sweep's rows as av2 computes it, so it rounds as av2's on any CPU (``deflow_pipeline.labelling.av2_rigid``).
+    sweep's rows as av2 computes it, so it rounds as av2's on any CPU (``deflow_pipeline.av2_rigid``).
     """
     points = np.asarray(pc0_ego0_m).astype(np.float64)
     xy = np.abs(points[:, :2])

@@ -18,7 +18,7 @@ from typing import Literal
 #: 4: pc0 is non-ground by av2's ground test in av2's own float32 arithmetic (it was float64: one point of the
 #: excerpt's 99,229 moved across the 0.3 m threshold), and the av2-convention arrays (flow_av2,
 #: flow_is_dynamic_av2, the rigid flow under them) are computed over the whole sweep by av2's and kornia's own
-#: functions, so that they equal av2's on any CPU (deflow_pipeline.labelling.av2_rigid).
+#: functions, so that they equal av2's on any CPU (deflow_pipeline.av2_rigid).
 #: 5: one group per sweep, each stored once (its points, rows and pose ``city_SE3_ego``; towards its successor the
 #: ego motions and labels, and a per-point instance id), read as pairs and as N-frame windows.
 #: 6: each sweep whole (every row of its sweep file, with av2's ground mask and the lidar's id and time offset per
