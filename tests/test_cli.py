@@ -135,7 +135,6 @@ def test_a_setting_whose_package_is_missing_fails_before_anything_is_written_or_
     monkeypatch.setattr(extras, "installed", lambda module: module not in {"wandb", "tensorboard", "rerun"})
     config = tmp_path / "cluster-like.yaml"
     config.write_text(yaml.safe_dump({"train": {"train_data": "demo/train", "tracking": {"tensorboard": True, "wandb": True}},
-                                      "eval": {"data": "demo/val", "rerun": True},
                                       "slurm": {stage: {"time": "01:00:00"} for stage in ("preprocess", "train", "infer", "eval")}}))
     store = tmp_path / "store"
     base = ["--store", str(store), "--data-manifest", str(REPO_MANIFEST)]
@@ -147,8 +146,6 @@ def test_a_setting_whose_package_is_missing_fails_before_anything_is_written_or_
         # every missing package at once, and the one command that installs them
         assert "tracking.tensorboard: true needs the tensorboard package" in result.output, command
         assert "tracking.wandb: true needs the wandb package" in result.output and "make extras EXTRAS=tracking" in result.output
-    eval_run = CliRunner().invoke(main, [*base, "eval", "--config", str(config)])
-    assert eval_run.exit_code == 2 and "rerun: true needs the rerun package (the 'viewer' extra)" in eval_run.output
     assert not [path for path in store.rglob("*") if path.is_dir() and path.name in {"train", "eval", "synth", "preprocess", "pipelines"}]
 
 

@@ -20,7 +20,7 @@ from deflow_pipeline.model.checkpoints import make_checkpoint, read_checkpoint, 
 from deflow_pipeline.model.deflow import ModelConfig, SceneFlowModel
 from deflow_pipeline.references import RESOLVE, describe_predictor
 from deflow_pipeline.specs import EvalConfig, InferConfig, PreprocessConfig, SynthRequest, TrainConfig
-from deflow_pipeline.stages import STAGES, artifact_spec
+from deflow_pipeline.stages import STAGES, artifact_spec, get_stage
 from deflow_pipeline.store import Store
 from deflow_pipeline.workspace import Workspace
 
@@ -50,8 +50,8 @@ def test_every_stage_has_one_resolution_the_registry_and_the_stages_ask() -> Non
     assert {name: entry.resolve for name, entry in STAGES.items()} == RESOLVE
     # No stage implementation resolves a reference or computes an id of its own: each opens what its request holds.
     for name in STAGES:
+        assert get_stage(name).resolve is RESOLVE[name], name  # the stage's resolution is the registry's function
         source = (REPO / "src" / "deflow_pipeline" / "stages" / f"{name}.py").read_text()
-        assert f"return {RESOLVE[name].__name__}(config, workspace)" in source, name
         for call in ("resolve_data(", "describe_predictor(", "resolve_checkpoint(", "_spec(config"):
             assert call not in source, (name, call)
 

@@ -28,7 +28,7 @@ from deflow_pipeline.contracts.av2log import read_lidar_sweep
 from deflow_pipeline.contracts.pairs import iter_pairs, read_pair
 from deflow_pipeline.contracts.predictions import open_predictions_file, read_prediction
 from deflow_pipeline.errors import ConfigError, InputError
-from deflow_pipeline.evaluation.report import rerun_entity
+from deflow_pipeline.evaluation.view import rerun_entity
 from deflow_pipeline.kernel import RunOptions
 from deflow_pipeline.metrics.official import evaluation_points
 from deflow_pipeline.model.checkpoints import make_checkpoint, save_checkpoint
@@ -317,22 +317,6 @@ def test_cli_infer_and_eval_errors_are_clear(workspace: dict[str, Path]) -> None
     assert "ego-motion" in ok.stdout and "report:" in ok.stdout
 
 
-def test_rerun_recording_holds_points_labels_and_predictions(workspace: dict[str, Path]) -> None:
-    pytest.importorskip("rerun", reason="rerun-sdk is the optional 'viewer' extra (`make test` installs it)")
-    config = EvalConfig(data="mini/val", runs=[str(workspace["checkpoint"])], rerun=True, rerun_pairs=1, bev_pairs=0, subset="all")
-    result = evaluate(config, Workspace.at(Store(workspace["store"]), workspace["manifest"]), CPU)  # type: ignore[arg-type]
-    content = (result.artifact_path / "recording.rrd").read_bytes()
-    report = (result.artifact_path / "report.md").read_text()
-    assert "A rerun recording of 1 pair(s) is `recording.rrd`" in report and f"rerun {result.artifact_path / 'recording.rrd'}" in report
-    more = evaluate(config.model_copy(update={"rerun_pairs": 3}), Workspace.at(Store(workspace["store"]), workspace["manifest"]), CPU)
-    assert more.artifact_id == result.artifact_id  # a presentation setting
-    assert (more.artifact_path / "recording.rrd").stat().st_size > 2 * len(content)  # three pairs, not one
-    assert content[:4] == b"RRF2"  # rerun's file magic
-    for entity in (b"pc0", b"pc1", b"flow/labels", b"flow/ego-motion", f"flow/{rerun_entity(result.details['runs'][1].name)}".encode()):
-        assert entity in content, entity
-    assert not list((result.artifact_path / "figures").glob("bev_*.png"))
-
-
 def test_view_writes_one_pairs_recording_with_every_runs_flow_and_says_how_to_open_it(workspace: dict[str, Path]) -> None:
     pytest.importorskip("rerun", reason="rerun-sdk is the optional 'viewer' extra (`make test` installs it)")
     from click.testing import CliRunner
@@ -347,8 +331,12 @@ def test_view_writes_one_pairs_recording_with_every_runs_flow_and_says_how_to_op
     path = result.artifact_path / "view" / "pair-2.rrd"
     assert f"open it with: rerun {path}" in shown.output and "1 pair(s)" in shown.output
     content = path.read_bytes()
-    for entity in (b"flow/labels", b"flow/ego-motion", f"flow/{rerun_entity(result.details['runs'][1].name)}".encode()):
+    assert content[:4] == b"RRF2"  # rerun's file magic
+    for entity in (b"pc0", b"pc1", b"flow/labels", b"flow/ego-motion", f"flow/{rerun_entity(result.details['runs'][1].name)}".encode()):
         assert entity in content, entity
+    spread = CliRunner().invoke(main, [*base, "--max-pairs", "3"])
+    assert spread.exit_code == 0 and "3 pair(s)" in spread.output
+    assert (result.artifact_path / "view" / "pairs-3.rrd").stat().st_size > 2 * len(content)  # three pairs, not one
     wrong = CliRunner().invoke(main, [*base, "--pair", "12"])
     assert wrong.exit_code == 2 and "has pairs 0 to 11" in wrong.output
 

@@ -1,23 +1,15 @@
 """av2's float32 arithmetic (ego motion, rigid flow, city points, ``is_dynamic``), by av2's and kornia's own code.
 
-av2 builds each city pose with ``SE3_from_frame`` (``av2/torch/structures/utils.py``), which casts the
-quaternion and the translation to float32, and composes ``ego1_SE3_ego0`` in float32 (kornia). Near a city
-translation of (5223.8, 2385.4, 69.1) m float32 resolves ~0.5 mm, so av2's ego motion differs from the exact
-(float64) one by up to ~1 mm; ``Flow.from_sweep_pair`` gives every point in no cuboid that rigid flow, and
-``make_annotation_files`` writes it. Training labels here stay float64; the evaluation's ground truth, the
-rigid part of a submission and the ground test of av2's masks use these functions.
+av2 casts each city pose to float32 (``SE3_from_frame``) and composes ``ego1_SE3_ego0`` in float32 (kornia), so
+its ego motion differs from the exact one by up to ~1 mm at city coordinates; its annotation files give every
+point in no cuboid that rigid flow. Training labels stay float64; the evaluation's ground truth, a submission's
+rigid part and av2's mask ground test use these functions.
 
-**Equal by construction, on any CPU.** kornia's ``transform_points`` is a batched float32 matrix product, and
-BLAS picks its kernel by processor (AVX2 or AVX-512, x86 or arm64), by memory layout (a transposed or strided
-operand takes another kernel) and by matrix size: the same points can round differently by one float32 ulp
-(7.6e-6 m at 50 m from the sensor) between two calls that look alike. So nothing here re-implements that
-product: every function calls kornia's (or av2's) own function on the tensor av2 itself builds, of the same
-shape, dtype and layout: the whole sweep, ``(1, N_raw, 3)`` float32, C-ordered, every point at its own row of
-the sweep file. A caller that holds only some rows (pc0, the non-ground points) passes :class:`SweepRows`;
-the other rows are filled with zeros, which cannot change a kept row's result (a matrix product's row depends
-on that row alone; BLAS kernels branch on shapes and layouts, never on values). The result then equals what
-av2's loader computes *on the same machine*; av2's own files made on another machine may differ by that ulp
-(tests compare against av2's code run here, which is what the claim is about).
+**Equal by construction, on any CPU.** BLAS picks a matrix product's kernel by processor, layout and size, so alike
+calls can differ by a float32 ulp. Nothing here re-implements the product: every function calls kornia's (or av2's)
+own function on the tensor av2 builds, the whole sweep as ``(1, N_raw, 3)`` float32, C-ordered, each point at its
+row of the sweep file. A caller holding some rows passes :class:`SweepRows`; the others are zeros, which cannot
+change a kept row's result (a product's row depends on that row alone, and kernels branch on shapes, never on values).
 """
 
 from __future__ import annotations

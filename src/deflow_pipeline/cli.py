@@ -22,7 +22,7 @@ from deflow_pipeline.config import nearest_key
 from deflow_pipeline.datasets import Shard
 from deflow_pipeline.errors import ConfigError, PipelineError
 from deflow_pipeline.kernel import EXIT_INTERRUPTED, RunOptions, describe, run_stage
-from deflow_pipeline.progress import DEFAULT_INTERVAL_S, ProgressMode, progress_mode
+from deflow_pipeline.progress import DEFAULT_INTERVAL_S, progress_mode
 from deflow_pipeline.settings.training import Subset
 from deflow_pipeline.slurm import SlurmConfig
 from deflow_pipeline.stages import STAGE_NAMES, STAGES, artifact_spec, get_stage, preflight, run_with_inputs
@@ -64,9 +64,15 @@ def _user_errors(command: Callable[..., Any]) -> Callable[..., Any]:
     return wrapper
 
 
-def _show_progress(choice: bool | None) -> ProgressMode:
-    """--no-progress: none; else a bar on a terminal, and a plain line every --progress-every seconds elsewhere."""
-    return progress_mode(choice)
+def _options(*options: Callable[[Any], Any]) -> Callable[[Callable[..., Any]], Callable[..., Any]]:
+    """Several click options as one decorator, in the order given."""
+
+    def decorate(command: Callable[..., Any]) -> Callable[..., Any]:
+        for option in reversed(options):
+            command = option(command)
+        return command
+
+    return decorate
 
 
 PROGRESS = click.option("--progress/--no-progress", default=None,
@@ -90,7 +96,7 @@ def _run_options(**fixed: Any) -> RunOptions:
     given = {field: parameters[name] for field, name in _RUN_OPTION_PARAMETERS.items() if name in parameters}
     if "shard" in given:
         given["shard"] = Shard.parse(given["shard"])
-    given["progress"] = _show_progress(given.get("progress"))
+    given["progress"] = progress_mode(given.get("progress"))  # a bar on a terminal, else a line every --progress-every s
     return RunOptions(**{**given, **fixed})
 
 
@@ -130,19 +136,10 @@ def _config_options(*examples: str) -> Callable[[Callable[..., Any]], Callable[.
     """--set and --dry-run, for every stage that reads a config; ``examples``: keys of that stage's config (a
     test holds every example of every --help to its config)."""
     shown = " ".join(f"--set {example}" for example in examples)
-
-    def decorate(command: Callable[..., Any]) -> Callable[..., Any]:
-        options = [
-            click.option("--set", "settings", multiple=True, metavar="KEY=VALUE",
-                         help="Override one config key (repeatable; dotted for nested keys, the value read as YAML), "
-                              f"e.g. {shown}."),
-            click.option("--dry-run", is_flag=True, help="Print the resolved config and the artifact id it makes; run nothing."),
-        ]
-        for option in reversed(options):
-            command = option(command)
-        return command
-
-    return decorate
+    return _options(
+        click.option("--set", "settings", multiple=True, metavar="KEY=VALUE",
+                     help=f"Override one config key (repeatable; dotted for nested keys, the value read as YAML), e.g. {shown}."),
+        click.option("--dry-run", is_flag=True, help="Print the resolved config and the artifact id it makes; run nothing."))
 
 
 #: Run options other tools take as settings: the flag that does it here (suggested only where the command has it).
@@ -202,19 +199,13 @@ def _unexpected(stage: str, arguments: list[str], flags: set[str]) -> str:
     return "\n".join(lines)
 
 
-def _item_options(command: Callable[..., Any]) -> Callable[..., Any]:
-    """The run options of every stage over logs: shard, force, finalize, progress."""
-    options = [
-        click.option("--shard", "shard_text", default="0/1", show_default=True, help="Do shard I/N of the logs (0-based I)."),
-        click.option("--force", is_flag=True, help="Redo logs that are already done."),
-        click.option("--finalize", is_flag=True,
-                     help="Process no log: merge what the shards wrote (a cluster array's last job); exit 1 unless complete."),
-        PROGRESS,
-        PROGRESS_EVERY,
-    ]
-    for option in reversed(options):
-        command = option(command)
-    return command
+#: The run options of every stage over logs: shard, force, finalize, progress.
+_item_options = _options(
+    click.option("--shard", "shard_text", default="0/1", show_default=True, help="Do shard I/N of the logs (0-based I)."),
+    click.option("--force", is_flag=True, help="Redo logs that are already done."),
+    click.option("--finalize", is_flag=True,
+                 help="Process no log: merge what the shards wrote (a cluster array's last job); exit 1 unless complete."),
+    PROGRESS, PROGRESS_EVERY)
 
 
 def _allowing_incomplete(workspace: Workspace, allow: bool) -> Workspace:
@@ -226,16 +217,12 @@ ALLOW_INCOMPLETE = click.option(
     help="Read inputs that are incomplete or failed (refused otherwise); the results say so.")
 
 
-def _prediction_options(command: Callable[..., Any]) -> Callable[..., Any]:
-    """The run options infer and eval add: device, batch, and whether incomplete inputs may be read."""
-    options = [
-        ALLOW_INCOMPLETE,
-        click.option("--device", default="auto", show_default=True, help="auto, cpu or cuda (for the forward passes)."),
-        click.option("--batch-size", default=1, show_default=True, type=click.IntRange(min=1), help="Pairs per forward pass."),
-    ]
-    for option in reversed(options):
-        command = option(command)
-    return _item_options(command)
+#: The run options infer and eval add to those over logs: device, batch, and whether incomplete inputs may be read.
+_prediction_options = _options(
+    ALLOW_INCOMPLETE,
+    click.option("--device", default="auto", show_default=True, help="auto, cpu or cuda (for the forward passes)."),
+    click.option("--batch-size", default=1, show_default=True, type=click.IntRange(min=1), help="Pairs per forward pass."),
+    _item_options)
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100})
@@ -519,6 +506,14 @@ def submit(
     click.echo(submit_stage(stage, config, slurm, workspace, device, dry_run).describe())
 
 
+def _selected(store: Store, artifact_ids: tuple[str, ...], stage: str | None) -> list[Any]:
+    """The store's artifacts of ``stage`` (any) whose ids start with one of ``artifact_ids`` (any)."""
+    rows = [s for s in store.list() if (stage is None or s.stage == stage) and (not artifact_ids or matches_id(s.id, artifact_ids))]
+    if artifact_ids and not rows:
+        raise PipelineError(f"no artifact {', '.join(artifact_ids)} in store {store.root}")
+    return rows
+
+
 @main.command()
 @click.argument("artifact_ids", nargs=-1)
 @click.option("--stage", type=click.Choice(STAGE_NAMES), help="Only artifacts of this stage.")
@@ -530,9 +525,7 @@ def status(workspace: Workspace, artifact_ids: tuple[str, ...], stage: str | Non
     from deflow_pipeline.status import status_report
 
     store = workspace.store
-    rows = [s for s in store.list() if (stage is None or s.stage == stage) and (not artifact_ids or matches_id(s.id, artifact_ids))]
-    if artifact_ids and not rows:
-        raise PipelineError(f"no artifact {', '.join(artifact_ids)} in store {store.root}")
+    rows = _selected(store, artifact_ids, stage)
     for summary in rows:
         if summary.status == "unreadable":
             click.echo(f"{summary.stage} {summary.id}: unreadable manifest {summary.path}")
@@ -560,9 +553,7 @@ def verify(workspace: Workspace, artifact_ids: tuple[str, ...], stage: str | Non
     from deflow_pipeline.contracts.logfile import hdf5_storage_problem
 
     store = workspace.store
-    rows = [s for s in store.list() if (stage is None or s.stage == stage) and (not artifact_ids or matches_id(s.id, artifact_ids))]
-    if artifact_ids and not rows:
-        raise PipelineError(f"no artifact {', '.join(artifact_ids)} in store {store.root}")
+    rows = _selected(store, artifact_ids, stage)
     damaged, hashed, started = 0, 0, time.perf_counter()
     for summary in rows:
         if summary.status == "unreadable":

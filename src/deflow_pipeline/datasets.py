@@ -1,16 +1,10 @@
 """Declared datasets (``data_manifest.yaml``): where each lives, its splits and logs, and shards of a split.
 
-Three kinds:
-- ``av2-sensor``: AV2 data on disk, laid out as AV2's sensor dataset, ``<root>/sensor/<split>/<log_id>/``;
-  relative roots resolve against the manifest file's folder, so the manifest works from any working directory.
-- ``synthetic``: logs in that layout made by ``deflow-pipeline synth`` from the entry's ``generator`` settings.
-  Their root is the synth artifact in the store, ``<store>/synth/<id>/``, so generated data is versioned like
-  any stage output and found again from the settings alone.
-- ``osf-h5``: AV2 preprocessed by the authors' code (or ``deflow-pipeline export-osf``), one file per log,
-  ``<root>/<split>/<log_id>.h5`` (``deflow_pipeline.labelling.osf_pairs``); a log's "folder" is its file.
-A dataset's *identity* (what artifact ids hash) is its name, kind, declared version, split, declared log
-list and, for synthetic data, the generator's artifact id; never its root: the same data mounted at another
-path on a cluster node gives the same artifact ids.
+Kinds: ``av2-sensor`` (``<root>/sensor/<split>/<log_id>/``, a relative root read against the manifest's folder);
+``synthetic`` (logs ``deflow-pipeline synth`` makes from the entry's ``generator``, in the store's synth artifact);
+``osf-h5`` (the authors' per-log files, ``<root>/<split>/<log_id>.h5``: a log's "folder" is its file). A dataset's
+identity (what ids hash) is its name, kind, version, split, declared logs and a synthetic dataset's generator id,
+never its root: the same data mounted elsewhere gives the same ids.
 """
 
 from __future__ import annotations

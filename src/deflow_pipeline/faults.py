@@ -1,14 +1,8 @@
 """Deterministic faults, for the tests of what a killed run leaves behind (a power cut, an OOM kill, ``scancel``).
 
-``DEFLOW_FAULT=<point>:<n>`` makes the process kill itself with SIGKILL (no handler, no cleanup, as the kernel
-would) the n-th time it passes ``<point>``:
-
-- ``group-written``: a group (a sweep, a prediction, pseudo-labels) was written into a per-log file that is not yet
-  complete (its temporary);
-- ``checkpoint-saved``: a training's ``last.pt`` was saved.
-
-So a test kills a run at an exact place instead of polling files and racing the machine's load. Unset (as it
-always is outside those tests), :func:`fault_point` returns at once.
+``DEFLOW_FAULT=<point>:<n>`` makes the process SIGKILL itself the n-th time it passes ``<point>``: ``group-written``
+(a group written into a per-log file's temporary) or ``checkpoint-saved`` (a training's ``last.pt``). Unset, as
+always outside those tests, :func:`fault_point` returns at once.
 """
 
 from __future__ import annotations

@@ -1,18 +1,10 @@
 """The stage kernel: the one way every stage runs its items, and the interface each stage offers it.
 
-A stage's artifact is a list of items (logs; the one model of a training run). :func:`run_stage` does what
-every stage needs, once for all of them:
-
-1. open the artifact the config identifies and list its items in the manifest (:func:`open_target`);
-2. take this shard's items and leave out those already done (unless ``force``);
-3. run each item guarded, in this process or in ``jobs`` worker processes: an item that fails records its
-   error and never stops the others; each item's record is written by the process that did it;
-4. rebuild the manifest from the records under the artifact's lock, then let the stage write its own files
-   (an index, a submission, a report) when the artifact is complete and they are missing or out of date;
-5. return a :class:`StageRun`, which :func:`describe` turns into the same summary for every stage.
-
-So a guarantee about resuming, recording or locking is written here once. A stage supplies what differs
-(:class:`Stage`): its config type, its artifact's identity and items, how to do one item, and its own files.
+:func:`run_stage` opens the artifact and lists its items (:func:`open_target`), takes this shard's items not done
+yet, runs each guarded (here or in ``jobs`` worker processes; a failed item records its error and never stops the
+others; each record is written by the process that did it), rebuilds the manifest under the artifact's lock, lets
+the stage write its own files when complete, and returns a :class:`StageRun` (:func:`describe` prints it). So every
+guarantee about resuming, recording or locking is written once; a stage supplies what differs (:class:`Stage`).
 """
 
 from __future__ import annotations
@@ -144,9 +136,8 @@ class Stage(ABC, Generic[C, X]):
     #: What the progress bar counts (see :meth:`item_weight`).
     progress_unit: ClassVar[str] = "log"
 
-    @abstractmethod
-    def resolve(self, config: C, workspace: Workspace) -> Request:
-        """What ``config`` reads and makes, found once and torch-free (the stage's ``references.RESOLVE`` entry)."""
+    #: What a config reads and makes, found once and torch-free: the stage's ``references.RESOLVE`` entry.
+    resolve: ClassVar[staticmethod[[Any, Workspace], Request]]
 
     @abstractmethod
     def open(self, request: Request, workspace: Workspace) -> Target[X]:
@@ -411,13 +402,5 @@ def describe(run: StageRun) -> str:
 
 
 __all__ = [
-    "EXIT_INTERRUPTED",
-    "ItemInterrupted",
-    "RunOptions",
-    "Stage",
-    "StageRun",
-    "Target",
-    "describe",
-    "open_target",
-    "run_stage",
-]
+    "EXIT_INTERRUPTED", "ItemInterrupted", "RunOptions", "Stage", "StageRun", "Target", "describe", "open_target", "run_stage"
+]  # fmt: skip

@@ -1,29 +1,12 @@
 """The authors' (OpenSceneFlow) per-log HDF5 layout, written from a preprocess artifact alone: what their tools read.
 
-Their layout (OpenSceneFlow's ``dataprocess/extract_av2.py``; docs/hdf5-schema.md): ``DIR/<split>/<log_id>.h5``, one top-level group
-per sweep of the log in time order, named by its ``timestamp_ns``; ``index_total.pkl`` (every group),
-``index_flow.pkl`` (the groups with a ``flow``) and, for val/test, ``index_eval.pkl`` (those with an
-``eval_mask``) beside the files, each a list of ``[log_id, timestamp]``. A group holds the **whole** sweep
-(their loader removes ground itself, by ``ground_mask``):
-
-======================== ============ ======================================================================
-``lidar``                float32 N×3  the sweep's finite points, in ``points_frame`` (below)
-``ground_mask``          bool N       av2's ground rule, as the preprocess artifact applied it
-``pose``                 float32 4×4  ``city_SE3_ego`` of the sweep (an ego pose, whatever ``points_frame``)
-``lidar_id``, ``lidar_dt`` uint8, float32 N  1 for the upper lidar (laser < 32), else 2; offset_ns / 1e9 s
-``flow``                 float32 N×3  labelled sweeps with a successor: **total** flow to the next sweep, av2's
-                                      own float32 labels (what its annotation files hold), ego frame t0 → t1
-``flow_is_valid``, ``flow_category_indices``, ``flow_instance_id``  bool, uint8, int16 N (0: no object)
-``ego_motion``           float32 4×4  ``ego1_SE3_ego0`` as av2 composes it (float32 poses), which its labels use
-``eval_mask``            bool N×1     val/test pairs av2 evaluates: the official mask archive's, or av2's rule
-======================== ============ ======================================================================
-
-``points_frame``: ``up_lidar`` (the default) stores points in the upper lidar's frame with ego poses, as the
-authors' released data and weights do since mid-2024 (their §1.4 quirk: the poses are applied to sensor-frame
-points unconjugated); ``ego`` stores the ego frame, as their older releases and this project do. The root's
-attributes say which, and who wrote the file, so this project's reader needs no declaration for its own exports.
-Instance ids follow theirs: a per-log integer, 1 + the order in which the log's tracks are first annotated,
-given only to points of a cuboid whose track is annotated at the next sweep too.
+``DIR/<split>/<log_id>.h5``, a group per sweep named by its ``timestamp_ns`` holding the **whole** sweep (their
+loader removes ground by ``ground_mask``), av2's float32 labels towards the next sweep, and the index files
+``index_total.pkl``, ``index_flow.pkl`` and ``index_eval.pkl``: docs/hdf5-schema.md has every dataset.
+``points_frame``: ``up_lidar`` (the default: their releases since mid-2024, sensor-frame points under ego poses)
+or ``ego`` (their older releases, this project). The root's attributes say which and who wrote the file, so this
+project reads its own exports without a declaration. Instance ids follow theirs: per log, 1 + the order in which
+tracks are first annotated, only for cuboids whose track is annotated at the next sweep too.
 """
 
 from __future__ import annotations

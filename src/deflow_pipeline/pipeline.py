@@ -1,21 +1,11 @@
 """A pipeline file as a chain of stage runs: which artifacts it makes, in which order, each after what it reads.
 
-A pipeline file (``pipelines/*.yaml``) has a section per stage. Its chain is each section's config preceded by
-the stage runs it reads, as the registry declares them (``deflow_pipeline.stages``: ``Upstream``), recursively
-and each once:
-
-- ``synth`` of every synthetic dataset a preprocess step reads;
-- ``preprocess`` of its own section, and of every ``DATASET/SPLIT`` that a later section reads (with default
-  settings, which is what such a reference means);
-- ``pseudolabel`` of its own section, or of a SeFlow run's train data with default settings;
-- ``train``, and the training a pipeline-file reference names (the file's own train section, usually);
-- ``infer`` of its own section, and of every run eval evaluates (the ego-motion baseline included): eval
-  reads predictions, it does not make them inside itself.
-
-Two steps with the same stage and config are one step (an infer section and eval's predictions of the same
-model on the same data are the same artifact). Nothing here runs or submits: ``deflow-pipeline pipeline`` runs
-the chain here, ``deflow-pipeline submit pipeline`` (``deflow_pipeline.slurm``) as SLURM jobs chained by
-``afterok``.
+A pipeline file (``pipelines/*.yaml``) has a section per stage; its chain is each section's config preceded by the
+stage runs it reads, as the registry declares them (``deflow_pipeline.stages``: ``Upstream``), recursively: synth of
+the synthetic datasets read, preprocess of every ``DATASET/SPLIT`` read (default settings), the pseudo-labels of a
+SeFlow run, the training a pipeline-file reference names, and infer of every run eval evaluates. Two steps of the
+same stage and config are one. Nothing here runs: ``pipeline`` runs the chain here, ``submit pipeline``
+(``deflow_pipeline.slurm``) as SLURM jobs chained by ``afterok``.
 """
 
 from __future__ import annotations

@@ -1,25 +1,15 @@
 """References: the strings configs and the command line use to name data and predictors, and what they resolve to.
 
-Data (``train_data``, ``--data``):
+Data (``train_data``, ``--data``): a preprocess artifact id (or its first 4+ digits), or ``DATASET/SPLIT``, the
+preprocess artifact of that split with default settings. An input must be complete (unless ``--allow-incomplete``)
+and its files as recorded; a refusal names the command that mends it.
 
-- a preprocess artifact id (16 hex digits);
-- ``DATASET/SPLIT``: the complete preprocess artifact of that split with default preprocess settings.
+Predictors (``--checkpoint``, ``runs``): ``ego-motion`` (zero residual flow); a train artifact id, ``ID:best``
+(default) or ``ID:last``; a pipeline file with a ``train`` section (``pipelines/demo.yaml[:last]``), the run that
+section makes; a checkpoint file in this project's format (``import-checkpoint`` converts the authors').
 
-An input must be complete and its files as recorded: an incomplete or failed artifact is refused with the
-command that completes it (unless the workspace allows incomplete inputs, ``--allow-incomplete``), and a
-file changed since it was recorded is refused with its name (``deflow-pipeline verify`` marks such items,
-and the producing stage then redoes them).
-
-Predictors (``--checkpoint``, ``runs``):
-
-- ``ego-motion``: the baseline (zero residual flow);
-- a train artifact id, optionally ``ID:best`` (default) or ``ID:last``: that run's checkpoint;
-- a pipeline file with a ``train`` section (``pipelines/demo.yaml``, optionally ``...yaml:last``): the run that
-  section makes, so a pipeline file can name its own model before it is trained;
-- a path to a checkpoint file in this project's format (``import-checkpoint`` converts the authors').
-
-Here too, because resolving a pipeline-file reference needs one: each stage's resolution (:data:`RESOLVE`), the
-artifact a config makes and the inputs it reads, found once, without torch and without opening a model.
+Here too, because a pipeline-file reference needs it: each stage's resolution (:data:`RESOLVE`), the artifact a
+config makes and the inputs it reads, found once, without torch and without opening a model.
 """
 
 from __future__ import annotations

@@ -1,16 +1,11 @@
 """Stages as SLURM jobs: sbatch scripts written from templates, submitted with ``sbatch``, judged by manifests.
 
-SLURM schedules; the artifact store decides what is left to do. ``submit`` opens the stage's artifact (the
-same id as a local run), finds the shards that still have logs missing or failed, and submits only those
-as an array (``--shard $SLURM_ARRAY_TASK_ID/N``, N fixed per artifact so shards always hold the same logs),
-followed by a finalizer job (``afterok``) that merges the shards' records into the complete artifact. A
-batch submitted again therefore re-runs only what is not done. Training is one job of one or more nodes
-whose SLURM tasks are the DDP ranks; it requeues itself after a preemption signal and resumes.
-
-Scripts, their logs and a record of each submission live in the artifact, under ``slurm/``. A dry run writes
-its scripts to a temporary folder and nothing to the store. Before anything is written or queued, the
-submission is checked as the node would check it: a time limit for every job (within its partition's, where
-``sinfo`` can tell), a partition that exists, and for training an effective batch that the ranks divide.
+SLURM schedules; the store decides what is left. ``submit`` opens the stage's artifact (a local run's id), submits
+the shards with logs missing or failed as an array (``--shard $SLURM_ARRAY_TASK_ID/N``, N fixed per artifact), then
+a finalizer (``afterok``) that merges them; a batch submitted again redoes only what is not done. Training is one
+job whose tasks are the DDP ranks; it requeues itself when preempted. Scripts, logs and a record of each submission
+live under the artifact's ``slurm/``. A submission is checked first as a node would: a time limit within the
+partition's, a partition that exists, an effective batch the ranks divide.
 """
 
 from __future__ import annotations
@@ -46,7 +41,6 @@ SUBMISSIONS_FILE = "submissions.jsonl"
 
 class JobResources(StrictModel):
     """What one job (or one array task) asks SLURM for. None: the cluster's default."""
-
 
     partition: str | None = None
     account: str | None = None
@@ -152,7 +146,6 @@ def check_submission(stage_name: str, config: StageConfig, slurm: SlurmConfig) -
         config.accumulation_for(slurm.ranks())  # type: ignore[attr-defined]
 
 
-
 class StepState(StrEnum):
     """A step of a submitted chain: its artifact complete (nothing submitted), its jobs submitted, or submitted
     before its inputs exist (it resolves its artifact when it starts)."""
@@ -198,50 +191,35 @@ def submit(
 ) -> Submission:
     """Submit what is left of ``stage_name``'s artifact for ``config``: an array over its shards and a finalizer,
     or (a distributed stage: train) one job whose tasks are its ranks. ``after``: job ids it must wait for
-    (``afterok``). Raises ConfigError when the artifact cannot be opened yet (an input is missing or incomplete)."""
+    (``afterok``). Raises ConfigError when the artifact cannot be opened yet (an input is missing or incomplete).
+    A dry run writes its scripts to a temporary folder and reads the store, never writes it (an artifact the
+    planning had to create, still empty, is removed again)."""
     preflight(stage_name, config)  # the node would fail after queueing: fail here, before anything is written
     check_submission(stage_name, config, slurm)
     stage = get_stage(stage_name)
-    if dry_run:
-        return _dry_run(stage, config, slurm, workspace, device, after)
-    target = open_target(stage, config, workspace)
+    request = stage.resolve(config, workspace)
+    target = stage.open(request, workspace) if dry_run else open_target(stage, config, workspace, request)
     artifact = target.artifact
-    if stage.distributed:
-        if all(artifact.item_is_done(item) for item in target.items):
-            return Submission(stage.name, artifact.path, 1, distributed=True)  # trained already: nothing to submit
-        folder, stamp = _slurm_folder(artifact.path)
-        submission = _distributed_jobs(stage, config, slurm, workspace, device, dry_run, after, folder, stamp, artifact.path, artifact.id)
-    else:
-        shards, todo = _shards_to_do(target, slurm, stage.name)
-        manifest = artifact.read_manifest()
-        if not todo and manifest is not None and manifest.status == ArtifactStatus.COMPLETE and stage.is_finalized(target, manifest):
-            return Submission(stage.name, artifact.path, shards)
-        folder, stamp = _slurm_folder(artifact.path)
-        submission = _array_jobs(stage, config, slurm, workspace, dry_run, after, folder, stamp, artifact.path, artifact.id, shards, todo)
-    _record(artifact.path, submission)
-    return submission
-
-
-def _dry_run(stage: Stage[Any, Any], config: StageConfig, slurm: SlurmConfig, workspace: Workspace, device: str,
-             after: Sequence[str]) -> Submission:
-    """What ``submit`` would queue, its scripts in a temporary folder; the store is read, never written (an
-    artifact the planning had to create, still empty, is removed again)."""
-    target = stage.open(stage.resolve(config, workspace), workspace)
-    artifact = target.artifact
-    fresh = not any(artifact.path.iterdir())
+    fresh = dry_run and not any(artifact.path.iterdir())
     try:
-        scratch = Path(tempfile.mkdtemp(prefix=f"deflow-{stage.name}-dry-run-"))
-        folder, stamp = _slurm_folder(scratch, logs_inside=False)
-        if stage.distributed and all(artifact.item_is_done(item) for item in target.items):
-            planned = Submission(stage.name, artifact.path, 1, distributed=True, dry_run=True)
-        elif stage.distributed:
-            planned = _distributed_jobs(stage, config, slurm, workspace, device, True, after, folder, stamp, artifact.path, artifact.id)
+        if stage.distributed:
+            shards, todo = 1, list[int]()
+            done = all(artifact.item_is_done(item) for item in target.items)
         else:
             shards, todo = _shards_to_do(target, slurm, stage.name)
-            planned = _array_jobs(stage, config, slurm, workspace, True, after, folder, stamp, artifact.path, artifact.id, shards, todo)
-        if not planned.scripts:  # nothing to queue: no folder is left behind for nothing
-            shutil.rmtree(scratch, ignore_errors=True)
-        return planned
+            manifest = artifact.read_manifest()
+            done = not todo and manifest is not None and manifest.status == ArtifactStatus.COMPLETE and stage.is_finalized(target, manifest)
+        if done:
+            return Submission(stage.name, artifact.path, shards, dry_run=dry_run, distributed=stage.distributed)
+        scratch = Path(tempfile.mkdtemp(prefix=f"deflow-{stage.name}-dry-run-")) if dry_run else None
+        folder, stamp = _slurm_folder(scratch, logs_inside=False) if scratch else _slurm_folder(artifact.path)
+        if stage.distributed:
+            submission = _distributed_jobs(stage, config, slurm, workspace, device, dry_run, after, folder, stamp, artifact.path, artifact.id)
+        else:
+            submission = _array_jobs(stage, config, slurm, workspace, dry_run, after, folder, stamp, artifact.path, artifact.id, shards, todo)
+        if not dry_run:
+            _record(artifact.path, submission)
+        return submission
     finally:
         if fresh:  # the artifact's folder, and its stage's and the store's if they are empty now
             for made in (artifact.path, artifact.path.parent, workspace.store.root):

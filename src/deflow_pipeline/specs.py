@@ -1,13 +1,9 @@
 """What each stage makes: its config (plain, validated data) and the identity of the artifact it writes.
 
-A stage's artifact id hashes its config, the identity of its inputs and the schema version of its files
-(:class:`~deflow_pipeline.store.ArtifactSpec`). These definitions live below the stages, so that anything
-that must name an artifact (a reference such as ``demo/val`` or ``pipelines/demo.yaml``, a cluster
-submission, a report) computes the same id as the stage itself without importing it. The synth stage has
-no config of its own: its settings are a synthetic dataset's ``generator`` entry in the data manifest.
-
-Also here: the typed ``config.json`` records that the train and infer stages write beside their manifest,
-saying what the references of their config resolved to.
+An artifact id hashes the config, the inputs' identity and the files' schema version (``store.ArtifactSpec``).
+These live below the stages, so anything that names an artifact (a reference, a submission, a report) computes
+the stage's id without importing it. Also here: the ``config.json`` records train and infer write, saying what
+their references resolved to.
 """
 
 from __future__ import annotations
@@ -39,10 +35,7 @@ from deflow_pipeline.store import ArtifactSpec, InputArtifact, file_sha256, json
 from deflow_pipeline.version import library_versions, package_version
 
 TRAIN_SCHEMA_VERSION = 1
-#: 2: strict JSON (null for undefined metrics), incomplete inputs listed. 3: the bucketed metric on the 2024
-#: challenge's point set; error by distance over every labelled pc0 point, in 1 m bins; submissions and
-#: annotation files as inputs.
-EVAL_SCHEMA_VERSION = 3
+EVAL_SCHEMA_VERSION = 3  # 3: the 2024 metric, error by distance in 1 m bins, submissions and annotation files
 #: The ego-motion-only predictor: zero residual flow. Every eval report shows it beside the runs.
 EGO_MOTION = "ego-motion"
 RUN_CONFIG_FILE = "config.json"
@@ -68,16 +61,14 @@ class PreprocessConfig(StageConfig):
 
     dataset: str = Field(min_length=1, description="a dataset declared in data_manifest.yaml")
     split: str = Field(min_length=1)
-    #: av2's ground rule: ground if |z - h(x, y)| <= this, or below the surface (av2: 0.3 m).
-    ground_height_threshold_m: float = Field(0.3, gt=0, le=5)
-    #: Cuboid enlargement in length and width before the interior test (av2: 0.2 m).
-    cuboid_expansion_m: float = Field(BOUNDING_BOX_EXPANSION_M, ge=0, le=5)
-    #: Points with NaN/inf coordinates: dropped and counted per sweep, or fail the log.
-    nonfinite_points: Literal["drop", "error"] = "drop"
-    #: Blosc2 LZ4 (hdf5plugin) by default: faster to write and read than gzip, for larger files (bench/codecs.py).
-    compression: Compression = DEFAULT_COMPRESSION
-    #: gzip's level only: higher levels write slower for slightly smaller files (bench/codecs.py).
-    compression_level: int = Field(1, ge=1, le=9)
+    ground_height_threshold_m: float = Field(0.3, gt=0, le=5, description="av2's ground rule: ground if |z - h(x, y)| <= "
+                                             "this or below the surface (av2: 0.3 m)")
+    cuboid_expansion_m: float = Field(BOUNDING_BOX_EXPANSION_M, ge=0, le=5, description="cuboid enlargement in length and "
+                                      "width before the interior test (av2: 0.2 m)")
+    nonfinite_points: Literal["drop", "error"] = Field("drop", description="points with NaN/inf coordinates: dropped and "
+                                                       "counted per sweep, or the log fails")
+    compression: Compression = Field(DEFAULT_COMPRESSION, description="the files' codec (bench/codecs.py compares them)")
+    compression_level: int = Field(1, ge=1, le=9, description="gzip's level only")
 
 
 def preprocess_spec(config: PreprocessConfig, dataset: Dataset) -> ArtifactSpec:
@@ -134,7 +125,6 @@ class SeFlowLossConfig(StrictModel):
 # -- train -------------------------------------------------------------------------------------------------
 
 
-
 class TrainConfig(StageConfig):
     """What is trained, on what, how. Every key but ``tracking`` (where curves go) and ``name`` is part of the
     artifact id."""
@@ -142,7 +132,6 @@ class TrainConfig(StageConfig):
     section = "train"
     not_in_identity = ("tracking", "name")
 
-    #: How reports, legends and listings call the run (beside its id); default: the pipeline file's stem.
     name: str | None = Field(None, min_length=1, max_length=NAME_LIMIT, description="a readable name for reports (not in the id)")
     train_data: str = Field(description="a preprocess artifact id, or DATASET/SPLIT (default preprocess settings)")
     val_data: str | None = Field(None, description="as train_data; None: no validation, last.pt is also best.pt")
@@ -154,48 +143,34 @@ class TrainConfig(StageConfig):
     max_steps: int | None = Field(None, ge=1, le=100_000_000, description="stop after this many optimizer steps (smoke runs)")
     effective_batch_size: int = Field(16, ge=1, description="pairs per optimizer step, over all devices")
     batch_size_per_device: int = Field(4, ge=1)
-    #: The largest gradient norm of the **mean** per-pair loss over the effective batch (None: no clipping).
-    #: The authors clip at 5.0 the gradient of the **sum** over each GPU's 16 pairs (after DDP's average over
-    #: GPUs), which is 16 × ours: their 5.0 is 5.0 / 16 = 0.3125 here, and it clips from the first step.
     grad_clip_norm: float | None = Field(0.3125, gt=0, description="max gradient norm of the mean per-pair loss "
                                          "(the authors' 5.0 on the sum of 16 pairs = 0.3125)")
-    #: The authors' rule as they write it (Lightning's gradient_clip_val): a bound on the gradient of the **sum**
-    #: of each device's windows, averaged over devices. That gradient is batch_size_per_device × the mean's, so it
-    #: clips the mean loss at this / batch_size_per_device: the bound follows the windows per device. Set this or
-    #: grad_clip_norm, not both.
+    #: Lightning's gradient_clip_val, as the authors' DeltaFlow recipes set it: the gradient of the sum of a device's
+    #: windows is batch_size_per_device × the mean's, so this clips the mean at this / batch_size_per_device.
     grad_clip_sum_norm: float | None = Field(None, gt=0, description="the authors' clip on the gradient of the sum of each "
                                              "device's windows (5.0 in their recipes); replaces grad_clip_norm")
     weight_init: WeightInit = Field("xavier_uniform", description="xavier_uniform (the authors': zero biases, GRU gates "
                                     "as PyTorch builds them) or pytorch (PyTorch's defaults)")
     sync_batchnorm: bool = Field(True, description="under DDP on GPUs, BatchNorm statistics over all devices (as the "
                                  "authors); torch's SyncBatchNorm runs on GPUs only, so CPU (gloo) runs keep per-device ones")
-    #: Points whose track is absent at t1 (av2's is_valid False): the authors keep them in the loss with a
-    #: residual label of 0 (their ego motion); "exclude" leaves them out, as av2's metric does.
-    invalid_points: InvalidPoints = "zero_residual"
-    #: Which windows of N > 2 frames an epoch trains on: those whose history lies inside the log (the authors' rule:
-    #: their loader clamps an index to the first whole window), or every pair, its history repeating the log's first
-    #: sweep as evaluation does (``padded``). Not in the id when whole.
+    invalid_points: InvalidPoints = Field("zero_residual", description="points whose track ends at t0: in the loss with "
+                                          "a residual label of 0 (the authors'), or excluded as av2's metric does")
     train_windows: Literal["whole", "padded"] = Field("whole", description="whole: windows inside a log (the authors'); "
                                                       "padded: every pair, history repeated at a log's start as in eval")
     schedule: ScheduleConfig = Field(default_factory=ScheduleConfig)
     augment: AugmentConfig = Field(default_factory=AugmentConfig)
-    #: Fine-tuning: start from these weights (a checkpoint path, a train artifact ID[:best|:last], a pipeline
-    #: file) with a fresh optimizer. The checkpoint's SHA-256, not its path, is part of the train id.
     init_from: str | None = Field(None, description="fine-tune from this checkpoint (path, train id, pipeline file)")
     seed: int = Field(0, ge=0, lt=2**32, description="numpy's and torch's seeds are 32-bit")
     checkpoint_every_steps: int = Field(200, ge=1)
     log_every_steps: int = Field(10, ge=1)
-    #: Which validation metric picks best.pt. The authors': the 2024 challenge's mean dynamic normalized EPE.
-    best_metric: BestMetric = MetricName.BUCKETED_DYNAMIC_NORMALIZED_EPE
+    best_metric: BestMetric = Field(MetricName.BUCKETED_DYNAMIC_NORMALIZED_EPE, description="the validation metric that "
+                                    "picks best.pt (the authors': the 2024 challenge's mean dynamic normalized EPE)")
     bf16: bool = Field(False, description="bfloat16 autocast on CUDA (ignored on CPU)")
     val_every_epochs: int = Field(1, ge=1, description="validate at the end of every Nth epoch (and after the last step)")
     val_every_steps: int | None = Field(None, ge=1, description="validate every N optimizer steps instead of at epoch ends")
-    #: official: av2's every-5th-pair subset of the split, as the eval stage scores it (5x faster on AV2 val).
-    val_subset: Subset = Subset.OFFICIAL
+    val_subset: Subset = Field(Subset.OFFICIAL, description="official: av2's every-5th-pair subset, as eval scores it")
     val_batch_size: int = Field(4, ge=1, description="pairs per forward pass in validation, per device")
     tracking: TrackingConfig = Field(default_factory=TrackingConfig)
-    #: loss seflow only: the pseudo-labels (a pseudolabel artifact id of train_data; None: the one the default
-    #: pseudolabel settings make) and the loss's settings. Neither is in the id of another loss's run.
     pseudolabels: str | None = Field(None, description="loss seflow: pseudolabel artifact id (None: default settings)")
     seflow: SeFlowLossConfig = Field(default_factory=lambda: SeFlowLossConfig())
 
@@ -387,12 +362,11 @@ class EvalConfig(StageConfig):
     """What is evaluated, on what, and how the report shows it.
 
     The metrics' keys (data, runs, submissions, annotations, subset) make the artifact id; the presentation's
-    (bev_pairs, distance_bin_m, rerun, rerun_pairs) do not: changing one redraws the report from the stored
-    metrics, without evaluating again.
+    (bev_pairs, distance_bin_m, distance_max_m) do not: changing one redraws the report from the stored metrics.
     """
 
     section = "eval"
-    not_in_identity = ("bev_pairs", "distance_bin_m", "distance_max_m", "rerun", "rerun_pairs")
+    not_in_identity = ("bev_pairs", "distance_bin_m", "distance_max_m")
 
     data: str = Field(description="a labelled preprocess artifact id, or DATASET/SPLIT")
     runs: list[str] = Field(default_factory=list, description="predictor references; the ego-motion baseline is always added")
@@ -403,8 +377,6 @@ class EvalConfig(StageConfig):
     distance_bin_m: int = Field(5, ge=1, le=50, description="bin width of the error-against-distance figure (whole metres)")
     distance_max_m: int = Field(50, ge=5, le=300, description="its x axis (av2 scores |x|, |y| <= 50 m)")
     bev_pairs: int = Field(2, ge=0, le=20, description="pairs drawn as bird's-eye-view flow images")
-    rerun: bool = Field(False, description="also write a rerun-sdk recording (needs the rerun-sdk package)")
-    rerun_pairs: int = Field(10, ge=1, le=1000, description="pairs in the rerun recording (about 6 MB each)")
 
     @field_validator("runs", "submissions")
     @classmethod
@@ -473,19 +445,7 @@ def _read_json(path: Path) -> Any:
 
 
 __all__ = [
-    "EGO_MOTION",
-    "EvalConfig",
-    "InferConfig",
-    "InferRunConfig",
-    "PreprocessConfig",
-    "PseudolabelConfig",
-    "SeFlowLossConfig",
-    "SynthRequest",
-    "TrainConfig",
-    "TrainRunConfig",
-    "eval_spec",
-    "infer_spec",
-    "preprocess_spec",
-    "pseudolabel_spec",
-    "train_spec",
-]
+    "EGO_MOTION", "EvalConfig", "InferConfig", "InferRunConfig", "PreprocessConfig", "PseudolabelConfig", "SeFlowLossConfig",
+    "SynthRequest", "TrainConfig", "TrainRunConfig", "eval_spec", "infer_spec", "preprocess_spec", "pseudolabel_spec",
+    "train_spec"
+]  # fmt: skip

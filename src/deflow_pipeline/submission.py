@@ -1,14 +1,10 @@
 """The AV2 scene-flow challenge format: per-pair submission files, evaluation masks, the packed archive.
 
-A submission file ``<log_id>/<t0>.feather`` holds, for the rows of sweep file t0 that the evaluation mask
-selects, the full flow as float16 and ``is_dynamic``; av2's own ``write_output_file`` writes it. The mask of a
-pair comes from the official mask archive (the test split) or is made here exactly as av2's
-``make_mask_files`` makes it (non-ground points within ``|x|, |y| <= 50 m``). ``submission.zip`` is packed and
-checked by av2's ``make_submission_archive``.
-
-The other way round, :class:`SubmissionArchive` reads anyone's submission archive and :class:`AnnotationFiles`
-a folder of av2's annotation files (``make_annotation_files``), each frame checked as av2's validator checks
-it (names, columns, dtypes, row counts), so a wrong file is an error that names it, not a traceback.
+A submission file ``<log_id>/<t0>.feather`` holds the full flow (float16) and ``is_dynamic`` of the rows of sweep t0
+the mask selects, written by av2's ``write_output_file``. Masks come from the official archive (test split) or are
+made as av2's ``make_mask_files`` does. :class:`SubmissionArchive` reads anyone's archive and :class:`AnnotationFiles`
+a folder of av2's annotation files, each frame checked as av2's validator checks it, so a wrong file is an error
+that names it.
 """
 
 from __future__ import annotations
@@ -266,5 +262,5 @@ class AnnotationFiles:
 
 __all__ = [
     "MASKS_ZIP", "SUBMISSION_ZIP", "AnnotationFiles", "SubmissionArchive", "check_mask_file", "pack_submission",
-    "submission_pairs", "write_submission_file",
+    "submission_pairs", "write_submission_file"
 ]  # fmt: skip

@@ -113,37 +113,28 @@ class LidarSweep:
     offset_ns: NDArray[np.int64] | None = None  # (R,) every row: the point's time in the sweep
 
 
+@dataclass(frozen=True, eq=False)  # arrays: compared by identity
 class AV2Log:
-    """A log folder ``<split>/<log_id>/`` of the AV2 sensor dataset, loaded once for all its pairs."""
+    """A log folder ``<split>/<log_id>/`` of the AV2 sensor dataset, loaded once for all its pairs (:meth:`open`)."""
 
-    def __init__(
-        self,
-        log_dir: Path,
-        city: str,
-        sweep_timestamps_ns: NDArray[np.int64],
-        pose_timestamps_ns: NDArray[np.int64],
-        pose_rotations: NDArray[np.float64],
-        pose_translations_m: NDArray[np.float64],
-        ground: GroundHeightLayer,
-        cuboids_by_timestamp: dict[int, Cuboids] | None,
-        raster_path: Path | None = None,
-        pose_quaternions_wxyz: NDArray[np.float64] | None = None,
-    ) -> None:
-        self.log_dir = log_dir
-        self.log_id = log_dir.name
-        self.city = city
-        self.sweep_timestamps_ns = sweep_timestamps_ns
-        self._pose_timestamps_ns = pose_timestamps_ns
-        self._pose_rotations = pose_rotations
-        self._pose_translations_m = pose_translations_m
-        self._pose_quaternions_wxyz = pose_quaternions_wxyz
-        self._ground = ground
-        self._raster_path = raster_path or log_dir / MAP_SUBDIR
-        self._cuboids_by_timestamp = cuboids_by_timestamp
+    log_dir: Path
+    city: str
+    sweep_timestamps_ns: NDArray[np.int64]
+    pose_timestamps_ns: NDArray[np.int64]  # sorted, unique
+    pose_rotations: NDArray[np.float64]  # (P, 3, 3) city_SE3_ego
+    pose_translations_m: NDArray[np.float64]  # (P, 3)
+    pose_quaternions_wxyz: NDArray[np.float64]  # (P, 4) the pose file's own values
+    ground: GroundHeightLayer
+    raster_path: Path
+    cuboids_by_timestamp: dict[int, Cuboids] | None  # None: opened unlabelled
+
+    @property
+    def log_id(self) -> str:
+        return self.log_dir.name
 
     @property
     def is_labelled(self) -> bool:
-        return self._cuboids_by_timestamp is not None
+        return self.cuboids_by_timestamp is not None
 
     @property
     def lidar_dir(self) -> Path:
@@ -155,11 +146,11 @@ class AV2Log:
     def input_files(self) -> list[Path]:
         """The files of the log its pairs are made from: the sweeps, the poses, the annotations (labelled), the
         ground raster and its transform. Not the cameras, which take gigabytes and are never read."""
-        map_dir = self._raster_path.parent
+        map_dir = self.raster_path.parent
         files = [self.sweep_path(int(t)) for t in self.sweep_timestamps_ns] + [self.log_dir / POSES_FILE]
         files += [self.log_dir / ANNOTATIONS_FILE] if self.is_labelled else []
         files += [self.log_dir / CALIBRATION_FILE] if (self.log_dir / CALIBRATION_FILE).is_file() else []
-        return files + [self._raster_path, *sorted(map_dir.glob(SIM2_GLOB))]
+        return files + [self.raster_path, *sorted(map_dir.glob(SIM2_GLOB))]
 
     def ego_SE3_up_lidar(self) -> SE3 | None:
         """The upper lidar's mounting, from the log's calibration (None for a log without that file)."""
@@ -195,32 +186,30 @@ class AV2Log:
         ground, city, raster_path = _read_ground_raster(log_dir / MAP_SUBDIR)
         cuboids = _read_annotations(log_dir / ANNOTATIONS_FILE) if labelled else None
         return cls(log_dir, city, sweep_timestamps_ns, pose_timestamps_ns, quaternions_to_rotations(quaternions), translations_m,
-                   ground, cuboids, raster_path, quaternions)
+                   quaternions, ground, raster_path, cuboids)
 
     # -- per-sweep access --------------------------------------------------------------------------------
 
     def _pose_row(self, timestamp_ns: int) -> int:
-        k = int(np.searchsorted(self._pose_timestamps_ns, timestamp_ns))
-        if k == len(self._pose_timestamps_ns) or self._pose_timestamps_ns[k] != timestamp_ns:
+        k = int(np.searchsorted(self.pose_timestamps_ns, timestamp_ns))
+        if k == len(self.pose_timestamps_ns) or self.pose_timestamps_ns[k] != timestamp_ns:
             raise InputError(self.log_dir / POSES_FILE, f"no pose for timestamp {timestamp_ns}")
         return k
 
     def city_SE3_ego(self, timestamp_ns: int) -> SE3:
         k = self._pose_row(timestamp_ns)
-        return SE3(self._pose_rotations[k], self._pose_translations_m[k])
+        return SE3(self.pose_rotations[k], self.pose_translations_m[k])
 
     def city_pose_wxyz(self, timestamp_ns: int) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """The pose file's own values at a timestamp: quaternion (w, x, y, z) and translation (m, city frame)."""
-        if self._pose_quaternions_wxyz is None:
-            raise InputError(self.log_dir / POSES_FILE, "the log was opened without its pose quaternions")
         k = self._pose_row(timestamp_ns)
-        return self._pose_quaternions_wxyz[k], self._pose_translations_m[k]
+        return self.pose_quaternions_wxyz[k], self.pose_translations_m[k]
 
     def cuboids(self, timestamp_ns: int) -> Cuboids:
         """The sweep's cuboids (none annotated: empty). Only for labelled logs."""
-        if self._cuboids_by_timestamp is None:
+        if self.cuboids_by_timestamp is None:
             raise ValueError(f"log {self.log_id} was opened without annotations")
-        return self._cuboids_by_timestamp.get(int(timestamp_ns), Cuboids.empty())
+        return self.cuboids_by_timestamp.get(int(timestamp_ns), Cuboids.empty())
 
     def read_sweep(self, timestamp_ns: int, nonfinite: NonFinitePolicy = "drop") -> LidarSweep:
         return read_lidar_sweep(self.sweep_path(timestamp_ns), timestamp_ns, nonfinite)
@@ -241,9 +230,9 @@ class AV2Log:
         log's map: it would remove no ground, silently, so it is an error.
         """
         if cell == "truncate":
-            height_m = self._ground.get_ground_height_at_xy(points_city_m)
+            height_m = self.ground.get_ground_height_at_xy(points_city_m)
         else:
-            layer = self._ground
+            layer = self.ground
             raster_xy = np.round(layer.array_Sim2_city.transform_point_cloud(points_city_m[:, :2])).astype(np.int64)
             inside = (raster_xy[:, 0] >= 0) & (raster_xy[:, 0] < layer.array.shape[1]) & (raster_xy[:, 1] >= 0) & (
                 raster_xy[:, 1] < layer.array.shape[0])
@@ -251,8 +240,8 @@ class AV2Log:
             height_m[inside] = layer.array[raster_xy[inside, 1], raster_xy[inside, 0]]
         covered = float(np.isfinite(height_m).mean()) if len(height_m) else 1.0
         if covered < MIN_GROUND_COVERAGE:
-            raise InputError(self._raster_path, f"gives a ground height for only {covered:.0%} of a sweep's points "
-                                                f"(raster {self._ground.array.shape[0]}×{self._ground.array.shape[1]} cells): "
+            raise InputError(self.raster_path, f"gives a ground height for only {covered:.0%} of a sweep's points "
+                                                f"(raster {self.ground.array.shape[0]}×{self.ground.array.shape[1]} cells): "
                                                 "not the map of this log")
         z_m = points_city_m[:, 2]
         with np.errstate(invalid="ignore"):  # NaN heights compare False: not ground, as in av2

@@ -1,12 +1,9 @@
 """What one of this project's checkpoint files says about itself, read without torch and without running code.
 
-A checkpoint (``deflow_pipeline.model.checkpoints``) is ``torch.save``'s zip: ``<name>/data.pkl`` holds the
-payload dict, each tensor a reference to a storage file beside it. Artifact ids hash what a checkpoint *is*
-(its SHA-256, model settings and points frame), so naming an artifact must not need torch (a dry run, a status
-line, eval naming the predictions it reads). This reader unpickles ``data.pkl`` with every tensor replaced by a
-placeholder: it admits plain containers and numbers, treats torch's tensor-rebuilding names as placeholders
-(they are only called here, never imported), and refuses anything else, exactly where ``torch.load(...,
-weights_only=True)`` would. Loading the weights stays torch's job.
+Artifact ids hash what a checkpoint is (SHA-256, model settings, points frame), so naming an artifact must not need
+torch. This reader unpickles the ``data.pkl`` of ``torch.save``'s zip with each tensor a placeholder: plain
+containers and numbers pass, torch's rebuilders become placeholders (never imported), anything else is refused
+where ``torch.load(..., weights_only=True)`` would refuse it.
 """
 
 from __future__ import annotations

@@ -1,14 +1,9 @@
-"""The one scaffold of the per-log HDF5 files the stages hand each other: pairs (preprocess), predictions
-(infer), pseudo-labels (pseudolabel). Each is a :class:`LogFileFormat`, and this module is all of them share:
+"""The one scaffold of the per-log HDF5 files the stages hand each other: pairs, predictions, pseudo-labels.
 
-- a file per log, its attributes first (``schema_version`` among them, written here), then a group per frame
-  pair (the preprocessed store: per sweep, a pair's group being its t0's) named by t0's timestamp_ns in time
-  order, then ``num_pairs`` from the groups;
-- every array a single chunk with one compression default (:data:`DEFAULT_COMPRESSION`, Blosc2 LZ4 with
-  shuffle), empty arrays stored plainly (filters refuse empty chunks), no creation times (the same content
-  gives the same bytes);
-- a reader that refuses another schema version, and turns a damaged or missing group into an error naming
-  the file (and, for a codec not installed here, the package to install).
+Each is a :class:`LogFileFormat`: a file per log, its attributes (``schema_version`` among them) first, a group per
+sweep or pair named by its timestamp_ns in time order; every array one chunk with one codec default
+(:data:`DEFAULT_COMPRESSION`), empty arrays stored plainly, no creation times (same content, same bytes); a reader
+that refuses another schema version and names the file for a damaged group or a codec not installed.
 """
 
 from __future__ import annotations

@@ -1,14 +1,11 @@
 """The preprocessed store between preprocess and every later stage: one HDF5 file per log, a group per sweep
 (docs/hdf5-schema.md), read as frame pairs and as windows of N frames.
 
-Each sweep is stored once: its non-ground points as the sweep file holds them, their raw rows and its pose;
-a sweep with a successor also holds its labels towards that successor and the ego motion to it. A pair is a
-sweep and its successor (:func:`read_pair`); a window of N frames at sweep k is sweeps k-(N-2) .. k, k+1, every
-one moved into the ego frame of k+1 (:func:`read_window`). ``index.parquet`` beside the files lists every pair
-(its file, group, timestamps, point counts and position in its log), so a reader need not open each file to know
-what an artifact holds, nor which windows a given N allows (:func:`window_pairs`).
-Bump :data:`PAIRS_SCHEMA_VERSION` whenever a dataset's name, dtype, frame or meaning changes: the version is
-part of every preprocess artifact id, so old and new files are never mixed.
+Each sweep is stored once, whole, with its ground mask, pose and (towards its successor) labels. A pair is a sweep
+and its successor (:func:`read_pair`); a window of N frames at sweep k is sweeps k-(N-2) .. k+1, each moved into the
+ego frame of k+1 (:func:`read_window`). ``index.parquet`` lists every pair, so a reader knows what an artifact holds
+and which windows an N allows (:func:`window_pairs`) without opening the files. Bump :data:`PAIRS_SCHEMA_VERSION`
+whenever a dataset's name, dtype, frame or meaning changes: it is part of every preprocess id.
 """
 
 from __future__ import annotations
@@ -261,22 +258,19 @@ class FramePair:
 
     def require_labels(self) -> PairLabels:
         """The flow labels, or an error naming the pair (a stage reading labels checks the split first)."""
-        if self.labels is None:
-            raise PipelineError(f"pair {self.log_id}/{self.group_name} has no flow labels: an unlabelled split, or read "
-                                "without the 'labels' part")
-        return self.labels
+        return self._require(self.labels, "labels", "flow labels")
 
     def require_av2_truth(self) -> Av2Truth:
-        if self.av2_truth is None:
-            raise PipelineError(f"pair {self.log_id}/{self.group_name} has no av2 ground truth: an unlabelled split, or "
-                                "read without the 'av2_truth' part")
-        return self.av2_truth
+        return self._require(self.av2_truth, "av2_truth", "av2 ground truth")
 
     def require_challenge2024(self) -> Challenge2024Points:
-        if self.challenge2024 is None:
-            raise PipelineError(f"pair {self.log_id}/{self.group_name} has no 2024 challenge points: an unlabelled split, "
-                                "or read without the 'challenge2024' part")
-        return self.challenge2024
+        return self._require(self.challenge2024, "challenge2024", "2024 challenge points")
+
+    def _require(self, part: Any, name: str, what: str) -> Any:
+        if part is None:
+            raise PipelineError(f"pair {self.log_id}/{self.group_name} has no {what}: an unlabelled split, or read "
+                                f"without the {name!r} part")
+        return part
 
     @property
     def group_name(self) -> str:

@@ -1,16 +1,10 @@
 """Figures of the eval report (matplotlib, no display needed): bird's-eye-view flow, error by distance, training curves.
 
-Flow colours are the optical-flow colour wheel used across the field (Baker et al., "A Database and
-Evaluation Methodology for Optical Flow", the Middlebury convention): 55 hues in six ramps (red→yellow 15,
-yellow→green 6, green→cyan 4, cyan→blue 11, blue→magenta 13, magenta→red 6), the hue from the direction of
-the x-y residual flow as drawn, white at rest and full colour at the figure's speed scale, darker beyond it.
-The scale is the scene's: the 90th percentile of its labelled moving points' speed (at least 1 m/s, at
-most 20 m/s), so that speeds stay readable across the scene (a car at 8 m/s beside a pedestrian at 1 m/s are
-two shades, not both full colour, as a low percentile made them); the wheel in each panel states the scale.
-
-The wheel is written here (20 lines, checked against the Middlebury convention by ``tests``), not taken from
-the ``flow_vis`` package: that package adds only this function, and a dependency for it would be one more
-pin for every user; the colours are the same convention.
+Flow colours are the Middlebury optical-flow wheel (Baker et al.): 55 hues in six ramps, the hue from the direction
+of the x-y residual flow, white at rest, full colour at the scene's speed scale (the 90th percentile of its moving
+labelled points' speed, 1 to 20 m/s, so a car and a pedestrian are two shades), darker beyond; the wheel in each
+panel states the scale. It is written here (checked against the convention by tests) rather than pinned as the
+``flow_vis`` package, which holds only this function.
 """
 
 from __future__ import annotations

@@ -1,5 +1,5 @@
 """The eval artifact's readable outputs, drawn from its metrics.json (which the eval stage writes): metrics.csv,
-report.md, its figures, a rerun recording.
+report.md and its figures.
 
 Everything here is drawn from the summed stats (metrics.json) and the stored pairs and predictions; nothing
 is evaluated. ``report.json`` records the presentation settings the report was drawn with, written last: the
@@ -10,8 +10,6 @@ from __future__ import annotations
 
 import json
 import math
-import re
-import shlex
 from pathlib import Path
 from typing import Any
 
@@ -28,7 +26,6 @@ from deflow_pipeline.evaluation.figures import (
     best_val_entry,
     bev_flow_figure,
     error_by_distance_figure,
-    flow_colours,
     moving_focus,
     rebin,
     scene_speed_scale,
@@ -42,10 +39,9 @@ from deflow_pipeline.metrics.scoring import evaluation_points_of
 from deflow_pipeline.settings.formats import CHALLENGE_GROUND_THRESHOLD_M
 from deflow_pipeline.settings.metric_names import MetricName
 from deflow_pipeline.specs import EGO_MOTION, EVAL_SCHEMA_VERSION, EvalConfig
-from deflow_pipeline.store import InputArtifact, atomic_path, atomic_write_text, read_manifest_file, write_json
+from deflow_pipeline.store import InputArtifact, atomic_write_text, read_manifest_file, write_json
 
 PRESENTATION_FILE = "report.json"
-RECORDING_FILE = "recording.rrd"
 #: The distance table's bins (metres, x-y plane, ego frame t0), as the authors' evaluation prints them.
 DISTANCE_TABLE_EDGES_M = (0.0, 35.0, 50.0, 75.0, 100.0, math.inf)
 
@@ -106,7 +102,7 @@ def write_report(
     """Draw ``summary`` (the eval stage's metrics.json) into the eval artifact: metrics.csv, the figures and
     report.md (the old drawing removed first); return their paths. Nothing here computes a metric."""
     figures_dir = artifact_path / "figures"
-    for old in [*figures_dir.glob("*.png"), artifact_path / RECORDING_FILE, artifact_path / PRESENTATION_FILE]:
+    for old in [*figures_dir.glob("*.png"), artifact_path / PRESENTATION_FILE]:
         old.unlink(missing_ok=True)
     written = [artifact_path / "metrics.csv"]
     atomic_write_text(written[0], metrics_frame(summary).to_csv(index=False))
@@ -121,14 +117,10 @@ def write_report(
     if training:
         figures.append(("Training curves", training_curves_figure(figures_dir / "training_curves.png", training)))
     written += [path for _, path in figures]
-    recording = None
-    if config.rerun:
-        recording = _rerun_recording(artifact_path / RECORDING_FILE, runs, data.path, evaluated, config.rerun_pairs)
-        written.append(recording[0])
 
     report = artifact_path / "report.md"
     notes = _data_notes(data) + _training_notes(runs, training, data)
-    atomic_write_text(report, _markdown(summary, runs, figures, artifact_path, notes, recording))
+    atomic_write_text(report, _markdown(summary, runs, figures, artifact_path, notes))
     written.append(report)
     # Last: a report killed half-drawn has no record of its presentation, so the next run draws it again.
     write_json(artifact_path / PRESENTATION_FILE, {"schema_version": EVAL_SCHEMA_VERSION, "presentation": config.presentation()})
@@ -207,10 +199,7 @@ def _distance_table(summary: EvalSummary) -> str:
     return markdown_table(["mean EPE (m): all / dynamic"] + names, rows)
 
 
-def _markdown(
-    summary: EvalSummary, runs: list[EvaluatedRun], figures: list[tuple[str, Path]], root: Path, notes: list[str],
-    recording: tuple[Path, int] | None,
-) -> str:
+def _markdown(summary: EvalSummary, runs: list[EvaluatedRun], figures: list[tuple[str, Path]], root: Path, notes: list[str]) -> str:
     entries = summary.runs
     paper_rows = [[f"**{e.name}**"] + [_number(e.official.get(key)) for key in HEADLINE] for e in entries]
     paper_rows += [[f"_{name}_"] + [_number(values.get(key)) for key in HEADLINE] for name, values in PUBLISHED.items()]
@@ -283,9 +272,6 @@ def _markdown(
                [[r.name, f"`{r.reference}`", r.source, f"`train/{r.train_artifact.name}`" if r.train_artifact else "–"]
                 for r in runs]),
         "",
-        *([f"A rerun recording of {recording[1]} pair(s) is `{recording[0].name}` (the `rerun_pairs` first evaluated pairs, "
-           f"spread over the split); open it with `rerun {shlex.quote(str(recording[0]))}` (pip install rerun-sdk).", ""]
-          if recording else []),
         "## Figures",
         "",
     ]
@@ -336,43 +322,3 @@ def _bev_figures(
                         full_speed_m=scene_speed_scale(labels), focus_xy_m=moving_focus(points.points_ego0_m[use], labels))
         figures.append((f"Bird's-eye view: log {log_id[:8]}, {when}", out))
     return figures
-
-
-def rerun_entity(name: str) -> str:
-    """A run name as one rerun entity-path part (rerun reserves '/', '@', '.' and more)."""
-    return re.sub(r"[^A-Za-z0-9_-]+", "_", name)
-
-
-def _rerun_recording(
-    path: Path, runs: list[EvaluatedRun], data_path: Path, evaluated: dict[str, set[int]], max_pairs: int
-) -> tuple[Path, int]:
-    """A rerun-sdk recording of up to ``max_pairs`` evaluated pairs (spread over the split): points, labelled
-    and predicted flow as arrows. About 6 MB a pair: the cap keeps it from growing to the size of the split."""
-    return rerun_recording(path, runs, data_path, _bev_pairs(data_path, evaluated, max_pairs))
-
-
-def rerun_recording(path: Path, runs: list[EvaluatedRun], data_path: Path, chosen: list[tuple[str, str, int]]) -> tuple[Path, int]:
-    """A rerun-sdk recording of the ``chosen`` pairs (pairs file, log_id, t0): pc0 coloured by its labels, pc1,
-    and the labelled and every run's predicted flow as arrows, a time step per pair."""
-    try:
-        import rerun as rr  # optional: the 'viewer' extra
-    except ImportError:
-        raise PipelineError("eval rerun: true needs the rerun-sdk package: pip install rerun-sdk") from None
-
-    recording = rr.RecordingStream("deflow-pipeline-eval")
-    for frame, (file, log_id, t0) in enumerate(chosen):
-        pair = read_pair(data_path / file, str(t0), parts=LABELS_ONLY)
-        labels = pair.require_labels().flow_residual_m
-        points = evaluation_points_of(pair)
-        scale = scene_speed_scale(labels)
-        recording.set_time("pair", sequence=frame)
-        recording.log("pc0", rr.Points3D(pair.pc0_ego1_m, colors=flow_colours(labels, scale)))
-        recording.log("pc1", rr.Points3D(pair.pc1_ego1_m, colors=[120, 120, 120]))
-        recording.log("flow/labels", rr.Arrows3D(origins=pair.pc0_ego1_m, vectors=labels))
-        for run in runs:
-            with log_predictions(run, log_id) as reader:
-                predicted = reader.read(pair, points).residual_m
-            recording.log(f"flow/{rerun_entity(run.name)}", rr.Arrows3D(origins=pair.pc0_ego1_m, vectors=predicted))
-    with atomic_path(path) as tmp:
-        recording.save(str(tmp))
-    return path, len(chosen)

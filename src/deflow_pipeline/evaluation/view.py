@@ -1,23 +1,26 @@
 """``deflow-pipeline view``: an evaluation's pairs in the rerun 3-D viewer, the labels beside every run's flow.
 
 It reads what the eval artifact names (its data, each run's predictions; metrics.json) and writes a recording
-of the pairs asked for under ``<eval artifact>/view/``, capped as the report's (about 6 MB a pair); opening it
-needs a display, so by default it prints the command that opens it.
+of the pairs asked for under ``<eval artifact>/view/`` (about 6 MB a pair); opening it needs a display, so by
+default it prints the command that opens it.
 """
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import numpy as np
 
-from deflow_pipeline.contracts.pairs import pairs_by_log, read_index
+from deflow_pipeline.contracts.pairs import LABELS_ONLY, pairs_by_log, read_index, read_pair
 from deflow_pipeline.errors import ConfigError
-from deflow_pipeline.evaluation.report import rerun_recording
+from deflow_pipeline.evaluation.figures import flow_colours, scene_speed_scale
+from deflow_pipeline.evaluation.run_predictions import log_predictions
 from deflow_pipeline.evaluation.summary import METRICS_FILE, EvalSummary, EvaluatedRun, PredictedRun, SubmittedRun
 from deflow_pipeline.metrics.official import evaluated_pairs
+from deflow_pipeline.metrics.scoring import evaluation_points_of
 from deflow_pipeline.settings.training import Subset
-from deflow_pipeline.store import Store
+from deflow_pipeline.store import Store, atomic_path
 
 VIEW_DIR = "view"
 
@@ -60,4 +63,32 @@ def write_view(store: Store, eval_id: str, pair: int | None = None, max_pairs: i
     return rerun_recording(artifact / VIEW_DIR / name, evaluated_runs(summary, store), data_path, chosen)
 
 
-__all__ = ["VIEW_DIR", "evaluated_runs", "write_view"]
+def rerun_entity(name: str) -> str:
+    """A run name as one rerun entity-path part (rerun reserves '/', '@', '.' and more)."""
+    return re.sub(r"[^A-Za-z0-9_-]+", "_", name)
+
+
+def rerun_recording(path: Path, runs: list[EvaluatedRun], data_path: Path, chosen: list[tuple[str, str, int]]) -> tuple[Path, int]:
+    """A rerun-sdk recording of the ``chosen`` pairs (pairs file, log_id, t0): pc0 coloured by its labels, pc1,
+    and the labelled and every run's predicted flow as arrows, a time step per pair."""
+    import rerun as rr  # the 'viewer' extra: the command checks it is installed
+
+    recording = rr.RecordingStream("deflow-pipeline-eval")
+    for frame, (file, log_id, t0) in enumerate(chosen):
+        pair = read_pair(data_path / file, str(t0), parts=LABELS_ONLY)
+        labels = pair.require_labels().flow_residual_m
+        points = evaluation_points_of(pair)
+        recording.set_time("pair", sequence=frame)
+        recording.log("pc0", rr.Points3D(pair.pc0_ego1_m, colors=flow_colours(labels, scene_speed_scale(labels))))
+        recording.log("pc1", rr.Points3D(pair.pc1_ego1_m, colors=[120, 120, 120]))
+        recording.log("flow/labels", rr.Arrows3D(origins=pair.pc0_ego1_m, vectors=labels))
+        for run in runs:
+            with log_predictions(run, log_id) as reader:
+                predicted = reader.read(pair, points).residual_m
+            recording.log(f"flow/{rerun_entity(run.name)}", rr.Arrows3D(origins=pair.pc0_ego1_m, vectors=predicted))
+    with atomic_path(path) as tmp:
+        recording.save(str(tmp))
+    return path, len(chosen)
+
+
+__all__ = ["VIEW_DIR", "evaluated_runs", "rerun_entity", "write_view"]

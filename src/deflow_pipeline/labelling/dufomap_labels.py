@@ -1,18 +1,10 @@
 """SeFlow's pseudo-labels of a log: DUFOMap's dynamic/static label per point, HDBSCAN's cluster of the dynamic ones.
 
-DUFOMap (the ``dufomap`` package) builds one map per log: every sweep is ray-cast into it from the lidar's
-origin in the world frame, all points included (ground too), cropped to ``min_range_m < ‖p‖ < max_range_m``
-from the sensor; voxels seen empty at any time are *void*. After its clustering pass, a point is dynamic when
-its voxel is void. The world frame is the log's first ego pose (city coordinates are kilometres; the map holds
-float32). The ray origin is AV2's ``up_lidar`` (the store keeps its mounting from ``calibration/egovehicle_SE3_sensor.feather``): the two AV2
-units differ by 0.115 m in height and under 5 mm across, and a height offset does not change the labels,
-while the 1.35 m lever arm from the ego origin would (in turns).
-
-Labels follow the SeFlow reference (docs: its data preparation): dynamic only off the ground and inside the
-integrated range (points nearer than ``min_range_m`` lie in voxels rays crossed, and would read dynamic);
-then, per sweep, HDBSCAN on the dynamic points (``min_cluster_size`` 20, ``cluster_selection_epsilon`` 0.7 m):
-cluster ids from 1, HDBSCAN's noise 0 like static; a sweep with fewer dynamic points than ``min_cluster_size``
-has no clusters. Everything is deterministic for the same input.
+DUFOMap builds one map per log from every whole sweep, ray-cast from the upper lidar's origin (its mounting from
+the store) in the log's first ego frame (city coordinates would overflow its float32), cropped to
+``min_range_m < ‖p‖ < max_range_m``; a point is dynamic when its voxel was seen empty. As the SeFlow reference:
+dynamic only off the ground and inside the range; then per sweep HDBSCAN on the dynamic points (``min_cluster_size``
+20, ``cluster_selection_epsilon`` 0.7 m), clusters from 1, noise 0. Deterministic for the same input.
 """
 
 from __future__ import annotations
@@ -32,8 +24,6 @@ from deflow_pipeline.geometry import SE3
 from deflow_pipeline.settings.pseudolabels import ClusterSettings, DufomapSettings
 
 RAY_ORIGIN_SENSOR = "up_lidar"
-
-
 
 
 @dataclass(frozen=True)

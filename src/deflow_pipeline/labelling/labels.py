@@ -1,23 +1,14 @@
 """Scene-flow labels for a sweep pair, by the official av2 recipe. Pure functions, no I/O.
 
-Given the points of sweep t0 (ego frame t0) and the cuboids of both sweeps, every point gets
-- a category: that of the last cuboid (file order) containing it, enlarged by ``expansion_m`` in length and
-  width, or 0 (background);
-- a position at t1: moved with the rigid motion of the last such cuboid whose track also exists at t1
-  (``ego1_SE3_obj1 ∘ inverse(ego0_SE3_obj0)``), or with the ego motion alone;
-- validity: False if any cuboid containing it has no track at t1.
-Only cuboids with ``num_interior_pts >= 1`` count, and a track uuid repeated within one sweep keeps its first
-position in the order and its last row's values (as av2 builds a dict). This is exactly the logic of
-``av2.torch.structures.flow.Flow.from_sweep_pair``, computed in float64 and restricted to candidate points
-found with a k-d tree instead of testing every point against every box.
+Each point of sweep t0 (ego frame t0) gets the category of the last cuboid (file order, enlarged by ``expansion_m``
+in length and width, ``num_interior_pts >= 1``) containing it, else 0; a position at t1 by the rigid motion of the
+last such cuboid whose track exists at t1, else by the ego motion; and validity False if a cuboid containing it has
+no track at t1. A track uuid repeated in one sweep keeps its first place and its last row's values (av2's dict).
+This is ``av2.torch.structures.flow.Flow.from_sweep_pair``, in float64, on candidate points a k-d tree finds.
 
-Given av2's own float32 rigid flow (``deflow_pipeline.av2_rigid``), the labels also carry the full flow and
-``is_dynamic`` in av2's arithmetic, as its annotation files hold them: the rigid flow for points in no cuboid,
-``float32(position at t1) − float32(p)`` for points in one, and ``‖flow − rigid‖ ≥ 0.05`` in float32. Those are
-computed by av2's own code (its ``SE3`` composition and ``transform_point_cloud``, torch's vector norm) on the
-arrays av2 builds: given the whole sweep, a cuboid's interior points are av2's ``obj_pts`` (same rows, same
-order, float32, C-ordered), so the result equals av2's on any CPU; which points are interior is decided here in
-float64 (equal to av2's but for points within float64 rounding of a face, ~1e-13 m: none in any test's data).
+Given av2's float32 rigid flow (``deflow_pipeline.av2_rigid``), the labels also carry av2's full flow and
+``is_dynamic`` as its annotation files hold them, computed by av2's own code on the arrays av2 builds (a cuboid's
+interior points in av2's rows and order), so they equal av2's on any CPU.
 """
 
 from __future__ import annotations
@@ -81,8 +72,8 @@ def points_in_cuboid_candidates(
     """For each cuboid, the indices of points within ``radii_m`` of its centre in xy (a superset of its interior)."""
     if len(centres_xy_m) == 0 or len(points_xy_m) == 0:
         return [np.zeros(0, np.intp) for _ in range(len(centres_xy_m))]
-    # An unbalanced, uncompacted tree builds in half the time (~20 instead of ~37 ms for 99k points) and
-    # answers the same ball queries: a tree is built once per sweep and queried only ~100 times.
+    # An unbalanced, uncompacted tree builds faster and answers the same ball queries: one is built per sweep and
+    # queried about once per cuboid.
     tree = cKDTree(points_xy_m, balanced_tree=False, compact_nodes=False)
     found = tree.query_ball_point(centres_xy_m, r=radii_m, return_sorted=True)
     return [np.asarray(indices, dtype=np.intp) for indices in found]

@@ -1,17 +1,11 @@
 """Reading the authors' (OpenSceneFlow) per-log HDF5 files: a log's sweeps as this project's frame pairs.
 
-Their layout (OpenSceneFlow's ``dataprocess/extract_av2.py``; docs/hdf5-schema.md, written by ``export-osf`` too): one
-top-level group per sweep named by its timestamp, holding the whole sweep (``lidar`` float32 N×3,
-``ground_mask``, ``pose`` = ``city_SE3_ego`` float32) and, for a labelled sweep with a successor, its **total**
-flow to the next sweep with ``flow_is_valid``, ``flow_category_indices``, ``flow_instance_id`` and
-``ego_motion`` (float32 ``ego1_SE3_ego0``).
-
-What their files do not hold is made from what they do, and said so (:data:`IMPORT_NOTE`): raw rows are rows of
-their ``lidar`` array; ``ego_motion`` is taken as av2's float32 ego motion (``export-osf`` writes av2's, the one
-its labels were made with) and, as float64, as the exact one; the residual label is the file's total flow minus
-that rigid flow; av2's truth is the file's flow as float16 and av2's dynamic test on it; the 2024 challenge's
-point set is the file's ground mask (its own ground rule and the extra points it keeps cannot be made without the
-map). An empty group (their writer leaves one after a sweep of < 256 points) is skipped and counted.
+Their layout is docs/hdf5-schema.md's (``export-osf`` writes it too): a group per sweep, the whole sweep with its
+``ground_mask`` and ``pose``, and for a labelled sweep with a successor its **total** flow, validity, categories,
+instances and ``ego_motion``. What the files lack is made from what they hold and said so (:data:`IMPORT_NOTE`):
+raw rows are ``lidar`` rows; ``ego_motion`` is av2's float32 ego motion and, as float64, the exact one; the residual
+label is the total flow minus that rigid flow; av2's truth is the flow as float16 with av2's dynamic test; the 2024
+point set is the file's ground mask. An empty group (their writer's, after a sweep of < 256 points) is skipped.
 """
 
 from __future__ import annotations

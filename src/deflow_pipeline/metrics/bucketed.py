@@ -1,26 +1,16 @@
 """The 2024 AV2 scene-flow challenge metric: bucketed normalized EPE (the ``bucketed-scene-flow-eval`` package).
 
-**Points** are those the challenge's own loader keeps (:func:`challenge_points`; the package's defaults,
-``bucketed_scene_flow_eval.datasets.argoverse2``): its ground rule (``|z − h| <= 0.4 m`` or below ground,
-``h`` from the raster cell *nearest* to the point), its range (``|x|, |y| < 48 m``, ``|z| < 2.5 m``, strict,
-in the **ego frame of t1**), a valid label, and ``||xy||∞ < 35 m`` in the ego frame of t1. That is not av2's
-2023 point set (0.3 m, truncated raster cell, ``|x|, |y| <= 50 m`` in the ego frame of t0): on the excerpt's
-pair the 2.5 m height cut alone drops 22,119 background points.
+**Points** are those the challenge's loader keeps (:func:`challenge_points`): its ground rule (``|z − h| <= 0.4 m``
+or below, ``h`` from the *nearest* raster cell), ``|x|, |y| < 48 m``, ``|z| < 2.5 m`` and ``||xy||∞ < 35 m`` in the
+**ego frame of t1**, and a valid label: not av2's 2023 point set. **Flows** are residual; a submission's full flow
+has av2's float32 rigid part removed (:func:`deflow_pipeline.metrics.official.submitted_residual`), so a background
+point predicted static scores 0.
 
-**Flows** are residual (ego motion removed), as the package takes them: labels are ours (float64
-arithmetic, exact ego motion), predictions a model's residual. A prediction in av2's submission format
-(full flow, made with av2's float32 ego motion) has that rigid part removed with the same float32 ego motion
-(:func:`deflow_pipeline.metrics.official.submitted_residual`), so a background point predicted static scores 0.
-
-Points are grouped by meta-class and by the speed of their **residual** label (metres per 0.1 s pair) into
-buckets with edges 0, 0.04, …, 2.0, ∞. Per meta-class, the static error is the mean EPE of bucket [0, 0.04);
-the dynamic error is the mean over the other non-empty buckets of (mean EPE / mean label speed) of the bucket.
-Everything is point-weighted over all frames. The headline is the mean dynamic normalized EPE over the
-meta-classes that have dynamic points: lower is better, and a zero-residual prediction scores 1.0.
-
-Classes outside the meta-classes (road signs, cones, bollards, sign trailers, animals) are not evaluated,
-as in the package. Tests check these numbers against the package on the same arrays, and against the
-package's own loader and evaluator run end to end on the raw logs.
+Points are grouped by meta-class and by residual label speed (m per 0.1 s) into buckets 0, 0.04, …, 2.0, ∞. Per
+meta-class the static error is the mean EPE of [0, 0.04); the dynamic error the mean over the other non-empty
+buckets of mean EPE / mean speed; all point-weighted over frames. The headline is the mean dynamic normalized EPE
+over meta-classes with dynamic points (a zero-residual prediction scores 1.0). Classes outside the meta-classes
+are not evaluated, as in the package; tests hold these numbers to the package's.
 """
 
 from __future__ import annotations

@@ -1,20 +1,11 @@
 """The AV2 2023 scene-flow challenge metrics, by av2's own functions (``av2.evaluation.scene_flow.eval``).
 
-Per frame, :func:`frame_rows` selects the official evaluation points (non-ground, ``|x|, |y| <= 50 m`` in the
-ego frame of t0) and calls av2's ``compute_metrics`` on full flows; :func:`summarize` then calls av2's
-``results_to_dict``, which weights every subset by its point count over all frames. Nothing here
-re-implements a metric: only the selection of points and the conversion from our residual flows.
-
-Three details make the numbers equal those of av2's evaluator on its own annotation files and our
-``submission.zip``:
-
-- the ground truth is av2's: its float32 full flow and ``is_dynamic`` (``deflow_pipeline.av2_rigid``; stored
-  at preprocess as ``flow_av2``), not our float64 labels, whose background flow differs by up to ~1 mm;
-- a prediction's full flow is av2's float32 rigid flow plus the predicted residual (:func:`submission_rows`),
-  exactly what the submission files hold, so a background point predicted with zero residual scores 0;
-- both flows are float16, as the official files store them; the official subset of a split is every 5th
-  pair of av2's ``SceneFlowDataloader`` order (logs by id, then time), counted over the whole split, not per
-  log (``av2.evaluation.scene_flow.utils.get_eval_subset``).
+:func:`frame_rows` selects a frame's official points (non-ground, ``|x|, |y| <= 50 m``, ego frame t0) and calls
+av2's ``compute_metrics``; :func:`summarize` calls ``results_to_dict`` (point-weighted over frames). So that the
+numbers equal av2's evaluator on its annotation files and our ``submission.zip``: the ground truth is av2's float32
+full flow and ``is_dynamic`` (``deflow_pipeline.av2_rigid``), a prediction's full flow is av2's rigid flow plus the
+residual (:func:`submission_rows`), both float16 as the files store them, and the official subset is every 5th
+pair of av2's loader order over the whole split (``get_eval_subset``).
 """
 
 from __future__ import annotations

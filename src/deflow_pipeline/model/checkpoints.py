@@ -1,15 +1,9 @@
-"""Checkpoints: this project's format, and import of the authors' (OpenSceneFlow) DeFlow, FastFlow3D and DeltaFlow
-checkpoints.
+"""Checkpoints: this project's format, and import of the authors' DeFlow, FastFlow3D and DeltaFlow checkpoints.
 
-Our checkpoint is a plain dict saved with ``torch.save`` and always read with ``weights_only=True``::
-
-    {"format": "deflow-pipeline-checkpoint", "format_version": 1, "model_config": {...},
-     "points_frame": "ego" | "up_lidar", "state_dict": {...}, "source": {...}, "code_version": {...},
-     "training": {...} (train checkpoints only: optimizer, step, epoch; no RNG state, see training.checkpointer)}
-
-``points_frame`` records which frame the weights expect their input points in: since mid-2024 the authors'
-AV2 preprocessing stores points in the upper lidar's frame (the ego frame shifted by about (−1.35, 0, −1.64) m)
-while older releases and this project use the ego frame.
+Ours is a plain dict saved with ``torch.save`` and read with ``weights_only=True``: ``format``, ``format_version``,
+``model_config``, ``points_frame``, ``state_dict``, ``source``, ``code_version`` and, for training, ``training``
+(optimizer, step, epoch). ``points_frame`` is the frame the weights expect: the authors' AV2 data since mid-2024 is
+in the upper lidar's frame (the ego frame shifted by about (−1.35, 0, −1.64) m), older releases and ours in the ego frame.
 """
 
 from __future__ import annotations

@@ -1,20 +1,17 @@
 """DeltaFlow (Zhang et al., NeurIPS 2025) in plain PyTorch: N frames → per-frame voxel features → their decay-
 weighted differences from t1 on one sparse grid → a sparse U-Net → a point head for pc0.
 
-Every frame is in the ego frame of t1 (the store's windows, ``contracts.pairs.read_window``). For each frame of each
-sample, its points are voxelized (cell ``floor((p − min) / voxel)`` in float32, points off the grid dropped) and
-encoded: 9 values per point (xyz, xyz minus its voxel's point mean, xyz minus its voxel's centre) → Linear → BN
-(eps 1e-3, its statistics from that one frame of that one sample, as the authors' per-call encoder) → ReLU; a
-voxel's feature is its points' mean. The Δ input on the union of all frames' voxels is
+Every frame is in the ego frame of t1 (``contracts.pairs.read_window``). Each frame of each sample is voxelized
+(``floor((p − min) / voxel)`` in float32, points off the grid dropped) and encoded: 9 values per point → Linear →
+BN (eps 1e-3, statistics of that frame of that sample, as the authors' per-call encoder) → ReLU, a voxel's feature
+its points' mean. On the union of the frames' voxels
 
     D(v) = (1 / (N − 1)) · Σ_{i=0}^{N−2} λ^i · (F_t1(v) − F_i(v)),  i = 0 for pc0, 1 for the sweep before, ...
 
-(0 where a frame has no point), one 16-channel sparse tensor whatever N is. The U-Net's output at a pc0 point's
-voxel, with the point's own feature, gives its residual flow (the point head, or the GRU head option). Frames are
-ordered by number, never by name (the authors sort frame keys as strings, which misorders ten or more). The head
-gathers by voxel row, not through a dense grid (theirs: 640 MiB a sample at the leaderboard grid). In training the
-head runs once per sample, as the authors' loops over the batch, so its BatchNorm sees one sample's statistics
-(``head_norm: per_sample``); ``pooled`` runs it once over the micro-batch.
+(0 where a frame has no point). The U-Net's output at a pc0 point's voxel, with the point's own feature, gives its
+residual flow. Frames are ordered by number (the authors sort keys as strings, misordering ten or more); the head
+gathers by voxel row, not through a dense grid; in training it runs per sample, as the authors' loop
+(``head_norm: per_sample``), or once over the micro-batch (``pooled``).
 """
 
 from __future__ import annotations

@@ -1,13 +1,9 @@
 """Reading the authors' Lightning ``.ckpt`` files without running code.
 
-Their trainer (OpenSceneFlow, Lightning 2.0) saves ``hyper_parameters['cfg']`` as an omegaconf ``DictConfig``: a
-tree of ``DictConfig``/``ListConfig`` containers and value nodes, each pickled as its class plus a state dict
-(``_content`` for a container, ``_val`` for a value) and metadata that names types (``typing.Any``,
-``builtins.dict``). ``torch.load(..., weights_only=True)`` refuses those classes, and loading with
-``weights_only=False`` would run whatever a downloaded file names. Here the omegaconf names are allowlisted for
-the one load, bound to inert stand-ins of this module (omegaconf itself is never imported, so it need not be
-installed): they only receive their state, which is then turned into plain dicts, lists and values. Any other
-class still ends the load with torch's refusal.
+Their ``hyper_parameters['cfg']`` is a pickled omegaconf tree, which ``torch.load(..., weights_only=True)`` refuses
+and ``weights_only=False`` would let run anything. Here omegaconf's class names are allowlisted for the one load,
+bound to inert stand-ins (omegaconf is never imported) that only receive their state, turned into plain data; any
+other class still ends the load with torch's refusal.
 """
 
 from __future__ import annotations

@@ -99,7 +99,6 @@ LOSSES: dict[str, Callable[[Tensor, Tensor, Tensor, Tensor | None], Tensor]] = {
 }
 
 
-
 def loss_targets(in_range: Tensor, flow_m: Tensor, is_valid: Tensor, invalid_points: InvalidPoints) -> tuple[Tensor, Tensor]:
     """(target residual flow, which points count) for a supervised loss.
 

@@ -1,18 +1,11 @@
 """DeltaFlow's sparse U-Net backbone (the authors' ``MinkUNet``), on :mod:`deflow_pipeline.model.sparse`.
 
-Widths ``cs = planes[1:]`` (MinkUNet-18: planes 16, 32, 64, 128, 256, 256, 128, 64, 32, 16):
-
-- stem: two submanifold 3×3×3 convolutions (in → cs[0] → cs[0]), each with BatchNorm and ReLU → x0;
-- stage s = 1..4: a strided convolution (kernel 2, stride 2, width unchanged, BN, ReLU), then residual blocks
-  → x1 (cs[1]) .. x4 (cs[4]), at 1/2 .. 1/16 resolution; spconv's output-size rule decides which voxels reach
-  each level (on a 40-cell z axis, z = 4 at 1/8 has no parent at 1/16);
-- up level u = 1..4: an inverse convolution back onto the level above (cs[4+u], BN, ReLU), the concatenation
-  [its output, the skip], then residual blocks; the output has the input's rows in the input's order.
-
-A residual block is submanifold 3 → BN → ReLU → submanifold 3 → BN, plus a shortcut (identity, or a 1×1 convolution
-with bias and BN where the width changes), then ReLU. Module names follow the authors' checkpoint keys
-(OpenSceneFlow's ``src/models/deltaflow.py``; every key and shape is in ``tests/fixtures/authors_state_dicts.json``),
-so their weights load without renaming.
+Widths ``cs = planes[1:]``: a stem of two submanifold 3×3×3 convolutions (BN, ReLU); four stages of a strided
+convolution (kernel 2, BN, ReLU) and residual blocks, at 1/2 .. 1/16 resolution (spconv's output-size rule decides
+which voxels reach each level); four up levels of an inverse convolution, the concatenation with the skip, and
+residual blocks, back to the input's rows in its order. A residual block is submanifold 3 → BN → ReLU →
+submanifold 3 → BN plus a shortcut (identity, or 1×1 with bias and BN), then ReLU. Module names are the authors'
+checkpoint keys (``tests/fixtures/authors_state_dicts.json``), so their weights load without renaming.
 """
 
 from __future__ import annotations

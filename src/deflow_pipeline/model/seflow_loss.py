@@ -1,29 +1,18 @@
 """SeFlow's self-supervised losses (Zhang et al., ECCV 2024) on residual flows, from points and pseudo-labels only.
 
-Per frame pair, with P the ego-compensated pc0 points (ego frame t1, inside the model's grid), Q the pc1
-points in the grid, f the predicted residual flow and P̂ = P + f; ``l`` the pc0 and ``m`` the pc1 cluster
-labels (0: static or unclustered, k ≥ 1: a dynamic cluster), and d²(x, Y) the squared distance from x to
-its nearest point of Y:
+With P the pc0 points in the grid (ego frame t1), Q the pc1 points, f the predicted residual, P̂ = P + f, ``l``/``m``
+the pc0/pc1 cluster labels (0 static, k ≥ 1 a dynamic cluster) and TC the truncated chamfer (both directions,
+squared distances above τ = 4 m² dropped, not clamped; an empty direction adds 0):
 
-- **truncated chamfer** TC(A, B) = mean{d²(a, B) ≤ τ} + mean{d²(b, A) ≤ τ}: both directions, distances above
-  τ (4 m², 2 m, i.e. 20 m/s) dropped, not clamped; an empty direction adds 0;
-- ``chamfer`` = TC(P̂, Q);
-- ``dynamic_chamfer`` = TC(P̂[l > 0], Q[m > 0]) when both sides have more than 256 points, else 0;
-- ``static`` = mean over l = 0 of ‖f‖ (plain L2: the point moves with the ego only), 0 without such points;
-- ``cluster`` (under the same 256/256 gate): per cluster k, its members sorted by the distance from p to its
-  nearest pc1 point *without flow*, largest first; the first member whose nearest pc1 point is dynamic gives
-  the cluster's target g_k = q − p (no gradient: the largest displacement, which counters chamfer's
-  under-estimation inside big objects); the loss is the mean over the members of all such clusters of
-  ‖f − g_k‖. No usable cluster: 0 (the reference puts a constant there, which has no gradient either).
+- ``chamfer`` = TC(P̂, Q); ``dynamic_chamfer`` = TC(P̂[l > 0], Q[m > 0]) when both sides have more than 256 points;
+- ``static`` = mean over l = 0 of ‖f‖;
+- ``cluster`` (same gate): per cluster, the target is q − p of the member farthest from pc1 whose nearest pc1
+  point is dynamic (no gradient); the loss is the mean of ‖f − g_k‖ over all such clusters' members.
 
-The total is the weighted sum; the batch loss is the mean over pairs, as for the supervised losses. The
-reference's 2024 release (the SeFlow paper's code, "V1") sums the total over the batch, which only rescales the
-learning rate; its current code (OpenSceneFlow since 2025, "V2") reduces each term its own way (chamfer averaged
-over samples, the dynamic chamfer over samples passing the gate, the static term summed over samples, the
-cluster term over all cluster points of the batch), which also reweights the terms against each other. This
-follows the paper's per-pair loss, averaged. Nearest neighbours are searched on
-detached coordinates (a k-d tree on the CPU, chunked ``torch.cdist`` on a GPU); the distances are then taken
-in torch, so gradients flow through the matched points exactly as through a chamfer kernel.
+The batch loss is the mean over pairs of the weighted sum, as the paper writes it (the reference's releases sum
+over the batch, or reduce each term its own way, which reweights the terms). Nearest neighbours are searched on
+detached coordinates (a k-d tree on the CPU, chunked ``torch.cdist`` on a GPU); distances are then taken in torch,
+so gradients flow through the matched points as through a chamfer kernel.
 """
 
 from __future__ import annotations

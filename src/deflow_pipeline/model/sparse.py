@@ -1,24 +1,18 @@
 """Sparse 3D convolutions in plain PyTorch: what spconv computes, on any device, with no compiled extension.
 
-A :class:`SparseVoxels` is a set of active voxels of a batch, ``coords`` (M, 4) = (sample, x, y, z), with their
-features (M, C). Three convolutions, each a rulebook (which input row feeds which output row through which
-kernel tap) built by looking voxel keys up in a sorted key list, as each tap's (output row, input row) pairs;
-then per tap a gather, a matrix product and an ``index_add`` onto the output rows. Within a tap an output row appears at most once, so no two
-threads ever add into one value: each output is the same sum in the same order, tap after tap, at any thread
-count (spconv's CPU scatter races at 2 threads). At one thread the results equal spconv's bit for bit, and the
-speed is about the same (``bench/sparse_conv.py``).
+A :class:`SparseVoxels` holds a batch's active voxels, ``coords`` (M, 4) = (sample, x, y, z), and features (M, C).
+Each convolution builds a rulebook (per kernel tap, its (output row, input row) pairs, by looking voxel keys up in a
+sorted list), then per tap gathers, multiplies and ``index_add``s. Within a tap an output row appears once, so every
+output is the same sum in the same order at any thread count (spconv's CPU scatter races); at one thread it equals
+spconv's bit for bit (``bench/sparse_conv.py``).
 
-- :class:`SubMConv3d` (kernel 3, or 1): the output rows are the input rows (submanifold); kernel 1 reproduces
-  spconv's product ``features @ weight.view(in, out)``, a re-reading of its stored buffer, not its transpose
-  (spconv issue #450; the authors' weights were trained with it);
-- :class:`SparseConv3d` (kernel 2, stride 2): output voxel ``floor(v / 2)``, on spconv's output grid
-  ``floor((n − 2) / 2) + 1`` per axis, so a voxel whose parent falls beyond it is dropped (that rule decides which
-  voxels reach a U-Net's bottleneck);
-- :class:`SparseInverseConv3d` (kernel 2): back onto the rows a :class:`SparseConv3d` came from, by its rulebook;
-  a row whose parent was dropped gets 0.
+- :class:`SubMConv3d` (kernel 3 or 1): output rows are the input rows; kernel 1 is spconv's
+  ``features @ weight.view(in, out)``, a re-reading of its buffer (spconv issue #450), which the authors' weights assume;
+- :class:`SparseConv3d` (kernel 2, stride 2): voxel ``floor(v / 2)`` on spconv's grid ``floor((n − 2) / 2) + 1``,
+  so a voxel whose parent falls beyond it is dropped;
+- :class:`SparseInverseConv3d`: back onto the rows a :class:`SparseConv3d` came from; a dropped parent's rows get 0.
 
-Weights are stored as spconv stores them, ``(out, kx, ky, kz, in)``, so checkpoints of spconv models load as
-they are; the convolution is a cross-correlation, as spconv's and ``torch.nn.functional.conv3d``'s are.
+Weights are stored as spconv's, ``(out, kx, ky, kz, in)``; the convolution is a cross-correlation, as spconv's.
 """
 
 from __future__ import annotations

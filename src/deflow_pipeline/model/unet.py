@@ -11,11 +11,9 @@ CHANNELS_LAST_MIN_CPU_CELLS = 512 * 512
 
 
 def use_channels_last(image: Tensor) -> bool:
-    """The memory layout of the U-Net's activations, chosen per pass by measurement (bench/model.py, 2-core CPU):
-    CPU training is 1.85× faster in the default (channels-first) layout at 512² (U-Net forward + backward 9.0 s
-    against 16.7 s: oneDNN's channels-last convolution backward is slow) and 1.08× at 64²; CPU inference is 5 %
-    faster channels-last at 512² but 1.7× slower at 64². GPUs take channels-last (what their kernels prefer).
-    The layout changes float rounding only (~1e-6 relative), never the maths."""
+    """The memory layout of the U-Net's activations, chosen per pass by measurement (bench/model.py prints it):
+    channels-last on GPUs and for large CPU inference passes, channels-first for CPU training (oneDNN's
+    channels-last convolution backward is slow). The layout changes float rounding only, never the maths."""
     if image.is_cuda:
         return True
     return not torch.is_grad_enabled() and image.shape[-2] * image.shape[-1] >= CHANNELS_LAST_MIN_CPU_CELLS

@@ -1,14 +1,9 @@
-"""The stages and what each declares: its config, the stage runs whose artifacts a config reads, and how the id
-of the artifact a config makes is found. The command line, pipeline files (``deflow_pipeline.pipeline``) and
-cluster submission all read this one registry, and :func:`run_with_inputs` is how a stage command runs: first
-the inputs it makes on demand (eval's predictions), through the same registry, then the stage.
+"""The stages and what each declares: its config, the stage runs whose artifacts a config reads, its resolution.
 
-Importing a stage's implementation loads what it needs (torch, av2); the registry imports it on first use
-(:func:`get_stage`). A stage's resolution is one function (``references.RESOLVE``) that needs neither, called once
-per run: the artifact a config makes, the inputs it reads and the predictors it names (a checkpoint's model
-settings, which infer's and eval's ids hash and a fine-tuning config is checked against, are read from its header
-without torch: ``contracts.checkpoint_header``), so help, status, listings and every dry run start without the
-heavy libraries.
+The command line, pipeline files and cluster submission read this one registry; :func:`run_with_inputs` runs a
+stage command: the inputs it makes on demand (eval's predictions), then the stage. A stage's implementation (torch,
+av2) is imported on first use (:func:`get_stage`); its resolution (``references.RESOLVE``) needs neither, so help,
+status, listings and dry runs start without the heavy libraries.
 """
 
 from __future__ import annotations
@@ -46,7 +41,6 @@ class Upstream:
     stage: str
     config: StageConfig
     key: str  # names the step in a chain, e.g. "preprocess demo/val", "infer ego-motion"
-    on_demand: bool = False  # the stage's own command makes it when missing (eval's predictions)
 
 
 Inputs = Callable[[Any, Workspace], tuple[Upstream, ...]]
@@ -73,10 +67,6 @@ def _train_needs(config: TrainConfig) -> tuple[Needs, ...]:
 
 def _pseudolabel_needs(config: PseudolabelConfig) -> tuple[Needs, ...]:
     return (Needs("the pseudolabel stage (DUFOMap)", "seflow", "dufomap"), Needs("the pseudolabel stage (HDBSCAN)", "seflow", "hdbscan"))
-
-
-def _eval_needs(config: EvalConfig) -> tuple[Needs, ...]:
-    return (Needs("rerun: true", "viewer", "rerun"),) if config.rerun else ()
 
 
 def _preprocessed(reference: str | None) -> tuple[Upstream, ...]:
@@ -128,7 +118,7 @@ def _infer_inputs(config: InferConfig, workspace: Workspace) -> tuple[Upstream, 
 def _eval_inputs(config: EvalConfig, workspace: Workspace) -> tuple[Upstream, ...]:
     """Its data, and each run's predictions: made by eval's own command when missing, reused when done."""
     return _preprocessed(config.data) + tuple(
-        Upstream("infer", evaluated_infer_config(config.data, run, config), f"infer {run}", on_demand=True) for run in config.all_runs)
+        Upstream("infer", evaluated_infer_config(config.data, run, config), f"infer {run}") for run in config.all_runs)
 
 
 #: In the order a pipeline runs them.
@@ -144,7 +134,7 @@ STAGES: dict[str, StageEntry] = {entry.name: entry for entry in (
     StageEntry("infer", InferConfig, "deflow_pipeline.stages.infer:InferStage", ("preprocess", "train"), RESOLVE["infer"],
                _infer_inputs, lambda config: "infer"),
     StageEntry("eval", EvalConfig, "deflow_pipeline.stages.eval:EvalStage", ("preprocess", "infer"), RESOLVE["eval"],
-               _eval_inputs, lambda config: "eval", _eval_needs),
+               _eval_inputs, lambda config: "eval"),
 )}  # fmt: skip
 STAGE_NAMES = tuple(STAGES)
 

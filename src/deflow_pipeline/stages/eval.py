@@ -1,14 +1,10 @@
 """The eval stage: official AV2 metrics of every run beside the ego-motion baseline, and a readable report.
 
-Items are logs. A run's predictions are an infer artifact, an input the registry declares
-(``deflow_pipeline.stages``: the eval command makes it first when missing, a pipeline makes it as a step of
-its own), or a submission archive in av2's format (anyone's); the ground truth of the 2023 metrics is the
-data's own (av2's convention, stored at preprocess) or a folder of av2's annotation files. Each log's item writes
-``stats/<log_id>.parquet``: per run and pair, av2's per-frame metric rows (``compute_metrics`` on the official
-points), the bucketed-metric sums on the 2024 challenge's points and EPE sums per metre of distance. When
-every log is done, they are summed into ``metrics.json`` (av2's ``results_to_dict``: point-weighted over all
-frames), ``metrics.csv``, then drawn into ``report.md`` and ``figures/``. The drawing is apart from the metrics:
-a presentation setting changed redraws the report from the stored stats, evaluating nothing again.
+Items are logs. A run's predictions are an infer artifact (the registry's input: the command makes it first) or
+a submission archive in av2's format; the 2023 ground truth is the data's own or a folder of av2's annotation files.
+Each log writes ``stats/<log_id>.parquet`` (av2's per-frame rows, the bucketed sums, EPE by distance); a complete
+artifact sums them into ``metrics.json`` and ``metrics.csv`` and draws ``report.md`` and ``figures/``, which a
+changed presentation setting redraws without evaluating again.
 """
 
 from __future__ import annotations
@@ -73,8 +69,7 @@ class EvalStage(Stage[EvalConfig, EvalPlan]):
     name = "eval"
     config_type = EvalConfig
 
-    def resolve(self, config: EvalConfig, workspace: Workspace) -> Request:
-        return resolve_eval(config, workspace)
+    resolve = staticmethod(resolve_eval)
 
     def open(self, request: Request, workspace: Workspace) -> Target[EvalPlan]:
         config: EvalConfig = request.config

@@ -1,13 +1,9 @@
 """The infer stage: predicted flow for every pair of a preprocess artifact, and the AV2 submission archive.
 
-Items are logs, as in preprocess: ``data/<log_id>.h5`` holds each pair's residual flow for its kept points
-and (``full_flow``) AV2's full flow for every row of sweep file t0, from the store's whole sweep; pairs of the
-official subset also get a submission file ``submission/<log_id>/<t0>.feather`` written by av2's own writer,
-and the evaluation mask ``masks/<log_id>/<t0>.feather`` in av2's mask format (``deflow_pipeline.submission``).
-When every log is done, ``submission.zip`` is packed and checked by av2's ``make_submission_archive``
-against the mask archive: the official one (``mask_file``, for the test split) or ``masks.zip``, ours.
-
-The predictor is a checkpoint or the ego-motion baseline (``deflow_pipeline.references``).
+Items are logs: ``data/<log_id>.h5`` holds each pair's residual flow of its kept points and (``full_flow``) AV2's
+full flow of every row of sweep t0; official-subset pairs get av2's submission file and mask
+(``deflow_pipeline.submission``). When every log is done, ``submission.zip`` is packed and checked by av2's
+``make_submission_archive`` against the official mask archive (``mask_file``) or our ``masks.zip``.
 """
 
 from __future__ import annotations
@@ -98,8 +94,7 @@ class InferStage(Stage[InferConfig, InferPlan]):
     config_type = InferConfig
     progress_unit = "pair"
 
-    def resolve(self, config: InferConfig, workspace: Workspace) -> Request:
-        return resolve_infer(config, workspace)
+    resolve = staticmethod(resolve_infer)
 
     def open(self, request: Request, workspace: Workspace) -> Target[InferPlan]:
         config: InferConfig = request.config

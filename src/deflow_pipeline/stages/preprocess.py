@@ -69,8 +69,7 @@ class PreprocessStage(Stage[PreprocessConfig, PreprocessPlan]):
     parallel = True
     finalize_incomplete = True  # the index of the done logs, whatever failed
 
-    def resolve(self, config: PreprocessConfig, workspace: Workspace) -> Request:
-        return resolve_preprocess(config, workspace)
+    resolve = staticmethod(resolve_preprocess)
 
     def open(self, request: Request, workspace: Workspace) -> Target[PreprocessPlan]:
         config: PreprocessConfig = request.config

@@ -43,8 +43,7 @@ class PseudolabelStage(Stage[PseudolabelConfig, PseudolabelPlan]):
     config_type = PseudolabelConfig
     parallel = True
 
-    def resolve(self, config: PseudolabelConfig, workspace: Workspace) -> Request:
-        return resolve_pseudolabel(config, workspace)
+    resolve = staticmethod(resolve_pseudolabel)
 
     def open(self, request: Request, workspace: Workspace) -> Target[PseudolabelPlan]:
         _require_packages()

@@ -53,8 +53,7 @@ class SynthStage(Stage[SynthRequest, SynthPlan]):
     config_type = SynthRequest
     parallel = True
 
-    def resolve(self, config: SynthRequest, workspace: Workspace) -> Request:
-        return resolve_synth(config, workspace)
+    resolve = staticmethod(resolve_synth)
 
     def open(self, request: Request, workspace: Workspace) -> Target[SynthPlan]:
         dataset = workspace.dataset(request.config.dataset, must_exist=False)

@@ -1,18 +1,10 @@
-"""The train stage: DeFlow (or FastFlow3D) from preprocess artifacts, on CPU or GPUs, resumable.
+"""The train stage: DeFlow, FastFlow3D or DeltaFlow from preprocess artifacts, on CPU or GPUs, resumable.
 
-One loop for every setting: one process, or DistributedDataParallel under ``torchrun`` or ``srun`` (gloo on
-CPU, NCCL on GPUs; ``deflow_pipeline.devices``). The effective batch is a config value; per-device batch
-× devices × accumulation must equal it, so the same config means the same training on 1 or 8 devices.
-Checkpoints (``checkpoints/last.pt`` every ``checkpoint_every_steps``, after each validation and at the end,
-``best.pt`` by the validation metric) hold the model, optimizer, step and best score: a re-run of the same
-command resumes from ``last.pt`` and, on CPU with a fixed seed, ends with the same weights as an uninterrupted run. SIGTERM or
-SIGUSR1 (cluster preemption) saves ``last.pt`` at the next step boundary, or within one batch of a validation
-(which the resumed run then does first), and exits with code 75.
-
-Validation (``deflow_pipeline.training.validation``) runs on every rank, each on its share of the pairs; curves go to
-``metrics.jsonl`` and, when the config's ``tracking`` asks, to TensorBoard and W&B (``deflow_pipeline.training.tracking``).
-
-The artifact has one item, ``model``; every process of a DDP job works on it, rank 0 records it.
+One process, or DDP under ``torchrun`` or ``srun`` (``deflow_pipeline.devices``); per-device batch × devices ×
+accumulation equals the config's effective batch, so a config means the same training on 1 or 8 devices.
+``checkpoints/last.pt`` (saved periodically, after each validation and at the end) resumes a re-run of the same
+command; ``best.pt`` keeps the best validation. SIGTERM or SIGUSR1 saves ``last.pt`` at the next step boundary (or
+within a batch of a validation) and exits 75. The artifact has one item, ``model``; rank 0 records it.
 """
 
 from __future__ import annotations
@@ -90,8 +82,7 @@ class TrainStage(Stage[TrainConfig, TrainPlan]):
     progress_unit = "model"
     distributed = True
 
-    def resolve(self, config: TrainConfig, workspace: Workspace) -> Request:
-        return resolve_train(config, workspace)
+    resolve = staticmethod(resolve_train)
 
     def open(self, request: Request, workspace: Workspace) -> Target[TrainPlan]:
         config: TrainConfig = request.config

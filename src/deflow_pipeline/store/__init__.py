@@ -1,19 +1,10 @@
 """The artifact store: versioned, content-addressed stage outputs that resume item by item.
 
-Layout::
-
-    <store>/<stage>/<id>/
-        manifest.json        what made it (config, inputs, code and schema versions) and what it holds
-        items/<item>.json    one record per item (per log for preprocess): done with its files, or failed
-        ...                  the stage's files
-
-The id hashes the stage, its config, the identity of its inputs and its schema version, so the same
-request gives the same folder and any change gives a new one. Item records are the source of truth and
-each is written by the process that did the item, so parallel workers and cluster shards never share a
-file; ``manifest.json`` is a summary rebuilt from them under a lock. Every file is written under a
-temporary name and renamed into place when complete: a killed run leaves no file that looks finished.
-
-The package, one concern a module, its names importable from ``deflow_pipeline.store``:
+``<store>/<stage>/<id>/`` holds ``manifest.json`` (what made it and what it holds), ``items/<item>.json`` (one
+record per item: done with its files, or failed) and the stage's files. The id hashes the stage, its config, its
+inputs' identity and its schema version. Item records are the truth, each written by the process that did the
+item; the manifest is rebuilt from them under a lock. Every file is written under a temporary name and renamed
+into place: a killed run leaves no file that looks finished.
 
     files.py     atomic writes, JSON, hashes
     records.py   the artifact's identity, item records and manifest
@@ -224,43 +215,11 @@ class Store:
 
 
 __all__ = [
-    "Artifact",
-    "ArtifactSpec",
-    "ArtifactStatus",
-    "ArtifactSummary",
-    "DEFAULT_STORE",
-    "DiskFullError",
-    "FREE_SPACE_MARGIN_BYTES",
-    "FileEntry",
-    "InputArtifact",
-    "ItemRecord",
-    "ItemState",
-    "ItemStatus",
-    "MANIFEST_SCHEMA_VERSION",
-    "Manifest",
-    "SAFE_NAME_PATTERN",
-    "STORE_ENV",
-    "Store",
-    "TMP_MARKER",
-    "VOLATILE_DETAILS",
-    "VerifyReport",
-    "atomic_dir",
-    "atomic_path",
-    "atomic_write_text",
-    "file_entry",
-    "file_sha256",
-    "json_safe",
-    "json_text",
-    "process_alive",
-    "read_manifest_file",
-    "readable_name",
-    "remove_stage_temporaries",
-    "remove_stale_temporaries",
-    "remove_temporaries",
-    "require_free_space",
-    "resolve_store_root",
-    "stage_artifact",
-    "verify_artifact",
-    "utc_now",
-    "write_json",
-]
+    "Artifact", "ArtifactSpec", "ArtifactStatus", "ArtifactSummary", "DEFAULT_STORE", "DiskFullError",
+    "FREE_SPACE_MARGIN_BYTES", "FileEntry", "InputArtifact", "ItemRecord", "ItemState", "ItemStatus",
+    "MANIFEST_SCHEMA_VERSION", "Manifest", "SAFE_NAME_PATTERN", "STORE_ENV", "Store", "TMP_MARKER", "VOLATILE_DETAILS",
+    "VerifyReport", "atomic_dir", "atomic_path", "atomic_write_text", "file_entry", "file_sha256", "json_safe", "json_text",
+    "process_alive", "read_manifest_file", "readable_name", "remove_stage_temporaries", "remove_stale_temporaries",
+    "remove_temporaries", "require_free_space", "resolve_store_root", "stage_artifact", "verify_artifact", "utc_now",
+    "write_json"
+]  # fmt: skip

@@ -13,7 +13,6 @@ SYNTH_VERSION = 1
 class LidarConfig(StrictModel):
     """Two spinning units like AV2's: laser_number 0..B/2-1 upper unit, B/2..B-1 lower unit."""
 
-
     num_beams: int = Field(64, ge=2, le=128, description="total beams, split evenly over the two units")
     azimuth_steps: int = Field(1500, ge=90, le=7200, description="firings per revolution per beam")
     max_range_m: float = Field(100.0, gt=5, le=250)
@@ -33,7 +32,6 @@ MAX_LOGS_PER_SPLIT = 10_000
 
 class SynthConfig(StrictModel):
     """How many logs of what kind. Deterministic: the same settings give byte-identical logs."""
-
 
     seed: int = Field(0, ge=0)
     logs: dict[str, int] = Field(default_factory=lambda: {"train": 4, "val": 1}, description="logs per split")

@@ -1,25 +1,15 @@
 """Training-time augmentation of frame pairs: random height, random flip, jitter (the authors' three options).
 
-Each is off unless asked (the authors' DeFlow recipe uses none; their DeltaFlow recipes all three). They act on a
-training batch after it is read: the same change is applied to pc0 and pc1 of a pair, and to its flow label where
-the change is not a translation, so the label still says where each point goes. The draws are seeded by (seed, step,
-micro-batch): a resumed run augments its steps exactly as an uninterrupted one.
+Each is off unless asked (the authors' DeFlow recipe uses none, their DeltaFlow recipes all three). The same change
+moves pc0, pc1 and every history frame of a pair, and its flow label where the change is not a translation. Draws
+are seeded by (seed, step, micro-batch), so a resumed run augments its steps as an uninterrupted one.
 
-Every frame of a window (its history too) moves with its pair.
+- **random height** (``height_p``): one ``dz ~ U(height_range_m)`` for both clouds; the residual flow is unchanged;
+- **random flip** (``flip_p``, x and y independently): the axis mirrored in the clouds and the flow;
+- **jitter** (``jitter_sigma_m`` > 0): Gaussian noise on every coordinate, clipped to ±``jitter_clip_m``.
 
-- **random height** (probability ``height_p``): both clouds shifted by one ``dz ~ U(low, high)``, ``height_range_m``
-  (the authors' −0.5 m to 2.0 m); residual flow is unchanged by a common translation.
-- **random flip** (probability ``flip_p``, for x and for y independently): the axis is mirrored in pc0, pc1
-  and the flow.
-- **jitter** (``jitter_sigma_m`` > 0): independent Gaussian noise on every coordinate of every point, each
-  clipped to ±``jitter_clip_m`` (the authors' 0.05 m); labels unchanged.
-
-Where it acts: before the model's grid crops the clouds, as the authors'. They change the raw clouds before the
-model warps pc0 into the ego frame of t1; the store's pc0 is warped already, so the change comes after the warp
-here. For the flip that is the same cloud (they mirror the poses too, so the warp is mirrored with it); for the
-height shift pc0 moves by R·dz in theirs against dz here, which differ by (R − I)·dz: zero for a turn about the
-vertical axis, millimetres for the pitch and roll of a car; jitter's noise is rotated with pc0 in theirs, the same
-distribution up to the clip box's orientation.
+The authors augment before their model warps pc0 into the ego frame of t1; the store's pc0 is warped already.
+The flip is the same either way; the height shift differs by (R − I)·dz (millimetres for a car's pitch and roll).
 """
 
 from __future__ import annotations

@@ -1,14 +1,10 @@
 """Where a training run is, and the two checkpoints that keep it.
 
-``last.pt`` holds everything a stopped run needs to go on as if it had never stopped: the weights, the
-optimizer and the :class:`TrainState`. ``best.pt`` holds the weights of the best validation so far
-(metrics.selection's rule). Both are written by rank 0 only, atomically (``save_checkpoint``); every rank waits
-for the write, so no rank runs ahead of a checkpoint.
-
-No RNG state: every random draw of a training comes from a generator seeded by (seed, step, micro-batch)
-(``training.augment``, the batch plan), so none is needed; and torch's global state, which a data loader's start
-draws from, would differ between a run stopped and resumed and one that ran through: the same weights in files of
-other bytes, and another id for what is built from ``ID:last``.
+``last.pt`` holds what a stopped run needs to go on as if it had never stopped (weights, optimizer,
+:class:`TrainState`); ``best.pt`` the weights of the best validation so far. Rank 0 writes both, atomically; every
+rank waits for the write. No RNG state: every draw comes from a generator seeded by (seed, step, micro-batch), and
+torch's global state would differ between a resumed run and an uninterrupted one (other bytes, another id for what
+is built from ``ID:last``).
 """
 
 from __future__ import annotations

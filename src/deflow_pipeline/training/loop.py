@@ -1,13 +1,10 @@
 """The training loop: one function over an explicit setup, to be read top to bottom.
 
-The train stage (``stages/train.py``) builds a :class:`LoopSetup` (the model on its device, the optimizer, this
-rank's batches, the objective chosen once, the checkpointer, the validation) and calls :func:`train_loop`.
-What differs between runs is in the setup, not in branches of the loop: one process or DDP (``network`` and
-``ctx``), gradient accumulation (``accumulation``), a resumed or fine-tuned start (``state``, ``validate_first``),
-a supervised or a self-supervised loss (``objective``). The loop is a function of the step: the data order,
-the learning rate and the augmentation draws follow from it, so a resumed run takes the steps an uninterrupted
-one would. SIGTERM or SIGUSR1 (cluster preemption) ends it at the next step boundary, or within one batch of a
-validation, with last.pt saved.
+The train stage builds a :class:`LoopSetup` (model, optimizer, this rank's batches, the objective, checkpointer,
+validation) and calls :func:`train_loop`. What differs between runs is in the setup, not in branches: DDP or not,
+accumulation, a resumed or fine-tuned start, a supervised or self-supervised objective. Data order, learning rate
+and augmentation follow from the step, so a resumed run takes an uninterrupted one's steps. SIGTERM or SIGUSR1 ends
+it at the next step boundary, or within a batch of a validation, with last.pt saved.
 """
 
 from __future__ import annotations

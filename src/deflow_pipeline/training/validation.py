@@ -1,12 +1,8 @@
-"""Validation during training: av2's official metrics and the 2024 challenge's bucketed metric over the
-validation pairs, spread over every rank.
+"""Validation during training: av2's official metrics and the bucketed metric over the validation pairs, on every rank.
 
-On AV2 val (~23.5k pairs at ~20 pairs/s on one GPU) a validation on rank 0 alone takes ~20 minutes while the
-other ranks wait in a collective, past NCCL's default 10-minute timeout. Here every rank validates its own
-share, in rounds of one batch each: after every round all ranks check the preemption flag together, so no
-rank ever waits for more than one batch of another, and a SIGUSR1 during validation stops it within a
-batch. The per-pair rows are then gathered, put back in pair order and summarized once (av2's
-``results_to_dict``): the metrics equal those of a one-process validation exactly, whatever the world size.
+Rank 0 alone would take ~20 minutes on AV2 val while the others wait past NCCL's timeout. Every rank validates its
+share in rounds of one batch, checking the preemption flag together after each round; the per-pair rows are then
+gathered in pair order and summarized once, so the metrics equal a one-process validation's at any world size.
 """
 
 from __future__ import annotations
