@@ -1,8 +1,6 @@
-"""Training data: frame pairs (or windows of N frames) from a preprocess artifact, batched without padding, in a
-seeded order.
-
-HDF5 files are opened lazily inside each process that reads them (DataLoader workers included), never
-before a fork. A batch is ragged: points of all pairs concatenated, with a per-point pair index.
+"""Training data: frame pairs (or N-frame windows) from a preprocess artifact, batched without padding, in a seeded
+order. HDF5 files are opened lazily in each process that reads them, never before a fork; a batch is ragged (points
+of all pairs concatenated, with a per-point pair index).
 """
 
 from __future__ import annotations
@@ -102,12 +100,9 @@ def _moved(record: Any, device: torch.device | str) -> Any:
 
 
 class PairDataset(Dataset[dict[str, Any]]):
-    """The pairs of a preprocess artifact's done logs, in index order (log, then time).
-
-    The index is held as a few numpy columns (a log number, a group name, a t0 timestamp per pair), not as
-    Python objects: a DataLoader worker touching a list of 110k tuples would copy every page of it (reference
-    counts are writes), an array's pages stay shared with the parent (``bench/loader.py`` measures both).
-    """
+    """The pairs of a preprocess artifact's done logs, in index order (log, then time). The index is held as numpy
+    columns, not Python objects: a DataLoader worker touching a list of tuples copies its pages (reference counts are
+    writes), while an array's pages stay shared with the parent (``bench/loader.py``)."""
 
     def __init__(self, artifact_path: Path, parts: Collection[PairPart] = LABELS_ONLY, pseudolabels: Path | None = None,
                  logs: Collection[str] | None = None, num_frames: int = 2, whole_windows: bool = True) -> None:
@@ -225,13 +220,9 @@ def collate_pairs(samples: list[dict[str, Any]]) -> PairBatch:
 
 @dataclass(frozen=True)
 class EffectiveBatchPlan:
-    """How an epoch's seeded permutation splits into steps, devices and accumulation micro-batches.
-
-    Step k of an epoch uses the pairs ``perm[k*G : (k+1)*G]`` with ``G = per_device × world × accumulation``;
-    micro-batch ``a`` of rank ``r`` takes slice ``r*A + a`` of size ``per_device``. So the pairs of a step do
-    not depend on how they are spread over devices. An epoch's incomplete last step is dropped, so every
-    rank does the same number of steps.
-    """
+    """How an epoch's seeded permutation splits into steps, devices and accumulation micro-batches: step k takes
+    ``perm[k*G : (k+1)*G]`` (``G = per_device × world × accumulation``), micro-batch ``a`` of rank ``r`` slice ``r*A + a``,
+    so a step's pairs do not depend on the devices; an incomplete last step is dropped."""
 
     num_items: int
     per_device: int

@@ -82,7 +82,7 @@ PROGRESS_EVERY = click.option("--progress-every", "progress_every", default=DEFA
 
 
 #: The command-line parameters that are run options, by :class:`RunOptions` field: the one place a command's
-#: flags become how a stage runs.
+#: flags become how a stage runs (the commands take them as ``**run_flags``, unread).
 _RUN_OPTION_PARAMETERS = {
     "shard": "shard_text", "jobs": "jobs", "force": "force", "progress": "progress", "progress_interval_s": "progress_every",
     "finalize_only": "finalize", "device": "device", "batch_size": "batch_size", "workers": "workers",
@@ -102,14 +102,9 @@ def _run_options(**fixed: Any) -> RunOptions:
 
 def _run(name: str, workspace: Workspace, config_path: Path | None, overrides: dict[str, Any],
          settings: tuple[str, ...] = (), dry_run: bool = False, **fixed_options: Any) -> None:
-    """Run stage ``name`` with the config of ``config_path`` (its section), ``overrides`` and ``settings``
-    (``--set``), after the inputs it makes on demand (eval: the predictions); print its summary. The run
-    options are the command's flags (:func:`_run_options`). ``dry_run``: print the resolved config and the
-    artifact id instead.
-
-    Exits 75 when a signal stopped it (run again to resume), 1 if an item failed (the others' results are kept)
-    or, for a finalizer, if the artifact is not complete.
-    """
+    """Run stage ``name`` with the config of ``config_path`` (its section), ``overrides`` and ``settings`` (``--set``),
+    after the inputs it makes on demand, and print its summary; ``dry_run``: print the config and the artifact id.
+    Exits 75 when a signal stopped it, 1 if an item failed or a finalizer left the artifact incomplete."""
     config_type = STAGES[name].config_type
     config = config_type.load(config_path, overrides, settings)
     preflight(name, config)  # a setting whose package is not installed fails here, before anything is written
@@ -266,11 +261,8 @@ def main(ctx: click.Context, store_root: Path | None, data_manifest: Path | None
 @_config_options("ground_height_threshold_m=0.25", "nonfinite_points=error")
 @click.pass_obj
 @_user_errors
-def preprocess(
-    workspace: Workspace, config_path: Path | None, dataset: str | None, split: str | None, jobs: int,
-    shard_text: str, force: bool, finalize: bool, progress: bool | None, progress_every: float, settings: tuple[str, ...],
-    dry_run: bool,
-) -> None:
+def preprocess(workspace: Workspace, config_path: Path | None, dataset: str | None, split: str | None,
+               settings: tuple[str, ...], dry_run: bool, **run_flags: Any) -> None:
     """Raw AV2 logs (or the authors' per-log HDF5 files, an osf-h5 dataset) -> the per-sweep store of ground-removed
     sweeps with flow labels, read as frame pairs and N-frame windows.
 
@@ -288,10 +280,8 @@ def preprocess(
 @_config_options("dufomap.resolution_m=0.15", "min_sweeps=10")
 @click.pass_obj
 @_user_errors
-def pseudolabel(
-    workspace: Workspace, config_path: Path | None, data: str | None, jobs: int, shard_text: str, force: bool, finalize: bool,
-    progress: bool | None, progress_every: float, allow_incomplete: bool, settings: tuple[str, ...], dry_run: bool,
-) -> None:
+def pseudolabel(workspace: Workspace, config_path: Path | None, data: str | None, allow_incomplete: bool,
+                settings: tuple[str, ...], dry_run: bool, **run_flags: Any) -> None:
     """SeFlow's self-supervision labels (DUFOMap dynamic/static, HDBSCAN clusters) for preprocessed pairs.
 
     Reads the store's whole sweeps, never a flow label nor a raw log; writes <store>/pseudolabel/<id>/data/<log_id>.h5,
@@ -306,8 +296,7 @@ def pseudolabel(
 @_item_options
 @click.pass_obj
 @_user_errors
-def synth(workspace: Workspace, dataset: str, jobs: int, shard_text: str, force: bool, finalize: bool, progress: bool | None,
-          progress_every: float) -> None:
+def synth(workspace: Workspace, dataset: str, **run_flags: Any) -> None:
     """Generate a synthetic dataset as true AV2 sensor logs (ray-cast lidar, poses, cuboids, map).
 
     The settings come from the dataset's 'generator' entry in the data manifest; the logs go to
@@ -336,11 +325,8 @@ def synth(workspace: Workspace, dataset: str, jobs: int, shard_text: str, force:
 @_config_options("learning_rate=2e-4", "model.voxel_size_m=0.1")
 @click.pass_obj
 @_user_errors
-def train(
-    workspace: Workspace, config_path: Path, device: str, workers: int | None, max_steps: int | None, init_from: str | None,
-    force: bool, compile_model: bool, tensorboard: bool, wandb: bool, collective_timeout: float | None, stage_data: Path | None,
-    progress: bool | None, progress_every: float, allow_incomplete: bool, settings: tuple[str, ...], dry_run: bool,
-) -> None:
+def train(workspace: Workspace, config_path: Path, max_steps: int | None, init_from: str | None, tensorboard: bool, wandb: bool,
+          allow_incomplete: bool, settings: tuple[str, ...], dry_run: bool, **run_flags: Any) -> None:
     """Train DeFlow, FastFlow3D or DeltaFlow from preprocess artifacts; re-running resumes from the last checkpoint.
 
     Several devices: torchrun --nproc_per_node N -m deflow_pipeline train --config ..., or srun -n N
@@ -363,11 +349,8 @@ def train(
 @_config_options("full_flow=false", "submission=false")
 @click.pass_obj
 @_user_errors
-def infer(
-    workspace: Workspace, config_path: Path | None, data: str | None, checkpoint: str | None, mask_file: str | None,
-    own_masks: bool, allow_incomplete: bool, device: str, batch_size: int, shard_text: str, force: bool, finalize: bool, progress: bool | None,
-    progress_every: float, settings: tuple[str, ...], dry_run: bool,
-) -> None:
+def infer(workspace: Workspace, config_path: Path | None, data: str | None, checkpoint: str | None, mask_file: str | None,
+          own_masks: bool, allow_incomplete: bool, settings: tuple[str, ...], dry_run: bool, **run_flags: Any) -> None:
     """Predicted flow for every pair of a preprocess artifact, and the AV2 challenge submission.zip.
 
     Writes <store>/infer/<id>/: data/<log>.h5 (residual flow of the kept points, full flow of every raw
@@ -393,12 +376,9 @@ def infer(
 @_config_options("bev_pairs=4", "subset=all")
 @click.pass_obj
 @_user_errors
-def eval_command(
-    workspace: Workspace, config_path: Path | None, data: str | None, checkpoints: tuple[str, ...], subset: str | None,
-    submissions: tuple[Path, ...], annotations: Path | None,
-    allow_incomplete: bool, device: str, batch_size: int, shard_text: str, force: bool, finalize: bool, progress: bool | None,
-    progress_every: float, settings: tuple[str, ...], dry_run: bool,
-) -> None:
+def eval_command(workspace: Workspace, config_path: Path | None, data: str | None, checkpoints: tuple[str, ...], subset: str | None,
+                 submissions: tuple[Path, ...], annotations: Path | None, allow_incomplete: bool, settings: tuple[str, ...],
+                 dry_run: bool, **run_flags: Any) -> None:
     """Official AV2 metrics of runs and submissions beside the ego-motion baseline, and a report with figures.
 
     Predicts what is not predicted yet (infer artifacts are reused), then writes <store>/eval/<id>/:
@@ -421,8 +401,7 @@ def eval_command(
 @PROGRESS_EVERY
 @click.pass_obj
 @_user_errors
-def pipeline(workspace: Workspace, config_path: Path, jobs: int, device: str, dry_run: bool, progress: bool | None,
-             progress_every: float) -> None:
+def pipeline(workspace: Workspace, config_path: Path, device: str, dry_run: bool, **run_flags: Any) -> None:
     """Run every stage of a pipeline file here, in order: synth and preprocess of every split it reads, train,
     infer, eval (what is complete is skipped). `submit pipeline` runs the same chain on SLURM. No --set: the
     file's infer and eval sections name its training by the file, so a setting given here would part them; copy

@@ -1,8 +1,6 @@
-"""Typed, validated configuration: one frozen config class per stage.
-
-Configs come from a YAML pipeline file (one section per stage, e.g. ``preprocess:``) and from command-line
-options, which override the file. Unknown keys and invalid values are errors that name the file and the key.
-A config's identity is its canonical JSON (sorted keys, defaults filled in), hashed into artifact ids.
+"""Typed, validated configuration: one frozen config class per stage, read from a pipeline file's section with the
+command line's overrides. Unknown keys and invalid values are errors that name the file and the key; a config's
+identity is its canonical JSON (sorted keys, defaults filled in), hashed into artifact ids.
 """
 
 from __future__ import annotations
@@ -42,11 +40,8 @@ def _accepts_bool(annotation: Any) -> bool:
 
 
 class StrictModel(BaseModel):
-    """Base of every settings model: frozen, unknown keys refused, numbers finite and never booleans.
-
-    YAML reads ``yes``/``true`` as booleans and Python takes ``True`` for 1: ``epochs: true`` would silently be one
-    epoch. ``.inf`` and ``.nan`` are valid YAML floats that no setting here means.
-    """
+    """Base of every settings model: frozen, unknown keys refused, numbers finite and never booleans (YAML reads ``yes``
+    as true, and Python takes ``True`` for 1: ``epochs: true`` would silently be one epoch)."""
 
     model_config = ConfigDict(extra="forbid", frozen=True, validate_default=True, allow_inf_nan=False)
 

@@ -153,11 +153,8 @@ class Dataset:
         }
 
     def list_logs(self, split: str) -> list[LogEntry]:
-        """The split's logs, sorted by id.
-
-        Declared log lists are taken as given (a missing or malformed one fails later, as that log's error);
-        otherwise every non-hidden folder of the split is a log (of an osf-h5 split: every ``<log_id>.h5``).
-        """
+        """The split's logs, sorted by id: a declared list as given (a bad entry fails later, as that log's error), else
+        every non-hidden folder of the split (of an osf-h5 split, every ``<log_id>.h5``)."""
         split_dir = self.split_dir(split)
         if not split_dir.is_dir():
             raise ConfigError(

@@ -37,11 +37,8 @@ def select_device(choice: str, local_rank: int = 0) -> torch.device:
 
 
 def slurm_ranks_to_env(environ: dict[str, str] | os._Environ[str] = os.environ) -> bool:
-    """Map a SLURM step's tasks (``srun -n N``) to DDP ranks when no launcher (torchrun) set them.
-
-    Sets RANK, WORLD_SIZE and LOCAL_RANK from SLURM_PROCID, SLURM_NTASKS and SLURM_LOCALID; MASTER_ADDR and
-    MASTER_PORT come from the job script (the first node, a port from the job id). Returns whether it mapped.
-    """
+    """Map a SLURM step's tasks (``srun -n N``) to DDP ranks when no launcher set them: RANK, WORLD_SIZE, LOCAL_RANK from
+    SLURM_PROCID, SLURM_NTASKS, SLURM_LOCALID (MASTER_ADDR and MASTER_PORT come from the job script). Whether it mapped."""
     if "RANK" in environ or "SLURM_STEP_ID" not in environ or int(environ.get("SLURM_NTASKS", "1")) < 2:
         return False
     environ["RANK"] = environ["SLURM_PROCID"]

@@ -19,12 +19,8 @@ class ConfigError(PipelineError):
 
 
 class InputError(PipelineError):
-    """An input file is missing, unreadable or does not hold what it should.
-
-    Args:
-        path: the offending file or folder.
-        problem: what is wrong with it, as a sentence fragment ("missing", "has NaN coordinates").
-    """
+    """An input file or folder (``path``) is missing, unreadable or does not hold what it should (``problem``, a sentence
+    fragment: "missing", "has NaN coordinates")."""
 
     def __init__(self, path: Path | str, problem: str) -> None:
         self.path = Path(path)

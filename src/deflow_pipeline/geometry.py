@@ -1,8 +1,5 @@
-"""Rigid transforms in float64. Pure numpy, no I/O.
-
-Naming follows av2: ``b_SE3_a`` maps points from frame a into frame b, so ``c_SE3_b @ b_SE3_a = c_SE3_a``.
-City coordinates are thousands of metres: float32 would lose about half a millimetre there, so every pose
-is composed and applied in float64.
+"""Rigid transforms in float64. Pure numpy, no I/O. As av2 names them, ``b_SE3_a`` maps frame a into frame b
+(``c_SE3_b @ b_SE3_a = c_SE3_a``); city coordinates are thousands of metres, where float32 loses half a millimetre.
 """
 
 from __future__ import annotations

@@ -56,12 +56,8 @@ ItemWork = Callable[[str], ItemResult]
 
 @dataclass(frozen=True)
 class RunOptions:
-    """How to run a stage, never what it makes: none of these change an artifact id.
-
-    Each stage reads the options that concern it: ``jobs`` (synth, preprocess: worker processes over
-    logs), ``device`` and ``batch_size`` (infer, eval: forward passes), ``workers``, ``compile``,
-    ``collective_timeout_s``, ``stage_data`` and ``announce`` (train).
-    """
+    """How to run a stage, never what it makes: no option changes an artifact id. Each stage reads those that concern it
+    (``jobs``: synth, preprocess; ``device``, ``batch_size``: infer, eval; the others: train)."""
 
     shard: Shard = field(default_factory=Shard)
     jobs: int = 1
@@ -322,12 +318,8 @@ def _run_items(stage: Stage[C, X], target: Target[X], work: ItemWork, todo: list
 
 def guarded(artifact: Artifact, noun: str, item: str, work: ItemWork, force: bool = False, wait: bool = True,
             parent_pid: int | None = None) -> _Outcome:
-    """Do one item under its writer lock and record the outcome. Never raises, except :class:`ItemInterrupted`
-    (a signal to stop is not a failure of the item).
-
-    The lock makes a second process wait for the item (or, ``wait`` False, say who holds it and leave it);
-    one that waited skips an item the other finished, unless ``force``.
-    """
+    """Do one item under its writer lock and record the outcome; never raises but :class:`ItemInterrupted`. A second
+    process waits for the lock (``wait`` False: says who holds it) and then skips an item done meanwhile, unless ``force``."""
     if parent_pid is not None and parent_pid != os.getpid():
         _exit_with_parent(parent_pid)
     with contextlib.ExitStack() as held:

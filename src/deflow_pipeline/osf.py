@@ -57,13 +57,9 @@ def _frame_change(path: Path, handle: h5py.File, points_frame: OsfPointsFrame) -
 
 def log_groups(path: Path, points_frame: OsfPointsFrame, eval_masks: MaskArchive | None,
                evaluated: set[int]) -> Iterator[tuple[int, dict[str, NDArray[Any]]]]:
-    """Every sweep of a log's pairs file as the authors' group, ``(timestamp_ns, {dataset: array})``, one at a time in
-    time order: the sweep's finite rows, and towards its successor av2's full float32 flow (its rigid flow, with the
-    rows the store keeps av2's own flow of) and labels.
-
-    ``evaluated``: the t0 of the log's pairs av2 evaluates (val/test); their ``eval_mask`` is the archive's
-    (over the sweep file's rows) where given, else av2's rule (non-ground within ±50 m in x and y).
-    """
+    """Every sweep of a log's pairs file as the authors' group ``(timestamp_ns, {dataset: array})``, in time order: its
+    finite rows and, towards its successor, av2's full float32 flow and the labels. ``evaluated``: the t0 of pairs av2
+    evaluates, whose ``eval_mask`` is the archive's where given, else av2's rule."""
     with open_pairs_file(path) as handle:
         log_id, change = str(handle.attrs["log_id"]), _frame_change(path, handle, points_frame)
         for name in sorted(handle, key=int):

@@ -1,8 +1,5 @@
-"""Progress of a long stage: a bar on a terminal, a plain line every so often in a log file (a SLURM job).
-
-A bar's ``\\r`` updates make a log file unreadable, and no output at all leaves a cluster user blind for hours.
-So in ``lines`` mode one line is written every ``interval_s`` seconds (and at the end), with done/total, the
-rate, the elapsed time and the ETA, and the stage's own figures (a training's loss and learning rate):
+"""Progress of a long stage: a bar on a terminal; in a log file (a SLURM job), where ``\\r`` updates are unreadable, a
+line every ``interval_s`` seconds and at the end, with the rate, the ETA and the stage's own figures:
 
     [train] 120/180 steps (66.7 %), 2.31 steps/s, elapsed 0:00:52, ETA 0:00:26, loss 0.4123, lr 0.0004
 """

@@ -346,13 +346,9 @@ class PipelineSubmission:
 
 
 def submit_pipeline(config_path: Path, slurm: SlurmConfig, workspace: Workspace, device: str = "auto", dry_run: bool = False) -> PipelineSubmission:
-    """Submit every step of ``config_path``'s chain that is not complete, each after the jobs of the steps it reads.
-
-    A step whose artifact can be opened (its inputs are complete) is submitted as ``submit`` would: only its
-    shards with logs missing or failed. A step whose inputs are still to be made is submitted whole, after
-    the jobs that make them, and resolves its artifact when it starts. So after a failure (the dependent jobs
-    are cancelled), the same command resumes from the failed step.
-    """
+    """Submit every step of ``config_path``'s chain that is not complete, each after the jobs of the steps it reads. A
+    step whose inputs are complete is submitted as ``submit`` would (its shards not done); one whose inputs are still to
+    be made is submitted whole and resolves its artifact when it starts. After a failure the same command resumes."""
     config_path = Path(config_path)
     steps = pipeline_steps(config_path, workspace)
     for step in steps:  # every step's packages, then resources: nothing is queued for a chain that would fail on a node

@@ -13,11 +13,7 @@ __version__ = "0.7.0"
 
 @functools.lru_cache(maxsize=1)
 def code_version() -> dict[str, str | bool | None]:
-    """Return ``{"package": ..., "git_commit": ..., "git_dirty": ...}``.
-
-    The commit is read from the git checkout this module lives in (an editable install); an installed wheel
-    has none, and both git fields are then None.
-    """
+    """``{"package", "git_commit", "git_dirty"}``: the commit of the git checkout this module lives in (None for a wheel)."""
     here = Path(__file__).resolve().parent
     commit: str | None = None
     dirty: bool | None = None

@@ -1,9 +1,4 @@
-"""Where a command works: the artifact store and the declared datasets, read once per command.
-
-Every stage, reference and submission takes a :class:`Workspace` instead of a store and a data-manifest path
-threaded through each call: the data manifest is parsed the first time a dataset is asked for, and then
-never again in the same command.
-"""
+"""Where a command works: the artifact store and the declared datasets, the data manifest parsed once per command."""
 
 from __future__ import annotations
 
@@ -17,13 +12,8 @@ from deflow_pipeline.store import Store
 
 @dataclass(frozen=True)
 class Workspace:
-    """The store (``<root>/<stage>/<id>/``) and the data manifest (``data_manifest.yaml``) of a command.
-
-    Args:
-        store: the artifact store.
-        data_manifest: the dataset declarations; default ``$DEFLOW_DATA_MANIFEST``, else ./data_manifest.yaml.
-        allow_incomplete: whether inputs that are incomplete or failed may be read (see references).
-    """
+    """The store (``<root>/<stage>/<id>/``) and the data manifest of a command (default ``$DEFLOW_DATA_MANIFEST``, else
+    ./data_manifest.yaml); ``allow_incomplete``: inputs incomplete or failed may be read."""
 
     store: Store = field(default_factory=Store)
     data_manifest: Path = field(default_factory=lambda: resolve_manifest_path(None))

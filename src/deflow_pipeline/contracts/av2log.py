@@ -1,10 +1,7 @@
-"""One raw AV2 sensor log, read once: sweep list, poses, cuboids and ground-height raster.
-
-Everything a log needs for all its frame pairs is loaded by :meth:`AV2Log.open` (poses, annotations and
-the ground raster once per log); each sweep file is read by :meth:`AV2Log.read_sweep` when asked. Every
-problem with the files becomes an :class:`~deflow_pipeline.errors.InputError` that names the file.
-Sweeps are already in the ego frame; the calibration is read only where a sensor's pose is asked for
-(:func:`ego_SE3_sensor`: DUFOMap's ray origin, the authors' points frame).
+"""One raw AV2 sensor log, read once: sweep list, poses, cuboids and ground-height raster (:meth:`AV2Log.open`); each
+sweep file when asked (:meth:`AV2Log.read_sweep`). Every problem with the files is an
+:class:`~deflow_pipeline.errors.InputError` naming the file. Sweeps are in the ego frame; the calibration is read
+only for a sensor's pose (:func:`ego_SE3_sensor`).
 """
 
 from __future__ import annotations
@@ -219,16 +216,9 @@ class AV2Log:
     ) -> NDArray[np.bool_]:
         """The ground rule on city-frame points: ``|z - h(x, y)| <= threshold`` or ``z < h``; NaN h: not ground.
 
-        With ``truncate`` and av2's float32 city points (``av2_rigid.city_points_float32``) this is av2's own
-        ``get_ground_points_boolean``: its height lookup, then the same two comparisons on the same dtypes
-        (elementwise IEEE arithmetic, which rounds alike on every CPU), the threshold a parameter.
-
-        ``cell`` is how a point finds its raster cell: ``truncate`` is av2's (``get_ground_height_at_xy`` casts
-        the raster coordinates to integers), ``nearest`` the 2024 challenge loader's (it rounds them); near a
-        kerb the two cells differ by more than 0.1 m of height (14 points of the excerpt's sweep).
-        A raster with no height under most of the points (2.5 % of an AV2 sweep's points lack one) is not this
-        log's map: it would remove no ground, silently, so it is an error.
-        """
+        With ``truncate`` and av2's float32 city points this is av2's ``get_ground_points_boolean`` (its lookup, the same
+        comparisons on the same dtypes); ``nearest`` rounds to the raster cell as the 2024 challenge's loader does. A raster
+        with no height under most points is not this log's map (it would remove no ground, silently): an error."""
         if cell == "truncate":
             height_m = self.ground.get_ground_height_at_xy(points_city_m)
         else:

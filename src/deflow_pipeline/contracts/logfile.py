@@ -77,11 +77,9 @@ class LogFileFormat:
 
 
 def storage_outside(parent: h5py.Group, name: str) -> str | None:
-    """Why member ``name`` of ``parent`` (a group searched down, or a dataset) reads data from outside its file, or
-    None. Our writers make only hard links and contiguous or chunked data; a soft or external link, a virtual
-    dataset or external raw storage would make a reader open another file than the one recorded and hashed
-    (a record re-signed, the numbers changed under the same id). One walk of the links in HDF5 and one property
-    list per dataset, for every member once per file opened (bench/store.py times it)."""
+    """Why member ``name`` of ``parent`` reads data from outside its file, or None: a soft or external link, a virtual
+    dataset or external raw storage would make a reader open another file than the one recorded and hashed. One walk
+    of the links and one property list per dataset, once per file opened."""
     where = f"{parent.name.rstrip('/')}/{name}"
     if parent.id.links.get_info(name.encode()).type != h5l.TYPE_HARD:
         return _describe_link(parent, name, where)

@@ -32,12 +32,9 @@ PAIRS_FILE = LogFileFormat("pairs", "pair", PAIRS_SCHEMA_VERSION)
 
 @dataclass(frozen=True)
 class Challenge2024Points:
-    """What the 2024 challenge's loader (``bucketed-scene-flow-eval``) keeps of sweep t0 beyond this pair's pc0.
-
-    Its ground rule differs from av2's (0.4 m, nearest raster cell; :mod:`deflow_pipeline.metrics.bucketed`):
-    it removes some pc0 points, and keeps a few points that av2's rule (and so pc0) removes. Those ``extra``
-    points are stored with their labels; a model never sees them, and they are scored with residual 0.
-    """
+    """What the 2024 challenge's loader keeps of sweep t0 beyond this pair's pc0: its ground rule (0.4 m, nearest cell)
+    removes some pc0 points and keeps a few av2's removes; those ``extra`` points are stored with their labels, never
+    shown to a model, and scored with residual 0."""
 
     pc0_is_ground: NDArray[np.bool_]  # (N0,) pc0 points the challenge's ground rule removes
     extra_ego0_m: NDArray[np.float16]  # (M, 3) the sweep file's values, ego frame t0
@@ -337,20 +334,11 @@ _CHALLENGE = "challenge2024"
 EGO_SE3_UP_LIDAR_ATTR = "ego_SE3_up_lidar"
 
 
-def write_log_pairs(
-    path: Path,
-    file_attrs: dict[str, Any],
-    pairs: Iterable[FramePair],
-    compression: Compression = DEFAULT_COMPRESSION,
-    compression_level: int = 1,
-) -> list[dict[str, Any]]:
-    """Write a log's consecutive pairs (consumed one at a time) to a new file, each sweep once; return the pairs'
-    index rows. Pairs chain (each one's sweep 0 is the previous one's sweep 1); a pair that does not starts a new
-    chain (an import whose file skips a sweep), and the windows of a chain never reach into the one before it.
-    A labelled pair brings its ``sweep_truth`` (every row's labels; its other parts are views of it).
-
-    No creation times are stored, so the same pairs give the same file content.
-    """
+def write_log_pairs(path: Path, file_attrs: dict[str, Any], pairs: Iterable[FramePair],
+                    compression: Compression = DEFAULT_COMPRESSION, compression_level: int = 1) -> list[dict[str, Any]]:
+    """Write a log's consecutive pairs (consumed one at a time) to a new file, each sweep once, with no creation times;
+    return the index rows. A pair whose sweep 0 is not the previous one's sweep 1 starts a new chain, which no window
+    reaches across. A labelled pair brings its ``sweep_truth`` (its other parts are views of it)."""
     rows: list[dict[str, Any]] = []
     with PAIRS_FILE.create(path, file_attrs, compression, compression_level) as writer:
 
@@ -480,12 +468,9 @@ def read_window(path: Path, group_name: str, num_frames: int, handle: h5py.File 
 
 
 def moved_points(ego1_SE3_ego0: NDArray[np.float64], points_ego0_m: NDArray[np.floating]) -> NDArray[np.float32]:
-    """Points of t0 in the ego frame of t1 (float64 maths, float32 result): how a pair's pc0 is made from pc0_ego0.
-
-    Element by element (``x·r₀ + y·r₁ + z·r₂ + t``, in that order), not a matrix product: a BLAS kernel's rounding
-    depends on the processor, and this is the same on every IEEE CPU. torch rather than numpy: in a DataLoader
-    worker torch keeps to one thread, while numpy starts threads of its own in every worker.
-    """
+    """Points of t0 in the ego frame of t1 (float64 maths, float32 result): how pc0 is made from pc0_ego0. Element by
+    element (``x·r₀ + y·r₁ + z·r₂ + t``), not a BLAS product whose rounding depends on the processor; in torch, which
+    keeps to one thread in a DataLoader worker (numpy would start its own)."""
     import torch  # the loader's library; pairs.py is otherwise torch-free
 
     matrix = torch.from_numpy(np.asarray(ego1_SE3_ego0, dtype=np.float64))

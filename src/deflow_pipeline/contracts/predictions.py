@@ -1,8 +1,6 @@
-"""The HDF5 contract of the infer stage's predictions (see docs/hdf5-schema.md, "Predictions").
-
-One file per log, ``data/<log_id>.h5``; one group per frame pair, named by t0's timestamp_ns like the pairs
-file it was predicted from. Bump :data:`PREDICTIONS_SCHEMA_VERSION` whenever a dataset's name, dtype, frame
-or meaning changes: it is part of every infer artifact id.
+"""The HDF5 contract of the infer stage's predictions (docs/hdf5-schema.md, "Predictions"): a file per log, a group
+per pair named by t0's timestamp_ns. Bump :data:`PREDICTIONS_SCHEMA_VERSION` with any change of a dataset's name,
+dtype, frame or meaning: it is part of every infer artifact id.
 """
 
 from __future__ import annotations

@@ -1,9 +1,6 @@
-"""The HDF5 contract of the pseudolabel stage: SeFlow's per-point labels beside a preprocess artifact's pairs.
-
-One file per log, ``data/<log_id>.h5``; one group per frame pair, named by t0's timestamp_ns like the pairs
-file, holding for the pair's pc0 and pc1 points (same order as the pairs file) DUFOMap's dynamic label and
-the HDBSCAN cluster id (docs/hdf5-schema.md, "Pseudo-labels"). Bump :data:`PSEUDOLABELS_SCHEMA_VERSION`
-whenever a dataset's name, dtype or meaning changes: it is part of every pseudolabel artifact id.
+"""The HDF5 contract of the pseudolabel stage (docs/hdf5-schema.md, "Pseudo-labels"): a file per log, a group per pair
+named by t0's timestamp_ns, holding DUFOMap's dynamic label and the HDBSCAN cluster of the pair's pc0 and pc1 points
+(the pairs file's order). Bump :data:`PSEUDOLABELS_SCHEMA_VERSION` with any change: it is part of every pseudolabel id.
 """
 
 from __future__ import annotations

@@ -1,8 +1,6 @@
-"""``deflow-pipeline curves``: training runs side by side, from their own metrics.jsonl (nothing is evaluated).
-
-Each run is a train artifact (its id, or the unique start of one): its name, its steps, its best validation, and
-a figure of loss, validation and (when it changes) learning rate against the optimizer step, a fine-tune drawn
-on from the step of the checkpoint it started from. ``--csv`` writes the logged rows as one table.
+"""``deflow-pipeline curves``: training runs side by side from their metrics.jsonl (nothing is evaluated): each run's
+name, steps and best validation, and one figure of loss, validation and (when it changes) learning rate against
+the step, a fine-tune drawn on from its parent's step; ``--csv`` writes the logged rows as one table.
 """
 
 from __future__ import annotations

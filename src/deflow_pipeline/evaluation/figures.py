@@ -58,12 +58,8 @@ def colour_wheel() -> NDArray[np.float64]:
 
 
 def flow_colours(flow_m: NDArray[np.floating], full_speed_m: float) -> NDArray[np.float64]:
-    """RGB (N, 3) for flows (N, 2 or 3) drawn with x to the right and y up; full colour at ``full_speed_m``.
-
-    As in the Middlebury code, the angle is taken in image coordinates (down is +v), so the colour is that of
-    the arrow one sees: drawn to the right red, up violet, to the left cyan, down yellow. Faster than the
-    scale, the full colour darkens (x0.75).
-    """
+    """RGB (N, 3) for flows (N, 2 or 3) drawn with x right and y up, full colour at ``full_speed_m``, darker beyond.
+    As Middlebury's code, the angle is taken in image coordinates (down is +v): right red, up violet, left cyan, down yellow."""
     flow = np.asarray(flow_m, dtype=np.float64)
     u, v = flow[:, 0], -flow[:, 1]  # plotted y up = image v down
     wheel = colour_wheel()
@@ -136,16 +132,9 @@ def moving_focus(points_ego0_m: NDArray[np.floating], label_flow_m: NDArray[np.f
     return float(centre[0]), float(centre[1])
 
 
-def bev_flow_figure(
-    path: Path,
-    points_ego0_m: NDArray[np.floating],
-    rows: Sequence[Sequence[BevPanel]],
-    title: str,
-    full_speed_m: float,
-    extent_m: float = 50.0,
-    max_error_m: float = 0.5,
-    focus_xy_m: tuple[float, float] | None = None,
-) -> Path:
+def bev_flow_figure(path: Path, points_ego0_m: NDArray[np.floating], rows: Sequence[Sequence[BevPanel]], title: str,
+                    full_speed_m: float, extent_m: float = 50.0, max_error_m: float = 0.5,
+                    focus_xy_m: tuple[float, float] | None = None) -> Path:
     """Bird's-eye views of the same points (ego frame t0, x forward, y left, metres): a row per run (its
     labels, prediction and error), every panel the same size (colour bars inside, not beside, a panel); with
     ``focus_xy_m``, each panel's zoom on that point (:func:`moving_focus`) is a panel of its own in the row below
@@ -261,12 +250,8 @@ def drawn_errors(bins: Sequence[DistanceBin], edges_m: NDArray[np.float64], dyna
 
 
 def error_by_distance_figure(path: Path, curves: Sequence[DistanceCurve], bin_m: float, max_distance_m: float = 50.0) -> Path:
-    """Mean EPE against distance (top, log axis; a run's colour for all its points, a lighter one and dashes for
-    its labelled-dynamic points) and points per bin (bottom), to ``max_distance_m`` (av2 scores |x|, |y| <= 50 m).
-
-    Bins with fewer than :data:`MIN_POINTS_PER_BIN` points, empty ones and exact zeros are gaps: never zeros on
-    the log axis nor lines drawn across them.
-    """
+    """Mean EPE against distance (top, log axis; a run's colour, lighter and dashed for its dynamic points) and points
+    per bin (bottom), to ``max_distance_m``. Bins under :data:`MIN_POINTS_PER_BIN` points, empty or exactly zero, are gaps."""
     top = max((row.to_m for curve in curves for row in curve.bins), default=bin_m)
     edges = np.arange(0.0, np.ceil(top / bin_m) * bin_m + bin_m / 2, bin_m)
     centres = (edges[:-1] + edges[1:]) / 2

@@ -1,9 +1,6 @@
-"""The eval artifact's readable outputs, drawn from its metrics.json (which the eval stage writes): metrics.csv,
-report.md and its figures.
-
-Everything here is drawn from the summed stats (metrics.json) and the stored pairs and predictions; nothing
-is evaluated. ``report.json`` records the presentation settings the report was drawn with, written last: the
-eval stage redraws the report when they change (and only then), without evaluating again.
+"""The eval artifact's readable outputs (metrics.csv, report.md, its figures), drawn from metrics.json and the stored
+pairs and predictions; nothing is evaluated. ``report.json``, written last, records the presentation settings the
+report was drawn with: the eval stage redraws it when they change, and only then.
 """
 
 from __future__ import annotations

@@ -1,8 +1,6 @@
-"""A run's prediction of one pair as the evaluation and the report read it, whichever its source.
-
-Ours come from an infer artifact (a residual per pc0 point; av2's submission rows are made from it exactly as
-the infer stage writes them); anyone else's from a submission archive in av2's format (full flow on av2's
-evaluated points; the residual is that minus av2's float32 rigid flow, 0 where the archive has no row).
+"""A run's prediction of one pair as the evaluation and the report read it: from an infer artifact (a residual per pc0
+point; av2's submission rows made from it as infer writes them), or from a submission archive in av2's format (the
+residual is its full flow minus av2's float32 rigid flow, 0 where it has no row).
 """
 
 from __future__ import annotations

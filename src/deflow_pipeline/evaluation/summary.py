@@ -1,8 +1,6 @@
-"""An eval artifact's ``metrics.json``: per run the official metrics, the bucketed metric and error by distance.
-
-Written by the eval stage, read by the report and by anyone comparing runs; one typed record, so a reader
-never indexes nested dicts by strings. Official metrics keep av2's own result names (``"EPE 3-Way Average"``).
-A value that is undefined (a subset without points) is NaN here and ``null`` in the file, which is strict JSON.
+"""An eval artifact's ``metrics.json``: per run the official metrics (av2's result names), the bucketed metric and the
+error by distance, as one typed record. An undefined value (a subset without points) is NaN here and ``null`` in
+the file, which is strict JSON.
 """
 
 from __future__ import annotations

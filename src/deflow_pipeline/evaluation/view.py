@@ -1,8 +1,6 @@
-"""``deflow-pipeline view``: an evaluation's pairs in the rerun 3-D viewer, the labels beside every run's flow.
-
-It reads what the eval artifact names (its data, each run's predictions; metrics.json) and writes a recording
-of the pairs asked for under ``<eval artifact>/view/`` (about 6 MB a pair); opening it needs a display, so by
-default it prints the command that opens it.
+"""``deflow-pipeline view``: an evaluation's pairs in the rerun 3-D viewer, the labels beside every run's flow, written
+under ``<eval artifact>/view/`` (about 6 MB a pair) from what the eval artifact names; it prints the command that
+opens it (a display is needed for that).
 """
 
 from __future__ import annotations

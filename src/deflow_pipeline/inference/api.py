@@ -37,30 +37,16 @@ class FlowPrediction:
     in_range: NDArray[np.bool_]  # (N0,) inside the model's grid (outside: residual 0)
 
 
-def predict(
-    pc0: NDArray[np.floating],
-    pc1: NDArray[np.floating],
-    ego1_SE3_ego0: NDArray[np.floating] | None = None,
-    *,
-    history: Sequence[tuple[NDArray[np.floating], NDArray[np.floating]]] = (),
-    checkpoint: str | Path,
-    device: str | torch.device = "cpu",
-    workspace: Workspace | None = None,
-) -> FlowPrediction:
-    """Scene flow of ``pc0`` (N0, 3) towards ``pc1`` (N1, 3), both in metres, each in the ego frame of its sweep.
+def predict(pc0: NDArray[np.floating], pc1: NDArray[np.floating], ego1_SE3_ego0: NDArray[np.floating] | None = None, *,
+            history: Sequence[tuple[NDArray[np.floating], NDArray[np.floating]]] = (), checkpoint: str | Path,
+            device: str | torch.device = "cpu", workspace: Workspace | None = None) -> FlowPrediction:
+    """Scene flow of ``pc0`` (N0, 3) towards ``pc1`` (N1, 3), metres, each in the ego frame of its sweep, ground removed.
 
-    ``history``: for a multi-frame model (DeltaFlow of N frames), the sweeps before pc0, **newest first**, each
-    ``(points_k (M, 3) in the ego frame of its own sweep, ego1_SE3_egok (4, 4) from that frame to the ego frame of
-    t1)``, ground removed as for pc0. A two-frame model refuses a history; an N-frame model given fewer than
-    N − 2 repeats the oldest one given (as the authors' evaluation repeats a log's first sweep), and given none
-    repeats pc0.
-
-    ``ego1_SE3_ego0`` (4, 4) maps ego frame t0 to ego frame t1 (``inverse(city_SE3_ego1) @ city_SE3_ego0``);
-    None means both clouds are already in one frame (no ego motion). Remove ground points first, as the
-    training data did (preprocess uses the AV2 map's ground raster). ``checkpoint`` is a predictor reference:
-    ``ego-motion``, a train artifact id, or a checkpoint file, resolved in ``workspace`` (default: ./artifacts
-    and ./data_manifest.yaml). The model is loaded once per file and cached.
-    """
+    ``ego1_SE3_ego0`` (4, 4) maps ego frame t0 to t1 (None: both already in one frame). ``history``: for an N-frame
+    model, the sweeps before pc0, **newest first**, each ``(points (M, 3) in its own ego frame, ego1_SE3_egok (4, 4))``;
+    fewer than N − 2 repeat the oldest given (none: pc0), as the authors' evaluation does; a two-frame model refuses
+    one. ``checkpoint``: ``ego-motion``, a train artifact id or a checkpoint file, resolved in ``workspace``; the model
+    is loaded once per file and cached."""
     points0 = _points(pc0, "pc0")
     points1 = _points(pc1, "pc1")
     motion = np.eye(4) if ego1_SE3_ego0 is None else _rigid_transform(ego1_SE3_ego0)

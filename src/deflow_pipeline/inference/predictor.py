@@ -1,10 +1,7 @@
-"""Flow predictors: a trained checkpoint, or the ego-motion-only baseline.
-
-A predictor maps a frame pair, both clouds in the ego frame of t1 (``pc0`` already moved by the ego motion),
-to the **residual** flow of each pc0 point: ``pc0 + residual`` is where the point is at t1. The full AV2 flow
-adds the rigid (ego-motion) flow ``ego1_SE3_ego0·p − p``. The baseline predicts a zero residual, so its full
-flow is the ego motion alone: the trivial score every report shows beside the model. Predictors are named
-by references (``deflow_pipeline.references``), which :func:`resolve_predictor` loads.
+"""Flow predictors: a trained checkpoint, or the ego-motion-only baseline, named by references
+(``deflow_pipeline.references``) and loaded by :func:`resolve_predictor`. A predictor maps a pair in the ego frame of
+t1 to the **residual** flow of each pc0 point (the full AV2 flow adds the rigid ``ego1_SE3_ego0·p − p``); the
+baseline's residual is zero.
 """
 
 from __future__ import annotations

@@ -1,11 +1,7 @@
-"""A raw AV2 log's consecutive frame pairs, built in memory: the preprocess recipe without any store.
-
-Per pair: each sweep read once (non-finite rows dropped or refused), ground removed by av2's own float32 test
-on the map's raster, ``ego1_SE3_ego0`` composed exactly from the city poses (and av2's float32
-``ego1_SE3_ego0_av2``), each sweep's record (its kept points, rows and pose) made once, and for a labelled log
-every point of sweep t0
-labelled by av2's recipe (:mod:`deflow_pipeline.labelling.labels`): our labels, av2's truth, and the 2024
-challenge's point set. The preprocess stage writes what this yields (:mod:`deflow_pipeline.contracts.pairs`).
+"""A raw AV2 log's consecutive frame pairs, built in memory: the preprocess recipe without any store. Each sweep is
+read once, ground removed by av2's own float32 test on the map's raster, ``ego1_SE3_ego0`` composed exactly (and as
+av2's float32 ``ego1_SE3_ego0_av2``), and a labelled log's sweep t0 labelled by av2's recipe
+(:mod:`deflow_pipeline.labelling.labels`); the preprocess stage writes what this yields.
 """
 
 from __future__ import annotations
@@ -18,12 +14,7 @@ from typing import Any, Protocol
 import numpy as np
 from numpy.typing import NDArray
 
-from deflow_pipeline.av2_rigid import (
-    city_points_float32,
-    city_SE3_ego_float32,
-    ego1_SE3_ego0_float32,
-    rigid_flow_float32,
-)
+from deflow_pipeline.av2_rigid import city_points_float32, city_SE3_ego_float32, ego1_SE3_ego0_float32, rigid_flow_float32
 from deflow_pipeline.contracts.av2log import AV2Log, LidarSweep, NonFinitePolicy
 from deflow_pipeline.contracts.pairs import FramePair, SweepRecord, SweepTruth, whole_sweep
 from deflow_pipeline.errors import PipelineError

@@ -79,21 +79,12 @@ def points_in_cuboid_candidates(
     return [np.asarray(indices, dtype=np.intp) for indices in found]
 
 
-def scene_flow_labels(
-    points_ego0_m: NDArray[np.floating],
-    cuboids0: Cuboids,
-    cuboids1: Cuboids,
-    ego1_SE3_ego0: SE3,
-    expansion_m: float = BOUNDING_BOX_EXPANSION_M,
-    rigid_flow_av2_m: NDArray[np.float32] | None = None,
-    sweep_rows: SweepRows | None = None,
-) -> FlowLabels:
-    """Label points of sweep t0 (ego frame t0, metres) with their flow to t1; see the module docstring.
-
-    ``rigid_flow_av2_m``: av2's float32 rigid flow of the points; given, the av2-arithmetic flow is made too.
-    ``sweep_rows``: the points' rows in their sweep file (default: they are the whole file). For av2's
-    arithmetic bit for bit, pass every finite point of the sweep and select rows afterwards (:meth:`FlowLabels.rows`).
-    """
+def scene_flow_labels(points_ego0_m: NDArray[np.floating], cuboids0: Cuboids, cuboids1: Cuboids, ego1_SE3_ego0: SE3,
+                      expansion_m: float = BOUNDING_BOX_EXPANSION_M, rigid_flow_av2_m: NDArray[np.float32] | None = None,
+                      sweep_rows: SweepRows | None = None) -> FlowLabels:
+    """Label points of sweep t0 (ego frame t0, metres) with their flow to t1 (the module docstring says how).
+    ``rigid_flow_av2_m`` given, av2's float32 flow is made too; for it bit for bit, pass every finite point of the sweep
+    (``sweep_rows``: their rows in the file) and select rows afterwards (:meth:`FlowLabels.rows`)."""
     points = np.asarray(points_ego0_m, dtype=np.float64)
     points_float32 = points.astype(np.float32)  # the sweep file's float16 values: exact in both
     count = len(points)

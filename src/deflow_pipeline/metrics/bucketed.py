@@ -54,14 +54,9 @@ class ChallengePoints:
         return np.concatenate([chosen, np.zeros((self.num_extra, 3))])
 
 
-def challenge_points(
-    pc0_ego0_m: NDArray[np.floating],
-    flow_residual_m: NDArray[np.float32],
-    flow_is_valid: NDArray[np.bool_],
-    flow_category: NDArray[np.uint8],
-    challenge: Challenge2024Points,
-    ego1_SE3_ego0: NDArray[np.float64],
-) -> ChallengePoints:
+def challenge_points(pc0_ego0_m: NDArray[np.floating], flow_residual_m: NDArray[np.float32], flow_is_valid: NDArray[np.bool_],
+                     flow_category: NDArray[np.uint8], challenge: Challenge2024Points,
+                     ego1_SE3_ego0: NDArray[np.float64]) -> ChallengePoints:
     """The challenge loader's point set of a pair (see the module docstring), from what preprocess stored."""
     rotation, translation = np.asarray(ego1_SE3_ego0)[:3, :3], np.asarray(ego1_SE3_ego0)[:3, 3]
     limit = np.array(CHALLENGE_RANGE_XYZ_M)

@@ -102,13 +102,8 @@ def submitted_residual(points: EvaluationPoints, rows: SubmittedRows) -> NDArray
     return residual
 
 
-def ground_truth_rows(
-    points: EvaluationPoints,
-    target_flow_m: NDArray[np.floating],
-    target_is_dynamic: NDArray[np.bool_],
-    is_valid: NDArray[np.bool_],
-    category: NDArray[np.integer],
-) -> GroundTruthRows:
+def ground_truth_rows(points: EvaluationPoints, target_flow_m: NDArray[np.floating], target_is_dynamic: NDArray[np.bool_],
+                      is_valid: NDArray[np.bool_], category: NDArray[np.integer]) -> GroundTruthRows:
     """av2's annotation rows of a pair from arrays over its pc0 (the pair's ``flow_av2``, ``flow_is_dynamic_av2``)."""
     use = points.evaluated
     return GroundTruthRows(
@@ -152,10 +147,7 @@ def evaluated_pairs(pairs_per_log: Mapping[str, Sequence[int]], subset: Subset) 
 
 
 def official_subset(pairs_per_log: Sequence[tuple[str, Sequence[int]]]) -> set[tuple[str, int]]:
-    """The (log_id, timestamp_ns of t0) of the officially evaluated pairs of a whole split.
-
-    ``pairs_per_log`` lists every log of the split with the t0 timestamps of its pairs; av2 orders logs by id
-    and pairs by time, then takes every 5th pair of the whole sequence.
-    """
+    """The (log_id, t0) of the officially evaluated pairs of a whole split (``pairs_per_log``: every log's t0s): av2
+    orders logs by id and pairs by time, then takes every 5th pair of the whole sequence."""
     ordered = [(log_id, int(t0)) for log_id, timestamps in sorted(pairs_per_log) for t0 in sorted(timestamps)]
     return set(ordered[::OFFICIAL_SUBSET_STRIDE])

@@ -1,10 +1,7 @@
-"""The one scoring core: a labelled pair prepared for scoring once, then any prediction scored against it.
-
-Validation during training, the eval stage, the submission writer and the report all start from
-:func:`scoring_pair` (or :func:`evaluation_points_of` where only the points are needed): which pc0 points av2
-evaluates and their rigid flow, av2's ground-truth rows, the 2024 challenge's point set and each labelled
-point's distance bin are computed in this one place, and :meth:`ScoringPair.score` gives every number a
-pair contributes: av2's ``compute_metrics`` rows, the bucketed metric's sums and the error by distance.
+"""The one scoring core: a labelled pair prepared for scoring once (:func:`scoring_pair`: av2's evaluated points and
+their rigid flow, av2's ground truth, the 2024 point set, each point's distance bin), then any prediction scored
+against it (:meth:`ScoringPair.score`: av2's per-frame rows, the bucketed sums, the error by distance). Validation,
+eval, the submission writer and the report all start here.
 """
 
 from __future__ import annotations
@@ -78,16 +75,9 @@ class ScoringPair:
         return PairScores(frame_rows(rows, self.truth), buckets, distance)
 
 
-def scoring_pair(
-    pc0_ego0_m: NDArray[np.floating],
-    pc0_rows: SweepRows,
-    ego1_SE3_ego0: NDArray[np.float64],
-    ego1_SE3_ego0_av2: NDArray[np.float32],
-    labels: PairLabels,
-    av2_truth: Av2Truth,
-    challenge2024: Challenge2024Points,
-    truth: Truth | None = None,
-) -> ScoringPair:
+def scoring_pair(pc0_ego0_m: NDArray[np.floating], pc0_rows: SweepRows, ego1_SE3_ego0: NDArray[np.float64],
+                 ego1_SE3_ego0_av2: NDArray[np.float32], labels: PairLabels, av2_truth: Av2Truth,
+                 challenge2024: Challenge2024Points, truth: Truth | None = None) -> ScoringPair:
     """A pair's points and parts (as preprocess stored them: pc0 in the ego frame of t0) prepared for scoring.
 
     ``truth``: reads av2's ground-truth rows of the evaluated points from elsewhere (an annotation file); by

@@ -11,11 +11,8 @@ from deflow_pipeline.settings.training import LOWER_IS_BETTER
 
 
 def improves(value: float | None, best: float | None, metric: str) -> bool:
-    """Whether a validation scoring ``value`` replaces the best so far (``best``: None while no value is defined).
-
-    An undefined value (None or NaN: the 2024 metric of a split where nothing moves) never replaces a defined
-    best, and stands in while none is, so that best.pt always exists.
-    """
+    """Whether a validation scoring ``value`` replaces the best so far (``best`` None: none yet). An undefined value
+    (None, NaN) never replaces a defined best, and stands in while none is, so that best.pt always exists."""
     defined = value is not None and not math.isnan(value)
     if best is None:
         return True

@@ -223,11 +223,9 @@ def _their_model_tensors(path: Path, raw: Any) -> dict[str, torch.Tensor]:
 
 
 def import_authors_checkpoint(path: Path, points_frame: PointsFrame) -> dict[str, Any]:
-    """Convert an OpenSceneFlow DeFlow/FastFlow3D Lightning checkpoint into our checkpoint payload.
-
-    The decoder kind is read off the keys (a GRU or not); voxel size, range and GRU iterations from the
-    stored config where present, else the paper's. Any missing, unexpected or mis-shaped key is refused.
-    """
+    """Convert an OpenSceneFlow DeFlow/FastFlow3D Lightning checkpoint into our checkpoint payload: the decoder read
+    off the keys, voxel size, range and GRU iterations from its config (else the paper's); any missing, unexpected or
+    mis-shaped key is refused."""
     path = Path(path)
     if not path.is_file():
         raise InputError(path, "checkpoint not found")

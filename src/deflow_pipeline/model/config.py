@@ -45,6 +45,21 @@ MAX_RANGE_M = 1000.0
 MAX_GRID_CELLS = 2048
 
 
+def _grid_cells(range_m: tuple[float, ...], voxel_m: float, axes: str, unit: str) -> list[int]:
+    """The cells along each of ``axes`` of a range ``[x_min, y_min, z_min, x_max, y_max, z_max]``; a ValueError for a
+    range that is empty, beyond any lidar's reach, or not a whole number of cells."""
+    low, high = range_m[:3], range_m[3:]
+    if any(hi <= lo for lo, hi in zip(low, high)):
+        raise ValueError("point_cloud_range_m needs max > min on every axis")
+    if any(abs(value) > MAX_RANGE_M for value in range_m):
+        raise ValueError(f"point_cloud_range_m reaches beyond ±{MAX_RANGE_M:g} m: no lidar sees that far")
+    cells = [(hi - lo) / voxel_m for lo, hi in zip(low, high)][: len(axes)]
+    for axis, count, lo, hi in zip(axes, cells, low, high):
+        if abs(count - round(count)) > 1e-6:
+            raise ValueError(f"the {axis} range {hi - lo:g} m is not a whole number of {voxel_m:g} m {unit}")
+    return [round(count) for count in cells]
+
+
 class ModelConfig(StrictModel):
     """DeFlow or FastFlow3D. Defaults are the paper's configuration (0.2 m pillars, ±51.2 m, 512 × 512, 4 GRU steps)."""
 
@@ -59,23 +74,13 @@ class ModelConfig(StrictModel):
 
     @model_validator(mode="after")
     def _grid_divisible_by_8(self) -> ModelConfig:
-        low, high = self.point_cloud_range_m[:3], self.point_cloud_range_m[3:]
-        if any(hi <= lo for lo, hi in zip(low, high)):
-            raise ValueError("point_cloud_range_m needs max > min on every axis")
-        if any(abs(value) > MAX_RANGE_M for value in self.point_cloud_range_m):
-            raise ValueError(f"point_cloud_range_m reaches beyond ±{MAX_RANGE_M:g} m: no lidar sees that far")
-        for axis, (lo, hi) in zip("xy", zip(low[:2], high[:2])):
-            cells = (hi - lo) / self.voxel_size_m
-            if abs(cells - round(cells)) > 1e-6:
-                raise ValueError(f"the {axis} range {hi - lo:g} m is not a whole number of {self.voxel_size_m:g} m pillars")
-            if round(cells) > MAX_GRID_CELLS:
-                raise ValueError(f"the grid has {round(cells)} cells along {axis} ({self.voxel_size_m:g} m pillars); at most "
+        for axis, cells in zip("xy", _grid_cells(self.point_cloud_range_m, self.voxel_size_m, "xy", "pillars")):
+            if cells > MAX_GRID_CELLS:
+                raise ValueError(f"the grid has {cells} cells along {axis} ({self.voxel_size_m:g} m pillars); at most "
                                  f"{MAX_GRID_CELLS} (a 2048 x 2048 grid's activations already take tens of GB)")
-            if round(cells) % 8:
-                raise ValueError(
-                    f"the grid has {round(cells)} cells along {axis}; it must be divisible by 8 "
-                    "(the U-Net has three stride-2 stages)"
-                )
+            if cells % 8:
+                raise ValueError(f"the grid has {cells} cells along {axis}; it must be divisible by 8 (the U-Net has three "
+                                 "stride-2 stages)")
         return self
 
     @property
@@ -113,18 +118,9 @@ class DeltaFlowConfig(StrictModel):
 
     @model_validator(mode="after")
     def _whole_grid(self) -> DeltaFlowConfig:
-        low, high = self.point_cloud_range_m[:3], self.point_cloud_range_m[3:]
-        for axis, lo, hi in zip("xyz", low, high):
-            if hi <= lo:
-                raise ValueError("point_cloud_range_m needs max > min on every axis")
-            if max(abs(lo), abs(hi)) > MAX_RANGE_M:
-                raise ValueError(f"point_cloud_range_m reaches beyond ±{MAX_RANGE_M:g} m: no lidar sees that far")
-            cells = (hi - lo) / self.voxel_size_m
-            if abs(cells - round(cells)) > 1e-6:
-                raise ValueError(f"the {axis} range {hi - lo:g} m is not a whole number of {self.voxel_size_m:g} m voxels")
-            if round(cells) > MAX_GRID_CELLS or round(cells) < 16:
-                raise ValueError(f"the grid has {round(cells)} voxels along {axis}: between 16 (four stride-2 levels) and "
-                                 f"{MAX_GRID_CELLS}")
+        for axis, cells in zip("xyz", _grid_cells(self.point_cloud_range_m, self.voxel_size_m, "xyz", "voxels")):
+            if cells > MAX_GRID_CELLS or cells < 16:
+                raise ValueError(f"the grid has {cells} voxels along {axis}: between 16 (four stride-2 levels) and {MAX_GRID_CELLS}")
         return self
 
     @property

@@ -11,12 +11,9 @@ from torch import Tensor, nn
 
 
 class ConvGRU(nn.Module):
-    """A GRU cell whose gates are pointwise (1 × 1) convolutions, written as linear layers over points.
-
-    ``h ← (1 − z)·h + z·q`` with ``z = σ(W_z[h, x])``, ``r = σ(W_r[h, x])``, ``q = tanh(W_q[r·h, x])``:
-    the update convention of the authors' code (the reverse of the paper's equation 3), which their
-    weights assume.
-    """
+    """A GRU cell whose gates are pointwise (1 × 1) convolutions, as linear layers over points:
+    ``h ← (1 − z)·h + z·q``, ``z = σ(W_z[h, x])``, ``r = σ(W_r[h, x])``, ``q = tanh(W_q[r·h, x])`` (the authors' update
+    convention, the reverse of the paper's equation 3, which their weights assume)."""
 
     def __init__(self, hidden_channels: int = 128, input_channels: int = 64) -> None:
         super().__init__()

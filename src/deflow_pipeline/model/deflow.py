@@ -1,8 +1,6 @@
-"""DeFlow (ICRA 2024): pillars → FastFlow3D U-Net → GRU point decoder; and the FastFlow3D baseline.
-
-Inputs are a ragged batch of frame pairs in the ego frame of t1 (pc0 already ego-motion compensated);
-the output is the residual flow of every pc0 point (zero for points outside the grid, which the model
-never sees: their flow is the ego motion alone).
+"""DeFlow (ICRA 2024): pillars → FastFlow3D U-Net → GRU point decoder; and the FastFlow3D baseline. Input: a ragged
+batch of pairs in the ego frame of t1 (pc0 ego-motion compensated); output: each pc0 point's residual flow (zero
+outside the grid, where the flow is the ego motion alone).
 """
 
 from __future__ import annotations

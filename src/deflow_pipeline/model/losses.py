@@ -100,27 +100,15 @@ LOSSES: dict[str, Callable[[Tensor, Tensor, Tensor, Tensor | None], Tensor]] = {
 
 
 def loss_targets(in_range: Tensor, flow_m: Tensor, is_valid: Tensor, invalid_points: InvalidPoints) -> tuple[Tensor, Tensor]:
-    """(target residual flow, which points count) for a supervised loss.
-
-    Points whose track is absent at t1 (``is_valid`` False) have no true position there: ``zero_residual`` keeps
-    them with the ego motion alone (residual 0), as the authors train; ``exclude`` leaves them out, as av2's
-    metric does. Points outside the model's grid never count (their flow is the ego motion by construction).
-    """
+    """(target residual flow, which points count) for a supervised loss: points whose track ends at t0 count with residual
+    0 (``zero_residual``, the authors') or not at all (``exclude``, as av2's metric); points outside the grid never count."""
     if invalid_points == "zero_residual":
         return torch.where(is_valid[:, None], flow_m, torch.zeros_like(flow_m)), in_range
     return flow_m, in_range & is_valid
 
 
-def batch_loss(
-    name: LossName,
-    predicted_m: Tensor,
-    target_m: Tensor,
-    use: Tensor,
-    category: Tensor,
-    batch_index: Tensor,
-    batch_size: int,
-    instance: Tensor | None = None,
-) -> Tensor:
+def batch_loss(name: LossName, predicted_m: Tensor, target_m: Tensor, use: Tensor, category: Tensor, batch_index: Tensor,
+               batch_size: int, instance: Tensor | None = None) -> Tensor:
     """Mean over the batch's pairs of the per-pair loss on the points where ``use`` is True.
 
     A pair without any usable point contributes 0 (and still counts in the mean).

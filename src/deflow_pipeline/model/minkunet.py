@@ -15,14 +15,7 @@ from collections.abc import Sequence
 import torch
 from torch import nn
 
-from deflow_pipeline.model.sparse import (
-    SparseBatchNorm,
-    SparseConv3d,
-    SparseInverseConv3d,
-    SparseReLU,
-    SparseVoxels,
-    SubMConv3d,
-)
+from deflow_pipeline.model.sparse import SparseBatchNorm, SparseConv3d, SparseInverseConv3d, SparseReLU, SparseVoxels, SubMConv3d
 
 #: planes and blocks per stage of the variants the authors' config names (``conf/model/deltaflow.yaml``).
 MINKUNET_PLANES = (16, 32, 64, 128, 256, 256, 128, 64, 32, 16)

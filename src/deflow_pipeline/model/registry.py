@@ -1,8 +1,6 @@
-"""The models by name: the network a model config builds (``name`` absent: DeFlow or FastFlow3D; ``deltaflow``).
-
-Every model takes a ragged batch in the ego frame of t1, ``(pc0, pc0_batch, pc1, pc1_batch, batch_size,
-history)``, ``history`` being the frames before pc0 (oldest first; empty for a two-frame model), and returns a
-``ModelOutput``: the residual flow of each pc0 point, zero outside its grid.
+"""The models by name: the network a model config builds (``name`` absent: DeFlow or FastFlow3D; ``deltaflow``). Every
+model takes ``(pc0, pc0_batch, pc1, pc1_batch, batch_size, history)`` in the ego frame of t1 (``history``: the frames
+before pc0, oldest first) and returns a ``ModelOutput``, each pc0 point's residual flow.
 """
 
 from __future__ import annotations

@@ -1,8 +1,5 @@
-"""Dynamic pillar voxelization in plain PyTorch (CPU and CUDA).
-
-A pillar grid covers ``x, y`` in ``[range_min, range_max)`` with square cells and one cell in z. Points are
-ragged: a flat (N, 3) tensor plus a (N,) batch index, so pairs of any size batch together without padding.
-The pseudo-image is (B, C, H, W) with H along y and W along x (row = y cell, column = x cell).
+"""Dynamic pillar voxelization in plain PyTorch (CPU and CUDA): square cells over ``x, y`` in ``[range_min, range_max)``,
+one in z; points ragged (a flat (N, 3) tensor and its batch index); the pseudo-image (B, C, H, W) has H along y.
 """
 
 from __future__ import annotations
@@ -42,12 +39,8 @@ class Voxelized:
 
 
 def voxelize(points: Tensor, batch_index: Tensor, grid: PillarGrid) -> Voxelized:
-    """Assign points to pillars.
-
-    The cell of a point is ``floor((p - range_min) / voxel_size)`` in float32 with a true division, as the
-    authors' weights assume: AV2 points are float16-quantised, and float64 or a multiplication by the
-    reciprocal would move hundreds of them into neighbouring pillars.
-    """
+    """Assign points to pillars: ``floor((p - range_min) / voxel_size)`` in float32 with a true division, as the authors'
+    weights assume (AV2's float16 points would move to neighbouring pillars in float64 or by a reciprocal)."""
     points = points.to(torch.float32)
     low = points.new_tensor(grid.range_min_m)
     high = points.new_tensor(grid.range_max_m)

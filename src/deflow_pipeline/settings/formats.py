@@ -1,8 +1,5 @@
-"""The versions of the per-log HDF5 files the stages write, the codecs they may be compressed with, and the
-av2 constant the labels are built with.
-
-A reader refuses a file of another version (``logfile.LogFileFormat.open``); a stage config records the version in
-its artifact id, so that a change of format makes new artifacts instead of reusing old ones.
+"""The versions of the per-log HDF5 files, the codecs they may use, and av2's label constants. A reader refuses another
+version (``logfile.LogFileFormat.open``); artifact ids hash the version, so a new format makes new artifacts.
 """
 
 from __future__ import annotations

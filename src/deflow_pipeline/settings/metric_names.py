@@ -1,9 +1,5 @@
-"""The metrics' names, as results, reports and configs spell them (av2 names its per-frame metrics by an enum,
-``SceneFlowMetricType``; these are the summaries'): av2's result names for the 2023 challenge's metrics (the
-keys of ``av2.evaluation.scene_flow.eval.results_to_dict``), ours for the 2024 challenge's mean. A ``StrEnum``:
-each member is its string, so metrics.json, the CSV and the configs read the same as before there was one.
-
-Imports nothing: best.pt's metric (settings/training.py), the metrics and the report read it.
+"""The metrics' names as results, reports and configs spell them: av2's result names for the 2023 metrics (the keys of
+``results_to_dict``), ours for the 2024 challenge's mean. A ``StrEnum``: each member is its string. Imports nothing.
 """
 
 from __future__ import annotations

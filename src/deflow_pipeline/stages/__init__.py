@@ -19,14 +19,7 @@ from deflow_pipeline.errors import PipelineError
 from deflow_pipeline.kernel import RunOptions, Stage, StageRun, run_stage
 from deflow_pipeline.references import PIPELINE_REFERENCE, RESOLVE, Request, evaluated_infer_config
 from deflow_pipeline.settings.extras import Needs, require
-from deflow_pipeline.specs import (
-    EvalConfig,
-    InferConfig,
-    PreprocessConfig,
-    PseudolabelConfig,
-    SynthRequest,
-    TrainConfig,
-)
+from deflow_pipeline.specs import EvalConfig, InferConfig, PreprocessConfig, PseudolabelConfig, SynthRequest, TrainConfig
 from deflow_pipeline.store import ID_PREFIX, ArtifactSpec
 from deflow_pipeline.workspace import Workspace
 
@@ -166,12 +159,9 @@ def preflight(name: str, config: StageConfig, what: str | None = None) -> None:
 
 
 def run_with_inputs(name: str, config: StageConfig, workspace: Workspace, options: RunOptions) -> StageRun:
-    """Run stage ``name`` for ``config``, after the inputs it makes on demand (eval's predictions, with the same shard
-    and options but ``force``: forcing an evaluation redoes the evaluation, not the predictions). The config is
-    resolved once, here (every reference checked before anything is made), and its resolution runs every step.
-
-    An input that fails stops here, naming it: the stage would refuse it anyway, less clearly.
-    """
+    """Run stage ``name`` for ``config`` after the inputs it makes on demand (eval's predictions, with the same options but
+    never ``force``: forcing an evaluation redoes it, not the predictions), resolving the config once for every step;
+    a failed input stops here, naming it."""
     preflight(name, config)
     from deflow_pipeline.devices import check_device  # (torch: not imported before a stage runs)
 

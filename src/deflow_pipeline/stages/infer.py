@@ -43,13 +43,7 @@ from deflow_pipeline.store import (
     remove_temporaries,
     require_free_space,
 )
-from deflow_pipeline.submission import (
-    SUBMISSION_ZIP,
-    full_flow,
-    pack_submission,
-    submission_pairs,
-    write_submission_file,
-)
+from deflow_pipeline.submission import SUBMISSION_ZIP, full_flow, pack_submission, submission_pairs, write_submission_file
 from deflow_pipeline.version import code_version
 from deflow_pipeline.workspace import Workspace
 

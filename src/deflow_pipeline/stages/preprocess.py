@@ -1,11 +1,7 @@
-"""The preprocess stage: raw AV2 logs (or the authors' preprocessed files) → the per-sweep store of ground-removed
-sweeps with flow labels, read as frame pairs and windows (:mod:`deflow_pipeline.contracts.pairs`).
-
-Each log is one item of the artifact: its sweeps go to ``data/<log_id>.h5`` (written under a temporary name,
-renamed when complete), then its record to ``items/<log_id>.json``. An ``osf-h5`` dataset's files are imported as
-they are (:mod:`deflow_pipeline.labelling.osf_pairs`: their labels, not re-derived; the files say so). A log that
-fails records its error and the others go on. ``index.parquet`` lists every pair of every done log, so readers need
-not open each file.
+"""The preprocess stage: raw AV2 logs (or the authors' files, an ``osf-h5`` dataset, imported with their labels) → the
+per-sweep store (:mod:`deflow_pipeline.contracts.pairs`). Each log is an item: ``data/<log_id>.h5`` written under a
+temporary name, then its record; a failed log records its error and the others go on; ``index.parquet`` lists
+every pair of every done log.
 """
 
 from __future__ import annotations
@@ -21,12 +17,7 @@ from typing import Any
 
 from deflow_pipeline.config import canonical_json
 from deflow_pipeline.contracts.av2log import AV2Log
-from deflow_pipeline.contracts.pairs import (
-    EGO_SE3_UP_LIDAR_ATTR,
-    INDEX_FILE,
-    write_index,
-    write_log_pairs,
-)
+from deflow_pipeline.contracts.pairs import EGO_SE3_UP_LIDAR_ATTR, INDEX_FILE, write_index, write_log_pairs
 from deflow_pipeline.datasets import LOG_ID_PATTERN, LogEntry
 from deflow_pipeline.errors import InputError
 from deflow_pipeline.kernel import ItemResult, RunOptions, Stage, StageRun, Target, run_stage
@@ -174,11 +165,8 @@ class PreprocessStage(Stage[PreprocessConfig, PreprocessPlan]):
 
 
 def preprocess(config: PreprocessConfig, workspace: Workspace | None = None, options: RunOptions = RunOptions()) -> StageRun:
-    """Preprocess this shard's logs of ``config.split`` into the store; skip logs already done unless ``force``.
-
-    ``options.finalize_only`` processes no log: it rebuilds the pair index and manifest from every shard's
-    records (what a cluster's finalizer job runs after the array), which is what each run also does at its end.
-    """
+    """Preprocess this shard's logs of ``config.split`` into the store, skipping done ones unless ``force``;
+    ``options.finalize_only`` processes none and rebuilds the index and manifest from every shard's records."""
     return run_stage(PreprocessStage(), config, workspace or Workspace.at(), options)
 
 
@@ -192,13 +180,9 @@ def _raw_root(entry: LogEntry) -> Path:
 
 
 def changed_raw_files(target: Target[PreprocessPlan], manifest: Manifest) -> dict[str, str]:
-    """The done logs whose input files are not those recorded when they were made, with the first difference.
-
-    A stat per file; a file whose time changed and size did not is hashed, and if its bytes are the recorded ones
-    (a copy that did not keep times, a regenerated synthetic log) its record takes the new time, so the next run
-    does not hash it again. A file no longer there says nothing about what the log holds (raw data deleted once
-    preprocessed, or not mounted where a later stage runs) and is not compared.
-    """
+    """The done logs whose input files are not those recorded, with the first difference. A stat per file; one whose
+    time changed but not its size is hashed, and if its bytes are the recorded ones its record takes the new time. A
+    file no longer there (raw data deleted once preprocessed) is not compared."""
     changed = {}
     for log_id in manifest.items_with(ItemStatus.DONE):
         entry = target.context.logs.get(log_id)

@@ -1,10 +1,6 @@
-"""The pseudolabel stage: SeFlow's self-supervision labels for every pair of a preprocess artifact, from the store.
-
-Items are logs. A log's item reads its sweeps from the store (each whole, its kept points, its pose, and the
-lidar's mounting), builds one DUFOMap map of the whole log, labels each kept point
-dynamic or static, clusters each sweep's dynamic points with HDBSCAN, and writes ``data/<log_id>.h5``
-(``deflow_pipeline.contracts.pseudolabels``), then its record. Labelled or not, the split's flow labels are never read.
-A log DUFOMap or HDBSCAN cannot handle fails alone, with its reason; re-running redoes only what is missing.
+"""The pseudolabel stage: SeFlow's self-supervision labels for every pair of a preprocess artifact, from the store
+alone (whole sweeps, poses, the lidar's mounting; never a flow label). Per log: one DUFOMap map, each kept point
+dynamic or static, HDBSCAN clusters of each sweep's dynamic points, ``data/<log_id>.h5``; a log that fails fails alone.
 """
 
 from __future__ import annotations

@@ -1,9 +1,6 @@
-"""The synth stage: write a synthetic dataset's logs, in the AV2 sensor layout, into its store artifact.
-
-The artifact ``<store>/synth/<id>/`` *is* the dataset root (``sensor/<split>/<log_id>/``); its id hashes the
-dataset's generator settings, so preprocess finds it from ``data_manifest.yaml`` alone. Each log is one item:
-generated into a temporary folder and renamed into place when complete, so a killed run never leaves a log
-that looks finished, and a re-run generates only the missing logs.
+"""The synth stage: a synthetic dataset's logs in the AV2 sensor layout, in its store artifact ``<store>/synth/<id>/``
+(the dataset root, its id the generator settings', so preprocess finds it from ``data_manifest.yaml`` alone). Each
+log is an item, generated in a temporary folder and renamed into place when complete.
 """
 
 from __future__ import annotations

@@ -22,12 +22,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from deflow_pipeline.errors import ConfigError, PipelineError
-from deflow_pipeline.store.artifact import (
-    Artifact,
-    VerifyReport,
-    stage_artifact,
-    verify_artifact,
-)
+from deflow_pipeline.store.artifact import Artifact, VerifyReport, stage_artifact, verify_artifact
 from deflow_pipeline.store.files import (
     FREE_SPACE_MARGIN_BYTES,
     TMP_MARKER,

@@ -17,11 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from deflow_pipeline.errors import PipelineError
-from deflow_pipeline.store.files import (
-    atomic_dir,
-    utc_now,
-    write_json,
-)
+from deflow_pipeline.store.files import atomic_dir, utc_now, write_json
 from deflow_pipeline.store.records import (
     ArtifactSpec,
     ArtifactStatus,
@@ -108,15 +104,8 @@ class Artifact:
             finally:
                 fcntl.flock(handle, fcntl.LOCK_UN)
 
-    def write_item(
-        self,
-        item: str,
-        status: ItemStatus,
-        *,
-        files: list[Path] | tuple[Path, ...] = (),
-        error: str | None = None,
-        details: Mapping[str, Any] | None = None,
-    ) -> ItemRecord:
+    def write_item(self, item: str, status: ItemStatus, *, files: list[Path] | tuple[Path, ...] = (), error: str | None = None,
+                   details: Mapping[str, Any] | None = None) -> ItemRecord:
         """Record an item's outcome; ``files`` (absolute, inside the artifact) must already be in place."""
         record = ItemRecord(item=item, status=status, error=error, files=tuple(self._file_entry(path) for path in files),
                             details=dict(details or {}), finished=utc_now())
@@ -168,13 +157,9 @@ class Artifact:
         self, expected_items: Sequence[str], extra_files: Sequence[Path] | None = None, write: bool = True,
         finalized: bool = True, stage_entries: Sequence[FileEntry] | None = None,
     ) -> Manifest:
-        """Rebuild manifest.json from the item records. Call under :meth:`lock`.
-
-        ``extra_files`` are the stage's own files beside the items (an index, a report); None keeps the
-        previous ones (``stage_entries``: these records of them, as they are). ``write=False`` only returns it (for a process that
-        reads an artifact another process records). ``finalized=False``: the stage's own files could not be
-        written, so the artifact is not complete even when every item is done.
-        """
+        """Rebuild manifest.json from the item records (under :meth:`lock`). ``extra_files``: the stage's own files (None:
+        the previous ones, or ``stage_entries``); ``write=False`` only returns it; ``finalized=False``: the stage's files
+        could not be written, so the artifact is not complete."""
         try:
             previous = self.read_manifest()
         except PipelineError:  # a damaged summary: rebuilt from the records, which are the truth
@@ -238,14 +223,9 @@ class Artifact:
 
 def verify_artifact(artifact: Artifact, expected_items: Sequence[str] | None = None,
                     content_problem: Callable[[Path], str | None] | None = None) -> VerifyReport:
-    """Hash every recorded file again (silent bit rot, edits that kept size and time); say what is bad.
-    ``content_problem``: what the caller's file formats make wrong beyond the hash (an HDF5 file that reads data
-    from another file: a re-signed record would vouch for its own bytes only), or None.
-
-    A done item with a bad file is recorded failed, so that the next run of its stage redoes it; a stage
-    file (index, report, submission) that is bad is dropped from the manifest, so the next run writes it
-    again. Call under the artifact's lock.
-    """
+    """Hash every recorded file again (bit rot, edits that kept size and time) and say what is bad; ``content_problem``:
+    what the caller's formats make wrong beyond the hash. A done item with a bad file is recorded failed and a bad stage
+    file dropped from the manifest, so the stage's next run redoes them. Call under the artifact's lock."""
     problems: list[str] = []
     hashed = 0
     for item, record in artifact.item_records().items():
@@ -310,13 +290,9 @@ STAGED_FOLDER = "deflow-staged"
 
 
 def stage_artifact(source: Path, staging_root: Path) -> Path:
-    """Copy a complete artifact to ``staging_root/deflow-staged/<stage>/<id>/`` (node-local disk) once; return the
-    copy.
-
-    Shared cluster filesystems are slow for many small random reads; a training job reads its data from a
-    node-local copy instead. Processes of one node share the copy: the first makes it under a lock, the
-    others wait and reuse it; a copy whose files do not match the source's manifest is made again.
-    """
+    """Copy a complete artifact to ``staging_root/deflow-staged/<stage>/<id>/`` (node-local disk) once and return the
+    copy: shared cluster filesystems are slow for many small reads. The first process of a node copies under a lock,
+    the others reuse it; a copy that does not match the source's manifest is made again."""
     source = Path(source)
     manifest_text = (source / "manifest.json").read_text()
     manifest = read_manifest_file(source / "manifest.json")

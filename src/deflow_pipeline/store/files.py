@@ -117,11 +117,8 @@ def process_alive(pid: int) -> bool:
 
 @contextlib.contextmanager
 def atomic_path(final_path: Path) -> Iterator[Path]:
-    """Yield a temporary path beside ``final_path``; on success fsync it and rename it into place.
-
-    On any error the temporary file is removed and ``final_path`` is left as it was; a full disk is a
-    :class:`DiskFullError` that names the file.
-    """
+    """Yield a temporary path beside ``final_path``; on success fsync it and rename it into place. On any error it is
+    removed and ``final_path`` left as it was; a full disk is a :class:`DiskFullError` naming the file."""
     tmp_path = temporary_path(final_path)
     try:
         final_path.parent.mkdir(parents=True, exist_ok=True)
@@ -227,11 +224,8 @@ def remove_stale_temporaries(folder: Path) -> int:
 
 
 def remove_temporaries(final_paths: list[Path]) -> int:
-    """Delete the temporaries a killed run left for these final paths; return how many.
-
-    Only an item's own paths are cleaned, by the process that is about to redo that item, so a
-    cluster shard never deletes the file another shard is writing.
-    """
+    """Delete the temporaries a killed run left for these final paths (an item's own, by the process about to redo it:
+    never another shard's file); return how many."""
     removed = 0
     for final_path in final_paths:
         for path in final_path.parent.glob(f".{final_path.name}{TMP_MARKER}*"):

@@ -116,12 +116,8 @@ class FileEntry:
                    mtime_ns=int(mtime) if mtime is not None else None)
 
     def problem(self, root: Path, rehash: bool = False, follow_links: bool = False) -> str | None:
-        """Why the file at ``root/path`` is not the one recorded, or None if it is.
-
-        Cheap when nothing changed: the size and modification time are compared, and only a file whose time
-        differs (changed in place, copied, touched) is hashed again (``rehash``: always, for silent bit rot).
-        A symbolic link on the way is a problem in an artifact; ``follow_links`` for files of elsewhere (raw data).
-        """
+        """Why the file at ``root/path`` is not the one recorded, or None: size and time compared, a file whose time differs
+        hashed again (``rehash``: always). A symbolic link on the way is a problem; ``follow_links`` for raw data."""
         path = root / self.path
         problem, stat = self._stat(path, follow_links)
         if stat is None:

@@ -1,10 +1,6 @@
-"""A spinning two-unit lidar, ray-cast against the terrain and the scene's oriented boxes.
-
-Rays are defined in the ego frame (the sweep's points are returned there, as AV2 stores them) and cast in
-the city frame at the sweep time: the whole revolution is rendered at one instant, like a fully
-motion-compensated AV2 sweep, while ``offset_ns`` still tells each firing's place in the revolution.
-The nearest hit wins (occlusion); returns beyond the range limit are dropped; range noise is Gaussian along
-each ray.
+"""A spinning two-unit lidar, ray-cast against the terrain and the scene's oriented boxes. Rays are defined in the ego
+frame (as AV2 stores sweeps) and cast in the city frame at the sweep time, the revolution at one instant like a
+motion-compensated AV2 sweep (``offset_ns`` still orders the firings); nearest hit wins, range noise is Gaussian.
 """
 
 from __future__ import annotations

@@ -1,10 +1,6 @@
-"""A synthetic driving scene in the city frame: terrain, a road, the ego vehicle, agents and structures.
-
-Units are metres, seconds and radians; the city frame has z up. The road follows the ego vehicle's path
-(extended straight beyond it), and every agent and structure is placed in road coordinates (arc length s,
-signed lateral offset d, positive to the left), then checked against everything placed before it so that
-no two boxes ever overlap. Boxes are yaw-only and stand on the terrain. Everything is drawn from one numpy
-Generator, so a seed fixes the scene.
+"""A synthetic driving scene in the city frame (metres, seconds, radians; z up): terrain, a road along the ego
+vehicle's path, agents and structures placed in road coordinates (arc length s, lateral offset d, left positive),
+each checked against those placed before so no two boxes overlap. One numpy Generator: a seed fixes the scene.
 """
 
 from __future__ import annotations
@@ -280,13 +276,9 @@ def _discs(size_lwh_m: NDArray[np.float64]) -> tuple[NDArray[np.float64], float]
 
 
 class _Placer:
-    """Accepts boxes only if they never come within a margin of any box accepted before (at check times).
-
-    Each accepted footprint keeps its bounding box (grown by its disc radius), so that a candidate is only
-    compared disc by disc with footprints whose boxes come within reach: the same decisions as comparing
-    with all of them, in time that does not grow with the hundreds of static boxes of a cluttered scene.
-    A footprint that never moves keeps one time step instead of all of them (the same gaps).
-    """
+    """Accepts boxes only if they never come within a margin of any box accepted before (at check times). Each footprint
+    keeps its bounding box, so a candidate is compared disc by disc only with those within reach: the same decisions
+    as comparing with all, in time that does not grow with a cluttered scene's static boxes."""
 
     def __init__(self, check_times_s: NDArray[np.float64], margin_m: float = 0.4) -> None:
         self.times = check_times_s

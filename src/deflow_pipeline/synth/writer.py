@@ -1,11 +1,9 @@
-"""Write a synthetic scene as one AV2 sensor log: the very files and dtypes of the AV2 sensor dataset.
+"""Write a synthetic scene as one AV2 sensor log, in the files and dtypes of the AV2 sensor dataset:
 
     <log_id>/sensors/lidar/<timestamp_ns>.feather    x, y, z float16 (ego frame), intensity, laser_number, offset_ns
     <log_id>/city_SE3_egovehicle.feather             poses at 100 Hz plus every lidar timestamp
     <log_id>/annotations.feather                     labelled splits: cuboids in each sweep's ego frame
-    <log_id>/calibration/egovehicle_SE3_sensor.feather, intrinsics.feather
-    <log_id>/map/<log_id>_ground_height_surface____<CITY>.npy, <log_id>___img_Sim2_city.json,
-                 log_map_archive_<log_id>____<CITY>_city_<n>.json
+    <log_id>/calibration/, map/                      the sensors' poses and intrinsics; ground raster, Sim(2), vector map
 """
 
 from __future__ import annotations

@@ -1,10 +1,6 @@
-"""Host memory of a training process: handing freed heap memory back to the system, and the peak so far.
-
-Every training step allocates and frees tensors of new sizes (ragged point sets), and glibc's allocator keeps
-freed space in its heaps for reuse; with sizes that never repeat, reuse fails and the heap keeps growing for the
-whole run (three CPU trainings side by side exhausted a 24 GiB machine). ``malloc_trim(0)`` after each step
-returns the free pages (docs/decisions.md, Training; the benchmark's tables give each run's peak). Elsewhere (not
-glibc) it does nothing.
+"""Host memory of a training process: freed heap memory handed back to the system, and the peak so far. Ragged point
+sets make every step's allocation sizes new, so glibc's heaps grow for the whole run; ``malloc_trim(0)`` after each
+step returns the free pages (docs/decisions.md, Training). Elsewhere (not glibc) it does nothing.
 """
 
 from __future__ import annotations

@@ -1,10 +1,6 @@
-"""Experiment tracking: training curves in TensorBoard and Weights & Biases, beside ``metrics.jsonl``.
-
-``metrics.jsonl`` is always written and is the record; the trackers only show it. Both write to files inside
-the train artifact (``tensorboard/``, ``wandb/``) and need no network: W&B runs in offline mode by default
-(``wandb sync <artifact>/wandb/offline-run-*`` uploads a run later, from a machine that has network).
-Both are in the ``tracking`` extra (``pip install 'deflow-pipeline[tracking]'``). Which trackers run is
-not part of the artifact id: turning one on for a resumed run changes nothing it trains.
+"""Experiment tracking: TensorBoard and Weights & Biases curves beside ``metrics.jsonl``, which is the record. Both write
+inside the train artifact and need no network (W&B offline: ``wandb sync <artifact>/wandb/offline-run-*`` later);
+both are the ``tracking`` extra, and neither is part of the artifact id.
 """
 
 from __future__ import annotations

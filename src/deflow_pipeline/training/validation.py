@@ -54,25 +54,12 @@ def collate_scored(samples: list[dict[str, Any]]) -> tuple[PairBatch, list[Scori
 
 
 @torch.no_grad()
-def validate(
-    model: torch.nn.Module,
-    dataset: PairDataset,
-    positions: Sequence[int],
-    device: torch.device,
-    ctx: Distributed,
-    batch_size: int = 1,
-    workers: int = 0,
-    progress: ProgressMode = "off",
-    progress_interval_s: float = 30.0,
-    should_stop: Callable[[], bool] = lambda: False,
-) -> dict[str, float] | None:
-    """Official AV2 metrics (av2's functions, point-weighted) and the 2024 challenge's mean dynamic normalized
-    EPE (key :data:`BUCKETED_METRIC`) over ``positions``, in every process of ``ctx``: each pair scored and the
-    split summed by eval's own functions (``metrics.scoring``).
-
-    All processes must call it together. Returns None, in every process, when ``should_stop()`` became true
-    in any of them (checked after every round).
-    """
+def validate(model: torch.nn.Module, dataset: PairDataset, positions: Sequence[int], device: torch.device, ctx: Distributed,
+             batch_size: int = 1, workers: int = 0, progress: ProgressMode = "off", progress_interval_s: float = 30.0,
+             should_stop: Callable[[], bool] = lambda: False) -> dict[str, float] | None:
+    """av2's official metrics and the 2024 mean dynamic normalized EPE (:data:`BUCKETED_METRIC`) over ``positions``,
+    scored and summed by eval's own functions, in every process of ``ctx`` (all call it together). None, everywhere,
+    when ``should_stop()`` became true in any of them."""
     share = ValidationShare.of(positions, batch_size, ctx.rank, ctx.world_size)
     was_training = model.training
     model.eval()
