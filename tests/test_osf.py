@@ -41,9 +41,20 @@ def read_their_layout(split_dir: Path) -> tuple[dict[str, dict[str, dict[str, np
     return logs, attrs, indexes
 
 
+#: Ours beside theirs, which their loader never reads (it copies named keys): the few points whose ego → lidar → ego
+#: trip lands a float16 step off, so that an import gives the original's points back bit for bit.
+OURS = {"lidar_ego_rows", "lidar_ego"}
+
+
 def check_layout(group: dict[str, np.ndarray]) -> None:
     count = len(group["lidar"])
+    if OURS & set(group):
+        rows, values = group["lidar_ego_rows"], group["lidar_ego"]
+        assert rows.dtype == np.int32 and values.dtype == np.float16 and values.shape == (len(rows), 3)
+        assert 0 < len(rows) < count / 1000 and np.abs(values[:, 2]).min() < 6.2e-5  # a few, each below float16's normal range
     for key, values in group.items():
+        if key in OURS:
+            continue
         dtype, shape = LAYOUT[key]
         assert values.dtype == dtype, (key, values.dtype)
         assert values.shape == ((4, 4) if shape == "4x4" else (count, *shape)), (key, values.shape)
@@ -77,7 +88,7 @@ def test_an_export_holds_every_sweep_with_the_authors_keys_and_index_files(expor
     for group in (first, last):
         check_layout(group)
     assert {"flow", "flow_is_valid", "flow_category_indices", "flow_instance_id", "ego_motion", "eval_mask"} <= set(first)
-    assert set(last) == {"lidar", "ground_mask", "pose", "lidar_id", "lidar_dt"}  # no successor: no flow
+    assert set(last) - OURS == {"lidar", "ground_mask", "pose", "lidar_id", "lidar_dt"}  # no successor: no flow
     assert attrs[VAL_LOG_ID]["points_frame"] == "up_lidar" and attrs[VAL_LOG_ID]["written_by"] == "deflow-pipeline export-osf"
     assert indexes["index_total.pkl"] == [[VAL_LOG_ID, t] for t in timestamps]
     assert indexes["index_flow.pkl"] == indexes["index_eval.pkl"] == [[VAL_LOG_ID, timestamps[0]]]  # av2 evaluates pair 0
@@ -177,8 +188,12 @@ def _osf_manifest(tmp_path: Path, root: Path, extra: str = "") -> Path:
     return path
 
 
-def test_their_files_import_as_the_same_pairs_and_the_baseline_scores_as_on_the_original(
-        exported: dict[str, Path], excerpt_store: Path, tmp_path: Path) -> None:
+@pytest.mark.parametrize("frame", ["ego", "up_lidar"])
+def test_an_export_imports_as_the_same_pairs_and_the_baseline_scores_as_on_the_original_in_both_frames(
+        frame: str, exported: dict[str, Path], excerpt_store: Path, tmp_path: Path) -> None:
+    """The default round trip (up_lidar) once changed the ground truth: its import subtracted an ego-frame rigid motion
+    from lidar-frame points (309,396 evaluated points instead of 308,371, the baseline's static EPE 0.0078 instead of
+    0). The export writes the lidar's mounting, and the import takes the points back into the ego frame with it."""
     from deflow_pipeline.contracts.pairs import iter_pairs
     from deflow_pipeline.stages import evaluate
     from deflow_pipeline.stages.eval import EvalConfig
@@ -187,11 +202,14 @@ def test_their_files_import_as_the_same_pairs_and_the_baseline_scores_as_on_the_
     cpu = RunOptions(device="cpu")
     original_ws = Workspace.at(Store(tmp_path / "original"), REPO_MANIFEST)
     original = preprocess(PreprocessConfig(dataset="av2-sample", split="val"), original_ws)
-    workspace = Workspace.at(Store(tmp_path / "store"), _osf_manifest(tmp_path, exported["ego"].parent))
+    with h5py.File(next(exported[frame].glob("*.h5")), "r") as handle:  # the mounting, an attribute their reader ignores
+        np.testing.assert_array_equal(handle.attrs["ego_SE3_up_lidar"], ego_SE3_sensor(VAL_LOG, "up_lidar", "the test").as_matrix())
+    workspace = Workspace.at(Store(tmp_path / "store"), _osf_manifest(tmp_path, exported[frame].parent))
     imported = preprocess(PreprocessConfig(dataset="osf", split="val"), workspace)
     assert imported.status == "complete", imported.failed
     record = imported.manifest.items[VAL_LOG_ID].details
-    assert record["points_frame"] == "ego" and record["imported"].startswith("labels: the file's, not re-derived")
+    assert record["points_frame"] == "ego" and record["file_points_frame"] == frame and "pose_convention_points" not in record
+    assert record["imported"].startswith("labels: the file's, not re-derived")
     (ours,) = iter_pairs(original.artifact_path / "data" / f"{VAL_LOG_ID}.h5")
     (theirs,) = iter_pairs(imported.artifact_path / "data" / f"{VAL_LOG_ID}.h5")
     # Points, rows and poses as the original store holds them (the ego-frame export's float32 is float16 exactly).
@@ -220,6 +238,7 @@ def test_their_files_import_as_the_same_pairs_and_the_baseline_scores_as_on_the_
         assert ("Data imported from the authors' per-log files (1 log(s), points frame ego): labels: the file's, not "
                 "re-derived" in report) == (name == "imported")
     assert scores["imported"] == scores["original"] and len(scores["original"]) > 10
+    assert scores["imported"]["EPE/Background/Static"] <= 1e-6  # the baseline is the truth's rigid flow
 
 
 def test_the_points_frame_is_the_files_or_declared_and_empty_groups_are_skipped(exported: dict[str, Path], tmp_path: Path) -> None:
@@ -229,6 +248,7 @@ def test_the_points_frame_is_the_files_or_declared_and_empty_groups_are_skipped(
     shutil.copytree(exported["up_lidar"], root / "val")
     (path,) = sorted((root / "val").glob("*.h5"))
     with h5py.File(path, "r+") as handle:
+        del handle.attrs["ego_SE3_up_lidar"]  # as their writer's files: no mounting
         first, last = sorted(int(name) for name in handle)
         step = last - first
         # Their writer leaves an empty group after a sweep of < 256 points; here one inside the log and one at its end,
@@ -243,6 +263,12 @@ def test_the_points_frame_is_the_files_or_declared_and_empty_groups_are_skipped(
     assert run.status == "complete", run.failed
     details = run.manifest.items[VAL_LOG_ID].details
     assert details["points_frame"] == "up_lidar" and details["empty_groups_skipped"] == 2 and details["num_pairs"] == 2
+    # Without the mounting the labels keep the file's pose convention, and the run says by how much in one line.
+    from deflow_pipeline.labelling.osf_pairs import pose_convention_note
+
+    note = pose_convention_note([details])
+    assert note is not None and note.startswith("labels carry the files' pose convention (ego poses applied to lidar-frame")
+    assert "av2_root in the data manifest" in note and f"NOTE: {note}" in run.notes
     # A pair never spans the gap, and each chain's windows start at its first sweep.
     assert [(row["timestamp_ns_0"], row["position"]) for row in details["pairs"]] == [(first, 0), (last + 2 * step, 0)]
     from deflow_pipeline.contracts.pairs import iter_pairs
@@ -264,6 +290,15 @@ def test_the_points_frame_is_the_files_or_declared_and_empty_groups_are_skipped(
         prediction = read_prediction(predictions, pair.group_name, handle, full_flow=True)
     with h5py.File(path, "r") as handle:
         assert prediction.full_flow_m is not None and len(prediction.full_flow_m) == len(handle[str(pair.sweep0.timestamp_ns)]["lidar"])
+    # The note's offset is what the baseline's static EPE takes on (it is 0 in the ego frame), and eval says it too.
+    from deflow_pipeline.stages import evaluate
+    from deflow_pipeline.stages.eval import EvalConfig
+
+    scored = evaluate(EvalConfig(data="osf/val", subset="all", bev_pairs=0), workspace, RunOptions(device="cpu"))  # type: ignore[arg-type]
+    static_epe_m = scored.details["summary"].runs[0].official["EPE/Background/Static"]
+    stated_m = float(note.split("off by ")[1].split(" mm")[0]) / 1000
+    assert static_epe_m > 0.004 and abs(stated_m - static_epe_m) < 0.1 * static_epe_m, (stated_m, static_epe_m)
+    assert f"NOTE: the data's {note}" in scored.notes and f"Its {note}." in (scored.artifact_path / "report.md").read_text()
     # A file that does not say its frame: the manifest must declare it, and a declaration cannot contradict a file.
     contradicting = Workspace.at(Store(tmp_path / "other"), _osf_manifest(tmp_path, root, "points_frame: ego"))
     refused = preprocess(PreprocessConfig(dataset="osf", split="val"), contradicting)
@@ -275,6 +310,30 @@ def test_the_points_frame_is_the_files_or_declared_and_empty_groups_are_skipped(
     declared = Workspace.at(Store(tmp_path / "store"), _osf_manifest(tmp_path, root, "points_frame: up_lidar"))
     again = preprocess(PreprocessConfig(dataset="osf", split="val"), declared)
     assert again.status == "complete" and again.artifact_id != run.artifact_id  # the declaration is part of the id
+    # Their file with the AV2 root declared: the calibration gives the mounting, the points are the original's again.
+    calibrated = Workspace.at(Store(tmp_path / "store"), _osf_manifest(tmp_path, root, f"{{points_frame: up_lidar, av2_root: {DATA_ROOT / 'av2-sample'}}}"))
+    exact = preprocess(PreprocessConfig(dataset="osf", split="val"), calibrated)
+    assert exact.status == "complete", exact.failed
+    assert exact.artifact_id not in (run.artifact_id, again.artifact_id) and "pose_convention_points" not in exact.manifest.items[VAL_LOG_ID].details
+    assert exact.manifest.items[VAL_LOG_ID].details["points_frame"] == "ego"
+    original = preprocess(PreprocessConfig(dataset="av2-sample", split="val"), Workspace.at(Store(tmp_path / "original"), REPO_MANIFEST))
+    (ours,) = iter_pairs(original.artifact_path / "data" / f"{VAL_LOG_ID}.h5")
+    first_pair = next(iter_pairs(exact.artifact_path / "data" / f"{VAL_LOG_ID}.h5"))
+    assert first_pair.sweep0.points_m.dtype == np.float16 and first_pair.sweep0.points_m.tobytes() == ours.sweep0.points_m.tobytes()
+
+
+@pytest.mark.parametrize("mounting", [np.eye(3), np.full((4, 4), np.nan), np.diag([2.0, 1, 1, 1]), np.array([b"a"] * 16).reshape(4, 4)])
+def test_a_mounting_that_is_no_rigid_transform_is_refused_naming_the_file(mounting: np.ndarray, exported: dict[str, Path],
+                                                                          tmp_path: Path) -> None:
+    import shutil
+
+    shutil.copytree(exported["up_lidar"], tmp_path / "theirs" / "val")
+    (path,) = sorted((tmp_path / "theirs" / "val").glob("*.h5"))
+    with h5py.File(path, "r+") as handle:
+        handle.attrs["ego_SE3_up_lidar"] = mounting
+    run = preprocess(PreprocessConfig(dataset="osf", split="val"),
+                     Workspace.at(Store(tmp_path / "store"), _osf_manifest(tmp_path, tmp_path / "theirs")))
+    assert f"{path}: attribute ego_SE3_up_lidar is not a lidar's mounting" in run.failed[VAL_LOG_ID]
 
 
 def test_their_file_with_a_link_to_another_file_is_refused_before_it_is_read(exported: dict[str, Path], tmp_path: Path) -> None:

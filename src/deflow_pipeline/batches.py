@@ -196,13 +196,8 @@ def collate_pairs(samples: list[dict[str, Any]]) -> PairBatch:
     history = tuple((cat(frames := [sample["history"][k] for sample in samples], torch.float32), batch_index(frames))
                     for k in range(depth))
     return PairBatch(
-        pc0=cat(pc0, torch.float32),
-        pc0_batch=batch_index(pc0),
-        pc1=cat(pc1, torch.float32),
-        pc1_batch=batch_index(pc1),
-        ego1_SE3_ego0=stack([pair.ego1_SE3_ego0 for pair in pairs]),
-        batch_size=len(samples),
-        keys=[sample["key"] for sample in samples],
+        pc0=cat(pc0, torch.float32), pc0_batch=batch_index(pc0), pc1=cat(pc1, torch.float32), pc1_batch=batch_index(pc1),
+        ego1_SE3_ego0=stack([pair.ego1_SE3_ego0 for pair in pairs]), batch_size=len(samples), keys=[sample["key"] for sample in samples],
         labels=BatchLabels(
             flow_residual_m=cat([part.flow_residual_m for part in labels if part], torch.float32),
             is_valid=cat([part.is_valid for part in labels if part], torch.bool),

@@ -39,6 +39,9 @@ class _DatasetEntry(StrictModel):
     root: str | None = None
     #: osf-h5 only: the frame of the files' points where a file does not say (their released data: up_lidar).
     points_frame: Literal["ego", "up_lidar"] | None = None
+    #: osf-h5 only: an AV2 root (``<av2_root>/sensor/<split>/<log_id>/calibration/``) whose calibration gives the upper
+    #: lidar's mounting, for up_lidar files that do not hold it (theirs): their points then move into the ego frame.
+    av2_root: str | None = None
     version: str = "1"
     description: str = ""
     splits: list[str] | None = Field(None, min_length=1)
@@ -57,8 +60,8 @@ class _DatasetEntry(StrictModel):
         if unsafe:
             raise ValueError(f"split name(s) {', '.join(map(repr, unsafe))}: ASCII letters (a-z, A-Z), digits, '.', '_' and "
                              "'-' only, at most 128, not starting with '.' (a split is a folder)")
-        if self.points_frame is not None and self.kind != "osf-h5":
-            raise ValueError("'points_frame' is only for osf-h5 datasets (AV2 sweeps are in the ego frame)")
+        if (self.points_frame is not None or self.av2_root is not None) and self.kind != "osf-h5":
+            raise ValueError("'points_frame' and 'av2_root' are only for osf-h5 datasets (AV2 sweeps are in the ego frame)")
         if self.kind in ("av2-sensor", "osf-h5"):
             if self.root is None or self.splits is None:
                 raise ValueError(f"an {self.kind} dataset needs 'root' and 'splits'")
@@ -102,6 +105,7 @@ class Dataset:
     manifest_path: Path
     generator: SynthConfig | None = None
     points_frame: str | None = None  # osf-h5: declared for files that do not say
+    av2_root: Path | None = None  # osf-h5: where the logs' calibration is, for files without the lidar's mounting
 
     def require_generator(self) -> SynthConfig:
         """A synthetic dataset's generator settings; for any other dataset, an error naming the manifest."""
@@ -139,8 +143,11 @@ class Dataset:
     def identity(self, split: str) -> dict[str, Any]:
         """What artifact ids hash for this dataset split: everything but the root."""
         self.check_split(split)
-        # osf-h5 adds its declared frame (it changes what the points mean); the other kinds keep their ids.
-        declared = {"points_frame": self.points_frame} if self.kind == "osf-h5" else {}
+        # osf-h5 adds its declared frame and whether a calibration is declared (they change what the points mean), and
+        # the import's version (2: up_lidar points moved into the ego frame by the lidar's mounting); the other kinds
+        # keep their ids.
+        declared = ({"points_frame": self.points_frame, "osf_import": 2} | ({"av2_calibration": True} if self.av2_root else {})
+                    if self.kind == "osf-h5" else {})
         return {
             **declared,
             "name": self.name,
@@ -201,25 +208,18 @@ def load_datasets(path: Path | str | None = None, store: Store | None = None) ->
         unknown = sorted(set(entry.logs) - set(splits))
         if unknown:
             raise ConfigError(f"{manifest_path}: dataset '{name}': logs given for undeclared split(s) {unknown}")
-        dataset = Dataset(
-            name=name,
-            kind=entry.kind,
-            root=Path(),
-            version=entry.version,
-            splits=splits,
-            unlabelled_splits=tuple(entry.unlabelled_splits),
-            declared_logs={split: tuple(logs) for split, logs in entry.logs.items()},
-            manifest_path=manifest_path,
-            generator=entry.generator,
-            points_frame=entry.points_frame,
-        )
+        dataset = Dataset(name=name, kind=entry.kind, root=Path(), version=entry.version, splits=splits,
+                          unlabelled_splits=tuple(entry.unlabelled_splits), manifest_path=manifest_path,
+                          declared_logs={split: tuple(logs) for split, logs in entry.logs.items()},
+                          generator=entry.generator, points_frame=entry.points_frame)
         if entry.generator is not None:
             root = store.root / SYNTH_STAGE / dataset.synth_spec.artifact_id
         else:
             root = Path(entry.root or "")
             if not root.is_absolute():
                 root = manifest_path.parent / root
-        datasets[name] = dataclasses.replace(dataset, root=Path(os.path.normpath(root.absolute())))
+        calibration = None if entry.av2_root is None else Path(os.path.normpath((manifest_path.parent / entry.av2_root).absolute()))
+        datasets[name] = dataclasses.replace(dataset, root=Path(os.path.normpath(root.absolute())), av2_root=calibration)
     return datasets
 
 

@@ -218,23 +218,13 @@ def run_stage(stage: Stage[C, X], config: C, workspace: Workspace, options: RunO
     finalize_seconds = time.perf_counter() - finalize_started
     headline, notes, details = stage.summarize(target, manifest)
     return StageRun(
-        stage=stage.name,
-        artifact_id=artifact.id,
-        artifact_path=artifact.path,
-        status=manifest.status,
-        manifest=manifest,
+        stage=stage.name, artifact_id=artifact.id, artifact_path=artifact.path, status=manifest.status, manifest=manifest,
         processed=tuple(o.item for o in outcomes if o.error is None and not o.skipped),
         skipped=tuple(item for item in mine if item not in todo) + tuple(o.item for o in outcomes if o.skipped),
-        failed={o.item: o.error for o in outcomes if o.error is not None},
-        interrupted=stopped is not None,
-        seconds=time.perf_counter() - started,
-        seconds_items=items_ended - items_started,
-        seconds_finalize=finalize_seconds,
-        item_noun=stage.item_noun,
-        headline=headline,
-        notes=tuple(notes) + ((str(stopped),) if stopped is not None else ()),
-        details=details,
-    )
+        failed={o.item: o.error for o in outcomes if o.error is not None}, interrupted=stopped is not None,
+        seconds=time.perf_counter() - started, seconds_items=items_ended - items_started, seconds_finalize=finalize_seconds,
+        item_noun=stage.item_noun, headline=headline, notes=tuple(notes) + ((str(stopped),) if stopped is not None else ()),
+        details=details)
 
 
 def _finish(stage: Stage[C, X], target: Target[X], changed: bool) -> Manifest:

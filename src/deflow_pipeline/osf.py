@@ -32,7 +32,15 @@ from deflow_pipeline.contracts.pairs import (
 )
 from deflow_pipeline.errors import InputError, PipelineError
 from deflow_pipeline.geometry import SE3
-from deflow_pipeline.labelling.osf_pairs import POINTS_FRAME_ATTR, WRITER, WRITER_ATTR, OsfPointsFrame
+from deflow_pipeline.labelling.osf_pairs import (
+    EGO_FIX,
+    EGO_FIX_ROWS,
+    POINTS_FRAME_ATTR,
+    WRITER,
+    WRITER_ATTR,
+    OsfPointsFrame,
+    lidar_to_ego_m,
+)
 from deflow_pipeline.metrics.official import EVAL_RANGE_M, official_subset
 from deflow_pipeline.store import InputArtifact, atomic_path
 from deflow_pipeline.version import code_version
@@ -68,11 +76,15 @@ def log_groups(path: Path, points_frame: OsfPointsFrame, eval_masks: MaskArchive
             sweep = pair.sweep0 if pair is not None else read_sweep(path, int(name), handle, details=True)[0]
             finite = sweep.finite_rows.row_index
             xyz = sweep.lidar_m[finite].astype(np.float32)
-            group: dict[str, NDArray[Any]] = {
-                "lidar": xyz if change is None else change.transform_points(xyz).astype(np.float32),
-                "ground_mask": sweep.ground_mask[finite],
-                "pose": sweep.city_SE3_ego.astype(np.float32),
-            }
+            lidar = xyz if change is None else change.transform_points(xyz).astype(np.float32)
+            group: dict[str, NDArray[Any]] = {"lidar": lidar, "ground_mask": sweep.ground_mask[finite],
+                                              "pose": sweep.city_SE3_ego.astype(np.float32)}
+            if change is not None and sweep.lidar_m.dtype == np.float16:  # what an import cannot bring back bit for bit
+                mounting = SE3.from_matrix(np.asarray(handle.attrs[EGO_SE3_UP_LIDAR_ATTR], dtype=np.float64))  # the import's
+                back = lidar_to_ego_m(mounting, lidar).astype(np.float16)
+                off = np.flatnonzero((back != sweep.lidar_m[finite]).any(axis=1)).astype(np.int32)
+                if len(off):
+                    group.update({EGO_FIX_ROWS: off, EGO_FIX: sweep.lidar_m[finite][off]})
             if sweep.lidar_id is not None and sweep.lidar_dt_s is not None:
                 group.update(lidar_id=sweep.lidar_id[finite], lidar_dt=sweep.lidar_dt_s[finite])
             if pair is not None and pair.sweep_truth is not None:
@@ -97,15 +109,18 @@ def log_groups(path: Path, points_frame: OsfPointsFrame, eval_masks: MaskArchive
 
 
 def write_log_file(path: Path, log_id: str, groups: Iterable[tuple[int, dict[str, NDArray[Any]]]],
-                   points_frame: OsfPointsFrame) -> list[tuple[int, tuple[str, ...]]]:
+                   points_frame: OsfPointsFrame, ego_SE3_up_lidar: NDArray[np.float64] | None = None) -> list[tuple[int, tuple[str, ...]]]:
     """One log's file, atomically (a killed export leaves no file a reader would trust); each group's timestamp
-    and dataset names, for the index files."""
+    and dataset names, for the index files. ``ego_SE3_up_lidar``: the lidar's mounting, an attribute their reader
+    ignores and ours uses to take the points back into the ego frame exactly."""
     written = []
     with atomic_path(path) as tmp, h5py.File(tmp, "w") as handle:
         handle.attrs[WRITER_ATTR] = WRITER
         handle.attrs[POINTS_FRAME_ATTR] = points_frame
         handle.attrs["log_id"] = log_id
         handle.attrs["code_version"] = str(code_version())
+        if ego_SE3_up_lidar is not None:
+            handle.attrs[EGO_SE3_UP_LIDAR_ATTR] = np.asarray(ego_SE3_up_lidar, dtype=np.float64)
         for timestamp_ns, datasets in groups:
             group = handle.create_group(str(timestamp_ns))
             for name, values in datasets.items():
@@ -153,8 +168,10 @@ def export_osf(data: InputArtifact, out: Path, points_frame: OsfPointsFrame = UP
     for log_id in sorted(pairs):
         try:
             evaluated = {t0 for name, t0 in chosen if name == log_id}
-            groups = write_log_file(split_dir / f"{log_id}.h5", log_id,
-                                    log_groups(data.path / files[log_id], points_frame, official, evaluated), points_frame)
+            with open_pairs_file(data.path / files[log_id]) as handle:
+                mounting = handle.attrs.get(EGO_SE3_UP_LIDAR_ATTR)
+            groups = write_log_file(split_dir / f"{log_id}.h5", log_id, log_groups(data.path / files[log_id], points_frame, official,
+                                                                                   evaluated), points_frame, mounting)
         except PipelineError as error:
             failed[log_id] = str(error)
             continue

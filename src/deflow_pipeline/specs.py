@@ -275,17 +275,6 @@ class TrainRunConfig:
             "train_artifact": self.train_artifact, "val_artifact": self.val_artifact, "world_size": self.world_size,
             "accumulation_steps": self.accumulation_steps, "device": self.device}})
 
-    @classmethod
-    def read(cls, artifact_path: Path) -> TrainRunConfig:
-        path = artifact_path / RUN_CONFIG_FILE
-        value = _read_json(path)
-        try:
-            resolved = value["resolved"]
-            return cls(dict(value["train"]), str(resolved["train_artifact"]), resolved.get("val_artifact"),
-                       int(resolved["world_size"]), int(resolved["accumulation_steps"]), str(resolved["device"]))
-        except (KeyError, TypeError, ValueError) as error:
-            raise InputError(path, f"not a train run's config.json ({type(error).__name__}: {error})") from None
-
 
 # -- infer -------------------------------------------------------------------------------------------------
 
@@ -342,17 +331,6 @@ class InferRunConfig:
             if json.loads(path.read_text()) == json_safe(self.to_json()):
                 return
         write_json(path, self.to_json())
-
-    @classmethod
-    def read(cls, artifact_path: Path) -> InferRunConfig:
-        path = artifact_path / RUN_CONFIG_FILE
-        value = _read_json(path)
-        try:
-            resolved = value["resolved"]
-            return cls(dict(value["infer"]), str(resolved["data_artifact"]), str(resolved["predictor"]),
-                       dict(resolved["predictor_identity"]), resolved.get("train_artifact"))
-        except (KeyError, TypeError, ValueError) as error:
-            raise InputError(path, f"not an infer run's config.json ({type(error).__name__}: {error})") from None
 
 
 # -- eval --------------------------------------------------------------------------------------------------
@@ -433,15 +411,6 @@ def _folder_digest(path: Path) -> str:
         raise InputError(path, "annotations folder not found (av2's make_annotation_files output)")
     files = sorted(path.rglob("*.feather"))
     return content_hash([[file.relative_to(path).as_posix(), file_sha256(file)] for file in files], length=64)
-
-
-def _read_json(path: Path) -> Any:
-    try:
-        return json.loads(path.read_text())
-    except FileNotFoundError:
-        raise InputError(path, "missing") from None
-    except (OSError, ValueError) as error:
-        raise InputError(path, f"unreadable ({error})") from None
 
 
 __all__ = [

@@ -30,6 +30,7 @@ from deflow_pipeline.evaluation.figures import (
 )
 from deflow_pipeline.evaluation.run_predictions import log_predictions
 from deflow_pipeline.evaluation.summary import EvalSummary, EvaluatedRun, PredictedRun
+from deflow_pipeline.labelling.osf_pairs import pose_convention_note
 from deflow_pipeline.metrics.bucketed import CHALLENGE_RANGE_XYZ_M, META_CLASSES
 from deflow_pipeline.metrics.official import HEADLINE
 from deflow_pipeline.metrics.scoring import evaluation_points_of
@@ -157,9 +158,10 @@ def _data_notes(data: InputArtifact) -> list[str]:
     if not records:
         return []
     frames = sorted({str(details.get("points_frame")) for details in records})
+    convention = f" Its {note}." if (note := pose_convention_note(records)) else ""
     return [f"Data imported from the authors' per-log files ({len(records)} log(s), points frame {', '.join(frames)}): "
             f"{records[0]['imported']}. The 2024 bucketed metric here scores the files' non-ground points, not the "
-            "challenge's own point set."]
+            f"challenge's own point set.{convention}"]
 
 
 def _training_notes(runs: list[EvaluatedRun], curves: list[TrainingCurve], data: InputArtifact) -> list[str]:

@@ -139,10 +139,7 @@ def iter_log_pairs(av2_log: AV2Log, config: PairRecipe, counters: dict[str, int]
             truth = s0.truth(every, instances.of(_tracks(every), every.tracks))
         record0 = s0.record
         yield FramePair(
-            log_id=av2_log.log_id,
-            sweep0=record0,
-            sweep1=s1.record,
-            ego1_SE3_ego0=ego1_SE3_ego0.as_matrix(),
+            log_id=av2_log.log_id, sweep0=record0, sweep1=s1.record, ego1_SE3_ego0=ego1_SE3_ego0.as_matrix(),
             ego1_SE3_ego0_av2=ego1_SE3_ego0_av2,
             # The pair's labels and 2024 point set are the reader's views of the sweep's labels: the same by construction.
             labels=truth.labels(record0) if truth is not None else None,

@@ -10,7 +10,7 @@ point set is the file's ground mask. An empty group (their writer's, after a swe
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -20,8 +20,16 @@ import numpy as np
 from numpy.typing import NDArray
 
 from deflow_pipeline.av2_rigid import is_dynamic_float32
+from deflow_pipeline.contracts.checkpoint_header import UP_LIDAR_IN_EGO_M
 from deflow_pipeline.contracts.logfile import storage_outside
-from deflow_pipeline.contracts.pairs import FramePair, SweepRecord, SweepTruth, av2_rigid_flow_m, whole_sweep
+from deflow_pipeline.contracts.pairs import (
+    EGO_SE3_UP_LIDAR_ATTR,
+    FramePair,
+    SweepRecord,
+    SweepTruth,
+    av2_rigid_flow_m,
+    whole_sweep,
+)
 from deflow_pipeline.errors import InputError
 from deflow_pipeline.geometry import SE3
 from deflow_pipeline.labelling.labels import DYNAMIC_THRESHOLD_M
@@ -33,6 +41,12 @@ WRITER = "deflow-pipeline export-osf"
 #: What an imported artifact says of its labels (its files' attributes, the preprocess record, the report).
 IMPORT_NOTE = ("labels: the file's, not re-derived (residual = its total flow minus its ego motion's rigid flow; "
                "av2's truth = its flow as float16); raw rows: rows of its lidar arrays; 2024 point set: its ground mask")
+#: How far (metres) a point moved into the ego frame may lie from a float16 value and still be taken as that value: the
+#: float32 rounding of an ego → lidar → ego trip is far below it, and float16's spacing beyond 1 m far above it.
+FLOAT16_SNAP_M = 1e-4
+#: An export's datasets for the points whose ego → lidar → ego trip lands a float16 step off (coordinates under float16's
+#: normal range, ~6e-5 m): their rows and float16 ego-frame values, which their reader ignores.
+EGO_FIX_ROWS, EGO_FIX = "lidar_ego_rows", "lidar_ego"
 _REQUIRED = ("lidar", "ground_mask", "pose")
 _LABELS = ("flow", "flow_is_valid", "flow_category_indices", "ego_motion")
 
@@ -41,6 +55,43 @@ _LABELS = ("flow", "flow_is_valid", "flow_category_indices", "ego_motion")
 class ImportCounts:
     empty_groups_skipped: int = 0
     nonfinite_points_dropped: int = 0
+    #: Files in the lidar frame without its mounting (the authors'): their labels' pose convention. Ego poses applied to
+    #: lidar-frame points are off by ‖(R − I)·t‖ for the lever arm t (the nominal AV2 one) at every point of a pair:
+    #: summed over the labelled pairs' non-ground points, and those points counted.
+    pose_convention_m_points: float = 0.0
+    pose_convention_points: int = 0
+
+
+def pose_convention_note(records: Iterable[Mapping[str, Any]]) -> str | None:
+    """One line on the labels' pose convention over the logs' records (preprocess details), or None when no log is
+    in the lidar frame without its mounting."""
+    counted = [record for record in records if record.get("pose_convention_points")]
+    total = sum(float(record["pose_convention_m_points"]) for record in counted)
+    points = sum(int(record["pose_convention_points"]) for record in counted)
+    if not points:
+        return None
+    return (f"labels carry the files' pose convention (ego poses applied to lidar-frame points): static points' rigid flow "
+            f"is off by {total / points * 1000:.1f} mm on average over {points:,} points, which the ego-motion baseline's "
+            "static EPE takes on; give the lidar's mounting (av2_root in the data manifest) to import them in the ego frame")
+
+
+def file_mounting(path: Path) -> SE3 | None:
+    """The upper lidar's mounting ``ego_SE3_up_lidar`` a file holds (files ``export-osf`` wrote), or None."""
+    try:
+        with h5py.File(path, "r") as handle:
+            value = handle.attrs.get(EGO_SE3_UP_LIDAR_ATTR)
+    except OSError as error:
+        raise InputError(path, f"not a readable HDF5 file ({error})") from None
+    if value is None:
+        return None
+    matrix = np.asarray(value)
+    rigid = (matrix.shape == (4, 4) and matrix.dtype.kind == "f" and bool(np.isfinite(matrix).all())
+             and np.allclose(matrix[:3, :3] @ matrix[:3, :3].T, np.eye(3), atol=1e-6)
+             and np.array_equal(matrix[3], [0, 0, 0, 1]) and float(np.abs(matrix[:3, 3]).max()) <= 10)
+    if not rigid:
+        raise InputError(path, f"attribute {EGO_SE3_UP_LIDAR_ATTR} is not a lidar's mounting (a rigid 4×4 within 10 m of the "
+                               "ego origin)")
+    return SE3.from_matrix(matrix.astype(np.float64))
 
 
 def file_points_frame(path: Path, declared: OsfPointsFrame | None) -> OsfPointsFrame:
@@ -64,8 +115,11 @@ def file_points_frame(path: Path, declared: OsfPointsFrame | None) -> OsfPointsF
     return declared
 
 
-def iter_osf_pairs(path: Path, log_id: str, labelled: bool, counts: ImportCounts, nonfinite: str = "drop") -> Iterator[FramePair]:
-    """The log's consecutive pairs from one of their files, in time order (pairs never span an empty group)."""
+def iter_osf_pairs(path: Path, log_id: str, labelled: bool, counts: ImportCounts, nonfinite: str = "drop",
+                   ego_SE3_lidar: SE3 | None = None, lidar_frame: bool = False) -> Iterator[FramePair]:
+    """The log's consecutive pairs from one of their files, in time order (pairs never span an empty group).
+    ``ego_SE3_lidar``: the points are in the lidar's frame, moved into the ego frame by it; ``lidar_frame`` without
+    it: they stay in the lidar's frame, and ``counts`` sums their labels' pose convention."""
     try:
         handle = h5py.File(path, "r")
     except OSError as error:
@@ -84,9 +138,15 @@ def iter_osf_pairs(path: Path, log_id: str, labelled: bool, counts: ImportCounts
                 counts.empty_groups_skipped += 1
                 previous = None
                 continue
-            sweep = _sweep(path, group, counts, nonfinite)
+            sweep = _sweep(path, group, counts, nonfinite, ego_SE3_lidar)
             if previous is not None:
-                yield _pair(path, log_id, previous[0], previous[1], sweep, labelled)
+                pair = _pair(path, log_id, previous[0], previous[1], sweep, labelled)
+                if lidar_frame and ego_SE3_lidar is None and pair.sweep_truth is not None:
+                    rotation = pair.ego1_SE3_ego0[:3, :3]
+                    offset_m = float(np.linalg.norm((rotation - np.eye(3)) @ np.array(UP_LIDAR_IN_EGO_M)))
+                    counts.pose_convention_m_points += offset_m * len(pair.sweep0.row_index)
+                    counts.pose_convention_points += len(pair.sweep0.row_index)
+                yield pair
             previous = (group, sweep)
 
 
@@ -99,7 +159,7 @@ def _array(path: Path, group: h5py.Group, key: str) -> NDArray[Any]:
         raise InputError(path, f"sweep {group.name.lstrip('/')}: {key!r} cannot be read ({error})") from None
 
 
-def _sweep(path: Path, group: h5py.Group, counts: ImportCounts, nonfinite: str) -> SweepRecord:
+def _sweep(path: Path, group: h5py.Group, counts: ImportCounts, nonfinite: str, ego_SE3_lidar: SE3 | None) -> SweepRecord:
     name = group.name.lstrip("/")
     lidar, ground, pose = (_array(path, group, key) for key in _REQUIRED)
     if lidar.ndim != 2 or lidar.shape[1] < 3 or ground.reshape(-1).shape != (len(lidar),) or pose.shape != (4, 4):
@@ -110,14 +170,38 @@ def _sweep(path: Path, group: h5py.Group, counts: ImportCounts, nonfinite: str) 
     if not finite.all() and nonfinite == "error":
         raise InputError(path, f"sweep {name}: {int((~finite).sum())} points with NaN/inf coordinates")
     counts.nonfinite_points_dropped += int((~finite).sum())
+    points = xyz if ego_SE3_lidar is None else _into_ego_frame(ego_SE3_lidar, xyz, group, path)
     rows = np.flatnonzero(finite)
     details = {key: _array(path, group, key).reshape(-1) if key in group else None for key in ("lidar_id", "lidar_dt")}
     for key, values in details.items():
         if values is not None and len(values) != len(xyz):
             raise InputError(path, f"sweep {name}: {key} has {len(values)} values for {len(xyz)} points")
     lidar_id, lidar_dt = details["lidar_id"], details["lidar_dt"]
-    return whole_sweep(int(name), len(xyz), rows, xyz[rows], ground.reshape(-1).astype(bool)[rows], pose.astype(np.float64),
+    return whole_sweep(int(name), len(xyz), rows, points[rows], ground.reshape(-1).astype(bool)[rows], pose.astype(np.float64),
                        None if lidar_id is None else lidar_id.astype(np.uint8), None if lidar_dt is None else lidar_dt.astype(np.float32))
+
+
+def lidar_to_ego_m(ego_SE3_lidar: SE3, xyz_lidar_m: NDArray[np.floating]) -> NDArray[np.float64]:
+    """Lidar-frame points in the ego frame, float64, element by element (``x·r₀ + y·r₁ + z·r₂ + t``): the same on every
+    CPU, so the export can tell which points an import will not bring back."""
+    matrix, points = ego_SE3_lidar.as_matrix(), np.asarray(xyz_lidar_m, dtype=np.float64)
+    return points[:, 0:1] * matrix[:3, 0] + points[:, 1:2] * matrix[:3, 1] + points[:, 2:3] * matrix[:3, 2] + matrix[:3, 3]
+
+
+def _into_ego_frame(ego_SE3_lidar: SE3, xyz_lidar_m: NDArray[np.float32], group: h5py.Group, path: Path) -> NDArray[np.float64]:
+    """Lidar-frame points moved into the ego frame, as float16 values where every point lies within
+    :data:`FLOAT16_SNAP_M` of them: AV2's float16 values that a writer moved into the lidar's frame in float32 come back
+    bit for bit, but for coordinates below float16's normal range, which an export lists (:data:`EGO_FIX`)."""
+    moved = lidar_to_ego_m(ego_SE3_lidar, xyz_lidar_m)
+    half = moved.astype(np.float16).astype(np.float64)
+    finite = np.isfinite(moved).all(axis=1)
+    out = half if np.all(np.abs(half - moved)[finite] <= FLOAT16_SNAP_M) else moved
+    if EGO_FIX_ROWS in group:
+        rows, values = _array(path, group, EGO_FIX_ROWS).reshape(-1), _array(path, group, EGO_FIX)
+        if rows.dtype.kind not in "iu" or values.shape != (len(rows), 3) or len(rows) and not 0 <= rows.min() <= rows.max() < len(out):
+            raise InputError(path, f"sweep {group.name.lstrip('/')}: {EGO_FIX_ROWS} and {EGO_FIX} do not fit its lidar rows")
+        out[rows] = values
+    return out
 
 
 def _pair(path: Path, log_id: str, group0: h5py.Group, sweep0: SweepRecord, sweep1: SweepRecord, labelled: bool) -> FramePair:
@@ -156,5 +240,5 @@ def _pair(path: Path, log_id: str, group0: h5py.Group, sweep0: SweepRecord, swee
                      av2_truth=truth.av2_truth(sweep0, motion_av2), challenge2024=truth.challenge2024(sweep0), sweep_truth=truth)
 
 
-__all__ = ["IMPORT_NOTE", "POINTS_FRAME_ATTR", "WRITER", "WRITER_ATTR", "ImportCounts", "OsfPointsFrame", "file_points_frame",
-           "iter_osf_pairs"]
+__all__ = ["EGO_FIX", "EGO_FIX_ROWS", "FLOAT16_SNAP_M", "IMPORT_NOTE", "POINTS_FRAME_ATTR", "WRITER", "WRITER_ATTR", "ImportCounts", "OsfPointsFrame",
+           "file_mounting", "file_points_frame", "iter_osf_pairs", "lidar_to_ego_m", "pose_convention_note"]

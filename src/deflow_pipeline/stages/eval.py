@@ -33,6 +33,7 @@ from deflow_pipeline.evaluation.summary import (
     SubmittedRun,
 )
 from deflow_pipeline.kernel import ItemResult, ItemWork, RunOptions, Stage, Target
+from deflow_pipeline.labelling.osf_pairs import pose_convention_note
 from deflow_pipeline.metrics.official import EvaluationPoints, GroundTruthRows, evaluated_pairs
 from deflow_pipeline.metrics.scoring import DISTANCE_STATS_BIN_M, scoring_pair_of, split_metrics
 from deflow_pipeline.references import Request, resolve_eval
@@ -128,6 +129,8 @@ class EvalStage(Stage[EvalConfig, EvalPlan]):
                 f"Dynamic IoU {official.get(MetricName.DYNAMIC_IOU, math.nan):.3f}  "
                 f"bucketed dyn. norm. EPE {run.bucketed.mean_dynamic_normalized_epe:.3f}"
             )
+        if convention := pose_convention_note(state.details for state in target.context.data.manifest.items.values()):
+            lines.append(f"NOTE: the data's {convention}")
         lines.append(f"report: {target.artifact.path / 'report.md'}")
         return "", lines, {"summary": summary, "runs": target.context.runs}
 
@@ -219,12 +222,8 @@ def summarize_artifact(target: Target[EvalPlan], logs: list[str]) -> EvalSummary
         distance = mine[mine["kind"] == "distance"].groupby(["bin", "dynamic"])[["count", "epe_sum"]].sum().reset_index()
         bin_m = DISTANCE_STATS_BIN_M
         summaries.append(RunSummary(
-            name=run.name,
-            reference=run.reference,
-            infer_artifact=run.predictions_id,
-            train_artifact=run.train_artifact.name if run.train_artifact else None,
-            official=official_metrics,
-            bucketed=bucketed,
+            name=run.name, reference=run.reference, infer_artifact=run.predictions_id,
+            train_artifact=run.train_artifact.name if run.train_artifact else None, official=official_metrics, bucketed=bucketed,
             error_by_distance=tuple(
                 DistanceBin(from_m=int(row["bin"]) * bin_m, to_m=(int(row["bin"]) + 1) * bin_m, dynamic=bool(row["dynamic"]),
                             points=int(row["count"]), epe_m=row["epe_sum"] / row["count"])
@@ -233,16 +232,10 @@ def summarize_artifact(target: Target[EvalPlan], logs: list[str]) -> EvalSummary
         ))
     num_pairs = int(frame[frame["kind"] == "official"][["timestamp_ns"]].drop_duplicates().shape[0])
     return EvalSummary(
-        schema_version=EVAL_SCHEMA_VERSION,
-        eval_artifact=artifact.id,
-        data_artifact=plan.data.id,
-        subset="annotations" if plan.annotations is not None else plan.config.subset,
-        evaluated_pairs=num_pairs,
-        runs=tuple(summaries),
-        code_version=code_version(),
-        av2_version=library_versions()["av2"],
-        incomplete_inputs=tuple(plan.incomplete_inputs),
-    )
+        schema_version=EVAL_SCHEMA_VERSION, eval_artifact=artifact.id, data_artifact=plan.data.id,
+        subset="annotations" if plan.annotations is not None else plan.config.subset, evaluated_pairs=num_pairs,
+        runs=tuple(summaries), code_version=code_version(), av2_version=library_versions()["av2"],
+        incomplete_inputs=tuple(plan.incomplete_inputs))
 
 
 __all__ = ["EvalConfig", "EvalStage"]

@@ -127,16 +127,11 @@ class InferStage(Stage[InferConfig, InferPlan]):
             if (log_id, t0) in plan.predicted:
                 positions.setdefault(log_id, []).append(position)
         run = _LogPredictor(
-            plan=plan, predictor=predictor, device=device, dataset=dataset, positions=positions,
-            batch_size=options.batch_size,
-            full_flow=plan.config.full_flow,
-            subset=plan.submitted,
-            file_attrs={"artifact_id": target.artifact.id,
-                        "data_artifact_id": plan.data.id, "predictor": predictor.name,
+            plan=plan, predictor=predictor, device=device, dataset=dataset, positions=positions, batch_size=options.batch_size,
+            full_flow=plan.config.full_flow, subset=plan.submitted, artifact_path=target.artifact.path,
+            file_attrs={"artifact_id": target.artifact.id, "data_artifact_id": plan.data.id, "predictor": predictor.name,
                         "predictor_identity": canonical_json(predictor.identity),
-                        "config": canonical_json(target.artifact.spec.config), "code_version": canonical_json(code_version())},
-            artifact_path=target.artifact.path,
-        )
+                        "config": canonical_json(target.artifact.spec.config), "code_version": canonical_json(code_version())})
         yield lambda log_id: run.log(target, log_id)
 
     def is_finalized(self, target: Target[InferPlan], manifest: Manifest) -> bool:

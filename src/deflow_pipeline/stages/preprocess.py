@@ -16,13 +16,20 @@ from pathlib import Path
 from typing import Any
 
 from deflow_pipeline.config import canonical_json
-from deflow_pipeline.contracts.av2log import AV2Log
+from deflow_pipeline.contracts.av2log import AV2Log, ego_SE3_sensor
 from deflow_pipeline.contracts.pairs import EGO_SE3_UP_LIDAR_ATTR, INDEX_FILE, write_index, write_log_pairs
 from deflow_pipeline.datasets import LOG_ID_PATTERN, LogEntry
 from deflow_pipeline.errors import InputError
 from deflow_pipeline.kernel import ItemResult, RunOptions, Stage, StageRun, Target, run_stage
 from deflow_pipeline.labelling.frame_pairs import iter_log_pairs
-from deflow_pipeline.labelling.osf_pairs import IMPORT_NOTE, ImportCounts, file_points_frame, iter_osf_pairs
+from deflow_pipeline.labelling.osf_pairs import (
+    IMPORT_NOTE,
+    ImportCounts,
+    file_mounting,
+    file_points_frame,
+    iter_osf_pairs,
+    pose_convention_note,
+)
 from deflow_pipeline.references import Request, resolve_preprocess
 from deflow_pipeline.specs import PreprocessConfig
 from deflow_pipeline.store import (
@@ -50,6 +57,7 @@ class PreprocessPlan:
     file_attrs: dict[str, Any]  # written into every pairs file
     kind: str = "av2-sensor"  # the dataset's kind: osf-h5 logs are imported files
     declared_points_frame: str | None = None  # osf-h5: for files that do not say
+    calibration_dir: Path | None = None  # osf-h5: ``<av2_root>/sensor/<split>``, the logs' calibration, where declared
     #: Said after an input file's error: how to get the file back ("" when only the user can: real AV2 data).
     restore_hint: str = ""
 
@@ -71,8 +79,9 @@ class PreprocessStage(Stage[PreprocessConfig, PreprocessPlan]):
         # A synthetic log is the store's own output: its stage redoes a log whose files changed (size or time).
         hint = (f"; a synthetic log: `deflow-pipeline synth --dataset {config.dataset}` restores it (after damage that "
                 "kept a file's size and time, run `deflow-pipeline verify` first)") if dataset.kind == "synthetic" else ""
+        calibration = dataset.av2_root / "sensor" / config.split if dataset.av2_root is not None else None
         plan = PreprocessPlan(config, {entry.log_id: entry for entry in logs}, labelled, _file_attrs(config, artifact, labelled),
-                              dataset.kind, dataset.points_frame, hint)
+                              dataset.kind, dataset.points_frame, calibration, hint)
         return Target(artifact, tuple(entry.log_id for entry in logs), plan)
 
     def run_item(self, target: Target[PreprocessPlan], item: str) -> ItemResult:
@@ -95,13 +104,21 @@ class PreprocessStage(Stage[PreprocessConfig, PreprocessPlan]):
         if plan.kind == "osf-h5":
             if not entry.log_dir.is_file():
                 raise InputError(entry.log_dir, "no such file")
-            frame = file_points_frame(entry.log_dir, plan.declared_points_frame)  # type: ignore[arg-type]
-            counts = ImportCounts()
+            file_frame = file_points_frame(entry.log_dir, plan.declared_points_frame)  # type: ignore[arg-type]
+            counts, inputs = ImportCounts(), [entry.log_dir]
+            mounting = None
+            if file_frame == "up_lidar":  # moved into the ego frame where the lidar's mounting is known: the file's, else AV2's
+                mounting = file_mounting(entry.log_dir)
+                if mounting is None and plan.calibration_dir is not None:
+                    mounting = ego_SE3_sensor(plan.calibration_dir / entry.log_id, "up_lidar", "an import of a file in its frame")
+            frame = "ego" if mounting is not None else file_frame
             raw_bytes = entry.log_dir.stat().st_size
             attrs = {**plan.file_attrs, "log_id": entry.log_id, "city": "", "points_frame": frame, "imported": IMPORT_NOTE}
-            pairs = iter_osf_pairs(entry.log_dir, entry.log_id, plan.labelled, counts, plan.config.nonfinite_points)
-            source = {"city": "", "points_frame": frame, "imported": IMPORT_NOTE}
-            inputs = [entry.log_dir]
+            if mounting is not None:
+                attrs[EGO_SE3_UP_LIDAR_ATTR] = mounting.as_matrix()
+            pairs = iter_osf_pairs(entry.log_dir, entry.log_id, plan.labelled, counts, plan.config.nonfinite_points, mounting,
+                                   lidar_frame=file_frame == "up_lidar")
+            source = {"city": "", "points_frame": frame, "imported": IMPORT_NOTE, "file_points_frame": file_frame}
         else:
             av2_log = AV2Log.open(entry.log_dir, plan.labelled)
             # The store holds each sweep whole, compressed (docs/hdf5-schema.md gives its size): twice the raw size is ample.
@@ -124,6 +141,8 @@ class PreprocessStage(Stage[PreprocessConfig, PreprocessPlan]):
         atomic_write_text(artifact.path / RAW_FILES_DIR / f"{entry.log_id}.json", json_text(raw_entries))
         if plan.kind == "osf-h5":
             counters.update(nonfinite_points_dropped=counts.nonfinite_points_dropped, empty_groups_skipped=counts.empty_groups_skipped)
+            if counts.pose_convention_points:
+                counters.update(pose_convention_m_points=counts.pose_convention_m_points, pose_convention_points=counts.pose_convention_points)
         details = {
             "num_pairs": len(rows),
             **source,
@@ -155,7 +174,8 @@ class PreprocessStage(Stage[PreprocessConfig, PreprocessPlan]):
     def summarize(self, target: Target[PreprocessPlan], manifest: Manifest) -> tuple[str, list[str], dict[str, Any]]:
         pairs = sum(state.details.get("num_pairs", 0) for state in manifest.items.values() if state.status == ItemStatus.DONE)
         changed = changed_raw_files(target, manifest)
-        notes = []
+        convention = pose_convention_note(state.details for state in manifest.items.values() if state.status == ItemStatus.DONE)
+        notes = [f"NOTE: {convention}"] if convention else []
         if changed:
             log_id, problem = next(iter(changed.items()))
             notes.append(f"WARNING: the raw files of {len(changed)} done log(s) changed since they were preprocessed, first "

@@ -194,18 +194,10 @@ class Store:
             if not description and inputs.get("train"):
                 description = f"train={inputs['train']} val={inputs.get('val')}"
             damaged = manifest.status == ArtifactStatus.COMPLETE and bool(manifest.plainly_damaged(manifest_path.parent))
-            summaries.append(
-                ArtifactSummary(
-                    stage=manifest.stage,
-                    id=manifest.id,
-                    status="damaged" if damaged else manifest.status,
-                    size_bytes=manifest.size_bytes,
-                    created=manifest.created,
-                    description=description,
-                    path=manifest_path.parent,
-                    name=readable_name(manifest_path.parent),
-                )
-            )
+            summaries.append(ArtifactSummary(
+                stage=manifest.stage, id=manifest.id, status="damaged" if damaged else manifest.status, size_bytes=manifest.size_bytes,
+                created=manifest.created, description=description, path=manifest_path.parent,
+                name=readable_name(manifest_path.parent)))
         return summaries
 
 

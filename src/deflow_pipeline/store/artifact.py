@@ -192,20 +192,10 @@ class Artifact:
             status = ArtifactStatus.INCOMPLETE
         files.extend(stage_files)
         manifest = Manifest(
-            stage=self.spec.stage,
-            id=self.id,
-            schema_version=self.spec.schema_version,
-            config=self.spec.config,
-            inputs=self.spec.inputs,
-            code_version=code_version(),
-            created=previous.created if previous else utc_now(),
-            updated=utc_now(),
-            status=status,
-            items=items,
-            files=tuple(sorted(files, key=lambda entry: entry.path)),
-            stage_files=tuple(stage_files),
-            size_bytes=sum(entry.size_bytes for entry in files),
-        )
+            stage=self.spec.stage, id=self.id, schema_version=self.spec.schema_version, config=self.spec.config,
+            inputs=self.spec.inputs, code_version=code_version(), created=previous.created if previous else utc_now(),
+            updated=utc_now(), status=status, items=items, files=tuple(sorted(files, key=lambda entry: entry.path)),
+            stage_files=tuple(stage_files), size_bytes=sum(entry.size_bytes for entry in files))
         if not write:
             return manifest
         if previous is not None and _content(previous) == _content(manifest):
