@@ -296,7 +296,7 @@ def test_the_points_frame_is_the_files_or_declared_and_empty_groups_are_skipped(
 
     scored = evaluate(EvalConfig(data="osf/val", subset="all", bev_pairs=0), workspace, RunOptions(device="cpu"))  # type: ignore[arg-type]
     static_epe_m = scored.details["summary"].runs[0].official["EPE/Background/Static"]
-    stated_m = float(note.split("off by ")[1].split(" mm")[0]) / 1000
+    stated_m = float(note.split("takes on about ")[1].split(" mm")[0]) / 1000
     assert static_epe_m > 0.004 and abs(stated_m - static_epe_m) < 0.1 * static_epe_m, (stated_m, static_epe_m)
     assert f"NOTE: the data's {note}" in scored.notes and f"Its {note}." in (scored.artifact_path / "report.md").read_text()
     # A file that does not say its frame: the manifest must declare it, and a declaration cannot contradict a file.

@@ -57,22 +57,28 @@ class ImportCounts:
     nonfinite_points_dropped: int = 0
     #: Files in the lidar frame without its mounting (the authors'): their labels' pose convention. Ego poses applied to
     #: lidar-frame points are off by ‖(R − I)·t‖ for the lever arm t (the nominal AV2 one) at every point of a pair:
-    #: summed over the labelled pairs' non-ground points, and those points counted.
+    #: summed over the labelled pairs' non-ground points, those points counted, and the ones of pairs where it passes
+    #: av2's dynamic threshold (their static points count as dynamic there) apart.
     pose_convention_m_points: float = 0.0
     pose_convention_points: int = 0
+    pose_convention_past_m_points: float = 0.0
+    pose_convention_past_points: int = 0
 
 
 def pose_convention_note(records: Iterable[Mapping[str, Any]]) -> str | None:
     """One line on the labels' pose convention over the logs' records (preprocess details), or None when no log is
     in the lidar frame without its mounting."""
     counted = [record for record in records if record.get("pose_convention_points")]
-    total = sum(float(record["pose_convention_m_points"]) for record in counted)
-    points = sum(int(record["pose_convention_points"]) for record in counted)
+    total, points, past_m, past = (sum(record.get(key, 0) for record in counted) for key in (
+        "pose_convention_m_points", "pose_convention_points", "pose_convention_past_m_points", "pose_convention_past_points"))
     if not points:
         return None
+    below_mm = (total - past_m) / max(points - past, 1) * 1000
     return (f"labels carry the files' pose convention (ego poses applied to lidar-frame points): static points' rigid flow "
-            f"is off by {total / points * 1000:.1f} mm on average over {points:,} points, which the ego-motion baseline's "
-            "static EPE takes on; give the lidar's mounting (av2_root in the data manifest) to import them in the ego frame")
+            f"is off by {total / points * 1000:.1f} mm on average over {points:,} points ({past / points:.0%} of them in pairs "
+            f"where that passes av2's dynamic threshold, so that static background counts as dynamic), and the ego-motion "
+            f"baseline's static EPE takes on about {below_mm:.1f} mm; give the lidar's mounting (av2_root in the data "
+            "manifest) to import them in the ego frame")
 
 
 def file_mounting(path: Path) -> SE3 | None:
@@ -146,6 +152,9 @@ def iter_osf_pairs(path: Path, log_id: str, labelled: bool, counts: ImportCounts
                     offset_m = float(np.linalg.norm((rotation - np.eye(3)) @ np.array(UP_LIDAR_IN_EGO_M)))
                     counts.pose_convention_m_points += offset_m * len(pair.sweep0.row_index)
                     counts.pose_convention_points += len(pair.sweep0.row_index)
+                    if offset_m >= DYNAMIC_THRESHOLD_M:
+                        counts.pose_convention_past_m_points += offset_m * len(pair.sweep0.row_index)
+                        counts.pose_convention_past_points += len(pair.sweep0.row_index)
                 yield pair
             previous = (group, sweep)
 

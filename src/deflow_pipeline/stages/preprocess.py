@@ -142,7 +142,7 @@ class PreprocessStage(Stage[PreprocessConfig, PreprocessPlan]):
         if plan.kind == "osf-h5":
             counters.update(nonfinite_points_dropped=counts.nonfinite_points_dropped, empty_groups_skipped=counts.empty_groups_skipped)
             if counts.pose_convention_points:
-                counters.update(pose_convention_m_points=counts.pose_convention_m_points, pose_convention_points=counts.pose_convention_points)
+                counters.update({key: value for key, value in vars(counts).items() if key.startswith("pose_convention")})
         details = {
             "num_pairs": len(rows),
             **source,
