@@ -79,7 +79,7 @@ def test_manifest_errors_are_one_line(tmp_path: Path) -> None:
         load_datasets(bad)
     frame = tmp_path / "m-frame.yaml"
     frame.write_text("schema_version: 1\ndatasets:\n  x:\n    kind: av2-sensor\n    root: .\n    splits: [a]\n    points_frame: ego\n")
-    with pytest.raises(ConfigError, match="'points_frame' is only for osf-h5 datasets"):
+    with pytest.raises(ConfigError, match="'points_frame' and 'av2_root' are only for osf-h5 datasets"):
         load_datasets(frame)
     frame.write_text("schema_version: 1\ndatasets:\n  x:\n    kind: osf-h5\n    root: .\n    splits: [a]\n    points_frame: lidar\n")
     with pytest.raises(ConfigError, match=r"datasets.x.points_frame"):
