@@ -5,10 +5,12 @@ from __future__ import annotations
 import dataclasses
 import errno
 import functools
+import json
 import logging
 import shlex
 import subprocess
 import sys
+import tempfile
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -18,13 +20,14 @@ import click
 import yaml
 
 from deflow_pipeline import __version__
-from deflow_pipeline.config import nearest_key
+from deflow_pipeline.config import expand_sweep, merge_settings, nearest_key
 from deflow_pipeline.datasets import Shard
-from deflow_pipeline.errors import ConfigError, PipelineError
+from deflow_pipeline.errors import ConfigError, InputError, PipelineError
 from deflow_pipeline.kernel import EXIT_INTERRUPTED, RunOptions, describe, run_stage
 from deflow_pipeline.progress import DEFAULT_INTERVAL_S, progress_mode
 from deflow_pipeline.settings.training import Subset
 from deflow_pipeline.slurm import SlurmConfig
+from deflow_pipeline.specs import RUN_CONFIG_FILE, TrainConfig
 from deflow_pipeline.stages import STAGE_NAMES, STAGES, artifact_spec, get_stage, preflight, run_with_inputs
 from deflow_pipeline.store import ArtifactStatus, Store, matches_id, verify_artifact
 from deflow_pipeline.workspace import Workspace
@@ -101,30 +104,61 @@ def _run_options(**fixed: Any) -> RunOptions:
 
 
 def _run(name: str, workspace: Workspace, config_path: Path | None, overrides: dict[str, Any],
-         settings: tuple[str, ...] = (), dry_run: bool = False, **fixed_options: Any) -> None:
-    """Run stage ``name`` with the config of ``config_path`` (its section), ``overrides`` and ``settings`` (``--set``),
-    after the inputs it makes on demand, and print its summary; ``dry_run``: print the config and the artifact id.
-    Exits 75 when a signal stopped it, 1 if an item failed or a finalizer left the artifact incomplete."""
+         settings: tuple[str, ...] = (), dry_run: bool = False, resumed: Path | None = None, **fixed_options: Any) -> None:
+    """Run stage ``name`` with the config of ``config_path`` (its section) or of the train artifact ``resumed``,
+    ``overrides`` and ``settings`` (``--set``), after the inputs it makes on demand, and print its summary; ``dry_run``:
+    print the config and the artifact id. A sweep (``--set lr=1e-4,2e-4``) is a run per value, in turn. Exits 75 when a
+    signal stopped it, 1 if an item failed or a finalizer left the artifact incomplete (a sweep's other runs go on)."""
+    sweep = expand_sweep(settings)
+    failed = False
+    for number, one in enumerate(sweep, 1):
+        if len(sweep) > 1:
+            click.echo(f"== {name} {number}/{len(sweep)}: {' '.join(one)}")
+        failed |= _run_one(name, workspace, config_path, overrides, one, dry_run, resumed, fixed_options)
+    if failed:
+        sys.exit(1)
+
+
+def _run_one(name: str, workspace: Workspace, config_path: Path | None, overrides: dict[str, Any], settings: tuple[str, ...],
+             dry_run: bool, resumed: Path | None, fixed_options: dict[str, Any]) -> bool:
+    """One run of :func:`_run`; True if it failed."""
     config_type = STAGES[name].config_type
-    config = config_type.load(config_path, overrides, settings)
+    config = config_type.load(config_path, overrides, settings) if resumed is None else _resumed_config(resumed, overrides, settings, workspace)
     preflight(name, config)  # a setting whose package is not installed fails here, before anything is written
     if dry_run:
         spec = artifact_spec(name, config, workspace)
         click.echo(yaml.safe_dump({config_type.section or name: config.to_dict()}, sort_keys=True).rstrip())
         click.echo(f"# {name} artifact {spec.artifact_id}: {workspace.store.root / spec.stage / spec.artifact_id}"
                    f" ({'exists' if workspace.store.manifest(spec.stage, spec.artifact_id) else 'not made yet'}); dry run, nothing done")
-        return
+        return False
     from deflow_pipeline.devices import process_rank  # imports torch: only for the commands that run a stage
 
     options = _run_options(**fixed_options)
     run = run_with_inputs(name, config, workspace, options)
     if process_rank() != 0:  # one summary per job, from rank 0
-        return
+        return False
     click.echo(describe(run))
     if run.interrupted:
         sys.exit(EXIT_INTERRUPTED)
-    if run.failed or (options.finalize_only and run.status != ArtifactStatus.COMPLETE):
-        sys.exit(1)
+    return bool(run.failed or (options.finalize_only and run.status != ArtifactStatus.COMPLETE))
+
+
+def _resumed_config(artifact: Path, overrides: dict[str, Any], settings: tuple[str, ...], workspace: Workspace) -> TrainConfig:
+    """The config train artifact ``artifact`` recorded, with the settings that leave its id (``tracking.*``); a change
+    that would make another artifact is refused (a resumed run keeps its config)."""
+    recorded = artifact / RUN_CONFIG_FILE
+    try:
+        values = json.loads(recorded.read_text())["train"]
+    except (OSError, ValueError, KeyError, TypeError) as error:
+        raise InputError(recorded, f"cannot read the config the run recorded ({error}): resume it with the --config it was started with") from None
+    given = {key: value for key, value in overrides.items() if value is not None}
+    config = TrainConfig.build(merge_settings({**values, **given}, settings), f"{recorded} with command-line options")
+    made = artifact_spec("train", config, workspace).artifact_id
+    if made != artifact.name:
+        changed = " ".join([*(f"--{key.replace('_', '-')} {value}" for key, value in given.items()), *(f"--set {s}" for s in settings)])
+        raise ConfigError(f"--resume {artifact.name}: with {changed} the config makes train artifact {made}, another run; a resumed "
+                          f"run keeps its config. To go on from its weights with other settings, fine-tune: --init-from {artifact.name}:last")
+    return config
 
 
 def _config_options(*examples: str) -> Callable[[Callable[..., Any]], Callable[..., Any]]:
@@ -306,7 +340,9 @@ def synth(workspace: Workspace, dataset: str, **run_flags: Any) -> None:
 
 
 @main.command(cls=StageCommand)
-@click.option("--config", "config_path", required=True, type=click.Path(dir_okay=False, path_type=Path), help="Pipeline YAML file (its 'train' section).")
+@click.option("--config", "config_path", type=click.Path(dir_okay=False, path_type=Path), help="Pipeline YAML file (its 'train' section).")
+@click.option("--resume", "resume_id", metavar="ID", help="Resume train artifact ID (or its first 4+ digits) with the config it "
+              "recorded, instead of --config (settings that change no id, such as --set tracking.wandb=true, may be added).")
 @click.option("--device", default="auto", show_default=True, help="auto, cpu or cuda (under torchrun: one GPU per process).")
 @click.option("--workers", type=click.IntRange(min=0), help="DataLoader worker processes [default: 0 on CPU, 4 on GPU].")
 @click.option("--max-steps", type=click.IntRange(min=1), help="Override the config's max_steps (changes the artifact id).")
@@ -325,17 +361,21 @@ def synth(workspace: Workspace, dataset: str, **run_flags: Any) -> None:
 @_config_options("learning_rate=2e-4", "model.voxel_size_m=0.1")
 @click.pass_obj
 @_user_errors
-def train(workspace: Workspace, config_path: Path, max_steps: int | None, init_from: str | None, tensorboard: bool, wandb: bool,
-          allow_incomplete: bool, settings: tuple[str, ...], dry_run: bool, **run_flags: Any) -> None:
+def train(workspace: Workspace, config_path: Path | None, resume_id: str | None, max_steps: int | None, init_from: str | None,
+          tensorboard: bool, wandb: bool, allow_incomplete: bool, settings: tuple[str, ...], dry_run: bool, **run_flags: Any) -> None:
     """Train DeFlow, FastFlow3D or DeltaFlow from preprocess artifacts; re-running resumes from the last checkpoint.
 
     Several devices: torchrun --nproc_per_node N -m deflow_pipeline train --config ..., or srun -n N
     (each SLURM task becomes a rank).
     Exits 75 when stopped by SIGTERM/SIGUSR1 after saving a checkpoint.
     """
+    if (config_path is None) == (resume_id is None):
+        raise ConfigError("train needs --config FILE (a pipeline file's train section) or --resume ID (a run to go on with), "
+                          "one of them")
+    resumed = workspace.store.find("train", resume_id) if resume_id is not None else None
     tracking = (("tracking.tensorboard=true",) if tensorboard else ()) + (("tracking.wandb=true",) if wandb else ())
     _run("train", _allowing_incomplete(workspace, allow_incomplete), config_path, {"max_steps": max_steps, "init_from": init_from},
-         settings + tracking, dry_run, announce=True)
+         settings + tracking, dry_run, resumed, announce=True)
 
 
 @main.command(cls=StageCommand)
@@ -391,42 +431,68 @@ def eval_command(workspace: Workspace, config_path: Path | None, data: str | Non
           "annotations": str(annotations) if annotations else None}, settings, dry_run)
 
 
+#: --set of the pipeline commands: a section's key, applied to that section (references to the file follow it).
+PIPELINE_SETTINGS = click.option(
+    "--set", "settings", multiple=True, metavar="SECTION.KEY=VALUE",
+    help="Override one key of one section (repeatable), e.g. --set train.learning_rate=2e-4; a,b sweeps: a chain per value.")
+
+
+def _pipeline_files(config_path: Path, settings: tuple[str, ...], workspace: Workspace, dry_run: bool) -> list[Path]:
+    """The pipeline files to run: ``config_path``, or one per run of the sweep ``settings`` ask for, each with them
+    applied (written beside the store's pipeline records; a dry run's to a temporary folder), each said."""
+    if not settings:
+        return [config_path]
+    from deflow_pipeline.pipeline import with_settings
+
+    folder = Path(tempfile.mkdtemp(prefix="deflow-pipeline-dry-run-")) if dry_run else workspace.store.root / "pipelines" / "with-settings"
+    files = []
+    for one in expand_sweep(settings):
+        files.append(with_settings(config_path, one, folder))
+        click.echo(f"# {config_path} with {' '.join(one)}: {files[-1]}")
+    return files
+
+
 @main.command()
 @click.option("--config", "config_path", required=True, type=click.Path(dir_okay=False, path_type=Path),
               help="Pipeline YAML file: every stage section it has, in order.")
 @click.option("--jobs", "-j", default=1, show_default=True, type=click.IntRange(min=1), help="Worker processes (synth, preprocess).")
 @click.option("--device", default="auto", show_default=True, help="auto, cpu or cuda (train, infer, eval).")
 @click.option("--dry-run", is_flag=True, help="Print each step, its artifact id where its inputs exist, and whether it is done; run nothing.")
+@PIPELINE_SETTINGS
 @PROGRESS
 @PROGRESS_EVERY
 @click.pass_obj
 @_user_errors
-def pipeline(workspace: Workspace, config_path: Path, device: str, dry_run: bool, **run_flags: Any) -> None:
+def pipeline(workspace: Workspace, config_path: Path, device: str, dry_run: bool, settings: tuple[str, ...], **run_flags: Any) -> None:
     """Run every stage of a pipeline file here, in order: synth and preprocess of every split it reads, train,
-    infer, eval (what is complete is skipped). `submit pipeline` runs the same chain on SLURM. No --set: the
-    file's infer and eval sections name its training by the file, so a setting given here would part them; copy
-    the file instead."""
+    infer, eval (what is complete is skipped). `submit pipeline` runs the same chain on SLURM. --set names the section
+    (train.learning_rate=2e-4); the file's infer and eval sections then read the training it made."""
     from deflow_pipeline.devices import check_device
     from deflow_pipeline.pipeline import pipeline_steps, planned_steps
 
-    steps = pipeline_steps(config_path, workspace)
-    for step in steps:  # every step's packages before the first runs: not a failure an hour in
+    files = _pipeline_files(config_path, settings, workspace, dry_run)
+    chains = [pipeline_steps(path, workspace) for path in files]
+    for step in [step for steps in chains for step in steps]:  # every step's packages before the first runs
         preflight(step.stage, step.config, step.key)
+    if not dry_run:
+        check_device(device)  # a missing GPU is said now, not after the data steps
+    for path, steps in zip(files, chains):
+        if len(files) > 1:
+            click.echo(f"# {path}")
+        if dry_run:
+            click.echo("\n".join(planned_steps(steps, workspace)))
+            continue
+        options = _run_options(announce=True)
+        for step in steps:  # in order: a step's inputs are earlier steps
+            click.echo(f"== {step.key}")
+            run = run_stage(get_stage(step.stage), step.config, workspace, options)
+            click.echo(describe(run))
+            if run.interrupted:
+                sys.exit(EXIT_INTERRUPTED)
+            if run.failed:
+                raise PipelineError(f"{step.key} failed for {len(run.failed)} item(s): the later steps were not run; fix it and run again")
     if dry_run:
-        for line in planned_steps(steps, workspace):
-            click.echo(line)
         click.echo("# dry run, nothing done")
-        return
-    options = _run_options(announce=True)
-    check_device(device)  # a missing GPU is said now, not after the data steps
-    for step in steps:  # in order: a step's inputs are earlier steps
-        click.echo(f"== {step.key}")
-        run = run_stage(get_stage(step.stage), step.config, workspace, options)
-        click.echo(describe(run))
-        if run.interrupted:
-            sys.exit(EXIT_INTERRUPTED)
-        if run.failed:
-            raise PipelineError(f"{step.key} failed for {len(run.failed)} item(s): the later steps were not run; fix it and run again")
 
 
 @main.command()
@@ -444,7 +510,8 @@ def pipeline(workspace: Workspace, config_path: Path, device: str, dry_run: bool
               "an artifact keeps the count it was first submitted with).")
 @click.option("--device", default="auto", show_default=True, help="train: auto, cpu or cuda.")
 @click.option("--set", "settings", multiple=True, metavar="KEY=VALUE",
-              help="Override one key of the stage's config, as the stage commands do (e.g. --set tracking.wandb=true).")
+              help="Override one key of the stage's config, as the stage commands do (e.g. --set tracking.wandb=true); "
+                   "pipeline: SECTION.KEY=VALUE. a,b sweeps: a submission per value.")
 @click.option("--dry-run", is_flag=True, help="Write the sbatch scripts, submit nothing.")
 @click.pass_obj
 @_user_errors
@@ -467,22 +534,24 @@ def submit(
     if slurm_config is None and config_path is None:
         raise ConfigError("submit needs --slurm-config FILE or --config FILE: a pipeline file's 'slurm' section says what the "
                           "jobs ask for (pipelines/cluster.yaml shows every key)")
-    slurm = SlurmConfig.from_file(slurm_config or config_path)
     if stage == "pipeline":
         if config_path is None:
             raise ConfigError("submit pipeline needs --config: the pipeline file whose stages it queues")
-        if dataset or split or data or checkpoints or shards or settings:
-            raise ConfigError("submit pipeline takes its stages' settings from --config only (no --dataset/--split/--data/"
-                              "--checkpoint/--shards/--set)")
-        click.echo(submit_pipeline(config_path, slurm, workspace, device, dry_run).describe())
+        if dataset or split or data or checkpoints or shards:
+            raise ConfigError("submit pipeline takes its stages' settings from --config and --set SECTION.KEY=VALUE only (no "
+                              "--dataset/--split/--data/--checkpoint/--shards)")
+        for path in _pipeline_files(config_path, settings, workspace, dry_run):
+            click.echo(submit_pipeline(path, SlurmConfig.from_file(slurm_config or path), workspace, device, dry_run).describe())
         return
+    slurm = SlurmConfig.from_file(slurm_config or config_path)
     if shards is not None:
         slurm = slurm.model_copy(update={stage: getattr(slurm, stage).model_copy(update={"shards": shards})})
     config_type = STAGES[stage].config_type
     given = {"dataset": dataset, "split": split, "data": data, "checkpoint": checkpoints[-1] if checkpoints else None,
              "runs": list(checkpoints) or None}
-    config = config_type.load(config_path, {key: value for key, value in given.items() if key in config_type.model_fields}, settings)
-    click.echo(submit_stage(stage, config, slurm, workspace, device, dry_run).describe())
+    for one in expand_sweep(settings):
+        config = config_type.load(config_path, {key: value for key, value in given.items() if key in config_type.model_fields}, one)
+        click.echo(submit_stage(stage, config, slurm, workspace, device, dry_run).describe())
 
 
 def _selected(store: Store, artifact_ids: tuple[str, ...], stage: str | None) -> list[Any]:

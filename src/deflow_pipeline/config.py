@@ -126,12 +126,12 @@ class StageConfig(StrictModel):
             source += f" and --set {' '.join(settings)}"
         if named and values.get("name") is None:  # a run is called by its pipeline file and what changed it
             changes = [f"{key}={value}" for key, value in flags.items() if from_file.get(key) != value] + list(settings)
-            values["name"] = run_label(Path(path).stem, _identity_changes(changes, from_file, cls.not_in_identity),  # type: ignore[arg-type]
+            values["name"] = run_label(Path(path).stem, identity_changes(changes, from_file, cls.not_in_identity),  # type: ignore[arg-type]
                                        values.get("init_from"))
         return cls.build(values, source)
 
 
-def _identity_changes(changes: Sequence[str], from_file: Mapping[str, Any], not_in_identity: Sequence[str]) -> list[str]:
+def identity_changes(changes: Sequence[str], from_file: Mapping[str, Any], not_in_identity: Sequence[str]) -> list[str]:
     """The ``key=value`` changes that can change an artifact id: none of a key outside it (``tracking.wandb``,
     ``name``), none that sets the value the file already has. A key set twice counts once, as its last value."""
     last: dict[str, str] = {}
@@ -201,6 +201,39 @@ def merge_settings(values: Mapping[str, Any], settings: Sequence[str]) -> dict[s
     return merged
 
 
+def expand_sweep(settings: Sequence[str]) -> list[tuple[str, ...]]:
+    """The runs a sweep asks for: a setting whose value lists values by top-level commas (``learning_rate=1e-4,2e-4``;
+    a comma inside ``[...]``, ``{...}`` or quotes is the value's own) is one run per value, several such settings
+    every combination, in the order given. Without one: ``[settings]``, one run."""
+    runs: list[tuple[str, ...]] = [()]
+    for setting in settings:
+        key, equals, text = setting.partition("=")
+        values = _top_level_parts(text) if equals else [text]
+        if len(values) > 1 and not all(value.strip() for value in values):
+            raise ConfigError(f"--set {setting!r}: a sweep lists values between commas, and one of them is empty")
+        choices = [f"{key}={value.strip()}" for value in values] if len(values) > 1 else [setting]
+        runs = [(*run, choice) for run in runs for choice in choices]
+    return runs
+
+
+def _top_level_parts(text: str) -> list[str]:
+    """``text`` split at the commas outside brackets, braces and quotes."""
+    parts, depth, quote, start = [], 0, "", 0
+    for index, char in enumerate(text):
+        if quote:
+            quote = "" if char == quote else quote
+        elif char in "'\"":
+            quote = char
+        elif char in "[{":
+            depth += 1
+        elif char in "]}":
+            depth -= 1
+        elif char == "," and depth == 0:
+            parts.append(text[start:index])
+            start = index + 1
+    return [*parts, text[start:]]
+
+
 def _merged_mapping(base: Mapping[str, Any], changes: Mapping[str, Any]) -> dict[str, Any]:
     merged = dict(base)
     for key, value in changes.items():
@@ -216,6 +249,7 @@ KNOWN_SECTIONS: frozenset[str] = frozenset({"preprocess", "pseudolabel", "train"
 #: Sections people write by analogy that mean nothing here, and where their settings belong instead.
 SECTION_HINTS = {
     "synth": "a synthetic dataset's settings are the 'generator' entry of its dataset in data_manifest.yaml",
+    "resolved": "this is a train artifact's record (config.json): resume that run with `deflow-pipeline train --resume <its id>`",
 }
 
 

@@ -10,12 +10,26 @@ same stage and config are one. Nothing here runs: ``pipeline`` runs the chain he
 
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
-from deflow_pipeline.config import StageConfig, read_yaml_mapping
+import yaml
+
+from deflow_pipeline.config import (
+    KNOWN_SECTIONS,
+    StageConfig,
+    content_hash,
+    identity_changes,
+    merge_settings,
+    read_yaml_mapping,
+    run_label,
+)
 from deflow_pipeline.errors import ConfigError
+from deflow_pipeline.references import PIPELINE_REFERENCE
 from deflow_pipeline.stages import STAGES, Upstream, artifact_spec
+from deflow_pipeline.store import atomic_write_text
 from deflow_pipeline.workspace import Workspace
 
 #: The stages a pipeline file may have sections for, in the order they run (synth has none: its settings are
@@ -44,6 +58,58 @@ def pipeline_steps(path: Path, workspace: Workspace) -> list[PipelineStep]:
         config = STAGES[stage].config_type.load(path)
         chain.add(Upstream(stage, config, STAGES[stage].key(config)))
     return chain.steps
+
+
+def with_settings(path: Path, settings: Sequence[str], folder: Path) -> Path:
+    """Pipeline file ``path`` with each ``SECTION.KEY=VALUE`` of ``settings`` applied to its section, written to ``folder``
+    as a file named by its content. A reference to ``path`` itself (``runs: [pipelines/demo.yaml]``) names the new file,
+    so the infer and eval sections read the training the settings made; a section that names its runs and gives no name
+    gets the one the same ``--set`` gives on a stage command (``demo train.learning_rate=2e-4`` → ``demo learning_rate=2e-4``)."""
+    if not settings:
+        return path
+    document = read_yaml_mapping(path)
+    by_section: dict[str, list[str]] = {}
+    for setting in settings:
+        section, dot, _ = setting.partition("=")[0].strip().partition(".")
+        if not dot or section not in KNOWN_SECTIONS:
+            raise ConfigError(f"--set {setting!r}: a pipeline's setting names its section, SECTION.KEY=VALUE (e.g. "
+                              f"train.learning_rate=2e-4); a pipeline file has sections {', '.join(sorted(KNOWN_SECTIONS))}")
+        if not isinstance(document.get(section), dict):
+            raise ConfigError(f"--set {setting!r}: {path} has no {section!r} section to set it in")
+        by_section.setdefault(section, []).append(setting.strip()[len(section) + 1:])
+    own = path.resolve()
+    derived = _renamed(document, lambda other: Path(other).resolve() == own, _SELF)  # the new name hashes the rest
+    for section in [name for name in derived if name in KNOWN_SECTIONS and isinstance(derived[name], dict)]:
+        changes = by_section.get(section, [])
+        values = merge_settings(derived[section], changes)
+        if section not in STAGES:  # the cluster's resources: checked where the file is read for them
+            derived[section] = values
+            continue
+        config_type = STAGES[section].config_type
+        if "name" in config_type.model_fields and document[section].get("name") is None and values.get("name") is None:
+            values["name"] = run_label(path.stem, identity_changes(changes, document[section], config_type.not_in_identity),
+                                       values.get("init_from"))
+        if changes:
+            config_type.build(values, f"{path} [{section}] with --set {' '.join(settings)}")  # its errors name the file
+        derived[section] = values
+    folder.mkdir(parents=True, exist_ok=True)
+    target = folder / f"{path.stem}-{content_hash(derived, 8)}.yaml"
+    derived = _renamed(derived, lambda other: other == _SELF, str(target))
+    atomic_write_text(target, f"# {path} with --set {' '.join(settings)}\n" + yaml.safe_dump(derived, sort_keys=False))
+    return target
+
+
+_SELF = "<this pipeline file>.yaml"  # a pipeline reference, until the new file has its name
+
+
+def _renamed(value: Any, is_old: Callable[[str], bool], new: str) -> Any:
+    """``value`` with the file of each pipeline reference ``is_old`` accepts replaced by ``new`` (``:best``/``:last`` kept)."""
+    if isinstance(value, dict):
+        return {key: _renamed(entry, is_old, new) for key, entry in value.items()}
+    if isinstance(value, list):
+        return [_renamed(entry, is_old, new) for entry in value]
+    match = PIPELINE_REFERENCE.fullmatch(value) if isinstance(value, str) else None
+    return new + value[len(match["path"]):] if match and is_old(match["path"]) else value
 
 
 def planned_steps(steps: list[PipelineStep], workspace: Workspace) -> list[str]:
@@ -80,4 +146,4 @@ class _Chain:
         return key
 
 
-__all__ = ["PIPELINE_STAGES", "PipelineStep", "pipeline_steps", "planned_steps"]
+__all__ = ["PIPELINE_STAGES", "PipelineStep", "pipeline_steps", "planned_steps", "with_settings"]

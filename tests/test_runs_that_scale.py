@@ -1,0 +1,110 @@
+"""A researcher's second week: overrides on whole pipelines, sweeps, resuming a run by its id (issue 44, items 2-3)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import yaml
+from click.testing import CliRunner
+
+from conftest import REPO, REPO_MANIFEST, mini_workspace
+from deflow_pipeline.cli import main
+from deflow_pipeline.config import expand_sweep
+from deflow_pipeline.errors import ConfigError
+from deflow_pipeline.pipeline import pipeline_steps, with_settings
+from deflow_pipeline.specs import TrainConfig
+from deflow_pipeline.store import Store
+from deflow_pipeline.workspace import Workspace
+
+
+def run(*args: str):
+    return CliRunner().invoke(main, list(args))
+
+
+def test_a_sweep_is_a_run_per_value_and_a_comma_inside_a_value_is_its_own() -> None:
+    assert expand_sweep(["learning_rate=1e-4,2e-4", "epochs=3"]) == [("learning_rate=1e-4", "epochs=3"), ("learning_rate=2e-4", "epochs=3")]
+    assert expand_sweep(["a=1,2", "b=x,y"]) == [("a=1", "b=x"), ("a=1", "b=y"), ("a=2", "b=x"), ("a=2", "b=y")]
+    for whole in ("model.point_cloud_range_m=[-32,-32,-3,32,32,3]", "model={decoder: gru, gru_iterations: 2}", "name='a, b'"):
+        assert expand_sweep([whole]) == [(whole,)]
+    try:
+        expand_sweep(["learning_rate=1e-4,"])
+    except ConfigError as error:
+        assert "one of them is empty" in str(error)
+    else:
+        raise AssertionError("an empty value of a sweep was taken")
+
+
+def test_a_pipelines_setting_names_its_section_and_the_files_own_references_follow_it(tmp_path: Path) -> None:
+    """`pipeline --set` was refused (the infer and eval sections name the training by the file, so a setting would part
+    them). Now the settings make a file of their own whose references to itself name it: one training, the set one."""
+    workspace = Workspace.at(Store(tmp_path / "store"), REPO_MANIFEST)
+    demo = REPO / "pipelines" / "demo.yaml"
+    derived = with_settings(demo, ("train.learning_rate=1e-4", "eval.bev_pairs=1"), tmp_path / "derived")
+    steps = pipeline_steps(derived, workspace)
+    trains = [step for step in steps if step.stage == "train"]
+    assert len(trains) == 1 and trains[0].config.learning_rate == 1e-4, [step.key for step in steps]
+    assert trains[0].config.name == "demo learning_rate=1e-4"
+    # the same run the stage command makes with the same --set: same id, same name
+    direct = TrainConfig.load(demo, settings=["learning_rate=1e-4"])
+    assert trains[0].config.identity() == direct.identity() and trains[0].config.name == direct.name
+    (infer,) = [step for step in steps if step.stage == "infer" and step.key != "infer ego-motion"]
+    (evaluation,) = [step for step in steps if step.stage == "eval"]
+    assert infer.needs == ("preprocess demo/val", trains[0].key) and evaluation.config.bev_pairs == 1
+    assert evaluation.config.runs == [str(derived)] and infer.config.checkpoint == str(derived)
+    # the same settings make the same file; a section only the settings touch keeps the file's name for its run
+    assert with_settings(demo, ("train.learning_rate=1e-4", "eval.bev_pairs=1"), tmp_path / "derived") == derived
+    untouched = pipeline_steps(with_settings(demo, ("eval.bev_pairs=1",), tmp_path / "derived"), workspace)
+    assert [step.config.name for step in untouched if step.stage == "train"] == ["demo"]
+    # a bare key, a section the file lacks, a key the section lacks: refused, naming the file or the form
+    for settings, expected in ((("learning_rate=1e-4",), "SECTION.KEY=VALUE"), (("pseudolabel.min_sweeps=3",), "has no 'pseudolabel'"),
+                               (("train.learnin_rate=1e-4",), "did you mean learning_rate")):
+        try:
+            with_settings(demo, settings, tmp_path / "derived")
+        except ConfigError as error:
+            assert expected in str(error) and (expected != "did you mean learning_rate" or str(demo) in str(error)), str(error)
+        else:
+            raise AssertionError(f"{settings} was taken")
+
+
+def test_pipeline_and_submit_pipeline_take_settings_and_sweep_a_chain_per_value(tmp_path: Path, own_tmpdir: Path) -> None:
+    base = ["--store", str(tmp_path / "store"), "--data-manifest", str(REPO_MANIFEST)]
+    dry = run(*base, "pipeline", "--config", "pipelines/demo.yaml", "--set", "train.learning_rate=1e-4,2e-4", "--dry-run")
+    assert dry.exit_code == 0, dry.output
+    headers = [line for line in dry.output.splitlines() if line.startswith("# pipelines/demo.yaml")]
+    assert [header.split(": ")[0] for header in headers] == ["# pipelines/demo.yaml with train.learning_rate=1e-4",
+                                                              "# pipelines/demo.yaml with train.learning_rate=2e-4"]
+    assert dry.output.count("== train: after") == 2 and not (tmp_path / "store").exists()
+    slurm = tmp_path / "slurm.yaml"
+    slurm.write_text(yaml.safe_dump({"slurm": {stage: {"time": "00:10:00"} for stage in ("synth", "preprocess", "train", "infer", "eval")}}))
+    queued = run(*base, "submit", "pipeline", "--config", "pipelines/demo.yaml", "--slurm-config", str(slurm),
+                 "--set", "train.learning_rate=1e-4,2e-4", "--dry-run")
+    assert queued.exit_code == 0, queued.output
+    assert queued.output.count("  train: would submit") == 2, queued.output
+    trains = [TrainConfig.load(Path(line.split()[1].rstrip(":"))) for line in queued.output.splitlines() if line.startswith("pipeline ")]
+    assert sorted(config.learning_rate for config in trains) == [1e-4, 2e-4], queued.output
+    assert not (tmp_path / "store").exists()
+
+
+def test_a_training_sweep_is_a_run_per_value_each_named_by_it_and_a_run_resumes_by_its_id(mini: Path) -> None:
+    """`train --set learning_rate=1e-4,2e-4` trains one run per value in turn; `train --resume ID` goes on with the
+    config the run recorded (its exact command line was needed), and refuses a change that would make another run."""
+    workspace = mini_workspace(mini, "sweep-store")
+    base = ["--store", str(workspace.store.root), "--data-manifest", str(mini / "data_manifest.yaml")]
+    pipeline = str(mini / "pipeline.yaml")
+    swept = run(*base, "train", "--config", pipeline, "--device", "cpu", "--set", "learning_rate=1e-4,2e-4", "--set", "max_steps=1")
+    assert swept.exit_code == 0, swept.output
+    assert "== train 1/2: learning_rate=1e-4 max_steps=1" in swept.output and "== train 2/2: learning_rate=2e-4 max_steps=1" in swept.output
+    runs = {json.loads((path / "config.json").read_text())["train"]["name"]: path for path in (workspace.store.root / "train").iterdir()}
+    assert set(runs) == {"pipeline learning_rate=1e-4 max_steps=1", "pipeline learning_rate=2e-4 max_steps=1"}
+    first = runs["pipeline learning_rate=1e-4 max_steps=1"]
+    again = run(*base, "train", "--resume", first.name[:6], "--device", "cpu", "--set", "tracking.run_name=again")
+    assert again.exit_code == 0 and first.name in again.output and "already" in again.output, again.output
+    dry = run(*base, "train", "--resume", first.name[:6], "--dry-run")
+    assert f"# train artifact {first.name}" in dry.output and "(exists)" in dry.output, dry.output
+    other = run(*base, "train", "--resume", first.name[:6], "--set", "learning_rate=3e-4")
+    assert other.exit_code == 2 and "another run" in other.output and f"--init-from {first.name}:last" in other.output, other.output
+    both = run(*base, "train", "--resume", first.name[:6], "--config", pipeline)
+    assert both.exit_code == 2 and "one of them" in both.output
+    record = run(*base, "train", "--config", str(first / "config.json"), "--dry-run")
+    assert record.exit_code == 2 and "train --resume" in record.output, record.output
