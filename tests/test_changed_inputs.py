@@ -60,6 +60,12 @@ def test_a_failed_input_is_refused_unless_allowed(make_dataset: DatasetFactory, 
     run = evaluate(EvalConfig(data=data.artifact_id, subset="all", bev_pairs=0), allowed, CPU)
     assert run.status == "complete" and run.details["summary"].incomplete_inputs == (f"preprocess {data.artifact_id}: failed",)
     assert "Warning: incomplete inputs" in (run.artifact_path / "report.md").read_text()
+    # The listing and a comparison say so too (issue 44): the numbers are not those of the finished inputs.
+    base = ["--store", str(workspace.store.root), "--data-manifest", str(manifest)]
+    listing = CliRunner().invoke(main, [*base, "artifacts", "--stage", "eval"])
+    assert "complete (incomplete inputs)" in listing.output and f"INCOMPLETE inputs (preprocess {data.artifact_id}: failed)" in listing.output
+    compared = CliRunner().invoke(main, [*base, "compare", run.artifact_id])
+    assert "⚠ incomplete inputs" in compared.output and f"`{run.artifact_id}` read incomplete inputs" in compared.output
 
 
 @pytest.mark.slow

@@ -32,7 +32,7 @@ def test_preprocess_then_list_artifacts(tmp_path: Path) -> None:
     listing = run("artifacts", env=env)
     assert listing.exit_code == 0
     header, row = listing.output.strip().splitlines()
-    assert header.split() == ["STAGE", "ID", "NAME", "STATUS", "SIZE", "CREATED", "INPUT", "TRAINING"]
+    assert header.split() == ["STAGE", "ID", "NAME", "STATUS", "SIZE", "CREATED", "INPUT", "DETAILS"]
     assert row.split()[0] == "preprocess" and row.split()[3] == "complete" and row.split()[-2:] == ["av2-sample/val", "-"]
 
 
@@ -313,6 +313,13 @@ def test_an_id_is_taken_by_its_first_digits_where_it_is_unique(tmp_path: Path) -
     ambiguous = run(*base, "eval", "--data", data_id[:4], "--subset", "all")
     assert ambiguous.exit_code == 2 and f"preprocess id {data_id[:4]} is ambiguous" in ambiguous.output
     assert data_id in ambiguous.output and twin.name in ambiguous.output
+    # One rule everywhere (`status a` listed every match, `curves cc7` refused 3 digits): 4 or more, ambiguous refused.
+    listed = run(*base, "status", "--no-slurm", data_id[:4])
+    assert listed.exit_code == 2 and f"artifact id {data_id[:4]} is ambiguous" in listed.output and twin.name in listed.output
+    for command in (["status", "--no-slurm"], ["verify"], ["compare"], ["curves"], ["view"]):
+        short = run(*base, *command, eval_id[:3])
+        assert short.exit_code == 2 and "4 or more of its first" in short.output, (command, short.output)
+    assert run(*base, "status", "--no-slurm", eval_id[:4]).exit_code == 0
 
 
 def test_a_run_is_named_by_its_pipeline_file_and_what_changed_it(excerpt_store: Path) -> None:

@@ -7,8 +7,8 @@ from pathlib import Path
 
 import yaml
 from click.testing import CliRunner
-
 from conftest import REPO, REPO_MANIFEST, mini_workspace
+
 from deflow_pipeline.cli import main
 from deflow_pipeline.config import expand_sweep
 from deflow_pipeline.errors import ConfigError
@@ -108,3 +108,47 @@ def test_a_training_sweep_is_a_run_per_value_each_named_by_it_and_a_run_resumes_
     assert both.exit_code == 2 and "one of them" in both.output
     record = run(*base, "train", "--config", str(first / "config.json"), "--dry-run")
     assert record.exit_code == 2 and "train --resume" in record.output, record.output
+
+
+def test_listings_and_comparisons_name_evaluations_their_data_and_runs_by_full_ids(mini: Path, tmp_path: Path) -> None:
+    """`artifacts` showed eval and infer rows without their data or runs, evaluations had no names, the report's runs
+    table recorded the typed id start, `compare` repeated the baseline per evaluation and had no train column."""
+    workspace = mini_workspace(mini, "sweep-store")
+    base = ["--store", str(workspace.store.root), "--data-manifest", str(mini / "data_manifest.yaml")]
+    if not (workspace.store.root / "train").is_dir():  # this test alone: the runs the sweep test trains
+        assert run(*base, "train", "--config", str(mini / "pipeline.yaml"), "--device", "cpu", "--set", "learning_rate=1e-4,2e-4",
+                   "--set", "max_steps=1").exit_code == 0
+    trained = sorted(path.name for path in (workspace.store.root / "train").iterdir())
+    evaluations = []
+    for number, train_id in enumerate(trained):
+        (tmp_path / f"ablation-{number}.yaml").write_text(yaml.safe_dump({"eval": {"data": "mini/val", "subset": "all", "bev_pairs": 0,
+                                                                                    "runs": [train_id[:6]]}}))
+        done = run(*base, "eval", "--config", str(tmp_path / f"ablation-{number}.yaml"), "--device", "cpu")
+        assert done.exit_code == 0, done.output
+        evaluations.append(done.output.split("eval artifact ")[1].split(":")[0])
+        report = (workspace.store.root / "eval" / evaluations[-1] / "report.md").read_text()
+        assert f"`{train_id}`" in report and f"`{train_id[:6]}`" not in report
+    listing = run(*base, "artifacts")
+    rows = {line.split()[1]: line for line in listing.output.splitlines()[1:]}
+    assert all(" mini/val " in rows[eval_id] and "runs ego-motion, pipeline learning_rate=" in rows[eval_id] for eval_id in evaluations)
+    assert [rows[eval_id].split()[2] for eval_id in evaluations] == ["ablation-0", "ablation-1"]
+    assert all(" mini/val " in row for row in rows.values() if row.startswith("infer "))
+    compared = run(*base, "compare", *(eval_id[:6] for eval_id in evaluations))
+    table = [line for line in compared.output.splitlines() if line.startswith("| ")][1:]  # after the header
+    assert sorted(line.split(" | ")[0] for line in table) == ["| ego-motion", "| pipeline learning_rate=1e-4 max_steps=1:best",
+                                                              "| pipeline learning_rate=2e-4 max_steps=1:best"], compared.output
+    assert all(f"| `{train_id}` |" in compared.output for train_id in trained)
+    assert "ablation-0 `" in compared.output
+
+
+def test_a_models_name_that_names_none_lists_them_and_an_empty_split_is_an_error(tmp_path: Path) -> None:
+    for pipeline in ("demo.yaml", "deltaflow-demo.yaml"):
+        refused = run("--store", str(tmp_path / "store"), "--data-manifest", str(REPO_MANIFEST), "train", "--config",
+                      str(REPO / "pipelines" / pipeline), "--set", "model.name=flow4d", "--dry-run")
+        assert refused.exit_code == 2 and "key 'model.name': 'flow4d' is none of the names it may have: 'deflow', 'deltaflow'" in refused.output
+        assert "Input should be 'deflow'" not in refused.output and refused.output.count("\n") == 1, refused.output
+    (tmp_path / "data" / "sensor" / "val").mkdir(parents=True)
+    manifest = tmp_path / "manifest.yaml"
+    manifest.write_text(yaml.safe_dump({"schema_version": 1, "datasets": {"empty": {"kind": "av2-sensor", "root": "data", "splits": ["val"]}}}))
+    empty = run("--store", str(tmp_path / "store"), "--data-manifest", str(manifest), "preprocess", "--dataset", "empty", "--split", "val")
+    assert empty.exit_code == 2 and "holds no log" in empty.output and "0/0" not in empty.output, empty.output

@@ -29,7 +29,7 @@ from deflow_pipeline.settings.training import Subset
 from deflow_pipeline.slurm import SlurmConfig
 from deflow_pipeline.specs import RUN_CONFIG_FILE, TrainConfig
 from deflow_pipeline.stages import STAGE_NAMES, STAGES, artifact_spec, get_stage, preflight, run_with_inputs
-from deflow_pipeline.store import ArtifactStatus, Store, matches_id, verify_artifact
+from deflow_pipeline.store import ArtifactStatus, Store, verify_artifact
 from deflow_pipeline.workspace import Workspace
 
 #: The stages a cluster runs: those the pipeline file's slurm section has resources for.
@@ -554,14 +554,6 @@ def submit(
         click.echo(submit_stage(stage, config, slurm, workspace, device, dry_run).describe())
 
 
-def _selected(store: Store, artifact_ids: tuple[str, ...], stage: str | None) -> list[Any]:
-    """The store's artifacts of ``stage`` (any) whose ids start with one of ``artifact_ids`` (any)."""
-    rows = [s for s in store.list() if (stage is None or s.stage == stage) and (not artifact_ids or matches_id(s.id, artifact_ids))]
-    if artifact_ids and not rows:
-        raise PipelineError(f"no artifact {', '.join(artifact_ids)} in store {store.root}")
-    return rows
-
-
 @main.command()
 @click.argument("artifact_ids", nargs=-1)
 @click.option("--stage", type=click.Choice(STAGE_NAMES), help="Only artifacts of this stage.")
@@ -573,7 +565,7 @@ def status(workspace: Workspace, artifact_ids: tuple[str, ...], stage: str | Non
     from deflow_pipeline.status import status_report
 
     store = workspace.store
-    rows = _selected(store, artifact_ids, stage)
+    rows = store.select(artifact_ids, stage)
     for summary in rows:
         if summary.status == "unreadable":
             click.echo(f"{summary.stage} {summary.id}: unreadable manifest {summary.path}")
@@ -601,7 +593,7 @@ def verify(workspace: Workspace, artifact_ids: tuple[str, ...], stage: str | Non
     from deflow_pipeline.contracts.logfile import hdf5_storage_problem
 
     store = workspace.store
-    rows = _selected(store, artifact_ids, stage)
+    rows = store.select(artifact_ids, stage)
     damaged, hashed, started = 0, 0, time.perf_counter()
     for summary in rows:
         if summary.status == "unreadable":
@@ -744,17 +736,20 @@ def artifacts(workspace: Workspace, stage: str | None) -> None:
     if not rows:
         click.echo(f"no artifacts in {store.root}")
         return
-    from deflow_pipeline.status import training_progress
+    from deflow_pipeline.status import evaluation_details, training_progress
 
-    header = ("STAGE", "ID", "NAME", "STATUS", "SIZE", "CREATED", "INPUT", "TRAINING")
+    header = ("STAGE", "ID", "NAME", "STATUS", "SIZE", "CREATED", "INPUT", "DETAILS")
     table = [header]
     for s in rows:
         # A training's own word: "resumable at step N" beats the manifest's "failed" of an earlier start.
         progress = training_progress(s.path) if s.stage == "train" else None
         status = (progress.state or s.status) if progress is not None else s.status
         size = s.size_bytes + (progress.last_bytes if progress is not None and not progress.done else 0)  # last.pt, unrecorded
+        details = progress.summary() if progress is not None else evaluation_details(s.path) if s.stage == "eval" else "-"
+        if details.startswith("INCOMPLETE"):
+            status += " (incomplete inputs)"
         table.append((s.stage, s.id if s.path.name == s.id else f"{s.path.name} (a copy of {s.id}: not an artifact)", s.name or "-",
-                      status, _human_bytes(size), s.created, s.description, progress.summary() if progress is not None else "-"))
+                      status, _human_bytes(size), s.created, s.description, details))
     widths = [max(len(row[i]) for row in table) for i in range(len(header))]
     for row in table:
         click.echo("  ".join(cell.ljust(width) for cell, width in zip(row, widths)).rstrip())

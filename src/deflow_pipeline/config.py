@@ -125,7 +125,8 @@ class StageConfig(StrictModel):
             values = merge_settings(values, settings)
             source += f" and --set {' '.join(settings)}"
         if named and values.get("name") is None:  # a run is called by its pipeline file and what changed it
-            changes = [f"{key}={value}" for key, value in flags.items() if from_file.get(key) != value] + list(settings)
+            changes = [f"{key}={','.join(map(str, value)) if isinstance(value, list) else value}"
+                       for key, value in flags.items() if from_file.get(key) != value] + list(settings)
             values["name"] = run_label(Path(path).stem, identity_changes(changes, from_file, cls.not_in_identity),  # type: ignore[arg-type]
                                        values.get("init_from"))
         return cls.build(values, source)
@@ -406,6 +407,11 @@ def format_validation_error(error: ValidationError, source: str, model: type[Bas
             message = "unknown key" + (f" (did you mean {'.'.join([*shown[:-1], near])}?)" if near else "")
         elif problem["type"] == "missing":
             message = "required but not given"
+        elif problem["type"] == "union_tag_invalid":  # a model's name that names none: every name it could be
+            names = re.findall(rf"'{UNION_TAG_PREFIX}([^']*)'", str(problem.get("ctx", {}).get("expected_tags", "")))
+            tag = str(problem.get("ctx", {}).get("tag", "")).removeprefix(UNION_TAG_PREFIX)
+            message = f"{tag!r} is none of the names it may have: {', '.join(map(repr, names))}"
+            shown, key = [*shown, "name"], f"{key}.name"
         else:
             message = _plain_enums(problem["msg"]).removeprefix("Value error, ")
             message = message if len(message) <= 300 else message[:300] + "…"

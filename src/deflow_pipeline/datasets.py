@@ -172,6 +172,9 @@ class Dataset:
             names = sorted(set(declared)) if declared else sorted(
                 entry.name[: -len(".h5")] for entry in os.scandir(split_dir)
                 if entry.is_file() and entry.name.endswith(".h5") and not entry.name.startswith("."))
+            if not names:
+                raise ConfigError(f"{self.manifest_path}: dataset '{self.name}' split '{split}': folder {split_dir} holds no "
+                                  "<log_id>.h5 file: nothing to import; is the root right?")
             return [LogEntry(log_id=name, log_dir=split_dir / f"{name}.h5") for name in names]
         if declared:
             names = sorted(set(declared))
@@ -181,6 +184,9 @@ class Dataset:
                 for entry in os.scandir(split_dir)
                 if entry.is_dir() and not entry.name.startswith(".")
             )
+        if not names:  # "complete (0/0 logs)" would pass an empty split off as done
+            raise ConfigError(f"{self.manifest_path}: dataset '{self.name}' split '{split}': folder {split_dir} holds no log "
+                              "(a folder per log, named by its id): nothing to preprocess; is the root right?")
         return [LogEntry(log_id=name, log_dir=split_dir / name) for name in names]
 
 

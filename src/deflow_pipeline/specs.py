@@ -340,12 +340,14 @@ class EvalConfig(StageConfig):
     """What is evaluated, on what, and how the report shows it.
 
     The metrics' keys (data, runs, submissions, annotations, subset) make the artifact id; the presentation's
-    (bev_pairs, distance_bin_m, distance_max_m) do not: changing one redraws the report from the stored metrics.
+    (name, bev_pairs, distance_bin_m, distance_max_m) do not: changing one redraws the report from the stored metrics.
     """
 
     section = "eval"
-    not_in_identity = ("bev_pairs", "distance_bin_m", "distance_max_m")
+    not_in_identity = ("bev_pairs", "distance_bin_m", "distance_max_m", "name")
 
+    name: str | None = Field(None, min_length=1, max_length=NAME_LIMIT,
+                             description="a readable name for listings and comparisons (not in the id); default: its pipeline file's")
     data: str = Field(description="a labelled preprocess artifact id, or DATASET/SPLIT")
     runs: list[str] = Field(default_factory=list, description="predictor references; the ego-motion baseline is always added")
     submissions: list[str] = Field(default_factory=list, description="submission archives in av2's format (.zip), evaluated beside the runs")

@@ -12,6 +12,7 @@ from deflow_pipeline.contracts.checkpoint_header import read_checkpoint_header
 from deflow_pipeline.contracts.metrics_log import read_metrics
 from deflow_pipeline.datasets import Shard
 from deflow_pipeline.errors import InputError
+from deflow_pipeline.evaluation.summary import METRICS_FILE, EvalSummary
 from deflow_pipeline.metrics.selection import best_validation
 from deflow_pipeline.slurm import queue_states, read_submissions
 from deflow_pipeline.store import ArtifactStatus, ItemStatus, read_manifest_file, readable_name
@@ -64,6 +65,17 @@ def training_progress(artifact_path: Path) -> TrainingProgress | None:
     return TrainingProgress(done, step, size, metric, best_validation(read_metrics(artifact_path), metric))
 
 
+def evaluation_details(artifact_path: Path) -> str:
+    """An evaluation's runs, from its metrics.json, first said INCOMPLETE when it read inputs that were not
+    (``--allow-incomplete``); "-" before it has metrics."""
+    try:
+        summary = EvalSummary.read(artifact_path / METRICS_FILE)
+    except InputError:
+        return "-"
+    incomplete = f"INCOMPLETE inputs ({'; '.join(summary.incomplete_inputs)}): " if summary.incomplete_inputs else ""
+    return incomplete + "runs " + ", ".join(run.name for run in summary.runs)
+
+
 def status_report(artifact_path: Path, query_slurm: bool = True) -> str:
     """Per shard (of the latest submission, else one), which items are done, failed (with the error) or missing."""
     manifest = read_manifest_file(artifact_path / "manifest.json")
@@ -106,4 +118,4 @@ def status_report(artifact_path: Path, query_slurm: bool = True) -> str:
     return "\n".join(lines)
 
 
-__all__ = ["TrainingProgress", "status_report", "training_progress"]
+__all__ = ["TrainingProgress", "evaluation_details", "status_report", "training_progress"]

@@ -13,7 +13,8 @@ import pandas as pd
 from deflow_pipeline.evaluation.report import markdown_table
 from deflow_pipeline.evaluation.summary import METRICS_FILE, EvalSummary
 from deflow_pipeline.settings.metric_names import MetricName
-from deflow_pipeline.store import Store
+from deflow_pipeline.specs import EGO_MOTION
+from deflow_pipeline.store import Store, readable_name
 
 #: The columns compared: the paper's table, and the 2024 challenge's metric.
 COMPARED = (MetricName.EPE_3WAY, MetricName.EPE_FOREGROUND_DYNAMIC, MetricName.EPE_FOREGROUND_STATIC,
@@ -21,22 +22,36 @@ COMPARED = (MetricName.EPE_3WAY, MetricName.EPE_FOREGROUND_DYNAMIC, MetricName.E
 
 
 def compare_evaluations(eval_ids: Sequence[str], store: Store) -> pd.DataFrame:
-    """One row per run of each evaluation, in the order given (each evaluation's baseline first)."""
-    rows = []
+    """One row per run of each evaluation, in the order given; the ego-motion baseline once per data and subset (its
+    numbers are the same in every evaluation of them). An evaluation that read incomplete inputs says so in each row."""
+    rows, baselines = [], set()
     for eval_id in eval_ids:
-        summary = EvalSummary.read(store.find("eval", eval_id) / METRICS_FILE)
+        path = store.find("eval", eval_id)
+        summary = EvalSummary.read(path / METRICS_FILE)
         for run in summary.runs:
+            if run.reference == EGO_MOTION:
+                if (summary.data_artifact, summary.subset) in baselines:
+                    continue
+                baselines.add((summary.data_artifact, summary.subset))
             values = {**run.official, MetricName.BUCKETED_DYNAMIC_NORMALIZED_EPE: run.bucketed.mean_dynamic_normalized_epe}
-            rows.append({"run": run.name, "eval": summary.eval_artifact, "data": summary.data_artifact, "subset": summary.subset,
-                         "pairs": summary.evaluated_pairs, "train_artifact": run.train_artifact or "",
+            rows.append({"run": run.name, "eval": summary.eval_artifact, "eval_name": readable_name(path),
+                         "incomplete_inputs": "; ".join(summary.incomplete_inputs), "data": summary.data_artifact,
+                         "subset": summary.subset, "pairs": summary.evaluated_pairs, "train_artifact": run.train_artifact or "",
                          **{str(metric): values.get(metric, math.nan) for metric in COMPARED}})
     return pd.DataFrame(rows)
 
 
 def comparison_markdown(frame: pd.DataFrame) -> str:
-    header = ["run", "eval", "data", "subset", "pairs", *[str(metric) for metric in COMPARED]]
-    return markdown_table(header, [[str(row["run"]), f"`{row['eval']}`", f"`{row['data']}`", str(row["subset"]), str(row["pairs"]),
-                                    *[f"{row[str(metric)]:.4f}" for metric in COMPARED]] for _, row in frame.iterrows()])
+    """The table; an evaluation by its name and id, marked where it read incomplete inputs (``--allow-incomplete``)."""
+    header = ["run", "train", "eval", "data", "subset", "pairs", *[str(metric) for metric in COMPARED]]
+    table = markdown_table(header, [[
+        str(row["run"]), f"`{row['train_artifact']}`" if row["train_artifact"] else "–",
+        (f"{row['eval_name']} " if row["eval_name"] else "") + f"`{row['eval']}`" + (" ⚠ incomplete inputs" if row["incomplete_inputs"] else ""),
+        f"`{row['data']}`", str(row["subset"]), str(row["pairs"]), *[f"{row[str(metric)]:.4f}" for metric in COMPARED]]
+        for _, row in frame.iterrows()])
+    warnings = sorted({f"- `{row['eval']}` read incomplete inputs (`--allow-incomplete`): {row['incomplete_inputs']}"
+                       for _, row in frame.iterrows() if row["incomplete_inputs"]})
+    return "\n".join([table, *(["", *warnings] if warnings else [])])
 
 
 def write_comparison(frame: pd.DataFrame, csv_path: Path) -> Path:

@@ -64,7 +64,8 @@ class ModelConfig(StrictModel):
     """DeFlow or FastFlow3D. Defaults are the paper's configuration (0.2 m pillars, ±51.2 m, 512 × 512, 4 GRU steps)."""
 
     #: The registry's name (``name: deltaflow`` picks :class:`DeltaFlowConfig`); implied, so not part of any id.
-    name: Literal["deflow"] | None = Field(None, exclude=True)
+    name: Literal["deflow"] | None = Field(None, exclude=True, description="deflow (or absent); FastFlow3D is deflow with "
+                                                                      "decoder: linear, DeltaFlow is name: deltaflow")
 
     decoder: Literal["gru", "linear"] = Field("gru", description="gru: DeFlow; linear: FastFlow3D's decoder")
     gru_iterations: int = Field(4, ge=1, le=64)
@@ -140,8 +141,9 @@ class DeltaFlowConfig(StrictModel):
 
 
 def _model_name(value: Any) -> str:
+    """The union's tag: ``name`` (absent: deflow); a name of no model is a tag of none, refused listing every model."""
     name = value.get("name") if isinstance(value, dict) else getattr(value, "name", None)
-    return f"{UNION_TAG_PREFIX}deltaflow" if name == "deltaflow" else f"{UNION_TAG_PREFIX}deflow"
+    return f"{UNION_TAG_PREFIX}{'deflow' if name is None else name}"
 
 
 #: Any model's config, told apart by ``name`` (absent: DeFlow or FastFlow3D, as every config before DeltaFlow).

@@ -39,7 +39,7 @@ from deflow_pipeline.metrics.scoring import DISTANCE_STATS_BIN_M, scoring_pair_o
 from deflow_pipeline.references import Request, resolve_eval
 from deflow_pipeline.settings.metric_names import MetricName
 from deflow_pipeline.specs import EVAL_SCHEMA_VERSION, EvalConfig
-from deflow_pipeline.store import ArtifactStatus, InputArtifact, ItemStatus, Manifest, atomic_path, remove_temporaries
+from deflow_pipeline.store import ID_PREFIX, ArtifactStatus, InputArtifact, ItemStatus, Manifest, atomic_path, remove_temporaries
 from deflow_pipeline.submission import AnnotationFiles, SubmissionArchive
 from deflow_pipeline.version import code_version, library_versions
 from deflow_pipeline.workspace import Workspace
@@ -144,6 +144,9 @@ def _runs(request: Request, workspace: Workspace) -> list[EvaluatedRun]:
         if name in {run.name for run in runs}:  # two runs named alike (one pipeline file, other settings)
             name = f"{name} ({(predictor.train_artifact.name if predictor.train_artifact else predictions.spec.artifact_id)[:8]})"
         best = predictor.checkpoint is not None and predictor.checkpoint.name == "best.pt"
+        head, colon, which = reference.partition(":")
+        if predictor.train_artifact is not None and ID_PREFIX.fullmatch(head):  # the report records the id, not the typed start
+            reference = predictor.train_artifact.name + colon + which
         runs.append(PredictedRun(name, reference, workspace.store.root / predictions.path, predictor.train_artifact,
                                  grid_xy_m=predictor.grid_xy_m, chosen_best=best))
     for submission in request.config.submissions:

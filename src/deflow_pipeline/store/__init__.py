@@ -17,9 +17,10 @@ from __future__ import annotations
 import json
 import os
 import re
-from collections.abc import Collection
+from collections.abc import Collection, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from deflow_pipeline.errors import ConfigError, PipelineError
 from deflow_pipeline.store.artifact import Artifact, VerifyReport, stage_artifact, verify_artifact
@@ -103,21 +104,31 @@ class ArtifactSummary:
 
 
 def readable_name(artifact_path: Path) -> str:
-    """A training's run name or an infer artifact's predictor, from its config.json ("" when it has none)."""
-    try:
-        value = json.loads((artifact_path / "config.json").read_text())
-        return str((value.get("train") or {}).get("name") or (value.get("resolved") or {}).get("predictor") or "")
-    except (OSError, ValueError, AttributeError):
-        return ""
+    """A training's run name or an infer artifact's predictor (its config.json), an evaluation's name (its report.json's
+    presentation); "" when it has none."""
+    for file, keys in (("config.json", (("train", "name"), ("resolved", "predictor"))), ("report.json", (("presentation", "name"),))):
+        try:
+            value = json.loads((artifact_path / file).read_text())
+            return next(str(value[group][key]) for group, key in keys if (value.get(group) or {}).get(key))
+        except (OSError, ValueError, AttributeError, StopIteration):
+            continue
+    return ""
 
 
 #: An artifact id (16 hex digits) or the start of one, 4 digits at least.
 ID_PREFIX = re.compile(r"[0-9a-f]{4,16}")
 
 
-def matches_id(artifact_id: str, wanted: Collection[str]) -> bool:
-    """Whether ``artifact_id`` is one of ``wanted`` or starts with one of them (commands that list artifacts)."""
-    return any(artifact_id.startswith(prefix) for prefix in wanted)
+def _require_id(text: str, what: str, root: Path) -> None:
+    if not ID_PREFIX.fullmatch(str(text)):
+        raise ConfigError(f"{what} id {str(text)[:80]!r}: not an artifact id (16 hex digits, or 4 or more of its first) of "
+                          f"store {root}; a path names no artifact here")
+
+
+def _one_of(found: Sequence[str], text: str, what: str, root: Path) -> None:
+    if len(found) > 1:
+        raise ConfigError(f"{what} id {text} is ambiguous in store {root}: {', '.join(found[:5])}{' …' if len(found) > 5 else ''}; "
+                          "give more digits")
 
 
 class Store:
@@ -144,21 +155,34 @@ class Store:
         """The artifact of ``stage`` with this id, or with the one id that starts with it (4 hex digits or more, as
         git takes a commit's); an unknown or ambiguous prefix is a ConfigError naming the candidates. Anything else
         (a path: ``../../other/eval/<id>``) is refused: an id never leads out of this store."""
-        if not ID_PREFIX.fullmatch(str(artifact_id)):
-            raise ConfigError(f"{stage} id {str(artifact_id)[:80]!r}: not an artifact id (16 hex digits, or 4 or more of its "
-                              f"first) of store {self.root}; a path names no artifact here")
+        _require_id(artifact_id, stage, self.root)
         path = self.root / stage / artifact_id
         if (path / "manifest.json").is_file():
             return path
-        if ID_PREFIX.fullmatch(artifact_id) and (self.root / stage).is_dir():
+        if (self.root / stage).is_dir():
             found = sorted(entry for entry in (self.root / stage).iterdir()
                            if entry.name.startswith(artifact_id) and (entry / "manifest.json").is_file())
-            if len(found) == 1:
-                return found[0]
+            _one_of([entry.name for entry in found], artifact_id, stage, self.root)
             if found:
-                raise ConfigError(f"{stage} id {artifact_id} is ambiguous in store {self.root}: "
-                                  f"{', '.join(entry.name for entry in found[:5])}{' …' if len(found) > 5 else ''}; give more digits")
+                return found[0]
         raise ConfigError(f"{path}: no {stage} artifact with id {artifact_id} in store {self.root}")
+
+    def select(self, artifact_ids: Collection[str], stage: str | None = None) -> list[ArtifactSummary]:
+        """The artifacts (of ``stage``, or any) the ids name, by :meth:`find`'s rule (an id, or its one artifact's first 4+
+        digits); none given: all of them."""
+        rows = [summary for summary in self.list() if stage is None or summary.stage == stage]
+        if not artifact_ids:
+            return rows
+        what = stage or "artifact"
+        chosen = []
+        for text in artifact_ids:
+            _require_id(text, what, self.root)
+            found = [row for row in rows if row.path.name == text] or [row for row in rows if row.path.name.startswith(text)]
+            _one_of([f"{row.stage} {row.path.name}" for row in found], text, what, self.root)
+            if not found:
+                raise ConfigError(f"no {what} artifact with id {text} in store {self.root}")
+            chosen += [row for row in found if row not in chosen]
+        return chosen
 
     def existing(self, path: Path) -> Artifact:
         """The artifact at ``path`` (``<store>/<stage>/<id>/``), from its manifest."""
@@ -172,6 +196,17 @@ class Store:
         """The manifest of ``<stage>/<id>``, or None if there is no such artifact."""
         path = self.root / stage / artifact_id / "manifest.json"
         return read_manifest_file(path) if path.is_file() else None
+
+    def _data_name(self, preprocess_id: Any) -> str:
+        """A preprocess artifact as DATASET/SPLIT (its id's first 8 digits if it has gone)."""
+        if not isinstance(preprocess_id, str):
+            return "-"
+        path = self.root / "preprocess" / preprocess_id / "manifest.json"
+        try:
+            dataset = read_manifest_file(path).inputs.get("dataset") or {}
+            return f"{dataset['name']}/{dataset['split']}"
+        except (PipelineError, KeyError, TypeError):
+            return preprocess_id[:8]
 
     def list(self) -> list[ArtifactSummary]:
         summaries: list[ArtifactSummary] = []
@@ -192,7 +227,9 @@ class Store:
             dataset = inputs.get("dataset") or {}
             description = "/".join(str(dataset[key]) for key in ("name", "split") if key in dataset)
             if not description and inputs.get("train"):
-                description = f"train={inputs['train']} val={inputs.get('val')}"
+                description = f"train={self._data_name(inputs['train'])} val={self._data_name(inputs.get('val'))}"
+            elif not description and inputs.get("data"):  # infer, eval, pseudolabel: the split they read
+                description = self._data_name(inputs["data"])
             damaged = manifest.status == ArtifactStatus.COMPLETE and bool(manifest.plainly_damaged(manifest_path.parent))
             summaries.append(ArtifactSummary(
                 stage=manifest.stage, id=manifest.id, status="damaged" if damaged else manifest.status, size_bytes=manifest.size_bytes,
