@@ -9,10 +9,12 @@ TORCH ?= torch==2.13.0
 TORCH_PIP_ARGS ?=
 
 # DATASET/SPLIT: given, they override a config's; not given, a CONFIG's own dataset and split count (without a
-# CONFIG, preprocess defaults to the AV2 excerpt's val split). SET: config overrides, e.g. SET="learning_rate=2e-4".
+# CONFIG, preprocess defaults to the AV2 excerpt's val split). SET: config overrides, e.g. SET="learning_rate=2e-4"
+# (a,b sweeps: a run per value; pipeline: SET="train.learning_rate=2e-4"). DRY_RUN=1: print what it would do, either backend.
 DATASET ?=
 SPLIT ?=
 SET ?=
+DRY_RUN ?=
 JOBS ?= 1
 SHARD ?= 0/1
 CONFIG ?=
@@ -32,7 +34,7 @@ HERE_ONLY = $(if $(filter slurm,$(BACKEND)),,--jobs $(JOBS) --shard $(SHARD))
 
 CLI = $(BIN)/deflow-pipeline $(if $(STORE),--store $(STORE))
 CONFIG_ARG = $(if $(CONFIG),--config $(CONFIG))
-SET_ARGS = $(foreach setting,$(SET),--set $(setting))
+SET_ARGS = $(foreach setting,$(SET),--set $(setting)) $(if $(DRY_RUN),--dry-run)
 PREPROCESS_DATA = $(if $(CONFIG),$(if $(DATASET),--dataset $(DATASET)) $(if $(SPLIT),--split $(SPLIT)),--dataset $(or $(DATASET),av2-sample) --split $(or $(SPLIT),val))
 
 .PHONY: install extras test test-quick lint export-osf preprocess pseudolabel synth benchmark train infer eval pipeline status demo demo-figures cpu-matrix artifacts bench clean
@@ -159,8 +161,11 @@ benchmark: install $(VENV)/.seflow
 		--fit pipelines/benchmark/train-fit-deltaflow.yaml --out docs/benchmark-deltaflow-results.md $(if $(STORE),--store $(STORE))
 
 TRAIN_CONFIG ?= pipelines/demo.yaml
+# A training stopped by Ctrl-C or a signal saves last.pt and exits 75 (make then says "Error 75"): the same make
+# command resumes it.
 train: install
-	$(RUN) train --config $(or $(CONFIG),$(TRAIN_CONFIG)) $(SET_ARGS)
+	@$(RUN) train --config $(or $(CONFIG),$(TRAIN_CONFIG)) $(SET_ARGS) || { code=$$?; [ $$code -ne 75 ] || \
+		echo "make train: stopped with a checkpoint saved (exit 75); run the same make command again to resume"; exit $$code; }
 
 INFER_CONFIG ?= pipelines/demo.yaml
 DATA ?=
@@ -178,7 +183,7 @@ eval: install
 # chained by afterok; run again after a failure to resume from the failed step).
 PIPELINE_CONFIG ?= pipelines/demo.yaml
 pipeline: install
-	$(RUN) pipeline --config $(or $(CONFIG),$(PIPELINE_CONFIG)) $(if $(filter slurm,$(BACKEND)),,--jobs $(JOBS))
+	$(RUN) pipeline --config $(or $(CONFIG),$(PIPELINE_CONFIG)) $(if $(filter slurm,$(BACKEND)),,--jobs $(JOBS)) $(SET_ARGS)
 
 # The authors' per-log HDF5 layout of a preprocessed split: make export-osf DATA=av2/val OUT=/data/osf-sensor
 OUT ?=

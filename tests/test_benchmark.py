@@ -81,7 +81,7 @@ def test_every_benchmark_run_shares_data_budget_and_optimiser_and_the_report_sco
     assert sorted(Path(run).stem for run in report.runs) == sorted(runs)
     deltaflow_report = EvalConfig.load(BENCHMARK / "report-deltaflow.yaml")
     assert sorted(Path(run).stem for run in deltaflow_report.runs) == sorted(n for n in runs if n.startswith(("deltaflow", "deflow-z8")))
-    assert deltaflow_report.model_dump() == report.model_copy(update={"runs": deltaflow_report.runs}).model_dump()
+    assert deltaflow_report.model_dump() == report.model_copy(update={"runs": deltaflow_report.runs, "name": "report-deltaflow"}).model_dump()
     fit = EvalConfig.load(BENCHMARK / "train-fit.yaml")
     assert fit.data == "bench/train" and {Path(run).stem for run in fit.runs} <= set(runs)
     assert report.data == "bench-holdout/val" and {config.val_data for config in runs.values()} == {"bench/val"}

@@ -101,3 +101,46 @@ def test_the_readmes_demo_table_is_the_measured_one_and_the_check_would_catch_a_
     moved["excerpt"]["model"]["EPE/Foreground/Dynamic"] += 1.5 * tolerance
     (line,) = demo.outside(moved, record)
     assert line.startswith("demo DeFlow, the real excerpt pair: EPE FD"), line
+
+
+def test_the_config_reference_is_the_codes_and_lists_every_key_a_setting_takes() -> None:
+    """docs/config-reference.md is generated from the config types: regenerated, it is the same file, and every key
+    `--set` accepts for each stage is in it (issue 44)."""
+    from deflow_pipeline.cli import _config_keys
+    from deflow_pipeline.config_reference import reference_markdown
+    from deflow_pipeline.model.config import DeltaFlowConfig, ModelConfig
+    from deflow_pipeline.pipeline import PIPELINE_STAGES
+    from deflow_pipeline.stages import STAGES
+
+    text = (REPO / "docs" / "config-reference.md").read_text()
+    assert text == reference_markdown(), "docs/config-reference.md is stale: python -m deflow_pipeline.config_reference > docs/config-reference.md"
+    listed = set(re.findall(r"^\| `([\w.]+)` \|", text, flags=re.M))
+    for stage in PIPELINE_STAGES:
+        keys = {key for key in _config_keys(STAGES[stage].config_type) if not key.startswith("model")}
+        assert keys - listed <= {"tracking", "augment", "schedule", "seflow", "dufomap", "clustering"}, (stage, keys - listed)
+    assert {f"model.{key}" for key in (*ModelConfig.model_fields, *DeltaFlowConfig.model_fields)} <= listed
+
+
+def test_every_command_on_the_page_for_the_authors_code_users_runs(tmp_path: Path, own_tmpdir: Path) -> None:
+    """docs/from-opensceneflow.md maps their scripts to the commands here: each command it shows runs (a dry run or
+    --help), so none is a remembered spelling."""
+    import shlex
+
+    from click.testing import CliRunner
+
+    from deflow_pipeline.cli import main
+
+    page = (REPO / "docs" / "from-opensceneflow.md").read_text()
+    commands = [line for block in re.findall(r"```bash\n(.*?)```", page, flags=re.S) for line in block.splitlines()
+                if line.startswith("deflow-pipeline ")]
+    assert len(commands) >= 8
+    for command in commands:
+        result = CliRunner().invoke(main, ["--store", str(tmp_path / "store"), "--data-manifest", str(REPO / "data_manifest.yaml"),
+                                           *shlex.split(command)[1:]])
+        assert result.exit_code == 0, (command, result.output)
+    inline = set(re.findall(r"`deflow-pipeline (\S+)", page))
+    known = {"preprocess", "train", "infer", "eval", "export-osf", "import-checkpoint", "view", "pipeline", "submit"}
+    assert inline <= known, inline - known
+    listed = set(re.findall(r"^\| `([\w.]+)` \|", (REPO / "docs" / "config-reference.md").read_text(), flags=re.M))
+    settings = set(re.findall(r"--set '?([a-z][\w.]*)=", page))
+    assert len(settings) >= 10 and {key.removeprefix("train.") for key in settings} <= listed, settings - listed

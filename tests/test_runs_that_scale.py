@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import subprocess
 from pathlib import Path
 
 import yaml
@@ -152,3 +153,82 @@ def test_a_models_name_that_names_none_lists_them_and_an_empty_split_is_an_error
     manifest.write_text(yaml.safe_dump({"schema_version": 1, "datasets": {"empty": {"kind": "av2-sensor", "root": "data", "splits": ["val"]}}}))
     empty = run("--store", str(tmp_path / "store"), "--data-manifest", str(manifest), "preprocess", "--dataset", "empty", "--split", "val")
     assert empty.exit_code == 2 and "holds no log" in empty.output and "0/0" not in empty.output, empty.output
+
+
+# -- cluster plans that survive a real site (item 6) -------------------------------------------------------------
+
+
+def test_a_training_is_planned_for_a_cluster_before_its_data_is_preprocessed(tmp_path: Path, own_tmpdir: Path) -> None:
+    """`submit train --dry-run` was refused until AV2 train was preprocessed (hours). Now the script is written: the
+    job resolves its artifact when it starts. The 4-GPU DeltaFlow file is the authors' recipe at 4 x 5 windows; the
+    node-local copy is quoted and guarded, srun passes the CPUs on; a real submission still needs the data."""
+    from deflow_pipeline.slurm import SlurmConfig
+
+    base = ["--store", str(tmp_path / "store"), "--data-manifest", str(REPO_MANIFEST)]
+    four = REPO / "pipelines" / "deltaflow-4gpu.yaml"
+    dry = run(*base, "submit", "train", "--config", str(four), "--dry-run")
+    assert dry.exit_code == 0 and "its id is known once its inputs are made" in dry.output, dry.output
+    script = Path(dry.output.split("script: ")[1].split()[0]).read_text()
+    assert "#SBATCH --gpus-per-node=4" in script and "#SBATCH --ntasks-per-node=4" in script
+    assert "srun --wait=120 --cpus-per-task=8 " in script and '--stage-data "$TMPDIR"' in script
+    (guard,) = [line for line in script.splitlines() if line.startswith(": ")]
+    unset = subprocess.run(["env", "-u", "TMPDIR", "bash", "-c", f"set -u; {guard}; echo reached"], capture_output=True, text=True)
+    assert unset.returncode != 0 and "TMPDIR: is not set on this node" in unset.stderr and "reached" not in unset.stdout
+    assert subprocess.run(["bash", "-c", f"set -u; TMPDIR=/tmp; {guard}"]).returncode == 0
+    assert not (tmp_path / "store").exists()
+    real = run(*base, "submit", "train", "--config", str(four))
+    assert real.exit_code == 2 and "does not exist: run `deflow-pipeline preprocess --dataset av2 --split train` first" in real.output
+    # the recipe is deltaflow.yaml's but for the windows per GPU: the same 20 a step, the same clip on the mean loss
+    ours, theirs = TrainConfig.load(four), TrainConfig.load(REPO / "pipelines" / "deltaflow.yaml")
+    differing = {key for key in ours.identity().keys() | theirs.identity().keys() if ours.identity().get(key) != theirs.identity().get(key)}
+    assert differing == {"batch_size_per_device", "grad_clip_norm", "grad_clip_sum_norm"}, differing
+    assert ours.clip_norm_of_mean == theirs.clip_norm_of_mean == 2.5 and ours.effective_batch_size == 20
+    assert ours.accumulation_for(SlurmConfig.from_file(four).ranks()) == 1
+
+
+def test_slurm_defaults_come_under_each_stages_own_section(tmp_path: Path) -> None:
+    from deflow_pipeline.slurm import STAGE_RESOURCES, SlurmConfig
+
+    slurm = SlurmConfig.build({"defaults": {"partition": "gpu", "account": "lab", "setup": ["module load cuda"]},
+                               "train": {"setup": ["echo train"], "time": "01:00:00"}, "eval": {"partition": "cpu"}}, "test")
+    assert slurm.train.partition == "gpu" and slurm.train.account == "lab" and slurm.train.setup == ["module load cuda", "echo train"]
+    assert slurm.eval.partition == "cpu" and slurm.eval.account == "lab" and slurm.preprocess.setup == ["module load cuda"]
+    assert slurm.preprocess.shards == STAGE_RESOURCES["preprocess"]["shards"] and slurm.train.gpus_per_node == 1  # built-ins kept
+    assert SlurmConfig.build({}, "test").preprocess.partition is None
+    try:
+        SlurmConfig.build({"stage_data_to": '/scratch/"x"'}, "test")
+    except ConfigError as error:
+        assert "stage_data_to" in str(error)
+    else:
+        raise AssertionError("a quote in stage_data_to was taken")
+
+
+def test_staging_refuses_a_node_disk_without_room_before_copying(pairs: tuple[Workspace, Path], tmp_path: Path, monkeypatch) -> None:
+    import shutil
+
+    from deflow_pipeline.errors import PipelineError
+    from deflow_pipeline.store import stage_artifact
+
+    _, artifact = pairs
+    real = shutil.disk_usage
+    monkeypatch.setattr(shutil, "disk_usage", lambda path: real(path)._replace(free=1 << 20))
+    try:
+        stage_artifact(artifact, tmp_path / "node")
+    except PipelineError as error:
+        assert "GiB free" in str(error) and str(artifact) in str(error)
+    else:
+        raise AssertionError("staged onto a disk without room")
+    assert not list((tmp_path / "node").rglob("*.h5"))
+    monkeypatch.setattr(shutil, "disk_usage", real)
+    assert (stage_artifact(artifact, tmp_path / "node") / "manifest.json").is_file()
+
+
+def test_make_passes_dry_run_and_sweeps_to_either_backend_and_says_a_stopped_training_resumes(tmp_path: Path) -> None:
+    for backend in ("local", "slurm"):
+        shown = subprocess.run(["make", "-n", "train", f"BACKEND={backend}", "DRY_RUN=1", "SET=learning_rate=1e-4,2e-4"],
+                               capture_output=True, text=True, cwd=REPO)
+        assert "--set learning_rate=1e-4,2e-4 --dry-run" in shown.stdout, shown.stdout
+    piped = subprocess.run(["make", "-n", "pipeline", "SET=train.epochs=3"], capture_output=True, text=True, cwd=REPO)
+    assert "pipeline --config pipelines/demo.yaml --jobs 1 --set train.epochs=3" in piped.stdout
+    stopped = subprocess.run(["make", "-o", ".venv/.installed", "train", "CLI=sh -c 'exit 75' sh"], capture_output=True, text=True, cwd=REPO)
+    assert stopped.returncode != 0 and "stopped with a checkpoint saved (exit 75); run the same make command again" in stopped.stdout

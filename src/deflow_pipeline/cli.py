@@ -22,7 +22,7 @@ import yaml
 from deflow_pipeline import __version__
 from deflow_pipeline.config import expand_sweep, merge_settings, nearest_key
 from deflow_pipeline.datasets import Shard
-from deflow_pipeline.errors import ConfigError, InputError, PipelineError
+from deflow_pipeline.errors import ConfigError, InputError, NotMadeYet, PipelineError
 from deflow_pipeline.kernel import EXIT_INTERRUPTED, RunOptions, describe, run_stage
 from deflow_pipeline.progress import DEFAULT_INTERVAL_S, progress_mode
 from deflow_pipeline.settings.training import Subset
@@ -126,9 +126,13 @@ def _run_one(name: str, workspace: Workspace, config_path: Path | None, override
     config = config_type.load(config_path, overrides, settings) if resumed is None else _resumed_config(resumed, overrides, settings, workspace)
     preflight(name, config)  # a setting whose package is not installed fails here, before anything is written
     if dry_run:
-        spec = artifact_spec(name, config, workspace)
-        click.echo(yaml.safe_dump({config_type.section or name: config.to_dict()}, sort_keys=True).rstrip())
-        click.echo(f"# {name} artifact {spec.artifact_id}: {workspace.store.root / spec.stage / spec.artifact_id}"
+        shown = yaml.safe_dump({config_type.section or name: config.to_dict()}, sort_keys=True).rstrip()
+        try:
+            spec = artifact_spec(name, config, workspace)
+        except NotMadeYet as missing:  # the config is what a user checks before the hours of preprocessing
+            click.echo(f"{shown}\n# {name} artifact: its id is known once its inputs are made ({missing}); dry run, nothing done")
+            return False
+        click.echo(f"{shown}\n# {name} artifact {spec.artifact_id}: {workspace.store.root / spec.stage / spec.artifact_id}"
                    f" ({'exists' if workspace.store.manifest(spec.stage, spec.artifact_id) else 'not made yet'}); dry run, nothing done")
         return False
     from deflow_pipeline.devices import process_rank  # imports torch: only for the commands that run a stage

@@ -18,6 +18,11 @@ class ConfigError(PipelineError):
     """A config file, a data manifest or a command-line option is invalid."""
 
 
+class NotMadeYet(ConfigError):
+    """An input a config names is an artifact not made yet (a split not preprocessed): a dry run can still show the
+    config, and a chain makes it first."""
+
+
 class InputError(PipelineError):
     """An input file or folder (``path``) is missing, unreadable or does not hold what it should (``problem``, a sentence
     fragment: "missing", "has NaN coordinates")."""

@@ -27,7 +27,7 @@ from pydantic import ValidationError
 from deflow_pipeline.config import format_validation_error
 from deflow_pipeline.contracts.checkpoint_header import UP_LIDAR_IN_EGO_M, read_checkpoint_header
 from deflow_pipeline.contracts.mask_archive import check_mask_file
-from deflow_pipeline.errors import ConfigError, InputError, PipelineError
+from deflow_pipeline.errors import ConfigError, InputError, NotMadeYet, PipelineError
 from deflow_pipeline.model.config import DeltaFlowConfig, ModelConfig, parse_model_config
 from deflow_pipeline.settings.training import Subset
 from deflow_pipeline.specs import (
@@ -68,7 +68,7 @@ def find_preprocessed(dataset_name: str, split: str, workspace: Workspace) -> In
     path = workspace.store.root / "preprocess" / spec.artifact_id
     command = f"deflow-pipeline preprocess --dataset {dataset_name} --split {split}"
     if not (path / "manifest.json").is_file():
-        raise ConfigError(f"{path}: the preprocess artifact of {dataset_name}/{split} does not exist: run `{command}` first")
+        raise NotMadeYet(f"{path}: the preprocess artifact of {dataset_name}/{split} does not exist: run `{command}` first")
     return checked_input(path, workspace, command)
 
 
@@ -248,7 +248,8 @@ def resolve_eval(config: EvalConfig, workspace: Workspace) -> Request:
     if len(problems) == 1:
         raise problems[0]
     if problems:
-        raise ConfigError(f"eval: {len(problems)} problems:\n  " + "\n  ".join(str(problem) for problem in problems))
+        kind = NotMadeYet if all(isinstance(problem, NotMadeYet) for problem in problems) else ConfigError
+        raise kind(f"eval: {len(problems)} problems:\n  " + "\n  ".join(str(problem) for problem in problems))
     assert data is not None
     predictions = tuple(resolve_infer(evaluated_infer_config(data.id, reference, config), workspace, data, predictor)
                         for reference, predictor in zip(config.all_runs, predictors))

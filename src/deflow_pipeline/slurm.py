@@ -10,6 +10,7 @@ partition's, a partition that exists, an effective batch the ranks divide.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import re
 import shlex
@@ -25,11 +26,11 @@ from pathlib import Path
 from typing import Any
 
 import yaml
-from pydantic import Field
+from pydantic import Field, field_validator, model_validator
 
 from deflow_pipeline.config import StageConfig, StrictModel, content_hash, read_yaml_mapping
 from deflow_pipeline.datasets import Shard
-from deflow_pipeline.errors import ConfigError, PipelineError
+from deflow_pipeline.errors import ConfigError, NotMadeYet, PipelineError
 from deflow_pipeline.kernel import Stage, Target, open_target
 from deflow_pipeline.pipeline import pipeline_steps
 from deflow_pipeline.stages import get_stage, preflight
@@ -54,6 +55,8 @@ class JobResources(StrictModel):
     shards: int = Field(1, ge=1, description="array tasks over the logs (preprocess, infer, eval)")
     array_parallelism: int | None = Field(None, ge=1, description="at most this many array tasks at once (%N)")
     extra_sbatch: list[str] = Field(default_factory=list, description="more sbatch options, e.g. --constraint=a100")
+    setup: list[str] = Field(default_factory=list, description="shell lines run first in these jobs, after slurm.setup "
+                                                               "(e.g. module load cuda); slurm.defaults' come before a stage's own")
 
     def sbatch_lines(self, finalizer: bool = False) -> list[str]:
         options: dict[str, str | int | None] = {"partition": self.partition, "account": self.account, "qos": self.qos,
@@ -70,6 +73,14 @@ class JobResources(StrictModel):
         return self.sbatch_lines() + ([f"#SBATCH --gpus-per-node={self.gpus_per_node}"] if self.gpus_per_node else [])
 
 
+#: What each stage's jobs ask for when the pipeline file does not say (slurm.defaults, then slurm.<stage>, come above).
+STAGE_RESOURCES: dict[str, dict[str, Any]] = {
+    "synth": {"shards": 4, "cpus_per_task": 4, "mem": "8G"}, "preprocess": {"shards": 16, "cpus_per_task": 4, "mem": "8G"},
+    "pseudolabel": {"shards": 16, "cpus_per_task": 2, "mem": "8G"}, "infer": {"shards": 8, "cpus_per_task": 4, "mem": "16G"},
+    "eval": {"shards": 8, "cpus_per_task": 4, "mem": "16G"}, "train": {"gpus_per_node": 1, "cpus_per_task": 8, "mem": "32G"},
+}
+
+
 class SlurmConfig(StageConfig):
     """The ``slurm`` section of a pipeline file: resources per stage and how jobs start. Not part of any id."""
 
@@ -79,12 +90,36 @@ class SlurmConfig(StageConfig):
     python: str | None = Field(None, description="the interpreter jobs run; default: the one submitting")
     stage_data_to: str | None = Field(None, description="train: copy the data to this node-local folder, e.g. $TMPDIR")
     signal_seconds: int = Field(300, ge=10, description="train: USR1 this long before the time limit (save, requeue)")
-    synth: JobResources = Field(default_factory=lambda: JobResources(shards=4, cpus_per_task=4, mem="8G"))
-    preprocess: JobResources = Field(default_factory=lambda: JobResources(shards=16, cpus_per_task=4, mem="8G"))
-    pseudolabel: JobResources = Field(default_factory=lambda: JobResources(shards=16, cpus_per_task=2, mem="8G"))
-    infer: JobResources = Field(default_factory=lambda: JobResources(shards=8, cpus_per_task=4, mem="16G"))
-    eval: JobResources = Field(default_factory=lambda: JobResources(shards=8, cpus_per_task=4, mem="16G"))
-    train: JobResources = Field(default_factory=lambda: JobResources(gpus_per_node=1, cpus_per_task=8, mem="32G"))
+    defaults: JobResources = Field(default_factory=JobResources, description="what every stage's jobs ask for unless its own "
+                                   "section says otherwise (partition, account, qos, setup lines): above the built-in defaults below")
+    synth: JobResources = Field(default_factory=lambda: JobResources(**STAGE_RESOURCES["synth"]))
+    preprocess: JobResources = Field(default_factory=lambda: JobResources(**STAGE_RESOURCES["preprocess"]))
+    pseudolabel: JobResources = Field(default_factory=lambda: JobResources(**STAGE_RESOURCES["pseudolabel"]))
+    infer: JobResources = Field(default_factory=lambda: JobResources(**STAGE_RESOURCES["infer"]))
+    eval: JobResources = Field(default_factory=lambda: JobResources(**STAGE_RESOURCES["eval"]))
+    train: JobResources = Field(default_factory=lambda: JobResources(**STAGE_RESOURCES["train"]))
+
+    @model_validator(mode="before")
+    @classmethod
+    def _defaults_under_stages(cls, values: Any) -> Any:
+        """Each stage's resources: the built-in ones, then ``defaults``, then its own section (its setup lines after
+        the defaults')."""
+        defaults = values.get("defaults") if isinstance(values, dict) else None
+        if not isinstance(defaults, dict) or not defaults:
+            return values
+        merged = dict(values)
+        for stage, built_in in STAGE_RESOURCES.items():
+            own = values.get(stage) or {}
+            if isinstance(own, dict):
+                merged[stage] = {**built_in, **defaults, **own, "setup": [*defaults.get("setup", []), *own.get("setup", [])]}
+        return merged
+
+    @field_validator("stage_data_to")
+    @classmethod
+    def _one_shell_word(cls, value: str | None) -> str | None:
+        if value is not None and any(char in value for char in '"`\\'):
+            raise ValueError('is put in double quotes in the job script: no ", ` or \\ in it')
+        return value
 
     @classmethod
     def from_file(cls, path: Path) -> SlurmConfig:
@@ -164,10 +199,12 @@ class Submission:
     scripts: list[Path] = field(default_factory=list)
     dry_run: bool = False
     distributed: bool = False  # one job whose tasks are the ranks (train), not an array over shards
+    deferred: bool = False  # submitted before its inputs exist: the jobs resolve the artifact when they start
 
     def describe(self) -> str:
         verb = "would submit" if self.dry_run else "submitted"
-        lines = [f"{self.stage} artifact {self.artifact_path.name}: {self.artifact_path}"]
+        lines = [f"{self.stage} artifact {self.artifact_path.name}: {self.artifact_path}" if not self.deferred else
+                 f"{self.stage} artifact: its id is known once its inputs are made (its jobs resolve it when they start)"]
         if self.distributed:
             lines.append(f"  {verb} the {self.stage} job {self.job_ids.get(self.stage, '')}".rstrip() if self.scripts
                          else "  trained already: nothing submitted")
@@ -197,7 +234,13 @@ def submit(
     preflight(stage_name, config)  # the node would fail after queueing: fail here, before anything is written
     check_submission(stage_name, config, slurm)
     stage = get_stage(stage_name)
-    request = stage.resolve(config, workspace)
+    try:
+        request = stage.resolve(config, workspace)
+    except NotMadeYet:
+        if not dry_run:  # nothing would make them: a chain does (submit pipeline)
+            raise
+        scripts = Path(tempfile.mkdtemp(prefix=f"deflow-{stage.name}-dry-run-"))
+        return submit_deferred(stage_name, config, slurm, workspace, scripts, device, dry_run, after)
     target = stage.open(request, workspace) if dry_run else open_target(stage, config, workspace, request)
     artifact = target.artifact
     fresh = dry_run and not any(artifact.path.iterdir())
@@ -249,9 +292,11 @@ def submit_deferred(
     # run's predictions): the config's hash keeps their scripts and config files apart.
     stamp = f"{stamp}-{name[-8:]}"
     if stage.distributed:
-        return _distributed_jobs(stage, config, slurm, workspace, device, dry_run, after, folder, stamp, folder, name)
-    shards = getattr(slurm, stage.name).shards
-    return _array_jobs(stage, config, slurm, workspace, dry_run, after, folder, stamp, folder, name, shards, list(range(shards)))
+        submission = _distributed_jobs(stage, config, slurm, workspace, device, dry_run, after, folder, stamp, folder, name)
+    else:
+        shards = getattr(slurm, stage.name).shards
+        submission = _array_jobs(stage, config, slurm, workspace, dry_run, after, folder, stamp, folder, name, shards, list(range(shards)))
+    return dataclasses.replace(submission, deferred=True)
 
 
 def _array_jobs(
@@ -265,7 +310,8 @@ def _array_jobs(
     command = _command(slurm, workspace, stage.name, stage.command_arguments(config, config_file.resolve())
                        + (["--jobs", '"${SLURM_CPUS_PER_TASK:-1}"'] if stage.parallel else []))
     values = {"stage": stage.name, "shards": str(shards), "job_name": f"deflow-{stage.name}-{name[-8:]}",
-              "log_dir": str((folder / "logs").resolve()), "setup": "\n".join(slurm.setup), "workdir": shlex.quote(str(Path.cwd())),
+              "log_dir": str((folder / "logs").resolve()), "setup": "\n".join([*slurm.setup, *resources_.setup]),
+              "workdir": shlex.quote(str(Path.cwd())),
               "command": command}
     scripts, job_ids = [], {}
     dependency = _dependency(after)
@@ -296,8 +342,11 @@ def _distributed_jobs(
     config_file = folder / f"{stamp}-{stage.name}-config.yaml"
     atomic_write_text(config_file, yaml.safe_dump({config.section: config.to_dict()}, sort_keys=True))
     arguments = [*stage.command_arguments(config, config_file.resolve()), "--device", device]
-    if slurm.stage_data_to:
-        arguments += ["--stage-data", slurm.stage_data_to]  # expanded by the job's shell, on the node
+    setup = [*slurm.setup, *job.setup]
+    if slurm.stage_data_to:  # expanded by the job's shell, on the node: quoted, and a variable it names must be set there
+        arguments += ["--stage-data", f'"{slurm.stage_data_to}"']
+        setup += [f': "${{{name}:?is not set on this node, and slurm.stage_data_to names it}}"'
+                  for name in re.findall(r"\$\{?(\w+)", slurm.stage_data_to)]
     options = job.sbatch_lines() + [f"#SBATCH --nodes={job.nodes}", f"#SBATCH --ntasks-per-node={tasks}"]
     if job.gpus_per_node:
         options.append(f"#SBATCH --gpus-per-node={job.gpus_per_node}")
@@ -305,7 +354,9 @@ def _distributed_jobs(
     _write_script(script, "train.sbatch", {
         "job_name": f"deflow-{stage.name}-{name[-8:]}", "log_dir": str((folder / "logs").resolve()),
         "nodes": str(job.nodes), "tasks_per_node": str(tasks), "signal_seconds": str(slurm.signal_seconds),
-        "sbatch_options": "\n".join(options), "setup": "\n".join(slurm.setup), "workdir": shlex.quote(str(Path.cwd())),
+        "sbatch_options": "\n".join(options), "setup": "\n".join(setup), "workdir": shlex.quote(str(Path.cwd())),
+        # srun's tasks get the job's CPUs per task (Slurm 22.05+ no longer passes --cpus-per-task on to srun)
+        "srun_options": f" --cpus-per-task={job.cpus_per_task}" if job.cpus_per_task else "",
         "command": _command(slurm, workspace, stage.name, arguments)})
     job_ids = {} if dry_run else {stage.name: _sbatch(script, _dependency(after))}
     return Submission(stage.name, where, 1, [], job_ids, [script], dry_run, distributed=True)

@@ -280,9 +280,11 @@ class TrainRunConfig:
 
 
 class InferConfig(StageConfig):
-    """What is predicted, from what. Every key is part of the artifact id (the references by what they resolve to)."""
+    """What is predicted, from what. Every key but own_masks is part of the artifact id (the references by what they
+    resolve to)."""
 
     section = "infer"
+    not_in_identity = ("own_masks",)  # it permits packing against our masks; the masks used are mask_file's
 
     data: str = Field(description="a preprocess artifact id, or DATASET/SPLIT (default preprocess settings)")
     checkpoint: str = Field(description="ego-motion, a train artifact id (ID, ID:best, ID:last) or a checkpoint file")
@@ -297,9 +299,9 @@ class InferConfig(StageConfig):
 
 def infer_spec(config: InferConfig, data: InputArtifact, predictor_identity: dict[str, Any], mask_sha256: str | None) -> ArtifactSpec:
     """The identity of the predictions of one predictor (by what it is, not how it was named) on one artifact."""
-    # The references by what they resolve to; own_masks permits, it changes no file (the masks used are mask_file's).
-    # Every pair (the default) is what every infer artifact held before the subset existed: its id stays.
-    settings = {key: value for key, value in config.to_dict().items() if key not in ("data", "checkpoint", "mask_file", "own_masks")
+    # The references by what they resolve to. Every pair (the default) is what every infer artifact held before the
+    # subset existed: its id stays.
+    settings = {key: value for key, value in config.identity().items() if key not in ("data", "checkpoint", "mask_file")
                 and not (key == "subset" and value == Subset.ALL)}
     return ArtifactSpec(
         stage="infer",

@@ -12,7 +12,6 @@ from deflow_pipeline.contracts.checkpoint_header import read_checkpoint_header
 from deflow_pipeline.contracts.metrics_log import read_metrics
 from deflow_pipeline.datasets import Shard
 from deflow_pipeline.errors import InputError
-from deflow_pipeline.evaluation.summary import METRICS_FILE, EvalSummary
 from deflow_pipeline.metrics.selection import best_validation
 from deflow_pipeline.slurm import queue_states, read_submissions
 from deflow_pipeline.store import ArtifactStatus, ItemStatus, read_manifest_file, readable_name
@@ -68,12 +67,12 @@ def training_progress(artifact_path: Path) -> TrainingProgress | None:
 def evaluation_details(artifact_path: Path) -> str:
     """An evaluation's runs, from its metrics.json, first said INCOMPLETE when it read inputs that were not
     (``--allow-incomplete``); "-" before it has metrics."""
-    try:
-        summary = EvalSummary.read(artifact_path / METRICS_FILE)
-    except InputError:
+    try:  # its JSON, not EvalSummary: a listing starts without pandas
+        value = json.loads((artifact_path / "metrics.json").read_text())
+        runs, incomplete = [str(run["name"]) for run in value["runs"]], [str(entry) for entry in value.get("incomplete_inputs") or ()]
+    except (OSError, ValueError, KeyError, TypeError):
         return "-"
-    incomplete = f"INCOMPLETE inputs ({'; '.join(summary.incomplete_inputs)}): " if summary.incomplete_inputs else ""
-    return incomplete + "runs " + ", ".join(run.name for run in summary.runs)
+    return (f"INCOMPLETE inputs ({'; '.join(incomplete)}): " if incomplete else "") + "runs " + ", ".join(runs)
 
 
 def status_report(artifact_path: Path, query_slurm: bool = True) -> str:

@@ -18,7 +18,7 @@ export MASTER_ADDR=$(scontrol show hostnames "$SLURM_JOB_NODELIST" | head -n 1)
 export MASTER_PORT=$(( 29500 + SLURM_JOB_ID % 1000 ))
 # --wait: every rank stops at the same step (the stop flag is all-reduced) and exits 75 within seconds; a
 # rank that crashed takes the others down after 120 s. srun then exits with the highest task exit code.
-srun --wait=120 {{command}}
+srun --wait=120{{srun_options}} {{command}}
 code=$?
 if [ "$code" -eq 75 ]; then
   echo "train: stopped by a signal with a checkpoint saved; requeueing job $SLURM_JOB_ID to resume"

@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from deflow_pipeline.errors import PipelineError
-from deflow_pipeline.store.files import atomic_dir, utc_now, write_json
+from deflow_pipeline.store.files import FREE_SPACE_MARGIN_BYTES, atomic_dir, utc_now, write_json
 from deflow_pipeline.store.records import (
     ArtifactSpec,
     ArtifactStatus,
@@ -301,6 +301,11 @@ def stage_artifact(source: Path, staging_root: Path) -> Path:
     with open(destination.parent / f".{source.name}.lock", "w") as handle:
         fcntl.flock(handle, fcntl.LOCK_EX)
         if not matches():
+            # a node's local disk is often small: say so before copying, not with a half copy hours into the job
+            needed = sum(entry.size_bytes for entry in manifest.files) + FREE_SPACE_MARGIN_BYTES
+            if (free := shutil.disk_usage(destination.parent).free) < needed:
+                raise PipelineError(f"--stage-data {staging_root}: {free / 2**30:.1f} GiB free, and {source} needs "
+                                    f"{needed / 2**30:.1f} GiB: stage to a larger node-local folder, or train without --stage-data")
             with atomic_dir(destination) as tmp:
                 for entry in manifest.files:
                     (tmp / entry.path).parent.mkdir(parents=True, exist_ok=True)
