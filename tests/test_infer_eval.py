@@ -332,7 +332,8 @@ def test_view_writes_one_pairs_recording_with_every_runs_flow_and_says_how_to_op
     assert f"open it with: rerun {path}" in shown.output and "1 pair(s)" in shown.output
     content = path.read_bytes()
     assert content[:4] == b"RRF2"  # rerun's file magic
-    for entity in (b"pc0", b"pc1", b"flow/labels", b"flow/ego-motion", f"flow/{rerun_entity(result.details['runs'][1].name)}".encode()):
+    trained = rerun_entity(result.details["runs"][1].name)
+    for entity in (b"pc0", b"pc1", b"flow/labels", b"flow/ego-motion", f"flow/{trained}".encode(), b"error/ego-motion", f"error/{trained}".encode()):
         assert entity in content, entity
     spread = CliRunner().invoke(main, [*base, "--max-pairs", "3"])
     assert spread.exit_code == 0 and "3 pair(s)" in spread.output

@@ -55,7 +55,8 @@ def run_curves(train_ids: list[str], store: Store) -> list[RunCurve]:
         names = [run.curve.name for run in runs]
         if name in names:  # two runs of one name: told apart by their ids
             name = f"{name} ({path.name[:8]})"
-        runs.append(RunCurve(path.name, TrainingCurve(name, entries, str(config.get("best_metric", MetricName.EPE_3WAY)))))
+        runs.append(RunCurve(path.name, TrainingCurve(name, entries, str(config.get("best_metric", MetricName.EPE_3WAY)),
+                                                      str(config.get("loss", "deflow")))))
     return runs
 
 

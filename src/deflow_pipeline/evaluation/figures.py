@@ -32,6 +32,7 @@ BACKGROUND = "#1b1b1b"
 #: End-point error on that background: grey at zero (static structure stays visible, not viridis' dark purple on
 #: dark grey), through amber, to red at the scale's top.
 ERROR_COLOURS = matplotlib.colors.LinearSegmentedColormap.from_list("error", ["#8c8c8c", "#ffd54f", "#ff7043", "#d50000"])
+MAX_ERROR_M = 0.5  # the error scale's top: red from there on
 MIN_FULL_COLOUR_SPEED_M = 0.1  # metres per pair (1 m/s): the colour scale never goes below it
 MAX_FULL_COLOUR_SPEED_M = 2.0  # (20 m/s) nor above it
 SCALE_PERCENTILE = 90  # of the moving points' speeds: full colour from there on
@@ -106,12 +107,41 @@ def _save(fig: Any, path: Path) -> Path:
 
 @dataclass(frozen=True)
 class BevPanel:
-    """One bird's-eye-view panel: residual flows (N, 3) coloured by the wheel, or errors (N,) in metres."""
+    """One bird's-eye-view panel: residual flows (N, 3) coloured by the wheel, errors (N,) in metres, or the
+    difference (N,) of two runs' errors in metres."""
 
     title: str
     values: NDArray[np.floating]
-    kind: str  # "flow" or "error"
+    kind: str  # "flow", "error" or "difference"
     grid_xy_m: tuple[float, float, float, float] | None = None  # the model's grid, drawn when given
+
+
+#: A run-minus-run difference: blue where the first run's error is smaller, red where it is larger.
+DIFFERENCE_COLOURS = plt.get_cmap("coolwarm")
+
+
+def bev_comparison_rows(labels_m: NDArray[np.floating], baseline: str, runs: Sequence[tuple[str, NDArray[np.floating],
+                        tuple[float, float, float, float] | None]]) -> list[list[BevPanel]]:
+    """The panels of one pair: the labels once, then each run's prediction (first row); the baseline's error (it
+    predicts no residual motion: its error is the labels' length), then each run's error (second row); with two runs
+    or more, the first two runs' error difference (third row). ``runs``: name, predicted residual flow (N, 3), grid.
+    Every title carries the pair's mean end-point error over the scored points drawn."""
+    labels = np.asarray(labels_m, dtype=np.float64)
+    errors = [np.linalg.norm(np.asarray(predicted, dtype=np.float64) - labels, axis=1) for _, predicted, _ in runs]
+    baseline_error = np.linalg.norm(labels, axis=1)
+    rows = [[BevPanel("labels (residual flow)", labels, "flow"),
+             *(BevPanel(f"{name}: prediction", predicted, "flow", grid) for name, predicted, grid in runs)],
+            [BevPanel(f"{baseline}: error, EPE {_mean(baseline_error):.3f} m", baseline_error, "error"),
+             *(BevPanel(f"{name}: error, EPE {_mean(error):.3f} m", error, "error", grid) for (name, _, grid), error in zip(runs, errors))]]
+    if len(runs) >= 2:
+        (first, _, grid), (second, _, _) = runs[0], runs[1]
+        rows.append([BevPanel(f"{first} − {second}: error, {_mean(errors[0] - errors[1]):+.3f} m", errors[0] - errors[1],
+                              "difference", grid)])
+    return rows
+
+
+def _mean(values: NDArray[np.float64]) -> float:
+    return float(values.mean()) if len(values) else float("nan")
 
 
 ZOOM_HALF_SIDE_M = 6.0  # the zoomed inset: a 12 m square, about a car and what is around it
@@ -133,13 +163,15 @@ def moving_focus(points_ego0_m: NDArray[np.floating], label_flow_m: NDArray[np.f
 
 
 def bev_flow_figure(path: Path, points_ego0_m: NDArray[np.floating], rows: Sequence[Sequence[BevPanel]], title: str,
-                    full_speed_m: float, extent_m: float = 50.0, max_error_m: float = 0.5,
-                    focus_xy_m: tuple[float, float] | None = None) -> Path:
-    """Bird's-eye views of the same points (ego frame t0, x forward, y left, metres): a row per run (its
-    labels, prediction and error), every panel the same size (colour bars inside, not beside, a panel); with
-    ``focus_xy_m``, each panel's zoom on that point (:func:`moving_focus`) is a panel of its own in the row below
+                    full_speed_m: float, extent_m: float = 50.0, max_error_m: float = MAX_ERROR_M,
+                    focus_xy_m: tuple[float, float] | None = None, unscored_ego0_m: NDArray[np.floating] | None = None) -> Path:
+    """Bird's-eye views of the same points (ego frame t0, x forward, y left, metres) in rows of panels
+    (:func:`bev_comparison_rows`), every panel the same size (colour bars inside, not beside, a panel); ``unscored_ego0_m``:
+    the pair's points the metrics leave out (ground, out of range, no valid label), drawn dim beneath in every panel;
+    with ``focus_xy_m``, each panel's zoom on that point (:func:`moving_focus`) is a panel of its own in the row below
     (an inset hid a quarter of the view), its square marked above."""
     points = np.asarray(points_ego0_m)
+    unscored = np.asarray(unscored_ego0_m)[:, :2] if unscored_ego0_m is not None and len(unscored_ego0_m) else None
     columns = max(len(row) for row in rows)
     per_run = 2 if focus_xy_m is not None else 1
     fig, axes = plt.subplots(per_run * len(rows), columns, figsize=(4.4 * columns, 4.6 * per_run * len(rows)), squeeze=False,
@@ -152,25 +184,34 @@ def bev_flow_figure(path: Path, points_ego0_m: NDArray[np.floating], rows: Seque
                 if focus_xy_m is not None:
                     axes[per_run * r + 1][c].set_visible(False)
                 continue
-            _bev_panel(fig, ax, points, row[c], full_speed_m, extent_m, max_error_m)
+            _bev_panel(fig, ax, points, row[c], full_speed_m, extent_m, max_error_m, unscored)
             if focus_xy_m is not None:
-                _zoom_panel(ax, axes[per_run * r + 1][c], points, row[c], full_speed_m, max_error_m, focus_xy_m)
+                _zoom_panel(ax, axes[per_run * r + 1][c], points, row[c], full_speed_m, max_error_m, focus_xy_m, unscored)
     fig.suptitle(title, color="white", fontsize=10)
     fig.tight_layout()
     return _save(fig, path)
 
 
+#: Points the metrics leave out, beneath the scored ones: visible, and never mistaken for a colour of the scale.
+UNSCORED_COLOUR = "#4a4a4a"
+
+
 def _bev_panel(fig: Any, ax: Any, points: NDArray[np.floating], panel: BevPanel, full_speed_m: float, extent_m: float,
-               max_error_m: float) -> None:
+               max_error_m: float, unscored: NDArray[np.floating] | None) -> None:
     ax.set_facecolor(BACKGROUND)
+    if unscored is not None:
+        ax.scatter(unscored[:, 0], unscored[:, 1], c=UNSCORED_COLOUR, s=0.2, linewidths=0, rasterized=True)
+        ax.text(0.02, 0.98, "grey: not scored", transform=ax.transAxes, color="#9a9a9a", fontsize=6, va="top")
     if panel.kind == "flow":
         ax.scatter(points[:, 0], points[:, 1], c=flow_colours(panel.values, full_speed_m), s=0.4, linewidths=0, rasterized=True)
         _colour_wheel_inset(ax.inset_axes((0.77, 0.02, 0.21, 0.21)), full_speed_m)
     else:
-        shown = ax.scatter(points[:, 0], points[:, 1], c=np.clip(panel.values, 0, max_error_m), cmap=ERROR_COLOURS, vmin=0,
-                           vmax=max_error_m, s=0.4, linewidths=0, rasterized=True)
+        error = panel.kind == "error"
+        limits = (0, max_error_m) if error else (-max_error_m / 2, max_error_m / 2)
+        shown = ax.scatter(points[:, 0], points[:, 1], c=np.clip(panel.values, *limits), cmap=ERROR_COLOURS if error else DIFFERENCE_COLOURS,
+                           vmin=limits[0], vmax=limits[1], s=0.4, linewidths=0, rasterized=True)
         bar = fig.colorbar(shown, cax=ax.inset_axes((0.03, 0.04, 0.03, 0.35)))  # inside: the panel keeps its width
-        bar.set_label("end-point error (m)", color="white", fontsize=7)
+        bar.set_label("end-point error (m)" if error else "error difference (m)", color="white", fontsize=7)
         bar.ax.tick_params(colors="white", labelsize=6)
     if panel.grid_xy_m is not None:
         x_min, x_max, y_min, y_max = panel.grid_xy_m
@@ -188,15 +229,19 @@ def _bev_panel(fig: Any, ax: Any, points: NDArray[np.floating], panel: BevPanel,
 
 
 def _zoom_panel(ax: Any, inset: Any, points: NDArray[np.floating], panel: BevPanel, full_speed_m: float, max_error_m: float,
-                focus_xy_m: tuple[float, float]) -> None:
+                focus_xy_m: tuple[float, float], unscored: NDArray[np.floating] | None) -> None:
     """The 12 m square around ``focus_xy_m`` of panel ``ax``, drawn in ``inset`` (the panel below it)."""
     x, y = focus_xy_m
     half = ZOOM_HALF_SIDE_M
     ax.add_patch(mpatches.Rectangle((x - half, y - half), 2 * half, 2 * half, fill=False, ec="white", lw=0.7))
     near = np.all(np.abs(points[:, :2] - np.array([x, y])) <= half, axis=1)
-    colours = (flow_colours(panel.values[near], full_speed_m) if panel.kind == "flow"
-               else ERROR_COLOURS(np.clip(np.asarray(panel.values)[near] / max_error_m, 0, 1)))
+    values = np.asarray(panel.values)[near]
+    colours = (flow_colours(values, full_speed_m) if panel.kind == "flow" else ERROR_COLOURS(np.clip(values / max_error_m, 0, 1))
+               if panel.kind == "error" else DIFFERENCE_COLOURS(np.clip(values / max_error_m + 0.5, 0, 1)))
     inset.set_facecolor(BACKGROUND)
+    if unscored is not None:
+        out = np.all(np.abs(unscored - np.array([x, y])) <= half, axis=1)
+        inset.scatter(unscored[out, 0], unscored[out, 1], c=UNSCORED_COLOUR, s=3.0, linewidths=0, rasterized=True)
     inset.set_title(f"{panel.title}: the {2 * half:g} m square at ({x:.0f}, {y:.0f}) m", color="white", fontsize=8)
     inset.scatter(points[near, 0], points[near, 1], c=colours, s=6.0, linewidths=0, rasterized=True)
     inset.set_xlim(x - half, x + half)
@@ -220,7 +265,16 @@ class DistanceCurve:
 
     name: str
     bins: tuple[DistanceBin, ...]
-    grid_half_extent_m: float | None  # the grid's smallest half-side in x-y: beyond, the model may predict 0
+    grid_xy_m: tuple[float, float, float, float] | None  # x_min, x_max, y_min, y_max (metres, ego frame t1)
+
+    @property
+    def grid_edge_m(self) -> tuple[float, float] | None:
+        """The distances (x-y plane) at which the grid's square begins to leave points out, at its nearest side, and
+        leaves every point out, past its farthest corner: between them the model predicts for part of each ring."""
+        if self.grid_xy_m is None:
+            return None
+        x_min, x_max, y_min, y_max = self.grid_xy_m
+        return float(min(-x_min, x_max, -y_min, y_max)), float(np.hypot(max(-x_min, x_max), max(-y_min, y_max)))
 
 
 def rebin(bins: Sequence[DistanceBin], edges_m: Sequence[float] | NDArray[np.float64], dynamic: bool | None) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
@@ -249,20 +303,26 @@ def drawn_errors(bins: Sequence[DistanceBin], edges_m: NDArray[np.float64], dyna
     return epe
 
 
+#: The lines of each run: all its points, its dynamic and its static ones (a run's colour; lighter for the splits).
+DISTANCE_SPLITS: tuple[tuple[bool | None, str, int], ...] = ((None, "-", 0), (True, "--", 1), (False, ":", 1))
+SPLIT_NAMES = {None: "all", True: "dynamic", False: "static"}
+
+
 def error_by_distance_figure(path: Path, curves: Sequence[DistanceCurve], bin_m: float, max_distance_m: float = 50.0) -> Path:
-    """Mean EPE against distance (top, log axis; a run's colour, lighter and dashed for its dynamic points) and points
-    per bin (bottom), to ``max_distance_m``. Bins under :data:`MIN_POINTS_PER_BIN` points, empty or exactly zero, are gaps."""
+    """Mean EPE against distance (top, log axis; a run's colour, lighter dashed for its dynamic points, dotted for its
+    static ones; the model grid's square as the band its sides and corners span) and points per bin (bottom), to
+    ``max_distance_m``. Bins under :data:`MIN_POINTS_PER_BIN` points, empty or exactly zero, are gaps."""
     top = max((row.to_m for curve in curves for row in curve.bins), default=bin_m)
     edges = np.arange(0.0, np.ceil(top / bin_m) * bin_m + bin_m / 2, bin_m)
     centres = (edges[:-1] + edges[1:]) / 2
     fig, (ax, counts_ax) = plt.subplots(2, 1, figsize=(8.5, 5.6), sharex=True, gridspec_kw={"height_ratios": [3, 1.2]})
     palette = plt.get_cmap("tab20")
     for index, curve in enumerate(curves):
-        for dynamic, style, shade in ((None, "-", 0), (True, "--", 1)):
+        for dynamic, style, shade in DISTANCE_SPLITS:
             epe = drawn_errors(curve.bins, edges, dynamic)
             if np.isfinite(epe).any():
                 ax.plot(centres, epe, style, color=palette((2 * index + shade) % 20), marker="o", ms=3,
-                        label=curve.name + (" (dynamic points)" if dynamic else " (all points)"))
+                        label=f"{curve.name} ({SPLIT_NAMES[dynamic]} points)")
     if curves:
         _, everything = rebin(curves[0].bins, edges, None)
         _, dynamic_counts = rebin(curves[0].bins, edges, True)
@@ -270,12 +330,13 @@ def error_by_distance_figure(path: Path, curves: Sequence[DistanceCurve], bin_m:
         counts_ax.bar(centres, np.where(dynamic_counts > 0, dynamic_counts, np.nan), width=bin_m * 0.5, color="C3", label="dynamic")
         counts_ax.axhline(MIN_POINTS_PER_BIN, color="#555555", lw=0.8, ls=":")
         counts_ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
-    for extent in sorted({curve.grid_half_extent_m for curve in curves if curve.grid_half_extent_m is not None}):
-        if extent > max_distance_m:
+    for side, corner in sorted({edge for curve in curves if (edge := curve.grid_edge_m) is not None}):
+        if side > max_distance_m:
             continue
-        for axis in (ax, counts_ax):
-            axis.axvline(extent, color="#555555", ls=":", lw=1)
-        ax.text(extent, 1.0, f" model grid edge ({extent:g} m)", transform=ax.get_xaxis_transform(), fontsize=7, va="top", color="#555555")
+        for axis in (ax, counts_ax):  # a square grid: partly inside from its sides' distance to its corners'
+            axis.axvspan(side, min(corner, max_distance_m), color="#555555", alpha=0.12, lw=0)
+        ax.text(side, 1.0, f" model grid: sides at {side:g} m, corners at {corner:.0f} m", transform=ax.get_xaxis_transform(),
+                fontsize=7, va="top", color="#555555")
     ax.set_xlim(0, max_distance_m)
     ax.set_ylabel("mean end-point error (m)")
     ax.set_yscale("log")
@@ -302,11 +363,12 @@ def smoothed(values: Sequence[float], weight: float = 0.9) -> NDArray[np.float64
 
 @dataclass(frozen=True)
 class TrainingCurve:
-    """One run's metrics.jsonl entries and the metric its best checkpoint was chosen by."""
+    """One run's metrics.jsonl entries, the metric its best checkpoint was chosen by and its loss function."""
 
     name: str
     entries: list[dict[str, Any]]
     best_metric: str  # the name of the metric best.pt was chosen by (metrics.selection.LOWER_IS_BETTER)
+    loss: str = "deflow"  # its loss function: losses of two functions are not one scale
 
     @property
     def start_step(self) -> int:
@@ -332,39 +394,80 @@ def _steps_per_epoch(entries: Sequence[dict[str, Any]]) -> float | None:
     return max(int(e["step"]) for e in rows) / epochs if epochs > 0 else None
 
 
+#: The validation metrics drawn in metres, on one panel; a best.pt chosen by another has a panel of its own.
+METRES_PANEL = (MetricName.EPE_3WAY, MetricName.EPE_FOREGROUND_DYNAMIC)
+
+
+@dataclass(frozen=True)
+class CurveLayout:
+    """The panels of a training-curves figure, in order: one loss panel per loss function (their values are not one
+    scale), the validation metrics in metres, one per other metric a best.pt was chosen by, and the learning rate
+    unless every run had one rate throughout (then the title says it)."""
+
+    losses: tuple[str, ...]
+    selection: tuple[str, ...]
+    rate_panel: bool
+    single_rate: float | None
+
+    @classmethod
+    def of(cls, curves: Sequence[TrainingCurve]) -> CurveLayout:
+        rates = {rate for curve in curves for _, rate in curve.learning_rates()}
+        return cls(tuple(dict.fromkeys(curve.loss for curve in curves)),
+                   tuple(dict.fromkeys(c.best_metric for c in curves if c.best_metric not in METRES_PANEL)),
+                   len(rates) > 1, next(iter(rates)) if len(rates) == 1 else None)
+
+    def titles(self) -> list[str]:
+        losses = [f"Training loss ({loss})" if len(self.losses) > 1 else "Training loss" for loss in self.losses]
+        validation = "Validation (av2 metrics)" + (f"; learning rate {self.single_rate:g} throughout" if self.single_rate else "")
+        return [*losses, validation, *(f"best.pt chosen by {metric}" for metric in self.selection),
+                *(["Learning rate"] if self.rate_panel else [])]
+
+
 def training_curves_figure(path: Path, curves: Sequence[TrainingCurve]) -> Path:
-    """Training loss (smoothed; raw faint), validation metrics (best.pt marked in each run's colour) and, only when
-    it changes, the learning rate, against the optimizer step; a fine-tune from its parent's step on; the epoch on
-    top where every run has the same steps per epoch and starts at 0."""
-    schedule = any(len({rate for _, rate in curve.learning_rates()}) > 1 for curve in curves)
-    fig, axes = plt.subplots(1, 3 if schedule else 2, figsize=(15 if schedule else 10, 4))
-    loss_ax, val_ax = axes[0], axes[1]
+    """Training loss (smoothed; raw faint), validation metrics (best.pt starred in each run's colour, on the panel of
+    the metric it was chosen by) and the learning rate where runs differ in it, against the optimizer step
+    (:class:`CurveLayout`); a fine-tune from its parent's step on; the epoch on top where every run has the same steps
+    per epoch and starts at 0; legends below the panels, off the data."""
+    layout = CurveLayout.of(curves)
+    titles = layout.titles()
+    fig, grid = plt.subplots(1, len(titles), figsize=(5 * len(titles), 4.6), squeeze=False)
+    axes = list(grid[0])
+    loss_axes = dict(zip(layout.losses, axes))
+    val_ax = axes[len(layout.losses)]
+    selection_axes = dict(zip(layout.selection, axes[len(layout.losses) + 1:]))
+    stars = []  # drawn last, above every line: a fine-tune's best beside its parent's
     for index, curve in enumerate(curves):
         colour, offset = f"C{index + 1}", curve.start_step
         train = [e for e in curve.entries if e.get("kind") == "train" and e.get("loss") is not None]
         steps, loss = [offset + e["step"] for e in train], [e["loss"] for e in train]
+        loss_ax = loss_axes[curve.loss]
         loss_ax.plot(steps, loss, color=colour, alpha=0.25, lw=0.8)
         loss_ax.plot(steps, smoothed(loss), color=colour, label=f"{curve.name} (smoothed)" + (f", from step {offset}" if offset else ""))
-        if schedule and (rates := curve.learning_rates()):
-            axes[2].plot([offset + step for step, _ in rates], [rate for _, rate in rates], color=colour, label=curve.name)
-        val = [e for e in curve.entries if e.get("kind") == "val" and e.get(MetricName.EPE_3WAY) is not None]
+        if layout.rate_panel and (rates := curve.learning_rates()):
+            axes[-1].plot([offset + step for step, _ in rates], [rate for _, rate in rates], color=colour, label=curve.name)
+        val = [e for e in curve.entries if e.get("kind") == "val"]
         val_steps = [offset + e["step"] for e in val]
-        val_ax.plot(val_steps, [e[MetricName.EPE_3WAY] for e in val], color=colour, marker="o", ms=3, label=f"{curve.name}: EPE 3-way")
+        val_ax.plot(val_steps, [e.get(MetricName.EPE_3WAY, np.nan) for e in val], color=colour, marker="o", ms=3, label=f"{curve.name}: EPE 3-way")
         val_ax.plot(val_steps, [e.get(MetricName.EPE_FOREGROUND_DYNAMIC, np.nan) for e in val], "--", color=colour,
                     label=f"{curve.name}: EPE FD")
-        best = best_val_entry(curve)
-        if best is not None and curve.best_metric in (MetricName.EPE_3WAY, MetricName.EPE_FOREGROUND_DYNAMIC):
-            val_ax.plot([offset + best["step"]], [best[curve.best_metric]], "*", color=colour, mec="black", ms=13, zorder=5,
-                        label=f"{curve.name}: best.pt (step {offset + best['step']})")
-        elif best is not None:
-            val_ax.axvline(offset + best["step"], color=colour, ls=":", label=f"{curve.name}: best.pt (step {offset + best['step']})")
-    loss_ax.set(xlabel="optimizer step", ylabel="training loss", title="Training loss")
-    loss_ax.set_yscale("log")
-    constant = sorted({rate for curve in curves for _, rate in curve.learning_rates()})
-    val_ax.set(xlabel="optimizer step", ylabel="metres", title="Validation (av2 metrics)"
-               + ("" if schedule or not constant else f"; learning rate {constant[0]:g} throughout"))
-    if schedule:
-        axes[2].set(xlabel="optimizer step", ylabel="learning rate", title="Learning rate")
+        chosen_ax = selection_axes.get(curve.best_metric, val_ax)
+        if chosen_ax is not val_ax:
+            chosen_ax.plot(val_steps, [e.get(curve.best_metric, np.nan) for e in val], color=colour, marker="o", ms=3, label=curve.name)
+        if (best := best_val_entry(curve)) is not None:
+            stars.append((chosen_ax, offset + best["step"], best[curve.best_metric], colour,
+                          f"{curve.name}: best.pt (step {offset + best['step']}, by {curve.best_metric})"))
+    for ax, step, value, colour, label in stars:
+        ax.plot([step], [value], "*", color=colour, mec="black", ms=14, zorder=10, clip_on=False, label=label)
+    for ax, title in zip(axes, titles):
+        ax.set(xlabel="optimizer step", title=title)
+    for ax in loss_axes.values():
+        ax.set(ylabel="training loss")
+        ax.set_yscale("log")
+    val_ax.set(ylabel="metres")
+    for metric, ax in selection_axes.items():
+        ax.set(ylabel=metric)
+    if layout.rate_panel:
+        axes[-1].set(ylabel="learning rate")
     per_epoch = {_steps_per_epoch(curve.entries) for curve in curves}
     if len(per_epoch) == 1 and (spe := per_epoch.pop()) and not any(curve.start_step for curve in curves):
         for ax in axes:
@@ -373,6 +476,13 @@ def training_curves_figure(path: Path, curves: Sequence[TrainingCurve]) -> Path:
     for ax in axes:
         ax.grid(alpha=0.3)
         if ax.get_legend_handles_labels()[0]:
-            ax.legend(fontsize=7)
+            ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.16), frameon=False)
     fig.tight_layout()
     return _save(fig, path)
+
+
+__all__ = [
+    "BACKGROUND", "DISTANCE_SPLITS", "ERROR_COLOURS", "MAX_ERROR_M", "MIN_POINTS_PER_BIN", "BevPanel", "CurveLayout", "DistanceCurve", "TrainingCurve",
+    "best_val_entry", "bev_comparison_rows", "bev_flow_figure", "colour_wheel", "drawn_errors", "error_by_distance_figure", "flow_colours",
+    "moving_focus", "rebin", "scene_speed_scale", "smoothed", "training_curves_figure",
+]

@@ -17,10 +17,10 @@ from deflow_pipeline.contracts.metrics_log import read_metrics
 from deflow_pipeline.contracts.pairs import LABELS_ONLY, pairs_by_log, read_index, read_pair
 from deflow_pipeline.errors import PipelineError
 from deflow_pipeline.evaluation.figures import (
-    BevPanel,
     DistanceCurve,
     TrainingCurve,
     best_val_entry,
+    bev_comparison_rows,
     bev_flow_figure,
     error_by_distance_figure,
     moving_focus,
@@ -106,7 +106,7 @@ def write_report(
     atomic_write_text(written[0], metrics_frame(summary).to_csv(index=False))
 
     figures: list[tuple[str, Path]] = list(_bev_figures(figures_dir, runs, data.path, evaluated, config.bev_pairs))
-    grids = {run.name: _half_extent(run.grid_xy_m) for run in runs}
+    grids = {run.name: run.grid_xy_m for run in runs}
     curves = [DistanceCurve(entry.name, entry.error_by_distance, grids.get(entry.name)) for entry in summary.runs]
     figures.append(("Error against distance", error_by_distance_figure(figures_dir / "error_by_distance.png", curves,
                                                                         config.distance_bin_m,
@@ -126,14 +126,6 @@ def write_report(
     return written
 
 
-def _half_extent(grid_xy_m: tuple[float, float, float, float] | None) -> float | None:
-    """The grid's smallest distance from the ego vehicle to an edge, in x-y (metres)."""
-    if grid_xy_m is None:
-        return None
-    x_min, x_max, y_min, y_max = grid_xy_m
-    return float(min(-x_min, x_max, -y_min, y_max))
-
-
 def _training_curve(run: EvaluatedRun) -> TrainingCurve | None:
     if run.train_artifact is None:
         return None
@@ -141,7 +133,7 @@ def _training_curve(run: EvaluatedRun) -> TrainingCurve | None:
     if not entries:
         return None
     metric = str(_train_manifest_value(run.train_artifact, "config", "best_metric") or MetricName.EPE_3WAY)
-    return TrainingCurve(run.name, entries, metric)
+    return TrainingCurve(run.name, entries, metric, str(_train_manifest_value(run.train_artifact, "config", "loss") or "deflow"))
 
 
 def _train_manifest_value(train_artifact: Path, section: str, key: str) -> Any:
@@ -299,25 +291,25 @@ def _pair_time(data_path: Path, log_id: str, t0: int) -> str:
 def _bev_figures(
     figures_dir: Path, runs: list[EvaluatedRun], data_path: Path, evaluated: dict[str, set[int]], count: int
 ) -> list[tuple[str, Path]]:
-    """Per drawn pair: the labels, then each run's prediction and error (all runs but the baseline)."""
+    """Per drawn pair: the labels and each run's prediction, the baseline's and each run's error, and the first two
+    runs' error difference (:func:`bev_comparison_rows`); the points no metric scores drawn dim beneath."""
     figures = []
-    shown = [run for run in runs if run.reference != EGO_MOTION] or runs[:1]
+    shown = [run for run in runs if run.reference != EGO_MOTION]  # the baseline is the row of errors it heads
     for file, log_id, t0 in _bev_pairs(data_path, evaluated, count):
         pair = read_pair(data_path / file, str(t0), parts=LABELS_ONLY)
         labelled = pair.require_labels()
         points = evaluation_points_of(pair)
         use = points.evaluated & labelled.is_valid
         labels = labelled.flow_residual_m[use]
-        rows = []
-        for run in shown:  # a row per run: the labels, its prediction, its error
+        predictions = []
+        for run in shown:
             with log_predictions(run, log_id) as reader:
-                predicted = reader.read(pair, points).residual_m[use]
-            rows.append([BevPanel("labels (residual flow)", labels, "flow"),
-                         BevPanel(f"{run.name}: prediction", predicted, "flow", run.grid_xy_m),
-                         BevPanel(f"{run.name}: error", np.linalg.norm(predicted - labels, axis=1), "error", run.grid_xy_m)])
+                predictions.append((run.name, reader.read(pair, points).residual_m[use], run.grid_xy_m))
+        rows = bev_comparison_rows(labels, EGO_MOTION, predictions)
         out = figures_dir / f"bev_{log_id}_{t0}.png"
         when = _pair_time(data_path, log_id, t0)
         bev_flow_figure(out, points.points_ego0_m[use], rows, f"log {log_id[:8]}, {when} (bird's-eye view, ego frame t0)",
-                        full_speed_m=scene_speed_scale(labels), focus_xy_m=moving_focus(points.points_ego0_m[use], labels))
+                        full_speed_m=scene_speed_scale(labels), focus_xy_m=moving_focus(points.points_ego0_m[use], labels),
+                        unscored_ego0_m=points.points_ego0_m[~use])
         figures.append((f"Bird's-eye view: log {log_id[:8]}, {when}", out))
     return figures

@@ -12,7 +12,7 @@ import numpy as np
 
 from deflow_pipeline.contracts.pairs import LABELS_ONLY, pairs_by_log, read_index, read_pair
 from deflow_pipeline.errors import ConfigError
-from deflow_pipeline.evaluation.figures import flow_colours, scene_speed_scale
+from deflow_pipeline.evaluation.figures import ERROR_COLOURS, MAX_ERROR_M, flow_colours, scene_speed_scale
 from deflow_pipeline.evaluation.run_predictions import log_predictions
 from deflow_pipeline.evaluation.summary import METRICS_FILE, EvalSummary, EvaluatedRun, PredictedRun, SubmittedRun
 from deflow_pipeline.metrics.official import evaluated_pairs
@@ -68,14 +68,17 @@ def rerun_entity(name: str) -> str:
 
 def rerun_recording(path: Path, runs: list[EvaluatedRun], data_path: Path, chosen: list[tuple[str, str, int]]) -> tuple[Path, int]:
     """A rerun-sdk recording of the ``chosen`` pairs (pairs file, log_id, t0): pc0 coloured by its labels, pc1,
-    and the labelled and every run's predicted flow as arrows, a time step per pair."""
+    the labelled and every run's predicted flow as arrows, and each run's end-point error on the scored points
+    (``error/<run>``, the report's error colours), a time step per pair."""
     import rerun as rr  # the 'viewer' extra: the command checks it is installed
 
     recording = rr.RecordingStream("deflow-pipeline-eval")
     for frame, (file, log_id, t0) in enumerate(chosen):
         pair = read_pair(data_path / file, str(t0), parts=LABELS_ONLY)
-        labels = pair.require_labels().flow_residual_m
+        labelled = pair.require_labels()
+        labels = labelled.flow_residual_m
         points = evaluation_points_of(pair)
+        scored = points.evaluated & labelled.is_valid
         recording.set_time("pair", sequence=frame)
         recording.log("pc0", rr.Points3D(pair.pc0_ego1_m, colors=flow_colours(labels, scene_speed_scale(labels))))
         recording.log("pc1", rr.Points3D(pair.pc1_ego1_m, colors=[120, 120, 120]))
@@ -84,6 +87,8 @@ def rerun_recording(path: Path, runs: list[EvaluatedRun], data_path: Path, chose
             with log_predictions(run, log_id) as reader:
                 predicted = reader.read(pair, points).residual_m
             recording.log(f"flow/{rerun_entity(run.name)}", rr.Arrows3D(origins=pair.pc0_ego1_m, vectors=predicted))
+            error = np.clip(np.linalg.norm(predicted[scored] - labels[scored], axis=1) / MAX_ERROR_M, 0, 1)
+            recording.log(f"error/{rerun_entity(run.name)}", rr.Points3D(pair.pc0_ego1_m[scored], colors=ERROR_COLOURS(error)[:, :3]))
     with atomic_path(path) as tmp:
         recording.save(str(tmp))
     return path, len(chosen)
