@@ -20,7 +20,7 @@ from deflow_pipeline.stages import STAGE_NAMES, STAGES, get_stage
 PACKAGE = REPO / "src" / "deflow_pipeline"
 #: The layer above the stages: it may import them (and holds no stage logic): the chain a pipeline file
 #: declares, its cluster jobs, the command line.
-TOP = {"deflow_pipeline.pipeline", "deflow_pipeline.cli", "deflow_pipeline.slurm", "deflow_pipeline.__main__"}
+TOP = {"deflow_pipeline.pipeline", "deflow_pipeline.cli", "deflow_pipeline.slurm", "deflow_pipeline.__main__", "deflow_pipeline.config_reference"}
 
 
 NAMED_MODULE = re.compile(r"deflow_pipeline(\.[a-z_0-9]+)+(:[A-Za-z_][A-Za-z_0-9]*)?")
