@@ -85,6 +85,16 @@ def test_pipeline_and_submit_pipeline_take_settings_and_sweep_a_chain_per_value(
     trains = [TrainConfig.load(Path(line.split()[1].rstrip(":"))) for line in queued.output.splitlines() if line.startswith("pipeline ")]
     assert sorted(config.learning_rate for config in trains) == [1e-4, 2e-4], queued.output
     assert not (tmp_path / "store").exists()
+    # the file's own slurm section takes settings too; beside --slurm-config they would be lost: refused
+    clash = run(*base, "submit", "pipeline", "--config", "pipelines/demo.yaml", "--slurm-config", str(slurm),
+                "--set", "slurm.train.time=02:00:00", "--dry-run")
+    assert clash.exit_code == 2 and "--set slurm.*" in clash.output, clash.output
+    own = tmp_path / "own.yaml"
+    own.write_text(yaml.safe_dump({**yaml.safe_load((REPO / "pipelines" / "demo.yaml").read_text()), "slurm": yaml.safe_load(slurm.read_text())["slurm"]}))
+    timed = run(*base, "submit", "pipeline", "--config", str(own), "--set", "slurm.train.time=02:00:00", "--dry-run")
+    assert timed.exit_code == 0, timed.output
+    (train_script,) = [line.split("script: ")[1] for line in timed.output.splitlines() if "script: " in line and "-train.sbatch" in line]
+    assert "#SBATCH --time=02:00:00" in Path(train_script).read_text()
 
 
 def test_a_training_sweep_is_a_run_per_value_each_named_by_it_and_a_run_resumes_by_its_id(mini: Path) -> None:

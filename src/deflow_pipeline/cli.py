@@ -544,6 +544,9 @@ def submit(
         if dataset or split or data or checkpoints or shards:
             raise ConfigError("submit pipeline takes its stages' settings from --config and --set SECTION.KEY=VALUE only (no "
                               "--dataset/--split/--data/--checkpoint/--shards)")
+        if slurm_config is not None and any(setting.startswith("slurm.") for setting in settings):
+            raise ConfigError("submit pipeline: --set slurm.* sets the --config file's slurm section, and --slurm-config "
+                              f"{slurm_config} gives the resources: set them there, or leave --slurm-config out")
         for path in _pipeline_files(config_path, settings, workspace, dry_run):
             click.echo(submit_pipeline(path, SlurmConfig.from_file(slurm_config or path), workspace, device, dry_run).describe())
         return
