@@ -371,7 +371,8 @@ def train(workspace: Workspace, config_path: Path | None, resume_id: str | None,
 
     Several devices: torchrun --nproc_per_node N -m deflow_pipeline train --config ..., or srun -n N
     (each SLURM task becomes a rank).
-    Exits 75 when stopped by SIGTERM/SIGUSR1 after saving a checkpoint.
+    Exits 75 when stopped by SIGTERM, SIGUSR1 or Ctrl-C after saving a checkpoint: the same command (or --resume ID)
+    goes on from it.
     """
     if (config_path is None) == (resume_id is None):
         raise ConfigError("train needs --config FILE (a pipeline file's train section) or --resume ID (a run to go on with), "

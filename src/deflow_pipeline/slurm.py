@@ -111,7 +111,9 @@ class SlurmConfig(StageConfig):
         for stage, built_in in STAGE_RESOURCES.items():
             own = values.get(stage) or {}
             if isinstance(own, dict):
-                merged[stage] = {**built_in, **defaults, **own, "setup": [*defaults.get("setup", []), *own.get("setup", [])]}
+                lines = [defaults.get("setup") or [], own.get("setup") or []]  # not lists: refused as they are, below
+                setup = lines[0] + lines[1] if all(isinstance(part, list) for part in lines) else own.get("setup", defaults.get("setup"))
+                merged[stage] = {**built_in, **defaults, **own, "setup": setup}
         return merged
 
     @field_validator("stage_data_to")

@@ -197,19 +197,21 @@ class Store:
         path = self.root / stage / artifact_id / "manifest.json"
         return read_manifest_file(path) if path.is_file() else None
 
-    def _data_name(self, preprocess_id: Any) -> str:
-        """A preprocess artifact as DATASET/SPLIT (its id's first 8 digits if it has gone)."""
+    def _data_name(self, preprocess_id: Any, known: dict[str, str]) -> str:
+        """A preprocess artifact as DATASET/SPLIT (its id's first 8 digits if it has gone); ``known``: those read."""
         if not isinstance(preprocess_id, str):
             return "-"
-        path = self.root / "preprocess" / preprocess_id / "manifest.json"
-        try:
-            dataset = read_manifest_file(path).inputs.get("dataset") or {}
-            return f"{dataset['name']}/{dataset['split']}"
-        except (PipelineError, KeyError, TypeError):
-            return preprocess_id[:8]
+        if preprocess_id not in known:
+            try:
+                dataset = read_manifest_file(self.root / "preprocess" / preprocess_id / "manifest.json").inputs.get("dataset") or {}
+                known[preprocess_id] = f"{dataset['name']}/{dataset['split']}"
+            except (PipelineError, KeyError, TypeError):
+                known[preprocess_id] = preprocess_id[:8]
+        return known[preprocess_id]
 
     def list(self) -> list[ArtifactSummary]:
         summaries: list[ArtifactSummary] = []
+        known: dict[str, str] = {}
         if not self.root.is_dir():
             return summaries
         for manifest_path in sorted(self.root.glob("*/*/manifest.json")):
@@ -227,9 +229,9 @@ class Store:
             dataset = inputs.get("dataset") or {}
             description = "/".join(str(dataset[key]) for key in ("name", "split") if key in dataset)
             if not description and inputs.get("train"):
-                description = f"train={self._data_name(inputs['train'])} val={self._data_name(inputs.get('val'))}"
+                description = f"train={self._data_name(inputs['train'], known)} val={self._data_name(inputs.get('val'), known)}"
             elif not description and inputs.get("data"):  # infer, eval, pseudolabel: the split they read
-                description = self._data_name(inputs["data"])
+                description = self._data_name(inputs["data"], known)
             damaged = manifest.status == ArtifactStatus.COMPLETE and bool(manifest.plainly_damaged(manifest_path.parent))
             summaries.append(ArtifactSummary(
                 stage=manifest.stage, id=manifest.id, status="damaged" if damaged else manifest.status, size_bytes=manifest.size_bytes,
