@@ -162,7 +162,7 @@ def test_compare_puts_the_runs_of_several_evaluations_side_by_side(workspace: di
     assert list(table["pairs"]) == [12, 12, 3] and table.iloc[0]["run"] == "ego-motion"
     summary = every.details["summary"]
     assert table.iloc[1]["EPE 3-Way Average"] == pytest.approx(summary.runs[1].official["EPE 3-Way Average"])
-    assert f"| {summary.runs[1].name} | `{every.artifact_id}` |" in shown.output
+    assert f"| {summary.runs[1].name} | – | `{every.artifact_id}` |" in shown.output  # a checkpoint file: no training
 
 
 def test_ego_motion_baseline_scores_zero_residual(workspace: dict[str, Path]) -> None:

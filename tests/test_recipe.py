@@ -213,6 +213,7 @@ def test_fine_tuning_starts_from_the_checkpoint_and_its_step_0_validation_equals
     import matplotlib.image
 
     from deflow_pipeline.evaluation.curves import curves_table, run_curves, write_curves
+    from deflow_pipeline.evaluation.figures import CurveLayout
     from deflow_pipeline.model.checkpoints import read_checkpoint
 
     parent_step = read_checkpoint(checkpoint)["training"]["step"]
@@ -225,7 +226,9 @@ def test_fine_tuning_starts_from_the_checkpoint_and_its_step_0_validation_equals
     assert f"fine-tuned from step {parent_step}" in runs[1].summary()
     figure, csv = write_curves(runs, workspace.store.root / "curves.png", workspace.store.root / "curves.csv")
     height, width = matplotlib.image.imread(figure).shape[:2]
-    assert width < 2.7 * height and len(pd.read_csv(csv)) == len(table)  # two panels: the rate is constant here
+    titles = CurveLayout.of([run.curve for run in runs]).titles()  # the rate is constant here: no panel of its own
+    assert [title.split(";")[0] for title in titles] == ["Training loss", "Validation (av2 metrics)", f"best.pt chosen by {BUCKETED_METRIC}"]
+    assert "throughout" in titles[1] and 2.5 * height < width < 3.9 * height and len(pd.read_csv(csv)) == len(table)
 
 
 def test_train_init_from_on_the_command_line_is_the_config_key(workspace: Workspace, tmp_path: Path) -> None:
