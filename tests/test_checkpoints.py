@@ -197,3 +197,20 @@ def test_a_crafted_lightning_checkpoint_is_one_line_naming_what_is_wrong(tmp_pat
         assert result.exit_code == 2 and message in result.output and str(path) in result.output, (message, result.output)
         assert len(result.output.strip().splitlines()) == 1 and "Traceback" not in result.output
         assert not (tmp_path / "x.pt").exists()
+
+
+def test_an_import_never_overwrites_its_input_nor_writes_into_the_store(tmp_path: Path) -> None:
+    """Issue 45, item 5: `import-checkpoint X -o X` overwrote its input, and `-o <store>/train/<id>/checkpoints/best.pt`
+    replaced a trained model; `export-osf --out` inside the store wrote there unreported."""
+    authors_checkpoint(tmp_path / "theirs.ckpt", "gru")
+    before = (tmp_path / "theirs.ckpt").read_bytes()
+    store = tmp_path / "store"
+    onto = CliRunner().invoke(main, ["--store", str(store), "import-checkpoint", str(tmp_path / "theirs.ckpt"), "-o",
+                                     str(tmp_path / "." / "theirs.ckpt"), "--points-frame", "up_lidar"])
+    assert onto.exit_code == 2 and "is the checkpoint being imported" in onto.output, onto.output
+    inside = CliRunner().invoke(main, ["--store", str(store), "import-checkpoint", str(tmp_path / "theirs.ckpt"), "-o",
+                                       str(store / "train" / "0123456789abcdef" / "checkpoints" / "best.pt"), "--points-frame", "up_lidar"])
+    assert inside.exit_code == 2 and f"is inside the store {store}" in inside.output, inside.output
+    exported = CliRunner().invoke(main, ["--store", str(store), "export-osf", "--data", "av2-sample/val", "--out", str(store / "osf")])
+    assert exported.exit_code == 2 and "is inside the store" in exported.output, exported.output
+    assert (tmp_path / "theirs.ckpt").read_bytes() == before and not store.exists()

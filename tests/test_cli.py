@@ -320,6 +320,8 @@ def test_an_id_is_taken_by_its_first_digits_where_it_is_unique(tmp_path: Path) -
         short = run(*base, *command, eval_id[:3])
         assert short.exit_code == 2 and "4 or more of its first" in short.output, (command, short.output)
     assert run(*base, "status", "--no-slurm", eval_id[:4]).exit_code == 0
+    unknown = run(*base, "status", "--no-slurm", eval_id, "0123abcd")  # an unknown id beside a known one: said, not skipped
+    assert unknown.exit_code == 2 and "no artifact with id 0123abcd" in unknown.output, unknown.output
 
 
 def test_a_run_is_named_by_its_pipeline_file_and_what_changed_it(excerpt_store: Path) -> None:

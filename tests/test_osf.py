@@ -352,3 +352,66 @@ def test_their_file_with_a_link_to_another_file_is_refused_before_it_is_read(exp
     workspace = Workspace.at(Store(tmp_path / "store"), _osf_manifest(tmp_path, root))
     run = preprocess(PreprocessConfig(dataset="osf", split="val"), workspace)
     assert run.status == "failed" and f"/{first}/lidar is an external link to {tmp_path / 'third.h5'}:/lidar" in run.failed[VAL_LOG_ID]
+
+
+def _replace(group: h5py.Group, key: str, **dataset: Any) -> None:
+    del group[key]
+    group.create_dataset(key, **dataset)
+
+
+def _shuffled_name(handle: h5py.File, first: str, name: str) -> None:
+    handle.move(first, name)
+
+
+#: Issue 45 (items 3, 7, 8, 9, 13): hostile files of the authors' layout, each refused in one line naming file and sweep
+#: (or group), before anything large is allocated. Each: what it does to the first sweep's group, and what the error says.
+HOSTILE = {
+    "a lidar declared 400M x 3, never written": (lambda h, g: _replace(g, "lidar", shape=(400_000_000, 3), dtype="f4", chunks=(8192, 3),
+                                                                        compression="gzip"), "declares shape (400000000, 3)"),
+    "lidar as a group": (lambda h, g: (g.__delitem__("lidar"), g.create_group("lidar")), "'lidar' is a group, not an array"),
+    "lidar as strings": (lambda h, g: _replace(g, "lidar", data=np.array([[b"x"] * 3] * len(g["pose"]))), "expected floating-point numbers"),
+    "lidar in int64 millimetres": (lambda h, g: _replace(g, "lidar", data=(g["lidar"][()] * 1000).astype(np.int64)),
+                                   "'lidar' holds int64 values, expected floating-point numbers"),
+    "a compound flow": (lambda h, g: _replace(g, "flow", data=np.zeros(len(g["flow"]), dtype=[("x", "f4"), ("y", "f4")])),
+                        "'flow' holds"),
+    "flow of 4 columns": (lambda h, g: _replace(g, "flow", data=np.zeros((len(g["flow"]), 4), np.float32)), "flow is ("),
+    "flow with NaN": (lambda h, g: _replace(g, "flow", data=np.full(g["flow"].shape, np.nan, np.float32)), "with NaN/inf"),
+    "category 200": (lambda h, g: _replace(g, "flow_category_indices", data=np.full(len(g["flow"]), 200, np.uint8)),
+                     "holds category 200; av2 has 31"),
+    "instance ids of 1e9": (lambda h, g: _replace(g, "flow_instance_id", data=np.full(len(g["flow"]), 10**9, np.int64)),
+                            "past int16's 32767"),
+    "a ground mask of 2s": (lambda h, g: _replace(g, "ground_mask", data=np.full(g["ground_mask"].shape, 2, np.uint8)),
+                            "values other than 0 and 1"),
+    "a non-rigid ego motion": (lambda h, g: _replace(g, "ego_motion", data=g["ego_motion"][()] * np.diag([3, 3, 3, 1]).astype(np.float32)),
+                               "ego_motion is no rigid transform, or not the one its poses make"),
+    "an ego motion its poses do not make": (lambda h, g: _replace(g, "ego_motion", data=np.eye(4, dtype=np.float32) + np.pad(
+        np.full((3, 1), 5.0, np.float32), ((0, 1), (3, 0)))), "not the one its poses make"),
+    "a pose 3e38 m away": (lambda h, g: _replace(g, "pose", data=np.eye(4) + np.pad(np.full((3, 1), 3e38), ((0, 1), (3, 0)))),
+                           "pose is no rigid transform"),
+    "a sweep of no point": (lambda h, g: [_replace(g, key, data=g[key][()][:0]) for key in ("lidar", "ground_mask")], "has no point"),
+}
+NAMES = {"superscript digits": "1²", "Arabic-Indic digits": "١١١", "a leading zero": "0315966264259925000",
+         "25 digits": "3" * 25}
+
+
+@pytest.mark.parametrize("case", [*HOSTILE, *NAMES])
+def test_a_hostile_file_of_their_layout_is_refused_in_one_line_naming_file_and_sweep(case: str, exported: dict[str, Path],
+                                                                                     tmp_path: Path) -> None:
+    import shutil
+
+    root = tmp_path / "theirs"
+    shutil.copytree(exported["ego"], root / "val")
+    (path,) = sorted((root / "val").glob("*.h5"))
+    with h5py.File(path, "r+") as handle:
+        first = sorted(handle, key=int)[0]
+        if case in NAMES:
+            _shuffled_name(handle, first, NAMES[case])
+            expected = [f"['{NAMES[case]}'] are not timestamps"]
+        else:
+            change, said = HOSTILE[case]
+            change(handle, handle[first])
+            expected = [f"sweep {first}", said]
+    run = preprocess(PreprocessConfig(dataset="osf", split="val"), Workspace.at(Store(tmp_path / "store"), _osf_manifest(tmp_path, root)))
+    message = run.failed.get(VAL_LOG_ID, "")
+    assert run.status == "failed" and f"{path}: " in message and all(part in message for part in expected), message
+    assert "\n" not in message and "Traceback" not in message

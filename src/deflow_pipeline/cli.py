@@ -688,15 +688,28 @@ def view(workspace: Workspace, eval_id: str, pair: int | None, max_pairs: int, o
         subprocess.Popen(["rerun", str(path)])
 
 
+def _outside_store(workspace: Workspace, path: Path, option: str) -> None:
+    """A file a command writes by hand must not land inside the store, where only a stage writes (and verify would
+    call a replaced checkpoint damaged)."""
+    store = workspace.store.root.resolve()
+    if path.resolve() == store or store in path.resolve().parents:
+        raise ConfigError(f"{option} {path} is inside the store {store}, whose files only the stages write: choose a path outside it")
+
+
 @main.command("import-checkpoint")
 @click.argument("path", type=click.Path(dir_okay=False, path_type=Path))
 @click.option("--output", "-o", required=True, type=click.Path(dir_okay=False, path_type=Path), help="Where to write our checkpoint.")
 @click.option("--points-frame", required=True, type=click.Choice(["ego", "up_lidar"]),
               help="Frame the weights were trained in: the authors' AV2 data is in the upper lidar's frame since mid-2024, the ego frame before.")
+@click.pass_obj
 @_user_errors
-def import_checkpoint(path: Path, output: Path, points_frame: str) -> None:
+def import_checkpoint(workspace: Workspace, path: Path, output: Path, points_frame: str) -> None:
     """Convert the authors' DeFlow, FastFlow3D or DeltaFlow Lightning checkpoint (.ckpt) into this project's format."""
     from deflow_pipeline.model.checkpoints import import_authors_checkpoint, save_checkpoint
+
+    if output.resolve() == path.resolve():
+        raise ConfigError(f"--output {output} is the checkpoint being imported: write the conversion elsewhere")
+    _outside_store(workspace, output, "--output")
 
     payload = import_authors_checkpoint(path, points_frame)  # type: ignore[arg-type]
     save_checkpoint(output, payload)
@@ -724,6 +737,8 @@ def export_osf_command(workspace: Workspace, data: str, out: Path, points_frame:
     sweeps, av2's flow labels, their index files (docs/hdf5-schema.md)."""
     from deflow_pipeline.osf import export_osf
     from deflow_pipeline.references import resolve_data
+
+    _outside_store(workspace, out, "--out")
 
     result = export_osf(resolve_data(data, workspace), out, points_frame, mask_file)  # type: ignore[arg-type]
     click.echo(f"export-osf {result.split_dir}: {len(result.logs)} log(s), {result.sweeps} sweep(s), points frame {points_frame}")

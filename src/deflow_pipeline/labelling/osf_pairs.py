@@ -10,6 +10,7 @@ point set is the file's ground mask. An empty group (their writer's, after a swe
 
 from __future__ import annotations
 
+import re
 from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -33,6 +34,7 @@ from deflow_pipeline.contracts.pairs import (
 from deflow_pipeline.errors import InputError
 from deflow_pipeline.geometry import SE3
 from deflow_pipeline.labelling.labels import DYNAMIC_THRESHOLD_M
+from deflow_pipeline.settings.metric_names import CATEGORY_INDEX
 
 OsfPointsFrame = Literal["ego", "up_lidar"]
 #: The root attributes of a file this project wrote: its writer, and the frame of its points.
@@ -49,6 +51,17 @@ FLOAT16_SNAP_M = 1e-4
 EGO_FIX_ROWS, EGO_FIX = "lidar_ego_rows", "lidar_ego"
 _REQUIRED = ("lidar", "ground_mask", "pose")
 _LABELS = ("flow", "flow_is_valid", "flow_category_indices", "ego_motion")
+#: A member of more values than this is no AV2 sweep's (~100,000 points of 3 coordinates): refused from its declared
+#: shape, before a byte is read (a few-kB file may declare gigabytes).
+MAX_MEMBER_VALUES = 10_000_000
+#: What each member must hold: f floats, b/u/i booleans or integers (a mask: 0 and 1 only; categories: av2's).
+_KINDS = {"lidar": "f", "pose": "f", "flow": "f", "ego_motion": "f", "lidar_dt": "f", EGO_FIX: "f", "ground_mask": "bui",
+          "flow_is_valid": "bui", "flow_category_indices": "ui", "flow_instance_id": "ui", "lidar_id": "ui", EGO_FIX_ROWS: "ui"}
+_MASKS = ("ground_mask", "flow_is_valid")
+#: How far (metres) a file's ego_motion may be from the one its float32 poses compose (their rounding at city scale).
+MOTION_TOLERANCE_M = 0.05
+#: A timestamp group's name: ASCII digits as str(int) writes them (not '١١١', '1²' nor '0315'), within int64.
+_TIMESTAMP = re.compile(r"0|[1-9][0-9]{0,18}")
 
 
 @dataclass
@@ -135,8 +148,9 @@ def iter_osf_pairs(path: Path, log_id: str, labelled: bool, counts: ImportCounts
             if (problem := storage_outside(handle, name)) is not None:
                 raise InputError(path, problem)
         names = [name for name in handle if isinstance(handle[name], h5py.Group)]
-        if not all(name.isdigit() for name in names):
-            raise InputError(path, f"group(s) {sorted(n for n in names if not n.isdigit())[:3]} are not timestamps")
+        if bad := sorted(name for name in names if not _TIMESTAMP.fullmatch(name) or int(name) >= 2**63):
+            raise InputError(path, f"group(s) {bad[:3]} are not timestamps (nanoseconds as decimal ASCII digits, no leading "
+                                   "zero, within int64)")
         previous: tuple[h5py.Group, SweepRecord] | None = None
         for name in sorted(names, key=int):
             group = handle[name]
@@ -160,12 +174,33 @@ def iter_osf_pairs(path: Path, log_id: str, labelled: bool, counts: ImportCounts
 
 
 def _array(path: Path, group: h5py.Group, key: str) -> NDArray[Any]:
+    """Member ``key`` of a sweep's group, checked before it is read (an array, of a sane size and of its kind) and
+    after (a mask of 0 and 1, categories av2 has, instance ids of int16)."""
+    where = f"sweep {group.name.lstrip('/')}"
     if key not in group:
-        raise InputError(path, f"sweep {group.name.lstrip('/')} has no {key!r}")
+        raise InputError(path, f"{where} has no {key!r}")
+    member = group[key]
+    if not isinstance(member, h5py.Dataset):
+        raise InputError(path, f"{where}: {key!r} is a {type(member).__name__.lower()}, not an array")
+    if member.size > MAX_MEMBER_VALUES:
+        raise InputError(path, f"{where}: {key!r} declares shape {member.shape} ({member.size:,} values), more than a sweep "
+                               f"holds (at most {MAX_MEMBER_VALUES:,}): refused before reading it")
+    kinds = _KINDS.get(key, "fbui")
+    if member.dtype.kind not in kinds:
+        expected = "floating-point numbers" if kinds == "f" else "integers or booleans"
+        raise InputError(path, f"{where}: {key!r} holds {member.dtype} values, expected {expected}")
     try:
-        return np.asarray(group[key][()])
+        values = np.asarray(member[()])
     except (OSError, ValueError) as error:
-        raise InputError(path, f"sweep {group.name.lstrip('/')}: {key!r} cannot be read ({error})") from None
+        raise InputError(path, f"{where}: {key!r} cannot be read ({error})") from None
+    if key in _MASKS and values.size and not np.isin(values, (0, 1)).all():
+        raise InputError(path, f"{where}: {key!r} holds values other than 0 and 1 ({np.unique(values)[:5].tolist()}...)")
+    if key == "flow_category_indices" and values.size and int(values.max()) >= len(CATEGORY_INDEX):
+        raise InputError(path, f"{where}: {key!r} holds category {int(values.max())}; av2 has {len(CATEGORY_INDEX)} (0 to "
+                               f"{len(CATEGORY_INDEX) - 1})")
+    if key == "flow_instance_id" and values.size and int(values.max()) > np.iinfo(np.int16).max:
+        raise InputError(path, f"{where}: {key!r} holds instance id {int(values.max())}, past int16's {np.iinfo(np.int16).max}")
+    return values
 
 
 def _sweep(path: Path, group: h5py.Group, counts: ImportCounts, nonfinite: str, ego_SE3_lidar: SE3 | None) -> SweepRecord:
@@ -174,6 +209,10 @@ def _sweep(path: Path, group: h5py.Group, counts: ImportCounts, nonfinite: str, 
     if lidar.ndim != 2 or lidar.shape[1] < 3 or ground.reshape(-1).shape != (len(lidar),) or pose.shape != (4, 4):
         raise InputError(path, f"sweep {name}: lidar {lidar.shape}, ground_mask {ground.shape}, pose {pose.shape}: expected "
                                "(N, 3), (N,) and (4, 4)")
+    if len(lidar) == 0:
+        raise InputError(path, f"sweep {name} has no point (their writer leaves such a sweep's group empty)")
+    if not _is_rigid(pose):
+        raise InputError(path, f"sweep {name}: pose is no rigid transform (finite, a rotation, a last row of 0 0 0 1)")
     xyz = lidar[:, :3].astype(np.float32)
     finite = np.isfinite(xyz).all(axis=1)
     if not finite.all() and nonfinite == "error":
@@ -213,6 +252,15 @@ def _into_ego_frame(ego_SE3_lidar: SE3, xyz_lidar_m: NDArray[np.float32], group:
     return out
 
 
+def _is_rigid(matrix: NDArray[Any]) -> bool:
+    """A (4, 4) SE(3) matrix within float32's rounding: finite, an orthonormal rotation of determinant 1, 0 0 0 1."""
+    if matrix.shape != (4, 4) or not np.isfinite(matrix).all() or np.abs(matrix[:3, 3]).max() > 1e7:
+        return False
+    rotation = matrix[:3, :3].astype(np.float64)
+    return bool(np.allclose(rotation @ rotation.T, np.eye(3), atol=1e-4) and abs(np.linalg.det(rotation) - 1) < 1e-4
+                and np.allclose(matrix[3], (0, 0, 0, 1)))
+
+
 def _pair(path: Path, log_id: str, group0: h5py.Group, sweep0: SweepRecord, sweep1: SweepRecord, labelled: bool) -> FramePair:
     name = group0.name.lstrip("/")
     if "ego_motion" in group0:
@@ -221,13 +269,22 @@ def _pair(path: Path, log_id: str, group0: h5py.Group, sweep0: SweepRecord, swee
         ego1_SE3_ego0 = SE3.from_matrix(sweep1.city_SE3_ego).inverse().compose(SE3.from_matrix(sweep0.city_SE3_ego))
         motion_av2 = ego1_SE3_ego0.as_matrix().astype(np.float32)
     motion = motion_av2.astype(np.float64)
+    composed = (SE3.from_matrix(sweep1.city_SE3_ego).inverse().compose(SE3.from_matrix(sweep0.city_SE3_ego))).as_matrix()
+    if not _is_rigid(motion) or not (np.allclose(motion[:3, :3], composed[:3, :3], atol=1e-3)
+                                     and np.allclose(motion[:3, 3], composed[:3, 3], atol=MOTION_TOLERANCE_M)):
+        raise InputError(path, f"sweep {name}: ego_motion is no rigid transform, or not the one its poses make "
+                               f"(inverse(pose of the next sweep) · pose, within {MOTION_TOLERANCE_M} m)")
     if not labelled:
         return FramePair(log_id, sweep0, sweep1, motion, motion_av2)
     missing = [key for key in _LABELS if key not in group0]
     if missing:
         raise InputError(path, f"sweep {name} of a labelled split has no {', '.join(missing)}")
     count, finite = sweep0.num_points_raw, sweep0.finite_rows
-    flow = _array(path, group0, "flow").astype(np.float32)
+    flow = _array(path, group0, "flow")
+    if flow.shape != (count, 3) or not np.isfinite(flow).all():
+        raise InputError(path, f"sweep {name}: flow is {flow.shape}{'' if np.isfinite(flow).all() else ' with NaN/inf'}: "
+                               f"expected ({count}, 3) finite values, a row per point")
+    flow = flow.astype(np.float32)
     valid = _array(path, group0, "flow_is_valid").reshape(-1).astype(bool)
     category = _array(path, group0, "flow_category_indices").reshape(-1).astype(np.uint8)
     instance = (_array(path, group0, "flow_instance_id").reshape(-1).astype(np.int16) if "flow_instance_id" in group0

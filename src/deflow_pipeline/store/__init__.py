@@ -180,7 +180,7 @@ class Store:
             found = [row for row in rows if row.path.name == text] or [row for row in rows if row.path.name.startswith(text)]
             _one_of([f"{row.stage} {row.path.name}" for row in found], text, what, self.root)
             if not found:
-                raise ConfigError(f"no {what} artifact with id {text} in store {self.root}")
+                raise ConfigError(f"no {f'{stage} ' if stage else ''}artifact with id {text} in store {self.root}")
             chosen += [row for row in found if row not in chosen]
         return chosen
 
