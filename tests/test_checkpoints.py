@@ -214,3 +214,23 @@ def test_an_import_never_overwrites_its_input_nor_writes_into_the_store(tmp_path
     exported = CliRunner().invoke(main, ["--store", str(store), "export-osf", "--data", "av2-sample/val", "--out", str(store / "osf")])
     assert exported.exit_code == 2 and "is inside the store" in exported.output, exported.output
     assert (tmp_path / "theirs.ckpt").read_bytes() == before and not store.exists()
+
+
+def test_a_small_checkpoint_that_shares_or_interpolates_its_way_to_billions_is_refused_at_once(tmp_path: Path) -> None:
+    """Issue 45, items 1 and 2: a few hundred bytes of lists shared through the pickle memo (x = [x, x], 40 times) and an
+    omegaconf interpolation chain (a1: [${a0}, ${a0}] ... a27) hung import-checkpoint at gigabytes; each is one line."""
+    state = lightning_state(documented_layout("gru"))
+    shared: list[object] = [1]
+    for _ in range(40):
+        shared = [shared, shared]
+    bomb = {"a0": [1.0, 2.0]} | {f"a{k}": [f"${{a{k - 1}}}", f"${{a{k - 1}}}"] for k in range(1, 28)}
+    cases = {"pickle": ({"cfg": {"voxel_size": [0.2, 0.2, 6]}, "shared": shared}, None),
+             "interpolation": (None, omegaconf.OmegaConf.create(bomb))}
+    lightning_file(tmp_path / "plain.ckpt", state, {"voxel_size": [0.2, 0.2, 6]})
+    for name, (hyper_parameters, cfg) in cases.items():
+        path = tmp_path / f"{name}.ckpt"
+        lightning_file(path, state, cfg, hyper_parameters)
+        assert path.stat().st_size - (tmp_path / "plain.ckpt").stat().st_size < 50_000  # the bomb: tens of kB at most
+        result = CliRunner().invoke(main, ["import-checkpoint", str(path), "-o", str(tmp_path / "x.pt"), "--points-frame", "ego"])
+        assert result.exit_code == 2 and "expands to more than 100,000 values" in result.output and str(path) in result.output, (name, result.output)
+        assert len(result.output.strip().splitlines()) == 1 and not (tmp_path / "x.pt").exists()

@@ -27,6 +27,9 @@ _TYPE_NAMES = ("typing.Any", "builtins.dict", "builtins.list", "builtins.str", "
 #: A whole interpolation naming another key, e.g. ``${voxel_size}`` (resolvers such as ``${oc.env:X}`` are not).
 _INTERPOLATION = re.compile(r"^\$\{([A-Za-z_][A-Za-z0-9_]*(?:\.[A-Za-z0-9_]+)*)\}$")
 _MAX_DEPTH = 64  # a config nests a few levels; a crafted file nesting deeper is refused, not a RecursionError
+#: The values a checkpoint's payload may expand to, a value shared through the pickle memo or reached through an
+#: interpolation counted at every use (as the YAML reader's bound): a few hundred bytes can share their way to 2^40.
+_MAX_VALUES = 100_000
 
 
 class _OmegaNode:
@@ -51,22 +54,36 @@ def _empty_mapping(*_args: Any) -> dict[str, Any]:
 
 
 class CheckpointStructureError(ValueError):
-    """A checkpoint's omegaconf tree is deeper than any config (a crafted file)."""
+    """A checkpoint's omegaconf tree is deeper or larger than any config (a crafted file)."""
 
 
-def _plain(value: Any, depth: int = 0) -> Any:
+class _Budget:
+    """Values visited so far in one load, across every walk of it; past :data:`_MAX_VALUES` the file is refused."""
+
+    def __init__(self) -> None:
+        self.left = _MAX_VALUES
+
+    def spend(self) -> None:
+        self.left -= 1
+        if self.left < 0:
+            raise CheckpointStructureError(f"it expands to more than {_MAX_VALUES:,} values (shared or interpolated values "
+                                           "counted at every use): no checkpoint's config is that large")
+
+
+def _plain(value: Any, budget: _Budget, depth: int = 0) -> Any:
+    budget.spend()
     if depth > _MAX_DEPTH:
         raise CheckpointStructureError(f"its config nests deeper than {_MAX_DEPTH} levels")
     if isinstance(value, _OmegaNode):
         if "_content" in value.state:  # a container: a dict or list of nodes, or None / "???" / an interpolation
-            return _plain(value.state["_content"], depth + 1)
-        return _plain(value.state.get("_val"), depth + 1)
+            return _plain(value.state["_content"], budget, depth + 1)
+        return _plain(value.state.get("_val"), budget, depth + 1)
     if isinstance(value, _TypeName):
         return value.name
     if isinstance(value, dict):
-        return {key: _plain(item, depth + 1) for key, item in value.items()}
+        return {key: _plain(item, budget, depth + 1) for key, item in value.items()}
     if isinstance(value, (list, tuple)):
-        return type(value)(_plain(item, depth + 1) for item in value)
+        return type(value)(_plain(item, budget, depth + 1) for item in value)
     return value
 
 
@@ -82,32 +99,34 @@ def _lookup(root: Any, dotted: str) -> tuple[bool, Any]:
     return True, node
 
 
-def _resolve(value: Any, root: Any, depth: int = 0) -> Any:
+def _resolve(value: Any, root: Any, budget: _Budget, depth: int = 0) -> Any:
     """Replace each whole-value ``${a.b}`` by the value at ``a.b`` of ``root`` (chains followed, a cycle or a
     missing key left as the text it is)."""
+    budget.spend()
     if depth > _MAX_DEPTH:
         return value
     if isinstance(value, dict):
-        return {key: _resolve(item, root, depth + 1) for key, item in value.items()}
+        return {key: _resolve(item, root, budget, depth + 1) for key, item in value.items()}
     if isinstance(value, list):
-        return [_resolve(item, root, depth + 1) for item in value]
+        return [_resolve(item, root, budget, depth + 1) for item in value]
     if isinstance(value, str) and (match := _INTERPOLATION.match(value)):
         found, target = _lookup(root, match.group(1))
-        return _resolve(target, root, depth + 1) if found else value
+        return _resolve(target, root, budget, depth + 1) if found else value
     return value
 
 
-def _omegaconf_roots_resolved(payload: Any, depth: int = 0) -> Any:
+def _omegaconf_roots_resolved(payload: Any, budget: _Budget, depth: int = 0) -> Any:
     """Plain data for every omegaconf tree in ``payload``, each resolved against its own root."""
+    budget.spend()
     if depth > _MAX_DEPTH:
         raise CheckpointStructureError(f"it nests deeper than {_MAX_DEPTH} levels")
     if isinstance(payload, _OmegaNode):
-        tree = _plain(payload)
-        return _resolve(tree, tree)
+        tree = _plain(payload, budget)
+        return _resolve(tree, tree, budget)
     if isinstance(payload, dict):
-        return {key: _omegaconf_roots_resolved(item, depth + 1) for key, item in payload.items()}
+        return {key: _omegaconf_roots_resolved(item, budget, depth + 1) for key, item in payload.items()}
     if isinstance(payload, (list, tuple)):
-        return type(payload)(_omegaconf_roots_resolved(item, depth + 1) for item in payload)
+        return type(payload)(_omegaconf_roots_resolved(item, budget, depth + 1) for item in payload)
     return payload
 
 
@@ -119,7 +138,7 @@ def load_lightning_checkpoint(path: Path) -> Any:
     allowed.append((_empty_mapping, "collections.defaultdict"))
     with torch.serialization.safe_globals(allowed):
         raw = torch.load(path, map_location="cpu", weights_only=True)
-    return _omegaconf_roots_resolved(raw)
+    return _omegaconf_roots_resolved(raw, _Budget())
 
 
 __all__ = ["CheckpointStructureError", "load_lightning_checkpoint"]
