@@ -16,6 +16,7 @@ import torch
 from conftest import DATA_ROOT, REPO, REPO_MANIFEST, VAL_LOG, VAL_LOG_ID, DatasetFactory
 
 from deflow_pipeline.contracts.av2log import AV2Log, ego_SE3_sensor
+from deflow_pipeline.errors import InputError
 from deflow_pipeline.kernel import RunOptions
 from deflow_pipeline.osf import export_osf
 from deflow_pipeline.references import resolve_data
@@ -415,3 +416,40 @@ def test_a_hostile_file_of_their_layout_is_refused_in_one_line_naming_file_and_s
     message = run.failed.get(VAL_LOG_ID, "")
     assert run.status == "failed" and f"{path}: " in message and all(part in message for part in expected), message
     assert "\n" not in message and "Traceback" not in message
+
+
+def test_an_export_never_overwrites_what_it_did_not_write_and_cleans_what_a_killed_one_left(excerpt_store: Path, tmp_path: Path) -> None:
+    """Issue 45, items 4, 11 and 18: `export-osf --out DIR` overwrote a same-named file of theirs and rewrote the index
+    files with our logs alone; a mask archive covering none of the pairs exported "successfully"; a killed export's
+    temporary stayed; a byte-string points_frame attribute (as C tools write it) was not read."""
+    import zipfile
+
+    import pandas as pd
+
+    from deflow_pipeline.labelling.osf_pairs import file_points_frame
+    from deflow_pipeline.store.files import HOST
+
+    data = resolve_data("av2-sample/val", Workspace.at(Store(excerpt_store), REPO_MANIFEST))
+    out = tmp_path / "out"
+    (out / "val").mkdir(parents=True)
+    (out / "val" / "other-log.h5").write_bytes(b"their file")
+    with pytest.raises(InputError, match="other-log.h5: is not what an export of this split writes"):
+        export_osf(data, out, "ego")
+    (out / "val" / "other-log.h5").unlink()
+    with h5py.File(out / "val" / f"{VAL_LOG_ID}.h5", "w") as handle:  # theirs, under our log's name
+        handle.attrs["points_frame"] = np.bytes_(b"up_lidar")
+    assert file_points_frame(out / "val" / f"{VAL_LOG_ID}.h5", None) == "up_lidar"
+    with pytest.raises(InputError, match=f"{VAL_LOG_ID}.h5: is not what an export"):
+        export_osf(data, out, "ego")
+    assert sorted(path.name for path in (out / "val").iterdir()) == [f"{VAL_LOG_ID}.h5"]  # nothing written
+    (out / "val" / f"{VAL_LOG_ID}.h5").unlink()
+    assert export_osf(data, out, "ego").logs == (VAL_LOG_ID,)
+    stale = out / "val" / f".{VAL_LOG_ID}.h5.tmp-deadbeef-2147483647@{HOST}"  # its writer gone
+    stale.write_bytes(b"half a file")
+    assert export_osf(data, out, "ego").logs == (VAL_LOG_ID,) and not stale.exists()  # our own files: written again
+    archive = tmp_path / "masks.zip"
+    with zipfile.ZipFile(archive, "w") as handle:
+        pd.DataFrame({"mask": np.ones(10, bool)}).to_feather(tmp_path / "mask.feather")
+        handle.write(tmp_path / "mask.feather", f"{VAL_LOG_ID}/123.feather")
+    with pytest.raises(InputError, match="covers none of the 1 pairs"):
+        export_osf(data, tmp_path / "elsewhere", "ego", archive)

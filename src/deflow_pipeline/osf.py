@@ -42,7 +42,7 @@ from deflow_pipeline.labelling.osf_pairs import (
     lidar_to_ego_m,
 )
 from deflow_pipeline.metrics.official import EVAL_RANGE_M, official_subset
-from deflow_pipeline.store import InputArtifact, atomic_path
+from deflow_pipeline.store import InputArtifact, atomic_path, remove_stale_temporaries
 from deflow_pipeline.version import code_version
 
 UP_LIDAR: OsfPointsFrame = "up_lidar"
@@ -157,9 +157,13 @@ def export_osf(data: InputArtifact, out: Path, points_frame: OsfPointsFrame = UP
     # The pairs av2 evaluates get an eval_mask (val and test, as the authors write them): the archive's, else av2's.
     if official is not None:
         chosen = official.frames
+        if not any(t0 in pairs.get(log_id, ()) for log_id, t0 in chosen):
+            raise InputError(Path(mask_file), f"covers none of the {sum(map(len, pairs.values()))} pairs of {data.path.name} "  # type: ignore[arg-type]
+                                              "(another split's masks?): the export would have nothing to evaluate")
     else:
         chosen = set() if split == "train" else official_subset(list(pairs.items()))
     split_dir = Path(out) / str(split)
+    _require_own_folder(split_dir, set(pairs))
     try:
         split_dir.mkdir(parents=True, exist_ok=True)
     except OSError as error:
@@ -184,7 +188,32 @@ def export_osf(data: InputArtifact, out: Path, points_frame: OsfPointsFrame = UP
     _write_index(split_dir / INDEX_FLOW, flow)
     if evaluation:
         _write_index(split_dir / INDEX_EVAL, evaluation)
+    else:  # an earlier export's would list pairs this one gave no eval_mask
+        (split_dir / INDEX_EVAL).unlink(missing_ok=True)
     return ExportResult(split_dir, tuple(done), failed, sweeps)
+
+
+def _require_own_folder(split_dir: Path, logs: set[str]) -> None:
+    """``split_dir`` is new, or holds only what an export of these logs writes: a file of anyone else's (their
+    ``<log>.h5``, index files listing other logs) would be overwritten or dropped from the index without a word."""
+    if not split_dir.is_dir():
+        return
+    remove_stale_temporaries(split_dir)  # what a killed export left (a live writer's are kept, and refused below)
+    for entry in sorted(split_dir.iterdir()):
+        if entry.name in (INDEX_TOTAL, INDEX_FLOW, INDEX_EVAL):
+            continue
+        ours = entry.suffix == ".h5" and entry.is_file() and entry.stem in logs and _written_here(entry)
+        if not ours:
+            raise InputError(entry, "is not what an export of this split writes (another log's file, or one written by "
+                                    "other tools): export into an empty folder, or move it away; nothing was written")
+
+
+def _written_here(path: Path) -> bool:
+    try:
+        with h5py.File(path, "r") as handle:
+            return handle.attrs.get(WRITER_ATTR) == WRITER
+    except OSError:
+        return False
 
 
 __all__ = ["INDEX_EVAL", "INDEX_FLOW", "INDEX_TOTAL", "POINTS_FRAME_ATTR", "WRITER", "WRITER_ATTR", "ExportResult",

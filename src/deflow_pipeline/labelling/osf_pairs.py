@@ -122,7 +122,7 @@ def file_points_frame(path: Path, declared: OsfPointsFrame | None) -> OsfPointsF
     except OSError as error:
         raise InputError(path, f"not a readable HDF5 file ({error})") from None
     if written is not None:
-        frame = str(written)
+        frame = written.decode("utf-8", "replace") if isinstance(written, bytes) else str(written)  # C tools write bytes
         if frame not in ("ego", "up_lidar"):
             raise InputError(path, f"points_frame {frame!r}: expected 'ego' or 'up_lidar'")
         if declared is not None and declared != frame:
