@@ -234,3 +234,18 @@ def test_a_small_checkpoint_that_shares_or_interpolates_its_way_to_billions_is_r
         result = CliRunner().invoke(main, ["import-checkpoint", str(path), "-o", str(tmp_path / "x.pt"), "--points-frame", "ego"])
         assert result.exit_code == 2 and "expands to more than 100,000 values" in result.output and str(path) in result.output, (name, result.output)
         assert len(result.output.strip().splitlines()) == 1 and not (tmp_path / "x.pt").exists()
+
+
+def test_a_config_that_is_no_mapping_and_integer_weights_are_refused_not_replaced_or_cast(tmp_path: Path) -> None:
+    """Issue 45, item 16: a `cfg` that is a list was replaced by the defaults, and integer weights were cast to float."""
+    state = lightning_state(documented_layout("gru"))
+    integer = {key: (value.to(torch.int32) if key.endswith("head.decoder.0.weight") else value) for key, value in state.items()}
+    for name, (tensors, hyper_parameters, said) in {
+        "list": (state, {"cfg": [0.2, 0.2, 6]}, "hyper_parameters.cfg is [0.2, 0.2, 6], not a mapping of settings"),
+        "integers": (integer, {"cfg": {"voxel_size": [0.2, 0.2, 6]}}, "holds int32 values, not floating-point weights"),
+    }.items():
+        path = tmp_path / f"{name}.ckpt"
+        lightning_file(path, tensors, None, hyper_parameters)
+        result = CliRunner().invoke(main, ["import-checkpoint", str(path), "-o", str(tmp_path / "x.pt"), "--points-frame", "ego"])
+        assert result.exit_code == 2 and said in result.output and str(path) in result.output, (name, result.output)
+        assert not (tmp_path / "x.pt").exists()

@@ -453,3 +453,29 @@ def test_an_export_never_overwrites_what_it_did_not_write_and_cleans_what_a_kill
         handle.write(tmp_path / "mask.feather", f"{VAL_LOG_ID}/123.feather")
     with pytest.raises(InputError, match="covers none of the 1 pairs"):
         export_osf(data, tmp_path / "elsewhere", "ego", archive)
+
+
+@pytest.mark.parametrize(("member", "rows", "said"), [
+    ("a.feather", 10, "member 'a.feather' is not <log_id>/<timestamp_ns>.feather"),
+    (f"{VAL_LOG_ID}/notanumber.feather", 10, "notanumber.feather' is not <log_id>/<timestamp_ns>.feather"),
+    (f"{VAL_LOG_ID}/{{t0}}.feather", 10, "has 10 rows, the sweep"),
+])
+def test_a_hostile_mask_archive_is_one_line_naming_archive_and_member(member: str, rows: int, said: str, excerpt_store: Path,
+                                                                       tmp_path: Path) -> None:
+    """Issue 45, item 12: export-osf with hostile mask archives ended in raw tracebacks."""
+    import zipfile
+
+    import pandas as pd
+
+    data = resolve_data("av2-sample/val", Workspace.at(Store(excerpt_store), REPO_MANIFEST))
+    t0 = data.manifest.items[VAL_LOG_ID].details["pairs"][0]["timestamp_ns_0"]
+    archive = tmp_path / "masks.zip"
+    pd.DataFrame({"mask": np.ones(rows, bool)}).to_feather(tmp_path / "mask.feather")
+    with zipfile.ZipFile(archive, "w") as handle:
+        handle.write(tmp_path / "mask.feather", member.format(t0=t0))
+    try:
+        result = export_osf(data, tmp_path / "out", "ego", archive)
+        message = result.failed.get(VAL_LOG_ID, "")
+    except InputError as error:
+        message = str(error)
+    assert message.startswith(f"{archive}: ") and said in message and "\n" not in message, message

@@ -186,10 +186,26 @@ def _section(value: Any, key: str) -> dict[str, Any]:
     return section if isinstance(section, dict) else {}
 
 
+def _cfg(hyper_parameters: Any, path: Path) -> dict[str, Any]:
+    """Their ``hyper_parameters['cfg']``, absent as {} (defaults then apply); present as anything but a mapping, refused:
+    its settings would be replaced by defaults without a word."""
+    cfg = hyper_parameters.get("cfg") if isinstance(hyper_parameters, dict) else None
+    if cfg is not None and not isinstance(cfg, dict):
+        raise InputError(path, f"hyper_parameters.cfg is {brief(cfg)}, not a mapping of settings")
+    return cfg or {}
+
+
+def _weight(path: Path, key: str, value: Any, target: torch.Tensor) -> torch.Tensor:
+    """Their tensor as ours: a float weight from a float tensor only (an integer one would be cast without a word)."""
+    if target.is_floating_point() and not value.is_floating_point():
+        raise InputError(path, f"model.{key} holds {str(value.dtype).removeprefix('torch.')} values, not floating-point weights")
+    return value.to(target.dtype)
+
+
 def _their_config(hyper_parameters: Any, path: Path) -> dict[str, Any]:
     """Model settings from ``hyper_parameters.cfg`` where present (voxel size, range, iterations)."""
     settings: dict[str, Any] = {}
-    cfg = _section(hyper_parameters, "cfg")
+    cfg = _cfg(hyper_parameters, path)
     target = _section(_section(cfg, "model"), "target")
     voxel_key = "model.target.voxel_size" if "voxel_size" in target else "voxel_size"
     range_key = "model.target.point_cloud_range" if "point_cloud_range" in target else "point_cloud_range"
@@ -260,7 +276,7 @@ def import_authors_checkpoint(path: Path, points_frame: PointsFrame) -> dict[str
             raise InputError(
                 path, f"model.{their_key} has shape {tuple(value.shape)}, expected {tuple(target.shape)} for {config.decoder} at this grid"
             )
-        converted[our_key] = value.to(target.dtype)
+        converted[our_key] = _weight(path, their_key, value, target)
     model.load_state_dict(converted)
     return make_checkpoint(
         model, points_frame=points_frame, source={"kind": "authors-lightning", "path": str(path.resolve())}
@@ -270,7 +286,7 @@ def import_authors_checkpoint(path: Path, points_frame: PointsFrame) -> dict[str
 def _deltaflow_config(hyper_parameters: Any, theirs: dict[str, Any], path: Path) -> DeltaFlowConfig:
     """DeltaFlow's settings from ``hyper_parameters['cfg']['model']['target']`` (their key sheet §6); the head
     from the keys (a GRU or the point head). Settings not stored are the leaderboard model's."""
-    target = _section(_section(_section(hyper_parameters, "cfg"), "model"), "target")
+    target = _section(_section(_cfg(hyper_parameters, path), "model"), "target")
     settings: dict[str, Any] = {"name": "deltaflow", "decoder": "gru" if any(k.startswith("flowdecoder.gru.") for k in theirs) else "point"}
     if "voxel_size" in target:
         voxel = _numbers(path, "model.target.voxel_size", target["voxel_size"], 3)
@@ -312,5 +328,5 @@ def _import_deltaflow(path: Path, raw: dict[str, Any], theirs: dict[str, Any], p
     for key, target in ours.items():
         if tuple(theirs[key].shape) != tuple(target.shape):
             raise InputError(path, f"model.{key} has shape {tuple(theirs[key].shape)}, expected {tuple(target.shape)}")
-    model.load_state_dict({key: theirs[key].to(target.dtype) for key, target in ours.items()})
+    model.load_state_dict({key: _weight(path, key, theirs[key], target) for key, target in ours.items()})
     return make_checkpoint(model, points_frame=points_frame, source={"kind": "authors-lightning", "path": str(path.resolve())})
