@@ -242,3 +242,15 @@ def test_make_passes_dry_run_and_sweeps_to_either_backend_and_says_a_stopped_tra
     assert "pipeline --config pipelines/demo.yaml --jobs 1 --set train.epochs=3" in piped.stdout
     stopped = subprocess.run(["make", "-o", ".venv/.installed", "train", "CLI=sh -c 'exit 75' sh"], capture_output=True, text=True, cwd=REPO)
     assert stopped.returncode != 0 and "stopped with a checkpoint saved (exit 75); run the same make command again" in stopped.stdout
+
+
+def test_a_window_longer_than_every_log_says_how_long_the_logs_are(mini: Path) -> None:
+    """Issue 45, item 16: DeltaFlow on logs shorter than its window said "train data has no pairs"."""
+    workspace = mini_workspace(mini, "short-logs")
+    config = mini / "deltaflow-short.yaml"
+    config.write_text(yaml.safe_dump({"train": {"train_data": "mini/train", "val_data": None, "epochs": 1, "effective_batch_size": 1,
+                                                "batch_size_per_device": 1,
+                                                "model": yaml.safe_load((REPO / "pipelines" / "deltaflow-demo.yaml").read_text())["train"]["model"]}}))
+    refused = run("--store", str(workspace.store.root), "--data-manifest", str(mini / "data_manifest.yaml"), "train", "--config",
+                  str(config), "--device", "cpu")
+    assert "train data has no window of 5 frames: the longest log has 4 sweeps" in refused.output, refused.output

@@ -118,6 +118,8 @@ class PairDataset(Dataset[dict[str, Any]]):
         index = read_index(self.artifact_path)
         if logs is not None:  # only these logs' pairs (those an incomplete pseudolabel artifact has labels for)
             index = index[index["log_id"].astype(str).isin(set(logs))].reset_index(drop=True)
+        #: The most sweeps of one log (its pairs + 1): what a window longer than every log is told with.
+        self.longest_log_sweeps = int(index.groupby("log_id").size().max()) + 1 if len(index) else 0
         if num_frames > 2 and whole_windows:
             index = window_pairs(index, num_frames)
         self.files, file_numbers = np.unique(np.asarray(index["file"], dtype=str), return_inverse=True)
@@ -248,6 +250,9 @@ class EffectiveBatchPlan:
 
 
 def check_labelled(dataset: PairDataset, role: str) -> None:
+    if len(dataset) == 0 and dataset.num_frames > 2 and dataset.longest_log_sweeps:
+        raise InputError(dataset.artifact_path, f"{role} data has no window of {dataset.num_frames} frames: the longest log has "
+                                                f"{dataset.longest_log_sweeps} sweeps")
     if len(dataset) == 0:
         raise InputError(dataset.artifact_path, f"{role} data has no pairs")
     if not dataset.labelled:
