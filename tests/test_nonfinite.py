@@ -194,3 +194,27 @@ def test_an_eval_is_complete_only_with_its_report(pairs: tuple[Workspace, Path],
     monkeypatch.undo()
     run = evaluate(EvalConfig(data=artifact.name, subset="all", bev_pairs=0), workspace, CPU)
     assert run.status == "complete" and (run.artifact_path / "report.md").is_file() and run.processed == ()
+
+
+def test_predict_names_a_history_of_the_wrong_form_and_complex_numbers() -> None:
+    """Issue 45, item 14: 3-tuples, a generator, a dict, a bare pair as `history` failed deep inside; complex arrays were
+    cast to their real part; a history frame's motion was judged by one sweep's bound and named `ego1_SE3_ego0`."""
+    from deflow_pipeline.inference.api import _rigid_transform
+
+    points = np.random.default_rng(3).uniform(-20, 20, (50, 3))
+    for history, said in (([(points, np.eye(4), 1)], "history[0] is a 3-tuple"), ((p for p in [(points, np.eye(4))]), "got a generator"),
+                          ({"a": (points, np.eye(4))}, "got a dict"), ((points, np.eye(4)), "history[0] is a ndarray")):
+        with pytest.raises(InputError, match="a list of \\(points \\(M, 3\\), ego1_SE3_egok \\(4, 4\\)\\) pairs") as caught:
+            predict(points, points, history=history, checkpoint="ego-motion")  # type: ignore[arg-type]
+        assert said in str(caught.value) and str(caught.value).startswith("history: ")
+    with pytest.raises(InputError, match="pc0: expected an \\(N, 3\\) array"):
+        predict(points.astype(np.complex128), points, checkpoint="ego-motion")
+    with pytest.raises(InputError, match="ego1_SE3_ego0: holds complex numbers"):
+        predict(points, points, np.eye(4, dtype=np.complex128), checkpoint="ego-motion")
+    three_sweeps = np.eye(4)
+    three_sweeps[0, 3] = 120.0  # 40 m a sweep: too far for one sweep, not for three
+    with pytest.raises(InputError, match="ego1_SE3_ego0: moves the ego vehicle by 120 m between two sweeps"):
+        _rigid_transform(three_sweeps)
+    assert _rigid_transform(three_sweeps, "history[1]", 3)[0, 3] == 120.0
+    with pytest.raises(InputError, match="history\\[1\\]: has NaN"):
+        _rigid_transform(np.full((4, 4), np.nan), "history[1]", 3)

@@ -9,6 +9,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -56,13 +57,15 @@ def predict(pc0: NDArray[np.floating], pc1: NDArray[np.floating], ego1_SE3_ego0:
     predictor = resolve_predictor(str(checkpoint), workspace).to(torch_device)
     device = str(torch_device)
     wanted = predictor.num_frames - 2
-    if history and wanted == 0:
-        raise InputError("history", f"{predictor.name} reads two frames: it takes no history ({len(history)} frame(s) given)")
-    if len(history) > wanted:
+    pairs = _history(history)
+    if pairs and wanted == 0:
+        raise InputError("history", f"{predictor.name} reads two frames: it takes no history ({len(pairs)} frame(s) given)")
+    if len(pairs) > wanted:
         raise InputError("history", f"{predictor.name} reads {predictor.num_frames} frames: at most {wanted} history frame(s), "
-                                    f"not {len(history)}")
-    frames = [SE3.from_matrix(_rigid_transform(motion)).transform_points(_points(points, f"history[{k}]"))
-              for k, (points, motion) in enumerate(history)] or ([pc0_ego1] if wanted else [])
+                                    f"not {len(pairs)}")
+    # history[k] is k + 2 sweeps before t1: its motion may be that many sweeps' worth
+    frames = [SE3.from_matrix(_rigid_transform(motion, f"history[{k}]", k + 2)).transform_points(_points(points, f"history[{k}]"))
+              for k, (points, motion) in enumerate(pairs)] or ([pc0_ego1] if wanted else [])
     frames += frames[-1:] * (wanted - len(frames))  # the oldest given, repeated
     residual, in_range = predictor.residual_flow(
         torch.from_numpy(pc0_ego1.astype(np.float32)).to(device),
@@ -86,36 +89,52 @@ def predict(pc0: NDArray[np.floating], pc1: NDArray[np.floating], ego1_SE3_ego0:
     )
 
 
-def _rigid_transform(value: object) -> NDArray[np.float64]:
-    """A (4, 4) SE(3) matrix: rotation part orthonormal with determinant +1, last row [0, 0, 0, 1]."""
+def _history(history: object) -> list[tuple[Any, Any]]:
+    """``history`` as the list of (points, motion) pairs it must be; any other structure one error naming the form."""
+    form = "a list of (points (M, 3), ego1_SE3_egok (4, 4)) pairs, newest first"
+    if not isinstance(history, (list, tuple)):
+        raise InputError("history", f"expected {form}, got a {type(history).__name__}")
+    for k, entry in enumerate(history):
+        if not isinstance(entry, (list, tuple)) or len(entry) != 2:
+            shown = f"a {len(entry)}-tuple" if isinstance(entry, (list, tuple)) else f"a {type(entry).__name__}"
+            raise InputError("history", f"history[{k}] is {shown}: expected {form} (one pair is [(points, motion)])")
+    return [(points, motion) for points, motion in history]
+
+
+def _rigid_transform(value: Any, name: str = "ego1_SE3_ego0", sweeps: int = 1) -> NDArray[np.float64]:
+    """A (4, 4) SE(3) matrix: rotation part orthonormal with determinant +1, last row [0, 0, 0, 1]; ``name`` says which
+    argument it is in errors, ``sweeps`` how many sweeps' worth of motion it may hold."""
+    if np.iscomplexobj(value):
+        raise InputError(name, "holds complex numbers: expected a (4, 4) matrix of real numbers")
     try:
         motion = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError):
-        raise InputError("ego1_SE3_ego0", f"expected a (4, 4) matrix of numbers, got {type(value).__name__} {value!r:.40}") from None
+        raise InputError(name, f"expected a (4, 4) matrix of numbers, got {type(value).__name__} {value!r:.40}") from None
     if motion.shape != (4, 4):
-        raise InputError("ego1_SE3_ego0", f"expected a (4, 4) matrix, got shape {motion.shape}")
+        raise InputError(name, f"expected a (4, 4) matrix, got shape {motion.shape}")
     if not np.isfinite(motion).all():
-        raise InputError("ego1_SE3_ego0", f"has NaN or inf entries at {np.argwhere(~np.isfinite(motion)).tolist()}")
-    if np.abs(motion[:3, 3]).max() > MAX_MOTION_M:
-        raise InputError("ego1_SE3_ego0", f"moves the ego vehicle by {np.linalg.norm(motion[:3, 3]):.3g} m between two sweeps "
-                                          f"(at most {MAX_MOTION_M:g} m: about 0.1 s at highway speed is 3 m)")
+        raise InputError(name, f"has NaN or inf entries at {np.argwhere(~np.isfinite(motion)).tolist()}")
+    if np.abs(motion[:3, 3]).max() > MAX_MOTION_M * sweeps:
+        span = "between two sweeps" if sweeps == 1 else f"over {sweeps} sweeps"
+        raise InputError(name, f"moves the ego vehicle by {np.linalg.norm(motion[:3, 3]):.3g} m {span} "
+                               f"(at most {MAX_MOTION_M:g} m a sweep: about 0.1 s at highway speed is 3 m)")
     rotation = motion[:3, :3]
     if not np.allclose(motion[3], [0.0, 0.0, 0.0, 1.0], atol=1e-9):
-        raise InputError("ego1_SE3_ego0", f"last row must be [0, 0, 0, 1], got {motion[3].tolist()}")
+        raise InputError(name, f"last row must be [0, 0, 0, 1], got {motion[3].tolist()}")
     determinant = float(np.linalg.det(rotation))
     if determinant <= 0:
-        raise InputError("ego1_SE3_ego0", f"is not a rigid motion: its 3×3 part has determinant {determinant:.4g} (a "
-                                          "reflection); a rotation's is +1")
+        raise InputError(name, f"is not a rigid motion: its 3×3 part has determinant {determinant:.4g} (a "
+                               "reflection); a rotation's is +1")
     off = float(np.abs(rotation.T @ rotation - np.eye(3)).max())
     if off > 1e-5:
-        raise InputError("ego1_SE3_ego0", f"is not a rigid motion: its 3×3 part is not orthonormal (R^T R differs from "
-                                          f"the identity by up to {off:.3g}: a scale or shear), determinant {determinant:.4g}")
+        raise InputError(name, f"is not a rigid motion: its 3×3 part is not orthonormal (R^T R differs from "
+                               f"the identity by up to {off:.3g}: a scale or shear), determinant {determinant:.4g}")
     return motion
 
 
 def _points(value: NDArray[np.floating], name: str) -> NDArray[np.float64]:
     array = np.asarray(value)
-    if array.ndim != 2 or array.shape[1] != 3 or not np.issubdtype(array.dtype, np.number):
+    if array.ndim != 2 or array.shape[1] != 3 or not np.issubdtype(array.dtype, np.number) or np.iscomplexobj(array):
         raise InputError(name, f"expected an (N, 3) array of x, y, z in metres, got shape {array.shape} {array.dtype}")
     array = array.astype(np.float64)  # float16 points (a sweep file's) compared with the limit without overflow
     if len(array) == 0:
