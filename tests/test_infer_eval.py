@@ -8,6 +8,7 @@ import os
 import shutil
 import subprocess
 import sys
+import time
 import zipfile
 from pathlib import Path
 
@@ -340,6 +341,35 @@ def test_view_writes_one_pairs_recording_with_every_runs_flow_and_says_how_to_op
     assert (result.artifact_path / "view" / "pairs-3.rrd").stat().st_size > 2 * len(content)  # three pairs, not one
     wrong = CliRunner().invoke(main, [*base, "--pair", "12"])
     assert wrong.exit_code == 2 and "has pairs 0 to 11" in wrong.output
+
+
+def test_view_and_the_viewer_it_opens_send_no_usage_analytics(workspace: dict[str, Path], tmp_path: Path) -> None:
+    """Issue 45: rerun's analytics were left on for `view`. Writing the recording leaves no trace of rerun's analytics
+    in the user's home (its SDK sends nothing), and the viewer `--open` starts runs with them off."""
+    pytest.importorskip("rerun", reason="rerun-sdk is the optional 'viewer' extra (`make test` installs it)")
+    ws = Workspace.at(Store(workspace["store"]), workspace["manifest"])
+    result = evaluate(EvalConfig(data="mini/val", runs=["ego-motion"], bev_pairs=0, subset="all"), ws, CPU)  # type: ignore[arg-type]
+    home, bin_dir = tmp_path / "home", tmp_path / "bin"
+    home.mkdir()
+    bin_dir.mkdir()
+    seen = tmp_path / "viewer-saw"
+    fake_viewer = bin_dir / "rerun"  # stands in for the viewer: no display here; says what it was started with
+    fake_viewer.write_text(f'#!/bin/sh\nprintf "%s\\n%s\\n" "${{CI:-unset}}" "$1" > {seen}\n')
+    fake_viewer.chmod(0o755)
+    env = {key: value for key, value in os.environ.items() if key != "CI" and not key.startswith("XDG_")}
+    env.update(HOME=str(home), PATH=f"{bin_dir}{os.pathsep}{env['PATH']}")
+    shown = subprocess.run([sys.executable, "-m", "deflow_pipeline", "--store", str(workspace["store"]), "--data-manifest",
+                            str(workspace["manifest"]), "view", result.artifact_id, "--pair", "0", "--open"],
+                           env=env, capture_output=True, text=True, timeout=600)
+    assert shown.returncode == 0, shown.stderr
+    recording = result.artifact_path / "view" / "pair-0.rrd"
+    assert recording.is_file()
+    assert [path for path in home.rglob("*") if "rerun" in path.name.lower()] == []  # no analytics id, config or events
+    for _ in range(100):  # the viewer is started, not waited for
+        if seen.is_file() and seen.read_text().count("\n") == 2:
+            break
+        time.sleep(0.1)
+    assert seen.read_text().splitlines() == ["1", str(recording)]
 
 
 def test_an_official_subset_eval_predicts_only_the_pairs_it_scores(workspace: dict[str, Path]) -> None:

@@ -479,3 +479,66 @@ def test_a_hostile_mask_archive_is_one_line_naming_archive_and_member(member: st
     except InputError as error:
         message = str(error)
     assert message.startswith(f"{archive}: ") and said in message and "\n" not in message, message
+
+
+def _move(handle: h5py.File, name: str, timestamp_ns: int) -> None:
+    handle.move(name, str(timestamp_ns))
+
+
+#: Issue 45 (items 10, 16): a file of theirs that makes no pair fails alone, saying why as the AV2 path does.
+NO_PAIR = {
+    "no group": (lambda h, first, last: [h.__delitem__(name) for name in (first, last)],
+                 "holds 0 sweep(s) with points (0 empty group(s) skipped); a frame pair needs at least 2"),
+    "every group empty": (lambda h, first, last: [(h.__delitem__(name), h.create_group(name)) for name in (first, last)],
+                          "holds 0 sweep(s) with points (2 empty group(s) skipped)"),
+    "one sweep": (lambda h, first, last: h.__delitem__(last), "holds 1 sweep(s) with points"),
+    "sweeps 1 s apart": (lambda h, first, last: _move(h, last, int(first) + 10**9), "are 1 s apart"),
+    "sweeps 1 ns apart": (lambda h, first, last: _move(h, last, int(first) + 1), "are 1e-09 s apart"),
+}
+
+
+@pytest.mark.parametrize("case", list(NO_PAIR))
+def test_their_file_that_makes_no_pair_fails_alone_saying_why(case: str, exported: dict[str, Path], tmp_path: Path) -> None:
+    import shutil
+
+    root = tmp_path / "theirs"
+    shutil.copytree(exported["ego"], root / "val")
+    (path,) = sorted((root / "val").glob("*.h5"))
+    shutil.copy(path, root / "val" / "a-good-log.h5")
+    with h5py.File(path, "r+") as handle:
+        first, last = sorted(handle, key=int)
+        change, said = NO_PAIR[case]
+        change(handle, first, last)
+    run = preprocess(PreprocessConfig(dataset="osf", split="val"), Workspace.at(Store(tmp_path / "store"), _osf_manifest(tmp_path, root)))
+    message = run.failed.get(VAL_LOG_ID, "")
+    assert run.status == "failed" and message.startswith(f"log {VAL_LOG_ID}: {path}: ") and said in message, message
+    assert "a frame pair needs at least 2, consecutive and 0.05 to 0.15 s apart" in message
+    assert run.processed == ("a-good-log",) and run.manifest.items["a-good-log"].details["num_pairs"] == 1
+
+
+def test_an_import_checks_the_room_its_sweeps_declare_not_the_files_compressed_size(exported: dict[str, Path], tmp_path: Path,
+                                                                                 monkeypatch: pytest.MonkeyPatch) -> None:
+    """Issue 45, item 15: a small compressed file holding many times its size met a full disk in HDF5's own error."""
+    import shutil
+
+    import deflow_pipeline.store.files as store_files
+    from deflow_pipeline.labelling.osf_pairs import declared_bytes
+    from deflow_pipeline.store import FREE_SPACE_MARGIN_BYTES
+
+    root = tmp_path / "theirs"
+    shutil.copytree(exported["ego"], root / "val")
+    (path,) = sorted((root / "val").glob("*.h5"))
+    plain = declared_bytes(path)
+    with h5py.File(path, "r+") as handle:
+        replaced = sum(handle[name]["lidar_dt"].nbytes for name in handle)
+        for name in handle:  # per-point time offsets of 8M points a sweep, all zeros: a few kB compressed
+            _replace(handle[name], "lidar_dt", shape=(8_000_000,), dtype="f4", chunks=(1 << 20,), compression="gzip", fillvalue=0.0)
+    size = path.stat().st_size
+    assert declared_bytes(path) == plain - replaced + 2 * 8_000_000 * 4 and size < declared_bytes(path) / 10
+    free = 2 * size + FREE_SPACE_MARGIN_BYTES + (8 << 20)  # room for twice the file, not for what it declares
+    monkeypatch.setattr(store_files.shutil, "disk_usage", lambda _: shutil._ntuple_diskusage(1 << 40, (1 << 40) - free, free))  # type: ignore[attr-defined]
+    run = preprocess(PreprocessConfig(dataset="osf", split="val"), Workspace.at(Store(tmp_path / "store"), _osf_manifest(tmp_path, root)))
+    message = run.failed.get(VAL_LOG_ID, "")
+    assert "no space left on the device of" in message and f"while writing {run.artifact_path / 'data' / VAL_LOG_ID}.h5" in message, message
+    assert f"about {(declared_bytes(path) + FREE_SPACE_MARGIN_BYTES) / 2**20:.1f} MiB needed" in message
+    assert not list(run.artifact_path.rglob("*.tmp-*")) and not (run.artifact_path / "data" / f"{VAL_LOG_ID}.h5").exists()

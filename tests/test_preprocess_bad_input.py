@@ -13,11 +13,11 @@ import pyarrow as pa
 import pyarrow.feather as feather
 import pytest
 from click.testing import CliRunner
-from conftest import VAL_LOG, DatasetFactory
+from conftest import SAMPLE_ROOT, VAL_LOG, DatasetFactory
 from tiled import materialize  # bench/tiled.py (pytest puts bench/ on the path)
 
 from deflow_pipeline.cli import main
-from deflow_pipeline.contracts.pairs import iter_pairs
+from deflow_pipeline.contracts.pairs import PAIR_INTERVAL_S, iter_pairs
 from deflow_pipeline.stages.preprocess import PreprocessConfig, preprocess
 from deflow_pipeline.store import Store
 from deflow_pipeline.workspace import Workspace
@@ -76,6 +76,14 @@ def single_sweep(log_dir: Path) -> str:
     for path in sweeps(log_dir)[1:]:
         path.unlink()
     return "sensors/lidar: holds 1 sweep(s); a frame pair needs at least 2"
+
+
+def every_other_sweep_dropped(log_dir: Path) -> str:
+    for path in sweeps(log_dir)[1::2]:
+        path.unlink()
+    kept = sweeps(log_dir)
+    return (f"{log_dir / 'sensors' / 'lidar'}: holds 3 sweep(s); a frame pair needs at least 2, consecutive and 0.05 to 0.15 s "
+            f"apart (sweeps {kept[0].stem} and {kept[1].stem} are 0.2 s apart, and 1 more such gap(s))")
 
 
 def not_a_log(log_dir: Path) -> str:
@@ -167,6 +175,7 @@ DAMAGES: dict[str, Callable[[Path], str]] = {
     "missing ground raster": missing_raster,
     "unreadable ground raster": unreadable_raster,
     "single sweep": single_sweep,
+    "every other sweep dropped (issue 45)": every_other_sweep_dropped,
     "folder that is not a log": not_a_log,
     "labelled log without annotations": missing_annotations,
 }
@@ -194,6 +203,40 @@ def test_bad_log_fails_alone_with_a_clear_message(make_dataset: DatasetFactory, 
     assert len(list(iter_pairs(artifact_dir / "data" / f"{GOOD}.h5"))) == 2
     assert not (artifact_dir / "data" / f"{BAD}.h5").exists()
     assert not list(artifact_dir.rglob("*.tmp-*"))
+
+
+def test_a_dropped_sweep_splits_the_chain_no_pair_or_window_spans_it_and_the_run_says_so(make_dataset: DatasetFactory,
+                                                                                         tmp_path: Path) -> None:
+    """Issue 45, item 10: a deleted sweep made a 0.2 s pair labelled as one, and windows spanned the gap."""
+    from deflow_pipeline.contracts.pairs import read_index, window_pairs
+
+    manifest = make_dataset({GOOD: 6})
+    log_sweeps = sweeps(manifest.parent / "sensor" / "val" / GOOD)
+    log_sweeps[2].unlink()
+    result = preprocess(PreprocessConfig(dataset="synthetic", split="val"), Workspace.at(Store(tmp_path / "s"), manifest))
+    assert result.status == "complete", result.failed
+    t = [int(path.stem) for path in log_sweeps]
+    details = result.manifest.items[GOOD].details
+    assert [(row["timestamp_ns_0"], row["position"]) for row in details["pairs"]] == [(t[0], 0), (t[3], 0), (t[4], 1)]
+    assert details["sweep_gaps_split"] == 1 and details["first_sweep_gap"] == f"sweeps {t[1]} and {t[3]} are 0.2 s apart"
+    pairs = list(iter_pairs(result.artifact_path / "data" / f"{GOOD}.h5"))
+    assert [(p.sweep0.timestamp_ns, p.sweep1.timestamp_ns) for p in pairs] == [(t[0], t[1]), (t[3], t[4]), (t[4], t[5])]
+    # A 3-frame window needs one sweep before t0 in its chain: only the pair at t4 has one (t3), none reaches back over the gap.
+    assert window_pairs(read_index(result.artifact_path), 3)["timestamp_ns_0"].tolist() == [t[4]]
+    assert any(note.startswith("NOTE: 1 pair(s) not made where a log's sweeps are not 0.05 to 0.15 s apart (a dropped sweep), "
+                               f"in 1 log(s), first {GOOD}: sweeps {t[1]} and {t[3]} are 0.2 s apart") for note in result.notes), result.notes
+
+
+def test_every_real_consecutive_sweep_of_the_excerpt_is_well_inside_a_pairs_interval() -> None:
+    """The 0.05 to 0.15 s rule is half a period of AV2's 10 Hz lidar either side: the excerpt's annotated sweeps
+    (155 intervals a log) and its lidar pairs lie well inside it, and a dropped sweep's 0.2 s outside."""
+    intervals_s = [np.diff(np.unique(pd.read_feather(path, columns=["timestamp_ns"])["timestamp_ns"].to_numpy())) / 1e9
+                   for path in sorted(SAMPLE_ROOT.glob("sensor/*/*/annotations.feather"))]
+    intervals_s += [np.diff(sorted(int(path.stem) for path in folder.glob("*.feather"))) / 1e9
+                    for folder in SAMPLE_ROOT.glob("sensor/*/*/sensors/lidar")]
+    every = np.concatenate(intervals_s)
+    assert every.size >= 300 and PAIR_INTERVAL_S[0] + 0.04 < every.min() and every.max() < PAIR_INTERVAL_S[1] - 0.04
+    assert not PAIR_INTERVAL_S[0] <= 0.2 <= PAIR_INTERVAL_S[1]
 
 
 def test_log_without_calibration_folder_is_fine(make_dataset: DatasetFactory, tmp_path: Path) -> None:

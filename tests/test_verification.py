@@ -57,6 +57,8 @@ def test_verify_finds_damage_the_cheap_check_cannot_see(pairs: tuple[Workspace, 
     found = CliRunner().invoke(main, [*store, "verify"])
     assert found.exit_code == 1, found.output
     assert "1 damaged file(s)" in found.output and "log-b.h5: content changed" in found.output and "MiB/s" in found.output
+    again = CliRunner().invoke(main, [*store, "verify"])  # round four: still damaged until the stage redoes it
+    assert again.exit_code == 1 and "log-b.h5: content changed" in again.output and "found by an earlier verify" in again.output
     redone = preprocess(CONFIG, workspace)
     assert redone.processed == ("log-b",) and redone.status == "complete"
     assert CliRunner().invoke(main, [*store, "verify", artifact.name]).exit_code == 0
@@ -84,6 +86,13 @@ def test_a_symbolic_link_in_an_artifact_is_never_followed_out_of_it(pairs: tuple
     (artifact / "data" / "log-a.h5").symlink_to(elsewhere / "log-a.h5")
     found = CliRunner().invoke(main, [*store, "verify", artifact.name])
     assert found.exit_code == 1 and "log-a.h5: a symbolic link (to " in found.output and "never followed out of it" in found.output
+    again = CliRunner().invoke(main, [*store, "verify", artifact.name])  # round four: the verdict is the files', not its record's
+    assert again.exit_code == 1 and "log-a.h5: a symbolic link (to " in again.output
+    (artifact / "extra").symlink_to(elsewhere)  # a link no record names is damage too
+    unrecorded = CliRunner().invoke(main, [*store, "verify", artifact.name])
+    assert unrecorded.exit_code == 1 and "extra: a symbolic link (to " in unrecorded.output
+    assert unrecorded.output.count("log-a.h5: a symbolic link") == 1
+    (artifact / "extra").unlink()
     with pytest.raises(PipelineError, match="a symbolic link"):
         resolve_data(artifact.name, workspace)  # what train, infer and eval read
     refused = CliRunner().invoke(main, [*store, "preprocess", "--dataset", "synthetic", "--split", "val", "--force"])

@@ -7,6 +7,7 @@ import errno
 import functools
 import json
 import logging
+import os
 import shlex
 import subprocess
 import sys
@@ -685,7 +686,9 @@ def view(workspace: Workspace, eval_id: str, pair: int | None, max_pairs: int, o
     path, count = write_view(workspace.store, eval_id, pair, max_pairs)
     click.echo(f"{count} pair(s): {path}\nopen it with: rerun {shlex.quote(str(path))}")
     if open_viewer:
-        subprocess.Popen(["rerun", str(path)])
+        # The recording was written by rerun's SDK, which sends nothing; the viewer would send usage analytics
+        # unless its user turned them off. Rerun leaves them off where CI is set: set for this viewer alone.
+        subprocess.Popen(["rerun", str(path)], env={**os.environ, "CI": "1"})
 
 
 def _outside_store(workspace: Workspace, path: Path, option: str) -> None:

@@ -28,6 +28,37 @@ from deflow_pipeline.settings.formats import DEFAULT_COMPRESSION, PAIRS_SCHEMA_V
 
 INDEX_FILE = "index.parquet"
 PAIRS_FILE = LogFileFormat("pairs", "pair", PAIRS_SCHEMA_VERSION)
+#: Seconds a pair's sweeps may be apart: AV2's lidar turns at 10 Hz, its sweeps 0.1 s apart within a few ms. Sweeps
+#: further than half a period from that are not consecutive (a dropped sweep leaves 0.2 s): no pair or window spans them.
+PAIR_INTERVAL_S = (0.05, 0.15)
+
+
+@dataclass
+class SweepGaps:
+    """What a reader of a log's sweeps, in time order, found: the pairs it made and the gaps that split the chain."""
+
+    pairs: int = 0
+    gaps: int = 0
+    first_gap: str = ""
+
+    def split(self, t0_ns: int, t1_ns: int) -> bool:
+        """Whether consecutive sweeps at ``t0_ns`` and ``t1_ns`` make no pair (not :data:`PAIR_INTERVAL_S` apart)."""
+        seconds = (t1_ns - t0_ns) / 1e9
+        if PAIR_INTERVAL_S[0] <= seconds <= PAIR_INTERVAL_S[1]:
+            return False
+        self.gaps += 1
+        self.first_gap = self.first_gap or f"sweeps {t0_ns} and {t1_ns} are {seconds:.3g} s apart"
+        return True
+
+    def counters(self) -> dict[str, Any]:
+        """The item record's counts: ``sweep_gaps_split`` and, where there is one, ``first_sweep_gap``."""
+        return {"sweep_gaps_split": self.gaps} | ({"first_sweep_gap": self.first_gap} if self.first_gap else {})
+
+    def no_pair(self, sweeps: str) -> str:
+        """Why a log of ``sweeps`` ("holds 3 sweep(s)") gave no pair."""
+        gap = f" ({self.first_gap}{f', and {self.gaps - 1} more such gap(s)' if self.gaps > 1 else ''})" if self.gaps else ""
+        return (f"{sweeps}; a frame pair needs at least 2, consecutive and {PAIR_INTERVAL_S[0]:g} to {PAIR_INTERVAL_S[1]:g} "
+                f"s apart{gap}")
 
 
 @dataclass(frozen=True)

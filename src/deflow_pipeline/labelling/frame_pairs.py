@@ -16,8 +16,8 @@ from numpy.typing import NDArray
 
 from deflow_pipeline.av2_rigid import city_points_float32, city_SE3_ego_float32, ego1_SE3_ego0_float32, rigid_flow_float32
 from deflow_pipeline.contracts.av2log import AV2Log, LidarSweep, NonFinitePolicy
-from deflow_pipeline.contracts.pairs import FramePair, SweepRecord, SweepTruth, whole_sweep
-from deflow_pipeline.errors import PipelineError
+from deflow_pipeline.contracts.pairs import FramePair, SweepGaps, SweepRecord, SweepTruth, whole_sweep
+from deflow_pipeline.errors import InputError, PipelineError
 from deflow_pipeline.geometry import SE3, SweepRows
 from deflow_pipeline.labelling.labels import FlowLabels, scene_flow_labels
 from deflow_pipeline.settings.formats import CHALLENGE_GROUND_THRESHOLD_M
@@ -114,12 +114,18 @@ def prepare_sweep(av2_log: AV2Log, timestamp_ns: int, config: PairRecipe) -> Pre
                          lidar_dt_s=None if offset_ns is None else (offset_ns / 1e9).astype(np.float32))
 
 
-def iter_log_pairs(av2_log: AV2Log, config: PairRecipe, counters: dict[str, int] | None = None) -> Iterator[FramePair]:
-    """The log's consecutive pairs, one at a time; each sweep is read and ground-tested once."""
+def iter_log_pairs(av2_log: AV2Log, config: PairRecipe, counters: dict[str, Any] | None = None) -> Iterator[FramePair]:
+    """The log's consecutive pairs, one at a time; each sweep is read and ground-tested once. Sweeps not
+    :data:`PAIR_INTERVAL_S` apart make no pair: the chain splits there (``counters``: ``sweep_gaps_split`` and the
+    first); a log without any pair is an :class:`InputError`."""
     timestamps = [int(t) for t in av2_log.sweep_timestamps_ns]
     previous: PreparedSweep | None = None
     instances = InstanceIds()
+    gaps = SweepGaps()
     for t0, t1 in zip(timestamps[:-1], timestamps[1:]):
+        if gaps.split(t0, t1):
+            previous = None
+            continue
         s0 = previous if previous is not None else prepare_sweep(av2_log, t0, config)
         s1 = prepare_sweep(av2_log, t1, config)
         if counters is not None:
@@ -148,6 +154,11 @@ def iter_log_pairs(av2_log: AV2Log, config: PairRecipe, counters: dict[str, int]
             sweep_truth=truth,
         )
         previous = s1
+        gaps.pairs += 1
+    if counters is not None:
+        counters.update(gaps.counters())
+    if not gaps.pairs:
+        raise InputError(av2_log.sweep_path(timestamps[0]).parent, gaps.no_pair(f"holds {len(timestamps)} sweep(s)"))
 
 
 def _tracks(labels: FlowLabels) -> NDArray[np.int32]:

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import re
 from collections.abc import Iterable, Iterator, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
@@ -26,6 +26,7 @@ from deflow_pipeline.contracts.logfile import storage_outside
 from deflow_pipeline.contracts.pairs import (
     EGO_SE3_UP_LIDAR_ATTR,
     FramePair,
+    SweepGaps,
     SweepRecord,
     SweepTruth,
     av2_rigid_flow_m,
@@ -68,6 +69,7 @@ _TIMESTAMP = re.compile(r"0|[1-9][0-9]{0,18}")
 class ImportCounts:
     empty_groups_skipped: int = 0
     nonfinite_points_dropped: int = 0
+    sweep_gaps: SweepGaps = field(default_factory=SweepGaps)
     #: Files in the lidar frame without its mounting (the authors'): their labels' pose convention. Ego poses applied to
     #: lidar-frame points are off by ‖(R − I)·t‖ for the lever arm t (the nominal AV2 one) at every point of a pair:
     #: summed over the labelled pairs' non-ground points, those points counted, and the ones of pairs where it passes
@@ -136,7 +138,8 @@ def file_points_frame(path: Path, declared: OsfPointsFrame | None) -> OsfPointsF
 
 def iter_osf_pairs(path: Path, log_id: str, labelled: bool, counts: ImportCounts, nonfinite: str = "drop",
                    ego_SE3_lidar: SE3 | None = None, lidar_frame: bool = False) -> Iterator[FramePair]:
-    """The log's consecutive pairs from one of their files, in time order (pairs never span an empty group).
+    """The log's consecutive pairs from one of their files, in time order (pairs never span an empty group, nor sweeps
+    not ``PAIR_INTERVAL_S`` apart; a file without any pair is an :class:`InputError`).
     ``ego_SE3_lidar``: the points are in the lidar's frame, moved into the ego frame by it; ``lidar_frame`` without
     it: they stay in the lidar's frame, and ``counts`` sums their labels' pose convention."""
     try:
@@ -152,6 +155,7 @@ def iter_osf_pairs(path: Path, log_id: str, labelled: bool, counts: ImportCounts
             raise InputError(path, f"group(s) {bad[:3]} are not timestamps (nanoseconds as decimal ASCII digits, no leading "
                                    "zero, within int64)")
         previous: tuple[h5py.Group, SweepRecord] | None = None
+        gaps, sweeps = SweepGaps(), 0
         for name in sorted(names, key=int):
             group = handle[name]
             if len(group) == 0:
@@ -159,6 +163,9 @@ def iter_osf_pairs(path: Path, log_id: str, labelled: bool, counts: ImportCounts
                 previous = None
                 continue
             sweep = _sweep(path, group, counts, nonfinite, ego_SE3_lidar)
+            sweeps += 1
+            if previous is not None and gaps.split(previous[1].timestamp_ns, sweep.timestamp_ns):
+                previous = None
             if previous is not None:
                 pair = _pair(path, log_id, previous[0], previous[1], sweep, labelled)
                 if lidar_frame and ego_SE3_lidar is None and pair.sweep_truth is not None:
@@ -170,7 +177,31 @@ def iter_osf_pairs(path: Path, log_id: str, labelled: bool, counts: ImportCounts
                         counts.pose_convention_past_m_points += offset_m * len(pair.sweep0.row_index)
                         counts.pose_convention_past_points += len(pair.sweep0.row_index)
                 yield pair
+                gaps.pairs += 1
             previous = (group, sweep)
+        counts.sweep_gaps = gaps
+        if not gaps.pairs:
+            raise InputError(path, gaps.no_pair(f"holds {sweeps} sweep(s) with points ({counts.empty_groups_skipped} empty "
+                                                "group(s) skipped)"))
+
+
+def declared_bytes(path: Path) -> int:
+    """The bytes a file's sweeps declare, uncompressed, from their shapes alone (nothing is read): what an import writes
+    is about as much, however small a compressed file is. A member past :data:`MAX_MEMBER_VALUES` counts as that many
+    (the reader refuses it); links are not followed; a file h5py cannot open counts 0 (the reader says why)."""
+    try:
+        handle = h5py.File(path, "r")
+    except OSError:
+        return 0
+    total = 0
+    with handle:
+        for name in handle:
+            if not isinstance(handle.get(name, getlink=True), h5py.HardLink) or not isinstance(group := handle[name], h5py.Group):
+                continue
+            for key in group:
+                if isinstance(group.get(key, getlink=True), h5py.HardLink) and isinstance(member := group[key], h5py.Dataset):
+                    total += min(member.size, MAX_MEMBER_VALUES) * member.dtype.itemsize
+    return total
 
 
 def _array(path: Path, group: h5py.Group, key: str) -> NDArray[Any]:
@@ -307,4 +338,4 @@ def _pair(path: Path, log_id: str, group0: h5py.Group, sweep0: SweepRecord, swee
 
 
 __all__ = ["EGO_FIX", "EGO_FIX_ROWS", "FLOAT16_SNAP_M", "IMPORT_NOTE", "POINTS_FRAME_ATTR", "WRITER", "WRITER_ATTR", "ImportCounts", "OsfPointsFrame",
-           "file_mounting", "file_points_frame", "iter_osf_pairs", "lidar_to_ego_m", "pose_convention_note"]
+           "declared_bytes", "file_mounting", "file_points_frame", "iter_osf_pairs", "lidar_to_ego_m", "pose_convention_note"]

@@ -17,7 +17,7 @@ from typing import Any
 
 from deflow_pipeline.config import canonical_json
 from deflow_pipeline.contracts.av2log import AV2Log, ego_SE3_sensor
-from deflow_pipeline.contracts.pairs import EGO_SE3_UP_LIDAR_ATTR, INDEX_FILE, write_index, write_log_pairs
+from deflow_pipeline.contracts.pairs import EGO_SE3_UP_LIDAR_ATTR, INDEX_FILE, PAIR_INTERVAL_S, write_index, write_log_pairs
 from deflow_pipeline.datasets import LOG_ID_PATTERN, LogEntry
 from deflow_pipeline.errors import InputError
 from deflow_pipeline.kernel import ItemResult, RunOptions, Stage, StageRun, Target, run_stage
@@ -25,6 +25,7 @@ from deflow_pipeline.labelling.frame_pairs import iter_log_pairs
 from deflow_pipeline.labelling.osf_pairs import (
     IMPORT_NOTE,
     ImportCounts,
+    declared_bytes,
     file_mounting,
     file_points_frame,
     iter_osf_pairs,
@@ -112,7 +113,8 @@ class PreprocessStage(Stage[PreprocessConfig, PreprocessPlan]):
                 if mounting is None and plan.calibration_dir is not None:
                     mounting = ego_SE3_sensor(plan.calibration_dir / entry.log_id, "up_lidar", "an import of a file in its frame")
             frame = "ego" if mounting is not None else file_frame
-            raw_bytes = entry.log_dir.stat().st_size
+            # The store needs about what the file's sweeps declare, which a compressed file may hold in a fraction of it.
+            needed_bytes = max(2 * entry.log_dir.stat().st_size, declared_bytes(entry.log_dir))
             attrs = {**plan.file_attrs, "log_id": entry.log_id, "city": "", "points_frame": frame, "imported": IMPORT_NOTE}
             if mounting is not None:
                 attrs[EGO_SE3_UP_LIDAR_ATTR] = mounting.as_matrix()
@@ -122,7 +124,7 @@ class PreprocessStage(Stage[PreprocessConfig, PreprocessPlan]):
         else:
             av2_log = AV2Log.open(entry.log_dir, plan.labelled)
             # The store holds each sweep whole, compressed (docs/hdf5-schema.md gives its size): twice the raw size is ample.
-            raw_bytes = sum(av2_log.sweep_path(int(t)).stat().st_size for t in av2_log.sweep_timestamps_ns)
+            needed_bytes = 2 * sum(av2_log.sweep_path(int(t)).stat().st_size for t in av2_log.sweep_timestamps_ns)
             attrs = {**plan.file_attrs, "log_id": entry.log_id, "city": av2_log.city, "points_frame": "ego"}
             if (mounting := av2_log.ego_SE3_up_lidar()) is not None:  # what DUFOMap's rays and an up_lidar export need
                 attrs[EGO_SE3_UP_LIDAR_ATTR] = mounting.as_matrix()
@@ -133,14 +135,15 @@ class PreprocessStage(Stage[PreprocessConfig, PreprocessPlan]):
         # ids (data may move), so a file changed in place would otherwise be reused without a word.
         raw_entries = [file_entry(path, _raw_root(entry)).to_json() for path in inputs]
         # HDF5 cannot fail cleanly on a full disk (it may crash the process): make sure the file fits first.
-        require_free_space(output_path, 2 * raw_bytes + FREE_SPACE_MARGIN_BYTES)
+        require_free_space(output_path, needed_bytes + FREE_SPACE_MARGIN_BYTES)
         with atomic_path(output_path) as tmp_path:
             rows = write_log_pairs(tmp_path, attrs, pairs, compression=plan.config.compression,
                                    compression_level=plan.config.compression_level)
         # Not one of the item's files: a record of its inputs, which :func:`changed_raw_files` keeps up to date.
         atomic_write_text(artifact.path / RAW_FILES_DIR / f"{entry.log_id}.json", json_text(raw_entries))
         if plan.kind == "osf-h5":
-            counters.update(nonfinite_points_dropped=counts.nonfinite_points_dropped, empty_groups_skipped=counts.empty_groups_skipped)
+            counters.update(nonfinite_points_dropped=counts.nonfinite_points_dropped, empty_groups_skipped=counts.empty_groups_skipped,
+                            **counts.sweep_gaps.counters())
             if counts.pose_convention_points:
                 counters.update({key: value for key, value in vars(counts).items() if key.startswith("pose_convention")})
         details = {
@@ -176,6 +179,12 @@ class PreprocessStage(Stage[PreprocessConfig, PreprocessPlan]):
         changed = changed_raw_files(target, manifest)
         convention = pose_convention_note(state.details for state in manifest.items.values() if state.status == ItemStatus.DONE)
         notes = [f"NOTE: {convention}"] if convention else []
+        if gaps := [(log_id, state.details) for log_id, state in manifest.items.items()
+                    if state.status == ItemStatus.DONE and state.details.get("sweep_gaps_split")]:
+            log_id, details = gaps[0]
+            notes.append(f"NOTE: {sum(d['sweep_gaps_split'] for _, d in gaps)} pair(s) not made where a log's sweeps are not "
+                         f"{PAIR_INTERVAL_S[0]:g} to {PAIR_INTERVAL_S[1]:g} s apart (a dropped sweep), in {len(gaps)} log(s), first "
+                         f"{log_id}: {details.get('first_sweep_gap', '')}; no pair or window spans such a gap")
         if changed:
             log_id, problem = next(iter(changed.items()))
             notes.append(f"WARNING: the raw files of {len(changed)} done log(s) changed since they were preprocessed, first "

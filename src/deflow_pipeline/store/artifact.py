@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from deflow_pipeline.errors import PipelineError
-from deflow_pipeline.store.files import FREE_SPACE_MARGIN_BYTES, atomic_dir, utc_now, write_json
+from deflow_pipeline.store.files import FREE_SPACE_MARGIN_BYTES, atomic_dir, symbolic_links, utc_now, write_json
 from deflow_pipeline.store.records import (
     ArtifactSpec,
     ArtifactStatus,
@@ -28,6 +28,7 @@ from deflow_pipeline.store.records import (
     Manifest,
     file_entry,
     item_record_file,
+    link_problem,
     read_manifest_file,
 )
 from deflow_pipeline.version import code_version
@@ -215,10 +216,16 @@ def verify_artifact(artifact: Artifact, expected_items: Sequence[str] | None = N
                     content_problem: Callable[[Path], str | None] | None = None) -> VerifyReport:
     """Hash every recorded file again (bit rot, edits that kept size and time) and say what is bad; ``content_problem``:
     what the caller's formats make wrong beyond the hash. A done item with a bad file is recorded failed and a bad stage
-    file dropped from the manifest, so the stage's next run redoes them. Call under the artifact's lock."""
-    problems: list[str] = []
+    file dropped from the manifest, so the stage's next run redoes them. The verdict is the files' alone: a symbolic link
+    anywhere inside is damage, and an item an earlier verify recorded damaged is still damaged until its stage redoes it.
+    Call under the artifact's lock."""
+    links = symbolic_links(artifact.path)
+    problems = [link_problem(link) for link in links]
     hashed = 0
     for item, record in artifact.item_records().items():
+        if record.status == ItemStatus.FAILED and (earlier := record.details.get("damaged")):
+            problems += [f"{problem} (found by an earlier verify; the stage's next run redoes {item})" for problem in earlier
+                         if not any(problem.startswith(f"{link}:") for link in links)]
         if record.status != ItemStatus.DONE:
             continue
         hashed += sum(entry.size_bytes for entry in record.files)
@@ -246,7 +253,7 @@ def verify_artifact(artifact: Artifact, expected_items: Sequence[str] | None = N
         # the artifact is incomplete until its stage writes the file again.
         entries = [dataclasses.replace(entry, mtime_ns=None) if problem else entry for entry, problem in checked]
         artifact.update_manifest(items, stage_entries=entries)
-    return VerifyReport(artifact.path, tuple(problems), hashed)
+    return VerifyReport(artifact.path, tuple(dict.fromkeys(problems)), hashed)  # a linked file is one problem, not two
 
 
 def _entry_problem(root: Path, entry: FileEntry, content_problem: Callable[[Path], str | None] | None) -> str | None:
