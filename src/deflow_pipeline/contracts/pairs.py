@@ -51,8 +51,9 @@ class SweepGaps:
         return True
 
     def counters(self) -> dict[str, Any]:
-        """The item record's counts: ``sweep_gaps_split`` and, where there is one, ``first_sweep_gap``."""
-        return {"sweep_gaps_split": self.gaps} | ({"first_sweep_gap": self.first_gap} if self.first_gap else {})
+        """The item record's ``sweep_gaps_split`` and ``first_sweep_gap``, where a gap split the chain: a log without one
+        keeps the record it had, and so do the ids of what is made from it."""
+        return {"sweep_gaps_split": self.gaps, "first_sweep_gap": self.first_gap} if self.gaps else {}
 
     def no_pair(self, sweeps: str) -> str:
         """Why a log of ``sweeps`` ("holds 3 sweep(s)") gave no pair."""
