@@ -13,6 +13,9 @@ falls outside the README's tolerance (CI runs it).
     python bench/demo_figures.py write                                      # README's table from the JSON again
     python bench/demo_figures.py check --store artifacts                    # after make demo
 
+``measure --settings`` on another kind of CPU adds that machine's settings to the record (its reference stays) and
+notes where they were measured: the tolerance then covers a plain run on either kind.
+
 A figure's tolerance is ``MARGIN`` times the largest distance of any setting's value from the reference setting's
 (the first: what a plain run on the measuring machine gets), and never less than the table's last printed digit.
 """
@@ -136,11 +139,14 @@ def table(record: dict[str, Any]) -> str:
                  f"1-minute load average {record['load_before']:.1f} before, {record['load_after']:.1f} after: {_load_note(record)})")
     else:
         timed = "`make demo` not timed yet (`python bench/demo_figures.py time`)"
+    added = record.get("added", {})  # settings measured later, on another kind of CPU: name → where and when
+    axes = ", ".join(f"`{name}`" for name in record["settings"] if name != record["reference"] and name not in added)
+    later = "".join(f"; and measured on {where} ({', '.join(f'`{name}`' for name, w in added.items() if w == where)})"
+                    for where in dict.fromkeys(added.values()))
     lines += ["", f"Measured by `python bench/demo_figures.py measure` on {record['machine']}, {record['date']}; {timed}. The figures are the plain run's "
-              f"(`{record['reference']}`); ± is {MARGIN:g} × the largest distance from them of the other settings, each one axis of "
-              f"the CPU matrix changed ({', '.join(f'`{name}`' for name in record['settings'] if name != record['reference'])}; "
-              "[docs/robustness.md](docs/robustness.md#the-cpu-matrix-issue-41)); a figure without ± is the same under every setting. "
-              "CI runs `make demo` and fails when a figure falls outside.",
+              f"(`{record['reference']}`); ± is {MARGIN:g} × the largest distance from them of the other settings: each one axis of "
+              f"the CPU matrix changed ({axes}; [docs/robustness.md](docs/robustness.md#the-cpu-matrix-issue-41)){later}. "
+              "A figure without ± is the same under every setting. CI runs `make demo` and fails when a figure falls outside.",
               "", END]
     return "\n".join(lines)
 
@@ -240,6 +246,9 @@ def main() -> int:
         if args.settings and FIGURES_JSON.is_file():  # more settings for the same record (its reference stays)
             kept = json.loads(FIGURES_JSON.read_text())
             kept["settings"].update(record["settings"])
+            if demo_settings()[0].name != kept["reference"]:  # another kind of CPU: its plain run is not the record's
+                where = f"{record['machine']} whose plain run is `{demo_settings()[0].name}`, {record['date']}"
+                kept.setdefault("added", {}).update({name: where for name in record["settings"]})
             record = kept
         FIGURES_JSON.write_text(json.dumps(record, indent=1, sort_keys=True) + "\n")
         print(f"wrote {FIGURES_JSON}; now `time`, which writes README.md's table")
