@@ -294,13 +294,12 @@ def _is_rigid(matrix: NDArray[Any]) -> bool:
 
 def _pair(path: Path, log_id: str, group0: h5py.Group, sweep0: SweepRecord, sweep1: SweepRecord, labelled: bool) -> FramePair:
     name = group0.name.lstrip("/")
+    composed = SE3.from_matrix(sweep1.city_SE3_ego).inverse().compose(SE3.from_matrix(sweep0.city_SE3_ego)).as_matrix()
     if "ego_motion" in group0:
         motion_av2 = _array(path, group0, "ego_motion").astype(np.float32)
     else:  # an unlabelled sweep: the poses' composition
-        ego1_SE3_ego0 = SE3.from_matrix(sweep1.city_SE3_ego).inverse().compose(SE3.from_matrix(sweep0.city_SE3_ego))
-        motion_av2 = ego1_SE3_ego0.as_matrix().astype(np.float32)
+        motion_av2 = composed.astype(np.float32)
     motion = motion_av2.astype(np.float64)
-    composed = (SE3.from_matrix(sweep1.city_SE3_ego).inverse().compose(SE3.from_matrix(sweep0.city_SE3_ego))).as_matrix()
     if not _is_rigid(motion) or not (np.allclose(motion[:3, :3], composed[:3, :3], atol=1e-3)
                                      and np.allclose(motion[:3, 3], composed[:3, 3], atol=MOTION_TOLERANCE_M)):
         raise InputError(path, f"sweep {name}: ego_motion is no rigid transform, or not the one its poses make "
