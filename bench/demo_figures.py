@@ -135,7 +135,8 @@ def table(record: dict[str, Any]) -> str:
         lines.append(f"| {label} | " + " | ".join(cells) + " |")
     if "make_demo_seconds" in record:
         minutes, seconds = divmod(round(record["make_demo_seconds"]), 60)
-        timed = (f"`make demo` from a fresh store took {minutes} min {seconds:02d} s (`python bench/demo_figures.py time`; "
+        where = f" on {record['timed_on']}" if "timed_on" in record else ""
+        timed = (f"`make demo` from a fresh store took {minutes} min {seconds:02d} s{where} (`python bench/demo_figures.py time`; "
                  f"1-minute load average {record['load_before']:.1f} before, {record['load_after']:.1f} after: {_load_note(record)})")
     else:
         timed = "`make demo` not timed yet (`python bench/demo_figures.py time`)"
@@ -230,7 +231,8 @@ def time_demo(folder: Path) -> dict[str, Any]:
     load_after = os.getloadavg()[0]
     if done.returncode != 0:
         raise SystemExit(f"make demo failed (exit {done.returncode}):\n{done.stdout[-3000:]}{done.stderr[-3000:]}")
-    return {"make_demo_seconds": seconds, "load_before": load_before, "load_after": load_after, "timed_figures": figures(store)}
+    return {"make_demo_seconds": seconds, "load_before": load_before, "load_after": load_after, "timed_figures": figures(store),
+            "timed_on": f"{machine()} whose plain run is `{demo_settings()[0].name}`, {time.strftime('%Y-%m-%d')}"}
 
 
 def main() -> int:
